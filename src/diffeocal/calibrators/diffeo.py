@@ -1,0 +1,199 @@
+"""Calibration by Diffeomorphisms as an estimator: ``k1 = psi o k0 o chi`` fitted by geodesic shooting."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffeocal.calibrators.base import Calibrator
+from diffeocal.core.cbd import CalibratedKinematics, Deformation
+from diffeocal.core.fit import FitReport, fit_momenta
+from diffeocal.core.kernels import GaussianKernel, TorusKernel
+from diffeocal.core.shooting import tableau
+
+# Compiled once per shape; models are pytrees, so a new model with the same shapes reuses them.
+_build = jax.jit(CalibratedKinematics.build)
+_k1 = jax.jit(lambda m, q: m(q))
+_dk1 = jax.jit(lambda m, q: m.jacobian(q))
+_chi = jax.jit(lambda m, q: m.chi(q))
+_chi_inv = jax.jit(lambda m, q: m.chi_inv(q))
+_psi = jax.jit(lambda m, y: m.psi(y))
+_psi_inv = jax.jit(lambda m, y: m.psi_inv(y))
+_dchi = jax.jit(lambda m, q: m.jacobian_chi(q))
+_dpsi = jax.jit(lambda m, y: m.jacobian_psi(y))
+
+
+@jax.jit
+def _newton_polish(model: CalibratedKinematics, q, y):
+    """Two Newton steps on ``k1(q) = y`` (square case): removes the integrator's inverse error."""
+    for _ in range(2):
+        r = model(q) - y
+        q = q - jnp.linalg.solve(model.jacobian(q), r[..., None])[..., 0]
+    return q
+
+
+@dataclass(frozen=True)
+class _Defaults:
+    """The paper's hyperparameters (its section 5), except sigma: see ``DiffeoCalibrator``."""
+
+    joint_width: float = 1.0186
+    task_width: float = 1.0270
+    gamma: float = 8.0
+
+
+class DiffeoCalibrator(Calibrator):
+    """Fit ``k1 = psi o k0 o chi`` to measurements ``(q_i, y_i)``.
+
+    Parameters
+    ----------
+    robot : nominal model (``PlanarChain``, ``DHChain``, ...), ``k0``.
+    joint_width : von Mises concentration ``b`` of the joint-space kernel (scalar or per joint;
+        for a prismatic joint, the squared length scale in m^2). Paper: 1.0186.
+    task_width : ``a`` of the task-space kernel ``exp(-|y - y'|^2 / a)``, in m^2. Paper: 1.0270.
+    gamma : joint-space kernel weight, how much of the correction goes to chi rather than psi. Paper: 8.
+    sigma : data-term scale of the energy (16), in metres: the fit solves
+        ``k1(x_i) + sigma^2 P_i = y_i``. The paper's sigma = 100 only made sense for its unconverged
+        gradient descent; with a converging solver it would ignore the data, so the default is
+        1e-5 (near interpolation, for precise measurements).
+    integrator, steps : fixed-step scheme (``rk2``, ``rk4``, ``euler``) and step count T.
+    tol, max_iter : Newton-Krylov stopping rule (max residual in metres) and step limit.
+    callback : ``callback(iteration, max_residual, step)`` for progress reports.
+
+    Attributes after ``fit``: ``model_`` (the :class:`CalibratedKinematics`), ``report_``
+    (:class:`FitReport`), ``fit_seconds_``.
+    """
+
+    method = "diffeo"
+
+    def __init__(self, robot, *, joint_width: float | Sequence[float] = _Defaults.joint_width,
+                 task_width: float = _Defaults.task_width, gamma: float = _Defaults.gamma, sigma: float = 1e-5,
+                 integrator: str = "rk2", steps: int = 5, tol: float | None = None, max_iter: int = 20,
+                 callback: Callable[[int, float, float], None] | None = None):
+        self.robot = robot
+        self.joint_width = joint_width
+        self.task_width = task_width
+        self.gamma = gamma
+        self.sigma = sigma
+        self.integrator = integrator
+        self.steps = steps
+        self.tol = tol
+        self.max_iter = max_iter
+        self.callback = callback
+        self._validate()
+
+    def _validate(self):
+        tableau(self.integrator)
+        if int(self.steps) != self.steps or self.steps < 1:
+            raise ValueError(f"steps must be a positive integer, got {self.steps!r}")
+        widths = np.broadcast_to(np.asarray(self.joint_width, dtype=float), (self.robot.n_joints,))
+        for name, v in (("joint_width", widths), ("task_width", self.task_width), ("gamma", self.gamma),
+                        ("sigma", self.sigma)):
+            if not np.all(np.isfinite(v)) or not np.all(np.asarray(v) > 0):
+                raise ValueError(f"{name} must be positive and finite, got {v!r}")
+
+    @property
+    def deformation(self) -> Deformation:
+        b = jnp.broadcast_to(jnp.asarray(self.joint_width, dtype=jnp.float64), (self.robot.n_joints,))
+        return Deformation(TorusKernel(b, jnp.float64(self.gamma), tuple(self.robot.revolute)),
+                           GaussianKernel(jnp.float64(self.task_width)), self.integrator, int(self.steps))
+
+    def get_config(self) -> dict:
+        jw = np.asarray(self.joint_width, dtype=float)
+        return {"joint_width": jw.tolist(), "task_width": float(self.task_width), "gamma": float(self.gamma),
+                "sigma": float(self.sigma), "integrator": self.integrator, "steps": int(self.steps),
+                "tol": self.tol, "max_iter": int(self.max_iter)}
+
+    # --- fitting ----------------------------------------------------------------------------
+    def fit(self, q, y) -> "DiffeoCalibrator":
+        t0 = time.perf_counter()
+        q = self._check_q(q)
+        y = self._check_y(y, rows=q.shape[0])
+        deform = self.deformation
+        P, report = fit_momenta(self.robot, deform, jnp.asarray(q), jnp.asarray(y), self.sigma, tol=self.tol,
+                                max_iter=self.max_iter, callback=self.callback)
+        self.model_ = _build(self.robot, deform, jnp.asarray(q), P)
+        jax.block_until_ready(self.model_)
+        self.report_: FitReport = report
+        self.fit_seconds_ = time.perf_counter() - t0
+        self.fitted_ = True
+        return self
+
+    def report_dict(self) -> dict:
+        d = self.report_.to_dict() if getattr(self, "report_", None) is not None else {}
+        if hasattr(self, "fit_seconds_"):
+            d["fit_seconds"] = self.fit_seconds_
+        return d
+
+    def _state(self) -> dict:
+        return {"x": np.asarray(self.model_.x), "P": np.asarray(self.model_.P)}
+
+    @classmethod
+    def _restore(cls, robot, config, report, arrays):
+        cfg = {k: v for k, v in config.items()}
+        est = cls(robot, **cfg)
+        x, P = arrays["x"], arrays["P"]
+        if x.ndim != 2 or x.shape[1] != robot.n_joints or P.shape != (x.shape[0], robot.dim):
+            raise ValueError(f"arrays x {x.shape} and P {P.shape} do not match the robot "
+                             f"({robot.n_joints} joints, {robot.dim}-D positions)")
+        est.model_ = _build(robot, est.deformation, jnp.asarray(x), jnp.asarray(P))
+        est.report_ = None
+        est.saved_report_ = report
+        est.fitted_ = True
+        return est
+
+    # --- the calibrated model ---------------------------------------------------------------
+    def predict(self, q) -> np.ndarray:
+        """``k1(q)``: (M, m)."""
+        self._check_fitted()
+        return np.asarray(_k1(self.model_, jnp.asarray(self._check_q(q))))
+
+    def jacobian(self, q) -> np.ndarray:
+        """``Dk1(q) = Dpsi J0 Dchi``: (M, m, n)."""
+        self._check_fitted()
+        return np.asarray(_dk1(self.model_, jnp.asarray(self._check_q(q))))
+
+    def chi(self, q, inverse: bool = False) -> np.ndarray:
+        self._check_fitted()
+        return np.asarray((_chi_inv if inverse else _chi)(self.model_, jnp.asarray(self._check_q(q))))
+
+    def psi(self, y, inverse: bool = False) -> np.ndarray:
+        self._check_fitted()
+        return np.asarray((_psi_inv if inverse else _psi)(self.model_, jnp.asarray(self._check_y(y))))
+
+    def jacobian_chi(self, q) -> np.ndarray:
+        self._check_fitted()
+        return np.asarray(_dchi(self.model_, jnp.asarray(self._check_q(q))))
+
+    def jacobian_psi(self, y) -> np.ndarray:
+        self._check_fitted()
+        return np.asarray(_dpsi(self.model_, jnp.asarray(self._check_y(y))))
+
+    def ik(self, y, elbow: int = 1, polish: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Calibrated inverse kinematics ``q = chi^-1(IK0(psi^-1(y)))`` (method.md section 6).
+
+        Needs a nominal model with an analytic ``ik`` (2-link planar chains). ``elbow`` picks the
+        branch. The exact composition is then polished by two Newton steps on ``k1(q) = y`` to
+        remove the integrator's inverse error. Returns ``(q: (M, n), reachable: (M,))``.
+        """
+        self._check_fitted()
+        if not hasattr(self.robot, "ik"):
+            raise NotImplementedError(f"calibrated IK needs a nominal analytic IK; {type(self.robot).__name__} has none yet")
+        y = jnp.asarray(self._check_y(y))
+        y_nom = _psi_inv(self.model_, y)
+        q_nom, reachable = self.robot.ik(y_nom, elbow=elbow)
+        q = _chi_inv(self.model_, q_nom)
+        if polish:
+            q = _newton_polish(self.model_, q, y)
+        q = np.asarray(jnp.angle(jnp.exp(1j * q)))  # wrap to (-pi, pi]
+        return q, np.asarray(reachable)
+
+    def inverse_consistency(self, q) -> float:
+        """``max |chi^-1(chi(q)) - q|`` over a batch: the integrator's inverse error, in radians."""
+        q = self._check_q(q)
+        back = self.chi(self.chi(q), inverse=True)
+        return float(np.max(np.abs(back - q)))

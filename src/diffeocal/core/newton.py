@@ -1,0 +1,129 @@
+"""Inexact Newton-Krylov with backtracking, for square systems ``F(u) = 0``.
+
+Each step solves ``DF(u) du = -F(u)`` by right-preconditioned GMRES on exact Jacobian-vector
+products (``jax.linearize``), then backtracks on ``|F|`` (Armijo). A trial point whose residual is
+not finite, or whose step is absurdly large, counts as a blown-up geodesic: the step is halved.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse.linalg
+from jax import Array
+
+
+@dataclass
+class NewtonReport:
+    converged: bool = False
+    iterations: int = 0
+    residual_norms: list[float] = field(default_factory=list)
+    krylov_iterations: list[int] = field(default_factory=list)
+    step_sizes: list[float] = field(default_factory=list)
+    backtracks: int = 0
+    blowups: int = 0
+    seconds: float = 0.0
+    message: str = ""
+    residual: Array | None = None
+
+
+def newton_krylov(
+    residual: Callable[[Array, Any], Array],
+    precondition: Callable[[Array, Any], Array],
+    u0: Array,
+    data: Any,
+    *,
+    tol: float,
+    max_iter: int = 20,
+    krylov_dim: int = 40,
+    krylov_rtol: float = 1e-6,
+    max_backtracks: int = 12,
+    callback: Callable[[int, float, float], None] | None = None,
+) -> tuple[Array, NewtonReport]:
+    """Solve ``residual(u, data) = 0`` from ``u0``; ``precondition(v, data)`` approximates ``DF^-1 v``.
+
+    Converged when ``max|F| <= tol``. ``callback(iteration, max|F|, step)`` reports progress.
+    """
+    t0 = time.perf_counter()
+    report = NewtonReport()
+    F = jax.jit(residual)
+
+    jvp = jax.jit(lambda u, v, data: jax.jvp(lambda w: residual(w, data), (u,), (v,))[1])
+    prec = jax.jit(precondition)
+
+    def direction(u, Fu, data):
+        # Right-preconditioned GMRES in SciPy on compiled JVPs: compiles in a fraction of the time
+        # of a jitted Krylov loop, and stops as soon as the relative tolerance is met.
+        n = u.shape[0]
+        count = [0]
+
+        def mv(w):
+            count[0] += 1
+            return np.array(jvp(u, prec(jnp.asarray(w), data), data))
+
+        A = scipy.sparse.linalg.LinearOperator((n, n), matvec=mv, dtype=np.float64)
+        w, _ = scipy.sparse.linalg.gmres(A, -np.array(Fu), rtol=krylov_rtol, atol=0.0, restart=krylov_dim,
+                                         maxiter=3)
+        report.krylov_iterations.append(count[0])
+        return prec(jnp.asarray(w), data)
+
+    u = u0
+    Fu = F(u, data)
+    norm = float(jnp.max(jnp.abs(Fu)))
+    if not np.isfinite(norm):
+        report.message = "the initial guess gives a non-finite residual"
+        report.residual = Fu
+        report.seconds = time.perf_counter() - t0
+        return u, report
+    report.residual_norms.append(norm)
+    if callback:
+        callback(0, norm, 0.0)
+    unorm = float(jnp.max(jnp.abs(u))) + 1.0
+    for it in range(1, max_iter + 1):
+        if norm <= tol:
+            break
+        du = direction(u, Fu, data)
+        if not bool(jnp.all(jnp.isfinite(du))):
+            report.message = f"Newton step {it}: the Krylov solve returned a non-finite direction"
+            break
+        t, accepted = 1.0, False
+        l2 = float(jnp.linalg.norm(Fu))
+        for _ in range(max_backtracks):
+            if float(jnp.max(jnp.abs(t * du))) > 1e3 * unorm:  # exploding momenta: shrink first
+                report.blowups += 1
+                t *= 0.5
+                continue
+            trial = u + t * du
+            Ft = F(trial, data)
+            l2t = float(jnp.linalg.norm(Ft))
+            if not np.isfinite(l2t):
+                report.blowups += 1
+            elif l2t <= (1.0 - 1e-4 * t) * l2:
+                accepted = True
+                break
+            report.backtracks += 1
+            t *= 0.5
+        if not accepted:
+            report.message = f"Newton step {it}: no decrease of the residual after {max_backtracks} halvings"
+            break
+        u, Fu = trial, Ft
+        norm = float(jnp.max(jnp.abs(Fu)))
+        unorm = max(unorm, float(jnp.max(jnp.abs(u))) + 1.0)
+        report.iterations = it
+        report.residual_norms.append(norm)
+        report.step_sizes.append(t)
+        if callback:
+            callback(it, norm, t)
+    report.residual = Fu
+    report.converged = norm <= tol
+    if report.converged:
+        report.message = f"converged: max |F| = {norm:.2e} <= {tol:.1e} in {report.iterations} Newton steps"
+    elif not report.message:
+        report.message = f"not converged after {max_iter} Newton steps: max |F| = {norm:.2e} > {tol:.1e}"
+    report.seconds = time.perf_counter() - t0
+    return u, report
