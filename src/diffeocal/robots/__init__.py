@@ -1,8 +1,14 @@
 """Nominal robot models as data. Each model is a pytree with ``fk(q: (n,)) -> (m,)``,
-``n_joints``, ``dim``, ``revolute`` and ``to_spec()``; batch with ``jax.vmap``."""
+``n_joints``, ``dim``, ``revolute`` and ``to_spec()``; batch with ``jax.vmap``. Spatial models
+(``DHChain``, ``URDFChain``, ``PoEChain``) also have ``transform(q) -> (4, 4)``."""
 
+from diffeocal.robots.catalog import ur5e, write_ur5e_urdf
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.planar import PlanarChain
+from diffeocal.robots.poe import PoEChain, poe_from_dh, poe_from_urdf, to_poe
 from diffeocal.robots.spec import RobotSpecError, from_spec, load_robot
+from diffeocal.robots.urdf import URDFChain, URDFChainError, load_urdf, write_urdf
 
-__all__ = ["DHChain", "PlanarChain", "RobotSpecError", "from_spec", "load_robot"]
+__all__ = ["DHChain", "PlanarChain", "PoEChain", "RobotSpecError", "URDFChain", "URDFChainError", "from_spec",
+           "load_robot", "load_urdf", "poe_from_dh", "poe_from_urdf", "to_poe", "ur5e", "write_ur5e_urdf",
+           "write_urdf"]

@@ -1,4 +1,6 @@
-"""Robots from names and files: ``planar-rr``, ``planar:1.0,0.5``, or a DH table (TOML, YAML, JSON).
+"""Robots from names and files: ``planar-rr``, ``planar:1.0,0.5``, ``ur5e``, a URDF file (``arm.urdf``,
+``arm.urdf#tip_link`` for the chain from the root to ``tip_link``), a saved spec (JSON/TOML/YAML with
+``kind = "urdf"`` or ``"poe"``), or a DH table (TOML, YAML, JSON).
 
 A DH file looks like (TOML)::
 
@@ -42,7 +44,19 @@ def from_spec(spec: dict):
         return PlanarChain.from_spec(spec)
     if kind == "dh":
         return DHChain.from_spec(spec)
-    raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar' or 'dh')")
+    if kind in ("urdf", "poe"):
+        # Imported here: urdf.py imports this module for RobotSpecError.
+        from diffeocal.robots.poe import PoEChain
+        from diffeocal.robots.urdf import URDFChain
+
+        cls = URDFChain if kind == "urdf" else PoEChain
+        try:
+            return cls.from_spec(spec)
+        except RobotSpecError:
+            raise
+        except (KeyError, TypeError, ValueError) as e:
+            raise RobotSpecError(f"invalid {kind!r} robot spec: {type(e).__name__}: {e}") from e
+    raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf' or 'poe')")
 
 
 def _read_table(path: Path) -> dict:
@@ -109,10 +123,21 @@ def _dh_from_table(path: Path, table: dict) -> DHChain:
                    base=base, tool=tool)
 
 
+def _builtin_names() -> list[str]:
+    from diffeocal.robots.catalog import SPATIAL
+
+    return [*BUILTIN, *SPATIAL]
+
+
 def load_robot(robot: str):
-    """A nominal model from a built-in name, ``planar:l1,l2,...`` or a DH table file."""
+    """A nominal model from a built-in name, ``planar:l1,l2,...``, a URDF file (``file.urdf[#tip_link]``),
+    a saved spec or a DH table file."""
+    from diffeocal.robots.catalog import SPATIAL
+
     if robot in BUILTIN:
         return PlanarChain(BUILTIN[robot])
+    if robot in SPATIAL:
+        return SPATIAL[robot]()
     if robot.startswith("planar:"):
         try:
             lengths = [float(v) for v in robot[len("planar:"):].split(",")]
@@ -121,11 +146,25 @@ def load_robot(robot: str):
         if not lengths or not all(math.isfinite(v) and v > 0 for v in lengths):
             raise RobotSpecError(f"robot {robot!r}: link lengths must be positive finite numbers")
         return PlanarChain(lengths)
-    path = Path(robot)
+    path, tip = Path(robot), None
+    if not path.exists() and "#" in robot:
+        name, _, tip = robot.rpartition("#")
+        path = Path(name)
+        if path.suffix.lower() != ".urdf":
+            raise RobotSpecError(f"robot {robot!r}: '#tip_link' is for URDF files only")
     if not path.exists():
-        raise RobotSpecError(
-            f"robot {robot!r}: not a built-in name ({', '.join(BUILTIN)}, planar:l1,l2,...) and no such file")
+        raise RobotSpecError(f"robot {robot!r}: not a built-in name ({', '.join(_builtin_names())}, "
+                             "planar:l1,l2,...) and no such file")
+    if path.suffix.lower() == ".urdf":
+        from diffeocal.robots.urdf import URDFChain
+
+        return URDFChain.from_urdf(path, tip=tip or None)
     table = _read_table(path)
+    if isinstance(table, dict) and table.get("kind") in ("urdf", "poe"):
+        try:
+            return from_spec(table)
+        except RobotSpecError as e:
+            raise RobotSpecError(f"{path}: {e}") from e
     if isinstance(table, dict) and table.get("kind") == "planar":
         lengths = table.get("lengths")
         if not isinstance(lengths, list) or not lengths:

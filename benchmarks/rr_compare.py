@@ -1,0 +1,122 @@
+"""Every method on the paper's RR benchmark (method.md section 9), in one run.
+
+Studies (same test points and metric for every method; nothing is tuned on the test set):
+
+* ``noise_free``: 16x16 training grid, 3000 random test configurations;
+* ``noise_1e-04``, ``noise_1e-03``: isotropic Gaussian noise on the training positions, error against
+  the noise-free truth; diffeo (alone and after parametric) uses ``sigma`` = the noise level;
+* ``extrapolation``: train on the grid points with ``x1`` in [-pi/2, pi/2], test on the random
+  configurations with ``x1`` outside;
+* ``learning_curve``: square training grids of N = 16, 36, 64, 144, 256 points.
+
+Writes ``rr_compare.json``, ``rr_compare.md`` (tables for the README) and PNGs to ``--out``.
+
+    python benchmarks/rr_compare.py --out results/rr            # full run
+    python benchmarks/rr_compare.py --out /tmp/rr --quick       # small smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import diffeocal
+from diffeocal import PlanarChain
+from diffeocal.compare import (METHOD_NAMES, compare_methods, format_markdown, format_table, plot_compare,
+                               plot_learning_curve)
+from diffeocal.datasets import rr_paper
+
+
+def machine() -> dict:
+    import jax
+    import scipy
+    import sklearn
+
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "python": sys.version.split()[0], "diffeocal": diffeocal.__version__,
+            "jax": jax.__version__, "jax_devices": [str(d) for d in jax.devices()], "numpy": np.__version__,
+            "scipy": scipy.__version__, "scikit-learn": sklearn.__version__}
+
+
+def studies(quick: bool):
+    """``(name, description, q_train, y_train, q_test, y_test, diffeo_options)`` for each study."""
+    n_test = 500 if quick else 3000
+    clean = rr_paper(n_test=n_test)
+    yield ("noise_free", "noise-free, 16x16 grid", clean.x_train, clean.y_train, clean.x_test, clean.y_test, {})
+    for noise in (1e-4, 1e-3):
+        b = rr_paper(n_test=n_test, noise=noise)
+        yield (f"noise_{noise:.0e}", f"training noise {noise:g} m (error vs noise-free truth)", b.x_train, b.y_train,
+               b.x_test, b.y_test, {"sigma": noise})
+    half = np.abs(clean.x_train[:, 0]) <= np.pi / 2 + 1e-12
+    out = np.abs(clean.x_test[:, 0]) > np.pi / 2
+    yield ("extrapolation", f"train x1 in [-pi/2, pi/2] ({half.sum()} grid points), test x1 outside "
+           f"({out.sum()} points)", clean.x_train[half], clean.y_train[half], clean.x_test[out], clean.y_test[out], {})
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, required=True, help="output folder")
+    ap.add_argument("--quick", action="store_true", help="500 test points and a 3-point learning curve")
+    ap.add_argument("--methods", default=",".join(METHOD_NAMES), help="comma-separated subset of methods")
+    args = ap.parse_args(argv)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    from rich.console import Console
+
+    console = Console()
+    robot = PlanarChain((1.0, 0.5))
+    info = machine()
+    console.print(f"machine: {info['platform']}, {info['cpu_count']} CPUs, jax {info['jax']} on "
+                  f"{', '.join(info['jax_devices'])}")
+    report = {"machine": info, "quick": args.quick, "methods": methods, "studies": {}}
+    md = [f"Measured on {info['platform']} ({info['processor']}, {info['cpu_count']} CPUs), "
+          f"jax {info['jax']}, float64.\n"]
+    t_all = time.perf_counter()
+
+    def progress(msg):
+        console.print(f"  [dim]{msg}[/dim]")
+
+    for name, desc, qtr, ytr, qte, yte, dopts in studies(args.quick):
+        console.rule(f"{name}: {desc}")
+        res = compare_methods(robot, qtr, ytr, qte, yte, methods=methods, diffeo_options=dopts, progress=progress)
+        res["description"] = desc
+        res["diffeo_options"] = dopts
+        report["studies"][name] = res
+        console.print(format_table(res, title=f"{name}: {desc}"))
+        plot_compare(res, args.out / f"compare_{name}.png", title=f"RR benchmark, {desc}")
+        md += [f"### {name}: {desc}\n", format_markdown(res), ""]
+
+    grids = (4, 8, 16) if args.quick else (4, 6, 8, 12, 16)
+    curve = {}
+    console.rule("learning curve")
+    for k in grids:
+        b = rr_paper(n_grid=k, n_test=500 if args.quick else 3000)
+        res = compare_methods(robot, b.x_train, b.y_train, b.x_test, b.y_test, methods=methods, progress=progress)
+        curve[k * k] = res
+        console.print(format_table(res, title=f"learning curve, N = {k * k}"))
+    report["studies"]["learning_curve"] = {str(N): r for N, r in curve.items()}
+    plot_learning_curve(curve, args.out / "learning_curve.png", title="RR benchmark: mean test error vs N")
+    md += ["### learning curve: mean test error (m)\n",
+           "| N | " + " | ".join(methods) + " |", "|" + "---|" * (len(methods) + 1)]
+    for N, r in curve.items():
+        cells = [f"{r['methods'][m]['test']['mean']:.2e}" if "error" not in r["methods"][m] else "failed"
+                 for m in methods]
+        md.append(f"| {N} | " + " | ".join(cells) + " |")
+
+    report["total_seconds"] = time.perf_counter() - t_all
+    (args.out / "rr_compare.json").write_text(json.dumps(report, indent=1))
+    (args.out / "rr_compare.md").write_text("\n".join(md) + "\n")
+    console.print(f"total {report['total_seconds']:.0f} s; wrote {args.out}/rr_compare.json, rr_compare.md, PNGs")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

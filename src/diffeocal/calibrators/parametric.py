@@ -1,0 +1,398 @@
+"""Parametric calibration: identify the nominal model's geometric parameters by Levenberg-Marquardt.
+
+This is what pybotics, ROS robot_calibration, Kalibrot, FIGAROH and RoboDK do. The model is
+``k(q; p0 + dp)`` with ``dp`` a correction of the selected parameters; the fit minimizes
+``1/2 sum_i |k(q_i; p0 + dp) - y_i|^2``. With ``J`` the identification Jacobian (``d residual / d dp``,
+by ``jax.jacfwd``) and ``D`` the column scaling ``D_jj = 1 / |J_j|``, the SVD ``J D = U S V^T`` gives
+
+* the rank ``r`` (singular values above ``rcond * s_max``) and the condition number ``s_max / s_min``;
+* the unidentifiable directions: ``dp`` along ``D V_k`` (``k > r``) changes no prediction. The fit moves
+  only in ``span(D V_r)`` (LM on ``z`` with ``dp = D V_r z``), so such directions stay at their nominal
+  values instead of drifting or blowing up, and the report names them;
+* the covariance ``s^2 D V_r S_r^-2 V_r^T D`` with ``s^2 = SSR / (N m - r)``, whose diagonal gives the
+  standard deviations of the estimable parameters (non-estimable ones get ``inf``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.optimize import least_squares
+
+from diffeocal.calibrators.base import Calibrator
+from diffeocal.robots.dh import DHChain
+from diffeocal.robots.planar import PlanarChain
+
+
+# --- parameterizations of the nominal models ----------------------------------------------------
+
+@dataclass(frozen=True)
+class Parameterization:
+    """The identifiable geometry of one robot class.
+
+    ``groups``: ``(name, labels)`` in the order of the flat correction vector ``dp``; ``apply(robot0,
+    parts)`` builds the corrected model from ``{name: correction}`` (a module-level, JAX-traceable
+    function, so compiled code is shared between estimators); ``default``: the selection used when
+    ``params=None``; ``nominal``: the flat nominal values that ``dp`` adds to (zeros for a part
+    composed rather than added, such as a DH base motion).
+    """
+
+    groups: tuple[tuple[str, tuple[str, ...]], ...]
+    apply: Callable
+    default: tuple[str, ...]
+    nominal: np.ndarray
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return tuple(label for _, labels in self.groups for label in labels)
+
+    def structure(self, mask) -> tuple:
+        """Hashable description of ``p_sel -> model``: the static argument of the compiled functions."""
+        return self.apply, self.groups, tuple(int(i) for i in np.flatnonzero(mask)), len(self.labels)
+
+    def select(self, params: Sequence[str] | None) -> np.ndarray:
+        """Boolean mask over ``labels`` from group names (``"lengths"``) and labels (``"base.x"``)."""
+        if params is None:
+            params = self.default
+        if isinstance(params, str):
+            params = [params]
+        labels = self.labels
+        mask = np.zeros(len(labels), dtype=bool)
+        spans, i = {}, 0
+        for name, group in self.groups:
+            spans[name] = slice(i, i + len(group))
+            i += len(group)
+        for p in params:
+            if p in spans:
+                mask[spans[p]] = True
+            elif p in labels:
+                mask[labels.index(p)] = True
+            else:
+                raise ValueError(f"unknown parameter {p!r}: expected a group ({', '.join(spans)}) "
+                                 f"or one of {', '.join(labels)}")
+        if not mask.any():
+            raise ValueError("no parameter selected for identification")
+        return mask
+
+
+def _model(structure, robot0, p_sel):
+    """The corrected model for the selected corrections ``p_sel`` (the others stay zero)."""
+    apply, groups, sel, n_all = structure
+    dp = jnp.zeros(n_all).at[jnp.asarray(sel, dtype=int)].set(p_sel)
+    parts, i = {}, 0
+    for name, labels in groups:
+        parts[name] = dp[i:i + len(labels)]
+        i += len(labels)
+    return apply(robot0, parts)
+
+
+def _residual(structure, robot0, p_sel, q, y):
+    return (jax.vmap(_model(structure, robot0, p_sel).fk)(q) - y).reshape(-1)
+
+
+_residual_jit = jax.jit(_residual, static_argnums=0)
+_jacobian_jit = jax.jit(jax.jacfwd(_residual, argnums=2), static_argnums=0)
+_model_jit = jax.jit(_model, static_argnums=0)
+_fk = jax.jit(lambda robot, q: jax.vmap(robot.fk)(q))
+_dfk = jax.jit(lambda robot, q: jax.vmap(jax.jacfwd(robot.fk))(q))
+
+
+def _indexed(name: str, n: int) -> tuple[str, ...]:
+    return tuple(f"{name}[{i}]" for i in range(n))
+
+
+def _planar_apply(r, p):
+    return dataclasses.replace(r, lengths=r.lengths + p["lengths"], offsets=r.offsets + p["offsets"],
+                               base=r.base + p["base"])
+
+
+def _planar(robot: PlanarChain) -> Parameterization:
+    n = robot.n_joints
+
+    # The base angle enters exactly like offsets[0] (th_i = base_angle + sum (q_j + o_j)), so the
+    # default leaves it out; selecting both is allowed and reported as unidentifiable.
+    nominal = np.concatenate([np.asarray(robot.lengths), np.asarray(robot.offsets), np.asarray(robot.base)])
+    return Parameterization((("lengths", _indexed("lengths", n)), ("offsets", _indexed("offsets", n)),
+                             ("base", ("base.x", "base.y", "base.angle"))),
+                            _planar_apply, ("lengths", "offsets", "base.x", "base.y"), nominal)
+
+
+def small_motion(v):
+    """``exp`` of the twist-like 6-vector ``(t, w)``: ``[[R(w), t], [0, 1]]`` with Rodrigues' ``R(w)``.
+
+    The series branch keeps the value and its derivatives exact at ``w = 0``, where the fit starts.
+    """
+    t, w = v[:3], v[3:]
+    th2 = w @ w
+    small = th2 < 1e-12
+    th2s = jnp.where(small, 1.0, th2)
+    th = jnp.sqrt(th2s)
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    K = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    R = jnp.eye(3) + a * K + b * (K @ K)
+    return jnp.eye(4).at[:3, :3].set(R).at[:3, 3].set(t)
+
+
+def _dh_apply(r, p):
+    # The base correction is a small rigid motion in the world frame, composed on the left.
+    return dataclasses.replace(r, a=r.a + p["a"], alpha=r.alpha + p["alpha"], d=r.d + p["d"],
+                               theta=r.theta + p["theta"], base=small_motion(p["base"]) @ r.base,
+                               tool=r.tool + p["tool"])
+
+
+def _dh(robot: DHChain) -> Parameterization:
+    n = robot.n_joints
+
+    groups = tuple((k, _indexed(k, n)) for k in ("a", "alpha", "d", "theta"))
+    groups += (("base", ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")),
+               ("tool", ("tool.x", "tool.y", "tool.z")))
+    # Everything by default: the structural redundancies of a DH table measured by position only
+    # (base vs first joint, tool vs last link, parallel axes) are found by the SVD and held fixed.
+    nominal = np.concatenate([np.asarray(getattr(robot, k)) for k in ("a", "alpha", "d", "theta")]
+                             + [np.zeros(6), np.asarray(robot.tool)])
+    return Parameterization(groups, _dh_apply, tuple(name for name, _ in groups), nominal)
+
+
+PARAMETERIZATIONS: dict[type, Callable] = {PlanarChain: _planar, DHChain: _dh}
+
+
+def parameterization(robot) -> Parameterization:
+    for cls, make in PARAMETERIZATIONS.items():
+        if isinstance(robot, cls):
+            return make(robot)
+    raise NotImplementedError(f"parametric calibration does not know the parameters of {type(robot).__name__} "
+                              f"(it knows {', '.join(c.__name__ for c in PARAMETERIZATIONS)})")
+
+
+# --- identifiability ----------------------------------------------------------------------------
+
+def _combination_text(coefs: dict[str, float]) -> str:
+    out = ""
+    for i, (label, c) in enumerate(coefs.items()):
+        sign = "-" if c < 0 else ("+" if i else "")
+        mag = abs(c)
+        term = label if abs(mag - 1.0) < 1e-6 else f"{mag:.4g}*{label}"
+        out += (f" {sign} " if i else sign) + term
+    return out
+
+
+def null_combinations(null: np.ndarray, labels: Sequence[str], tol: float = 1e-6) -> list[dict]:
+    """Name a null-space basis ``null: (k, p)`` (raw parameter units) as sparse combinations.
+
+    The basis is brought to reduced row-echelon form on pivot columns chosen by QR with column
+    pivoting, so each combination has one pivot parameter with coefficient 1 and no other pivot:
+    a deterministic, readable basis of the same space.
+    """
+    from scipy.linalg import qr
+
+    if null.shape[0] == 0:
+        return []
+    _, R, piv = qr(null, mode="economic", pivoting=True)
+    k = null.shape[0]
+    basis = np.linalg.solve(R[:, :k], R)  # rows: [I, R1^-1 R2] in pivoted order
+    rows = np.zeros_like(null)
+    rows[:, piv] = basis
+    out = []
+    for row in rows:
+        idx = [j for j in np.argsort(-np.abs(row), kind="stable") if abs(row[j]) > tol]
+        idx.sort()
+        coefs = {labels[j]: round(float(row[j]), 12) for j in idx}
+        # sign convention: first coefficient positive
+        first = next(iter(coefs.values()))
+        if first < 0:
+            coefs = {kk: -v for kk, v in coefs.items()}
+        out.append({"combination": _combination_text(coefs), "coefficients": coefs})
+    return out
+
+
+def identifiability(J: np.ndarray, labels: Sequence[str], rcond: float) -> dict:
+    """Rank, condition numbers and null space of the identification Jacobian ``J: (N m, p)``.
+
+    Columns are scaled to unit norm first, so the numbers do not depend on units (metres vs
+    radians); a column of zeros (a parameter with no effect at all) is unidentifiable on its own.
+    """
+    norms = np.linalg.norm(J, axis=0)
+    scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
+    _, s, Vt = np.linalg.svd(J * scale, full_matrices=True)
+    s_full = np.zeros(J.shape[1])
+    s_full[:s.size] = s
+    s_max = s_full[0] if s_full.size else 0.0
+    rank = int(np.sum(s_full > rcond * s_max)) if s_max > 0 else 0
+    null = (Vt[rank:] * scale)  # directions in raw parameter units
+    null = null / np.linalg.norm(null, axis=1, keepdims=True) if null.size else null
+    s_min = s_full[-1]
+    finite = lambda v: float(v) if np.isfinite(v) else None  # noqa: E731  (JSON has no inf)
+    return {
+        "n_params": int(J.shape[1]), "rank": rank,
+        "condition_number": finite(s_max / s_min) if s_min > 0 else None,
+        "condition_number_identified": finite(s_max / s_full[rank - 1]) if rank else None,
+        "singular_values": s_full.tolist(), "rcond": float(rcond),
+        "unidentifiable": null_combinations(null, list(labels)),
+        "_scale": scale, "_V": Vt.T,
+    }
+
+
+# --- the estimator ------------------------------------------------------------------------------
+
+class ParametricCalibrator(Calibrator):
+    """Geometric parameter identification by Levenberg-Marquardt (``scipy.optimize.least_squares``).
+
+    Parameters
+    ----------
+    robot : nominal model (``PlanarChain`` or ``DHChain``).
+    params : which parameters to identify: group names and/or labels. ``PlanarChain``: groups
+        ``lengths``, ``offsets`` (labels ``lengths[i]``, 0-based joint index), ``base`` (``base.x``,
+        ``base.y``, ``base.angle``); default lengths, offsets, base.x, base.y (the base angle duplicates
+        offsets[0]). ``DHChain``: ``a``, ``alpha``, ``d``, ``theta``, ``base`` (``base.tx..tz``,
+        ``base.rx..rz``: a small world-frame motion composed with the nominal base), ``tool``
+        (``tool.x..z``); default all.
+    rcond : singular values of the column-scaled Jacobian below ``rcond * s_max`` count as zero.
+    tol : ``ftol = xtol = gtol`` of the LM solver; ``max_nfev``: its evaluation limit.
+
+    Attributes after ``fit``: ``robot_`` (the identified model, same class), ``params_``
+    (label -> identified value; for a DH base, the correction), ``std_`` (label -> standard
+    deviation, ``inf`` if not estimable), ``identifiability_``, ``delta_`` (the full correction).
+    """
+
+    method = "parametric"
+
+    def __init__(self, robot, params: Sequence[str] | None = None, *, rcond: float = 1e-9, tol: float = 1e-15,
+                 max_nfev: int = 200):
+        self.robot = robot
+        self.params = None if params is None else ([params] if isinstance(params, str) else list(params))
+        self.rcond = float(rcond)
+        self.tol = float(tol)
+        self.max_nfev = int(max_nfev)
+        self.param_ = parameterization(robot)
+        self.mask_ = self.param_.select(self.params)
+        if not (0 < self.rcond < 1):
+            raise ValueError(f"rcond must be in (0, 1), got {rcond!r}")
+        if self.tol < np.finfo(float).eps:
+            raise ValueError(f"tol must be at least machine epsilon ({np.finfo(float).eps:.2e}), got {tol!r}")
+        if self.max_nfev < 1:
+            raise ValueError(f"max_nfev must be positive, got {max_nfev!r}")
+
+    def get_config(self) -> dict:
+        return {"params": self.params, "rcond": self.rcond, "tol": self.tol, "max_nfev": self.max_nfev}
+
+    @property
+    def selected(self) -> tuple[str, ...]:
+        return tuple(lab for lab, m in zip(self.param_.labels, self.mask_) if m)
+
+    # --- fitting ----------------------------------------------------------------------------
+    def fit(self, q, y) -> "ParametricCalibrator":
+        t0 = time.perf_counter()
+        q = self._check_q(q)
+        y = self._check_y(y, rows=q.shape[0])
+        n_sel = int(self.mask_.sum())
+        if y.size < n_sel:
+            raise ValueError(f"{q.shape[0]} measurements give {y.size} equations for {n_sel} parameters: "
+                             f"measure more configurations or identify fewer parameters")
+        param, robot0, sel = self.param_, self.robot, np.flatnonzero(self.mask_)
+        n_all = len(param.labels)
+        st, qj, yj = param.structure(self.mask_), jnp.asarray(q), jnp.asarray(y)
+        res_fn = lambda p: np.asarray(_residual_jit(st, robot0, jnp.asarray(p), qj, yj))  # noqa: E731
+        jac_fn = lambda p: np.asarray(_jacobian_jit(st, robot0, jnp.asarray(p), qj, yj))  # noqa: E731
+        p = np.zeros(n_sel)
+        rounds, nfev, message, status = 0, 0, "", 0
+        # Reduce to the identifiable subspace at the current point, solve there, and redo it once at
+        # the solution in case the rank changed on the way (it does not for structural redundancy).
+        for rounds in range(1, 4):
+            info = identifiability((jac_fn(p)), self.selected, self.rcond)
+            if info["rank"] == 0:
+                raise ValueError("none of the selected parameters changes the predicted positions")
+            B = info["_V"][:, :info["rank"]] * info["_scale"][:, None]  # dp = B z
+            base_p = p.copy()
+            sol = least_squares(lambda z: (res_fn(base_p + B @ z)),
+                                np.zeros(B.shape[1]), jac=lambda z: (jac_fn(base_p + B @ z)) @ B,
+                                method="lm", ftol=self.tol, xtol=self.tol, gtol=self.tol,
+                                max_nfev=self.max_nfev)
+            p = base_p + B @ sol.x
+            nfev += int(sol.nfev)
+            message, status = sol.message, int(sol.status)
+            if identifiability((jac_fn(p)), self.selected, self.rcond)["rank"] == info["rank"]:
+                break
+        J = (jac_fn(p))
+        info = identifiability(J, self.selected, self.rcond)
+        r = (res_fn(p))
+        dof = y.size - info["rank"]
+        s2 = float(r @ r) / dof if dof > 0 else float("nan")
+        rank, scale, V = info.pop("rank"), info.pop("_scale"), info.pop("_V")
+        info["rank"] = rank
+        sv = np.asarray(info["singular_values"])
+        # Estimable parameters: unit vectors orthogonal to the null space (in scaled coordinates).
+        nullness = np.linalg.norm(V[:, rank:], axis=1) if rank < n_sel else np.zeros(n_sel)
+        cov_half = V[:, :rank] * scale[:, None] / sv[:rank]
+        var = s2 * np.sum(cov_half**2, axis=1)
+        std = np.where(nullness > 1e-6, np.inf, np.sqrt(var))
+        info["non_estimable"] = [lab for lab, nl in zip(self.selected, nullness) if nl > 1e-6]
+        delta, std_all = np.zeros(n_all), np.zeros(n_all)
+        delta[sel], std_all[sel] = p, std
+        self._set_state(delta, std_all)
+        err = np.linalg.norm(r.reshape(y.shape), axis=1)
+        self.report_ = {
+            "selected": list(self.selected), "identifiability": info, "nfev": nfev, "rounds": rounds,
+            "status": status, "message": message, "residual_sigma": float(np.sqrt(s2)) if dof > 0 else None,
+            "train_rms": float(np.sqrt(np.mean(err**2))), "train_max": float(err.max()),
+        }
+        self.fit_seconds_ = time.perf_counter() - t0
+        self.report_["fit_seconds"] = self.fit_seconds_
+        self.fitted_ = True
+        return self
+
+    def _set_state(self, delta: np.ndarray, std: np.ndarray):
+        """Fitted state from the full correction ``delta`` and deviations ``std`` (one per label)."""
+        self.delta_ = np.asarray(delta, dtype=np.float64)
+        self.std_all_ = np.asarray(std, dtype=np.float64)
+        self.robot_ = _model_jit(self.param_.structure(np.ones(self.delta_.size, bool)), self.robot,
+                                 jnp.asarray(self.delta_))
+        values = self.param_.nominal + self.delta_
+        chosen = [(i, lab) for i, lab in enumerate(self.param_.labels) if self.mask_[i]]
+        self.params_ = {lab: float(values[i]) for i, lab in chosen}
+        self.std_ = {lab: float(self.std_all_[i]) for i, lab in chosen}
+
+    @property
+    def identifiability_(self) -> dict:
+        self._check_fitted()
+        return self.report_["identifiability"]
+
+    def report_dict(self) -> dict:
+        rep = dict(getattr(self, "report_", {}))
+        # JSON has no inf: a non-estimable parameter's deviation is written as null.
+        rep["params"] = dict(self.params_)
+        rep["std"] = {k: (v if np.isfinite(v) else None) for k, v in self.std_.items()}
+        return rep
+
+    def _state(self) -> dict:
+        return {"delta": self.delta_, "std": np.where(np.isfinite(self.std_all_), self.std_all_, -1.0)}
+
+    @classmethod
+    def _restore(cls, robot, config, report, arrays):
+        est = cls(robot, **config)
+        delta, std = arrays["delta"], arrays["std"]
+        n = len(est.param_.labels)
+        if delta.shape != (n,) or std.shape != (n,):
+            raise ValueError(f"arrays delta {delta.shape} and std {std.shape} do not match the "
+                             f"{n} parameters of this robot")
+        est._set_state(delta, np.where(std < 0, np.inf, std))
+        est.report_ = {k: v for k, v in report.items() if k not in ("params", "std")}
+        est.fitted_ = True
+        return est
+
+    # --- the identified model ---------------------------------------------------------------
+    def predict(self, q) -> np.ndarray:
+        """``k(q; p0 + dp)``: (M, m)."""
+        self._check_fitted()
+        return np.asarray(_fk(self.robot_, jnp.asarray(self._check_q(q))))
+
+    def jacobian(self, q) -> np.ndarray:
+        """``Dk(q; p0 + dp)``: (M, m, n)."""
+        self._check_fitted()
+        return np.asarray(_dfk(self.robot_, jnp.asarray(self._check_q(q))))

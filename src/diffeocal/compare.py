@@ -1,0 +1,241 @@
+"""One honest comparison: every method fitted on the same training data, scored on the same test data.
+
+The score of a method on a point is the Euclidean norm of its position error ``|k(q) - y|`` (metres);
+a table reports its mean, median, 95th percentile and maximum over the test set, the fit time (wall
+clock, compilation included: what a user waits) and the query time (predicting the whole test set once
+the code is compiled; best of three).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffeocal.calibrators import (Calibrator, DiffeoCalibrator, GPResidualCalibrator, ParametricCalibrator,
+                                   ParametricThenDiffeo, ParametricThenGP)
+
+METHOD_NAMES = ("nominal", "parametric", "gp", "parametric+gp", "diffeo", "parametric+diffeo")
+STATS = ("mean", "median", "p95", "max")
+
+_fk = jax.jit(lambda robot, q: jax.vmap(robot.fk)(q))
+_dfk = jax.jit(lambda robot, q: jax.vmap(jax.jacfwd(robot.fk))(q))
+
+
+class _Nominal(Calibrator):
+    """The uncalibrated model ``k0``, so the baseline row goes through the same code as the others."""
+
+    def __init__(self, robot):
+        self.robot = robot
+
+    def fit(self, q, y):
+        self.fitted_ = True
+        return self
+
+    def predict(self, q):
+        return np.asarray(_fk(self.robot, jnp.asarray(self._check_q(q))))
+
+    def jacobian(self, q):
+        return np.asarray(_dfk(self.robot, jnp.asarray(self._check_q(q))))
+
+
+def error_stats(pred, truth) -> dict:
+    """``{"mean", "median", "p95", "max"}`` of the per-point Euclidean errors ``|pred_i - truth_i|``."""
+    e = np.linalg.norm(np.asarray(pred) - np.asarray(truth), axis=1)
+    return {"mean": float(e.mean()), "median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
+            "max": float(e.max())}
+
+
+def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, parametric_options: dict | None = None,
+                    gp_options: dict | None = None) -> Calibrator:
+    """The estimator called ``name``. Options of a stage apply wherever that stage appears (``sigma``
+    for diffeo and parametric+diffeo alike), so hybrids and their parts are configured the same."""
+    d, p, g = dict(diffeo_options or {}), dict(parametric_options or {}), dict(gp_options or {})
+    params = p.pop("params", None)
+    makers = {
+        "nominal": lambda: _Nominal(robot),
+        "parametric": lambda: ParametricCalibrator(robot, params, **p),
+        "gp": lambda: GPResidualCalibrator(robot, **g),
+        "parametric+gp": lambda: ParametricThenGP(robot, params, parametric=p, **g),
+        "diffeo": lambda: DiffeoCalibrator(robot, **d),
+        "parametric+diffeo": lambda: ParametricThenDiffeo(robot, params, parametric=p, **d),
+    }
+    if name not in makers:
+        raise ValueError(f"unknown method {name!r}: choose among {', '.join(METHOD_NAMES)}")
+    return makers[name]()
+
+
+def _check_data(robot, q, y, what: str) -> tuple[np.ndarray, np.ndarray]:
+    q, y = np.asarray(q, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    n, m = robot.n_joints, robot.dim
+    if q.ndim != 2 or q.shape[1] != n:
+        raise ValueError(f"{what} configurations must have shape (M, {n}), got {q.shape}")
+    if y.shape != (q.shape[0], m):
+        raise ValueError(f"{what} positions must have shape ({q.shape[0]}, {m}), got {y.shape}")
+    if q.shape[0] == 0:
+        raise ValueError(f"{what} set is empty")
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(y))):
+        raise ValueError(f"{what} data hold NaN or infinite values")
+    return q, y
+
+
+def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[str] = METHOD_NAMES,
+                    diffeo_options: dict | None = None, progress: Callable[[str], None] | None = None, *,
+                    parametric_options: dict | None = None, gp_options: dict | None = None,
+                    on_error: str = "record") -> dict:
+    """Fit each method on ``(q_train, y_train)``, score it on ``(q_test, y_test)``.
+
+    Returns ``{"methods": {NAME: {"test": S, "train": S, "fit_seconds": F, "query_seconds": Q}},
+    "n_train", "n_test", "robot"}`` with ``S = {"mean", "median", "p95", "max"}`` in metres. A method
+    that fails gets ``{"error": message, "fit_seconds": F}`` instead (``on_error="raise"`` re-raises).
+    ``progress(message)`` is called before and after each method.
+    """
+    q_train, y_train = _check_data(robot, q_train, y_train, "training")
+    q_test, y_test = _check_data(robot, q_test, y_test, "test")
+    methods = list(methods)
+    unknown = [m for m in methods if m not in METHOD_NAMES]
+    if unknown or not methods:
+        raise ValueError(f"unknown method(s) {', '.join(map(repr, unknown)) or '(none given)'}: "
+                         f"choose among {', '.join(METHOD_NAMES)}")
+    if on_error not in ("record", "raise"):
+        raise ValueError(f"on_error must be 'record' or 'raise', got {on_error!r}")
+    say = progress or (lambda msg: None)
+    out = {"robot": robot.to_spec(), "n_train": int(q_train.shape[0]), "n_test": int(q_test.shape[0]), "methods": {}}
+    for name in methods:
+        est = make_calibrator(name, robot, diffeo_options=diffeo_options, parametric_options=parametric_options,
+                              gp_options=gp_options)
+        say(f"{name}: fitting on {q_train.shape[0]} measurements")
+        t0 = time.perf_counter()
+        try:
+            est.fit(q_train, y_train)
+            fit_seconds = time.perf_counter() - t0
+            train_pred = est.predict(q_train)
+            est.predict(q_test)  # warm-up: compile for the test shape
+            times, pred = [], None
+            for _ in range(3):
+                t1 = time.perf_counter()
+                pred = est.predict(q_test)
+                times.append(time.perf_counter() - t1)
+            if not np.all(np.isfinite(pred)):
+                raise FloatingPointError("non-finite predictions on the test set")
+        except Exception as e:  # one failing method must not hide the others' results
+            if on_error == "raise":
+                raise
+            out["methods"][name] = {"error": f"{type(e).__name__}: {e}", "fit_seconds": time.perf_counter() - t0}
+            say(f"{name}: failed ({type(e).__name__}: {e})")
+            continue
+        entry = {"test": error_stats(pred, y_test), "train": error_stats(train_pred, y_train),
+                 "fit_seconds": fit_seconds, "query_seconds": min(times)}
+        out["methods"][name] = entry
+        say(f"{name}: mean test error {entry['test']['mean']:.3e} m, fit {fit_seconds:.2f} s")
+    return out
+
+
+def format_table(result: dict, title: str | None = None):
+    """A ``rich.table.Table`` of the comparison: error statistics (m), fit and query times (s)."""
+    from rich.table import Table
+
+    table = Table(title=title or f"held-out position error (m), {result.get('n_train', '?')} training / "
+                                 f"{result.get('n_test', '?')} test points")
+    table.add_column("method")
+    for s in STATS:
+        table.add_column(s, justify="right")
+    table.add_column("vs nominal", justify="right")
+    table.add_column("fit [s]", justify="right")
+    table.add_column("query [s]", justify="right")
+    methods = result["methods"]
+    ref = methods.get("nominal", {}).get("test", {}).get("mean")
+    for name, r in methods.items():
+        if "error" in r:
+            table.add_row(name, f"[red]failed: {r['error']}[/red]", *[""] * (len(STATS) + 2))
+            continue
+        t = r["test"]
+        gain = f"{ref / t['mean']:.3g}x" if ref and t["mean"] > 0 else ""
+        table.add_row(name, *[f"{t[s]:.2e}" for s in STATS], gain, f"{r['fit_seconds']:.2f}",
+                      f"{r['query_seconds']:.4f}")
+    return table
+
+
+def format_markdown(result: dict) -> str:
+    """The same table as Markdown (for a README)."""
+    head = "| method | " + " | ".join(STATS) + " | fit [s] | query [s] |"
+    rows = [head, "|" + "---|" * (len(STATS) + 3)]
+    for name, r in result["methods"].items():
+        if "error" in r:
+            rows.append(f"| {name} | failed: {r['error']} |" + " |" * (len(STATS) + 1))
+            continue
+        rows.append(f"| {name} | " + " | ".join(f"{r['test'][s]:.2e}" for s in STATS)
+                    + f" | {r['fit_seconds']:.2f} | {r['query_seconds']:.4f} |")
+    return "\n".join(rows)
+
+
+def _figure(width=7.0, height=4.0):
+    # A canvas of our own, not pyplot: no global backend switch, nothing left open.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=120)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def plot_compare(result: dict, path: str | Path, title: str | None = None) -> Path:
+    """Bar chart PNG: mean and 95th-percentile test error per method, log scale."""
+    names = [n for n, r in result["methods"].items() if "error" not in r]
+    if not names:
+        raise ValueError("no successful method to plot")
+    mean = [result["methods"][n]["test"]["mean"] for n in names]
+    p95 = [result["methods"][n]["test"]["p95"] for n in names]
+    fig = _figure(max(6.0, 1.2 * len(names) + 2), 4.2)
+    ax = fig.add_subplot()
+    x = np.arange(len(names))
+    w = 0.38
+    for off, vals, label in ((-w / 2, mean, "mean"), (w / 2, p95, "95th percentile")):
+        bars = ax.bar(x + off, vals, w, label=label)
+        for b, v in zip(bars, vals):
+            ax.annotate(f"{v:.1e}", (b.get_x() + b.get_width() / 2, v), ha="center", va="bottom", fontsize=7)
+    ax.set_yscale("log")
+    ax.set_xticks(x, names, rotation=20, ha="right")
+    ax.set_ylabel("test position error (m)")
+    ax.set_title(title or f"{result.get('n_train', '?')} training points, {result.get('n_test', '?')} test points")
+    ax.legend()
+    ax.grid(axis="y", which="major", alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    return path
+
+
+def plot_learning_curve(curve: dict[int, dict], path: str | Path, stat: str = "mean",
+                        title: str | None = None) -> Path:
+    """PNG of test error ``stat`` against the number of training points, one line per method.
+
+    ``curve``: ``{N: compare_methods result}``.
+    """
+    ns = sorted(curve)
+    names = list(dict.fromkeys(n for N in ns for n in curve[N]["methods"]))
+    fig = _figure(6.5, 4.5)
+    ax = fig.add_subplot()
+    for name in names:
+        pts = [(N, curve[N]["methods"][name]["test"][stat]) for N in ns
+               if name in curve[N]["methods"] and "error" not in curve[N]["methods"][name]]
+        if pts:
+            ax.plot(*zip(*pts), marker="o", label=name)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xticks(ns, [str(N) for N in ns])
+    ax.set_xlabel("training configurations N")
+    ax.set_ylabel(f"{stat} test position error (m)")
+    ax.set_title(title or "learning curve")
+    ax.grid(which="major", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    return path

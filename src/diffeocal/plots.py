@@ -1,0 +1,107 @@
+"""Figures (PNG) of a planar calibration, after the paper's figures 6-12. Arrays in, files out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import Normalize  # noqa: E402
+
+_FLOOR = 1e-16  # log10 of an exact zero error
+
+
+def _log_err(err):
+    return np.log10(np.maximum(err, _FLOOR))
+
+
+def _save(fig, path):
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def kinematics_surfaces(x1, x2, y, err, title, path, norm=None):
+    """Both coordinates of the real kinematics over the joint torus, coloured by log10 error
+    (paper figs. 6, 7). ``x1, x2, err: (G, G)``, ``y: (G, G, 2)``."""
+    fig = plt.figure(figsize=(11, 4.6))
+    le = _log_err(err)
+    norm = norm or Normalize(le.min(), le.max())
+    colors = plt.cm.viridis(norm(le))
+    for k, name in enumerate(("y1 (x)", "y2 (y)")):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        ax.plot_surface(x1, x2, y[..., k], facecolors=colors, rstride=1, cstride=1, linewidth=0, shade=False)
+        ax.set_xlabel("x1 [rad]")
+        ax.set_ylabel("x2 [rad]")
+        ax.set_zlabel(f"{name} [m]")
+    sm = plt.cm.ScalarMappable(norm=norm, cmap="viridis")
+    fig.colorbar(sm, ax=fig.axes, shrink=0.7, label="log10 |error| [m]")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def workspace_grid(y_real, y_model, label, title, path):
+    """The workspace image of the joint grid: real arm against a model (paper figs. 8, 9).
+    ``y_real, y_model: (G, G, 2)``, lines of constant x1 and constant x2."""
+    fig, ax = plt.subplots(figsize=(6.2, 6))
+    for y, style, name in ((y_real, dict(color="k", lw=0.8), "real"), (y_model, dict(color="C3", lw=0.8, ls="--"), label)):
+        closed = np.concatenate([y, y[:1]], axis=0)
+        closed = np.concatenate([closed, closed[:, :1]], axis=1)
+        for i in range(closed.shape[0]):
+            ax.plot(closed[i, :, 0], closed[i, :, 1], **style, label=name if i == 0 else None)
+        for j in range(closed.shape[1]):
+            ax.plot(closed[:, j, 0], closed[:, j, 1], **style)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="upper right")
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def error_map(y, err, title, path, norm=None):
+    """Error over the workspace: points at their real positions, coloured by log10 error (figs. 10, 11)."""
+    fig, ax = plt.subplots(figsize=(6.6, 5.6))
+    le = _log_err(err)
+    sc = ax.scatter(y[:, 0], y[:, 1], c=le, s=6, cmap="magma", norm=norm)
+    fig.colorbar(sc, ax=ax, label="log10 |error| [m]")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def error_histograms(errors: dict[str, np.ndarray], title, path):
+    """Histograms of log10 error, one per model (fig. 12)."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    allv = np.concatenate([_log_err(e) for e in errors.values()])
+    bins = np.linspace(np.floor(allv.min()), np.ceil(allv.max()), 60)
+    for name, e in errors.items():
+        ax.hist(_log_err(e), bins=bins, alpha=0.6, label=f"{name} (mean {np.mean(e):.2e} m)")
+    ax.set_xlabel("log10 |error| [m]")
+    ax.set_ylabel("test configurations")
+    ax.legend()
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def convergence(residual_norms, title, path):
+    """Newton residual (max |k1 + sigma^2 P - y|) against iteration."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    ax.semilogy(range(len(residual_norms)), residual_norms, "o-")
+    ax.set_xlabel("Newton step (0 = linearized solution)")
+    ax.set_ylabel("max residual [m]")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def shared_norm(*errs) -> Normalize:
+    allv = np.concatenate([_log_err(np.ravel(e)) for e in errs])
+    return Normalize(allv.min(), allv.max())

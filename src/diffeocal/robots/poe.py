@@ -1,0 +1,182 @@
+"""Serial chains as a product of exponentials (Brockett; Lynch & Park, "Modern Robotics", ch. 4)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.tree_util import register_dataclass
+
+from diffeocal.robots.se3 import exp_revolute_rp, homogeneous, is_construction, np_adjoint_screw, np_xyz_rpy_matrix
+
+
+@partial(register_dataclass, data_fields=["screws", "home", "tool"], meta_fields=["revolute"])
+@dataclass(frozen=True)
+class PoEChain:
+    """``T(q) = exp([S_1] q_1) ... exp([S_n] q_n) M Trans(tool)``, ``k0(q) = T(q)[:3, 3]``.
+
+    ``screws: (n, 6)`` space-frame screws ``S_i = (w_i, v_i)``: a revolute joint has ``w_i`` its unit
+    axis and ``v_i = -w_i x r_i`` for a point ``r_i`` on it; a prismatic joint has ``w_i = 0`` and ``v_i``
+    its unit direction. ``home: (4, 4)`` the tool frame at ``q = 0``; ``tool: (3,)`` the measured point
+    in that frame (metres).
+    """
+
+    screws: Array
+    revolute: tuple[bool, ...]
+    home: Array | None = field(default=None)
+    tool: Array | None = field(default=None)
+
+    def __post_init__(self):
+        object.__setattr__(self, "revolute", tuple(bool(v) for v in self.revolute))
+        if not is_construction(self.screws, 2):
+            return
+        screws = jnp.asarray(self.screws, dtype=jnp.float64)
+        if screws.ndim != 2 or screws.shape[1] != 6 or screws.shape[0] != len(self.revolute):
+            raise ValueError(f"PoE chain: screws must be (n, 6) with one joint type each, got {screws.shape} "
+                             f"and {len(self.revolute)} types")
+        object.__setattr__(self, "screws", screws)
+        home = jnp.eye(4) if self.home is None else jnp.asarray(self.home, dtype=jnp.float64)
+        if home.shape != (4, 4):
+            raise ValueError(f"PoE chain: home must be 4x4, got {home.shape}")
+        object.__setattr__(self, "home", home)
+        object.__setattr__(self, "tool", jnp.zeros(3) if self.tool is None else jnp.asarray(self.tool, dtype=jnp.float64))
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.revolute)
+
+    dim = 3
+
+    @property
+    def reach(self) -> float:
+        """``|M tool| + sum_revolute 2 |r_i|``: a rotation about an axis through ``r`` moves a point's
+        distance from the origin by at most ``2 |r|``. Prismatic travel has no limits here and is not
+        counted."""
+        S = np.asarray(self.screws)
+        M = np.asarray(self.home)
+        bound = float(np.linalg.norm(M[:3, :3] @ np.asarray(self.tool) + M[:3, 3]))
+        for s, rev in zip(S, self.revolute):
+            if rev:
+                w, v = s[:3], s[3:]
+                bound += 2.0 * float(np.linalg.norm(np.cross(w, v)) / (w @ w))
+        return bound
+
+    def transform(self, q: Array) -> Array:
+        """Homogeneous pose ``(4, 4)`` of the tool point's frame for ``q: (n,)``."""
+        # (R, p) composed apart, as in URDFChain: a smaller graph to compile than 4x4 products.
+        R, p = None, jnp.zeros(3)
+        for i, rev in enumerate(self.revolute):
+            if rev:
+                Ri, pi = exp_revolute_rp(self.screws[i], q[i])
+            else:
+                Ri, pi = None, self.screws[i, 3:] * q[i]
+            p = p + (pi if R is None else R @ pi)
+            R = Ri if R is None else (R if Ri is None else R @ Ri)
+        Rh, ph = self.home[:3, :3], self.home[:3, 3] + self.home[:3, :3] @ self.tool
+        if R is None:
+            return homogeneous(Rh, p + ph)
+        return homogeneous(R @ Rh, p + R @ ph)
+
+    def fk(self, q: Array) -> Array:
+        """Tool point position ``(3,)`` for one configuration ``q: (n,)``."""
+        return self.transform(q)[:3, 3]
+
+    def to_spec(self) -> dict:
+        return {
+            "kind": "poe",
+            "joints": [{"screw": s.tolist(), "type": "revolute" if rev else "prismatic"}
+                       for s, rev in zip(np.asarray(self.screws), self.revolute)],
+            "home": np.asarray(self.home).tolist(),
+            "tool": np.asarray(self.tool).tolist(),
+        }
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> "PoEChain":
+        joints = spec["joints"]
+        for i, j in enumerate(joints, start=1):
+            if j.get("type", "revolute") not in ("revolute", "prismatic"):
+                raise ValueError(f"PoE joint {i}: type must be 'revolute' or 'prismatic', got {j.get('type')!r}")
+        return cls(screws=[j["screw"] for j in joints],
+                   revolute=tuple(j.get("type", "revolute") == "revolute" for j in joints),
+                   home=spec.get("home"), tool=spec.get("tool"))
+
+
+def _np_rot_z(t):
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+
+
+def _np_rot_x(t):
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[1.0, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1]])
+
+
+def _np_trans(x, y, z):
+    T = np.eye(4)
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+def dh_split(a, alpha, d, theta, modified: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A DH row as ``A_i(q) = P_i X(q) Q_i``, ``X`` a rotation about (or translation along) local ``z``.
+
+    Standard: ``Rz(theta + q) Tz(d) Tx(a) Rx(alpha) = X(q) [Rz(theta) Tz(d) Tx(a) Rx(alpha)]``; modified:
+    ``Rx(alpha) Tx(a) Rz(theta + q) Tz(d) = [Rx(alpha) Tx(a) Rz(theta) Tz(d)] X(q)``; both because ``Rz``
+    and ``Tz`` commute. Returns ``(P_i, Q_i)`` at ``q = 0``.
+    """
+    if modified:
+        return _np_rot_x(alpha) @ _np_trans(a, 0, 0) @ _np_rot_z(theta) @ _np_trans(0, 0, d), np.eye(4)
+    return np.eye(4), _np_rot_z(theta) @ _np_trans(0, 0, d) @ _np_trans(a, 0, 0) @ _np_rot_x(alpha)
+
+
+def _joint_screw(F, axis, revolute: bool) -> np.ndarray:
+    """Space-frame screw of a joint acting about/along unit ``axis`` of the frame ``F`` (at ``q = 0``)."""
+    return np_adjoint_screw(F, axis, np.zeros(3)) if revolute else np_adjoint_screw(F, np.zeros(3), axis)
+
+
+def poe_from_dh(chain) -> PoEChain:
+    """The ``PoEChain`` with the same forward kinematics as a ``DHChain``: joint ``i`` acts about local
+    ``z`` of ``F_i = base A_1(0) ... A_{i-1}(0) P_i`` (see ``dh_split``), so ``S_i = Ad_{F_i} (e_z, 0)``
+    (revolute) or ``Ad_{F_i} (0, e_z)`` (prismatic), and ``M = base A_1(0) ... A_n(0)``."""
+    T = np.asarray(chain.base, dtype=float)
+    screws = []
+    ez = np.array([0.0, 0.0, 1.0])
+    for a, al, d, th, rev in zip(np.asarray(chain.a), np.asarray(chain.alpha), np.asarray(chain.d),
+                                 np.asarray(chain.theta), chain.revolute):
+        P, Q = dh_split(a, al, d, th, chain.modified)
+        F = T @ P
+        screws.append(_joint_screw(F, ez, rev))
+        T = F @ Q
+    return PoEChain(screws=np.array(screws).reshape(-1, 6), revolute=chain.revolute, home=T,
+                    tool=np.asarray(chain.tool))
+
+
+def poe_from_urdf(chain) -> PoEChain:
+    """The ``PoEChain`` of a ``URDFChain``: ``F_i = base O_1 ... O_i`` (joint origins), ``S_i = Ad_{F_i} (a_i, 0)``
+    or ``Ad_{F_i} (0, a_i)`` for the unit joint axis ``a_i``, ``M = F_n O_tip``."""
+    T = np.asarray(chain.base, dtype=float)
+    screws = []
+    for xyz, rpy, ax, rev in zip(np.asarray(chain.origin_xyz), np.asarray(chain.origin_rpy),
+                                 np.asarray(chain.axes), chain.revolute):
+        T = T @ np_xyz_rpy_matrix(xyz, rpy)
+        screws.append(_joint_screw(T, ax / np.linalg.norm(ax), rev))
+    T = T @ np_xyz_rpy_matrix(chain.tip_xyz, chain.tip_rpy)
+    return PoEChain(screws=np.array(screws).reshape(-1, 6), revolute=chain.revolute, home=T,
+                    tool=np.asarray(chain.tool))
+
+
+def to_poe(chain) -> PoEChain:
+    """A ``DHChain``, ``URDFChain`` or ``PoEChain`` as a ``PoEChain`` with the same forward kinematics."""
+    from diffeocal.robots.dh import DHChain
+    from diffeocal.robots.urdf import URDFChain
+
+    if isinstance(chain, PoEChain):
+        return chain
+    if isinstance(chain, DHChain):
+        return poe_from_dh(chain)
+    if isinstance(chain, URDFChain):
+        return poe_from_urdf(chain)
+    raise TypeError(f"cannot convert {type(chain).__name__} to a PoE chain (expected DHChain or URDFChain)")

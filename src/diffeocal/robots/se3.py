@@ -1,0 +1,134 @@
+"""Rigid-motion helpers shared by the spatial models: rotations, rpy angles, twists and their exponentials.
+
+The JAX functions are traceable (the models' parameters pass through them); the NumPy ones run at model
+construction only.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+
+def is_construction(primary, ndim: int) -> bool:
+    """Whether ``__post_init__`` runs for a user's construction rather than one of JAX's rebuilds.
+
+    JAX rebuilds models with other leaves: None (``tree_map`` inside ``jacfwd``), stacked basis vectors
+    and Jacobians (``jacfwd`` with respect to the model: leaves of shape ``(k, *shape)``), abstract
+    values. Those must pass through untouched: filling defaults would change the tree structure, and
+    shape checks would reject them.
+    """
+    return isinstance(primary, (jax.Array, np.ndarray, list, tuple)) and np.ndim(primary) == ndim
+
+
+# so(3) generators: skew(w) = sum_i w_i G_i. A contraction with constants keeps the traced graph small
+# (compile time), where building the matrix from nine traced scalars would not.
+_G = np.zeros((3, 3, 3))
+_G[0, 2, 1], _G[0, 1, 2] = 1.0, -1.0
+_G[1, 0, 2], _G[1, 2, 0] = 1.0, -1.0
+_G[2, 1, 0], _G[2, 0, 1] = 1.0, -1.0
+_I3 = np.eye(3)
+
+
+def skew(w: Array) -> Array:
+    """``[w]`` with ``[w] x = w x x``."""
+    return jnp.tensordot(w, _G, axes=1)
+
+
+def homogeneous(R: Array, p: Array) -> Array:
+    """``[[R, p], [0, 1]]``."""
+    return jnp.concatenate([jnp.concatenate([R, p[:, None]], axis=1), jnp.array([[0.0, 0.0, 0.0, 1.0]])], axis=0)
+
+
+def translation(p: Array) -> Array:
+    return homogeneous(jnp.eye(3), jnp.asarray(p))
+
+
+def axis_angle(u: Array, theta) -> Array:
+    """Rodrigues: ``R = I + sin(theta) [u] + (1 - cos(theta)) [u]^2`` for a unit axis ``u``."""
+    K = skew(u)
+    return _I3 + jnp.sin(theta) * K + (1.0 - jnp.cos(theta)) * (K @ K)
+
+
+def _rot_about(i: int, t) -> Array:
+    K = _G[i]
+    return _I3 + jnp.sin(t) * K + (1.0 - jnp.cos(t)) * (K @ K)
+
+
+def rpy_matrix(rpy: Array) -> Array:
+    """URDF's fixed-axis roll-pitch-yaw: ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
+    return _rot_about(2, rpy[2]) @ _rot_about(1, rpy[1]) @ _rot_about(0, rpy[0])
+
+
+def xyz_rpy_matrix(xyz: Array, rpy: Array) -> Array:
+    """URDF ``<origin xyz rpy>`` as a 4x4: ``Trans(xyz) Rot(rpy)``."""
+    return homogeneous(rpy_matrix(rpy), jnp.asarray(xyz))
+
+
+def exp_revolute_rp(screw: Array, q) -> tuple[Array, Array]:
+    """``exp([S] q) = (R, p)`` for a screw ``S = (w, v)`` with ``w != 0``, in closed form.
+
+    With ``n = |w|``, ``u = w / n``, ``theta = n q``: ``R = Rodrigues(u, theta)`` and
+    ``p = (I theta + (1 - cos theta) [u] + (theta - sin theta) [u]^2) v / n``. This is the exact matrix
+    exponential for any ``|w| > 0``, so a calibration that perturbs ``w`` changes the axis direction and a
+    joint gain ``n``; a unit ``w`` gives the usual joint with angle ``q``.
+    """
+    w, v = screw[:3], screw[3:]
+    n = jnp.sqrt(w @ w)
+    u, theta = w / n, n * q
+    K = skew(u)
+    K2 = K @ K
+    s, c = jnp.sin(theta), jnp.cos(theta)
+    R = _I3 + s * K + (1.0 - c) * K2
+    vn = v / n
+    p = theta * vn + (1.0 - c) * (K @ vn) + (theta - s) * (K2 @ vn)
+    return R, p
+
+
+def exp_revolute(screw: Array, q) -> Array:
+    """``exp([S] q)`` as a 4x4 (see ``exp_revolute_rp``)."""
+    return homogeneous(*exp_revolute_rp(screw, q))
+
+
+def exp_prismatic(screw: Array, q) -> Array:
+    """``exp([S] q)`` for ``S = (0, v)``: a translation by ``v q`` (the rotation part is ignored)."""
+    return translation(screw[3:] * q)
+
+
+# --- NumPy, for building models ---------------------------------------------------------------------
+
+def np_xyz_rpy_matrix(xyz, rpy) -> np.ndarray:
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    T = np.eye(4)
+    T[:3, :3] = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                 [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                 [-sp, cp * sr, cp * cr]]
+    T[:3, 3] = np.asarray(xyz, dtype=float)
+    return T
+
+
+def np_rpy_from_matrix(R) -> np.ndarray:
+    """``(roll, pitch, yaw)`` with ``Rz(yaw) Ry(pitch) Rx(roll) = R``, accurate to rounding at any pitch.
+
+    The usual ``atan2`` formulas lose digits near pitch = +-pi/2, where roll and yaw become coupled. Here
+    yaw comes from the first column (any value is valid when that column is vertical), then
+    ``A = Rz(-yaw) R = Ry(pitch) Rx(roll)`` gives pitch and roll from entries that stay well scaled.
+    """
+    R = np.asarray(R, dtype=float)[:3, :3]
+    yaw = np.arctan2(R[1, 0], R[0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    A = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+    pitch = np.arctan2(-A[2, 0], A[0, 0])
+    roll = np.arctan2(-A[1, 2], A[1, 1])
+    return np.array([roll, pitch, yaw])
+
+
+def np_adjoint_screw(T, w, v) -> np.ndarray:
+    """The screw ``(w, v)`` given in frame ``T`` expressed in the frame ``T`` is given in: ``Ad_T (w, v)``."""
+    R, p = np.asarray(T)[:3, :3], np.asarray(T)[:3, 3]
+    w2 = R @ np.asarray(w, dtype=float)
+    v2 = np.cross(p, w2) + R @ np.asarray(v, dtype=float)
+    return np.concatenate([w2, v2])

@@ -1,0 +1,35 @@
+import jax
+import numpy as np
+import pytest
+
+import diffeocal  # noqa: F401  (enables float64)
+from diffeocal.datasets import rr_paper
+from diffeocal.robots import PlanarChain
+
+jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(scope="session")
+def rr():
+    return PlanarChain((1.0, 0.5))
+
+
+@pytest.fixture(scope="session")
+def small_bench():
+    """The paper's arm on an 8x8 grid: small enough to fit in a few seconds."""
+    return rr_paper(n_grid=8, n_test=300, seed=1)
+
+
+@pytest.fixture(scope="session")
+def fitted(rr, small_bench):
+    return diffeocal.DiffeoCalibrator(rr).fit(small_bench.x_train, small_bench.y_train)
+
+
+@pytest.fixture(scope="session")
+def fitted_rk4(rr, small_bench):
+    return diffeocal.DiffeoCalibrator(rr, integrator="rk4", steps=10).fit(small_bench.x_train, small_bench.y_train)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
