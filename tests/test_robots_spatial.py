@@ -1,6 +1,7 @@
 """Spatial robot models: URDF, DH and PoE forward kinematics against each other and against yourdfpy;
 specs, loading, errors; the simulated 6-axis arm and its benchmark."""
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -173,12 +174,7 @@ def test_jacobian_with_respect_to_the_model(ur5e_urdf):
     # A translation of the tool point moves the measured point by the tip rotation.
     np.testing.assert_allclose(np.asarray(J.tool), np.asarray(m.transform(q))[:3, :3], atol=1e-12)
     h = 1e-6
-    d = np.zeros((6, 3))
-    d[2, 0] = h  # joint 3 origin, x
-    plus = jax.tree.map(lambda x, dx: x + dx, m, m.__class__(**{**m.__dict__, "origin_xyz": d, "origin_rpy": 0 * d,
-                                                                "axes": 0 * d, "tip_xyz": np.zeros(3),
-                                                                "tip_rpy": np.zeros(3), "base": np.zeros((4, 4)),
-                                                                "tool": np.zeros(3)}))
+    plus = dataclasses.replace(m, origin_xyz=m.origin_xyz.at[2, 0].add(h))  # joint 3's origin, x
     fd = (np.asarray(plus.fk(q)) - np.asarray(m.fk(q))) / h
     np.testing.assert_allclose(np.asarray(J.origin_xyz)[:, 2, 0], fd, atol=1e-8)
 

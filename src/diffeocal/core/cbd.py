@@ -30,8 +30,8 @@ class Deformation:
 
     joint_kernel: TorusKernel
     task_kernel: GaussianKernel
-    integrator: str = "rk4"
-    steps: int = 10
+    integrator: str = "rk2"
+    steps: int = 5
 
     @property
     def scheme(self):

@@ -42,7 +42,8 @@ class PoEChain:
         if home.shape != (4, 4):
             raise ValueError(f"PoE chain: home must be 4x4, got {home.shape}")
         object.__setattr__(self, "home", home)
-        object.__setattr__(self, "tool", jnp.zeros(3) if self.tool is None else jnp.asarray(self.tool, dtype=jnp.float64))
+        tool = jnp.zeros(3) if self.tool is None else jnp.asarray(self.tool, dtype=jnp.float64)
+        object.__setattr__(self, "tool", tool)
 
     @property
     def n_joints(self) -> int:

@@ -11,11 +11,10 @@ from __future__ import annotations
 import math
 import xml.etree.ElementTree as ET
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -116,7 +115,8 @@ class URDFChain:
     def reach(self) -> float:
         """``|base_t| + sum_i |xyz_i| + sum_prismatic max(|lower|, |upper|) + |tip_xyz| + |tool|``: rotations
         keep lengths, so the triangle inequality bounds the tool point's distance from the base origin."""
-        r = float(np.linalg.norm(np.asarray(self.base)[:3, 3]) + np.linalg.norm(np.asarray(self.origin_xyz), axis=1).sum()
+        r = float(np.linalg.norm(np.asarray(self.base)[:3, 3])
+                  + np.linalg.norm(np.asarray(self.origin_xyz), axis=1).sum()
                   + np.linalg.norm(np.asarray(self.tip_xyz)) + np.linalg.norm(np.asarray(self.tool)))
         for t, (lo, hi) in zip(self.joint_types, self.limits):
             if t == "prismatic":

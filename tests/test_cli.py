@@ -1,0 +1,103 @@
+"""The command line end to end on a small case, and its error messages."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from diffeocal.cli import app
+from diffeocal.io.data import read_measurements, write_csv, write_measurements
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory, small_bench):
+    d = tmp_path_factory.mktemp("cli")
+    write_measurements(d / "train.csv", small_bench.x_train, small_bench.y_train)
+    write_measurements(d / "test.csv", small_bench.x_test, small_bench.y_test)
+    r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(d / "train.csv"),
+                            "--out", str(d / "m.dcal")])
+    assert r.exit_code == 0, r.output
+    return d
+
+
+def test_calibrate_reports_progress_and_writes_model(workdir):
+    assert (workdir / "m.dcal").is_file()
+
+
+def test_predict_and_jacobian(workdir, small_bench):
+    r = runner.invoke(app, ["predict", "--model", str(workdir / "m.dcal"), "--joints", str(workdir / "test.csv"),
+                            "--out", str(workdir / "y.csv"), "--jacobian"])
+    assert r.exit_code == 0, r.output
+    header = (workdir / "y.csv").read_text().splitlines()[0].split(",")
+    assert header == ["x", "y", "dx_dq1", "dx_dq2", "dy_dq1", "dy_dq2"]
+    y = np.loadtxt(workdir / "y.csv", delimiter=",", skiprows=1)
+    err = np.linalg.norm(y[:, :2] - small_bench.y_test, axis=1)
+    assert err.mean() < 1e-3
+
+
+def test_evaluate_table_and_json(workdir):
+    r = runner.invoke(app, ["evaluate", "--model", str(workdir / "m.dcal"), "--data", str(workdir / "test.csv"),
+                            "--json", str(workdir / "e.json")])
+    assert r.exit_code == 0, r.output
+    assert "nominal" in r.output and "calibrated" in r.output
+    res = json.loads((workdir / "e.json").read_text())
+    assert res["methods"]["calibrated (diffeo)"]["mean"] < 0.01 * res["methods"]["nominal"]["mean"]
+
+
+def test_ik_round_trip(workdir, small_bench):
+    write_csv(workdir / "targets.csv", {"x": small_bench.y_test[:20, 0], "y": small_bench.y_test[:20, 1]})
+    r = runner.invoke(app, ["ik", "--model", str(workdir / "m.dcal"), "--targets", str(workdir / "targets.csv"),
+                            "--out", str(workdir / "q.csv")])
+    assert r.exit_code == 0, r.output
+    q = read_measurements(workdir / "q.csv", 2, 2, positions="ignore").q
+    write_measurements(workdir / "q_only.csv", q)
+    r = runner.invoke(app, ["predict", "--model", str(workdir / "m.dcal"), "--joints", str(workdir / "q_only.csv"),
+                            "--out", str(workdir / "y_back.csv")])
+    assert r.exit_code == 0, r.output
+    y = np.loadtxt(workdir / "y_back.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose(y, small_bench.y_test[:20], atol=1e-9)
+
+
+def test_dh_robot_file_calibrates(tmp_path, rng):
+    """A planar RR written as a DH table calibrates like the built-in arm (3-D positions)."""
+    (tmp_path / "rr.toml").write_text(
+        'convention = "standard"\n[[joints]]\na = 1.0\nalpha = 0.0\nd = 0.0\ntheta = 0.0\n'
+        '[[joints]]\na = 0.5\nalpha = 0.0\nd = 0.0\ntheta = 0.0\n')
+    from diffeocal.robots.simulated import ElastoGeometricRR
+
+    q = rng.uniform(-np.pi, np.pi, (30, 2))
+    y2 = ElastoGeometricRR(scale=0.3)(q)
+    write_measurements(tmp_path / "t.csv", q, np.column_stack([y2, 0.001 * np.cos(q[:, 0])]))
+    r = runner.invoke(app, ["calibrate", "--robot", str(tmp_path / "rr.toml"), "--data", str(tmp_path / "t.csv"),
+                            "--out", str(tmp_path / "m.dcal")])
+    assert r.exit_code == 0, r.output
+    assert "converged" in r.output
+
+
+@pytest.mark.parametrize("args,match", [
+    (["calibrate", "--robot", "teapot", "--data", "x.csv", "--out", "m.dcal"], "not a built-in name"),
+    (["calibrate", "--robot", "planar:1,-2", "--data", "x.csv", "--out", "m.dcal"], "positive"),
+    (["predict", "--model", "absent.dcal", "--joints", "q.csv", "--out", "y.csv"], "no such model file"),
+])
+def test_errors_are_one_clear_line(tmp_path, args, match):
+    r = runner.invoke(app, args)
+    assert r.exit_code == 2
+    assert match in r.output
+    assert "Traceback" not in r.output
+
+
+def test_calibrate_bad_csv_names_file_and_line(tmp_path):
+    p = tmp_path / "bad.csv"
+    p.write_text("q1,q2,x,y\n" + "\n".join(f"{i * 0.1},0.2,1,1" for i in range(5)) + "\n0.3,nan,1,1\n")
+    r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(p), "--out", str(tmp_path / "m.dcal")])
+    assert r.exit_code == 2
+    assert "line 7, column q2" in r.output and "bad.csv" in r.output
+
+
+def test_every_command_has_help():
+    for cmd in ("demo", "calibrate", "predict", "evaluate", "ik"):
+        r = runner.invoke(app, [cmd, "--help"])
+        assert r.exit_code == 0 and "Usage" in r.output
