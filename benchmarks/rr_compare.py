@@ -13,6 +13,7 @@ Writes ``rr_compare.json``, ``rr_compare.md`` (tables for the README) and PNGs t
 
     python benchmarks/rr_compare.py --out results/rr            # full run
     python benchmarks/rr_compare.py --out /tmp/rr --quick       # small smoke run
+    python benchmarks/rr_compare.py --out results/rr --diffeo-options '{"steps": 10}'
 """
 
 from __future__ import annotations
@@ -42,7 +43,9 @@ def machine() -> dict:
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(), "python": sys.version.split()[0], "diffeocal": diffeocal.__version__,
             "jax": jax.__version__, "jax_devices": [str(d) for d in jax.devices()], "numpy": np.__version__,
-            "scipy": scipy.__version__, "scikit-learn": sklearn.__version__}
+            "scipy": scipy.__version__, "scikit-learn": sklearn.__version__,
+            # Timings are wall clock: the load says whether the machine was shared while they ran.
+            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
 
 def studies(quick: bool):
@@ -65,20 +68,23 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="output folder")
     ap.add_argument("--quick", action="store_true", help="500 test points and a 3-point learning curve")
     ap.add_argument("--methods", default=",".join(METHOD_NAMES), help="comma-separated subset of methods")
+    ap.add_argument("--diffeo-options", type=json.loads, default={},
+                    help='JSON options for diffeo and parametric+diffeo in every study, over the defaults '
+                         '(e.g. \'{"steps": 10}\'); sigma = noise level in the noise studies unless given here')
     args = ap.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     args.out.mkdir(parents=True, exist_ok=True)
 
     from rich.console import Console
 
-    console = Console()
+    console = Console(width=max(132, Console().width))
     robot = PlanarChain((1.0, 0.5))
     info = machine()
     console.print(f"machine: {info['platform']}, {info['cpu_count']} CPUs, jax {info['jax']} on "
                   f"{', '.join(info['jax_devices'])}")
     report = {"machine": info, "quick": args.quick, "methods": methods, "studies": {}}
     md = [f"Measured on {info['platform']} ({info['processor']}, {info['cpu_count']} CPUs), "
-          f"jax {info['jax']}, float64.\n"]
+          f"jax {info['jax']}, float64; load average at start {info['load_average']}.\n"]
     t_all = time.perf_counter()
 
     def progress(msg):
@@ -86,6 +92,7 @@ def main(argv=None) -> int:
 
     for name, desc, qtr, ytr, qte, yte, dopts in studies(args.quick):
         console.rule(f"{name}: {desc}")
+        dopts = {**dopts, **args.diffeo_options}
         res = compare_methods(robot, qtr, ytr, qte, yte, methods=methods, diffeo_options=dopts, progress=progress)
         res["description"] = desc
         res["diffeo_options"] = dopts
@@ -99,7 +106,8 @@ def main(argv=None) -> int:
     console.rule("learning curve")
     for k in grids:
         b = rr_paper(n_grid=k, n_test=500 if args.quick else 3000)
-        res = compare_methods(robot, b.x_train, b.y_train, b.x_test, b.y_test, methods=methods, progress=progress)
+        res = compare_methods(robot, b.x_train, b.y_train, b.x_test, b.y_test, methods=methods,
+                              diffeo_options=args.diffeo_options, progress=progress)
         curve[k * k] = res
         console.print(format_table(res, title=f"learning curve, N = {k * k}"))
     report["studies"]["learning_curve"] = {str(N): r for N, r in curve.items()}
@@ -112,7 +120,11 @@ def main(argv=None) -> int:
         md.append(f"| {N} | " + " | ".join(cells) + " |")
 
     report["total_seconds"] = time.perf_counter() - t_all
+    if hasattr(os, "getloadavg"):
+        report["machine"]["load_average_end"] = list(os.getloadavg())
     (args.out / "rr_compare.json").write_text(json.dumps(report, indent=1))
+    md.append(f"\nLoad average at the end: {report['machine'].get('load_average_end')}; "
+              f"total {report['total_seconds']:.0f} s.")
     (args.out / "rr_compare.md").write_text("\n".join(md) + "\n")
     console.print(f"total {report['total_seconds']:.0f} s; wrote {args.out}/rr_compare.json, rr_compare.md, PNGs")
     return 0

@@ -86,13 +86,15 @@ def _check_data(robot, q, y, what: str) -> tuple[np.ndarray, np.ndarray]:
 def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[str] = METHOD_NAMES,
                     diffeo_options: dict | None = None, progress: Callable[[str], None] | None = None, *,
                     parametric_options: dict | None = None, gp_options: dict | None = None,
-                    on_error: str = "record") -> dict:
+                    on_error: str = "record", return_models: bool = False):
     """Fit each method on ``(q_train, y_train)``, score it on ``(q_test, y_test)``.
 
     Returns ``{"methods": {NAME: {"test": S, "train": S, "fit_seconds": F, "query_seconds": Q}},
     "n_train", "n_test", "robot"}`` with ``S = {"mean", "median", "p95", "max"}`` in metres. A method
-    that fails gets ``{"error": message, "fit_seconds": F}`` instead (``on_error="raise"`` re-raises).
-    ``progress(message)`` is called before and after each method.
+    that fails gets ``{"error": message, "fit_seconds": F}`` instead (``on_error="raise"`` re-raises);
+    one whose solver reports no convergence is scored but gets ``"converged": False`` and ``"note"``.
+    ``progress(message)`` is called before and after each method. With ``return_models=True`` the
+    result comes as ``(result, {NAME: fitted estimator})`` (to save them, or to look inside).
     """
     q_train, y_train = _check_data(robot, q_train, y_train, "training")
     q_test, y_test = _check_data(robot, q_test, y_test, "test")
@@ -105,6 +107,7 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
         raise ValueError(f"on_error must be 'record' or 'raise', got {on_error!r}")
     say = progress or (lambda msg: None)
     out = {"robot": robot.to_spec(), "n_train": int(q_train.shape[0]), "n_test": int(q_test.shape[0]), "methods": {}}
+    models = {}
     for name in methods:
         est = make_calibrator(name, robot, diffeo_options=diffeo_options, parametric_options=parametric_options,
                               gp_options=gp_options)
@@ -125,14 +128,36 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
         except Exception as e:  # one failing method must not hide the others' results
             if on_error == "raise":
                 raise
-            out["methods"][name] = {"error": f"{type(e).__name__}: {e}", "fit_seconds": time.perf_counter() - t0}
-            say(f"{name}: failed ({type(e).__name__}: {e})")
+            msg = f"{type(e).__name__}: {e}"
+            note = _fit_message(est)
+            if note:
+                msg += f" (fit: {note})"
+            out["methods"][name] = {"error": msg, "fit_seconds": time.perf_counter() - t0}
+            say(f"{name}: failed ({msg})")
             continue
         entry = {"test": error_stats(pred, y_test), "train": error_stats(train_pred, y_train),
                  "fit_seconds": fit_seconds, "query_seconds": min(times)}
+        note = _fit_message(est)
+        if note:  # scored anyway (the numbers say how bad), but flagged
+            entry["converged"] = False
+            entry["note"] = note
         out["methods"][name] = entry
+        models[name] = est
         say(f"{name}: mean test error {entry['test']['mean']:.3e} m, fit {fit_seconds:.2f} s")
-    return out
+    return (out, models) if return_models else out
+
+
+def _fit_message(est) -> str | None:
+    """The solver's own account of a fit that did not converge, if the method keeps one."""
+    for stage in (est, getattr(est, "second_", None)):
+        rep = getattr(stage, "report_", None)
+        if rep is not None and getattr(rep, "converged", True) is False:
+            return getattr(rep, "message", None)
+    return None
+
+
+def _label(name: str, entry: dict) -> str:
+    return name + (" (not converged)" if entry.get("converged") is False else "")
 
 
 def format_table(result: dict, title: str | None = None):
@@ -141,12 +166,12 @@ def format_table(result: dict, title: str | None = None):
 
     table = Table(title=title or f"held-out position error (m), {result.get('n_train', '?')} training / "
                                  f"{result.get('n_test', '?')} test points")
-    table.add_column("method")
+    table.add_column("method", no_wrap=True)
     for s in STATS:
-        table.add_column(s, justify="right")
-    table.add_column("vs nominal", justify="right")
-    table.add_column("fit [s]", justify="right")
-    table.add_column("query [s]", justify="right")
+        table.add_column(s, justify="right", no_wrap=True)
+    table.add_column("vs nominal", justify="right", no_wrap=True)
+    table.add_column("fit [s]", justify="right", no_wrap=True)
+    table.add_column("query [s]", justify="right", no_wrap=True)
     methods = result["methods"]
     ref = methods.get("nominal", {}).get("test", {}).get("mean")
     for name, r in methods.items():
@@ -154,8 +179,8 @@ def format_table(result: dict, title: str | None = None):
             table.add_row(name, f"[red]failed: {r['error']}[/red]", *[""] * (len(STATS) + 2))
             continue
         t = r["test"]
-        gain = f"{ref / t['mean']:.3g}x" if ref and t["mean"] > 0 else ""
-        table.add_row(name, *[f"{t[s]:.2e}" for s in STATS], gain, f"{r['fit_seconds']:.2f}",
+        gain = f"{ref / t['mean']:.2g}x" if ref and t["mean"] > 0 else ""
+        table.add_row(_label(name, r), *[f"{t[s]:.2e}" for s in STATS], gain, f"{r['fit_seconds']:.2f}",
                       f"{r['query_seconds']:.4f}")
     return table
 
@@ -168,7 +193,7 @@ def format_markdown(result: dict) -> str:
         if "error" in r:
             rows.append(f"| {name} | failed: {r['error']} |" + " |" * (len(STATS) + 1))
             continue
-        rows.append(f"| {name} | " + " | ".join(f"{r['test'][s]:.2e}" for s in STATS)
+        rows.append(f"| {_label(name, r)} | " + " | ".join(f"{r['test'][s]:.2e}" for s in STATS)
                     + f" | {r['fit_seconds']:.2f} | {r['query_seconds']:.4f} |")
     return "\n".join(rows)
 
@@ -226,8 +251,11 @@ def plot_learning_curve(curve: dict[int, dict], path: str | Path, stat: str = "m
                if name in curve[N]["methods"] and "error" not in curve[N]["methods"][name]]
         if pts:
             ax.plot(*zip(*pts), marker="o", label=name)
+    from matplotlib.ticker import NullLocator
+
     ax.set_xscale("log")
     ax.set_yscale("log")
+    ax.xaxis.set_minor_locator(NullLocator())  # only the N of the curve, not 2x10^1 between them
     ax.set_xticks(ns, [str(N) for N in ns])
     ax.set_xlabel("training configurations N")
     ax.set_ylabel(f"{stat} test position error (m)")

@@ -2,14 +2,19 @@
 
 Configured in the constructor; ``fit(q, y)`` returns ``self``; fitted state in attributes ending
 in ``_``; ``predict(q)``, ``jacobian(q)``, ``save(path)``; :func:`load_model` reads any of them.
-Methods: ``diffeo``, ``parametric``, ``gp``, ``parametric+gp``, ``parametric+diffeo``.
+Methods: ``diffeo``, ``diffeo-linear``, ``parametric``, ``rigid``, ``gp``, ``parametric+gp``, ``parametric+diffeo``,
+``parametric+diffeo-linear``. Every method has ``ik(y)`` (damped least squares, ``calibrators.ik``) and
+``predict_in(q, frame)`` (sensor or robot base frame).
 """
 
 from diffeocal.calibrators.base import METHODS, Calibrator, load_model
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
-from diffeocal.calibrators.hybrid import ParametricThen, ParametricThenDiffeo, ParametricThenGP
+from diffeocal.calibrators.linear import DiffeoLinearCalibrator
+from diffeocal.calibrators.hybrid import ParametricThen, ParametricThenDiffeo, ParametricThenDiffeoLinear, ParametricThenGP
 from diffeocal.calibrators.parametric import ParametricCalibrator
+from diffeocal.calibrators.rigid import RigidFrames
 
-__all__ = ["METHODS", "Calibrator", "DiffeoCalibrator", "GPResidualCalibrator", "ParametricCalibrator",
-           "ParametricThen", "ParametricThenDiffeo", "ParametricThenGP", "load_model"]
+__all__ = ["METHODS", "Calibrator", "DiffeoCalibrator", "DiffeoLinearCalibrator", "GPResidualCalibrator", "ParametricCalibrator",
+           "ParametricThen", "ParametricThenDiffeo", "ParametricThenDiffeoLinear", "ParametricThenGP", "RigidFrames",
+           "load_model"]

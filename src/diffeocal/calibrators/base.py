@@ -50,6 +50,40 @@ class Calibrator:
             raise ValueError("positions hold NaN or infinite values")
         return y
 
+    # --- frames and inverse kinematics (shared by every method) -----------------------------
+    @property
+    def sensor_from_base_(self) -> np.ndarray:
+        """Rigid motion ``(4, 4)`` from the robot's base frame to the measurements' (sensor) frame. Identity
+        unless a stage identified it (``rigid``, ``parametric`` with ``base``, and the hybrids built on them)."""
+        return np.eye(4)
+
+    def predict_in(self, q, frame: str = "sensor") -> np.ndarray:
+        """``predict(q)`` in the ``"sensor"`` frame (the measurements', the default) or the robot's ``"base"``
+        frame: ``S^-1 y`` with ``S = sensor_from_base_``."""
+        y = self.predict(q)
+        if frame == "sensor":
+            return y
+        if frame != "base":
+            raise ValueError(f"frame must be 'sensor' or 'base', got {frame!r}")
+        if y.shape[1] != 3:
+            raise NotImplementedError("frames are defined for spatial (3-D) models only")
+        S = self.sensor_from_base_
+        return (y - S[:3, 3]) @ S[:3, :3]  # R^T (y - t), row by row
+
+    def ik(self, y, q0=None, **options) -> tuple[np.ndarray, np.ndarray]:
+        """Joint positions reaching the positions ``y: (M, m)`` (sensor frame) on this calibrated model:
+        damped least squares on ``predict``/``jacobian`` (``calibrators.ik.dls_ik``; ``options`` go there)
+        from ``q0: (M, n)``, by default from the nominal model's own DLS solution started mid-range.
+        Returns ``(q, converged)``."""
+        from diffeocal.calibrators.ik import dls_ik, nominal_ik
+
+        self._check_fitted()
+        y = self._check_y(y)
+        if q0 is None:
+            q0 = nominal_ik(self.robot, y, frame=self.sensor_from_base_ if y.shape[1] == 3 else None).q
+        res = dls_ik(self.predict, self.jacobian, y, self._check_q(np.atleast_2d(q0)), **options)
+        return res.q, res.converged
+
     # --- persistence ----------------------------------------------------------------------
     def get_config(self) -> dict:
         raise NotImplementedError

@@ -13,6 +13,7 @@ import numpy as np
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.core.cbd import CalibratedKinematics, Deformation
 from diffeocal.core.fit import FitReport, fit_momenta
+from diffeocal.core.hyper import default_limits, estimate_noise, select_hyperparameters
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.shooting import tableau
 
@@ -73,8 +74,9 @@ class DiffeoCalibrator(Calibrator):
     def __init__(self, robot, *, joint_width: float | Sequence[float] = _Defaults.joint_width,
                  task_width: float = _Defaults.task_width, gamma: float = _Defaults.gamma, sigma: float = 1e-5,
                  integrator: str = "rk2", steps: int = 5, tol: float | None = None, max_iter: int = 20,
-                 callback: Callable[[int, float, float], None] | None = None):
+                 auto: bool = False, callback: Callable[[int, float, float], None] | None = None):
         self.robot = robot
+        self.auto = auto
         self.joint_width = joint_width
         self.task_width = task_width
         self.gamma = gamma
@@ -97,50 +99,78 @@ class DiffeoCalibrator(Calibrator):
                 raise ValueError(f"{name} must be positive and finite, got {v!r}")
 
     @property
+    def hyperparameters(self) -> dict:
+        """The widths, gamma and sigma in use: selected ones after an ``auto`` fit, else the constructor's."""
+        return getattr(self, "hyperparameters_", None) or {
+            "joint_width": self.joint_width, "task_width": self.task_width, "gamma": self.gamma, "sigma": self.sigma}
+
+    @property
     def deformation(self) -> Deformation:
-        b = jnp.broadcast_to(jnp.asarray(self.joint_width, dtype=jnp.float64), (self.robot.n_joints,))
-        return Deformation(TorusKernel(b, jnp.float64(self.gamma), tuple(self.robot.revolute)),
-                           GaussianKernel(jnp.float64(self.task_width)), self.integrator, int(self.steps))
+        h = self.hyperparameters
+        b = jnp.broadcast_to(jnp.asarray(h["joint_width"], dtype=jnp.float64), (self.robot.n_joints,))
+        return Deformation(TorusKernel(b, jnp.float64(h["gamma"]), tuple(self.robot.revolute)),
+                           GaussianKernel(jnp.float64(h["task_width"])), self.integrator, int(self.steps))
 
     def get_config(self) -> dict:
-        jw = np.asarray(self.joint_width, dtype=float)
-        return {"joint_width": jw.tolist(), "task_width": float(self.task_width), "gamma": float(self.gamma),
-                "sigma": float(self.sigma), "integrator": self.integrator, "steps": int(self.steps),
-                "tol": self.tol, "max_iter": int(self.max_iter)}
+        h = self.hyperparameters
+        jw = np.asarray(h["joint_width"], dtype=float)
+        return {"joint_width": jw.tolist(), "task_width": float(h["task_width"]), "gamma": float(h["gamma"]),
+                "sigma": float(h["sigma"]), "integrator": self.integrator, "steps": int(self.steps),
+                "tol": self.tol, "max_iter": int(self.max_iter), "auto": bool(self.auto)}
 
     # --- fitting ----------------------------------------------------------------------------
     def fit(self, q, y) -> "DiffeoCalibrator":
         t0 = time.perf_counter()
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
+        self.hyperparameters_ = None
+        if self.auto:
+            self._select(q, y)
         deform = self.deformation
-        P, report = fit_momenta(self.robot, deform, jnp.asarray(q), jnp.asarray(y), self.sigma, tol=self.tol,
+        P, report = fit_momenta(self.robot, deform, jnp.asarray(q), jnp.asarray(y), self.hyperparameters["sigma"],
+                                tol=self.tol,
                                 max_iter=self.max_iter, callback=self.callback)
-        self.model_ = _build(self.robot, deform, jnp.asarray(q), P)
-        jax.block_until_ready(self.model_)
+        self._set_state(jnp.asarray(q), P)
         self.report_: FitReport = report
         self.fit_seconds_ = time.perf_counter() - t0
         self.fitted_ = True
         return self
 
+    def _select(self, q, y):
+        """Replace the kernel widths, gamma and sigma by their leave-one-out choice (see core.hyper)."""
+        sel = select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y),
+                                     limits=default_limits(self.robot.revolute, q, y))
+        self.hyperparameters_ = {"joint_width": list(sel.joint_width), "task_width": sel.task_width,
+                                 "gamma": sel.gamma, "sigma": sel.sigma}
+        self.selection_ = sel
+        self.noise_ = estimate_noise(sel, self.robot.dim)
+
     def report_dict(self) -> dict:
         d = self.report_.to_dict() if getattr(self, "report_", None) is not None else {}
+        if getattr(self, "selection_", None) is not None:
+            d["selection"] = self.selection_.to_dict()
+            d["noise_estimate"] = self.noise_
         if hasattr(self, "fit_seconds_"):
             d["fit_seconds"] = self.fit_seconds_
         return d
+
+    def _set_state(self, x, P):
+        self.model_ = _build(self.robot, self.deformation, x, P)
+        jax.block_until_ready(self.model_)
 
     def _state(self) -> dict:
         return {"x": np.asarray(self.model_.x), "P": np.asarray(self.model_.P)}
 
     @classmethod
     def _restore(cls, robot, config, report, arrays):
-        cfg = {k: v for k, v in config.items()}
-        est = cls(robot, **cfg)
+        # the saved widths are the ones the model was fitted with: never re-select on load
+        est = cls(robot, **{**config, "auto": False})
+        est.auto = bool(config.get("auto", False))
         x, P = arrays["x"], arrays["P"]
         if x.ndim != 2 or x.shape[1] != robot.n_joints or P.shape != (x.shape[0], robot.dim):
             raise ValueError(f"arrays x {x.shape} and P {P.shape} do not match the robot "
                              f"({robot.n_joints} joints, {robot.dim}-D positions)")
-        est.model_ = _build(robot, est.deformation, jnp.asarray(x), jnp.asarray(P))
+        est._set_state(jnp.asarray(x), jnp.asarray(P))
         est.report_ = None
         est.saved_report_ = report
         est.fitted_ = True
@@ -173,16 +203,23 @@ class DiffeoCalibrator(Calibrator):
         self._check_fitted()
         return np.asarray(_dpsi(self.model_, jnp.asarray(self._check_y(y))))
 
-    def ik(self, y, elbow: int = 1, polish: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    def ik(self, y, q0=None, elbow: int = 1, polish: bool = True, **options) -> tuple[np.ndarray, np.ndarray]:
         """Calibrated inverse kinematics ``q = chi^-1(IK0(psi^-1(y)))`` (method.md section 6).
 
-        Needs a nominal model with an analytic ``ik`` (2-link planar chains). ``elbow`` picks the
-        branch. The exact composition is then polished by two Newton steps on ``k1(q) = y`` to
-        remove the integrator's inverse error. Returns ``(q: (M, n), reachable: (M,))``.
+        With a nominal analytic ``ik`` (2-link planar chains; ``elbow`` picks the branch) the exact
+        composition is polished by two Newton steps on ``k1(q) = y`` to remove the integrator's inverse
+        error; returns ``(q: (M, n), reachable: (M,))``. Otherwise (spatial arms, position only) IK0 is the
+        nominal damped least squares, and the composition (or ``q0``) starts damped least squares on
+        ``k1`` itself (``Calibrator.ik``, ``options`` go there); returns ``(q, converged)``.
         """
         self._check_fitted()
-        if not hasattr(self.robot, "ik"):
-            raise NotImplementedError(f"calibrated IK needs a nominal analytic IK; {type(self.robot).__name__} has none yet")
+        if q0 is not None or not hasattr(self.robot, "ik"):
+            if q0 is None:
+                from diffeocal.calibrators.ik import nominal_ik
+
+                y_nom = self.psi(self._check_y(y), inverse=True)
+                q0 = self.chi(nominal_ik(self.robot, y_nom).q, inverse=True)
+            return Calibrator.ik(self, y, q0, **options)
         y = jnp.asarray(self._check_y(y))
         y_nom = _psi_inv(self.model_, y)
         q_nom, reachable = self.robot.ik(y_nom, elbow=elbow)

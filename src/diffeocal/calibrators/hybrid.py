@@ -16,6 +16,7 @@ import numpy as np
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
+from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.parametric import ParametricCalibrator
 
 _P1, _P2 = "parametric.", "second."
@@ -49,7 +50,11 @@ class ParametricThen(Calibrator):
         return ParametricCalibrator(self.robot, self.params, **self.parametric)
 
     def get_config(self) -> dict:
-        return {"parametric": self._stage1().get_config(), "second": self.second(self.robot, **self.options).get_config()}
+        # Fitted stages know what they were fitted with (a stage may choose its own hyperparameters).
+        if getattr(self, "fitted_", False):
+            return {"parametric": self.parametric_.get_config(), "second": self.second_.get_config()}
+        return {"parametric": self._stage1().get_config(),
+                "second": self.second(self.robot, **self.options).get_config()}
 
     def fit(self, q, y) -> "ParametricThen":
         t0 = time.perf_counter()
@@ -65,6 +70,12 @@ class ParametricThen(Calibrator):
     def robot_(self):
         self._check_fitted()
         return self.parametric_.robot_
+
+    @property
+    def sensor_from_base_(self) -> np.ndarray:
+        """The first stage's sensor-from-base motion: stage 2 works in the measurements' frame."""
+        self._check_fitted()
+        return self.parametric_.sensor_from_base_
 
     def report_dict(self) -> dict:
         d = {"parametric": self.parametric_.report_dict(), "second": self.second_.report_dict()}
@@ -111,3 +122,10 @@ class ParametricThenDiffeo(ParametricThen):
 
     method = "parametric+diffeo"
     second = DiffeoCalibrator
+
+
+class ParametricThenDiffeoLinear(ParametricThen):
+    """Parametric identification, then the linearized Calibration by Diffeomorphisms on the identified model."""
+
+    method = "parametric+diffeo-linear"
+    second = DiffeoLinearCalibrator

@@ -26,8 +26,11 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from diffeocal.calibrators.base import Calibrator
+from diffeocal.calibrators.frames import frame_initial_guess, sensor_from_base
+from diffeocal.calibrators.outliers import outlier_report
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.planar import PlanarChain
+from diffeocal.robots.urdf import URDFChain
 
 
 # --- parameterizations of the nominal models ----------------------------------------------------
@@ -52,9 +55,10 @@ class Parameterization:
     def labels(self) -> tuple[str, ...]:
         return tuple(label for _, labels in self.groups for label in labels)
 
-    def structure(self, mask) -> tuple:
-        """Hashable description of ``p_sel -> model``: the static argument of the compiled functions."""
-        return self.apply, self.groups, tuple(int(i) for i in np.flatnonzero(mask)), len(self.labels)
+    @property
+    def structure(self) -> tuple:
+        """Hashable description of ``dp -> model``: the static argument of the compiled functions."""
+        return self.apply, self.groups
 
     def select(self, params: Sequence[str] | None) -> np.ndarray:
         """Boolean mask over ``labels`` from group names (``"lengths"``) and labels (``"base.x"``)."""
@@ -81,10 +85,9 @@ class Parameterization:
         return mask
 
 
-def _model(structure, robot0, p_sel):
-    """The corrected model for the selected corrections ``p_sel`` (the others stay zero)."""
-    apply, groups, sel, n_all = structure
-    dp = jnp.zeros(n_all).at[jnp.asarray(sel, dtype=int)].set(p_sel)
+def _model(structure, robot0, dp):
+    """The corrected model for the full correction vector ``dp``."""
+    apply, groups = structure
     parts, i = {}, 0
     for name, labels in groups:
         parts[name] = dp[i:i + len(labels)]
@@ -92,10 +95,12 @@ def _model(structure, robot0, p_sel):
     return apply(robot0, parts)
 
 
-def _residual(structure, robot0, p_sel, q, y):
-    return (jax.vmap(_model(structure, robot0, p_sel).fk)(q) - y).reshape(-1)
+def _residual(structure, robot0, dp, q, y):
+    return (jax.vmap(_model(structure, robot0, dp).fk)(q) - y).reshape(-1)
 
 
+# Compiled per robot structure and data shape, not per selection: the Jacobian is taken with respect
+# to every parameter and the selected columns are picked afterwards (a few more JVPs, far less compiling).
 _residual_jit = jax.jit(_residual, static_argnums=0)
 _jacobian_jit = jax.jit(jax.jacfwd(_residual, argnums=2), static_argnums=0)
 _model_jit = jax.jit(_model, static_argnums=0)
@@ -160,7 +165,28 @@ def _dh(robot: DHChain) -> Parameterization:
     return Parameterization(groups, _dh_apply, tuple(name for name, _ in groups), nominal)
 
 
-PARAMETERIZATIONS: dict[type, Callable] = {PlanarChain: _planar, DHChain: _dh}
+def _urdf_apply(r, p):
+    n = r.n_joints
+    return dataclasses.replace(r, origin_xyz=r.origin_xyz + p["xyz"].reshape(n, 3),
+                               origin_rpy=r.origin_rpy + p["rpy"].reshape(n, 3), offsets=r.offsets + p["offsets"],
+                               base=small_motion(p["base"]) @ r.base, tool=r.tool + p["tool"])
+
+
+def _urdf(robot: URDFChain) -> Parameterization:
+    """URDF chains: ``base`` and ``tool`` as for DH; ``offsets`` (joint zero offsets, radians or metres);
+    ``xyz`` and ``rpy`` (additive corrections of each moving joint's origin: ``xyz[i].x``, ``rpy[i].roll``)."""
+    n = robot.n_joints
+    xyz = tuple(f"xyz[{i}].{c}" for i in range(n) for c in "xyz")
+    rpy = tuple(f"rpy[{i}].{c}" for i in range(n) for c in ("roll", "pitch", "yaw"))
+    groups = (("base", ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")),
+              ("tool", ("tool.x", "tool.y", "tool.z")), ("offsets", _indexed("offsets", n)), ("xyz", xyz),
+              ("rpy", rpy))
+    nominal = np.concatenate([np.zeros(6), np.asarray(robot.tool), np.asarray(robot.offsets),
+                              np.asarray(robot.origin_xyz).ravel(), np.asarray(robot.origin_rpy).ravel()])
+    return Parameterization(groups, _urdf_apply, tuple(name for name, _ in groups), nominal)
+
+
+PARAMETERIZATIONS: dict[type, Callable] = {PlanarChain: _planar, DHChain: _dh, URDFChain: _urdf}
 
 
 def parameterization(robot) -> Parameterization:
@@ -270,8 +296,8 @@ class ParametricCalibrator(Calibrator):
         self.rcond = float(rcond)
         self.tol = float(tol)
         self.max_nfev = int(max_nfev)
-        self.param_ = parameterization(robot)
-        self.mask_ = self.param_.select(self.params)
+        self.parameterization = parameterization(robot)
+        self.mask = self.parameterization.select(self.params)
         if not (0 < self.rcond < 1):
             raise ValueError(f"rcond must be in (0, 1), got {rcond!r}")
         if self.tol < np.finfo(float).eps:
@@ -284,44 +310,51 @@ class ParametricCalibrator(Calibrator):
 
     @property
     def selected(self) -> tuple[str, ...]:
-        return tuple(lab for lab, m in zip(self.param_.labels, self.mask_) if m)
+        return tuple(lab for lab, m in zip(self.parameterization.labels, self.mask) if m)
 
     # --- fitting ----------------------------------------------------------------------------
     def fit(self, q, y) -> "ParametricCalibrator":
         t0 = time.perf_counter()
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
-        n_sel = int(self.mask_.sum())
+        n_sel = int(self.mask.sum())
         if y.size < n_sel:
             raise ValueError(f"{q.shape[0]} measurements give {y.size} equations for {n_sel} parameters: "
                              f"measure more configurations or identify fewer parameters")
-        param, robot0, sel = self.param_, self.robot, np.flatnonzero(self.mask_)
+        param, robot0, sel = self.parameterization, self.robot, np.flatnonzero(self.mask)
         n_all = len(param.labels)
-        st, qj, yj = param.structure(self.mask_), jnp.asarray(q), jnp.asarray(y)
-        res_fn = lambda p: np.asarray(_residual_jit(st, robot0, jnp.asarray(p), qj, yj))  # noqa: E731
-        jac_fn = lambda p: np.asarray(_jacobian_jit(st, robot0, jnp.asarray(p), qj, yj))  # noqa: E731
-        p = np.zeros(n_sel)
-        rounds, nfev, message, status = 0, 0, "", 0
-        # Reduce to the identifiable subspace at the current point, solve there, and redo it once at
-        # the solution in case the rank changed on the way (it does not for structural redundancy).
+        st, qj, yj = param.structure, jnp.asarray(q), jnp.asarray(y)
+
+        def full(p):
+            dp = np.zeros(n_all)
+            dp[sel] = p
+            return jnp.asarray(dp)
+
+        res_fn = lambda p: np.asarray(_residual_jit(st, robot0, full(p), qj, yj))  # noqa: E731
+        jac_fn = lambda p: np.asarray(_jacobian_jit(st, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
+        # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
+        # LM from zero would not find a sensor turned far from the robot's axes.
+        p = frame_initial_guess(robot0, self.selected, param.nominal[sel], q, y)
+        nfev, message, status = 0, "", 0
+        info = identifiability(jac_fn(p), self.selected, self.rcond)
+        # LM in the identifiable subspace at the current point; redone at the solution if the rank
+        # changed on the way (structural redundancy keeps it, so one round is the rule).
         for rounds in range(1, 4):
-            info = identifiability((jac_fn(p)), self.selected, self.rcond)
             if info["rank"] == 0:
                 raise ValueError("none of the selected parameters changes the predicted positions")
             B = info["_V"][:, :info["rank"]] * info["_scale"][:, None]  # dp = B z
-            base_p = p.copy()
-            sol = least_squares(lambda z: (res_fn(base_p + B @ z)),
-                                np.zeros(B.shape[1]), jac=lambda z: (jac_fn(base_p + B @ z)) @ B,
-                                method="lm", ftol=self.tol, xtol=self.tol, gtol=self.tol,
-                                max_nfev=self.max_nfev)
-            p = base_p + B @ sol.x
+            p0 = p.copy()
+            sol = least_squares(lambda z: res_fn(p0 + B @ z), np.zeros(B.shape[1]),
+                                jac=lambda z: jac_fn(p0 + B @ z) @ B, method="lm", ftol=self.tol,
+                                xtol=self.tol, gtol=self.tol, max_nfev=self.max_nfev)
+            p = p0 + B @ sol.x
             nfev += int(sol.nfev)
             message, status = sol.message, int(sol.status)
-            if identifiability((jac_fn(p)), self.selected, self.rcond)["rank"] == info["rank"]:
+            rank_before = info["rank"]
+            info = identifiability(jac_fn(p), self.selected, self.rcond)
+            if info["rank"] == rank_before:
                 break
-        J = (jac_fn(p))
-        info = identifiability(J, self.selected, self.rcond)
-        r = (res_fn(p))
+        r = res_fn(p)
         dof = y.size - info["rank"]
         s2 = float(r @ r) / dof if dof > 0 else float("nan")
         rank, scale, V = info.pop("rank"), info.pop("_scale"), info.pop("_V")
@@ -341,6 +374,7 @@ class ParametricCalibrator(Calibrator):
             "selected": list(self.selected), "identifiability": info, "nfev": nfev, "rounds": rounds,
             "status": status, "message": message, "residual_sigma": float(np.sqrt(s2)) if dof > 0 else None,
             "train_rms": float(np.sqrt(np.mean(err**2))), "train_max": float(err.max()),
+            "outliers": outlier_report(jac_fn(p), r, y.shape[1], rank),
         }
         self.fit_seconds_ = time.perf_counter() - t0
         self.report_["fit_seconds"] = self.fit_seconds_
@@ -351,12 +385,17 @@ class ParametricCalibrator(Calibrator):
         """Fitted state from the full correction ``delta`` and deviations ``std`` (one per label)."""
         self.delta_ = np.asarray(delta, dtype=np.float64)
         self.std_all_ = np.asarray(std, dtype=np.float64)
-        self.robot_ = _model_jit(self.param_.structure(np.ones(self.delta_.size, bool)), self.robot,
-                                 jnp.asarray(self.delta_))
-        values = self.param_.nominal + self.delta_
-        chosen = [(i, lab) for i, lab in enumerate(self.param_.labels) if self.mask_[i]]
+        self.robot_ = _model_jit(self.parameterization.structure, self.robot, jnp.asarray(self.delta_))
+        values = self.parameterization.nominal + self.delta_
+        chosen = [(i, lab) for i, lab in enumerate(self.parameterization.labels) if self.mask[i]]
         self.params_ = {lab: float(values[i]) for i, lab in chosen}
         self.std_ = {lab: float(self.std_all_[i]) for i, lab in chosen}
+
+    @property
+    def sensor_from_base_(self) -> np.ndarray:
+        """The identified sensor-from-base motion ``(4, 4)`` (identity when the base was not identified)."""
+        self._check_fitted()
+        return sensor_from_base(self.robot, self.robot_)
 
     @property
     def identifiability_(self) -> dict:
@@ -377,7 +416,7 @@ class ParametricCalibrator(Calibrator):
     def _restore(cls, robot, config, report, arrays):
         est = cls(robot, **config)
         delta, std = arrays["delta"], arrays["std"]
-        n = len(est.param_.labels)
+        n = len(est.parameterization.labels)
         if delta.shape != (n,) or std.shape != (n,):
             raise ValueError(f"arrays delta {delta.shape} and std {std.shape} do not match the "
                              f"{n} parameters of this robot")

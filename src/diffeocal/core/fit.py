@@ -65,9 +65,14 @@ def fit_momenta(
     *,
     tol: float | None = None,
     max_iter: int = 20,
+    continuation: int = 8,
     callback: Callable[[int, float, float], None] | None = None,
 ) -> tuple[Array, FitReport]:
-    """Momenta ``P: (N, m)`` with ``k1(x; P) + sigma^2 P = y``; ``tol`` on max |residual| (metres)."""
+    """Momenta ``P: (N, m)`` with ``k1(x; P) + sigma^2 P = y``; ``tol`` on max |residual| (metres).
+
+    If the direct solve stalls, it is redone by continuation over ``continuation`` stages of
+    decreasing sigma (0 disables it); the better of the two is returned, with a message.
+    """
     t0 = time.perf_counter()
     x, y = jnp.asarray(x), jnp.asarray(y)
     s2 = float(sigma) ** 2
@@ -75,13 +80,38 @@ def fit_momenta(
     if tol is None:
         tol = 1e-11 * max(1.0, float(jnp.max(jnp.abs(y))))
     G = jax.jit(induced_gram)(k0, deform, x)
-    L = jax.jit(jnp.linalg.cholesky)(G + s2 * jnp.eye(G.shape[0]))
-    if not bool(jnp.all(jnp.isfinite(L))):
-        raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
-    u0 = jsl.cho_solve((L, True), (y - y0).reshape(-1))
-    data = (k0, deform, x, y, s2, L)
-    u, rep = newton_krylov(lambda u, d: _residual(u, d[:5]), _precondition, u0, data, tol=tol,
-                           max_iter=max_iter, callback=callback)
+    chol = jax.jit(lambda G, s2: jnp.linalg.cholesky(G + s2 * jnp.eye(G.shape[0])))
+
+    def solve(s2k, u0, tol_k, iters, cb):
+        L = chol(G, s2k)
+        if not bool(jnp.all(jnp.isfinite(L))):
+            raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
+        if u0 is None:  # the linearized solution, which is also the first Newton step from P = 0
+            u0 = jsl.cho_solve((L, True), (y - y0).reshape(-1))
+        return newton_krylov(lambda u, d: _residual(u, d[:5]), _precondition, u0, (k0, deform, x, y, s2k, L),
+                             tol=tol_k, max_iter=iters, callback=cb)
+
+    u, rep = solve(s2, None, tol, max_iter, callback)
+    if not rep.converged and continuation:
+        # Continuation in sigma: a larger sigma makes the system better conditioned and closer to
+        # linear; each stage starts from the previous solution, so Newton stays in its basin.
+        r_scale = float(jnp.sqrt(jnp.mean((y - y0) ** 2)))
+        s_start = max(float(sigma), 1e-2 * r_scale)
+        ladder = s_start * (float(sigma) / s_start) ** (np.arange(1, continuation + 1) / continuation)
+        u_k, steps, history = None, 0, []
+        for k, s_k in enumerate([s_start, *ladder]):
+            last = k == continuation
+            u_k, rep_k = solve(s_k**2, u_k, tol if last else max(tol, 1e-9 * r_scale), max_iter, None)
+            steps += rep_k.iterations
+            history += rep_k.residual_norms
+            if callback:
+                callback(steps, rep_k.residual_norms[-1], s_k)
+        rep_k.message = (f"{rep_k.message} (after continuation in sigma from {s_start:.1e} in "
+                         f"{continuation} stages, {steps} Newton steps in all; the direct solve stalled at "
+                         f"{rep.residual_norms[-1]:.1e})")
+        if rep_k.converged or rep_k.residual_norms[-1] < rep.residual_norms[-1]:
+            u, rep = u_k, rep_k
+            rep.iterations, rep.residual_norms = steps, history
     P = u.reshape(y.shape)
     # The residual returned by the solver is k1 - y + sigma^2 P, so the data term costs nothing more;
     # H_V(0) + H_W(0) = 1/2 P^T G P and H_W(0) = 1/2 P^T K_W P need no shooting.
@@ -99,3 +129,120 @@ def fit_momenta(
         max_momentum=float(jnp.max(jnp.abs(P))), seconds_total=time.perf_counter() - t0,
         seconds_newton=rep.seconds)
     return P, report
+
+
+@dataclass
+class EnergyReport:
+    """Levenberg-Marquardt on the energy (16): iterations, energy history, gradient norm, time."""
+
+    converged: bool
+    message: str
+    iterations: int
+    energies: list[float]
+    gradient_norm: float
+    damping: float
+    n_control: int
+    energy_reg: float
+    data_term: float
+    train_rms: float
+    train_max: float
+    max_momentum: float
+    seconds_total: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _data_residual(u, data):
+    k0, deform, c, x, y = data
+    return (predict_at(k0, deform, c, u.reshape(c.shape[0], y.shape[1]), x) - y).reshape(-1)
+
+
+_residual_and_jacobian = jax.jit(lambda u, data: (_data_residual(u, data), jax.jacfwd(_data_residual)(u, data)))
+_residual_only = jax.jit(_data_residual)
+
+
+def fit_energy(
+    k0: Robot,
+    deform: Deformation,
+    c: Array,
+    x: Array,
+    y: Array,
+    sigma: float,
+    *,
+    max_iter: int = 50,
+    rtol: float = 1e-12,
+    callback: Callable[[int, float, float], None] | None = None,
+) -> tuple[Array, EnergyReport]:
+    """Minimize ``E(P) = 1/2 P^T G_cc P + 1/(2 sigma^2) sum_i |k1(x_i; P) - y_i|^2`` over momenta
+    ``P: (M, m)`` at control points ``c: (M, n)`` by Levenberg-Marquardt (method.md eq. 16 with
+    control points apart from the measurements).
+
+    With ``R(P) = k1(x; P) - y`` and ``J = dR/dP`` (forward-mode autodiff) each step solves
+    ``(J^T J + sigma^2 G_cc + lambda D) dP = -(J^T R + sigma^2 G_cc P)``. ``J(0) = G(x, c)``, so the
+    first step from zero is the linearized (subset-of-regressors) solution. A step that makes the
+    geodesic blow up (non-finite residual) or raises E is rejected and the damping increased.
+    Converged when the relative decrease of E and the scaled gradient fall below ``rtol``.
+    """
+    t0 = time.perf_counter()
+    x, y, c = jnp.asarray(x), jnp.asarray(y), jnp.asarray(c)
+    s2 = float(sigma) ** 2
+    Gcc = np.asarray(jax.jit(induced_gram)(k0, deform, c))
+    data = (k0, deform, c, x, y)
+
+    def energy_of(u, R):
+        return 0.5 * float(R @ R) / s2 + 0.5 * float(u @ Gcc @ u)
+
+    u = np.zeros(Gcc.shape[0])
+    R, J = (np.asarray(a) for a in _residual_and_jacobian(jnp.asarray(u), data))
+    E = energy_of(u, R)
+    energies, lam, converged, message = [E], 1e-12, False, ""
+    if callback:
+        callback(0, E, 0.0)
+    it = 0
+    for it in range(1, max_iter + 1):
+        g = J.T @ R + s2 * (Gcc @ u)
+        A = J.T @ J + s2 * Gcc
+        d = np.diag(A).copy()
+        d[d <= 0] = d.max()
+        accepted = False
+        for _ in range(30):
+            try:
+                step = -np.linalg.solve(A + lam * np.diag(d), g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            trial = u + step
+            Rt = np.asarray(_residual_only(jnp.asarray(trial), data))
+            Et = energy_of(trial, Rt) if np.all(np.isfinite(Rt)) else np.inf
+            if Et < E:
+                accepted = True
+                break
+            lam = max(lam * 10, 1e-12)
+        if not accepted:
+            message = f"LM step {it}: no decrease of the energy (damping {lam:.1e}); stopped at the last iterate"
+            break
+        dec = (E - Et) / max(E, 1e-300)
+        u, E = trial, Et
+        lam = max(lam / 10, 1e-15)
+        R, J = (np.asarray(a) for a in _residual_and_jacobian(jnp.asarray(u), data))
+        energies.append(E)
+        if callback:
+            callback(it, E, float(np.max(np.abs(step))))
+        gnorm = float(np.max(np.abs(J.T @ R + s2 * (Gcc @ u)))) / max(float(np.max(np.abs(J.T @ R))), 1e-300)
+        if dec < rtol or gnorm < 1e-8:
+            converged = True
+            break
+    g = J.T @ R + s2 * (Gcc @ u)
+    if converged:
+        message = f"converged: energy {E:.6e} after {it} LM steps (relative decrease {dec:.1e})"
+    elif not message:
+        message = f"not converged after {max_iter} LM steps: energy {E:.6e}"
+    P = u.reshape(c.shape[0], y.shape[1])
+    err = np.linalg.norm(R.reshape(y.shape), axis=1)
+    report = EnergyReport(
+        converged=converged, message=message, iterations=it, energies=energies,
+        gradient_norm=float(np.max(np.abs(g))), damping=lam, n_control=int(c.shape[0]),
+        energy_reg=0.5 * float(u @ Gcc @ u), data_term=0.5 * float(R @ R), train_rms=float(np.sqrt(np.mean(err**2))),
+        train_max=float(err.max()), max_momentum=float(np.max(np.abs(u))), seconds_total=time.perf_counter() - t0)
+    return jnp.asarray(P), report

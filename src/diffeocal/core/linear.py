@@ -9,6 +9,7 @@ and the metric of the energy (16): ``H_V(0) + H_W(0) = 1/2 P^T G P``.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from diffeocal.core.cbd import Deformation, Robot, nominal
@@ -34,3 +35,36 @@ def linear_predict(k0: Robot, deform: Deformation, x: Array, P: Array, xi: Array
     """``k0(xi) + G(xi, x) P``: the linearized calibrated kinematics."""
     y0 = nominal(k0, xi)[0]
     return y0 + (cross_gram(k0, deform, xi, x) @ P.reshape(-1)).reshape(y0.shape)
+
+
+def select_control_points(G: Array, m: int, rtol: float = 1e-9, max_points: int | None = None) -> np.ndarray:
+    """Indices of measurements to serve as control points: greedy pivoted Cholesky of ``G``.
+
+    Each step adds the point whose ``m x m`` residual block has the largest trace (the direction
+    the chosen points explain worst) and stops when every residual diagonal is below
+    ``rtol * max diag(G)``. Wide kernels thus get few control points, which keeps the Gram of the
+    control points well conditioned and the momenta small (method.md section 10); a point set
+    with distinct information keeps all its points.
+    """
+    G = np.asarray(G)
+    n = G.shape[0] // m
+    max_points = n if max_points is None else min(n, max_points)
+    diag = np.diag(G).copy()
+    scale = diag.max()
+    L = np.zeros((G.shape[0], 0))
+    chosen: list[int] = []
+    for _ in range(max_points):
+        block = diag.reshape(n, m).sum(axis=1)
+        block[chosen] = -np.inf
+        p = int(np.argmax(block))
+        if block[p] <= rtol * scale * m:
+            break
+        chosen.append(p)
+        for k in range(p * m, p * m + m):
+            piv = G[:, k] - L @ L[k]
+            if piv[k] <= rtol * scale:  # this coordinate is already explained
+                continue
+            col = piv / np.sqrt(piv[k])
+            L = np.column_stack([L, col])
+            diag = np.maximum(diag - col**2, 0.0)
+    return np.asarray(sorted(chosen), dtype=int)

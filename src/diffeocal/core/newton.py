@@ -43,11 +43,13 @@ def newton_krylov(
     krylov_dim: int = 40,
     krylov_rtol: float = 1e-6,
     max_backtracks: int = 12,
+    stall_window: int = 4,
     callback: Callable[[int, float, float], None] | None = None,
 ) -> tuple[Array, NewtonReport]:
     """Solve ``residual(u, data) = 0`` from ``u0``; ``precondition(v, data)`` approximates ``DF^-1 v``.
 
-    Converged when ``max|F| <= tol``. ``callback(iteration, max|F|, step)`` reports progress.
+    Converged when ``max|F| <= tol``; stops early when ``max|F|`` falls less than 2x over
+    ``stall_window`` steps. ``callback(iteration, max|F|, step)`` reports progress.
     """
     t0 = time.perf_counter()
     report = NewtonReport()
@@ -119,6 +121,10 @@ def newton_krylov(
         report.step_sizes.append(t)
         if callback:
             callback(it, norm, t)
+        past = report.residual_norms[-1 - stall_window] if len(report.residual_norms) > stall_window else np.inf
+        if norm > 0.5 * past and norm > tol:  # Newton has lost its quadratic convergence
+            report.message = f"stalled: max |F| = {norm:.2e} fell less than 2x over {stall_window} Newton steps"
+            break
     report.residual = Fu
     report.converged = norm <= tol
     if report.converged:

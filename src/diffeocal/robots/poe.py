@@ -160,13 +160,27 @@ def poe_from_urdf(chain) -> PoEChain:
     or ``Ad_{F_i} (0, a_i)`` for the unit joint axis ``a_i``, ``M = F_n O_tip``."""
     T = np.asarray(chain.base, dtype=float)
     screws = []
-    for xyz, rpy, ax, rev in zip(np.asarray(chain.origin_xyz), np.asarray(chain.origin_rpy),
-                                 np.asarray(chain.axes), chain.revolute):
+    for xyz, rpy, ax, rev, off in zip(np.asarray(chain.origin_xyz), np.asarray(chain.origin_rpy),
+                                      np.asarray(chain.axes), chain.revolute, np.asarray(chain.offsets)):
         T = T @ np_xyz_rpy_matrix(xyz, rpy)
-        screws.append(_joint_screw(T, ax / np.linalg.norm(ax), rev))
+        u = ax / np.linalg.norm(ax)
+        screws.append(_joint_screw(T, u, rev))
+        # A joint offset is the joint's own motion at q = 0: it moves the frames that follow, not this axis.
+        T = T @ _np_joint_motion(u, off, rev)
     T = T @ np_xyz_rpy_matrix(chain.tip_xyz, chain.tip_rpy)
     return PoEChain(screws=np.array(screws).reshape(-1, 6), revolute=chain.revolute, home=T,
                     tool=np.asarray(chain.tool))
+
+
+def _np_joint_motion(u, q, revolute: bool) -> np.ndarray:
+    """``J(q)``: rotation by ``q`` about the unit axis ``u`` (Rodrigues), or translation ``q u``."""
+    T = np.eye(4)
+    if revolute:
+        K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+        T[:3, :3] += np.sin(q) * K + (1.0 - np.cos(q)) * (K @ K)
+    else:
+        T[:3, 3] = q * np.asarray(u)
+    return T
 
 
 def to_poe(chain) -> PoEChain:

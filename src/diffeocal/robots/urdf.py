@@ -39,15 +39,16 @@ def _f64(x, default, shape, what):
 
 
 @partial(register_dataclass,
-         data_fields=["origin_xyz", "origin_rpy", "axes", "tip_xyz", "tip_rpy", "base", "tool"],
+         data_fields=["origin_xyz", "origin_rpy", "axes", "tip_xyz", "tip_rpy", "base", "tool", "offsets"],
          meta_fields=["joint_types", "joint_names", "limits", "base_link", "tip_link", "source"])
 @dataclass(frozen=True)
 class URDFChain:
-    """``T(q) = base prod_i [Trans(xyz_i) Rot(rpy_i) J_i(q_i)] Trans(tip_xyz) Rot(tip_rpy) Trans(tool)``.
+    """``T(q) = base prod_i [Trans(xyz_i) Rot(rpy_i) J_i(q_i + o_i)] Trans(tip_xyz) Rot(tip_rpy) Trans(tool)``.
 
-    ``Rot(rpy) = Rz(yaw) Ry(pitch) Rx(roll)`` (URDF's convention); ``J_i`` is the rotation by ``q_i``
-    about the unit axis ``u_i = axes_i / |axes_i|`` (revolute, continuous) or the translation ``q_i u_i``
-    (prismatic). ``k0(q) = T(q)[:3, 3]`` in metres, in the frame of ``base_link`` (times ``base: (4, 4)``).
+    ``Rot(rpy) = Rz(yaw) Ry(pitch) Rx(roll)`` (URDF's convention); ``J_i`` is the rotation by ``q_i + o_i``
+    about the unit axis ``u_i = axes_i / |axes_i|`` (revolute, continuous) or the translation ``(q_i + o_i) u_i``
+    (prismatic). ``offsets: (n,)`` are joint zero offsets ``o_i`` (radians or metres, default 0; URDF has
+    none, calibration identifies them). ``k0(q) = T(q)[:3, 3]`` in metres, in the frame of ``base_link`` (times ``base: (4, 4)``).
     ``tool: (3,)`` is the measured point in the tip link's frame. ``limits``: ``(lower, upper)`` per joint
     (``+-inf`` for continuous joints); ``source`` names the file it came from (informational only).
     """
@@ -65,6 +66,7 @@ class URDFChain:
     base_link: str = "base"
     tip_link: str = "tip"
     source: str = ""
+    offsets: Array | None = None
 
     def __post_init__(self):
         types = tuple(str(t) for t in self.joint_types)
@@ -77,7 +79,7 @@ class URDFChain:
             for name, default, shape in (("origin_xyz", None, (n, 3)), ("origin_rpy", None, (n, 3)),
                                          ("axes", None, (n, 3)), ("tip_xyz", np.zeros(3), (3,)),
                                          ("tip_rpy", np.zeros(3), (3,)), ("base", np.eye(4), (4, 4)),
-                                         ("tool", np.zeros(3), (3,))):
+                                         ("tool", np.zeros(3), (3,)), ("offsets", np.zeros(n), (n,))):
                 object.__setattr__(self, name, _f64(getattr(self, name), default, shape, name))
         names = tuple(f"joint_{i + 1}" for i in range(n)) if self.joint_names is None else tuple(self.joint_names)
         if len(names) != n:
@@ -132,10 +134,11 @@ class URDFChain:
             p = p + R @ self.origin_xyz[i]
             R = R @ rpy_matrix(self.origin_rpy[i])
             u = self.axes[i] / jnp.sqrt(self.axes[i] @ self.axes[i])
+            qi = q[i] + self.offsets[i]
             if kind == "prismatic":
-                p = p + R @ (u * q[i])
+                p = p + R @ (u * qi)
             else:
-                R = R @ axis_angle(u, q[i])
+                R = R @ axis_angle(u, qi)
         p = p + R @ self.tip_xyz
         R = R @ rpy_matrix(self.tip_rpy)
         return homogeneous(R, p + R @ self.tool)
@@ -163,10 +166,10 @@ class URDFChain:
             "tip_link": self.tip_link,
             "joints": [
                 {"name": name, "type": t, "xyz": xyz.tolist(), "rpy": rpy.tolist(), "axis": ax.tolist(),
-                 "lower": lim(lo), "upper": lim(hi)}
-                for name, t, xyz, rpy, ax, (lo, hi) in zip(
+                 "lower": lim(lo), "upper": lim(hi), "offset": float(o)}
+                for name, t, xyz, rpy, ax, (lo, hi), o in zip(
                     self.joint_names, self.joint_types, np.asarray(self.origin_xyz), np.asarray(self.origin_rpy),
-                    np.asarray(self.axes), self.limits)
+                    np.asarray(self.axes), self.limits, np.asarray(self.offsets))
             ],
             "tip": {"xyz": np.asarray(self.tip_xyz).tolist(), "rpy": np.asarray(self.tip_rpy).tolist()},
             "base": np.asarray(self.base).tolist(),
@@ -187,7 +190,7 @@ class URDFChain:
             limits=tuple((-math.inf if j.get("lower") is None else j["lower"],
                           math.inf if j.get("upper") is None else j["upper"]) for j in joints),
             base_link=spec.get("base_link", "base"), tip_link=spec.get("tip_link", "tip"),
-            source=spec.get("source", ""),
+            source=spec.get("source", ""), offsets=[float(j.get("offset", 0.0)) for j in joints],
         )
 
 

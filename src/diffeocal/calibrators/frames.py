@@ -1,0 +1,118 @@
+"""Rigid frames of a measurement set-up: where the sensor is, and where the measured point sits.
+
+A laser tracker or a motion-capture system measures in its own frame, and its reflector or marker sits
+at an unknown offset ``t`` on the last link. With ``(R_i, p_i)`` the nominal pose of the last link
+(tool point removed) at configuration ``q_i``, in the nominal model's (base) frame, a measurement is
+
+    ``y_i = S (p_i + R_i t)``,   ``S = (R_S, b_S)`` the sensor-from-base rigid motion.
+
+:func:`align_frames` finds ``S`` and ``t`` in closed form by block-coordinate least squares: for fixed
+``t`` the best ``S`` is the orthogonal Procrustes (Kabsch) solution; for fixed ``R_S`` the problem is
+linear in ``(b_S, t)``. Each block step lowers ``sum_i |y_i - S (p_i + R_i t)|^2``, and neither needs
+a starting guess of ``S``, so a sensor at any orientation is found. The result starts the parametric
+fit (``calibrators.parametric``), which refines ``S`` and ``t`` with everything else it identifies;
+``calibrators.rigid.RigidFrames`` is that fit restricted to the 6 + 3 frame parameters.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+FRAME_PARAMS = ("base", "tool")
+BASE_LABELS = ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")
+TOOL_LABELS = ("tool.x", "tool.y", "tool.z")
+
+_poses = jax.jit(lambda robot, q: jax.vmap(robot.transform)(q))
+
+
+def kabsch(u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, b)`` minimizing ``sum_i |R u_i + b - y_i|^2`` over rotations ``R`` (``det R = +1``)."""
+    u, y = np.asarray(u, dtype=float), np.asarray(y, dtype=float)
+    cu, cy = u.mean(axis=0), y.mean(axis=0)
+    U, _, Vt = np.linalg.svd((u - cu).T @ (y - cy))
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0  # a reflection is not a rigid motion
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, cy - R @ cu
+
+
+def link_poses(robot, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(R_i, p_i)`` of the last link without the tool point (``(M, 3, 3)``, ``(M, 3)``) and the tool ``t0``."""
+    T = np.asarray(_poses(robot, jnp.asarray(q, dtype=jnp.float64)))
+    t0 = np.asarray(robot.tool, dtype=float)
+    R = T[:, :3, :3]
+    return R, T[:, :3, 3] - R @ t0, t0
+
+
+def align_frames(robot, q, y, *, fit_base: bool = True, fit_tool: bool = True, max_iter: int = 200,
+                 tol: float = 1e-13) -> tuple[np.ndarray, np.ndarray, float]:
+    """Sensor-from-base transform ``S: (4, 4)``, tool point ``t: (3,)`` and RMS residual (metres) of
+    ``y_i = S (p_i + R_i t)`` (module docstring), from the nominal model's link poses.
+
+    ``fit_base=False`` keeps ``S = I`` (measurements already in the base frame); ``fit_tool=False`` keeps
+    the nominal tool point. Stops when the sum of squares no longer drops by a relative ``tol``.
+    """
+    if not (hasattr(robot, "transform") and getattr(robot, "dim", None) == 3):
+        raise NotImplementedError(f"rigid frames need a spatial model with transform(q); "
+                                  f"{type(robot).__name__} has none")
+    q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
+    R_i, p_i, t = link_poses(robot, q)
+    if fit_base and q.shape[0] < 3:
+        raise ValueError(f"a sensor frame needs at least 3 measurements, got {q.shape[0]}")
+    R, b = np.eye(3), np.zeros(3)
+    ssr = np.inf
+    for _ in range(max_iter):
+        if fit_base:
+            R, b = kabsch(p_i + R_i @ t, y)
+        if fit_tool:
+            # y_i - R p_i = b + R R_i t: linear in (b, t) (in t alone when the base is fixed).
+            A = R @ R_i
+            rhs = (y - p_i @ R.T).reshape(-1)
+            if fit_base:
+                A = np.concatenate([np.broadcast_to(np.eye(3), A.shape), A], axis=2)
+            sol = np.linalg.lstsq(A.reshape(-1, A.shape[2]), rhs, rcond=None)[0]
+            b, t = (sol[:3], sol[3:]) if fit_base else (b, sol)
+        res = y - (p_i + R_i @ t) @ R.T - b
+        new = float(np.sum(res * res))
+        done = not (fit_base and fit_tool) or ssr - new <= tol * max(new, 1e-300)
+        ssr = new
+        if done:
+            break
+    S = np.eye(4)
+    S[:3, :3], S[:3, 3] = R, b
+    return S, t, float(np.sqrt(ssr / q.shape[0]))
+
+
+def frame_initial_guess(robot, labels: Sequence[str], nominal: np.ndarray, q, y) -> np.ndarray:
+    """Starting corrections ``dp`` (one per label) for a parametric fit whose labels hold the base
+    motion ``base.tx..rz`` (composed on the left of the nominal base) and/or the tool point ``tool.x..z``:
+    :func:`align_frames` values there, zeros elsewhere. Robots without rigid frames get zeros."""
+    labels = list(labels)
+    dp = np.zeros(len(labels))
+    fit_base = all(lab in labels for lab in BASE_LABELS)
+    fit_tool = all(lab in labels for lab in TOOL_LABELS)
+    if not (fit_base or fit_tool) or getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform"):
+        return dp
+    S, t, _ = align_frames(robot, q, y, fit_base=fit_base, fit_tool=fit_tool)
+    if fit_base:
+        v = np.concatenate([S[:3, 3], Rotation.from_matrix(S[:3, :3]).as_rotvec()])
+        for lab, val in zip(BASE_LABELS, v):
+            dp[labels.index(lab)] = val
+    if fit_tool:
+        for lab, val in zip(TOOL_LABELS, t):
+            i = labels.index(lab)
+            dp[i] = val - nominal[i]
+    return dp
+
+
+def sensor_from_base(robot0, robot) -> np.ndarray:
+    """``S = B B0^-1``: the rigid motion from the nominal model's frame (base ``B0``) to the frame of the
+    identified model ``robot`` (base ``B``), where the measurements live."""
+    B0, B = np.asarray(robot0.base, dtype=float), np.asarray(robot.base, dtype=float)
+    if B0.shape != (4, 4) or B.shape != (4, 4):
+        raise NotImplementedError(f"{type(robot0).__name__} has no 4x4 base frame")
+    return B @ np.linalg.inv(B0)

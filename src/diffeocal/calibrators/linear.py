@@ -1,0 +1,88 @@
+"""The linearized Calibration by Diffeomorphisms (first-order, "affine" CbD) as a method of its own.
+
+``k1(x) = k0(x) + sum_j [K_W(k0 x, k0 x_j) P_j + J0(x) K_V(x, x_j) J0(x_j)^T P_j]`` with
+``P = (G + sigma^2 I)^-1 (y - k0(x))``: kernel ridge regression with the induced kernel, closed form,
+the same kernels, hyperparameters and model file as ``diffeo``. It is the first Newton step of the
+nonlinear fit, and the model that leave-one-out selection scores.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+
+from diffeocal.calibrators.base import Calibrator
+from diffeocal.calibrators.diffeo import DiffeoCalibrator
+from diffeocal.core.cbd import nominal
+from diffeocal.core.linear import induced_gram, linear_predict
+
+
+@jax.jit
+def _solve(k0, deform, x, y, s2):
+    G = induced_gram(k0, deform, x)
+    L = jnp.linalg.cholesky(G + s2 * jnp.eye(G.shape[0]))
+    r = y - nominal(k0, x)[0]
+    return jsl.cho_solve((L, True), r.reshape(-1)).reshape(y.shape)
+
+
+_predict = jax.jit(linear_predict)
+_jacobian = jax.jit(lambda k0, d, x, P, q: jax.vmap(jax.jacfwd(lambda p: linear_predict(k0, d, x, P, p[None])[0]))(q))
+
+
+class DiffeoLinearCalibrator(DiffeoCalibrator):
+    """First-order CbD: closed form, no geodesic shooting. Same parameters as ``DiffeoCalibrator``
+    (``integrator`` and ``steps`` are unused); ``auto=True`` selects widths, gamma and sigma by
+    leave-one-out, which is exact for this model."""
+
+    method = "diffeo-linear"
+
+    def fit(self, q, y) -> "DiffeoLinearCalibrator":
+        t0 = time.perf_counter()
+        q = self._check_q(q)
+        y = self._check_y(y, rows=q.shape[0])
+        self.hyperparameters_ = None
+        if self.auto:
+            self._select(q, y)
+        s2 = float(self.hyperparameters["sigma"]) ** 2
+        P = _solve(self.robot, self.deformation, jnp.asarray(q), jnp.asarray(y), s2)
+        if not bool(jnp.all(jnp.isfinite(P))):
+            raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
+        self._set_state(jnp.asarray(q), P)
+        self.fitted_ = True
+        res = self.predict(q) - y
+        err = np.linalg.norm(res, axis=1)
+        self.report_ = None
+        self.train_rms_ = float(np.sqrt(np.mean(err**2)))
+        self.fit_seconds_ = time.perf_counter() - t0
+        return self
+
+    def _set_state(self, x, P):
+        self.x_, self.P_ = x, P
+
+    def _state(self) -> dict:
+        return {"x": np.asarray(self.x_), "P": np.asarray(self.P_)}
+
+    def report_dict(self) -> dict:
+        d = super().report_dict()
+        if hasattr(self, "train_rms_"):
+            d["train_rms"] = self.train_rms_
+        return d
+
+    def predict(self, q) -> np.ndarray:
+        self._check_fitted()
+        return np.asarray(_predict(self.robot, self.deformation, self.x_, self.P_, jnp.asarray(self._check_q(q))))
+
+    def jacobian(self, q) -> np.ndarray:
+        self._check_fitted()
+        return np.asarray(_jacobian(self.robot, self.deformation, self.x_, self.P_, jnp.asarray(self._check_q(q))))
+
+    def _no_flows(self, *_, **__):
+        raise NotImplementedError("the linearized model has no flows chi, psi (and so no exact inverse); "
+                                  "use --method diffeo for them (ik works: damped least squares on k1)")
+
+    chi = psi = jacobian_chi = jacobian_psi = inverse_consistency = _no_flows
+    ik = Calibrator.ik  # no flows to invert: damped least squares on k1 itself

@@ -1,0 +1,86 @@
+"""Which measurements look wrong: leave-one-out residuals of a least-squares fit, and repeated postures
+whose positions disagree.
+
+Leave-one-out (linearized at the fit): with ``J: (N m, p)`` the Jacobian of the residuals ``r`` in the
+identified parameters and ``U`` the left singular vectors of its rank ``k``, the hat matrix is
+``H = U U^T``, and removing measurement ``i`` (its ``m`` coordinates together) changes its residual to
+
+    ``e_i = (I - H_ii)^-1 r_i``   (``H_ii`` the ``m x m`` diagonal block),
+
+exact for a linear model. A measurement is flagged when ``|e_i|`` exceeds the ``1 - alpha / N`` quantile
+of ``|e|`` for Gaussian errors of the scale ``s`` estimated robustly from the median of ``|e|``
+(``|e| / s`` is chi-distributed with ``m`` degrees of freedom; Bonferroni over the ``N`` measurements),
+so a gross error cannot inflate the scale it is judged by.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2
+
+
+def leave_one_out(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None) -> np.ndarray:
+    """Leave-one-out residuals ``(N, m)`` (module docstring); ``inf`` where one measurement alone fixes
+    a parameter (``I - H_ii`` singular)."""
+    J, r = np.asarray(J, dtype=float), np.asarray(r, dtype=float).reshape(-1, m)
+    U, s, _ = np.linalg.svd(J, full_matrices=False)
+    k = int(np.sum(s > 1e-10 * s[0])) if rank is None else int(rank)
+    Ui = U[:, :k].reshape(-1, m, k)
+    A = np.eye(m) - Ui @ Ui.transpose(0, 2, 1)
+    ok = np.linalg.cond(A) < 1e12
+    e = np.full(r.shape, np.inf)
+    if ok.any():
+        e[ok] = np.linalg.solve(A[ok], r[ok][..., None])[..., 0]
+    return e
+
+
+def flag(errors: np.ndarray, m: int, alpha: float = 1e-3) -> dict:
+    """Indices whose error norm exceeds the robust threshold (module docstring), with the scale and threshold."""
+    e = np.asarray(errors, dtype=float)
+    N = e.shape[0]
+    finite = e[np.isfinite(e)]
+    if finite.size == 0:
+        return {"outliers": [], "scale": None, "threshold": None, "alpha": alpha}
+    scale = float(np.median(finite)) / np.sqrt(chi2.ppf(0.5, m))
+    threshold = scale * float(np.sqrt(chi2.ppf(1.0 - alpha / max(N, 1), m)))
+    return {"outliers": [int(i) for i in np.flatnonzero(np.isfinite(e) & (e > threshold))], "scale": scale,
+            "threshold": threshold, "alpha": alpha}
+
+
+def outlier_report(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None, alpha: float = 1e-3) -> dict:
+    """``{"outliers": [i, ...], "loo_error": [|e_i|, ...], "scale", "threshold", "alpha"}`` (metres)."""
+    e = np.linalg.norm(leave_one_out(J, r, m, rank), axis=1)
+    out = flag(e, m, alpha)
+    out["loo_error"] = [float(v) if np.isfinite(v) else None for v in e]
+    return out
+
+
+def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3) -> list[dict]:
+    """Pairs of postures within ``q_tol`` of each other in every joint (radians or metres) whose measured
+    positions differ by more than ``threshold`` (metres): one of the two is wrong (a stale joint reading,
+    a swapped marker). ``[{"rows": (i, j), "dq": max |q_i - q_j|, "dy": |y_i - y_j|}, ...]``."""
+    q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
+    dq = np.max(np.abs(q[:, None, :] - q[None, :, :]), axis=2)
+    dy = np.linalg.norm(y[:, None, :] - y[None, :, :], axis=2)
+    i, j = np.nonzero(np.triu((dq <= q_tol) & (dy > threshold), k=1))
+    return [{"rows": (int(a), int(b)), "dq": float(dq[a, b]), "dy": float(dy[a, b])} for a, b in zip(i, j)]
+
+
+def check_measurements(robot, q, y, params=("base", "tool"), *, alpha: float = 1e-3, q_tol: float = 1e-3) -> dict:
+    """A data check before calibrating: fit the rigid frames (or ``params``) by least squares, flag
+    measurements by their leave-one-out residuals, and list repeated postures with disagreeing positions
+    (threshold: the leave-one-out one, times sqrt 2 for a difference of two measurements).
+
+    Returns the parametric fit's ``outliers`` report plus ``"repeats"``; ``"suspects"`` merges both
+    (for a disagreeing pair, the member with the larger leave-one-out error)."""
+    from diffeocal.calibrators.parametric import ParametricCalibrator
+
+    est = ParametricCalibrator(robot, list(params)).fit(q, y)
+    rep = dict(est.report_["outliers"])
+    thr = rep["threshold"] if rep["threshold"] is not None else np.inf
+    rep["repeats"] = inconsistent_repeats(q, y, np.sqrt(2.0) * thr, q_tol)
+    loo = [np.inf if v is None else v for v in rep["loo_error"]]
+    suspects = set(rep["outliers"]) | {max(p["rows"], key=lambda k: loo[k]) for p in rep["repeats"]}
+    rep["suspects"] = sorted(suspects)
+    rep["params"] = list(params)
+    return rep

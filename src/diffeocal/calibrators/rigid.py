@@ -1,0 +1,33 @@
+"""The rigid stage of a calibration: sensor frame and measured point only (``--method rigid``)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from diffeocal.calibrators.frames import FRAME_PARAMS
+from diffeocal.calibrators.parametric import ParametricCalibrator
+
+
+class RigidFrames(ParametricCalibrator):
+    """Only the rigid frames: the sensor-from-base motion (6) and the measured point on the last link (3),
+    found by :func:`align_frames` and polished by Levenberg-Marquardt on the nominal model.
+
+    ``sensor_from_base_`` (4x4) and ``tool_`` (3,) after ``fit``; ``predict(q)`` in the sensor frame,
+    ``predict_in(q, "base")`` in the robot's. Any other option is :class:`ParametricCalibrator`'s.
+    """
+
+    method = "rigid"
+
+    def __init__(self, robot, params: Sequence[str] | None = None, **options):
+        params = list(FRAME_PARAMS) if params is None else params
+        if set([params] if isinstance(params, str) else params) - set(FRAME_PARAMS):
+            raise ValueError(f"RigidFrames identifies only {', '.join(FRAME_PARAMS)}, got {params!r}; "
+                             f"use ParametricCalibrator for more")
+        super().__init__(robot, params, **options)
+
+    @property
+    def tool_(self) -> np.ndarray:
+        self._check_fitted()
+        return np.asarray(self.robot_.tool, dtype=float)

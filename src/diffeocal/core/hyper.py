@@ -1,0 +1,196 @@
+"""Hyperparameters of the linearized model from the data (closed-form leave-one-out).
+
+For kernel ridge regression with the induced Gram ``G`` (method.md section 10),
+``A = G + sigma^2 I``, ``c = A^-1 (y - k0)``, the leave-one-out residual of measurement ``i`` is
+``e_i = B_i^-1 c_i`` with ``B_i`` the i-th ``m x m`` diagonal block of ``A^-1`` (held-out point
+removed exactly, all its ``m`` coordinates together). The mean of ``|e_i|^2`` is smooth in the
+log-hyperparameters, so it is minimized with exact gradients (L-BFGS-B).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+from jax import Array
+
+from diffeocal.core.cbd import Deformation, Robot, nominal
+from diffeocal.core.kernels import GaussianKernel, TorusKernel
+
+
+def _gram_parts(k0: Robot, x: Array):
+    """What the Gram needs that does not depend on the hyperparameters."""
+    y0, J0 = nominal(k0, x)
+    return y0, jnp.einsum("iak,jbk->iajb", J0, J0)
+
+
+def _gram(deform: Deformation, x, y0, JJ) -> Array:
+    n, m = y0.shape
+    kw = deform.task_kernel(y0, y0)
+    kv = deform.joint_kernel(x, x)
+    G = kw[:, None, :, None] * jnp.eye(m)[None, :, None, :] + kv[:, None, :, None] * JJ
+    return G.reshape(n * m, n * m)
+
+
+def loo_residuals(G: Array, r: Array, s2: Array | float) -> Array:
+    """Leave-one-out residuals ``(N, m)`` of ridge regression ``(G + s2 I) c = r`` for ``r: (N, m)``."""
+    n, m = r.shape
+    L = jnp.linalg.cholesky(G + s2 * jnp.eye(n * m))
+    c = jsl.cho_solve((L, True), r.reshape(-1)).reshape(n, m)
+    Ainv = jsl.cho_solve((L, True), jnp.eye(n * m))
+    B = Ainv.reshape(n, m, n, m)[jnp.arange(n), :, jnp.arange(n), :]  # (N, m, m) diagonal blocks
+    return jnp.linalg.solve(B, c[..., None])[..., 0]
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Chosen hyperparameters and the leave-one-out error they reach (RMS of |e_i|, metres)."""
+
+    joint_width: tuple[float, ...]
+    task_width: float
+    gamma: float
+    sigma: float
+    loo_rms: float
+    iterations: int
+    per_joint: bool
+    noise: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {"joint_width": list(self.joint_width), "task_width": self.task_width, "gamma": self.gamma,
+                "sigma": self.sigma, "loo_rms": self.loo_rms, "iterations": self.iterations,
+                "per_joint": self.per_joint, "noise": self.noise}
+
+
+def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool = True, sigma: float | None = None,
+                           init: dict | None = None, bounds_scale: float = 1e3, max_iter: int = 200,
+                           limits: dict | None = None, max_points: int | None = 250) -> Selection:
+    """Minimize the leave-one-out mean squared error of the linearized model over
+    ``log b_j`` (per joint or shared), ``log a``, ``log gamma`` and ``log sigma`` (unless given).
+
+    Starts from ``init`` (defaults: the paper's widths) and keeps each parameter within
+    ``bounds_scale`` of its start, or within ``limits[name] = (low, high)`` where given; sigma is kept above 1e-9 m so that ``G + sigma^2 I`` stays
+    numerically positive definite.
+
+    Unless sigma is given, L-BFGS-B runs from two starts and keeps the lower leave-one-out error: ``init``
+    and the same widths with ``sigma^2 = 1e-4`` of the mean prior variance ``tr(G) / (N m)``. The surface
+    has a second basin of wide, strongly regularized kernels (low-order trigonometric corrections; the
+    better one for 6-axis arms, 1.5x lower held-out error) that a start near interpolation does not reach.
+    With more than ``max_points`` measurements the selection uses an evenly spread subset of that many:
+    each step costs ``O((N m)^3)``, and the chosen values change slowly with N.
+    """
+    x, y = jnp.asarray(x), jnp.asarray(y)
+    if max_points is not None and x.shape[0] > max_points:
+        keep = np.unique(np.linspace(0, x.shape[0] - 1, max_points).round().astype(int))
+        x, y = x[keep], y[keep]
+    n = x.shape[1]
+    revolute = tuple(k0.revolute)
+    y0, JJ = _gram_parts(k0, x)
+    r = y - y0
+    init = {"joint_width": 1.0186, "task_width": 1.0270, "gamma": 8.0, "sigma": 1e-4, **(init or {})}
+    b0 = np.broadcast_to(np.asarray(init["joint_width"], dtype=float), (n,))
+    nb = n if per_joint else 1
+    theta0 = [*np.log(b0[:nb]), np.log(init["task_width"]), np.log(init["gamma"])]
+    fixed_sigma = sigma is not None
+    if not fixed_sigma:
+        theta0.append(np.log(init["sigma"]))
+    theta0 = np.asarray(theta0)
+    span = np.log(bounds_scale)
+    bounds = [(t - span, t + span) for t in theta0]
+    if not fixed_sigma:
+        bounds[-1] = (np.log(1e-9), np.log(max(1.0, float(jnp.max(jnp.abs(r))))))
+    names = ["joint_width"] * nb + ["task_width", "gamma"] + ([] if fixed_sigma else ["sigma"])
+    for i, name in enumerate(names):
+        if limits and name in limits:
+            lo, hi = limits[name]
+            if name == "joint_width":  # per joint, or the loosest box when widths are shared
+                lo, hi = np.broadcast_to(lo, (n,)), np.broadcast_to(hi, (n,))
+                lo, hi = (lo[i], hi[i]) if per_joint else (lo.min(), hi.max())
+            bounds[i] = (float(np.log(lo)), float(np.log(hi)))
+            theta0[i] = np.clip(theta0[i], *bounds[i])
+
+    def unpack(theta):
+        b = jnp.exp(theta[:nb]) * jnp.ones(n)
+        a, g = jnp.exp(theta[nb]), jnp.exp(theta[nb + 1])
+        s = sigma if fixed_sigma else jnp.exp(theta[nb + 2])
+        return b, a, g, s
+
+    @jax.jit
+    def objective(theta):
+        b, a, g, s = unpack(theta)
+        d = Deformation(TorusKernel(b, g, revolute), GaussianKernel(a))
+        G = _gram(d, x, y0, JJ)
+        # Keep cond(G + s^2 I) below ~1e13: past that the closed-form LOO is rounding noise that
+        # the optimizer would happily exploit.
+        s2 = s**2 + 1e-13 * jnp.trace(G) / G.shape[0]
+        e = loo_residuals(G, r, s2)
+        return jnp.log(jnp.mean(jnp.sum(e * e, axis=1)))
+
+    vg = jax.jit(jax.value_and_grad(objective))
+
+    def fun(theta):
+        v, g = vg(jnp.asarray(theta))
+        v, g = float(v), np.asarray(g)
+        if not np.isfinite(v) or not np.all(np.isfinite(g)):
+            return 1e10, np.zeros_like(theta)
+        return v, g
+
+    starts = [theta0]
+    if not fixed_sigma:
+        b, a, g, _ = unpack(jnp.asarray(theta0))
+        G0 = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a)), x, y0, JJ)
+        second = theta0.copy()
+        second[-1] = np.clip(0.5 * np.log(1e-4 * float(jnp.trace(G0)) / G0.shape[0]), *bounds[-1])
+        starts.append(second)
+    res = min((scipy.optimize.minimize(fun, t, jac=True, method="L-BFGS-B", bounds=bounds,
+                                       options={"maxiter": max_iter}) for t in starts), key=lambda o: o.fun)
+    b, a, g, s = unpack(jnp.asarray(res.x))
+    G = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a)), x, y0, JJ)
+    return Selection(tuple(float(v) for v in np.asarray(b)), float(a), float(g), float(s),
+                     float(np.sqrt(np.exp(res.fun))), int(res.nit), per_joint,
+                     residual_noise(G, r, float(s) ** 2 + 1e-13 * float(jnp.trace(G)) / G.shape[0]))
+
+
+def residual_noise(G: Array, r: Array, s2: float) -> float:
+    """Noise per coordinate from the training residual of the ridge fit, corrected for the
+    degrees of freedom it used: ``sigma_hat^2 = |y - y_hat|^2 / (N m - tr H)`` with the hat matrix
+    ``H = G A^-1``; since ``y - y_hat = s2 c`` and ``N m - tr H = s2 tr A^-1``, this is
+    ``s2 |c|^2 / tr A^-1``."""
+    n = G.shape[0]
+    L = np.linalg.cholesky(np.asarray(G) + s2 * np.eye(n))
+    c = scipy.linalg.cho_solve((L, True), np.asarray(r).reshape(-1))
+    tr_inv = float(np.sum(scipy.linalg.solve_triangular(L, np.eye(n), lower=True) ** 2))
+    if s2 * tr_inv < 0.1 * n:  # the fit (nearly) interpolates: too few residual degrees of freedom
+        return float("nan")
+    return float(np.sqrt(s2 * float(c @ c) / tr_inv))
+
+
+def default_limits(revolute: tuple[bool, ...], q: np.ndarray, y: np.ndarray) -> dict:
+    """Search box for the kernel parameters, at the scale of the data.
+
+    Left alone, leave-one-out drifts to ever wider kernels: nearly constant fields whose small
+    corrections need huge, cancelling momenta (5e5 and more, method.md section 10). The linear
+    model tolerates that, the geodesic does not (its momentum equation is quadratic in P). Capping
+    the width at the size of the data keeps the nonlinear flow near its linearization:
+    revolute concentration ``b >= 0.2`` (correlation still falls to 0.67 across the circle),
+    prismatic and task widths at most a few times the data's extent, ``gamma`` in [0.1, 100].
+    """
+    q, y = np.asarray(q), np.asarray(y)
+    extent = float(np.max(np.ptp(y, axis=0))) if len(y) > 1 else 1.0
+    travel = np.ptp(q, axis=0) if len(q) > 1 else np.ones(q.shape[1])
+    rev = np.asarray(revolute)
+    lo = np.where(rev, 0.2, (0.05 * np.maximum(travel, 1e-3)) ** 2)
+    hi = np.where(rev, 20.0, (3.0 * np.maximum(travel, 1e-3)) ** 2)
+    return {"joint_width": (lo, hi), "task_width": ((0.05 * extent) ** 2, (3.0 * extent) ** 2), "gamma": (0.1, 100.0)}
+
+
+def estimate_noise(selection: Selection, dim: int) -> float:
+    """Measurement noise per coordinate (metres): the degrees-of-freedom corrected training residual
+    of the selected model (:func:`residual_noise`). The selected sigma itself is not a noise level:
+    with wide kernels it acts as a regularizer. When the selected model interpolates, the
+    leave-one-out error per coordinate stands in: an upper bound (noise plus interpolation error)."""
+    return selection.noise if np.isfinite(selection.noise) else selection.loo_rms / np.sqrt(dim)

@@ -1,0 +1,137 @@
+"""The linearized model, closed-form leave-one-out, noise estimate, control points and the energy solver."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffeocal
+from diffeocal.calibrators import DiffeoLinearCalibrator
+from diffeocal.core.cbd import Deformation, predict_at
+from diffeocal.core.fit import fit_energy
+from diffeocal.core.hyper import default_limits, estimate_noise, loo_residuals, select_hyperparameters
+from diffeocal.core.kernels import GaussianKernel, TorusKernel
+from diffeocal.core.linear import induced_gram, linear_predict, select_control_points
+from diffeocal.datasets import rr_paper
+from diffeocal.stats import error_norms
+
+
+def _deform(b=1.0186, a=1.027, gamma=8.0):
+    return Deformation(TorusKernel(jnp.array([b, b]), gamma, (True, True)), GaussianKernel(a))
+
+
+def test_loo_residuals_equal_refitting_without_each_point(rng, rr):
+    x = jnp.asarray(rng.uniform(-np.pi, np.pi, (9, 2)))
+    r = jnp.asarray(0.01 * rng.normal(size=(9, 2)))
+    G = np.asarray(induced_gram(rr, _deform(), x))
+    s2 = 1e-4
+    e = np.asarray(loo_residuals(jnp.asarray(G), r, s2))
+    for i in range(9):
+        keep = np.setdiff1d(np.arange(9), [i])
+        rows = np.concatenate([[2 * k, 2 * k + 1] for k in keep])
+        c = np.linalg.solve(G[np.ix_(rows, rows)] + s2 * np.eye(16), np.asarray(r)[keep].reshape(-1))
+        pred_i = G[2 * i:2 * i + 2, rows] @ c
+        np.testing.assert_allclose(e[i], np.asarray(r)[i] - pred_i, rtol=1e-8, atol=1e-14)
+
+
+def test_linear_model_is_the_first_newton_step(rr, small_bench):
+    """diffeo-linear predicts k0 + G P, and its P is the nonlinear solver's starting point."""
+    lin = DiffeoLinearCalibrator(rr).fit(small_bench.x_train, small_bench.y_train)
+    d = lin.deformation
+    G = induced_gram(rr, d, jnp.asarray(small_bench.x_train))
+    r = small_bench.y_train - np.asarray(jax.vmap(rr.fk)(small_bench.x_train))
+    P = np.linalg.solve(np.asarray(G) + lin.sigma**2 * np.eye(G.shape[0]), r.reshape(-1)).reshape(-1, 2)
+    np.testing.assert_allclose(np.asarray(lin.P_), P, rtol=1e-6, atol=1e-10)
+    q = small_bench.x_test[:50]
+    np.testing.assert_allclose(lin.predict(q), linear_predict(rr, d, lin.x_, lin.P_, jnp.asarray(q)), rtol=0, atol=1e-15)
+    # the linearization of the nonlinear model at P = 0 in the direction P
+    f = lambda t: predict_at(rr, d, lin.x_, t * lin.P_, jnp.asarray(q))  # noqa: E731
+    tangent = jax.jvp(f, (0.0,), (1.0,))[1]
+    np.testing.assert_allclose(np.asarray(jax.vmap(rr.fk)(q)) + np.asarray(tangent), lin.predict(q), atol=1e-12)
+
+
+def test_linear_save_load_and_jacobian(rr, small_bench, tmp_path):
+    lin = DiffeoLinearCalibrator(rr).fit(small_bench.x_train, small_bench.y_train)
+    lin.save(tmp_path / "l.dcal")
+    back = diffeocal.load_model(tmp_path / "l.dcal")
+    assert type(back) is DiffeoLinearCalibrator
+    np.testing.assert_array_equal(back.predict(small_bench.x_test), lin.predict(small_bench.x_test))
+    q = small_bench.x_test[:4]
+    J, h = lin.jacobian(q), 1e-6
+    for j in range(2):
+        e = np.zeros(2)
+        e[j] = h
+        np.testing.assert_allclose(J[:, :, j], (lin.predict(q + e) - lin.predict(q - e)) / (2 * h), rtol=1e-5, atol=1e-8)
+    with pytest.raises(NotImplementedError, match="no flows"):
+        lin.chi(small_bench.x_test[:2])
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    return rr_paper(n_grid=16, noise=1e-3, seed=3, n_test=500)
+
+
+@pytest.fixture(scope="module")
+def auto_linear(rr, noisy):
+    return DiffeoLinearCalibrator(rr, auto=True).fit(noisy.x_train, noisy.y_train)
+
+
+def test_noise_estimate_recovers_a_known_level(auto_linear):
+    assert abs(auto_linear.noise_ / 1e-3 - 1) < 0.2, auto_linear.noise_
+
+
+def test_auto_selection_beats_the_paper_widths_with_noise(rr, noisy, auto_linear):
+    hand = DiffeoLinearCalibrator(rr, sigma=1e-3).fit(noisy.x_train, noisy.y_train)
+    e_auto = error_norms(auto_linear.predict(noisy.x_test), noisy.y_test).mean()
+    e_hand = error_norms(hand.predict(noisy.x_test), noisy.y_test).mean()
+    assert e_auto < 0.8 * e_hand, (e_auto, e_hand)
+    assert e_auto < 1e-3  # below the noise of the measurements it was fitted to
+
+
+def test_selection_is_deterministic_and_within_limits(rr, noisy, auto_linear):
+    lim = default_limits((True, True), noisy.x_train, noisy.y_train)
+    again = select_hyperparameters(rr, jnp.asarray(noisy.x_train), jnp.asarray(noisy.y_train), limits=lim)
+    assert again == auto_linear.selection_
+    assert all(lim["joint_width"][0][0] - 1e-12 <= b <= lim["joint_width"][1][0] + 1e-12 for b in again.joint_width)
+    assert lim["gamma"][0] - 1e-12 <= again.gamma <= lim["gamma"][1] + 1e-12
+
+
+def test_auto_choice_is_saved_and_not_redone_on_load(auto_linear, noisy, tmp_path):
+    auto_linear.save(tmp_path / "a.dcal")
+    back = diffeocal.load_model(tmp_path / "a.dcal")
+    assert back.hyperparameters["gamma"] == auto_linear.hyperparameters["gamma"]
+    np.testing.assert_array_equal(back.predict(noisy.x_test), auto_linear.predict(noisy.x_test))
+
+
+def test_control_points_follow_the_kernel_scale(rr, rng):
+    x = jnp.asarray(rng.uniform(-np.pi, np.pi, (60, 2)))
+    narrow = select_control_points(induced_gram(rr, _deform(b=20.0, a=0.05), x), 2, rtol=1e-9)
+    wide = select_control_points(induced_gram(rr, _deform(b=0.05, a=20.0), x), 2, rtol=1e-6)
+    assert len(wide) < len(narrow) <= 60
+    assert len(wide) < 40
+    G = np.asarray(induced_gram(rr, _deform(b=0.05, a=20.0), x[wide]))
+    assert np.linalg.cond(G) < 1e12
+
+
+def test_energy_solver_converges_to_a_stationary_point(rr):
+    """LM on the energy (16) with control points apart from the measurements: gradient vanishes."""
+    bench = rr_paper(n_grid=6, noise=1e-3, seed=5)
+    x, y = jnp.asarray(bench.x_train), jnp.asarray(bench.y_train)
+    d = _deform(b=0.5, a=2.0, gamma=1.0)
+    c = x[select_control_points(induced_gram(rr, d, x), 2, rtol=1e-6)]
+    sigma = 1e-3
+    P, rep = fit_energy(rr, d, c, x, y, sigma)
+    assert rep.converged, rep.message
+    assert all(b <= a * (1 + 1e-12) for a, b in zip(rep.energies, rep.energies[1:]))
+
+    def E(P):
+        res = predict_at(rr, d, c, P, x) - y
+        u = P.reshape(-1)
+        return 0.5 * u @ induced_gram(rr, d, c) @ u + 0.5 * jnp.sum(res**2) / sigma**2
+
+    g = jax.grad(E)(P)
+    scale = jnp.abs(jax.grad(E)(jnp.zeros_like(P))).max()
+    assert float(jnp.abs(g).max()) < 1e-6 * float(scale)
+    err = error_norms(np.asarray(predict_at(rr, d, c, P, jnp.asarray(bench.x_test))), bench.y_test).mean()
+    e_nom = error_norms(np.asarray(jax.vmap(rr.fk)(bench.x_test)), bench.y_test).mean()
+    assert err < e_nom / 20
