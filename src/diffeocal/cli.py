@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import sys
 import time
 from enum import Enum
 from pathlib import Path
@@ -16,8 +17,9 @@ from rich.table import Table
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Robot kinematic calibration by diffeomorphisms: k1 = psi o k0 o chi.")
-console = Console()
-err_console = Console(stderr=True)
+# Tables are wide; when piped (CI logs, files), do not squeeze them to 80 columns.
+console = Console(width=None if sys.stdout.isatty() else 150)
+err_console = Console(stderr=True, width=None if sys.stderr.isatty() else 150)
 
 
 class Units(str, Enum):
@@ -117,44 +119,108 @@ def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figure
                   highlight=False)
 
 
+METHOD_HELP = "diffeo | diffeo-linear | parametric | gp | parametric+gp | parametric+diffeo"
+
+
+def _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto) -> dict:
+    """Explicit kernel parameters switch the automatic choice off unless --auto is given too."""
+    explicit = {k: v for k, v in (("joint_width", _widths(joint_width) if joint_width else None),
+                                  ("task_width", task_width), ("gamma", gamma), ("sigma", sigma)) if v is not None}
+    opts = {"integrator": integrator.value, "steps": steps, "max_iter": max_iter, **explicit}
+    opts["auto"] = (not explicit) if auto is None else auto
+    return opts
+
+
 @app.command()
 @_friendly_errors
 def calibrate(
-    robot: str = typer.Option(..., help="Built-in name (planar-rr, planar:1.0,0.5) or DH table file (.toml/.yaml/.json)."),
+    robot: str = typer.Option(..., help="Built-in name (planar-rr, planar:1.0,0.5, ur5e), URDF (arm.urdf or arm.urdf#tip) or "
+                                        "DH table file (.toml/.yaml/.json)."),
     data: Path = typer.Option(..., help="Training CSV: q1..qn, x,y[,z]."),
     out: Path = typer.Option(..., help="Model file to write (.dcal)."),
+    method: str = typer.Option("diffeo", help=METHOD_HELP),
     degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
     units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
-    joint_width: str = typer.Option("1.0186", help="Joint kernel concentration b (one value or one per joint)."),
-    task_width: float = typer.Option(1.0270, help="Task kernel width a in exp(-|y-y'|^2/a), m^2."),
-    gamma: float = typer.Option(8.0, help="Weight of the joint-space kernel (share of chi vs psi)."),
-    sigma: float = typer.Option(1e-5, help="Data-term scale of the energy, metres (solves k1 + sigma^2 P = y)."),
+    auto: Optional[bool] = typer.Option(None, "--auto/--no-auto", help="Choose kernel widths, gamma and sigma "
+                                        "by leave-one-out (default, unless any of them is given)."),
+    joint_width: Optional[str] = typer.Option(None, help="Joint kernel concentration b, one value or one per joint "
+                                              "(paper: 1.0186)."),
+    task_width: Optional[float] = typer.Option(None, help="Task kernel width a in exp(-|y-y'|^2/a), m^2 (paper: 1.027)."),
+    gamma: Optional[float] = typer.Option(None, help="Weight of the joint-space kernel (paper: 8)."),
+    sigma: Optional[float] = typer.Option(None, help="Data-term scale, metres: solves k1 + sigma^2 P = y (1e-5 "
+                                          "without --auto)."),
     integrator: Integrator = typer.Option(Integrator.rk2, help="Integrator of both flows."),
     steps: int = typer.Option(5, help="Integrator steps T."),
     max_iter: int = typer.Option(20, help="Newton step limit."),
 ):
-    """Fit a calibrated model k1 = psi o k0 o chi to measurements and save it."""
-    from diffeocal.calibrators.diffeo import DiffeoCalibrator
+    """Fit a calibrated model (default: k1 = psi o k0 o chi) to measurements and save it."""
+    from diffeocal.compare import make_calibrator
     from diffeocal.io.data import read_measurements
     from diffeocal.robots import load_robot
 
     k0 = load_robot(robot)
     meas = read_measurements(data, k0.n_joints, k0.dim, revolute=k0.revolute, degrees=degrees, units=units.value,
                              min_rows=max(3, k0.n_joints + 1), reach=k0.reach, check_duplicates=True)
-    console.print(f"calibrating {robot} ({k0.n_joints} joints) on {meas.q.shape[0]} measurements from {data}",
-                  highlight=False)
+    console.print(f"calibrating {robot} ({k0.n_joints} joints) on {meas.q.shape[0]} measurements from {data} "
+                  f"with method {method}", highlight=False)
     t0 = time.perf_counter()
-    cal = DiffeoCalibrator(k0, joint_width=_widths(joint_width), task_width=task_width, gamma=gamma, sigma=sigma,
-                           integrator=integrator.value, steps=steps, max_iter=max_iter, callback=_progress(t0))
+    opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto)
+    if opts["auto"] and "diffeo" in method:
+        console.print("  choosing kernel widths, gamma and sigma by leave-one-out ...", highlight=False)
+    cal = make_calibrator(method, k0, diffeo_options={**opts, "callback": _progress(t0)})
     cal.fit(meas.q, meas.y)
-    rep = cal.report_
-    colour = "green" if rep.converged else "yellow"
-    console.print(f"[{colour}]{rep.message}[/]; training rms {rep.train_rms:.3e} m, fit {cal.fit_seconds_:.1f} s",
-                  highlight=False)
-    if not rep.converged:
-        err_console.print("[yellow]warning:[/] the solver did not converge; the saved model is its last iterate")
+    stage = getattr(cal, "second_", cal)
+    sel = getattr(stage, "selection_", None)
+    if sel is not None:
+        jw = ", ".join(f"{v:.4g}" for v in sel.joint_width)
+        console.print(f"  chosen: joint widths [{jw}], task width {sel.task_width:.4g} m^2, gamma {sel.gamma:.4g}, "
+                      f"sigma {sel.sigma:.3g} m; leave-one-out rms {sel.loo_rms:.3e} m; noise estimate "
+                      f"{stage.noise_:.3e} m per coordinate", highlight=False)
+    rep = getattr(stage, "report_", None)
+    if rep is not None:
+        colour = "green" if rep.converged else "yellow"
+        console.print(f"[{colour}]{rep.message}[/]", highlight=False)
+        if not rep.converged:
+            err_console.print("[yellow]warning:[/] the solver did not converge; the saved model is its best iterate")
+    train = np.linalg.norm(cal.predict(meas.q) - meas.y, axis=1)
+    console.print(f"training error: rms {np.sqrt(np.mean(train**2)):.3e} m, max {train.max():.3e} m; "
+                  f"fit {time.perf_counter() - t0:.1f} s", highlight=False)
     cal.save(out)
     console.print(f"wrote {out}", highlight=False)
+
+
+@app.command()
+@_friendly_errors
+def compare(
+    robot: str = typer.Option(..., help="Robot, as for calibrate."),
+    data: Path = typer.Option(..., help="Training CSV: q1..qn, x,y[,z]."),
+    test: Path = typer.Option(..., help="Test CSV, same columns; never used for fitting."),
+    out: Path = typer.Option(Path("compare"), help="Folder for compare.json and compare.png."),
+    methods: str = typer.Option("", help="Comma-separated subset of: nominal, " + METHOD_HELP.replace(" |", ",")
+                                + " (default: all)."),
+    degrees: bool = typer.Option(False, help="Joint angles in the CSVs are in degrees."),
+    units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
+):
+    """Fit every method on the same training data and score all on the same test data."""
+    from diffeocal.compare import METHOD_NAMES, compare_methods, format_table, plot_compare
+    from diffeocal.io.data import read_measurements
+    from diffeocal.robots import load_robot
+    from diffeocal.stats import machine
+
+    k0 = load_robot(robot)
+    kw = dict(revolute=k0.revolute, degrees=degrees, units=units.value, reach=k0.reach)
+    tr = read_measurements(data, k0.n_joints, k0.dim, min_rows=max(3, k0.n_joints + 1), check_duplicates=True, **kw)
+    te = read_measurements(test, k0.n_joints, k0.dim, **kw)
+    names = [m.strip() for m in methods.split(",") if m.strip()] or list(METHOD_NAMES)
+    res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, diffeo_options={"auto": True},
+                          progress=lambda msg: console.print(f"  {msg}", highlight=False))
+    res["machine"] = machine()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.json").write_text(json.dumps(res, indent=2))
+    plot_compare(res, out / "compare.png")
+    console.print(format_table(res))
+    console.print(f"machine: {res['machine']}\nwrote {out / 'compare.json'} and {out / 'compare.png'}",
+                  highlight=False)
 
 
 def _load(model: Path):

@@ -16,10 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffeocal.calibrators import (Calibrator, DiffeoCalibrator, GPResidualCalibrator, ParametricCalibrator,
-                                   ParametricThenDiffeo, ParametricThenGP)
+from diffeocal.calibrators import (Calibrator, DiffeoCalibrator, DiffeoLinearCalibrator, GPResidualCalibrator,
+                                   ParametricCalibrator, ParametricThenDiffeo, ParametricThenDiffeoLinear,
+                                   ParametricThenGP)
 
-METHOD_NAMES = ("nominal", "parametric", "gp", "parametric+gp", "diffeo", "parametric+diffeo")
+METHOD_NAMES = ("nominal", "parametric", "gp", "parametric+gp", "diffeo-linear", "parametric+diffeo-linear", "diffeo",
+                "parametric+diffeo")
 STATS = ("mean", "median", "p95", "max")
 
 _fk = jax.jit(lambda robot, q: jax.vmap(robot.fk)(q))
@@ -61,6 +63,8 @@ def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, par
         "parametric": lambda: ParametricCalibrator(robot, params, **p),
         "gp": lambda: GPResidualCalibrator(robot, **g),
         "parametric+gp": lambda: ParametricThenGP(robot, params, parametric=p, **g),
+        "diffeo-linear": lambda: DiffeoLinearCalibrator(robot, **d),
+        "parametric+diffeo-linear": lambda: ParametricThenDiffeoLinear(robot, params, parametric=p, **d),
         "diffeo": lambda: DiffeoCalibrator(robot, **d),
         "parametric+diffeo": lambda: ParametricThenDiffeo(robot, params, parametric=p, **d),
     }

@@ -56,6 +56,11 @@ def _precondition(v, data_and_factor):
     return jsl.cho_solve((data_and_factor[-1], True), v)
 
 
+def _last_norm(rep) -> float:
+    # A solve that failed before its first step (a non-finite initial residual) has no norms.
+    return rep.residual_norms[-1] if rep.residual_norms else float("inf")
+
+
 def fit_momenta(
     k0: Robot,
     deform: Deformation,
@@ -104,12 +109,12 @@ def fit_momenta(
             u_k, rep_k = solve(s_k**2, u_k, tol if last else max(tol, 1e-9 * r_scale), max_iter, None)
             steps += rep_k.iterations
             history += rep_k.residual_norms
-            if callback:
+            if callback and rep_k.residual_norms:
                 callback(steps, rep_k.residual_norms[-1], s_k)
         rep_k.message = (f"{rep_k.message} (after continuation in sigma from {s_start:.1e} in "
                          f"{continuation} stages, {steps} Newton steps in all; the direct solve stalled at "
-                         f"{rep.residual_norms[-1]:.1e})")
-        if rep_k.converged or rep_k.residual_norms[-1] < rep.residual_norms[-1]:
+                         f"{_last_norm(rep):.1e})")
+        if rep_k.converged or _last_norm(rep_k) < _last_norm(rep):
             u, rep = u_k, rep_k
             rep.iterations, rep.residual_norms = steps, history
     P = u.reshape(y.shape)

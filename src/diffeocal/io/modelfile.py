@@ -29,6 +29,21 @@ class ModelFileError(ValueError):
     """A model file that is missing, corrupt, of another format or of an unknown version."""
 
 
+def _json_safe(v):
+    """JSON has no NaN or infinity: store them as null (a report's "not available")."""
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, (float, np.floating)):
+        return float(v) if np.isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
+
+
 def write_model(path: str | Path, method: str, robot: dict, config: dict, report: dict,
                 arrays: dict[str, np.ndarray]) -> None:
     meta = {
@@ -36,7 +51,7 @@ def write_model(path: str | Path, method: str, robot: dict, config: dict, report
         "method": method, "robot": robot, "config": config, "report": report,
         "arrays": sorted(arrays), "units": {"length": "m", "angle": "rad"},
     }
-    blob = np.frombuffer(json.dumps(meta, allow_nan=False).encode(), dtype=np.uint8)
+    blob = np.frombuffer(json.dumps(_json_safe(meta), allow_nan=False).encode(), dtype=np.uint8)
     payload = {k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
