@@ -18,7 +18,7 @@ def workdir(tmp_path_factory, small_bench):
     write_measurements(d / "train.csv", small_bench.x_train, small_bench.y_train)
     write_measurements(d / "test.csv", small_bench.x_test, small_bench.y_test)
     r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(d / "train.csv"),
-                            "--out", str(d / "m.dcal")])
+                            "--out", str(d / "m.dcal"), "--no-auto"])
     assert r.exit_code == 0, r.output
     return d
 
@@ -72,7 +72,7 @@ def test_dh_robot_file_calibrates(tmp_path, rng):
     y2 = ElastoGeometricRR(scale=0.3)(q)
     write_measurements(tmp_path / "t.csv", q, np.column_stack([y2, 0.001 * np.cos(q[:, 0])]))
     r = runner.invoke(app, ["calibrate", "--robot", str(tmp_path / "rr.toml"), "--data", str(tmp_path / "t.csv"),
-                            "--out", str(tmp_path / "m.dcal")])
+                            "--out", str(tmp_path / "m.dcal"), "--no-auto"])
     assert r.exit_code == 0, r.output
     assert "converged" in r.output
 
@@ -101,3 +101,34 @@ def test_every_command_has_help():
     for cmd in ("demo", "calibrate", "predict", "evaluate", "ik"):
         r = runner.invoke(app, [cmd, "--help"])
         assert r.exit_code == 0 and "Usage" in r.output
+
+
+def test_calibrate_with_another_method_and_auto(workdir):
+    r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(workdir / "train.csv"),
+                            "--out", str(workdir / "lin.dcal"), "--method", "diffeo-linear", "--auto"])
+    assert r.exit_code == 0, r.output
+    assert "chosen: joint widths" in r.output and "noise estimate" in r.output
+    from diffeocal.io.modelfile import read_model
+
+    meta, _ = read_model(workdir / "lin.dcal")
+    assert meta["method"] == "diffeo-linear" and meta["config"]["auto"] is True
+    assert meta["report"]["selection"]["loo_rms"] > 0
+
+
+def test_compare_end_to_end(workdir):
+    r = runner.invoke(app, ["compare", "--robot", "planar-rr", "--data", str(workdir / "train.csv"),
+                            "--test", str(workdir / "test.csv"), "--out", str(workdir / "cmp"),
+                            "--methods", "nominal,parametric,diffeo-linear"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((workdir / "cmp" / "compare.json").read_text())
+    assert set(res["methods"]) == {"nominal", "parametric", "diffeo-linear"}
+    for name, entry in res["methods"].items():
+        assert set(entry["test"]) >= {"mean", "median", "p95", "max"} and entry["fit_seconds"] >= 0
+    assert res["methods"]["diffeo-linear"]["test"]["mean"] < res["methods"]["parametric"]["test"]["mean"]
+    assert (workdir / "cmp" / "compare.png").stat().st_size > 1000
+
+
+def test_unknown_method_is_a_clear_error(workdir):
+    r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(workdir / "train.csv"),
+                            "--out", str(workdir / "x.dcal"), "--method", "magic"])
+    assert r.exit_code == 2 and "unknown method 'magic'" in r.output

@@ -31,8 +31,9 @@ _dpsi = jax.jit(lambda m, y: m.jacobian_psi(y))
 
 @jax.jit
 def _newton_polish(model: CalibratedKinematics, q, y):
-    """Two Newton steps on ``k1(q) = y`` (square case): removes the integrator's inverse error."""
-    for _ in range(2):
+    """Newton steps on ``k1(q) = y`` (square case): remove the integrator's inverse error, which
+    wide kernels make larger than RK's local error suggests (quadratic convergence: 6 steps spare)."""
+    for _ in range(6):
         r = model(q) - y
         q = q - jnp.linalg.solve(model.jacobian(q), r[..., None])[..., 0]
     return q
@@ -207,7 +208,7 @@ class DiffeoCalibrator(Calibrator):
         """Calibrated inverse kinematics ``q = chi^-1(IK0(psi^-1(y)))`` (method.md section 6).
 
         With a nominal analytic ``ik`` (2-link planar chains; ``elbow`` picks the branch) the exact
-        composition is polished by two Newton steps on ``k1(q) = y`` to remove the integrator's inverse
+        composition is polished by Newton steps on ``k1(q) = y`` to remove the integrator's inverse
         error; returns ``(q: (M, n), reachable: (M,))``. Otherwise (spatial arms, position only) IK0 is the
         nominal damped least squares, and the composition (or ``q0``) starts damped least squares on
         ``k1`` itself (``Calibrator.ik``, ``options`` go there); returns ``(q, converged)``.

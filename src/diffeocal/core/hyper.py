@@ -66,11 +66,17 @@ class Selection:
                 "per_joint": self.per_joint, "noise": self.noise}
 
 
-def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool = True, sigma: float | None = None,
+def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | None = None,
+                           sigma: float | None = None,
                            init: dict | None = None, bounds_scale: float = 1e3, max_iter: int = 200,
                            limits: dict | None = None, max_points: int | None = 250) -> Selection:
     """Minimize the leave-one-out mean squared error of the linearized model over
     ``log b_j`` (per joint or shared), ``log a``, ``log gamma`` and ``log sigma`` (unless given).
+
+    ``per_joint=None`` chooses: a width per joint with at least 5 measurements per joint, else one width per
+    kind of joint (revolute, prismatic). Per-joint widths on fewer points fit the leave-one-out error, not
+    the arm (real TIAGo, 30 points, 8 joints: 3.3 mm cross-validated with shared widths, 4.0 mm per joint;
+    simulated UR5e, 50 points, 6 joints: per joint is better, 0.14 vs 0.15 mm).
 
     Starts from ``init`` (defaults: the paper's widths) and keeps each parameter within
     ``bounds_scale`` of its start, or within ``limits[name] = (low, high)`` where given; sigma is kept above 1e-9 m so that ``G + sigma^2 I`` stays
@@ -89,12 +95,18 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool = T
         x, y = x[keep], y[keep]
     n = x.shape[1]
     revolute = tuple(k0.revolute)
+    if per_joint is None:
+        per_joint = x.shape[0] >= 5 * n
     y0, JJ = _gram_parts(k0, x)
     r = y - y0
     init = {"joint_width": 1.0186, "task_width": 1.0270, "gamma": 8.0, "sigma": 1e-4, **(init or {})}
     b0 = np.broadcast_to(np.asarray(init["joint_width"], dtype=float), (n,))
-    nb = n if per_joint else 1
-    theta0 = [*np.log(b0[:nb]), np.log(init["task_width"]), np.log(init["gamma"])]
+    # Shared widths are shared per kind of joint: a revolute concentration (1/rad^2) and a prismatic
+    # squared length (m^2) are different quantities.
+    group = np.arange(n) if per_joint else np.unique(np.asarray(revolute), return_inverse=True)[1].reshape(n)
+    nb = int(group.max()) + 1
+    first = [int(np.flatnonzero(group == g)[0]) for g in range(nb)]
+    theta0 = [*np.log(b0[first]), np.log(init["task_width"]), np.log(init["gamma"])]
     fixed_sigma = sigma is not None
     if not fixed_sigma:
         theta0.append(np.log(init["sigma"]))
@@ -107,14 +119,14 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool = T
     for i, name in enumerate(names):
         if limits and name in limits:
             lo, hi = limits[name]
-            if name == "joint_width":  # per joint, or the loosest box when widths are shared
+            if name == "joint_width":  # per joint, or the loosest box of the joints sharing a width
                 lo, hi = np.broadcast_to(lo, (n,)), np.broadcast_to(hi, (n,))
-                lo, hi = (lo[i], hi[i]) if per_joint else (lo.min(), hi.max())
+                lo, hi = lo[group == i].min(), hi[group == i].max()
             bounds[i] = (float(np.log(lo)), float(np.log(hi)))
             theta0[i] = np.clip(theta0[i], *bounds[i])
 
     def unpack(theta):
-        b = jnp.exp(theta[:nb]) * jnp.ones(n)
+        b = jnp.exp(theta[:nb])[group]
         a, g = jnp.exp(theta[nb]), jnp.exp(theta[nb + 1])
         s = sigma if fixed_sigma else jnp.exp(theta[nb + 2])
         return b, a, g, s

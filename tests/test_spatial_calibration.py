@@ -1,0 +1,176 @@
+"""Position calibration of spatial arms: 6-axis calibration, sensor frames, damped least-squares IK,
+outlier flags, and the two spatial benchmarks end to end in tiny configurations."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import diffeocal  # noqa: F401  (float64)
+from diffeocal.calibrators import ParametricThenDiffeo, ParametricThenDiffeoLinear, RigidFrames
+from diffeocal.calibrators.frames import align_frames
+from diffeocal.calibrators.ik import dls_ik, nominal_ik
+from diffeocal.calibrators.outliers import check_measurements
+from diffeocal.datasets import spatial_benchmark
+from diffeocal.robots import load_robot, load_urdf
+from diffeocal.robots.simulated import ElastoGeometricArm
+from diffeocal.stats import error_norms
+
+ROOT = Path(__file__).resolve().parents[1]
+TIAGO = ROOT.parent / "shared" / "data" / "tiago"
+# One size for every 6-axis fit below and in the tiny benchmark run: compiled code is shared by shape.
+N, N_TEST, N_IK = 40, 100, 10
+
+
+def _benchmark_module(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _fk(robot, q):
+    return np.asarray(jax.vmap(robot.fk)(q))
+
+
+@pytest.fixture(scope="module")
+def ur5e():
+    return load_robot("ur5e")
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return spatial_benchmark(N, n_test=N_TEST)
+
+
+@pytest.fixture(scope="module")
+def hybrid(ur5e, bench):
+    """Parametric stage, then the nonlinear geodesic fit with leave-one-out hyperparameters: 6 joints, 3-D."""
+    return ParametricThenDiffeo(ur5e, auto=True).fit(bench.x_train, bench.y_train)
+
+
+def test_six_axis_calibration_improves_held_out_error(ur5e, bench, hybrid):
+    nominal = error_norms(_fk(ur5e, bench.x_test), bench.y_test).mean()
+    parametric = error_norms(hybrid.parametric_.predict(bench.x_test), bench.y_test).mean()
+    calibrated = error_norms(hybrid.predict(bench.x_test), bench.y_test).mean()
+    assert hybrid.second_.report_.converged, hybrid.second_.report_.message
+    assert calibrated < nominal / 10, (nominal, calibrated)
+    assert calibrated < 0.8 * parametric, (parametric, calibrated)  # the diffeomorphic stage adds to the geometry
+
+
+def test_dls_ik_round_trip_on_a_spatial_model(hybrid, bench):
+    y = bench.y_test[:N_IK]
+    q, ok = hybrid.ik(y)  # chi^-1(IK0(psi^-1(y))) with a numerical IK0, then DLS on k1
+    assert ok.all()
+    np.testing.assert_allclose(hybrid.predict(q), y, rtol=0, atol=1e-8)
+    q2, ok2 = hybrid.ik(y, q0=bench.x_test[:N_IK])  # any start near a solution
+    assert ok2.all() and np.abs(hybrid.predict(q2) - y).max() < 1e-8
+
+
+def test_dls_ik_reports_unreachable_targets(ur5e):
+    far = np.array([[3.0, 0.0, 0.5]])  # beyond the UR5e's reach (about 1 m)
+    res = nominal_ik(ur5e, far, max_iter=30)
+    assert not res.converged[0] and res.error[0] > 1.5
+    with pytest.raises(ValueError, match="starting configurations"):
+        dls_ik(lambda q: q, lambda q: q, np.zeros((2, 3)), np.zeros((3, 3)))
+
+
+def test_sensor_frame_stage_recovers_a_known_transform(ur5e):
+    """Noise-free data in a tracker frame turned 150 degrees from the base, marker off the flange."""
+    S = np.eye(4)
+    S[:3, :3] = Rotation.from_rotvec([0.3, -2.5, 1.0]).as_matrix()
+    S[:3, 3] = [1.2, -0.4, 2.0]
+    marker = np.array([0.03, -0.07, 0.12])
+    true = dataclasses.replace(ur5e, base=S @ np.asarray(ur5e.base), tool=marker)
+    q = np.random.default_rng(7).uniform(-np.pi, np.pi, (25, 6))
+    y = _fk(true, q)
+    S0, t0, rms = align_frames(ur5e, q, y)  # closed form alone is already exact
+    assert np.abs(S0 - S).max() < 1e-10 and np.abs(t0 - marker).max() < 1e-10 and rms < 1e-12
+    est = RigidFrames(ur5e).fit(q, y)
+    np.testing.assert_allclose(est.sensor_from_base_, S, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(est.tool_, marker, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(est.predict(q), y, rtol=0, atol=1e-12)
+    in_base = _fk(dataclasses.replace(ur5e, tool=marker), q)
+    np.testing.assert_allclose(est.predict_in(q, "base"), in_base, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="frame"):
+        est.predict_in(q, "world")
+    with pytest.raises(ValueError, match="identifies only"):
+        RigidFrames(ur5e, ["base", "a"])
+
+
+@pytest.fixture(scope="module")
+def tiago():
+    return load_urdf(TIAGO / "tiago_no_hand_mod.urdf", tip="arm_7_link", base_link="base_footprint")
+
+
+def test_prismatic_arm_in_a_sensor_frame(tiago):
+    """TIAGo's chain (prismatic torso + 7 revolute): unknown mocap frame and marker, joint offsets, link
+    errors and a smooth joint-dependent error; rigid frames + diffeo-linear recover most of it."""
+    rng = np.random.default_rng(3)
+    S = np.eye(4)
+    S[:3, :3] = Rotation.from_rotvec([0.02, -0.01, 1.2]).as_matrix()
+    S[:3, 3] = [0.1, 0.2, -0.3]
+    true = dataclasses.replace(tiago, base=S, tool=np.array([0.0, 0.07, 0.13]),
+                               offsets=rng.normal(0, 2e-3, 8), origin_xyz=tiago.origin_xyz + rng.normal(0, 1e-3, (8, 3)))
+    lo, hi = tiago.lower, tiago.upper
+    q = rng.uniform(lo, hi, (60, 8))
+    q_test = rng.uniform(lo, hi, (200, 8))
+
+    def real(q):  # plus a smooth, torso-dependent sag of up to 1 mm
+        return _fk(true, q) + 1e-3 * np.sin(8 * q[:, :1]) * np.array([0.0, 0.6, -0.8])
+
+    est = ParametricThenDiffeoLinear(tiago, ["base", "tool"], auto=True).fit(q, real(q))
+    rigid = error_norms(est.parametric_.predict(q_test), real(q_test)).mean()
+    calibrated = error_norms(est.predict(q_test), real(q_test)).mean()
+    assert calibrated < rigid / 3, (rigid, calibrated)
+    assert np.abs(est.sensor_from_base_[:3, 3] - S[:3, 3]).max() < 0.02  # the frame, up to what the errors move
+
+
+def test_outlier_flag_catches_a_stale_joint_row(ur5e):
+    real = ElastoGeometricArm(seed=1)
+    rng = np.random.default_rng(11)
+    q = real.sample(30, seed=5)
+    q_stale = q.copy()
+    # Row 12 was measured after the arm moved on, but its joint reading is row 11's: a near-duplicate
+    # configuration whose measured position is centimetres away.
+    q_moved = q[11] + np.array([0.0, 0.04, -0.03, 0.02, 0.0, 0.0])
+    q_stale[12] = q[11] + 1e-4 * rng.standard_normal(6)
+    y = real(q)
+    y[12] = real(q_moved[None])[0]
+    y += 20e-6 * rng.standard_normal(y.shape)
+    rep = check_measurements(ur5e, q_stale, y)
+    assert rep["suspects"] == [12], rep["suspects"]
+    assert [p["rows"] for p in rep["repeats"]] == [(11, 12)]
+    clean = check_measurements(ur5e, q, real(q))
+    assert clean["suspects"] == [] and clean["repeats"] == []
+
+
+def test_spatial_benchmark_runs_end_to_end(tmp_path):
+    mod = _benchmark_module("spatial_6axis")
+    assert mod.main(["--out", str(tmp_path), "--sizes", str(N), "--n-test", str(N_TEST), "--n-ik", str(N_IK),
+                     "--methods", "nominal,parametric,parametric+diffeo-linear"]) == 0
+    res = json.loads((tmp_path / "spatial_6axis.json").read_text())
+    methods = res["curve"][str(N)]["methods"]
+    assert set(methods) == {"nominal", "parametric", "parametric+diffeo-linear"}
+    assert res["machine"] and (tmp_path / "spatial_6axis_learning_curve.png").stat().st_size > 0
+    # the user's number: calibrated IK reaches the targets far better than the nominal IK
+    assert methods["nominal"]["ik"]["reached"]["mean"] == pytest.approx(res["ik_before"]["mean"])
+    assert methods["parametric+diffeo-linear"]["ik"]["reached"]["mean"] < res["ik_before"]["mean"] / 5
+
+
+@pytest.mark.skipif(not TIAGO.is_dir(), reason="the TIAGo data set is not next to the repository")
+def test_tiago_benchmark_runs_end_to_end(tmp_path):
+    mod = _benchmark_module("tiago")
+    assert mod.main(["--out", str(tmp_path), "--methods", "rigid,rigid+offsets", "--folds", "2"]) == 0
+    res = json.loads((tmp_path / "tiago.json").read_text())
+    assert res["flagged_bad_row"] and res["data_check"]["suspects"] == [9]
+    assert res["n_postures"] == 34
+    assert 2e-3 < res["methods"]["rigid"]["test"]["mean"] < 8e-3
+    assert (tmp_path / "tiago.png").stat().st_size > 0
