@@ -47,9 +47,13 @@ class FitReport:
 
 
 def _residual(u, data):
-    k0, deform, x, y, s2 = data
+    k0, deform, x, y, s2 = data[:5]  # data[5] is the preconditioner's factor
     P = u.reshape(y.shape)
     return (predict_at(k0, deform, x, P, x) - y + s2 * P).reshape(-1)
+
+
+_gram = jax.jit(induced_gram)
+_chol = jax.jit(lambda G, s2: jnp.linalg.cholesky(G + s2 * jnp.eye(G.shape[0])))
 
 
 def _precondition(v, data_and_factor):
@@ -84,8 +88,8 @@ def fit_momenta(
     y0, _ = nominal(k0, x)
     if tol is None:
         tol = 1e-11 * max(1.0, float(jnp.max(jnp.abs(y))))
-    G = jax.jit(induced_gram)(k0, deform, x)
-    chol = jax.jit(lambda G, s2: jnp.linalg.cholesky(G + s2 * jnp.eye(G.shape[0])))
+    G = _gram(k0, deform, x)
+    chol = _chol
 
     def solve(s2k, u0, tol_k, iters, cb):
         L = chol(G, s2k)
@@ -93,7 +97,7 @@ def fit_momenta(
             raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
         if u0 is None:  # the linearized solution, which is also the first Newton step from P = 0
             u0 = jsl.cho_solve((L, True), (y - y0).reshape(-1))
-        return newton_krylov(lambda u, d: _residual(u, d[:5]), _precondition, u0, (k0, deform, x, y, s2k, L),
+        return newton_krylov(_residual, _precondition, u0, (k0, deform, x, y, s2k, L),
                              tol=tol_k, max_iter=iters, callback=cb)
 
     u, rep = solve(s2, None, tol, max_iter, callback)
@@ -192,7 +196,7 @@ def fit_energy(
     t0 = time.perf_counter()
     x, y, c = jnp.asarray(x), jnp.asarray(y), jnp.asarray(c)
     s2 = float(sigma) ** 2
-    Gcc = np.asarray(jax.jit(induced_gram)(k0, deform, c))
+    Gcc = np.asarray(_gram(k0, deform, c))
     data = (k0, deform, c, x, y)
 
     def energy_of(u, R):

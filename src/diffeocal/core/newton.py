@@ -7,6 +7,7 @@ not finite, or whose step is absurdly large, counts as a blown-up geodesic: the 
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -32,6 +33,15 @@ class NewtonReport:
     residual: Array | None = None
 
 
+@functools.lru_cache(maxsize=32)
+def _compiled(residual, precondition):
+    """Jitted residual, JVP and preconditioner, made once per pair of functions: pass module-level
+    functions (not fresh lambdas), so that every later fit of the same shapes skips compilation."""
+    F = jax.jit(residual)
+    jvp = jax.jit(lambda u, v, data: jax.jvp(lambda w: residual(w, data), (u,), (v,))[1])
+    return F, jvp, jax.jit(precondition)
+
+
 def newton_krylov(
     residual: Callable[[Array, Any], Array],
     precondition: Callable[[Array, Any], Array],
@@ -53,10 +63,8 @@ def newton_krylov(
     """
     t0 = time.perf_counter()
     report = NewtonReport()
-    F = jax.jit(residual)
+    F, jvp, prec = _compiled(residual, precondition)
 
-    jvp = jax.jit(lambda u, v, data: jax.jvp(lambda w: residual(w, data), (u,), (v,))[1])
-    prec = jax.jit(precondition)
 
     def direction(u, Fu, data):
         # Right-preconditioned GMRES in SciPy on compiled JVPs: compiles in a fraction of the time
