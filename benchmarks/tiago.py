@@ -32,7 +32,7 @@ import numpy as np
 import diffeocal
 from diffeocal.calibrators import (ParametricCalibrator, ParametricThenDiffeo, ParametricThenDiffeoLinear,
                                    ParametricThenGP, RigidFrames)
-from diffeocal.calibrators.frames import FRAME_PARAMS
+from diffeocal.calibrators.frames import FRAME_PARAMS, align_frames
 from diffeocal.calibrators.outliers import check_measurements
 from diffeocal.compare import plot_compare
 from diffeocal.robots import load_urdf
@@ -87,10 +87,10 @@ def run(methods=tuple(METHODS), n_folds: int = 8, data_dir: Path = DATA, progres
              f"{1e3 * check['threshold']:.1f} mm; disagreeing repeats {[p['rows'] for p in check['repeats']]})")
     keep = np.setdiff1d(np.arange(len(q_all)), [BAD_ROW])
     q, y = q_all[keep], y_all[keep]
-    rigid = RigidFrames(robot).fit(q, y)
-    S, t = rigid.sensor_from_base_, rigid.tool_
+    S, t, _ = align_frames(robot, q, y)  # the rigid least-squares solution, in closed form
     progress(f"rigid frames on all {len(q)} postures: base origin in the mocap frame {np.round(S[:3, 3], 4)} m, "
-             f"marker in arm_7_link {np.round(t, 4)} m, tilt {np.degrees(np.arccos((np.trace(S[:3, :3]) - 1) / 2)):.2f} deg")
+             f"marker in arm_7_link {np.round(t, 4)} m, tilt {np.degrees(np.arccos((np.trace(S[:3, :3]) - 1) / 2)):.2f}"
+             " deg")
     folds = np.arange(len(q)) % n_folds
     results = {}
     for name in methods:
@@ -116,7 +116,8 @@ def markdown(result: dict) -> str:
     check = result["data_check"]
     out = [f"TIAGo marker 1, {result['n_postures']} postures, {result['n_folds']}-fold cross-validation "
            f"({result['folds']}). Data check flags rows {check['suspects']} "
-           f"(README's bad row {result['dropped_rows'][0]}: {'flagged' if result['flagged_bad_row'] else 'NOT flagged'}). "
+           f"(README's bad row {result['dropped_rows'][0]}: "
+           f"{'flagged' if result['flagged_bad_row'] else 'NOT flagged'}). "
            f"Machine: {result['machine']}.", "",
            "| method | mean [mm] | median [mm] | p95 [mm] | max [mm] | fit [s] |", "|---|---|---|---|---|---|"]
     for name, r in result["methods"].items():
@@ -124,7 +125,8 @@ def markdown(result: dict) -> str:
         if "error" in r:
             out.append(f"| {label} | failed: {r['error']} | | | | |")
             continue
-        out.append(f"| {label} | " + " | ".join(f"{1e3 * r['test'][s]:.2f}" for s in STATS) + f" | {r['fit_seconds']:.1f} |")
+        out.append(f"| {label} | " + " | ".join(f"{1e3 * r['test'][s]:.2f}" for s in STATS)
+                   + f" | {r['fit_seconds']:.1f} |")
     return "\n".join(out) + "\n"
 
 

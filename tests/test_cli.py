@@ -44,7 +44,7 @@ def test_evaluate_table_and_json(workdir):
     assert r.exit_code == 0, r.output
     assert "nominal" in r.output and "calibrated" in r.output
     res = json.loads((workdir / "e.json").read_text())
-    assert res["methods"]["calibrated (diffeo)"]["mean"] < 0.01 * res["methods"]["nominal"]["mean"]
+    assert res["methods"]["calibrated (parametric+diffeo)"]["mean"] < 0.01 * res["methods"]["nominal"]["mean"]
 
 
 def test_ik_round_trip(workdir, small_bench):

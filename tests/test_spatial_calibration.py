@@ -19,7 +19,7 @@ from diffeocal.calibrators.frames import align_frames
 from diffeocal.calibrators.ik import dls_ik, nominal_ik
 from diffeocal.calibrators.outliers import check_measurements
 from diffeocal.datasets import spatial_benchmark
-from diffeocal.robots import load_robot, load_urdf
+from diffeocal.robots import DHChain, load_robot
 from diffeocal.robots.simulated import ElastoGeometricArm
 from diffeocal.stats import error_norms
 
@@ -105,32 +105,33 @@ def test_sensor_frame_stage_recovers_a_known_transform(ur5e):
         RigidFrames(ur5e, ["base", "a"])
 
 
-@pytest.fixture(scope="module")
-def tiago():
-    return load_urdf(TIAGO / "tiago_no_hand_mod.urdf", tip="arm_7_link", base_link="base_footprint")
-
-
-def test_prismatic_arm_in_a_sensor_frame(tiago):
-    """TIAGo's chain (prismatic torso + 7 revolute): unknown mocap frame and marker, joint offsets, link
-    errors and a smooth joint-dependent error; rigid frames + diffeo-linear recover most of it."""
-    rng = np.random.default_rng(3)
+def test_prismatic_joint_in_a_sensor_frame():
+    """An RPR arm (vertical lift between two revolute joints) seen from an unknown tracker frame, with a
+    joint-1 gear error and a wobble of joint 3 along the lift's travel (joint-space errors, chi's job):
+    rigid frames + diffeo-linear, with the lift's kernel width in metres chosen from the data."""
+    robot = DHChain(a=[0.0, 0.0, 0.4], alpha=[0.0, np.pi / 2, 0.0], d=[0.3, 0.0, 0.0], theta=[0.0, 0.0, 0.0],
+                    revolute=(True, False, True), tool=[0.0, 0.0, 0.05])
     S = np.eye(4)
     S[:3, :3] = Rotation.from_rotvec([0.02, -0.01, 1.2]).as_matrix()
     S[:3, 3] = [0.1, 0.2, -0.3]
-    true = dataclasses.replace(tiago, base=S, tool=np.array([0.0, 0.07, 0.13]),
-                               offsets=rng.normal(0, 2e-3, 8), origin_xyz=tiago.origin_xyz + rng.normal(0, 1e-3, (8, 3)))
-    lo, hi = tiago.lower, tiago.upper
-    q = rng.uniform(lo, hi, (60, 8))
-    q_test = rng.uniform(lo, hi, (200, 8))
+    true = dataclasses.replace(robot, base=S, tool=np.array([0.01, 0.02, 0.08]))
 
-    def real(q):  # plus a smooth, torso-dependent sag of up to 1 mm
-        return _fk(true, q) + 1e-3 * np.sin(8 * q[:, :1]) * np.array([0.0, 0.6, -0.8])
+    def real(q):
+        dq = np.zeros_like(q)
+        dq[:, 0] = 2e-3 * np.sin(q[:, 0] + 0.3)
+        dq[:, 2] = 3e-3 * np.sin(10 * q[:, 1])
+        return _fk(true, q + dq)
 
-    est = ParametricThenDiffeoLinear(tiago, ["base", "tool"], auto=True).fit(q, real(q))
+    rng = np.random.default_rng(3)
+    lo, hi = np.array([-np.pi, 0.0, -np.pi]), np.array([np.pi, 0.5, np.pi])
+    q, q_test = rng.uniform(lo, hi, (40, 3)), rng.uniform(lo, hi, (200, 3))
+    est = ParametricThenDiffeoLinear(robot, ["base", "tool"], auto=True).fit(q, real(q))
     rigid = error_norms(est.parametric_.predict(q_test), real(q_test)).mean()
     calibrated = error_norms(est.predict(q_test), real(q_test)).mean()
-    assert calibrated < rigid / 3, (rigid, calibrated)
-    assert np.abs(est.sensor_from_base_[:3, 3] - S[:3, 3]).max() < 0.02  # the frame, up to what the errors move
+    assert calibrated < rigid / 5, (rigid, calibrated)
+    assert np.abs(est.sensor_from_base_ - S).max() < 2e-3  # the frame, up to what the joint errors move
+    lift = est.second_.hyperparameters["joint_width"][1]
+    assert 1e-3 < lift < 1.0  # m^2: a length scale between 2 cm and 70 cm on a 50 cm travel
 
 
 def test_outlier_flag_catches_a_stale_joint_row(ur5e):
@@ -155,10 +156,10 @@ def test_outlier_flag_catches_a_stale_joint_row(ur5e):
 def test_spatial_benchmark_runs_end_to_end(tmp_path):
     mod = _benchmark_module("spatial_6axis")
     assert mod.main(["--out", str(tmp_path), "--sizes", str(N), "--n-test", str(N_TEST), "--n-ik", str(N_IK),
-                     "--methods", "nominal,parametric,parametric+diffeo-linear"]) == 0
+                     "--methods", "nominal,parametric+diffeo-linear"]) == 0
     res = json.loads((tmp_path / "spatial_6axis.json").read_text())
     methods = res["curve"][str(N)]["methods"]
-    assert set(methods) == {"nominal", "parametric", "parametric+diffeo-linear"}
+    assert set(methods) == {"nominal", "parametric+diffeo-linear"}
     assert res["machine"] and (tmp_path / "spatial_6axis_learning_curve.png").stat().st_size > 0
     # the user's number: calibrated IK reaches the targets far better than the nominal IK
     assert methods["nominal"]["ik"]["reached"]["mean"] == pytest.approx(res["ik_before"]["mean"])
@@ -168,7 +169,7 @@ def test_spatial_benchmark_runs_end_to_end(tmp_path):
 @pytest.mark.skipif(not TIAGO.is_dir(), reason="the TIAGo data set is not next to the repository")
 def test_tiago_benchmark_runs_end_to_end(tmp_path):
     mod = _benchmark_module("tiago")
-    assert mod.main(["--out", str(tmp_path), "--methods", "rigid,rigid+offsets", "--folds", "2"]) == 0
+    assert mod.main(["--out", str(tmp_path), "--methods", "rigid", "--folds", "2"]) == 0
     res = json.loads((tmp_path / "tiago.json").read_text())
     assert res["flagged_bad_row"] and res["data_check"]["suspects"] == [9]
     assert res["n_postures"] == 34

@@ -119,7 +119,8 @@ def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figure
                   highlight=False)
 
 
-METHOD_HELP = "diffeo | diffeo-linear | parametric | gp | parametric+gp | parametric+diffeo"
+METHOD_HELP = ("diffeo | diffeo-linear | parametric | gp | parametric+gp | parametric+diffeo | "
+               "parametric+diffeo-linear")
 
 
 def _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto) -> dict:
@@ -138,7 +139,8 @@ def calibrate(
                                         "DH table file (.toml/.yaml/.json)."),
     data: Path = typer.Option(..., help="Training CSV: q1..qn, x,y[,z]."),
     out: Path = typer.Option(..., help="Model file to write (.dcal)."),
-    method: str = typer.Option("diffeo", help=METHOD_HELP),
+    method: str = typer.Option("auto", help="auto (parametric+diffeo where the robot's parameters are known, "
+                               "else diffeo) | " + METHOD_HELP),
     degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
     units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
     auto: Optional[bool] = typer.Option(None, "--auto/--no-auto", help="Choose kernel widths, gamma and sigma "
@@ -154,13 +156,14 @@ def calibrate(
     max_iter: int = typer.Option(20, help="Newton step limit."),
 ):
     """Fit a calibrated model (default: k1 = psi o k0 o chi) to measurements and save it."""
-    from diffeocal.compare import make_calibrator
+    from diffeocal.compare import make_calibrator, resolve_method
     from diffeocal.io.data import read_measurements
     from diffeocal.robots import load_robot
 
     k0 = load_robot(robot)
     meas = read_measurements(data, k0.n_joints, k0.dim, revolute=k0.revolute, degrees=degrees, units=units.value,
                              min_rows=max(3, k0.n_joints + 1), reach=k0.reach, check_duplicates=True)
+    method = resolve_method(method, k0)
     console.print(f"calibrating {robot} ({k0.n_joints} joints) on {meas.q.shape[0]} measurements from {data} "
                   f"with method {method}", highlight=False)
     t0 = time.perf_counter()

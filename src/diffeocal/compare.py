@@ -52,12 +52,27 @@ def error_stats(pred, truth) -> dict:
             "max": float(e.max())}
 
 
+def resolve_method(name: str, robot) -> str:
+    """``auto`` is the diffeomorphic fit after a parametric stage where the robot's parameters are
+    known (it won every study of benchmarks/rr_compare.py but extrapolation), else the fit alone."""
+    if name != "auto":
+        return name
+    from diffeocal.calibrators.parametric import parameterization
+
+    try:
+        parameterization(robot)
+    except NotImplementedError:
+        return "diffeo"
+    return "parametric+diffeo"
+
+
 def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, parametric_options: dict | None = None,
                     gp_options: dict | None = None) -> Calibrator:
     """The estimator called ``name``. Options of a stage apply wherever that stage appears (``sigma``
     for diffeo and parametric+diffeo alike), so hybrids and their parts are configured the same."""
     d, p, g = dict(diffeo_options or {}), dict(parametric_options or {}), dict(gp_options or {})
     params = p.pop("params", None)
+    name = resolve_method(name, robot)
     makers = {
         "nominal": lambda: _Nominal(robot),
         "parametric": lambda: ParametricCalibrator(robot, params, **p),

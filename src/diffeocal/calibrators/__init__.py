@@ -11,10 +11,11 @@ from diffeocal.calibrators.base import METHODS, Calibrator, load_model
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
-from diffeocal.calibrators.hybrid import ParametricThen, ParametricThenDiffeo, ParametricThenDiffeoLinear, ParametricThenGP
+from diffeocal.calibrators.hybrid import (ParametricThen, ParametricThenDiffeo, ParametricThenDiffeoLinear,
+                                          ParametricThenGP)
 from diffeocal.calibrators.parametric import ParametricCalibrator
 from diffeocal.calibrators.rigid import RigidFrames
 
-__all__ = ["METHODS", "Calibrator", "DiffeoCalibrator", "DiffeoLinearCalibrator", "GPResidualCalibrator", "ParametricCalibrator",
-           "ParametricThen", "ParametricThenDiffeo", "ParametricThenDiffeoLinear", "ParametricThenGP", "RigidFrames",
+__all__ = ["METHODS", "Calibrator", "DiffeoCalibrator", "DiffeoLinearCalibrator", "GPResidualCalibrator",
+           "ParametricCalibrator", "ParametricThen", "ParametricThenDiffeo", "ParametricThenDiffeoLinear", "ParametricThenGP", "RigidFrames",
            "load_model"]

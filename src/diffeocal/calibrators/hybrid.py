@@ -109,6 +109,12 @@ class ParametricThen(Calibrator):
         self._check_fitted()
         return self.second_.jacobian(q)
 
+    def ik(self, y, q0=None, **options) -> tuple[np.ndarray, np.ndarray]:
+        """The second stage's IK: its model is the whole calibrated map (for diffeo, the exact
+        ``chi^-1 o IK0 o psi^-1`` with the identified model's analytic IK where it has one)."""
+        self._check_fitted()
+        return self.second_.ik(y, q0, **options)
+
 
 class ParametricThenGP(ParametricThen):
     """Parametric identification, then a GP on the identified model's residual."""

@@ -272,19 +272,23 @@ class ParametricCalibrator(Calibrator):
 
     Parameters
     ----------
-    robot : nominal model (``PlanarChain`` or ``DHChain``).
+    robot : nominal model (``PlanarChain``, ``DHChain`` or ``URDFChain``).
     params : which parameters to identify: group names and/or labels. ``PlanarChain``: groups
         ``lengths``, ``offsets`` (labels ``lengths[i]``, 0-based joint index), ``base`` (``base.x``,
         ``base.y``, ``base.angle``); default lengths, offsets, base.x, base.y (the base angle duplicates
         offsets[0]). ``DHChain``: ``a``, ``alpha``, ``d``, ``theta``, ``base`` (``base.tx..tz``,
-        ``base.rx..rz``: a small world-frame motion composed with the nominal base), ``tool``
-        (``tool.x..z``); default all.
+        ``base.rx..rz``: a world-frame motion composed with the nominal base), ``tool``
+        (``tool.x..z``); default all. ``URDFChain``: ``base``, ``tool`` as for DH, ``offsets``, ``xyz``,
+        ``rpy`` (joint origins); default all. With ``base`` or ``tool`` selected, the fit starts from their
+        closed-form alignment (``calibrators.frames``), so measurements may come in any sensor frame;
+        ``sensor_from_base_`` is the identified motion and ``predict_in(q, "base")`` predicts in the robot's.
     rcond : singular values of the column-scaled Jacobian below ``rcond * s_max`` count as zero.
     tol : ``ftol = xtol = gtol`` of the LM solver; ``max_nfev``: its evaluation limit.
 
     Attributes after ``fit``: ``robot_`` (the identified model, same class), ``params_``
     (label -> identified value; for a DH base, the correction), ``std_`` (label -> standard
-    deviation, ``inf`` if not estimable), ``identifiability_``, ``delta_`` (the full correction).
+    deviation, ``inf`` if not estimable), ``identifiability_``, ``delta_`` (the full correction);
+    ``report_["outliers"]``: measurements with improbable leave-one-out residuals (``calibrators.outliers``).
     """
 
     method = "parametric"

@@ -162,9 +162,9 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
                                        options={"maxiter": max_iter}) for t in starts), key=lambda o: o.fun)
     b, a, g, s = unpack(jnp.asarray(res.x))
     G = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a)), x, y0, JJ)
-    return Selection(tuple(float(v) for v in np.asarray(b)), float(a), float(g), float(s),
-                     float(np.sqrt(np.exp(res.fun))), int(res.nit), per_joint,
-                     residual_noise(G, r, float(s) ** 2 + 1e-13 * float(jnp.trace(G)) / G.shape[0]))
+    s2 = float(s) ** 2 + 1e-13 * float(jnp.trace(G)) / G.shape[0]  # the sigma that was scored, floor included
+    return Selection(tuple(float(v) for v in np.asarray(b)), float(a), float(g), float(np.sqrt(s2)),
+                     float(np.sqrt(np.exp(res.fun))), int(res.nit), per_joint, residual_noise(G, r, s2))
 
 
 def residual_noise(G: Array, r: Array, s2: float) -> float:

@@ -46,9 +46,10 @@ class URDFChain:
     """``T(q) = base prod_i [Trans(xyz_i) Rot(rpy_i) J_i(q_i + o_i)] Trans(tip_xyz) Rot(tip_rpy) Trans(tool)``.
 
     ``Rot(rpy) = Rz(yaw) Ry(pitch) Rx(roll)`` (URDF's convention); ``J_i`` is the rotation by ``q_i + o_i``
-    about the unit axis ``u_i = axes_i / |axes_i|`` (revolute, continuous) or the translation ``(q_i + o_i) u_i``
-    (prismatic). ``offsets: (n,)`` are joint zero offsets ``o_i`` (radians or metres, default 0; URDF has
-    none, calibration identifies them). ``k0(q) = T(q)[:3, 3]`` in metres, in the frame of ``base_link`` (times ``base: (4, 4)``).
+    about the unit axis ``u_i = axes_i / |axes_i|`` (revolute, continuous) or the translation
+    ``(q_i + o_i) u_i`` (prismatic). ``offsets: (n,)`` are joint zero offsets ``o_i`` (radians or metres,
+    default 0; URDF has none, calibration identifies them). ``k0(q) = T(q)[:3, 3]`` in metres, in the frame
+    of ``base_link`` (times ``base: (4, 4)``).
     ``tool: (3,)`` is the measured point in the tip link's frame. ``limits``: ``(lower, upper)`` per joint
     (``+-inf`` for continuous joints); ``source`` names the file it came from (informational only).
     """
