@@ -27,6 +27,11 @@ import os
 import time
 from pathlib import Path
 
+# OpenBLAS's worker threads spin when the cores are shared (a 2-core machine running other jobs): there its
+# Cholesky factorization ran 30x slower than with one thread. One thread unless the caller chose otherwise;
+# it must be set before NumPy loads OpenBLAS.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import numpy as np
 
 import diffeocal

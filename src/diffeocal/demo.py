@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Callable
@@ -50,6 +51,8 @@ def run_demo(out: str | Path, *, progress: Callable[[int, float, float], None] |
     results = {
         "benchmark": "rr-paper",
         "machine": machine(),
+        # wall-clock timings mean little on a busy machine: say how busy it was
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "methods": {
             "nominal": {k: summary(v) for k, v in err["nominal"].items()},
             "diffeo": {

@@ -6,7 +6,7 @@ at an unknown offset ``t`` on the last link. With ``(R_i, p_i)`` the nominal pos
 
     ``y_i = S (p_i + R_i t)``,   ``S = (R_S, b_S)`` the sensor-from-base rigid motion.
 
-:func:`align_frames` finds ``S`` and ``t`` in closed form by block-coordinate least squares: for fixed
+:func:`align_frames` finds ``S`` and ``t`` by alternating closed-form least-squares steps: for fixed
 ``t`` the best ``S`` is the orthogonal Procrustes (Kabsch) solution; for fixed ``R_S`` the problem is
 linear in ``(b_S, t)``. Each block step lowers ``sum_i |y_i - S (p_i + R_i t)|^2``, and neither needs
 a starting guess of ``S``, so a sensor at any orientation is found. The result starts the parametric

@@ -12,7 +12,7 @@ from diffeocal.calibrators.parametric import ParametricCalibrator
 
 class RigidFrames(ParametricCalibrator):
     """Only the rigid frames: the sensor-from-base motion (6) and the measured point on the last link (3),
-    found by :func:`align_frames` and polished by Levenberg-Marquardt on the nominal model.
+    started by ``calibrators.frames.align_frames`` and polished by Levenberg-Marquardt on the nominal model.
 
     ``sensor_from_base_`` (4x4) and ``tool_`` (3,) after ``fit``; ``predict(q)`` in the sensor frame,
     ``predict_in(q, "base")`` in the robot's. Any other option is :class:`ParametricCalibrator`'s.

@@ -85,7 +85,8 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
     Unless sigma is given, L-BFGS-B runs from two starts and keeps the lower leave-one-out error: ``init``
     and the same widths with ``sigma^2 = 1e-4`` of the mean prior variance ``tr(G) / (N m)``. The surface
     has a second basin of wide, strongly regularized kernels (low-order trigonometric corrections; the
-    better one for 6-axis arms, 1.5x lower held-out error) that a start near interpolation does not reach.
+    better one for 6-axis arms: 1.2x lower held-out error on the simulated UR5e at N = 200) that a start
+    near interpolation does not reach.
     With more than ``max_points`` measurements the selection uses an evenly spread subset of that many:
     each step costs ``O((N m)^3)``, and the chosen values change slowly with N.
     """
