@@ -10,6 +10,7 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
+from diffeocal.robots.dh import _rot_x, _rot_z, _trans
 from diffeocal.robots.se3 import exp_revolute_rp, homogeneous, is_construction, np_adjoint_screw, np_xyz_rpy_matrix
 
 
@@ -105,20 +106,12 @@ class PoEChain:
                    home=spec.get("home"), tool=spec.get("tool"))
 
 
-def _np_rot_z(t):
-    c, s = np.cos(t), np.sin(t)
-    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+def _np(f):
+    """The DH chain's own elementary transforms, as NumPy arrays (the conversion runs once, eagerly)."""
+    return lambda *a: np.asarray(f(*a))
 
 
-def _np_rot_x(t):
-    c, s = np.cos(t), np.sin(t)
-    return np.array([[1.0, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1]])
-
-
-def _np_trans(x, y, z):
-    T = np.eye(4)
-    T[:3, 3] = (x, y, z)
-    return T
+_np_rot_z, _np_rot_x, _np_trans = _np(_rot_z), _np(_rot_x), _np(_trans)
 
 
 def dh_split(a, alpha, d, theta, modified: bool) -> tuple[np.ndarray, np.ndarray]:
