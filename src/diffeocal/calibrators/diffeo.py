@@ -120,13 +120,18 @@ class DiffeoCalibrator(Calibrator):
                 "tol": self.tol, "max_iter": int(self.max_iter), "auto": bool(self.auto)}
 
     # --- fitting ----------------------------------------------------------------------------
-    def fit(self, q, y) -> "DiffeoCalibrator":
-        t0 = time.perf_counter()
+    def _prepare(self, q, y) -> tuple[np.ndarray, np.ndarray]:
+        """Validated data, with the hyperparameters chosen from it when ``auto``."""
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
         self.hyperparameters_ = None
         if self.auto:
             self._select(q, y)
+        return q, y
+
+    def fit(self, q, y) -> "DiffeoCalibrator":
+        t0 = time.perf_counter()
+        q, y = self._prepare(q, y)
         deform = self.deformation
         P, report = fit_momenta(self.robot, deform, jnp.asarray(q), jnp.asarray(y), self.hyperparameters["sigma"],
                                 tol=self.tol,

@@ -42,11 +42,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
 
     def fit(self, q, y) -> "DiffeoLinearCalibrator":
         t0 = time.perf_counter()
-        q = self._check_q(q)
-        y = self._check_y(y, rows=q.shape[0])
-        self.hyperparameters_ = None
-        if self.auto:
-            self._select(q, y)
+        q, y = self._prepare(q, y)
         s2 = float(self.hyperparameters["sigma"]) ** 2
         P = _solve(self.robot, self.deformation, jnp.asarray(q), jnp.asarray(y), s2)
         if not bool(jnp.all(jnp.isfinite(P))):
