@@ -24,26 +24,32 @@ from diffeocal.core.newton import newton_krylov
 
 
 @dataclass
-class FitReport:
-    """What the solver did: iterations, residuals, energy terms and time (seconds)."""
+class _SolverReport:
+    """What every momentum solver reports: outcome, fit at the measurements, size of P, time (s)."""
 
     converged: bool
     message: str
     iterations: int
-    residual_norms: list[float]
-    backtracks: int
-    blowups: int
-    energy_joint: float
-    energy_task: float
     data_term: float
     train_rms: float
     train_max: float
     max_momentum: float
     seconds_total: float
-    seconds_newton: float
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+@dataclass
+class FitReport(_SolverReport):
+    """Newton-Krylov: residual history, backtracking, energy terms."""
+
+    residual_norms: list[float]
+    backtracks: int
+    blowups: int
+    energy_joint: float
+    energy_task: float
+    seconds_newton: float
 
 
 def _residual(u, data):
@@ -141,25 +147,14 @@ def fit_momenta(
 
 
 @dataclass
-class EnergyReport:
-    """Levenberg-Marquardt on the energy (16): iterations, energy history, gradient norm, time."""
+class EnergyReport(_SolverReport):
+    """Levenberg-Marquardt on the energy (16): energy history, gradient norm, damping."""
 
-    converged: bool
-    message: str
-    iterations: int
     energies: list[float]
     gradient_norm: float
     damping: float
     n_control: int
     energy_reg: float
-    data_term: float
-    train_rms: float
-    train_max: float
-    max_momentum: float
-    seconds_total: float
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def _data_residual(u, data):
