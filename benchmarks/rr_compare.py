@@ -9,11 +9,15 @@ Studies (same test points and metric for every method; nothing is tuned on the t
   configurations with ``x1`` outside;
 * ``learning_curve``: square training grids of N = 16, 36, 64, 144, 256 points.
 
+Methods: every method of ``compare`` and ``auto`` (the default of ``diffeocal calibrate``: diffeo or
+parametric+diffeo, chosen by blocked cross-validation on the training data); ``--study`` runs a subset.
+
 Writes ``rr_compare.json``, ``rr_compare.md`` (tables for the README) and PNGs to ``--out``.
 
     python benchmarks/rr_compare.py --out results/rr            # full run
     python benchmarks/rr_compare.py --out /tmp/rr --quick       # small smoke run
     python benchmarks/rr_compare.py --out results/rr --diffeo-options '{"steps": 10}'
+    python benchmarks/rr_compare.py --out /tmp/rr --study extrapolation --methods gp,auto
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import numpy as np
 
 import diffeocal
 from diffeocal import PlanarChain
-from diffeocal.compare import (METHOD_NAMES, compare_methods, format_markdown, format_table, plot_compare,
+from diffeocal.compare import (ALL_METHODS, compare_methods, format_markdown, format_table, plot_compare,
                                plot_learning_curve)
 from diffeocal.datasets import rr_paper
 
@@ -46,6 +50,9 @@ def machine() -> dict:
             "scipy": scipy.__version__, "scikit-learn": sklearn.__version__,
             # Timings are wall clock: the load says whether the machine was shared while they ran.
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+
+
+STUDIES = ("noise_free", "noise_1e-04", "noise_1e-03", "extrapolation", "learning_curve")
 
 
 def studies(quick: bool):
@@ -67,12 +74,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, required=True, help="output folder")
     ap.add_argument("--quick", action="store_true", help="500 test points and a 3-point learning curve")
-    ap.add_argument("--methods", default=",".join(METHOD_NAMES), help="comma-separated subset of methods")
+    ap.add_argument("--methods", default=",".join(ALL_METHODS), help="comma-separated subset of methods "
+                    "(default: all, and auto, the default of diffeocal calibrate)")
+    ap.add_argument("--study", default=",".join(STUDIES), help=f"comma-separated subset of {', '.join(STUDIES)}")
     ap.add_argument("--diffeo-options", type=json.loads, default={},
                     help='JSON options for diffeo and parametric+diffeo in every study, over the defaults '
                          '(e.g. \'{"steps": 10}\'); sigma = noise level in the noise studies unless given here')
     args = ap.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    chosen = [s.strip() for s in args.study.split(",") if s.strip()]
+    if set(chosen) - set(STUDIES):
+        ap.error(f"unknown study {', '.join(sorted(set(chosen) - set(STUDIES)))}: choose among {', '.join(STUDIES)}")
     args.out.mkdir(parents=True, exist_ok=True)
 
     from rich.console import Console
@@ -91,6 +103,8 @@ def main(argv=None) -> int:
         console.print(f"  [dim]{msg}[/dim]")
 
     for name, desc, qtr, ytr, qte, yte, dopts in studies(args.quick):
+        if name not in chosen:
+            continue
         console.rule(f"{name}: {desc}")
         dopts = {**dopts, **args.diffeo_options}
         res = compare_methods(robot, qtr, ytr, qte, yte, methods=methods, diffeo_options=dopts, progress=progress)
@@ -102,18 +116,22 @@ def main(argv=None) -> int:
         md += [f"### {name}: {desc}\n", format_markdown(res), ""]
 
     grids = (4, 8, 16) if args.quick else (4, 6, 8, 12, 16)
+    if "learning_curve" not in chosen:
+        grids = ()
     curve = {}
-    console.rule("learning curve")
+    if grids:
+        console.rule("learning curve")
     for k in grids:
         b = rr_paper(n_grid=k, n_test=500 if args.quick else 3000)
         res = compare_methods(robot, b.x_train, b.y_train, b.x_test, b.y_test, methods=methods,
                               diffeo_options=args.diffeo_options, progress=progress)
         curve[k * k] = res
         console.print(format_table(res, title=f"learning curve, N = {k * k}"))
-    report["studies"]["learning_curve"] = {str(N): r for N, r in curve.items()}
-    plot_learning_curve(curve, args.out / "learning_curve.png", title="RR benchmark: mean test error vs N")
-    md += ["### learning curve: mean test error (m)\n",
-           "| N | " + " | ".join(methods) + " |", "|" + "---|" * (len(methods) + 1)]
+    if curve:
+        report["studies"]["learning_curve"] = {str(N): r for N, r in curve.items()}
+        plot_learning_curve(curve, args.out / "learning_curve.png", title="RR benchmark: mean test error vs N")
+        md += ["### learning curve: mean test error (m)\n",
+               "| N | " + " | ".join(methods) + " |", "|" + "---|" * (len(methods) + 1)]
     for N, r in curve.items():
         cells = [f"{r['methods'][m]['test']['mean']:.2e}" if "error" not in r["methods"][m] else "failed"
                  for m in methods]

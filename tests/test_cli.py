@@ -72,7 +72,7 @@ def test_dh_robot_file_calibrates(tmp_path, rng):
     y2 = ElastoGeometricRR(scale=0.3)(q)
     write_measurements(tmp_path / "t.csv", q, np.column_stack([y2, 0.001 * np.cos(q[:, 0])]))
     r = runner.invoke(app, ["calibrate", "--robot", str(tmp_path / "rr.toml"), "--data", str(tmp_path / "t.csv"),
-                            "--out", str(tmp_path / "m.dcal"), "--no-auto"])
+                            "--out", str(tmp_path / "m.dcal"), "--method", "parametric+diffeo", "--no-auto"])
     assert r.exit_code == 0, r.output
     assert "converged" in r.output
 
@@ -98,7 +98,7 @@ def test_calibrate_bad_csv_names_file_and_line(tmp_path):
 
 
 def test_every_command_has_help():
-    for cmd in ("demo", "calibrate", "predict", "evaluate", "ik"):
+    for cmd in ("demo", "calibrate", "compare", "check", "predict", "evaluate", "ik"):
         r = runner.invoke(app, [cmd, "--help"])
         assert r.exit_code == 0 and "Usage" in r.output
 

@@ -142,3 +142,168 @@ def test_model_file_holds_no_pickles(fitted, tmp_path):
     with np.load(path, allow_pickle=False) as z:  # would raise on object arrays
         for k in z.files:
             assert z[k].dtype != object
+
+
+# --- full poses, column mappings, robots' own joint names -------------------------------------------
+
+from pathlib import Path  # noqa: E402
+
+from diffeocal.io.data import (POSE_COLUMNS, ColumnSpecError, parse_columns,  # noqa: E402
+                               write_csv)
+
+TIAGO_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "tiago"
+needs_tiago = pytest.mark.skipif(not (TIAGO_DIR / "tiago_nov_30_64.csv").is_file(),
+                                 reason=f"TIAGo data not found at {TIAGO_DIR}")
+POSE = "q1,q2,q3,x,y,z,qw,qx,qy,qz\n"
+
+
+def _unit_quats(rng, n):
+    v = rng.normal(size=(n, 4))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def test_pose_round_trip(tmp_path, rng):
+    q = rng.uniform(-1, 1, (6, 3))
+    y = np.hstack([rng.normal(size=(6, 3)), _unit_quats(rng, 6)])
+    write_measurements(tmp_path / "p.csv", q, y)
+    assert (tmp_path / "p.csv").read_text().splitlines()[0] == "q1,q2,q3," + ",".join(POSE_COLUMNS)
+    m = read_measurements(tmp_path / "p.csv", 3, 3)
+    assert m.pose and m.y.shape == (6, 7)
+    np.testing.assert_array_equal(m.q, q)
+    np.testing.assert_allclose(m.y, y, rtol=0, atol=1e-15)
+    # positions only, on request; the orientation columns are then allowed and skipped
+    m = read_measurements(tmp_path / "p.csv", 3, 3, orientation="ignore")
+    assert not m.pose and m.y.shape == (6, 3)
+
+
+def test_quaternions_are_normalized_and_sign_is_free(tmp_path):
+    s = 1 + 5e-4  # within the tolerance: accepted, normalized
+    p = _write(tmp_path, POSE + f"0.1,0.2,0.3,1,2,3,{s},0,0,0\n0.2,0.2,0.3,1,2,3,-0.5,-0.5,-0.5,-0.5\n")
+    m = read_measurements(p, 3, 3, units="mm")
+    np.testing.assert_allclose(m.y[:, 3:], [[1, 0, 0, 0], [-0.5, -0.5, -0.5, -0.5]], atol=1e-15)
+    np.testing.assert_allclose(m.y[0, :3], [1e-3, 2e-3, 3e-3])  # the unit applies to positions only
+
+
+@pytest.mark.parametrize("text,match", [
+    (POSE + "0.1,0.2,0.3,1,2,3,1,0,0,0\n0.2,0.2,0.3,1,2,3,0.9,0,0,0\n",
+     r"line 3, columns qw,qx,qy,qz: quaternion norm 0.9 is not 1 \(tolerance 0.001\)"),
+    (POSE + "0.1,0.2,0.3,1,2,3,0,0,0,0\n", r"line 2, columns qw,qx,qy,qz: quaternion norm 0 is not 1"),
+    (POSE + "0.1,0.2,0.3,1,2,3,1,0,nan,0\n", r"line 2, column qy: value 'nan' is not finite"),
+    ("q1,q2,q3,x,y,z,qw,qx\n0.1,0.2,0.3,1,2,3,1,0\n", r"orientation columns must be all of qw,qx,qy,qz"),
+    ("q1,q2,q3,x,y,z,rx\n0.1,0.2,0.3,1,2,3,1\n", r"unexpected column\(s\) rx"),
+])
+def test_bad_pose_files(tmp_path, text, match):
+    p = _write(tmp_path, text)
+    with pytest.raises(DataFileError, match=match) as e:
+        read_measurements(p, 3, 3)
+    assert str(p) in str(e.value)
+
+
+def test_orientation_required_and_planar(tmp_path):
+    with pytest.raises(DataFileError, match="full poses need the orientation columns qw,qx,qy,qz"):
+        read_measurements(_write(tmp_path, "q1,x,y,z\n0.1,1,2,3\n"), 1, 3, orientation="required")
+    with pytest.raises(DataFileError, match=r"unexpected column\(s\) qw, qx, qy, qz"):
+        read_measurements(_write(tmp_path, "q1,q2,x,y,qw,qx,qy,qz\n0.1,0.2,1,1,1,0,0,0\n"), 2, 2)
+
+
+def test_parse_columns():
+    assert parse_columns("q=a,b;p=x1,y1,z1", 2, 3) == {"q1": "a", "q2": "b", "x": "x1", "y": "y1", "z": "z1"}
+    # ',' separates entries too; single renames; orientation
+    assert parse_columns("q2=B, x=X,quat=w,i,j,k", 2, 3) == {"q2": "B", "x": "X", "qw": "w", "qx": "i", "qy": "j",
+                                                            "qz": "k"}
+    assert parse_columns(None, 2, 3) == {} and parse_columns("", 2, 3) == {}
+
+
+@pytest.mark.parametrize("spec,match", [
+    ("q=a,b,c;p=x1,y1,z1", r"'q=' names 3 column\(s\), but joints need 2 \(q1,q2\)"),
+    ("p=x1,y1", r"'p=' names 2 column\(s\), but position need 3"),
+    ("quat=a,b,c,d", None),
+    ("speed=v", r"unknown key 'speed'"),
+    ("x1,y1", r"'x1' comes before any 'key='"),
+    ("x=a;p=b,c,d", r"column x is mapped twice"),
+    ("q=a,b;x=a", r"header column\(s\) a mapped to more than one quantity"),
+])
+def test_bad_column_specs(spec, match):
+    if match is None:
+        assert parse_columns(spec, 2, 3)["qw"] == "a"
+        with pytest.raises(ColumnSpecError, match="needs a spatial robot"):
+            parse_columns(spec, 2, 2)
+        return
+    with pytest.raises(ColumnSpecError, match=match) as e:
+        parse_columns(spec, 2, 3)
+    assert "--columns" in str(e.value)
+
+
+def test_column_mapping_reads_own_headers_and_ignores_the_rest(tmp_path):
+    p = _write(tmp_path, "stamp,J2,J1,px,py,pz,w,i,j,k,note\n7,0.2,0.1,1,2,3,1,0,0,0,5\n8,0.4,0.3,1,2,4,0,1,0,0,6\n")
+    m = read_measurements(p, 2, 3, columns="q=J1,J2;p=px,py,pz;quat=w,i,j,k")
+    np.testing.assert_array_equal(m.q, [[0.1, 0.2], [0.3, 0.4]])
+    np.testing.assert_array_equal(m.y, [[1, 2, 3, 1, 0, 0, 0], [1, 2, 4, 0, 1, 0, 0]])
+    assert m.ignored == ("stamp", "note") and m.columns["q1"] == "J1"
+    with pytest.raises(DataFileError, match=r"--columns names column\(s\) pq, which the header lacks"):
+        read_measurements(p, 2, 3, columns="q=J1,J2;p=px,py,pq")
+    with pytest.raises(DataFileError, match=r"line 2, column J2 \(q2\): 'x' is not a number"):
+        read_measurements(_write(tmp_path, "J1,J2,x,y,z\n0.1,x,1,2,3\n", "b.csv"), 2, 3, columns="q=J1,J2")
+
+
+def test_robot_joint_names_stand_for_q_columns(tmp_path):
+    p = _write(tmp_path, "lift,shoulder,x,y,z\n0.1,0.2,1,2,3\n")
+    m = read_measurements(p, 2, 3, joint_names=("lift", "shoulder"), revolute=(False, True))
+    np.testing.assert_array_equal(m.q, [[0.1, 0.2]])
+    with pytest.raises(DataFileError, match=r"missing column\(s\) q1, q2; the robot has 2 joints \(the robot's "
+                                            r"joints are lift, elbow\)"):
+        read_measurements(p, 2, 3, joint_names=("lift", "elbow"))
+
+
+def test_exclude_lines_and_row_numbers(tmp_path):
+    p = _write(tmp_path, GOOD)
+    m = read_measurements(p, 2, 2, exclude_lines=[3])
+    assert list(m.lines) == [2, 4] and list(m.rows) == [0, 2]
+    with pytest.raises(DataFileError, match=r"cannot exclude line\(s\) 9: no such data line"):
+        read_measurements(p, 2, 2, exclude_lines=[9])
+
+
+def test_unit_checks_spread_and_prismatic(tmp_path):
+    p = _write(tmp_path, "q1,x,y,z\n0.1,0.5,0.2,0.1\n0.2,0.6,0.1,0.2\n0.3,0.4,0.3,0.3\n")
+    read_measurements(p, 1, 3, reach=1.0)
+    with pytest.raises(DataFileError, match=r"positions lie within .* m of their mean.* drop --units mm"):
+        read_measurements(p, 1, 3, reach=1.0, units="mm")
+    p = _write(tmp_path, "q1,x,y,z\n150,0.5,0.2,0.1\n", "pr.csv")
+    with pytest.raises(DataFileError, match=r"line 2, column q1: 150 m for a prismatic joint"):
+        read_measurements(p, 1, 3, revolute=(False,))
+
+
+def test_joints_only_read_takes_other_columns(tmp_path):
+    p = _write(tmp_path, "q1,q2,stamp\n0.1,0.2,7\n")
+    assert read_measurements(p, 2, 3, positions="ignore").q.shape == (1, 2)
+
+
+def test_write_with_joint_names(tmp_path):
+    write_measurements(tmp_path / "n.csv", np.zeros((1, 2)), np.zeros((1, 3)), joint_names=("a", "b"))
+    assert (tmp_path / "n.csv").read_text().splitlines()[0] == "a,b,x,y,z"
+    write_csv(tmp_path / "t.csv", {"x": [1.0], "y": [2.0], "z": [3.0], "qw": [1.0], "qx": [0.0], "qy": [0.0],
+                                   "qz": [0.0]})
+    assert read_targets(tmp_path / "t.csv", 3).shape == (1, 7)
+    assert read_targets(tmp_path / "t.csv", 3, orientation="ignore").shape == (1, 3)
+
+
+@needs_tiago
+def test_tiago_file_loads_directly():
+    from diffeocal.robots import load_robot
+
+    robot = load_robot(f"{TIAGO_DIR / 'tiago_no_hand_mod.urdf'}#arm_7_link")
+    m = read_measurements(TIAGO_DIR / "tiago_nov_30_64.csv", robot.n_joints, robot.dim, revolute=robot.revolute,
+                          joint_names=robot.joint_names, columns="p=x1,y1,z1", reach=robot.reach,
+                          check_duplicates=True)
+    assert m.q.shape == (35, 8) and m.y.shape == (35, 3)
+    assert m.columns["q1"] == "torso_lift_joint" and m.columns["z"] == "z1"
+    assert m.ignored == ("x2", "y2", "z2", "x3", "y3", "z3", "x4", "y4", "z4")
+    assert int(m.lines[9]) == 11  # the README's suspicious row 9 is line 11
+    assert 0.01 < m.q[:, 0].min() and m.q[:, 0].max() < 0.36  # the prismatic torso, metres (README: 0.015-0.350)
+    table = np.genfromtxt(TIAGO_DIR / "tiago_nov_30_64.csv", delimiter=",", names=True)
+    np.testing.assert_array_equal(m.y[:, 0], table["x1"])
+    np.testing.assert_array_equal(m.q[:, 3], table["arm_3_joint"])
+    # the same with every column named
+    spec = "q=" + ",".join(robot.joint_names) + ";p=x1,y1,z1"
+    m2 = read_measurements(TIAGO_DIR / "tiago_nov_30_64.csv", robot.n_joints, 3, columns=spec)
+    np.testing.assert_array_equal(m2.q, m.q)

@@ -1,19 +1,51 @@
-"""The ``diffeocal`` command line: demo, calibrate, predict, evaluate, ik."""
+"""The ``diffeocal`` command line: demo, calibrate, compare, check, predict, evaluate, ik."""
 
 from __future__ import annotations
 
-import functools
-import json
+import os
 import sys
-import time
-from enum import Enum
-from pathlib import Path
-from typing import Optional
 
-import numpy as np
-import typer
-from rich.console import Console
-from rich.table import Table
+# BLAS threads: on a small shared machine OpenBLAS's worker threads spin against each other, and a
+# multithreaded Cholesky factorization was measured 33x slower than a single-threaded one on 2 shared
+# cores. Unless the user chose a thread count (any of these variables set), use one thread. OpenBLAS reads
+# the variable when it loads; the package's __init__ has loaded NumPy by the time this module runs, so the
+# libraries already loaded are limited through threadpoolctl as well.
+THREAD_VARS = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
+               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+def single_threaded_blas(environ=os.environ) -> bool:
+    """Set every variable of :data:`THREAD_VARS` to 1 and limit loaded BLAS libraries to one thread, unless
+    the user set any of them. Returns whether it did."""
+    if any(k in environ for k in THREAD_VARS):
+        return False
+    for k in THREAD_VARS:
+        environ[k] = "1"
+    if "numpy" in sys.modules or "scipy" in sys.modules:
+        try:
+            from threadpoolctl import threadpool_limits
+
+            threadpool_limits(1, user_api="blas")
+        except Exception:  # pragma: no cover  (threadpoolctl missing or a library it cannot handle)
+            pass
+    return True
+
+
+single_threaded_blas()
+
+import functools  # noqa: E402
+import inspect  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from enum import Enum  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Optional  # noqa: E402
+
+import numpy as np  # noqa: E402
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.markup import escape  # noqa: E402
+from rich.table import Table  # noqa: E402
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Robot kinematic calibration by diffeomorphisms: k1 = psi o k0 o chi.")
@@ -33,6 +65,13 @@ class Integrator(str, Enum):
     euler = "euler"
 
 
+class Loss(str, Enum):
+    squared = "squared"
+    huber = "huber"
+    cauchy = "cauchy"
+    auto = "auto"
+
+
 def _friendly_errors(fn):
     """Turn the library's input errors into one red line and exit status 2 (no traceback)."""
 
@@ -46,7 +85,7 @@ def _friendly_errors(fn):
             return fn(*args, **kwargs)
         except (DataFileError, ModelFileError, RobotSpecError, ValueError, NotImplementedError,
                 FloatingPointError) as e:
-            err_console.print(f"[bold red]error:[/] {e}", highlight=False)
+            err_console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False)
             raise typer.Exit(2)
 
     return wrapper
@@ -64,7 +103,7 @@ def _stats_table(title: str, rows: dict[str, dict], unit_scale: float = 1.0, uni
     t = Table(title=title)
     t.add_column("model")
     for c in ("mean", "median", "p95", "max"):
-        t.add_column(f"{c} [{unit}]", justify="right")
+        t.add_column(escape(f"{c} [{unit}]"), justify="right")  # "[m]" would be read as console markup
     for name, s in rows.items():
         t.add_row(name, *(f"{s[c] / unit_scale:.3e}" for c in ("mean", "median", "p95", "max")))
     return t
@@ -119,8 +158,254 @@ def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figure
                   highlight=False)
 
 
-METHOD_HELP = ("diffeo | diffeo-linear | parametric | gp | parametric+gp | parametric+diffeo | "
+METHOD_HELP = ("rigid | parametric | diffeo | diffeo-linear | gp | parametric+gp | parametric+diffeo | "
                "parametric+diffeo-linear")
+PARAMETRIC_METHODS = ("auto", "rigid", "parametric", "parametric+gp", "parametric+diffeo", "parametric+diffeo-linear")
+ROBOT_HELP = ("Built-in name (planar-rr, planar:1.0,0.5, ur5e), URDF (arm.urdf or arm.urdf#tip_link) or DH table "
+              "file (.toml/.yaml/.json).")
+DATA_HELP = ("CSV: q1..qn,x,y[,z] (positions) or q1..qn,x,y,z,qw,qx,qy,qz (full poses, unit quaternion scalar "
+             "first); a URDF robot's joint names may stand for q1..qn; see --columns.")
+PARAMS_HELP = ("Parameters of the parametric stage, comma-separated groups or labels: URDF base,tool,offsets,xyz,rpy; "
+               "DH a,alpha,d,theta,base,tool; planar lengths,offsets,base (default: all; for rigid: base,tool).")
+OUTLIER_FLOOR = 1e-6  # metres: leave-one-out residuals below this are not worth a warning
+IGNORE_ORIENTATION_HELP = "Read positions only, even where the CSV has orientation columns qw,qx,qy,qz."
+
+
+class Frame(str, Enum):
+    sensor = "sensor"
+    base = "base"
+
+
+def _columns_option():
+    from diffeocal.io.data import COLUMNS_HELP
+
+    return typer.Option(None, "--columns", help=COLUMNS_HELP)
+
+
+def _exclude_option():
+    return typer.Option(None, "--exclude", help="File line numbers to leave out, comma-separated (the header is "
+                        "line 1), as `diffeocal check` lists them.")
+
+
+def _lines(text: Optional[str]) -> tuple[int, ...]:
+    if not text:
+        return ()
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ValueError(f"--exclude {text!r}: expected comma-separated file line numbers, e.g. 11,24") from None
+
+
+def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orientation=False, quiet=False,
+          exclude=None, **kw):
+    """Read a measurement CSV for ``robot`` and say which columns came from where when they were renamed."""
+    from diffeocal.io.data import read_measurements
+
+    kw.setdefault("reach", robot.reach)
+    meas = read_measurements(path, robot.n_joints, robot.dim, revolute=robot.revolute, degrees=degrees, units=units,
+                             columns=columns, joint_names=getattr(robot, "joint_names", None),
+                             orientation="ignore" if ignore_orientation else "auto", exclude_lines=_lines(exclude),
+                             **kw)
+    renamed = [(c, h) for c, h in meas.columns.items() if c != h]
+    if renamed and not quiet:
+        joints = [(c, h) for c, h in renamed if c.startswith("q") and c[1:].isdigit()]
+        other = [(c, h) for c, h in renamed if (c, h) not in joints]
+        parts = []
+        if joints:
+            parts.append(f"{','.join(c for c, _ in joints)} <- {','.join(h for _, h in joints)}")
+        if other:
+            parts.append(f"{','.join(c for c, _ in other)} <- {','.join(h for _, h in other)}")
+        console.print(f"  {path.name}: columns " + "; ".join(parts)
+                      + (f"; ignoring {','.join(meas.ignored)}" if meas.ignored else ""), highlight=False)
+    if exclude and not quiet:
+        console.print(f"  {path.name}: left out line(s) {exclude}", highlight=False)
+    return meas
+
+
+def _params(text: Optional[str], method: str) -> list[str] | None:
+    if text is None:
+        return None
+    params = [p.strip() for p in text.split(",") if p.strip()]
+    if not params:
+        raise ValueError(f"--params {text!r}: expected comma-separated parameter groups or labels")
+    if method not in PARAMETRIC_METHODS:
+        raise ValueError(f"--params sets the parametric stage, but method {method!r} has none; use one of "
+                         f"{', '.join(PARAMETRIC_METHODS)}")
+    return params
+
+
+def _make(method: str, robot, params, diffeo_options: dict, task_options: dict | None = None):
+    """The estimator: ``rigid`` here (sensor frame and marker offset only), every other one from compare.
+    ``task_options`` (``task="pose"``, ``orientation_scale``) go to every stage of a full-pose fit."""
+    from diffeocal.compare import make_calibrator
+
+    t = dict(task_options or {})
+    if method == "rigid":
+        from diffeocal.calibrators import RigidFrames
+
+        if getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform"):
+            raise ValueError(f"method rigid (sensor frame and marker offset) needs a spatial robot (URDF, DH or "
+                             f"PoE), not {type(robot).__name__}")
+        return RigidFrames(robot, params, **t)
+    p = {**({"params": params} if params is not None else {}), **t}
+    return make_calibrator(method, robot, diffeo_options={**diffeo_options, **t}, parametric_options=p or None)
+
+
+def supports_pose(cal) -> bool:
+    """Whether a calibrator can fit full poses ``(x, y, z, qw, qx, qy, qz)``: its ``supports_pose`` (class
+    attribute or property; such estimators take ``task="pose"``)."""
+    return bool(getattr(cal, "supports_pose", False))
+
+
+def is_pose_model(cal) -> bool:
+    """Whether a fitted model was calibrated on full poses (its ``task``), so predicts ``(M, 7)`` poses."""
+    return getattr(_chosen(cal), "task", "position") == "pose"
+
+
+def _require_pose_support(cal, meas, method: str):
+    if meas.y is not None and meas.pose and not supports_pose(cal):
+        cols = ",".join(meas.columns[c] for c in ("qw", "qx", "qy", "qz"))
+        raise ValueError(f"full-pose calibration needs a method that supports orientations: {meas.path} has "
+                         f"orientation columns {cols}, but method {method!r} fits positions only. Pass "
+                         f"--ignore-orientation to calibrate on the positions alone")
+
+
+def _chosen(cal):
+    """The fitted pipeline (``auto`` fits one of several and keeps it as ``chosen_``)."""
+    return getattr(cal, "chosen_", None) or cal
+
+
+def _frame_stage(cal):
+    """The stage that identified a sensor-from-base motion (``base`` parameters of a spatial robot), or None."""
+    cal = _chosen(cal)
+    stage = getattr(cal, "parametric_", cal)
+    selected = getattr(stage, "selected", None)
+    if getattr(cal.robot, "dim", None) != 3 or not selected or not any(s.startswith("base.") for s in selected):
+        return None
+    return stage
+
+
+def _sensor_frame(cal, frame: str, option: str = "--frame"):
+    """``S`` (4x4) when ``frame`` is base and the model has a sensor stage; None for the sensor frame."""
+    if frame == "sensor":
+        return None
+    if _frame_stage(cal) is None:
+        raise ValueError(f"{option} base needs a model with a rigid sensor-to-base stage (method rigid, or parametric "
+                         f"and its hybrids with the base parameters); this {cal.method} model predicts in the frame "
+                         f"of its training data only")
+    return np.asarray(cal.sensor_from_base_, dtype=float)
+
+
+def _quat_mul(a, b):
+    """Hamilton products of quaternion rows ``(w, x, y, z)``."""
+    w1, x1, y1, z1 = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
+    w2, x2, y2, z2 = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
+    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
+
+
+def _matrix_quat(R):
+    from scipy.spatial.transform import Rotation
+
+    xyzw = Rotation.from_matrix(R).as_quat()
+    return np.concatenate([xyzw[..., 3:], xyzw[..., :3]], axis=-1)
+
+
+def to_base_frame(y: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Sensor-frame positions ``(M, 3)`` or poses ``(M, 7)`` in the robot's base frame: ``S^-1 y``."""
+    R, t = S[:3, :3], S[:3, 3]
+    out = np.array(y, dtype=float)
+    out[:, :3] = (y[:, :3] - t) @ R
+    if y.shape[1] == 7:
+        inv = _matrix_quat(R.T)
+        out[:, 3:] = _quat_mul(np.broadcast_to(inv, (len(y), 4)), y[:, 3:])
+    return out
+
+
+def to_sensor_frame(y: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Base-frame positions or poses in the sensor frame: ``S y``."""
+    return to_base_frame(y, np.linalg.inv(S))
+
+
+def rotation_errors_deg(q_pred: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    """Angles (degrees) of the rotations between unit quaternions, row by row (``q`` and ``-q`` are equal):
+    ``2 atan2(|v|, |w|)`` of ``conj(q_true) q_pred``, accurate for small angles too (unlike ``arccos``)."""
+    conj = np.asarray(q_true, dtype=float) * np.array([1.0, -1.0, -1.0, -1.0])
+    d = _quat_mul(conj, np.asarray(q_pred, dtype=float))
+    return np.degrees(2.0 * np.arctan2(np.linalg.norm(d[:, 1:], axis=1), np.abs(d[:, 0])))
+
+
+def _report_frames(cal):
+    """The rigid stage's result: where the robot's base is in the sensor frame, and the measured point."""
+    stage = _frame_stage(cal)
+    if stage is None:
+        return
+    from scipy.spatial.transform import Rotation
+
+    S = np.asarray(cal.sensor_from_base_, dtype=float)
+    rv = Rotation.from_matrix(S[:3, :3]).as_rotvec()
+    ang = np.degrees(np.linalg.norm(rv))
+    axis = rv / np.linalg.norm(rv) if np.linalg.norm(rv) > 0 else np.array([0.0, 0.0, 1.0])
+    xyz = ", ".join(f"{v:.5f}" for v in S[:3, 3])
+    console.print(f"  sensor frame: robot base origin at ({xyz}) m, rotated {ang:.3f} deg about "
+                  f"({', '.join(f'{v:.3f}' for v in axis)}) (sensor-from-base rotation)", highlight=False)
+    if any(s.startswith("tool.") for s in stage.selected):
+        tip = getattr(cal.robot, "tip_link", None) or "the last link"
+        tool = ", ".join(f"{v:.5f}" for v in np.asarray(stage.robot_.tool, dtype=float))
+        console.print(f"  measured point (marker) in {tip}: ({tool}) m", highlight=False)
+
+
+def _report_parameters(cal, limit: int = 12):
+    """The parametric stage's identified values (other than the rigid frames, reported on their own)."""
+    cal = _chosen(cal)
+    stage = getattr(cal, "parametric_", cal)
+    values, std = getattr(stage, "params_", None), getattr(stage, "std_", None)
+    if not values:
+        return
+    labels = [k for k in values if not (k.startswith("base.") or k.startswith("tool."))]
+    if not labels:
+        return
+    info = getattr(stage, "report_", {}).get("identifiability", {})
+    fixed = info.get("non_estimable") or []
+    if len(labels) > limit:
+        console.print(f"  identified {len(labels)} parameters besides the frames (values and deviations in the "
+                      f"model file's report)", highlight=False)
+    else:
+        shown = ", ".join(f"{k} {values[k]:.6g}" + (f" +- {std[k]:.2g}" if std and np.isfinite(std.get(k, np.inf))
+                                                    else "") for k in labels)
+        console.print(f"  identified: {shown}", highlight=False)
+    if fixed:
+        n_comb = len(info.get("unidentifiable") or [])
+        console.print(f"  not separately identifiable from these measurements (they trade off against each other in "
+                      f"{n_comb} combination(s), named in the model file's report): {len(fixed)} parameter(s), e.g. "
+                      f"{', '.join(fixed[:4])}", highlight=False)
+
+
+def _warn_outliers(cal, meas):
+    cal = _chosen(cal)
+    stage = getattr(cal, "parametric_", cal)
+    rep = (getattr(stage, "report_", None) or {}).get("outliers") if hasattr(stage, "report_") else None
+    if not rep or not rep.get("outliers"):
+        return
+    # Below a micrometre a residual is rounding, not a bad measurement (exact synthetic data)
+    loo = rep.get("loo_error") or []
+    bad = [i for i in rep["outliers"] if i >= len(loo) or loo[i] is None or loo[i] > OUTLIER_FLOOR]
+    if not bad:
+        return
+    lines = ", ".join(str(int(meas.lines[i])) for i in bad)
+    err_console.print(f"[yellow]warning:[/] {len(bad)} measurement(s) look suspicious (leave-one-out "
+                      f"residual above {1e3 * rep['threshold']:.3g} mm): line(s) {lines} of {meas.path}; see "
+                      f"`diffeocal check`", highlight=False)
+
+
+def _report_robust(stage, meas):
+    """What a robust data term did: which measurements it down-weighted (file lines)."""
+    robust = getattr(stage, "robust_", None)
+    if robust is None or robust.loss == "squared" or not len(robust.outliers):
+        return
+    lines = ", ".join(str(int(meas.lines[i])) for i in robust.outliers)
+    err_console.print(f"[yellow]note:[/] the {robust.loss} loss down-weighted {len(robust.outliers)} measurement(s) "
+                      f"that look like outliers: line(s) {lines} of {meas.path}", highlight=False)
 
 
 def _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto) -> dict:
@@ -135,14 +420,20 @@ def _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, ma
 @app.command()
 @_friendly_errors
 def calibrate(
-    robot: str = typer.Option(..., help="Built-in name (planar-rr, planar:1.0,0.5, ur5e), URDF (arm.urdf or arm.urdf#tip) or "
-                                        "DH table file (.toml/.yaml/.json)."),
-    data: Path = typer.Option(..., help="Training CSV: q1..qn, x,y[,z]."),
+    robot: str = typer.Option(..., help=ROBOT_HELP),
+    data: Path = typer.Option(..., help="Training " + DATA_HELP),
     out: Path = typer.Option(..., help="Model file to write (.dcal)."),
-    method: str = typer.Option("auto", help="auto (parametric+diffeo where the robot's parameters are known, "
-                               "else diffeo) | " + METHOD_HELP),
+    method: str = typer.Option("auto", help="auto (diffeo or parametric+diffeo, chosen on the training data) | "
+                               + METHOD_HELP),
+    params: Optional[str] = typer.Option(None, help=PARAMS_HELP),
+    columns: Optional[str] = _columns_option(),
     degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
-    units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
+    units: Units = typer.Option(Units.m, help="Length unit of the CSV positions (prismatic joints are metres)."),
+    ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
+    orientation_scale: Optional[float] = typer.Option(None, help="Full poses: metres per radian, the weight of "
+                                                      "orientation errors against position errors (default: the "
+                                                      "method's, 0.1 m/rad: 1 deg counts like 1.7 mm)."),
+    exclude: Optional[str] = _exclude_option(),
     auto: Optional[bool] = typer.Option(None, "--auto/--no-auto", help="Choose kernel widths, gamma and sigma "
                                         "by leave-one-out (default, unless any of them is given)."),
     joint_width: Optional[str] = typer.Option(None, help="Joint kernel concentration b, one value or one per joint "
@@ -154,40 +445,73 @@ def calibrate(
     integrator: Integrator = typer.Option(Integrator.rk2, help="Integrator of both flows."),
     steps: int = typer.Option(5, help="Integrator steps T."),
     max_iter: int = typer.Option(20, help="Newton step limit."),
+    loss: Optional[Loss] = typer.Option(None, help="Data term of the diffeomorphic fit: squared, huber, cauchy, or "
+                                        "auto (squared unless leave-one-out flags outliers, then cauchy; the "
+                                        "default with --auto, squared otherwise)."),
+    noise: Optional[float] = typer.Option(None, help="Known sensor noise per coordinate (m): the scale of the "
+                                          "robust loss and of the outlier flags (default: estimated)."),
 ):
     """Fit a calibrated model (default: k1 = psi o k0 o chi) to measurements and save it."""
-    from diffeocal.compare import make_calibrator, resolve_method
-    from diffeocal.io.data import read_measurements
+    from diffeocal.compare import resolve_method
     from diffeocal.robots import load_robot
 
     k0 = load_robot(robot)
-    meas = read_measurements(data, k0.n_joints, k0.dim, revolute=k0.revolute, degrees=degrees, units=units.value,
-                             min_rows=max(3, k0.n_joints + 1), reach=k0.reach, check_duplicates=True)
-    method = resolve_method(method, k0)
-    console.print(f"calibrating {robot} ({k0.n_joints} joints) on {meas.q.shape[0]} measurements from {data} "
-                  f"with method {method}", highlight=False)
-    t0 = time.perf_counter()
+    method = method if method == "rigid" else resolve_method(method, k0)
+    sel = _params(params, method)
+    meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
+                 min_rows=max(3, k0.n_joints + 1), check_duplicates=True, exclude=exclude)
     opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto)
+    if noise is not None and not noise > 0:
+        raise ValueError(f"--noise must be positive (metres), got {noise}")
+    opts.update({k: v for k, v in (("loss", loss.value if loss else None), ("noise", noise)) if v is not None})
+    if orientation_scale is not None and not orientation_scale > 0:
+        raise ValueError(f"--orientation-scale must be positive (metres per radian), got {orientation_scale}")
+    t0 = time.perf_counter()
+    cal = _make(method, k0, sel, {**opts, "callback": _progress(t0)})
+    _require_pose_support(cal, meas, method)
+    if meas.pose:
+        task = {"task": "pose", **({"orientation_scale": orientation_scale} if orientation_scale is not None else {})}
+        cal = _make(method, k0, sel, {**opts, "callback": _progress(t0)}, task)
+    elif orientation_scale is not None:
+        raise ValueError("--orientation-scale weighs orientation errors; it needs full-pose data "
+                         "(columns qw,qx,qy,qz)")
+    what = "poses" if meas.pose else "measurements"
+    console.print(f"calibrating {robot} ({k0.n_joints} joints) on {meas.q.shape[0]} {what} from {data} "
+                  f"with method {method}", highlight=False)
     if opts["auto"] and "diffeo" in method:
         console.print("  choosing kernel widths, gamma and sigma by leave-one-out ...", highlight=False)
-    cal = make_calibrator(method, k0, diffeo_options={**opts, "callback": _progress(t0)})
-    cal.fit(meas.q, meas.y)
-    stage = getattr(cal, "second_", cal)
-    sel = getattr(stage, "selection_", None)
-    if sel is not None:
-        jw = ", ".join(f"{v:.4g}" for v in sel.joint_width)
-        console.print(f"  chosen: joint widths [{jw}], task width {sel.task_width:.4g} m^2, gamma {sel.gamma:.4g}, "
-                      f"sigma {sel.sigma:.3g} m; leave-one-out rms {sel.loo_rms:.3e} m; noise estimate "
+    cal.fit(meas.q, meas.y)  # full poses: y is (N, 7) and every stage was built with task="pose"
+    choice = getattr(cal, "choice_", None)
+    if choice:
+        console.print(f"  auto: fitted {choice.get('method')}; {choice.get('reason', '')}", highlight=False)
+    stage = getattr(_chosen(cal), "second_", _chosen(cal))
+    chosen = getattr(stage, "selection_", None)
+    if chosen is not None:
+        jw = ", ".join(f"{v:.4g}" for v in chosen.joint_width)
+        console.print(f"  chosen: joint widths [{jw}], task width {chosen.task_width:.4g} m^2, "
+                      f"gamma {chosen.gamma:.4g}, "
+                      f"sigma {chosen.sigma:.3g} m; leave-one-out rms {chosen.loo_rms:.3e} m; noise estimate "
                       f"{stage.noise_:.3e} m per coordinate", highlight=False)
     rep = getattr(stage, "report_", None)
-    if rep is not None:
+    if rep is not None and hasattr(rep, "converged"):
         colour = "green" if rep.converged else "yellow"
         console.print(f"[{colour}]{rep.message}[/]", highlight=False)
         if not rep.converged:
             err_console.print("[yellow]warning:[/] the solver did not converge; the saved model is its best iterate")
-    train = np.linalg.norm(cal.predict(meas.q) - meas.y, axis=1)
+    elif isinstance(rep, dict) and rep.get("message"):
+        console.print(f"  {rep['message']}", highlight=False)
+    _report_frames(cal)
+    _report_parameters(cal)
+    pred = cal.predict(meas.q)
+    train = np.linalg.norm(pred[:, :k0.dim] - meas.y[:, :k0.dim], axis=1)
     console.print(f"training error: rms {np.sqrt(np.mean(train**2)):.3e} m, max {train.max():.3e} m; "
                   f"fit {time.perf_counter() - t0:.1f} s", highlight=False)
+    if meas.pose and pred.shape[1] == 7:
+        ang = rotation_errors_deg(pred[:, 3:], meas.y[:, 3:])
+        console.print(f"training orientation error: rms {np.sqrt(np.mean(ang**2)):.3e} deg, max {ang.max():.3e} deg",
+                      highlight=False)
+    _warn_outliers(cal, meas)
+    _report_robust(stage, meas)
     cal.save(out)
     console.print(f"wrote {out}", highlight=False)
 
@@ -199,21 +523,26 @@ def compare(
     data: Path = typer.Option(..., help="Training CSV: q1..qn, x,y[,z]."),
     test: Path = typer.Option(..., help="Test CSV, same columns; never used for fitting."),
     out: Path = typer.Option(Path("compare"), help="Folder for compare.json and compare.png."),
-    methods: str = typer.Option("", help="Comma-separated subset of: nominal, " + METHOD_HELP.replace(" |", ",")
-                                + " (default: all)."),
+    methods: str = typer.Option("", help="Comma-separated subset of: nominal, " + METHOD_HELP.replace("rigid | ", "")
+                                .replace(" |", ",") + " (default: all)."),
+    columns: Optional[str] = _columns_option(),
     degrees: bool = typer.Option(False, help="Joint angles in the CSVs are in degrees."),
     units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
+    ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
 ):
     """Fit every method on the same training data and score all on the same test data."""
     from diffeocal.compare import METHOD_NAMES, compare_methods, format_table, plot_compare
-    from diffeocal.io.data import read_measurements
     from diffeocal.robots import load_robot
     from diffeocal.stats import machine
 
     k0 = load_robot(robot)
-    kw = dict(revolute=k0.revolute, degrees=degrees, units=units.value, reach=k0.reach)
-    tr = read_measurements(data, k0.n_joints, k0.dim, min_rows=max(3, k0.n_joints + 1), check_duplicates=True, **kw)
-    te = read_measurements(test, k0.n_joints, k0.dim, **kw)
+    kw = dict(columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation)
+    tr = _read(data, k0, min_rows=max(3, k0.n_joints + 1), check_duplicates=True, **kw)
+    te = _read(test, k0, quiet=True, **kw)
+    for m in (tr, te):
+        if m.pose:
+            raise ValueError(f"compare scores positions only: {m.path} has orientation columns; pass "
+                             f"--ignore-orientation")
     names = [m.strip() for m in methods.split(",") if m.strip()] or list(METHOD_NAMES)
     res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, diffeo_options={"auto": True},
                           progress=lambda msg: console.print(f"  {msg}", highlight=False))
@@ -226,6 +555,86 @@ def compare(
                   highlight=False)
 
 
+@app.command()
+@_friendly_errors
+def check(
+    robot: str = typer.Option(..., help=ROBOT_HELP),
+    data: Path = typer.Option(..., help=DATA_HELP + " Positions are checked."),
+    params: Optional[str] = typer.Option(None, help="Parameters of the least-squares fit the check uses (default: "
+                                         "base,tool, the rigid frames, for spatial robots; the parametric default "
+                                         "for planar ones). " + PARAMS_HELP.split(", comma-separated ")[1]),
+    columns: Optional[str] = _columns_option(),
+    degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
+    units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
+    alpha: float = typer.Option(1e-3, help="False-alarm probability for the whole file (Bonferroni over the rows)."),
+    exclude: Optional[str] = _exclude_option(),
+    repeat_tol: float = typer.Option(1e-3, help="Postures closer than this in every joint (rad or m) are repeats."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the findings as JSON."),
+):
+    """List suspicious measurements (row numbers) before calibrating.
+
+    Flags leave-one-out residuals of a rigid (or parametric) least-squares fit that Gaussian noise does not
+    explain, and repeated postures whose positions disagree (a stale joint reading, a swapped marker)."""
+    from diffeocal.calibrators.outliers import check_measurements
+    from diffeocal.calibrators.parametric import parameterization
+    from diffeocal.robots import load_robot
+
+    if not (0 < alpha < 1):
+        raise ValueError(f"--alpha must be in (0, 1), got {alpha}")
+    k0 = load_robot(robot)
+    if params is not None:
+        sel = [p.strip() for p in params.split(",") if p.strip()]
+    elif getattr(k0, "dim", None) == 3 and hasattr(k0, "transform"):
+        sel = ["base", "tool"]
+    else:
+        sel = list(parameterization(k0).default)
+    meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=True,
+                 min_rows=max(3, k0.n_joints + 1), exclude=exclude)
+    n = meas.q.shape[0]
+    console.print(f"checking {n} measurements of {data} on {robot} ({k0.n_joints} joints): least-squares fit of "
+                  f"{', '.join(sel)}", highlight=False)
+    rep = check_measurements(k0, meas.q, meas.y, params=sel, alpha=alpha, q_tol=repeat_tol)
+    loo = [np.inf if v is None else float(v) for v in rep["loo_error"]]
+    thr = rep["threshold"]
+    mm = lambda v: "inf" if not np.isfinite(v) else f"{1e3 * v:.2f}"  # noqa: E731
+    if thr is not None:
+        console.print(f"  leave-one-out threshold {1e3 * thr:.2f} mm (robust noise scale {1e3 * rep['scale']:.2f} mm "
+                      f"per coordinate, alpha {alpha:g}); median leave-one-out error "
+                      f"{mm(float(np.median(loo)))} mm", highlight=False)
+    reasons: dict[int, list[str]] = {i: [] for i in rep["suspects"]}
+    for i in rep["outliers"]:
+        reasons.setdefault(i, []).append(f"leave-one-out residual {mm(loo[i])} mm > {mm(thr)} mm")
+    for pair in rep["repeats"]:
+        a, b = pair["rows"]
+        for i, j in ((a, b), (b, a)):
+            if i in reasons:
+                reasons[i].append(f"same posture as line {int(meas.lines[j])} (max |dq| {pair['dq']:.1e}) but "
+                                  f"{1e3 * pair['dy']:.1f} mm apart")
+    found = [{"line": int(meas.lines[i]), "row": int(meas.rows[i]), "index": int(i),
+              "loo_error": loo[i] if np.isfinite(loo[i]) else None,
+              "reasons": reasons[i]} for i in sorted(reasons)]
+    if found:
+        t = Table(title=f"{len(found)} suspicious measurement(s) of {n}")
+        for c, j in (("line", "right"), ("row", "right"), (escape("LOO error [mm]"), "right"), ("why", "left")):
+            t.add_column(c, justify=j)
+        for f in found:
+            t.add_row(str(f["line"]), str(f["row"]), mm(loo[f["index"]]), "; ".join(f["reasons"]))
+        console.print(t)
+        console.print("  line: the file's line number (the header is line 1); row: 0-based data row. Check these "
+                      "measurements, then fix them or leave them out (calibrate --exclude "
+                      f"{','.join(str(f['line']) for f in found)}).", highlight=False)
+    else:
+        console.print(f"[green]no suspicious measurement[/] among {n}", highlight=False)
+    if json_out:
+        json_out.write_text(json.dumps({
+            "data": str(data), "robot": robot, "n": n, "params": sel, "alpha": alpha, "unit": "m",
+            "threshold": thr, "scale": rep["scale"], "suspects": found,
+            "repeats": [{"lines": [int(meas.lines[k]) for k in p["rows"]],
+                         "rows": [int(meas.rows[k]) for k in p["rows"]],
+                         "dq": p["dq"], "dy": p["dy"]} for p in rep["repeats"]],
+            "loo_error": rep["loo_error"], "lines": [int(v) for v in meas.lines]}, indent=2))
+
+
 def _load(model: Path):
     from diffeocal.calibrators import load_model
 
@@ -235,81 +644,243 @@ def _load(model: Path):
 @app.command()
 @_friendly_errors
 def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
-            joints: Path = typer.Option(..., help="CSV with columns q1..qn (position columns are ignored)."),
-            out: Path = typer.Option(..., help="CSV to write: x,y[,z] (and Jacobian columns)."),
+            joints: Path = typer.Option(..., help="CSV with columns q1..qn (other columns are ignored)."),
+            out: Path = typer.Option(..., help="CSV to write: x,y[,z] (poses: x,y,z,qw,qx,qy,qz; and Jacobian "
+                                     "columns)."),
             jacobian: bool = typer.Option(False, help="Also write Dk1 entries as columns d<x>_d<qj>."),
+            frame: Frame = typer.Option(Frame.sensor, help="Frame of the output: sensor (the measurements', the "
+                                        "default) or base (the robot's; needs a model with a rigid sensor stage)."),
+            columns: Optional[str] = _columns_option(),
             degrees: bool = typer.Option(False, help="Joint angles are in degrees (also the Jacobian's denominator)."),
             units: Units = typer.Option(Units.m, help="Length unit of the output positions.")):
     """Calibrated forward kinematics k1(q) (and its Jacobian) for every row of a CSV."""
-    from diffeocal.io.data import LENGTH_UNITS, POSITION_COLUMNS, joint_columns, read_measurements, write_csv
+    from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns, write_csv
 
     cal = _load(model)
     r = cal.robot
-    meas = read_measurements(joints, r.n_joints, r.dim, revolute=r.revolute, degrees=degrees, positions="ignore")
+    meas = _read(joints, r, columns=columns, degrees=degrees, positions="ignore", reach=None)
+    S = _sensor_frame(cal, frame.value)
+    y = cal.predict(meas.q)
+    if S is not None:
+        y = to_base_frame(y, S)
     scale = 1.0 / LENGTH_UNITS[units.value]
-    y = cal.predict(meas.q) * scale
-    pcols = POSITION_COLUMNS[r.dim]
+    pcols = measurement_columns(y.shape[1])
+    y = np.array(y, dtype=float)
+    y[:, :r.dim] *= scale
     cols = {c: y[:, i] for i, c in enumerate(pcols)}
     if jacobian:
-        J = cal.jacobian(meas.q) * scale
+        # Rows: the position's derivatives and, for full poses, the angular velocity (wx, wy, wz, rad per
+        # joint unit) of the "hybrid" Jacobian.
+        J = np.array(cal.jacobian(meas.q), dtype=float)
+        rows = {2: ("x", "y"), 3: ("x", "y", "z"), 6: ("x", "y", "z", "wx", "wy", "wz")}.get(J.shape[1])
+        if rows is None:
+            raise NotImplementedError(f"a Jacobian with {J.shape[1]} rows has no CSV columns")
+        if S is not None:
+            for k in range(0, J.shape[1], 3):  # both blocks rotate: R^T J
+                J[:, k:k + 3] = np.einsum("ba,kbn->kan", S[:3, :3], J[:, k:k + 3])
+        J[:, :r.dim] *= scale
         rev = np.asarray(r.revolute)
         J[:, :, rev] *= np.pi / 180 if degrees else 1.0
-        for a, c in enumerate(pcols):
+        for a, c in enumerate(rows):
             for j, qc in enumerate(joint_columns(r.n_joints)):
                 cols[f"d{c}_d{qc}"] = J[:, a, j]
     write_csv(out, cols)
-    console.print(f"wrote {len(y)} rows to {out}", highlight=False)
+    console.print(f"wrote {len(y)} rows to {out} ({frame.value} frame, {units.value})", highlight=False)
 
 
 @app.command()
 @_friendly_errors
 def evaluate(model: Path = typer.Option(..., help="Model file (.dcal)."),
-             data: Path = typer.Option(..., help="Test CSV: q1..qn, x,y[,z]."),
+             data: Path = typer.Option(..., help="Test " + DATA_HELP),
+             columns: Optional[str] = _columns_option(),
              degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
              units: Units = typer.Option(Units.m, help="Length unit of the CSV positions and of the table."),
+             ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
+             exclude: Optional[str] = _exclude_option(),
              json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the statistics as JSON.")):
     """Error statistics of the nominal and the calibrated model on measurements."""
     import jax
 
-    from diffeocal.io.data import LENGTH_UNITS, read_measurements
+    from diffeocal.io.data import LENGTH_UNITS
     from diffeocal.stats import error_norms, summary
 
     cal = _load(model)
     r = cal.robot
-    meas = read_measurements(data, r.n_joints, r.dim, revolute=r.revolute, degrees=degrees, units=units.value,
-                             reach=r.reach)
+    meas = _read(data, r, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
+                 exclude=exclude)
+    if meas.pose and not is_pose_model(cal):
+        raise ValueError(f"full-pose evaluation needs a model calibrated on full poses: {data} has orientation "
+                         f"columns, but this {cal.method} model predicts positions only. Pass --ignore-orientation "
+                         f"to evaluate the positions")
+    m = r.dim
     nominal = np.asarray(jax.vmap(r.fk)(meas.q))
-    rows = {"nominal": summary(error_norms(nominal, meas.y)),
-            f"calibrated ({cal.method})": summary(error_norms(cal.predict(meas.q), meas.y))}
-    console.print(_stats_table(f"Error on {meas.q.shape[0]} measurements of {data}", rows,
+    label = "nominal"
+    if _frame_stage(cal) is not None:
+        # The nominal model knows no sensor frame: put it in the one the model identified, so the row
+        # shows what the rest of the calibration adds.
+        nominal = to_sensor_frame(nominal, np.asarray(cal.sensor_from_base_, dtype=float))
+        label = "nominal (in the identified sensor frame)"
+    pred = cal.predict(meas.q)
+    rows = {label: summary(error_norms(nominal, meas.y[:, :m])),
+            f"calibrated ({cal.method})": summary(error_norms(pred[:, :m], meas.y[:, :m]))}
+    console.print(_stats_table(f"Position error on {meas.q.shape[0]} measurements of {data}", rows,
                                LENGTH_UNITS[units.value], units.value))
+    result = {"data": str(data), "n": int(meas.q.shape[0]), "unit": "m", "methods": rows}
+    if meas.pose:
+        T = np.asarray(jax.vmap(r.transform)(meas.q))
+        nom_q = _matrix_quat(T[:, :3, :3])
+        if _frame_stage(cal) is not None:
+            nom_q = _quat_mul(np.broadcast_to(_matrix_quat(np.asarray(cal.sensor_from_base_)[:3, :3]), nom_q.shape),
+                              nom_q)
+        orows = {label: summary(rotation_errors_deg(nom_q, meas.y[:, 3:])),
+                 f"calibrated ({cal.method})": summary(rotation_errors_deg(pred[:, 3:], meas.y[:, 3:]))}
+        console.print(_stats_table(f"Orientation error on {meas.q.shape[0]} poses", orows, 1.0, "deg"))
+        result["orientation_deg"] = orows
     if json_out:
-        json_out.write_text(json.dumps({"data": str(data), "n": int(meas.q.shape[0]), "unit": "m", "methods": rows},
-                                       indent=2))
+        json_out.write_text(json.dumps(result, indent=2))
+
+
+def _joint_limits(robot) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower, upper)`` per joint, infinite where the model has none."""
+    n = robot.n_joints
+    lo, hi = getattr(robot, "lower", None), getattr(robot, "upper", None)
+    return (np.full(n, -np.inf) if lo is None else np.asarray(lo, dtype=float),
+            np.full(n, np.inf) if hi is None else np.asarray(hi, dtype=float))
+
+
+def _ik_within_limits(cal, y: np.ndarray, q_free: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Damped least squares on the calibrated model with every step clipped to the joint limits, and the
+    joints held at a limit that the residual pushes against taken out of the step (an active set), so the
+    others do the work instead of the iteration stalling. Two starts per target; the smaller residual wins."""
+    from diffeocal.calibrators.ik import dls_ik, nominal_ik
+
+    def f(q):
+        return np.asarray(cal.predict(q), dtype=float)
+
+    def df(q):
+        J = np.array(cal.jacobian(q), dtype=float)
+        g = np.einsum("kmn,km->kn", J, y - f(q))  # the Gauss-Newton descent direction's sign per joint
+        held = ((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0))
+        return J * ~held[:, None, :]
+
+    S = np.asarray(cal.sensor_from_base_, dtype=float) if y.shape[1] == 3 else None
+    starts = [np.clip(q_free, lo, hi), nominal_ik(cal.robot, y, frame=S).q]
+    best, best_err = None, None
+    for q0 in starts:
+        res = dls_ik(f, df, y, np.clip(q0, lo, hi), lower=lo, upper=hi)
+        if best is None:
+            best, best_err = res.q.copy(), res.error.copy()
+        else:
+            better = res.error < best_err
+            best[better], best_err[better] = res.q[better], res.error[better]
+    return best
+
+
+def _ik_start(cal, y: np.ndarray, elbow: Optional[int]):
+    """Options for ``cal.ik``: an elbow branch where the model's IK takes one, else a start on the branch
+    from the nominal model's analytic IK (2-link planar arms); spatial arms start from the nominal DLS."""
+    if elbow is None and not hasattr(cal.robot, "ik"):
+        return {}
+    stage = getattr(cal, "second_", cal)
+    if "elbow" in inspect.signature(stage.ik).parameters:
+        return {"elbow": 1 if elbow is None else elbow}
+    if hasattr(cal.robot, "ik"):
+        q0, _ = cal.robot.ik(y, elbow=1 if elbow is None else elbow)
+        return {"q0": np.asarray(q0, dtype=float)}
+    raise ValueError(f"--elbow picks a branch of a 2-link planar arm's analytic IK; {type(cal.robot).__name__} has "
+                     f"none (spatial arms start from the nominal model's damped least-squares solution)")
 
 
 @app.command()
 @_friendly_errors
 def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
-       targets: Path = typer.Option(..., help="CSV with columns x,y (planar arms)."),
+       targets: Path = typer.Option(..., help="CSV with columns x,y (planar arms), x,y,z (spatial arms) or "
+                                    "x,y,z,qw,qx,qy,qz (full poses, for a model calibrated on poses); joint columns "
+                                    "are ignored; see --columns."),
        out: Path = typer.Option(..., help="CSV to write: q1..qn."),
-       elbow: int = typer.Option(1, help="Elbow branch: +1 or -1 (sign of q2)."),
+       elbow: Optional[int] = typer.Option(None, help="Elbow branch of a 2-link planar arm: +1 (default) or -1 "
+                                           "(sign of q2)."),
+       frame: Frame = typer.Option(Frame.sensor, help="Frame of the targets: sensor (the measurements', the "
+                                   "default) or base (the robot's; needs a model with a rigid sensor stage)."),
+       tol: float = typer.Option(1e-6, help="A target counts as reached when |k1(q) - target| <= tol (metres)."),
+       angle_tol: float = typer.Option(1e-4, help="Full poses: and when the orientation is within this (degrees)."),
+       columns: Optional[str] = _columns_option(),
+       ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help="Solve for the positions only, "
+                                               "even where the targets "
+                                               "have orientation columns."),
        degrees: bool = typer.Option(False, help="Write joint angles in degrees."),
        units: Units = typer.Option(Units.m, help="Length unit of the targets.")):
-    """Calibrated inverse kinematics: joint targets that put the real arm where you mean."""
-    from diffeocal.io.data import read_targets, write_csv, joint_columns
+    """Calibrated inverse kinematics: joint targets that put the real arm where you mean.
 
-    if elbow not in (1, -1):
+    Damped least squares on the calibrated model, started from the nominal model's solution; reports which
+    targets it reached (and which it did not, by line)."""
+    from diffeocal.io.data import joint_columns, read_measurements, write_csv
+
+    if elbow not in (None, 1, -1):
         raise ValueError(f"--elbow must be +1 or -1, got {elbow}")
+    if not (tol > 0 and angle_tol > 0):
+        raise ValueError(f"--tol and --angle-tol must be positive, got {tol} and {angle_tol}")
     cal = _load(model)
-    y = read_targets(targets, cal.robot.dim, units=units.value, reach=cal.robot.reach)
-    q, ok = cal.ik(y, elbow=elbow)
+    r = cal.robot
+    tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
+                           columns=columns, orientation="ignore" if ignore_orientation else "auto")
+    y, pose = tg.y, tg.pose
+    if pose and not is_pose_model(cal):
+        raise ValueError(f"full-pose IK needs a model calibrated on full poses: {targets} has orientation columns, "
+                         f"but this {cal.method} model predicts positions only; pass --ignore-orientation to solve "
+                         f"for the positions")
+    if is_pose_model(cal) and not pose:
+        raise ValueError(f"this {cal.method} model was calibrated on full poses: its IK needs targets with "
+                         f"orientation columns qw,qx,qy,qz, which {targets} lacks")
+    S = _sensor_frame(cal, frame.value)
+    if S is not None:
+        y = to_sensor_frame(y, S)
+    opts = _ik_start(cal, y, elbow)
+    q, _ = cal.ik(y, **opts)
+    q = np.array(q, dtype=float)
+    lo, hi = _joint_limits(r)
+    outside = np.any((q < lo) | (q > hi), axis=1)
+    if outside.any() and not pose and "elbow" not in opts:
+        # Solutions beyond a joint limit: solve those again within the limits, from the free solution pushed
+        # inside the limits and from the nominal model's own solution, and keep the better one. The whole
+        # batch, as compiled models recompile for every new batch size (far dearer than the extra rows).
+        q[outside] = _ik_within_limits(cal, y, q, lo, hi)[outside]
+    m = r.dim
+
+    def errors(q):
+        pred = cal.predict(q)
+        e = np.linalg.norm(pred[:, :m] - y[:, :m], axis=1)
+        a = rotation_errors_deg(pred[:, 3:], y[:, 3:]) if pose else np.zeros(len(q))
+        return e, a
+
+    err, ang = errors(q)
+    # Revolute joints without finite limits may wander past a full turn: write them in [-pi, pi) where the
+    # model agrees (every model here is periodic in such joints; the check keeps any that is not).
+    wrap = np.asarray(r.revolute, dtype=bool) & ~(np.isfinite(lo) & np.isfinite(hi))
+    if wrap.any():
+        qw = q.copy()
+        qw[:, wrap] = np.mod(q[:, wrap] + np.pi, 2 * np.pi) - np.pi
+        ew, aw = errors(qw)
+        same = (ew <= np.maximum(err, tol)) & (aw <= np.maximum(ang, angle_tol))
+        q[same], err[same], ang[same] = qw[same], ew[same], aw[same]
+    inside = np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=1)
+    reached = (err <= tol) & (ang <= angle_tol) & inside
+    qo = q.copy()
     if degrees:
-        q = np.rad2deg(q)
-    write_csv(out, {c: q[:, i] for i, c in enumerate(joint_columns(q.shape[1]))})
-    if not ok.all():
-        err_console.print(f"[yellow]warning:[/] {int((~ok).sum())} target(s) are outside the reachable workspace; "
-                          f"their rows hold the nearest stretched or folded configuration")
+        rev = np.asarray(r.revolute, dtype=bool)
+        qo[:, rev] = np.rad2deg(q[:, rev])
+    write_csv(out, {c: qo[:, i] for i, c in enumerate(joint_columns(q.shape[1]))})
+    crit = f"|k1(q) - target| <= {tol:g} m" + (f" and within {angle_tol:g} deg" if pose else "")
+    worst = f"largest residual {err.max():.3e} m" + (f", {ang.max():.3e} deg" if pose else "")
+    console.print(f"reached {int(reached.sum())} of {len(q)} targets ({crit}; {worst})", highlight=False)
+    if not reached.all():
+        bad = np.flatnonzero(~reached)
+        shown = ", ".join(f"line {int(tg.lines[i])} ({err[i]:.3g} m" + (f", {ang[i]:.3g} deg" if pose else "")
+                          + ("" if inside[i] else ", beyond a joint limit") + ")" for i in bad[:10])
+        more = f" and {bad.size - 10} more" if bad.size > 10 else ""
+        err_console.print(f"[yellow]warning:[/] {bad.size} target(s) not reached: {shown}{more}; out of reach or "
+                          f"beyond the joint limits? Their rows hold the closest configuration found",
+                          highlight=False)
     console.print(f"wrote {len(q)} rows to {out}", highlight=False)
 
 

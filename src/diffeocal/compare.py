@@ -22,6 +22,9 @@ from diffeocal.calibrators import (Calibrator, DiffeoCalibrator, DiffeoLinearCal
 
 METHOD_NAMES = ("nominal", "parametric", "gp", "parametric+gp", "diffeo-linear", "parametric+diffeo-linear", "diffeo",
                 "parametric+diffeo")
+# ``auto`` (the default of ``diffeocal calibrate``) is accepted by compare_methods but not in the
+# default list: it refits one of the diffeo pipelines, so the default comparison would fit it twice.
+ALL_METHODS = METHOD_NAMES + ("auto",)
 STATS = ("mean", "median", "p95", "max")
 
 _fk = jax.jit(lambda robot, q: jax.vmap(robot.fk)(q))
@@ -53,23 +56,21 @@ def error_stats(pred, truth) -> dict:
 
 
 def resolve_method(name: str, robot) -> str:
-    """``auto`` is the diffeomorphic fit after a parametric stage where the robot's parameters are
-    known (it won every study of benchmarks/rr_compare.py but extrapolation), else the fit alone."""
-    if name != "auto":
-        return name
-    from diffeocal.calibrators.parametric import parameterization
-
-    try:
-        parameterization(robot)
-    except NotImplementedError:
-        return "diffeo"
-    return "parametric+diffeo"
+    """The estimator ``make_calibrator(name, robot)`` builds. ``auto`` stays ``auto``: which pipeline it fits
+    (``diffeo`` or ``parametric+diffeo``) depends on the training data and is decided in its ``fit``
+    (:class:`~diffeocal.calibrators.auto.AutoCalibrator`: blocked cross-validation of the linearized
+    models); ``est.choice_`` says what it chose and why."""
+    if name not in ALL_METHODS:
+        raise ValueError(f"unknown method {name!r}: choose among {', '.join(ALL_METHODS)}")
+    return name
 
 
 def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, parametric_options: dict | None = None,
                     gp_options: dict | None = None) -> Calibrator:
     """The estimator called ``name``. Options of a stage apply wherever that stage appears (``sigma``
     for diffeo and parametric+diffeo alike), so hybrids and their parts are configured the same."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+
     d, p, g = dict(diffeo_options or {}), dict(parametric_options or {}), dict(gp_options or {})
     params = p.pop("params", None)
     name = resolve_method(name, robot)
@@ -82,9 +83,8 @@ def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, par
         "parametric+diffeo-linear": lambda: ParametricThenDiffeoLinear(robot, params, parametric=p, **d),
         "diffeo": lambda: DiffeoCalibrator(robot, **d),
         "parametric+diffeo": lambda: ParametricThenDiffeo(robot, params, parametric=p, **d),
+        "auto": lambda: AutoCalibrator(robot, params, parametric=p, **d),
     }
-    if name not in makers:
-        raise ValueError(f"unknown method {name!r}: choose among {', '.join(METHOD_NAMES)}")
     return makers[name]()
 
 
@@ -112,16 +112,18 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
     "n_train", "n_test", "robot"}`` with ``S = {"mean", "median", "p95", "max"}`` in metres. A method
     that fails gets ``{"error": message, "fit_seconds": F}`` instead (``on_error="raise"`` re-raises);
     one whose solver reports no convergence is scored but gets ``"converged": False`` and ``"note"``.
+    ``auto`` (not in the default list) also gets ``"auto"``: which pipeline it fitted and why
+    (:class:`~diffeocal.calibrators.auto.AutoCalibrator`'s ``choice_``).
     ``progress(message)`` is called before and after each method. With ``return_models=True`` the
     result comes as ``(result, {NAME: fitted estimator})`` (to save them, or to look inside).
     """
     q_train, y_train = _check_data(robot, q_train, y_train, "training")
     q_test, y_test = _check_data(robot, q_test, y_test, "test")
     methods = list(methods)
-    unknown = [m for m in methods if m not in METHOD_NAMES]
+    unknown = [m for m in methods if m not in ALL_METHODS]
     if unknown or not methods:
         raise ValueError(f"unknown method(s) {', '.join(map(repr, unknown)) or '(none given)'}: "
-                         f"choose among {', '.join(METHOD_NAMES)}")
+                         f"choose among {', '.join(ALL_METHODS)}")
     if on_error not in ("record", "raise"):
         raise ValueError(f"on_error must be 'record' or 'raise', got {on_error!r}")
     say = progress or (lambda msg: None)
@@ -160,6 +162,8 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
         if note:  # scored anyway (the numbers say how bad), but flagged
             entry["converged"] = False
             entry["note"] = note
+        if getattr(est, "choice_", None) is not None:  # auto: which pipeline it fitted, and why
+            entry["auto"] = est.choice_
         out["methods"][name] = entry
         models[name] = est
         say(f"{name}: mean test error {entry['test']['mean']:.3e} m, fit {fit_seconds:.2f} s")
@@ -176,7 +180,8 @@ def _fit_message(est) -> str | None:
 
 
 def _label(name: str, entry: dict) -> str:
-    return name + (" (not converged)" if entry.get("converged") is False else "")
+    chose = f" = {entry['auto']['method']}" if "auto" in entry else ""
+    return name + chose + (" (not converged)" if entry.get("converged") is False else "")
 
 
 def format_table(result: dict, title: str | None = None):

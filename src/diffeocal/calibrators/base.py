@@ -40,14 +40,65 @@ class Calibrator:
             raise ValueError("configurations hold NaN or infinite values")
         return q
 
+    # --- task space: positions (M, m), or poses (M, 7) = (x, y, z, qw, qx, qy, qz) ------------------
+    # Estimators that calibrate full poses set supports_pose and take task / orientation_scale (m/rad).
+    supports_pose: ClassVar[bool] = False
+    task: str = "position"
+    orientation_scale: float = 0.1
+
+    @property
+    def task_space(self):
+        from diffeocal.core.taskspace import task_space
+
+        return task_space(self.task, self.orientation_scale)
+
+    @property
+    def output_dim(self) -> int:
+        """Columns of a measurement: the robot's position dimension, or 7 for full poses."""
+        return 7 if self.task == "pose" else self.robot.dim
+
+    def _check_task(self):
+        self.task_space  # noqa: B018  (validates task and orientation_scale)
+        if self.task == "pose" and not (self.supports_pose and hasattr(self.robot, "transform")):
+            raise ValueError(f"full-pose calibration needs a method that supports it and a spatial robot with "
+                             f"transform(q) (DH, URDF, PoE); got {type(self).__name__} on {type(self.robot).__name__}")
+
+    def _to_points(self, y: np.ndarray) -> np.ndarray:
+        """Validated measurements as the task space's points (poses: ``(p, vec R)``, unit quaternions checked)."""
+        if self.task != "pose":
+            return y
+        from diffeocal.robots.se3 import np_pose_to_point
+
+        norm = np.linalg.norm(y[:, 3:7], axis=1)
+        bad = np.flatnonzero(np.abs(norm - 1.0) > 1e-3)
+        if bad.size:
+            raise ValueError(f"quaternions (qw, qx, qy, qz) must have unit norm: row {bad[0]} has norm "
+                             f"{norm[bad[0]]:.6g} ({bad.size} such rows)")
+        return np_pose_to_point(y)
+
+    def _from_points(self, z) -> np.ndarray:
+        from diffeocal.robots.se3 import np_point_to_pose
+
+        z = np.asarray(z)
+        return np_point_to_pose(z) if self.task == "pose" else z
+
+    def _tangent_jacobian(self, J) -> np.ndarray:
+        """Jacobians ``(M, m, n)`` from tangent coordinates to user units: poses give ``(v, omega)`` rows
+        (the base-frame linear and angular velocity, the robotics "hybrid" Jacobian)."""
+        J = np.array(J)
+        if self.task == "pose":
+            J[:, 3:] /= self.orientation_scale
+        return J
+
     def _check_y(self, y, rows: int | None = None) -> np.ndarray:
         y = np.asarray(y, dtype=np.float64)
-        m = self.robot.dim
+        m = self.output_dim
+        what = "poses (x, y, z, qw, qx, qy, qz)" if m == 7 else "positions"
         if y.ndim != 2 or y.shape[1] != m or (rows is not None and y.shape[0] != rows):
             want = f"({rows if rows is not None else 'M'}, {m})"
-            raise ValueError(f"positions must have shape {want}, got {y.shape}")
+            raise ValueError(f"{what} must have shape {want}, got {y.shape}")
         if not np.all(np.isfinite(y)):
-            raise ValueError("positions hold NaN or infinite values")
+            raise ValueError(f"{what} hold NaN or infinite values")
         return y
 
     # --- frames and inverse kinematics (shared by every method) -----------------------------
@@ -79,9 +130,28 @@ class Calibrator:
 
         self._check_fitted()
         y = self._check_y(y)
+        if self.task == "pose":
+            return self._pose_ik(y, q0, **options)
         if q0 is None:
             q0 = nominal_ik(self.robot, y, frame=self.sensor_from_base_ if y.shape[1] == 3 else None).q
         res = dls_ik(self.predict, self.jacobian, y, self._check_q(np.atleast_2d(q0)), **options)
+        return res.q, res.converged
+
+    def _pose_ik(self, y, q0=None, **options) -> tuple[np.ndarray, np.ndarray]:
+        """Full-pose IK: damped least squares on the pose residual in tangent coordinates ``(dp, L dtheta)``,
+        from ``q0`` or from the nominal position IK of the target positions."""
+        import jax
+
+        from diffeocal.calibrators.ik import dls_ik, nominal_ik
+
+        space = self.task_space
+        minus = jax.jit(space.minus)
+        scale = np.concatenate([np.ones(3), np.full(3, self.orientation_scale)])
+        if q0 is None:
+            q0 = nominal_ik(self.robot, y[:, :3], frame=self.sensor_from_base_).q
+        res = dls_ik(lambda q: self._to_points(self.predict(q)), lambda q: self.jacobian(q) * scale[:, None],
+                     self._to_points(y), self._check_q(np.atleast_2d(q0)), minus=lambda a, b: np.asarray(minus(a, b)),
+                     **options)
         return res.q, res.converged
 
     # --- persistence ----------------------------------------------------------------------

@@ -4,23 +4,29 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, ClassVar, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
+from diffeocal.calibrators.outliers import robust_fit_weights
 from diffeocal.core.cbd import CalibratedKinematics, Deformation
 from diffeocal.core.fit import FitReport, fit_momenta
-from diffeocal.core.hyper import default_limits, estimate_noise, select_hyperparameters
+from diffeocal.core.hyper import (at_width_floor, default_limits, estimate_noise, relaxed_limits,
+                                  select_hyperparameters)
+from diffeocal.core.linear import linearization_defect
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
+from diffeocal.core.robust import check_loss
 from diffeocal.core.shooting import tableau
 
 # Compiled once per shape; models are pytrees, so a new model with the same shapes reuses them.
 _build = jax.jit(CalibratedKinematics.build)
 _k1 = jax.jit(lambda m, q: m(q))
 _dk1 = jax.jit(lambda m, q: m.jacobian(q))
+_points = jax.jit(lambda m, q: m(q))
+_defect = jax.jit(linearization_defect)
 _chi = jax.jit(lambda m, q: m.chi(q))
 _chi_inv = jax.jit(lambda m, q: m.chi_inv(q))
 _psi = jax.jit(lambda m, y: m.psi(y))
@@ -34,7 +40,7 @@ def _newton_polish(model: CalibratedKinematics, q, y):
     """Newton steps on ``k1(q) = y`` (square case): remove the integrator's inverse error, which
     wide kernels make larger than RK's local error suggests (quadratic convergence: 6 steps spare)."""
     for _ in range(6):
-        r = model(q) - y
+        r = model.deform.task.minus(model(q), y)
         q = q - jnp.linalg.solve(model.jacobian(q), r[..., None])[..., 0]
     return q
 
@@ -65,9 +71,16 @@ class DiffeoCalibrator(Calibrator):
     integrator, steps : fixed-step scheme (``rk2``, ``rk4``, ``euler``) and step count T.
     tol, max_iter : Newton-Krylov stopping rule (max residual in metres) and step limit.
     callback : ``callback(iteration, max_residual, step)`` for progress reports.
+    loss : data term, ``"squared"``, ``"huber"`` or ``"cauchy"`` (robust: iteratively reweighted,
+        ``sigma_i^2 = sigma^2 / w_i``; :mod:`diffeocal.core.robust`), or ``"auto"``: squared unless
+        that flags outliers, then Cauchy. Default: ``"auto"`` when ``auto`` (hyperparameters from the
+        data), else ``"squared"``.
+    noise : known sensor noise per coordinate (metres), the scale of the robust loss and of the
+        outlier flags; default: estimated robustly from the leave-one-out residuals.
 
     Attributes after ``fit``: ``model_`` (the :class:`CalibratedKinematics`), ``report_``
-    (:class:`FitReport`), ``fit_seconds_``.
+    (:class:`FitReport`), ``fit_seconds_``, ``weights_`` (per measurement, 1 for the squared loss),
+    ``outliers_`` (indices of the measurements that look like outliers, whatever the loss).
     """
 
     method = "diffeo"
@@ -75,9 +88,18 @@ class DiffeoCalibrator(Calibrator):
     def __init__(self, robot, *, joint_width: float | Sequence[float] = _Defaults.joint_width,
                  task_width: float = _Defaults.task_width, gamma: float = _Defaults.gamma, sigma: float = 1e-5,
                  integrator: str = "rk2", steps: int = 5, tol: float | None = None, max_iter: int = 20,
-                 auto: bool = False, callback: Callable[[int, float, float], None] | None = None):
+                 auto: bool = False, callback: Callable[[int, float, float], None] | None = None,
+                 loss: str | None = None, noise: float | None = None, task: str = "position",
+                 orientation_scale: float = 0.1):
         self.robot = robot
+        self.task = task
+        self.orientation_scale = orientation_scale
         self.auto = auto
+        # With hyperparameters from the data, "auto" costs nothing on clean data (it flagged no point in any
+        # clean study of benchmarks/rr_outliers.py) and saves 12x with 5% outliers; with fixed widths the
+        # flags are less reliable (the paper's widths flag singular postures of noise-free grids).
+        self.loss = loss if loss is not None else ("auto" if auto else "squared")
+        self.noise = noise
         self.joint_width = joint_width
         self.task_width = task_width
         self.gamma = gamma
@@ -91,6 +113,7 @@ class DiffeoCalibrator(Calibrator):
 
     def _validate(self):
         tableau(self.integrator)
+        self._check_task()
         if int(self.steps) != self.steps or self.steps < 1:
             raise ValueError(f"steps must be a positive integer, got {self.steps!r}")
         widths = np.broadcast_to(np.asarray(self.joint_width, dtype=float), (self.robot.n_joints,))
@@ -98,6 +121,10 @@ class DiffeoCalibrator(Calibrator):
                         ("sigma", self.sigma)):
             if not np.all(np.isfinite(v)) or not np.all(np.asarray(v) > 0):
                 raise ValueError(f"{name} must be positive and finite, got {v!r}")
+        if self.loss != "auto":
+            check_loss(self.loss)
+        if self.noise is not None and not (np.isfinite(self.noise) and self.noise > 0):
+            raise ValueError(f"noise must be positive and finite (metres) or None, got {self.noise!r}")
 
     @property
     def hyperparameters(self) -> dict:
@@ -110,23 +137,31 @@ class DiffeoCalibrator(Calibrator):
         h = self.hyperparameters
         b = jnp.broadcast_to(jnp.asarray(h["joint_width"], dtype=jnp.float64), (self.robot.n_joints,))
         return Deformation(TorusKernel(b, jnp.float64(h["gamma"]), tuple(self.robot.revolute)),
-                           GaussianKernel(jnp.float64(h["task_width"])), self.integrator, int(self.steps))
+                           GaussianKernel(jnp.float64(h["task_width"])), self.integrator, int(self.steps),
+                           self.task_space)
+
+    supports_pose = True
 
     def get_config(self) -> dict:
         h = self.hyperparameters
         jw = np.asarray(h["joint_width"], dtype=float)
         return {"joint_width": jw.tolist(), "task_width": float(h["task_width"]), "gamma": float(h["gamma"]),
                 "sigma": float(h["sigma"]), "integrator": self.integrator, "steps": int(self.steps),
-                "tol": self.tol, "max_iter": int(self.max_iter), "auto": bool(self.auto)}
+                "tol": self.tol, "max_iter": int(self.max_iter), "auto": bool(self.auto), "loss": self.loss,
+                "noise": None if self.noise is None else float(self.noise), "task": self.task,
+                "orientation_scale": float(self.orientation_scale)}
 
     # --- fitting ----------------------------------------------------------------------------
     def _prepare(self, q, y) -> tuple[np.ndarray, np.ndarray]:
-        """Validated data, with the hyperparameters chosen from it when ``auto``."""
+        """Validated data, with the hyperparameters chosen from it when ``auto``, and the weights of the
+        data term (``weights_``, ``outliers_``; see ``calibrators.outliers.robust_fit_weights``)."""
         q = self._check_q(q)
-        y = self._check_y(y, rows=q.shape[0])
+        y = self._to_points(self._check_y(y, rows=q.shape[0]))
         self.hyperparameters_ = None
-        if self.auto:
-            self._select(q, y)
+        self.robust_ = robust_fit_weights(self, q, y)
+        self.weights_, self.outliers_ = self.robust_.weights, list(self.robust_.outliers)
+        if self.robust_.loss != "squared":  # the robust scale: the plain estimate counts the outliers too
+            self.noise_ = self.robust_.scale
         return q, y
 
     def fit(self, q, y) -> "DiffeoCalibrator":
@@ -135,27 +170,63 @@ class DiffeoCalibrator(Calibrator):
         deform = self.deformation
         P, report = fit_momenta(self.robot, deform, jnp.asarray(q), jnp.asarray(y), self.hyperparameters["sigma"],
                                 tol=self.tol,
-                                max_iter=self.max_iter, callback=self.callback)
+                                max_iter=self.max_iter, callback=self.callback,
+                                weights=None if self.robust_.loss == "squared" else self.weights_)
         self._set_state(jnp.asarray(q), P)
         self.report_: FitReport = report
         self.fit_seconds_ = time.perf_counter() - t0
         self.fitted_ = True
         return self
 
-    def _select(self, q, y):
-        """Replace the kernel widths, gamma and sigma by their leave-one-out choice (see core.hyper)."""
-        sel = select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y),
-                                     limits=default_limits(self.robot.revolute, q, y))
+    # The nonlinear fit keeps its linearization's accuracy while linearization_defect is small; 0.065 was
+    # measured where both agree (planar RR, noise 1e-4: 5.2e-5 vs 5.3e-5), 2.5 where the geodesic blew up.
+    max_defect: ClassVar[float] = 0.1
+
+    def _select(self, q, y, weights=None, init=None):
+        """Replace the kernel widths, gamma and sigma by their leave-one-out choice (see core.hyper;
+        ``weights`` of a robust data term weigh the fit and the score, ``init`` is the start).
+
+        The first selection runs within ``default_limits``; when a revolute width ends on its floor, it is
+        redone with the floor lowered (``relaxed_limits``) and the wider kernels are kept if their
+        leave-one-out error is lower and the geodesic stays near its linearization
+        (``linearization_defect <= max_defect``). Later selections (a robust fit's reweighting, ``init``
+        given) keep the limits the first one settled on.
+        """
+        revolute = tuple(self.robot.revolute)
+        limits = default_limits(revolute, q, y[:, :3])
+
+        def run(lim, start):
+            return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
+                                          init=start, task=self.task_space)
+
+        if init is not None:
+            sel = run(relaxed_limits(limits, revolute) if self.width_floor_ == "relaxed" else limits, init)
+        else:
+            sel = run(limits, None)
+            self.width_floor_ = "default"
+            if at_width_floor(sel, limits, revolute):
+                wide = run(relaxed_limits(limits, revolute), None)
+                if wide.loo_rms < sel.loo_rms:
+                    b = jnp.asarray(wide.joint_width)
+                    d = Deformation(TorusKernel(b, jnp.float64(wide.gamma), revolute), GaussianKernel(wide.task_width),
+                                    task=self.task_space)
+                    defect = float(_defect(self.robot, d, jnp.asarray(q), jnp.asarray(y), wide.sigma))
+                    self.width_defect_ = defect
+                    if np.isfinite(defect) and defect <= self.max_defect:  # non-finite: the geodesic blew up
+                        sel, self.width_floor_ = wide, "relaxed"
         self.hyperparameters_ = {"joint_width": list(sel.joint_width), "task_width": sel.task_width,
                                  "gamma": sel.gamma, "sigma": sel.sigma}
         self.selection_ = sel
-        self.noise_ = estimate_noise(sel, self.robot.dim)
+        self.noise_ = estimate_noise(sel, 6 if self.task == "pose" else self.robot.dim)
 
     def report_dict(self) -> dict:
         d = self.report_.to_dict() if getattr(self, "report_", None) is not None else {}
         if getattr(self, "selection_", None) is not None:
-            d["selection"] = self.selection_.to_dict()
+            d["selection"] = {**self.selection_.to_dict(), "width_floor": getattr(self, "width_floor_", None),
+                              "width_defect": getattr(self, "width_defect_", None)}
             d["noise_estimate"] = self.noise_
+        if getattr(self, "robust_", None) is not None:
+            d["robust"] = self.robust_.to_dict()
         if hasattr(self, "fit_seconds_"):
             d["fit_seconds"] = self.fit_seconds_
         return d
@@ -173,9 +244,10 @@ class DiffeoCalibrator(Calibrator):
         est = cls(robot, **{**config, "auto": False})
         est.auto = bool(config.get("auto", False))
         x, P = arrays["x"], arrays["P"]
-        if x.ndim != 2 or x.shape[1] != robot.n_joints or P.shape != (x.shape[0], robot.dim):
+        m = 6 if est.task == "pose" else robot.dim
+        if x.ndim != 2 or x.shape[1] != robot.n_joints or P.shape != (x.shape[0], m):
             raise ValueError(f"arrays x {x.shape} and P {P.shape} do not match the robot "
-                             f"({robot.n_joints} joints, {robot.dim}-D positions)")
+                             f"({robot.n_joints} joints, {m}-D task tangents)")
         est._set_state(jnp.asarray(x), jnp.asarray(P))
         est.report_ = None
         est.saved_report_ = report
@@ -186,12 +258,12 @@ class DiffeoCalibrator(Calibrator):
     def predict(self, q) -> np.ndarray:
         """``k1(q)``: (M, m)."""
         self._check_fitted()
-        return np.asarray(_k1(self.model_, jnp.asarray(self._check_q(q))))
+        return self._from_points(_k1(self.model_, jnp.asarray(self._check_q(q))))
 
     def jacobian(self, q) -> np.ndarray:
         """``Dk1(q) = Dpsi J0 Dchi``: (M, m, n)."""
         self._check_fitted()
-        return np.asarray(_dk1(self.model_, jnp.asarray(self._check_q(q))))
+        return self._tangent_jacobian(_dk1(self.model_, jnp.asarray(self._check_q(q))))
 
     def chi(self, q, inverse: bool = False) -> np.ndarray:
         self._check_fitted()
@@ -199,7 +271,8 @@ class DiffeoCalibrator(Calibrator):
 
     def psi(self, y, inverse: bool = False) -> np.ndarray:
         self._check_fitted()
-        return np.asarray((_psi_inv if inverse else _psi)(self.model_, jnp.asarray(self._check_y(y))))
+        z = self._to_points(self._check_y(y))
+        return self._from_points((_psi_inv if inverse else _psi)(self.model_, jnp.asarray(z)))
 
     def jacobian_chi(self, q) -> np.ndarray:
         self._check_fitted()
@@ -207,18 +280,26 @@ class DiffeoCalibrator(Calibrator):
 
     def jacobian_psi(self, y) -> np.ndarray:
         self._check_fitted()
-        return np.asarray(_dpsi(self.model_, jnp.asarray(self._check_y(y))))
+        return np.asarray(_dpsi(self.model_, jnp.asarray(self._to_points(self._check_y(y)))))
 
     def ik(self, y, q0=None, elbow: int = 1, polish: bool = True, **options) -> tuple[np.ndarray, np.ndarray]:
         """Calibrated inverse kinematics ``q = chi^-1(IK0(psi^-1(y)))`` (method.md section 6).
 
         With a nominal analytic ``ik`` (2-link planar chains; ``elbow`` picks the branch) the exact
         composition is polished by Newton steps on ``k1(q) = y`` to remove the integrator's inverse
-        error; returns ``(q: (M, n), reachable: (M,))``. Otherwise (spatial arms, position only) IK0 is the
+        error; returns ``(q: (M, n), reachable: (M,))``. Full poses: IK0 is damped least squares on the
+        nominal poses, and the composition starts it on ``k1``. Otherwise (spatial arms, position only) IK0 is the
         nominal damped least squares, and the composition (or ``q0``) starts damped least squares on
         ``k1`` itself (``Calibrator.ik``, ``options`` go there); returns ``(q, converged)``.
         """
         self._check_fitted()
+        if self.task == "pose":  # IK0: damped least squares on the nominal poses
+            if q0 is None:
+                from diffeocal.calibrators.ik import nominal_pose_ik
+
+                z_nom = self._to_points(self.psi(self._check_y(y), inverse=True))
+                q0 = self.chi(nominal_pose_ik(self.robot, z_nom, self.task_space).q, inverse=True)
+            return self._pose_ik(self._check_y(y), q0, **options)
         if q0 is not None or not hasattr(self.robot, "ik"):
             if q0 is None:
                 from diffeocal.calibrators.ik import nominal_ik

@@ -38,11 +38,22 @@ class ParametricThen(Calibrator):
 
     second: ClassVar[type[Calibrator]]
 
+    @property
+    def supports_pose(self) -> bool:  # type: ignore[override]
+        return self.second.supports_pose
+
     def __init__(self, robot, params: Sequence[str] | None = None, *, parametric: dict | None = None, **options):
         self.robot = robot
         self.params = params
         self.parametric = dict(parametric or {})
         self.options = options
+        # The task space (positions or full poses) is the data's, so both stages share it.
+        self.task = options.get("task", self.parametric.get("task", "position"))
+        self.orientation_scale = float(options.get("orientation_scale", self.parametric.get("orientation_scale", 0.1)))
+        if self.task != "position":
+            for stage in (self.parametric, self.options):
+                stage.setdefault("task", self.task)
+                stage.setdefault("orientation_scale", self.orientation_scale)
         # Building both stages checks every option now, not after a long first stage.
         self.get_config()
 

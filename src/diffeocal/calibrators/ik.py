@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffeocal.core.cbd import nominal
+
 
 @dataclass(frozen=True)
 class IKResult:
@@ -33,10 +35,13 @@ class IKResult:
 
 
 def dls_ik(f: Callable[[np.ndarray], np.ndarray], df: Callable[[np.ndarray], np.ndarray], y, q0, *,
-           tol: float = 1e-10, max_iter: int = 100, damping: float = 1e-3, lower=None, upper=None) -> IKResult:
-    """Solve ``f(q_k) = y_k`` for each target ``y: (M, m)`` from ``q0: (M, n)``; ``f`` and ``df`` take
-    batches (``(M, n) -> (M, m)`` and ``(M, m, n)``). ``damping`` is the initial ``mu``; ``lower`` /
-    ``upper`` (``(n,)``, may be infinite) clip every step to the joint limits."""
+           tol: float = 1e-10, max_iter: int = 100, damping: float = 1e-3, lower=None, upper=None,
+           minus: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> IKResult:
+    """Solve ``f(q_k) = y_k`` for each target ``y: (M, e)`` from ``q0: (M, n)``; ``f`` and ``df`` take
+    batches (``(M, n) -> (M, e)`` and ``(M, m, n)``). ``damping`` is the initial ``mu``; ``lower`` /
+    ``upper`` (``(n,)``, may be infinite) clip every step to the joint limits. ``minus(y, f)``: the
+    residual ``(M, m)`` in the coordinates of ``df`` (default ``y - f``; full poses: the task space's
+    difference, whose tangent coordinates ``df`` must use)."""
     y = np.atleast_2d(np.asarray(y, dtype=float))
     q = np.array(np.atleast_2d(q0), dtype=float)
     if q.shape[0] != y.shape[0]:
@@ -47,7 +52,9 @@ def dls_ik(f: Callable[[np.ndarray], np.ndarray], df: Callable[[np.ndarray], np.
     lo = np.full(n, -np.inf) if lower is None else np.asarray(lower, dtype=float)
     hi = np.full(n, np.inf) if upper is None else np.asarray(upper, dtype=float)
     q = np.clip(q, lo, hi)
-    r = y - f(q)
+    if minus is None:
+        minus = np.subtract
+    r = np.array(minus(y, f(q)))
     err = np.linalg.norm(r, axis=1)
     mu = np.full(y.shape[0], float(damping))
     it = 0
@@ -64,7 +71,7 @@ def dls_ik(f: Callable[[np.ndarray], np.ndarray], df: Callable[[np.ndarray], np.
         A = JJ + (mu[:, None, None] * np.maximum(scale, 1e-300)) * np.eye(m)
         dq = np.einsum("kmn,km->kn", J, np.linalg.solve(A, r[..., None])[..., 0])
         trial = np.where(active[:, None], np.clip(q + dq, lo, hi), q)
-        r_t = y - f(trial)
+        r_t = np.asarray(minus(y, f(trial)))
         e_t = np.linalg.norm(r_t, axis=1)
         acc = active & (e_t < err)
         q[acc], r[acc], err[acc] = trial[acc], r_t[acc], e_t[acc]
@@ -91,6 +98,23 @@ def nominal_ik(robot, y, q0=None, *, frame=None, **options) -> IKResult:
     options = {"lower": lower, "upper": upper, **options}
     return dls_ik(lambda q: np.asarray(_fk(robot, jnp.asarray(q))), lambda q: np.asarray(_dfk(robot, jnp.asarray(q))),
                   y, q0, **options)
+
+
+_points = jax.jit(lambda space, robot, q: nominal(robot, q, space), static_argnums=0)
+_minus = jax.jit(lambda space, a, b: space.minus(a, b), static_argnums=0)
+
+
+def nominal_pose_ik(robot, z, space, q0=None, **options) -> IKResult:
+    """IK0 for full poses: :func:`dls_ik` on the nominal task points ``z: (M, 12)`` (``core.taskspace.Poses``),
+    from ``q0`` (default: the nominal position IK of the target positions)."""
+    z = np.atleast_2d(np.asarray(z, dtype=float))
+    q0 = nominal_ik(robot, z[:, :3]).q if q0 is None else q0
+    lower, upper = (np.asarray(getattr(robot, k), dtype=float) if hasattr(robot, k) else None
+                    for k in ("lower", "upper"))
+    options = {"lower": lower, "upper": upper, **options}
+    return dls_ik(lambda q: np.asarray(_points(space, robot, jnp.asarray(q))[0]),
+                  lambda q: np.asarray(_points(space, robot, jnp.asarray(q))[1]), z, q0,
+                  minus=lambda a, b: np.asarray(_minus(space, a, b)), **options)
 
 
 def start_configurations(robot, count: int) -> np.ndarray:

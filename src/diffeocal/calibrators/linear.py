@@ -24,13 +24,17 @@ from diffeocal.core.linear import induced_gram, linear_predict
 @jax.jit
 def _solve(k0, deform, x, y, s2):
     G = induced_gram(k0, deform, x)
-    L = jnp.linalg.cholesky(G + s2 * jnp.eye(G.shape[0]))
-    r = y - nominal(k0, x)[0]
-    return jsl.cho_solve((L, True), r.reshape(-1)).reshape(y.shape)
+    # s2: sigma^2, or sigma_i^2 = sigma^2 / w_i per measurement (a robust data term)
+    n = x.shape[0]
+    L = jnp.linalg.cholesky(G + jnp.diag(jnp.repeat(jnp.broadcast_to(s2, (n,)), G.shape[0] // n)))
+    r = deform.task.minus(y, nominal(k0, x, deform.task)[0])
+    return jsl.cho_solve((L, True), r.reshape(-1)).reshape(r.shape)
 
 
 _predict = jax.jit(linear_predict)
-_jacobian = jax.jit(lambda k0, d, x, P, q: jax.vmap(jax.jacfwd(lambda p: linear_predict(k0, d, x, P, p[None])[0]))(q))
+_jacobian = jax.jit(lambda k0, d, x, P, q: jax.vmap(d.task.tangent)(
+    linear_predict(k0, d, x, P, q), jax.vmap(jax.jacfwd(lambda p: linear_predict(k0, d, x, P, p[None])[0]))(q)))
+_minus = jax.jit(lambda d, a, b: d.task.minus(a, b))
 
 
 class DiffeoLinearCalibrator(DiffeoCalibrator):
@@ -44,13 +48,15 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         t0 = time.perf_counter()
         q, y = self._prepare(q, y)
         s2 = float(self.hyperparameters["sigma"]) ** 2
+        if self.robust_.loss != "squared":
+            s2 = jnp.asarray(s2 / self.weights_)
         P = _solve(self.robot, self.deformation, jnp.asarray(q), jnp.asarray(y), s2)
         if not bool(jnp.all(jnp.isfinite(P))):
             raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
         self._set_state(jnp.asarray(q), P)
         self.fitted_ = True
-        res = self.predict(q) - y
-        err = np.linalg.norm(res, axis=1)
+        res = _minus(self.deformation, _predict(self.robot, self.deformation, self.x_, self.P_, jnp.asarray(q)), y)
+        err = np.linalg.norm(np.asarray(res), axis=1)
         self.report_ = None
         self.train_rms_ = float(np.sqrt(np.mean(err**2)))
         self.fit_seconds_ = time.perf_counter() - t0
@@ -70,11 +76,13 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
 
     def predict(self, q) -> np.ndarray:
         self._check_fitted()
-        return np.asarray(_predict(self.robot, self.deformation, self.x_, self.P_, jnp.asarray(self._check_q(q))))
+        return self._from_points(_predict(self.robot, self.deformation, self.x_, self.P_,
+                                          jnp.asarray(self._check_q(q))))
 
     def jacobian(self, q) -> np.ndarray:
         self._check_fitted()
-        return np.asarray(_jacobian(self.robot, self.deformation, self.x_, self.P_, jnp.asarray(self._check_q(q))))
+        return self._tangent_jacobian(_jacobian(self.robot, self.deformation, self.x_, self.P_,
+                                                jnp.asarray(self._check_q(q))))
 
     def _no_flows(self, *_, **__):
         raise NotImplementedError("the linearized model has no flows chi, psi (and so no exact inverse); "

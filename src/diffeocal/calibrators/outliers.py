@@ -11,12 +11,16 @@ exact for a linear model. A measurement is flagged when ``|e_i|`` exceeds the ``
 of ``|e|`` for Gaussian errors of the scale ``s`` estimated robustly from the median of ``|e|``
 (``|e| / s`` is chi-distributed with ``m`` degrees of freedom; Bonferroni over the ``N`` measurements),
 so a gross error cannot inflate the scale it is judged by.
+
+:func:`robust_fit_weights` does the same for Calibration by Diffeomorphisms (leave-one-out of the
+linearized model) and gives the per-measurement weights of its robust data term (:mod:`diffeocal.core.robust`).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
+
+from diffeocal.core.robust import median_scale, outlier_threshold
 
 
 def leave_one_out(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None) -> np.ndarray:
@@ -34,15 +38,16 @@ def leave_one_out(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None)
     return e
 
 
-def flag(errors: np.ndarray, m: int, alpha: float = 1e-3) -> dict:
-    """Indices whose error norm exceeds the robust threshold (module docstring), with the scale and threshold."""
+def flag(errors: np.ndarray, m: int, alpha: float = 1e-3, scale: float | None = None) -> dict:
+    """Indices whose error norm exceeds the robust threshold (module docstring), with the scale and threshold.
+    ``scale`` (per coordinate, e.g. a known sensor noise) replaces the median estimate."""
     e = np.asarray(errors, dtype=float)
     N = e.shape[0]
     finite = e[np.isfinite(e)]
     if finite.size == 0:
         return {"outliers": [], "scale": None, "threshold": None, "alpha": alpha}
-    scale = float(np.median(finite)) / np.sqrt(chi2.ppf(0.5, m))
-    threshold = scale * float(np.sqrt(chi2.ppf(1.0 - alpha / max(N, 1), m)))
+    scale = median_scale(finite, m) if scale is None else float(scale)
+    threshold = scale * outlier_threshold(m, N, alpha)
     return {"outliers": [int(i) for i in np.flatnonzero(np.isfinite(e) & (e > threshold))], "scale": scale,
             "threshold": threshold, "alpha": alpha}
 
@@ -84,3 +89,40 @@ def check_measurements(robot, q, y, params=("base", "tool"), *, alpha: float = 1
     rep["suspects"] = sorted(suspects)
     rep["params"] = list(params)
     return rep
+
+
+def robust_fit_weights(est, q, y, rounds: int = 4):
+    """Per-measurement weights of ``est``'s data term (a :class:`DiffeoCalibrator` or subclass, with
+    ``loss`` and ``noise``): :func:`diffeocal.core.robust.robust_weights` at its hyperparameters.
+
+    With ``auto`` the hyperparameters are chosen first by plain leave-one-out, which outliers bias
+    (5% at 100x the noise: sigma 5x too large); then selection (weighted leave-one-out, from the
+    previous choice) and weights alternate until the flagged set is unchanged and no weight moved by
+    0.1 (later rounds change the held-out error by about 1%), at most ``rounds`` times. With the
+    squared loss the weights stay 1; the flags are computed all the same. ``loss="auto"`` is the
+    squared loss unless that flags a measurement, and then Cauchy: clean data pay nothing.
+    Returns the :class:`~diffeocal.core.robust.RobustWeights` (its ``loss`` is the one used)."""
+    from diffeocal.core.robust import robust_weights
+
+    def weigh(loss):
+        return robust_weights(est.robot, est.deformation, q, y, est.hyperparameters["sigma"], loss,
+                              noise=est.noise)
+
+    if est.auto:
+        est._select(q, y)
+    loss = est.loss
+    if loss == "auto":
+        rw = weigh("squared")
+        if not rw.outliers:
+            return rw
+        loss = "cauchy"
+    rw = weigh(loss)
+    if est.auto and loss != "squared":
+        for _ in range(rounds):
+            est._select(q, y, weights=rw.weights, init=est.hyperparameters)
+            new = weigh(loss)
+            settled = new.outliers == rw.outliers and float(np.max(np.abs(new.weights - rw.weights))) < 0.1
+            rw = new
+            if settled:
+                break
+    return rw

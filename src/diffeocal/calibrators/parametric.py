@@ -23,11 +23,13 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from functools import partial
 from scipy.optimize import least_squares
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.frames import frame_initial_guess, sensor_from_base
 from diffeocal.calibrators.outliers import outlier_report
+from diffeocal.core.cbd import nominal
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.planar import PlanarChain
 from diffeocal.robots.urdf import URDFChain
@@ -95,17 +97,19 @@ def _model(structure, robot0, dp):
     return apply(robot0, parts)
 
 
-def _residual(structure, robot0, dp, q, y):
-    return (jax.vmap(_model(structure, robot0, dp).fk)(q) - y).reshape(-1)
+def _residual(structure, space, robot0, dp, q, y):
+    """``k(q_i; p0 + dp) - y_i`` in the task space's tangent coordinates (positions: a difference)."""
+    model = _model(structure, robot0, dp)
+    return space.minus(jax.vmap(partial(space.point, model))(q), y).reshape(-1)
 
 
 # Compiled per robot structure and data shape, not per selection: the Jacobian is taken with respect
 # to every parameter and the selected columns are picked afterwards (a few more JVPs, far less compiling).
-_residual_jit = jax.jit(_residual, static_argnums=0)
-_jacobian_jit = jax.jit(jax.jacfwd(_residual, argnums=2), static_argnums=0)
+_residual_jit = jax.jit(_residual, static_argnums=(0, 1))
+_jacobian_jit = jax.jit(jax.jacfwd(_residual, argnums=3), static_argnums=(0, 1))
 _model_jit = jax.jit(_model, static_argnums=0)
-_fk = jax.jit(lambda robot, q: jax.vmap(robot.fk)(q))
-_dfk = jax.jit(lambda robot, q: jax.vmap(jax.jacfwd(robot.fk))(q))
+_points = jax.jit(lambda space, robot, q: nominal(robot, q, space)[0], static_argnums=0)
+_dpoints = jax.jit(lambda space, robot, q: nominal(robot, q, space)[1], static_argnums=0)
 
 
 def _indexed(name: str, n: int) -> tuple[str, ...]:
@@ -293,9 +297,13 @@ class ParametricCalibrator(Calibrator):
 
     method = "parametric"
 
+    supports_pose = True
+
     def __init__(self, robot, params: Sequence[str] | None = None, *, rcond: float = 1e-9, tol: float = 1e-15,
-                 max_nfev: int = 200):
+                 max_nfev: int = 200, task: str = "position", orientation_scale: float = 0.1):
         self.robot = robot
+        self.task, self.orientation_scale = task, float(orientation_scale)
+        self._check_task()
         self.params = None if params is None else ([params] if isinstance(params, str) else list(params))
         self.rcond = float(rcond)
         self.tol = float(tol)
@@ -310,7 +318,8 @@ class ParametricCalibrator(Calibrator):
             raise ValueError(f"max_nfev must be positive, got {max_nfev!r}")
 
     def get_config(self) -> dict:
-        return {"params": self.params, "rcond": self.rcond, "tol": self.tol, "max_nfev": self.max_nfev}
+        return {"params": self.params, "rcond": self.rcond, "tol": self.tol, "max_nfev": self.max_nfev,
+                "task": self.task, "orientation_scale": self.orientation_scale}
 
     @property
     def selected(self) -> tuple[str, ...]:
@@ -320,10 +329,13 @@ class ParametricCalibrator(Calibrator):
     def fit(self, q, y) -> "ParametricCalibrator":
         t0 = time.perf_counter()
         q = self._check_q(q)
-        y = self._check_y(y, rows=q.shape[0])
+        y_user = self._check_y(y, rows=q.shape[0])
+        y = self._to_points(y_user)
+        space = self.task_space
+        m = 6 if self.task == "pose" else y.shape[1]
         n_sel = int(self.mask.sum())
-        if y.size < n_sel:
-            raise ValueError(f"{q.shape[0]} measurements give {y.size} equations for {n_sel} parameters: "
+        if q.shape[0] * m < n_sel:
+            raise ValueError(f"{q.shape[0]} measurements give {q.shape[0] * m} equations for {n_sel} parameters: "
                              f"measure more configurations or identify fewer parameters")
         param, robot0, sel = self.parameterization, self.robot, np.flatnonzero(self.mask)
         n_all = len(param.labels)
@@ -334,11 +346,11 @@ class ParametricCalibrator(Calibrator):
             dp[sel] = p
             return jnp.asarray(dp)
 
-        res_fn = lambda p: np.asarray(_residual_jit(st, robot0, full(p), qj, yj))  # noqa: E731
-        jac_fn = lambda p: np.asarray(_jacobian_jit(st, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
+        res_fn = lambda p: np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj))  # noqa: E731
+        jac_fn = lambda p: np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
         # LM from zero would not find a sensor turned far from the robot's axes.
-        p = frame_initial_guess(robot0, self.selected, param.nominal[sel], q, y)
+        p = frame_initial_guess(robot0, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim])
         nfev, message, status = 0, "", 0
         info = identifiability(jac_fn(p), self.selected, self.rcond)
         # LM in the identifiable subspace at the current point; redone at the solution if the rank
@@ -359,7 +371,7 @@ class ParametricCalibrator(Calibrator):
             if info["rank"] == rank_before:
                 break
         r = res_fn(p)
-        dof = y.size - info["rank"]
+        dof = r.size - info["rank"]
         s2 = float(r @ r) / dof if dof > 0 else float("nan")
         rank, scale, V = info.pop("rank"), info.pop("_scale"), info.pop("_V")
         info["rank"] = rank
@@ -373,12 +385,12 @@ class ParametricCalibrator(Calibrator):
         delta, std_all = np.zeros(n_all), np.zeros(n_all)
         delta[sel], std_all[sel] = p, std
         self._set_state(delta, std_all)
-        err = np.linalg.norm(r.reshape(y.shape), axis=1)
+        err = np.linalg.norm(r.reshape(q.shape[0], m), axis=1)
         self.report_ = {
             "selected": list(self.selected), "identifiability": info, "nfev": nfev, "rounds": rounds,
             "status": status, "message": message, "residual_sigma": float(np.sqrt(s2)) if dof > 0 else None,
             "train_rms": float(np.sqrt(np.mean(err**2))), "train_max": float(err.max()),
-            "outliers": outlier_report(jac_fn(p), r, y.shape[1], rank),
+            "outliers": outlier_report(jac_fn(p), r, m, rank),
         }
         self.fit_seconds_ = time.perf_counter() - t0
         self.report_["fit_seconds"] = self.fit_seconds_
@@ -433,9 +445,9 @@ class ParametricCalibrator(Calibrator):
     def predict(self, q) -> np.ndarray:
         """``k(q; p0 + dp)``: (M, m)."""
         self._check_fitted()
-        return np.asarray(_fk(self.robot_, jnp.asarray(self._check_q(q))))
+        return self._from_points(_points(self.task_space, self.robot_, jnp.asarray(self._check_q(q))))
 
     def jacobian(self, q) -> np.ndarray:
         """``Dk(q; p0 + dp)``: (M, m, n)."""
         self._check_fitted()
-        return np.asarray(_dfk(self.robot_, jnp.asarray(self._check_q(q))))
+        return self._tangent_jacobian(_dpoints(self.task_space, self.robot_, jnp.asarray(self._check_q(q))))

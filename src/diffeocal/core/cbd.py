@@ -19,28 +19,39 @@ from jax.tree_util import register_dataclass
 
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.shooting import Geodesic, flow, hamiltonian, reverse, shoot, tableau
+from diffeocal.core.taskspace import EUCLIDEAN, Euclidean, Poses
 
-Robot = Any  # a pytree with fk(q: (n,)) -> (m,)
+Robot = Any  # a pytree with fk(q: (n,)) -> (m,) (and transform(q) -> (4, 4) for full poses)
+TaskSpace = Euclidean | Poses
 
 
-@partial(register_dataclass, data_fields=["joint_kernel", "task_kernel"], meta_fields=["integrator", "steps"])
+@partial(register_dataclass, data_fields=["joint_kernel", "task_kernel"],
+         meta_fields=["integrator", "steps", "task"])
 @dataclass(frozen=True)
 class Deformation:
-    """Kernels and integrator of the two flows: everything but the data and the momenta."""
+    """Kernels and integrator of the two flows, and the task space: everything but the data and the momenta."""
 
     joint_kernel: TorusKernel
     task_kernel: GaussianKernel
     integrator: str = "rk2"
     steps: int = 5
+    task: TaskSpace = EUCLIDEAN
 
     @property
     def scheme(self):
         return tableau(self.integrator)
 
+    def task_gram(self, a: Array, b: Array) -> Array:
+        """The task kernel's Gram matrix between task points ``a`` and ``b``."""
+        return self.task.gram(self.task_kernel, a, b)
 
-def nominal(k0: Robot, x: Array) -> tuple[Array, Array]:
-    """``k0(x): (N, m)`` and ``J0(x) = Dk0(x): (N, m, n)`` (Jacobian by forward-mode autodiff)."""
-    return jax.vmap(k0.fk)(x), jax.vmap(jax.jacfwd(k0.fk))(x)
+
+def nominal(k0: Robot, x: Array, task: TaskSpace = EUCLIDEAN) -> tuple[Array, Array]:
+    """Task points ``k0(x): (N, e)`` and ``J0(x): (N, m, n)``, the Jacobian in the task space's
+    tangent coordinates (forward-mode autodiff; for positions ``e = m`` and ``J0 = Dk0``)."""
+    point = partial(task.point, k0)
+    z = jax.vmap(point)(x)
+    return z, jax.vmap(task.tangent)(z, jax.vmap(jax.jacfwd(point))(x))
 
 
 def initial_covectors(J0: Array, P: Array) -> Array:
@@ -50,17 +61,18 @@ def initial_covectors(J0: Array, P: Array) -> Array:
 
 def geodesics(k0: Robot, deform: Deformation, x: Array, P: Array) -> tuple[Geodesic, Geodesic]:
     """Shoot the joint-space and task-space geodesics induced by ``P`` (section 3)."""
-    y0, J0 = nominal(k0, x)
+    y0, J0 = nominal(k0, x, deform.task)
     s = deform.scheme
     geo_v = shoot(deform.joint_kernel, x, initial_covectors(J0, P), s, deform.steps)
-    geo_w = shoot(deform.task_kernel, y0, P, s, deform.steps)
+    geo_w = deform.task.shoot(deform.task_kernel, y0, P, s, deform.steps)
     return geo_v, geo_w
 
 
 def calibrated(k0: Robot, deform: Deformation, geo_v: Geodesic, geo_w: Geodesic, xi: Array) -> Array:
     """``k1(xi) = psi(k0(chi(xi)))`` for ``xi: (M, n)`` (section 4)."""
-    s = deform.scheme
-    return flow(deform.task_kernel, geo_w, jax.vmap(k0.fk)(flow(deform.joint_kernel, geo_v, xi, s)), s)
+    s, task = deform.scheme, deform.task
+    y0 = jax.vmap(partial(task.point, k0))(flow(deform.joint_kernel, geo_v, xi, s))
+    return task.flow(deform.task_kernel, geo_w, y0, s)
 
 
 def predict_at(k0: Robot, deform: Deformation, x: Array, P: Array, xi: Array) -> Array:
@@ -70,11 +82,12 @@ def predict_at(k0: Robot, deform: Deformation, x: Array, P: Array, xi: Array) ->
 
 
 def energy_terms(k0: Robot, deform: Deformation, x: Array, P: Array, y: Array) -> tuple[Array, Array, Array]:
-    """The three sums of the energy (16): ``(H_V(0), H_W(0), 1/2 sum_i |k1(x_i) - y_i|^2)``."""
-    y0, J0 = nominal(k0, x)
+    """The three sums of the energy (16): ``(H_V(0), H_W(0), 1/2 sum_i |k1(x_i) - y_i|^2)``
+    (for poses, ``k1(x_i) - y_i`` is the task space's difference)."""
+    y0, J0 = nominal(k0, x, deform.task)
     h_v = hamiltonian(deform.joint_kernel, x, initial_covectors(J0, P))
-    h_w = hamiltonian(deform.task_kernel, y0, P)
-    res = predict_at(k0, deform, x, P, x) - y
+    h_w = deform.task.hamiltonian(deform.task_kernel, y0, P)
+    res = deform.task.minus(predict_at(k0, deform, x, P, x), y)
     return h_v, h_w, 0.5 * jnp.sum(res * res)
 
 
@@ -90,7 +103,8 @@ def energy(k0: Robot, deform: Deformation, x: Array, P: Array, y: Array, sigma: 
 class CalibratedKinematics:
     """A fitted ``k1 = psi o k0 o chi`` with its geodesics (and their reverses) shot once.
 
-    All maps take batches: configurations ``(M, n)``, task points ``(M, m)``.
+    All maps take batches: configurations ``(M, n)``, task points ``(M, e)`` (positions, or poses
+    as ``(p, vec R)``); ``jacobian`` differentiates those points.
     """
 
     k0: Robot
@@ -107,7 +121,7 @@ class CalibratedKinematics:
         geo_v, geo_w = geodesics(k0, deform, x, P)
         s = deform.scheme
         return cls(k0, deform, x, P, geo_v, geo_w,
-                   reverse(deform.joint_kernel, geo_v, s), reverse(deform.task_kernel, geo_w, s))
+                   reverse(deform.joint_kernel, geo_v, s), deform.task.reverse(deform.task_kernel, geo_w, s))
 
     def __call__(self, xi: Array) -> Array:
         return calibrated(self.k0, self.deform, self.geo_v, self.geo_w, xi)
@@ -119,17 +133,26 @@ class CalibratedKinematics:
         return flow(self.deform.joint_kernel, self.geo_v_inv, x, self.deform.scheme)
 
     def psi(self, y: Array) -> Array:
-        return flow(self.deform.task_kernel, self.geo_w, y, self.deform.scheme)
+        return self.deform.task.flow(self.deform.task_kernel, self.geo_w, y, self.deform.scheme)
 
     def psi_inv(self, y: Array) -> Array:
-        return flow(self.deform.task_kernel, self.geo_w_inv, y, self.deform.scheme)
+        return self.deform.task.flow(self.deform.task_kernel, self.geo_w_inv, y, self.deform.scheme)
 
     def jacobian(self, xi: Array) -> Array:
-        """``Dk1(xi) = Dpsi . J0 . Dchi``: (M, m, n), by forward-mode autodiff of the same map."""
-        return jax.vmap(jax.jacfwd(lambda p: self(p[None])[0]))(xi)
+        """``Dk1(xi) = Dpsi . J0 . Dchi``: (M, m, n) in the task space's tangent coordinates, by
+        forward-mode autodiff of the same map."""
+        z = self(xi)
+        return jax.vmap(self.deform.task.tangent)(z, jax.vmap(jax.jacfwd(lambda p: self(p[None])[0]))(xi))
 
     def jacobian_chi(self, xi: Array) -> Array:
         return jax.vmap(jax.jacfwd(lambda p: self.chi(p[None])[0]))(xi)
 
     def jacobian_psi(self, y: Array) -> Array:
-        return jax.vmap(jax.jacfwd(lambda p: self.psi(p[None])[0]))(y)
+        """``Dpsi(y)``: (M, m, m) in tangent coordinates, ``d/de [psi(y + e) - psi(y)]`` at ``e = 0``."""
+        task = self.deform.task
+
+        def moved(y1, e):
+            return task.minus(self.psi(task.retract(y1, e)[None])[0], self.psi(y1[None])[0])
+
+        m = jax.eval_shape(lambda: task.minus(y[:1], y[:1])).shape[-1]
+        return jax.vmap(lambda y1: jax.jacfwd(partial(moved, y1))(jnp.zeros(m)))(y)

@@ -54,8 +54,8 @@ class FitReport(_SolverReport):
 
 def _residual(u, data):
     k0, deform, x, y, s2 = data[:5]  # data[5] is the preconditioner's factor
-    P = u.reshape(y.shape)
-    return (predict_at(k0, deform, x, P, x) - y + s2 * P).reshape(-1)
+    P = u.reshape(x.shape[0], -1)
+    return (deform.task.minus(predict_at(k0, deform, x, P, x), y) + s2 * P).reshape(-1)
 
 
 _gram = jax.jit(induced_gram)
@@ -82,27 +82,33 @@ def fit_momenta(
     max_iter: int = 20,
     continuation: int = 8,
     callback: Callable[[int, float, float], None] | None = None,
+    weights: Array | None = None,
 ) -> tuple[Array, FitReport]:
     """Momenta ``P: (N, m)`` with ``k1(x; P) + sigma^2 P = y``; ``tol`` on max |residual| (metres).
 
     If the direct solve stalls, it is redone by continuation over ``continuation`` stages of
     decreasing sigma (0 disables it); the better of the two is returned, with a message.
+    ``weights: (N,)`` (a robust data term, :mod:`diffeocal.core.robust`) solve
+    ``k1(x_i; P) + sigma^2 / w_i P_i = y_i`` instead, the stationarity of the weighted energy.
     """
     t0 = time.perf_counter()
     x, y = jnp.asarray(x), jnp.asarray(y)
     s2 = float(sigma) ** 2
-    y0, _ = nominal(k0, x)
+    inv_w = 1.0 if weights is None else 1.0 / jnp.asarray(weights, dtype=jnp.float64)[:, None]
+    y0, J0 = nominal(k0, x, deform.task)
+    r0 = deform.task.minus(y, y0)  # (N, m): what the momenta must explain, in tangent coordinates
     if tol is None:
         tol = 1e-11 * max(1.0, float(jnp.max(jnp.abs(y))))
     G = _gram(k0, deform, x)
     chol = _chol
 
     def solve(s2k, u0, tol_k, iters, cb):
-        L = chol(G, s2k)
+        s2k = s2k * inv_w  # sigma_i^2 = sigma^2 / w_i, (N, 1) when weighted
+        L = chol(G, jnp.broadcast_to(s2k, r0.shape).reshape(-1))  # G + diag(sigma_i^2)
         if not bool(jnp.all(jnp.isfinite(L))):
             raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
         if u0 is None:  # the linearized solution, which is also the first Newton step from P = 0
-            u0 = jsl.cho_solve((L, True), (y - y0).reshape(-1))
+            u0 = jsl.cho_solve((L, True), r0.reshape(-1))
         return newton_krylov(_residual, _precondition, u0, (k0, deform, x, y, s2k, L),
                              tol=tol_k, max_iter=iters, callback=cb)
 
@@ -110,7 +116,7 @@ def fit_momenta(
     if not rep.converged and continuation:
         # Continuation in sigma: a larger sigma makes the system better conditioned and closer to
         # linear; each stage starts from the previous solution, so Newton stays in its basin.
-        r_scale = float(jnp.sqrt(jnp.mean((y - y0) ** 2)))
+        r_scale = float(jnp.sqrt(jnp.mean(r0**2)))
         s_start = max(float(sigma), 1e-2 * r_scale)
         ladder = s_start * (float(sigma) / s_start) ** (np.arange(1, continuation + 1) / continuation)
         u_k, steps, history = None, 0, []
@@ -127,13 +133,13 @@ def fit_momenta(
         if rep_k.converged or _last_norm(rep_k) < _last_norm(rep):
             u, rep = u_k, rep_k
             rep.iterations, rep.residual_norms = steps, history
-    P = u.reshape(y.shape)
+    P = u.reshape(r0.shape)
     # The residual returned by the solver is k1 - y + sigma^2 P, so the data term costs nothing more;
     # H_V(0) + H_W(0) = 1/2 P^T G P and H_W(0) = 1/2 P^T K_W P need no shooting.
-    res = np.asarray(rep.residual).reshape(y.shape) - s2 * np.asarray(P)
+    res = np.asarray(rep.residual).reshape(r0.shape) - s2 * np.asarray(inv_w) * np.asarray(P)
     err = np.linalg.norm(res, axis=1)
     Pn = np.asarray(P)
-    h_w = 0.5 * float(np.sum(Pn * (np.asarray(deform.task_kernel(y0, y0)) @ Pn)))
+    h_w = 0.5 * float(np.sum(Pn * (np.asarray(deform.task_gram(y0, y0)) @ Pn)))
     h_v = 0.5 * float(u @ (G @ u)) - h_w
     data_term = 0.5 * float(np.sum(res**2))
     report = FitReport(
@@ -159,7 +165,7 @@ class EnergyReport(_SolverReport):
 
 def _data_residual(u, data):
     k0, deform, c, x, y = data
-    return (predict_at(k0, deform, c, u.reshape(c.shape[0], y.shape[1]), x) - y).reshape(-1)
+    return deform.task.minus(predict_at(k0, deform, c, u.reshape(c.shape[0], -1), x), y).reshape(-1)
 
 
 _residual_and_jacobian = jax.jit(lambda u, data: (_data_residual(u, data), jax.jacfwd(_data_residual)(u, data)))
@@ -242,8 +248,8 @@ def fit_energy(
         message = f"converged: energy {E:.6e} after {it} LM steps (relative decrease {dec:.1e})"
     elif not message:
         message = f"not converged after {max_iter} LM steps: energy {E:.6e}"
-    P = u.reshape(c.shape[0], y.shape[1])
-    err = np.linalg.norm(R.reshape(y.shape), axis=1)
+    P = u.reshape(c.shape[0], -1)
+    err = np.linalg.norm(R.reshape(x.shape[0], -1), axis=1)
     report = EnergyReport(
         converged=converged, message=message, iterations=it, energies=energies,
         gradient_norm=float(np.max(np.abs(g))), damping=lam, n_control=int(c.shape[0]),

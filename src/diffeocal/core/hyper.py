@@ -19,19 +19,20 @@ import scipy.linalg
 import scipy.optimize
 from jax import Array
 
-from diffeocal.core.cbd import Deformation, Robot, nominal
+from diffeocal.core.cbd import Deformation, Robot, TaskSpace, nominal
+from diffeocal.core.taskspace import EUCLIDEAN
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 
 
-def _gram_parts(k0: Robot, x: Array):
+def _gram_parts(k0: Robot, x: Array, task: TaskSpace = EUCLIDEAN):
     """What the Gram needs that does not depend on the hyperparameters."""
-    y0, J0 = nominal(k0, x)
+    y0, J0 = nominal(k0, x, task)
     return y0, jnp.einsum("iak,jbk->iajb", J0, J0)
 
 
 def _gram(deform: Deformation, x, y0, JJ) -> Array:
-    n, m = y0.shape
-    kw = deform.task_kernel(y0, y0)
+    n, m = JJ.shape[:2]
+    kw = deform.task_gram(y0, y0)
     kv = deform.joint_kernel(x, x)
     G = kw[:, None, :, None] * jnp.eye(m)[None, :, None, :] + kv[:, None, :, None] * JJ
     return G.reshape(n * m, n * m)
@@ -69,7 +70,9 @@ class Selection:
 def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | None = None,
                            sigma: float | None = None,
                            init: dict | None = None, bounds_scale: float = 1e3, max_iter: int = 200,
-                           limits: dict | None = None, max_points: int | None = 250) -> Selection:
+                           limits: dict | None = None, max_points: int | None = 250,
+                           task: TaskSpace = EUCLIDEAN, weights: np.ndarray | None = None,
+                           loo_floor: float = 1e-8) -> Selection:
     """Minimize the leave-one-out mean squared error of the linearized model over
     ``log b_j`` (per joint or shared), ``log a``, ``log gamma`` and ``log sigma`` (unless given).
 
@@ -89,17 +92,26 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
     near interpolation does not reach.
     With more than ``max_points`` measurements the selection uses an evenly spread subset of that many:
     each step costs ``O((N m)^3)``, and the chosen values change slowly with N.
+
+    ``weights: (N,)`` (a robust data term, :mod:`diffeocal.core.robust`) score the weighted model
+    ``G + diag(sigma^2 / w_i)`` by the weighted mean ``sum_i w_i |e_i|^2 / sum_i w_i``, so that
+    down-weighted measurements neither pull the fit nor count in its score.
+
+    The objective is floored at ``loo_floor`` times the RMS of ``|y_i - k0(x_i)|`` (so ``loo_rms`` is at
+    least that): leave-one-out cannot resolve smaller errors, and chasing them picked kernels far
+    worse off the training grid (noise-free benchmark: 4e-7 held-out without the floor, 1.5e-10 with).
     """
     x, y = jnp.asarray(x), jnp.asarray(y)
+    w = jnp.ones(x.shape[0]) if weights is None else jnp.asarray(weights, dtype=jnp.float64)
     if max_points is not None and x.shape[0] > max_points:
         keep = np.unique(np.linspace(0, x.shape[0] - 1, max_points).round().astype(int))
-        x, y = x[keep], y[keep]
+        x, y, w = x[keep], y[keep], w[keep]
     n = x.shape[1]
     revolute = tuple(k0.revolute)
     if per_joint is None:
         per_joint = x.shape[0] >= 5 * n
-    y0, JJ = _gram_parts(k0, x)
-    r = y - y0
+    y0, JJ = _gram_parts(k0, x, task)
+    r = task.minus(y, y0)
     init = {"joint_width": 1.0186, "task_width": 1.0270, "gamma": 8.0, "sigma": 1e-4, **(init or {})}
     b0 = np.broadcast_to(np.asarray(init["joint_width"], dtype=float), (n,))
     # Shared widths are shared per kind of joint: a revolute concentration (1/rad^2) and a prismatic
@@ -132,16 +144,23 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
         s = sigma if fixed_sigma else jnp.exp(theta[nb + 2])
         return b, a, g, s
 
+    # Floor on the leave-one-out error, relative to k0's own error: below it the objective is flat
+    # and L-BFGS stops at the first iterate that reaches it. Smaller differences are not resolved:
+    # rounding, and on a regular grid aliasing (modes that vanish at every node are invisible to
+    # leave-one-out: noise-free 16x16 benchmark, LOO 5e-12 where the held-out error was 4e-7).
+    # Chasing them made the choice differ from run to run and across machines.
+    floor2 = (loo_floor**2) * float(jnp.mean(jnp.sum(r * r, axis=1)))
+
     @jax.jit
     def objective(theta):
         b, a, g, s = unpack(theta)
-        d = Deformation(TorusKernel(b, g, revolute), GaussianKernel(a))
+        d = Deformation(TorusKernel(b, g, revolute), GaussianKernel(a), task=task)
         G = _gram(d, x, y0, JJ)
         # Keep cond(G + s^2 I) below ~1e13: past that the closed-form LOO is rounding noise that
         # the optimizer would happily exploit.
-        s2 = s**2 + 1e-13 * jnp.trace(G) / G.shape[0]
+        s2 = s**2 * jnp.repeat(1.0 / w, G.shape[0] // w.shape[0]) + 1e-13 * jnp.trace(G) / G.shape[0]
         e = loo_residuals(G, r, s2)
-        return jnp.log(jnp.mean(jnp.sum(e * e, axis=1)))
+        return jnp.log(jnp.maximum(jnp.sum(w * jnp.sum(e * e, axis=1)) / jnp.sum(w), floor2))
 
     vg = jax.jit(jax.value_and_grad(objective))
 
@@ -155,14 +174,14 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
     starts = [theta0]
     if not fixed_sigma:
         b, a, g, _ = unpack(jnp.asarray(theta0))
-        G0 = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a)), x, y0, JJ)
+        G0 = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a), task=task), x, y0, JJ)
         second = theta0.copy()
         second[-1] = np.clip(0.5 * np.log(1e-4 * float(jnp.trace(G0)) / G0.shape[0]), *bounds[-1])
         starts.append(second)
     res = min((scipy.optimize.minimize(fun, t, jac=True, method="L-BFGS-B", bounds=bounds,
                                        options={"maxiter": max_iter}) for t in starts), key=lambda o: o.fun)
     b, a, g, s = unpack(jnp.asarray(res.x))
-    G = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a)), x, y0, JJ)
+    G = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a), task=task), x, y0, JJ)
     s2 = float(s) ** 2 + 1e-13 * float(jnp.trace(G)) / G.shape[0]  # the sigma that was scored, floor included
     return Selection(tuple(float(v) for v in np.asarray(b)), float(a), float(g), float(np.sqrt(s2)),
                      float(np.sqrt(np.exp(res.fun))), int(res.nit), per_joint, residual_noise(G, r, s2))
@@ -207,3 +226,22 @@ def estimate_noise(selection: Selection, dim: int) -> float:
     with wide kernels it acts as a regularizer. When the selected model interpolates, the
     leave-one-out error per coordinate stands in: an upper bound (noise plus interpolation error)."""
     return selection.noise if np.isfinite(selection.noise) else selection.loo_rms / np.sqrt(dim)
+
+
+# Revolute concentrations below default_limits' floor: the 6-axis arm's leave-one-out optimum (down to
+# 0.02, correlation 0.96 across the circle), acceptable wherever the geodesic stays near its linearization.
+RELAXED_REVOLUTE_FLOOR = 0.02
+
+
+def relaxed_limits(limits: dict, revolute: tuple[bool, ...]) -> dict:
+    """``limits`` with the revolute width floor lowered to ``RELAXED_REVOLUTE_FLOOR``."""
+    lo, hi = limits["joint_width"]
+    lo = np.where(np.asarray(revolute), RELAXED_REVOLUTE_FLOOR, np.broadcast_to(lo, (len(revolute),)))
+    return {**limits, "joint_width": (lo, hi)}
+
+
+def at_width_floor(selection: Selection, limits: dict, revolute: tuple[bool, ...]) -> bool:
+    """Whether a revolute joint's selected concentration sits on the floor of ``limits`` (within 1%)."""
+    lo = np.broadcast_to(np.asarray(limits["joint_width"][0], dtype=float), (len(revolute),))
+    b = np.asarray(selection.joint_width)
+    return bool(np.any(np.asarray(revolute) & (b <= 1.01 * lo)))

@@ -2,7 +2,7 @@
 
 To first order in ``P``, ``k1(x_i) = k0(x_i) + sum_j G_ij P_j`` with the induced Gram
 ``G_ij = K_W(k0 x_i, k0 x_j) I + K_V(x_i, x_j) J0(x_i) J0(x_j)^T`` (an (N m) x (N m) matrix,
-rows ordered ``(i, a)`` like ``P.reshape(-1)``). It is the Jacobian of ``P -> k1(x; P)`` at ``P = 0``
+rows ordered ``(i, a)`` like ``P.reshape(-1)``; ``m`` is the tangent dimension of the task space). It is the Jacobian of ``P -> k1(x; P)`` at ``P = 0``
 and the metric of the energy (16): ``H_V(0) + H_W(0) = 1/2 P^T G P``.
 """
 
@@ -17,10 +17,10 @@ from diffeocal.core.cbd import Deformation, Robot, nominal
 
 def cross_gram(k0: Robot, deform: Deformation, xa: Array, xb: Array) -> Array:
     """``G(xa_i, xb_j)`` as an ``(Na m, Nb m)`` matrix."""
-    ya, Ja = nominal(k0, xa)
-    yb, Jb = nominal(k0, xb)
-    m = ya.shape[1]
-    kw = deform.task_kernel(ya, yb)
+    ya, Ja = nominal(k0, xa, deform.task)
+    yb, Jb = nominal(k0, xb, deform.task)
+    m = Ja.shape[1]
+    kw = deform.task_gram(ya, yb)
     kv = deform.joint_kernel(xa, xb)
     G = kw[:, None, :, None] * jnp.eye(m)[None, :, None, :] + kv[:, None, :, None] * jnp.einsum("iak,jbk->iajb", Ja, Jb)
     return G.reshape(xa.shape[0] * m, xb.shape[0] * m)
@@ -32,9 +32,10 @@ def induced_gram(k0: Robot, deform: Deformation, x: Array) -> Array:
 
 
 def linear_predict(k0: Robot, deform: Deformation, x: Array, P: Array, xi: Array) -> Array:
-    """``k0(xi) + G(xi, x) P``: the linearized calibrated kinematics."""
-    y0 = nominal(k0, xi)[0]
-    return y0 + (cross_gram(k0, deform, xi, x) @ P.reshape(-1)).reshape(y0.shape)
+    """``k0(xi) + G(xi, x) P``: the linearized calibrated kinematics (for poses, ``G(xi, x) P`` is a
+    tangent vector that moves ``k0(xi)`` by the task space's retraction)."""
+    y0, J0 = nominal(k0, xi, deform.task)
+    return deform.task.retract(y0, (cross_gram(k0, deform, xi, x) @ P.reshape(-1)).reshape(J0.shape[:2]))
 
 
 def select_control_points(G: Array, m: int, rtol: float = 1e-9, max_points: int | None = None) -> np.ndarray:
@@ -68,3 +69,23 @@ def select_control_points(G: Array, m: int, rtol: float = 1e-9, max_points: int 
             L = np.column_stack([L, col])
             diag = np.maximum(diag - col**2, 0.0)
     return np.asarray(sorted(chosen), dtype=int)
+
+
+def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sigma: float) -> Array:
+    """How far the geodesic model strays from its linearization at the linear solution
+    ``P = (G + sigma^2 I)^-1 (y - k0(x))``: ``max_i |k1(x_i; P) - klin(x_i; P)| / max_i |klin(x_i; P) - k0(x_i)|``.
+
+    Near zero, the nonlinear fit starts in its linearization's basin and keeps its accuracy; of order
+    one, the momenta are so large that the flow is far from linear (wide kernels with cancelling
+    momenta, method.md section 10), and the nonlinear model may be worse than the linear one.
+    """
+    from diffeocal.core.cbd import predict_at
+
+    y0, J0 = nominal(k0, x, deform.task)
+    G = cross_gram(k0, deform, x, x)
+    r = deform.task.minus(y, y0)
+    P = jnp.linalg.solve(G + sigma**2 * jnp.eye(G.shape[0]), r.reshape(-1)).reshape(r.shape)
+    lin = linear_predict(k0, deform, x, P, x)
+    non = predict_at(k0, deform, x, P, x)
+    step = jnp.max(jnp.linalg.norm(deform.task.minus(lin, y0), axis=-1))
+    return jnp.max(jnp.linalg.norm(deform.task.minus(non, lin), axis=-1)) / jnp.maximum(step, 1e-300)

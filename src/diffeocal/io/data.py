@@ -1,53 +1,169 @@
-"""Measurement files: CSV with one header row, joint columns ``q1..qn``, position columns ``x,y[,z]``.
+"""Measurement files: CSV with one header row, joint columns ``q1..qn``, position columns ``x,y[,z]`` and,
+for full poses, orientation columns ``qw,qx,qy,qz`` (a unit quaternion, scalar first).
 
-One reader validates everything (columns, numbers, units, duplicates) and every error names the
-file, and the line and column where it applies. Internally lengths are metres, angles radians.
+One reader validates everything (columns, numbers, units, quaternions, duplicates) and every error names
+the file, and the line and column where it applies. Internally lengths are metres, angles radians.
+
+Files with their own headers need no preprocessing: a column mapping (``--columns`` on the command line,
+:func:`parse_columns`) says which header holds what, e.g. ``q=torso_lift_joint,arm_1_joint,...;p=x1,y1,z1``.
+Without a mapping, a file whose header holds the robot's own joint names (a URDF's) is read by those
+names.
 """
 
 from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
 POSITION_COLUMNS = {2: ("x", "y"), 3: ("x", "y", "z")}
+QUATERNION_COLUMNS = ("qw", "qx", "qy", "qz")
+POSE_COLUMNS = POSITION_COLUMNS[3] + QUATERNION_COLUMNS
+QUATERNION_TOL = 1e-3  # how far |q| may be from 1 before a row is rejected (it is normalized either way)
+PRISMATIC_MAX = 10.0  # metres: a prismatic joint value beyond this is taken for a unit error
+# Group keys of a column mapping: q= joints (in the robot's order), p= position, quat= orientation.
+_GROUP_KEYS = {"q": "joints", "p": "position", "quat": "orientation"}
+
+COLUMNS_HELP = ("Column mapping for files with their own headers: 'q=NAME,...' (the joint columns, in the "
+                "robot's joint order), 'p=X,Y[,Z]' (position), 'quat=W,X,Y,Z' (orientation, scalar first), or "
+                "single renames such as 'x=x1'; entries separated by ';' or ','. Columns it does not name are "
+                "ignored. Example: 'q=j1,j2,j3,j4,j5,j6;p=x1,y1,z1'.")
 
 
 class DataFileError(ValueError):
     """A measurement file that cannot be used as it is; the message says where and why."""
 
 
+class ColumnSpecError(ValueError):
+    """A column mapping (``--columns``) that cannot be applied; the message says why."""
+
+
 @dataclass(frozen=True)
 class Measurements:
-    """Joint positions ``q: (N, n)`` (rad, or m for prismatic joints) and positions ``y: (N, m)`` (m)."""
+    """Joint positions ``q: (N, n)`` (rad, or m for prismatic joints) and measurements ``y`` (m): positions
+    ``(N, m)``, or full poses ``(N, 7) = (x, y, z, qw, qx, qy, qz)`` with unit quaternions."""
 
     q: np.ndarray
     y: np.ndarray | None
     path: str
     lines: np.ndarray  # the file line number of each row, for messages about rows
+    columns: dict = field(default_factory=dict)  # canonical name (q1, x, qw, ...) -> the header it was read from
+    ignored: tuple[str, ...] = ()  # header columns that the column mapping left out
+    rows: np.ndarray | None = None  # 0-based index of each row among the file's data rows (excluded ones count)
+
+    @property
+    def pose(self) -> bool:
+        """Full poses (orientation columns read), not positions only."""
+        return self.y is not None and self.y.shape[1] == 7
 
 
 def joint_columns(n: int) -> tuple[str, ...]:
     return tuple(f"q{i}" for i in range(1, n + 1))
 
 
+def parse_columns(text: str | dict | None, n_joints: int, dim: int) -> dict[str, str]:
+    """A column mapping ``canonical name -> header name`` from its text form (:data:`COLUMNS_HELP`).
+
+    ``q=a,b,c`` maps ``q1=a, q2=b, q3=c`` (exactly ``n_joints`` names); ``p=`` maps ``x, y[, z]``; ``quat=``
+    maps ``qw, qx, qy, qz``; ``NAME=header`` maps one canonical column. A dict is checked and returned."""
+    if text is None or text == "":
+        return {}
+    canonical = set(joint_columns(n_joints)) | set(POSITION_COLUMNS.get(dim, ())) | (
+        set(QUATERNION_COLUMNS) if dim == 3 else set())
+    if isinstance(text, dict):
+        entries = [(k, [v]) for k, v in text.items()]
+        where = f"column mapping {text!r}"
+    else:
+        where = f"--columns {text!r}"
+        entries = []
+        for part in text.replace(";", ",").split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if "=" in part:
+                key, _, first = part.partition("=")
+                entries.append((key.strip(), [first.strip()] if first.strip() else []))
+            elif entries:
+                entries[-1][1].append(part)
+            else:
+                raise ColumnSpecError(f"{where}: {part!r} comes before any 'key=' (expected e.g. "
+                                      f"'q=j1,j2;p=x1,y1,z1')")
+    out: dict[str, str] = {}
+    for key, names in entries:
+        if key in _GROUP_KEYS:
+            if key == "q":
+                if n_joints == 0:
+                    raise ColumnSpecError(f"{where}: 'q=' is for measurement files; targets have no joint columns")
+                targets = joint_columns(n_joints)
+            elif key == "p":
+                if dim not in POSITION_COLUMNS:
+                    raise ColumnSpecError(f"{where}: positions of dimension {dim} are not supported")
+                targets = POSITION_COLUMNS[dim]
+            else:
+                if dim != 3:
+                    raise ColumnSpecError(f"{where}: orientation ('quat=') needs a spatial robot; this one "
+                                          f"measures {dim}-D positions")
+                targets = QUATERNION_COLUMNS
+            if len(names) != len(targets):
+                raise ColumnSpecError(f"{where}: '{key}=' names {len(names)} column(s), but {_GROUP_KEYS[key]} "
+                                      f"need {len(targets)} ({','.join(targets)})")
+        elif key in canonical:
+            if len(names) != 1:
+                raise ColumnSpecError(f"{where}: '{key}=' must name exactly one column, got {len(names)}")
+            targets = (key,)
+        else:
+            raise ColumnSpecError(f"{where}: unknown key {key!r}; use q=, p=, quat= or one of "
+                                  f"{', '.join(sorted(canonical, key=_canonical_order))}")
+        for c, h in zip(targets, names):
+            if c in out:
+                raise ColumnSpecError(f"{where}: column {c} is mapped twice")
+            out[c] = h
+    used = list(out.values())
+    dup = sorted({h for h in used if used.count(h) > 1})
+    if dup:
+        raise ColumnSpecError(f"{where}: header column(s) {', '.join(dup)} mapped to more than one quantity")
+    return out
+
+
+def _canonical_order(c: str):
+    if c.startswith("q") and c[1:].isdigit():
+        return (0, int(c[1:]), "")
+    return (1, POSE_COLUMNS.index(c) if c in POSE_COLUMNS else 99, c)
+
+
+def _label(c: str, src: dict) -> str:
+    """A column as the user knows it: its header name, with the canonical name where they differ."""
+    h = src.get(c, c)
+    return h if h == c else f"{h} ({c})"
+
+
 def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tuple[bool, ...] | None = None,
                       degrees: bool = False, units: str = "m", positions: str = "required",
                       min_rows: int = 1, reach: float | None = None, check_duplicates: bool = False,
-                      ignore_joint_columns: bool = False) -> Measurements:
+                      ignore_joint_columns: bool = False, columns: str | dict | None = None,
+                      joint_names: tuple[str, ...] | None = None, orientation: str = "auto",
+                      exclude_lines=()) -> Measurements:
     """Read and validate a measurement CSV.
 
     ``positions``: "required" (calibration, evaluation), "optional" (present columns are read) or
-    "ignore". ``reach`` (metres) lets the reader catch positions given in the wrong unit;
-    ``degrees`` converts revolute joint columns; ``check_duplicates`` rejects repeated configurations.
+    "ignore". ``orientation`` (spatial robots): "auto" (read ``qw,qx,qy,qz`` where the file has them:
+    then ``y`` is ``(N, 7)``), "ignore" (positions only, orientation columns allowed and skipped) or
+    "required". ``reach`` (metres) lets the reader catch positions given in the wrong unit;
+    ``degrees`` converts revolute joint columns (prismatic ones are metres); ``check_duplicates``
+    rejects repeated configurations. ``columns``: a column mapping (:func:`parse_columns`); columns it
+    leaves out are ignored. ``joint_names``: the robot's joint names, read as joint columns when the
+    file has them and no ``q1..qn`` (a URDF robot's CSV). ``exclude_lines``: file line numbers (the header
+    is line 1) to leave out, as ``diffeocal check`` lists them.
     """
     path = Path(path)
     if units not in LENGTH_UNITS:
         raise DataFileError(f"unknown length unit {units!r}; use one of {', '.join(LENGTH_UNITS)}")
+    if orientation not in ("auto", "ignore", "required"):
+        raise ValueError(f"orientation must be 'auto', 'ignore' or 'required', got {orientation!r}")
     if not path.is_file():
         raise DataFileError(f"{path}: no such file")
     revolute = tuple(revolute) if revolute is not None else (True,) * n_joints
@@ -55,6 +171,9 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     pcols = POSITION_COLUMNS.get(dim)
     if pcols is None:
         raise DataFileError(f"positions of dimension {dim} are not supported in CSV files")
+    ocols = QUATERNION_COLUMNS if dim == 3 else ()
+    src = parse_columns(columns, n_joints, dim)
+    mapped = bool(src)
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
     rows = [(i + 1, r) for i, r in enumerate(rows) if r and any(c.strip() for c in r)]
@@ -65,26 +184,64 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     if len(set(header)) != len(header):
         dup = sorted({h for h in header if header.count(h) > 1})
         raise DataFileError(f"{path}: line {header_line}: repeated column(s) {', '.join(dup)}")
-    missing = [c for c in qcols if c not in header]
+    absent = [h for h in src.values() if h not in header]
+    if absent:
+        raise DataFileError(f"{path}: line {header_line}: --columns names column(s) {', '.join(absent)}, which "
+                            f"the header lacks (it has {','.join(header)})")
+    if (n_joints and not any(c in src for c in qcols) and not all(c in header for c in qcols)
+            and joint_names is not None and len(joint_names) == n_joints and all(j in header for j in joint_names)):
+        src.update(zip(qcols, joint_names))  # the robot's own joint names (a URDF's) as column names
+    name = lambda c: src.get(c, c)  # noqa: E731  (canonical column -> header column)
+    missing = [c for c in qcols if name(c) not in header]
     if positions == "required":
-        missing += [c for c in pcols if c not in header]
+        missing += [c for c in pcols if name(c) not in header]
     if missing:
-        raise DataFileError(f"{path}: line {header_line}: missing column(s) {', '.join(missing)}; the robot has "
-                            f"{n_joints} joints, so the header must be {','.join(qcols + pcols)}")
-    allowed = set(qcols) | set(pcols)
-    extra = [c for c in header if c not in allowed
-             and not (ignore_joint_columns and c.startswith("q") and c[1:].isdigit())]
-    if extra:
-        raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}; the robot has "
-                            f"{n_joints} joints and {dim}-D positions, so the header must be "
-                            f"{','.join(qcols + pcols)}")
-    read_pos = positions != "ignore" and all(c in header for c in pcols)
-    if positions == "optional" and any(c in header for c in pcols) and not read_pos:
-        raise DataFileError(f"{path}: line {header_line}: position columns must be all of {','.join(pcols)}")
-    wanted = list(qcols) + (list(pcols) if read_pos else [])
-    idx = [header.index(c) for c in wanted]
-    data, lines = [], []
-    for line, r in rows[1:]:
+        names = f" (the robot's joints are {', '.join(joint_names)})" if joint_names and any(
+            c in qcols for c in missing) else ""
+        what = ", ".join(_label(c, src) for c in missing)
+        raise DataFileError(f"{path}: line {header_line}: missing column(s) {what}"
+                            f"; the robot has {n_joints} joints{names}, so the header must be "
+                            f"{','.join(name(c) for c in qcols + pcols)}, or pass --columns to say which columns "
+                            f"hold what")
+    if not mapped and positions != "ignore":  # a joints-only read (predict) takes any other columns
+        allowed = {name(c) for c in qcols + pcols + ocols}
+        extra = [c for c in header if c not in allowed
+                 and not (ignore_joint_columns and c.startswith("q") and c[1:].isdigit())]
+        if extra:
+            orient = f"[,{','.join(QUATERNION_COLUMNS)}]" if dim == 3 else ""
+            raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}; the robot has "
+                                f"{n_joints} joints and {dim}-D positions, so the header must be "
+                                f"{','.join(name(c) for c in qcols + pcols)}{orient} (or pass --columns to pick "
+                                f"columns and ignore the rest)")
+    read_pos = positions != "ignore" and all(name(c) in header for c in pcols)
+    if positions == "optional" and any(name(c) in header for c in pcols) and not read_pos:
+        raise DataFileError(f"{path}: line {header_line}: position columns must be all of "
+                            f"{','.join(name(c) for c in pcols)}")
+    have_o = [c for c in ocols if name(c) in header]
+    read_o = read_pos and orientation != "ignore" and bool(ocols) and len(have_o) == len(ocols)
+    if read_pos and orientation != "ignore" and have_o and not read_o:
+        raise DataFileError(f"{path}: line {header_line}: orientation columns must be all of "
+                            f"{','.join(name(c) for c in ocols)} (a unit quaternion, scalar first); the file has "
+                            f"only {','.join(name(c) for c in have_o)}")
+    if orientation == "required" and positions != "ignore" and not read_o:
+        raise DataFileError(f"{path}: line {header_line}: full poses need the orientation columns "
+                            f"{','.join(name(c) for c in ocols or QUATERNION_COLUMNS)} (a unit quaternion, scalar "
+                            f"first)")
+    wanted = list(qcols) + (list(pcols) if read_pos else []) + (list(ocols) if read_o else [])
+    idx = [header.index(name(c)) for c in wanted]
+    used = {name(c) for c in wanted}
+    ignored = tuple(h for h in header if h not in used) if mapped or src else ()
+    exclude = {int(v) for v in exclude_lines}
+    data_lines = {line for line, _ in rows[1:]}
+    unknown = sorted(exclude - data_lines)
+    if unknown:
+        raise DataFileError(f"{path}: cannot exclude line(s) {', '.join(map(str, unknown))}: no such data line "
+                            f"(data lines are {min(data_lines, default=0)}..{max(data_lines, default=0)})")
+    data, lines, index = [], [], []
+    for k, (line, r) in enumerate(rows[1:]):
+        if line in exclude:
+            continue
+        index.append(k)
         if len(r) != len(header):
             raise DataFileError(f"{path}: line {line}: {len(r)} fields, but the header has {len(header)}")
         vals = []
@@ -93,9 +250,10 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
             try:
                 v = float(text)
             except ValueError:
-                raise DataFileError(f"{path}: line {line}, column {c}: {text!r} is not a number") from None
+                raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: {text!r} is not a number") from None
             if not math.isfinite(v):
-                raise DataFileError(f"{path}: line {line}, column {c}: value {text!r} is not finite (NaN or infinite)")
+                raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: value {text!r} is not finite "
+                                    f"(NaN or infinite)")
             vals.append(v)
         data.append(vals)
         lines.append(line)
@@ -104,32 +262,75 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     arr = np.asarray(data, dtype=np.float64).reshape(len(data), len(wanted))
     lines = np.asarray(lines)
     q = arr[:, :n_joints].copy()
-    rev = np.asarray(revolute)
+    rev = np.asarray(revolute, dtype=bool).reshape(n_joints)
     if degrees:
         q[:, rev] = np.deg2rad(q[:, rev])
     elif rev.any() and q.size and np.max(np.abs(q[:, rev])) > 2 * np.pi + 1e-6:
         i, j = np.unravel_index(np.argmax(np.abs(q[:, rev])), q[:, rev].shape)
         col = np.flatnonzero(rev)[j]
-        raise DataFileError(f"{path}: line {lines[i]}, column q{col + 1}: {q[i, col]:g} rad is more than a full turn; "
-                            f"are the joint angles in degrees? Then pass --degrees")
+        raise DataFileError(f"{path}: line {lines[i]}, column {_label(qcols[col], src)}: {q[i, col]:g} rad is more "
+                            f"than a full turn; are the joint angles in degrees? Then pass --degrees")
+    if (~rev).any() and q.size and np.max(np.abs(q[:, ~rev])) > PRISMATIC_MAX:
+        i, j = np.unravel_index(np.argmax(np.abs(q[:, ~rev])), q[:, ~rev].shape)
+        col = np.flatnonzero(~rev)[j]
+        raise DataFileError(f"{path}: line {lines[i]}, column {_label(qcols[col], src)}: {q[i, col]:g} m for a "
+                            f"prismatic joint; prismatic joint columns must be in metres (millimetres?)")
     y = None
     if read_pos:
-        y = arr[:, n_joints:] * LENGTH_UNITS[units]
+        y = arr[:, n_joints:].copy()
+        y[:, :dim] *= LENGTH_UNITS[units]
         if reach is not None and y.size:
-            far = np.linalg.norm(y, axis=1)
+            far = np.linalg.norm(y[:, :dim], axis=1)
             i = int(np.argmax(far))
             if far[i] > 10 * reach + 1.0:
                 hint = " Are the positions in millimetres? Then pass --units mm." if units == "m" else ""
                 raise DataFileError(f"{path}: line {lines[i]}: position {far[i]:g} m from the base, but the robot "
                                     f"reaches about {reach:g} m.{hint}")
+            # Measurements (not IK targets, which may cluster) span a good part of the workspace: all of
+            # them within 1% of the reach of each other means a unit or column mix-up.
+            pts = y[:, :dim]
+            spread = (float(np.max(np.linalg.norm(pts - pts.mean(axis=0), axis=1))) if n_joints and len(pts) >= 3
+                      else np.inf)
+            if spread < 0.01 * reach:
+                hint = " Are the positions in metres? Then drop --units mm." if units == "mm" else ""
+                raise DataFileError(f"{path}: the positions lie within {spread:.3g} m of their mean, but the robot "
+                                    f"reaches about {reach:g} m: wrong unit or wrong columns?{hint}")
+        if read_o:
+            y[:, dim:] = _unit_quaternions(path, y[:, dim:], lines, [name(c) for c in ocols])
     if check_duplicates:
         _check_duplicates(path, q, rev, lines)
-    return Measurements(q, y, str(path), lines)
+    return Measurements(q, y, str(path), lines, {c: name(c) for c in wanted}, ignored, np.asarray(index, dtype=int))
 
 
-def read_targets(path: str | Path, dim: int, *, units: str = "m", reach: float | None = None) -> np.ndarray:
-    """Task-space targets ``(M, dim)`` in metres from a CSV with columns ``x,y[,z]`` (joint columns ignored)."""
-    return read_measurements(path, 0, dim, units=units, reach=reach, ignore_joint_columns=True).y
+def _unit_quaternions(path: Path, quat: np.ndarray, lines: np.ndarray, names) -> np.ndarray:
+    """Normalized quaternions; a row whose norm is more than :data:`QUATERNION_TOL` away from 1 is an error
+    (a wrong column, a scalar-last file, degrees instead of a quaternion). ``q`` and ``-q`` are both fine."""
+    norm = np.linalg.norm(quat, axis=1)
+    bad = np.flatnonzero(~(np.abs(norm - 1.0) <= QUATERNION_TOL))
+    if bad.size:
+        i = int(bad[0])
+        more = f" ({bad.size - 1} more row(s) like it)" if bad.size > 1 else ""
+        raise DataFileError(f"{path}: line {lines[i]}, columns {','.join(names)}: quaternion norm {norm[i]:.6g} is "
+                            f"not 1 (tolerance {QUATERNION_TOL:g}){more}; orientations must be unit quaternions, "
+                            f"scalar first (qw,qx,qy,qz)")
+    return quat / norm[:, None]
+
+
+def read_targets(path: str | Path, dim: int, *, units: str = "m", reach: float | None = None,
+                 columns: str | dict | None = None, orientation: str = "auto") -> np.ndarray:
+    """Task-space targets in metres from a CSV with columns ``x,y[,z]`` (joint columns ignored): ``(M, dim)``,
+    or ``(M, 7)`` full poses where the file has ``qw,qx,qy,qz`` (and ``orientation`` is not "ignore")."""
+    return read_measurements(path, 0, dim, units=units, reach=reach, ignore_joint_columns=True, columns=columns,
+                             orientation=orientation).y
+
+
+def measurement_columns(m: int) -> tuple[str, ...]:
+    """Column names of measurements with ``m`` coordinates: ``x,y``, ``x,y,z`` or ``x,y,z,qw,qx,qy,qz``."""
+    if m == 7:
+        return POSE_COLUMNS
+    if m not in POSITION_COLUMNS:
+        raise ValueError(f"measurements must have 2, 3 or 7 coordinates, got {m}")
+    return POSITION_COLUMNS[m]
 
 
 def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np.ndarray, tol: float = 1e-9):
@@ -160,8 +361,16 @@ def write_csv(path: str | Path, columns: dict[str, np.ndarray]) -> None:
             w.writerow([repr(float(v)) for v in row])
 
 
-def write_measurements(path: str | Path, q: np.ndarray, y: np.ndarray | None = None) -> None:
-    cols = {c: q[:, i] for i, c in enumerate(joint_columns(q.shape[1]))}
+def write_measurements(path: str | Path, q: np.ndarray, y: np.ndarray | None = None,
+                       joint_names: tuple[str, ...] | None = None) -> None:
+    """``q1..qn`` (or ``joint_names``) and, with ``y``, ``x,y[,z]`` or, for ``(N, 7)`` poses,
+    ``x,y,z,qw,qx,qy,qz``."""
+    q = np.asarray(q, dtype=np.float64)
+    names = joint_columns(q.shape[1]) if joint_names is None else tuple(joint_names)
+    if len(names) != q.shape[1]:
+        raise ValueError(f"{len(names)} joint names for {q.shape[1]} joint columns")
+    cols = {c: q[:, i] for i, c in enumerate(names)}
     if y is not None:
-        cols.update({c: y[:, i] for i, c in enumerate(POSITION_COLUMNS[y.shape[1]])})
+        y = np.asarray(y, dtype=np.float64)
+        cols.update({c: y[:, i] for i, c in enumerate(measurement_columns(y.shape[1]))})
     write_csv(path, cols)

@@ -132,3 +132,39 @@ def np_adjoint_screw(T, w, v) -> np.ndarray:
     w2 = R @ np.asarray(w, dtype=float)
     v2 = np.cross(p, w2) + R @ np.asarray(v, dtype=float)
     return np.concatenate([w2, v2])
+
+
+def np_pose_to_point(y) -> np.ndarray:
+    """Poses ``(M, 7) = (x, y, z, qw, qx, qy, qz)`` (unit quaternion, scalar first) as the task points
+    ``(M, 12) = (p, vec R)`` the full-pose calibration works with."""
+    from scipy.spatial.transform import Rotation
+
+    y = np.asarray(y, dtype=float)
+    R = Rotation.from_quat(y[:, 3:7], scalar_first=True).as_matrix()
+    return np.concatenate([y[:, :3], R.reshape(-1, 9)], axis=1)
+
+
+def np_point_to_pose(z) -> np.ndarray:
+    """Task points ``(M, 12) = (p, vec R)`` as poses ``(M, 7) = (x, y, z, qw, qx, qy, qz)``, ``qw >= 0``."""
+    from scipy.spatial.transform import Rotation
+
+    z = np.asarray(z, dtype=float)
+    quat = Rotation.from_matrix(z[:, 3:].reshape(-1, 3, 3)).as_quat(canonical=True, scalar_first=True)
+    return np.concatenate([z[:, :3], quat], axis=1)
+
+
+def np_transform_to_pose(T) -> np.ndarray:
+    """Homogeneous transforms ``(M, 4, 4)`` as poses ``(M, 7) = (x, y, z, qw, qx, qy, qz)``."""
+    T = np.asarray(T, dtype=float)
+    return np_point_to_pose(np.concatenate([T[:, :3, 3], T[:, :3, :3].reshape(-1, 9)], axis=1))
+
+
+def np_pose_errors(pred, truth) -> tuple[np.ndarray, np.ndarray]:
+    """Position errors ``|p - p'|`` (metres) and orientation errors (radians, the angle of
+    ``R^T R'``) between poses ``(M, 7)``."""
+    from scipy.spatial.transform import Rotation
+
+    pred, truth = np.asarray(pred, dtype=float), np.asarray(truth, dtype=float)
+    rot = Rotation.from_quat(pred[:, 3:7], scalar_first=True).inv() * Rotation.from_quat(truth[:, 3:7],
+                                                                                         scalar_first=True)
+    return np.linalg.norm(pred[:, :3] - truth[:, :3], axis=1), rot.magnitude()

@@ -1,0 +1,338 @@
+"""The default method: which pipeline to fit is decided by the training data.
+
+Candidates are Calibration by Diffeomorphisms on the nominal model (``diffeo``) and on the model a
+parametric first stage identifies (``parametric+diffeo``, where the robot has a parameterization).
+The parametric stage removes most of a large error, which the nonlinear fit needs to converge (an
+arm with 4x the paper's errors: Newton-Krylov from the nominal model stalls), and sharpens
+interpolation; but identified on part of the workspace it can extrapolate worse than the nominal
+model (benchmarks/rr_compare.py, extrapolation: 2.6e-2 m after it, 2.4e-4 m without), and a
+residual stage does not repair that.
+
+Leave-one-out cannot see this (it held out one point among its neighbours); a spatially blocked
+cross-validation can: the measurements are split into ``folds`` clusters in joint space (k-means on
+``(cos q, sin q)`` for revolute joints), and each cluster is predicted from the others, so every
+prediction is an extrapolation into a region without data. Both candidates are scored with their
+cheap linearized model ``k0 + G P``, ``P = (G + sigma^2 I)^-1 (y - k0)`` (closed form, the
+hyperparameters chosen once by leave-one-out on all the data), the parametric stage re-identified
+without the held-out cluster. The lower mean held-out error picks the first stage; then the
+nonlinear fit runs on it (with the same hyperparameters), and if it does not converge, its
+linearization (already fitted, and the model the cross-validation scored) is the model, with the
+reason in the report.
+
+Measured (benchmarks/rr_compare.py, N = 256, mean test error): noise-free 6.7e-11 m (parametric
+chosen), noise 1e-4 5.6e-5 (nominal), noise 1e-3 4.3e-4 (parametric), extrapolation 2.5e-4
+(nominal; GP 8.3e-3); the learning curve N = 16..256 chose the parametric stage throughout. Cost:
+two leave-one-out selections instead of one, plus ``folds`` closed-form solves per candidate.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffeocal.calibrators.base import Calibrator
+from diffeocal.calibrators.diffeo import DiffeoCalibrator
+from diffeocal.calibrators.linear import DiffeoLinearCalibrator
+from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
+from diffeocal.core.cbd import nominal
+from diffeocal.core.linear import cross_gram
+
+_cross_gram = jax.jit(cross_gram)
+_nominal = jax.jit(nominal, static_argnums=2)
+
+
+def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
+    """Coordinates in which Euclidean distance is joint-space distance: ``(cos q_j, sin q_j)`` for a
+    revolute joint (the torus has no seam at +-pi), ``2 q_j / range_j`` for a prismatic one."""
+    q = np.asarray(q, dtype=np.float64)
+    cols = []
+    for j, rev in enumerate(revolute):
+        if rev:
+            cols += [np.cos(q[:, j]), np.sin(q[:, j])]
+        else:
+            span = float(np.ptp(q[:, j])) or 1.0
+            cols.append(2.0 * q[:, j] / span)
+    return np.stack(cols, axis=1)
+
+
+def spatial_folds(z: np.ndarray, k: int, seed: int = 0, max_iter: int = 100) -> np.ndarray:
+    """Fold labels ``(N,)`` in ``0..k-1``: k-means clusters of the points ``z: (N, d)`` (k-means++
+    start from ``seed``, Lloyd iterations), numbered by first appearance. Deterministic for a given seed."""
+    z = np.asarray(z, dtype=np.float64)
+    n = z.shape[0]
+    if not 2 <= k <= n:
+        raise ValueError(f"need 2 <= folds <= number of points, got {k} folds for {n} points")
+    rng = np.random.default_rng(seed)
+    centres = [z[rng.integers(n)]]
+    for _ in range(1, k):
+        d2 = np.min(((z[:, None, :] - np.asarray(centres)[None]) ** 2).sum(-1), axis=1)
+        if d2.sum() <= 0:  # fewer distinct points than folds
+            raise ValueError(f"the configurations have fewer than {k} distinct values")
+        centres.append(z[rng.choice(n, p=d2 / d2.sum())])
+    c = np.asarray(centres)
+    labels = np.full(n, -1)
+    for _ in range(max_iter):
+        new = np.argmin(((z[:, None, :] - c[None]) ** 2).sum(-1), axis=1)
+        if np.array_equal(new, labels):
+            break
+        labels = new
+        c = np.asarray([z[labels == j].mean(axis=0) if np.any(labels == j) else c[j] for j in range(k)])
+    # Number the clusters by first appearance (a cluster left empty by Lloyd's steps gets no number).
+    used, first = np.unique(labels, return_index=True)
+    rank = np.argsort(np.argsort(first))
+    return rank[np.searchsorted(used, labels)]
+
+
+def blocked_cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels: np.ndarray,
+                      first_stage=None, weights: np.ndarray | None = None) -> np.ndarray:
+    """Held-out errors ``|k1(q_i) - z_i|`` ``(N,)`` of the linearized model, each fold predicted from
+    the others: ``k1 = k0 + G(., x_tr) (G(x_tr, x_tr) + sigma^2 W^-1)^-1 (z_tr - k0(x_tr))``.
+
+    ``z``: the task space's points (positions; for poses, the tangent residuals and retraction of
+    ``deform.task`` are used). ``first_stage(q_tr, z_tr) -> k0`` re-identifies the nominal model on
+    the training folds (the parametric stage); ``None`` keeps ``robot``. The kernels ``deform`` stay
+    fixed. ``weights`` (a robust data term) make ``sigma_i^2 = sigma^2 / w_i``."""
+    q, z = np.asarray(q, dtype=np.float64), np.asarray(z, dtype=np.float64)
+    task = deform.task
+    s2 = float(sigma) ** 2 * (np.ones(q.shape[0]) if weights is None else 1.0 / np.asarray(weights, dtype=float))
+    errors = np.empty(q.shape[0])
+    qj, zj = jnp.asarray(q), jnp.asarray(z)
+    G = y0 = r = None
+    for f in np.unique(labels):
+        test, train = labels == f, labels != f
+        if first_stage is not None or G is None:
+            k0 = robot if first_stage is None else first_stage(q[train], z[train])
+            # The Gram of all points once per model (one compiled shape), sliced per fold.
+            G = np.asarray(_cross_gram(k0, deform, qj, qj))
+            y0 = _nominal(k0, qj, task)[0]
+            r = np.asarray(task.minus(zj, y0))  # (N, m) in tangent coordinates
+        m = r.shape[1]
+        rows_tr, rows_te = np.repeat(train, m), np.repeat(test, m)
+        A = G[np.ix_(rows_tr, rows_tr)] + np.diag(np.repeat(s2[train], m))
+        c = np.linalg.solve(A, r[train].reshape(-1))
+        step = (G[np.ix_(rows_te, rows_tr)] @ c).reshape(-1, m)
+        pred = task.retract(y0[jnp.asarray(np.flatnonzero(test))], jnp.asarray(step))
+        errors[test] = np.linalg.norm(np.asarray(task.minus(pred, zj[jnp.asarray(np.flatnonzero(test))])), axis=1)
+    return errors
+
+
+class AutoCalibrator(Calibrator):
+    """``auto``: ``diffeo`` or ``parametric+diffeo``, whichever blocked cross-validation of the
+    linearized model prefers (module docstring); falls back to the linearized model of the chosen
+    pipeline when the nonlinear fit does not converge.
+
+    Parameters
+    ----------
+    robot : the nominal model.
+    params, parametric : the parametric stage's selection and options (as for ``parametric+diffeo``).
+    folds : number of spatial clusters of the blocked cross-validation (4: each held-out block is a
+        quarter of the data, far enough from the rest to test extrapolation).
+    nonlinear : fit the nonlinear model on the chosen first stage (else stop at its linearization).
+    **options : options of the diffeo stage; ``auto`` (hyperparameters by leave-one-out) defaults to True.
+
+    Attributes after ``fit``: ``chosen_`` (the fitted estimator of the chosen pipeline, a
+    ``DiffeoCalibrator``, ``DiffeoLinearCalibrator`` or their ``parametric+`` hybrids), ``choice_``
+    (what was chosen and why: the cross-validation errors of each candidate, the nonlinear outcome),
+    ``candidates_`` (base -> the fitted linearized pipeline of each candidate).
+    A saved model is the chosen pipeline's own model file (the choice in its report).
+    """
+
+    method = "auto"
+    supports_pose = True  # both candidates do; the task options go to both stages
+
+    def __init__(self, robot, params: Sequence[str] | None = None, *, parametric: dict | None = None,
+                 folds: int = 4, nonlinear: bool = True, **options):
+        self.robot = robot
+        self.params = params
+        self.parametric = dict(parametric or {})
+        self.folds = int(folds)
+        self.nonlinear = bool(nonlinear)
+        self.options = {"auto": True, **options}
+        # The task space (positions or full poses) is the data's, so every stage shares it.
+        self.task = self.options.get("task", self.parametric.get("task", "position"))
+        self.orientation_scale = float(self.options.get("orientation_scale",
+                                                        self.parametric.get("orientation_scale", 0.1)))
+        if self.task != "position":
+            for stage in (self.parametric, self.options):
+                stage.setdefault("task", self.task)
+                stage.setdefault("orientation_scale", self.orientation_scale)
+        if self.folds < 2:
+            raise ValueError(f"folds must be at least 2, got {folds!r}")
+        DiffeoCalibrator(robot, **self.options)  # checks every option now, not after a long first stage
+        try:
+            parameterization(robot)
+            self.has_parametric = True
+        except NotImplementedError:
+            self.has_parametric = False
+
+    def get_config(self) -> dict:
+        if getattr(self, "fitted_", False):
+            return self.chosen_.get_config()
+        opts = {k: v for k, v in self.options.items() if k != "callback"}
+        return {"params": self.params, "parametric": self.parametric, "folds": self.folds,
+                "nonlinear": self.nonlinear, **opts}
+
+    # --- fitting ----------------------------------------------------------------------------
+    def _stage1(self) -> ParametricCalibrator:
+        return ParametricCalibrator(self.robot, self.params, **self.parametric)
+
+    def fit(self, q, y) -> "AutoCalibrator":
+        t0 = time.perf_counter()
+        q = self._check_q(q)
+        y = self._check_y(y, rows=q.shape[0])
+        lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
+        cands = {}  # base -> (parametric stage or None, linearized model)
+        par = self._stage1().fit(q, y) if self.has_parametric else None
+        if par is not None:
+            cands["parametric"] = (par, DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y))
+        cands["nominal"] = (None, DiffeoLinearCalibrator(self.robot, **lin_opts).fit(q, y))
+        choice = {"candidates": list(cands), "folds": self.folds}
+        if len(cands) == 1:
+            base = "nominal"
+            choice["reason"] = "the robot has no parameterization: the nonlinear fit on the nominal model"
+        else:
+            base, why = self._cross_validate(q, y, cands, choice)
+            choice["reason"] = why
+        par, lin = cands[base]
+        choice["base"] = base
+        second = lin
+        if self.nonlinear:
+            h = lin.hyperparameters
+            # auto=False would also switch the default loss to squared: keep the linearization's.
+            opts = {**self.options, **{k: h[k] for k in ("joint_width", "task_width", "gamma", "sigma")},
+                    "auto": False, "loss": lin.loss}
+            nl = DiffeoCalibrator(lin.robot, **opts).fit(q, y)
+            if self.options.get("auto"):  # the model was fitted with the selection of its linearization
+                nl.auto, nl.hyperparameters_ = True, dict(h)
+                nl.selection_, nl.noise_ = lin.selection_, lin.noise_
+            rep = nl.report_
+            choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message}
+            if rep.converged:
+                second = nl
+            else:
+                choice["reason"] += ("; the nonlinear fit did not converge (" + rep.message
+                                     + "): the model is its linearization")
+        self.candidates_ = {b: self._pipeline(p, m) for b, (p, m) in cands.items()}
+        self.chosen_ = self._pipeline(par, second)
+        choice["method"] = self.chosen_.method
+        self.choice_ = choice
+        self.fit_seconds_ = time.perf_counter() - t0
+        self.fitted_ = True
+        return self
+
+    def _cross_validate(self, q, y, cands, choice) -> tuple[str, str]:
+        """Blocked cross-validation of each candidate's linearized model; returns (base, reason)."""
+        n = q.shape[0]
+        n_par = int(self._stage1().mask.sum())
+        lin0 = next(iter(cands.values()))[1]
+        from_points = lin0._from_points
+        k = self.folds
+        # Each training split must still identify the parameters with room to spare (2x the
+        # equations); with fewer points the parametric stage is kept, as its prior value is largest there.
+        n_train = n - int(np.ceil(n / k))  # a training split, roughly
+        if n < 2 * k or n_train * y.shape[1] < 2 * n_par:
+            return "parametric", (f"too few measurements ({n}) for {k}-fold blocked cross-validation: "
+                                  "the parametric first stage by default")
+        try:
+            labels = spatial_folds(joint_embedding(self.robot.revolute, q), k)
+        except ValueError as e:
+            return "parametric", f"no blocked cross-validation ({e}): the parametric first stage by default"
+        scores = {}
+        for base, (par, lin) in cands.items():
+            # The parametric stage is refitted on the training folds, from the user's measurements.
+            stage = None if par is None else (lambda qt, zt: self._stage1().fit(qt, from_points(zt)).robot_)
+            w = None if getattr(lin, "loss", "squared") == "squared" else lin.weights_
+            try:
+                e = blocked_cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q,
+                                      lin._to_points(y), labels, stage, weights=w)
+                scores[base] = float(np.mean(e))
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                scores[base] = float("inf")
+                choice.setdefault("errors", {})[base] = f"{type(exc).__name__}: {exc}"
+        choice["cv_mean_error"] = scores
+        choice["fold_sizes"] = np.bincount(labels).tolist()
+        if not all(np.isfinite(v) for v in scores.values()):
+            # A comparison with one side missing says nothing; keep the stage that helps small data sets most.
+            return "parametric", ("blocked cross-validation failed for a candidate: the parametric first stage "
+                                  "by default")
+        base = min(scores, key=lambda b: (scores[b], b != "parametric"))
+        other = "nominal" if base == "parametric" else "parametric"
+        where = {"parametric": "after the parametric stage", "nominal": "on the nominal model"}
+        return base, (f"{k}-fold spatially blocked cross-validation of the linearized model: mean held-out "
+                      f"error {scores[base]:.2e} m {where[base]} against {scores[other]:.2e} m {where[other]}")
+
+    def _pipeline(self, par, second) -> Calibrator:
+        """The chosen pipeline as the estimator of its own method (so that it saves as one)."""
+        if par is None:
+            return second
+        from diffeocal.calibrators.hybrid import ParametricThenDiffeo, ParametricThenDiffeoLinear
+
+        cls = ParametricThenDiffeo if type(second) is DiffeoCalibrator else ParametricThenDiffeoLinear
+        opts = {k: v for k, v in second.get_config().items()}
+        est = cls(self.robot, self.params, parametric=self.parametric, **opts)
+        est.parametric_, est.second_ = par, second
+        est.fitted_ = True
+        return est
+
+    # --- the chosen model -------------------------------------------------------------------
+    @property
+    def report_(self):
+        """The nonlinear solver's report when the model is the nonlinear fit (else ``None``)."""
+        if not getattr(self, "fitted_", False):
+            return None
+        return getattr(getattr(self.chosen_, "second_", self.chosen_), "report_", None)
+
+    @property
+    def selection_(self):
+        stage = getattr(self.chosen_, "second_", self.chosen_)
+        return getattr(stage, "selection_", None)
+
+    @property
+    def noise_(self):
+        stage = getattr(self.chosen_, "second_", self.chosen_)
+        return getattr(stage, "noise_", None)
+
+    @property
+    def robot_(self):
+        self._check_fitted()
+        return getattr(self.chosen_, "robot_", self.robot)
+
+    @property
+    def sensor_from_base_(self) -> np.ndarray:
+        self._check_fitted()
+        return self.chosen_.sensor_from_base_
+
+    def report_dict(self) -> dict:
+        self._check_fitted()
+        return {**self.chosen_.report_dict(), "auto": self.choice_, "fit_seconds": self.fit_seconds_}
+
+    def save(self, path) -> None:
+        """The chosen pipeline's model file (its method, config and arrays), with the choice in its report."""
+        from diffeocal.io.modelfile import write_model
+
+        self._check_fitted()
+        write_model(path, self.chosen_.method, self.robot.to_spec(), self.chosen_.get_config(), self.report_dict(),
+                    self.chosen_._state())
+
+    def _state(self) -> dict:
+        return self.chosen_._state()
+
+    @classmethod
+    def _restore(cls, robot, config, report, arrays):
+        raise ValueError("an auto model is saved as the pipeline it chose; this file names no such pipeline")
+
+    def predict(self, q) -> np.ndarray:
+        self._check_fitted()
+        return self.chosen_.predict(q)
+
+    def jacobian(self, q) -> np.ndarray:
+        self._check_fitted()
+        return self.chosen_.jacobian(q)
+
+    def ik(self, y, q0=None, **options):
+        self._check_fitted()
+        return self.chosen_.ik(y, q0, **options)

@@ -1,0 +1,167 @@
+"""A robust data term by iteratively reweighted least squares (IRLS) on the linearized model.
+
+The weighted energy ``1/2 P^T G P + sum_i w_i |k1(x_i) - y_i|^2 / (2 sigma^2)`` is stationary at
+``k1(x_i) + sigma_i^2 P_i = y_i`` with ``sigma_i^2 = sigma^2 / w_i``; for the linearized model
+``k1 = k0 + G P`` that is the solve ``(G + diag(sigma_i^2)) P = y - k0``. A loss ``rho`` enters through
+its weight ``w(u) = rho'(u) / u`` at the standardized residual ``u`` of each measurement:
+
+* squared: ``w = 1``;
+* Huber:   ``w = min(1, k / u)``        (``rho`` quadratic up to ``k``, linear beyond);
+* Cauchy:  ``w = 1 / (1 + (u / c)^2)``   (``rho = c^2 / 2 log(1 + (u / c)^2)``, redescending).
+
+The residual judged is the leave-one-out one, ``e_i = B_i^-1 c_i`` (``B_i`` the ``m x m`` diagonal block
+of ``A^-1``, ``A = G + diag(sigma_i^2)``, ``c = A^-1 r``): near interpolation the training residual of an
+outlier is tiny (the fit absorbs it), its prediction from the other measurements is not (with little
+leverage, a strongly regularized fit, the two coincide and this is the classical IRLS). ``e_i = M_i r``
+with ``M_i = B_i^-1 (A^-1)_{i,:}``, so under i.i.d. noise of unit variance its variance per coordinate is
+``v_i = |M_i|_F^2 / m >= 1``; ``u_i = |e_i| / (s sqrt v_i)`` with the scale ``s`` per coordinate either a
+known sensor noise or ``median |e_i| / sqrt v_i`` over ``sqrt(chi2_m.ppf(1/2))`` (robust: outliers cannot
+inflate it), re-estimated at each step. Weights and fit are iterated to a fixed point. A measurement is
+flagged as an outlier when ``u_i`` exceeds ``sqrt(chi2_m.ppf(1 - alpha / N))`` (Bonferroni over the N
+measurements, as in :mod:`diffeocal.calibrators.outliers`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import scipy.linalg
+from scipy.stats import chi2
+
+LOSSES = ("squared", "huber", "cauchy")
+
+
+def default_constant(loss: str, m: int) -> float:
+    """Tuning constant in units of the scale, for the norm of an ``m``-vector of Gaussian errors:
+    Huber clips the largest 10% of clean residuals, Cauchy halves the weight at the 95% quantile."""
+    check_loss(loss)
+    if loss == "huber":
+        return float(np.sqrt(chi2.ppf(0.90, m)))
+    if loss == "cauchy":
+        return float(np.sqrt(chi2.ppf(0.95, m)))
+    return float("inf")
+
+
+def check_loss(loss: str) -> str:
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {', '.join(LOSSES)}, got {loss!r}")
+    return loss
+
+
+def weights(u, loss: str, constant: float) -> np.ndarray:
+    """``w(u) = rho'(u) / u`` for standardized residual norms ``u >= 0`` (module docstring)."""
+    u = np.asarray(u, dtype=float)
+    check_loss(loss)
+    if loss == "squared":
+        return np.ones_like(u)
+    if loss == "huber":
+        return np.minimum(1.0, constant / np.maximum(u, 1e-300))
+    return 1.0 / (1.0 + (u / constant) ** 2)
+
+
+def outlier_threshold(m: int, n: int, alpha: float = 1e-3) -> float:
+    """``sqrt(chi2_m.ppf(1 - alpha / n))``: the norm of an ``m``-vector of unit Gaussian errors that
+    all ``n`` stay below with probability about ``1 - alpha``."""
+    return float(np.sqrt(chi2.ppf(1.0 - alpha / max(n, 1), m)))
+
+
+def median_scale(z, m: int) -> float:
+    """Scale per coordinate of ``m``-vectors of Gaussian errors from the median of their norms ``z``:
+    ``median(z) / sqrt(chi2_m.ppf(1/2))`` (a gross error cannot inflate it)."""
+    z = np.asarray(z, dtype=float)
+    return float(np.median(z)) / float(np.sqrt(chi2.ppf(0.5, m)))
+
+
+def loo_standardized(G: np.ndarray, r: np.ndarray, s2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Leave-one-out residuals ``e: (N, m)`` of ``(G + diag(s2)) c = r`` (``s2: (N,)`` per measurement)
+    and their noise-variance inflation ``v: (N,)`` (module docstring)."""
+    r = np.asarray(r, dtype=float)
+    n, m = r.shape
+    d = np.repeat(np.broadcast_to(np.asarray(s2, dtype=float), (n,)), m)
+    cf = scipy.linalg.cho_factor(np.asarray(G, dtype=float) + np.diag(d), lower=True)
+    Ainv = scipy.linalg.cho_solve(cf, np.eye(n * m))
+    rows = Ainv.reshape(n, m, n * m)
+    B = rows.reshape(n, m, n, m)[np.arange(n), :, np.arange(n), :]
+    M = np.linalg.solve(B, rows)  # (N, m, N m): e_i = M_i r
+    e = np.einsum("iak,k->ia", M, r.reshape(-1))
+    return e, np.sum(M * M, axis=(1, 2)) / m
+
+
+@dataclass
+class RobustWeights:
+    """Outcome of :func:`irls`: per-measurement ``weights`` (``sigma_i^2 = sigma^2 / w_i``), ``scale`` per
+    coordinate (metres; the given noise or the robust estimate), standardized leave-one-out ``residuals``
+    ``u_i``, flagged ``outliers`` (indices), the flagging ``threshold`` on ``u``, and the iteration count."""
+
+    loss: str
+    constant: float
+    scale: float
+    weights: np.ndarray
+    residuals: np.ndarray
+    outliers: list[int]
+    threshold: float
+    iterations: int
+    converged: bool
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["weights"] = [float(v) for v in self.weights]
+        d["residuals"] = [float(v) for v in self.residuals]
+        d["n_outliers"] = len(self.outliers)
+        return d
+
+
+def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = None, constant: float | None = None,
+         alpha: float = 1e-3, max_iter: int = 50, tol: float = 1e-6, min_weight: float = 1e-10,
+         start: np.ndarray | None = None) -> RobustWeights:
+    """Weights of the robust data term for the linearized model (module docstring): fixed point of
+    ``w = w(u(w))``. ``G: (N m, N m)`` the induced Gram, ``r: (N, m)`` the residual of ``k0``, ``sigma2`` the
+    data-term scale ``sigma^2``. With ``loss="squared"`` one pass: weights 1, outliers flagged.
+    The Cauchy loss is not convex (its fixed points depend on the start), so unless ``start`` weights
+    are given it starts from the Huber fixed point (convex: unique). ``min_weight`` keeps ``sigma_i^2``
+    finite."""
+    check_loss(loss)
+    r = np.asarray(r, dtype=float)
+    n, m = r.shape
+    k = default_constant(loss, m) if constant is None else float(constant)
+    thr = outlier_threshold(m, n, alpha)
+    if start is not None:
+        w = np.asarray(start, dtype=float).copy()
+    elif loss == "cauchy":
+        w = irls(G, r, sigma2, "huber", noise=noise, alpha=alpha, max_iter=max_iter, tol=tol,
+                 min_weight=min_weight).weights
+    else:
+        w = np.ones(n)
+    converged, it = loss == "squared", 0
+    for it in range(1, max_iter + 1):
+        e, v = loo_standardized(G, r, sigma2 / w)
+        z = np.linalg.norm(e, axis=1) / np.sqrt(v)
+        s = float(noise) if noise is not None else median_scale(z, m)
+        s = max(s, 1e-300)
+        u = z / s
+        if loss == "squared":
+            break
+        w_new = np.maximum(weights(u, loss, k), min_weight)
+        delta = float(np.max(np.abs(w_new - w)))
+        w = w_new
+        if delta < tol:
+            converged = True
+            break
+    return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(u > thr)], thr, it, converged)
+
+
+def robust_weights(k0, deform, x, y, sigma: float, loss: str, **options) -> RobustWeights:
+    """:func:`irls` for the linearized model of ``k0`` with ``deform`` at the measurements ``(x, y)``:
+    ``G`` the induced Gram, ``r = y - k0(x)`` (the task space's difference); ``options`` go to :func:`irls`."""
+    import jax.numpy as jnp
+
+    from diffeocal.core.cbd import nominal
+    from diffeocal.core.linear import induced_gram
+
+    x, y = jnp.asarray(x), jnp.asarray(y)
+    task = getattr(deform, "task", None)
+    y0 = nominal(k0, x, task)[0] if task is not None else nominal(k0, x)[0]
+    r = task.minus(y, y0) if task is not None else y - y0
+    G = induced_gram(k0, deform, x)
+    return irls(np.asarray(G), np.asarray(r), float(sigma) ** 2, loss, **options)

@@ -1,0 +1,62 @@
+"""The ``auto`` method: spatial folds, blocked cross-validation, and the choice of the first stage."""
+
+import numpy as np
+import pytest
+
+from diffeocal import PlanarChain
+from diffeocal.calibrators.auto import AutoCalibrator, joint_embedding, spatial_folds
+from diffeocal.compare import make_calibrator, resolve_method
+from diffeocal.datasets import rr_paper
+
+
+def test_spatial_folds_are_deterministic_compact_clusters():
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-np.pi, np.pi, size=(200, 2))
+    z = joint_embedding((True, True), q)
+    a, b = spatial_folds(z, 4, seed=0), spatial_folds(z, 4, seed=0)
+    assert np.array_equal(a, b) and set(a) == {0, 1, 2, 3} and a[0] == 0
+    # Clusters, not a random split: each point is nearer its own centre than any other one's.
+    centres = np.stack([z[a == f].mean(0) for f in range(4)])
+    d = ((z[:, None] - centres[None]) ** 2).sum(-1)
+    assert np.array_equal(np.argmin(d, 1), a)
+    # The embedding has no seam at +-pi: angles just either side of it land in one fold.
+    z2 = joint_embedding((True,), np.array([[-np.pi + 1e-3], [np.pi - 1e-3], [0.0], [0.1]]))
+    lab = spatial_folds(z2, 2)
+    assert lab[0] == lab[1] and lab[2] == lab[3] and lab[0] != lab[2]
+    with pytest.raises(ValueError, match="folds"):
+        spatial_folds(z[:3], 4)
+
+
+@pytest.fixture(scope="module")
+def half_workspace():
+    """12x12 grid restricted to x1 in [-pi/2, pi/2] (84 points); test on x1 outside."""
+    b = rr_paper(n_grid=12, n_test=400)
+    h = np.abs(b.x_train[:, 0]) <= np.pi / 2 + 1e-12
+    o = np.abs(b.x_test[:, 0]) > np.pi / 2
+    return b.x_train[h], b.y_train[h], b.x_test[o], b.y_test[o]
+
+
+def test_auto_drops_the_parametric_stage_when_it_extrapolates_badly(half_workspace):
+    # Identified on half the torus, the parametric model extrapolates worse than the nominal one,
+    # and the blocked cross-validation sees it (held-out test errors 8.7e-4 without, 1.6e-3 with).
+    qtr, ytr, qte, yte = half_workspace
+    robot = PlanarChain((1.0, 0.5))
+    est = make_calibrator("auto", robot, diffeo_options={"auto": True, "nonlinear": False}).fit(qtr, ytr)
+    c = est.choice_
+    assert c["base"] == "nominal" and c["method"] == "diffeo-linear"
+    assert c["cv_mean_error"]["nominal"] < c["cv_mean_error"]["parametric"]
+    assert "blocked cross-validation" in c["reason"]
+    test = {b: np.linalg.norm(m.predict(qte) - yte, axis=1).mean() for b, m in est.candidates_.items()}
+    assert test["nominal"] < test["parametric"]  # the choice is the better one on data it never saw
+    np.testing.assert_array_equal(est.predict(qte), est.candidates_["nominal"].predict(qte))
+
+
+def test_auto_is_a_method_of_its_own():
+    robot = PlanarChain((1.0, 0.5))
+    assert resolve_method("auto", robot) == "auto"
+    est = make_calibrator("auto", robot, diffeo_options={"sigma": 1e-3})
+    assert isinstance(est, AutoCalibrator) and est.options["auto"] is True
+    with pytest.raises(ValueError, match="unknown method"):
+        resolve_method("magic", robot)
+    with pytest.raises(ValueError, match="folds"):
+        AutoCalibrator(robot, folds=1)

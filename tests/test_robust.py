@@ -1,0 +1,185 @@
+"""The robust data term (Huber, Cauchy by IRLS on leave-one-out residuals), outlier flags, and
+deterministic hyperparameter selection."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+import diffeocal
+from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator
+from diffeocal.core.cbd import Deformation
+from diffeocal.core.hyper import default_limits, select_hyperparameters
+from diffeocal.core.kernels import GaussianKernel, TorusKernel
+from diffeocal.core.linear import induced_gram
+from diffeocal.core.robust import default_constant, irls, loo_standardized, weights
+from diffeocal.datasets import rr_paper
+
+NOISE = 1e-4
+
+
+def _err(est, bench):
+    return float(np.linalg.norm(est.predict(bench.x_test) - bench.y_test, axis=1).mean())
+
+
+@pytest.fixture(scope="module")
+def planted():
+    """The paper's arm on a 10x10 grid, noise 1e-4, and 5% of the measurements moved by 100x the noise."""
+    bench = rr_paper(n_grid=10, noise=NOISE, n_test=500, seed=2)
+    rng = np.random.default_rng(0)
+    n = bench.x_train.shape[0]
+    idx = np.sort(rng.choice(n, n // 20, replace=False))
+    d = rng.normal(size=(idx.size, 2))
+    y = bench.y_train.copy()
+    y[idx] += 100 * NOISE * d / np.linalg.norm(d, axis=1, keepdims=True)
+    return bench, y, [int(i) for i in idx]
+
+
+@pytest.fixture(scope="module")
+def clean(rr, planted):
+    bench = planted[0]
+    return DiffeoLinearCalibrator(rr, auto=True).fit(bench.x_train, bench.y_train)
+
+
+# --- the weights --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_weights_are_rho_prime_over_u(loss):
+    c = 1.7
+    rho = {"huber": lambda u: np.where(u <= c, u**2 / 2, c * u - c**2 / 2),
+           "cauchy": lambda u: c**2 / 2 * np.log1p((u / c) ** 2)}[loss]
+    u = np.array([0.05, 0.5, 1.0, 1.69, 1.71, 3.0, 10.0, 1e3])
+    h = 1e-6 * u
+    np.testing.assert_allclose(weights(u, loss, c), (rho(u + h) - rho(u - h)) / (2 * h) / u, rtol=1e-6)
+
+
+def test_weights_formulas_and_constants():
+    u = np.array([0.0, 1.0, 2.0, 4.0, 100.0])
+    np.testing.assert_array_equal(weights(u, "squared", 1.0), np.ones(5))
+    np.testing.assert_allclose(weights(u, "huber", 2.0), [1.0, 1.0, 1.0, 0.5, 0.02])
+    np.testing.assert_allclose(weights(u, "cauchy", 2.0), 1.0 / (1.0 + (u / 2.0) ** 2))
+    assert default_constant("huber", 2) == pytest.approx(np.sqrt(chi2.ppf(0.9, 2)))
+    assert default_constant("cauchy", 3) == pytest.approx(np.sqrt(chi2.ppf(0.95, 3)))
+    with pytest.raises(ValueError, match="loss must be one of"):
+        weights(u, "l1", 1.0)
+
+
+def test_loo_residuals_with_per_point_sigma_equal_refitting(rng, rr):
+    x = jnp.asarray(rng.uniform(-np.pi, np.pi, (8, 2)))
+    d = Deformation(TorusKernel(jnp.array([1.0, 1.0]), 8.0, (True, True)), GaussianKernel(1.0))
+    G = np.asarray(induced_gram(rr, d, x))
+    r = 0.01 * rng.normal(size=(8, 2))
+    s2 = 1e-4 * rng.uniform(0.5, 50.0, 8)  # sigma_i^2 = sigma^2 / w_i
+    e, v = loo_standardized(G, r, s2)
+    for i in range(8):
+        keep = np.setdiff1d(np.arange(8), [i])
+        rows = np.concatenate([[2 * k, 2 * k + 1] for k in keep])
+        Ainv = np.linalg.inv(G[np.ix_(rows, rows)] + np.diag(np.repeat(s2[keep], 2)))
+        np.testing.assert_allclose(e[i], r[i] - G[2 * i:2 * i + 2, rows] @ Ainv @ r[keep].reshape(-1), rtol=1e-8)
+        # e_i = r_i - H r_-i: unit i.i.d. noise has variance (|I|^2 + |H|^2) / m per coordinate
+        H = G[2 * i:2 * i + 2, rows] @ Ainv
+        assert v[i] == pytest.approx((2 + np.sum(H * H)) / 2, rel=1e-8)
+
+
+# --- planted outliers ---------------------------------------------------------------------------
+
+def test_robust_loss_ignores_planted_outliers(rr, planted, clean):
+    """Selection and fit both robust (diffeo-linear, auto): the squared loss is 9x worse with 5% outliers
+    at 100x the noise, Cauchy within 1.1x of the outlier-free fit, and exactly the planted ones flagged."""
+    bench, y, idx = planted
+    e_clean = _err(clean, bench)
+    assert clean.outliers_ == []
+    squared = DiffeoLinearCalibrator(rr, auto=True, loss="squared").fit(bench.x_train, y)
+    robust = DiffeoLinearCalibrator(rr, auto=True, loss="cauchy").fit(bench.x_train, y)
+    e_sq, e_rob = _err(squared, bench), _err(robust, bench)
+    assert e_sq > 4 * e_clean, (e_sq, e_clean)
+    assert e_rob < 1.25 * e_clean, (e_rob, e_clean)
+    np.testing.assert_array_equal(squared.weights_, 1.0)
+    assert set(idx) <= set(squared.outliers_)  # flagged with the squared loss too, among others
+    assert robust.outliers_ == idx
+    assert np.all(robust.weights_[idx] < 1e-2)
+    assert np.median(np.delete(robust.weights_, idx)) > 0.5
+    rep = robust.report_dict()["robust"]
+    assert rep["n_outliers"] == len(idx) and rep["loss"] == "cauchy"
+    assert abs(robust.noise_ / NOISE - 1) < 0.3  # the robust scale: outliers do not inflate it
+
+
+def test_nonlinear_fit_with_robust_weights(rr, planted, clean, tmp_path):
+    """The geodesic fit with per-point sigma_i^2 = sigma^2 / w_i, at the outlier-free fit's hyperparameters."""
+    bench, y, idx = planted
+    h = clean.hyperparameters
+    e_clean = _err(clean, bench)
+    e_sq = _err(DiffeoLinearCalibrator(rr, **h).fit(bench.x_train, y), bench)
+    est = DiffeoCalibrator(rr, **h, loss="cauchy").fit(bench.x_train, y)
+    assert est.report_.converged, est.report_.message
+    assert est.outliers_ == idx
+    e_rob = _err(est, bench)
+    assert e_rob < 1.25 * e_clean < 0.25 * e_sq, (e_rob, e_clean, e_sq)
+    # stationarity of the weighted energy: k1(x_i) + sigma^2 / w_i P_i = y_i
+    P = np.asarray(est.model_.P)
+    res = est.predict(bench.x_train) + h["sigma"] ** 2 / est.weights_[:, None] * P - y
+    assert np.max(np.abs(res)) < 1e-9
+    est.save(tmp_path / "r.dcal")
+    back = diffeocal.load_model(tmp_path / "r.dcal")
+    assert back.loss == "cauchy" and back.saved_report_["robust"]["outliers"] == idx
+    np.testing.assert_array_equal(back.predict(bench.x_test[:5]), est.predict(bench.x_test[:5]))
+
+
+def test_known_noise_sets_the_scale(rr, planted, clean):
+    bench, y, idx = planted
+    h = clean.hyperparameters
+    e_sq = _err(DiffeoLinearCalibrator(rr, **h).fit(bench.x_train, y), bench)
+    cau = DiffeoLinearCalibrator(rr, **h, loss="cauchy", noise=NOISE).fit(bench.x_train, y)
+    assert cau.robust_.scale == NOISE
+    assert cau.outliers_ == idx
+    # Huber bounds the outliers' pull without removing it (the weight falls only as 1/u)
+    hub = DiffeoLinearCalibrator(rr, **h, loss="huber", noise=NOISE).fit(bench.x_train, y)
+    assert set(idx) <= set(hub.outliers_)
+    assert _err(cau, bench) < _err(hub, bench) < 0.5 * e_sq
+    with pytest.raises(ValueError, match="noise must be positive"):
+        DiffeoLinearCalibrator(rr, loss="huber", noise=-1.0)
+    with pytest.raises(ValueError, match="loss must be one of"):
+        DiffeoCalibrator(rr, loss="l2")
+
+
+def test_auto_loss_is_squared_on_clean_data_and_cauchy_with_outliers(rr, planted, clean):
+    bench, y, idx = planted
+    h = clean.hyperparameters
+    plain = DiffeoLinearCalibrator(rr, **h).fit(bench.x_train, bench.y_train)
+    on_clean = DiffeoLinearCalibrator(rr, **h, loss="auto").fit(bench.x_train, bench.y_train)
+    assert on_clean.robust_.loss == "squared" and on_clean.outliers_ == []
+    np.testing.assert_array_equal(on_clean.predict(bench.x_test), plain.predict(bench.x_test))  # costs nothing
+    on_dirty = DiffeoLinearCalibrator(rr, **h, loss="auto").fit(bench.x_train, y)
+    assert on_dirty.robust_.loss == "cauchy" and on_dirty.outliers_ == idx
+    assert on_dirty.get_config()["loss"] == "auto"
+
+
+def test_irls_reaches_a_fixed_point(rr, planted, clean):
+    bench, y, _ = planted
+    x = jnp.asarray(bench.x_train)
+    G = np.asarray(induced_gram(rr, clean.deformation, x))
+    r = y - np.asarray(jax.vmap(rr.fk)(x))
+    s2 = clean.hyperparameters["sigma"] ** 2
+    rw = irls(G, r, s2, "cauchy")
+    assert rw.converged
+    e, v = loo_standardized(G, r, s2 / rw.weights)
+    u = np.linalg.norm(e, axis=1) / np.sqrt(v) / rw.scale
+    np.testing.assert_allclose(weights(u, "cauchy", rw.constant), rw.weights, atol=1e-5)
+
+
+# --- deterministic selection --------------------------------------------------------------------
+
+def test_noise_free_selection_is_deterministic_and_floored(rr):
+    """Noise-free, the leave-one-out objective falls towards rounding level; floored (here at 1e-6 of k0's
+    error, so that it binds on a 10x10 grid; the default 1e-8 binds on 16x16) L-BFGS stops on the floor,
+    and two runs give identical hyperparameters."""
+    bench = rr_paper(n_grid=10, n_test=10)
+    x, y = jnp.asarray(bench.x_train), jnp.asarray(bench.y_train)
+    lim = default_limits((True, True), bench.x_train, bench.y_train)
+    a = select_hyperparameters(rr, x, y, limits=lim, loo_floor=1e-6)
+    b = select_hyperparameters(rr, x, y, limits=lim, loo_floor=1e-6)
+    np.testing.assert_equal(a.to_dict(), b.to_dict())  # bitwise, NaN noise estimate included
+    r = bench.y_train - np.asarray(jax.vmap(rr.fk)(x))
+    floor = 1e-6 * np.sqrt(np.mean(np.sum(r**2, axis=1)))
+    assert a.loo_rms == pytest.approx(floor, rel=1e-9)  # stopped on the floor
