@@ -67,6 +67,33 @@ class Selection:
                 "per_joint": self.per_joint, "noise": self.noise}
 
 
+def _unpack(theta, sigma, group: tuple[int, ...], fixed_sigma: bool):
+    """``(b, a, gamma, sigma)`` from the log-parameters ``theta``: one ``log b`` per width group, then
+    ``log a``, ``log gamma`` and (unless ``fixed_sigma``) ``log sigma``."""
+    nb = max(group) + 1
+    b = jnp.exp(theta[:nb])[jnp.asarray(group)]
+    a, g = jnp.exp(theta[nb]), jnp.exp(theta[nb + 1])
+    s = sigma if fixed_sigma else jnp.exp(theta[nb + 2])
+    return b, a, g, s
+
+
+def _loo_objective(theta, sigma, x, y0, JJ, r, w, floor2, group, revolute, task, fixed_sigma):
+    """``log max(sum_i w_i |e_i|^2 / sum_i w_i, floor2)`` with ``e`` the leave-one-out residuals."""
+    b, a, g, s = _unpack(theta, sigma, group, fixed_sigma)
+    d = Deformation(TorusKernel(b, g, revolute), GaussianKernel(a), task=task)
+    G = _gram(d, x, y0, JJ)
+    # Keep cond(G + s^2 I) below ~1e13: past that the closed-form LOO is rounding noise that
+    # the optimizer would happily exploit.
+    s2 = s**2 * jnp.repeat(1.0 / w, G.shape[0] // w.shape[0]) + 1e-13 * jnp.trace(G) / G.shape[0]
+    e = loo_residuals(G, r, s2)
+    return jnp.log(jnp.maximum(jnp.sum(w * jnp.sum(e * e, axis=1)) / jnp.sum(w), floor2))
+
+
+# Module level, so that it compiles once per data shape and structure: every selection of a process
+# (two starts, a relaxed width floor, robust reweighting, cross-validation folds) reuses it.
+_loo_value_and_grad = jax.jit(jax.value_and_grad(_loo_objective), static_argnums=(8, 9, 10, 11))
+
+
 def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | None = None,
                            sigma: float | None = None,
                            init: dict | None = None, bounds_scale: float = 1e3, max_iter: int = 200,
@@ -138,11 +165,11 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
             bounds[i] = (float(np.log(lo)), float(np.log(hi)))
             theta0[i] = np.clip(theta0[i], *bounds[i])
 
+    group_t = tuple(int(v) for v in group)
+    sigma_arg = jnp.float64(sigma if fixed_sigma else 0.0)
+
     def unpack(theta):
-        b = jnp.exp(theta[:nb])[group]
-        a, g = jnp.exp(theta[nb]), jnp.exp(theta[nb + 1])
-        s = sigma if fixed_sigma else jnp.exp(theta[nb + 2])
-        return b, a, g, s
+        return _unpack(theta, sigma_arg, group_t, fixed_sigma)
 
     # Floor on the leave-one-out error, relative to k0's own error: below it the objective is flat
     # and L-BFGS stops at the first iterate that reaches it. Smaller differences are not resolved:
@@ -151,21 +178,9 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
     # Chasing them made the choice differ from run to run and across machines.
     floor2 = (loo_floor**2) * float(jnp.mean(jnp.sum(r * r, axis=1)))
 
-    @jax.jit
-    def objective(theta):
-        b, a, g, s = unpack(theta)
-        d = Deformation(TorusKernel(b, g, revolute), GaussianKernel(a), task=task)
-        G = _gram(d, x, y0, JJ)
-        # Keep cond(G + s^2 I) below ~1e13: past that the closed-form LOO is rounding noise that
-        # the optimizer would happily exploit.
-        s2 = s**2 * jnp.repeat(1.0 / w, G.shape[0] // w.shape[0]) + 1e-13 * jnp.trace(G) / G.shape[0]
-        e = loo_residuals(G, r, s2)
-        return jnp.log(jnp.maximum(jnp.sum(w * jnp.sum(e * e, axis=1)) / jnp.sum(w), floor2))
-
-    vg = jax.jit(jax.value_and_grad(objective))
-
     def fun(theta):
-        v, g = vg(jnp.asarray(theta))
+        v, g = _loo_value_and_grad(jnp.asarray(theta), sigma_arg, x, y0, JJ, r, w, jnp.float64(floor2),
+                                   group_t, revolute, task, fixed_sigma)
         v, g = float(v), np.asarray(g)
         if not np.isfinite(v) or not np.all(np.isfinite(g)):
             return 1e10, np.zeros_like(theta)
