@@ -140,17 +140,14 @@ class Calibrator:
     def _pose_ik(self, y, q0=None, **options) -> tuple[np.ndarray, np.ndarray]:
         """Full-pose IK: damped least squares on the pose residual in tangent coordinates ``(dp, L dtheta)``,
         from ``q0`` or from the nominal position IK of the target positions."""
-        import jax
-
-        from diffeocal.calibrators.ik import dls_ik, nominal_ik
+        from diffeocal.calibrators.ik import _minus, dls_ik, nominal_ik
 
         space = self.task_space
-        minus = jax.jit(space.minus)
         scale = np.concatenate([np.ones(3), np.full(3, self.orientation_scale)])
         if q0 is None:
             q0 = nominal_ik(self.robot, y[:, :3], frame=self.sensor_from_base_).q
         res = dls_ik(lambda q: self._to_points(self.predict(q)), lambda q: self.jacobian(q) * scale[:, None],
-                     self._to_points(y), self._check_q(np.atleast_2d(q0)), minus=lambda a, b: np.asarray(minus(a, b)),
+                     self._to_points(y), self._check_q(np.atleast_2d(q0)), minus=lambda a, b: np.asarray(_minus(space, a, b)),
                      **options)
         return res.q, res.converged
 

@@ -25,7 +25,6 @@ from diffeocal.core.shooting import tableau
 _build = jax.jit(CalibratedKinematics.build)
 _k1 = jax.jit(lambda m, q: m(q))
 _dk1 = jax.jit(lambda m, q: m.jacobian(q))
-_points = jax.jit(lambda m, q: m(q))
 _defect = jax.jit(linearization_defect)
 _chi = jax.jit(lambda m, q: m.chi(q))
 _chi_inv = jax.jit(lambda m, q: m.chi_inv(q))

@@ -32,8 +32,16 @@ def _solve(k0, deform, x, y, s2):
 
 
 _predict = jax.jit(linear_predict)
-_jacobian = jax.jit(lambda k0, d, x, P, q: jax.vmap(d.task.tangent)(
-    linear_predict(k0, d, x, P, q), jax.vmap(jax.jacfwd(lambda p: linear_predict(k0, d, x, P, p[None])[0]))(q)))
+def _tangent_jacobian(k0, d, x, P, q):
+    def point(p):
+        z = linear_predict(k0, d, x, P, p[None])[0]
+        return z, z
+
+    Jz, z = jax.vmap(jax.jacfwd(point, has_aux=True))(q)  # one pass gives the points and their Jacobian
+    return jax.vmap(d.task.tangent)(z, Jz)
+
+
+_jacobian = jax.jit(_tangent_jacobian)
 _minus = jax.jit(lambda d, a, b: d.task.minus(a, b))
 
 

@@ -141,8 +141,12 @@ class CalibratedKinematics:
     def jacobian(self, xi: Array) -> Array:
         """``Dk1(xi) = Dpsi . J0 . Dchi``: (M, m, n) in the task space's tangent coordinates, by
         forward-mode autodiff of the same map."""
-        z = self(xi)
-        return jax.vmap(self.deform.task.tangent)(z, jax.vmap(jax.jacfwd(lambda p: self(p[None])[0]))(xi))
+        def point(p):
+            z = self(p[None])[0]
+            return z, z
+
+        Jz, z = jax.vmap(jax.jacfwd(point, has_aux=True))(xi)  # one pass gives the points and their Jacobian
+        return jax.vmap(self.deform.task.tangent)(z, Jz)
 
     def jacobian_chi(self, xi: Array) -> Array:
         return jax.vmap(jax.jacfwd(lambda p: self.chi(p[None])[0]))(xi)
