@@ -1,4 +1,4 @@
-"""The linearization defect that guards the choice of wide kernels (core.linear.linearization_defect)."""
+"""The linearization defect that guards the choice of wide kernels (core.fit.linearization_defect)."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -6,7 +6,7 @@ import numpy as np
 from diffeocal.core.cbd import Deformation, nominal
 from diffeocal.core.hyper import Selection, at_width_floor, default_limits, relaxed_limits
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
-from diffeocal.core.linear import linearization_defect
+from diffeocal.core.fit import linearization_defect
 from diffeocal.datasets import rr_paper
 from diffeocal.robots import load_robot
 

@@ -105,6 +105,34 @@ def test_sensor_frame_stage_recovers_a_known_transform(ur5e):
         RigidFrames(ur5e, ["base", "a"])
 
 
+def test_zero_sample_weight_is_leaving_the_measurement_out(ur5e):
+    """Cross-validation refits the parametric stage with the held-out fold's weights zero (one compiled
+    shape): the same identified model, frames and outlier indices as a fit without those rows."""
+    from diffeocal.calibrators import ParametricCalibrator
+
+    real = ElastoGeometricArm(seed=2)
+    q = real.sample(N, seed=3)
+    y = real(q)
+    y[5] += [0.01, 0.0, 0.0]  # a gross error among the kept rows, reported under its own index
+    keep = np.ones(N, bool)
+    keep[[0, 7, 8, 20, 33]] = False
+    a = ParametricCalibrator(ur5e).fit(q, y, sample_weight=keep.astype(float))
+    b = ParametricCalibrator(ur5e).fit(q[keep], y[keep])
+    q_new = real.sample(50, seed=4)  # the identifiable part: predictions (redundant parameters may differ)
+    np.testing.assert_allclose(a.predict(q_new), b.predict(q_new), rtol=0, atol=1e-9)
+    assert a.report_["residual_sigma"] == pytest.approx(b.report_["residual_sigma"], rel=1e-8)
+    assert 5 in a.report_["outliers"]["outliers"]
+    assert a.report_["outliers"]["outliers"] == [int(np.flatnonzero(keep)[i]) for i in b.report_["outliers"]["outliers"]]
+    Sa, ta, rms_a = align_frames(ur5e, q, y, weights=keep.astype(float))
+    Sb, tb, rms_b = align_frames(ur5e, q[keep], y[keep])
+    np.testing.assert_allclose(Sa, Sb, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(ta, tb, rtol=0, atol=1e-10)
+    assert rms_a == pytest.approx(rms_b, rel=1e-8)
+    for bad in (np.ones(N - 1), -keep.astype(float), np.full(N, np.nan)):
+        with pytest.raises(ValueError, match="sample_weight"):
+            ParametricCalibrator(ur5e).fit(q, y, sample_weight=bad)
+
+
 def test_prismatic_joint_in_a_sensor_frame():
     """An RPR arm (vertical lift between two revolute joints) seen from an unknown tracker frame, with a
     joint-1 gear error and a wobble of joint 3 along the lift's travel (joint-space errors, chi's job):

@@ -30,7 +30,6 @@ from __future__ import annotations
 import time
 from typing import Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -38,11 +37,8 @@ from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
-from diffeocal.core.cbd import nominal
-from diffeocal.core.linear import cross_gram
-
-_cross_gram = jax.jit(cross_gram)
-_nominal = jax.jit(nominal, static_argnums=2)
+from diffeocal.core.cbd import nominal_jit as _nominal
+from diffeocal.core.linear import cross_gram_jit as _cross_gram
 
 
 def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
@@ -93,8 +89,8 @@ def blocked_cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray,
     the others: ``k1 = k0 + G(., x_tr) (G(x_tr, x_tr) + sigma^2 W^-1)^-1 (z_tr - k0(x_tr))``.
 
     ``z``: the task space's points (positions; for poses, the tangent residuals and retraction of
-    ``deform.task`` are used). ``first_stage(q_tr, z_tr) -> k0`` re-identifies the nominal model on
-    the training folds (the parametric stage); ``None`` keeps ``robot``. The kernels ``deform`` stay
+    ``deform.task`` are used). ``first_stage(train) -> k0`` re-identifies the nominal model on the
+    training folds, ``train: (N,)`` a boolean mask (the parametric stage); ``None`` keeps ``robot``. The kernels ``deform`` stay
     fixed. ``weights`` (a robust data term) make ``sigma_i^2 = sigma^2 / w_i``."""
     q, z = np.asarray(q, dtype=np.float64), np.asarray(z, dtype=np.float64)
     task = deform.task
@@ -105,7 +101,7 @@ def blocked_cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray,
     for f in np.unique(labels):
         test, train = labels == f, labels != f
         if first_stage is not None or G is None:
-            k0 = robot if first_stage is None else first_stage(q[train], z[train])
+            k0 = robot if first_stage is None else first_stage(train)
             # The Gram of all points once per model (one compiled shape), sliced per fold.
             G = np.asarray(_cross_gram(k0, deform, qj, qj))
             y0 = _nominal(k0, qj, task)[0]
@@ -187,9 +183,16 @@ class AutoCalibrator(Calibrator):
         lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
         cands = {}  # base -> (parametric stage or None, linearized model)
         par = self._stage1().fit(q, y) if self.has_parametric else None
+        nominal_opts = lin_opts
         if par is not None:
             cands["parametric"] = (par, DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y))
-        cands["nominal"] = (None, DiffeoLinearCalibrator(self.robot, **lin_opts).fit(q, y))
+            lin = cands["parametric"][1]
+            if lin.loss == "auto":
+                # Outliers are a property of the measurements: judged once, by the candidate that fits them
+                # better (the least-squares stage can only lower the training residual). The nominal model's
+                # own tails are model error, and reweighting them cost 3/4 of the time at N = 500.
+                nominal_opts = {**lin_opts, "loss": lin.robust_.loss}
+        cands["nominal"] = (None, DiffeoLinearCalibrator(self.robot, **nominal_opts).fit(q, y))
         choice = {"candidates": list(cands), "folds": self.folds}
         if len(cands) == 1:
             base = "nominal"
@@ -228,8 +231,6 @@ class AutoCalibrator(Calibrator):
         """Blocked cross-validation of each candidate's linearized model; returns (base, reason)."""
         n = q.shape[0]
         n_par = int(self._stage1().mask.sum())
-        lin0 = next(iter(cands.values()))[1]
-        from_points = lin0._from_points
         k = self.folds
         # Each training split must still identify the parameters with room to spare (2x the
         # equations); with fewer points the parametric stage is kept, as its prior value is largest there.
@@ -243,8 +244,10 @@ class AutoCalibrator(Calibrator):
             return "parametric", f"no blocked cross-validation ({e}): the parametric first stage by default"
         scores = {}
         for base, (par, lin) in cands.items():
-            # The parametric stage is refitted on the training folds, from the user's measurements.
-            stage = None if par is None else (lambda qt, zt: self._stage1().fit(qt, from_points(zt)).robot_)
+            # The parametric stage is refitted on the training folds, from the user's measurements; the
+            # held-out fold gets weight zero rather than being cut out, so every refit has one shape.
+            stage = None if par is None else (
+                lambda train: self._stage1().fit(q, y, sample_weight=train.astype(float)).robot_)
             w = None if getattr(lin, "loss", "squared") == "squared" else lin.weights_
             try:
                 e = blocked_cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q,

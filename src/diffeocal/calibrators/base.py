@@ -40,6 +40,18 @@ class Calibrator:
             raise ValueError("configurations hold NaN or infinite values")
         return q
 
+    @staticmethod
+    def _check_weights(sample_weight, rows: int) -> np.ndarray:
+        """``sample_weight`` as ``(rows,)`` non-negative finite floats (ones when ``None``)."""
+        if sample_weight is None:
+            return np.ones(rows)
+        w = np.asarray(sample_weight, dtype=np.float64)
+        if w.shape != (rows,):
+            raise ValueError(f"sample_weight must have shape ({rows},), got {w.shape}")
+        if not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError("sample_weight must be finite and non-negative")
+        return w
+
     # --- task space: positions (M, m), or poses (M, 7) = (x, y, z, qw, qx, qy, qz) ------------------
     # Estimators that calibrate full poses set supports_pose and take task / orientation_scale (m/rad).
     supports_pose: ClassVar[bool] = False

@@ -13,10 +13,9 @@ import numpy as np
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.outliers import robust_fit_weights
 from diffeocal.core.cbd import CalibratedKinematics, Deformation
-from diffeocal.core.fit import FitReport, fit_momenta
+from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
 from diffeocal.core.hyper import (at_width_floor, default_limits, estimate_noise, relaxed_limits,
                                   select_hyperparameters)
-from diffeocal.core.linear import linearization_defect
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.robust import check_loss
 from diffeocal.core.shooting import tableau
@@ -25,7 +24,6 @@ from diffeocal.core.shooting import tableau
 _build = jax.jit(CalibratedKinematics.build)
 _k1 = jax.jit(lambda m, q: m(q))
 _dk1 = jax.jit(lambda m, q: m.jacobian(q))
-_defect = jax.jit(linearization_defect)
 _chi = jax.jit(lambda m, q: m.chi(q))
 _chi_inv = jax.jit(lambda m, q: m.chi_inv(q))
 _psi = jax.jit(lambda m, y: m.psi(y))
@@ -42,6 +40,12 @@ def _newton_polish(model: CalibratedKinematics, q, y):
         r = model.deform.task.minus(model(q), y)
         q = q - jnp.linalg.solve(model.jacobian(q), r[..., None])[..., 0]
     return q
+
+
+def _as_init(sel) -> dict:
+    """A :class:`~diffeocal.core.hyper.Selection`'s values as hyperparameters (and selection starts)."""
+    return {"joint_width": list(sel.joint_width), "task_width": sel.task_width, "gamma": sel.gamma,
+            "sigma": sel.sigma}
 
 
 @dataclass(frozen=True)
@@ -133,7 +137,10 @@ class DiffeoCalibrator(Calibrator):
 
     @property
     def deformation(self) -> Deformation:
-        h = self.hyperparameters
+        return self._deformation(self.hyperparameters)
+
+    def _deformation(self, h: dict) -> Deformation:
+        """The kernels, integrator and task space of this estimator with the hyperparameters ``h``."""
         b = jnp.broadcast_to(jnp.asarray(h["joint_width"], dtype=jnp.float64), (self.robot.n_joints,))
         return Deformation(TorusKernel(b, jnp.float64(h["gamma"]), tuple(self.robot.revolute)),
                            GaussianKernel(jnp.float64(h["task_width"])), self.integrator, int(self.steps),
@@ -194,9 +201,9 @@ class DiffeoCalibrator(Calibrator):
         revolute = tuple(self.robot.revolute)
         limits = default_limits(revolute, q, y[:, :3])
 
-        def run(lim, start):
+        def run(lim, start, second_start=True):
             return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
-                                          init=start, task=self.task_space)
+                                          init=start, task=self.task_space, second_start=second_start)
 
         if init is not None:
             sel = run(relaxed_limits(limits, revolute) if self.width_floor_ == "relaxed" else limits, init)
@@ -204,17 +211,16 @@ class DiffeoCalibrator(Calibrator):
             sel = run(limits, None)
             self.width_floor_ = "default"
             if at_width_floor(sel, limits, revolute):
-                wide = run(relaxed_limits(limits, revolute), None)
+                # Continued from the first choice: the same optimum as two fresh starts (6-axis arm,
+                # N = 500: leave-one-out equal to 9 digits) at a third of the cost.
+                wide = run(relaxed_limits(limits, revolute), _as_init(sel), second_start=False)
                 if wide.loo_rms < sel.loo_rms:
-                    b = jnp.asarray(wide.joint_width)
-                    d = Deformation(TorusKernel(b, jnp.float64(wide.gamma), revolute), GaussianKernel(wide.task_width),
-                                    task=self.task_space)
-                    defect = float(_defect(self.robot, d, jnp.asarray(q), jnp.asarray(y), wide.sigma))
+                    d = self._deformation(_as_init(wide))  # the model that would be fitted
+                    defect = linearization_defect(self.robot, d, jnp.asarray(q), jnp.asarray(y), wide.sigma)
                     self.width_defect_ = defect
                     if np.isfinite(defect) and defect <= self.max_defect:  # non-finite: the geodesic blew up
                         sel, self.width_floor_ = wide, "relaxed"
-        self.hyperparameters_ = {"joint_width": list(sel.joint_width), "task_width": sel.task_width,
-                                 "gamma": sel.gamma, "sigma": sel.sigma}
+        self.hyperparameters_ = _as_init(sel)
         self.selection_ = sel
         self.noise_ = estimate_noise(sel, 6 if self.task == "pose" else self.robot.dim)
 

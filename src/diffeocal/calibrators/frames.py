@@ -30,11 +30,12 @@ TOOL_LABELS = ("tool.x", "tool.y", "tool.z")
 _poses = jax.jit(lambda robot, q: jax.vmap(robot.transform)(q))
 
 
-def kabsch(u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(R, b)`` minimizing ``sum_i |R u_i + b - y_i|^2`` over rotations ``R`` (``det R = +1``)."""
+def kabsch(u: np.ndarray, y: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, b)`` minimizing ``sum_i w_i |R u_i + b - y_i|^2`` over rotations ``R`` (``det R = +1``)."""
     u, y = np.asarray(u, dtype=float), np.asarray(y, dtype=float)
-    cu, cy = u.mean(axis=0), y.mean(axis=0)
-    U, _, Vt = np.linalg.svd((u - cu).T @ (y - cy))
+    w = np.ones(u.shape[0]) if w is None else np.asarray(w, dtype=float)
+    cu, cy = w @ u / w.sum(), w @ y / w.sum()
+    U, _, Vt = np.linalg.svd((w[:, None] * (u - cu)).T @ (y - cy))
     d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0  # a reflection is not a rigid motion
     R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
     return R, cy - R @ cu
@@ -49,55 +50,58 @@ def link_poses(robot, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def align_frames(robot, q, y, *, fit_base: bool = True, fit_tool: bool = True, max_iter: int = 200,
-                 tol: float = 1e-13) -> tuple[np.ndarray, np.ndarray, float]:
+                 tol: float = 1e-13, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Sensor-from-base transform ``S: (4, 4)``, tool point ``t: (3,)`` and RMS residual (metres) of
     ``y_i = S (p_i + R_i t)`` (module docstring), from the nominal model's link poses.
 
     ``fit_base=False`` keeps ``S = I`` (measurements already in the base frame); ``fit_tool=False`` keeps
     the nominal tool point. Stops when the sum of squares no longer drops by a relative ``tol``.
+    ``weights: (N,)`` weigh the squares (zero leaves a measurement out).
     """
     if not (hasattr(robot, "transform") and getattr(robot, "dim", None) == 3):
         raise NotImplementedError(f"rigid frames need a spatial model with transform(q); "
                                   f"{type(robot).__name__} has none")
     q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
+    w = np.ones(q.shape[0]) if weights is None else np.asarray(weights, dtype=float)
     R_i, p_i, t = link_poses(robot, q)
-    if fit_base and q.shape[0] < 3:
-        raise ValueError(f"a sensor frame needs at least 3 measurements, got {q.shape[0]}")
+    if fit_base and np.count_nonzero(w) < 3:
+        raise ValueError(f"a sensor frame needs at least 3 measurements, got {np.count_nonzero(w)}")
+    sw = np.repeat(np.sqrt(w), 3)
     R, b = np.eye(3), np.zeros(3)
     ssr = np.inf
     for _ in range(max_iter):
         if fit_base:
-            R, b = kabsch(p_i + R_i @ t, y)
+            R, b = kabsch(p_i + R_i @ t, y, w)
         if fit_tool:
             # y_i - R p_i = b + R R_i t: linear in (b, t) (in t alone when the base is fixed).
             A = R @ R_i
             rhs = (y - p_i @ R.T).reshape(-1)
             if fit_base:
                 A = np.concatenate([np.broadcast_to(np.eye(3), A.shape), A], axis=2)
-            sol = np.linalg.lstsq(A.reshape(-1, A.shape[2]), rhs, rcond=None)[0]
+            sol = np.linalg.lstsq(sw[:, None] * A.reshape(-1, A.shape[2]), sw * rhs, rcond=None)[0]
             b, t = (sol[:3], sol[3:]) if fit_base else (b, sol)
         res = y - (p_i + R_i @ t) @ R.T - b
-        new = float(np.sum(res * res))
+        new = float(w @ np.sum(res * res, axis=1))
         done = not (fit_base and fit_tool) or ssr - new <= tol * max(new, 1e-300)
         ssr = new
         if done:
             break
     S = np.eye(4)
     S[:3, :3], S[:3, 3] = R, b
-    return S, t, float(np.sqrt(ssr / q.shape[0]))
+    return S, t, float(np.sqrt(ssr / w.sum()))
 
 
-def frame_initial_guess(robot, labels: Sequence[str], nominal: np.ndarray, q, y) -> np.ndarray:
+def frame_initial_guess(robot, labels: Sequence[str], nominal: np.ndarray, q, y, weights=None) -> np.ndarray:
     """Starting corrections ``dp`` (one per label) for a parametric fit whose labels hold the base
     motion ``base.tx..rz`` (composed on the left of the nominal base) and/or the tool point ``tool.x..z``:
-    :func:`align_frames` values there, zeros elsewhere. Robots without rigid frames get zeros."""
+    :func:`align_frames` values there (with ``weights``), zeros elsewhere. Robots without rigid frames get zeros."""
     labels = list(labels)
     dp = np.zeros(len(labels))
     fit_base = all(lab in labels for lab in BASE_LABELS)
     fit_tool = all(lab in labels for lab in TOOL_LABELS)
     if not (fit_base or fit_tool) or getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform"):
         return dp
-    S, t, _ = align_frames(robot, q, y, fit_base=fit_base, fit_tool=fit_tool)
+    S, t, _ = align_frames(robot, q, y, fit_base=fit_base, fit_tool=fit_tool, weights=weights)
     if fit_base:
         v = np.concatenate([S[:3, 3], Rotation.from_matrix(S[:3, :3]).as_rotvec()])
         for lab, val in zip(BASE_LABELS, v):

@@ -326,7 +326,12 @@ class ParametricCalibrator(Calibrator):
         return tuple(lab for lab, m in zip(self.parameterization.labels, self.mask) if m)
 
     # --- fitting ----------------------------------------------------------------------------
-    def fit(self, q, y) -> "ParametricCalibrator":
+    def fit(self, q, y, sample_weight=None) -> "ParametricCalibrator":
+        """Least squares ``min sum_i w_i |k(q_i; p) - y_i|^2`` over the selected parameters.
+
+        ``sample_weight: (N,)`` (default 1): non-negative; a zero weight leaves a measurement out while
+        keeping the array shapes, so repeated fits on subsets (cross-validation folds) reuse one compiled
+        residual and Jacobian."""
         t0 = time.perf_counter()
         q = self._check_q(q)
         y_user = self._check_y(y, rows=q.shape[0])
@@ -334,8 +339,11 @@ class ParametricCalibrator(Calibrator):
         space = self.task_space
         m = 6 if self.task == "pose" else y.shape[1]
         n_sel = int(self.mask.sum())
-        if q.shape[0] * m < n_sel:
-            raise ValueError(f"{q.shape[0]} measurements give {q.shape[0] * m} equations for {n_sel} parameters: "
+        w = self._check_weights(sample_weight, q.shape[0])
+        used = w > 0
+        n_used = int(used.sum())
+        if n_used * m < n_sel:
+            raise ValueError(f"{n_used} measurements give {n_used * m} equations for {n_sel} parameters: "
                              f"measure more configurations or identify fewer parameters")
         param, robot0, sel = self.parameterization, self.robot, np.flatnonzero(self.mask)
         n_all = len(param.labels)
@@ -346,11 +354,12 @@ class ParametricCalibrator(Calibrator):
             dp[sel] = p
             return jnp.asarray(dp)
 
-        res_fn = lambda p: np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj))  # noqa: E731
-        jac_fn = lambda p: np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
+        sw = np.repeat(np.sqrt(w), m)  # residual rows are ordered (i, coordinate)
+        res_fn = lambda p: sw * np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj))  # noqa: E731
+        jac_fn = lambda p: sw[:, None] * np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
         # LM from zero would not find a sensor turned far from the robot's axes.
-        p = frame_initial_guess(robot0, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim])
+        p = frame_initial_guess(robot0, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim], w)
         nfev, message, status = 0, "", 0
         info = identifiability(jac_fn(p), self.selected, self.rcond)
         # LM in the identifiable subspace at the current point; redone at the solution if the rank
@@ -371,7 +380,7 @@ class ParametricCalibrator(Calibrator):
             if info["rank"] == rank_before:
                 break
         r = res_fn(p)
-        dof = r.size - info["rank"]
+        dof = n_used * m - info["rank"]
         s2 = float(r @ r) / dof if dof > 0 else float("nan")
         rank, scale, V = info.pop("rank"), info.pop("_scale"), info.pop("_V")
         info["rank"] = rank
@@ -385,12 +394,16 @@ class ParametricCalibrator(Calibrator):
         delta, std_all = np.zeros(n_all), np.zeros(n_all)
         delta[sel], std_all[sel] = p, std
         self._set_state(delta, std_all)
-        err = np.linalg.norm(r.reshape(q.shape[0], m), axis=1)
+        rows = np.repeat(used, m)
+        err = np.linalg.norm(r[rows].reshape(n_used, m), axis=1)
+        outliers = outlier_report(jac_fn(p)[rows], r[rows], m, rank)
+        if n_used < q.shape[0]:  # indices of the measurements as given
+            outliers["outliers"] = [int(i) for i in np.flatnonzero(used)[outliers["outliers"]]]
         self.report_ = {
             "selected": list(self.selected), "identifiability": info, "nfev": nfev, "rounds": rounds,
             "status": status, "message": message, "residual_sigma": float(np.sqrt(s2)) if dof > 0 else None,
             "train_rms": float(np.sqrt(np.mean(err**2))), "train_max": float(err.max()),
-            "outliers": outlier_report(jac_fn(p), r, m, rank),
+            "outliers": outliers,
         }
         self.fit_seconds_ = time.perf_counter() - t0
         self.report_["fit_seconds"] = self.fit_seconds_

@@ -54,6 +54,10 @@ def nominal(k0: Robot, x: Array, task: TaskSpace = EUCLIDEAN) -> tuple[Array, Ar
     return z, jax.vmap(task.tangent)(z, jax.vmap(jax.jacfwd(point))(x))
 
 
+# Compiled once per shape for callers outside a jit (op by op, the first call of a shape cost 2 s at N = 500).
+nominal_jit = jax.jit(nominal, static_argnums=2)
+
+
 def initial_covectors(J0: Array, P: Array) -> Array:
     """``r_i(0) = J0(x_i)^T P_i``: (N, n)."""
     return jnp.einsum("iak,ia->ik", J0, P)

@@ -18,9 +18,9 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jax import Array
 
-from diffeocal.core.cbd import Deformation, Robot, nominal, predict_at
-from diffeocal.core.linear import induced_gram
-from diffeocal.core.newton import newton_krylov
+from diffeocal.core.cbd import Deformation, Robot, nominal_jit, predict_at
+from diffeocal.core.linear import induced_gram_jit
+from diffeocal.core.newton import _compiled, newton_krylov
 
 
 @dataclass
@@ -58,12 +58,36 @@ def _residual(u, data):
     return (deform.task.minus(predict_at(k0, deform, x, P, x), y) + s2 * P).reshape(-1)
 
 
-_gram = jax.jit(induced_gram)
+_gram = induced_gram_jit
 _chol = jax.jit(lambda G, s2: jnp.linalg.cholesky(G + s2 * jnp.eye(G.shape[0])))
 
 
 def _precondition(v, data_and_factor):
     return jsl.cho_solve((data_and_factor[-1], True), v)
+
+
+def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sigma: float) -> float:
+    """How far the geodesic model strays from its linearization at the linear solution
+    ``P = (G + sigma^2 I)^-1 (y - k0(x))``: ``max_i |F_i(P)| / max_i |(G P)_i|``, where
+    ``F(P) = k1(x; P) - y + sigma^2 P`` is the residual the nonlinear fit solves. At the linear solution
+    ``y - k0(x) = (G + sigma^2 I) P``, so ``F = k1(x; P) - k0(x) - G P``: the geodesic's departure from its
+    linearization, relative to the size of the correction.
+
+    Near zero, the nonlinear fit starts in its linearization's basin and keeps its accuracy; of order
+    one, the momenta are so large that the flow is far from linear (wide kernels with cancelling
+    momenta, method.md section 10), and the nonlinear model may be worse than the linear one. Computed
+    with the fit's own compiled functions: a fit of the same shapes that follows compiles nothing new.
+    """
+    x, y = jnp.asarray(x), jnp.asarray(y)
+    s2 = float(sigma) ** 2
+    r0 = deform.task.minus(y, nominal_jit(k0, x, deform.task)[0])
+    G = _gram(k0, deform, x)
+    L = _chol(G, jnp.broadcast_to(s2, r0.shape).reshape(-1))
+    u = jsl.cho_solve((L, True), r0.reshape(-1))
+    F = _compiled(_residual, _precondition)[0]
+    defect = jnp.linalg.norm(F(u, (k0, deform, x, y, s2, L)).reshape(r0.shape), axis=1)
+    step = jnp.linalg.norm((G @ u).reshape(r0.shape), axis=1)
+    return float(jnp.max(defect) / jnp.maximum(jnp.max(step), 1e-300))
 
 
 def _last_norm(rep) -> float:
@@ -95,7 +119,7 @@ def fit_momenta(
     x, y = jnp.asarray(x), jnp.asarray(y)
     s2 = float(sigma) ** 2
     inv_w = 1.0 if weights is None else 1.0 / jnp.asarray(weights, dtype=jnp.float64)[:, None]
-    y0, J0 = nominal(k0, x, deform.task)
+    y0 = nominal_jit(k0, x, deform.task)[0]
     r0 = deform.task.minus(y, y0)  # (N, m): what the momenta must explain, in tangent coordinates
     if tol is None:
         tol = 1e-11 * max(1.0, float(jnp.max(jnp.abs(y))))

@@ -10,6 +10,7 @@ log-hyperparameters, so it is minimized with exact gradients (L-BFGS-B).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -24,12 +25,14 @@ from diffeocal.core.taskspace import EUCLIDEAN
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 
 
+@partial(jax.jit, static_argnums=2)
 def _gram_parts(k0: Robot, x: Array, task: TaskSpace = EUCLIDEAN):
     """What the Gram needs that does not depend on the hyperparameters."""
     y0, J0 = nominal(k0, x, task)
     return y0, jnp.einsum("iak,jbk->iajb", J0, J0)
 
 
+@jax.jit
 def _gram(deform: Deformation, x, y0, JJ) -> Array:
     n, m = JJ.shape[:2]
     kw = deform.task_gram(y0, y0)
@@ -99,7 +102,7 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
                            init: dict | None = None, bounds_scale: float = 1e3, max_iter: int = 200,
                            limits: dict | None = None, max_points: int | None = 250,
                            task: TaskSpace = EUCLIDEAN, weights: np.ndarray | None = None,
-                           loo_floor: float = 1e-8) -> Selection:
+                           loo_floor: float = 1e-8, second_start: bool = True) -> Selection:
     """Minimize the leave-one-out mean squared error of the linearized model over
     ``log b_j`` (per joint or shared), ``log a``, ``log gamma`` and ``log sigma`` (unless given).
 
@@ -116,7 +119,8 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
     and the same widths with ``sigma^2 = 1e-4`` of the mean prior variance ``tr(G) / (N m)``. The surface
     has a second basin of wide, strongly regularized kernels (low-order trigonometric corrections; the
     better one for 6-axis arms: 1.2x lower held-out error on the simulated UR5e at N = 200) that a start
-    near interpolation does not reach.
+    near interpolation does not reach. ``second_start=False`` runs from ``init`` alone (a continuation
+    from an earlier selection, which already chose its basin).
     With more than ``max_points`` measurements the selection uses an evenly spread subset of that many:
     each step costs ``O((N m)^3)``, and the chosen values change slowly with N.
 
@@ -187,7 +191,7 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
         return v, g
 
     starts = [theta0]
-    if not fixed_sigma:
+    if not fixed_sigma and second_start:
         b, a, g, _ = unpack(jnp.asarray(theta0))
         G0 = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a), task=task), x, y0, JJ)
         second = theta0.copy()

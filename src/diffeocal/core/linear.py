@@ -8,6 +8,7 @@ and the metric of the energy (16): ``H_V(0) + H_W(0) = 1/2 P^T G P``.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -29,6 +30,10 @@ def cross_gram(k0: Robot, deform: Deformation, xa: Array, xb: Array) -> Array:
 def induced_gram(k0: Robot, deform: Deformation, x: Array) -> Array:
     """``G(x, x)``, symmetric positive semi-definite."""
     return cross_gram(k0, deform, x, x)
+
+
+induced_gram_jit = jax.jit(induced_gram)
+cross_gram_jit = jax.jit(cross_gram)
 
 
 def linear_predict(k0: Robot, deform: Deformation, x: Array, P: Array, xi: Array) -> Array:
@@ -69,23 +74,3 @@ def select_control_points(G: Array, m: int, rtol: float = 1e-9, max_points: int 
             L = np.column_stack([L, col])
             diag = np.maximum(diag - col**2, 0.0)
     return np.asarray(sorted(chosen), dtype=int)
-
-
-def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sigma: float) -> Array:
-    """How far the geodesic model strays from its linearization at the linear solution
-    ``P = (G + sigma^2 I)^-1 (y - k0(x))``: ``max_i |k1(x_i; P) - klin(x_i; P)| / max_i |klin(x_i; P) - k0(x_i)|``.
-
-    Near zero, the nonlinear fit starts in its linearization's basin and keeps its accuracy; of order
-    one, the momenta are so large that the flow is far from linear (wide kernels with cancelling
-    momenta, method.md section 10), and the nonlinear model may be worse than the linear one.
-    """
-    from diffeocal.core.cbd import predict_at
-
-    y0, J0 = nominal(k0, x, deform.task)
-    G = cross_gram(k0, deform, x, x)
-    r = deform.task.minus(y, y0)
-    P = jnp.linalg.solve(G + sigma**2 * jnp.eye(G.shape[0]), r.reshape(-1)).reshape(r.shape)
-    lin = linear_predict(k0, deform, x, P, x)
-    non = predict_at(k0, deform, x, P, x)
-    step = jnp.max(jnp.linalg.norm(deform.task.minus(lin, y0), axis=-1))
-    return jnp.max(jnp.linalg.norm(deform.task.minus(non, lin), axis=-1)) / jnp.maximum(step, 1e-300)

@@ -156,12 +156,12 @@ def robust_weights(k0, deform, x, y, sigma: float, loss: str, **options) -> Robu
     ``G`` the induced Gram, ``r = y - k0(x)`` (the task space's difference); ``options`` go to :func:`irls`."""
     import jax.numpy as jnp
 
-    from diffeocal.core.cbd import nominal
-    from diffeocal.core.linear import induced_gram
+    from diffeocal.core.cbd import nominal_jit
+    from diffeocal.core.linear import induced_gram_jit
 
     x, y = jnp.asarray(x), jnp.asarray(y)
     task = getattr(deform, "task", None)
-    y0 = nominal(k0, x, task)[0] if task is not None else nominal(k0, x)[0]
+    y0 = nominal_jit(k0, x, task)[0] if task is not None else nominal_jit(k0, x)[0]
     r = task.minus(y, y0) if task is not None else y - y0
-    G = induced_gram(k0, deform, x)
+    G = induced_gram_jit(k0, deform, x)
     return irls(np.asarray(G), np.asarray(r), float(sigma) ** 2, loss, **options)
