@@ -46,8 +46,10 @@ def loo_residuals(G: Array, r: Array, s2: Array | float) -> Array:
     n, m = r.shape
     L = jnp.linalg.cholesky(G + s2 * jnp.eye(n * m))
     c = jsl.cho_solve((L, True), r.reshape(-1)).reshape(n, m)
-    Ainv = jsl.cho_solve((L, True), jnp.eye(n * m))
-    B = Ainv.reshape(n, m, n, m)[jnp.arange(n), :, jnp.arange(n), :]  # (N, m, m) diagonal blocks
+    # Only the diagonal blocks of A^-1 = L^-T L^-1 are needed: B_i = (L^-1)_{:,i}^T (L^-1)_{:,i} from one
+    # triangular inverse (a sixth of the flops of forming A^-1).
+    Linv = jsl.solve_triangular(L, jnp.eye(n * m), lower=True).reshape(n * m, n, m)
+    B = jnp.einsum("kia,kib->iab", Linv, Linv)  # (N, m, m)
     return jnp.linalg.solve(B, c[..., None])[..., 0]
 
 

@@ -50,7 +50,7 @@ def newton_krylov(
     *,
     tol: float,
     max_iter: int = 20,
-    krylov_dim: int = 40,
+    krylov_dim: int = 150,
     krylov_rtol: float = 1e-6,
     max_backtracks: int = 12,
     stall_window: int = 4,
@@ -77,8 +77,10 @@ def newton_krylov(
             return np.array(jvp(u, prec(jnp.asarray(w), data), data))
 
         A = scipy.sparse.linalg.LinearOperator((n, n), matvec=mv, dtype=np.float64)
-        w, _ = scipy.sparse.linalg.gmres(A, -np.array(Fu), rtol=krylov_rtol, atol=0.0, restart=krylov_dim,
-                                         maxiter=3)
+        # A long restart: far from linear (the 4x-error arm) the preconditioned Jacobian needs 100+
+        # directions, and restarting every 40 stalled Newton there; converged solves end early anyway.
+        w, _ = scipy.sparse.linalg.gmres(A, -np.array(Fu), rtol=krylov_rtol, atol=0.0,
+                                         restart=min(krylov_dim, n), maxiter=3)
         report.krylov_iterations.append(count[0])
         return prec(jnp.asarray(w), data)
 
