@@ -16,7 +16,7 @@ import diffeocal  # noqa: F401  (float64)
 from diffeocal.datasets import spatial_benchmark
 from diffeocal.robots import (DHChain, PoEChain, RobotSpecError, URDFChain, URDFChainError, from_spec, load_robot,
                               poe_from_dh, poe_from_urdf, to_poe, ur5e, write_ur5e_urdf, write_urdf)
-from diffeocal.robots.catalog import UR5E_LOWER, UR5E_UPPER
+from diffeocal.robots.catalog import PUMA560_LOWER, PUMA560_UPPER, UR5E_LOWER, UR5E_UPPER
 from diffeocal.robots.simulated import ElastoGeometricArm, measurement_noise, sample_configurations
 
 TIAGO = Path(__file__).resolve().parents[2] / "shared" / "data" / "tiago" / "tiago_no_hand_mod.urdf"
@@ -102,18 +102,21 @@ def random_modified_chain(rng):
                    base=base, tool=(0.01, 0.02, 0.08))
 
 
-@pytest.mark.parametrize("which", ["ur5e", "ur5e-tool", "modified-prismatic"])
+@pytest.mark.parametrize("which", ["ur5e", "ur5e-tool", "puma560", "modified-prismatic"])
 def test_dh_poe_urdf_agree(which, tmp_path):
     rng = np.random.default_rng(7)
     if which == "modified-prismatic":
         dh = random_modified_chain(rng)
         lower, upper = np.array([-np.pi, 0.0, -np.pi, -np.pi, -np.pi]), np.array([np.pi, 0.4, np.pi, np.pi, np.pi])
+    elif which == "puma560":
+        dh = load_robot("puma560")
+        lower, upper = np.array(PUMA560_LOWER), np.array(PUMA560_UPPER)
     else:
         dh = ur5e(tool=(0.02, -0.03, 0.05) if which == "ur5e-tool" else None)
         lower, upper = np.array(UR5E_LOWER), np.array(UR5E_UPPER)
     path = write_urdf(dh, tmp_path / "arm.urdf", lower=lower, upper=upper)
     urdf = URDFChain.from_urdf(path)
-    assert urdf.tip_link == ("flange" if which == "ur5e" else "tool_point")
+    assert urdf.tip_link == ("tool_point" if which in ("ur5e-tool", "modified-prismatic") else "flange")
     q = sample_configurations(200, lower, upper, seed=8)
     T = batch_transform(dh, q)
     for model in (poe_from_dh(dh), urdf, poe_from_urdf(urdf)):
@@ -127,6 +130,10 @@ def test_dh_poe_urdf_agree(which, tmp_path):
 def test_ur5e_known_pose():
     # At q = 0 the UR5e is stretched out along -x: flange at (a2 + a3, -(d4 + d6), d1 - d5).
     np.testing.assert_allclose(np.asarray(ur5e().fk(jnp.zeros(6))), [-0.8172, -0.2329, 0.0628], atol=1e-15)
+    # Puma 560 at q = 0 (upper arm horizontal along x, forearm up): flange at (a2 + a3, -d3, d1 + d4); the
+    # shoulder offset d3 runs along z1 = -y0 (alpha1 = pi/2).
+    np.testing.assert_allclose(np.asarray(load_robot("puma560").fk(jnp.zeros(6))),
+                               [0.4318 + 0.0203, -0.15005, 0.672 + 0.4318], atol=1e-15)
 
 
 # --- JAX: jit, vmap, jacfwd, pytrees ---------------------------------------------------------------

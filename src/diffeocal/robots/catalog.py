@@ -31,5 +31,21 @@ def write_ur5e_urdf(path, tool=None) -> Path:
     return write_urdf(ur5e(tool), path, lower=UR5E_LOWER, upper=UR5E_UPPER, name="ur5e")
 
 
-SPATIAL = {"ur5e": ur5e}
-LIMITS = {"ur5e": (UR5E_LOWER, UR5E_UPPER)}
+# The Puma 560's standard-DH table, joint limits and link masses as published in Corke & Armstrong-Helouvry,
+# "A search for consensus among model parameters reported for the PUMA 560 robot" (ICRA 1994), with the
+# shoulder 0.672 m above the mounting surface.
+PUMA560_D = (0.672, 0.0, 0.15005, 0.4318, 0.0, 0.0)
+PUMA560_A = (0.0, 0.4318, 0.0203, 0.0, 0.0, 0.0)
+PUMA560_ALPHA = (np.pi / 2, 0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, 0.0)
+PUMA560_LOWER = tuple(np.deg2rad((-160.0, -45.0, -225.0, -110.0, -100.0, -266.0)))
+PUMA560_UPPER = tuple(np.deg2rad((160.0, 225.0, 45.0, 170.0, 100.0, 266.0)))
+PUMA560_MASSES = (0.0, 17.4, 4.8, 0.82, 0.34, 0.09)
+
+
+def puma560(tool=None) -> DHChain:
+    """The Puma 560 as a standard ``DHChain``; ``tool: (3,)`` the measured point in the flange frame."""
+    return DHChain(a=PUMA560_A, alpha=PUMA560_ALPHA, d=PUMA560_D, theta=np.zeros(6), revolute=(True,) * 6, tool=tool)
+
+
+SPATIAL = {"ur5e": ur5e, "puma560": puma560}
+LIMITS = {"ur5e": (UR5E_LOWER, UR5E_UPPER), "puma560": (PUMA560_LOWER, PUMA560_UPPER)}
