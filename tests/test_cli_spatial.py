@@ -231,6 +231,23 @@ def test_pose_csv_needs_a_pose_method(ur5e_case, pose_case, tmp_path):
     assert r.exit_code == 2 and "full-pose IK needs a model calibrated on full poses" in r.output
 
 
+def test_compare_scores_full_poses(pose_case, tmp_path):
+    """compare on pose files: orientation errors beside position errors; positions-only methods say so."""
+    d = pose_case["dir"]
+    r = runner.invoke(app, ["compare", "--robot", "ur5e", "--data", str(d / "pose_train.csv"), "--test",
+                            str(d / "pose_test.csv"), "--methods", "nominal,parametric,gp", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert "orient" in r.output  # the table's orientation columns (headers wrap on a narrow console)
+    res = json.loads((tmp_path / "compare.json").read_text())["methods"]
+    assert "fits positions only" in res["gp"]["error"]
+    # The tracker frame is turned 28.7 degrees: the nominal model's orientation error is that angle.
+    assert res["nominal"]["test_orientation_deg"]["mean"] == pytest.approx(28.7, abs=0.1)
+    assert res["parametric"]["test_orientation_deg"]["max"] < 1e-6 and res["parametric"]["test"]["max"] < 1e-9
+    r = runner.invoke(app, ["compare", "--robot", "ur5e", "--data", str(d / "pose_train.csv"), "--test",
+                            str(d / "pose_test.csv"), "--orientation-scale", "0", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "--orientation-scale must be positive" in r.output
+
+
 @pytest.mark.parametrize("args,match", [
     (["--method", "diffeo", "--params", "base"], "--params sets the parametric stage, but method 'diffeo' has none"),
     (["--method", "parametric", "--params", "wheels"], "unknown parameter 'wheels'"),

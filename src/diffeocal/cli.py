@@ -529,8 +529,11 @@ def compare(
     degrees: bool = typer.Option(False, help="Joint angles in the CSVs are in degrees."),
     units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
     ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
+    orientation_scale: float = typer.Option(0.1, help="Full poses: metres per radian, the weight of orientation "
+                                            "errors against position errors in every fit."),
 ):
-    """Fit every method on the same training data and score all on the same test data."""
+    """Fit every method on the same training data and score all on the same test data (position errors,
+    and orientation errors in degrees for full poses)."""
     from diffeocal.compare import METHOD_NAMES, compare_methods, format_table, plot_compare
     from diffeocal.robots import load_robot
     from diffeocal.stats import machine
@@ -539,13 +542,14 @@ def compare(
     kw = dict(columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation)
     tr = _read(data, k0, min_rows=max(3, k0.n_joints + 1), check_duplicates=True, **kw)
     te = _read(test, k0, quiet=True, **kw)
-    for m in (tr, te):
-        if m.pose:
-            raise ValueError(f"compare scores positions only: {m.path} has orientation columns; pass "
-                             f"--ignore-orientation")
+    if tr.pose != te.pose:
+        raise ValueError(f"{data} and {test} must both hold poses or both positions (or pass --ignore-orientation)")
+    if not orientation_scale > 0:
+        raise ValueError(f"--orientation-scale must be positive (metres per radian), got {orientation_scale}")
     names = [m.strip() for m in methods.split(",") if m.strip()] or list(METHOD_NAMES)
     res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, diffeo_options={"auto": True},
-                          progress=lambda msg: console.print(f"  {msg}", highlight=False))
+                          progress=lambda msg: console.print(f"  {msg}", highlight=False),
+                          task="pose" if tr.pose else "position", orientation_scale=orientation_scale)
     res["machine"] = machine()
     out.mkdir(parents=True, exist_ok=True)
     (out / "compare.json").write_text(json.dumps(res, indent=2))

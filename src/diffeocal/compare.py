@@ -3,7 +3,9 @@
 The score of a method on a point is the Euclidean norm of its position error ``|k(q) - y|`` (metres);
 a table reports its mean, median, 95th percentile and maximum over the test set, the fit time (wall
 clock, compilation included: what a user waits) and the query time (predicting the whole test set once
-the code is compiled; best of three).
+the code is compiled; best of three). With full poses (``task="pose"``) the orientation error, the
+angle of ``R^T R'`` in degrees, is scored beside it, and methods that fit positions only are reported
+as such rather than scored on half the data.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffeocal.robots.se3 import np_pose_errors, np_transform_to_pose
 from diffeocal.calibrators import (Calibrator, DiffeoCalibrator, DiffeoLinearCalibrator, GPResidualCalibrator,
                                    ParametricCalibrator, ParametricThenDiffeo, ParametricThenDiffeoLinear,
                                    ParametricThenGP)
@@ -29,20 +32,27 @@ STATS = ("mean", "median", "p95", "max")
 
 _fk = jax.jit(lambda robot, q: jax.vmap(robot.fk)(q))
 _dfk = jax.jit(lambda robot, q: jax.vmap(jax.jacfwd(robot.fk))(q))
+_transforms = jax.jit(lambda robot, q: jax.vmap(robot.transform)(q))
 
 
 class _Nominal(Calibrator):
     """The uncalibrated model ``k0``, so the baseline row goes through the same code as the others."""
 
-    def __init__(self, robot):
-        self.robot = robot
+    supports_pose = True
+
+    def __init__(self, robot, task: str = "position", orientation_scale: float = 0.1):
+        self.robot, self.task, self.orientation_scale = robot, task, orientation_scale
+        self._check_task()
 
     def fit(self, q, y):
         self.fitted_ = True
         return self
 
     def predict(self, q):
-        return np.asarray(_fk(self.robot, jnp.asarray(self._check_q(q))))
+        q = jnp.asarray(self._check_q(q))
+        if self.task == "pose":
+            return np_transform_to_pose(np.asarray(_transforms(self.robot, q)))
+        return np.asarray(_fk(self.robot, q))
 
     def jacobian(self, q):
         return np.asarray(_dfk(self.robot, jnp.asarray(self._check_q(q))))
@@ -50,9 +60,18 @@ class _Nominal(Calibrator):
 
 def error_stats(pred, truth) -> dict:
     """``{"mean", "median", "p95", "max"}`` of the per-point Euclidean errors ``|pred_i - truth_i|``."""
-    e = np.linalg.norm(np.asarray(pred) - np.asarray(truth), axis=1)
+    return _stats(np.linalg.norm(np.asarray(pred) - np.asarray(truth), axis=1))
+
+
+def _stats(e: np.ndarray) -> dict:
     return {"mean": float(e.mean()), "median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
             "max": float(e.max())}
+
+
+def pose_error_stats(pred, truth) -> tuple[dict, dict]:
+    """Statistics of the position errors (metres) and of the orientation errors (degrees) of poses ``(M, 7)``."""
+    dp, dr = np_pose_errors(pred, truth)
+    return _stats(dp), _stats(np.degrees(dr))
 
 
 def resolve_method(name: str, robot) -> str:
@@ -66,16 +85,20 @@ def resolve_method(name: str, robot) -> str:
 
 
 def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, parametric_options: dict | None = None,
-                    gp_options: dict | None = None) -> Calibrator:
+                    gp_options: dict | None = None, task_options: dict | None = None) -> Calibrator:
     """The estimator called ``name``. Options of a stage apply wherever that stage appears (``sigma``
-    for diffeo and parametric+diffeo alike), so hybrids and their parts are configured the same."""
+    for diffeo and parametric+diffeo alike), so hybrids and their parts are configured the same;
+    ``task_options`` (``task="pose"``, ``orientation_scale``) go to every stage that takes them."""
     from diffeocal.calibrators.auto import AutoCalibrator
 
-    d, p, g = dict(diffeo_options or {}), dict(parametric_options or {}), dict(gp_options or {})
+    t = dict(task_options or {})
+    d, p, g = {**t, **(diffeo_options or {})}, {**t, **(parametric_options or {})}, dict(gp_options or {})
     params = p.pop("params", None)
     name = resolve_method(name, robot)
+    if t.get("task", "position") != "position" and name in ("gp", "parametric+gp"):
+        raise NotImplementedError(f"{name} fits positions only")
     makers = {
-        "nominal": lambda: _Nominal(robot),
+        "nominal": lambda: _Nominal(robot, **t),
         "parametric": lambda: ParametricCalibrator(robot, params, **p),
         "gp": lambda: GPResidualCalibrator(robot, **g),
         "parametric+gp": lambda: ParametricThenGP(robot, params, parametric=p, **g),
@@ -88,13 +111,14 @@ def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, par
     return makers[name]()
 
 
-def _check_data(robot, q, y, what: str) -> tuple[np.ndarray, np.ndarray]:
+def _check_data(robot, q, y, what: str, task: str = "position") -> tuple[np.ndarray, np.ndarray]:
     q, y = np.asarray(q, dtype=np.float64), np.asarray(y, dtype=np.float64)
-    n, m = robot.n_joints, robot.dim
+    n, m = robot.n_joints, 7 if task == "pose" else robot.dim
     if q.ndim != 2 or q.shape[1] != n:
         raise ValueError(f"{what} configurations must have shape (M, {n}), got {q.shape}")
     if y.shape != (q.shape[0], m):
-        raise ValueError(f"{what} positions must have shape ({q.shape[0]}, {m}), got {y.shape}")
+        raise ValueError(f"{what} {'poses' if task == 'pose' else 'positions'} must have shape ({q.shape[0]}, {m}), "
+                         f"got {y.shape}")
     if q.shape[0] == 0:
         raise ValueError(f"{what} set is empty")
     if not (np.all(np.isfinite(q)) and np.all(np.isfinite(y))):
@@ -105,20 +129,27 @@ def _check_data(robot, q, y, what: str) -> tuple[np.ndarray, np.ndarray]:
 def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[str] = METHOD_NAMES,
                     diffeo_options: dict | None = None, progress: Callable[[str], None] | None = None, *,
                     parametric_options: dict | None = None, gp_options: dict | None = None,
-                    on_error: str = "record", return_models: bool = False):
+                    on_error: str = "record", return_models: bool = False, task: str = "position",
+                    orientation_scale: float = 0.1):
     """Fit each method on ``(q_train, y_train)``, score it on ``(q_test, y_test)``.
 
     Returns ``{"methods": {NAME: {"test": S, "train": S, "fit_seconds": F, "query_seconds": Q}},
     "n_train", "n_test", "robot"}`` with ``S = {"mean", "median", "p95", "max"}`` in metres. A method
     that fails gets ``{"error": message, "fit_seconds": F}`` instead (``on_error="raise"`` re-raises);
     one whose solver reports no convergence is scored but gets ``"converged": False`` and ``"note"``.
+    ``task="pose"``: ``y`` are poses ``(M, 7)`` (x, y, z, qw, qx, qy, qz), every method that takes them fits
+    them (``orientation_scale`` metres per radian), ``S`` are position errors and ``"test_orientation_deg"``,
+    ``"train_orientation_deg"`` the orientation errors in degrees; positions-only methods get an ``"error"``.
     ``auto`` (not in the default list) also gets ``"auto"``: which pipeline it fitted and why
     (:class:`~diffeocal.calibrators.auto.AutoCalibrator`'s ``choice_``).
     ``progress(message)`` is called before and after each method. With ``return_models=True`` the
     result comes as ``(result, {NAME: fitted estimator})`` (to save them, or to look inside).
     """
-    q_train, y_train = _check_data(robot, q_train, y_train, "training")
-    q_test, y_test = _check_data(robot, q_test, y_test, "test")
+    if task not in ("position", "pose"):
+        raise ValueError(f"task must be 'position' or 'pose', got {task!r}")
+    q_train, y_train = _check_data(robot, q_train, y_train, "training", task)
+    q_test, y_test = _check_data(robot, q_test, y_test, "test", task)
+    task_options = {} if task == "position" else {"task": task, "orientation_scale": orientation_scale}
     methods = list(methods)
     unknown = [m for m in methods if m not in ALL_METHODS]
     if unknown or not methods:
@@ -130,11 +161,12 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
     out = {"robot": robot.to_spec(), "n_train": int(q_train.shape[0]), "n_test": int(q_test.shape[0]), "methods": {}}
     models = {}
     for name in methods:
-        est = make_calibrator(name, robot, diffeo_options=diffeo_options, parametric_options=parametric_options,
-                              gp_options=gp_options)
         say(f"{name}: fitting on {q_train.shape[0]} measurements")
         t0 = time.perf_counter()
+        est = None
         try:
+            est = make_calibrator(name, robot, diffeo_options=diffeo_options, parametric_options=parametric_options,
+                                  gp_options=gp_options, task_options=task_options)
             est.fit(q_train, y_train)
             fit_seconds = time.perf_counter() - t0
             train_pred = est.predict(q_train)
@@ -150,14 +182,18 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
             if on_error == "raise":
                 raise
             msg = f"{type(e).__name__}: {e}"
-            note = _fit_message(est)
+            note = _fit_message(est) if est is not None else None
             if note:
                 msg += f" (fit: {note})"
             out["methods"][name] = {"error": msg, "fit_seconds": time.perf_counter() - t0}
             say(f"{name}: failed ({msg})")
             continue
-        entry = {"test": error_stats(pred, y_test), "train": error_stats(train_pred, y_train),
-                 "fit_seconds": fit_seconds, "query_seconds": min(times)}
+        if task == "pose":
+            (test, test_deg), (train, train_deg) = pose_error_stats(pred, y_test), pose_error_stats(train_pred, y_train)
+            entry = {"test": test, "train": train, "test_orientation_deg": test_deg, "train_orientation_deg": train_deg}
+        else:
+            entry = {"test": error_stats(pred, y_test), "train": error_stats(train_pred, y_train)}
+        entry.update(fit_seconds=fit_seconds, query_seconds=min(times))
         note = _fit_message(est)
         if note:  # scored anyway (the numbers say how bad), but flagged
             entry["converged"] = False
@@ -194,17 +230,22 @@ def format_table(result: dict, title: str | None = None):
     for s in STATS:
         table.add_column(s, justify="right", no_wrap=True)
     table.add_column("vs nominal", justify="right", no_wrap=True)
+    methods = result["methods"]
+    poses = any("test_orientation_deg" in r for r in methods.values())
+    if poses:
+        for s in ("mean", "p95"):
+            table.add_column(f"orient. {s} [deg]", justify="right", no_wrap=True)
     table.add_column("fit [s]", justify="right", no_wrap=True)
     table.add_column("query [s]", justify="right", no_wrap=True)
-    methods = result["methods"]
     ref = methods.get("nominal", {}).get("test", {}).get("mean")
     for name, r in methods.items():
         if "error" in r:
-            table.add_row(name, f"[red]failed: {r['error']}[/red]", *[""] * (len(STATS) + 2))
+            table.add_row(name, f"[red]failed: {r['error']}[/red]", *[""] * (len(STATS) + 2 + 2 * poses))
             continue
         t = r["test"]
         gain = f"{ref / t['mean']:.2g}x" if ref and t["mean"] > 0 else ""
-        table.add_row(_label(name, r), *[f"{t[s]:.2e}" for s in STATS], gain, f"{r['fit_seconds']:.2f}",
+        orient = [f"{r['test_orientation_deg'][s]:.4f}" for s in ("mean", "p95")] if poses else []
+        table.add_row(_label(name, r), *[f"{t[s]:.2e}" for s in STATS], gain, *orient, f"{r['fit_seconds']:.2f}",
                       f"{r['query_seconds']:.4f}")
     return table
 
