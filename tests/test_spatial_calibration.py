@@ -120,6 +120,15 @@ def test_zero_sample_weight_is_leaving_the_measurement_out(ur5e):
     b = ParametricCalibrator(ur5e).fit(q[keep], y[keep])
     q_new = real.sample(50, seed=4)  # the identifiable part: predictions (redundant parameters may differ)
     np.testing.assert_allclose(a.predict(q_new), b.predict(q_new), rtol=0, atol=1e-9)
+    # Started from the fit on all the data (as cross-validation does): at least as good a least-squares fit
+    # of the fold (here LM from the frame alignment stops at its evaluation limit and the warm start
+    # converges), the same model up to its weakly identified directions (well below its own error).
+    full = ParametricCalibrator(ur5e).fit(q, y)
+    c = ParametricCalibrator(ur5e).fit(q, y, sample_weight=keep.astype(float), init=full.delta_)
+    assert c.report_["residual_sigma"] <= b.report_["residual_sigma"] * (1 + 1e-9)
+    assert np.abs(c.predict(q_new) - b.predict(q_new)).max() < 1e-4
+    with pytest.raises(ValueError, match="init must be"):
+        ParametricCalibrator(ur5e).fit(q, y, init=full.delta_[:-1])
     assert a.report_["residual_sigma"] == pytest.approx(b.report_["residual_sigma"], rel=1e-8)
     assert 5 in a.report_["outliers"]["outliers"]
     assert a.report_["outliers"]["outliers"] == [int(np.flatnonzero(keep)[i]) for i in b.report_["outliers"]["outliers"]]

@@ -245,9 +245,11 @@ class AutoCalibrator(Calibrator):
         scores = {}
         for base, (par, lin) in cands.items():
             # The parametric stage is refitted on the training folds, from the user's measurements; the
-            # held-out fold gets weight zero rather than being cut out, so every refit has one shape.
+            # held-out fold gets weight zero rather than being cut out, so every refit has one shape, and
+            # each starts from the fit on all the data.
             stage = None if par is None else (
-                lambda train: self._stage1().fit(q, y, sample_weight=train.astype(float)).robot_)
+                lambda train, par=par: self._stage1().fit(q, y, sample_weight=train.astype(float),
+                                                          init=par.delta_).robot_)
             w = None if getattr(lin, "loss", "squared") == "squared" else lin.weights_
             try:
                 e = blocked_cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q,

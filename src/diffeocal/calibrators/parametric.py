@@ -326,12 +326,14 @@ class ParametricCalibrator(Calibrator):
         return tuple(lab for lab, m in zip(self.parameterization.labels, self.mask) if m)
 
     # --- fitting ----------------------------------------------------------------------------
-    def fit(self, q, y, sample_weight=None) -> "ParametricCalibrator":
+    def fit(self, q, y, sample_weight=None, init=None) -> "ParametricCalibrator":
         """Least squares ``min sum_i w_i |k(q_i; p) - y_i|^2`` over the selected parameters.
 
         ``sample_weight: (N,)`` (default 1): non-negative; a zero weight leaves a measurement out while
         keeping the array shapes, so repeated fits on subsets (cross-validation folds) reuse one compiled
-        residual and Jacobian."""
+        residual and Jacobian. ``init``: a start for the correction (a previous fit's ``delta_``, one
+        value per label) instead of the closed-form frame alignment; refits on folds start from the fit
+        on all the data."""
         t0 = time.perf_counter()
         q = self._check_q(q)
         y_user = self._check_y(y, rows=q.shape[0])
@@ -359,7 +361,13 @@ class ParametricCalibrator(Calibrator):
         jac_fn = lambda p: sw[:, None] * np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
         # LM from zero would not find a sensor turned far from the robot's axes.
-        p = frame_initial_guess(robot0, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim], w)
+        if init is None:
+            p = frame_initial_guess(robot0, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim], w)
+        else:
+            init = np.asarray(init, dtype=np.float64)
+            if init.shape != (n_all,) or not np.all(np.isfinite(init)):
+                raise ValueError(f"init must be {n_all} finite corrections (a fit's delta_), got shape {init.shape}")
+            p = init[sel].copy()
         nfev, message, status = 0, "", 0
         info = identifiability(jac_fn(p), self.selected, self.rcond)
         # LM in the identifiable subspace at the current point; redone at the solution if the rank
