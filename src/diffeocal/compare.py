@@ -18,10 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffeocal.robots.se3 import np_pose_errors, np_transform_to_pose
 from diffeocal.calibrators import (Calibrator, DiffeoCalibrator, DiffeoLinearCalibrator, GPResidualCalibrator,
                                    ParametricCalibrator, ParametricThenDiffeo, ParametricThenDiffeoLinear,
                                    ParametricThenGP)
+from diffeocal.robots.se3 import np_pose_errors, np_transform_to_pose
 
 METHOD_NAMES = ("nominal", "parametric", "gp", "parametric+gp", "diffeo-linear", "parametric+diffeo-linear", "diffeo",
                 "parametric+diffeo")
@@ -95,8 +95,6 @@ def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, par
     d, p, g = {**t, **(diffeo_options or {})}, {**t, **(parametric_options or {})}, dict(gp_options or {})
     params = p.pop("params", None)
     name = resolve_method(name, robot)
-    if t.get("task", "position") != "position" and name in ("gp", "parametric+gp"):
-        raise NotImplementedError(f"{name} fits positions only")
     makers = {
         "nominal": lambda: _Nominal(robot, **t),
         "parametric": lambda: ParametricCalibrator(robot, params, **p),
@@ -108,7 +106,10 @@ def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, par
         "parametric+diffeo": lambda: ParametricThenDiffeo(robot, params, parametric=p, **d),
         "auto": lambda: AutoCalibrator(robot, params, parametric=p, **d),
     }
-    return makers[name]()
+    est = makers[name]()
+    if t.get("task", "position") != "position" and not est.supports_pose:
+        raise NotImplementedError(f"{name} fits positions only")
+    return est
 
 
 def _check_data(robot, q, y, what: str, task: str = "position") -> tuple[np.ndarray, np.ndarray]:

@@ -42,12 +42,6 @@ def _newton_polish(model: CalibratedKinematics, q, y):
     return q
 
 
-def _as_init(sel) -> dict:
-    """A :class:`~diffeocal.core.hyper.Selection`'s values as hyperparameters (and selection starts)."""
-    return {"joint_width": list(sel.joint_width), "task_width": sel.task_width, "gamma": sel.gamma,
-            "sigma": sel.sigma}
-
-
 @dataclass(frozen=True)
 class _Defaults:
     """The paper's hyperparameters (its section 5), except sigma: see ``DiffeoCalibrator``."""
@@ -213,14 +207,14 @@ class DiffeoCalibrator(Calibrator):
             if at_width_floor(sel, limits, revolute):
                 # Continued from the first choice: the same optimum as two fresh starts (6-axis arm,
                 # N = 500: leave-one-out equal to 9 digits) at a third of the cost.
-                wide = run(relaxed_limits(limits, revolute), _as_init(sel), second_start=False)
+                wide = run(relaxed_limits(limits, revolute), sel.hyperparameters, second_start=False)
                 if wide.loo_rms < sel.loo_rms:
-                    d = self._deformation(_as_init(wide))  # the model that would be fitted
+                    d = self._deformation(wide.hyperparameters)  # the model that would be fitted
                     defect = linearization_defect(self.robot, d, jnp.asarray(q), jnp.asarray(y), wide.sigma)
                     self.width_defect_ = defect
                     if np.isfinite(defect) and defect <= self.max_defect:  # non-finite: the geodesic blew up
                         sel, self.width_floor_ = wide, "relaxed"
-        self.hyperparameters_ = _as_init(sel)
+        self.hyperparameters_ = sel.hyperparameters
         self.selection_ = sel
         self.noise_ = estimate_noise(sel, 6 if self.task == "pose" else self.robot.dim)
 

@@ -20,7 +20,7 @@ from jax import Array
 
 from diffeocal.core.cbd import Deformation, Robot, nominal_jit, predict_at
 from diffeocal.core.linear import induced_gram_jit
-from diffeocal.core.newton import _compiled, newton_krylov
+from diffeocal.core.newton import compiled_system, newton_krylov
 
 
 @dataclass
@@ -58,7 +58,6 @@ def _residual(u, data):
     return (deform.task.minus(predict_at(k0, deform, x, P, x), y) + s2 * P).reshape(-1)
 
 
-_gram = induced_gram_jit
 _chol = jax.jit(lambda G, s2: jnp.linalg.cholesky(G + s2 * jnp.eye(G.shape[0])))
 
 
@@ -81,10 +80,10 @@ def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sig
     x, y = jnp.asarray(x), jnp.asarray(y)
     s2 = float(sigma) ** 2
     r0 = deform.task.minus(y, nominal_jit(k0, x, deform.task)[0])
-    G = _gram(k0, deform, x)
+    G = induced_gram_jit(k0, deform, x)
     L = _chol(G, jnp.broadcast_to(s2, r0.shape).reshape(-1))
     u = jsl.cho_solve((L, True), r0.reshape(-1))
-    F = _compiled(_residual, _precondition)[0]
+    F = compiled_system(_residual, _precondition)[0]
     defect = jnp.linalg.norm(F(u, (k0, deform, x, y, s2, L)).reshape(r0.shape), axis=1)
     step = jnp.linalg.norm((G @ u).reshape(r0.shape), axis=1)
     return float(jnp.max(defect) / jnp.maximum(jnp.max(step), 1e-300))
@@ -123,7 +122,7 @@ def fit_momenta(
     r0 = deform.task.minus(y, y0)  # (N, m): what the momenta must explain, in tangent coordinates
     if tol is None:
         tol = 1e-11 * max(1.0, float(jnp.max(jnp.abs(y))))
-    G = _gram(k0, deform, x)
+    G = induced_gram_jit(k0, deform, x)
     chol = _chol
 
     def solve(s2k, u0, tol_k, iters, cb):
@@ -221,7 +220,7 @@ def fit_energy(
     t0 = time.perf_counter()
     x, y, c = jnp.asarray(x), jnp.asarray(y), jnp.asarray(c)
     s2 = float(sigma) ** 2
-    Gcc = np.asarray(_gram(k0, deform, c))
+    Gcc = np.asarray(induced_gram_jit(k0, deform, c))
     data = (k0, deform, c, x, y)
 
     def energy_of(u, R):

@@ -66,6 +66,12 @@ class Selection:
     per_joint: bool
     noise: float = 0.0
 
+    @property
+    def hyperparameters(self) -> dict:
+        """The chosen values as an estimator's hyperparameters (and a later selection's ``init``)."""
+        return {"joint_width": list(self.joint_width), "task_width": self.task_width, "gamma": self.gamma,
+                "sigma": self.sigma}
+
     def to_dict(self) -> dict:
         return {"joint_width": list(self.joint_width), "task_width": self.task_width, "gamma": self.gamma,
                 "sigma": self.sigma, "loo_rms": self.loo_rms, "iterations": self.iterations,

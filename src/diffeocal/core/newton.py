@@ -34,7 +34,7 @@ class NewtonReport:
 
 
 @functools.lru_cache(maxsize=32)
-def _compiled(residual, precondition):
+def compiled_system(residual, precondition):
     """Jitted residual, JVP and preconditioner, made once per pair of functions: pass module-level
     functions (not fresh lambdas), so that every later fit of the same shapes skips compilation."""
     F = jax.jit(residual)
@@ -63,7 +63,7 @@ def newton_krylov(
     """
     t0 = time.perf_counter()
     report = NewtonReport()
-    F, jvp, prec = _compiled(residual, precondition)
+    F, jvp, prec = compiled_system(residual, precondition)
 
 
     def direction(u, Fu, data):
