@@ -44,3 +44,28 @@ def test_an_unconverged_fit_is_flagged(large):
     entry = res["methods"]["diffeo"]
     assert entry["converged"] is False and entry["note"]
     assert "diffeo (not converged)" in format_markdown(res)
+
+
+def test_kernels_are_narrowed_where_the_geodesic_does_not_converge(large):
+    """Wide kernels with cancelling momenta (what leave-one-out picks for the 16x16 grid at noise 1e-4) stall
+    Newton-Krylov; the fit then selects again within narrower limits and keeps the choice that converges."""
+    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
+    from diffeocal.core.hyper import Selection, default_limits
+
+    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
+    est = DiffeoCalibrator(par.robot_, loss="squared")
+    q, y = est._prepare(large.x_train, large.y_train)
+    limits = default_limits((True, True), q, y)
+    wide = Selection((0.2, 0.2), float(limits["task_width"][1]), 0.1, 1e-4, 1e-4, 1, True, float("nan"))
+    P, rep = est._fit_narrowing(q, y, wide, limits, None)
+    steps = est.narrowing_
+    assert steps[0]["factor"] == 1.0 and not steps[0]["converged"]
+    assert rep.converged and steps[-1]["converged"] and steps[-1]["factor"] == 0.5
+    h = est.hyperparameters_
+    assert min(h["joint_width"]) >= 4 * 0.2 * (1 - 1e-9)  # half the width: four times the concentration
+    assert h["task_width"] <= 0.25 * limits["task_width"][1] * (1 + 1e-9)
+    assert est.selection_.hyperparameters == h
+    est._set_state(q, P)
+    est.fitted_ = True
+    err = np.linalg.norm(est.predict(large.x_test) - large.y_test, axis=1).mean()
+    assert err < 1e-3

@@ -17,7 +17,9 @@ hyperparameters chosen once by leave-one-out on all the data), the parametric st
 without the held-out cluster. The lower mean held-out error picks the first stage; then the
 nonlinear fit runs on it (with the same hyperparameters), and if it does not converge, its
 linearization (already fitted, and the model the cross-validation scored) is the model, with the
-reason in the report.
+reason in the report. Where Newton-Krylov does not converge at leave-one-out's kernels, the fit selects
+again within narrower limits (``DiffeoCalibrator._fit_narrowing``); the narrowed nonlinear model is kept
+if its leave-one-out error is within ``narrowed_loo_ratio`` of the selection's, else the linearization.
 
 Measured (benchmarks/rr_compare.py, N = 256, mean test error): noise-free 6.7e-11 m (parametric
 chosen), noise 1e-4 5.6e-5 (nominal), noise 1e-3 4.3e-4 (parametric), extrapolation 2.5e-4
@@ -139,6 +141,10 @@ class AutoCalibrator(Calibrator):
 
     method = "auto"
     supports_pose = True  # both candidates do; the task options go to both stages
+    # A nonlinear fit that converged only on narrowed kernels (DiffeoCalibrator._fit_narrowing) is kept while
+    # their leave-one-out error is within this factor of the selection's. 4x-error RR arm: 1.05x at noise 1e-4
+    # (nonlinear 7.26e-5 m, linearization 7.43e-5), 1.9x noise-free (nonlinear 1.08e-7 m, linearization 4.34e-8).
+    narrowed_loo_ratio: float = 1.2
 
     def __init__(self, robot, params: Sequence[str] | None = None, *, parametric: dict | None = None,
                  folds: int = 4, nonlinear: bool = True, **options):
@@ -208,14 +214,27 @@ class AutoCalibrator(Calibrator):
             # auto=False would also switch the default loss to squared: keep the linearization's.
             opts = {**self.options, **{k: h[k] for k in ("joint_width", "task_width", "gamma", "sigma")},
                     "auto": False, "loss": lin.loss}
-            nl = DiffeoCalibrator(lin.robot, **opts).fit(q, y)
+            nl = DiffeoCalibrator(lin.robot, **opts)
+            if getattr(lin, "selection_", None) is not None:
+                # Where the geodesic does not converge at this choice, the fit narrows it (DiffeoCalibrator).
+                nl._narrow_from = (lin.selection_, lin.limits_)
+            nl.fit(q, y)
             if self.options.get("auto"):  # the model was fitted with the selection of its linearization
-                nl.auto, nl.hyperparameters_ = True, dict(h)
-                nl.selection_, nl.noise_ = lin.selection_, lin.noise_
+                nl.auto = True
+                if nl.narrowing_ is None or not nl.report_.converged:  # else fit() adopted a narrowed one
+                    nl.hyperparameters_, nl.selection_, nl.noise_ = dict(h), lin.selection_, lin.noise_
             rep = nl.report_
             choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message}
-            if rep.converged:
+            if nl.narrowing_ is not None:
+                choice["nonlinear"]["narrowing"] = nl.narrowing_
+            narrowed = rep.converged and nl.narrowing_ is not None
+            ratio = nl.selection_.loo_rms / lin.selection_.loo_rms if narrowed and nl.selection_ is not None else 1.0
+            if rep.converged and ratio <= self.narrowed_loo_ratio:
                 second = nl
+                choice["nonlinear"]["kept"] = True
+            elif rep.converged:
+                choice["reason"] += (f"; the nonlinear fit converged only on narrower kernels, whose leave-one-out "
+                                     f"error is {ratio:.2g}x that of the selection: the model is its linearization")
             else:
                 choice["reason"] += ("; the nonlinear fit did not converge (" + rep.message
                                      + "): the model is its linearization")

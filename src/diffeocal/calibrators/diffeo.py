@@ -14,8 +14,8 @@ from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.outliers import robust_fit_weights
 from diffeocal.core.cbd import CalibratedKinematics, Deformation
 from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
-from diffeocal.core.hyper import (at_width_floor, default_limits, estimate_noise, relaxed_limits,
-                                  select_hyperparameters)
+from diffeocal.core.hyper import (at_width_floor, default_limits, estimate_noise, narrowed_limits,
+                                  relaxed_limits, select_hyperparameters)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.robust import check_loss
 from diffeocal.core.shooting import tableau
@@ -167,16 +167,69 @@ class DiffeoCalibrator(Calibrator):
     def fit(self, q, y) -> "DiffeoCalibrator":
         t0 = time.perf_counter()
         q, y = self._prepare(q, y)
-        deform = self.deformation
-        P, report = fit_momenta(self.robot, deform, jnp.asarray(q), jnp.asarray(y), self.hyperparameters["sigma"],
-                                tol=self.tol,
-                                max_iter=self.max_iter, callback=self.callback,
-                                weights=None if self.robust_.loss == "squared" else self.weights_)
+        weights = None if self.robust_.loss == "squared" else self.weights_
+        source = self._narrow_from if self._narrow_from is not None else (
+            (self.selection_, self.limits_) if self.auto else None)
+        self.narrowing_ = None
+        if source is None:  # the user's hyperparameters: fitted as given
+            P, report = self._momenta(q, y, self.hyperparameters, weights)
+        else:
+            P, report = self._fit_narrowing(q, y, *source, weights)
         self._set_state(jnp.asarray(q), P)
         self.report_: FitReport = report
         self.fit_seconds_ = time.perf_counter() - t0
         self.fitted_ = True
         return self
+
+    def _momenta(self, q, y, h: dict, weights, continuation: int = 8):
+        return fit_momenta(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), h["sigma"], tol=self.tol,
+                           max_iter=self.max_iter, callback=self.callback, weights=weights,
+                           continuation=continuation)
+
+    # Narrowed selections tried when the geodesic does not converge at leave-one-out's choice.
+    narrowing_rounds: ClassVar[int] = 2
+    # (selection, limits) of a leave-one-out choice made elsewhere (AutoCalibrator's linearized candidate),
+    # which fit() may narrow as it narrows its own.
+    _narrow_from = None
+
+    def _fit_narrowing(self, q, y, sel, limits: dict, weights):
+        """Momenta at the selected hyperparameters, or at narrower kernels where the geodesic does not
+        converge there.
+
+        Leave-one-out scores the linearized model, which tolerates wide kernels whose correction rests
+        on large cancelling momenta; the geodesic, quadratic in the momenta, may not (it stalls or blows
+        up). So: Newton-Krylov at the selection (no continuation); if it does not converge, leave-one-out
+        again within limits narrowed by half a width (:func:`~diffeocal.core.hyper.narrowed_limits`), up
+        to ``narrowing_rounds`` times, and the first selection at which Newton converges is kept (its
+        hyperparameters become the model's). If none does, the fit at the first selection is redone with
+        continuation in sigma, as for given hyperparameters. ``narrowing_`` records each attempt.
+        """
+        ladder = []
+
+        def attempt(factor, s, continuation=0):
+            P, rep = self._momenta(q, y, s.hyperparameters, weights, continuation)
+            ladder.append({"factor": factor, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters,
+                           "converged": bool(rep.converged), "newton_steps": int(rep.iterations),
+                           "seconds": float(rep.seconds_total), "message": rep.message})
+            return P, rep
+
+        P, rep = attempt(1.0, sel)
+        if rep.converged:
+            return P, rep
+        lim = limits
+        for k in range(1, self.narrowing_rounds + 1):
+            lim = narrowed_limits(lim, tuple(self.robot.revolute), 0.5)
+            s = select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
+                                       task=self.task_space)
+            P_k, rep_k = attempt(0.5**k, s)
+            if rep_k.converged:
+                self.narrowing_ = ladder
+                self.hyperparameters_, self.selection_, self.limits_ = s.hyperparameters, s, lim
+                self.noise_ = estimate_noise(s, 6 if self.task == "pose" else self.robot.dim)
+                return P_k, rep_k
+        P, rep = attempt(1.0, sel, continuation=8)
+        self.narrowing_ = ladder
+        return P, rep
 
     # The nonlinear fit keeps its linearization's accuracy while linearization_defect is small; 0.065 was
     # measured where both agree (planar RR, noise 1e-4: 5.2e-5 vs 5.3e-5), 2.5 where the geodesic blew up.
@@ -190,7 +243,7 @@ class DiffeoCalibrator(Calibrator):
         redone with the floor lowered (``relaxed_limits``) and the wider kernels are kept if their
         leave-one-out error is lower and the geodesic stays near its linearization
         (``linearization_defect <= max_defect``). Later selections (a robust fit's reweighting, ``init``
-        given) keep the limits the first one settled on.
+        given) keep the limits the first one settled on (``limits_``).
         """
         revolute = tuple(self.robot.revolute)
         limits = default_limits(revolute, q, y[:, :3])
@@ -200,29 +253,34 @@ class DiffeoCalibrator(Calibrator):
                                           init=start, task=self.task_space, second_start=second_start)
 
         if init is not None:
-            sel = run(relaxed_limits(limits, revolute) if self.width_floor_ == "relaxed" else limits, init)
+            sel = run(self.limits_, init)
         else:
             sel = run(limits, None)
             self.width_floor_ = "default"
             if at_width_floor(sel, limits, revolute):
                 # Continued from the first choice: the same optimum as two fresh starts (6-axis arm,
                 # N = 500: leave-one-out equal to 9 digits) at a third of the cost.
-                wide = run(relaxed_limits(limits, revolute), sel.hyperparameters, second_start=False)
+                wide_limits = relaxed_limits(limits, revolute)
+                wide = run(wide_limits, sel.hyperparameters, second_start=False)
                 if wide.loo_rms < sel.loo_rms:
-                    d = self._deformation(wide.hyperparameters)  # the model that would be fitted
-                    defect = linearization_defect(self.robot, d, jnp.asarray(q), jnp.asarray(y), wide.sigma)
+                    defect = self._defect(q, y, wide.hyperparameters)
                     self.width_defect_ = defect
                     if np.isfinite(defect) and defect <= self.max_defect:  # non-finite: the geodesic blew up
-                        sel, self.width_floor_ = wide, "relaxed"
+                        sel, limits, self.width_floor_ = wide, wide_limits, "relaxed"
+            self.limits_ = limits
         self.hyperparameters_ = sel.hyperparameters
         self.selection_ = sel
         self.noise_ = estimate_noise(sel, 6 if self.task == "pose" else self.robot.dim)
+
+    def _defect(self, q, y, h: dict) -> float:
+        return linearization_defect(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), h["sigma"])
 
     def report_dict(self) -> dict:
         d = self.report_.to_dict() if getattr(self, "report_", None) is not None else {}
         if getattr(self, "selection_", None) is not None:
             d["selection"] = {**self.selection_.to_dict(), "width_floor": getattr(self, "width_floor_", None),
-                              "width_defect": getattr(self, "width_defect_", None)}
+                              "width_defect": getattr(self, "width_defect_", None),
+                              "narrowing": getattr(self, "narrowing_", None)}
             d["noise_estimate"] = self.noise_
         if getattr(self, "robust_", None) is not None:
             d["robust"] = self.robust_.to_dict()
