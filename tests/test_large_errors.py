@@ -69,3 +69,35 @@ def test_kernels_are_narrowed_where_the_geodesic_does_not_converge(large):
     est.fitted_ = True
     err = np.linalg.norm(est.predict(large.x_test) - large.y_test, axis=1).mean()
     assert err < 1e-3
+
+
+@pytest.mark.parametrize("ratio, kept", [(float("inf"), True), (0.0, False)])
+def test_auto_keeps_a_narrowed_nonlinear_fit_only_near_the_selection(large, monkeypatch, ratio, kept):
+    """The first Newton-Krylov attempt is made to fail; auto then narrows the kernels, and keeps the
+    converged nonlinear model only while its leave-one-out error is within narrowed_loo_ratio of the
+    selection's."""
+    import diffeocal.calibrators.diffeo as diffeo_mod
+    from diffeocal.calibrators.auto import AutoCalibrator
+
+    real, calls = diffeo_mod.fit_momenta, []
+
+    def first_fails(*args, **kwargs):
+        P, rep = real(*args, **kwargs)
+        calls.append(rep.converged)
+        if len(calls) == 1:
+            rep.converged, rep.message = False, "made to fail by the test"
+        return P, rep
+
+    monkeypatch.setattr(diffeo_mod, "fit_momenta", first_fails)
+    est = AutoCalibrator(PlanarChain((1.0, 0.5)))
+    est.narrowed_loo_ratio = ratio
+    est.fit(large.x_train, large.y_train)
+    c = est.choice_
+    steps = c["nonlinear"]["narrowing"]
+    assert not steps[0]["converged"] and steps[-1]["converged"] and steps[-1]["factor"] == 0.5
+    assert c["nonlinear"]["converged"]
+    if kept:
+        assert c["method"] == "parametric+diffeo" and c["nonlinear"]["kept"] and "narrowed 2x" in c["reason"]
+        assert est.selection_.hyperparameters == steps[-1]["hyperparameters"]
+    else:
+        assert c["method"] == "parametric+diffeo-linear" and "converged only on narrower kernels" in c["reason"]

@@ -486,6 +486,11 @@ def calibrate(
         console.print(f"  auto: fitted {choice.get('method')}; {choice.get('reason', '')}", highlight=False)
     stage = getattr(_chosen(cal), "second_", _chosen(cal))
     chosen = getattr(stage, "selection_", None)
+    steps = getattr(stage, "narrowing_", None)
+    if steps and not choice:
+        tried = ", ".join(f"{1 / st['factor']:g}x {'converged' if st['converged'] else 'did not converge'}"
+                          for st in steps)
+        console.print(f"  the geodesic stalled at leave-one-out's kernels; narrower kernels: {tried}", highlight=False)
     if chosen is not None:
         jw = ", ".join(f"{v:.4g}" for v in chosen.joint_width)
         console.print(f"  chosen: joint widths [{jw}], task width {chosen.task_width:.4g} m^2, "

@@ -232,6 +232,10 @@ class AutoCalibrator(Calibrator):
             if rep.converged and ratio <= self.narrowed_loo_ratio:
                 second = nl
                 choice["nonlinear"]["kept"] = True
+                if narrowed:
+                    choice["reason"] += (f"; the nonlinear fit stalled at the selected kernels and converged on "
+                                         f"kernels narrowed {1 / nl.narrowing_[-1]['factor']:g}x (leave-one-out "
+                                         f"error {ratio:.2g}x the selection's)")
             elif rep.converged:
                 choice["reason"] += (f"; the nonlinear fit converged only on narrower kernels, whose leave-one-out "
                                      f"error is {ratio:.2g}x that of the selection: the model is its linearization")

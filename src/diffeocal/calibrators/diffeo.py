@@ -77,7 +77,9 @@ class DiffeoCalibrator(Calibrator):
 
     Attributes after ``fit``: ``model_`` (the :class:`CalibratedKinematics`), ``report_``
     (:class:`FitReport`), ``fit_seconds_``, ``weights_`` (per measurement, 1 for the squared loss),
-    ``outliers_`` (indices of the measurements that look like outliers, whatever the loss).
+    ``outliers_`` (indices of the measurements that look like outliers, whatever the loss),
+    ``narrowing_`` (with ``auto``, where Newton-Krylov did not converge at leave-one-out's kernels: each
+    narrower selection tried, see ``_fit_narrowing``; ``None`` when the first converged).
     """
 
     method = "diffeo"
