@@ -49,14 +49,22 @@ def test_an_unconverged_fit_is_flagged(large):
 def test_kernels_are_narrowed_where_the_geodesic_does_not_converge(large):
     """Wide kernels with cancelling momenta (what leave-one-out picks for the 16x16 grid at noise 1e-4) stall
     Newton-Krylov; the fit then selects again within narrower limits and keeps the choice that converges."""
+    import jax.numpy as jnp
+
     from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
-    from diffeocal.core.hyper import Selection, default_limits
+    from diffeocal.core.cbd import nominal
+    from diffeocal.core.hyper import Selection, default_limits, loo_residuals
+    from diffeocal.core.linear import induced_gram
 
     par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
     est = DiffeoCalibrator(par.robot_, loss="squared")
     q, y = est._prepare(large.x_train, large.y_train)
     limits = default_limits((True, True), q, y)
-    wide = Selection((0.2, 0.2), float(limits["task_width"][1]), 0.1, 1e-4, 1e-4, 1, True, float("nan"))
+    h = {"joint_width": (0.2, 0.2), "task_width": float(limits["task_width"][1]), "gamma": 0.1, "sigma": 1e-4}
+    G = induced_gram(par.robot_, est._deformation(h), jnp.asarray(q))
+    r = jnp.asarray(y) - nominal(par.robot_, jnp.asarray(q))[0]
+    loo = float(np.sqrt(np.mean(np.sum(np.asarray(loo_residuals(G, r, h["sigma"] ** 2)) ** 2, axis=1))))
+    wide = Selection(h["joint_width"], h["task_width"], h["gamma"], h["sigma"], loo, 1, True, float("nan"))
     P, rep = est._fit_narrowing(q, y, wide, limits, None)
     steps = est.narrowing_
     assert steps[0]["factor"] == 1.0 and not steps[0]["converged"]
@@ -64,7 +72,7 @@ def test_kernels_are_narrowed_where_the_geodesic_does_not_converge(large):
     h = est.hyperparameters_
     assert min(h["joint_width"]) >= 4 * 0.2 * (1 - 1e-9)  # half the width: four times the concentration
     assert h["task_width"] <= 0.25 * limits["task_width"][1] * (1 + 1e-9)
-    assert est.selection_.hyperparameters == h
+    assert est.selection_.hyperparameters == h and est.selection_.loo_rms <= 4 * loo
     est._set_state(q, P)
     est.fitted_ = True
     err = np.linalg.norm(est.predict(large.x_test) - large.y_test, axis=1).mean()
@@ -101,3 +109,21 @@ def test_auto_keeps_a_narrowed_nonlinear_fit_only_near_the_selection(large, monk
         assert est.selection_.hyperparameters == steps[-1]["hyperparameters"]
     else:
         assert c["method"] == "parametric+diffeo-linear" and "converged only on narrower kernels" in c["reason"]
+
+
+def test_narrowed_kernels_far_worse_by_leave_one_out_are_not_tried(large):
+    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
+    from diffeocal.core.hyper import Selection, default_limits
+
+    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
+    est = DiffeoCalibrator(par.robot_, loss="squared", max_iter=3)
+    q, y = est._prepare(large.x_train, large.y_train)
+    limits = default_limits((True, True), q, y)
+    # A selection claiming a leave-one-out error no narrower kernels come near (1e-12 m).
+    wide = Selection((0.2, 0.2), float(limits["task_width"][1]), 0.1, 1e-4, 1e-12, 1, True, float("nan"))
+    P, rep = est._fit_narrowing(q, y, wide, limits, None)
+    steps = est.narrowing_
+    assert [s["factor"] for s in steps] == [1.0, 0.5, 1.0]  # the last: the fallback with continuation
+    assert steps[1]["converged"] is None and "not tried" in steps[1]["message"]
+    assert est.hyperparameters_ is None  # the model keeps the selection it was given
+    assert "continuation" in rep.message

@@ -488,8 +488,8 @@ def calibrate(
     chosen = getattr(stage, "selection_", None)
     steps = getattr(stage, "narrowing_", None)
     if steps and not choice:
-        tried = ", ".join(f"{1 / st['factor']:g}x {'converged' if st['converged'] else 'did not converge'}"
-                          for st in steps)
+        outcome = {True: "converged", False: "did not converge", None: "not tried"}
+        tried = ", ".join(f"{1 / st['factor']:g}x narrower {outcome[st['converged']]}" for st in steps[1:])
         console.print(f"  the geodesic stalled at leave-one-out's kernels; narrower kernels: {tried}", highlight=False)
     if chosen is not None:
         jw = ", ".join(f"{v:.4g}" for v in chosen.joint_width)

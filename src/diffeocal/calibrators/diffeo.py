@@ -188,8 +188,12 @@ class DiffeoCalibrator(Calibrator):
                            max_iter=self.max_iter, callback=self.callback, weights=weights,
                            continuation=continuation)
 
-    # Narrowed selections tried when the geodesic does not converge at leave-one-out's choice.
+    # Narrowed selections tried when the geodesic does not converge at leave-one-out's choice, and how much
+    # higher their leave-one-out error may be. RR arm: 1.05x (4x errors, noise 1e-4) and 1.9x (noise-free)
+    # converged to better models than the stalled fits; 21x (extrapolation study) would have traded a stalled
+    # 1.8e-3 m for a converged 5.7e-2 m (benchmarks/rr_compare.py).
     narrowing_rounds: ClassVar[int] = 2
+    max_narrowed_loo_ratio: ClassVar[float] = 4.0
     # (selection, limits) of a leave-one-out choice made elsewhere (AutoCalibrator's linearized candidate),
     # which fit() may narrow as it narrows its own.
     _narrow_from = None
@@ -203,8 +207,10 @@ class DiffeoCalibrator(Calibrator):
         up). So: Newton-Krylov at the selection (no continuation); if it does not converge, leave-one-out
         again within limits narrowed by half a width (:func:`~diffeocal.core.hyper.narrowed_limits`), up
         to ``narrowing_rounds`` times, and the first selection at which Newton converges is kept (its
-        hyperparameters become the model's). If none does, the fit at the first selection is redone with
-        continuation in sigma, as for given hyperparameters. ``narrowing_`` records each attempt.
+        hyperparameters become the model's). A narrowed selection whose leave-one-out error exceeds
+        ``max_narrowed_loo_ratio`` times the first one's is not tried, nor any narrower. If none converges,
+        the fit at the first selection is redone with continuation in sigma, as for given hyperparameters.
+        ``narrowing_`` records each attempt.
         """
         ladder = []
 
@@ -223,6 +229,11 @@ class DiffeoCalibrator(Calibrator):
             lim = narrowed_limits(lim, tuple(self.robot.revolute), 0.5)
             s = select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
                                        task=self.task_space)
+            if s.loo_rms > self.max_narrowed_loo_ratio * sel.loo_rms:  # narrower still would only be worse
+                ladder.append({"factor": 0.5**k, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters,
+                               "converged": None, "message": f"not tried: leave-one-out error "
+                               f"{s.loo_rms / sel.loo_rms:.2g}x the selection's"})
+                break
             P_k, rep_k = attempt(0.5**k, s)
             if rep_k.converged:
                 self.narrowing_ = ladder
