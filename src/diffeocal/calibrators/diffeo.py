@@ -214,11 +214,13 @@ class DiffeoCalibrator(Calibrator):
         """
         ladder = []
 
+        def record(factor, s, **outcome):
+            ladder.append({"factor": factor, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters, **outcome})
+
         def attempt(factor, s, continuation=0):
             P, rep = self._momenta(q, y, s.hyperparameters, weights, continuation)
-            ladder.append({"factor": factor, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters,
-                           "converged": bool(rep.converged), "newton_steps": int(rep.iterations),
-                           "seconds": float(rep.seconds_total), "message": rep.message})
+            record(factor, s, converged=bool(rep.converged), newton_steps=int(rep.iterations),
+                   seconds=float(rep.seconds_total), message=rep.message)
             return P, rep
 
         P, rep = attempt(1.0, sel)
@@ -230,9 +232,8 @@ class DiffeoCalibrator(Calibrator):
             s = select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
                                        task=self.task_space)
             if s.loo_rms > self.max_narrowed_loo_ratio * sel.loo_rms:  # narrower still would only be worse
-                ladder.append({"factor": 0.5**k, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters,
-                               "converged": None, "message": f"not tried: leave-one-out error "
-                               f"{s.loo_rms / sel.loo_rms:.2g}x the selection's"})
+                record(0.5**k, s, converged=None,
+                       message=f"not tried: leave-one-out error {s.loo_rms / sel.loo_rms:.2g}x the selection's")
                 break
             P_k, rep_k = attempt(0.5**k, s)
             if rep_k.converged:
