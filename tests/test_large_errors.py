@@ -80,10 +80,10 @@ def test_kernels_are_narrowed_where_the_geodesic_does_not_converge(large):
 
 
 @pytest.mark.parametrize("ratio, kept", [(float("inf"), True), (0.0, False)])
-def test_auto_keeps_a_narrowed_nonlinear_fit_only_near_the_selection(large, monkeypatch, ratio, kept):
+def test_auto_checks_a_narrowed_nonlinear_fit_against_its_linearization(large, monkeypatch, ratio, kept):
     """The first Newton-Krylov attempt is made to fail; auto then narrows the kernels, and keeps the
-    converged nonlinear model only while its leave-one-out error is within narrowed_loo_ratio of the
-    selection's."""
+    converged nonlinear model only while its leave-one-out error is within check_ratio of its
+    linearization's (inf: no check; 0: the check always prefers the linearization)."""
     import diffeocal.calibrators.diffeo as diffeo_mod
     from diffeocal.calibrators.auto import AutoCalibrator
 
@@ -98,17 +98,41 @@ def test_auto_keeps_a_narrowed_nonlinear_fit_only_near_the_selection(large, monk
 
     monkeypatch.setattr(diffeo_mod, "fit_momenta", first_fails)
     est = AutoCalibrator(PlanarChain((1.0, 0.5)))
-    est.narrowed_loo_ratio = ratio
+    est.check_ratio = ratio
     est.fit(large.x_train, large.y_train)
     c = est.choice_
     steps = c["nonlinear"]["narrowing"]
     assert not steps[0]["converged"] and steps[-1]["converged"] and steps[-1]["factor"] == 0.5
-    assert c["nonlinear"]["converged"]
+    assert c["nonlinear"]["converged"] and "narrowed 2x" in c["reason"]
+    check = c["nonlinear"]["check"]
     if kept:
-        assert c["method"] == "parametric+diffeo" and c["nonlinear"]["kept"] and "narrowed 2x" in c["reason"]
+        assert c["method"] == "parametric+diffeo" and c["nonlinear"]["kept"] and "skipped" in check
         assert est.selection_.hyperparameters == steps[-1]["hyperparameters"]
     else:
-        assert c["method"] == "parametric+diffeo-linear" and "converged only on narrower kernels" in c["reason"]
+        assert c["method"] == "parametric+diffeo-linear" and not c["nonlinear"]["kept"]
+        assert check["ratio"] > 0 and "its linearization" in c["reason"]
+
+
+def test_auto_keeps_the_linearization_where_the_nonlinear_model_is_worse():
+    """Noise-free, the converged geodesic model interpolates the 4x arm's large corrections worse than its
+    linearization (benchmarks/rr_large_errors_sweep.py); leave-one-out of both models sees it, and auto
+    keeps the linearization. Refitting the nonlinear model at the same kernels confirms the choice."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+    from diffeocal.calibrators.hybrid import ParametricThenDiffeo
+
+    b = rr_paper(n_grid=8, n_test=400, scale=4.0)
+    robot = PlanarChain((1.0, 0.5))
+    est = AutoCalibrator(robot).fit(b.x_train, b.y_train)
+    c = est.choice_
+    check = c["nonlinear"]["check"]
+    assert c["nonlinear"]["converged"] and check["ratio"] > est.check_ratio
+    assert c["method"] == "parametric+diffeo-linear" and "x its linearization's" in c["reason"]
+    h = est.chosen_.second_.hyperparameters
+    nl = ParametricThenDiffeo(robot, **{k: h[k] for k in ("joint_width", "task_width", "gamma", "sigma")})
+    nl.fit(b.x_train, b.y_train)
+    assert nl.second_.report_.converged
+    err = lambda m: np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean()  # noqa: E731
+    assert err(nl) > err(est)
 
 
 def test_narrowed_kernels_far_worse_by_leave_one_out_are_not_tried(large):

@@ -18,8 +18,10 @@ without the held-out cluster. The lower mean held-out error picks the first stag
 nonlinear fit runs on it (with the same hyperparameters), and if it does not converge, its
 linearization (already fitted, and the model the cross-validation scored) is the model, with the
 reason in the report. Where Newton-Krylov does not converge at leave-one-out's kernels, the fit selects
-again within narrower limits (``DiffeoCalibrator._fit_narrowing``); the narrowed nonlinear model is kept
-if its leave-one-out error is within ``narrowed_loo_ratio`` of the selection's, else the linearization.
+again within narrower limits (``DiffeoCalibrator._fit_narrowing``). A converged nonlinear model is then
+checked against its linearization by leave-one-out (its own to first order about its solution, the
+linearization's exact), where the two can differ: it is kept if its error is within ``check_ratio`` of
+the linearization's, else the linearization is the model.
 
 Measured (benchmarks/rr_compare.py, N = 256, mean test error): noise-free 6.7e-11 m (parametric
 chosen), noise 1e-4 5.6e-5 (nominal), noise 1e-3 4.3e-4 (parametric), extrapolation 2.5e-4
@@ -40,6 +42,9 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
 from diffeocal.core.cbd import nominal_jit as _nominal
+from diffeocal.core.fit import linearization_departure, nonlinear_loo_residuals
+from diffeocal.core.hyper import loo_residuals
+from diffeocal.core.linear import induced_gram_jit
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
 
 
@@ -85,10 +90,10 @@ def spatial_folds(z: np.ndarray, k: int, seed: int = 0, max_iter: int = 100) -> 
     return rank[np.searchsorted(used, labels)]
 
 
-def blocked_cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels: np.ndarray,
+def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels: np.ndarray,
                       first_stage=None, weights: np.ndarray | None = None) -> np.ndarray:
-    """Held-out errors ``|k1(q_i) - z_i|`` ``(N,)`` of the linearized model, each fold predicted from
-    the others: ``k1 = k0 + G(., x_tr) (G(x_tr, x_tr) + sigma^2 W^-1)^-1 (z_tr - k0(x_tr))``.
+    """Held-out errors ``|k1(q_i) - z_i|`` ``(N,)`` of the linearized model, each fold (``labels``, blocked
+    or random) predicted from the others: ``k1 = k0 + G(., x_tr) (G(x_tr, x_tr) + sigma^2 W^-1)^-1 (z_tr - k0(x_tr))``.
 
     ``z``: the task space's points (positions; for poses, the tangent residuals and retraction of
     ``deform.task`` are used). ``first_stage(train) -> k0`` re-identifies the nominal model on the
@@ -141,10 +146,15 @@ class AutoCalibrator(Calibrator):
 
     method = "auto"
     supports_pose = True  # both candidates do; the task options go to both stages
-    # A nonlinear fit that converged only on narrowed kernels (DiffeoCalibrator._fit_narrowing) is kept while
-    # their leave-one-out error is within this factor of the selection's. 4x-error RR arm: 1.05x at noise 1e-4
-    # (nonlinear 7.26e-5 m, linearization 7.43e-5), 1.9x noise-free (nonlinear 1.08e-7 m, linearization 4.34e-8).
-    narrowed_loo_ratio: float = 1.2
+    # A converged nonlinear model is kept while its leave-one-out error is within check_ratio of its
+    # linearization's (``_check_nonlinear``; inf: always kept); the check runs where the two models may differ
+    # by more than check_departure times that error. Leave-one-out is biased against the geodesic model on
+    # grids: a removed node leaves a hole twice the spacing, which it bridges worse than it interpolates
+    # between nodes. benchmarks/rr_loo_check.py (RR arms, 12 cases): leave-one-out ratios up to 2.7 where the
+    # held-out ratio was at most 1.05 (0.63 at a ratio of 2.1), and 4.4 and 14 in the two cases where the
+    # nonlinear model was worse (held-out 1.36 and 2.53). Only a clear gap overrules the method's own model.
+    check_ratio: float = 3.0
+    check_departure: float = 0.1
 
     def __init__(self, robot, params: Sequence[str] | None = None, *, parametric: dict | None = None,
                  folds: int = 4, nonlinear: bool = True, **options):
@@ -228,17 +238,19 @@ class AutoCalibrator(Calibrator):
             if nl.narrowing_ is not None:
                 choice["nonlinear"]["narrowing"] = nl.narrowing_
             narrowed = rep.converged and nl.narrowing_ is not None
-            ratio = nl.selection_.loo_rms / lin.selection_.loo_rms if narrowed and nl.selection_ is not None else 1.0
-            if rep.converged and ratio <= self.narrowed_loo_ratio:
-                second = nl
-                choice["nonlinear"]["kept"] = True
+            if rep.converged:
+                check = self._check_nonlinear(q, y, lin, nl, narrowed)
+                keep = "ratio" not in check or check["ratio"] <= self.check_ratio
+                choice["nonlinear"].update(check=check, kept=keep)
+                if keep:
+                    second = nl
                 if narrowed:
                     choice["reason"] += (f"; the nonlinear fit stalled at the selected kernels and converged on "
-                                         f"kernels narrowed {1 / nl.narrowing_[-1]['factor']:g}x (leave-one-out "
-                                         f"error {ratio:.2g}x the selection's)")
-            elif rep.converged:
-                choice["reason"] += (f"; the nonlinear fit converged only on narrower kernels, whose leave-one-out "
-                                     f"error is {ratio:.2g}x that of the selection: the model is its linearization")
+                                         f"kernels narrowed {1 / nl.narrowing_[-1]['factor']:g}x")
+                if "ratio" in check:
+                    choice["reason"] += (f"; leave-one-out error of the nonlinear model {check['ratio']:.3g}x its "
+                                         f"linearization's: the model is "
+                                         + ("the nonlinear one" if keep else "its linearization"))
             else:
                 choice["reason"] += ("; the nonlinear fit did not converge (" + rep.message
                                      + "): the model is its linearization")
@@ -249,6 +261,45 @@ class AutoCalibrator(Calibrator):
         self.fit_seconds_ = time.perf_counter() - t0
         self.fitted_ = True
         return self
+
+    def _check_nonlinear(self, q, y, lin, nl, narrowed: bool) -> dict:
+        """The converged nonlinear model against its linearization by leave-one-out: ``{"loo_nonlinear",
+        "loo_linear", "ratio", ...}`` (weighted RMS of ``|e_i|``, metres), or ``{"skipped": why}``.
+
+        Leave-one-out chose the kernels for the linearization; the geodesic model interpolates differently
+        wherever it departs from it (4x-error RR arm, noise-free: 2x to 4.7x worse at the same kernels,
+        benchmarks/rr_large_errors_sweep.py). Its own leave-one-out, to first order about its solution
+        (``core.fit.nonlinear_loo_residuals``, exact for the linear model), is set against the
+        linearization's exact one. The check runs where the kernels were narrowed, or where the departure
+        at the training points (``core.fit.linearization_departure``) exceeds ``check_departure`` times the
+        linearization's leave-one-out error: elsewhere the two models agree to well within their error
+        (simulated UR5e: defect 8e-4), and the ``N m`` JVPs would buy nothing.
+        """
+        z = jnp.asarray(lin._to_points(y))
+        qj = jnp.asarray(q)
+        hl, hn = lin.hyperparameters, nl.hyperparameters
+        w = np.ones(q.shape[0]) if lin.loss == "squared" else np.asarray(lin.weights_, dtype=float)
+        # The linearization's exact leave-one-out on all the data (the selection may have used a subset).
+        k0 = lin.robot
+        G = induced_gram_jit(k0, lin.deformation, qj)
+        r = lin.deformation.task.minus(z, _nominal(k0, qj, lin.deformation.task)[0])
+        s2 = np.repeat(float(hl["sigma"]) ** 2 / w, r.shape[1])
+        rms = lambda e: float(np.sqrt(np.sum(w * np.sum(np.asarray(e) ** 2, axis=1)) / np.sum(w)))  # noqa: E731
+        loo_lin = rms(loo_residuals(G, r, jnp.asarray(s2)))
+        departure, _ = linearization_departure(nl.robot, nl.deformation, qj, z, hn["sigma"])
+        info = {"departure": departure, "loo_linear": loo_lin}
+        if self.check_ratio == float("inf"):
+            return {**info, "skipped": "check_ratio is inf"}
+        if not narrowed and departure <= self.check_departure * loo_lin:
+            return {**info, "skipped": (f"the geodesic departs from its linearization by {departure:.1e} m at the "
+                                        f"training points, within {self.check_departure:g}x the leave-one-out "
+                                        f"error {loo_lin:.1e} m")}
+        t0 = time.perf_counter()
+        wn = None if nl.loss == "squared" else nl.weights_
+        e = nonlinear_loo_residuals(nl.robot, nl.deformation, nl.model_.x, z, nl.model_.P, hn["sigma"], weights=wn)
+        loo_nl = rms(e)
+        return {**info, "loo_nonlinear": loo_nl, "ratio": loo_nl / max(loo_lin, 1e-300),
+                "seconds": time.perf_counter() - t0}
 
     def _cross_validate(self, q, y, cands, choice) -> tuple[str, str]:
         """Blocked cross-validation of each candidate's linearized model; returns (base, reason)."""
@@ -275,7 +326,7 @@ class AutoCalibrator(Calibrator):
                                                           init=par.delta_).robot_)
             w = None if getattr(lin, "loss", "squared") == "squared" else lin.weights_
             try:
-                e = blocked_cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q,
+                e = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q,
                                       lin._to_points(y), labels, stage, weights=w)
                 scores[base] = float(np.mean(e))
             except (ValueError, np.linalg.LinAlgError) as exc:

@@ -65,17 +65,12 @@ def _precondition(v, data_and_factor):
     return jsl.cho_solve((data_and_factor[-1], True), v)
 
 
-def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sigma: float) -> float:
-    """How far the geodesic model strays from its linearization at the linear solution
-    ``P = (G + sigma^2 I)^-1 (y - k0(x))``: ``max_i |F_i(P)| / max_i |(G P)_i|``, where
-    ``F(P) = k1(x; P) - y + sigma^2 P`` is the residual the nonlinear fit solves. At the linear solution
-    ``y - k0(x) = (G + sigma^2 I) P``, so ``F = k1(x; P) - k0(x) - G P``: the geodesic's departure from its
-    linearization, relative to the size of the correction.
-
-    Near zero, the nonlinear fit starts in its linearization's basin and keeps its accuracy; of order
-    one, the momenta are so large that the flow is far from linear (wide kernels with cancelling
-    momenta, method.md section 10), and the nonlinear model may be worse than the linear one. Computed
-    with the fit's own compiled functions: a fit of the same shapes that follows compiles nothing new.
+def linearization_departure(k0: Robot, deform: Deformation, x: Array, y: Array, sigma: float) -> tuple[float, float]:
+    """``(max_i |F_i(P)|, max_i |(G P)_i|)`` at the linear solution ``P = (G + sigma^2 I)^-1 (y - k0(x))``,
+    where ``F(P) = k1(x; P) - y + sigma^2 P`` is the residual the nonlinear fit solves. At the linear
+    solution ``y - k0(x) = (G + sigma^2 I) P``, so ``F = k1(x; P) - k0(x) - G P``: how far (metres) the
+    geodesic model departs from its linearization at the training points, and how large the correction is.
+    Computed with the fit's own compiled functions: a fit of the same shapes that follows compiles nothing new.
     """
     x, y = jnp.asarray(x), jnp.asarray(y)
     s2 = float(sigma) ** 2
@@ -86,7 +81,55 @@ def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sig
     F = compiled_system(_residual, _precondition)[0]
     defect = jnp.linalg.norm(F(u, (k0, deform, x, y, s2, L)).reshape(r0.shape), axis=1)
     step = jnp.linalg.norm((G @ u).reshape(r0.shape), axis=1)
-    return float(jnp.max(defect) / jnp.maximum(jnp.max(step), 1e-300))
+    return float(jnp.max(defect)), float(jnp.max(step))
+
+
+def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sigma: float) -> float:
+    """How far the geodesic model strays from its linearization, relative to the size of the correction:
+    ``max_i |F_i(P)| / max_i |(G P)_i|`` (:func:`linearization_departure`).
+
+    Near zero, the nonlinear fit starts in its linearization's basin and keeps its accuracy; of order
+    one, the momenta are so large that the flow is far from linear (wide kernels with cancelling
+    momenta, method.md section 10), and the nonlinear model may be worse than the linear one.
+    """
+    departure, step = linearization_departure(k0, deform, x, y, sigma)
+    return departure / max(step, 1e-300)
+
+
+def _jacobian(u: Array, data, chunk: int) -> Array:
+    """``dF/du`` ``(K, K)`` of the fit's residual at ``u``, from one linearization and ``chunk`` JVPs at a time
+    (all ``K = N m`` at once would hold ``K`` copies of every intermediate of the integrator)."""
+    jvp = jax.linearize(lambda v: _residual(v, data), u)[1]
+    k = u.shape[0]
+    basis = jnp.concatenate([jnp.eye(k), jnp.zeros(((-k) % chunk, k))]).reshape(-1, chunk, k)
+    return jax.lax.map(jax.vmap(jvp), basis).reshape(-1, k)[:k].T
+
+
+_jacobian_jit = jax.jit(_jacobian, static_argnums=2)
+
+
+def nonlinear_loo_residuals(k0: Robot, deform: Deformation, x: Array, y: Array, P: Array, sigma: float, *,
+                            weights: Array | None = None, chunk: int = 64) -> np.ndarray:
+    """Leave-one-out residuals ``(N, m)`` of the fitted geodesic model, to first order about its solution.
+
+    Leaving measurement ``i`` out drops its equation and its momentum: ``F_j(P + d) = 0`` for ``j != i``
+    and ``(P + d)_i = 0``, with ``F(P) = k1(x; P) - y + sigma^2 W^-1 P`` the residual the fit solved. To
+    first order ``DF d = E_i u``, so ``d_i = B_i u = -P_i`` with ``B_i`` the ``i``-th ``m x m`` diagonal
+    block of ``DF^-1``, and the held-out residual ``k1(x_i; P + d) - y_i = F_i(P + d) = u`` is
+
+        ``e_i = -B_i^-1 P_i``.
+
+    For the linearized model ``DF = G + sigma^2 I`` and this is its exact leave-one-out
+    (:func:`diffeocal.core.hyper.loo_residuals`), so the two models are scored alike. ``DF`` comes from
+    ``N m`` JVPs through the integrator, ``chunk`` at a time.
+    """
+    x, y, P = jnp.asarray(x), jnp.asarray(y), jnp.asarray(P)
+    n, m = P.shape
+    s2 = float(sigma) ** 2 * (1.0 if weights is None else 1.0 / jnp.asarray(weights, dtype=jnp.float64)[:, None])
+    DF = np.asarray(_jacobian_jit(P.reshape(-1), (k0, deform, x, y, s2), int(chunk)))
+    Dinv = np.linalg.inv(DF).reshape(n, m, n, m)
+    B = Dinv[np.arange(n), :, np.arange(n), :]  # (N, m, m)
+    return -np.linalg.solve(B, np.asarray(P)[..., None])[..., 0]
 
 
 def _last_norm(rep) -> float:

@@ -1,0 +1,124 @@
+"""The nonlinear model against its own linearization on the 4x-error RR arm, noise-free (issue 4).
+
+``rr_large_errors.py`` finds the converged nonlinear fit 2.5x worse there than the best linearized one.
+This script asks whether other hyperparameters would close the gap: same parametric stage, kernels chosen
+by leave-one-out of the linearized model, then one setting per row that changes sigma, a joint width,
+gamma or the task width. For each: held-out mean error of the linearized model ``k0 + G P`` and of the
+geodesic model, whether the latter converged, its Newton steps, its largest momentum, and the
+linearization defect (``core.fit.linearization_defect``). The best of each column is the answer: how
+close the geodesic model gets to the best linearization anywhere in this neighbourhood.
+
+    python benchmarks/rr_large_errors_sweep.py          # writes docs/results/rr_large_errors_sweep.{md,json}
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rr_compare import machine  # noqa: E402
+
+from diffeocal import PlanarChain  # noqa: E402
+from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator  # noqa: E402
+from diffeocal.core.fit import linearization_defect  # noqa: E402
+from diffeocal.datasets import rr_paper  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Changes from the selection, one row each. The selection itself (joint 2 at concentration 0.31) stalls, so
+# every kernel row narrows joint 2 to a concentration at which Newton converges, then varies one thing.
+# Wider kernels for joint 1 stall as well, slowly (minutes each), so they are left out.
+SETTINGS = [
+    {"sigma": 1e-3},
+    {"sigma": 1e-4},
+    {"joint_width": [None, 0.5]},
+    {"joint_width": [None, 0.8]},
+    {"joint_width": [None, 0.8], "gamma": 8.0},
+    {"joint_width": [None, 0.8], "gamma": 1.0},
+    {"joint_width": [None, 0.8], "gamma": 0.2},
+    {"joint_width": [None, 0.8], "task_width": 4.0},
+]
+
+
+def apply(h: dict, change: dict) -> dict:
+    """``h`` with ``change`` applied; ``None`` in a joint-width list keeps that joint's selected value."""
+    out = dict(h)
+    for k, v in change.items():
+        out[k] = [hv if cv is None else float(cv) for hv, cv in zip(h[k], v)] if isinstance(v, list) else float(v)
+    return out
+
+
+def label(change: dict) -> str:
+    parts = []
+    for k, v in change.items():
+        shown = "[" + ", ".join("sel" if c is None else f"{c:g}" for c in v) + "]" if isinstance(v, list) else f"{v:g}"
+        parts.append(f"{k} {shown}")
+    return ", ".join(parts)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    ap.add_argument("--rows", help="comma-separated indices into SETTINGS (default: all)")
+    args = ap.parse_args(argv)
+    settings = SETTINGS if not args.rows else [SETTINGS[int(i)] for i in args.rows.split(",")]
+    b = rr_paper(n_test=3000, scale=4.0)
+    robot = PlanarChain((1.0, 0.5))
+    par = ParametricCalibrator(robot).fit(b.x_train, b.y_train)
+    lin = DiffeoLinearCalibrator(par.robot_, auto=True, loss="squared").fit(b.x_train, b.y_train)
+    h = {k: (list(map(float, v)) if isinstance(v, (list, tuple)) else float(v)) for k, v in lin.hyperparameters.items()}
+    err = lambda est: float(np.linalg.norm(est.predict(b.x_test) - b.y_test, axis=1).mean())  # noqa: E731
+    x, y = jnp.asarray(b.x_train), jnp.asarray(b.y_train)
+    rows = []
+    t_all = time.perf_counter()
+    for change in settings:
+        hs = apply(h, change)
+        lin_s = DiffeoLinearCalibrator(par.robot_, **hs, loss="squared").fit(b.x_train, b.y_train)
+        t0 = time.perf_counter()
+        nl = DiffeoCalibrator(par.robot_, **hs, loss="squared").fit(b.x_train, b.y_train)
+        rep = nl.report_
+        rows.append({"change": change, "hyperparameters": hs, "linear": err(lin_s), "nonlinear": err(nl),
+                     "converged": bool(rep.converged), "newton_steps": int(rep.iterations),
+                     "max_momentum": float(rep.max_momentum),
+                     "defect": linearization_defect(par.robot_, nl.deformation, x, y, hs["sigma"]),
+                     "fit_seconds": time.perf_counter() - t0, "message": rep.message})
+        print(rows[-1], flush=True)
+    report = {"machine": machine(), "hyperparameters": h, "selected_linear": err(lin), "rows": rows,
+              "total_seconds": time.perf_counter() - t_all}
+    best_lin = min([err(lin)] + [r["linear"] for r in rows])
+    conv = [r["nonlinear"] for r in rows if r["converged"]]
+    md = [f"4x-error RR arm (`ElastoGeometricRR(scale=4)`), 16x16 noise-free training grid, 3000 test "
+          f"configurations; parametric stage, then kernels chosen by leave-one-out of the linearized model "
+          f"(joint widths {np.round(h['joint_width'], 4).tolist()}, task width {h['task_width']:.4g}, gamma "
+          f"{h['gamma']:.4g}, sigma {h['sigma']:.2e}: linearized held-out mean {err(lin):.3e} m; the geodesic "
+          f"model stalls there, `rr_large_errors.md`). Each row changes the selection as shown. Machine: "
+          f"{report['machine']['platform']}, {report['machine']['cpu_count']} CPUs; {report['total_seconds']:.0f} s.",
+          "", "| change from the selection | linearized mean [m] | nonlinear mean [m] | nonlinear / linearized | "
+          "nonlinear / best linearized | converged | Newton steps | max abs P | defect | fit [s] |", "|" + "---|" * 10]
+    for r in rows:
+        md.append(f"| {label(r['change'])} | {r['linear']:.3e} | {r['nonlinear']:.3e} | "
+                  f"{r['nonlinear'] / r['linear']:.2f} | {r['nonlinear'] / best_lin:.2f} | "
+                  f"{'yes' if r['converged'] else 'no'} | {r['newton_steps']} | {r['max_momentum']:.3g} | "
+                  f"{r['defect']:.3f} | {r['fit_seconds']:.1f} |")
+    if conv:
+        md += ["", f"Best linearized: {best_lin:.3e} m; best converged nonlinear: {min(conv):.3e} m "
+                   f"({min(conv) / best_lin:.2f}x)."]
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "rr_large_errors_sweep.json").write_text(json.dumps(report, indent=1))
+    (args.out / "rr_large_errors_sweep.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

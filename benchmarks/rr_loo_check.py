@@ -1,0 +1,97 @@
+"""Does leave-one-out tell when the geodesic model is worse than its linearization? (issue 4)
+
+``auto`` keeps a converged nonlinear model unless its leave-one-out error (to first order about its
+solution, ``core.fit.nonlinear_loo_residuals``) exceeds ``AutoCalibrator.check_ratio`` times its
+linearization's. This script measures, on RR arms with 1x, 2x and 4x the paper's errors, noise-free and at
+noise 1e-4, on 8x8 and 16x16 grids, both ratios: leave-one-out (RMS over the training points) and held-out
+(mean over 1000 random test configurations), for the parametric stage followed by the linearized model with
+leave-one-out kernels and the nonlinear model at the same kernels. A row's verdict says whether
+``check_ratio`` picks the model with the lower held-out error (or one within 1.2x of it).
+
+    python benchmarks/rr_loo_check.py          # writes docs/results/rr_loo_check.{md,json}
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rr_compare import machine  # noqa: E402
+
+from diffeocal import PlanarChain  # noqa: E402
+from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator  # noqa: E402
+from diffeocal.calibrators.auto import AutoCalibrator  # noqa: E402
+from diffeocal.core.cbd import nominal  # noqa: E402
+from diffeocal.core.fit import nonlinear_loo_residuals  # noqa: E402
+from diffeocal.core.hyper import loo_residuals  # noqa: E402
+from diffeocal.core.linear import induced_gram  # noqa: E402
+from diffeocal.datasets import rr_paper  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+# (grid, error scale, noise, change of the selected kernels). Noise-free on the 16x16 grid, the 4x arm's
+# selection stalls the geodesic (rr_large_errors.md), so that row narrows joint 2 as rr_large_errors_sweep.py does.
+CASES = [(g, s, n, None) for g in (8, 16) for s in (1.0, 2.0, 4.0) for n in (0.0, 1e-4)
+         if (g, s, n) != (16, 4.0, 0.0)] + [(16, 4.0, 0.0, {"joint_width": 0.8})]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    args = ap.parse_args(argv)
+    robot = PlanarChain((1.0, 0.5))
+    limit = AutoCalibrator.check_ratio
+    rows, t_all = [], time.perf_counter()
+    for grid, scale, noise, change in CASES:
+        b = rr_paper(n_grid=grid, n_test=1000, noise=noise, scale=scale)
+        par = ParametricCalibrator(robot).fit(b.x_train, b.y_train)
+        lin0 = DiffeoLinearCalibrator(par.robot_, auto=True, loss="squared").fit(b.x_train, b.y_train)
+        h = {k: lin0.hyperparameters[k] for k in ("joint_width", "task_width", "gamma", "sigma")}
+        if change:  # joint 2's concentration only
+            h["joint_width"] = [float(h["joint_width"][0]), change["joint_width"]]
+        lin = DiffeoLinearCalibrator(par.robot_, **h, loss="squared").fit(b.x_train, b.y_train)
+        nl = DiffeoCalibrator(par.robot_, **h, loss="squared").fit(b.x_train, b.y_train)
+        test = lambda m: float(np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean())  # noqa: E731
+        q, y = jnp.asarray(b.x_train), jnp.asarray(b.y_train)
+        e_nl = np.sum(nonlinear_loo_residuals(par.robot_, nl.deformation, q, y, nl.model_.P, h["sigma"]) ** 2, axis=1)
+        r = y - nominal(par.robot_, q)[0]
+        e_lin = np.sum(np.asarray(loo_residuals(induced_gram(par.robot_, nl.deformation, q), r, h["sigma"] ** 2)) ** 2,
+                       axis=1)
+        t_ratio = test(nl) / test(lin)
+        l_ratio = float(np.sqrt(e_nl.mean() / e_lin.mean()))
+        keep = l_ratio <= limit
+        right = (t_ratio <= 1.2) if keep else (t_ratio >= 1 / 1.2)
+        rows.append({"grid": grid, "scale": scale, "noise": noise, "change": change, "hyperparameters": h,
+                     "converged": bool(nl.report_.converged), "test_linear": test(lin), "test_nonlinear": test(nl),
+                     "test_ratio": t_ratio, "loo_ratio": l_ratio, "kept": keep, "right": bool(right)})
+        print(rows[-1], flush=True)
+    report = {"machine": machine(), "check_ratio": limit, "rows": rows, "total_seconds": time.perf_counter() - t_all}
+    md = [f"RR arms with `scale` times the paper's errors; parametric stage, leave-one-out kernels of the linearized "
+          f"model, the nonlinear model at the same kernels; 1000 test configurations. `check_ratio` = {limit:g}: the "
+          f"nonlinear model is kept where its leave-one-out ratio is at most that. Machine: "
+          f"{report['machine']['platform']}, {report['machine']['cpu_count']} CPUs; {report['total_seconds']:.0f} s.", "",
+          "| grid | scale | noise [m] | nonlinear converged | held-out linearized [m] | held-out nonlinear [m] | "
+          "held-out ratio | leave-one-out ratio | kept | verdict |", "|" + "---|" * 10]
+    for r in rows:
+        g = f"{r['grid']}x{r['grid']}" + (" (joint 2 at b = 0.8)" if r["change"] else "")
+        md.append(f"| {g} | {r['scale']:g} | {r['noise']:g} | {'yes' if r['converged'] else 'no'} | "
+                  f"{r['test_linear']:.3e} | {r['test_nonlinear']:.3e} | {r['test_ratio']:.2f} | {r['loo_ratio']:.2f} | "
+                  f"{'nonlinear' if r['kept'] else 'linearization'} | {'right' if r['right'] else '**wrong**'} |")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "rr_loo_check.json").write_text(json.dumps(report, indent=1))
+    (args.out / "rr_loo_check.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
