@@ -42,7 +42,7 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
 from diffeocal.core.cbd import nominal_jit as _nominal
-from diffeocal.core.fit import linearization_departure, nonlinear_loo_residuals
+from diffeocal.core.fit import nonlinear_loo_residuals
 from diffeocal.core.hyper import loo_residuals
 from diffeocal.core.linear import induced_gram_jit
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
@@ -147,14 +147,15 @@ class AutoCalibrator(Calibrator):
     method = "auto"
     supports_pose = True  # both candidates do; the task options go to both stages
     # A converged nonlinear model is kept while its leave-one-out error is within check_ratio of its
-    # linearization's (``_check_nonlinear``; inf: always kept); the check runs where the two models may differ
-    # by more than check_departure times that error. Leave-one-out is biased against the geodesic model on
+    # linearization's (``_check_nonlinear``; inf: always kept); the check runs where the two models differ by
+    # more than check_departure times that error. Leave-one-out is biased against the geodesic model on
     # grids: a removed node leaves a hole twice the spacing, which it bridges worse than it interpolates
     # between nodes. benchmarks/rr_loo_check.py (RR arms, 12 cases): leave-one-out ratios up to 2.7 where the
     # held-out ratio was at most 1.05 (0.63 at a ratio of 2.1), and 4.4 and 14 in the two cases where the
     # nonlinear model was worse (held-out 1.36 and 2.53). Only a clear gap overrules the method's own model.
     check_ratio: float = 3.0
     check_departure: float = 0.1
+    check_points: int = 500
 
     def __init__(self, robot, params: Sequence[str] | None = None, *, parametric: dict | None = None,
                  folds: int = 4, nonlinear: bool = True, **options):
@@ -239,7 +240,7 @@ class AutoCalibrator(Calibrator):
                 choice["nonlinear"]["narrowing"] = nl.narrowing_
             narrowed = rep.converged and nl.narrowing_ is not None
             if rep.converged:
-                check = self._check_nonlinear(q, y, lin, nl, narrowed)
+                check = self._check_nonlinear(q, y, lin, nl)
                 keep = "ratio" not in check or check["ratio"] <= self.check_ratio
                 choice["nonlinear"].update(check=check, kept=keep)
                 if keep:
@@ -262,7 +263,7 @@ class AutoCalibrator(Calibrator):
         self.fitted_ = True
         return self
 
-    def _check_nonlinear(self, q, y, lin, nl, narrowed: bool) -> dict:
+    def _check_nonlinear(self, q, y, lin, nl) -> dict:
         """The converged nonlinear model against its linearization by leave-one-out: ``{"loo_nonlinear",
         "loo_linear", "ratio", ...}`` (weighted RMS of ``|e_i|``, metres), or ``{"skipped": why}``.
 
@@ -270,10 +271,10 @@ class AutoCalibrator(Calibrator):
         wherever it departs from it (4x-error RR arm, noise-free: 2x to 4.7x worse at the same kernels,
         benchmarks/rr_large_errors_sweep.py). Its own leave-one-out, to first order about its solution
         (``core.fit.nonlinear_loo_residuals``, exact for the linear model), is set against the
-        linearization's exact one. The check runs where the kernels were narrowed, or where the departure
-        at the training points (``core.fit.linearization_departure``) exceeds ``check_departure`` times the
-        linearization's leave-one-out error: elsewhere the two models agree to well within their error
-        (simulated UR5e: defect 8e-4), and the ``N m`` JVPs would buy nothing.
+        linearization's exact one. That costs ``N m`` JVPs through the integrator, so it runs only where the
+        two fitted models differ, away from the data, by more than ``check_departure`` times the
+        linearization's leave-one-out error (RMS over ``check_points`` configurations drawn uniformly in the
+        box of the measured ones); elsewhere either is as good as the other.
         """
         z = jnp.asarray(lin._to_points(y))
         qj = jnp.asarray(q)
@@ -286,14 +287,16 @@ class AutoCalibrator(Calibrator):
         s2 = np.repeat(float(hl["sigma"]) ** 2 / w, r.shape[1])
         rms = lambda e: float(np.sqrt(np.sum(w * np.sum(np.asarray(e) ** 2, axis=1)) / np.sum(w)))  # noqa: E731
         loo_lin = rms(loo_residuals(G, r, jnp.asarray(s2)))
-        departure, _ = linearization_departure(nl.robot, nl.deformation, qj, z, hn["sigma"])
+        box = np.random.default_rng(0).uniform(q.min(axis=0), q.max(axis=0), size=(self.check_points, q.shape[1]))
+        space = lin.deformation.task
+        gap = space.minus(jnp.asarray(nl._to_points(nl.predict(box))), jnp.asarray(lin._to_points(lin.predict(box))))
+        departure = float(np.sqrt(np.mean(np.sum(np.asarray(gap) ** 2, axis=1))))
         info = {"departure": departure, "loo_linear": loo_lin}
         if self.check_ratio == float("inf"):
             return {**info, "skipped": "check_ratio is inf"}
-        if not narrowed and departure <= self.check_departure * loo_lin:
-            return {**info, "skipped": (f"the geodesic departs from its linearization by {departure:.1e} m at the "
-                                        f"training points, within {self.check_departure:g}x the leave-one-out "
-                                        f"error {loo_lin:.1e} m")}
+        if departure <= self.check_departure * loo_lin:
+            return {**info, "skipped": (f"the two models differ by {departure:.1e} m (RMS away from the data), "
+                                        f"within {self.check_departure:g}x the leave-one-out error {loo_lin:.1e} m")}
         t0 = time.perf_counter()
         wn = None if nl.loss == "squared" else nl.weights_
         e = nonlinear_loo_residuals(nl.robot, nl.deformation, nl.model_.x, z, nl.model_.P, hn["sigma"], weights=wn)

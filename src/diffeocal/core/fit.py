@@ -65,12 +65,17 @@ def _precondition(v, data_and_factor):
     return jsl.cho_solve((data_and_factor[-1], True), v)
 
 
-def linearization_departure(k0: Robot, deform: Deformation, x: Array, y: Array, sigma: float) -> tuple[float, float]:
-    """``(max_i |F_i(P)|, max_i |(G P)_i|)`` at the linear solution ``P = (G + sigma^2 I)^-1 (y - k0(x))``,
-    where ``F(P) = k1(x; P) - y + sigma^2 P`` is the residual the nonlinear fit solves. At the linear
-    solution ``y - k0(x) = (G + sigma^2 I) P``, so ``F = k1(x; P) - k0(x) - G P``: how far (metres) the
-    geodesic model departs from its linearization at the training points, and how large the correction is.
-    Computed with the fit's own compiled functions: a fit of the same shapes that follows compiles nothing new.
+def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sigma: float) -> float:
+    """How far the geodesic model strays from its linearization at the linear solution
+    ``P = (G + sigma^2 I)^-1 (y - k0(x))``: ``max_i |F_i(P)| / max_i |(G P)_i|``, where
+    ``F(P) = k1(x; P) - y + sigma^2 P`` is the residual the nonlinear fit solves. At the linear solution
+    ``y - k0(x) = (G + sigma^2 I) P``, so ``F = k1(x; P) - k0(x) - G P``: the geodesic's departure from its
+    linearization, relative to the size of the correction.
+
+    Near zero, the nonlinear fit starts in its linearization's basin and keeps its accuracy; of order
+    one, the momenta are so large that the flow is far from linear (wide kernels with cancelling
+    momenta, method.md section 10), and the nonlinear model may be worse than the linear one. Computed
+    with the fit's own compiled functions: a fit of the same shapes that follows compiles nothing new.
     """
     x, y = jnp.asarray(x), jnp.asarray(y)
     s2 = float(sigma) ** 2
@@ -81,19 +86,7 @@ def linearization_departure(k0: Robot, deform: Deformation, x: Array, y: Array, 
     F = compiled_system(_residual, _precondition)[0]
     defect = jnp.linalg.norm(F(u, (k0, deform, x, y, s2, L)).reshape(r0.shape), axis=1)
     step = jnp.linalg.norm((G @ u).reshape(r0.shape), axis=1)
-    return float(jnp.max(defect)), float(jnp.max(step))
-
-
-def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sigma: float) -> float:
-    """How far the geodesic model strays from its linearization, relative to the size of the correction:
-    ``max_i |F_i(P)| / max_i |(G P)_i|`` (:func:`linearization_departure`).
-
-    Near zero, the nonlinear fit starts in its linearization's basin and keeps its accuracy; of order
-    one, the momenta are so large that the flow is far from linear (wide kernels with cancelling
-    momenta, method.md section 10), and the nonlinear model may be worse than the linear one.
-    """
-    departure, step = linearization_departure(k0, deform, x, y, sigma)
-    return departure / max(step, 1e-300)
+    return float(jnp.max(defect) / jnp.maximum(jnp.max(step), 1e-300))
 
 
 def _jacobian(u: Array, data, chunk: int) -> Array:
