@@ -149,3 +149,17 @@ def test_blown_up_start_is_reported_not_returned(rr, small_bench):
     assert np.all(np.isfinite(cal.model_.P))
     if not cal.report_.converged:
         assert cal.report_.message
+
+
+def test_an_earlier_direct_solve_stands_in_for_the_fallbacks_own(rr, small_bench):
+    """fit_momenta(direct=...) skips the direct solve it would repeat and returns what a full call returns."""
+    from diffeocal.core.fit import fit_momenta
+
+    x, y = jnp.asarray(small_bench.x_train), jnp.asarray(small_bench.y_train)
+    opts = dict(tol=1e-18, max_iter=2)  # unreachable: the direct solve "stalls", the continuation runs
+    full_P, full = fit_momenta(rr, _deform(), x, y, 1e-3, continuation=2, **opts)
+    first = fit_momenta(rr, _deform(), x, y, 1e-3, continuation=0, **opts)
+    P, rep = fit_momenta(rr, _deform(), x, y, 1e-3, continuation=2, direct=first, **opts)
+    assert not full.converged and "continuation" in full.message
+    np.testing.assert_array_equal(np.asarray(P), np.asarray(full_P))
+    assert rep.message == full.message and rep.iterations == full.iterations

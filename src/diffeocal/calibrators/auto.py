@@ -24,9 +24,11 @@ linearization's exact), where the two can differ: it is kept if its error is wit
 the linearization's, else the linearization is the model.
 
 Measured (benchmarks/rr_compare.py, N = 256, mean test error): noise-free 6.7e-11 m (parametric
-chosen), noise 1e-4 5.6e-5 (nominal), noise 1e-3 4.3e-4 (parametric), extrapolation 2.5e-4
+chosen), noise 1e-4 5.6e-5 (nominal), noise 1e-3 4.3e-4 (parametric), extrapolation 2.2e-4
 (nominal; GP 8.3e-3); the learning curve N = 16..256 chose the parametric stage throughout. Cost:
-two leave-one-out selections instead of one, plus ``folds`` closed-form solves per candidate.
+two leave-one-out selections instead of one, plus ``folds`` closed-form solves per candidate, plus the
+nonlinear model's leave-one-out check where it differs from its linearization (``N m`` JVPs: 15 s of the
+27.9 s noise-free fit above, at commit 62b48a7).
 """
 
 from __future__ import annotations

@@ -183,10 +183,10 @@ class DiffeoCalibrator(Calibrator):
         self.fitted_ = True
         return self
 
-    def _momenta(self, q, y, h: dict, weights, continuation: int = 8):
+    def _momenta(self, q, y, h: dict, weights, continuation: int = 8, direct=None):
         return fit_momenta(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), h["sigma"], tol=self.tol,
                            max_iter=self.max_iter, callback=self.callback, weights=weights,
-                           continuation=continuation)
+                           continuation=continuation, direct=direct)
 
     # Narrowed selections tried when the geodesic does not converge at leave-one-out's choice, and how much
     # higher their leave-one-out error may be. RR arm: 1.05x (4x errors, noise 1e-4) and 1.9x (noise-free)
@@ -217,8 +217,8 @@ class DiffeoCalibrator(Calibrator):
         def record(factor, s, **outcome):
             ladder.append({"factor": factor, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters, **outcome})
 
-        def attempt(factor, s, continuation=0):
-            P, rep = self._momenta(q, y, s.hyperparameters, weights, continuation)
+        def attempt(factor, s, continuation=0, direct=None):
+            P, rep = self._momenta(q, y, s.hyperparameters, weights, continuation, direct)
             record(factor, s, converged=bool(rep.converged), newton_steps=int(rep.iterations),
                    seconds=float(rep.seconds_total), message=rep.message)
             return P, rep
@@ -226,6 +226,7 @@ class DiffeoCalibrator(Calibrator):
         P, rep = attempt(1.0, sel)
         if rep.converged:
             return P, rep
+        first = (P, rep)  # the fallback's direct solve: the same one
         lim = limits
         for k in range(1, self.narrowing_rounds + 1):
             lim = narrowed_limits(lim, tuple(self.robot.revolute), 0.5)
@@ -241,7 +242,7 @@ class DiffeoCalibrator(Calibrator):
                 self.hyperparameters_, self.selection_, self.limits_ = s.hyperparameters, s, lim
                 self.noise_ = estimate_noise(s, 6 if self.task == "pose" else self.robot.dim)
                 return P_k, rep_k
-        P, rep = attempt(1.0, sel, continuation=8)
+        P, rep = attempt(1.0, sel, continuation=8, direct=first)
         self.narrowing_ = ladder
         return P, rep
 

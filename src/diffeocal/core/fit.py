@@ -142,11 +142,14 @@ def fit_momenta(
     continuation: int = 8,
     callback: Callable[[int, float, float], None] | None = None,
     weights: Array | None = None,
+    direct: tuple[Array, FitReport] | None = None,
 ) -> tuple[Array, FitReport]:
     """Momenta ``P: (N, m)`` with ``k1(x; P) + sigma^2 P = y``; ``tol`` on max |residual| (metres).
 
     If the direct solve stalls, it is redone by continuation over ``continuation`` stages of
     decreasing sigma (0 disables it); the better of the two is returned, with a message.
+    ``direct``: the result of an earlier call with the same arguments and ``continuation=0``, which
+    stands in for the direct solve (it is deterministic), so that only the continuation runs.
     ``weights: (N,)`` (a robust data term, :mod:`diffeocal.core.robust`) solve
     ``k1(x_i; P) + sigma^2 / w_i P_i = y_i`` instead, the stationarity of the weighted energy.
     """
@@ -171,7 +174,12 @@ def fit_momenta(
         return newton_krylov(_residual, _precondition, u0, (k0, deform, x, y, s2k, L),
                              tol=tol_k, max_iter=iters, callback=cb)
 
-    u, rep = solve(s2, None, tol, max_iter, callback)
+    if direct is not None:
+        if direct[1].converged or not continuation:
+            return direct
+        u, rep = None, direct[1]  # only its outcome is needed, unless it stays the better one
+    else:
+        u, rep = solve(s2, None, tol, max_iter, callback)
     if not rep.converged and continuation:
         # Continuation in sigma: a larger sigma makes the system better conditioned and closer to
         # linear; each stage starts from the previous solution, so Newton stays in its basin.
@@ -192,6 +200,8 @@ def fit_momenta(
         if rep_k.converged or _last_norm(rep_k) < _last_norm(rep):
             u, rep = u_k, rep_k
             rep.iterations, rep.residual_norms = steps, history
+        elif direct is not None:
+            return direct
     P = u.reshape(r0.shape)
     # The residual returned by the solver is k1 - y + sigma^2 P, so the data term costs nothing more;
     # H_V(0) + H_W(0) = 1/2 P^T G P and H_W(0) = 1/2 P^T K_W P need no shooting.
