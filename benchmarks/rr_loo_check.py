@@ -6,9 +6,11 @@ linearization's. This script measures, on RR arms with 1x, 2x and 4x the paper's
 noise 1e-4, on 8x8 and 16x16 grids, both ratios: leave-one-out (RMS over the training points) and held-out
 (mean over 1000 random test configurations), for the parametric stage followed by the linearized model with
 leave-one-out kernels and the nonlinear model at the same kernels. A row's verdict says whether
-``check_ratio`` picks the model with the lower held-out error (or one within 1.2x of it).
+``check_ratio`` picks the model with the lower held-out error (or one within 1.2x of it); rows where the
+nonlinear fit did not converge get none (``auto`` checks converged fits only).
 
     python benchmarks/rr_loo_check.py          # writes docs/results/rr_loo_check.{md,json}
+    python benchmarks/rr_loo_check.py --render docs/results/rr_loo_check.json   # the table again, no fitting
 """
 
 from __future__ import annotations
@@ -47,7 +49,14 @@ CASES = [(g, s, n, None) for g in (8, 16) for s in (1.0, 2.0, 4.0) for n in (0.0
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    ap.add_argument("--render", type=Path, help="rewrite the Markdown from this saved JSON (no fitting)")
     args = ap.parse_args(argv)
+    if args.render:
+        report = json.loads(args.render.read_text())
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "rr_loo_check.md").write_text(render(report))
+        print(render(report))
+        return 0
     robot = PlanarChain((1.0, 0.5))
     limit = AutoCalibrator.check_ratio
     rows, t_all = [], time.perf_counter()
@@ -62,35 +71,48 @@ def main(argv=None) -> int:
         nl = DiffeoCalibrator(par.robot_, **h, loss="squared").fit(b.x_train, b.y_train)
         test = lambda m: float(np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean())  # noqa: E731
         q, y = jnp.asarray(b.x_train), jnp.asarray(b.y_train)
-        e_nl = np.sum(nonlinear_loo_residuals(par.robot_, nl.deformation, q, y, nl.model_.P, h["sigma"]) ** 2, axis=1)
+        e_nl = nonlinear_loo_residuals(par.robot_, nl.deformation, q, y, nl.model_.P, h["sigma"])
         r = y - nominal(par.robot_, q)[0]
-        e_lin = np.sum(np.asarray(loo_residuals(induced_gram(par.robot_, nl.deformation, q), r, h["sigma"] ** 2)) ** 2,
-                       axis=1)
-        t_ratio = test(nl) / test(lin)
+        e_lin = np.asarray(loo_residuals(induced_gram(par.robot_, nl.deformation, q), r, h["sigma"] ** 2))
+        e_nl, e_lin = np.sum(e_nl**2, axis=1), np.sum(e_lin**2, axis=1)
+        t_lin, t_nl = test(lin), test(nl)
+        t_ratio = t_nl / t_lin
         l_ratio = float(np.sqrt(e_nl.mean() / e_lin.mean()))
         keep = l_ratio <= limit
         right = (t_ratio <= 1.2) if keep else (t_ratio >= 1 / 1.2)
         rows.append({"grid": grid, "scale": scale, "noise": noise, "change": change, "hyperparameters": h,
-                     "converged": bool(nl.report_.converged), "test_linear": test(lin), "test_nonlinear": test(nl),
+                     "converged": bool(nl.report_.converged), "test_linear": t_lin, "test_nonlinear": t_nl,
                      "test_ratio": t_ratio, "loo_ratio": l_ratio, "kept": keep, "right": bool(right)})
         print(rows[-1], flush=True)
     report = {"machine": machine(), "check_ratio": limit, "rows": rows, "total_seconds": time.perf_counter() - t_all}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "rr_loo_check.json").write_text(json.dumps(report, indent=1))
+    (args.out / "rr_loo_check.md").write_text(render(report))
+    print(render(report))
+    return 0
+
+
+def render(report: dict) -> str:
+    """The Markdown table of a run; verdicts for converged nonlinear fits only."""
+    rows, limit = report["rows"], report["check_ratio"]
+    judged = [r for r in rows if r["converged"]]
     md = [f"RR arms with `scale` times the paper's errors; parametric stage, leave-one-out kernels of the linearized "
           f"model, the nonlinear model at the same kernels; 1000 test configurations. `check_ratio` = {limit:g}: the "
           f"nonlinear model is kept where its leave-one-out ratio is at most that. Machine: "
-          f"{report['machine']['platform']}, {report['machine']['cpu_count']} CPUs; {report['total_seconds']:.0f} s.", "",
+          f"{report['machine']['platform']}, {report['machine']['cpu_count']} CPUs; "
+          f"{report['total_seconds']:.0f} s.", "",
           "| grid | scale | noise [m] | nonlinear converged | held-out linearized [m] | held-out nonlinear [m] | "
           "held-out ratio | leave-one-out ratio | kept | verdict |", "|" + "---|" * 10]
     for r in rows:
         g = f"{r['grid']}x{r['grid']}" + (" (joint 2 at b = 0.8)" if r["change"] else "")
+        kept = ("nonlinear" if r["kept"] else "linearization") if r["converged"] else "-"
+        verdict = ("right" if r["right"] else "**wrong**") if r["converged"] else "not converged: not checked"
         md.append(f"| {g} | {r['scale']:g} | {r['noise']:g} | {'yes' if r['converged'] else 'no'} | "
-                  f"{r['test_linear']:.3e} | {r['test_nonlinear']:.3e} | {r['test_ratio']:.2f} | {r['loo_ratio']:.2f} | "
-                  f"{'nonlinear' if r['kept'] else 'linearization'} | {'right' if r['right'] else '**wrong**'} |")
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "rr_loo_check.json").write_text(json.dumps(report, indent=1))
-    (args.out / "rr_loo_check.md").write_text("\n".join(md) + "\n")
-    print("\n".join(md))
-    return 0
+                  f"{r['test_linear']:.3e} | {r['test_nonlinear']:.3e} | {r['test_ratio']:.2f} | "
+                  f"{r['loo_ratio']:.2f} | "
+                  f"{kept} | {verdict} |")
+    md += ["", f"Right in {sum(r['right'] for r in judged)} of {len(judged)} converged cases."]
+    return "\n".join(md) + "\n"
 
 
 if __name__ == "__main__":

@@ -151,15 +151,28 @@ def test_blown_up_start_is_reported_not_returned(rr, small_bench):
         assert cal.report_.message
 
 
-def test_an_earlier_direct_solve_stands_in_for_the_fallbacks_own(rr, small_bench):
-    """fit_momenta(direct=...) skips the direct solve it would repeat and returns what a full call returns."""
-    from diffeocal.core.fit import fit_momenta
+def test_an_earlier_direct_solve_stands_in_for_the_fallbacks_own(rr, small_bench, monkeypatch):
+    """fit_momenta(direct=...) skips the direct solve it would repeat and returns what a full call returns;
+    where the earlier solve stays the better one, it is returned with this call's time added."""
+    from dataclasses import replace
+
+    import diffeocal.core.fit as fit_mod
 
     x, y = jnp.asarray(small_bench.x_train), jnp.asarray(small_bench.y_train)
     opts = dict(tol=1e-18, max_iter=2)  # unreachable: the direct solve "stalls", the continuation runs
-    full_P, full = fit_momenta(rr, _deform(), x, y, 1e-3, continuation=2, **opts)
-    first = fit_momenta(rr, _deform(), x, y, 1e-3, continuation=0, **opts)
-    P, rep = fit_momenta(rr, _deform(), x, y, 1e-3, continuation=2, direct=first, **opts)
+    real, calls = fit_mod.newton_krylov, []
+    monkeypatch.setattr(fit_mod, "newton_krylov", lambda *a, **k: calls.append(1) or real(*a, **k))
+    full_P, full = fit_mod.fit_momenta(rr, _deform(), x, y, 1e-3, continuation=2, **opts)
+    n_full = len(calls)
+    first = fit_mod.fit_momenta(rr, _deform(), x, y, 1e-3, continuation=0, **opts)
+    calls.clear()
+    P, rep = fit_mod.fit_momenta(rr, _deform(), x, y, 1e-3, continuation=2, direct=first, **opts)
+    assert len(calls) == n_full - 1  # one Newton-Krylov solve fewer: the direct one
     assert not full.converged and "continuation" in full.message
     np.testing.assert_array_equal(np.asarray(P), np.asarray(full_P))
     assert rep.message == full.message and rep.iterations == full.iterations
+    # An earlier solve that no continuation can beat (residual 0, yet "not converged") is the answer.
+    best = (first[0], replace(first[1], residual_norms=[0.0]))
+    P, rep = fit_mod.fit_momenta(rr, _deform(), x, y, 1e-3, continuation=2, direct=best, **opts)
+    np.testing.assert_array_equal(np.asarray(P), np.asarray(first[0]))
+    assert rep.residual_norms == [0.0] and rep.seconds_total > first[1].seconds_total

@@ -31,7 +31,7 @@ def test_first_order_leave_one_out_matches_refits(fitted):
     scale, robot, b, est, e = fitted
     n = b.x_train.shape[0]
     # The first-order error is quadratic in the departure from the linear model: smaller with smaller errors.
-    tol = 2e-2 if scale == 1.0 else 1e-3
+    tol = 1e-2 if scale == 1.0 else 1e-3
     for i in (0, 20):
         keep = np.arange(n) != i
         refit = DiffeoCalibrator(robot, **H).fit(b.x_train[keep], b.y_train[keep])

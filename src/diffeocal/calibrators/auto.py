@@ -25,7 +25,8 @@ the linearization's, else the linearization is the model.
 
 Measured (benchmarks/rr_compare.py, N = 256, mean test error): noise-free 6.7e-11 m (parametric
 chosen), noise 1e-4 5.6e-5 (nominal), noise 1e-3 4.3e-4 (parametric), extrapolation 2.2e-4
-(nominal; GP 8.3e-3); the learning curve N = 16..256 chose the parametric stage throughout. Cost:
+(nominal; GP 8.3e-3); the learning curve N = 16..256 chose the parametric stage throughout (at commit
+040cc79, before the nonlinear check). Cost:
 two leave-one-out selections instead of one, plus ``folds`` closed-form solves per candidate, plus the
 nonlinear model's leave-one-out check where it differs from its linearization (``N m`` JVPs: 15 s of the
 27.9 s noise-free fit above, at commit 62b48a7).
@@ -46,8 +47,8 @@ from diffeocal.calibrators.parametric import ParametricCalibrator, parameterizat
 from diffeocal.core.cbd import nominal_jit as _nominal
 from diffeocal.core.fit import nonlinear_loo_residuals
 from diffeocal.core.hyper import loo_residuals
-from diffeocal.core.linear import induced_gram_jit
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
+from diffeocal.core.linear import induced_gram_jit
 
 
 def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
@@ -93,14 +94,14 @@ def spatial_folds(z: np.ndarray, k: int, seed: int = 0, max_iter: int = 100) -> 
 
 
 def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels: np.ndarray,
-                      first_stage=None, weights: np.ndarray | None = None) -> np.ndarray:
+              first_stage=None, weights: np.ndarray | None = None) -> np.ndarray:
     """Held-out errors ``|k1(q_i) - z_i|`` ``(N,)`` of the linearized model, each fold (``labels``, blocked
     or random) predicted from the others: ``k1 = k0 + G(., x_tr) (G(x_tr, x_tr) + sigma^2 W^-1)^-1 (z_tr - k0(x_tr))``.
 
     ``z``: the task space's points (positions; for poses, the tangent residuals and retraction of
     ``deform.task`` are used). ``first_stage(train) -> k0`` re-identifies the nominal model on the
-    training folds, ``train: (N,)`` a boolean mask (the parametric stage); ``None`` keeps ``robot``. The kernels ``deform`` stay
-    fixed. ``weights`` (a robust data term) make ``sigma_i^2 = sigma^2 / w_i``."""
+    training folds, ``train: (N,)`` a boolean mask (the parametric stage); ``None`` keeps ``robot``. The
+    kernels ``deform`` stay fixed. ``weights`` (a robust data term) make ``sigma_i^2 = sigma^2 / w_i``."""
     q, z = np.asarray(q, dtype=np.float64), np.asarray(z, dtype=np.float64)
     task = deform.task
     s2 = float(sigma) ** 2 * (np.ones(q.shape[0]) if weights is None else 1.0 / np.asarray(weights, dtype=float))
@@ -128,7 +129,8 @@ def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels:
 class AutoCalibrator(Calibrator):
     """``auto``: ``diffeo`` or ``parametric+diffeo``, whichever blocked cross-validation of the
     linearized model prefers (module docstring); falls back to the linearized model of the chosen
-    pipeline when the nonlinear fit does not converge.
+    pipeline when the nonlinear fit does not converge, or when its leave-one-out error is more than
+    ``check_ratio`` times its linearization's (``_check_nonlinear``).
 
     Parameters
     ----------
@@ -152,12 +154,14 @@ class AutoCalibrator(Calibrator):
     # linearization's (``_check_nonlinear``; inf: always kept); the check runs where the two models differ by
     # more than check_departure times that error. Leave-one-out is biased against the geodesic model on
     # grids: a removed node leaves a hole twice the spacing, which it bridges worse than it interpolates
-    # between nodes. benchmarks/rr_loo_check.py (RR arms, 12 cases): leave-one-out ratios up to 2.7 where the
-    # held-out ratio was at most 1.05 (0.63 at a ratio of 2.1), and 4.4 and 14 in the two cases where the
-    # nonlinear model was worse (held-out 1.36 and 2.53). Only a clear gap overrules the method's own model.
+    # between nodes. benchmarks/rr_loo_check.py (RR arms, 11 converged cases): leave-one-out ratios up to
+    # 2.7 where the held-out ratio was at most 1.05 (0.63 at a ratio of 2.1), and 4.4 and 14 in the two
+    # cases where the nonlinear model was worse (held-out 1.36 and 2.53). Only a clear gap overrules the
+    # method's own model.
     check_ratio: float = 3.0
     check_departure: float = 0.1
     check_points: int = 500
+    check_max_unknowns: int = 1200
 
     def __init__(self, robot, params: Sequence[str] | None = None, *, parametric: dict | None = None,
                  folds: int = 4, nonlinear: bool = True, **options):
@@ -232,15 +236,16 @@ class AutoCalibrator(Calibrator):
                 # Where the geodesic does not converge at this choice, the fit narrows it (DiffeoCalibrator).
                 nl._narrow_from = (lin.selection_, lin.limits_)
             nl.fit(q, y)
+            # Converged on narrowed kernels, whose selection fit() adopted (not the fallback at the selection).
+            narrowed = bool(nl.report_.converged and nl.narrowing_ and nl.narrowing_[-1]["factor"] < 1)
             if self.options.get("auto"):  # the model was fitted with the selection of its linearization
                 nl.auto = True
-                if nl.narrowing_ is None or not nl.report_.converged:  # else fit() adopted a narrowed one
+                if not narrowed:
                     nl.hyperparameters_, nl.selection_, nl.noise_ = dict(h), lin.selection_, lin.noise_
             rep = nl.report_
             choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message}
             if nl.narrowing_ is not None:
                 choice["nonlinear"]["narrowing"] = nl.narrowing_
-            narrowed = rep.converged and nl.narrowing_ is not None
             if rep.converged:
                 check = self._check_nonlinear(q, y, lin, nl)
                 keep = "ratio" not in check or check["ratio"] <= self.check_ratio
@@ -266,42 +271,52 @@ class AutoCalibrator(Calibrator):
         return self
 
     def _check_nonlinear(self, q, y, lin, nl) -> dict:
-        """The converged nonlinear model against its linearization by leave-one-out: ``{"loo_nonlinear",
-        "loo_linear", "ratio", ...}`` (weighted RMS of ``|e_i|``, metres), or ``{"skipped": why}``.
+        """The converged nonlinear model against its linearization by leave-one-out: ``{"departure",
+        "loo_linear", "loo_nonlinear", "ratio", "seconds"}``, or ``"skipped": why`` in place of the last
+        three. Errors are weighted RMS of ``|e_i|`` in the task space's tangent coordinates (metres for
+        positions; for poses, metres and ``orientation_scale`` times radians), weighted by the
+        linearization's robust weights (the nonlinear fit's own enter its residual).
 
         Leave-one-out chose the kernels for the linearization; the geodesic model interpolates differently
-        wherever it departs from it (4x-error RR arm, noise-free: 2x to 4.7x worse at the same kernels,
-        benchmarks/rr_large_errors_sweep.py). Its own leave-one-out, to first order about its solution
-        (``core.fit.nonlinear_loo_residuals``, exact for the linear model), is set against the
+        wherever it departs from it (4x-error RR arm, noise-free: 1.7x to 4.7x worse at the same kernels
+        where gamma >= 8, benchmarks/rr_large_errors_sweep.py). Its own leave-one-out, to first order about
+        its solution (``core.fit.nonlinear_loo_residuals``, exact for the linear model), is set against the
         linearization's exact one. That costs ``N m`` JVPs through the integrator, so it runs only where the
         two fitted models differ, away from the data, by more than ``check_departure`` times the
         linearization's leave-one-out error (RMS over ``check_points`` configurations drawn uniformly in the
-        box of the measured ones); elsewhere either is as good as the other.
+        box of the measured ones); elsewhere either is as good as the other. Beyond ``check_max_unknowns``
+        (``N m``) the JVPs would cost minutes (RR arm: 15 s for 512), and the check is skipped, saying so.
         """
+        if self.check_ratio == float("inf"):
+            return {"skipped": "check_ratio is inf"}
         z = jnp.asarray(lin._to_points(y))
         qj = jnp.asarray(q)
         hl, hn = lin.hyperparameters, nl.hyperparameters
         w = np.ones(q.shape[0]) if lin.loss == "squared" else np.asarray(lin.weights_, dtype=float)
         # The linearization's exact leave-one-out on all the data (the selection may have used a subset).
-        k0 = lin.robot
+        k0, space = lin.robot, lin.deformation.task
         G = induced_gram_jit(k0, lin.deformation, qj)
-        r = lin.deformation.task.minus(z, _nominal(k0, qj, lin.deformation.task)[0])
+        r = space.minus(z, _nominal(k0, qj, space)[0])
         s2 = np.repeat(float(hl["sigma"]) ** 2 / w, r.shape[1])
         rms = lambda e: float(np.sqrt(np.sum(w * np.sum(np.asarray(e) ** 2, axis=1)) / np.sum(w)))  # noqa: E731
         loo_lin = rms(loo_residuals(G, r, jnp.asarray(s2)))
         box = np.random.default_rng(0).uniform(q.min(axis=0), q.max(axis=0), size=(self.check_points, q.shape[1]))
-        space = lin.deformation.task
         gap = space.minus(jnp.asarray(nl._to_points(nl.predict(box))), jnp.asarray(lin._to_points(lin.predict(box))))
         departure = float(np.sqrt(np.mean(np.sum(np.asarray(gap) ** 2, axis=1))))
         info = {"departure": departure, "loo_linear": loo_lin}
-        if self.check_ratio == float("inf"):
-            return {**info, "skipped": "check_ratio is inf"}
         if departure <= self.check_departure * loo_lin:
-            return {**info, "skipped": (f"the two models differ by {departure:.1e} m (RMS away from the data), "
-                                        f"within {self.check_departure:g}x the leave-one-out error {loo_lin:.1e} m")}
+            return {**info, "skipped": (f"the two models differ by {departure:.1e} (RMS away from the data), "
+                                        f"within {self.check_departure:g}x the leave-one-out error {loo_lin:.1e}")}
+        if r.size > self.check_max_unknowns:
+            return {**info, "skipped": (f"{r.size} unknowns: the Jacobian for the leave-one-out check would take "
+                                        f"{r.size} JVPs (at most {self.check_max_unknowns})")}
         t0 = time.perf_counter()
         wn = None if nl.loss == "squared" else nl.weights_
-        e = nonlinear_loo_residuals(nl.robot, nl.deformation, nl.model_.x, z, nl.model_.P, hn["sigma"], weights=wn)
+        try:
+            e = nonlinear_loo_residuals(nl.robot, nl.deformation, nl.model_.x, z, nl.model_.P, hn["sigma"],
+                                        weights=wn)
+        except (np.linalg.LinAlgError, FloatingPointError) as exc:  # a singular Jacobian: no verdict
+            return {**info, "skipped": f"leave-one-out of the nonlinear model failed ({exc})"}
         loo_nl = rms(e)
         return {**info, "loo_nonlinear": loo_nl, "ratio": loo_nl / max(loo_lin, 1e-300),
                 "seconds": time.perf_counter() - t0}

@@ -9,7 +9,7 @@ model ``k1 = k0 + G P`` this system is exactly the stationarity of the energy (1
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Callable
 
 import jax
@@ -112,7 +112,7 @@ def nonlinear_loo_residuals(k0: Robot, deform: Deformation, x: Array, y: Array, 
 
         ``e_i = -B_i^-1 P_i``.
 
-    For the linearized model ``DF = G + sigma^2 I`` and this is its exact leave-one-out
+    For the linearized model ``DF = G + sigma^2 W^-1`` and this is its exact leave-one-out
     (:func:`diffeocal.core.hyper.loo_residuals`), so the two models are scored alike. ``DF`` comes from
     ``N m`` JVPs through the integrator, ``chunk`` at a time.
     """
@@ -200,8 +200,8 @@ def fit_momenta(
         if rep_k.converged or _last_norm(rep_k) < _last_norm(rep):
             u, rep = u_k, rep_k
             rep.iterations, rep.residual_norms = steps, history
-        elif direct is not None:
-            return direct
+        elif direct is not None:  # the earlier solve stays the answer; its report counts this call's time too
+            return direct[0], replace(direct[1], seconds_total=direct[1].seconds_total + time.perf_counter() - t0)
     P = u.reshape(r0.shape)
     # The residual returned by the solver is k1 - y + sigma^2 P, so the data term costs nothing more;
     # H_V(0) + H_W(0) = 1/2 P^T G P and H_W(0) = 1/2 P^T K_W P need no shooting.
@@ -216,7 +216,8 @@ def fit_momenta(
         residual_norms=rep.residual_norms, backtracks=rep.backtracks, blowups=rep.blowups,
         energy_joint=h_v, energy_task=h_w, data_term=data_term,
         train_rms=float(np.sqrt(np.mean(err**2))), train_max=float(err.max()),
-        max_momentum=float(jnp.max(jnp.abs(P))), seconds_total=time.perf_counter() - t0,
+        max_momentum=float(jnp.max(jnp.abs(P))),
+        seconds_total=time.perf_counter() - t0 + (0.0 if direct is None else direct[1].seconds_total),
         seconds_newton=rep.seconds)
     return P, report
 
