@@ -39,6 +39,15 @@ from diffeocal.compare import (ALL_METHODS, compare_methods, format_markdown, fo
 from diffeocal.datasets import rr_paper
 
 
+def rerender(saved: Path, out: Path, render) -> int:
+    """``--render``: rewrite ``out`` from a saved JSON report with ``render(report) -> str`` (no fitting)."""
+    text = render(json.loads(Path(saved).read_text()))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    print(text)
+    return 0
+
+
 def machine() -> dict:
     import jax
     import scipy

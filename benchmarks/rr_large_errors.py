@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rr_compare import machine  # noqa: E402
+from rr_compare import machine, rerender  # noqa: E402
 
 from diffeocal import PlanarChain  # noqa: E402
 from diffeocal.compare import ALL_METHODS, compare_methods, format_table  # noqa: E402
@@ -82,11 +82,7 @@ def main(argv=None) -> int:
     ap.add_argument("--render", type=Path, help="rewrite the Markdown from this saved JSON (no fitting)")
     args = ap.parse_args(argv)
     if args.render:
-        report = json.loads(args.render.read_text())
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "rr_large_errors.md").write_text(render(report))
-        print(render(report))
-        return 0
+        return rerender(args.render, args.out / "rr_large_errors.md", render)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     args.out.mkdir(parents=True, exist_ok=True)
 

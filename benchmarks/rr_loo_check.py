@@ -28,7 +28,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rr_compare import machine  # noqa: E402
+from rr_compare import machine, rerender  # noqa: E402
 
 from diffeocal import PlanarChain  # noqa: E402
 from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator  # noqa: E402
@@ -52,11 +52,7 @@ def main(argv=None) -> int:
     ap.add_argument("--render", type=Path, help="rewrite the Markdown from this saved JSON (no fitting)")
     args = ap.parse_args(argv)
     if args.render:
-        report = json.loads(args.render.read_text())
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "rr_loo_check.md").write_text(render(report))
-        print(render(report))
-        return 0
+        return rerender(args.render, args.out / "rr_loo_check.md", render)
     robot = PlanarChain((1.0, 0.5))
     limit = AutoCalibrator.check_ratio
     rows, t_all = [], time.perf_counter()
