@@ -50,3 +50,26 @@ def test_small_errors_give_the_linearization_leave_one_out(fitted):
         assert rel > 1e-2  # the paper's errors: the two models differ
     else:
         assert rel < 1e-2
+
+
+def test_first_order_leave_one_out_on_poses():
+    """Full poses (SE(3) task space): the held-out residual in tangent coordinates matches a refit."""
+    from diffeocal.robots.catalog import ur5e
+    from diffeocal.robots.se3 import np_transform_to_pose
+    from diffeocal.robots.simulated import ElastoGeometricArm
+
+    real = ElastoGeometricArm(seed=0)
+    q = np.random.default_rng(5).uniform(real.lower, real.upper, size=(16, 6))
+    y = np_transform_to_pose(real(q, poses=True))
+    h = dict(joint_width=1.0, task_width=0.5, gamma=1.0, sigma=1e-4)
+    est = DiffeoCalibrator(ur5e(), task="pose", **h).fit(q, y)
+    assert est.report_.converged
+    z = jnp.asarray(est._to_points(y))
+    e = nonlinear_loo_residuals(est.robot, est.deformation, est.model_.x, z, est.model_.P, h["sigma"])
+    assert e.shape == (16, 6)
+    i = 3
+    keep = np.arange(16) != i
+    refit = DiffeoCalibrator(ur5e(), task="pose", **h).fit(q[keep], y[keep])
+    space = est.task_space
+    held_out = np.asarray(space.minus(jnp.asarray(refit._to_points(refit.predict(q[i:i + 1]))), z[i:i + 1]))[0]
+    assert np.linalg.norm(e[i] - held_out) <= 1e-2 * np.linalg.norm(held_out)
