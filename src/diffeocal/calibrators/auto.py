@@ -346,8 +346,8 @@ class AutoCalibrator(Calibrator):
                                                           init=par.delta_).robot_)
             w = None if getattr(lin, "loss", "squared") == "squared" else lin.weights_
             try:
-                e = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q,
-                                      lin._to_points(y), labels, stage, weights=w)
+                e = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q, lin._to_points(y),
+                              labels, stage, weights=w)
                 scores[base] = float(np.mean(e))
             except (ValueError, np.linalg.LinAlgError) as exc:
                 scores[base] = float("inf")

@@ -238,9 +238,8 @@ class DiffeoCalibrator(Calibrator):
                 break
             P_k, rep_k = attempt(0.5**k, s)
             if rep_k.converged:
-                self.narrowing_ = ladder
-                self.hyperparameters_, self.selection_, self.limits_ = s.hyperparameters, s, lim
-                self.noise_ = estimate_noise(s, 6 if self.task == "pose" else self.robot.dim)
+                self.narrowing_, self.limits_ = ladder, lim
+                self._adopt(s)
                 return P_k, rep_k
         P, rep = attempt(1.0, sel, continuation=8, direct=first)
         self.narrowing_ = ladder
@@ -283,8 +282,11 @@ class DiffeoCalibrator(Calibrator):
                     if np.isfinite(defect) and defect <= self.max_defect:  # non-finite: the geodesic blew up
                         sel, limits, self.width_floor_ = wide, wide_limits, "relaxed"
             self.limits_ = limits
-        self.hyperparameters_ = sel.hyperparameters
-        self.selection_ = sel
+        self._adopt(sel)
+
+    def _adopt(self, sel) -> None:
+        """Make the leave-one-out choice ``sel`` the model's: its hyperparameters and noise estimate."""
+        self.hyperparameters_, self.selection_ = sel.hyperparameters, sel
         self.noise_ = estimate_noise(sel, 6 if self.task == "pose" else self.robot.dim)
 
     def _defect(self, q, y, h: dict) -> float:
