@@ -105,13 +105,20 @@ def test_robust_loss_ignores_planted_outliers(rr, planted, clean):
     assert abs(robust.noise_ / NOISE - 1) < 0.3  # the robust scale: outliers do not inflate it
 
 
-def test_nonlinear_fit_with_robust_weights(rr, planted, clean, tmp_path):
+@pytest.fixture(scope="module")
+def robust_nl(rr, planted, clean):
+    """The geodesic fit with the Cauchy loss on the planted data, at the outlier-free fit's hyperparameters."""
+    bench, y, _ = planted
+    return DiffeoCalibrator(rr, **clean.hyperparameters, loss="cauchy").fit(bench.x_train, y)
+
+
+def test_nonlinear_fit_with_robust_weights(rr, planted, clean, robust_nl, tmp_path):
     """The geodesic fit with per-point sigma_i^2 = sigma^2 / w_i, at the outlier-free fit's hyperparameters."""
     bench, y, idx = planted
     h = clean.hyperparameters
     e_clean = _err(clean, bench)
     e_sq = _err(DiffeoLinearCalibrator(rr, **h).fit(bench.x_train, y), bench)
-    est = DiffeoCalibrator(rr, **h, loss="cauchy").fit(bench.x_train, y)
+    est = robust_nl
     assert est.report_.converged, est.report_.message
     assert est.outliers_ == idx
     e_rob = _err(est, bench)
@@ -124,6 +131,30 @@ def test_nonlinear_fit_with_robust_weights(rr, planted, clean, tmp_path):
     back = diffeocal.load_model(tmp_path / "r.dcal")
     assert back.loss == "cauchy" and back.saved_report_["robust"]["outliers"] == idx
     np.testing.assert_array_equal(back.predict(bench.x_test[:5]), est.predict(bench.x_test[:5]))
+
+
+def test_the_nonlinear_check_weighs_out_outliers(rr, planted, clean, robust_nl):
+    """auto's check of the nonlinear model against its linearization (``_check_nonlinear``) with a robust
+    loss: both leave-one-out errors are weighted by the robust weights, so the planted outliers (whose own
+    held-out residuals alone would put an unweighted RMS 10x above the clean one) leave them within 15% of
+    the outlier-free models' errors, and the ratio close to its clean value."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+
+    bench, y, idx = planted
+    h = clean.hyperparameters
+    auto = AutoCalibrator(rr)
+    auto.check_departure = 0.0  # the paper's arm: both models agree; run the check anyway
+    lin = DiffeoLinearCalibrator(rr, **h, loss="cauchy").fit(bench.x_train, y)
+    assert lin.outliers_ == idx and robust_nl.outliers_ == idx
+    dirty = auto._check_nonlinear(bench.x_train, y, lin, robust_nl)
+    nl_clean = DiffeoCalibrator(rr, **h).fit(bench.x_train, bench.y_train)
+    ref = auto._check_nonlinear(bench.x_train, bench.y_train, clean, nl_clean)
+    assert "ratio" in dirty and "ratio" in ref, (dirty, ref)
+    n = bench.x_train.shape[0]
+    assert 100 * NOISE * np.sqrt(len(idx) / n) > 10 * ref["loo_linear"]
+    for key in ("loo_linear", "loo_nonlinear"):
+        assert dirty[key] == pytest.approx(ref[key], rel=0.15), (key, dirty, ref)
+    assert dirty["ratio"] == pytest.approx(ref["ratio"], rel=0.02)
 
 
 def test_known_noise_sets_the_scale(rr, planted, clean):
