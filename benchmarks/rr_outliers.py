@@ -9,6 +9,7 @@ flagged as outliers (planted ones found, others), and the fit time.
 
     python benchmarks/rr_outliers.py                       # writes docs/results/rr_outliers.{md,json}
     python benchmarks/rr_outliers.py --quick --out /tmp/o   # 10x10 grid, 500 test points
+    python benchmarks/rr_outliers.py --scale 4 --grid 8     # another arm and density: rr_outliers_s4_g8.{md,json}
 """
 
 from __future__ import annotations
@@ -76,10 +77,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results")
     ap.add_argument("--quick", action="store_true", help="10x10 grid, 500 test points")
+    ap.add_argument("--scale", type=float, default=1.0, help="error scale of the real arm (4: rr_large_errors.py's)")
+    ap.add_argument("--grid", type=int, help="training grid per joint (default 16; 10 with --quick)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     robot = PlanarChain((1.0, 0.5))
-    bench = rr_paper(n_grid=10 if args.quick else 16, n_test=500 if args.quick else 3000, noise=NOISE)
+    grid = args.grid or (10 if args.quick else 16)
+    bench = rr_paper(n_grid=grid, n_test=500 if args.quick else 3000, noise=NOISE, scale=args.scale)
     y_out, planted = plant(bench.y_train)
     info = machine()
     print(f"machine: {info['platform']}, {info['cpu_count']} CPUs, load {info['load_average']}", flush=True)
@@ -110,7 +114,8 @@ def main(argv=None) -> int:
     md = [f"Measured on {info['platform']} ({info['cpu_count']} CPUs), jax {info['jax']}, float64; load average at "
           f"start {info['load_average']}; total {total:.0f} s.",
           "",
-          f"RR paper benchmark, {bench.x_train.shape[0]}-point grid, noise {NOISE:g} m; outliers: {len(planted)} "
+          f"RR {'paper benchmark' if args.scale == 1 else f'arm with {args.scale:g}x the paper errors'}, "
+          f"{bench.x_train.shape[0]}-point grid, noise {NOISE:g} m; outliers: {len(planted)} "
           f"measurements ({FRACTION:.0%}) moved by {FACTOR:g}x the noise. Mean held-out error (m) on "
           f"{bench.x_test.shape[0]} random configurations; every diffeo variant with `auto=True`. "
           "Flags: measurements flagged as outliers (clean: all of them are false alarms; outliers: planted ones "
@@ -129,9 +134,10 @@ def main(argv=None) -> int:
                   f"{c.get('fit_seconds', float('nan')):.1f} | {o.get('fit_seconds', float('nan')):.1f} |")
     table = "\n".join(md)
     print(table)
-    tag = "_quick" if args.quick else ""
+    tag = ("_quick" if args.quick else "") + (f"_s{args.scale:g}" if args.scale != 1 else "") + (
+        f"_g{grid}" if args.grid else "")
     (args.out / f"rr_outliers{tag}.md").write_text(table + "\n")
-    report = {"machine": info, "quick": args.quick, "noise": NOISE, "fraction": FRACTION, "factor": FACTOR,
+    report = {"machine": info, "quick": args.quick, "scale": args.scale, "grid": grid, "noise": NOISE, "fraction": FRACTION, "factor": FACTOR,
               "planted": planted, "n_train": int(bench.x_train.shape[0]), "n_test": int(bench.x_test.shape[0]),
               "total_seconds": total, "rows": rows}
     (args.out / f"rr_outliers{tag}.json").write_text(json.dumps(report, indent=1, default=float) + "\n")

@@ -129,6 +129,39 @@ def test_pure_base_frame_error_is_recovered_exactly():
     np.testing.assert_allclose(cal.sensor_from_base_, E, atol=1e-12)
 
 
+@pytest.mark.parametrize("kind", ["dh", "urdf"])
+def test_tool_orientation_is_identified_from_poses(kind, tmp_path):
+    """A marker frame turned 70 degrees on the flange, a sensor frame and a tool point, noise-free poses: the
+    rigid and the parametric pose fits recover the turn (DH ``tool_rpy``, URDF ``tip_rpy``) from their
+    closed-form start; positions alone leave it out of the default selection, and it survives a model file."""
+    import dataclasses
+
+    from diffeocal.calibrators.parametric import small_motion
+    from diffeocal.calibrators.rigid import RigidFrames
+    from diffeocal.robots.urdf import URDFChain, write_urdf
+
+    dh = ur5e(tool=(0.01, -0.02, 0.05))
+    robot = dh if kind == "dh" else URDFChain.from_urdf(write_urdf(dh, tmp_path / "arm.urdf"))
+    field, labels = ("tool_rpy", ("tool.roll", "tool.pitch", "tool.yaw")) if kind == "dh" else (
+        "tip_rpy", ("tip.roll", "tip.pitch", "tip.yaw"))
+    turn = np.asarray(getattr(robot, field)) + np.array([0.3, -0.2, 1.2])
+    real = dataclasses.replace(robot, **{field: jnp.asarray(turn)},
+                               base=small_motion(jnp.array([0.5, -0.2, 0.1, 0.2, -0.1, 2.0])) @ robot.base)
+    q = np.random.default_rng(0).uniform(-np.pi, np.pi, size=(30, 6))
+    y = np_transform_to_pose(np.asarray(jax.vmap(real.transform)(jnp.asarray(q))))
+    for est in (RigidFrames(robot, task="pose"), ParametricCalibrator(robot, task="pose")):
+        est.fit(q, y)
+        assert set(labels) <= set(est.selected)
+        np.testing.assert_allclose([est.params_[lab] for lab in labels], turn, atol=1e-9)
+        dp, dr = np_pose_errors(est.predict(q), y)
+        assert dp.max() < 1e-10 and dr.max() < 1e-10
+    est.save(tmp_path / "p.dcal")
+    back = load_model(tmp_path / "p.dcal")
+    np.testing.assert_allclose(np.asarray(getattr(back.robot_, field)), turn, atol=1e-9)
+    pos = ParametricCalibrator(robot).fit(q, y[:, :3])
+    assert not set(labels) & set(pos.selected)
+
+
 def test_pose_fit_reduces_position_and_orientation_errors(arm_data, tmp_path):
     real, q, y, qt, yt = arm_data
     robot = ur5e()

@@ -102,7 +102,7 @@ def random_modified_chain(rng):
                    base=base, tool=(0.01, 0.02, 0.08))
 
 
-@pytest.mark.parametrize("which", ["ur5e", "ur5e-tool", "puma560", "modified-prismatic"])
+@pytest.mark.parametrize("which", ["ur5e", "ur5e-tool", "ur5e-tool-rpy", "puma560", "modified-prismatic"])
 def test_dh_poe_urdf_agree(which, tmp_path):
     rng = np.random.default_rng(7)
     if which == "modified-prismatic":
@@ -112,11 +112,13 @@ def test_dh_poe_urdf_agree(which, tmp_path):
         dh = load_robot("puma560")
         lower, upper = np.array(PUMA560_LOWER), np.array(PUMA560_UPPER)
     else:
-        dh = ur5e(tool=(0.02, -0.03, 0.05) if which == "ur5e-tool" else None)
+        dh = ur5e(tool=(0.02, -0.03, 0.05) if which.startswith("ur5e-tool") else None)
+        if which == "ur5e-tool-rpy":  # a turned measured frame: the same pose in every model and in yourdfpy
+            dh = dataclasses.replace(dh, tool_rpy=jnp.array([0.4, -1.1, 2.5]))
         lower, upper = np.array(UR5E_LOWER), np.array(UR5E_UPPER)
     path = write_urdf(dh, tmp_path / "arm.urdf", lower=lower, upper=upper)
     urdf = URDFChain.from_urdf(path)
-    assert urdf.tip_link == ("tool_point" if which in ("ur5e-tool", "modified-prismatic") else "flange")
+    assert urdf.tip_link == ("flange" if which in ("ur5e", "puma560") else "tool_point")
     q = sample_configurations(200, lower, upper, seed=8)
     T = batch_transform(dh, q)
     for model in (poe_from_dh(dh), urdf, poe_from_urdf(urdf)):
@@ -205,7 +207,9 @@ def test_spec_roundtrip_urdf(tiago):
 def test_spec_roundtrip_poe_dh_and_continuous(ur5e_urdf, tmp_path):
     q = sample_configurations(20, UR5E_LOWER, UR5E_UPPER, seed=11)
     dh = ur5e(tool=(0.0, 0.0, 0.1))
-    for model in (poe_from_dh(dh), dh, URDFChain.from_urdf(ur5e_urdf)):
+    turned = dataclasses.replace(dh, tool_rpy=jnp.array([0.1, 0.2, -0.3]))
+    assert "tool_rpy" not in dh.to_spec() and "tool_rpy" in turned.to_spec()  # old specs stay as they were
+    for model in (poe_from_dh(dh), dh, turned, URDFChain.from_urdf(ur5e_urdf)):
         back = roundtrip(model)
         assert type(back) is type(model)
         np.testing.assert_array_equal(batch_transform(back, q), batch_transform(model, q))
@@ -239,6 +243,13 @@ def test_load_robot_names_and_files(ur5e_urdf, tmp_path):
     dh_toml = _write(tmp_path / "arm.toml", 'convention = "standard"\n[[joints]]\na = 0.3\nalpha = 0.0\n'
                                             'd = 0.1\ntheta = 0.0\ntype = "revolute"\n')
     assert isinstance(load_robot(str(dh_toml)), DHChain)
+    # A turned measured frame, in the file's angle unit; a bad one names the file.
+    turned = _write(tmp_path / "turned.toml", 'angle_unit = "deg"\ntool_rpy = [0.0, 0.0, 90.0]\n[[joints]]\na = 0.3\n'
+                                              'alpha = 0.0\nd = 0.1\ntheta = 0.0\n')
+    np.testing.assert_allclose(np.asarray(load_robot(str(turned)).tool_rpy), [0.0, 0.0, np.pi / 2], atol=1e-15)
+    bad = _write(tmp_path / "bad.toml", turned.read_text().replace("[0.0, 0.0, 90.0]", "[0.0, 90.0]"))
+    with pytest.raises(RobotSpecError, match="bad.toml: tool_rpy"):
+        load_robot(str(bad))
     with pytest.raises(RobotSpecError, match="ur5e"):
         load_robot("no-such-robot")
     with pytest.raises(RobotSpecError, match="nolink"):

@@ -353,6 +353,10 @@ def _report_frames(cal):
         tip = getattr(cal.robot, "tip_link", None) or "the last link"
         tool = ", ".join(f"{v:.5f}" for v in np.asarray(stage.robot_.tool, dtype=float))
         console.print(f"  measured point (marker) in {tip}: ({tool}) m", highlight=False)
+    field = next((f for f, lab in (("tool_rpy", "tool.roll"), ("tip_rpy", "tip.roll")) if lab in stage.selected), None)
+    if field:
+        rpy = ", ".join(f"{np.degrees(v):.4f}" for v in np.asarray(getattr(stage.robot_, field), dtype=float))
+        console.print(f"  measured frame on the last link ({field}): roll, pitch, yaw ({rpy}) deg", highlight=False)
 
 
 def _report_parameters(cal, limit: int = 12):

@@ -26,6 +26,10 @@ from scipy.spatial.transform import Rotation
 FRAME_PARAMS = ("base", "tool")
 BASE_LABELS = ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")
 TOOL_LABELS = ("tool.x", "tool.y", "tool.z")
+# The measured frame's orientation on the last link (full poses only): a DH chain's ``tool_rpy``, a URDF
+# chain's ``tip_rpy`` (which turns the tool point with it).
+TOOL_RPY_LABELS = ("tool.roll", "tool.pitch", "tool.yaw")
+TIP_RPY_LABELS = ("tip.roll", "tip.pitch", "tip.yaw")
 
 _poses = jax.jit(lambda robot, q: jax.vmap(robot.transform)(q))
 
@@ -46,6 +50,8 @@ def link_poses(robot, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     T = np.asarray(_poses(robot, jnp.asarray(q, dtype=jnp.float64)))
     t0 = np.asarray(robot.tool, dtype=float)
     R = T[:, :3, :3]
+    if hasattr(robot, "tool_rpy"):  # a DH chain turns the measured frame after the tool point: undo the turn
+        R = R @ Rotation.from_euler("xyz", np.asarray(robot.tool_rpy, dtype=float)).as_matrix().T
     return R, T[:, :3, 3] - R @ t0, t0
 
 
@@ -91,21 +97,49 @@ def align_frames(robot, q, y, *, fit_base: bool = True, fit_tool: bool = True, m
     return S, t, float(np.sqrt(ssr / w.sum()))
 
 
-def frame_initial_guess(robot, labels: Sequence[str], nominal: np.ndarray, q, y, weights=None) -> np.ndarray:
+def frame_rotation(robot, q, orientations, S: np.ndarray, weights=None) -> np.ndarray:
+    """``D: (3, 3)`` minimizing ``sum_i w_i |R_S R_i D - Q_i|_F^2`` over rotations: the turn of the measured
+    frame on the last link, from measured orientations ``Q_i: (N, 3, 3)``, the nominal ones ``R_i`` and the
+    sensor frame ``S`` (the polar factor of ``sum_i w_i (R_S R_i)^T Q_i``)."""
+    T = np.asarray(_poses(robot, jnp.asarray(q, dtype=jnp.float64)))
+    w = np.ones(T.shape[0]) if weights is None else np.asarray(weights, dtype=float)
+    A = np.einsum("i,ikj,ikl->jl", w, S[:3, :3] @ T[:, :3, :3], np.asarray(orientations, dtype=float))
+    U, _, Vt = np.linalg.svd(A)
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+
+
+def frame_initial_guess(robot, labels: Sequence[str], nominal: np.ndarray, q, y, weights=None,
+                        orientations=None) -> np.ndarray:
     """Starting corrections ``dp`` (one per label) for a parametric fit whose labels hold the base
-    motion ``base.tx..rz`` (composed on the left of the nominal base) and/or the tool point ``tool.x..z``:
-    :func:`align_frames` values there (with ``weights``), zeros elsewhere. Robots without rigid frames get zeros."""
+    motion ``base.tx..rz`` (composed on the left of the nominal base), the tool point ``tool.x..z`` and, with
+    measured ``orientations: (N, 3, 3)``, the measured frame's roll-pitch-yaw (``tool.roll..yaw`` of a DH
+    chain, ``tip.roll..yaw`` of a URDF chain; :func:`frame_rotation`): :func:`align_frames` values there
+    (with ``weights``), zeros elsewhere. Robots without rigid frames get zeros."""
     labels = list(labels)
     dp = np.zeros(len(labels))
     fit_base = all(lab in labels for lab in BASE_LABELS)
     fit_tool = all(lab in labels for lab in TOOL_LABELS)
-    if not (fit_base or fit_tool) or getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform"):
+    rpy_labels = next((g for g in (TOOL_RPY_LABELS, TIP_RPY_LABELS) if all(lab in labels for lab in g)), None)
+    fit_rpy = orientations is not None and rpy_labels is not None
+    if not (fit_base or fit_tool or fit_rpy) or getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform"):
         return dp
-    S, t, _ = align_frames(robot, q, y, fit_base=fit_base, fit_tool=fit_tool, weights=weights)
+    S, t, _ = (align_frames(robot, q, y, fit_base=fit_base, fit_tool=fit_tool, weights=weights)
+               if fit_base or fit_tool else (np.eye(4), np.asarray(robot.tool, dtype=float), 0.0))
     if fit_base:
         v = np.concatenate([S[:3, 3], Rotation.from_matrix(S[:3, :3]).as_rotvec()])
         for lab, val in zip(BASE_LABELS, v):
             dp[labels.index(lab)] = val
+    if fit_rpy:
+        D = frame_rotation(robot, q, orientations, S, weights)
+        field = "tool_rpy" if rpy_labels == TOOL_RPY_LABELS else "tip_rpy"
+        rpy0 = np.asarray(getattr(robot, field), dtype=float)
+        # URDF's measured frame turns rpy about the tip, then Trans(tool) in the turned frame: the same point
+        # in the new frame is D^T t.
+        if field == "tip_rpy":
+            t = D.T @ t
+        rpy = Rotation.from_matrix(Rotation.from_euler("xyz", rpy0).as_matrix() @ D).as_euler("xyz")
+        for lab, val, v0 in zip(rpy_labels, rpy, rpy0):
+            dp[labels.index(lab)] = val - v0
     if fit_tool:
         for lab, val in zip(TOOL_LABELS, t):
             i = labels.index(lab)

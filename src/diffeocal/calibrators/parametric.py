@@ -27,7 +27,7 @@ from functools import partial
 from scipy.optimize import least_squares
 
 from diffeocal.calibrators.base import Calibrator
-from diffeocal.calibrators.frames import frame_initial_guess, sensor_from_base
+from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_initial_guess, sensor_from_base
 from diffeocal.calibrators.outliers import outlier_report
 from diffeocal.core.cbd import nominal
 from diffeocal.robots.dh import DHChain
@@ -45,13 +45,19 @@ class Parameterization:
     parts)`` builds the corrected model from ``{name: correction}`` (a module-level, JAX-traceable
     function, so compiled code is shared between estimators); ``default``: the selection used when
     ``params=None``; ``nominal``: the flat nominal values that ``dp`` adds to (zeros for a part
-    composed rather than added, such as a DH base motion).
+    composed rather than added, such as a DH base motion); ``pose_only``: groups that only full poses
+    identify (the measured frame's orientation), left out of the default for positions.
     """
 
     groups: tuple[tuple[str, tuple[str, ...]], ...]
     apply: Callable
     default: tuple[str, ...]
     nominal: np.ndarray
+    pose_only: tuple[str, ...] = ()
+
+    def default_for(self, task: str) -> tuple[str, ...]:
+        """The default selection for measured positions (``task="position"``) or full poses."""
+        return self.default if task == "pose" else tuple(g for g in self.default if g not in self.pose_only)
 
     @property
     def labels(self) -> tuple[str, ...]:
@@ -153,7 +159,7 @@ def _dh_apply(r, p):
     # The base correction is a small rigid motion in the world frame, composed on the left.
     return dataclasses.replace(r, a=r.a + p["a"], alpha=r.alpha + p["alpha"], d=r.d + p["d"],
                                theta=r.theta + p["theta"], base=small_motion(p["base"]) @ r.base,
-                               tool=r.tool + p["tool"])
+                               tool=r.tool + p["tool"], tool_rpy=r.tool_rpy + p["tool_rpy"])
 
 
 def _dh(robot: DHChain) -> Parameterization:
@@ -161,33 +167,36 @@ def _dh(robot: DHChain) -> Parameterization:
 
     groups = tuple((k, _indexed(k, n)) for k in ("a", "alpha", "d", "theta"))
     groups += (("base", ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")),
-               ("tool", ("tool.x", "tool.y", "tool.z")))
+               ("tool", ("tool.x", "tool.y", "tool.z")), ("tool_rpy", TOOL_RPY_LABELS))
     # Everything by default: the structural redundancies of a DH table measured by position only
     # (base vs first joint, tool vs last link, parallel axes) are found by the SVD and held fixed.
     nominal = np.concatenate([np.asarray(getattr(robot, k)) for k in ("a", "alpha", "d", "theta")]
-                             + [np.zeros(6), np.asarray(robot.tool)])
-    return Parameterization(groups, _dh_apply, tuple(name for name, _ in groups), nominal)
+                             + [np.zeros(6), np.asarray(robot.tool), np.asarray(robot.tool_rpy)])
+    return Parameterization(groups, _dh_apply, tuple(name for name, _ in groups), nominal, ("tool_rpy",))
 
 
 def _urdf_apply(r, p):
     n = r.n_joints
     return dataclasses.replace(r, origin_xyz=r.origin_xyz + p["xyz"].reshape(n, 3),
                                origin_rpy=r.origin_rpy + p["rpy"].reshape(n, 3), offsets=r.offsets + p["offsets"],
-                               base=small_motion(p["base"]) @ r.base, tool=r.tool + p["tool"])
+                               base=small_motion(p["base"]) @ r.base, tool=r.tool + p["tool"],
+                               tip_rpy=r.tip_rpy + p["tip_rpy"])
 
 
 def _urdf(robot: URDFChain) -> Parameterization:
     """URDF chains: ``base`` and ``tool`` as for DH; ``offsets`` (joint zero offsets, radians or metres);
-    ``xyz`` and ``rpy`` (additive corrections of each moving joint's origin: ``xyz[i].x``, ``rpy[i].roll``)."""
+    ``xyz`` and ``rpy`` (additive corrections of each moving joint's origin: ``xyz[i].x``, ``rpy[i].roll``);
+    ``tip_rpy`` (``tip.roll``, ``tip.pitch``, ``tip.yaw``: the tip frame's orientation, for full poses)."""
     n = robot.n_joints
     xyz = tuple(f"xyz[{i}].{c}" for i in range(n) for c in "xyz")
     rpy = tuple(f"rpy[{i}].{c}" for i in range(n) for c in ("roll", "pitch", "yaw"))
     groups = (("base", ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")),
               ("tool", ("tool.x", "tool.y", "tool.z")), ("offsets", _indexed("offsets", n)), ("xyz", xyz),
-              ("rpy", rpy))
+              ("rpy", rpy), ("tip_rpy", TIP_RPY_LABELS))
     nominal = np.concatenate([np.zeros(6), np.asarray(robot.tool), np.asarray(robot.offsets),
-                              np.asarray(robot.origin_xyz).ravel(), np.asarray(robot.origin_rpy).ravel()])
-    return Parameterization(groups, _urdf_apply, tuple(name for name, _ in groups), nominal)
+                              np.asarray(robot.origin_xyz).ravel(), np.asarray(robot.origin_rpy).ravel(),
+                              np.asarray(robot.tip_rpy)])
+    return Parameterization(groups, _urdf_apply, tuple(name for name, _ in groups), nominal, ("tip_rpy",))
 
 
 PARAMETERIZATIONS: dict[type, Callable] = {PlanarChain: _planar, DHChain: _dh, URDFChain: _urdf}
@@ -309,7 +318,8 @@ class ParametricCalibrator(Calibrator):
         self.tol = float(tol)
         self.max_nfev = int(max_nfev)
         self.parameterization = parameterization(robot)
-        self.mask = self.parameterization.select(self.params)
+        self.mask = self.parameterization.select(
+            self.params if self.params is not None else self.parameterization.default_for(self.task))
         if not (0 < self.rcond < 1):
             raise ValueError(f"rcond must be in (0, 1), got {rcond!r}")
         if self.tol < np.finfo(float).eps:
@@ -362,7 +372,8 @@ class ParametricCalibrator(Calibrator):
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
         # LM from zero would not find a sensor turned far from the robot's axes.
         if init is None:
-            p = frame_initial_guess(robot0, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim], w)
+            p = frame_initial_guess(robot0, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim], w,
+                                    orientations=y[:, 3:].reshape(-1, 3, 3) if self.task == "pose" else None)
         else:
             init = np.asarray(init, dtype=np.float64)
             if init.shape != (n_all,) or not np.all(np.isfinite(init)):

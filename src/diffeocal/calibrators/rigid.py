@@ -7,12 +7,20 @@ from typing import Sequence
 import numpy as np
 
 from diffeocal.calibrators.frames import FRAME_PARAMS
-from diffeocal.calibrators.parametric import ParametricCalibrator
+from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
+
+
+def _has_group(robot, name: str) -> bool:
+    try:
+        return name in dict(parameterization(robot).groups)
+    except NotImplementedError:
+        return False
 
 
 class RigidFrames(ParametricCalibrator):
-    """Only the rigid frames: the sensor-from-base motion (6) and the measured point on the last link (3),
-    started by ``calibrators.frames.align_frames`` and polished by Levenberg-Marquardt on the nominal model.
+    """Only the rigid frames: the sensor-from-base motion (6) and the measured point on the last link (3), and
+    with full poses (``task="pose"``) the measured frame's orientation there (3), started in closed form
+    (``calibrators.frames``) and polished by Levenberg-Marquardt on the nominal model.
 
     ``sensor_from_base_`` (4x4) and ``tool_`` (3,) after ``fit``; ``predict(q)`` in the sensor frame,
     ``predict_in(q, "base")`` in the robot's. Any other option is :class:`ParametricCalibrator`'s.
@@ -21,9 +29,12 @@ class RigidFrames(ParametricCalibrator):
     method = "rigid"
 
     def __init__(self, robot, params: Sequence[str] | None = None, **options):
-        params = list(FRAME_PARAMS) if params is None else params
-        if set([params] if isinstance(params, str) else params) - set(FRAME_PARAMS):
-            raise ValueError(f"RigidFrames identifies only {', '.join(FRAME_PARAMS)}, got {params!r}; "
+        # With full poses the measured frame's orientation on the last link is a rigid frame parameter too.
+        pose = options.get("task", "position") == "pose"
+        allowed = list(FRAME_PARAMS) + [g for g in ("tool_rpy", "tip_rpy") if pose and _has_group(robot, g)]
+        params = allowed if params is None else params
+        if set([params] if isinstance(params, str) else params) - set(allowed):
+            raise ValueError(f"RigidFrames identifies only {', '.join(allowed)}, got {params!r}; "
                              f"use ParametricCalibrator for more")
         super().__init__(robot, params, **options)
 

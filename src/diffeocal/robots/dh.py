@@ -10,6 +10,8 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
+from diffeocal.robots.se3 import rpy_matrix
+
 
 def _rot_z(t):
     c, s = jnp.cos(t), jnp.sin(t)
@@ -25,7 +27,7 @@ def _trans(x, y, z):
     return jnp.array([[1.0, 0.0, 0.0, x], [0.0, 1.0, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
 
 
-@partial(register_dataclass, data_fields=["a", "alpha", "d", "theta", "base", "tool"],
+@partial(register_dataclass, data_fields=["a", "alpha", "d", "theta", "base", "tool", "tool_rpy"],
          meta_fields=["revolute", "modified"])
 @dataclass(frozen=True)
 class DHChain:
@@ -33,8 +35,9 @@ class DHChain:
 
     Standard: ``T_i = Rz(theta_i + q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``; modified (Craig):
     ``T_i = Rx(alpha_i) Tx(a_i) Rz(theta_i + q_i) Tz(d_i)``. A prismatic joint adds ``q_i`` to
-    ``d_i`` instead. ``k0(q) = (base T_1 ... T_n tool)[:3, 3]`` in metres; ``base: (4, 4)``,
-    ``tool: (3,)`` the measured point in the last frame.
+    ``d_i`` instead. ``k0(q) = (base T_1 ... T_n Trans(tool) Rot(tool_rpy))[:3, 3]`` in metres; ``base: (4, 4)``,
+    ``tool: (3,)`` the measured point in the last frame, ``tool_rpy: (3,)`` the measured frame's orientation
+    there (URDF's roll-pitch-yaw, ``Rz(yaw) Ry(pitch) Rx(roll)``; it moves no point, only full poses see it).
     """
 
     a: Array
@@ -45,6 +48,7 @@ class DHChain:
     modified: bool = False
     base: Array | None = field(default=None)
     tool: Array | None = field(default=None)
+    tool_rpy: Array | None = field(default=None)
 
     def __post_init__(self):
         for name in ("a", "alpha", "d", "theta"):
@@ -55,6 +59,8 @@ class DHChain:
         object.__setattr__(self, "revolute", tuple(bool(v) for v in self.revolute))
         object.__setattr__(self, "base", jnp.eye(4) if self.base is None else jnp.asarray(self.base, dtype=jnp.float64))
         object.__setattr__(self, "tool", jnp.zeros(3) if self.tool is None else jnp.asarray(self.tool, dtype=jnp.float64))
+        object.__setattr__(self, "tool_rpy", jnp.zeros(3) if self.tool_rpy is None
+                           else jnp.asarray(self.tool_rpy, dtype=jnp.float64))
 
     @property
     def n_joints(self) -> int:
@@ -77,7 +83,8 @@ class DHChain:
                 T = T @ _rot_x(self.alpha[i]) @ _trans(self.a[i], 0.0, 0.0) @ _rot_z(th) @ _trans(0.0, 0.0, d)
             else:
                 T = T @ _rot_z(th) @ _trans(0.0, 0.0, d) @ _trans(self.a[i], 0.0, 0.0) @ _rot_x(self.alpha[i])
-        return T @ _trans(*self.tool)
+        T = T @ _trans(*self.tool)
+        return T.at[:3, :3].set(T[:3, :3] @ rpy_matrix(self.tool_rpy))
 
     def fk(self, q: Array) -> Array:
         """Tool point position ``(3,)`` for one configuration ``q: (n,)``."""
@@ -95,6 +102,8 @@ class DHChain:
             ],
             "base": np.asarray(self.base).tolist(),
             "tool": np.asarray(self.tool).tolist(),
+            # Written only when set, so that specs of chains without it stay as they were.
+            **({"tool_rpy": np.asarray(self.tool_rpy).tolist()} if np.any(np.asarray(self.tool_rpy)) else {}),
         }
 
     @classmethod
@@ -104,4 +113,5 @@ class DHChain:
             a=[j["a"] for j in joints], alpha=[j["alpha"] for j in joints], d=[j["d"] for j in joints],
             theta=[j["theta"] for j in joints], revolute=tuple(j["type"] == "revolute" for j in joints),
             modified=spec.get("convention", "standard") == "modified", base=spec.get("base"), tool=spec.get("tool"),
+            tool_rpy=spec.get("tool_rpy"),
         )

@@ -144,8 +144,12 @@ def poe_from_dh(chain) -> PoEChain:
         F = T @ P
         screws.append(_joint_screw(F, ez, rev))
         T = F @ Q
-    return PoEChain(screws=np.array(screws).reshape(-1, 6), revolute=chain.revolute, home=T,
-                    tool=np.asarray(chain.tool))
+    tool = np.asarray(chain.tool, dtype=float)
+    rpy = np.asarray(chain.tool_rpy, dtype=float)
+    if np.any(rpy):  # the measured frame turned on the tool point: the home frame is that frame, at the point
+        T = T @ np_xyz_rpy_matrix(tool, rpy)
+        tool = np.zeros(3)
+    return PoEChain(screws=np.array(screws).reshape(-1, 6), revolute=chain.revolute, home=T, tool=tool)
 
 
 def poe_from_urdf(chain) -> PoEChain:

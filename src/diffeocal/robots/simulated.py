@@ -175,7 +175,8 @@ class ElastoGeometricArm:
         e, c = self.errors, self.nominal
         return DHChain(a=np.asarray(c.a) + e["a"], alpha=np.asarray(c.alpha) + e["alpha"],
                        d=np.asarray(c.d) + e["d"], theta=np.asarray(c.theta) + e["theta"] + e["offset"],
-                       revolute=c.revolute, modified=c.modified, base=c.base, tool=c.tool)
+                       revolute=c.revolute, modified=c.modified, base=c.base, tool=c.tool,
+                       tool_rpy=c.tool_rpy)
 
     def without(self, *sources: str) -> "ElastoGeometricArm":
         """The same arm with error sources switched off: ``"geometry"``, ``"offsets"``, ``"gear"``,

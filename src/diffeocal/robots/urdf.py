@@ -20,7 +20,8 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
-from diffeocal.robots.se3 import axis_angle, homogeneous, is_construction, np_rpy_from_matrix, rpy_matrix
+from diffeocal.robots.se3 import (axis_angle, homogeneous, is_construction, np_rpy_from_matrix, np_xyz_rpy_matrix,
+                                  rpy_matrix)
 from diffeocal.robots.spec import RobotSpecError
 
 MOVING = ("revolute", "continuous", "prismatic")
@@ -368,10 +369,8 @@ def write_urdf(chain, path, *, lower=None, upper=None, name: str = "robot") -> P
                       effort="0", velocity="0")
         prev_link, Q = link, Q_i
     fixed = [("flange", Q)]
-    if np.any(np.asarray(chain.tool)):
-        T_tool = np.eye(4)
-        T_tool[:3, 3] = np.asarray(chain.tool, dtype=float)
-        fixed.append(("tool_point", T_tool))
+    if np.any(np.asarray(chain.tool)) or np.any(np.asarray(chain.tool_rpy)):
+        fixed.append(("tool_point", np_xyz_rpy_matrix(np.asarray(chain.tool), np.asarray(chain.tool_rpy))))
     for child, T in fixed:
         ET.SubElement(root, "link", name=child)
         j = ET.SubElement(root, "joint", name=f"{child}_joint", type="fixed")
