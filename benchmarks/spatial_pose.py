@@ -18,6 +18,12 @@ time. Writes ``spatial_pose.json`` (with the machine) and ``spatial_pose.md`` to
 
     python benchmarks/spatial_pose.py --out docs/results            # N = 200 (a few minutes on 2 cores)
     python benchmarks/spatial_pose.py --out /tmp/pose --quick       # N = 40, small test set
+    python benchmarks/spatial_pose.py --marker-turn 30               # a marker frame turned on the flange
+
+With ``--marker-turn DEG`` the real arm's measured frame is turned by ``DEG`` degrees on the flange (about the
+axis (1, 2, 3)), as a marker or a tool mounted at an angle is, and two more rows show what the parametric
+stage gives without identifying that turn (``tool_rpy``): alone, and with the diffeomorphic stage after it.
+Writes ``spatial_pose_turned.{json,md}`` then.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # see benchmarks/spatial_6ax
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 import diffeocal
 from diffeocal.calibrators import ParametricCalibrator, ParametricThenDiffeo, ParametricThenDiffeoLinear
@@ -52,6 +59,7 @@ def main(argv=None):
     ap.add_argument("--orientation-scale", type=float, default=0.1, help="metres per radian")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="N = 40, 200 test poses")
+    ap.add_argument("--marker-turn", type=float, default=0.0, help="measured frame turned on the flange (degrees)")
     a = ap.parse_args(argv)
     if a.quick:
         a.n_train, a.n_test = 40, 200
@@ -60,9 +68,11 @@ def main(argv=None):
     robot = load_robot("ur5e")
     q_train = sample_configurations(a.n_train, real.lower, real.upper, seed=np.random.default_rng([a.seed, 2]))
     q_test = sample_configurations(a.n_test, real.lower, real.upper, seed=np.random.default_rng([a.seed, 1]))
-    T_train = measurement_noise(real(q_train, poses=True), sigma=a.noise, sigma_rot=a.noise_rot,
+    marker = np.eye(4)
+    marker[:3, :3] = Rotation.from_rotvec(np.radians(a.marker_turn) * np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)).as_matrix()
+    T_train = measurement_noise(real(q_train, poses=True) @ marker, sigma=a.noise, sigma_rot=a.noise_rot,
                                 seed=np.random.default_rng([a.seed, 3]))
-    y_train, y_test = np_transform_to_pose(T_train), np_transform_to_pose(real(q_test, poses=True))
+    y_train, y_test = np_transform_to_pose(T_train), np_transform_to_pose(real(q_test, poses=True) @ marker)
     opts = {"task": "pose", "orientation_scale": a.orientation_scale}
     nominal_pred = np_transform_to_pose(np.asarray(jax.vmap(robot.transform)(jnp.asarray(q_test))))
     methods = {
@@ -70,6 +80,11 @@ def main(argv=None):
         "parametric+diffeo-linear": lambda: ParametricThenDiffeoLinear(robot, auto=True, **opts),
         "parametric+diffeo": lambda: ParametricThenDiffeo(robot, auto=True, **opts),
     }
+    if a.marker_turn:
+        unturned = [g for g in ParametricCalibrator(robot, task="pose").parameterization.default if g != "tool_rpy"]
+        methods["parametric without tool_rpy"] = lambda: ParametricCalibrator(robot, unturned, **opts)
+        methods["parametric without tool_rpy + diffeo"] = lambda: ParametricThenDiffeo(robot, unturned, auto=True,
+                                                                                       **opts)
     rows = {}
     dp, dr = np_pose_errors(nominal_pred, y_test)
     rows["nominal"] = {"pos": dp, "rot": dr, "fit": 0.0, "note": ""}
@@ -85,7 +100,8 @@ def main(argv=None):
         rows[name] = {"pos": dp, "rot": dr, "fit": fit, "note": note}
         print(f"{name}: {1e3 * dp.mean():.4f} mm, {np.degrees(dr.mean()):.5f} deg, {fit:.1f} s {note}", flush=True)
     nom_rot = rows["nominal"]["rot"].mean()
-    lines = [f"Full-pose calibration, simulated UR5e-like arm, N = {a.n_train} training poses (noise "
+    turned = f", measured frame turned {a.marker_turn:g} deg on the flange" if a.marker_turn else ""
+    lines = [f"Full-pose calibration, simulated UR5e-like arm{turned}, N = {a.n_train} training poses (noise "
              f"{a.noise * 1e6:.0f} um, {np.degrees(a.noise_rot):.4f} deg), {a.n_test} test poses, "
              f"orientation scale {a.orientation_scale} m/rad.", "",
              "| method | pos mean [mm] | pos p95 [mm] | rot mean [deg] | rot p95 [deg] | rot max [deg] "
@@ -105,8 +121,9 @@ def main(argv=None):
     a.out.mkdir(parents=True, exist_ok=True)
     info = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}, "results": results,
             "machine": machine(), "diffeocal": diffeocal.__version__, "seconds": time.perf_counter() - t_start}
-    (a.out / "spatial_pose.json").write_text(json.dumps(info, indent=2))
-    (a.out / "spatial_pose.md").write_text(table + f"\n\nMachine: {info['machine']}; total {info['seconds']:.0f} s.\n")
+    name = "spatial_pose_turned" if a.marker_turn else "spatial_pose"
+    (a.out / f"{name}.json").write_text(json.dumps(info, indent=2))
+    (a.out / f"{name}.md").write_text(table + f"\n\nMachine: {info['machine']}; total {info['seconds']:.0f} s.\n")
 
 
 if __name__ == "__main__":
