@@ -191,6 +191,39 @@ def test_pose_calibrate_evaluate_predict(pose_case):
     assert rotation_errors_deg(yb[:, 3:], truth_b[:, 3:]).max() < 1e-7
 
 
+def test_check_flags_a_turned_pose_by_its_orientation(ur5e_case, tmp_path):
+    """Full poses with a marker turned 40 degrees on the flange and a little noise; one pose's orientation is
+    off by 1 degree, its position intact. The check identifies the turn with the rigid frames and flags that
+    pose alone, by its orientation."""
+    from scipy.spatial.transform import Rotation
+
+    S = ur5e_case["S"]
+    real = dataclasses.replace(load_robot("ur5e"), tool=np.array([0.01, 0.02, 0.05]),
+                               tool_rpy=np.radians([10.0, -25.0, 30.0]))
+    rng = np.random.default_rng(8)
+    q = rng.uniform(-np.pi, np.pi, (40, 6))
+    y = _poses(S, real, q)
+    y[:, :3] += 1e-5 * rng.normal(size=(40, 3))
+    turn = Rotation.from_rotvec(1e-4 * rng.normal(size=(40, 3)))
+    turn = turn * Rotation.from_rotvec(np.where(np.arange(40)[:, None] == 17, np.radians(1.0) * np.array([0.6, 0.0, 0.8]), 0.0))
+    R = Rotation.from_quat(y[:, [4, 5, 6, 3]]) * turn
+    xyzw = R.as_quat()
+    y[:, 3:] = np.hstack([xyzw[:, 3:], xyzw[:, :3]])
+    write_measurements(tmp_path / "poses.csv", q, y)
+    r = runner.invoke(app, ["check", "--robot", "ur5e", "--data", str(tmp_path / "poses.csv"),
+                            "--json", str(tmp_path / "check.json")])
+    assert r.exit_code == 0, r.output
+    assert "checking 40 poses" in r.output and "base, tool, tool_rpy" in " ".join(r.output.split())
+    assert "1 suspicious measurement(s) of 40" in r.output
+    res = json.loads((tmp_path / "check.json").read_text())
+    assert res["task"] == "pose" and [f["row"] for f in res["suspects"]] == [17]
+    bad = res["suspects"][0]
+    assert abs(np.degrees(bad["loo_orientation"]) - 1.0) < 0.05 and bad["loo_position"] < 1e-4
+    # read as positions only, the same file has nothing to flag
+    r = runner.invoke(app, ["check", "--robot", "ur5e", "--data", str(tmp_path / "poses.csv"), "--ignore-orientation"])
+    assert r.exit_code == 0 and "no suspicious measurement" in r.output, r.output
+
+
 def test_pose_ik_round_trip(pose_case, tmp_path):
     d = pose_case["dir"]
     yt = pose_case["yt"]

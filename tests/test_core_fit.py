@@ -9,7 +9,6 @@ import diffeocal
 from diffeocal.core.cbd import CalibratedKinematics, Deformation, energy, energy_terms, predict_at
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.linear import induced_gram
-from diffeocal.datasets import rr_paper
 from diffeocal.stats import error_norms
 
 

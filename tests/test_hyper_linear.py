@@ -9,7 +9,7 @@ import diffeocal
 from diffeocal.calibrators import DiffeoLinearCalibrator
 from diffeocal.core.cbd import Deformation, predict_at
 from diffeocal.core.fit import fit_energy
-from diffeocal.core.hyper import default_limits, estimate_noise, loo_residuals, select_hyperparameters
+from diffeocal.core.hyper import default_limits, loo_residuals, select_hyperparameters
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.linear import induced_gram, linear_predict, select_control_points
 from diffeocal.datasets import rr_paper

@@ -572,66 +572,86 @@ def compare(
 @_friendly_errors
 def check(
     robot: str = typer.Option(..., help=ROBOT_HELP),
-    data: Path = typer.Option(..., help=DATA_HELP + " Positions are checked."),
+    data: Path = typer.Option(..., help=DATA_HELP + " Positions, or full poses where the CSV has qw,qx,qy,qz."),
     params: Optional[str] = typer.Option(None, help="Parameters of the least-squares fit the check uses (default: "
-                                         "base,tool, the rigid frames, for spatial robots; the parametric default "
-                                         "for planar ones). " + PARAMS_HELP.split(", comma-separated ")[1]),
+                                         "base,tool, the rigid frames, for spatial robots, with the measured "
+                                         "frame's orientation for poses; the parametric default for planar ones). "
+                                         + PARAMS_HELP.split(", comma-separated ")[1]),
     columns: Optional[str] = _columns_option(),
     degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
     units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
     alpha: float = typer.Option(1e-3, help="False-alarm probability for the whole file (Bonferroni over the rows)."),
     exclude: Optional[str] = _exclude_option(),
     repeat_tol: float = typer.Option(1e-3, help="Postures closer than this in every joint (rad or m) are repeats."),
+    ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
+    orientation_scale: float = typer.Option(0.1, help="Full poses: metres per radian, the weight of orientation "
+                                            "residuals against position residuals."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the findings as JSON."),
 ):
     """List suspicious measurements (row numbers) before calibrating.
 
     Flags leave-one-out residuals of a rigid (or parametric) least-squares fit that Gaussian noise does not
-    explain, and repeated postures whose positions disagree (a stale joint reading, a swapped marker)."""
+    explain, and repeated postures whose measurements disagree (a stale joint reading, a swapped marker).
+    With full poses, position and orientation residuals are judged together."""
     from diffeocal.calibrators.outliers import check_measurements
     from diffeocal.calibrators.parametric import parameterization
     from diffeocal.robots import load_robot
 
     if not (0 < alpha < 1):
         raise ValueError(f"--alpha must be in (0, 1), got {alpha}")
+    if not orientation_scale > 0:
+        raise ValueError(f"--orientation-scale must be positive (metres per radian), got {orientation_scale}")
     k0 = load_robot(robot)
+    meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
+                 min_rows=max(3, k0.n_joints + 1), exclude=exclude)
+    pose = bool(meas.pose)
     if params is not None:
         sel = [p.strip() for p in params.split(",") if p.strip()]
     elif getattr(k0, "dim", None) == 3 and hasattr(k0, "transform"):
-        sel = ["base", "tool"]
+        groups = dict(parameterization(k0).groups)
+        sel = ["base", "tool"] + [g for g in ("tool_rpy", "tip_rpy") if pose and g in groups]
     else:
         sel = list(parameterization(k0).default)
-    meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=True,
-                 min_rows=max(3, k0.n_joints + 1), exclude=exclude)
     n = meas.q.shape[0]
-    console.print(f"checking {n} measurements of {data} on {robot} ({k0.n_joints} joints): least-squares fit of "
+    what = "poses" if pose else "measurements"
+    console.print(f"checking {n} {what} of {data} on {robot} ({k0.n_joints} joints): least-squares fit of "
                   f"{', '.join(sel)}", highlight=False)
-    rep = check_measurements(k0, meas.q, meas.y, params=sel, alpha=alpha, q_tol=repeat_tol)
+    rep = check_measurements(k0, meas.q, meas.y, params=sel, alpha=alpha, q_tol=repeat_tol,
+                             task="pose" if pose else "position", orientation_scale=orientation_scale)
     loo = [np.inf if v is None else float(v) for v in rep["loo_error"]]
     thr = rep["threshold"]
-    mm = lambda v: "inf" if not np.isfinite(v) else f"{1e3 * v:.2f}"  # noqa: E731
+    mm = lambda v: "inf" if v is None or not np.isfinite(v) else f"{1e3 * v:.2f}"  # noqa: E731
+    deg = lambda v: "inf" if v is None or not np.isfinite(v) else f"{np.degrees(v):.3f}"  # noqa: E731
     if thr is not None:
-        console.print(f"  leave-one-out threshold {1e3 * thr:.2f} mm (robust noise scale {1e3 * rep['scale']:.2f} mm "
-                      f"per coordinate, alpha {alpha:g}); median leave-one-out error "
+        unit = f"mm (poses: position and {orientation_scale:g} m/rad times orientation)" if pose else "mm"
+        console.print(f"  leave-one-out threshold {1e3 * thr:.2f} {unit} (robust noise scale {1e3 * rep['scale']:.2f} "
+                      f"mm per coordinate, alpha {alpha:g}); median leave-one-out error "
                       f"{mm(float(np.median(loo)))} mm", highlight=False)
     reasons: dict[int, list[str]] = {i: [] for i in rep["suspects"]}
     for i in rep["outliers"]:
-        reasons.setdefault(i, []).append(f"leave-one-out residual {mm(loo[i])} mm > {mm(thr)} mm")
+        parts = f" ({mm(rep['loo_position'][i])} mm, {deg(rep['loo_orientation'][i])} deg)" if pose else ""
+        reasons.setdefault(i, []).append(f"leave-one-out residual {mm(loo[i])} mm{parts} > {mm(thr)} mm")
     for pair in rep["repeats"]:
         a, b = pair["rows"]
+        apart = (f"{1e3 * pair['dp']:.1f} mm and {np.degrees(pair['angle']):.2f} deg apart" if pose
+                 else f"{1e3 * pair['dy']:.1f} mm apart")
         for i, j in ((a, b), (b, a)):
             if i in reasons:
-                reasons[i].append(f"same posture as line {int(meas.lines[j])} (max |dq| {pair['dq']:.1e}) but "
-                                  f"{1e3 * pair['dy']:.1f} mm apart")
+                reasons[i].append(f"same posture as line {int(meas.lines[j])} (max |dq| {pair['dq']:.1e}) but {apart}")
     found = [{"line": int(meas.lines[i]), "row": int(meas.rows[i]), "index": int(i),
               "loo_error": loo[i] if np.isfinite(loo[i]) else None,
+              **({"loo_position": rep["loo_position"][i], "loo_orientation": rep["loo_orientation"][i]} if pose else {}),
               "reasons": reasons[i]} for i in sorted(reasons)]
     if found:
         t = Table(title=f"{len(found)} suspicious measurement(s) of {n}")
-        for c, j in (("line", "right"), ("row", "right"), (escape("LOO error [mm]"), "right"), ("why", "left")):
+        cols = [("line", "right"), ("row", "right"), (escape("LOO error [mm]"), "right")]
+        if pose:
+            cols += [(escape("position [mm]"), "right"), (escape("orientation [deg]"), "right")]
+        for c, j in cols + [("why", "left")]:
             t.add_column(c, justify=j)
         for f in found:
-            t.add_row(str(f["line"]), str(f["row"]), mm(loo[f["index"]]), "; ".join(f["reasons"]))
+            extra = [mm(f["loo_position"]), deg(f["loo_orientation"])] if pose else []
+            t.add_row(str(f["line"]), str(f["row"]), mm(loo[f["index"]]), *extra, "; ".join(f["reasons"]))
         console.print(t)
         console.print("  line: the file's line number (the header is line 1); row: 0-based data row. Check these "
                       "measurements, then fix them or leave them out (calibrate --exclude "
@@ -641,11 +661,14 @@ def check(
     if json_out:
         json_out.write_text(json.dumps({
             "data": str(data), "robot": robot, "n": n, "params": sel, "alpha": alpha, "unit": "m",
+            "task": "pose" if pose else "position", "orientation_scale": orientation_scale if pose else None,
             "threshold": thr, "scale": rep["scale"], "suspects": found,
             "repeats": [{"lines": [int(meas.lines[k]) for k in p["rows"]],
                          "rows": [int(meas.rows[k]) for k in p["rows"]],
-                         "dq": p["dq"], "dy": p["dy"]} for p in rep["repeats"]],
-            "loo_error": rep["loo_error"], "lines": [int(v) for v in meas.lines]}, indent=2))
+                         **{k: p[k] for k in ("dq", "dy", "dp", "angle") if k in p}} for p in rep["repeats"]],
+            "loo_error": rep["loo_error"], "lines": [int(v) for v in meas.lines],
+            **({"loo_position": rep["loo_position"], "loo_orientation": rep["loo_orientation"]} if pose else {})},
+            indent=2))
 
 
 def _load(model: Path):

@@ -60,30 +60,48 @@ def outlier_report(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None
     return out
 
 
-def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3) -> list[dict]:
+def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientation_scale: float = 0.1) -> list[dict]:
     """Pairs of postures within ``q_tol`` of each other in every joint (radians or metres) whose measured
     positions differ by more than ``threshold`` (metres): one of the two is wrong (a stale joint reading,
-    a swapped marker). ``[{"rows": (i, j), "dq": max |q_i - q_j|, "dy": |y_i - y_j|}, ...]``."""
+    a swapped marker). ``[{"rows": (i, j), "dq": max |q_i - q_j|, "dy": |y_i - y_j|}, ...]``. For poses
+    ``y: (N, 7)`` the difference is ``sqrt(|dp|^2 + (orientation_scale * angle)^2)``, as in the pose fit, and
+    the pair also gives ``"dp"`` (metres) and ``"angle"`` (radians)."""
+    from diffeocal.robots.se3 import np_pose_errors
+
     q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
     dq = np.max(np.abs(q[:, None, :] - q[None, :, :]), axis=2)
-    dy = np.linalg.norm(y[:, None, :] - y[None, :, :], axis=2)
-    i, j = np.nonzero(np.triu((dq <= q_tol) & (dy > threshold), k=1))
-    return [{"rows": (int(a), int(b)), "dq": float(dq[a, b]), "dy": float(dy[a, b])} for a, b in zip(i, j)]
+    i, j = np.nonzero(np.triu(dq <= q_tol, k=1))
+    if y.shape[1] == 7:
+        dp, angle = np_pose_errors(y[i], y[j]) if i.size else (np.zeros(0), np.zeros(0))
+        dy = np.hypot(dp, orientation_scale * angle)
+    else:
+        dp, angle, dy = None, None, np.linalg.norm(y[i] - y[j], axis=1)
+    out = []
+    for k in np.flatnonzero(dy > threshold):
+        pair = {"rows": (int(i[k]), int(j[k])), "dq": float(dq[i[k], j[k]]), "dy": float(dy[k])}
+        if dp is not None:
+            pair.update(dp=float(dp[k]), angle=float(angle[k]))
+        out.append(pair)
+    return out
 
 
-def check_measurements(robot, q, y, params=("base", "tool"), *, alpha: float = 1e-3, q_tol: float = 1e-3) -> dict:
+def check_measurements(robot, q, y, params=("base", "tool"), *, alpha: float = 1e-3, q_tol: float = 1e-3,
+                       task: str = "position", orientation_scale: float = 0.1) -> dict:
     """A data check before calibrating: fit the rigid frames (or ``params``) by least squares, flag
     measurements by their leave-one-out residuals, and list repeated postures with disagreeing positions
     (threshold: the leave-one-out one, times sqrt 2 for a difference of two measurements).
 
-    Returns the parametric fit's ``outliers`` report plus ``"repeats"``; ``"suspects"`` merges both
-    (for a disagreeing pair, the member with the larger leave-one-out error)."""
+    With full poses (``task="pose"``, ``y: (N, 7)``) residuals are 6-vectors, metres and
+    ``orientation_scale`` times radians as in the pose fit: a measurement is flagged by the two together
+    (chi with 6 degrees of freedom), and ``"loo_position"`` (metres) and ``"loo_orientation"`` (radians) say
+    which part is off. Returns the parametric fit's ``outliers`` report plus ``"repeats"``; ``"suspects"``
+    merges both (for a disagreeing pair, the member with the larger leave-one-out error)."""
     from diffeocal.calibrators.parametric import ParametricCalibrator
 
-    est = ParametricCalibrator(robot, list(params)).fit(q, y)
+    est = ParametricCalibrator(robot, list(params), task=task, orientation_scale=orientation_scale).fit(q, y)
     rep = dict(est.report_["outliers"])
     thr = rep["threshold"] if rep["threshold"] is not None else np.inf
-    rep["repeats"] = inconsistent_repeats(q, y, np.sqrt(2.0) * thr, q_tol)
+    rep["repeats"] = inconsistent_repeats(q, y, np.sqrt(2.0) * thr, q_tol, orientation_scale)
     loo = [np.inf if v is None else v for v in rep["loo_error"]]
     suspects = set(rep["outliers"]) | {max(p["rows"], key=lambda k: loo[k]) for p in rep["repeats"]}
     rep["suspects"] = sorted(suspects)

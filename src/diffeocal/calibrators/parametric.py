@@ -28,7 +28,7 @@ from scipy.optimize import least_squares
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_initial_guess, sensor_from_base
-from diffeocal.calibrators.outliers import outlier_report
+from diffeocal.calibrators.outliers import leave_one_out, outlier_report
 from diffeocal.core.cbd import nominal
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.planar import PlanarChain
@@ -415,7 +415,13 @@ class ParametricCalibrator(Calibrator):
         self._set_state(delta, std_all)
         rows = np.repeat(used, m)
         err = np.linalg.norm(r[rows].reshape(n_used, m), axis=1)
-        outliers = outlier_report(jac_fn(p)[rows], r[rows], m, rank)
+        J_used = jac_fn(p)[rows]
+        outliers = outlier_report(J_used, r[rows], m, rank)
+        if self.task == "pose":  # the two parts of each held-out residual, in metres and radians
+            e = leave_one_out(J_used, r[rows], m, rank)
+            outliers["loo_position"] = [float(v) if np.isfinite(v) else None for v in np.linalg.norm(e[:, :3], axis=1)]
+            outliers["loo_orientation"] = [float(v) if np.isfinite(v) else None
+                                           for v in np.linalg.norm(e[:, 3:], axis=1) / self.orientation_scale]
         if n_used < q.shape[0]:  # indices of the measurements as given
             outliers["outliers"] = [int(i) for i in np.flatnonzero(used)[outliers["outliers"]]]
         self.report_ = {
