@@ -137,7 +137,8 @@ def main(argv=None) -> int:
     tag = ("_quick" if args.quick else "") + (f"_s{args.scale:g}" if args.scale != 1 else "") + (
         f"_g{grid}" if args.grid else "")
     (args.out / f"rr_outliers{tag}.md").write_text(table + "\n")
-    report = {"machine": info, "quick": args.quick, "scale": args.scale, "grid": grid, "noise": NOISE, "fraction": FRACTION, "factor": FACTOR,
+    report = {"machine": info, "quick": args.quick, "scale": args.scale, "grid": grid, "noise": NOISE,
+              "fraction": FRACTION, "factor": FACTOR,
               "planted": planted, "n_train": int(bench.x_train.shape[0]), "n_test": int(bench.x_test.shape[0]),
               "total_seconds": total, "rows": rows}
     (args.out / f"rr_outliers{tag}.json").write_text(json.dumps(report, indent=1, default=float) + "\n")

@@ -69,7 +69,8 @@ def main(argv=None):
     q_train = sample_configurations(a.n_train, real.lower, real.upper, seed=np.random.default_rng([a.seed, 2]))
     q_test = sample_configurations(a.n_test, real.lower, real.upper, seed=np.random.default_rng([a.seed, 1]))
     marker = np.eye(4)
-    marker[:3, :3] = Rotation.from_rotvec(np.radians(a.marker_turn) * np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)).as_matrix()
+    axis = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+    marker[:3, :3] = Rotation.from_rotvec(np.radians(a.marker_turn) * axis).as_matrix()
     T_train = measurement_noise(real(q_train, poses=True) @ marker, sigma=a.noise, sigma_rot=a.noise_rot,
                                 seed=np.random.default_rng([a.seed, 3]))
     y_train, y_test = np_transform_to_pose(T_train), np_transform_to_pose(real(q_test, poses=True) @ marker)

@@ -191,13 +191,13 @@ def test_pose_calibrate_evaluate_predict(pose_case):
     assert rotation_errors_deg(yb[:, 3:], truth_b[:, 3:]).max() < 1e-7
 
 
-def test_check_flags_a_turned_pose_by_its_orientation(ur5e_case, tmp_path):
+def test_check_flags_a_turned_pose_by_its_orientation(tmp_path):
     """Full poses with a marker turned 40 degrees on the flange and a little noise; one pose's orientation is
     off by 1 degree, its position intact. The check identifies the turn with the rigid frames and flags that
     pose alone, by its orientation."""
     from scipy.spatial.transform import Rotation
 
-    S = ur5e_case["S"]
+    S = _sensor()
     real = dataclasses.replace(load_robot("ur5e"), tool=np.array([0.01, 0.02, 0.05]),
                                tool_rpy=np.radians([10.0, -25.0, 30.0]))
     rng = np.random.default_rng(8)
@@ -205,7 +205,8 @@ def test_check_flags_a_turned_pose_by_its_orientation(ur5e_case, tmp_path):
     y = _poses(S, real, q)
     y[:, :3] += 1e-5 * rng.normal(size=(40, 3))
     turn = Rotation.from_rotvec(1e-4 * rng.normal(size=(40, 3)))
-    turn = turn * Rotation.from_rotvec(np.where(np.arange(40)[:, None] == 17, np.radians(1.0) * np.array([0.6, 0.0, 0.8]), 0.0))
+    off = np.where(np.arange(40)[:, None] == 17, np.radians(1.0) * np.array([0.6, 0.0, 0.8]), 0.0)
+    turn = turn * Rotation.from_rotvec(off)
     R = Rotation.from_quat(y[:, [4, 5, 6, 3]]) * turn
     xyzw = R.as_quat()
     y[:, 3:] = np.hstack([xyzw[:, 3:], xyzw[:, :3]])

@@ -132,16 +132,19 @@ def test_pure_base_frame_error_is_recovered_exactly():
 @pytest.mark.parametrize("kind", ["dh", "urdf"])
 def test_tool_orientation_is_identified_from_poses(kind, tmp_path):
     """A marker frame turned 70 degrees on the flange, a sensor frame and a tool point, noise-free poses: the
-    rigid and the parametric pose fits recover the turn (DH ``tool_rpy``, URDF ``tip_rpy``) from their
-    closed-form start; positions alone leave it out of the default selection, and it survives a model file."""
+    closed-form start alone reproduces the poses (for URDF, with the tool point turned into the new tip frame),
+    the rigid and the parametric pose fits recover the turn (DH ``tool_rpy``, URDF ``tip_rpy``); positions
+    alone leave it out of the default selection, and it survives a model file."""
     import dataclasses
 
-    from diffeocal.calibrators.parametric import small_motion
+    from diffeocal.calibrators.frames import frame_initial_guess
+    from diffeocal.calibrators.parametric import _model, small_motion
     from diffeocal.calibrators.rigid import RigidFrames
     from diffeocal.robots.urdf import URDFChain, write_urdf
 
-    dh = ur5e(tool=(0.01, -0.02, 0.05))
-    robot = dh if kind == "dh" else URDFChain.from_urdf(write_urdf(dh, tmp_path / "arm.urdf"))
+    # URDF: the tool point after the tip frame, so that turning tip_rpy turns it too
+    dh = ur5e(tool=(0.01, -0.02, 0.05) if kind == "dh" else None)
+    robot = dh if kind == "dh" else URDFChain.from_urdf(write_urdf(dh, tmp_path / "arm.urdf"), tool=(0.03, 0.04, 0.1))
     field, labels = ("tool_rpy", ("tool.roll", "tool.pitch", "tool.yaw")) if kind == "dh" else (
         "tip_rpy", ("tip.roll", "tip.pitch", "tip.yaw"))
     turn = np.asarray(getattr(robot, field)) + np.array([0.3, -0.2, 1.2])
@@ -149,7 +152,13 @@ def test_tool_orientation_is_identified_from_poses(kind, tmp_path):
                                base=small_motion(jnp.array([0.5, -0.2, 0.1, 0.2, -0.1, 2.0])) @ robot.base)
     q = np.random.default_rng(0).uniform(-np.pi, np.pi, size=(30, 6))
     y = np_transform_to_pose(np.asarray(jax.vmap(real.transform)(jnp.asarray(q))))
-    for est in (RigidFrames(robot, task="pose"), ParametricCalibrator(robot, task="pose")):
+    rig = RigidFrames(robot, task="pose")
+    start = frame_initial_guess(robot, rig.parameterization.labels, rig.parameterization.nominal, q, y[:, :3],
+                                orientations=rig._to_points(y)[:, 3:].reshape(-1, 3, 3))
+    guess = _model(rig.parameterization.structure, robot, jnp.asarray(start))
+    dp, dr = np_pose_errors(np_transform_to_pose(np.asarray(jax.vmap(guess.transform)(jnp.asarray(q)))), y)
+    assert dp.max() < 1e-9 and dr.max() < 1e-9
+    for est in (rig, ParametricCalibrator(robot, task="pose")):
         est.fit(q, y)
         assert set(labels) <= set(est.selected)
         np.testing.assert_allclose([est.params_[lab] for lab in labels], turn, atol=1e-9)
@@ -158,6 +167,15 @@ def test_tool_orientation_is_identified_from_poses(kind, tmp_path):
     est.save(tmp_path / "p.dcal")
     back = load_model(tmp_path / "p.dcal")
     np.testing.assert_allclose(np.asarray(getattr(back.robot_, field)), turn, atol=1e-9)
+    # A file from before the turn was a parameter (its 3 entries missing) loads with the turn at its nominal.
+    with np.load(tmp_path / "p.dcal", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["delta"], arrays["std"] = arrays["delta"][:-3], arrays["std"][:-3]
+    with open(tmp_path / "old.dcal", "wb") as f:
+        np.savez(f, **arrays)
+    old = load_model(tmp_path / "old.dcal")
+    np.testing.assert_array_equal(np.asarray(getattr(old.robot_, field)), np.asarray(getattr(robot, field)))
+    np.testing.assert_allclose(np.delete(old.delta_, -np.arange(1, 4)), np.delete(est.delta_, -np.arange(1, 4)))
     pos = ParametricCalibrator(robot).fit(q, y[:, :3])
     assert not set(labels) & set(pos.selected)
 

@@ -356,6 +356,14 @@ def test_simulated_poses_and_determinism(arm, q_test):
     assert not np.allclose(ElastoGeometricArm(seed=1)(q_test[:50]), arm(q_test[:50]), atol=1e-5)
     with pytest.raises(ValueError, match="shape"):
         arm(np.zeros((3, 5)))
+    # A nominal model with a turned measured frame: the same points, the frames turned by it.
+    rpy = np.array([0.2, -0.4, 1.0])
+    turned = dataclasses.replace(arm, nominal=dataclasses.replace(arm.nominal, tool_rpy=jnp.asarray(rpy)))
+    Tt = turned(q_test[:50], poses=True)
+    from diffeocal.robots.se3 import np_xyz_rpy_matrix
+
+    np.testing.assert_array_equal(Tt[:, :3, 3], T[:, :3, 3])
+    np.testing.assert_allclose(Tt[:, :3, :3], R @ np_xyz_rpy_matrix(np.zeros(3), rpy)[:3, :3], atol=1e-14)
 
 
 def test_sampler_and_noise(arm, q_test):

@@ -165,8 +165,9 @@ ROBOT_HELP = ("Built-in name (planar-rr, planar:1.0,0.5, ur5e), URDF (arm.urdf o
               "file (.toml/.yaml/.json).")
 DATA_HELP = ("CSV: q1..qn,x,y[,z] (positions) or q1..qn,x,y,z,qw,qx,qy,qz (full poses, unit quaternion scalar "
              "first); a URDF robot's joint names may stand for q1..qn; see --columns.")
-PARAMS_HELP = ("Parameters of the parametric stage, comma-separated groups or labels: URDF base,tool,offsets,xyz,rpy; "
-               "DH a,alpha,d,theta,base,tool; planar lengths,offsets,base (default: all; for rigid: base,tool).")
+PARAMS_HELP = ("Parameters of the parametric stage, comma-separated groups or labels: URDF base,tool,offsets,xyz,rpy,"
+               "tip_rpy; DH a,alpha,d,theta,base,tool,tool_rpy; planar lengths,offsets,base (default: all, without "
+               "tool_rpy/tip_rpy for positions; for rigid: base,tool, and tool_rpy/tip_rpy for poses).")
 OUTLIER_FLOOR = 1e-6  # metres: leave-one-out residuals below this are not worth a warning
 IGNORE_ORIENTATION_HELP = "Read positions only, even where the CSV has orientation columns qw,qx,qy,qz."
 
@@ -351,9 +352,12 @@ def _report_frames(cal):
                   f"({', '.join(f'{v:.3f}' for v in axis)}) (sensor-from-base rotation)", highlight=False)
     if any(s.startswith("tool.") for s in stage.selected):
         tip = getattr(cal.robot, "tip_link", None) or "the last link"
+        if "tip.roll" in stage.selected:  # a URDF tool point is expressed in the tip frame, turned by tip_rpy
+            tip += " (with its identified tip_rpy)"
         tool = ", ".join(f"{v:.5f}" for v in np.asarray(stage.robot_.tool, dtype=float))
         console.print(f"  measured point (marker) in {tip}: ({tool}) m", highlight=False)
-    field = next((f for f, lab in (("tool_rpy", "tool.roll"), ("tip_rpy", "tip.roll")) if lab in stage.selected), None)
+    field = next((f for f, lab in (("tool_rpy", "tool.roll"), ("tip_rpy", "tip.roll")) if lab in stage.selected),
+                 None)
     if field:
         rpy = ", ".join(f"{np.degrees(v):.4f}" for v in np.asarray(getattr(stage.robot_, field), dtype=float))
         console.print(f"  measured frame on the last link ({field}): roll, pitch, yaw ({rpy}) deg", highlight=False)
@@ -366,7 +370,7 @@ def _report_parameters(cal, limit: int = 12):
     values, std = getattr(stage, "params_", None), getattr(stage, "std_", None)
     if not values:
         return
-    labels = [k for k in values if not (k.startswith("base.") or k.startswith("tool."))]
+    labels = [k for k in values if not k.startswith(("base.", "tool.", "tip."))]
     if not labels:
         return
     info = getattr(stage, "report_", {}).get("identifiability", {})
@@ -585,7 +589,9 @@ def check(
     repeat_tol: float = typer.Option(1e-3, help="Postures closer than this in every joint (rad or m) are repeats."),
     ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
     orientation_scale: float = typer.Option(0.1, help="Full poses: metres per radian, the weight of orientation "
-                                            "residuals against position residuals."),
+                                            "residuals against position residuals. The threshold assumes one noise "
+                                            "scale for all six: set it near the sensor's position noise over its "
+                                            "orientation noise."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the findings as JSON."),
 ):
     """List suspicious measurements (row numbers) before calibrating.
@@ -593,7 +599,7 @@ def check(
     Flags leave-one-out residuals of a rigid (or parametric) least-squares fit that Gaussian noise does not
     explain, and repeated postures whose measurements disagree (a stale joint reading, a swapped marker).
     With full poses, position and orientation residuals are judged together."""
-    from diffeocal.calibrators.outliers import check_measurements
+    from diffeocal.calibrators.outliers import check_measurements, rigid_params
     from diffeocal.calibrators.parametric import parameterization
     from diffeocal.robots import load_robot
 
@@ -608,8 +614,7 @@ def check(
     if params is not None:
         sel = [p.strip() for p in params.split(",") if p.strip()]
     elif getattr(k0, "dim", None) == 3 and hasattr(k0, "transform"):
-        groups = dict(parameterization(k0).groups)
-        sel = ["base", "tool"] + [g for g in ("tool_rpy", "tip_rpy") if pose and g in groups]
+        sel = rigid_params(k0, "pose" if pose else "position")
     else:
         sel = list(parameterization(k0).default)
     n = meas.q.shape[0]
@@ -637,7 +642,8 @@ def check(
                  else f"{1e3 * pair['dy']:.1f} mm apart")
         for i, j in ((a, b), (b, a)):
             if i in reasons:
-                reasons[i].append(f"same posture as line {int(meas.lines[j])} (max |dq| {pair['dq']:.1e}) but {apart}")
+                reasons[i].append(f"same posture as line {int(meas.lines[j])} (max |dq| {pair['dq']:.1e}) "
+                                  f"but {apart}")
     found = [{"line": int(meas.lines[i]), "row": int(meas.rows[i]), "index": int(i),
               "loo_error": loo[i] if np.isfinite(loo[i]) else None,
               **({"loo_position": rep["loo_position"][i], "loo_orientation": rep["loo_orientation"][i]} if pose else {}),

@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from diffeocal.robots.se3 import np_rpy_from_matrix, np_xyz_rpy_matrix
+
 FRAME_PARAMS = ("base", "tool")
 BASE_LABELS = ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")
 TOOL_LABELS = ("tool.x", "tool.y", "tool.z")
@@ -51,7 +53,7 @@ def link_poses(robot, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     t0 = np.asarray(robot.tool, dtype=float)
     R = T[:, :3, :3]
     if hasattr(robot, "tool_rpy"):  # a DH chain turns the measured frame after the tool point: undo the turn
-        R = R @ Rotation.from_euler("xyz", np.asarray(robot.tool_rpy, dtype=float)).as_matrix().T
+        R = R @ np_xyz_rpy_matrix(np.zeros(3), robot.tool_rpy)[:3, :3].T
     return R, T[:, :3, 3] - R @ t0, t0
 
 
@@ -134,10 +136,11 @@ def frame_initial_guess(robot, labels: Sequence[str], nominal: np.ndarray, q, y,
         field = "tool_rpy" if rpy_labels == TOOL_RPY_LABELS else "tip_rpy"
         rpy0 = np.asarray(getattr(robot, field), dtype=float)
         # URDF's measured frame turns rpy about the tip, then Trans(tool) in the turned frame: the same point
-        # in the new frame is D^T t.
+        # in the new frame is D^T t. Without tool among the labels the point turns with the frame; the
+        # least-squares fit that follows moves it back through the other parameters.
         if field == "tip_rpy":
             t = D.T @ t
-        rpy = Rotation.from_matrix(Rotation.from_euler("xyz", rpy0).as_matrix() @ D).as_euler("xyz")
+        rpy = np_rpy_from_matrix(np_xyz_rpy_matrix(np.zeros(3), rpy0)[:3, :3] @ D)  # accurate at pitch +-90 deg
         for lab, val, v0 in zip(rpy_labels, rpy, rpy0):
             dp[labels.index(lab)] = val - v0
     if fit_tool:

@@ -52,9 +52,10 @@ def flag(errors: np.ndarray, m: int, alpha: float = 1e-3, scale: float | None = 
             "threshold": threshold, "alpha": alpha}
 
 
-def outlier_report(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None, alpha: float = 1e-3) -> dict:
-    """``{"outliers": [i, ...], "loo_error": [|e_i|, ...], "scale", "threshold", "alpha"}`` (metres)."""
-    e = np.linalg.norm(leave_one_out(J, r, m, rank), axis=1)
+def outlier_report(loo: np.ndarray, m: int, alpha: float = 1e-3) -> dict:
+    """``{"outliers": [i, ...], "loo_error": [|e_i|, ...], "scale", "threshold", "alpha"}`` (metres) from the
+    leave-one-out residuals ``loo: (N, m)`` (:func:`leave_one_out`)."""
+    e = np.linalg.norm(loo, axis=1)
     out = flag(e, m, alpha)
     out["loo_error"] = [float(v) if np.isfinite(v) else None for v in e]
     return out
@@ -85,9 +86,20 @@ def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientatio
     return out
 
 
-def check_measurements(robot, q, y, params=("base", "tool"), *, alpha: float = 1e-3, q_tol: float = 1e-3,
+def rigid_params(robot, task: str = "position") -> list[str]:
+    """The rigid frames' parameter groups of ``robot``: ``base, tool`` (sensor frame and measured point), and
+    for full poses the measured frame's orientation (DH ``tool_rpy``, URDF ``tip_rpy``): without it a turned
+    marker puts its turn into every orientation residual."""
+    from diffeocal.calibrators.parametric import parameterization
+
+    groups = dict(parameterization(robot).groups)
+    return ["base", "tool"] + [g for g in ("tool_rpy", "tip_rpy") if task == "pose" and g in groups]
+
+
+def check_measurements(robot, q, y, params=None, *, alpha: float = 1e-3, q_tol: float = 1e-3,
                        task: str = "position", orientation_scale: float = 0.1) -> dict:
-    """A data check before calibrating: fit the rigid frames (or ``params``) by least squares, flag
+    """A data check before calibrating: fit the rigid frames (``params=None``: :func:`rigid_params`) or
+    ``params`` by least squares, flag
     measurements by their leave-one-out residuals, and list repeated postures with disagreeing positions
     (threshold: the leave-one-out one, times sqrt 2 for a difference of two measurements).
 
@@ -98,14 +110,15 @@ def check_measurements(robot, q, y, params=("base", "tool"), *, alpha: float = 1
     merges both (for a disagreeing pair, the member with the larger leave-one-out error)."""
     from diffeocal.calibrators.parametric import ParametricCalibrator
 
-    est = ParametricCalibrator(robot, list(params), task=task, orientation_scale=orientation_scale).fit(q, y)
+    params = rigid_params(robot, task) if params is None else list(params)
+    est = ParametricCalibrator(robot, params, task=task, orientation_scale=orientation_scale).fit(q, y)
     rep = dict(est.report_["outliers"])
     thr = rep["threshold"] if rep["threshold"] is not None else np.inf
     rep["repeats"] = inconsistent_repeats(q, y, np.sqrt(2.0) * thr, q_tol, orientation_scale)
     loo = [np.inf if v is None else v for v in rep["loo_error"]]
     suspects = set(rep["outliers"]) | {max(p["rows"], key=lambda k: loo[k]) for p in rep["repeats"]}
     rep["suspects"] = sorted(suspects)
-    rep["params"] = list(params)
+    rep["params"] = params
     return rep
 
 

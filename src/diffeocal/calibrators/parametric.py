@@ -45,8 +45,9 @@ class Parameterization:
     parts)`` builds the corrected model from ``{name: correction}`` (a module-level, JAX-traceable
     function, so compiled code is shared between estimators); ``default``: the selection used when
     ``params=None``; ``nominal``: the flat nominal values that ``dp`` adds to (zeros for a part
-    composed rather than added, such as a DH base motion); ``pose_only``: groups that only full poses
-    identify (the measured frame's orientation), left out of the default for positions.
+    composed rather than added, such as a DH base motion); ``pose_only``: groups that positions do not
+    identify (the measured frame's orientation; a URDF tool point turns with ``tip_rpy``, but ``tool``
+    itself covers what positions see of it), left out of the default for positions.
     """
 
     groups: tuple[tuple[str, tuple[str, ...]], ...]
@@ -69,7 +70,8 @@ class Parameterization:
         return self.apply, self.groups
 
     def select(self, params: Sequence[str] | None) -> np.ndarray:
-        """Boolean mask over ``labels`` from group names (``"lengths"``) and labels (``"base.x"``)."""
+        """Boolean mask over ``labels`` from group names (``"lengths"``) and labels (``"base.x"``); ``None``:
+        ``default``, the full-pose default (``default_for`` gives the positions' one)."""
         if params is None:
             params = self.default
         if isinstance(params, str):
@@ -415,10 +417,9 @@ class ParametricCalibrator(Calibrator):
         self._set_state(delta, std_all)
         rows = np.repeat(used, m)
         err = np.linalg.norm(r[rows].reshape(n_used, m), axis=1)
-        J_used = jac_fn(p)[rows]
-        outliers = outlier_report(J_used, r[rows], m, rank)
+        e = leave_one_out(jac_fn(p)[rows], r[rows], m, rank)
+        outliers = outlier_report(e, m)
         if self.task == "pose":  # the two parts of each held-out residual, in metres and radians
-            e = leave_one_out(J_used, r[rows], m, rank)
             outliers["loo_position"] = [float(v) if np.isfinite(v) else None for v in np.linalg.norm(e[:, :3], axis=1)]
             outliers["loo_orientation"] = [float(v) if np.isfinite(v) else None
                                            for v in np.linalg.norm(e[:, 3:], axis=1) / self.orientation_scale]
@@ -471,6 +472,11 @@ class ParametricCalibrator(Calibrator):
         est = cls(robot, **config)
         delta, std = arrays["delta"], arrays["std"]
         n = len(est.parameterization.labels)
+        # Files written before the measured frame's orientation was a parameter (DH tool_rpy, URDF tip_rpy, the
+        # last group) lack its 3 entries: it was not identified, so its correction is zero.
+        if delta.shape == (n - 3,) and std.shape == (n - 3,) and est.parameterization.groups[-1][0] in (
+                est.parameterization.pose_only):
+            delta, std = np.concatenate([delta, np.zeros(3)]), np.concatenate([std, -np.ones(3)])
         if delta.shape != (n,) or std.shape != (n,):
             raise ValueError(f"arrays delta {delta.shape} and std {std.shape} do not match the "
                              f"{n} parameters of this robot")

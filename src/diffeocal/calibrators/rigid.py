@@ -7,14 +7,8 @@ from typing import Sequence
 import numpy as np
 
 from diffeocal.calibrators.frames import FRAME_PARAMS
-from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
-
-
-def _has_group(robot, name: str) -> bool:
-    try:
-        return name in dict(parameterization(robot).groups)
-    except NotImplementedError:
-        return False
+from diffeocal.calibrators.outliers import rigid_params
+from diffeocal.calibrators.parametric import ParametricCalibrator
 
 
 class RigidFrames(ParametricCalibrator):
@@ -30,8 +24,7 @@ class RigidFrames(ParametricCalibrator):
 
     def __init__(self, robot, params: Sequence[str] | None = None, **options):
         # With full poses the measured frame's orientation on the last link is a rigid frame parameter too.
-        pose = options.get("task", "position") == "pose"
-        allowed = list(FRAME_PARAMS) + [g for g in ("tool_rpy", "tip_rpy") if pose and _has_group(robot, g)]
+        allowed = rigid_params(robot, options.get("task", "position"))
         params = allowed if params is None else params
         if set([params] if isinstance(params, str) else params) - set(allowed):
             raise ValueError(f"RigidFrames identifies only {', '.join(allowed)}, got {params!r}; "

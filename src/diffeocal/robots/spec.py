@@ -5,7 +5,7 @@
 A DH file looks like (TOML)::
 
     convention = "standard"        # or "modified"
-    angle_unit = "rad"             # or "deg", for alpha and theta
+    angle_unit = "rad"             # or "deg", for alpha, theta and tool_rpy
     tool = [0.0, 0.0, 0.1]         # measured point in the last frame, metres (optional)
     tool_rpy = [0.0, 0.0, 90.0]    # measured frame's roll, pitch, yaw there, in angle_unit (optional)
     base = [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]   # optional 4x4
@@ -126,7 +126,8 @@ def _dh_from_table(path: Path, table: dict) -> DHChain:
         except (TypeError, ValueError):
             tool_rpy = None
         if tool_rpy is None or tool_rpy.shape != (3,) or not np.all(np.isfinite(tool_rpy)):
-            raise RobotSpecError(f"{path}: tool_rpy must be a list of 3 finite numbers (roll, pitch, yaw)")
+            raise RobotSpecError(f"{path}: tool_rpy must be a list of 3 finite numbers (roll, pitch, yaw, in "
+                                 f"angle_unit {unit!r})")
         tool_rpy = tool_rpy * scale
     a, alpha, d, theta, rev = zip(*rows)
     return DHChain(a=a, alpha=alpha, d=d, theta=theta, revolute=rev, modified=convention == "modified",
