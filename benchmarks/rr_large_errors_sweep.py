@@ -35,10 +35,13 @@ from diffeocal.datasets import rr_paper  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Changes from the selection, one row each. The selection itself (joint 2 at concentration 0.31) stalls, so
-# every kernel row narrows joint 2 to a concentration at which Newton converges, then varies one thing.
+# Changes from the selection, one row each. The selection itself (joint 2 at concentration 0.31) stalls at the
+# default tolerance, so every kernel row narrows joint 2 to a concentration at which Newton converges, then
+# varies one thing. ``tol`` and ``max_iter`` are options of the fit, not hyperparameters.
+SOLVER = ("tol", "max_iter")
 # Wider kernels for joint 1 stall as well, slowly (minutes each), so they are left out.
 SETTINGS = [
+    {"tol": 1e-9},  # the selection itself, with a Newton tolerance it can meet (it stalls near 3e-10 at 2e-11)
     {"sigma": 1e-3},
     {"sigma": 1e-4},
     {"joint_width": [None, 0.5]},
@@ -54,6 +57,8 @@ def apply(h: dict, change: dict) -> dict:
     """``h`` with ``change`` applied; ``None`` in a joint-width list keeps that joint's selected value."""
     out = dict(h)
     for k, v in change.items():
+        if k in SOLVER:
+            continue
         out[k] = [hv if cv is None else float(cv) for hv, cv in zip(h[k], v)] if isinstance(v, list) else float(v)
     return out
 
@@ -85,7 +90,8 @@ def main(argv=None) -> int:
         hs = apply(h, change)
         lin_s = DiffeoLinearCalibrator(par.robot_, **hs, loss="squared").fit(b.x_train, b.y_train)
         t0 = time.perf_counter()
-        nl = DiffeoCalibrator(par.robot_, **hs, loss="squared").fit(b.x_train, b.y_train)
+        solver = {k: v for k, v in change.items() if k in SOLVER}
+        nl = DiffeoCalibrator(par.robot_, **hs, **solver, loss="squared").fit(b.x_train, b.y_train)
         rep = nl.report_
         rows.append({"change": change, "hyperparameters": hs, "linear": err(lin_s), "nonlinear": err(nl),
                      "converged": bool(rep.converged), "newton_steps": int(rep.iterations),
