@@ -360,10 +360,10 @@ def test_simulated_poses_and_determinism(arm, q_test):
     rpy = np.array([0.2, -0.4, 1.0])
     turned = dataclasses.replace(arm, nominal=dataclasses.replace(arm.nominal, tool_rpy=jnp.asarray(rpy)))
     Tt = turned(q_test[:50], poses=True)
-    from diffeocal.robots.se3 import np_xyz_rpy_matrix
+    from diffeocal.robots.se3 import np_rpy_matrix
 
     np.testing.assert_array_equal(Tt[:, :3, 3], T[:, :3, 3])
-    np.testing.assert_allclose(Tt[:, :3, :3], R @ np_xyz_rpy_matrix(np.zeros(3), rpy)[:3, :3], atol=1e-14)
+    np.testing.assert_allclose(Tt[:, :3, :3], R @ np_rpy_matrix(rpy), atol=1e-14)
 
 
 def test_sampler_and_noise(arm, q_test):

@@ -599,7 +599,8 @@ def check(
     Flags leave-one-out residuals of a rigid (or parametric) least-squares fit that Gaussian noise does not
     explain, and repeated postures whose measurements disagree (a stale joint reading, a swapped marker).
     With full poses, position and orientation residuals are judged together."""
-    from diffeocal.calibrators.outliers import check_measurements, rigid_params
+    from diffeocal.calibrators.frames import rigid_params
+    from diffeocal.calibrators.outliers import check_measurements
     from diffeocal.calibrators.parametric import parameterization
     from diffeocal.robots import load_robot
 

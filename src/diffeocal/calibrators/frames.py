@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from diffeocal.robots.se3 import np_rpy_from_matrix, np_xyz_rpy_matrix
+from diffeocal.robots.se3 import np_rpy_from_matrix, np_rpy_matrix
 
 FRAME_PARAMS = ("base", "tool")
 BASE_LABELS = ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")
@@ -32,6 +32,15 @@ TOOL_LABELS = ("tool.x", "tool.y", "tool.z")
 # chain's ``tip_rpy`` (which turns the tool point with it).
 TOOL_RPY_LABELS = ("tool.roll", "tool.pitch", "tool.yaw")
 TIP_RPY_LABELS = ("tip.roll", "tip.pitch", "tip.yaw")
+
+
+def rigid_params(robot, task: str = "position") -> list[str]:
+    """The rigid frames' parameter groups of ``robot``: ``base, tool`` (sensor frame and measured point), and
+    for full poses the measured frame's orientation (the group is named after the robot's field, DH
+    ``tool_rpy`` or URDF ``tip_rpy``): without it a turned marker puts its turn into every orientation
+    residual."""
+    turn = [g for g in ("tool_rpy", "tip_rpy") if hasattr(robot, g)] if task == "pose" else []
+    return list(FRAME_PARAMS) + turn
 
 _poses = jax.jit(lambda robot, q: jax.vmap(robot.transform)(q))
 
@@ -53,7 +62,7 @@ def link_poses(robot, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     t0 = np.asarray(robot.tool, dtype=float)
     R = T[:, :3, :3]
     if hasattr(robot, "tool_rpy"):  # a DH chain turns the measured frame after the tool point: undo the turn
-        R = R @ np_xyz_rpy_matrix(np.zeros(3), robot.tool_rpy)[:3, :3].T
+        R = R @ np_rpy_matrix(robot.tool_rpy).T
     return R, T[:, :3, 3] - R @ t0, t0
 
 
@@ -140,7 +149,7 @@ def frame_initial_guess(robot, labels: Sequence[str], nominal: np.ndarray, q, y,
         # least-squares fit that follows moves it back through the other parameters.
         if field == "tip_rpy":
             t = D.T @ t
-        rpy = np_rpy_from_matrix(np_xyz_rpy_matrix(np.zeros(3), rpy0)[:3, :3] @ D)  # accurate at pitch +-90 deg
+        rpy = np_rpy_from_matrix(np_rpy_matrix(rpy0) @ D)  # accurate at pitch +-90 deg
         for lab, val, v0 in zip(rpy_labels, rpy, rpy0):
             dp[labels.index(lab)] = val - v0
     if fit_tool:

@@ -57,8 +57,13 @@ def outlier_report(loo: np.ndarray, m: int, alpha: float = 1e-3) -> dict:
     leave-one-out residuals ``loo: (N, m)`` (:func:`leave_one_out`)."""
     e = np.linalg.norm(loo, axis=1)
     out = flag(e, m, alpha)
-    out["loo_error"] = [float(v) if np.isfinite(v) else None for v in e]
+    out["loo_error"] = json_norms(e)
     return out
+
+
+def json_norms(values) -> list:
+    """Floats for JSON, ``None`` where infinite (a measurement that alone fixes a parameter)."""
+    return [float(v) if np.isfinite(v) else None for v in values]
 
 
 def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientation_scale: float = 0.1) -> list[dict]:
@@ -86,19 +91,10 @@ def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientatio
     return out
 
 
-def rigid_params(robot, task: str = "position") -> list[str]:
-    """The rigid frames' parameter groups of ``robot``: ``base, tool`` (sensor frame and measured point), and
-    for full poses the measured frame's orientation (DH ``tool_rpy``, URDF ``tip_rpy``): without it a turned
-    marker puts its turn into every orientation residual."""
-    from diffeocal.calibrators.parametric import parameterization
-
-    groups = dict(parameterization(robot).groups)
-    return ["base", "tool"] + [g for g in ("tool_rpy", "tip_rpy") if task == "pose" and g in groups]
-
-
 def check_measurements(robot, q, y, params=None, *, alpha: float = 1e-3, q_tol: float = 1e-3,
                        task: str = "position", orientation_scale: float = 0.1) -> dict:
-    """A data check before calibrating: fit the rigid frames (``params=None``: :func:`rigid_params`) or
+    """A data check before calibrating: fit the rigid frames (``params=None``:
+    :func:`~diffeocal.calibrators.frames.rigid_params`) or
     ``params`` by least squares, flag
     measurements by their leave-one-out residuals, and list repeated postures with disagreeing positions
     (threshold: the leave-one-out one, times sqrt 2 for a difference of two measurements).
@@ -108,6 +104,7 @@ def check_measurements(robot, q, y, params=None, *, alpha: float = 1e-3, q_tol: 
     (chi with 6 degrees of freedom), and ``"loo_position"`` (metres) and ``"loo_orientation"`` (radians) say
     which part is off. Returns the parametric fit's ``outliers`` report plus ``"repeats"``; ``"suspects"``
     merges both (for a disagreeing pair, the member with the larger leave-one-out error)."""
+    from diffeocal.calibrators.frames import rigid_params
     from diffeocal.calibrators.parametric import ParametricCalibrator
 
     params = rigid_params(robot, task) if params is None else list(params)

@@ -28,7 +28,7 @@ from scipy.optimize import least_squares
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_initial_guess, sensor_from_base
-from diffeocal.calibrators.outliers import leave_one_out, outlier_report
+from diffeocal.calibrators.outliers import json_norms, leave_one_out, outlier_report
 from diffeocal.core.cbd import nominal
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.planar import PlanarChain
@@ -420,9 +420,8 @@ class ParametricCalibrator(Calibrator):
         e = leave_one_out(jac_fn(p)[rows], r[rows], m, rank)
         outliers = outlier_report(e, m)
         if self.task == "pose":  # the two parts of each held-out residual, in metres and radians
-            outliers["loo_position"] = [float(v) if np.isfinite(v) else None for v in np.linalg.norm(e[:, :3], axis=1)]
-            outliers["loo_orientation"] = [float(v) if np.isfinite(v) else None
-                                           for v in np.linalg.norm(e[:, 3:], axis=1) / self.orientation_scale]
+            outliers["loo_position"] = json_norms(np.linalg.norm(e[:, :3], axis=1))
+            outliers["loo_orientation"] = json_norms(np.linalg.norm(e[:, 3:], axis=1) / self.orientation_scale)
         if n_used < q.shape[0]:  # indices of the measurements as given
             outliers["outliers"] = [int(i) for i in np.flatnonzero(used)[outliers["outliers"]]]
         self.report_ = {

@@ -6,8 +6,7 @@ from typing import Sequence
 
 import numpy as np
 
-from diffeocal.calibrators.frames import FRAME_PARAMS
-from diffeocal.calibrators.outliers import rigid_params
+from diffeocal.calibrators.frames import rigid_params
 from diffeocal.calibrators.parametric import ParametricCalibrator
 
 

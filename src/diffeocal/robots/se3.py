@@ -99,13 +99,18 @@ def exp_prismatic(screw: Array, q) -> Array:
 
 # --- NumPy, for building models ---------------------------------------------------------------------
 
-def np_xyz_rpy_matrix(xyz, rpy) -> np.ndarray:
+def np_rpy_matrix(rpy) -> np.ndarray:
+    """NumPy ``Rz(yaw) Ry(pitch) Rx(roll)``: (3, 3)."""
     r, p, y = (float(v) for v in rpy)
     cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def np_xyz_rpy_matrix(xyz, rpy) -> np.ndarray:
     T = np.eye(4)
-    T[:3, :3] = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                 [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                 [-sp, cp * sr, cp * cr]]
+    T[:3, :3] = np_rpy_matrix(rpy)
     T[:3, 3] = np.asarray(xyz, dtype=float)
     return T
 

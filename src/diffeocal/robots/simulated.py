@@ -62,7 +62,7 @@ from dataclasses import field, replace  # noqa: E402
 
 from diffeocal.robots.catalog import UR5E_LOWER, UR5E_MASSES, UR5E_UPPER, ur5e  # noqa: E402
 from diffeocal.robots.dh import DHChain  # noqa: E402
-from diffeocal.robots.se3 import np_xyz_rpy_matrix  # noqa: E402
+from diffeocal.robots.se3 import np_rpy_matrix  # noqa: E402
 
 
 def _np_dh(a, alpha, d, th, modified):
@@ -243,7 +243,7 @@ class ElastoGeometricArm:
             raise ValueError(f"expected joint angles of shape (M, {self.n_joints}), got {q.shape}")
         T = self._frames(self.joint_angles(q))[:, -1].copy()
         T[:, :3, 3] += T[:, :3, :3] @ np.asarray(self.nominal.tool, dtype=float)
-        T[:, :3, :3] = T[:, :3, :3] @ np_xyz_rpy_matrix(np.zeros(3), self.nominal.tool_rpy)[:3, :3]
+        T[:, :3, :3] = T[:, :3, :3] @ np_rpy_matrix(self.nominal.tool_rpy)
         return T if poses else T[:, :3, 3]
 
     def sample(self, n: int, seed: int = 0) -> np.ndarray:
