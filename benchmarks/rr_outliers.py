@@ -43,6 +43,7 @@ VARIANTS = [
     ("parametric+diffeo", "parametric+diffeo", "squared"),
     ("parametric+diffeo", "parametric+diffeo", "cauchy"),
     ("parametric+diffeo", "parametric+diffeo", "auto"),
+    ("auto", "auto", "auto"),  # the default pipeline (calibrate's default method)
 ]
 
 
@@ -58,7 +59,8 @@ def plant(y: np.ndarray, seed: int = 2026) -> tuple[np.ndarray, list[int]]:
 
 
 def _robust_part(est):
-    stage = getattr(est, "second_", est)
+    stage = getattr(est, "chosen_", est)  # AutoCalibrator: the pipeline it chose
+    stage = getattr(stage, "second_", stage)
     rw = getattr(stage, "robust_", None)
     return None if rw is None else {"loss_used": rw.loss, "outliers": list(rw.outliers), "scale": rw.scale}
 

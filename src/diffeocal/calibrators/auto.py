@@ -232,6 +232,8 @@ class AutoCalibrator(Calibrator):
             opts = {**self.options, **{k: h[k] for k in ("joint_width", "task_width", "gamma", "sigma")},
                     "auto": False, "loss": lin.loss}
             nl = DiffeoCalibrator(lin.robot, **opts)
+            # The measurements were judged once, by the linearization's selection with the flagged ones left out.
+            nl._robust_from = lin.robust_
             if getattr(lin, "selection_", None) is not None:
                 # Where the geodesic does not converge at this choice, the fit narrows it (DiffeoCalibrator).
                 nl._narrow_from = (lin.selection_, lin.limits_)
@@ -348,7 +350,8 @@ class AutoCalibrator(Calibrator):
             try:
                 e = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q, lin._to_points(y),
                               labels, stage, weights=w)
-                scores[base] = float(np.mean(e))
+                # Measurements judged outliers do not count: their held-out errors are their own.
+                scores[base] = float(np.mean(e) if w is None else np.sum(w * e) / np.sum(w))
             except (ValueError, np.linalg.LinAlgError) as exc:
                 scores[base] = float("inf")
                 choice.setdefault("errors", {})[base] = f"{type(exc).__name__}: {exc}"

@@ -197,6 +197,8 @@ class DiffeoCalibrator(Calibrator):
     # (selection, limits) of a leave-one-out choice made elsewhere (AutoCalibrator's linearized candidate),
     # which fit() may narrow as it narrows its own.
     _narrow_from = None
+    # Robust weights and flags judged elsewhere (AutoCalibrator's linearized candidate), which fit() then uses.
+    _robust_from = None
 
     def _fit_narrowing(self, q, y, sel, limits: dict, weights):
         """Momenta at the selected hyperparameters, or at narrower kernels where the geodesic does not

@@ -126,16 +126,24 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     With ``auto`` the hyperparameters are chosen first by plain leave-one-out, which outliers bias
     (5% at 100x the noise: sigma 5x too large); then selection (weighted leave-one-out, from the
     previous choice) and weights alternate until the flagged set is unchanged and no weight moved by
-    0.1 (later rounds change the held-out error by about 1%), at most ``rounds`` times. With the
+    0.1 (later rounds change the held-out error by about 1%), at most ``rounds`` times. The flagged
+    measurements are then left out (weight ``EXCLUDED``), the hyperparameters chosen once more without
+    them (continued, and afresh from the defaults: the lower leave-one-out error wins), and the others
+    reweighted: where the model error is a sizeable part of the outliers' size (sparse data), a Cauchy
+    weight alone lets an outlier pull its neighbours and inflate the scale it is judged by (8x8 grid,
+    4x-error arm: 2.4x the outlier-free error soft, 1.07x left out; ``benchmarks/rr_outliers.py``). With the
     squared loss the weights stay 1; the flags are computed all the same. ``loss="auto"`` is the
     squared loss unless that flags a measurement, and then Cauchy: clean data pay nothing.
+    Weights judged elsewhere (``est._robust_from``, AutoCalibrator's linearization) are used as they are.
     Returns the :class:`~diffeocal.core.robust.RobustWeights` (its ``loss`` is the one used)."""
-    from diffeocal.core.robust import robust_weights
+    from diffeocal.core.robust import EXCLUDED, robust_weights
 
-    def weigh(loss):
+    def weigh(loss, excluded=()):
         return robust_weights(est.robot, est.deformation, q, y, est.hyperparameters["sigma"], loss,
-                              noise=est.noise)
+                              noise=est.noise, excluded=excluded)
 
+    if getattr(est, "_robust_from", None) is not None:
+        return est._robust_from
     if est.auto:
         est._select(q, y)
     loss = est.loss
@@ -153,4 +161,14 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
             rw = new
             if settled:
                 break
+        if rw.outliers:
+            w = rw.weights.copy()
+            w[rw.outliers] = EXCLUDED
+            est._select(q, y, weights=w, init=est.hyperparameters)
+            kept = (est.selection_, est.limits_, est.width_floor_)
+            est._select(q, y, weights=w)
+            if kept[0].loo_rms < est.selection_.loo_rms:
+                est.limits_, est.width_floor_ = kept[1], kept[2]
+                est._adopt(kept[0])
+            rw = weigh(loss, rw.outliers)
     return rw
