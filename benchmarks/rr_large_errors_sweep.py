@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # Changes from the selection, one row each. The selection itself (joint 2 at concentration 0.31) stalls at the
 # default tolerance, so every kernel row narrows joint 2 to a concentration at which Newton converges, then
 # varies one thing. ``tol`` and ``max_iter`` are options of the fit, not hyperparameters.
-SOLVER = ("tol", "max_iter")
+SOLVER = ("tol", "max_iter", "integrator", "steps")
 # Wider kernels for joint 1 stall as well, slowly (minutes each), so they are left out.
 SETTINGS = [
     {"tol": 1e-9},  # the selection itself, with a Newton tolerance it can meet (it stalls near 3e-10 at 2e-11)
@@ -50,6 +50,9 @@ SETTINGS = [
     {"joint_width": [None, 0.8], "gamma": 1.0},
     {"joint_width": [None, 0.8], "gamma": 0.2},
     {"joint_width": [None, 0.8], "task_width": 4.0},
+    # The flow's discretization (default rk2, 5 steps) at the best converged row's kernels.
+    {"joint_width": [None, 0.5], "integrator": "rk4", "steps": 5},
+    {"joint_width": [None, 0.5], "integrator": "rk4", "steps": 20},
 ]
 
 
@@ -66,7 +69,8 @@ def apply(h: dict, change: dict) -> dict:
 def label(change: dict) -> str:
     parts = []
     for k, v in change.items():
-        shown = "[" + ", ".join("sel" if c is None else f"{c:g}" for c in v) + "]" if isinstance(v, list) else f"{v:g}"
+        shown = ("[" + ", ".join("sel" if c is None else f"{c:g}" for c in v) + "]" if isinstance(v, list)
+                 else v if isinstance(v, str) else f"{v:g}")
         parts.append(f"{k} {shown}")
     return ", ".join(parts)
 
