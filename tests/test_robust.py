@@ -206,9 +206,16 @@ def test_excluded_measurements_stay_out_and_are_judged_by_the_others(rr, planted
     x = jnp.asarray(bench.x_train)
     G = np.asarray(induced_gram(rr, clean.deformation, x))
     r = y - np.asarray(jax.vmap(rr.fk)(x))
-    s2 = clean.hyperparameters["sigma"] ** 2
     clean_one = next(i for i in range(len(r)) if i not in idx)
     out = [idx[0], clean_one]
+    for sigma in (1e-9, 1e-7):  # left out whatever sigma: the selection's floor is 1e-9 m
+        rw = irls(G, r, sigma**2, "squared", excluded=out)
+        keep = np.setdiff1d(np.arange(len(r)), out)
+        rows = np.concatenate([[2 * k, 2 * k + 1] for k in keep])
+        c = np.linalg.solve(G[np.ix_(rows, rows)] + sigma**2 * np.eye(rows.size), r[keep].reshape(-1))
+        e, _ = loo_standardized(G, r, sigma**2 / rw.weights)
+        np.testing.assert_allclose(e[idx[0]], r[idx[0]] - G[2 * idx[0]:2 * idx[0] + 2, rows] @ c, rtol=1e-4)
+    s2 = clean.hyperparameters["sigma"] ** 2
     rw = irls(G, r, s2, "cauchy", excluded=out)
     np.testing.assert_array_equal(rw.weights[out], EXCLUDED)
     assert set(rw.outliers) == set(idx) | {clean_one}  # an excluded point stays flagged, however small
@@ -245,6 +252,23 @@ def test_outliers_on_a_sparse_grid_of_a_large_error_arm():
     assert set(idx) <= set(stage.outliers_)
     assert len(stage.outliers_) <= 2 * len(idx)
     np.testing.assert_array_equal(stage.weights_[idx], EXCLUDED)
+
+
+def test_the_default_pipeline_judges_the_measurements_once(rr, planted, clean):
+    """AutoCalibrator: the planted outliers flagged, the nonlinear fit on its linearization's weights (handed
+    over for that fit only), and the model within 1.25x of the outlier-free one."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+
+    bench, y, idx = planted
+    auto = AutoCalibrator(rr, auto=True).fit(bench.x_train, y)
+    assert "nonlinear" in auto.choice_
+    lin = auto.candidates_[auto.choice_["base"]]
+    lin = getattr(lin, "second_", lin)
+    stage = getattr(auto.chosen_, "second_", auto.chosen_)
+    assert lin.outliers_ == idx and stage.outliers_ == idx
+    np.testing.assert_array_equal(stage.weights_, lin.weights_)
+    assert stage._robust_from is None and stage._narrow_from is None
+    assert _err(auto, bench) < 1.25 * _err(clean, bench)
 
 
 # --- deterministic selection --------------------------------------------------------------------

@@ -338,6 +338,12 @@ class AutoCalibrator(Calibrator):
             labels = spatial_folds(joint_embedding(self.robot.revolute, q), k)
         except ValueError as e:
             return "parametric", f"no blocked cross-validation ({e}): the parametric first stage by default"
+        # One set of measurements scored for every candidate: those any of them left out as outliers do not
+        # count (their held-out errors are their own), so that flagging more cannot win by itself.
+        scored = np.ones(n)
+        for _, lin in cands.values():
+            if lin.robust_.loss != "squared":
+                scored[lin.outliers_] = 0.0
         scores = {}
         for base, (par, lin) in cands.items():
             # The parametric stage is refitted on the training folds, from the user's measurements; the
@@ -350,8 +356,7 @@ class AutoCalibrator(Calibrator):
             try:
                 e = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q, lin._to_points(y),
                               labels, stage, weights=w)
-                # Measurements judged outliers do not count: their held-out errors are their own.
-                scores[base] = float(np.mean(e) if w is None else np.sum(w * e) / np.sum(w))
+                scores[base] = float(np.sum(scored * e) / np.sum(scored))
             except (ValueError, np.linalg.LinAlgError) as exc:
                 scores[base] = float("inf")
                 choice.setdefault("errors", {})[base] = f"{type(exc).__name__}: {exc}"

@@ -129,7 +129,8 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     0.1 (later rounds change the held-out error by about 1%), at most ``rounds`` times. The flagged
     measurements are then left out (weight ``EXCLUDED``), the hyperparameters chosen once more without
     them (continued, and afresh from the defaults: the lower leave-one-out error wins), and the others
-    reweighted: where the model error is a sizeable part of the outliers' size (sparse data), a Cauchy
+    reweighted (a measurement flagged only then keeps its Cauchy weight; a left-out one stays flagged):
+    where the model error is a sizeable part of the outliers' size (sparse data), a Cauchy
     weight alone lets an outlier pull its neighbours and inflate the scale it is judged by (8x8 grid,
     4x-error arm: 2.4x the outlier-free error soft, 1.07x left out; ``benchmarks/rr_outliers.py``). With the
     squared loss the weights stay 1; the flags are computed all the same. ``loss="auto"`` is the
@@ -142,8 +143,9 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
         return robust_weights(est.robot, est.deformation, q, y, est.hyperparameters["sigma"], loss,
                               noise=est.noise, excluded=excluded)
 
-    if getattr(est, "_robust_from", None) is not None:
-        return est._robust_from
+    given, est._robust_from = getattr(est, "_robust_from", None), None  # for this fit only
+    if given is not None and given.weights.shape[0] == q.shape[0]:
+        return given
     if est.auto:
         est._select(q, y)
     loss = est.loss
@@ -165,10 +167,15 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
             w = rw.weights.copy()
             w[rw.outliers] = EXCLUDED
             est._select(q, y, weights=w, init=est.hyperparameters)
-            kept = (est.selection_, est.limits_, est.width_floor_)
+            continued = _selection_state(est)
             est._select(q, y, weights=w)
-            if kept[0].loo_rms < est.selection_.loo_rms:
-                est.limits_, est.width_floor_ = kept[1], kept[2]
-                est._adopt(kept[0])
+            if continued["selection_"].loo_rms <= est.selection_.loo_rms:  # ties (the floor): the continued one
+                vars(est).update(continued)
+                est._adopt(continued["selection_"])
             rw = weigh(loss, rw.outliers)
     return rw
+
+
+def _selection_state(est) -> dict:
+    """What :meth:`DiffeoCalibrator._select` sets, to put back a choice it replaced."""
+    return {k: getattr(est, k, None) for k in ("selection_", "limits_", "width_floor_", "width_defect_")}

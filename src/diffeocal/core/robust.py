@@ -30,8 +30,10 @@ import scipy.linalg
 from scipy.stats import chi2
 
 LOSSES = ("squared", "huber", "cauchy")
-# The weight of a measurement left out: sigma_i = 1e5 sigma, no pull on the fit, no share of the score.
-EXCLUDED = 1e-10
+# The weight of a measurement left out: sigma_i = 1e15 sigma. Its pull on the fit is v / (v + sigma_i^2), v its
+# predictive variance from the others (G's units, up to ~1e2): under 1e-8 down to sigma = 1e-9 m, the floor of
+# the selection (1e-10 let a point back in at sigma = 1e-5). No share of the selection's score either.
+EXCLUDED = 1e-30
 
 
 def default_constant(loss: str, m: int) -> float:
@@ -94,7 +96,8 @@ def loo_standardized(G: np.ndarray, r: np.ndarray, s2: np.ndarray) -> tuple[np.n
 class RobustWeights:
     """Outcome of :func:`irls`: per-measurement ``weights`` (``sigma_i^2 = sigma^2 / w_i``), ``scale`` per
     coordinate (metres; the given noise or the robust estimate), standardized leave-one-out ``residuals``
-    ``u_i``, flagged ``outliers`` (indices), the flagging ``threshold`` on ``u``, and the iteration count."""
+    ``u_i``, flagged ``outliers`` (indices, the excluded ones among them), the flagging ``threshold`` on ``u``,
+    and the iteration count."""
 
     loss: str
     constant: float
@@ -119,7 +122,8 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
          start: np.ndarray | None = None, excluded=()) -> RobustWeights:
     """Weights of the robust data term for the linearized model (module docstring): fixed point of
     ``w = w(u(w))``. ``G: (N m, N m)`` the induced Gram, ``r: (N, m)`` the residual of ``k0``, ``sigma2`` the
-    data-term scale ``sigma^2``. With ``loss="squared"`` one pass: weights 1, outliers flagged.
+    data-term scale ``sigma^2``. With ``loss="squared"`` one pass: weights 1 (``EXCLUDED`` for the
+    excluded), outliers flagged.
     ``excluded`` measurements keep the weight ``EXCLUDED`` (left out of the fit and of the scale) and stay
     flagged; their residuals are their predictions' from the others.
     The Cauchy loss is not convex (its fixed points depend on the start), so unless ``start`` weights
