@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Changes from the selection, one row each. The selection itself (joint 2 at concentration 0.31) stalls at the
 # default tolerance, so every kernel row narrows joint 2 to a concentration at which Newton converges, then
-# varies one thing. ``tol`` and ``max_iter`` are options of the fit, not hyperparameters.
+# varies one thing. ``SOLVER`` keys are options of the fit (Newton, integrator), not hyperparameters.
 SOLVER = ("tol", "max_iter", "integrator", "steps")
 # Wider kernels for joint 1 stall as well, slowly (minutes each), so they are left out.
 SETTINGS = [
