@@ -13,7 +13,7 @@ from diffeocal.core.cbd import Deformation
 from diffeocal.core.hyper import default_limits, select_hyperparameters
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.linear import induced_gram
-from diffeocal.core.robust import default_constant, irls, loo_standardized, weights
+from diffeocal.core.robust import EXCLUDED, default_constant, irls, loo_standardized, weights
 from diffeocal.datasets import rr_paper
 
 NOISE = 1e-4
@@ -197,6 +197,78 @@ def test_irls_reaches_a_fixed_point(rr, planted, clean):
     e, v = loo_standardized(G, r, s2 / rw.weights)
     u = np.linalg.norm(e, axis=1) / np.sqrt(v) / rw.scale
     np.testing.assert_allclose(weights(u, "cauchy", rw.constant), rw.weights, atol=1e-5)
+
+
+def test_excluded_measurements_stay_out_and_are_judged_by_the_others(rr, planted, clean):
+    """``excluded`` points keep the weight EXCLUDED and stay flagged; the scale comes from the others; an
+    excluded point's residual is its prediction's from the others (refitting without it)."""
+    bench, y, idx = planted
+    x = jnp.asarray(bench.x_train)
+    G = np.asarray(induced_gram(rr, clean.deformation, x))
+    r = y - np.asarray(jax.vmap(rr.fk)(x))
+    clean_one = next(i for i in range(len(r)) if i not in idx)
+    out = [idx[0], clean_one]
+    for sigma in (1e-9, 1e-7):  # left out whatever sigma: the selection's floor is 1e-9 m
+        rw = irls(G, r, sigma**2, "squared", excluded=out)
+        keep = np.setdiff1d(np.arange(len(r)), out)
+        rows = np.concatenate([[2 * k, 2 * k + 1] for k in keep])
+        c = np.linalg.solve(G[np.ix_(rows, rows)] + sigma**2 * np.eye(rows.size), r[keep].reshape(-1))
+        e, _ = loo_standardized(G, r, sigma**2 / rw.weights)
+        np.testing.assert_allclose(e[idx[0]], r[idx[0]] - G[2 * idx[0]:2 * idx[0] + 2, rows] @ c, rtol=1e-4)
+    s2 = clean.hyperparameters["sigma"] ** 2
+    rw = irls(G, r, s2, "cauchy", excluded=out)
+    np.testing.assert_array_equal(rw.weights[out], EXCLUDED)
+    assert set(rw.outliers) == set(idx) | {clean_one}  # an excluded point stays flagged, however small
+    keep = np.setdiff1d(np.arange(len(r)), out)
+    rows = np.concatenate([[2 * k, 2 * k + 1] for k in keep])
+    w = rw.weights[keep]
+    c = np.linalg.solve(G[np.ix_(rows, rows)] + np.diag(np.repeat(s2 / w, 2)), r[keep].reshape(-1))
+    e, _ = loo_standardized(G, r, s2 / rw.weights)
+    for i in out:  # the residual judged: the measurement against the fit of the others
+        np.testing.assert_allclose(e[i], r[i] - G[2 * i:2 * i + 2, rows] @ c, rtol=1e-5, atol=1e-12)
+    assert rw.residuals[clean_one] < rw.threshold < rw.residuals[idx[0]]
+
+
+def test_outliers_on_a_sparse_grid_of_a_large_error_arm():
+    """8x8 grid, an arm with 4x the paper's errors (model error near the outliers' size/20: soft weights
+    alone let them into the fit, 2.4x): parametric stage then the linearized model, Cauchy, within 1.5x of
+    the outlier-free fit, every planted outlier flagged and left out of the fit."""
+    from diffeocal.calibrators.hybrid import ParametricThenDiffeoLinear
+
+    robot = diffeocal.PlanarChain((1.0, 0.5))
+    bench = rr_paper(n_grid=8, noise=NOISE, n_test=1000, scale=4.0)
+    rng = np.random.default_rng(2026)
+    idx = np.sort(rng.choice(64, 3, replace=False))
+    d = rng.normal(size=(3, 2))
+    y = bench.y_train.copy()
+    y[idx] += 100 * NOISE * d / np.linalg.norm(d, axis=1, keepdims=True)
+    clean = ParametricThenDiffeoLinear(robot, auto=True).fit(bench.x_train, bench.y_train)
+    robust = ParametricThenDiffeoLinear(robot, auto=True, loss="cauchy").fit(bench.x_train, y)
+    squared = ParametricThenDiffeoLinear(robot, auto=True, loss="squared").fit(bench.x_train, y)
+    e_clean, e_rob, e_sq = _err(clean, bench), _err(robust, bench), _err(squared, bench)
+    assert e_rob < 1.5 * e_clean, (e_rob, e_clean)
+    assert e_sq > 3 * e_clean, (e_sq, e_clean)
+    stage = robust.second_
+    assert set(idx) <= set(stage.outliers_)
+    assert len(stage.outliers_) <= 2 * len(idx)
+    np.testing.assert_array_equal(stage.weights_[idx], EXCLUDED)
+
+
+def test_the_default_pipeline_judges_the_measurements_once(rr, planted, clean):
+    """AutoCalibrator: the planted outliers flagged, the nonlinear fit on its linearization's weights (handed
+    over for that fit only), and the model within 1.25x of the outlier-free one."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+
+    bench, y, idx = planted
+    auto = AutoCalibrator(rr, auto=True).fit(bench.x_train, y)
+    assert "nonlinear" in auto.choice_
+    lin = auto.candidates_[auto.choice_["base"]]
+    lin = getattr(lin, "second_", lin)
+    stage = getattr(auto.chosen_, "second_", auto.chosen_)
+    assert lin.outliers_ == idx and stage.outliers_ == idx
+    np.testing.assert_array_equal(stage.weights_, lin.weights_)
+    assert stage._robust_from is None and stage._narrow_from is None
+    assert _err(auto, bench) < 1.25 * _err(clean, bench)
 
 
 # --- deterministic selection --------------------------------------------------------------------

@@ -232,6 +232,8 @@ class AutoCalibrator(Calibrator):
             opts = {**self.options, **{k: h[k] for k in ("joint_width", "task_width", "gamma", "sigma")},
                     "auto": False, "loss": lin.loss}
             nl = DiffeoCalibrator(lin.robot, **opts)
+            # The measurements were judged once, by the linearization's selection with the flagged ones left out.
+            nl._robust_from = lin.robust_
             if getattr(lin, "selection_", None) is not None:
                 # Where the geodesic does not converge at this choice, the fit narrows it (DiffeoCalibrator).
                 nl._narrow_from = (lin.selection_, lin.limits_)
@@ -336,6 +338,12 @@ class AutoCalibrator(Calibrator):
             labels = spatial_folds(joint_embedding(self.robot.revolute, q), k)
         except ValueError as e:
             return "parametric", f"no blocked cross-validation ({e}): the parametric first stage by default"
+        # One set of measurements scored for every candidate: those any of them left out as outliers do not
+        # count (their held-out errors are their own), so that flagging more cannot win by itself.
+        scored = np.ones(n)
+        for _, lin in cands.values():
+            if lin.robust_.loss != "squared":
+                scored[lin.outliers_] = 0.0
         scores = {}
         for base, (par, lin) in cands.items():
             # The parametric stage is refitted on the training folds, from the user's measurements; the
@@ -348,7 +356,7 @@ class AutoCalibrator(Calibrator):
             try:
                 e = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q, lin._to_points(y),
                               labels, stage, weights=w)
-                scores[base] = float(np.mean(e))
+                scores[base] = float(np.sum(scored * e) / np.sum(scored))
             except (ValueError, np.linalg.LinAlgError) as exc:
                 scores[base] = float("inf")
                 choice.setdefault("errors", {})[base] = f"{type(exc).__name__}: {exc}"

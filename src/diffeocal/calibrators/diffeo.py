@@ -170,8 +170,8 @@ class DiffeoCalibrator(Calibrator):
         t0 = time.perf_counter()
         q, y = self._prepare(q, y)
         weights = None if self.robust_.loss == "squared" else self.weights_
-        source = self._narrow_from if self._narrow_from is not None else (
-            (self.selection_, self.limits_) if self.auto else None)
+        given, self._narrow_from = self._narrow_from, None  # for this fit only
+        source = given if given is not None else ((self.selection_, self.limits_) if self.auto else None)
         self.narrowing_ = None
         if source is None:  # the user's hyperparameters: fitted as given
             P, report = self._momenta(q, y, self.hyperparameters, weights)
@@ -197,6 +197,8 @@ class DiffeoCalibrator(Calibrator):
     # (selection, limits) of a leave-one-out choice made elsewhere (AutoCalibrator's linearized candidate),
     # which fit() may narrow as it narrows its own.
     _narrow_from = None
+    # Robust weights and flags judged elsewhere (AutoCalibrator's linearized candidate), which fit() then uses.
+    _robust_from = None
 
     def _fit_narrowing(self, q, y, sel, limits: dict, weights):
         """Momenta at the selected hyperparameters, or at narrower kernels where the geodesic does not
@@ -257,7 +259,7 @@ class DiffeoCalibrator(Calibrator):
         redone with the floor lowered (``relaxed_limits``) and the wider kernels are kept if their
         leave-one-out error is lower and the geodesic stays near its linearization
         (``linearization_defect <= max_defect``). Later selections (a robust fit's reweighting, ``init``
-        given) keep the limits the first one settled on (``limits_``).
+        given) keep the limits the first one settled on (``limits_``); one without ``init`` starts afresh.
         """
         revolute = tuple(self.robot.revolute)
         limits = default_limits(revolute, q, y[:, :3])

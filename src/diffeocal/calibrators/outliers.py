@@ -126,16 +126,28 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     With ``auto`` the hyperparameters are chosen first by plain leave-one-out, which outliers bias
     (5% at 100x the noise: sigma 5x too large); then selection (weighted leave-one-out, from the
     previous choice) and weights alternate until the flagged set is unchanged and no weight moved by
-    0.1 (later rounds change the held-out error by about 1%), at most ``rounds`` times. With the
+    0.1 (later rounds change the held-out error by about 1%), at most ``rounds`` times. The flagged
+    measurements are then left out (weight ``EXCLUDED``), the hyperparameters chosen once more without
+    them (continued, and afresh from the defaults: the lower leave-one-out error wins), and the others
+    reweighted. A left-out measurement stays out only while the model of the others still flags it;
+    the rest are let back in and the selection redone, at most ``rounds`` times (where none is
+    confirmed, the soft weights and their selection stand: noise-free, the flags are the model's own
+    tails). Where the model error is a sizeable part of the outliers' size (sparse data), a Cauchy
+    weight alone lets an outlier pull its neighbours and inflate the scale it is judged by (8x8 grid,
+    4x-error arm: 2.4x the outlier-free error soft, 0.83x left out; ``benchmarks/rr_outliers.py``). With the
     squared loss the weights stay 1; the flags are computed all the same. ``loss="auto"`` is the
     squared loss unless that flags a measurement, and then Cauchy: clean data pay nothing.
+    Weights judged elsewhere (``est._robust_from``, AutoCalibrator's linearization) are used as they are.
     Returns the :class:`~diffeocal.core.robust.RobustWeights` (its ``loss`` is the one used)."""
-    from diffeocal.core.robust import robust_weights
+    from diffeocal.core.robust import EXCLUDED, robust_weights
 
-    def weigh(loss):
+    def weigh(loss, excluded=()):
         return robust_weights(est.robot, est.deformation, q, y, est.hyperparameters["sigma"], loss,
-                              noise=est.noise)
+                              noise=est.noise, excluded=excluded)
 
+    given, est._robust_from = getattr(est, "_robust_from", None), None  # for this fit only
+    if given is not None and given.weights.shape[0] == q.shape[0]:
+        return given
     if est.auto:
         est._select(q, y)
     loss = est.loss
@@ -153,4 +165,30 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
             rw = new
             if settled:
                 break
+        excluded, soft, before = list(rw.outliers), rw, _selection_state(est)
+        for _ in range(rounds):
+            if not excluded:  # none confirmed: the soft weights at the selection they came from
+                vars(est).update(before)
+                est._adopt(before["selection_"])
+                return soft
+            w = rw.weights.copy()
+            w[excluded] = EXCLUDED
+            est._select(q, y, weights=w, init=est.hyperparameters)
+            continued = _selection_state(est)
+            est._select(q, y, weights=w)
+            if continued["selection_"].loo_rms <= est.selection_.loo_rms:  # ties (the floor): the continued one
+                vars(est).update(continued)
+                est._adopt(continued["selection_"])
+            rw = weigh(loss, excluded)
+            # Kept out only if the model of the others still finds it off: on noise-free data the flags are
+            # the model's own tails (a grid edge), which their prediction from the others explains.
+            confirmed = [i for i in excluded if rw.residuals[i] > rw.threshold]
+            if confirmed == excluded:
+                break
+            excluded = confirmed
     return rw
+
+
+def _selection_state(est) -> dict:
+    """What :meth:`DiffeoCalibrator._select` sets, to put back a choice it replaced."""
+    return {k: getattr(est, k, None) for k in ("selection_", "limits_", "width_floor_", "width_defect_")}

@@ -30,6 +30,10 @@ import scipy.linalg
 from scipy.stats import chi2
 
 LOSSES = ("squared", "huber", "cauchy")
+# The weight of a measurement left out: sigma_i = 1e15 sigma. Its pull on the fit is v / (v + sigma_i^2), v its
+# predictive variance from the others (G's units, up to ~1e2): under 1e-8 down to sigma = 1e-9 m, the floor of
+# the selection (1e-10 let a point back in at sigma = 1e-5). No share of the selection's score either.
+EXCLUDED = 1e-30
 
 
 def default_constant(loss: str, m: int) -> float:
@@ -92,7 +96,8 @@ def loo_standardized(G: np.ndarray, r: np.ndarray, s2: np.ndarray) -> tuple[np.n
 class RobustWeights:
     """Outcome of :func:`irls`: per-measurement ``weights`` (``sigma_i^2 = sigma^2 / w_i``), ``scale`` per
     coordinate (metres; the given noise or the robust estimate), standardized leave-one-out ``residuals``
-    ``u_i``, flagged ``outliers`` (indices), the flagging ``threshold`` on ``u``, and the iteration count."""
+    ``u_i``, flagged ``outliers`` (indices, the excluded ones among them), the flagging ``threshold`` on ``u``,
+    and the iteration count."""
 
     loss: str
     constant: float
@@ -114,10 +119,13 @@ class RobustWeights:
 
 def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = None, constant: float | None = None,
          alpha: float = 1e-3, max_iter: int = 50, tol: float = 1e-6, min_weight: float = 1e-10,
-         start: np.ndarray | None = None) -> RobustWeights:
+         start: np.ndarray | None = None, excluded=()) -> RobustWeights:
     """Weights of the robust data term for the linearized model (module docstring): fixed point of
     ``w = w(u(w))``. ``G: (N m, N m)`` the induced Gram, ``r: (N, m)`` the residual of ``k0``, ``sigma2`` the
-    data-term scale ``sigma^2``. With ``loss="squared"`` one pass: weights 1, outliers flagged.
+    data-term scale ``sigma^2``. With ``loss="squared"`` one pass: weights 1 (``EXCLUDED`` for the
+    excluded), outliers flagged.
+    ``excluded`` measurements keep the weight ``EXCLUDED`` (left out of the fit and of the scale) and stay
+    flagged; their residuals are their predictions' from the others.
     The Cauchy loss is not convex (its fixed points depend on the start), so unless ``start`` weights
     are given it starts from the Huber fixed point (convex: unique). ``min_weight`` keeps ``sigma_i^2``
     finite."""
@@ -126,29 +134,32 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
     n, m = r.shape
     k = default_constant(loss, m) if constant is None else float(constant)
     thr = outlier_threshold(m, n, alpha)
+    out = np.zeros(n, dtype=bool)
+    out[list(excluded)] = True
     if start is not None:
         w = np.asarray(start, dtype=float).copy()
     elif loss == "cauchy":
         w = irls(G, r, sigma2, "huber", noise=noise, alpha=alpha, max_iter=max_iter, tol=tol,
-                 min_weight=min_weight).weights
+                 min_weight=min_weight, excluded=excluded).weights
     else:
         w = np.ones(n)
+    w[out] = EXCLUDED
     converged, it = loss == "squared", 0
     for it in range(1, max_iter + 1):
         e, v = loo_standardized(G, r, sigma2 / w)
         z = np.linalg.norm(e, axis=1) / np.sqrt(v)
-        s = float(noise) if noise is not None else median_scale(z, m)
+        s = float(noise) if noise is not None else median_scale(z[~out], m)
         s = max(s, 1e-300)
         u = z / s
         if loss == "squared":
             break
-        w_new = np.maximum(weights(u, loss, k), min_weight)
+        w_new = np.where(out, EXCLUDED, np.maximum(weights(u, loss, k), min_weight))
         delta = float(np.max(np.abs(w_new - w)))
         w = w_new
         if delta < tol:
             converged = True
             break
-    return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(u > thr)], thr, it, converged)
+    return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(out | (u > thr))], thr, it, converged)
 
 
 def robust_weights(k0, deform, x, y, sigma: float, loss: str, **options) -> RobustWeights:
