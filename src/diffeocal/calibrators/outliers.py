@@ -168,17 +168,11 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
         excluded, soft, before = list(rw.outliers), rw, _selection_state(est)
         for _ in range(rounds):
             if not excluded:  # none confirmed: the soft weights at the selection they came from
-                vars(est).update(before)
-                est._adopt(before["selection_"])
+                _restore(est, before)
                 return soft
             w = rw.weights.copy()
             w[excluded] = EXCLUDED
-            est._select(q, y, weights=w, init=est.hyperparameters)
-            continued = _selection_state(est)
-            est._select(q, y, weights=w)
-            if continued["selection_"].loo_rms <= est.selection_.loo_rms:  # ties (the floor): the continued one
-                vars(est).update(continued)
-                est._adopt(continued["selection_"])
+            _reselect(est, q, y, w)
             rw = weigh(loss, excluded)
             # Kept out only if the model of the others still finds it off: on noise-free data the flags are
             # the model's own tails (a grid edge), which their prediction from the others explains.
@@ -189,6 +183,21 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     return rw
 
 
+def _reselect(est, q, y, weights) -> None:
+    """Select with ``weights`` continued from the current choice and afresh from the defaults; keep the lower
+    leave-one-out error (a tie, as on the floor, to the continued one)."""
+    est._select(q, y, weights=weights, init=est.hyperparameters)
+    continued = _selection_state(est)
+    est._select(q, y, weights=weights)
+    if continued["selection_"].loo_rms <= est.selection_.loo_rms:
+        _restore(est, continued)
+
+
 def _selection_state(est) -> dict:
     """What :meth:`DiffeoCalibrator._select` sets, to put back a choice it replaced."""
     return {k: getattr(est, k, None) for k in ("selection_", "limits_", "width_floor_", "width_defect_")}
+
+
+def _restore(est, state: dict) -> None:
+    vars(est).update(state)
+    est._adopt(state["selection_"])
