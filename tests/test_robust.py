@@ -229,6 +229,18 @@ def test_excluded_measurements_stay_out_and_are_judged_by_the_others(rr, planted
     assert rw.residuals[clean_one] < rw.threshold < rw.residuals[idx[0]]
 
 
+def _sparse_planted(scale: float):
+    """8x8 grid of an arm with ``scale`` times the paper's errors, noise 1e-4, 3 measurements (5%) moved by
+    100x the noise (``benchmarks/rr_outliers.py --grid 8``)."""
+    bench = rr_paper(n_grid=8, noise=NOISE, n_test=1000, scale=scale)
+    rng = np.random.default_rng(2026)
+    idx = np.sort(rng.choice(64, 3, replace=False))
+    d = rng.normal(size=(3, 2))
+    y = bench.y_train.copy()
+    y[idx] += 100 * NOISE * d / np.linalg.norm(d, axis=1, keepdims=True)
+    return bench, y, [int(i) for i in idx]
+
+
 def test_outliers_on_a_sparse_grid_of_a_large_error_arm():
     """8x8 grid, an arm with 4x the paper's errors (model error near the outliers' size/20: soft weights
     alone let them into the fit, 2.4x): parametric stage then the linearized model, Cauchy, within 1.5x of
@@ -236,12 +248,7 @@ def test_outliers_on_a_sparse_grid_of_a_large_error_arm():
     from diffeocal.calibrators.hybrid import ParametricThenDiffeoLinear
 
     robot = diffeocal.PlanarChain((1.0, 0.5))
-    bench = rr_paper(n_grid=8, noise=NOISE, n_test=1000, scale=4.0)
-    rng = np.random.default_rng(2026)
-    idx = np.sort(rng.choice(64, 3, replace=False))
-    d = rng.normal(size=(3, 2))
-    y = bench.y_train.copy()
-    y[idx] += 100 * NOISE * d / np.linalg.norm(d, axis=1, keepdims=True)
+    bench, y, idx = _sparse_planted(4.0)
     clean = ParametricThenDiffeoLinear(robot, auto=True).fit(bench.x_train, bench.y_train)
     robust = ParametricThenDiffeoLinear(robot, auto=True, loss="cauchy").fit(bench.x_train, y)
     squared = ParametricThenDiffeoLinear(robot, auto=True, loss="squared").fit(bench.x_train, y)
@@ -252,6 +259,24 @@ def test_outliers_on_a_sparse_grid_of_a_large_error_arm():
     assert set(idx) <= set(stage.outliers_)
     assert len(stage.outliers_) <= 2 * len(idx)
     np.testing.assert_array_equal(stage.weights_[idx], EXCLUDED)
+
+
+def test_cauchy_on_a_sparse_grid_keeps_the_folded_arm_edge(rr):
+    """8x8 grid of the paper's arm, the linearized model on the nominal one, Cauchy: the selection alternates
+    with Huber weights, so it cannot give up the hardest region. With Cauchy weights in the alternation it
+    flagged the whole folded-arm column (q2 = -pi: rows 0, 8, ..., 56) and left it out: 160x the outlier-free
+    error on these data. Now 2.1x (the 1.5x target is met by the default pipeline, not by this model without
+    a parametric stage on 64 points), the planted ones flagged and left out, and the edge in the fit."""
+    bench, y, idx = _sparse_planted(1.0)
+    clean = DiffeoLinearCalibrator(rr, auto=True).fit(bench.x_train, bench.y_train)
+    robust = DiffeoLinearCalibrator(rr, auto=True, loss="cauchy").fit(bench.x_train, y)
+    e_clean, e_rob = _err(clean, bench), _err(robust, bench)
+    assert e_rob < 3 * e_clean, (e_rob, e_clean)
+    assert set(idx) <= set(robust.outliers_) and len(robust.outliers_) <= 2 * len(idx), robust.outliers_
+    np.testing.assert_array_equal(robust.weights_[idx], EXCLUDED)
+    edge = np.flatnonzero(np.isclose(bench.x_train[:, 1], -np.pi))
+    assert edge.size == 8 and not set(edge) & set(robust.outliers_)
+    assert np.all(robust.weights_[edge] > 0.5)
 
 
 def test_the_default_pipeline_judges_the_measurements_once(rr, planted, clean):

@@ -126,13 +126,15 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     With ``auto`` the hyperparameters are chosen first by plain leave-one-out, which outliers bias
     (5% at 100x the noise: sigma 5x too large); then selection (weighted leave-one-out, from the
     previous choice) and weights alternate until the flagged set is unchanged and no weight moved by
-    0.1 (later rounds change the held-out error by about 1%), at most ``rounds`` times. The flagged
+    0.1 (later rounds change the held-out error by about 1%), at most ``rounds`` times, with Huber
+    weights where the loss is Cauchy (convex: the selection cannot buy a lower score by giving up the
+    hardest region, e.g. the folded-arm edge of a sparse grid; Cauchy's weights come after). The flagged
     measurements are then left out (weight ``EXCLUDED``), the hyperparameters chosen once more without
     them (continued, and afresh from the defaults: the lower leave-one-out error wins), and the others
     reweighted. A left-out measurement stays out only while the model of the others still flags it;
     the rest are let back in and the selection redone, at most ``rounds`` times (where none is
-    confirmed, the soft weights and their selection stand: noise-free, the flags are the model's own
-    tails). Where the model error is a sizeable part of the outliers' size (sparse data), a Cauchy
+    confirmed, the loss's weights at the soft rounds' selection stand: noise-free, the flags are the
+    model's own tails). Where the model error is a sizeable part of the outliers' size (sparse data), a Cauchy
     weight alone lets an outlier pull its neighbours and inflate the scale it is judged by (8x8 grid,
     4x-error arm: 2.4x the outlier-free error soft, 0.83x left out; ``benchmarks/rr_outliers.py``). With the
     squared loss the weights stay 1; the flags are computed all the same. ``loss="auto"`` is the
@@ -156,30 +158,35 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
         if not rw.outliers:
             return rw
         loss = "cauchy"
-    rw = weigh(loss)
-    if est.auto and loss != "squared":
-        for _ in range(rounds):
-            est._select(q, y, weights=rw.weights, init=est.hyperparameters)
-            new = weigh(loss)
-            settled = new.outliers == rw.outliers and float(np.max(np.abs(new.weights - rw.weights))) < 0.1
-            rw = new
-            if settled:
-                break
-        excluded, soft, before = list(rw.outliers), rw, _selection_state(est)
-        for _ in range(rounds):
-            if not excluded:  # none confirmed: the soft weights at the selection they came from
-                _restore(est, before)
-                return soft
-            w = rw.weights.copy()
-            w[excluded] = EXCLUDED
-            _reselect(est, q, y, w)
-            rw = weigh(loss, excluded)
-            # Kept out only if the model of the others still finds it off: on noise-free data the flags are
-            # the model's own tails (a grid edge), which their prediction from the others explains.
-            confirmed = [i for i in excluded if rw.residuals[i] > rw.threshold]
-            if confirmed == excluded:
-                break
-            excluded = confirmed
+    if not est.auto or loss == "squared":
+        return weigh(loss)
+    # The selection alternates with convex (Huber) weights: a redescending weight lets it give up a region that
+    # is hard to fit, whose weights then fall further (8x8 grid of the paper's arm: the whole folded-arm edge,
+    # 107x the outlier-free error). The exclusion below is what makes the loss redescend.
+    soft_loss = "huber" if loss == "cauchy" else loss
+    rw = weigh(soft_loss)
+    for _ in range(rounds):
+        est._select(q, y, weights=rw.weights, init=est.hyperparameters)
+        new = weigh(soft_loss)
+        settled = new.outliers == rw.outliers and float(np.max(np.abs(new.weights - rw.weights))) < 0.1
+        rw = new
+        if settled:
+            break
+    excluded, before = list(rw.outliers), _selection_state(est)
+    for _ in range(rounds):
+        if not excluded:  # none confirmed: the loss's own weights at the selection the soft rounds reached
+            _restore(est, before)
+            return weigh(loss)
+        w = rw.weights.copy()
+        w[excluded] = EXCLUDED
+        _reselect(est, q, y, w)
+        rw = weigh(loss, excluded)
+        # Kept out only if the model of the others still finds it off: on noise-free data the flags are
+        # the model's own tails (a grid edge), which their prediction from the others explains.
+        confirmed = [i for i in excluded if rw.residuals[i] > rw.threshold]
+        if confirmed == excluded:
+            break
+        excluded = confirmed
     return rw
 
 
