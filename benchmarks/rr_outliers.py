@@ -10,6 +10,7 @@ flagged as outliers (planted ones found, others), and the fit time.
     python benchmarks/rr_outliers.py                       # writes docs/results/rr_outliers.{md,json}
     python benchmarks/rr_outliers.py --quick --out /tmp/o   # 10x10 grid, 500 test points
     python benchmarks/rr_outliers.py --scale 4 --grid 8     # another arm and density: rr_outliers_s4_g8.{md,json}
+    python benchmarks/rr_outliers.py --grid 8 --seed 1      # other noise and outliers: rr_outliers_g8_seed1.{md,json}
 """
 
 from __future__ import annotations
@@ -81,12 +82,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="10x10 grid, 500 test points")
     ap.add_argument("--scale", type=float, default=1.0, help="error scale of the real arm (4: rr_large_errors.py's)")
     ap.add_argument("--grid", type=int, help="training grid per joint (default 16; 10 with --quick)")
+    ap.add_argument("--seed", type=int, default=0, help="draw of the noise, test set and outliers (default 0)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     robot = PlanarChain((1.0, 0.5))
     grid = args.grid or (10 if args.quick else 16)
-    bench = rr_paper(n_grid=grid, n_test=500 if args.quick else 3000, noise=NOISE, scale=args.scale)
-    y_out, planted = plant(bench.y_train)
+    bench = rr_paper(n_grid=grid, n_test=500 if args.quick else 3000, noise=NOISE, scale=args.scale, seed=args.seed)
+    y_out, planted = plant(bench.y_train, seed=2026 + args.seed)
     info = machine()
     print(f"machine: {info['platform']}, {info['cpu_count']} CPUs, load {info['load_average']}", flush=True)
     print(f"{bench.x_train.shape[0]} training points, {len(planted)} planted outliers: {planted}", flush=True)
@@ -117,7 +119,7 @@ def main(argv=None) -> int:
           f"start {info['load_average']}; total {total:.0f} s.",
           "",
           f"RR {'paper benchmark' if args.scale == 1 else f'arm with {args.scale:g}x the paper errors'}, "
-          f"{bench.x_train.shape[0]}-point grid, noise {NOISE:g} m; outliers: {len(planted)} "
+          f"{bench.x_train.shape[0]}-point grid, noise {NOISE:g} m (draw {args.seed}); outliers: {len(planted)} "
           f"measurements ({FRACTION:.0%}) moved by {FACTOR:g}x the noise. Mean held-out error (m) on "
           f"{bench.x_test.shape[0]} random configurations; every diffeo variant with `auto=True`. "
           "Flags: measurements flagged as outliers (clean: all of them are false alarms; outliers: planted ones "
@@ -137,10 +139,10 @@ def main(argv=None) -> int:
     table = "\n".join(md)
     print(table)
     tag = ("_quick" if args.quick else "") + (f"_s{args.scale:g}" if args.scale != 1 else "") + (
-        f"_g{grid}" if args.grid else "")
+        f"_g{grid}" if args.grid else "") + (f"_seed{args.seed}" if args.seed else "")
     (args.out / f"rr_outliers{tag}.md").write_text(table + "\n")
-    report = {"machine": info, "quick": args.quick, "scale": args.scale, "grid": grid, "noise": NOISE,
-              "fraction": FRACTION, "factor": FACTOR,
+    report = {"machine": info, "quick": args.quick, "scale": args.scale, "grid": grid, "seed": args.seed,
+              "noise": NOISE, "fraction": FRACTION, "factor": FACTOR,
               "planted": planted, "n_train": int(bench.x_train.shape[0]), "n_test": int(bench.x_test.shape[0]),
               "total_seconds": total, "rows": rows}
     (args.out / f"rr_outliers{tag}.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
