@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from diffeocal.core.robust import median_scale, outlier_threshold
+from diffeocal.core.robust import cauchy_nll, median_scale, outlier_threshold
 
 
 def leave_one_out(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None) -> np.ndarray:
@@ -126,9 +126,7 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     With ``auto`` the hyperparameters are chosen first by plain leave-one-out, which outliers bias
     (5% at 100x the noise: sigma 5x too large); then selection (weighted leave-one-out, from the
     previous choice) and weights alternate until the flagged set is unchanged and no weight moved by
-    0.1 (later rounds change the held-out error by about 1%), at most ``rounds`` times, with Huber
-    weights where the loss is Cauchy (convex: the selection cannot buy a lower score by giving up the
-    hardest region, e.g. the folded-arm edge of a sparse grid; Cauchy's weights come after). The flagged
+    0.1 (later rounds change the held-out error by about 1%), at most ``rounds`` times. The flagged
     measurements are then left out (weight ``EXCLUDED``), the hyperparameters chosen once more without
     them (continued, and afresh from the defaults: the lower leave-one-out error wins), and the others
     reweighted. A left-out measurement stays out only while the model of the others still flags it;
@@ -136,12 +134,14 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     confirmed, the loss's weights at the soft rounds' selection stand: noise-free, the flags are the
     model's own tails). Where the model error is a sizeable part of the outliers' size (sparse data), a Cauchy
     weight alone lets an outlier pull its neighbours and inflate the scale it is judged by (8x8 grid,
-    4x-error arm: 2.4x the outlier-free error soft, 0.83x left out; ``benchmarks/rr_outliers.py``). With the
-    squared loss the weights stay 1; the flags are computed all the same. ``loss="auto"`` is the
+    4x-error arm: 2.4x the outlier-free error soft, 0.83x left out; ``benchmarks/rr_outliers.py``). For the
+    Cauchy loss this runs twice, with Cauchy and with Huber weights in the alternation, and keeps the
+    outcome whose leave-one-out residuals of all the measurements have the lower Cauchy loss (code comment).
+    With the squared loss the weights stay 1; the flags are computed all the same. ``loss="auto"`` is the
     squared loss unless that flags a measurement, and then Cauchy: clean data pay nothing.
     Weights judged elsewhere (``est._robust_from``, AutoCalibrator's linearization) are used as they are.
     Returns the :class:`~diffeocal.core.robust.RobustWeights` (its ``loss`` is the one used)."""
-    from diffeocal.core.robust import EXCLUDED, robust_weights
+    from diffeocal.core.robust import robust_weights
 
     def weigh(loss, excluded=()):
         return robust_weights(est.robot, est.deformation, q, y, est.hyperparameters["sigma"], loss,
@@ -160,10 +160,27 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
         loss = "cauchy"
     if not est.auto or loss == "squared":
         return weigh(loss)
-    # The selection alternates with convex (Huber) weights: a redescending weight lets it give up a region that
-    # is hard to fit, whose weights then fall further (8x8 grid of the paper's arm: the whole folded-arm edge,
-    # 107x the outlier-free error). The exclusion below is what makes the loss redescend.
-    soft_loss = "huber" if loss == "cauchy" else loss
+    if loss != "cauchy":
+        return _soft_then_exclude(est, q, y, loss, loss, weigh, rounds)
+    # A redescending weight lets the alternation give up a region that is hard to fit, whose weights then fall
+    # further (8x8 grid of the paper's arm: the whole folded-arm edge left out, 107x the outlier-free error);
+    # convex (Huber) weights cannot, but where an outlier sits on that edge they let it pull its neighbours
+    # (another draw of the same grid, parametric stage first: 1.8x). So both, and the one whose leave-one-out
+    # residuals of all the measurements are likelier under a Cauchy law of its own scale (a tie to Cauchy's).
+    start, paths = _selection_state(est), []
+    for soft_loss in ("cauchy", "huber"):
+        _restore(est, start)
+        rw = _soft_then_exclude(est, q, y, loss, soft_loss, weigh, rounds)
+        paths.append((rw, _selection_state(est)))
+    m = 6 if est.task == "pose" else est.robot.dim  # the residuals' tangent dimension
+    rw, state = min(paths, key=lambda p: cauchy_nll(p[0].residuals, p[0].scale, p[0].constant, m))
+    _restore(est, state)
+    return rw
+
+
+def _soft_then_exclude(est, q, y, loss: str, soft_loss: str, weigh, rounds: int):
+    """The soft rounds (selection and ``soft_loss`` weights alternating), then the confirmed exclusion with
+    ``loss``'s weights (:func:`robust_fit_weights`). Leaves ``est`` at the selection of the returned weights."""
     rw = weigh(soft_loss)
     for _ in range(rounds):
         est._select(q, y, weights=rw.weights, init=est.hyperparameters)
@@ -177,9 +194,8 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
         if not excluded:  # none confirmed: the loss's own weights at the selection the soft rounds reached
             _restore(est, before)
             return weigh(loss)
-        w = rw.weights.copy()
-        w[excluded] = EXCLUDED
-        _reselect(est, q, y, w)
+        # The selection sees only the current left-out set (points let back in come back).
+        _reselect(est, q, y, weigh(soft_loss, excluded).weights)
         rw = weigh(loss, excluded)
         # Kept out only if the model of the others still finds it off: on noise-free data the flags are
         # the model's own tails (a grid edge), which their prediction from the others explains.

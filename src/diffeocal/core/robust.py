@@ -64,6 +64,15 @@ def weights(u, loss: str, constant: float) -> np.ndarray:
     return 1.0 / (1.0 + (u / constant) ** 2)
 
 
+def cauchy_nll(u, scale: float, constant: float, m: int) -> float:
+    """Negative log-likelihood of residual ``m``-vectors of norms ``u * scale`` under an isotropic
+    multivariate Cauchy law of scale ``constant * scale`` (up to a constant):
+    ``(m + 1) / 2 sum_i log(1 + (u_i / c)^2) + N m log(scale)``. Bounded growth in ``u``: a few gross
+    errors cost little; the ``log(scale)`` term makes fits judged by different scales comparable."""
+    u = np.asarray(u, dtype=float)
+    return float(0.5 * (m + 1) * np.sum(np.log1p((u / constant) ** 2)) + u.size * m * np.log(scale))
+
+
 def outlier_threshold(m: int, n: int, alpha: float = 1e-3) -> float:
     """``sqrt(chi2_m.ppf(1 - alpha / n))``: the norm of an ``m``-vector of unit Gaussian errors that
     all ``n`` stay below with probability about ``1 - alpha``."""
