@@ -1,7 +1,8 @@
 """Where the geodesic model loses to its linearization on the 4x-error RR arm, noise-free (issue 4).
 
 ``rr_large_errors_sweep.py`` finds the best converged nonlinear model 2.15x worse than the best
-linearization. This script fits both at that row's hyperparameters (the leave-one-out selection after the
+linearization (1.95x worse than its own linearization, at the same hyperparameters). This script fits both
+at that row's hyperparameters (the leave-one-out selection after the
 parametric stage, joint 2 narrowed to concentration 0.5, at which Newton-Krylov converges) and splits the
 held-out error by the elbow angle ``|q2|`` (0: stretched arm, pi: folded) and by the distance of a test
 configuration to its nearest training node. A gap spread evenly points at the interpolation between
@@ -71,8 +72,8 @@ def main(argv=None) -> int:
           f"linearized {report['linear']:.3e}, geodesic {report['nonlinear']:.3e} "
           f"({report['nonlinear'] / report['linear']:.2f}x). Machine: {report['machine']['platform']}, "
           f"{report['machine']['cpu_count']} CPUs; {report['total_seconds']:.0f} s.", ""]
-    for title, rows, unit in (("elbow angle |q2| [rad] (0 stretched, pi folded)", report["by_q2"], ""),
-                              ("distance to the nearest training node [rad]", report["by_node_distance"], "")):
+    for title, rows in (("elbow angle abs(q2) [rad] (0 stretched, pi folded)", report["by_q2"]),
+                        ("distance to the nearest training node [rad]", report["by_node_distance"])):
         md += [f"| {title} | test points | linearized | geodesic | geodesic / linearized |", "|---|---|---|---|---|"]
         md += [f"| [{r['low']:.2f}, {min(r['high'], np.pi):.2f}) | {r['n']} | {r['linear']:.2e} | "
                f"{r['nonlinear']:.2e} | {r['nonlinear'] / r['linear']:.2f} |" for r in rows]

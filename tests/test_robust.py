@@ -65,6 +65,22 @@ def test_weights_formulas_and_constants():
         weights(u, "l1", 1.0)
 
 
+def test_cauchy_nll_is_the_multivariate_cauchy_likelihood():
+    """``cauchy_nll`` is minus the log-density of the isotropic multivariate Cauchy law (``multivariate_t``,
+    one degree of freedom, scale ``c s``) up to a constant that depends on neither the residuals nor ``s``."""
+    from scipy.stats import multivariate_t
+
+    from diffeocal.core.robust import cauchy_nll
+
+    rng, m, c = np.random.default_rng(5), 3, 2.0
+    offsets = []
+    for s in (1e-4, 3e-3):
+        z = s * rng.standard_t(1, size=(40, m))
+        ref = -multivariate_t(np.zeros(m), (c * s) ** 2 * np.eye(m), df=1).logpdf(z).sum()
+        offsets.append(cauchy_nll(np.linalg.norm(z, axis=1) / s, s, c, m) - ref)
+    np.testing.assert_allclose(offsets[0], offsets[1], rtol=0, atol=1e-8)
+
+
 def test_loo_residuals_with_per_point_sigma_equal_refitting(rng, rr):
     x = jnp.asarray(rng.uniform(-np.pi, np.pi, (8, 2)))
     d = Deformation(TorusKernel(jnp.array([1.0, 1.0]), 8.0, (True, True)), GaussianKernel(1.0))
@@ -231,7 +247,8 @@ def test_excluded_measurements_stay_out_and_are_judged_by_the_others(rr, planted
 
 def _sparse_planted(scale: float):
     """8x8 grid of an arm with ``scale`` times the paper's errors, noise 1e-4, 3 measurements (5%) moved by
-    100x the noise (``benchmarks/rr_outliers.py --grid 8``)."""
+    100x the noise: ``benchmarks/rr_outliers.py --grid 8``'s recipe, with 1000 test points instead of 3000,
+    which changes the draw of the noise (it follows the test set's)."""
     bench = rr_paper(n_grid=8, noise=NOISE, n_test=1000, scale=scale)
     rng = np.random.default_rng(2026)
     idx = np.sort(rng.choice(64, 3, replace=False))
@@ -262,16 +279,17 @@ def test_outliers_on_a_sparse_grid_of_a_large_error_arm():
 
 
 def test_cauchy_on_a_sparse_grid_keeps_the_folded_arm_edge(rr):
-    """8x8 grid of the paper's arm, the linearized model on the nominal one, Cauchy: the selection alternates
-    with Huber weights, so it cannot give up the hardest region. With Cauchy weights in the alternation it
-    flagged the whole folded-arm column (q2 = -pi: rows 0, 8, ..., 56) and left it out: 160x the outlier-free
-    error on these data. Now 2.1x (the 1.5x target is met by the default pipeline, not by this model without
-    a parametric stage on 64 points), the planted ones flagged and left out, and the edge in the fit."""
+    """8x8 grid of the paper's arm, the linearized model on the nominal one, Cauchy. With Cauchy weights in the
+    alternation of selection and weights, the selection gave up the whole folded-arm column (q2 = -pi: rows 0,
+    8, ..., 56), which was then left out: 160x the outlier-free error on these data. The alternation with
+    Huber weights keeps it, and is the likelier outcome here: 1.7x (the 1.5x target is met by the default
+    pipeline, not by this model without a parametric stage on 64 points), the planted ones flagged and left
+    out, and the edge in the fit."""
     bench, y, idx = _sparse_planted(1.0)
     clean = DiffeoLinearCalibrator(rr, auto=True).fit(bench.x_train, bench.y_train)
     robust = DiffeoLinearCalibrator(rr, auto=True, loss="cauchy").fit(bench.x_train, y)
     e_clean, e_rob = _err(clean, bench), _err(robust, bench)
-    assert e_rob < 3 * e_clean, (e_rob, e_clean)
+    assert e_rob < 2.5 * e_clean, (e_rob, e_clean)
     assert set(idx) <= set(robust.outliers_) and len(robust.outliers_) <= 2 * len(idx), robust.outliers_
     np.testing.assert_array_equal(robust.weights_[idx], EXCLUDED)
     edge = np.flatnonzero(np.isclose(bench.x_train[:, 1], -np.pi))
