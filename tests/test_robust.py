@@ -66,19 +66,28 @@ def test_weights_formulas_and_constants():
 
 
 def test_cauchy_nll_is_the_multivariate_cauchy_likelihood():
-    """``cauchy_nll`` is minus the log-density of the isotropic multivariate Cauchy law (``multivariate_t``,
-    one degree of freedom, scale ``c s``) up to a constant that depends on neither the residuals nor ``s``."""
+    """``cauchy_nll`` is minus the log-likelihood of residuals ``e_i`` under isotropic multivariate Cauchy laws
+    (``multivariate_t``, one degree of freedom) of scales ``c s sqrt(v_i)``, minimized over ``s``, up to a
+    constant that depends on neither the residuals nor the inflations ``v_i``."""
+    import scipy.optimize
     from scipy.stats import multivariate_t
 
     from diffeocal.core.robust import cauchy_nll
 
-    rng, m, c = np.random.default_rng(5), 3, 2.0
+    rng, m, c, n = np.random.default_rng(5), 3, 2.0, 40
     offsets = []
     for s in (1e-4, 3e-3):
-        z = s * rng.standard_t(1, size=(40, m))
-        ref = -multivariate_t(np.zeros(m), (c * s) ** 2 * np.eye(m), df=1).logpdf(z).sum()
-        offsets.append(cauchy_nll(np.linalg.norm(z, axis=1) / s, s, c, m) - ref)
-    np.testing.assert_allclose(offsets[0], offsets[1], rtol=0, atol=1e-8)
+        v = rng.uniform(1.0, 4.0, n)
+        e = s * np.sqrt(v)[:, None] * rng.standard_t(1, size=(n, m))
+
+        def ref(log_s):
+            return -sum(multivariate_t(np.zeros(m), (c * np.exp(log_s)) ** 2 * vi * np.eye(m), df=1).logpdf(ei)
+                        for ei, vi in zip(e, v))
+
+        best = scipy.optimize.minimize_scalar(ref, bounds=(np.log(s) - 5, np.log(s) + 5), method="bounded",
+                                              options={"xatol": 1e-10}).fun
+        offsets.append(cauchy_nll(np.linalg.norm(e, axis=1) / np.sqrt(v), v, c, m) - best)
+    np.testing.assert_allclose(offsets[0], offsets[1], rtol=0, atol=1e-6)
 
 
 def test_loo_residuals_with_per_point_sigma_equal_refitting(rng, rr):
@@ -282,7 +291,7 @@ def test_cauchy_on_a_sparse_grid_keeps_the_folded_arm_edge(rr):
     """8x8 grid of the paper's arm, the linearized model on the nominal one, Cauchy. With Cauchy weights in the
     alternation of selection and weights, the selection gave up the whole folded-arm column (q2 = -pi: rows 0,
     8, ..., 56), which was then left out: 160x the outlier-free error on these data. The alternation with
-    Huber weights keeps it, and is the likelier outcome here: 1.7x (the 1.5x target is met by the default
+    Huber weights keeps it, and its outcome is kept here: 1.7x (the 1.5x target is met by the default
     pipeline, not by this model without a parametric stage on 64 points), the planted ones flagged and left
     out, and the edge in the fit."""
     bench, y, idx = _sparse_planted(1.0)

@@ -136,7 +136,8 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     weight alone lets an outlier pull its neighbours and inflate the scale it is judged by (8x8 grid,
     4x-error arm: 2.4x the outlier-free error soft, 0.83x left out; ``benchmarks/rr_outliers.py``). For the
     Cauchy loss this runs twice, with Cauchy and with Huber weights in the alternation, and keeps the
-    outcome whose leave-one-out residuals of all the measurements have the lower Cauchy loss (code comment).
+    outcome under which the leave-one-out residuals of all the measurements are likelier by a Cauchy law
+    (:func:`~diffeocal.core.robust.cauchy_nll`; code comment).
     With the squared loss the weights stay 1; the flags are computed all the same. ``loss="auto"`` is the
     squared loss unless that flags a measurement, and then Cauchy: clean data pay nothing.
     Weights judged elsewhere (``est._robust_from``, AutoCalibrator's linearization) are used as they are.
@@ -166,21 +167,24 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     # further (8x8 grid of the paper's arm: the whole folded-arm edge left out, 107x the outlier-free error);
     # convex (Huber) weights cannot, but where an outlier sits on that edge they let it pull its neighbours
     # (another draw of the same grid, parametric stage first: 1.8x). So both, and the one whose leave-one-out
-    # residuals of all the measurements are likelier under a Cauchy law of its own scale (a tie to Cauchy's).
+    # residuals of all the measurements are likelier under a Cauchy law (scale fitted, a tie to Cauchy's).
     start, paths = _selection_state(est), []
     for soft_loss in ("cauchy", "huber"):
         _restore(est, start)
         rw = _soft_then_exclude(est, q, y, loss, soft_loss, weigh, rounds)
         paths.append((rw, _selection_state(est)))
     m = 6 if est.task == "pose" else est.robot.dim  # the residuals' tangent dimension
-    rw, state = min(paths, key=lambda p: cauchy_nll(p[0].residuals, p[0].scale, p[0].constant, m))
+    rw, state = min(paths, key=lambda p: cauchy_nll(p[0].residuals * p[0].scale, p[0].inflation, p[0].constant, m))
     _restore(est, state)
     return rw
 
 
 def _soft_then_exclude(est, q, y, loss: str, soft_loss: str, weigh, rounds: int):
     """The soft rounds (selection and ``soft_loss`` weights alternating), then the confirmed exclusion with
-    ``loss``'s weights (:func:`robust_fit_weights`). Leaves ``est`` at the selection of the returned weights."""
+    ``loss``'s weights (:func:`robust_fit_weights`). Leaves ``est`` at the selection of the returned weights.
+    When the exclusion's ``rounds`` run out, the last left-out set stands."""
+    if rounds < 1:
+        return weigh(loss)
     rw = weigh(soft_loss)
     for _ in range(rounds):
         est._select(q, y, weights=rw.weights, init=est.hyperparameters)

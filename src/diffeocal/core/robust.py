@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 from scipy.stats import chi2
 
 LOSSES = ("squared", "huber", "cauchy")
@@ -64,13 +65,26 @@ def weights(u, loss: str, constant: float) -> np.ndarray:
     return 1.0 / (1.0 + (u / constant) ** 2)
 
 
-def cauchy_nll(u, scale: float, constant: float, m: int) -> float:
-    """Negative log-likelihood of residual ``m``-vectors of norms ``u * scale`` under an isotropic
-    multivariate Cauchy law of scale ``constant * scale`` (up to a constant):
-    ``(m + 1) / 2 sum_i log(1 + (u_i / c)^2) + N m log(scale)``. Bounded growth in ``u``: a few gross
-    errors cost little; the ``log(scale)`` term makes fits judged by different scales comparable."""
-    u = np.asarray(u, dtype=float)
-    return float(0.5 * (m + 1) * np.sum(np.log1p((u / constant) ** 2)) + u.size * m * np.log(scale))
+def cauchy_nll(z, variance, constant: float, m: int) -> float:
+    """Negative log-likelihood of residual ``m``-vectors ``e_i``, ``z_i = |e_i| / sqrt(v_i)`` with variance
+    inflations ``v_i``, under isotropic multivariate Cauchy laws of scales ``c s sqrt(v_i)``, at the
+    maximum-likelihood ``s`` (up to a constant)::
+
+        min_s (m + 1) / 2 sum_i log(1 + (z_i / (c s))^2) + N m log s + m / 2 sum_i log v_i
+
+    Bounded growth in ``z``: a few gross errors cost little, many moderate ones a lot. With ``s``
+    profiled out and the inflations counted, fits with different hyperparameters and different
+    measurements left out are compared on the same footing."""
+    z, v = np.asarray(z, dtype=float), np.asarray(variance, dtype=float)
+    a = 0.5 * (m + 1)
+
+    def nll(log_s):
+        return a * np.sum(np.log1p((z / (constant * np.exp(log_s))) ** 2)) + z.size * m * log_s
+
+    mid = np.log(max(float(np.median(z)), 1e-300))
+    res = scipy.optimize.minimize_scalar(nll, bounds=(mid - 30.0, mid + 30.0), method="bounded",
+                                         options={"xatol": 1e-10})
+    return float(res.fun + 0.5 * m * np.sum(np.log(v)))
 
 
 def outlier_threshold(m: int, n: int, alpha: float = 1e-3) -> float:
@@ -106,7 +120,7 @@ class RobustWeights:
     """Outcome of :func:`irls`: per-measurement ``weights`` (``sigma_i^2 = sigma^2 / w_i``), ``scale`` per
     coordinate (metres; the given noise or the robust estimate), standardized leave-one-out ``residuals``
     ``u_i``, flagged ``outliers`` (indices, the excluded ones among them), the flagging ``threshold`` on ``u``,
-    and the iteration count."""
+    the iteration count, and the noise-variance ``inflation`` ``v_i`` of each leave-one-out residual."""
 
     loss: str
     constant: float
@@ -117,11 +131,13 @@ class RobustWeights:
     threshold: float
     iterations: int
     converged: bool
+    inflation: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["weights"] = [float(v) for v in self.weights]
         d["residuals"] = [float(v) for v in self.residuals]
+        d["inflation"] = None if self.inflation is None else [float(v) for v in self.inflation]
         d["n_outliers"] = len(self.outliers)
         return d
 
@@ -168,7 +184,7 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
         if delta < tol:
             converged = True
             break
-    return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(out | (u > thr))], thr, it, converged)
+    return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(out | (u > thr))], thr, it, converged, v)
 
 
 def robust_weights(k0, deform, x, y, sigma: float, loss: str, **options) -> RobustWeights:
