@@ -75,6 +75,15 @@ def label(change: dict) -> str:
     return ", ".join(parts)
 
 
+def selection(b):
+    """The parametric stage on ``b``'s training data, the linearized model on it with leave-one-out
+    hyperparameters, and those hyperparameters as plain floats (lists for joint widths)."""
+    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(b.x_train, b.y_train)
+    lin = DiffeoLinearCalibrator(par.robot_, auto=True, loss="squared").fit(b.x_train, b.y_train)
+    h = {k: (list(map(float, v)) if isinstance(v, (list, tuple)) else float(v)) for k, v in lin.hyperparameters.items()}
+    return par, lin, h
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
@@ -82,10 +91,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     settings = SETTINGS if not args.rows else [SETTINGS[int(i)] for i in args.rows.split(",")]
     b = rr_paper(n_test=3000, scale=4.0)
-    robot = PlanarChain((1.0, 0.5))
-    par = ParametricCalibrator(robot).fit(b.x_train, b.y_train)
-    lin = DiffeoLinearCalibrator(par.robot_, auto=True, loss="squared").fit(b.x_train, b.y_train)
-    h = {k: (list(map(float, v)) if isinstance(v, (list, tuple)) else float(v)) for k, v in lin.hyperparameters.items()}
+    par, lin, h = selection(b)
     err = lambda est: float(np.linalg.norm(est.predict(b.x_test) - b.y_test, axis=1).mean())  # noqa: E731
     x, y = jnp.asarray(b.x_train), jnp.asarray(b.y_train)
     rows = []

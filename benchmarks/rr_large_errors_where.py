@@ -26,9 +26,9 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from rr_compare import machine  # noqa: E402
+from rr_large_errors_sweep import selection  # noqa: E402
 
-from diffeocal import PlanarChain  # noqa: E402
-from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator  # noqa: E402
+from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator  # noqa: E402
 from diffeocal.datasets import rr_paper  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,9 +51,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     b = rr_paper(n_test=3000, scale=4.0)
-    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(b.x_train, b.y_train)
-    sel = DiffeoLinearCalibrator(par.robot_, auto=True, loss="squared").fit(b.x_train, b.y_train)
-    h = {k: (list(map(float, v)) if isinstance(v, (list, tuple)) else float(v)) for k, v in sel.hyperparameters.items()}
+    par, _, h = selection(b)
     h["joint_width"] = [h["joint_width"][0], 0.5]
     lin = DiffeoLinearCalibrator(par.robot_, **h, loss="squared").fit(b.x_train, b.y_train)
     nl = DiffeoCalibrator(par.robot_, **h, loss="squared").fit(b.x_train, b.y_train)

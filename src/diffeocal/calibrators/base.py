@@ -69,6 +69,12 @@ class Calibrator:
         """Columns of a measurement: the robot's position dimension, or 7 for full poses."""
         return 7 if self.task == "pose" else self.robot.dim
 
+    @property
+    def tangent_dim(self) -> int:
+        """Coordinates of a residual: the robot's position dimension, or 6 for full poses (position and
+        rotation vector)."""
+        return 6 if self.task == "pose" else self.robot.dim
+
     def _check_task(self):
         self.task_space  # noqa: B018  (validates task and orientation_scale)
         if self.task == "pose" and not (self.supports_pose and hasattr(self.robot, "transform")):

@@ -289,7 +289,7 @@ class DiffeoCalibrator(Calibrator):
     def _adopt(self, sel) -> None:
         """Make the leave-one-out choice ``sel`` the model's: its hyperparameters and noise estimate."""
         self.hyperparameters_, self.selection_ = sel.hyperparameters, sel
-        self.noise_ = estimate_noise(sel, 6 if self.task == "pose" else self.robot.dim)
+        self.noise_ = estimate_noise(sel, self.tangent_dim)
 
     def _defect(self, q, y, h: dict) -> float:
         return linearization_defect(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), h["sigma"])
@@ -320,7 +320,7 @@ class DiffeoCalibrator(Calibrator):
         est = cls(robot, **{**config, "auto": False})
         est.auto = bool(config.get("auto", False))
         x, P = arrays["x"], arrays["P"]
-        m = 6 if est.task == "pose" else robot.dim
+        m = est.tangent_dim
         if x.ndim != 2 or x.shape[1] != robot.n_joints or P.shape != (x.shape[0], m):
             raise ValueError(f"arrays x {x.shape} and P {P.shape} do not match the robot "
                              f"({robot.n_joints} joints, {m}-D task tangents)")

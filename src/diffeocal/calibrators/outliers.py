@@ -173,8 +173,8 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
         _restore(est, start)
         rw = _soft_then_exclude(est, q, y, loss, soft_loss, weigh, rounds)
         paths.append((rw, _selection_state(est)))
-    m = 6 if est.task == "pose" else est.robot.dim  # the residuals' tangent dimension
-    rw, state = min(paths, key=lambda p: cauchy_nll(p[0].residuals * p[0].scale, p[0].inflation, p[0].constant, m))
+    rw, state = min(paths, key=lambda p: cauchy_nll(p[0].residuals * p[0].scale, p[0].inflation, p[0].constant,
+                                                    est.tangent_dim))
     _restore(est, state)
     return rw
 

@@ -351,7 +351,7 @@ class ParametricCalibrator(Calibrator):
         y_user = self._check_y(y, rows=q.shape[0])
         y = self._to_points(y_user)
         space = self.task_space
-        m = 6 if self.task == "pose" else y.shape[1]
+        m = self.tangent_dim
         n_sel = int(self.mask.sum())
         w = self._check_weights(sample_weight, q.shape[0])
         used = w > 0
