@@ -9,6 +9,7 @@ linearization defect (``core.fit.linearization_defect``). The best of each colum
 close the geodesic model gets to the best linearization anywhere in this neighbourhood.
 
     python benchmarks/rr_large_errors_sweep.py          # writes docs/results/rr_large_errors_sweep.{md,json}
+    python benchmarks/rr_large_errors_sweep.py --generalized --rows 1,3,4,5
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from rr_compare import machine  # noqa: E402
 
 from diffeocal import PlanarChain  # noqa: E402
 from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator  # noqa: E402
+from diffeocal.calibrators.hybrid import ParametricThenDiffeoLinear  # noqa: E402
 from diffeocal.core.fit import linearization_defect  # noqa: E402
 from diffeocal.datasets import rr_paper  # noqa: E402
 
@@ -75,11 +77,17 @@ def label(change: dict) -> str:
     return ", ".join(parts)
 
 
-def selection(b):
+def selection(b, generalized: bool = False):
     """The parametric stage on ``b``'s training data, the linearized model on it with leave-one-out
-    hyperparameters, and those hyperparameters as plain floats (lists for joint widths)."""
-    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(b.x_train, b.y_train)
-    lin = DiffeoLinearCalibrator(par.robot_, auto=True, loss="squared").fit(b.x_train, b.y_train)
+    hyperparameters, and those hyperparameters as plain floats (lists for joint widths). ``generalized``:
+    the stage as ``parametric+diffeo-linear`` fits it, re-identified by generalized least squares under the
+    selected kernels (``calibrators.hybrid.generalized``), with the same hyperparameters."""
+    if generalized:
+        est = ParametricThenDiffeoLinear(PlanarChain((1.0, 0.5)), auto=True, loss="squared").fit(b.x_train, b.y_train)
+        par, lin = est.parametric_, est.second_
+    else:
+        par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(b.x_train, b.y_train)
+        lin = DiffeoLinearCalibrator(par.robot_, auto=True, loss="squared").fit(b.x_train, b.y_train)
     h = {k: (list(map(float, v)) if isinstance(v, (list, tuple)) else float(v)) for k, v in lin.hyperparameters.items()}
     return par, lin, h
 
@@ -88,10 +96,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
     ap.add_argument("--rows", help="comma-separated indices into SETTINGS (default: all)")
+    ap.add_argument("--generalized", action="store_true",
+                    help="the parametric stage by generalized least squares under the selected kernels "
+                         "(as parametric+diffeo fits it); writes rr_large_errors_sweep_generalized.*")
     args = ap.parse_args(argv)
     settings = SETTINGS if not args.rows else [SETTINGS[int(i)] for i in args.rows.split(",")]
     b = rr_paper(n_test=3000, scale=4.0)
-    par, lin, h = selection(b)
+    par, lin, h = selection(b, args.generalized)
     err = lambda est: float(np.linalg.norm(est.predict(b.x_test) - b.y_test, axis=1).mean())  # noqa: E731
     x, y = jnp.asarray(b.x_train), jnp.asarray(b.y_train)
     rows = []
@@ -109,12 +120,15 @@ def main(argv=None) -> int:
                      "defect": linearization_defect(par.robot_, nl.deformation, x, y, hs["sigma"]),
                      "fit_seconds": time.perf_counter() - t0, "message": rep.message})
         print(rows[-1], flush=True)
-    report = {"machine": machine(), "hyperparameters": h, "selected_linear": err(lin), "rows": rows,
+    report = {"machine": machine(), "generalized": args.generalized, "base": np.asarray(par.robot_.base).tolist(),
+              "hyperparameters": h, "selected_linear": err(lin), "rows": rows,
               "total_seconds": time.perf_counter() - t_all}
     best_lin = min([err(lin)] + [r["linear"] for r in rows])
     conv = [r["nonlinear"] for r in rows if r["converged"]]
+    stage = (" (re-identified by generalized least squares under the selected kernels: base "
+             f"{np.round(np.asarray(par.robot_.base[:2]), 4).tolist()} m)") if args.generalized else ""
     md = [f"4x-error RR arm (`ElastoGeometricRR(scale=4)`), 16x16 noise-free training grid, 3000 test "
-          f"configurations; parametric stage, then kernels chosen by leave-one-out of the linearized model "
+          f"configurations; parametric stage{stage}, then kernels chosen by leave-one-out of the linearized model "
           f"(joint widths {np.round(h['joint_width'], 4).tolist()}, task width {h['task_width']:.4g}, gamma "
           f"{h['gamma']:.4g}, sigma {h['sigma']:.2e}: linearized held-out mean {err(lin):.3e} m; the geodesic "
           f"model stalls there, `rr_large_errors.md`). Each row changes the selection as shown. Machine: "
@@ -130,8 +144,9 @@ def main(argv=None) -> int:
         md += ["", f"Best linearized: {best_lin:.3e} m; best converged nonlinear: {min(conv):.3e} m "
                    f"({min(conv) / best_lin:.2f}x)."]
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "rr_large_errors_sweep.json").write_text(json.dumps(report, indent=1))
-    (args.out / "rr_large_errors_sweep.md").write_text("\n".join(md) + "\n")
+    name = "rr_large_errors_sweep" + ("_generalized" if args.generalized else "")
+    (args.out / f"{name}.json").write_text(json.dumps(report, indent=1))
+    (args.out / f"{name}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0
 

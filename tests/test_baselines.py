@@ -232,7 +232,24 @@ def test_hybrid_uses_the_parametric_model_as_nominal(fitted):
     for name in ("parametric+gp", "parametric+diffeo"):
         est = fitted[name]
         assert est.second_.robot is est.parametric_.robot_
-        assert est.robot_.to_spec() == fitted["parametric"].robot_.to_spec()
+    # The GP's first stage is plain least squares; the diffeo stage's is generalized under its kernels.
+    assert fitted["parametric+gp"].robot_.to_spec() == fitted["parametric"].robot_.to_spec()
+    assert fitted["parametric+diffeo"].parametric_.report_["generalized"]
+    assert not fitted["parametric"].report_["generalized"]
+
+
+def test_whitened_fit_is_weighted_least_squares_for_a_diagonal_covariance(rr_small):
+    """GLS with ``C = diag(1 / w)`` (``L = diag(w^-1/2)``) is least squares weighted by ``w``."""
+    q, y = rr_small.x_train, rr_small.y_train
+    w = np.random.default_rng(3).uniform(0.2, 3.0, q.shape[0])
+    ols = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(q, y, sample_weight=w)
+    gls = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(q, y, whiten=np.diag(np.repeat(w ** -0.5, 2)))
+    np.testing.assert_allclose(gls.delta_, ols.delta_, atol=1e-10)
+    np.testing.assert_allclose(gls.predict(q), ols.predict(q), atol=1e-10)
+    with pytest.raises(ValueError, match="not both"):
+        ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(q, y, sample_weight=w, whiten=np.eye(2 * q.shape[0]))
+    with pytest.raises(ValueError, match="whiten must be"):
+        ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(q, y, whiten=np.eye(3))
 
 
 # --- comparison ------------------------------------------------------------------------------------

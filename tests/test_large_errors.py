@@ -151,3 +151,27 @@ def test_narrowed_kernels_far_worse_by_leave_one_out_are_not_tried(large):
     assert steps[1]["converged"] is None and "not tried" in steps[1]["message"]
     assert est.hyperparameters_ is None  # the model keeps the selection it was given
     assert "continuation" in rep.message
+
+
+def test_generalized_parametric_stage_keeps_the_true_geometry():
+    """Least squares lets the base absorb part of the joint compliance under gravity (y off by about 0.2 m on
+    the 4x arm); re-identified under the diffeo stage's covariance, the base comes near the arm's own (0.08, -0.06),
+    and the linearized model predicts as well as on the least-squares stage."""
+    from diffeocal.calibrators import DiffeoLinearCalibrator, ParametricCalibrator
+    from diffeocal.calibrators.hybrid import ParametricThenDiffeoLinear
+
+    b = rr_paper(n_grid=8, n_test=400, scale=4.0)
+    robot = PlanarChain((1.0, 0.5))
+    ols = ParametricCalibrator(robot).fit(b.x_train, b.y_train)
+    est = ParametricThenDiffeoLinear(robot, auto=True, loss="squared").fit(b.x_train, b.y_train)
+    true_base = np.array([0.08, -0.06])
+    assert est.parametric_.report_["generalized"]
+    gls_off = np.linalg.norm(np.asarray(est.robot_.base[:2]) - true_base)
+    ols_off = np.linalg.norm(np.asarray(ols.robot_.base[:2]) - true_base)
+    # 8x8 grid: 0.205 m off by least squares, 0.060 m by GLS (16x16: 0.003 m, rr_large_errors_sweep.py)
+    assert ols_off > 0.1 and gls_off < 0.4 * ols_off, (ols.robot_.base, est.robot_.base)
+    assert est.second_.robot is est.robot_
+    err = lambda m: np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean()  # noqa: E731
+    h = est.second_.hyperparameters
+    lin_ols = DiffeoLinearCalibrator(ols.robot_, **h, loss="squared").fit(b.x_train, b.y_train)
+    assert err(est) < 1.5 * err(lin_ols)

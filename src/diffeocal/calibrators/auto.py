@@ -23,8 +23,8 @@ checked against its linearization by leave-one-out (its own to first order about
 linearization's exact), where the two can differ: it is kept if its error is within ``check_ratio`` of
 the linearization's, else the linearization is the model.
 
-Measured (benchmarks/rr_compare.py, N = 256, mean test error): noise-free 6.7e-11 m (parametric
-chosen), noise 1e-4 5.6e-5 (nominal), noise 1e-3 4.3e-4 (parametric), extrapolation 2.2e-4
+Measured (benchmarks/rr_compare.py, N = 256, mean test error): noise-free 7.3e-11 m (parametric
+chosen), noise 1e-4 5.6e-5 (nominal), noise 1e-3 4.2e-4 (parametric), extrapolation 2.2e-4
 (nominal; GP 8.3e-3); the learning curve N = 16..256 chose the parametric stage throughout (at commit
 040cc79, before the nonlinear check). Cost:
 two leave-one-out selections instead of one, plus ``folds`` closed-form solves per candidate, plus the
@@ -42,6 +42,8 @@ import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
+from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized, nonlinear_from,
+                                         refit_on)
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
 from diffeocal.core.cbd import nominal_jit as _nominal
@@ -208,8 +210,11 @@ class AutoCalibrator(Calibrator):
         par = self._stage1().fit(q, y) if self.has_parametric else None
         nominal_opts = lin_opts
         if par is not None:
-            cands["parametric"] = (par, DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y))
-            lin = cands["parametric"][1]
+            lin = DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y)
+            # The geometry re-identified under the kernel stage's covariance (hybrid.generalized).
+            par = generalized(par, lin, q, y)
+            lin = refit_on(lin, par.robot_, q, y)
+            cands["parametric"] = (par, lin)
             if lin.loss == "auto":
                 # Outliers are a property of the measurements: judged once, by the candidate that fits them
                 # better (the least-squares stage can only lower the training residual). The nominal model's
@@ -227,23 +232,7 @@ class AutoCalibrator(Calibrator):
         choice["base"] = base
         second = lin
         if self.nonlinear:
-            h = lin.hyperparameters
-            # auto=False would also switch the default loss to squared: keep the linearization's.
-            opts = {**self.options, **{k: h[k] for k in ("joint_width", "task_width", "gamma", "sigma")},
-                    "auto": False, "loss": lin.loss}
-            nl = DiffeoCalibrator(lin.robot, **opts)
-            # The measurements were judged once, by the linearization's selection with the flagged ones left out.
-            nl._robust_from = lin.robust_
-            if getattr(lin, "selection_", None) is not None:
-                # Where the geodesic does not converge at this choice, the fit narrows it (DiffeoCalibrator).
-                nl._narrow_from = (lin.selection_, lin.limits_)
-            nl.fit(q, y)
-            # Converged on narrowed kernels, whose selection fit() adopted (not the fallback at the selection).
-            narrowed = bool(nl.report_.converged and nl.narrowing_ and nl.narrowing_[-1]["factor"] < 1)
-            if self.options.get("auto"):  # the model was fitted with the selection of its linearization
-                nl.auto = True
-                if not narrowed:
-                    nl.hyperparameters_, nl.selection_, nl.noise_ = dict(h), lin.selection_, lin.noise_
+            nl, narrowed = nonlinear_from(lin, q, y, self.options)
             rep = nl.report_
             choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message}
             if nl.narrowing_ is not None:
@@ -376,8 +365,6 @@ class AutoCalibrator(Calibrator):
         """The chosen pipeline as the estimator of its own method (so that it saves as one)."""
         if par is None:
             return second
-        from diffeocal.calibrators.hybrid import ParametricThenDiffeo, ParametricThenDiffeoLinear
-
         cls = ParametricThenDiffeo if type(second) is DiffeoCalibrator else ParametricThenDiffeoLinear
         opts = {k: v for k, v in second.get_config().items()}
         est = cls(self.robot, self.params, parametric=self.parametric, **opts)

@@ -1,7 +1,9 @@
 """Two-stage calibration: identify the geometry first, then correct what geometry cannot model.
 
 Stage 1 is :class:`ParametricCalibrator`; its identified model ``robot_`` becomes the nominal ``k0``
-of stage 2 (a GP residual, or Calibration by Diffeomorphisms). The composite predicts with stage 2.
+of stage 2 (a GP residual, or Calibration by Diffeomorphisms). Before a diffeo stage the geometry is
+re-identified by generalized least squares under that stage's kernels (:func:`generalized`), so that the
+flows do not carry what least squares moved into the parameters. The composite predicts with stage 2.
 Both stages go into one model file: stage configs, reports and arrays under the prefixes
 ``parametric.`` and ``second.``.
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 import time
 from typing import ClassVar, Sequence
 
+import jax.numpy as jnp
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
@@ -18,8 +21,73 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.parametric import ParametricCalibrator
+from diffeocal.core.linear import induced_gram_jit
 
 _P1, _P2 = "parametric.", "second."
+
+
+def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) -> ParametricCalibrator:
+    """``par`` re-identified by generalized least squares under the covariance of the residual that
+    ``lin`` (fitted on ``par.robot_``) models: ``min r^T C^-1 r``, ``C = G + sigma^2 W^-1`` with ``G`` its
+    induced Gram, ``W`` its robust weights.
+
+    Ordinary least squares lets the geometric parameters absorb whatever part of an unmodelled error
+    they can mimic; the kernel stage then models the rest, that part's complement included. This is
+    harmless for the linearized model (a Gaussian-process mean fitted by least squares or by GLS
+    predicts nearly alike: 4.34e-8 and 4.37e-8 m below) but not for the flows, which then carry a
+    large correction and its compensation, and compose them with second-order error. On the 4x-error
+    RR arm, joint compliance under gravity moved the least-squares base 0.2 m off the true offset (to
+    y = -0.265 m, true -0.06); GLS, which charges the residual by the kernel's own prior, puts it at
+    -0.063, and the geodesic model at the same kernels falls from 1.95x to 1.09x its linearization's
+    error (``benchmarks/rr_large_errors_sweep.py``). Deterministic; a GLS fit that fails keeps ``par``.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    d = lin.deformation
+    G = np.asarray(induced_gram_jit(lin.robot, d, jnp.asarray(q)))
+    m = G.shape[0] // q.shape[0]
+    s2 = float(lin.hyperparameters["sigma"]) ** 2 * np.ones(q.shape[0])
+    if lin.robust_.loss != "squared":
+        s2 = s2 / np.asarray(lin.weights_, dtype=np.float64)
+    try:
+        L = np.linalg.cholesky(G + np.diag(np.repeat(s2, m)))
+        return type(par)(par.robot, **par.get_config()).fit(q, y, init=par.delta_, whiten=L)
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return par
+
+
+def refit_on(lin: DiffeoLinearCalibrator, robot, q, y) -> DiffeoLinearCalibrator:
+    """``lin`` refitted on the nominal model ``robot`` with its hyperparameters, weights and selection
+    (the momenta change, the choices do not)."""
+    new = DiffeoLinearCalibrator(robot, **{**lin.get_config(), "auto": False})
+    new._robust_from = lin.robust_
+    new.fit(q, y)
+    new.auto = lin.auto
+    for name in ("hyperparameters_", "selection_", "limits_", "noise_", "width_floor_", "width_defect_"):
+        if getattr(lin, name, None) is not None:
+            setattr(new, name, getattr(lin, name))
+    return new
+
+
+def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> tuple[DiffeoCalibrator, bool]:
+    """The geodesic model on ``lin``'s nominal model, at its hyperparameters and robust weights; where
+    ``lin`` selected them, the fit may narrow that selection (``DiffeoCalibrator._fit_narrowing``).
+    Returns the fitted model and whether it converged on narrowed kernels (whose selection it adopted)."""
+    h = lin.hyperparameters
+    # auto=False would also switch the default loss to squared: keep the linearization's.
+    opts = {**options, **{k: h[k] for k in ("joint_width", "task_width", "gamma", "sigma")},
+            "auto": False, "loss": lin.loss}
+    nl = DiffeoCalibrator(lin.robot, **opts)
+    # The measurements were judged once, by the linearization's selection with the flagged ones left out.
+    nl._robust_from = lin.robust_
+    if getattr(lin, "selection_", None) is not None:
+        nl._narrow_from = (lin.selection_, lin.limits_)
+    nl.fit(q, y)
+    narrowed = bool(nl.report_.converged and nl.narrowing_ and nl.narrowing_[-1]["factor"] < 1)
+    if options.get("auto"):  # the model was fitted with the selection of its linearization
+        nl.auto = True
+        if not narrowed:
+            nl.hyperparameters_, nl.selection_, nl.noise_ = dict(h), lin.selection_, lin.noise_
+    return nl, narrowed
 
 
 class ParametricThen(Calibrator):
@@ -71,8 +139,18 @@ class ParametricThen(Calibrator):
         t0 = time.perf_counter()
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
-        self.parametric_ = self._stage1().fit(q, y)
-        self.second_ = self.second(self.parametric_.robot_, **self.options).fit(q, y)
+        par = self._stage1().fit(q, y)
+        if issubclass(self.second, DiffeoCalibrator):
+            # The geometry is re-identified under the kernel stage's covariance (generalized), on which
+            # the linearization is refitted and the flows fitted at its choices.
+            lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
+            lin = DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y)
+            par = generalized(par, lin, q, y)
+            lin = refit_on(lin, par.robot_, q, y)
+            second = lin if self.second is DiffeoLinearCalibrator else nonlinear_from(lin, q, y, self.options)[0]
+        else:
+            second = self.second(par.robot_, **self.options).fit(q, y)
+        self.parametric_, self.second_ = par, second
         self.fit_seconds_ = time.perf_counter() - t0
         self.fitted_ = True
         return self

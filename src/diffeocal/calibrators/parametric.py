@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from functools import partial
+from scipy.linalg import solve_triangular
 from scipy.optimize import least_squares
 
 from diffeocal.calibrators.base import Calibrator
@@ -338,14 +339,20 @@ class ParametricCalibrator(Calibrator):
         return tuple(lab for lab, m in zip(self.parameterization.labels, self.mask) if m)
 
     # --- fitting ----------------------------------------------------------------------------
-    def fit(self, q, y, sample_weight=None, init=None) -> "ParametricCalibrator":
+    def fit(self, q, y, sample_weight=None, init=None, whiten=None) -> "ParametricCalibrator":
         """Least squares ``min sum_i w_i |k(q_i; p) - y_i|^2`` over the selected parameters.
 
         ``sample_weight: (N,)`` (default 1): non-negative; a zero weight leaves a measurement out while
         keeping the array shapes, so repeated fits on subsets (cross-validation folds) reuse one compiled
         residual and Jacobian. ``init``: a start for the correction (a previous fit's ``delta_``, one
         value per label) instead of the closed-form frame alignment; refits on folds start from the fit
-        on all the data."""
+        on all the data.
+
+        ``whiten: (N m, N m)``: the lower Cholesky factor ``L`` of a covariance ``C = L L^T`` of the
+        residual, rows ordered like it (measurement, then coordinate); the fit is then generalized least
+        squares, ``min r^T C^-1 r`` (:func:`gls_refit` explains why), and ``sample_weight`` must be
+        left out (weights belong in ``C``). Deviations and outlier flags are then those of the whitened
+        residual ``L^-1 r``."""
         t0 = time.perf_counter()
         q = self._check_q(q)
         y_user = self._check_y(y, rows=q.shape[0])
@@ -368,9 +375,19 @@ class ParametricCalibrator(Calibrator):
             dp[sel] = p
             return jnp.asarray(dp)
 
-        sw = np.repeat(np.sqrt(w), m)  # residual rows are ordered (i, coordinate)
-        res_fn = lambda p: sw * np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj))  # noqa: E731
-        jac_fn = lambda p: sw[:, None] * np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
+        if whiten is None:
+            sw = np.repeat(np.sqrt(w), m)  # residual rows are ordered (i, coordinate)
+            whitened = lambda r: sw.reshape((-1,) + (1,) * (r.ndim - 1)) * r  # noqa: E731
+        else:
+            if sample_weight is not None:
+                raise ValueError("give sample_weight or whiten, not both: weights belong in the covariance")
+            L = np.asarray(whiten, dtype=np.float64)
+            if L.shape != (q.shape[0] * m,) * 2 or not np.all(np.isfinite(L)) or np.any(np.diag(L) <= 0):
+                raise ValueError(f"whiten must be a lower Cholesky factor of shape {(q.shape[0] * m,) * 2} with a "
+                                 f"positive finite diagonal, got shape {L.shape}")
+            whitened = lambda r: solve_triangular(L, r, lower=True)  # noqa: E731
+        res_fn = lambda p: whitened(np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj)))  # noqa: E731
+        jac_fn = lambda p: whitened(np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel])  # noqa: E731
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
         # LM from zero would not find a sensor turned far from the robot's axes.
         if init is None:
@@ -416,6 +433,9 @@ class ParametricCalibrator(Calibrator):
         delta[sel], std_all[sel] = p, std
         self._set_state(delta, std_all)
         rows = np.repeat(used, m)
+        if whiten is not None:  # training errors and leave-one-out flags in metres, per measurement
+            r = np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj))
+            jac_fn = lambda p: np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
         err = np.linalg.norm(r[rows].reshape(n_used, m), axis=1)
         e = leave_one_out(jac_fn(p)[rows], r[rows], m, rank)
         outliers = outlier_report(e, m)
@@ -428,7 +448,7 @@ class ParametricCalibrator(Calibrator):
             "selected": list(self.selected), "identifiability": info, "nfev": nfev, "rounds": rounds,
             "status": status, "message": message, "residual_sigma": float(np.sqrt(s2)) if dof > 0 else None,
             "train_rms": float(np.sqrt(np.mean(err**2))), "train_max": float(err.max()),
-            "outliers": outliers,
+            "outliers": outliers, "generalized": whiten is not None,
         }
         self.fit_seconds_ = time.perf_counter() - t0
         self.report_["fit_seconds"] = self.fit_seconds_
