@@ -39,7 +39,7 @@ def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) ->
     RR arm, joint compliance under gravity moved the least-squares base 0.2 m off the true offset (to
     y = -0.265 m, true -0.06); GLS, which charges the residual by the kernel's own prior, puts it at
     -0.063, and the geodesic model at the same kernels falls from 1.95x to 1.09x its linearization's
-    error (``benchmarks/rr_large_errors_sweep.py``). Deterministic; a GLS fit that fails keeps ``par``.
+    error (``benchmarks/rr_large_errors_sweep.py --generalized``). Deterministic; a GLS fit that fails keeps ``par``.
     """
     q = np.asarray(q, dtype=np.float64)
     d = lin.deformation
