@@ -120,13 +120,16 @@ def main(argv=None) -> int:
                      "defect": linearization_defect(par.robot_, nl.deformation, x, y, hs["sigma"]),
                      "fit_seconds": time.perf_counter() - t0, "message": rep.message})
         print(rows[-1], flush=True)
+    ols_base = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(b.x_train, b.y_train).robot_.base
     report = {"machine": machine(), "generalized": args.generalized, "base": np.asarray(par.robot_.base).tolist(),
+              "least_squares_base": np.asarray(ols_base).tolist(),
               "hyperparameters": h, "selected_linear": err(lin), "rows": rows,
               "total_seconds": time.perf_counter() - t_all}
     best_lin = min([err(lin)] + [r["linear"] for r in rows])
     conv = [r["nonlinear"] for r in rows if r["converged"]]
     stage = (" (re-identified by generalized least squares under the selected kernels: base "
-             f"{np.round(np.asarray(par.robot_.base[:2]), 4).tolist()} m)") if args.generalized else ""
+             f"{np.round(np.asarray(par.robot_.base[:2]), 4).tolist()} m, by least squares "
+             f"{np.round(np.asarray(ols_base[:2]), 4).tolist()} m)") if args.generalized else ""
     md = [f"4x-error RR arm (`ElastoGeometricRR(scale=4)`), 16x16 noise-free training grid, 3000 test "
           f"configurations; parametric stage{stage}, then kernels chosen by leave-one-out of the linearized model "
           f"(joint widths {np.round(h['joint_width'], 4).tolist()}, task width {h['task_width']:.4g}, gamma "

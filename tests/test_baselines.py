@@ -232,10 +232,9 @@ def test_hybrid_uses_the_parametric_model_as_nominal(fitted):
     for name in ("parametric+gp", "parametric+diffeo"):
         est = fitted[name]
         assert est.second_.robot is est.parametric_.robot_
-    # The GP's first stage is plain least squares; the diffeo stage's is generalized under its kernels.
-    assert fitted["parametric+gp"].robot_.to_spec() == fitted["parametric"].robot_.to_spec()
-    assert fitted["parametric+diffeo"].parametric_.report_["generalized"]
-    assert not fitted["parametric"].report_["generalized"]
+        # Plain least squares: GLS (hybrid.generalized) only follows kernels chosen from the data.
+        assert est.robot_.to_spec() == fitted["parametric"].robot_.to_spec()
+        assert not est.parametric_.report_["generalized"]
 
 
 def test_whitened_fit_is_weighted_least_squares_for_a_diagonal_covariance(rr_small):
@@ -248,8 +247,9 @@ def test_whitened_fit_is_weighted_least_squares_for_a_diagonal_covariance(rr_sma
     np.testing.assert_allclose(gls.predict(q), ols.predict(q), atol=1e-10)
     with pytest.raises(ValueError, match="not both"):
         ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(q, y, sample_weight=w, whiten=np.eye(2 * q.shape[0]))
-    with pytest.raises(ValueError, match="whiten must be"):
-        ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(q, y, whiten=np.eye(3))
+    for bad in (np.eye(3), np.triu(np.ones((2 * q.shape[0],) * 2))):  # wrong shape; upper triangular
+        with pytest.raises(ValueError, match="whiten must be"):
+            ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(q, y, whiten=bad)
 
 
 # --- comparison ------------------------------------------------------------------------------------

@@ -165,7 +165,9 @@ def test_generalized_parametric_stage_keeps_the_true_geometry():
     ols = ParametricCalibrator(robot).fit(b.x_train, b.y_train)
     est = ParametricThenDiffeoLinear(robot, auto=True, loss="squared").fit(b.x_train, b.y_train)
     true_base = np.array([0.08, -0.06])
-    assert est.parametric_.report_["generalized"]
+    check = est.parametric_.report_["generalized_check"]
+    assert est.parametric_.report_["generalized"] and check["kept"]
+    assert check["loo_generalized"] <= check["max_loo_ratio"] * check["loo_least_squares"]
     gls_off = np.linalg.norm(np.asarray(est.robot_.base[:2]) - true_base)
     ols_off = np.linalg.norm(np.asarray(ols.robot_.base[:2]) - true_base)
     # 8x8 grid: 0.205 m off by least squares, 0.060 m by GLS (16x16: 0.003 m, rr_large_errors_sweep.py)

@@ -28,8 +28,12 @@ chosen), noise 1e-4 5.6e-5 (nominal), noise 1e-3 4.2e-4 (parametric), extrapolat
 (nominal; GP 8.3e-3); the learning curve N = 16..256 chose the parametric stage throughout (at commit
 040cc79, before the nonlinear check). Cost:
 two leave-one-out selections instead of one, plus ``folds`` closed-form solves per candidate, plus the
-nonlinear model's leave-one-out check where it differs from its linearization (``N m`` JVPs: 15 s of the
-27.9 s noise-free fit above, at commit 62b48a7).
+nonlinear model's leave-one-out check where it differs from its linearization (``N m`` JVPs: 15 s of a
+27.9 s noise-free fit at commit 62b48a7).
+
+With kernels chosen from the data, the parametric candidate's geometry is re-identified by generalized
+least squares under them (``hybrid.generalized``) before the cross-validation; the refits on the folds
+are plain least squares from that start (the linearized model they score predicts alike after either).
 """
 
 from __future__ import annotations
@@ -211,9 +215,9 @@ class AutoCalibrator(Calibrator):
         nominal_opts = lin_opts
         if par is not None:
             lin = DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y)
-            # The geometry re-identified under the kernel stage's covariance (hybrid.generalized).
-            par = generalized(par, lin, q, y)
-            lin = refit_on(lin, par.robot_, q, y)
+            if lin.auto:  # kernels from the data: the geometry re-identified under them (hybrid.generalized)
+                par = generalized(par, lin, q, y)
+                lin = refit_on(lin, par, q, y)
             cands["parametric"] = (par, lin)
             if lin.loss == "auto":
                 # Outliers are a property of the measurements: judged once, by the candidate that fits them

@@ -10,6 +10,7 @@ Both stages go into one model file: stage configs, reports and arrays under the 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import ClassVar, Sequence
 
@@ -21,43 +22,79 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.parametric import ParametricCalibrator
+from diffeocal.core.cbd import nominal_jit
+from diffeocal.core.hyper import loo_residuals
 from diffeocal.core.linear import induced_gram_jit
 
 _P1, _P2 = "parametric.", "second."
 
 
+# A GLS stage is kept while the linearized model's leave-one-out error on it is within this factor of the
+# least-squares stage's (4x arm: 1.0x; kernels not fitted to the data can make it several times worse).
+max_loo_ratio = 1.5
+
+
+def _loo_rms(lin: DiffeoLinearCalibrator, robot, q: np.ndarray, z) -> tuple[float, np.ndarray]:
+    """Weighted RMS leave-one-out error of ``lin``'s linearized model (its kernels, sigma and robust weights)
+    on the nominal model ``robot``, and the Cholesky factor of ``C = G + sigma^2 W^-1`` there."""
+    d = lin.deformation
+    G = np.array(induced_gram_jit(robot, d, jnp.asarray(q)))  # a writable copy
+    r = np.asarray(d.task.minus(z, nominal_jit(robot, jnp.asarray(q), d.task)[0]))
+    m = r.shape[1]
+    w = np.ones(q.shape[0]) if lin.robust_.loss == "squared" else np.asarray(lin.weights_, dtype=np.float64)
+    s2 = np.repeat(float(lin.hyperparameters["sigma"]) ** 2 / w, m)
+    e = np.asarray(loo_residuals(jnp.asarray(G), jnp.asarray(r), jnp.asarray(s2)))
+    rms = float(np.sqrt(np.sum(w * np.sum(e**2, axis=1)) / np.sum(w)))
+    G[np.diag_indices_from(G)] += s2
+    return rms, np.linalg.cholesky(G)
+
+
 def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) -> ParametricCalibrator:
     """``par`` re-identified by generalized least squares under the covariance of the residual that
-    ``lin`` (fitted on ``par.robot_``) models: ``min r^T C^-1 r``, ``C = G + sigma^2 W^-1`` with ``G`` its
-    induced Gram, ``W`` its robust weights.
+    ``lin`` (fitted on ``par.robot_``, hyperparameters chosen from the data) models: ``min r^T C^-1 r``,
+    ``C = G + sigma^2 W^-1`` with ``G`` its induced Gram, ``W`` its robust weights.
 
     Ordinary least squares lets the geometric parameters absorb whatever part of an unmodelled error
-    they can mimic; the kernel stage then models the rest, that part's complement included. This is
-    harmless for the linearized model (a Gaussian-process mean fitted by least squares or by GLS
-    predicts nearly alike: 4.34e-8 and 4.37e-8 m below) but not for the flows, which then carry a
-    large correction and its compensation, and compose them with second-order error. On the 4x-error
-    RR arm, joint compliance under gravity moved the least-squares base 0.2 m off the true offset (to
-    y = -0.265 m, true -0.06); GLS, which charges the residual by the kernel's own prior, puts it at
+    they can mimic; the kernel stage then models the rest, that part's complement included. With
+    kernels fitted to the data this hardly matters to the linearized model (a Gaussian-process mean by
+    least squares or by GLS: 4.34e-8 and 4.37e-8 m on the 4x-error RR arm) but it does to the flows,
+    which then carry a large correction and its compensation, and compose them with second-order error.
+    On that arm, joint compliance under gravity moved the least-squares base 0.2 m off the true offset
+    (y = -0.265 m, true -0.06); GLS, which charges the residual by the kernel's own prior, puts it at
     -0.063, and the geodesic model at the same kernels falls from 1.95x to 1.09x its linearization's
-    error (``benchmarks/rr_large_errors_sweep.py --generalized``). Deterministic; a GLS fit that fails keeps ``par``.
+    error (``benchmarks/rr_large_errors_sweep.py --generalized``).
+
+    GLS trusts ``C``: under kernels not fitted to the data it can do harm (the paper's fixed widths: the
+    linearized model 4.6x worse noise-free, and a geodesic that blew up at noise 1e-4), so callers use it
+    only after a leave-one-out selection, and the GLS stage is kept only where the linearized model's
+    leave-one-out error on it is within ``max_loo_ratio`` of that on ``par`` (else ``par``, or where the
+    GLS fit fails). ``report_["generalized_check"]`` of the returned stage says which and why.
     """
     q = np.asarray(q, dtype=np.float64)
-    d = lin.deformation
-    G = np.asarray(induced_gram_jit(lin.robot, d, jnp.asarray(q)))
-    m = G.shape[0] // q.shape[0]
-    s2 = float(lin.hyperparameters["sigma"]) ** 2 * np.ones(q.shape[0])
-    if lin.robust_.loss != "squared":
-        s2 = s2 / np.asarray(lin.weights_, dtype=np.float64)
+    if par.task != lin.task or (par.task == "pose" and par.orientation_scale != lin.orientation_scale):
+        raise ValueError("the parametric and the diffeo stage must share the task space and orientation_scale")
+    z = jnp.asarray(lin._to_points(y))
+    loo_ols, L = _loo_rms(lin, par.robot_, q, z)
+    check = {"loo_least_squares": loo_ols, "max_loo_ratio": max_loo_ratio}
     try:
-        L = np.linalg.cholesky(G + np.diag(np.repeat(s2, m)))
-        return type(par)(par.robot, **par.get_config()).fit(q, y, init=par.delta_, whiten=L)
-    except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+        gls = type(par)(par.robot, **par.get_config()).fit(q, y, init=par.delta_, whiten=L)
+        loo_gls = _loo_rms(lin, gls.robot_, q, z)[0]
+    except (np.linalg.LinAlgError, FloatingPointError) as exc:
+        par.report_["generalized_check"] = {**check, "kept": False, "reason": f"GLS fit failed: {exc}"}
         return par
+    keep = bool(np.isfinite(loo_gls) and loo_gls <= max_loo_ratio * loo_ols)
+    check.update(loo_generalized=loo_gls, kept=keep)
+    (gls if keep else par).report_["generalized_check"] = check
+    return gls if keep else par
 
 
-def refit_on(lin: DiffeoLinearCalibrator, robot, q, y) -> DiffeoLinearCalibrator:
-    """``lin`` refitted on the nominal model ``robot`` with its hyperparameters, weights and selection
-    (the momenta change, the choices do not)."""
+def refit_on(lin: DiffeoLinearCalibrator, par: ParametricCalibrator, q, y) -> DiffeoLinearCalibrator:
+    """``lin`` refitted on ``par``'s identified model with its hyperparameters, weights and selection (the
+    momenta change, the choices do not; the selection's leave-one-out error becomes the one on this model,
+    which ``generalized`` measured). ``lin`` itself where it was fitted on that model already."""
+    robot = par.robot_
+    if lin.robot is robot:
+        return lin
     new = DiffeoLinearCalibrator(robot, **{**lin.get_config(), "auto": False})
     new._robust_from = lin.robust_
     new.fit(q, y)
@@ -65,6 +102,9 @@ def refit_on(lin: DiffeoLinearCalibrator, robot, q, y) -> DiffeoLinearCalibrator
     for name in ("hyperparameters_", "selection_", "limits_", "noise_", "width_floor_", "width_defect_"):
         if getattr(lin, name, None) is not None:
             setattr(new, name, getattr(lin, name))
+    loo = par.report_.get("generalized_check", {}).get("loo_generalized")
+    if loo is not None and getattr(new, "selection_", None) is not None:
+        new.selection_ = dataclasses.replace(new.selection_, loo_rms=float(loo))
     return new
 
 
@@ -87,6 +127,9 @@ def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> tuple[Di
         nl.auto = True
         if not narrowed:
             nl.hyperparameters_, nl.selection_, nl.noise_ = dict(h), lin.selection_, lin.noise_
+        for name in ("limits_", "width_floor_", "width_defect_"):
+            if getattr(lin, name, None) is not None and getattr(nl, name, None) is None:
+                setattr(nl, name, getattr(lin, name))
     return nl, narrowed
 
 
@@ -140,13 +183,13 @@ class ParametricThen(Calibrator):
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
         par = self._stage1().fit(q, y)
-        if issubclass(self.second, DiffeoCalibrator):
-            # The geometry is re-identified under the kernel stage's covariance (generalized), on which
-            # the linearization is refitted and the flows fitted at its choices.
+        if issubclass(self.second, DiffeoCalibrator) and self.options.get("auto"):
+            # Kernels chosen from the data: the geometry is re-identified under the kernel stage's covariance
+            # (generalized), the linearization refitted on it and the flows fitted at its choices.
             lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
             lin = DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y)
             par = generalized(par, lin, q, y)
-            lin = refit_on(lin, par.robot_, q, y)
+            lin = refit_on(lin, par, q, y)
             second = lin if self.second is DiffeoLinearCalibrator else nonlinear_from(lin, q, y, self.options)[0]
         else:
             second = self.second(par.robot_, **self.options).fit(q, y)

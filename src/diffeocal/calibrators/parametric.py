@@ -350,9 +350,10 @@ class ParametricCalibrator(Calibrator):
 
         ``whiten: (N m, N m)``: the lower Cholesky factor ``L`` of a covariance ``C = L L^T`` of the
         residual, rows ordered like it (measurement, then coordinate); the fit is then generalized least
-        squares, ``min r^T C^-1 r`` (:func:`gls_refit` explains why), and ``sample_weight`` must be
-        left out (weights belong in ``C``). Deviations and outlier flags are then those of the whitened
-        residual ``L^-1 r``."""
+        squares, ``min r^T C^-1 r`` (:func:`diffeocal.calibrators.hybrid.generalized` says why), and
+        ``sample_weight`` must be left out (weights belong in ``C``). ``std_`` and ``residual_sigma``
+        are then those of the whitened residual ``L^-1 r`` (unitless: GLS standard errors scaled by its
+        RMS); the training errors and the leave-one-out outlier flags stay per measurement, in metres."""
         t0 = time.perf_counter()
         q = self._check_q(q)
         y_user = self._check_y(y, rows=q.shape[0])
@@ -382,9 +383,10 @@ class ParametricCalibrator(Calibrator):
             if sample_weight is not None:
                 raise ValueError("give sample_weight or whiten, not both: weights belong in the covariance")
             L = np.asarray(whiten, dtype=np.float64)
-            if L.shape != (q.shape[0] * m,) * 2 or not np.all(np.isfinite(L)) or np.any(np.diag(L) <= 0):
-                raise ValueError(f"whiten must be a lower Cholesky factor of shape {(q.shape[0] * m,) * 2} with a "
-                                 f"positive finite diagonal, got shape {L.shape}")
+            if (L.shape != (q.shape[0] * m,) * 2 or not np.all(np.isfinite(L)) or np.any(np.diag(L) <= 0)
+                    or np.any(np.triu(L, 1))):
+                raise ValueError(f"whiten must be a lower Cholesky factor of shape {(q.shape[0] * m,) * 2} "
+                                 f"(lower triangular, positive finite diagonal), got shape {L.shape}")
             whitened = lambda r: solve_triangular(L, r, lower=True)  # noqa: E731
         res_fn = lambda p: whitened(np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj)))  # noqa: E731
         jac_fn = lambda p: whitened(np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel])  # noqa: E731
