@@ -236,3 +236,28 @@ def test_pose_input_errors():
 
     with pytest.raises(ValueError, match="full-pose"):
         DiffeoCalibrator(load_robot("planar-rr"), task="pose")
+
+
+def test_generalized_parametric_stage_on_poses(arm_data):
+    """GLS under the diffeo stage's covariance works in the 6-D tangent coordinates of poses: the re-identified
+    stage lowers ``r^T C^-1 r`` below the least-squares stage's, and its check is recorded."""
+    from scipy.linalg import solve_triangular
+
+    from diffeocal.calibrators import DiffeoLinearCalibrator, ParametricCalibrator
+    from diffeocal.calibrators.hybrid import _loo_rms, generalized
+
+    _, q, y, _, _ = arm_data
+    par = ParametricCalibrator(ur5e(), task="pose").fit(q, y)
+    lin = DiffeoLinearCalibrator(par.robot_, task="pose", joint_width=[0.2, 0.5, 0.25, 0.2, 0.2, 0.2], task_width=0.9,
+                                 gamma=70.0, sigma=0.5).fit(q, y)
+    gls = generalized(par, lin, q, y)
+    check = gls.report_["generalized_check"]
+    assert gls is not par and gls.report_["generalized"] and check["kept"]
+    _, L = _loo_rms(lin, par.robot_, q, jnp.asarray(lin._to_points(y)))
+    space = lin.deformation.task
+
+    def gls_norm(est):
+        r = np.asarray(space.minus(jnp.asarray(est._to_points(est.predict(q))), jnp.asarray(lin._to_points(y))))
+        return float(np.sum(solve_triangular(L, r.reshape(-1), lower=True) ** 2))
+
+    assert gls_norm(gls) < 0.999 * gls_norm(par)
