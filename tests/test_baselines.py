@@ -232,9 +232,14 @@ def test_hybrid_uses_the_parametric_model_as_nominal(fitted):
     for name in ("parametric+gp", "parametric+diffeo"):
         est = fitted[name]
         assert est.second_.robot is est.parametric_.robot_
-        # Plain least squares: GLS (hybrid.generalized) only follows kernels chosen from the data.
-        assert est.robot_.to_spec() == fitted["parametric"].robot_.to_spec()
-        assert not est.parametric_.report_["generalized"]
+    # The GP's first stage is plain least squares; before a diffeo stage it is re-identified by GLS where the
+    # linearized model's leave-one-out error allows (hybrid.generalized), and the report says which.
+    assert fitted["parametric+gp"].robot_.to_spec() == fitted["parametric"].robot_.to_spec()
+    stage = fitted["parametric+diffeo"].parametric_
+    check = stage.report_["generalized_check"]
+    assert stage.report_["generalized"] == check["kept"]
+    assert check["loo_least_squares"] > 0 and np.isfinite(check["loo_generalized"])
+    assert (stage.robot_.to_spec() == fitted["parametric"].robot_.to_spec()) != check["kept"]
 
 
 def test_whitened_fit_is_weighted_least_squares_for_a_diagonal_covariance(rr_small):

@@ -31,7 +31,7 @@ two leave-one-out selections instead of one, plus ``folds`` closed-form solves p
 nonlinear model's leave-one-out check where it differs from its linearization (``N m`` JVPs: 15 s of a
 27.9 s noise-free fit at commit 62b48a7).
 
-With kernels chosen from the data, the parametric candidate's geometry is re-identified by generalized
+The parametric candidate's geometry is re-identified by generalized
 least squares under them (``hybrid.generalized``) before the cross-validation; the refits on the folds
 are plain least squares from that start (the linearized model they score predicts alike after either).
 """
@@ -215,9 +215,9 @@ class AutoCalibrator(Calibrator):
         nominal_opts = lin_opts
         if par is not None:
             lin = DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y)
-            if lin.auto:  # kernels from the data: the geometry re-identified under them (hybrid.generalized)
-                par = generalized(par, lin, q, y)
-                lin = refit_on(lin, par, q, y)
+            # The geometry re-identified under the selected kernels (hybrid.generalized).
+            par = generalized(par, lin, q, y)
+            lin = refit_on(lin, par, q, y)
             cands["parametric"] = (par, lin)
             if lin.loss == "auto":
                 # Outliers are a property of the measurements: judged once, by the candidate that fits them

@@ -30,7 +30,7 @@ _P1, _P2 = "parametric.", "second."
 
 
 # A GLS stage is kept while the linearized model's leave-one-out error on it is within this factor of the
-# least-squares stage's (4x arm: 1.0x; kernels not fitted to the data can make it several times worse).
+# least-squares stage's: a guard against a covariance made wrong by poor kernels, not a tuned threshold.
 max_loo_ratio = 1.5
 
 
@@ -51,7 +51,7 @@ def _loo_rms(lin: DiffeoLinearCalibrator, robot, q: np.ndarray, z) -> tuple[floa
 
 def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) -> ParametricCalibrator:
     """``par`` re-identified by generalized least squares under the covariance of the residual that
-    ``lin`` (fitted on ``par.robot_``, hyperparameters chosen from the data) models: ``min r^T C^-1 r``,
+    ``lin`` (fitted on ``par.robot_``) models: ``min r^T C^-1 r``,
     ``C = G + sigma^2 W^-1`` with ``G`` its induced Gram, ``W`` its robust weights.
 
     Ordinary least squares lets the geometric parameters absorb whatever part of an unmodelled error
@@ -64,11 +64,11 @@ def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) ->
     -0.063, and the geodesic model at the same kernels falls from 1.95x to 1.09x its linearization's
     error (``benchmarks/rr_large_errors_sweep.py --generalized``).
 
-    GLS trusts ``C``: under kernels not fitted to the data it can do harm (the paper's fixed widths: the
-    linearized model 4.6x worse noise-free, and a geodesic that blew up at noise 1e-4), so callers use it
-    only after a leave-one-out selection, and the GLS stage is kept only where the linearized model's
-    leave-one-out error on it is within ``max_loo_ratio`` of that on ``par`` (else ``par``, or where the
-    GLS fit fails). ``report_["generalized_check"]`` of the returned stage says which and why.
+    GLS trusts ``C``, which a poor choice of kernels makes wrong; so the GLS stage is kept only where the
+    linearized model's leave-one-out error on it is within ``max_loo_ratio`` of that on ``par`` (else
+    ``par``, as where the GLS fit fails). ``report_["generalized_check"]`` of the returned stage says which
+    and why. Under the paper's fixed kernels on its RR benchmark GLS helped too (linearized model noise-free
+    2.9e-9 against 3.5e-9 m; ``docs/results/rr_compare_fixed_kernels.md`` and ``..._at_1207cb6.md``).
     """
     q = np.asarray(q, dtype=np.float64)
     if par.task != lin.task or (par.task == "pose" and par.orientation_scale != lin.orientation_scale):
@@ -183,9 +183,9 @@ class ParametricThen(Calibrator):
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
         par = self._stage1().fit(q, y)
-        if issubclass(self.second, DiffeoCalibrator) and self.options.get("auto"):
-            # Kernels chosen from the data: the geometry is re-identified under the kernel stage's covariance
-            # (generalized), the linearization refitted on it and the flows fitted at its choices.
+        if issubclass(self.second, DiffeoCalibrator):
+            # The geometry is re-identified under the kernel stage's covariance (generalized), on which
+            # the linearization is refitted and the flows fitted at its choices.
             lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
             lin = DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y)
             par = generalized(par, lin, q, y)
