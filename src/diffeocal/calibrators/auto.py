@@ -31,8 +31,8 @@ two leave-one-out selections instead of one, plus ``folds`` closed-form solves p
 nonlinear model's leave-one-out check where it differs from its linearization (``N m`` JVPs: 15 s of a
 27.9 s noise-free fit at commit 62b48a7).
 
-The parametric candidate's geometry is re-identified by generalized
-least squares under them (``hybrid.generalized``) before the cross-validation; the refits on the folds
+The parametric candidate's geometry is re-identified by generalized least squares under the selected
+kernels (``hybrid.generalized``) before the cross-validation; the refits on the folds
 are plain least squares from that start (the linearized model they score predicts alike after either).
 """
 
