@@ -75,6 +75,8 @@ def test_dh_robot_file_calibrates(tmp_path, rng):
                             "--out", str(tmp_path / "m.dcal"), "--method", "parametric+diffeo", "--no-auto"])
     assert r.exit_code == 0, r.output
     assert "converged" in r.output
+    # the geometry's re-identification under the diffeo stage's kernels is reported, kept or not
+    assert "generalized least squares" in r.output and "x the least-squares stage's" in r.output
 
 
 @pytest.mark.parametrize("args,match", [

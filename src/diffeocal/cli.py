@@ -375,6 +375,12 @@ def _report_parameters(cal, limit: int = 12):
         return
     info = getattr(stage, "report_", {}).get("identifiability", {})
     fixed = info.get("non_estimable") or []
+    gls = getattr(stage, "report_", {}).get("generalized_check")
+    if gls and "loo_generalized" in gls:
+        ratio = gls["loo_generalized"] / max(gls["loo_least_squares"], 1e-300)
+        console.print("  " + ("re-identified by generalized least squares under the diffeo stage's kernels"
+                              if gls["kept"] else "kept the least-squares geometry: generalized least squares")
+                      + f" (leave-one-out error {ratio:.3g}x the least-squares stage's)", highlight=False)
     if len(labels) > limit:
         console.print(f"  identified {len(labels)} parameters besides the frames (values and deviations in the "
                       f"model file's report)", highlight=False)

@@ -351,9 +351,9 @@ class ParametricCalibrator(Calibrator):
         ``whiten: (N m, N m)``: the lower Cholesky factor ``L`` of a covariance ``C = L L^T`` of the
         residual, rows ordered like it (measurement, then coordinate); the fit is then generalized least
         squares, ``min r^T C^-1 r`` (:func:`diffeocal.calibrators.hybrid.generalized` says why), and
-        ``sample_weight`` must be left out (weights belong in ``C``). ``std_`` and ``residual_sigma``
-        are then those of the whitened residual ``L^-1 r`` (unitless: GLS standard errors scaled by its
-        RMS); the training errors and the leave-one-out outlier flags stay per measurement, in metres."""
+        ``sample_weight`` must be left out (weights belong in ``C``). ``residual_sigma`` is then the
+        RMS of the whitened residual ``L^-1 r`` (unitless, about 1 where ``C`` is right) and ``std_`` the GLS
+        standard errors scaled by it; the training errors and the outlier flags stay per measurement, in metres."""
         t0 = time.perf_counter()
         q = self._check_q(q)
         y_user = self._check_y(y, rows=q.shape[0])
