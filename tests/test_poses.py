@@ -244,7 +244,8 @@ def test_generalized_parametric_stage_on_poses(arm_data):
     from scipy.linalg import solve_triangular
 
     from diffeocal.calibrators import DiffeoLinearCalibrator, ParametricCalibrator
-    from diffeocal.calibrators.hybrid import _loo_rms, generalized
+    from diffeocal.calibrators.hybrid import generalized
+    from diffeocal.calibrators.linear import linear_loo
 
     _, q, y, _, _ = arm_data
     par = ParametricCalibrator(ur5e(), task="pose").fit(q, y)
@@ -253,7 +254,7 @@ def test_generalized_parametric_stage_on_poses(arm_data):
     gls = generalized(par, lin, q, y)
     check = gls.report_["generalized_check"]
     assert gls is not par and gls.report_["generalized"] and check["kept"]
-    _, L = _loo_rms(lin, par.robot_, q, jnp.asarray(lin._to_points(y)))
+    L = linear_loo(lin, par.robot_, q, lin._to_points(y))[2]
     space = lin.deformation.task
 
     def gls_norm(est):

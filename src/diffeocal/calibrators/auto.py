@@ -46,15 +46,13 @@ import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
-from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized, nonlinear_from,
-                                         refit_on)
-from diffeocal.calibrators.linear import DiffeoLinearCalibrator
+from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
+                                         nonlinear_from)
+from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo, weighted_rms
 from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
 from diffeocal.core.cbd import nominal_jit as _nominal
 from diffeocal.core.fit import nonlinear_loo_residuals
-from diffeocal.core.hyper import loo_residuals
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
-from diffeocal.core.linear import induced_gram_jit
 
 
 def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
@@ -214,10 +212,8 @@ class AutoCalibrator(Calibrator):
         par = self._stage1().fit(q, y) if self.has_parametric else None
         nominal_opts = lin_opts
         if par is not None:
-            lin = DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y)
             # The geometry re-identified under the selected kernels (hybrid.generalized).
-            par = generalized(par, lin, q, y)
-            lin = refit_on(lin, par, q, y)
+            par, lin = generalized_stage(par, q, y, lin_opts)
             cands["parametric"] = (par, lin)
             if lin.loss == "auto":
                 # Outliers are a property of the measurements: judged once, by the candidate that fits them
@@ -285,16 +281,10 @@ class AutoCalibrator(Calibrator):
         if self.check_ratio == float("inf"):
             return {"skipped": "check_ratio is inf"}
         z = jnp.asarray(lin._to_points(y))
-        qj = jnp.asarray(q)
-        hl, hn = lin.hyperparameters, nl.hyperparameters
-        w = np.ones(q.shape[0]) if lin.loss == "squared" else np.asarray(lin.weights_, dtype=float)
+        hn, space = nl.hyperparameters, lin.deformation.task
         # The linearization's exact leave-one-out on all the data (the selection may have used a subset).
-        k0, space = lin.robot, lin.deformation.task
-        G = induced_gram_jit(k0, lin.deformation, qj)
-        r = space.minus(z, _nominal(k0, qj, space)[0])
-        s2 = np.repeat(float(hl["sigma"]) ** 2 / w, r.shape[1])
-        rms = lambda e: float(np.sqrt(np.sum(w * np.sum(np.asarray(e) ** 2, axis=1)) / np.sum(w)))  # noqa: E731
-        loo_lin = rms(loo_residuals(G, r, jnp.asarray(s2)))
+        e_lin, w, _ = linear_loo(lin, lin.robot, q, z)
+        loo_lin = weighted_rms(e_lin, w)
         box = np.random.default_rng(0).uniform(q.min(axis=0), q.max(axis=0), size=(self.check_points, q.shape[1]))
         gap = space.minus(jnp.asarray(nl._to_points(nl.predict(box))), jnp.asarray(lin._to_points(lin.predict(box))))
         departure = float(np.sqrt(np.mean(np.sum(np.asarray(gap) ** 2, axis=1))))
@@ -302,9 +292,9 @@ class AutoCalibrator(Calibrator):
         if departure <= self.check_departure * loo_lin:
             return {**info, "skipped": (f"the two models differ by {departure:.1e} (RMS away from the data), "
                                         f"within {self.check_departure:g}x the leave-one-out error {loo_lin:.1e}")}
-        if r.size > self.check_max_unknowns:
-            return {**info, "skipped": (f"{r.size} unknowns: the Jacobian for the leave-one-out check would take "
-                                        f"{r.size} JVPs (at most {self.check_max_unknowns})")}
+        if e_lin.size > self.check_max_unknowns:
+            return {**info, "skipped": (f"{e_lin.size} unknowns: the Jacobian for the leave-one-out check would take "
+                                        f"{e_lin.size} JVPs (at most {self.check_max_unknowns})")}
         t0 = time.perf_counter()
         wn = None if nl.loss == "squared" else nl.weights_
         try:
@@ -312,7 +302,7 @@ class AutoCalibrator(Calibrator):
                                         weights=wn)
         except (np.linalg.LinAlgError, FloatingPointError) as exc:  # a singular Jacobian: no verdict
             return {**info, "skipped": f"leave-one-out of the nonlinear model failed ({exc})"}
-        loo_nl = rms(e)
+        loo_nl = weighted_rms(e, w)
         return {**info, "loo_nonlinear": loo_nl, "ratio": loo_nl / max(loo_lin, 1e-300),
                 "seconds": time.perf_counter() - t0}
 

@@ -14,17 +14,13 @@ import dataclasses
 import time
 from typing import ClassVar, Sequence
 
-import jax.numpy as jnp
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
-from diffeocal.calibrators.linear import DiffeoLinearCalibrator
+from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo, weighted_rms
 from diffeocal.calibrators.parametric import ParametricCalibrator
-from diffeocal.core.cbd import nominal_jit
-from diffeocal.core.hyper import loo_residuals
-from diffeocal.core.linear import induced_gram_jit
 
 _P1, _P2 = "parametric.", "second."
 
@@ -32,21 +28,6 @@ _P1, _P2 = "parametric.", "second."
 # A GLS stage is kept while the linearized model's leave-one-out error on it is within this factor of the
 # least-squares stage's: a guard against a covariance made wrong by poor kernels, not a tuned threshold.
 max_loo_ratio = 1.5
-
-
-def _loo_rms(lin: DiffeoLinearCalibrator, robot, q: np.ndarray, z) -> tuple[float, np.ndarray]:
-    """Weighted RMS leave-one-out error of ``lin``'s linearized model (its kernels, sigma and robust weights)
-    on the nominal model ``robot``, and the Cholesky factor of ``C = G + sigma^2 W^-1`` there."""
-    d = lin.deformation
-    G = np.array(induced_gram_jit(robot, d, jnp.asarray(q)))  # a writable copy
-    r = np.asarray(d.task.minus(z, nominal_jit(robot, jnp.asarray(q), d.task)[0]))
-    m = r.shape[1]
-    w = np.ones(q.shape[0]) if lin.robust_.loss == "squared" else np.asarray(lin.weights_, dtype=np.float64)
-    s2 = np.repeat(float(lin.hyperparameters["sigma"]) ** 2 / w, m)
-    e = np.asarray(loo_residuals(jnp.asarray(G), jnp.asarray(r), jnp.asarray(s2)))
-    rms = float(np.sqrt(np.sum(w * np.sum(e**2, axis=1)) / np.sum(w)))
-    G[np.diag_indices_from(G)] += s2
-    return rms, np.linalg.cholesky(G)
 
 
 def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) -> ParametricCalibrator:
@@ -73,12 +54,13 @@ def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) ->
     q = np.asarray(q, dtype=np.float64)
     if par.task != lin.task or (par.task == "pose" and par.orientation_scale != lin.orientation_scale):
         raise ValueError("the parametric and the diffeo stage must share the task space and orientation_scale")
-    z = jnp.asarray(lin._to_points(y))
-    loo_ols, L = _loo_rms(lin, par.robot_, q, z)
+    z = lin._to_points(y)
+    e, w, L = linear_loo(lin, par.robot_, q, z)
+    loo_ols = weighted_rms(e, w)
     check = {"loo_least_squares": loo_ols, "max_loo_ratio": max_loo_ratio}
     try:
         gls = type(par)(par.robot, **par.get_config()).fit(q, y, init=par.delta_, whiten=L)
-        loo_gls = _loo_rms(lin, gls.robot_, q, z)[0]
+        loo_gls = weighted_rms(*linear_loo(lin, gls.robot_, q, z)[:2])
     except (np.linalg.LinAlgError, FloatingPointError) as exc:
         par.report_["generalized_check"] = {**check, "kept": False, "reason": f"GLS fit failed: {exc}"}
         return par
@@ -86,6 +68,17 @@ def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) ->
     check.update(loo_generalized=loo_gls, kept=keep)
     (gls if keep else par).report_["generalized_check"] = check
     return gls if keep else par
+
+
+# What a leave-one-out selection settled about the revolute width floor (DiffeoCalibrator._select).
+_WIDTH_STATE = ("width_floor_", "width_defect_")
+
+
+def _carry(src, dst, names: tuple[str, ...], keep: bool = False) -> None:
+    """Copy the fitted attributes ``names`` that ``src`` has onto ``dst`` (``keep``: not over ones ``dst`` has)."""
+    for name in names:
+        if getattr(src, name, None) is not None and not (keep and getattr(dst, name, None) is not None):
+            setattr(dst, name, getattr(src, name))
 
 
 def refit_on(lin: DiffeoLinearCalibrator, par: ParametricCalibrator, q, y) -> DiffeoLinearCalibrator:
@@ -99,13 +92,19 @@ def refit_on(lin: DiffeoLinearCalibrator, par: ParametricCalibrator, q, y) -> Di
     new._robust_from = lin.robust_
     new.fit(q, y)
     new.auto = lin.auto
-    for name in ("hyperparameters_", "selection_", "limits_", "noise_", "width_floor_", "width_defect_"):
-        if getattr(lin, name, None) is not None:
-            setattr(new, name, getattr(lin, name))
+    _carry(lin, new, ("hyperparameters_", "selection_", "limits_", "noise_") + _WIDTH_STATE)
     loo = par.report_.get("generalized_check", {}).get("loo_generalized")
     if loo is not None and getattr(new, "selection_", None) is not None:
         new.selection_ = dataclasses.replace(new.selection_, loo_rms=float(loo))
     return new
+
+
+def generalized_stage(par: ParametricCalibrator, q, y, options: dict):
+    """``(stage, lin)``: the linearized diffeo model (``options``) on ``par``, the stage re-identified under
+    its kernels (:func:`generalized`), and the linearization refitted on the stage kept (:func:`refit_on`)."""
+    lin = DiffeoLinearCalibrator(par.robot_, **{k: v for k, v in options.items() if k != "callback"}).fit(q, y)
+    par = generalized(par, lin, q, y)
+    return par, refit_on(lin, par, q, y)
 
 
 def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> tuple[DiffeoCalibrator, bool]:
@@ -127,9 +126,7 @@ def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> tuple[Di
         nl.auto = True
         if not narrowed:
             nl.hyperparameters_, nl.selection_, nl.noise_ = dict(h), lin.selection_, lin.noise_
-        for name in ("limits_", "width_floor_", "width_defect_"):
-            if getattr(lin, name, None) is not None and getattr(nl, name, None) is None:
-                setattr(nl, name, getattr(lin, name))
+        _carry(lin, nl, ("limits_",) + _WIDTH_STATE, keep=True)
     return nl, narrowed
 
 
@@ -186,10 +183,7 @@ class ParametricThen(Calibrator):
         if issubclass(self.second, DiffeoCalibrator):
             # The geometry is re-identified under the kernel stage's covariance (generalized), on which
             # the linearization is refitted and the flows fitted at its choices.
-            lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
-            lin = DiffeoLinearCalibrator(par.robot_, **lin_opts).fit(q, y)
-            par = generalized(par, lin, q, y)
-            lin = refit_on(lin, par, q, y)
+            par, lin = generalized_stage(par, q, y, self.options)
             second = lin if self.second is DiffeoLinearCalibrator else nonlinear_from(lin, q, y, self.options)[0]
         else:
             second = self.second(par.robot_, **self.options).fit(q, y)

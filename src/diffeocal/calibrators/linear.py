@@ -17,8 +17,9 @@ import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
-from diffeocal.core.cbd import nominal
-from diffeocal.core.linear import induced_gram, linear_predict
+from diffeocal.core.cbd import nominal, nominal_jit
+from diffeocal.core.hyper import loo_from_factor
+from diffeocal.core.linear import induced_gram, induced_gram_jit, linear_predict
 
 
 @jax.jit
@@ -43,6 +44,25 @@ def _tangent_jacobian(k0, d, x, P, q):
 
 _jacobian = jax.jit(_tangent_jacobian)
 _minus = jax.jit(lambda d, a, b: d.task.minus(a, b))
+
+
+def linear_loo(lin: "DiffeoLinearCalibrator", robot, q, z) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact leave-one-out residuals ``e: (N, m)`` of ``lin``'s linearized model (its kernels, sigma and robust
+    weights ``w``) on the nominal model ``robot`` for the task points ``z``, with ``w: (N,)`` and the lower
+    Cholesky factor of ``C = G + sigma^2 W^-1`` there (``G`` the induced Gram of ``q``)."""
+    d = lin.deformation
+    qj = jnp.asarray(q)
+    C = np.array(induced_gram_jit(robot, d, qj))  # a writable copy
+    r = np.asarray(d.task.minus(jnp.asarray(z), nominal_jit(robot, qj, d.task)[0]))
+    w = np.ones(r.shape[0]) if lin.robust_.loss == "squared" else np.asarray(lin.weights_, dtype=np.float64)
+    C[np.diag_indices_from(C)] += np.repeat(float(lin.hyperparameters["sigma"]) ** 2 / w, r.shape[1])
+    L = np.linalg.cholesky(C)
+    return np.asarray(loo_from_factor(jnp.asarray(L), jnp.asarray(r))), w, L
+
+
+def weighted_rms(e, w) -> float:
+    """``sqrt(sum_i w_i |e_i|^2 / sum_i w_i)`` for residuals ``e: (N, m)``."""
+    return float(np.sqrt(np.sum(w * np.sum(np.asarray(e) ** 2, axis=1)) / np.sum(w)))
 
 
 class DiffeoLinearCalibrator(DiffeoCalibrator):

@@ -388,8 +388,10 @@ class ParametricCalibrator(Calibrator):
                 raise ValueError(f"whiten must be a lower Cholesky factor of shape {(q.shape[0] * m,) * 2} "
                                  f"(lower triangular, positive finite diagonal), got shape {L.shape}")
             whitened = lambda r: solve_triangular(L, r, lower=True)  # noqa: E731
-        res_fn = lambda p: whitened(np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj)))  # noqa: E731
-        jac_fn = lambda p: whitened(np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel])  # noqa: E731
+        raw_res = lambda p: np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj))  # noqa: E731
+        raw_jac = lambda p: np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
+        res_fn = lambda p: whitened(raw_res(p))  # noqa: E731
+        jac_fn = lambda p: whitened(raw_jac(p))  # noqa: E731
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
         # LM from zero would not find a sensor turned far from the robot's axes.
         if init is None:
@@ -435,11 +437,11 @@ class ParametricCalibrator(Calibrator):
         delta[sel], std_all[sel] = p, std
         self._set_state(delta, std_all)
         rows = np.repeat(used, m)
+        J = jac_fn(p)
         if whiten is not None:  # training errors and leave-one-out flags in metres, per measurement
-            r = np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj))
-            jac_fn = lambda p: np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
+            r, J = raw_res(p), raw_jac(p)
         err = np.linalg.norm(r[rows].reshape(n_used, m), axis=1)
-        e = leave_one_out(jac_fn(p)[rows], r[rows], m, rank)
+        e = leave_one_out(J[rows], r[rows], m, rank)
         outliers = outlier_report(e, m)
         if self.task == "pose":  # the two parts of each held-out residual, in metres and radians
             outliers["loo_position"] = json_norms(np.linalg.norm(e[:, :3], axis=1))

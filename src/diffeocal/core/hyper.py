@@ -44,7 +44,12 @@ def _gram(deform: Deformation, x, y0, JJ) -> Array:
 def loo_residuals(G: Array, r: Array, s2: Array | float) -> Array:
     """Leave-one-out residuals ``(N, m)`` of ridge regression ``(G + s2 I) c = r`` for ``r: (N, m)``."""
     n, m = r.shape
-    L = jnp.linalg.cholesky(G + s2 * jnp.eye(n * m))
+    return loo_from_factor(jnp.linalg.cholesky(G + s2 * jnp.eye(n * m)), r)
+
+
+def loo_from_factor(L: Array, r: Array) -> Array:
+    """:func:`loo_residuals` from the lower Cholesky factor ``L`` of ``G + s2 I``."""
+    n, m = r.shape
     c = jsl.cho_solve((L, True), r.reshape(-1)).reshape(n, m)
     # Only the diagonal blocks of A^-1 = L^-T L^-1 are needed: B_i = (L^-1)_{:,i}^T (L^-1)_{:,i} from one
     # triangular inverse (a sixth of the flops of forming A^-1).
