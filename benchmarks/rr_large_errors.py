@@ -62,7 +62,8 @@ def render(report: dict) -> str:
     info, scale = report["machine"], report["scale"]
     md = [f"RR arm with {scale:g}x the paper's errors (`ElastoGeometricRR(scale={scale:g})`), 16x16 training "
           f"grid, {'500' if report['quick'] else '3000'} random test configurations; diffeo hyperparameters by "
-          f"leave-one-out. Errors in metres; `/ best` is the mean over the best method's mean. Measured on "
+          f"leave-one-out; diffeo options `{json.dumps(report.get('diffeo_options', {'auto': True}))}`. "
+          f"Errors in metres; `/ best` is the mean over the best method's mean. Measured on "
           f"{info['platform']} ({info['cpu_count']} CPUs), jax {info['jax']}, float64; load average "
           f"{info['load_average']} at the start, {info.get('load_average_end', '(not recorded)')} at the end "
           f"(fit times are wall clock on a shared machine).\n"]
@@ -79,6 +80,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scale", type=float, default=4.0, help="error scale of the real arm")
     ap.add_argument("--noise", default="0,1e-4", help="comma-separated training noise levels (m)")
     ap.add_argument("--methods", default=",".join(ALL_METHODS), help="comma-separated subset of methods")
+    ap.add_argument("--diffeo-options", type=json.loads, default={},
+                    help='JSON merged into the diffeo options (default {"auto": true}), e.g. {"flow": "stationary"}')
     ap.add_argument("--render", type=Path, help="rewrite the Markdown from this saved JSON (no fitting)")
     args = ap.parse_args(argv)
     if args.render:
@@ -91,7 +94,9 @@ def main(argv=None) -> int:
     console = Console(width=max(132, Console().width))
     robot = PlanarChain((1.0, 0.5))
     info = machine()
-    report = {"machine": info, "scale": args.scale, "quick": args.quick, "methods": methods, "studies": {}}
+    dopts = {"auto": True, **args.diffeo_options}
+    report = {"machine": info, "scale": args.scale, "quick": args.quick, "methods": methods, "diffeo_options": dopts,
+              "studies": {}}
     t_all = time.perf_counter()
     for noise in (float(s) for s in args.noise.split(",")):
         b = rr_paper(n_test=500 if args.quick else 3000, noise=noise, scale=args.scale)
@@ -99,7 +104,7 @@ def main(argv=None) -> int:
         desc = "noise-free" if noise == 0 else f"training noise {noise:g} m (error vs noise-free truth)"
         console.rule(f"{name}: {desc}")
         res = compare_methods(robot, b.x_train, b.y_train, b.x_test, b.y_test, methods=methods,
-                              diffeo_options={"auto": True}, progress=lambda m: console.print(f"  [dim]{m}[/dim]"))
+                              diffeo_options=dopts, progress=lambda m: console.print(f"  [dim]{m}[/dim]"))
         res["description"] = desc
         report["studies"][name] = res
         console.print(format_table(res, title=f"{name}: {desc}"))

@@ -65,17 +65,17 @@ def ik_study(est, real, y_star, q_nom) -> dict:
 
 
 def run(sizes=SIZES, n_test: int = 2000, n_ik: int = 500, seed: int = 0, methods=METHOD_NAMES,
-        progress=print) -> dict:
+        progress=print, diffeo_options: dict | None = None) -> dict:
     """The whole study as a JSON-ready dict; ``curve[N]`` is a ``compare_methods`` result plus ``"ik"``."""
     robot = load_robot("ur5e")
     real = ElastoGeometricArm(seed=seed)
     y_star, q_nom = ik_targets(real, robot, n_ik, seed)
     before = summary(np.linalg.norm(real(q_nom) - y_star, axis=1))
-    curve = {}
+    curve, dopts = {}, {"auto": True, **(diffeo_options or {})}
     for N in sizes:
         b = spatial_benchmark(N, n_test=n_test, seed=seed)
         res, models = compare_methods(robot, b.x_train, b.y_train, b.x_test, b.y_test, methods=methods,
-                                      diffeo_options={"auto": True}, return_models=True,
+                                      diffeo_options=dopts, return_models=True,
                                       progress=lambda m, N=N: progress(f"N={N} {m}"))
         for name, est in models.items():
             try:
@@ -86,7 +86,7 @@ def run(sizes=SIZES, n_test: int = 2000, n_ik: int = 500, seed: int = 0, methods
     return {"benchmark": "ur5e-sim", "seed": seed, "n_test": n_test, "n_ik": n_ik, "noise": 20e-6,
             "ik_before": before, "machine": machine(),
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-            "diffeocal": diffeocal.__version__, "curve": {str(N): r for N, r in curve.items()}}
+            "diffeocal": diffeocal.__version__, "diffeo_options": dopts, "curve": {str(N): r for N, r in curve.items()}}
 
 
 def markdown(result: dict) -> str:
@@ -123,6 +123,8 @@ def main(argv=None) -> int:
     ap.add_argument("--n-ik", type=int, default=None, help="IK targets (default 500)")
     ap.add_argument("--methods", default=",".join(METHOD_NAMES), help="comma-separated methods")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--diffeo-options", type=json.loads, default={},
+                    help='JSON merged into the diffeo options (default {"auto": true}), e.g. {"flow": "stationary"}')
     args = ap.parse_args(argv)
     sizes = args.sizes or ((50, 100) if args.quick else SIZES)
     n_test = args.n_test or (300 if args.quick else 2000)
@@ -133,7 +135,7 @@ def main(argv=None) -> int:
 
     console = Console(width=max(132, Console().width))
     console.print(f"machine: {machine()}")
-    result = run(sizes, n_test, n_ik, args.seed, methods, progress=console.print)
+    result = run(sizes, n_test, n_ik, args.seed, methods, progress=console.print, diffeo_options=args.diffeo_options)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "spatial_6axis.json").write_text(json.dumps(result, indent=1))
     (args.out / "spatial_6axis.md").write_text(markdown(result))

@@ -103,7 +103,7 @@ def test_auto_checks_a_narrowed_nonlinear_fit_against_its_linearization(large, m
     c = est.choice_
     steps = c["nonlinear"]["narrowing"]
     assert not steps[0]["converged"] and steps[-1]["converged"] and steps[-1]["factor"] == 0.5
-    assert c["nonlinear"]["converged"] and "narrowed 2x" in c["reason"]
+    assert c["nonlinear"]["converged"] and "2x narrower adopted" in c["reason"]
     check = c["nonlinear"]["check"]
     if kept:
         assert c["method"] == "parametric+diffeo" and c["nonlinear"]["kept"] and "skipped" in check
@@ -177,3 +177,42 @@ def test_generalized_parametric_stage_keeps_the_true_geometry():
     h = est.second_.hyperparameters
     lin_ols = DiffeoLinearCalibrator(ols.robot_, **h, loss="squared").fit(b.x_train, b.y_train)
     assert err(est) < 1.5 * err(lin_ols)
+
+
+def test_a_converged_fit_whose_momenta_grew_is_narrowed_or_kept_with_the_reason(large, monkeypatch):
+    """A growth limit no fit meets: the converged first fit is set against narrower kernels, none of which is
+    acceptable either, so the first fit is returned as it was, with its departure and the reason recorded."""
+    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
+    from diffeocal.core.hyper import default_limits, select_hyperparameters
+
+    monkeypatch.setattr(DiffeoCalibrator, "max_momentum_growth", 1e-3)
+    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
+    est = DiffeoCalibrator(par.robot_, loss="squared")
+    q, y = est._prepare(large.x_train, large.y_train)
+    limits = default_limits((True, True), q, y)
+    sel = select_hyperparameters(par.robot_, q, y, limits=limits)
+    P, rep = est._fit_narrowing(q, y, sel, limits, None)
+    steps = est.narrowing_
+    assert steps[0]["converged"] and steps[0]["momentum_growth"] > 1e-3 and steps[0]["departure"] > 0
+    assert rep.converged and rep is not None and not any(s.get("adopted") for s in steps)
+    assert all(s["factor"] < 1 for s in steps[1:])  # no continuation fallback: the first fit converged
+    assert est.hyperparameters_ is None
+    assert "only with momenta" in est.narrowing_summary()
+
+
+def test_stationary_flow_matches_its_linearization_on_the_4x_arm_noise_free():
+    """16x16 grid, noise-free: leave-one-out's kernels give a converged flow whose momenta grew about 90x
+    (it oscillates between the grid lines, 11x its linearization's held-out error); the kernels projected
+    onto the narrowed limits give one within 1.2x (benchmarks/rr_large_errors.py)."""
+    from diffeocal.calibrators.hybrid import ParametricThenDiffeo, ParametricThenDiffeoLinear
+
+    b = rr_paper(n_test=300, scale=4.0)
+    robot = PlanarChain((1.0, 0.5))
+    nl = ParametricThenDiffeo(robot, auto=True, flow="stationary").fit(b.x_train, b.y_train)
+    lin = ParametricThenDiffeoLinear(robot, auto=True).fit(b.x_train, b.y_train)
+    steps = nl.second_.narrowing_
+    assert steps[0]["converged"] and steps[0]["momentum_growth"] > nl.second_.max_momentum_growth
+    assert steps[-1]["adopted"] and nl.second_.report_.converged
+    assert nl.second_.report_.momentum_growth <= nl.second_.max_momentum_growth
+    err = lambda m: np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean()  # noqa: E731
+    assert err(nl) <= 1.2 * err(lin), (err(nl), err(lin))

@@ -502,9 +502,7 @@ def calibrate(
     chosen = getattr(stage, "selection_", None)
     steps = getattr(stage, "narrowing_", None)
     if steps and not choice:
-        outcome = {True: "converged", False: "did not converge", None: "not tried"}
-        tried = ", ".join(f"{1 / st['factor']:g}x narrower {outcome[st['converged']]}" for st in steps[1:])
-        console.print(f"  the geodesic stalled at leave-one-out's kernels; narrower kernels: {tried}", highlight=False)
+        console.print(f"  {stage.narrowing_summary()}", highlight=False)
     if chosen is not None:
         jw = ", ".join(f"{v:.4g}" for v in chosen.joint_width)
         console.print(f"  chosen: joint widths [{jw}], task width {chosen.task_width:.4g} m^2, "

@@ -232,7 +232,7 @@ class AutoCalibrator(Calibrator):
         choice["base"] = base
         second = lin
         if self.nonlinear:
-            nl, narrowed = nonlinear_from(lin, q, y, self.options)
+            nl, _ = nonlinear_from(lin, q, y, self.options)
             rep = nl.report_
             choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message}
             if nl.narrowing_ is not None:
@@ -243,9 +243,8 @@ class AutoCalibrator(Calibrator):
                 choice["nonlinear"].update(check=check, kept=keep)
                 if keep:
                     second = nl
-                if narrowed:
-                    choice["reason"] += (f"; the nonlinear fit stalled at the selected kernels and converged on "
-                                         f"kernels narrowed {1 / nl.narrowing_[-1]['factor']:g}x")
+                if nl.narrowing_:
+                    choice["reason"] += "; " + nl.narrowing_summary()
                 if "ratio" in check:
                     choice["reason"] += (f"; leave-one-out error of the nonlinear model {check['ratio']:.3g}x its "
                                          f"linearization's: the model is "

@@ -12,11 +12,12 @@ import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.outliers import robust_fit_weights
-from diffeocal.core.cbd import CalibratedKinematics, Deformation
+from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation
 from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
 from diffeocal.core.hyper import (at_width_floor, default_limits, estimate_noise, narrowed_limits,
                                   relaxed_limits, select_hyperparameters)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
+from diffeocal.core.linear import linear_momenta, linear_predict
 from diffeocal.core.robust import check_loss
 from diffeocal.core.shooting import tableau
 
@@ -30,6 +31,7 @@ _psi = jax.jit(lambda m, y: m.psi(y))
 _psi_inv = jax.jit(lambda m, y: m.psi_inv(y))
 _dchi = jax.jit(lambda m, q: m.jacobian_chi(q))
 _dpsi = jax.jit(lambda m, y: m.jacobian_psi(y))
+_linear = jax.jit(linear_predict)
 
 
 @jax.jit
@@ -74,6 +76,9 @@ class DiffeoCalibrator(Calibrator):
         data), else ``"squared"``.
     noise : known sensor noise per coordinate (metres), the scale of the robust loss and of the
         outlier flags; default: estimated robustly from the leave-one-out residuals.
+    flow : ``"geodesic"`` (the paper's: the momenta evolve by Hamilton's equations) or ``"stationary"``
+        (the time-independent field of the initial momenta, whose flow is the group exponential;
+        :func:`diffeocal.core.shooting.stationary`). Both have the same linearization.
 
     Attributes after ``fit``: ``model_`` (the :class:`CalibratedKinematics`), ``report_``
     (:class:`FitReport`), ``fit_seconds_``, ``weights_`` (per measurement, 1 for the squared loss),
@@ -89,8 +94,9 @@ class DiffeoCalibrator(Calibrator):
                  integrator: str = "rk2", steps: int = 5, tol: float | None = None, max_iter: int = 20,
                  auto: bool = False, callback: Callable[[int, float, float], None] | None = None,
                  loss: str | None = None, noise: float | None = None, task: str = "position",
-                 orientation_scale: float = 0.1):
+                 orientation_scale: float = 0.1, flow: str = "geodesic"):
         self.robot = robot
+        self.flow = flow
         self.task = task
         self.orientation_scale = orientation_scale
         self.auto = auto
@@ -112,6 +118,8 @@ class DiffeoCalibrator(Calibrator):
 
     def _validate(self):
         tableau(self.integrator)
+        if self.flow not in FLOWS:
+            raise ValueError(f"unknown flow {self.flow!r}: choose one of {', '.join(FLOWS)}")
         self._check_task()
         if int(self.steps) != self.steps or self.steps < 1:
             raise ValueError(f"steps must be a positive integer, got {self.steps!r}")
@@ -140,7 +148,7 @@ class DiffeoCalibrator(Calibrator):
         b = jnp.broadcast_to(jnp.asarray(h["joint_width"], dtype=jnp.float64), (self.robot.n_joints,))
         return Deformation(TorusKernel(b, jnp.float64(h["gamma"]), tuple(self.robot.revolute)),
                            GaussianKernel(jnp.float64(h["task_width"])), self.integrator, int(self.steps),
-                           self.task_space)
+                           self.task_space, self.flow)
 
     supports_pose = True
 
@@ -151,7 +159,7 @@ class DiffeoCalibrator(Calibrator):
                 "sigma": float(h["sigma"]), "integrator": self.integrator, "steps": int(self.steps),
                 "tol": self.tol, "max_iter": int(self.max_iter), "auto": bool(self.auto), "loss": self.loss,
                 "noise": None if self.noise is None else float(self.noise), "task": self.task,
-                "orientation_scale": float(self.orientation_scale)}
+                "orientation_scale": float(self.orientation_scale), "flow": self.flow}
 
     # --- fitting ----------------------------------------------------------------------------
     def _prepare(self, q, y) -> tuple[np.ndarray, np.ndarray]:
@@ -194,6 +202,10 @@ class DiffeoCalibrator(Calibrator):
     # 1.8e-3 m for a converged 5.7e-2 m (benchmarks/rr_compare.py).
     narrowing_rounds: ClassVar[int] = 2
     max_narrowed_loo_ratio: ClassVar[float] = 4.0
+    # A converged fit whose momenta grew more than this over their linearization is narrowed too. 4x-error
+    # RR arm, noise-free, widths held at leave-one-out's but for b2: growth 91x and 44x gave 11x and 5.2x
+    # the linearization's held-out error, 4.6x gave 1.07x; the paper arm's fits grow 0.66x to 1x.
+    max_momentum_growth: ClassVar[float] = 10.0
     # (selection, limits) of a leave-one-out choice made elsewhere (AutoCalibrator's linearized candidate),
     # which fit() may narrow as it narrows its own.
     _narrow_from = None
@@ -201,18 +213,20 @@ class DiffeoCalibrator(Calibrator):
     _robust_from = None
 
     def _fit_narrowing(self, q, y, sel, limits: dict, weights):
-        """Momenta at the selected hyperparameters, or at narrower kernels where the geodesic does not
-        converge there.
+        """Momenta at the selected hyperparameters, or at narrower kernels where the flow does not
+        converge there, or converges only by pushing its momenta far from their linearization.
 
         Leave-one-out scores the linearized model, which tolerates wide kernels whose correction rests
-        on large cancelling momenta; the geodesic, quadratic in the momenta, may not (it stalls or blows
-        up). So: Newton-Krylov at the selection (no continuation); if it does not converge, leave-one-out
+        on large cancelling momenta; the flow, nonlinear in the momenta, may not: it stalls or blows up,
+        or it converges to momenta many times the linearized ones (``FitReport.momentum_growth`` above
+        ``max_momentum_growth``), which interpolate the measurements but oscillate between them.
+        So: Newton-Krylov at the selection (no continuation); if that fit is not acceptable, leave-one-out
         again within limits narrowed by half a width (:func:`~diffeocal.core.hyper.narrowed_limits`), up
-        to ``narrowing_rounds`` times, and the first selection at which Newton converges is kept (its
+        to ``narrowing_rounds`` times, and the first selection whose fit is acceptable is kept (its
         hyperparameters become the model's). A narrowed selection whose leave-one-out error exceeds
-        ``max_narrowed_loo_ratio`` times the first one's is not tried, nor any narrower. If none converges,
-        the fit at the first selection is redone with continuation in sigma, as for given hyperparameters.
-        ``narrowing_`` records each attempt.
+        ``max_narrowed_loo_ratio`` times the first one's is not tried, nor any narrower. If none is
+        acceptable, the first fit is returned if it converged, else it is redone with continuation in
+        sigma, as for given hyperparameters. ``narrowing_`` records each attempt.
         """
         ladder = []
 
@@ -222,30 +236,79 @@ class DiffeoCalibrator(Calibrator):
         def attempt(factor, s, continuation=0, direct=None):
             P, rep = self._momenta(q, y, s.hyperparameters, weights, continuation, direct)
             record(factor, s, converged=bool(rep.converged), newton_steps=int(rep.iterations),
-                   seconds=float(rep.seconds_total), message=rep.message)
+                   momentum_growth=float(rep.momentum_growth), seconds=float(rep.seconds_total), message=rep.message)
             return P, rep
 
+        def acceptable(rep) -> bool:
+            return bool(rep.converged) and not rep.momentum_growth > self.max_momentum_growth
+
         P, rep = attempt(1.0, sel)
-        if rep.converged:
+        if acceptable(rep):
             return P, rep
         first = (P, rep)  # the fallback's direct solve: the same one
+        reference = sel.loo_rms
+        if rep.converged:
+            # Where the converged fit departs from its linearization by D away from the data, one of the two
+            # is off by at least D / 2 there; the linearization's leave-one-out claims it is not, so this fit
+            # is off by about D - loo. On a regular grid leave-one-out misses exactly such errors between the
+            # nodes (core.hyper.select_hyperparameters), so it alone would refuse every narrower kernel.
+            ladder[0]["departure"] = self._departure(q, y, sel.hyperparameters, P, weights)
+            reference = max(reference, ladder[0]["departure"] - sel.loo_rms)
         lim = limits
         for k in range(1, self.narrowing_rounds + 1):
             lim = narrowed_limits(lim, tuple(self.robot.revolute), 0.5)
-            s = select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
-                                       task=self.task_space)
-            if s.loo_rms > self.max_narrowed_loo_ratio * sel.loo_rms:  # narrower still would only be worse
-                record(0.5**k, s, converged=None,
-                       message=f"not tried: leave-one-out error {s.loo_rms / sel.loo_rms:.2g}x the selection's")
+            s = self._narrowed(q, y, sel, lim, weights)
+            if s.loo_rms > self.max_narrowed_loo_ratio * reference:  # narrower still would only be worse
+                why = f"not tried: leave-one-out error {s.loo_rms / reference:.2g}x the error it would replace"
+                record(0.5**k, s, converged=None, message=why)
                 break
             P_k, rep_k = attempt(0.5**k, s)
-            if rep_k.converged:
+            if acceptable(rep_k):
+                ladder[-1]["adopted"] = True
                 self.narrowing_, self.limits_ = ladder, lim
                 self._adopt(s)
                 return P_k, rep_k
-        P, rep = attempt(1.0, sel, continuation=8, direct=first)
         self.narrowing_ = ladder
-        return P, rep
+        if rep.converged:
+            return first
+        return attempt(1.0, sel, continuation=8, direct=first)
+
+    narrowing_rule: ClassVar[str] = "project"
+    departure_points: ClassVar[int] = 500
+
+    def _departure(self, q, y, h: dict, P, weights) -> float:
+        """RMS over ``departure_points`` configurations drawn uniformly (seeded) in the box of the measured
+        ones of ``|k1(x; P) - k1_lin(x)|``: how far the fitted flow strays from its linearized model."""
+        d, x = self._deformation(h), jnp.asarray(q)
+        s2 = float(h["sigma"]) ** 2 * (1.0 if weights is None else 1.0 / jnp.asarray(weights, dtype=jnp.float64))
+        P_lin = linear_momenta(self.robot, d, x, jnp.asarray(y), s2)
+        box = jnp.asarray(np.random.default_rng(0).uniform(q.min(axis=0), q.max(axis=0),
+                                                           size=(self.departure_points, q.shape[1])))
+        gap = d.task.minus(_k1(_build(self.robot, d, x, P), box), _linear(self.robot, d, x, P_lin, box))
+        return float(jnp.sqrt(jnp.mean(jnp.sum(gap**2, axis=1))))
+
+    def _narrowed(self, q, y, sel, lim: dict, weights):
+        """The selection for the narrowed limits ``lim``: ``sel`` moved into them, its other values kept
+        (``"project"``), or leave-one-out chosen afresh within them (``"reselect"``)."""
+        if self.narrowing_rule == "reselect":
+            return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
+                                          task=self.task_space)
+        return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
+                                      task=self.task_space, init=sel.hyperparameters, max_iter=0, second_start=False,
+                                      per_joint=sel.per_joint)
+
+    def narrowing_summary(self) -> str | None:
+        """One line on ``narrowing_``: why the selection was not fitted as chosen, and what was tried."""
+        ladder = getattr(self, "narrowing_", None)
+        if not ladder:
+            return None
+        head = ladder[0]
+        why = (f"the flow converged at leave-one-out's kernels only with momenta {head['momentum_growth']:.3g}x "
+               f"their linearization's" if head["converged"] else "the flow stalled at leave-one-out's kernels")
+        outcome = {True: "converged", False: "did not converge", None: "not tried"}
+        tried = [f"{1 / st['factor']:g}x narrower " + ("adopted" if st.get("adopted") else outcome[st["converged"]])
+                 for st in ladder[1:] if st["factor"] < 1]
+        return why + ("; narrower kernels: " + ", ".join(tried) if tried else "")
 
     # The nonlinear fit keeps its linearization's accuracy while linearization_defect is small; 0.065 was
     # measured where both agree (planar RR, noise 1e-4: 5.2e-5 vs 5.3e-5), 2.5 where the geodesic blew up.

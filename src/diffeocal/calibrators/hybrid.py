@@ -121,7 +121,7 @@ def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> tuple[Di
     if getattr(lin, "selection_", None) is not None:
         nl._narrow_from = (lin.selection_, lin.limits_)
     nl.fit(q, y)
-    narrowed = bool(nl.report_.converged and nl.narrowing_ and nl.narrowing_[-1]["factor"] < 1)
+    narrowed = bool(nl.narrowing_ and nl.narrowing_[-1].get("adopted"))
     if options.get("auto"):  # the model was fitted with the selection of its linearization
         nl.auto = True
         if not narrowed:

@@ -12,24 +12,13 @@ import time
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
-from diffeocal.core.cbd import nominal, nominal_jit
+from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
-from diffeocal.core.linear import induced_gram, induced_gram_jit, linear_predict
-
-
-@jax.jit
-def _solve(k0, deform, x, y, s2):
-    G = induced_gram(k0, deform, x)
-    # s2: sigma^2, or sigma_i^2 = sigma^2 / w_i per measurement (a robust data term)
-    n = x.shape[0]
-    L = jnp.linalg.cholesky(G + jnp.diag(jnp.repeat(jnp.broadcast_to(s2, (n,)), G.shape[0] // n)))
-    r = deform.task.minus(y, nominal(k0, x, deform.task)[0])
-    return jsl.cho_solve((L, True), r.reshape(-1)).reshape(r.shape)
+from diffeocal.core.linear import induced_gram_jit, linear_momenta, linear_predict
 
 
 _predict = jax.jit(linear_predict)
@@ -78,7 +67,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         s2 = float(self.hyperparameters["sigma"]) ** 2
         if self.robust_.loss != "squared":
             s2 = jnp.asarray(s2 / self.weights_)
-        P = _solve(self.robot, self.deformation, jnp.asarray(q), jnp.asarray(y), s2)
+        P = linear_momenta(self.robot, self.deformation, jnp.asarray(q), jnp.asarray(y), s2)
         if not bool(jnp.all(jnp.isfinite(P))):
             raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
         self._set_state(jnp.asarray(q), P)

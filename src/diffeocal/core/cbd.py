@@ -2,7 +2,8 @@
 
 Momenta ``P: (N, m)`` at configurations ``x: (N, n)`` induce two landmark systems at ``theta = 0``:
 joint space ``z = x``, ``r = J0(x)^T P``; task space ``q = k0(x)``, ``p = P``. Their geodesics define
-``chi`` and ``psi``; ``k1(xi) = psi(k0(chi(xi)))`` carries ``xi`` as a passive point through both.
+``chi`` and ``psi`` (or, with ``Deformation.flow = "stationary"``, the time-independent fields of the
+initial systems do); ``k1(xi) = psi(k0(chi(xi)))`` carries ``xi`` as a passive point through both.
 The data term of the fit and every prediction go through :func:`calibrated`, one evaluation path.
 """
 
@@ -18,24 +19,28 @@ from jax import Array
 from jax.tree_util import register_dataclass
 
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
-from diffeocal.core.shooting import Geodesic, flow, hamiltonian, reverse, shoot, tableau
+from diffeocal.core.shooting import Geodesic, flow, hamiltonian, negated, reverse, shoot, stationary, tableau
 from diffeocal.core.taskspace import EUCLIDEAN, Euclidean, Poses
 
+FLOWS = ("geodesic", "stationary")
 Robot = Any  # a pytree with fk(q: (n,)) -> (m,) (and transform(q) -> (4, 4) for full poses)
 TaskSpace = Euclidean | Poses
 
 
 @partial(register_dataclass, data_fields=["joint_kernel", "task_kernel"],
-         meta_fields=["integrator", "steps", "task"])
+         meta_fields=["integrator", "steps", "task", "flow"])
 @dataclass(frozen=True)
 class Deformation:
-    """Kernels and integrator of the two flows, and the task space: everything but the data and the momenta."""
+    """Kernels and integrator of the two flows, the task space, and the kind of flow (``FLOWS``): geodesic
+    (momenta and control points evolve along the landmark geodesic) or stationary (both held at their
+    initial values); everything but the data and the momenta."""
 
     joint_kernel: TorusKernel
     task_kernel: GaussianKernel
     integrator: str = "rk2"
     steps: int = 5
     task: TaskSpace = EUCLIDEAN
+    flow: str = "geodesic"
 
     @property
     def scheme(self):
@@ -66,8 +71,10 @@ def initial_covectors(J0: Array, P: Array) -> Array:
 def geodesics(k0: Robot, deform: Deformation, x: Array, P: Array) -> tuple[Geodesic, Geodesic]:
     """Shoot the joint-space and task-space geodesics induced by ``P`` (section 3)."""
     y0, J0 = nominal(k0, x, deform.task)
-    s = deform.scheme
-    geo_v = shoot(deform.joint_kernel, x, initial_covectors(J0, P), s, deform.steps)
+    s, r = deform.scheme, initial_covectors(J0, P)
+    if deform.flow == "stationary":
+        return stationary(x, r, s, deform.steps), stationary(y0, P, s, deform.steps)
+    geo_v = shoot(deform.joint_kernel, x, r, s, deform.steps)
     geo_w = deform.task.shoot(deform.task_kernel, y0, P, s, deform.steps)
     return geo_v, geo_w
 
@@ -124,6 +131,8 @@ class CalibratedKinematics:
     def build(cls, k0: Robot, deform: Deformation, x: Array, P: Array) -> "CalibratedKinematics":
         geo_v, geo_w = geodesics(k0, deform, x, P)
         s = deform.scheme
+        if deform.flow == "stationary":
+            return cls(k0, deform, x, P, geo_v, geo_w, negated(geo_v), negated(geo_w))
         return cls(k0, deform, x, P, geo_v, geo_w,
                    reverse(deform.joint_kernel, geo_v, s), deform.task.reverse(deform.task_kernel, geo_w, s))
 

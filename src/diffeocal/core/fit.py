@@ -42,7 +42,9 @@ class _SolverReport:
 
 @dataclass
 class FitReport(_SolverReport):
-    """Newton-Krylov: residual history, backtracking, energy terms."""
+    """Newton-Krylov: residual history, backtracking, energy terms, and ``momentum_growth``:
+    ``max |P| / max |P_lin|`` with ``P_lin = (G + sigma^2 W^-1)^-1 (y - k0(x))`` the linearized solution, how
+    far the flow's nonlinearity pushed the momenta from their linearization."""
 
     residual_norms: list[float]
     backtracks: int
@@ -50,6 +52,7 @@ class FitReport(_SolverReport):
     energy_joint: float
     energy_task: float
     seconds_newton: float
+    momentum_growth: float = float("nan")
 
 
 def _residual(u, data):
@@ -162,21 +165,23 @@ def fit_momenta(
     if tol is None:
         tol = 1e-11 * max(1.0, float(jnp.max(jnp.abs(y))))
     G = induced_gram_jit(k0, deform, x)
-    chol = _chol
+    linear = {}  # the linearized solution at the target sigma: the yardstick of momentum_growth
 
     def solve(s2k, u0, tol_k, iters, cb):
         s2k = s2k * inv_w  # sigma_i^2 = sigma^2 / w_i, (N, 1) when weighted
-        L = chol(G, jnp.broadcast_to(s2k, r0.shape).reshape(-1))  # G + diag(sigma_i^2)
+        L = _chol(G, jnp.broadcast_to(s2k, r0.shape).reshape(-1))  # G + diag(sigma_i^2)
         if not bool(jnp.all(jnp.isfinite(L))):
             raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
         if u0 is None:  # the linearized solution, which is also the first Newton step from P = 0
             u0 = jsl.cho_solve((L, True), r0.reshape(-1))
+            linear.setdefault("u", u0)
         return newton_krylov(_residual, _precondition, u0, (k0, deform, x, y, s2k, L),
                              tol=tol_k, max_iter=iters, callback=cb)
 
     if direct is not None:
         if direct[1].converged or not continuation:
             return direct
+        linear["u"] = None  # the direct solve's yardstick is in its report
         u, rep = None, direct[1]  # only its outcome is needed, unless it stays the better one
     else:
         u, rep = solve(s2, None, tol, max_iter, callback)
@@ -211,6 +216,10 @@ def fit_momenta(
     h_w = 0.5 * float(np.sum(Pn * (np.asarray(deform.task_gram(y0, y0)) @ Pn)))
     h_v = 0.5 * float(u @ (G @ u)) - h_w
     data_term = 0.5 * float(np.sum(res**2))
+    if linear.get("u") is not None:
+        growth = float(jnp.max(jnp.abs(u))) / max(float(jnp.max(jnp.abs(linear["u"]))), 1e-300)
+    else:
+        growth = direct[1].momentum_growth * float(jnp.max(jnp.abs(u))) / max(direct[1].max_momentum, 1e-300)
     report = FitReport(
         converged=rep.converged, message=rep.message, iterations=rep.iterations,
         residual_norms=rep.residual_norms, backtracks=rep.backtracks, blowups=rep.blowups,
@@ -218,7 +227,7 @@ def fit_momenta(
         train_rms=float(np.sqrt(np.mean(err**2))), train_max=float(err.max()),
         max_momentum=float(jnp.max(jnp.abs(P))),
         seconds_total=time.perf_counter() - t0 + (0.0 if direct is None else direct[1].seconds_total),
-        seconds_newton=rep.seconds)
+        seconds_newton=rep.seconds, momentum_growth=growth)
     return P, report
 
 

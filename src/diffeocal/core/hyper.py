@@ -134,6 +134,7 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
     better one for 6-axis arms: 1.2x lower held-out error on the simulated UR5e at N = 200) that a start
     near interpolation does not reach. ``second_start=False`` runs from ``init`` alone (a continuation
     from an earlier selection, which already chose its basin).
+    ``max_iter=0`` scores ``init``, moved into ``limits``, without optimizing.
     With more than ``max_points`` measurements the selection uses an evenly spread subset of that many:
     each step costs ``O((N m)^3)``, and the chosen values change slowly with N.
 
@@ -210,8 +211,11 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
         second = theta0.copy()
         second[-1] = np.clip(0.5 * np.log(1e-4 * float(jnp.trace(G0)) / G0.shape[0]), *bounds[-1])
         starts.append(second)
-    res = min((scipy.optimize.minimize(fun, t, jac=True, method="L-BFGS-B", bounds=bounds,
-                                       options={"maxiter": max_iter}) for t in starts), key=lambda o: o.fun)
+    if max_iter == 0:  # score the start, moved into the limits (L-BFGS-B would still take a step)
+        res = scipy.optimize.OptimizeResult(x=theta0, fun=fun(theta0)[0], nit=0)
+    else:
+        res = min((scipy.optimize.minimize(fun, t, jac=True, method="L-BFGS-B", bounds=bounds,
+                                           options={"maxiter": max_iter}) for t in starts), key=lambda o: o.fun)
     b, a, g, s = unpack(jnp.asarray(res.x))
     G = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a), task=task), x, y0, JJ)
     s2 = float(s) ** 2 + 1e-13 * float(jnp.trace(G)) / G.shape[0]  # the sigma that was scored, floor included

@@ -43,6 +43,17 @@ def linear_predict(k0: Robot, deform: Deformation, x: Array, P: Array, xi: Array
     return deform.task.retract(y0, (cross_gram(k0, deform, xi, x) @ P.reshape(-1)).reshape(J0.shape[:2]))
 
 
+@jax.jit
+def linear_momenta(k0: Robot, deform: Deformation, x: Array, y: Array, s2) -> Array:
+    """``P = (G + sigma^2 W^-1)^-1 (y - k0(x))``: (N, m), the linearized model's momenta; ``s2`` is sigma^2, or
+    ``sigma_i^2 = sigma^2 / w_i`` per measurement (a robust data term)."""
+    G = induced_gram(k0, deform, x)
+    n = x.shape[0]
+    L = jnp.linalg.cholesky(G + jnp.diag(jnp.repeat(jnp.broadcast_to(s2, (n,)), G.shape[0] // n)))
+    r = deform.task.minus(y, nominal(k0, x, deform.task)[0])
+    return jax.scipy.linalg.cho_solve((L, True), r.reshape(-1)).reshape(r.shape)
+
+
 def select_control_points(G: Array, m: int, rtol: float = 1e-9, max_points: int | None = None) -> np.ndarray:
     """Indices of measurements to serve as control points: greedy pivoted Cholesky of ``G``.
 

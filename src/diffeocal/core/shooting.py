@@ -106,6 +106,19 @@ def reverse(kernel: Kernel, geo: Geodesic, scheme: Tableau) -> Geodesic:
     return shoot(kernel, geo.z1, -geo.r1, scheme, geo.z.shape[0])
 
 
+def stationary(z0: Array, r0: Array, scheme: Tableau, steps: int) -> Geodesic:
+    """A stationary field ``v(x) = sum_j K(x, z_j) r_j`` with fixed control points and covectors, as a
+    :class:`Geodesic` whose every stage holds ``(z0, r0)``: :func:`flow` then integrates ``dx/dtheta = v(x)``,
+    whose time-1 map is the group exponential ``exp(v)``. Its inverse is ``exp(-v)`` (:func:`negated`)."""
+    shape = (steps, scheme.stages)
+    return Geodesic(jnp.broadcast_to(z0, shape + z0.shape), jnp.broadcast_to(r0, shape + r0.shape), z0, r0)
+
+
+def negated(geo: Geodesic) -> Geodesic:
+    """The stationary field ``-v`` of :func:`stationary`'s ``v``: the inverse flow."""
+    return Geodesic(geo.z, -geo.r, geo.z1, -geo.r1)
+
+
 def velocity(kernel: Kernel, x: Array, z: Array, r: Array) -> Array:
     """``v(x) = sum_j K(x, z_j) r_j`` for points ``x: (M, d)``."""
     return kernel(x, z) @ r
