@@ -246,14 +246,13 @@ class DiffeoCalibrator(Calibrator):
         if acceptable(rep):
             return P, rep
         first = (P, rep)  # the fallback's direct solve: the same one
-        reference = sel.loo_rms
-        if rep.converged:
-            # Where the converged fit departs from its linearization by D away from the data, one of the two
-            # is off by at least D / 2 there; the linearization's leave-one-out claims it is not, so this fit
-            # is off by about D - loo. On a regular grid leave-one-out misses exactly such errors between the
-            # nodes (core.hyper.select_hyperparameters), so it alone would refuse every narrower kernel.
-            ladder[0]["departure"] = self._departure(q, y, sel.hyperparameters, P, weights)
-            reference = max(reference, ladder[0]["departure"] - sel.loo_rms)
+        # Where the first fit departs from its linearization by D away from the data, one of the two is off
+        # by at least D / 2 there; the linearization's leave-one-out claims it is not, so the first fit is off
+        # by about D - loo. On a regular grid leave-one-out misses exactly such errors between the nodes
+        # (core.hyper.select_hyperparameters), so its ratio alone would refuse every narrower kernel.
+        departure = self._departure(q, y, sel.hyperparameters, P, weights)
+        ladder[0]["departure"] = departure
+        reference = max(sel.loo_rms, departure - sel.loo_rms) if np.isfinite(departure) else sel.loo_rms
         lim = limits
         for k in range(1, self.narrowing_rounds + 1):
             lim = narrowed_limits(lim, tuple(self.robot.revolute), 0.5)
