@@ -180,12 +180,13 @@ def test_tool_orientation_is_identified_from_poses(kind, tmp_path):
     assert not set(labels) & set(pos.selected)
 
 
-def test_pose_fit_reduces_position_and_orientation_errors(arm_data, tmp_path):
+@pytest.mark.parametrize("flow", ["geodesic", "stationary"])
+def test_pose_fit_reduces_position_and_orientation_errors(arm_data, tmp_path, flow):
     real, q, y, qt, yt = arm_data
     robot = ur5e()
     # hyperparameters as leave-one-out selects them on these data (auto=True), fixed to keep the test fast
     cal = ParametricThenDiffeo(robot, task="pose", joint_width=[0.2, 0.5, 0.25, 0.2, 0.2, 0.2], task_width=0.9,
-                               gamma=70.0, sigma=0.5).fit(q, y)
+                               gamma=70.0, sigma=0.5, flow=flow).fit(q, y)
     assert cal.second_.report_.converged
     nom_p, nom_r = np_pose_errors(np_transform_to_pose(np.asarray(jax.vmap(robot.transform)(jnp.asarray(qt)))), yt)
     par_p, par_r = np_pose_errors(cal.parametric_.predict(qt), yt)  # the first stage: the parametric baseline

@@ -105,3 +105,22 @@ def test_fit_converges_saves_and_loads(tmp_path, small_bench):
 def test_unknown_flow_is_an_error():
     with pytest.raises(ValueError, match="unknown flow 'lddmm'"):
         DiffeoCalibrator(PlanarChain((1.0, 0.5)), flow="lddmm")
+
+
+def test_stationary_pose_flow_stays_rigid_and_inverts():
+    from diffeocal.core import poseflow, so3
+    from diffeocal.core.taskspace import Poses
+
+    space, kernel = Poses(0.2), GaussianKernel(0.5)
+    rng = np.random.default_rng(0)
+    z0 = poseflow.join(jnp.asarray(0.3 * rng.normal(size=(5, 3))), so3.exp(jnp.asarray(rng.normal(size=(5, 3)))))
+    mu = jnp.asarray(0.1 * rng.normal(size=(5, 6)))
+    pts = poseflow.join(jnp.asarray(0.3 * rng.normal(size=(7, 3))), so3.exp(jnp.asarray(rng.normal(size=(7, 3)))))
+    errs = []
+    for T in (5, 10, 20):
+        geo = stationary(z0, mu, RK4, T)
+        moved = space.flow(kernel, geo, pts, RK4)
+        R = moved[:, 3:].reshape(-1, 3, 3)
+        assert float(jnp.max(jnp.abs(R @ jnp.swapaxes(R, -1, -2) - jnp.eye(3)))) < 1e-12
+        errs.append(float(jnp.max(jnp.abs(space.flow(kernel, negated(geo), moved, RK4) - pts))))
+    assert float(jnp.max(jnp.abs(moved - pts))) > 1e-2 and errs[-1] < 1e-8 and errs[0] / errs[1] > 12

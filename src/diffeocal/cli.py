@@ -59,6 +59,15 @@ class Units(str, Enum):
     mm = "mm"
 
 
+class Flow(str, Enum):
+    geodesic = "geodesic"
+    stationary = "stationary"
+
+
+FLOW_HELP = ("Kind of flow: geodesic (the momenta evolve along the landmark geodesic, the paper's) or stationary "
+             "(the initial fields held fixed: the group exponential; same linearization).")
+
+
 class Integrator(str, Enum):
     rk2 = "rk2"
     rk4 = "rk4"
@@ -422,11 +431,11 @@ def _report_robust(stage, meas):
                       f"that look like outliers: line(s) {lines} of {meas.path}", highlight=False)
 
 
-def _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto) -> dict:
+def _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow) -> dict:
     """Explicit kernel parameters switch the automatic choice off unless --auto is given too."""
     explicit = {k: v for k, v in (("joint_width", _widths(joint_width) if joint_width else None),
                                   ("task_width", task_width), ("gamma", gamma), ("sigma", sigma)) if v is not None}
-    opts = {"integrator": integrator.value, "steps": steps, "max_iter": max_iter, **explicit}
+    opts = {"integrator": integrator.value, "steps": steps, "max_iter": max_iter, "flow": flow.value, **explicit}
     opts["auto"] = (not explicit) if auto is None else auto
     return opts
 
@@ -459,6 +468,7 @@ def calibrate(
     integrator: Integrator = typer.Option(Integrator.rk2, help="Integrator of both flows."),
     steps: int = typer.Option(5, help="Integrator steps T."),
     max_iter: int = typer.Option(20, help="Newton step limit."),
+    flow: Flow = typer.Option(Flow.geodesic, help=FLOW_HELP),
     loss: Optional[Loss] = typer.Option(None, help="Data term of the diffeomorphic fit: squared, huber, cauchy, or "
                                         "auto (squared unless leave-one-out flags outliers, then cauchy; the "
                                         "default with --auto, squared otherwise)."),
@@ -474,7 +484,7 @@ def calibrate(
     sel = _params(params, method)
     meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
                  min_rows=max(3, k0.n_joints + 1), check_duplicates=True, exclude=exclude)
-    opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto)
+    opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
     if noise is not None and not noise > 0:
         raise ValueError(f"--noise must be positive (metres), got {noise}")
     opts.update({k: v for k, v in (("loss", loss.value if loss else None), ("noise", noise)) if v is not None})
@@ -548,6 +558,7 @@ def compare(
     ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
     orientation_scale: float = typer.Option(0.1, help="Full poses: metres per radian, the weight of orientation "
                                             "errors against position errors in every fit."),
+    flow: Flow = typer.Option(Flow.geodesic, help=FLOW_HELP),
 ):
     """Fit every method on the same training data and score all on the same test data (position errors,
     and orientation errors in degrees for full poses)."""
@@ -564,7 +575,7 @@ def compare(
     if not orientation_scale > 0:
         raise ValueError(f"--orientation-scale must be positive (metres per radian), got {orientation_scale}")
     names = [m.strip() for m in methods.split(",") if m.strip()] or list(METHOD_NAMES)
-    res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, diffeo_options={"auto": True},
+    res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, diffeo_options={"auto": True, "flow": flow.value},
                           progress=lambda msg: console.print(f"  {msg}", highlight=False),
                           task="pose" if tr.pose else "position", orientation_scale=orientation_scale)
     res["machine"] = machine()
