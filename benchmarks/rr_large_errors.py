@@ -84,6 +84,8 @@ def main(argv=None) -> int:
                     help='JSON merged into the diffeo options (default {"auto": true}), e.g. {"flow": "stationary"}')
     ap.add_argument("--render", type=Path, help="rewrite the Markdown from this saved JSON (no fitting)")
     args = ap.parse_args(argv)
+    if not isinstance(args.diffeo_options, dict):
+        ap.error("--diffeo-options must be a JSON object")
     if args.render:
         return rerender(args.render, args.out / "rr_large_errors.md", render)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]

@@ -126,6 +126,8 @@ def main(argv=None) -> int:
     ap.add_argument("--diffeo-options", type=json.loads, default={},
                     help='JSON merged into the diffeo options (default {"auto": true}), e.g. {"flow": "stationary"}')
     args = ap.parse_args(argv)
+    if not isinstance(args.diffeo_options, dict):
+        ap.error("--diffeo-options must be a JSON object")
     sizes = args.sizes or ((50, 100) if args.quick else SIZES)
     n_test = args.n_test or (300 if args.quick else 2000)
     n_ik = args.n_ik or (50 if args.quick else 500)

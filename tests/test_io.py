@@ -119,6 +119,18 @@ def test_bad_model_files(fitted, tmp_path, change, match):
         diffeocal.load_model(bad)
 
 
+def test_model_file_from_before_the_flow_option_loads_as_geodesic(fitted, small_bench, tmp_path):
+    good, old = tmp_path / "good.dcal", tmp_path / "old.dcal"
+    fitted.save(good)
+    _rewrite_meta(good, old, lambda m: m["config"].pop("flow"))
+    loaded = diffeocal.load_model(old)
+    assert loaded.flow == "geodesic"
+    np.testing.assert_array_equal(loaded.predict(small_bench.x_test), fitted.predict(small_bench.x_test))
+    _rewrite_meta(good, old, lambda m: m["config"].update(flow="lddmm"))
+    with pytest.raises(ModelFileError, match="unknown flow 'lddmm'"):
+        diffeocal.load_model(old)
+
+
 def test_truncated_and_garbage_model_files(fitted, tmp_path):
     good = tmp_path / "good.dcal"
     fitted.save(good)

@@ -48,7 +48,7 @@ def test_an_unconverged_fit_is_flagged(large):
 
 def test_kernels_are_narrowed_where_the_geodesic_does_not_converge(large):
     """Wide kernels with cancelling momenta (what leave-one-out picks for the 16x16 grid at noise 1e-4) stall
-    Newton-Krylov; the fit then selects again within narrower limits and keeps the choice that converges."""
+    Newton-Krylov; the fit then moves the selection into narrower limits and keeps the choice that converges."""
     import jax.numpy as jnp
 
     from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
@@ -194,9 +194,12 @@ def test_a_converged_fit_whose_momenta_grew_is_narrowed_or_kept_with_the_reason(
     P, rep = est._fit_narrowing(q, y, sel, limits, None)
     steps = est.narrowing_
     assert steps[0]["converged"] and steps[0]["momentum_growth"] > 1e-3 and steps[0]["departure"] > 0
-    assert rep.converged and rep is not None and not any(s.get("adopted") for s in steps)
+    assert rep.converged and not any(s.get("adopted") for s in steps)
     assert all(s["factor"] < 1 for s in steps[1:])  # no continuation fallback: the first fit converged
-    assert est.hyperparameters_ is None
+    # the least grown of the converged fits: here the first, as narrower kernels kept or raised the growth
+    grown = [s["momentum_growth"] for s in steps if s.get("converged")]
+    assert rep.momentum_growth == min(grown) and "no narrower kernels did better" in rep.message
+    assert est.hyperparameters_ is None or rep.momentum_growth < steps[0]["momentum_growth"]
     assert "only with momenta" in est.narrowing_summary()
 
 
@@ -212,7 +215,7 @@ def test_stationary_flow_matches_its_linearization_on_the_4x_arm_noise_free():
     lin = ParametricThenDiffeoLinear(robot, auto=True).fit(b.x_train, b.y_train)
     steps = nl.second_.narrowing_
     assert steps[0]["converged"] and steps[0]["momentum_growth"] > nl.second_.max_momentum_growth
-    assert steps[-1]["adopted"] and nl.second_.report_.converged
+    assert steps[-1].get("adopted") and nl.second_.report_.converged
     assert nl.second_.report_.momentum_growth <= nl.second_.max_momentum_growth
     err = lambda m: np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean()  # noqa: E731
     assert err(nl) <= 1.2 * err(lin), (err(nl), err(lin))

@@ -32,14 +32,17 @@ def test_zero_field_is_identity(rng):
 
 
 def test_exponential_is_a_one_parameter_group(rng):
-    """``exp(v) = exp(v/2) o exp(v/2)``: what makes the flow stationary (a geodesic's halves differ)."""
+    """``exp(v) = exp(v/2) o exp(v/2)``, what makes the flow stationary (a geodesic's halves differ), to the
+    integrator's accuracy: 40 RK4 steps per half (6e-10) against 400 for the whole."""
     z, r = _field(rng, scale=0.05)
     x = jnp.asarray(rng.uniform(-3, 3, (40, 2)))
-    whole = flow(K_V, stationary(z, r, RK4, 40), x, RK4)
-    half = stationary(z, r / 2, RK4, 20)
+    whole = flow(K_V, stationary(z, r, RK4, 400), x, RK4)
+    half = stationary(z, r / 2, RK4, 40)
     twice = flow(K_V, half, flow(K_V, half, x, RK4), RK4)
-    assert float(jnp.max(jnp.abs(whole - x))) > 0.1  # a large deformation
-    np.testing.assert_allclose(twice, whole, rtol=0, atol=1e-10)
+    assert float(jnp.max(jnp.abs(whole - x))) > 1.0  # a large deformation
+    np.testing.assert_allclose(twice, whole, rtol=0, atol=5e-9)
+    coarse = flow(K_V, stationary(z, r / 2, RK4, 2), flow(K_V, stationary(z, r / 2, RK4, 2), x, RK4), RK4)
+    assert float(jnp.max(jnp.abs(coarse - whole))) > 1e-6  # the tolerance above is not vacuous
 
 
 @pytest.mark.parametrize("scheme,order", [(RK2, 2), (RK4, 4)])

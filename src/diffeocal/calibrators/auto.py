@@ -17,8 +17,9 @@ hyperparameters chosen once by leave-one-out on all the data), the parametric st
 without the held-out cluster. The lower mean held-out error picks the first stage; then the
 nonlinear fit runs on it (with the same hyperparameters), and if it does not converge, its
 linearization (already fitted, and the model the cross-validation scored) is the model, with the
-reason in the report. Where Newton-Krylov does not converge at leave-one-out's kernels, the fit selects
-again within narrower limits (``DiffeoCalibrator._fit_narrowing``). A converged nonlinear model is then
+reason in the report. Where Newton-Krylov does not converge at leave-one-out's kernels, or converges only
+with momenta far larger than its linearization's, the fit tries the selection moved into narrower limits
+(``DiffeoCalibrator._fit_narrowing``). A converged nonlinear model is then
 checked against its linearization by leave-one-out (its own to first order about its solution, the
 linearization's exact), where the two can differ: it is kept if its error is within ``check_ratio`` of
 the linearization's, else the linearization is the model.
@@ -232,7 +233,7 @@ class AutoCalibrator(Calibrator):
         choice["base"] = base
         second = lin
         if self.nonlinear:
-            nl, _ = nonlinear_from(lin, q, y, self.options)
+            nl = nonlinear_from(lin, q, y, self.options)
             rep = nl.report_
             choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message}
             if nl.narrowing_ is not None:

@@ -12,7 +12,7 @@ import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.outliers import robust_fit_weights
-from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation
+from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation, predict_at
 from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
 from diffeocal.core.hyper import (at_width_floor, default_limits, estimate_noise, narrowed_limits,
                                   relaxed_limits, select_hyperparameters)
@@ -32,6 +32,12 @@ _psi_inv = jax.jit(lambda m, y: m.psi_inv(y))
 _dchi = jax.jit(lambda m, q: m.jacobian_chi(q))
 _dpsi = jax.jit(lambda m, y: m.jacobian_psi(y))
 _linear = jax.jit(linear_predict)
+_predict_at = jax.jit(predict_at)
+
+
+def _same(a: dict, b: dict) -> bool:
+    return all(np.allclose(np.asarray(a[k], dtype=float), np.asarray(b[k], dtype=float), rtol=1e-12, atol=0)
+               for k in ("joint_width", "task_width", "gamma"))
 
 
 @jax.jit
@@ -196,84 +202,109 @@ class DiffeoCalibrator(Calibrator):
                            max_iter=self.max_iter, callback=self.callback, weights=weights,
                            continuation=continuation, direct=direct)
 
-    # Narrowed selections tried when the geodesic does not converge at leave-one-out's choice, and how much
-    # higher their leave-one-out error may be. RR arm: 1.05x (4x errors, noise 1e-4) and 1.9x (noise-free)
-    # converged to better models than the stalled fits; 21x (extrapolation study) would have traded a stalled
-    # 1.8e-3 m for a converged 5.7e-2 m (benchmarks/rr_compare.py).
+    # Narrowed kernels are tried where the flow does not converge at leave-one-out's choice, or converges
+    # only with momenta grown past max_momentum_growth, unless their leave-one-out error is more than
+    # max_narrowed_loo_ratio times the error they would replace. RR arm: 1.05x (4x errors, noise 1e-4) and
+    # 1.9x (noise-free) converged to better models than the stalled fits; 21x (extrapolation study) would
+    # have traded a stalled 1.8e-3 m for a converged 5.7e-2 m (benchmarks/rr_compare.py).
     narrowing_rounds: ClassVar[int] = 2
     max_narrowed_loo_ratio: ClassVar[float] = 4.0
-    # A converged fit whose momenta grew more than this over their linearization is narrowed too. 4x-error
-    # RR arm, noise-free, widths held at leave-one-out's but for b2: growth 91x and 44x gave 11x and 5.2x
-    # the linearization's held-out error, 4.6x gave 1.07x; the paper arm's fits grow 0.66x to 1x.
+    # 4x-error RR arm, noise-free, stationary flow, leave-one-out's widths but for b2 (0.31 selected):
+    # growth 91x and 44x (b2 0.31, 0.5) gave 11x and 5.2x the linearization's held-out error, 4.6x (b2 0.8)
+    # 1.07x; the paper arm's fits grow 0.66x to 1x (no more than the linearization's momenta).
     max_momentum_growth: ClassVar[float] = 10.0
+    # Configurations (uniform in the box of the measured ones, seeded) at which _departure compares the flow
+    # with its linearization.
+    departure_points: ClassVar[int] = 500
     # (selection, limits) of a leave-one-out choice made elsewhere (AutoCalibrator's linearized candidate),
     # which fit() may narrow as it narrows its own.
     _narrow_from = None
     # Robust weights and flags judged elsewhere (AutoCalibrator's linearized candidate), which fit() then uses.
     _robust_from = None
 
+    def _acceptable(self, rep) -> bool:
+        """Converged, with momenta within ``max_momentum_growth`` of their linearization's (NaN: not)."""
+        return bool(rep.converged) and bool(rep.momentum_growth <= self.max_momentum_growth)
+
     def _fit_narrowing(self, q, y, sel, limits: dict, weights):
-        """Momenta at the selected hyperparameters, or at narrower kernels where the flow does not
-        converge there, or converges only by pushing its momenta far from their linearization.
+        """Momenta at the selected hyperparameters, or at narrower kernels where the flow does not converge
+        there, or converges only by pushing its momenta far from their linearization.
 
-        Leave-one-out scores the linearized model, which tolerates wide kernels whose correction rests
-        on large cancelling momenta; the flow, nonlinear in the momenta, may not: it stalls or blows up,
-        or it converges to momenta many times the linearized ones (``FitReport.momentum_growth`` above
-        ``max_momentum_growth``), which interpolate the measurements but oscillate between them.
-        So: Newton-Krylov at the selection (no continuation); if that fit is not acceptable, leave-one-out
-        again within limits narrowed by half a width (:func:`~diffeocal.core.hyper.narrowed_limits`), up
-        to ``narrowing_rounds`` times, and the first selection whose fit is acceptable is kept (its
-        hyperparameters become the model's). A narrowed selection whose leave-one-out error exceeds
-        ``max_narrowed_loo_ratio`` times the first one's is not tried, nor any narrower. If none is
-        acceptable, the first fit is returned if it converged, else it is redone with continuation in
-        sigma, as for given hyperparameters. ``narrowing_`` records each attempt.
+        Leave-one-out scores the linearized model, which tolerates wide kernels whose correction rests on
+        large cancelling momenta; the flow, nonlinear in the momenta, may not: it stalls or blows up, or it
+        converges to momenta many times the linearized ones (``FitReport.momentum_growth`` above
+        ``max_momentum_growth``), which interpolate the measurements but oscillate between them. So: Newton-
+        Krylov at the selection (no continuation); if that fit is not acceptable, the selection is moved
+        into limits narrowed by half a width (:func:`~diffeocal.core.hyper.narrowed_limits`; its other values
+        kept), up to ``narrowing_rounds`` times, and the first acceptable fit is kept (its hyperparameters
+        become the model's). A narrowed selection whose leave-one-out error exceeds ``max_narrowed_loo_ratio``
+        times the error of the fit it would replace is not tried, nor any narrower: for a stalled fit, the
+        selection's leave-one-out error; for a converged one, at least its departure from its linearization
+        away from the data (``_departure``) less that error. If no fit is acceptable, the converged one with
+        the least momentum growth is kept; if none converged, the fit at the selection is redone with
+        continuation in sigma, as for given hyperparameters. ``narrowing_`` records each attempt.
         """
-        ladder = []
-
-        def record(factor, s, **outcome):
-            ladder.append({"factor": factor, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters, **outcome})
+        ladder, fits = [], []
 
         def attempt(factor, s, continuation=0, direct=None):
             P, rep = self._momenta(q, y, s.hyperparameters, weights, continuation, direct)
-            record(factor, s, converged=bool(rep.converged), newton_steps=int(rep.iterations),
-                   momentum_growth=float(rep.momentum_growth), seconds=float(rep.seconds_total), message=rep.message)
+            ladder.append({"factor": factor, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters,
+                           "converged": bool(rep.converged), "newton_steps": int(rep.iterations),
+                           "momentum_growth": float(rep.momentum_growth), "seconds": float(rep.seconds_total),
+                           "message": rep.message})
+            fits.append((P, rep, s, len(ladder) - 1))
             return P, rep
-
-        def acceptable(rep) -> bool:
-            return bool(rep.converged) and not rep.momentum_growth > self.max_momentum_growth
 
         P, rep = attempt(1.0, sel)
-        if acceptable(rep):
+        if self._acceptable(rep):
             return P, rep
-        first = (P, rep)  # the fallback's direct solve: the same one
-        # Where the first fit departs from its linearization by D away from the data, one of the two is off
-        # by at least D / 2 there; the linearization's leave-one-out claims it is not, so the first fit is off
-        # by about D - loo. On a regular grid leave-one-out misses exactly such errors between the nodes
-        # (core.hyper.select_hyperparameters), so its ratio alone would refuse every narrower kernel.
-        departure = self._departure(q, y, sel.hyperparameters, P, weights)
-        ladder[0]["departure"] = departure
-        reference = max(sel.loo_rms, departure - sel.loo_rms) if np.isfinite(departure) else sel.loo_rms
-        lim = limits
+        reference = sel.loo_rms
+        if rep.converged:
+            # Where the fit departs from its linearization by D away from the data, one of the two is off by
+            # at least D / 2 there; the linearization's leave-one-out claims it is not, so the fit is off by
+            # about D - loo. On a regular grid leave-one-out misses exactly such errors between the nodes
+            # (core.hyper.select_hyperparameters), so its ratio alone would refuse every narrower kernel.
+            ladder[0]["departure"] = self._departure(q, y, sel.hyperparameters, P, weights)
+            reference = max(reference, ladder[0]["departure"] - sel.loo_rms)
+        lim, last = limits, sel.hyperparameters
         for k in range(1, self.narrowing_rounds + 1):
             lim = narrowed_limits(lim, tuple(self.robot.revolute), 0.5)
             s = self._narrowed(q, y, sel, lim, weights)
+            if _same(s.hyperparameters, last):  # the selection is already inside these limits
+                continue
+            last = s.hyperparameters
             if s.loo_rms > self.max_narrowed_loo_ratio * reference:  # narrower still would only be worse
                 why = f"not tried: leave-one-out error {s.loo_rms / reference:.2g}x the error it would replace"
-                record(0.5**k, s, converged=None, message=why)
+                ladder.append({"factor": 0.5**k, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters,
+                               "converged": None, "message": why})
                 break
             P_k, rep_k = attempt(0.5**k, s)
-            if acceptable(rep_k):
-                ladder[-1]["adopted"] = True
-                self.narrowing_, self.limits_ = ladder, lim
-                self._adopt(s)
-                return P_k, rep_k
+            if self._acceptable(rep_k):
+                return self._keep_narrowed(ladder, lim, s, -1, P_k, rep_k)
         self.narrowing_ = ladder
-        if rep.converged:
-            return first
-        return attempt(1.0, sel, continuation=8, direct=first)
+        converged = [f for f in fits if f[1].converged]
+        if not converged:
+            return attempt(1.0, sel, continuation=8, direct=(P, rep))
+        P_b, rep_b, s_b, i = min(converged, key=lambda f: f[1].momentum_growth)
+        rep_b.message += (f"; momenta {rep_b.momentum_growth:.3g}x their linearization's, over "
+                          f"{self.max_momentum_growth:g}x, and no narrower kernels did better")
+        if i == 0:
+            return P_b, rep_b
+        return self._keep_narrowed(ladder, lim, s_b, i, P_b, rep_b)
 
-    narrowing_rule: ClassVar[str] = "project"
-    departure_points: ClassVar[int] = 500
+    def _keep_narrowed(self, ladder, lim, s, i, P, rep):
+        """Adopt the narrowed selection ``s`` of ladder entry ``i`` (fitted as ``P, rep``)."""
+        ladder[i]["adopted"] = True
+        self.narrowing_, self.limits_ = ladder, lim
+        self._adopt(s)
+        return P, rep
+
+    def _narrowed(self, q, y, sel, lim: dict, weights):
+        """The selection ``sel`` moved into the narrowed limits ``lim``, its other values kept, scored by
+        leave-one-out (the score adds sigma's floor once more, a relative change of about 1e-13 tr(G) / N)."""
+        return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
+                                      task=self.task_space, init=sel.hyperparameters, max_iter=0, second_start=False,
+                                      per_joint=sel.per_joint)
 
     def _departure(self, q, y, h: dict, P, weights) -> float:
         """RMS over ``departure_points`` configurations drawn uniformly (seeded) in the box of the measured
@@ -283,31 +314,28 @@ class DiffeoCalibrator(Calibrator):
         P_lin = linear_momenta(self.robot, d, x, jnp.asarray(y), s2)
         box = jnp.asarray(np.random.default_rng(0).uniform(q.min(axis=0), q.max(axis=0),
                                                            size=(self.departure_points, q.shape[1])))
-        gap = d.task.minus(_k1(_build(self.robot, d, x, P), box), _linear(self.robot, d, x, P_lin, box))
+        gap = d.task.minus(_predict_at(self.robot, d, x, P, box), _linear(self.robot, d, x, P_lin, box))
         return float(jnp.sqrt(jnp.mean(jnp.sum(gap**2, axis=1))))
 
-    def _narrowed(self, q, y, sel, lim: dict, weights):
-        """The selection for the narrowed limits ``lim``: ``sel`` moved into them, its other values kept
-        (``"project"``), or leave-one-out chosen afresh within them (``"reselect"``)."""
-        if self.narrowing_rule == "reselect":
-            return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
-                                          task=self.task_space)
-        return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
-                                      task=self.task_space, init=sel.hyperparameters, max_iter=0, second_start=False,
-                                      per_joint=sel.per_joint)
-
     def narrowing_summary(self) -> str | None:
-        """One line on ``narrowing_``: why the selection was not fitted as chosen, and what was tried."""
+        """One line on ``narrowing_``: why the selection was not fitted as chosen, what was tried, what was kept."""
         ladder = getattr(self, "narrowing_", None)
         if not ladder:
             return None
         head = ladder[0]
         why = (f"the flow converged at leave-one-out's kernels only with momenta {head['momentum_growth']:.3g}x "
                f"their linearization's" if head["converged"] else "the flow stalled at leave-one-out's kernels")
-        outcome = {True: "converged", False: "did not converge", None: "not tried"}
-        tried = [f"{1 / st['factor']:g}x narrower " + ("adopted" if st.get("adopted") else outcome[st["converged"]])
-                 for st in ladder[1:] if st["factor"] < 1]
-        return why + ("; narrower kernels: " + ", ".join(tried) if tried else "")
+        tried = []
+        for st in ladder[1:]:
+            if st["factor"] == 1.0:
+                tried.append("redone with continuation in sigma at leave-one-out's kernels")
+                continue
+            outcome = ("adopted" if st.get("adopted") else "not tried" if st["converged"] is None
+                       else "did not converge" if not st["converged"]
+                       else f"converged with momenta {st['momentum_growth']:.3g}x theirs")
+            tried.append(f"{1 / st['factor']:g}x narrower {outcome}")
+        kept = "" if any(st.get("adopted") for st in ladder) or not head["converged"] else "; the first fit kept"
+        return why + ("; " + ", ".join(tried) if tried else "") + kept
 
     # The nonlinear fit keeps its linearization's accuracy while linearization_defect is small; 0.065 was
     # measured where both agree (planar RR, noise 1e-4: 5.2e-5 vs 5.3e-5), 2.5 where the geodesic blew up.

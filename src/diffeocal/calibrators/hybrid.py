@@ -107,10 +107,10 @@ def generalized_stage(par: ParametricCalibrator, q, y, options: dict):
     return par, refit_on(lin, par, q, y)
 
 
-def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> tuple[DiffeoCalibrator, bool]:
-    """The geodesic model on ``lin``'s nominal model, at its hyperparameters and robust weights; where
+def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> DiffeoCalibrator:
+    """The flow model on ``lin``'s nominal model, at its hyperparameters and robust weights; where
     ``lin`` selected them, the fit may narrow that selection (``DiffeoCalibrator._fit_narrowing``).
-    Returns the fitted model and whether it converged on narrowed kernels (whose selection it adopted)."""
+    Where it adopted a narrowed selection, that is the model's; else the linearization's is."""
     h = lin.hyperparameters
     # auto=False would also switch the default loss to squared: keep the linearization's.
     opts = {**options, **{k: h[k] for k in ("joint_width", "task_width", "gamma", "sigma")},
@@ -121,13 +121,13 @@ def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> tuple[Di
     if getattr(lin, "selection_", None) is not None:
         nl._narrow_from = (lin.selection_, lin.limits_)
     nl.fit(q, y)
-    narrowed = bool(nl.narrowing_ and nl.narrowing_[-1].get("adopted"))
+    narrowed = any(st.get("adopted") for st in nl.narrowing_ or ())
     if options.get("auto"):  # the model was fitted with the selection of its linearization
         nl.auto = True
         if not narrowed:
             nl.hyperparameters_, nl.selection_, nl.noise_ = dict(h), lin.selection_, lin.noise_
         _carry(lin, nl, ("limits_",) + _WIDTH_STATE, keep=True)
-    return nl, narrowed
+    return nl
 
 
 class ParametricThen(Calibrator):
@@ -184,7 +184,7 @@ class ParametricThen(Calibrator):
             # The geometry is re-identified under the kernel stage's covariance (generalized), on which
             # the linearization is refitted and the flows fitted at its choices.
             par, lin = generalized_stage(par, q, y, self.options)
-            second = lin if self.second is DiffeoLinearCalibrator else nonlinear_from(lin, q, y, self.options)[0]
+            second = lin if self.second is DiffeoLinearCalibrator else nonlinear_from(lin, q, y, self.options)
         else:
             second = self.second(par.robot_, **self.options).fit(q, y)
         self.parametric_, self.second_ = par, second

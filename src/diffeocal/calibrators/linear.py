@@ -56,7 +56,8 @@ def weighted_rms(e, w) -> float:
 
 class DiffeoLinearCalibrator(DiffeoCalibrator):
     """First-order CbD: closed form, no geodesic shooting. Same parameters as ``DiffeoCalibrator``
-    (``integrator`` and ``steps`` are unused); ``auto=True`` selects widths, gamma and sigma by
+    (``integrator``, ``steps`` and ``flow`` serve only the check that wider kernels keep the flow near
+    its linearization, ``DiffeoCalibrator._select``); ``auto=True`` selects widths, gamma and sigma by
     leave-one-out, which is exact for this model."""
 
     method = "diffeo-linear"

@@ -42,6 +42,10 @@ class Deformation:
     task: TaskSpace = EUCLIDEAN
     flow: str = "geodesic"
 
+    def __post_init__(self):
+        if self.flow not in FLOWS:
+            raise ValueError(f"unknown flow {self.flow!r}: choose one of {', '.join(FLOWS)}")
+
     @property
     def scheme(self):
         return tableau(self.integrator)
@@ -69,7 +73,8 @@ def initial_covectors(J0: Array, P: Array) -> Array:
 
 
 def geodesics(k0: Robot, deform: Deformation, x: Array, P: Array) -> tuple[Geodesic, Geodesic]:
-    """Shoot the joint-space and task-space geodesics induced by ``P`` (section 3)."""
+    """Shoot the joint-space and task-space geodesics induced by ``P`` (section 3), or for a stationary
+    flow hold the initial landmark systems fixed (:func:`~diffeocal.core.shooting.stationary`)."""
     y0, J0 = nominal(k0, x, deform.task)
     s, r = deform.scheme, initial_covectors(J0, P)
     if deform.flow == "stationary":
@@ -112,7 +117,8 @@ def energy(k0: Robot, deform: Deformation, x: Array, P: Array, y: Array, sigma: 
          data_fields=["k0", "deform", "x", "P", "geo_v", "geo_w", "geo_v_inv", "geo_w_inv"], meta_fields=[])
 @dataclass(frozen=True)
 class CalibratedKinematics:
-    """A fitted ``k1 = psi o k0 o chi`` with its geodesics (and their reverses) shot once.
+    """A fitted ``k1 = psi o k0 o chi`` with its geodesics (and their reverses) shot once; for a
+    stationary flow, its fields and their negations.
 
     All maps take batches: configurations ``(M, n)``, task points ``(M, e)`` (positions, or poses
     as ``(p, vec R)``); ``jacobian`` differentiates those points.

@@ -43,8 +43,8 @@ class _SolverReport:
 @dataclass
 class FitReport(_SolverReport):
     """Newton-Krylov: residual history, backtracking, energy terms, and ``momentum_growth``:
-    ``max |P| / max |P_lin|`` with ``P_lin = (G + sigma^2 W^-1)^-1 (y - k0(x))`` the linearized solution, how
-    far the flow's nonlinearity pushed the momenta from their linearization."""
+    ``max |P| / max |P_lin|`` (``linear_max_momentum``) with ``P_lin = (G + sigma^2 W^-1)^-1 (y - k0(x))``
+    the linearized solution, how far the flow's nonlinearity pushed the momenta from their linearization."""
 
     residual_norms: list[float]
     backtracks: int
@@ -53,6 +53,7 @@ class FitReport(_SolverReport):
     energy_task: float
     seconds_newton: float
     momentum_growth: float = float("nan")
+    linear_max_momentum: float = float("nan")
 
 
 def _residual(u, data):
@@ -216,10 +217,9 @@ def fit_momenta(
     h_w = 0.5 * float(np.sum(Pn * (np.asarray(deform.task_gram(y0, y0)) @ Pn)))
     h_v = 0.5 * float(u @ (G @ u)) - h_w
     data_term = 0.5 * float(np.sum(res**2))
-    if linear.get("u") is not None:
-        growth = float(jnp.max(jnp.abs(u))) / max(float(jnp.max(jnp.abs(linear["u"]))), 1e-300)
-    else:
-        growth = direct[1].momentum_growth * float(jnp.max(jnp.abs(u))) / max(direct[1].max_momentum, 1e-300)
+    lin_max = (float(jnp.max(jnp.abs(linear["u"]))) if linear.get("u") is not None
+               else direct[1].linear_max_momentum)
+    growth = float(jnp.max(jnp.abs(u))) / lin_max if lin_max > 0 else float("nan")
     report = FitReport(
         converged=rep.converged, message=rep.message, iterations=rep.iterations,
         residual_norms=rep.residual_norms, backtracks=rep.backtracks, blowups=rep.blowups,
@@ -227,7 +227,7 @@ def fit_momenta(
         train_rms=float(np.sqrt(np.mean(err**2))), train_max=float(err.max()),
         max_momentum=float(jnp.max(jnp.abs(P))),
         seconds_total=time.perf_counter() - t0 + (0.0 if direct is None else direct[1].seconds_total),
-        seconds_newton=rep.seconds, momentum_growth=growth)
+        seconds_newton=rep.seconds, momentum_growth=growth, linear_max_momentum=lin_max)
     return P, report
 
 
