@@ -119,7 +119,9 @@ def test_bad_model_files(fitted, tmp_path, change, match):
         diffeocal.load_model(bad)
 
 
-def test_model_file_from_before_the_flow_option_loads_as_geodesic(fitted, small_bench, tmp_path):
+def test_model_file_from_before_the_flow_option_loads_as_geodesic(small_bench, tmp_path):
+    fitted = diffeocal.DiffeoCalibrator(diffeocal.PlanarChain((1.0, 0.5)), flow="geodesic")
+    fitted.fit(small_bench.x_train, small_bench.y_train)
     good, old = tmp_path / "good.dcal", tmp_path / "old.dcal"
     fitted.save(good)
     _rewrite_meta(good, old, lambda m: m["config"].pop("flow"))

@@ -101,7 +101,7 @@ def test_fit_converges_saves_and_loads(tmp_path, small_bench):
     back = load_model(tmp_path / "m.npz")
     assert back.flow == "stationary"
     np.testing.assert_allclose(back.predict(b.x_test), est.predict(b.x_test), rtol=0, atol=1e-13)
-    geo = DiffeoCalibrator(robot).fit(b.x_train, b.y_train)
+    geo = DiffeoCalibrator(robot, flow="geodesic").fit(b.x_train, b.y_train)
     assert float(np.max(np.abs(geo.predict(b.x_test) - est.predict(b.x_test)))) > 1e-9  # not the same flow
 
 

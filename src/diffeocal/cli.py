@@ -64,8 +64,8 @@ class Flow(str, Enum):
     stationary = "stationary"
 
 
-FLOW_HELP = ("Kind of flow: geodesic (the momenta evolve along the landmark geodesic, the paper's) or stationary "
-             "(the initial fields held fixed: the group exponential; same linearization).")
+FLOW_HELP = ("Kind of flow: stationary (the initial fields held fixed: the group exponential) or geodesic (the "
+             "momenta evolve along the landmark geodesic, the paper's); same linearization.")
 
 
 class Integrator(str, Enum):
@@ -468,7 +468,7 @@ def calibrate(
     integrator: Integrator = typer.Option(Integrator.rk2, help="Integrator of both flows."),
     steps: int = typer.Option(5, help="Integrator steps T."),
     max_iter: int = typer.Option(20, help="Newton step limit."),
-    flow: Flow = typer.Option(Flow.geodesic, help=FLOW_HELP),
+    flow: Flow = typer.Option(Flow.stationary, help=FLOW_HELP),
     loss: Optional[Loss] = typer.Option(None, help="Data term of the diffeomorphic fit: squared, huber, cauchy, or "
                                         "auto (squared unless leave-one-out flags outliers, then cauchy; the "
                                         "default with --auto, squared otherwise)."),
@@ -558,7 +558,7 @@ def compare(
     ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
     orientation_scale: float = typer.Option(0.1, help="Full poses: metres per radian, the weight of orientation "
                                             "errors against position errors in every fit."),
-    flow: Flow = typer.Option(Flow.geodesic, help=FLOW_HELP),
+    flow: Flow = typer.Option(Flow.stationary, help=FLOW_HELP),
 ):
     """Fit every method on the same training data and score all on the same test data (position errors,
     and orientation errors in degrees for full poses)."""

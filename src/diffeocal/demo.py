@@ -22,14 +22,15 @@ from diffeocal.stats import error_norms, machine, median_time, summary
 def run_demo(out: str | Path, *, progress: Callable[[int, float, float], None] | None = None,
              figures: bool = True, **options) -> dict:
     """Fit the diffeomorphic calibration on the 16x16 grid, test on 3000 random configurations,
-    write figures and ``results.json`` into ``out`` and return the results dict."""
+    write figures and ``results.json`` into ``out`` and return the results dict. The paper's method:
+    its kernels and geodesic flows (``options`` may say otherwise, e.g. ``flow="stationary"``)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     bench = rr_paper()
     k0 = PlanarChain((1.0, 0.5))
     nominal = lambda q: np.asarray(jax.vmap(k0.fk)(q))  # noqa: E731
     t0 = time.perf_counter()
-    cal = DiffeoCalibrator(k0, callback=progress, **options).fit(bench.x_train, bench.y_train)
+    cal = DiffeoCalibrator(k0, callback=progress, **{"flow": "geodesic", **options}).fit(bench.x_train, bench.y_train)
     fit_seconds = time.perf_counter() - t0
     pred_train, pred_test = cal.predict(bench.x_train), cal.predict(bench.x_test)
     err = {

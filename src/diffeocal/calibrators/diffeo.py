@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Callable, ClassVar, Sequence
@@ -12,12 +13,11 @@ import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.outliers import robust_fit_weights
-from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation, predict_at
-from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
+from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation
+from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect, nonlinear_loo_residuals
 from diffeocal.core.hyper import (at_width_floor, default_limits, estimate_noise, narrowed_limits,
                                   relaxed_limits, select_hyperparameters)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
-from diffeocal.core.linear import linear_momenta, linear_predict
 from diffeocal.core.robust import check_loss
 from diffeocal.core.shooting import tableau
 
@@ -31,8 +31,6 @@ _psi = jax.jit(lambda m, y: m.psi(y))
 _psi_inv = jax.jit(lambda m, y: m.psi_inv(y))
 _dchi = jax.jit(lambda m, q: m.jacobian_chi(q))
 _dpsi = jax.jit(lambda m, y: m.jacobian_psi(y))
-_linear = jax.jit(linear_predict)
-_predict_at = jax.jit(predict_at)
 
 
 def _same(a: dict, b: dict) -> bool:
@@ -82,9 +80,12 @@ class DiffeoCalibrator(Calibrator):
         data), else ``"squared"``.
     noise : known sensor noise per coordinate (metres), the scale of the robust loss and of the
         outlier flags; default: estimated robustly from the leave-one-out residuals.
-    flow : ``"geodesic"`` (the paper's: the momenta evolve by Hamilton's equations) or ``"stationary"``
-        (the time-independent field of the initial momenta, whose flow is the group exponential;
-        :func:`diffeocal.core.shooting.stationary`). Both have the same linearization.
+    flow : ``"stationary"`` (the default: the time-independent field of the initial momenta, whose flow is
+        the group exponential; :func:`diffeocal.core.shooting.stationary`) or ``"geodesic"`` (the paper's:
+        momenta and control points evolve by Hamilton's equations). Both have the same linearization; the
+        stationary flow's momenta do not feed back on themselves, so it converges where the geodesic
+        stalls (4x-error RR arm from the nominal model) and costs about half as much
+        (``benchmarks/rr_compare.py``, ``rr_large_errors.py``, ``spatial_6axis.py``).
 
     Attributes after ``fit``: ``model_`` (the :class:`CalibratedKinematics`), ``report_``
     (:class:`FitReport`), ``fit_seconds_``, ``weights_`` (per measurement, 1 for the squared loss),
@@ -100,7 +101,7 @@ class DiffeoCalibrator(Calibrator):
                  integrator: str = "rk2", steps: int = 5, tol: float | None = None, max_iter: int = 20,
                  auto: bool = False, callback: Callable[[int, float, float], None] | None = None,
                  loss: str | None = None, noise: float | None = None, task: str = "position",
-                 orientation_scale: float = 0.1, flow: str = "geodesic"):
+                 orientation_scale: float = 0.1, flow: str = "stationary"):
         self.robot = robot
         self.flow = flow
         self.task = task
@@ -213,9 +214,6 @@ class DiffeoCalibrator(Calibrator):
     # growth 91x and 44x (b2 0.31, 0.5) gave 11x and 5.2x the linearization's held-out error, 4.6x (b2 0.8)
     # 1.07x; the paper arm's fits grow 0.66x to 1x (no more than the linearization's momenta).
     max_momentum_growth: ClassVar[float] = 10.0
-    # Configurations (uniform in the box of the measured ones, seeded) at which _departure compares the flow
-    # with its linearization.
-    departure_points: ClassVar[int] = 500
     # (selection, limits) of a leave-one-out choice made elsewhere (AutoCalibrator's linearized candidate),
     # which fit() may narrow as it narrows its own.
     _narrow_from = None
@@ -239,10 +237,10 @@ class DiffeoCalibrator(Calibrator):
         kept), up to ``narrowing_rounds`` times, and the first acceptable fit is kept (its hyperparameters
         become the model's). A narrowed selection whose leave-one-out error exceeds ``max_narrowed_loo_ratio``
         times the error of the fit it would replace is not tried, nor any narrower: for a stalled fit, the
-        selection's leave-one-out error; for a converged one, at least its departure from its linearization
-        away from the data (``_departure``) less that error. If no fit is acceptable, the converged one with
-        the least momentum growth is kept; if none converged, the fit at the selection is redone with
-        continuation in sigma, as for given hyperparameters. ``narrowing_`` records each attempt.
+        selection's leave-one-out error; for a converged one, its own (``_loo_nonlinear``), if larger. If no
+        fit is acceptable, the converged one with the least momentum growth is kept; if none converged, the
+        fit at the selection is redone with continuation in sigma, as for given hyperparameters.
+        ``narrowing_`` records each attempt.
         """
         ladder, fits = [], []
 
@@ -260,12 +258,11 @@ class DiffeoCalibrator(Calibrator):
             return P, rep
         reference = sel.loo_rms
         if rep.converged:
-            # Where the fit departs from its linearization by D away from the data, one of the two is off by
-            # at least D / 2 there; the linearization's leave-one-out claims it is not, so the fit is off by
-            # about D - loo. On a regular grid leave-one-out misses exactly such errors between the nodes
-            # (core.hyper.select_hyperparameters), so its ratio alone would refuse every narrower kernel.
-            ladder[0]["departure"] = self._departure(q, y, sel.hyperparameters, P, weights)
-            reference = max(reference, ladder[0]["departure"] - sel.loo_rms)
+            # The error it would replace: the converged fit's own leave-one-out error (to first order about
+            # its solution), which sees what its grown momenta do between the measurements, where the
+            # linearization's does not (a regular grid hides modes that vanish at every node).
+            ladder[0]["loo_nonlinear"] = self._loo_nonlinear(q, y, sel.hyperparameters, P, weights)
+            reference = max(reference, ladder[0]["loo_nonlinear"])
         lim, last = limits, sel.hyperparameters
         for k in range(1, self.narrowing_rounds + 1):
             lim = narrowed_limits(lim, tuple(self.robot.revolute), 0.5)
@@ -306,16 +303,16 @@ class DiffeoCalibrator(Calibrator):
                                       task=self.task_space, init=sel.hyperparameters, max_iter=0, second_start=False,
                                       per_joint=sel.per_joint)
 
-    def _departure(self, q, y, h: dict, P, weights) -> float:
-        """RMS over ``departure_points`` configurations drawn uniformly (seeded) in the box of the measured
-        ones of ``|k1(x; P) - k1_lin(x)|``: how far the fitted flow strays from its linearized model."""
-        d, x = self._deformation(h), jnp.asarray(q)
-        s2 = float(h["sigma"]) ** 2 * (1.0 if weights is None else 1.0 / jnp.asarray(weights, dtype=jnp.float64))
-        P_lin = linear_momenta(self.robot, d, x, jnp.asarray(y), s2)
-        box = jnp.asarray(np.random.default_rng(0).uniform(q.min(axis=0), q.max(axis=0),
-                                                           size=(self.departure_points, q.shape[1])))
-        gap = d.task.minus(_predict_at(self.robot, d, x, P, box), _linear(self.robot, d, x, P_lin, box))
-        return float(jnp.sqrt(jnp.mean(jnp.sum(gap**2, axis=1))))
+    def _loo_nonlinear(self, q, y, h: dict, P, weights) -> float:
+        """Weighted RMS of the fitted flow's leave-one-out residuals (``core.fit.nonlinear_loo_residuals``,
+        ``N m`` JVPs through the integrator); ``inf`` where its Jacobian is singular."""
+        try:
+            e = nonlinear_loo_residuals(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), P,
+                                        h["sigma"], weights=weights)
+        except (np.linalg.LinAlgError, FloatingPointError):
+            return float("inf")
+        w = np.ones(e.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+        return float(np.sqrt(np.sum(w * np.sum(e**2, axis=1)) / np.sum(w)))
 
     def narrowing_summary(self) -> str | None:
         """One line on ``narrowing_``: why the selection was not fitted as chosen, what was tried, what was kept."""
@@ -382,7 +379,11 @@ class DiffeoCalibrator(Calibrator):
         self.noise_ = estimate_noise(sel, self.tangent_dim)
 
     def _defect(self, q, y, h: dict) -> float:
-        return linearization_defect(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), h["sigma"])
+        # Measured on the geodesic whatever the model's flow, so that the selection does not depend on it: the
+        # stationary flow's smaller defect let leave-one-out widen the kernels on the planar extrapolation
+        # study, which then extrapolated 38x worse (6.8e-2 m against 1.8e-3; benchmarks/rr_compare.py).
+        d = dataclasses.replace(self._deformation(h), flow="geodesic")
+        return linearization_defect(self.robot, d, jnp.asarray(q), jnp.asarray(y), h["sigma"])
 
     def report_dict(self) -> dict:
         d = self.report_.to_dict() if getattr(self, "report_", None) is not None else {}
@@ -406,8 +407,9 @@ class DiffeoCalibrator(Calibrator):
 
     @classmethod
     def _restore(cls, robot, config, report, arrays):
-        # the saved widths are the ones the model was fitted with: never re-select on load
-        est = cls(robot, **{**config, "auto": False})
+        # the saved widths are the ones the model was fitted with: never re-select on load. Files written
+        # before the flow option hold geodesic models.
+        est = cls(robot, **{"flow": "geodesic", **config, "auto": False})
         est.auto = bool(config.get("auto", False))
         x, P = arrays["x"], arrays["P"]
         m = est.tangent_dim
