@@ -181,7 +181,8 @@ def test_generalized_parametric_stage_keeps_the_true_geometry():
 
 def test_a_converged_fit_whose_momenta_grew_is_narrowed_or_kept_with_the_reason(large, monkeypatch):
     """A growth limit no fit meets: the converged first fit is set against narrower kernels, none of which is
-    acceptable either, so the first fit is returned as it was, with its own leave-one-out error and the reason recorded."""
+    acceptable either, so the first fit is returned as it was, with its own leave-one-out error and the reason
+    recorded."""
     from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
     from diffeocal.core.hyper import default_limits, select_hyperparameters
 
@@ -196,10 +197,8 @@ def test_a_converged_fit_whose_momenta_grew_is_narrowed_or_kept_with_the_reason(
     assert steps[0]["converged"] and steps[0]["momentum_growth"] > 1e-3 and steps[0]["loo_nonlinear"] > 0
     assert rep.converged and not any(s.get("adopted") for s in steps)
     assert all(s["factor"] < 1 for s in steps[1:])  # no continuation fallback: the first fit converged
-    # the least grown of the converged fits: here the first, as narrower kernels kept or raised the growth
-    grown = [s["momentum_growth"] for s in steps if s.get("converged")]
-    assert rep.momentum_growth == min(grown) and "no narrower kernels did better" in rep.message
-    assert est.hyperparameters_ is None or rep.momentum_growth < steps[0]["momentum_growth"]
+    assert rep.momentum_growth == steps[0]["momentum_growth"] and "no narrower kernels were acceptable" in rep.message
+    assert est.hyperparameters_ is None
     assert "only with momenta" in est.narrowing_summary()
 
 

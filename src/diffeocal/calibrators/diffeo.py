@@ -238,11 +238,10 @@ class DiffeoCalibrator(Calibrator):
         become the model's). A narrowed selection whose leave-one-out error exceeds ``max_narrowed_loo_ratio``
         times the error of the fit it would replace is not tried, nor any narrower: for a stalled fit, the
         selection's leave-one-out error; for a converged one, its own (``_loo_nonlinear``), if larger. If no
-        fit is acceptable, the converged one with the least momentum growth is kept; if none converged, the
-        fit at the selection is redone with continuation in sigma, as for given hyperparameters.
-        ``narrowing_`` records each attempt.
+        fit is acceptable, the first is kept if it converged, else redone with continuation in sigma, as for
+        given hyperparameters. ``narrowing_`` records each attempt.
         """
-        ladder, fits = [], []
+        ladder = []
 
         def attempt(factor, s, continuation=0, direct=None):
             P, rep = self._momenta(q, y, s.hyperparameters, weights, continuation, direct)
@@ -250,7 +249,6 @@ class DiffeoCalibrator(Calibrator):
                            "converged": bool(rep.converged), "newton_steps": int(rep.iterations),
                            "momentum_growth": float(rep.momentum_growth), "seconds": float(rep.seconds_total),
                            "message": rep.message})
-            fits.append((P, rep, s, len(ladder) - 1))
             return P, rep
 
         P, rep = attempt(1.0, sel)
@@ -277,21 +275,19 @@ class DiffeoCalibrator(Calibrator):
                 break
             P_k, rep_k = attempt(0.5**k, s)
             if self._acceptable(rep_k):
-                return self._keep_narrowed(ladder, lim, s, -1, P_k, rep_k)
+                return self._keep_narrowed(ladder, lim, s, P_k, rep_k)
         self.narrowing_ = ladder
-        converged = [f for f in fits if f[1].converged]
-        if not converged:
+        if not rep.converged:
             return attempt(1.0, sel, continuation=8, direct=(P, rep))
-        P_b, rep_b, s_b, i = min(converged, key=lambda f: f[1].momentum_growth)
-        rep_b.message += (f"; momenta {rep_b.momentum_growth:.3g}x their linearization's, over "
-                          f"{self.max_momentum_growth:g}x, and no narrower kernels did better")
-        if i == 0:
-            return P_b, rep_b
-        return self._keep_narrowed(ladder, lim, s_b, i, P_b, rep_b)
+        # A narrowed fit that converged with grown momenta is not kept either: on the 4x-error arm from the
+        # nominal model one interpolated the grid and was 0.79 m off between its nodes.
+        rep.message += (f"; momenta {rep.momentum_growth:.3g}x their linearization's, over "
+                        f"{self.max_momentum_growth:g}x, and no narrower kernels were acceptable")
+        return P, rep
 
-    def _keep_narrowed(self, ladder, lim, s, i, P, rep):
-        """Adopt the narrowed selection ``s`` of ladder entry ``i`` (fitted as ``P, rep``)."""
-        ladder[i]["adopted"] = True
+    def _keep_narrowed(self, ladder, lim, s, P, rep):
+        """Adopt the narrowed selection ``s`` of the last ladder entry (fitted as ``P, rep``)."""
+        ladder[-1]["adopted"] = True
         self.narrowing_, self.limits_ = ladder, lim
         self._adopt(s)
         return P, rep
