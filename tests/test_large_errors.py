@@ -57,7 +57,7 @@ def test_kernels_are_narrowed_where_the_geodesic_does_not_converge(large):
     from diffeocal.core.linear import induced_gram
 
     par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
-    est = DiffeoCalibrator(par.robot_, loss="squared")
+    est = DiffeoCalibrator(par.robot_, loss="squared", flow="geodesic")  # the stationary flow converges there
     q, y = est._prepare(large.x_train, large.y_train)
     limits = default_limits((True, True), q, y)
     h = {"joint_width": (0.2, 0.2), "task_width": float(limits["task_width"][1]), "gamma": 0.1, "sigma": 1e-4}
