@@ -90,8 +90,9 @@ class DiffeoCalibrator(Calibrator):
     Attributes after ``fit``: ``model_`` (the :class:`CalibratedKinematics`), ``report_``
     (:class:`FitReport`), ``fit_seconds_``, ``weights_`` (per measurement, 1 for the squared loss),
     ``outliers_`` (indices of the measurements that look like outliers, whatever the loss),
-    ``narrowing_`` (with ``auto``, where Newton-Krylov did not converge at leave-one-out's kernels: each
-    narrower selection tried, see ``_fit_narrowing``; ``None`` when the first converged).
+    ``narrowing_`` (with ``auto``, where the fit at leave-one-out's kernels stalled or its momenta grew past
+    ``max_momentum_growth``: each attempt, see ``_fit_narrowing`` and ``narrowing_summary``; ``None`` when the
+    first fit was acceptable).
     """
 
     method = "diffeo"
