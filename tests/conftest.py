@@ -20,14 +20,16 @@ def small_bench():
     return rr_paper(n_grid=8, n_test=300, seed=1)
 
 
-@pytest.fixture(scope="session")
-def fitted(rr, small_bench):
-    return diffeocal.DiffeoCalibrator(rr).fit(small_bench.x_train, small_bench.y_train)
+@pytest.fixture(scope="session", params=["stationary", "geodesic"])
+def fitted(rr, small_bench, request):
+    """The default fit, with either flow: every test of a fitted model runs for both."""
+    return diffeocal.DiffeoCalibrator(rr, flow=request.param).fit(small_bench.x_train, small_bench.y_train)
 
 
-@pytest.fixture(scope="session")
-def fitted_rk4(rr, small_bench):
-    return diffeocal.DiffeoCalibrator(rr, integrator="rk4", steps=10).fit(small_bench.x_train, small_bench.y_train)
+@pytest.fixture(scope="session", params=["stationary", "geodesic"])
+def fitted_rk4(rr, small_bench, request):
+    return diffeocal.DiffeoCalibrator(rr, integrator="rk4", steps=10, flow=request.param).fit(small_bench.x_train,
+                                                                                              small_bench.y_train)
 
 
 @pytest.fixture

@@ -1,5 +1,7 @@
 """The CbD model and its fit: derivatives against finite differences, invariants at the solution."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -120,7 +122,7 @@ def test_discretized_flow_converges_as_steps_grow(fitted, small_bench):
     xi = jnp.asarray(small_bench.x_test[:100])
     preds = {}
     for T in (2, 4, 8, 32):
-        d = Deformation(m.deform.joint_kernel, m.deform.task_kernel, "rk2", T)
+        d = dataclasses.replace(m.deform, steps=T)
         preds[T] = np.asarray(jax.jit(predict_at)(m.k0, d, m.x, m.P, xi))
     errs = [np.abs(preds[T] - preds[32]).max() for T in (2, 4, 8)]
     assert errs[0] > errs[1] > errs[2]

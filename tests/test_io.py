@@ -133,6 +133,19 @@ def test_model_file_from_before_the_flow_option_loads_as_geodesic(small_bench, t
         diffeocal.load_model(old)
 
 
+def test_hybrid_model_file_from_before_the_flow_option_refits_as_geodesic(small_bench, tmp_path):
+    from diffeocal.calibrators.hybrid import ParametricThenDiffeo
+
+    est = ParametricThenDiffeo(diffeocal.PlanarChain((1.0, 0.5)), flow="geodesic", sigma=1e-4)
+    est.fit(small_bench.x_train, small_bench.y_train)
+    good, old = tmp_path / "good.dcal", tmp_path / "old.dcal"
+    est.save(good)
+    _rewrite_meta(good, old, lambda m: m["config"]["second"].pop("flow"))
+    loaded = diffeocal.load_model(old)
+    assert loaded.second_.flow == "geodesic" and loaded.options["flow"] == "geodesic"
+    np.testing.assert_array_equal(loaded.predict(small_bench.x_test), est.predict(small_bench.x_test))
+
+
 def test_truncated_and_garbage_model_files(fitted, tmp_path):
     good = tmp_path / "good.dcal"
     fitted.save(good)

@@ -140,7 +140,7 @@ def test_narrowed_kernels_far_worse_by_leave_one_out_are_not_tried(large):
     from diffeocal.core.hyper import Selection, default_limits
 
     par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
-    est = DiffeoCalibrator(par.robot_, loss="squared", max_iter=3)
+    est = DiffeoCalibrator(par.robot_, loss="squared", max_iter=3, flow="geodesic")
     q, y = est._prepare(large.x_train, large.y_train)
     limits = default_limits((True, True), q, y)
     # A selection claiming a leave-one-out error no narrower kernels come near (1e-12 m).
@@ -218,3 +218,34 @@ def test_stationary_flow_matches_its_linearization_on_the_4x_arm_noise_free():
     assert nl.second_.report_.momentum_growth <= nl.second_.max_momentum_growth
     err = lambda m: np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean()  # noqa: E731
     assert err(nl) <= 1.2 * err(lin), (err(nl), err(lin))
+
+
+def test_a_narrowed_fit_with_grown_momenta_never_replaces_a_stalled_one(large, monkeypatch):
+    """The first fit made to stall and a growth limit no fit meets: the narrowed fits converge but are not
+    kept, and the fit at the selection is redone with continuation."""
+    import diffeocal.calibrators.diffeo as diffeo_mod
+    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
+    from diffeocal.core.hyper import default_limits, select_hyperparameters
+
+    real, calls = diffeo_mod.fit_momenta, []
+
+    def first_fails(*args, **kwargs):
+        P, rep = real(*args, **kwargs)
+        calls.append(rep.converged)
+        if len(calls) == 1:
+            rep.converged, rep.message = False, "made to fail by the test"
+        return P, rep
+
+    monkeypatch.setattr(diffeo_mod, "fit_momenta", first_fails)
+    monkeypatch.setattr(DiffeoCalibrator, "max_momentum_growth", 1e-3)
+    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
+    est = DiffeoCalibrator(par.robot_, loss="squared")
+    q, y = est._prepare(large.x_train, large.y_train)
+    limits = default_limits((True, True), q, y)
+    sel = select_hyperparameters(par.robot_, q, y, limits=limits)
+    est._fit_narrowing(q, y, sel, limits, None)
+    steps = est.narrowing_
+    assert not steps[0]["converged"] and "loo_nonlinear" not in steps[0]
+    assert any(s["factor"] < 1 and s["converged"] for s in steps)  # converged, but grown past the limit
+    assert steps[-1]["factor"] == 1.0 and not any(s.get("adopted") for s in steps)
+    assert est.hyperparameters_ is None and "continuation" in est.narrowing_summary()

@@ -16,15 +16,17 @@ from diffeocal.datasets import rr_paper
 H = dict(joint_width=1.0186, task_width=1.027, gamma=8.0, sigma=1e-3)
 
 
-@pytest.fixture(scope="module", params=[1.0, 0.01], ids=["paper-errors", "errors/100"])
+@pytest.fixture(scope="module", params=[(1.0, "stationary"), (0.01, "stationary"), (1.0, "geodesic")],
+                ids=["paper-errors", "errors/100", "paper-errors-geodesic"])
 def fitted(request):
-    b = rr_paper(n_grid=6, n_test=10, scale=request.param)
+    scale, flow = request.param
+    b = rr_paper(n_grid=6, n_test=10, scale=scale)
     robot = PlanarChain((1.0, 0.5))
-    est = DiffeoCalibrator(robot, **H).fit(b.x_train, b.y_train)
+    est = DiffeoCalibrator(robot, flow=flow, **H).fit(b.x_train, b.y_train)
     assert est.report_.converged
     e = nonlinear_loo_residuals(robot, est.deformation, est.model_.x, jnp.asarray(b.y_train), est.model_.P, H["sigma"],
                                 chunk=16)  # 72 unknowns: several chunks, one padded
-    return request.param, robot, b, est, e
+    return scale, robot, b, est, e
 
 
 def test_first_order_leave_one_out_matches_refits(fitted):
@@ -34,7 +36,7 @@ def test_first_order_leave_one_out_matches_refits(fitted):
     tol = 1e-2 if scale == 1.0 else 1e-3
     for i in (0, 20):
         keep = np.arange(n) != i
-        refit = DiffeoCalibrator(robot, **H).fit(b.x_train[keep], b.y_train[keep])
+        refit = DiffeoCalibrator(robot, flow=est.flow, **H).fit(b.x_train[keep], b.y_train[keep])
         held_out = refit.predict(b.x_train[i:i + 1])[0] - b.y_train[i]
         assert np.linalg.norm(e[i] - held_out) <= tol * np.linalg.norm(held_out)
 

@@ -1,7 +1,8 @@
 """diffeocal: robot kinematic calibration by diffeomorphisms.
 
 The calibrated kinematics is ``k1 = psi o k0 o chi`` where ``k0`` is the nominal model and
-``chi``, ``psi`` are flows of reproducing-kernel vector fields fitted by geodesic shooting.
+``chi``, ``psi`` are flows of reproducing-kernel vector fields (stationary by default, or geodesic as in
+the paper) fitted by shooting.
 """
 
 import jax

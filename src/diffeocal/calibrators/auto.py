@@ -162,7 +162,7 @@ class AutoCalibrator(Calibrator):
     # between nodes. benchmarks/rr_loo_check.py (RR arms, 11 converged cases): leave-one-out ratios up to
     # 2.7 where the held-out ratio was at most 1.05 (0.63 at a ratio of 2.1), and 4.4 and 14 in the two
     # cases where the nonlinear model was worse (held-out 1.36 and 2.53). Only a clear gap overrules the
-    # method's own model.
+    # method's own model. (Measured with the geodesic flow, before the stationary one became the default.)
     check_ratio: float = 3.0
     check_departure: float = 0.1
     check_points: int = 500

@@ -1,4 +1,5 @@
-"""Calibration by Diffeomorphisms as an estimator: ``k1 = psi o k0 o chi`` fitted by geodesic shooting."""
+"""Calibration by Diffeomorphisms as an estimator: ``k1 = psi o k0 o chi``, flows of kernel fields fitted by
+shooting (stationary by default, or geodesic)."""
 
 from __future__ import annotations
 
@@ -259,9 +260,12 @@ class DiffeoCalibrator(Calibrator):
         if rep.converged:
             # The error it would replace: the converged fit's own leave-one-out error (to first order about
             # its solution), which sees what its grown momenta do between the measurements, where the
-            # linearization's does not (a regular grid hides modes that vanish at every node).
-            ladder[0]["loo_nonlinear"] = self._loo_nonlinear(q, y, sel.hyperparameters, P, weights)
-            reference = max(reference, ladder[0]["loo_nonlinear"])
+            # linearization's does not (a regular grid hides modes that vanish at every node). Where it
+            # cannot be had (too many unknowns, a singular Jacobian) the selection's stands.
+            loo = self._loo_nonlinear(q, y, sel.hyperparameters, P, weights)
+            ladder[0]["loo_nonlinear"] = loo
+            if np.isfinite(loo):
+                reference = max(reference, loo)
         lim, last = limits, sel.hyperparameters
         for k in range(1, self.narrowing_rounds + 1):
             lim = narrowed_limits(lim, tuple(self.robot.revolute), 0.5)
@@ -300,9 +304,15 @@ class DiffeoCalibrator(Calibrator):
                                       task=self.task_space, init=sel.hyperparameters, max_iter=0, second_start=False,
                                       per_joint=sel.per_joint)
 
+    # Beyond this many unknowns N m the JVPs of _loo_nonlinear would cost minutes (AutoCalibrator's check too).
+    loo_max_unknowns: ClassVar[int] = 1200
+
     def _loo_nonlinear(self, q, y, h: dict, P, weights) -> float:
         """Weighted RMS of the fitted flow's leave-one-out residuals (``core.fit.nonlinear_loo_residuals``,
-        ``N m`` JVPs through the integrator); ``inf`` where its Jacobian is singular."""
+        ``N m`` JVPs through the integrator); ``nan`` beyond ``loo_max_unknowns``, ``inf`` where its
+        Jacobian is singular."""
+        if np.size(P) > self.loo_max_unknowns:
+            return float("nan")
         try:
             e = nonlinear_loo_residuals(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), P,
                                         h["sigma"], weights=weights)
@@ -322,7 +332,8 @@ class DiffeoCalibrator(Calibrator):
         tried = []
         for st in ladder[1:]:
             if st["factor"] == 1.0:
-                tried.append("redone with continuation in sigma at leave-one-out's kernels")
+                tried.append("redone with continuation in sigma at leave-one-out's kernels ("
+                             + ("converged)" if st["converged"] else "still stalled)"))
                 continue
             outcome = ("adopted" if st.get("adopted") else "not tried" if st["converged"] is None
                        else "did not converge" if not st["converged"]

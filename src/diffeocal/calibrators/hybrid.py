@@ -222,7 +222,10 @@ class ParametricThen(Calibrator):
         p_cfg = dict(config["parametric"])
         first = ParametricCalibrator._restore(robot, p_cfg, report.get("parametric", {}), stage(_P1))
         second = cls.second._restore(first.robot_, config["second"], report.get("second", {}), stage(_P2))
-        est = cls(robot, p_cfg.pop("params"), parametric=p_cfg, **config["second"])
+        s_cfg = dict(config["second"])
+        if issubclass(cls.second, DiffeoCalibrator):  # files from before the flow option: geodesic models
+            s_cfg.setdefault("flow", "geodesic")
+        est = cls(robot, p_cfg.pop("params"), parametric=p_cfg, **s_cfg)
         est.parametric_, est.second_ = first, second
         est.fitted_ = True
         return est

@@ -56,9 +56,9 @@ def weighted_rms(e, w) -> float:
 
 class DiffeoLinearCalibrator(DiffeoCalibrator):
     """First-order CbD: closed form, no geodesic shooting. Same parameters as ``DiffeoCalibrator``
-    (``integrator``, ``steps`` and ``flow`` serve only the check that wider kernels keep the flow near
-    its linearization, ``DiffeoCalibrator._select``); ``auto=True`` selects widths, gamma and sigma by
-    leave-one-out, which is exact for this model."""
+    (``integrator`` and ``steps`` serve only the check that wider kernels keep the geodesic near its
+    linearization, ``DiffeoCalibrator._select``; ``flow`` is kept for the model file); ``auto=True``
+    selects widths, gamma and sigma by leave-one-out, which is exact for this model."""
 
     method = "diffeo-linear"
 

@@ -79,7 +79,8 @@ def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sig
     Near zero, the nonlinear fit starts in its linearization's basin and keeps its accuracy; of order
     one, the momenta are so large that the flow is far from linear (wide kernels with cancelling
     momenta, method.md section 10), and the nonlinear model may be worse than the linear one. Computed
-    with the fit's own compiled functions: a fit of the same shapes that follows compiles nothing new.
+    with the fit's own compiled functions: a fit of the same shapes and flow that follows compiles
+    nothing new.
     """
     x, y = jnp.asarray(x), jnp.asarray(y)
     s2 = float(sigma) ** 2
@@ -107,7 +108,7 @@ _jacobian_jit = jax.jit(_jacobian, static_argnums=2)
 
 def nonlinear_loo_residuals(k0: Robot, deform: Deformation, x: Array, y: Array, P: Array, sigma: float, *,
                             weights: Array | None = None, chunk: int = 64) -> np.ndarray:
-    """Leave-one-out residuals ``(N, m)`` of the fitted geodesic model, to first order about its solution.
+    """Leave-one-out residuals ``(N, m)`` of the fitted flow model, to first order about its solution.
 
     Leaving measurement ``i`` out drops its equation and its momentum: ``F_j(P + d) = 0`` for ``j != i``
     and ``(P + d)_i = 0``, with ``F(P) = k1(x; P) - y + sigma^2 W^-1 P`` the residual the fit solved. To
