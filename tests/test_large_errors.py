@@ -9,6 +9,22 @@ from diffeocal.compare import compare_methods, format_markdown, make_calibrator
 from diffeocal.datasets import rr_paper
 
 
+def _first_fit_fails(monkeypatch):
+    """Make the first momentum fit of the test report no convergence (its momenta stay as they are)."""
+    import diffeocal.calibrators.diffeo as diffeo_mod
+
+    real, calls = diffeo_mod.fit_momenta, []
+
+    def first_fails(*args, **kwargs):
+        P, rep = real(*args, **kwargs)
+        calls.append(rep.converged)
+        if len(calls) == 1:
+            rep.converged, rep.message = False, "made to fail by the test"
+        return P, rep
+
+    monkeypatch.setattr(diffeo_mod, "fit_momenta", first_fails)
+
+
 @pytest.fixture(scope="module")
 def large():
     # 8x8 grid instead of the paper's 16x16: the same arm, a fit 16x cheaper.
@@ -84,19 +100,9 @@ def test_auto_checks_a_narrowed_nonlinear_fit_against_its_linearization(large, m
     """The first Newton-Krylov attempt is made to fail; auto then narrows the kernels, and keeps the
     converged nonlinear model only while its leave-one-out error is within check_ratio of its
     linearization's (inf: no check; 0: the check always prefers the linearization)."""
-    import diffeocal.calibrators.diffeo as diffeo_mod
     from diffeocal.calibrators.auto import AutoCalibrator
 
-    real, calls = diffeo_mod.fit_momenta, []
-
-    def first_fails(*args, **kwargs):
-        P, rep = real(*args, **kwargs)
-        calls.append(rep.converged)
-        if len(calls) == 1:
-            rep.converged, rep.message = False, "made to fail by the test"
-        return P, rep
-
-    monkeypatch.setattr(diffeo_mod, "fit_momenta", first_fails)
+    _first_fit_fails(monkeypatch)
     est = AutoCalibrator(PlanarChain((1.0, 0.5)))
     est.check_ratio = ratio
     est.fit(large.x_train, large.y_train)
@@ -223,20 +229,10 @@ def test_stationary_flow_matches_its_linearization_on_the_4x_arm_noise_free():
 def test_a_narrowed_fit_with_grown_momenta_never_replaces_a_stalled_one(large, monkeypatch):
     """The first fit made to stall and a growth limit no fit meets: the narrowed fits converge but are not
     kept, and the fit at the selection is redone with continuation."""
-    import diffeocal.calibrators.diffeo as diffeo_mod
     from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
     from diffeocal.core.hyper import default_limits, select_hyperparameters
 
-    real, calls = diffeo_mod.fit_momenta, []
-
-    def first_fails(*args, **kwargs):
-        P, rep = real(*args, **kwargs)
-        calls.append(rep.converged)
-        if len(calls) == 1:
-            rep.converged, rep.message = False, "made to fail by the test"
-        return P, rep
-
-    monkeypatch.setattr(diffeo_mod, "fit_momenta", first_fails)
+    _first_fit_fails(monkeypatch)
     monkeypatch.setattr(DiffeoCalibrator, "max_momentum_growth", 1e-3)
     par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
     est = DiffeoCalibrator(par.robot_, loss="squared")
