@@ -25,6 +25,19 @@ def _first_fit_fails(monkeypatch):
     monkeypatch.setattr(diffeo_mod, "fit_momenta", first_fails)
 
 
+def _selected_on_the_parametric_stage(data):
+    """A squared-loss diffeo estimator on the parametric stage of ``data``, the prepared data and its
+    leave-one-out selection within the default limits: ``(est, q, y, sel, limits)``."""
+    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
+    from diffeocal.core.hyper import default_limits, select_hyperparameters
+
+    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(data.x_train, data.y_train)
+    est = DiffeoCalibrator(par.robot_, loss="squared")
+    q, y = est._prepare(data.x_train, data.y_train)
+    limits = default_limits((True, True), q, y)
+    return est, q, y, select_hyperparameters(par.robot_, q, y, limits=limits), limits
+
+
 @pytest.fixture(scope="module")
 def large():
     # 8x8 grid instead of the paper's 16x16: the same arm, a fit 16x cheaper.
@@ -189,15 +202,10 @@ def test_a_converged_fit_whose_momenta_grew_is_narrowed_or_kept_with_the_reason(
     """A growth limit no fit meets: the converged first fit is set against narrower kernels, none of which is
     acceptable either, so the first fit is returned as it was, with its own leave-one-out error and the reason
     recorded."""
-    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
-    from diffeocal.core.hyper import default_limits, select_hyperparameters
+    from diffeocal.calibrators import DiffeoCalibrator
 
     monkeypatch.setattr(DiffeoCalibrator, "max_momentum_growth", 1e-3)
-    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
-    est = DiffeoCalibrator(par.robot_, loss="squared")
-    q, y = est._prepare(large.x_train, large.y_train)
-    limits = default_limits((True, True), q, y)
-    sel = select_hyperparameters(par.robot_, q, y, limits=limits)
+    est, q, y, sel, limits = _selected_on_the_parametric_stage(large)
     P, rep = est._fit_narrowing(q, y, sel, limits, None)
     steps = est.narrowing_
     assert steps[0]["converged"] and steps[0]["momentum_growth"] > 1e-3 and steps[0]["loo_nonlinear"] > 0
@@ -229,16 +237,11 @@ def test_stationary_flow_matches_its_linearization_on_the_4x_arm_noise_free():
 def test_a_narrowed_fit_with_grown_momenta_never_replaces_a_stalled_one(large, monkeypatch):
     """The first fit made to stall and a growth limit no fit meets: the narrowed fits converge but are not
     kept, and the fit at the selection is redone with continuation."""
-    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
-    from diffeocal.core.hyper import default_limits, select_hyperparameters
+    from diffeocal.calibrators import DiffeoCalibrator
 
     _first_fit_fails(monkeypatch)
     monkeypatch.setattr(DiffeoCalibrator, "max_momentum_growth", 1e-3)
-    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
-    est = DiffeoCalibrator(par.robot_, loss="squared")
-    q, y = est._prepare(large.x_train, large.y_train)
-    limits = default_limits((True, True), q, y)
-    sel = select_hyperparameters(par.robot_, q, y, limits=limits)
+    est, q, y, sel, limits = _selected_on_the_parametric_stage(large)
     est._fit_narrowing(q, y, sel, limits, None)
     steps = est.narrowing_
     assert not steps[0]["converged"] and "loo_nonlinear" not in steps[0]
