@@ -134,7 +134,7 @@ def main(argv=None) -> int:
           f"configurations; parametric stage{stage}, then kernels chosen by leave-one-out of the linearized model "
           f"(joint widths {np.round(h['joint_width'], 4).tolist()}, task width {h['task_width']:.4g}, gamma "
           f"{h['gamma']:.4g}, sigma {h['sigma']:.2e}: linearized held-out mean {err(lin):.3e} m; the geodesic "
-          f"model stalls there, `rr_large_errors.md`). Each row changes the selection as shown. Machine: "
+          f"model stalls there, `rr_large_errors_at_62b48a7.md`). Each row changes the selection as shown. Machine: "
           f"{report['machine']['platform']}, {report['machine']['cpu_count']} CPUs; {report['total_seconds']:.0f} s.",
           "", "| change from the selection | linearized mean [m] | nonlinear mean [m] | nonlinear / linearized | "
           "nonlinear / best linearized | converged | Newton steps | max abs P | defect | fit [s] |", "|" + "---|" * 10]

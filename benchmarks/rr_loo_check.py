@@ -41,7 +41,8 @@ from diffeocal.datasets import rr_paper  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 # (grid, error scale, noise, change of the selected kernels). Noise-free on the 16x16 grid, the 4x arm's
-# selection stalls the geodesic (rr_large_errors.md), so that row narrows joint 2 as rr_large_errors_sweep.py does.
+# selection stalls the geodesic (rr_large_errors_at_62b48a7.md), so that row narrows joint 2 as
+# rr_large_errors_sweep.py does.
 CASES = [(g, s, n, None) for g in (8, 16) for s in (1.0, 2.0, 4.0) for n in (0.0, 1e-4)
          if (g, s, n) != (16, 4.0, 0.0)] + [(16, 4.0, 0.0, {"joint_width": 0.8})]
 
