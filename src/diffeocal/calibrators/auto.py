@@ -49,7 +49,8 @@ from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
                                          nonlinear_from)
-from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo, weighted_rms
+from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
+from diffeocal.core.hyper import weighted_rms
 from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
 from diffeocal.core.cbd import nominal_jit as _nominal
 from diffeocal.core.fit import nonlinear_loo_residuals
@@ -296,13 +297,19 @@ class AutoCalibrator(Calibrator):
             return {**info, "skipped": (f"{e_lin.size} unknowns: the Jacobian for the leave-one-out check would take "
                                         f"{e_lin.size} JVPs (at most {self.check_max_unknowns})")}
         t0 = time.perf_counter()
-        wn = None if nl.loss == "squared" else nl.weights_
-        try:
-            e = nonlinear_loo_residuals(nl.robot, nl.deformation, nl.model_.x, z, nl.model_.P, hn["sigma"],
-                                        weights=wn)
-        except (np.linalg.LinAlgError, FloatingPointError) as exc:  # a singular Jacobian: no verdict
-            return {**info, "skipped": f"leave-one-out of the nonlinear model failed ({exc})"}
-        loo_nl = weighted_rms(e, w)
+        ladder = nl.narrowing_ or []
+        kept_first = ladder and not any(s.get("adopted") for s in ladder)
+        known = ladder[0].get("loo_nonlinear", np.nan) if kept_first else np.nan
+        if np.isfinite(known):  # the fit kept is the first of the narrowing, which scored it with these weights
+            loo_nl = known
+        else:
+            wn = None if nl.loss == "squared" else nl.weights_
+            try:
+                e = nonlinear_loo_residuals(nl.robot, nl.deformation, nl.model_.x, z, nl.model_.P, hn["sigma"],
+                                            weights=wn)
+            except (np.linalg.LinAlgError, FloatingPointError) as exc:  # a singular Jacobian: no verdict
+                return {**info, "skipped": f"leave-one-out of the nonlinear model failed ({exc})"}
+            loo_nl = weighted_rms(e, w)
         return {**info, "loo_nonlinear": loo_nl, "ratio": loo_nl / max(loo_lin, 1e-300),
                 "seconds": time.perf_counter() - t0}
 

@@ -17,7 +17,7 @@ from diffeocal.calibrators.outliers import robust_fit_weights
 from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation
 from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect, nonlinear_loo_residuals
 from diffeocal.core.hyper import (at_width_floor, default_limits, estimate_noise, narrowed_limits,
-                                  relaxed_limits, select_hyperparameters)
+                                  relaxed_limits, select_hyperparameters, weighted_rms)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.robust import check_loss
 from diffeocal.core.shooting import tableau
@@ -318,8 +318,7 @@ class DiffeoCalibrator(Calibrator):
                                         h["sigma"], weights=weights)
         except (np.linalg.LinAlgError, FloatingPointError):
             return float("inf")
-        w = np.ones(e.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-        return float(np.sqrt(np.sum(w * np.sum(e**2, axis=1)) / np.sum(w)))
+        return weighted_rms(e, np.ones(e.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64))
 
     def narrowing_summary(self) -> str | None:
         """One line on ``narrowing_``: why the selection was not fitted as chosen, what was tried, what was kept."""

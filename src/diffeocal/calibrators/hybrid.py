@@ -19,7 +19,8 @@ import numpy as np
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
-from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo, weighted_rms
+from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
+from diffeocal.core.hyper import weighted_rms
 from diffeocal.calibrators.parametric import ParametricCalibrator
 
 _P1, _P2 = "parametric.", "second."

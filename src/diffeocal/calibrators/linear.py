@@ -49,11 +49,6 @@ def linear_loo(lin: "DiffeoLinearCalibrator", robot, q, z) -> tuple[np.ndarray, 
     return np.asarray(loo_from_factor(jnp.asarray(L), jnp.asarray(r))), w, L
 
 
-def weighted_rms(e, w) -> float:
-    """``sqrt(sum_i w_i |e_i|^2 / sum_i w_i)`` for residuals ``e: (N, m)``."""
-    return float(np.sqrt(np.sum(w * np.sum(np.asarray(e) ** 2, axis=1)) / np.sum(w)))
-
-
 class DiffeoLinearCalibrator(DiffeoCalibrator):
     """First-order CbD: closed form, no geodesic shooting. Same parameters as ``DiffeoCalibrator``
     (``integrator`` and ``steps`` serve only the check that wider kernels keep the geodesic near its

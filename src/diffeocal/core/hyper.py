@@ -47,6 +47,11 @@ def loo_residuals(G: Array, r: Array, s2: Array | float) -> Array:
     return loo_from_factor(jnp.linalg.cholesky(G + s2 * jnp.eye(n * m)), r)
 
 
+def weighted_rms(e, w) -> float:
+    """``sqrt(sum_i w_i |e_i|^2 / sum_i w_i)`` for residuals ``e: (N, m)``."""
+    return float(np.sqrt(np.sum(w * np.sum(np.asarray(e) ** 2, axis=1)) / np.sum(w)))
+
+
 def loo_from_factor(L: Array, r: Array) -> Array:
     """:func:`loo_residuals` from the lower Cholesky factor ``L`` of ``G + s2 I``."""
     n, m = r.shape
