@@ -3,16 +3,43 @@
 The calibrated kinematics is ``k1 = psi o k0 o chi`` where ``k0`` is the nominal model and
 ``chi``, ``psi`` are flows of reproducing-kernel vector fields (stationary by default, or geodesic as in
 the paper) fitted by shooting.
+
+Importing the package enables JAX's float64 (``jax_enable_x64``: at once where JAX is loaded already, else
+through ``JAX_ENABLE_X64=1`` in the environment unless that is set, for when it loads; every subpackage that
+computes also sets it, :mod:`diffeocal._x64`) and does nothing else. The estimators and robot models load on
+first use, so that ``diffeocal --help`` is quick and the command line can catch Ctrl-C before JAX loads.
 """
 
-import jax
+import importlib
+import os
+import sys
 
-# float64 everywhere: the method interpolates to 1e-9 and inverts flows to 1e-12.
-jax.config.update("jax_enable_x64", True)
+if "jax" in sys.modules:
+    sys.modules["jax"].config.update("jax_enable_x64", True)
+else:
+    os.environ.setdefault("JAX_ENABLE_X64", "1")
 
 __version__ = "0.1.0"
 
-from diffeocal.calibrators import DiffeoCalibrator, load_model  # noqa: E402
-from diffeocal.robots import PlanarChain, DHChain, load_robot  # noqa: E402
+_LAZY = {"DiffeoCalibrator": "diffeocal.calibrators", "load_model": "diffeocal.calibrators",
+         "PlanarChain": "diffeocal.robots", "DHChain": "diffeocal.robots", "load_robot": "diffeocal.robots"}
 
 __all__ = ["DiffeoCalibrator", "load_model", "PlanarChain", "DHChain", "load_robot", "__version__"]
+
+
+def __getattr__(name: str):
+    """PEP 562: the public names and the subpackages, imported when first asked for."""
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    try:
+        return importlib.import_module(f"{__name__}.{name}")
+    except ModuleNotFoundError as e:
+        if e.name != f"{__name__}.{name}":
+            raise
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

@@ -5,11 +5,58 @@ from __future__ import annotations
 import os
 import sys
 
+
+class _Interrupt:
+    """Ctrl-C raises KeyboardInterrupt and also sets this flag: JAX can swallow the exception in one of its
+    callbacks (seen in its garbage-collection hook, ``Exception ignored in _xla_gc_callback``, in the first
+    second of a run), and the flag then stops the run at its next progress report, and in any case before it
+    writes a file. Installed when this module loads, before the heavy imports, where SIGINT has Python's
+    default handler (not where the caller ignores it, as a shell does for background jobs)."""
+
+    seen = False
+    armed = False  # raise at once, or only set the flag (during imports: raised inside a native library's
+    #                initialization, KeyboardInterrupt aborted the process)
+
+    @classmethod
+    def handler(cls, signum, frame):
+        again, cls.seen = cls.seen, True
+        if cls.armed or again:
+            raise KeyboardInterrupt
+
+    @classmethod
+    def check(cls):
+        """Raise KeyboardInterrupt if Ctrl-C was pressed, even where the first one was swallowed."""
+        if cls.seen:
+            raise KeyboardInterrupt
+
+
+def _install_sigint_flag() -> None:
+    import signal
+
+    try:
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            signal.signal(signal.SIGINT, _Interrupt.handler)
+    except ValueError:  # not the main thread (an embedding application): leave its handling alone
+        return
+    if sys.unraisablehook is sys.__unraisablehook__:
+        sys.unraisablehook = _quiet_swallowed_interrupt
+
+
+def _quiet_swallowed_interrupt(unraisable) -> None:
+    """A Ctrl-C that a callback swallowed is not reported as 'Exception ignored in ...' with a traceback:
+    the flag stops the command with its one line instead. Everything else goes to Python's own hook."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt) and _Interrupt.seen:
+        return
+    sys.__unraisablehook__(unraisable)
+
+
+_install_sigint_flag()
+
 # BLAS threads: on a small shared machine OpenBLAS's worker threads spin against each other, and a
 # multithreaded Cholesky factorization was measured 33x slower than a single-threaded one on 2 shared
 # cores. Unless the user chose a thread count (any of these variables set), use one thread. OpenBLAS reads
-# the variable when it loads; the package's __init__ has loaded NumPy by the time this module runs, so the
-# libraries already loaded are limited through threadpoolctl as well.
+# the variable when it loads (after this module's first lines: the package's __init__ loads nothing); where
+# NumPy was loaded already (an embedding program), the libraries loaded are limited through threadpoolctl.
 THREAD_VARS = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
                "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
 
@@ -33,6 +80,7 @@ def single_threaded_blas(environ=os.environ) -> bool:
 
 single_threaded_blas()
 
+import contextlib  # noqa: E402
 import functools  # noqa: E402
 import inspect  # noqa: E402
 import json  # noqa: E402
@@ -81,27 +129,161 @@ class Loss(str, Enum):
     auto = "auto"
 
 
+@contextlib.contextmanager
+def _sigint_flag():
+    """A command's lifetime: JAX loads first with Ctrl-C only noted, then a Ctrl-C from before (the imports)
+    stops the command at once and later ones raise; the flag is cleared when it ends, so that one process can
+    run several commands (tests, notebooks)."""
+    import jax  # noqa: F401  (every command computes; its native initialization must not be interrupted)
+
+    _Interrupt.armed = True
+    try:
+        yield
+    finally:
+        _Interrupt.seen = _Interrupt.armed = False
+
+
+def _fail(message: str, code: int = 2):
+    # soft_wrap: one line, however long (scripts grep it; a terminal wraps it anyway)
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def _os_message(e: OSError) -> str:
+    where = f"{e.filename}: " if e.filename else ""
+    return f"{where}{e.strerror or e}"
+
+
+# typer's own exits and usage errors pass through (typer vendors click: find its ClickException by name)
+_CLI_SIGNALS = (typer.Exit, typer.Abort) + tuple(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+
+
 def _friendly_errors(fn):
-    """Turn the library's input errors into one red line and exit status 2 (no traceback)."""
+    """Every failure is one red line on stderr and exit status 2, never a traceback: the library's input
+    errors as they are, operating-system errors with the file, anything else as an internal error
+    (``DIFFEOCAL_DEBUG=1`` re-raises it). Ctrl-C is one line and exit status 130; outputs are written only
+    at the end and atomically, so an interrupted or failed run leaves existing files as they were."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        from diffeocal.io.atomic import OutputPathError
         from diffeocal.io.data import DataFileError
         from diffeocal.io.modelfile import ModelFileError
         from diffeocal.robots import RobotSpecError
 
-        try:
-            return fn(*args, **kwargs)
-        except (DataFileError, ModelFileError, RobotSpecError, ValueError, NotImplementedError,
-                FloatingPointError) as e:
-            err_console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False)
-            raise typer.Exit(2)
+        with _sigint_flag():
+            try:
+                _Interrupt.check()  # a Ctrl-C during the imports, swallowed there
+                return fn(*args, **kwargs)
+            except _CLI_SIGNALS:
+                raise
+            except KeyboardInterrupt:
+                err_console.print("[bold red]interrupted[/]: stopped before writing; existing files are as they "
+                                  "were", highlight=False, soft_wrap=True)
+                raise typer.Exit(130)
+            except (DataFileError, ModelFileError, RobotSpecError, OutputPathError, ValueError, NotImplementedError,
+                    FloatingPointError) as e:
+                _fail(str(e))
+            except MemoryError:
+                _fail("out of memory: the problem is too large for this machine (see the memory estimate above); "
+                      "use fewer measurements or a method without kernel matrices (parametric)")
+            except OSError as e:
+                _fail(_os_message(e))
+            except Exception as e:  # a bug: say so in one line, keep the traceback for those who ask
+                if os.environ.get("DIFFEOCAL_DEBUG"):
+                    raise
+                text = str(e).strip().splitlines()[0] if str(e).strip() else ""
+                if "RESOURCE_EXHAUSTED" in text:
+                    _fail(f"out of memory in XLA ({text[:200]}): use fewer measurements or a method without "
+                          f"kernel matrices (parametric)")
+                _fail(f"internal error ({type(e).__name__}: {text[:300]}). This is a bug in diffeocal; please "
+                      f"report it with the command line. DIFFEOCAL_DEBUG=1 shows the traceback")
 
     return wrapper
 
 
+def _robot_file(robot: str) -> Path | None:
+    """The file behind a ``--robot`` value (``arm.urdf#tip`` names arm.urdf), or None for a built-in name."""
+    path = Path(robot.split("#", 1)[0])
+    return path if path.exists() else None
+
+
+def _check_outputs(outputs: dict[str, Optional[Path]], inputs=(), folders: dict[str, Optional[Path]] | None = None):
+    """Before any work: each output file can be written (its folder exists and is writable, it is not a folder)
+    and is none of the inputs; two outputs are never one file. ``folders`` (``--out`` of compare and demo)
+    may be created, but no part of their path may be an existing file."""
+    from diffeocal.io.atomic import OutputPathError, check_output_path
+
+    ins = [Path(p) for p in inputs if p is not None]
+    seen: dict[str, str] = {}
+    for opt, folder in (folders or {}).items():
+        if folder is None:
+            continue
+        top = Path(os.path.abspath(folder))
+        while not top.exists() and top != top.parent:
+            top = top.parent
+        if not top.is_dir():
+            raise OutputPathError(f"{opt} {folder}: {top} is a file, not a folder")
+        if not os.access(top, os.W_OK):
+            raise OutputPathError(f"{opt} {folder}: the folder {top} is not writable")
+    for opt, path in outputs.items():
+        if path is None:
+            continue
+        key = os.path.abspath(path)
+        if key in seen:
+            raise OutputPathError(f"{opt} and {seen[key]} name the same file {path}")
+        seen[key] = opt
+        if Path(key).parent.exists() or not any(key.startswith(os.path.abspath(f) + os.sep)
+                                                for f in (folders or {}).values() if f is not None):
+            check_output_path(path, inputs=ins, what=opt)
+
+
+def _orientation_scale(value: Optional[float], pose: bool) -> float:
+    """--orientation-scale: positive, and only for full-pose data (0.1 m/rad unless given)."""
+    if value is None:
+        return 0.1
+    if not pose:
+        raise ValueError("--orientation-scale weighs orientation errors; it needs full-pose data (columns "
+                         "qw,qx,qy,qz)")
+    if not value > 0:
+        raise ValueError(f"--orientation-scale must be positive (metres per radian), got {value}")
+    return value
+
+
+def _check_memory(method: str, meas) -> None:
+    """Refuse, before anything is built, a fit whose dense kernel matrices exceed the machine's memory, and
+    say what it will need when that is a good part of it."""
+    from diffeocal.resources import check_fit_memory, kernel_stage
+
+    coords = 6 if meas.pose else meas.y.shape[1]
+    need = check_fit_memory(method, meas.q.shape[0], coords)
+    if kernel_stage(method) and need > 2e9:
+        console.print(f"  memory estimate for {method}: about {need / 1e9:.1f} GB", highlight=False)
+
+
+def _write_json(path: Path, obj) -> None:
+    from diffeocal.io.atomic import atomic_write
+
+    _Interrupt.check()
+    with atomic_write(path, "w") as f:
+        f.write(json.dumps(obj, indent=2))
+
+
+def _write_csv(path: Path, columns: dict) -> None:
+    from diffeocal.io.data import write_csv
+
+    _Interrupt.check()
+    write_csv(path, columns)
+
+
+def _save_model(cal, path: Path) -> None:
+    _Interrupt.check()
+    cal.save(path)
+
+
 def _progress(t0: float):
     def report(it: int, resid: float, step: float):
+        _Interrupt.check()
         what = "linearized solution" if it == 0 else f"Newton step {it} (step length {step:g})"
         console.print(f"  {what:<38} max residual {resid:9.3e} m   [{time.perf_counter() - t0:6.1f} s]",
                       highlight=False)
@@ -135,6 +317,7 @@ def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figure
     """Reproduce the paper's benchmark: planar RR arm, 16x16 grid, 3000 random test configurations."""
     from diffeocal.demo import run_demo
 
+    _check_outputs({}, folders={"--out": out})
     console.print("[bold]diffeocal demo[/]: the paper's RR benchmark (method.md section 9), fitting "
                   "256 grid measurements")
     t0 = time.perf_counter()
@@ -382,9 +565,9 @@ def _report_parameters(cal, limit: int = 12):
     labels = [k for k in values if not k.startswith(("base.", "tool.", "tip."))]
     if not labels:
         return
-    info = getattr(stage, "report_", {}).get("identifiability", {})
+    info = _report_of(stage).get("identifiability", {})
     fixed = info.get("non_estimable") or []
-    gls = getattr(stage, "report_", {}).get("generalized_check")
+    gls = _report_of(stage).get("generalized_check")
     if gls and "loo_generalized" in gls:
         ratio = gls["loo_generalized"] / max(gls["loo_least_squares"], 1e-300)
         console.print("  " + ("re-identified by generalized least squares under the diffeo stage's kernels"
@@ -404,10 +587,16 @@ def _report_parameters(cal, limit: int = 12):
                       f"{', '.join(fixed[:4])}", highlight=False)
 
 
+def _report_of(stage) -> dict:
+    """A stage's report as a dict: parametric stages keep one, the flows a ``FitReport`` (no outlier section)."""
+    rep = getattr(stage, "report_", None)
+    return rep if isinstance(rep, dict) else {}
+
+
 def _warn_outliers(cal, meas):
     cal = _chosen(cal)
     stage = getattr(cal, "parametric_", cal)
-    rep = (getattr(stage, "report_", None) or {}).get("outliers") if hasattr(stage, "report_") else None
+    rep = _report_of(stage).get("outliers")
     if not rep or not rep.get("outliers"):
         return
     # Below a micrometre a residual is rounding, not a bad measurement (exact synthetic data)
@@ -431,11 +620,35 @@ def _report_robust(stage, meas):
                       f"that look like outliers: line(s) {lines} of {meas.path}", highlight=False)
 
 
+DIFFEO_METHODS = ("auto", "diffeo", "diffeo-linear", "parametric+diffeo", "parametric+diffeo-linear")
+FLOW_METHODS = ("auto", "diffeo", "parametric+diffeo")  # the ones that integrate a flow
+KERNEL_OPTIONS = ("--joint-width", "--task-width", "--gamma", "--sigma")
+# Which methods use each option: one given to a method that ignores it is an error, not silently dropped.
+METHOD_OPTIONS = {**{o: DIFFEO_METHODS for o in ("--auto/--no-auto", *KERNEL_OPTIONS, "--loss", "--noise")},
+                  **{o: FLOW_METHODS for o in ("--integrator", "--steps", "--max-iter", "--flow")}}
+
+
+def _check_method_options(method: str, given: dict[str, object]) -> None:
+    """Refuse options (given, i.e. not None) that ``method`` does not use, and kernel values beside --auto."""
+    for opt, value in given.items():
+        if value is not None and method not in METHOD_OPTIONS[opt]:
+            raise ValueError(f"{opt.split('/')[0]} is not used by method {method}; it applies to "
+                             f"{', '.join(METHOD_OPTIONS[opt])}")
+    fixed = [o for o in KERNEL_OPTIONS if given.get(o) is not None]
+    if given.get("--auto/--no-auto") and fixed:
+        raise ValueError(f"--auto chooses kernel widths, gamma and sigma from the data, so it cannot keep the given "
+                         f"{', '.join(fixed)}; drop --auto to fit with your values (the others at their defaults), "
+                         f"or drop {', '.join(fixed)}")
+
+
 def _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow) -> dict:
-    """Explicit kernel parameters switch the automatic choice off unless --auto is given too."""
+    """The given options of the diffeomorphic stage (the estimators' defaults stand for the rest). Explicit
+    kernel parameters switch the automatic choice off."""
     explicit = {k: v for k, v in (("joint_width", _widths(joint_width) if joint_width else None),
                                   ("task_width", task_width), ("gamma", gamma), ("sigma", sigma)) if v is not None}
-    opts = {"integrator": integrator.value, "steps": steps, "max_iter": max_iter, "flow": flow.value, **explicit}
+    opts = {k: v for k, v in (("integrator", integrator.value if integrator else None), ("steps", steps),
+                              ("max_iter", max_iter), ("flow", flow.value if flow else None)) if v is not None}
+    opts.update(explicit)
     opts["auto"] = (not explicit) if auto is None else auto
     return opts
 
@@ -465,10 +678,10 @@ def calibrate(
     gamma: Optional[float] = typer.Option(None, help="Weight of the joint-space kernel (paper: 8)."),
     sigma: Optional[float] = typer.Option(None, help="Data-term scale, metres: solves k1 + sigma^2 P = y (1e-5 "
                                           "without --auto)."),
-    integrator: Integrator = typer.Option(Integrator.rk2, help="Integrator of both flows."),
-    steps: int = typer.Option(5, help="Integrator steps T."),
-    max_iter: int = typer.Option(20, help="Newton step limit."),
-    flow: Flow = typer.Option(Flow.stationary, help=FLOW_HELP),
+    integrator: Optional[Integrator] = typer.Option(None, help="Integrator of both flows (default rk2)."),
+    steps: Optional[int] = typer.Option(None, help="Integrator steps T (default 5)."),
+    max_iter: Optional[int] = typer.Option(None, help="Newton step limit (default 20)."),
+    flow: Optional[Flow] = typer.Option(None, help=FLOW_HELP + " Default: stationary."),
     loss: Optional[Loss] = typer.Option(None, help="Data term of the diffeomorphic fit: squared, huber, cauchy, or "
                                         "auto (squared unless leave-one-out flags outliers, then cauchy; the "
                                         "default with --auto, squared otherwise)."),
@@ -479,11 +692,17 @@ def calibrate(
     from diffeocal.compare import resolve_method
     from diffeocal.robots import load_robot
 
+    _check_outputs({"--out": out}, inputs=(data, _robot_file(robot)))
+    method = method if method == "rigid" else resolve_method(method, None)
+    _check_method_options(method, {"--auto/--no-auto": auto, "--joint-width": joint_width, "--task-width": task_width,
+                                   "--gamma": gamma, "--sigma": sigma, "--loss": loss, "--noise": noise,
+                                   "--integrator": integrator, "--steps": steps, "--max-iter": max_iter,
+                                   "--flow": flow})
     k0 = load_robot(robot)
-    method = method if method == "rigid" else resolve_method(method, k0)
     sel = _params(params, method)
     meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
                  min_rows=max(3, k0.n_joints + 1), check_duplicates=True, exclude=exclude)
+    _check_memory(method, meas)
     opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
     if noise is not None and not noise > 0:
         raise ValueError(f"--noise must be positive (metres), got {noise}")
@@ -539,7 +758,7 @@ def calibrate(
                       highlight=False)
     _warn_outliers(cal, meas)
     _report_robust(stage, meas)
-    cal.save(out)
+    _save_model(cal, out)
     console.print(f"wrote {out}", highlight=False)
 
 
@@ -556,31 +775,42 @@ def compare(
     degrees: bool = typer.Option(False, help="Joint angles in the CSVs are in degrees."),
     units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
     ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
-    orientation_scale: float = typer.Option(0.1, help="Full poses: metres per radian, the weight of orientation "
-                                            "errors against position errors in every fit."),
-    flow: Flow = typer.Option(Flow.stationary, help=FLOW_HELP),
+    orientation_scale: Optional[float] = typer.Option(None, help="Full poses: metres per radian, the weight of "
+                                                      "orientation errors against position errors in every fit "
+                                                      "(default 0.1)."),
+    flow: Optional[Flow] = typer.Option(None, help=FLOW_HELP + " Default: stationary."),
 ):
     """Fit every method on the same training data and score all on the same test data (position errors,
     and orientation errors in degrees for full poses)."""
-    from diffeocal.compare import METHOD_NAMES, compare_methods, format_table, plot_compare
+    from diffeocal.compare import METHOD_NAMES, compare_methods, format_table, plot_compare, resolve_method
     from diffeocal.robots import load_robot
     from diffeocal.stats import machine
 
+    _check_outputs({"--out (compare.json)": out / "compare.json", "--out (compare.png)": out / "compare.png"},
+                   inputs=(data, test, _robot_file(robot)), folders={"--out": out})
+    names = [m.strip() for m in methods.split(",") if m.strip()] or list(METHOD_NAMES)
+    for name in names:
+        resolve_method(name, None)
+    if flow is not None and not set(names) & set(FLOW_METHODS):
+        raise ValueError(f"--flow is not used by the methods compared ({', '.join(names)}); it applies to "
+                         f"{', '.join(m for m in FLOW_METHODS)}")
     k0 = load_robot(robot)
     kw = dict(columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation)
     tr = _read(data, k0, min_rows=max(3, k0.n_joints + 1), check_duplicates=True, **kw)
     te = _read(test, k0, quiet=True, **kw)
     if tr.pose != te.pose:
         raise ValueError(f"{data} and {test} must both hold poses or both positions (or pass --ignore-orientation)")
-    if not orientation_scale > 0:
-        raise ValueError(f"--orientation-scale must be positive (metres per radian), got {orientation_scale}")
-    names = [m.strip() for m in methods.split(",") if m.strip()] or list(METHOD_NAMES)
-    res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, diffeo_options={"auto": True, "flow": flow.value},
+    orientation_scale = _orientation_scale(orientation_scale, tr.pose)
+    for name in names:
+        _check_memory(name, tr)
+    res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names,
+                          diffeo_options={"auto": True, "flow": (flow or Flow.stationary).value},
                           progress=lambda msg: console.print(f"  {msg}", highlight=False),
                           task="pose" if tr.pose else "position", orientation_scale=orientation_scale)
     res["machine"] = machine()
+    _Interrupt.check()
     out.mkdir(parents=True, exist_ok=True)
-    (out / "compare.json").write_text(json.dumps(res, indent=2))
+    _write_json(out / "compare.json", res)
     plot_compare(res, out / "compare.png")
     console.print(format_table(res))
     console.print(f"machine: {res['machine']}\nwrote {out / 'compare.json'} and {out / 'compare.png'}",
@@ -603,10 +833,10 @@ def check(
     exclude: Optional[str] = _exclude_option(),
     repeat_tol: float = typer.Option(1e-3, help="Postures closer than this in every joint (rad or m) are repeats."),
     ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
-    orientation_scale: float = typer.Option(0.1, help="Full poses: metres per radian, the weight of orientation "
-                                            "residuals against position residuals. The threshold assumes one noise "
-                                            "scale for all six: set it near the sensor's position noise over its "
-                                            "orientation noise."),
+    orientation_scale: Optional[float] = typer.Option(None, help="Full poses: metres per radian, the weight of "
+                                                      "orientation residuals against position residuals (default "
+                                                      "0.1). The threshold assumes one noise scale for all six: set it "
+                                                      "near the sensor's position noise over its orientation noise."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the findings as JSON."),
 ):
     """List suspicious measurements (row numbers) before calibrating.
@@ -619,14 +849,14 @@ def check(
     from diffeocal.calibrators.parametric import parameterization
     from diffeocal.robots import load_robot
 
+    _check_outputs({"--json": json_out}, inputs=(data, _robot_file(robot)))
     if not (0 < alpha < 1):
         raise ValueError(f"--alpha must be in (0, 1), got {alpha}")
-    if not orientation_scale > 0:
-        raise ValueError(f"--orientation-scale must be positive (metres per radian), got {orientation_scale}")
     k0 = load_robot(robot)
     meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
                  min_rows=max(3, k0.n_joints + 1), exclude=exclude)
     pose = bool(meas.pose)
+    orientation_scale = _orientation_scale(orientation_scale, pose)
     if params is not None:
         sel = [p.strip() for p in params.split(",") if p.strip()]
     elif getattr(k0, "dim", None) == 3 and hasattr(k0, "transform"):
@@ -681,7 +911,7 @@ def check(
     else:
         console.print(f"[green]no suspicious measurement[/] among {n}", highlight=False)
     if json_out:
-        json_out.write_text(json.dumps({
+        _write_json(json_out, {
             "data": str(data), "robot": robot, "n": n, "params": sel, "alpha": alpha, "unit": "m",
             "task": "pose" if pose else "position", "orientation_scale": orientation_scale if pose else None,
             "threshold": thr, "scale": rep["scale"], "suspects": found,
@@ -689,8 +919,7 @@ def check(
                          "rows": [int(meas.rows[k]) for k in p["rows"]],
                          **{k: p[k] for k in ("dq", "dy", "dp", "angle") if k in p}} for p in rep["repeats"]],
             "loo_error": rep["loo_error"], "lines": [int(v) for v in meas.lines],
-            **({"loo_position": rep["loo_position"], "loo_orientation": rep["loo_orientation"]} if pose else {})},
-            indent=2))
+            **({"loo_position": rep["loo_position"], "loo_orientation": rep["loo_orientation"]} if pose else {})})
 
 
 def _load(model: Path):
@@ -712,8 +941,9 @@ def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
             degrees: bool = typer.Option(False, help="Joint angles are in degrees (also the Jacobian's denominator)."),
             units: Units = typer.Option(Units.m, help="Length unit of the output positions.")):
     """Calibrated forward kinematics k1(q) (and its Jacobian) for every row of a CSV."""
-    from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns, write_csv
+    from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns
 
+    _check_outputs({"--out": out}, inputs=(model, joints))
     cal = _load(model)
     r = cal.robot
     meas = _read(joints, r, columns=columns, degrees=degrees, positions="ignore", reach=None)
@@ -742,7 +972,7 @@ def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
         for a, c in enumerate(rows):
             for j, qc in enumerate(joint_columns(r.n_joints)):
                 cols[f"d{c}_d{qc}"] = J[:, a, j]
-    write_csv(out, cols)
+    _write_csv(out, cols)
     console.print(f"wrote {len(y)} rows to {out} ({frame.value} frame, {units.value})", highlight=False)
 
 
@@ -762,6 +992,7 @@ def evaluate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     from diffeocal.io.data import LENGTH_UNITS
     from diffeocal.stats import error_norms, summary
 
+    _check_outputs({"--json": json_out}, inputs=(model, data))
     cal = _load(model)
     r = cal.robot
     meas = _read(data, r, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
@@ -795,7 +1026,7 @@ def evaluate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         console.print(_stats_table(f"Orientation error on {meas.q.shape[0]} poses", orows, 1.0, "deg"))
         result["orientation_deg"] = orows
     if json_out:
-        json_out.write_text(json.dumps(result, indent=2))
+        _write_json(json_out, result)
 
 
 def _joint_limits(robot) -> tuple[np.ndarray, np.ndarray]:
@@ -832,6 +1063,32 @@ def _ik_within_limits(cal, y: np.ndarray, q_free: np.ndarray, lo: np.ndarray, hi
             better = res.error < best_err
             best[better], best_err[better] = res.q[better], res.error[better]
     return best
+
+
+IK_RESTARTS = 8  # seeded restarts for targets not reached from the first start
+DEG_PER_METRE = 1.0 / (0.1 * np.pi / 180)  # a degree of orientation error weighs like 1.7 mm (0.1 m/rad)
+
+
+def _ik_restarts(cal, y, q, err, ang, lo, hi, errors, tol: float, angle_tol: float):
+    """Solve the targets not reached from the first start again from seeded random postures within the joint
+    limits ([-pi, pi] where a limit is infinite), keeping each target's best: damped least squares from one
+    start can end in a local minimum (another wrist or elbow branch) where the target is reachable. Each try
+    solves the whole batch, unreached rows from new starts, as compiled models recompile for a new batch size."""
+    rng = np.random.default_rng(0)
+    lo_s, hi_s = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
+    q, err, ang = q.copy(), err.copy(), ang.copy()
+    for _ in range(IK_RESTARTS):
+        miss = (err > tol) | (ang > angle_tol)
+        if not miss.any():
+            break
+        q0 = q.copy()
+        q0[miss] = rng.uniform(lo_s, hi_s, (int(miss.sum()), q.shape[1]))
+        qn, _ = cal.ik(y, q0=q0, lower=lo, upper=hi)
+        qn = np.array(qn, dtype=float)
+        en, an = errors(qn)
+        better = miss & (en + an / DEG_PER_METRE < err + ang / DEG_PER_METRE)
+        q[better], err[better], ang[better] = qn[better], en[better], an[better]
+    return q, err, ang
 
 
 def _ik_start(cal, y: np.ndarray, elbow: Optional[int]):
@@ -872,8 +1129,9 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
 
     Damped least squares on the calibrated model, started from the nominal model's solution; reports which
     targets it reached (and which it did not, by line)."""
-    from diffeocal.io.data import joint_columns, read_measurements, write_csv
+    from diffeocal.io.data import joint_columns, read_measurements
 
+    _check_outputs({"--out": out}, inputs=(model, targets))
     if elbow not in (None, 1, -1):
         raise ValueError(f"--elbow must be +1 or -1, got {elbow}")
     if not (tol > 0 and angle_tol > 0):
@@ -912,12 +1170,17 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
         return e, a
 
     err, ang = errors(q)
-    # Revolute joints without finite limits may wander past a full turn: write them in [-pi, pi) where the
-    # model agrees (every model here is periodic in such joints; the check keeps any that is not).
-    wrap = np.asarray(r.revolute, dtype=bool) & ~(np.isfinite(lo) & np.isfinite(hi))
+    if "elbow" not in opts:  # (a planar arm's analytic branch is its own answer)
+        q, err, ang = _ik_restarts(cal, y, q, err, ang, lo, hi, errors, tol, angle_tol)
+    # Revolute joints may wander past a full turn: bring each within half a turn of the middle of its range
+    # ([-pi, pi] without limits) where the model agrees (every model here is periodic in revolute joints; the
+    # check keeps any that is not), so that the file reads back (angles beyond a turn are taken for degrees).
+    wrap = np.asarray(r.revolute, dtype=bool)
     if wrap.any():
         qw = q.copy()
-        qw[:, wrap] = np.mod(q[:, wrap] + np.pi, 2 * np.pi) - np.pi
+        bounded = np.isfinite(lo) & np.isfinite(hi)
+        mid = np.where(bounded, 0.5 * (np.where(bounded, lo, 0.0) + np.where(bounded, hi, 0.0)), 0.0)[wrap]
+        qw[:, wrap] = q[:, wrap] - 2 * np.pi * np.round((q[:, wrap] - mid) / (2 * np.pi))
         ew, aw = errors(qw)
         same = (ew <= np.maximum(err, tol)) & (aw <= np.maximum(ang, angle_tol))
         q[same], err[same], ang[same] = qw[same], ew[same], aw[same]
@@ -927,7 +1190,7 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     if degrees:
         rev = np.asarray(r.revolute, dtype=bool)
         qo[:, rev] = np.rad2deg(q[:, rev])
-    write_csv(out, {c: qo[:, i] for i, c in enumerate(joint_columns(q.shape[1]))})
+    _write_csv(out, {c: qo[:, i] for i, c in enumerate(joint_columns(q.shape[1]))})
     crit = f"|k1(q) - target| <= {tol:g} m" + (f" and within {angle_tol:g} deg" if pose else "")
     worst = f"largest residual {err.max():.3e} m" + (f", {ang.max():.3e} deg" if pose else "")
     console.print(f"reached {int(reached.sum())} of {len(q)} targets ({crit}; {worst})", highlight=False)
@@ -942,5 +1205,15 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     console.print(f"wrote {len(q)} rows to {out}", highlight=False)
 
 
-def main():  # pragma: no cover
-    app()
+def main():  # pragma: no cover  (the console script; tests call ``app``)
+    """Run the command line. After Ctrl-C (exit status 130) the process ends at once once its message is out:
+    outputs are written atomically, so nothing is pending, and JAX's compiler threads crashed the interpreter's
+    teardown once (SIGSEGV instead of 130)."""
+    try:
+        app()
+    except SystemExit as e:
+        if e.code == 130:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
+        raise

@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import jax
+
+import diffeocal._x64  # noqa: F401  (float64 before any array is made)
 import jax.numpy as jnp
 import numpy as np
 
@@ -296,10 +298,9 @@ def plot_compare(result: dict, path: str | Path, title: str | None = None) -> Pa
     ax.legend()
     ax.grid(axis="y", which="major", alpha=0.3)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    return path
+    from diffeocal.plots import save_figure
+
+    return save_figure(fig, path)
 
 
 def plot_learning_curve(curve: dict[int, dict], path: str | Path, stat: str = "mean",
@@ -329,7 +330,6 @@ def plot_learning_curve(curve: dict[int, dict], path: str | Path, stat: str = "m
     ax.grid(which="major", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    return path
+    from diffeocal.plots import save_figure
+
+    return save_figure(fig, path)

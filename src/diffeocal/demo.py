@@ -9,11 +9,14 @@ from pathlib import Path
 from typing import Callable
 
 import jax
+
+import diffeocal._x64  # noqa: F401  (float64 before any array is made)
 import numpy as np
 
 from diffeocal import plots
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.datasets import rr_paper
+from diffeocal.io.atomic import atomic_write
 from diffeocal.robots import PlanarChain
 from diffeocal.robots.simulated import ElastoGeometricRR
 from diffeocal.stats import error_norms, machine, median_time, summary
@@ -71,7 +74,8 @@ def run_demo(out: str | Path, *, progress: Callable[[int, float, float], None] |
         },
         "config": cal.get_config(),
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    with atomic_write(out / "results.json", "w") as f:
+        f.write(json.dumps(results, indent=2))
     cal.save(out / "rr-paper.dcal")
     if figures:
         results["figures"] = [str(p) for p in write_figures(out, bench, k0, cal, err, rep.residual_norms)]

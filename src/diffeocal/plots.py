@@ -18,10 +18,20 @@ def _log_err(err):
     return np.log10(np.maximum(err, _FLOOR))
 
 
-def _save(fig, path):
+def save_figure(fig, path, **options) -> Path:
+    """Write ``fig`` to ``path`` atomically (a complete file or the old one, never half a PNG), in the format
+    its suffix names."""
+    from diffeocal.io.atomic import atomic_write
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    with atomic_write(path, "wb") as f:
+        fig.savefig(f, format=path.suffix.lstrip(".") or "png", **options)
+    return path
+
+
+def _save(fig, path):
+    path = save_figure(fig, path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 

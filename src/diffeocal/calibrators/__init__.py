@@ -7,6 +7,8 @@ Methods: ``diffeo``, ``diffeo-linear``, ``parametric``, ``rigid``, ``gp``, ``par
 ``predict_in(q, frame)`` (sensor or robot base frame).
 """
 
+import diffeocal._x64  # noqa: F401  (float64 before any array is made)
+
 from diffeocal.calibrators.base import METHODS, Calibrator, load_model
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator

@@ -184,17 +184,35 @@ class Calibrator:
         return {}
 
 
-def load_model(path: str | Path) -> Calibrator:
-    """Load any saved calibrator; the file's ``method`` picks the class."""
-    from diffeocal.robots import RobotSpecError, from_spec
+def load_model(path: str | Path, *, verify: bool = False) -> Calibrator:
+    """Load any saved calibrator; the file's ``method`` picks the class.
+
+    :func:`~diffeocal.io.modelfile.read_model` checks the archive, the metadata's types and the arrays'
+    dtypes; each method's ``_restore`` checks the arrays' shapes against the robot and each other. Any
+    failure in restoring (an exception of any kind from the robot spec or ``_restore``) is a
+    :class:`ModelFileError` naming the file. ``verify`` also predicts one configuration and requires a finite
+    ``(1, m)`` result: a check of the restored model whatever the method, off by default as it costs a
+    compilation (about 0.5 s for a planar arm's diffeo model, 2 s for an 8-joint URDF arm's)."""
+    from diffeocal.io.modelfile import one_line
+    from diffeocal.robots import from_spec
 
     meta, arrays = read_model(path)
-    cls = METHODS.get(meta.get("method"))
+    cls = METHODS.get(meta["method"])
     if cls is None:
-        raise ModelFileError(f"{path}: unknown calibration method {meta.get('method')!r} "
+        raise ModelFileError(f"{path}: unknown calibration method {one_line(repr(meta['method']), 60)} "
                              f"(this diffeocal knows {', '.join(sorted(METHODS))})")
     try:
         robot = from_spec(meta["robot"])
-        return cls._restore(robot, meta["config"], meta.get("report", {}), arrays)
-    except (KeyError, TypeError, ValueError, RobotSpecError) as e:
-        raise ModelFileError(f"{path}: corrupt model file ({type(e).__name__}: {e})") from e
+        est = cls._restore(robot, meta["config"], meta.get("report", {}), arrays)
+        if verify:  # one configuration (all joints at zero) predicted as a finite (1, m) array
+            y = np.asarray(est.predict(np.zeros((1, est.robot.n_joints))))
+            if y.shape != (1, est.output_dim):
+                raise ValueError(f"the restored model predicts shape {y.shape} for one configuration, not "
+                                 f"(1, {est.output_dim})")
+            if not np.all(np.isfinite(y)):
+                raise ValueError("the restored model predicts non-finite values for one configuration")
+    except ModelFileError:
+        raise
+    except Exception as e:  # noqa: BLE001  (a corrupt file can make restoring fail in any way)
+        raise ModelFileError(f"{path}: corrupt model file ({type(e).__name__}: {one_line(e)})") from e
+    return est

@@ -21,6 +21,7 @@ from diffeocal.core.hyper import (at_width_floor, default_limits, estimate_noise
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.robust import check_loss
 from diffeocal.core.shooting import tableau
+from diffeocal.resources import check_fit_memory
 
 # Compiled once per shape; models are pytrees, so a new model with the same shapes reuses them.
 _build = jax.jit(CalibratedKinematics.build)
@@ -132,7 +133,14 @@ class DiffeoCalibrator(Calibrator):
         self._check_task()
         if int(self.steps) != self.steps or self.steps < 1:
             raise ValueError(f"steps must be a positive integer, got {self.steps!r}")
-        widths = np.broadcast_to(np.asarray(self.joint_width, dtype=float), (self.robot.n_joints,))
+        joint = np.asarray(self.joint_width, dtype=float)
+        if joint.shape not in ((), (self.robot.n_joints,)):
+            raise ValueError(f"joint_width must be one number or one per joint ({self.robot.n_joints}), got shape "
+                             f"{joint.shape}")
+        widths = np.broadcast_to(joint, (self.robot.n_joints,))
+        for name in ("task_width", "gamma", "sigma"):
+            if np.ndim(getattr(self, name)) != 0:
+                raise ValueError(f"{name} must be one number, got {getattr(self, name)!r}")
         for name, v in (("joint_width", widths), ("task_width", self.task_width), ("gamma", self.gamma),
                         ("sigma", self.sigma)):
             if not np.all(np.isfinite(v)) or not np.all(np.asarray(v) > 0):
@@ -176,6 +184,8 @@ class DiffeoCalibrator(Calibrator):
         data term (``weights_``, ``outliers_``; see ``calibrators.outliers.robust_fit_weights``)."""
         q = self._check_q(q)
         y = self._to_points(self._check_y(y, rows=q.shape[0]))
+        # before any N x N matrix: XLA aborts the process when an allocation fails
+        check_fit_memory(self.method, q.shape[0], self.tangent_dim)
         self.hyperparameters_ = None
         self.robust_ = robust_fit_weights(self, q, y)
         self.weights_, self.outliers_ = self.robust_.weights, list(self.robust_.outliers)

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
+from diffeocal.resources import check_fit_memory
 
 
 def features(revolute: tuple[bool, ...], q):
@@ -102,6 +103,7 @@ class GPResidualCalibrator(Calibrator):
         y = self._check_y(y, rows=q.shape[0])
         if q.shape[0] < 2:
             raise ValueError("a GP residual needs at least 2 measurements")
+        check_fit_memory("gp", q.shape[0], y.shape[1])
         X = np.asarray(features(self.robot.revolute, jnp.asarray(q)))
         r = y - np.asarray(jax.vmap(self.robot.fk)(jnp.asarray(q)))
         # Standardize here rather than with normalize_y, so the saved mean/std are ours, not

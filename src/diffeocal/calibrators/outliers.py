@@ -38,13 +38,17 @@ def leave_one_out(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None)
     return e
 
 
+MIN_ROWS_TO_FLAG = 8  # the median of fewer residuals is no noise scale: three exact rows flagged one "outlier"
+
+
 def flag(errors: np.ndarray, m: int, alpha: float = 1e-3, scale: float | None = None) -> dict:
     """Indices whose error norm exceeds the robust threshold (module docstring), with the scale and threshold.
-    ``scale`` (per coordinate, e.g. a known sensor noise) replaces the median estimate."""
+    ``scale`` (per coordinate, e.g. a known sensor noise) replaces the median estimate; without it, fewer than
+    :data:`MIN_ROWS_TO_FLAG` finite errors flag nothing."""
     e = np.asarray(errors, dtype=float)
     N = e.shape[0]
     finite = e[np.isfinite(e)]
-    if finite.size == 0:
+    if finite.size == 0 or (scale is None and finite.size < MIN_ROWS_TO_FLAG):
         return {"outliers": [], "scale": None, "threshold": None, "alpha": alpha}
     scale = median_scale(finite, m) if scale is None else float(scale)
     threshold = scale * outlier_threshold(m, N, alpha)

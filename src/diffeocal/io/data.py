@@ -1,8 +1,11 @@
 """Measurement files: CSV with one header row, joint columns ``q1..qn``, position columns ``x,y[,z]`` and,
 for full poses, orientation columns ``qw,qx,qy,qz`` (a unit quaternion, scalar first).
 
-One reader validates everything (columns, numbers, units, quaternions, duplicates) and every error names
-the file, and the line and column where it applies. Internally lengths are metres, angles radians.
+One reader validates everything (columns, numbers, units, quaternions, duplicates) and every error is a
+one-line :class:`DataFileError` naming the file, and the line and column where it applies. Files are UTF-8
+text (a byte-order mark is fine), comma-separated with decimal points, at most :data:`MAX_CSV_BYTES`; other
+encodings, delimiters and malformed CSV get a message that says so. Internally lengths are metres, angles
+radians.
 
 Files with their own headers need no preprocessing: a column mapping (``--columns`` on the command line,
 :func:`parse_columns`) says which header holds what, e.g. ``q=torso_lift_joint,arm_1_joint,...;p=x1,y1,z1``.
@@ -12,12 +15,17 @@ names.
 
 from __future__ import annotations
 
+import codecs
 import csv
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from diffeocal.io.atomic import atomic_write
+from diffeocal.io.files import check_input_file, size_text
 
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
 POSITION_COLUMNS = {2: ("x", "y"), 3: ("x", "y", "z")}
@@ -25,6 +33,14 @@ QUATERNION_COLUMNS = ("qw", "qx", "qy", "qz")
 POSE_COLUMNS = POSITION_COLUMNS[3] + QUATERNION_COLUMNS
 QUATERNION_TOL = 1e-3  # how far |q| may be from 1 before a row is rejected (it is normalized either way)
 PRISMATIC_MAX = 10.0  # metres: a prismatic joint value beyond this is taken for a unit error
+# A measurement file holds thousands of rows (megabytes); a file this large is not one, and reading it would
+# only exhaust the memory.
+MAX_CSV_BYTES = 1 << 30
+# With --degrees, at least this many rows all within +-2 pi "degrees" are taken for radians.
+RADIANS_AS_DEGREES_MIN_ROWS = 5
+# Delimiters that other tools write, as the messages name them.
+_OTHER_DELIMITERS = {";": "';'", "\t": "tabs", "|": "'|'"}
+_JOINT_COLUMN = re.compile(r"q[0-9]+")
 # Group keys of a column mapping: q= joints (in the robot's order), p= position, quat= orientation.
 _GROUP_KEYS = {"q": "joints", "p": "position", "quat": "orientation"}
 
@@ -164,8 +180,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         raise DataFileError(f"unknown length unit {units!r}; use one of {', '.join(LENGTH_UNITS)}")
     if orientation not in ("auto", "ignore", "required"):
         raise ValueError(f"orientation must be 'auto', 'ignore' or 'required', got {orientation!r}")
-    if not path.is_file():
-        raise DataFileError(f"{path}: no such file")
+    _check_file(path)
     revolute = tuple(revolute) if revolute is not None else (True,) * n_joints
     qcols = joint_columns(n_joints)
     pcols = POSITION_COLUMNS.get(dim)
@@ -174,16 +189,12 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     ocols = QUATERNION_COLUMNS if dim == 3 else ()
     src = parse_columns(columns, n_joints, dim)
     mapped = bool(src)
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    rows = [(i + 1, r) for i, r in enumerate(rows) if r and any(c.strip() for c in r)]
+    rows = _read_rows(path)
     if not rows:
         raise DataFileError(f"{path}: the file is empty; expected a header row {','.join(qcols + pcols)}")
     header_line, header = rows[0]
     header = [h.strip() for h in header]
-    if len(set(header)) != len(header):
-        dup = sorted({h for h in header if header.count(h) > 1})
-        raise DataFileError(f"{path}: line {header_line}: repeated column(s) {', '.join(dup)}")
+    _check_header(path, header_line, header)
     absent = [h for h in src.values() if h not in header]
     if absent:
         raise DataFileError(f"{path}: line {header_line}: --columns names column(s) {', '.join(absent)}, which "
@@ -195,24 +206,39 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     missing = [c for c in qcols if name(c) not in header]
     if positions == "required":
         missing += [c for c in pcols if name(c) not in header]
+    orient = f"[,{','.join(QUATERNION_COLUMNS)}]" if dim == 3 else ""
     if missing:
+        if len(header) == 1 and len(header[0].split()) > 1:  # one header field of several words
+            raise DataFileError(f"{path}: line {header_line}: {_delimiter_hint('spaces')}")
+        what = ", ".join(_label(c, src) for c in missing)
+        if not n_joints:  # targets (IK): no joint columns are read
+            raise DataFileError(f"{path}: line {header_line}: missing column(s) {what}; targets need columns "
+                                f"{','.join(name(c) for c in pcols)}{orient}, or pass --columns to say which "
+                                f"columns hold what")
         names = f" (the robot's joints are {', '.join(joint_names)})" if joint_names and any(
             c in qcols for c in missing) else ""
-        what = ", ".join(_label(c, src) for c in missing)
         raise DataFileError(f"{path}: line {header_line}: missing column(s) {what}"
                             f"; the robot has {n_joints} joints{names}, so the header must be "
                             f"{','.join(name(c) for c in qcols + pcols)}, or pass --columns to say which columns "
                             f"hold what")
-    if not mapped and positions != "ignore":  # a joints-only read (predict) takes any other columns
+    if not mapped and positions != "ignore":
         allowed = {name(c) for c in qcols + pcols + ocols}
         extra = [c for c in header if c not in allowed
-                 and not (ignore_joint_columns and c.startswith("q") and c[1:].isdigit())]
+                 and not (ignore_joint_columns and _JOINT_COLUMN.fullmatch(c))]
+        if extra and not n_joints:
+            raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}; targets need "
+                                f"columns {','.join(name(c) for c in pcols)}{orient} (joint columns q1..qn are "
+                                f"ignored; or pass --columns to pick columns and ignore the rest)")
         if extra:
-            orient = f"[,{','.join(QUATERNION_COLUMNS)}]" if dim == 3 else ""
             raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}; the robot has "
                                 f"{n_joints} joints and {dim}-D positions, so the header must be "
                                 f"{','.join(name(c) for c in qcols + pcols)}{orient} (or pass --columns to pick "
                                 f"columns and ignore the rest)")
+    elif not mapped and not ignore_joint_columns:
+        # A joints-only read (predict) takes any other columns, but not joint columns beyond the robot's: a
+        # q7 in a file for a 6-joint robot means a file (or a robot) mixed up, and dropping it silently
+        # would predict for another configuration than the file holds.
+        _check_no_extra_joints(path, header_line, header, {name(c) for c in qcols}, n_joints)
     read_pos = positions != "ignore" and all(name(c) in header for c in pcols)
     if positions == "optional" and any(name(c) in header for c in pcols) and not read_pos:
         raise DataFileError(f"{path}: line {header_line}: position columns must be all of "
@@ -243,27 +269,35 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
             continue
         index.append(k)
         if len(r) != len(header):
-            raise DataFileError(f"{path}: line {line}: {len(r)} fields, but the header has {len(header)}")
+            other = _other_delimiter(r[0]) if len(r) == 1 else None
+            hint = f"; {_delimiter_hint(other)}" if other else ""
+            raise DataFileError(f"{path}: line {line}: {len(r)} fields, but the header has {len(header)}{hint}")
         vals = []
         for c, j in zip(wanted, idx):
             text = r[j].strip()
             try:
                 v = float(text)
             except ValueError:
-                raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: {text!r} is not a number") from None
+                v = None
+            # float() also takes '1_000' and non-ASCII digits: not what a CSV writer means by a number
+            if v is None or not text.isascii() or "_" in text:
+                raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: {_show(text)} is not a "
+                                    f"number") from None
             if not math.isfinite(v):
-                raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: value {text!r} is not finite "
-                                    f"(NaN or infinite)")
+                raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: value {_show(text)} is not "
+                                    f"finite (NaN or infinite)")
             vals.append(v)
         data.append(vals)
         lines.append(line)
     if len(data) < min_rows:
-        raise DataFileError(f"{path}: {len(data)} measurement row(s); at least {min_rows} are needed")
+        raise DataFileError(f"{path}: {len(data)} {'measurement' if n_joints else 'target'} row(s); at least "
+                            f"{min_rows} are needed")
     arr = np.asarray(data, dtype=np.float64).reshape(len(data), len(wanted))
     lines = np.asarray(lines)
     q = arr[:, :n_joints].copy()
     rev = np.asarray(revolute, dtype=bool).reshape(n_joints)
     if degrees:
+        _check_not_radians(path, q[:, rev])
         q[:, rev] = np.deg2rad(q[:, rev])
     elif rev.any() and q.size and np.max(np.abs(q[:, rev])) > 2 * np.pi + 1e-6:
         i, j = np.unravel_index(np.argmax(np.abs(q[:, rev])), q[:, rev].shape)
@@ -300,6 +334,131 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     if check_duplicates:
         _check_duplicates(path, q, rev, lines)
     return Measurements(q, y, str(path), lines, {c: name(c) for c in wanted}, ignored, np.asarray(index, dtype=int))
+
+
+def _check_file(path: Path) -> None:
+    """``path`` is a regular file no larger than :data:`MAX_CSV_BYTES` (checked before anything is read)."""
+    check_input_file(path, kind="CSV file", error=DataFileError, max_bytes=MAX_CSV_BYTES)
+
+
+def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
+    """The file's non-blank CSV rows as ``(line, fields)``, ``line`` the file line a row starts on.
+
+    Checks that the file is UTF-8 text (a UTF-8 byte-order mark, as spreadsheets write, is skipped) and
+    well-formed CSV (quotes closed, fields within the csv module's size limit); each failure names the line
+    where it applies."""
+    try:
+        with open(path, encoding="utf-8-sig", newline="") as f:
+            return _parse_rows(path, f)
+    except UnicodeDecodeError:
+        raise DataFileError(_not_utf8(path)) from None
+    except OSError as e:
+        raise DataFileError(f"{path}: cannot read the file ({e.strerror or e})") from None
+
+
+def _parse_rows(path: Path, f) -> list[tuple[int, list[str]]]:
+    """Rows of an open text file; a CSV syntax error becomes a :class:`DataFileError` naming its line."""
+    reader = csv.reader(f, strict=True)  # strict: a stray quote is an error, not a silently merged field
+    rows, end = [], 0  # end: the line the last row ended on (a quoted field may hold line breaks)
+    try:
+        for r in reader:
+            start, end = end + 1, reader.line_num
+            if r and any(c.strip() for c in r):
+                rows.append((start, r))
+    except csv.Error as e:
+        raise DataFileError(_csv_error(path, end + 1, reader.line_num, e)) from None
+    return rows
+
+
+def _csv_error(path: Path, start: int, line: int, e: csv.Error) -> str:
+    """The message for a csv syntax error in the row that starts on line ``start`` (found on ``line``)."""
+    text = str(e)
+    if "field limit" in text:
+        return (f"{path}: line {start}: a field longer than {csv.field_size_limit()} characters: not a measurement "
+                f"file, or a quote (\") that is never closed")
+    if "end of data" in text:
+        return f"{path}: line {start}: a quote (\") in this row is never closed"
+    if "expected after" in text:
+        return (f"{path}: line {line}: {text} (a quote inside a field must be doubled, \"\", and the field "
+                f"quoted)")
+    return f"{path}: line {line}: not valid CSV ({text})"
+
+
+def _not_utf8(path: Path) -> str:
+    """The message for a file that is not UTF-8 text, with the line of its first bad byte. Only read on this
+    error path (the whole file: its size was checked)."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        data = b""
+    if data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        return f"{path}: line 1: the file is UTF-16 text; measurement files must be UTF-8: save it as UTF-8 CSV"
+    body = data[len(codecs.BOM_UTF8):] if data.startswith(codecs.BOM_UTF8) else data
+    try:
+        body.decode("utf-8")
+        where = ""
+    except UnicodeDecodeError as e:
+        before = body[:e.start]
+        # csv counts \r\n, \n and a lone \r as one line break each
+        line = before.count(b"\n") + before.count(b"\r") - before.count(b"\r\n") + 1
+        where = f" line {line}: byte 0x{body[e.start]:02x} is not UTF-8 text;"
+    return (f"{path}:{where} measurement files must be UTF-8 (or ASCII) text; is it a binary file, or text saved as "
+            f"Latin-1 / Windows-1252? Then save it as UTF-8 CSV")
+
+
+def _show(text: str, limit: int = 40) -> str:
+    """A field as messages quote it: escaped (one line, whatever it holds) and cut to ``limit`` characters."""
+    if len(text) <= limit:
+        return repr(text)
+    return f"{text[:limit]!r}... ({len(text)} characters)"
+
+
+def _other_delimiter(text: str) -> str | None:
+    """The name of a delimiter other than ',' that ``text`` (one field) holds, if any."""
+    return next((name for d, name in _OTHER_DELIMITERS.items() if d in text), None)
+
+
+def _delimiter_hint(name: str) -> str:
+    return (f"the file seems to use {name} as the delimiter; diffeocal reads comma-separated values (decimal "
+            f"points, not commas)")
+
+
+def _check_header(path: Path, line: int, header: list[str]) -> None:
+    """The header (names stripped): not one field holding another delimiter's columns, printable names
+    (an invisible character would make a column look right and not match), none repeated."""
+    if len(header) == 1 and _other_delimiter(header[0]):
+        raise DataFileError(f"{path}: line {line}: {_delimiter_hint(_other_delimiter(header[0]))}")
+    for h in header:
+        if not h.isprintable():
+            why = ("a quoted field runs over several lines (a quote that is closed too late?)" if "\n" in h
+                   or "\r" in h else "it holds a control or invisible character")
+            raise DataFileError(f"{path}: line {line}: column name {_show(h)}: {why}")
+    if len(set(header)) != len(header):
+        dup = sorted({h for h in header if header.count(h) > 1})
+        raise DataFileError(f"{path}: line {line}: repeated column(s) {', '.join(dup)}")
+
+
+def _check_no_extra_joints(path: Path, line: int, header: list[str], joints: set[str], n_joints: int) -> None:
+    """No joint column ``qK`` in ``header`` beyond the robot's ``joints`` (a joints-only read)."""
+    extra = [h for h in header if _JOINT_COLUMN.fullmatch(h) and h not in joints]
+    if extra:
+        raise DataFileError(f"{path}: line {line}: joint column(s) {', '.join(extra)} beyond the robot's joints: "
+                            f"the robot has {n_joints} joints ({','.join(sorted(joints, key=_canonical_order))}); "
+                            f"is the file for another robot? Remove the column(s), or pass --columns to say which "
+                            f"columns are the joints")
+
+
+def _check_not_radians(path: Path, angles: np.ndarray) -> None:
+    """With ``--degrees``: not every revolute angle within +-2 pi (radians read as degrees would make every
+    configuration lie within a few degrees of zero, which no calibration data does). At least
+    :data:`RADIANS_AS_DEGREES_MIN_ROWS` rows, and some angle beyond 1 (a file of postures all within a
+    degree of zero is left alone: it says nothing about the unit)."""
+    if len(angles) < RADIANS_AS_DEGREES_MIN_ROWS or not angles.size:
+        return
+    top = float(np.max(np.abs(angles)))
+    if 1.0 < top <= 2 * np.pi + 1e-6:
+        raise DataFileError(f"{path}: with --degrees every joint angle is within ±{2 * np.pi:.1f} degrees: these "
+                            f"look like radians; drop --degrees")
 
 
 def _unit_quaternions(path: Path, quat: np.ndarray, lines: np.ndarray, names) -> np.ndarray:
@@ -349,12 +508,16 @@ def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np
 
 
 def write_csv(path: str | Path, columns: dict[str, np.ndarray]) -> None:
-    """Write equal-length columns with a header, full float64 precision (``repr`` round-trips)."""
+    """Write equal-length columns with a header, full float64 precision (``repr`` round-trips), as UTF-8.
+
+    The file is replaced atomically (:func:`~diffeocal.io.atomic.atomic_write`): it is either the old file or
+    the complete new one, never half written. Missing parent folders are created (the command line checks its
+    output paths first, with :func:`~diffeocal.io.atomic.check_output_path`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     names = list(columns)
     cols = [np.asarray(columns[n], dtype=np.float64).reshape(-1) for n in names]
-    with open(path, "w", newline="") as f:
+    with atomic_write(path, "w", newline="") as f:  # an error halfway leaves an existing file as it was
         w = csv.writer(f)
         w.writerow(names)
         for row in zip(*cols):

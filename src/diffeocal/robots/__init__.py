@@ -2,6 +2,8 @@
 ``n_joints``, ``dim``, ``revolute`` and ``to_spec()``; batch with ``jax.vmap``. Spatial models
 (``DHChain``, ``URDFChain``, ``PoEChain``) also have ``transform(q) -> (4, 4)``."""
 
+import diffeocal._x64  # noqa: F401  (float64 before any array is made)
+
 from diffeocal.robots.catalog import ur5e, write_ur5e_urdf
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.planar import PlanarChain

@@ -80,5 +80,15 @@ class PlanarChain:
 
     @classmethod
     def from_spec(cls, spec: dict) -> "PlanarChain":
-        return cls(jnp.asarray(spec["lengths"]), jnp.asarray(spec.get("offsets", np.zeros(len(spec["lengths"])))),
-                   jnp.asarray(spec.get("base", np.zeros(3))))
+        """Checked: ``lengths (n,)``, ``offsets (n,)``, ``base (3,)``, all finite (ValueError otherwise)."""
+        lengths = np.asarray(spec["lengths"], dtype=float)
+        if lengths.ndim != 1 or lengths.size == 0:
+            raise ValueError(f"planar 'lengths' must be a list of link lengths, got {spec['lengths']!r}")
+        offsets = np.asarray(spec.get("offsets", np.zeros(lengths.size)), dtype=float)
+        base = np.asarray(spec.get("base", np.zeros(3)), dtype=float)
+        for name, v, shape in (("offsets", offsets, lengths.shape), ("base", base, (3,))):
+            if v.shape != shape:
+                raise ValueError(f"planar '{name}' must have shape {shape}, got {v.shape}")
+        if not all(np.all(np.isfinite(v)) for v in (lengths, offsets, base)):
+            raise ValueError("planar lengths, offsets and base must be finite")
+        return cls(jnp.asarray(lengths), jnp.asarray(offsets), jnp.asarray(base))

@@ -4,10 +4,21 @@ A ``URDFChain`` keeps only the kinematics of one branch ``base_link -> ... -> ti
 are folded into the origin of the next moving joint (or into the tip transform), so each moving joint
 is an origin ``(xyz, rpy)`` followed by a rotation about, or a translation along, its axis. The chain
 data is self-contained: ``to_spec()`` embeds it and a saved model loads without the URDF file.
+
+Reading a file refuses, with a ``URDFChainError`` naming the file (and the line where there is one): a
+directory, a file over ``MAX_URDF_BYTES`` or not UTF-8; XML that is not well-formed (yourdfpy would recover
+the part before the error, silently) or declares entities; a root other than ``<robot name=...>`` (SDF,
+unexpanded xacro); unnamed or duplicate links and joints; a joint whose parent or child is not a link of the
+file (yourdfpy keeps it, and the chain would lose it); non-numeric or non-finite numbers, origin angles of
+more than one turn; a link with two parents or a closed loop of joints. In the chain itself: joints other than
+revolute, continuous, prismatic and fixed; coupled (mimic) joints, not supported yet; a zero axis; a
+prismatic joint without limits; more than ``MAX_JOINTS`` moving joints or a joint more than ``MAX_LENGTH_M``
+from the previous one. Outside the chain a file may hold any of the joints yourdfpy reads.
 """
 
 from __future__ import annotations
 
+import io
 import math
 import xml.etree.ElementTree as ET
 from collections import defaultdict
@@ -22,9 +33,15 @@ from jax.tree_util import register_dataclass
 
 from diffeocal.robots.se3 import (axis_angle, homogeneous, is_construction, np_rpy_from_matrix, np_xyz_rpy_matrix,
                                   rpy_matrix)
-from diffeocal.robots.spec import RobotSpecError
+from diffeocal.robots.spec import (MAX_JOINTS, MAX_LENGTH_M, MAX_URDF_BYTES, RobotSpecError, decode_utf8,
+                                    read_robot_bytes)
 
 MOVING = ("revolute", "continuous", "prismatic")
+URDF_JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed", "floating", "planar")
+# Numeric attributes of a <joint>'s elements, as yourdfpy reads them (float(), which would fail with no line).
+JOINT_NUMBERS = {"limit": ("lower", "upper", "effort", "velocity"), "dynamics": ("damping", "friction"),
+                 "calibration": ("rising", "falling"), "mimic": ("multiplier", "offset"),
+                 "safety_controller": ("soft_lower_limit", "soft_upper_limit", "k_position", "k_velocity")}
 
 
 class URDFChainError(RobotSpecError):
@@ -202,16 +219,135 @@ def load_urdf(path, tip: str | None = None, base_link: str | None = None, tool=N
 
 
 def _load_yourdfpy(path: Path):
+    """yourdfpy's model of a URDF file that passes the checks below: a regular UTF-8 file of at most
+    ``MAX_URDF_BYTES``, well-formed XML (``_parse_xml``) and a URDF structure (``_check_urdf_xml``)."""
     import yourdfpy  # slow to import (trimesh); only URDF users pay for it
 
-    if not path.is_file():
-        raise URDFChainError(f"{path}: no such URDF file")
+    data = read_robot_bytes(path, MAX_URDF_BYTES, URDFChainError, missing="no such URDF file")
+    decode_utf8(path, data, URDFChainError)
+    _check_urdf_xml(path, _parse_xml(path, data))
     try:
-        # No scene graph and no meshes: kinematics needs neither, and package:// meshes are often absent.
-        return yourdfpy.URDF.load(str(path), build_scene_graph=False, build_collision_scene_graph=False,
+        # No scene graph and no meshes: kinematics needs neither, and package:// meshes are often absent. The
+        # bytes already read: the file is not read twice, so it cannot change between the checks and the parse.
+        return yourdfpy.URDF.load(io.BytesIO(data), build_scene_graph=False, build_collision_scene_graph=False,
                                   load_meshes=False, load_collision_meshes=False)
     except Exception as e:  # lxml and yourdfpy say what is wrong, not which file
-        raise URDFChainError(f"{path}: cannot parse URDF: {e}") from e
+        raise URDFChainError(f"{path}: cannot parse URDF: {type(e).__name__}: {e}") from e
+
+
+def _parse_xml(path: Path, data: bytes):
+    """The root element of ``data`` parsed strictly. yourdfpy falls back to a recovering parser on a syntax
+    error, which keeps whatever came before it: a truncated file would silently lose its last joints. Entity
+    declarations are refused (URDF has no use for them, and yourdfpy would expand them)."""
+    from lxml import etree
+
+    if not data.strip():
+        raise URDFChainError(f"{path}: the file is empty, not a URDF robot description")
+    parser = etree.XMLParser(resolve_entities=False, no_network=True, load_dtd=False)
+    try:
+        root = etree.fromstring(data, parser)
+    except etree.XMLSyntaxError as e:
+        raise URDFChainError(f"{path}: not well-formed XML: {e.msg}") from None
+    docinfo = root.getroottree().docinfo
+    if docinfo.internalDTD is not None and any(True for _ in docinfo.internalDTD.iterentities()):
+        raise URDFChainError(f"{path}: declares XML entities (<!ENTITY ...>); a URDF file must not")
+    if (docinfo.encoding or "UTF-8").upper().replace("_", "-") not in ("UTF-8", "UTF8", "ASCII", "US-ASCII"):
+        raise URDFChainError(f"{path}: declares encoding {docinfo.encoding!r}; a robot file must be UTF-8 text")
+    return root
+
+
+def _check_root(path: Path, root) -> None:
+    """A ``<robot name=...>`` root, no unexpanded xacro and at least one ``<link>``."""
+    from lxml import etree
+
+    tag = etree.QName(root).localname
+    if tag == "sdf":
+        raise URDFChainError(f"{path}: this is an SDF file (root element <sdf>), not URDF; only URDF is read")
+    if root.tag != "robot":
+        raise URDFChainError(f"{path}: the root element is <{root.tag}>, not <robot>: not a URDF file")
+    for el in root.iter(etree.Element):
+        ns = etree.QName(el).namespace or ""
+        if "xacro" in ns or (el.prefix or "") == "xacro":
+            raise URDFChainError(f"{path}: line {el.sourceline}: <{el.prefix}:{etree.QName(el).localname}> is a xacro "
+                                 "macro; expand the file to URDF first (xacro file.urdf.xacro > file.urdf)")
+    if not root.get("name"):
+        raise URDFChainError(f"{path}: line {root.sourceline}: <robot> has no name attribute")
+    if root.find("link") is None:
+        raise URDFChainError(f"{path}: no <link> in <robot>: not a robot description")
+
+
+def _numbers(path: Path, el, attr: str, n: int, default: str | None = None) -> list[float]:
+    """Attribute ``attr`` of ``el`` (or ``default``) as ``n`` finite numbers."""
+    text = el.get(attr, default)
+    try:
+        values = [float(v) for v in text.split()]
+    except ValueError:
+        values = []
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        what = "a finite number" if n == 1 else f"{n} finite numbers"
+        raise URDFChainError(f"{path}: line {el.sourceline}: <{el.tag} {attr}={text!r}> must be {what}")
+    return values
+
+
+def _unique_names(path: Path, root, tag: str) -> dict[str, int]:
+    """Every ``<tag>`` (link or joint) named, no name twice; returns name -> line."""
+    lines: dict[str, int] = {}
+    for el in root.findall(tag):
+        name = el.get("name")
+        if not name:
+            raise URDFChainError(f"{path}: line {el.sourceline}: <{tag}> has no name attribute")
+        if name in lines:
+            raise URDFChainError(f"{path}: duplicate {tag} name {name!r} (lines {lines[name]} and {el.sourceline})")
+        lines[name] = el.sourceline
+    return lines
+
+
+def _check_joint(path: Path, el, links: set[str]) -> None:
+    """One ``<joint>``: a URDF type, ``<parent>`` and ``<child>`` links declared in the file (yourdfpy keeps a
+    joint whose parent does not exist, and the chain would silently lose it), an origin of finite numbers with
+    angles of at most one turn (radians: rpy="0 0 90" is degrees), a finite axis and finite numbers elsewhere."""
+    name, at = el.get("name"), f"line {el.sourceline}"
+    kind = el.get("type")
+    if kind not in URDF_JOINT_TYPES:
+        raise URDFChainError(f"{path}: {at}: joint {name!r} has type {kind!r}; URDF joint types are "
+                             f"{', '.join(URDF_JOINT_TYPES)}")
+    for tag in ("parent", "child"):
+        sub = el.find(tag)
+        if sub is None or not sub.get("link"):
+            raise URDFChainError(f"{path}: {at}: joint {name!r} has no <{tag} link=...>")
+        if sub.get("link") not in links:
+            raise URDFChainError(f"{path}: {at}: joint {name!r} has {tag} link {sub.get('link')!r}, which is not a "
+                                 "<link> of the file")
+    origin = el.find("origin")
+    if origin is not None:
+        _numbers(path, origin, "xyz", 3, "0 0 0")
+        if any(abs(v) > 2 * math.pi + 1e-9 for v in _numbers(path, origin, "rpy", 3, "0 0 0")):
+            raise URDFChainError(f"{path}: line {origin.sourceline}: joint {name!r} has origin rpy="
+                                 f"{origin.get('rpy')!r}, more than one turn: URDF angles are in radians")
+    axis = el.find("axis")
+    if axis is not None:
+        _numbers(path, axis, "xyz", 3, "1 0 0")
+    for tag, attrs in JOINT_NUMBERS.items():
+        sub = el.find(tag)
+        for attr in attrs if sub is not None else ():
+            if sub.get(attr) is not None:
+                _numbers(path, sub, attr, 1)
+
+
+def _check_urdf_xml(path: Path, root) -> None:
+    """The URDF structure yourdfpy assumes (it fails with a bare KeyError or AttributeError otherwise) and
+    what it does not check: named links and joints, unique names, joints between declared links, mimic
+    joints that name an existing joint, numbers where numbers belong."""
+    _check_root(path, root)
+    links = set(_unique_names(path, root, "link"))
+    joints = _unique_names(path, root, "joint")
+    for el in root.findall("joint"):
+        _check_joint(path, el, links)
+    for el in root.findall("joint"):
+        mimic = el.find("mimic")
+        if mimic is not None and mimic.get("joint") not in joints:
+            raise URDFChainError(f"{path}: line {mimic.sourceline}: joint {el.get('name')!r} mimics "
+                                 f"{mimic.get('joint')!r}, which is not a joint of the file")
 
 
 def _names(names, k=12) -> str:
@@ -234,6 +370,9 @@ def _default_tip(path: Path, base_link: str, children: dict) -> str:
         order += 1
         for j in reversed(kids):
             stack.append((j.child, depth + 1, moving + ((j.name,) if j.type in MOVING else ())))
+            if len(stack[-1][2]) > MAX_JOINTS:  # stops here: the tuples would grow with the depth of the tree
+                raise URDFChainError(f"{path}: the branch to link {j.child!r} has more than {MAX_JOINTS} moving "
+                                     "joints, more than a serial chain may have; choose a tip (file.urdf#tip_link)")
     top = max(b[0] for b in best)
     cands = [b for b in best if b[0] == top]
     if len({b[4] for b in cands}) > 1:
@@ -253,6 +392,7 @@ def _chain_from_urdf(path: Path, tip, base_link, tool) -> URDFChain:
                                  f"({parent_joint[j.child].name!r}, {j.name!r}); a URDF must be a tree")
         parent_joint[j.child] = j
         children[j.parent].append(j)
+    _check_tree(path, links, parent_joint, children)
     if base_link is None:
         roots = [lk for lk in links if lk not in parent_joint]
         if len(roots) != 1:
@@ -285,13 +425,19 @@ def _chain_from_urdf(path: Path, tip, base_link, tool) -> URDFChain:
         if j.type not in MOVING:
             raise URDFChainError(f"{path}: joint {j.name!r} is of type {j.type!r}; only revolute, continuous, "
                                  "prismatic and fixed joints are supported in a serial chain")
-        if j.mimic is not None:
-            raise URDFChainError(f"{path}: joint {j.name!r} mimics {j.mimic.joint!r}; mimic joints are not "
-                                 "supported in a serial chain")
+        if j.mimic is not None:  # its angle follows another joint's: not an independent coordinate of q
+            raise URDFChainError(f"{path}: joint {j.name!r} mimics {j.mimic.joint!r}; coupled (mimic) joints are not "
+                                 "supported yet in a serial chain (make it fixed, or end the chain before it)")
         ax = np.asarray(j.axis, dtype=float)
-        if ax.shape != (3,) or not np.all(np.isfinite(ax)) or np.linalg.norm(ax) == 0:
-            raise URDFChainError(f"{path}: joint {j.name!r} has an invalid axis {ax.tolist()}")
+        if ax.shape != (3,) or not np.all(np.isfinite(ax)) or not np.linalg.norm(ax) > 1e-12:
+            raise URDFChainError(f"{path}: joint {j.name!r} has a zero (or invalid) axis vector {ax.tolist()}; a "
+                                 "moving joint needs a nonzero <axis xyz>")
         F = pending @ origin
+        if np.linalg.norm(F[:3, 3]) > MAX_LENGTH_M:
+            # A URDF in millimetres would otherwise give an arm a thousand times too long.
+            raise URDFChainError(f"{path}: joint {j.name!r} is {np.linalg.norm(F[:3, 3]):g} m from the previous "
+                                 f"moving joint (or the base link), more than {MAX_LENGTH_M:g} m: URDF lengths are in "
+                                 "metres")
         pending = np.eye(4)
         xyz.append(F[:3, 3])
         rpy.append(np_rpy_from_matrix(F[:3, :3]))
@@ -301,10 +447,30 @@ def _chain_from_urdf(path: Path, tip, base_link, tool) -> URDFChain:
         limits.append(_limits(path, j))
     if not types:
         raise URDFChainError(f"{path}: the chain {base_link!r} -> {tip!r} has no moving joint")
+    if len(types) > MAX_JOINTS:
+        raise URDFChainError(f"{path}: the chain {base_link!r} -> {tip!r} has {len(types)} moving joints; at most "
+                             f"{MAX_JOINTS} are supported")
     return URDFChain(origin_xyz=np.array(xyz), origin_rpy=np.array(rpy), axes=np.array(axes),
                      joint_types=tuple(types), tip_xyz=pending[:3, 3], tip_rpy=np_rpy_from_matrix(pending[:3, :3]),
                      tool=tool, joint_names=tuple(names), limits=tuple(limits), base_link=base_link, tip_link=tip,
                      source=str(path))
+
+
+def _check_tree(path: Path, links: list[str], parent_joint: dict, children: dict) -> None:
+    """Every link reachable from a root (a link that is no joint's child). With one parent per link (checked
+    before), the links that are not lie on or below a closed loop of joints: URDF cannot express one, and the
+    walk from a tip up to the base would go round it forever."""
+    roots = [lk for lk in links if lk not in parent_joint]
+    reached, stack = set(roots), list(roots)
+    while stack:
+        for j in children.get(stack.pop(), ()):
+            if j.child not in reached:
+                reached.add(j.child)
+                stack.append(j.child)
+    loop = [lk for lk in links if lk not in reached]
+    if loop:
+        raise URDFChainError(f"{path}: the joints form a closed loop through links {_names(loop)}; a URDF must be "
+                             "a tree")
 
 
 def _limits(path: Path, j) -> tuple[float, float]:

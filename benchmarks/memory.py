@@ -1,0 +1,57 @@
+"""Peak memory of ``diffeocal calibrate`` against the estimate that it checks before a fit
+(:mod:`diffeocal.resources`): the planar arm at a few sizes, each fit in a fresh process.
+
+    python benchmarks/memory.py [--sizes 500,1000,2000] [--methods diffeo-linear,diffeo,gp]
+
+Prints one row per (method, N): measured peak resident memory, the estimate, and their ratio (an estimate
+below the measurement by much would let a fit through that the machine cannot hold).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def peak_rss(cmd: list[str]) -> tuple[int, int]:
+    """(exit status, peak resident bytes) of one child process (Linux: ru_maxrss in KiB)."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, status, usage = os.wait4(proc.pid, 0)
+    return os.waitstatus_to_exitcode(status), usage.ru_maxrss * 1024
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="500,1000,2000")
+    ap.add_argument("--methods", default="diffeo-linear,diffeo,gp")
+    args = ap.parse_args()
+    from diffeocal.io.data import write_measurements
+    from diffeocal.resources import fit_memory_bytes
+    from diffeocal.robots.simulated import ElastoGeometricRR
+    from diffeocal.stats import machine
+
+    rng = np.random.default_rng(0)
+    exe = Path(sys.executable).with_name("diffeocal")
+    print(f"machine: {machine()}")
+    print(f"{'method':<16}{'N':>7}{'measured MB':>14}{'estimate MB':>14}{'estimate/measured':>20}")
+    with tempfile.TemporaryDirectory() as d:
+        for n in (int(v) for v in args.sizes.split(",")):
+            q = rng.uniform(-np.pi, np.pi, (n, 2))
+            data = Path(d) / f"train{n}.csv"
+            write_measurements(data, q, ElastoGeometricRR()(q) + rng.normal(0, 1e-4, (n, 2)))
+            for method in args.methods.split(","):
+                code, rss = peak_rss([str(exe), "calibrate", "--robot", "planar-rr", "--data", str(data), "--out",
+                                      str(Path(d) / "m.dcal"), "--method", method])
+                est = fit_memory_bytes(method, n, 2)
+                note = "" if code == 0 else f"  (exit {code})"
+                print(f"{method:<16}{n:>7}{rss / 1e6:>14.0f}{est / 1e6:>14.0f}{est / rss:>20.2f}{note}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,93 @@
+"""What a fit will need before it starts: the memory of its dense kernel matrices, against what the machine has.
+
+Every kernel method here (the diffeomorphic fits, their linearization and the GP residual) builds dense
+matrices over all measurement coordinates: the Gram ``G`` of ``N m x N m`` float64 entries (``m`` = 2 or 3
+coordinates, 6 for full poses), its Cholesky factor and, in the Newton-Krylov solve of the flows, Krylov
+bases and Jacobian-vector products of the same order. Without a check, a large file goes straight to XLA,
+which aborts the whole process with a C++ stack trace when an allocation fails. The copy counts below come
+from the peak resident memory of ``diffeocal calibrate`` (``benchmarks/memory.py``: a fresh process per size).
+"""
+
+from __future__ import annotations
+
+import os
+
+# Peak resident bytes ~ BASE + COPIES[stage] * 8 * S^2, where S = N m for the diffeomorphic stages (one Gram over
+# all coordinates) and S = N for the GP residual (scikit-learn fits one N x N GP per coordinate, with a gradient
+# matrix per hyperparameter). Measured on a 2-core x86-64 VM, planar arm, N = 1000 and 2000: 5.8 copies
+# (diffeo-linear), 3.5 to 6 (diffeo), 17 (gp); rounded up.
+BASE_BYTES = 600 * 2**20  # JAX, XLA and SciPy loaded, compiled code
+GRAM_COPIES = {"diffeo-linear": 6.0, "diffeo": 6.0, "gp": 18.0}
+USABLE_FRACTION = 0.8  # of the memory available now: leave room for the rest of the machine
+
+
+class ResourceError(ValueError):
+    """A problem too large for this machine; the message says what it needs and what would fit."""
+
+
+def kernel_stage(method: str) -> str | None:
+    """The kernel stage a method builds (its memory class), or None for methods without kernel matrices."""
+    if method in ("auto", "diffeo", "parametric+diffeo"):
+        return "diffeo"
+    if method.endswith("diffeo-linear"):
+        return "diffeo-linear"
+    if method.endswith("gp"):
+        return "gp"
+    return None
+
+
+def fit_memory_bytes(method: str, n: int, coords: int) -> int:
+    """Estimated peak resident bytes of fitting ``method`` to ``n`` measurements of ``coords`` coordinates."""
+    stage = kernel_stage(method)
+    if stage is None:
+        return BASE_BYTES
+    return int(BASE_BYTES + GRAM_COPIES[stage] * 8.0 * float(n * _per_row(stage, coords)) ** 2)
+
+
+def _per_row(stage: str, coords: int) -> int:
+    return 1 if stage == "gp" else coords
+
+
+def available_memory_bytes() -> int | None:
+    """Memory available to a new allocation now (Linux ``MemAvailable``; else free physical pages), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def max_measurements(method: str, coords: int, budget: float) -> int:
+    """The largest ``N`` whose estimated fit stays within ``budget`` bytes."""
+    stage = kernel_stage(method)
+    if stage is None:
+        return 2**62
+    room = max(budget - BASE_BYTES, 0.0)
+    return int((room / (GRAM_COPIES[stage] * 8.0)) ** 0.5 / _per_row(stage, coords))
+
+
+def check_fit_memory(method: str, n: int, coords: int, available: int | None = None) -> int:
+    """Raise :class:`ResourceError` when fitting ``method`` to ``n`` measurements would need more than
+    :data:`USABLE_FRACTION` of the available memory; return the estimate (bytes) otherwise."""
+    need = fit_memory_bytes(method, n, coords)
+    avail = available_memory_bytes() if available is None else available
+    if avail is None or kernel_stage(method) is None:
+        return need
+    budget = USABLE_FRACTION * avail
+    if need > budget:
+        fits = max_measurements(method, coords, budget)
+        raise ResourceError(
+            f"{n} measurements of {coords} coordinates need about {_gb(need)} for the dense kernel matrices of "
+            f"method {method}, but {_gb(avail)} of memory is available: about {fits} measurements would fit. Use "
+            f"a subset of the measurements, or a method without kernel matrices (parametric)")
+    return need
+
+
+def _gb(b: float) -> str:
+    return f"{b / 1e9:.1f} GB" if b >= 1e8 else f"{b / 1e6:.0f} MB"

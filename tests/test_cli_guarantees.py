@@ -1,0 +1,258 @@
+"""What the command line guarantees (docs/errors.md): outputs checked before any work, never over an input,
+written atomically; options a method does not use refused; Ctrl-C and internal errors as one line; memory
+estimated before kernel matrices are built."""
+
+import numpy as np
+import pytest
+
+from cli_matrix import invoke, planar_case
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    c = planar_case(tmp_path_factory.mktemp("guarantees"))
+    d = c["dir"]
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", d / "train.csv", "--out", d / "m.dcal",
+               "--method", "parametric")
+    assert r.exit_code == 0, r.output
+    return c
+
+
+def _one_line_error(r, code=2):
+    assert r.exit_code == code, r.output
+    assert "Traceback" not in r.output
+    return r.output
+
+
+@pytest.mark.parametrize("command", ["calibrate", "predict", "evaluate", "ik", "check"])
+def test_output_equal_to_an_input_is_refused_and_the_input_kept(case, command, tmp_path):
+    d = case["dir"]
+    src = d / ("test.csv" if command != "calibrate" and command != "check" else "train.csv")
+    copy = tmp_path / "in.csv"
+    copy.write_bytes(src.read_bytes())
+    before = copy.read_bytes()
+    args = {"calibrate": ["calibrate", "--robot", "planar-rr", "--data", copy, "--out", copy],
+            "predict": ["predict", "--model", d / "m.dcal", "--joints", copy, "--out", copy],
+            "evaluate": ["evaluate", "--model", d / "m.dcal", "--data", copy, "--json", copy],
+            "ik": ["ik", "--model", d / "m.dcal", "--targets", copy, "--out", copy],
+            "check": ["check", "--robot", "planar-rr", "--data", copy, "--json", copy]}[command]
+    out = _one_line_error(invoke(*args))
+    assert "same file" in out or "input" in out
+    assert copy.read_bytes() == before
+
+
+def test_model_as_output_of_predict_is_refused(case, tmp_path):
+    d = case["dir"]
+    before = (d / "m.dcal").read_bytes()
+    out = _one_line_error(invoke("predict", "--model", d / "m.dcal", "--joints", d / "test.csv", "--out", d / "m.dcal"))
+    assert "m.dcal" in out and (d / "m.dcal").read_bytes() == before
+
+
+@pytest.mark.parametrize("bad", ["folder", "missing_parent"])
+def test_unwritable_out_fails_before_the_fit(case, tmp_path, bad, monkeypatch):
+    import diffeocal.calibrators.parametric as parametric
+
+    def no_fit(*a, **k):  # the check must come first: a fit here would be the minutes the issue complains of
+        raise AssertionError("fit started before --out was checked")
+
+    monkeypatch.setattr(parametric.ParametricCalibrator, "fit", no_fit)
+    out = tmp_path if bad == "folder" else tmp_path / "absent" / "m.dcal"
+    msg = _one_line_error(invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out", out,
+                                 "--method", "parametric"))
+    assert "--out" in msg
+
+
+def test_compare_out_onto_a_file_is_an_error(case, tmp_path):
+    f = tmp_path / "cmp"
+    f.write_text("mine")
+    msg = _one_line_error(invoke("compare", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--test",
+                                 case["dir"] / "test.csv", "--out", f, "--methods", "nominal"))
+    assert "is a file, not a folder" in msg and f.read_text() == "mine"
+
+
+def test_json_outputs_checked_before_work(case, tmp_path):
+    d = case["dir"]
+    for args in (["evaluate", "--model", d / "m.dcal", "--data", d / "test.csv"],
+                 ["check", "--robot", "planar-rr", "--data", d / "train.csv"]):
+        msg = _one_line_error(invoke(*args, "--json", tmp_path / "no" / "e.json"))
+        assert "--json" in msg
+
+
+def test_failed_fit_leaves_the_existing_model_as_it_was(case, tmp_path, monkeypatch):
+    import diffeocal.calibrators.parametric as parametric
+
+    model = tmp_path / "m.dcal"
+    model.write_bytes((case["dir"] / "m.dcal").read_bytes())
+    before = model.read_bytes()
+
+    def broken(*a, **k):
+        raise FloatingPointError("the solver diverged")
+
+    monkeypatch.setattr(parametric.ParametricCalibrator, "fit", broken)
+    msg = _one_line_error(invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out",
+                                 model, "--method", "parametric"))
+    assert "diverged" in msg and model.read_bytes() == before
+
+
+def test_ctrl_c_is_one_line_exit_130_and_writes_nothing(case, tmp_path, monkeypatch):
+    import diffeocal.calibrators.parametric as parametric
+
+    model = tmp_path / "m.dcal"
+    model.write_bytes(b"old model")
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(parametric.ParametricCalibrator, "fit", interrupted)
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out", model,
+               "--method", "parametric")
+    assert _one_line_error(r, 130).count("\n") <= 2 and "interrupted" in r.output
+    assert model.read_bytes() == b"old model"
+
+
+def test_a_swallowed_ctrl_c_still_stops_before_writing(case, tmp_path, monkeypatch):
+    """JAX once swallowed the KeyboardInterrupt in a callback and the run went on to overwrite the model: the
+    flag the handler sets stops it before any write."""
+    import diffeocal.calibrators.parametric as parametric
+    from diffeocal import cli
+
+    model = tmp_path / "m.dcal"
+    model.write_bytes(b"old model")
+    fit = parametric.ParametricCalibrator.fit
+
+    def swallowed(self, *a, **k):
+        try:
+            cli._Interrupt.handler(2, None)
+        except KeyboardInterrupt:
+            pass  # what the callback did
+        return fit(self, *a, **k)
+
+    monkeypatch.setattr(parametric.ParametricCalibrator, "fit", swallowed)
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out", model,
+               "--method", "parametric")
+    _one_line_error(r, 130)
+    assert model.read_bytes() == b"old model"
+
+
+def test_internal_error_is_one_line(case, tmp_path, monkeypatch):
+    import diffeocal.calibrators.parametric as parametric
+
+    def bug(*a, **k):
+        raise AttributeError("'FitReport' object has no attribute 'get'")
+
+    monkeypatch.setattr(parametric.ParametricCalibrator, "fit", bug)
+    monkeypatch.delenv("DIFFEOCAL_DEBUG", raising=False)
+    msg = _one_line_error(invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out",
+                                 tmp_path / "m.dcal", "--method", "parametric"))
+    assert "internal error (AttributeError" in msg and "DIFFEOCAL_DEBUG" in msg
+    assert not (tmp_path / "m.dcal").exists()
+
+
+@pytest.mark.parametrize("method,option,match", [
+    ("parametric", ["--sigma", "1e-3"], "--sigma is not used by method parametric"),
+    ("gp", ["--joint-width", "1.0"], "--joint-width is not used by method gp"),
+    ("diffeo-linear", ["--steps", "7"], "--steps is not used by method diffeo-linear"),
+    ("parametric+diffeo-linear", ["--flow", "geodesic"], "--flow is not used"),
+    ("parametric", ["--auto"], "--auto is not used by method parametric"),
+    ("gp", ["--params", "lengths"], "has none"),
+    ("diffeo", ["--auto", "--sigma", "1e-3"], "cannot keep the given --sigma"),
+])
+def test_options_the_method_does_not_use_are_refused(case, tmp_path, method, option, match):
+    msg = _one_line_error(invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out",
+                                 tmp_path / "m.dcal", "--method", method, *option))
+    assert match in msg
+    assert not (tmp_path / "m.dcal").exists()
+
+
+def test_explicit_values_without_auto_are_used(case, tmp_path):
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out", tmp_path / "m.dcal",
+               "--method", "diffeo-linear", "--sigma", "2e-3")
+    assert r.exit_code == 0, r.output
+    from diffeocal.io.modelfile import read_model
+
+    meta, _ = read_model(tmp_path / "m.dcal")
+    assert meta["config"]["sigma"] == pytest.approx(2e-3) and meta["config"]["auto"] is False
+
+
+def test_memory_estimate_refuses_what_cannot_fit(case, tmp_path, monkeypatch):
+    import diffeocal.resources as resources
+
+    monkeypatch.setattr(resources, "available_memory_bytes", lambda: 700 * 2**20)
+    msg = _one_line_error(invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out",
+                                 tmp_path / "m.dcal", "--method", "diffeo"))
+    assert "20 measurements of 2 coordinates need about" in msg and "would fit" in msg
+    # a method without kernel matrices goes ahead on the same machine
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out", tmp_path / "p.dcal",
+               "--method", "parametric")
+    assert r.exit_code == 0, r.output
+
+
+def test_memory_estimate_of_a_large_file():
+    from diffeocal.resources import ResourceError, check_fit_memory, fit_memory_bytes, max_measurements
+
+    with pytest.raises(ResourceError, match="150000 measurements"):
+        check_fit_memory("diffeo", 150_000, 2, available=24 * 2**30)
+    n = max_measurements("diffeo", 3, 0.8 * 24 * 2**30)
+    assert fit_memory_bytes("diffeo", n, 3) <= 0.8 * 24 * 2**30 < fit_memory_bytes("diffeo", int(1.05 * n), 3)
+    assert check_fit_memory("parametric", 10**7, 3, available=2**30) == fit_memory_bytes("parametric", 10**7, 3)
+
+
+def test_three_exact_rows_flag_nothing(tmp_path):
+    from diffeocal.calibrators.outliers import flag
+
+    assert flag(np.array([1e-3, 1e-9, 2e-9]), 2)["outliers"] == []
+    e = np.concatenate([np.full(20, 1e-4), [1e-2]])  # with enough rows a gross error is flagged
+    assert flag(e, 2)["outliers"] == [20]
+
+
+def test_demo_out_onto_a_file_is_an_error(tmp_path):
+    f = tmp_path / "demo"
+    f.write_text("x")
+    assert "is a file, not a folder" in _one_line_error(invoke("demo", "--out", f))
+
+
+def test_library_fit_refuses_before_building_kernels(rr, monkeypatch):
+    """The Python API checks too: a fit too large for the machine is a ResourceError, not an XLA abort."""
+    import diffeocal.resources as resources
+    from diffeocal.resources import ResourceError
+
+    monkeypatch.setattr(resources, "available_memory_bytes", lambda: 700 * 2**20)
+    q = np.random.default_rng(0).uniform(-3, 3, (400, 2))
+    y = np.zeros((400, 2))  # refused on its size, before the values matter
+    from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, GPResidualCalibrator
+
+    for est in (DiffeoCalibrator(rr), DiffeoLinearCalibrator(rr), GPResidualCalibrator(rr)):
+        with pytest.raises(ResourceError, match="400 measurements"):
+            est.fit(q, y)
+
+
+@pytest.mark.parametrize("after", [0.5, 4.0])
+def test_real_sigint_is_exit_130_one_line_and_the_model_kept(case, tmp_path, after):
+    """A real Ctrl-C (SIGINT) to the program while JAX loads and while it fits: exit status 130, one line, no
+    traceback, the existing model byte for byte as it was."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from diffeocal.io.data import write_measurements
+    from diffeocal.robots.simulated import ElastoGeometricRR
+
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-np.pi, np.pi, (600, 2))
+    write_measurements(tmp_path / "big.csv", q, ElastoGeometricRR()(q) + rng.normal(0, 1e-4, (600, 2)))
+    model = tmp_path / "m.dcal"
+    model.write_bytes(b"old model")
+    # Python's own SIGINT handling first, as in a terminal (a test runner's worker may ignore SIGINT, and a
+    # child inherits that)
+    start = "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); from diffeocal.cli import main; main()"
+    p = subprocess.Popen([sys.executable, "-c", start, "calibrate", "--robot", "planar-rr", "--data",
+                          str(tmp_path / "big.csv"), "--out", str(model), "--method", "diffeo"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(after)
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 130, out
+    assert "Traceback" not in out and "Exception ignored" not in out, out
+    assert out.strip().splitlines()[-1].startswith("interrupted: stopped before writing"), out
+    assert model.read_bytes() == b"old model"

@@ -1,0 +1,44 @@
+"""Every method through every command on a small planar arm (tests/cli_matrix.py), and compare and check."""
+
+import json
+
+import pytest
+
+from cli_matrix import CLI_METHODS, invoke, planar_case, run_every_command
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    return planar_case(tmp_path_factory.mktemp("planar"))
+
+
+@pytest.mark.parametrize("method", [m for m in CLI_METHODS if m != "rigid"])
+def test_every_command(case, method, tmp_path):
+    run_every_command(case, method, tmp_path)
+
+
+def test_rigid_needs_a_spatial_robot(case, tmp_path):
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out", tmp_path / "m.dcal",
+               "--method", "rigid")
+    assert r.exit_code == 2 and "needs a spatial robot" in r.output
+    assert not (tmp_path / "m.dcal").exists()
+
+
+def test_compare_every_method(case, tmp_path):
+    from diffeocal.compare import ALL_METHODS
+
+    r = invoke("compare", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--test",
+               case["dir"] / "test.csv", "--out", tmp_path / "cmp", "--methods", ",".join(ALL_METHODS))
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    assert set(res["methods"]) == set(ALL_METHODS)
+    assert all("error" not in v for v in res["methods"].values()), res["methods"]
+    nominal = res["methods"]["nominal"]["test"]["mean"]
+    assert all(v["test"]["mean"] < nominal for k, v in res["methods"].items() if k != "nominal")
+    assert (tmp_path / "cmp" / "compare.png").stat().st_size > 1000
+
+
+def test_check(case, tmp_path):
+    r = invoke("check", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--json", tmp_path / "c.json")
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "c.json").read_text())["n"] == 20
