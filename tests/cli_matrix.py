@@ -17,8 +17,8 @@ from diffeocal.compare import ALL_METHODS
 from diffeocal.io.data import read_measurements, write_csv, write_measurements
 
 runner = CliRunner()
-# Every value of calibrate --method: the comparison's methods (less the nominal model) and rigid.
-CLI_METHODS = tuple(m for m in ALL_METHODS if m != "nominal") + ("rigid",)
+# Every value of calibrate --method: the comparison's methods less the nominal model.
+CLI_METHODS = tuple(m for m in ALL_METHODS if m != "nominal")
 POSE_METHODS = tuple(m for m in CLI_METHODS if "gp" not in m)  # the GP residual fits positions only
 
 

@@ -1,6 +1,12 @@
+import os
+
 import jax
 import numpy as np
 import pytest
+
+# The command line's persistent compilation cache stays out of the tests (hermetic runs); tests that check it
+# set DIFFEOCAL_CACHE_DIR for a subprocess of their own.
+os.environ.setdefault("DIFFEOCAL_NO_CACHE", "1")
 
 import diffeocal  # noqa: F401  (enables float64)
 from diffeocal.datasets import rr_paper

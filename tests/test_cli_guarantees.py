@@ -256,3 +256,38 @@ def test_real_sigint_is_exit_130_one_line_and_the_model_kept(case, tmp_path, aft
     assert "Traceback" not in out and "Exception ignored" not in out, out
     assert out.strip().splitlines()[-1].startswith("interrupted: stopped before writing"), out
     assert model.read_bytes() == b"old model"
+
+
+def test_compilation_cache_is_kept_between_runs_and_can_be_turned_off(case, tmp_path):
+    """predict in fresh processes: the first fills the per-user cache folder, the second reads it and gives the
+    same numbers; --no-cache writes nothing."""
+    import os
+    import subprocess
+    import sys
+
+    def predict(cache_dir, *options):
+        env = {k: v for k, v in os.environ.items() if k != "DIFFEOCAL_NO_CACHE"} | {"DIFFEOCAL_CACHE_DIR": str(cache_dir)}
+        out = tmp_path / f"y{len(list(tmp_path.iterdir()))}.csv"
+        r = subprocess.run([sys.executable, "-c", "from diffeocal.cli import main; main()", *options, "predict",
+                            "--model", str(case["dir"] / "m.dcal"), "--joints", str(case["dir"] / "test.csv"),
+                            "--out", str(out)], env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "Error reading persistent compilation cache" not in r.stderr, r.stderr
+        return out.read_text()
+
+    cache = tmp_path / "cache"
+    first = predict(cache)
+    assert any(cache.iterdir())
+    assert predict(cache) == first
+    off = tmp_path / "off"
+    assert predict(off, "--no-cache") == first and not off.exists()
+
+
+def test_compilation_cache_folder():
+    from pathlib import Path
+
+    from diffeocal.cli import compilation_cache_dir
+
+    assert compilation_cache_dir({"DIFFEOCAL_NO_CACHE": "1", "DIFFEOCAL_CACHE_DIR": "/x"}) is None
+    assert compilation_cache_dir({"DIFFEOCAL_CACHE_DIR": "/x"}) == Path("/x")
+    assert compilation_cache_dir({"XDG_CACHE_HOME": "/c"}) == Path("/c/diffeocal/jax")

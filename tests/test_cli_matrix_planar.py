@@ -12,14 +12,15 @@ def case(tmp_path_factory):
     return planar_case(tmp_path_factory.mktemp("planar"))
 
 
-@pytest.mark.parametrize("method", [m for m in CLI_METHODS if m != "rigid"])
+@pytest.mark.parametrize("method", [m for m in CLI_METHODS if not m.startswith("rigid")])
 def test_every_command(case, method, tmp_path):
     run_every_command(case, method, tmp_path)
 
 
-def test_rigid_needs_a_spatial_robot(case, tmp_path):
+@pytest.mark.parametrize("method", [m for m in CLI_METHODS if m.startswith("rigid")])
+def test_rigid_needs_a_spatial_robot(case, tmp_path, method):
     r = invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out", tmp_path / "m.dcal",
-               "--method", "rigid")
+               "--method", method)
     assert r.exit_code == 2 and "needs a spatial robot" in r.output
     assert not (tmp_path / "m.dcal").exists()
 
@@ -27,11 +28,12 @@ def test_rigid_needs_a_spatial_robot(case, tmp_path):
 def test_compare_every_method(case, tmp_path):
     from diffeocal.compare import ALL_METHODS
 
+    planar = [m for m in ALL_METHODS if not m.startswith("rigid")]  # the rigid frames are for spatial robots
     r = invoke("compare", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--test",
-               case["dir"] / "test.csv", "--out", tmp_path / "cmp", "--methods", ",".join(ALL_METHODS))
+               case["dir"] / "test.csv", "--out", tmp_path / "cmp", "--methods", ",".join(planar))
     assert r.exit_code == 0, r.output
     res = json.loads((tmp_path / "cmp" / "compare.json").read_text())
-    assert set(res["methods"]) == set(ALL_METHODS)
+    assert set(res["methods"]) == set(planar)
     assert all("error" not in v for v in res["methods"].values()), res["methods"]
     nominal = res["methods"]["nominal"]["test"]["mean"]
     assert all(v["test"]["mean"] < nominal for k, v in res["methods"].items() if k != "nominal")

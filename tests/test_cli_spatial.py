@@ -268,8 +268,11 @@ def test_pose_csv_needs_a_pose_method(ur5e_case, pose_case, tmp_path):
 def test_compare_scores_full_poses(pose_case, tmp_path):
     """compare on pose files: orientation errors beside position errors; positions-only methods say so."""
     d = pose_case["dir"]
+    # --frame base: the nominal-frame methods as they are (by default the tracker's frame is detected and they
+    # get the rigid frames first, tests/test_cli_cell.py)
     r = runner.invoke(app, ["compare", "--robot", "ur5e", "--data", str(d / "pose_train.csv"), "--test",
-                            str(d / "pose_test.csv"), "--methods", "nominal,parametric,gp", "--out", str(tmp_path)])
+                            str(d / "pose_test.csv"), "--methods", "nominal,parametric,gp", "--out", str(tmp_path),
+                            "--frame", "base"])
     assert r.exit_code == 0, r.output
     assert "orient" in r.output  # the table's orientation columns (headers wrap on a narrow console)
     res = json.loads((tmp_path / "compare.json").read_text())["methods"]

@@ -134,13 +134,50 @@ def _sigint_flag():
     """A command's lifetime: JAX loads first with Ctrl-C only noted, then a Ctrl-C from before (the imports)
     stops the command at once and later ones raise; the flag is cleared when it ends, so that one process can
     run several commands (tests, notebooks)."""
-    import jax  # noqa: F401  (every command computes; its native initialization must not be interrupted)
+    import jax  # every command computes; its native initialization must not be interrupted
 
+    _use_compilation_cache(jax)
     _Interrupt.armed = True
     try:
         yield
     finally:
         _Interrupt.seen = _Interrupt.armed = False
+
+
+class _Options:
+    """Options of the command line as a whole (``diffeocal --no-cache COMMAND``)."""
+
+    cache = True
+
+
+CACHE_MAX_BYTES = 1 << 30  # JAX evicts the least recently used entries beyond this
+
+
+def compilation_cache_dir(environ=os.environ) -> Path | None:
+    """Where compiled XLA programs are kept between runs: ``$DIFFEOCAL_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/diffeocal/jax`` (``~/.cache/diffeocal/jax``); None where ``DIFFEOCAL_NO_CACHE`` is set."""
+    if environ.get("DIFFEOCAL_NO_CACHE"):
+        return None
+    if environ.get("DIFFEOCAL_CACHE_DIR"):
+        return Path(environ["DIFFEOCAL_CACHE_DIR"])
+    return Path(environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "diffeocal" / "jax"
+
+
+def _use_compilation_cache(jax) -> None:
+    """JAX's persistent compilation cache in a per-user folder (private: JAX trusts what the cache holds): each
+    command compiles the same programs again otherwise (predict of 100 postures with a saved TIAGo model: 2.8 s
+    against 5.1 s, benchmarks/startup.py). Where the folder cannot be made, commands compile as before."""
+    path = compilation_cache_dir() if _Options.cache else None
+    if path is None:
+        return
+    try:
+        path.mkdir(parents=True, exist_ok=True, mode=0o700)
+    except OSError:
+        return
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # predict's programs compile in < 1 s
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
 
 
 def _fail(message: str, code: int = 2):
@@ -308,6 +345,14 @@ def _widths(text: str) -> float | list[float]:
     return vals[0] if len(vals) == 1 else vals
 
 
+@app.callback()
+def _main_options(cache: bool = typer.Option(True, "--cache/--no-cache", help="Keep compiled programs between runs "
+                                             "in ~/.cache/diffeocal/jax (or $DIFFEOCAL_CACHE_DIR; "
+                                             "DIFFEOCAL_NO_CACHE=1 also turns it off).")):
+    """Robot kinematic calibration by diffeomorphisms: k1 = psi o k0 o chi."""
+    _Options.cache = cache
+
+
 @app.command()
 @_friendly_errors
 def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figures, results.json and the model."),
@@ -351,8 +396,10 @@ def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figure
 
 
 METHOD_HELP = ("rigid | parametric | diffeo | diffeo-linear | gp | parametric+gp | parametric+diffeo | "
-               "parametric+diffeo-linear")
-PARAMETRIC_METHODS = ("auto", "rigid", "parametric", "parametric+gp", "parametric+diffeo", "parametric+diffeo-linear")
+               "parametric+diffeo-linear | rigid+gp | rigid+diffeo | rigid+diffeo-linear (rigid+X: the sensor "
+               "frame and marker offset, then X)")
+PARAMETRIC_METHODS = ("auto", "rigid", "parametric", "parametric+gp", "parametric+diffeo", "parametric+diffeo-linear",
+                      "rigid+gp", "rigid+diffeo", "rigid+diffeo-linear")
 ROBOT_HELP = ("Built-in name (planar-rr, planar:1.0,0.5, ur5e), URDF (arm.urdf or arm.urdf#tip_link) or DH table "
               "file (.toml/.yaml/.json).")
 DATA_HELP = ("CSV: q1..qn,x,y[,z] (positions) or q1..qn,x,y,z,qw,qx,qy,qz (full poses, unit quaternion scalar "
@@ -367,6 +414,17 @@ IGNORE_ORIENTATION_HELP = "Read positions only, even where the CSV has orientati
 class Frame(str, Enum):
     sensor = "sensor"
     base = "base"
+
+
+class DataFrame(str, Enum):
+    auto = "auto"
+    sensor = "sensor"
+    base = "base"
+
+
+DATA_FRAME_HELP = ("Frame of the measured positions: base (the robot's own), sensor (a tracker's or camera's, unknown: "
+                   "methods that start from the nominal model fit the rigid frames first, as rigid+...), or auto "
+                   "(sensor where a rigid motion explains most of the nominal model's error; the default).")
 
 
 def _columns_option():
@@ -428,18 +486,11 @@ def _params(text: Optional[str], method: str) -> list[str] | None:
 
 
 def _make(method: str, robot, params, diffeo_options: dict, task_options: dict | None = None):
-    """The estimator: ``rigid`` here (sensor frame and marker offset only), every other one from compare.
-    ``task_options`` (``task="pose"``, ``orientation_scale``) go to every stage of a full-pose fit."""
+    """The estimator, from the one registry (``compare.make_calibrator``). ``task_options`` (``task="pose"``,
+    ``orientation_scale``) go to every stage of a full-pose fit."""
     from diffeocal.compare import make_calibrator
 
     t = dict(task_options or {})
-    if method == "rigid":
-        from diffeocal.calibrators import RigidFrames
-
-        if getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform"):
-            raise ValueError(f"method rigid (sensor frame and marker offset) needs a spatial robot (URDF, DH or "
-                             f"PoE), not {type(robot).__name__}")
-        return RigidFrames(robot, params, **t)
     p = {**({"params": params} if params is not None else {}), **t}
     return make_calibrator(method, robot, diffeo_options={**diffeo_options, **t}, parametric_options=p or None)
 
@@ -605,9 +656,83 @@ def _warn_outliers(cal, meas):
     if not bad:
         return
     lines = ", ".join(str(int(meas.lines[i])) for i in bad)
-    err_console.print(f"[yellow]warning:[/] {len(bad)} measurement(s) look suspicious (leave-one-out "
-                      f"residual above {1e3 * rep['threshold']:.3g} mm): line(s) {lines} of {meas.path}; see "
-                      f"`diffeocal check`", highlight=False)
+    # The flags judge the parametric stage's residuals: behind a kernel stage they may be the error that the
+    # geometry does not model (an elastic arm flags its largest deflections in every fold), not bad data.
+    why = ("bad measurements, or error that the geometry does not model and the kernel stage does"
+           if getattr(cal, "second_", None) is not None else "bad measurements, or error that the model lacks")
+    err_console.print(f"[yellow]warning:[/] {len(bad)} measurement(s) with a large leave-one-out residual of the "
+                      f"parametric stage (above {1e3 * rep['threshold']:.3g} mm; {why}): line(s) {lines} of "
+                      f"{meas.path}; see `diffeocal check`", highlight=False, soft_wrap=True)
+
+
+FRAME_GAIN = 10.0  # a rigid motion that lowers the nominal residual this many times: another frame
+
+
+def _other_frame(robot, meas) -> str | None:
+    """Evidence that the measurements are in another frame than the nominal model's (a tracker's, a camera's),
+    or None: the nominal residual is over 1% of the robot's reach, and a rigid motion alone (Kabsch,
+    ``Rotation.align_vectors``) lowers it :data:`FRAME_GAIN` times. Spatial robots only."""
+    if getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform") or len(meas.q) < 4:
+        return None
+    import jax
+    from scipy.spatial.transform import Rotation
+
+    nominal = np.array(jax.vmap(robot.fk)(meas.q))
+    y = meas.y[:, :3]
+    rms = float(np.sqrt(np.mean(np.sum((y - nominal) ** 2, axis=1))))
+    a, b = y - y.mean(axis=0), nominal - nominal.mean(axis=0)
+    R, _ = Rotation.align_vectors(a, b)
+    rigid = float(np.sqrt(np.mean(np.sum((a - R.apply(b)) ** 2, axis=1))))
+    if rms > 0.01 * robot.reach and rms > FRAME_GAIN * rigid:
+        shift = float(np.linalg.norm(y.mean(axis=0) - nominal.mean(axis=0)))
+        return (f"they are {rms:.3g} m (rms) from the nominal model, and a rigid motion alone "
+                f"({np.degrees(R.magnitude()):.1f} deg, {shift:.3g} m) leaves {rigid:.3g} m")
+    return None
+
+
+def _has_frame_stage(method: str, params) -> bool:
+    return method in PARAMETRIC_METHODS and (params is None or any(
+        p.split(".")[0].split("[")[0] == "base" for p in params))
+
+
+def _with_frames(method: str, frame: str, robot, meas, params, say: bool = True) -> str:
+    """The method to fit: a method that starts from the nominal model in its own frame (``nominal``, ``gp``,
+    ``diffeo``, ``diffeo-linear``) gets the rigid frames first (``rigid+...``) where the measurements are in
+    a sensor's frame: ``--frame sensor``, or detected (:func:`_other_frame`) with ``--frame auto``. Left to
+    them, kernels absorb a metres-large offset at their widest and score no better than the rigid fit."""
+    from diffeocal.compare import WITH_FRAMES
+
+    if frame == "base":
+        return method
+    evidence = _other_frame(robot, meas) if frame == "auto" else "--frame sensor"
+    if evidence is None:
+        return method
+    if method in WITH_FRAMES:
+        if frame == "auto" and say:
+            console.print(f"  the measurements look like they are in another frame ({evidence}): fitting "
+                          f"{WITH_FRAMES[method]}, the rigid frames first (--frame base fits {method} as it is)",
+                          highlight=False)
+        return WITH_FRAMES[method]
+    if not _has_frame_stage(method, params):
+        if frame == "sensor":
+            raise ValueError(f"--frame sensor: the measurements' frame is identified by the base parameters, which "
+                             f"--params {','.join(params)} leaves out: add base")
+        if say:
+            err_console.print(f"[yellow]warning:[/] the measurements look like they are in another frame ({evidence}); "
+                              f"--params {','.join(params)} leaves that frame out: add base", highlight=False,
+                              soft_wrap=True)
+    return method
+
+
+def _report_limits(selection, robot) -> None:
+    """Say which chosen hyperparameters sit on a limit of the search (the report only printed values)."""
+    from diffeocal.core.hyper import describe_limits
+
+    found = describe_limits(selection, getattr(robot, "joint_names", None))
+    if found:
+        err_console.print(f"[yellow]note:[/] on a limit of the search: {'; '.join(found)}. Values on a limit mean "
+                          f"that the kernels or their limits do not suit these data (the limits are in the model "
+                          f"file's report)", highlight=False, soft_wrap=True)
 
 
 def _report_robust(stage, meas):
@@ -620,8 +745,9 @@ def _report_robust(stage, meas):
                       f"that look like outliers: line(s) {lines} of {meas.path}", highlight=False)
 
 
-DIFFEO_METHODS = ("auto", "diffeo", "diffeo-linear", "parametric+diffeo", "parametric+diffeo-linear")
-FLOW_METHODS = ("auto", "diffeo", "parametric+diffeo")  # the ones that integrate a flow
+DIFFEO_METHODS = ("auto", "diffeo", "diffeo-linear", "parametric+diffeo", "parametric+diffeo-linear", "rigid+diffeo",
+                  "rigid+diffeo-linear")
+FLOW_METHODS = ("auto", "diffeo", "parametric+diffeo", "rigid+diffeo")  # the ones that integrate a flow
 KERNEL_OPTIONS = ("--joint-width", "--task-width", "--gamma", "--sigma")
 # Which methods use each option: one given to a method that ignores it is an error, not silently dropped.
 METHOD_OPTIONS = {**{o: DIFFEO_METHODS for o in ("--auto/--no-auto", *KERNEL_OPTIONS, "--loss", "--noise")},
@@ -687,6 +813,7 @@ def calibrate(
                                         "default with --auto, squared otherwise)."),
     noise: Optional[float] = typer.Option(None, help="Known sensor noise per coordinate (m): the scale of the "
                                           "robust loss and of the outlier flags (default: estimated)."),
+    frame: DataFrame = typer.Option(DataFrame.auto, help=DATA_FRAME_HELP),
 ):
     """Fit a calibrated model (default: k1 = psi o k0 o chi) to measurements and save it."""
     from diffeocal.compare import resolve_method
@@ -702,6 +829,7 @@ def calibrate(
     sel = _params(params, method)
     meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
                  min_rows=max(3, k0.n_joints + 1), check_duplicates=True, exclude=exclude)
+    method = _with_frames(method, frame.value, k0, meas, sel)
     _check_memory(method, meas)
     opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
     if noise is not None and not noise > 0:
@@ -738,6 +866,7 @@ def calibrate(
                       f"gamma {chosen.gamma:.4g}, "
                       f"sigma {chosen.sigma:.3g} m; leave-one-out rms {chosen.loo_rms:.3e} m; noise estimate "
                       f"{stage.noise_:.3e} m per coordinate", highlight=False)
+        _report_limits(chosen, k0)
     rep = getattr(stage, "report_", None)
     if rep is not None and hasattr(rep, "converged"):
         colour = "green" if rep.converged else "yellow"
@@ -769,8 +898,11 @@ def compare(
     data: Path = typer.Option(..., help="Training CSV: q1..qn, x,y[,z]."),
     test: Path = typer.Option(..., help="Test CSV, same columns; never used for fitting."),
     out: Path = typer.Option(Path("compare"), help="Folder for compare.json and compare.png."),
-    methods: str = typer.Option("", help="Comma-separated subset of: nominal, " + METHOD_HELP.replace("rigid | ", "")
-                                .replace(" |", ",") + " (default: all)."),
+    methods: str = typer.Option("", help="Comma-separated subset of: nominal, auto, " + METHOD_HELP.replace(" |", ",")
+                                + " (default: nominal, parametric, gp, parametric+gp, diffeo-linear, "
+                                "parametric+diffeo-linear, diffeo, parametric+diffeo)."),
+    params: Optional[str] = typer.Option(None, help="Parameters of the parametric methods' first stage (the rigid "
+                                         "ones fit the rigid frames); " + PARAMS_HELP),
     columns: Optional[str] = _columns_option(),
     degrees: bool = typer.Option(False, help="Joint angles in the CSVs are in degrees."),
     units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
@@ -779,6 +911,7 @@ def compare(
                                                       "orientation errors against position errors in every fit "
                                                       "(default 0.1)."),
     flow: Optional[Flow] = typer.Option(None, help=FLOW_HELP + " Default: stationary."),
+    frame: DataFrame = typer.Option(DataFrame.auto, help=DATA_FRAME_HELP),
 ):
     """Fit every method on the same training data and score all on the same test data (position errors,
     and orientation errors in degrees for full poses)."""
@@ -794,6 +927,13 @@ def compare(
     if flow is not None and not set(names) & set(FLOW_METHODS):
         raise ValueError(f"--flow is not used by the methods compared ({', '.join(names)}); it applies to "
                          f"{', '.join(m for m in FLOW_METHODS)}")
+    sel = None
+    if params is not None:
+        staged = [n for n in names if n in PARAMETRIC_METHODS and not n.startswith("rigid")]
+        if not staged:
+            raise ValueError(f"--params sets the parametric stage, but none of the methods compared has one; use "
+                             f"some of {', '.join(PARAMETRIC_METHODS)}")
+        sel = _params(params, staged[0])
     k0 = load_robot(robot)
     kw = dict(columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation)
     tr = _read(data, k0, min_rows=max(3, k0.n_joints + 1), check_duplicates=True, **kw)
@@ -801,9 +941,16 @@ def compare(
     if tr.pose != te.pose:
         raise ValueError(f"{data} and {test} must both hold poses or both positions (or pass --ignore-orientation)")
     orientation_scale = _orientation_scale(orientation_scale, tr.pose)
+    framed = list(dict.fromkeys(_with_frames(n, frame.value, k0, tr, sel, say=False) for n in names))
+    if framed != names:
+        moved = [n for n in names if n not in framed]
+        console.print(f"  the measurements look like they are in a sensor's frame "
+                      f"({_other_frame(k0, tr) or '--frame sensor'}): {', '.join(moved)} fitted with the rigid "
+                      f"frames first (--frame base compares them as they are)", highlight=False)
+        names = framed
     for name in names:
         _check_memory(name, tr)
-    res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names,
+    res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, parametric_options={"params": sel} if sel else None,
                           diffeo_options={"auto": True, "flow": (flow or Flow.stationary).value},
                           progress=lambda msg: console.print(f"  {msg}", highlight=False),
                           task="pose" if tr.pose else "position", orientation_scale=orientation_scale)

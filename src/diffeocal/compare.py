@@ -22,14 +22,18 @@ import numpy as np
 
 from diffeocal.calibrators import (Calibrator, DiffeoCalibrator, DiffeoLinearCalibrator, GPResidualCalibrator,
                                    ParametricCalibrator, ParametricThenDiffeo, ParametricThenDiffeoLinear,
-                                   ParametricThenGP)
+                                   ParametricThenGP, RigidFrames, RigidThenDiffeo, RigidThenDiffeoLinear, RigidThenGP)
 from diffeocal.robots.se3 import np_pose_errors, np_transform_to_pose
 
 METHOD_NAMES = ("nominal", "parametric", "gp", "parametric+gp", "diffeo-linear", "parametric+diffeo-linear", "diffeo",
                 "parametric+diffeo")
+# The rigid frames alone and before each kernel stage: for spatial robots measured in a sensor's frame.
+RIGID_METHODS = ("rigid", "rigid+gp", "rigid+diffeo-linear", "rigid+diffeo")
 # ``auto`` (the default of ``diffeocal calibrate``) is accepted by compare_methods but not in the
 # default list: it refits one of the diffeo pipelines, so the default comparison would fit it twice.
-ALL_METHODS = METHOD_NAMES + ("auto",)
+ALL_METHODS = METHOD_NAMES + ("auto",) + RIGID_METHODS
+# The methods that start from the nominal model in its own frame, and their variant with the rigid frames first.
+WITH_FRAMES = {"nominal": "rigid", "gp": "rigid+gp", "diffeo-linear": "rigid+diffeo-linear", "diffeo": "rigid+diffeo"}
 STATS = ("mean", "median", "p95", "max")
 
 _fk = jax.jit(lambda robot, q: jax.vmap(robot.fk)(q))
@@ -107,7 +111,15 @@ def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, par
         "diffeo": lambda: DiffeoCalibrator(robot, **d),
         "parametric+diffeo": lambda: ParametricThenDiffeo(robot, params, parametric=p, **d),
         "auto": lambda: AutoCalibrator(robot, params, parametric=p, **d),
+        "rigid": lambda: RigidFrames(robot, params, **p),
+        "rigid+gp": lambda: RigidThenGP(robot, params, parametric=p, **g),
+        "rigid+diffeo-linear": lambda: RigidThenDiffeoLinear(robot, params, parametric=p, **d),
+        "rigid+diffeo": lambda: RigidThenDiffeo(robot, params, parametric=p, **d),
     }
+    if name in RIGID_METHODS and not (getattr(robot, "dim", None) == 3 and hasattr(robot, "transform")):
+        first = ", then " + name.split("+", 1)[1] if "+" in name else ""
+        raise ValueError(f"method {name} (sensor frame and marker offset{first}) needs a spatial robot (URDF, DH or "
+                         f"PoE), not {type(robot).__name__}")
     est = makers[name]()
     if t.get("task", "position") != "position" and not est.supports_pose:
         raise NotImplementedError(f"{name} fits positions only")
@@ -145,7 +157,8 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
     ``"train_orientation_deg"`` the orientation errors in degrees; positions-only methods get an ``"error"``.
     ``auto`` (not in the default list) also gets ``"auto"``: which pipeline it fitted and why
     (:class:`~diffeocal.calibrators.auto.AutoCalibrator`'s ``choice_``).
-    ``progress(message)`` is called before and after each method. With ``return_models=True`` the
+    ``parametric_options["params"]`` selects the parameters of the parametric methods (the ``rigid`` ones fit
+    the rigid frames). ``progress(message)`` is called before and after each method. With ``return_models=True`` the
     result comes as ``(result, {NAME: fitted estimator})`` (to save them, or to look inside).
     """
     if task not in ("position", "pose"):
@@ -168,7 +181,10 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
         t0 = time.perf_counter()
         est = None
         try:
-            est = make_calibrator(name, robot, diffeo_options=diffeo_options, parametric_options=parametric_options,
+            # the rigid methods fit the rigid frames whatever parameters the parametric ones are given
+            p_opts = ({k: v for k, v in parametric_options.items() if k != "params"}
+                      if parametric_options and name in RIGID_METHODS else parametric_options)
+            est = make_calibrator(name, robot, diffeo_options=diffeo_options, parametric_options=p_opts,
                                   gp_options=gp_options, task_options=task_options)
             est.fit(q_train, y_train)
             fit_seconds = time.perf_counter() - t0

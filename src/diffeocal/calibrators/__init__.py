@@ -3,7 +3,7 @@
 Configured in the constructor; ``fit(q, y)`` returns ``self``; fitted state in attributes ending
 in ``_``; ``predict(q)``, ``jacobian(q)``, ``save(path)``; :func:`load_model` reads any of them.
 Methods: ``diffeo``, ``diffeo-linear``, ``parametric``, ``rigid``, ``gp``, ``parametric+gp``, ``parametric+diffeo``,
-``parametric+diffeo-linear``. Every method has ``ik(y)`` (damped least squares, ``calibrators.ik``) and
+``parametric+diffeo-linear``, ``rigid+gp``, ``rigid+diffeo``, ``rigid+diffeo-linear``. Every method has ``ik(y)`` (damped least squares, ``calibrators.ik``) and
 ``predict_in(q, frame)`` (sensor or robot base frame).
 """
 
@@ -14,10 +14,10 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.hybrid import (ParametricThen, ParametricThenDiffeo, ParametricThenDiffeoLinear,
-                                          ParametricThenGP)
+                                          ParametricThenGP, RigidThenDiffeo, RigidThenDiffeoLinear, RigidThenGP)
 from diffeocal.calibrators.parametric import ParametricCalibrator
 from diffeocal.calibrators.rigid import RigidFrames
 
 __all__ = ["METHODS", "Calibrator", "DiffeoCalibrator", "DiffeoLinearCalibrator", "GPResidualCalibrator",
-           "ParametricCalibrator", "ParametricThen", "ParametricThenDiffeo", "ParametricThenDiffeoLinear", "ParametricThenGP", "RigidFrames",
-           "load_model"]
+           "ParametricCalibrator", "ParametricThen", "ParametricThenDiffeo", "ParametricThenDiffeoLinear",
+           "ParametricThenGP", "RigidFrames", "RigidThenDiffeo", "RigidThenDiffeoLinear", "RigidThenGP", "load_model"]

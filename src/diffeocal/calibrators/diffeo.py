@@ -403,11 +403,13 @@ class DiffeoCalibrator(Calibrator):
         return linearization_defect(self.robot, d, jnp.asarray(q), jnp.asarray(y), h["sigma"])
 
     def report_dict(self) -> dict:
+        """The solver's report, the selection (with its search limits and the values on them), the robust fit."""
         d = self.report_.to_dict() if getattr(self, "report_", None) is not None else {}
         if getattr(self, "selection_", None) is not None:
             d["selection"] = {**self.selection_.to_dict(), "width_floor": getattr(self, "width_floor_", None),
                               "width_defect": getattr(self, "width_defect_", None),
-                              "narrowing": getattr(self, "narrowing_", None)}
+                              "narrowing": getattr(self, "narrowing_", None),
+                              "limits": _limits_json(getattr(self, "limits_", None))}
             d["noise_estimate"] = self.noise_
         if getattr(self, "robust_", None) is not None:
             d["robust"] = self.robust_.to_dict()
@@ -506,3 +508,11 @@ class DiffeoCalibrator(Calibrator):
         q = self._check_q(q)
         back = self.chi(self.chi(q), inverse=True)
         return float(np.max(np.abs(back - q)))
+
+
+def _limits_json(limits: dict | None) -> dict | None:
+    """The search box ``{name: (low, high)}`` as JSON lists (per-joint arrays as lists)."""
+    if limits is None:
+        return None
+    return {k: [np.asarray(lo, dtype=float).tolist(), np.asarray(hi, dtype=float).tolist()] for k, (lo, hi) in
+            limits.items()}

@@ -22,6 +22,7 @@ from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
 from diffeocal.core.hyper import weighted_rms
 from diffeocal.calibrators.parametric import ParametricCalibrator
+from diffeocal.calibrators.rigid import RigidFrames
 
 _P1, _P2 = "parametric.", "second."
 
@@ -265,3 +266,30 @@ class ParametricThenDiffeoLinear(ParametricThen):
 
     method = "parametric+diffeo-linear"
     second = DiffeoLinearCalibrator
+
+
+class _RigidFirst:
+    """The first stage is the rigid frames alone (:class:`RigidFrames`: the sensor-from-base motion and the
+    measured point, with full poses the measured frame's turn): for measurements in a tracker's or a camera's
+    frame, where the nominal geometry is trusted and only the frames are unknown."""
+
+    def _stage1(self) -> ParametricCalibrator:
+        return RigidFrames(self.robot, self.params, **self.parametric)
+
+
+class RigidThenGP(_RigidFirst, ParametricThenGP):
+    """The rigid frames, then a GP on the residual."""
+
+    method = "rigid+gp"
+
+
+class RigidThenDiffeo(_RigidFirst, ParametricThenDiffeo):
+    """The rigid frames, then Calibration by Diffeomorphisms."""
+
+    method = "rigid+diffeo"
+
+
+class RigidThenDiffeoLinear(_RigidFirst, ParametricThenDiffeoLinear):
+    """The rigid frames, then the linearized Calibration by Diffeomorphisms."""
+
+    method = "rigid+diffeo-linear"

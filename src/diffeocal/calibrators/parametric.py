@@ -25,7 +25,6 @@ import jax.numpy as jnp
 import numpy as np
 from functools import partial
 from scipy.linalg import solve_triangular
-from scipy.optimize import least_squares
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_initial_guess, sensor_from_base
@@ -406,6 +405,8 @@ class ParametricCalibrator(Calibrator):
         info = identifiability(jac_fn(p), self.selected, self.rcond)
         # LM in the identifiable subspace at the current point; redone at the solution if the rank
         # changed on the way (structural redundancy keeps it, so one round is the rule).
+        from scipy.optimize import least_squares  # here: 0.2 s of every command's start-up otherwise
+
         for rounds in range(1, 4):
             if info["rank"] == 0:
                 raise ValueError("none of the selected parameters changes the predicted positions")

@@ -17,7 +17,6 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 import scipy.linalg
-import scipy.optimize
 from jax import Array
 
 from diffeocal.core.cbd import Deformation, Robot, TaskSpace, nominal
@@ -75,6 +74,9 @@ class Selection:
     iterations: int
     per_joint: bool
     noise: float = 0.0
+    # (parameter, "lower" | "upper", value, limit, joint indices) for each value that ended on a limit of the
+    # search box: a sign that the model family or the limits do not suit the data (:func:`describe_limits`)
+    at_limits: tuple = ()
 
     @property
     def hyperparameters(self) -> dict:
@@ -85,7 +87,9 @@ class Selection:
     def to_dict(self) -> dict:
         return {"joint_width": list(self.joint_width), "task_width": self.task_width, "gamma": self.gamma,
                 "sigma": self.sigma, "loo_rms": self.loo_rms, "iterations": self.iterations,
-                "per_joint": self.per_joint, "noise": self.noise}
+                "per_joint": self.per_joint, "noise": self.noise,
+                "at_limits": [{"parameter": p, "side": side, "value": v, "limit": lim, "joints": list(j)}
+                              for p, side, v, lim, j in self.at_limits]}
 
 
 def _unpack(theta, sigma, group: tuple[int, ...], fixed_sigma: bool):
@@ -216,6 +220,8 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
         second = theta0.copy()
         second[-1] = np.clip(0.5 * np.log(1e-4 * float(jnp.trace(G0)) / G0.shape[0]), *bounds[-1])
         starts.append(second)
+    import scipy.optimize  # here: 0.2 s of every command's start-up otherwise
+
     if max_iter == 0:  # score the start, moved into the limits (L-BFGS-B would still take a step)
         res = scipy.optimize.OptimizeResult(x=theta0, fun=fun(theta0)[0], nit=0)
     else:
@@ -225,7 +231,49 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
     G = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a), task=task), x, y0, JJ)
     s2 = float(s) ** 2 + 1e-13 * float(jnp.trace(G)) / G.shape[0]  # the sigma that was scored, floor included
     return Selection(tuple(float(v) for v in np.asarray(b)), float(a), float(g), float(np.sqrt(s2)),
-                     float(np.sqrt(np.exp(res.fun))), int(res.nit), per_joint, residual_noise(G, r, s2))
+                     float(np.sqrt(np.exp(res.fun))), int(res.nit), per_joint, residual_noise(G, r, s2),
+                     _at_limits(np.asarray(res.x), bounds, names, group))
+
+
+LIMIT_TOL = np.log(1.01)  # a value within 1% of a limit of the search box is on it
+
+
+def _at_limits(theta: np.ndarray, bounds, names, group: np.ndarray) -> tuple:
+    """The entries of :attr:`Selection.at_limits` for the log-parameters ``theta`` in their ``bounds``."""
+    out = []
+    for i, (name, (lo, hi)) in enumerate(zip(names, bounds)):
+        side = "lower" if theta[i] <= lo + LIMIT_TOL else "upper" if theta[i] >= hi - LIMIT_TOL else None
+        if side:
+            joints = tuple(int(j) for j in np.flatnonzero(group == i)) if name == "joint_width" else ()
+            out.append((name, side, float(np.exp(theta[i])), float(np.exp(lo if side == "lower" else hi)), joints))
+    return tuple(out)
+
+
+# What a value on a limit of the search means, by parameter and side.
+_LIMIT_MEANING = {
+    ("joint_width", "lower"): "the widest joint kernels allowed",
+    ("joint_width", "upper"): "the narrowest joint kernels allowed",
+    ("task_width", "lower"): "the narrowest task kernel allowed",
+    ("task_width", "upper"): "the widest task kernel allowed: a correction nearly constant over the workspace "
+                             "(a frame offset the nominal model lacks?)",
+    ("gamma", "lower"): "the least weight of the joint-space deformation",
+    ("gamma", "upper"): "the most weight of the joint-space deformation",
+    ("sigma", "lower"): "the fit interpolates (noise-free data?)",
+    ("sigma", "upper"): "the data term is as weak as allowed: the correction is smoothed away",
+}
+
+
+def describe_limits(selection: Selection, joint_names=None) -> list[str]:
+    """One phrase per value of ``selection`` on a limit of its search, e.g. ``"gamma 0.1 at its lower limit (the
+    least weight of the joint-space deformation)"``."""
+    out = []
+    for name, side, value, limit, joints in selection.at_limits:
+        label = name.replace("_", " ")
+        if joints:
+            names = [joint_names[j] if joint_names else f"q{j + 1}" for j in joints]
+            label += f" of {', '.join(names)}"
+        out.append(f"{label} {value:.3g} at its {side} limit {limit:.3g} ({_LIMIT_MEANING[(name, side)]})")
+    return out
 
 
 def residual_noise(G: Array, r: Array, s2: float) -> float:

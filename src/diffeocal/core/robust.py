@@ -27,8 +27,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import scipy.linalg
-import scipy.optimize
-from scipy.stats import chi2
+
+
+def _chi2_ppf(p: float, m: int) -> float:
+    """``chi2_m.ppf(p)``; scipy.stats loads here, not with the module (0.4 s of every command's start-up)."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(p, m))
+
 
 LOSSES = ("squared", "huber", "cauchy")
 # The weight of a measurement left out: sigma_i = 1e15 sigma. Its pull on the fit is v / (v + sigma_i^2), v its
@@ -42,9 +48,9 @@ def default_constant(loss: str, m: int) -> float:
     Huber clips the largest 10% of clean residuals, Cauchy halves the weight at the 95% quantile."""
     check_loss(loss)
     if loss == "huber":
-        return float(np.sqrt(chi2.ppf(0.90, m)))
+        return float(np.sqrt(_chi2_ppf(0.90, m)))
     if loss == "cauchy":
-        return float(np.sqrt(chi2.ppf(0.95, m)))
+        return float(np.sqrt(_chi2_ppf(0.95, m)))
     return float("inf")
 
 
@@ -82,6 +88,8 @@ def cauchy_nll(z, variance, constant: float, m: int) -> float:
         return a * np.sum(np.log1p((z / (constant * np.exp(log_s))) ** 2)) + z.size * m * log_s
 
     mid = np.log(max(float(np.median(z)), 1e-300))
+    import scipy.optimize  # here: 0.2 s of every command's start-up otherwise
+
     res = scipy.optimize.minimize_scalar(nll, bounds=(mid - 30.0, mid + 30.0), method="bounded",
                                          options={"xatol": 1e-10})
     return float(res.fun + 0.5 * m * np.sum(np.log(v)))
@@ -90,14 +98,14 @@ def cauchy_nll(z, variance, constant: float, m: int) -> float:
 def outlier_threshold(m: int, n: int, alpha: float = 1e-3) -> float:
     """``sqrt(chi2_m.ppf(1 - alpha / n))``: the norm of an ``m``-vector of unit Gaussian errors that
     all ``n`` stay below with probability about ``1 - alpha``."""
-    return float(np.sqrt(chi2.ppf(1.0 - alpha / max(n, 1), m)))
+    return float(np.sqrt(_chi2_ppf(1.0 - alpha / max(n, 1), m)))
 
 
 def median_scale(z, m: int) -> float:
     """Scale per coordinate of ``m``-vectors of Gaussian errors from the median of their norms ``z``:
     ``median(z) / sqrt(chi2_m.ppf(1/2))`` (a gross error cannot inflate it)."""
     z = np.asarray(z, dtype=float)
-    return float(np.median(z)) / float(np.sqrt(chi2.ppf(0.5, m)))
+    return float(np.median(z)) / float(np.sqrt(_chi2_ppf(0.5, m)))
 
 
 def loo_standardized(G: np.ndarray, r: np.ndarray, s2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
