@@ -36,6 +36,7 @@ def half_workspace():
     return b.x_train[h], b.y_train[h], b.x_test[o], b.y_test[o]
 
 
+@pytest.mark.slow  # the extrapolation study at benchmark size (25 s)
 def test_auto_drops_the_parametric_stage_when_it_extrapolates_badly(half_workspace):
     # Identified on half the torus, the parametric model extrapolates worse than the nominal one,
     # and the blocked cross-validation sees it (held-out test errors 8.7e-4 without, 1.6e-3 with).

@@ -195,6 +195,11 @@ def test_memory_estimate_of_a_large_file():
     n = max_measurements("diffeo", 3, 0.8 * 24 * 2**30)
     assert fit_memory_bytes("diffeo", n, 3) <= 0.8 * 24 * 2**30 < fit_memory_bytes("diffeo", int(1.05 * n), 3)
     assert check_fit_memory("parametric", 10**7, 3, available=2**30) == fit_memory_bytes("parametric", 10**7, 3)
+    from diffeocal.compare import ALL_METHODS
+    from diffeocal.resources import kernel_stage
+
+    for m in ALL_METHODS:  # every method with a kernel stage is checked (rigid+diffeo once slipped through)
+        assert (kernel_stage(m) is not None) == ("diffeo" in m or "gp" in m or m == "auto"), m
 
 
 def test_three_exact_rows_flag_nothing(tmp_path):

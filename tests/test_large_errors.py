@@ -216,6 +216,7 @@ def test_a_converged_fit_whose_momenta_grew_is_narrowed_or_kept_with_the_reason(
     assert "only with momenta" in est.narrowing_summary()
 
 
+@pytest.mark.slow  # a benchmark-sized accuracy study (256 grid points of the 4x arm, 48 s)
 def test_stationary_flow_matches_its_linearization_on_the_4x_arm_noise_free():
     """16x16 grid, noise-free: leave-one-out's kernels give a converged flow whose momenta grew about 90x
     (it oscillates between the grid lines, 11x its linearization's held-out error); the kernels projected

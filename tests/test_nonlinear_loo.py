@@ -54,6 +54,7 @@ def test_small_errors_give_the_linearization_leave_one_out(fitted):
         assert rel < 1e-2
 
 
+@pytest.mark.slow  # an accuracy study on poses (48 s); the position tests above run by default
 def test_first_order_leave_one_out_on_poses():
     """Full poses (SE(3) task space): the held-out residual in tangent coordinates matches a refit."""
     from diffeocal.robots.catalog import ur5e

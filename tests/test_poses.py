@@ -180,7 +180,8 @@ def test_tool_orientation_is_identified_from_poses(kind, tmp_path):
     assert not set(labels) & set(pos.selected)
 
 
-@pytest.mark.parametrize("flow", ["geodesic", "stationary"])
+# The geodesic variant is the slow tier's (56 s on the 2-core machine); the default flow runs by default.
+@pytest.mark.parametrize("flow", [pytest.param("geodesic", marks=pytest.mark.slow), "stationary"])
 def test_pose_fit_reduces_position_and_orientation_errors(arm_data, tmp_path, flow):
     real, q, y, qt, yt = arm_data
     robot = ur5e()

@@ -27,13 +27,10 @@ class ResourceError(ValueError):
 
 def kernel_stage(method: str) -> str | None:
     """The kernel stage a method builds (its memory class), or None for methods without kernel matrices."""
-    if method in ("auto", "diffeo", "parametric+diffeo"):
+    last = method.rsplit("+", 1)[-1]  # parametric+X and rigid+X build X's matrices
+    if method == "auto" or last == "diffeo":
         return "diffeo"
-    if method.endswith("diffeo-linear"):
-        return "diffeo-linear"
-    if method.endswith("gp"):
-        return "gp"
-    return None
+    return last if last in ("diffeo-linear", "gp") else None
 
 
 def fit_memory_bytes(method: str, n: int, coords: int) -> int:
