@@ -392,3 +392,52 @@ def test_spatial_benchmark():
     assert 5e-6 < resid.std() < 4e-5
     assert np.all(spatial_benchmark(50, n_test=300, noise=0.0).y_train == real(b50.x_train))
     assert not np.array_equal(spatial_benchmark(50, n_test=300, seed=1).x_test, b50.x_test)
+
+
+def test_frame_changes_and_rotation_errors_against_matrices(rng):
+    """robots.se3.np_apply_frame and np_rotation_errors_deg (SciPy's Rotation) against plain matrix algebra."""
+    from scipy.spatial.transform import Rotation
+
+    from diffeocal.robots.se3 import np_apply_frame, np_rotation_errors_deg, np_transform_to_pose
+
+    S = np.eye(4)
+    S[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 1.1]).as_matrix()
+    S[:3, 3] = (0.5, -1.0, 2.0)
+    T = np.tile(np.eye(4), (5, 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 1, (5, 3))).as_matrix()
+    T[:, :3, 3] = rng.normal(0, 1, (5, 3))
+    moved = np_apply_frame(S, np_transform_to_pose(T))
+    want = np_transform_to_pose(S @ T)
+    np.testing.assert_allclose(moved[:, :3], want[:, :3], atol=1e-12)
+    assert np_rotation_errors_deg(moved[:, 3:], want[:, 3:]).max() < 1e-9
+    back = np_apply_frame(np.linalg.inv(S), moved)
+    np.testing.assert_allclose(back[:, :3], T[:, :3, 3], atol=1e-12)
+    # a known angle, tiny angles accurately, and q = -q
+    q0 = np.array([[1.0, 0.0, 0.0, 0.0]])
+    q1 = Rotation.from_rotvec([[0.0, 0.0, np.radians(30.0)]]).as_quat(scalar_first=True)
+    assert np_rotation_errors_deg(q1, q0)[0] == pytest.approx(30.0, abs=1e-12)
+    tiny = Rotation.from_rotvec([[1e-9, 0.0, 0.0]]).as_quat(scalar_first=True)
+    assert np_rotation_errors_deg(tiny, q0)[0] == pytest.approx(np.degrees(1e-9), rel=1e-6)
+    assert np_rotation_errors_deg(-q1, q1)[0] < 1e-12
+
+
+def test_solve_targets_reaches_what_the_model_reaches_and_wraps_angles(rng):
+    """calibrators.ik.solve_targets (the ik command's solver) on a UR5e parametric model: targets the model
+    reaches are reached, within the joint limits, with revolute angles within half a turn of the range's middle."""
+    from diffeocal.calibrators import ParametricCalibrator
+    from diffeocal.calibrators.ik import joint_limits, solve_targets
+    from diffeocal.robots import load_robot
+
+    robot = load_robot("ur5e")
+    q = rng.uniform(-np.pi, np.pi, (30, 6))
+    y = np.asarray(jax.vmap(robot.fk)(q)) + np.array([0.001, 0.0, -0.002])
+    cal = ParametricCalibrator(robot, ["base"]).fit(q, y)
+    qt = rng.uniform(-np.pi, np.pi, (12, 6))
+    sol = solve_targets(cal, cal.predict(qt), tol=1e-8)
+    assert sol.reached.all() and sol.inside.all() and sol.error.max() <= 1e-8
+    lo, hi = joint_limits(robot)
+    bounded = np.isfinite(lo) & np.isfinite(hi)
+    mid = np.where(bounded, 0.5 * (np.where(bounded, lo, 0) + np.where(bounded, hi, 0)), 0.0)  # 0 without limits
+    assert np.all(np.abs(sol.q - mid) <= np.pi + 1e-9)
+    with pytest.raises(ValueError, match="elbow"):
+        solve_targets(cal, cal.predict(qt), elbow=2)

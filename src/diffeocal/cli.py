@@ -82,7 +82,6 @@ single_threaded_blas()
 
 import contextlib  # noqa: E402
 import functools  # noqa: E402
-import inspect  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 from enum import Enum  # noqa: E402
@@ -540,43 +539,25 @@ def _sensor_frame(cal, frame: str, option: str = "--frame"):
     return np.asarray(cal.sensor_from_base_, dtype=float)
 
 
-def _quat_mul(a, b):
-    """Hamilton products of quaternion rows ``(w, x, y, z)``."""
-    w1, x1, y1, z1 = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
-    w2, x2, y2, z2 = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
-
-
-def _matrix_quat(R):
-    from scipy.spatial.transform import Rotation
-
-    xyzw = Rotation.from_matrix(R).as_quat()
-    return np.concatenate([xyzw[..., 3:], xyzw[..., :3]], axis=-1)
-
-
 def to_base_frame(y: np.ndarray, S: np.ndarray) -> np.ndarray:
     """Sensor-frame positions ``(M, 3)`` or poses ``(M, 7)`` in the robot's base frame: ``S^-1 y``."""
-    R, t = S[:3, :3], S[:3, 3]
-    out = np.array(y, dtype=float)
-    out[:, :3] = (y[:, :3] - t) @ R
-    if y.shape[1] == 7:
-        inv = _matrix_quat(R.T)
-        out[:, 3:] = _quat_mul(np.broadcast_to(inv, (len(y), 4)), y[:, 3:])
-    return out
+    from diffeocal.robots.se3 import np_apply_frame
+
+    return np_apply_frame(np.linalg.inv(S), y)
 
 
 def to_sensor_frame(y: np.ndarray, S: np.ndarray) -> np.ndarray:
     """Base-frame positions or poses in the sensor frame: ``S y``."""
-    return to_base_frame(y, np.linalg.inv(S))
+    from diffeocal.robots.se3 import np_apply_frame
+
+    return np_apply_frame(S, y)
 
 
 def rotation_errors_deg(q_pred: np.ndarray, q_true: np.ndarray) -> np.ndarray:
-    """Angles (degrees) of the rotations between unit quaternions, row by row (``q`` and ``-q`` are equal):
-    ``2 atan2(|v|, |w|)`` of ``conj(q_true) q_pred``, accurate for small angles too (unlike ``arccos``)."""
-    conj = np.asarray(q_true, dtype=float) * np.array([1.0, -1.0, -1.0, -1.0])
-    d = _quat_mul(conj, np.asarray(q_pred, dtype=float))
-    return np.degrees(2.0 * np.arctan2(np.linalg.norm(d[:, 1:], axis=1), np.abs(d[:, 0])))
+    """Angles (degrees) between unit quaternions row by row (:func:`~diffeocal.robots.se3.np_rotation_errors_deg`)."""
+    from diffeocal.robots.se3 import np_rotation_errors_deg
+
+    return np_rotation_errors_deg(q_pred, q_true)
 
 
 def _report_frames(cal):
@@ -1163,94 +1144,18 @@ def evaluate(model: Path = typer.Option(..., help="Model file (.dcal)."),
                                LENGTH_UNITS[units.value], units.value))
     result = {"data": str(data), "n": int(meas.q.shape[0]), "unit": "m", "methods": rows}
     if meas.pose:
-        T = np.asarray(jax.vmap(r.transform)(meas.q))
-        nom_q = _matrix_quat(T[:, :3, :3])
+        from diffeocal.robots.se3 import np_transform_to_pose
+
+        nom_pose = np_transform_to_pose(np.asarray(jax.vmap(r.transform)(meas.q)))
         if _frame_stage(cal) is not None:
-            nom_q = _quat_mul(np.broadcast_to(_matrix_quat(np.asarray(cal.sensor_from_base_)[:3, :3]), nom_q.shape),
-                              nom_q)
+            nom_pose = to_sensor_frame(nom_pose, np.asarray(cal.sensor_from_base_, dtype=float))
+        nom_q = nom_pose[:, 3:]
         orows = {label: summary(rotation_errors_deg(nom_q, meas.y[:, 3:])),
                  f"calibrated ({cal.method})": summary(rotation_errors_deg(pred[:, 3:], meas.y[:, 3:]))}
         console.print(_stats_table(f"Orientation error on {meas.q.shape[0]} poses", orows, 1.0, "deg"))
         result["orientation_deg"] = orows
     if json_out:
         _write_json(json_out, result)
-
-
-def _joint_limits(robot) -> tuple[np.ndarray, np.ndarray]:
-    """``(lower, upper)`` per joint, infinite where the model has none."""
-    n = robot.n_joints
-    lo, hi = getattr(robot, "lower", None), getattr(robot, "upper", None)
-    return (np.full(n, -np.inf) if lo is None else np.asarray(lo, dtype=float),
-            np.full(n, np.inf) if hi is None else np.asarray(hi, dtype=float))
-
-
-def _ik_within_limits(cal, y: np.ndarray, q_free: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Damped least squares on the calibrated model with every step clipped to the joint limits, and the
-    joints held at a limit that the residual pushes against taken out of the step (an active set), so the
-    others do the work instead of the iteration stalling. Two starts per target; the smaller residual wins."""
-    from diffeocal.calibrators.ik import dls_ik, nominal_ik
-
-    def f(q):
-        return np.asarray(cal.predict(q), dtype=float)
-
-    def df(q):
-        J = np.array(cal.jacobian(q), dtype=float)
-        g = np.einsum("kmn,km->kn", J, y - f(q))  # the Gauss-Newton descent direction's sign per joint
-        held = ((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0))
-        return J * ~held[:, None, :]
-
-    S = np.asarray(cal.sensor_from_base_, dtype=float) if y.shape[1] == 3 else None
-    starts = [np.clip(q_free, lo, hi), nominal_ik(cal.robot, y, frame=S).q]
-    best, best_err = None, None
-    for q0 in starts:
-        res = dls_ik(f, df, y, np.clip(q0, lo, hi), lower=lo, upper=hi)
-        if best is None:
-            best, best_err = res.q.copy(), res.error.copy()
-        else:
-            better = res.error < best_err
-            best[better], best_err[better] = res.q[better], res.error[better]
-    return best
-
-
-IK_RESTARTS = 8  # seeded restarts for targets not reached from the first start
-DEG_PER_METRE = 1.0 / (0.1 * np.pi / 180)  # a degree of orientation error weighs like 1.7 mm (0.1 m/rad)
-
-
-def _ik_restarts(cal, y, q, err, ang, lo, hi, errors, tol: float, angle_tol: float):
-    """Solve the targets not reached from the first start again from seeded random postures within the joint
-    limits ([-pi, pi] where a limit is infinite), keeping each target's best: damped least squares from one
-    start can end in a local minimum (another wrist or elbow branch) where the target is reachable. Each try
-    solves the whole batch, unreached rows from new starts, as compiled models recompile for a new batch size."""
-    rng = np.random.default_rng(0)
-    lo_s, hi_s = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
-    q, err, ang = q.copy(), err.copy(), ang.copy()
-    for _ in range(IK_RESTARTS):
-        miss = (err > tol) | (ang > angle_tol)
-        if not miss.any():
-            break
-        q0 = q.copy()
-        q0[miss] = rng.uniform(lo_s, hi_s, (int(miss.sum()), q.shape[1]))
-        qn, _ = cal.ik(y, q0=q0, lower=lo, upper=hi)
-        qn = np.array(qn, dtype=float)
-        en, an = errors(qn)
-        better = miss & (en + an / DEG_PER_METRE < err + ang / DEG_PER_METRE)
-        q[better], err[better], ang[better] = qn[better], en[better], an[better]
-    return q, err, ang
-
-
-def _ik_start(cal, y: np.ndarray, elbow: Optional[int]):
-    """Options for ``cal.ik``: an elbow branch where the model's IK takes one, else a start on the branch
-    from the nominal model's analytic IK (2-link planar arms); spatial arms start from the nominal DLS."""
-    if elbow is None and not hasattr(cal.robot, "ik"):
-        return {}
-    stage = getattr(cal, "second_", cal)
-    if "elbow" in inspect.signature(stage.ik).parameters:
-        return {"elbow": 1 if elbow is None else elbow}
-    if hasattr(cal.robot, "ik"):
-        q0, _ = cal.robot.ik(y, elbow=1 if elbow is None else elbow)
-        return {"q0": np.asarray(q0, dtype=float)}
-    raise ValueError(f"--elbow picks a branch of a 2-link planar arm's analytic IK; {type(cal.robot).__name__} has "
-                     f"none (spatial arms start from the nominal model's damped least-squares solution)")
 
 
 @app.command()
@@ -1276,6 +1181,7 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
 
     Damped least squares on the calibrated model, started from the nominal model's solution; reports which
     targets it reached (and which it did not, by line)."""
+    from diffeocal.calibrators.ik import solve_targets
     from diffeocal.io.data import joint_columns, read_measurements
 
     _check_outputs({"--out": out}, inputs=(model, targets))
@@ -1298,41 +1204,8 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     S = _sensor_frame(cal, frame.value)
     if S is not None:
         y = to_sensor_frame(y, S)
-    opts = _ik_start(cal, y, elbow)
-    q, _ = cal.ik(y, **opts)
-    q = np.array(q, dtype=float)
-    lo, hi = _joint_limits(r)
-    outside = np.any((q < lo) | (q > hi), axis=1)
-    if outside.any() and not pose and "elbow" not in opts:
-        # Solutions beyond a joint limit: solve those again within the limits, from the free solution pushed
-        # inside the limits and from the nominal model's own solution, and keep the better one. The whole
-        # batch, as compiled models recompile for every new batch size (far dearer than the extra rows).
-        q[outside] = _ik_within_limits(cal, y, q, lo, hi)[outside]
-    m = r.dim
-
-    def errors(q):
-        pred = cal.predict(q)
-        e = np.linalg.norm(pred[:, :m] - y[:, :m], axis=1)
-        a = rotation_errors_deg(pred[:, 3:], y[:, 3:]) if pose else np.zeros(len(q))
-        return e, a
-
-    err, ang = errors(q)
-    if "elbow" not in opts:  # (a planar arm's analytic branch is its own answer)
-        q, err, ang = _ik_restarts(cal, y, q, err, ang, lo, hi, errors, tol, angle_tol)
-    # Revolute joints may wander past a full turn: bring each within half a turn of the middle of its range
-    # ([-pi, pi] without limits) where the model agrees (every model here is periodic in revolute joints; the
-    # check keeps any that is not), so that the file reads back (angles beyond a turn are taken for degrees).
-    wrap = np.asarray(r.revolute, dtype=bool)
-    if wrap.any():
-        qw = q.copy()
-        bounded = np.isfinite(lo) & np.isfinite(hi)
-        mid = np.where(bounded, 0.5 * (np.where(bounded, lo, 0.0) + np.where(bounded, hi, 0.0)), 0.0)[wrap]
-        qw[:, wrap] = q[:, wrap] - 2 * np.pi * np.round((q[:, wrap] - mid) / (2 * np.pi))
-        ew, aw = errors(qw)
-        same = (ew <= np.maximum(err, tol)) & (aw <= np.maximum(ang, angle_tol))
-        q[same], err[same], ang[same] = qw[same], ew[same], aw[same]
-    inside = np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=1)
-    reached = (err <= tol) & (ang <= angle_tol) & inside
+    sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol)
+    q, err, ang, inside, reached = sol.q, sol.error, sol.angle, sol.inside, sol.reached
     qo = q.copy()
     if degrees:
         rev = np.asarray(r.revolute, dtype=bool)

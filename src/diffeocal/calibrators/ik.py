@@ -123,3 +123,140 @@ def start_configurations(robot, count: int) -> np.ndarray:
               for k in ("lower", "upper"))
     mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
     return np.tile(mid, (count, 1))
+
+
+# --- joint targets on a calibrated model, within its joint limits ----------------------------------------------
+IK_RESTARTS = 8  # seeded restarts for targets not reached from the first start
+DEG_PER_METRE = 1.0 / (0.1 * np.pi / 180)  # a degree of orientation error weighs like 1.7 mm (0.1 m/rad)
+
+
+@dataclass(frozen=True)
+class TargetSolution:
+    """Joint targets ``q: (M, n)`` for targets ``(M, m)``: position residual ``error`` (metres), orientation
+    residual ``angle`` (degrees; zeros for positions), ``inside`` the joint limits, and ``reached`` (within the
+    tolerances and the limits)."""
+
+    q: np.ndarray
+    error: np.ndarray
+    angle: np.ndarray
+    inside: np.ndarray
+    reached: np.ndarray
+
+
+def joint_limits(robot) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower, upper)`` per joint, infinite where the model has none."""
+    n = robot.n_joints
+    lo, hi = getattr(robot, "lower", None), getattr(robot, "upper", None)
+    return (np.full(n, -np.inf) if lo is None else np.asarray(lo, dtype=float),
+            np.full(n, np.inf) if hi is None else np.asarray(hi, dtype=float))
+
+
+def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_tol: float = 1e-4,
+                  seed: int = 0) -> TargetSolution:
+    """Joint targets that put the calibrated model ``cal`` at ``y`` (positions ``(M, m)`` or poses ``(M, 7)``,
+    in the measurements' frame): ``cal.ik`` from its default start (a planar arm's ``elbow`` branch, else the
+    nominal model's solution); solutions beyond a joint limit solved again within the limits; targets not
+    reached restarted from seeded postures within the limits (:data:`IK_RESTARTS`); revolute angles written
+    within half a turn of the middle of their range where the model agrees."""
+    y = np.asarray(y, dtype=float)
+    pose = y.shape[1] == 7
+    opts = _start(cal, y, elbow)
+    q = np.array(cal.ik(y, **opts)[0], dtype=float)
+    lo, hi = joint_limits(cal.robot)
+    outside = np.any((q < lo) | (q > hi), axis=1)
+    if outside.any() and not pose and "elbow" not in opts:
+        # The whole batch, as compiled models recompile for every new batch size (far dearer than extra rows).
+        q[outside] = _within_limits(cal, y, q, lo, hi)[outside]
+    m = cal.robot.dim
+
+    def errors(q):
+        from diffeocal.robots.se3 import np_rotation_errors_deg
+
+        pred = cal.predict(q)
+        e = np.linalg.norm(pred[:, :m] - y[:, :m], axis=1)
+        return e, (np_rotation_errors_deg(pred[:, 3:], y[:, 3:]) if pose else np.zeros(len(q)))
+
+    err, ang = errors(q)
+    if "elbow" not in opts:  # (a planar arm's analytic branch is its own answer)
+        q, err, ang = _restarts(cal, y, q, err, ang, lo, hi, errors, tol, angle_tol, seed)
+    # Revolute joints may wander past a full turn: each is brought within half a turn of the middle of its range
+    # ([-pi, pi] without limits) where the model agrees (every model here is periodic in revolute joints; the
+    # check keeps any that is not), so that a joints file reads back (angles beyond a turn are taken for degrees).
+    wrap = np.asarray(cal.robot.revolute, dtype=bool)
+    if wrap.any():
+        qw = q.copy()
+        bounded = np.isfinite(lo) & np.isfinite(hi)
+        mid = np.where(bounded, 0.5 * (np.where(bounded, lo, 0.0) + np.where(bounded, hi, 0.0)), 0.0)[wrap]
+        qw[:, wrap] = q[:, wrap] - 2 * np.pi * np.round((q[:, wrap] - mid) / (2 * np.pi))
+        ew, aw = errors(qw)
+        same = (ew <= np.maximum(err, tol)) & (aw <= np.maximum(ang, angle_tol))
+        q[same], err[same], ang[same] = qw[same], ew[same], aw[same]
+    inside = np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=1)
+    return TargetSolution(q, err, ang, inside, (err <= tol) & (ang <= angle_tol) & inside)
+
+
+def _start(cal, y: np.ndarray, elbow: int | None) -> dict:
+    """Options for ``cal.ik``: an elbow branch where the model's IK takes one, else a start on the branch
+    from the nominal model's analytic IK (2-link planar arms); spatial arms start from the nominal DLS."""
+    import inspect
+
+    if elbow not in (None, 1, -1):
+        raise ValueError(f"elbow must be +1 or -1, got {elbow}")
+    if elbow is None and not hasattr(cal.robot, "ik"):
+        return {}
+    stage = getattr(cal, "second_", cal)
+    if "elbow" in inspect.signature(stage.ik).parameters:
+        return {"elbow": 1 if elbow is None else elbow}
+    if hasattr(cal.robot, "ik"):
+        q0, _ = cal.robot.ik(y, elbow=1 if elbow is None else elbow)
+        return {"q0": np.asarray(q0, dtype=float)}
+    raise ValueError(f"--elbow picks a branch of a 2-link planar arm's analytic IK; {type(cal.robot).__name__} has "
+                     f"none (spatial arms start from the nominal model's damped least-squares solution)")
+
+
+def _within_limits(cal, y: np.ndarray, q_free: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Damped least squares on the calibrated model with every step clipped to the joint limits, and the
+    joints held at a limit that the residual pushes against taken out of the step (an active set), so the
+    others do the work instead of the iteration stalling. Two starts per target (the free solution pushed
+    inside the limits, the nominal model's own); the smaller residual wins."""
+
+    def f(q):
+        return np.asarray(cal.predict(q), dtype=float)
+
+    def df(q):
+        J = np.array(cal.jacobian(q), dtype=float)
+        g = np.einsum("kmn,km->kn", J, y - f(q))  # the Gauss-Newton descent direction's sign per joint
+        held = ((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0))
+        return J * ~held[:, None, :]
+
+    S = np.asarray(cal.sensor_from_base_, dtype=float) if y.shape[1] == 3 else None
+    best, best_err = None, None
+    for q0 in (np.clip(q_free, lo, hi), nominal_ik(cal.robot, y, frame=S).q):
+        res = dls_ik(f, df, y, np.clip(q0, lo, hi), lower=lo, upper=hi)
+        if best is None:
+            best, best_err = res.q.copy(), res.error.copy()
+        else:
+            better = res.error < best_err
+            best[better], best_err[better] = res.q[better], res.error[better]
+    return best
+
+
+def _restarts(cal, y, q, err, ang, lo, hi, errors, tol: float, angle_tol: float, seed: int):
+    """The targets not reached from the first start solved again from seeded random postures within the joint
+    limits ([-pi, pi] where a limit is infinite), each target's best kept: damped least squares from one start
+    can end in a local minimum (another wrist or elbow branch) where the target is reachable. Each try solves
+    the whole batch, unreached rows from new starts, as compiled models recompile for a new batch size."""
+    rng = np.random.default_rng(seed)
+    lo_s, hi_s = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
+    q, err, ang = q.copy(), err.copy(), ang.copy()
+    for _ in range(IK_RESTARTS):
+        miss = (err > tol) | (ang > angle_tol)
+        if not miss.any():
+            break
+        q0 = q.copy()
+        q0[miss] = rng.uniform(lo_s, hi_s, (int(miss.sum()), q.shape[1]))
+        qn = np.array(cal.ik(y, q0=q0, lower=lo, upper=hi)[0], dtype=float)
+        en, an = errors(qn)
+        better = miss & (en + an / DEG_PER_METRE < err + ang / DEG_PER_METRE)
+        q[better], err[better], ang[better] = qn[better], en[better], an[better]
+    return q, err, ang

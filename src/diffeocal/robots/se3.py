@@ -167,9 +167,34 @@ def np_transform_to_pose(T) -> np.ndarray:
 def np_pose_errors(pred, truth) -> tuple[np.ndarray, np.ndarray]:
     """Position errors ``|p - p'|`` (metres) and orientation errors (radians, the angle of
     ``R^T R'``) between poses ``(M, 7)``."""
+    pred, truth = np.asarray(pred, dtype=float), np.asarray(truth, dtype=float)
+    return np.linalg.norm(pred[:, :3] - truth[:, :3], axis=1), _angles(pred[:, 3:7], truth[:, 3:7])
+
+
+def _angles(q_pred, q_true) -> np.ndarray:
+    """Angles (radians) between unit quaternions ``(M, 4)`` (scalar first) row by row; ``q`` and ``-q`` are one
+    rotation. SciPy's ``magnitude`` is ``2 atan2(|v|, |w|)``: accurate for small angles (unlike ``arccos``)."""
     from scipy.spatial.transform import Rotation
 
-    pred, truth = np.asarray(pred, dtype=float), np.asarray(truth, dtype=float)
-    rot = Rotation.from_quat(pred[:, 3:7], scalar_first=True).inv() * Rotation.from_quat(truth[:, 3:7],
-                                                                                         scalar_first=True)
-    return np.linalg.norm(pred[:, :3] - truth[:, :3], axis=1), rot.magnitude()
+    a = Rotation.from_quat(np.asarray(q_true, dtype=float), scalar_first=True)
+    b = Rotation.from_quat(np.asarray(q_pred, dtype=float), scalar_first=True)
+    return (a.inv() * b).magnitude()
+
+
+def np_rotation_errors_deg(q_pred, q_true) -> np.ndarray:
+    """Angles (degrees) between unit quaternions ``(M, 4)`` (scalar first) row by row (:func:`_angles`)."""
+    return np.degrees(_angles(q_pred, q_true))
+
+
+def np_apply_frame(S, y) -> np.ndarray:
+    """Positions ``(M, 3)`` or poses ``(M, 7)`` (quaternions scalar first) moved by the rigid motion ``S``
+    ``(4, 4)``: ``S y`` (``p -> R p + t``, orientation ``R_y -> R R_y``)."""
+    from scipy.spatial.transform import Rotation
+
+    S, y = np.asarray(S, dtype=float), np.asarray(y, dtype=float)
+    out = np.array(y)
+    out[:, :3] = y[:, :3] @ S[:3, :3].T + S[:3, 3]
+    if y.shape[1] == 7:
+        R = Rotation.from_matrix(S[:3, :3]) * Rotation.from_quat(y[:, 3:], scalar_first=True)
+        out[:, 3:] = R.as_quat(scalar_first=True)
+    return out
