@@ -28,6 +28,14 @@ def invoke(*args: str):
     return r
 
 
+def assert_refused(case: dict, method: str, match: str, tmp_path) -> None:
+    """calibrate with ``method`` on ``case`` fails before fitting: exit 2, ``match`` in the one line, no model."""
+    r = invoke("calibrate", "--robot", case["robot"], "--data", case["dir"] / "train.csv", "--out",
+               tmp_path / "m.dcal", "--method", method)
+    assert r.exit_code == 2 and match in r.output, r.output
+    assert not (tmp_path / "m.dcal").exists()
+
+
 def planar_case(d):
     """The paper's arm (elastogeometric errors) at 20 random postures with 0.1 mm noise; 15 test postures."""
     from diffeocal.robots.simulated import ElastoGeometricRR

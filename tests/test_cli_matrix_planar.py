@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from cli_matrix import CLI_METHODS, invoke, planar_case, run_every_command
+from cli_matrix import CLI_METHODS, assert_refused, invoke, planar_case, run_every_command
 
 
 @pytest.fixture(scope="module")
@@ -19,10 +19,7 @@ def test_every_command(case, method, tmp_path):
 
 @pytest.mark.parametrize("method", [m for m in CLI_METHODS if m.startswith("rigid")])
 def test_rigid_needs_a_spatial_robot(case, tmp_path, method):
-    r = invoke("calibrate", "--robot", "planar-rr", "--data", case["dir"] / "train.csv", "--out", tmp_path / "m.dcal",
-               "--method", method)
-    assert r.exit_code == 2 and "needs a spatial robot" in r.output
-    assert not (tmp_path / "m.dcal").exists()
+    assert_refused(case, method, "needs a spatial robot", tmp_path)
 
 
 def test_compare_every_method(case, tmp_path):

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from cli_matrix import CLI_METHODS, POSE_METHODS, invoke, run_every_command, spatial_case
+from cli_matrix import CLI_METHODS, POSE_METHODS, assert_refused, invoke, run_every_command, spatial_case
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +29,7 @@ def test_every_command_poses(poses, method, tmp_path):
 
 @pytest.mark.parametrize("method", [m for m in CLI_METHODS if m not in POSE_METHODS])
 def test_position_only_methods_refuse_poses(poses, method, tmp_path):
-    r = invoke("calibrate", "--robot", "ur5e", "--data", poses["dir"] / "train.csv", "--out", tmp_path / "m.dcal",
-               "--method", method)
-    assert r.exit_code == 2 and "--ignore-orientation" in r.output
-    assert not (tmp_path / "m.dcal").exists()
+    assert_refused(poses, method, "--ignore-orientation", tmp_path)
 
 
 def test_compare_and_check_poses(poses, tmp_path):
