@@ -228,11 +228,12 @@ def _friendly_errors(fn):
             except Exception as e:  # a bug: say so in one line, keep the traceback for those who ask
                 if os.environ.get("DIFFEOCAL_DEBUG"):
                     raise
-                text = str(e).strip().splitlines()[0] if str(e).strip() else ""
-                if "RESOURCE_EXHAUSTED" in text:
-                    _fail(f"out of memory in XLA ({text[:200]}): use fewer measurements or a method without "
+                from diffeocal.io.files import one_line
+
+                if "RESOURCE_EXHAUSTED" in str(e):
+                    _fail(f"out of memory in XLA ({one_line(e)}): use fewer measurements or a method without "
                           f"kernel matrices (parametric)")
-                _fail(f"internal error ({type(e).__name__}: {text[:300]}). This is a bug in diffeocal; please "
+                _fail(f"internal error ({type(e).__name__}: {one_line(e, 300)}). This is a bug in diffeocal; please "
                       f"report it with the command line. DIFFEOCAL_DEBUG=1 shows the traceback")
 
     return wrapper
@@ -651,23 +652,24 @@ FRAME_GAIN = 10.0  # a rigid motion that lowers the nominal residual this many t
 
 def _other_frame(robot, meas) -> str | None:
     """Evidence that the measurements are in another frame than the nominal model's (a tracker's, a camera's),
-    or None: the nominal residual is over 1% of the robot's reach, and a rigid motion alone (Kabsch,
-    ``Rotation.align_vectors``) lowers it :data:`FRAME_GAIN` times. Spatial robots only."""
+    or None: the nominal residual is over 1% of the robot's reach, and a rigid motion alone (the rigid stage's
+    closed-form start, ``calibrators.frames.kabsch``) lowers it :data:`FRAME_GAIN` times. Spatial robots only."""
     if getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform") or len(meas.q) < 4:
         return None
     import jax
     from scipy.spatial.transform import Rotation
 
+    from diffeocal.calibrators.frames import kabsch
+
     nominal = np.array(jax.vmap(robot.fk)(meas.q))
     y = meas.y[:, :3]
     rms = float(np.sqrt(np.mean(np.sum((y - nominal) ** 2, axis=1))))
-    a, b = y - y.mean(axis=0), nominal - nominal.mean(axis=0)
-    R, _ = Rotation.align_vectors(a, b)
-    rigid = float(np.sqrt(np.mean(np.sum((a - R.apply(b)) ** 2, axis=1))))
+    R, t = kabsch(nominal, y)
+    rigid = float(np.sqrt(np.mean(np.sum((y - nominal @ R.T - t) ** 2, axis=1))))
     if rms > 0.01 * robot.reach and rms > FRAME_GAIN * rigid:
         shift = float(np.linalg.norm(y.mean(axis=0) - nominal.mean(axis=0)))
         return (f"they are {rms:.3g} m (rms) from the nominal model, and a rigid motion alone "
-                f"({np.degrees(R.magnitude()):.1f} deg, {shift:.3g} m) leaves {rigid:.3g} m")
+                f"({np.degrees(Rotation.from_matrix(R).magnitude()):.1f} deg, {shift:.3g} m) leaves {rigid:.3g} m")
     return None
 
 
@@ -676,16 +678,18 @@ def _has_frame_stage(method: str, params) -> bool:
         p.split(".")[0].split("[")[0] == "base" for p in params))
 
 
-def _with_frames(method: str, frame: str, robot, meas, params, say: bool = True) -> str:
+def _with_frames(method: str, frame: str, evidence, params, say: bool = True) -> str:
     """The method to fit: a method that starts from the nominal model in its own frame (``nominal``, ``gp``,
     ``diffeo``, ``diffeo-linear``) gets the rigid frames first (``rigid+...``) where the measurements are in
     a sensor's frame: ``--frame sensor``, or detected (:func:`_other_frame`) with ``--frame auto``. Left to
-    them, kernels absorb a metres-large offset at their widest and score no better than the rigid fit."""
+    them, kernels absorb a metres-large offset at their widest and score no better than the rigid fit.
+    ``evidence()``: :func:`_other_frame`'s, computed only where it decides something (once, by the caller's
+    cache)."""
     from diffeocal.compare import WITH_FRAMES
 
-    if frame == "base":
+    if frame == "base" or (method not in WITH_FRAMES and _has_frame_stage(method, params)):
         return method
-    evidence = _other_frame(robot, meas) if frame == "auto" else "--frame sensor"
+    evidence = evidence() if frame == "auto" else "--frame sensor"
     if evidence is None:
         return method
     if method in WITH_FRAMES:
@@ -810,7 +814,7 @@ def calibrate(
     sel = _params(params, method)
     meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
                  min_rows=max(3, k0.n_joints + 1), check_duplicates=True, exclude=exclude)
-    method = _with_frames(method, frame.value, k0, meas, sel)
+    method = _with_frames(method, frame.value, lambda: _other_frame(k0, meas), sel)
     _check_memory(method, meas)
     opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
     if noise is not None and not noise > 0:
@@ -922,11 +926,12 @@ def compare(
     if tr.pose != te.pose:
         raise ValueError(f"{data} and {test} must both hold poses or both positions (or pass --ignore-orientation)")
     orientation_scale = _orientation_scale(orientation_scale, tr.pose)
-    framed = list(dict.fromkeys(_with_frames(n, frame.value, k0, tr, sel, say=False) for n in names))
+    evidence = functools.cache(lambda: _other_frame(k0, tr))
+    framed = list(dict.fromkeys(_with_frames(n, frame.value, evidence, sel, say=False) for n in names))
     if framed != names:
         moved = [n for n in names if n not in framed]
         console.print(f"  the measurements look like they are in a sensor's frame "
-                      f"({_other_frame(k0, tr) or '--frame sensor'}): {', '.join(moved)} fitted with the rigid "
+                      f"({evidence() or '--frame sensor'}): {', '.join(moved)} fitted with the rigid "
                       f"frames first (--frame base compares them as they are)", highlight=False)
         names = framed
     for name in names:

@@ -193,7 +193,7 @@ def load_model(path: str | Path, *, verify: bool = False) -> Calibrator:
     :class:`ModelFileError` naming the file. ``verify`` also predicts one configuration and requires a finite
     ``(1, m)`` result: a check of the restored model whatever the method, off by default as it costs a
     compilation (about 0.5 s for a planar arm's diffeo model, 2 s for an 8-joint URDF arm's)."""
-    from diffeocal.io.modelfile import one_line
+    from diffeocal.io.files import one_line
     from diffeocal.robots import from_spec
 
     meta, arrays = read_model(path)

@@ -6,6 +6,12 @@ import stat
 from pathlib import Path
 
 
+def one_line(e, limit: int = 200) -> str:
+    """An exception's (or any value's) text for a one-line message: line breaks removed, cut to ``limit``."""
+    text = " ".join(str(e).split())
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def size_text(n: int) -> str:
     """``n`` bytes for a message: ``1.5 GiB``, ``40 bytes``; a crafted header's size beyond a float, as a power of 2."""
     if n >= 1 << 70:

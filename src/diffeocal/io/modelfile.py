@@ -26,7 +26,7 @@ import numpy as np
 
 from diffeocal import __version__
 from diffeocal.io.atomic import atomic_write
-from diffeocal.io.files import check_input_file, size_text
+from diffeocal.io.files import check_input_file, one_line, size_text
 
 FORMAT = "diffeocal-model"
 FORMAT_VERSION = 1
@@ -104,12 +104,6 @@ def read_model(path: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
         if not np.all(np.isfinite(a)):
             raise ModelFileError(f"{path}: corrupt model file, array {n!r} holds non-finite values")
     return meta, arrays
-
-
-def one_line(e, limit: int = 200) -> str:
-    """An exception's (or any value's) text for a one-line message: line breaks removed, cut to ``limit``."""
-    text = " ".join(str(e).split())
-    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def _show(v, limit: int = 40) -> str:
