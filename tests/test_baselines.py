@@ -11,7 +11,7 @@ import pytest
 
 import diffeocal
 from diffeocal import DHChain, PlanarChain
-from diffeocal.calibrators import (METHODS, GPResidualCalibrator, ParametricCalibrator, ParametricThenDiffeo,
+from diffeocal.calibrators import (GPResidualCalibrator, ParametricCalibrator, ParametricThenDiffeo,
                                    ParametricThenGP, load_model)
 from diffeocal.compare import METHOD_NAMES, compare_methods, format_markdown, format_table, plot_compare
 from diffeocal.datasets import rr_paper
@@ -192,8 +192,15 @@ def fitted(compared):
 
 
 def test_every_method_is_registered():
-    assert set(METHODS) >= set(METHOD_NAMES) - {"nominal"}
-    assert METHODS["parametric+gp"] is ParametricThenGP and METHODS["parametric+diffeo"] is ParametricThenDiffeo
+    """One registry (diffeocal.methods): each entry's estimator class carries the entry's name, so a model file
+    written by that class loads back through the entry."""
+    from diffeocal.methods import REGISTRY
+
+    assert set(REGISTRY) >= set(METHOD_NAMES)
+    for name, m in REGISTRY.items():
+        assert m.estimator_class().method == name, name
+    assert REGISTRY["parametric+gp"].estimator_class() is ParametricThenGP
+    assert REGISTRY["parametric+diffeo"].estimator_class() is ParametricThenDiffeo
 
 
 @pytest.mark.parametrize("name", FITTED)

@@ -14,116 +14,71 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-import jax
-
-import diffeocal._x64  # noqa: F401  (float64 before any array is made)
-import jax.numpy as jnp
 import numpy as np
 
-from diffeocal.calibrators import (Calibrator, DiffeoCalibrator, DiffeoLinearCalibrator, GPResidualCalibrator,
-                                   ParametricCalibrator, ParametricThenDiffeo, ParametricThenDiffeoLinear,
-                                   ParametricThenGP, RigidFrames, RigidThenDiffeo, RigidThenDiffeoLinear, RigidThenGP)
-from diffeocal.robots.se3 import np_pose_errors, np_transform_to_pose
+import diffeocal._x64  # noqa: F401  (float64 before any array is made)
 
-METHOD_NAMES = ("nominal", "parametric", "gp", "parametric+gp", "diffeo-linear", "parametric+diffeo-linear", "diffeo",
-                "parametric+diffeo")
-# The rigid frames alone and before each kernel stage: for spatial robots measured in a sensor's frame.
-RIGID_METHODS = ("rigid", "rigid+gp", "rigid+diffeo-linear", "rigid+diffeo")
-# ``auto`` (the default of ``diffeocal calibrate``) is accepted by compare_methods but not in the
-# default list: it refits one of the diffeo pipelines, so the default comparison would fit it twice.
-ALL_METHODS = METHOD_NAMES + ("auto",) + RIGID_METHODS
-# The methods that start from the nominal model in its own frame, and their variant with the rigid frames first.
-WITH_FRAMES = {"nominal": "rigid", "gp": "rigid+gp", "diffeo-linear": "rigid+diffeo-linear", "diffeo": "rigid+diffeo"}
+from diffeocal import methods as _methods
+from diffeocal.calibrators import Calibrator
+from diffeocal.robots.se3 import np_pose_errors, np_rotation_errors_deg
+from diffeocal.stats import error_norms, summary
+
+METHOD_NAMES = _methods.COMPARED_BY_DEFAULT  # what compare fits unless told
+ALL_METHODS = _methods.ALL
+RIGID_METHODS = _methods.RIGID
 STATS = ("mean", "median", "p95", "max")
-
-_fk = jax.jit(lambda robot, q: jax.vmap(robot.fk)(q))
-_dfk = jax.jit(lambda robot, q: jax.vmap(jax.jacfwd(robot.fk))(q))
-_transforms = jax.jit(lambda robot, q: jax.vmap(robot.transform)(q))
-
-
-class _Nominal(Calibrator):
-    """The uncalibrated model ``k0``, so the baseline row goes through the same code as the others."""
-
-    supports_pose = True
-
-    def __init__(self, robot, task: str = "position", orientation_scale: float = 0.1):
-        self.robot, self.task, self.orientation_scale = robot, task, orientation_scale
-        self._check_task()
-
-    def fit(self, q, y):
-        self.fitted_ = True
-        return self
-
-    def predict(self, q):
-        q = jnp.asarray(self._check_q(q))
-        if self.task == "pose":
-            return np_transform_to_pose(np.asarray(_transforms(self.robot, q)))
-        return np.asarray(_fk(self.robot, q))
-
-    def jacobian(self, q):
-        return np.asarray(_dfk(self.robot, jnp.asarray(self._check_q(q))))
 
 
 def error_stats(pred, truth) -> dict:
     """``{"mean", "median", "p95", "max"}`` of the per-point Euclidean errors ``|pred_i - truth_i|``."""
-    return _stats(np.linalg.norm(np.asarray(pred) - np.asarray(truth), axis=1))
-
-
-def _stats(e: np.ndarray) -> dict:
-    return {"mean": float(e.mean()), "median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
-            "max": float(e.max())}
+    return summary(error_norms(pred, truth))
 
 
 def pose_error_stats(pred, truth) -> tuple[dict, dict]:
     """Statistics of the position errors (metres) and of the orientation errors (degrees) of poses ``(M, 7)``."""
     dp, dr = np_pose_errors(pred, truth)
-    return _stats(dp), _stats(np.degrees(dr))
+    return summary(dp), summary(np.degrees(dr))
 
 
-def resolve_method(name: str, robot) -> str:
-    """The estimator ``make_calibrator(name, robot)`` builds. ``auto`` stays ``auto``: which pipeline it fits
-    (``diffeo`` or ``parametric+diffeo``) depends on the training data and is decided in its ``fit``
-    (:class:`~diffeocal.calibrators.auto.AutoCalibrator`: blocked cross-validation of the linearized
-    models); ``est.choice_`` says what it chose and why."""
-    if name not in ALL_METHODS:
-        raise ValueError(f"unknown method {name!r}: choose among {', '.join(ALL_METHODS)}")
-    return name
+def resolve_method(name: str, robot=None) -> str:
+    """``name`` if it is a method (:mod:`diffeocal.methods`), else a ValueError naming the known ones. ``auto``
+    stays ``auto``: which pipeline it fits is decided in its ``fit`` (``est.choice_`` says what and why)."""
+    return _methods.get(name).name
 
 
 def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, parametric_options: dict | None = None,
                     gp_options: dict | None = None, task_options: dict | None = None) -> Calibrator:
-    """The estimator called ``name``. Options of a stage apply wherever that stage appears (``sigma``
-    for diffeo and parametric+diffeo alike), so hybrids and their parts are configured the same;
-    ``task_options`` (``task="pose"``, ``orientation_scale``) go to every stage that takes them."""
-    from diffeocal.calibrators.auto import AutoCalibrator
-
-    t = dict(task_options or {})
-    d, p, g = {**t, **(diffeo_options or {})}, {**t, **(parametric_options or {})}, dict(gp_options or {})
+    """The estimator called ``name`` (:func:`diffeocal.methods.build`; ``parametric_options["params"]`` is the
+    geometric stage's selection)."""
+    p = dict(parametric_options or {})
     params = p.pop("params", None)
-    name = resolve_method(name, robot)
-    makers = {
-        "nominal": lambda: _Nominal(robot, **t),
-        "parametric": lambda: ParametricCalibrator(robot, params, **p),
-        "gp": lambda: GPResidualCalibrator(robot, **g),
-        "parametric+gp": lambda: ParametricThenGP(robot, params, parametric=p, **g),
-        "diffeo-linear": lambda: DiffeoLinearCalibrator(robot, **d),
-        "parametric+diffeo-linear": lambda: ParametricThenDiffeoLinear(robot, params, parametric=p, **d),
-        "diffeo": lambda: DiffeoCalibrator(robot, **d),
-        "parametric+diffeo": lambda: ParametricThenDiffeo(robot, params, parametric=p, **d),
-        "auto": lambda: AutoCalibrator(robot, params, parametric=p, **d),
-        "rigid": lambda: RigidFrames(robot, params, **p),
-        "rigid+gp": lambda: RigidThenGP(robot, params, parametric=p, **g),
-        "rigid+diffeo-linear": lambda: RigidThenDiffeoLinear(robot, params, parametric=p, **d),
-        "rigid+diffeo": lambda: RigidThenDiffeo(robot, params, parametric=p, **d),
-    }
-    if name in RIGID_METHODS and not (getattr(robot, "dim", None) == 3 and hasattr(robot, "transform")):
-        first = ", then " + name.split("+", 1)[1] if "+" in name else ""
-        raise ValueError(f"method {name} (sensor frame and marker offset{first}) needs a spatial robot (URDF, DH or "
-                         f"PoE), not {type(robot).__name__}")
-    est = makers[name]()
-    if t.get("task", "position") != "position" and not est.supports_pose:
-        raise NotImplementedError(f"{name} fits positions only")
-    return est
+    return _methods.build(name, robot, params=params, parametric=p, diffeo=diffeo_options, gp=gp_options,
+                          task=task_options)
+
+
+def evaluate_model(cal: Calibrator, q, y) -> dict:
+    """Error statistics of a fitted model and of its nominal model on measurements ``(q, y)``: ``{"positions":
+    {label: S}, "orientation_deg": {label: S}}`` (orientations where ``y`` holds poses ``(M, 7)``; ``S`` as in
+    :func:`error_stats`, metres or degrees). Where the model identified a sensor frame, the nominal model is
+    put in it (it knows none), so that its row shows what the rest of the calibration adds."""
+    from diffeocal.calibrators.nominal import NominalModel
+    from diffeocal.robots.se3 import np_apply_frame
+
+    q, y = np.asarray(q, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    pose = y.shape[1] == 7
+    if pose and cal.task != "pose":
+        raise ValueError(f"full-pose evaluation needs a model calibrated on full poses; this {cal.method} model "
+                         f"predicts positions only")
+    nominal = NominalModel(cal.robot, task="pose" if pose else "position").fit(q, y).predict(q)
+    label = "nominal"
+    if cal.has_sensor_frame:
+        nominal, label = np_apply_frame(cal.sensor_from_base_, nominal), "nominal (in the identified sensor frame)"
+    pred, m, name = cal.predict(q), cal.robot.dim, f"calibrated ({cal.method})"
+    out = {"positions": {label: error_stats(nominal[:, :m], y[:, :m]), name: error_stats(pred[:, :m], y[:, :m])}}
+    if pose:
+        out["orientation_deg"] = {label: summary(np_rotation_errors_deg(nominal[:, 3:], y[:, 3:])),
+                                  name: summary(np_rotation_errors_deg(pred[:, 3:], y[:, 3:]))}
+    return out
 
 
 def _check_data(robot, q, y, what: str, task: str = "position") -> tuple[np.ndarray, np.ndarray]:

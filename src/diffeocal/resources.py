@@ -26,11 +26,12 @@ class ResourceError(ValueError):
 
 
 def kernel_stage(method: str) -> str | None:
-    """The kernel stage a method builds (its memory class), or None for methods without kernel matrices."""
-    last = method.rsplit("+", 1)[-1]  # parametric+X and rigid+X build X's matrices
-    if method == "auto" or last == "diffeo":
-        return "diffeo"
-    return last if last in ("diffeo-linear", "gp") else None
+    """The kernel stage a method builds (its memory class: ``diffeocal.methods``), or None for methods without
+    kernel matrices."""
+    from diffeocal.methods import REGISTRY
+
+    found = REGISTRY.get(method)
+    return found.kernel if found else None
 
 
 def fit_memory_bytes(method: str, n: int, coords: int) -> int:

@@ -39,6 +39,7 @@ are plain least squares from that start (the linearized model they score predict
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Sequence
 
@@ -197,7 +198,7 @@ class AutoCalibrator(Calibrator):
     def get_config(self) -> dict:
         if getattr(self, "fitted_", False):
             return self.chosen_.get_config()
-        opts = {k: v for k, v in self.options.items() if k != "callback"}
+        opts = {k: v for k, v in self.options.items() if k not in ("callback", "progress")}
         return {"params": self.params, "parametric": self.parametric, "folds": self.folds,
                 "nonlinear": self.nonlinear, **opts}
 
@@ -210,7 +211,10 @@ class AutoCalibrator(Calibrator):
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
         lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
+        say = self.options.get("progress") or (lambda message: None)
         cands = {}  # base -> (parametric stage or None, linearized model)
+        if self.has_parametric:
+            say("candidate 1 of 2: the parametric stage, then the linearized model on it")
         par = self._stage1().fit(q, y) if self.has_parametric else None
         nominal_opts = lin_opts
         if par is not None:
@@ -222,6 +226,8 @@ class AutoCalibrator(Calibrator):
                 # better (the least-squares stage can only lower the training residual). The nominal model's
                 # own tails are model error, and reweighting them cost 3/4 of the time at N = 500.
                 nominal_opts = {**lin_opts, "loss": lin.robust_.loss}
+        say("candidate 2 of 2: the linearized model on the nominal model" if par is not None else
+            "the linearized model on the nominal model")
         cands["nominal"] = (None, DiffeoLinearCalibrator(self.robot, **nominal_opts).fit(q, y))
         choice = {"candidates": list(cands), "folds": self.folds}
         if len(cands) == 1:
@@ -234,6 +240,7 @@ class AutoCalibrator(Calibrator):
         choice["base"] = base
         second = lin
         if self.nonlinear:
+            say(f"the flows on the {'parametric' if par is not None else 'nominal'} model")
             nl = nonlinear_from(lin, q, y, self.options)
             rep = nl.report_
             choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message}
@@ -297,6 +304,8 @@ class AutoCalibrator(Calibrator):
             return {**info, "skipped": (f"{e_lin.size} unknowns: the Jacobian for the leave-one-out check would take "
                                         f"{e_lin.size} JVPs (at most {self.check_max_unknowns})")}
         t0 = time.perf_counter()
+        if nl.progress is not None:
+            nl.progress(f"checking the flows against their linearization by leave-one-out ({e_lin.size} JVPs)")
         ladder = nl.narrowing_ or []
         kept_first = ladder and not any(s.get("adopted") for s in ladder)
         known = ladder[0].get("loo_nonlinear", np.nan) if kept_first else np.nan
@@ -324,6 +333,8 @@ class AutoCalibrator(Calibrator):
         if n < 2 * k or n_train * y.shape[1] < 2 * n_par:
             return "parametric", (f"too few measurements ({n}) for {k}-fold blocked cross-validation: "
                                   "the parametric first stage by default")
+        if self.options.get("progress"):
+            self.options["progress"](f"{k}-fold blocked cross-validation of the two candidates")
         try:
             labels = spatial_folds(joint_embedding(self.robot.revolute, q), k)
         except ValueError as e:
@@ -400,6 +411,16 @@ class AutoCalibrator(Calibrator):
     def sensor_from_base_(self) -> np.ndarray:
         self._check_fitted()
         return self.chosen_.sensor_from_base_
+
+    @property
+    def has_sensor_frame(self) -> bool:
+        return self.chosen_.has_sensor_frame
+
+    def summary(self):
+        """The chosen pipeline's summary, with what was chosen and why."""
+        self._check_fitted()
+        return dataclasses.replace(self.chosen_.summary(), choice=self.choice_.get("reason", ""),
+                                   fit_seconds=self.fit_seconds_)
 
     def report_dict(self) -> dict:
         self._check_fitted()

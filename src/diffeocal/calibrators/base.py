@@ -8,9 +8,7 @@ from typing import ClassVar
 import numpy as np
 
 from diffeocal.io.modelfile import ModelFileError, read_model
-
-METHODS: dict[str, type["Calibrator"]] = {}
-
+from diffeocal.robots.se3 import np_apply_frame
 
 class Calibrator:
     """Base class: ``fit(q, y) -> self``, ``predict(q) -> y``, ``jacobian(q) -> (M, m, n)``.
@@ -19,12 +17,7 @@ class Calibrator:
     ``fit``, ``predict``, ``jacobian``, ``_state`` (arrays to save) and ``_restore``.
     """
 
-    method: ClassVar[str] = ""
-
-    def __init_subclass__(cls, **kw):
-        super().__init_subclass__(**kw)
-        if cls.method:
-            METHODS[cls.method] = cls
+    method: ClassVar[str] = ""  # the name in diffeocal.methods, the model files and the command line
 
     # --- fitted-state helpers -------------------------------------------------------------
     def _check_fitted(self):
@@ -128,16 +121,30 @@ class Calibrator:
 
     def predict_in(self, q, frame: str = "sensor") -> np.ndarray:
         """``predict(q)`` in the ``"sensor"`` frame (the measurements', the default) or the robot's ``"base"``
-        frame: ``S^-1 y`` with ``S = sensor_from_base_``."""
+        frame: ``S^-1 y`` with ``S = sensor_from_base_`` (positions, or full poses)."""
         y = self.predict(q)
+        S = self._frame_motion(frame)
+        return y if S is None else np_apply_frame(np.linalg.inv(S), y)
+
+    def jacobian_in(self, q, frame: str = "sensor") -> np.ndarray:
+        """``jacobian(q)`` in the ``"sensor"`` or the robot's ``"base"`` frame: each 3-row block (the linear and,
+        for full poses, the angular velocity) turned by ``R^T``, ``R`` the rotation of ``sensor_from_base_``."""
+        J = np.array(self.jacobian(q), dtype=float)
+        S = self._frame_motion(frame)
+        if S is not None:
+            for k in range(0, J.shape[1], 3):
+                J[:, k:k + 3] = np.einsum("ba,kbn->kan", S[:3, :3], J[:, k:k + 3])
+        return J
+
+    def _frame_motion(self, frame: str) -> np.ndarray | None:
+        """``sensor_from_base_`` for the base frame, None for the sensor frame (where predictions already are)."""
         if frame == "sensor":
-            return y
+            return None
         if frame != "base":
             raise ValueError(f"frame must be 'sensor' or 'base', got {frame!r}")
-        if y.shape[1] != 3:
+        if self.robot.dim != 3:
             raise NotImplementedError("frames are defined for spatial (3-D) models only")
-        S = self.sensor_from_base_
-        return (y - S[:3, 3]) @ S[:3, :3]  # R^T (y - t), row by row
+        return np.asarray(self.sensor_from_base_, dtype=float)
 
     def ik(self, y, q0=None, **options) -> tuple[np.ndarray, np.ndarray]:
         """Joint positions reaching the positions ``y: (M, m)`` (sensor frame) on this calibrated model:
@@ -169,6 +176,21 @@ class Calibrator:
                      **options)
         return res.q, res.converged
 
+    # --- what the fit found -------------------------------------------------------------------
+    def summary(self):
+        """What the fit chose and found, as one record whatever the method
+        (:class:`~diffeocal.calibrators.summary.FitSummary`; its ``notes()`` say it in sentences)."""
+        from diffeocal.calibrators.summary import FitSummary
+
+        self._check_fitted()
+        return FitSummary(method=self.method, task=self.task, fit_seconds=getattr(self, "fit_seconds_", None))
+
+    @property
+    def has_sensor_frame(self) -> bool:
+        """Whether a stage identified the measurements' frame (``sensor_from_base_``), so that the model also
+        predicts in the robot's base frame (``predict_in(q, "base")``)."""
+        return False
+
     # --- persistence ----------------------------------------------------------------------
     def get_config(self) -> dict:
         raise NotImplementedError
@@ -196,11 +218,14 @@ def load_model(path: str | Path, *, verify: bool = False) -> Calibrator:
     from diffeocal.io.files import one_line
     from diffeocal.robots import from_spec
 
+    from diffeocal.methods import REGISTRY
+
     meta, arrays = read_model(path)
-    cls = METHODS.get(meta["method"])
-    if cls is None:
+    known = sorted(n for n, m in REGISTRY.items() if m.saved)
+    if meta["method"] not in known:
         raise ModelFileError(f"{path}: unknown calibration method {one_line(repr(meta['method']), 60)} "
-                             f"(this diffeocal knows {', '.join(sorted(METHODS))})")
+                             f"(this diffeocal knows {', '.join(known)})")
+    cls = REGISTRY[meta["method"]].estimator_class()
     try:
         robot = from_spec(meta["robot"])
         est = cls._restore(robot, meta["config"], meta.get("report", {}), arrays)

@@ -16,7 +16,7 @@ from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.outliers import robust_fit_weights
 from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation
 from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect, nonlinear_loo_residuals
-from diffeocal.core.hyper import (at_width_floor, default_limits, estimate_noise, narrowed_limits,
+from diffeocal.core.hyper import (at_width_floor, default_limits, describe_limits, estimate_noise, narrowed_limits,
                                   relaxed_limits, select_hyperparameters, weighted_rms)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.robust import check_loss
@@ -75,7 +75,9 @@ class DiffeoCalibrator(Calibrator):
         1e-5 (near interpolation, for precise measurements).
     integrator, steps : fixed-step scheme (``rk2``, ``rk4``, ``euler``) and step count T.
     tol, max_iter : Newton-Krylov stopping rule (max residual in metres) and step limit.
-    callback : ``callback(iteration, max_residual, step)`` for progress reports.
+    callback : ``callback(iteration, max_residual, step)`` for progress reports of the Newton steps.
+    progress : ``progress(message)``, called as each longer phase starts (a leave-one-out selection, a fit at
+        narrowed kernels), so that a long fit says what it is doing.
     loss : data term, ``"squared"``, ``"huber"`` or ``"cauchy"`` (robust: iteratively reweighted,
         ``sigma_i^2 = sigma^2 / w_i``; :mod:`diffeocal.core.robust`), or ``"auto"``: squared unless
         that flags outliers, then Cauchy. Default: ``"auto"`` when ``auto`` (hyperparameters from the
@@ -104,8 +106,10 @@ class DiffeoCalibrator(Calibrator):
                  integrator: str = "rk2", steps: int = 5, tol: float | None = None, max_iter: int = 20,
                  auto: bool = False, callback: Callable[[int, float, float], None] | None = None,
                  loss: str | None = None, noise: float | None = None, task: str = "position",
-                 orientation_scale: float = 0.1, flow: str = "stationary"):
+                 orientation_scale: float = 0.1, flow: str = "stationary",
+                 progress: Callable[[str], None] | None = None):
         self.robot = robot
+        self.progress = progress
         self.flow = flow
         self.task = task
         self.orientation_scale = orientation_scale
@@ -125,6 +129,10 @@ class DiffeoCalibrator(Calibrator):
         self.max_iter = max_iter
         self.callback = callback
         self._validate()
+
+    def _say(self, message: str) -> None:
+        if self.progress is not None:
+            self.progress(message)
 
     def _validate(self):
         tableau(self.integrator)
@@ -256,6 +264,9 @@ class DiffeoCalibrator(Calibrator):
         ladder = []
 
         def attempt(factor, s, continuation=0, direct=None):
+            if ladder:
+                self._say(f"fitting the flow again at {1 / factor:g}x narrower kernels" if factor != 1.0 else
+                          "fitting the flow again with continuation in sigma")
             P, rep = self._momenta(q, y, s.hyperparameters, weights, continuation, direct)
             ladder.append({"factor": factor, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters,
                            "converged": bool(rep.converged), "newton_steps": int(rep.iterations),
@@ -368,6 +379,10 @@ class DiffeoCalibrator(Calibrator):
         revolute = tuple(self.robot.revolute)
         limits = default_limits(revolute, q, y[:, :3])
 
+        n = min(q.shape[0], 250)  # select_hyperparameters' max_points
+        self._say(f"leave-one-out selection of the kernels on {n} measurements"
+                  + ("" if weights is None else " (robust weights)"))
+
         def run(lim, start, second_start=True):
             return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
                                           init=start, task=self.task_space, second_start=second_start)
@@ -378,6 +393,7 @@ class DiffeoCalibrator(Calibrator):
             sel = run(limits, None)
             self.width_floor_ = "default"
             if at_width_floor(sel, limits, revolute):
+                self._say("a joint width is on its floor: selecting again with a lower floor")
                 # Continued from the first choice: the same optimum as two fresh starts (6-axis arm,
                 # N = 500: leave-one-out equal to 9 digits) at a third of the cost.
                 wide_limits = relaxed_limits(limits, revolute)
@@ -401,6 +417,24 @@ class DiffeoCalibrator(Calibrator):
         # study, which then extrapolated 38x worse (6.8e-2 m against 1.8e-3; benchmarks/rr_compare.py).
         d = dataclasses.replace(self._deformation(h), flow="geodesic")
         return linearization_defect(self.robot, d, jnp.asarray(q), jnp.asarray(y), h["sigma"])
+
+    def summary(self):
+        """The hyperparameters (and the selection that chose them), the solver's outcome, the robust loss."""
+        from diffeocal.calibrators.summary import Kernels
+
+        base = super().summary()
+        h, sel = self.hyperparameters, getattr(self, "selection_", None)
+        kernels = Kernels(tuple(float(v) for v in np.broadcast_to(np.asarray(h["joint_width"], dtype=float),
+                                                                 (self.robot.n_joints,))),
+                          float(h["task_width"]), float(h["gamma"]), float(h["sigma"]),
+                          loo_rms=None if sel is None else sel.loo_rms, noise=None if sel is None else self.noise_,
+                          at_limits=() if sel is None else tuple(describe_limits(sel, getattr(self.robot, "joint_names",
+                                                                                              None))),
+                          narrowing=self.narrowing_summary())
+        rep, robust = getattr(self, "report_", None), getattr(self, "robust_", None)
+        return dataclasses.replace(
+            base, kernels=kernels, solver=None if rep is None else (bool(rep.converged), rep.message),
+            robust=None if robust is None or robust.loss == "squared" else (robust.loss, tuple(robust.outliers)))
 
     def report_dict(self) -> dict:
         """The solver's report, the selection (with its search limits and the values on them), the robust fit."""

@@ -166,3 +166,25 @@ def sensor_from_base(robot0, robot) -> np.ndarray:
     if B0.shape != (4, 4) or B.shape != (4, 4):
         raise NotImplementedError(f"{type(robot0).__name__} has no 4x4 base frame")
     return B @ np.linalg.inv(B0)
+
+
+FRAME_GAIN = 10.0  # a rigid motion that lowers the nominal residual this many times: another frame
+
+
+def other_frame_evidence(robot, q, y) -> str | None:
+    """Evidence that measured positions ``y: (N, 3+)`` are in another frame than the nominal model's (a
+    tracker's, a camera's), as a phrase, or None: the nominal residual is over 1% of the robot's reach, and a
+    rigid motion alone (the rigid stage's closed-form start, :func:`kabsch`) lowers it :data:`FRAME_GAIN`
+    times. Spatial robots only (None for the others, and for fewer than 4 measurements)."""
+    if getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform") or len(q) < 4:
+        return None
+    nominal = np.array(jax.vmap(robot.fk)(np.asarray(q, dtype=np.float64)))
+    y = np.asarray(y, dtype=np.float64)[:, :3]
+    rms = float(np.sqrt(np.mean(np.sum((y - nominal) ** 2, axis=1))))
+    R, t = kabsch(nominal, y)
+    rigid = float(np.sqrt(np.mean(np.sum((y - nominal @ R.T - t) ** 2, axis=1))))
+    if rms > 0.01 * robot.reach and rms > FRAME_GAIN * rigid:
+        shift = float(np.linalg.norm(y.mean(axis=0) - nominal.mean(axis=0)))
+        return (f"they are {rms:.3g} m (rms) from the nominal model, and a rigid motion alone "
+                f"({np.degrees(Rotation.from_matrix(R).magnitude()):.1f} deg, {shift:.3g} m) leaves {rigid:.3g} m")
+    return None

@@ -105,6 +105,8 @@ def generalized_stage(par: ParametricCalibrator, q, y, options: dict):
     """``(stage, lin)``: the linearized diffeo model (``options``) on ``par``, the stage re-identified under
     its kernels (:func:`generalized`), and the linearization refitted on the stage kept (:func:`refit_on`)."""
     lin = DiffeoLinearCalibrator(par.robot_, **{k: v for k, v in options.items() if k != "callback"}).fit(q, y)
+    if options.get("progress"):
+        options["progress"]("generalized least squares of the geometry under the selected kernels")
     par = generalized(par, lin, q, y)
     return par, refit_on(lin, par, q, y)
 
@@ -181,7 +183,10 @@ class ParametricThen(Calibrator):
         t0 = time.perf_counter()
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
+        say = self.options.get("progress") or (lambda message: None)
+        say(f"{self._stage1().method} stage: least squares")
         par = self._stage1().fit(q, y)
+        say(f"{self.second.method} stage on the identified model")
         if issubclass(self.second, DiffeoCalibrator):
             # The geometry is re-identified under the kernel stage's covariance (generalized), on which
             # the linearization is refitted and the flows fitted at its choices.
@@ -204,6 +209,16 @@ class ParametricThen(Calibrator):
         """The first stage's sensor-from-base motion: stage 2 works in the measurements' frame."""
         self._check_fitted()
         return self.parametric_.sensor_from_base_
+
+    @property
+    def has_sensor_frame(self) -> bool:
+        return self.parametric_.has_sensor_frame
+
+    def summary(self):
+        """The first stage's frames, parameters and flags, then the second stage's kernels and solver."""
+        self._check_fitted()
+        joined = self.parametric_.summary().join(self.second_.summary(), self.method)
+        return dataclasses.replace(joined, fit_seconds=getattr(self, "fit_seconds_", None))
 
     def report_dict(self) -> dict:
         d = {"parametric": self.parametric_.report_dict(), "second": self.second_.report_dict()}

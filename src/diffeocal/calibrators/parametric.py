@@ -477,6 +477,41 @@ class ParametricCalibrator(Calibrator):
         return sensor_from_base(self.robot, self.robot_)
 
     @property
+    def has_sensor_frame(self) -> bool:
+        return self.robot.dim == 3 and any(lab.startswith("base.") for lab in self.selected)
+
+    def summary(self):
+        """The frames, the other identified parameters, the leave-one-out flags and the solver's message."""
+        from diffeocal.calibrators.summary import OUTLIER_FLOOR, Frames, Outliers, Parameters
+
+        base = super().summary()
+        rep, sel = self.report_ or {}, self.selected
+        frames = None
+        if self.has_sensor_frame:
+            field = next((f for f, lab in (("tool_rpy", "tool.roll"), ("tip_rpy", "tip.roll")) if lab in sel), None)
+            tool = any(lab.startswith("tool.") for lab in sel)
+            frames = Frames(self.sensor_from_base_, np.asarray(self.robot_.tool, dtype=float) if tool else None,
+                            getattr(self.robot, "tip_link", None) or "the last link",
+                            np.asarray(getattr(self.robot_, field), dtype=float) if field else None, field)
+        labels = [k for k in self.params_ if not k.startswith(("base.", "tool.", "tip."))]
+        parameters = None
+        if labels:
+            info, gls = rep.get("identifiability", {}), rep.get("generalized_check") or {}
+            ratio = (gls["loo_generalized"] / max(gls["loo_least_squares"], 1e-300) if "loo_generalized" in gls
+                     else None)
+            parameters = Parameters({k: self.params_[k] for k in labels}, {k: self.std_[k] for k in labels},
+                                    tuple(info.get("non_estimable") or ()), len(info.get("unidentifiable") or ()),
+                                    gls.get("kept") if ratio is not None else None, ratio)
+        flags, outliers = rep.get("outliers") or {}, None
+        loo = flags.get("loo_error") or []
+        bad = tuple(int(i) for i in flags.get("outliers") or ()
+                    if i >= len(loo) or loo[i] is None or loo[i] > OUTLIER_FLOOR)
+        if bad:
+            outliers = Outliers(bad, float(flags["threshold"]))
+        return dataclasses.replace(base, frames=frames, parameters=parameters, outliers=outliers,
+                                   solver=(None, rep["message"]) if rep.get("message") else None)
+
+    @property
     def identifiability_(self) -> dict:
         self._check_fitted()
         return self.report_["identifiability"]

@@ -12,6 +12,7 @@ import contextlib
 import os
 import tempfile
 from pathlib import Path
+from typing import Optional
 
 
 class OutputPathError(ValueError):
@@ -109,3 +110,31 @@ def check_output_path(path: str | Path, *, inputs=(), what: str = "--out") -> Pa
             raise OutputPathError(f"{what} {p}: is the same file as the input {inp}; writing it would destroy the "
                                   f"input, so write to another file")
     return p
+
+
+def check_outputs(outputs: dict[str, Optional[Path]], inputs=(), folders: dict[str, Optional[Path]] | None = None):
+    """Before any work: each output file (``{option: path}``) can be written (its folder exists and is writable,
+    it is not a folder) and is none of the ``inputs``; two outputs are never one file. ``folders`` (``{option:
+    folder}``, e.g. ``--out`` of compare and demo) may be created, but no part of their path may be a file."""
+    ins = [Path(p) for p in inputs if p is not None]
+    seen: dict[str, str] = {}
+    for opt, folder in (folders or {}).items():
+        if folder is None:
+            continue
+        top = Path(os.path.abspath(folder))
+        while not top.exists() and top != top.parent:
+            top = top.parent
+        if not top.is_dir():
+            raise OutputPathError(f"{opt} {folder}: {top} is a file, not a folder")
+        if not os.access(top, os.W_OK):
+            raise OutputPathError(f"{opt} {folder}: the folder {top} is not writable")
+    for opt, path in outputs.items():
+        if path is None:
+            continue
+        key = os.path.abspath(path)
+        if key in seen:
+            raise OutputPathError(f"{opt} and {seen[key]} name the same file {path}")
+        seen[key] = opt
+        if Path(key).parent.exists() or not any(key.startswith(os.path.abspath(f) + os.sep)
+                                                for f in (folders or {}).values() if f is not None):
+            check_output_path(path, inputs=ins, what=opt)

@@ -1,0 +1,195 @@
+"""What a fit chose and found, as one record for every method: ``est.summary()``.
+
+Each estimator fills the parts it has (a geometric stage its frames, parameters and leave-one-out flags, a
+kernel stage its selection and solver, a robust loss what it down-weighted); a two-stage method joins its
+stages' parts; ``auto`` adds what it chose and why. :meth:`FitSummary.notes` says it in sentences, which the
+command line prints as they are, so that the Python API and the command line report the same things.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+# A leave-one-out residual below this (metres) is rounding, not a bad measurement (exact synthetic data).
+OUTLIER_FLOOR = 1e-6
+
+
+@dataclass(frozen=True)
+class Note:
+    """One sentence of a report: ``level`` is ``"info"`` (what was done), ``"note"`` (worth knowing) or
+    ``"warning"`` (worth acting on)."""
+
+    level: str
+    text: str
+
+
+@dataclass(frozen=True)
+class Frames:
+    """The rigid frames a geometric stage identified: ``sensor_from_base (4, 4)``, the measured point on the
+    last link ``tool (3,)`` (None where not identified) in ``tip`` (the link's name), and the measured frame's
+    roll, pitch, yaw there (``rpy``, radians; ``rpy_field`` names the robot's field, ``tool_rpy`` or
+    ``tip_rpy``)."""
+
+    sensor_from_base: np.ndarray
+    tool: np.ndarray | None = None
+    tip: str = "the last link"
+    rpy: np.ndarray | None = None
+    rpy_field: str | None = None
+
+
+@dataclass(frozen=True)
+class Parameters:
+    """Identified geometric parameters besides the frames: ``values`` and standard deviations ``std`` (inf:
+    not estimable) by label, the ``non_estimable`` labels and the number of ``combinations`` they trade off in,
+    and the generalized least-squares check (``gls_kept``, ``gls_ratio``: its leave-one-out error over the
+    least-squares stage's), where one ran."""
+
+    values: dict
+    std: dict
+    non_estimable: tuple[str, ...] = ()
+    combinations: int = 0
+    gls_kept: bool | None = None
+    gls_ratio: float | None = None
+
+
+@dataclass(frozen=True)
+class Kernels:
+    """The kernel stage's hyperparameters: ``joint_width`` (per joint), ``task_width`` (m^2), ``gamma``,
+    ``sigma`` (m), the leave-one-out RMS that chose them (None where given, not chosen), the noise estimate
+    per coordinate, the phrases for values on a limit of the search, and what narrowing did (a sentence)."""
+
+    joint_width: tuple[float, ...]
+    task_width: float
+    gamma: float
+    sigma: float
+    loo_rms: float | None = None
+    noise: float | None = None
+    at_limits: tuple[str, ...] = ()
+    narrowing: str | None = None
+
+
+@dataclass(frozen=True)
+class Outliers:
+    """Measurements (indices) whose leave-one-out residual of the geometric stage is improbable under its noise
+    (above ``threshold`` metres); ``behind_kernel``: a kernel stage follows, which may model what they show."""
+
+    indices: tuple[int, ...]
+    threshold: float
+    behind_kernel: bool = False
+
+
+@dataclass(frozen=True)
+class FitSummary:
+    """One fit, stage by stage. ``method``: the pipeline fitted (``auto``: the one it chose, with ``choice``
+    saying why); ``task``: ``"position"`` or ``"pose"``; ``solver``: ``(converged or None, message)`` of the
+    last iterative solver; ``robust``: ``(loss, indices)`` of the measurements a robust data term
+    down-weighted."""
+
+    method: str
+    task: str = "position"
+    choice: str | None = None
+    frames: Frames | None = None
+    parameters: Parameters | None = None
+    kernels: Kernels | None = None
+    solver: tuple[bool | None, str] | None = None
+    outliers: Outliers | None = None
+    robust: tuple[str, tuple[int, ...]] | None = None
+    fit_seconds: float | None = None
+    extra: dict = field(default_factory=dict)
+
+    def join(self, second: "FitSummary", method: str) -> "FitSummary":
+        """This (a geometric stage) followed by ``second`` (a kernel stage fitted on its model)."""
+        outliers = self.outliers and dataclasses.replace(self.outliers, behind_kernel=True)
+        return dataclasses.replace(second, method=method, frames=self.frames, parameters=self.parameters,
+                                   outliers=outliers)
+
+    def notes(self, rows: Callable[[Sequence[int]], str] = lambda idx: "rows " + ", ".join(map(str, idx)),
+              joint_names: Sequence[str] | None = None, max_parameters: int = 12) -> list[Note]:
+        """The fit in sentences, in the order a reader wants them. ``rows(indices)`` names measurements (the
+        command line: file lines); ``joint_names`` name the joints of per-joint values."""
+        out: list[Note] = []
+        if self.choice:
+            out.append(Note("info", f"auto: fitted {self.method}; {self.choice}"))
+        k = self.kernels
+        if k is not None:
+            if k.narrowing and not self.choice:
+                out.append(Note("info", k.narrowing))
+            if k.loo_rms is not None:
+                jw = ", ".join(f"{v:.4g}" for v in k.joint_width)
+                noise = f"; noise estimate {k.noise:.3e} m per coordinate" if k.noise is not None else ""
+                out.append(Note("info", f"chosen: joint widths [{jw}], task width {k.task_width:.4g} m^2, gamma "
+                                        f"{k.gamma:.4g}, sigma {k.sigma:.3g} m; leave-one-out rms {k.loo_rms:.3e} m"
+                                        f"{noise}"))
+            if k.at_limits:
+                out.append(Note("note", f"on a limit of the search: {'; '.join(k.at_limits)}. Values on a limit "
+                                        f"mean that the kernels or their limits do not suit these data (the limits "
+                                        f"are in the model file's report)"))
+        if self.solver is not None:
+            converged, message = self.solver
+            if message:
+                out.append(Note("info" if converged is not False else "note", message))
+            if converged is False:
+                out.append(Note("warning", "the solver did not converge; the saved model is its best iterate"))
+        out += self._frame_notes() + self._parameter_notes(max_parameters)
+        if self.outliers is not None and self.outliers.indices:
+            o = self.outliers
+            why = ("bad measurements, or error that the geometry does not model and the kernel stage does"
+                   if o.behind_kernel else "bad measurements, or error that the model lacks")
+            out.append(Note("warning", f"{len(o.indices)} measurement(s) with a large leave-one-out residual of "
+                                       f"the parametric stage (above {1e3 * o.threshold:.3g} mm; {why}): "
+                                       f"{rows(o.indices)}; see `diffeocal check`"))
+        if self.robust is not None and self.robust[1]:
+            loss, idx = self.robust
+            out.append(Note("note", f"the {loss} loss down-weighted {len(idx)} measurement(s) that look like "
+                                    f"outliers: {rows(idx)}"))
+        return out
+
+    def _frame_notes(self) -> list[Note]:
+        f = self.frames
+        if f is None:
+            return []
+        from scipy.spatial.transform import Rotation
+
+        S = np.asarray(f.sensor_from_base, dtype=float)
+        rv = Rotation.from_matrix(S[:3, :3]).as_rotvec()
+        angle = float(np.linalg.norm(rv))
+        axis = rv / angle if angle > 0 else np.array([0.0, 0.0, 1.0])
+        out = [Note("info", f"sensor frame: robot base origin at ({', '.join(f'{v:.5f}' for v in S[:3, 3])}) m, "
+                            f"rotated {np.degrees(angle):.3f} deg about ({', '.join(f'{v:.3f}' for v in axis)}) "
+                            f"(sensor-from-base rotation)")]
+        if f.tool is not None:
+            tip = f.tip + (" (with its identified tip_rpy)" if f.rpy_field == "tip_rpy" else "")
+            out.append(Note("info", f"measured point (marker) in {tip}: "
+                                    f"({', '.join(f'{v:.5f}' for v in f.tool)}) m"))
+        if f.rpy is not None:
+            rpy = ", ".join(f"{np.degrees(v):.4f}" for v in f.rpy)
+            out.append(Note("info", f"measured frame on the last link ({f.rpy_field}): roll, pitch, yaw ({rpy}) deg"))
+        return out
+
+    def _parameter_notes(self, limit: int) -> list[Note]:
+        p = self.parameters
+        if p is None:
+            return []
+        out = []
+        if p.gls_ratio is not None:
+            out.append(Note("info", ("re-identified by generalized least squares under the diffeo stage's kernels"
+                                     if p.gls_kept else "kept the least-squares geometry: generalized least "
+                                     "squares") + f" (leave-one-out error {p.gls_ratio:.3g}x the least-squares "
+                                     f"stage's)"))
+        if len(p.values) > limit:
+            out.append(Note("info", f"identified {len(p.values)} parameters besides the frames (values and "
+                                    f"deviations in the model file's report)"))
+        elif p.values:
+            shown = ", ".join(f"{k} {v:.6g}" + (f" +- {p.std[k]:.2g}" if np.isfinite(p.std.get(k, np.inf)) else "")
+                              for k, v in p.values.items())
+            out.append(Note("info", f"identified: {shown}"))
+        if p.non_estimable:
+            out.append(Note("info", f"not separately identifiable from these measurements (they trade off against "
+                                    f"each other in {p.combinations} combination(s), named in the model file's "
+                                    f"report): {len(p.non_estimable)} parameter(s), e.g. "
+                                    f"{', '.join(p.non_estimable[:4])}"))
+        return out

@@ -1,0 +1,671 @@
+"""The commands: each parses its options, calls the library, and renders what it returns."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from diffeocal import methods
+from diffeocal.cli._runtime import _friendly_errors, _Interrupt, _Options, console, err_console
+from diffeocal.cli.options import (DATA_FRAME_HELP, DATA_HELP, FLOW_HELP, IGNORE_ORIENTATION_HELP, METHOD_HELP,
+                                   PARAMS_HELP, ROBOT_HELP, DataFrame, Flow, Frame, Integrator, Loss, Units,
+                                   _check_method_options, _columns_option, _diffeo_options, _exclude_option, _lines,
+                                   _orientation_scale, _params)
+from diffeocal.io.atomic import check_outputs
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Robot kinematic calibration by diffeomorphisms: k1 = psi o k0 o chi.")
+
+
+def _robot_file(robot: str) -> Path | None:
+    """The file behind a ``--robot`` value (``arm.urdf#tip`` names arm.urdf), or None for a built-in name."""
+    path = Path(robot.split("#", 1)[0])
+    return path if path.exists() else None
+
+
+def _check_memory(method: str, meas) -> None:
+    """Refuse, before anything is built, a fit whose dense kernel matrices exceed the machine's memory, and
+    say what it will need when that is a good part of it."""
+    from diffeocal.resources import check_fit_memory, kernel_stage
+
+    coords = 6 if meas.pose else meas.y.shape[1]
+    need = check_fit_memory(method, meas.q.shape[0], coords)
+    if kernel_stage(method) and need > 2e9:
+        console.print(f"  memory estimate for {method}: about {need / 1e9:.1f} GB", highlight=False)
+
+
+def _write_json(path: Path, obj) -> None:
+    from diffeocal.io.atomic import atomic_write
+
+    _Interrupt.check()
+    with atomic_write(path, "w") as f:
+        f.write(json.dumps(obj, indent=2))
+
+
+def _write_csv(path: Path, columns: dict) -> None:
+    from diffeocal.io.data import write_csv
+
+    _Interrupt.check()
+    write_csv(path, columns)
+
+
+def _save_model(cal, path: Path) -> None:
+    _Interrupt.check()
+    cal.save(path)
+
+
+def _progress(t0: float):
+    """The Newton steps of a flow fit, one line each."""
+    def report(it: int, resid: float, step: float):
+        _Interrupt.check()
+        what = "linearized solution" if it == 0 else f"Newton step {it} (step length {step:g})"
+        console.print(f"  {what:<38} max residual {resid:9.3e} m   [{time.perf_counter() - t0:6.1f} s]",
+                      highlight=False)
+    return report
+
+
+def _phases(t0: float):
+    """The phases of a fit (a leave-one-out selection, a candidate, a check) as they start, one line each."""
+    def report(message: str):
+        _Interrupt.check()
+        console.print(f"  {message} ...   [{time.perf_counter() - t0:6.1f} s]", highlight=False)
+    return report
+
+
+def _stats_table(title: str, rows: dict[str, dict], unit_scale: float = 1.0, unit: str = "m") -> Table:
+    t = Table(title=title)
+    t.add_column("model")
+    for c in ("mean", "median", "p95", "max"):
+        t.add_column(escape(f"{c} [{unit}]"), justify="right")  # "[m]" would be read as console markup
+    for name, s in rows.items():
+        t.add_row(name, *(f"{s[c] / unit_scale:.3e}" for c in ("mean", "median", "p95", "max")))
+    return t
+
+
+@app.callback()
+def _main_options(cache: bool = typer.Option(True, "--cache/--no-cache", help="Keep compiled programs between runs "
+                                             "in ~/.cache/diffeocal/jax (or $DIFFEOCAL_CACHE_DIR; "
+                                             "DIFFEOCAL_NO_CACHE=1 also turns it off).")):
+    """Robot kinematic calibration by diffeomorphisms: k1 = psi o k0 o chi."""
+    _Options.cache = cache
+
+
+@app.command()
+@_friendly_errors
+def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figures, results.json and the model."),
+         figures: bool = typer.Option(True, help="Write the PNG figures."),
+         integrator: Integrator = typer.Option(Integrator.rk2, help="Integrator of both flows."),
+         steps: int = typer.Option(5, help="Integrator steps T over theta in [0, 1].")):
+    """Reproduce the paper's benchmark: planar RR arm, 16x16 grid, 3000 random test configurations."""
+    from diffeocal.demo import run_demo
+
+    check_outputs({}, folders={"--out": out})
+    console.print("[bold]diffeocal demo[/]: the paper's RR benchmark (method.md section 9), fitting "
+                  "256 grid measurements")
+    t0 = time.perf_counter()
+    res = run_demo(out, progress=_progress(t0), figures=figures, integrator=integrator.value, steps=steps)
+    m = res["methods"]
+    console.print(_stats_table("Held-out error, 3000 random configurations",
+                               {"nominal": m["nominal"]["test"], "calibrated (diffeo)": m["diffeo"]["test"]}))
+    console.print(_stats_table("Training error, 16x16 grid",
+                               {"nominal": m["nominal"]["train"], "calibrated (diffeo)": m["diffeo"]["train"]}))
+    d, dm = res["diagnostics"], m["diffeo"]
+    t = Table(title="Fit and diffeomorphism diagnostics")
+    t.add_column("quantity")
+    t.add_column("value", justify="right")
+    for k, v in [
+        ("solver", d["solver_message"]),
+        ("fit time incl. compilation [s]", f"{dm['fit_seconds']:.2f}"),
+        ("Newton steps", str(dm["iterations"])),
+        ("query, 3000 configurations [s]", f"{dm['query_batch_seconds']:.4f}"),
+        ("query, one configuration [ms]", f"{1e3 * dm['query_single_seconds']:.3f}"),
+        ("min det Dchi (test set)", f"{d['min_det_dchi']:.4f}"),
+        ("min det Dpsi (test set)", f"{d['min_det_dpsi']:.4f}"),
+        ("max |chi^-1(chi(x)) - x| [rad]", f"{d['inverse_error_chi']:.2e}"),
+        ("max |psi^-1(psi(y)) - y| [m]", f"{d['inverse_error_psi']:.2e}"),
+        ("error reduction (mean test)", f"{m['nominal']['test']['mean'] / dm['test']['mean']:.3g}x"),
+    ]:
+        t.add_row(k, v)
+    console.print(t)
+    console.print(f"machine: {res['machine']}", highlight=False)
+    console.print(f"wrote {out / 'results.json'}, {out / 'rr-paper.dcal'} and {len(res.get('figures', []))} figures",
+                  highlight=False)
+
+
+def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orientation=False, quiet=False,
+          exclude=None, **kw):
+    """Read a measurement CSV for ``robot`` and say which columns came from where when they were renamed."""
+    from diffeocal.io.data import read_measurements
+
+    kw.setdefault("reach", robot.reach)
+    meas = read_measurements(path, robot.n_joints, robot.dim, revolute=robot.revolute, degrees=degrees, units=units,
+                             columns=columns, joint_names=getattr(robot, "joint_names", None),
+                             orientation="ignore" if ignore_orientation else "auto", exclude_lines=_lines(exclude),
+                             **kw)
+    renamed = [(c, h) for c, h in meas.columns.items() if c != h]
+    if renamed and not quiet:
+        joints = [(c, h) for c, h in renamed if c.startswith("q") and c[1:].isdigit()]
+        other = [(c, h) for c, h in renamed if (c, h) not in joints]
+        parts = []
+        if joints:
+            parts.append(f"{','.join(c for c, _ in joints)} <- {','.join(h for _, h in joints)}")
+        if other:
+            parts.append(f"{','.join(c for c, _ in other)} <- {','.join(h for _, h in other)}")
+        console.print(f"  {path.name}: columns " + "; ".join(parts)
+                      + (f"; ignoring {','.join(meas.ignored)}" if meas.ignored else ""), highlight=False)
+    if exclude and not quiet:
+        console.print(f"  {path.name}: left out line(s) {exclude}", highlight=False)
+    return meas
+
+
+def _make(method: str, robot, params, diffeo_options: dict, task_options: dict | None = None):
+    """The estimator, from the one registry (:func:`diffeocal.methods.build`). ``task_options``
+    (``task="pose"``, ``orientation_scale``) go to every stage of a full-pose fit."""
+    return methods.build(method, robot, params=params, diffeo=diffeo_options, task=task_options)
+
+
+def _require_pose_support(meas, method: str):
+    if meas.y is not None and meas.pose and not methods.get(method).poses:
+        cols = ",".join(meas.columns[c] for c in ("qw", "qx", "qy", "qz"))
+        raise ValueError(f"full-pose calibration needs a method that supports orientations: {meas.path} has "
+                         f"orientation columns {cols}, but method {method!r} fits positions only. Pass "
+                         f"--ignore-orientation to calibrate on the positions alone")
+
+
+def _sensor_frame(cal, frame: str, option: str = "--frame"):
+    """``S`` (4x4) when ``frame`` is base and the model has a sensor stage; None for the sensor frame."""
+    if frame == "sensor":
+        return None
+    if not cal.has_sensor_frame:
+        raise ValueError(f"{option} base needs a model with a rigid sensor-to-base stage (method rigid, or parametric "
+                         f"and its hybrids with the base parameters); this {cal.method} model predicts in the frame "
+                         f"of its training data only")
+    return np.asarray(cal.sensor_from_base_, dtype=float)
+
+
+def _other_frame(robot, meas) -> str | None:
+    from diffeocal.calibrators.frames import other_frame_evidence
+
+    return other_frame_evidence(robot, meas.q, meas.y)
+
+
+def _has_frame_stage(method: str, params) -> bool:
+    return methods.get(method).takes_params and (params is None or any(
+        p.split(".")[0].split("[")[0] == "base" for p in params))
+
+
+def _with_frames(method: str, frame: str, evidence, params, say: bool = True) -> str:
+    """The method to fit: a method that starts from the nominal model in its own frame (``nominal``, ``gp``,
+    ``diffeo``, ``diffeo-linear``) gets the rigid frames first (``rigid+...``) where the measurements are in
+    a sensor's frame: ``--frame sensor``, or detected (:func:`_other_frame`) with ``--frame auto``. Left to
+    them, kernels absorb a metres-large offset at their widest and score no better than the rigid fit.
+    ``evidence()``: :func:`_other_frame`'s, computed only where it decides something (once, by the caller's
+    cache)."""
+    framed = methods.get(method).with_frames
+    if frame == "base" or (framed is None and _has_frame_stage(method, params)):
+        return method
+    evidence = evidence() if frame == "auto" else "--frame sensor"
+    if evidence is None:
+        return method
+    if framed is not None:
+        if frame == "auto" and say:
+            console.print(f"  the measurements look like they are in another frame ({evidence}): fitting "
+                          f"{framed}, the rigid frames first (--frame base fits {method} as it is)",
+                          highlight=False)
+        return framed
+    if not _has_frame_stage(method, params):
+        if frame == "sensor":
+            raise ValueError(f"--frame sensor: the measurements' frame is identified by the base parameters, which "
+                             f"--params {','.join(params)} leaves out: add base")
+        if say:
+            err_console.print(f"[yellow]warning:[/] the measurements look like they are in another frame ({evidence}); "
+                              f"--params {','.join(params)} leaves that frame out: add base", highlight=False,
+                              soft_wrap=True)
+    return method
+
+
+@app.command()
+@_friendly_errors
+def calibrate(
+    robot: str = typer.Option(..., help=ROBOT_HELP),
+    data: Path = typer.Option(..., help="Training " + DATA_HELP),
+    out: Path = typer.Option(..., help="Model file to write (.dcal)."),
+    method: str = typer.Option("auto", help="auto (diffeo or parametric+diffeo, chosen on the training data) | "
+                               + METHOD_HELP),
+    params: Optional[str] = typer.Option(None, help=PARAMS_HELP),
+    columns: Optional[str] = _columns_option(),
+    degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
+    units: Units = typer.Option(Units.m, help="Length unit of the CSV positions (prismatic joints are metres)."),
+    ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
+    orientation_scale: Optional[float] = typer.Option(None, help="Full poses: metres per radian, the weight of "
+                                                      "orientation errors against position errors (default: the "
+                                                      "method's, 0.1 m/rad: 1 deg counts like 1.7 mm)."),
+    exclude: Optional[str] = _exclude_option(),
+    auto: Optional[bool] = typer.Option(None, "--auto/--no-auto", help="Choose kernel widths, gamma and sigma "
+                                        "by leave-one-out (default, unless any of them is given)."),
+    joint_width: Optional[str] = typer.Option(None, help="Joint kernel concentration b, one value or one per joint "
+                                              "(paper: 1.0186)."),
+    task_width: Optional[float] = typer.Option(None, help="Task kernel width a in exp(-|y-y'|^2/a), m^2 "
+                                               "(paper: 1.027)."),
+    gamma: Optional[float] = typer.Option(None, help="Weight of the joint-space kernel (paper: 8)."),
+    sigma: Optional[float] = typer.Option(None, help="Data-term scale, metres: solves k1 + sigma^2 P = y (1e-5 "
+                                          "without --auto)."),
+    integrator: Optional[Integrator] = typer.Option(None, help="Integrator of both flows (default rk2)."),
+    steps: Optional[int] = typer.Option(None, help="Integrator steps T (default 5)."),
+    max_iter: Optional[int] = typer.Option(None, help="Newton step limit (default 20)."),
+    flow: Optional[Flow] = typer.Option(None, help=FLOW_HELP + " Default: stationary."),
+    loss: Optional[Loss] = typer.Option(None, help="Data term of the diffeomorphic fit: squared, huber, cauchy, or "
+                                        "auto (squared unless leave-one-out flags outliers, then cauchy; the "
+                                        "default with --auto, squared otherwise)."),
+    noise: Optional[float] = typer.Option(None, help="Known sensor noise per coordinate (m): the scale of the "
+                                          "robust loss and of the outlier flags (default: estimated)."),
+    frame: DataFrame = typer.Option(DataFrame.auto, help=DATA_FRAME_HELP),
+):
+    """Fit a calibrated model (default: k1 = psi o k0 o chi) to measurements and save it."""
+    from diffeocal.robots import load_robot
+
+    check_outputs({"--out": out}, inputs=(data, _robot_file(robot)))
+    method = methods.get(method).name
+    _check_method_options(method, {"--auto/--no-auto": auto, "--joint-width": joint_width, "--task-width": task_width,
+                                   "--gamma": gamma, "--sigma": sigma, "--loss": loss, "--noise": noise,
+                                   "--integrator": integrator, "--steps": steps, "--max-iter": max_iter,
+                                   "--flow": flow})
+    k0 = load_robot(robot)
+    sel = _params(params, method)
+    meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
+                 min_rows=max(3, k0.n_joints + 1), check_duplicates=True, exclude=exclude)
+    method = _with_frames(method, frame.value, lambda: _other_frame(k0, meas), sel)
+    _check_memory(method, meas)
+    opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
+    if noise is not None and not noise > 0:
+        raise ValueError(f"--noise must be positive (metres), got {noise}")
+    opts.update({k: v for k, v in (("loss", loss.value if loss else None), ("noise", noise)) if v is not None})
+    if orientation_scale is not None and not orientation_scale > 0:
+        raise ValueError(f"--orientation-scale must be positive (metres per radian), got {orientation_scale}")
+    _require_pose_support(meas, method)
+    if orientation_scale is not None and not meas.pose:
+        raise ValueError("--orientation-scale weighs orientation errors; it needs full-pose data "
+                         "(columns qw,qx,qy,qz)")
+    task = {"task": "pose", **({"orientation_scale": orientation_scale} if orientation_scale is not None else {})}
+    t0 = time.perf_counter()
+    cal = _make(method, k0, sel, {**opts, "callback": _progress(t0), "progress": _phases(t0)},
+                task if meas.pose else None)
+    what = "poses" if meas.pose else "measurements"
+    console.print(f"calibrating {robot} ({k0.n_joints} joints) on {meas.q.shape[0]} {what} from {data} "
+                  f"with method {method}", highlight=False)
+    cal.fit(meas.q, meas.y)  # full poses: y is (N, 7) and every stage was built with task="pose"
+    notes = cal.summary().notes(lambda idx: f"line(s) {', '.join(str(int(meas.lines[i])) for i in idx)} of "
+                                f"{meas.path}", getattr(k0, "joint_names", None))
+    for n in notes:
+        if n.level == "info":
+            console.print(f"  {n.text}", highlight=False)
+    pred = cal.predict(meas.q)
+    train = np.linalg.norm(pred[:, :k0.dim] - meas.y[:, :k0.dim], axis=1)
+    console.print(f"training error: rms {np.sqrt(np.mean(train**2)):.3e} m, max {train.max():.3e} m; "
+                  f"fit {time.perf_counter() - t0:.1f} s", highlight=False)
+    if meas.pose and pred.shape[1] == 7:
+        from diffeocal.robots.se3 import np_rotation_errors_deg
+
+        ang = np_rotation_errors_deg(pred[:, 3:], meas.y[:, 3:])
+        console.print(f"training orientation error: rms {np.sqrt(np.mean(ang**2)):.3e} deg, max {ang.max():.3e} deg",
+                      highlight=False)
+    for n in notes:
+        if n.level != "info":
+            colour = "yellow"
+            err_console.print(f"[{colour}]{n.level}:[/] {escape(n.text)}", highlight=False, soft_wrap=True)
+    _save_model(cal, out)
+    console.print(f"wrote {out}", highlight=False)
+
+
+@app.command()
+@_friendly_errors
+def compare(
+    robot: str = typer.Option(..., help="Robot, as for calibrate."),
+    data: Path = typer.Option(..., help="Training CSV: q1..qn, x,y[,z]."),
+    test: Path = typer.Option(..., help="Test CSV, same columns; never used for fitting."),
+    out: Path = typer.Option(Path("compare"), help="Folder for compare.json and compare.png."),
+    methods_: str = typer.Option("", "--methods", help="Comma-separated subset of: nominal, auto, "
+                                 + METHOD_HELP.replace(" |", ",") + " (default: "
+                                 + ", ".join(methods.COMPARED_BY_DEFAULT) + ")."),
+    params: Optional[str] = typer.Option(None, help="Parameters of the parametric methods' first stage (the rigid "
+                                         "ones fit the rigid frames); " + PARAMS_HELP),
+    columns: Optional[str] = _columns_option(),
+    degrees: bool = typer.Option(False, help="Joint angles in the CSVs are in degrees."),
+    units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
+    ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
+    orientation_scale: Optional[float] = typer.Option(None, help="Full poses: metres per radian, the weight of "
+                                                      "orientation errors against position errors in every fit "
+                                                      "(default 0.1)."),
+    flow: Optional[Flow] = typer.Option(None, help=FLOW_HELP + " Default: stationary."),
+    frame: DataFrame = typer.Option(DataFrame.auto, help=DATA_FRAME_HELP),
+):
+    """Fit every method on the same training data and score all on the same test data (position errors,
+    and orientation errors in degrees for full poses)."""
+    from diffeocal.compare import compare_methods, format_table, plot_compare
+    from diffeocal.robots import load_robot
+    from diffeocal.stats import machine
+
+    check_outputs({"--out (compare.json)": out / "compare.json", "--out (compare.png)": out / "compare.png"},
+                   inputs=(data, test, _robot_file(robot)), folders={"--out": out})
+    names = [m.strip() for m in methods_.split(",") if m.strip()] or list(methods.COMPARED_BY_DEFAULT)
+    for name in names:
+        methods.get(name)
+    if flow is not None and not set(names) & set(methods.WITH_FLOW):
+        raise ValueError(f"--flow is not used by the methods compared ({', '.join(names)}); it applies to "
+                         f"{', '.join(methods.WITH_FLOW)}")
+    sel = None
+    if params is not None:
+        staged = [n for n in names if methods.get(n).first == "parametric"]
+        if not staged:
+            raise ValueError(f"--params sets the parametric stage, but none of the methods compared has one; use "
+                             f"some of {', '.join(methods.WITH_PARAMS)}")
+        sel = _params(params, staged[0])
+    k0 = load_robot(robot)
+    kw = dict(columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation)
+    tr = _read(data, k0, min_rows=max(3, k0.n_joints + 1), check_duplicates=True, **kw)
+    te = _read(test, k0, quiet=True, **kw)
+    if tr.pose != te.pose:
+        raise ValueError(f"{data} and {test} must both hold poses or both positions (or pass --ignore-orientation)")
+    orientation_scale = _orientation_scale(orientation_scale, tr.pose)
+    evidence = functools.cache(lambda: _other_frame(k0, tr))
+    framed = list(dict.fromkeys(_with_frames(n, frame.value, evidence, sel, say=False) for n in names))
+    if framed != names:
+        moved = [n for n in names if n not in framed]
+        console.print(f"  the measurements look like they are in a sensor's frame "
+                      f"({evidence() or '--frame sensor'}): {', '.join(moved)} fitted with the rigid "
+                      f"frames first (--frame base compares them as they are)", highlight=False)
+        names = framed
+    for name in names:
+        _check_memory(name, tr)
+    res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, parametric_options={"params": sel} if sel else None,
+                          diffeo_options={"auto": True, "flow": (flow or Flow.stationary).value},
+                          progress=lambda msg: console.print(f"  {msg}", highlight=False),
+                          task="pose" if tr.pose else "position", orientation_scale=orientation_scale)
+    res["machine"] = machine()
+    _Interrupt.check()
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(out / "compare.json", res)
+    plot_compare(res, out / "compare.png")
+    console.print(format_table(res))
+    console.print(f"machine: {res['machine']}\nwrote {out / 'compare.json'} and {out / 'compare.png'}",
+                  highlight=False)
+
+
+@app.command()
+@_friendly_errors
+def check(
+    robot: str = typer.Option(..., help=ROBOT_HELP),
+    data: Path = typer.Option(..., help=DATA_HELP + " Positions, or full poses where the CSV has qw,qx,qy,qz."),
+    params: Optional[str] = typer.Option(None, help="Parameters of the least-squares fit the check uses (default: "
+                                         "base,tool, the rigid frames, for spatial robots, with the measured "
+                                         "frame's orientation for poses; the parametric default for planar ones). "
+                                         + PARAMS_HELP.split(", comma-separated ")[1]),
+    columns: Optional[str] = _columns_option(),
+    degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
+    units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
+    alpha: float = typer.Option(1e-3, help="False-alarm probability for the whole file (Bonferroni over the rows)."),
+    exclude: Optional[str] = _exclude_option(),
+    repeat_tol: float = typer.Option(1e-3, help="Postures closer than this in every joint (rad or m) are repeats."),
+    ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
+    orientation_scale: Optional[float] = typer.Option(None, help="Full poses: metres per radian, the weight of "
+                                                      "orientation residuals against position residuals (default "
+                                                      "0.1). The threshold assumes one noise scale for all six: set it "
+                                                      "near the sensor's position noise over its orientation noise."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the findings as JSON."),
+):
+    """List suspicious measurements (row numbers) before calibrating.
+
+    Flags leave-one-out residuals of a rigid (or parametric) least-squares fit that Gaussian noise does not
+    explain, and repeated postures whose measurements disagree (a stale joint reading, a swapped marker).
+    With full poses, position and orientation residuals are judged together."""
+    from diffeocal.calibrators.frames import rigid_params
+    from diffeocal.calibrators.outliers import check_measurements
+    from diffeocal.calibrators.parametric import parameterization
+    from diffeocal.robots import load_robot
+
+    check_outputs({"--json": json_out}, inputs=(data, _robot_file(robot)))
+    if not (0 < alpha < 1):
+        raise ValueError(f"--alpha must be in (0, 1), got {alpha}")
+    k0 = load_robot(robot)
+    meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
+                 min_rows=max(3, k0.n_joints + 1), exclude=exclude)
+    pose = bool(meas.pose)
+    orientation_scale = _orientation_scale(orientation_scale, pose)
+    if params is not None:
+        sel = [p.strip() for p in params.split(",") if p.strip()]
+    elif getattr(k0, "dim", None) == 3 and hasattr(k0, "transform"):
+        sel = rigid_params(k0, "pose" if pose else "position")
+    else:
+        sel = list(parameterization(k0).default)
+    n = meas.q.shape[0]
+    what = "poses" if pose else "measurements"
+    console.print(f"checking {n} {what} of {data} on {robot} ({k0.n_joints} joints): least-squares fit of "
+                  f"{', '.join(sel)}", highlight=False)
+    rep = check_measurements(k0, meas.q, meas.y, params=sel, alpha=alpha, q_tol=repeat_tol,
+                             task="pose" if pose else "position", orientation_scale=orientation_scale)
+    loo = [np.inf if v is None else float(v) for v in rep["loo_error"]]
+    thr = rep["threshold"]
+    mm = lambda v: "inf" if v is None or not np.isfinite(v) else f"{1e3 * v:.2f}"  # noqa: E731
+    deg = lambda v: "inf" if v is None or not np.isfinite(v) else f"{np.degrees(v):.3f}"  # noqa: E731
+    if thr is not None:
+        unit = f"mm (poses: position and {orientation_scale:g} m/rad times orientation)" if pose else "mm"
+        console.print(f"  leave-one-out threshold {1e3 * thr:.2f} {unit} (robust noise scale {1e3 * rep['scale']:.2f} "
+                      f"mm per coordinate, alpha {alpha:g}); median leave-one-out error "
+                      f"{mm(float(np.median(loo)))} mm", highlight=False)
+    reasons: dict[int, list[str]] = {i: [] for i in rep["suspects"]}
+    for i in rep["outliers"]:
+        parts = f" ({mm(rep['loo_position'][i])} mm, {deg(rep['loo_orientation'][i])} deg)" if pose else ""
+        reasons.setdefault(i, []).append(f"leave-one-out residual {mm(loo[i])} mm{parts} > {mm(thr)} mm")
+    for pair in rep["repeats"]:
+        a, b = pair["rows"]
+        apart = (f"{1e3 * pair['dp']:.1f} mm and {np.degrees(pair['angle']):.2f} deg apart" if pose
+                 else f"{1e3 * pair['dy']:.1f} mm apart")
+        for i, j in ((a, b), (b, a)):
+            if i in reasons:
+                reasons[i].append(f"same posture as line {int(meas.lines[j])} (max |dq| {pair['dq']:.1e}) "
+                                  f"but {apart}")
+    found = [{"line": int(meas.lines[i]), "row": int(meas.rows[i]), "index": int(i),
+              "loo_error": loo[i] if np.isfinite(loo[i]) else None,
+              **({"loo_position": rep["loo_position"][i], "loo_orientation": rep["loo_orientation"][i]}
+                 if pose else {}),
+              "reasons": reasons[i]} for i in sorted(reasons)]
+    if found:
+        t = Table(title=f"{len(found)} suspicious measurement(s) of {n}")
+        cols = [("line", "right"), ("row", "right"), (escape("LOO error [mm]"), "right")]
+        if pose:
+            cols += [(escape("position [mm]"), "right"), (escape("orientation [deg]"), "right")]
+        for c, j in cols + [("why", "left")]:
+            t.add_column(c, justify=j)
+        for f in found:
+            extra = [mm(f["loo_position"]), deg(f["loo_orientation"])] if pose else []
+            t.add_row(str(f["line"]), str(f["row"]), mm(loo[f["index"]]), *extra, "; ".join(f["reasons"]))
+        console.print(t)
+        console.print("  line: the file's line number (the header is line 1); row: 0-based data row. Check these "
+                      "measurements, then fix them or leave them out (calibrate --exclude "
+                      f"{','.join(str(f['line']) for f in found)}).", highlight=False)
+    else:
+        console.print(f"[green]no suspicious measurement[/] among {n}", highlight=False)
+    if json_out:
+        _write_json(json_out, {
+            "data": str(data), "robot": robot, "n": n, "params": sel, "alpha": alpha, "unit": "m",
+            "task": "pose" if pose else "position", "orientation_scale": orientation_scale if pose else None,
+            "threshold": thr, "scale": rep["scale"], "suspects": found,
+            "repeats": [{"lines": [int(meas.lines[k]) for k in p["rows"]],
+                         "rows": [int(meas.rows[k]) for k in p["rows"]],
+                         **{k: p[k] for k in ("dq", "dy", "dp", "angle") if k in p}} for p in rep["repeats"]],
+            "loo_error": rep["loo_error"], "lines": [int(v) for v in meas.lines],
+            **({"loo_position": rep["loo_position"], "loo_orientation": rep["loo_orientation"]} if pose else {})})
+
+
+def _load(model: Path):
+    from diffeocal.calibrators import load_model
+
+    return load_model(model)
+
+
+@app.command()
+@_friendly_errors
+def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
+            joints: Path = typer.Option(..., help="CSV with columns q1..qn (other columns are ignored)."),
+            out: Path = typer.Option(..., help="CSV to write: x,y[,z] (poses: x,y,z,qw,qx,qy,qz; and Jacobian "
+                                     "columns)."),
+            jacobian: bool = typer.Option(False, help="Also write Dk1 entries as columns d<x>_d<qj>."),
+            frame: Frame = typer.Option(Frame.sensor, help="Frame of the output: sensor (the measurements', the "
+                                        "default) or base (the robot's; needs a model with a rigid sensor stage)."),
+            columns: Optional[str] = _columns_option(),
+            degrees: bool = typer.Option(False, help="Joint angles are in degrees (also the Jacobian's denominator)."),
+            units: Units = typer.Option(Units.m, help="Length unit of the output positions.")):
+    """Calibrated forward kinematics k1(q) (and its Jacobian) for every row of a CSV."""
+    from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns
+
+    check_outputs({"--out": out}, inputs=(model, joints))
+    cal = _load(model)
+    r = cal.robot
+    meas = _read(joints, r, columns=columns, degrees=degrees, positions="ignore", reach=None)
+    _sensor_frame(cal, frame.value)  # refuses --frame base for a model without a sensor stage
+    y = np.array(cal.predict_in(meas.q, frame.value), dtype=float)
+    scale = 1.0 / LENGTH_UNITS[units.value]
+    y[:, :r.dim] *= scale
+    cols = {c: y[:, i] for i, c in enumerate(measurement_columns(y.shape[1]))}
+    if jacobian:
+        # Rows: the position's derivatives and, for full poses, the angular velocity (wx, wy, wz, rad per
+        # joint unit) of the "hybrid" Jacobian.
+        J = cal.jacobian_in(meas.q, frame.value)
+        rows = {2: ("x", "y"), 3: ("x", "y", "z"), 6: ("x", "y", "z", "wx", "wy", "wz")}.get(J.shape[1])
+        if rows is None:
+            raise NotImplementedError(f"a Jacobian with {J.shape[1]} rows has no CSV columns")
+        J[:, :r.dim] *= scale
+        J[:, :, np.asarray(r.revolute)] *= np.pi / 180 if degrees else 1.0
+        for a, c in enumerate(rows):
+            for j, qc in enumerate(joint_columns(r.n_joints)):
+                cols[f"d{c}_d{qc}"] = J[:, a, j]
+    _write_csv(out, cols)
+    console.print(f"wrote {len(y)} rows to {out} ({frame.value} frame, {units.value})", highlight=False)
+
+
+@app.command()
+@_friendly_errors
+def evaluate(model: Path = typer.Option(..., help="Model file (.dcal)."),
+             data: Path = typer.Option(..., help="Test " + DATA_HELP),
+             columns: Optional[str] = _columns_option(),
+             degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
+             units: Units = typer.Option(Units.m, help="Length unit of the CSV positions and of the table."),
+             ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
+             exclude: Optional[str] = _exclude_option(),
+             json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the statistics as JSON.")):
+    """Error statistics of the nominal and the calibrated model on measurements."""
+    from diffeocal.compare import evaluate_model
+    from diffeocal.io.data import LENGTH_UNITS
+
+    check_outputs({"--json": json_out}, inputs=(model, data))
+    cal = _load(model)
+    meas = _read(data, cal.robot, columns=columns, degrees=degrees, units=units.value,
+                 ignore_orientation=ignore_orientation, exclude=exclude)
+    if meas.pose and cal.task != "pose":
+        raise ValueError(f"full-pose evaluation needs a model calibrated on full poses: {data} has orientation "
+                         f"columns, but this {cal.method} model predicts positions only. Pass --ignore-orientation "
+                         f"to evaluate the positions")
+    scores = evaluate_model(cal, meas.q, meas.y)
+    n = int(meas.q.shape[0])
+    console.print(_stats_table(f"Position error on {n} measurements of {data}", scores["positions"],
+                               LENGTH_UNITS[units.value], units.value))
+    result = {"data": str(data), "n": n, "unit": "m", "methods": scores["positions"]}
+    if "orientation_deg" in scores:
+        console.print(_stats_table(f"Orientation error on {n} poses", scores["orientation_deg"], 1.0, "deg"))
+        result["orientation_deg"] = scores["orientation_deg"]
+    if json_out:
+        _write_json(json_out, result)
+
+
+@app.command()
+@_friendly_errors
+def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
+       targets: Path = typer.Option(..., help="CSV with columns x,y (planar arms), x,y,z (spatial arms) or "
+                                    "x,y,z,qw,qx,qy,qz (full poses, for a model calibrated on poses); joint columns "
+                                    "are ignored; see --columns."),
+       out: Path = typer.Option(..., help="CSV to write: q1..qn."),
+       elbow: Optional[int] = typer.Option(None, help="Elbow branch of a 2-link planar arm: +1 (default) or -1 "
+                                           "(sign of q2)."),
+       frame: Frame = typer.Option(Frame.sensor, help="Frame of the targets: sensor (the measurements', the "
+                                   "default) or base (the robot's; needs a model with a rigid sensor stage)."),
+       tol: float = typer.Option(1e-6, help="A target counts as reached when |k1(q) - target| <= tol (metres)."),
+       angle_tol: float = typer.Option(1e-4, help="Full poses: and when the orientation is within this (degrees)."),
+       columns: Optional[str] = _columns_option(),
+       ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help="Solve for the positions only, "
+                                               "even where the targets "
+                                               "have orientation columns."),
+       degrees: bool = typer.Option(False, help="Write joint angles in degrees."),
+       units: Units = typer.Option(Units.m, help="Length unit of the targets.")):
+    """Calibrated inverse kinematics: joint targets that put the real arm where you mean.
+
+    Damped least squares on the calibrated model, started from the nominal model's solution; reports which
+    targets it reached (and which it did not, by line)."""
+    from diffeocal.calibrators.ik import solve_targets
+    from diffeocal.io.data import joint_columns, read_measurements
+
+    check_outputs({"--out": out}, inputs=(model, targets))
+    if elbow not in (None, 1, -1):
+        raise ValueError(f"--elbow must be +1 or -1, got {elbow}")
+    if not (tol > 0 and angle_tol > 0):
+        raise ValueError(f"--tol and --angle-tol must be positive, got {tol} and {angle_tol}")
+    cal = _load(model)
+    r = cal.robot
+    tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
+                           columns=columns, orientation="ignore" if ignore_orientation else "auto")
+    y, pose = tg.y, tg.pose
+    if pose and cal.task != "pose":
+        raise ValueError(f"full-pose IK needs a model calibrated on full poses: {targets} has orientation columns, "
+                         f"but this {cal.method} model predicts positions only; pass --ignore-orientation to solve "
+                         f"for the positions")
+    if cal.task == "pose" and not pose:
+        raise ValueError(f"this {cal.method} model was calibrated on full poses: its IK needs targets with "
+                         f"orientation columns qw,qx,qy,qz, which {targets} lacks")
+    S = _sensor_frame(cal, frame.value)
+    if S is not None:
+        from diffeocal.robots.se3 import np_apply_frame
+
+        y = np_apply_frame(S, y)
+    sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol)
+    q, err, ang, inside, reached = sol.q, sol.error, sol.angle, sol.inside, sol.reached
+    qo = q.copy()
+    if degrees:
+        rev = np.asarray(r.revolute, dtype=bool)
+        qo[:, rev] = np.rad2deg(q[:, rev])
+    _write_csv(out, {c: qo[:, i] for i, c in enumerate(joint_columns(q.shape[1]))})
+    crit = f"|k1(q) - target| <= {tol:g} m" + (f" and within {angle_tol:g} deg" if pose else "")
+    worst = f"largest residual {err.max():.3e} m" + (f", {ang.max():.3e} deg" if pose else "")
+    console.print(f"reached {int(reached.sum())} of {len(q)} targets ({crit}; {worst})", highlight=False)
+    if not reached.all():
+        bad = np.flatnonzero(~reached)
+        shown = ", ".join(f"line {int(tg.lines[i])} ({err[i]:.3g} m" + (f", {ang[i]:.3g} deg" if pose else "")
+                          + ("" if inside[i] else ", beyond a joint limit") + ")" for i in bad[:10])
+        more = f" and {bad.size - 10} more" if bad.size > 10 else ""
+        err_console.print(f"[yellow]warning:[/] {bad.size} target(s) not reached: {shown}{more}; out of reach or "
+                          f"beyond the joint limits? Their rows hold the closest configuration found",
+                          highlight=False)
+    console.print(f"wrote {len(q)} rows to {out}", highlight=False)
+
+
+def main():  # pragma: no cover  (the console script; tests call ``app``)
+    """Run the command line. After Ctrl-C (exit status 130) the process ends at once once its message is out:
+    outputs are written atomically, so nothing is pending, and JAX's compiler threads crashed the interpreter's
+    teardown once (SIGSEGV instead of 130)."""
+    try:
+        app()
+    except SystemExit as e:
+        if e.code == 130:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
+        raise

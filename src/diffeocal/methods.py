@@ -1,0 +1,131 @@
+"""Every calibration method by name: its stages, the options it takes, and the estimator that fits it.
+
+One table, plain data: the command line reads it before anything heavy loads (no JAX here), ``compare``
+builds its estimators from it, and :func:`~diffeocal.calibrators.base.load_model` finds a model file's class
+in it. A method is at most two stages: a geometric first stage (``parametric``: the robot's geometric
+parameters; ``rigid``: only the sensor frame and the measured point) and a kernel stage on the model that
+stage identified (``gp``: a Gaussian-process residual; ``diffeo-linear``: the linearized diffeomorphic
+model; ``diffeo``: the flows ``k1 = psi o k0 o chi``). ``auto`` chooses its first stage from the data.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Method:
+    """A calibration method: ``first`` stage (``"parametric"``, ``"rigid"`` or None), ``kernel`` stage
+    (``"gp"``, ``"diffeo-linear"``, ``"diffeo"`` or None), the estimator class as ``"module:Class"``, and a
+    phrase for help texts."""
+
+    name: str
+    first: str | None
+    kernel: str | None
+    estimator: str
+    help: str
+    compared_by_default: bool = True
+    saved: bool = True  # fits save as this method (auto saves as the pipeline it chose; nominal fits nothing)
+
+    @property
+    def takes_params(self) -> bool:
+        """Has a geometric stage whose parameters ``--params`` selects."""
+        return self.first is not None
+
+    @property
+    def diffeo(self) -> bool:
+        """Has a diffeomorphic kernel stage (kernel widths, gamma, sigma, robust loss)."""
+        return self.kernel in ("diffeo", "diffeo-linear")
+
+    @property
+    def flow(self) -> bool:
+        """Integrates a flow (integrator, steps, Newton iterations, kind of flow)."""
+        return self.kernel == "diffeo"
+
+    @property
+    def poses(self) -> bool:
+        """Can fit full poses (the GP residual fits positions only)."""
+        return self.kernel != "gp"
+
+    @property
+    def spatial_only(self) -> bool:
+        """The rigid frames exist for spatial robots with a transform only."""
+        return self.first == "rigid"
+
+    @property
+    def with_frames(self) -> str | None:
+        """The method with the rigid frames first, for one that starts from the nominal model in its own
+        frame (``diffeo`` -> ``rigid+diffeo``, ``nominal`` -> ``rigid``); None for the others."""
+        if self.first is not None:
+            return None
+        return "rigid" if self.kernel is None else f"rigid+{self.kernel}"
+
+    def estimator_class(self) -> type:
+        module, cls = self.estimator.split(":")
+        return getattr(importlib.import_module(module), cls)
+
+
+_C = "diffeocal.calibrators"
+REGISTRY: dict[str, Method] = {m.name: m for m in (
+    Method("nominal", None, None, f"{_C}.nominal:NominalModel", "the uncalibrated model", saved=False),
+    Method("parametric", "parametric", None, f"{_C}.parametric:ParametricCalibrator",
+           "geometric parameters by least squares"),
+    Method("gp", None, "gp", f"{_C}.gp:GPResidualCalibrator", "a Gaussian-process residual on the nominal model"),
+    Method("parametric+gp", "parametric", "gp", f"{_C}.hybrid:ParametricThenGP", "parametric, then a GP residual"),
+    Method("diffeo-linear", None, "diffeo-linear", f"{_C}.linear:DiffeoLinearCalibrator",
+           "the linearized diffeomorphic model (closed form)"),
+    Method("parametric+diffeo-linear", "parametric", "diffeo-linear", f"{_C}.hybrid:ParametricThenDiffeoLinear",
+           "parametric, then the linearized diffeomorphic model"),
+    Method("diffeo", None, "diffeo", f"{_C}.diffeo:DiffeoCalibrator", "the diffeomorphic flows k1 = psi o k0 o chi"),
+    Method("parametric+diffeo", "parametric", "diffeo", f"{_C}.hybrid:ParametricThenDiffeo",
+           "parametric, then the diffeomorphic flows"),
+    # auto fits one of the diffeo pipelines: the default comparison would fit it twice
+    Method("auto", "parametric", "diffeo", f"{_C}.auto:AutoCalibrator",
+           "diffeo or parametric+diffeo, chosen on the training data", compared_by_default=False, saved=False),
+    Method("rigid", "rigid", None, f"{_C}.rigid:RigidFrames", "the sensor frame and the measured point only"),
+    Method("rigid+gp", "rigid", "gp", f"{_C}.hybrid:RigidThenGP", "the rigid frames, then a GP residual"),
+    Method("rigid+diffeo-linear", "rigid", "diffeo-linear", f"{_C}.hybrid:RigidThenDiffeoLinear",
+           "the rigid frames, then the linearized diffeomorphic model"),
+    Method("rigid+diffeo", "rigid", "diffeo", f"{_C}.hybrid:RigidThenDiffeo",
+           "the rigid frames, then the diffeomorphic flows"),
+)}
+
+ALL = tuple(REGISTRY)
+COMPARED_BY_DEFAULT = tuple(n for n, m in REGISTRY.items() if m.compared_by_default and m.first != "rigid")
+WITH_PARAMS = tuple(n for n, m in REGISTRY.items() if m.takes_params)
+WITH_DIFFEO = tuple(n for n, m in REGISTRY.items() if m.diffeo)
+WITH_FLOW = tuple(n for n, m in REGISTRY.items() if m.flow)
+RIGID = tuple(n for n, m in REGISTRY.items() if m.first == "rigid")
+
+
+def get(name: str) -> Method:
+    """The method called ``name``; a ValueError naming the known ones otherwise."""
+    try:
+        return REGISTRY[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown method {name!r}: choose among {', '.join(ALL)}") from None
+
+
+def build(name: str, robot, *, params=None, parametric: dict | None = None, diffeo: dict | None = None,
+          gp: dict | None = None, task: dict | None = None):
+    """The estimator of method ``name`` for ``robot``. Options of a stage apply wherever that stage appears
+    (``sigma`` for diffeo and parametric+diffeo alike): ``parametric`` to the geometric stage (with ``params``,
+    its selection), ``diffeo`` or ``gp`` to the kernel stage; ``task`` (``task="pose"``,
+    ``orientation_scale``) to every stage that takes it (all but the GP)."""
+    method = get(name)
+    if method.spatial_only and not (getattr(robot, "dim", None) == 3 and hasattr(robot, "transform")):
+        then = f", then {method.kernel}" if method.kernel else ""
+        raise ValueError(f"method {name} (sensor frame and marker offset{then}) needs a spatial robot (URDF, DH or "
+                         f"PoE), not {type(robot).__name__}")
+    if (task or {}).get("task", "position") != "position" and not method.poses:
+        raise NotImplementedError(f"{name} fits positions only")
+    t = dict(task or {})
+    cls = method.estimator_class()
+    kernel = {"gp": dict(gp or {}), None: {}}.get(method.kernel, {**t, **(diffeo or {})})
+    if method.first is None:
+        return cls(robot, **(kernel if method.kernel else t))
+    first = {**t, **(parametric or {})}
+    if method.kernel is None:
+        return cls(robot, params, **first)
+    return cls(robot, params, parametric=first, **kernel)

@@ -1,0 +1,182 @@
+"""The one method registry (diffeocal.methods), every estimator's summary() record, and the frame-aware
+predict_in / jacobian_in that the command line uses."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from diffeocal import methods
+from diffeocal.calibrators import load_model
+from diffeocal.calibrators.summary import FitSummary, Note
+
+
+def test_registry_tables_are_derived_and_consistent():
+    assert set(methods.COMPARED_BY_DEFAULT) < set(methods.ALL)
+    assert "auto" not in methods.COMPARED_BY_DEFAULT and not set(methods.RIGID) & set(methods.COMPARED_BY_DEFAULT)
+    for name, m in methods.REGISTRY.items():
+        assert m.name == name
+        assert m.flow <= m.diffeo  # every flow method has the diffeo options
+        assert (name in methods.WITH_PARAMS) == (m.first is not None)
+        assert m.poses == ("gp" not in name)
+        if m.with_frames is not None:
+            framed = methods.get(m.with_frames)
+            assert framed.first == "rigid" and framed.kernel == m.kernel
+    with pytest.raises(ValueError, match="unknown method 'magic': choose among nominal"):
+        methods.get("magic")
+
+
+def test_cli_option_tables_come_from_the_registry():
+    from diffeocal.cli.options import METHOD_HELP, METHOD_OPTIONS
+
+    assert METHOD_OPTIONS["--flow"] == methods.WITH_FLOW and METHOD_OPTIONS["--sigma"] == methods.WITH_DIFFEO
+    for name in methods.ALL:
+        if name not in ("nominal", "auto"):
+            assert name in METHOD_HELP
+
+
+def test_registry_and_command_line_load_without_jax():
+    """``diffeocal --help`` must stay quick: the registry and the CLI's option tables are plain data."""
+    code = "import sys, diffeocal.methods, diffeocal.cli.options; print('jax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+
+
+def test_build_refuses_what_a_method_cannot_do(rr):
+    with pytest.raises(ValueError, match="needs a spatial robot"):
+        methods.build("rigid+diffeo", rr)
+    with pytest.raises(NotImplementedError, match="fits positions only"):
+        methods.build("gp", rr, task={"task": "pose"})
+
+
+@pytest.fixture(scope="module")
+def planar_fits():
+    """Small fits of the planar methods (fixed kernels where a kernel stage needs them: the summary is about
+    the record, not the accuracy), and one ``auto`` fit."""
+    from diffeocal.robots.simulated import ElastoGeometricRR
+    from diffeocal.robots import PlanarChain
+
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-np.pi, np.pi, (18, 2))
+    y = ElastoGeometricRR()(q) + rng.normal(0, 1e-4, (18, 2))
+    robot = PlanarChain((1.0, 0.5))
+    fits = {}
+    for name in ("nominal", "parametric", "gp", "parametric+gp", "diffeo-linear", "parametric+diffeo-linear",
+                 "diffeo", "parametric+diffeo"):
+        diffeo = {"sigma": 1e-3} if methods.get(name).diffeo else None
+        fits[name] = methods.build(name, robot, diffeo=diffeo).fit(q, y)
+    fits["auto"] = methods.build("auto", robot, diffeo={"nonlinear": False}).fit(q, y)
+    return fits
+
+
+def test_every_method_summarizes_its_fit(planar_fits):
+    for name, est in planar_fits.items():
+        s = est.summary()
+        assert isinstance(s, FitSummary)
+        m = methods.get(name)
+        assert s.method == (est.chosen_.method if name == "auto" else name)
+        assert (s.kernels is not None) == m.diffeo, name
+        assert (s.parameters is not None) == (m.first is not None), name  # planar: lengths and offsets
+        assert (s.choice is not None) == (name == "auto"), name
+        if m.flow and name != "auto":  # this auto stops at its linearization (nonlinear=False)
+            converged, message = s.solver
+            assert converged is True and "converged" in message
+        notes = s.notes()
+        assert all(isinstance(n, Note) and n.level in ("info", "note", "warning") and n.text for n in notes)
+    auto = planar_fits["auto"].summary()
+    assert auto.kernels.loo_rms is not None and auto.kernels.loo_rms > 0  # chosen by leave-one-out
+    assert auto.notes()[0].text.startswith(f"auto: fitted {auto.method}; ")
+    assert planar_fits["diffeo"].summary().kernels.loo_rms is None  # given, not chosen
+
+
+def test_summary_of_a_saved_model(planar_fits, tmp_path):
+    for name in ("parametric+diffeo", "diffeo-linear", "parametric"):
+        planar_fits[name].save(tmp_path / "m.dcal")
+        s = load_model(tmp_path / "m.dcal").summary()
+        assert s.method == name
+        before = planar_fits[name].summary()
+        if before.parameters is not None:
+            assert s.parameters.values == before.parameters.values
+
+
+def test_outlier_flags_name_the_rows_given():
+    from diffeocal.calibrators.summary import Outliers
+
+    s = FitSummary("parametric", outliers=Outliers((3, 7), 0.002))
+    (warning,) = [n for n in s.notes(lambda idx: f"line(s) {', '.join(str(i + 2) for i in idx)} of d.csv")]
+    assert warning.level == "warning" and "line(s) 5, 9 of d.csv" in warning.text and "2 mm" in warning.text
+    behind = s.join(FitSummary("diffeo"), "parametric+diffeo")
+    assert behind.outliers.behind_kernel and "kernel stage" in behind.notes()[0].text
+
+
+@pytest.fixture(scope="module")
+def ur5e_in_a_sensor_frame():
+    """A UR5e measured by a tracker turned 30 degrees and shifted: positions and full poses."""
+    from scipy.spatial.transform import Rotation
+
+    from diffeocal.robots import load_robot
+    from diffeocal.robots.se3 import np_apply_frame, np_transform_to_pose
+
+    robot = load_robot("ur5e")
+    S = np.eye(4)
+    S[:3, :3] = Rotation.from_rotvec([0.1, -0.2, 0.5]).as_matrix()
+    S[:3, 3] = [0.8, -0.3, 0.2]
+    q = np.random.default_rng(0).uniform(-np.pi, np.pi, (30, 6))
+    poses = np_apply_frame(S, np_transform_to_pose(np.asarray(jax.vmap(robot.transform)(q))))
+    return robot, S, q, poses
+
+
+@pytest.mark.parametrize("task", ["position", "pose"])
+def test_predict_and_jacobian_in_the_base_frame(ur5e_in_a_sensor_frame, task):
+    """The rigid fit recovers S; predict_in(base) undoes it (positions and poses); jacobian_in(base) is the
+    derivative of predict_in(base), checked by central differences."""
+    from diffeocal.calibrators import RigidFrames
+
+    robot, S, q, poses = ur5e_in_a_sensor_frame
+    y = poses if task == "pose" else poses[:, :3]
+    est = RigidFrames(robot, task=task).fit(q, y)
+    assert est.has_sensor_frame
+    np.testing.assert_allclose(est.sensor_from_base_, S, atol=1e-8)
+    base = est.predict_in(q, "base")
+    nominal = np.asarray(jax.vmap(robot.fk)(q))
+    np.testing.assert_allclose(base[:, :3], nominal, atol=1e-8)
+    J = est.jacobian_in(q[:3], "base")
+    h = 1e-6
+    for j in range(6):
+        dq = np.zeros(6)
+        dq[j] = h
+        fd = (est.predict_in(q[:3] + dq, "base")[:, :3] - est.predict_in(q[:3] - dq, "base")[:, :3]) / (2 * h)
+        np.testing.assert_allclose(J[:, :3, j], fd, atol=1e-6)
+    with pytest.raises(ValueError, match="frame must be"):
+        est.predict_in(q, "world")
+
+
+def test_evaluate_puts_the_nominal_model_in_the_identified_frame(ur5e_in_a_sensor_frame):
+    from diffeocal.calibrators import RigidFrames
+    from diffeocal.compare import evaluate_model
+
+    robot, S, q, poses = ur5e_in_a_sensor_frame
+    scores = evaluate_model(RigidFrames(robot, task="pose").fit(q, poses), q, poses)
+    (nominal, calibrated) = scores["positions"]
+    assert nominal.startswith("nominal (in the identified sensor frame)") and calibrated == "calibrated (rigid)"
+    assert scores["positions"][nominal]["max"] < 1e-8 and scores["orientation_deg"][calibrated]["max"] < 1e-6
+    positions_only = methods.build("rigid", robot).fit(q, poses[:, :3])
+    with pytest.raises(ValueError, match="full-pose evaluation"):
+        evaluate_model(positions_only, q, poses)
+
+
+def test_frames_summary(ur5e_in_a_sensor_frame):
+    from diffeocal.calibrators import RigidFrames
+
+    robot, S, q, poses = ur5e_in_a_sensor_frame
+    s = RigidFrames(robot, task="pose").fit(q, poses).summary()
+    np.testing.assert_allclose(s.frames.sensor_from_base, S, atol=1e-8)
+    assert s.frames.tool is not None and s.frames.rpy_field == "tool_rpy"
+    text = " ".join(n.text for n in s.notes())
+    assert "sensor frame: robot base origin at (0.80000, -0.30000, 0.20000) m" in text
+    assert dataclasses.replace(s, frames=None).notes() != s.notes()
