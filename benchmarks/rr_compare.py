@@ -1,4 +1,4 @@
-"""Every method on the paper's RR benchmark (method.md section 9), in one run.
+"""Every method on the paper's RR benchmark (docs/method.md section 9), in one run.
 
 Studies (same test points and metric for every method; nothing is tuned on the test set):
 
@@ -12,53 +12,29 @@ Studies (same test points and metric for every method; nothing is tuned on the t
 Methods: every method of ``compare`` and ``auto`` (the default of ``diffeocal calibrate``: diffeo or
 parametric+diffeo, chosen by blocked cross-validation on the training data); ``--study`` runs a subset.
 
-Writes ``rr_compare.json``, ``rr_compare.md`` (tables for the README) and PNGs to ``--out``.
+Writes ``rr_compare.json`` and ``rr_compare.md`` (stamped, ``benchmarks._common.write_result``) to ``--out``
+(default ``docs/results``), the PNGs to ``docs/figures`` (or beside the results for another ``--out``).
 
-    python benchmarks/rr_compare.py --out results/rr            # full run
-    python benchmarks/rr_compare.py --out /tmp/rr --quick       # small smoke run
-    python benchmarks/rr_compare.py --out results/rr --diffeo-options '{"steps": 10}'
-    python benchmarks/rr_compare.py --out /tmp/rr --study extrapolation --methods gp,auto
+    python -m benchmarks.rr_compare                                   # full run (about 30 min on 2 cores)
+    python -m benchmarks.rr_compare --out /tmp/rr --quick             # small smoke run
+    python -m benchmarks.rr_compare --diffeo-options '{"steps": 10}'
+    python -m benchmarks.rr_compare --out /tmp/rr --study extrapolation --methods gp,auto
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-import diffeocal
+from benchmarks._common import RESULTS, figures_dir, machine_info, write_result
 from diffeocal import PlanarChain
 from diffeocal.compare import (ALL_METHODS, compare_methods, format_markdown, format_table, plot_compare,
                                plot_learning_curve)
 from diffeocal.datasets import rr_paper
-
-
-def rerender(saved: Path, out: Path, render) -> int:
-    """``--render``: rewrite ``out`` from a saved JSON report with ``render(report) -> str`` (no fitting)."""
-    text = render(json.loads(Path(saved).read_text()))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
-    print(text)
-    return 0
-
-
-def machine() -> dict:
-    import jax
-    import scipy
-    import sklearn
-
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "python": sys.version.split()[0], "diffeocal": diffeocal.__version__,
-            "jax": jax.__version__, "jax_devices": [str(d) for d in jax.devices()], "numpy": np.__version__,
-            "scipy": scipy.__version__, "scikit-learn": sklearn.__version__,
-            # Timings are wall clock: the load says whether the machine was shared while they ran.
-            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
 
 STUDIES = ("noise_free", "noise_1e-04", "noise_1e-03", "extrapolation", "learning_curve")
@@ -81,7 +57,7 @@ def studies(quick: bool):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--out", type=Path, required=True, help="output folder")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default docs/results)")
     ap.add_argument("--quick", action="store_true", help="500 test points and a 3-point learning curve")
     ap.add_argument("--methods", default=",".join(ALL_METHODS), help="comma-separated subset of methods "
                     "(default: all, and auto, the default of diffeocal calibrate)")
@@ -94,18 +70,17 @@ def main(argv=None) -> int:
     chosen = [s.strip() for s in args.study.split(",") if s.strip()]
     if set(chosen) - set(STUDIES):
         ap.error(f"unknown study {', '.join(sorted(set(chosen) - set(STUDIES)))}: choose among {', '.join(STUDIES)}")
-    args.out.mkdir(parents=True, exist_ok=True)
+    figures = figures_dir(args.out)
+    figures.mkdir(parents=True, exist_ok=True)
 
     from rich.console import Console
 
     console = Console(width=max(132, Console().width))
     robot = PlanarChain((1.0, 0.5))
-    info = machine()
-    console.print(f"machine: {info['platform']}, {info['cpu_count']} CPUs, jax {info['jax']} on "
-                  f"{', '.join(info['jax_devices'])}")
-    report = {"machine": info, "quick": args.quick, "methods": methods, "studies": {}}
-    md = [f"Measured on {info['platform']} ({info['processor']}, {info['cpu_count']} CPUs), "
-          f"jax {info['jax']}, float64; load average at start {info['load_average']}.\n"]
+    info = machine_info()
+    console.print(f"machine: {info['description']}, jax {info['jax']} on {', '.join(info['jax_devices'])}")
+    report = {"quick": args.quick, "methods": methods, "studies": {}}
+    md = [f"Load average at the start {info['load_average']}; float64.\n"]
     t_all = time.perf_counter()
 
     def progress(msg):
@@ -121,7 +96,7 @@ def main(argv=None) -> int:
         res["diffeo_options"] = dopts
         report["studies"][name] = res
         console.print(format_table(res, title=f"{name}: {desc}"))
-        plot_compare(res, args.out / f"compare_{name}.png", title=f"RR benchmark, {desc}")
+        plot_compare(res, figures / f"rr_compare_{name}.png", title=f"RR benchmark, {desc}")
         md += [f"### {name}: {desc}\n", format_markdown(res), ""]
 
     grids = (4, 8, 16) if args.quick else (4, 6, 8, 12, 16)
@@ -138,7 +113,7 @@ def main(argv=None) -> int:
         console.print(format_table(res, title=f"learning curve, N = {k * k}"))
     if curve:
         report["studies"]["learning_curve"] = {str(N): r for N, r in curve.items()}
-        plot_learning_curve(curve, args.out / "learning_curve.png", title="RR benchmark: mean test error vs N")
+        plot_learning_curve(curve, figures / "rr_learning_curve.png", title="RR benchmark: mean test error vs N")
         md += ["### learning curve: mean test error (m)\n",
                "| N | " + " | ".join(methods) + " |", "|" + "---|" * (len(methods) + 1)]
     for N, r in curve.items():
@@ -147,13 +122,9 @@ def main(argv=None) -> int:
         md.append(f"| {N} | " + " | ".join(cells) + " |")
 
     report["total_seconds"] = time.perf_counter() - t_all
-    if hasattr(os, "getloadavg"):
-        report["machine"]["load_average_end"] = list(os.getloadavg())
-    (args.out / "rr_compare.json").write_text(json.dumps(report, indent=1))
-    md.append(f"\nLoad average at the end: {report['machine'].get('load_average_end')}; "
-              f"total {report['total_seconds']:.0f} s.")
-    (args.out / "rr_compare.md").write_text("\n".join(md) + "\n")
-    console.print(f"total {report['total_seconds']:.0f} s; wrote {args.out}/rr_compare.json, rr_compare.md, PNGs")
+    md.append(f"\nTotal {report['total_seconds']:.0f} s.")
+    write_result("rr_compare", args.out, report, "\n".join(md), argv=argv)
+    console.print(f"total {report['total_seconds']:.0f} s; PNGs in {figures}")
     return 0
 
 

@@ -1,35 +1,30 @@
 """Every method of ``compare`` on an RR arm with four times the paper's errors (issue 4, "large errors").
 
 The "real" arm is ``ElastoGeometricRR(scale=4)``: every deviation of the paper's arm (link lengths, base
-offset, compliance, bending; method.md section 9) times four, mean nominal error about 0.5 m on the
+offset, compliance, bending; docs/method.md section 9) times four, mean nominal error about 0.5 m on the
 test set. Training: the 16x16 grid of the paper; test: 3000 uniform configurations (500 with ``--quick``).
 Studies: noise-free and noise 1e-4 m on the training positions. Hyperparameters of the diffeo methods by
 leave-one-out (``auto=True``), as ``diffeocal calibrate`` does by default. The table says whether each
 nonlinear fit converged, what ``auto`` chose, and its ratio to the best method.
 
-    python benchmarks/rr_large_errors.py                       # writes docs/results/rr_large_errors.{md,json}
-    python benchmarks/rr_large_errors.py --quick --out /tmp/large
+    python -m benchmarks.rr_large_errors                    # writes docs/results/rr_large_errors.{md,json}
+    python -m benchmarks.rr_large_errors --quick --out /tmp/large
+    python -m benchmarks.rr_large_errors --render docs/results/rr_large_errors.json   # the Markdown again
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rr_compare import machine, rerender  # noqa: E402
-
-from diffeocal import PlanarChain  # noqa: E402
-from diffeocal.compare import ALL_METHODS, compare_methods, format_table  # noqa: E402
-from diffeocal.datasets import rr_paper  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
+from benchmarks._common import RESULTS, rerender, write_result
+from diffeocal import PlanarChain
+from diffeocal.compare import ALL_METHODS, compare_methods, format_table
+from diffeocal.datasets import rr_paper
 
 
 def markdown(res: dict) -> str:
@@ -59,14 +54,11 @@ def markdown(res: dict) -> str:
 
 def render(report: dict) -> str:
     """The Markdown file: a header on the setup and the machine, one table per study."""
-    info, scale = report["machine"], report["scale"]
+    scale = report["scale"]
     md = [f"RR arm with {scale:g}x the paper's errors (`ElastoGeometricRR(scale={scale:g})`), 16x16 training "
           f"grid, {'500' if report['quick'] else '3000'} random test configurations; diffeo hyperparameters by "
           f"leave-one-out; diffeo options `{json.dumps(report.get('diffeo_options', {'auto': True}))}`. "
-          f"Errors in metres; `/ best` is the mean over the best method's mean. Measured on "
-          f"{info['platform']} ({info['cpu_count']} CPUs), jax {info['jax']}, float64; load average "
-          f"{info['load_average']} at the start, {info.get('load_average_end', '(not recorded)')} at the end "
-          f"(fit times are wall clock on a shared machine).\n"]
+          f"Errors in metres; `/ best` is the mean over the best method's mean; float64.\n"]
     for name, res in report["studies"].items():
         md += [f"### {name}: {res['description']}\n", markdown(res), ""]
     md.append(f"Total {report['total_seconds']:.0f} s.")
@@ -75,7 +67,7 @@ def render(report: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results", help="output folder")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default docs/results)")
     ap.add_argument("--quick", action="store_true", help="500 test points")
     ap.add_argument("--scale", type=float, default=4.0, help="error scale of the real arm")
     ap.add_argument("--noise", default="0,1e-4", help="comma-separated training noise levels (m)")
@@ -89,15 +81,13 @@ def main(argv=None) -> int:
     if args.render:
         return rerender(args.render, args.out / "rr_large_errors.md", render)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    args.out.mkdir(parents=True, exist_ok=True)
 
     from rich.console import Console
 
     console = Console(width=max(132, Console().width))
     robot = PlanarChain((1.0, 0.5))
-    info = machine()
     dopts = {"auto": True, **args.diffeo_options}
-    report = {"machine": info, "scale": args.scale, "quick": args.quick, "methods": methods, "diffeo_options": dopts,
+    report = {"scale": args.scale, "quick": args.quick, "methods": methods, "diffeo_options": dopts,
               "studies": {}}
     t_all = time.perf_counter()
     for noise in (float(s) for s in args.noise.split(",")):
@@ -112,11 +102,7 @@ def main(argv=None) -> int:
         console.print(format_table(res, title=f"{name}: {desc}"))
         console.print(markdown(res))
     report["total_seconds"] = time.perf_counter() - t_all
-    if hasattr(os, "getloadavg"):
-        report["machine"]["load_average_end"] = list(os.getloadavg())
-    (args.out / "rr_large_errors.json").write_text(json.dumps(report, indent=1))
-    (args.out / "rr_large_errors.md").write_text(render(report))
-    console.print(f"wrote {args.out}/rr_large_errors.json, rr_large_errors.md")
+    write_result("rr_large_errors", args.out, report, render(report), argv=argv)
     return 0
 
 

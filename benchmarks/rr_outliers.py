@@ -7,28 +7,27 @@ its hyperparameters (``auto``); the GP fits its own by marginal likelihood. For 
 mean held-out error clean and with outliers, their ratio (target: at most 1.5), the measurements
 flagged as outliers (planted ones found, others), and the fit time.
 
-    python benchmarks/rr_outliers.py                       # writes docs/results/rr_outliers.{md,json}
-    python benchmarks/rr_outliers.py --quick --out /tmp/o   # 10x10 grid, 500 test points
-    python benchmarks/rr_outliers.py --scale 4 --grid 8     # another arm and density: rr_outliers_s4_g8.{md,json}
-    python benchmarks/rr_outliers.py --grid 8 --seed 1      # other noise and outliers: rr_outliers_g8_seed1.{md,json}
+    python -m benchmarks.rr_outliers                        # writes docs/results/rr_outliers.{md,json}
+    python -m benchmarks.rr_outliers --quick --out /tmp/o    # 10x10 grid, 500 test points
+    python -m benchmarks.rr_outliers --scale 4 --grid 8      # another arm and density: rr_outliers_s4_g8.{md,json}
+    python -m benchmarks.rr_outliers --grid 8 --seed 1       # other noise and outliers: rr_outliers_g8_seed1.{md,json}
+
+The canonical results are the first (``rr_outliers``) and the sparse grid of the 4x arm (``rr_outliers_s4_g8``),
+both run by ``python -m benchmarks run``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks._common import RESULTS, machine_info, write_result
 from diffeocal import PlanarChain
 from diffeocal.compare import compare_methods
 from diffeocal.datasets import rr_paper
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rr_compare import machine  # noqa: E402
 
 NOISE = 1e-4
 FRACTION = 0.05
@@ -78,19 +77,18 @@ def run_one(robot, method, loss, qtr, ytr, qte, yte):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default docs/results)")
     ap.add_argument("--quick", action="store_true", help="10x10 grid, 500 test points")
     ap.add_argument("--scale", type=float, default=1.0, help="error scale of the real arm (4: rr_large_errors.py's)")
     ap.add_argument("--grid", type=int, help="training grid per joint (default 16; 10 with --quick)")
     ap.add_argument("--seed", type=int, default=0, help="draw of the noise, test set and outliers (default 0)")
     args = ap.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
     robot = PlanarChain((1.0, 0.5))
     grid = args.grid or (10 if args.quick else 16)
     bench = rr_paper(n_grid=grid, n_test=500 if args.quick else 3000, noise=NOISE, scale=args.scale, seed=args.seed)
     y_out, planted = plant(bench.y_train, seed=2026 + args.seed)
-    info = machine()
-    print(f"machine: {info['platform']}, {info['cpu_count']} CPUs, load {info['load_average']}", flush=True)
+    info = machine_info()
+    print(f"machine: {info['description']}, load {info['load_average']}", flush=True)
     print(f"{bench.x_train.shape[0]} training points, {len(planted)} planted outliers: {planted}", flush=True)
     t_all = time.perf_counter()
     rows = []
@@ -115,8 +113,7 @@ def main(argv=None) -> int:
         found = len(set(r["outliers"]) & set(planted))
         return f"{found}/{len(planted)} + {len(set(r['outliers']) - set(planted))}"
 
-    md = [f"Measured on {info['platform']} ({info['cpu_count']} CPUs), jax {info['jax']}, float64; load average at "
-          f"start {info['load_average']}; total {total:.0f} s.",
+    md = [f"Load average at the start {info['load_average']}; float64; total {total:.0f} s.",
           "",
           f"RR {'paper benchmark' if args.scale == 1 else f'arm with {args.scale:g}x the paper errors'}, "
           f"{bench.x_train.shape[0]}-point grid, noise {NOISE:g} m (draw {args.seed}); outliers: {len(planted)} "
@@ -138,14 +135,14 @@ def main(argv=None) -> int:
                   f"{c.get('fit_seconds', float('nan')):.1f} | {o.get('fit_seconds', float('nan')):.1f} |")
     table = "\n".join(md)
     print(table)
-    tag = ("_quick" if args.quick else "") + (f"_s{args.scale:g}" if args.scale != 1 else "") + (
-        f"_g{grid}" if args.grid else "") + (f"_seed{args.seed}" if args.seed else "")
-    (args.out / f"rr_outliers{tag}.md").write_text(table + "\n")
-    report = {"machine": info, "quick": args.quick, "scale": args.scale, "grid": grid, "seed": args.seed,
+    # The options name the file; --quick does not (the stamp's command line says it), so point --out elsewhere.
+    tag = (f"_s{args.scale:g}" if args.scale != 1 else "") + (f"_g{grid}" if args.grid else "") + (
+        f"_seed{args.seed}" if args.seed else "")
+    report = {"quick": args.quick, "scale": args.scale, "grid": grid, "seed": args.seed,
               "noise": NOISE, "fraction": FRACTION, "factor": FACTOR,
               "planted": planted, "n_train": int(bench.x_train.shape[0]), "n_test": int(bench.x_test.shape[0]),
               "total_seconds": total, "rows": rows}
-    (args.out / f"rr_outliers{tag}.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
+    write_result(f"rr_outliers{tag}", args.out, report, table, module="rr_outliers", argv=argv)
     return 0
 
 

@@ -12,35 +12,29 @@ For each training size N (default 50, 100, 200, 500; nested sets, one 2000-point
   ``k1(q) = y*`` by damped least squares from ``q_0`` (``Calibrator.ik``). Reported: ``|real(q) - y*|``,
   before (``q_0``) and after calibration.
 
-Writes ``spatial_6axis.json`` (with the machine it ran on), ``spatial_6axis.md`` and
-``spatial_6axis_learning_curve.png`` to ``--out``.
+Writes ``spatial_6axis.json`` and ``spatial_6axis.md`` (stamped) to ``--out`` (default ``docs/results``) and
+``spatial_6axis_learning_curve.png`` to ``docs/figures`` (beside the results for another ``--out``).
 
-    python benchmarks/spatial_6axis.py --out results/spatial              # full run (about 15 min, 2 cores)
-    python benchmarks/spatial_6axis.py --out /tmp/spatial --quick         # small smoke run
+    python -m benchmarks.spatial_6axis                                  # full run (about 15 min, 2 cores)
+    python -m benchmarks.spatial_6axis --out /tmp/spatial --quick       # small smoke run
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
-# OpenBLAS's worker threads spin when the cores are shared (a 2-core machine running other jobs): there its
-# Cholesky factorization ran 30x slower than with one thread. One thread unless the caller chose otherwise;
-# it must be set before NumPy loads OpenBLAS.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
 import numpy as np
 
-import diffeocal
+from benchmarks._common import RESULTS, figures_dir, write_result
 from diffeocal.calibrators.ik import nominal_ik
 from diffeocal.compare import METHOD_NAMES, compare_methods, format_table, plot_learning_curve
 from diffeocal.datasets import spatial_benchmark
 from diffeocal.robots import load_robot
 from diffeocal.robots.simulated import ElastoGeometricArm, sample_configurations
-from diffeocal.stats import machine, summary
+from diffeocal.stats import summary
 
 SIZES = (50, 100, 200, 500)
 STATS = ("mean", "median", "p95", "max")
@@ -84,16 +78,14 @@ def run(sizes=SIZES, n_test: int = 2000, n_ik: int = 500, seed: int = 0, methods
                 res["methods"][name]["ik"] = {"error": f"{type(e).__name__}: {e}"}
         curve[N] = res
     return {"benchmark": "ur5e-sim", "seed": seed, "n_test": n_test, "n_ik": n_ik, "noise": 20e-6,
-            "ik_before": before, "machine": machine(),
-            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-            "diffeocal": diffeocal.__version__, "diffeo_options": dopts, "curve": {str(N): r for N, r in curve.items()}}
+            "ik_before": before, "diffeo_options": dopts, "curve": {str(N): r for N, r in curve.items()}}
 
 
 def markdown(result: dict) -> str:
     """One table per N: held-out error (mm), fit time (s), and calibrated-IK reach error (mm)."""
     out = [f"Simulated UR5e, 20 um noise, {result['n_test']} test configurations, {result['n_ik']} IK targets "
            f"(nominal IK reaches the real arm's targets within mean {1e3 * result['ik_before']['mean']:.3f} mm, "
-           f"p95 {1e3 * result['ik_before']['p95']:.3f} mm). Machine: {result['machine']}.", ""]
+           f"p95 {1e3 * result['ik_before']['p95']:.3f} mm).", ""]
     for N, res in result["curve"].items():
         out += [f"**N = {N}**", "",
                 "| method | mean [mm] | median [mm] | p95 [mm] | max [mm] | fit [s] | IK mean [mm] | IK p95 [mm] |",
@@ -115,7 +107,7 @@ def markdown(result: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, required=True, help="output directory")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output directory (default docs/results)")
     ap.add_argument("--quick", action="store_true", help="small smoke run: N = 50, 100; 300 test points, 50 IK targets")
     ap.add_argument("--sizes", type=lambda s: tuple(int(v) for v in s.split(",")), default=None,
                     help="training sizes, comma-separated (default 50,100,200,500)")
@@ -136,18 +128,16 @@ def main(argv=None) -> int:
     from rich.console import Console
 
     console = Console(width=max(132, Console().width))
-    console.print(f"machine: {machine()}")
     result = run(sizes, n_test, n_ik, args.seed, methods, progress=console.print, diffeo_options=args.diffeo_options)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "spatial_6axis.json").write_text(json.dumps(result, indent=1))
-    (args.out / "spatial_6axis.md").write_text(markdown(result))
     curve = {int(N): r for N, r in result["curve"].items()}
-    plot_learning_curve(curve, args.out / "spatial_6axis_learning_curve.png",
+    figures = figures_dir(args.out)
+    figures.mkdir(parents=True, exist_ok=True)
+    plot_learning_curve(curve, figures / "spatial_6axis_learning_curve.png",
                         title="simulated UR5e, 20 um noise: held-out error vs training size")
     for N, r in curve.items():
         console.print(format_table(r, title=f"N = {N}: held-out position error (m)"))
     console.print(markdown(result), markup=False)
-    console.print(f"wrote {args.out}/spatial_6axis.json, .md and _learning_curve.png")
+    write_result("spatial_6axis", args.out, result, markdown(result), argv=argv)
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Full-pose calibration on the simulated 6-axis arm (method.md section 7; issue 5, item 3).
+"""Full-pose calibration on the simulated 6-axis arm (docs/method.md section 7; issue 5, item 3).
 
 The "real" arm is ``robots.simulated.ElastoGeometricArm`` (a UR5e with DH errors, joint offsets, gear
 errors and gravity compliance); the measurements are full poses of its flange frame at the tool point, as a
@@ -14,11 +14,11 @@ poses (``task="pose"``, ``--orientation-scale`` metres per radian in the data te
 
 Reported per method: position error (mm) and orientation error (degrees, the angle of ``R^T R_true``) on a
 held-out test set (mean, p95, max), the orientation reduction factor against the nominal model, and the fit
-time. Writes ``spatial_pose.json`` (with the machine) and ``spatial_pose.md`` to ``--out``.
+time. Writes ``spatial_pose.json`` and ``spatial_pose.md`` (stamped) to ``--out`` (default ``docs/results``).
 
-    python benchmarks/spatial_pose.py --out docs/results            # N = 200 (a few minutes on 2 cores)
-    python benchmarks/spatial_pose.py --out /tmp/pose --quick       # N = 40, small test set
-    python benchmarks/spatial_pose.py --marker-turn 30               # a marker frame turned on the flange
+    python -m benchmarks.spatial_pose                               # N = 200 (a few minutes on 2 cores)
+    python -m benchmarks.spatial_pose --out /tmp/pose --quick       # N = 40, small test set
+    python -m benchmarks.spatial_pose --marker-turn 30              # a marker frame turned on the flange
 
 With ``--marker-turn DEG`` the real arm's measured frame is turned by ``DEG`` degrees on the flange (about the
 axis (1, 2, 3)), as a marker or a tool mounted at an angle is, and two more rows show what the parametric
@@ -29,29 +29,24 @@ Writes ``spatial_pose_turned.{json,md}`` then.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 from pathlib import Path
-
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # see benchmarks/spatial_6axis.py
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-import diffeocal
+from benchmarks._common import RESULTS, write_result
 from diffeocal.calibrators import ParametricCalibrator, ParametricThenDiffeo, ParametricThenDiffeoLinear
 from diffeocal.robots import load_robot
 from diffeocal.robots.se3 import np_pose_errors, np_transform_to_pose
 from diffeocal.robots.simulated import ElastoGeometricArm, measurement_noise, sample_configurations
-from diffeocal.stats import machine
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("docs/results"))
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default docs/results)")
     ap.add_argument("--n-train", type=int, default=200)
     ap.add_argument("--n-test", type=int, default=2000)
     ap.add_argument("--noise", type=float, default=20e-6, help="position noise per axis (m)")
@@ -119,13 +114,11 @@ def main(argv=None):
                          "rot_reduction": float(red), "fit_seconds": r["fit"], "note": r["note"]}
     table = "\n".join(lines)
     print(table)
-    a.out.mkdir(parents=True, exist_ok=True)
     info = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}, "results": results,
-            "machine": machine(), "diffeocal": diffeocal.__version__, "seconds": time.perf_counter() - t_start}
+            "seconds": time.perf_counter() - t_start}
     name = "spatial_pose_turned" if a.marker_turn else "spatial_pose"
-    (a.out / f"{name}.json").write_text(json.dumps(info, indent=2))
-    (a.out / f"{name}.md").write_text(table + f"\n\nMachine: {info['machine']}; total {info['seconds']:.0f} s.\n")
-
+    write_result(name, a.out, info, table + f"\n\nTotal {info['seconds']:.0f} s.", module="spatial_pose", argv=argv)
+    return 0
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

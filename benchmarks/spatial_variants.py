@@ -8,29 +8,24 @@ parameters), ``parametric+gp`` (the best baseline of ``spatial_6axis.py``) and t
 (hyperparameters, loss and first stage chosen from the training data). The table gives the mean held-out
 error in mm, auto's ratio to the better baseline, what auto chose and its fit time.
 
-    python benchmarks/spatial_variants.py                      # writes docs/results/spatial_variants.{md,json}
-    python benchmarks/spatial_variants.py --quick --out /tmp/variants
+    python -m benchmarks.spatial_variants                   # writes docs/results/spatial_variants.{md,json}
+    python -m benchmarks.spatial_variants --quick --out /tmp/variants
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # see spatial_6axis.py: spinning BLAS threads on shared cores
-
 import numpy as np
 
+from benchmarks._common import RESULTS, write_result
 from diffeocal.compare import compare_methods
 from diffeocal.robots import load_robot
 from diffeocal.robots.catalog import PUMA560_LOWER, PUMA560_MASSES, PUMA560_UPPER, puma560
 from diffeocal.robots.simulated import ElastoGeometricArm, measurement_noise, sample_configurations
-from diffeocal.stats import machine
 
-ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("parametric", "parametric+gp", "auto")
 PUMA = dict(nominal=puma560(), lower=PUMA560_LOWER, upper=PUMA560_UPPER, masses=PUMA560_MASSES,
             sag_pose=(0.0, 0.0, -np.pi / 2, 0.0, 0.0, 0.0))  # the Puma stretched out horizontally
@@ -57,7 +52,7 @@ def study(robot_name: str, arm: dict, n_train: int, n_test: int, seed: int = 0) 
 
 def markdown(report: dict) -> str:
     rows = [f"N = {report['n_train']} training positions with 20 um noise, {report['n_test']} test configurations; "
-            f"mean held-out error in mm. Machine: {report['machine']}; total {report['total_seconds']:.0f} s.", "",
+            f"mean held-out error in mm; total {report['total_seconds']:.0f} s.", "",
             "| arm and errors | nominal | parametric | parametric+gp | auto | auto / best baseline | auto chose | "
             "auto fit [s] |", "|" + "---|" * 8]
     for name, res in report["variants"].items():
@@ -74,24 +69,20 @@ def markdown(report: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default docs/results)")
     ap.add_argument("--quick", action="store_true", help="N = 60, 300 test points, two variants")
     args = ap.parse_args(argv)
     n_train, n_test = (60, 300) if args.quick else (200, 2000)
     variants = dict(list(VARIANTS.items())[4:6]) if args.quick else VARIANTS
-    report = {"n_train": n_train, "n_test": n_test, "machine": machine(), "variants": {}}
+    report = {"n_train": n_train, "n_test": n_test, "variants": {}}
     t0 = time.perf_counter()
     for name, (robot_name, arm) in variants.items():
         print(f"{name} ...", flush=True)
         report["variants"][name] = study(robot_name, arm, n_train, n_test)
     report["total_seconds"] = time.perf_counter() - t0
-    if hasattr(os, "getloadavg"):
-        report["load_average_end"] = list(os.getloadavg())
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "spatial_variants.json").write_text(json.dumps(report, indent=1))
     md = markdown(report)
-    (args.out / "spatial_variants.md").write_text(md)
     print(md)
+    write_result("spatial_variants", args.out, report, md, argv=argv)
     return 0
 
 

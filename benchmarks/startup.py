@@ -1,11 +1,13 @@
 """Wall time of the command line's light commands in fresh processes: ``diffeocal --help``, and ``predict`` with a
 saved model with and without the persistent compilation cache (second call: the cache filled by the first).
 
-    python benchmarks/startup.py [--tiago ../shared/data/tiago] [--repeats 3]
+    python -m benchmarks.startup [--tiago ../shared/data/tiago] [--repeats 3]
+    python -m benchmarks.startup --quick --out /tmp/startup    # one repeat
 
 With the TIAGo data (the real 8-joint arm) the model is ``parametric+diffeo --params base,tool`` fitted on its rows
 and ``predict`` takes 100 postures within their range; without it, ``auto`` on 36 postures of the planar arm and
-100 random postures. Prints the median of ``--repeats`` runs of each.
+100 random postures. Prints the median of ``--repeats`` runs of each and writes ``startup.json`` and ``startup.md``
+(stamped) to ``--out`` (default ``docs/results``).
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks._common import RESULTS, TIAGO, write_result
+
 EXE = [sys.executable, "-c", "from diffeocal.cli import main; main()"]
 
 
@@ -29,14 +33,17 @@ def wall(args: list[str], env: dict) -> float:
     return time.perf_counter() - t0
 
 
-def main() -> None:
+def main(argv=None) -> int:
     import os
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--tiago", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" / "tiago")
+    ap.add_argument("--tiago", type=Path, default=TIAGO)
     ap.add_argument("--repeats", type=int, default=3)
-    a = ap.parse_args()
-    from diffeocal.stats import machine
+    ap.add_argument("--quick", action="store_true", help="one repeat")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default docs/results)")
+    a = ap.parse_args(argv)
+    if a.quick:
+        a.repeats = 1
 
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
@@ -69,11 +76,14 @@ def main() -> None:
         wall(predict, env)  # fills the cache
         rows[f"predict ({case}), cache"] = [wall(predict, env) for _ in range(a.repeats)]
         rows[f"predict ({case}), --no-cache"] = [wall(["--no-cache"] + predict, env) for _ in range(a.repeats)]
-    print(f"machine: {machine()}")
-    print(f"{'command':<60}{'median wall [s]':>16}")
-    for k, v in rows.items():
-        print(f"{k:<60}{statistics.median(v):>16.2f}")
+    lines = [f"{'command':<60}{'median wall [s]':>16}"]
+    lines += [f"{k:<60}{statistics.median(v):>16.2f}" for k, v in rows.items()]
+    print("\n".join(lines))
+    body = (f"Wall time of fresh `diffeocal` processes, median of {a.repeats} runs each.\n\n```\n"
+            + "\n".join(lines) + "\n```")
+    write_result("startup", a.out, {"repeats": a.repeats, "case": case, "seconds": rows}, body, argv=argv)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -13,37 +13,31 @@ motion and marker offset on ``arm_7_link``, 6 + 3 parameters, ``calibrators.fram
    rigid + GP residual; rigid + diffeo-linear and rigid + diffeo (kernel widths, gamma, sigma by
    leave-one-out on each training fold). Error: ``|prediction - measurement|`` on the held-out postures.
 
-Writes ``tiago.json`` (with the machine), ``tiago.md`` and ``tiago.png`` to ``--out``.
+Writes ``tiago.json`` and ``tiago.md`` (stamped) to ``--out`` (default ``docs/results``) and ``tiago.png`` to
+``docs/figures`` (beside the results for another ``--out``).
 
-    python benchmarks/tiago.py --out results/tiago           # full run (about 8 min on 2 cores)
-    python benchmarks/tiago.py --out /tmp/tiago --quick      # without rigid + diffeo (the slow one)
+    python -m benchmarks.tiago                               # full run (about 8 min on 2 cores)
+    python -m benchmarks.tiago --out /tmp/tiago --quick      # without rigid + diffeo (the slow one)
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 from pathlib import Path
 
-# OpenBLAS's worker threads spin when the cores are shared (a 2-core machine running other jobs): there its
-# Cholesky factorization ran 30x slower than with one thread. One thread unless the caller chose otherwise;
-# it must be set before NumPy loads OpenBLAS.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
 import numpy as np
 
-import diffeocal
+from benchmarks._common import RESULTS, TIAGO, figures_dir, write_result
 from diffeocal.calibrators import (ParametricCalibrator, ParametricThenDiffeo, ParametricThenDiffeoLinear,
                                    ParametricThenGP, RigidFrames)
 from diffeocal.calibrators.frames import FRAME_PARAMS, align_frames
 from diffeocal.calibrators.outliers import check_measurements
 from diffeocal.compare import plot_compare
 from diffeocal.robots import load_urdf
-from diffeocal.stats import machine, summary
+from diffeocal.stats import summary
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tiago"
+DATA = TIAGO
 BAD_ROW = 9  # the README's stale joint reading (0-based data row)
 STATS = ("mean", "median", "p95", "max")
 
@@ -113,8 +107,7 @@ def run(methods=tuple(METHODS), n_folds: int = 8, data_dir: Path = DATA, progres
             "data_check": {k: check[k] for k in ("suspects", "outliers", "repeats", "threshold", "scale", "loo_error")},
             "flagged_bad_row": BAD_ROW in check["suspects"],
             "rigid_frames": {"sensor_from_base": S.tolist(), "marker_in_arm_7_link": t.tolist()},
-            "methods": results, "machine": machine(), "diffeocal": diffeocal.__version__,
-            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+            "methods": results}
 
 
 def markdown(result: dict) -> str:
@@ -122,8 +115,7 @@ def markdown(result: dict) -> str:
     out = [f"TIAGo marker 1, {result['n_postures']} postures, {result['n_folds']}-fold cross-validation "
            f"({result['folds']}). Data check flags rows {check['suspects']} "
            f"(README's bad row {result['dropped_rows'][0]}: "
-           f"{'flagged' if result['flagged_bad_row'] else 'NOT flagged'}). "
-           f"Machine: {result['machine']}.", "",
+           f"{'flagged' if result['flagged_bad_row'] else 'NOT flagged'}).", "",
            "| method | mean [mm] | median [mm] | p95 [mm] | max [mm] | fit [s] |", "|---|---|---|---|---|---|"]
     for name, r in result["methods"].items():
         label = LABELS.get(name, name)
@@ -138,7 +130,7 @@ def markdown(result: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, required=True, help="output directory")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output directory (default docs/results)")
     ap.add_argument("--quick", action="store_true", help="leave out rigid + diffeo (the slowest method)")
     ap.add_argument("--methods", default=None, help=f"comma-separated, among {', '.join(METHODS)}")
     ap.add_argument("--folds", type=int, default=8)
@@ -151,18 +143,16 @@ def main(argv=None) -> int:
             ap.error(f"unknown method(s) {', '.join(unknown)}: choose among {', '.join(METHODS)}")
     else:
         methods = [m for m in METHODS if not (args.quick and m == "rigid+diffeo")]
-    print(f"machine: {machine()}")
     result = run(methods, args.folds, args.data)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "tiago.json").write_text(json.dumps(result, indent=1))
-    (args.out / "tiago.md").write_text(markdown(result))
+    print(markdown(result))
+    write_result("tiago", args.out, result, markdown(result), argv=argv)
     ok = {n: r for n, r in result["methods"].items() if "error" not in r}
     if ok:
+        figures = figures_dir(args.out)
+        figures.mkdir(parents=True, exist_ok=True)
         plot_compare({"methods": {LABELS.get(n, n): r for n, r in ok.items()}, "n_train": "CV", "n_test": "CV"},
-                     args.out / "tiago.png",
+                     figures / "tiago.png",
                      title=f"TIAGo marker 1: {args.folds}-fold cross-validated error, {result['n_postures']} postures")
-    print(markdown(result))
-    print(f"wrote {args.out}/tiago.json, tiago.md and tiago.png")
     return 0
 
 

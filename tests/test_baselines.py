@@ -267,7 +267,7 @@ def test_compare_methods_end_to_end(compared, tmp_path):
         assert r["test"]["median"] <= r["test"]["p95"] <= r["test"]["max"]
         assert r["fit_seconds"] >= 0 and r["query_seconds"] > 0
     m = {k: v["test"]["mean"] for k, v in res["methods"].items()}
-    assert 0.09 < m["nominal"] < 0.16  # method.md section 9: mostly 0.1 to 0.15
+    assert 0.09 < m["nominal"] < 0.16  # docs/method.md section 9: mostly 0.1 to 0.15
     assert m["parametric"] < 0.5 * m["nominal"]
     assert max(m["gp"], m["diffeo"], m["parametric+gp"], m["parametric+diffeo"]) < m["parametric"]
     assert messages and any("diffeo" in s for s in messages)

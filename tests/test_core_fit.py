@@ -39,7 +39,7 @@ def test_energy_gradient_matches_finite_differences(rng, rr):
 
 
 def test_energy_regularizer_is_the_linearized_gram_norm(rng, rr):
-    """H_V(0) + H_W(0) = 1/2 P^T G P (method.md section 10)."""
+    """H_V(0) + H_W(0) = 1/2 P^T G P (docs/method.md section 10)."""
     x, P, y = _small(rng, rr)
     d = _deform()
     h_v, h_w, _ = energy_terms(rr, d, x, P, y)

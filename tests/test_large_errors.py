@@ -134,7 +134,7 @@ def test_auto_checks_a_narrowed_nonlinear_fit_against_its_linearization(large, m
 
 def test_auto_keeps_the_linearization_where_the_nonlinear_model_is_worse():
     """Noise-free, the converged geodesic model interpolates the 4x arm's large corrections worse than its
-    linearization (benchmarks/rr_large_errors_sweep.py); leave-one-out of both models sees it, and auto
+    linearization (benchmarks/studies/rr_large_errors_sweep.py); leave-one-out of both models sees it, and auto
     keeps the linearization. Refitting the nonlinear model at the same kernels confirms the choice."""
     from diffeocal.calibrators.auto import AutoCalibrator
     from diffeocal.calibrators.hybrid import ParametricThenDiffeo
@@ -189,7 +189,7 @@ def test_generalized_parametric_stage_keeps_the_true_geometry():
     assert check["loo_generalized"] <= check["max_loo_ratio"] * check["loo_least_squares"]
     gls_off = np.linalg.norm(np.asarray(est.robot_.base[:2]) - true_base)
     ols_off = np.linalg.norm(np.asarray(ols.robot_.base[:2]) - true_base)
-    # 8x8 grid: 0.205 m off by least squares, 0.060 m by GLS (16x16: 0.003 m, rr_large_errors_sweep.py)
+    # 8x8 grid: 0.205 m off by least squares, 0.060 m by GLS (16x16: 0.003 m, studies/rr_large_errors_sweep.py)
     assert ols_off > 0.1 and gls_off < 0.4 * ols_off, (ols.robot_.base, est.robot_.base)
     assert est.second_.robot is est.robot_
     err = lambda m: np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean()  # noqa: E731

@@ -4,7 +4,7 @@ outlier flags, and the two spatial benchmarks end to end in tiny configurations.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
+import importlib
 import json
 from pathlib import Path
 
@@ -30,10 +30,7 @@ N, N_TEST, N_IK = 40, 100, 10
 
 
 def _benchmark_module(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return importlib.import_module(f"benchmarks.{name}")  # the repository root is on pytest's pythonpath
 
 
 def _fk(robot, q):
@@ -197,7 +194,8 @@ def test_spatial_benchmark_runs_end_to_end(tmp_path):
     res = json.loads((tmp_path / "spatial_6axis.json").read_text())
     methods = res["curve"][str(N)]["methods"]
     assert set(methods) == {"nominal", "parametric+diffeo-linear"}
-    assert res["machine"] and (tmp_path / "spatial_6axis_learning_curve.png").stat().st_size > 0
+    assert res["stamp"]["machine"] and res["stamp"]["command"].startswith("python -m benchmarks.spatial_6axis")
+    assert (tmp_path / "spatial_6axis_learning_curve.png").stat().st_size > 0
     # the user's number: calibrated IK reaches the targets far better than the nominal IK
     assert methods["nominal"]["ik"]["reached"]["mean"] == pytest.approx(res["ik_before"]["mean"])
     assert methods["parametric+diffeo-linear"]["ik"]["reached"]["mean"] < res["ik_before"]["mean"] / 5

@@ -9,47 +9,42 @@ leave-one-out kernels and the nonlinear model at the same kernels. A row's verdi
 ``check_ratio`` picks the model with the lower held-out error (or one within 1.2x of it); rows where the
 nonlinear fit did not converge get none (``auto`` checks converged fits only).
 
-    python benchmarks/rr_loo_check.py          # writes docs/results/rr_loo_check.{md,json}
-    python benchmarks/rr_loo_check.py --render docs/results/rr_loo_check.json   # the table again, no fitting
+    python -m benchmarks.studies.rr_loo_check     # writes benchmarks/studies/results/rr_loo_check.{md,json}
+    python -m benchmarks.studies.rr_loo_check --render benchmarks/studies/results/rr_loo_check.json  # no fitting
+
+The results in ``benchmarks/studies/results`` were measured with the geodesic flow, the default until 22657d1;
+a rerun now fits the stationary default.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import jax.numpy as jnp
+import numpy as np
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rr_compare import machine, rerender  # noqa: E402
-
-from diffeocal import PlanarChain  # noqa: E402
-from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator  # noqa: E402
-from diffeocal.calibrators.auto import AutoCalibrator  # noqa: E402
-from diffeocal.core.cbd import nominal  # noqa: E402
-from diffeocal.core.fit import nonlinear_loo_residuals  # noqa: E402
-from diffeocal.core.hyper import loo_residuals  # noqa: E402
-from diffeocal.core.linear import induced_gram  # noqa: E402
-from diffeocal.datasets import rr_paper  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
+from benchmarks._common import rerender, write_result
+from benchmarks.studies import STUDY_RESULTS
+from diffeocal import PlanarChain
+from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator
+from diffeocal.calibrators.auto import AutoCalibrator
+from diffeocal.core.cbd import nominal
+from diffeocal.core.fit import nonlinear_loo_residuals
+from diffeocal.core.hyper import loo_residuals
+from diffeocal.core.linear import induced_gram
+from diffeocal.datasets import rr_paper
 # (grid, error scale, noise, change of the selected kernels). Noise-free on the 16x16 grid, the 4x arm's
-# selection stalls the geodesic (rr_large_errors_at_62b48a7.md), so that row narrows joint 2 as
-# rr_large_errors_sweep.py does.
+# selection stalled the geodesic at 62b48a7 (git show 62b48a7:docs/results/rr_large_errors.md), so that row
+# narrows joint 2 as rr_large_errors_sweep.py does.
 CASES = [(g, s, n, None) for g in (8, 16) for s in (1.0, 2.0, 4.0) for n in (0.0, 1e-4)
          if (g, s, n) != (16, 4.0, 0.0)] + [(16, 4.0, 0.0, {"joint_width": 0.8})]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    ap.add_argument("--out", type=Path, default=STUDY_RESULTS)
     ap.add_argument("--render", type=Path, help="rewrite the Markdown from this saved JSON (no fitting)")
     args = ap.parse_args(argv)
     if args.render:
@@ -81,11 +76,9 @@ def main(argv=None) -> int:
                      "converged": bool(nl.report_.converged), "test_linear": t_lin, "test_nonlinear": t_nl,
                      "test_ratio": t_ratio, "loo_ratio": l_ratio, "kept": keep, "right": bool(right)})
         print(rows[-1], flush=True)
-    report = {"machine": machine(), "check_ratio": limit, "rows": rows, "total_seconds": time.perf_counter() - t_all}
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "rr_loo_check.json").write_text(json.dumps(report, indent=1))
-    (args.out / "rr_loo_check.md").write_text(render(report))
+    report = {"check_ratio": limit, "rows": rows, "total_seconds": time.perf_counter() - t_all}
     print(render(report))
+    write_result("rr_loo_check", args.out, report, render(report), module="studies.rr_loo_check", argv=argv)
     return 0
 
 
@@ -95,9 +88,9 @@ def render(report: dict) -> str:
     judged = [r for r in rows if r["converged"]]
     md = [f"RR arms with `scale` times the paper's errors; parametric stage, leave-one-out kernels of the linearized "
           f"model, the nonlinear model at the same kernels; 1000 test configurations. `check_ratio` = {limit:g}: the "
-          f"nonlinear model is kept where its leave-one-out ratio is at most that. Machine: "
-          f"{report['machine']['platform']}, {report['machine']['cpu_count']} CPUs; "
-          f"{report['total_seconds']:.0f} s.", "",
+          f"nonlinear model is kept where its leave-one-out ratio is at most that. "
+          + (f"Machine: {report['machine']['platform']}, {report['machine']['cpu_count']} CPUs; " if "machine" in report
+             else "") + f"{report['total_seconds']:.0f} s.", "",
           "| grid | scale | noise [m] | nonlinear converged | held-out linearized [m] | held-out nonlinear [m] | "
           "held-out ratio | leave-one-out ratio | kept | verdict |", "|" + "---|" * 10]
     for r in rows:

@@ -1,16 +1,20 @@
 """Accuracy, inverse consistency and cost against the integrator and its step count T.
 
-Runs the paper's RR benchmark (method.md section 9) once per (integrator, T) and prints a table:
+Runs the paper's RR benchmark (docs/method.md section 9) once per (integrator, T) and prints a table:
 mean/max held-out error, max |chi^-1(chi(x)) - x|, max |psi^-1(psi(y)) - y|, fit time (including
-compilation) and batch query time for the 3000 test configurations. Writes JSON and a PNG.
+compilation) and batch query time for the 3000 test configurations. Writes ``rr_integrators.json`` and
+``.md`` (stamped) and a PNG to ``--out`` (default ``benchmarks/studies/results``).
 
-    python benchmarks/rr_integrators.py --out out/integrators
+    python -m benchmarks.studies.rr_integrators
+    python -m benchmarks.studies.rr_integrators --quick --out /tmp/integrators   # rk2 and rk4 at T = 5
+
+``results/rr_integrators.json`` was measured with the geodesic flow (the default before 22657d1, and the demo's);
+a rerun now fits the stationary default.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -18,8 +22,10 @@ import jax
 import numpy as np
 
 import diffeocal
+from benchmarks._common import write_result
+from benchmarks.studies import STUDY_RESULTS
 from diffeocal.datasets import rr_paper
-from diffeocal.stats import error_norms, machine, median_time
+from diffeocal.stats import error_norms, median_time
 
 
 def run(cases):
@@ -47,16 +53,20 @@ def run(cases):
     return rows
 
 
-def main():
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("out/integrators"))
+    ap.add_argument("--out", type=Path, default=STUDY_RESULTS)
     ap.add_argument("--quick", action="store_true", help="two cases only")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     cases = [("rk2", 5), ("rk4", 5)] if a.quick else [
         ("euler", 10), ("rk2", 2), ("rk2", 5), ("rk2", 10), ("rk2", 20), ("rk4", 2), ("rk4", 5), ("rk4", 10), ("rk4", 20)]
     rows = run(cases)
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "integrators.json").write_text(json.dumps({"machine": machine(), "rows": rows}, indent=2))
+    table = ["| integrator | T | test mean [m] | test max [m] | inverse chi | inverse psi | fit [s] | query [s] |",
+             "|---|---|---|---|---|---|---|---|"]
+    table += [f"| {r['integrator']} | {r['steps']} | {r['test_mean']:.2e} | {r['test_max']:.2e} | "
+              f"{r['inverse_chi']:.1e} | {r['inverse_psi']:.1e} | {r['fit_seconds']:.1f} | "
+              f"{r['query_batch_seconds']:.4f} |" for r in rows]
+    write_result("rr_integrators", a.out, {"rows": rows}, "\n".join(table), module="studies.rr_integrators", argv=argv)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -74,9 +84,9 @@ def main():
     for x in ax:
         x.legend()
         x.grid(True, which="both", alpha=0.3)
-    fig.savefig(a.out / "integrators.png", dpi=110, bbox_inches="tight")
-    print(f"machine: {machine()}\nwrote {a.out}/integrators.json and integrators.png")
+    fig.savefig(a.out / "rr_integrators.png", dpi=110, bbox_inches="tight")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

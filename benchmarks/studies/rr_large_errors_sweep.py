@@ -8,34 +8,29 @@ geodesic model, whether the latter converged, its Newton steps, its largest mome
 linearization defect (``core.fit.linearization_defect``). The best of each column is the answer: how
 close the geodesic model gets to the best linearization anywhere in this neighbourhood.
 
-    python benchmarks/rr_large_errors_sweep.py          # writes docs/results/rr_large_errors_sweep.{md,json}
-    python benchmarks/rr_large_errors_sweep.py --generalized --rows 1,3,4,5
+    python -m benchmarks.studies.rr_large_errors_sweep     # writes benchmarks/studies/results/rr_large_errors_sweep.*
+    python -m benchmarks.studies.rr_large_errors_sweep --generalized --rows 1,3,4,5
+
+The results in ``benchmarks/studies/results`` were measured with the geodesic flow, the default until 22657d1;
+a rerun now fits the stationary default.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import jax.numpy as jnp
+import numpy as np
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rr_compare import machine  # noqa: E402
-
-from diffeocal import PlanarChain  # noqa: E402
-from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator  # noqa: E402
-from diffeocal.calibrators.hybrid import ParametricThenDiffeoLinear  # noqa: E402
-from diffeocal.core.fit import linearization_defect  # noqa: E402
-from diffeocal.datasets import rr_paper  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
+from benchmarks._common import write_result
+from benchmarks.studies import STUDY_RESULTS
+from diffeocal import PlanarChain
+from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator
+from diffeocal.calibrators.hybrid import ParametricThenDiffeoLinear
+from diffeocal.core.fit import linearization_defect
+from diffeocal.datasets import rr_paper
 
 # Changes from the selection, one row each. The selection itself (joint 2 at concentration 0.31) stalls at the
 # default tolerance, so every kernel row narrows joint 2 to a concentration at which Newton converges, then
@@ -94,7 +89,7 @@ def selection(b, generalized: bool = False):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    ap.add_argument("--out", type=Path, default=STUDY_RESULTS)
     ap.add_argument("--rows", help="comma-separated indices into SETTINGS (default: all)")
     ap.add_argument("--generalized", action="store_true",
                     help="the parametric stage by generalized least squares under the selected kernels "
@@ -121,7 +116,7 @@ def main(argv=None) -> int:
                      "fit_seconds": time.perf_counter() - t0, "message": rep.message})
         print(rows[-1], flush=True)
     ols_base = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(b.x_train, b.y_train).robot_.base
-    report = {"machine": machine(), "generalized": args.generalized, "base": np.asarray(par.robot_.base).tolist(),
+    report = {"generalized": args.generalized, "base": np.asarray(par.robot_.base).tolist(),
               "least_squares_base": np.asarray(ols_base).tolist(),
               "hyperparameters": h, "selected_linear": err(lin), "rows": rows,
               "total_seconds": time.perf_counter() - t_all}
@@ -134,8 +129,8 @@ def main(argv=None) -> int:
           f"configurations; parametric stage{stage}, then kernels chosen by leave-one-out of the linearized model "
           f"(joint widths {np.round(h['joint_width'], 4).tolist()}, task width {h['task_width']:.4g}, gamma "
           f"{h['gamma']:.4g}, sigma {h['sigma']:.2e}: linearized held-out mean {err(lin):.3e} m; the geodesic "
-          f"model stalls there, `rr_large_errors_at_62b48a7.md`). Each row changes the selection as shown. Machine: "
-          f"{report['machine']['platform']}, {report['machine']['cpu_count']} CPUs; {report['total_seconds']:.0f} s.",
+          f"model stalled there at 62b48a7). Each row changes the selection as shown; "
+          f"{report['total_seconds']:.0f} s.",
           "", "| change from the selection | linearized mean [m] | nonlinear mean [m] | nonlinear / linearized | "
           "nonlinear / best linearized | converged | Newton steps | max abs P | defect | fit [s] |", "|" + "---|" * 10]
     for r in rows:
@@ -146,11 +141,9 @@ def main(argv=None) -> int:
     if conv:
         md += ["", f"Best linearized: {best_lin:.3e} m; best converged nonlinear: {min(conv):.3e} m "
                    f"({min(conv) / best_lin:.2f}x)."]
-    args.out.mkdir(parents=True, exist_ok=True)
     name = "rr_large_errors_sweep" + ("_generalized" if args.generalized else "")
-    (args.out / f"{name}.json").write_text(json.dumps(report, indent=1))
-    (args.out / f"{name}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
+    write_result(name, args.out, report, "\n".join(md), module="studies.rr_large_errors_sweep", argv=argv)
     return 0
 
 
