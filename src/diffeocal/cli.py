@@ -363,7 +363,7 @@ def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figure
     from diffeocal.demo import run_demo
 
     _check_outputs({}, folders={"--out": out})
-    console.print("[bold]diffeocal demo[/]: the paper's RR benchmark (method.md section 9), fitting "
+    console.print("[bold]diffeocal demo[/]: the paper's RR benchmark (docs/method.md section 9), fitting "
                   "256 grid measurements")
     t0 = time.perf_counter()
     res = run_demo(out, progress=_progress(t0), figures=figures, integrator=integrator.value, steps=steps)

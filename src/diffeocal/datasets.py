@@ -20,7 +20,7 @@ class Benchmark:
 
 def rr_paper(n_grid: int = 16, n_test: int = 3000, seed: int = 0, noise: float = 0.0,
              scale: float = 1.0) -> Benchmark:
-    """The paper's benchmark (method.md section 9): a ``n_grid x n_grid`` grid of ``[-pi, pi)^2``
+    """The paper's benchmark (docs/method.md section 9): a ``n_grid x n_grid`` grid of ``[-pi, pi)^2``
     for training, ``n_test`` uniform configurations (seeded) for testing. ``noise`` adds isotropic
     Gaussian noise (metres) to the training positions only; test positions stay exact.
     """

@@ -1,4 +1,4 @@
-"""The paper's benchmark end to end (method.md section 9): data, fit, table, figures, results.json."""
+"""The paper's benchmark end to end (docs/method.md section 9): data, fit, table, figures, results.json."""
 
 from __future__ import annotations
 

@@ -160,7 +160,7 @@ class AutoCalibrator(Calibrator):
     # linearization's (``_check_nonlinear``; inf: always kept); the check runs where the two models differ by
     # more than check_departure times that error. Leave-one-out is biased against the geodesic model on
     # grids: a removed node leaves a hole twice the spacing, which it bridges worse than it interpolates
-    # between nodes. benchmarks/rr_loo_check.py (RR arms, 11 converged cases): leave-one-out ratios up to
+    # between nodes. benchmarks/studies/rr_loo_check.py (RR arms, 11 converged cases): leave-one-out ratios up to
     # 2.7 where the held-out ratio was at most 1.05 (0.63 at a ratio of 2.1), and 4.4 and 14 in the two
     # cases where the nonlinear model was worse (held-out 1.36 and 2.53). Only a clear gap overrules the
     # method's own model. (Measured with the geodesic flow, before the stationary one became the default.)
@@ -271,7 +271,7 @@ class AutoCalibrator(Calibrator):
 
         Leave-one-out chose the kernels for the linearization; the geodesic model interpolates differently
         wherever it departs from it (4x-error RR arm, noise-free: 1.7x to 4.7x worse at the same kernels
-        where gamma >= 8, benchmarks/rr_large_errors_sweep.py). Its own leave-one-out, to first order about
+        where gamma >= 8, benchmarks/studies/rr_large_errors_sweep.py). Its own leave-one-out, to first order about
         its solution (``core.fit.nonlinear_loo_residuals``, exact for the linear model), is set against the
         linearization's exact one. That costs ``N m`` JVPs through the integrator, so it runs only where the
         two fitted models differ, away from the data, by more than ``check_departure`` times the

@@ -470,7 +470,7 @@ class DiffeoCalibrator(Calibrator):
         return np.asarray(_dpsi(self.model_, jnp.asarray(self._to_points(self._check_y(y)))))
 
     def ik(self, y, q0=None, elbow: int = 1, polish: bool = True, **options) -> tuple[np.ndarray, np.ndarray]:
-        """Calibrated inverse kinematics ``q = chi^-1(IK0(psi^-1(y)))`` (method.md section 6).
+        """Calibrated inverse kinematics ``q = chi^-1(IK0(psi^-1(y)))`` (docs/method.md section 6).
 
         With a nominal analytic ``ik`` (2-link planar chains; ``elbow`` picks the branch) the exact
         composition is polished by Newton steps on ``k1(q) = y`` to remove the integrator's inverse

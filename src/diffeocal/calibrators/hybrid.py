@@ -45,13 +45,13 @@ def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) ->
     On that arm, joint compliance under gravity moved the least-squares base 0.2 m off the true offset
     (y = -0.265 m, true -0.06); GLS, which charges the residual by the kernel's own prior, puts it at
     -0.063, and the geodesic model at the same kernels falls from 1.95x to 1.09x its linearization's
-    error (``benchmarks/rr_large_errors_sweep.py --generalized``).
+    error (``benchmarks/studies/rr_large_errors_sweep.py --generalized``).
 
     GLS trusts ``C``, which a poor choice of kernels makes wrong; so the GLS stage is kept only where the
     linearized model's leave-one-out error on it is within ``max_loo_ratio`` of that on ``par`` (else
     ``par``, as where the GLS fit fails). ``report_["generalized_check"]`` of the returned stage says which
     and why. Under the paper's fixed kernels on its RR benchmark GLS helped too (linearized model noise-free
-    2.9e-9 against 3.5e-9 m; ``docs/results/rr_compare_fixed_kernels.md`` and ``..._at_1207cb6.md``).
+    2.9e-9 against 3.5e-9 m; ``git show 5dae3a5:docs/results/rr_compare_fixed_kernels.md``, ``..._at_1207cb6.md``).
     """
     q = np.asarray(q, dtype=np.float64)
     if par.task != lin.task or (par.task == "pose" and par.orientation_scale != lin.orientation_scale):

@@ -1,4 +1,4 @@
-"""Calibration by Diffeomorphisms: ``k1 = psi o k0 o chi`` from momenta ``P`` (method.md 3-6).
+"""Calibration by Diffeomorphisms: ``k1 = psi o k0 o chi`` from momenta ``P`` (docs/method.md sections 3-6).
 
 Momenta ``P: (N, m)`` at configurations ``x: (N, n)`` induce two landmark systems at ``theta = 0``:
 joint space ``z = x``, ``r = J0(x)^T P``; task space ``q = k0(x)``, ``p = P``. Their geodesics define
@@ -108,7 +108,7 @@ def energy_terms(k0: Robot, deform: Deformation, x: Array, P: Array, y: Array) -
 
 
 def energy(k0: Robot, deform: Deformation, x: Array, P: Array, y: Array, sigma: float) -> Array:
-    """``E(P) = H_V(0) + H_W(0) + 1/(2 sigma^2) sum_i |k1(x_i) - y_i|^2`` (method.md eq. 16)."""
+    """``E(P) = H_V(0) + H_W(0) + 1/(2 sigma^2) sum_i |k1(x_i) - y_i|^2`` (docs/method.md eq. 16)."""
     h_v, h_w, data = energy_terms(k0, deform, x, P, y)
     return h_v + h_w + data / sigma**2
 

@@ -1,4 +1,4 @@
-"""Fitting the momenta (method.md section 5).
+"""Fitting the momenta (docs/method.md section 5).
 
 Solves ``k1(x_i; P) + sigma^2 P_i = y_i`` by Newton-Krylov from the linearized solution
 ``P = (G + sigma^2 I)^-1 (y - k0(x))``, preconditioned by ``(G + sigma^2 I)^-1``. For the linearized
@@ -78,7 +78,7 @@ def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sig
 
     Near zero, the nonlinear fit starts in its linearization's basin and keeps its accuracy; of order
     one, the momenta are so large that the flow is far from linear (wide kernels with cancelling
-    momenta, method.md section 10), and the nonlinear model may be worse than the linear one. Computed
+    momenta, docs/method.md section 11), and the nonlinear model may be worse than the linear one. Computed
     with the fit's own compiled functions: a fit of the same shapes and flow that follows compiles
     nothing new.
     """
@@ -265,7 +265,7 @@ def fit_energy(
     callback: Callable[[int, float, float], None] | None = None,
 ) -> tuple[Array, EnergyReport]:
     """Minimize ``E(P) = 1/2 P^T G_cc P + 1/(2 sigma^2) sum_i |k1(x_i; P) - y_i|^2`` over momenta
-    ``P: (M, m)`` at control points ``c: (M, n)`` by Levenberg-Marquardt (method.md eq. 16 with
+    ``P: (M, m)`` at control points ``c: (M, n)`` by Levenberg-Marquardt (docs/method.md eq. 16 with
     control points apart from the measurements).
 
     With ``R(P) = k1(x; P) - y`` and ``J = dR/dP`` (forward-mode autodiff) each step solves

@@ -1,6 +1,6 @@
 """Hyperparameters of the linearized model from the data (closed-form leave-one-out).
 
-For kernel ridge regression with the induced Gram ``G`` (method.md section 10),
+For kernel ridge regression with the induced Gram ``G`` (docs/method.md section 10),
 ``A = G + sigma^2 I``, ``c = A^-1 (y - k0)``, the leave-one-out residual of measurement ``i`` is
 ``e_i = B_i^-1 c_i`` with ``B_i`` the i-th ``m x m`` diagonal block of ``A^-1`` (held-out point
 removed exactly, all its ``m`` coordinates together). The mean of ``|e_i|^2`` is smooth in the
@@ -294,7 +294,7 @@ def default_limits(revolute: tuple[bool, ...], q: np.ndarray, y: np.ndarray) -> 
     """Search box for the kernel parameters, at the scale of the data.
 
     Left alone, leave-one-out drifts to ever wider kernels: nearly constant fields whose small
-    corrections need huge, cancelling momenta (5e5 and more, method.md section 10). The linear
+    corrections need huge, cancelling momenta (5e5 and more, docs/method.md section 11). The linear
     model tolerates that, the geodesic does not (its momentum equation is quadratic in P). Capping
     the width at the size of the data keeps the nonlinear flow near its linearization:
     revolute concentration ``b >= 0.2`` (correlation still falls to 0.67 across the circle),

@@ -1,7 +1,7 @@
-"""Scalar reproducing kernels of joint space and task space (method.md section 2).
+"""Scalar reproducing kernels of joint space and task space (docs/method.md section 2).
 
 Both kernels are written as ``K(x, x') = gamma * exp(phi(x) . phi(x') + h(x) + h(x'))`` so that a
-Gram matrix costs one matrix product and one ``exp`` per pair (method.md section 10: 3-4x faster
+Gram matrix costs one matrix product and one ``exp`` per pair (docs/method.md section 2: 3-4x faster
 than forming differences). Matrix-valued kernels are these scalars times the identity.
 """
 

@@ -1,4 +1,4 @@
-"""The linearized model: first-order Calibration by Diffeomorphisms (method.md section 10).
+"""The linearized model: first-order Calibration by Diffeomorphisms (docs/method.md section 10).
 
 To first order in ``P``, ``k1(x_i) = k0(x_i) + sum_j G_ij P_j`` with the induced Gram
 ``G_ij = K_W(k0 x_i, k0 x_j) I + K_V(x_i, x_j) J0(x_i) J0(x_j)^T`` (an (N m) x (N m) matrix,
@@ -60,7 +60,7 @@ def select_control_points(G: Array, m: int, rtol: float = 1e-9, max_points: int 
     Each step adds the point whose ``m x m`` residual block has the largest trace (the direction
     the chosen points explain worst) and stops when every residual diagonal is below
     ``rtol * max diag(G)``. Wide kernels thus get few control points, which keeps the Gram of the
-    control points well conditioned and the momenta small (method.md section 10); a point set
+    control points well conditioned and the momenta small (docs/method.md section 10); a point set
     with distinct information keeps all its points.
     """
     G = np.asarray(G)

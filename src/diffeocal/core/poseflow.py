@@ -1,4 +1,4 @@
-"""Landmark geodesics and passive flows on ``SE(3) = SO(3) x R^3`` (method.md section 7).
+"""Landmark geodesics and passive flows on ``SE(3) = SO(3) x R^3`` (docs/method.md section 7).
 
 Landmarks ``g_i = (p_i, R_i)`` carry momenta ``mu_i = (mu_v, mu_w)`` paired with tangents
 ``(v, L omega)`` (right-trivialized: ``dR/dtheta = [omega] R``). With the task kernel ``K`` on

@@ -1,4 +1,4 @@
-"""Landmark geodesic shooting and passive flows (method.md sections 3, 4 and 6).
+"""Landmark geodesic shooting and passive flows (docs/method.md sections 3, 4 and 6).
 
 A landmark system ``(z, r)`` (control points and covectors) follows Hamilton's equations of
 ``H(z, r) = 1/2 sum_ij r_i^T K(z_i, z_j) r_j`` on ``theta in [0, 1]``:

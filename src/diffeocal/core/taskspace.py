@@ -1,4 +1,4 @@
-"""Task spaces of the calibration: positions ``Y = R^m`` or full poses ``Y = SE(3)`` (method.md section 7).
+"""Task spaces of the calibration: positions ``Y = R^m`` or full poses ``Y = SE(3)`` (docs/method.md section 7).
 
 A task space says what a task point is (how it comes out of the nominal robot), how two of them
 differ (the data term), how a tangent vector moves one (the linearized model), and how task-space

@@ -12,7 +12,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class ElastoGeometricRR:
-    """The paper's "real" RR arm (method.md section 9): link-length errors, a base offset, joint
+    """The paper's "real" RR arm (docs/method.md section 9): link-length errors, a base offset, joint
     compliance under gravity (along -y) and gravity bending of both links.
 
     ``scale`` multiplies every deviation from the nominal ``(1, 0.5)`` arm (``scale = 4`` gives an
