@@ -59,6 +59,10 @@ def render(report: dict) -> str:
           f"grid, {'500' if report['quick'] else '3000'} random test configurations; diffeo hyperparameters by "
           f"leave-one-out; diffeo options `{json.dumps(report.get('diffeo_options', {'auto': True}))}`. "
           f"Errors in metres; `/ best` is the mean over the best method's mean; float64.\n"]
+    if "machine" in report:  # a result written before the stamp: its own machine record
+        info = report["machine"]
+        md[0] = md[0].rstrip() + (f" Measured on {info['platform']} ({info['cpu_count']} CPUs), jax {info['jax']}; load "
+                                  f"average {info['load_average']} at the start.\n")
     for name, res in report["studies"].items():
         md += [f"### {name}: {res['description']}\n", markdown(res), ""]
     md.append(f"Total {report['total_seconds']:.0f} s.")
