@@ -1,4 +1,7 @@
 import os
+import shutil
+import tempfile
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -13,6 +16,26 @@ from diffeocal.datasets import rr_paper
 from diffeocal.robots import PlanarChain
 
 jax.config.update("jax_enable_x64", True)
+
+
+def _run_cache_dir() -> Path:
+    """One folder per test run, shared by its xdist workers (xdist gives them one run id)."""
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"
+    return Path(tempfile.gettempdir()) / f"diffeocal-tests-jax-{run}"
+
+
+# JAX's persistent compilation cache, for this run only (hermetic: a fresh folder, removed at the end). It keys
+# programs by their HLO, so the many tests that build the same program through their own jax.jit, and the two
+# workers, compile it once: a pose-flow test took 43 s with a cold cache and 18 s with its programs cached.
+if not os.environ.get("DIFFEOCAL_TEST_NO_JAX_CACHE"):
+    jax.config.update("jax_compilation_cache_dir", str(_run_cache_dir()))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_sessionfinish(session):
+    if not hasattr(session.config, "workerinput"):  # the controller (or a run without xdist): after every worker
+        shutil.rmtree(_run_cache_dir(), ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
