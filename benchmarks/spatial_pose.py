@@ -44,7 +44,7 @@ from scipy.spatial.transform import Rotation
 import diffeocal
 from diffeocal.calibrators import ParametricCalibrator, ParametricThenDiffeo, ParametricThenDiffeoLinear
 from diffeocal.robots import load_robot
-from diffeocal.robots.se3 import np_pose_errors, np_transform_to_pose
+from diffeocal.core.so3 import np_pose_errors, np_transform_to_pose
 from diffeocal.robots.simulated import ElastoGeometricArm, measurement_noise, sample_configurations
 from diffeocal.stats import machine
 

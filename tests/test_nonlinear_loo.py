@@ -58,7 +58,7 @@ def test_small_errors_give_the_linearization_leave_one_out(fitted):
 def test_first_order_leave_one_out_on_poses():
     """Full poses (SE(3) task space): the held-out residual in tangent coordinates matches a refit."""
     from diffeocal.robots.catalog import ur5e
-    from diffeocal.robots.se3 import np_transform_to_pose
+    from diffeocal.core.so3 import np_transform_to_pose
     from diffeocal.robots.simulated import ElastoGeometricArm
 
     real = ElastoGeometricArm(seed=0)

@@ -12,7 +12,7 @@ from diffeocal.core.kernels import GaussianKernel
 from diffeocal.core.shooting import RK2, RK4
 from diffeocal.core.taskspace import Poses
 from diffeocal.robots.catalog import ur5e
-from diffeocal.robots.se3 import np_pose_errors, np_transform_to_pose, skew
+from diffeocal.core.so3 import np_pose_errors, np_transform_to_pose, skew
 from diffeocal.robots.simulated import ElastoGeometricArm
 
 SPACE, KERNEL = Poses(0.2), GaussianKernel(0.5)

@@ -360,7 +360,7 @@ def test_simulated_poses_and_determinism(arm, q_test):
     rpy = np.array([0.2, -0.4, 1.0])
     turned = dataclasses.replace(arm, nominal=dataclasses.replace(arm.nominal, tool_rpy=jnp.asarray(rpy)))
     Tt = turned(q_test[:50], poses=True)
-    from diffeocal.robots.se3 import np_rpy_matrix
+    from diffeocal.core.so3 import np_rpy_matrix
 
     np.testing.assert_array_equal(Tt[:, :3, 3], T[:, :3, 3])
     np.testing.assert_allclose(Tt[:, :3, :3], R @ np_rpy_matrix(rpy), atol=1e-14)
@@ -395,10 +395,10 @@ def test_spatial_benchmark():
 
 
 def test_frame_changes_and_rotation_errors_against_matrices(rng):
-    """robots.se3.np_apply_frame and np_rotation_errors_deg (SciPy's Rotation) against plain matrix algebra."""
+    """core.so3.np_apply_frame and np_rotation_errors_deg (SciPy's Rotation) against plain matrix algebra."""
     from scipy.spatial.transform import Rotation
 
-    from diffeocal.robots.se3 import np_apply_frame, np_rotation_errors_deg, np_transform_to_pose
+    from diffeocal.core.so3 import np_apply_frame, np_rotation_errors_deg, np_transform_to_pose
 
     S = np.eye(4)
     S[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 1.1]).as_matrix()

@@ -19,7 +19,7 @@ if "jax" in sys.modules:
 else:
     os.environ.setdefault("JAX_ENABLE_X64", "1")
 
-__version__ = "0.1.0"
+from diffeocal._version import __version__
 
 _LAZY = {"DiffeoCalibrator": "diffeocal.calibrators", "load_model": "diffeocal.calibrators",
          "PlanarChain": "diffeocal.robots", "DHChain": "diffeocal.robots", "load_robot": "diffeocal.robots"}

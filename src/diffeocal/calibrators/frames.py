@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from diffeocal.robots.se3 import np_rpy_from_matrix, np_rpy_matrix
+from diffeocal.core.so3 import np_rpy_from_matrix, np_rpy_matrix
 
 FRAME_PARAMS = ("base", "tool")
 BASE_LABELS = ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")

@@ -170,7 +170,7 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
     m = cal.robot.dim
 
     def errors(q):
-        from diffeocal.robots.se3 import np_rotation_errors_deg
+        from diffeocal.core.so3 import np_rotation_errors_deg
 
         pred = cal.predict(q)
         e = np.linalg.norm(pred[:, :m] - y[:, :m], axis=1)

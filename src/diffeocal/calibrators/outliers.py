@@ -76,7 +76,7 @@ def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientatio
     a swapped marker). ``[{"rows": (i, j), "dq": max |q_i - q_j|, "dy": |y_i - y_j|}, ...]``. For poses
     ``y: (N, 7)`` the difference is ``sqrt(|dp|^2 + (orientation_scale * angle)^2)``, as in the pose fit, and
     the pair also gives ``"dp"`` (metres) and ``"angle"`` (radians)."""
-    from diffeocal.robots.se3 import np_pose_errors
+    from diffeocal.core.so3 import np_pose_errors
 
     q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
     dq = np.max(np.abs(q[:, None, :] - q[None, :, :]), axis=2)

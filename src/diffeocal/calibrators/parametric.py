@@ -29,6 +29,7 @@ from scipy.linalg import solve_triangular
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_initial_guess, sensor_from_base
 from diffeocal.calibrators.outliers import json_norms, leave_one_out, outlier_report
+from diffeocal.core import so3
 from diffeocal.core.cbd import nominal
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.planar import PlanarChain
@@ -141,20 +142,9 @@ def _planar(robot: PlanarChain) -> Parameterization:
 
 
 def small_motion(v):
-    """``exp`` of the twist-like 6-vector ``(t, w)``: ``[[R(w), t], [0, 1]]`` with Rodrigues' ``R(w)``.
-
-    The series branch keeps the value and its derivatives exact at ``w = 0``, where the fit starts.
-    """
-    t, w = v[:3], v[3:]
-    th2 = w @ w
-    small = th2 < 1e-12
-    th2s = jnp.where(small, 1.0, th2)
-    th = jnp.sqrt(th2s)
-    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
-    K = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    R = jnp.eye(3) + a * K + b * (K @ K)
-    return jnp.eye(4).at[:3, :3].set(R).at[:3, 3].set(t)
+    """``exp`` of the twist-like 6-vector ``(t, w)``: ``[[R(w), t], [0, 1]]`` with ``R(w) = exp([w])`` (:func:`diffeocal.core.so3.exp`,
+    exact with its derivatives at ``w = 0``, where the fit starts)."""
+    return jnp.eye(4).at[:3, :3].set(so3.exp(v[3:])).at[:3, 3].set(v[:3])
 
 
 def _dh_apply(r, p):

@@ -24,7 +24,6 @@ from jax import Array
 
 from diffeocal.core import so3
 from diffeocal.core.shooting import Geodesic, Tableau, _combine
-from diffeocal.robots.se3 import skew
 
 
 def split(z: Array) -> tuple[Array, Array]:
@@ -41,7 +40,7 @@ def _rhs(space, kernel, p: Array, R: Array, mu: Array) -> tuple[Array, Array, Ar
 
     def H(p, eta, mu):
         # The derivative at eta = 0 needs exp([eta]) R only to first order.
-        z = join(p, R + skew(eta) @ R)
+        z = join(p, R + so3.skew(eta) @ R)
         return 0.5 * jnp.sum(mu * (space.gram(kernel, z, z) @ mu))
 
     dp_, deta, dmu_ = jax.grad(H, argnums=(0, 1, 2))(p, jnp.zeros_like(p), mu)

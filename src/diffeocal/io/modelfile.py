@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffeocal import __version__
+from diffeocal._version import __version__
 from diffeocal.io.atomic import atomic_write
 from diffeocal.io.files import check_input_file, one_line, size_text
 

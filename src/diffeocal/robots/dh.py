@@ -10,7 +10,7 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
-from diffeocal.robots.se3 import rpy_matrix
+from diffeocal.core.so3 import rpy_matrix
 
 
 def _rot_z(t):

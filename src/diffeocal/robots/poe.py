@@ -11,7 +11,8 @@ from jax import Array
 from jax.tree_util import register_dataclass
 
 from diffeocal.robots.dh import _rot_x, _rot_z, _trans
-from diffeocal.robots.se3 import exp_revolute_rp, homogeneous, is_construction, np_adjoint_screw, np_xyz_rpy_matrix
+from diffeocal.core.so3 import axis_angle, exp_revolute_rp, homogeneous, np_adjoint_screw, np_xyz_rpy_matrix
+from diffeocal.robots.se3 import is_construction
 
 
 @partial(register_dataclass, data_fields=["screws", "home", "tool"], meta_fields=["revolute"])
@@ -173,8 +174,7 @@ def _np_joint_motion(u, q, revolute: bool) -> np.ndarray:
     """``J(q)``: rotation by ``q`` about the unit axis ``u`` (Rodrigues), or translation ``q u``."""
     T = np.eye(4)
     if revolute:
-        K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
-        T[:3, :3] += np.sin(q) * K + (1.0 - np.cos(q)) * (K @ K)
+        T[:3, :3] = np.asarray(axis_angle(np.asarray(u), q))
     else:
         T[:3, 3] = q * np.asarray(u)
     return T

@@ -1,15 +1,17 @@
-"""Rigid-motion helpers shared by the spatial models: rotations, rpy angles, twists and their exponentials.
+"""What the spatial models share besides geometry: telling a user's construction from JAX's rebuilds.
 
-The JAX functions are traceable (the models' parameters pass through them); the NumPy ones run at model
-construction only.
+The rotations, rpy angles, screws and pose conversions live in :mod:`diffeocal.core.so3`; they are named
+here too for the modules above that import them from this one.
 """
 
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from jax import Array
+
+# The command line, compare and the estimators' base import these from here (they are the lead's files).
+from diffeocal.core.so3 import (np_apply_frame, np_point_to_pose, np_pose_errors, np_pose_to_point,  # noqa: F401
+                                np_rotation_errors_deg, np_transform_to_pose)
 
 
 def is_construction(primary, ndim: int) -> bool:
@@ -21,180 +23,3 @@ def is_construction(primary, ndim: int) -> bool:
     shape checks would reject them.
     """
     return isinstance(primary, (jax.Array, np.ndarray, list, tuple)) and np.ndim(primary) == ndim
-
-
-# so(3) generators: skew(w) = sum_i w_i G_i. A contraction with constants keeps the traced graph small
-# (compile time), where building the matrix from nine traced scalars would not.
-_G = np.zeros((3, 3, 3))
-_G[0, 2, 1], _G[0, 1, 2] = 1.0, -1.0
-_G[1, 0, 2], _G[1, 2, 0] = 1.0, -1.0
-_G[2, 1, 0], _G[2, 0, 1] = 1.0, -1.0
-_I3 = np.eye(3)
-
-
-def skew(w: Array) -> Array:
-    """``[w]`` with ``[w] x = w x x``."""
-    return jnp.tensordot(w, _G, axes=1)
-
-
-def homogeneous(R: Array, p: Array) -> Array:
-    """``[[R, p], [0, 1]]``."""
-    return jnp.concatenate([jnp.concatenate([R, p[:, None]], axis=1), jnp.array([[0.0, 0.0, 0.0, 1.0]])], axis=0)
-
-
-def translation(p: Array) -> Array:
-    return homogeneous(jnp.eye(3), jnp.asarray(p))
-
-
-def axis_angle(u: Array, theta) -> Array:
-    """Rodrigues: ``R = I + sin(theta) [u] + (1 - cos(theta)) [u]^2`` for a unit axis ``u``."""
-    K = skew(u)
-    return _I3 + jnp.sin(theta) * K + (1.0 - jnp.cos(theta)) * (K @ K)
-
-
-def _rot_about(i: int, t) -> Array:
-    K = _G[i]
-    return _I3 + jnp.sin(t) * K + (1.0 - jnp.cos(t)) * (K @ K)
-
-
-def rpy_matrix(rpy: Array) -> Array:
-    """URDF's fixed-axis roll-pitch-yaw: ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
-    return _rot_about(2, rpy[2]) @ _rot_about(1, rpy[1]) @ _rot_about(0, rpy[0])
-
-
-def xyz_rpy_matrix(xyz: Array, rpy: Array) -> Array:
-    """URDF ``<origin xyz rpy>`` as a 4x4: ``Trans(xyz) Rot(rpy)``."""
-    return homogeneous(rpy_matrix(rpy), jnp.asarray(xyz))
-
-
-def exp_revolute_rp(screw: Array, q) -> tuple[Array, Array]:
-    """``exp([S] q) = (R, p)`` for a screw ``S = (w, v)`` with ``w != 0``, in closed form.
-
-    With ``n = |w|``, ``u = w / n``, ``theta = n q``: ``R = Rodrigues(u, theta)`` and
-    ``p = (I theta + (1 - cos theta) [u] + (theta - sin theta) [u]^2) v / n``. This is the exact matrix
-    exponential for any ``|w| > 0``, so a calibration that perturbs ``w`` changes the axis direction and a
-    joint gain ``n``; a unit ``w`` gives the usual joint with angle ``q``.
-    """
-    w, v = screw[:3], screw[3:]
-    n = jnp.sqrt(w @ w)
-    u, theta = w / n, n * q
-    K = skew(u)
-    K2 = K @ K
-    s, c = jnp.sin(theta), jnp.cos(theta)
-    R = _I3 + s * K + (1.0 - c) * K2
-    vn = v / n
-    p = theta * vn + (1.0 - c) * (K @ vn) + (theta - s) * (K2 @ vn)
-    return R, p
-
-
-def exp_revolute(screw: Array, q) -> Array:
-    """``exp([S] q)`` as a 4x4 (see ``exp_revolute_rp``)."""
-    return homogeneous(*exp_revolute_rp(screw, q))
-
-
-def exp_prismatic(screw: Array, q) -> Array:
-    """``exp([S] q)`` for ``S = (0, v)``: a translation by ``v q`` (the rotation part is ignored)."""
-    return translation(screw[3:] * q)
-
-
-# --- NumPy, for building models ---------------------------------------------------------------------
-
-def np_rpy_matrix(rpy) -> np.ndarray:
-    """NumPy ``Rz(yaw) Ry(pitch) Rx(roll)``: (3, 3)."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def np_xyz_rpy_matrix(xyz, rpy) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = np_rpy_matrix(rpy)
-    T[:3, 3] = np.asarray(xyz, dtype=float)
-    return T
-
-
-def np_rpy_from_matrix(R) -> np.ndarray:
-    """``(roll, pitch, yaw)`` with ``Rz(yaw) Ry(pitch) Rx(roll) = R``, accurate to rounding at any pitch.
-
-    The usual ``atan2`` formulas lose digits near pitch = +-pi/2, where roll and yaw become coupled. Here
-    yaw comes from the first column (any value is valid when that column is vertical), then
-    ``A = Rz(-yaw) R = Ry(pitch) Rx(roll)`` gives pitch and roll from entries that stay well scaled.
-    """
-    R = np.asarray(R, dtype=float)[:3, :3]
-    yaw = np.arctan2(R[1, 0], R[0, 0])
-    c, s = np.cos(yaw), np.sin(yaw)
-    A = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
-    pitch = np.arctan2(-A[2, 0], A[0, 0])
-    roll = np.arctan2(-A[1, 2], A[1, 1])
-    return np.array([roll, pitch, yaw])
-
-
-def np_adjoint_screw(T, w, v) -> np.ndarray:
-    """The screw ``(w, v)`` given in frame ``T`` expressed in the frame ``T`` is given in: ``Ad_T (w, v)``."""
-    R, p = np.asarray(T)[:3, :3], np.asarray(T)[:3, 3]
-    w2 = R @ np.asarray(w, dtype=float)
-    v2 = np.cross(p, w2) + R @ np.asarray(v, dtype=float)
-    return np.concatenate([w2, v2])
-
-
-def np_pose_to_point(y) -> np.ndarray:
-    """Poses ``(M, 7) = (x, y, z, qw, qx, qy, qz)`` (unit quaternion, scalar first) as the task points
-    ``(M, 12) = (p, vec R)`` the full-pose calibration works with."""
-    from scipy.spatial.transform import Rotation
-
-    y = np.asarray(y, dtype=float)
-    R = Rotation.from_quat(y[:, 3:7], scalar_first=True).as_matrix()
-    return np.concatenate([y[:, :3], R.reshape(-1, 9)], axis=1)
-
-
-def np_point_to_pose(z) -> np.ndarray:
-    """Task points ``(M, 12) = (p, vec R)`` as poses ``(M, 7) = (x, y, z, qw, qx, qy, qz)``, ``qw >= 0``."""
-    from scipy.spatial.transform import Rotation
-
-    z = np.asarray(z, dtype=float)
-    quat = Rotation.from_matrix(z[:, 3:].reshape(-1, 3, 3)).as_quat(canonical=True, scalar_first=True)
-    return np.concatenate([z[:, :3], quat], axis=1)
-
-
-def np_transform_to_pose(T) -> np.ndarray:
-    """Homogeneous transforms ``(M, 4, 4)`` as poses ``(M, 7) = (x, y, z, qw, qx, qy, qz)``."""
-    T = np.asarray(T, dtype=float)
-    return np_point_to_pose(np.concatenate([T[:, :3, 3], T[:, :3, :3].reshape(-1, 9)], axis=1))
-
-
-def np_pose_errors(pred, truth) -> tuple[np.ndarray, np.ndarray]:
-    """Position errors ``|p - p'|`` (metres) and orientation errors (radians, the angle of
-    ``R^T R'``) between poses ``(M, 7)``."""
-    pred, truth = np.asarray(pred, dtype=float), np.asarray(truth, dtype=float)
-    return np.linalg.norm(pred[:, :3] - truth[:, :3], axis=1), _angles(pred[:, 3:7], truth[:, 3:7])
-
-
-def _angles(q_pred, q_true) -> np.ndarray:
-    """Angles (radians) between unit quaternions ``(M, 4)`` (scalar first) row by row; ``q`` and ``-q`` are one
-    rotation. SciPy's ``magnitude`` is ``2 atan2(|v|, |w|)``: accurate for small angles (unlike ``arccos``)."""
-    from scipy.spatial.transform import Rotation
-
-    a = Rotation.from_quat(np.asarray(q_true, dtype=float), scalar_first=True)
-    b = Rotation.from_quat(np.asarray(q_pred, dtype=float), scalar_first=True)
-    return (a.inv() * b).magnitude()
-
-
-def np_rotation_errors_deg(q_pred, q_true) -> np.ndarray:
-    """Angles (degrees) between unit quaternions ``(M, 4)`` (scalar first) row by row (:func:`_angles`)."""
-    return np.degrees(_angles(q_pred, q_true))
-
-
-def np_apply_frame(S, y) -> np.ndarray:
-    """Positions ``(M, 3)`` or poses ``(M, 7)`` (quaternions scalar first) moved by the rigid motion ``S``
-    ``(4, 4)``: ``S y`` (``p -> R p + t``, orientation ``R_y -> R R_y``)."""
-    from scipy.spatial.transform import Rotation
-
-    S, y = np.asarray(S, dtype=float), np.asarray(y, dtype=float)
-    out = np.array(y)
-    out[:, :3] = y[:, :3] @ S[:3, :3].T + S[:3, 3]
-    if y.shape[1] == 7:
-        R = Rotation.from_matrix(S[:3, :3]) * Rotation.from_quat(y[:, 3:], scalar_first=True)
-        out[:, 3:] = R.as_quat(scalar_first=True)
-    return out

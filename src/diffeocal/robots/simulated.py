@@ -60,9 +60,11 @@ def _n(th):
 
 from dataclasses import field, replace  # noqa: E402
 
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from diffeocal.core.so3 import np_rpy_matrix  # noqa: E402
 from diffeocal.robots.catalog import UR5E_LOWER, UR5E_MASSES, UR5E_UPPER, ur5e  # noqa: E402
 from diffeocal.robots.dh import DHChain  # noqa: E402
-from diffeocal.robots.se3 import np_rpy_matrix  # noqa: E402
 
 
 def _np_dh(a, alpha, d, th, modified):
@@ -275,12 +277,6 @@ def measurement_noise(y, sigma: float = 20e-6, seed: int | np.random.Generator =
         out[:, :3, 3] += sigma * rng.standard_normal((y.shape[0], 3))
         if sigma_rot:
             w = sigma_rot * rng.standard_normal((y.shape[0], 3))
-            th = np.linalg.norm(w, axis=1)
-            u = w / np.where(th > 0, th, 1.0)[:, None]
-            K = np.zeros((y.shape[0], 3, 3))
-            K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -u[:, 2], u[:, 1], -u[:, 0]
-            K = K - K.transpose(0, 2, 1)
-            R = np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * (K @ K)
-            out[:, :3, :3] = R @ y[:, :3, :3]
+            out[:, :3, :3] = Rotation.from_rotvec(w).as_matrix() @ y[:, :3, :3]
         return out
     return y + sigma * rng.standard_normal(y.shape)

@@ -31,8 +31,8 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
-from diffeocal.robots.se3 import (axis_angle, homogeneous, is_construction, np_rpy_from_matrix, np_xyz_rpy_matrix,
-                                  rpy_matrix)
+from diffeocal.core.so3 import axis_angle, homogeneous, np_rpy_from_matrix, np_xyz_rpy_matrix, rpy_matrix
+from diffeocal.robots.se3 import is_construction
 from diffeocal.robots.spec import (MAX_JOINTS, MAX_LENGTH_M, MAX_URDF_BYTES, RobotSpecError, decode_utf8,
                                     read_robot_bytes)
 
