@@ -203,7 +203,7 @@ def test_memory_estimate_of_a_large_file():
 
 
 def test_three_exact_rows_flag_nothing(tmp_path):
-    from diffeocal.calibrators.outliers import flag
+    from diffeocal.core.robust import flag
 
     assert flag(np.array([1e-3, 1e-9, 2e-9]), 2)["outliers"] == []
     e = np.concatenate([np.full(20, 1e-4), [1e-2]])  # with enough rows a gross error is flagged

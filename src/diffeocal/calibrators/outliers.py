@@ -1,7 +1,7 @@
 """Which measurements look wrong: leave-one-out residuals of a least-squares fit, and repeated postures
 whose positions disagree.
 
-Leave-one-out (linearized at the fit): with ``J: (N m, p)`` the Jacobian of the residuals ``r`` in the
+Leave-one-out (linearized at the fit, :func:`diffeocal.core.robust.leave_one_out`): with ``J: (N m, p)`` the Jacobian of the residuals ``r`` in the
 identified parameters and ``U`` the left singular vectors of its rank ``k``, the hat matrix is
 ``H = U U^T``, and removing measurement ``i`` (its ``m`` coordinates together) changes its residual to
 
@@ -20,54 +20,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from diffeocal.core.robust import cauchy_nll, median_scale, outlier_threshold
-
-
-def leave_one_out(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None) -> np.ndarray:
-    """Leave-one-out residuals ``(N, m)`` (module docstring); ``inf`` where one measurement alone fixes
-    a parameter (``I - H_ii`` singular)."""
-    J, r = np.asarray(J, dtype=float), np.asarray(r, dtype=float).reshape(-1, m)
-    U, s, _ = np.linalg.svd(J, full_matrices=False)
-    k = int(np.sum(s > 1e-10 * s[0])) if rank is None else int(rank)
-    Ui = U[:, :k].reshape(-1, m, k)
-    A = np.eye(m) - Ui @ Ui.transpose(0, 2, 1)
-    ok = np.linalg.cond(A) < 1e12
-    e = np.full(r.shape, np.inf)
-    if ok.any():
-        e[ok] = np.linalg.solve(A[ok], r[ok][..., None])[..., 0]
-    return e
-
-
-MIN_ROWS_TO_FLAG = 8  # the median of fewer residuals is no noise scale: three exact rows flagged one "outlier"
-
-
-def flag(errors: np.ndarray, m: int, alpha: float = 1e-3, scale: float | None = None) -> dict:
-    """Indices whose error norm exceeds the robust threshold (module docstring), with the scale and threshold.
-    ``scale`` (per coordinate, e.g. a known sensor noise) replaces the median estimate; without it, fewer than
-    :data:`MIN_ROWS_TO_FLAG` finite errors flag nothing."""
-    e = np.asarray(errors, dtype=float)
-    N = e.shape[0]
-    finite = e[np.isfinite(e)]
-    if finite.size == 0 or (scale is None and finite.size < MIN_ROWS_TO_FLAG):
-        return {"outliers": [], "scale": None, "threshold": None, "alpha": alpha}
-    scale = median_scale(finite, m) if scale is None else float(scale)
-    threshold = scale * outlier_threshold(m, N, alpha)
-    return {"outliers": [int(i) for i in np.flatnonzero(np.isfinite(e) & (e > threshold))], "scale": scale,
-            "threshold": threshold, "alpha": alpha}
-
-
-def outlier_report(loo: np.ndarray, m: int, alpha: float = 1e-3) -> dict:
-    """``{"outliers": [i, ...], "loo_error": [|e_i|, ...], "scale", "threshold", "alpha"}`` (metres) from the
-    leave-one-out residuals ``loo: (N, m)`` (:func:`leave_one_out`)."""
-    e = np.linalg.norm(loo, axis=1)
-    out = flag(e, m, alpha)
-    out["loo_error"] = json_norms(e)
-    return out
-
-
-def json_norms(values) -> list:
-    """Floats for JSON, ``None`` where infinite (a measurement that alone fixes a parameter)."""
-    return [float(v) if np.isfinite(v) else None for v in values]
+from diffeocal.calibrators.frames import rigid_params
+from diffeocal.calibrators.parametric import ParametricCalibrator
+from diffeocal.core.robust import cauchy_nll, robust_weights
+from diffeocal.core.so3 import np_pose_errors
 
 
 def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientation_scale: float = 0.1) -> list[dict]:
@@ -76,8 +32,6 @@ def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientatio
     a swapped marker). ``[{"rows": (i, j), "dq": max |q_i - q_j|, "dy": |y_i - y_j|}, ...]``. For poses
     ``y: (N, 7)`` the difference is ``sqrt(|dp|^2 + (orientation_scale * angle)^2)``, as in the pose fit, and
     the pair also gives ``"dp"`` (metres) and ``"angle"`` (radians)."""
-    from diffeocal.core.so3 import np_pose_errors
-
     q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
     dq = np.max(np.abs(q[:, None, :] - q[None, :, :]), axis=2)
     i, j = np.nonzero(np.triu(dq <= q_tol, k=1))
@@ -108,9 +62,6 @@ def check_measurements(robot, q, y, params=None, *, alpha: float = 1e-3, q_tol: 
     (chi with 6 degrees of freedom), and ``"loo_position"`` (metres) and ``"loo_orientation"`` (radians) say
     which part is off. Returns the parametric fit's ``outliers`` report plus ``"repeats"``; ``"suspects"``
     merges both (for a disagreeing pair, the member with the larger leave-one-out error)."""
-    from diffeocal.calibrators.frames import rigid_params
-    from diffeocal.calibrators.parametric import ParametricCalibrator
-
     params = rigid_params(robot, task) if params is None else list(params)
     est = ParametricCalibrator(robot, params, task=task, orientation_scale=orientation_scale).fit(q, y)
     rep = dict(est.report_["outliers"])
@@ -146,8 +97,6 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     squared loss unless that flags a measurement, and then Cauchy: clean data pay nothing.
     Weights judged elsewhere (``est._robust_from``, AutoCalibrator's linearization) are used as they are.
     Returns the :class:`~diffeocal.core.robust.RobustWeights` (its ``loss`` is the one used)."""
-    from diffeocal.core.robust import robust_weights
-
     def weigh(loss, excluded=()):
         return robust_weights(est.robot, est.deformation, q, y, est.hyperparameters["sigma"], loss,
                               noise=est.noise, excluded=excluded)

@@ -28,9 +28,9 @@ from scipy.linalg import solve_triangular
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_initial_guess, sensor_from_base
-from diffeocal.calibrators.outliers import json_norms, leave_one_out, outlier_report
 from diffeocal.core import so3
 from diffeocal.core.cbd import nominal
+from diffeocal.core.robust import json_norms, leave_one_out, outlier_report
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.planar import PlanarChain
 from diffeocal.robots.urdf import URDFChain

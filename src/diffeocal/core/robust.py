@@ -25,8 +25,12 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
+
+from diffeocal.core.cbd import nominal_jit
+from diffeocal.core.linear import induced_gram_jit
 
 
 def _chi2_ppf(p: float, m: int) -> float:
@@ -123,6 +127,53 @@ def loo_standardized(G: np.ndarray, r: np.ndarray, s2: np.ndarray) -> tuple[np.n
     return e, np.sum(M * M, axis=(1, 2)) / m
 
 
+def leave_one_out(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None) -> np.ndarray:
+    """Leave-one-out residuals ``(N, m)`` (:mod:`diffeocal.calibrators.outliers`); ``inf`` where one measurement alone fixes
+    a parameter (``I - H_ii`` singular)."""
+    J, r = np.asarray(J, dtype=float), np.asarray(r, dtype=float).reshape(-1, m)
+    U, s, _ = np.linalg.svd(J, full_matrices=False)
+    k = int(np.sum(s > 1e-10 * s[0])) if rank is None else int(rank)
+    Ui = U[:, :k].reshape(-1, m, k)
+    A = np.eye(m) - Ui @ Ui.transpose(0, 2, 1)
+    ok = np.linalg.cond(A) < 1e12
+    e = np.full(r.shape, np.inf)
+    if ok.any():
+        e[ok] = np.linalg.solve(A[ok], r[ok][..., None])[..., 0]
+    return e
+
+
+MIN_ROWS_TO_FLAG = 8  # the median of fewer residuals is no noise scale: three exact rows flagged one "outlier"
+
+
+def flag(errors: np.ndarray, m: int, alpha: float = 1e-3, scale: float | None = None) -> dict:
+    """Indices whose error norm exceeds the robust threshold (:mod:`diffeocal.calibrators.outliers`), with the scale and threshold.
+    ``scale`` (per coordinate, e.g. a known sensor noise) replaces the median estimate; without it, fewer than
+    :data:`MIN_ROWS_TO_FLAG` finite errors flag nothing."""
+    e = np.asarray(errors, dtype=float)
+    N = e.shape[0]
+    finite = e[np.isfinite(e)]
+    if finite.size == 0 or (scale is None and finite.size < MIN_ROWS_TO_FLAG):
+        return {"outliers": [], "scale": None, "threshold": None, "alpha": alpha}
+    scale = median_scale(finite, m) if scale is None else float(scale)
+    threshold = scale * outlier_threshold(m, N, alpha)
+    return {"outliers": [int(i) for i in np.flatnonzero(np.isfinite(e) & (e > threshold))], "scale": scale,
+            "threshold": threshold, "alpha": alpha}
+
+
+def outlier_report(loo: np.ndarray, m: int, alpha: float = 1e-3) -> dict:
+    """``{"outliers": [i, ...], "loo_error": [|e_i|, ...], "scale", "threshold", "alpha"}`` (metres) from the
+    leave-one-out residuals ``loo: (N, m)`` (:func:`leave_one_out`)."""
+    e = np.linalg.norm(loo, axis=1)
+    out = flag(e, m, alpha)
+    out["loo_error"] = json_norms(e)
+    return out
+
+
+def json_norms(values) -> list:
+    """Floats for JSON, ``None`` where infinite (a measurement that alone fixes a parameter)."""
+    return [float(v) if np.isfinite(v) else None for v in values]
+
+
 @dataclass
 class RobustWeights:
     """Outcome of :func:`irls`: per-measurement ``weights`` (``sigma_i^2 = sigma^2 / w_i``), ``scale`` per
@@ -198,11 +249,6 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
 def robust_weights(k0, deform, x, y, sigma: float, loss: str, **options) -> RobustWeights:
     """:func:`irls` for the linearized model of ``k0`` with ``deform`` at the measurements ``(x, y)``:
     ``G`` the induced Gram, ``r = y - k0(x)`` (the task space's difference); ``options`` go to :func:`irls`."""
-    import jax.numpy as jnp
-
-    from diffeocal.core.cbd import nominal_jit
-    from diffeocal.core.linear import induced_gram_jit
-
     x, y = jnp.asarray(x), jnp.asarray(y)
     task = getattr(deform, "task", None)
     y0 = nominal_jit(k0, x, task)[0] if task is not None else nominal_jit(k0, x)[0]

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from diffeocal.io.atomic import atomic_write
-from diffeocal.io.files import check_input_file
+from diffeocal._files import check_input_file
 
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
 POSITION_COLUMNS = {2: ("x", "y"), 3: ("x", "y", "z")}

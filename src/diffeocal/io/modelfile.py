@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from diffeocal._version import __version__
+from diffeocal._files import check_input_file, size_text
 from diffeocal.io.atomic import atomic_write
-from diffeocal.io.files import check_input_file, one_line, size_text
+from diffeocal.io.files import one_line
 
 FORMAT = "diffeocal-model"
 FORMAT_VERSION = 1

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from diffeocal.robots.dh import DHChain
+from diffeocal.robots.urdf import write_urdf
 
 # Universal Robots' published standard-DH table for the UR5e (metres, radians).
 UR5E_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
@@ -26,8 +27,6 @@ def ur5e(tool=None) -> DHChain:
 
 def write_ur5e_urdf(path, tool=None) -> Path:
     """The UR5e written as a URDF file (with its joint limits), links ``base_link ... flange``."""
-    from diffeocal.robots.urdf import write_urdf
-
     return write_urdf(ur5e(tool), path, lower=UR5E_LOWER, upper=UR5E_UPPER, name="ur5e")
 
 

@@ -115,3 +115,23 @@ class DHChain:
             modified=spec.get("convention", "standard") == "modified", base=spec.get("base"), tool=spec.get("tool"),
             tool_rpy=spec.get("tool_rpy"),
         )
+
+
+def _np(f):
+    """The DH chain's own elementary transforms, as NumPy arrays (the conversion runs once, eagerly)."""
+    return lambda *a: np.asarray(f(*a))
+
+
+_np_rot_z, _np_rot_x, _np_trans = _np(_rot_z), _np(_rot_x), _np(_trans)
+
+
+def dh_split(a, alpha, d, theta, modified: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A DH row as ``A_i(q) = P_i X(q) Q_i``, ``X`` a rotation about (or translation along) local ``z``.
+
+    Standard: ``Rz(theta + q) Tz(d) Tx(a) Rx(alpha) = X(q) [Rz(theta) Tz(d) Tx(a) Rx(alpha)]``; modified:
+    ``Rx(alpha) Tx(a) Rz(theta + q) Tz(d) = [Rx(alpha) Tx(a) Rz(theta) Tz(d)] X(q)``; both because ``Rz``
+    and ``Tz`` commute. Returns ``(P_i, Q_i)`` at ``q = 0``.
+    """
+    if modified:
+        return _np_rot_x(alpha) @ _np_trans(a, 0, 0) @ _np_rot_z(theta) @ _np_trans(0, 0, d), np.eye(4)
+    return np.eye(4), _np_rot_z(theta) @ _np_trans(0, 0, d) @ _np_trans(a, 0, 0) @ _np_rot_x(alpha)

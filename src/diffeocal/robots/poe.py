@@ -10,9 +10,10 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
-from diffeocal.robots.dh import _rot_x, _rot_z, _trans
+from diffeocal.robots.dh import DHChain, dh_split
 from diffeocal.core.so3 import axis_angle, exp_revolute_rp, homogeneous, np_adjoint_screw, np_xyz_rpy_matrix
 from diffeocal.robots.se3 import is_construction
+from diffeocal.robots.urdf import URDFChain
 
 
 @partial(register_dataclass, data_fields=["screws", "home", "tool"], meta_fields=["revolute"])
@@ -107,26 +108,6 @@ class PoEChain:
                    home=spec.get("home"), tool=spec.get("tool"))
 
 
-def _np(f):
-    """The DH chain's own elementary transforms, as NumPy arrays (the conversion runs once, eagerly)."""
-    return lambda *a: np.asarray(f(*a))
-
-
-_np_rot_z, _np_rot_x, _np_trans = _np(_rot_z), _np(_rot_x), _np(_trans)
-
-
-def dh_split(a, alpha, d, theta, modified: bool) -> tuple[np.ndarray, np.ndarray]:
-    """A DH row as ``A_i(q) = P_i X(q) Q_i``, ``X`` a rotation about (or translation along) local ``z``.
-
-    Standard: ``Rz(theta + q) Tz(d) Tx(a) Rx(alpha) = X(q) [Rz(theta) Tz(d) Tx(a) Rx(alpha)]``; modified:
-    ``Rx(alpha) Tx(a) Rz(theta + q) Tz(d) = [Rx(alpha) Tx(a) Rz(theta) Tz(d)] X(q)``; both because ``Rz``
-    and ``Tz`` commute. Returns ``(P_i, Q_i)`` at ``q = 0``.
-    """
-    if modified:
-        return _np_rot_x(alpha) @ _np_trans(a, 0, 0) @ _np_rot_z(theta) @ _np_trans(0, 0, d), np.eye(4)
-    return np.eye(4), _np_rot_z(theta) @ _np_trans(0, 0, d) @ _np_trans(a, 0, 0) @ _np_rot_x(alpha)
-
-
 def _joint_screw(F, axis, revolute: bool) -> np.ndarray:
     """Space-frame screw of a joint acting about/along unit ``axis`` of the frame ``F`` (at ``q = 0``)."""
     return np_adjoint_screw(F, axis, np.zeros(3)) if revolute else np_adjoint_screw(F, np.zeros(3), axis)
@@ -182,9 +163,6 @@ def _np_joint_motion(u, q, revolute: bool) -> np.ndarray:
 
 def to_poe(chain) -> PoEChain:
     """A ``DHChain``, ``URDFChain`` or ``PoEChain`` as a ``PoEChain`` with the same forward kinematics."""
-    from diffeocal.robots.dh import DHChain
-    from diffeocal.robots.urdf import URDFChain
-
     if isinstance(chain, PoEChain):
         return chain
     if isinstance(chain, DHChain):

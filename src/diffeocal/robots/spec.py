@@ -35,34 +35,21 @@ from __future__ import annotations
 import difflib
 import json
 import math
-import re
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from diffeocal.io.files import check_input_file
+from diffeocal.robots.catalog import SPATIAL
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.planar import PlanarChain
+from diffeocal.robots.poe import PoEChain
+from diffeocal.robots.reading import (MAX_JOINTS, MAX_LENGTH_M, MAX_TABLE_BYTES, MAX_URDF_BYTES,  # noqa: F401
+                                      ROTATION_TOL, RobotSpecError, check_robot_file, decode_utf8,
+                                      read_robot_bytes)
+from diffeocal.robots.urdf import MOVING, URDFChain
 
 BUILTIN = {"planar-rr": (1.0, 0.5)}
-
-# Bounds on what a robot file may hold. A serial arm has a handful of joints and a DH table is a few kB; the
-# bounds refuse a wrong file (a mesh, a log, a generated table gone wrong) before it is parsed or compiled.
-MAX_JOINTS = 64
-MAX_TABLE_BYTES = 1 << 20  # TOML, YAML, JSON
-MAX_URDF_BYTES = 50 << 20  # URDF: some embed long comments or many links besides the arm
-MAX_LENGTH_M = 100.0  # any one length or offset, metres
-ROTATION_TOL = 1e-3  # |R^T R - I| for a base or home rotation typed to a few digits
-
-
-class RobotSpecError(ValueError):
-    """A robot name or file that cannot be turned into a model. The message is one line: the parsers' own
-    messages (lxml's, PyYAML's) may hold line breaks, and the command line prints it as one."""
-
-    def __init__(self, message: str = ""):
-        super().__init__(re.sub(r"\s*[\r\n]+\s*", " ", str(message)).strip())
-
 
 def from_spec(spec: dict):
     """Inverse of ``robot.to_spec()``."""
@@ -74,10 +61,6 @@ def from_spec(spec: dict):
     elif kind == "dh":
         cls = DHChain
     elif kind in ("urdf", "poe"):
-        # Imported here: urdf.py imports this module for RobotSpecError.
-        from diffeocal.robots.poe import PoEChain
-        from diffeocal.robots.urdf import URDFChain
-
         cls = URDFChain if kind == "urdf" else PoEChain
     else:
         raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf' or 'poe')")
@@ -100,36 +83,6 @@ def _type_name(value) -> str:
         if isinstance(value, t):
             return f"{name} ({value!r})" if name in ("a string", "a number", "a boolean") else name
     return f"a {type(value).__name__}"
-
-
-def check_robot_file(path: Path, max_bytes: int, error=RobotSpecError, missing: str = "no such file") -> int:
-    """:func:`~diffeocal.io.files.check_input_file` for a robot file: returns its size."""
-    return check_input_file(path, kind="robot file", error=error, max_bytes=max_bytes, missing=missing)
-
-
-def read_robot_bytes(path: Path, max_bytes: int, error=RobotSpecError, missing: str = "no such file") -> bytes:
-    """The bytes of a robot file that passes ``check_robot_file``."""
-    check_robot_file(path, max_bytes, error, missing)
-    try:
-        with open(path, "rb") as f:
-            data = f.read(max_bytes + 1)  # + 1: a file that grew since the check is still caught
-    except OSError as e:
-        raise error(f"{path}: cannot read: {e.strerror or e}") from None
-    if len(data) > max_bytes:
-        raise error(f"{path}: too large for a robot file (at most {max_bytes / 2**20:g} MB are read)")
-    return data
-
-
-def decode_utf8(path: Path, data: bytes, error=RobotSpecError) -> str:
-    """``data`` as UTF-8 text (a leading byte-order mark is dropped), or an error at the first bad byte's
-    line: the parsers' own messages give a byte offset and no file name."""
-    try:
-        return data.decode("utf-8-sig")
-    except UnicodeDecodeError as e:
-        line = data.count(b"\n", 0, e.start) + 1
-        col = e.start - (data.rfind(b"\n", 0, e.start) + 1) + 1
-        raise error(f"{path}: line {line}, column {col}: byte 0x{data[e.start]:02x} is not UTF-8; a robot file must "
-                    "be UTF-8 text (re-save it as UTF-8)") from None
 
 
 class _Unparsable(ValueError):
@@ -394,8 +347,6 @@ POE_ROW_KEYS = ("screw", "type")
 def _poe_from_table(path: Path, table: dict):
     """Screws ``(w, v)``: finite; a revolute joint's ``w`` nonzero and its axis at most ``MAX_LENGTH_M`` from
     the origin, a prismatic joint's ``w`` zero (``PoEChain`` ignores it) and ``v`` nonzero; ``home`` rigid."""
-    from diffeocal.robots.poe import PoEChain
-
     _keys(path, "top level", table, POE_KEYS)
     screws, revolute = [], []
     for i, j in enumerate(_rows(path, table, "PoE joints (screw, type)"), start=1):
@@ -428,8 +379,6 @@ URDF_ROW_KEYS = ("name", "type", "xyz", "rpy", "axis", "lower", "upper", "offset
 def _urdf_row(path, i: int, j: dict) -> None:
     """One joint of a saved URDF chain: known keys, a moving type, finite xyz (metres) and rpy (radians), a
     nonzero axis, limits lower <= upper (None: unbounded, not for prismatic joints) and a finite offset."""
-    from diffeocal.robots.urdf import MOVING
-
     _keys(path, f"joint {i}", j, URDF_ROW_KEYS)
     missing = [k for k in ("type", "xyz", "rpy", "axis") if k not in j]
     if missing:
@@ -497,8 +446,6 @@ def _model_from_table(path: Path, table: dict):
 # --- names ------------------------------------------------------------------------------------------
 
 def _builtin_names() -> list[str]:
-    from diffeocal.robots.catalog import SPATIAL
-
     return [*BUILTIN, *SPATIAL]
 
 
@@ -533,8 +480,6 @@ def load_robot(robot: str):
     """A nominal model from a built-in name, ``planar:l1,l2,...``, a URDF file (``file.urdf[#tip_link]``),
     a saved spec or a DH table file. Anything that does not give a model raises ``RobotSpecError`` (or
     ``URDFChainError``) naming the file and what is wrong; see the module docstring for what is checked."""
-    from diffeocal.robots.catalog import SPATIAL
-
     robot = str(robot)
     if not robot.strip():
         raise RobotSpecError(f"empty robot name (built-in names: {', '.join(_builtin_names())}, planar:l1,l2,..., "
@@ -550,7 +495,5 @@ def load_robot(robot: str):
         raise RobotSpecError(f"robot {robot!r}: not a built-in name ({', '.join(_builtin_names())}, "
                              "planar:l1,l2,...) and no such file")
     if path.suffix.lower() == ".urdf":
-        from diffeocal.robots.urdf import URDFChain
-
         return URDFChain.from_urdf(path, tip=tip)
     return _model_from_table(path, _read_table(path))

@@ -33,8 +33,9 @@ from jax.tree_util import register_dataclass
 
 from diffeocal.core.so3 import axis_angle, homogeneous, np_rpy_from_matrix, np_xyz_rpy_matrix, rpy_matrix
 from diffeocal.robots.se3 import is_construction
-from diffeocal.robots.spec import (MAX_JOINTS, MAX_LENGTH_M, MAX_URDF_BYTES, RobotSpecError, decode_utf8,
-                                    read_robot_bytes)
+from diffeocal.robots.dh import dh_split
+from diffeocal.robots.reading import (MAX_JOINTS, MAX_LENGTH_M, MAX_URDF_BYTES, RobotSpecError, decode_utf8,
+                                      read_robot_bytes)
 
 MOVING = ("revolute", "continuous", "prismatic")
 URDF_JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed", "floating", "planar")
@@ -503,14 +504,12 @@ def _origin(parent, T):
 def write_urdf(chain, path, *, lower=None, upper=None, name: str = "robot") -> Path:
     """Write a ``DHChain`` as a URDF file with the same forward kinematics.
 
-    Each DH row ``A_i(q) = P_i X(q) Q_i`` (``X`` about/along local ``z``, see ``poe.dh_split``) becomes a
+    Each DH row ``A_i(q) = P_i X(q) Q_i`` (``X`` about/along local ``z``, see ``dh.dh_split``) becomes a
     joint ``joint_i`` with origin ``Q_{i-1} P_i`` (``base P_1`` for the first) and axis ``0 0 1``, between
     links ``base_link, link_1, ..., link_n``; a fixed joint ``Q_n`` leads to ``flange`` and, for a nonzero
     tool point or measured-frame turn, a fixed ``Trans(tool) Rot(tool_rpy)`` to ``tool_point``. ``lower``/``upper`` (n,) are the joint limits
     (default ``+-2 pi`` for revolute joints; prismatic joints need them). Links carry no geometry.
     """
-    from diffeocal.robots.poe import dh_split
-
     n = chain.n_joints
     lower = np.full(n, -2 * np.pi) if lower is None else np.asarray(lower, dtype=float)
     upper = np.full(n, 2 * np.pi) if upper is None else np.asarray(upper, dtype=float)
