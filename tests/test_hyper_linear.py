@@ -8,10 +8,9 @@ import pytest
 import diffeocal
 from diffeocal.calibrators import DiffeoLinearCalibrator
 from diffeocal.core.cbd import Deformation, predict_at
-from diffeocal.core.fit import fit_energy
 from diffeocal.core.hyper import default_limits, loo_residuals, select_hyperparameters
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
-from diffeocal.core.linear import induced_gram, linear_predict, select_control_points
+from diffeocal.core.linear import induced_gram, linear_predict
 from diffeocal.datasets import rr_paper
 from diffeocal.stats import error_norms
 
@@ -101,37 +100,3 @@ def test_auto_choice_is_saved_and_not_redone_on_load(auto_linear, noisy, tmp_pat
     back = diffeocal.load_model(tmp_path / "a.dcal")
     assert back.hyperparameters["gamma"] == auto_linear.hyperparameters["gamma"]
     np.testing.assert_array_equal(back.predict(noisy.x_test), auto_linear.predict(noisy.x_test))
-
-
-def test_control_points_follow_the_kernel_scale(rr, rng):
-    x = jnp.asarray(rng.uniform(-np.pi, np.pi, (60, 2)))
-    narrow = select_control_points(induced_gram(rr, _deform(b=20.0, a=0.05), x), 2, rtol=1e-9)
-    wide = select_control_points(induced_gram(rr, _deform(b=0.05, a=20.0), x), 2, rtol=1e-6)
-    assert len(wide) < len(narrow) <= 60
-    assert len(wide) < 40
-    G = np.asarray(induced_gram(rr, _deform(b=0.05, a=20.0), x[wide]))
-    assert np.linalg.cond(G) < 1e12
-
-
-def test_energy_solver_converges_to_a_stationary_point(rr):
-    """LM on the energy (16) with control points apart from the measurements: gradient vanishes."""
-    bench = rr_paper(n_grid=6, noise=1e-3, seed=5)
-    x, y = jnp.asarray(bench.x_train), jnp.asarray(bench.y_train)
-    d = _deform(b=0.5, a=2.0, gamma=1.0)
-    c = x[select_control_points(induced_gram(rr, d, x), 2, rtol=1e-6)]
-    sigma = 1e-3
-    P, rep = fit_energy(rr, d, c, x, y, sigma)
-    assert rep.converged, rep.message
-    assert all(b <= a * (1 + 1e-12) for a, b in zip(rep.energies, rep.energies[1:]))
-
-    def E(P):
-        res = predict_at(rr, d, c, P, x) - y
-        u = P.reshape(-1)
-        return 0.5 * u @ induced_gram(rr, d, c) @ u + 0.5 * jnp.sum(res**2) / sigma**2
-
-    g = jax.grad(E)(P)
-    scale = jnp.abs(jax.grad(E)(jnp.zeros_like(P))).max()
-    assert float(jnp.abs(g).max()) < 1e-6 * float(scale)
-    err = error_norms(np.asarray(predict_at(rr, d, c, P, jnp.asarray(bench.x_test))), bench.y_test).mean()
-    e_nom = error_norms(np.asarray(jax.vmap(rr.fk)(bench.x_test)), bench.y_test).mean()
-    assert err < e_nom / 20

@@ -55,6 +55,7 @@ from diffeocal.calibrators.parametric import ParametricCalibrator, parameterizat
 from diffeocal.core.cbd import nominal_jit as _nominal
 from diffeocal.core.fit import nonlinear_loo_residuals
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
+from diffeocal.io.modelfile import write_model
 
 
 def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
@@ -71,29 +72,19 @@ def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
     return np.stack(cols, axis=1)
 
 
-def spatial_folds(z: np.ndarray, k: int, seed: int = 0, max_iter: int = 100) -> np.ndarray:
-    """Fold labels ``(N,)`` in ``0..k-1``: k-means clusters of the points ``z: (N, d)`` (k-means++
-    start from ``seed``, Lloyd iterations), numbered by first appearance. Deterministic for a given seed."""
+def spatial_folds(z: np.ndarray, k: int, seed: int = 0, n_init: int = 4) -> np.ndarray:
+    """Fold labels ``(N,)`` in ``0..k-1``: k-means clusters of the points ``z: (N, d)`` (scikit-learn's
+    ``KMeans``, k-means++ starts from ``seed``, the best of ``n_init``), numbered by first appearance.
+    Deterministic for a given seed."""
+    from sklearn.cluster import KMeans  # here: loading scikit-learn takes seconds of a command's start-up
+
     z = np.asarray(z, dtype=np.float64)
     n = z.shape[0]
     if not 2 <= k <= n:
         raise ValueError(f"need 2 <= folds <= number of points, got {k} folds for {n} points")
-    rng = np.random.default_rng(seed)
-    centres = [z[rng.integers(n)]]
-    for _ in range(1, k):
-        d2 = np.min(((z[:, None, :] - np.asarray(centres)[None]) ** 2).sum(-1), axis=1)
-        if d2.sum() <= 0:  # fewer distinct points than folds
-            raise ValueError(f"the configurations have fewer than {k} distinct values")
-        centres.append(z[rng.choice(n, p=d2 / d2.sum())])
-    c = np.asarray(centres)
-    labels = np.full(n, -1)
-    for _ in range(max_iter):
-        new = np.argmin(((z[:, None, :] - c[None]) ** 2).sum(-1), axis=1)
-        if np.array_equal(new, labels):
-            break
-        labels = new
-        c = np.asarray([z[labels == j].mean(axis=0) if np.any(labels == j) else c[j] for j in range(k)])
-    # Number the clusters by first appearance (a cluster left empty by Lloyd's steps gets no number).
+    if np.unique(z, axis=0).shape[0] < k:  # KMeans would warn and leave a fold empty
+        raise ValueError(f"the configurations have fewer than {k} distinct values")
+    labels = KMeans(n_clusters=k, n_init=n_init, random_state=seed).fit(z).labels_
     used, first = np.unique(labels, return_index=True)
     rank = np.argsort(np.argsort(first))
     return rank[np.searchsorted(used, labels)]
@@ -407,8 +398,6 @@ class AutoCalibrator(Calibrator):
 
     def save(self, path) -> None:
         """The chosen pipeline's model file (its method, config and arrays), with the choice in its report."""
-        from diffeocal.io.modelfile import write_model
-
         self._check_fitted()
         write_model(path, self.chosen_.method, self.robot.to_spec(), self.chosen_.get_config(), self.report_dict(),
                     self.chosen_._state())

@@ -18,7 +18,7 @@ from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
-from diffeocal.core.linear import induced_gram_jit, linear_momenta, linear_predict
+from diffeocal.core.linear import induced_gram_jit, linear_momenta, linear_predict, ridge_cholesky
 
 
 _predict = jax.jit(linear_predict)
@@ -41,12 +41,11 @@ def linear_loo(lin: "DiffeoLinearCalibrator", robot, q, z) -> tuple[np.ndarray, 
     Cholesky factor of ``C = G + sigma^2 W^-1`` there (``G`` the induced Gram of ``q``)."""
     d = lin.deformation
     qj = jnp.asarray(q)
-    C = np.array(induced_gram_jit(robot, d, qj))  # a writable copy
-    r = np.asarray(d.task.minus(jnp.asarray(z), nominal_jit(robot, qj, d.task)[0]))
+    r = d.task.minus(jnp.asarray(z), nominal_jit(robot, qj, d.task)[0])
     w = np.ones(r.shape[0]) if lin.robust_.loss == "squared" else np.asarray(lin.weights_, dtype=np.float64)
-    C[np.diag_indices_from(C)] += np.repeat(float(lin.hyperparameters["sigma"]) ** 2 / w, r.shape[1])
-    L = np.linalg.cholesky(C)
-    return np.asarray(loo_from_factor(jnp.asarray(L), jnp.asarray(r))), w, L
+    s2 = np.repeat(float(lin.hyperparameters["sigma"]) ** 2 / w, r.shape[1])
+    L = ridge_cholesky(induced_gram_jit(robot, d, qj), s2)
+    return np.asarray(loo_from_factor(jnp.asarray(L), r)), w, L
 
 
 class DiffeoLinearCalibrator(DiffeoCalibrator):

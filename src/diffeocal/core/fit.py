@@ -19,7 +19,7 @@ import numpy as np
 from jax import Array
 
 from diffeocal.core.cbd import Deformation, Robot, nominal_jit, predict_at
-from diffeocal.core.linear import induced_gram_jit
+from diffeocal.core.linear import induced_gram_jit, ridge_factor_jit
 from diffeocal.core.newton import compiled_system, newton_krylov
 
 
@@ -62,7 +62,6 @@ def _residual(u, data):
     return (deform.task.minus(predict_at(k0, deform, x, P, x), y) + s2 * P).reshape(-1)
 
 
-_chol = jax.jit(lambda G, s2: jnp.linalg.cholesky(G + s2 * jnp.eye(G.shape[0])))
 
 
 def _precondition(v, data_and_factor):
@@ -86,7 +85,7 @@ def linearization_defect(k0: Robot, deform: Deformation, x: Array, y: Array, sig
     s2 = float(sigma) ** 2
     r0 = deform.task.minus(y, nominal_jit(k0, x, deform.task)[0])
     G = induced_gram_jit(k0, deform, x)
-    L = _chol(G, jnp.broadcast_to(s2, r0.shape).reshape(-1))
+    L = ridge_factor_jit(G, jnp.broadcast_to(s2, r0.shape).reshape(-1))
     u = jsl.cho_solve((L, True), r0.reshape(-1))
     F = compiled_system(_residual, _precondition)[0]
     defect = jnp.linalg.norm(F(u, (k0, deform, x, y, s2, L)).reshape(r0.shape), axis=1)
@@ -171,7 +170,7 @@ def fit_momenta(
 
     def solve(s2k, u0, tol_k, iters, cb):
         s2k = s2k * inv_w  # sigma_i^2 = sigma^2 / w_i, (N, 1) when weighted
-        L = _chol(G, jnp.broadcast_to(s2k, r0.shape).reshape(-1))  # G + diag(sigma_i^2)
+        L = ridge_factor_jit(G, jnp.broadcast_to(s2k, r0.shape).reshape(-1))  # G + diag(sigma_i^2)
         if not bool(jnp.all(jnp.isfinite(L))):
             raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
         if u0 is None:  # the linearized solution, which is also the first Newton step from P = 0
@@ -230,109 +229,3 @@ def fit_momenta(
         seconds_total=time.perf_counter() - t0 + (0.0 if direct is None else direct[1].seconds_total),
         seconds_newton=rep.seconds, momentum_growth=growth, linear_max_momentum=lin_max)
     return P, report
-
-
-@dataclass
-class EnergyReport(_SolverReport):
-    """Levenberg-Marquardt on the energy (16): energy history, gradient norm, damping."""
-
-    energies: list[float]
-    gradient_norm: float
-    damping: float
-    n_control: int
-    energy_reg: float
-
-
-def _data_residual(u, data):
-    k0, deform, c, x, y = data
-    return deform.task.minus(predict_at(k0, deform, c, u.reshape(c.shape[0], -1), x), y).reshape(-1)
-
-
-_residual_and_jacobian = jax.jit(lambda u, data: (_data_residual(u, data), jax.jacfwd(_data_residual)(u, data)))
-_residual_only = jax.jit(_data_residual)
-
-
-def fit_energy(
-    k0: Robot,
-    deform: Deformation,
-    c: Array,
-    x: Array,
-    y: Array,
-    sigma: float,
-    *,
-    max_iter: int = 50,
-    rtol: float = 1e-12,
-    callback: Callable[[int, float, float], None] | None = None,
-) -> tuple[Array, EnergyReport]:
-    """Minimize ``E(P) = 1/2 P^T G_cc P + 1/(2 sigma^2) sum_i |k1(x_i; P) - y_i|^2`` over momenta
-    ``P: (M, m)`` at control points ``c: (M, n)`` by Levenberg-Marquardt (method.md eq. 16 with
-    control points apart from the measurements).
-
-    With ``R(P) = k1(x; P) - y`` and ``J = dR/dP`` (forward-mode autodiff) each step solves
-    ``(J^T J + sigma^2 G_cc + lambda D) dP = -(J^T R + sigma^2 G_cc P)``. ``J(0) = G(x, c)``, so the
-    first step from zero is the linearized (subset-of-regressors) solution. A step that makes the
-    geodesic blow up (non-finite residual) or raises E is rejected and the damping increased.
-    Converged when the relative decrease of E and the scaled gradient fall below ``rtol``.
-    """
-    t0 = time.perf_counter()
-    x, y, c = jnp.asarray(x), jnp.asarray(y), jnp.asarray(c)
-    s2 = float(sigma) ** 2
-    Gcc = np.asarray(induced_gram_jit(k0, deform, c))
-    data = (k0, deform, c, x, y)
-
-    def energy_of(u, R):
-        return 0.5 * float(R @ R) / s2 + 0.5 * float(u @ Gcc @ u)
-
-    u = np.zeros(Gcc.shape[0])
-    R, J = (np.asarray(a) for a in _residual_and_jacobian(jnp.asarray(u), data))
-    E = energy_of(u, R)
-    energies, lam, converged, message = [E], 1e-12, False, ""
-    if callback:
-        callback(0, E, 0.0)
-    it = 0
-    for it in range(1, max_iter + 1):
-        g = J.T @ R + s2 * (Gcc @ u)
-        A = J.T @ J + s2 * Gcc
-        d = np.diag(A).copy()
-        d[d <= 0] = d.max()
-        accepted = False
-        for _ in range(30):
-            try:
-                step = -np.linalg.solve(A + lam * np.diag(d), g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            trial = u + step
-            Rt = np.asarray(_residual_only(jnp.asarray(trial), data))
-            Et = energy_of(trial, Rt) if np.all(np.isfinite(Rt)) else np.inf
-            if Et < E:
-                accepted = True
-                break
-            lam = max(lam * 10, 1e-12)
-        if not accepted:
-            message = f"LM step {it}: no decrease of the energy (damping {lam:.1e}); stopped at the last iterate"
-            break
-        dec = (E - Et) / max(E, 1e-300)
-        u, E = trial, Et
-        lam = max(lam / 10, 1e-15)
-        R, J = (np.asarray(a) for a in _residual_and_jacobian(jnp.asarray(u), data))
-        energies.append(E)
-        if callback:
-            callback(it, E, float(np.max(np.abs(step))))
-        gnorm = float(np.max(np.abs(J.T @ R + s2 * (Gcc @ u)))) / max(float(np.max(np.abs(J.T @ R))), 1e-300)
-        if dec < rtol or gnorm < 1e-8:
-            converged = True
-            break
-    g = J.T @ R + s2 * (Gcc @ u)
-    if converged:
-        message = f"converged: energy {E:.6e} after {it} LM steps (relative decrease {dec:.1e})"
-    elif not message:
-        message = f"not converged after {max_iter} LM steps: energy {E:.6e}"
-    P = u.reshape(c.shape[0], -1)
-    err = np.linalg.norm(R.reshape(x.shape[0], -1), axis=1)
-    report = EnergyReport(
-        converged=converged, message=message, iterations=it, energies=energies,
-        gradient_norm=float(np.max(np.abs(g))), damping=lam, n_control=int(c.shape[0]),
-        energy_reg=0.5 * float(u @ Gcc @ u), data_term=0.5 * float(R @ R), train_rms=float(np.sqrt(np.mean(err**2))),
-        train_max=float(err.max()), max_momentum=float(np.max(np.abs(u))), seconds_total=time.perf_counter() - t0)
-    return jnp.asarray(P), report

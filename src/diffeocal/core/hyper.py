@@ -22,6 +22,7 @@ from jax import Array
 from diffeocal.core.cbd import Deformation, Robot, TaskSpace, nominal
 from diffeocal.core.taskspace import EUCLIDEAN
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
+from diffeocal.core.linear import ridge_cholesky, ridge_factor
 
 
 @partial(jax.jit, static_argnums=2)
@@ -42,8 +43,7 @@ def _gram(deform: Deformation, x, y0, JJ) -> Array:
 
 def loo_residuals(G: Array, r: Array, s2: Array | float) -> Array:
     """Leave-one-out residuals ``(N, m)`` of ridge regression ``(G + s2 I) c = r`` for ``r: (N, m)``."""
-    n, m = r.shape
-    return loo_from_factor(jnp.linalg.cholesky(G + s2 * jnp.eye(n * m)), r)
+    return loo_from_factor(ridge_factor(G, s2), r)
 
 
 def weighted_rms(e, w) -> float:
@@ -282,7 +282,7 @@ def residual_noise(G: Array, r: Array, s2: float) -> float:
     ``H = G A^-1``; since ``y - y_hat = s2 c`` and ``N m - tr H = s2 tr A^-1``, this is
     ``s2 |c|^2 / tr A^-1``."""
     n = G.shape[0]
-    L = np.linalg.cholesky(np.asarray(G) + s2 * np.eye(n))
+    L = ridge_cholesky(G, s2)
     c = scipy.linalg.cho_solve((L, True), np.asarray(r).reshape(-1))
     tr_inv = float(np.sum(scipy.linalg.solve_triangular(L, np.eye(n), lower=True) ** 2))
     if s2 * tr_inv < 0.1 * n:  # the fit (nearly) interpolates: too few residual degrees of freedom

@@ -36,6 +36,25 @@ induced_gram_jit = jax.jit(induced_gram)
 cross_gram_jit = jax.jit(cross_gram)
 
 
+def ridge_factor(G: Array, s2) -> Array:
+    """The lower Cholesky factor of ``A = G + diag(s2)``: ``s2`` is sigma^2, or one variance per row of ``G``
+    (``sigma_i^2 = sigma^2 / w_i`` repeated over the ``m`` coordinates of measurement ``i``). NaN where
+    ``A`` is not positive definite."""
+    return jnp.linalg.cholesky(G + jnp.diag(jnp.broadcast_to(s2, G.shape[:1])))
+
+
+ridge_factor_jit = jax.jit(ridge_factor)
+
+
+def ridge_cholesky(G, s2) -> np.ndarray:
+    """:func:`ridge_factor` as a NumPy array, raising ``LinAlgError`` where ``A`` is not positive definite (as
+    NumPy's Cholesky does, which the callers' fallbacks catch)."""
+    L = np.asarray(ridge_factor_jit(jnp.asarray(G, dtype=jnp.float64), jnp.asarray(s2, dtype=jnp.float64)))
+    if not np.all(np.isfinite(L)):
+        raise np.linalg.LinAlgError("G + sigma^2 I is not positive definite")
+    return L
+
+
 def linear_predict(k0: Robot, deform: Deformation, x: Array, P: Array, xi: Array) -> Array:
     """``k0(xi) + G(xi, x) P``: the linearized calibrated kinematics (for poses, ``G(xi, x) P`` is a
     tangent vector that moves ``k0(xi)`` by the task space's retraction)."""
@@ -49,39 +68,6 @@ def linear_momenta(k0: Robot, deform: Deformation, x: Array, y: Array, s2) -> Ar
     ``sigma_i^2 = sigma^2 / w_i`` per measurement (a robust data term)."""
     G = induced_gram(k0, deform, x)
     n = x.shape[0]
-    L = jnp.linalg.cholesky(G + jnp.diag(jnp.repeat(jnp.broadcast_to(s2, (n,)), G.shape[0] // n)))
+    L = ridge_factor(G, jnp.repeat(jnp.broadcast_to(s2, (n,)), G.shape[0] // n))
     r = deform.task.minus(y, nominal(k0, x, deform.task)[0])
     return jax.scipy.linalg.cho_solve((L, True), r.reshape(-1)).reshape(r.shape)
-
-
-def select_control_points(G: Array, m: int, rtol: float = 1e-9, max_points: int | None = None) -> np.ndarray:
-    """Indices of measurements to serve as control points: greedy pivoted Cholesky of ``G``.
-
-    Each step adds the point whose ``m x m`` residual block has the largest trace (the direction
-    the chosen points explain worst) and stops when every residual diagonal is below
-    ``rtol * max diag(G)``. Wide kernels thus get few control points, which keeps the Gram of the
-    control points well conditioned and the momenta small (method.md section 10); a point set
-    with distinct information keeps all its points.
-    """
-    G = np.asarray(G)
-    n = G.shape[0] // m
-    max_points = n if max_points is None else min(n, max_points)
-    diag = np.diag(G).copy()
-    scale = diag.max()
-    L = np.zeros((G.shape[0], 0))
-    chosen: list[int] = []
-    for _ in range(max_points):
-        block = diag.reshape(n, m).sum(axis=1)
-        block[chosen] = -np.inf
-        p = int(np.argmax(block))
-        if block[p] <= rtol * scale * m:
-            break
-        chosen.append(p)
-        for k in range(p * m, p * m + m):
-            piv = G[:, k] - L @ L[k]
-            if piv[k] <= rtol * scale:  # this coordinate is already explained
-                continue
-            col = piv / np.sqrt(piv[k])
-            L = np.column_stack([L, col])
-            diag = np.maximum(diag - col**2, 0.0)
-    return np.asarray(sorted(chosen), dtype=int)

@@ -30,7 +30,7 @@ import numpy as np
 import scipy.linalg
 
 from diffeocal.core.cbd import nominal_jit
-from diffeocal.core.linear import induced_gram_jit
+from diffeocal.core.linear import induced_gram_jit, ridge_cholesky
 
 
 def _chi2_ppf(p: float, m: int) -> float:
@@ -118,8 +118,8 @@ def loo_standardized(G: np.ndarray, r: np.ndarray, s2: np.ndarray) -> tuple[np.n
     r = np.asarray(r, dtype=float)
     n, m = r.shape
     d = np.repeat(np.broadcast_to(np.asarray(s2, dtype=float), (n,)), m)
-    cf = scipy.linalg.cho_factor(np.asarray(G, dtype=float) + np.diag(d), lower=True)
-    Ainv = scipy.linalg.cho_solve(cf, np.eye(n * m))
+    L = ridge_cholesky(G, d)
+    Ainv = scipy.linalg.cho_solve((L, True), np.eye(n * m))
     rows = Ainv.reshape(n, m, n * m)
     B = rows.reshape(n, m, n, m)[np.arange(n), :, np.arange(n), :]
     M = np.linalg.solve(B, rows)  # (N, m, N m): e_i = M_i r
