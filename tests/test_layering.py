@@ -15,7 +15,8 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src"
 
 # Leaves that every layer may import: no diffeocal imports of their own.
-LEAVES = {"diffeocal._x64", "diffeocal._version", "diffeocal._files"}
+# diffeocal.methods is plain data (it names its estimator classes as strings, loaded on use).
+LEAVES = {"diffeocal._x64", "diffeocal._version", "diffeocal._files", "diffeocal.methods"}
 # What each layer must not import (its own name and anything below it is fine).
 FORBIDDEN = {
     "core": ("robots", "io", "calibrators", "cli", "compare", "demo", "datasets", "plots", "resources", "stats"),
