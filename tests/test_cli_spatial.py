@@ -182,7 +182,7 @@ def test_pose_calibrate_evaluate_predict(pose_case):
     assert (d / "pose_sensor.csv").read_text().startswith("x,y,z,qw,qx,qy,qz\n")
     ys = read_measurements(d / "pose_sensor.csv", 0, 3, ignore_joint_columns=True).y
     yb = read_measurements(d / "pose_base.csv", 0, 3, ignore_joint_columns=True).y
-    from diffeocal.robots.se3 import np_rotation_errors_deg as rotation_errors_deg
+    from diffeocal.core.so3 import np_rotation_errors_deg as rotation_errors_deg
 
     np.testing.assert_allclose(ys[:, :3], pose_case["yt"][:, :3], atol=1e-12)
     assert rotation_errors_deg(ys[:, 3:], pose_case["yt"][:, 3:]).max() < 1e-9

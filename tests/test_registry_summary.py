@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from diffeocal import methods
-from diffeocal.calibrators import load_model
+from diffeocal.calibrators import build, load_model
 from diffeocal.calibrators.summary import FitSummary, Note
 
 
@@ -49,9 +49,9 @@ def test_registry_and_command_line_load_without_jax():
 
 def test_build_refuses_what_a_method_cannot_do(rr):
     with pytest.raises(ValueError, match="needs a spatial robot"):
-        methods.build("rigid+diffeo", rr)
+        build("rigid+diffeo", rr)
     with pytest.raises(NotImplementedError, match="fits positions only"):
-        methods.build("gp", rr, task={"task": "pose"})
+        build("gp", rr, task={"task": "pose"})
 
 
 @pytest.fixture(scope="module")
@@ -69,8 +69,8 @@ def planar_fits():
     for name in ("nominal", "parametric", "gp", "parametric+gp", "diffeo-linear", "parametric+diffeo-linear",
                  "diffeo", "parametric+diffeo"):
         diffeo = {"sigma": 1e-3} if methods.get(name).diffeo else None
-        fits[name] = methods.build(name, robot, diffeo=diffeo).fit(q, y)
-    fits["auto"] = methods.build("auto", robot, diffeo={"nonlinear": False}).fit(q, y)
+        fits[name] = build(name, robot, diffeo=diffeo).fit(q, y)
+    fits["auto"] = build("auto", robot, diffeo={"nonlinear": False}).fit(q, y)
     return fits
 
 
@@ -120,7 +120,7 @@ def ur5e_in_a_sensor_frame():
     from scipy.spatial.transform import Rotation
 
     from diffeocal.robots import load_robot
-    from diffeocal.robots.se3 import np_apply_frame, np_transform_to_pose
+    from diffeocal.core.so3 import np_apply_frame, np_transform_to_pose
 
     robot = load_robot("ur5e")
     S = np.eye(4)
@@ -165,7 +165,7 @@ def test_evaluate_puts_the_nominal_model_in_the_identified_frame(ur5e_in_a_senso
     (nominal, calibrated) = scores["positions"]
     assert nominal.startswith("nominal (in the identified sensor frame)") and calibrated == "calibrated (rigid)"
     assert scores["positions"][nominal]["max"] < 1e-8 and scores["orientation_deg"][calibrated]["max"] < 1e-6
-    positions_only = methods.build("rigid", robot).fit(q, poses[:, :3])
+    positions_only = build("rigid", robot).fit(q, poses[:, :3])
     with pytest.raises(ValueError, match="full-pose evaluation"):
         evaluate_model(positions_only, q, poses)
 

@@ -19,8 +19,8 @@ import numpy as np
 import diffeocal._x64  # noqa: F401  (float64 before any array is made)
 
 from diffeocal import methods as _methods
-from diffeocal.calibrators import Calibrator
-from diffeocal.robots.se3 import np_pose_errors, np_rotation_errors_deg
+from diffeocal.calibrators import Calibrator, build
+from diffeocal.core.so3 import np_pose_errors, np_rotation_errors_deg
 from diffeocal.stats import error_norms, summary
 
 METHOD_NAMES = _methods.COMPARED_BY_DEFAULT  # what compare fits unless told
@@ -48,11 +48,11 @@ def resolve_method(name: str, robot=None) -> str:
 
 def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, parametric_options: dict | None = None,
                     gp_options: dict | None = None, task_options: dict | None = None) -> Calibrator:
-    """The estimator called ``name`` (:func:`diffeocal.methods.build`; ``parametric_options["params"]`` is the
+    """The estimator called ``name`` (:func:`diffeocal.calibrators.build`; ``parametric_options["params"]`` is the
     geometric stage's selection)."""
     p = dict(parametric_options or {})
     params = p.pop("params", None)
-    return _methods.build(name, robot, params=params, parametric=p, diffeo=diffeo_options, gp=gp_options,
+    return build(name, robot, params=params, parametric=p, diffeo=diffeo_options, gp=gp_options,
                           task=task_options)
 
 
@@ -62,7 +62,7 @@ def evaluate_model(cal: Calibrator, q, y) -> dict:
     :func:`error_stats`, metres or degrees). Where the model identified a sensor frame, the nominal model is
     put in it (it knows none), so that its row shows what the rest of the calibration adds."""
     from diffeocal.calibrators.nominal import NominalModel
-    from diffeocal.robots.se3 import np_apply_frame
+    from diffeocal.core.so3 import np_apply_frame
 
     q, y = np.asarray(q, dtype=np.float64), np.asarray(y, dtype=np.float64)
     pose = y.shape[1] == 7

@@ -2,7 +2,7 @@
 
 One table, plain data: the command line reads it before anything heavy loads (no JAX here), ``compare``
 builds its estimators from it, and :func:`~diffeocal.calibrators.base.load_model` finds a model file's class
-in it. A method is at most two stages: a geometric first stage (``parametric``: the robot's geometric
+in it (:func:`diffeocal.calibrators.base.build` makes an estimator from an entry). A method is at most two stages: a geometric first stage (``parametric``: the robot's geometric
 parameters; ``rigid``: only the sensor frame and the measured point) and a kernel stage on the model that
 stage identified (``gp``: a Gaussian-process residual; ``diffeo-linear``: the linearized diffeomorphic
 model; ``diffeo``: the flows ``k1 = psi o k0 o chi``). ``auto`` chooses its first stage from the data.
@@ -105,27 +105,3 @@ def get(name: str) -> Method:
         return REGISTRY[name]
     except (KeyError, TypeError):
         raise ValueError(f"unknown method {name!r}: choose among {', '.join(ALL)}") from None
-
-
-def build(name: str, robot, *, params=None, parametric: dict | None = None, diffeo: dict | None = None,
-          gp: dict | None = None, task: dict | None = None):
-    """The estimator of method ``name`` for ``robot``. Options of a stage apply wherever that stage appears
-    (``sigma`` for diffeo and parametric+diffeo alike): ``parametric`` to the geometric stage (with ``params``,
-    its selection), ``diffeo`` or ``gp`` to the kernel stage; ``task`` (``task="pose"``,
-    ``orientation_scale``) to every stage that takes it (all but the GP)."""
-    method = get(name)
-    if method.spatial_only and not (getattr(robot, "dim", None) == 3 and hasattr(robot, "transform")):
-        then = f", then {method.kernel}" if method.kernel else ""
-        raise ValueError(f"method {name} (sensor frame and marker offset{then}) needs a spatial robot (URDF, DH or "
-                         f"PoE), not {type(robot).__name__}")
-    if (task or {}).get("task", "position") != "position" and not method.poses:
-        raise NotImplementedError(f"{name} fits positions only")
-    t = dict(task or {})
-    cls = method.estimator_class()
-    kernel = {"gp": dict(gp or {}), None: {}}.get(method.kernel, {**t, **(diffeo or {})})
-    if method.first is None:
-        return cls(robot, **(kernel if method.kernel else t))
-    first = {**t, **(parametric or {})}
-    if method.kernel is None:
-        return cls(robot, params, **first)
-    return cls(robot, params, parametric=first, **kernel)

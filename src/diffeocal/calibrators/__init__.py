@@ -9,7 +9,7 @@ Methods: ``diffeo``, ``diffeo-linear``, ``parametric``, ``rigid``, ``gp``, ``par
 
 import diffeocal._x64  # noqa: F401  (float64 before any array is made)
 
-from diffeocal.calibrators.base import Calibrator, load_model
+from diffeocal.calibrators.base import Calibrator, build, load_model
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
@@ -19,6 +19,6 @@ from diffeocal.calibrators.nominal import NominalModel
 from diffeocal.calibrators.parametric import ParametricCalibrator
 from diffeocal.calibrators.rigid import RigidFrames
 
-__all__ = ["Calibrator", "DiffeoCalibrator", "DiffeoLinearCalibrator", "GPResidualCalibrator", "NominalModel",
+__all__ = ["Calibrator", "build", "DiffeoCalibrator", "DiffeoLinearCalibrator", "GPResidualCalibrator", "NominalModel",
            "ParametricCalibrator", "ParametricThen", "ParametricThenDiffeo", "ParametricThenDiffeoLinear",
            "ParametricThenGP", "RigidFrames", "RigidThenDiffeo", "RigidThenDiffeoLinear", "RigidThenGP", "load_model"]

@@ -7,8 +7,10 @@ from typing import ClassVar
 
 import numpy as np
 
+from diffeocal import methods
+from diffeocal.core.cbd import is_spatial
+from diffeocal.core.so3 import np_apply_frame, np_point_to_pose, np_pose_to_point
 from diffeocal.io.modelfile import ModelFileError, read_model
-from diffeocal.robots.se3 import np_apply_frame
 
 class Calibrator:
     """Base class: ``fit(q, y) -> self``, ``predict(q) -> y``, ``jacobian(q) -> (M, m, n)``.
@@ -70,7 +72,7 @@ class Calibrator:
 
     def _check_task(self):
         self.task_space  # noqa: B018  (validates task and orientation_scale)
-        if self.task == "pose" and not (self.supports_pose and hasattr(self.robot, "transform")):
+        if self.task == "pose" and not (self.supports_pose and is_spatial(self.robot)):
             raise ValueError(f"full-pose calibration needs a method that supports it and a spatial robot with "
                              f"transform(q) (DH, URDF, PoE); got {type(self).__name__} on {type(self.robot).__name__}")
 
@@ -78,8 +80,6 @@ class Calibrator:
         """Validated measurements as the task space's points (poses: ``(p, vec R)``, unit quaternions checked)."""
         if self.task != "pose":
             return y
-        from diffeocal.robots.se3 import np_pose_to_point
-
         norm = np.linalg.norm(y[:, 3:7], axis=1)
         bad = np.flatnonzero(np.abs(norm - 1.0) > 1e-3)
         if bad.size:
@@ -88,8 +88,6 @@ class Calibrator:
         return np_pose_to_point(y)
 
     def _from_points(self, z) -> np.ndarray:
-        from diffeocal.robots.se3 import np_point_to_pose
-
         z = np.asarray(z)
         return np_point_to_pose(z) if self.task == "pose" else z
 
@@ -206,6 +204,30 @@ class Calibrator:
         return {}
 
 
+def build(name: str, robot, *, params=None, parametric: dict | None = None, diffeo: dict | None = None,
+          gp: dict | None = None, task: dict | None = None):
+    """The estimator of method ``name`` for ``robot``. Options of a stage apply wherever that stage appears
+    (``sigma`` for diffeo and parametric+diffeo alike): ``parametric`` to the geometric stage (with ``params``,
+    its selection), ``diffeo`` or ``gp`` to the kernel stage; ``task`` (``task="pose"``,
+    ``orientation_scale``) to every stage that takes it (all but the GP)."""
+    method = methods.get(name)
+    if method.spatial_only and not is_spatial(robot):
+        then = f", then {method.kernel}" if method.kernel else ""
+        raise ValueError(f"method {name} (sensor frame and marker offset{then}) needs a spatial robot (URDF, DH or "
+                         f"PoE), not {type(robot).__name__}")
+    if (task or {}).get("task", "position") != "position" and not method.poses:
+        raise NotImplementedError(f"{name} fits positions only")
+    t = dict(task or {})
+    cls = method.estimator_class()
+    kernel = {"gp": dict(gp or {}), None: {}}.get(method.kernel, {**t, **(diffeo or {})})
+    if method.first is None:
+        return cls(robot, **(kernel if method.kernel else t))
+    first = {**t, **(parametric or {})}
+    if method.kernel is None:
+        return cls(robot, params, **first)
+    return cls(robot, params, parametric=first, **kernel)
+
+
 def load_model(path: str | Path, *, verify: bool = False) -> Calibrator:
     """Load any saved calibrator; the file's ``method`` picks the class.
 
@@ -218,14 +240,12 @@ def load_model(path: str | Path, *, verify: bool = False) -> Calibrator:
     from diffeocal.io.files import one_line
     from diffeocal.robots import from_spec
 
-    from diffeocal.methods import REGISTRY
-
     meta, arrays = read_model(path)
-    known = sorted(n for n, m in REGISTRY.items() if m.saved)
+    known = sorted(n for n, m in methods.REGISTRY.items() if m.saved)
     if meta["method"] not in known:
         raise ModelFileError(f"{path}: unknown calibration method {one_line(repr(meta['method']), 60)} "
                              f"(this diffeocal knows {', '.join(known)})")
-    cls = REGISTRY[meta["method"]].estimator_class()
+    cls = methods.REGISTRY[meta["method"]].estimator_class()
     try:
         robot = from_spec(meta["robot"])
         est = cls._restore(robot, meta["config"], meta.get("report", {}), arrays)

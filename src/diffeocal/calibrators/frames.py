@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from diffeocal.core.cbd import is_spatial
 from diffeocal.core.so3 import np_rpy_from_matrix, np_rpy_matrix
 
 FRAME_PARAMS = ("base", "tool")
@@ -75,7 +76,7 @@ def align_frames(robot, q, y, *, fit_base: bool = True, fit_tool: bool = True, m
     the nominal tool point. Stops when the sum of squares no longer drops by a relative ``tol``.
     ``weights: (N,)`` weigh the squares (zero leaves a measurement out).
     """
-    if not (hasattr(robot, "transform") and getattr(robot, "dim", None) == 3):
+    if not is_spatial(robot):
         raise NotImplementedError(f"rigid frames need a spatial model with transform(q); "
                                   f"{type(robot).__name__} has none")
     q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
@@ -132,7 +133,7 @@ def frame_initial_guess(robot, labels: Sequence[str], nominal: np.ndarray, q, y,
     fit_tool = all(lab in labels for lab in TOOL_LABELS)
     rpy_labels = next((g for g in (TOOL_RPY_LABELS, TIP_RPY_LABELS) if all(lab in labels for lab in g)), None)
     fit_rpy = orientations is not None and rpy_labels is not None
-    if not (fit_base or fit_tool or fit_rpy) or getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform"):
+    if not (fit_base or fit_tool or fit_rpy) or not is_spatial(robot):
         return dp
     S, t, _ = (align_frames(robot, q, y, fit_base=fit_base, fit_tool=fit_tool, weights=weights)
                if fit_base or fit_tool else (np.eye(4), np.asarray(robot.tool, dtype=float), 0.0))
@@ -176,7 +177,7 @@ def other_frame_evidence(robot, q, y) -> str | None:
     tracker's, a camera's), as a phrase, or None: the nominal residual is over 1% of the robot's reach, and a
     rigid motion alone (the rigid stage's closed-form start, :func:`kabsch`) lowers it :data:`FRAME_GAIN`
     times. Spatial robots only (None for the others, and for fewer than 4 measurements)."""
-    if getattr(robot, "dim", None) != 3 or not hasattr(robot, "transform") or len(q) < 4:
+    if not is_spatial(robot) or len(q) < 4:
         return None
     nominal = np.array(jax.vmap(robot.fk)(np.asarray(q, dtype=np.float64)))
     y = np.asarray(y, dtype=np.float64)[:, :3]

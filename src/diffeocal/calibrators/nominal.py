@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
-from diffeocal.robots.se3 import np_transform_to_pose
+from diffeocal.core.so3 import np_transform_to_pose
 
 _fk = jax.jit(lambda robot, q: jax.vmap(robot.fk)(q))
 _dfk = jax.jit(lambda robot, q: jax.vmap(jax.jacfwd(robot.fk))(q))

@@ -170,9 +170,11 @@ def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orient
 
 
 def _make(method: str, robot, params, diffeo_options: dict, task_options: dict | None = None):
-    """The estimator, from the one registry (:func:`diffeocal.methods.build`). ``task_options``
+    """The estimator, from the one registry (:func:`diffeocal.calibrators.build`). ``task_options``
     (``task="pose"``, ``orientation_scale``) go to every stage of a full-pose fit."""
-    return methods.build(method, robot, params=params, diffeo=diffeo_options, task=task_options)
+    from diffeocal.calibrators import build
+
+    return build(method, robot, params=params, diffeo=diffeo_options, task=task_options)
 
 
 def _require_pose_support(meas, method: str):
@@ -315,7 +317,7 @@ def calibrate(
     console.print(f"training error: rms {np.sqrt(np.mean(train**2)):.3e} m, max {train.max():.3e} m; "
                   f"fit {time.perf_counter() - t0:.1f} s", highlight=False)
     if meas.pose and pred.shape[1] == 7:
-        from diffeocal.robots.se3 import np_rotation_errors_deg
+        from diffeocal.core.so3 import np_rotation_errors_deg
 
         ang = np_rotation_errors_deg(pred[:, 3:], meas.y[:, 3:])
         console.print(f"training orientation error: rms {np.sqrt(np.mean(ang**2)):.3e} deg, max {ang.max():.3e} deg",
@@ -432,6 +434,7 @@ def check(
     from diffeocal.calibrators.frames import rigid_params
     from diffeocal.calibrators.outliers import check_measurements
     from diffeocal.calibrators.parametric import parameterization
+    from diffeocal.core.cbd import is_spatial
     from diffeocal.robots import load_robot
 
     check_outputs({"--json": json_out}, inputs=(data, _robot_file(robot)))
@@ -444,7 +447,7 @@ def check(
     orientation_scale = _orientation_scale(orientation_scale, pose)
     if params is not None:
         sel = [p.strip() for p in params.split(",") if p.strip()]
-    elif getattr(k0, "dim", None) == 3 and hasattr(k0, "transform"):
+    elif is_spatial(k0):
         sel = rigid_params(k0, "pose" if pose else "position")
     else:
         sel = list(parameterization(k0).default)
@@ -633,7 +636,7 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
                          f"orientation columns qw,qx,qy,qz, which {targets} lacks")
     S = _sensor_frame(cal, frame.value)
     if S is not None:
-        from diffeocal.robots.se3 import np_apply_frame
+        from diffeocal.core.so3 import np_apply_frame
 
         y = np_apply_frame(S, y)
     sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol)

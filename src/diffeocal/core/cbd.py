@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
-from typing import Any
+from typing import Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +23,34 @@ from diffeocal.core.shooting import Geodesic, flow, hamiltonian, negated, revers
 from diffeocal.core.taskspace import EUCLIDEAN, Euclidean, Poses
 
 FLOWS = ("geodesic", "stationary")
-Robot = Any  # a pytree with fk(q: (n,)) -> (m,) (and transform(q) -> (4, 4) for full poses)
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """A nominal model ``k0`` as the core uses it: a pytree (its parameters are leaves, so that one compiled
+    program serves every model of one structure) with ``n_joints``, ``dim`` (2 or 3, the task space), which
+    joints are ``revolute``, the ``reach`` (metres) and ``fk(q: (n,)) -> (dim,)``."""
+
+    n_joints: int
+    dim: int
+    revolute: tuple[bool, ...]
+    reach: float
+
+    def fk(self, q: Array) -> Array: ...
+
+
+@runtime_checkable
+class SpatialRobot(Robot, Protocol):
+    """A spatial model that also gives the last link's frame, ``transform(q: (n,)) -> (4, 4)``: what full poses,
+    the rigid frames and the sensor-frame stage need."""
+
+    def transform(self, q: Array) -> Array: ...
+
+
+def is_spatial(robot) -> bool:
+    """Whether ``robot`` is a 3-D model with ``transform`` (:class:`SpatialRobot`)."""
+    return getattr(robot, "dim", None) == 3 and callable(getattr(robot, "transform", None))
+
 TaskSpace = Euclidean | Poses
 
 

@@ -1,17 +1,12 @@
 """What the spatial models share besides geometry: telling a user's construction from JAX's rebuilds.
 
-The rotations, rpy angles, screws and pose conversions live in :mod:`diffeocal.core.so3`; they are named
-here too for the modules above that import them from this one.
+The rotations, rpy angles, screws and pose conversions live in :mod:`diffeocal.core.so3`.
 """
 
 from __future__ import annotations
 
 import jax
 import numpy as np
-
-# The command line, compare and the estimators' base import these from here (they are the lead's files).
-from diffeocal.core.so3 import (np_apply_frame, np_point_to_pose, np_pose_errors, np_pose_to_point,  # noqa: F401
-                                np_rotation_errors_deg, np_transform_to_pose)
 
 
 def is_construction(primary, ndim: int) -> bool:
