@@ -63,9 +63,9 @@ def test_auto_is_a_method_of_its_own():
         AutoCalibrator(robot, folds=1)
 
 
-def test_the_nonlinear_check_is_skipped_where_both_models_agree():
-    """Small errors and noise: the geodesic model and its linearization differ, away from the data, by far
-    less than their leave-one-out error, so no Jacobian is formed and the nonlinear model is kept."""
+def test_converged_flows_are_the_model():
+    """Small errors and noise: the flows converge with momenta near their linearization's, so they are the
+    model (no other check follows)."""
     from diffeocal import PlanarChain
     from diffeocal.calibrators.auto import AutoCalibrator
     from diffeocal.datasets import rr_paper
@@ -73,7 +73,5 @@ def test_the_nonlinear_check_is_skipped_where_both_models_agree():
     b = rr_paper(n_grid=8, n_test=10, noise=1e-4, scale=0.05)
     est = AutoCalibrator(PlanarChain((1.0, 0.5))).fit(b.x_train, b.y_train)
     c = est.choice_
-    check = c["nonlinear"]["check"]
-    assert c["nonlinear"]["converged"] and c["nonlinear"]["kept"]
-    assert check["departure"] <= est.check_departure * check["loo_linear"]
-    assert "skipped" in check and "loo_nonlinear" not in check and c["method"].endswith("diffeo")
+    assert c["nonlinear"]["converged"] and c["nonlinear"]["kept"] and c["method"].endswith("diffeo")
+    assert "check" not in c["nonlinear"] and est.chosen_.second_.report_.momentum_growth <= 10

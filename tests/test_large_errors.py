@@ -108,68 +108,32 @@ def test_kernels_are_narrowed_where_the_geodesic_does_not_converge(large):
     assert err < 1e-3
 
 
-@pytest.mark.parametrize("ratio, kept", [(float("inf"), True), (0.0, False)])
-def test_auto_checks_a_narrowed_nonlinear_fit_against_its_linearization(large, monkeypatch, ratio, kept):
-    """The first Newton-Krylov attempt is made to fail; auto then narrows the kernels, and keeps the
-    converged nonlinear model only while its leave-one-out error is within check_ratio of its
-    linearization's (inf: no check; 0: the check always prefers the linearization)."""
+def test_auto_keeps_a_narrowed_flow_that_converged(large, monkeypatch):
+    """The first Newton-Krylov attempt is made to fail; auto then narrows the kernels and keeps the converged
+    flows at the narrowed selection."""
     from diffeocal.calibrators.auto import AutoCalibrator
 
     _first_fit_fails(monkeypatch)
-    est = AutoCalibrator(PlanarChain((1.0, 0.5)))
-    est.check_ratio = ratio
-    est.fit(large.x_train, large.y_train)
+    est = AutoCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
     c = est.choice_
     steps = c["nonlinear"]["narrowing"]
     assert not steps[0]["converged"] and steps[-1]["converged"] and steps[-1]["factor"] == 0.5
-    assert c["nonlinear"]["converged"] and "2x narrower adopted" in c["reason"]
-    check = c["nonlinear"]["check"]
-    if kept:
-        assert c["method"] == "parametric+diffeo" and c["nonlinear"]["kept"] and "skipped" in check
-        assert est.selection_.hyperparameters == steps[-1]["hyperparameters"]
-    else:
-        assert c["method"] == "parametric+diffeo-linear" and not c["nonlinear"]["kept"]
-        assert check["ratio"] > 0 and "its linearization" in c["reason"]
+    assert c["nonlinear"]["converged"] and c["nonlinear"]["kept"] and "2x narrower adopted" in c["reason"]
+    assert c["method"] == "parametric+diffeo" and est.selection_.hyperparameters == steps[-1]["hyperparameters"]
 
 
-def test_auto_keeps_the_linearization_where_the_nonlinear_model_is_worse():
-    """Noise-free, the converged geodesic model interpolates the 4x arm's large corrections worse than its
-    linearization (benchmarks/studies/rr_large_errors_sweep.py); leave-one-out of both models sees it, and auto
-    keeps the linearization. Refitting the nonlinear model at the same kernels confirms the choice."""
+def test_auto_keeps_the_linearization_where_the_flows_only_converge_with_grown_momenta(large, monkeypatch):
+    """A growth limit no fit meets: the flows converge at every width tried, but only with momenta past the
+    limit, so the linearization is the model, and the reason says so."""
+    from diffeocal.calibrators import DiffeoCalibrator
     from diffeocal.calibrators.auto import AutoCalibrator
-    from diffeocal.calibrators.hybrid import ParametricThenDiffeo
 
-    b = rr_paper(n_grid=8, n_test=400, scale=4.0)
-    robot = PlanarChain((1.0, 0.5))
-    est = AutoCalibrator(robot).fit(b.x_train, b.y_train)
+    monkeypatch.setattr(DiffeoCalibrator, "max_momentum_growth", 1e-3)
+    est = AutoCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
     c = est.choice_
-    check = c["nonlinear"]["check"]
-    assert c["nonlinear"]["converged"] and check["ratio"] > est.check_ratio
-    assert c["method"] == "parametric+diffeo-linear" and "x its linearization's" in c["reason"]
-    h = est.chosen_.second_.hyperparameters
-    nl = ParametricThenDiffeo(robot, **{k: h[k] for k in ("joint_width", "task_width", "gamma", "sigma")})
-    nl.fit(b.x_train, b.y_train)
-    assert nl.second_.report_.converged
-    err = lambda m: np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean()  # noqa: E731
-    assert err(nl) > err(est)
-
-
-def test_narrowed_kernels_far_worse_by_leave_one_out_are_not_tried(large):
-    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
-    from diffeocal.core.hyper import Selection, default_limits
-
-    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
-    est = DiffeoCalibrator(par.robot_, loss="squared", max_iter=3, flow="geodesic")
-    q, y = est._prepare(large.x_train, large.y_train)
-    limits = default_limits((True, True), q, y)
-    # A selection claiming a leave-one-out error no narrower kernels come near (1e-12 m).
-    wide = Selection((0.2, 0.2), float(limits["task_width"][1]), 0.1, 1e-4, 1e-12, 1, True, float("nan"))
-    P, rep = est._fit_narrowing(q, y, wide, limits, None)
-    steps = est.narrowing_
-    assert [s["factor"] for s in steps] == [1.0, 0.5, 1.0]  # the last: the fallback with continuation
-    assert steps[1]["converged"] is None and "not tried" in steps[1]["message"]
-    assert est.hyperparameters_ is None  # the model keeps the selection it was given
-    assert "continuation" in rep.message
+    assert c["nonlinear"]["converged"] and not c["nonlinear"]["kept"]
+    assert c["method"] == "parametric+diffeo-linear" and "the model is its linearization" in c["reason"]
+    assert est.summary().method == "parametric+diffeo-linear"
 
 
 def test_generalized_parametric_stage_keeps_the_true_geometry():
@@ -186,7 +150,7 @@ def test_generalized_parametric_stage_keeps_the_true_geometry():
     true_base = np.array([0.08, -0.06])
     check = est.parametric_.report_["generalized_check"]
     assert est.parametric_.report_["generalized"] and check["kept"]
-    assert check["loo_generalized"] <= check["max_loo_ratio"] * check["loo_least_squares"]
+    assert check["loo_generalized"] <= 1.5 * check["loo_least_squares"]
     gls_off = np.linalg.norm(np.asarray(est.robot_.base[:2]) - true_base)
     ols_off = np.linalg.norm(np.asarray(ols.robot_.base[:2]) - true_base)
     # 8x8 grid: 0.205 m off by least squares, 0.060 m by GLS (16x16: 0.003 m, studies/rr_large_errors_sweep.py)
@@ -200,15 +164,14 @@ def test_generalized_parametric_stage_keeps_the_true_geometry():
 
 def test_a_converged_fit_whose_momenta_grew_is_narrowed_or_kept_with_the_reason(large, monkeypatch):
     """A growth limit no fit meets: the converged first fit is set against narrower kernels, none of which is
-    acceptable either, so the first fit is returned as it was, with its own leave-one-out error and the reason
-    recorded."""
+    acceptable either, so the first fit is returned as it was, with the reason recorded."""
     from diffeocal.calibrators import DiffeoCalibrator
 
     monkeypatch.setattr(DiffeoCalibrator, "max_momentum_growth", 1e-3)
     est, q, y, sel, limits = _selected_on_the_parametric_stage(large)
     P, rep = est._fit_narrowing(q, y, sel, limits, None)
     steps = est.narrowing_
-    assert steps[0]["converged"] and steps[0]["momentum_growth"] > 1e-3 and steps[0]["loo_nonlinear"] > 0
+    assert steps[0]["converged"] and steps[0]["momentum_growth"] > 1e-3
     assert rep.converged and not any(s.get("adopted") for s in steps)
     assert all(s["factor"] < 1 for s in steps[1:])  # no continuation fallback: the first fit converged
     assert rep.momentum_growth == steps[0]["momentum_growth"] and "no narrower kernels were acceptable" in rep.message
@@ -245,7 +208,7 @@ def test_a_narrowed_fit_with_grown_momenta_never_replaces_a_stalled_one(large, m
     est, q, y, sel, limits = _selected_on_the_parametric_stage(large)
     est._fit_narrowing(q, y, sel, limits, None)
     steps = est.narrowing_
-    assert not steps[0]["converged"] and "loo_nonlinear" not in steps[0]
+    assert not steps[0]["converged"]
     assert any(s["factor"] < 1 and s["converged"] for s in steps)  # converged, but grown past the limit
     assert steps[-1]["factor"] == 1.0 and not any(s.get("adopted") for s in steps)
     assert est.hyperparameters_ is None and "continuation" in est.narrowing_summary()

@@ -158,30 +158,6 @@ def test_nonlinear_fit_with_robust_weights(rr, planted, clean, robust_nl, tmp_pa
     np.testing.assert_array_equal(back.predict(bench.x_test[:5]), est.predict(bench.x_test[:5]))
 
 
-def test_the_nonlinear_check_weighs_out_outliers(rr, planted, clean, robust_nl):
-    """auto's check of the nonlinear model against its linearization (``_check_nonlinear``) with a robust
-    loss: both leave-one-out errors are weighted by the robust weights, so the planted outliers (whose own
-    held-out residuals alone would put an unweighted RMS 10x above the clean one) leave them within 15% of
-    the outlier-free models' errors, and the ratio close to its clean value."""
-    from diffeocal.calibrators.auto import AutoCalibrator
-
-    bench, y, idx = planted
-    h = clean.hyperparameters
-    auto = AutoCalibrator(rr)
-    auto.check_departure = 0.0  # the paper's arm: both models agree; run the check anyway
-    lin = DiffeoLinearCalibrator(rr, **h, loss="cauchy").fit(bench.x_train, y)
-    assert lin.outliers_ == idx and robust_nl.outliers_ == idx
-    dirty = auto._check_nonlinear(bench.x_train, y, lin, robust_nl)
-    nl_clean = DiffeoCalibrator(rr, **h).fit(bench.x_train, bench.y_train)
-    ref = auto._check_nonlinear(bench.x_train, bench.y_train, clean, nl_clean)
-    assert "ratio" in dirty and "ratio" in ref, (dirty, ref)
-    n = bench.x_train.shape[0]
-    assert 100 * NOISE * np.sqrt(len(idx) / n) > 10 * ref["loo_linear"]
-    for key in ("loo_linear", "loo_nonlinear"):
-        assert dirty[key] == pytest.approx(ref[key], rel=0.15), (key, dirty, ref)
-    assert dirty["ratio"] == pytest.approx(ref["ratio"], rel=0.02)
-
-
 def test_known_noise_sets_the_scale(rr, planted, clean):
     bench, y, idx = planted
     h = clean.hyperparameters

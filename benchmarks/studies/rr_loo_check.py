@@ -1,12 +1,13 @@
 """Does leave-one-out tell when the geodesic model is worse than its linearization? (issue 4)
 
-``auto`` keeps a converged nonlinear model unless its leave-one-out error (to first order about its
-solution, ``core.fit.nonlinear_loo_residuals``) exceeds ``AutoCalibrator.check_ratio`` times its
-linearization's. This script measures, on RR arms with 1x, 2x and 4x the paper's errors, noise-free and at
+``auto`` kept a converged nonlinear model unless its leave-one-out error (to first order about its
+solution, ``core.fit.nonlinear_loo_residuals``) exceeded ``CHECK_RATIO`` times its linearization's; the
+check went in issue 18 (``benchmarks/studies/ablation.py``: it misjudged the extrapolation study and
+helped no case), and this study keeps its threshold as it was. This script measures, on RR arms with 1x, 2x and 4x the paper's errors, noise-free and at
 noise 1e-4, on 8x8 and 16x16 grids, both ratios: leave-one-out (RMS over the training points) and held-out
 (mean over 1000 random test configurations), for the parametric stage followed by the linearized model with
 leave-one-out kernels and the nonlinear model at the same kernels. A row's verdict says whether
-``check_ratio`` picks the model with the lower held-out error (or one within 1.2x of it); rows where the
+``CHECK_RATIO`` picks the model with the lower held-out error (or one within 1.2x of it); rows where the
 nonlinear fit did not converge get none (``auto`` checks converged fits only).
 
     python -m benchmarks.studies.rr_loo_check     # writes benchmarks/studies/results/rr_loo_check.{md,json}
@@ -29,7 +30,6 @@ from benchmarks._common import rerender, write_result
 from benchmarks.studies import STUDY_RESULTS
 from diffeocal import PlanarChain
 from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator
-from diffeocal.calibrators.auto import AutoCalibrator
 from diffeocal.core.cbd import nominal
 from diffeocal.core.fit import nonlinear_loo_residuals
 from diffeocal.core.hyper import loo_residuals
@@ -41,6 +41,8 @@ from diffeocal.datasets import rr_paper
 CASES = [(g, s, n, None) for g in (8, 16) for s in (1.0, 2.0, 4.0) for n in (0.0, 1e-4)
          if (g, s, n) != (16, 4.0, 0.0)] + [(16, 4.0, 0.0, {"joint_width": 0.8})]
 
+CHECK_RATIO = 3.0  # AutoCalibrator.check_ratio until issue 18 removed the check
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -50,7 +52,7 @@ def main(argv=None) -> int:
     if args.render:
         return rerender(args.render, args.out / "rr_loo_check.md", render)
     robot = PlanarChain((1.0, 0.5))
-    limit = AutoCalibrator.check_ratio
+    limit = CHECK_RATIO
     rows, t_all = [], time.perf_counter()
     for grid, scale, noise, change in CASES:
         b = rr_paper(n_grid=grid, n_test=1000, noise=noise, scale=scale)

@@ -14,23 +14,19 @@ cross-validation can: the measurements are split into ``folds`` clusters in join
 prediction is an extrapolation into a region without data. Both candidates are scored with their
 cheap linearized model ``k0 + G P``, ``P = (G + sigma^2 I)^-1 (y - k0)`` (closed form, the
 hyperparameters chosen once by leave-one-out on all the data), the parametric stage re-identified
-without the held-out cluster. The lower mean held-out error picks the first stage; then the
-nonlinear fit runs on it (with the same hyperparameters), and if it does not converge, its
-linearization (already fitted, and the model the cross-validation scored) is the model, with the
-reason in the report. Where Newton-Krylov does not converge at leave-one-out's kernels, or converges only
-with momenta far larger than its linearization's, the fit tries the selection moved into narrower limits
-(``DiffeoCalibrator._fit_narrowing``). A converged nonlinear model is then
-checked against its linearization by leave-one-out (its own to first order about its solution, the
-linearization's exact), where the two can differ: it is kept if its error is within ``check_ratio`` of
-the linearization's, else the linearization is the model.
+without the held-out cluster. The lower mean held-out error picks the first stage.
 
-Measured (benchmarks/rr_compare.py, N = 256, mean test error): noise-free 7.3e-11 m (parametric
-chosen), noise 1e-4 5.6e-5 (nominal), noise 1e-3 4.2e-4 (parametric), extrapolation 2.2e-4
-(nominal; GP 8.3e-3); the learning curve N = 16..256 chose the parametric stage throughout (at commit
-040cc79, before the nonlinear check). Cost:
-two leave-one-out selections instead of one, plus ``folds`` closed-form solves per candidate, plus the
-nonlinear model's leave-one-out check where it differs from its linearization (``N m`` JVPs: 15 s of a
-27.9 s noise-free fit at commit 62b48a7).
+Then the rule for the model is one sentence: the flows are fitted on the chosen first stage at the
+linearization's hyperparameters, and they are the model if they converge with momenta within
+``max_momentum_growth`` of their linearization's (narrowing the kernels where they do not,
+``DiffeoCalibrator._fit_narrowing``); else the linearization (already fitted, and the model the
+cross-validation scored) is the model, with the reason in the report. A leave-one-out check of the
+converged flows against their linearization used to follow; leave-one-out of an interpolant misjudged
+the flows in extrapolation (the held-out error 1.36x what it is without, and no case better: the ablation of
+issue 18,
+``benchmarks/studies/ablation.py``), so it went.
+
+Cost: two leave-one-out selections instead of one, plus ``folds`` closed-form solves per candidate.
 
 The parametric candidate's geometry is re-identified by generalized least squares under the selected
 kernels (``hybrid.generalized``) before the cross-validation; the refits on the folds
@@ -50,11 +46,9 @@ from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
                                          nonlinear_from)
-from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
-from diffeocal.core.hyper import weighted_rms
+from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
 from diffeocal.core.cbd import nominal_jit as _nominal
-from diffeocal.core.fit import nonlinear_loo_residuals
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
 from diffeocal.io.modelfile import write_model
 
@@ -127,8 +121,8 @@ def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels:
 class AutoCalibrator(Calibrator):
     """``auto``: ``diffeo`` or ``parametric+diffeo``, whichever blocked cross-validation of the
     linearized model prefers (module docstring); falls back to the linearized model of the chosen
-    pipeline when the nonlinear fit does not converge, or when its leave-one-out error is more than
-    ``check_ratio`` times its linearization's (``_check_nonlinear``).
+    pipeline when the flows do not converge, or converge only with momenta grown past
+    ``DiffeoCalibrator.max_momentum_growth``.
 
     Parameters
     ----------
@@ -148,19 +142,6 @@ class AutoCalibrator(Calibrator):
 
     method = "auto"
     supports_pose = True  # both candidates do; the task options go to both stages
-    # A converged nonlinear model is kept while its leave-one-out error is within check_ratio of its
-    # linearization's (``_check_nonlinear``; inf: always kept); the check runs where the two models differ by
-    # more than check_departure times that error. Leave-one-out is biased against the geodesic model on
-    # grids: a removed node leaves a hole twice the spacing, which it bridges worse than it interpolates
-    # between nodes. benchmarks/studies/rr_loo_check.py (RR arms, 11 converged cases): leave-one-out ratios up to
-    # 2.7 where the held-out ratio was at most 1.05 (0.63 at a ratio of 2.1), and 4.4 and 14 in the two
-    # cases where the nonlinear model was worse (held-out 1.36 and 2.53). Only a clear gap overrules the
-    # method's own model. (Measured with the geodesic flow, before the stationary one became the default.)
-    check_ratio: float = 3.0
-    check_departure: float = 0.1
-    check_points: int = 500
-    check_max_unknowns: int = 1200
-
     def __init__(self, robot, params: Sequence[str] | None = None, *, parametric: dict | None = None,
                  folds: int = 4, nonlinear: bool = True, **options):
         self.robot = robot
@@ -234,21 +215,16 @@ class AutoCalibrator(Calibrator):
             say(f"the flows on the {'parametric' if par is not None else 'nominal'} model")
             nl = nonlinear_from(lin, q, y, self.options)
             rep = nl.report_
-            choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message}
+            keep = nl._acceptable(rep)
+            choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message, "kept": keep}
             if nl.narrowing_ is not None:
                 choice["nonlinear"]["narrowing"] = nl.narrowing_
-            if rep.converged:
-                check = self._check_nonlinear(q, y, lin, nl)
-                keep = "ratio" not in check or check["ratio"] <= self.check_ratio
-                choice["nonlinear"].update(check=check, kept=keep)
-                if keep:
-                    second = nl
-                if nl.narrowing_:
-                    choice["reason"] += "; " + nl.narrowing_summary()
-                if "ratio" in check:
-                    choice["reason"] += (f"; leave-one-out error of the nonlinear model {check['ratio']:.3g}x its "
-                                         f"linearization's: the model is "
-                                         + ("the nonlinear one" if keep else "its linearization"))
+                choice["reason"] += "; " + nl.narrowing_summary()
+            if keep:
+                second = nl
+            elif rep.converged:
+                choice["reason"] += (f"; the flows converged only with momenta {rep.momentum_growth:.3g}x their "
+                                     f"linearization's: the model is its linearization")
             else:
                 choice["reason"] += ("; the nonlinear fit did not converge (" + rep.message
                                      + "): the model is its linearization")
@@ -259,59 +235,6 @@ class AutoCalibrator(Calibrator):
         self.fit_seconds_ = time.perf_counter() - t0
         self.fitted_ = True
         return self
-
-    def _check_nonlinear(self, q, y, lin, nl) -> dict:
-        """The converged nonlinear model against its linearization by leave-one-out: ``{"departure",
-        "loo_linear", "loo_nonlinear", "ratio", "seconds"}``, or ``"skipped": why`` in place of the last
-        three. Errors are weighted RMS of ``|e_i|`` in the task space's tangent coordinates (metres for
-        positions; for poses, metres and ``orientation_scale`` times radians), weighted by the
-        linearization's robust weights (the nonlinear fit's own enter its residual).
-
-        Leave-one-out chose the kernels for the linearization; the geodesic model interpolates differently
-        wherever it departs from it (4x-error RR arm, noise-free: 1.7x to 4.7x worse at the same kernels
-        where gamma >= 8, benchmarks/studies/rr_large_errors_sweep.py). Its own leave-one-out, to first order about
-        its solution (``core.fit.nonlinear_loo_residuals``, exact for the linear model), is set against the
-        linearization's exact one. That costs ``N m`` JVPs through the integrator, so it runs only where the
-        two fitted models differ, away from the data, by more than ``check_departure`` times the
-        linearization's leave-one-out error (RMS over ``check_points`` configurations drawn uniformly in the
-        box of the measured ones); elsewhere either is as good as the other. Beyond ``check_max_unknowns``
-        (``N m``) the JVPs would cost minutes (RR arm: 15 s for 512), and the check is skipped, saying so.
-        """
-        if self.check_ratio == float("inf"):
-            return {"skipped": "check_ratio is inf"}
-        z = jnp.asarray(lin._to_points(y))
-        hn, space = nl.hyperparameters, lin.deformation.task
-        # The linearization's exact leave-one-out on all the data (the selection may have used a subset).
-        e_lin, w, _ = linear_loo(lin, lin.robot, q, z)
-        loo_lin = weighted_rms(e_lin, w)
-        box = np.random.default_rng(0).uniform(q.min(axis=0), q.max(axis=0), size=(self.check_points, q.shape[1]))
-        gap = space.minus(jnp.asarray(nl._to_points(nl.predict(box))), jnp.asarray(lin._to_points(lin.predict(box))))
-        departure = float(np.sqrt(np.mean(np.sum(np.asarray(gap) ** 2, axis=1))))
-        info = {"departure": departure, "loo_linear": loo_lin}
-        if departure <= self.check_departure * loo_lin:
-            return {**info, "skipped": (f"the two models differ by {departure:.1e} (RMS away from the data), "
-                                        f"within {self.check_departure:g}x the leave-one-out error {loo_lin:.1e}")}
-        if e_lin.size > self.check_max_unknowns:
-            return {**info, "skipped": (f"{e_lin.size} unknowns: the Jacobian for the leave-one-out check would take "
-                                        f"{e_lin.size} JVPs (at most {self.check_max_unknowns})")}
-        t0 = time.perf_counter()
-        if nl.progress is not None:
-            nl.progress(f"checking the flows against their linearization by leave-one-out ({e_lin.size} JVPs)")
-        ladder = nl.narrowing_ or []
-        kept_first = ladder and not any(s.get("adopted") for s in ladder)
-        known = ladder[0].get("loo_nonlinear", np.nan) if kept_first else np.nan
-        if np.isfinite(known):  # the fit kept is the first of the narrowing, which scored it with these weights
-            loo_nl = known
-        else:
-            wn = None if nl.loss == "squared" else nl.weights_
-            try:
-                e = nonlinear_loo_residuals(nl.robot, nl.deformation, nl.model_.x, z, nl.model_.P, hn["sigma"],
-                                            weights=wn)
-            except (np.linalg.LinAlgError, FloatingPointError) as exc:  # a singular Jacobian: no verdict
-                return {**info, "skipped": f"leave-one-out of the nonlinear model failed ({exc})"}
-            loo_nl = weighted_rms(e, w)
-        return {**info, "loo_nonlinear": loo_nl, "ratio": loo_nl / max(loo_lin, 1e-300),
-                "seconds": time.perf_counter() - t0}
 
     def _cross_validate(self, q, y, cands, choice) -> tuple[str, str]:
         """Blocked cross-validation of each candidate's linearized model; returns (base, reason)."""

@@ -15,9 +15,9 @@ import numpy as np
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.outliers import robust_fit_weights
 from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation
-from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect, nonlinear_loo_residuals
+from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
 from diffeocal.core.hyper import (at_width_floor, default_limits, describe_limits, estimate_noise, narrowed_limits,
-                                  relaxed_limits, select_hyperparameters, weighted_rms)
+                                  relaxed_limits, select_hyperparameters)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.robust import check_loss
 from diffeocal.core.shooting import tableau
@@ -224,12 +224,11 @@ class DiffeoCalibrator(Calibrator):
                            continuation=continuation, direct=direct)
 
     # Narrowed kernels are tried where the flow does not converge at leave-one-out's choice, or converges
-    # only with momenta grown past max_momentum_growth, unless their leave-one-out error is more than
-    # max_narrowed_loo_ratio times the error they would replace. RR arm: 1.05x (4x errors, noise 1e-4) and
-    # 1.9x (noise-free) converged to better models than the stalled fits; 21x (extrapolation study) would
-    # have traded a stalled 1.8e-3 m for a converged 5.7e-2 m (benchmarks/rr_compare.py).
+    # only with momenta grown past max_momentum_growth. RR arm: 1.05x (4x errors, noise 1e-4) and 1.9x
+    # (noise-free) converged to better models than the stalled fits (benchmarks/rr_compare.py). A guard on the
+    # narrowed selection's leave-one-out error (4x the one it would replace) never fired in the ablation of
+    # issue 18 (benchmarks/studies/ablation.py) and went.
     narrowing_rounds: ClassVar[int] = 2
-    max_narrowed_loo_ratio: ClassVar[float] = 4.0
     # 4x-error RR arm, noise-free, stationary flow, leave-one-out's widths but for b2 (0.31 selected):
     # growth 91x and 44x (b2 0.31, 0.5) gave 11x and 5.2x the linearization's held-out error, 4.6x (b2 0.8)
     # 1.07x; the paper arm's fits grow 0.66x to 1x (no more than the linearization's momenta).
@@ -255,11 +254,8 @@ class DiffeoCalibrator(Calibrator):
         Krylov at the selection (no continuation); if that fit is not acceptable, the selection is moved
         into limits narrowed by half a width (:func:`~diffeocal.core.hyper.narrowed_limits`; its other values
         kept), up to ``narrowing_rounds`` times, and the first acceptable fit is kept (its hyperparameters
-        become the model's). A narrowed selection whose leave-one-out error exceeds ``max_narrowed_loo_ratio``
-        times the error of the fit it would replace is not tried, nor any narrower: for a stalled fit, the
-        selection's leave-one-out error; for a converged one, its own (``_loo_nonlinear``), if larger. If no
-        fit is acceptable, the first is kept if it converged, else redone with continuation in sigma, as for
-        given hyperparameters. ``narrowing_`` records each attempt.
+        become the model's). If no fit is acceptable, the first is kept if it converged, else redone with
+        continuation in sigma, as for given hyperparameters. ``narrowing_`` records each attempt.
         """
         ladder = []
 
@@ -277,16 +273,6 @@ class DiffeoCalibrator(Calibrator):
         P, rep = attempt(1.0, sel)
         if self._acceptable(rep):
             return P, rep
-        reference = sel.loo_rms
-        if rep.converged:
-            # The error it would replace: the converged fit's own leave-one-out error (to first order about
-            # its solution), which sees what its grown momenta do between the measurements, where the
-            # linearization's does not (a regular grid hides modes that vanish at every node). Where it
-            # cannot be had (too many unknowns, a singular Jacobian) the selection's stands.
-            loo = self._loo_nonlinear(q, y, sel.hyperparameters, P, weights)
-            ladder[0]["loo_nonlinear"] = loo
-            if np.isfinite(loo):
-                reference = max(reference, loo)
         lim, last = limits, sel.hyperparameters
         for k in range(1, self.narrowing_rounds + 1):
             lim = narrowed_limits(lim, tuple(self.robot.revolute), 0.5)
@@ -294,11 +280,6 @@ class DiffeoCalibrator(Calibrator):
             if _same(s.hyperparameters, last):  # the selection is already inside these limits
                 continue
             last = s.hyperparameters
-            if s.loo_rms > self.max_narrowed_loo_ratio * reference:  # narrower still would only be worse
-                why = f"not tried: leave-one-out error {s.loo_rms / reference:.2g}x the error it would replace"
-                ladder.append({"factor": 0.5**k, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters,
-                               "converged": None, "message": why})
-                break
             P_k, rep_k = attempt(0.5**k, s)
             if self._acceptable(rep_k):
                 return self._keep_narrowed(ladder, lim, s, P_k, rep_k)
@@ -325,22 +306,6 @@ class DiffeoCalibrator(Calibrator):
                                       task=self.task_space, init=sel.hyperparameters, max_iter=0, second_start=False,
                                       per_joint=sel.per_joint)
 
-    # Beyond this many unknowns N m the JVPs of _loo_nonlinear would cost minutes (AutoCalibrator's check too).
-    loo_max_unknowns: ClassVar[int] = 1200
-
-    def _loo_nonlinear(self, q, y, h: dict, P, weights) -> float:
-        """Weighted RMS of the fitted flow's leave-one-out residuals (``core.fit.nonlinear_loo_residuals``,
-        ``N m`` JVPs through the integrator); ``nan`` beyond ``loo_max_unknowns``, ``inf`` where its
-        Jacobian is singular."""
-        if np.size(P) > self.loo_max_unknowns:
-            return float("nan")
-        try:
-            e = nonlinear_loo_residuals(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), P,
-                                        h["sigma"], weights=weights)
-        except (np.linalg.LinAlgError, FloatingPointError):
-            return float("inf")
-        return weighted_rms(e, np.ones(e.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64))
-
     def narrowing_summary(self) -> str | None:
         """One line on ``narrowing_``: why the selection was not fitted as chosen, what was tried, what was kept."""
         ladder = getattr(self, "narrowing_", None)
@@ -355,8 +320,7 @@ class DiffeoCalibrator(Calibrator):
                 tried.append("redone with continuation in sigma at leave-one-out's kernels ("
                              + ("converged)" if st["converged"] else "still stalled)"))
                 continue
-            outcome = ("adopted" if st.get("adopted") else "not tried" if st["converged"] is None
-                       else "did not converge" if not st["converged"]
+            outcome = ("adopted" if st.get("adopted") else "did not converge" if not st["converged"]
                        else f"converged with momenta {st['momentum_growth']:.3g}x theirs")
             tried.append(f"{1 / st['factor']:g}x narrower {outcome}")
         kept = "" if any(st.get("adopted") for st in ladder) or not head["converged"] else "; the first fit kept"

@@ -27,11 +27,6 @@ from diffeocal.calibrators.rigid import RigidFrames
 _P1, _P2 = "parametric.", "second."
 
 
-# A GLS stage is kept while the linearized model's leave-one-out error on it is within this factor of the
-# least-squares stage's: a guard against a covariance made wrong by poor kernels, not a tuned threshold.
-max_loo_ratio = 1.5
-
-
 def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) -> ParametricCalibrator:
     """``par`` re-identified by generalized least squares under the covariance of the residual that
     ``lin`` (fitted on ``par.robot_``) models: ``min r^T C^-1 r``,
@@ -47,10 +42,10 @@ def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) ->
     -0.063, and the geodesic model at the same kernels falls from 1.95x to 1.09x its linearization's
     error (``benchmarks/studies/rr_large_errors_sweep.py --generalized``).
 
-    GLS trusts ``C``, which a poor choice of kernels makes wrong; so the GLS stage is kept only where the
-    linearized model's leave-one-out error on it is within ``max_loo_ratio`` of that on ``par`` (else
-    ``par``, as where the GLS fit fails). ``report_["generalized_check"]`` of the returned stage says which
-    and why. Under the paper's fixed kernels on its RR benchmark GLS helped too (linearized model noise-free
+    The GLS stage is kept unless its fit fails (then ``par``); ``report_["generalized_check"]`` of the
+    returned stage has both stages' leave-one-out errors under ``lin``. (A guard that kept ``par`` where the
+    GLS stage's error exceeded 1.5x never fired in the ablation of issue 18, ``benchmarks/studies/ablation.py``,
+    and went.) Under the paper's fixed kernels on its RR benchmark GLS helped too (linearized model noise-free
     2.9e-9 against 3.5e-9 m; ``git show 5dae3a5:docs/results/rr_compare_fixed_kernels.md``, ``..._at_1207cb6.md``).
     """
     q = np.asarray(q, dtype=np.float64)
@@ -59,14 +54,14 @@ def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) ->
     z = lin._to_points(y)
     e, w, L = linear_loo(lin, par.robot_, q, z)
     loo_ols = weighted_rms(e, w)
-    check = {"loo_least_squares": loo_ols, "max_loo_ratio": max_loo_ratio}
+    check = {"loo_least_squares": loo_ols}
     try:
         gls = type(par)(par.robot, **par.get_config()).fit(q, y, init=par.delta_, whiten=L)
         loo_gls = weighted_rms(*linear_loo(lin, gls.robot_, q, z)[:2])
     except (np.linalg.LinAlgError, FloatingPointError) as exc:
         par.report_["generalized_check"] = {**check, "kept": False, "reason": f"GLS fit failed: {exc}"}
         return par
-    keep = bool(np.isfinite(loo_gls) and loo_gls <= max_loo_ratio * loo_ols)
+    keep = bool(np.isfinite(loo_gls))
     check.update(loo_generalized=loo_gls, kept=keep)
     (gls if keep else par).report_["generalized_check"] = check
     return gls if keep else par
