@@ -440,6 +440,9 @@ def fit_case(data: dict, options: dict, tiago_folds) -> dict:
     return out
 
 
+BASELINES = ("baseline", "baseline_cold", "baseline_warm")
+
+
 def _part_path(out: Path, case: str) -> Path:
     return out / "ablation_parts" / (re.sub(r"[^A-Za-z0-9_.-]+", "_", case) + ".json")
 
@@ -462,8 +465,15 @@ def run_case(case: str, ablations: list[str], args) -> None:
 
     folds = [int(v) for v in args.tiago_folds.split(",")]
     if "baseline" not in part["rows"]:
-        print(f"[{case}] baseline", flush=True)
+        # The first fit of a process compiles what every later fit of the case reuses: it is recorded
+        # (baseline_cold: what a user's first fit costs) and the baseline proper is the second, warm one.
+        print(f"[{case}] baseline (cold: compiles)", flush=True)
+        part["rows"]["baseline_cold"] = fit_case(data, {}, folds)
+        save()
+        print(f"[{case}] baseline_cold: {_brief(part['rows']['baseline_cold'])}", flush=True)
+        print(f"[{case}] baseline (warm)", flush=True)
         part["rows"]["baseline"] = fit_case(data, {}, folds)
+        part["warm_baseline"] = True
         save()
     base = part["rows"]["baseline"]
     print(f"[{case}] baseline: {_brief(base)}", flush=True)
@@ -491,8 +501,8 @@ def run_case(case: str, ablations: list[str], args) -> None:
             print(f"[{case}] {combo}: {_brief(row, base)}", flush=True)
         part["rows"][combo] = row
         save()
-    refitted = any("skipped" not in r for k, r in part["rows"].items() if k not in ("baseline", "baseline_warm"))
-    if refitted and not args.no_warm and "baseline_warm" not in part["rows"]:
+    refitted = any("skipped" not in r for k, r in part["rows"].items() if k not in BASELINES)
+    if refitted and not args.no_warm and not part.get("warm_baseline") and "baseline_warm" not in part["rows"]:
         # The first baseline paid the compilation that every later fit of the case reuses: time ratios are
         # taken against this repeat (its error must equal the first's: the fits are deterministic).
         print(f"[{case}] baseline again (warm)", flush=True)
@@ -526,7 +536,8 @@ def render(parts: list[dict]) -> tuple[dict, str]:
           "`baseline_warm` where there is one: the first fit of a process pays the compilation). Rows marked "
           "*not triggered* were not refitted: the guard did not fire in the baseline fit (traced), so the "
           "model cannot change. Fit times are wall clock on a shared 2-core machine (see the load figures): "
-          "time ratios are indicative only.", ""]
+          "time ratios are indicative only. Rows of combinations (names joined by `+`) were fitted in later processes "
+          "(`--resume`), so their fit times include the compilation again.", ""]
     md += ["## Guards", "", "| ablation | guard (file:line, constant) | switched off as |", "|---|---|---|"]
     md += [f"| `{n}` | {a['guard']} | {a['off']} |" for n, a in ABLATIONS.items()]
     md += ["", "Listed, not ablated: " + "; ".join(f"{w} {c} ({why})" for w, c, why in NOT_ABLATED) + ".", ""]
@@ -537,13 +548,17 @@ def render(parts: list[dict]) -> tuple[dict, str]:
         total += part.get("seconds", 0.0)
         md += [f"## {part['case']}", "", f"{part['description']}. Case run {part.get('seconds', 0):.0f} s, load "
                f"average {part.get('load_start')} at the start, {part.get('load_end')} at the end"
-               + (" (--quick)" if part.get("quick") else "") + ".", ""]
+               + (" (--quick)" if part.get("quick") else "") + "."
+               + ("" if part.get("warm_baseline") or "baseline_warm" in rows else
+                  " **Time ratios here are against the first (cold) fit of the process, which includes the "
+                  "compilation that later fits reuse: they overstate the saving.**"), ""]
         if base is None:
             md += ["(no baseline)", ""]
             continue
         md += ["| ablation | mean [m] | ratio | fit [s] | time | chose | converged | fired in baseline / note |",
                "|---|---|---|---|---|---|---|---|"]
-        for name, r in rows.items():
+        for name, r in sorted(rows.items(), key=lambda kv: (kv[0] not in BASELINES, BASELINES.index(kv[0])
+                                                            if kv[0] in BASELINES else 0)):
             if "skipped" in r:
                 md.append(f"| {name} | | | | | | | {r['skipped']}" + (f"; {r['fired_in_baseline']}"
                                                                      if r.get("fired_in_baseline") else "") + " |")
@@ -561,12 +576,14 @@ def render(parts: list[dict]) -> tuple[dict, str]:
             note = r.get("fired_in_baseline", "") if name != "baseline" else _baseline_note(r)
             if name == "baseline_warm":
                 note = "the baseline again, compiled: the time ratios' reference"
+            if name == "baseline_cold":
+                note = "the baseline's first fit in the process (compilation included); same model"
             if "flags" in r:
                 f = r["flags"]
                 note += f"; flags {f['planted_found']}/{f['planted']} + {f['others']}"
             md.append(f"| {name} | {r['test_mean']:.3e} | {ratio:.3f} | {r['fit_seconds']:.1f} | {tr:.2f} | "
                       f"{r.get('chosen', '')} | {conv} | {note} |")
-            if name not in ("baseline", "baseline_warm"):
+            if name not in BASELINES:
                 summary.setdefault(name, {"measured": {}, "inactive": []})["measured"][part["case"]] = ratio
         md.append("")
         if "reason" in base:
