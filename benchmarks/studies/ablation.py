@@ -69,7 +69,8 @@ IMPL = {
     "newton_krylov": _fit.newton_krylov,
     "_defect": DiffeoCalibrator._defect,
     "_fit_narrowing": DiffeoCalibrator._fit_narrowing,
-    "_check_nonlinear": AutoCalibrator._check_nonlinear,
+    # removed from the library after this study (issue 18): absent in later commits
+    "_check_nonlinear": getattr(AutoCalibrator, "_check_nonlinear", None),
     "_cross_validate": AutoCalibrator._cross_validate,
 }
 ORIGINAL = dict(IMPL)
@@ -150,7 +151,8 @@ _hybrid.generalized = _t_generalized
 _fit.newton_krylov = _t_newton_krylov
 DiffeoCalibrator._defect = _t_defect
 DiffeoCalibrator._fit_narrowing = _t_fit_narrowing
-AutoCalibrator._check_nonlinear = _t_check_nonlinear
+if IMPL["_check_nonlinear"] is not None:
+    AutoCalibrator._check_nonlinear = _t_check_nonlinear
 AutoCalibrator._cross_validate = _t_cross_validate
 
 
@@ -298,6 +300,14 @@ NOT_ABLATED = [
     ("core/hyper.py:166", "per_joint if N >= 5 n", "per-joint widths only with 5 points per joint"),
     ("core/newton.py:55", "max_backtracks 12, blow-up test 1e3 |u|", "line search of Newton-Krylov"),
 ]
+
+
+def present(name: str) -> bool:
+    """Whether the guard an ablation switches off is still in the library (three went after this study)."""
+    a = ABLATIONS[name]
+    if name == "nonlinear_check_off":
+        return IMPL["_check_nonlinear"] is not None
+    return all(hasattr(obj, attr) for obj, attr, _ in a.get("attrs", []))
 
 
 @contextlib.contextmanager
@@ -641,19 +651,21 @@ def _baseline_note(r: dict) -> str:
     return "; ".join(bits)
 
 
-def write_report(out: Path, argv) -> None:
+def write_report(out: Path, argv, name: str = "ablation") -> None:
     parts = [json.loads(p.read_text()) for p in sorted((out / "ablation_parts").glob("*.json"))]
     order = {c: i for i, c in enumerate(CASES)}
     parts.sort(key=lambda p: order.get(p["case"], len(order)))
     report, body = render(parts)
-    write_result("ablation", out, report, body, module="studies.ablation", argv=argv)
+    write_result(name, out, report, body, module="studies.ablation", argv=argv)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", default="all", help=f"comma-separated among {', '.join(CASES)}, or all")
     ap.add_argument("--ablations", default="all", help="comma-separated among " + ", ".join(ABLATIONS)
-                    + "; join with + to switch several off at once; all: each one alone")
+                    + "; join with + to switch several off at once; all: each one alone (of the guards still in "
+                    "the library); none: the baselines only")
+    ap.add_argument("--name", default="ablation", help="name of the result files (NAME.json, NAME.md)")
     ap.add_argument("--quick", action="store_true", help="500 test points, UR5e N = 100, TIAGo folds 0,1")
     ap.add_argument("--out", type=Path, default=STUDY_RESULTS)
     ap.add_argument("--tiago-folds", default=None, help="comma-separated folds of 8 (default all; 0,1 with --quick)")
@@ -665,13 +677,17 @@ def main(argv=None) -> int:
     args.tiago_folds = args.tiago_folds or ("0,1" if args.quick else ",".join(map(str, range(8))))
     if not args.render:
         cases = CASES if args.cases == "all" else [c.strip() for c in args.cases.split(",") if c.strip()]
-        ablations = list(ABLATIONS) if args.ablations == "all" else [a.strip() for a in args.ablations.split(",")]
+        ablations = ([n for n in ABLATIONS if present(n)] if args.ablations == "all" else []
+                     if args.ablations == "none" else [a.strip() for a in args.ablations.split(",")])
         bad = [c for c in cases if c not in CASES] + [n for a in ablations for n in a.split("+") if n not in ABLATIONS]
         if bad:
             ap.error(f"unknown case or ablation: {', '.join(bad)}")
+        gone = [n for a in ablations for n in a.split("+") if not present(n)]
+        if gone:
+            ap.error(f"no longer in the library (removed after the ablation): {', '.join(gone)}")
         for case in cases:
             run_case(case, ablations, args)
-    write_report(args.out, argv)
+    write_report(args.out, argv, args.name)
     return 0
 
 
