@@ -1,10 +1,10 @@
 """Calibrators: one estimator interface for every method.
 
 Configured in the constructor; ``fit(q, y)`` returns ``self``; fitted state in attributes ending
-in ``_``; ``predict(q)``, ``jacobian(q)``, ``save(path)``; :func:`load_model` reads any of them.
-Methods: ``diffeo``, ``diffeo-linear``, ``parametric``, ``rigid``, ``gp``, ``parametric+gp``, ``parametric+diffeo``,
-``parametric+diffeo-linear``, ``rigid+gp``, ``rigid+diffeo``, ``rigid+diffeo-linear``. Every method has ``ik(y)`` (damped least squares, ``calibrators.ik``) and
-``predict_in(q, frame)`` (sensor or robot base frame).
+in ``_``; ``predict(q)``, ``jacobian(q)``, ``summary()``, ``save(path)``; :func:`load_model` reads any of them,
+and :func:`build` makes any method of :mod:`diffeocal.methods` by name. Every method has ``ik(y)`` (damped
+least squares, ``calibrators.ik``) and ``predict_in(q, frame)``, ``jacobian_in(q, frame)`` (sensor or robot
+base frame).
 """
 
 import diffeocal._x64  # noqa: F401  (float64 before any array is made)

@@ -9,7 +9,7 @@ command line prints as they are, so that the Python API and the command line rep
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
@@ -99,7 +99,6 @@ class FitSummary:
     outliers: Outliers | None = None
     robust: tuple[str, tuple[int, ...]] | None = None
     fit_seconds: float | None = None
-    extra: dict = field(default_factory=dict)
 
     def join(self, second: "FitSummary", method: str) -> "FitSummary":
         """This (a geometric stage) followed by ``second`` (a kernel stage fitted on its model)."""
