@@ -75,7 +75,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="500 test points")
     ap.add_argument("--scale", type=float, default=4.0, help="error scale of the real arm")
     ap.add_argument("--noise", default="0,1e-4", help="comma-separated training noise levels (m)")
-    ap.add_argument("--methods", default=",".join(ALL_METHODS), help="comma-separated subset of methods")
+    # The rigid frames need a spatial robot: a planar arm has none to fit.
+    ap.add_argument("--methods", default=",".join(m for m in ALL_METHODS if not m.startswith("rigid")),
+                    help="comma-separated subset of methods")
     ap.add_argument("--diffeo-options", type=json.loads, default={},
                     help='JSON merged into the diffeo options (default {"auto": true}), e.g. {"flow": "stationary"}')
     ap.add_argument("--render", type=Path, help="rewrite the Markdown from this saved JSON (no fitting)")
