@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import os
 
+from diffeocal.methods import REGISTRY
+
 # Peak resident bytes ~ BASE + COPIES[stage] * 8 * S^2, where S = N m for the diffeomorphic stages (one Gram over
 # all coordinates) and S = N for the GP residual (scikit-learn fits one N x N GP per coordinate, with a gradient
 # matrix per hyperparameter). Measured on a 2-core x86-64 VM, planar arm, N = 1000 and 2000: 5.8 copies
@@ -28,8 +30,6 @@ class ResourceError(ValueError):
 def kernel_stage(method: str) -> str | None:
     """The kernel stage a method builds (its memory class: ``diffeocal.methods``), or None for methods without
     kernel matrices."""
-    from diffeocal.methods import REGISTRY
-
     found = REGISTRY.get(method)
     return found.kernel if found else None
 

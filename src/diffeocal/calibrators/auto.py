@@ -42,7 +42,7 @@ from typing import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from diffeocal.calibrators.base import Calibrator
+from diffeocal.calibrators.base import Calibrator, progress_of
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
                                          nonlinear_from)
@@ -183,7 +183,7 @@ class AutoCalibrator(Calibrator):
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
         lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
-        say = self.options.get("progress") or (lambda message: None)
+        say = progress_of(self.options)
         cands = {}  # base -> (parametric stage or None, linearized model)
         if self.has_parametric:
             say("candidate 1 of 2: the parametric stage, then the linearized model on it")
@@ -247,8 +247,7 @@ class AutoCalibrator(Calibrator):
         if n < 2 * k or n_train * y.shape[1] < 2 * n_par:
             return "parametric", (f"too few measurements ({n}) for {k}-fold blocked cross-validation: "
                                   "the parametric first stage by default")
-        if self.options.get("progress"):
-            self.options["progress"](f"{k}-fold blocked cross-validation of the two candidates")
+        progress_of(self.options)(f"{k}-fold blocked cross-validation of the two candidates")
         try:
             labels = spatial_folds(joint_embedding(self.robot.revolute, q), k)
         except ValueError as e:

@@ -204,6 +204,11 @@ class Calibrator:
         return {}
 
 
+def progress_of(options: dict):
+    """The ``progress(message)`` callback among a stage's options (the diffeo stages take one), or a no-op."""
+    return options.get("progress") or (lambda message: None)
+
+
 def build(name: str, robot, *, params=None, parametric: dict | None = None, diffeo: dict | None = None,
           gp: dict | None = None, task: dict | None = None):
     """The estimator of method ``name`` for ``robot``. Options of a stage apply wherever that stage appears

@@ -16,7 +16,7 @@ from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.outliers import robust_fit_weights
 from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation
 from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
-from diffeocal.core.hyper import (at_width_floor, default_limits, describe_limits, estimate_noise, narrowed_limits,
+from diffeocal.core.hyper import (MAX_SELECTION_POINTS, at_width_floor, default_limits, describe_limits, estimate_noise, narrowed_limits,
                                   relaxed_limits, select_hyperparameters)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.robust import check_loss
@@ -343,7 +343,7 @@ class DiffeoCalibrator(Calibrator):
         revolute = tuple(self.robot.revolute)
         limits = default_limits(revolute, q, y[:, :3])
 
-        n = min(q.shape[0], 250)  # select_hyperparameters' max_points
+        n = min(q.shape[0], MAX_SELECTION_POINTS)
         self._say(f"leave-one-out selection of the kernels on {n} measurements"
                   + ("" if weights is None else " (robust weights)"))
 

@@ -16,7 +16,7 @@ from typing import ClassVar, Sequence
 
 import numpy as np
 
-from diffeocal.calibrators.base import Calibrator
+from diffeocal.calibrators.base import Calibrator, progress_of
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
@@ -100,8 +100,7 @@ def generalized_stage(par: ParametricCalibrator, q, y, options: dict):
     """``(stage, lin)``: the linearized diffeo model (``options``) on ``par``, the stage re-identified under
     its kernels (:func:`generalized`), and the linearization refitted on the stage kept (:func:`refit_on`)."""
     lin = DiffeoLinearCalibrator(par.robot_, **{k: v for k, v in options.items() if k != "callback"}).fit(q, y)
-    if options.get("progress"):
-        options["progress"]("generalized least squares of the geometry under the selected kernels")
+    progress_of(options)("generalized least squares of the geometry under the selected kernels")
     par = generalized(par, lin, q, y)
     return par, refit_on(lin, par, q, y)
 
@@ -178,7 +177,7 @@ class ParametricThen(Calibrator):
         t0 = time.perf_counter()
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
-        say = self.options.get("progress") or (lambda message: None)
+        say = progress_of(self.options)
         say(f"{self._stage1().method} stage: least squares")
         par = self._stage1().fit(q, y)
         say(f"{self.second.method} stage on the identified model")

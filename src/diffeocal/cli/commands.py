@@ -196,12 +196,6 @@ def _sensor_frame(cal, frame: str, option: str = "--frame"):
     return np.asarray(cal.sensor_from_base_, dtype=float)
 
 
-def _other_frame(robot, meas) -> str | None:
-    from diffeocal.calibrators.frames import other_frame_evidence
-
-    return other_frame_evidence(robot, meas.q, meas.y)
-
-
 def _has_frame_stage(method: str, params) -> bool:
     return methods.get(method).takes_params and (params is None or any(
         p.split(".")[0].split("[")[0] == "base" for p in params))
@@ -210,9 +204,10 @@ def _has_frame_stage(method: str, params) -> bool:
 def _with_frames(method: str, frame: str, evidence, params, say: bool = True) -> str:
     """The method to fit: a method that starts from the nominal model in its own frame (``nominal``, ``gp``,
     ``diffeo``, ``diffeo-linear``) gets the rigid frames first (``rigid+...``) where the measurements are in
-    a sensor's frame: ``--frame sensor``, or detected (:func:`_other_frame`) with ``--frame auto``. Left to
+    a sensor's frame: ``--frame sensor``, or detected (``calibrators.frames.other_frame_evidence``) with
+    ``--frame auto``. Left to
     them, kernels absorb a metres-large offset at their widest and score no better than the rigid fit.
-    ``evidence()``: :func:`_other_frame`'s, computed only where it decides something (once, by the caller's
+    ``evidence()``: that function's, computed only where it decides something (once, by the caller's
     cache)."""
     framed = methods.get(method).with_frames
     if frame == "base" or (framed is None and _has_frame_stage(method, params)):
@@ -287,7 +282,9 @@ def calibrate(
     sel = _params(params, method)
     meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
                  min_rows=max(3, k0.n_joints + 1), check_duplicates=True, exclude=exclude)
-    method = _with_frames(method, frame.value, lambda: _other_frame(k0, meas), sel)
+    from diffeocal.calibrators.frames import other_frame_evidence
+
+    method = _with_frames(method, frame.value, lambda: other_frame_evidence(k0, meas.q, meas.y), sel)
     _check_memory(method, meas)
     opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
     if noise is not None and not noise > 0:
@@ -380,7 +377,9 @@ def compare(
     if tr.pose != te.pose:
         raise ValueError(f"{data} and {test} must both hold poses or both positions (or pass --ignore-orientation)")
     orientation_scale = _orientation_scale(orientation_scale, tr.pose)
-    evidence = functools.cache(lambda: _other_frame(k0, tr))
+    from diffeocal.calibrators.frames import other_frame_evidence
+
+    evidence = functools.cache(lambda: other_frame_evidence(k0, tr.q, tr.y))
     framed = list(dict.fromkeys(_with_frames(n, frame.value, evidence, sel, say=False) for n in names))
     if framed != names:
         moved = [n for n in names if n not in framed]

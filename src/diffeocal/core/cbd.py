@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
-from typing import Protocol, runtime_checkable
+from typing import Protocol
 
 import jax
 import jax.numpy as jnp
@@ -25,7 +25,6 @@ from diffeocal.core.taskspace import EUCLIDEAN, Euclidean, Poses
 FLOWS = ("geodesic", "stationary")
 
 
-@runtime_checkable
 class Robot(Protocol):
     """A nominal model ``k0`` as the core uses it: a pytree (its parameters are leaves, so that one compiled
     program serves every model of one structure) with ``n_joints``, ``dim`` (2 or 3, the task space), which
@@ -39,7 +38,6 @@ class Robot(Protocol):
     def fk(self, q: Array) -> Array: ...
 
 
-@runtime_checkable
 class SpatialRobot(Robot, Protocol):
     """A spatial model that also gives the last link's frame, ``transform(q: (n,)) -> (4, 4)``: what full poses,
     the rigid frames and the sensor-frame stage need."""

@@ -119,10 +119,13 @@ def _loo_objective(theta, sigma, x, y0, JJ, r, w, floor2, group, revolute, task,
 _loo_value_and_grad = jax.jit(jax.value_and_grad(_loo_objective), static_argnums=(8, 9, 10, 11))
 
 
+MAX_SELECTION_POINTS = 250  # measurements a leave-one-out selection uses at most (an evenly spread subset)
+
+
 def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | None = None,
                            sigma: float | None = None,
                            init: dict | None = None, bounds_scale: float = 1e3, max_iter: int = 200,
-                           limits: dict | None = None, max_points: int | None = 250,
+                           limits: dict | None = None, max_points: int | None = MAX_SELECTION_POINTS,
                            task: TaskSpace = EUCLIDEAN, weights: np.ndarray | None = None,
                            loo_floor: float = 1e-8, second_start: bool = True) -> Selection:
     """Minimize the leave-one-out mean squared error of the linearized model over
