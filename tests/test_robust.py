@@ -13,7 +13,7 @@ from diffeocal.core.cbd import Deformation
 from diffeocal.core.hyper import default_limits, select_hyperparameters
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.linear import induced_gram
-from diffeocal.core.robust import EXCLUDED, default_constant, irls, loo_standardized, weights
+from diffeocal.core.robust import EXCLUDED, OUTLIER_FLOOR, default_constant, irls, loo_standardized, weights
 from diffeocal.datasets import rr_paper
 
 NOISE = 1e-4
@@ -185,6 +185,21 @@ def test_auto_loss_is_squared_on_clean_data_and_cauchy_with_outliers(rr, planted
     on_dirty = DiffeoLinearCalibrator(rr, **h, loss="auto").fit(bench.x_train, y)
     assert on_dirty.robust_.loss == "cauchy" and on_dirty.outliers_ == idx
     assert on_dirty.get_config()["loss"] == "auto"
+
+
+def test_residuals_below_the_floor_flag_nothing(rr, planted, clean):
+    """Heavy-tailed but sub-micrometre leave-one-out errors (an interpolant of exact data) are no outliers; the
+    same errors scaled to millimetres are (core.robust.OUTLIER_FLOOR)."""
+    bench, y, idx = planted
+    G = np.asarray(induced_gram(rr, clean.deformation, jnp.asarray(bench.x_train)))
+    r_dirty = np.asarray(y - jax.vmap(rr.fk)(jnp.asarray(bench.x_train)))
+    s2 = clean.hyperparameters["sigma"] ** 2
+    big = irls(G, r_dirty, s2, "squared")
+    assert set(idx) <= set(big.outliers) and all(big.flagged(i) for i in big.outliers)
+    tiny = irls(G, r_dirty * 1e-5, s2, "squared")  # residuals 1e5 times smaller, linear in r
+    np.testing.assert_allclose(tiny.residuals, big.residuals, rtol=1e-6)  # same standardized residuals ...
+    assert max(tiny.errors) < OUTLIER_FLOOR and tiny.outliers == [] and not any(map(tiny.flagged, big.outliers))
+    np.testing.assert_allclose(big.errors, 1e5 * tiny.errors, rtol=1e-6)
 
 
 def test_irls_reaches_a_fixed_point(rr, planted, clean):

@@ -156,7 +156,7 @@ def _soft_then_exclude(est, q, y, loss: str, soft_loss: str, weigh, rounds: int)
         rw = weigh(loss, excluded)
         # Kept out only if the model of the others still finds it off: on noise-free data the flags are
         # the model's own tails (a grid edge), which their prediction from the others explains.
-        confirmed = [i for i in excluded if rw.residuals[i] > rw.threshold]
+        confirmed = [i for i in excluded if rw.flagged(i)]
         if confirmed == excluded:
             break
         excluded = confirmed

@@ -472,7 +472,7 @@ class ParametricCalibrator(Calibrator):
 
     def summary(self):
         """The frames, the other identified parameters, the leave-one-out flags and the solver's message."""
-        from diffeocal.calibrators.summary import OUTLIER_FLOOR, Frames, Outliers, Parameters
+        from diffeocal.calibrators.summary import Frames, Outliers, Parameters
 
         base = super().summary()
         rep, sel = self.report_ or {}, self.selected
@@ -493,9 +493,7 @@ class ParametricCalibrator(Calibrator):
                                     tuple(info.get("non_estimable") or ()), len(info.get("unidentifiable") or ()),
                                     gls.get("kept") if ratio is not None else None, ratio)
         flags, outliers = rep.get("outliers") or {}, None
-        loo = flags.get("loo_error") or []
-        bad = tuple(int(i) for i in flags.get("outliers") or ()
-                    if i >= len(loo) or loo[i] is None or loo[i] > OUTLIER_FLOOR)
+        bad = tuple(int(i) for i in flags.get("outliers") or ())  # core.robust.flag: over its floor only
         if bad:
             outliers = Outliers(bad, float(flags["threshold"]))
         return dataclasses.replace(base, frames=frames, parameters=parameters, outliers=outliers,

@@ -14,9 +14,6 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-# A leave-one-out residual below this (metres) is rounding, not a bad measurement (exact synthetic data).
-OUTLIER_FLOOR = 1e-6
-
 
 @dataclass(frozen=True)
 class Note:

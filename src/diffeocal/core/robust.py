@@ -18,7 +18,7 @@ with ``M_i = B_i^-1 (A^-1)_{i,:}``, so under i.i.d. noise of unit variance its v
 known sensor noise or ``median |e_i| / sqrt v_i`` over ``sqrt(chi2_m.ppf(1/2))`` (robust: outliers cannot
 inflate it), re-estimated at each step. Weights and fit are iterated to a fixed point. A measurement is
 flagged as an outlier when ``u_i`` exceeds ``sqrt(chi2_m.ppf(1 - alpha / N))`` (Bonferroni over the N
-measurements, as in :mod:`diffeocal.calibrators.outliers`).
+measurements, as in :mod:`diffeocal.calibrators.outliers`) and ``|e_i|`` exceeds :data:`OUTLIER_FLOOR`.
 """
 
 from __future__ import annotations
@@ -45,6 +45,11 @@ LOSSES = ("squared", "huber", "cauchy")
 # predictive variance from the others (G's units, up to ~1e2): under 1e-8 down to sigma = 1e-9 m, the floor of
 # the selection (1e-10 let a point back in at sigma = 1e-5). No share of the selection's score either.
 EXCLUDED = 1e-30
+# A leave-one-out residual below this (metres) flags nothing: it is rounding or the interpolation error of exact
+# synthetic data, at a scale no position sensor resolves (laser trackers and CMMs: micrometres and up). Without
+# it, the heavy tails of an interpolant's leave-one-out errors on noise-free data (a 256-posture planar arm:
+# 5e-8 m) read as outliers and set off the whole robust cascade of calibrators.outliers.
+OUTLIER_FLOOR = 1e-6
 
 
 def default_constant(loss: str, m: int) -> float:
@@ -146,7 +151,8 @@ MIN_ROWS_TO_FLAG = 8  # the median of fewer residuals is no noise scale: three e
 
 
 def flag(errors: np.ndarray, m: int, alpha: float = 1e-3, scale: float | None = None) -> dict:
-    """Indices whose error norm exceeds the robust threshold (:mod:`diffeocal.calibrators.outliers`), with the scale and threshold.
+    """Indices whose error norm exceeds the robust threshold (:mod:`diffeocal.calibrators.outliers`) and
+    :data:`OUTLIER_FLOOR`, with the scale and threshold.
     ``scale`` (per coordinate, e.g. a known sensor noise) replaces the median estimate; without it, fewer than
     :data:`MIN_ROWS_TO_FLAG` finite errors flag nothing."""
     e = np.asarray(errors, dtype=float)
@@ -156,7 +162,8 @@ def flag(errors: np.ndarray, m: int, alpha: float = 1e-3, scale: float | None = 
         return {"outliers": [], "scale": None, "threshold": None, "alpha": alpha}
     scale = median_scale(finite, m) if scale is None else float(scale)
     threshold = scale * outlier_threshold(m, N, alpha)
-    return {"outliers": [int(i) for i in np.flatnonzero(np.isfinite(e) & (e > threshold))], "scale": scale,
+    over = np.isfinite(e) & (e > threshold) & (e > OUTLIER_FLOOR)
+    return {"outliers": [int(i) for i in np.flatnonzero(over)], "scale": scale,
             "threshold": threshold, "alpha": alpha}
 
 
@@ -179,7 +186,8 @@ class RobustWeights:
     """Outcome of :func:`irls`: per-measurement ``weights`` (``sigma_i^2 = sigma^2 / w_i``), ``scale`` per
     coordinate (metres; the given noise or the robust estimate), standardized leave-one-out ``residuals``
     ``u_i``, flagged ``outliers`` (indices, the excluded ones among them), the flagging ``threshold`` on ``u``,
-    the iteration count, and the noise-variance ``inflation`` ``v_i`` of each leave-one-out residual."""
+    the iteration count, the noise-variance ``inflation`` ``v_i`` of each leave-one-out residual and the
+    residual norms ``errors`` ``|e_i|`` (metres). :meth:`flagged` is the test behind ``outliers``."""
 
     loss: str
     constant: float
@@ -191,12 +199,20 @@ class RobustWeights:
     iterations: int
     converged: bool
     inflation: np.ndarray | None = None
+    errors: np.ndarray | None = None
+
+    def flagged(self, i: int) -> bool:
+        """Whether measurement ``i``'s leave-one-out residual says it is wrong: ``u_i`` over the threshold
+        and ``|e_i|`` over :data:`OUTLIER_FLOOR` (for an excluded measurement: its prediction from the others)."""
+        big = self.errors is None or self.errors[i] > OUTLIER_FLOOR
+        return bool(self.residuals[i] > self.threshold and big)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["weights"] = [float(v) for v in self.weights]
         d["residuals"] = [float(v) for v in self.residuals]
         d["inflation"] = None if self.inflation is None else [float(v) for v in self.inflation]
+        d["errors"] = None if self.errors is None else [float(v) for v in self.errors]
         d["n_outliers"] = len(self.outliers)
         return d
 
@@ -243,7 +259,9 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
         if delta < tol:
             converged = True
             break
-    return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(out | (u > thr))], thr, it, converged, v)
+    errors = np.linalg.norm(e, axis=1)
+    flags = out | ((u > thr) & (errors > OUTLIER_FLOOR))
+    return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(flags)], thr, it, converged, v, errors)
 
 
 def robust_weights(k0, deform, x, y, sigma: float, loss: str, **options) -> RobustWeights:
