@@ -18,7 +18,8 @@ from rich.table import Table
 from diffeocal import methods
 from diffeocal.cli._runtime import _friendly_errors, _Interrupt, _Options, console, err_console
 from diffeocal.cli.options import (DATA_FRAME_HELP, DATA_HELP, FLOW_HELP, IGNORE_ORIENTATION_HELP, METHOD_HELP,
-                                   PARAMS_HELP, ROBOT_HELP, DataFrame, Flow, Frame, Integrator, Loss, Units,
+                                   PARAMS_HELP, ROBOT_HELP, DataFrame, ExportFormat, Flow, Frame, Integrator, Loss,
+                                   Output, Units,
                                    _check_method_options, _columns_option, _diffeo_options, _exclude_option, _lines,
                                    _orientation_scale, _params)
 from diffeocal.io.atomic import check_outputs
@@ -657,6 +658,253 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
                           f"beyond the joint limits? Their rows hold the closest configuration found",
                           highlight=False)
     console.print(f"wrote {len(q)} rows to {out}", highlight=False)
+
+
+def _header(path: Path) -> list[str]:
+    """The header row of a CSV file (read after ``read_measurements`` has checked the file)."""
+    import csv
+
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        for row in csv.reader(f):
+            if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#"):
+                return [c.strip() for c in row]
+    return []
+
+
+def _has_joints(path: Path, robot, columns: Optional[str]) -> bool:
+    """Whether a targets file gives a posture per row: q1..qn, the robot's joint names, or --columns q=..."""
+    from diffeocal.io.data import joint_columns, parse_columns
+
+    if columns and any(c.startswith("q") and c[1:].isdigit() for c in parse_columns(columns, robot.n_joints, robot.dim)):
+        return True
+    header = set(_header(path))
+    names = getattr(robot, "joint_names", None)
+    return set(joint_columns(robot.n_joints)) <= header or bool(names and set(names) <= header)
+
+
+def _rows_text(lines, idx, what) -> str:
+    shown = ", ".join(what(i) for i in idx[:10])
+    return shown + (f" and {idx.size - 10} more" if idx.size > 10 else "")
+
+
+@app.command()
+@_friendly_errors
+def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
+               targets: Optional[Path] = typer.Option(None, help="Cartesian program: CSV with x,y[,z] (or "
+                                                      "x,y,z,qw,qx,qy,qz for a model calibrated on poses), in the "
+                                                      "--frame; joint columns, where present, are each target's "
+                                                      "posture (its branch is kept)."),
+               joints: Optional[Path] = typer.Option(None, help="Joint program taught or planned on the nominal "
+                                                     "model: CSV with q1..qn or the robot's joint names (other "
+                                                     "columns are ignored); rows in path order."),
+               out: Path = typer.Option(..., help="CSV to write: joint targets (the input's joint columns, else "
+                                        "q1..qn) or, with --as cartesian, x,y,z,qw,qx,qy,qz (planar: x,y)."),
+               as_: Output = typer.Option(Output.joints, "--as", help="joints: corrected joint targets q'; "
+                                          "cartesian: k0(q'), the nominal model's pose at them, in the robot's "
+                                          "base frame, for a controller that takes Cartesian targets and runs "
+                                          "its own nominal model."),
+               frame: Frame = typer.Option(Frame.sensor, help="Frame of --targets: sensor (the measurements', the "
+                                           "default) or base (the robot's; needs a model with a rigid sensor stage)."),
+               path: bool = typer.Option(False, "--path", help="--targets without postures: keep consecutive "
+                                         "targets on one branch (each row that jumps is solved again from the "
+                                         "previous row's solution)."),
+               max_jump: float = typer.Option(0.1, help="Largest change (rad, or m for prismatic joints) of a "
+                                              "joint's correction (--joints) or solution (--targets --path) between "
+                                              "consecutive rows, and of a joint's correction itself, before a row "
+                                              "is solved again and reported."),
+               singular_tol: float = typer.Option(1e-3, help="Report rows where s_min/s_max of the calibrated "
+                                                  "Jacobian is below this (near a singularity)."),
+               tol: float = typer.Option(1e-6, help="A row counts as reached when |k1(q') - target| <= tol (m)."),
+               angle_tol: float = typer.Option(1e-4, help="Full poses: and the orientation within this (deg)."),
+               elbow: Optional[int] = typer.Option(None, help="--targets on a 2-link planar arm: elbow branch +1 "
+                                                   "(default) or -1."),
+               columns: Optional[str] = _columns_option(),
+               ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help="--targets: solve for "
+                                                       "the positions only, even where the file has orientation "
+                                                       "columns."),
+               degrees: bool = typer.Option(False, help="Joint angles in the input and output are in degrees."),
+               units: Units = typer.Option(Units.m, help="Length unit of the targets and of --as cartesian output."),
+               json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the report per row "
+                                                       "(residual, conditioning, jump) as JSON.")):
+    """Correct a robot program so that the real robot goes where the program means.
+
+    --targets: joint targets q' = k1^-1(y) on the calibrated model, within the joint limits. --joints: a
+    program taught on the nominal model, corrected to q' = k1^-1(k0(q)) (started at q, so each posture keeps
+    its branch). Reports the rows not reached, near singularities, and joint jumps along the path."""
+    from diffeocal.calibrators.compensate import compensate_joints, compensate_targets, filtered_targets
+    from diffeocal.core.so3 import np_apply_frame
+    from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns, read_measurements
+
+    if (targets is None) == (joints is None):
+        raise ValueError("give one program: --targets (Cartesian targets) or --joints (a joint program)")
+    program = targets if targets is not None else joints
+    check_outputs({"--out": out, "--json": json_out}, inputs=(model, program))
+    if elbow not in (None, 1, -1):
+        raise ValueError(f"--elbow must be +1 or -1, got {elbow}")
+    if joints is not None and (path or elbow is not None or ignore_orientation or frame != Frame.sensor):
+        raise ValueError("--path, --elbow, --frame and --ignore-orientation are for --targets; a joint program keeps "
+                         "its own postures along its path")
+    cal = _load(model)
+    r = cal.robot
+    scale = LENGTH_UNITS[units.value]
+    opts = dict(tol=tol, angle_tol=angle_tol, max_jump=max_jump, singular_tol=singular_tol)
+    if joints is not None:
+        meas = _read(joints, r, columns=columns, degrees=degrees, positions="ignore", reach=None)
+        lines, names = meas.lines, [meas.columns.get(c, c) for c in joint_columns(r.n_joints)]
+        res = compensate_joints(cal, meas.q, **opts)
+        pose = cal.task == "pose"
+    else:
+        tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
+                               columns=None if _has_joints(targets, r, columns) else columns,
+                               orientation="ignore" if ignore_orientation else "auto")
+        pose = tg.pose
+        if pose and cal.task != "pose":
+            raise ValueError(f"full-pose targets need a model calibrated on full poses: {targets} has orientation "
+                             f"columns, but this {cal.method} model predicts positions only; pass "
+                             f"--ignore-orientation to solve for the positions")
+        if cal.task == "pose" and not pose:
+            raise ValueError(f"this {cal.method} model was calibrated on full poses: its targets need orientation "
+                             f"columns qw,qx,qy,qz, which {targets} lacks")
+        postures, names = None, list(joint_columns(r.n_joints))
+        if _has_joints(targets, r, columns):
+            pm = _read(targets, r, columns=columns, degrees=degrees, units=units.value, positions="ignore",
+                       reach=None, quiet=True)
+            postures, names = pm.q, [pm.columns.get(c, c) for c in joint_columns(r.n_joints)]
+            tg = read_measurements(targets, r.n_joints, r.dim, revolute=r.revolute, degrees=degrees,
+                                   units=units.value, reach=r.reach, columns=columns,
+                                   joint_names=getattr(r, "joint_names", None),
+                                   orientation="ignore" if ignore_orientation else "auto")
+        y = tg.y
+        S = _sensor_frame(cal, frame.value)
+        if S is not None:
+            y = np_apply_frame(S, y)
+        lines = tg.lines
+        res = compensate_targets(cal, y, postures=postures, path=path, elbow=elbow, **opts)
+    q = res.q
+    if as_ == Output.cartesian:
+        z = filtered_targets(cal, q)
+        z[:, :r.dim] /= scale
+        cols = {c: z[:, i] for i, c in enumerate(measurement_columns(z.shape[1]))}
+    else:
+        qo = q.copy()
+        if degrees:
+            rev = np.asarray(r.revolute, dtype=bool)
+            qo[:, rev] = np.rad2deg(q[:, rev])
+        cols = {c: qo[:, i] for i, c in enumerate(names)}
+    _write_csv(out, cols)
+    err, ang = res.error, res.angle
+    crit = f"|k1(q') - target| <= {tol:g} m" + (f" and within {angle_tol:g} deg" if pose else "")
+    worst = f"largest residual {err.max():.3e} m" + (f", {ang.max():.3e} deg" if pose else "")
+    what = "postures of the joint program" if joints is not None else "targets"
+    console.print(f"reached {int(res.reached.sum())} of {len(q)} {what} ({crit}; {worst})", highlight=False)
+    if res.correction is not None:
+        console.print(f"  largest joint correction {np.abs(res.correction).max():.3e} (rad or m); largest change "
+                      f"of a correction between consecutive postures {res.jump.max():.3e}", highlight=False)
+    warn = lambda msg: err_console.print(f"[yellow]warning:[/] {msg}", highlight=False, soft_wrap=True)  # noqa: E731
+    bad = np.flatnonzero(~res.reached)
+    if bad.size:
+        warn(f"{bad.size} row(s) not reached: " + _rows_text(lines, bad, lambda i: (
+            f"line {int(lines[i])} ({err[i]:.3g} m" + (f", {ang[i]:.3g} deg" if pose else "")
+            + ("" if res.inside[i] else ", beyond a joint limit") + ")"))
+             + "; out of reach or beyond the joint limits? Their rows hold the closest configuration found")
+    sing = np.flatnonzero(res.singular)
+    if sing.size:
+        warn(f"{sing.size} row(s) near a singularity (s_min/s_max < {singular_tol:g}): " + _rows_text(
+            lines, sing, lambda i: f"line {int(lines[i])} ({res.conditioning[i]:.2g})")
+             + "; the correction there is ill-conditioned")
+    flip = np.flatnonzero(res.flipped)
+    if flip.size:
+        warn(f"{flip.size} posture(s) corrected by more than {max_jump:g} in a joint (another branch?): "
+             + _rows_text(lines, flip, lambda i: f"line {int(lines[i])} ({np.abs(res.correction[i]).max():.3g})"))
+    jumps = np.flatnonzero(res.jump > max_jump) if (joints is not None or path) else np.array([], dtype=int)
+    if jumps.size:
+        warn(f"{jumps.size} row(s) jump by more than {max_jump:g} in a joint from the row before: " + _rows_text(
+            lines, jumps, lambda i: f"line {int(lines[i])} ({res.jump[i]:.3g})"))
+    console.print(f"wrote {len(q)} rows to {out} ({'k0(q) in the base frame, ' + units.value if as_ == Output.cartesian else 'joint targets'})",
+                  highlight=False)
+    if json_out:
+        _write_json(json_out, {
+            "model": str(model), "program": str(program), "kind": "joints" if joints is not None else "targets",
+            "n": int(len(q)), "reached": int(res.reached.sum()), "tol": tol, "angle_tol": angle_tol,
+            "max_jump": max_jump, "singular_tol": singular_tol, "unit": "m",
+            "rows": [{"line": int(lines[i]), "reached": bool(res.reached[i]), "error": float(err[i]),
+                      **({"angle_deg": float(ang[i])} if pose else {}), "inside_limits": bool(res.inside[i]),
+                      "conditioning": float(res.conditioning[i]), "jump": float(res.jump[i]),
+                      **({"correction_max": float(np.abs(res.correction[i]).max()), "flipped": bool(res.flipped[i])}
+                         if res.correction is not None else {})} for i in range(len(q))]})
+
+
+@app.command()
+@_friendly_errors
+def export(model: Path = typer.Option(..., help="Model file (.dcal) with a parametric stage (parametric, rigid, "
+                                      "parametric+X, rigid+X)."),
+           format_: ExportFormat = typer.Option(..., "--format", help="urdf: the robot's URDF with the corrected "
+                                                "joint origins, the measured point and the sensor frame as fixed "
+                                                "joints; dh: the corrected DH table (TOML, DH robots)."),
+           out: Path = typer.Option(..., help="File to write (.urdf or .toml)."),
+           robot: Optional[Path] = typer.Option(None, help="--format urdf on a URDF robot: the robot's URDF file to "
+                                                "correct (meshes, other branches and limits kept); without it a "
+                                                "URDF of the chain alone is written."),
+           data: Optional[Path] = typer.Option(None, help="Held-out " + DATA_HELP + " The exported model's error "
+                                               "is compared with the full calibration's on it (default: the training "
+                                               "errors the model file keeps)."),
+           sensor_link: str = typer.Option("measurement_frame", help="URDF: name of the added link of the "
+                                           "measurements' (sensor) frame, a child of the base link."),
+           tool_link: str = typer.Option("measured_point", help="URDF: name of the added link at the measured "
+                                         "point, a child of the tip link."),
+           columns: Optional[str] = _columns_option(),
+           degrees: bool = typer.Option(False, help="Joint angles in --data are in degrees."),
+           units: Units = typer.Option(Units.m, help="Length unit of --data positions and of the report."),
+           ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
+           exclude: Optional[str] = _exclude_option()):
+    """Write the geometric part of a calibration for robot software: a corrected URDF or DH table.
+
+    Only the parametric stage goes in (a kernel stage has no place in a URDF); the report says how much of
+    the calibrated accuracy the exported model keeps."""
+    from diffeocal.calibrators.export import export_model, exported_accuracy, training_rms
+    from diffeocal.io.atomic import atomic_write
+    from diffeocal.io.data import LENGTH_UNITS
+
+    check_outputs({"--out": out}, inputs=(model, data, robot))
+    cal = _load(model)
+    header = (f"diffeocal export --format dh of {model.name} ({cal.method}): the parametric stage's corrected DH "
+              f"table.\nbase is the identified sensor-from-base motion times the nominal base: this table predicts "
+              f"in the measurements' frame.")
+    exp = export_model(cal, format_.value, source=robot, sensor_link=sensor_link, tool_link=tool_link,
+                       header=header)
+    _Interrupt.check()
+    with atomic_write(out, "w") as f:
+        f.write(exp.text)
+    stage = exp.stage
+    what = (f"the {stage.method} stage of this {cal.method} model; its {cal.second_.method} stage cannot go into "
+            f"a {format_.value.upper()} file" if exp.kernel else f"this {cal.method} model, whole")
+    console.print(f"wrote {out}: {what}", highlight=False)
+    if format_ == ExportFormat.urdf:
+        console.print(f"  predictions of the model = pose of link {tool_link!r} in link {sensor_link!r}", highlight=False)
+    u, s = units.value, LENGTH_UNITS[units.value]
+    if data is not None:
+        meas = _read(data, cal.robot, columns=columns, degrees=degrees, units=u, ignore_orientation=ignore_orientation,
+                     exclude=exclude)
+        if meas.pose and cal.task != "pose":
+            raise ValueError(f"{data} has orientation columns, but this {cal.method} model predicts positions only; "
+                             f"pass --ignore-orientation")
+        acc = exported_accuracy(cal, meas.q, meas.y)
+        console.print(_stats_table(f"Held-out position error on {meas.q.shape[0]} measurements of {data}",
+                                   {"exported (geometric)": acc["exported"], f"full ({cal.method})": acc["full"]},
+                                   s, u))
+        if "exported_deg" in acc:
+            console.print(_stats_table("Held-out orientation error", {"exported (geometric)": acc["exported_deg"],
+                                                                      f"full ({cal.method})": acc["full_deg"]}, 1.0,
+                                       "deg"))
+        ratio = acc["exported"]["mean"] / max(acc["full"]["mean"], 1e-300)
+        console.print(f"  the exported model's mean held-out error is {ratio:.3g}x the full calibration's",
+                      highlight=False)
+    else:
+        tr = training_rms(cal)
+        fmt = lambda v: "unknown" if v is None else f"{v / s:.3e} {u}"  # noqa: E731
+        console.print(f"  training RMS position error (from the model file; give --data with held-out measurements "
+                      f"to compare): exported {fmt(tr['exported'])}, full ({cal.method}) {fmt(tr['full'])}",
+                      highlight=False)
 
 
 def main():  # pragma: no cover  (the console script; tests call ``app``)

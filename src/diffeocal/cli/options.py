@@ -82,6 +82,16 @@ class Frame(str, Enum):
     base = "base"
 
 
+class Output(str, Enum):
+    joints = "joints"
+    cartesian = "cartesian"
+
+
+class ExportFormat(str, Enum):
+    urdf = "urdf"
+    dh = "dh"
+
+
 class DataFrame(str, Enum):
     auto = "auto"
     sensor = "sensor"

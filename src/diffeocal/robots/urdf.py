@@ -510,6 +510,29 @@ def write_urdf(chain, path, *, lower=None, upper=None, name: str = "robot") -> P
     tool point or measured-frame turn, a fixed ``Trans(tool) Rot(tool_rpy)`` to ``tool_point``. ``lower``/``upper`` (n,) are the joint limits
     (default ``+-2 pi`` for revolute joints; prismatic joints need them). Links carry no geometry.
     """
+    root, prev_link = dh_urdf_tree(chain, lower=lower, upper=upper, name=name)
+    if np.any(np.asarray(chain.tool)) or np.any(np.asarray(chain.tool_rpy)):
+        fixed_joint(root, prev_link, "tool_point", np_xyz_rpy_matrix(np.asarray(chain.tool),
+                                                                     np.asarray(chain.tool_rpy)))
+    ET.indent(root)
+    path = Path(path)
+    path.write_text('<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n")
+    return path
+
+
+def fixed_joint(root, parent: str, child: str, T, joint: str | None = None) -> None:
+    """Append a link ``child`` and a fixed joint (``joint``, default ``<child>_joint``) from ``parent`` to it,
+    at origin ``T`` (4x4)."""
+    ET.SubElement(root, "link", name=child)
+    j = ET.SubElement(root, "joint", name=joint or f"{child}_joint", type="fixed")
+    ET.SubElement(j, "parent", link=parent)
+    ET.SubElement(j, "child", link=child)
+    _origin(j, T)
+
+
+def dh_urdf_tree(chain, *, lower=None, upper=None, name: str = "robot"):
+    """``(root, last_link)``: the URDF tree (``xml.etree`` element) of :func:`write_urdf` up to ``flange``
+    (the last DH frame), without the tool point."""
     n = chain.n_joints
     lower = np.full(n, -2 * np.pi) if lower is None else np.asarray(lower, dtype=float)
     upper = np.full(n, 2 * np.pi) if upper is None else np.asarray(upper, dtype=float)
@@ -533,17 +556,5 @@ def write_urdf(chain, path, *, lower=None, upper=None, name: str = "robot") -> P
         ET.SubElement(j, "limit", lower=repr(float(lower[i - 1])), upper=repr(float(upper[i - 1])),
                       effort="0", velocity="0")
         prev_link, Q = link, Q_i
-    fixed = [("flange", Q)]
-    if np.any(np.asarray(chain.tool)) or np.any(np.asarray(chain.tool_rpy)):
-        fixed.append(("tool_point", np_xyz_rpy_matrix(np.asarray(chain.tool), np.asarray(chain.tool_rpy))))
-    for child, T in fixed:
-        ET.SubElement(root, "link", name=child)
-        j = ET.SubElement(root, "joint", name=f"{child}_joint", type="fixed")
-        ET.SubElement(j, "parent", link=prev_link)
-        ET.SubElement(j, "child", link=child)
-        _origin(j, T)
-        prev_link = child
-    ET.indent(root)
-    path = Path(path)
-    path.write_text('<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n")
-    return path
+    fixed_joint(root, prev_link, "flange", Q)
+    return root, "flange"

@@ -1,0 +1,112 @@
+"""The geometric part of a calibration, for robot software that knows URDF or DH tables only.
+
+A model's parametric stage (``parametric``, ``rigid``, and the first stage of ``parametric+X`` and ``rigid+X``)
+is a corrected nominal model ``k(q; p0 + dp)``: it goes into a URDF or a DH table exactly
+(:mod:`diffeocal.robots.export`). A kernel stage after it (``psi``, ``chi``, a GP) does not: robot software
+has nowhere to put it. :func:`exported_accuracy` says what that costs, the error of the exported geometric
+model beside the full calibration's on the same measurements.
+
+A model without a parametric stage (``nominal``, ``gp``, ``diffeo``, ``diffeo-linear``) is refused: its
+geometry is the nominal robot's, and exporting that as "calibrated" would mislead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from diffeocal.calibrators.parametric import ParametricCalibrator
+from diffeocal.robots.dh import DHChain
+from diffeocal.robots.export import SENSOR_LINK, TOOL_LINK, ExportError, dh_toml, urdf_text
+from diffeocal.robots.urdf import URDFChain
+
+FORMATS = ("urdf", "dh")
+
+
+def parametric_stage(cal) -> ParametricCalibrator:
+    """The fitted parametric stage of ``cal`` (the model itself, or a hybrid's first stage); refuses a model
+    without one with an :class:`~diffeocal.robots.export.ExportError` that says what to calibrate instead."""
+    cal._check_fitted()
+    if isinstance(cal, ParametricCalibrator):
+        return cal
+    stage = getattr(cal, "parametric_", None)
+    if isinstance(stage, ParametricCalibrator):
+        return stage
+    raise ExportError(f"this {cal.method} model has no parametric stage: its geometry is the nominal robot's, so "
+                      f"there is no corrected URDF or DH table to export (the kernel part of a calibration cannot "
+                      f"go into one). Calibrate with a method that identifies the geometry (parametric, "
+                      f"parametric+diffeo, rigid+diffeo, ...) to export it")
+
+
+@dataclass(frozen=True)
+class Export:
+    """``text`` to write; ``stage``: the parametric stage exported; ``kernel``: whether the model has a kernel
+    stage the export leaves out."""
+
+    text: str
+    stage: ParametricCalibrator
+    kernel: bool
+
+
+def export_model(cal, fmt: str, *, source: str | Path | None = None, sensor_link: str = SENSOR_LINK,
+                 tool_link: str = TOOL_LINK, header: str = "") -> Export:
+    """The parametric stage of ``cal`` as ``fmt``: ``"urdf"`` (URDF or DH robots; ``source``: the robot's URDF
+    file, edited in place of a bare chain) or ``"dh"`` (DH robots: the corrected table, TOML)."""
+    if fmt not in FORMATS:
+        raise ExportError(f"unknown export format {fmt!r}; use one of {', '.join(FORMATS)}")
+    stage = parametric_stage(cal)
+    nominal, corrected = stage.robot, stage.robot_
+    kernel = stage is not cal
+    if fmt == "dh":
+        if not isinstance(nominal, DHChain):
+            raise ExportError(f"--format dh needs a model of a DH robot; this one is a {type(nominal).__name__} "
+                              f"(use --format urdf)")
+        if source is not None:
+            raise ExportError("--robot (the URDF to correct) is for --format urdf")
+        return Export(dh_toml(corrected, header=header), stage, kernel)
+    if not isinstance(nominal, (URDFChain, DHChain)):
+        raise ExportError(f"--format urdf needs a model of a URDF or DH robot; this one is a "
+                          f"{type(nominal).__name__}")
+    return Export(urdf_text(nominal, corrected, source=source, sensor_link=sensor_link, tool_link=tool_link),
+                  stage, kernel)
+
+
+def exported_accuracy(cal, q, y) -> dict:
+    """Position errors (metres; and orientation errors, degrees, for poses ``y: (M, 7)``) of the exported
+    geometric model (the parametric stage) and of the full model on ``(q, y)``: ``{"exported": S, "full": S}``
+    and, for poses, ``{"exported_deg": S, "full_deg": S}`` (``S``: mean, median, p95 and max)."""
+    from diffeocal.core.so3 import np_rotation_errors_deg
+
+    stage = parametric_stage(cal)
+    q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
+    m = cal.robot.dim
+    out = {}
+    for key, model in (("exported", stage), ("full", cal)):
+        pred = np.asarray(model.predict(q), dtype=float)
+        out[key] = summary(np.linalg.norm(pred[:, :m] - y[:, :m], axis=1))
+        if y.shape[1] == 7:
+            out[key + "_deg"] = summary(np_rotation_errors_deg(pred[:, 3:], y[:, 3:]))
+    return out
+
+
+def summary(err) -> dict:
+    """Mean, median, p95 and max of ``err`` (the statistics of ``diffeocal.stats.summary``, an edge module)."""
+    err = np.asarray(err, dtype=float)
+    return {"mean": float(err.mean()), "median": float(np.median(err)), "p95": float(np.percentile(err, 95)),
+            "max": float(err.max())}
+
+
+def training_rms(cal) -> dict:
+    """The training RMS position errors (metres) the model file keeps: ``{"exported": ..., "full": ...}``
+    (None where a stage's report has none). The parametric stage's is its own fit's; the full model's is its
+    last stage's."""
+    def rms(stage):
+        # A restored diffeo stage keeps the file's report as saved_report_ (its report_ is None).
+        rep = getattr(stage, "saved_report_", None) or stage.report_dict()
+        value = rep.get("train_rms") if isinstance(rep, dict) else None
+        return None if value is None else float(value)
+
+    stage = parametric_stage(cal)
+    return {"exported": rms(stage), "full": rms(getattr(cal, "second_", cal))}
