@@ -34,6 +34,7 @@ RESULTS_MADE = {
     "tiago": ("tiago", [], ["--quick"]),
     "memory": ("memory", [], ["--quick"]),
     "startup": ("startup", [], ["--quick"]),
+    "compensate": ("compensate", [], ["--quick"]),
 }
 
 

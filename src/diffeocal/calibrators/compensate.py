@@ -8,8 +8,12 @@ sensor-from-base motion (identity for a model without a sensor stage). Two kinds
   ``q' = k1^-1(y)``, the calibrated inverse kinematics of :func:`diffeocal.calibrators.ik.solve_targets`,
   within the joint limits. Where the program gives a posture beside each target (joint columns), each target
   is solved from its own posture, so the solution keeps that posture's branch (elbow, wrist, shoulder).
-* **A joint program** ``q`` taught or planned on the nominal model, which means the nominal pose ``k0(q)``:
-  ``q' = k1^-1(S k0(q))``, damped least squares on ``k1`` started at ``q``. The correction ``q' - q`` is about
+* **A joint program** ``q`` taught or planned on the nominal model, which means the nominal pose ``k0(q)`` in
+  the robot's base frame: ``q' = k1^-1(S k0(q))``, damped least squares on ``k1`` started at ``q``. Where the
+  measurements were taken in the robot's base frame itself, the model's ``S`` (identified by the base
+  parameters) is a correction of the robot's base, not a sensor's pose, and the program means ``k0(q)`` in the
+  measurements' frame: ``q' = k1^-1(k0(q))`` (``frame="sensor"``; :func:`program_frame` tells the two apart
+  by the size of ``S``). The correction ``q' - q`` is about
   the model error over the arm's reach (milliradians), so the start lies in the basin of the solution on the
   same branch, and for a redundant task (a 6-axis arm and positions) damped least squares from ``q`` moves
   by the minimum-norm correction.
@@ -22,9 +26,9 @@ the target with a smaller jump. What remains is reported: ``jump`` per row, and 
 whose correction itself exceeds ``max_jump`` (``flipped``: the solution left the input's branch).
 
 Near a singularity the correction is ill-conditioned (a small task error needs a large joint change):
-``conditioning`` is ``s_min / s_max`` of the calibrated model's Jacobian at the solution (in the task space's
-tangent coordinates, orientation rows in metres through the model's ``orientation_scale``), and rows below
-``singular_tol`` are flagged.
+``conditioning`` is ``s_min / s_max`` of the calibrated model's Jacobian at the solution (for a joint program the smaller of that
+and its value at the input posture; in the task space's tangent coordinates, orientation rows in metres
+through the model's ``orientation_scale``), and rows below ``singular_tol`` are flagged.
 
 For controllers that take Cartesian targets only and run their own nominal model, :func:`filtered_targets`
 gives ``k0(q')`` (the "target filtering" of commercial tools): the controller's nominal IK of that target is
@@ -42,7 +46,7 @@ import numpy as np
 from diffeocal.calibrators.ik import DEG_PER_METRE, joint_limits, solve_targets
 from diffeocal.core.so3 import np_apply_frame, np_rotation_errors_deg, np_transform_to_pose
 
-MAX_JUMP = 0.05  # rad (2.9 deg) or m per joint: far above a calibration's corrections (milliradians)
+MAX_JUMP = 0.1  # rad (5.7 deg) or m per joint: far above a calibration's corrections (milliradians)
 SINGULAR_TOL = 1e-3  # s_min / s_max of the calibrated Jacobian below which a row is flagged as near-singular
 
 
@@ -53,7 +57,7 @@ class Compensation:
 
     ``error`` (metres) and ``angle`` (degrees; zeros for positions): residual ``|k1(q) - target|``;
     ``inside``: within the joint limits; ``reached``: within the tolerances and the limits; ``conditioning``:
-    ``s_min / s_max`` of the Jacobian of ``k1`` at ``q``; ``singular``: below ``singular_tol``; ``jump``: the
+    ``s_min / s_max`` of the Jacobian of ``k1`` at ``q`` (joint programs: the smaller of it at ``q`` and ``q_in``); ``singular``: below ``singular_tol``; ``jump``: the
     largest joint change from the row before (of the correction for a joint program, of the solution for
     targets; 0 for the first row); ``correction``: ``q - q_in`` for a joint program (None for targets);
     ``flipped``: rows whose correction exceeds ``max_jump`` (joint programs; all False for targets)."""
@@ -80,12 +84,37 @@ def _is_spatial(robot) -> bool:
     return hasattr(robot, "transform") and robot.dim == 3
 
 
-def nominal_targets(cal, q) -> np.ndarray:
-    """What a joint program means: ``S k0(q)`` in the model's (measurements') frame, positions ``(M, m)`` or,
-    for a model calibrated on poses, poses ``(M, 7)`` (x, y, z, qw, qx, qy, qz)."""
+FRAME_SHIFT = 0.01  # of the robot's reach: an identified S that moves the base further is a sensor's frame
+FRAME_TURN_DEG = 1.0  # and one that turns it further
+
+
+def program_frame(cal) -> tuple[str, str]:
+    """``(frame, reason)``: the frame a joint program's nominal poses ``k0(q)`` are meant in. ``"base"`` (the
+    robot's base frame, ``S k0(q)`` in the measurements' frame) where the model's sensor-from-base motion ``S``
+    moves the base by more than :data:`FRAME_SHIFT` of the reach or turns it by more than
+    :data:`FRAME_TURN_DEG` (a tracker's or a camera's frame); ``"sensor"`` otherwise: the measurements were
+    taken in the robot's base frame, and a small ``S`` is a correction of the base that the compensation
+    applies (``k0(q)`` itself, in the measurements' frame). A model without a sensor stage has ``S = I``."""
+    if not cal.has_sensor_frame:
+        return "sensor", "the model has no sensor frame: the measurements' frame is the robot's base frame"
+    S = np.asarray(cal.sensor_from_base_, dtype=float)
+    shift = float(np.linalg.norm(S[:3, 3]))
+    turn = float(np.degrees(np.arccos(np.clip((np.trace(S[:3, :3]) - 1) / 2, -1.0, 1.0))))
+    what = f"the identified sensor frame is {1e3 * shift:.3g} mm and {turn:.3g} deg from the robot's base"
+    if shift > FRAME_SHIFT * cal.robot.reach or turn > FRAME_TURN_DEG:
+        return "base", what + ": a sensor's frame, so the program's poses are put in it"
+    return "sensor", what + ": a correction of the base, so the program's poses are taken as measured there"
+
+
+def nominal_targets(cal, q, frame: str = "base") -> np.ndarray:
+    """What a joint program means, in the model's (measurements') frame: ``S k0(q)`` (``frame="base"``: the
+    program's poses in the robot's base frame) or ``k0(q)`` (``"sensor"``: in the measurements' frame);
+    positions ``(M, m)`` or, for a model calibrated on poses, poses ``(M, 7)`` (x, y, z, qw, qx, qy, qz)."""
+    if frame not in ("base", "sensor"):
+        raise ValueError(f"frame must be 'base' or 'sensor', got {frame!r}")
     q = cal._check_q(q)
     y = filtered_targets(cal, q, pose=cal.task == "pose")
-    return np_apply_frame(cal.sensor_from_base_, y) if cal.has_sensor_frame else y
+    return np_apply_frame(cal.sensor_from_base_, y) if cal.has_sensor_frame and frame == "base" else y
 
 
 def filtered_targets(cal, q, *, pose: bool | None = None) -> np.ndarray:
@@ -156,6 +185,8 @@ def _continuity(cal, y, q, err, ang, lo, hi, base, max_jump, ok, *, corrections:
 def _finish(cal, q, y, err, ang, lo, hi, tol, angle_tol, singular_tol, jump, correction, flipped, max_jump):
     inside = np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=1)
     c = conditioning(cal, q)
+    if correction is not None:  # a joint program: its own posture counts too (the correction starts there)
+        c = np.minimum(c, conditioning(cal, q - correction))
     return Compensation(q, y, err, ang, inside, (err <= tol) & (ang <= angle_tol) & inside, c, c < singular_tol,
                         jump, correction, flipped, float(max_jump))
 
@@ -166,14 +197,15 @@ def _check(max_jump, tol, angle_tol, singular_tol):
                          f"{max_jump}, {tol}, {angle_tol} and {singular_tol}")
 
 
-def compensate_joints(cal, q, *, tol: float = 1e-6, angle_tol: float = 1e-4, max_jump: float = MAX_JUMP,
-                      singular_tol: float = SINGULAR_TOL) -> Compensation:
+def compensate_joints(cal, q, *, frame: str = "auto", tol: float = 1e-6, angle_tol: float = 1e-4,
+                      max_jump: float = MAX_JUMP, singular_tol: float = SINGULAR_TOL) -> Compensation:
     """Corrected joint program ``q' = k1^-1(S k0(q))`` for a program ``q: (M, n)`` taught on the nominal model
     (rows in path order): damped least squares on ``k1`` from each ``q_i``, within the joint limits, then the
-    continuity pass of the module docstring. ``Compensation.targets`` holds ``S k0(q)``."""
+    continuity pass of the module docstring. ``frame``: ``"base"``, ``"sensor"`` (``q' = k1^-1(k0(q))``) or
+    ``"auto"`` (:func:`program_frame`). ``Compensation.targets`` holds what was solved for."""
     _check(max_jump, tol, angle_tol, singular_tol)
     q_in = cal._check_q(q)
-    y = nominal_targets(cal, q_in)
+    y = nominal_targets(cal, q_in, program_frame(cal)[0] if frame == "auto" else frame)
     lo, hi = joint_limits(cal.robot)
     qs, err, ang = _solve_from(cal, y, q_in, lo, hi)
     reach = lambda e, a: e <= tol and a <= angle_tol  # noqa: E731

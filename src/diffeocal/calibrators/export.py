@@ -29,6 +29,7 @@ def parametric_stage(cal) -> ParametricCalibrator:
     """The fitted parametric stage of ``cal`` (the model itself, or a hybrid's first stage); refuses a model
     without one with an :class:`~diffeocal.robots.export.ExportError` that says what to calibrate instead."""
     cal._check_fitted()
+    cal = getattr(cal, "chosen_", cal)  # an auto fit: the pipeline it chose
     if isinstance(cal, ParametricCalibrator):
         return cal
     stage = getattr(cal, "parametric_", None)
@@ -58,7 +59,7 @@ def export_model(cal, fmt: str, *, source: str | Path | None = None, sensor_link
         raise ExportError(f"unknown export format {fmt!r}; use one of {', '.join(FORMATS)}")
     stage = parametric_stage(cal)
     nominal, corrected = stage.robot, stage.robot_
-    kernel = stage is not cal
+    kernel = stage is not getattr(cal, "chosen_", cal)
     if fmt == "dh":
         if not isinstance(nominal, DHChain):
             raise ExportError(f"--format dh needs a model of a DH robot; this one is a {type(nominal).__name__} "

@@ -703,8 +703,15 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
                                           "cartesian: k0(q'), the nominal model's pose at them, in the robot's "
                                           "base frame, for a controller that takes Cartesian targets and runs "
                                           "its own nominal model."),
-               frame: Frame = typer.Option(Frame.sensor, help="Frame of --targets: sensor (the measurements', the "
-                                           "default) or base (the robot's; needs a model with a rigid sensor stage)."),
+               frame: Optional[DataFrame] = typer.Option(None, help="--targets: their frame, sensor (the "
+                                                         "measurements', the default) or base (the robot's; needs a "
+                                                         "model with a sensor stage). --joints: where the program's "
+                                                         "nominal poses k0(q) are meant: base (the robot's base frame, "
+                                                         "put in the sensor frame the model identified), sensor (the "
+                                                         "measurements' frame: measurements taken in the robot's base "
+                                                         "frame), or auto (base where the identified sensor frame is "
+                                                         "more than 1% of the reach or 1 deg from the base; the "
+                                                         "default)."),
                path: bool = typer.Option(False, "--path", help="--targets without postures: keep consecutive "
                                          "targets on one branch (each row that jumps is solved again from the "
                                          "previous row's solution)."),
@@ -731,7 +738,8 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     --targets: joint targets q' = k1^-1(y) on the calibrated model, within the joint limits. --joints: a
     program taught on the nominal model, corrected to q' = k1^-1(k0(q)) (started at q, so each posture keeps
     its branch). Reports the rows not reached, near singularities, and joint jumps along the path."""
-    from diffeocal.calibrators.compensate import compensate_joints, compensate_targets, filtered_targets
+    from diffeocal.calibrators.compensate import (compensate_joints, compensate_targets, filtered_targets,
+                                                  program_frame)
     from diffeocal.core.so3 import np_apply_frame
     from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns, read_measurements
 
@@ -741,9 +749,11 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     check_outputs({"--out": out, "--json": json_out}, inputs=(model, program))
     if elbow not in (None, 1, -1):
         raise ValueError(f"--elbow must be +1 or -1, got {elbow}")
-    if joints is not None and (path or elbow is not None or ignore_orientation or frame != Frame.sensor):
-        raise ValueError("--path, --elbow, --frame and --ignore-orientation are for --targets; a joint program keeps "
-                         "its own postures along its path")
+    if joints is not None and (path or elbow is not None or ignore_orientation):
+        raise ValueError("--path, --elbow and --ignore-orientation are for --targets; a joint program keeps its own "
+                         "postures along its path")
+    if targets is not None and frame == DataFrame.auto:
+        raise ValueError("--frame auto is for --joints; --targets are in the sensor (default) or the base frame")
     cal = _load(model)
     r = cal.robot
     scale = LENGTH_UNITS[units.value]
@@ -751,7 +761,11 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     if joints is not None:
         meas = _read(joints, r, columns=columns, degrees=degrees, positions="ignore", reach=None)
         lines, names = meas.lines, [meas.columns.get(c, c) for c in joint_columns(r.n_joints)]
-        res = compensate_joints(cal, meas.q, **opts)
+        where, why = program_frame(cal) if frame in (None, DataFrame.auto) else (frame.value, "--frame")
+        if frame in (None, DataFrame.auto) and cal.has_sensor_frame:
+            console.print(f"  the program's nominal poses are meant in the {where} frame ({why}; --frame base|sensor "
+                          f"chooses)", highlight=False)
+        res = compensate_joints(cal, meas.q, frame=where, **opts)
         pose = cal.task == "pose"
     else:
         tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
@@ -775,7 +789,7 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
                                    joint_names=getattr(r, "joint_names", None),
                                    orientation="ignore" if ignore_orientation else "auto")
         y = tg.y
-        S = _sensor_frame(cal, frame.value)
+        S = _sensor_frame(cal, "sensor" if frame is None else frame.value)
         if S is not None:
             y = np_apply_frame(S, y)
         lines = tg.lines

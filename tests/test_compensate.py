@@ -1,0 +1,237 @@
+"""Compensation of robot programs (issue 20, item 1): joint programs ``q' = k1^-1(S k0(q))``, Cartesian targets
+``q' = k1^-1(y)``, branches, continuity along a path, singularities, and the ``diffeocal compensate`` command.
+
+The calibrated models are parametric stages with a known correction (``_set_state``), not fits: the point is
+the compensation, and a known ``k1`` that differs from ``k0`` by millimetres is what it needs."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from diffeocal.calibrators import ParametricCalibrator
+from diffeocal.calibrators.compensate import (_continuity, compensate_joints, compensate_targets, filtered_targets,
+                                              nominal_targets, program_frame)
+from diffeocal.calibrators.ik import joint_limits
+from diffeocal.cli import app
+from diffeocal.core.so3 import np_apply_frame
+from diffeocal.io.data import read_measurements, write_csv
+from diffeocal.robots import PlanarChain, load_robot
+
+runner = CliRunner()
+
+
+def corrected(robot, scale: float, seed: int = 0) -> ParametricCalibrator:
+    """A parametric stage of ``robot`` whose every parameter is off by ``scale`` (m or rad) times a seeded
+    normal draw: a calibrated model known exactly."""
+    est = ParametricCalibrator(robot)
+    n = len(est.parameterization.labels)
+    delta = scale * np.random.default_rng(seed).standard_normal(n)
+    est._set_state(delta, np.zeros(n))
+    est.report_ = {}
+    est.fitted_ = True
+    return est
+
+
+@pytest.fixture(scope="module")
+def arm():
+    """A UR5e whose calibrated model differs from the nominal one by about 1 mm and 1 mrad per parameter,
+    measured in a tracker's frame (the base correction: 0.6 m and 0.4 rad away)."""
+    est = corrected(load_robot("ur5e"), 1e-3)
+    base = [i for i, lab in enumerate(est.parameterization.labels) if lab.startswith("base.")]
+    delta = est.delta_.copy()
+    delta[base] = [0.5, -0.3, 0.2, 0.1, 0.2, -0.3]
+    est._set_state(delta, np.zeros_like(delta))
+    return est
+
+
+@pytest.fixture(scope="module")
+def planar():
+    return corrected(PlanarChain((1.0, 0.5)), 5e-3, seed=1)
+
+
+def smooth_path(n: int, lo, hi, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    t = np.linspace(0, 1, n)[:, None]
+    return 0.5 * (lo + hi) + (hi - lo) / 4 * np.sin(2 * np.pi * rng.uniform(0.5, 1.0, lo.size) * t
+                                                    + rng.uniform(0, 2 * np.pi, lo.size))
+
+
+def test_joint_program_reaches_what_the_nominal_model_meant(arm):
+    q = smooth_path(25, -np.full(6, 2.5), np.full(6, 2.5))
+    res = compensate_joints(arm, q)
+    S = arm.sensor_from_base_
+    meant = np_apply_frame(S, np.asarray(jax.vmap(arm.robot.fk)(jnp.asarray(q))))
+    assert arm.has_sensor_frame and not np.allclose(S, np.eye(4))
+    np.testing.assert_allclose(res.targets, meant, atol=1e-12)
+    # k1(q') = S k0(q); the program as taught misses by millimetres on the calibrated model.
+    assert np.max(np.linalg.norm(arm.predict(res.q) - meant, axis=1)) < 1e-9
+    assert np.min(np.linalg.norm(arm.predict(q) - meant, axis=1)) > 1e-4
+    assert res.reached.all() and not res.flipped.any() and not res.singular.any()
+    # Small corrections that change smoothly along the path (consecutive postures 0.1 rad apart at most).
+    assert np.abs(res.correction).max() < 0.05
+    assert res.jump.max() < 0.02 and res.jump[0] == 0.0
+    np.testing.assert_allclose(res.correction, res.q - q)
+
+
+def test_program_frame_tells_a_sensor_from_a_base_correction(arm):
+    assert program_frame(arm)[0] == "base"
+    small = corrected(load_robot("ur5e"), 1e-3)  # measured in the base frame: S a millimetre-sized correction
+    frame, why = program_frame(small)
+    assert frame == "sensor" and "a correction of the base" in why
+    q = smooth_path(4, -np.ones(6), np.ones(6), seed=5)
+    meant = np.asarray(jax.vmap(small.robot.fk)(jnp.asarray(q)))
+    res = compensate_joints(small, q)
+    np.testing.assert_allclose(small.predict(res.q), meant, atol=1e-9)
+    res = compensate_joints(small, q, frame="base")
+    np.testing.assert_allclose(small.predict(res.q), np_apply_frame(small.sensor_from_base_, meant), atol=1e-9)
+    with pytest.raises(ValueError, match="frame must be"):
+        compensate_joints(small, q, frame="world")
+
+
+def test_joint_program_keeps_the_elbow_branch(planar):
+    q = np.stack([np.linspace(-1.0, 1.0, 12), np.linspace(-2.0, -0.6, 12)], axis=1)  # elbow down
+    res = compensate_joints(planar, q)
+    assert res.reached.all()
+    assert np.all(res.q[:, 1] < 0)
+    np.testing.assert_allclose(planar.predict(res.q), nominal_targets(planar, q), atol=1e-9)
+
+
+def test_targets_from_postures_keep_their_branch(planar):
+    q_down = np.stack([np.linspace(-0.5, 0.5, 8), np.full(8, -1.2)], axis=1)
+    y = planar.predict(q_down)
+    with_postures = compensate_targets(planar, y, postures=q_down + 0.02)
+    assert with_postures.reached.all()
+    np.testing.assert_allclose(with_postures.q, q_down, atol=1e-8)  # two links: one solution per branch
+    # Without postures, the default (elbow +1) branch: the same targets, the other elbow.
+    default = compensate_targets(planar, y)
+    assert default.reached.all() and np.all(default.q[:, 1] > 0)
+    with pytest.raises(ValueError, match="8 targets but 3 postures"):
+        compensate_targets(planar, y, postures=q_down[:3])
+
+
+def test_continuity_pass_repairs_a_branch_flip(planar):
+    q_up = np.stack([np.linspace(-0.5, 0.5, 10), np.linspace(1.0, 1.3, 10)], axis=1)
+    y = planar.predict(q_up)
+    flipped = compensate_targets(planar, y[5:6], postures=q_up[5:6] * [1, -1]).q  # row 5 on the other elbow
+    assert flipped[0, 1] < 0 and np.linalg.norm(planar.predict(flipped) - y[5:6]) < 1e-9
+    q = q_up.copy()
+    q[5] = flipped[0]
+    lo, hi = joint_limits(planar.robot)
+    err = np.linalg.norm(planar.predict(q) - y, axis=1)
+    fixed, e, _ = _continuity(planar, y, q, err, np.zeros(10), lo, hi, np.zeros_like(q), 0.1,
+                              lambda e, a: e <= 1e-6, corrections=False)
+    np.testing.assert_allclose(fixed, q_up, atol=1e-8)
+    assert e.max() < 1e-9
+
+
+def test_near_singular_and_unreachable_rows_are_reported(planar):
+    # The middle posture is stretched out on the calibrated arm (its elbow angle q2 + offsets[1] is 1e-5 rad).
+    q = np.array([[0.3, 1.0], [0.2, 1e-5 - planar.params_["offsets[1]"]], [0.1, -0.8]])
+    res = compensate_joints(planar, q)
+    assert res.singular.tolist() == [False, True, False]
+    assert res.conditioning[1] < 1e-3 < res.conditioning[0]
+    far = compensate_targets(planar, np.array([[0.8, 0.6], [1.9, 0.0]]))  # reach about 1.5 m
+    assert far.reached.tolist() == [True, False]
+    assert far.error[1] > 0.3
+
+
+def test_filtered_targets_are_the_nominal_poses_of_the_corrected_joints(arm):
+    q = smooth_path(5, -np.ones(6), np.ones(6), seed=2)
+    res = compensate_joints(arm, q)
+    z = filtered_targets(arm, res.q)
+    assert z.shape == (5, 7)
+    np.testing.assert_allclose(np.linalg.norm(z[:, 3:], axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(z[:, :3], np.asarray(jax.vmap(arm.robot.fk)(jnp.asarray(res.q))), atol=1e-14)
+
+
+def test_bad_options_are_refused(planar):
+    with pytest.raises(ValueError, match="max_jump"):
+        compensate_joints(planar, np.zeros((2, 2)), max_jump=0.0)
+    with pytest.raises(ValueError, match="shape"):
+        compensate_joints(planar, np.zeros((2, 3)))
+
+
+# --- the command --------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def model_file(arm, tmp_path_factory):
+    path = tmp_path_factory.mktemp("comp") / "arm.dcal"
+    arm.save(path)
+    return path
+
+
+def test_cli_joint_program_keeps_its_columns(arm, model_file, tmp_path):
+    q = smooth_path(8, -np.full(6, 2.0), np.full(6, 2.0), seed=3)
+    names = ["a", "b", "c", "d", "e", "f"]
+    prog = tmp_path / "prog.csv"
+    write_csv(prog, {"t": np.arange(8.0), **{n: np.rad2deg(q[:, i]) for i, n in enumerate(names)}})
+    out, rep = tmp_path / "corrected.csv", tmp_path / "report.json"
+    res = runner.invoke(app, ["compensate", "--model", str(model_file), "--joints", str(prog), "--out", str(out),
+                              "--columns", "q=" + ",".join(names), "--degrees", "--json", str(rep)])
+    assert res.exit_code == 0, res.output
+    assert "reached 8 of 8 postures" in res.output
+    assert out.read_text().splitlines()[0] == ",".join(names)
+    qc = np.deg2rad(np.loadtxt(out, delimiter=",", skiprows=1))
+    meant = nominal_targets(arm, q)
+    assert np.max(np.linalg.norm(arm.predict(qc) - meant, axis=1)) < 1e-9
+    report = json.loads(rep.read_text())
+    assert report["n"] == 8 and report["reached"] == 8 and [r["line"] for r in report["rows"]] == list(range(2, 10))
+    cart = tmp_path / "cartesian.csv"
+    res = runner.invoke(app, ["compensate", "--model", str(model_file), "--joints", str(prog), "--out", str(cart),
+                              "--columns", "q=" + ",".join(names), "--degrees", "--as", "cartesian", "--units", "mm"])
+    assert res.exit_code == 0, res.output
+    z = read_measurements(cart, 0, 3, ignore_joint_columns=True, units="mm")
+    assert z.pose
+    np.testing.assert_allclose(z.y, filtered_targets(arm, qc), atol=1e-12)
+
+
+def test_cli_targets_report_the_rows_not_reached(arm, model_file, tmp_path):
+    q = smooth_path(6, -np.full(6, 2.0), np.full(6, 2.0), seed=4)
+    y = np.array(arm.predict(q))
+    y[3] = [2.5, 0.0, 0.2]  # beyond the UR5e's reach (about 1 m)
+    tg = tmp_path / "targets.csv"
+    write_csv(tg, {c: y[:, i] for i, c in enumerate("xyz")})
+    out = tmp_path / "q.csv"
+    res = runner.invoke(app, ["compensate", "--model", str(model_file), "--targets", str(tg), "--out", str(out),
+                              "--path"])
+    assert res.exit_code == 0, res.output
+    assert "reached 5 of 6 targets" in res.output and "line 5 (" in res.output
+    qo = np.loadtxt(out, delimiter=",", skiprows=1)
+    ok = np.arange(6) != 3
+    assert np.max(np.linalg.norm(arm.predict(qo[ok]) - y[ok], axis=1)) < 1e-6
+    # Postures beside the targets: each solved from its own.
+    both = tmp_path / "both.csv"
+    write_csv(both, {**{f"q{i + 1}": q[ok, i] + 0.01 for i in range(6)}, **{c: y[ok, i] for i, c in enumerate("xyz")}})
+    res = runner.invoke(app, ["compensate", "--model", str(model_file), "--targets", str(both), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    qo = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert np.max(np.abs(qo - q[ok])) < 0.05  # near its posture (position targets leave the arm 3 free joints)
+
+
+@pytest.mark.parametrize("args, message", [
+    ([], "give one program"),
+    (["--targets", "{prog}", "--joints", "{prog}"], "give one program"),
+    (["--joints", "{prog}", "--path"], "are for --targets"),
+    (["--targets", "{prog}", "--frame", "auto"], "--frame auto is for --joints"),
+    (["--joints", "{prog}", "--max-jump", "-1"], "max_jump"),
+])
+def test_cli_bad_options_exit_2(model_file, tmp_path, args, message):
+    prog = tmp_path / "prog.csv"
+    write_csv(prog, {f"q{i + 1}": np.zeros(2) + 0.1 * i for i in range(6)})
+    args = [a.format(prog=prog) for a in args]
+    res = runner.invoke(app, ["compensate", "--model", str(model_file), "--out", str(tmp_path / "o.csv"), *args])
+    assert res.exit_code == 2
+    assert message in res.output
+
+
+def test_cli_pose_targets_need_a_pose_model(model_file, tmp_path):
+    tg = tmp_path / "poses.csv"
+    write_csv(tg, {"x": [0.3], "y": [0.2], "z": [0.4], "qw": [1.0], "qx": [0.0], "qy": [0.0], "qz": [0.0]})
+    res = runner.invoke(app, ["compensate", "--model", str(model_file), "--targets", str(tg), "--out",
+                              str(tmp_path / "o.csv")])
+    assert res.exit_code == 2 and "--ignore-orientation" in res.output

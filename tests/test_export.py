@@ -1,0 +1,192 @@
+"""Export of a calibration's geometric part (issue 20, item 2): the corrected URDF, loaded by yourdfpy, and the
+corrected DH table, read back by ``load_robot``, reproduce the parametric stage; the robot's own URDF keeps
+everything but the corrected origins; models without a parametric stage are refused; ``diffeocal export``."""
+
+import io
+import xml.etree.ElementTree as ET
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import yourdfpy
+from typer.testing import CliRunner
+
+from diffeocal.calibrators import DiffeoLinearCalibrator, ParametricCalibrator, ParametricThenDiffeoLinear
+from diffeocal.calibrators.export import export_model, exported_accuracy, parametric_stage
+from diffeocal.calibrators.nominal import NominalModel
+from diffeocal.cli import app
+from diffeocal.io.data import write_csv
+from diffeocal.robots import PlanarChain, URDFChain, load_robot, write_urdf
+from diffeocal.robots.export import ExportError
+
+runner = CliRunner()
+Q = np.random.default_rng(7).uniform(-2.5, 2.5, (6, 6))
+
+
+def corrected(robot, scale: float, seed: int = 0, task: str = "position") -> ParametricCalibrator:
+    """A parametric stage with every parameter off by ``scale`` (m or rad) times a seeded normal draw."""
+    est = ParametricCalibrator(robot, task=task)
+    n = len(est.parameterization.labels)
+    est._set_state(scale * np.random.default_rng(seed).standard_normal(n), np.zeros(n))
+    est.report_ = {}
+    est.fitted_ = True
+    return est
+
+
+def urdf_poses(text: str, q, sensor="measurement_frame", tool="measured_point") -> np.ndarray:
+    """``T(sensor -> tool)(q)`` (M, 4, 4) by yourdfpy from URDF text."""
+    u = yourdfpy.URDF.load(io.StringIO(text), build_scene_graph=True, load_meshes=False, load_collision_meshes=False)
+    out = []
+    for qi in q:
+        u.update_cfg(dict(zip(u.actuated_joint_names, qi)))
+        out.append(u.get_transform(frame_to=tool, frame_from=sensor))
+    return np.array(out)
+
+
+def transforms(robot, q) -> np.ndarray:
+    return np.asarray(jax.vmap(robot.transform)(jnp.asarray(q)))
+
+
+@pytest.fixture(scope="module")
+def dh_stage():
+    return corrected(load_robot("ur5e"), 2e-3, task="pose")  # tool_rpy corrected as well
+
+
+def test_dh_model_as_urdf_reproduces_the_stage(dh_stage):
+    exp = export_model(dh_stage, "urdf")
+    assert not exp.kernel and exp.stage is dh_stage
+    T = urdf_poses(exp.text, Q)
+    # The stage's poses in the measurements' frame: position and orientation, to 1e-9.
+    np.testing.assert_allclose(T, transforms(dh_stage.robot_, Q), atol=1e-9)
+    assert np.max(np.linalg.norm(T[:, :3, 3] - dh_stage.predict(Q)[:, :3], axis=1)) < 1e-9
+    # base_link is the nominal base; the sensor frame sits at S^-1 in it.
+    u = yourdfpy.URDF.load(io.StringIO(exp.text), build_scene_graph=True, load_meshes=False)
+    np.testing.assert_allclose(u.get_transform(frame_to="measurement_frame", frame_from="base_link"),
+                               np.linalg.inv(dh_stage.sensor_from_base_), atol=1e-12)
+
+
+def test_dh_table_reads_back(dh_stage, tmp_path):
+    path = tmp_path / "corrected.toml"
+    path.write_text(export_model(dh_stage, "dh", header="a test\nof two lines").text)
+    assert path.read_text().startswith("# a test\n# of two lines\n")
+    back = load_robot(str(path))
+    np.testing.assert_allclose(transforms(back, Q), transforms(dh_stage.robot_, Q), atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def urdf_file(tmp_path_factory):
+    """A UR5e URDF with what a real one has beside the chain: a fixed joint inside it, a side branch, a mesh-free
+    visual, a comment."""
+    path = tmp_path_factory.mktemp("urdf") / "arm.urdf"
+    write_urdf(load_robot("ur5e"), path, name="arm")
+    root = ET.fromstring(path.read_text())
+    j3 = next(j for j in root.findall("joint") if j.get("name") == "joint_3")
+    j3.find("parent").set("link", "link_2b")
+    ET.SubElement(root, "link", name="link_2b")
+    fixed = ET.SubElement(root, "joint", name="spacer", type="fixed")
+    ET.SubElement(fixed, "parent", link="link_2")
+    ET.SubElement(fixed, "child", link="link_2b")
+    ET.SubElement(fixed, "origin", xyz="0.01 0 0.02", rpy="0.1 0 0")
+    ET.SubElement(root, "link", name="camera")
+    side = ET.SubElement(root, "joint", name="camera_mount", type="fixed")
+    ET.SubElement(side, "parent", link="link_1")
+    ET.SubElement(side, "child", link="camera")
+    link1 = next(lk for lk in root.findall("link") if lk.get("name") == "link_1")
+    ET.SubElement(ET.SubElement(ET.SubElement(link1, "visual"), "geometry"), "box", size="0.1 0.1 0.1")
+    path.write_text('<?xml version="1.0"?>\n<!-- the arm -->\n' + ET.tostring(root, encoding="unicode"))
+    return path
+
+
+@pytest.fixture(scope="module")
+def urdf_stage(urdf_file):
+    robot = URDFChain.from_urdf(urdf_file, tip="flange", tool=(0.0, 0.01, 0.05))
+    return corrected(robot, 2e-3, seed=3, task="pose")  # offsets, origins, base, tool and tip_rpy
+
+
+@pytest.mark.parametrize("with_source", [True, False])
+def test_urdf_model_reproduces_the_stage(urdf_stage, urdf_file, with_source):
+    exp = export_model(urdf_stage, "urdf", source=urdf_file if with_source else None)
+    np.testing.assert_allclose(urdf_poses(exp.text, Q), transforms(urdf_stage.robot_, Q), atol=1e-9)
+    root = ET.fromstring(exp.text.split("\n", 1)[1])
+    links = {lk.get("name") for lk in root.findall("link")}
+    if with_source:  # the robot's own file: its side branch, visuals, fixed joints and name stay
+        assert {"camera", "link_2b", "measurement_frame", "measured_point"} <= links
+        assert root.get("name") == "arm" and root.find("link/visual/geometry/box") is not None
+        spacer = next(j for j in root.findall("joint") if j.get("name") == "spacer")
+        assert spacer.find("origin").get("xyz") == "0.01 0 0.02"
+    else:
+        assert "camera" not in links and {"measurement_frame", "measured_point"} <= links
+
+
+def test_export_refusals(urdf_stage, urdf_file, dh_stage, tmp_path):
+    rng = np.random.default_rng(0)
+    q, y = rng.uniform(-1, 1, (5, 6)), rng.uniform(-0.5, 0.5, (5, 3))
+    with pytest.raises(ExportError, match="no parametric stage"):
+        export_model(NominalModel(load_robot("ur5e")).fit(q, y), "urdf")
+    with pytest.raises(ExportError, match="--format dh needs a model of a DH robot"):
+        export_model(urdf_stage, "dh")
+    with pytest.raises(ExportError, match="a DH robot has no URDF file"):
+        export_model(dh_stage, "urdf", source=urdf_file)
+    with pytest.raises(ExportError, match="already has a link named 'camera'"):
+        export_model(urdf_stage, "urdf", source=urdf_file, sensor_link="camera")
+    other = tmp_path / "other.urdf"
+    write_urdf(load_robot("puma560"), other)
+    with pytest.raises(ExportError, match="not the model's nominal robot"):
+        export_model(urdf_stage, "urdf", source=other)
+    with pytest.raises(ExportError, match="--format urdf needs a model of a URDF or DH robot"):
+        export_model(corrected(PlanarChain((1.0, 0.5)), 1e-3), "urdf")
+
+
+def test_exported_accuracy_of_a_hybrid():
+    """The exported geometric part of parametric+diffeo-linear is its parametric stage, and its error is the
+    stage's, not the full model's."""
+    from diffeocal.robots.simulated import ElastoGeometricRR
+
+    rng = np.random.default_rng(1)
+    q, qt = rng.uniform(-np.pi, np.pi, (30, 2)), rng.uniform(-np.pi, np.pi, (40, 2))
+    real = ElastoGeometricRR()
+    robot = PlanarChain((1.0, 0.5))
+    par = ParametricCalibrator(robot).fit(q, real(q))
+    lin = DiffeoLinearCalibrator(par.robot_, joint_width=1.0, task_width=1.0, gamma=1.0, sigma=1e-4).fit(q, real(q))
+    hyb = ParametricThenDiffeoLinear(robot, parametric={}, joint_width=1.0, task_width=1.0, gamma=1.0, sigma=1e-4)
+    hyb.parametric_, hyb.second_, hyb.fitted_ = par, lin, True
+    assert parametric_stage(hyb) is par
+    acc = exported_accuracy(hyb, qt, real(qt))
+    np.testing.assert_allclose(acc["exported"]["mean"], np.linalg.norm(par.predict(qt) - real(qt), axis=1).mean())
+    assert acc["full"]["mean"] < 0.5 * acc["exported"]["mean"]
+
+
+# --- the command --------------------------------------------------------------------------------------------
+
+def test_cli_export(dh_stage, tmp_path):
+    stage = corrected(load_robot("ur5e"), 1e-3, seed=5)
+    model = tmp_path / "arm.dcal"
+    stage.save(model)
+    data = tmp_path / "test.csv"
+    y = stage.predict(Q) + 1e-5
+    write_csv(data, {**{f"q{i + 1}": Q[:, i] for i in range(6)}, **{c: y[:, i] for i, c in enumerate("xyz")}})
+    out = tmp_path / "arm.urdf"
+    res = runner.invoke(app, ["export", "--model", str(model), "--format", "urdf", "--out", str(out), "--data",
+                              str(data), "--sensor-link", "tracker"])
+    assert res.exit_code == 0, res.output
+    assert "exported (geometric)" in res.output and "1x the full calibration's" in res.output
+    T = urdf_poses(out.read_text(), Q, sensor="tracker")
+    np.testing.assert_allclose(T[:, :3, 3], stage.predict(Q), atol=1e-9)
+    toml = tmp_path / "arm.toml"
+    res = runner.invoke(app, ["export", "--model", str(model), "--format", "dh", "--out", str(toml)])
+    assert res.exit_code == 0, res.output
+    assert "training RMS position error" in res.output
+    np.testing.assert_allclose(transforms(load_robot(str(toml)), Q)[:, :3, 3], stage.predict(Q), atol=1e-12)
+    res = runner.invoke(app, ["export", "--model", str(model), "--format", "dh", "--out", str(model)])
+    assert res.exit_code == 2  # never over an input
+    assert model.stat().st_size > 0
+    # A model without a parametric stage: refused, naming what to do.
+    rng = np.random.default_rng(2)
+    qp = rng.uniform(-np.pi, np.pi, (10, 2))
+    plain = tmp_path / "plain.dcal"
+    DiffeoLinearCalibrator(PlanarChain((1.0, 0.5)), joint_width=1.0, task_width=1.0, gamma=1.0,
+                           sigma=1e-4).fit(qp, rng.uniform(-1, 1, (10, 2))).save(plain)
+    res = runner.invoke(app, ["export", "--model", str(plain), "--format", "urdf", "--out", str(tmp_path / "p.urdf")])
+    assert res.exit_code == 2 and "no parametric stage" in res.output
+    assert not (tmp_path / "p.urdf").exists()
