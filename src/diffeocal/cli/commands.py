@@ -768,9 +768,14 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         res = compensate_joints(cal, meas.q, frame=where, **opts)
         pose = cal.task == "pose"
     else:
-        tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
-                               columns=None if _has_joints(targets, r, columns) else columns,
-                               orientation="ignore" if ignore_orientation else "auto")
+        postures, names = None, list(joint_columns(r.n_joints))
+        if _has_joints(targets, r, columns):  # a posture beside each target: its branch is kept
+            tg = _read(targets, r, columns=columns, degrees=degrees, units=units.value,
+                       ignore_orientation=ignore_orientation, quiet=True)
+            postures, names = tg.q, [tg.columns.get(c, c) for c in joint_columns(r.n_joints)]
+        else:
+            tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
+                                   columns=columns, orientation="ignore" if ignore_orientation else "auto")
         pose = tg.pose
         if pose and cal.task != "pose":
             raise ValueError(f"full-pose targets need a model calibrated on full poses: {targets} has orientation "
@@ -779,15 +784,6 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         if cal.task == "pose" and not pose:
             raise ValueError(f"this {cal.method} model was calibrated on full poses: its targets need orientation "
                              f"columns qw,qx,qy,qz, which {targets} lacks")
-        postures, names = None, list(joint_columns(r.n_joints))
-        if _has_joints(targets, r, columns):
-            pm = _read(targets, r, columns=columns, degrees=degrees, units=units.value, positions="ignore",
-                       reach=None, quiet=True)
-            postures, names = pm.q, [pm.columns.get(c, c) for c in joint_columns(r.n_joints)]
-            tg = read_measurements(targets, r.n_joints, r.dim, revolute=r.revolute, degrees=degrees,
-                                   units=units.value, reach=r.reach, columns=columns,
-                                   joint_names=getattr(r, "joint_names", None),
-                                   orientation="ignore" if ignore_orientation else "auto")
         y = tg.y
         S = _sensor_frame(cal, "sensor" if frame is None else frame.value)
         if S is not None:
