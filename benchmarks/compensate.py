@@ -147,10 +147,11 @@ def main(argv=None):
     results = {
         "method": a.method, "fitted": fitted.method, "fit_seconds": fit_s,
         "held_out_mm": mm(held_out),
-        "targets": {"n": int(len(y)), "uncompensated_mm": mm(before), "compensated_mm": mm(after),
+        "targets": {"n": len(y), "uncompensated_mm": mm(before), "compensated_mm": mm(after),
                     "ratio_to_held_out": ratio, "reached_on_model": int(ct.reached.sum()),
                     "near_singular": int(ct.singular.sum()), "seconds": targets_s},
-        "path": {"n": int(a.n_path), "frame": frame, "frame_reason": why, "largest_step_rad": path_step, "uncompensated_mm": mm(path_before),
+        "path": {"n": int(a.n_path), "frame": frame, "frame_reason": why, "largest_step_rad": path_step,
+                 "uncompensated_mm": mm(path_before),
                  "compensated_mm": mm(path_after), "reached_on_model": int(cj.reached.sum()),
                  "max_correction_rad": float(np.abs(cj.correction).max()), "max_jump_rad": float(cj.jump.max()),
                  "flips": int(cj.flipped.sum()), "jumps_over_bound": int((cj.jump > MAX_JUMP).sum()),

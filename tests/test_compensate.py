@@ -13,8 +13,14 @@ import pytest
 from typer.testing import CliRunner
 
 from diffeocal.calibrators import ParametricCalibrator
-from diffeocal.calibrators.compensate import (_continuity, compensate_joints, compensate_targets, filtered_targets,
-                                              nominal_targets, program_frame)
+from diffeocal.calibrators.compensate import (
+    _continuity,
+    compensate_joints,
+    compensate_targets,
+    filtered_targets,
+    nominal_targets,
+    program_frame,
+)
 from diffeocal.calibrators.ik import joint_limits
 from diffeocal.cli import app
 from diffeocal.core.so3 import np_apply_frame
@@ -235,3 +241,36 @@ def test_cli_pose_targets_need_a_pose_model(model_file, tmp_path):
     res = runner.invoke(app, ["compensate", "--model", str(model_file), "--targets", str(tg), "--out",
                               str(tmp_path / "o.csv")])
     assert res.exit_code == 2 and "--ignore-orientation" in res.output
+
+
+def test_cli_joint_names_of_a_urdf_robot(tmp_path):
+    """A URDF robot's program under its joint names comes back under them."""
+    from diffeocal.robots import URDFChain, write_urdf
+
+    robot = URDFChain.from_urdf(write_urdf(load_robot("ur5e"), tmp_path / "arm.urdf"))
+    est = corrected(robot, 1e-3, seed=6)
+    model = tmp_path / "arm.dcal"
+    est.save(model)
+    q = smooth_path(4, -np.ones(6), np.ones(6), seed=7)
+    prog, out = tmp_path / "prog.csv", tmp_path / "out.csv"
+    write_csv(prog, {n: q[:, i] for i, n in enumerate(robot.joint_names)})
+    res = runner.invoke(app, ["compensate", "--model", str(model), "--joints", str(prog), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert out.read_text().splitlines()[0] == ",".join(robot.joint_names)
+    qc = np.loadtxt(out, delimiter=",", skiprows=1)
+    frame = program_frame(est)[0]
+    np.testing.assert_allclose(est.predict(qc), nominal_targets(est, q, frame), atol=1e-9)
+
+
+@pytest.mark.slow
+def test_benchmark_runs_end_to_end(tmp_path):
+    """``benchmarks/compensate.py`` in a tiny configuration (a parametric calibration): it writes its result
+    and meets the issue's criteria of continuity and URDF reproduction."""
+    import importlib
+
+    mod = importlib.import_module("benchmarks.compensate")
+    assert mod.main(["--out", str(tmp_path), "--method", "parametric", "--n-train", "40", "--n-test", "40",
+                     "--n-targets", "8", "--n-path", "30"]) == 0
+    res = json.loads((tmp_path / "compensate.json").read_text())["results"]
+    assert res["path"]["flips"] == 0 and res["export"]["urdf_reproduction_m"] < 1e-9
+    assert res["targets"]["compensated_mm"]["mean"] < 0.5 * res["targets"]["uncompensated_mm"]["mean"]

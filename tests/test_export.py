@@ -138,6 +138,19 @@ def test_export_refusals(urdf_stage, urdf_file, dh_stage, tmp_path):
         export_model(corrected(PlanarChain((1.0, 0.5)), 1e-3), "urdf")
 
 
+def test_unphysical_geometry_is_refused():
+    """Offsets along parallel axes that cancel (d of joints 2 and 3 of a UR5e: +-150 m) predict like the
+    nominal arm but would not read back as a robot."""
+    est = corrected(load_robot("ur5e"), 0.0)
+    delta = est.delta_.copy()
+    labels = est.parameterization.labels
+    delta[labels.index("d[1]")], delta[labels.index("d[2]")] = 150.0, -150.0
+    est._set_state(delta, np.zeros_like(delta))
+    for fmt in ("dh", "urdf"):
+        with pytest.raises(ExportError, match="joint 2 d = 150 m is more than 100 m.*determine.* not physical"):
+            export_model(est, fmt)
+
+
 def test_exported_accuracy_of_a_hybrid():
     """The exported geometric part of parametric+diffeo-linear is its parametric stage, and its error is the
     stage's, not the full model's."""

@@ -26,9 +26,9 @@ the target with a smaller jump. What remains is reported: ``jump`` per row, and 
 whose correction itself exceeds ``max_jump`` (``flipped``: the solution left the input's branch).
 
 Near a singularity the correction is ill-conditioned (a small task error needs a large joint change):
-``conditioning`` is ``s_min / s_max`` of the calibrated model's Jacobian at the solution (for a joint program the smaller of that
-and its value at the input posture; in the task space's tangent coordinates, orientation rows in metres
-through the model's ``orientation_scale``), and rows below ``singular_tol`` are flagged.
+``conditioning`` is ``s_min / s_max`` of the calibrated model's Jacobian at the solution (for a joint program
+the smaller of that and its value at the input posture; in the task space's tangent coordinates, orientation
+rows in metres through the model's ``orientation_scale``), and rows below ``singular_tol`` are flagged.
 
 For controllers that take Cartesian targets only and run their own nominal model, :func:`filtered_targets`
 gives ``k0(q')`` (the "target filtering" of commercial tools): the controller's nominal IK of that target is
@@ -57,7 +57,8 @@ class Compensation:
 
     ``error`` (metres) and ``angle`` (degrees; zeros for positions): residual ``|k1(q) - target|``;
     ``inside``: within the joint limits; ``reached``: within the tolerances and the limits; ``conditioning``:
-    ``s_min / s_max`` of the Jacobian of ``k1`` at ``q`` (joint programs: the smaller of it at ``q`` and ``q_in``); ``singular``: below ``singular_tol``; ``jump``: the
+    ``s_min / s_max`` of the Jacobian of ``k1`` at ``q`` (joint programs: the smaller of it at ``q`` and
+    ``q_in``); ``singular``: below ``singular_tol``; ``jump``: the
     largest joint change from the row before (of the correction for a joint program, of the solution for
     targets; 0 for the first row); ``correction``: ``q - q_in`` for a joint program (None for targets);
     ``flipped``: rows whose correction exceeds ``max_jump`` (joint programs; all False for targets)."""

@@ -675,14 +675,16 @@ def _has_joints(path: Path, robot, columns: Optional[str]) -> bool:
     """Whether a targets file gives a posture per row: q1..qn, the robot's joint names, or --columns q=..."""
     from diffeocal.io.data import joint_columns, parse_columns
 
-    if columns and any(c.startswith("q") and c[1:].isdigit() for c in parse_columns(columns, robot.n_joints, robot.dim)):
+    mapped = parse_columns(columns, robot.n_joints, robot.dim) if columns else {}
+    if any(c.startswith("q") and c[1:].isdigit() for c in mapped):
         return True
     header = set(_header(path))
     names = getattr(robot, "joint_names", None)
     return set(joint_columns(robot.n_joints)) <= header or bool(names and set(names) <= header)
 
 
-def _rows_text(lines, idx, what) -> str:
+def _rows_text(idx, what) -> str:
+    """The first ten rows ``idx`` as ``what(i)``, and how many more."""
     shown = ", ".join(what(i) for i in idx[:10])
     return shown + (f" and {idx.size - 10} more" if idx.size > 10 else "")
 
@@ -813,25 +815,25 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     warn = lambda msg: err_console.print(f"[yellow]warning:[/] {msg}", highlight=False, soft_wrap=True)  # noqa: E731
     bad = np.flatnonzero(~res.reached)
     if bad.size:
-        warn(f"{bad.size} row(s) not reached: " + _rows_text(lines, bad, lambda i: (
+        warn(f"{bad.size} row(s) not reached: " + _rows_text(bad, lambda i: (
             f"line {int(lines[i])} ({err[i]:.3g} m" + (f", {ang[i]:.3g} deg" if pose else "")
             + ("" if res.inside[i] else ", beyond a joint limit") + ")"))
              + "; out of reach or beyond the joint limits? Their rows hold the closest configuration found")
     sing = np.flatnonzero(res.singular)
     if sing.size:
         warn(f"{sing.size} row(s) near a singularity (s_min/s_max < {singular_tol:g}): " + _rows_text(
-            lines, sing, lambda i: f"line {int(lines[i])} ({res.conditioning[i]:.2g})")
+            sing, lambda i: f"line {int(lines[i])} ({res.conditioning[i]:.2g})")
              + "; the correction there is ill-conditioned")
     flip = np.flatnonzero(res.flipped)
     if flip.size:
         warn(f"{flip.size} posture(s) corrected by more than {max_jump:g} in a joint (another branch?): "
-             + _rows_text(lines, flip, lambda i: f"line {int(lines[i])} ({np.abs(res.correction[i]).max():.3g})"))
+             + _rows_text(flip, lambda i: f"line {int(lines[i])} ({np.abs(res.correction[i]).max():.3g})"))
     jumps = np.flatnonzero(res.jump > max_jump) if (joints is not None or path) else np.array([], dtype=int)
     if jumps.size:
         warn(f"{jumps.size} row(s) jump by more than {max_jump:g} in a joint from the row before: " + _rows_text(
-            lines, jumps, lambda i: f"line {int(lines[i])} ({res.jump[i]:.3g})"))
-    console.print(f"wrote {len(q)} rows to {out} ({'k0(q) in the base frame, ' + units.value if as_ == Output.cartesian else 'joint targets'})",
-                  highlight=False)
+            jumps, lambda i: f"line {int(lines[i])} ({res.jump[i]:.3g})"))
+    written = f"k0(q') in the robot's base frame, {units.value}" if as_ == Output.cartesian else "joint targets"
+    console.print(f"wrote {len(q)} rows to {out} ({written})", highlight=False)
     if json_out:
         _write_json(json_out, {
             "model": str(model), "program": str(program), "kind": "joints" if joints is not None else "targets",
@@ -890,7 +892,8 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
             f"a {format_.value.upper()} file" if exp.kernel else f"this {cal.method} model, whole")
     console.print(f"wrote {out}: {what}", highlight=False)
     if format_ == ExportFormat.urdf:
-        console.print(f"  predictions of the model = pose of link {tool_link!r} in link {sensor_link!r}", highlight=False)
+        console.print(f"  predictions of the model = pose of link {tool_link!r} in link {sensor_link!r}",
+                      highlight=False)
     u, s = units.value, LENGTH_UNITS[units.value]
     if data is not None:
         meas = _read(data, cal.robot, columns=columns, degrees=degrees, units=u, ignore_orientation=ignore_orientation,

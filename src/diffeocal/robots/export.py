@@ -33,9 +33,18 @@ import numpy as np
 
 from diffeocal.core.so3 import np_rpy_from_matrix, np_xyz_rpy_matrix
 from diffeocal.robots.dh import DHChain
-from diffeocal.robots.reading import MAX_URDF_BYTES, decode_utf8, read_robot_bytes
-from diffeocal.robots.urdf import (URDFChain, URDFChainError, _check_urdf_xml, _fmt, _origin, _parse_xml,
-                                   dh_urdf_tree, fixed_joint, load_urdf)
+from diffeocal.robots.reading import MAX_LENGTH_M, MAX_URDF_BYTES, RobotSpecError, decode_utf8, read_robot_bytes
+from diffeocal.robots.urdf import (
+    URDFChain,
+    URDFChainError,
+    _check_urdf_xml,
+    _fmt,
+    _origin,
+    _parse_xml,
+    dh_urdf_tree,
+    fixed_joint,
+    load_urdf,
+)
 
 SENSOR_LINK = "measurement_frame"
 TOOL_LINK = "measured_point"
@@ -43,6 +52,20 @@ TOOL_LINK = "measured_point"
 
 class ExportError(ValueError):
     """A model, a robot file or a frame name that cannot be exported as asked."""
+
+
+UNPHYSICAL = ("; the measurements determine this parameter poorly (an ill-conditioned direction, such as "
+              "offsets along parallel joint axes that cancel out), so the corrected geometry is not physical even "
+              "though its predictions are right: identify fewer parameters (--params) or measure more postures")
+
+
+def _check_lengths(frames, names) -> None:
+    """Refuse joint origins farther than the robot readers accept (``MAX_LENGTH_M``) from the previous joint."""
+    for F, name in zip(frames, names):
+        d = float(np.linalg.norm(np.asarray(F)[:3, 3]))
+        if d > MAX_LENGTH_M:
+            raise ExportError(f"the corrected joint {name} is {d:g} m from the previous joint, more than "
+                              f"{MAX_LENGTH_M:g} m" + UNPHYSICAL)
 
 
 def _rot(axis, angle: float) -> np.ndarray:
@@ -106,6 +129,7 @@ def urdf_text(nominal, corrected, *, source: str | Path | None = None, sensor_li
         S = sensor_from_base(nominal, corrected)
         # The rows with the nominal base (base_link stays where the nominal model has it), tool added below.
         rows = dataclasses.replace(corrected, base=nominal.base, tool=np.zeros(3), tool_rpy=np.zeros(3))
+        dh_toml(corrected)  # the same checks as the table: a geometry the robot readers accept
         root, last = dh_urdf_tree(rows, name=name)
         _check_names({"base_link", "flange"} | {f"link_{i}" for i in range(1, nominal.n_joints + 1)},
                      sensor_link, tool_link)
@@ -116,6 +140,7 @@ def urdf_text(nominal, corrected, *, source: str | Path | None = None, sensor_li
         return '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
     if not (isinstance(nominal, URDFChain) and isinstance(corrected, URDFChain)):
         raise ExportError(f"URDF export needs a URDF or DH robot, not {type(nominal).__name__}")
+    _check_lengths(_frames(corrected), corrected.joint_names)
     if source is None:
         return _bare_urdf(nominal, corrected, sensor_link, tool_link, name)
     return _edit_urdf(Path(source), nominal, corrected, sensor_link, tool_link)
@@ -166,6 +191,7 @@ def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link
             and np.allclose(np.asarray(chain.origin_rpy), np.asarray(nominal.origin_rpy), rtol=0, atol=1e-9)
             and np.allclose(np.asarray(chain.axes), np.asarray(nominal.axes), rtol=0, atol=1e-9)
             and np.allclose(np.asarray(chain.tip_xyz), np.asarray(nominal.tip_xyz), rtol=0, atol=1e-9)
+            and np.allclose(np.asarray(chain.tip_rpy), np.asarray(nominal.tip_rpy), rtol=0, atol=1e-9)
             and np.allclose(np.asarray(nominal.base), np.eye(4), rtol=0, atol=1e-12))
     if not same:
         raise ExportError(f"{path}: its chain {nominal.base_link} -> {nominal.tip_link} is not the model's nominal "
@@ -189,12 +215,12 @@ def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link
         if j.get("type") == "fixed":
             pending = pending @ _matrix(j)
             continue
-        O = np.linalg.inv(pending) @ frames[k]
+        origin_new = np.linalg.inv(pending) @ frames[k]
         o = j.find("origin")
         if o is None:
             o = etree.SubElement(j, "origin")
-        o.set("xyz", _fmt(O[:3, 3]))
-        o.set("rpy", _fmt(np_rpy_from_matrix(O[:3, :3])))
+        o.set("xyz", _fmt(origin_new[:3, 3]))
+        o.set("rpy", _fmt(np_rpy_from_matrix(origin_new[:3, :3])))
         k, pending = k + 1, np.eye(4)
     for parent, child, T in ((nominal.tip_link, tool_link, _tool_origin(pending, corrected)),
                              (nominal.base_link, sensor_link, np.linalg.inv(sensor_from_base(nominal, corrected)))):
@@ -223,4 +249,15 @@ def dh_toml(chain: DHChain, *, header: str = "") -> str:
                                  np.asarray(chain.theta), chain.revolute):
         lines += ["", "[[joints]]", f"a = {num(a)}", f"alpha = {num(al)}", f"d = {num(d)}", f"theta = {num(th)}",
                   f'type = "{"revolute" if rev else "prismatic"}"']
-    return "\n".join(lines) + "\n"
+    text = "\n".join(lines) + "\n"
+    # Read back as `--robot corrected.toml` would: a table its reader refuses is not written.
+    import tomllib
+
+    from diffeocal.robots.spec import _dh_from_table
+
+    try:
+        _dh_from_table(Path("the corrected DH table"), tomllib.loads(text))
+    except RobotSpecError as e:
+        # (the reader's hint at a table in millimetres does not apply to a table computed in metres)
+        raise ExportError(str(e).replace(" (is the table in millimetres?)", "") + UNPHYSICAL) from None
+    return text

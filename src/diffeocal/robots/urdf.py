@@ -507,8 +507,9 @@ def write_urdf(chain, path, *, lower=None, upper=None, name: str = "robot") -> P
     Each DH row ``A_i(q) = P_i X(q) Q_i`` (``X`` about/along local ``z``, see ``dh.dh_split``) becomes a
     joint ``joint_i`` with origin ``Q_{i-1} P_i`` (``base P_1`` for the first) and axis ``0 0 1``, between
     links ``base_link, link_1, ..., link_n``; a fixed joint ``Q_n`` leads to ``flange`` and, for a nonzero
-    tool point or measured-frame turn, a fixed ``Trans(tool) Rot(tool_rpy)`` to ``tool_point``. ``lower``/``upper`` (n,) are the joint limits
-    (default ``+-2 pi`` for revolute joints; prismatic joints need them). Links carry no geometry.
+    tool point or measured-frame turn, a fixed ``Trans(tool) Rot(tool_rpy)`` to ``tool_point``. ``lower``/``upper``
+    (n,) are the joint limits (default ``+-2 pi`` for revolute joints; prismatic joints need them). Links carry no
+    geometry.
     """
     root, prev_link = dh_urdf_tree(chain, lower=lower, upper=upper, name=name)
     if np.any(np.asarray(chain.tool)) or np.any(np.asarray(chain.tool_rpy)):
