@@ -84,6 +84,28 @@ def test_joint_program_reaches_what_the_nominal_model_meant(arm):
     np.testing.assert_allclose(res.correction, res.q - q)
 
 
+def test_pose_model_compensates_position_and_orientation():
+    """A model calibrated on full poses: the corrected joints put the calibrated tool frame where the nominal
+    one was meant (position and orientation), and Cartesian pose targets are reached as poses."""
+    from diffeocal.core.so3 import np_rotation_errors_deg
+
+    est = ParametricCalibrator(load_robot("ur5e"), task="pose")
+    est._set_state(corrected(load_robot("ur5e"), 1e-3, seed=8).delta_, np.zeros_like(est.parameterization.nominal))
+    est.report_, est.fitted_ = {}, True
+    # Away from the elbow (q3 = 0) and wrist (q5 = 0) singularities, where a pose correction needs large joint
+    # changes (there the rows are flagged instead).
+    q = smooth_path(6, [-1, -2, 0.8, -1, 0.6, -1], [1, -0.5, 2.0, 1, 1.5, 1], seed=9)
+    res = compensate_joints(est, q, frame="base")
+    meant = nominal_targets(est, q, "base")
+    assert meant.shape == (6, 7) and res.reached.all() and not res.flipped.any() and not res.singular.any()
+    pred = est.predict(res.q)
+    assert np.max(np.linalg.norm(pred[:, :3] - meant[:, :3], axis=1)) < 1e-9
+    assert np.max(np_rotation_errors_deg(pred[:, 3:], meant[:, 3:])) < 1e-7
+    assert np.max(np_rotation_errors_deg(est.predict(q)[:, 3:], meant[:, 3:])) > 1e-2  # uncorrected: turned
+    tg = compensate_targets(est, meant, postures=q)
+    assert tg.reached.all() and np.max(np.abs(tg.q - res.q)) < 1e-6  # six joints, six constraints: one answer
+
+
 def test_program_frame_tells_a_sensor_from_a_base_correction(arm):
     assert program_frame(arm)[0] == "base"
     small = corrected(load_robot("ur5e"), 1e-3)  # measured in the base frame: S a millimetre-sized correction

@@ -47,7 +47,7 @@ from diffeocal.calibrators.ik import DEG_PER_METRE, joint_limits, solve_targets
 from diffeocal.core.so3 import np_apply_frame, np_rotation_errors_deg, np_transform_to_pose
 
 MAX_JUMP = 0.1  # rad (5.7 deg) or m per joint: far above a calibration's corrections (milliradians)
-SINGULAR_TOL = 1e-3  # s_min / s_max of the calibrated Jacobian below which a row is flagged as near-singular
+SINGULAR_TOL = 1e-2  # s_min / s_max of the calibrated Jacobian below which a row is flagged as near-singular
 
 
 @dataclass(frozen=True)

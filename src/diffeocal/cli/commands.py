@@ -721,7 +721,7 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
                                               "joint's correction (--joints) or solution (--targets --path) between "
                                               "consecutive rows, and of a joint's correction itself, before a row "
                                               "is solved again and reported."),
-               singular_tol: float = typer.Option(1e-3, help="Report rows where s_min/s_max of the calibrated "
+               singular_tol: float = typer.Option(1e-2, help="Report rows where s_min/s_max of the calibrated "
                                                   "Jacobian is below this (near a singularity)."),
                tol: float = typer.Option(1e-6, help="A row counts as reached when |k1(q') - target| <= tol (m)."),
                angle_tol: float = typer.Option(1e-4, help="Full poses: and the orientation within this (deg)."),
