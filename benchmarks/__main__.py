@@ -35,6 +35,7 @@ RESULTS_MADE = {
     "memory": ("memory", [], ["--quick"]),
     "startup": ("startup", [], ["--quick"]),
     "compensate": ("compensate", [], ["--quick"]),
+    "default_time": ("default_time", [], ["--quick"]),
 }
 
 
