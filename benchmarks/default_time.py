@@ -77,6 +77,7 @@ def case_data(name: str, n: int, n_test: int, folder: Path):
 
 def run_case(name: str, n: int, n_test: int) -> dict:
     from diffeocal.calibrators import load_model
+    from diffeocal.io.modelfile import read_model
 
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
@@ -91,11 +92,12 @@ def run_case(name: str, n: int, n_test: int) -> dict:
             return {"case": name, "n": n, "failed": (p.stderr or p.stdout).strip().splitlines()[-1:], "wall_s": wall}
         cal = load_model(d / "m.dcal")
         err = np.linalg.norm(np.asarray(cal.predict(q_test))[:, :y_test.shape[1]] - y_test, axis=1)
-        method = next((ln.split("with method")[-1].strip() for ln in p.stdout.splitlines() if "with method" in ln), "?")
+        method = cal.method  # the pipeline auto chose (its model file is that pipeline's)
+        choice = (read_model(d / "m.dcal")[0].get("report") or {}).get("auto", {}).get("reason", "")
         row = {"case": name, "n": n, "wall_s": wall, "method": method, "mean": float(err.mean()),
                "p95": float(np.percentile(err, 95)), "max": float(err.max()),
-               "target_s": TARGETS.get(name), "stdout": p.stdout.splitlines(), "stderr": p.stderr.splitlines()}
-        print(f"  {wall:.1f} s, {method}, held-out mean {err.mean():.3e} m", flush=True)
+               "target_s": TARGETS.get(name), "choice": choice, "stdout": p.stdout.splitlines(), "stderr": p.stderr.splitlines()}
+        print(f"  {wall:.1f} s, {method}, held-out mean {err.mean():.3e} m; {choice}", flush=True)
         return row
 
 
@@ -120,6 +122,7 @@ def main(argv=None) -> int:
         tgt = "-" if r["target_s"] is None or a.quick else f"{r['target_s']:.0f}"
         lines.append(f"| {r['case']} | {r['n']} | {r['method']} | {r['wall_s']:.1f} | {tgt} | {r['mean']:.3e} "
                      f"| {r['p95']:.3e} |")
+    lines += ["", *(f"- {r['case']}: {r['choice']}" for r in rows if r.get("choice"))]
     write_result("default_time", a.out, {"rows": rows}, "\n".join(lines), argv=argv)
     print("\n".join(lines))
     return 0 if all("failed" not in r for r in rows) else 1
