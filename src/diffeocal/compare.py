@@ -56,6 +56,33 @@ def make_calibrator(name: str, robot, *, diffeo_options: dict | None = None, par
                           task=task_options)
 
 
+def uncertainty_coverage(cal: Calibrator, q, y, noise: bool = True, ks=(1, 2)) -> dict:
+    """How well the predicted std describes the errors on measurements ``(q, y)``: for ``k`` in ``ks`` the
+    fraction of the error coordinates within ``k`` predicted stds, ``{"position": {"1": f1, "2": f2},
+    "orientation": {...} (poses), "expected": {"1": 0.683, "2": 0.954}, "noise_included": noise}``.
+
+    Coordinates: the position error per axis (``pred - y``), and for poses the rotation error's tangent
+    ``log(R_y R_pred^T)`` per axis (radians, the coordinates of :meth:`Calibrator.predict_std`). With
+    ``noise`` (measured test data) the std includes the model's noise estimate; without it (exact test
+    positions, as in a simulation) it is the model's alone."""
+    import jax.numpy as jnp
+    from scipy.stats import norm
+
+    from diffeocal.core.uncertainty import coverage
+
+    q, y = np.asarray(q, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    pred, std = cal.predict(q), cal.predict_std(q, noise=noise)
+    d = cal.robot.dim
+    out = {"position": {str(k): coverage(pred[:, :d] - y[:, :d], std[:, :d], k) for k in ks}}
+    if cal.task == "pose" and y.shape[1] == 7:
+        space = cal.task_space
+        e = np.asarray(space.minus(jnp.asarray(cal._to_points(y)), jnp.asarray(cal._to_points(pred))))[:, 3:]
+        out["orientation"] = {str(k): coverage(e / cal.orientation_scale, std[:, 3:], k) for k in ks}
+    out["expected"] = {str(k): float(2 * norm.cdf(k) - 1) for k in ks}
+    out["noise_included"] = bool(noise)
+    return out
+
+
 def evaluate_model(cal: Calibrator, q, y) -> dict:
     """Error statistics of a fitted model and of its nominal model on measurements ``(q, y)``: ``{"positions":
     {label: S}, "orientation_deg": {label: S}}`` (orientations where ``y`` holds poses ``(M, 7)``; ``S`` as in

@@ -115,3 +115,28 @@ def convergence(residual_norms, title, path):
 def shared_norm(*errs) -> Normalize:
     allv = np.concatenate([_log_err(np.ravel(e)) for e in errs])
     return Normalize(allv.min(), allv.max())
+
+
+def uncertainty_map(y, std, y_train, title, path, far: float | None = None):
+    """Predicted position error over the workspace: postures at their predicted positions, coloured by log10
+    of the predicted position std, the measurements in black; spatial arms in two views (x-y and x-z).
+    ``far``: the std above which a posture counts as far outside the measured region (a contour in the
+    colour bar)."""
+    y, y_train = np.asarray(y), np.asarray(y_train)
+    views = [(0, 1)] if y.shape[1] == 2 else [(0, 1), (0, 2)]
+    fig, axes = plt.subplots(1, len(views), figsize=(6.6 * len(views), 5.6), squeeze=False)
+    le = _log_err(std)
+    norm = Normalize(le.min(), le.max())
+    order = np.argsort(le)  # the largest on top, where they show
+    for ax, (a, b) in zip(axes[0], views):
+        sc = ax.scatter(y[order, a], y[order, b], c=le[order], s=6, cmap="viridis", norm=norm)
+        ax.scatter(y_train[:, a], y_train[:, b], s=10, c="k", marker="x", linewidths=0.8, label="measurements")
+        ax.set_aspect("equal")
+        ax.set_xlabel("xyz"[a] + " [m]")
+        ax.set_ylabel("xyz"[b] + " [m]")
+        ax.legend(loc="upper right")
+    bar = fig.colorbar(sc, ax=list(axes[0]), label="log10 predicted position std [m]")
+    if far is not None and far > 0:
+        bar.ax.axhline(np.log10(far), color="r", lw=1.5)
+    fig.suptitle(title)
+    return _save(fig, path)

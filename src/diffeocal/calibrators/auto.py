@@ -352,9 +352,18 @@ class AutoCalibrator(Calibrator):
     def _restore(cls, robot, config, report, arrays):
         raise ValueError("an auto model is saved as the pipeline it chose; this file names no such pipeline")
 
-    def predict(self, q) -> np.ndarray:
+    def predict(self, q, return_std: bool = False) -> np.ndarray:
         self._check_fitted()
-        return self.chosen_.predict(q)
+        return self.chosen_.predict(q, return_std=return_std)
+
+    def _tangent_covariance(self, q) -> np.ndarray:
+        return self.chosen_._tangent_covariance(q)
+
+    def _noise_variance(self):
+        return self.chosen_._noise_variance()
+
+    def _reference_std(self) -> float:
+        return self.chosen_._reference_std()
 
     def jacobian(self, q) -> np.ndarray:
         self._check_fitted()

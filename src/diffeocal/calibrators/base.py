@@ -12,8 +12,13 @@ from diffeocal.core.cbd import is_spatial
 from diffeocal.core.so3 import np_apply_frame, np_point_to_pose, np_pose_to_point
 from diffeocal.io.modelfile import ModelFileError, read_model
 
+class UncertaintyUnavailable(ValueError):
+    """A model without a predictive uncertainty: the nominal model, or a model file written before it."""
+
+
 class Calibrator:
-    """Base class: ``fit(q, y) -> self``, ``predict(q) -> y``, ``jacobian(q) -> (M, m, n)``.
+    """Base class: ``fit(q, y) -> self``, ``predict(q) -> y`` (``predict(q, return_std=True) -> (y, std)``),
+    ``jacobian(q) -> (M, m, n)``.
 
     Subclasses set ``method`` (the name in model files and on the command line) and implement
     ``fit``, ``predict``, ``jacobian``, ``_state`` (arrays to save) and ``_restore``.
@@ -173,6 +178,73 @@ class Calibrator:
                      self._to_points(y), self._check_q(np.atleast_2d(q0)), minus=lambda a, b: np.asarray(_minus(space, a, b)),
                      **options)
         return res.q, res.converged
+
+    # --- predictive uncertainty (docs/method.md section 15) -----------------------------------
+    def predict_std(self, q, noise: bool = False) -> np.ndarray:
+        """The posterior standard deviation of the prediction at each posture, per coordinate: ``(M, d)``
+        with ``d`` the position's coordinates (metres), and for full poses then the rotation's about the
+        sensor frame's x, y, z axes (radians, the tangent of the orientation error). ``noise=True`` adds the
+        model's estimate of the measurement noise: the spread of a new measurement around the prediction
+        (what held-out measurements are compared with), rather than of the model's error alone."""
+        cov = self.predictive_covariance(q, noise=noise)
+        return np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
+
+    def predictive_covariance(self, q, noise: bool = False) -> np.ndarray:
+        """``(M, d, d)`` posterior covariance blocks of the prediction (units as :meth:`predict_std`)."""
+        self._check_fitted()
+        q = self._check_q(q)
+        cov = np.array(self._tangent_covariance(q), dtype=np.float64)
+        if noise:
+            d = cov.shape[1]
+            cov[:, np.arange(d), np.arange(d)] += self._noise_variance()
+        if self.task == "pose":  # tangent (v, L omega) -> (v, omega)
+            cov[:, 3:, :] /= self.orientation_scale
+            cov[:, :, 3:] /= self.orientation_scale
+        return cov
+
+    def predict_std_in(self, q, frame: str = "sensor", noise: bool = False) -> np.ndarray:
+        """:meth:`predict_std` in the ``"sensor"`` frame or the robot's ``"base"`` frame (each 3-block of the
+        covariance turned by ``R^T``, as :meth:`jacobian_in` turns the Jacobian)."""
+        cov = self.predictive_covariance(q, noise=noise)
+        S = self._frame_motion(frame)
+        if S is not None:
+            R = np.zeros((cov.shape[1],) * 2)
+            for k in range(0, cov.shape[1], 3):
+                R[k:k + 3, k:k + 3] = S[:3, :3].T
+            cov = np.einsum("ab,kbc,dc->kad", R, cov, R)
+        return np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
+
+    def position_std(self, q, noise: bool = False) -> np.ndarray:
+        """``(M,)``: the RMS length of the position error, ``sqrt(tr Sigma_pos)`` (metres), one number per
+        posture (the per-axis stds of :meth:`predict_std` combined)."""
+        from diffeocal.core.uncertainty import radius
+
+        return radius(self.predictive_covariance(q, noise=noise), self.robot.dim)
+
+    def extrapolation_ratio(self, q) -> np.ndarray:
+        """``(M,)``: :meth:`position_std` over its value inside the measured region (the 95th percentile over the
+        measurements of the std each would have without its own measurement; for the parametric model, of
+        its std at the measurements). Above ``core.uncertainty.EXTRAPOLATION_FACTOR`` (3) a posture counts as
+        far outside the measured region."""
+        ref = self._reference_std()
+        return self.position_std(q) / max(ref, 1e-300)
+
+    def _tangent_covariance(self, q: np.ndarray) -> np.ndarray:
+        """``(M, m, m)`` in the task space's tangent coordinates (poses: ``(v, L omega)``); each estimator
+        with an uncertainty model overrides it."""
+        raise UncertaintyUnavailable(f"the {self.method} model has no predictive uncertainty")
+
+    def _noise_variance(self):
+        """The measurement noise variance per tangent coordinate (a scalar or ``(m,)``)."""
+        raise UncertaintyUnavailable(f"the {self.method} model has no noise estimate")
+
+    def _reference_std(self) -> float:
+        """The model's position std inside the measured region (see :meth:`extrapolation_ratio`)."""
+        raise UncertaintyUnavailable(f"the {self.method} model has no predictive uncertainty")
+
+    def _mean_std(self, y, q, return_std: bool):
+        """``predict``'s result: ``y``, or ``(y, predict_std(q))`` (scikit-learn's ``return_std``)."""
+        return (y, self.predict_std(q)) if return_std else y
 
     # --- what the fit found -------------------------------------------------------------------
     def summary(self):

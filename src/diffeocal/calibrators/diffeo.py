@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
+from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.calibrators.outliers import robust_fit_weights
 from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation
 from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
@@ -213,6 +214,7 @@ class DiffeoCalibrator(Calibrator):
         else:
             P, report = self._fit_narrowing(q, y, *source, weights)
         self._set_state(jnp.asarray(q), P)
+        self._fit_uncertainty(q, y)
         self.report_: FitReport = report
         self.fit_seconds_ = time.perf_counter() - t0
         self.fitted_ = True
@@ -420,7 +422,102 @@ class DiffeoCalibrator(Calibrator):
         jax.block_until_ready(self.model_)
 
     def _state(self) -> dict:
-        return {"x": np.asarray(self.model_.x), "P": np.asarray(self.model_.P)}
+        return {"x": np.asarray(self.model_.x), "P": np.asarray(self.model_.P), **self._uncertainty_state()}
+
+    # --- predictive uncertainty (docs/method.md section 15) ---------------------------------
+    # The flows' posterior is approximated by their linearization's, the kernel ridge regression
+    # k0 + G(., x) P about the nominal model with the same kernels, sigma and robust weights: the two agree to
+    # first order in P (section 10), and the fit keeps the flows near their linearization
+    # (max_momentum_growth, the auto check of section 14).
+    def _train_x(self) -> np.ndarray:
+        return np.asarray(self.model_.x)
+
+    def _noise_rows(self, w: np.ndarray) -> np.ndarray:
+        """``sigma^2 / w_i`` repeated over the tangent coordinates: the diagonal of ``S`` in ``A = G + S``."""
+        return np.repeat(float(self.hyperparameters["sigma"]) ** 2 / np.asarray(w, dtype=np.float64),
+                         self.tangent_dim)
+
+    def _fit_uncertainty(self, q, z) -> None:
+        """The amplitude ``s^2`` of the posterior (``core.uncertainty.loo_amplitude``; the maximum-likelihood one
+        is kept beside it) and the 95th percentile of the leave-one-out position stds, from the measurements ``(q, z)`` (task
+        points) and the fitted kernels and weights: ``uncertainty_``."""
+        from diffeocal.core.cbd import nominal_jit
+        from diffeocal.core.linear import induced_gram_jit, ridge_cholesky
+        from diffeocal.core.uncertainty import loo_amplitude, loo_model_std, ml_amplitude
+
+        d, qj = self.deformation, jnp.asarray(q)
+        r = np.asarray(d.task.minus(jnp.asarray(z), nominal_jit(self.robot, qj, d.task)[0]))
+        robust = getattr(self, "robust_", None)
+        w = (np.ones(q.shape[0]) if robust is None or robust.loss == "squared"
+             else np.asarray(self.weights_, dtype=np.float64))
+        s2 = self._noise_rows(w)
+        try:
+            L = ridge_cholesky(induced_gram_jit(self.robot, d, qj), s2)
+        except np.linalg.LinAlgError:
+            self.uncertainty_ = None
+            return
+        amp = loo_amplitude(L, r)
+        ref = float(np.percentile(loo_model_std(L, s2, self.tangent_dim, self.robot.dim), REFERENCE_PERCENTILE))
+        self.uncertainty_ = {"amplitude": amp, "amplitude_ml": ml_amplitude(L, r),
+                             "reference_std": float(np.sqrt(amp)) * ref, "weights": w}
+        self._unc_factor = L
+
+    def _uncertainty(self) -> dict:
+        from diffeocal.calibrators.base import UncertaintyUnavailable
+
+        u = getattr(self, "uncertainty_", None)
+        if u is None:
+            raise UncertaintyUnavailable(
+                f"this {self.method} model has no predictive uncertainty: its model file was written before "
+                f"diffeocal stored one (or G + sigma^2 I was not positive definite); refit it with diffeocal "
+                f"calibrate to get standard deviations")
+        return u
+
+    def _factor(self) -> np.ndarray:
+        """The lower Cholesky factor of ``G(x, x) + S`` at the model's measurements (cached)."""
+        from diffeocal.core.linear import induced_gram_jit, ridge_cholesky
+
+        if getattr(self, "_unc_factor", None) is None:
+            w = self._uncertainty()["weights"]
+            G = induced_gram_jit(self.robot, self.deformation, jnp.asarray(self._train_x()))
+            self._unc_factor = ridge_cholesky(G, self._noise_rows(w))
+        return self._unc_factor
+
+    def _kernel_covariance(self, q, H=None, h_of=None) -> np.ndarray:
+        from diffeocal.core.uncertainty import kernel_covariance
+
+        u = self._uncertainty()
+        return u["amplitude"] * kernel_covariance(self.robot, self.deformation, self._train_x(), self._factor(), q,
+                                                  H, h_of)
+
+    def _tangent_covariance(self, q) -> np.ndarray:
+        return self._kernel_covariance(q)
+
+    def _noise_variance(self):
+        return self._uncertainty()["amplitude"] * float(self.hyperparameters["sigma"]) ** 2
+
+    def _reference_std(self) -> float:
+        return self._uncertainty()["reference_std"]
+
+    def _uncertainty_state(self) -> dict:
+        u = getattr(self, "uncertainty_", None)
+        if u is None:
+            return {}
+        return {"uncertainty": np.array([u["amplitude"], u["amplitude_ml"], u["reference_std"]]),
+                "uncertainty_weights": np.asarray(u["weights"], dtype=np.float64)}
+
+    def _restore_uncertainty(self, arrays: dict) -> None:
+        """``uncertainty_`` from a model file's arrays; absent in files written before it (then ``None``)."""
+        u, w = arrays.get("uncertainty"), arrays.get("uncertainty_weights")
+        n = self._train_x().shape[0]
+        if u is None or w is None:
+            self.uncertainty_ = None
+            return
+        if u.shape != (3,) or w.shape != (n,) or np.any(w <= 0) or u[0] <= 0:
+            raise ValueError(f"arrays uncertainty {u.shape} and uncertainty_weights {w.shape} do not match the "
+                             f"model ({n} measurements; a positive amplitude and weights)")
+        self.uncertainty_ = {"amplitude": float(u[0]), "amplitude_ml": float(u[1]), "reference_std": float(u[2]),
+                             "weights": w}
 
     @classmethod
     def _restore(cls, robot, config, report, arrays):
@@ -434,16 +531,17 @@ class DiffeoCalibrator(Calibrator):
             raise ValueError(f"arrays x {x.shape} and P {P.shape} do not match the robot "
                              f"({robot.n_joints} joints, {m}-D task tangents)")
         est._set_state(jnp.asarray(x), jnp.asarray(P))
+        est._restore_uncertainty(arrays)
         est.report_ = None
         est.saved_report_ = report
         est.fitted_ = True
         return est
 
     # --- the calibrated model ---------------------------------------------------------------
-    def predict(self, q) -> np.ndarray:
-        """``k1(q)``: (M, m)."""
+    def predict(self, q, return_std: bool = False) -> np.ndarray:
+        """``k1(q)``: (M, m); with ``return_std``, also ``predict_std(q)`` (the linearization's posterior)."""
         self._check_fitted()
-        return self._from_points(_k1(self.model_, jnp.asarray(self._check_q(q))))
+        return self._mean_std(self._from_points(_k1(self.model_, jnp.asarray(self._check_q(q)))), q, return_std)
 
     def jacobian(self, q) -> np.ndarray:
         """``Dk1(q) = Dpsi J0 Dchi``: (M, m, n)."""

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
+from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.resources import check_fit_memory
 
 
@@ -41,6 +42,26 @@ def _mean_one(robot, state, q):
 
 _predict = jax.jit(lambda robot, state, q: jax.vmap(lambda x: _mean_one(robot, state, x))(q))
 _jacobian = jax.jit(lambda robot, state, q: jax.vmap(jax.jacfwd(lambda x: _mean_one(robot, state, x)))(q))
+
+def _rbf(state, A, B):
+    z = (A[:, None, :] - B[None, :, :]) / state["length_scale"]
+    return state["constant"] * jnp.exp(-0.5 * jnp.sum(z * z, axis=-1))
+
+
+@jax.jit
+def _gp_factor(state, jitter):
+    """The lower Cholesky factor of ``K(X, X) + (s + jitter) I``, the matrix ``alpha`` solved with."""
+    X = state["X"]
+    return jnp.linalg.cholesky(_rbf(state, X, X) + (state["noise_level"] + jitter) * jnp.eye(X.shape[0]))
+
+
+@jax.jit
+def _gp_variance(robot, state, L, q):
+    """The latent GP's posterior variance ``c - k^T (K + (s + jitter) I)^-1 k`` (standardized units): (M,)."""
+    k = _rbf(state, features(robot.revolute, q), state["X"])
+    v = jax.scipy.linalg.solve_triangular(L, k.T, lower=True)
+    return jnp.maximum(state["constant"] - jnp.sum(v * v, axis=0), 0.0)
+
 
 _STATE = ("X", "alpha", "y_mean", "y_std", "length_scale", "constant", "noise_level")
 
@@ -167,10 +188,49 @@ class GPResidualCalibrator(Calibrator):
         est.log_marginal_likelihood_ = report.get("log_marginal_likelihood")
         return est
 
-    def predict(self, q) -> np.ndarray:
-        """``k0(q) + mu + sd * k(phi(q), Phi) alpha``: (M, m)."""
+    def predict(self, q, return_std: bool = False) -> np.ndarray:
+        """``k0(q) + mu + sd * k(phi(q), Phi) alpha``: (M, m); with ``return_std``, also ``predict_std(q)``."""
         self._check_fitted()
-        return np.asarray(_predict(self.robot, self.state_, jnp.asarray(self._check_q(q))))
+        y = np.asarray(_predict(self.robot, self.state_, jnp.asarray(self._check_q(q))))
+        return self._mean_std(y, q, return_std)
+
+    # --- predictive uncertainty: the GP's own posterior (docs/method.md section 15) -------------------
+    def _factor(self):
+        if getattr(self, "_unc_factor", None) is None:
+            self._unc_factor = _gp_factor(self.state_, self.jitter)
+        return self._unc_factor
+
+    def _loo(self) -> tuple[float, float]:
+        """``(scale, reference)``: the amplitude factor that makes the leave-one-out residuals standard, and the
+        95th percentile of the leave-one-out position stds (metres).
+
+        With ``A = K + (s + jitter) I`` and ``B_i = (A^-1)_ii``, the leave-one-out residual of output ``a`` at
+        measurement ``i`` is ``alpha_ia / B_i`` with predictive variance ``1 / B_i`` (standardized units), so
+        ``scale = mean_ia alpha_ia^2 / B_i``. The marginal likelihood's own amplitude ``c`` is kept in the
+        kernel's shape but rescaled by it, as for the induced kernel (``core.uncertainty.loo_amplitude``): on
+        the planar arm with 1e-4 m noise the GP's own posterior std was 50x its actual error."""
+        if getattr(self, "_unc_loo", None) is None:
+            Linv = np.linalg.inv(np.asarray(self._factor()))
+            B = np.sum(Linv**2, axis=0)
+            alpha = np.asarray(self.state_["alpha"])
+            scale = float(np.mean(alpha**2 / B[:, None]))
+            loo = 1.0 / B - (float(self.state_["noise_level"]) + self.jitter)
+            sd2 = float(np.sum(np.asarray(self.state_["y_std"]) ** 2))
+            self._unc_loo = (scale, float(np.percentile(np.sqrt(np.maximum(loo, 0.0) * sd2 * scale), REFERENCE_PERCENTILE)))
+        return self._unc_loo
+
+    def _tangent_covariance(self, q) -> np.ndarray:
+        """``scale sd_a^2 (c - k^T (K + s I)^-1 k)`` on the diagonal: one GP, shared by the standardized
+        outputs, its amplitude rescaled by the leave-one-out residuals (:meth:`_loo`)."""
+        var = np.asarray(_gp_variance(self.robot, self.state_, self._factor(), jnp.asarray(q)))
+        sd2 = np.asarray(self.state_["y_std"]) ** 2
+        return self._loo()[0] * var[:, None, None] * np.diag(sd2)[None]
+
+    def _noise_variance(self):
+        return self._loo()[0] * (float(self.state_["noise_level"]) + self.jitter) * np.asarray(self.state_["y_std"]) ** 2
+
+    def _reference_std(self) -> float:
+        return self._loo()[1]
 
     def jacobian(self, q) -> np.ndarray:
         """Its derivative in ``q`` by forward-mode autodiff: (M, m, n)."""

@@ -241,9 +241,30 @@ class ParametricThen(Calibrator):
         est.fitted_ = True
         return est
 
-    def predict(self, q) -> np.ndarray:
+    def predict(self, q, return_std: bool = False) -> np.ndarray:
+        """Stage 2's prediction; with ``return_std``, also ``predict_std(q)`` (:meth:`_tangent_covariance`)."""
         self._check_fitted()
-        return self.second_.predict(q)
+        return self._mean_std(self.second_.predict(q), q, return_std)
+
+    def _tangent_covariance(self, q) -> np.ndarray:
+        """Both stages' uncertainty (docs/method.md section 15). Before a diffeo stage the geometry was fitted by
+        generalized least squares under that stage's covariance (:func:`generalized`), which makes the
+        pipeline universal kriging: the kernel stage's posterior plus ``s^2 R^T (H^T A^-1 H)^+ R``, the
+        parameters' uncertainty as the kernel stage sees it (``core.uncertainty.posterior_covariance``).
+        Before a GP the geometry is ordinary least squares, independent of the GP's prior: the two covariances
+        add (``J_p Cov J_p^T`` plus the GP's posterior), which double-counts what both could explain and so
+        errs on the wide side."""
+        second, par = self.second_, self.parametric_
+        if isinstance(second, DiffeoCalibrator):
+            H = par.parameter_jacobian(second._train_x())
+            return second._kernel_covariance(q, H.reshape(-1, H.shape[2]), par.parameter_jacobian)
+        return second._tangent_covariance(q) + par._tangent_covariance(q)
+
+    def _noise_variance(self):
+        return self.second_._noise_variance()
+
+    def _reference_std(self) -> float:
+        return self.second_._reference_std()
 
     def jacobian(self, q) -> np.ndarray:
         self._check_fitted()

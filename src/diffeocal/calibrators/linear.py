@@ -66,6 +66,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         if not bool(jnp.all(jnp.isfinite(P))):
             raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
         self._set_state(jnp.asarray(q), P)
+        self._fit_uncertainty(q, y)
         self.fitted_ = True
         res = _minus(self.deformation, _predict(self.robot, self.deformation, self.x_, self.P_, jnp.asarray(q)), y)
         err = np.linalg.norm(np.asarray(res), axis=1)
@@ -78,7 +79,10 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         self.x_, self.P_ = x, P
 
     def _state(self) -> dict:
-        return {"x": np.asarray(self.x_), "P": np.asarray(self.P_)}
+        return {"x": np.asarray(self.x_), "P": np.asarray(self.P_), **self._uncertainty_state()}
+
+    def _train_x(self) -> np.ndarray:
+        return np.asarray(self.x_)
 
     def report_dict(self) -> dict:
         d = super().report_dict()
@@ -86,10 +90,11 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
             d["train_rms"] = self.train_rms_
         return d
 
-    def predict(self, q) -> np.ndarray:
+    def predict(self, q, return_std: bool = False) -> np.ndarray:
+        """``k0(q) + G(q, x) P``; with ``return_std``, also ``predict_std(q)`` (its posterior)."""
         self._check_fitted()
-        return self._from_points(_predict(self.robot, self.deformation, self.x_, self.P_,
-                                          jnp.asarray(self._check_q(q))))
+        y = self._from_points(_predict(self.robot, self.deformation, self.x_, self.P_, jnp.asarray(self._check_q(q))))
+        return self._mean_std(y, q, return_std)
 
     def jacobian(self, q) -> np.ndarray:
         self._check_fitted()

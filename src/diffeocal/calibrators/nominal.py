@@ -28,11 +28,14 @@ class NominalModel(Calibrator):
         self.fitted_ = True
         return self
 
-    def predict(self, q):
-        q = jnp.asarray(self._check_q(q))
+    def predict(self, q, return_std: bool = False):
+        """``k0(q)``; ``return_std`` raises ``UncertaintyUnavailable``: nothing was fitted that knows the error."""
+        qj = jnp.asarray(self._check_q(q))
         if self.task == "pose":
-            return np_transform_to_pose(np.asarray(_transforms(self.robot, q)))
-        return np.asarray(_fk(self.robot, q))
+            y = np_transform_to_pose(np.asarray(_transforms(self.robot, qj)))
+        else:
+            y = np.asarray(_fk(self.robot, qj))
+        return self._mean_std(y, q, return_std)
 
     def jacobian(self, q):
         return np.asarray(_dfk(self.robot, jnp.asarray(self._check_q(q))))

@@ -27,6 +27,7 @@ from functools import partial
 from scipy.linalg import solve_triangular
 
 from diffeocal.calibrators.base import Calibrator
+from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_initial_guess, sensor_from_base
 from diffeocal.core import so3
 from diffeocal.core.cbd import nominal
@@ -427,11 +428,24 @@ class ParametricCalibrator(Calibrator):
         delta, std_all = np.zeros(n_all), np.zeros(n_all)
         delta[sel], std_all[sel] = p, std
         self._set_state(delta, std_all)
+        # The parameters' covariance s^2 D V_r S_r^-2 V_r^T D (zero along the unidentifiable directions, which
+        # change no prediction), propagated to predictions by J_p Cov J_p^T (docs/method.md section 15).
+        cov = s2 * cov_half @ cov_half.T if dof > 0 else None
         rows = np.repeat(used, m)
         J = jac_fn(p)
         if whiten is not None:  # training errors and leave-one-out flags in metres, per measurement
             r, J = raw_res(p), raw_jac(p)
         err = np.linalg.norm(r[rows].reshape(n_used, m), axis=1)
+        if cov is None:
+            self.uncertainty_ = None
+        else:
+            # A new measurement's noise: s^2 per coordinate (with a covariance given, the whitened s^2 is
+            # unitless and the training residual's RMS per coordinate stands in).
+            noise = s2 if whiten is None else float(np.mean(r[rows] ** 2))
+            Jm = raw_jac(p).reshape(q.shape[0], m, n_sel)[used]
+            ref = float(np.percentile(np.sqrt(np.einsum("iap,pr,iar->i", Jm[:, :robot0.dim], cov, Jm[:, :robot0.dim])),
+                                      REFERENCE_PERCENTILE))
+            self.uncertainty_ = {"covariance": cov, "noise_variance": noise, "reference_std": ref}
         e = leave_one_out(J[rows], r[rows], m, rank)
         outliers = outlier_report(e, m)
         if self.task == "pose":  # the two parts of each held-out residual, in metres and radians
@@ -514,7 +528,44 @@ class ParametricCalibrator(Calibrator):
         return rep
 
     def _state(self) -> dict:
-        return {"delta": self.delta_, "std": np.where(np.isfinite(self.std_all_), self.std_all_, -1.0)}
+        out = {"delta": self.delta_, "std": np.where(np.isfinite(self.std_all_), self.std_all_, -1.0)}
+        u = getattr(self, "uncertainty_", None)
+        if u is not None:
+            out.update(covariance=u["covariance"], uncertainty=np.array([u["noise_variance"], u["reference_std"]]))
+        return out
+
+    # --- predictive uncertainty (docs/method.md section 15) ---------------------------------
+    def parameter_jacobian(self, q) -> np.ndarray:
+        """``(M, m, p)``: the derivative of the prediction (tangent coordinates) in the selected parameters at
+        the identified values."""
+        q = self._check_q(q)
+        space, st = self.task_space, self.parameterization.structure
+        qj = jnp.asarray(q)
+        z = _points(space, self.robot_, qj)  # the residual's Jacobian at its own prediction: d minus = I
+        J = np.asarray(_jacobian_jit(st, space, self.robot, jnp.asarray(self.delta_), qj, z))
+        return J.reshape(q.shape[0], self.tangent_dim, -1)[:, :, self.mask]
+
+    def _uncertainty(self) -> dict:
+        from diffeocal.calibrators.base import UncertaintyUnavailable
+
+        u = getattr(self, "uncertainty_", None)
+        if u is None:
+            raise UncertaintyUnavailable(
+                f"this {self.method} model has no parameter covariance: its model file was written before diffeocal "
+                f"stored one (or it had no residual degrees of freedom); refit it with diffeocal calibrate to get "
+                f"standard deviations")
+        return u
+
+    def _tangent_covariance(self, q) -> np.ndarray:
+        cov = self._uncertainty()["covariance"]
+        h = self.parameter_jacobian(q)
+        return np.einsum("iap,pr,ibr->iab", h, cov, h)
+
+    def _noise_variance(self):
+        return self._uncertainty()["noise_variance"]
+
+    def _reference_std(self) -> float:
+        return self._uncertainty()["reference_std"]
 
     @classmethod
     def _restore(cls, robot, config, report, arrays):
@@ -530,15 +581,24 @@ class ParametricCalibrator(Calibrator):
             raise ValueError(f"arrays delta {delta.shape} and std {std.shape} do not match the "
                              f"{n} parameters of this robot")
         est._set_state(delta, np.where(std < 0, np.inf, std))
+        cov, u = arrays.get("covariance"), arrays.get("uncertainty")
+        k = int(est.mask.sum())
+        est.uncertainty_ = None  # files written before the covariance was stored: no uncertainty
+        if cov is not None and u is not None:
+            if cov.shape != (k, k) or u.shape != (2,):
+                raise ValueError(f"arrays covariance {cov.shape} and uncertainty {u.shape} do not match the {k} "
+                                 f"selected parameters")
+            est.uncertainty_ = {"covariance": cov, "noise_variance": float(u[0]), "reference_std": float(u[1])}
         est.report_ = {k: v for k, v in report.items() if k not in ("params", "std")}
         est.fitted_ = True
         return est
 
     # --- the identified model ---------------------------------------------------------------
-    def predict(self, q) -> np.ndarray:
-        """``k(q; p0 + dp)``: (M, m)."""
+    def predict(self, q, return_std: bool = False) -> np.ndarray:
+        """``k(q; p0 + dp)``: (M, m); with ``return_std``, also ``predict_std(q)`` (``J_p Cov J_p^T``)."""
         self._check_fitted()
-        return self._from_points(_points(self.task_space, self.robot_, jnp.asarray(self._check_q(q))))
+        y = self._from_points(_points(self.task_space, self.robot_, jnp.asarray(self._check_q(q))))
+        return self._mean_std(y, q, return_std)
 
     def jacobian(self, q) -> np.ndarray:
         """``Dk(q; p0 + dp)``: (M, m, n)."""

@@ -268,11 +268,15 @@ def calibrate(
     noise: Optional[float] = typer.Option(None, help="Known sensor noise per coordinate (m): the scale of the "
                                           "robust loss and of the outlier flags (default: estimated)."),
     frame: DataFrame = typer.Option(DataFrame.auto, help=DATA_FRAME_HELP),
+    uncertainty_map: Optional[Path] = typer.Option(None, "--uncertainty-map", help="Also write a PNG of the "
+                                                   "predicted position error (posterior std) over the workspace: "
+                                                   "2000 postures uniform in the measured joint ranges widened by "
+                                                   "a quarter of each range, the measurements marked."),
 ):
     """Fit a calibrated model (default: k1 = psi o k0 o chi) to measurements and save it."""
     from diffeocal.robots import load_robot
 
-    check_outputs({"--out": out}, inputs=(data, _robot_file(robot)))
+    check_outputs({"--out": out, "--uncertainty-map": uncertainty_map}, inputs=(data, _robot_file(robot)))
     method = methods.get(method).name
     _check_method_options(method, {"--auto/--no-auto": auto, "--joint-width": joint_width, "--task-width": task_width,
                                    "--gamma": gamma, "--sigma": sigma, "--loss": loss, "--noise": noise,
@@ -325,6 +329,34 @@ def calibrate(
             err_console.print(f"[{colour}]{n.level}:[/] {escape(n.text)}", highlight=False, soft_wrap=True)
     _save_model(cal, out)
     console.print(f"wrote {out}", highlight=False)
+    if uncertainty_map is not None:
+        _write_uncertainty_map(cal, meas, uncertainty_map)
+
+
+def _write_uncertainty_map(cal, meas, path: Path) -> None:
+    """``calibrate --uncertainty-map``: the predicted position std at 2000 seeded postures, uniform in the
+    measured joint ranges widened by a quarter of each range on both sides (revolute joints within one turn),
+    so that the figure shows the measured region and its edge."""
+    from diffeocal.core.uncertainty import EXTRAPOLATION_FACTOR
+    from diffeocal.plots import uncertainty_map
+
+    lo, hi = meas.q.min(axis=0), meas.q.max(axis=0)
+    pad = 0.25 * (hi - lo)
+    lo, hi = lo - pad, hi + pad
+    rev = np.asarray(cal.robot.revolute, dtype=bool)
+    mid = 0.5 * (lo + hi)
+    half = np.where(rev, np.minimum(0.5 * (hi - lo), np.pi), 0.5 * (hi - lo))
+    q = np.random.default_rng(0).uniform(mid - half, mid + half, size=(2000, len(lo)))
+    y = cal.predict(q)[:, :cal.robot.dim]
+    far = EXTRAPOLATION_FACTOR * cal._reference_std()
+    std = cal.position_std(q)
+    _Interrupt.check()
+    uncertainty_map(y, std, meas.y[:, :cal.robot.dim], f"{cal.method}: predicted position std (red: "
+                    f"{EXTRAPOLATION_FACTOR:g}x its 95th percentile inside the measured region)", path, far=far)
+    share = float(np.mean(std > far))
+    console.print(f"wrote {path} (predicted position std: median {np.median(std):.3g} m, max {std.max():.3g} m; "
+                  f"{100 * share:.0f}% of the postures shown above {far:.3g} m, far outside the measured region)",
+                  highlight=False)
 
 
 @app.command()
@@ -516,6 +548,34 @@ def _load(model: Path):
     return load_model(model)
 
 
+def _std_columns(cal, q, frame: str, scale: float) -> dict:
+    """``predict --std``'s columns: the model's posterior std per axis (length unit ``1 / scale`` m), their RMS
+    length, and for poses the rotation's per axis in degrees (docs/method.md section 15)."""
+    s = cal.predict_std_in(q, frame)
+    d = cal.robot.dim
+    cols = {f"std_{c}": s[:, i] * scale for i, c in enumerate("xyz"[:d])}
+    cols["std_pos"] = np.sqrt(np.sum(s[:, :d] ** 2, axis=1)) * scale
+    if s.shape[1] == 6:
+        cols.update({f"std_r{c}": np.degrees(s[:, 3 + i]) for i, c in enumerate("xyz")})
+    return cols
+
+
+def _warn_extrapolation(cal, meas) -> None:
+    """Warn about postures whose predicted position std is more than ``EXTRAPOLATION_FACTOR`` times the
+    model's inside the measured region (the 95th percentile of its measurements' leave-one-out stds)."""
+    from diffeocal.core.uncertainty import EXTRAPOLATION_FACTOR
+
+    ratio = cal.extrapolation_ratio(meas.q)
+    far = np.flatnonzero(ratio > EXTRAPOLATION_FACTOR)
+    if far.size:
+        shown = ", ".join(str(int(meas.lines[i])) for i in far[:10]) + (f" and {far.size - 10} more" if far.size > 10
+                                                                        else "")
+        err_console.print(f"[yellow]warning:[/] {far.size} of {len(ratio)} posture(s) are far outside the measured "
+                          f"region (predicted position std up to {ratio[far].max():.3g}x, more than "
+                          f"{EXTRAPOLATION_FACTOR:g}x the model's inside it, {cal._reference_std():.3g} m at its 95th percentile): line(s) "
+                          f"{shown}; the calibration is not to be trusted there", highlight=False, soft_wrap=True)
+
+
 @app.command()
 @_friendly_errors
 def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
@@ -527,7 +587,11 @@ def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
                                         "default) or base (the robot's; needs a model with a rigid sensor stage)."),
             columns: Optional[str] = _columns_option(),
             degrees: bool = typer.Option(False, help="Joint angles are in degrees (also the Jacobian's denominator)."),
-            units: Units = typer.Option(Units.m, help="Length unit of the output positions.")):
+            units: Units = typer.Option(Units.m, help="Length unit of the output positions."),
+            std: bool = typer.Option(False, "--std", help="Also write the posterior standard deviation of the "
+                                     "calibrated model per posture: std_x,std_y[,std_z] (--units), std_pos (their "
+                                     "RMS length), and for poses std_rx,std_ry,std_rz (degrees); warns about "
+                                     "postures far outside the measured region.")):
     """Calibrated forward kinematics k1(q) (and its Jacobian) for every row of a CSV."""
     from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns
 
@@ -552,6 +616,9 @@ def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
         for a, c in enumerate(rows):
             for j, qc in enumerate(joint_columns(r.n_joints)):
                 cols[f"d{c}_d{qc}"] = J[:, a, j]
+    if std:
+        cols.update(_std_columns(cal, meas.q, frame.value, scale))
+        _warn_extrapolation(cal, meas)
     _write_csv(out, cols)
     console.print(f"wrote {len(y)} rows to {out} ({frame.value} frame, {units.value})", highlight=False)
 
@@ -586,6 +653,20 @@ def evaluate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     if "orientation_deg" in scores:
         console.print(_stats_table(f"Orientation error on {n} poses", scores["orientation_deg"], 1.0, "deg"))
         result["orientation_deg"] = scores["orientation_deg"]
+    from diffeocal.calibrators.base import UncertaintyUnavailable
+    from diffeocal.compare import uncertainty_coverage
+
+    try:
+        cov = uncertainty_coverage(cal, meas.q, meas.y)
+    except UncertaintyUnavailable as e:
+        console.print(f"  no uncertainty calibration: {e}", highlight=False)
+    else:
+        result["uncertainty"] = cov
+        parts = [f"{what} {100 * cov[what]['1']:.1f}% within 1 sigma, {100 * cov[what]['2']:.1f}% within 2"
+                 for what in ("position", "orientation") if what in cov]
+        console.print(f"uncertainty calibration (measured errors against the predicted std with the noise "
+                      f"estimate, per coordinate; Gaussian: 68.3% and 95.4%): {'; '.join(parts)}", highlight=False)
+        _warn_extrapolation(cal, meas)
     if json_out:
         _write_json(json_out, result)
 
