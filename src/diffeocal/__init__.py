@@ -22,9 +22,10 @@ else:
 from diffeocal._version import __version__
 
 _LAZY = {"DiffeoCalibrator": "diffeocal.calibrators", "load_model": "diffeocal.calibrators",
-         "PlanarChain": "diffeocal.robots", "DHChain": "diffeocal.robots", "load_robot": "diffeocal.robots"}
+         "PlanarChain": "diffeocal.robots", "DHChain": "diffeocal.robots", "load_robot": "diffeocal.robots",
+         "plan": "diffeocal.planning"}
 
-__all__ = ["DiffeoCalibrator", "load_model", "PlanarChain", "DHChain", "load_robot", "__version__"]
+__all__ = ["DiffeoCalibrator", "load_model", "PlanarChain", "DHChain", "load_robot", "plan", "__version__"]
 
 
 def __getattr__(name: str):

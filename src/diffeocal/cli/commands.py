@@ -576,6 +576,74 @@ def _warn_extrapolation(cal, meas) -> None:
                           f"{shown}; the calibration is not to be trusted there", highlight=False, soft_wrap=True)
 
 
+def _parse_limits(text: str, n: int) -> list[tuple[float, float]]:
+    """``--limits lo:hi,lo:hi,...`` (one pair per joint, radians or metres) as pairs."""
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    if len(parts) != n:
+        raise ValueError(f"--limits needs lo:hi for each of the {n} joints, got {len(parts)}: {text!r}")
+    out = []
+    for i, p in enumerate(parts):
+        try:
+            lo, hi = (float(v) for v in p.split(":"))
+        except ValueError:
+            raise ValueError(f"--limits: joint {i + 1} must be lo:hi (two numbers), got {p!r}") from None
+        out.append((lo, hi))
+    return out
+
+
+@app.command()
+@_friendly_errors
+def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
+         n: int = typer.Option(..., "--n", help="Postures to plan."),
+         out: Path = typer.Option(..., help="CSV to write: q1..qn (or the joint columns of --candidates), in the "
+                                  "order to measure them; every prefix is itself a plan."),
+         candidates: Optional[Path] = typer.Option(None, help="CSV of feasible postures (collision-free, in the "
+                                                   "tracker's sight) to choose from; nothing else is proposed."),
+         samples: int = typer.Option(20000, help="Without --candidates: postures drawn uniformly within the joint "
+                                     "limits."),
+         limits: Optional[str] = typer.Option(None, help="Joint limits lo:hi,... (radians or metres; default: the "
+                                              "URDF's, else one turn for revolute joints)."),
+         existing: Optional[Path] = typer.Option(None, help="CSV of postures measured already (q1..qn)."),
+         model: Optional[Path] = typer.Option(None, help="A prior model (.dcal) whose kernels to plan with (default: "
+                                              "kernels at the robot's scale)."),
+         poses: bool = typer.Option(False, "--poses", help="Plan for full-pose measurements (spatial robots)."),
+         columns: Optional[str] = _columns_option(),
+         degrees: bool = typer.Option(False, help="Joint angles of the CSVs (in and out) in degrees."),
+         seed: int = typer.Option(0, help="Seed of the sampled candidates.")):
+    """Plan the postures to measure: greedy maximum entropy of the calibrated model's posterior (the kernel
+    stage with the parametric stage's parameters, docs/method.md section 15)."""
+    from diffeocal.io.data import joint_columns
+    from diffeocal.planning import plan as make_plan
+    from diffeocal.robots import load_robot
+
+    check_outputs({"--out": out}, inputs=(candidates, existing, model, _robot_file(robot)))
+    if candidates is not None and limits is not None:
+        raise ValueError("--limits bounds the sampled candidates; with --candidates give feasible postures only")
+    k0 = load_robot(robot)
+    cal = _load(model) if model is not None else None
+    names = list(joint_columns(k0.n_joints))
+    C = None
+    if candidates is not None:
+        cm = _read(candidates, k0, columns=columns, degrees=degrees, positions="ignore", reach=None)
+        C = cm.q
+        names = [cm.columns.get(c, c) for c in names]
+    E = None
+    if existing is not None:
+        E = _read(existing, k0, columns=columns, degrees=degrees, positions="ignore", reach=None).q
+    t0 = time.perf_counter()
+    res = make_plan(k0, n, candidates=C, samples=samples,
+                    limits=_parse_limits(limits, k0.n_joints) if limits else None, existing=E, model=cal,
+                    task="pose" if poses else "position", seed=seed, progress=_phases(t0))
+    q = res.q.copy()
+    if degrees:
+        rev = np.asarray(k0.revolute, dtype=bool)
+        q[:, rev] = np.rad2deg(q[:, rev])
+    _write_csv(out, {c: q[:, i] for i, c in enumerate(names)})
+    what = "the parametric stage's parameters and the kernel stage" if res.parametric else "the kernel stage"
+    console.print(f"planned {n} postures for {what} in {res.seconds:.1f} s; mean posterior variance over the "
+                  f"candidates {res.variance[-1]:.3g} of the kernel stage's prior; wrote {out}", highlight=False)
+
+
 @app.command()
 @_friendly_errors
 def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),

@@ -1,0 +1,140 @@
+"""Measurement planning (issue 22 item 1): held-out error of a calibration on planned postures against random
+ones and against a D-optimal plan for the parametric stage alone (the classic approach).
+
+For each arm (the simulated 6-axis arm, ``datasets.spatial_benchmark``'s UR5e with 20 um noise, within its
+joint limits; and the paper's planar arm with 1e-4 m noise), each training size N and each seed, the
+calibration method (default ``auto``) is fitted on N postures chosen from the same pool of candidates
+(uniform within the joint limits) in three ways:
+
+* ``planned``: ``diffeocal.plan`` (greedy maximum entropy of the universal-kriging posterior);
+* ``random``: N candidates drawn at random (the seed's draw);
+* ``d-optimal``: greedy D-optimality of the parametric stage's identification Jacobian alone
+  (``log det`` of the information matrix, columns scaled to unit RMS over the candidates).
+
+Reported: the mean held-out position error on the benchmark's test postures (mean and spread over seeds) and
+the planning time. Writes ``planning.json`` and ``planning.md`` (stamped) to ``--out``.
+
+    python -m benchmarks.planning                          # both arms, N = 15, 25, 50, 100, 3 seeds
+    python -m benchmarks.planning --out /tmp/plan --quick  # planar arm, N = 15, 25, 2 seeds, diffeo-linear stage
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks._common import RESULTS, write_result
+from diffeocal.calibrators import build
+from diffeocal.core.taskspace import task_space
+from diffeocal.planning import _parameter_jacobian, plan
+from diffeocal.robots import load_robot
+from diffeocal.robots.catalog import UR5E_LOWER, UR5E_UPPER
+from diffeocal.robots.simulated import ElastoGeometricArm, ElastoGeometricRR, measurement_noise
+
+SIZES = (15, 25, 50, 100)
+
+
+def d_optimal(robot, pool: np.ndarray, n: int) -> np.ndarray:
+    """Greedy D-optimal rows of ``pool`` for the parametric stage's default parameters: each step the
+    candidate maximizing ``log det(M + h_c^T h_c)``, ``M`` the information of the rows taken (with a small ridge
+    so that the first steps are defined)."""
+    H = _parameter_jacobian(robot, pool, task_space("position"), None)  # (Nc, m, p)
+    H = H / np.maximum(np.sqrt(np.mean(H**2, axis=(0, 1))), 1e-300)
+    p = H.shape[2]
+    M = 1e-6 * np.eye(p)
+    taken, order = np.zeros(len(pool), dtype=bool), []
+    for _ in range(n):
+        Minv = np.linalg.inv(M)
+        # det(M + h^T h) = det(M) det(I + h M^-1 h^T)
+        gain = np.linalg.slogdet(np.eye(H.shape[1])[None] + np.einsum("iap,pq,ibq->iab", H, Minv, H))[1]
+        gain[taken] = -np.inf
+        c = int(np.argmax(gain))
+        taken[c] = True
+        order.append(c)
+        M = M + H[c].T @ H[c]
+    return np.asarray(order)
+
+
+def arm(name: str, seed: int):
+    """``(nominal, real, lower, upper, noise, test postures, exact test positions)`` of one arm."""
+    rng = np.random.default_rng([seed, 11])
+    if name == "ur5e":
+        real, robot = ElastoGeometricArm(seed=0), load_robot("ur5e")
+        lo, hi, noise = np.asarray(UR5E_LOWER), np.asarray(UR5E_UPPER), 20e-6
+    else:
+        real, robot = ElastoGeometricRR(), load_robot("planar-rr")
+        lo, hi, noise = -np.pi * np.ones(2), np.pi * np.ones(2), 1e-4
+    qt = rng.uniform(lo, hi, size=(1000, robot.n_joints))
+    return robot, real, lo, hi, noise, qt, real(qt)
+
+
+def run(arms=("ur5e", "planar"), sizes=SIZES, seeds=(0, 1, 2), method="auto", n_pool=20000, progress=print) -> dict:
+    out = {}
+    for name in arms:
+        res = {str(N): {"planned": [], "random": [], "d-optimal": []} for N in sizes}
+        times = []
+        for seed in seeds:
+            robot, real, lo, hi, noise, qt, yt = arm(name, seed)
+            pool = np.random.default_rng([seed, 12]).uniform(lo, hi, size=(n_pool, robot.n_joints))
+            t0 = time.perf_counter()
+            planned = plan(robot, max(sizes), candidates=pool).index
+            times.append(time.perf_counter() - t0)
+            dopt = d_optimal(robot, pool, max(sizes))
+            rand = np.random.default_rng([seed, 13]).permutation(n_pool)[:max(sizes)]
+            for N in sizes:
+                for kind, idx in (("planned", planned), ("random", rand), ("d-optimal", dopt)):
+                    q = pool[idx[:N]]
+                    y = measurement_noise(real(q), sigma=noise, seed=np.random.default_rng([seed, N, 14]))
+                    progress(f"{name} seed {seed} N={N} {kind}")
+                    est = build(method, robot, diffeo={"auto": True}).fit(q, y)
+                    res[str(N)][kind].append(float(np.mean(np.linalg.norm(est.predict(qt)[:, :robot.dim] - yt,
+                                                                          axis=1))))
+        out[name] = {"errors": res, "plan_seconds": times, "pool": n_pool}
+    return {"method": method, "seeds": list(seeds), "sizes": list(sizes), "arms": out}
+
+
+def markdown(result: dict) -> str:
+    intro = (f"Mean held-out position error of `{result['method']}` fitted on N postures from a pool of uniform "
+             f"candidates: planned (`diffeocal.plan`), random, and greedy D-optimal for the parametric stage; "
+             f"mean +- std over seeds {result['seeds']}.")
+    lines = [intro, ""]
+    for name, r in result["arms"].items():
+        seconds = ", ".join(f"{s:.1f}" for s in r["plan_seconds"])
+        lines += [f"**{name}** (planning {max(result['sizes'])} postures from {r['pool']} candidates: {seconds} s)", "",
+                  "| N | planned [mm] | random [mm] | D-optimal [mm] |", "|---|---|---|---|"]
+        for N, e in r["errors"].items():
+            cell = [f"{1e3 * np.mean(v):.4f} +- {1e3 * np.std(v):.4f}" for v in (e["planned"], e["random"],
+                                                                               e["d-optimal"])]
+            lines.append(f"| {N} | " + " | ".join(cell) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output directory (default docs/results)")
+    ap.add_argument("--quick", action="store_true", help="smoke run: planar arm, N = 15, 25, seeds 0, 1, "
+                    "parametric+diffeo-linear, 2000 candidates")
+    ap.add_argument("--arms", default=None, help="comma-separated: ur5e, planar (default both)")
+    ap.add_argument("--sizes", type=lambda s: tuple(int(v) for v in s.split(",")), default=None)
+    ap.add_argument("--seeds", type=lambda s: tuple(int(v) for v in s.split(",")), default=None)
+    ap.add_argument("--method", default=None, help="calibration method (default auto)")
+    ap.add_argument("--pool", type=int, default=None, help="candidates (default 20000)")
+    args = ap.parse_args(argv)
+    q = args.quick
+    arms = tuple(args.arms.split(",")) if args.arms else (("planar",) if q else ("ur5e", "planar"))
+    result = run(arms, args.sizes or ((15, 25) if q else SIZES), args.seeds or ((0, 1) if q else (0, 1, 2)),
+                 args.method or ("parametric+diffeo-linear" if q else "auto"), args.pool or (2000 if q else 20000),
+                 progress=lambda m: print(m, flush=True))
+    text = markdown(result)
+    print(text)
+    write_result("planning", args.out, result, text, argv=argv)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,82 @@
+"""Measurement planning (issue 22 item 1): greedy maximum entropy of the universal-kriging posterior."""
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import diffeocal
+from diffeocal.cli import app
+from diffeocal.core.taskspace import task_space
+from diffeocal.io.data import read_measurements, write_csv
+from diffeocal.planning import _parameter_jacobian, joint_limits, plan
+from diffeocal.robots import PlanarChain
+
+ARM = PlanarChain((1.0, 0.5))
+POOL = np.random.default_rng(3).uniform(-np.pi, np.pi, size=(600, 2))
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def planned():
+    return plan(ARM, 12, candidates=POOL)
+
+
+def test_plan_picks_distinct_candidates_in_a_prefix_order(planned):
+    assert diffeocal.plan is plan
+    np.testing.assert_array_equal(planned.q, POOL[planned.index])
+    assert len(set(planned.index.tolist())) == 12
+    short = plan(ARM, 5, candidates=POOL)
+    np.testing.assert_array_equal(short.index, planned.index[:5])  # any prefix is the plan of its length
+
+
+def test_first_postures_identify_the_parameters(planned):
+    """The parametric part dominates the prior: the first 3 postures (6 coordinates) identify the planar arm's
+    6 default parameters (lengths, offsets, base x, y), better conditioned than random triples; only then does
+    the mean posterior variance fall below the kernel stage's prior."""
+    def cond(q):
+        J = _parameter_jacobian(ARM, q, task_space("position"), None).reshape(-1, 6)
+        return np.linalg.cond(J / np.linalg.norm(J, axis=0))
+
+    rng = np.random.default_rng(1)
+    random = np.median([cond(POOL[rng.choice(600, 3, replace=False)]) for _ in range(50)])
+    assert cond(planned.q[:3]) < min(random, 1e6)
+    assert planned.variance[1] > 1 > planned.variance[2]  # identified at the third posture
+    assert np.all(np.diff(planned.variance[2:]) < 0)
+
+
+def test_planned_postures_beat_random_ones(planned):
+    """Mean posterior variance over the pool after the 12 planned postures against 12 random ones (each
+    conditioned as 'existing', plus one planned posture, so 13: the comparison favours random)."""
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        random = plan(ARM, 1, candidates=POOL, existing=POOL[rng.choice(600, 12, replace=False)])
+        assert planned.variance[-1] < 0.95 * random.variance[-1]
+
+
+def test_existing_postures_are_not_planned_again():
+    res = plan(ARM, 6, candidates=POOL, existing=POOL[:40])
+    assert not set(res.index.tolist()) & set(range(40))
+    with pytest.raises(ValueError, match="cannot plan 700 postures from 600"):
+        plan(ARM, 700, candidates=POOL)
+
+
+def test_kernel_stage_alone_and_limits():
+    res = plan(ARM, 4, samples=300, parametric=False, limits=[(-1.0, 1.0), (0.0, 2.0)])
+    assert not res.parametric and np.all(res.q[:, 0] >= -1) and np.all(res.q[:, 1] <= 2)
+    assert np.all(np.diff(res.variance) < 0) and res.variance[0] < 1
+    with pytest.raises(ValueError, match="joint 1 has no usable limits"):
+        joint_limits(ARM, [(1.0, 0.0), (0.0, 1.0)])
+
+
+def test_cli_plan_from_candidates(tmp_path):
+    write_csv(tmp_path / "pool.csv", {"shoulder": POOL[:, 0], "elbow": POOL[:, 1]})
+    r = runner.invoke(app, ["plan", "--robot", "planar-rr", "--n", "8", "--out", str(tmp_path / "p.csv"),
+                            "--candidates", str(tmp_path / "pool.csv"), "--columns", "q=shoulder,elbow"])
+    assert r.exit_code == 0, r.output
+    assert "planned 8 postures for the parametric stage's parameters and the kernel stage" in r.output
+    assert (tmp_path / "p.csv").read_text().splitlines()[0] == "shoulder,elbow"
+    got = read_measurements(tmp_path / "p.csv", 2, 2, positions="ignore", columns="q=shoulder,elbow").q
+    np.testing.assert_allclose(got, plan(ARM, 8, candidates=POOL).q, rtol=0, atol=1e-12)
+    r = runner.invoke(app, ["plan", "--robot", "planar-rr", "--n", "3", "--out", str(tmp_path / "s.csv"),
+                            "--samples", "200", "--limits", "-1:1"])
+    assert r.exit_code != 0 and "--limits needs lo:hi for each of the 2 joints" in r.output
