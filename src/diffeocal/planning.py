@@ -184,7 +184,8 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
     # One block Cholesky factor over the measured postures (the existing ones, then the chosen ones): ``Lmm`` of
     # K(meas, meas) + s2 I, and ``cols``, its continuation to the candidates (K(C, meas) Lmm^-T).
     Lmm = np.zeros((0, 0))
-    cols = np.zeros((C.shape[0] * m, 0))
+    factor = np.zeros((C.shape[0] * m, (len(E) + int(n)) * m))  # preallocated: no copy per step
+    cols = factor[:, :0]
     chosen: list[int] = []
     added = [0]  # existing postures conditioned on so far
     variance = []
@@ -214,7 +215,9 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
         S = kxx - a.T @ a + s2 * np.eye(m)
         Ls = cholesky(0.5 * (S + S.T), lower=True)
         new = solve_triangular(Ls, (kc - cols @ a).T, lower=True).T  # (Nc m, m): the candidates' new columns
-        cols = np.concatenate([cols, new], axis=1)
+        k = cols.shape[1]
+        factor[:, k:k + m] = new
+        cols = factor[:, :k + m]
         nb = new.reshape(C.shape[0], m, m)
         Sigma = Sigma - np.einsum("iak,ibk->iab", nb, nb)
         top = np.concatenate([Lmm, np.zeros((Lmm.shape[0], m))], axis=1)
