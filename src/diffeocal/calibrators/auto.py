@@ -45,7 +45,7 @@ import numpy as np
 from diffeocal.calibrators.base import Calibrator, progress_of
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
-                                         nonlinear_from)
+                                         kriging_uncertainty, nonlinear_from)
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
 from diffeocal.core.cbd import nominal_jit as _nominal
@@ -228,6 +228,8 @@ class AutoCalibrator(Calibrator):
             else:
                 choice["reason"] += ("; the nonlinear fit did not converge (" + rep.message
                                      + "): the model is its linearization")
+        if par is not None:  # universal kriging's amplitude for the pipeline kept
+            kriging_uncertainty(par, second, q, y)
         self.candidates_ = {b: self._pipeline(p, m) for b, (p, m) in cands.items()}
         self.chosen_ = self._pipeline(par, second)
         choice["method"] = self.chosen_.method

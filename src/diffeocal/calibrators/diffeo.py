@@ -437,10 +437,11 @@ class DiffeoCalibrator(Calibrator):
         return np.repeat(float(self.hyperparameters["sigma"]) ** 2 / np.asarray(w, dtype=np.float64),
                          self.tangent_dim)
 
-    def _fit_uncertainty(self, q, z) -> None:
+    def _fit_uncertainty(self, q, z, H: np.ndarray | None = None) -> None:
         """The amplitude ``s^2`` of the posterior (``core.uncertainty.loo_amplitude``; the maximum-likelihood one
-        is kept beside it) and the 95th percentile of the leave-one-out position stds, from the measurements ``(q, z)`` (task
-        points) and the fitted kernels and weights: ``uncertainty_``."""
+        is kept beside it) and the 95th percentile of the leave-one-out position stds, from the measurements
+        ``(q, z)`` (task points) and the fitted kernels and weights: ``uncertainty_``. ``H: (N m, p)``: the
+        parameter Jacobian of a nominal model fitted by generalized least squares (universal kriging)."""
         from diffeocal.core.cbd import nominal_jit
         from diffeocal.core.linear import induced_gram_jit, ridge_cholesky
         from diffeocal.core.uncertainty import loo_amplitude, loo_model_std, ml_amplitude
@@ -456,8 +457,8 @@ class DiffeoCalibrator(Calibrator):
         except np.linalg.LinAlgError:
             self.uncertainty_ = None
             return
-        amp = loo_amplitude(L, r)
-        ref = float(np.percentile(loo_model_std(L, s2, self.tangent_dim, self.robot.dim), REFERENCE_PERCENTILE))
+        amp = loo_amplitude(L, r, H)
+        ref = float(np.percentile(loo_model_std(L, s2, self.tangent_dim, self.robot.dim, H), REFERENCE_PERCENTILE))
         self.uncertainty_ = {"amplitude": amp, "amplitude_ml": ml_amplitude(L, r),
                              "reference_std": float(np.sqrt(amp)) * ref, "weights": w}
         self._unc_factor = L

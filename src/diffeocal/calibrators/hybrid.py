@@ -67,6 +67,18 @@ def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) ->
     return gls if keep else par
 
 
+def kriging_uncertainty(par: ParametricCalibrator, second: DiffeoCalibrator, q, y) -> None:
+    """The kernel stage's amplitude and reference std redone for universal kriging (docs/method.md section 15):
+    its leave-one-out residuals refit the geometry without the held-out measurement too
+    (``core.uncertainty.loo_amplitude`` with ``H``). Without it the parameters absorb part of each held-out
+    residual, and the intervals came out narrow: 90.8% of the 6-axis arm's errors within 2 sigma at N = 50
+    (``benchmarks/uncertainty.py`` at 1346dd7)."""
+    q = np.asarray(q, dtype=np.float64)
+    H = par.parameter_jacobian(q)
+    second._unc_factor = None
+    second._fit_uncertainty(q, second._to_points(np.asarray(y, dtype=np.float64)), H.reshape(-1, H.shape[2]))
+
+
 # What a leave-one-out selection settled about the revolute width floor (DiffeoCalibrator._select).
 _WIDTH_STATE = ("width_floor_", "width_defect_")
 
@@ -186,6 +198,7 @@ class ParametricThen(Calibrator):
             # the linearization is refitted and the flows fitted at its choices.
             par, lin = generalized_stage(par, q, y, self.options)
             second = lin if self.second is DiffeoLinearCalibrator else nonlinear_from(lin, q, y, self.options)
+            kriging_uncertainty(par, second, q, y)
         else:
             second = self.second(par.robot_, **self.options).fit(q, y)
         self.parametric_, self.second_ = par, second

@@ -66,24 +66,44 @@ def posterior_covariance(prior: np.ndarray, cross: np.ndarray, L: np.ndarray, H:
     return cov
 
 
-def _diagonal_blocks_of_inverse(L: np.ndarray, m: int) -> np.ndarray:
-    """The ``m x m`` diagonal blocks ``B_i`` of ``A^-1 = L^-T L^-1``: ``(N, m, m)``."""
-    n = L.shape[0] // m
-    Linv = solve_triangular(L, np.eye(L.shape[0]), lower=True).reshape(L.shape[0], n, m)
-    return np.einsum("kia,kib->iab", Linv, Linv)
+def _precision(L: np.ndarray, m: int, H: np.ndarray | None = None, rcond: float = 1e-10):
+    """``(B, apply)``: the ``m x m`` diagonal blocks ``B_i`` of the precision ``Q`` and ``apply(r) = Q r``.
+
+    ``Q = A^-1`` (``A = L L^T``), or with a mean fitted by generalized least squares on the columns of ``H``
+    (universal kriging) ``Q = A^-1 - A^-1 H (H^T A^-1 H)^+ H^T A^-1``, whose leave-one-out residuals refit the
+    mean without the held-out measurement too (the pseudo-inverse as in :func:`posterior_covariance`)."""
+    N = L.shape[0] // m
+    Linv = solve_triangular(L, np.eye(L.shape[0]), lower=True)
+    Lb = Linv.reshape(L.shape[0], N, m)
+    B = np.einsum("kia,kib->iab", Lb, Lb)
+    if H is None:
+        return B, lambda r: cho_solve((L, True), r)
+    norms = np.linalg.norm(H, axis=0)
+    d = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
+    W = Linv @ (H * d)
+    lam, V = np.linalg.eigh(W.T @ W)
+    keep = lam > rcond * max(lam.max(initial=0.0), 0.0)
+    U = (Linv.T @ W) @ (V[:, keep] / np.sqrt(lam[keep]))  # A^-1 H D F^-1/2: Q = A^-1 - U U^T
+    Ub = U.reshape(N, m, -1)
+    B = B - np.einsum("iak,ibk->iab", Ub, Ub)
+    return B, lambda r: cho_solve((L, True), r) - U @ (U.T @ r)
 
 
-def loo_amplitude(L: np.ndarray, r: np.ndarray) -> float:
+def loo_amplitude(L: np.ndarray, r: np.ndarray, H: np.ndarray | None = None) -> float:
     """``s^2`` from the leave-one-out residuals: ``mean_i e_i^T B_i e_i / m``.
 
     Under the model, the leave-one-out residual of measurement ``i`` (held out with its ``m`` coordinates),
-    ``e_i = B_i^-1 c_i`` with ``c = A^-1 r`` (:func:`diffeocal.core.hyper.loo_from_factor`), has covariance
-    ``s^2 B_i^-1``; so ``e_i^T B_i e_i = c_i^T B_i^-1 c_i`` has mean ``m s^2``. This is the amplitude that makes
-    the intervals hold on held-out measurements, the quantity the kernels were selected on; the maximum-
-    likelihood amplitude (:func:`ml_amplitude`) is right only where the kernels are the data's true prior."""
+    ``e_i = B_i^-1 c_i`` with ``c = Q r`` and ``B_i`` the diagonal blocks of the precision ``Q = A^-1``
+    (:func:`diffeocal.core.hyper.loo_from_factor`), has covariance ``s^2 B_i^-1``; so
+    ``e_i^T B_i e_i = c_i^T B_i^-1 c_i`` has mean ``m s^2``. With ``H`` (a mean fitted by generalized least
+    squares on its columns) ``Q`` is universal kriging's precision (:func:`_precision`): the held-out
+    measurement leaves the mean's fit too, without which its residual would look smaller than a new
+    posture's. This is the amplitude that makes the intervals hold on held-out measurements, the quantity the
+    kernels were selected on; the maximum-likelihood amplitude (:func:`ml_amplitude`) is right only where the
+    kernels are the data's true prior."""
     n, m = r.shape
-    c = cho_solve((L, True), r.reshape(-1)).reshape(n, m)
-    B = _diagonal_blocks_of_inverse(L, m)
+    B, apply = _precision(L, m, H)
+    c = apply(r.reshape(-1)).reshape(n, m)
     q = np.einsum("ia,ia->i", c, np.linalg.solve(B, c[..., None])[..., 0])
     return float(np.mean(q) / m)
 
@@ -96,14 +116,15 @@ def ml_amplitude(L: np.ndarray, r: np.ndarray, dof: int | None = None) -> float:
     return float(r @ c / (dof if dof is not None else r.size))
 
 
-def loo_model_std(L: np.ndarray, s2_rows: np.ndarray, m: int, k: int | None = None) -> np.ndarray:
+def loo_model_std(L: np.ndarray, s2_rows: np.ndarray, m: int, k: int | None = None,
+                  H: np.ndarray | None = None) -> np.ndarray:
     """``(N,)`` RMS radius of the model's posterior std at each measurement without that measurement, over its
     first ``k`` coordinates (default all; unit amplitude): ``sqrt(tr(B_i^-1 - S_i)[:k, :k])``, as the
-    leave-one-out predictive covariance is ``B_i^-1`` and ``S_i`` its noise. They are what the model's std
-    is inside the measured region: the reference of the extrapolation rule (:data:`EXTRAPOLATION_FACTOR`)."""
+    leave-one-out predictive covariance is ``B_i^-1`` (``B_i`` as in :func:`loo_amplitude`, with ``H`` the
+    universal-kriging one) and ``S_i`` its noise. They are what the model's std is inside the measured
+    region: the reference of the extrapolation rule (:data:`EXTRAPOLATION_FACTOR`)."""
     k = m if k is None else k
-    B = _diagonal_blocks_of_inverse(L, m)
-    Binv = np.linalg.inv(B)
+    Binv = np.linalg.inv(_precision(L, m, H)[0])
     tr = np.trace(Binv[:, :k, :k], axis1=1, axis2=2) - np.asarray(s2_rows).reshape(-1, m)[:, :k].sum(axis=1)
     return np.sqrt(np.maximum(tr, 0.0))
 
