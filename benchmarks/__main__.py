@@ -34,6 +34,12 @@ RESULTS_MADE = {
     "tiago": ("tiago", [], ["--quick"]),
     "memory": ("memory", [], ["--quick"]),
     "startup": ("startup", [], ["--quick"]),
+    "uncertainty": ("uncertainty", ["--sizes", "50,100", "--methods", "auto,parametric+diffeo-linear,parametric"],
+                    ["--quick"]),
+    "planning": ("planning", ["--arms", "ur5e", "--sizes", "25,50,100", "--seeds", "0,1", "--method",
+                              "parametric+diffeo-linear"], ["--quick"]),
+    "planning_planar": ("planning", ["--arms", "planar", "--seeds", "0,1,2", "--method", "parametric+diffeo-linear",
+                                     "--name", "planning_planar"], ["--quick", "--name", "planning_planar"]),
 }
 
 

@@ -12,7 +12,8 @@ calibration method (default ``auto``) is fitted on N postures chosen from the sa
   (``log det`` of the information matrix, columns scaled to unit RMS over the candidates).
 
 Reported: the mean held-out position error on the benchmark's test postures (mean and spread over seeds) and
-the planning time. Writes ``planning.json`` and ``planning.md`` (stamped) to ``--out``.
+the planning time. Writes ``planning.json`` and ``planning.md`` (stamped) to ``--out`` and ``planning.png``
+(error against N) to ``docs/figures`` (beside the results for another ``--out``).
 
     python -m benchmarks.planning                          # both arms, N = 15, 25, 50, 100, 3 seeds
     python -m benchmarks.planning --out /tmp/plan --quick  # planar arm, N = 15, 25, 2 seeds, diffeo-linear stage
@@ -26,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._common import RESULTS, write_result
+from benchmarks._common import RESULTS, figures_dir, write_result
 from diffeocal.calibrators import build
 from diffeocal.core.taskspace import task_space
 from diffeocal.planning import _parameter_jacobian, plan
@@ -113,6 +114,32 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def plot(result: dict, path: Path) -> Path:
+    """Held-out error against N, planned, random and D-optimal (mean over seeds, bars: their spread), one panel
+    per arm."""
+    import matplotlib.pyplot as plt
+
+    from diffeocal.plots import save_figure
+
+    arms = result["arms"]
+    fig, axes = plt.subplots(1, len(arms), figsize=(5.5 * len(arms), 4.2), squeeze=False)
+    for ax, (name, r) in zip(axes[0], arms.items()):
+        sizes = [int(N) for N in r["errors"]]
+        for kind, style in (("planned", "o-"), ("random", "s--"), ("d-optimal", "^:")):
+            v = np.array([r["errors"][str(N)][kind] for N in sizes]) * 1e3
+            ax.errorbar(sizes, v.mean(axis=1), yerr=v.std(axis=1), fmt=style, capsize=3, label=kind)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("measured postures N")
+        ax.set_ylabel("mean held-out error [mm]")
+        ax.set_title(f"{name}: {result['method']}")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    out = save_figure(fig, path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -124,6 +151,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=lambda s: tuple(int(v) for v in s.split(",")), default=None)
     ap.add_argument("--method", default=None, help="calibration method (default auto)")
     ap.add_argument("--pool", type=int, default=None, help="candidates (default 20000)")
+    ap.add_argument("--name", default="planning", help="result name: NAME.json, NAME.md, NAME.png (default planning)")
     args = ap.parse_args(argv)
     q = args.quick
     arms = tuple(args.arms.split(",")) if args.arms else (("planar",) if q else ("ur5e", "planar"))
@@ -132,7 +160,9 @@ def main(argv=None) -> int:
                  progress=lambda m: print(m, flush=True))
     text = markdown(result)
     print(text)
-    write_result("planning", args.out, result, text, argv=argv)
+    write_result(args.name, args.out, result, text, module="planning", argv=argv)
+    figures = figures_dir(args.out)
+    print(f"wrote {plot(result, figures / f'{args.name}.png')}")
     return 0
 
 

@@ -87,6 +87,33 @@ def test_loo_amplitude_recovers_the_prior_amplitude():
     np.testing.assert_allclose(loo**2, np.trace(Binv, axis1=1, axis2=2) - m * 1e-2, rtol=1e-8)
 
 
+def test_kriging_loo_refits_the_mean_without_the_held_out_measurement():
+    """``loo_amplitude(L, r, H)`` against explicit leave-one-out: for each measurement, the mean refitted by
+    generalized least squares on the others, the kriging prediction and its variance without it."""
+    rng = np.random.default_rng(3)
+    N, m, p = 12, 2, 3
+    K = _psd(N * m, rng)
+    A = K + 0.05 * np.eye(N * m)
+    H = rng.standard_normal((N * m, p))
+    r = rng.standard_normal(N * m)
+    terms = []
+    for i in range(N):
+        out = np.r_[i * m:(i + 1) * m]
+        keep = np.setdiff1d(np.arange(N * m), out)
+        Ak, Hk = A[np.ix_(keep, keep)], H[keep]
+        Ai = np.linalg.inv(Ak)
+        beta = np.linalg.solve(Hk.T @ Ai @ Hk, Hk.T @ Ai @ r[keep])
+        kx = A[np.ix_(out, keep)]  # the prior cross-covariance (A off the diagonal is K)
+        pred = H[out] @ beta + kx @ Ai @ (r[keep] - Hk @ beta)
+        R = H[out] - kx @ Ai @ Hk
+        var = A[np.ix_(out, out)] - kx @ Ai @ kx.T + R @ np.linalg.solve(Hk.T @ Ai @ Hk, R.T)
+        e = r[out] - pred
+        terms.append(e @ np.linalg.solve(var, e))
+    L = np.linalg.cholesky(A)
+    assert loo_amplitude(L, r.reshape(N, m), H) == pytest.approx(np.mean(terms) / m, rel=1e-8)
+    assert loo_amplitude(L, r.reshape(N, m), H) != pytest.approx(loo_amplitude(L, r.reshape(N, m)), rel=1e-3)
+
+
 def test_coverage_counts_coordinates():
     assert coverage(np.array([[0.5, -1.5], [3.0, 0.0]]), np.ones((2, 2)), 1) == 0.5
     with pytest.raises(ValueError, match="same shape"):
