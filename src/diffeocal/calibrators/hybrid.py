@@ -72,7 +72,7 @@ def kriging_uncertainty(par: ParametricCalibrator, second: DiffeoCalibrator, q, 
     its leave-one-out residuals refit the geometry without the held-out measurement too
     (``core.uncertainty.loo_amplitude`` with ``H``). Without it the parameters absorb part of each held-out
     residual, and the intervals came out narrow: 90.8% of the 6-axis arm's errors within 2 sigma at N = 50
-    (``benchmarks/uncertainty.py`` at 1346dd7)."""
+    (``benchmarks/uncertainty.py`` at 1346dd7), 93.3% with it (at aba9f99)."""
     q = np.asarray(q, dtype=np.float64)
     H = par.parameter_jacobian(q)
     second._unc_factor = None
