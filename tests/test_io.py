@@ -91,7 +91,8 @@ def test_saved_model_predicts_bit_identically(fitted, small_bench, tmp_path):
     meta, arrays = read_model(path)
     assert meta["method"] == "diffeo" and meta["format_version"] == 1
     assert meta["config"]["gamma"] == 8.0 and meta["report"]["converged"]
-    assert set(arrays) == {"x", "P"}
+    # the fitted state, and what the posterior variance needs (docs/method.md section 15)
+    assert set(arrays) == {"x", "P", "uncertainty", "uncertainty_weights"}
 
 
 def _rewrite_meta(src, dst, change):
