@@ -138,9 +138,10 @@ def radius(cov: np.ndarray, k: int) -> np.ndarray:
 # A posture counts as far outside the measured region where the model's predicted position std exceeds
 # EXTRAPOLATION_FACTOR times the REFERENCE_PERCENTILE-th percentile of the measurements' leave-one-out stds
 # (docs/method.md section 15). The leave-one-out stds are distributed like those of held-out postures from the
-# measured region (planar arm, 60 random postures in a box: 95th percentiles 0.69 and 0.70 mm, maxima 2.0 and
-# 2.0 mm), so in-region postures stay under the threshold (2.1 mm there), and postures 0.3 to 0.7 rad outside
-# the box reach a median 3.8 mm.
+# measured region (measured once on the planar arm, 60 random postures in a box: 95th percentiles 0.69 and
+# 0.70 mm, maxima 2.0 and 2.0 mm), so in-region postures stay under the threshold (2.1 mm there), and postures
+# 0.3 to 0.7 rad outside the box reach a median 3.8 mm; benchmarks/uncertainty.py flags none of the 6-axis
+# arm's 2000 test postures.
 REFERENCE_PERCENTILE = 95.0
 EXTRAPOLATION_FACTOR = 3.0
 
