@@ -45,7 +45,7 @@ import numpy as np
 from diffeocal.calibrators.base import Calibrator, progress_of
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
-                                         nonlinear_from)
+                                         kriging_uncertainty, nonlinear_from)
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator
 from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
 from diffeocal.core.cbd import nominal_jit as _nominal
@@ -228,6 +228,8 @@ class AutoCalibrator(Calibrator):
             else:
                 choice["reason"] += ("; the nonlinear fit did not converge (" + rep.message
                                      + "): the model is its linearization")
+        if par is not None:  # universal kriging's amplitude for the pipeline kept
+            kriging_uncertainty(par, second, q, y)
         self.candidates_ = {b: self._pipeline(p, m) for b, (p, m) in cands.items()}
         self.chosen_ = self._pipeline(par, second)
         choice["method"] = self.chosen_.method
@@ -352,9 +354,18 @@ class AutoCalibrator(Calibrator):
     def _restore(cls, robot, config, report, arrays):
         raise ValueError("an auto model is saved as the pipeline it chose; this file names no such pipeline")
 
-    def predict(self, q) -> np.ndarray:
+    def predict(self, q, return_std: bool = False) -> np.ndarray:
         self._check_fitted()
-        return self.chosen_.predict(q)
+        return self.chosen_.predict(q, return_std=return_std)
+
+    def _tangent_covariance(self, q) -> np.ndarray:
+        return self.chosen_._tangent_covariance(q)
+
+    def _noise_variance(self):
+        return self.chosen_._noise_variance()
+
+    def _reference_std(self) -> float:
+        return self.chosen_._reference_std()
 
     def jacobian(self, q) -> np.ndarray:
         self._check_fitted()

@@ -67,6 +67,18 @@ def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) ->
     return gls if keep else par
 
 
+def kriging_uncertainty(par: ParametricCalibrator, second: DiffeoCalibrator, q, y) -> None:
+    """The kernel stage's amplitude and reference std redone for universal kriging (docs/method.md section 15):
+    its leave-one-out residuals refit the geometry without the held-out measurement too
+    (``core.uncertainty.loo_amplitude`` with ``H``). Without it the parameters absorb part of each held-out
+    residual, and the intervals came out narrow: 90.8% of the 6-axis arm's errors within 2 sigma at N = 50
+    (``benchmarks/uncertainty.py`` at 1346dd7), 93.3% with it (at aba9f99)."""
+    q = np.asarray(q, dtype=np.float64)
+    H = par.parameter_jacobian(q)
+    second._unc_factor = None
+    second._fit_uncertainty(q, second._to_points(np.asarray(y, dtype=np.float64)), H.reshape(-1, H.shape[2]))
+
+
 # What a leave-one-out selection settled about the revolute width floor (DiffeoCalibrator._select).
 _WIDTH_STATE = ("width_floor_", "width_defect_")
 
@@ -186,6 +198,7 @@ class ParametricThen(Calibrator):
             # the linearization is refitted and the flows fitted at its choices.
             par, lin = generalized_stage(par, q, y, self.options)
             second = lin if self.second is DiffeoLinearCalibrator else nonlinear_from(lin, q, y, self.options)
+            kriging_uncertainty(par, second, q, y)
         else:
             second = self.second(par.robot_, **self.options).fit(q, y)
         self.parametric_, self.second_ = par, second
@@ -241,9 +254,30 @@ class ParametricThen(Calibrator):
         est.fitted_ = True
         return est
 
-    def predict(self, q) -> np.ndarray:
+    def predict(self, q, return_std: bool = False) -> np.ndarray:
+        """Stage 2's prediction; with ``return_std``, also ``predict_std(q)`` (:meth:`_tangent_covariance`)."""
         self._check_fitted()
-        return self.second_.predict(q)
+        return self._mean_std(self.second_.predict(q), q, return_std)
+
+    def _tangent_covariance(self, q) -> np.ndarray:
+        """Both stages' uncertainty (docs/method.md section 15). Before a diffeo stage the geometry was fitted by
+        generalized least squares under that stage's covariance (:func:`generalized`), which makes the
+        pipeline universal kriging: the kernel stage's posterior plus ``s^2 R^T (H^T A^-1 H)^+ R``, the
+        parameters' uncertainty as the kernel stage sees it (``core.uncertainty.posterior_covariance``).
+        Before a GP the geometry is ordinary least squares, independent of the GP's prior: the two covariances
+        add (``J_p Cov J_p^T`` plus the GP's posterior), which double-counts what both could explain and so
+        errs on the wide side."""
+        second, par = self.second_, self.parametric_
+        if isinstance(second, DiffeoCalibrator):
+            H = par.parameter_jacobian(second._train_x())
+            return second._kernel_covariance(q, H.reshape(-1, H.shape[2]), par.parameter_jacobian)
+        return second._tangent_covariance(q) + par._tangent_covariance(q)
+
+    def _noise_variance(self):
+        return self.second_._noise_variance()
+
+    def _reference_std(self) -> float:
+        return self.second_._reference_std()
 
     def jacobian(self, q) -> np.ndarray:
         self._check_fitted()
