@@ -27,6 +27,16 @@ class Calibrator:
     method: ClassVar[str] = ""  # the name in diffeocal.methods, the model files and the command line
 
     # --- fitted-state helpers -------------------------------------------------------------
+    def _stored_uncertainty(self, what: str, unless: str) -> dict:
+        """``uncertainty_`` (what the fit stored for the standard deviations), or an
+        :class:`UncertaintyUnavailable` saying why there is none: ``what`` it lacks, ``unless`` the fit's reason."""
+        u = getattr(self, "uncertainty_", None)
+        if u is None:
+            raise UncertaintyUnavailable(
+                f"this {self.method} model has no {what}: its model file was written before diffeocal stored one "
+                f"(or {unless}); refit it with diffeocal calibrate to get standard deviations")
+        return u
+
     def _check_fitted(self):
         if not getattr(self, "fitted_", False):
             raise RuntimeError(f"this {type(self).__name__} is not fitted yet: call fit(q, y) first")

@@ -464,15 +464,7 @@ class DiffeoCalibrator(Calibrator):
         self._unc_factor = L
 
     def _uncertainty(self) -> dict:
-        from diffeocal.calibrators.base import UncertaintyUnavailable
-
-        u = getattr(self, "uncertainty_", None)
-        if u is None:
-            raise UncertaintyUnavailable(
-                f"this {self.method} model has no predictive uncertainty: its model file was written before "
-                f"diffeocal stored one (or G + sigma^2 I was not positive definite); refit it with diffeocal "
-                f"calibrate to get standard deviations")
-        return u
+        return self._stored_uncertainty("predictive uncertainty", "G + sigma^2 I was not positive definite")
 
     def _factor(self) -> np.ndarray:
         """The lower Cholesky factor of ``G(x, x) + S`` at the model's measurements (cached)."""

@@ -544,15 +544,7 @@ class ParametricCalibrator(Calibrator):
         return J.reshape(q.shape[0], self.tangent_dim, -1)[:, :, self.mask]
 
     def _uncertainty(self) -> dict:
-        from diffeocal.calibrators.base import UncertaintyUnavailable
-
-        u = getattr(self, "uncertainty_", None)
-        if u is None:
-            raise UncertaintyUnavailable(
-                f"this {self.method} model has no parameter covariance: its model file was written before diffeocal "
-                f"stored one (or it had no residual degrees of freedom); refit it with diffeocal calibrate to get "
-                f"standard deviations")
-        return u
+        return self._stored_uncertainty("parameter covariance", "it had no residual degrees of freedom")
 
     def _tangent_covariance(self, q) -> np.ndarray:
         cov = self._uncertainty()["covariance"]

@@ -740,6 +740,24 @@ def evaluate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         _write_json(json_out, result)
 
 
+def _targets_in_model_frame(cal, tg, path: Path, frame: str, what: str) -> np.ndarray:
+    """Targets read from ``path`` (``tg``) in the model's frame (``frame``: where they were given), after
+    checking that they and the model agree on positions against full poses."""
+    if tg.pose and cal.task != "pose":
+        raise ValueError(f"full-pose {what} needs a model calibrated on full poses: {path} has orientation columns, "
+                         f"but this {cal.method} model predicts positions only; pass --ignore-orientation to solve "
+                         f"for the positions")
+    if cal.task == "pose" and not tg.pose:
+        raise ValueError(f"this {cal.method} model was calibrated on full poses: its {what} needs targets with "
+                         f"orientation columns qw,qx,qy,qz, which {path} lacks")
+    S = _sensor_frame(cal, frame)
+    if S is None:
+        return tg.y
+    from diffeocal.core.so3 import np_apply_frame
+
+    return np_apply_frame(S, tg.y)
+
+
 @app.command()
 @_friendly_errors
 def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
@@ -775,19 +793,7 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     r = cal.robot
     tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
                            columns=columns, orientation="ignore" if ignore_orientation else "auto")
-    y, pose = tg.y, tg.pose
-    if pose and cal.task != "pose":
-        raise ValueError(f"full-pose IK needs a model calibrated on full poses: {targets} has orientation columns, "
-                         f"but this {cal.method} model predicts positions only; pass --ignore-orientation to solve "
-                         f"for the positions")
-    if cal.task == "pose" and not pose:
-        raise ValueError(f"this {cal.method} model was calibrated on full poses: its IK needs targets with "
-                         f"orientation columns qw,qx,qy,qz, which {targets} lacks")
-    S = _sensor_frame(cal, frame.value)
-    if S is not None:
-        from diffeocal.core.so3 import np_apply_frame
-
-        y = np_apply_frame(S, y)
+    y, pose = _targets_in_model_frame(cal, tg, targets, frame.value, "IK"), tg.pose
     sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol)
     q, err, ang, inside, reached = sol.q, sol.error, sol.angle, sol.inside, sol.reached
     qo = q.copy()
@@ -891,7 +897,6 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     its branch). Reports the rows not reached, near singularities, and joint jumps along the path."""
     from diffeocal.calibrators.compensate import (compensate_joints, compensate_targets, filtered_targets,
                                                   program_frame)
-    from diffeocal.core.so3 import np_apply_frame
     from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns, read_measurements
 
     if (targets is None) == (joints is None):
@@ -928,17 +933,7 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
             tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
                                    columns=columns, orientation="ignore" if ignore_orientation else "auto")
         pose = tg.pose
-        if pose and cal.task != "pose":
-            raise ValueError(f"full-pose targets need a model calibrated on full poses: {targets} has orientation "
-                             f"columns, but this {cal.method} model predicts positions only; pass "
-                             f"--ignore-orientation to solve for the positions")
-        if cal.task == "pose" and not pose:
-            raise ValueError(f"this {cal.method} model was calibrated on full poses: its targets need orientation "
-                             f"columns qw,qx,qy,qz, which {targets} lacks")
-        y = tg.y
-        S = _sensor_frame(cal, "sensor" if frame is None else frame.value)
-        if S is not None:
-            y = np_apply_frame(S, y)
+        y = _targets_in_model_frame(cal, tg, targets, "sensor" if frame is None else frame.value, "compensation")
         lines = tg.lines
         res = compensate_targets(cal, y, postures=postures, path=path, elbow=elbow, **opts)
     q = res.q
