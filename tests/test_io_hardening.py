@@ -404,8 +404,9 @@ def test_model_budget_checked_before_inflating(model_file, tmp_path, monkeypatch
     monkeypatch.setattr(zipfile.ZipFile, "open", None)  # nothing is inflated
     _model_fails(big, r"would inflate to 4.0 MiB, more than a model file holds \(at most 1.0 MiB\)")
     monkeypatch.undo()
-    monkeypatch.setattr(model_mod, "MAX_MODEL_ENTRIES", 3)
-    _model_fails(big, r"the archive has 4 entries, more than a model file holds \(at most 3\)")
+    n = len(_entries(model_file)) + 1  # the model's entries and "extra"
+    monkeypatch.setattr(model_mod, "MAX_MODEL_ENTRIES", n - 1)
+    _model_fails(big, rf"the archive has {n} entries, more than a model file holds \(at most {n - 1}\)")
 
 
 def _npy(array, header=None):
@@ -435,9 +436,16 @@ def test_truncated_and_bit_flipped_model_files(model_file, tmp_path):
     raw = model_file.read_bytes()
     for k, cut in enumerate((10, len(raw) // 3, len(raw) - 5)):
         _model_fails(_write(tmp_path, raw[:cut], f"cut{k}.dcal"), r"(corrupt|not a diffeocal model file)")
-    flipped = bytearray(raw)
-    flipped[len(raw) // 2] ^= 0xFF
-    _model_fails(_write(tmp_path, bytes(flipped), "flip.dcal"), r"corrupt")
+    # One byte flipped in the middle of every entry's stored data (a header's extra field is not data): the
+    # CRC, the inflater or the array check refuses it.
+    with zipfile.ZipFile(model_file) as z:
+        infos = z.infolist()
+    for info in infos:
+        o = info.header_offset
+        name_len, extra_len = (int.from_bytes(raw[o + k:o + k + 2], "little") for k in (26, 28))
+        flipped = bytearray(raw)
+        flipped[o + 30 + name_len + extra_len + info.compress_size // 2] ^= 0xFF
+        _model_fails(_write(tmp_path, bytes(flipped), f"flip_{info.filename}.dcal"), r"corrupt")
 
 
 def test_any_restore_failure_is_a_model_file_error(model_file, monkeypatch):
