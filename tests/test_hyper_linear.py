@@ -8,7 +8,7 @@ import pytest
 import diffeocal
 from diffeocal.calibrators import DiffeoLinearCalibrator
 from diffeocal.core.cbd import Deformation, predict_at
-from diffeocal.core.hyper import default_limits, loo_residuals, select_hyperparameters
+from diffeocal.core.hyper import default_limits, loo_mean_square, loo_residuals, select_hyperparameters
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.linear import induced_gram, linear_predict
 from diffeocal.datasets import rr_paper
@@ -31,6 +31,32 @@ def test_loo_residuals_equal_refitting_without_each_point(rng, rr):
         c = np.linalg.solve(G[np.ix_(rows, rows)] + s2 * np.eye(16), np.asarray(r)[keep].reshape(-1))
         pred_i = G[2 * i:2 * i + 2, rows] @ c
         np.testing.assert_allclose(e[i], np.asarray(r)[i] - pred_i, rtol=1e-8, atol=1e-14)
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_loo_mean_square_gradient_matches_autodiff_and_finite_differences(rng, m):
+    """The written-out gradient of the leave-one-out objective against the one traced through the Cholesky
+    factor, and against central differences along a random symmetric direction."""
+    n = 6
+    X = rng.normal(size=(n * m, n * m))
+    A = jnp.asarray(X @ X.T + np.eye(n * m))
+    r, w = jnp.asarray(rng.normal(size=(n, m))), jnp.asarray(rng.uniform(0.2, 1.0, n))
+
+    def traced(A, r, w):
+        e = loo_residuals(A, r, 0.0)
+        return jnp.sum(w * jnp.sum(e * e, axis=1)) / jnp.sum(w)
+
+    v, (gA, gr, gw) = jax.value_and_grad(loo_mean_square, argnums=(0, 1, 2))(A, r, w)
+    v0, (gA0, gr0, gw0) = jax.value_and_grad(traced, argnums=(0, 1, 2))(A, r, w)
+    np.testing.assert_allclose(v, v0, rtol=1e-12)
+    np.testing.assert_allclose(gA, 0.5 * (gA0 + gA0.T), rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(gA0))))
+    np.testing.assert_allclose(gr, gr0, rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(gw, gw0, rtol=1e-9, atol=1e-14)
+    D = rng.normal(size=A.shape)
+    D = jnp.asarray(D + D.T)
+    h = 1e-6
+    fd = (loo_mean_square(A + h * D, r, w) - loo_mean_square(A - h * D, r, w)) / (2 * h)
+    np.testing.assert_allclose(float(jnp.sum(gA * D)), float(fd), rtol=1e-6)
 
 
 def test_linear_model_is_the_first_newton_step(rr, small_bench):

@@ -23,44 +23,71 @@ OUT = Path(__file__).resolve().parent / "results"
 SIZES = {"planar_256": 256, "planar_256_noise": 256, "arm7_500": 500}
 
 
-def run(name: str) -> dict:
-    from diffeocal.calibrators.auto import AutoCalibrator
+def case(name: str, folder: Path):
+    """``(k0, q, y, q_test, y_test)``: the cases of ``benchmarks/default_time.py`` and the paper's RR benchmark
+    (16x16 grid), whole and trained on half the workspace (``x1`` in [-pi/2, pi/2], tested outside)."""
     from diffeocal.io.data import read_measurements
     from diffeocal.robots import load_robot
 
+    if name.startswith("rr_"):
+        from diffeocal import PlanarChain
+        from diffeocal.datasets import rr_paper
+
+        b = rr_paper(n_test=2000)
+        q, y, qt, yt = b.x_train, b.y_train, b.x_test, b.y_test
+        if name == "rr_extrapolation":
+            half, out = np.abs(q[:, 0]) <= np.pi / 2 + 1e-12, np.abs(qt[:, 0]) > np.pi / 2
+            q, y, qt, yt = q[half], y[half], qt[out], yt[out]
+        return PlanarChain((1.0, 0.5)), q, y, qt, yt
+    robot, train, q_test, y_test = case_data(name, SIZES[name], 2000, folder)
+    k0 = load_robot(robot)
+    m = read_measurements(train, k0.n_joints, k0.dim)
+    return k0, m.q, m.y, q_test, y_test
+
+
+def run(name: str) -> dict:
+    from diffeocal.calibrators.auto import AutoCalibrator
+
     with tempfile.TemporaryDirectory() as d:
-        robot, train, q_test, y_test = case_data(name, SIZES[name], 2000, Path(d))
-        k0 = load_robot(robot)
-        m = read_measurements(train, k0.n_joints, k0.dim)
-        t0 = time.perf_counter()
-        cal = AutoCalibrator(k0, nonlinear=False).fit(m.q, m.y)
-        seconds = time.perf_counter() - t0
+        k0, q, y, q_test, y_test = case(name, Path(d))
+    t0 = time.perf_counter()
+    cal = AutoCalibrator(k0, nonlinear=False).fit(q, y)
+    seconds = time.perf_counter() - t0
     held_out = {}
     for base, est in cal.candidates_.items():
         e = np.linalg.norm(np.asarray(est.predict(q_test))[:, :y_test.shape[1]] - y_test, axis=1)
         held_out[base] = {"mean": float(e.mean()), "p95": float(np.percentile(e, 95))}
     best = min(held_out, key=lambda b: held_out[b]["mean"])
-    row = {"case": name, "n": SIZES[name], "seconds": seconds, "pick": cal.choice_["base"], "best": best,
-           "cv": cal.choice_.get("cv_mean_error", {}), "held_out": held_out, "reason": cal.choice_["reason"]}
-    print(f"{name}: pick {row['pick']}, best on held-out {best}; {held_out}; cv {row['cv']}", flush=True)
+    ch = cal.choice_
+    row = {"case": name, "n": int(q.shape[0]), "seconds": seconds, "pick": ch["base"], "best": best,
+           "score": ch.get("workspace_error", {}), "cv": ch.get("cv_mean_error", {}),
+           "loo": ch.get("loo_mean_error", {}), "distances": ch.get("distances", {}), "held_out": held_out,
+           "reason": ch["reason"]}
+    print(f"{name}: pick {row['pick']}, best on held-out {best}; {held_out}; score {row['score']}; "
+          f"cv {row['cv']}; loo {row['loo']}; {row['distances']}", flush=True)
     return row
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", default="planar_256,arm7_500")
+    ap.add_argument("--cases", default="planar_256,planar_256_noise,arm7_500,rr_noise_free,rr_extrapolation")
     ap.add_argument("--out", type=Path, default=OUT)
     a = ap.parse_args(argv)
     rows = [run(c) for c in a.cases.split(",")]
-    lines = ["Both first stages of `auto` (linearized pipelines, `nonlinear=False`), mean held-out error on 2000 "
-             "postures of the whole workspace, against the 4-fold blocked cross-validation that picks one.", "",
-             "| case | N | CV: parametric | CV: nominal | CV pick | held-out: parametric | held-out: nominal | "
+    lines = ["Both first stages of `auto` (linearized pipelines, `nonlinear=False`): the mean held-out error on 2000 "
+             "postures of the test region (the whole workspace; outside the training half for `rr_extrapolation`), "
+             "against what `auto` sees on the training data: leave-one-out (LOO), 4-fold blocked cross-validation "
+             "(CV) and the score it picks by, the expected error over the joint limits (`auto.workspace_error`).",
+             "", "| case | N | LOO: par / nom | CV: par / nom | score: par / nom | pick | held-out: par / nom | "
              "better on held-out | fit [s] |", "|---|---|---|---|---|---|---|---|---|"]
+    nan = float("nan")
     for r in rows:
-        cv, ho = r["cv"], r["held_out"]
-        lines.append(f"| {r['case']} | {r['n']} | {cv.get('parametric', float('nan')):.3e} | "
-                     f"{cv.get('nominal', float('nan')):.3e} | {r['pick']} | {ho['parametric']['mean']:.3e} | "
-                     f"{ho['nominal']['mean']:.3e} | {r['best']} | {r['seconds']:.0f} |")
+        cv, ho, loo, sc = r["cv"], r["held_out"], r["loo"], r["score"]
+        lines.append(f"| {r['case']} | {r['n']} | {loo.get('parametric', nan):.2e} / {loo.get('nominal', nan):.2e} | "
+                     f"{cv.get('parametric', nan):.2e} / {cv.get('nominal', nan):.2e} | "
+                     f"{sc.get('parametric', nan):.2e} / {sc.get('nominal', nan):.2e} | {r['pick']} | "
+                     f"{ho['parametric']['mean']:.2e} / {ho['nominal']['mean']:.2e} | {r['best']} | "
+                     f"{r['seconds']:.0f} |")
     write_result("auto_choice", a.out, {"rows": rows}, "\n".join(lines), module="studies.auto_choice", argv=argv)
     print("\n".join(lines))
     return 0

@@ -44,13 +44,16 @@ import numpy as np
 
 from diffeocal.calibrators.base import Calibrator, progress_of
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
+from diffeocal.calibrators.ik import joint_limits
 from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
                                          kriging_uncertainty, nonlinear_from)
-from diffeocal.calibrators.linear import DiffeoLinearCalibrator
+from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
 from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
 from diffeocal.core.cbd import nominal_jit as _nominal
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
 from diffeocal.io.modelfile import write_model
+
+WORKSPACE_SAMPLES = 1000  # postures on which the candidates' expected error is averaged
 
 
 def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
@@ -85,9 +88,73 @@ def spatial_folds(z: np.ndarray, k: int, seed: int = 0, n_init: int = 4) -> np.n
     return rank[np.searchsorted(used, labels)]
 
 
+def workspace_sample(robot, q: np.ndarray, n: int = WORKSPACE_SAMPLES, seed: int = 0) -> np.ndarray:
+    """``n`` seeded postures ``(n, d)`` uniform in the robot's joint limits: a revolute joint without limits
+    spans one turn, a prismatic one without limits the measured range."""
+    lo, hi = joint_limits(robot)
+    rev = np.asarray(robot.revolute, dtype=bool)
+    qmin, qmax = np.min(q, axis=0), np.max(q, axis=0)
+    lo = np.where(np.isfinite(lo), lo, np.where(rev, -np.pi, qmin))
+    hi = np.where(np.isfinite(hi), hi, np.where(rev, np.pi, qmax))
+    return np.random.default_rng(seed).uniform(lo, hi, size=(n, lo.shape[0]))
+
+
+def _prior_variance(k0, deform, q: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """``diag G(q, q)`` ``(N m,)``, a chunk of postures at a time (the full ``G`` is not needed)."""
+    out = []
+    for i in range(0, q.shape[0], chunk):
+        qi = jnp.asarray(q[i:i + chunk])
+        out.append(np.diag(np.asarray(_cross_gram(k0, deform, qi, qi))))
+    return np.concatenate(out)
+
+
+def _per_point(v: np.ndarray, m: int) -> np.ndarray:
+    """Row variances ``(N m,)`` as one spread per posture ``(N,)``: the root of their mean, floored at 0."""
+    return np.sqrt(np.maximum(v.reshape(-1, m).mean(axis=1), 0.0))
+
+
+def loo_spread(L: np.ndarray, s2: np.ndarray, m: int) -> np.ndarray:
+    """Posterior standard deviation ``(N,)`` of the correction at each measurement given all the others (what
+    leave-one-out predicted it from), from the lower Cholesky factor ``L`` of ``C = G + diag(s2)``: the
+    posterior covariance of point ``i`` is ``B_i^-1 - diag(s2_i)``, ``B_i`` the ``i``-th ``m x m`` block of
+    ``C^-1``."""
+    import scipy.linalg
+
+    n = L.shape[0] // m
+    Linv = scipy.linalg.solve_triangular(L, np.eye(L.shape[0]), lower=True).reshape(-1, n, m)
+    B = np.einsum("kia,kib->iab", Linv, Linv)
+    v = np.einsum("iaa->ia", np.linalg.inv(B)).reshape(-1) - s2
+    return _per_point(v, m)
+
+
+def box_spread(k0, deform, L: np.ndarray, q: np.ndarray, q_box: np.ndarray) -> np.ndarray:
+    """Posterior standard deviation ``(M,)`` of the correction at the postures ``q_box`` given the measurements
+    at ``q`` (``L``: the lower Cholesky factor of ``G(q, q) + diag(s2)``): ``diag G_bb - |L^-1 G_qb|^2``."""
+    import scipy.linalg
+
+    V = scipy.linalg.solve_triangular(L, np.asarray(_cross_gram(k0, deform, jnp.asarray(q), jnp.asarray(q_box))),
+                                      lower=True)
+    m = L.shape[0] // q.shape[0]
+    return _per_point(_prior_variance(k0, deform, q_box) - np.sum(V * V, axis=0), m)
+
+
+def workspace_error(spread: np.ndarray, errors: np.ndarray, weights: np.ndarray, spread_box: np.ndarray) -> float:
+    """Mean predicted error over a workspace sample: the held-out ``errors`` (leave-one-out and blocked folds
+    together) regressed on the posterior standard deviation ``spread`` they were predicted with, as a
+    non-decreasing function (isotonic regression; constant beyond the largest spread), evaluated at the
+    sample's spreads ``spread_box``. A held-out point surrounded by measurements has a small spread, one at
+    the edge of a removed block a large one, whatever its distance to the nearest measurement."""
+    from sklearn.isotonic import IsotonicRegression
+
+    iso = IsotonicRegression(increasing=True, out_of_bounds="clip")
+    iso.fit(spread, errors, sample_weight=weights)
+    return float(np.mean(iso.predict(spread_box)))
+
+
 def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels: np.ndarray,
-              first_stage=None, weights: np.ndarray | None = None) -> np.ndarray:
-    """Held-out errors ``|k1(q_i) - z_i|`` ``(N,)`` of the linearized model, each fold (``labels``, blocked
+              first_stage=None, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Held-out errors ``|k1(q_i) - z_i|`` ``(N,)``, and the posterior standard deviations ``(N,)`` they were
+    predicted with, of the linearized model, each fold (``labels``, blocked
     or random) predicted from the others: ``k1 = k0 + G(., x_tr) (G(x_tr, x_tr) + sigma^2 W^-1)^-1 (z_tr - k0(x_tr))``.
 
     ``z``: the task space's points (positions; for poses, the tangent residuals and retraction of
@@ -97,7 +164,9 @@ def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels:
     q, z = np.asarray(q, dtype=np.float64), np.asarray(z, dtype=np.float64)
     task = deform.task
     s2 = float(sigma) ** 2 * (np.ones(q.shape[0]) if weights is None else 1.0 / np.asarray(weights, dtype=float))
-    errors = np.empty(q.shape[0])
+    import scipy.linalg
+
+    errors, spread = np.empty(q.shape[0]), np.empty(q.shape[0])
     qj, zj = jnp.asarray(q), jnp.asarray(z)
     G = y0 = r = None
     for f in np.unique(labels):
@@ -111,11 +180,15 @@ def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels:
         m = r.shape[1]
         rows_tr, rows_te = np.repeat(train, m), np.repeat(test, m)
         A = G[np.ix_(rows_tr, rows_tr)] + np.diag(np.repeat(s2[train], m))
-        c = np.linalg.solve(A, r[train].reshape(-1))
-        step = (G[np.ix_(rows_te, rows_tr)] @ c).reshape(-1, m)
+        L = np.linalg.cholesky(A)
+        c = scipy.linalg.cho_solve((L, True), r[train].reshape(-1))
+        G_te = G[np.ix_(rows_te, rows_tr)]
+        step = (G_te @ c).reshape(-1, m)
+        V = scipy.linalg.solve_triangular(L, G_te.T, lower=True)
+        spread[test] = _per_point(np.diag(G)[rows_te] - np.sum(V * V, axis=0), m)
         pred = task.retract(y0[jnp.asarray(np.flatnonzero(test))], jnp.asarray(step))
         errors[test] = np.linalg.norm(np.asarray(task.minus(pred, zj[jnp.asarray(np.flatnonzero(test))])), axis=1)
-    return errors
+    return errors, spread
 
 
 class AutoCalibrator(Calibrator):
@@ -260,7 +333,8 @@ class AutoCalibrator(Calibrator):
         for _, lin in cands.values():
             if lin.robust_.loss != "squared":
                 scored[lin.outliers_] = 0.0
-        scores = {}
+        q_box = workspace_sample(self.robot, q)
+        scores, blocked, loo = {}, {}, {}
         for base, (par, lin) in cands.items():
             # The parametric stage is refitted on the training folds, from the user's measurements; the
             # held-out fold gets weight zero rather than being cut out, so every refit has one shape, and
@@ -269,24 +343,39 @@ class AutoCalibrator(Calibrator):
                 lambda train, par=par: self._stage1().fit(q, y, sample_weight=train.astype(float),
                                                           init=par.delta_).robot_)
             w = None if getattr(lin, "loss", "squared") == "squared" else lin.weights_
+            k0 = self.robot if par is None else par.robot_
             try:
-                e = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q, lin._to_points(y),
-                              labels, stage, weights=w)
-                scores[base] = float(np.sum(scored * e) / np.sum(scored))
+                z = lin._to_points(y)
+                e_blk, s_blk = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q, z, labels,
+                                         stage, weights=w)
+                e_loo, w_loo, L = linear_loo(lin, k0, q, z)
+                m = e_loo.shape[1]
+                s2 = np.repeat(float(lin.hyperparameters["sigma"]) ** 2 / w_loo, m)
+                e_loo = np.linalg.norm(e_loo, axis=1)
+                if not (np.all(np.isfinite(e_blk)) and np.all(np.isfinite(e_loo))):
+                    raise ValueError("non-finite held-out errors")
+                blocked[base] = float(np.sum(scored * e_blk) / np.sum(scored))
+                loo[base] = float(np.sum(scored * e_loo) / np.sum(scored))
+                scores[base] = workspace_error(np.concatenate([loo_spread(L, s2, m), s_blk]),
+                                               np.concatenate([e_loo, e_blk]), np.concatenate([scored, scored]),
+                                               box_spread(k0, lin.deformation, L, q, q_box))
             except (ValueError, np.linalg.LinAlgError) as exc:
                 scores[base] = float("inf")
                 choice.setdefault("errors", {})[base] = f"{type(exc).__name__}: {exc}"
-        choice["cv_mean_error"] = scores
+        choice["workspace_error"] = scores
+        choice["cv_mean_error"] = blocked
+        choice["loo_mean_error"] = loo
         choice["fold_sizes"] = np.bincount(labels).tolist()
         if not all(np.isfinite(v) for v in scores.values()):
             # A comparison with one side missing says nothing; keep the stage that helps small data sets most.
-            return "parametric", ("blocked cross-validation failed for a candidate: the parametric first stage "
+            return "parametric", ("cross-validation failed for a candidate: the parametric first stage "
                                   "by default")
         base = min(scores, key=lambda b: (scores[b], b != "parametric"))
         other = "nominal" if base == "parametric" else "parametric"
         where = {"parametric": "after the parametric stage", "nominal": "on the nominal model"}
-        return base, (f"{k}-fold spatially blocked cross-validation of the linearized model: mean held-out "
-                      f"error {scores[base]:.2e} m {where[base]} against {scores[other]:.2e} m {where[other]}")
+        return base, (f"expected error over the joint limits (leave-one-out and {k}-fold blocked cross-validation "
+                      f"of the linearized model, by posterior spread) {scores[base]:.2e} m {where[base]} "
+                      f"against {scores[other]:.2e} m {where[other]}")
 
     def _pipeline(self, par, second) -> Calibrator:
         """The chosen pipeline as the estimator of its own method (so that it saves as one)."""

@@ -62,6 +62,53 @@ def loo_from_factor(L: Array, r: Array) -> Array:
     return jnp.linalg.solve(B, c[..., None])[..., 0]
 
 
+def _loo_parts(A: Array, r: Array):
+    """``A^-1``, its diagonal blocks ``B: (N, m, m)``, ``c = A^-1 r: (N, m)`` and ``e_i = B_i^-1 c_i``."""
+    n, m = r.shape
+    L = jnp.linalg.cholesky(A)
+    Linv = jsl.solve_triangular(L, jnp.eye(A.shape[0]), lower=True)
+    Ainv = Linv.T @ Linv
+    c = (Ainv @ r.reshape(-1)).reshape(n, m)
+    i = jnp.arange(n)
+    B = Ainv.reshape(n, m, n, m)[i, :, i, :]
+    return Ainv, B, c, jnp.linalg.solve(B, c[..., None])[..., 0]
+
+
+@jax.custom_vjp
+def loo_mean_square(A: Array, r: Array, w: Array) -> Array:
+    """``J = sum_i w_i |e_i|^2 / sum_i w_i`` for the leave-one-out residuals ``e: (N, m)`` of ``A c = r``
+    (:func:`loo_residuals`, ``A = G + diag(s2)`` symmetric positive definite ``(N m, N m)``, ``w: (N,)``).
+
+    Its gradient is written out rather than traced through the Cholesky factor and the triangular inverse
+    (which costs about five evaluations): with ``g_i = 2 w_i e_i / W``, ``h_i = B_i^-1 g_i``,
+    ``dJ/dA = -A^-1 h c^T + A^-1 D A^-1`` (``D`` block diagonal, ``D_ii = h_i e_i^T``), symmetrized,
+    ``dJ/dr = A^-1 h`` and ``dJ/dw_i = (|e_i|^2 - J) / W``: one more matrix product."""
+    e = _loo_parts(A, r)[3]
+    return jnp.sum(w * jnp.sum(e * e, axis=1)) / jnp.sum(w)
+
+
+def _loo_ms_fwd(A, r, w):
+    Ainv, B, c, e = _loo_parts(A, r)
+    W = jnp.sum(w)
+    sq = jnp.sum(e * e, axis=1)
+    J = jnp.sum(w * sq) / W
+    return J, (Ainv, B, c, e, sq, w, W, J)
+
+
+def _loo_ms_bwd(res, gbar):
+    Ainv, B, c, e, sq, w, W, J = res
+    n, m = e.shape
+    h = jnp.linalg.solve(B, (2.0 * w / W)[:, None, None] * e[..., None])[..., 0]  # (N, m)
+    Ah = Ainv @ h.reshape(-1)
+    u = jnp.einsum("kia,ia->ki", Ainv.reshape(-1, n, m), h)  # A^-1 D = u (x) e, block by block
+    gA = -jnp.outer(Ah, c.reshape(-1)) + (u[:, :, None] * e[None, :, :]).reshape(n * m, n * m) @ Ainv
+    gA = 0.5 * (gA + gA.T)
+    return gbar * gA, gbar * Ah.reshape(n, m), gbar * (sq - J) / W
+
+
+loo_mean_square.defvjp(_loo_ms_fwd, _loo_ms_bwd)
+
+
 @dataclass(frozen=True)
 class Selection:
     """Chosen hyperparameters and the leave-one-out error they reach (RMS of |e_i|, metres)."""
@@ -110,8 +157,7 @@ def _loo_objective(theta, sigma, x, y0, JJ, r, w, floor2, group, revolute, task,
     # Keep cond(G + s^2 I) below ~1e13: past that the closed-form LOO is rounding noise that
     # the optimizer would happily exploit.
     s2 = s**2 * jnp.repeat(1.0 / w, G.shape[0] // w.shape[0]) + 1e-13 * jnp.trace(G) / G.shape[0]
-    e = loo_residuals(G, r, s2)
-    return jnp.log(jnp.maximum(jnp.sum(w * jnp.sum(e * e, axis=1)) / jnp.sum(w), floor2))
+    return jnp.log(jnp.maximum(loo_mean_square(G + jnp.diag(s2), r, w), floor2))
 
 
 # Module level, so that it compiles once per data shape and structure: every selection of a process
