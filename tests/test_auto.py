@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from diffeocal import PlanarChain
-from diffeocal.calibrators.auto import (AutoCalibrator, box_spread, joint_embedding, loo_spread, spatial_folds,
-                                       workspace_error, workspace_sample)
+from diffeocal.calibrators.auto import (AutoCalibrator, coverage_ratio, joint_embedding, spatial_folds,
+                                       workspace_sample)
 from diffeocal.compare import make_calibrator, resolve_method
 from diffeocal.datasets import rr_paper
 
@@ -46,62 +46,36 @@ def test_auto_drops_the_parametric_stage_when_it_extrapolates_badly(half_workspa
     est = make_calibrator("auto", robot, diffeo_options={"auto": True, "nonlinear": False}).fit(qtr, ytr)
     c = est.choice_
     assert c["base"] == "nominal" and c["method"] == "diffeo-linear"
-    assert c["workspace_error"]["nominal"] < c["workspace_error"]["parametric"]
-    assert "blocked cross-validation" in c["reason"] and "joint limits" in c["reason"]
+    assert c["scored_by"] == "blocked cross-validation" and c["coverage_ratio"] > 1.5
+    assert c["cv_mean_error"]["nominal"] < c["cv_mean_error"]["parametric"]
+    assert "blocked cross-validation" in c["reason"] and "uncovered" in c["reason"]
     test = {b: np.linalg.norm(m.predict(qte) - yte, axis=1).mean() for b, m in est.candidates_.items()}
     assert test["nominal"] < test["parametric"]  # the choice is the better one on data it never saw
     np.testing.assert_array_equal(est.predict(qte), est.candidates_["nominal"].predict(qte))
 
 
-def _gram_setup(n=12, seed=5):
-    import jax.numpy as jnp
+def test_coverage_ratio_tells_a_covered_workspace_from_a_half_empty_one():
+    """Uniform measurements score about 1 (in 2 and in 6 dimensions), a grid below 1, measurements on half of
+    the first joint's range well above the limit."""
+    from diffeocal.calibrators.auto import MAX_COVERAGE_RATIO
 
-    from diffeocal.core.cbd import Deformation
-    from diffeocal.core.kernels import GaussianKernel, TorusKernel
-    from diffeocal.core.linear import induced_gram
-
-    robot = PlanarChain((1.0, 0.5))
-    d = Deformation(TorusKernel(jnp.array([1.0, 1.0]), 8.0, (True, True)), GaussianKernel(1.0))
-    q = np.random.default_rng(seed).uniform(-np.pi, np.pi, (n, 2))
-    return robot, d, q, np.asarray(induced_gram(robot, d, jnp.asarray(q)))
-
-
-def test_spreads_are_the_posterior_standard_deviations_of_refits():
-    """loo_spread: the posterior std at each measurement from the others, as a refit without it gives;
-    box_spread: the posterior std at new postures, zero at a measurement without noise, the prior's far away."""
-    robot, d, q, G = _gram_setup()
-    n, m = q.shape[0], 2
-    s2 = np.full(n * m, 1e-4)
-    L = np.linalg.cholesky(G + np.diag(s2))
-    got = loo_spread(L, s2, m)
-    for i in range(n):
-        rows = np.setdiff1d(np.arange(n * m), [2 * i, 2 * i + 1])
-        Gi = G[np.ix_([2 * i, 2 * i + 1], rows)]
-        post = G[2 * i:2 * i + 2, 2 * i:2 * i + 2] - Gi @ np.linalg.solve(G[np.ix_(rows, rows)] + np.diag(s2[rows]),
-                                                                            Gi.T)
-        np.testing.assert_allclose(got[i], np.sqrt(np.trace(post) / m), rtol=1e-8)
-    tiny = np.full(n * m, 1e-14)
-    Lt = np.linalg.cholesky(G + np.diag(tiny))
-    assert np.all(box_spread(robot, d, Lt, q, q[:3]) < 1e-5)
-    q_new = np.array([[0.3, -1.2], [2.0, 2.5]])
-    both = box_spread(robot, d, L, q, q_new)
-    assert np.all(both > 0)
-    alone = box_spread(robot, d, np.linalg.cholesky(G[:2, :2] + np.diag(s2[:2])), q[:1], q_new)
-    assert np.all(alone >= both - 1e-12)  # more measurements never widen the posterior
-
-
-def test_workspace_error_follows_the_spread_of_the_workspace():
-    """Held-out errors grow with the spread they were predicted at: a workspace sampled where the data are
-    dense scores near leave-one-out's errors, one far from them near the blocked folds'."""
-    spread = np.array([0.1, 0.1, 0.2, 1.0, 2.0])
-    errors = np.array([1e-6, 2e-6, 3e-6, 1e-3, 2e-3])
-    w = np.ones(5)
-    assert workspace_error(spread, errors, w, np.full(10, 0.1)) == pytest.approx(1.5e-6)
-    assert workspace_error(spread, errors, w, np.full(10, 5.0)) == pytest.approx(2e-3)  # constant beyond
-    assert workspace_error(spread, errors, w, np.full(10, 0.0)) == pytest.approx(1.5e-6)
-    # Non-decreasing even where the held-out errors are not.
-    e2 = np.array([1e-3, 1e-6, 3e-6, 1e-3, 2e-3])
-    assert workspace_error(spread, e2, w, np.array([0.1])) <= workspace_error(spread, e2, w, np.array([0.2]))
+    rng = np.random.default_rng(4)
+    for d, n in ((2, 256), (6, 400)):
+        rev = (True,) * d
+        q = rng.uniform(-np.pi, np.pi, (n, d))
+        box = rng.uniform(-np.pi, np.pi, (2000, d))
+        assert 0.7 < coverage_ratio(rev, q, box) < 1.3
+        half = q.copy()
+        half[:, 0] = rng.uniform(-np.pi / 2, np.pi / 2, n)
+        assert coverage_ratio(rev, half, box) > MAX_COVERAGE_RATIO
+    g = np.linspace(-np.pi, np.pi, 16, endpoint=False)
+    grid = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    box = rng.uniform(-np.pi, np.pi, (2000, 2))
+    assert coverage_ratio((True, True), grid, box) < 1.0
+    # A prismatic joint: the same in its own units.
+    qp = np.column_stack([rng.uniform(-np.pi, np.pi, 300), rng.uniform(0.0, 0.5, 300)])
+    boxp = np.column_stack([rng.uniform(-np.pi, np.pi, 2000), rng.uniform(0.0, 1.0, 2000)])
+    assert coverage_ratio((True, False), qp, boxp) > MAX_COVERAGE_RATIO
 
 
 def test_workspace_sample_stays_within_the_limits():
@@ -114,12 +88,14 @@ def test_workspace_sample_stays_within_the_limits():
 
 @pytest.mark.slow  # two linearized pipelines on 100 points (about 40 s)
 def test_auto_keeps_the_parametric_stage_where_the_data_cover_the_workspace():
-    """A full grid of the torus, noise-free: the test postures (random, the whole torus) are all
-    interpolation, and the candidate the workspace score picks is the better one on them."""
+    """A full grid of the torus, noise-free: the measurements cover the workspace, leave-one-out decides, and
+    the parametric stage it keeps is the better one on random postures of the torus (the blocked folds, each
+    a quarter of the torus without data, would have judged extrapolation instead)."""
     b = rr_paper(n_grid=10, n_test=400)
     est = AutoCalibrator(PlanarChain((1.0, 0.5)), nonlinear=False).fit(b.x_train, b.y_train)
     c = est.choice_
     test = {k: np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean() for k, m in est.candidates_.items()}
+    assert c["scored_by"] == "leave-one-out" and "cv_mean_error" not in c
     assert c["base"] == "parametric" and test["parametric"] < test["nominal"], (c, test)
 
 

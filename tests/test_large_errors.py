@@ -9,35 +9,6 @@ from diffeocal.compare import compare_methods, format_markdown, make_calibrator
 from diffeocal.datasets import rr_paper
 
 
-def _first_fit_fails(monkeypatch):
-    """Make the first momentum fit of the test report no convergence (its momenta stay as they are)."""
-    import diffeocal.calibrators.diffeo as diffeo_mod
-
-    real, calls = diffeo_mod.fit_momenta, []
-
-    def first_fails(*args, **kwargs):
-        P, rep = real(*args, **kwargs)
-        calls.append(rep.converged)
-        if len(calls) == 1:
-            rep.converged, rep.message = False, "made to fail by the test"
-        return P, rep
-
-    monkeypatch.setattr(diffeo_mod, "fit_momenta", first_fails)
-
-
-def _selected_on_the_parametric_stage(data):
-    """A squared-loss diffeo estimator on the parametric stage of ``data``, the prepared data and its
-    leave-one-out selection within the default limits: ``(est, q, y, sel, limits)``."""
-    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
-    from diffeocal.core.hyper import default_limits, select_hyperparameters
-
-    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(data.x_train, data.y_train)
-    est = DiffeoCalibrator(par.robot_, loss="squared")
-    q, y = est._prepare(data.x_train, data.y_train)
-    limits = default_limits((True, True), q, y)
-    return est, q, y, select_hyperparameters(par.robot_, q, y, limits=limits), limits
-
-
 @pytest.fixture(scope="module")
 def large():
     # 8x8 grid instead of the paper's 16x16: the same arm, a fit 16x cheaper.
@@ -75,56 +46,56 @@ def test_an_unconverged_fit_is_flagged(large):
     assert "diffeo (not converged)" in format_markdown(res)
 
 
-def test_kernels_are_narrowed_where_the_geodesic_does_not_converge(large):
-    """Wide kernels with cancelling momenta (what leave-one-out picks for the 16x16 grid at noise 1e-4) stall
-    Newton-Krylov; the fit then moves the selection into narrower limits and keeps the choice that converges."""
-    import jax.numpy as jnp
-
-    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
-    from diffeocal.core.cbd import nominal
-    from diffeocal.core.hyper import Selection, default_limits, loo_residuals
-    from diffeocal.core.linear import induced_gram
-
-    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
-    est = DiffeoCalibrator(par.robot_, loss="squared", flow="geodesic")  # the stationary flow converges there
-    q, y = est._prepare(large.x_train, large.y_train)
-    limits = default_limits((True, True), q, y)
-    h = {"joint_width": (0.2, 0.2), "task_width": float(limits["task_width"][1]), "gamma": 0.1, "sigma": 1e-4}
-    G = induced_gram(par.robot_, est._deformation(h), jnp.asarray(q))
-    r = jnp.asarray(y) - nominal(par.robot_, jnp.asarray(q))[0]
-    loo = float(np.sqrt(np.mean(np.sum(np.asarray(loo_residuals(G, r, h["sigma"] ** 2)) ** 2, axis=1))))
-    wide = Selection(h["joint_width"], h["task_width"], h["gamma"], h["sigma"], loo, 1, True, float("nan"))
-    P, rep = est._fit_narrowing(q, y, wide, limits, None)
-    steps = est.narrowing_
-    assert steps[0]["factor"] == 1.0 and not steps[0]["converged"]
-    assert rep.converged and steps[-1]["converged"] and steps[-1]["factor"] == 0.5
-    h = est.hyperparameters_
-    assert min(h["joint_width"]) >= 4 * 0.2 * (1 - 1e-9)  # half the width: four times the concentration
-    assert h["task_width"] <= 0.25 * limits["task_width"][1] * (1 + 1e-9)
-    assert est.selection_.hyperparameters == h and est.selection_.loo_rms <= 4 * loo
-    est._set_state(q, P)
-    est.fitted_ = True
-    err = np.linalg.norm(est.predict(large.x_test) - large.y_test, axis=1).mean()
-    assert err < 1e-3
-
-
-def test_auto_keeps_a_narrowed_flow_that_converged(large, monkeypatch):
-    """The first Newton-Krylov attempt is made to fail; auto then narrows the kernels and keeps the converged
-    flows at the narrowed selection."""
+def test_auto_keeps_the_linearization_where_the_flows_stall(large, monkeypatch):
+    """The flows' Newton-Krylov made to fail: auto keeps the linearization, says why, and spends no
+    continuation in sigma on flows it does not need (one momentum fit in all)."""
+    import diffeocal.calibrators.diffeo as diffeo_mod
     from diffeocal.calibrators.auto import AutoCalibrator
 
-    _first_fit_fails(monkeypatch)
+    real, calls = diffeo_mod.fit_momenta, []
+
+    def failing(*args, **kwargs):
+        P, rep = real(*args, **kwargs)
+        calls.append(kwargs["continuation"])
+        rep.converged, rep.message = False, "made to fail by the test"
+        return P, rep
+
+    monkeypatch.setattr(diffeo_mod, "fit_momenta", failing)
     est = AutoCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
     c = est.choice_
-    steps = c["nonlinear"]["narrowing"]
-    assert not steps[0]["converged"] and steps[-1]["converged"] and steps[-1]["factor"] == 0.5
-    assert c["nonlinear"]["converged"] and c["nonlinear"]["kept"] and "2x narrower adopted" in c["reason"]
-    assert c["method"] == "parametric+diffeo" and est.selection_.hyperparameters == steps[-1]["hyperparameters"]
+    assert calls == [0]
+    assert not c["nonlinear"]["converged"] and not c["nonlinear"]["kept"]
+    assert c["method"] == "parametric+diffeo-linear" and "did not converge (made to fail" in c["reason"]
+    lin = est.candidates_["parametric"]
+    np.testing.assert_array_equal(est.predict(large.x_test), lin.predict(large.x_test))
+
+
+def test_diffeo_continues_in_sigma_unless_told_not_to(large, monkeypatch):
+    """``diffeo`` alone has no fallback model: a stalled Newton-Krylov is continued in sigma (8 stages by
+    default); ``continuation=0`` switches that off, and bad values are refused."""
+    import diffeocal.calibrators.diffeo as diffeo_mod
+    from diffeocal.calibrators import DiffeoCalibrator
+
+    real, calls = diffeo_mod.fit_momenta, []
+
+    def record(*args, **kwargs):
+        calls.append(kwargs["continuation"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(diffeo_mod, "fit_momenta", record)
+    robot = PlanarChain((1.0, 0.5))
+    q, y = large.x_train[:30], large.y_train[:30]
+    DiffeoCalibrator(robot, sigma=1e-3).fit(q, y)
+    DiffeoCalibrator(robot, sigma=1e-3, continuation=0).fit(q, y)
+    assert calls == [8, 0]
+    assert DiffeoCalibrator(robot, continuation=3).get_config()["continuation"] == 3
+    with pytest.raises(ValueError, match="continuation"):
+        DiffeoCalibrator(robot, continuation=-1)
 
 
 def test_auto_keeps_the_linearization_where_the_flows_only_converge_with_grown_momenta(large, monkeypatch):
-    """A growth limit no fit meets: the flows converge at every width tried, but only with momenta past the
-    limit, so the linearization is the model, and the reason says so."""
+    """A growth limit no fit meets: the flows converge, but only with momenta past the limit, so the
+    linearization is the model, and the reason says so."""
     from diffeocal.calibrators import DiffeoCalibrator
     from diffeocal.calibrators.auto import AutoCalibrator
 
@@ -162,53 +133,30 @@ def test_generalized_parametric_stage_keeps_the_true_geometry():
     assert err(est) < 1.5 * err(lin_ols)
 
 
-def test_a_converged_fit_whose_momenta_grew_is_narrowed_or_kept_with_the_reason(large, monkeypatch):
-    """A growth limit no fit meets: the converged first fit is set against narrower kernels, none of which is
-    acceptable either, so the first fit is returned as it was, with the reason recorded."""
-    from diffeocal.calibrators import DiffeoCalibrator
+def test_a_converged_fit_whose_momenta_grew_says_so(large, monkeypatch):
+    """A growth limit no fit meets: ``diffeo`` keeps its converged fit (it has no other model) and its report
+    says how far the momenta grew."""
+    from diffeocal.calibrators import DiffeoCalibrator, ParametricCalibrator
 
     monkeypatch.setattr(DiffeoCalibrator, "max_momentum_growth", 1e-3)
-    est, q, y, sel, limits = _selected_on_the_parametric_stage(large)
-    P, rep = est._fit_narrowing(q, y, sel, limits, None)
-    steps = est.narrowing_
-    assert steps[0]["converged"] and steps[0]["momentum_growth"] > 1e-3
-    assert rep.converged and not any(s.get("adopted") for s in steps)
-    assert all(s["factor"] < 1 for s in steps[1:])  # no continuation fallback: the first fit converged
-    assert rep.momentum_growth == steps[0]["momentum_growth"] and "no narrower kernels were acceptable" in rep.message
-    assert est.hyperparameters_ is None
-    assert "only with momenta" in est.narrowing_summary()
+    par = ParametricCalibrator(PlanarChain((1.0, 0.5))).fit(large.x_train, large.y_train)
+    est = DiffeoCalibrator(par.robot_, auto=True, loss="squared").fit(large.x_train, large.y_train)
+    rep = est.report_
+    assert rep.converged and rep.momentum_growth > 1e-3 and "their linearization's, over 0.001x" in rep.message
 
 
-@pytest.mark.slow  # a benchmark-sized accuracy study (256 grid points of the 4x arm, 48 s)
-def test_stationary_flow_matches_its_linearization_on_the_4x_arm_noise_free():
-    """16x16 grid, noise-free: leave-one-out's kernels give a converged flow whose momenta grew about 90x
-    (it oscillates between the grid lines, 11x its linearization's held-out error); the kernels projected
-    onto the narrowed limits give one within 1.2x (benchmarks/rr_large_errors.py)."""
-    from diffeocal.calibrators.hybrid import ParametricThenDiffeo, ParametricThenDiffeoLinear
+@pytest.mark.slow  # a benchmark-sized accuracy study (256 grid points of the 4x arm, about 60 s)
+def test_auto_is_as_good_as_its_linearization_on_the_4x_arm_noise_free():
+    """16x16 grid, noise-free: leave-one-out's kernels give a converged flow whose momenta grew about 90x (it
+    oscillates between the grid lines, 11x its linearization's held-out error); auto keeps the linearization
+    there, or flows no worse than it (benchmarks/rr_large_errors.py)."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+    from diffeocal.calibrators.hybrid import ParametricThenDiffeoLinear
 
     b = rr_paper(n_test=300, scale=4.0)
     robot = PlanarChain((1.0, 0.5))
-    nl = ParametricThenDiffeo(robot, auto=True, flow="stationary").fit(b.x_train, b.y_train)
+    est = AutoCalibrator(robot).fit(b.x_train, b.y_train)
     lin = ParametricThenDiffeoLinear(robot, auto=True).fit(b.x_train, b.y_train)
-    steps = nl.second_.narrowing_
-    assert steps[0]["converged"] and steps[0]["momentum_growth"] > nl.second_.max_momentum_growth
-    assert steps[-1].get("adopted") and nl.second_.report_.converged
-    assert nl.second_.report_.momentum_growth <= nl.second_.max_momentum_growth
     err = lambda m: np.linalg.norm(m.predict(b.x_test) - b.y_test, axis=1).mean()  # noqa: E731
-    assert err(nl) <= 1.2 * err(lin), (err(nl), err(lin))
-
-
-def test_a_narrowed_fit_with_grown_momenta_never_replaces_a_stalled_one(large, monkeypatch):
-    """The first fit made to stall and a growth limit no fit meets: the narrowed fits converge but are not
-    kept, and the fit at the selection is redone with continuation."""
-    from diffeocal.calibrators import DiffeoCalibrator
-
-    _first_fit_fails(monkeypatch)
-    monkeypatch.setattr(DiffeoCalibrator, "max_momentum_growth", 1e-3)
-    est, q, y, sel, limits = _selected_on_the_parametric_stage(large)
-    est._fit_narrowing(q, y, sel, limits, None)
-    steps = est.narrowing_
-    assert not steps[0]["converged"]
-    assert any(s["factor"] < 1 and s["converged"] for s in steps)  # converged, but grown past the limit
-    assert steps[-1]["factor"] == 1.0 and not any(s.get("adopted") for s in steps)
-    assert est.hyperparameters_ is None and "continuation" in est.narrowing_summary()
+    assert est.choice_["base"] == "parametric"
+    assert err(est) <= 1.1 * err(lin), (err(est), err(lin), est.choice_["reason"])

@@ -33,20 +33,3 @@ def test_relaxed_limits_lower_only_the_revolute_floor():
     assert wide["task_width"] == lim["task_width"] and wide["gamma"] == lim["gamma"]
     sel = lambda b: Selection(tuple(b), 1.0, 1.0, 1e-3, 1e-3, 1, True)  # noqa: E731
     assert at_width_floor(sel([0.2, 1.0, 3.0]), lim, rev) and not at_width_floor(sel([0.5, lo[1], 3.0]), lim, rev)
-
-
-def test_narrowed_limits_halve_every_widest_width():
-    from diffeocal.core.hyper import narrowed_limits
-
-    rev = (True, False)
-    q = np.random.default_rng(1).uniform(-1, 1, size=(20, 2))
-    lim = default_limits(rev, q, q)
-    nar = narrowed_limits(lim, rev, 0.5)
-    (lo, hi), (nlo, nhi) = lim["joint_width"], nar["joint_width"]
-    lo, hi = np.broadcast_to(lo, 2), np.broadcast_to(hi, 2)
-    assert nlo[0] == 4 * lo[0] and nhi[0] == hi[0]  # revolute: concentration floor x4
-    assert nlo[1] == lo[1] and np.isclose(nhi[1], hi[1] / 4)  # prismatic: squared-length cap / 4
-    assert nar["task_width"] == (lim["task_width"][0], lim["task_width"][1] / 4) and nar["gamma"] == lim["gamma"]
-    # Never past the other end of the box.
-    tight = narrowed_limits(lim, rev, 1e-3)
-    assert tight["joint_width"][0][0] == hi[0] and tight["task_width"][1] == lim["task_width"][0]

@@ -299,7 +299,7 @@ def test_cauchy_on_a_sparse_grid_keeps_the_folded_arm_edge(rr):
 
 def test_the_default_pipeline_judges_the_measurements_once(rr, planted, clean):
     """AutoCalibrator: the planted outliers flagged, the nonlinear fit on its linearization's weights (handed
-    over for that fit only), and the model within 1.25x of the outlier-free one."""
+    to its fit), and the model within 1.25x of the outlier-free one."""
     from diffeocal.calibrators.auto import AutoCalibrator
 
     bench, y, idx = planted
@@ -310,7 +310,7 @@ def test_the_default_pipeline_judges_the_measurements_once(rr, planted, clean):
     stage = getattr(auto.chosen_, "second_", auto.chosen_)
     assert lin.outliers_ == idx and stage.outliers_ == idx
     np.testing.assert_array_equal(stage.weights_, lin.weights_)
-    assert stage._robust_from is None and stage._narrow_from is None
+    assert stage.robust_ is lin.robust_  # handed to fit() as an argument, not refitted
     assert _err(auto, bench) < 1.25 * _err(clean, bench)
 
 

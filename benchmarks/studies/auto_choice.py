@@ -1,4 +1,4 @@
-"""Does ``auto``'s blocked cross-validation pick the better first stage? Both candidates' linearized pipelines
+"""Does ``auto`` pick the better first stage? Both candidates' linearized pipelines
 (``AutoCalibrator(nonlinear=False)``) scored on held-out postures of the whole workspace, beside the
 cross-validation's scores and its pick, on the cases of ``benchmarks/default_time.py``.
 
@@ -29,12 +29,15 @@ def case(name: str, folder: Path):
     from diffeocal.io.data import read_measurements
     from diffeocal.robots import load_robot
 
-    if name.startswith("rr_"):
+    if name.startswith("rr"):
         from diffeocal import PlanarChain
         from diffeocal.datasets import rr_paper
 
         b = rr_paper(n_test=2000)
         q, y, qt, yt = b.x_train, b.y_train, b.x_test, b.y_test
+        if name == "rr4x_grid8_noise":
+            b = rr_paper(n_grid=8, n_test=2000, noise=1e-4, scale=4.0)
+            q, y, qt, yt = b.x_train, b.y_train, b.x_test, b.y_test
         if name == "rr_extrapolation":
             half, out = np.abs(q[:, 0]) <= np.pi / 2 + 1e-12, np.abs(qt[:, 0]) > np.pi / 2
             q, y, qt, yt = q[half], y[half], qt[out], yt[out]
@@ -60,33 +63,33 @@ def run(name: str) -> dict:
     best = min(held_out, key=lambda b: held_out[b]["mean"])
     ch = cal.choice_
     row = {"case": name, "n": int(q.shape[0]), "seconds": seconds, "pick": ch["base"], "best": best,
-           "score": ch.get("workspace_error", {}), "cv": ch.get("cv_mean_error", {}),
-           "loo": ch.get("loo_mean_error", {}), "distances": ch.get("distances", {}), "held_out": held_out,
+           "coverage_ratio": ch.get("coverage_ratio"), "scored_by": ch.get("scored_by"),
+           "cv": ch.get("cv_mean_error", {}), "loo": ch.get("loo_mean_error", {}), "held_out": held_out,
            "reason": ch["reason"]}
-    print(f"{name}: pick {row['pick']}, best on held-out {best}; {held_out}; score {row['score']}; "
-          f"cv {row['cv']}; loo {row['loo']}; {row['distances']}", flush=True)
+    print(f"{name}: pick {row['pick']}, best on held-out {best}; {held_out}; coverage {row['coverage_ratio']}; "
+          f"cv {row['cv']}; loo {row['loo']}", flush=True)
     return row
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", default="planar_256,planar_256_noise,arm7_500,rr_noise_free,rr_extrapolation")
+    ap.add_argument("--cases", default="planar_256,planar_256_noise,arm7_500,rr_noise_free,rr_extrapolation,rr4x_grid8_noise")
     ap.add_argument("--out", type=Path, default=OUT)
     a = ap.parse_args(argv)
     rows = [run(c) for c in a.cases.split(",")]
     lines = ["Both first stages of `auto` (linearized pipelines, `nonlinear=False`): the mean held-out error on 2000 "
              "postures of the test region (the whole workspace; outside the training half for `rr_extrapolation`), "
-             "against what `auto` sees on the training data: leave-one-out (LOO), 4-fold blocked cross-validation "
-             "(CV) and the score it picks by, the expected error over the joint limits (`auto.workspace_error`).",
-             "", "| case | N | LOO: par / nom | CV: par / nom | score: par / nom | pick | held-out: par / nom | "
+             "against what `auto` sees on the training data: the coverage ratio of the joint limits "
+             "(`auto.coverage_ratio`, leave-one-out decides at most 1.5, blocked cross-validation above), "
+             "leave-one-out (LOO) and 4-fold blocked cross-validation (CV, computed only where it decides).",
+             "", "| case | N | coverage | LOO: par / nom | CV: par / nom | pick | held-out: par / nom | "
              "better on held-out | fit [s] |", "|---|---|---|---|---|---|---|---|---|"]
     nan = float("nan")
     for r in rows:
-        cv, ho, loo, sc = r["cv"], r["held_out"], r["loo"], r["score"]
-        lines.append(f"| {r['case']} | {r['n']} | {loo.get('parametric', nan):.2e} / {loo.get('nominal', nan):.2e} | "
-                     f"{cv.get('parametric', nan):.2e} / {cv.get('nominal', nan):.2e} | "
-                     f"{sc.get('parametric', nan):.2e} / {sc.get('nominal', nan):.2e} | {r['pick']} | "
-                     f"{ho['parametric']['mean']:.2e} / {ho['nominal']['mean']:.2e} | {r['best']} | "
+        cv, ho, loo = r["cv"], r["held_out"], r["loo"]
+        lines.append(f"| {r['case']} | {r['n']} | {r['coverage_ratio']:.2f} | {loo.get('parametric', nan):.2e} / "
+                     f"{loo.get('nominal', nan):.2e} | {cv.get('parametric', nan):.2e} / {cv.get('nominal', nan):.2e} | "
+                     f"{r['pick']} | {ho['parametric']['mean']:.2e} / {ho['nominal']['mean']:.2e} | {r['best']} | "
                      f"{r['seconds']:.0f} |")
     write_result("auto_choice", a.out, {"rows": rows}, "\n".join(lines), module="studies.auto_choice", argv=argv)
     print("\n".join(lines))

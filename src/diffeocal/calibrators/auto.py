@@ -2,35 +2,36 @@
 
 Candidates are Calibration by Diffeomorphisms on the nominal model (``diffeo``) and on the model a
 parametric first stage identifies (``parametric+diffeo``, where the robot has a parameterization).
-The parametric stage removes most of a large error, which the nonlinear fit needs to converge (an
-arm with 4x the paper's errors: Newton-Krylov from the nominal model stalls), and sharpens
-interpolation; but identified on part of the workspace it can extrapolate worse than the nominal
-model (benchmarks/rr_compare.py, extrapolation: 2.6e-2 m after it, 2.4e-4 m without), and a
-residual stage does not repair that.
+The parametric stage removes most of a large error, which the nonlinear fit needs to converge, and
+sharpens interpolation; but identified on part of the workspace it can extrapolate worse than the nominal
+model (benchmarks/rr_compare.py, extrapolation: 2.3e-2 m after it, 2.4e-4 m without), and a residual
+stage does not repair that.
 
-Leave-one-out cannot see this (it held out one point among its neighbours); a spatially blocked
-cross-validation can: the measurements are split into ``folds`` clusters in joint space (k-means on
-``(cos q, sin q)`` for revolute joints), and each cluster is predicted from the others, so every
-prediction is an extrapolation into a region without data. Both candidates are scored with their
-cheap linearized model ``k0 + G P``, ``P = (G + sigma^2 I)^-1 (y - k0)`` (closed form, the
-hyperparameters chosen once by leave-one-out on all the data), the parametric stage re-identified
-without the held-out cluster. The lower mean held-out error picks the first stage.
+The rule, in one sentence: **the candidates' linearized models are compared by leave-one-out where the
+measurements cover the joint limits, and by spatially blocked cross-validation where they do not; the flows
+fitted on the better one are the model if they converge with momenta near their linearization's, else the
+linearization is.**
 
-Then the rule for the model is one sentence: the flows are fitted on the chosen first stage at the
-linearization's hyperparameters, and they are the model if they converge with momenta within
-``max_momentum_growth`` of their linearization's (narrowing the kernels where they do not,
-``DiffeoCalibrator._fit_narrowing``); else the linearization (already fitted, and the model the
-cross-validation scored) is the model, with the reason in the report. A leave-one-out check of the
-converged flows against their linearization used to follow; leave-one-out of an interpolant misjudged
-the flows in extrapolation (the held-out error 1.36x what it is without, and no case better: the ablation of
-issue 18,
-``benchmarks/studies/ablation.py``), so it went.
+Leave-one-out sees interpolation only (each point is predicted from its neighbours); a spatially blocked
+cross-validation (``folds`` k-means clusters in joint space, each predicted from the others) sees
+extrapolation only. Which one the workspace needs depends on how well the measurements cover it, which
+:func:`coverage_ratio` measures on postures sampled within the joint limits (uniformly spread measurements
+give about 1, a region without any much more). On 256 random postures of the 4x-error planar arm the blocked
+folds chose the nominal model, 15x worse on held-out postures of the same workspace; on half the workspace
+leave-one-out chose the parametric stage, 90x worse outside it (``benchmarks/studies/auto_choice.py``: the
+coverage decides right on every case there). The linearized models are cheap (``k0 + G P``,
+``P = (G + sigma^2 I)^-1 (y - k0)``, closed form, the hyperparameters chosen once by leave-one-out on all
+the data); in the blocked folds the parametric stage is re-identified without each held-out cluster.
 
-Cost: two leave-one-out selections instead of one, plus ``folds`` closed-form solves per candidate.
+The flows: Newton-Krylov from the linearization at its hyperparameters, without continuation in sigma (the
+linearization is the fallback, and continuation cost minutes where it failed); kept when converged with
+momenta within ``DiffeoCalibrator.max_momentum_growth`` of the linearization's. Narrowing the kernels where
+they did not converge went: it changed no result of the ablation (``benchmarks/studies/ablation.py``) and
+made a 4x-error arm 3800x worse than its linearization (a 4x narrower flow on 256 random postures).
 
 The parametric candidate's geometry is re-identified by generalized least squares under the selected
-kernels (``hybrid.generalized``) before the cross-validation; the refits on the folds
-are plain least squares from that start (the linearized model they score predicts alike after either).
+kernels (``hybrid.generalized``) before the cross-validation; the refits on the folds are plain least
+squares from that start (the linearized model they score predicts alike after either).
 """
 
 from __future__ import annotations
@@ -53,7 +54,12 @@ from diffeocal.core.cbd import nominal_jit as _nominal
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
 from diffeocal.io.modelfile import write_model
 
-WORKSPACE_SAMPLES = 1000  # postures on which the candidates' expected error is averaged
+WORKSPACE_SAMPLES = 2000  # postures within the joint limits on which the coverage is measured
+COVERAGE_QUANTILE = 0.95
+# Uniformly spread measurements give a ratio near 1 in any dimension (the distance from a random posture to the
+# nearest measurement is distributed like that from a measurement to its nearest other one); a grid gives less.
+# Half the planar workspace without measurements gives 2.5 (benchmarks/studies/auto_choice.py).
+MAX_COVERAGE_RATIO = 1.5
 
 
 def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
@@ -99,62 +105,39 @@ def workspace_sample(robot, q: np.ndarray, n: int = WORKSPACE_SAMPLES, seed: int
     return np.random.default_rng(seed).uniform(lo, hi, size=(n, lo.shape[0]))
 
 
-def _prior_variance(k0, deform, q: np.ndarray, chunk: int = 256) -> np.ndarray:
-    """``diag G(q, q)`` ``(N m,)``, a chunk of postures at a time (the full ``G`` is not needed)."""
-    out = []
-    for i in range(0, q.shape[0], chunk):
-        qi = jnp.asarray(q[i:i + chunk])
-        out.append(np.diag(np.asarray(_cross_gram(k0, deform, qi, qi))))
-    return np.concatenate(out)
+def _nearest_ratio(z: np.ndarray, z_box: np.ndarray, quantile: float) -> float:
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(z)
+    d_data = tree.query(z, k=2)[0][:, 1]
+    d_box = tree.query(z_box)[0]
+    return float(np.quantile(d_box, quantile) / max(np.quantile(d_data, quantile), 1e-300))
 
 
-def _per_point(v: np.ndarray, m: int) -> np.ndarray:
-    """Row variances ``(N m,)`` as one spread per posture ``(N,)``: the root of their mean, floored at 0."""
-    return np.sqrt(np.maximum(v.reshape(-1, m).mean(axis=1), 0.0))
-
-
-def loo_spread(L: np.ndarray, s2: np.ndarray, m: int) -> np.ndarray:
-    """Posterior standard deviation ``(N,)`` of the correction at each measurement given all the others (what
-    leave-one-out predicted it from), from the lower Cholesky factor ``L`` of ``C = G + diag(s2)``: the
-    posterior covariance of point ``i`` is ``B_i^-1 - diag(s2_i)``, ``B_i`` the ``i``-th ``m x m`` block of
-    ``C^-1``."""
-    import scipy.linalg
-
-    n = L.shape[0] // m
-    Linv = scipy.linalg.solve_triangular(L, np.eye(L.shape[0]), lower=True).reshape(-1, n, m)
-    B = np.einsum("kia,kib->iab", Linv, Linv)
-    v = np.einsum("iaa->ia", np.linalg.inv(B)).reshape(-1) - s2
-    return _per_point(v, m)
-
-
-def box_spread(k0, deform, L: np.ndarray, q: np.ndarray, q_box: np.ndarray) -> np.ndarray:
-    """Posterior standard deviation ``(M,)`` of the correction at the postures ``q_box`` given the measurements
-    at ``q`` (``L``: the lower Cholesky factor of ``G(q, q) + diag(s2)``): ``diag G_bb - |L^-1 G_qb|^2``."""
-    import scipy.linalg
-
-    V = scipy.linalg.solve_triangular(L, np.asarray(_cross_gram(k0, deform, jnp.asarray(q), jnp.asarray(q_box))),
-                                      lower=True)
-    m = L.shape[0] // q.shape[0]
-    return _per_point(_prior_variance(k0, deform, q_box) - np.sum(V * V, axis=0), m)
-
-
-def workspace_error(spread: np.ndarray, errors: np.ndarray, weights: np.ndarray, spread_box: np.ndarray) -> float:
-    """Mean predicted error over a workspace sample: the held-out ``errors`` (leave-one-out and blocked folds
-    together) regressed on the posterior standard deviation ``spread`` they were predicted with, as a
-    non-decreasing function (isotonic regression; constant beyond the largest spread), evaluated at the
-    sample's spreads ``spread_box``. A held-out point surrounded by measurements has a small spread, one at
-    the edge of a removed block a large one, whatever its distance to the nearest measurement."""
-    from sklearn.isotonic import IsotonicRegression
-
-    iso = IsotonicRegression(increasing=True, out_of_bounds="clip")
-    iso.fit(spread, errors, sample_weight=weights)
-    return float(np.mean(iso.predict(spread_box)))
+def coverage_ratio(revolute: Sequence[bool], q: np.ndarray, q_box: np.ndarray,
+                   quantile: float = COVERAGE_QUANTILE) -> float:
+    """How far postures of the workspace ``q_box: (M, d)`` are from the measurements ``q: (N, d)``, relative to
+    how far the measurements are from each other: the ``quantile`` of the distance from each sample to its
+    nearest measurement over that from each measurement to its nearest other one, in the embedding of
+    :func:`joint_embedding`; the largest of this ratio for all the joints together and for each joint alone
+    (its distinct values: a grid repeats them), since in many dimensions every posture is far from the
+    others and a joint range without measurements shows only in that joint. About 1 for measurements spread
+    uniformly over the workspace, below 1 for a grid, well above 1 where a region has no measurements."""
+    q, q_box = np.asarray(q, dtype=np.float64), np.asarray(q_box, dtype=np.float64)
+    ratios = [_nearest_ratio(joint_embedding(revolute, q), joint_embedding(revolute, q_box), quantile)]
+    for j, rev in enumerate(revolute):
+        qj = np.unique(q[:, j])
+        if qj.size < 2:
+            continue
+        span = float(np.ptp(q[:, j])) or 1.0  # the prismatic embedding's scale, the same for both sets
+        emb = (lambda v: np.stack([np.cos(v), np.sin(v)], axis=1)) if rev else (lambda v: (2.0 * v / span)[:, None])
+        ratios.append(_nearest_ratio(emb(qj), emb(q_box[:, j]), quantile))
+    return max(ratios)
 
 
 def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels: np.ndarray,
-              first_stage=None, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Held-out errors ``|k1(q_i) - z_i|`` ``(N,)``, and the posterior standard deviations ``(N,)`` they were
-    predicted with, of the linearized model, each fold (``labels``, blocked
+              first_stage=None, weights: np.ndarray | None = None) -> np.ndarray:
+    """Held-out errors ``|k1(q_i) - z_i|`` ``(N,)`` of the linearized model, each fold (``labels``, blocked
     or random) predicted from the others: ``k1 = k0 + G(., x_tr) (G(x_tr, x_tr) + sigma^2 W^-1)^-1 (z_tr - k0(x_tr))``.
 
     ``z``: the task space's points (positions; for poses, the tangent residuals and retraction of
@@ -164,9 +147,7 @@ def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels:
     q, z = np.asarray(q, dtype=np.float64), np.asarray(z, dtype=np.float64)
     task = deform.task
     s2 = float(sigma) ** 2 * (np.ones(q.shape[0]) if weights is None else 1.0 / np.asarray(weights, dtype=float))
-    import scipy.linalg
-
-    errors, spread = np.empty(q.shape[0]), np.empty(q.shape[0])
+    errors = np.empty(q.shape[0])
     qj, zj = jnp.asarray(q), jnp.asarray(z)
     G = y0 = r = None
     for f in np.unique(labels):
@@ -180,22 +161,18 @@ def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels:
         m = r.shape[1]
         rows_tr, rows_te = np.repeat(train, m), np.repeat(test, m)
         A = G[np.ix_(rows_tr, rows_tr)] + np.diag(np.repeat(s2[train], m))
-        L = np.linalg.cholesky(A)
-        c = scipy.linalg.cho_solve((L, True), r[train].reshape(-1))
-        G_te = G[np.ix_(rows_te, rows_tr)]
-        step = (G_te @ c).reshape(-1, m)
-        V = scipy.linalg.solve_triangular(L, G_te.T, lower=True)
-        spread[test] = _per_point(np.diag(G)[rows_te] - np.sum(V * V, axis=0), m)
+        c = np.linalg.solve(A, r[train].reshape(-1))
+        step = (G[np.ix_(rows_te, rows_tr)] @ c).reshape(-1, m)
         pred = task.retract(y0[jnp.asarray(np.flatnonzero(test))], jnp.asarray(step))
         errors[test] = np.linalg.norm(np.asarray(task.minus(pred, zj[jnp.asarray(np.flatnonzero(test))])), axis=1)
-    return errors, spread
+    return errors
 
 
 class AutoCalibrator(Calibrator):
-    """``auto``: ``diffeo`` or ``parametric+diffeo``, whichever blocked cross-validation of the
-    linearized model prefers (module docstring); falls back to the linearized model of the chosen
-    pipeline when the flows do not converge, or converge only with momenta grown past
-    ``DiffeoCalibrator.max_momentum_growth``.
+    """``auto``: ``diffeo`` or ``parametric+diffeo``, whichever linearized model has the lower held-out error
+    (leave-one-out where the measurements cover the joint limits, else blocked cross-validation; module
+    docstring); falls back to the linearized model of the chosen pipeline when
+    the flows do not converge, or converge only with momenta grown past ``DiffeoCalibrator.max_momentum_growth``.
 
     Parameters
     ----------
@@ -286,13 +263,10 @@ class AutoCalibrator(Calibrator):
         second = lin
         if self.nonlinear:
             say(f"the flows on the {'parametric' if par is not None else 'nominal'} model")
-            nl = nonlinear_from(lin, q, y, self.options)
+            nl = nonlinear_from(lin, q, y, {"continuation": 0, **self.options})
             rep = nl.report_
             keep = nl._acceptable(rep)
             choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message, "kept": keep}
-            if nl.narrowing_ is not None:
-                choice["nonlinear"]["narrowing"] = nl.narrowing_
-                choice["reason"] += "; " + nl.narrowing_summary()
             if keep:
                 second = nl
             elif rep.converged:
@@ -322,7 +296,7 @@ class AutoCalibrator(Calibrator):
         if n < 2 * k or n_train * y.shape[1] < 2 * n_par:
             return "parametric", (f"too few measurements ({n}) for {k}-fold blocked cross-validation: "
                                   "the parametric first stage by default")
-        progress_of(self.options)(f"{k}-fold blocked cross-validation of the two candidates")
+        progress_of(self.options)("cross-validation of the two candidates")
         try:
             labels = spatial_folds(joint_embedding(self.robot.revolute, q), k)
         except ValueError as e:
@@ -333,8 +307,9 @@ class AutoCalibrator(Calibrator):
         for _, lin in cands.values():
             if lin.robust_.loss != "squared":
                 scored[lin.outliers_] = 0.0
-        q_box = workspace_sample(self.robot, q)
-        scores, blocked, loo = {}, {}, {}
+        ratio = coverage_ratio(self.robot.revolute, q, workspace_sample(self.robot, q))
+        covered = ratio <= MAX_COVERAGE_RATIO
+        blocked, loo = {}, {}
         for base, (par, lin) in cands.items():
             # The parametric stage is refitted on the training folds, from the user's measurements; the
             # held-out fold gets weight zero rather than being cut out, so every refit has one shape, and
@@ -343,28 +318,23 @@ class AutoCalibrator(Calibrator):
                 lambda train, par=par: self._stage1().fit(q, y, sample_weight=train.astype(float),
                                                           init=par.delta_).robot_)
             w = None if getattr(lin, "loss", "squared") == "squared" else lin.weights_
-            k0 = self.robot if par is None else par.robot_
             try:
                 z = lin._to_points(y)
-                e_blk, s_blk = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q, z, labels,
-                                         stage, weights=w)
-                e_loo, w_loo, L = linear_loo(lin, k0, q, z)
-                m = e_loo.shape[1]
-                s2 = np.repeat(float(lin.hyperparameters["sigma"]) ** 2 / w_loo, m)
-                e_loo = np.linalg.norm(e_loo, axis=1)
-                if not (np.all(np.isfinite(e_blk)) and np.all(np.isfinite(e_loo))):
-                    raise ValueError("non-finite held-out errors")
-                blocked[base] = float(np.sum(scored * e_blk) / np.sum(scored))
+                e_loo = np.linalg.norm(linear_loo(lin, self.robot if par is None else par.robot_, q, z)[0], axis=1)
                 loo[base] = float(np.sum(scored * e_loo) / np.sum(scored))
-                scores[base] = workspace_error(np.concatenate([loo_spread(L, s2, m), s_blk]),
-                                               np.concatenate([e_loo, e_blk]), np.concatenate([scored, scored]),
-                                               box_spread(k0, lin.deformation, L, q, q_box))
+                if not covered:  # only the score that decides is computed
+                    e = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q, z, labels, stage,
+                                  weights=w)
+                    blocked[base] = float(np.sum(scored * e) / np.sum(scored))
             except (ValueError, np.linalg.LinAlgError) as exc:
-                scores[base] = float("inf")
+                (loo if covered else blocked)[base] = float("inf")
                 choice.setdefault("errors", {})[base] = f"{type(exc).__name__}: {exc}"
-        choice["workspace_error"] = scores
-        choice["cv_mean_error"] = blocked
+        scores = loo if covered else blocked
+        choice["coverage_ratio"] = ratio
+        choice["scored_by"] = "leave-one-out" if covered else "blocked cross-validation"
         choice["loo_mean_error"] = loo
+        if blocked:
+            choice["cv_mean_error"] = blocked
         choice["fold_sizes"] = np.bincount(labels).tolist()
         if not all(np.isfinite(v) for v in scores.values()):
             # A comparison with one side missing says nothing; keep the stage that helps small data sets most.
@@ -373,8 +343,10 @@ class AutoCalibrator(Calibrator):
         base = min(scores, key=lambda b: (scores[b], b != "parametric"))
         other = "nominal" if base == "parametric" else "parametric"
         where = {"parametric": "after the parametric stage", "nominal": "on the nominal model"}
-        return base, (f"expected error over the joint limits (leave-one-out and {k}-fold blocked cross-validation "
-                      f"of the linearized model, by posterior spread) {scores[base]:.2e} m {where[base]} "
+        how = ("the measurements cover the joint limits (coverage ratio {:.2f}): leave-one-out".format(ratio) if covered
+               else "the measurements leave part of the joint limits uncovered (coverage ratio {:.2f}): {}-fold "
+                    "spatially blocked cross-validation".format(ratio, k))
+        return base, (f"{how} of the linearized model, mean held-out error {scores[base]:.2e} m {where[base]} "
                       f"against {scores[other]:.2e} m {where[other]}")
 
     def _pipeline(self, par, second) -> Calibrator:

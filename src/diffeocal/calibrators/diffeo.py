@@ -17,10 +17,10 @@ from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.calibrators.outliers import robust_fit_weights
 from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation
 from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
-from diffeocal.core.hyper import (MAX_SELECTION_POINTS, at_width_floor, default_limits, describe_limits, estimate_noise, narrowed_limits,
+from diffeocal.core.hyper import (MAX_SELECTION_POINTS, at_width_floor, default_limits, describe_limits, estimate_noise,
                                   relaxed_limits, select_hyperparameters)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
-from diffeocal.core.robust import check_loss
+from diffeocal.core.robust import RobustWeights, check_loss
 from diffeocal.core.shooting import tableau
 from diffeocal.resources import check_fit_memory
 
@@ -77,8 +77,10 @@ class DiffeoCalibrator(Calibrator):
     integrator, steps : fixed-step scheme (``rk2``, ``rk4``, ``euler``) and step count T.
     tol, max_iter : Newton-Krylov stopping rule (max residual in metres) and step limit.
     callback : ``callback(iteration, max_residual, step)`` for progress reports of the Newton steps.
-    progress : ``progress(message)``, called as each longer phase starts (a leave-one-out selection, a fit at
-        narrowed kernels), so that a long fit says what it is doing.
+    progress : ``progress(message)``, called as each longer phase starts (a leave-one-out selection, the
+        flows), so that a long fit says what it is doing.
+    continuation : stages of continuation in sigma when Newton-Krylov from the linearization stalls
+        (:func:`~diffeocal.core.fit.fit_momenta`); 0: none, the fit then reports that it did not converge.
     loss : data term, ``"squared"``, ``"huber"`` or ``"cauchy"`` (robust: iteratively reweighted,
         ``sigma_i^2 = sigma^2 / w_i``; :mod:`diffeocal.core.robust`), or ``"auto"``: squared unless
         that flags outliers, then Cauchy. Default: ``"auto"`` when ``auto`` (hyperparameters from the
@@ -94,10 +96,7 @@ class DiffeoCalibrator(Calibrator):
 
     Attributes after ``fit``: ``model_`` (the :class:`CalibratedKinematics`), ``report_``
     (:class:`FitReport`), ``fit_seconds_``, ``weights_`` (per measurement, 1 for the squared loss),
-    ``outliers_`` (indices of the measurements that look like outliers, whatever the loss),
-    ``narrowing_`` (with ``auto``, where the fit at leave-one-out's kernels stalled or its momenta grew past
-    ``max_momentum_growth``: each attempt, see ``_fit_narrowing`` and ``narrowing_summary``; ``None`` when the
-    first fit was acceptable).
+    ``outliers_`` (indices of the measurements that look like outliers, whatever the loss).
     """
 
     method = "diffeo"
@@ -108,8 +107,9 @@ class DiffeoCalibrator(Calibrator):
                  auto: bool = False, callback: Callable[[int, float, float], None] | None = None,
                  loss: str | None = None, noise: float | None = None, task: str = "position",
                  orientation_scale: float = 0.1, flow: str = "stationary",
-                 progress: Callable[[str], None] | None = None):
+                 progress: Callable[[str], None] | None = None, continuation: int = 8):
         self.robot = robot
+        self.continuation = continuation
         self.progress = progress
         self.flow = flow
         self.task = task
@@ -142,6 +142,8 @@ class DiffeoCalibrator(Calibrator):
         self._check_task()
         if int(self.steps) != self.steps or self.steps < 1:
             raise ValueError(f"steps must be a positive integer, got {self.steps!r}")
+        if int(self.continuation) != self.continuation or self.continuation < 0:
+            raise ValueError(f"continuation must be a whole number of stages >= 0, got {self.continuation!r}")
         joint = np.asarray(self.joint_width, dtype=float)
         if joint.shape not in ((), (self.robot.n_joints,)):
             raise ValueError(f"joint_width must be one number or one per joint ({self.robot.n_joints}), got shape "
@@ -185,34 +187,37 @@ class DiffeoCalibrator(Calibrator):
                 "sigma": float(h["sigma"]), "integrator": self.integrator, "steps": int(self.steps),
                 "tol": self.tol, "max_iter": int(self.max_iter), "auto": bool(self.auto), "loss": self.loss,
                 "noise": None if self.noise is None else float(self.noise), "task": self.task,
-                "orientation_scale": float(self.orientation_scale), "flow": self.flow}
+                "orientation_scale": float(self.orientation_scale), "flow": self.flow,
+                "continuation": int(self.continuation)}
 
     # --- fitting ----------------------------------------------------------------------------
-    def _prepare(self, q, y) -> tuple[np.ndarray, np.ndarray]:
+    def _prepare(self, q, y, robust: RobustWeights | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Validated data, with the hyperparameters chosen from it when ``auto``, and the weights of the
-        data term (``weights_``, ``outliers_``; see ``calibrators.outliers.robust_fit_weights``)."""
+        data term (``weights_``, ``outliers_``; see ``calibrators.outliers.robust_fit_weights``; ``robust``:
+        weights judged elsewhere, used as they are)."""
         q = self._check_q(q)
         y = self._to_points(self._check_y(y, rows=q.shape[0]))
         # before any N x N matrix: XLA aborts the process when an allocation fails
         check_fit_memory(self.method, q.shape[0], self.tangent_dim)
         self.hyperparameters_ = None
-        self.robust_ = robust_fit_weights(self, q, y)
+        self.robust_ = robust_fit_weights(self, q, y, given=robust)
         self.weights_, self.outliers_ = self.robust_.weights, list(self.robust_.outliers)
         if self.robust_.loss != "squared":  # the robust scale: the plain estimate counts the outliers too
             self.noise_ = self.robust_.scale
         return q, y
 
-    def fit(self, q, y) -> "DiffeoCalibrator":
+    def fit(self, q, y, *, robust: RobustWeights | None = None) -> "DiffeoCalibrator":
+        """Fit the flows to ``q: (N, d)``, ``y: (N, m)`` at the hyperparameters (selected by leave-one-out
+        with ``auto``): Newton-Krylov from the linearization, then ``continuation`` in sigma if it stalls.
+        ``robust``: the data term's weights judged elsewhere (a linearization's,
+        :class:`~diffeocal.core.robust.RobustWeights`), used as they are."""
         t0 = time.perf_counter()
-        q, y = self._prepare(q, y)
+        q, y = self._prepare(q, y, robust)
         weights = None if self.robust_.loss == "squared" else self.weights_
-        given, self._narrow_from = self._narrow_from, None  # for this fit only
-        source = given if given is not None else ((self.selection_, self.limits_) if self.auto else None)
-        self.narrowing_ = None
-        if source is None:  # the user's hyperparameters: fitted as given
-            P, report = self._momenta(q, y, self.hyperparameters, weights)
-        else:
-            P, report = self._fit_narrowing(q, y, *source, weights)
+        P, report = self._momenta(q, y, self.hyperparameters, weights)
+        if report.converged and not self._acceptable(report):
+            report.message += (f"; momenta {report.momentum_growth:.3g}x their linearization's, over "
+                               f"{self.max_momentum_growth:g}x")
         self._set_state(jnp.asarray(q), P)
         self._fit_uncertainty(q, y)
         self.report_: FitReport = report
@@ -220,113 +225,21 @@ class DiffeoCalibrator(Calibrator):
         self.fitted_ = True
         return self
 
-    def _momenta(self, q, y, h: dict, weights, continuation: int = 8, direct=None):
+    def _momenta(self, q, y, h: dict, weights):
         return fit_momenta(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), h["sigma"], tol=self.tol,
                            max_iter=self.max_iter, callback=self.callback, weights=weights,
-                           continuation=continuation, direct=direct)
+                           continuation=int(self.continuation))
 
-    # Narrowed kernels are tried where the flow does not converge at leave-one-out's choice, or converges
-    # only with momenta grown past max_momentum_growth. RR arm: 1.05x (4x errors, noise 1e-4) and 1.9x
-    # (noise-free) converged to better models than the stalled fits (benchmarks/rr_compare.py). A guard on the
-    # narrowed selection's leave-one-out error (4x the one it would replace) never fired in the ablation of
-    # issue 18 (benchmarks/studies/ablation.py) and went.
-    narrowing_rounds: ClassVar[int] = 2
-    # 4x-error RR arm, noise-free, stationary flow, leave-one-out's widths but for b2 (0.31 selected):
-    # growth 91x and 44x (b2 0.31, 0.5) gave 11x and 5.2x the linearization's held-out error, 4.6x (b2 0.8)
-    # 1.07x; the paper arm's fits grow 0.66x to 1x (no more than the linearization's momenta).
+    # A converged fit whose momenta grew past this many times their linearization's interpolates the data but
+    # oscillates between them: 4x-error RR arm, noise-free, stationary flow, leave-one-out's widths but for b2
+    # (0.31 selected): growth 91x and 44x (b2 0.31, 0.5) gave 11x and 5.2x the linearization's held-out error,
+    # 4.6x (b2 0.8) 1.07x; the paper arm's fits grow 0.66x to 1x (no more than the linearization's momenta).
+    # ``auto`` then keeps the linearization.
     max_momentum_growth: ClassVar[float] = 10.0
-    # (selection, limits) of a leave-one-out choice made elsewhere (AutoCalibrator's linearized candidate),
-    # which fit() may narrow as it narrows its own.
-    _narrow_from = None
-    # Robust weights and flags judged elsewhere (AutoCalibrator's linearized candidate), which fit() then uses.
-    _robust_from = None
 
     def _acceptable(self, rep) -> bool:
         """Converged, with momenta within ``max_momentum_growth`` of their linearization's (NaN: not)."""
         return bool(rep.converged) and bool(rep.momentum_growth <= self.max_momentum_growth)
-
-    def _fit_narrowing(self, q, y, sel, limits: dict, weights):
-        """Momenta at the selected hyperparameters, or at narrower kernels where the flow does not converge
-        there, or converges only by pushing its momenta far from their linearization.
-
-        Leave-one-out scores the linearized model, which tolerates wide kernels whose correction rests on
-        large cancelling momenta; the flow, nonlinear in the momenta, may not: it stalls or blows up, or it
-        converges to momenta many times the linearized ones (``FitReport.momentum_growth`` above
-        ``max_momentum_growth``), which interpolate the measurements but oscillate between them. So: Newton-
-        Krylov at the selection (no continuation); if that fit is not acceptable, the selection is moved
-        into limits narrowed by half a width (:func:`~diffeocal.core.hyper.narrowed_limits`; its other values
-        kept), up to ``narrowing_rounds`` times, and the first acceptable fit is kept (its hyperparameters
-        become the model's). If no fit is acceptable, the first is kept if it converged, else redone with
-        continuation in sigma, as for given hyperparameters. ``narrowing_`` records each attempt.
-        """
-        ladder = []
-
-        def attempt(factor, s, continuation=0, direct=None):
-            if ladder:
-                self._say(f"fitting the flow again at {1 / factor:g}x narrower kernels" if factor != 1.0 else
-                          "fitting the flow again with continuation in sigma")
-            P, rep = self._momenta(q, y, s.hyperparameters, weights, continuation, direct)
-            ladder.append({"factor": factor, "loo_rms": s.loo_rms, "hyperparameters": s.hyperparameters,
-                           "converged": bool(rep.converged), "newton_steps": int(rep.iterations),
-                           "momentum_growth": float(rep.momentum_growth), "seconds": float(rep.seconds_total),
-                           "message": rep.message})
-            return P, rep
-
-        P, rep = attempt(1.0, sel)
-        if self._acceptable(rep):
-            return P, rep
-        lim, last = limits, sel.hyperparameters
-        for k in range(1, self.narrowing_rounds + 1):
-            lim = narrowed_limits(lim, tuple(self.robot.revolute), 0.5)
-            s = self._narrowed(q, y, sel, lim, weights)
-            if _same(s.hyperparameters, last):  # the selection is already inside these limits
-                continue
-            last = s.hyperparameters
-            P_k, rep_k = attempt(0.5**k, s)
-            if self._acceptable(rep_k):
-                return self._keep_narrowed(ladder, lim, s, P_k, rep_k)
-        self.narrowing_ = ladder
-        if not rep.converged:
-            return attempt(1.0, sel, continuation=8, direct=(P, rep))
-        # A narrowed fit that converged with grown momenta is not kept either: on the 4x-error arm from the
-        # nominal model one interpolated the grid and was 0.79 m off between its nodes.
-        rep.message += (f"; momenta {rep.momentum_growth:.3g}x their linearization's, over "
-                        f"{self.max_momentum_growth:g}x, and no narrower kernels were acceptable")
-        return P, rep
-
-    def _keep_narrowed(self, ladder, lim, s, P, rep):
-        """Adopt the narrowed selection ``s`` of the last ladder entry (fitted as ``P, rep``)."""
-        ladder[-1]["adopted"] = True
-        self.narrowing_, self.limits_ = ladder, lim
-        self._adopt(s)
-        return P, rep
-
-    def _narrowed(self, q, y, sel, lim: dict, weights):
-        """The selection ``sel`` moved into the narrowed limits ``lim``, its other values kept, scored by
-        leave-one-out (the score adds sigma's floor once more, a relative change of about 1e-13 tr(G) / N)."""
-        return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
-                                      task=self.task_space, init=sel.hyperparameters, max_iter=0, second_start=False,
-                                      per_joint=sel.per_joint)
-
-    def narrowing_summary(self) -> str | None:
-        """One line on ``narrowing_``: why the selection was not fitted as chosen, what was tried, what was kept."""
-        ladder = getattr(self, "narrowing_", None)
-        if not ladder:
-            return None
-        head = ladder[0]
-        why = (f"the flow converged at leave-one-out's kernels only with momenta {head['momentum_growth']:.3g}x "
-               f"their linearization's" if head["converged"] else "the flow stalled at leave-one-out's kernels")
-        tried = []
-        for st in ladder[1:]:
-            if st["factor"] == 1.0:
-                tried.append("redone with continuation in sigma at leave-one-out's kernels ("
-                             + ("converged)" if st["converged"] else "still stalled)"))
-                continue
-            outcome = ("adopted" if st.get("adopted") else "did not converge" if not st["converged"]
-                       else f"converged with momenta {st['momentum_growth']:.3g}x theirs")
-            tried.append(f"{1 / st['factor']:g}x narrower {outcome}")
-        kept = "" if any(st.get("adopted") for st in ladder) or not head["converged"] else "; the first fit kept"
-        return why + ("; " + ", ".join(tried) if tried else "") + kept
 
     # The nonlinear fit keeps its linearization's accuracy while linearization_defect is small; 0.065 was
     # measured where both agree (planar RR, noise 1e-4: 5.2e-5 vs 5.3e-5), 2.5 where the geodesic blew up.
@@ -395,8 +308,7 @@ class DiffeoCalibrator(Calibrator):
                           float(h["task_width"]), float(h["gamma"]), float(h["sigma"]),
                           loo_rms=None if sel is None else sel.loo_rms, noise=None if sel is None else self.noise_,
                           at_limits=() if sel is None else tuple(describe_limits(sel, getattr(self.robot, "joint_names",
-                                                                                              None))),
-                          narrowing=self.narrowing_summary())
+                                                                                              None))))
         rep, robust = getattr(self, "report_", None), getattr(self, "robust_", None)
         return dataclasses.replace(
             base, kernels=kernels, solver=None if rep is None else (bool(rep.converged), rep.message),
@@ -408,7 +320,6 @@ class DiffeoCalibrator(Calibrator):
         if getattr(self, "selection_", None) is not None:
             d["selection"] = {**self.selection_.to_dict(), "width_floor": getattr(self, "width_floor_", None),
                               "width_defect": getattr(self, "width_defect_", None),
-                              "narrowing": getattr(self, "narrowing_", None),
                               "limits": _limits_json(getattr(self, "limits_", None))}
             d["noise_estimate"] = self.noise_
         if getattr(self, "robust_", None) is not None:

@@ -98,8 +98,7 @@ def refit_on(lin: DiffeoLinearCalibrator, par: ParametricCalibrator, q, y) -> Di
     if lin.robot is robot:
         return lin
     new = DiffeoLinearCalibrator(robot, **{**lin.get_config(), "auto": False})
-    new._robust_from = lin.robust_
-    new.fit(q, y)
+    new.fit(q, y, robust=lin.robust_)
     new.auto = lin.auto
     _carry(lin, new, ("hyperparameters_", "selection_", "limits_", "noise_") + _WIDTH_STATE)
     loo = par.report_.get("generalized_check", {}).get("loo_generalized")
@@ -118,24 +117,18 @@ def generalized_stage(par: ParametricCalibrator, q, y, options: dict):
 
 
 def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> DiffeoCalibrator:
-    """The flow model on ``lin``'s nominal model, at its hyperparameters and robust weights; where
-    ``lin`` selected them, the fit may narrow that selection (``DiffeoCalibrator._fit_narrowing``).
-    Where it adopted a narrowed selection, that is the model's; else the linearization's is."""
+    """The flow model on ``lin``'s nominal model, at its hyperparameters and robust weights (its selection and
+    noise estimate reported as the model's where ``lin`` selected them)."""
     h = lin.hyperparameters
     # auto=False would also switch the default loss to squared: keep the linearization's.
     opts = {**options, **{k: h[k] for k in ("joint_width", "task_width", "gamma", "sigma")},
             "auto": False, "loss": lin.loss}
     nl = DiffeoCalibrator(lin.robot, **opts)
     # The measurements were judged once, by the linearization's selection with the flagged ones left out.
-    nl._robust_from = lin.robust_
-    if getattr(lin, "selection_", None) is not None:
-        nl._narrow_from = (lin.selection_, lin.limits_)
-    nl.fit(q, y)
-    narrowed = any(st.get("adopted") for st in nl.narrowing_ or ())
+    nl.fit(q, y, robust=lin.robust_)
     if options.get("auto"):  # the model was fitted with the selection of its linearization
         nl.auto = True
-        if not narrowed:
-            nl.hyperparameters_, nl.selection_, nl.noise_ = dict(h), lin.selection_, lin.noise_
+        nl.hyperparameters_, nl.selection_, nl.noise_ = dict(h), lin.selection_, lin.noise_
         _carry(lin, nl, ("limits_",) + _WIDTH_STATE, keep=True)
     return nl
 

@@ -56,9 +56,11 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
 
     method = "diffeo-linear"
 
-    def fit(self, q, y) -> "DiffeoLinearCalibrator":
+    def fit(self, q, y, *, robust=None) -> "DiffeoLinearCalibrator":
+        """``P = (G + sigma^2 W^-1)^-1 (y - k0)`` for ``q: (N, d)``, ``y: (N, m)``; ``robust``: the data term's
+        weights judged elsewhere, used as they are."""
         t0 = time.perf_counter()
-        q, y = self._prepare(q, y)
+        q, y = self._prepare(q, y, robust)
         s2 = float(self.hyperparameters["sigma"]) ** 2
         if self.robust_.loss != "squared":
             s2 = jnp.asarray(s2 / self.weights_)

@@ -74,7 +74,7 @@ def check_measurements(robot, q, y, params=None, *, alpha: float = 1e-3, q_tol: 
     return rep
 
 
-def robust_fit_weights(est, q, y, rounds: int = 4):
+def robust_fit_weights(est, q, y, rounds: int = 4, given=None):
     """Per-measurement weights of ``est``'s data term (a :class:`DiffeoCalibrator` or subclass, with
     ``loss`` and ``noise``): :func:`diffeocal.core.robust.robust_weights` at its hyperparameters.
 
@@ -95,13 +95,12 @@ def robust_fit_weights(est, q, y, rounds: int = 4):
     (:func:`~diffeocal.core.robust.cauchy_nll`; code comment).
     With the squared loss the weights stay 1; the flags are computed all the same. ``loss="auto"`` is the
     squared loss unless that flags a measurement, and then Cauchy: clean data pay nothing.
-    Weights judged elsewhere (``est._robust_from``, AutoCalibrator's linearization) are used as they are.
+    Weights judged elsewhere (``given``, AutoCalibrator's linearization) are used as they are.
     Returns the :class:`~diffeocal.core.robust.RobustWeights` (its ``loss`` is the one used)."""
     def weigh(loss, excluded=()):
         return robust_weights(est.robot, est.deformation, q, y, est.hyperparameters["sigma"], loss,
                               noise=est.noise, excluded=excluded)
 
-    given, est._robust_from = getattr(est, "_robust_from", None), None  # for this fit only
     if given is not None and given.weights.shape[0] == q.shape[0]:
         return given
     if est.auto:

@@ -57,7 +57,7 @@ class Parameters:
 class Kernels:
     """The kernel stage's hyperparameters: ``joint_width`` (per joint), ``task_width`` (m^2), ``gamma``,
     ``sigma`` (m), the leave-one-out RMS that chose them (None where given, not chosen), the noise estimate
-    per coordinate, the phrases for values on a limit of the search, and what narrowing did (a sentence)."""
+    per coordinate, the phrases for values on a limit of the search."""
 
     joint_width: tuple[float, ...]
     task_width: float
@@ -66,7 +66,6 @@ class Kernels:
     loo_rms: float | None = None
     noise: float | None = None
     at_limits: tuple[str, ...] = ()
-    narrowing: str | None = None
 
 
 @dataclass(frozen=True)
@@ -112,8 +111,6 @@ class FitSummary:
             out.append(Note("info", f"auto: fitted {self.method}; {self.choice}"))
         k = self.kernels
         if k is not None:
-            if k.narrowing and not self.choice:
-                out.append(Note("info", k.narrowing))
             if k.loo_rms is not None:
                 jw = ", ".join(f"{v:.4g}" for v in k.joint_width)
                 noise = f"; noise estimate {k.noise:.3e} m per coordinate" if k.noise is not None else ""

@@ -383,17 +383,3 @@ def at_width_floor(selection: Selection, limits: dict, revolute: tuple[bool, ...
     lo = np.broadcast_to(np.asarray(limits["joint_width"][0], dtype=float), (len(revolute),))
     b = np.asarray(selection.joint_width)
     return bool(np.any(np.asarray(revolute) & (b <= 1.01 * lo)))
-
-
-def narrowed_limits(limits: dict, revolute: tuple[bool, ...], factor: float = 0.5) -> dict:
-    """``limits`` with every kernel's widest allowed width scaled by ``factor`` (in length units): the
-    revolute concentration floor divided by ``factor^2``, the prismatic and task width caps (m^2) multiplied
-    by it. Narrower kernels need smaller, less cancelling momenta for the same correction, which keeps the
-    geodesic nearer its linearization (:func:`diffeocal.core.fit.linearization_defect`)."""
-    rev = np.asarray(revolute)
-    f2 = float(factor) ** 2
-    (jlo, jhi), (tlo, thi) = limits["joint_width"], limits["task_width"]
-    jlo, jhi = (np.broadcast_to(np.asarray(v, dtype=float), rev.shape) for v in (jlo, jhi))
-    new_jlo = np.where(rev, np.minimum(jlo / f2, jhi), jlo)
-    new_jhi = np.where(rev, jhi, np.maximum(jhi * f2, jlo))
-    return {**limits, "joint_width": (new_jlo, new_jhi), "task_width": (tlo, max(thi * f2, tlo))}
