@@ -58,7 +58,8 @@ WORKSPACE_SAMPLES = 2000  # postures within the joint limits on which the covera
 COVERAGE_QUANTILE = 0.95
 # Uniformly spread measurements give a ratio near 1 in any dimension (the distance from a random posture to the
 # nearest measurement is distributed like that from a measurement to its nearest other one); a grid gives less.
-# Half the planar workspace without measurements gives 2.5 (benchmarks/studies/auto_choice.py).
+# Half the planar workspace without measurements gives 3.35, 256 random postures 1.20, an 8x8 grid 0.61
+# (benchmarks/studies/auto_choice.py).
 MAX_COVERAGE_RATIO = 1.5
 
 
