@@ -35,6 +35,7 @@ RESULTS_MADE = {
     "memory": ("memory", [], ["--quick"]),
     "startup": ("startup", [], ["--quick"]),
     "compensate": ("compensate", [], ["--quick"]),
+    "drift": ("drift", [], ["--quick"]),
     "default_time": ("default_time", [], ["--quick"]),
     "uncertainty": ("uncertainty", ["--sizes", "50,100", "--methods", "auto,parametric+diffeo-linear,parametric"],
                     ["--quick"]),

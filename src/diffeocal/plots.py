@@ -140,3 +140,32 @@ def uncertainty_map(y, std, y_train, title, path, far: float | None = None):
         bar.ax.axhline(np.log10(far), color="r", lw=1.5)
     fig.suptitle(title)
     return _save(fig, path)
+
+
+def drift_figure(change, sigma, threshold, profiles, title, path, unit_scale: float = 1e3, unit: str = "mm"):
+    """``diffeocal drift --plot``: the position change between two calibrations over the sampled postures
+    (histogram, with its standard deviation under no change beside it and the threshold), and the mean change
+    over the range of each joint (``profiles``: ``[(name, bin edges, mean per bin)]``, the joints that explain
+    the most first). ``change, sigma: (M,)`` metres (``sigma`` may be None)."""
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.4))
+    c = np.asarray(change) * unit_scale
+    bins = np.linspace(0.0, max(float(c.max()), 1e-300), 31)
+    ax1.hist(c, bins=bins, color="tab:blue", alpha=0.75, label="|k1_b - k1_a|")
+    if sigma is not None:
+        s = np.asarray(sigma)[np.isfinite(sigma)] * unit_scale
+        ax1.hist(s, bins=bins, histtype="step", color="k", label="its std under no change (RMS length)")
+    if threshold > 0:
+        ax1.axvline(threshold * unit_scale, color="tab:red", ls="--", label="--threshold")
+    ax1.set_xlabel(f"position change [{unit}]")
+    ax1.set_ylabel("postures")
+    ax1.legend(fontsize=8)
+    for name, edges, means in profiles:
+        e = np.asarray(edges, dtype=float)
+        mid = 0.5 * (e[:-1] + e[1:])
+        x = (mid - e[0]) / max(e[-1] - e[0], 1e-300)
+        ax2.plot(x, np.asarray(means, dtype=float) * unit_scale, marker="o", label=name)
+    ax2.set_xlabel("joint value, from its lowest to its highest sampled value")
+    ax2.set_ylabel(f"mean position change [{unit}]")
+    ax2.legend(fontsize=8, ncol=2)
+    fig.suptitle(title)
+    return _save(fig, path)
