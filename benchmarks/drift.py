@@ -148,12 +148,28 @@ def main(argv=None):
                                   "error_mm": {kk: 1e3 * vv for kk, vv in v.stats(v.position).items()}}
         row["seconds"] = time.perf_counter() - t0
         rows.append(row)
+        # after every seed: a run cut short still leaves the seeds it finished, stamped
+        write_result("drift", a.out, {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
+                                      "summary": summarize(rows), "rows": rows,
+                                      "seconds": time.perf_counter() - t_start},
+                     render({"args": vars(a) | {"out": str(a.out)}, "summary": summarize(rows), "rows": rows,
+                             "seconds": time.perf_counter() - t_start}), argv=argv)
         p = row["pairs"]
         print(f"seed {seed}: " + ", ".join(f"{k} {'DRIFT' if v['drifted'] else 'same'} (p {v['p_value']:.3g}, T "
                                            f"{v['statistic']:.2f})" for k, v in p.items())
               + f"; validate ok {[row['validate'][k]['ok'] for k in 'ALO']}; fits "
               f"{np.mean(list(fit_s.values())):.0f} s, {row['seconds']:.0f} s", flush=True)
 
+    total = time.perf_counter() - t_start
+    summary = summarize(rows)
+    body = render({"args": vars(a) | {"out": str(a.out)}, "summary": summary, "rows": rows, "seconds": total})
+    print(body)
+    write_result("drift", a.out, {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
+                                  "summary": summary, "rows": rows, "seconds": total}, body, argv=argv)
+    return 0
+
+
+def summarize(rows: list) -> dict:
     n = len(rows)
 
     def rate(f):
@@ -181,12 +197,7 @@ def main(argv=None):
             "shared_detect_link": rate(lambda r: r["shared_kernels"]["L"]["drifted"]),
             "shared_detect_offset": rate(lambda r: r["shared_kernels"]["O"]["drifted"]),
         })
-    total = time.perf_counter() - t_start
-    body = render({"args": vars(a) | {"out": str(a.out)}, "summary": summary, "rows": rows, "seconds": total})
-    print(body)
-    write_result("drift", a.out, {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
-                                  "summary": summary, "rows": rows, "seconds": total}, body, argv=argv)
-    return 0
+    return summary
 
 
 def render(r: dict) -> str:

@@ -1102,7 +1102,7 @@ def drift(model: list[Path] = typer.Option(..., "--model", help="Model file (.dc
     """Has the robot changed between two calibrations? Exit status 0: no significant change, 1: drifted, 2: error.
 
     Compares the two models' predictions at postures sampled within the joint limits against the uncertainty of
-    both calibrations (docs/method.md section 16): mean, p95 and max change, a significance test, the joints'
+    both calibrations (docs/method.md section 17): mean, p95 and max change, a significance test, the joints'
     regions that changed most, the parametric stages' parameter changes and the kernel norm of the difference
     of the kernel stages' fields."""
     from diffeocal.calibrators.drift import compare_models
