@@ -54,8 +54,13 @@ def models():
 
 # --- the null distributions -----------------------------------------------------------------------------------
 def test_imhof_matches_the_chi_square_and_a_monte_carlo():
-    for k, x in ((1, 3.0), (2, 0.5), (2, 9.0), (3, 7.8), (20, 31.4)):
-        assert weighted_chi2_sf(x, np.ones(k)) == pytest.approx(chi2.sf(x, k), rel=1e-6, abs=1e-9)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no quadrature warning: few and many weights, near and far in the tail
+        for k, x in ((1, 3.0), (2, 0.5), (2, 9.0), (3, 7.8), (3, 60.0), (20, 31.4), (60, 3750.0), (900, 950.0),
+                     (900, 1100.0)):
+            assert weighted_chi2_sf(x, np.ones(k)) == pytest.approx(chi2.sf(x, k), rel=1e-6, abs=1e-9)
     lam = np.array([5.0, 2.0, 1.0, 0.5, 0.1, 1e-14])
     z = np.random.default_rng(0).standard_normal((400_000, lam.size))
     mc = np.mean((z**2) @ lam > 15.0)
@@ -97,11 +102,13 @@ def test_the_joint_null_is_calibrated_under_correlated_postures():
     K = np.exp(-((x[:, None] - x[None]) ** 2) / 0.5)
     C = np.kron(K, np.eye(D)) + 1e-9 * np.eye(M * D)
     Lc = np.linalg.cholesky(C)
-    p = np.array([significance((Lc @ rng.standard_normal(M * D)).reshape(M, D), C).p_value for _ in range(400)])
+    draws = [(Lc @ rng.standard_normal(M * D)).reshape(M, D) for _ in range(300)]
+    p = np.array([significance(d, C).p_value for d in draws])
     assert 0.02 < np.mean(p < 0.05) < 0.09
-    naive = np.array([chi2.sf(M * significance((Lc @ rng.standard_normal(M * D)).reshape(M, D), C).statistic, M * D)
-                      for _ in range(200)])
+    blocks = _blocks(C, M, D)
+    naive = np.array([chi2.sf(M * significance(d, None, blocks).statistic, M * D) for d in draws])
     assert np.mean(naive < 0.05) > 0.1
+    assert np.all(np.array([significance(d, None, blocks).p_value for d in draws[:50]]) >= p[:50] - 1e-9)
 
 
 # --- the covariance across postures ------------------------------------------------------------------------------

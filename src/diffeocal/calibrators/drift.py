@@ -93,12 +93,24 @@ def weighted_chi2_sf(x: float, lam) -> float:
             return 0.0
         return (math.sin(phi) if which == "cos" else -math.cos(phi)) / (u * math.exp(logrho))
 
-    # [0, 1] (lam scaled to at most 1) directly; beyond, the oscillation is cos/sin(half u) times smooth
-    # decaying factors: QUADPACK's Fourier integral on the half-line (QAWF), which a long slow tail needs.
-    total = quad(integrand, 0.0, 1.0, limit=200, epsabs=1e-13, epsrel=1e-11)[0]
-    if half > 0:
+    # The envelope 1 / (u rho(u)) falls below e^-34 (1e-15) at u_end. Where [0, u_end] holds few periods of the
+    # oscillation (many weights: rho grows fast), quadrature over it in pieces of 20 periods, the rest dropped;
+    # else (few weights, a slow tail) [0, u0] directly (u0: 1, or two periods where they are short) and beyond
+    # it the oscillation cos/sin(half u) times smooth decaying factors: QUADPACK's Fourier integral on the
+    # half-line (QAWF).
+    u_end = 1.0
+    while u_end < 1e7 and math.log(u_end) + phi_rho(u_end)[1] < 34.0:
+        u_end *= 2.0
+    period = 4 * np.pi / x
+    if u_end / period <= 400:
+        cuts = np.linspace(0.0, u_end, int(np.ceil(u_end / (20 * period))) + 2)
+        total = sum(quad(integrand, lo, hi, limit=200, epsabs=1e-15, epsrel=1e-11)[0]
+                    for lo, hi in zip(cuts[:-1], cuts[1:]))
+    else:
+        u0 = min(1.0, 2 * period)
+        total = quad(integrand, 0.0, u0, limit=200, epsabs=1e-13, epsrel=1e-11)[0]
         for w in ("cos", "sin"):
-            total += quad(part, 1.0, np.inf, args=(w,), weight=w, wvar=half, limlst=200, epsabs=1e-13)[0]
+            total += quad(part, u0, np.inf, args=(w,), weight=w, wvar=half, limlst=200, epsabs=1e-13)[0]
     return float(min(max(0.5 + total / np.pi, 0.0), 1.0))
 
 
