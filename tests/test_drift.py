@@ -244,7 +244,7 @@ def test_field_distance_is_the_energy_norm_of_the_momenta_difference():
 
 def test_field_distance_needs_kernel_stages(models, kernel_models):
     fd = field_distance(models["a"], kernel_models[1])
-    assert fd.value is None and "model a has no diffeomorphic" in fd.reason
+    assert fd.value is None and "a has no diffeomorphic" in fd.reason
     rep = compare_models(kernel_models[1], kernel_models[1], samples=30)
     assert rep.field.value == pytest.approx(0.0, abs=1e-12) and not rep.drifted
 
@@ -288,7 +288,7 @@ def test_cli_drift_exit_status_and_evidence(files, tmp_path):
     assert ev["drifted"] is False and ev["significance"]["method"] == "joint" and ev["postures"] == 80
     assert ev["significance"]["p_value"] > 0.01 and ev["unit"] == "m"
     assert len(ev["per_posture"]["change"]) == 80 and ev["regions"][0]["joint"] in ("q1", "q2")
-    assert ev["field_distance"]["value"] is None and "no diffeomorphic" in ev["field_distance"]["reason"]
+    assert ev["field_distance"]["value"] is None and "b.dcal have no diffeomorphic" in ev["field_distance"]["reason"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     js2 = tmp_path / "moved.json"
     r = runner.invoke(app, ["drift", "--model", str(files / "a.dcal"), "--model", str(files / "changed.dcal"),

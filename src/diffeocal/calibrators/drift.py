@@ -332,7 +332,7 @@ def _kernel_stage(cal):
     return stage if isinstance(stage, DiffeoCalibrator) else None
 
 
-def field_distance(a, b) -> FieldDistance:
+def field_distance(a, b, names=("a", "b")) -> FieldDistance:
     """``|v_b - v_a|``: the kernel stages' initial velocity fields ``v = (v_W, v_V)``, ``v_W(y) = sum_i
     K_W(y, k0(x_i)) P_i`` on the task space and ``v_V(q) = sum_i K_V(q, x_i) J0(x_i)^T P_i`` on the joint space
     (``k0`` each stage's own nominal model: the parametric stage's identified one in a hybrid), in the norm of
@@ -347,8 +347,9 @@ def field_distance(a, b) -> FieldDistance:
 
     sa, sb = _kernel_stage(a), _kernel_stage(b)
     if sa is None or sb is None:
-        which = " and ".join(n for n, s in (("a", sa), ("b", sb)) if s is None)
-        return FieldDistance(None, f"not defined: model {which} has no diffeomorphic (kernel) stage")
+        which = [n for n, s in zip(names, (sa, sb)) if s is None]
+        return FieldDistance(None, f"not defined: {' and '.join(which)} {'have' if len(which) > 1 else 'has'} no "
+                             f"diffeomorphic (kernel) stage")
     ha, hb = sa.hyperparameters, sb.hyperparameters
     for k in ("joint_width", "task_width", "gamma"):
         va, vb = np.asarray(ha[k], dtype=float), np.asarray(hb[k], dtype=float)
@@ -651,7 +652,7 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
     names_j = getattr(robot, "joint_names", None)
     regions = joint_regions(qi, pos[inside], names_j)
     return DriftReport(q, change, pos, ang, inside, sigma, sig, alpha, threshold, significant, exceeds, drifted,
-                       reason, regions, parameter_changes(a, b), field_distance(a, b), frame, tuple(notes))
+                       reason, regions, parameter_changes(a, b), field_distance(a, b, names), frame, tuple(notes))
 
 
 @dataclass(frozen=True)
