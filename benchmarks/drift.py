@@ -95,7 +95,7 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default docs/results)")
     ap.add_argument("--n-train", type=int, default=100)
     ap.add_argument("--n-val", type=int, default=50, help="fresh measurements for validate")
-    ap.add_argument("--seeds", default="0,1,2,3,4,5,6,7")
+    ap.add_argument("--seeds", default=None, help="comma-separated (default 0..7; --quick: 0,1)")
     ap.add_argument("--samples", type=int, default=None, help="postures drift compares at (default the library's, "
                     "300 for positions)")
     ap.add_argument("--alpha", type=float, default=ALPHA)
@@ -105,8 +105,11 @@ def main(argv=None):
     ap.add_argument("--method", default="parametric+diffeo-linear")
     ap.add_argument("--quick", action="store_true", help="N = 30, seeds 0 and 1, 100 postures")
     a = ap.parse_args(argv)
-    if a.quick:
-        a.n_train, a.n_val, a.seeds, a.samples = 30, 30, "0,1", 100
+    if a.quick:  # the smoke run's sizes, where not given
+        a.n_train, a.n_val = 30, 30
+        a.seeds = a.seeds or "0,1"
+        a.samples = a.samples or 100
+    a.seeds = a.seeds or "0,1,2,3,4,5,6,7"
     seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
     robot = load_robot("ur5e")
     t_start = time.perf_counter()
