@@ -287,7 +287,8 @@ class AutoCalibrator(Calibrator):
         return self
 
     def _cross_validate(self, q, y, cands, choice) -> tuple[str, str]:
-        """Blocked cross-validation of each candidate's linearized model; returns (base, reason)."""
+        """Leave-one-out (covered joint limits) or blocked cross-validation of each candidate's linearized model;
+        returns (base, reason)."""
         n = q.shape[0]
         n_par = int(self._stage1().mask.sum())
         k = self.folds
