@@ -9,8 +9,8 @@ stage does not repair that.
 
 The rule, in one sentence: **the candidates' linearized models are compared by leave-one-out where the
 measurements cover the joint limits, and by spatially blocked cross-validation where they do not; the flows
-fitted on the better one are the model if they converge with momenta near their linearization's, else the
-linearization is.**
+fitted on the better one are the model if they converge with momenta near their linearization's and stay
+within twice its leave-one-out error of it between the measurements, else the linearization is.**
 
 Leave-one-out sees interpolation only (each point is predicted from its neighbours); a spatially blocked
 cross-validation (``folds`` k-means clusters in joint space, each predicted from the others) sees
@@ -25,7 +25,10 @@ the data); in the blocked folds the parametric stage is re-identified without ea
 
 The flows: Newton-Krylov from the linearization at its hyperparameters, without continuation in sigma (the
 linearization is the fallback, and continuation cost minutes where it failed); kept when converged with
-momenta within ``DiffeoCalibrator.max_momentum_growth`` of the linearization's. Narrowing the kernels where
+momenta within ``DiffeoCalibrator.max_momentum_growth`` of the linearization's and departing from it, at the
+midpoints between neighbouring measurements, by at most ``MAX_FLOW_DEPARTURE`` times its mean leave-one-out
+error (past that the flow's own error there exceeds the linearization's: on 256 random postures of the 4x-error
+planar arm the converged flows were 14x worse on held-out postures than their linearization). Narrowing the kernels where
 they did not converge went: it changed no result of the ablation (``benchmarks/studies/ablation.py``) and
 made a 4x-error arm 3800x worse than its linearization (a 4x narrower flow on 256 random postures).
 
@@ -61,6 +64,11 @@ COVERAGE_QUANTILE = 0.95
 # Half the planar workspace without measurements gives 3.35, 256 random postures 1.20, an 8x8 grid 0.61
 # (benchmarks/studies/auto_choice.py).
 MAX_COVERAGE_RATIO = 1.5
+# The flows are kept only if, between the measurements, they depart from their linearization by at most this
+# multiple of its mean leave-one-out error. The linearization's error there is about that leave-one-out error e_L,
+# so a flow departing by D has an error of at least D - e_L: past 2 e_L it cannot be the better model (triangle
+# inequality; no constant fitted to a benchmark).
+MAX_FLOW_DEPARTURE = 2.0
 
 
 def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
@@ -136,6 +144,27 @@ def coverage_ratio(revolute: Sequence[bool], q: np.ndarray, q_box: np.ndarray,
     return max(ratios)
 
 
+def between_measurements(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
+    """The midpoint ``(N, d)`` between each measurement and its nearest other one (in the embedding of
+    :func:`joint_embedding`; revolute joints the short way round): where leave-one-out tests a model."""
+    from scipy.spatial import cKDTree
+
+    q = np.asarray(q, dtype=np.float64)
+    nn = cKDTree(joint_embedding(revolute, q)).query(joint_embedding(revolute, q), k=2)[1][:, 1]
+    step = q[nn] - q
+    rev = np.asarray(revolute, dtype=bool)
+    step[:, rev] = np.angle(np.exp(1j * step[:, rev]))
+    return q + 0.5 * step
+
+
+def flow_departure(lin, nl, q: np.ndarray) -> float:
+    """Mean distance ``|k1_flow - k1_lin|`` (task tangent coordinates: metres, orientation scaled) at
+    :func:`between_measurements` of ``q``, between the flow model ``nl`` and its linearization ``lin``."""
+    mid = between_measurements(lin.robot.revolute, q)
+    za, zb = (jnp.asarray(m._to_points(m.predict(mid))) for m in (nl, lin))
+    return float(np.mean(np.linalg.norm(np.asarray(lin.task_space.minus(za, zb)), axis=1)))
+
+
 def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels: np.ndarray,
               first_stage=None, weights: np.ndarray | None = None) -> np.ndarray:
     """Held-out errors ``|k1(q_i) - z_i|`` ``(N,)`` of the linearized model, each fold (``labels``, blocked
@@ -173,7 +202,8 @@ class AutoCalibrator(Calibrator):
     """``auto``: ``diffeo`` or ``parametric+diffeo``, whichever linearized model has the lower held-out error
     (leave-one-out where the measurements cover the joint limits, else blocked cross-validation; module
     docstring); falls back to the linearized model of the chosen pipeline when
-    the flows do not converge, or converge only with momenta grown past ``DiffeoCalibrator.max_momentum_growth``.
+    the flows do not converge, converge only with momenta grown past ``DiffeoCalibrator.max_momentum_growth``,
+    or depart from the linearization by more than ``MAX_FLOW_DEPARTURE`` times its leave-one-out error.
 
     Parameters
     ----------
@@ -265,17 +295,12 @@ class AutoCalibrator(Calibrator):
         if self.nonlinear:
             say(f"the flows on the {'parametric' if par is not None else 'nominal'} model")
             nl = nonlinear_from(lin, q, y, {"continuation": 0, **self.options})
-            rep = nl.report_
-            keep = nl._acceptable(rep)
-            choice["nonlinear"] = {"converged": bool(rep.converged), "message": rep.message, "kept": keep}
-            if keep:
-                second = nl
-            elif rep.converged:
-                choice["reason"] += (f"; the flows converged only with momenta {rep.momentum_growth:.3g}x their "
-                                     f"linearization's: the model is its linearization")
+            record, why_not = self._judge_flows(lin, nl, q, y, choice.get("loo_mean_error", {}).get(base))
+            choice["nonlinear"] = record
+            if why_not:
+                choice["reason"] += f"; {why_not}: the model is its linearization"
             else:
-                choice["reason"] += ("; the nonlinear fit did not converge (" + rep.message
-                                     + "): the model is its linearization")
+                second = nl
         if par is not None:  # universal kriging's amplitude for the pipeline kept
             kriging_uncertainty(par, second, q, y)
         self.candidates_ = {b: self._pipeline(p, m) for b, (p, m) in cands.items()}
@@ -285,6 +310,29 @@ class AutoCalibrator(Calibrator):
         self.fit_seconds_ = time.perf_counter() - t0
         self.fitted_ = True
         return self
+
+    @staticmethod
+    def _judge_flows(lin, nl, q, y, loo: float | None) -> tuple[dict, str | None]:
+        """Whether the flows ``nl`` replace their linearization ``lin``: converged, momenta within
+        ``max_momentum_growth`` of the linearization's, and departing from it between the measurements by at
+        most ``MAX_FLOW_DEPARTURE`` times its mean leave-one-out error ``loo`` (computed if not given).
+        Returns the record for ``choice_["nonlinear"]`` and the reason they were not kept (None if kept)."""
+        rep = nl.report_
+        record = {"converged": bool(rep.converged), "message": rep.message, "kept": False}
+        if not rep.converged:
+            return record, f"the nonlinear fit did not converge ({rep.message})"
+        if not nl._acceptable(rep):
+            return record, f"the flows converged only with momenta {rep.momentum_growth:.3g}x their linearization's"
+        if loo is None:
+            loo = float(np.mean(np.linalg.norm(linear_loo(lin, lin.robot, q, lin._to_points(y))[0], axis=1)))
+        departure = flow_departure(lin, nl, q)
+        record.update(departure=departure, linear_loo_mean_error=loo)
+        if departure > MAX_FLOW_DEPARTURE * loo:
+            return record, (f"the flows converged but depart from their linearization by {departure:.2e} m between "
+                            f"the measurements, over {MAX_FLOW_DEPARTURE:g}x its mean leave-one-out error "
+                            f"({loo:.2e} m)")
+        record["kept"] = True
+        return record, None
 
     def _cross_validate(self, q, y, cands, choice) -> tuple[str, str]:
         """Leave-one-out (covered joint limits) or blocked cross-validation of each candidate's linearized model;

@@ -142,6 +142,7 @@ def fit_momenta(
     sigma: float,
     *,
     tol: float | None = None,
+    floor_tol: float | None = None,
     max_iter: int = 20,
     continuation: int = 8,
     callback: Callable[[int, float, float], None] | None = None,
@@ -149,6 +150,10 @@ def fit_momenta(
     direct: tuple[Array, FitReport] | None = None,
 ) -> tuple[Array, FitReport]:
     """Momenta ``P: (N, m)`` with ``k1(x; P) + sigma^2 P = y``; ``tol`` on max |residual| (metres).
+
+    ``floor_tol`` (default ``100 tol``): at or below it, a full Newton step that fails to halve the
+    residual ends the solve as converged; the residual is then at the rounding floor of the flow
+    (float64 sums of kernel-weighted momenta), which ``tol`` may lie under.
 
     If the direct solve stalls, it is redone by continuation over ``continuation`` stages of
     decreasing sigma (0 disables it); the better of the two is returned, with a message.
@@ -165,6 +170,7 @@ def fit_momenta(
     r0 = deform.task.minus(y, y0)  # (N, m): what the momenta must explain, in tangent coordinates
     if tol is None:
         tol = 1e-11 * max(1.0, float(jnp.max(jnp.abs(y))))
+    floor_tol = max(tol, 100.0 * tol if floor_tol is None else float(floor_tol))
     G = induced_gram_jit(k0, deform, x)
     linear = {}  # the linearized solution at the target sigma: the yardstick of momentum_growth
 
@@ -177,7 +183,7 @@ def fit_momenta(
             u0 = jsl.cho_solve((L, True), r0.reshape(-1))
             linear.setdefault("u", u0)
         return newton_krylov(_residual, _precondition, u0, (k0, deform, x, y, s2k, L),
-                             tol=tol_k, max_iter=iters, callback=cb)
+                             tol=tol_k, floor_tol=max(tol_k, floor_tol), max_iter=iters, callback=cb)
 
     if direct is not None:
         if direct[1].converged or not continuation:

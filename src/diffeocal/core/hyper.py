@@ -166,6 +166,11 @@ _loo_value_and_grad = jax.jit(jax.value_and_grad(_loo_objective), static_argnums
 
 
 MAX_SELECTION_POINTS = 250  # measurements a leave-one-out selection uses at most (an evenly spread subset)
+# Line-search evaluations per L-BFGS-B iteration (SciPy's default is 20). Near the optimum the leave-one-out
+# objective is rounding noise at the 1e-5 level; each failed line search there spent 20 evaluations before L-BFGS-B
+# gave up (4x-error planar arm, 256 postures: 136 evaluations, 60 of them in two failed line searches; with 5, 85
+# evaluations, the same kernels to 14 digits and leave-one-out 0.03% higher).
+MAX_LINE_SEARCH = 5
 
 
 def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | None = None,
@@ -274,8 +279,9 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
     if max_iter == 0:  # score the start, moved into the limits (L-BFGS-B would still take a step)
         res = scipy.optimize.OptimizeResult(x=theta0, fun=fun(theta0)[0], nit=0)
     else:
-        res = min((scipy.optimize.minimize(fun, t, jac=True, method="L-BFGS-B", bounds=bounds,
-                                           options={"maxiter": max_iter}) for t in starts), key=lambda o: o.fun)
+        opts = {"maxiter": max_iter, "maxls": MAX_LINE_SEARCH}
+        res = min((scipy.optimize.minimize(fun, t, jac=True, method="L-BFGS-B", bounds=bounds, options=opts)
+                   for t in starts), key=lambda o: o.fun)
     b, a, g, s = unpack(jnp.asarray(res.x))
     G = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a), task=task), x, y0, JJ)
     s2 = float(s) ** 2 + 1e-13 * float(jnp.trace(G)) / G.shape[0]  # the sigma that was scored, floor included

@@ -1,8 +1,15 @@
 """Inexact Newton-Krylov with backtracking, for square systems ``F(u) = 0``.
 
 Each step solves ``DF(u) du = -F(u)`` by right-preconditioned GMRES on exact Jacobian-vector
-products (``jax.linearize``), then backtracks on ``|F|`` (Armijo). A trial point whose residual is
-not finite, or whose step is absurdly large, counts as a blown-up geodesic: the step is halved.
+products (``jax.linearize``) to a relative tolerance ``eta_k`` (the forcing term), then backtracks on
+``|F|`` (Armijo). A trial point whose residual is not finite, or whose step is absurdly large, counts
+as a blown-up geodesic: the step is halved.
+
+The forcing term is Eisenstat and Walker's choice 2 with Kelley's safeguards (C. T. Kelley, *Solving
+Nonlinear Equations with Newton's Method*, SIAM 2003, section 3.2.3):
+``eta_k = min(eta_max, max(gamma |F_k|^2 / |F_{k-1}|^2, gamma eta_{k-1}^2 [if > 0.1], 0.5 tol / |F_k|))``,
+never below ``krylov_rtol``. Far from the solution it asks GMRES for a rough step; near it the
+quadratic term tightens it, and the last term keeps it from solving past the tolerance.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ class NewtonReport:
     iterations: int = 0
     residual_norms: list[float] = field(default_factory=list)
     krylov_iterations: list[int] = field(default_factory=list)
+    forcing: list[float] = field(default_factory=list)  # GMRES's relative tolerance at each step
     step_sizes: list[float] = field(default_factory=list)
     backtracks: int = 0
     blowups: int = 0
@@ -52,21 +60,25 @@ def newton_krylov(
     max_iter: int = 20,
     krylov_dim: int = 150,
     krylov_rtol: float = 1e-6,
+    eta_max: float = 0.9,
+    floor_tol: float | None = None,
     max_backtracks: int = 12,
     stall_window: int = 4,
     callback: Callable[[int, float, float], None] | None = None,
 ) -> tuple[Array, NewtonReport]:
     """Solve ``residual(u, data) = 0`` from ``u0``; ``precondition(v, data)`` approximates ``DF^-1 v``.
 
-    Converged when ``max|F| <= tol``; stops early when ``max|F|`` falls less than 2x over
-    ``stall_window`` steps. ``callback(iteration, max|F|, step)`` reports progress.
+    Converged when ``max|F| <= tol``, or when ``max|F| <= floor_tol`` and a full Newton step fails to
+    halve it (rounding, not the solver, then limits the residual: going on cannot help); stops early
+    when ``max|F|`` falls less than 2x over ``stall_window`` steps. ``eta_max=0`` turns the forcing term
+    off (every GMRES solve to ``krylov_rtol``). ``callback(iteration, max|F|, step)`` reports progress.
     """
     t0 = time.perf_counter()
     report = NewtonReport()
     F, jvp, prec = compiled_system(residual, precondition)
 
 
-    def direction(u, Fu, data):
+    def direction(u, Fu, data, rtol):
         # Right-preconditioned GMRES in SciPy on compiled JVPs: compiles in a fraction of the time
         # of a jitted Krylov loop, and stops as soon as the relative tolerance is met.
         n = u.shape[0]
@@ -79,7 +91,7 @@ def newton_krylov(
         A = scipy.sparse.linalg.LinearOperator((n, n), matvec=mv, dtype=np.float64)
         # A long restart: far from linear (the 4x-error arm) the preconditioned Jacobian needs 100+
         # directions, and restarting every 40 stalled Newton there; converged solves end early anyway.
-        w, _ = scipy.sparse.linalg.gmres(A, -np.array(Fu), rtol=krylov_rtol, atol=0.0,
+        w, _ = scipy.sparse.linalg.gmres(A, -np.array(Fu), rtol=rtol, atol=0.0,
                                          restart=min(krylov_dim, n), maxiter=3)
         report.krylov_iterations.append(count[0])
         return prec(jnp.asarray(w), data)
@@ -96,15 +108,23 @@ def newton_krylov(
     if callback:
         callback(0, norm, 0.0)
     unorm = float(jnp.max(jnp.abs(u))) + 1.0
+    l2 = float(jnp.linalg.norm(Fu))
+    eta, l2_prev, at_floor = eta_max, None, False
     for it in range(1, max_iter + 1):
-        if norm <= tol:
+        if norm <= tol or at_floor:
             break
-        du = direction(u, Fu, data)
+        if l2_prev is not None:
+            e = 0.9 * (l2 / l2_prev) ** 2
+            if 0.9 * eta**2 > 0.1:  # do not tighten faster than the convergence has shown it can go
+                e = max(e, 0.9 * eta**2)
+            eta = min(eta_max, max(e, 0.5 * tol / l2))
+        rtol = max(krylov_rtol, eta)
+        report.forcing.append(rtol)
+        du = direction(u, Fu, data, rtol)
         if not bool(jnp.all(jnp.isfinite(du))):
             report.message = f"Newton step {it}: the Krylov solve returned a non-finite direction"
             break
         t, accepted = 1.0, False
-        l2 = float(jnp.linalg.norm(Fu))
         for _ in range(max_backtracks):
             if float(jnp.max(jnp.abs(t * du))) > 1e3 * unorm:  # exploding momenta: shrink first
                 report.blowups += 1
@@ -123,8 +143,9 @@ def newton_krylov(
         if not accepted:
             report.message = f"Newton step {it}: no decrease of the residual after {max_backtracks} halvings"
             break
-        u, Fu = trial, Ft
-        norm = float(jnp.max(jnp.abs(Fu)))
+        u, Fu, l2_prev, l2 = trial, Ft, l2, l2t
+        norm_prev, norm = norm, float(jnp.max(jnp.abs(Fu)))
+        at_floor = floor_tol is not None and t == 1.0 and norm <= floor_tol and norm > 0.5 * norm_prev
         unorm = max(unorm, float(jnp.max(jnp.abs(u))) + 1.0)
         report.iterations = it
         report.residual_norms.append(norm)
@@ -136,9 +157,12 @@ def newton_krylov(
             report.message = f"stalled: max |F| = {norm:.2e} fell less than 2x over {stall_window} Newton steps"
             break
     report.residual = Fu
-    report.converged = norm <= tol
-    if report.converged:
+    report.converged = norm <= tol or at_floor
+    if norm <= tol:
         report.message = f"converged: max |F| = {norm:.2e} <= {tol:.1e} in {report.iterations} Newton steps"
+    elif at_floor:
+        report.message = (f"converged to rounding: max |F| = {norm:.2e} <= {floor_tol:.1e} fell less than 2x in a "
+                          f"full Newton step ({report.iterations} steps)")
     elif not report.message:
         report.message = f"not converged after {max_iter} Newton steps: max |F| = {norm:.2e} > {tol:.1e}"
     report.seconds = time.perf_counter() - t0
