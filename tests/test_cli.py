@@ -100,7 +100,7 @@ def test_calibrate_bad_csv_names_file_and_line(tmp_path):
 
 
 def test_every_command_has_help():
-    for cmd in ("demo", "calibrate", "compare", "check", "predict", "evaluate", "ik"):
+    for cmd in ("demo", "calibrate", "compare", "check", "predict", "evaluate", "ik", "fleet"):
         r = runner.invoke(app, [cmd, "--help"])
         assert r.exit_code == 0 and "Usage" in r.output
 

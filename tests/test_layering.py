@@ -125,3 +125,11 @@ def test_no_import_cycles(level):
         if node not in state:
             visit(node, [])
     assert not cycles, "\n".join(cycles)
+
+
+def test_only_the_command_line_imports_the_command_line():
+    """The library (diffeocal.fleet, compare, demo, ...) works without the command line's process settings and
+    console; what a command and a library function share lives in the library."""
+    bad = [f"{name} imports {t}" for name, imports in IMPORTS.items() if _layer(name) != "cli"
+           for t, _ in imports if _layer(t) == "cli"]
+    assert not bad, "\n".join(bad)

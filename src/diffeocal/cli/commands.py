@@ -1241,6 +1241,69 @@ def validate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         raise typer.Exit(1)
 
 
+@app.command()
+@_friendly_errors
+def fleet(data_dir: Path = typer.Option(..., "--data-dir", help="Folder of measurement files, one robot each."),
+          robot: str = typer.Option(..., help="The robots' type: " + ROBOT_HELP),
+          out: Path = typer.Option(..., help="Folder for the models (<file stem>.dcal) and the summary fleet.csv, "
+                                   "fleet.json (created if absent)."),
+          scheduler: Optional[str] = typer.Option(None, help="Address of a running Dask scheduler "
+                                                  "(tcp://host:8786); its workers must see --data-dir and --out at "
+                                                  "the same paths. Default: a local cluster."),
+          workers: Optional[int] = typer.Option(None, help="Worker processes of the local cluster (default: one "
+                                                "per core, at most one per file)."),
+          pattern: str = typer.Option("*.csv", help="Which files of --data-dir to calibrate (a glob)."),
+          method: str = typer.Option("auto", help="As for calibrate: auto | " + METHOD_HELP),
+          params: Optional[str] = typer.Option(None, help=PARAMS_HELP),
+          columns: Optional[str] = _columns_option(),
+          degrees: bool = typer.Option(False, help="Joint angles in the CSVs are in degrees."),
+          units: Units = typer.Option(Units.m, help="Length unit of the CSV positions."),
+          ignore_orientation: bool = typer.Option(False, "--ignore-orientation", help=IGNORE_ORIENTATION_HELP),
+          frame: DataFrame = typer.Option(DataFrame.auto, help=DATA_FRAME_HELP),
+          holdout: float = typer.Option(0.2, help="Share of each file's rows held out (seeded) for the held-out "
+                                        "error; the model is fitted on the others."),
+          seed: int = typer.Option(0, help="Seed of the held-out rows.")):
+    """Calibrate one model per measurement file on a Dask cluster. Exit status 0: all calibrated, 1: some failed
+    (each reported with its error; the others are written), 2: an error before any fit."""
+    from diffeocal.fleet import calibrate_fleet, fleet_files, model_paths
+
+    check_outputs({}, folders={"--out": out})
+    files = fleet_files(data_dir, pattern)
+    model_paths(files, out)  # before a cluster starts: outputs that would clash with inputs
+    name = methods.get(method).name
+    sel = _params(params, name)
+    console.print(f"calibrating {len(files)} robot(s) of type {robot} from {data_dir} with method {name}, holding "
+                  f"out {holdout:.0%} of each file", highlight=False)
+
+    def report(r, done, total):
+        _Interrupt.check()
+        head = f"  [{done}/{total}] {Path(r.file).name}:"
+        if r.ok:
+            t = r.test
+            err = f"held-out mean {1e3 * t['mean']:.4g} mm, max {1e3 * t['max']:.4g} mm" if t else "no held-out rows"
+            console.print(f"{head} ok, {r.n_train} + {r.n_test} rows, {r.method}, {err}   [{r.seconds:.1f} s]",
+                          highlight=False)
+        else:
+            err_console.print(f"{escape(head)} [red]failed[/]: {escape(r.error or '')}", highlight=False,
+                              soft_wrap=True)
+
+    res = calibrate_fleet(files, robot, out, method=name, params=sel, columns=columns, degrees=degrees,
+                          units=units.value, ignore_orientation=ignore_orientation, frame=frame.value,
+                          holdout=holdout, seed=seed, scheduler=scheduler, n_workers=workers, progress=report)
+    t = Table(title=f"{len(res.ok)} of {len(res.robots)} calibrated on {res.scheduler} in {res.seconds:.0f} s")
+    for c in ("file", "status", "n", "method", "held-out mean [mm]", "p95 [mm]", "max [mm]", "s"):
+        t.add_column(escape(c), justify="left" if c in ("file", "status", "method") else "right")
+    for r in res.robots:
+        h = r.test or {}
+        mm = [f"{1e3 * h[k]:.4g}" if k in h else "-" for k in ("mean", "p95", "max")]
+        t.add_row(Path(r.file).name, "ok" if r.ok else "[red]failed[/]", str(r.n), r.method or "-", *mm,
+                  f"{r.seconds:.1f}")
+    console.print(t)
+    console.print(f"wrote {len(res.ok)} model(s) to {out}, {res.csv} and {res.json}", highlight=False)
+    if res.failed:
+        raise typer.Exit(1)
+
+
 def main():  # pragma: no cover  (the console script; tests call ``app``)
     """Run the command line. After Ctrl-C (exit status 130) the process ends at once once its message is out:
     outputs are written atomically, so nothing is pending, and JAX's compiler threads crashed the interpreter's
