@@ -36,6 +36,7 @@ RESULTS_MADE = {
     "startup": ("startup", [], ["--quick"]),
     "compensate": ("compensate", [], ["--quick"]),
     "drift": ("drift", [], ["--quick"]),
+    "fleet": ("fleet", [], ["--quick"]),
     "default_time": ("default_time", [], ["--quick"]),
     "uncertainty": ("uncertainty", ["--sizes", "50,100", "--methods", "auto,parametric+diffeo-linear,parametric"],
                     ["--quick"]),
