@@ -185,3 +185,39 @@ def test_holdout_split_is_seeded_per_file():
     assert not np.array_equal(a[1], holdout_split(50, 0.2, 0, "arm1.csv")[1])
     assert not np.array_equal(a[1], holdout_split(50, 0.2, 1, "arm0.csv")[1])
     assert len(holdout_split(50, 0.0, 0, "x")[1]) == 0
+
+
+class _Unloadable:
+    """Pickles, but fails to unpickle (``int("unloadable")``): a task that the cluster cannot load, as where the
+    scheduler or a worker runs another environment (the error surfaces on the future, not in the task)."""
+
+    def __reduce__(self):
+        return int, ("unloadable",)
+
+
+class _RobotThatNoWorkerCanLoad:
+    n_joints, dim = 2, 2
+
+    def to_spec(self):
+        return {"kind": "planar", "lengths": [1.0, 0.5], "extra": _Unloadable()}
+
+
+def test_a_task_that_fails_on_the_cluster_is_reported_not_raised(cluster, data, tmp_path):
+    _, client = cluster
+    res = calibrate_fleet([data / "arm0.csv", data / "arm1.csv"], _RobotThatNoWorkerCanLoad(), tmp_path,
+                          scheduler=client)
+    assert [r.status for r in res.robots] == ["failed", "failed"]
+    for r, name in zip(res.robots, ("arm0.csv", "arm1.csv")):
+        assert name in r.error and "the task failed on the cluster" in r.error and "deserializ" in r.error
+    assert json.loads((tmp_path / "fleet.json").read_text())["failed"] == 2
+
+
+@pytest.mark.slow
+def test_benchmark_quick_run(tmp_path):
+    import importlib
+
+    bench = importlib.import_module("benchmarks.fleet")
+    assert bench.main(["--quick", "--out", str(tmp_path)]) == 0
+    rep = json.loads((tmp_path / "fleet.json").read_text())
+    assert rep["ok"] == 3 and rep["failed"] == 1 and "header has 9" in rep["robots"][-1]["error"]
+    assert all(r["test"]["mean"] < 0.5 * r["nominal_test"]["mean"] for r in rep["robots"] if r["status"] == "ok")
