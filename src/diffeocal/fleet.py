@@ -378,7 +378,6 @@ def calibrate_fleet(files: Sequence[str | Path], robot, out_dir: str | Path, *, 
     spec = k0.to_spec()
     out = Path(out_dir)
     models = model_paths(files, out)
-    out.mkdir(parents=True, exist_ok=True)
     kw = {"method": method, "params": params, "columns": columns, "degrees": degrees, "units": units,
           "ignore_orientation": ignore_orientation, "frame": frame, "holdout": holdout, "seed": seed}
     t0 = time.perf_counter()
@@ -386,6 +385,7 @@ def calibrate_fleet(files: Sequence[str | Path], robot, out_dir: str | Path, *, 
     with _client(scheduler, n_workers, threads_per_worker, len(files)) as (client, where, workers):
         from distributed import as_completed
 
+        out.mkdir(parents=True, exist_ok=True)  # once a cluster is there to fill it
         # pure=False: a rerun of the same file must fit again, not return the scheduler's remembered result
         futures = {client.submit(calibrate_file, str(f), spec, str(m), pure=False, **kw): i
                    for i, (f, m) in enumerate(zip(files, models))}
