@@ -138,35 +138,13 @@ def model_paths(files: Sequence[str | Path], out_dir: str | Path) -> list[Path]:
 # --- one robot, in a worker ----------------------------------------------------------------------------------
 
 
-def _has_frame_stage(method: str, params) -> bool:
-    return _methods.get(method).takes_params and (params is None or any(
-        p.split(".")[0].split("[")[0] == "base" for p in params))
-
-
 def fit_method(method: str, frame: str, robot, q, y, params=None) -> tuple[str, tuple[str, ...]]:
-    """The method to fit and notes about the choice, as ``diffeocal calibrate`` decides it: a method that
-    starts from the nominal model in its own frame gets the rigid frames first (``rigid+X``) for measurements
-    in a sensor's frame (``frame="sensor"``, or detected by
-    :func:`~diffeocal.calibrators.frames.other_frame_evidence` with ``"auto"``); ``"base"`` fits it as it is."""
-    framed = _methods.get(method).with_frames
-    if frame == "base" or (framed is None and _has_frame_stage(method, params)):
-        return method, ()
-    if frame == "auto":
-        from diffeocal.calibrators.frames import other_frame_evidence
+    """The method to fit and notes about the choice, as ``diffeocal calibrate`` decides it
+    (:func:`diffeocal.methods.with_frames`)."""
+    from diffeocal.calibrators.frames import other_frame_evidence
 
-        evidence = other_frame_evidence(robot, q, y)
-    else:
-        evidence = "frame sensor"
-    if evidence is None:
-        return method, ()
-    if framed is not None:
-        return framed, (f"the measurements look like they are in another frame ({evidence}): fitted {framed}, "
-                        f"the rigid frames first",) if frame == "auto" else ()
-    if frame == "sensor":
-        raise ValueError(f"frame sensor: the measurements' frame is identified by the base parameters, which "
-                         f"params {','.join(params)} leaves out: add base")
-    return method, (f"the measurements look like they are in another frame ({evidence}); params "
-                    f"{','.join(params)} leaves that frame out",)
+    choice = _methods.with_frames(method, frame, lambda: other_frame_evidence(robot, q, y), params)
+    return choice.method, tuple(n for n in (choice.note, choice.warning) if n)
 
 
 def holdout_split(n: int, fraction: float, seed: int, name: str) -> tuple[np.ndarray, np.ndarray]:

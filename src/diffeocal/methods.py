@@ -105,3 +105,44 @@ def get(name: str) -> Method:
         return REGISTRY[name]
     except (KeyError, TypeError):
         raise ValueError(f"unknown method {name!r}: choose among {', '.join(ALL)}") from None
+
+
+def has_frame_stage(method: str, params=None) -> bool:
+    """The method's geometric stage identifies the sensor frame: it takes ``params`` and they include ``base``
+    (all do by default)."""
+    return get(method).takes_params and (params is None or any(
+        p.split(".")[0].split("[")[0] == "base" for p in params))
+
+
+@dataclass(frozen=True)
+class FrameChoice:
+    """The method to fit for the measurements' frame, a ``note`` on a choice made from evidence, and a
+    ``warning`` where the measurements look like another frame that the method leaves out."""
+
+    method: str
+    note: str | None = None
+    warning: str | None = None
+
+
+def with_frames(method: str, frame: str, evidence, params=None) -> FrameChoice:
+    """The method to fit where the measurements may be in a sensor's frame: one that starts from the nominal
+    model in its own frame (``nominal``, ``gp``, ``diffeo``, ``diffeo-linear``) gets the rigid frames first
+    (``rigid+...``) with ``frame="sensor"``, or with ``"auto"`` where ``evidence()`` (a callable, e.g.
+    ``calibrators.frames.other_frame_evidence``, called only where it decides something) names a reason;
+    ``"base"`` fits the method as it is. Left to them, kernels absorb a metres-large offset at their widest and
+    score no better than the rigid fit."""
+    framed = get(method).with_frames
+    if frame == "base" or (framed is None and has_frame_stage(method, params)):
+        return FrameChoice(method)
+    found = evidence() if frame == "auto" else "frame sensor"
+    if found is None:
+        return FrameChoice(method)
+    if framed is not None:
+        note = (f"the measurements look like they are in another frame ({found}): fitting {framed}, the rigid "
+                f"frames first (frame base fits {method} as it is)") if frame == "auto" else None
+        return FrameChoice(framed, note=note)
+    if frame == "sensor":
+        raise ValueError(f"frame sensor: the measurements' frame is identified by the base parameters, which "
+                         f"params {','.join(params)} leaves out: add base")
+    return FrameChoice(method, warning=f"the measurements look like they are in another frame ({found}); params "
+                                       f"{','.join(params)} leaves that frame out: add base")

@@ -197,40 +197,14 @@ def _sensor_frame(cal, frame: str, option: str = "--frame"):
     return np.asarray(cal.sensor_from_base_, dtype=float)
 
 
-def _has_frame_stage(method: str, params) -> bool:
-    return methods.get(method).takes_params and (params is None or any(
-        p.split(".")[0].split("[")[0] == "base" for p in params))
-
-
 def _with_frames(method: str, frame: str, evidence, params, say: bool = True) -> str:
-    """The method to fit: a method that starts from the nominal model in its own frame (``nominal``, ``gp``,
-    ``diffeo``, ``diffeo-linear``) gets the rigid frames first (``rigid+...``) where the measurements are in
-    a sensor's frame: ``--frame sensor``, or detected (``calibrators.frames.other_frame_evidence``) with
-    ``--frame auto``. Left to
-    them, kernels absorb a metres-large offset at their widest and score no better than the rigid fit.
-    ``evidence()``: that function's, computed only where it decides something (once, by the caller's
-    cache)."""
-    framed = methods.get(method).with_frames
-    if frame == "base" or (framed is None and _has_frame_stage(method, params)):
-        return method
-    evidence = evidence() if frame == "auto" else "--frame sensor"
-    if evidence is None:
-        return method
-    if framed is not None:
-        if frame == "auto" and say:
-            console.print(f"  the measurements look like they are in another frame ({evidence}): fitting "
-                          f"{framed}, the rigid frames first (--frame base fits {method} as it is)",
-                          highlight=False)
-        return framed
-    if not _has_frame_stage(method, params):
-        if frame == "sensor":
-            raise ValueError(f"--frame sensor: the measurements' frame is identified by the base parameters, which "
-                             f"--params {','.join(params)} leaves out: add base")
-        if say:
-            err_console.print(f"[yellow]warning:[/] the measurements look like they are in another frame ({evidence}); "
-                              f"--params {','.join(params)} leaves that frame out: add base", highlight=False,
-                              soft_wrap=True)
-    return method
+    """:func:`diffeocal.methods.with_frames`, its note and warning printed (``say``)."""
+    choice = methods.with_frames(method, frame, evidence, params)
+    if say and choice.note:
+        console.print(f"  {choice.note}", highlight=False)
+    if say and choice.warning:
+        err_console.print(f"[yellow]warning:[/] {choice.warning}", highlight=False, soft_wrap=True)
+    return choice.method
 
 
 @app.command()
