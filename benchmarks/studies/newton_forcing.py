@@ -2,7 +2,7 @@
 Eisenstat and Walker's forcing term, each with and without the rounding-floor stop, on three fits of the planar
 arm at fixed kernels (no selection), in one process:
 
-- ``paper_grid``: the paper's benchmark, what ``diffeocal demo`` fits (16x16 grid, the paper's kernels).
+- ``paper_grid``: the paper's benchmark as ``diffeocal demo`` fits it (16x16 grid, the paper's kernels, geodesic flows).
 - ``random256_parametric``: 256 random postures of the 4x-error arm (``benchmarks/default_time.py``'s planar_256),
   on the parametric stage's model, at the kernels ``auto`` selects there.
 - ``random256_nominal``: the same postures and kernels on the nominal model (a large, far from linear correction).
@@ -45,7 +45,7 @@ def problem(name: str):
     if name == "paper_grid":
         b = datasets.rr_paper()
         k0 = PlanarChain((1.0, 0.5))
-        cal = DiffeoCalibrator(k0)
+        cal = DiffeoCalibrator(k0, flow="geodesic")  # as the demo fits it
         return k0, cal._deformation(cal.hyperparameters), b.x_train, b.y_train, cal.hyperparameters["sigma"], \
             b.x_test, b.y_test
     rng = np.random.default_rng([18, 256])
