@@ -68,9 +68,10 @@ def newton_krylov(
 ) -> tuple[Array, NewtonReport]:
     """Solve ``residual(u, data) = 0`` from ``u0``; ``precondition(v, data)`` approximates ``DF^-1 v``.
 
-    Converged when ``max|F| <= tol``, or when ``max|F| <= floor_tol`` and a full Newton step fails to
-    halve it (rounding, not the solver, then limits the residual: going on cannot help); stops early
-    when ``max|F|`` falls less than 2x over ``stall_window`` steps. ``eta_max=0`` turns the forcing term
+    Converged when ``max|F| <= tol``, or when ``max|F| <= floor_tol`` stops falling: a full Newton step
+    that fails to halve it, a line search that finds no decrease, or the stall test below (rounding, not
+    the solver, then limits the residual: going on cannot help). Stops early, not converged, when
+    ``max|F|`` falls less than 2x over ``stall_window`` steps. ``eta_max=0`` turns the forcing term
     off (every GMRES solve to ``krylov_rtol``). ``callback(iteration, max|F|, step)`` reports progress.
     """
     t0 = time.perf_counter()
@@ -141,7 +142,10 @@ def newton_krylov(
             report.backtracks += 1
             t *= 0.5
         if not accepted:
-            report.message = f"Newton step {it}: no decrease of the residual after {max_backtracks} halvings"
+            if floor_tol is not None and norm <= floor_tol:  # rounding noise decides the line search
+                at_floor = True
+            else:
+                report.message = f"Newton step {it}: no decrease of the residual after {max_backtracks} halvings"
             break
         u, Fu, l2_prev, l2 = trial, Ft, l2, l2t
         norm_prev, norm = norm, float(jnp.max(jnp.abs(Fu)))
@@ -154,15 +158,18 @@ def newton_krylov(
             callback(it, norm, t)
         past = report.residual_norms[-1 - stall_window] if len(report.residual_norms) > stall_window else np.inf
         if norm > 0.5 * past and norm > tol:  # Newton has lost its quadratic convergence
-            report.message = f"stalled: max |F| = {norm:.2e} fell less than 2x over {stall_window} Newton steps"
+            if floor_tol is not None and norm <= floor_tol:
+                at_floor = True
+            else:
+                report.message = f"stalled: max |F| = {norm:.2e} fell less than 2x over {stall_window} Newton steps"
             break
     report.residual = Fu
     report.converged = norm <= tol or at_floor
     if norm <= tol:
         report.message = f"converged: max |F| = {norm:.2e} <= {tol:.1e} in {report.iterations} Newton steps"
     elif at_floor:
-        report.message = (f"converged to rounding: max |F| = {norm:.2e} <= {floor_tol:.1e} fell less than 2x in a "
-                          f"full Newton step ({report.iterations} steps)")
+        report.message = (f"converged to rounding: max |F| = {norm:.2e} <= {floor_tol:.1e} stopped falling after "
+                          f"{report.iterations} Newton steps")
     elif not report.message:
         report.message = f"not converged after {max_iter} Newton steps: max |F| = {norm:.2e} > {tol:.1e}"
     report.seconds = time.perf_counter() - t0
