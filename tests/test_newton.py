@@ -21,8 +21,8 @@ def cubic(u, data):
 
 
 def noisy(u, data):
-    """:func:`cubic` plus deterministic +-1e-9 that changes sign at every step (and that the Jacobian does not see), so that no
-    step can remove it: a floor like rounding's."""
+    """:func:`cubic` plus a deterministic +-1e-9 that flips sign from step to step and that the Jacobian does not
+    see, so that no step can remove it: a floor like rounding's."""
     return cubic(u, data) + 1e-9 * jax.lax.stop_gradient(jnp.sign(jnp.sin(1e13 * u)))
 
 

@@ -28,8 +28,8 @@ linearization is the fallback, and continuation cost minutes where it failed); k
 momenta within ``DiffeoCalibrator.max_momentum_growth`` of the linearization's and departing from it, at the
 midpoints between neighbouring measurements, by at most ``MAX_FLOW_DEPARTURE`` times its mean leave-one-out
 error (past that the flow's own error there exceeds the linearization's: on 256 random postures of the 4x-error
-planar arm the converged flows were 14x worse on held-out postures than their linearization). Narrowing the kernels where
-they did not converge went: it changed no result of the ablation (``benchmarks/studies/ablation.py``) and
+planar arm the converged flows were 14x worse on held-out postures than their linearization). Narrowing the
+kernels where they did not converge went: it changed no result of the ablation (``benchmarks/studies/ablation.py``) and
 made a 4x-error arm 3800x worse than its linearization (a 4x narrower flow on 256 random postures).
 
 The parametric candidate's geometry is re-identified by generalized least squares under the selected
