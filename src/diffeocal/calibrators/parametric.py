@@ -33,6 +33,7 @@ from diffeocal.core import so3
 from diffeocal.core.cbd import nominal
 from diffeocal.core.robust import json_norms, leave_one_out, outlier_report
 from diffeocal.robots.dh import DHChain
+from diffeocal.robots.gravity import GRAVITY, ElasticChain, elastic, has_masses, lumped_labels
 from diffeocal.robots.planar import PlanarChain
 from diffeocal.robots.urdf import URDFChain
 
@@ -196,11 +197,73 @@ PARAMETERIZATIONS: dict[type, Callable] = {PlanarChain: _planar, DHChain: _dh, U
 
 
 def parameterization(robot) -> Parameterization:
+    if isinstance(robot, ElasticChain):
+        return _elastic(robot)
     for cls, make in PARAMETERIZATIONS.items():
         if isinstance(robot, cls):
             return make(robot)
     raise NotImplementedError(f"parametric calibration does not know the parameters of {type(robot).__name__} "
                               f"(it knows {', '.join(c.__name__ for c in PARAMETERIZATIONS)})")
+
+
+# --- the elastic stage (joint compliance under gravity, robots.gravity) ---------------------------
+
+_GEOMETRIC_APPLY = {PlanarChain: _planar_apply, DHChain: _dh_apply, URDFChain: _urdf_apply}
+ELASTIC = "compliance"  # the group's name in params
+
+
+def _elastic_apply(r, p):
+    return dataclasses.replace(r, chain=_GEOMETRIC_APPLY[type(r.chain)](r.chain, p), coef=r.coef + p[ELASTIC])
+
+
+def compliance_labels(robot, mode: str) -> tuple[str, ...]:
+    """The elastic group's labels: ``compliance[i]`` (rad/(N m), m/N for a prismatic joint) with a mass model
+    (``mode="masses"``), the products ``compliance[i]*m[k]``, ``compliance[i]*mx[k]``, ... without
+    (``"lumped"``, :func:`diffeocal.robots.gravity.lumped_labels`)."""
+    return _indexed(ELASTIC, robot.n_joints) if mode == "masses" else lumped_labels(robot.n_joints)
+
+
+def _elastic(robot: ElasticChain) -> Parameterization:
+    """The chain's geometric parameters, then the group ``compliance`` (left out of the default): the fit adds
+    to the elastic chain's coefficients, starting from its own (zero for a new stage)."""
+    geo = parameterization(robot.chain)
+    labels = compliance_labels(robot.chain, robot.mode)
+    return Parameterization(geo.groups + ((ELASTIC, labels),), _elastic_apply, geo.default,
+                            np.concatenate([geo.nominal, np.asarray(robot.coef)]), geo.pose_only)
+
+
+def wants_elastic(params) -> bool:
+    """Whether a selection (group names and labels) asks for the elastic stage."""
+    if params is None:
+        return False
+    return any(p == ELASTIC or p.startswith(ELASTIC + "[") for p in ([params] if isinstance(params, str) else params))
+
+
+def elastic_mode(robot, payload=None) -> str | None:
+    """How ``robot``'s elastic stage is parameterized: ``"masses"`` (one compliance per joint, the torques from its
+    link masses and ``payload``), ``"lumped"`` (no mass model: the products of compliances and mass moments), or
+    None where it has none (a planar arm)."""
+    if not isinstance(robot, (DHChain, URDFChain)):
+        return None
+    heavy = payload is not None and float(np.asarray(payload, dtype=float)[0]) > 0
+    return "masses" if has_masses(robot) or heavy else "lumped"
+
+
+def elastic_stage(robot, task: str = "position", n_measurements: int | None = None, payload=None) -> dict | None:
+    """What an automatic choice needs to try the elastic stage on ``robot``: None where it does not apply (no
+    DH or URDF chain, or fewer equations than parameters with ``n_measurements``), else ``{"params": the
+    default selection plus "compliance", "mode": elastic_mode, "n_params": how many it adds}``.
+    ``ParametricCalibrator(robot, stage["params"])`` (or a hybrid's ``params``) fits it."""
+    mode = elastic_mode(robot, payload)
+    if mode is None:
+        return None
+    geo = parameterization(robot)
+    n_geo = int(geo.select(geo.default_for(task)).sum())
+    n_el = len(compliance_labels(robot, mode))
+    m = 3 if task == "position" else 6
+    if n_measurements is not None and n_measurements * m < n_geo + n_el:
+        return None
+    return {"params": [*geo.default_for(task), ELASTIC], "mode": mode, "n_params": n_el}
 
 
 # --- identifiability ----------------------------------------------------------------------------
@@ -302,7 +365,8 @@ class ParametricCalibrator(Calibrator):
     supports_pose = True
 
     def __init__(self, robot, params: Sequence[str] | None = None, *, rcond: float = 1e-9, tol: float = 1e-15,
-                 max_nfev: int = 200, task: str = "position", orientation_scale: float = 0.1):
+                 max_nfev: int = 200, task: str = "position", orientation_scale: float = 0.1, gravity=None,
+                 payload=None, elastic_mode: str | None = None):
         self.robot = robot
         self.task, self.orientation_scale = task, float(orientation_scale)
         self._check_task()
@@ -310,9 +374,17 @@ class ParametricCalibrator(Calibrator):
         self.rcond = float(rcond)
         self.tol = float(tol)
         self.max_nfev = int(max_nfev)
-        self.parameterization = parameterization(robot)
-        self.mask = self.parameterization.select(
-            self.params if self.params is not None else self.parameterization.default_for(self.task))
+        self.gravity = None if gravity is None else [float(v) for v in np.asarray(gravity, dtype=float).ravel()]
+        self.payload = None if payload is None else [float(v) for v in np.asarray(payload, dtype=float).ravel()]
+        self.elastic_mode = elastic_mode
+        self.model0 = self._elastic_model() if wants_elastic(self.params) else robot
+        if self.model0 is robot and (gravity is not None or payload is not None or elastic_mode is not None):
+            raise ValueError("gravity, payload and elastic_mode set the elastic stage: add 'compliance' to params")
+        self.parameterization = parameterization(self.model0)
+        sel = self.params if self.params is not None else self.parameterization.default_for(self.task)
+        if "default" in sel and "default" not in self.parameterization.labels:  # the default, and more
+            sel = [*self.parameterization.default_for(self.task), *(p for p in sel if p != "default")]
+        self.mask = self.parameterization.select(sel)
         if not (0 < self.rcond < 1):
             raise ValueError(f"rcond must be in (0, 1), got {rcond!r}")
         if self.tol < np.finfo(float).eps:
@@ -320,9 +392,25 @@ class ParametricCalibrator(Calibrator):
         if self.max_nfev < 1:
             raise ValueError(f"max_nfev must be positive, got {max_nfev!r}")
 
+    def _elastic_model(self) -> ElasticChain:
+        """The nominal model with the elastic stage (``params`` holds ``compliance``), its compliances zero."""
+        mode = self.elastic_mode or elastic_mode(self.robot, self.payload)
+        if mode is None:
+            raise ValueError(f"params {ELASTIC!r} (joint compliance under gravity) needs a DH or URDF chain; "
+                             f"{type(self.robot).__name__} has no elastic stage")
+        return elastic(self.robot, mode, GRAVITY if self.gravity is None else self.gravity, self.payload)
+
+    @property
+    def elastic_(self) -> bool:
+        """Whether the model has the elastic stage (``compliance`` in ``params``)."""
+        return isinstance(self.model0, ElasticChain)
+
     def get_config(self) -> dict:
-        return {"params": self.params, "rcond": self.rcond, "tol": self.tol, "max_nfev": self.max_nfev,
-                "task": self.task, "orientation_scale": self.orientation_scale}
+        cfg = {"params": self.params, "rcond": self.rcond, "tol": self.tol, "max_nfev": self.max_nfev,
+               "task": self.task, "orientation_scale": self.orientation_scale}
+        if self.elastic_:  # written only with the elastic stage: other configs stay as they were
+            cfg.update(gravity=self.gravity, payload=self.payload, elastic_mode=self.model0.mode)
+        return cfg
 
     @property
     def selected(self) -> tuple[str, ...]:
@@ -357,7 +445,7 @@ class ParametricCalibrator(Calibrator):
         if n_used * m < n_sel:
             raise ValueError(f"{n_used} measurements give {n_used * m} equations for {n_sel} parameters: "
                              f"measure more configurations or identify fewer parameters")
-        param, robot0, sel = self.parameterization, self.robot, np.flatnonzero(self.mask)
+        param, robot0, sel = self.parameterization, self.model0, np.flatnonzero(self.mask)
         n_all = len(param.labels)
         st, qj, yj = param.structure, jnp.asarray(q), jnp.asarray(y)
 
@@ -385,7 +473,7 @@ class ParametricCalibrator(Calibrator):
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
         # LM from zero would not find a sensor turned far from the robot's axes.
         if init is None:
-            p = frame_initial_guess(robot0, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim], w,
+            p = frame_initial_guess(self.robot, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim], w,
                                     orientations=y[:, 3:].reshape(-1, 3, 3) if self.task == "pose" else None)
         else:
             init = np.asarray(init, dtype=np.float64)
@@ -459,16 +547,29 @@ class ParametricCalibrator(Calibrator):
             "train_rms": float(np.sqrt(np.mean(err**2))), "train_max": float(err.max()),
             "outliers": outliers, "generalized": whiten is not None,
         }
+        if self.elastic_:
+            self.report_["elastic"] = self._elastic_report(info)
         self.fit_seconds_ = time.perf_counter() - t0
         self.report_["fit_seconds"] = self.fit_seconds_
         self.fitted_ = True
         return self
 
+    def _elastic_report(self, info: dict) -> dict:
+        """The elastic stage: its mode, gravity and payload, and which of its selected coefficients the data
+        identify (``estimable``) and which not (on the null space of the identification Jacobian)."""
+        labels = set(compliance_labels(self.robot, self.model0.mode))
+        chosen = [lab for lab in self.selected if lab in labels]
+        bad = set(info.get("non_estimable") or ())
+        return {"mode": self.model0.mode, "gravity": np.asarray(self.model0.gravity).tolist(),
+                "payload": np.asarray(self.model0.payload).tolist(),
+                "estimable": [lab for lab in chosen if lab not in bad],
+                "non_estimable": [lab for lab in chosen if lab in bad]}
+
     def _set_state(self, delta: np.ndarray, std: np.ndarray):
         """Fitted state from the full correction ``delta`` and deviations ``std`` (one per label)."""
         self.delta_ = np.asarray(delta, dtype=np.float64)
         self.std_all_ = np.asarray(std, dtype=np.float64)
-        self.robot_ = _model_jit(self.parameterization.structure, self.robot, jnp.asarray(self.delta_))
+        self.robot_ = _model_jit(self.parameterization.structure, self.model0, jnp.asarray(self.delta_))
         values = self.parameterization.nominal + self.delta_
         chosen = [(i, lab) for i, lab in enumerate(self.parameterization.labels) if self.mask[i]]
         self.params_ = {lab: float(values[i]) for i, lab in chosen}
@@ -540,7 +641,7 @@ class ParametricCalibrator(Calibrator):
         space, st = self.task_space, self.parameterization.structure
         qj = jnp.asarray(q)
         z = _points(space, self.robot_, qj)  # the residual's Jacobian at its own prediction: d minus = I
-        J = np.asarray(_jacobian_jit(st, space, self.robot, jnp.asarray(self.delta_), qj, z))
+        J = np.asarray(_jacobian_jit(st, space, self.model0, jnp.asarray(self.delta_), qj, z))
         return J.reshape(q.shape[0], self.tangent_dim, -1)[:, :, self.mask]
 
     def _uncertainty(self) -> dict:

@@ -27,7 +27,7 @@ def _trans(x, y, z):
     return jnp.array([[1.0, 0.0, 0.0, x], [0.0, 1.0, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
 
 
-@partial(register_dataclass, data_fields=["a", "alpha", "d", "theta", "base", "tool", "tool_rpy"],
+@partial(register_dataclass, data_fields=["a", "alpha", "d", "theta", "base", "tool", "tool_rpy", "masses", "coms"],
          meta_fields=["revolute", "modified"])
 @dataclass(frozen=True)
 class DHChain:
@@ -38,6 +38,8 @@ class DHChain:
     ``d_i`` instead. ``k0(q) = (base T_1 ... T_n Trans(tool) Rot(tool_rpy))[:3, 3]`` in metres; ``base: (4, 4)``,
     ``tool: (3,)`` the measured point in the last frame, ``tool_rpy: (3,)`` the measured frame's orientation
     there (URDF's roll-pitch-yaw, ``Rz(yaw) Ry(pitch) Rx(roll)``; it moves no point, only full poses see it).
+    ``masses: (n,)`` (kg) and ``coms: (n, 3)`` (m, link ``i``'s centre of mass in its frame ``i``), optional: the
+    mass model of the elastic stage (:mod:`diffeocal.robots.gravity`); they move no point.
     """
 
     a: Array
@@ -49,6 +51,8 @@ class DHChain:
     base: Array | None = field(default=None)
     tool: Array | None = field(default=None)
     tool_rpy: Array | None = field(default=None)
+    masses: Array | None = field(default=None)
+    coms: Array | None = field(default=None)
 
     def __post_init__(self):
         for name in ("a", "alpha", "d", "theta"):
@@ -61,6 +65,9 @@ class DHChain:
         object.__setattr__(self, "tool", jnp.zeros(3) if self.tool is None else jnp.asarray(self.tool, dtype=jnp.float64))
         object.__setattr__(self, "tool_rpy", jnp.zeros(3) if self.tool_rpy is None
                            else jnp.asarray(self.tool_rpy, dtype=jnp.float64))
+        masses, coms = check_masses(self.masses, self.coms, n, "DH table")
+        object.__setattr__(self, "masses", masses)
+        object.__setattr__(self, "coms", coms)
 
     @property
     def n_joints(self) -> int:
@@ -96,9 +103,9 @@ class DHChain:
             "convention": "modified" if self.modified else "standard",
             "joints": [
                 {"a": float(a), "alpha": float(al), "d": float(d), "theta": float(t),
-                 "type": "revolute" if rev else "prismatic"}
-                for a, al, d, t, rev in zip(np.asarray(self.a), np.asarray(self.alpha), np.asarray(self.d),
-                                            np.asarray(self.theta), self.revolute)
+                 "type": "revolute" if rev else "prismatic", **mass_entry(self, i)}
+                for i, (a, al, d, t, rev) in enumerate(zip(np.asarray(self.a), np.asarray(self.alpha),
+                                                           np.asarray(self.d), np.asarray(self.theta), self.revolute))
             ],
             "base": np.asarray(self.base).tolist(),
             "tool": np.asarray(self.tool).tolist(),
@@ -113,8 +120,39 @@ class DHChain:
             a=[j["a"] for j in joints], alpha=[j["alpha"] for j in joints], d=[j["d"] for j in joints],
             theta=[j["theta"] for j in joints], revolute=tuple(j["type"] == "revolute" for j in joints),
             modified=spec.get("convention", "standard") == "modified", base=spec.get("base"), tool=spec.get("tool"),
-            tool_rpy=spec.get("tool_rpy"),
+            tool_rpy=spec.get("tool_rpy"), **masses_from_rows(joints),
         )
+
+
+def check_masses(masses, coms, n: int, what: str):
+    """``(masses (n,), coms (n, 3))`` as float64 arrays, both None, or a ValueError: finite, masses >= 0. JAX's
+    rebuilds (other leaves, :func:`diffeocal.robots.se3.is_construction`) pass through."""
+    if masses is None and coms is None:
+        return None, None
+    if not isinstance(masses, (list, tuple, np.ndarray)) and not isinstance(coms, (list, tuple, np.ndarray)):
+        return masses, coms  # a rebuild inside a transformation
+    if masses is None or coms is None:
+        raise ValueError(f"{what}: masses and coms go together (one mass and one centre of mass per link)")
+    m, c = np.asarray(masses, dtype=np.float64), np.asarray(coms, dtype=np.float64)
+    if m.shape != (n,) or c.shape != (n, 3) or not (np.all(np.isfinite(m)) and np.all(np.isfinite(c))) or np.any(m < 0):
+        raise ValueError(f"{what}: masses must be {n} finite masses >= 0 (kg) and coms {n} finite points (m), "
+                         f"got shapes {m.shape} and {c.shape}")
+    return jnp.asarray(m), jnp.asarray(c)
+
+
+def mass_entry(chain, i: int) -> dict:
+    """``{"mass": m_i, "com": s_i}`` for a spec's joint row where the chain has a mass model, else ``{}``."""
+    if chain.masses is None:
+        return {}
+    return {"mass": float(np.asarray(chain.masses)[i]), "com": np.asarray(chain.coms)[i].tolist()}
+
+
+def masses_from_rows(rows) -> dict:
+    """``masses``/``coms`` keyword arguments from spec rows (``mass``, ``com``; a row without them: 0 kg)."""
+    if not any("mass" in r or "com" in r for r in rows):
+        return {}
+    return {"masses": [float(r.get("mass", 0.0)) for r in rows],
+            "coms": [list(r.get("com", [0.0, 0.0, 0.0])) for r in rows]}
 
 
 def _np(f):

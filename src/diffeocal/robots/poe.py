@@ -10,13 +10,13 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
-from diffeocal.robots.dh import DHChain, dh_split
+from diffeocal.robots.dh import DHChain, check_masses, dh_split, mass_entry, masses_from_rows
 from diffeocal.core.so3 import axis_angle, exp_revolute_rp, homogeneous, np_adjoint_screw, np_xyz_rpy_matrix
 from diffeocal.robots.se3 import is_construction
 from diffeocal.robots.urdf import URDFChain
 
 
-@partial(register_dataclass, data_fields=["screws", "home", "tool"], meta_fields=["revolute"])
+@partial(register_dataclass, data_fields=["screws", "home", "tool", "masses", "coms"], meta_fields=["revolute"])
 @dataclass(frozen=True)
 class PoEChain:
     """``T(q) = exp([S_1] q_1) ... exp([S_n] q_n) M Trans(tool)``, ``k0(q) = T(q)[:3, 3]``.
@@ -24,13 +24,17 @@ class PoEChain:
     ``screws: (n, 6)`` space-frame screws ``S_i = (w_i, v_i)``: a revolute joint has ``w_i`` its unit
     axis and ``v_i = -w_i x r_i`` for a point ``r_i`` on it; a prismatic joint has ``w_i = 0`` and ``v_i``
     its unit direction. ``home: (4, 4)`` the tool frame at ``q = 0``; ``tool: (3,)`` the measured point
-    in that frame (metres).
+    in that frame (metres). ``masses: (n,)`` and ``coms: (n, 3)`` (optional): the mass (kg) of the body that
+    joint ``i`` moves and joint ``i + 1`` does not, and its centre of mass in the base frame at ``q = 0`` (m): the
+    elastic stage's mass model (:mod:`diffeocal.robots.gravity`).
     """
 
     screws: Array
     revolute: tuple[bool, ...]
     home: Array | None = field(default=None)
     tool: Array | None = field(default=None)
+    masses: Array | None = field(default=None)
+    coms: Array | None = field(default=None)
 
     def __post_init__(self):
         object.__setattr__(self, "revolute", tuple(bool(v) for v in self.revolute))
@@ -47,6 +51,9 @@ class PoEChain:
         object.__setattr__(self, "home", home)
         tool = jnp.zeros(3) if self.tool is None else jnp.asarray(self.tool, dtype=jnp.float64)
         object.__setattr__(self, "tool", tool)
+        masses, coms = check_masses(self.masses, self.coms, len(self.revolute), "PoE chain")
+        object.__setattr__(self, "masses", masses)
+        object.__setattr__(self, "coms", coms)
 
     @property
     def n_joints(self) -> int:
@@ -91,8 +98,8 @@ class PoEChain:
     def to_spec(self) -> dict:
         return {
             "kind": "poe",
-            "joints": [{"screw": s.tolist(), "type": "revolute" if rev else "prismatic"}
-                       for s, rev in zip(np.asarray(self.screws), self.revolute)],
+            "joints": [{"screw": s.tolist(), "type": "revolute" if rev else "prismatic", **mass_entry(self, i)}
+                       for i, (s, rev) in enumerate(zip(np.asarray(self.screws), self.revolute))],
             "home": np.asarray(self.home).tolist(),
             "tool": np.asarray(self.tool).tolist(),
         }
@@ -105,7 +112,7 @@ class PoEChain:
                 raise ValueError(f"PoE joint {i}: type must be 'revolute' or 'prismatic', got {j.get('type')!r}")
         return cls(screws=[j["screw"] for j in joints],
                    revolute=tuple(j.get("type", "revolute") == "revolute" for j in joints),
-                   home=spec.get("home"), tool=spec.get("tool"))
+                   home=spec.get("home"), tool=spec.get("tool"), **masses_from_rows(joints))
 
 
 def _joint_screw(F, axis, revolute: bool) -> np.ndarray:

@@ -62,8 +62,10 @@ def from_spec(spec: dict):
         cls = DHChain
     elif kind in ("urdf", "poe"):
         cls = URDFChain if kind == "urdf" else PoEChain
+    elif kind == "elastic":
+        from diffeocal.robots.gravity import ElasticChain as cls
     else:
-        raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf' or 'poe')")
+        raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf', 'poe' or 'elastic')")
     try:
         return cls.from_spec(spec)
     except RobotSpecError:
@@ -283,7 +285,23 @@ def _string(path, where, value) -> str:
 # --- models from tables -----------------------------------------------------------------------------
 
 DH_KEYS = ("kind", "convention", "angle_unit", "tool", "tool_rpy", "base", "joints")
-DH_ROW_KEYS = ("a", "alpha", "d", "theta", "type")
+DH_ROW_KEYS = ("a", "alpha", "d", "theta", "type", "mass", "com")
+MAX_MASS_KG = 1e4
+
+
+def _masses(path, rows: list[dict], frame: str) -> dict:
+    """``masses``/``coms`` keyword arguments from rows with optional ``mass`` (kg, >= 0) and ``com`` (3 lengths,
+    in ``frame``); a row without them weighs nothing. ``{}`` where no row has either."""
+    if not any("mass" in j or "com" in j for j in rows):
+        return {}
+    masses, coms = [], []
+    for i, j in enumerate(rows, start=1):
+        m = _number(path, f"joint {i} mass", j.get("mass", 0.0))
+        if not 0 <= m <= MAX_MASS_KG:
+            raise RobotSpecError(f"{path}: joint {i} mass = {m:g} kg; a link's mass must be in [0, {MAX_MASS_KG:g}] kg")
+        masses.append(m)
+        coms.append(_lengths(path, f"joint {i} com ({frame})", j.get("com", [0.0, 0.0, 0.0]), 3))
+    return {"masses": np.array(masses), "coms": np.array(coms)}
 
 
 def _dh_from_table(path: Path, table: dict) -> DHChain:
@@ -314,7 +332,7 @@ def _dh_from_table(path: Path, table: dict) -> DHChain:
         tool_rpy = _angles(path, "tool_rpy", tool_rpy, 3, unit)
     a, alpha, d, theta, rev = zip(*rows)
     return DHChain(a=a, alpha=alpha, d=d, theta=theta, revolute=rev, modified=convention == "modified",
-                   base=base, tool=tool, tool_rpy=tool_rpy)
+                   base=base, tool=tool, tool_rpy=tool_rpy, **_masses(path, table["joints"], "the link's DH frame"))
 
 
 PLANAR_KEYS = ("kind", "lengths", "offsets", "base")
@@ -341,7 +359,7 @@ def _planar_from_table(path: Path, table: dict) -> PlanarChain:
 
 
 POE_KEYS = ("kind", "joints", "home", "tool")
-POE_ROW_KEYS = ("screw", "type")
+POE_ROW_KEYS = ("screw", "type", "mass", "com")
 
 
 def _poe_from_table(path: Path, table: dict):
@@ -369,11 +387,12 @@ def _poe_from_table(path: Path, table: dict):
         revolute.append(rev)
     home = None if table.get("home") is None else _rigid(path, "home", table["home"])
     tool = None if table.get("tool") is None else _lengths(path, "tool", table["tool"], 3)
-    return PoEChain(screws=np.array(screws), revolute=tuple(revolute), home=home, tool=tool)
+    return PoEChain(screws=np.array(screws), revolute=tuple(revolute), home=home, tool=tool,
+                    **_masses(path, table["joints"], "the base frame at q = 0"))
 
 
 URDF_SPEC_KEYS = ("kind", "source", "base_link", "tip_link", "joints", "tip", "base", "tool")
-URDF_ROW_KEYS = ("name", "type", "xyz", "rpy", "axis", "lower", "upper", "offset")
+URDF_ROW_KEYS = ("name", "type", "xyz", "rpy", "axis", "lower", "upper", "offset", "mass", "com")
 
 
 def _urdf_row(path, i: int, j: dict) -> None:
@@ -406,6 +425,7 @@ def _urdf_spec_from_table(path: Path, table: dict):
     for i, j in enumerate(rows, start=1):
         _urdf_row(path, i, j)
         names.append(_string(path, f"joint {i} name", j.get("name", f"joint_{i}")))
+    _masses(path, rows, "the frame after the joint")
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise RobotSpecError(f"{path}: duplicate joint name {dup[0]!r}")

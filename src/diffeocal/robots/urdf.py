@@ -33,7 +33,7 @@ from jax.tree_util import register_dataclass
 
 from diffeocal.core.so3 import axis_angle, homogeneous, np_rpy_from_matrix, np_xyz_rpy_matrix, rpy_matrix
 from diffeocal.robots.se3 import is_construction
-from diffeocal.robots.dh import dh_split
+from diffeocal.robots.dh import check_masses, dh_split, mass_entry, masses_from_rows
 from diffeocal.robots.reading import (MAX_JOINTS, MAX_LENGTH_M, MAX_URDF_BYTES, RobotSpecError, decode_utf8,
                                       read_robot_bytes)
 
@@ -58,7 +58,8 @@ def _f64(x, default, shape, what):
 
 
 @partial(register_dataclass,
-         data_fields=["origin_xyz", "origin_rpy", "axes", "tip_xyz", "tip_rpy", "base", "tool", "offsets"],
+         data_fields=["origin_xyz", "origin_rpy", "axes", "tip_xyz", "tip_rpy", "base", "tool", "offsets", "masses",
+                      "coms"],
          meta_fields=["joint_types", "joint_names", "limits", "base_link", "tip_link", "source"])
 @dataclass(frozen=True)
 class URDFChain:
@@ -71,6 +72,9 @@ class URDFChain:
     of ``base_link`` (times ``base: (4, 4)``).
     ``tool: (3,)`` is the measured point in the tip link's frame. ``limits``: ``(lower, upper)`` per joint
     (``+-inf`` for continuous joints); ``source`` names the file it came from (informational only).
+    ``masses: (n,)`` and ``coms: (n, 3)`` (optional): body ``i``'s mass (kg) and centre of mass (m) in the frame
+    after joint ``i``, body ``i`` being every link that joint ``i`` moves and joint ``i + 1`` does not (read from
+    the links' ``<inertial>``, see ``from_urdf``); the elastic stage's mass model (:mod:`diffeocal.robots.gravity`).
     """
 
     origin_xyz: Array
@@ -87,6 +91,8 @@ class URDFChain:
     tip_link: str = "tip"
     source: str = ""
     offsets: Array | None = None
+    masses: Array | None = None
+    coms: Array | None = None
 
     def __post_init__(self):
         types = tuple(str(t) for t in self.joint_types)
@@ -101,6 +107,9 @@ class URDFChain:
                                          ("tip_rpy", np.zeros(3), (3,)), ("base", np.eye(4), (4, 4)),
                                          ("tool", np.zeros(3), (3,)), ("offsets", np.zeros(n), (n,))):
                 object.__setattr__(self, name, _f64(getattr(self, name), default, shape, name))
+            masses, coms = check_masses(self.masses, self.coms, n, "URDF chain")
+            object.__setattr__(self, "masses", masses)
+            object.__setattr__(self, "coms", coms)
         names = tuple(f"joint_{i + 1}" for i in range(n)) if self.joint_names is None else tuple(self.joint_names)
         if len(names) != n:
             raise ValueError(f"URDF chain: {len(names)} joint names for {n} joints")
@@ -186,10 +195,10 @@ class URDFChain:
             "tip_link": self.tip_link,
             "joints": [
                 {"name": name, "type": t, "xyz": xyz.tolist(), "rpy": rpy.tolist(), "axis": ax.tolist(),
-                 "lower": lim(lo), "upper": lim(hi), "offset": float(o)}
-                for name, t, xyz, rpy, ax, (lo, hi), o in zip(
+                 "lower": lim(lo), "upper": lim(hi), "offset": float(o), **mass_entry(self, i)}
+                for i, (name, t, xyz, rpy, ax, (lo, hi), o) in enumerate(zip(
                     self.joint_names, self.joint_types, np.asarray(self.origin_xyz), np.asarray(self.origin_rpy),
-                    np.asarray(self.axes), self.limits, np.asarray(self.offsets))
+                    np.asarray(self.axes), self.limits, np.asarray(self.offsets)))
             ],
             "tip": {"xyz": np.asarray(self.tip_xyz).tolist(), "rpy": np.asarray(self.tip_rpy).tolist()},
             "base": np.asarray(self.base).tolist(),
@@ -211,6 +220,7 @@ class URDFChain:
                           math.inf if j.get("upper") is None else j["upper"]) for j in joints),
             base_link=spec.get("base_link", "base"), tip_link=spec.get("tip_link", "tip"),
             source=spec.get("source", ""), offsets=[float(j.get("offset", 0.0)) for j in joints],
+            **masses_from_rows(joints),
         )
 
 
@@ -448,13 +458,45 @@ def _chain_from_urdf(path: Path, tip, base_link, tool) -> URDFChain:
         limits.append(_limits(path, j))
     if not types:
         raise URDFChainError(f"{path}: the chain {base_link!r} -> {tip!r} has no moving joint")
+    masses, coms = _chain_inertials(robot, [j for j in path_joints if j.type in MOVING], children)
     if len(types) > MAX_JOINTS:
         raise URDFChainError(f"{path}: the chain {base_link!r} -> {tip!r} has {len(types)} moving joints; at most "
                              f"{MAX_JOINTS} are supported")
     return URDFChain(origin_xyz=np.array(xyz), origin_rpy=np.array(rpy), axes=np.array(axes),
                      joint_types=tuple(types), tip_xyz=pending[:3, 3], tip_rpy=np_rpy_from_matrix(pending[:3, :3]),
                      tool=tool, joint_names=tuple(names), limits=tuple(limits), base_link=base_link, tip_link=tip,
-                     source=str(path))
+                     source=str(path), masses=masses, coms=coms)
+
+
+def _chain_inertials(robot, moving: list, children: dict):
+    """``(masses (n,), coms (n, 3))`` of the chain's bodies from the links' ``<inertial>`` (mass and origin = the
+    centre of mass), or ``(None, None)`` where no link on or off the chain has a mass. Body ``i`` holds the child
+    link of moving joint ``i`` and every link reached from it without passing the chain's next moving joint: the
+    fixed links up to it, the links after the last moving joint and the branches off the chain (another arm, a
+    head), those at their joints' zero position (their own joints are not in ``q``)."""
+    links = {lk.name: lk for lk in robot.links}
+    chain_joints = {j.name for j in moving}
+    masses, coms = [], []
+    for j in moving:
+        m, ms = 0.0, np.zeros(3)
+        stack = [(j.child, np.eye(4))]
+        while stack:
+            name, T = stack.pop()
+            inertial = links[name].inertial
+            if inertial is not None and inertial.mass:
+                origin = np.eye(4) if inertial.origin is None else np.asarray(inertial.origin, dtype=float)
+                mk = float(inertial.mass)
+                m += mk
+                ms += mk * (T[:3, :3] @ origin[:3, 3] + T[:3, 3])
+            for child in children.get(name, ()):
+                if child.name not in chain_joints:
+                    origin = np.eye(4) if child.origin is None else np.asarray(child.origin, dtype=float)
+                    stack.append((child.child, T @ origin))
+        masses.append(m)
+        coms.append(ms / m if m > 0 else np.zeros(3))
+    if not sum(masses) > 0:
+        return None, None
+    return np.array(masses), np.array(coms)
 
 
 def _check_tree(path: Path, links: list[str], parent_joint: dict, children: dict) -> None:

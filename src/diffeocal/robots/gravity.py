@@ -1,0 +1,278 @@
+"""Static gravity torques of a serial chain from its nominal mass model, and the elastic chain they deflect.
+
+Bodies: body ``k`` (``k = 0 .. n-1``) is what joint ``k`` moves and joint ``k + 1`` does not: DH link ``k + 1``
+(frame ``k + 1`` of the table), the URDF links rigidly attached after moving joint ``k`` (fixed joints and
+branches off the chain folded in, see :mod:`diffeocal.robots.urdf`), for a PoE chain the links between joints
+``k`` and ``k + 1``. Each has a mass ``m_k`` (kg) and a centre of mass ``s_k`` (m): in its DH frame, in the URDF
+frame after joint ``k``, or for a PoE chain in the base frame at ``q = 0`` (PoE has no link frames). A payload
+``(mass, cx, cy, cz)`` sits in the flange frame (DH: the last frame before the tool point; URDF: the tip link;
+PoE: the home frame ``M``), carried by every joint.
+
+Sign convention: ``tau_i = -dV/dq_i``, the generalized force that gravity exerts on joint ``i``, with
+``V(q) = -sum_k m_k g . c_k(q)`` the potential energy (``g`` the gravity vector, m/s^2, in the robot's base frame:
+DH frame 0, the URDF ``base_link``, the PoE space frame, *before* the chain's ``base`` transform, so that a
+sensor frame identified into ``base`` does not turn gravity). For a revolute joint with unit axis ``a_i``
+through ``p_i``: ``tau_i = sum_{k >= i} (a_i x (c_k - p_i)) . (m_k g)``; prismatic: ``tau_i = a_i . sum_{k >= i}
+m_k g`` (newtons). A joint spring of compliance ``C_i`` then settles at ``q_i + C_i tau_i(q)``: a positive
+compliance lets the arm sag the way gravity pulls (``q_actual = q + C tau(q)``).
+
+Everything here is pure JAX (jit, vmap and jacfwd friendly) except the constructors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.tree_util import register_dataclass
+
+from diffeocal.core.so3 import axis_angle, exp_revolute_rp, rpy_matrix
+from diffeocal.robots.dh import DHChain, _rot_x, _rot_z, _trans
+from diffeocal.robots.poe import PoEChain
+from diffeocal.robots.urdf import URDFChain
+
+GRAVITY = (0.0, 0.0, -9.81)  # m/s^2 in the base frame: "down" for a robot mounted upright
+ELASTIC_KINDS = (DHChain, URDFChain, PoEChain)
+
+
+# --- frames -------------------------------------------------------------------------------------------
+
+def _dh_frames(r: DHChain, q):
+    R, p = jnp.eye(3), jnp.zeros(3)
+    axes, points, body_R, body_p = [], [], [], []
+    for i, rev in enumerate(r.revolute):
+        th = r.theta[i] + (q[i] if rev else 0.0)
+        d = r.d[i] + (0.0 if rev else q[i])
+        if r.modified:
+            A = _rot_x(r.alpha[i]) @ _trans(r.a[i], 0.0, 0.0) @ _rot_z(th)
+            Ra, pa = R @ A[:3, :3], p + R @ A[:3, 3]
+            axes.append(Ra[:, 2])
+            points.append(pa)
+            R, p = Ra, pa + Ra[:, 2] * d
+        else:
+            axes.append(R[:, 2])
+            points.append(p)
+            A = _rot_z(th) @ _trans(0.0, 0.0, d) @ _trans(r.a[i], 0.0, 0.0) @ _rot_x(r.alpha[i])
+            R, p = R @ A[:3, :3], p + R @ A[:3, 3]
+        body_R.append(R)
+        body_p.append(p)
+    return axes, points, body_R, body_p, R, p
+
+
+def _urdf_frames(r: URDFChain, q):
+    R, p = jnp.eye(3), jnp.zeros(3)
+    axes, points, body_R, body_p = [], [], [], []
+    for i, kind in enumerate(r.joint_types):
+        p = p + R @ r.origin_xyz[i]
+        R = R @ rpy_matrix(r.origin_rpy[i])
+        u = r.axes[i] / jnp.sqrt(r.axes[i] @ r.axes[i])
+        qi = q[i] + r.offsets[i]
+        axes.append(R @ u)
+        points.append(p)
+        if kind == "prismatic":
+            p = p + R @ (u * qi)
+        else:
+            R = R @ axis_angle(u, qi)
+        body_R.append(R)
+        body_p.append(p)
+    Rf = R @ rpy_matrix(r.tip_rpy)
+    return axes, points, body_R, body_p, Rf, p + R @ r.tip_xyz
+
+
+def _poe_frames(r: PoEChain, q):
+    R, p = jnp.eye(3), jnp.zeros(3)
+    axes, points, body_R, body_p = [], [], [], []
+    for i, rev in enumerate(r.revolute):
+        w, v = r.screws[i, :3], r.screws[i, 3:]
+        if rev:
+            axes.append(R @ w / jnp.sqrt(w @ w))
+            points.append(p + R @ (jnp.cross(w, v) / (w @ w)))  # a point on the axis at q = 0, moved
+            Ri, pi = exp_revolute_rp(r.screws[i], q[i])
+            p, R = p + R @ pi, R @ Ri
+        else:
+            axes.append(R @ v / jnp.sqrt(v @ v))
+            points.append(p)
+            p = p + R @ (v * q[i])
+        body_R.append(R)
+        body_p.append(p)
+    return axes, points, body_R, body_p, R @ r.home[:3, :3], p + R @ r.home[:3, 3]
+
+
+def chain_frames(robot, q):
+    """``(axes (n, 3), points (n, 3), body_R (n + 1, 3, 3), body_p (n + 1, 3))`` at ``q: (n,)`` in the base frame
+    (the chain's ``base`` left out): joint ``i``'s unit axis and a point on it; body ``k``'s frame (the frame its
+    centre of mass is given in); entry ``n`` is the flange frame (the payload's)."""
+    fn = {DHChain: _dh_frames, URDFChain: _urdf_frames, PoEChain: _poe_frames}.get(type(robot))
+    if fn is None:
+        raise TypeError(f"gravity torques need a DH, URDF or PoE chain, not {type(robot).__name__}")
+    axes, points, body_R, body_p, Rf, pf = fn(robot, q)
+    return (jnp.stack(axes), jnp.stack(points), jnp.stack(body_R + [Rf]), jnp.stack(body_p + [pf]))
+
+
+# --- mass models --------------------------------------------------------------------------------------
+
+def has_masses(robot) -> bool:
+    """Whether ``robot`` carries a mass model (``masses`` with a positive total)."""
+    m = getattr(robot, "masses", None)
+    return m is not None and float(np.sum(np.asarray(m))) > 0
+
+
+def _bodies(robot, payload):
+    """``(m (n + 1,), s (n + 1, 3))``: the chain's bodies and the payload (entry ``n``, zero without one)."""
+    n = robot.n_joints
+    m = jnp.zeros(n) if robot.masses is None else jnp.asarray(robot.masses)
+    s = jnp.zeros((n, 3)) if robot.coms is None else jnp.asarray(robot.coms)
+    pl = jnp.zeros(4) if payload is None else jnp.asarray(payload, dtype=jnp.float64)
+    return jnp.concatenate([m, pl[:1]]), jnp.concatenate([s, pl[None, 1:]])
+
+
+def _torques_from(revolute, axes, points, c, f):
+    """``tau_i = a_i . (sum_{k >= i} c_k x f_k - p_i x sum_{k >= i} f_k)`` (revolute) or ``a_i . sum f_k``;
+    bodies ``k = 0 .. n`` with body ``n`` carried by every joint."""
+    n = axes.shape[0]
+    F = jnp.cumsum(f[::-1], axis=0)[::-1]  # F[i] = sum_{k >= i} f_k
+    Mo = jnp.cumsum(jnp.cross(c, f)[::-1], axis=0)[::-1]
+    moment = jnp.einsum("ij,ij->i", axes, Mo[:n] - jnp.cross(points, F[:n]))
+    force = jnp.einsum("ij,ij->i", axes, F[:n])
+    return jnp.where(jnp.asarray(revolute), moment, force)
+
+
+def gravity_torques(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
+    """Static joint torques ``tau(q): (n,)`` (N m, or N for prismatic joints) for ``q: (n,)``; see the module's
+    sign convention. ``gravity: (3,)`` in the base frame (m/s^2); ``payload``: ``(mass, cx, cy, cz)`` in the
+    flange frame or None. Batch with ``jax.vmap``."""
+    axes, points, body_R, body_p = chain_frames(robot, q)
+    m, s = _bodies(robot, payload)
+    c = body_p + jnp.einsum("kab,kb->ka", body_R, s)
+    return _torques_from(robot.revolute, axes, points, c, m[:, None] * jnp.asarray(gravity, dtype=jnp.float64))
+
+
+def potential_energy(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
+    """``V(q) = -sum_k m_k g . c_k(q)`` (J): ``gravity_torques = -grad V``."""
+    _, _, body_R, body_p = chain_frames(robot, q)
+    m, s = _bodies(robot, payload)
+    c = body_p + jnp.einsum("kab,kb->ka", body_R, s)
+    return -jnp.sum(m * (c @ jnp.asarray(gravity, dtype=jnp.float64)))
+
+
+# --- lumped coefficients ------------------------------------------------------------------------------
+
+def lumped_pairs(n: int) -> tuple[tuple[int, int], ...]:
+    """``(i, k)`` with ``0 <= i <= k < n``: joint ``i``'s compliance times body ``k``'s mass moments. The
+    payload is rigid with the last body, so it lumps into body ``n - 1``."""
+    return tuple((i, k) for i in range(n) for k in range(i, n))
+
+
+LUMPED_PARTS = ("m", "mx", "my", "mz")
+
+
+def lumped_labels(n: int) -> tuple[str, ...]:
+    """``compliance[i]*m[k]``, ``compliance[i]*mx[k]``, ...: the products of joint ``i``'s compliance with body
+    ``k``'s mass and first mass moments ``m s`` (in its frame), in rad/(N m) times kg and kg m."""
+    return tuple(f"compliance[{i}]*{part}[{k}]" for i, k in lumped_pairs(n) for part in LUMPED_PARTS)
+
+
+def lumped_deflection(robot, q: Array, coef: Array, gravity=GRAVITY) -> Array:
+    """``C tau(q)`` from the lumped coefficients ``coef: (4 P,)`` (``lumped_labels`` order): linear in them, since
+    ``tau_i`` is linear in the bodies' ``(m_k, m_k s_k)``. No mass model needed."""
+    n = robot.n_joints
+    axes, points, body_R, body_p = chain_frames(robot, q)
+    g = jnp.asarray(gravity, dtype=jnp.float64)
+    pairs = lumped_pairs(n)
+    ii = np.array([i for i, _ in pairs])
+    kk = np.array([k for _, k in pairs])
+    th = coef.reshape(len(pairs), 4)
+    a, p = axes[ii], points[ii]
+    # revolute: a_i . ((o_k - p_i) x g) th_m + a_i . ((R_k th_ms) x g); prismatic: a_i . g th_m
+    rev = jnp.asarray(robot.revolute)[ii]
+    lever = jnp.einsum("pj,pj->p", a, jnp.cross(body_p[kk] - p, g))
+    moment = jnp.einsum("pj,pj->p", a, jnp.cross(jnp.einsum("pab,pb->pa", body_R[kk], th[:, 1:]), g))
+    push = a @ g
+    terms = jnp.where(rev, lever * th[:, 0] + moment, push * th[:, 0])
+    return jax.ops.segment_sum(terms, jnp.asarray(ii), num_segments=n)
+
+
+# --- the elastic chain --------------------------------------------------------------------------------
+
+MODES = ("masses", "lumped")
+
+
+@partial(register_dataclass, data_fields=["chain", "coef", "gravity", "payload"], meta_fields=["mode"])
+@dataclass(frozen=True)
+class ElasticChain:
+    """``k(q) = chain.fk(q + C tau(q))``: a DH, URDF or PoE chain whose joints give under gravity.
+
+    ``mode="masses"``: ``coef: (n,)`` the joint compliances ``C_i`` (rad/(N m); m/N for a prismatic joint) and
+    ``tau`` from the chain's mass model plus ``payload`` (:func:`gravity_torques`); ``mode="lumped"``: ``coef``
+    the products of :func:`lumped_labels` (:func:`lumped_deflection`; ``payload`` unused). The torques are taken
+    at the commanded ``q`` on the chain's geometry (one fixed-point step: the deflection's own effect on them is
+    second order). Every other attribute (``n_joints``, ``revolute``, ``base``, ``tool``, limits, ...) is the
+    chain's.
+    """
+
+    chain: object
+    coef: Array
+    gravity: Array = field(default_factory=lambda: jnp.asarray(GRAVITY))
+    payload: Array = field(default_factory=lambda: jnp.zeros(4))
+    mode: str = "masses"
+
+    def __getattr__(self, name):
+        # Only missing attributes get here; no analytic IK (the chain's would ignore the deflection).
+        if name in ("chain", "ik", "split") or name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.chain, name)
+
+    def deflection(self, q: Array) -> Array:
+        """``C tau(q): (n,)`` for ``q: (n,)``."""
+        if self.mode == "lumped":
+            return lumped_deflection(self.chain, q, self.coef, self.gravity)
+        return self.coef * gravity_torques(self.chain, q, self.gravity, self.payload)
+
+    def transform(self, q: Array) -> Array:
+        return self.chain.transform(q + self.deflection(q))
+
+    def fk(self, q: Array) -> Array:
+        return self.chain.fk(q + self.deflection(q))
+
+    def to_spec(self) -> dict:
+        return {"kind": "elastic", "mode": self.mode, "chain": self.chain.to_spec(),
+                "coef": np.asarray(self.coef).tolist(), "gravity": np.asarray(self.gravity).tolist(),
+                "payload": np.asarray(self.payload).tolist()}
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> "ElasticChain":
+        from diffeocal.robots.spec import from_spec
+
+        if spec.get("mode", "masses") not in MODES:
+            raise ValueError(f"elastic chain: mode must be one of {MODES}, got {spec.get('mode')!r}")
+        return cls(from_spec(spec["chain"]), jnp.asarray(spec["coef"], dtype=jnp.float64),
+                   jnp.asarray(spec.get("gravity", GRAVITY), dtype=jnp.float64),
+                   jnp.asarray(spec.get("payload", [0.0] * 4), dtype=jnp.float64), spec.get("mode", "masses"))
+
+
+def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=None) -> ElasticChain:
+    """An :class:`ElasticChain` around ``chain`` (compliances zero unless ``coef``), its inputs checked."""
+    if not isinstance(chain, ELASTIC_KINDS):
+        raise TypeError(f"an elastic stage needs a DH, URDF or PoE chain, not {type(chain).__name__}")
+    if mode not in MODES:
+        raise ValueError(f"elastic mode must be one of {', '.join(MODES)}, got {mode!r}")
+    g = np.asarray(gravity, dtype=np.float64)
+    if g.shape != (3,) or not np.all(np.isfinite(g)) or not np.linalg.norm(g) > 0:
+        raise ValueError(f"gravity must be 3 finite numbers (m/s^2, in the robot's base frame), not all zero; "
+                         f"got {gravity!r}")
+    pl = np.zeros(4) if payload is None else np.asarray(payload, dtype=np.float64)
+    if pl.shape != (4,) or not np.all(np.isfinite(pl)) or pl[0] < 0:
+        raise ValueError(f"payload must be (mass, cx, cy, cz): a mass >= 0 (kg) and its centre in the flange frame "
+                         f"(m); got {payload!r}")
+    if mode == "masses" and not has_masses(chain) and not pl[0] > 0:
+        raise ValueError("joint compliances need a mass model: the robot has no link masses (URDF <inertial>, "
+                         "'mass' and 'com' per joint in a DH or PoE file) and no payload; use the lumped mode")
+    size = chain.n_joints if mode == "masses" else len(lumped_labels(chain.n_joints))
+    c = np.zeros(size) if coef is None else np.asarray(coef, dtype=np.float64)
+    if c.shape != (size,):
+        raise ValueError(f"elastic chain ({mode}): {size} coefficients expected, got shape {c.shape}")
+    return ElasticChain(chain, jnp.asarray(c), jnp.asarray(g), jnp.asarray(pl), mode)
