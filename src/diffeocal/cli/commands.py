@@ -21,7 +21,7 @@ from diffeocal.cli.options import (DATA_FRAME_HELP, DATA_HELP, FLOW_HELP, IGNORE
                                    PARAMS_HELP, ROBOT_HELP, DataFrame, ExportFormat, Flow, Frame, Integrator, Loss,
                                    Output, Units,
                                    _check_method_options, _columns_option, _diffeo_options, _exclude_option, _lines,
-                                   _orientation_scale, _params)
+                                   _orientation_scale, _params, _vector)
 from diffeocal.io.atomic import check_outputs
 
 
@@ -170,12 +170,14 @@ def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orient
     return meas
 
 
-def _make(method: str, robot, params, diffeo_options: dict, task_options: dict | None = None):
+def _make(method: str, robot, params, diffeo_options: dict, task_options: dict | None = None,
+          parametric: dict | None = None):
     """The estimator, from the one registry (:func:`diffeocal.calibrators.build`). ``task_options``
-    (``task="pose"``, ``orientation_scale``) go to every stage of a full-pose fit."""
+    (``task="pose"``, ``orientation_scale``) go to every stage of a full-pose fit; ``parametric`` to the geometric
+    stage (the elastic stage's gravity and payload)."""
     from diffeocal.calibrators import build
 
-    return build(method, robot, params=params, diffeo=diffeo_options, task=task_options)
+    return build(method, robot, params=params, diffeo=diffeo_options, task=task_options, parametric=parametric)
 
 
 def _require_pose_support(meas, method: str):
@@ -199,7 +201,7 @@ def _sensor_frame(cal, frame: str, option: str = "--frame"):
 
 def _has_frame_stage(method: str, params) -> bool:
     return methods.get(method).takes_params and (params is None or any(
-        p.split(".")[0].split("[")[0] == "base" for p in params))
+        p.split(".")[0].split("[")[0] in ("base", "default") for p in params))
 
 
 def _with_frames(method: str, frame: str, evidence, params, say: bool = True) -> str:
@@ -242,6 +244,10 @@ def calibrate(
     method: str = typer.Option("auto", help="auto (diffeo or parametric+diffeo, chosen on the training data) | "
                                + METHOD_HELP),
     params: Optional[str] = typer.Option(None, help=PARAMS_HELP),
+    gravity: Optional[str] = typer.Option(None, help="With --params ...,compliance: gravity in the robot's base "
+                                          "frame, gx,gy,gz in m/s^2 (default 0,0,-9.81; a tilted base tilts it)."),
+    payload: Optional[str] = typer.Option(None, help="With --params ...,compliance: the payload's mass (kg) and "
+                                          "centre of mass in the flange frame (m), m,cx,cy,cz."),
     columns: Optional[str] = _columns_option(),
     degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
     units: Units = typer.Option(Units.m, help="Length unit of the CSV positions (prismatic joints are metres)."),
@@ -303,8 +309,14 @@ def calibrate(
                          "(columns qw,qx,qy,qz)")
     task = {"task": "pose", **({"orientation_scale": orientation_scale} if orientation_scale is not None else {})}
     t0 = time.perf_counter()
+    elastic = {k: v for k, v in (("gravity", _vector(gravity, "--gravity", 3, "gx,gy,gz in m/s^2")),
+                                 ("payload", _vector(payload, "--payload", 4, "mass in kg, then cx,cy,cz in m")))
+               if v is not None}
+    if elastic and not (sel and any(p == "compliance" or p.startswith("compliance[") for p in sel)):
+        raise ValueError("--gravity and --payload set the elastic stage: add compliance to --params "
+                         "(e.g. --params default,compliance)")
     cal = _make(method, k0, sel, {**opts, "callback": _progress(t0), "progress": _phases(t0)},
-                task if meas.pose else None)
+                task if meas.pose else None, parametric=elastic or None)
     what = "poses" if meas.pose else "measurements"
     console.print(f"calibrating {robot} ({k0.n_joints} joints) on {meas.q.shape[0]} {what} from {data} "
                   f"with method {method}", highlight=False)

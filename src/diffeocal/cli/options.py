@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from enum import Enum
 from typing import Optional
 
@@ -71,7 +73,10 @@ DATA_HELP = ("CSV: q1..qn,x,y[,z] (positions) or q1..qn,x,y,z,qw,qx,qy,qz (full 
 
 PARAMS_HELP = ("Parameters of the parametric stage, comma-separated groups or labels: URDF base,tool,offsets,xyz,rpy,"
                "tip_rpy; DH a,alpha,d,theta,base,tool,tool_rpy; planar lengths,offsets,base (default: all, without "
-               "tool_rpy/tip_rpy for positions; for rigid: base,tool, and tool_rpy/tip_rpy for poses).")
+               "tool_rpy/tip_rpy for positions; for rigid: base,tool, and tool_rpy/tip_rpy for poses). 'default' is "
+               "that default; 'compliance' adds joint compliance under gravity (DH and URDF robots: one per joint "
+               "from the link masses, or without masses their products with the mass moments), e.g. "
+               "default,compliance.")
 
 
 IGNORE_ORIENTATION_HELP = "Read positions only, even where the CSV has orientation columns qw,qx,qy,qz."
@@ -121,6 +126,19 @@ def _lines(text: Optional[str]) -> tuple[int, ...]:
         return tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise ValueError(f"--exclude {text!r}: expected comma-separated file line numbers, e.g. 11,24") from None
+
+
+def _vector(text: Optional[str], option: str, n: int, what: str) -> list[float] | None:
+    """``--gravity 0,0,-9.81`` or ``--payload 2,0,0,0.05``: ``n`` comma-separated finite numbers."""
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{option} {text!r}: expected {n} comma-separated numbers ({what})")
+    return values
 
 
 def _params(text: Optional[str], method: str) -> list[str] | None:

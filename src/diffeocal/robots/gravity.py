@@ -244,14 +244,10 @@ class ElasticChain:
                 "payload": np.asarray(self.payload).tolist()}
 
     @classmethod
-    def from_spec(cls, spec: dict) -> "ElasticChain":
-        from diffeocal.robots.spec import from_spec
-
-        if spec.get("mode", "masses") not in MODES:
-            raise ValueError(f"elastic chain: mode must be one of {MODES}, got {spec.get('mode')!r}")
-        return cls(from_spec(spec["chain"]), jnp.asarray(spec["coef"], dtype=jnp.float64),
-                   jnp.asarray(spec.get("gravity", GRAVITY), dtype=jnp.float64),
-                   jnp.asarray(spec.get("payload", [0.0] * 4), dtype=jnp.float64), spec.get("mode", "masses"))
+    def from_spec(cls, spec: dict, chain) -> "ElasticChain":
+        """Inverse of ``to_spec``, with ``chain`` the model of ``spec["chain"]`` (``robots.from_spec`` reads both)."""
+        return elastic(chain, spec.get("mode", "masses"), spec.get("gravity", GRAVITY), spec.get("payload"),
+                       spec["coef"])
 
 
 def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=None) -> ElasticChain:

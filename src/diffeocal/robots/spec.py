@@ -62,8 +62,16 @@ def from_spec(spec: dict):
         cls = DHChain
     elif kind in ("urdf", "poe"):
         cls = URDFChain if kind == "urdf" else PoEChain
-    elif kind == "elastic":
-        from diffeocal.robots.gravity import ElasticChain as cls
+    elif kind == "elastic":  # a model with the elastic stage (robots.gravity): its chain, then the stage
+        from diffeocal.robots.gravity import ElasticChain
+
+        if not isinstance(spec.get("chain"), dict) or spec["chain"].get("kind") == "elastic":
+            raise RobotSpecError("an elastic robot spec needs 'chain', the spec of a DH, URDF or PoE chain")
+        chain = from_spec(spec["chain"])
+        try:
+            return ElasticChain.from_spec(spec, chain)
+        except (KeyError, TypeError, ValueError) as e:
+            raise RobotSpecError(f"invalid 'elastic' robot spec: {type(e).__name__}: {e}") from e
     else:
         raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf', 'poe' or 'elastic')")
     try:

@@ -1,0 +1,280 @@
+"""Elastic robots (issue 19): joint compliance under gravity, identified with the geometry, then the
+diffeomorphisms on top.
+
+**Simulated humanoid upper body** (``benchmarks/robots/torso_arm7.urdf``: a 2-joint torso and a 7-axis arm, 9
+joints, realistic link masses, the other arm and the head as fixed branches on the chest). The "real" robot is
+the URDF with errors on every joint origin (``|dxyz|`` up to 1 mm per axis, ``|drpy|`` up to 0.1 deg), joint
+offsets up to 0.1 deg and joint compliances (relative weights 0.5 for the torso, 1 for the shoulder, 2 for the
+upper arm and elbow, 4 for the wrist) scaled so that the flange sags by ``--sag`` (default 10 mm) with the arm
+stretched forward; its deflection solved to convergence (``q_a = q + C tau(q_a)``, where the stage takes one
+step), with the nominal masses. Measurements: a marker 3 cm off the flange, in a motion-capture frame (turned
+30 deg, 1.3 m away), Gaussian noise 0.5 mm per axis, 500 postures uniform within the joint limits. No link
+bending, no gear errors: the noise floor is the mean norm of the noise, ``sigma sqrt(8 / pi)``.
+Rows (the same 400 training / 100 held-out postures): rigid frames; geometric (``parametric``, its default
+parameters); geometric + elastic (``--params default,compliance``, the nominal masses); geometric + lumped
+elastic (the same without masses: compliance x mass-moment products); each of the first three with the
+diffeomorphisms on top (``parametric+diffeo``, kernel choices by leave-one-out). Compliances: the geometric +
+elastic fit on all 500 postures, against the simulated ones (relative error, where identifiable).
+
+**TIAGo** (real, ``../shared/data/tiago``, 34 postures, 8-fold cross-validation as in ``benchmarks/tiago.py``; its
+URDF has inertials): rigid frames, + compliance, + link corrections, + both, each with the diffeomorphisms on
+top (the rigid-first pipelines, ``rigid+diffeo``, being today's default there).
+
+Writes ``elastic.json`` and ``elastic.md`` (stamped) to ``--out`` (default ``docs/results``).
+
+    python -m benchmarks.elastic                         # full run (about 20 min on 2 shared cores)
+    python -m benchmarks.elastic --out /tmp/el --quick   # 200 postures, no diffeo rows, TIAGo parametric rows only
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks._common import RESULTS, TIAGO, write_result
+from diffeocal.calibrators import ParametricCalibrator, ParametricThenDiffeo, RigidFrames
+from diffeocal.calibrators.frames import FRAME_PARAMS
+from diffeocal.robots import load_urdf
+from diffeocal.robots.gravity import gravity_torques
+from diffeocal.robots.simulated import sample_configurations
+from diffeocal.stats import summary
+
+URDF = Path(__file__).resolve().parent / "robots" / "torso_arm7.urdf"
+MARKER = (0.0, 0.03, -0.02)  # in the flange frame, metres
+WEIGHTS = (0.5, 0.5, 1.0, 1.0, 2.0, 2.0, 4.0, 4.0, 4.0)
+STRETCHED = (0.0, 0.0, -np.pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # the arm forward, horizontal
+ELASTIC = ["default", "compliance"]
+STATS = ("mean", "median", "p95", "max")
+
+
+def nominal_robot():
+    return load_urdf(URDF, tip="flange", tool=MARKER)
+
+
+@dataclasses.dataclass
+class SimulatedHumanoid:
+    """The "real" robot of the module docstring (all draws from ``seed``)."""
+
+    sag: float = 10e-3
+    seed: int = 0
+
+    def __post_init__(self):
+        rng = np.random.default_rng([self.seed, 19])
+        r0 = nominal_robot()
+        n = r0.n_joints
+        self.nominal = r0
+        self.true_chain = dataclasses.replace(
+            r0, origin_xyz=r0.origin_xyz + rng.uniform(-1e-3, 1e-3, (n, 3)),
+            origin_rpy=r0.origin_rpy + np.radians(rng.uniform(-0.1, 0.1, (n, 3))),
+            offsets=r0.offsets + np.radians(rng.uniform(-0.1, 0.1, n)))
+        turn = np.radians(30.0)
+        S = np.eye(4)
+        S[:3, :3] = [[np.cos(turn), -np.sin(turn), 0.0], [np.sin(turn), np.cos(turn), 0.0], [0.0, 0.0, 1.0]]
+        S[:3, 3] = (1.1, -0.5, 0.4)
+        self.sensor_from_base = S
+        w = np.asarray(WEIGHTS)
+        q = jnp.asarray(STRETCHED)
+        dq = w * np.asarray(gravity_torques(self.true_chain, q))
+        h = 1e-6 / np.abs(dq).max()  # central differences: the sag is linear in the compliances' scale
+        fk = self.true_chain.fk
+        sag_per_unit = float(jnp.linalg.norm(fk(q + h * dq) - fk(q - h * dq))) / (2 * h)
+        self.compliance = w * self.sag / sag_per_unit
+
+    def joint_angles(self, q) -> np.ndarray:
+        """The deflected joint angles, ``q_a = q + C tau(q_a)`` to convergence (8 fixed-point steps)."""
+        tau = jax.jit(jax.vmap(lambda x: gravity_torques(self.true_chain, x)))
+        qa = np.asarray(q, dtype=float)
+        for _ in range(8):
+            qa = q + self.compliance * np.asarray(tau(jnp.asarray(qa)))
+        return qa
+
+    def __call__(self, q) -> np.ndarray:
+        p = np.asarray(jax.vmap(self.true_chain.fk)(jnp.asarray(self.joint_angles(q))))
+        return p @ self.sensor_from_base[:3, :3].T + self.sensor_from_base[:3, 3]
+
+    def deflection_at_flange(self, q) -> np.ndarray:
+        """``|k(q_a) - k(q)|``: how far gravity moves the marker, per posture (metres)."""
+        fk = jax.vmap(self.true_chain.fk)
+        return np.linalg.norm(np.asarray(fk(jnp.asarray(self.joint_angles(q))) - fk(jnp.asarray(q))), axis=1)
+
+
+SIM_METHODS = {
+    "rigid": ("rigid frames", lambda r: RigidFrames(r)),
+    "rigid+diffeo": ("rigid + diffeo", lambda r: ParametricThenDiffeo(r, FRAME_PARAMS, auto=True)),
+    "geometric": ("geometric", lambda r: ParametricCalibrator(r)),
+    "geometric+diffeo": ("geometric + diffeo", lambda r: ParametricThenDiffeo(r, auto=True)),
+    "geometric+elastic": ("geometric + elastic", lambda r: ParametricCalibrator(r, ELASTIC)),
+    "geometric+elastic+diffeo": ("geometric + elastic + diffeo", lambda r: ParametricThenDiffeo(r, ELASTIC, auto=True)),
+    "geometric+lumped": ("geometric + elastic, lumped (no masses)",
+                         lambda r: ParametricCalibrator(r, ELASTIC, elastic_mode="lumped")),
+}
+
+
+def _fit(make, robot, q, y, q_test, y_test) -> dict:
+    t0 = time.perf_counter()
+    est = make(robot).fit(q, y)
+    seconds = time.perf_counter() - t0
+    err = np.linalg.norm(est.predict(q_test) - y_test, axis=1)
+    return {"test": summary(err), "fit_seconds": seconds}, est
+
+
+def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: float = 10e-3, diffeo: bool = True,
+                  progress=print) -> dict:
+    arm = SimulatedHumanoid(sag=sag)
+    robot = arm.nominal
+    q = sample_configurations(n, robot.lower, robot.upper, seed=1)
+    y = arm(q) + sigma * np.random.default_rng(2).standard_normal((n, 3))
+    d = arm.deflection_at_flange(q)
+    test = np.zeros(n, dtype=bool)
+    test[np.random.default_rng(3).choice(n, n_test, replace=False)] = True
+    floor = np.linalg.norm(y[test] - arm(q[test]), axis=1)
+    progress(f"simulated: {n} postures, deflection at the marker mean {1e3 * d.mean():.1f} mm, max "
+             f"{1e3 * d.max():.1f} mm; noise floor (held-out) {1e3 * floor.mean():.2f} mm")
+    rows = {}
+    for key, (label, make) in SIM_METHODS.items():
+        if not diffeo and key.endswith("diffeo"):
+            continue
+        progress(f"{label}: fit on {n - n_test}, test on {n_test}")
+        try:
+            rows[key], est = _fit(make, robot, q[~test], y[~test], q[test], y[test])
+        except Exception as e:  # one failing method must not hide the others' results
+            rows[key] = {"error": f"{type(e).__name__}: {e}"}
+            progress(f"{label}: failed ({rows[key]['error']})")
+            continue
+        rows[key]["label"] = label
+        if key == "geometric+lumped":
+            rep = est.report_["elastic"]
+            rows[key]["lumped"] = {"n": len(rep["estimable"]) + len(rep["non_estimable"]),
+                                   "estimable": len(rep["estimable"])}
+        progress(f"{label}: held-out mean {1e3 * rows[key]['test']['mean']:.2f} mm ({rows[key]['fit_seconds']:.0f} s)")
+    progress("compliances: geometric + elastic on all postures")
+    est = ParametricCalibrator(robot, ELASTIC).fit(q, y)
+    rep = est.report_["elastic"]
+    comp = []
+    for i, name in enumerate(robot.joint_names):
+        lab = f"compliance[{i}]"
+        val, std, true = est.params_[lab], est.std_[lab], float(arm.compliance[i])
+        comp.append({"joint": name, "true": true, "identified": val, "std": std if np.isfinite(std) else None,
+                     "relative_error": abs(val - true) / true, "estimable": lab in rep["estimable"]})
+    return {"n": n, "n_test": n_test, "sigma": sigma, "sag_stretched": sag, "robot": str(URDF.name),
+            "marker": list(MARKER), "deflection": summary(d), "noise_floor": summary(floor),
+            "noise_floor_expected": sigma * float(np.sqrt(8 / np.pi)), "methods": rows, "compliance": comp}
+
+
+TIAGO_METHODS = {
+    "rigid": ("rigid frames", lambda r: RigidFrames(r)),
+    "rigid+diffeo": ("rigid + diffeo (today's default)", lambda r: ParametricThenDiffeo(r, FRAME_PARAMS, auto=True)),
+    "rigid+elastic": ("rigid + compliance", lambda r: ParametricCalibrator(r, [*FRAME_PARAMS, "compliance"])),
+    "rigid+elastic+diffeo": ("rigid + compliance + diffeo",
+                             lambda r: ParametricThenDiffeo(r, [*FRAME_PARAMS, "compliance"], auto=True)),
+    "geometric": ("geometric (+ link corrections)", lambda r: ParametricCalibrator(r)),
+    "geometric+diffeo": ("geometric + diffeo", lambda r: ParametricThenDiffeo(r, auto=True)),
+    "geometric+elastic": ("geometric + compliance", lambda r: ParametricCalibrator(r, ELASTIC)),
+    "geometric+elastic+diffeo": ("geometric + compliance + diffeo",
+                                 lambda r: ParametricThenDiffeo(r, ELASTIC, auto=True)),
+}
+
+
+def run_tiago(data_dir: Path = TIAGO, diffeo: bool = True, n_folds: int = 8, progress=print) -> dict:
+    from benchmarks.tiago import BAD_ROW, cross_validate, load
+
+    robot, q_all, y_all = load(data_dir)
+    keep = np.setdiff1d(np.arange(len(q_all)), [BAD_ROW])
+    q, y = q_all[keep], y_all[keep]
+    folds = np.arange(len(q)) % n_folds
+    rows = {}
+    for key, (label, make) in TIAGO_METHODS.items():
+        if not diffeo and key.endswith("diffeo"):
+            continue
+        progress(f"TIAGo {label}: {n_folds}-fold cross-validation")
+        try:
+            rows[key] = cross_validate(make, robot, q, y, folds)
+        except Exception as e:
+            rows[key] = {"error": f"{type(e).__name__}: {e}"}
+            progress(f"TIAGo {label}: failed ({rows[key]['error']})")
+            continue
+        rows[key].pop("errors", None)
+        rows[key]["label"] = label
+        progress(f"TIAGo {label}: mean {1e3 * rows[key]['test']['mean']:.2f} mm")
+    est = ParametricCalibrator(robot, [*FRAME_PARAMS, "compliance"]).fit(q, y)
+    comp = {name: {"identified": est.params_[f"compliance[{i}]"], "std": est.std_[f"compliance[{i}]"]
+                   if np.isfinite(est.std_[f"compliance[{i}]"]) else None}
+            for i, name in enumerate(robot.joint_names)}
+    return {"n_postures": int(len(q)), "n_folds": n_folds, "dropped_rows": [BAD_ROW], "methods": rows,
+            "compliance_rigid_plus": comp}
+
+
+def _table(rows: dict, title: str) -> list[str]:
+    out = [f"| {title} | mean [mm] | median [mm] | p95 [mm] | max [mm] | fit [s] |", "|---|---|---|---|---|---|"]
+    for r in rows.values():
+        if "error" in r:
+            out.append(f"| {r.get('label', '?')} | failed: {r['error']} | | | | |")
+            continue
+        out.append(f"| {r['label']} | " + " | ".join(f"{1e3 * r['test'][s]:.2f}" for s in STATS)
+                   + f" | {r['fit_seconds']:.1f} |")
+    return out
+
+
+def markdown(result: dict) -> str:
+    out = []
+    sim = result.get("simulated")
+    if sim:
+        m = sim["methods"]
+        floor = sim["noise_floor"]["mean"]
+        out += [f"**Simulated torso + 7-axis arm** ({sim['robot']}, 9 joints): {sim['n']} postures, "
+                f"{sim['n'] - sim['n_test']} training / {sim['n_test']} held out; noise {1e3 * sim['sigma']:.1f} mm "
+                f"per axis; gravity moves the marker by {1e3 * sim['deflection']['mean']:.1f} mm on average "
+                f"(max {1e3 * sim['deflection']['max']:.1f} mm; {1e3 * sim['sag_stretched']:.0f} mm with the arm "
+                f"stretched forward). Noise floor (held-out |noise|): {1e3 * floor:.2f} mm.", ""]
+        out += _table(m, "method")
+        g, e = m.get("geometric", {}), m.get("geometric+elastic", {})
+        if "test" in g and "test" in e:
+            out += ["", f"Geometric + elastic: {e['test']['mean'] / floor:.2f}x the noise floor (target <= 1.3x), "
+                        f"{g['test']['mean'] / e['test']['mean']:.1f}x below the geometric fit (target >= 2x)."]
+        lump = m.get("geometric+lumped", {}).get("lumped")
+        if lump:
+            out += [f"Lumped mode: {lump['n']} compliance x mass-moment products, {lump['estimable']} identifiable on "
+                    "these data (the rest are structural combinations, reported and held at zero)."]
+        out += ["", "Compliances (geometric + elastic on all postures), rad/(N m):", "",
+                "| joint | simulated | identified | std | relative error | identifiable |", "|---|---|---|---|---|---|"]
+        for c in sim["compliance"]:
+            std = f"{c['std']:.2e}" if c["std"] is not None else "-"
+            out.append(f"| {c['joint']} | {c['true']:.3e} | {c['identified']:.3e} | {std} | "
+                       f"{100 * c['relative_error']:.1f}% | {'yes' if c['estimable'] else 'no'} |")
+    tia = result.get("tiago")
+    if tia:
+        out += ["", f"**TIAGo** (real, {tia['n_postures']} postures, {tia['n_folds']}-fold cross-validation, "
+                "posture i in fold i mod 8, the README's bad row dropped; masses from its URDF):", ""]
+        out += _table(tia["methods"], "method")
+    return "\n".join(out) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=RESULTS, help="output directory (default docs/results)")
+    ap.add_argument("--quick", action="store_true", help="200 postures, no diffeo rows")
+    ap.add_argument("--sag", type=float, default=10e-3, help="flange sag with the arm stretched forward (m)")
+    ap.add_argument("--no-tiago", action="store_true", help="the simulated robot only")
+    ap.add_argument("--data", type=Path, default=TIAGO, help="directory of the TIAGo files")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    n, n_test = (200, 50) if args.quick else (500, 100)
+    result = {"benchmark": "elastic", "simulated": run_simulated(n, n_test, sag=args.sag, diffeo=not args.quick)}
+    if not args.no_tiago and (args.data / "tiago_nov_30_64.csv").exists():
+        result["tiago"] = run_tiago(args.data, diffeo=not args.quick)
+    result["seconds"] = time.perf_counter() - t0
+    print(markdown(result))
+    write_result("elastic", args.out, result, markdown(result) + f"\nTotal run time {result['seconds']:.0f} s.\n",
+                 argv=argv)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

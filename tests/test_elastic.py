@@ -1,0 +1,279 @@
+"""The elastic stage (issue 19): gravity torques from the nominal mass model, joint compliances identified with
+the geometry (or, without masses, their lumped products with the mass moments), the model file and the
+command line."""
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from diffeocal.calibrators import ParametricCalibrator, ParametricThenDiffeoLinear, load_model
+from diffeocal.calibrators.parametric import elastic_stage
+from diffeocal.cli import app
+from diffeocal.io.data import write_measurements
+from diffeocal.robots import DHChain, PlanarChain, PoEChain, URDFChain, from_spec, load_robot, load_urdf, ur5e
+from diffeocal.robots.gravity import (ElasticChain, elastic, gravity_torques, lumped_deflection, lumped_labels,
+                                      lumped_pairs, potential_energy)
+from diffeocal.robots.spec import RobotSpecError
+
+ROOT = Path(__file__).resolve().parents[1]
+TORSO_ARM = ROOT / "benchmarks" / "robots" / "torso_arm7.urdf"
+TILTED = np.array([1.2, -2.0, -9.5])  # a base mounted off level
+PAYLOAD = np.array([1.5, 0.01, -0.02, 0.06])
+
+
+def _dh(modified=False, prismatic=False, masses=True):
+    r = ur5e(tool=[0.01, 0.0, 0.1])
+    rng = np.random.default_rng(4)
+    rev = (True, True, not prismatic, True, True, True)
+    return DHChain(a=r.a, alpha=r.alpha, d=r.d, theta=r.theta + 0.1, revolute=rev, modified=modified, tool=r.tool,
+                   masses=[3.7, 8.0, 2.8, 1.4, 1.3, 0.4] if masses else None,
+                   coms=0.05 * rng.standard_normal((6, 3)) if masses else None)
+
+
+def _potential_by_subchains(robot, q, g, payload):
+    """``V(q) = -sum m_k g . c_k(q)`` with each centre of mass placed by the chain's own forward kinematics (a
+    chain cut after joint ``k`` whose measured point is ``s_k``): independent of ``robots.gravity``'s frames."""
+    n = robot.n_joints
+    V = 0.0
+    for k in range(n):
+        if isinstance(robot, DHChain):
+            sub = DHChain(a=robot.a[:k + 1], alpha=robot.alpha[:k + 1], d=robot.d[:k + 1], theta=robot.theta[:k + 1],
+                          revolute=robot.revolute[:k + 1], modified=robot.modified, tool=robot.coms[k])
+        elif isinstance(robot, URDFChain):
+            sub = URDFChain(origin_xyz=robot.origin_xyz[:k + 1], origin_rpy=robot.origin_rpy[:k + 1],
+                            axes=robot.axes[:k + 1], joint_types=robot.joint_types[:k + 1], tool=robot.coms[k],
+                            offsets=robot.offsets[:k + 1], limits=robot.limits[:k + 1])
+        else:
+            sub = PoEChain(screws=robot.screws[:k + 1], revolute=robot.revolute[:k + 1], tool=robot.coms[k])
+        V = V - robot.masses[k] * (g @ sub.fk(q[:k + 1]))
+    if payload is not None:  # the flange frame: the chain without its tool point and base
+        if isinstance(robot, DHChain):
+            flange = DHChain(a=robot.a, alpha=robot.alpha, d=robot.d, theta=robot.theta, revolute=robot.revolute,
+                             modified=robot.modified, tool=payload[1:])
+        elif isinstance(robot, URDFChain):
+            flange = URDFChain(origin_xyz=robot.origin_xyz, origin_rpy=robot.origin_rpy, axes=robot.axes,
+                               joint_types=robot.joint_types, tip_xyz=robot.tip_xyz, tip_rpy=robot.tip_rpy,
+                               tool=payload[1:], offsets=robot.offsets, limits=robot.limits)
+        else:
+            flange = PoEChain(screws=robot.screws, revolute=robot.revolute, home=robot.home, tool=payload[1:])
+        V = V - payload[0] * (g @ flange.fk(q))
+    return V
+
+
+def _check_against_potential(robot, seed=0, k=3):
+    q = jnp.asarray(np.random.default_rng(seed).uniform(-2.5, 2.5, (k, robot.n_joints)))
+    for g, pl in ((np.array([0.0, 0.0, -9.81]), None), (TILTED, PAYLOAD)):
+        g = jnp.asarray(g)
+        tau = np.asarray(jax.jit(jax.vmap(lambda x: gravity_torques(robot, x, g, pl)))(q))
+        ref = -np.asarray(jax.jit(jax.vmap(jax.grad(lambda x: _potential_by_subchains(robot, x, g, pl))))(q))
+        np.testing.assert_allclose(tau, ref, rtol=1e-10, atol=1e-10)
+        own = -np.asarray(jax.jit(jax.vmap(jax.grad(lambda x: potential_energy(robot, x, g, pl))))(q))
+        np.testing.assert_allclose(tau, own, rtol=1e-10, atol=1e-10)
+    return tau
+
+
+@pytest.mark.parametrize("modified,prismatic", [(False, False), (True, False), (False, True)])
+def test_dh_torques_are_minus_the_potential_gradient(modified, prismatic):
+    tau = _check_against_potential(_dh(modified, prismatic))
+    assert np.abs(tau).max() > 1.0  # not trivially zero
+
+
+def test_urdf_torques_are_minus_the_potential_gradient():
+    robot = load_urdf(TORSO_ARM, tip="flange", tool=[0.0, 0.03, -0.02])
+    _check_against_potential(robot)
+    # Prismatic joints and offsets too (the TIAGo's torso lifts).
+    shifted = URDFChain(origin_xyz=robot.origin_xyz, origin_rpy=robot.origin_rpy + 0.05, axes=robot.axes,
+                        joint_types=("prismatic",) + robot.joint_types[1:], tip_xyz=robot.tip_xyz,
+                        offsets=np.linspace(-0.1, 0.1, robot.n_joints), limits=((0.0, 0.3),) + robot.limits[1:],
+                        masses=robot.masses, coms=robot.coms)
+    _check_against_potential(shifted, seed=1)
+
+
+def test_poe_torques_are_minus_the_potential_gradient():
+    from diffeocal.robots import poe_from_dh
+
+    r = _dh()
+    p = poe_from_dh(DHChain(a=r.a, alpha=r.alpha, d=r.d, theta=r.theta, revolute=r.revolute, tool=r.tool))
+    p = PoEChain(screws=p.screws, revolute=p.revolute, home=p.home, tool=p.tool,
+                 masses=np.asarray(r.masses), coms=np.random.default_rng(1).uniform(-0.5, 0.5, (6, 3)))
+    _check_against_potential(p)
+
+
+def test_urdf_inertials_fold_fixed_links_and_branches():
+    robot = load_urdf(TORSO_ARM, tip="flange")
+    # chest 14 kg + left arm 9 kg + head 4 kg hang on the torso pitch joint; every link's mass is counted once.
+    assert robot.masses[1] == pytest.approx(27.0)
+    assert robot.masses.sum() == pytest.approx(4 + 14 + 9 + 4 + 2.5 + 2 + 2.2 + 1.5 + 1.3 + 0.6 + 0.8)
+    # The chest body's centre of mass, in the frame after torso_pitch: (14 (0,0,.22) + 9 (0,.30,.05) + 4 (0,0,.58)) / 27.
+    np.testing.assert_allclose(robot.coms[1], np.array([0.0, 9 * 0.30, 14 * 0.22 + 9 * 0.05 + 4 * 0.58]) / 27,
+                               atol=1e-12)
+    spec = robot.to_spec()
+    assert spec["joints"][1]["mass"] == pytest.approx(27.0)
+    again = from_spec(json.loads(json.dumps(spec)))
+    np.testing.assert_array_equal(np.asarray(again.coms), np.asarray(robot.coms))
+
+
+def test_dh_file_masses_and_their_errors(tmp_path):
+    rows = "".join(f"[[joints]]\na = {a}\nalpha = {al}\nd = {d}\ntheta = 0.0\nmass = {m}\ncom = [0.0, 0.0, 0.01]\n"
+                   for a, al, d, m in ((0.0, 1.5708, 0.16, 3.7), (-0.42, 0.0, 0.0, 8.0), (-0.39, 0.0, 0.0, 2.8)))
+    path = tmp_path / "arm.toml"
+    path.write_text(rows)
+    robot = load_robot(str(path))
+    np.testing.assert_allclose(robot.masses, [3.7, 8.0, 2.8])
+    assert from_spec(robot.to_spec()).masses is not None
+    assert "mass" not in ur5e().to_spec()["joints"][0]  # specs without masses unchanged
+    path.write_text(rows.replace("mass = 8.0", "mass = -8.0"))
+    with pytest.raises(RobotSpecError, match="mass"):
+        load_robot(str(path))
+    path.write_text(rows.replace("com = [0.0, 0.0, 0.01]", "com = [0.0, 0.01]", 1))
+    with pytest.raises(RobotSpecError, match="com"):
+        load_robot(str(path))
+
+
+def test_lumped_deflection_is_the_compliance_times_the_mass_moments():
+    r = _dh()
+    C = np.arange(1, 7) * 1e-4
+    coef = []
+    for i, k in lumped_pairs(6):
+        m, s = float(r.masses[k]), np.asarray(r.coms[k])
+        coef += list(C[i] * np.array([m, *(m * s)]))
+    q = jnp.asarray(np.random.default_rng(0).uniform(-2, 2, 6))
+    np.testing.assert_allclose(lumped_deflection(r, q, jnp.asarray(coef), TILTED),
+                               C * gravity_torques(r, q, TILTED), rtol=1e-12, atol=1e-15)
+    assert len(lumped_labels(6)) == 4 * 21
+
+
+@pytest.fixture(scope="module")
+def elastic_data():
+    """A UR5e with masses, DH errors and compliances, measured in a turned frame, noise-free."""
+    r = _dh()
+    rng = np.random.default_rng(7)
+    true = DHChain(a=r.a + 1e-3 * rng.standard_normal(6), alpha=r.alpha + 1e-3 * rng.standard_normal(6),
+                   d=r.d + 1e-3 * rng.standard_normal(6), theta=r.theta + 1e-3 * rng.standard_normal(6),
+                   revolute=r.revolute, tool=r.tool + 1e-3, masses=r.masses, coms=r.coms)
+    C = np.array([2e-4, 2e-4, 3e-4, 8e-4, 8e-4, 8e-4])
+    truth = elastic(true, payload=PAYLOAD, gravity=TILTED, coef=C)
+    q = rng.uniform(-2.5, 2.5, (60, 6))
+    S = np.eye(4)
+    S[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    S[:3, 3] = [0.5, -0.2, 0.1]
+    y = np.asarray(jax.vmap(truth.fk)(jnp.asarray(q))) @ S[:3, :3].T + S[:3, 3]
+    return r, q, y, C
+
+
+def test_compliances_recovered_noise_free(elastic_data):
+    r, q, y, C = elastic_data
+    geo = ParametricCalibrator(r).fit(q, y)
+    est = ParametricCalibrator(r, ["default", "compliance"], gravity=TILTED, payload=PAYLOAD).fit(q, y)
+    assert isinstance(est.robot_, ElasticChain)
+    err = np.linalg.norm(est.predict(q) - y, axis=1)
+    assert err.max() < 1e-9 < 1e-5 < geo.report_["train_rms"]  # the geometry alone cannot explain the sag
+    got = np.array([est.params_[f"compliance[{i}]"] for i in range(6)])
+    np.testing.assert_allclose(got, C, rtol=1e-6)
+    rep = est.report_["elastic"]
+    assert rep["mode"] == "masses" and rep["non_estimable"] == [] and len(rep["estimable"]) == 6
+    # Gravity along the first axis: that joint's compliance sees no torque, and the report says so.
+    up = ParametricCalibrator(r, ["default", "compliance"]).fit(q, y)
+    assert "compliance[0]" in up.report_["elastic"]["non_estimable"]
+
+
+def test_lumped_mode_without_masses(elastic_data):
+    r, q, y, C = elastic_data
+    bare = _dh(masses=False)
+    with pytest.raises(ValueError, match="mass"):
+        ParametricCalibrator(bare, ["default", "compliance"], elastic_mode="masses")
+    est = ParametricCalibrator(bare, ["default", "compliance"], gravity=TILTED).fit(q, y)
+    rep = est.report_["elastic"]
+    assert rep["mode"] == "lumped"
+    assert len(rep["estimable"]) + len(rep["non_estimable"]) == 84
+    assert rep["non_estimable"] and len(rep["estimable"]) >= 20
+    # The payload lumps into the last body: noise-free data are fitted exactly, without any mass model.
+    assert np.linalg.norm(est.predict(q) - y, axis=1).max() < 1e-8
+    assert elastic_stage(bare)["mode"] == "lumped"
+
+
+def test_elastic_stage_for_auto(elastic_data):
+    r = elastic_data[0]
+    st = elastic_stage(r)
+    assert st["mode"] == "masses" and st["params"][-1] == "compliance" and st["n_params"] == 6
+    assert elastic_stage(PlanarChain([1.0, 0.5])) is None
+    assert elastic_stage(_dh(masses=False), n_measurements=20) is None  # 60 equations for 84 + 45 parameters
+    ParametricCalibrator(r, st["params"])  # what auto will build
+
+
+def test_clear_errors():
+    with pytest.raises(ValueError, match="compliance"):
+        ParametricCalibrator(PlanarChain([1.0, 0.5]), ["lengths", "compliance"])
+    with pytest.raises(ValueError, match="compliance"):
+        ParametricCalibrator(_dh(), gravity=TILTED)
+    with pytest.raises(ValueError, match="gravity"):
+        ParametricCalibrator(_dh(), ["default", "compliance"], gravity=[0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="payload"):
+        ParametricCalibrator(_dh(), ["default", "compliance"], payload=[-1.0, 0.0, 0.0, 0.0])
+
+
+def test_model_file_round_trip(elastic_data, tmp_path):
+    r, q, y, C = elastic_data
+    est = ParametricCalibrator(r, ["default", "compliance"], gravity=TILTED, payload=PAYLOAD).fit(q, y)
+    est.save(tmp_path / "p.dcal")
+    back = load_model(tmp_path / "p.dcal")
+    np.testing.assert_allclose(back.predict(q[:5]), est.predict(q[:5]), atol=1e-13)
+    assert back.params_ == est.params_ and back.get_config()["payload"] == list(PAYLOAD)
+    hy = ParametricThenDiffeoLinear(r, ["default", "compliance"], parametric={"gravity": TILTED, "payload": PAYLOAD},
+                                    auto=False, sigma=1e-4).fit(q, y)
+    assert isinstance(hy.second_.robot, ElasticChain)  # the kernel stage sits on the elastic model
+    hy.save(tmp_path / "h.dcal")
+    back = load_model(tmp_path / "h.dcal")
+    np.testing.assert_allclose(back.predict(q[:5]), hy.predict(q[:5]), atol=1e-12)
+    spec = back.parametric_.robot_.to_spec()
+    assert spec["kind"] == "elastic"
+    np.testing.assert_allclose(from_spec(spec).fk(jnp.asarray(q[0])), back.parametric_.robot_.fk(jnp.asarray(q[0])))
+
+
+def test_cli_calibrate_predict_evaluate(tmp_path, elastic_data):
+    r, q, y, C = elastic_data
+    spec = {**r.to_spec(), "kind": "dh"}
+    spec.pop("base")
+    lines = [f"convention = \"{spec['convention']}\"", f"tool = {spec['tool']}"]
+    for j in spec["joints"]:
+        lines += ["[[joints]]"] + [f"{k} = {json.dumps(v)}" for k, v in j.items()]
+    (tmp_path / "arm.toml").write_text("\n".join(lines) + "\n")
+    write_measurements(tmp_path / "train.csv", q[:50], y[:50])
+    write_measurements(tmp_path / "test.csv", q[50:], y[50:])
+    runner = CliRunner()
+    out = tmp_path / "m.dcal"
+    res = runner.invoke(app, ["calibrate", "--robot", str(tmp_path / "arm.toml"), "--data", str(tmp_path / "train.csv"),
+                              "--out", str(out), "--method", "parametric+diffeo", "--params", "default,compliance",
+                              "--gravity", ",".join(map(str, TILTED)), "--payload", ",".join(map(str, PAYLOAD)),
+                              "--no-auto", "--sigma", "1e-4", "--steps", "2"])
+    assert res.exit_code == 0, res.output
+    model = load_model(out)
+    assert model.method == "parametric+diffeo" and isinstance(model.parametric_.robot_, ElasticChain)
+    res = runner.invoke(app, ["evaluate", "--model", str(out), "--data", str(tmp_path / "test.csv"),
+                              "--json", str(tmp_path / "e.json")])
+    assert res.exit_code == 0, res.output
+    ev = json.loads((tmp_path / "e.json").read_text())
+    assert ev["methods"]["calibrated (parametric+diffeo)"]["mean"] < 1e-6
+    res = runner.invoke(app, ["predict", "--model", str(out), "--joints", str(tmp_path / "test.csv"),
+                              "--out", str(tmp_path / "y.csv")])
+    assert res.exit_code == 0, res.output
+    pred = np.loadtxt(tmp_path / "y.csv", delimiter=",", skiprows=1)
+    assert np.abs(pred - y[50:]).max() < 1e-6
+    res = runner.invoke(app, ["calibrate", "--robot", str(tmp_path / "arm.toml"), "--data", str(tmp_path / "train.csv"),
+                              "--out", str(tmp_path / "x.dcal"), "--method", "parametric", "--payload", "1,0,0,0"])
+    assert res.exit_code != 0 and "compliance" in res.output
+
+
+@pytest.mark.slow
+def test_benchmark_quick(tmp_path):
+    from benchmarks.elastic import main
+
+    assert main(["--quick", "--no-tiago", "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "elastic.json").read_text())["simulated"]
+    m = res["methods"]
+    assert m["geometric+elastic"]["test"]["mean"] < 0.5 * m["geometric"]["test"]["mean"]
