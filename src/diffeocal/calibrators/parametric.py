@@ -232,6 +232,15 @@ def _elastic(robot: ElasticChain) -> Parameterization:
                             np.concatenate([geo.nominal, np.asarray(robot.coef)]), geo.pose_only)
 
 
+DEAD_TORQUE = 1e-9  # relative to the largest joint deflection per unit coefficient (see _live_columns)
+
+
+@jax.jit
+def _deflection_jacobian(model: ElasticChain, q):
+    """``d (C tau(q_i)) / d coef``: ``(N, n, k)`` on the nominal model."""
+    return jax.jacfwd(lambda c: jax.vmap(dataclasses.replace(model, coef=c).deflection)(q))(model.coef)
+
+
 def wants_elastic(params) -> bool:
     """Whether a selection (group names and labels) asks for the elastic stage."""
     if params is None:
@@ -467,7 +476,8 @@ class ParametricCalibrator(Calibrator):
                                  f"(lower triangular, positive finite diagonal), got shape {L.shape}")
             whitened = lambda r: solve_triangular(L, r, lower=True)  # noqa: E731
         raw_res = lambda p: np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj))  # noqa: E731
-        raw_jac = lambda p: np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel]  # noqa: E731
+        live = self._live_columns(qj[used])
+        raw_jac = lambda p: np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel] * live  # noqa: E731
         res_fn = lambda p: whitened(raw_res(p))  # noqa: E731
         jac_fn = lambda p: whitened(raw_jac(p))  # noqa: E731
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
@@ -531,7 +541,7 @@ class ParametricCalibrator(Calibrator):
             # unitless and the training residual's RMS per coordinate stands in).
             noise = s2 if whiten is None else float(np.mean(r[rows] ** 2))
             Jm = raw_jac(p).reshape(q.shape[0], m, n_sel)[used]
-            ref = float(np.percentile(np.sqrt(np.einsum("iap,pr,iar->i", Jm[:, :robot0.dim], cov, Jm[:, :robot0.dim])),
+            ref = float(np.percentile(np.sqrt(np.maximum(np.einsum("iap,pr,iar->i", Jm[:, :robot0.dim], cov, Jm[:, :robot0.dim]), 0.0)),
                                       REFERENCE_PERCENTILE))
             self.uncertainty_ = {"covariance": cov, "noise_variance": noise, "reference_std": ref}
         e = leave_one_out(J[rows], r[rows], m, rank)
@@ -553,6 +563,23 @@ class ParametricCalibrator(Calibrator):
         self.report_["fit_seconds"] = self.fit_seconds_
         self.fitted_ = True
         return self
+
+    def _live_columns(self, q) -> np.ndarray:
+        """1 per selected parameter, 0 for an elastic coefficient that moves no joint on the nominal model at any of
+        the postures ``q`` (a joint whose axis is along gravity, or that carries all its mass on its axis: its
+        torque is zero, and after a geometric correction a round-off of it would look identifiable once the
+        Jacobian's columns are scaled to unit norm). Its column is zeroed: the SVD reports it unidentifiable."""
+        live = np.ones(int(self.mask.sum()))
+        if not self.elastic_:
+            return live
+        J = np.asarray(_deflection_jacobian(self.model0, q))  # (N, n, k): linear in the coefficients
+        norms = np.sqrt(np.sum(J**2, axis=(0, 1)))
+        dead = norms <= DEAD_TORQUE * norms.max()
+        labels = compliance_labels(self.robot, self.model0.mode)
+        for lab, d in zip(labels, dead):
+            if d and lab in self.selected:
+                live[self.selected.index(lab)] = 0.0
+        return live
 
     def _elastic_report(self, info: dict) -> dict:
         """The elastic stage: its mode, gravity and payload, and which of its selected coefficients the data
