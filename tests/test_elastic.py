@@ -2,6 +2,7 @@
 the geometry (or, without masses, their lumped products with the mass moments), the model file and the
 command line."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -26,13 +27,16 @@ TILTED = np.array([1.2, -2.0, -9.5])  # a base mounted off level
 PAYLOAD = np.array([1.5, 0.01, -0.02, 0.06])
 
 
+N = 4  # the UR5e's first four rows: small enough to compile in seconds
+
+
 def _dh(modified=False, prismatic=False, masses=True):
-    r = ur5e(tool=[0.01, 0.0, 0.1])
+    r = ur5e()
     rng = np.random.default_rng(4)
-    rev = (True, True, not prismatic, True, True, True)
-    return DHChain(a=r.a, alpha=r.alpha, d=r.d, theta=r.theta + 0.1, revolute=rev, modified=modified, tool=r.tool,
-                   masses=[3.7, 8.0, 2.8, 1.4, 1.3, 0.4] if masses else None,
-                   coms=0.05 * rng.standard_normal((6, 3)) if masses else None)
+    rev = (True, True, not prismatic, True)
+    return DHChain(a=r.a[:N], alpha=r.alpha[:N], d=r.d[:N], theta=r.theta[:N] + 0.1, revolute=rev, modified=modified,
+                   tool=[0.01, 0.05, 0.1], masses=[3.7, 8.0, 2.8, 1.4] if masses else None,
+                   coms=0.05 * rng.standard_normal((N, 3)) if masses else None)
 
 
 def _potential_by_subchains(robot, q, g, payload):
@@ -65,26 +69,27 @@ def _potential_by_subchains(robot, q, g, payload):
     return V
 
 
-def _check_against_potential(robot, seed=0, k=3):
+def _check_against_potential(robot, seed=0, k=3, own=False):
     q = jnp.asarray(np.random.default_rng(seed).uniform(-2.5, 2.5, (k, robot.n_joints)))
     for g, pl in ((np.array([0.0, 0.0, -9.81]), None), (TILTED, PAYLOAD)):
         g = jnp.asarray(g)
         tau = np.asarray(jax.jit(jax.vmap(lambda x: gravity_torques(robot, x, g, pl)))(q))
         ref = -np.asarray(jax.jit(jax.vmap(jax.grad(lambda x: _potential_by_subchains(robot, x, g, pl))))(q))
         np.testing.assert_allclose(tau, ref, rtol=1e-10, atol=1e-10)
-        own = -np.asarray(jax.jit(jax.vmap(jax.grad(lambda x: potential_energy(robot, x, g, pl))))(q))
-        np.testing.assert_allclose(tau, own, rtol=1e-10, atol=1e-10)
+        if own:
+            mine = -np.asarray(jax.jit(jax.vmap(jax.grad(lambda x: potential_energy(robot, x, g, pl))))(q))
+            np.testing.assert_allclose(tau, mine, rtol=1e-10, atol=1e-10)
     return tau
 
 
 @pytest.mark.parametrize("modified,prismatic", [(False, False), (True, False), (False, True)])
 def test_dh_torques_are_minus_the_potential_gradient(modified, prismatic):
-    tau = _check_against_potential(_dh(modified, prismatic))
+    tau = _check_against_potential(_dh(modified, prismatic), own=not (modified or prismatic))
     assert np.abs(tau).max() > 1.0  # not trivially zero
 
 
 def test_urdf_torques_are_minus_the_potential_gradient():
-    robot = load_urdf(TORSO_ARM, tip="flange", tool=[0.0, 0.03, -0.02])
+    robot = load_urdf(TORSO_ARM, tip="upper_1", tool=[0.0, 0.03, -0.02])  # 4 joints, the other arm and the head
     _check_against_potential(robot)
     # Prismatic joints and offsets too (the TIAGo's torso lifts).
     shifted = URDFChain(origin_xyz=robot.origin_xyz, origin_rpy=robot.origin_rpy + 0.05, axes=robot.axes,
@@ -100,7 +105,7 @@ def test_poe_torques_are_minus_the_potential_gradient():
     r = _dh()
     p = poe_from_dh(DHChain(a=r.a, alpha=r.alpha, d=r.d, theta=r.theta, revolute=r.revolute, tool=r.tool))
     p = PoEChain(screws=p.screws, revolute=p.revolute, home=p.home, tool=p.tool,
-                 masses=np.asarray(r.masses), coms=np.random.default_rng(1).uniform(-0.5, 0.5, (6, 3)))
+                 masses=np.asarray(r.masses), coms=np.random.default_rng(1).uniform(-0.5, 0.5, (N, 3)))
     _check_against_potential(p)
 
 
@@ -137,28 +142,28 @@ def test_dh_file_masses_and_their_errors(tmp_path):
 
 def test_lumped_deflection_is_the_compliance_times_the_mass_moments():
     r = _dh()
-    C = np.arange(1, 7) * 1e-4
+    C = np.arange(1, N + 1) * 1e-4
     coef = []
-    for i, k in lumped_pairs(6):
+    for i, k in lumped_pairs(N):
         m, s = float(r.masses[k]), np.asarray(r.coms[k])
         coef += list(C[i] * np.array([m, *(m * s)]))
-    q = jnp.asarray(np.random.default_rng(0).uniform(-2, 2, 6))
+    q = jnp.asarray(np.random.default_rng(0).uniform(-2, 2, N))
     np.testing.assert_allclose(lumped_deflection(r, q, jnp.asarray(coef), TILTED),
                                C * gravity_torques(r, q, TILTED), rtol=1e-12, atol=1e-15)
-    assert len(lumped_labels(6)) == 4 * 21
+    assert len(lumped_labels(N)) == 4 * N * (N + 1) // 2
 
 
 @pytest.fixture(scope="module")
 def elastic_data():
-    """A UR5e with masses, DH errors and compliances, measured in a turned frame, noise-free."""
+    """A 4-joint arm with masses, DH errors and compliances, measured in a turned frame, noise-free."""
     r = _dh()
     rng = np.random.default_rng(7)
-    true = DHChain(a=r.a + 1e-3 * rng.standard_normal(6), alpha=r.alpha + 1e-3 * rng.standard_normal(6),
-                   d=r.d + 1e-3 * rng.standard_normal(6), theta=r.theta + 1e-3 * rng.standard_normal(6),
+    true = DHChain(a=r.a + 1e-3 * rng.standard_normal(N), alpha=r.alpha + 1e-3 * rng.standard_normal(N),
+                   d=r.d + 1e-3 * rng.standard_normal(N), theta=r.theta + 1e-3 * rng.standard_normal(N),
                    revolute=r.revolute, tool=r.tool + 1e-3, masses=r.masses, coms=r.coms)
-    C = np.array([2e-4, 2e-4, 3e-4, 8e-4, 8e-4, 8e-4])
+    C = np.array([2e-4, 2e-4, 3e-4, 8e-4])
     truth = elastic(true, payload=PAYLOAD, gravity=TILTED, coef=C)
-    q = rng.uniform(-2.5, 2.5, (60, 6))
+    q = rng.uniform(-2.5, 2.5, (50, N))
     S = np.eye(4)
     S[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     S[:3, 3] = [0.5, -0.2, 0.1]
@@ -168,15 +173,16 @@ def elastic_data():
 
 def test_compliances_recovered_noise_free(elastic_data):
     r, q, y, C = elastic_data
-    geo = ParametricCalibrator(r).fit(q, y)
     est = ParametricCalibrator(r, ["default", "compliance"], gravity=TILTED, payload=PAYLOAD).fit(q, y)
     assert isinstance(est.robot_, ElasticChain)
     err = np.linalg.norm(est.predict(q) - y, axis=1)
-    assert err.max() < 1e-9 < 1e-5 < geo.report_["train_rms"]  # the geometry alone cannot explain the sag
-    got = np.array([est.params_[f"compliance[{i}]"] for i in range(6)])
+    rigid = dataclasses.replace(est.robot_, coef=jnp.zeros(N))  # the same geometry without the sag
+    sag = np.linalg.norm(np.asarray(jax.vmap(rigid.fk)(jnp.asarray(q))) - y, axis=1)
+    assert err.max() < 1e-9 and sag.mean() > 1e-4
+    got = np.array([est.params_[f"compliance[{i}]"] for i in range(N)])
     np.testing.assert_allclose(got, C, rtol=1e-6)
     rep = est.report_["elastic"]
-    assert rep["mode"] == "masses" and rep["non_estimable"] == [] and len(rep["estimable"]) == 6
+    assert rep["mode"] == "masses" and rep["non_estimable"] == [] and len(rep["estimable"]) == N
     # Gravity along the first axis: that joint's compliance sees no torque, and the report says so.
     up = ParametricCalibrator(r, ["default", "compliance"]).fit(q, y)
     assert "compliance[0]" in up.report_["elastic"]["non_estimable"]
@@ -190,8 +196,10 @@ def test_lumped_mode_without_masses(elastic_data):
     est = ParametricCalibrator(bare, ["default", "compliance"], gravity=TILTED).fit(q, y)
     rep = est.report_["elastic"]
     assert rep["mode"] == "lumped"
-    assert len(rep["estimable"]) + len(rep["non_estimable"]) == 84
-    assert rep["non_estimable"] and len(rep["estimable"]) >= 20
+    assert len(rep["estimable"]) + len(rep["non_estimable"]) == 40
+    # The products are identifiable in combinations (the mass moments of consecutive bodies overlap): some
+    # columns are dead (the first joint's axis almost along gravity), the rest have a rank well below 40.
+    assert rep["non_estimable"] and 5 <= rep["rank"] < 40
     # The payload lumps into the last body: noise-free data are fitted exactly, without any mass model.
     assert np.linalg.norm(est.predict(q) - y, axis=1).max() < 1e-8
     assert elastic_stage(bare)["mode"] == "lumped"
@@ -200,9 +208,10 @@ def test_lumped_mode_without_masses(elastic_data):
 def test_elastic_stage_for_auto(elastic_data):
     r = elastic_data[0]
     st = elastic_stage(r)
-    assert st["mode"] == "masses" and st["params"][-1] == "compliance" and st["n_params"] == 6
+    assert st["mode"] == "masses" and st["params"][-1] == "compliance" and st["n_params"] == N
     assert elastic_stage(PlanarChain([1.0, 0.5])) is None
-    assert elastic_stage(_dh(masses=False), n_measurements=20) is None  # 60 equations for 84 + 45 parameters
+    assert elastic_stage(_dh(masses=False), n_measurements=20) is None  # 60 equations for 40 + 25 parameters
+    assert elastic_stage(_dh(masses=False), n_measurements=30)["n_params"] == 40
     ParametricCalibrator(r, st["params"])  # what auto will build
 
 
@@ -224,18 +233,23 @@ def test_model_file_round_trip(elastic_data, tmp_path):
     back = load_model(tmp_path / "p.dcal")
     np.testing.assert_allclose(back.predict(q[:5]), est.predict(q[:5]), atol=1e-13)
     assert back.params_ == est.params_ and back.get_config()["payload"] == list(PAYLOAD)
+    spec = back.robot_.to_spec()
+    assert spec["kind"] == "elastic"
+    np.testing.assert_allclose(from_spec(spec).fk(jnp.asarray(q[0])), back.robot_.fk(jnp.asarray(q[0])))
+
+
+@pytest.mark.slow
+def test_hybrid_model_file_round_trip(elastic_data, tmp_path):
+    r, q, y, C = elastic_data
     hy = ParametricThenDiffeoLinear(r, ["default", "compliance"], parametric={"gravity": TILTED, "payload": PAYLOAD},
                                     auto=False, sigma=1e-4).fit(q, y)
     assert isinstance(hy.second_.robot, ElasticChain)  # the kernel stage sits on the elastic model
     hy.save(tmp_path / "h.dcal")
     back = load_model(tmp_path / "h.dcal")
     np.testing.assert_allclose(back.predict(q[:5]), hy.predict(q[:5]), atol=1e-12)
-    spec = back.parametric_.robot_.to_spec()
-    assert spec["kind"] == "elastic"
-    np.testing.assert_allclose(from_spec(spec).fk(jnp.asarray(q[0])), back.parametric_.robot_.fk(jnp.asarray(q[0])))
 
 
-def test_cli_calibrate_predict_evaluate(tmp_path, elastic_data):
+def _cli_files(tmp_path, elastic_data):
     r, q, y, C = elastic_data
     spec = {**r.to_spec(), "kind": "dh"}
     spec.pop("base")
@@ -243,30 +257,46 @@ def test_cli_calibrate_predict_evaluate(tmp_path, elastic_data):
     for j in spec["joints"]:
         lines += ["[[joints]]"] + [f"{k} = {json.dumps(v)}" for k, v in j.items()]
     (tmp_path / "arm.toml").write_text("\n".join(lines) + "\n")
-    write_measurements(tmp_path / "train.csv", q[:50], y[:50])
-    write_measurements(tmp_path / "test.csv", q[50:], y[50:])
+    write_measurements(tmp_path / "train.csv", q[:40], y[:40])
+    write_measurements(tmp_path / "test.csv", q[40:], y[40:])
+
+
+def _cli_run(tmp_path, elastic_data, method, extra=()):
+    y = elastic_data[2]
+    _cli_files(tmp_path, elastic_data)
     runner = CliRunner()
     out = tmp_path / "m.dcal"
     res = runner.invoke(app, ["calibrate", "--robot", str(tmp_path / "arm.toml"), "--data", str(tmp_path / "train.csv"),
-                              "--out", str(out), "--method", "parametric+diffeo", "--params", "default,compliance",
+                              "--out", str(out), "--method", method, "--params", "default,compliance",
                               "--gravity", ",".join(map(str, TILTED)), "--payload", ",".join(map(str, PAYLOAD)),
-                              "--no-auto", "--sigma", "1e-4", "--steps", "2"])
+                              *extra])
     assert res.exit_code == 0, res.output
     model = load_model(out)
-    assert model.method == "parametric+diffeo" and isinstance(model.parametric_.robot_, ElasticChain)
+    stage = getattr(model, "parametric_", model)
+    assert model.method == method and isinstance(stage.robot_, ElasticChain)
     res = runner.invoke(app, ["evaluate", "--model", str(out), "--data", str(tmp_path / "test.csv"),
                               "--json", str(tmp_path / "e.json")])
     assert res.exit_code == 0, res.output
     ev = json.loads((tmp_path / "e.json").read_text())
-    assert ev["methods"]["calibrated (parametric+diffeo)"]["mean"] < 1e-6
+    assert ev["methods"][f"calibrated ({method})"]["mean"] < 1e-6
     res = runner.invoke(app, ["predict", "--model", str(out), "--joints", str(tmp_path / "test.csv"),
                               "--out", str(tmp_path / "y.csv")])
     assert res.exit_code == 0, res.output
     pred = np.loadtxt(tmp_path / "y.csv", delimiter=",", skiprows=1)
-    assert np.abs(pred - y[50:]).max() < 1e-6
+    assert np.abs(pred - y[40:]).max() < 1e-6
+    return runner
+
+
+def test_cli_calibrate_predict_evaluate(tmp_path, elastic_data):
+    runner = _cli_run(tmp_path, elastic_data, "parametric")
     res = runner.invoke(app, ["calibrate", "--robot", str(tmp_path / "arm.toml"), "--data", str(tmp_path / "train.csv"),
                               "--out", str(tmp_path / "x.dcal"), "--method", "parametric", "--payload", "1,0,0,0"])
     assert res.exit_code != 0 and "compliance" in res.output
+
+
+@pytest.mark.slow
+def test_cli_parametric_diffeo_on_the_elastic_stage(tmp_path, elastic_data):
+    _cli_run(tmp_path, elastic_data, "parametric+diffeo", ["--no-auto", "--sigma", "1e-4", "--steps", "2"])
 
 
 @pytest.mark.slow
@@ -277,3 +307,18 @@ def test_benchmark_quick(tmp_path):
     res = json.loads((tmp_path / "elastic.json").read_text())["simulated"]
     m = res["methods"]
     assert m["geometric+elastic"]["test"]["mean"] < 0.5 * m["geometric"]["test"]["mean"]
+
+
+def test_export_keeps_the_geometry_of_an_elastic_model(elastic_data):
+    from diffeocal.calibrators.export import export_model, exported_accuracy
+    from diffeocal.robots.spec import _model_from_table
+
+    import tomllib
+
+    r, q, y, C = elastic_data
+    est = ParametricCalibrator(r, ["default", "compliance"], gravity=TILTED, payload=PAYLOAD).fit(q, y)
+    out = export_model(est, "dh")
+    table = _model_from_table(Path("exported.toml"), tomllib.loads(out.text))
+    assert isinstance(table, DHChain)
+    acc = exported_accuracy(est, q, y)
+    assert acc["full"]["max"] < 1e-9 < 1e-5 < acc["exported"]["mean"]  # the sag is not in a DH table

@@ -58,7 +58,9 @@ def export_model(cal, fmt: str, *, source: str | Path | None = None, sensor_link
     if fmt not in FORMATS:
         raise ExportError(f"unknown export format {fmt!r}; use one of {', '.join(FORMATS)}")
     stage = parametric_stage(cal)
-    nominal, corrected = stage.robot, stage.robot_
+    # An elastic stage's joint compliances have no place in a URDF or DH table: its geometry is exported, and
+    # exported_accuracy measures that geometry alone.
+    nominal, corrected = stage.robot, geometry_of(stage.robot_)
     kernel = stage is not getattr(cal, "chosen_", cal)
     if fmt == "dh":
         if not isinstance(nominal, DHChain):
@@ -74,6 +76,25 @@ def export_model(cal, fmt: str, *, source: str | Path | None = None, sensor_link
                   stage, kernel)
 
 
+def geometry_of(robot):
+    """The geometric chain of an identified model (an elastic chain's ``chain``; the model itself otherwise)."""
+    from diffeocal.robots.gravity import ElasticChain
+
+    return robot.chain if isinstance(robot, ElasticChain) else robot
+
+
+def _exported_predict(stage, q) -> np.ndarray:
+    """The exported model's predictions: the stage's, or its geometry's alone for an elastic stage."""
+    geometry = geometry_of(stage.robot_)
+    if geometry is stage.robot_:
+        return np.asarray(stage.predict(q), dtype=float)
+    import jax.numpy as jnp
+
+    from diffeocal.calibrators.parametric import _points
+
+    return np.asarray(stage._from_points(_points(stage.task_space, geometry, jnp.asarray(q))), dtype=float)
+
+
 def exported_accuracy(cal, q, y) -> dict:
     """Position errors (metres; and orientation errors, degrees, for poses ``y: (M, 7)``) of the exported
     geometric model (the parametric stage) and of the full model on ``(q, y)``: ``{"exported": S, "full": S}``
@@ -85,7 +106,7 @@ def exported_accuracy(cal, q, y) -> dict:
     m = cal.robot.dim
     out = {}
     for key, model in (("exported", stage), ("full", cal)):
-        pred = np.asarray(model.predict(q), dtype=float)
+        pred = _exported_predict(stage, q) if key == "exported" else np.asarray(model.predict(q), dtype=float)
         out[key] = summary(np.linalg.norm(pred[:, :m] - y[:, :m], axis=1))
         if y.shape[1] == 7:
             out[key + "_deg"] = summary(np_rotation_errors_deg(pred[:, 3:], y[:, 3:]))

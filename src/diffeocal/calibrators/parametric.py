@@ -558,7 +558,7 @@ class ParametricCalibrator(Calibrator):
             "outliers": outliers, "generalized": whiten is not None,
         }
         if self.elastic_:
-            self.report_["elastic"] = self._elastic_report(info)
+            self.report_["elastic"] = self._elastic_report(info, J)
         self.fit_seconds_ = time.perf_counter() - t0
         self.report_["fit_seconds"] = self.fit_seconds_
         self.fitted_ = True
@@ -581,16 +581,22 @@ class ParametricCalibrator(Calibrator):
                 live[self.selected.index(lab)] = 0.0
         return live
 
-    def _elastic_report(self, info: dict) -> dict:
-        """The elastic stage: its mode, gravity and payload, and which of its selected coefficients the data
-        identify (``estimable``) and which not (on the null space of the identification Jacobian)."""
+    def _elastic_report(self, info: dict, J: np.ndarray) -> dict:
+        """The elastic stage: its mode, gravity and payload, which of its selected coefficients the data identify
+        one by one (``estimable``) and which not (each on a null combination of the identification Jacobian), and
+        ``rank``: how many independent combinations of them the data identify (the rank of their columns,
+        scaled, at the fit's ``rcond``; lumped products are mostly identifiable only in combinations)."""
         labels = set(compliance_labels(self.robot, self.model0.mode))
         chosen = [lab for lab in self.selected if lab in labels]
         bad = set(info.get("non_estimable") or ())
+        cols = np.asarray(J)[:, [self.selected.index(lab) for lab in chosen]]
+        norms = np.linalg.norm(cols, axis=0)
+        s = np.linalg.svd(cols[:, norms > 0] / norms[norms > 0], compute_uv=False) if np.any(norms > 0) else np.zeros(1)
         return {"mode": self.model0.mode, "gravity": np.asarray(self.model0.gravity).tolist(),
                 "payload": np.asarray(self.model0.payload).tolist(),
                 "estimable": [lab for lab in chosen if lab not in bad],
-                "non_estimable": [lab for lab in chosen if lab in bad]}
+                "non_estimable": [lab for lab in chosen if lab in bad],
+                "rank": int(np.sum(s > self.rcond * s.max())) if s.max() > 0 else 0}
 
     def _set_state(self, delta: np.ndarray, std: np.ndarray):
         """Fitted state from the full correction ``delta`` and deviations ``std`` (one per label)."""
