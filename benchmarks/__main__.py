@@ -32,6 +32,7 @@ RESULTS_MADE = {
     "spatial_pose": ("spatial_pose", [], ["--quick"]),
     "spatial_pose_turned": ("spatial_pose", ["--marker-turn", "30"], ["--quick", "--marker-turn", "30"]),
     "tiago": ("tiago", [], ["--quick"]),
+    "elastic": ("elastic", [], ["--quick"]),
     "memory": ("memory", [], ["--quick"]),
     "startup": ("startup", [], ["--quick"]),
     "compensate": ("compensate", [], ["--quick"]),

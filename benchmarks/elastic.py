@@ -262,11 +262,14 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="200 postures, no diffeo rows")
     ap.add_argument("--sag", type=float, default=10e-3, help="flange sag with the arm stretched forward (m)")
     ap.add_argument("--no-tiago", action="store_true", help="the simulated robot only")
+    ap.add_argument("--no-simulated", action="store_true", help="TIAGo only")
     ap.add_argument("--data", type=Path, default=TIAGO, help="directory of the TIAGo files")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     n, n_test = (200, 50) if args.quick else (500, 100)
-    result = {"benchmark": "elastic", "simulated": run_simulated(n, n_test, sag=args.sag, diffeo=not args.quick)}
+    result = {"benchmark": "elastic"}
+    if not args.no_simulated:
+        result["simulated"] = run_simulated(n, n_test, sag=args.sag, diffeo=not args.quick)
     if not args.no_tiago and (args.data / "tiago_nov_30_64.csv").exists():
         result["tiago"] = run_tiago(args.data, diffeo=not args.quick)
     result["seconds"] = time.perf_counter() - t0
