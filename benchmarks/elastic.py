@@ -125,7 +125,7 @@ def _fit(make, robot, q, y, q_test, y_test) -> dict:
 
 
 def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: float = 10e-3, diffeo: bool = True,
-                  progress=print) -> dict:
+                  lumped: bool = True, progress=print) -> dict:
     arm = SimulatedHumanoid(sag=sag)
     robot = arm.nominal
     q = sample_configurations(n, robot.lower, robot.upper, seed=1)
@@ -138,7 +138,7 @@ def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: f
              f"{1e3 * d.max():.1f} mm; noise floor (held-out) {1e3 * floor.mean():.2f} mm")
     rows = {}
     for key, (label, make) in SIM_METHODS.items():
-        if not diffeo and key.endswith("diffeo"):
+        if (not diffeo and key.endswith("diffeo")) or (not lumped and key == "geometric+lumped"):
             continue
         progress(f"{label}: fit on {n - n_test}, test on {n_test}")
         try:
@@ -263,15 +263,18 @@ def main(argv=None) -> int:
     ap.add_argument("--sag", type=float, default=10e-3, help="flange sag with the arm stretched forward (m)")
     ap.add_argument("--no-tiago", action="store_true", help="the simulated robot only")
     ap.add_argument("--no-simulated", action="store_true", help="TIAGo only")
+    ap.add_argument("--no-diffeo", action="store_true", help="leave out the rows with the diffeomorphisms (slow)")
+    ap.add_argument("--no-lumped", action="store_true", help="leave out the lumped mode's row (slow)")
     ap.add_argument("--data", type=Path, default=TIAGO, help="directory of the TIAGo files")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     n, n_test = (200, 50) if args.quick else (500, 100)
     result = {"benchmark": "elastic"}
     if not args.no_simulated:
-        result["simulated"] = run_simulated(n, n_test, sag=args.sag, diffeo=not args.quick)
+        result["simulated"] = run_simulated(n, n_test, sag=args.sag, diffeo=not (args.quick or args.no_diffeo),
+                                            lumped=not args.no_lumped)
     if not args.no_tiago and (args.data / "tiago_nov_30_64.csv").exists():
-        result["tiago"] = run_tiago(args.data, diffeo=not args.quick)
+        result["tiago"] = run_tiago(args.data, diffeo=not (args.quick or args.no_diffeo))
     result["seconds"] = time.perf_counter() - t0
     print(markdown(result))
     write_result("elastic", args.out, result, markdown(result) + f"\nTotal run time {result['seconds']:.0f} s.\n",
