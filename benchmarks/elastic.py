@@ -13,8 +13,10 @@ bending, no gear errors: the noise floor is the mean norm of the noise, ``sigma 
 Rows (the same 400 training / 100 held-out postures): rigid frames; geometric (``parametric``, its default
 parameters); geometric + elastic (``--params default,compliance``, the nominal masses); geometric + lumped
 elastic (the same without masses: compliance x mass-moment products); each of the first three with the
-diffeomorphisms on top (``parametric+diffeo``, kernel choices by leave-one-out). Compliances: the geometric +
-elastic fit on all 500 postures, against the simulated ones (relative error, where identifiable).
+diffeomorphisms on top (``parametric+diffeo``, kernel choices by leave-one-out); the default (``auto``, which
+tries the elastic stage on a robot with link masses and keeps it where cross-validation says it helps; its
+choice is recorded). Compliances: the geometric + elastic fit on all 500 postures, against the simulated ones
+(relative error, where identifiable).
 
 **TIAGo** (real, ``../shared/data/tiago``, 34 postures, 8-fold cross-validation as in ``benchmarks/tiago.py``; its
 URDF has inertials): rigid frames, + compliance, + link corrections, + both, each with the diffeomorphisms on
@@ -23,7 +25,7 @@ top (the rigid-first pipelines, ``rigid+diffeo``, being today's default there).
 Writes ``elastic.json`` and ``elastic.md`` (stamped) to ``--out`` (default ``docs/results``).
 
     python -m benchmarks.elastic                         # full run (about 20 min on 2 shared cores)
-    python -m benchmarks.elastic --out /tmp/el --quick   # 200 postures, no diffeo rows, TIAGo parametric rows only
+    python -m benchmarks.elastic --out /tmp/el --quick   # 200 postures, no diffeo rows but auto's, TIAGo parametric rows only
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ import numpy as np
 
 from benchmarks._common import RESULTS, TIAGO, write_result
 from diffeocal.calibrators import ParametricCalibrator, ParametricThenDiffeo, RigidFrames
+from diffeocal.calibrators.auto import AutoCalibrator
 from diffeocal.calibrators.frames import FRAME_PARAMS
 from diffeocal.robots import load_urdf
 from diffeocal.robots.gravity import gravity_torques
@@ -113,6 +116,7 @@ SIM_METHODS = {
     "geometric+elastic+diffeo": ("geometric + elastic + diffeo", lambda r: ParametricThenDiffeo(r, ELASTIC, auto=True)),
     "geometric+lumped": ("geometric + elastic, lumped (no masses)",
                          lambda r: ParametricCalibrator(r, ELASTIC, elastic_mode="lumped")),
+    "auto": ("default (auto)", lambda r: AutoCalibrator(r)),
 }
 
 
@@ -124,8 +128,16 @@ def _fit(make, robot, q, y, q_test, y_test) -> dict:
     return {"test": summary(err), "fit_seconds": seconds}, est
 
 
+def _auto_choice(est) -> dict:
+    """What ``auto`` chose and by which scores (its ``choice_``, the parts a reader compares)."""
+    c = est.choice_
+    keys = ("candidates", "base", "method", "scored_by", "coverage_ratio", "loo_mean_error", "cv_mean_error",
+            "elastic", "nonlinear", "reason")
+    return {k: c[k] for k in keys if k in c}
+
+
 def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: float = 10e-3, diffeo: bool = True,
-                  lumped: bool = True, progress=print) -> dict:
+                  lumped: bool = True, auto: bool = True, progress=print) -> dict:
     arm = SimulatedHumanoid(sag=sag)
     robot = arm.nominal
     q = sample_configurations(n, robot.lower, robot.upper, seed=1)
@@ -138,7 +150,8 @@ def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: f
              f"{1e3 * d.max():.1f} mm; noise floor (held-out) {1e3 * floor.mean():.2f} mm")
     rows = {}
     for key, (label, make) in SIM_METHODS.items():
-        if (not diffeo and key.endswith("diffeo")) or (not lumped and key == "geometric+lumped"):
+        if ((not diffeo and key.endswith("diffeo")) or (not lumped and key == "geometric+lumped")
+                or (not auto and key == "auto")):
             continue
         progress(f"{label}: fit on {n - n_test}, test on {n_test}")
         try:
@@ -148,6 +161,9 @@ def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: f
             progress(f"{label}: failed ({rows[key]['error']})")
             continue
         rows[key]["label"] = label
+        if key == "auto":
+            rows[key]["choice"] = _auto_choice(est)
+            progress(f"{label}: {est.choice_['reason']}")
         if key == "geometric+lumped":
             rep = est.report_["elastic"]
             rows[key]["lumped"] = {"n": len(rep["estimable"]) + len(rep["non_estimable"]),
@@ -237,6 +253,13 @@ def markdown(result: dict) -> str:
         if "test" in g and "test" in e:
             out += ["", f"Geometric + elastic: {e['test']['mean'] / floor:.2f}x the noise floor (target <= 1.3x), "
                         f"{g['test']['mean'] / e['test']['mean']:.1f}x below the geometric fit (target >= 2x)."]
+        a = m.get("auto", {})
+        if "test" in a:
+            c = a["choice"]
+            out += [f"Default (auto): fitted {c['method']} (first stage: {c['base']}; {c.get('scored_by', '-')}), "
+                    f"{a['test']['mean'] / floor:.2f}x the noise floor"
+                    + (f", {g['test']['mean'] / a['test']['mean']:.1f}x below the geometric fit" if "test" in g else "")
+                    + f". Its reason: {c.get('reason', '-')}."]
         lump = m.get("geometric+lumped", {}).get("lumped")
         if lump:
             out += [f"Lumped mode: {lump['n']} compliance x mass-moment products, {lump['estimable']} identifiable on "
@@ -265,6 +288,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-simulated", action="store_true", help="TIAGo only")
     ap.add_argument("--no-diffeo", action="store_true", help="leave out the rows with the diffeomorphisms (slow)")
     ap.add_argument("--no-lumped", action="store_true", help="leave out the lumped mode's row (slow)")
+    ap.add_argument("--no-auto", action="store_true", help="leave out the default's row (auto: minutes)")
     ap.add_argument("--data", type=Path, default=TIAGO, help="directory of the TIAGo files")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -272,7 +296,7 @@ def main(argv=None) -> int:
     result = {"benchmark": "elastic"}
     if not args.no_simulated:
         result["simulated"] = run_simulated(n, n_test, sag=args.sag, diffeo=not (args.quick or args.no_diffeo),
-                                            lumped=not args.no_lumped)
+                                            lumped=not args.no_lumped, auto=not args.no_auto)
     if not args.no_tiago and (args.data / "tiago_nov_30_64.csv").exists():
         result["tiago"] = run_tiago(args.data, diffeo=not (args.quick or args.no_diffeo))
     result["seconds"] = time.perf_counter() - t0

@@ -153,9 +153,9 @@ def test_lumped_deflection_is_the_compliance_times_the_mass_moments():
     assert len(lumped_labels(N)) == 4 * N * (N + 1) // 2
 
 
-@pytest.fixture(scope="module")
-def elastic_data():
-    """A 4-joint arm with masses, DH errors and compliances, measured in a turned frame, noise-free."""
+def _elastic_arm():
+    """A 4-joint arm with masses, DH errors and compliances under a tilted gravity and a payload, measured in a
+    turned frame, noise-free: ``(nominal, rng, measure, C)``, ``measure(q) -> (N, 3)``."""
     r = _dh()
     rng = np.random.default_rng(7)
     true = DHChain(a=r.a + 1e-3 * rng.standard_normal(N), alpha=r.alpha + 1e-3 * rng.standard_normal(N),
@@ -163,12 +163,22 @@ def elastic_data():
                    revolute=r.revolute, tool=r.tool + 1e-3, masses=r.masses, coms=r.coms)
     C = np.array([2e-4, 2e-4, 3e-4, 8e-4])
     truth = elastic(true, payload=PAYLOAD, gravity=TILTED, coef=C)
-    q = rng.uniform(-2.5, 2.5, (50, N))
     S = np.eye(4)
     S[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     S[:3, 3] = [0.5, -0.2, 0.1]
-    y = np.asarray(jax.vmap(truth.fk)(jnp.asarray(q))) @ S[:3, :3].T + S[:3, 3]
-    return r, q, y, C
+
+    def measure(q):
+        return np.asarray(jax.vmap(truth.fk)(jnp.asarray(q))) @ S[:3, :3].T + S[:3, 3]
+
+    return r, rng, measure, C
+
+
+@pytest.fixture(scope="module")
+def elastic_data():
+    """The arm of ``_elastic_arm`` at 50 postures within +-2.5 rad of every joint, noise-free."""
+    r, rng, measure, C = _elastic_arm()
+    q = rng.uniform(-2.5, 2.5, (50, N))
+    return r, q, measure(q), C
 
 
 def test_compliances_recovered_noise_free(elastic_data):
@@ -303,7 +313,7 @@ def test_cli_parametric_diffeo_on_the_elastic_stage(tmp_path, elastic_data):
 def test_benchmark_quick(tmp_path):
     from benchmarks.elastic import main
 
-    assert main(["--quick", "--no-tiago", "--out", str(tmp_path)]) == 0
+    assert main(["--quick", "--no-tiago", "--no-auto", "--out", str(tmp_path)]) == 0  # auto: test_auto_*
     res = json.loads((tmp_path / "elastic.json").read_text())["simulated"]
     m = res["methods"]
     assert m["geometric+elastic"]["test"]["mean"] < 0.5 * m["geometric"]["test"]["mean"]
@@ -322,3 +332,102 @@ def test_export_keeps_the_geometry_of_an_elastic_model(elastic_data):
     assert isinstance(table, DHChain)
     acc = exported_accuracy(est, q, y)
     assert acc["full"]["max"] < 1e-9 < 1e-5 < acc["exported"]["mean"]  # the sag is not in a DH table
+
+
+# --- auto's elastic candidate ---------------------------------------------------------------------------------
+
+# Fixed kernels and no flows keep these tests to the first-stage comparison (the kernels' leave-one-out selection
+# costs a minute on the shared 2-core VM and is tested with auto elsewhere; the slow test below runs it).
+FAST_AUTO = {"auto": False, "sigma": 1e-4, "nonlinear": False}
+
+
+@pytest.fixture(scope="module")
+def elastic_covered():
+    """The arm of ``_elastic_arm`` at 50 postures spread over every joint's turn (the joint limits of a DH table
+    without limits: leave-one-out decides), 20 um noise; 40 noise-free held-out postures."""
+    r, _, measure, C = _elastic_arm()
+    rng = np.random.default_rng(13)
+    q, qt = rng.uniform(-np.pi, np.pi, (50, N)), rng.uniform(-np.pi, np.pi, (40, N))
+    return r, q, measure(q) + 2e-5 * rng.standard_normal((50, 3)), C, qt, measure(qt)
+
+
+def _held_out(est, qt, yt) -> dict:
+    return {b: float(np.linalg.norm(m.predict(qt) - yt, axis=1).mean()) for b, m in est.candidates_.items()}
+
+
+@pytest.mark.slow  # 115 s on the shared 2-core VM, nearly all compilation (the kernels on the elastic chain)
+def test_auto_keeps_the_elastic_stage_where_it_helps(elastic_covered):
+    """On the sagging arm auto's third candidate, the geometry with joint compliance (the robot has masses; gravity
+    and payload given), has the lowest leave-one-out error and is the model, which keeps the stage; it is the
+    best candidate on postures it never saw."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+
+    r, q, y, C, qt, yt = elastic_covered
+    est = AutoCalibrator(r, parametric={"gravity": TILTED, "payload": PAYLOAD}, **FAST_AUTO).fit(q, y)
+    c = est.choice_
+    assert c["candidates"] == ["parametric", "elastic", "nominal"] and c["scored_by"] == "leave-one-out", c
+    assert c["elastic"]["mode"] == "masses" and c["elastic"]["params"] == ["default", "compliance"]
+    assert c["base"] == "elastic" and c["loo_mean_error"]["elastic"] < 0.5 * c["loo_mean_error"]["parametric"], c
+    assert "joint compliance" in c["reason"] and c["method"] == "parametric+diffeo-linear"
+    stage = est.chosen_.parametric_
+    assert isinstance(stage.robot_, ElasticChain) and stage.get_config()["payload"] == list(PAYLOAD)
+    np.testing.assert_allclose([stage.params_[f"compliance[{i}]"] for i in range(N)], C, rtol=0.1)
+    held = _held_out(est, qt, yt)
+    assert held["elastic"] < min(held["parametric"], held["nominal"]), held
+
+
+def test_auto_tries_no_elastic_candidate_without_a_gravity_model(elastic_covered):
+    """The same measurements with the arm's file without masses: no elastic candidate (a lumped one would be 40
+    products). Given gravity, auto would try the lumped stage; a planar arm has none, and says so when asked."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+
+    r, q, y = elastic_covered[:3]
+    bare = _dh(masses=False)
+    est = AutoCalibrator(bare, **FAST_AUTO).fit(q, y)
+    c = est.choice_
+    assert c["candidates"] == ["parametric", "nominal"] and set(est.candidates_) == {"parametric", "nominal"}
+    assert "gravity model" in c["elastic"]["skipped"] and not isinstance(est.chosen_.robot_, ElasticChain)
+    assert AutoCalibrator(bare, parametric={"gravity": TILTED}).elastic_plan["mode"] == "lumped"
+    # Asked for in params already: the parametric candidate is the elastic one, no third.
+    assert "skipped" in AutoCalibrator(r, ["default", "compliance"]).elastic_plan
+    planar = PlanarChain([1.0, 0.5])
+    assert "skipped" in AutoCalibrator(planar).elastic_plan
+    with pytest.raises(ValueError, match="elastic candidate"):
+        AutoCalibrator(planar, parametric={"payload": PAYLOAD})
+    # Too few measurements for the elastic stage's parameters in a training split: skipped before any fit.
+    assert "more measurements" in AutoCalibrator(r)._elastic_for(8, 3)["skipped"]
+
+
+@pytest.mark.slow  # the kernels' selection for three candidates and four refits of each stage (minutes)
+def test_auto_picks_the_elastic_stage_by_blocked_cross_validation(elastic_data):
+    """The default's own settings (kernels by leave-one-out) on postures within +-2.5 rad of a DH table without
+    limits: part of the workspace is uncovered, the blocked folds decide, and they keep the elastic stage."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+
+    r, q, y, C = elastic_data
+    y = y + 2e-5 * np.random.default_rng(11).standard_normal(y.shape)
+    est = AutoCalibrator(r, parametric={"gravity": TILTED, "payload": PAYLOAD}, nonlinear=False).fit(q, y)
+    c = est.choice_
+    assert c["scored_by"] == "blocked cross-validation" and c["base"] == "elastic", c
+    assert c["cv_mean_error"]["elastic"] < 0.5 * min(c["cv_mean_error"]["parametric"], c["cv_mean_error"]["nominal"])
+    measure = _elastic_arm()[2]
+    qt = np.random.default_rng(14).uniform(-np.pi, np.pi, (40, N))
+    held = _held_out(est, qt, measure(qt))
+    assert held["elastic"] < min(held["parametric"], held["nominal"]), held
+
+
+@pytest.mark.slow
+def test_cli_auto_takes_gravity_and_payload(tmp_path, elastic_covered):
+    """``calibrate`` (auto, the default) with --gravity and --payload and no compliance in --params: the elastic
+    candidate is tried and the saved model keeps it."""
+    r, q, y = elastic_covered[:3]
+    _cli_files(tmp_path, (r, q, y, None))
+    out = tmp_path / "a.dcal"
+    res = CliRunner().invoke(app, ["calibrate", "--robot", str(tmp_path / "arm.toml"), "--data",
+                                   str(tmp_path / "train.csv"), "--out", str(out), "--no-auto", "--sigma", "1e-4",
+                                   "--gravity", ",".join(map(str, TILTED)), "--payload", ",".join(map(str, PAYLOAD))])
+    assert res.exit_code == 0, res.output
+    from diffeocal.io.modelfile import read_model
+
+    assert read_model(out)[0]["report"]["auto"]["base"] == "elastic"
+    assert isinstance(load_model(out).parametric_.robot_, ElasticChain)

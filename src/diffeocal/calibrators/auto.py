@@ -32,6 +32,16 @@ made a 4x-error arm 3800x worse than its linearization (a 4x narrower flow on 25
 The parametric candidate's geometry is re-identified by generalized least squares under the selected
 kernels (``hybrid.generalized``) before the cross-validation; the refits on the folds are plain least
 squares from that start (the linearized model they score predicts alike after either).
+
+A third candidate, the parametric stage with joint compliance under gravity (``elastic``: its parameters plus
+``compliance``, :func:`diffeocal.calibrators.parametric.elastic_stage`), is tried where a gravity model is
+available: a spatial robot whose file carries link masses (URDF ``<inertial>``, ``mass``/``com`` in a DH or PoE
+file) or a fit given ``gravity``/``payload`` (``--gravity``, ``--payload``); and only where each training split
+has twice the equations its parameters need. It is scored by the same rule as the other two and kept only where
+its score is the lowest (ties go to the geometric stage). Elsewhere nothing is added: an elastic fit costs a
+gravity model's Jacobians per iteration, and a robot without masses would need the lumped products, too many
+parameters to try unasked. Elasticity is a large error on real arms that a kernel correction learns poorly from
+hundreds of postures in many joints (issue 19); the gravity torques give it in closed form.
 """
 
 from __future__ import annotations
@@ -49,10 +59,12 @@ from diffeocal.calibrators.ik import joint_limits
 from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
                                          kriging_uncertainty, nonlinear_from)
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
-from diffeocal.calibrators.parametric import ParametricCalibrator, parameterization
-from diffeocal.core.cbd import nominal_jit as _nominal
+from diffeocal.calibrators.parametric import (ELASTIC, ParametricCalibrator, elastic_stage, parameterization,
+                                              wants_elastic)
+from diffeocal.core.cbd import is_spatial, nominal_jit as _nominal
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
 from diffeocal.io.modelfile import write_model
+from diffeocal.robots.gravity import has_masses
 
 WORKSPACE_SAMPLES = 2000  # postures within the joint limits on which the coverage is measured
 COVERAGE_QUANTILE = 0.95
@@ -61,6 +73,14 @@ COVERAGE_QUANTILE = 0.95
 # Half the planar workspace without measurements gives 3.35, 256 random postures 1.20, an 8x8 grid 0.61
 # (benchmarks/studies/auto_choice.py).
 MAX_COVERAGE_RATIO = 1.5
+# Options of the parametric stage that belong to its elastic stage only (ParametricCalibrator refuses them
+# without 'compliance' in params); given to auto without it, they go to the elastic candidate.
+ELASTIC_OPTIONS = ("gravity", "payload", "elastic_mode")
+# Exact ties of the cross-validation go to the earlier candidate: the parametric stage (the larger prior value on
+# small data sets), then the nominal model, then the elastic stage (more parameters: kept only where it helps).
+PREFERENCE = ("parametric", "nominal", "elastic")
+WHERE = {"parametric": "after the parametric stage", "nominal": "on the nominal model",
+         "elastic": "after the parametric stage with joint compliance"}
 
 
 def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
@@ -170,15 +190,17 @@ def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels:
 
 
 class AutoCalibrator(Calibrator):
-    """``auto``: ``diffeo`` or ``parametric+diffeo``, whichever linearized model has the lower held-out error
-    (leave-one-out where the measurements cover the joint limits, else blocked cross-validation; module
-    docstring); falls back to the linearized model of the chosen pipeline when
+    """``auto``: ``diffeo`` or ``parametric+diffeo`` (with joint compliance too, where the robot has a gravity
+    model), whichever linearized model has the lower held-out error (leave-one-out where the measurements cover
+    the joint limits, else blocked cross-validation; module docstring); falls back to the linearized model of the chosen pipeline when
     the flows do not converge, or converge only with momenta grown past ``DiffeoCalibrator.max_momentum_growth``.
 
     Parameters
     ----------
     robot : the nominal model.
-    params, parametric : the parametric stage's selection and options (as for ``parametric+diffeo``).
+    params, parametric : the parametric stage's selection and options (as for ``parametric+diffeo``). Without
+        ``compliance`` in ``params``, the elastic options ``gravity``, ``payload`` and ``elastic_mode`` in
+        ``parametric`` go to the elastic candidate (and make one be tried on a robot without link masses).
     folds : number of spatial clusters of the blocked cross-validation (4: each held-out block is a
         quarter of the data, far enough from the rest to test extrapolation).
     nonlinear : fit the nonlinear model on the chosen first stage (else stop at its linearization).
@@ -186,8 +208,10 @@ class AutoCalibrator(Calibrator):
 
     Attributes after ``fit``: ``chosen_`` (the fitted estimator of the chosen pipeline, a
     ``DiffeoCalibrator``, ``DiffeoLinearCalibrator`` or their ``parametric+`` hybrids), ``choice_``
-    (what was chosen and why: the cross-validation errors of each candidate, the nonlinear outcome),
-    ``candidates_`` (base -> the fitted linearized pipeline of each candidate).
+    (what was chosen and why: the cross-validation errors of each candidate, the nonlinear outcome; under
+    ``"elastic"`` whether the elastic candidate was tried, its parameters and mode, or why not),
+    ``candidates_`` (base -> the fitted linearized pipeline of each candidate: ``parametric``, ``elastic``,
+    ``nominal``).
     A saved model is the chosen pipeline's own model file (the choice in its report).
     """
 
@@ -212,11 +236,20 @@ class AutoCalibrator(Calibrator):
         if self.folds < 2:
             raise ValueError(f"folds must be at least 2, got {folds!r}")
         DiffeoCalibrator(robot, **self.options)  # checks every option now, not after a long first stage
+        # The geometric candidate's options; the elastic ones, where params does not ask for the stage itself,
+        # are the elastic candidate's.
+        self._geometric = dict(self.parametric)
+        self.elastic_options = ({} if wants_elastic(params) else
+                                {k: self._geometric.pop(k) for k in ELASTIC_OPTIONS if k in self._geometric})
         try:
             parameterization(robot)
             self.has_parametric = True
         except NotImplementedError:
             self.has_parametric = False
+        self.elastic_plan = self._elastic_plan()
+        if self.elastic_options and "params" not in self.elastic_plan:
+            raise ValueError(f"{', '.join(self.elastic_options)} set auto's elastic candidate, which "
+                             f"{self.elastic_plan['skipped']}")
 
     def get_config(self) -> dict:
         if getattr(self, "fitted_", False):
@@ -226,8 +259,33 @@ class AutoCalibrator(Calibrator):
                 "nonlinear": self.nonlinear, **opts}
 
     # --- fitting ----------------------------------------------------------------------------
-    def _stage1(self) -> ParametricCalibrator:
-        return ParametricCalibrator(self.robot, self.params, **self.parametric)
+    def _stage1(self, base: str = "parametric") -> ParametricCalibrator:
+        """The (unfitted) parametric stage of candidate ``base`` (``parametric`` or ``elastic``)."""
+        if base == "elastic":
+            return ParametricCalibrator(self.robot, self.elastic_plan["params"], **self._geometric,
+                                        **self.elastic_options)
+        return ParametricCalibrator(self.robot, self.params, **self._geometric)
+
+    def _elastic_plan(self) -> dict:
+        """Whether the elastic candidate applies to this robot and these options: ``{"params", "mode",
+        "n_params"}`` (its selection: the parametric candidate's plus ``compliance``; the mode; the count of
+        elastic coefficients), else ``{"skipped": why}``. The data's size is judged in ``fit``."""
+        if not self.has_parametric:
+            return {"skipped": "needs a robot with a parameterization"}
+        if wants_elastic(self.params):
+            return {"skipped": "is not needed: the parametric candidate has the elastic stage (compliance in params)"}
+        if not is_spatial(self.robot):
+            return {"skipped": f"needs a spatial robot (a DH or URDF chain), not {type(self.robot).__name__}"}
+        if elastic_stage(self.robot, self.task) is None:
+            return {"skipped": f"needs a DH or URDF chain, not {type(self.robot).__name__}"}
+        if not (has_masses(self.robot) or self.elastic_options):
+            return {"skipped": "needs a gravity model: the robot has no link masses (URDF <inertial>, mass and com "
+                               "in a DH or PoE file) and no gravity or payload was given"}
+        params = [*(["default"] if self.params is None else self.params), ELASTIC]
+        stage = ParametricCalibrator(self.robot, params, **self._geometric, **self.elastic_options)
+        n_el = sum(lab.startswith(ELASTIC) for lab in stage.selected)
+        return {"params": params, "mode": stage.model0.mode, "n_params": int(n_el),
+                "n_stage_params": int(stage.mask.sum())}
 
     def fit(self, q, y) -> "AutoCalibrator":
         t0 = time.perf_counter()
@@ -235,9 +293,16 @@ class AutoCalibrator(Calibrator):
         y = self._check_y(y, rows=q.shape[0])
         lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
         say = progress_of(self.options)
+        elastic = self._elastic_for(q.shape[0], y.shape[1])
+        tried = [b for b, on in (("parametric", self.has_parametric), ("elastic", "params" in elastic),
+                                 ("nominal", True)) if on]
+
+        def step(base: str, what: str) -> None:
+            say(f"candidate {tried.index(base) + 1} of {len(tried)}: {what}" if len(tried) > 1 else what)
+
         cands = {}  # base -> (parametric stage or None, linearized model)
         if self.has_parametric:
-            say("candidate 1 of 2: the parametric stage, then the linearized model on it")
+            step("parametric", "the parametric stage, then the linearized model on it")
         par = self._stage1().fit(q, y) if self.has_parametric else None
         nominal_opts = lin_opts
         if par is not None:
@@ -249,10 +314,21 @@ class AutoCalibrator(Calibrator):
                 # better (the least-squares stage can only lower the training residual). The nominal model's
                 # own tails are model error, and reweighting them cost 3/4 of the time at N = 500.
                 nominal_opts = {**lin_opts, "loss": lin.robust_.loss}
-        say("candidate 2 of 2: the linearized model on the nominal model" if par is not None else
-            "the linearized model on the nominal model")
+        if "params" in elastic:
+            step("elastic", "the parametric stage with joint compliance under gravity, then the linearized model "
+                            "on it")
+            try:
+                # The same judgement of the outliers as the other candidates (nominal_opts), so that the
+                # cross-validation compares models, not weightings.
+                el, el_lin = generalized_stage(self._stage1("elastic").fit(q, y), q, y, nominal_opts)
+                cands["elastic"] = (el, el_lin)
+                elastic["non_estimable"] = list(el.report_["elastic"]["non_estimable"])
+            except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
+                # A failed extra candidate leaves the comparison of the other two as it was.
+                elastic["error"] = f"{type(exc).__name__}: {exc}"
+        step("nominal", "the linearized model on the nominal model")
         cands["nominal"] = (None, DiffeoLinearCalibrator(self.robot, **nominal_opts).fit(q, y))
-        choice = {"candidates": list(cands), "folds": self.folds}
+        choice = {"candidates": list(cands), "folds": self.folds, "elastic": elastic}
         if len(cands) == 1:
             base = "nominal"
             choice["reason"] = "the robot has no parameterization: the nonlinear fit on the nominal model"
@@ -263,7 +339,7 @@ class AutoCalibrator(Calibrator):
         choice["base"] = base
         second = lin
         if self.nonlinear:
-            say(f"the flows on the {'parametric' if par is not None else 'nominal'} model")
+            say(f"the flows on the {base} model")
             nl = nonlinear_from(lin, q, y, {"continuation": 0, **self.options})
             rep = nl.report_
             keep = nl._acceptable(rep)
@@ -278,13 +354,27 @@ class AutoCalibrator(Calibrator):
                                      + "): the model is its linearization")
         if par is not None:  # universal kriging's amplitude for the pipeline kept
             kriging_uncertainty(par, second, q, y)
-        self.candidates_ = {b: self._pipeline(p, m) for b, (p, m) in cands.items()}
-        self.chosen_ = self._pipeline(par, second)
+        self.candidates_ = {b: self._pipeline(b, p, m) for b, (p, m) in cands.items()}
+        self.chosen_ = self._pipeline(base, par, second)
         choice["method"] = self.chosen_.method
         self.choice_ = choice
         self.fit_seconds_ = time.perf_counter() - t0
         self.fitted_ = True
         return self
+
+    def _elastic_for(self, n: int, m: int) -> dict:
+        """``elastic_plan`` for ``n`` measurements of ``m`` coordinates: skipped where a training split of the
+        blocked folds would have fewer than twice the equations the elastic stage's parameters need (the rule
+        that keeps the parametric stage by default in ``_cross_validate``)."""
+        plan = dict(self.elastic_plan)
+        if "params" not in plan:
+            return plan
+        k = self.folds
+        n_train = n - int(np.ceil(n / k))
+        if n < 2 * k or n_train * m < 2 * plan["n_stage_params"]:
+            return {"skipped": f"needs more measurements: {n} give a training split {n_train * m} equations for "
+                               f"{plan['n_stage_params']} parameters (at least twice as many needed)"}
+        return plan
 
     def _cross_validate(self, q, y, cands, choice) -> tuple[str, str]:
         """Leave-one-out (covered joint limits) or blocked cross-validation of each candidate's linearized model;
@@ -298,7 +388,7 @@ class AutoCalibrator(Calibrator):
         if n < 2 * k or n_train * y.shape[1] < 2 * n_par:
             return "parametric", (f"too few measurements ({n}) for {k}-fold blocked cross-validation: "
                                   "the parametric first stage by default")
-        progress_of(self.options)("cross-validation of the two candidates")
+        progress_of(self.options)(f"cross-validation of the {len(cands)} candidates")
         try:
             labels = spatial_folds(joint_embedding(self.robot.revolute, q), k)
         except ValueError as e:
@@ -317,8 +407,8 @@ class AutoCalibrator(Calibrator):
             # held-out fold gets weight zero rather than being cut out, so every refit has one shape, and
             # each starts from the fit on all the data.
             stage = None if par is None else (
-                lambda train, par=par: self._stage1().fit(q, y, sample_weight=train.astype(float),
-                                                          init=par.delta_).robot_)
+                lambda train, par=par, base=base: self._stage1(base).fit(q, y, sample_weight=train.astype(float),
+                                                                         init=par.delta_).robot_)
             w = None if getattr(lin, "loss", "squared") == "squared" else lin.weights_
             try:
                 z = lin._to_points(y)
@@ -338,26 +428,32 @@ class AutoCalibrator(Calibrator):
         if blocked:
             choice["cv_mean_error"] = blocked
         choice["fold_sizes"] = np.bincount(labels).tolist()
+        if "elastic" in scores and not np.isfinite(scores["elastic"]):
+            # The extra candidate failed: the comparison of the other two stands without it.
+            scores = {b: v for b, v in scores.items() if b != "elastic"}
         if not all(np.isfinite(v) for v in scores.values()):
             # A comparison with one side missing says nothing; keep the stage that helps small data sets most.
             return "parametric", ("cross-validation failed for a candidate: the parametric first stage "
                                   "by default")
-        base = min(scores, key=lambda b: (scores[b], b != "parametric"))
-        other = "nominal" if base == "parametric" else "parametric"
-        where = {"parametric": "after the parametric stage", "nominal": "on the nominal model"}
+        base = min(scores, key=lambda b: (scores[b], PREFERENCE.index(b)))
+        others = " and ".join(f"{scores[b]:.2e} m {WHERE[b]}" for b in scores if b != base)
         how = ("the measurements cover the joint limits (coverage ratio {:.2f}): leave-one-out".format(ratio) if covered
                else "the measurements leave part of the joint limits uncovered (coverage ratio {:.2f}): {}-fold "
                     "spatially blocked cross-validation".format(ratio, k))
-        return base, (f"{how} of the linearized model, mean held-out error {scores[base]:.2e} m {where[base]} "
-                      f"against {scores[other]:.2e} m {where[other]}")
+        return base, (f"{how} of the linearized model, mean held-out error {scores[base]:.2e} m {WHERE[base]} "
+                      f"against {others}")
 
-    def _pipeline(self, par, second) -> Calibrator:
-        """The chosen pipeline as the estimator of its own method (so that it saves as one)."""
+    def _pipeline(self, base: str, par, second) -> Calibrator:
+        """The pipeline of candidate ``base`` as the estimator of its own method (so that it saves as one)."""
         if par is None:
             return second
         cls = ParametricThenDiffeo if type(second) is DiffeoCalibrator else ParametricThenDiffeoLinear
         opts = {k: v for k, v in second.get_config().items()}
-        est = cls(self.robot, self.params, parametric=self.parametric, **opts)
+        if base == "elastic":
+            params, parametric = self.elastic_plan["params"], {**self._geometric, **self.elastic_options}
+        else:
+            params, parametric = self.params, self._geometric
+        est = cls(self.robot, params, parametric=parametric, **opts)
         est.parametric_, est.second_ = par, second
         est.fitted_ = True
         return est

@@ -244,10 +244,12 @@ def calibrate(
     method: str = typer.Option("auto", help="auto (diffeo or parametric+diffeo, chosen on the training data) | "
                                + METHOD_HELP),
     params: Optional[str] = typer.Option(None, help=PARAMS_HELP),
-    gravity: Optional[str] = typer.Option(None, help="With --params ...,compliance: gravity in the robot's base "
-                                          "frame, gx,gy,gz in m/s^2 (default 0,0,-9.81; a tilted base tilts it)."),
-    payload: Optional[str] = typer.Option(None, help="With --params ...,compliance: the payload's mass (kg) and "
-                                          "centre of mass in the flange frame (m), m,cx,cy,cz."),
+    gravity: Optional[str] = typer.Option(None, help="With --params ...,compliance (or auto, which then tries the "
+                                          "elastic stage): gravity in the robot's base frame, gx,gy,gz in m/s^2 "
+                                          "(default 0,0,-9.81; a tilted base tilts it)."),
+    payload: Optional[str] = typer.Option(None, help="With --params ...,compliance (or auto, which then tries the "
+                                          "elastic stage): the payload's mass (kg) and centre of mass in the flange "
+                                          "frame (m), m,cx,cy,cz."),
     columns: Optional[str] = _columns_option(),
     degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
     units: Units = typer.Option(Units.m, help="Length unit of the CSV positions (prismatic joints are metres)."),
@@ -312,9 +314,11 @@ def calibrate(
     elastic = {k: v for k, v in (("gravity", _vector(gravity, "--gravity", 3, "gx,gy,gz in m/s^2")),
                                  ("payload", _vector(payload, "--payload", 4, "mass in kg, then cx,cy,cz in m")))
                if v is not None}
-    if elastic and not (sel and any(p == "compliance" or p.startswith("compliance[") for p in sel)):
+    # auto takes them without compliance in --params: they are its elastic candidate's (calibrators.auto).
+    if elastic and method != "auto" and not (sel and any(p == "compliance" or p.startswith("compliance[")
+                                                         for p in sel)):
         raise ValueError("--gravity and --payload set the elastic stage: add compliance to --params "
-                         "(e.g. --params default,compliance)")
+                         "(e.g. --params default,compliance), or use --method auto, which tries it")
     cal = _make(method, k0, sel, {**opts, "callback": _progress(t0), "progress": _phases(t0)},
                 task if meas.pose else None, parametric=elastic or None)
     what = "poses" if meas.pose else "measurements"
