@@ -109,9 +109,9 @@ def get(name: str) -> Method:
 
 def has_frame_stage(method: str, params=None) -> bool:
     """The method's geometric stage identifies the sensor frame: it takes ``params`` and they include ``base``
-    (all do by default)."""
+    (or ``default``, which does; all do by default)."""
     return get(method).takes_params and (params is None or any(
-        p.split(".")[0].split("[")[0] == "base" for p in params))
+        p.split(".")[0].split("[")[0] in ("base", "default") for p in params))
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from diffeocal.cli.options import (DATA_FRAME_HELP, DATA_HELP, FLOW_HELP, IGNORE
                                    PARAMS_HELP, ROBOT_HELP, DataFrame, ExportFormat, Flow, Frame, Integrator, Loss,
                                    Output, Units,
                                    _check_method_options, _columns_option, _diffeo_options, _exclude_option, _lines,
-                                   _orientation_scale, _params)
+                                   _orientation_scale, _params, _vector)
 from diffeocal.io.atomic import check_outputs
 
 
@@ -170,12 +170,14 @@ def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orient
     return meas
 
 
-def _make(method: str, robot, params, diffeo_options: dict, task_options: dict | None = None):
+def _make(method: str, robot, params, diffeo_options: dict, task_options: dict | None = None,
+          parametric: dict | None = None):
     """The estimator, from the one registry (:func:`diffeocal.calibrators.build`). ``task_options``
-    (``task="pose"``, ``orientation_scale``) go to every stage of a full-pose fit."""
+    (``task="pose"``, ``orientation_scale``) go to every stage of a full-pose fit; ``parametric`` to the geometric
+    stage (the elastic stage's gravity and payload)."""
     from diffeocal.calibrators import build
 
-    return build(method, robot, params=params, diffeo=diffeo_options, task=task_options)
+    return build(method, robot, params=params, diffeo=diffeo_options, task=task_options, parametric=parametric)
 
 
 def _require_pose_support(meas, method: str):
@@ -216,6 +218,12 @@ def calibrate(
     method: str = typer.Option("auto", help="auto (diffeo or parametric+diffeo, chosen on the training data) | "
                                + METHOD_HELP),
     params: Optional[str] = typer.Option(None, help=PARAMS_HELP),
+    gravity: Optional[str] = typer.Option(None, help="With --params ...,compliance (or auto, which then tries the "
+                                          "elastic stage): gravity in the robot's base frame, gx,gy,gz in m/s^2 "
+                                          "(default 0,0,-9.81; a tilted base tilts it)."),
+    payload: Optional[str] = typer.Option(None, help="With --params ...,compliance (or auto, which then tries the "
+                                          "elastic stage): the payload's mass (kg) and centre of mass in the flange "
+                                          "frame (m), m,cx,cy,cz."),
     columns: Optional[str] = _columns_option(),
     degrees: bool = typer.Option(False, help="Joint angles in the CSV are in degrees."),
     units: Units = typer.Option(Units.m, help="Length unit of the CSV positions (prismatic joints are metres)."),
@@ -277,8 +285,16 @@ def calibrate(
                          "(columns qw,qx,qy,qz)")
     task = {"task": "pose", **({"orientation_scale": orientation_scale} if orientation_scale is not None else {})}
     t0 = time.perf_counter()
+    elastic = {k: v for k, v in (("gravity", _vector(gravity, "--gravity", 3, "gx,gy,gz in m/s^2")),
+                                 ("payload", _vector(payload, "--payload", 4, "mass in kg, then cx,cy,cz in m")))
+               if v is not None}
+    # auto takes them without compliance in --params: they are its elastic candidate's (calibrators.auto).
+    if elastic and method != "auto" and not (sel and any(p == "compliance" or p.startswith("compliance[")
+                                                         for p in sel)):
+        raise ValueError("--gravity and --payload set the elastic stage: add compliance to --params "
+                         "(e.g. --params default,compliance), or use --method auto, which tries it")
     cal = _make(method, k0, sel, {**opts, "callback": _progress(t0), "progress": _phases(t0)},
-                task if meas.pose else None)
+                task if meas.pose else None, parametric=elastic or None)
     what = "poses" if meas.pose else "measurements"
     console.print(f"calibrating {robot} ({k0.n_joints} joints) on {meas.q.shape[0]} {what} from {data} "
                   f"with method {method}", highlight=False)
