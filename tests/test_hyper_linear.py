@@ -126,3 +126,23 @@ def test_auto_choice_is_saved_and_not_redone_on_load(auto_linear, noisy, tmp_pat
     back = diffeocal.load_model(tmp_path / "a.dcal")
     assert back.hyperparameters["gamma"] == auto_linear.hyperparameters["gamma"]
     np.testing.assert_array_equal(back.predict(noisy.x_test), auto_linear.predict(noisy.x_test))
+
+
+def test_a_selection_is_a_frozen_record_that_only_adopt_makes_the_models(rr, noisy, auto_linear):
+    import dataclasses
+
+    q, y = noisy.x_train[::4], noisy.y_train[::4]  # a quarter of the data: two selections stay cheap
+    est = DiffeoLinearCalibrator(rr, auto=True)
+    choice = est._select(q, y)
+    assert est.selection_ is None and est.hyperparameters["gamma"] == est.gamma  # selecting changed nothing
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        choice.width_floor = "relaxed"
+    lim = default_limits((True, True), q, y)
+    assert choice.selection == select_hyperparameters(rr, jnp.asarray(q), jnp.asarray(y), limits=lim)
+    est._adopt(choice)
+    assert est.selection_ is choice.selection and est.hyperparameters == choice.selection.hyperparameters
+    # a later selection continues from a record, within the limits it settled on, and leaves the record as it was
+    again = est._select(q, y, start=choice)
+    assert again.limits is choice.limits and est.kernel_choice_ is choice
+    saved = auto_linear.report_dict()["selection"]
+    assert saved["width_floor"] == "default" and saved["limits"]["gamma"] == [0.1, 100.0]

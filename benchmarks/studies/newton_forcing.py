@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     body = ("Seconds of the first configuration of each case include compiling the residual and its JVP "
             "(about 5-15 s); the others reuse them.\n\n" + "\n".join(lines) + "\n")
     print(body)
-    write_result("newton_forcing", args.out, {"rows": rows}, body, module="benchmarks.studies.newton_forcing",
+    write_result("newton_forcing", args.out, {"rows": rows}, body, module="studies.newton_forcing",
                  argv=argv)
     return 0
 

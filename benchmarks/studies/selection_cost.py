@@ -68,7 +68,7 @@ def main(argv=None) -> int:
               "[newton_forcing](newton_forcing.md)).\n")
     print(body)
     write_result("selection_cost", args.out, {"selection": rows, "linear_held_out_mean": lin_err}, body,
-                 module="benchmarks.studies.selection_cost", argv=argv)
+                 module="studies.selection_cost", argv=argv)
     return 0
 
 

@@ -17,8 +17,8 @@ from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.calibrators.outliers import robust_fit_weights
 from diffeocal.core.cbd import FLOWS, CalibratedKinematics, Deformation
 from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
-from diffeocal.core.hyper import (MAX_SELECTION_POINTS, at_width_floor, default_limits, describe_limits, estimate_noise,
-                                  relaxed_limits, select_hyperparameters)
+from diffeocal.core.hyper import (MAX_SELECTION_POINTS, Selection, at_width_floor, default_limits, describe_limits,
+                                  estimate_noise, relaxed_limits, select_hyperparameters)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.robust import RobustWeights, check_loss
 from diffeocal.core.shooting import tableau
@@ -199,7 +199,7 @@ class DiffeoCalibrator(Calibrator):
         y = self._to_points(self._check_y(y, rows=q.shape[0]))
         # before any N x N matrix: XLA aborts the process when an allocation fails
         check_fit_memory(self.method, q.shape[0], self.tangent_dim)
-        self.hyperparameters_ = None
+        self.hyperparameters_ = self.kernel_choice_ = None
         self.robust_ = robust_fit_weights(self, q, y, given=robust)
         self.weights_, self.outliers_ = self.robust_.weights, list(self.robust_.outliers)
         if self.robust_.loss != "squared":  # the robust scale: the plain estimate counts the outliers too
@@ -245,50 +245,54 @@ class DiffeoCalibrator(Calibrator):
     # measured where both agree (planar RR, noise 1e-4: 5.2e-5 vs 5.3e-5), 2.5 where the geodesic blew up.
     max_defect: ClassVar[float] = 0.1
 
-    def _select(self, q, y, weights=None, init=None):
-        """Replace the kernel widths, gamma and sigma by their leave-one-out choice (see core.hyper;
-        ``weights`` of a robust data term weigh the fit and the score, ``init`` is the start).
+    def _select(self, q, y, weights=None, start: "KernelChoice | None" = None) -> "KernelChoice":
+        """The kernel widths, gamma and sigma by leave-one-out (see core.hyper; ``weights`` of a robust data term
+        weigh the fit and the score), as a record that :meth:`_adopt` makes the model's.
 
-        The first selection runs within ``default_limits``; when a revolute width ends on its floor, it is
-        redone with the floor lowered (``relaxed_limits``) and the wider kernels are kept if their
+        Without ``start`` the selection runs within ``default_limits``; when a revolute width ends on its floor,
+        it is redone with the floor lowered (``relaxed_limits``) and the wider kernels are kept if their
         leave-one-out error is lower and the geodesic stays near its linearization
-        (``linearization_defect <= max_defect``). Later selections (a robust fit's reweighting, ``init``
-        given) keep the limits the first one settled on (``limits_``); one without ``init`` starts afresh.
+        (``linearization_defect <= max_defect``). With ``start`` (a robust fit's reweighting) it continues from
+        that choice within the limits it settled on.
         """
         revolute = tuple(self.robot.revolute)
-        limits = default_limits(revolute, q, y[:, :3])
-
         n = min(q.shape[0], MAX_SELECTION_POINTS)
         self._say(f"leave-one-out selection of the kernels on {n} measurements"
                   + ("" if weights is None else " (robust weights)"))
 
-        def run(lim, start, second_start=True):
+        def run(lim, init, second_start=True):
             return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
-                                          init=start, task=self.task_space, second_start=second_start)
+                                          init=init, task=self.task_space, second_start=second_start)
 
-        if init is not None:
-            sel = run(self.limits_, init)
-        else:
-            sel = run(limits, None)
-            self.width_floor_ = "default"
-            if at_width_floor(sel, limits, revolute):
-                self._say("a joint width is on its floor: selecting again with a lower floor")
-                # Continued from the first choice: the same optimum as two fresh starts (6-axis arm,
-                # N = 500: leave-one-out equal to 9 digits) at a third of the cost.
-                wide_limits = relaxed_limits(limits, revolute)
-                wide = run(wide_limits, sel.hyperparameters, second_start=False)
-                if wide.loo_rms < sel.loo_rms:
-                    defect = self._defect(q, y, wide.hyperparameters)
-                    self.width_defect_ = defect
-                    if np.isfinite(defect) and defect <= self.max_defect:  # non-finite: the geodesic blew up
-                        sel, limits, self.width_floor_ = wide, wide_limits, "relaxed"
-            self.limits_ = limits
-        self._adopt(sel)
+        if start is not None:
+            return dataclasses.replace(start, selection=run(start.limits, start.selection.hyperparameters))
+        limits = default_limits(revolute, q, y[:, :3])
+        choice = KernelChoice(run(limits, None), limits)
+        if not at_width_floor(choice.selection, limits, revolute):
+            return choice
+        self._say("a joint width is on its floor: selecting again with a lower floor")
+        # Continued from the first choice: the same optimum as two fresh starts (6-axis arm,
+        # N = 500: leave-one-out equal to 9 digits) at a third of the cost.
+        wide_limits = relaxed_limits(limits, revolute)
+        wide = run(wide_limits, choice.selection.hyperparameters, second_start=False)
+        if wide.loo_rms >= choice.selection.loo_rms:
+            return choice
+        defect = self._defect(q, y, wide.hyperparameters)
+        if np.isfinite(defect) and defect <= self.max_defect:  # non-finite: the geodesic blew up
+            return KernelChoice(wide, wide_limits, "relaxed", defect)
+        return dataclasses.replace(choice, width_defect=defect)
 
-    def _adopt(self, sel) -> None:
-        """Make the leave-one-out choice ``sel`` the model's: its hyperparameters and noise estimate."""
-        self.hyperparameters_, self.selection_ = sel.hyperparameters, sel
-        self.noise_ = estimate_noise(sel, self.tangent_dim)
+    def _adopt(self, choice: "KernelChoice") -> None:
+        """Make the leave-one-out choice the model's: its hyperparameters and noise estimate."""
+        self.kernel_choice_ = choice
+        self.hyperparameters_ = choice.selection.hyperparameters
+        self.noise_ = estimate_noise(choice.selection, self.tangent_dim)
+
+    @property
+    def selection_(self):
+        """The leave-one-out selection of the kernels in use (None where they were given)."""
+        choice = getattr(self, "kernel_choice_", None)
+        return None if choice is None else choice.selection
 
     def _defect(self, q, y, h: dict) -> float:
         # Measured on the geodesic whatever the model's flow, so that the selection does not depend on it: the
@@ -318,9 +322,7 @@ class DiffeoCalibrator(Calibrator):
         """The solver's report, the selection (with its search limits and the values on them), the robust fit."""
         d = self.report_.to_dict() if getattr(self, "report_", None) is not None else {}
         if getattr(self, "selection_", None) is not None:
-            d["selection"] = {**self.selection_.to_dict(), "width_floor": getattr(self, "width_floor_", None),
-                              "width_defect": getattr(self, "width_defect_", None),
-                              "limits": _limits_json(getattr(self, "limits_", None))}
+            d["selection"] = self.kernel_choice_.to_dict()
             d["noise_estimate"] = self.noise_
         if getattr(self, "robust_", None) is not None:
             d["robust"] = self.robust_.to_dict()
@@ -348,11 +350,12 @@ class DiffeoCalibrator(Calibrator):
         return np.repeat(float(self.hyperparameters["sigma"]) ** 2 / np.asarray(w, dtype=np.float64),
                          self.tangent_dim)
 
-    def _fit_uncertainty(self, q, z, H: np.ndarray | None = None) -> None:
+    def _fit_uncertainty(self, q, z, H: np.ndarray | None = None, factor: np.ndarray | None = None) -> None:
         """The amplitude ``s^2`` of the posterior (``core.uncertainty.loo_amplitude``; the maximum-likelihood one
         is kept beside it) and the 95th percentile of the leave-one-out position stds, from the measurements
         ``(q, z)`` (task points) and the fitted kernels and weights: ``uncertainty_``. ``H: (N m, p)``: the
-        parameter Jacobian of a nominal model fitted by generalized least squares (universal kriging)."""
+        parameter Jacobian of a nominal model fitted by generalized least squares (universal kriging); ``factor``:
+        the lower Cholesky factor of ``G + S`` where the caller has it."""
         from diffeocal.core.cbd import nominal_jit
         from diffeocal.core.linear import induced_gram_jit, ridge_cholesky
         from diffeocal.core.uncertainty import loo_amplitude, loo_model_std, ml_amplitude
@@ -364,7 +367,7 @@ class DiffeoCalibrator(Calibrator):
              else np.asarray(self.weights_, dtype=np.float64))
         s2 = self._noise_rows(w)
         try:
-            L = ridge_cholesky(induced_gram_jit(self.robot, d, qj), s2)
+            L = factor if factor is not None else ridge_cholesky(induced_gram_jit(self.robot, d, qj), s2)
         except np.linalg.LinAlgError:
             self.uncertainty_ = None
             return
@@ -508,6 +511,22 @@ class DiffeoCalibrator(Calibrator):
         q = self._check_q(q)
         back = self.chi(self.chi(q), inverse=True)
         return float(np.max(np.abs(back - q)))
+
+
+@dataclass(frozen=True)
+class KernelChoice:
+    """What a leave-one-out selection of the kernels settled (:meth:`DiffeoCalibrator._select`): the selection,
+    the search box it was made in, whether its revolute width floor is the default or the relaxed one, and the
+    linearization defect of the relaxed choice where it was measured (which decided it)."""
+
+    selection: Selection
+    limits: dict
+    width_floor: str = "default"
+    width_defect: float | None = None
+
+    def to_dict(self) -> dict:
+        return {**self.selection.to_dict(), "width_floor": self.width_floor, "width_defect": self.width_defect,
+                "limits": _limits_json(self.limits)}
 
 
 def _limits_json(limits: dict | None) -> dict | None:

@@ -79,17 +79,6 @@ def kriging_uncertainty(par: ParametricCalibrator, second: DiffeoCalibrator, q, 
     second._fit_uncertainty(q, second._to_points(np.asarray(y, dtype=np.float64)), H.reshape(-1, H.shape[2]))
 
 
-# What a leave-one-out selection settled about the revolute width floor (DiffeoCalibrator._select).
-_WIDTH_STATE = ("width_floor_", "width_defect_")
-
-
-def _carry(src, dst, names: tuple[str, ...], keep: bool = False) -> None:
-    """Copy the fitted attributes ``names`` that ``src`` has onto ``dst`` (``keep``: not over ones ``dst`` has)."""
-    for name in names:
-        if getattr(src, name, None) is not None and not (keep and getattr(dst, name, None) is not None):
-            setattr(dst, name, getattr(src, name))
-
-
 def refit_on(lin: DiffeoLinearCalibrator, par: ParametricCalibrator, q, y) -> DiffeoLinearCalibrator:
     """``lin`` refitted on ``par``'s identified model with its hyperparameters, weights and selection (the
     momenta change, the choices do not; the selection's leave-one-out error becomes the one on this model,
@@ -100,10 +89,13 @@ def refit_on(lin: DiffeoLinearCalibrator, par: ParametricCalibrator, q, y) -> Di
     new = DiffeoLinearCalibrator(robot, **{**lin.get_config(), "auto": False})
     new.fit(q, y, robust=lin.robust_)
     new.auto = lin.auto
-    _carry(lin, new, ("hyperparameters_", "selection_", "limits_", "noise_") + _WIDTH_STATE)
-    loo = par.report_.get("generalized_check", {}).get("loo_generalized")
-    if loo is not None and getattr(new, "selection_", None) is not None:
-        new.selection_ = dataclasses.replace(new.selection_, loo_rms=float(loo))
+    choice = getattr(lin, "kernel_choice_", None)
+    if choice is not None:
+        loo = par.report_.get("generalized_check", {}).get("loo_generalized")
+        if loo is not None:
+            choice = dataclasses.replace(choice, selection=dataclasses.replace(choice.selection, loo_rms=float(loo)))
+        new._adopt(choice)
+        new.noise_ = lin.noise_  # the robust scale where the linearization's loss was robust
     return new
 
 
@@ -126,10 +118,10 @@ def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> DiffeoCa
     nl = DiffeoCalibrator(lin.robot, **opts)
     # The measurements were judged once, by the linearization's selection with the flagged ones left out.
     nl.fit(q, y, robust=lin.robust_)
-    if options.get("auto"):  # the model was fitted with the selection of its linearization
+    if options.get("auto") and getattr(lin, "kernel_choice_", None) is not None:  # fitted with the selection of its linearization
         nl.auto = True
-        nl.hyperparameters_, nl.selection_, nl.noise_ = dict(h), lin.selection_, lin.noise_
-        _carry(lin, nl, ("limits_",) + _WIDTH_STATE, keep=True)
+        nl._adopt(lin.kernel_choice_)
+        nl.noise_ = lin.noise_
     return nl
 
 

@@ -13,12 +13,13 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.linalg
 
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
-from diffeocal.core.linear import induced_gram_jit, linear_momenta, linear_predict, ridge_cholesky
+from diffeocal.core.linear import induced_gram_jit, linear_predict, ridge_cholesky
 
 
 _predict = jax.jit(linear_predict)
@@ -61,17 +62,23 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         weights judged elsewhere, used as they are."""
         t0 = time.perf_counter()
         q, y = self._prepare(q, y, robust)
-        s2 = float(self.hyperparameters["sigma"]) ** 2
-        if self.robust_.loss != "squared":
-            s2 = jnp.asarray(s2 / self.weights_)
-        P = linear_momenta(self.robot, self.deformation, jnp.asarray(q), jnp.asarray(y), s2)
-        if not bool(jnp.all(jnp.isfinite(P))):
-            raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma")
-        self._set_state(jnp.asarray(q), P)
-        self._fit_uncertainty(q, y)
+        d, qj = self.deformation, jnp.asarray(q)
+        w = np.ones(q.shape[0]) if self.robust_.loss == "squared" else np.asarray(self.weights_, dtype=np.float64)
+        # One Gram and one factor for the momenta, the training residual and the uncertainty (each a compiled
+        # function of its own would cost seconds to compile on a 7-axis arm).
+        G = np.asarray(induced_gram_jit(self.robot, d, qj))
+        try:
+            L = ridge_cholesky(G, self._noise_rows(w))
+        except np.linalg.LinAlgError:
+            raise FloatingPointError("the induced Gram G + sigma^2 I is not positive definite: increase sigma") from None
+        y0 = nominal_jit(self.robot, qj, d.task)[0]
+        r = np.asarray(d.task.minus(jnp.asarray(y), y0))
+        P = scipy.linalg.cho_solve((L, True), r.reshape(-1))
+        self._set_state(qj, jnp.asarray(P.reshape(r.shape)))
+        self._fit_uncertainty(q, y, factor=L)
         self.fitted_ = True
-        res = _minus(self.deformation, _predict(self.robot, self.deformation, self.x_, self.P_, jnp.asarray(q)), y)
-        err = np.linalg.norm(np.asarray(res), axis=1)
+        fitted = d.task.retract(y0, jnp.asarray((G @ P).reshape(r.shape)))
+        err = np.linalg.norm(np.asarray(_minus(d, fitted, jnp.asarray(y))), axis=1)
         self.report_ = None
         self.train_rms_ = float(np.sqrt(np.mean(err**2)))
         self.fit_seconds_ = time.perf_counter() - t0

@@ -104,7 +104,7 @@ def robust_fit_weights(est, q, y, rounds: int = 4, given=None):
     if given is not None and given.weights.shape[0] == q.shape[0]:
         return given
     if est.auto:
-        est._select(q, y)
+        est._adopt(est._select(q, y))
     loss = est.loss
     if loss == "auto":
         rw = weigh("squared")
@@ -120,14 +120,14 @@ def robust_fit_weights(est, q, y, rounds: int = 4, given=None):
     # convex (Huber) weights cannot, but where an outlier sits on that edge they let it pull its neighbours
     # (another draw of the same grid, parametric stage first: 1.8x). So both, and the one whose leave-one-out
     # residuals of all the measurements are likelier under a Cauchy law (scale fitted, a tie to Cauchy's).
-    start, paths = _selection_state(est), []
+    start, paths = est.kernel_choice_, []
     for soft_loss in ("cauchy", "huber"):
-        _restore(est, start)
+        est._adopt(start)
         rw = _soft_then_exclude(est, q, y, loss, soft_loss, weigh, rounds)
-        paths.append((rw, _selection_state(est)))
-    rw, state = min(paths, key=lambda p: cauchy_nll(p[0].residuals * p[0].scale, p[0].inflation, p[0].constant,
-                                                    est.tangent_dim))
-    _restore(est, state)
+        paths.append((rw, est.kernel_choice_))
+    rw, choice = min(paths, key=lambda p: cauchy_nll(p[0].residuals * p[0].scale, p[0].inflation, p[0].constant,
+                                                     est.tangent_dim))
+    est._adopt(choice)
     return rw
 
 
@@ -139,16 +139,16 @@ def _soft_then_exclude(est, q, y, loss: str, soft_loss: str, weigh, rounds: int)
         return weigh(loss)
     rw = weigh(soft_loss)
     for _ in range(rounds):
-        est._select(q, y, weights=rw.weights, init=est.hyperparameters)
+        est._adopt(est._select(q, y, weights=rw.weights, start=est.kernel_choice_))
         new = weigh(soft_loss)
         settled = new.outliers == rw.outliers and float(np.max(np.abs(new.weights - rw.weights))) < 0.1
         rw = new
         if settled:
             break
-    excluded, before = list(rw.outliers), _selection_state(est)
+    excluded, before = list(rw.outliers), est.kernel_choice_
     for _ in range(rounds):
         if not excluded:  # none confirmed: the loss's own weights at the selection the soft rounds reached
-            _restore(est, before)
+            est._adopt(before)
             return weigh(loss)
         # The selection sees only the current left-out set (points let back in come back).
         _reselect(est, q, y, weigh(soft_loss, excluded).weights)
@@ -163,20 +163,8 @@ def _soft_then_exclude(est, q, y, loss: str, soft_loss: str, weigh, rounds: int)
 
 
 def _reselect(est, q, y, weights) -> None:
-    """Select with ``weights`` continued from the current choice and afresh from the defaults; keep the lower
+    """Select with ``weights`` continued from the current choice and afresh from the defaults; adopt the lower
     leave-one-out error (a tie, as on the floor, to the continued one)."""
-    est._select(q, y, weights=weights, init=est.hyperparameters)
-    continued = _selection_state(est)
-    est._select(q, y, weights=weights)
-    if continued["selection_"].loo_rms <= est.selection_.loo_rms:
-        _restore(est, continued)
-
-
-def _selection_state(est) -> dict:
-    """What :meth:`DiffeoCalibrator._select` sets, to put back a choice it replaced."""
-    return {k: getattr(est, k, None) for k in ("selection_", "limits_", "width_floor_", "width_defect_")}
-
-
-def _restore(est, state: dict) -> None:
-    vars(est).update(state)
-    est._adopt(state["selection_"])
+    continued = est._select(q, y, weights=weights, start=est.kernel_choice_)
+    fresh = est._select(q, y, weights=weights)
+    est._adopt(continued if continued.selection.loo_rms <= fresh.selection.loo_rms else fresh)

@@ -32,8 +32,14 @@ def induced_gram(k0: Robot, deform: Deformation, x: Array) -> Array:
     return cross_gram(k0, deform, x, x)
 
 
-induced_gram_jit = jax.jit(induced_gram)
 cross_gram_jit = jax.jit(cross_gram)
+
+
+def induced_gram_jit(k0: Robot, deform: Deformation, x: Array) -> Array:
+    """:func:`induced_gram` compiled as the cross Gram of ``x`` with itself: one compiled function per shape
+    serves both (each costs seconds to compile for a 7-axis arm; a fit needs the Gram of its measurements in the
+    solve, the noise estimate, the uncertainty and the cross-validation)."""
+    return cross_gram_jit(k0, deform, x, x)
 
 
 def ridge_factor(G: Array, s2) -> Array:
