@@ -11,6 +11,7 @@ model; ``diffeo``: the flows ``k1 = psi o k0 o chi``). ``auto`` chooses its firs
 from __future__ import annotations
 
 import importlib
+import math
 from dataclasses import dataclass
 
 
@@ -105,6 +106,45 @@ def get(name: str) -> Method:
         return REGISTRY[name]
     except (KeyError, TypeError):
         raise ValueError(f"unknown method {name!r}: choose among {', '.join(ALL)}") from None
+
+
+# --- the linear stage's control points (diffeocal.core.sparse, issue 21) -------------------------------------
+# Above this many measurements the default ("auto") fits the linearized model on control points rather than
+# densely: measured on the simulated 6-axis arm (benchmarks/scale.py, docs/results/scale.md).
+DENSE_LIMIT = 2000
+MAX_CONTROL_COORDS = 3000  # M m at most by default: a (M m)^2 normal matrix of 72 MB, six with the folds
+
+
+def default_control_points(n: int, dim: int, m: int) -> int:
+    """The default number of control points for ``n`` measurements of ``m`` coordinates on ``dim`` joints:
+    ``ceil(20 dim + 2 sqrt(n))``, at most ``n`` and ``MAX_CONTROL_COORDS / m`` (memory stays bounded)."""
+    rule = int(math.ceil(20 * dim + 2.0 * math.sqrt(n)))
+    return int(max(1, min(n, rule, MAX_CONTROL_COORDS // m)))
+
+
+def control_point_count(control_points, n: int, dim: int, m: int) -> int | None:
+    """The number of control points a linear fit of ``n`` measurements uses (None: the dense model):
+    ``"dense"`` never, ``"auto"`` :func:`default_control_points` above :data:`DENSE_LIMIT` measurements, an
+    integer that many (at most ``n``). The switch of ``diffeo-linear`` (``DiffeoLinearCalibrator``), and the
+    one ``auto`` should consult for its linear stage."""
+    check_control_points(control_points)
+    if control_points == "dense" or (control_points == "auto" and n <= DENSE_LIMIT):
+        return None
+    if control_points == "auto":
+        return default_control_points(n, dim, m)
+    if control_points > n:
+        raise ValueError(f"--control-points must be at most the number of measurements ({n}), got {control_points}")
+    return int(control_points)
+
+
+def check_control_points(value) -> None:
+    """``value`` is ``"auto"``, ``"dense"`` or a positive whole number (a ValueError naming the option otherwise)."""
+    if isinstance(value, str) and value in ("auto", "dense"):
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        if not (hasattr(value, "dtype") and getattr(value, "ndim", 1) == 0 and float(value) == int(value) >= 1):
+            raise ValueError(f"--control-points must be a positive whole number of control points (or, in "
+                             f"Python, 'auto' or 'dense'), got {value!r}")
 
 
 def has_frame_stage(method: str, params=None) -> bool:

@@ -89,3 +89,51 @@ def check_fit_memory(method: str, n: int, coords: int, available: int | None = N
 
 def _gb(b: float) -> str:
     return f"{b / 1e9:.1f} GB" if b >= 1e8 else f"{b / 1e6:.0f} MB"
+
+
+# --- the control-point fit (diffeocal.core.sparse) ---------------------------------------------------------
+# Peak resident bytes ~ BASE + 8 * (NORMAL_COPIES (M m)^2 + FOLDS_COPIES K (M m)^2 + CHUNK_COPIES B m M m)
+# + the data (N rows of joints, points and residuals, a few copies). The k-fold selection holds K normal
+# matrices and their factors, the final fit one; each chunk's kernel block and its weighted copy, twice more in
+# the backward pass. Time ~ the accumulation's 2 N m (M m)^2 flops per evaluation (one fit, ``evaluations``
+# of the selection on at most ``selection_points`` measurements, each with its gradient: about 3x) at
+# FLOP_RATE, plus the k-means. The constants are rounded up from benchmarks/scale.py (docs/results/scale.md).
+NORMAL_COPIES = 4.0
+CHUNK_COPIES = 6.0
+FLOP_RATE = 4e9  # effective float64 flop/s of the accumulation on the shared 2-core VM
+SELECTION_EVALUATIONS = 18  # L-BFGS-B's 15 iterations (core.sparse.select_kfold) and line-search steps
+
+
+def control_point_estimate(n: int, coords: int, count: int, *, folds: int = 5, chunk: int = 256,
+                           selection_points: int | None = 1000, select: bool = True) -> tuple[int, float]:
+    """Estimated ``(peak resident bytes, seconds)`` of a control-point fit of ``n`` measurements of ``coords``
+    coordinates with ``count`` control points (``select``: with the k-fold selection on at most
+    ``selection_points`` measurements)."""
+    mm = float(count * coords)
+    mem = BASE_BYTES + 8.0 * (NORMAL_COPIES * (1 + folds) * mm**2 + CHUNK_COPIES * chunk * coords * mm
+                              + 10.0 * n * max(coords, 6))
+    flops = 2.0 * n * coords * mm**2
+    if select:
+        ns = n if selection_points is None else min(n, selection_points)
+        flops += SELECTION_EVALUATIONS * 3.0 * 2.0 * ns * coords * mm**2
+    return int(mem), flops / FLOP_RATE
+
+
+def check_control_point_memory(n: int, coords: int, count: int, available: int | None = None, **kw
+                               ) -> tuple[int, float]:
+    """:func:`control_point_estimate`, raising :class:`ResourceError` when it exceeds :data:`USABLE_FRACTION` of
+    the available memory (the message says how many control points would fit)."""
+    need, seconds = control_point_estimate(n, coords, count, **kw)
+    avail = available_memory_bytes() if available is None else available
+    if avail is not None and need > USABLE_FRACTION * avail:
+        fits = count
+        while fits > 1 and control_point_estimate(n, coords, fits, **kw)[0] > USABLE_FRACTION * avail:
+            fits = fits * 3 // 4
+        raise ResourceError(f"{n} measurements with {count} control points need about {_gb(need)}, but {_gb(avail)} "
+                            f"of memory is available: about {fits} control points would fit (--control-points)")
+    return need, seconds
+
+
+def describe_estimate(need: int, seconds: float) -> str:
+    """``"about 1.2 GB and 40 s"``."""
+    return f"about {_gb(need)} and {seconds:.0f} s" if seconds >= 1 else f"about {_gb(need)} and under 1 s"

@@ -14,10 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffeocal.calibrators.base import Calibrator
+from diffeocal.calibrators.base import Calibrator, UncertaintyUnavailable
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
+from diffeocal.methods import DENSE_LIMIT, check_control_points, control_point_count  # noqa: F401
 from diffeocal.core.linear import induced_gram_jit, linear_momenta, linear_predict, ridge_cholesky
 
 
@@ -52,14 +53,38 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
     """First-order CbD: closed form, no geodesic shooting. Same parameters as ``DiffeoCalibrator``
     (``integrator`` and ``steps`` serve only the check that wider kernels keep the geodesic near its
     linearization, ``DiffeoCalibrator._select``; ``flow`` is kept for the model file); ``auto=True``
-    selects widths, gamma and sigma by leave-one-out, which is exact for this model."""
+    selects widths, gamma and sigma by leave-one-out, which is exact for this model.
+
+    ``control_points``: ``"auto"`` (the default: the dense model up to ``methods.DENSE_LIMIT`` measurements, control
+    points above), ``"dense"``, or a number ``M``: the momenta live on ``M`` control points chosen by k-means among
+    the measurements, fitted by the chunked least squares of :mod:`diffeocal.core.sparse` (memory
+    ``O(M^2)``, time ``O(N M^2)``), hyperparameters by 5-fold cross-validation (started from the dense
+    leave-one-out choice on a subset). A control-point fit has the squared loss only (the robust weights and
+    outlier flags need the dense leave-one-out residuals) and no predictive standard deviations."""
 
     method = "diffeo-linear"
 
+    def __init__(self, robot, *, control_points="auto", **options):
+        self.control_points = control_points
+        super().__init__(robot, **options)
+
+    def _validate(self):
+        super()._validate()
+        check_control_points(self.control_points)
+
+    def get_config(self) -> dict:
+        cp = self.control_points
+        return {**super().get_config(), "control_points": cp if isinstance(cp, str) else int(cp)}
+
     def fit(self, q, y, *, robust=None) -> "DiffeoLinearCalibrator":
         """``P = (G + sigma^2 W^-1)^-1 (y - k0)`` for ``q: (N, d)``, ``y: (N, m)``; ``robust``: the data term's
-        weights judged elsewhere, used as they are."""
+        weights judged elsewhere, used as they are. With control points: :meth:`_fit_control_points`."""
         t0 = time.perf_counter()
+        count = control_point_count(self.control_points, self._check_q(q).shape[0], self.robot.n_joints,
+                                    self.tangent_dim)
+        self.fit_size_ = None
+        if count is not None:
+            return self._fit_control_points(q, y, count, robust, t0)
         q, y = self._prepare(q, y, robust)
         s2 = float(self.hyperparameters["sigma"]) ** 2
         if self.robust_.loss != "squared":
@@ -81,7 +106,84 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         self.x_, self.P_ = x, P
 
     def _state(self) -> dict:
-        return {"x": np.asarray(self.x_), "P": np.asarray(self.P_), **self._uncertainty_state()}
+        extra = {} if getattr(self, "fit_size_", None) is None else {"control_point_fit": np.array([self.fit_size_])}
+        return {"x": np.asarray(self.x_), "P": np.asarray(self.P_), **self._uncertainty_state(), **extra}
+
+    # --- control points (core.sparse) -------------------------------------------------------------
+    # Chunk of measurements per kernel block (B m x M m entries).
+    chunk: int = 256
+
+    @property
+    def sparse_(self) -> bool:
+        """Whether the fitted model's momenta sit on control points (``x_`` are then the control points)."""
+        return getattr(self, "fit_size_", None) is not None
+
+    def _fit_control_points(self, q, y, count: int, robust, t0) -> "DiffeoLinearCalibrator":
+        """The control-point model: ``count`` control points by k-means among ``q``
+        (:func:`~diffeocal.core.sparse.choose_control_points`), with ``auto`` the hyperparameters by leave-one-out
+        on at most ``MAX_SELECTION_POINTS`` measurements then 5-fold cross-validation of this model
+        (:func:`~diffeocal.core.sparse.select_kfold`), and ``P`` by the chunked normal equations."""
+        from diffeocal.core import sparse
+        from diffeocal.core.hyper import default_limits, select_hyperparameters
+        from diffeocal.core.robust import RobustWeights
+        from diffeocal.resources import check_control_point_memory, describe_estimate
+
+        q = self._check_q(q)
+        y = self._to_points(self._check_y(y, rows=q.shape[0]))
+        n, m = q.shape[0], self.tangent_dim
+        if self.loss in ("huber", "cauchy") or (robust is not None and robust.loss != "squared"):
+            raise NotImplementedError(f"the {self.loss if robust is None else robust.loss} loss needs the dense "
+                                      f"leave-one-out residuals: with control points the data term is squared "
+                                      f"(use loss 'squared' or 'auto', or control_points 'dense')")
+        need, seconds = check_control_point_memory(n, m, count, chunk=self.chunk, select=bool(self.auto))
+        self._say(f"{count} control points for {n} measurements: {describe_estimate(need, seconds)}")
+        self.hyperparameters_ = None
+        self.weights_, self.outliers_ = np.ones(n), []
+        # Outliers are not checked here: the flags judge leave-one-out residuals over all N (dense).
+        self.robust_ = RobustWeights("squared", float("inf"), float("nan"), self.weights_, np.zeros(n), [],
+                                     float("inf"), 0, True)
+        idx = sparse.choose_control_points(q, count, self.robot.revolute, seed=0)
+        c = jnp.asarray(q[idx])
+        if self.auto:
+            limits = default_limits(tuple(self.robot.revolute), q, y[:, :3])
+            self._say("leave-one-out selection of the kernels on a subset, then 5-fold cross-validation with "
+                      f"{len(idx)} control points")
+            start = select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=limits,
+                                           task=self.task_space)
+            sel = sparse.select_kfold(self.robot, q, y, c, start.hyperparameters, limits, per_joint=start.per_joint,
+                                      task=self.task_space, chunk=self.chunk)
+            self.limits_, self.width_floor_ = limits, "default"
+            self._adopt(sel)
+        d = self.deformation
+        r = sparse.residuals(self.robot, d.task, q, y)
+        xs, rs, mask, _ = sparse.chunked(q, min(self.chunk, n), r)
+        P = sparse.control_point_momenta(self.robot, d, c, jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(mask),
+                                         float(self.hyperparameters["sigma"]) ** 2)
+        if not bool(jnp.all(jnp.isfinite(P))):
+            raise FloatingPointError("the control points' normal matrix is not positive definite: increase sigma")
+        self._set_state(c, P)
+        self.fit_size_ = n
+        self.uncertainty_ = None
+        self.fitted_ = True
+        self.report_ = None
+        res = _minus(d, jnp.asarray(sparse.predict(self.robot, d, c, P, q)), y)
+        self.train_rms_ = float(np.sqrt(np.mean(np.sum(np.asarray(res) ** 2, axis=1))))
+        self.fit_seconds_ = time.perf_counter() - t0
+        return self
+
+    def _uncertainty(self) -> dict:
+        if self.sparse_:
+            raise UncertaintyUnavailable("predictive standard deviations are not available with control points "
+                                         "(they need the dense posterior over all measurements): fit with "
+                                         "control_points='dense' for them")
+        return super()._uncertainty()
+
+    @classmethod
+    def _restore(cls, robot, config, report, arrays):
+        est = DiffeoCalibrator._restore.__func__(cls, robot, config, report, arrays)
+        fit = arrays.get("control_point_fit")
+        est.fit_size_ = None if fit is None else int(fit.reshape(-1)[0])
+        return est
 
     def _train_x(self) -> np.ndarray:
         return np.asarray(self.x_)
@@ -90,16 +192,29 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         d = super().report_dict()
         if hasattr(self, "train_rms_"):
             d["train_rms"] = self.train_rms_
+        if self.sparse_:
+            d["control_points"] = {"count": int(self.x_.shape[0]), "measurements": int(self.fit_size_)}
         return d
 
     def predict(self, q, return_std: bool = False) -> np.ndarray:
         """``k0(q) + G(q, x) P``; with ``return_std``, also ``predict_std(q)`` (its posterior)."""
         self._check_fitted()
-        y = self._from_points(_predict(self.robot, self.deformation, self.x_, self.P_, jnp.asarray(self._check_q(q))))
+        q_ = self._check_q(q)
+        if self.sparse_:  # in chunks: G(q, c) of all q at once would be N x M
+            from diffeocal.core.sparse import predict
+
+            z = predict(self.robot, self.deformation, self.x_, self.P_, q_)
+            return self._mean_std(self._from_points(jnp.asarray(z)), q, return_std)
+        y = self._from_points(_predict(self.robot, self.deformation, self.x_, self.P_, jnp.asarray(q_)))
         return self._mean_std(y, q, return_std)
 
     def jacobian(self, q) -> np.ndarray:
         self._check_fitted()
+        if self.sparse_:
+            from diffeocal.core.sparse import predict
+
+            return self._tangent_jacobian(predict(self.robot, self.deformation, self.x_, self.P_, self._check_q(q),
+                                                  jacobian=True))
         return self._tangent_jacobian(_jacobian(self.robot, self.deformation, self.x_, self.P_,
                                                 jnp.asarray(self._check_q(q))))
 

@@ -22,6 +22,7 @@ from diffeocal.cli.options import (DATA_FRAME_HELP, DATA_HELP, FLOW_HELP, IGNORE
                                    Output, Units,
                                    _check_method_options, _columns_option, _diffeo_options, _exclude_option, _lines,
                                    _orientation_scale, _params, _vector)
+from diffeocal.cli.options import CONTROL_POINTS_HELP, _control_points
 from diffeocal.io.atomic import check_outputs
 
 
@@ -35,12 +36,23 @@ def _robot_file(robot: str) -> Path | None:
     return path if path.exists() else None
 
 
-def _check_memory(method: str, meas) -> None:
+def _check_memory(method: str, meas, control_points=None) -> None:
     """Refuse, before anything is built, a fit whose dense kernel matrices exceed the machine's memory, and
-    say what it will need when that is a good part of it."""
+    say what it will need when that is a good part of it. A diffeo-linear fit on control points (given, or the
+    default's above ``methods.DENSE_LIMIT`` measurements) has its own estimate, always printed."""
     from diffeocal.resources import check_fit_memory, kernel_stage
 
     coords = 6 if meas.pose else meas.y.shape[1]
+    if method == "diffeo-linear":
+        count = methods.control_point_count("auto" if control_points is None else control_points,
+                                            meas.q.shape[0], meas.q.shape[1], coords)
+        if count is not None:
+            from diffeocal.resources import check_control_point_memory, describe_estimate
+
+            need, seconds = check_control_point_memory(meas.q.shape[0], coords, count)
+            console.print(f"  estimate for {method} with {count} control points: {describe_estimate(need, seconds)}",
+                          highlight=False)
+            return
     need = check_fit_memory(method, meas.q.shape[0], coords)
     if kernel_stage(method) and need > 2e9:
         console.print(f"  memory estimate for {method}: about {need / 1e9:.1f} GB", highlight=False)
@@ -255,6 +267,7 @@ def calibrate(
                                                    "predicted position error (posterior std) over the workspace: "
                                                    "2000 postures uniform in the measured joint ranges widened by "
                                                    "a quarter of each range, the measurements marked."),
+    control_points: Optional[int] = typer.Option(None, "--control-points", help=CONTROL_POINTS_HELP),
 ):
     """Fit a calibrated model (default: k1 = psi o k0 o chi) to measurements and save it."""
     from diffeocal.robots import load_robot
@@ -264,7 +277,9 @@ def calibrate(
     _check_method_options(method, {"--auto/--no-auto": auto, "--joint-width": joint_width, "--task-width": task_width,
                                    "--gamma": gamma, "--sigma": sigma, "--loss": loss, "--noise": noise,
                                    "--integrator": integrator, "--steps": steps, "--max-iter": max_iter,
-                                   "--flow": flow})
+                                   "--flow": flow, "--control-points": control_points})
+    if control_points is not None and control_points < 1:
+        _control_points(control_points, 1)  # before the data is read: the message names the option
     k0 = load_robot(robot)
     sel = _params(params, method)
     meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
@@ -272,8 +287,11 @@ def calibrate(
     from diffeocal.calibrators.frames import other_frame_evidence
 
     method = _with_frames(method, frame.value, lambda: other_frame_evidence(k0, meas.q, meas.y), sel)
-    _check_memory(method, meas)
+    control_points = _control_points(control_points, meas.q.shape[0])
+    _check_memory(method, meas, control_points)
     opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
+    if control_points is not None:
+        opts["control_points"] = control_points
     if noise is not None and not noise > 0:
         raise ValueError(f"--noise must be positive (metres), got {noise}")
     opts.update({k: v for k, v in (("loss", loss.value if loss else None), ("noise", noise)) if v is not None})

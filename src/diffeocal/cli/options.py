@@ -158,7 +158,25 @@ KERNEL_OPTIONS = ("--joint-width", "--task-width", "--gamma", "--sigma")
 
 
 METHOD_OPTIONS = {**{o: methods.WITH_DIFFEO for o in ("--auto/--no-auto", *KERNEL_OPTIONS, "--loss", "--noise")},
-                  **{o: methods.WITH_FLOW for o in ("--integrator", "--steps", "--max-iter", "--flow")}}
+                  **{o: methods.WITH_FLOW for o in ("--integrator", "--steps", "--max-iter", "--flow")},
+                  # the hybrids' generalized least squares needs the dense leave-one-out (calibrators.hybrid)
+                  "--control-points": ("diffeo-linear",)}
+
+
+CONTROL_POINTS_HELP = ("diffeo-linear: fit the momenta on this many control points (k-means among the measurements; "
+                       "memory O(M^2), time O(N M^2)) instead of one per measurement. Default: dense up to "
+                       f"{methods.DENSE_LIMIT} measurements, else 20 x joints + 2 sqrt(N) control points.")
+
+
+def _control_points(value: Optional[int], n: int) -> int | None:
+    """--control-points: a whole number from 1 to the number of measurements ``n``."""
+    if value is None:
+        return None
+    if value < 1:
+        raise ValueError(f"--control-points must be a positive number of control points, got {value}")
+    if value > n:
+        raise ValueError(f"--control-points must be at most the number of measurements ({n}), got {value}")
+    return value
 
 
 def _check_method_options(method: str, given: dict[str, object]) -> None:

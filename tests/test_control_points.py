@@ -1,0 +1,195 @@
+"""The linearized model on control points (core.sparse, issue 21): agreement with the dense model, the k-fold
+selection's gradient, the estimator, its model file and the command line."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from diffeocal.calibrators import DiffeoLinearCalibrator, load_model
+from diffeocal.calibrators.base import UncertaintyUnavailable
+from diffeocal.cli import app
+from diffeocal.core import sparse
+from diffeocal.core.cbd import Deformation
+from diffeocal.core.kernels import GaussianKernel, TorusKernel
+from diffeocal.core.linear import linear_momenta, linear_predict
+from diffeocal.core.taskspace import EUCLIDEAN
+from diffeocal.datasets import rr_paper
+from diffeocal.io.data import write_measurements
+from diffeocal.methods import control_point_count
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return rr_paper(n_grid=12, n_test=200, seed=3)
+
+
+def _deform(robot, b=1.0, a=1.0, g=8.0):
+    return Deformation(TorusKernel(jnp.full(robot.n_joints, b), jnp.float64(g), tuple(robot.revolute)),
+                       GaussianKernel(jnp.float64(a)))
+
+
+def _fit(robot, d, c, x, y, s2, chunk):
+    r = sparse.residuals(robot, EUCLIDEAN, x, y)
+    xs, rs, mask, _ = sparse.chunked(x, chunk, r)
+    return sparse.control_point_momenta(robot, d, jnp.asarray(c), jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(mask),
+                                        s2)
+
+
+def test_all_measurements_as_control_points_is_the_dense_model(rr, bench):
+    # Narrow kernels and a moderate sigma: G well conditioned, so that the normal equations' squared condition
+    # number (about 1e6 here) leaves the 1e-8 agreement to check.
+    x, y = bench.x_train[::2], bench.y_train[::2]
+    d, s2 = _deform(rr, b=6.0, a=0.05, g=8.0), 1e-2**2
+    P_dense = linear_momenta(rr, d, jnp.asarray(x), jnp.asarray(y), s2)
+    y_dense = np.asarray(linear_predict(rr, d, jnp.asarray(x), P_dense, jnp.asarray(bench.x_test)))
+    y_nominal = np.asarray(linear_predict(rr, d, jnp.asarray(x), 0 * P_dense, jnp.asarray(bench.x_test)))
+    corr = np.max(np.abs(y_dense - y_nominal))  # the size of the correction: the scale of "relative"
+    for chunk in (7, 72):  # the chunk size does not change the fit
+        P = _fit(rr, d, x, x, y, s2, chunk)
+        assert np.max(np.abs(np.asarray(P) - np.asarray(P_dense))) < 1e-8 * np.max(np.abs(np.asarray(P_dense)))
+        y_cp = sparse.predict(rr, d, jnp.asarray(x), P, bench.x_test, chunk=17)
+        assert np.max(np.abs(y_cp - y_dense)) < 1e-8 * corr
+
+
+def test_chunk_size_does_not_change_the_fit(rr, bench):
+    x, y = bench.x_train, bench.y_train
+    d = _deform(rr)
+    c = x[sparse.choose_control_points(x, 30, rr.revolute)]
+    Ps = [np.asarray(_fit(rr, d, c, x, y, 1e-4**2, chunk)) for chunk in (16, 144)]
+    for P in Ps[1:]:
+        np.testing.assert_allclose(P, Ps[0], rtol=1e-9, atol=1e-12 * np.max(np.abs(Ps[0])))
+
+
+def test_control_points_are_seeded_distinct_measurements(rr, bench):
+    a = sparse.choose_control_points(bench.x_train, 20, rr.revolute, seed=0)
+    b = sparse.choose_control_points(bench.x_train, 20, rr.revolute, seed=0)
+    np.testing.assert_array_equal(a, b)
+    assert len(np.unique(a)) == len(a) and 15 <= len(a) <= 20
+    np.testing.assert_array_equal(sparse.choose_control_points(bench.x_train, 500, rr.revolute),
+                                  np.arange(len(bench.x_train)))
+
+
+def test_predictions_improve_with_more_control_points(rr, bench):
+    x, y = bench.x_train, bench.y_train
+    d = _deform(rr)
+    errs = []
+    for m in (5, 20, 80):
+        c = x[sparse.choose_control_points(x, m, rr.revolute)]
+        P = _fit(rr, d, c, x, y, 1e-4**2, 64)
+        errs.append(np.sqrt(np.mean(np.sum((sparse.predict(rr, d, jnp.asarray(c), P, bench.x_test)
+                                             - bench.y_test) ** 2, axis=1))))
+    assert errs[0] > 1.5 * errs[1] > 1.5 * errs[2], errs
+
+
+def test_kfold_objective_gradient_matches_finite_differences(rr, bench):
+    x, y = bench.x_train[:80], bench.y_train[:80]
+    c = jnp.asarray(x[sparse.choose_control_points(x, 15, rr.revolute)])
+    r = sparse.residuals(rr, EUCLIDEAN, x, y)
+    xs, rs, mask, fold = sparse.chunked(x, 8, r, fold=sparse.fold_ids(len(x)))
+    args = (jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(mask), jnp.asarray(fold))
+
+    @jax.jit
+    def f(theta):
+        d = _deform(rr, *jnp.exp(theta[:3]))
+        return jnp.log(sparse.kfold_objective(rr, d, c, *args, sparse.FOLDS, jnp.exp(2 * theta[3])))
+
+    theta = jnp.log(jnp.array([0.8, 0.9, 5.0, 3e-3]))
+    g = np.asarray(jax.grad(f)(theta))
+    h = 1e-5
+    fd = np.array([(f(theta.at[i].add(h)) - f(theta.at[i].add(-h))) / (2 * h) for i in range(4)])
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7)
+
+
+def test_kfold_uses_every_fold_once():
+    ids = sparse.fold_ids(23, 5, seed=1)
+    assert sorted(np.bincount(ids)) == [4, 4, 5, 5, 5]
+    np.testing.assert_array_equal(ids, sparse.fold_ids(23, 5, seed=1))
+
+
+@pytest.fixture(scope="module")
+def fitted(rr, bench):
+    return DiffeoLinearCalibrator(rr, auto=True, control_points=40).fit(bench.x_train, bench.y_train)
+
+
+def test_estimator_fits_selects_and_round_trips(fitted, bench, tmp_path):
+    dense = DiffeoLinearCalibrator(fitted.robot, auto=True, control_points="dense").fit(bench.x_train, bench.y_train)
+    err = np.linalg.norm(fitted.predict(bench.x_test) - bench.y_test, axis=1).mean()
+    err_dense = np.linalg.norm(dense.predict(bench.x_test) - bench.y_test, axis=1).mean()
+    nominal = np.linalg.norm(DiffeoLinearCalibrator(fitted.robot, control_points=40, auto=False, sigma=1e3)
+                             .fit(bench.x_train, bench.y_train).predict(bench.x_test) - bench.y_test, axis=1).mean()
+    # noise-free grid: the dense model interpolates (1e-8 m), 40 control points of 144 cannot; both far below k0
+    assert err < 0.01 * nominal and err_dense < err, (err, err_dense, nominal)
+    assert fitted.sparse_ and fitted.x_.shape[0] <= 40 and fitted.report_dict()["control_points"]["count"] <= 40
+    assert np.isfinite(fitted.selection_.loo_rms)
+    fitted.save(tmp_path / "m.dcal")
+    back = load_model(tmp_path / "m.dcal", verify=True)
+    assert back.sparse_ and back.fit_size_ == len(bench.x_train)
+    np.testing.assert_allclose(back.predict(bench.x_test), fitted.predict(bench.x_test), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(back.jacobian(bench.x_test[:5]), fitted.jacobian(bench.x_test[:5]), atol=1e-12)
+    with pytest.raises(UncertaintyUnavailable, match="control points"):
+        fitted.predict(bench.x_test[:3], return_std=True)
+
+
+def test_jacobian_matches_finite_differences(fitted, bench):
+    q = bench.x_test[:4]
+    J = fitted.jacobian(q)
+    h = 1e-6
+    for j in range(q.shape[1]):
+        e = np.zeros(q.shape[1])
+        e[j] = h
+        np.testing.assert_allclose(J[:, :, j], (fitted.predict(q + e) - fitted.predict(q - e)) / (2 * h), atol=1e-7)
+
+
+def test_default_switch_and_bad_counts():
+    assert control_point_count("auto", 500, 6, 3) is None
+    assert control_point_count("auto", 10**5, 6, 3) == 752
+    assert control_point_count("auto", 10**6, 6, 3) == 1000  # capped: M m <= 3000
+    assert control_point_count("dense", 10**5, 6, 3) is None
+    for bad in (0, -3, 2.5, "many", True):
+        with pytest.raises(ValueError, match="--control-points"):
+            control_point_count(bad, 100, 2, 2)
+    with pytest.raises(ValueError, match="--control-points must be at most"):
+        control_point_count(101, 100, 2, 2)
+
+
+def test_robust_losses_are_refused_with_control_points(rr, bench):
+    with pytest.raises(NotImplementedError, match="control points"):
+        DiffeoLinearCalibrator(rr, control_points=10, loss="cauchy").fit(bench.x_train, bench.y_train)
+
+
+def test_cli_calibrate_evaluate_predict(tmp_path, bench):
+    write_measurements(tmp_path / "train.csv", bench.x_train, bench.y_train)
+    write_measurements(tmp_path / "test.csv", bench.x_test, bench.y_test)
+    model = str(tmp_path / "m.dcal")
+    r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(tmp_path / "train.csv"), "--out", model,
+                            "--method", "diffeo-linear", "--control-points", "20", "--frame", "base"])
+    assert r.exit_code == 0, r.output
+    assert "20 control points" in r.output
+    r = runner.invoke(app, ["evaluate", "--model", model, "--data", str(tmp_path / "test.csv")])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["predict", "--model", model, "--joints", str(tmp_path / "test.csv"), "--out",
+                            str(tmp_path / "y.csv"), "--jacobian"])
+    assert r.exit_code == 0, r.output
+    y = np.loadtxt(tmp_path / "y.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose(y[:, :2], load_model(model).predict(bench.x_test), atol=1e-12)
+
+
+@pytest.mark.parametrize("value, message", [("0", "positive"), ("-4", "positive"), ("1000", "at most the number")])
+def test_cli_bad_control_points(tmp_path, bench, value, message):
+    write_measurements(tmp_path / "train.csv", bench.x_train, bench.y_train)
+    r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(tmp_path / "train.csv"), "--out",
+                            str(tmp_path / "m.dcal"), "--method", "diffeo-linear", "--control-points", value])
+    assert r.exit_code != 0
+    assert "--control-points" in r.output and message in r.output, r.output
+    assert not (tmp_path / "m.dcal").exists()
+
+
+def test_cli_control_points_only_for_diffeo_linear(tmp_path, bench):
+    write_measurements(tmp_path / "train.csv", bench.x_train, bench.y_train)
+    r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(tmp_path / "train.csv"), "--out",
+                            str(tmp_path / "m.dcal"), "--method", "diffeo", "--control-points", "10"])
+    assert r.exit_code != 0 and "--control-points is not used by method diffeo" in r.output, r.output
