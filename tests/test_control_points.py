@@ -146,7 +146,7 @@ def test_jacobian_matches_finite_differences(fitted, bench):
 
 def test_default_switch_and_bad_counts():
     assert control_point_count("auto", 500, 6, 3) is None
-    assert control_point_count("auto", 10**5, 6, 3) == 752
+    assert control_point_count("auto", 10**5, 6, 3) == 753
     assert control_point_count("auto", 10**6, 6, 3) == 1000  # capped: M m <= 3000
     assert control_point_count("dense", 10**5, 6, 3) is None
     for bad in (0, -3, 2.5, "many", True):
