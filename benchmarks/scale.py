@@ -54,21 +54,28 @@ def worker(n: int, variant: str, out: Path) -> None:
 
 
 def run(n: int, variant: str, timeout: float) -> dict:
+    """One fit in a fresh process: its row, with the exit status and peak resident bytes (``wait4``)."""
     with tempfile.TemporaryDirectory() as d:
-        out = Path(d) / "r.json"
-        proc = subprocess.Popen([sys.executable, "-m", "benchmarks.scale", "--worker", str(n), variant, str(out)],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        t0 = time.monotonic()
-        while proc.poll() is None and time.monotonic() - t0 < timeout:
+        out, err = Path(d) / "r.json", Path(d) / "stderr"
+        with open(err, "wb") as fe:
+            proc = subprocess.Popen([sys.executable, "-m", "benchmarks.scale", "--worker", str(n), variant, str(out)],
+                                    stdout=subprocess.DEVNULL, stderr=fe)
+        t0, timed_out = time.monotonic(), False
+        while True:  # wait4 (not poll, which reaps the child and loses its rusage)
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.monotonic() - t0 > timeout:
+                proc.kill()
+                timed_out = True
+                _, status, usage = os.wait4(proc.pid, 0)
+                break
             time.sleep(0.5)
-        if proc.poll() is None:
-            proc.kill()
-        _, status, usage = os.wait4(proc.pid, 0)
         code = os.waitstatus_to_exitcode(status)
+        tail = (err.read_text(errors="replace").strip().splitlines() or ["?"])[-1]
         row = json.loads(out.read_text()) if code == 0 and out.exists() else {
-            "n": n, "variant": variant, "error": "timed out" if time.monotonic() - t0 >= timeout else
-            (proc.stderr.read().decode(errors="replace").strip().splitlines() or ["?"])[-1]}
-        row.update(exit=code, peak_rss_bytes=usage.ru_maxrss * 1024)
+            "n": n, "variant": variant, "error": f"timed out after {timeout:.0f} s" if timed_out else tail}
+        row.update(exit=code, peak_rss_bytes=usage.ru_maxrss * 1024, wall_seconds=time.monotonic() - t0)
         return row
 
 

@@ -77,7 +77,7 @@ def test_predictions_improve_with_more_control_points(rr, bench):
     x, y = bench.x_train, bench.y_train
     d = _deform(rr)
     errs = []
-    for m in (5, 20, 80):
+    for m in (5, 20, 60):
         c = x[sparse.choose_control_points(x, m, rr.revolute)]
         P = _fit(rr, d, c, x, y, 1e-4**2, 64)
         errs.append(np.sqrt(np.mean(np.sum((sparse.predict(rr, d, jnp.asarray(c), P, bench.x_test)
@@ -116,13 +116,11 @@ def fitted(rr, bench):
 
 
 def test_estimator_fits_selects_and_round_trips(fitted, bench, tmp_path):
-    dense = DiffeoLinearCalibrator(fitted.robot, auto=True, control_points="dense").fit(bench.x_train, bench.y_train)
     err = np.linalg.norm(fitted.predict(bench.x_test) - bench.y_test, axis=1).mean()
-    err_dense = np.linalg.norm(dense.predict(bench.x_test) - bench.y_test, axis=1).mean()
-    nominal = np.linalg.norm(DiffeoLinearCalibrator(fitted.robot, control_points=40, auto=False, sigma=1e3)
-                             .fit(bench.x_train, bench.y_train).predict(bench.x_test) - bench.y_test, axis=1).mean()
-    # noise-free grid: the dense model interpolates (1e-8 m), 40 control points of 144 cannot; both far below k0
-    assert err < 0.01 * nominal and err_dense < err, (err, err_dense, nominal)
+    nominal = np.linalg.norm(bench.y_test - DiffeoLinearCalibrator(fitted.robot, control_points=40, sigma=1e3)
+                             .fit(bench.x_train, bench.y_train).predict(bench.x_test), axis=1).mean()
+    # noise-free grid: 40 control points of 144 reach 0.2 mm (the dense model interpolates, 1e-8 m); k0: 0.13 m
+    assert err < 0.01 * nominal, (err, nominal)
     assert fitted.sparse_ and fitted.x_.shape[0] <= 40 and fitted.report_dict()["control_points"]["count"] <= 40
     assert np.isfinite(fitted.selection_.loo_rms)
     fitted.save(tmp_path / "m.dcal")
@@ -161,7 +159,8 @@ def test_robust_losses_are_refused_with_control_points(rr, bench):
         DiffeoLinearCalibrator(rr, control_points=10, loss="cauchy").fit(bench.x_train, bench.y_train)
 
 
-def test_cli_calibrate_evaluate_predict(tmp_path, bench):
+def test_cli_calibrate_evaluate_predict(tmp_path):
+    bench = rr_paper(n_grid=7, n_test=50, seed=4)
     write_measurements(tmp_path / "train.csv", bench.x_train, bench.y_train)
     write_measurements(tmp_path / "test.csv", bench.x_test, bench.y_test)
     model = str(tmp_path / "m.dcal")

@@ -6,6 +6,8 @@ coordinates, 6 for full poses), its Cholesky factor and, in the Newton-Krylov so
 bases and Jacobian-vector products of the same order. Without a check, a large file goes straight to XLA,
 which aborts the whole process with a C++ stack trace when an allocation fails. The copy counts below come
 from the peak resident memory of ``diffeocal calibrate`` (``benchmarks/memory.py``: a fresh process per size).
+The linearized model on control points (:mod:`diffeocal.core.sparse`) forms no N x N matrix:
+:func:`control_point_estimate` gives its memory and time.
 """
 
 from __future__ import annotations
