@@ -103,6 +103,9 @@ def _gb(b: float) -> str:
 NORMAL_COPIES = 4.0
 CHUNK_COPIES = 6.0
 FLOP_RATE = 4e9  # effective float64 flop/s of the accumulation on the shared 2-core VM
+# The leave-one-out start of the selection (250 measurements, dense, two starts; and a second selection where a
+# width ends on its floor): measured 50 to 80 s on the shared 2-core VM (benchmarks/scale.py), independent of N.
+LOO_START_SECONDS = 60.0
 SELECTION_EVALUATIONS = 18  # L-BFGS-B's 15 iterations (core.sparse.select_kfold) and line-search steps
 
 
@@ -118,7 +121,7 @@ def control_point_estimate(n: int, coords: int, count: int, *, folds: int = 5, c
     if select:
         ns = n if selection_points is None else min(n, selection_points)
         flops += SELECTION_EVALUATIONS * 3.0 * 2.0 * ns * coords * mm**2
-    return int(mem), flops / FLOP_RATE
+    return int(mem), flops / FLOP_RATE + (LOO_START_SECONDS if select else 0.0)
 
 
 def check_control_point_memory(n: int, coords: int, count: int, available: int | None = None, **kw
