@@ -101,6 +101,10 @@ def _gb(b: float) -> str:
 # of the selection on at most ``selection_points`` measurements, each with its gradient: about 3x) at
 # FLOP_RATE, plus the k-means. The constants are rounded up from benchmarks/scale.py (docs/results/scale.md).
 NORMAL_COPIES = 4.0
+# What the control-point fit's process holds beyond BASE_BYTES whatever M: scikit-learn, the dense leave-one-out
+# start on 250 measurements, the compiled scan and its gradient. benchmarks/scale.py measured 300 to 410 MB above
+# the (M m)^2 terms (N = 1e3 to 1e4, M = 184 to 320); rounded up.
+CONTROL_POINT_EXTRA_BYTES = 450 * 2**20
 CHUNK_COPIES = 6.0
 FLOP_RATE = 4e9  # effective float64 flop/s of the accumulation on the shared 2-core VM
 # The leave-one-out start of the selection (250 measurements, dense, two starts; and a second selection where a
@@ -115,7 +119,7 @@ def control_point_estimate(n: int, coords: int, count: int, *, folds: int = 5, c
     coordinates with ``count`` control points (``select``: with the k-fold selection on at most
     ``selection_points`` measurements)."""
     mm = float(count * coords)
-    mem = BASE_BYTES + 8.0 * (NORMAL_COPIES * (1 + folds) * mm**2 + CHUNK_COPIES * chunk * coords * mm
+    mem = BASE_BYTES + CONTROL_POINT_EXTRA_BYTES + 8.0 * (NORMAL_COPIES * (1 + folds) * mm**2 + CHUNK_COPIES * chunk * coords * mm
                               + 10.0 * n * max(coords, 6))
     flops = 2.0 * n * coords * mm**2
     if select:
