@@ -34,6 +34,7 @@ RESULTS_MADE = {
     "tiago": ("tiago", [], ["--quick"]),
     "elastic": ("elastic", [], ["--quick"]),
     "memory": ("memory", [], ["--quick"]),
+    "scale": ("scale", ["--sizes", "1000,3000,10000", "--timeout", "480"], ["--quick"]),
     "startup": ("startup", [], ["--quick"]),
     "compensate": ("compensate", [], ["--quick"]),
     "drift": ("drift", [], ["--quick"]),
