@@ -192,3 +192,14 @@ def test_cli_control_points_only_for_diffeo_linear(tmp_path, bench):
     r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(tmp_path / "train.csv"), "--out",
                             str(tmp_path / "m.dcal"), "--method", "diffeo", "--control-points", "10"])
     assert r.exit_code != 0 and "--control-points is not used by method diffeo" in r.output, r.output
+
+
+def test_control_point_estimate_refuses_what_cannot_fit():
+    from diffeocal.resources import ResourceError, check_control_point_memory, control_point_estimate
+
+    need, seconds = control_point_estimate(10**5, 3, 753)
+    assert need < 4e9 and seconds > 0
+    with pytest.raises(ResourceError, match="control points would fit"):
+        check_control_point_memory(10**5, 3, 753, available=2**30)
+    # a thousand times the measurements at fixed M: memory grows by the data only
+    assert control_point_estimate(10**6, 3, 300)[0] < 1.5 * control_point_estimate(10**3, 3, 300)[0]
