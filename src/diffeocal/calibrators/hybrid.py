@@ -75,8 +75,10 @@ def kriging_uncertainty(par: ParametricCalibrator, second: DiffeoCalibrator, q, 
     (``benchmarks/uncertainty.py`` at 1346dd7), 93.3% with it (at aba9f99)."""
     q = np.asarray(q, dtype=np.float64)
     H = par.parameter_jacobian(q)
-    second._unc_factor = None
-    second._fit_uncertainty(q, second._to_points(np.asarray(y, dtype=np.float64)), H.reshape(-1, H.shape[2]))
+    # The factor of G + S does not depend on H: the one the stage's fit made serves (same kernels and weights).
+    L, second._unc_factor = getattr(second, "_unc_factor", None), None
+    second._fit_uncertainty(q, second._to_points(np.asarray(y, dtype=np.float64)), H.reshape(-1, H.shape[2]),
+                            factor=L)
 
 
 def refit_on(lin: DiffeoLinearCalibrator, par: ParametricCalibrator, q, y) -> DiffeoLinearCalibrator:
