@@ -26,6 +26,11 @@ NOMINAL = PlanarChain((1.0, 0.5))
 NOISE = 20e-6
 
 
+def _flat(result) -> str:
+    """The command's output with its line wrapping undone (rich wraps at 80 columns where paths are long)."""
+    return " ".join(result.output.split())
+
+
 def real_arm(extra: float = 0.0) -> PlanarChain:
     """The "real" planar arm: links 1 mm and -0.6 mm off the nominal ones, the first ``extra`` metres longer."""
     return PlanarChain((1.001 + extra, 0.4994))
@@ -283,7 +288,7 @@ def test_cli_drift_exit_status_and_evidence(files, tmp_path):
     r = runner.invoke(app, ["drift", "--model", str(files / "a.dcal"), "--model", str(files / "b.dcal"),
                             "--samples", "80", "--json", str(js), "--plot", str(png), "--units", "mm"])
     assert r.exit_code == 0, r.output
-    assert "no significant drift" in r.output and "p = " in r.output
+    assert "no significant drift" in _flat(r) and "p = " in _flat(r)
     ev = json.loads(js.read_text())
     assert ev["drifted"] is False and ev["significance"]["method"] == "joint" and ev["postures"] == 80
     assert ev["significance"]["p_value"] > 0.01 and ev["unit"] == "m"
@@ -294,12 +299,12 @@ def test_cli_drift_exit_status_and_evidence(files, tmp_path):
     r = runner.invoke(app, ["drift", "--model", str(files / "a.dcal"), "--model", str(files / "changed.dcal"),
                             "--samples", "80", "--json", str(js2)])
     assert r.exit_code == 1, r.output
-    assert "drifted: p = " in r.output
+    assert "drifted: p = " in _flat(r)
     ev = json.loads(js2.read_text())
     assert ev["drifted"] is True and ev["parameters"][0]["label"] == "lengths[0]"
     r = runner.invoke(app, ["drift", "--model", str(files / "a.dcal"), "--model", str(files / "changed.dcal"),
                             "--samples", "80", "--threshold", "0.001"])
-    assert r.exit_code == 0 and "within --threshold 0.001 m" in r.output
+    assert r.exit_code == 0 and "within --threshold 0.001 m" in _flat(r)
 
 
 @pytest.mark.parametrize("args,message", [
@@ -320,7 +325,7 @@ def test_cli_drift_refuses_models_of_two_robots(files, tmp_path):
     ParametricCalibrator(arm3).fit(*measure(arm3, 30, 0)).save(tmp_path / "arm3.dcal")
     r = runner.invoke(app, ["drift", "--model", str(files / "a.dcal"), "--model", str(tmp_path / "arm3.dcal")])
     assert r.exit_code == 2
-    assert "a.dcal and" in r.output and "arm3.dcal are not calibrations of one robot" in r.output
+    assert "a.dcal and" in _flat(r) and "arm3.dcal are not calibrations of one robot" in _flat(r)
 
 
 def test_cli_validate_exit_status_and_evidence(files, tmp_path):
@@ -328,23 +333,23 @@ def test_cli_validate_exit_status_and_evidence(files, tmp_path):
     r = runner.invoke(app, ["validate", "--model", str(files / "a.dcal"), "--data", str(files / "same.csv"),
                             "--json", str(js)])
     assert r.exit_code == 0, r.output
-    assert "within calibration" in r.output and "within 1 sigma" in r.output
+    assert "within calibration" in _flat(r) and "within 1 sigma" in _flat(r)
     ev = json.loads(js.read_text())
     assert ev["ok"] is True and ev["n"] == 60 and len(ev["rows"]) == 60 and ev["rows"][0]["line"] == 2
     assert set(ev["within"]) == {"1", "2"} and ev["significance"]["p_value"] > 0.01
     r = runner.invoke(app, ["validate", "--model", str(files / "a.dcal"), "--data", str(files / "moved.csv"),
                             "--json", str(js)])
     assert r.exit_code == 1, r.output
-    assert "out of calibration" in r.output and json.loads(js.read_text())["ok"] is False
+    assert "out of calibration" in _flat(r) and json.loads(js.read_text())["ok"] is False
 
 
 def test_cli_validate_errors_exit_2(files, tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("q1,q2,x\n0,0,1\n")
     r = runner.invoke(app, ["validate", "--model", str(files / "a.dcal"), "--data", str(bad)])
-    assert r.exit_code == 2 and "bad.csv" in r.output
+    assert r.exit_code == 2 and "bad.csv" in _flat(r)
     r = runner.invoke(app, ["validate", "--model", str(files / "garbage.dcal"), "--data", str(files / "same.csv")])
-    assert r.exit_code == 2 and "garbage.dcal" in r.output
+    assert r.exit_code == 2 and "garbage.dcal" in _flat(r)
     r = runner.invoke(app, ["validate", "--model", str(files / "a.dcal"), "--data", str(files / "same.csv"),
                             "--json", str(files / "same.csv")])
     assert r.exit_code == 2  # never over an input
@@ -369,7 +374,7 @@ def test_cli_drift_spatial_models(tmp_path):
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, [*base, "--model", str(tmp_path / "c.dcal"), "--frame", "base"])
     assert r.exit_code == 1, r.output
-    assert "base frame" in r.output
+    assert "base frame" in _flat(r)
 
 
 @pytest.mark.slow
