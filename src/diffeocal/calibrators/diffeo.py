@@ -245,14 +245,16 @@ class DiffeoCalibrator(Calibrator):
     # measured where both agree (planar RR, noise 1e-4: 5.2e-5 vs 5.3e-5), 2.5 where the geodesic blew up.
     max_defect: ClassVar[float] = 0.1
 
-    def _select(self, q, y, weights=None, start: "KernelChoice | None" = None) -> "KernelChoice":
+    def _select(self, q, y, weights=None, start: "KernelChoice | None" = None,
+                check_defect: bool = True) -> "KernelChoice":
         """The kernel widths, gamma and sigma by leave-one-out (see core.hyper; ``weights`` of a robust data term
         weigh the fit and the score), as a record that :meth:`_adopt` makes the model's.
 
         Without ``start`` the selection runs within ``default_limits``; when a revolute width ends on its floor,
         it is redone with the floor lowered (``relaxed_limits``) and the wider kernels are kept if their
         leave-one-out error is lower and the geodesic stays near its linearization
-        (``linearization_defect <= max_defect``). With ``start`` (a robust fit's reweighting) it continues from
+        (``linearization_defect <= max_defect``; ``check_defect=False``: lower leave-one-out alone, for a model
+        without flows). With ``start`` (a robust fit's reweighting) it continues from
         that choice within the limits it settled on.
         """
         revolute = tuple(self.robot.revolute)
@@ -277,6 +279,8 @@ class DiffeoCalibrator(Calibrator):
         wide = run(wide_limits, choice.selection.hyperparameters, second_start=False)
         if wide.loo_rms >= choice.selection.loo_rms:
             return choice
+        if not check_defect:
+            return KernelChoice(wide, wide_limits, "relaxed")
         defect = self._defect(q, y, wide.hyperparameters)
         if np.isfinite(defect) and defect <= self.max_defect:  # non-finite: the geodesic blew up
             return KernelChoice(wide, wide_limits, "relaxed", defect)

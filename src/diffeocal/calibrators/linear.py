@@ -8,6 +8,7 @@ nonlinear fit, and the model that leave-one-out selection scores.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
@@ -16,7 +17,7 @@ import numpy as np
 import scipy.linalg
 
 from diffeocal.calibrators.base import Calibrator, UncertaintyUnavailable
-from diffeocal.calibrators.diffeo import DiffeoCalibrator, KernelChoice
+from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
 from diffeocal.core.linear import induced_gram_jit, linear_predict, ridge_cholesky
@@ -131,7 +132,6 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         on at most ``MAX_SELECTION_POINTS`` measurements then 5-fold cross-validation of this model
         (:func:`~diffeocal.core.sparse.select_kfold`), and ``P`` by the chunked normal equations."""
         from diffeocal.core import sparse
-        from diffeocal.core.hyper import at_width_floor, default_limits, relaxed_limits, select_hyperparameters
         from diffeocal.core.robust import RobustWeights
         from diffeocal.resources import check_control_point_memory, describe_estimate
 
@@ -152,27 +152,15 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         idx = sparse.choose_control_points(q, count, self.robot.revolute, seed=0)
         c = jnp.asarray(q[idx])
         if self.auto:
-            revolute = tuple(self.robot.revolute)
-            limits, floor = default_limits(revolute, q, y[:, :3]), "default"
             self._say("leave-one-out selection of the kernels on a subset, then 5-fold cross-validation with "
                       f"{len(idx)} control points")
-
-            def loo(lim, init=None):
-                return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, init=init,
-                                              task=self.task_space, second_start=init is None)
-
-            start = loo(limits)
-            if at_width_floor(start, limits, revolute):
-                # As DiffeoCalibrator._select, without its geodesic check: this model has no flow. The wider
-                # kernels it allows were the dense model's choice on the 6-axis arm (N = 1000: 674 um held out
-                # with them; the control points at the default floor 882 um, docs/results/scale.md).
-                wide_limits = relaxed_limits(limits, revolute)
-                wide = loo(wide_limits, start.hyperparameters)
-                if wide.loo_rms < start.loo_rms:
-                    start, limits, floor = wide, wide_limits, "relaxed"
-            sel = sparse.select_kfold(self.robot, q, y, c, start.hyperparameters, limits, per_joint=start.per_joint,
-                                      task=self.task_space, chunk=self.chunk)
-            self._adopt(KernelChoice(sel, limits, floor))
+            # The dense selection's start, its relaxed width floor without the geodesic check (this model has no
+            # flow): the wider kernels were the dense model's choice on the 6-axis arm (N = 1000: 674 um held out
+            # with them; the control points at the default floor 882 um, docs/results/scale.md).
+            start = self._select(q, y, check_defect=False)
+            sel = sparse.select_kfold(self.robot, q, y, c, start.selection.hyperparameters, start.limits,
+                                      per_joint=start.selection.per_joint, task=self.task_space, chunk=self.chunk)
+            self._adopt(dataclasses.replace(start, selection=sel))
         d = self.deformation
         r = sparse.residuals(self.robot, d.task, q, y)
         xs, rs, mask, _ = sparse.chunked(q, min(self.chunk, n), r)
