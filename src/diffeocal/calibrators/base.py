@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 from pathlib import Path
 from typing import ClassVar
 
@@ -25,6 +27,71 @@ class Calibrator:
     """
 
     method: ClassVar[str] = ""  # the name in diffeocal.methods, the model files and the command line
+
+    # --- constructor parameters (scikit-learn's protocol: sklearn.base.clone, GridSearchCV, cross_val_score) --
+    def __init_subclass__(cls, **kwargs):
+        """Record the arguments of the outermost ``__init__`` call: constructors normalise some of them (a
+        ``None`` loss, the rigid stage's default selection), and ``clone`` must see what the user passed."""
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is None:
+            return
+        signature = inspect.signature(init)
+
+        @functools.wraps(init)
+        def recording(self, *args, **kw):
+            outermost = "_init_params" not in self.__dict__
+            if outermost:
+                bound = signature.bind(self, *args, **kw)
+                bound.apply_defaults()
+                params = {}
+                for name, value in list(bound.arguments.items())[1:]:
+                    kind = signature.parameters[name].kind
+                    params.update(value if kind is inspect.Parameter.VAR_KEYWORD else {name: value})
+                self.__dict__["_init_params"] = params
+            try:
+                init(self, *args, **kw)
+            except BaseException:
+                if outermost:
+                    self.__dict__.pop("_init_params", None)
+                raise
+
+        cls.__init__ = recording
+
+    def get_params(self, deep: bool = True) -> dict:
+        """The constructor's arguments as given (scikit-learn's ``get_params``; no nested estimators)."""
+        return dict(self.__dict__.get("_init_params", {}))
+
+    def set_params(self, **params) -> "Calibrator":
+        """A fresh, unfitted estimator of these arguments in place (scikit-learn's ``set_params``); unknown
+        names raise a ``ValueError`` naming them, unless the constructor takes further options."""
+        signature = inspect.signature(type(self).__init__)
+        open_ended = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in signature.parameters.values())
+        unknown = sorted(set(params) - set(self.get_params()))
+        if unknown and not open_ended:
+            raise ValueError(f"{type(self).__name__} has no parameter {', '.join(map(repr, unknown))}: its "
+                             f"parameters are {', '.join(self.get_params())}")
+        try:
+            fresh = type(self)(**{**self.get_params(), **params})
+        except TypeError as e:  # an option no stage takes
+            raise ValueError(f"{type(self).__name__}: {e}") from None
+        self.__dict__.clear()
+        self.__dict__.update(fresh.__dict__)
+        return self
+
+    def __sklearn_tags__(self):
+        """A multi-output regressor of joint positions to positions or poses (scikit-learn >= 1.6 asks)."""
+        from sklearn.utils import RegressorTags, Tags, TargetTags
+
+        return Tags(estimator_type="regressor", regressor_tags=RegressorTags(),
+                    target_tags=TargetTags(required=True, two_d_labels=True, multi_output=True, single_output=False))
+
+    def __repr__(self) -> str:
+        given = inspect.signature(type(self).__init__).parameters
+        shown = [f"robot=<{type(self.robot).__name__}, {self.robot.n_joints} joints>"]
+        shown += [f"{k}={v!r}" for k, v in self.get_params().items()
+                  if k != "robot" and (k not in given or given[k].default is not v)]
+        return f"{type(self).__name__}({', '.join(shown)})"
 
     # --- fitted-state helpers -------------------------------------------------------------
     def _stored_uncertainty(self, what: str, unless: str) -> dict:

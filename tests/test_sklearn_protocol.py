@@ -1,0 +1,69 @@
+"""scikit-learn's estimator protocol: get_params / set_params / clone for every method, and the estimators
+inside sklearn's own model selection (cross_val_score, GridSearchCV)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.base import clone, is_regressor
+from sklearn.model_selection import GridSearchCV, KFold, cross_val_score
+
+from diffeocal import methods
+from diffeocal.calibrators import DiffeoCalibrator, DiffeoLinearCalibrator, ParametricCalibrator, build
+from diffeocal.robots.catalog import ur5e
+
+
+@pytest.mark.parametrize("name", methods.ALL)
+def test_every_method_clones_to_an_unfitted_estimator_with_the_same_arguments(name, rr):
+    robot = ur5e() if name in methods.RIGID else rr
+    est = build(name, robot, diffeo={"sigma": 1e-4} if methods.get(name).diffeo else None)
+    twin = clone(est)
+    assert type(twin) is type(est) and twin is not est
+    assert set(twin.get_params()) == set(est.get_params())
+    assert "robot" in est.get_params()
+    assert is_regressor(est)
+    if methods.get(name).diffeo:
+        assert twin.get_params()["sigma"] == 1e-4
+    assert not getattr(twin, "fitted_", False)
+
+
+def test_get_params_are_the_arguments_as_given_not_as_normalised(rr):
+    """Constructors normalise (``loss=None`` becomes ``"squared"``, the hybrids copy their stage options):
+    get_params returns what was passed, so that clone rebuilds the same estimator."""
+    est = DiffeoCalibrator(rr, sigma=2e-5, auto=True)
+    p = est.get_params()
+    assert p["loss"] is None and est.loss == "auto"
+    assert p["sigma"] == 2e-5 and p["auto"] is True and p["flow"] == "stationary"
+    hybrid = build("parametric+diffeo-linear", rr, params=["lengths"], diffeo={"sigma": 3e-5})
+    hp = hybrid.get_params()
+    assert hp["params"] == ["lengths"] and hp["sigma"] == 3e-5 and hp["parametric"] == {}
+    assert "sigma=3e-05" in repr(hybrid) and "params=['lengths']" in repr(hybrid)
+
+
+def test_set_params_makes_a_fresh_unfitted_estimator_and_names_unknown_arguments(rr, small_bench):
+    est = ParametricCalibrator(rr).fit(small_bench.x_train, small_bench.y_train)
+    assert est.fitted_
+    assert est.set_params(params=["lengths"]) is est
+    assert est.params == ["lengths"] and not getattr(est, "fitted_", False)
+    with pytest.raises(ValueError, match="ParametricCalibrator has no parameter 'sigmaa'"):
+        est.set_params(sigmaa=1.0)
+    with pytest.raises(ValueError, match="DiffeoLinearCalibrator: .*unexpected keyword argument 'sigmaa'"):
+        DiffeoLinearCalibrator(rr).set_params(sigmaa=1.0)
+    with pytest.raises(ValueError, match="sigma must be positive"):  # the constructor's own check
+        DiffeoLinearCalibrator(rr).set_params(sigma=-1.0)
+
+
+def test_cross_val_score_and_grid_search_run_the_estimators(rr, small_bench):
+    """The calibrators inside sklearn's model selection: folds scored by held-out RMS, a grid over sigma
+    refitted on all the data. The parametric fit of the paper's arm beats the nominal model on every fold."""
+    q, y = small_bench.x_train, small_bench.y_train
+    folds = KFold(3, shuffle=True, random_state=0)
+    nominal = -cross_val_score(build("nominal", rr), q, y, cv=folds, scoring="neg_root_mean_squared_error")
+    fitted = -cross_val_score(ParametricCalibrator(rr), q, y, cv=folds, scoring="neg_root_mean_squared_error")
+    assert np.all(fitted < 0.5 * nominal)
+    grid = GridSearchCV(DiffeoLinearCalibrator(rr), {"sigma": [1e-5, 1e-2]}, cv=folds,
+                        scoring="neg_root_mean_squared_error").fit(q, y)
+    assert grid.best_params_["sigma"] in (1e-5, 1e-2)
+    best = grid.best_estimator_
+    assert best.fitted_ and best.sigma == grid.best_params_["sigma"]
+    assert np.sqrt(np.mean((best.predict(q) - y) ** 2)) < -grid.best_score_
