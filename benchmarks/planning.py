@@ -6,7 +6,10 @@ joint limits; and the paper's planar arm with 1e-4 m noise), each training size 
 calibration method (default ``auto``) is fitted on N postures chosen from the same pool of candidates
 (uniform within the joint limits) in three ways:
 
-* ``planned``: ``diffeocal.plan`` (greedy maximum entropy of the universal-kriging posterior);
+* ``planned``: ``diffeocal.plan`` (its default criterion: greedy reduction of the integrated posterior variance
+  of the universal-kriging model over the candidates);
+* ``max-entropy``: ``diffeocal.plan(criterion="entropy")`` (greedy maximum entropy of the same posterior: each step
+  the candidate of the largest posterior variance);
 * ``random``: N candidates drawn at random (the seed's draw);
 * ``d-optimal``: greedy D-optimality of the parametric stage's identification Jacobian alone
   (``log det`` of the information matrix, columns scaled to unit RMS over the candidates).
@@ -75,40 +78,47 @@ def arm(name: str, seed: int):
 def run(arms=("ur5e", "planar"), sizes=SIZES, seeds=(0, 1, 2), method="auto", n_pool=20000, progress=print) -> dict:
     out = {}
     for name in arms:
-        res = {str(N): {"planned": [], "random": [], "d-optimal": []} for N in sizes}
-        times = []
+        res = {str(N): {"planned": [], "max-entropy": [], "random": [], "d-optimal": []} for N in sizes}
+        times, entropy_times = [], []
         for seed in seeds:
             robot, real, lo, hi, noise, qt, yt = arm(name, seed)
             pool = np.random.default_rng([seed, 12]).uniform(lo, hi, size=(n_pool, robot.n_joints))
             t0 = time.perf_counter()
             planned = plan(robot, max(sizes), candidates=pool).index
             times.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            entropy = plan(robot, max(sizes), candidates=pool, criterion="entropy").index
+            entropy_times.append(time.perf_counter() - t0)
             dopt = d_optimal(robot, pool, max(sizes))
             rand = np.random.default_rng([seed, 13]).permutation(n_pool)[:max(sizes)]
             for N in sizes:
-                for kind, idx in (("planned", planned), ("random", rand), ("d-optimal", dopt)):
+                for kind, idx in (("planned", planned), ("max-entropy", entropy), ("random", rand),
+                                  ("d-optimal", dopt)):
                     q = pool[idx[:N]]
                     y = measurement_noise(real(q), sigma=noise, seed=np.random.default_rng([seed, N, 14]))
                     progress(f"{name} seed {seed} N={N} {kind}")
                     est = build(method, robot, diffeo={"auto": True}).fit(q, y)
                     res[str(N)][kind].append(float(np.mean(np.linalg.norm(est.predict(qt)[:, :robot.dim] - yt,
                                                                           axis=1))))
-        out[name] = {"errors": res, "plan_seconds": times, "pool": n_pool}
+        out[name] = {"errors": res, "plan_seconds": times, "entropy_seconds": entropy_times, "pool": n_pool}
     return {"method": method, "seeds": list(seeds), "sizes": list(sizes), "arms": out}
 
 
 def markdown(result: dict) -> str:
     intro = (f"Mean held-out position error of `{result['method']}` fitted on N postures from a pool of uniform "
-             f"candidates: planned (`diffeocal.plan`), random, and greedy D-optimal for the parametric stage; "
+             f"candidates: planned (`diffeocal.plan`, integrated variance), its maximum-entropy criterion, random, "
+             f"and greedy D-optimal for the parametric stage; "
              f"mean +- std over seeds {result['seeds']}.")
     lines = [intro, ""]
     for name, r in result["arms"].items():
         seconds = ", ".join(f"{s:.1f}" for s in r["plan_seconds"])
-        lines += [f"**{name}** (planning {max(result['sizes'])} postures from {r['pool']} candidates: {seconds} s)", "",
-                  "| N | planned [mm] | random [mm] | D-optimal [mm] |", "|---|---|---|---|"]
+        entropy = ", ".join(f"{s:.1f}" for s in r.get("entropy_seconds", []))
+        lines += [f"**{name}** (planning {max(result['sizes'])} postures from {r['pool']} candidates: {seconds} s; "
+                  f"maximum entropy {entropy} s)", "",
+                  "| N | planned [mm] | max-entropy [mm] | random [mm] | D-optimal [mm] |", "|---|---|---|---|---|"]
         for N, e in r["errors"].items():
-            cell = [f"{1e3 * np.mean(v):.4f} +- {1e3 * np.std(v):.4f}" for v in (e["planned"], e["random"],
-                                                                               e["d-optimal"])]
+            cell = [f"{1e3 * np.mean(v):.4f} +- {1e3 * np.std(v):.4f}" for v in (e["planned"], e["max-entropy"],
+                                                                               e["random"], e["d-optimal"])]
             lines.append(f"| {N} | " + " | ".join(cell) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -125,7 +135,7 @@ def plot(result: dict, path: Path) -> Path:
     fig, axes = plt.subplots(1, len(arms), figsize=(5.5 * len(arms), 4.2), squeeze=False)
     for ax, (name, r) in zip(axes[0], arms.items()):
         sizes = [int(N) for N in r["errors"]]
-        for kind, style in (("planned", "o-"), ("random", "s--"), ("d-optimal", "^:")):
+        for kind, style in (("planned", "o-"), ("max-entropy", "v-."), ("random", "s--"), ("d-optimal", "^:")):
             v = np.array([r["errors"][str(N)][kind] for N in sizes]) * 1e3
             ax.errorbar(sizes, v.mean(axis=1), yerr=v.std(axis=1), fmt=style, capsize=3, label=kind)
         ax.set_xscale("log")

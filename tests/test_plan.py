@@ -1,4 +1,5 @@
-"""Measurement planning (issue 22 item 1): greedy maximum entropy of the universal-kriging posterior."""
+"""Measurement planning (issue 22 item 1): greedy reduction of the integrated posterior variance of the
+universal-kriging model (the default), and greedy maximum entropy."""
 
 import numpy as np
 import pytest
@@ -40,7 +41,8 @@ def test_first_postures_identify_the_parameters(planned):
     rng = np.random.default_rng(1)
     random = np.median([cond(POOL[rng.choice(600, 3, replace=False)]) for _ in range(50)])
     assert cond(planned.q[:3]) < min(random, 1e6)
-    assert planned.variance[1] > 1 > planned.variance[2]  # identified at the third posture
+    # identified at the third posture: the parametric prior (1e4 times the kernel's) is gone
+    assert planned.variance[1] > 1e3 and planned.variance[2] < 3
     assert np.all(np.diff(planned.variance[2:]) < 0)
 
 
@@ -80,3 +82,23 @@ def test_cli_plan_from_candidates(tmp_path):
     r = runner.invoke(app, ["plan", "--robot", "planar-rr", "--n", "3", "--out", str(tmp_path / "s.csv"),
                             "--samples", "200", "--limits", "-1:1"])
     assert r.exit_code != 0 and "--limits needs lo:hi for each of the 2 joints" in r.output
+
+
+def test_both_criteria_plan_alike_on_the_planar_arm_and_arguments_are_checked(planned):
+    """Both criteria are greedy: on the planar arm (2 joints, where maximum entropy has no outstretched postures
+    to prefer) they end within 10% of each other in mean posterior variance over the pool, by different
+    postures; the 6-axis comparison of held-out errors is benchmarks/planning.py's. A reference set of every
+    candidate gives the same kind of plan as the default subset of 256."""
+    entropy = plan(ARM, 12, candidates=POOL, criterion="entropy")
+    assert planned.variance[-1] < 1.1 * entropy.variance[-1] and entropy.variance[-1] < 1.1 * planned.variance[-1]
+    assert not np.array_equal(planned.index, entropy.index)
+    full = plan(ARM, 12, candidates=POOL, references=len(POOL))
+    assert len(set(full.index.tolist())) == 12 and full.variance[2] < 3
+    assert full.variance[-1] <= 1.1 * planned.variance[-1]
+    with pytest.raises(ValueError, match="criterion must be 'variance' or 'entropy', got 'magic'"):
+        plan(ARM, 3, candidates=POOL, criterion="magic")
+    with pytest.raises(ValueError, match="references must be a positive integer, got 0"):
+        plan(ARM, 3, candidates=POOL, references=0)
+    r = runner.invoke(app, ["plan", "--robot", "planar-rr", "--n", "3", "--out", "unused.csv", "--samples", "200",
+                            "--criterion", "magic"])
+    assert r.exit_code != 0 and "criterion must be 'variance' or 'entropy'" in r.output

@@ -7,17 +7,23 @@ universal kriging (docs/method.md section 15): a Gaussian process with the induc
 columns scaled to unit RMS over the candidates), and the planner uses ``K`` with ``lam`` large
 (``PARAMETRIC_WEIGHT`` times the kernel's prior variance).
 
-Criterion: greedy maximum entropy. Each step measures the candidate whose posterior covariance block
-(``m x m``, plus the noise) has the largest determinant, and conditions on it. This is the greedy
-D-optimal design of the Gaussian process. While the parameters are not yet identified, ``lam H H^T``
-dominates, and the steps are a greedy D-optimal design of the parametric stage's parameters. After that, the
-kernel's share spreads the measurements over the workspace. Any prefix of the order is the greedy plan of
-its length, so measuring can stop early. Why this and not the integrated variance reduction the issue names:
-with the posterior kept as a block Cholesky factor of the chosen columns, each step costs one kernel column
-over the candidates (``O(N_c m t m)`` at step ``t``), and 50 postures from 20,000 candidates take seconds.
-Integrated variance reduction needs the posterior covariance between every candidate and a reference set at
-every step. The mean posterior variance over the candidates (the integrated variance over the candidate
-distribution) is reported after each step all the same.
+Criterion (``criterion="variance"``, the default): greedy reduction of the integrated posterior variance. Each
+step measures the candidate ``c`` that most reduces ``sum_r tr Sigma_rr`` over a random subset ``R`` of the
+candidates (a sample of their distribution: the workspace the user will run in), which is
+``tr(Sigma_cR Sigma_Rc (Sigma_cc + s2 I)^-1)``, and conditions on it. While the parameters are not yet
+identified, ``lam H H^T`` dominates and the steps reduce the parametric prediction's variance (an I-optimal
+design of the parametric stage); after that the kernel's share spreads the measurements where the prediction
+is least certain on average. ``criterion="entropy"``: greedy maximum entropy (each step the candidate whose
+posterior block has the largest determinant), cheaper, but it favours postures of large prior variance (an
+outstretched arm, whose joint-space term ``gamma J J^T`` is large): on the simulated 6-axis arm it was worse than
+random postures at 50 and 100 measurements, the integrated variance better at 25 and 100 and level at 50
+(``benchmarks/planning.py``, docs/results/planning.md).
+
+Any prefix of the order is the greedy plan of its length, so measuring can stop early. Cost: the posterior is
+kept as a block Cholesky factor of the chosen columns, so each step costs one kernel column over the
+candidates (``O(N_c m t m)`` at step ``t``) and a rank-``m`` update of ``Sigma(C, R)`` (``O(N_c m r m)``, its
+memory bounded by :data:`REFERENCE_ENTRIES`). The mean posterior variance over the candidates is reported
+after each step.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.linalg import cholesky, solve_triangular
+from scipy.linalg.blas import dgemm
 
 import diffeocal._x64  # noqa: F401  (float64 before any array is made)
 from diffeocal.core.cbd import Deformation, nominal_jit
@@ -42,6 +49,9 @@ from diffeocal.core.taskspace import task_space
 PARAMETRIC_WEIGHT = 1e4
 # The noise of a measurement, relative to the kernel's mean prior variance: the planner's ridge.
 RELATIVE_NOISE = 1e-6
+# The integrated-variance criterion's reference postures: as many as keep their covariance with the candidates
+# under this many entries (200 MB; 138 references for 20,000 candidates of 3 coordinates), 16 to 256.
+REFERENCE_ENTRIES = 25_000_000
 
 
 @dataclass
@@ -117,6 +127,7 @@ def _parameter_jacobian(robot, q, task, params):
 def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 20000, limits=None,
          existing: np.ndarray | None = None, model=None, kernels: dict | None = None, params=None,
          task: str = "position", orientation_scale: float = 0.1, parametric: bool = True, seed: int = 0,
+         criterion: str = "variance", references: int | None = None,
          progress: Callable[[str], None] | None = None) -> Plan:
     """``n`` postures to measure, in order (module docstring), from ``candidates: (Nc, n_joints)`` (the user's
     feasible postures: nothing outside them is proposed) or ``samples`` postures uniform within the joint
@@ -126,11 +137,17 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
     fitted estimator, e.g. :func:`diffeocal.calibrators.load_model`; its kernel stage's widths, gamma and
     nominal model), else ``kernels`` (``joint_width``, ``task_width``, ``gamma``), else
     :func:`default_kernels`. ``parametric=False`` plans for the kernel stage alone; ``params`` selects the
-    parametric stage's parameters (its default otherwise)."""
+    parametric stage's parameters (its default otherwise). ``criterion``: ``"variance"`` (integrated variance
+    over ``references`` random candidates, default as many as :data:`REFERENCE_ENTRIES` allows) or
+    ``"entropy"`` (module docstring)."""
     t0 = time.perf_counter()
     say = progress or (lambda message: None)
     if int(n) != n or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
+    if criterion not in ("variance", "entropy"):
+        raise ValueError(f"criterion must be 'variance' or 'entropy', got {criterion!r}")
+    if references is not None and (int(references) != references or references < 1):
+        raise ValueError(f"references must be a positive integer, got {references!r}")
     space = task_space(task, orientation_scale)
     k0 = robot
     if model is not None:
@@ -223,17 +240,42 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
         top = np.concatenate([Lmm, np.zeros((Lmm.shape[0], m))], axis=1)
         Lmm = np.concatenate([top, np.concatenate([a.T, Ls], axis=1)], axis=0)
 
+    # The integrated variance: the posterior covariance between a random subset R of the candidates (their
+    # distribution's sample) and every candidate, updated by the same rank-m steps as Sigma.
+    R = cross = None
+    if criterion == "variance":
+        r = int(references) if references else int(np.clip(REFERENCE_ENTRIES // (C.shape[0] * m * m), 16, 256))
+        R = np.random.default_rng([seed, 1]).permutation(C.shape[0])[:min(r, C.shape[0])]
+        cross = np.array(_column(deform, Cj, yC, JC, Cj[R], yC[R], JC[R]))  # (Nc m, r m): rows per candidate
+        if HC is not None:
+            cross += HC.reshape(-1, HC.shape[2]) @ HC[R].reshape(-1, HC.shape[2]).T
+
+    def step(x, c=None):
+        nonlocal cross
+        k = cols.shape[1]
+        add(x, c)
+        if cross is not None:  # Sigma(C, R) -= new_C new_R^T, in place (BLAS on the Fortran-ordered transpose)
+            new = np.ascontiguousarray(factor[:, k:k + m])
+            dgemm(-1.0, new.reshape(C.shape[0], m, m)[R].reshape(-1, m), new, beta=1.0, c=cross.T, trans_b=True,
+                  overwrite_c=True)
+
     for e in E:
-        add(e)
+        step(e)
         added[0] += 1
     taken = np.zeros(C.shape[0], dtype=bool)
     eye = s2 * np.eye(m)
     for t in range(int(n)):
-        sign, logdet = np.linalg.slogdet(Sigma + eye)
-        score = np.where(taken | (sign <= 0), -np.inf, logdet)
+        if cross is None:
+            sign, logdet = np.linalg.slogdet(Sigma + eye)
+            score = np.where(taken | (sign <= 0), -np.inf, logdet)
+        else:  # the reduction of sum_R tr Sigma_RR: tr(Sigma_cR Sigma_Rc (Sigma_cc + s2 I)^-1)
+            S = cross.reshape(C.shape[0], m, -1)
+            Q = np.einsum("car,cbr->cab", S, S)
+            score = np.trace(np.linalg.solve(Sigma + eye, Q), axis1=1, axis2=2)
+            score = np.where(taken | ~np.isfinite(score), -np.inf, score)
         c = int(np.argmax(score))
         taken[c] = True
-        add(C[c], c)
+        step(C[c], c)
         chosen.append(c)
         variance.append(float(np.mean(np.trace(Sigma, axis1=1, axis2=2))) / kernel0)
         if (t + 1) % 10 == 0 or t + 1 == n:

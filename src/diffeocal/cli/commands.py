@@ -618,9 +618,12 @@ def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
          poses: bool = typer.Option(False, "--poses", help="Plan for full-pose measurements (spatial robots)."),
          columns: Optional[str] = _columns_option(),
          degrees: bool = typer.Option(False, help="Joint angles of the CSVs (in and out) in degrees."),
-         seed: int = typer.Option(0, help="Seed of the sampled candidates.")):
-    """Plan the postures to measure: greedy maximum entropy of the calibrated model's posterior (the kernel
-    stage with the parametric stage's parameters, docs/method.md section 15)."""
+         seed: int = typer.Option(0, help="Seed of the sampled candidates."),
+         criterion: str = typer.Option("variance", help="variance: greedy reduction of the posterior variance "
+                                       "integrated over the candidates (the default); entropy: greedy maximum "
+                                       "entropy (faster, favours outstretched postures).")):
+    """Plan the postures to measure: greedy reduction of the calibrated model's integrated posterior variance
+    (the kernel stage with the parametric stage's parameters, docs/method.md section 15)."""
     from diffeocal.io.data import joint_columns
     from diffeocal.planning import plan as make_plan
     from diffeocal.robots import load_robot
@@ -642,7 +645,7 @@ def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
     t0 = time.perf_counter()
     res = make_plan(k0, n, candidates=C, samples=samples,
                     limits=_parse_limits(limits, k0.n_joints) if limits else None, existing=E, model=cal,
-                    task="pose" if poses else "position", seed=seed, progress=_phases(t0))
+                    task="pose" if poses else "position", seed=seed, criterion=criterion, progress=_phases(t0))
     q = res.q.copy()
     if degrees:
         rev = np.asarray(k0.revolute, dtype=bool)
