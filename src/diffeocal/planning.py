@@ -225,6 +225,16 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
         kC = kc.reshape(C.shape[0], m, m)[chosen].reshape(-1, m)
         return kc, np.concatenate([kE[:added[0] * m], kC], axis=0), kxx
 
+    # The integrated variance: the posterior covariance between a random subset R of the candidates (their
+    # distribution's sample) and every candidate, updated by the same rank-m steps as Sigma.
+    R = cross = None
+    if criterion == "variance":
+        r = int(references) if references else int(np.clip(REFERENCE_ENTRIES // (C.shape[0] * m * m), 16, 256))
+        R = np.random.default_rng([seed, 1]).permutation(C.shape[0])[:min(r, C.shape[0])]
+        cross = np.array(_column(deform, Cj, yC, JC, Cj[R], yC[R], JC[R]))  # (Nc m, r m): rows per candidate
+        if HC is not None:
+            cross += HC.reshape(-1, HC.shape[2]) @ HC[R].reshape(-1, HC.shape[2]).T
+
     def add(x, c=None):
         nonlocal Lmm, cols, Sigma
         kc, km, kxx = kernel_cols(x, c)
@@ -237,30 +247,13 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
         cols = factor[:, :k + m]
         nb = new.reshape(C.shape[0], m, m)
         Sigma = Sigma - np.einsum("iak,ibk->iab", nb, nb)
+        if cross is not None:  # Sigma(C, R) -= new_C new_R^T, in place (BLAS on the Fortran-ordered transpose)
+            dgemm(-1.0, nb[R].reshape(-1, m), new, beta=1.0, c=cross.T, trans_b=True, overwrite_c=True)
         top = np.concatenate([Lmm, np.zeros((Lmm.shape[0], m))], axis=1)
         Lmm = np.concatenate([top, np.concatenate([a.T, Ls], axis=1)], axis=0)
 
-    # The integrated variance: the posterior covariance between a random subset R of the candidates (their
-    # distribution's sample) and every candidate, updated by the same rank-m steps as Sigma.
-    R = cross = None
-    if criterion == "variance":
-        r = int(references) if references else int(np.clip(REFERENCE_ENTRIES // (C.shape[0] * m * m), 16, 256))
-        R = np.random.default_rng([seed, 1]).permutation(C.shape[0])[:min(r, C.shape[0])]
-        cross = np.array(_column(deform, Cj, yC, JC, Cj[R], yC[R], JC[R]))  # (Nc m, r m): rows per candidate
-        if HC is not None:
-            cross += HC.reshape(-1, HC.shape[2]) @ HC[R].reshape(-1, HC.shape[2]).T
-
-    def step(x, c=None):
-        nonlocal cross
-        k = cols.shape[1]
-        add(x, c)
-        if cross is not None:  # Sigma(C, R) -= new_C new_R^T, in place (BLAS on the Fortran-ordered transpose)
-            new = np.ascontiguousarray(factor[:, k:k + m])
-            dgemm(-1.0, new.reshape(C.shape[0], m, m)[R].reshape(-1, m), new, beta=1.0, c=cross.T, trans_b=True,
-                  overwrite_c=True)
-
     for e in E:
-        step(e)
+        add(e)
         added[0] += 1
     taken = np.zeros(C.shape[0], dtype=bool)
     eye = s2 * np.eye(m)
@@ -275,7 +268,7 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
             score = np.where(taken | ~np.isfinite(score), -np.inf, score)
         c = int(np.argmax(score))
         taken[c] = True
-        step(C[c], c)
+        add(C[c], c)
         chosen.append(c)
         variance.append(float(np.mean(np.trace(Sigma, axis1=1, axis2=2))) / kernel0)
         if (t + 1) % 10 == 0 or t + 1 == n:
