@@ -5,7 +5,8 @@ in a fresh process (peak resident memory from ``wait4``).
     python -m benchmarks.scale [--sizes 1000,3000,10000] [--large] [--dense-max 3000] [--timeout 900]
     python -m benchmarks.scale --quick --out /tmp/scale      # N = 500, both variants
 
-``--large`` adds N = 3e4 and 1e5. Both variants select their hyperparameters (``auto=True``) with the squared
+``--large`` adds N = 3e4 and 1e5; ``--counts 400,1000`` adds fits with those control-point counts (the count
+rule's study). Both variants select their hyperparameters (``auto=True``) with the squared
 data term (``loss="squared"``: the control-point fit has no robust loss, and the dense robust cascade would
 time more than the model): dense = leave-one-out on 250 measurements then the (N m)^2 solve; control points =
 the default count (``methods.default_control_points``) by k-means, leave-one-out start, 5-fold cross-validation
@@ -33,6 +34,7 @@ def worker(n: int, variant: str, out: Path) -> None:
     import numpy as np
 
     from diffeocal.calibrators import DiffeoLinearCalibrator
+    from diffeocal.calibrators.linear import selection_count
     from diffeocal.datasets import spatial_benchmark
     from diffeocal.methods import default_control_points
     from diffeocal.resources import control_point_estimate, fit_memory_bytes
@@ -40,8 +42,10 @@ def worker(n: int, variant: str, out: Path) -> None:
 
     bm = spatial_benchmark(n, N_TEST)
     k0 = load_robot("ur5e")
-    count = "dense" if variant == "dense" else default_control_points(n, k0.n_joints, 3)
-    est = (fit_memory_bytes("diffeo-linear", n, 3), None) if count == "dense" else control_point_estimate(n, 3, count)
+    count = ("dense" if variant == "dense" else int(variant.split(":")[1]) if ":" in variant
+             else default_control_points(n, k0.n_joints, 3))
+    est = (fit_memory_bytes("diffeo-linear", n, 3), None) if count == "dense" else control_point_estimate(
+        n, 3, count, selection_count=selection_count(count, n, k0.n_joints, 3))
     t0 = time.perf_counter()
     cal = DiffeoLinearCalibrator(k0, auto=True, loss="squared", control_points=count).fit(bm.x_train, bm.y_train)
     fit = time.perf_counter() - t0
@@ -80,14 +84,14 @@ def run(n: int, variant: str, timeout: float) -> dict:
 
 
 def render(report: dict) -> str:
-    lines = [f"{'N':>7} {'variant':<15} {'M':>5} {'fit s':>8} {'peak MB':>8} {'est. MB':>8} {'est. s':>7} "
+    lines = [f"{'N':>7} {'variant':<20} {'M':>5} {'fit s':>8} {'peak MB':>8} {'est. MB':>8} {'est. s':>7} "
              f"{'test rms um':>12} {'mean um':>9}"]
     for r in report["rows"]:
         if "error" in r:
-            lines.append(f"{r['n']:>7} {r['variant']:<15} {'':>5} {r['error']}")
+            lines.append(f"{r['n']:>7} {r['variant']:<20} {'':>5} {r['error']}")
             continue
         est_s = "" if r["estimate_seconds"] is None else f"{r['estimate_seconds']:.0f}"
-        lines.append(f"{r['n']:>7} {r['variant']:<15} {r['control_points'] or '':>5} {r['fit_seconds']:>8.1f} "
+        lines.append(f"{r['n']:>7} {r['variant']:<20} {r['control_points'] or '':>5} {r['fit_seconds']:>8.1f} "
                      f"{r['peak_rss_bytes'] / 1e6:>8.0f} {r['estimate_bytes'] / 1e6:>8.0f} {est_s:>7} "
                      f"{1e6 * r['test_rms']:>12.1f} {1e6 * r['test_mean']:>9.1f}")
     return ("The linearized model on the simulated 6-axis arm (20 um noise, 2000 held-out postures), dense beside "
@@ -108,12 +112,15 @@ def main(argv=None) -> int:
     ap.add_argument("--dense-max", type=int, default=3000, help="largest N fitted densely")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per fit")
     ap.add_argument("--quick", action="store_true", help="N = 500 only")
+    ap.add_argument("--counts", default="", help="also these control-point counts M at every N (comma-separated; "
+                    "a study of the count rule)")
     ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default docs/results)")
     args = ap.parse_args(args_in)
     sizes = [500] if args.quick else [int(v) for v in args.sizes.split(",")] + ([30000, 100000] if args.large else [])
     rows = []
     for n in sizes:
-        for variant in (("dense",) if n <= args.dense_max else ()) + ("control-points",):
+        extra = tuple(f"control-points:{m}" for m in (int(v) for v in args.counts.split(",") if v) if m <= n)
+        for variant in (("dense",) if n <= args.dense_max else ()) + ("control-points",) + extra:
             rows.append(run(n, variant, args.timeout))
             print(json.dumps(rows[-1]), flush=True)
     report = {"rows": rows, "sizes": sizes, "noise_m": 20e-6, "n_test": N_TEST}

@@ -9,6 +9,7 @@ from typer.testing import CliRunner
 
 from diffeocal.calibrators import DiffeoLinearCalibrator, load_model
 from diffeocal.calibrators.base import UncertaintyUnavailable
+from diffeocal.calibrators.linear import selection_count
 from diffeocal.cli import app
 from diffeocal.core import sparse
 from diffeocal.core.cbd import Deformation
@@ -144,8 +145,11 @@ def test_jacobian_matches_finite_differences(fitted, bench):
 
 def test_default_switch_and_bad_counts():
     assert control_point_count("auto", 500, 6, 3) is None
-    assert control_point_count("auto", 10**5, 6, 3) == 753
-    assert control_point_count("auto", 10**6, 6, 3) == 1000  # capped: M m <= 3000
+    assert control_point_count("auto", 3000, 6, 3) == 613  # ceil(20 d + 9 sqrt(N))
+    assert control_point_count("auto", 10**5, 6, 3) == 1000  # capped: M m <= 3000
+    # The k-fold selection scores at most 1000 measurements: the default count for those, or fewer.
+    assert selection_count(1000, 10**5, 6, 3) == 405 and selection_count(50, 10**5, 6, 3) == 50
+    assert selection_count(300, 600, 6, 3) == 300
     assert control_point_count("dense", 10**5, 6, 3) is None
     for bad in (0, -3, 2.5, "many", True):
         with pytest.raises(ValueError, match="--control-points"):

@@ -117,8 +117,14 @@ MAX_CONTROL_COORDS = 3000  # M m at most by default: a (M m)^2 normal matrix of 
 
 def default_control_points(n: int, dim: int, m: int) -> int:
     """The default number of control points for ``n`` measurements of ``m`` coordinates on ``dim`` joints:
-    ``ceil(20 dim + 2 sqrt(n))``, at most ``n`` and ``MAX_CONTROL_COORDS / m`` (memory stays bounded)."""
-    rule = int(math.ceil(20 * dim + 2.0 * math.sqrt(n)))
+    ``ceil(20 dim + 9 sqrt(n))``, at most ``n`` and ``MAX_CONTROL_COORDS / m`` (memory stays bounded).
+
+    Measured on the simulated 6-axis arm (``benchmarks/scale.py --counts``): the held-out RMS against the dense
+    model's was 1.18x with 184 control points and 1.008x with 400 at N = 1000; 1.37x with 230, 1.18x with 400
+    and 1.07x with 600 at N = 3000. This rule gives 405 and 613 there (``2 sqrt(n)``, the rule before, 184 and
+    230). A rule from one arm: the count a field needs grows with its detail, which the data do not tell
+    before the fit; ``--control-points M`` overrides it."""
+    rule = int(math.ceil(20 * dim + 9.0 * math.sqrt(n)))
     return int(max(1, min(n, rule, MAX_CONTROL_COORDS // m)))
 
 

@@ -115,17 +115,19 @@ SELECTION_EVALUATIONS = 18  # L-BFGS-B's 15 iterations (core.sparse.select_kfold
 
 
 def control_point_estimate(n: int, coords: int, count: int, *, folds: int = 5, chunk: int = 256,
-                           selection_points: int | None = 1000, select: bool = True) -> tuple[int, float]:
+                           selection_points: int | None = 1000, select: bool = True,
+                           selection_count: int | None = None) -> tuple[int, float]:
     """Estimated ``(peak resident bytes, seconds)`` of a control-point fit of ``n`` measurements of ``coords``
     coordinates with ``count`` control points (``select``: with the k-fold selection on at most
-    ``selection_points`` measurements)."""
+    ``selection_points`` measurements and ``selection_count`` control points, default ``count``)."""
     mm = float(count * coords)
-    mem = BASE_BYTES + CONTROL_POINT_EXTRA_BYTES + 8.0 * (NORMAL_COPIES * (1 + folds) * mm**2 + CHUNK_COPIES * chunk * coords * mm
-                              + 10.0 * n * max(coords, 6))
+    ms = mm if selection_count is None else float(min(selection_count, count) * coords)
+    mem = BASE_BYTES + CONTROL_POINT_EXTRA_BYTES + 8.0 * (NORMAL_COPIES * (mm**2 + folds * ms**2)
+                                                          + CHUNK_COPIES * chunk * coords * mm + 10.0 * n * max(coords, 6))
     flops = 2.0 * n * coords * mm**2
     if select:
         ns = n if selection_points is None else min(n, selection_points)
-        flops += SELECTION_EVALUATIONS * 3.0 * 2.0 * ns * coords * mm**2
+        flops += SELECTION_EVALUATIONS * 3.0 * 2.0 * ns * coords * ms**2
     return int(mem), flops / FLOP_RATE + (LOO_START_SECONDS if select else 0.0)
 
 

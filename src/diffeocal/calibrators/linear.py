@@ -21,7 +21,7 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
 from diffeocal.core.linear import induced_gram_jit, linear_predict, ridge_cholesky
-from diffeocal.methods import check_control_points, control_point_count
+from diffeocal.methods import check_control_points, control_point_count, default_control_points
 
 
 _predict = jax.jit(linear_predict)
@@ -49,6 +49,16 @@ def linear_loo(lin: "DiffeoLinearCalibrator", robot, q, z) -> tuple[np.ndarray, 
     s2 = np.repeat(float(lin.hyperparameters["sigma"]) ** 2 / w, r.shape[1])
     L = ridge_cholesky(induced_gram_jit(robot, d, qj), s2)
     return np.asarray(loo_from_factor(jnp.asarray(L), r)), w, L
+
+
+def selection_count(count: int, n: int, dim: int, m: int) -> int:
+    """Control points of the k-fold selection of a ``count``-point fit to ``n`` measurements: the default count
+    for the at most ``core.sparse.MAX_KFOLD_POINTS`` measurements that it scores (``count`` if fewer). More
+    would cost ``(M m)^3`` per evaluation to resolve detail that so few measurements do not show; the final
+    fit over all ``n`` then uses all ``count``."""
+    from diffeocal.core.sparse import MAX_KFOLD_POINTS
+
+    return int(min(count, default_control_points(min(n, MAX_KFOLD_POINTS), dim, m)))
 
 
 class DiffeoLinearCalibrator(DiffeoCalibrator):
@@ -142,7 +152,9 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
             raise NotImplementedError(f"the {self.loss if robust is None else robust.loss} loss needs the dense "
                                       f"leave-one-out residuals: with control points the data term is squared "
                                       f"(use loss 'squared' or 'auto', or control_points 'dense')")
-        need, seconds = check_control_point_memory(n, m, count, chunk=self.chunk, select=bool(self.auto))
+        n_sel = selection_count(count, n, self.robot.n_joints, m)
+        need, seconds = check_control_point_memory(n, m, count, chunk=self.chunk, select=bool(self.auto),
+                                                   selection_count=n_sel)
         self._say(f"{count} control points for {n} measurements: {describe_estimate(need, seconds)}")
         self.hyperparameters_ = None
         self.weights_, self.outliers_ = np.ones(n), []
@@ -152,13 +164,15 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         idx = sparse.choose_control_points(q, count, self.robot.revolute, seed=0)
         c = jnp.asarray(q[idx])
         if self.auto:
+            c_sel = c if n_sel == count else jnp.asarray(q[sparse.choose_control_points(q, n_sel, self.robot.revolute,
+                                                                                          seed=0)])
             self._say("leave-one-out selection of the kernels on a subset, then 5-fold cross-validation with "
-                      f"{len(idx)} control points")
+                      f"{n_sel} control points")
             # The dense selection's start, its relaxed width floor without the geodesic check (this model has no
             # flow): the wider kernels were the dense model's choice on the 6-axis arm (N = 1000: 674 um held out
             # with them; the control points at the default floor 882 um, docs/results/scale.md).
             start = self._select(q, y, check_defect=False)
-            sel = sparse.select_kfold(self.robot, q, y, c, start.selection.hyperparameters, start.limits,
+            sel = sparse.select_kfold(self.robot, q, y, c_sel, start.selection.hyperparameters, start.limits,
                                       per_joint=start.selection.per_joint, task=self.task_space, chunk=self.chunk)
             self._adopt(dataclasses.replace(start, selection=sel))
         d = self.deformation

@@ -47,9 +47,12 @@ def _check_memory(method: str, meas, control_points=None) -> None:
         count = methods.control_point_count("dense" if control_points is None else control_points,
                                             meas.q.shape[0], meas.q.shape[1], coords)
         if count is not None:
+            from diffeocal.calibrators.linear import selection_count
             from diffeocal.resources import check_control_point_memory, describe_estimate
 
-            need, seconds = check_control_point_memory(meas.q.shape[0], coords, count)
+            n = meas.q.shape[0]
+            need, seconds = check_control_point_memory(n, coords, count,
+                                                       selection_count=selection_count(count, n, meas.q.shape[1], coords))
             console.print(f"  estimate for {method} with {count} control points: {describe_estimate(need, seconds)}",
                           highlight=False)
             return

@@ -69,8 +69,9 @@ def newton_krylov(
     """Solve ``residual(u, data) = 0`` from ``u0``; ``precondition(v, data)`` approximates ``DF^-1 v``.
 
     Converged when ``max|F| <= tol``, or when ``max|F| <= floor_tol`` stops falling: a full Newton step
-    that fails to halve it, a line search that finds no decrease, or the stall test below (rounding, not
-    the solver, then limits the residual: going on cannot help). Stops early, not converged, when
+    that fails to halve it, a step the line search shortened, a line search that finds no decrease, or the
+    stall test below (rounding, not the solver, then limits the residual: going on cannot help). Stops
+    early, not converged, when
     ``max|F|`` falls less than 2x over ``stall_window`` steps. ``eta_max=0`` turns the forcing term
     off (every GMRES solve to ``krylov_rtol``). ``callback(iteration, max|F|, step)`` reports progress.
     """
@@ -149,7 +150,9 @@ def newton_krylov(
             break
         u, Fu, l2_prev, l2 = trial, Ft, l2, l2t
         norm_prev, norm = norm, float(jnp.max(jnp.abs(Fu)))
-        at_floor = floor_tol is not None and t == 1.0 and norm <= floor_tol and norm > 0.5 * norm_prev
+        # Below the floor a step the line search had to shorten is rounding's doing too (the 4x-error planar
+        # arm: two more steps of length 1/8 and 1/512 after reaching 3e-11, 5 s, nothing gained).
+        at_floor = floor_tol is not None and norm <= floor_tol and (t < 1.0 or norm > 0.5 * norm_prev)
         unorm = max(unorm, float(jnp.max(jnp.abs(u))) + 1.0)
         report.iterations = it
         report.residual_norms.append(norm)

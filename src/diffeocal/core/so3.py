@@ -56,10 +56,12 @@ def exp(w: Array) -> Array:
 
 
 def log(R: Array) -> Array:
-    """``w`` with ``exp([w]) = R`` and ``|w| < pi``: ``w = t / sin(t) vee(R)``, ``t = atan2(|vee R|, (tr R - 1) / 2)``.
+    """``w`` with ``exp([w]) = R`` and ``|w| <= pi``: ``w = t a``, ``t = atan2(sin t, (tr R - 1) / 2)``.
 
-    Accurate for the rotations a calibration meets (well inside ``pi``); at ``t -> pi`` the axis is
-    ill-determined from the skew part and the result loses digits.
+    Up to 90 degrees ``w = t / sin(t) vee(R)`` (``vee(R) = sin(t) a``), with its Taylor series at 0. Beyond,
+    where ``sin t`` goes to 0 and ``vee(R)`` keeps no digits of the axis, the axis comes from the symmetric
+    part, ``(R + R^T) / 2 - cos(t) I = (1 - cos t) a a^T`` (its largest column, signed along ``vee(R)``), and
+    ``sin t = a . vee(R)``: accurate to rounding up to ``pi`` (at ``pi`` itself either of the two answers).
     """
     s = vee(R)
     c = 0.5 * (jnp.trace(R, axis1=-2, axis2=-1) - 1.0)
@@ -69,7 +71,15 @@ def log(R: Array) -> Array:
     s2 = jnp.sum(s * s, axis=-1)
     # t / sin t = 1 + t^2/6 + 7 t^4 / 360 and sin^2 t = |s|^2 near zero
     ratio = jnp.where(small & (c > 0), 1.0 + s2 / 6.0 + 7.0 * s2 * s2 / 360.0, t / sn)
-    return ratio[..., None] * s
+    wide = c < 0.0
+    B = 0.5 * (R + jnp.swapaxes(R, -1, -2)) - c[..., None, None] * _I3
+    k = jnp.argmax(jnp.diagonal(B, axis1=-2, axis2=-1), axis=-1)
+    col = jnp.take_along_axis(B, k[..., None, None], axis=-1)[..., 0]  # (1 - c) a_k a, |a_k|^2 >= 1/3
+    col = jnp.where(jnp.sum(col * s, axis=-1, keepdims=True) < 0.0, -col, col)
+    # Both branches are evaluated (and differentiated): the unused one must stay finite.
+    axis = col / jnp.sqrt(jnp.where(wide, jnp.sum(col * col, axis=-1), 1.0))[..., None]
+    t_wide = jnp.arctan2(jnp.sum(axis * s, axis=-1), c)
+    return jnp.where(wide[..., None], t_wide[..., None] * axis, ratio[..., None] * s)
 
 
 def dexp_inv(u: Array, w: Array) -> Array:
