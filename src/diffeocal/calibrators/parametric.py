@@ -23,7 +23,6 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from functools import partial
 from scipy.linalg import solve_triangular
 
 from diffeocal.calibrators.base import Calibrator
@@ -108,15 +107,18 @@ def _model(structure, robot0, dp):
     return apply(robot0, parts)
 
 
-def _residual(structure, space, robot0, dp, q, y):
-    """``k(q_i; p0 + dp) - y_i`` in the task space's tangent coordinates (positions: a difference)."""
-    model = _model(structure, robot0, dp)
-    return space.minus(jax.vmap(partial(space.point, model))(q), y).reshape(-1)
-
-
 def _point_residual(structure, space, robot0, dp, q, y):
-    """``k(q; p0 + dp) - y`` for one measurement ``q: (n,)``, ``y``: its ``(m,)`` tangent coordinates."""
+    """``k(q; p0 + dp) - y`` for one measurement ``q: (n,)`` in the task space's tangent coordinates ``(m,)``
+    (positions: a difference)."""
     return space.minus(space.point(_model(structure, robot0, dp), q)[None], y[None])[0]
+
+
+_per_measurement = (None, None, None, None, 0, 0)
+
+
+def _residual(structure, space, robot0, dp, q, y):
+    """``k(q_i; p0 + dp) - y_i`` of every measurement, flattened: ``(N m,)``."""
+    return jax.vmap(_point_residual, in_axes=_per_measurement)(structure, space, robot0, dp, q, y).reshape(-1)
 
 
 def _jacobian(structure, space, robot0, dp, q, y):
@@ -125,8 +127,7 @@ def _jacobian(structure, space, robot0, dp, q, y):
     Reverse mode per measurement: ``m`` cotangents a posture, where forward mode over the whole residual
     pushes one tangent per parameter through every posture (40 for a 7-axis DH table with its frames):
     22 ms against 125 ms on that arm at 500 postures, the same Jacobian to rounding."""
-    J = jax.vmap(jax.jacrev(_point_residual, argnums=3), in_axes=(None, None, None, None, 0, 0))(
-        structure, space, robot0, dp, q, y)
+    J = jax.vmap(jax.jacrev(_point_residual, argnums=3), in_axes=_per_measurement)(structure, space, robot0, dp, q, y)
     return J.reshape(-1, dp.shape[0])
 
 

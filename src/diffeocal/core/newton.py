@@ -71,9 +71,8 @@ def newton_krylov(
     Converged when ``max|F| <= tol``, or when ``max|F| <= floor_tol`` stops falling: a full Newton step
     that fails to halve it, a step the line search shortened, a line search that finds no decrease, or the
     stall test below (rounding, not the solver, then limits the residual: going on cannot help). Stops
-    early, not converged, when
-    ``max|F|`` falls less than 2x over ``stall_window`` steps. ``eta_max=0`` turns the forcing term
-    off (every GMRES solve to ``krylov_rtol``). ``callback(iteration, max|F|, step)`` reports progress.
+    early, not converged, when ``max|F|`` falls less than 2x over ``stall_window`` steps. ``eta_max=0`` turns
+    the forcing term off (every GMRES solve to ``krylov_rtol``). ``callback(iteration, max|F|, step)`` reports progress.
     """
     t0 = time.perf_counter()
     report = NewtonReport()
