@@ -171,7 +171,10 @@ def test_cli_calibrate_evaluate_predict(tmp_path):
     r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(tmp_path / "train.csv"), "--out", model,
                             "--method", "diffeo-linear", "--control-points", "20", "--frame", "base"])
     assert r.exit_code == 0, r.output
-    assert "20 control points" in r.output
+    out = " ".join(r.output.split())
+    # the estimate of memory and time, once, before the fit's first phase
+    assert out.count("20 control points for 49 measurements: about") == 1, r.output
+    assert out.index("control points for") < out.index("leave-one-out selection")
     r = runner.invoke(app, ["evaluate", "--model", model, "--data", str(tmp_path / "test.csv")])
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["predict", "--model", model, "--joints", str(tmp_path / "test.csv"), "--out",

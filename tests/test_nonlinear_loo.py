@@ -16,7 +16,9 @@ from diffeocal.datasets import rr_paper
 H = dict(joint_width=1.0186, task_width=1.027, gamma=8.0, sigma=1e-3)
 
 
-@pytest.fixture(scope="module", params=[(1.0, "stationary"), (0.01, "stationary"), (1.0, "geodesic")],
+# The geodesic flow's variant (a third nonlinear fit and its refits) is in the slow tier.
+@pytest.fixture(scope="module", params=[(1.0, "stationary"), (0.01, "stationary"),
+                                        pytest.param((1.0, "geodesic"), marks=pytest.mark.slow)],
                 ids=["paper-errors", "errors/100", "paper-errors-geodesic"])
 def fitted(request):
     scale, flow = request.param

@@ -181,7 +181,10 @@ def test_tool_orientation_is_identified_from_poses(kind, tmp_path):
 
 
 # The geodesic variant is the slow tier's (56 s on the 2-core machine); the default flow runs by default.
-@pytest.mark.parametrize("flow", [pytest.param("geodesic", marks=pytest.mark.slow), "stationary"])
+# An accuracy study (60 poses, the nonlinear flow): slow tier. The fast tier fits pose flows through every
+# command in tests/test_cli_matrix_spatial.py.
+@pytest.mark.slow
+@pytest.mark.parametrize("flow", ["geodesic", "stationary"])
 def test_pose_fit_reduces_position_and_orientation_errors(arm_data, tmp_path, flow):
     real, q, y, qt, yt = arm_data
     robot = ur5e()

@@ -53,6 +53,9 @@ def hybrid(ur5e, bench):
     return ParametricThenDiffeo(ur5e, auto=True).fit(bench.x_train, bench.y_train)
 
 
+# The accuracy study of the nonlinear 6-axis hybrid with leave-one-out kernels (and IK on it): slow tier; every
+# method's calibrate/ik on a 6-axis arm runs in the fast tier's tests/test_cli_matrix_spatial.py.
+@pytest.mark.slow
 def test_six_axis_calibration_improves_held_out_error(ur5e, bench, hybrid):
     nominal = error_norms(_fk(ur5e, bench.x_test), bench.y_test).mean()
     parametric = error_norms(hybrid.parametric_.predict(bench.x_test), bench.y_test).mean()
@@ -62,6 +65,7 @@ def test_six_axis_calibration_improves_held_out_error(ur5e, bench, hybrid):
     assert calibrated < 0.8 * parametric, (parametric, calibrated)  # the diffeomorphic stage adds to the geometry
 
 
+@pytest.mark.slow
 def test_dls_ik_round_trip_on_a_spatial_model(hybrid, bench):
     y = bench.y_test[:N_IK]
     q, ok = hybrid.ik(y)  # chi^-1(IK0(psi^-1(y))) with a numerical IK0, then DLS on k1
@@ -187,6 +191,7 @@ def test_outlier_flag_catches_a_stale_joint_row(ur5e):
     assert clean["suspects"] == [] and clean["repeats"] == []
 
 
+@pytest.mark.slow  # a benchmark, end to end: the slow tier
 def test_spatial_benchmark_runs_end_to_end(tmp_path):
     mod = _benchmark_module("spatial_6axis")
     assert mod.main(["--out", str(tmp_path), "--sizes", str(N), "--n-test", str(N_TEST), "--n-ik", str(N_IK),

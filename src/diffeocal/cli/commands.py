@@ -39,7 +39,7 @@ def _robot_file(robot: str) -> Path | None:
 def _check_memory(method: str, meas, control_points=None) -> None:
     """Refuse, before anything is built, a fit whose dense kernel matrices exceed the machine's memory, and
     say what it will need when that is a good part of it. A diffeo-linear fit on control points (``--control-points``)
-    has its own estimate, always printed."""
+    is refused here too; its estimate is the fit's first progress line."""
     from diffeocal.resources import check_fit_memory, kernel_stage
 
     coords = 6 if meas.pose else meas.y.shape[1]
@@ -48,13 +48,10 @@ def _check_memory(method: str, meas, control_points=None) -> None:
                                             meas.q.shape[0], meas.q.shape[1], coords)
         if count is not None:
             from diffeocal.calibrators.linear import selection_count
-            from diffeocal.resources import check_control_point_memory, describe_estimate
+            from diffeocal.resources import check_control_point_memory
 
             n = meas.q.shape[0]
-            need, seconds = check_control_point_memory(n, coords, count,
-                                                       selection_count=selection_count(count, n, meas.q.shape[1], coords))
-            console.print(f"  estimate for {method} with {count} control points: {describe_estimate(need, seconds)}",
-                          highlight=False)
+            check_control_point_memory(n, coords, count, selection_count=selection_count(count, n, meas.q.shape[1], coords))
             return
     need = check_fit_memory(method, meas.q.shape[0], coords)
     if kernel_stage(method) and need > 2e9:
