@@ -56,6 +56,31 @@ def test_all_measurements_as_control_points_is_the_dense_model(rr, bench):
         assert np.max(np.abs(y_cp - y_dense)) < 1e-8 * corr
 
 
+def test_host_normal_equations_are_the_scans(rr, bench):
+    """The final fit's normal equations (chunk by chunk, BLAS syrk on the host) against the jitted scan (the
+    k-fold selection's, and the accelerator path): same matrix to rounding, symmetric, padding rows and zero
+    weights left out, progress after each chunk."""
+    x, y = bench.x_train[:50], bench.y_train[:50]
+    d = _deform(rr, b=2.0, a=0.5)
+    c = jnp.asarray(x[sparse.choose_control_points(x, 12, rr.revolute)])
+    r = sparse.residuals(rr, EUCLIDEAN, x, y)
+    xs, rs, mask, _ = sparse.chunked(x, 8, r)  # 7 chunks, the last padded with 6 rows
+    mask[0, :3] = 0.0  # three measurements weighted out
+    calls = []
+    A, b = sparse.normal_equations(rr, d, c, xs, rs, mask, progress=lambda done, total: calls.append((done, total)))
+    A_scan, b_scan, _ = sparse.accumulate(rr, d, c, jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(mask),
+                                          jnp.zeros(xs.shape[0], dtype=int), 1)
+    np.testing.assert_allclose(A, np.asarray(A_scan[0]), rtol=0, atol=1e-13 * np.abs(A).max())
+    np.testing.assert_allclose(b, np.asarray(b_scan[0]), rtol=0, atol=1e-13 * np.abs(b).max())
+    np.testing.assert_array_equal(A, A.T)
+    assert calls == [(j, 7) for j in range(1, 8)]
+    keep = mask.reshape(-1) > 0  # the same sums from the kept rows alone, one chunk
+    xs1, rs1, mask1, _ = sparse.chunked(xs.reshape(-1, 2)[keep], int(keep.sum()), rs.reshape(-1, 2)[keep])
+    A1, b1 = sparse.normal_equations(rr, d, c, xs1, rs1, mask1)
+    np.testing.assert_allclose(A1, A, rtol=0, atol=1e-13 * np.abs(A).max())
+    np.testing.assert_allclose(b1, b, rtol=0, atol=1e-13 * np.abs(b).max())
+
+
 def test_chunk_size_does_not_change_the_fit(rr, bench):
     x, y = bench.x_train, bench.y_train
     d = _deform(rr)

@@ -98,16 +98,21 @@ def _gb(b: float) -> str:
 # Peak resident bytes ~ BASE + 8 * (NORMAL_COPIES (M m)^2 + FOLDS_COPIES K (M m)^2 + CHUNK_COPIES B m M m)
 # + the data (N rows of joints, points and residuals, a few copies). The k-fold selection holds K normal
 # matrices and their factors, the final fit one; each chunk's kernel block and its weighted copy, twice more in
-# the backward pass. Time ~ the accumulation's 2 N m (M m)^2 flops per evaluation (one fit, ``evaluations``
-# of the selection on at most ``selection_points`` measurements, each with its gradient: about 3x) at
-# FLOP_RATE, plus the k-means. The constants are rounded up from benchmarks/scale.py (docs/results/scale.md).
+# the backward pass. Time ~ the accumulation's flops: the final fit's N m (M m)^2 (BLAS's symmetric rank-k
+# update, core.sparse.normal_equations) at FIT_FLOP_RATE, and the selection's 2 N m (M m)^2 per evaluation
+# (XLA's scan, ``evaluations`` of it on at most ``selection_points`` measurements, each with its gradient:
+# about 3x) at FLOP_RATE, plus the k-means. The constants are rounded up from benchmarks/scale.py
+# (docs/results/scale.md).
 NORMAL_COPIES = 4.0
 # What the control-point fit's process holds beyond BASE_BYTES whatever M: scikit-learn, the dense leave-one-out
 # start on 250 measurements, the compiled scan and its gradient. benchmarks/scale.py measured 300 to 410 MB above
 # the (M m)^2 terms (N = 1e3 to 1e4, M = 184 to 320); rounded up.
 CONTROL_POINT_EXTRA_BYTES = 450 * 2**20
 CHUNK_COPIES = 6.0
-FLOP_RATE = 4e9  # effective float64 flop/s of the accumulation on the shared 2-core VM
+FLOP_RATE = 4e9  # effective float64 flop/s of the selection's accumulation (XLA) on the shared 2-core VM
+# The final fit's syrk updates and kernel blocks: 26e9 flop/s measured on the quiet 2-core VM (0.26 s per chunk of
+# 256 measurements, M = 1000, m = 3); the shared VM under load gets about half of it.
+FIT_FLOP_RATE = 1e10
 # The leave-one-out start of the selection (250 measurements, dense, two starts; and a second selection where a
 # width ends on its floor): measured 50 to 80 s on the shared 2-core VM (benchmarks/scale.py), independent of N.
 LOO_START_SECONDS = 60.0
@@ -124,11 +129,11 @@ def control_point_estimate(n: int, coords: int, count: int, *, folds: int = 5, c
     ms = mm if selection_count is None else float(min(selection_count, count) * coords)
     mem = BASE_BYTES + CONTROL_POINT_EXTRA_BYTES + 8.0 * (NORMAL_COPIES * (mm**2 + folds * ms**2)
                                                           + CHUNK_COPIES * chunk * coords * mm + 10.0 * n * max(coords, 6))
-    flops = 2.0 * n * coords * mm**2
+    seconds = n * coords * mm**2 / FIT_FLOP_RATE
     if select:
         ns = n if selection_points is None else min(n, selection_points)
-        flops += SELECTION_EVALUATIONS * 3.0 * 2.0 * ns * coords * ms**2
-    return int(mem), flops / FLOP_RATE + (LOO_START_SECONDS if select else 0.0)
+        seconds += SELECTION_EVALUATIONS * 3.0 * 2.0 * ns * coords * ms**2 / FLOP_RATE + LOO_START_SECONDS
+    return int(mem), seconds
 
 
 def check_control_point_memory(n: int, coords: int, count: int, available: int | None = None, **kw

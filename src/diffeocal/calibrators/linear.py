@@ -178,8 +178,16 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         d = self.deformation
         r = sparse.residuals(self.robot, d.task, q, y)
         xs, rs, mask, _ = sparse.chunked(q, min(self.chunk, n), r)
+        total = xs.shape[0]
+        self._say(f"normal equations of the {count} control points over {n} measurements ({total} chunks)")
+        quarters = {round(total * k / 4) for k in (1, 2, 3)} if total >= 8 else set()
+
+        def chunk_done(done: int, total: int) -> None:
+            if done in quarters:
+                self._say(f"normal equations: {done} of {total} chunks")
+
         P = sparse.control_point_momenta(self.robot, d, c, jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(mask),
-                                         float(self.hyperparameters["sigma"]) ** 2)
+                                         float(self.hyperparameters["sigma"]) ** 2, progress=chunk_done)
         if not bool(jnp.all(jnp.isfinite(P))):
             raise FloatingPointError("the control points' normal matrix is not positive definite: increase sigma")
         self._set_state(c, P)

@@ -16,7 +16,9 @@ whose normal equations are
     (G_cx W G_xc + sigma^2 G_cc) P = G_cx W r.
 
 ``G_cx W G_xc`` and ``G_cx W r`` are sums over the measurements, so they are accumulated over fixed-size chunks
-of ``B`` rows (``lax.scan`` over padded chunks: one compilation per chunk count, padding rows of weight 0).
+of ``B`` rows (padding rows of weight 0): for the final fit chunk by chunk on the host with BLAS's symmetric
+rank-k update (:func:`normal_equations`), for the differentiable k-fold objective in a ``lax.scan`` (one
+compilation per chunk count, :func:`accumulate`).
 Nothing of size ``N x N`` or ``N x M`` is formed: memory ``O(B m M m + (M m)^2)``, time
 ``O(N M^2 m^3 + (M m)^3)``. With ``c = x`` (``M = N``) and ``G`` invertible, ``G (W G + sigma^2) P = G W r``
 gives the dense model's ``P = (G + sigma^2 W^-1)^-1 r`` exactly.
@@ -114,11 +116,56 @@ def solve(A: Array, b: Array, Gcc: Array, s2) -> Array:
 
 
 @jax.jit
-def control_point_momenta(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, ws: Array, s2) -> Array:
-    """``P: (M, m)`` of the control-point model from the chunked data (:func:`chunked`, one fold)."""
-    A, b, _ = accumulate(k0, deform, c, xs, rs, ws, jnp.zeros(xs.shape[0], dtype=int), 1)
-    P = solve(A[0], b[0], cross_gram(k0, deform, c, c), s2)
-    return P.reshape(c.shape[0], rs.shape[-1])
+def _weighted_block(k0: Robot, deform: Deformation, c: Array, xb: Array, rb: Array, wb: Array):
+    """One chunk's ``W^1/2 G_xc: (B m, M m)`` and ``G_cx W r: (M m,)``."""
+    G = cross_gram(k0, deform, xb, c)
+    w = jnp.repeat(wb, rb.shape[1])
+    return jnp.sqrt(w)[:, None] * G, G.T @ (w * rb.reshape(-1))
+
+
+def normal_equations(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, ws: Array,
+                     progress=None) -> tuple[np.ndarray, np.ndarray]:
+    """``A = G_cx W G_xc: (M m, M m)`` and ``b = G_cx W r: (M m,)`` from the chunked data (:func:`chunked`, one
+    fold), chunk by chunk on the host: each chunk's kernel block by JAX, its share of ``A`` by BLAS's symmetric
+    rank-k update (``syrk``, half the products of ``Gw^T G``). On the CPU XLA's matrix product ran 3.7x slower
+    than the BLAS that NumPy links, and syrk 5.3x (docs/decisions.md); elsewhere (an accelerator) the jitted
+    :func:`accumulate` does it. ``progress(done, total)`` is called after each chunk."""
+    if jax.default_backend() != "cpu":
+        A, b, _ = accumulate(k0, deform, c, xs, rs, ws, jnp.zeros(xs.shape[0], dtype=int), 1)
+        return np.asarray(A[0]), np.asarray(b[0])
+    from scipy.linalg.blas import dsyrk
+
+    xs, rs, ws = np.asarray(xs), np.asarray(rs), np.asarray(ws)  # chunks sliced on the host
+    mm = c.shape[0] * rs.shape[-1]
+    A, b = np.zeros((mm, mm), order="F"), np.zeros(mm)
+    for j in range(xs.shape[0]):
+        Gs, bj = _weighted_block(k0, deform, c, xs[j], rs[j], ws[j])
+        # Gs^T Gs into the upper triangle, in place: Gs.T is Fortran-ordered, so BLAS reads it without a copy.
+        A = dsyrk(1.0, np.asarray(Gs).T, beta=1.0, c=A, trans=0, lower=0, overwrite_c=1)
+        b += np.asarray(bj)
+        if progress is not None:
+            progress(j + 1, xs.shape[0])
+    return np.asarray(_symmetric(A)), b
+
+
+@jax.jit
+def _symmetric(U: Array) -> Array:
+    """The symmetric matrix whose upper triangle is ``U``'s (in XLA: NumPy's transpose of the lower half took
+    0.8 s at 3000 x 3000, as long as five chunks' updates)."""
+    return jnp.triu(U) + jnp.triu(U, 1).T
+
+
+@jax.jit
+def _momenta(k0: Robot, deform: Deformation, c: Array, A: Array, b: Array, s2) -> Array:
+    return solve(A, b, cross_gram(k0, deform, c, c), s2)
+
+
+def control_point_momenta(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, ws: Array, s2,
+                          progress=None) -> Array:
+    """``P: (M, m)`` of the control-point model from the chunked data (:func:`chunked`, one fold):
+    :func:`normal_equations`, then :func:`solve`."""
+    A, b = normal_equations(k0, deform, c, xs, rs, ws, progress)
+    return _momenta(k0, deform, c, jnp.asarray(A), jnp.asarray(b), s2).reshape(c.shape[0], rs.shape[-1])
 
 
 def kfold_objective(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, ws: Array, fold: Array,
