@@ -209,6 +209,29 @@ def test_cli_calibrate_evaluate_predict(tmp_path):
     np.testing.assert_allclose(y[:, :2], load_model(model).predict(bench.x_test), atol=1e-12)
 
 
+def test_cli_uses_control_points_above_the_dense_limit(tmp_path, monkeypatch):
+    """diffeo-linear without --control-points: dense up to methods.DENSE_LIMIT measurements, the default count of
+    control points above it, said in one line (the limit lowered here so that a small file crosses it)."""
+    import diffeocal.methods as methods
+
+    bench = rr_paper(n_grid=7, n_test=5, seed=4)
+    write_measurements(tmp_path / "train.csv", bench.x_train, bench.y_train)
+    model = tmp_path / "m.dcal"
+    args = ["calibrate", "--robot", "planar-rr", "--data", str(tmp_path / "train.csv"), "--out", str(model),
+            "--method", "diffeo-linear", "--frame", "base"]
+    monkeypatch.setattr(methods, "DENSE_LIMIT", 40)
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    count = methods.default_control_points(49, 2, 2)
+    assert f"49 measurements, more than 40: the linearized model on {count} control points" in " ".join(r.output.split())
+    cal = load_model(model)
+    assert cal.sparse_ and cal.fit_size_ == 49 and cal.x_.shape[0] == count
+    monkeypatch.setattr(methods, "DENSE_LIMIT", 49)
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert "control points" not in r.output and not load_model(model).sparse_
+
+
 @pytest.mark.parametrize("value, message", [("0", "positive"), ("-4", "positive"), ("1000", "at most the number")])
 def test_cli_bad_control_points(tmp_path, bench, value, message):
     write_measurements(tmp_path / "train.csv", bench.x_train, bench.y_train)

@@ -86,7 +86,8 @@ def check_fit_memory(method: str, n: int, coords: int, available: int | None = N
             f"{n} measurements of {coords} coordinates need about {_gb(need)} for the dense kernel matrices of "
             f"method {method}, but {_gb(avail)} of memory is available: about {fits} measurements would fit. Use "
             f"a subset of the measurements, a method without kernel matrices (parametric), or the linearized "
-            f"model on control points (--method diffeo-linear --control-points M: memory grows as M^2, not N^2)")
+            f"model on control points (--method diffeo-linear, which uses them above 2000 measurements; "
+            f"--control-points M sets their number: memory grows as M^2, not N^2)")
     return need
 
 
