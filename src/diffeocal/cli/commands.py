@@ -293,7 +293,8 @@ def calibrate(
         # Above DENSE_LIMIT the dense model is slower (docs/results/scale.md): the library's "auto" count.
         control_points = methods.default_control_points(n, k0.n_joints, coords)
         console.print(f"  {n} {'poses' if meas.pose else 'measurements'}, more than {methods.DENSE_LIMIT}: the "
-                      f"linearized model on {control_points} control points (--control-points sets the number)",
+                      f"linearized model on {control_points} control points, squared loss without outlier flags "
+                      f"(--control-points sets the number)",
                       highlight=False)
     _check_memory(method, meas, control_points)
     opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
