@@ -6,7 +6,8 @@ in a fresh process (peak resident memory from ``wait4``).
     python -m benchmarks.scale --quick --out /tmp/scale      # N = 500, both variants
 
 ``--large`` adds N = 3e4 and 1e5; ``--counts 400,1000`` adds fits with those control-point counts (the count
-rule's study). Both variants select their hyperparameters (``auto=True``) with the squared
+rule's study); ``--default`` adds, above ``methods.DENSE_LIMIT``, what ``calibrate`` fits by default there
+(``parametric+diffeo-linear``, its linearized stage on the default count of control points, ``methods.for_size``). Both variants select their hyperparameters (``auto=True``) with the squared
 data term (``loss="squared"``: the control-point fit has no robust loss, and the dense robust cascade would
 time more than the model): dense = leave-one-out on 250 measurements then the (N m)^2 solve; control points =
 the default count (``methods.default_control_points``) by k-means, leave-one-out start, 5-fold cross-validation
@@ -47,14 +48,23 @@ def worker(n: int, variant: str, out: Path) -> None:
     est = (fit_memory_bytes("diffeo-linear", n, 3), None) if count == "dense" else control_point_estimate(
         n, 3, count, selection_count=selection_count(count, n, k0.n_joints, 3))
     t0 = time.perf_counter()
-    cal = DiffeoLinearCalibrator(k0, auto=True, loss="squared", control_points=count).fit(bm.x_train, bm.y_train)
+    if variant == "default":  # what calibrate fits by default for n measurements (methods.for_size)
+        from diffeocal.calibrators import build
+        from diffeocal.methods import for_size
+
+        cal = build(for_size("auto", n)[0], k0, diffeo={"auto": True, "control_points": count}).fit(bm.x_train,
+                                                                                                  bm.y_train)
+        linear = cal.second_
+    else:
+        cal = linear = DiffeoLinearCalibrator(k0, auto=True, loss="squared", control_points=count).fit(bm.x_train,
+                                                                                                     bm.y_train)
     fit = time.perf_counter() - t0
     e = np.linalg.norm(cal.predict(bm.x_test) - bm.y_test, axis=1)
     out.write_text(json.dumps({"n": n, "variant": variant, "control_points": None if count == "dense" else
-                               int(cal.x_.shape[0]), "fit_seconds": fit, "test_rms": float(np.sqrt(np.mean(e**2))),
+                               int(linear.x_.shape[0]), "fit_seconds": fit, "test_rms": float(np.sqrt(np.mean(e**2))),
                                "test_mean": float(e.mean()), "test_max": float(e.max()),
                                "estimate_bytes": est[0], "estimate_seconds": est[1],
-                               "hyperparameters": cal.hyperparameters}))
+                               "hyperparameters": linear.hyperparameters}))
 
 
 def run(n: int, variant: str, timeout: float) -> dict:
@@ -114,13 +124,18 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="N = 500 only")
     ap.add_argument("--counts", default="", help="also these control-point counts M at every N (comma-separated; "
                     "a study of the count rule)")
+    ap.add_argument("--default", action="store_true", help="also calibrate's default above methods.DENSE_LIMIT "
+                    "(parametric+diffeo-linear on control points)")
     ap.add_argument("--out", type=Path, default=RESULTS, help="output folder (default docs/results)")
     args = ap.parse_args(args_in)
+    from diffeocal.methods import DENSE_LIMIT
+
     sizes = [500] if args.quick else [int(v) for v in args.sizes.split(",")] + ([30000, 100000] if args.large else [])
     rows = []
     for n in sizes:
         extra = tuple(f"control-points:{m}" for m in (int(v) for v in args.counts.split(",") if v) if m <= n)
-        for variant in (("dense",) if n <= args.dense_max else ()) + ("control-points",) + extra:
+        default = ("default",) if args.default and n > DENSE_LIMIT else ()
+        for variant in (("dense",) if n <= args.dense_max else ()) + ("control-points",) + extra + default:
             rows.append(run(n, variant, args.timeout))
             print(json.dumps(rows[-1]), flush=True)
     report = {"rows": rows, "sizes": sizes, "noise_m": 20e-6, "n_test": N_TEST}

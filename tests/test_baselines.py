@@ -55,6 +55,28 @@ def test_parametric_recovers_planar_geometry(params):
     np.testing.assert_allclose(est.predict(Q3), positions(truth, Q3), atol=1e-12)
 
 
+def test_identifiability_never_forms_the_left_singular_vectors(monkeypatch):
+    """identifiability needs the p x p right singular vectors only: tall Jacobians take the thin SVD (the full one
+    formed an (N m) x (N m) U, 7.2 GB at N = 1e4 of a 6-axis arm), wide ones (fewer rows than parameters) the full
+    one, and both give the rank, singular values and null space of a direct computation."""
+    from diffeocal.calibrators import parametric
+
+    rng = np.random.default_rng(0)
+    calls, svd = [], np.linalg.svd
+    monkeypatch.setattr(parametric.np.linalg, "svd", lambda a, **kw: calls.append((a.shape, kw)) or svd(a, **kw))
+    for rows in (300, 3):  # tall, then wide
+        J = rng.normal(size=(rows, 5))
+        J[:, 4] = J[:, 0] - 2.0 * J[:, 1]  # one redundant combination
+        info = parametric.identifiability(J, ["a", "b", "c", "d", "e"], 1e-10)
+        assert info["_V"].shape == (5, 5) and info["rank"] == min(rows, 4)
+        scaled = J / np.linalg.norm(J, axis=0)
+        _, s, Vt = svd(scaled, full_matrices=True)
+        np.testing.assert_allclose(info["singular_values"][:s.size], s, rtol=1e-12, atol=1e-14)
+        null, ours = Vt[info["rank"]:], info["_V"][:, info["rank"]:]  # the same null space: the same projector
+        np.testing.assert_allclose(ours @ ours.T, null.T @ null, atol=1e-9)
+    assert [kw.get("full_matrices") for _, kw in calls] == [False, True]
+
+
 def test_identifiability_flags_base_angle_with_first_offset():
     est = ParametricCalibrator(NOMINAL3, ["lengths", "offsets", "base"]).fit(Q3, positions(TRUE3, Q3))
     info = est.identifiability_

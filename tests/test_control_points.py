@@ -1,6 +1,7 @@
 """The linearized model on control points (core.sparse, issue 21): agreement with the dense model, the k-fold
 selection's gradient, the estimator, its model file and the command line."""
 
+import json
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -230,6 +231,41 @@ def test_cli_uses_control_points_above_the_dense_limit(tmp_path, monkeypatch):
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     assert "control points" not in r.output and not load_model(model).sparse_
+
+
+def test_cli_default_above_the_dense_limit_is_the_hybrid_on_control_points(tmp_path, monkeypatch):
+    """calibrate's default (auto) above methods.DENSE_LIMIT fits parametric+diffeo-linear with its linearized stage
+    on control points (least-squares geometry, no GLS); the model saves, loads, predicts and evaluates. The hybrids
+    take --control-points at any size."""
+    import diffeocal.methods as methods
+
+    bench = rr_paper(n_grid=7, n_test=20, seed=4)
+    write_measurements(tmp_path / "train.csv", bench.x_train, bench.y_train)
+    write_measurements(tmp_path / "test.csv", bench.x_test, bench.y_test)
+    model = tmp_path / "m.dcal"
+    monkeypatch.setattr(methods, "DENSE_LIMIT", 40)
+    r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(tmp_path / "train.csv"), "--out",
+                            str(model), "--frame", "base"])
+    assert r.exit_code == 0, r.output
+    out = " ".join(r.output.split())
+    assert "more than 40: auto fits parametric+diffeo-linear" in out and "control points" in out
+    cal = load_model(model)
+    assert cal.method == "parametric+diffeo-linear" and cal.second_.sparse_ and cal.second_.fit_size_ == 49
+    assert cal.parametric_.report_["generalized_check"]["kept"] is False
+    r = runner.invoke(app, ["evaluate", "--model", str(model), "--data", str(tmp_path / "test.csv"), "--json",
+                            str(tmp_path / "e.json")])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "e.json").read_text())
+    assert res["methods"]["calibrated (parametric+diffeo-linear)"]["mean"] < 0.1 * res["methods"]["nominal"]["mean"]
+    monkeypatch.setattr(methods, "DENSE_LIMIT", 2000)
+    r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(tmp_path / "train.csv"), "--out",
+                            str(tmp_path / "r.dcal"), "--method", "parametric+diffeo-linear", "--control-points", "20"])
+    assert r.exit_code == 0, r.output
+    back = load_model(tmp_path / "r.dcal")
+    assert back.second_.sparse_ and back.second_.x_.shape[0] == 20
+    r = runner.invoke(app, ["calibrate", "--robot", "planar-rr", "--data", str(tmp_path / "train.csv"), "--out",
+                            str(tmp_path / "a.dcal"), "--control-points", "20"])
+    assert r.exit_code == 2 and "--control-points is not used by method auto" in r.output, r.output
 
 
 @pytest.mark.parametrize("value, message", [("0", "positive"), ("-4", "positive"), ("1000", "at most the number")])

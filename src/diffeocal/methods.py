@@ -98,6 +98,8 @@ WITH_PARAMS = tuple(n for n, m in REGISTRY.items() if m.takes_params)
 WITH_DIFFEO = tuple(n for n, m in REGISTRY.items() if m.diffeo)
 WITH_FLOW = tuple(n for n, m in REGISTRY.items() if m.flow)
 RIGID = tuple(n for n, m in REGISTRY.items() if m.first == "rigid")
+# Methods whose kernel stage is the linearized model alone: they can put its momenta on control points.
+WITH_CONTROL_POINTS = tuple(n for n, m in REGISTRY.items() if m.kernel == "diffeo-linear")
 
 
 def get(name: str) -> Method:
@@ -141,6 +143,16 @@ def control_point_count(control_points, n: int, dim: int, m: int) -> int | None:
     if control_points > n:
         raise ValueError(f"--control-points must be at most the number of measurements ({n}), got {control_points}")
     return int(control_points)
+
+
+def for_size(method: str, n: int) -> tuple[str, str | None]:
+    """``(method, note)`` for ``n`` measurements: above :data:`DENSE_LIMIT`, ``auto`` (whose flow and blocked
+    comparison need the dense model: an ``(N m)^2`` Gram factored per fold) fits ``parametric+diffeo-linear``,
+    whose linearized stage then takes control points, and ``note`` says so; any other method is kept."""
+    if method != "auto" or n <= DENSE_LIMIT:
+        return method, None
+    return "parametric+diffeo-linear", (f"{n} measurements, more than {DENSE_LIMIT}: auto fits parametric+diffeo-"
+                                        f"linear (the flow and auto's comparison need the dense model)")
 
 
 def check_control_points(value) -> None:

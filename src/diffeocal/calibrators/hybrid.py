@@ -105,6 +105,11 @@ def generalized_stage(par: ParametricCalibrator, q, y, options: dict):
     """``(stage, lin)``: the linearized diffeo model (``options``) on ``par``, the stage re-identified under
     its kernels (:func:`generalized`), and the linearization refitted on the stage kept (:func:`refit_on`)."""
     lin = DiffeoLinearCalibrator(par.robot_, **{k: v for k, v in options.items() if k != "callback"}).fit(q, y)
+    if lin.sparse_:
+        # Its residuals' covariance is the dense model's, (N m)^2: the least-squares geometry stays.
+        par.report_["generalized_check"] = {"kept": False, "reason": "control points: the generalized least "
+                                            "squares needs the dense leave-one-out"}
+        return par, lin
     progress_of(options)("generalized least squares of the geometry under the selected kernels")
     par = generalized(par, lin, q, y)
     return par, refit_on(lin, par, q, y)
@@ -185,7 +190,8 @@ class ParametricThen(Calibrator):
             # the linearization is refitted and the flows fitted at its choices.
             par, lin = generalized_stage(par, q, y, self.options)
             second = lin if self.second is DiffeoLinearCalibrator else nonlinear_from(lin, q, y, self.options)
-            kriging_uncertainty(par, second, q, y)
+            if not getattr(second, "sparse_", False):  # control points have no predictive std
+                kriging_uncertainty(par, second, q, y)
         else:
             second = self.second(par.robot_, **self.options).fit(q, y)
         self.parametric_, self.second_ = par, second

@@ -341,7 +341,9 @@ def identifiability(J: np.ndarray, labels: Sequence[str], rcond: float) -> dict:
     """
     norms = np.linalg.norm(J, axis=0)
     scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
-    _, s, Vt = np.linalg.svd(J * scale, full_matrices=True)
+    # Vt must be p x p (the null space): the thin SVD gives it when there are at least as many rows as columns,
+    # and the full one then also forms U, (N m) x (N m): 7.2 GB and 460 s at N = 1e4 of a 6-axis arm.
+    _, s, Vt = np.linalg.svd(J * scale, full_matrices=J.shape[0] < J.shape[1])
     s_full = np.zeros(J.shape[1])
     s_full[:s.size] = s
     s_max = s_full[0] if s_full.size else 0.0

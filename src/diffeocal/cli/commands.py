@@ -43,7 +43,7 @@ def _check_memory(method: str, meas, control_points=None) -> None:
     from diffeocal.resources import check_fit_memory, kernel_stage
 
     coords = 6 if meas.pose else meas.y.shape[1]
-    if method == "diffeo-linear":
+    if method in methods.WITH_CONTROL_POINTS:
         count = methods.control_point_count("dense" if control_points is None else control_points,
                                             meas.q.shape[0], meas.q.shape[1], coords)
         if count is not None:
@@ -286,10 +286,13 @@ def calibrate(
                  min_rows=max(3, k0.n_joints + 1), check_duplicates=True, exclude=exclude)
     from diffeocal.calibrators.frames import other_frame_evidence
 
-    method = _with_frames(method, frame.value, lambda: other_frame_evidence(k0, meas.q, meas.y), sel)
-    control_points = _control_points(control_points, meas.q.shape[0])
     n, coords = meas.q.shape[0], 6 if meas.pose else meas.y.shape[1]
-    if method == "diffeo-linear" and control_points is None and n > methods.DENSE_LIMIT:
+    method, note = methods.for_size(method, n)
+    if note:
+        console.print(f"  {note}", highlight=False)
+    method = _with_frames(method, frame.value, lambda: other_frame_evidence(k0, meas.q, meas.y), sel)
+    control_points = _control_points(control_points, n)
+    if method in methods.WITH_CONTROL_POINTS and control_points is None and n > methods.DENSE_LIMIT:
         # Above DENSE_LIMIT the dense model is slower (docs/results/scale.md): the library's "auto" count.
         control_points = methods.default_control_points(n, k0.n_joints, coords)
         console.print(f"  {n} {'poses' if meas.pose else 'measurements'}, more than {methods.DENSE_LIMIT}: the "

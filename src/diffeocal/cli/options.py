@@ -159,11 +159,11 @@ KERNEL_OPTIONS = ("--joint-width", "--task-width", "--gamma", "--sigma")
 
 METHOD_OPTIONS = {**{o: methods.WITH_DIFFEO for o in ("--auto/--no-auto", *KERNEL_OPTIONS, "--loss", "--noise")},
                   **{o: methods.WITH_FLOW for o in ("--integrator", "--steps", "--max-iter", "--flow")},
-                  # the hybrids' generalized least squares needs the dense leave-one-out (calibrators.hybrid)
-                  "--control-points": ("diffeo-linear",)}
+                  # with control points the hybrids keep their least-squares geometry (calibrators.hybrid)
+                  "--control-points": methods.WITH_CONTROL_POINTS}
 
 
-CONTROL_POINTS_HELP = ("diffeo-linear: fit the momenta on this many control points (k-means among the measurements; "
+CONTROL_POINTS_HELP = ("diffeo-linear and its hybrids: fit the momenta on this many control points (k-means among the measurements; "
                        "memory O(M^2), time O(N M^2)) instead of one per measurement, for data sets too large for the "
                        "dense model; squared loss only, no --std. Default: one per measurement up to 2000 "
                        "measurements, above that ceil(20 d + 9 sqrt(N)) for d joints (at most 3000 coordinates).")
