@@ -292,13 +292,13 @@ def calibrate(
         console.print(f"  {note}", highlight=False)
     method = _with_frames(method, frame.value, lambda: other_frame_evidence(k0, meas.q, meas.y), sel)
     control_points = _control_points(control_points, n)
-    if method in methods.WITH_CONTROL_POINTS and control_points is None and n > methods.DENSE_LIMIT:
-        # Above DENSE_LIMIT the dense model is slower (docs/results/scale.md): the library's "auto" count.
-        control_points = methods.default_control_points(n, k0.n_joints, coords)
-        console.print(f"  {n} {'poses' if meas.pose else 'measurements'}, more than {methods.DENSE_LIMIT}: the "
-                      f"linearized model on {control_points} control points, squared loss without outlier flags "
-                      f"(--control-points sets the number)",
-                      highlight=False)
+    if method in methods.WITH_CONTROL_POINTS and control_points is None:
+        # The library's "auto": dense up to DENSE_LIMIT, the default count above (docs/results/scale.md).
+        control_points = methods.control_point_count("auto", n, k0.n_joints, coords)
+        if control_points is not None:
+            console.print(f"  {n} {'poses' if meas.pose else 'measurements'}, more than {methods.DENSE_LIMIT}: the "
+                          f"linearized model on {control_points} control points, squared loss without outlier "
+                          f"flags (--control-points sets the number)", highlight=False)
     _check_memory(method, meas, control_points)
     opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
     if control_points is not None:
