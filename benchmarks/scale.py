@@ -52,6 +52,12 @@ def worker(n: int, variant: str, out: Path) -> None:
         from diffeocal.calibrators import build
         from diffeocal.methods import for_size
 
+        from diffeocal.calibrators import ParametricCalibrator
+        from diffeocal.resources import parametric_estimate
+
+        # The two stages run one after the other: the larger peak, the sum of the times.
+        par = parametric_estimate(n, 3, int(ParametricCalibrator(k0).mask.sum()))
+        est = (max(est[0], par[0]), est[1] + par[1])
         cal = build(for_size("auto", n)[0], k0, diffeo={"auto": True, "control_points": count}).fit(bm.x_train,
                                                                                                   bm.y_train)
         linear = cal.second_

@@ -77,6 +77,40 @@ def test_identifiability_never_forms_the_left_singular_vectors(monkeypatch):
     assert [kw.get("full_matrices") for _, kw in calls] == [False, True]
 
 
+def test_fit_evaluates_the_jacobian_once_per_step_and_once_at_the_solution(monkeypatch):
+    """The full-data Jacobian is the fit's cost at N = 1e5 (2.6 s each on a 6-axis arm): the LM's own evaluations,
+    then one at the solution for the identifiability, the outlier flags and the uncertainty (it took three). The
+    LM's Jacobian of the selected columns (a product, not a copy of them) still leads it to the exact geometry."""
+    import scipy.optimize
+
+    from diffeocal.calibrators import parametric
+
+    dh = DHChain(a=jnp.array([0.3, 0.25, 0.1]), alpha=jnp.array([np.pi / 2, 0.0, -np.pi / 2]),
+                 d=jnp.array([0.2, 0.0, 0.1]), theta=jnp.zeros(3), revolute=(True,) * 3,
+                 tool=jnp.array([0.0, 0.0, 0.05]))
+    truth = dataclasses.replace(dh, a=dh.a + 1e-3, theta=dh.theta + 2e-3)
+    q = RNG.uniform(-2.0, 2.0, (60, 3))
+    evaluations, steps, after_lm, lsq = [], [], [], scipy.optimize.least_squares
+    jac = parametric._jacobian_jit
+    monkeypatch.setattr(parametric, "_jacobian_jit", lambda *a: evaluations.append(1) or jac(*a))
+
+    def counted(fun, x0, jac, **kw):
+        def step(z):
+            J = jac(z)
+            steps.append(J)
+            return J
+        sol = lsq(fun, x0, jac=step, **kw)
+        after_lm.append(len(evaluations))
+        return sol
+
+    monkeypatch.setattr(scipy.optimize, "least_squares", counted)
+    est = ParametricCalibrator(dh).fit(q, positions(truth, q))
+    assert len(after_lm) == est.report_["rounds"] and steps
+    assert len(evaluations) - after_lm[-1] <= 1, (len(evaluations), after_lm)  # the solution's, if the LM had not
+    assert est.selected != est.parameterization.labels  # tool_rpy left out for positions: a true column subset
+    np.testing.assert_allclose(est.predict(q), positions(truth, q), atol=1e-10)
+
+
 def test_identifiability_flags_base_angle_with_first_offset():
     est = ParametricCalibrator(NOMINAL3, ["lengths", "offsets", "base"]).fit(Q3, positions(TRUE3, Q3))
     info = est.identifiability_

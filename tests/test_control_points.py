@@ -249,6 +249,7 @@ def test_cli_default_above_the_dense_limit_is_the_hybrid_on_control_points(tmp_p
     assert r.exit_code == 0, r.output
     out = " ".join(r.output.split())
     assert "more than 40: auto fits parametric+diffeo-linear" in out and "control points" in out
+    assert "parametric stage: least squares, about" in out  # its own estimate before it starts
     cal = load_model(model)
     assert cal.method == "parametric+diffeo-linear" and cal.second_.sparse_ and cal.second_.fit_size_ == 49
     assert cal.parametric_.report_["generalized_check"]["kept"] is False
@@ -294,3 +295,12 @@ def test_control_point_estimate_refuses_what_cannot_fit():
         check_control_point_memory(10**5, 3, 753, available=2**30)
     # a thousand times the measurements at fixed M: memory grows by the data only
     assert control_point_estimate(10**6, 3, 300)[0] < 1.5 * control_point_estimate(10**3, 3, 300)[0]
+
+
+def test_parametric_estimate_grows_linearly_in_the_jacobian():
+    from diffeocal.resources import BASE_BYTES, parametric_estimate
+
+    b1, s1 = parametric_estimate(10**4, 3, 33)
+    b2, s2 = parametric_estimate(10**5, 3, 33)
+    assert b1 > BASE_BYTES and 9.9 < (b2 - BASE_BYTES) / (b1 - BASE_BYTES) < 10.1 and s1 < s2 < 10 * s1
+    assert b2 < 4e9 and s2 < 600  # the default's target at N = 1e5 (issue 21), its first stage a part of it

@@ -152,6 +152,25 @@ def check_control_point_memory(n: int, coords: int, count: int, available: int |
     return need, seconds
 
 
+# --- the parametric stage (calibrators.parametric) ---------------------------------------------------------------
+# Peak resident bytes ~ BASE + PARAMETRIC_COPIES * 8 N m p: most of it is XLA's while it forms the identification
+# Jacobian (N m rows, p parameters; reverse mode keeps every posture's intermediate transforms), then the Jacobian
+# itself, MINPACK's copy in the identified basis and the thin SVD's U of the leave-one-out flags. Time ~
+# PARAMETRIC_SECONDS_PER_ENTRY per Jacobian entry (about 25 Levenberg-Marquardt steps, a Jacobian and a QR each, and
+# 35 residuals) plus compiling. benchmarks/studies/parametric_scale.py on the 6-axis arm (p = 33), quiet 2-core VM:
+# 20 s and 0.64 GB at N = 1e4, 104 s and 2.0 GB at 1e5 (18.8 copies); rounded up.
+PARAMETRIC_COPIES = 19.0
+PARAMETRIC_SECONDS_PER_ENTRY = 1e-5
+PARAMETRIC_START_SECONDS = 12.0
+
+
+def parametric_estimate(n: int, coords: int, n_params: int) -> tuple[int, float]:
+    """Estimated ``(peak resident bytes, seconds)`` of the parametric stage on ``n`` measurements of ``coords``
+    coordinates identifying ``n_params`` parameters."""
+    entries = float(n) * coords * n_params
+    return int(BASE_BYTES + PARAMETRIC_COPIES * 8.0 * entries), PARAMETRIC_START_SECONDS + PARAMETRIC_SECONDS_PER_ENTRY * entries
+
+
 def describe_estimate(need: int, seconds: float) -> str:
     """``"about 1.2 GB and 40 s"``."""
     return f"about {_gb(need)} and {seconds:.0f} s" if seconds >= 1 else f"about {_gb(need)} and under 1 s"

@@ -132,6 +132,16 @@ def nonlinear_from(lin: DiffeoLinearCalibrator, q, y, options: dict) -> DiffeoCa
     return nl
 
 
+def _estimate(stage: ParametricCalibrator, n: int) -> str:
+    """``", about 1.2 GB and 40 s"`` for a stage long enough to say so (above ``methods.DENSE_LIMIT`` measurements)."""
+    from diffeocal.methods import DENSE_LIMIT
+    from diffeocal.resources import describe_estimate, parametric_estimate
+
+    if n <= DENSE_LIMIT:
+        return ""
+    return ", " + describe_estimate(*parametric_estimate(n, stage.tangent_dim, int(stage.mask.sum())))
+
+
 class ParametricThen(Calibrator):
     """``parametric`` then ``second`` (the class attribute): stage 2 is fitted on the parametric model.
 
@@ -182,8 +192,9 @@ class ParametricThen(Calibrator):
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
         say = progress_of(self.options)
-        say(f"{self._stage1().method} stage: least squares")
-        par = self._stage1().fit(q, y)
+        stage1 = self._stage1()
+        say(f"{stage1.method} stage: least squares{_estimate(stage1, q.shape[0])}")
+        par = stage1.fit(q, y)
         say(f"{self.second.method} stage on the identified model")
         if issubclass(self.second, DiffeoCalibrator):
             # The geometry is re-identified under the kernel stage's covariance (generalized), on which

@@ -67,8 +67,9 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
     linearization, ``DiffeoCalibrator._select``; ``flow`` is kept for the model file); ``auto=True``
     selects widths, gamma and sigma by leave-one-out, which is exact for this model.
 
-    ``control_points``: ``"dense"`` (the default: one momentum per measurement), ``"auto"`` (dense up to
-    ``methods.DENSE_LIMIT`` measurements, control points above), or a number ``M``: the momenta live on ``M`` control points chosen by k-means among
+    ``control_points``: ``"auto"`` (the default, as on the command line: dense up to ``methods.DENSE_LIMIT``
+    measurements, the default count of control points above), ``"dense"`` (one momentum per measurement at any
+    size), or a number ``M``: the momenta live on ``M`` control points chosen by k-means among
     the measurements, fitted by the chunked least squares of :mod:`diffeocal.core.sparse` (memory
     ``O(M^2)``, time ``O(N M^2)``), hyperparameters by 5-fold cross-validation (started from the dense
     leave-one-out choice on a subset). A control-point fit has the squared loss only (the robust weights and
@@ -76,7 +77,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
 
     method = "diffeo-linear"
 
-    def __init__(self, robot, *, control_points="dense", **options):
+    def __init__(self, robot, *, control_points="auto", **options):
         self.control_points = control_points
         super().__init__(robot, **options)
 

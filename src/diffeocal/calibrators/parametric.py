@@ -362,6 +362,18 @@ def identifiability(J: np.ndarray, labels: Sequence[str], rcond: float) -> dict:
     }
 
 
+def _last(f: Callable[[np.ndarray], np.ndarray]) -> Callable[[np.ndarray], np.ndarray]:
+    """``f`` remembering its last argument and value: the fit asks for the Jacobian at the solution three times."""
+    memo: list = [None, None]
+
+    def g(p):
+        if memo[0] is None or memo[0].shape != p.shape or not np.array_equal(memo[0], p):
+            memo[0] = memo[1] = None  # not held while f forms the next (XLA's temporaries are the fit's peak)
+            memo[0], memo[1] = np.array(p, copy=True), f(p)
+        return memo[1]
+    return g
+
+
 # --- the estimator ------------------------------------------------------------------------------
 
 class ParametricCalibrator(Calibrator):
@@ -482,7 +494,9 @@ class ParametricCalibrator(Calibrator):
             dp[sel] = p
             return jnp.asarray(dp)
 
-        if whiten is None:
+        if whiten is None and np.all(w == 1.0):
+            whitened = lambda r: r  # noqa: E731  (a copy of a 3e5 x 45 Jacobian per LM step otherwise)
+        elif whiten is None:
             sw = np.repeat(np.sqrt(w), m)  # residual rows are ordered (i, coordinate)
             whitened = lambda r: sw.reshape((-1,) + (1,) * (r.ndim - 1)) * r  # noqa: E731
         else:
@@ -494,11 +508,20 @@ class ParametricCalibrator(Calibrator):
                 raise ValueError(f"whiten must be a lower Cholesky factor of shape {(q.shape[0] * m,) * 2} "
                                  f"(lower triangular, positive finite diagonal), got shape {L.shape}")
             whitened = lambda r: solve_triangular(L, r, lower=True)  # noqa: E731
-        raw_res = lambda p: np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj))  # noqa: E731
+        raw_res = _last(lambda p: np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj)))
         live = self._live_columns(qj[used])
-        raw_jac = lambda p: np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj))[:, sel] * live  # noqa: E731
+        # The Jacobian comes for every parameter; the LM steps take the selected live columns by a product
+        # (jac_step), not a copy of the selected columns of a (N m, p) matrix at each step.
+        full_jac = _last(lambda p: np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj)))
+        raw_jac = lambda p: full_jac(p)[:, sel] * live  # noqa: E731
         res_fn = lambda p: whitened(raw_res(p))  # noqa: E731
         jac_fn = lambda p: whitened(raw_jac(p))  # noqa: E731
+
+        def jac_step(p, B):
+            """``jac_fn(p) @ B``."""
+            Bf = np.zeros((n_all, B.shape[1]))
+            Bf[sel] = live[:, None] * B
+            return whitened(full_jac(p) @ Bf)
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
         # LM from zero would not find a sensor turned far from the robot's axes.
         if init is None:
@@ -521,7 +544,7 @@ class ParametricCalibrator(Calibrator):
             B = info["_V"][:, :info["rank"]] * info["_scale"][:, None]  # dp = B z
             p0 = p.copy()
             sol = least_squares(lambda z: res_fn(p0 + B @ z), np.zeros(B.shape[1]),
-                                jac=lambda z: jac_fn(p0 + B @ z) @ B, method="lm", ftol=self.tol,
+                                jac=lambda z: jac_step(p0 + B @ z, B), method="lm", ftol=self.tol,
                                 xtol=self.tol, gtol=self.tol, max_nfev=self.max_nfev)
             p = p0 + B @ sol.x
             nfev += int(sol.nfev)
@@ -560,7 +583,8 @@ class ParametricCalibrator(Calibrator):
             # unitless and the training residual's RMS per coordinate stands in).
             noise = s2 if whiten is None else float(np.mean(r[rows] ** 2))
             Jm = raw_jac(p).reshape(q.shape[0], m, n_sel)[used]
-            ref = float(np.percentile(np.sqrt(np.maximum(np.einsum("iap,pr,iar->i", Jm[:, :robot0.dim], cov, Jm[:, :robot0.dim]), 0.0)),
+            Jp = Jm[:, :robot0.dim]
+            ref = float(np.percentile(np.sqrt(np.maximum(np.sum((Jp @ cov) * Jp, axis=(1, 2)), 0.0)),
                                       REFERENCE_PERCENTILE))
             self.uncertainty_ = {"covariance": cov, "noise_variance": noise, "reference_std": ref}
         e = leave_one_out(J[rows], r[rows], m, rank)
