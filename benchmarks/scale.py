@@ -49,10 +49,8 @@ def worker(n: int, variant: str, out: Path) -> None:
         n, 3, count, selection_count=selection_count(count, n, k0.n_joints, 3))
     t0 = time.perf_counter()
     if variant == "default":  # what calibrate fits by default for n measurements (methods.for_size)
-        from diffeocal.calibrators import build
+        from diffeocal.calibrators import ParametricCalibrator, build
         from diffeocal.methods import for_size
-
-        from diffeocal.calibrators import ParametricCalibrator
         from diffeocal.resources import parametric_estimate
 
         # The two stages run one after the other: the larger peak, the sum of the times.

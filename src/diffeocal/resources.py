@@ -168,7 +168,8 @@ def parametric_estimate(n: int, coords: int, n_params: int) -> tuple[int, float]
     """Estimated ``(peak resident bytes, seconds)`` of the parametric stage on ``n`` measurements of ``coords``
     coordinates identifying ``n_params`` parameters."""
     entries = float(n) * coords * n_params
-    return int(BASE_BYTES + PARAMETRIC_COPIES * 8.0 * entries), PARAMETRIC_START_SECONDS + PARAMETRIC_SECONDS_PER_ENTRY * entries
+    need = BASE_BYTES + PARAMETRIC_COPIES * 8.0 * entries
+    return int(need), PARAMETRIC_START_SECONDS + PARAMETRIC_SECONDS_PER_ENTRY * entries
 
 
 def describe_estimate(need: int, seconds: float) -> str:

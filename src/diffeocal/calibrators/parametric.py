@@ -367,7 +367,7 @@ def _last(f: Callable[[np.ndarray], np.ndarray]) -> Callable[[np.ndarray], np.nd
     memo: list = [None, None]
 
     def g(p):
-        if memo[0] is None or memo[0].shape != p.shape or not np.array_equal(memo[0], p):
+        if memo[0] is None or not np.array_equal(memo[0], p):
             memo[0] = memo[1] = None  # not held while f forms the next (XLA's temporaries are the fit's peak)
             memo[0], memo[1] = np.array(p, copy=True), f(p)
         return memo[1]
@@ -510,18 +510,12 @@ class ParametricCalibrator(Calibrator):
             whitened = lambda r: solve_triangular(L, r, lower=True)  # noqa: E731
         raw_res = _last(lambda p: np.asarray(_residual_jit(st, space, robot0, full(p), qj, yj)))
         live = self._live_columns(qj[used])
-        # The Jacobian comes for every parameter; the LM steps take the selected live columns by a product
-        # (jac_step), not a copy of the selected columns of a (N m, p) matrix at each step.
+        # The Jacobian comes for every parameter; the LM steps take the selected live columns by a product with
+        # the basis (Bf below), not a copy of the selected columns of a (N m, p) matrix at each step.
         full_jac = _last(lambda p: np.asarray(_jacobian_jit(st, space, robot0, full(p), qj, yj)))
         raw_jac = lambda p: full_jac(p)[:, sel] * live  # noqa: E731
         res_fn = lambda p: whitened(raw_res(p))  # noqa: E731
         jac_fn = lambda p: whitened(raw_jac(p))  # noqa: E731
-
-        def jac_step(p, B):
-            """``jac_fn(p) @ B``."""
-            Bf = np.zeros((n_all, B.shape[1]))
-            Bf[sel] = live[:, None] * B
-            return whitened(full_jac(p) @ Bf)
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
         # LM from zero would not find a sensor turned far from the robot's axes.
         if init is None:
@@ -543,8 +537,10 @@ class ParametricCalibrator(Calibrator):
                 raise ValueError("none of the selected parameters changes the predicted positions")
             B = info["_V"][:, :info["rank"]] * info["_scale"][:, None]  # dp = B z
             p0 = p.copy()
+            Bf = np.zeros((n_all, B.shape[1]))  # jac_fn(p) @ B = full_jac(p) @ Bf, weighted
+            Bf[sel] = live[:, None] * B
             sol = least_squares(lambda z: res_fn(p0 + B @ z), np.zeros(B.shape[1]),
-                                jac=lambda z: jac_step(p0 + B @ z, B), method="lm", ftol=self.tol,
+                                jac=lambda z: whitened(full_jac(p0 + B @ z) @ Bf), method="lm", ftol=self.tol,
                                 xtol=self.tol, gtol=self.tol, max_nfev=self.max_nfev)
             p = p0 + B @ sol.x
             nfev += int(sol.nfev)
