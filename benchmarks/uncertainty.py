@@ -72,7 +72,8 @@ def score(est, x_test, y_test, y_measured) -> dict:
     return out
 
 
-def run(sizes=SIZES, n_test: int = 2000, seed: int = 0, methods=METHODS, progress=print) -> dict:
+def run(sizes=SIZES, n_test: int = 2000, seed: int = 0, methods=METHODS, progress=print,
+        control_points="auto") -> dict:
     robot = load_robot("ur5e")
     curve = {}
     for N in sizes:
@@ -82,18 +83,19 @@ def run(sizes=SIZES, n_test: int = 2000, seed: int = 0, methods=METHODS, progres
         for name in methods:
             progress(f"N={N} {name}")
             t0 = time.perf_counter()
-            est = build(name, robot, diffeo={"auto": True}).fit(b.x_train, b.y_train)
+            est = build(name, robot, diffeo={"auto": True, "control_points": control_points}).fit(b.x_train,
+                                                                                                  b.y_train)
             fit = time.perf_counter() - t0
             res[name] = {"fit_seconds": fit, "model": getattr(est, "chosen_", est).method,
                          **score(est, b.x_test, b.y_test, y_meas)}
         curve[str(N)] = res
-    return {"benchmark": "ur5e-sim", "seed": seed, "n_test": n_test, "noise": NOISE,
+    return {"benchmark": "ur5e-sim", "seed": seed, "n_test": n_test, "noise": NOISE, "control_points": control_points,
             "extrapolation_factor": EXTRAPOLATION_FACTOR, "curve": curve}
 
 
 def markdown(result: dict) -> str:
     intro = (f"Simulated UR5e, {1e6 * result['noise']:g} um noise on the training positions, {result['n_test']} "
-             "test postures. Coverage: the fraction of the held-out error coordinates within 1 and 2 predicted stds "
+             f"test postures, control points {result.get('control_points', 'auto')}. Coverage: the fraction of the held-out error coordinates within 1 and 2 predicted stds "
              "(Gaussian: 68.3% and 95.4%); exact: against the exact positions, the model's std; measured: against "
              "positions with the same noise, the std with the model's noise estimate; ML: the exact coverage with "
              "the maximum-likelihood amplitude; flagged: test postures over the extrapolation threshold.")
@@ -124,12 +126,15 @@ def main(argv=None) -> int:
     ap.add_argument("--n-test", type=int, default=None, help="test postures (default 2000)")
     ap.add_argument("--methods", default=None, help=f"comma-separated methods (default {','.join(METHODS)})")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--control-points", default="auto",
+                    help="the linearized stage's control points: auto (dense up to 2000 measurements), dense, or M")
     args = ap.parse_args(argv)
+    cp = args.control_points if args.control_points in ("auto", "dense") else int(args.control_points)
     sizes = args.sizes or ((50,) if args.quick else SIZES)
     n_test = args.n_test or (300 if args.quick else 2000)
     methods = ([m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else
                (["parametric+diffeo-linear"] if args.quick else list(METHODS)))
-    result = run(sizes, n_test, args.seed, methods, progress=lambda m: print(m, flush=True))
+    result = run(sizes, n_test, args.seed, methods, progress=lambda m: print(m, flush=True), control_points=cp)
     text = markdown(result)
     print(text)
     write_result("uncertainty", args.out, result, text, argv=argv)

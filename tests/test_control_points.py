@@ -9,7 +9,6 @@ import pytest
 from typer.testing import CliRunner
 
 from diffeocal.calibrators import DiffeoLinearCalibrator, load_model
-from diffeocal.calibrators.base import UncertaintyUnavailable
 from diffeocal.calibrators.linear import selection_count
 from diffeocal.cli import app
 from diffeocal.core import sparse
@@ -155,8 +154,110 @@ def test_estimator_fits_selects_and_round_trips(fitted, bench, tmp_path):
     assert back.sparse_ and back.fit_size_ == len(bench.x_train)
     np.testing.assert_allclose(back.predict(bench.x_test), fitted.predict(bench.x_test), rtol=0, atol=1e-14)
     np.testing.assert_allclose(back.jacobian(bench.x_test[:5]), fitted.jacobian(bench.x_test[:5]), atol=1e-12)
-    with pytest.raises(UncertaintyUnavailable, match="control points"):
-        fitted.predict(bench.x_test[:3], return_std=True)
+    _, std = fitted.predict(bench.x_test, return_std=True)
+    assert std.shape == (len(bench.x_test), 2) and np.all(np.isfinite(std)) and np.all(std > 0)
+    np.testing.assert_allclose(back.predict_std(bench.x_test), std, rtol=1e-10)
+    assert back.extrapolation_ratio(bench.x_test[:3]).shape == (3,)
+
+
+# --- predictive uncertainty (core.sparse's DTC posterior) ---------------------------------------------
+_FIXED = dict(joint_width=6.0, task_width=0.05, gamma=8.0, sigma=1e-2, auto=False)
+
+
+@pytest.fixture(scope="module")
+def noisy_bench(bench):
+    rng = np.random.default_rng(7)
+    return bench.x_train, bench.y_train + 1e-4 * rng.standard_normal(bench.y_train.shape)
+
+
+def test_posterior_with_every_measurement_as_control_point_is_the_dense_one(rr, bench, noisy_bench):
+    """With c = x the DTC posterior, its leave-one-out amplitude and its reference std are the dense model's
+    (narrow kernels: the normal equations' squared conditioning leaves the 1e-6 agreement to check)."""
+    q, y = noisy_bench
+    dense = DiffeoLinearCalibrator(rr, control_points="dense", **_FIXED).fit(q, y)
+    cp = DiffeoLinearCalibrator(rr, control_points=len(q), **_FIXED).fit(q, y)
+    assert cp.sparse_ and not dense.sparse_
+    for key in ("amplitude", "amplitude_ml", "reference_std"):
+        assert cp.uncertainty_[key] == pytest.approx(dense.uncertainty_[key], rel=1e-5), key
+    np.testing.assert_allclose(cp.predict_std(bench.x_test), dense.predict_std(bench.x_test), rtol=1e-5)
+    np.testing.assert_allclose(cp.predictive_covariance(bench.x_test[:5], noise=True),
+                               dense.predictive_covariance(bench.x_test[:5], noise=True), rtol=1e-5, atol=1e-14)
+
+
+def test_leave_one_out_blocks_are_refits_without_the_measurement(rr, bench, noisy_bench):
+    """core.sparse.loo_blocks' Woodbury residuals against the control-point model refitted without measurement j
+    (same control points), and its momenta's share D_j (I - w D_j)^-1 against the refit's posterior."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    q, y = noisy_bench
+    d, s2 = _deform(rr, b=2.0, a=0.3, g=8.0), 3e-3**2
+    c = jnp.asarray(q[sparse.choose_control_points(q, 30, rr.revolute)])
+    r = sparse.residuals(rr, EUCLIDEAN, q, y)
+    xs, rs, mask, _ = sparse.chunked(q, 50, r)
+    P, Lh, _ = sparse.control_point_fit(rr, d, c, jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(mask), s2)
+    Lc = np.asarray(sparse.nystrom_factor(rr, d, c))
+    js = np.array([0, 17, 80])
+    nys, D, corr = sparse.posterior_blocks(rr, d, c, P, Lh, Lc, q[js])
+    e, C = sparse.loo_blocks(nys, D, r[js] - corr, np.ones(len(js)), s2)
+    G = np.asarray(sparse.cross_gram(rr, d, jnp.asarray(q), c))  # (N m, M m)
+    Gcc = np.asarray(sparse.cross_gram(rr, d, c, c))
+    m = r.shape[1]
+    for k, j in enumerate(js):
+        rows = np.ones(len(q) * m, dtype=bool)
+        rows[j * m:(j + 1) * m] = False
+        H = G[rows].T @ G[rows] + s2 * Gcc
+        f = cho_factor(H)
+        Pj = cho_solve(f, G[rows].T @ r.reshape(-1)[rows])
+        Gj = G[j * m:(j + 1) * m]
+        np.testing.assert_allclose(e[k], r[j] - Gj @ Pj, rtol=1e-6, atol=1e-12)
+        share = Gj @ cho_solve(f, Gj.T)
+        np.testing.assert_allclose(C[k] - nys[k] - s2 * np.eye(m), s2 * share, rtol=1e-6, atol=1e-16)
+    # the joint posterior's diagonal blocks are the blocks
+    J = sparse.joint_posterior(rr, d, c, Lh, Lc, s2, q[js])
+    idx = np.arange(len(js))
+    np.testing.assert_allclose(J.reshape(len(js), m, len(js), m)[idx, :, idx, :], nys + s2 * D, rtol=1e-8, atol=1e-15)
+
+
+def test_control_point_intervals_hold_on_held_out_measurements(rr, bench, noisy_bench):
+    """Selected kernels, 40 control points: the predicted std with the noise estimate holds most held-out
+    measurements within 2 sigma (not 10x over- or under-confident), and the std grows away from the data."""
+    from diffeocal.compare import uncertainty_coverage
+
+    q, y = noisy_bench
+    cal = DiffeoLinearCalibrator(rr, auto=True, control_points=40).fit(q, y)
+    y_test = bench.y_test + 1e-4 * np.random.default_rng(8).standard_normal(bench.y_test.shape)
+    cov = uncertainty_coverage(cal, bench.x_test, y_test, noise=True)["position"]
+    assert 0.8 <= cov["2"] <= 1.0 and cov["1"] >= 0.4, cov
+
+
+def test_control_point_std_flags_postures_far_from_the_measurements(rr, noisy_bench):
+    """Measured in a box of the torus only (25 postures, 12 control points, selected kernels): a posture inside
+    has the reference std's order, those across the torus over core.uncertainty.EXTRAPOLATION_FACTOR times it
+    (there the Nystrom residual gives back the prior; measured 0.37, 9.5 and 16.5, dense 0.11, 16 and 31)."""
+    from diffeocal.core.uncertainty import EXTRAPOLATION_FACTOR
+
+    q, y = noisy_bench
+    box = np.all(np.abs(q) < 1.2, axis=1)
+    cal = DiffeoLinearCalibrator(rr, control_points=12, auto=True).fit(q[box], y[box])
+    ratio = cal.extrapolation_ratio(np.array([[0.1, -0.2], [2.8, -2.8], [2.8, 0.0]]))
+    assert ratio[0] < EXTRAPOLATION_FACTOR < ratio[1:].min(), ratio
+
+
+def test_corrupt_uncertainty_factor_is_refused(fitted, tmp_path):
+    import zipfile
+
+    fitted.save(tmp_path / "m.dcal")
+    with np.load(tmp_path / "m.dcal") as f:
+        arrays = {k: f[k] for k in f.files}
+    key = next(k for k in arrays if k.endswith("uncertainty_factor"))
+    assert arrays[key].ndim == 1
+    bad = dict(arrays)
+    bad[key] = arrays[key][:-1]
+    np.savez_compressed(tmp_path / "bad.npz", **bad)
+    (tmp_path / "bad.npz").rename(tmp_path / "bad.dcal")
+    assert zipfile.is_zipfile(tmp_path / "bad.dcal")
+    with pytest.raises(ValueError, match="uncertainty_factor"):
+        load_model(tmp_path / "bad.dcal")
 
 
 def test_jacobian_matches_finite_differences(fitted, bench):
@@ -203,11 +304,16 @@ def test_cli_calibrate_evaluate_predict(tmp_path):
     assert out.index("control points for") < out.index("leave-one-out selection")
     r = runner.invoke(app, ["evaluate", "--model", model, "--data", str(tmp_path / "test.csv")])
     assert r.exit_code == 0, r.output
+    assert "within 1 sigma" in r.output, r.output  # the control points' posterior, judged on new measurements
     r = runner.invoke(app, ["predict", "--model", model, "--joints", str(tmp_path / "test.csv"), "--out",
-                            str(tmp_path / "y.csv"), "--jacobian"])
+                            str(tmp_path / "y.csv"), "--jacobian", "--std"])
     assert r.exit_code == 0, r.output
     y = np.loadtxt(tmp_path / "y.csv", delimiter=",", skiprows=1)
-    np.testing.assert_allclose(y[:, :2], load_model(model).predict(bench.x_test), atol=1e-12)
+    cal = load_model(model)
+    np.testing.assert_allclose(y[:, :2], cal.predict(bench.x_test), atol=1e-12)
+    header = (tmp_path / "y.csv").read_text().splitlines()[0].split(",")
+    std = y[:, [header.index("std_x"), header.index("std_y")]]
+    np.testing.assert_allclose(std, cal.predict_std(bench.x_test), rtol=1e-6)
 
 
 def test_cli_uses_control_points_above_the_dense_limit(tmp_path, monkeypatch):
@@ -297,6 +403,12 @@ def test_control_point_estimate_refuses_what_cannot_fit():
     assert control_point_estimate(10**6, 3, 300)[0] < 1.5 * control_point_estimate(10**3, 3, 300)[0]
 
 
+def test_the_estimate_counts_the_uncertainty_subset_of_the_fit():
+    from diffeocal import resources
+
+    assert resources.UNCERTAINTY_POINTS == sparse.MAX_UNCERTAINTY_POINTS
+
+
 def test_parametric_estimate_grows_linearly_in_the_jacobian():
     from diffeocal.resources import BASE_BYTES, parametric_estimate
 
@@ -304,3 +416,20 @@ def test_parametric_estimate_grows_linearly_in_the_jacobian():
     b2, s2 = parametric_estimate(10**5, 3, 33)
     assert b1 > BASE_BYTES and 9.9 < (b2 - BASE_BYTES) / (b1 - BASE_BYTES) < 10.1 and s1 < s2 < 10 * s1
     assert b2 < 4e9 and s2 < 600  # the default's target at N = 1e5 (issue 21), its first stage a part of it
+
+
+def test_joint_covariance_blocks_are_the_predictive_ones(rr, bench, fitted, noisy_bench):
+    """calibrators.drift.joint_covariance with control points (alone and after a parametric stage, whose
+    covariance then adds): its diagonal blocks are predictive_covariance, and it is symmetric."""
+    from diffeocal.calibrators import build
+    from diffeocal.calibrators.drift import _blocks, joint_covariance
+
+    q, y = noisy_bench
+    hybrid = build("parametric+diffeo-linear", rr, diffeo={"auto": True, "control_points": 20}).fit(q, y)
+    assert hybrid.second_.sparse_
+    qi = bench.x_test[:6]
+    for cal in (fitted, hybrid):
+        J = joint_covariance(cal, qi)
+        np.testing.assert_allclose(J, J.T, rtol=0, atol=1e-12 * np.abs(J).max())
+        np.testing.assert_allclose(_blocks(J, len(qi), 2), cal.predictive_covariance(qi), rtol=1e-7,
+                                   atol=1e-9 * np.abs(J).max())

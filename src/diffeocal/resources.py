@@ -118,6 +118,11 @@ FIT_FLOP_RATE = 1e10
 # width ends on its floor): measured 50 to 80 s on the shared 2-core VM (benchmarks/scale.py), independent of N.
 LOO_START_SECONDS = 60.0
 SELECTION_EVALUATIONS = 18  # L-BFGS-B's 15 iterations (core.sparse.select_kfold) and line-search steps
+# The predictive uncertainty after the fit (calibrators.linear._fit_sparse_uncertainty): the Nystrom factor and
+# G_cc it comes from, the model file's packed factor and its index arrays: (M m)^2 doubles each, about; and two
+# triangular solves of m (M m)^2 flops per measurement of its leave-one-out subset.
+UNCERTAINTY_COPIES = 3.0
+UNCERTAINTY_POINTS = 1000  # core.sparse.MAX_UNCERTAINTY_POINTS (not imported here: JAX)
 
 
 def control_point_estimate(n: int, coords: int, count: int, *, folds: int = 5, chunk: int = 256,
@@ -129,8 +134,9 @@ def control_point_estimate(n: int, coords: int, count: int, *, folds: int = 5, c
     mm = float(count * coords)
     ms = mm if selection_count is None else float(min(selection_count, count) * coords)
     mem = BASE_BYTES + CONTROL_POINT_EXTRA_BYTES + 8.0 * (NORMAL_COPIES * (mm**2 + folds * ms**2)
+                                                          + UNCERTAINTY_COPIES * mm**2
                                                           + CHUNK_COPIES * chunk * coords * mm + 10.0 * n * max(coords, 6))
-    seconds = n * coords * mm**2 / FIT_FLOP_RATE
+    seconds = (n + 2 * min(n, UNCERTAINTY_POINTS)) * coords * mm**2 / FIT_FLOP_RATE
     if select:
         ns = n if selection_points is None else min(n, selection_points)
         seconds += SELECTION_EVALUATIONS * 3.0 * 2.0 * ns * coords * ms**2 / FLOP_RATE + LOO_START_SECONDS

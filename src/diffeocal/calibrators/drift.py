@@ -196,7 +196,13 @@ def joint_covariance(cal, q) -> np.ndarray | None:
 
     est = _inner(cal)
     q = np.asarray(q, dtype=np.float64)
-    if isinstance(est, ParametricThen) and isinstance(est.second_, DiffeoCalibrator):
+    if isinstance(est, ParametricThen) and getattr(est.second_, "sparse_", False):  # the two stages add
+        h = est.parametric_.parameter_jacobian(q)
+        h = h.reshape(-1, h.shape[2])
+        cov = est.second_._joint_covariance(q) + h @ est.parametric_._uncertainty()["covariance"] @ h.T
+    elif getattr(est, "sparse_", False):
+        cov = est._joint_covariance(q)
+    elif isinstance(est, ParametricThen) and isinstance(est.second_, DiffeoCalibrator):
         par = est.parametric_
         H = par.parameter_jacobian(est.second_._train_x())
         cov = _kernel_joint(est.second_, q, H.reshape(-1, H.shape[2]), par.parameter_jacobian(q))

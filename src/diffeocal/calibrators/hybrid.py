@@ -201,7 +201,7 @@ class ParametricThen(Calibrator):
             # the linearization is refitted and the flows fitted at its choices.
             par, lin = generalized_stage(par, q, y, self.options)
             second = lin if self.second is DiffeoLinearCalibrator else nonlinear_from(lin, q, y, self.options)
-            if not getattr(second, "sparse_", False):  # control points have no predictive std
+            if not getattr(second, "sparse_", False):  # with control points the geometry stayed least squares
                 kriging_uncertainty(par, second, q, y)
         else:
             second = self.second(par.robot_, **self.options).fit(q, y)
@@ -268,11 +268,11 @@ class ParametricThen(Calibrator):
         generalized least squares under that stage's covariance (:func:`generalized`), which makes the
         pipeline universal kriging: the kernel stage's posterior plus ``s^2 R^T (H^T A^-1 H)^+ R``, the
         parameters' uncertainty as the kernel stage sees it (``core.uncertainty.posterior_covariance``).
-        Before a GP the geometry is ordinary least squares, independent of the GP's prior: the two covariances
-        add (``J_p Cov J_p^T`` plus the GP's posterior), which double-counts what both could explain and so
+        Before a GP, or a diffeo stage on control points (no generalized least squares there), the geometry is
+        ordinary least squares, independent of the second stage's prior: the two covariances add (``J_p Cov J_p^T`` plus the GP's posterior), which double-counts what both could explain and so
         errs on the wide side."""
         second, par = self.second_, self.parametric_
-        if isinstance(second, DiffeoCalibrator):
+        if isinstance(second, DiffeoCalibrator) and not getattr(second, "sparse_", False):
             H = par.parameter_jacobian(second._train_x())
             return second._kernel_covariance(q, H.reshape(-1, H.shape[2]), par.parameter_jacobian)
         return second._tangent_covariance(q) + par._tangent_covariance(q)

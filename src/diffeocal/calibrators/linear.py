@@ -16,11 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from diffeocal.calibrators.base import Calibrator, UncertaintyUnavailable
+from diffeocal.calibrators.base import Calibrator
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
 from diffeocal.core.linear import induced_gram_jit, linear_predict, ridge_cholesky
+from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.methods import check_control_points, control_point_count, default_control_points
 
 
@@ -73,7 +74,8 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
     the measurements, fitted by the chunked least squares of :mod:`diffeocal.core.sparse` (memory
     ``O(M^2)``, time ``O(N M^2)``), hyperparameters by 5-fold cross-validation (started from the dense
     leave-one-out choice on a subset). A control-point fit has the squared loss only (the robust weights and
-    outlier flags need the dense leave-one-out residuals) and no predictive standard deviations."""
+    outlier flags need the dense leave-one-out residuals); its predictive standard deviations are those of
+    :mod:`diffeocal.core.sparse`'s posterior."""
 
     method = "diffeo-linear"
 
@@ -187,13 +189,14 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
             if done in quarters:
                 self._say(f"normal equations: {done} of {total} chunks")
 
-        P = sparse.control_point_momenta(self.robot, d, c, jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(mask),
-                                         float(self.hyperparameters["sigma"]) ** 2, progress=chunk_done)
+        P, Lh, quad = sparse.control_point_fit(self.robot, d, c, jnp.asarray(xs), jnp.asarray(rs),
+                                               jnp.asarray(mask), float(self.hyperparameters["sigma"]) ** 2,
+                                               progress=chunk_done)
         if not bool(jnp.all(jnp.isfinite(P))):
             raise FloatingPointError("the control points' normal matrix is not positive definite: increase sigma")
         self._set_state(c, P)
         self.fit_size_ = n
-        self.uncertainty_ = None
+        self._fit_sparse_uncertainty(q, r, Lh, quad)
         self.fitted_ = True
         self.report_ = None
         res = _minus(d, jnp.asarray(sparse.predict(self.robot, d, c, P, q)), y)
@@ -201,12 +204,90 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         self.fit_seconds_ = time.perf_counter() - t0
         return self
 
-    def _uncertainty(self) -> dict:
-        if self.sparse_:
-            raise UncertaintyUnavailable("predictive standard deviations are not available with control points "
-                                         "(they need the dense posterior over all measurements): fit with "
-                                         "control_points='dense' for them")
-        return super()._uncertainty()
+    def _fit_sparse_uncertainty(self, q, r, Lh: np.ndarray, quad: float) -> None:
+        """``uncertainty_`` of the control-point model (``core.sparse``'s DTC posterior): the amplitude ``s^2`` from
+        the exact leave-one-out residuals (``core.sparse.loo_blocks``) of at most
+        ``core.sparse.MAX_UNCERTAINTY_POINTS`` measurements (evenly spread), as ``core.uncertainty.loo_amplitude`` does densely, and the 95th percentile of their
+        leave-one-out position stds (the reference of the extrapolation rule); the maximum-likelihood amplitude
+        from the fit's ``r^T C^-1 r`` over all ``N``."""
+        from diffeocal.core import sparse
+
+        n, m = r.shape
+        keep = np.unique(np.linspace(0, n - 1, min(n, sparse.MAX_UNCERTAINTY_POINTS)).round().astype(int))
+        self._unc_factors = Lh, np.asarray(sparse.nystrom_factor(self.robot, self.deformation, self.x_))
+        if not (np.all(np.isfinite(Lh)) and np.all(np.isfinite(self._unc_factors[1]))):
+            self.uncertainty_, self._unc_factors = None, None
+            return
+        self._say(f"predictive uncertainty: leave-one-out residuals of {keep.size} measurements")
+        nys, D, corr = sparse.posterior_blocks(self.robot, self.deformation, self.x_, self.P_, *self._unc_factors,
+                                               q[keep])
+        s2 = float(self.hyperparameters["sigma"]) ** 2
+        e, C = sparse.loo_blocks(nys, D, r[keep] - corr, np.ones(keep.size), s2)
+        amp = float(np.mean(np.einsum("ja,ja->j", e, np.linalg.solve(C, e[..., None])[..., 0])) / m)
+        k = self.robot.dim
+        model = np.trace(C[:, :k, :k], axis1=1, axis2=2) - k * s2
+        ref = float(np.percentile(np.sqrt(np.maximum(model, 0.0)), REFERENCE_PERCENTILE))
+        self.uncertainty_ = {"amplitude": amp, "amplitude_ml": quad / (n * m),
+                             "reference_std": float(np.sqrt(amp)) * ref, "weights": None, "factor": Lh}
+
+    def _sparse_factors(self) -> tuple[np.ndarray, np.ndarray]:
+        """The factors of ``H`` (stored) and ``G_cc`` (recomputed from the control points), cached."""
+        from diffeocal.core import sparse
+
+        if getattr(self, "_unc_factors", None) is None:
+            self._unc_factors = (self._uncertainty()["factor"],
+                                 np.asarray(sparse.nystrom_factor(self.robot, self.deformation, self.x_)))
+        return self._unc_factors
+
+    def _tangent_covariance(self, q) -> np.ndarray:
+        if not self.sparse_:
+            return super()._tangent_covariance(q)
+        from diffeocal.core import sparse
+
+        u = self._uncertainty()
+        nys, D, _ = sparse.posterior_blocks(self.robot, self.deformation, self.x_, self.P_, *self._sparse_factors(),
+                                            self._check_q(q))
+        cov = u["amplitude"] * (nys + float(self.hyperparameters["sigma"]) ** 2 * D)
+        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        idx = np.arange(cov.shape[1])
+        cov[:, idx, idx] = np.maximum(cov[:, idx, idx], 0.0)
+        return cov
+
+    def _joint_covariance(self, q) -> np.ndarray:
+        """``(M m, M m)``: the control-point model's posterior covariance across the postures ``q`` (tangent
+        coordinates, :func:`diffeocal.core.sparse.joint_posterior` times the amplitude)."""
+        from diffeocal.core import sparse
+
+        s2 = float(self.hyperparameters["sigma"]) ** 2
+        return self._uncertainty()["amplitude"] * sparse.joint_posterior(
+            self.robot, self.deformation, self.x_, *self._sparse_factors(), s2, self._check_q(q))
+
+    def _uncertainty_state(self) -> dict:
+        u = getattr(self, "uncertainty_", None)
+        if not self.sparse_ or u is None:
+            return super()._uncertainty_state()
+        Lh = u["factor"]
+        # The factor's lower triangle, packed: half of the (M m)^2 doubles (36 MB at the default cap M m = 3000).
+        return {"uncertainty": np.array([u["amplitude"], u["amplitude_ml"], u["reference_std"]]),
+                "uncertainty_factor": Lh[np.tril_indices(Lh.shape[0])]}
+
+    def _restore_uncertainty(self, arrays: dict) -> None:
+        packed = arrays.get("uncertainty_factor")
+        if packed is None:
+            return super()._restore_uncertainty(arrays)
+        u = arrays.get("uncertainty")
+        mm = self.x_.shape[0] * self.tangent_dim
+        if u is None or u.shape != (3,) or packed.shape != (mm * (mm + 1) // 2,) or u[0] <= 0:
+            raise ValueError(f"arrays uncertainty and uncertainty_factor {packed.shape} do not match the model "
+                             f"({self.x_.shape[0]} control points: a packed {mm} x {mm} triangle and a positive "
+                             "amplitude)")
+        Lh = np.zeros((mm, mm))
+        Lh[np.tril_indices(mm)] = packed
+        if np.any(np.diag(Lh) <= 0):
+            raise ValueError("array uncertainty_factor is not a Cholesky factor (its diagonal must be positive)")
+        self.uncertainty_ = {"amplitude": float(u[0]), "amplitude_ml": float(u[1]), "reference_std": float(u[2]),
+                             "weights": None, "factor": Lh}
+        self._unc_factors = None
 
     @classmethod
     def _restore(cls, robot, config, report, arrays):

@@ -107,12 +107,15 @@ def accumulate(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, w
     return jax.lax.scan(body, init, (xs, rs, ws, fold))[0]
 
 
+def _cholesky(H: Array, jitter: float = JITTER) -> Array:
+    """The lower Cholesky factor of ``H + jitter mean(diag H) I`` (NaN where that is not positive definite)."""
+    return jnp.linalg.cholesky(H + jitter * jnp.trace(H) / H.shape[0] * jnp.eye(H.shape[0]))
+
+
 def solve(A: Array, b: Array, Gcc: Array, s2) -> Array:
     """``P = (A + s2 G_cc + jitter)^-1 b`` by Cholesky (module docstring), ``(M m,)``; NaN where the matrix is
     not positive definite."""
-    H = A + s2 * Gcc
-    H = H + JITTER * jnp.trace(H) / H.shape[0] * jnp.eye(H.shape[0])
-    return jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(H), True), b)
+    return jax.scipy.linalg.cho_solve((_cholesky(A + s2 * Gcc), True), b)
 
 
 @jax.jit
@@ -156,16 +159,115 @@ def _symmetric(U: Array) -> Array:
 
 
 @jax.jit
-def _momenta(k0: Robot, deform: Deformation, c: Array, A: Array, b: Array, s2) -> Array:
-    return solve(A, b, cross_gram(k0, deform, c, c), s2)
+def _momenta(k0: Robot, deform: Deformation, c: Array, A: Array, b: Array, s2) -> tuple[Array, Array]:
+    L = _cholesky(A + s2 * cross_gram(k0, deform, c, c))
+    return jax.scipy.linalg.cho_solve((L, True), b), L
+
+
+def control_point_fit(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, ws: Array, s2,
+                      progress=None) -> tuple[Array, np.ndarray, float]:
+    """``(P, L, q)`` of the control-point model from the chunked data (:func:`chunked`, one fold):
+    :func:`normal_equations`, then :func:`solve`. ``P: (M, m)``; ``L``: the lower Cholesky factor of
+    ``H = G_cx W G_xc + s2 G_cc`` (the posterior's, :func:`posterior_blocks`); ``q = r^T C^-1 r`` with
+    ``C = G_xc G_cc^-1 G_cx + s2 W^-1`` the data's covariance under the model's prior (unit amplitude), by
+    Woodbury ``(sum w |r|^2 - b^T P) / s2``: the maximum-likelihood amplitude's numerator."""
+    A, b = normal_equations(k0, deform, c, xs, rs, ws, progress)
+    P, L = _momenta(k0, deform, c, jnp.asarray(A), jnp.asarray(b), s2)
+    rs, ws = np.asarray(rs), np.asarray(ws)
+    quad = (float(np.sum(ws * np.sum(rs * rs, axis=-1))) - float(b @ np.asarray(P))) / float(s2)
+    return P.reshape(c.shape[0], rs.shape[-1]), np.asarray(L), quad
 
 
 def control_point_momenta(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, ws: Array, s2,
                           progress=None) -> Array:
-    """``P: (M, m)`` of the control-point model from the chunked data (:func:`chunked`, one fold):
-    :func:`normal_equations`, then :func:`solve`."""
-    A, b = normal_equations(k0, deform, c, xs, rs, ws, progress)
-    return _momenta(k0, deform, c, jnp.asarray(A), jnp.asarray(b), s2).reshape(c.shape[0], rs.shape[-1])
+    """``P: (M, m)`` of the control-point model (:func:`control_point_fit`)."""
+    return control_point_fit(k0, deform, c, xs, rs, ws, s2, progress)[0]
+
+
+# --- predictive uncertainty -------------------------------------------------------------------------
+# The control-point model is the posterior mean of "deterministic training conditional" (DTC) Gaussian process
+# regression (Quinonero-Candela and Rasmussen 2005): the prior f = G(., c) P with P ~ N(0, s^2 G_cc^-1) explains
+# the measurements, whose noise is s^2 sigma^2 / w_i, and a posture's prior variance is the exact G(xi, xi).
+# The posterior of P has covariance s^2 sigma^2 H^-1 (H the normal matrix), so at a posture xi
+#
+#     Sigma(xi) = s^2 [G(xi, xi) - G(xi, c) G_cc^-1 G(c, xi) + sigma^2 G(xi, c) H^-1 G(c, xi)],
+#
+# the Nystrom residual (what the control points cannot represent: the prior's, far from them) plus the
+# momenta's posterior. With c = x it is the dense posterior exactly (docs/method.md section 15).
+# G_cc^-1 only enters the Nystrom residual: a jitter larger than the fit's keeps its factor well conditioned
+# and can only widen the residual, by about NYSTROM_JITTER of the prior variance.
+NYSTROM_JITTER = 1e-8
+# Measurements (an evenly spread subset) whose leave-one-out residuals set the amplitude and the reference std:
+# each costs two triangular solves of m (M m)^2 flops, and a mean of 1000 m-dof terms is known to a few per cent.
+MAX_UNCERTAINTY_POINTS = 1000
+COVARIANCE_CHUNK = 256  # postures per block: G(c, xi) of M m x 256 m doubles (18 MB at M m = 3000, m = 3)
+
+
+@jax.jit
+def nystrom_factor(k0: Robot, deform: Deformation, c: Array) -> Array:
+    """The lower Cholesky factor of ``G_cc + NYSTROM_JITTER mean(diag G_cc) I``."""
+    return _cholesky(cross_gram(k0, deform, c, c), NYSTROM_JITTER)
+
+
+@jax.jit
+def _grams(k0: Robot, deform: Deformation, c: Array, xb: Array, P: Array):
+    """``G(c, xb): (M m, B m)``, the prior blocks ``G(x_j, x_j): (B, m, m)`` and the correction ``G(xb, c) P``."""
+    G = cross_gram(k0, deform, c, xb)
+    prior = jax.vmap(lambda p: cross_gram(k0, deform, p[None], p[None]))(xb)
+    return G, prior, (G.T @ P.reshape(-1)).reshape(xb.shape[0], -1)
+
+
+def _diagonal_blocks(V: np.ndarray, m: int) -> np.ndarray:
+    """The ``(B, m, m)`` diagonal blocks of ``V^T V`` for ``V: (K, B m)``."""
+    Vb = V.reshape(V.shape[0], -1, m)
+    return np.einsum("kia,kib->iab", Vb, Vb)
+
+
+def posterior_blocks(k0: Robot, deform: Deformation, c: Array, P: Array, Lh: np.ndarray, Lc: np.ndarray,
+                     x: np.ndarray, chunk: int = COVARIANCE_CHUNK) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """At the postures ``x: (N, d)``, in chunks: the Nystrom residuals ``G(x_j, x_j) - G(x_j, c) G_cc^-1
+    G(c, x_j)`` and the momenta's share ``D_j = G(x_j, c) H^-1 G(c, x_j)`` (both ``(N, m, m)``, unit amplitude;
+    ``Lh``, ``Lc`` the factors of ``H`` and ``G_cc``), and the corrections ``G(x_j, c) P: (N, m)``. The posterior
+    covariance is ``nystrom + sigma^2 D`` (module comment above); triangular solves by the host's BLAS."""
+    from scipy.linalg import solve_triangular
+
+    x = np.asarray(x, dtype=np.float64)
+    m = P.shape[1]
+    out = ([np.zeros((0, m, m))], [np.zeros((0, m, m))], [np.zeros((0, m))])
+    for s in range(0, x.shape[0], chunk):
+        G, prior, corr = (np.asarray(a) for a in _grams(k0, deform, c, jnp.asarray(x[s:s + chunk]), P))
+        for acc, val in zip(out, (prior - _diagonal_blocks(solve_triangular(Lc, G, lower=True), m),
+                                  _diagonal_blocks(solve_triangular(Lh, G, lower=True), m), corr)):
+            acc.append(val)
+    return tuple(np.concatenate(a, axis=0) for a in out)
+
+
+def joint_posterior(k0: Robot, deform: Deformation, c: Array, Lh: np.ndarray, Lc: np.ndarray, s2: float,
+                    x: np.ndarray) -> np.ndarray:
+    """``(N m, N m)``: the posterior covariance across the postures ``x`` (unit amplitude, rows ordered
+    (posture, coordinate)): ``G(x, x) - G(x, c) G_cc^-1 G(c, x) + s2 G(x, c) H^-1 G(c, x)``."""
+    from scipy.linalg import solve_triangular
+
+    xj = jnp.asarray(x, dtype=jnp.float64)
+    G = np.asarray(cross_gram(k0, deform, c, xj))
+    Vc, Vh = solve_triangular(Lc, G, lower=True), solve_triangular(Lh, G, lower=True)
+    J = np.asarray(cross_gram(k0, deform, xj, xj)) - Vc.T @ Vc + s2 * (Vh.T @ Vh)
+    return 0.5 * (J + J.T)  # exactly symmetric (the kernel's cross terms round apart)
+
+
+def loo_blocks(nystrom: np.ndarray, D: np.ndarray, residual: np.ndarray, w: np.ndarray, s2: float):
+    """Leave-one-out residuals ``e: (n, m)`` of measurements in the fit and their covariance ``C: (n, m, m)``
+    (unit amplitude), from :func:`posterior_blocks` at them and their training residuals ``r_j - G(x_j, c) P``.
+
+    Without measurement ``j`` the normal matrix loses ``w_j G(c, x_j) G(x_j, c)``; by Woodbury
+    ``e_j = (I - w_j D_j)^-1 (r_j - G(x_j, c) P)`` exactly, the momenta's share becomes
+    ``D_j (I - w_j D_j)^-1``, and ``C_j = nystrom_j + s2 D_j (I - w_j D_j)^-1 + s2 / w_j I`` adds the noise."""
+    m = D.shape[1]
+    eye = np.eye(m)
+    w = np.asarray(w, dtype=np.float64)[:, None, None]
+    inv = np.linalg.inv(eye - w * D)
+    e = np.einsum("jab,jb->ja", inv, residual)
+    return e, nystrom + s2 * (D @ inv) + (s2 / w) * eye
 
 
 def kfold_objective(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, ws: Array, fold: Array,
