@@ -194,7 +194,8 @@ def test_leave_one_out_blocks_are_refits_without_the_measurement(rr, bench, nois
     c = jnp.asarray(q[sparse.choose_control_points(q, 30, rr.revolute)])
     r = sparse.residuals(rr, EUCLIDEAN, q, y)
     xs, rs, mask, _ = sparse.chunked(q, 50, r)
-    P, Lh, _ = sparse.control_point_fit(rr, d, c, jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(mask), s2)
+    fit = sparse.control_point_fit(rr, d, c, jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(mask), s2)
+    P, Lh = fit.P, fit.factor
     Lc = np.asarray(sparse.nystrom_factor(rr, d, c))
     js = np.array([0, 17, 80])
     nys, D, corr = sparse.posterior_blocks(rr, d, c, P, Lh, Lc, q[js])
@@ -288,6 +289,59 @@ def test_default_switch_and_bad_counts():
 def test_robust_losses_are_refused_with_control_points(rr, bench):
     with pytest.raises(NotImplementedError, match="control points"):
         DiffeoLinearCalibrator(rr, control_points=10, loss="cauchy").fit(bench.x_train, bench.y_train)
+
+
+def test_every_leave_one_out_residual_is_the_blocks_one(rr, noisy_bench):
+    """core.sparse.loo_residuals over all measurements (chunked) against loo_blocks at a few, and a measurement
+    with weight 0 gets its prediction's residual from the others."""
+    q, y = noisy_bench
+    d, s2 = _deform(rr, b=2.0, a=0.3, g=8.0), 3e-3**2
+    c = jnp.asarray(q[sparse.choose_control_points(q, 30, rr.revolute)])
+    r = sparse.residuals(rr, EUCLIDEAN, q, y)
+    w = np.ones(len(q))
+    w[5] = 0.0
+    xs, rs, ws, mask, _ = sparse.chunked(q, 50, r, w)
+    fit = sparse.control_point_fit(rr, d, c, jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(ws * mask), s2)
+    P, Lh = fit.P, fit.factor
+    e, v = sparse.loo_residuals(rr, d, c, P, Lh, q, r, w, chunk=17)
+    Lc = np.asarray(sparse.nystrom_factor(rr, d, c))
+    js = np.array([0, 5, 99])
+    nys, D, corr = sparse.posterior_blocks(rr, d, c, P, Lh, Lc, q[js])
+    e_b, _ = sparse.loo_blocks(nys, D, r[js] - corr, np.maximum(w[js], 1e-300), s2)
+    np.testing.assert_allclose(e[js], e_b, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(e[5], r[5] - corr[1], rtol=1e-12)  # left out: the others' prediction
+    assert v[5] == 1.0 and np.all(v >= 1.0)
+    # reweighted: measurement 5 let back in and 7 left out by a rank update, as a fit with those weights
+    w2 = w.copy()
+    w2[5], w2[7] = 1.0, 0.0
+    up = sparse.reweighted(rr, d, c, fit, q[[5, 7]], r[[5, 7]], w2[[5, 7]] - w[[5, 7]])
+    xs, rs, ws, mask, _ = sparse.chunked(q, 50, r, w2)
+    full = sparse.control_point_fit(rr, d, c, jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(ws * mask), s2)
+    np.testing.assert_allclose(np.asarray(up.P), np.asarray(full.P), rtol=1e-7, atol=1e-9 * np.abs(full.P).max())
+    assert up.quad == pytest.approx(full.quad, rel=1e-7)
+
+
+def test_control_points_flag_and_leave_out_gross_errors(rr, bench, noisy_bench):
+    """Five measurements 2 cm off among 144 (0.1 mm noise): the leave-one-out check flags exactly them; loss
+    'auto' leaves them out and the held-out error comes back to within 1.5x of the clean fit's, where the
+    squared loss (which only flags them) is several times worse."""
+    q, y = noisy_bench
+    bad = np.array([3, 40, 77, 101, 130])
+    y_bad = y.copy()
+    y_bad[bad] += 0.02 * np.random.default_rng(2).choice([-1.0, 1.0], size=(5, 2))
+
+    def held_out(cal):
+        return float(np.sqrt(np.mean(np.sum((cal.predict(bench.x_test) - bench.y_test) ** 2, axis=1))))
+
+    clean = DiffeoLinearCalibrator(rr, auto=True, control_points=40).fit(q, y)
+    flagged = DiffeoLinearCalibrator(rr, auto=True, control_points=40, loss="squared").fit(q, y_bad)
+    auto = DiffeoLinearCalibrator(rr, auto=True, control_points=40).fit(q, y_bad)
+    # the squared loss flags some neighbours that the gross errors pull; left out, only the five stay flagged
+    assert clean.outliers_ == [] and set(bad) <= set(flagged.outliers_) and auto.outliers_ == list(bad)
+    assert np.all(auto.weights_[bad] < 1e-20) and np.all(flagged.weights_ == 1.0)
+    assert held_out(auto) < 1.5 * held_out(clean) and held_out(flagged) > 3 * held_out(clean), (
+        held_out(clean), held_out(auto), held_out(flagged))
+    assert auto.robust_.flagged(int(bad[0])) and auto.summary() is not None
 
 
 def test_cli_calibrate_evaluate_predict(tmp_path):

@@ -191,6 +191,28 @@ def test_outlier_flag_catches_a_stale_joint_row(ur5e):
     assert clean["suspects"] == [] and clean["repeats"] == []
 
 
+def test_repeats_are_the_brute_force_pairs_and_scale_to_1e5_postures():
+    """inconsistent_repeats' k-d tree against every pair (max-norm distance at most q_tol, positions further
+    apart than the threshold, in row order), and 1e5 postures of 6 joints without an N x N table."""
+    from diffeocal.calibrators.outliers import inconsistent_repeats
+
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-1, 1, (300, 3))
+    q[50:60] = q[:10] + rng.uniform(-1.2e-3, 1.2e-3, (10, 3))  # some within q_tol = 1e-3, some not
+    q[70] = q[5]
+    y = rng.uniform(-0.01, 0.01, (300, 3))
+    got = inconsistent_repeats(q, y, threshold=1e-3)
+    dq = np.max(np.abs(q[:, None] - q[None]), axis=2)
+    i, j = np.nonzero(np.triu(dq <= 1e-3, k=1))
+    want = [(a, b) for a, b in zip(i, j) if np.linalg.norm(y[a] - y[b]) > 1e-3]
+    assert [p["rows"] for p in got] == want and len(want) >= 3
+    np.testing.assert_allclose([p["dq"] for p in got], [dq[a, b] for a, b in want])
+    big = rng.uniform(-3, 3, (10**5, 6))
+    big[-1] = big[0]
+    out = inconsistent_repeats(big, np.vstack([np.zeros((10**5 - 1, 3)), np.ones(3)]), threshold=0.1)
+    assert [p["rows"] for p in out] == [(0, 10**5 - 1)]
+
+
 @pytest.mark.slow  # a benchmark, end to end: the slow tier
 def test_spatial_benchmark_runs_end_to_end(tmp_path):
     mod = _benchmark_module("spatial_6axis")

@@ -21,6 +21,7 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
 from diffeocal.core.linear import induced_gram_jit, linear_predict, ridge_cholesky
+from diffeocal.core.robust import EXCLUDED, OUTLIER_FLOOR, RobustWeights, median_scale, outlier_threshold
 from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.methods import check_control_points, control_point_count, default_control_points
 
@@ -131,6 +132,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         return {"x": np.asarray(self.x_), "P": np.asarray(self.P_), **self._uncertainty_state(), **extra}
 
     # --- control points (core.sparse) -------------------------------------------------------------
+    LET_BACK_ROUNDS = 3  # of the outlier exclusion: each a rank update of the sums, no pass over the data
     # Chunk of measurements per kernel block (B m x M m entries).
     chunk: int = 256
 
@@ -143,9 +145,12 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         """The control-point model: ``count`` control points by k-means among ``q``
         (:func:`~diffeocal.core.sparse.choose_control_points`), with ``auto`` the hyperparameters by leave-one-out
         on at most ``MAX_SELECTION_POINTS`` measurements then 5-fold cross-validation of this model
-        (:func:`~diffeocal.core.sparse.select_kfold`), and ``P`` by the chunked normal equations."""
+        (:func:`~diffeocal.core.sparse.select_kfold`), and ``P`` by the chunked normal equations. Then every
+        measurement's exact leave-one-out residual (:func:`~diffeocal.core.sparse.loo_residuals`) flags outliers
+        as densely (``core.robust.flag``'s rule); with ``loss="auto"`` the flagged ones are left out, the
+        kernels selected again without them, the model refitted, and those that the model of the others no
+        longer flags let back in."""
         from diffeocal.core import sparse
-        from diffeocal.core.robust import RobustWeights
         from diffeocal.resources import check_control_point_memory, describe_estimate
 
         q = self._check_q(q)
@@ -153,58 +158,122 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         n, m = q.shape[0], self.tangent_dim
         if self.loss in ("huber", "cauchy") or (robust is not None and robust.loss != "squared"):
             raise NotImplementedError(f"the {self.loss if robust is None else robust.loss} loss needs the dense "
-                                      f"leave-one-out residuals: with control points the data term is squared "
-                                      f"(use loss 'squared' or 'auto', or control_points 'dense')")
+                                      f"leave-one-out residuals: with control points the data term is squared, "
+                                      f"and loss 'auto' leaves out the measurements that leave-one-out flags "
+                                      f"(use loss 'auto' or 'squared', or control_points 'dense')")
         n_sel = selection_count(count, n, self.robot.n_joints, m)
         need, seconds = check_control_point_memory(n, m, count, chunk=self.chunk, select=bool(self.auto),
                                                    selection_count=n_sel)
         self._say(f"{count} control points for {n} measurements: {describe_estimate(need, seconds)}")
         self.hyperparameters_ = None
-        self.weights_, self.outliers_ = np.ones(n), []
-        # Outliers are not checked here: the flags judge leave-one-out residuals over all N (dense).
-        self.robust_ = RobustWeights("squared", float("inf"), float("nan"), self.weights_, np.zeros(n), [],
-                                     float("inf"), 0, True)
-        idx = sparse.choose_control_points(q, count, self.robot.revolute, seed=0)
-        c = jnp.asarray(q[idx])
+        c = jnp.asarray(q[sparse.choose_control_points(q, count, self.robot.revolute, seed=0)])
+        c_sel = c if n_sel == count else jnp.asarray(q[sparse.choose_control_points(q, n_sel, self.robot.revolute,
+                                                                                      seed=0)])
+        start = None
         if self.auto:
-            c_sel = c if n_sel == count else jnp.asarray(q[sparse.choose_control_points(q, n_sel, self.robot.revolute,
-                                                                                          seed=0)])
             self._say("leave-one-out selection of the kernels on a subset, then 5-fold cross-validation with "
                       f"{n_sel} control points")
             # The dense selection's start, its relaxed width floor without the geodesic check (this model has no
             # flow): the wider kernels were the dense model's choice on the 6-axis arm (N = 1000: 674 um held out
             # with them; the control points at the default floor 882 um, docs/results/scale.md).
             start = self._select(q, y, check_defect=False)
-            sel = sparse.select_kfold(self.robot, q, y, c_sel, start.selection.hyperparameters, start.limits,
-                                      per_joint=start.selection.per_joint, task=self.task_space, chunk=self.chunk)
-            self._adopt(dataclasses.replace(start, selection=sel))
-        d = self.deformation
-        r = sparse.residuals(self.robot, d.task, q, y)
-        xs, rs, mask, _ = sparse.chunked(q, min(self.chunk, n), r)
-        total = xs.shape[0]
-        self._say(f"normal equations of the {count} control points over {n} measurements ({total} chunks)")
-        quarters = {round(total * k / 4) for k in (1, 2, 3)} if total >= 8 else set()
-
-        def chunk_done(done: int, total: int) -> None:
-            if done in quarters:
-                self._say(f"normal equations: {done} of {total} chunks")
-
-        P, Lh, quad = sparse.control_point_fit(self.robot, d, c, jnp.asarray(xs), jnp.asarray(rs),
-                                               jnp.asarray(mask), float(self.hyperparameters["sigma"]) ** 2,
-                                               progress=chunk_done)
-        if not bool(jnp.all(jnp.isfinite(P))):
-            raise FloatingPointError("the control points' normal matrix is not positive definite: increase sigma")
+            self._select_control_points(q, y, c_sel, start, start.selection.hyperparameters, None)
+        w = np.ones(n)
+        r, fit = self._solve_control_points(q, y, c, w)
+        e, v = sparse.loo_residuals(self.robot, self.deformation, c, fit.P, fit.factor, q, r, w,
+                                    progress=self._quarters("leave-one-out check"))
+        rw = self._flags(e, v, w)
+        if self.loss == "auto" and rw.outliers:
+            out = np.asarray(rw.outliers)
+            w[out] = EXCLUDED
+            again = ", kernels selected again without them" if self.auto else ""
+            self._say(f"{out.size} measurement(s) flagged by their leave-one-out residuals (over "
+                      f"{rw.threshold * rw.scale:.3g} m): left out of the fit{again}")
+            if self.auto:
+                self._select_control_points(q, y, c_sel, start, self.hyperparameters, w)
+                r, fit = self._solve_control_points(q, y, c, w)
+            else:
+                fit = sparse.reweighted(self.robot, self.deformation, c, fit, q[out], r[out], w[out] - 1.0)
+            # Kept out only while the model of the others still flags it (a gross error pulls its neighbours'
+            # leave-one-out residuals over the threshold too); those let back in are added to the sums.
+            for _ in range(self.LET_BACK_ROUNDS):
+                e[out], v[out] = sparse.loo_residuals(self.robot, self.deformation, c, fit.P, fit.factor, q[out],
+                                                      r[out], w[out])
+                rw = self._flags(e, v, w, scale=rw.scale)
+                back = np.setdiff1d(out, rw.outliers)
+                if back.size == 0:
+                    break
+                w[back] = 1.0
+                fit = sparse.reweighted(self.robot, self.deformation, c, fit, q[back], r[back], 1.0 - EXCLUDED
+                                        * np.ones(back.size))
+                out = np.setdiff1d(out, back)
+            rw = self._flags(e, v, w, scale=rw.scale)
+            self._say(f"{len(rw.outliers)} measurement(s) left out: their predictions from the others are off too")
+        P, Lh, quad = fit.P, fit.factor, fit.quad
+        self.robust_, self.weights_, self.outliers_ = rw, rw.weights, list(rw.outliers)
         self._set_state(c, P)
         self.fit_size_ = n
-        self._fit_sparse_uncertainty(q, r, Lh, quad)
+        self._fit_sparse_uncertainty(q, r, Lh, quad, w)
         self.fitted_ = True
         self.report_ = None
-        res = _minus(d, jnp.asarray(sparse.predict(self.robot, d, c, P, q)), y)
-        self.train_rms_ = float(np.sqrt(np.mean(np.sum(np.asarray(res) ** 2, axis=1))))
+        res = _minus(self.deformation, jnp.asarray(sparse.predict(self.robot, self.deformation, c, P, q)), y)
+        err2 = np.sum(np.asarray(res) ** 2, axis=1)
+        self.train_rms_ = float(np.sqrt(np.mean(err2[w > EXCLUDED])))
         self.fit_seconds_ = time.perf_counter() - t0
         return self
 
-    def _fit_sparse_uncertainty(self, q, r, Lh: np.ndarray, quad: float) -> None:
+    def _select_control_points(self, q, y, c_sel, start, from_hyper: dict, w) -> None:
+        """:func:`~diffeocal.core.sparse.select_kfold` from ``from_hyper`` in ``start``'s search box, with the
+        data term's weights ``w`` (None: all 1), adopted."""
+        from diffeocal.core import sparse
+
+        sel = sparse.select_kfold(self.robot, q, y, c_sel, from_hyper, start.limits, weights=w,
+                                  per_joint=start.selection.per_joint, task=self.task_space, chunk=self.chunk)
+        self._adopt(dataclasses.replace(start, selection=sel))
+
+    def _quarters(self, what: str):
+        """A ``progress(done, total)`` that says ``what: done of total chunks`` at each quarter (8 chunks or more)."""
+        def progress(done: int, total: int) -> None:
+            if total >= 8 and done in {round(total * k / 4) for k in (1, 2, 3)}:
+                self._say(f"{what}: {done} of {total} chunks")
+
+        return progress
+
+    def _solve_control_points(self, q, y, c, w):
+        """``(r, fit)``: the residuals of ``k0`` and :func:`~diffeocal.core.sparse.control_point_fit` with the
+        weights ``w`` at the current hyperparameters."""
+        from diffeocal.core import sparse
+
+        d, n = self.deformation, q.shape[0]
+        r = sparse.residuals(self.robot, d.task, q, y)
+        xs, rs, ws, mask, _ = sparse.chunked(q, min(self.chunk, n), r, w)
+        self._say(f"normal equations of the {c.shape[0]} control points over {n} measurements ({xs.shape[0]} "
+                  "chunks)")
+        fit = sparse.control_point_fit(self.robot, d, c, jnp.asarray(xs), jnp.asarray(rs), jnp.asarray(ws * mask),
+                                       float(self.hyperparameters["sigma"]) ** 2,
+                                       progress=self._quarters("normal equations"))
+        if not bool(jnp.all(jnp.isfinite(fit.P))):
+            raise FloatingPointError("the control points' normal matrix is not positive definite: increase sigma")
+        return r, fit
+
+    def _flags(self, e: np.ndarray, v: np.ndarray, w: np.ndarray, scale: float | None = None) -> RobustWeights:
+        """The leave-one-out residuals ``e`` (inflation ``v``) judged as ``core.robust.irls`` judges them with the
+        squared loss: ``u = |e| / (s sqrt v)``, ``s`` the known ``noise``, ``scale``, or the median estimate over
+        the measurements in the fit (``w``), flagged above the Bonferroni threshold and ``OUTLIER_FLOOR`` (a
+        measurement left out by its prediction's residual from the others)."""
+        m = e.shape[1]
+        errors = np.linalg.norm(e, axis=1)
+        z = errors / np.sqrt(v)
+        inside = w > EXCLUDED
+        s = (float(self.noise) if self.noise is not None else scale if scale is not None
+             else median_scale(z[inside], m))
+        u = z / max(s, 1e-300)
+        thr = outlier_threshold(m, e.shape[0])
+        flags = (u > thr) & (errors > OUTLIER_FLOOR)
+        return RobustWeights("squared", float("inf"), s, w, u, [int(i) for i in np.flatnonzero(flags)], thr, 1, True,
+                             v, errors)
+
+    def _fit_sparse_uncertainty(self, q, r, Lh: np.ndarray, quad: float, w: np.ndarray) -> None:
         """``uncertainty_`` of the control-point model (``core.sparse``'s DTC posterior): the amplitude ``s^2`` from
         the exact leave-one-out residuals (``core.sparse.loo_blocks``) of at most
         ``core.sparse.MAX_UNCERTAINTY_POINTS`` measurements (evenly spread), as ``core.uncertainty.loo_amplitude`` does densely, and the 95th percentile of their
@@ -212,8 +281,9 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         from the fit's ``r^T C^-1 r`` over all ``N``."""
         from diffeocal.core import sparse
 
-        n, m = r.shape
-        keep = np.unique(np.linspace(0, n - 1, min(n, sparse.MAX_UNCERTAINTY_POINTS)).round().astype(int))
+        inside = np.flatnonzero(w > EXCLUDED)  # the measurements in the fit
+        n, m = inside.size, r.shape[1]
+        keep = inside[np.unique(np.linspace(0, n - 1, min(n, sparse.MAX_UNCERTAINTY_POINTS)).round().astype(int))]
         self._unc_factors = Lh, np.asarray(sparse.nystrom_factor(self.robot, self.deformation, self.x_))
         if not (np.all(np.isfinite(Lh)) and np.all(np.isfinite(self._unc_factors[1]))):
             self.uncertainty_, self._unc_factors = None, None
@@ -222,7 +292,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         nys, D, corr = sparse.posterior_blocks(self.robot, self.deformation, self.x_, self.P_, *self._unc_factors,
                                                q[keep])
         s2 = float(self.hyperparameters["sigma"]) ** 2
-        e, C = sparse.loo_blocks(nys, D, r[keep] - corr, np.ones(keep.size), s2)
+        e, C = sparse.loo_blocks(nys, D, r[keep] - corr, w[keep], s2)
         amp = float(np.mean(np.einsum("ja,ja->j", e, np.linalg.solve(C, e[..., None])[..., 0])) / m)
         k = self.robot.dim
         model = np.trace(C[:, :k, :k], axis1=1, axis2=2) - k * s2

@@ -32,9 +32,15 @@ def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientatio
     a swapped marker). ``[{"rows": (i, j), "dq": max |q_i - q_j|, "dy": |y_i - y_j|}, ...]``. For poses
     ``y: (N, 7)`` the difference is ``sqrt(|dp|^2 + (orientation_scale * angle)^2)``, as in the pose fit, and
     the pair also gives ``"dp"`` (metres) and ``"angle"`` (radians)."""
+    from scipy.spatial import cKDTree
+
     q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
-    dq = np.max(np.abs(q[:, None, :] - q[None, :, :]), axis=2)
-    i, j = np.nonzero(np.triu(dq <= q_tol, k=1))
+    # Pairs within q_tol in the max norm from a k-d tree: the N x N table of differences that this replaced
+    # needed 48 GB for 1e5 postures of a 6-axis arm.
+    pairs = cKDTree(q).query_pairs(q_tol, p=np.inf, output_type="ndarray")
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else np.zeros((0, 2), dtype=int)
+    i, j = pairs[:, 0], pairs[:, 1]
+    dq = np.max(np.abs(q[i] - q[j]), axis=1) if len(i) else np.zeros(0)
     if y.shape[1] == 7:
         dp, angle = np_pose_errors(y[i], y[j]) if i.size else (np.zeros(0), np.zeros(0))
         dy = np.hypot(dp, orientation_scale * angle)
@@ -42,7 +48,7 @@ def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientatio
         dp, angle, dy = None, None, np.linalg.norm(y[i] - y[j], axis=1)
     out = []
     for k in np.flatnonzero(dy > threshold):
-        pair = {"rows": (int(i[k]), int(j[k])), "dq": float(dq[i[k], j[k]]), "dy": float(dy[k])}
+        pair = {"rows": (int(i[k]), int(j[k])), "dq": float(dq[k]), "dy": float(dy[k])}
         if dp is not None:
             pair.update(dp=float(dp[k]), angle=float(angle[k]))
         out.append(pair)

@@ -41,6 +41,7 @@ the accumulation and ``O(K (M m)^3)`` for the solves per evaluation, differentia
 from __future__ import annotations
 
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -164,24 +165,56 @@ def _momenta(k0: Robot, deform: Deformation, c: Array, A: Array, b: Array, s2) -
     return jax.scipy.linalg.cho_solve((L, True), b), L
 
 
-def control_point_fit(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, ws: Array, s2,
-                      progress=None) -> tuple[Array, np.ndarray, float]:
-    """``(P, L, q)`` of the control-point model from the chunked data (:func:`chunked`, one fold):
-    :func:`normal_equations`, then :func:`solve`. ``P: (M, m)``; ``L``: the lower Cholesky factor of
-    ``H = G_cx W G_xc + s2 G_cc`` (the posterior's, :func:`posterior_blocks`); ``q = r^T C^-1 r`` with
-    ``C = G_xc G_cc^-1 G_cx + s2 W^-1`` the data's covariance under the model's prior (unit amplitude), by
-    Woodbury ``(sum w |r|^2 - b^T P) / s2``: the maximum-likelihood amplitude's numerator."""
-    A, b = normal_equations(k0, deform, c, xs, rs, ws, progress)
+class ControlPointFit(NamedTuple):
+    """A solved control-point model: momenta ``P: (M, m)``, the lower Cholesky factor of
+    ``H = A + s2 G_cc`` (the posterior's, :func:`posterior_blocks`), the sums ``A = G_cx W G_xc``,
+    ``b = G_cx W r`` and ``s = sum w |r|^2``, and ``s2 = sigma^2``."""
+
+    P: Array
+    factor: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    s: float
+    s2: float
+
+    @property
+    def quad(self) -> float:
+        """``r^T C^-1 r`` with ``C = G_xc G_cc^-1 G_cx + s2 W^-1`` the data's covariance under the model's prior
+        (unit amplitude), by Woodbury ``(s - b^T P) / s2``: the maximum-likelihood amplitude's numerator."""
+        return (self.s - float(self.b @ np.asarray(self.P).reshape(-1))) / self.s2
+
+
+def _solved(k0, deform, c, A, b, s, s2, m: int) -> ControlPointFit:
     P, L = _momenta(k0, deform, c, jnp.asarray(A), jnp.asarray(b), s2)
+    return ControlPointFit(P.reshape(c.shape[0], m), np.asarray(L), A, b, float(s), float(s2))
+
+
+def control_point_fit(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, ws: Array, s2,
+                      progress=None) -> ControlPointFit:
+    """The control-point model from the chunked data (:func:`chunked`, one fold): :func:`normal_equations`,
+    then :func:`solve`."""
+    A, b = normal_equations(k0, deform, c, xs, rs, ws, progress)
     rs, ws = np.asarray(rs), np.asarray(ws)
-    quad = (float(np.sum(ws * np.sum(rs * rs, axis=-1))) - float(b @ np.asarray(P))) / float(s2)
-    return P.reshape(c.shape[0], rs.shape[-1]), np.asarray(L), quad
+    return _solved(k0, deform, c, A, b, np.sum(ws * np.sum(rs * rs, axis=-1)), s2, rs.shape[-1])
+
+
+def reweighted(k0: Robot, deform: Deformation, c: Array, fit: ControlPointFit, x: np.ndarray, r: np.ndarray,
+               dw: np.ndarray) -> ControlPointFit:
+    """``fit`` with the weights of the measurements ``(x, r)`` changed by ``dw: (n,)``: their rows added to the
+    sums (``A + G_cx dW G_xc``, a rank-``n m`` update) and the model solved again, without a pass over the
+    other measurements."""
+    G = np.asarray(cross_gram(k0, deform, jnp.asarray(x, dtype=jnp.float64), c))  # (n m, M m)
+    r = np.asarray(r, dtype=np.float64)
+    dws = np.repeat(np.asarray(dw, dtype=np.float64), r.shape[1])
+    A = fit.A + G.T @ (dws[:, None] * G)
+    b = fit.b + G.T @ (dws * r.reshape(-1))
+    return _solved(k0, deform, c, A, b, fit.s + float(dws @ (r.reshape(-1) ** 2)), fit.s2, r.shape[1])
 
 
 def control_point_momenta(k0: Robot, deform: Deformation, c: Array, xs: Array, rs: Array, ws: Array, s2,
                           progress=None) -> Array:
     """``P: (M, m)`` of the control-point model (:func:`control_point_fit`)."""
-    return control_point_fit(k0, deform, c, xs, rs, ws, s2, progress)[0]
+    return control_point_fit(k0, deform, c, xs, rs, ws, s2, progress).P
 
 
 # --- predictive uncertainty -------------------------------------------------------------------------
@@ -253,6 +286,33 @@ def joint_posterior(k0: Robot, deform: Deformation, c: Array, Lh: np.ndarray, Lc
     Vc, Vh = solve_triangular(Lc, G, lower=True), solve_triangular(Lh, G, lower=True)
     J = np.asarray(cross_gram(k0, deform, xj, xj)) - Vc.T @ Vc + s2 * (Vh.T @ Vh)
     return 0.5 * (J + J.T)  # exactly symmetric (the kernel's cross terms round apart)
+
+
+def loo_residuals(k0: Robot, deform: Deformation, c: Array, P: Array, Lh: np.ndarray, x: np.ndarray,
+                  r: np.ndarray, w: np.ndarray, chunk: int = COVARIANCE_CHUNK, progress=None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact leave-one-out residuals ``e: (N, m)`` of every measurement (:func:`loo_blocks`' Woodbury form,
+    ``e_j = (I - w_j D_j)^-1 (r_j - G(x_j, c) P)``; for ``w_j = 0``, a measurement left out, its prediction's
+    residual from the others) and their noise-variance inflation ``v_j = tr(I + w_j D_j (I - w_j D_j)^-1) / m``
+    (the model's leave-one-out variance over the noise's, as ``core.robust.loo_standardized`` gives densely),
+    in chunks: one triangular solve of ``m (M m)^2`` flops per measurement, as many as the normal equations'.
+    ``progress(done, total)`` after each chunk."""
+    from scipy.linalg import solve_triangular
+
+    x, r, w = np.asarray(x, dtype=np.float64), np.asarray(r, dtype=np.float64), np.asarray(w, dtype=np.float64)
+    m = r.shape[1]
+    e, v = np.empty_like(r), np.empty(r.shape[0])
+    starts = range(0, x.shape[0], chunk)
+    for k, s in enumerate(starts):
+        G, _, corr = (np.asarray(a) for a in _grams(k0, deform, c, jnp.asarray(x[s:s + chunk]), P))
+        D = _diagonal_blocks(solve_triangular(Lh, G, lower=True), m)
+        wD = w[s:s + chunk, None, None] * D
+        inv = np.linalg.inv(np.eye(m) - wD)
+        e[s:s + chunk] = np.einsum("jab,jb->ja", inv, r[s:s + chunk] - corr)
+        v[s:s + chunk] = 1.0 + np.trace(wD @ inv, axis1=1, axis2=2) / m
+        if progress is not None:
+            progress(k + 1, len(starts))
+    return e, v
 
 
 def loo_blocks(nystrom: np.ndarray, D: np.ndarray, residual: np.ndarray, w: np.ndarray, s2: float):
