@@ -487,3 +487,21 @@ def test_joint_covariance_blocks_are_the_predictive_ones(rr, bench, fitted, nois
         np.testing.assert_allclose(J, J.T, rtol=0, atol=1e-12 * np.abs(J).max())
         np.testing.assert_allclose(_blocks(J, len(qi), 2), cal.predictive_covariance(qi), rtol=1e-7,
                                    atol=1e-9 * np.abs(J).max())
+
+
+def test_cli_control_points_say_which_measurements_they_left_out(tmp_path, noisy_bench):
+    q, y = noisy_bench
+    y = y.copy()
+    y[[10, 90]] += 0.03
+    write_measurements(tmp_path / "train.csv", q, y)
+    args = ["calibrate", "--robot", "planar-rr", "--data", str(tmp_path / "train.csv"), "--method", "diffeo-linear",
+            "--control-points", "40", "--frame", "base"]
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "m.dcal")])
+    assert r.exit_code == 0, r.output
+    out = " ".join(r.output.split())
+    # data lines 12 and 92 (the header is line 1)
+    assert "left out 2 measurement(s) whose leave-one-out residuals flag them as outliers" in out, r.output
+    assert "12, 92" in out, r.output
+    r = runner.invoke(app, [*args, "--loss", "squared", "--out", str(tmp_path / "s.dcal")])
+    assert r.exit_code == 0, r.output
+    assert "kept in the fit (squared loss; --loss auto leaves them out)" in " ".join(r.output.split()), r.output

@@ -74,9 +74,10 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
     size), or a number ``M``: the momenta live on ``M`` control points chosen by k-means among
     the measurements, fitted by the chunked least squares of :mod:`diffeocal.core.sparse` (memory
     ``O(M^2)``, time ``O(N M^2)``), hyperparameters by 5-fold cross-validation (started from the dense
-    leave-one-out choice on a subset). A control-point fit has the squared loss only (the robust weights and
-    outlier flags need the dense leave-one-out residuals); its predictive standard deviations are those of
-    :mod:`diffeocal.core.sparse`'s posterior."""
+    leave-one-out choice on a subset). A control-point fit has the squared loss, flags outliers by every
+    measurement's exact leave-one-out residual and, with ``loss="auto"``, leaves them out (Huber and Cauchy
+    weights need the dense model); its predictive standard deviations are those of :mod:`diffeocal.core.sparse`'s
+    posterior."""
 
     method = "diffeo-linear"
 
@@ -204,8 +205,8 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
                 if back.size == 0:
                     break
                 w[back] = 1.0
-                fit = sparse.reweighted(self.robot, self.deformation, c, fit, q[back], r[back], 1.0 - EXCLUDED
-                                        * np.ones(back.size))
+                fit = sparse.reweighted(self.robot, self.deformation, c, fit, q[back], r[back],
+                                        np.full(back.size, 1.0 - EXCLUDED))
                 out = np.setdiff1d(out, back)
             rw = self._flags(e, v, w, scale=rw.scale)
             self._say(f"{len(rw.outliers)} measurement(s) left out: their predictions from the others are off too")
@@ -221,6 +222,15 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         self.train_rms_ = float(np.sqrt(np.mean(err2[w > EXCLUDED])))
         self.fit_seconds_ = time.perf_counter() - t0
         return self
+
+    def summary(self):
+        """As :meth:`DiffeoCalibrator.summary`; with control points, the measurements left out or flagged."""
+        s = super().summary()
+        rw = getattr(self, "robust_", None)
+        if not self.sparse_ or rw is None or not rw.outliers:
+            return s
+        left = bool(np.all(np.asarray(rw.weights)[rw.outliers] <= EXCLUDED))
+        return dataclasses.replace(s, robust=("left out" if left else "flagged", tuple(rw.outliers)))
 
     def _select_control_points(self, q, y, c_sel, start, from_hyper: dict, w) -> None:
         """:func:`~diffeocal.core.sparse.select_kfold` from ``from_hyper`` in ``start``'s search box, with the
@@ -276,9 +286,10 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
     def _fit_sparse_uncertainty(self, q, r, Lh: np.ndarray, quad: float, w: np.ndarray) -> None:
         """``uncertainty_`` of the control-point model (``core.sparse``'s DTC posterior): the amplitude ``s^2`` from
         the exact leave-one-out residuals (``core.sparse.loo_blocks``) of at most
-        ``core.sparse.MAX_UNCERTAINTY_POINTS`` measurements (evenly spread), as ``core.uncertainty.loo_amplitude`` does densely, and the 95th percentile of their
-        leave-one-out position stds (the reference of the extrapolation rule); the maximum-likelihood amplitude
-        from the fit's ``r^T C^-1 r`` over all ``N``."""
+        ``core.sparse.MAX_UNCERTAINTY_POINTS`` of the measurements in the fit (evenly spread), as
+        ``core.uncertainty.loo_amplitude`` does densely, and the 95th percentile of their leave-one-out position
+        stds (the reference of the extrapolation rule); the maximum-likelihood amplitude from the fit's
+        ``r^T C^-1 r`` over all of them."""
         from diffeocal.core import sparse
 
         inside = np.flatnonzero(w > EXCLUDED)  # the measurements in the fit

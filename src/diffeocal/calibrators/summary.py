@@ -82,7 +82,8 @@ class Outliers:
 class FitSummary:
     """One fit, stage by stage. ``method``: the pipeline fitted (``auto``: the one it chose, with ``choice``
     saying why); ``task``: ``"position"`` or ``"pose"``; ``solver``: ``(converged or None, message)`` of the
-    last iterative solver; ``robust``: ``(loss, indices)`` of the measurements a robust data term
+    last iterative solver; ``robust``: ``(loss, indices)`` of the measurements a robust data term (``"left
+    out"`` or ``"flagged"`` for a control-point fit's squared loss, with and without their exclusion)
     down-weighted."""
 
     method: str
@@ -137,8 +138,16 @@ class FitSummary:
                                        f"{rows(o.indices)}; see `diffeocal check`"))
         if self.robust is not None and self.robust[1]:
             loss, idx = self.robust
-            out.append(Note("note", f"the {loss} loss down-weighted {len(idx)} measurement(s) that look like "
-                                    f"outliers: {rows(idx)}"))
+            if loss == "left out":  # control points: the squared loss without the flagged measurements
+                out.append(Note("note", f"left out {len(idx)} measurement(s) whose leave-one-out residuals flag "
+                                        f"them as outliers: {rows(idx)}"))
+            elif loss == "flagged":
+                out.append(Note("warning", f"{len(idx)} measurement(s) with leave-one-out residuals that flag them "
+                                           f"as outliers, kept in the fit (squared loss; --loss auto leaves them "
+                                           f"out): {rows(idx)}"))
+            else:
+                out.append(Note("note", f"the {loss} loss down-weighted {len(idx)} measurement(s) that look like "
+                                        f"outliers: {rows(idx)}"))
         return out
 
     def _frame_notes(self) -> list[Note]:

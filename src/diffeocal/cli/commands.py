@@ -297,8 +297,9 @@ def calibrate(
         control_points = methods.control_point_count("auto", n, k0.n_joints, coords)
         if control_points is not None:
             console.print(f"  {n} {'poses' if meas.pose else 'measurements'}, more than {methods.DENSE_LIMIT}: the "
-                          f"linearized model on {control_points} control points, squared loss without outlier "
-                          f"flags (--control-points sets the number)", highlight=False)
+                          f"linearized model on {control_points} control points, squared loss with the "
+                          f"measurements that leave-one-out flags left out (--control-points sets the number)",
+                          highlight=False)
     _check_memory(method, meas, control_points)
     opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
     if control_points is not None:
