@@ -136,9 +136,10 @@ def control_point_estimate(n: int, coords: int, count: int, *, folds: int = 5, c
     mem = BASE_BYTES + CONTROL_POINT_EXTRA_BYTES + 8.0 * (NORMAL_COPIES * (mm**2 + folds * ms**2)
                                                           + UNCERTAINTY_COPIES * mm**2
                                                           + CHUNK_COPIES * chunk * coords * mm + 10.0 * n * max(coords, 6))
-    # The normal equations, the leave-one-out check of every measurement (one triangular solve each) and the
-    # uncertainty's subset (two each), all m (M m)^2 flops per measurement.
-    seconds = (2 * n + 2 * min(n, UNCERTAINTY_POINTS)) * coords * mm**2 / FIT_FLOP_RATE
+    # The normal equations, the leave-one-out check of every measurement (one triangular solve each, measured
+    # 1.6x a chunk's share of the normal equations: 0.127 against 0.08 s, M m = 3000) and the uncertainty's
+    # subset (two each), all m (M m)^2 flops per measurement.
+    seconds = (2.6 * n + 3.2 * min(n, UNCERTAINTY_POINTS)) * coords * mm**2 / FIT_FLOP_RATE
     if select:
         ns = n if selection_points is None else min(n, selection_points)
         seconds += SELECTION_EVALUATIONS * 3.0 * 2.0 * ns * coords * ms**2 / FLOP_RATE + LOO_START_SECONDS

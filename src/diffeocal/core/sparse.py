@@ -243,11 +243,26 @@ def nystrom_factor(k0: Robot, deform: Deformation, c: Array) -> Array:
 
 
 @jax.jit
-def _grams(k0: Robot, deform: Deformation, c: Array, xb: Array, P: Array):
-    """``G(c, xb): (M m, B m)``, the prior blocks ``G(x_j, x_j): (B, m, m)`` and the correction ``G(xb, c) P``."""
-    G = cross_gram(k0, deform, c, xb)
-    prior = jax.vmap(lambda p: cross_gram(k0, deform, p[None], p[None]))(xb)
-    return G, prior, (G.T @ P.reshape(-1)).reshape(xb.shape[0], -1)
+def _prior_blocks(k0: Robot, deform: Deformation, xb: Array) -> Array:
+    """The prior blocks ``G(x_j, x_j): (B, m, m)``."""
+    return jax.vmap(lambda p: cross_gram(k0, deform, p[None], p[None]))(xb)
+
+
+@jax.jit
+def _rows(k0: Robot, deform: Deformation, c: Array, xb: Array, P: Array):
+    """``G(xb, c): (B m, M m)`` and the correction ``G(xb, c) P: (B, m)``."""
+    G = cross_gram(k0, deform, xb, c)
+    return G, (G @ P.reshape(-1)).reshape(xb.shape[0], -1)
+
+
+def _lower_solve(Lf: np.ndarray, Gt: np.ndarray) -> np.ndarray:
+    """``L^-1 G`` for the Fortran-ordered lower factor ``Lf`` and ``Gt = G(xb, c)^T: (M m, B m)`` (the transpose
+    of a C-ordered block: Fortran-ordered, read by BLAS without a copy). BLAS's trsm directly: scipy's
+    ``solve_triangular`` copied both and took a quarter longer (0.097 against 0.078 s per chunk of 256
+    measurements, M m = 3000, 2-core VM)."""
+    from scipy.linalg.blas import dtrsm
+
+    return dtrsm(1.0, Lf, Gt, lower=1)
 
 
 def _diagonal_blocks(V: np.ndarray, m: int) -> np.ndarray:
@@ -262,15 +277,16 @@ def posterior_blocks(k0: Robot, deform: Deformation, c: Array, P: Array, Lh: np.
     G(c, x_j)`` and the momenta's share ``D_j = G(x_j, c) H^-1 G(c, x_j)`` (both ``(N, m, m)``, unit amplitude;
     ``Lh``, ``Lc`` the factors of ``H`` and ``G_cc``), and the corrections ``G(x_j, c) P: (N, m)``. The posterior
     covariance is ``nystrom + sigma^2 D`` (module comment above); triangular solves by the host's BLAS."""
-    from scipy.linalg import solve_triangular
-
     x = np.asarray(x, dtype=np.float64)
     m = P.shape[1]
+    Lhf, Lcf = np.asfortranarray(Lh), np.asfortranarray(Lc)
     out = ([np.zeros((0, m, m))], [np.zeros((0, m, m))], [np.zeros((0, m))])
     for s in range(0, x.shape[0], chunk):
-        G, prior, corr = (np.asarray(a) for a in _grams(k0, deform, c, jnp.asarray(x[s:s + chunk]), P))
-        for acc, val in zip(out, (prior - _diagonal_blocks(solve_triangular(Lc, G, lower=True), m),
-                                  _diagonal_blocks(solve_triangular(Lh, G, lower=True), m), corr)):
+        xb = jnp.asarray(x[s:s + chunk])
+        G, corr = (np.asarray(a) for a in _rows(k0, deform, c, xb, P))
+        prior = np.asarray(_prior_blocks(k0, deform, xb))
+        for acc, val in zip(out, (prior - _diagonal_blocks(_lower_solve(Lcf, G.T), m),
+                                  _diagonal_blocks(_lower_solve(Lhf, G.T), m), corr)):
             acc.append(val)
     return tuple(np.concatenate(a, axis=0) for a in out)
 
@@ -297,15 +313,14 @@ def loo_residuals(k0: Robot, deform: Deformation, c: Array, P: Array, Lh: np.nda
     (the model's leave-one-out variance over the noise's, as ``core.robust.loo_standardized`` gives densely),
     in chunks: one triangular solve of ``m (M m)^2`` flops per measurement, as many as the normal equations'.
     ``progress(done, total)`` after each chunk."""
-    from scipy.linalg import solve_triangular
-
     x, r, w = np.asarray(x, dtype=np.float64), np.asarray(r, dtype=np.float64), np.asarray(w, dtype=np.float64)
     m = r.shape[1]
     e, v = np.empty_like(r), np.empty(r.shape[0])
+    Lf = np.asfortranarray(Lh)
     starts = range(0, x.shape[0], chunk)
     for k, s in enumerate(starts):
-        G, _, corr = (np.asarray(a) for a in _grams(k0, deform, c, jnp.asarray(x[s:s + chunk]), P))
-        D = _diagonal_blocks(solve_triangular(Lh, G, lower=True), m)
+        G, corr = (np.asarray(a) for a in _rows(k0, deform, c, jnp.asarray(x[s:s + chunk]), P))
+        D = _diagonal_blocks(_lower_solve(Lf, G.T), m)
         wD = w[s:s + chunk, None, None] * D
         inv = np.linalg.inv(np.eye(m) - wD)
         e[s:s + chunk] = np.einsum("jab,jb->ja", inv, r[s:s + chunk] - corr)
