@@ -277,18 +277,18 @@ def posterior_blocks(k0: Robot, deform: Deformation, c: Array, P: Array, Lh: np.
     G(c, x_j)`` and the momenta's share ``D_j = G(x_j, c) H^-1 G(c, x_j)`` (both ``(N, m, m)``, unit amplitude;
     ``Lh``, ``Lc`` the factors of ``H`` and ``G_cc``), and the corrections ``G(x_j, c) P: (N, m)``. The posterior
     covariance is ``nystrom + sigma^2 D`` (module comment above); triangular solves by the host's BLAS."""
-    x = np.asarray(x, dtype=np.float64)
     m = P.shape[1]
+    xs, mask, _ = chunked(x, max(1, min(chunk, np.shape(x)[0])))  # padded: one compilation whatever N
     Lhf, Lcf = np.asfortranarray(Lh), np.asfortranarray(Lc)
     out = ([np.zeros((0, m, m))], [np.zeros((0, m, m))], [np.zeros((0, m))])
-    for s in range(0, x.shape[0], chunk):
-        xb = jnp.asarray(x[s:s + chunk])
+    for xb in map(jnp.asarray, xs):
         G, corr = (np.asarray(a) for a in _rows(k0, deform, c, xb, P))
         prior = np.asarray(_prior_blocks(k0, deform, xb))
         for acc, val in zip(out, (prior - _diagonal_blocks(_lower_solve(Lcf, G.T), m),
                                   _diagonal_blocks(_lower_solve(Lhf, G.T), m), corr)):
             acc.append(val)
-    return tuple(np.concatenate(a, axis=0) for a in out)
+    real = mask.reshape(-1) > 0
+    return tuple(np.concatenate(a, axis=0)[real] for a in out)
 
 
 def joint_posterior(k0: Robot, deform: Deformation, c: Array, Lh: np.ndarray, Lc: np.ndarray, s2: float,
@@ -313,21 +313,22 @@ def loo_residuals(k0: Robot, deform: Deformation, c: Array, P: Array, Lh: np.nda
     (the model's leave-one-out variance over the noise's, as ``core.robust.loo_standardized`` gives densely),
     in chunks: one triangular solve of ``m (M m)^2`` flops per measurement, as many as the normal equations'.
     ``progress(done, total)`` after each chunk."""
-    x, r, w = np.asarray(x, dtype=np.float64), np.asarray(r, dtype=np.float64), np.asarray(w, dtype=np.float64)
+    r = np.asarray(r, dtype=np.float64)
     m = r.shape[1]
-    e, v = np.empty_like(r), np.empty(r.shape[0])
+    # Padded to whole chunks (chunked): one compiled block function whatever N.
+    xs, rs, ws, mask, _ = chunked(x, max(1, min(chunk, r.shape[0])), r, w)
+    e, v = np.empty_like(rs), np.empty(ws.shape)
     Lf = np.asfortranarray(Lh)
-    starts = range(0, x.shape[0], chunk)
-    for k, s in enumerate(starts):
-        G, corr = (np.asarray(a) for a in _rows(k0, deform, c, jnp.asarray(x[s:s + chunk]), P))
-        D = _diagonal_blocks(_lower_solve(Lf, G.T), m)
-        wD = w[s:s + chunk, None, None] * D
+    for k in range(xs.shape[0]):
+        G, corr = (np.asarray(a) for a in _rows(k0, deform, c, jnp.asarray(xs[k]), P))
+        wD = ws[k][:, None, None] * _diagonal_blocks(_lower_solve(Lf, G.T), m)
         inv = np.linalg.inv(np.eye(m) - wD)
-        e[s:s + chunk] = np.einsum("jab,jb->ja", inv, r[s:s + chunk] - corr)
-        v[s:s + chunk] = 1.0 + np.trace(wD @ inv, axis1=1, axis2=2) / m
+        e[k] = np.einsum("jab,jb->ja", inv, rs[k] - corr)
+        v[k] = 1.0 + np.trace(wD @ inv, axis1=1, axis2=2) / m
         if progress is not None:
-            progress(k + 1, len(starts))
-    return e, v
+            progress(k + 1, xs.shape[0])
+    real = mask.reshape(-1) > 0
+    return e.reshape(-1, m)[real], v.reshape(-1)[real]
 
 
 def loo_blocks(nystrom: np.ndarray, D: np.ndarray, residual: np.ndarray, w: np.ndarray, s2: float):
