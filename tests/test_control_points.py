@@ -505,3 +505,22 @@ def test_cli_control_points_say_which_measurements_they_left_out(tmp_path, noisy
     r = runner.invoke(app, [*args, "--loss", "squared", "--out", str(tmp_path / "s.dcal")])
     assert r.exit_code == 0, r.output
     assert "kept in the fit (squared loss; --loss auto leaves them out)" in " ".join(r.output.split()), r.output
+
+
+def test_hybrid_identifies_the_geometry_again_without_what_the_kernel_stage_left_out(rr, noisy_bench):
+    """parametric+diffeo-linear on control points: the measurements its kernel stage leaves out are left out of a
+    second identification of the geometry (the same as a fit without those rows), and the kernel stage is refitted
+    on it at its kernels with them still left out."""
+    from diffeocal.calibrators import ParametricCalibrator, build
+
+    q, y = noisy_bench
+    bad = np.array([8, 60, 111])
+    y = y.copy()
+    y[bad] += 0.03
+    cal = build("parametric+diffeo-linear", rr, diffeo={"auto": True, "control_points": 40}).fit(q, y)
+    par, lin = cal.parametric_, cal.second_
+    assert par.report_["generalized_check"]["left_out"] == list(bad) and lin.outliers_ == list(bad)
+    assert lin.robot is par.robot_ and np.all(lin.weights_[bad] < 1e-20)
+    keep = np.setdiff1d(np.arange(len(q)), bad)
+    alone = ParametricCalibrator(rr, **{k: v for k, v in par.get_config().items()}).fit(q[keep], y[keep])
+    np.testing.assert_allclose(par.delta_, alone.delta_, rtol=1e-5, atol=1e-9)

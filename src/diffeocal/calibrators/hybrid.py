@@ -21,6 +21,7 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
 from diffeocal.core.hyper import weighted_rms
+from diffeocal.core.robust import EXCLUDED
 from diffeocal.calibrators.parametric import ParametricCalibrator
 from diffeocal.calibrators.rigid import RigidFrames
 
@@ -106,9 +107,20 @@ def generalized_stage(par: ParametricCalibrator, q, y, options: dict):
     its kernels (:func:`generalized`), and the linearization refitted on the stage kept (:func:`refit_on`)."""
     lin = DiffeoLinearCalibrator(par.robot_, **{k: v for k, v in options.items() if k != "callback"}).fit(q, y)
     if lin.sparse_:
-        # Its residuals' covariance is the dense model's, (N m)^2: the least-squares geometry stays.
-        par.report_["generalized_check"] = {"kept": False, "reason": "control points: the generalized least "
-                                            "squares needs the dense leave-one-out"}
+        # Its residuals' covariance is the dense model's, (N m)^2: the least-squares geometry stays, identified
+        # again without the measurements that the kernel stage left out (their gross errors bias it).
+        check = {"kept": False, "reason": "control points: the generalized least squares needs the dense "
+                                          "leave-one-out"}
+        par.report_["generalized_check"] = check
+        left = np.flatnonzero(np.asarray(lin.weights_) <= EXCLUDED)
+        if left.size:
+            progress_of(options)(f"{par.method} stage again without the {left.size} measurement(s) that the kernel "
+                                 "stage left out, then the kernel stage on it")
+            w = np.ones(np.shape(q)[0])
+            w[left] = 0.0
+            par = type(par)(par.robot, **par.get_config()).fit(q, y, sample_weight=w, init=par.delta_)
+            par.report_["generalized_check"] = {**check, "left_out": [int(i) for i in left]}
+            lin = refit_on(lin, par, q, y)
         return par, lin
     progress_of(options)("generalized least squares of the geometry under the selected kernels")
     par = generalized(par, lin, q, y)

@@ -150,7 +150,8 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         measurement's exact leave-one-out residual (:func:`~diffeocal.core.sparse.loo_residuals`) flags outliers
         as densely (``core.robust.flag``'s rule); with ``loss="auto"`` the flagged ones are left out, the
         kernels selected again without them, the model refitted, and those that the model of the others no
-        longer flags let back in."""
+        longer flags let back in. ``robust`` (judged elsewhere: a refit on a re-identified geometry) gives the
+        weights as they are."""
         from diffeocal.core import sparse
         from diffeocal.resources import check_control_point_memory, describe_estimate
 
@@ -179,12 +180,13 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
             # with them; the control points at the default floor 882 um, docs/results/scale.md).
             start = self._select(q, y, check_defect=False)
             self._select_control_points(q, y, c_sel, start, start.selection.hyperparameters, None)
-        w = np.ones(n)
+        given = robust is not None and np.shape(robust.weights) == (n,)
+        w = np.array(robust.weights, dtype=np.float64) if given else np.ones(n)
         r, fit = self._solve_control_points(q, y, c, w)
         e, v = sparse.loo_residuals(self.robot, self.deformation, c, fit.P, fit.factor, q, r, w,
                                     progress=self._quarters("leave-one-out check"))
-        rw = self._flags(e, v, w)
-        if self.loss == "auto" and rw.outliers:
+        rw = self._flags(e, v, w, scale=robust.scale if given else None)
+        if self.loss == "auto" and rw.outliers and not given:
             out = np.asarray(rw.outliers)
             w[out] = EXCLUDED
             again = ", kernels selected again without them" if self.auto else ""
