@@ -281,8 +281,9 @@ class ParametricThen(Calibrator):
         pipeline universal kriging: the kernel stage's posterior plus ``s^2 R^T (H^T A^-1 H)^+ R``, the
         parameters' uncertainty as the kernel stage sees it (``core.uncertainty.posterior_covariance``).
         Before a GP, or a diffeo stage on control points (no generalized least squares there), the geometry is
-        ordinary least squares, independent of the second stage's prior: the two covariances add (``J_p Cov J_p^T`` plus the GP's posterior), which double-counts what both could explain and so
-        errs on the wide side."""
+        ordinary least squares, independent of the second stage's prior: the two covariances add
+        (``J_p Cov J_p^T`` plus the second stage's posterior), which double-counts what both could explain and
+        so errs on the wide side."""
         second, par = self.second_, self.parametric_
         if isinstance(second, DiffeoCalibrator) and not getattr(second, "sparse_", False):
             H = par.parameter_jacobian(second._train_x())
