@@ -189,7 +189,10 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
         mid = np.where(bounded, 0.5 * (np.where(bounded, lo, 0.0) + np.where(bounded, hi, 0.0)), 0.0)[wrap]
         qw[:, wrap] = q[:, wrap] - 2 * np.pi * np.round((q[:, wrap] - mid) / (2 * np.pi))
         ew, aw = errors(qw)
-        same = (ew <= np.maximum(err, tol)) & (aw <= np.maximum(ang, angle_tol))
+        # "Agrees" up to rounding: an unreached target's error (metres off) changes in its last digits when a
+        # joint moves by 2 pi, and an exact comparison kept its unwrapped 20 rad, which the reader refuses.
+        slack = 1.0 + 1e-9
+        same = (ew <= slack * np.maximum(err, tol)) & (aw <= slack * np.maximum(ang, angle_tol))
         q[same], err[same], ang[same] = qw[same], ew[same], aw[same]
     inside = np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=1)
     return TargetSolution(q, err, ang, inside, (err <= tol) & (ang <= angle_tol) & inside)
