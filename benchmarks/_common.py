@@ -80,7 +80,8 @@ def stamp_line(s: dict) -> str:
     dirty = " with uncommitted changes" if s.get("dirty") else ""
     m = s.get("machine", {})
     return (f"`{s.get('command', '?')}` at commit {commit}{dirty}, {s.get('date', '?')}, on {m.get('description', '?')}; "
-            f"jax {m.get('jax', '?')}, numpy {m.get('numpy', '?')}, diffeocal {m.get('diffeocal', '?')}; "
+            f"jax {m.get('jax', '?')} on devices {', '.join(m.get('jax_devices') or ['?'])}, numpy {m.get('numpy', '?')}, "
+            f"diffeocal {m.get('diffeocal', '?')}; "
             f"load average at the end {m.get('load_average')} (wall-clock times on a shared machine are pessimistic).")
 
 
