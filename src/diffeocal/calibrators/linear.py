@@ -22,7 +22,7 @@ from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
 from diffeocal.core.linear import induced_gram_jit, linear_predict, ridge_cholesky
 from diffeocal.core.robust import EXCLUDED, OUTLIER_FLOOR, RobustWeights, median_scale, outlier_threshold
-from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
+from diffeocal.core.uncertainty import REFERENCE_PERCENTILE, rounded_blocks
 from diffeocal.methods import check_control_points, control_point_count, default_control_points
 
 
@@ -330,11 +330,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         u = self._uncertainty()
         nys, D, _ = sparse.posterior_blocks(self.robot, self.deformation, self.x_, self.P_, *self._sparse_factors(),
                                             self._check_q(q))
-        cov = u["amplitude"] * (nys + float(self.hyperparameters["sigma"]) ** 2 * D)
-        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-        idx = np.arange(cov.shape[1])
-        cov[:, idx, idx] = np.maximum(cov[:, idx, idx], 0.0)
-        return cov
+        return rounded_blocks(u["amplitude"] * (nys + float(self.hyperparameters["sigma"]) ** 2 * D))
 
     def _joint_covariance(self, q) -> np.ndarray:
         """``(M m, M m)``: the control-point model's posterior covariance across the postures ``q`` (tangent

@@ -60,8 +60,14 @@ def posterior_covariance(prior: np.ndarray, cross: np.ndarray, L: np.ndarray, H:
         Z = (U[:, keep] / np.sqrt(lam[keep])).T @ R  # (r, M m): R^T F^+ R = Z^T Z
         Zb = Z.reshape(Z.shape[0], M, m)
         cov = cov + np.einsum("kia,kib->iab", Zb, Zb)
+    return rounded_blocks(cov)
+
+
+def rounded_blocks(cov: np.ndarray) -> np.ndarray:
+    """Covariance blocks ``(M, m, m)`` symmetrized and their diagonal clipped at zero: the rounding of a
+    difference of positive semi-definite terms, which the exact blocks do not have."""
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-    idx = np.arange(m)
+    idx = np.arange(cov.shape[1])
     cov[:, idx, idx] = np.maximum(cov[:, idx, idx], 0.0)
     return cov
 
