@@ -264,8 +264,6 @@ def _joint(name, parent, child, kind="revolute", axis="0 0 1", extra="", origin=
     (_joint("j1", "a", "b").replace("<parent link='a'/>", ""), "ab", r"joint 'j1' has no <parent link=\.\.\.>"),
     (_joint("j1", "a", "b").replace(" name='j1'", ""), "ab", "<joint> has no name attribute"),
     (_joint("j1", "a", "b").replace("lower='-1'", "lower='low'"), "ab", "<limit lower='low'> must be a finite"),
-    (_joint("j1", "a", "b") + _joint("j2", "b", "c", extra="<mimic joint='j1' multiplier='2'/>"), "abc",
-     r"joint 'j2' mimics 'j1'; coupled \(mimic\) joints are not supported yet"),
     (_joint("j1", "a", "b") + _joint("j2", "b", "c", extra="<mimic joint='jx'/>"), "abc",
      "joint 'j2' mimics 'jx', which is not a joint of the file"),
     (_joint("j1", "a", "b", kind="fixed"), "ab", "has no moving joint"),
@@ -279,7 +277,10 @@ def test_mimic_outside_the_chain_is_fine(tmp_path):
     path = _write(tmp_path / "g.urdf", _urdf(_joint("j1", "a", "b") + _joint("f1", "b", "c") +
                                              _joint("f2", "b", "d", extra="<mimic joint='f1'/>"), "abcd"))
     assert load_robot(f"{path}#b").joint_names == ("j1",)
-    _fails(f"{path}#d", "mimics 'f1'", URDFChainError)
+    _fails(f"{path}#d", "mimics 'f1', which is not on the chain 'a' -> 'd'", URDFChainError)
+    # On the chain, a mimic joint is no coordinate (tests/test_coupled.py has the rest).
+    path.write_text(_urdf(_joint("j1", "a", "b") + _joint("j2", "b", "c", extra="<mimic joint='j1' multiplier='2'/>")))
+    assert load_robot(str(path)).joint_names == ("j1",)
 
 
 @pytest.mark.parametrize("text,match", [

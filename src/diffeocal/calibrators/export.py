@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from diffeocal.calibrators.parametric import ParametricCalibrator
+from diffeocal.robots.coupled import inner
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.export import SENSOR_LINK, TOOL_LINK, ExportError, dh_toml, urdf_text
 from diffeocal.robots.urdf import URDFChain
@@ -63,15 +64,15 @@ def export_model(cal, fmt: str, *, source: str | Path | None = None, sensor_link
     nominal, corrected = stage.robot, geometry_of(stage.robot_)
     kernel = stage is not getattr(cal, "chosen_", cal)
     if fmt == "dh":
-        if not isinstance(nominal, DHChain):
-            raise ExportError(f"--format dh needs a model of a DH robot; this one is a {type(nominal).__name__} "
+        if not isinstance(inner(nominal), DHChain):
+            raise ExportError(f"--format dh needs a model of a DH robot; this one is a {type(inner(nominal)).__name__} "
                               f"(use --format urdf)")
         if source is not None:
             raise ExportError("--robot (the URDF to correct) is for --format urdf")
         return Export(dh_toml(corrected, header=header), stage, kernel)
-    if not isinstance(nominal, (URDFChain, DHChain)):
+    if not isinstance(inner(nominal), (URDFChain, DHChain)):
         raise ExportError(f"--format urdf needs a model of a URDF or DH robot; this one is a "
-                          f"{type(nominal).__name__}")
+                          f"{type(inner(nominal)).__name__}")
     return Export(urdf_text(nominal, corrected, source=source, sensor_link=sensor_link, tool_link=tool_link),
                   stage, kernel)
 

@@ -31,6 +31,7 @@ from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_
 from diffeocal.core import so3
 from diffeocal.core.cbd import nominal
 from diffeocal.core.robust import json_norms, leave_one_out, outlier_report
+from diffeocal.robots.coupled import CoupledChain, inner
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.gravity import GRAVITY, ElasticChain, elastic, has_masses, lumped_labels
 from diffeocal.robots.planar import PlanarChain
@@ -213,9 +214,21 @@ def _urdf(robot: URDFChain) -> Parameterization:
 PARAMETERIZATIONS: dict[type, Callable] = {PlanarChain: _planar, DHChain: _dh, URDFChain: _urdf}
 
 
+def _coupled_apply(r, p):
+    return dataclasses.replace(r, chain=_GEOMETRIC_APPLY[type(r.chain)](r.chain, p))
+
+
+def _coupled(robot: CoupledChain) -> Parameterization:
+    """Coupled joints: the geometry of every moving joint of the chain (the coupling itself is not identified)."""
+    geo = parameterization(robot.chain)
+    return dataclasses.replace(geo, apply=_coupled_apply)
+
+
 def parameterization(robot) -> Parameterization:
     if isinstance(robot, ElasticChain):
         return _elastic(robot)
+    if isinstance(robot, CoupledChain):
+        return _coupled(robot)
     for cls, make in PARAMETERIZATIONS.items():
         if isinstance(robot, cls):
             return make(robot)
@@ -225,7 +238,8 @@ def parameterization(robot) -> Parameterization:
 
 # --- the elastic stage (joint compliance under gravity, robots.gravity) ---------------------------
 
-_GEOMETRIC_APPLY = {PlanarChain: _planar_apply, DHChain: _dh_apply, URDFChain: _urdf_apply}
+_GEOMETRIC_APPLY = {PlanarChain: _planar_apply, DHChain: _dh_apply, URDFChain: _urdf_apply,
+                    CoupledChain: _coupled_apply}
 ELASTIC = "compliance"  # the group's name in params
 
 
@@ -237,7 +251,7 @@ def compliance_labels(robot, mode: str) -> tuple[str, ...]:
     """The elastic group's labels: ``compliance[i]`` (rad/(N m), m/N for a prismatic joint) with a mass model
     (``mode="masses"``), the products ``compliance[i]*m[k]``, ``compliance[i]*mx[k]``, ... without
     (``"lumped"``, :func:`diffeocal.robots.gravity.lumped_labels`)."""
-    return _indexed(ELASTIC, robot.n_joints) if mode == "masses" else lumped_labels(robot.n_joints)
+    return _indexed(ELASTIC, robot.n_joints) if mode == "masses" else lumped_labels(robot)
 
 
 def _elastic(robot: ElasticChain) -> Parameterization:
@@ -269,7 +283,7 @@ def elastic_mode(robot, payload=None) -> str | None:
     """How ``robot``'s elastic stage is parameterized: ``"masses"`` (one compliance per joint, the torques from its
     link masses and ``payload``), ``"lumped"`` (no mass model: the products of compliances and mass moments), or
     None where it has none (a planar arm)."""
-    if not isinstance(robot, (DHChain, URDFChain)):
+    if not isinstance(inner(robot), (DHChain, URDFChain)):
         return None
     heavy = payload is not None and float(np.asarray(payload, dtype=float)[0]) > 0
     return "masses" if has_masses(robot) or heavy else "lumped"

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from diffeocal.core.so3 import np_rpy_from_matrix, np_xyz_rpy_matrix
+from diffeocal.robots.coupled import couplings, inner
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.reading import MAX_LENGTH_M, MAX_URDF_BYTES, RobotSpecError, decode_utf8, read_robot_bytes
 from diffeocal.robots.urdf import (
@@ -121,6 +122,8 @@ def urdf_text(nominal, corrected, *, source: str | Path | None = None, sensor_li
     """The corrected chain as URDF text (module docstring). ``nominal`` and ``corrected``: two
     :class:`URDFChain` (``source``: the robot's URDF file, whose chain must be ``nominal``) or two
     :class:`DHChain` (joint limits ``+-2 pi``; ``source`` must be None)."""
+    coupling = couplings(nominal)
+    nominal, corrected = inner(nominal), inner(corrected)
     if isinstance(nominal, DHChain) and isinstance(corrected, DHChain):
         if source is not None:
             raise ExportError("a DH robot has no URDF file to correct: leave out the source")
@@ -131,6 +134,7 @@ def urdf_text(nominal, corrected, *, source: str | Path | None = None, sensor_li
         rows = dataclasses.replace(corrected, base=nominal.base, tool=np.zeros(3), tool_rpy=np.zeros(3))
         dh_toml(corrected)  # the same checks as the table: a geometry the robot readers accept
         root, last = dh_urdf_tree(rows, name=name)
+        _add_mimics(root, [f"joint_{i}" for i in range(1, nominal.n_joints + 1)], coupling)
         _check_names({"base_link", "flange"} | {f"link_{i}" for i in range(1, nominal.n_joints + 1)},
                      sensor_link, tool_link)
         fixed_joint(root, last, tool_link, np_xyz_rpy_matrix(np.asarray(corrected.tool),
@@ -142,13 +146,29 @@ def urdf_text(nominal, corrected, *, source: str | Path | None = None, sensor_li
         raise ExportError(f"URDF export needs a URDF or DH robot, not {type(nominal).__name__}")
     _check_lengths(_frames(corrected), corrected.joint_names)
     if source is None:
-        return _bare_urdf(nominal, corrected, sensor_link, tool_link, name)
-    return _edit_urdf(Path(source), nominal, corrected, sensor_link, tool_link)
+        return _bare_urdf(nominal, corrected, sensor_link, tool_link, name, coupling)
+    return _edit_urdf(Path(source), nominal, corrected, sensor_link, tool_link, coupling)
 
 
-def _bare_urdf(nominal: URDFChain, corrected: URDFChain, sensor_link: str, tool_link: str, name: str) -> str:
+def _add_mimics(root, names: list[str], coupling: list[dict | None]) -> None:
+    """A ``<mimic>`` in each coupled joint of ``root`` (joint ``i`` named ``names[i]``). URDF's mimic follows one
+    joint; a joint driven by a combination of several has no URDF form."""
+    joints = {j.get("name"): j for j in root.iter("joint")}
+    for name, c in zip(names, coupling):
+        if c is None:
+            continue
+        if len(c["joints"]) != 1:
+            raise ExportError(f"joint {name!r} follows a combination of {len(c['joints'])} joints; a URDF <mimic> "
+                              "follows one joint (use --format dh)")
+        (leader, mult), = c["joints"].items()
+        ET.SubElement(joints[name], "mimic", joint=names[leader], multiplier=repr(mult + 0.0),
+                      offset=repr(c["offset"] + 0.0))
+
+
+def _bare_urdf(nominal: URDFChain, corrected: URDFChain, sensor_link: str, tool_link: str, name: str,
+               coupling: list[dict | None]) -> str:
     """A URDF of the chain alone: ``base_link``, one link per moving joint (the last is the tip link), the
-    nominal base folded into the first origin, and the added frames."""
+    nominal base folded into the first origin, the coupled joints' ``<mimic>``, and the added frames."""
     names = [nominal.base_link] + [f"{j}_link" for j in nominal.joint_names[:-1]] + [nominal.tip_link]
     _check_names(set(names), sensor_link, tool_link)
     root = ET.Element("robot", name=name)
@@ -165,6 +185,7 @@ def _bare_urdf(nominal: URDFChain, corrected: URDFChain, sensor_link: str, tool_
         if t != "continuous":
             ET.SubElement(j, "limit", lower=repr(lo if math.isfinite(lo) else -2 * math.pi),
                           upper=repr(hi if math.isfinite(hi) else 2 * math.pi), effort="0", velocity="0")
+    _add_mimics(root, list(nominal.joint_names), coupling)
     fixed_joint(root, nominal.tip_link, tool_link, _tool_origin(np.eye(4), corrected))
     fixed_joint(root, nominal.base_link, sensor_link, np.linalg.inv(sensor_from_base(nominal, corrected)))
     ET.indent(root)
@@ -181,12 +202,16 @@ def _matrix(el) -> np.ndarray:
     return np_xyz_rpy_matrix(xyz, rpy)
 
 
-def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link: str, tool_link: str) -> str:
-    """The robot's own URDF with the chain's moving joints' origins corrected and the frames appended."""
+def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link: str, tool_link: str,
+               coupling: list[dict | None]) -> str:
+    """The robot's own URDF with the chain's moving joints' origins corrected and the frames appended (its
+    ``<mimic>`` elements stay: the coupling must be the model's)."""
     from lxml import etree
 
     chain = load_urdf(path, tip=nominal.tip_link, base_link=nominal.base_link)
-    same = (chain.joint_names == nominal.joint_names and chain.joint_types == nominal.joint_types
+    same_coupling = couplings(chain) == coupling
+    chain = inner(chain)
+    same = (same_coupling and chain.joint_names == nominal.joint_names and chain.joint_types == nominal.joint_types
             and np.allclose(np.asarray(chain.origin_xyz), np.asarray(nominal.origin_xyz), rtol=0, atol=1e-9)
             and np.allclose(np.asarray(chain.origin_rpy), np.asarray(nominal.origin_rpy), rtol=0, atol=1e-9)
             and np.allclose(np.asarray(chain.axes), np.asarray(nominal.axes), rtol=0, atol=1e-9)
@@ -195,7 +220,8 @@ def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link
             and np.allclose(np.asarray(nominal.base), np.eye(4), rtol=0, atol=1e-12))
     if not same:
         raise ExportError(f"{path}: its chain {nominal.base_link} -> {nominal.tip_link} is not the model's nominal "
-                          f"robot (joints, origins, axes or base differ); give the URDF the model was calibrated "
+                          f"robot (joints, couplings, origins, axes or base differ); give the URDF the model was "
+                          f"calibrated "
                           f"with")
     data = read_robot_bytes(path, MAX_URDF_BYTES, URDFChainError, missing="no such URDF file")
     decode_utf8(path, data, URDFChainError)
@@ -237,6 +263,8 @@ def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link
 def dh_toml(chain: DHChain, *, header: str = "") -> str:
     """The DH table ``chain`` in the TOML robot format (``robots.spec``; angles in radians, lengths in metres,
     every number as the shortest string that reads back to the same double). ``header``: comment lines."""
+    coupling = couplings(chain)
+    chain = inner(chain)
     if not isinstance(chain, DHChain):
         raise ExportError(f"a DH table needs a DH robot, not {type(chain).__name__}")
     num = lambda v: repr(float(v) + 0.0)  # noqa: E731
@@ -245,10 +273,13 @@ def dh_toml(chain: DHChain, *, header: str = "") -> str:
     lines += [f'convention = "{"modified" if chain.modified else "standard"}"', 'angle_unit = "rad"',
               f"tool = {vec(chain.tool)}", f"tool_rpy = {vec(chain.tool_rpy)}",
               "base = [" + ", ".join(vec(r) for r in np.asarray(chain.base)) + "]"]
-    for a, al, d, th, rev in zip(np.asarray(chain.a), np.asarray(chain.alpha), np.asarray(chain.d),
-                                 np.asarray(chain.theta), chain.revolute):
+    for a, al, d, th, rev, c in zip(np.asarray(chain.a), np.asarray(chain.alpha), np.asarray(chain.d),
+                                    np.asarray(chain.theta), chain.revolute, coupling):
         lines += ["", "[[joints]]", f"a = {num(a)}", f"alpha = {num(al)}", f"d = {num(d)}", f"theta = {num(th)}",
                   f'type = "{"revolute" if rev else "prismatic"}"']
+        if c is not None:  # rows numbered from 1, as the reader takes them
+            lines += ["coupling = { " + ", ".join(f'"{k + 1}" = {num(v)}' for k, v in c["joints"].items()) + " }",
+                      f"coupling_offset = {num(c['offset'])}"]
     text = "\n".join(lines) + "\n"
     # Read back as `--robot corrected.toml` would: a table its reader refuses is not written.
     import tomllib

@@ -31,6 +31,7 @@ from jax import Array
 from jax.tree_util import register_dataclass
 
 from diffeocal.core.so3 import axis_angle, exp_revolute_rp, rpy_matrix
+from diffeocal.robots.coupled import COUPLING_TOL, CoupledChain, inner
 from diffeocal.robots.dh import DHChain, _rot_x, _rot_z, _trans
 from diffeocal.robots.poe import PoEChain
 from diffeocal.robots.urdf import URDFChain
@@ -144,7 +145,10 @@ def _torques_from(revolute, axes, points, c, f):
 def gravity_torques(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
     """Static joint torques ``tau(q): (n,)`` (N m, or N for prismatic joints) for ``q: (n,)``; see the module's
     sign convention. ``gravity: (3,)`` in the base frame (m/s^2); ``payload``: ``(mass, cx, cy, cz)`` in the
-    flange frame or None. Batch with ``jax.vmap``."""
+    flange frame or None. Batch with ``jax.vmap``. For coupled joints (:class:`~diffeocal.robots.coupled.
+    CoupledChain`) the torques on the coordinates, ``A^T tau(A q + b)``."""
+    if isinstance(robot, CoupledChain):
+        return robot.reduce(gravity_torques(robot.chain, robot.expand(q), gravity, payload))
     axes, points, body_R, body_p = chain_frames(robot, q)
     m, s = _bodies(robot, payload)
     c = body_p + jnp.einsum("kab,kb->ka", body_R, s)
@@ -153,6 +157,8 @@ def gravity_torques(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
 
 def potential_energy(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
     """``V(q) = -sum_k m_k g . c_k(q)`` (J): ``gravity_torques = -grad V``."""
+    if isinstance(robot, CoupledChain):
+        return potential_energy(robot.chain, robot.expand(q), gravity, payload)
     _, _, body_R, body_p = chain_frames(robot, q)
     m, s = _bodies(robot, payload)
     c = body_p + jnp.einsum("kab,kb->ka", body_R, s)
@@ -161,39 +167,52 @@ def potential_energy(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
 
 # --- lumped coefficients ------------------------------------------------------------------------------
 
-def lumped_pairs(n: int) -> tuple[tuple[int, int], ...]:
-    """``(i, k)`` with ``0 <= i <= k < n``: joint ``i``'s compliance times body ``k``'s mass moments. The
-    payload is rigid with the last body, so it lumps into body ``n - 1``."""
-    return tuple((i, k) for i in range(n) for k in range(i, n))
+def lumped_pairs(robot) -> tuple[tuple[int, int], ...]:
+    """``(j, k)``: coordinate ``j``'s compliance times body ``k``'s mass moments, for every body that the first
+    joint ``j`` moves carries (``robot``: a chain, or its number of joints ``n`` for ``0 <= j <= k < n``). With
+    coupled joints body ``k`` counts from the first moving joint that coordinate ``j`` drives. The payload is
+    rigid with the last body, so it lumps into body ``n - 1``."""
+    if isinstance(robot, (int, np.integer)):
+        return tuple((i, k) for i in range(robot) for k in range(i, robot))
+    if not isinstance(robot, CoupledChain):
+        return lumped_pairs(robot.n_joints)
+    A = np.abs(np.asarray(robot.matrix)) > COUPLING_TOL
+    first = [int(np.flatnonzero(A[:, j])[0]) for j in range(robot.n_joints)]
+    return tuple((j, k) for j in range(robot.n_joints) for k in range(first[j], robot.n_moving))
 
 
 LUMPED_PARTS = ("m", "mx", "my", "mz")
 
 
-def lumped_labels(n: int) -> tuple[str, ...]:
-    """``compliance[i]*m[k]``, ``compliance[i]*mx[k]``, ...: the products of joint ``i``'s compliance with body
-    ``k``'s mass and first mass moments ``m s`` (in its frame), in rad/(N m) times kg and kg m."""
-    return tuple(f"compliance[{i}]*{part}[{k}]" for i, k in lumped_pairs(n) for part in LUMPED_PARTS)
+def lumped_labels(robot) -> tuple[str, ...]:
+    """``compliance[j]*m[k]``, ``compliance[j]*mx[k]``, ...: the products of coordinate ``j``'s compliance with body
+    ``k``'s mass and first mass moments ``m s`` (in its frame), in rad/(N m) times kg and kg m, for the pairs of
+    :func:`lumped_pairs` (``robot``: a chain or ``n``)."""
+    return tuple(f"compliance[{j}]*{part}[{k}]" for j, k in lumped_pairs(robot) for part in LUMPED_PARTS)
 
 
 def lumped_deflection(robot, q: Array, coef: Array, gravity=GRAVITY) -> Array:
     """``C tau(q)`` from the lumped coefficients ``coef: (4 P,)`` (``lumped_labels`` order): linear in them, since
-    ``tau_i`` is linear in the bodies' ``(m_k, m_k s_k)``. No mass model needed."""
-    n = robot.n_joints
-    axes, points, body_R, body_p = chain_frames(robot, q)
+    ``tau_i`` is linear in the bodies' ``(m_k, m_k s_k)``. No mass model needed.
+
+    Per moving joint ``i`` and body ``k >= i`` the torque is ``B_ik . (m_k, m_k s_k)`` with, for a revolute joint
+    of axis ``a_i`` through ``p_i``, ``B_ik = (a_i . ((o_k - p_i) x g), R_k^T (g x a_i))`` (``o_k``, ``R_k`` body
+    ``k``'s frame) and for a prismatic one ``(a_i . g, 0, 0, 0)``; coordinate ``j`` feels ``sum_i A_ij B_ik``
+    (``A`` the coupling, the identity without one)."""
+    chain, A = (robot.chain, robot.matrix) if isinstance(robot, CoupledChain) else (robot, None)
+    axes, points, body_R, body_p = chain_frames(chain, robot.expand(q) if A is not None else q)
     g = jnp.asarray(gravity, dtype=jnp.float64)
-    pairs = lumped_pairs(n)
-    ii = np.array([i for i, _ in pairs])
-    kk = np.array([k for _, k in pairs])
-    th = coef.reshape(len(pairs), 4)
-    a, p = axes[ii], points[ii]
-    # revolute: a_i . ((o_k - p_i) x g) th_m + a_i . ((R_k th_ms) x g); prismatic: a_i . g th_m
-    rev = jnp.asarray(robot.revolute)[ii]
-    lever = jnp.einsum("pj,pj->p", a, jnp.cross(body_p[kk] - p, g))
-    moment = jnp.einsum("pj,pj->p", a, jnp.cross(jnp.einsum("pab,pb->pa", body_R[kk], th[:, 1:]), g))
-    push = a @ g
-    terms = jnp.where(rev, lever * th[:, 0] + moment, push * th[:, 0])
-    return jax.ops.segment_sum(terms, jnp.asarray(ii), num_segments=n)
+    nm = axes.shape[0]
+    lever = jnp.einsum("ij,ikj->ik", axes, jnp.cross(body_p[None, :nm] - points[:, None], g))
+    turn = jnp.einsum("kba,ib->ika", body_R[:nm], jnp.cross(g, axes))
+    push = jnp.broadcast_to((axes @ g)[:, None, None] * jnp.array([1.0, 0.0, 0.0, 0.0]), (nm, nm, 4))
+    B = jnp.where(jnp.asarray(chain.revolute)[:, None, None], jnp.concatenate([lever[..., None], turn], -1), push)
+    B = B * jnp.asarray(np.triu(np.ones((nm, nm))))[..., None]  # joint i carries bodies k >= i only
+    W = B if A is None else jnp.einsum("ij,ikc->jkc", A, B)
+    pairs = lumped_pairs(robot)
+    jj, kk = np.array([j for j, _ in pairs]), np.array([k for _, k in pairs])
+    terms = jnp.sum(W[jj, kk] * coef.reshape(len(pairs), 4), axis=1)
+    return jax.ops.segment_sum(terms, jnp.asarray(jj), num_segments=robot.n_joints)
 
 
 # --- the elastic chain --------------------------------------------------------------------------------
@@ -252,8 +271,8 @@ class ElasticChain:
 
 def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=None) -> ElasticChain:
     """An :class:`ElasticChain` around ``chain`` (compliances zero unless ``coef``), its inputs checked."""
-    if not isinstance(chain, ELASTIC_KINDS):
-        raise TypeError(f"an elastic stage needs a DH, URDF or PoE chain, not {type(chain).__name__}")
+    if not isinstance(inner(chain), ELASTIC_KINDS):
+        raise TypeError(f"an elastic stage needs a DH, URDF or PoE chain, not {type(inner(chain)).__name__}")
     if mode not in MODES:
         raise ValueError(f"elastic mode must be one of {', '.join(MODES)}, got {mode!r}")
     g = np.asarray(gravity, dtype=np.float64)
@@ -267,7 +286,7 @@ def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=Non
     if mode == "masses" and not has_masses(chain) and not pl[0] > 0:
         raise ValueError("joint compliances need a mass model: the robot has no link masses (URDF <inertial>, "
                          "'mass' and 'com' per joint in a DH or PoE file) and no payload; use the lumped mode")
-    size = chain.n_joints if mode == "masses" else len(lumped_labels(chain.n_joints))
+    size = chain.n_joints if mode == "masses" else len(lumped_labels(chain))
     c = np.zeros(size) if coef is None else np.asarray(coef, dtype=np.float64)
     if c.shape != (size,):
         raise ValueError(f"elastic chain ({mode}): {size} coefficients expected, got shape {c.shape}")

@@ -72,8 +72,19 @@ def from_spec(spec: dict):
             return ElasticChain.from_spec(spec, chain)
         except (KeyError, TypeError, ValueError) as e:
             raise RobotSpecError(f"invalid 'elastic' robot spec: {type(e).__name__}: {e}") from e
+    elif kind == "coupled":  # coupled (mimic) joints (robots.coupled): the chain of moving joints, then the coupling
+        from diffeocal.robots.coupled import CoupledChain
+
+        if not isinstance(spec.get("chain"), dict) or spec["chain"].get("kind") not in ("dh", "urdf"):
+            raise RobotSpecError("a coupled robot spec needs 'chain', the spec of a DH or URDF chain")
+        chain = from_spec(spec["chain"])
+        try:
+            return CoupledChain.from_spec(spec, chain)
+        except (KeyError, TypeError, ValueError) as e:
+            raise RobotSpecError(f"invalid 'coupled' robot spec: {type(e).__name__}: {e}") from e
     else:
-        raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf', 'poe' or 'elastic')")
+        raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf', 'poe', 'elastic' or "
+                             "'coupled')")
     try:
         return cls.from_spec(spec)
     except RobotSpecError:
@@ -293,7 +304,7 @@ def _string(path, where, value) -> str:
 # --- models from tables -----------------------------------------------------------------------------
 
 DH_KEYS = ("kind", "convention", "angle_unit", "tool", "tool_rpy", "base", "joints")
-DH_ROW_KEYS = ("a", "alpha", "d", "theta", "type", "mass", "com")
+DH_ROW_KEYS = ("a", "alpha", "d", "theta", "type", "mass", "com", "coupling", "coupling_offset")
 MAX_MASS_KG = 1e4
 
 
@@ -328,6 +339,7 @@ def _dh_from_table(path: Path, table: dict) -> DHChain:
         rows.append((_length(path, f"joint {i} a", j["a"]), _angle(path, f"joint {i} alpha", j["alpha"], unit),
                      _length(path, f"joint {i} d", j["d"]), _angle(path, f"joint {i} theta", j["theta"], unit),
                      kind == "revolute"))
+    couplings = [_dh_coupling(path, i, j, len(table["joints"]), unit) for i, j in enumerate(table["joints"], start=1)]
     base = None if table.get("base") is None else _rigid(path, "base", table["base"])
     tool = table.get("tool")
     if tool is not None:
@@ -339,8 +351,42 @@ def _dh_from_table(path: Path, table: dict) -> DHChain:
                                  f"angle_unit {unit!r})")
         tool_rpy = _angles(path, "tool_rpy", tool_rpy, 3, unit)
     a, alpha, d, theta, rev = zip(*rows)
-    return DHChain(a=a, alpha=alpha, d=d, theta=theta, revolute=rev, modified=convention == "modified",
-                   base=base, tool=tool, tool_rpy=tool_rpy, **_masses(path, table["joints"], "the link's DH frame"))
+    chain = DHChain(a=a, alpha=alpha, d=d, theta=theta, revolute=rev, modified=convention == "modified",
+                    base=base, tool=tool, tool_rpy=tool_rpy, **_masses(path, table["joints"], "the link's DH frame"))
+    from diffeocal.robots.coupled import CouplingError, coupled
+
+    try:
+        return coupled(chain, couplings)
+    except CouplingError as e:
+        raise RobotSpecError(f"{path}: {e}") from None
+
+
+def _dh_coupling(path, i: int, row: dict, n: int, unit: str) -> dict | None:
+    """Row ``i``'s ``coupling`` (``{row: coefficient}``, rows numbered from 1, as TOML/JSON strings or YAML
+    integers) and ``coupling_offset`` (in ``angle_unit`` for a revolute row, metres for a prismatic one) as
+    :func:`diffeocal.robots.coupled.resolve` takes them, rows from 0; None for an independent row."""
+    if "coupling" not in row:
+        if "coupling_offset" in row:
+            raise RobotSpecError(f"{path}: joint {i} has coupling_offset but no coupling")
+        return None
+    table = row["coupling"]
+    if not isinstance(table, dict) or not table:
+        raise RobotSpecError(f"{path}: joint {i} coupling must be a table {{row = coefficient}} (rows numbered from "
+                             f"1), got {_type_name(table)}")
+    joints = {}
+    for key, coef in table.items():
+        try:
+            leader = int(key)
+        except (TypeError, ValueError):
+            leader = 0
+        if str(key).strip() != str(leader) or not 1 <= leader <= n:
+            raise RobotSpecError(f"{path}: joint {i} coupling names row {key!r}; rows are numbered 1 to {n}")
+        joints[leader - 1] = _number(path, f"joint {i} coupling[{key}]", coef)
+    prismatic = row.get("type", "revolute") == "prismatic"
+    where = f"joint {i} coupling_offset"
+    offset = row.get("coupling_offset", 0.0)
+    offset = _length(path, where, offset) if prismatic else _angle(path, where, offset, unit)
+    return {"joints": joints, "offset": offset}
 
 
 PLANAR_KEYS = ("kind", "lengths", "offsets", "base")
@@ -454,8 +500,33 @@ def _urdf_spec_from_table(path: Path, table: dict):
     return from_spec(table)
 
 
+def _coupled_from_table(path: Path, table: dict):
+    """A saved ``CoupledChain`` (``kind = "coupled"``, as ``to_spec`` writes it): its chain read and checked as a
+    file of its own kind (DH or URDF), then the coupling (``robots.coupled``)."""
+    _keys(path, "top level", table, ("kind", "chain", "coordinates", "matrix", "offset"))
+    chain = table.get("chain")
+    if not isinstance(chain, dict) or chain.get("kind") not in ("dh", "urdf"):
+        raise RobotSpecError(f"{path}: a coupled robot needs 'chain', a DH or URDF chain (kind = 'dh' or 'urdf')")
+    chain = _model_from_table(path, chain)
+    from diffeocal.robots.coupled import CoupledChain, CouplingError
+
+    missing = [k for k in ("coordinates", "matrix", "offset") if k not in table]
+    if missing:
+        raise RobotSpecError(f"{path}: a coupled robot lacks {', '.join(missing)}")
+    try:
+        coords = _list(path, "coordinates", table["coordinates"], what="moving-joint indices")
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in coords):
+            raise RobotSpecError(f"{path}: coordinates must be integers (moving-joint indices), got {coords!r}"[:300])
+        matrix = np.array([[_number(path, "matrix", v) for v in _list(path, "matrix", r)]
+                           for r in _list(path, "matrix", table["matrix"], what="rows")])
+        offset = np.array([_number(path, "offset", v) for v in _list(path, "offset", table["offset"])])
+        return CoupledChain(chain, matrix, offset, tuple(coords))
+    except (CouplingError, ValueError, TypeError) as e:
+        raise RobotSpecError(f"{path}: {e}") from None
+
+
 TABLE_KINDS = {"dh": _dh_from_table, "planar": _planar_from_table, "poe": _poe_from_table,
-               "urdf": _urdf_spec_from_table}
+               "urdf": _urdf_spec_from_table, "coupled": _coupled_from_table}
 
 
 def _model_from_table(path: Path, table: dict):

@@ -11,7 +11,7 @@ the part before the error, silently) or declares entities; a root other than ``<
 unexpanded xacro); unnamed or duplicate links and joints; a joint whose parent or child is not a link of the
 file (yourdfpy keeps it, and the chain would lose it); non-numeric or non-finite numbers, origin angles of
 more than one turn; a link with two parents or a closed loop of joints. In the chain itself: joints other than
-revolute, continuous, prismatic and fixed; coupled (mimic) joints, not supported yet; a zero axis; a
+revolute, continuous, prismatic and fixed; a mimic joint that follows a joint off the chain, or a cycle of them; a zero axis; a
 prismatic joint without limits; more than ``MAX_JOINTS`` moving joints or a joint more than ``MAX_LENGTH_M``
 from the previous one. Outside the chain a file may hold any of the joints yourdfpy reads.
 """
@@ -179,9 +179,11 @@ class URDFChain:
     # --- files ----------------------------------------------------------------------------------------
 
     @classmethod
-    def from_urdf(cls, path, tip: str | None = None, base_link: str | None = None, tool=None) -> "URDFChain":
+    def from_urdf(cls, path, tip: str | None = None, base_link: str | None = None, tool=None):
         """The chain ``base_link -> tip`` of a URDF file. ``base_link`` defaults to the tree's root; ``tip``
-        to the deepest link (see ``_default_tip``); ``tool: (3,)`` the measured point in the tip frame."""
+        to the deepest link (see ``_default_tip``); ``tool: (3,)`` the measured point in the tip frame. A chain
+        with ``<mimic>`` joints comes as a :class:`~diffeocal.robots.coupled.CoupledChain` around this class,
+        its coordinates the independent joints."""
         return _chain_from_urdf(Path(path), tip=tip, base_link=base_link, tool=tool)
 
     def to_spec(self) -> dict:
@@ -224,7 +226,7 @@ class URDFChain:
         )
 
 
-def load_urdf(path, tip: str | None = None, base_link: str | None = None, tool=None) -> URDFChain:
+def load_urdf(path, tip: str | None = None, base_link: str | None = None, tool=None):
     """Shorthand for ``URDFChain.from_urdf``."""
     return URDFChain.from_urdf(path, tip=tip, base_link=base_link, tool=tool)
 
@@ -392,7 +394,7 @@ def _default_tip(path: Path, base_link: str, children: dict) -> str:
     return max(cands, key=lambda b: (b[1], -b[2]))[3]
 
 
-def _chain_from_urdf(path: Path, tip, base_link, tool) -> URDFChain:
+def _chain_from_urdf(path: Path, tip, base_link, tool):
     robot = _load_yourdfpy(path).robot
     links = [lk.name for lk in robot.links]
     link_set = set(links)
@@ -436,9 +438,6 @@ def _chain_from_urdf(path: Path, tip, base_link, tool) -> URDFChain:
         if j.type not in MOVING:
             raise URDFChainError(f"{path}: joint {j.name!r} is of type {j.type!r}; only revolute, continuous, "
                                  "prismatic and fixed joints are supported in a serial chain")
-        if j.mimic is not None:  # its angle follows another joint's: not an independent coordinate of q
-            raise URDFChainError(f"{path}: joint {j.name!r} mimics {j.mimic.joint!r}; coupled (mimic) joints are not "
-                                 "supported yet in a serial chain (make it fixed, or end the chain before it)")
         ax = np.asarray(j.axis, dtype=float)
         if ax.shape != (3,) or not np.all(np.isfinite(ax)) or not np.linalg.norm(ax) > 1e-12:
             raise URDFChainError(f"{path}: joint {j.name!r} has a zero (or invalid) axis vector {ax.tolist()}; a "
@@ -462,10 +461,41 @@ def _chain_from_urdf(path: Path, tip, base_link, tool) -> URDFChain:
     if len(types) > MAX_JOINTS:
         raise URDFChainError(f"{path}: the chain {base_link!r} -> {tip!r} has {len(types)} moving joints; at most "
                              f"{MAX_JOINTS} are supported")
-    return URDFChain(origin_xyz=np.array(xyz), origin_rpy=np.array(rpy), axes=np.array(axes),
-                     joint_types=tuple(types), tip_xyz=pending[:3, 3], tip_rpy=np_rpy_from_matrix(pending[:3, :3]),
-                     tool=tool, joint_names=tuple(names), limits=tuple(limits), base_link=base_link, tip_link=tip,
-                     source=str(path), masses=masses, coms=coms)
+    chain = URDFChain(origin_xyz=np.array(xyz), origin_rpy=np.array(rpy), axes=np.array(axes),
+                      joint_types=tuple(types), tip_xyz=pending[:3, 3], tip_rpy=np_rpy_from_matrix(pending[:3, :3]),
+                      tool=tool, joint_names=tuple(names), limits=tuple(limits), base_link=base_link, tip_link=tip,
+                      source=str(path), masses=masses, coms=coms)
+    moving = [j for j in path_joints if j.type in MOVING]
+    if all(j.mimic is None for j in moving):
+        return chain
+    return _with_mimics(path, chain, moving, {j.name: j for j in robot.joints})
+
+
+def _with_mimics(path: Path, chain: URDFChain, moving: list, joints: dict):
+    """The chain's ``<mimic>`` joints as a :class:`~diffeocal.robots.coupled.CoupledChain`: joint ``i`` at
+    ``multiplier q_leader + offset`` (URDF's defaults 1 and 0). The leader must be a moving joint of the same
+    chain (a joint off the chain is no column of the measurements), and mimic chains are followed to it."""
+    from diffeocal.robots.coupled import CouplingError, coupled
+
+    index = {j.name: i for i, j in enumerate(moving)}
+    couplings = []
+    for j in moving:
+        if j.mimic is None:
+            couplings.append(None)
+            continue
+        leader = j.mimic.joint
+        if leader not in index:
+            where = "a fixed joint" if joints[leader].type == "fixed" else "not on the chain"
+            raise URDFChainError(f"{path}: joint {j.name!r} mimics {leader!r}, which is {where} "
+                                 f"{chain.base_link!r} -> {chain.tip_link!r}; a mimic joint must follow a moving joint "
+                                 "of the chain")
+        mult = 1.0 if j.mimic.multiplier is None else float(j.mimic.multiplier)
+        off = 0.0 if j.mimic.offset is None else float(j.mimic.offset)
+        couplings.append({"joints": {index[leader]: mult}, "offset": off})
+    try:
+        return coupled(chain, couplings, list(chain.joint_names))
+    except CouplingError as e:
+        raise URDFChainError(f"{path}: {e}") from None
 
 
 def _chain_inertials(robot, moving: list, children: dict):
