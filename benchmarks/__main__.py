@@ -19,6 +19,7 @@ import traceback
 from pathlib import Path
 
 from benchmarks._common import RESULTS
+from diffeocal.resources import relieve_mappings
 
 # result name -> (module, arguments of the full run, arguments of the --quick run)
 RESULTS_MADE = {
@@ -76,6 +77,7 @@ def main(argv=None) -> int:
         bench_args = [*(quick if args.quick else full), "--out", str(out)]
         print(f"== {name}: python -m benchmarks.{module} {' '.join(bench_args)}", flush=True)
         t0 = time.perf_counter()
+        relieve_mappings()  # every benchmark in one process (resources.relieve_mappings)
         try:
             code = importlib.import_module(f"benchmarks.{module}").main(bench_args) or 0
         except SystemExit as e:  # argparse errors and refusals

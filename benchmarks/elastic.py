@@ -6,17 +6,22 @@ joints, realistic link masses, the other arm and the head as fixed branches on t
 the URDF with errors on every joint origin (``|dxyz|`` up to 1 mm per axis, ``|drpy|`` up to 0.1 deg), joint
 offsets up to 0.1 deg and joint compliances (relative weights 0.5 for the torso, 1 for the shoulder, 2 for the
 upper arm and elbow, 4 for the wrist) scaled so that the flange sags by ``--sag`` (default 10 mm) with the arm
-stretched forward; its deflection solved to convergence (``q_a = q + C tau(q_a)``, where the stage takes one
-step), with the nominal masses. Measurements: a marker 3 cm off the flange, in a motion-capture frame (turned
-30 deg, 1.3 m away), Gaussian noise 0.5 mm per axis, 500 postures uniform within the joint limits. No link
-bending, no gear errors: the noise floor is the mean norm of the noise, ``sigma sqrt(8 / pi)``.
+stretched forward; link bending: every joint tilts under the gravity moment across its axis, with lateral
+compliances of the same relative weights and twice as stiff about one of the two axes across it as about the
+other (the stage's model is isotropic: one lateral compliance per joint), scaled so that bending alone moves the
+stretched arm's marker by ``--bend`` (default 5 mm); joint deflection and tilts solved to convergence
+(``q_a = q + C tau(q_a)``, tilts at ``q_a``, where the stage takes one step), with the nominal masses.
+Measurements: a marker 3 cm off the flange, in a motion-capture frame (turned 30 deg, 1.3 m away), Gaussian
+noise 0.5 mm per axis, 500 postures uniform within the joint limits. No gear errors: the noise floor is the
+mean norm of the noise, ``sigma sqrt(8 / pi)``.
 Rows (the same 400 training / 100 held-out postures): rigid frames; geometric (``parametric``, its default
-parameters); geometric + elastic (``--params default,compliance``, the nominal masses); geometric + lumped
-elastic (the same without masses: compliance x mass-moment products); each of the first three with the
-diffeomorphisms on top (``parametric+diffeo``, kernel choices by leave-one-out); the default (``auto``, which
-tries the elastic stage on a robot with link masses and keeps it where cross-validation says it helps; its
-choice is recorded). Compliances: the geometric + elastic fit on all 500 postures, against the simulated ones
-(relative error, where identifiable).
+parameters); geometric + elastic (``--params default,compliance``, the nominal masses); geometric + elastic +
+lateral (``default,compliance,lateral``); geometric + lumped elastic (compliance x mass-moment products, no
+masses); each of the first four with the diffeomorphisms on top (``parametric+diffeo``, kernel choices by
+leave-one-out); the default (``auto``, which tries the joint-compliance stage on a robot with link masses and
+keeps it where cross-validation says it helps, not the lateral one; its choice is recorded). Compliances: the
+geometric + elastic + lateral fit on all 500 postures, against the simulated ones (relative error, where
+identifiable), and its lateral compliances beside the simulated pair.
 
 **TIAGo** (real, ``../shared/data/tiago``, 34 postures, 8-fold cross-validation as in ``benchmarks/tiago.py``; its
 URDF has inertials): rigid frames, + compliance, + link corrections, + both, each with the diffeomorphisms on
@@ -44,7 +49,8 @@ from diffeocal.calibrators import ParametricCalibrator, ParametricThenDiffeo, Ri
 from diffeocal.calibrators.auto import AutoCalibrator
 from diffeocal.calibrators.frames import FRAME_PARAMS
 from diffeocal.robots import load_urdf
-from diffeocal.robots.gravity import gravity_torques
+from diffeocal.robots.gravity import gravity_torques, lateral_tilts
+from diffeocal.resources import relieve_mappings
 from diffeocal.robots.simulated import sample_configurations
 from diffeocal.stats import summary
 
@@ -53,6 +59,8 @@ MARKER = (0.0, 0.03, -0.02)  # in the flange frame, metres
 WEIGHTS = (0.5, 0.5, 1.0, 1.0, 2.0, 2.0, 4.0, 4.0, 4.0)
 STRETCHED = (0.0, 0.0, -np.pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # the arm forward, horizontal
 ELASTIC = ["default", "compliance"]
+LATERAL = [*ELASTIC, "lateral"]
+ANISOTROPY = (1.0, 0.5)  # the simulated lateral compliances about the two axes across each joint, relative
 STATS = ("mean", "median", "p95", "max")
 
 
@@ -65,6 +73,7 @@ class SimulatedHumanoid:
     """The "real" robot of the module docstring (all draws from ``seed``)."""
 
     sag: float = 10e-3
+    bend: float = 5e-3
     seed: int = 0
 
     def __post_init__(self):
@@ -88,23 +97,47 @@ class SimulatedHumanoid:
         fk = self.true_chain.fk
         sag_per_unit = float(jnp.linalg.norm(fk(q + h * dq) - fk(q - h * dq))) / (2 * h)
         self.compliance = w * self.sag / sag_per_unit
+        # Two axes across each joint's (local) axis, and the tilt per unit lateral compliance scale.
+        ax = np.asarray(r0.axes) / np.linalg.norm(np.asarray(r0.axes), axis=1, keepdims=True)
+        e1 = np.cross(ax, np.where(np.abs(ax[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        self.across = np.stack([e1, np.cross(ax, e1)], axis=1)  # (n, 2, 3)
+        self.lateral = w[:, None] * np.asarray(ANISOTROPY)[None]
+        tilt = np.asarray(self._tilts(q[None]))[0]
+        sag_per_unit = float(jnp.linalg.norm(self.true_chain.transform(q, h * tilt)[:3, 3]
+                                             - self.true_chain.transform(q, -h * tilt)[:3, 3])) / (2 * h)
+        self.lateral = self.lateral * self.bend / sag_per_unit
 
-    def joint_angles(self, q) -> np.ndarray:
-        """The deflected joint angles, ``q_a = q + C tau(q_a)`` to convergence (8 fixed-point steps)."""
+    def _tilts(self, qa) -> np.ndarray:
+        """The simulated tilts ``(M, n, 3)`` at ``qa``: the lateral gravity moment in each joint's frame
+        (``lateral_tilts`` with unit compliance), split along the two axes across the joint, each scaled by its
+        own compliance."""
+        unit = jax.jit(jax.vmap(lambda x: lateral_tilts(self.true_chain, x, jnp.ones(self.nominal.n_joints))))
+        L = np.asarray(unit(jnp.asarray(qa)))
+        parts = np.einsum("mia,ija->mij", L, self.across) * self.lateral[None]
+        return np.einsum("mij,ija->mia", parts, self.across)
+
+    def deflected(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """The deflected joint angles and tilts, ``q_a = q + C tau(q_a)`` and the tilts at ``q_a``, to convergence
+        (8 fixed-point steps)."""
         tau = jax.jit(jax.vmap(lambda x: gravity_torques(self.true_chain, x)))
         qa = np.asarray(q, dtype=float)
         for _ in range(8):
             qa = q + self.compliance * np.asarray(tau(jnp.asarray(qa)))
-        return qa
+        return qa, self._tilts(qa)
+
+    def _points(self, qa, tilts) -> np.ndarray:
+        return np.asarray(jax.vmap(lambda x, t: self.true_chain.transform(x, t)[:3, 3])(jnp.asarray(qa),
+                                                                                      jnp.asarray(tilts)))
 
     def __call__(self, q) -> np.ndarray:
-        p = np.asarray(jax.vmap(self.true_chain.fk)(jnp.asarray(self.joint_angles(q))))
+        p = self._points(*self.deflected(q))
         return p @ self.sensor_from_base[:3, :3].T + self.sensor_from_base[:3, 3]
 
     def deflection_at_flange(self, q) -> np.ndarray:
         """``|k(q_a) - k(q)|``: how far gravity moves the marker, per posture (metres)."""
-        fk = jax.vmap(self.true_chain.fk)
-        return np.linalg.norm(np.asarray(fk(jnp.asarray(self.joint_angles(q))) - fk(jnp.asarray(q))), axis=1)
+        rigid = np.asarray(jax.vmap(self.true_chain.fk)(jnp.asarray(q)))
+        return np.linalg.norm(self._points(*self.deflected(q)) - rigid, axis=1)
 
 
 SIM_METHODS = {
@@ -114,6 +147,9 @@ SIM_METHODS = {
     "geometric+diffeo": ("geometric + diffeo", lambda r: ParametricThenDiffeo(r, auto=True)),
     "geometric+elastic": ("geometric + elastic", lambda r: ParametricCalibrator(r, ELASTIC)),
     "geometric+elastic+diffeo": ("geometric + elastic + diffeo", lambda r: ParametricThenDiffeo(r, ELASTIC, auto=True)),
+    "geometric+lateral": ("geometric + elastic + lateral", lambda r: ParametricCalibrator(r, LATERAL)),
+    "geometric+lateral+diffeo": ("geometric + elastic + lateral + diffeo",
+                                 lambda r: ParametricThenDiffeo(r, LATERAL, auto=True)),
     "geometric+lumped": ("geometric + elastic, lumped (no masses)",
                          lambda r: ParametricCalibrator(r, ELASTIC, elastic_mode="lumped")),
     "auto": ("default (auto)", lambda r: AutoCalibrator(r)),
@@ -121,6 +157,7 @@ SIM_METHODS = {
 
 
 def _fit(make, robot, q, y, q_test, y_test) -> dict:
+    relieve_mappings()  # a dozen fits of new shapes in one process (resources.relieve_mappings)
     t0 = time.perf_counter()
     est = make(robot).fit(q, y)
     seconds = time.perf_counter() - t0
@@ -136,9 +173,9 @@ def _auto_choice(est) -> dict:
     return {k: c[k] for k in keys if k in c}
 
 
-def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: float = 10e-3, diffeo: bool = True,
-                  lumped: bool = True, auto: bool = True, progress=print) -> dict:
-    arm = SimulatedHumanoid(sag=sag)
+def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: float = 10e-3, bend: float = 5e-3,
+                  diffeo: bool = True, lumped: bool = True, auto: bool = True, progress=print) -> dict:
+    arm = SimulatedHumanoid(sag=sag, bend=bend)
     robot = arm.nominal
     q = sample_configurations(n, robot.lower, robot.upper, seed=1)
     y = arm(q) + sigma * np.random.default_rng(2).standard_normal((n, 3))
@@ -169,18 +206,27 @@ def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: f
             rows[key]["lumped"] = {"n": len(rep["estimable"]) + len(rep["non_estimable"]),
                                    "estimable": len(rep["estimable"])}
         progress(f"{label}: held-out mean {1e3 * rows[key]['test']['mean']:.2f} mm ({rows[key]['fit_seconds']:.0f} s)")
-    progress("compliances: geometric + elastic on all postures")
-    est = ParametricCalibrator(robot, ELASTIC).fit(q, y)
-    rep = est.report_["elastic"]
-    comp = []
-    for i, name in enumerate(robot.joint_names):
-        lab = f"compliance[{i}]"
-        val, std, true = est.params_[lab], est.std_[lab], float(arm.compliance[i])
-        comp.append({"joint": name, "true": true, "identified": val, "std": std if np.isfinite(std) else None,
-                     "relative_error": abs(val - true) / true, "estimable": lab in rep["estimable"]})
-    return {"n": n, "n_test": n_test, "sigma": sigma, "sag_stretched": sag, "robot": str(URDF.name),
-            "marker": list(MARKER), "deflection": summary(d), "noise_floor": summary(floor),
-            "noise_floor_expected": sigma * float(np.sqrt(8 / np.pi)), "methods": rows, "compliance": comp}
+    identified = {}
+    for key, params in (("compliance", ELASTIC), ("compliance_lateral", LATERAL)):
+        progress(f"compliances: {' + '.join(p for p in params if p != 'default')} on all postures")
+        est = ParametricCalibrator(robot, params).fit(q, y)
+        rep = est.report_["elastic"]
+        rows_ = []
+        for i, name in enumerate(robot.joint_names):
+            lab = f"compliance[{i}]"
+            val, std, true = est.params_[lab], est.std_[lab], float(arm.compliance[i])
+            row = {"joint": name, "true": true, "identified": val, "std": std if np.isfinite(std) else None,
+                   "relative_error": abs(val - true) / true, "estimable": lab in rep["estimable"]}
+            lab = f"lateral[{i}]"
+            if lab in est.params_:
+                row["lateral"] = {"true": arm.lateral[i].tolist(), "identified": est.params_[lab],
+                                  "std": est.std_[lab] if np.isfinite(est.std_[lab]) else None,
+                                  "estimable": lab in rep["estimable"]}
+            rows_.append(row)
+        identified[key] = rows_
+    return {"n": n, "n_test": n_test, "sigma": sigma, "sag_stretched": sag, "bend_stretched": bend,
+            "robot": str(URDF.name), "marker": list(MARKER), "deflection": summary(d), "noise_floor": summary(floor),
+            "noise_floor_expected": sigma * float(np.sqrt(8 / np.pi)), "methods": rows, **identified}
 
 
 TIAGO_METHODS = {
@@ -246,17 +292,21 @@ def markdown(result: dict) -> str:
         out += [f"**Simulated torso + 7-axis arm** ({sim['robot']}, 9 joints): {sim['n']} postures, "
                 f"{sim['n'] - sim['n_test']} training / {sim['n_test']} held out; noise {1e3 * sim['sigma']:.1f} mm "
                 f"per axis; gravity moves the marker by {1e3 * sim['deflection']['mean']:.1f} mm on average "
-                f"(max {1e3 * sim['deflection']['max']:.1f} mm; {1e3 * sim['sag_stretched']:.0f} mm with the arm "
-                f"stretched forward). Noise floor (held-out |noise|): {1e3 * floor:.2f} mm.", ""]
+                f"(max {1e3 * sim['deflection']['max']:.1f} mm; with the arm stretched forward "
+                f"{1e3 * sim['sag_stretched']:.0f} mm from the joints, {1e3 * sim.get('bend_stretched', 0):.0f} mm "
+                f"from link bending). Noise floor (held-out |noise|): {1e3 * floor:.2f} mm.", ""]
         out += _table(m, "method")
-        g, e = m.get("geometric", {}), m.get("geometric+elastic", {})
-        if "test" in g and "test" in e:
-            out += ["", f"Geometric + elastic: {e['test']['mean'] / floor:.2f}x the noise floor (target <= 1.3x), "
-                        f"{g['test']['mean'] / e['test']['mean']:.1f}x below the geometric fit (target >= 2x)."]
+        g = m.get("geometric", {})
+        for key in ("geometric+elastic", "geometric+lateral"):
+            e = m.get(key, {})
+            if "test" in g and "test" in e:
+                out += ["", f"{e['label'][0].upper() + e['label'][1:]}: {e['test']['mean'] / floor:.2f}x the noise "
+                            f"floor (target <= 1.3x), {g['test']['mean'] / e['test']['mean']:.1f}x below the geometric "
+                            "fit (target >= 2x)."]
         a = m.get("auto", {})
         if "test" in a:
             c = a["choice"]
-            out += [f"Default (auto): fitted {c['method']} (first stage: {c['base']}; {c.get('scored_by', '-')}), "
+            out += ["", f"Default (auto): fitted {c['method']} (first stage: {c['base']}; {c.get('scored_by', '-')}), "
                     f"{a['test']['mean'] / floor:.2f}x the noise floor"
                     + (f", {g['test']['mean'] / a['test']['mean']:.1f}x below the geometric fit" if "test" in g else "")
                     + f". Its reason: {c.get('reason', '-')}."]
@@ -264,12 +314,25 @@ def markdown(result: dict) -> str:
         if lump:
             out += [f"Lumped mode: {lump['n']} compliance x mass-moment products, {lump['estimable']} identifiable on "
                     "these data (the rest are structural combinations, reported and held at zero)."]
-        out += ["", "Compliances (geometric + elastic on all postures), rad/(N m):", "",
-                "| joint | simulated | identified | std | relative error | identifiable |", "|---|---|---|---|---|---|"]
-        for c in sim["compliance"]:
-            std = f"{c['std']:.2e}" if c["std"] is not None else "-"
-            out.append(f"| {c['joint']} | {c['true']:.3e} | {c['identified']:.3e} | {std} | "
-                       f"{100 * c['relative_error']:.1f}% | {'yes' if c['estimable'] else 'no'} |")
+        for key, title in (("compliance", "geometric + elastic"), ("compliance_lateral", "geometric + elastic + lateral")):
+            if key not in sim:
+                continue
+            out += ["", f"Compliances ({title} on all postures), rad/(N m)"
+                    + ("; lateral: the simulated pair across the joint's axis, and the stage's one (isotropic) "
+                       "estimate:" if key == "compliance_lateral" else ":"), "",
+                    "| joint | simulated | identified | std | relative error | identifiable |"
+                    + (" lateral, simulated | lateral, identified (std) |" if key == "compliance_lateral" else ""),
+                    "|---|---|---|---|---|---|" + ("---|---|" if key == "compliance_lateral" else "")]
+            for c in sim[key]:
+                std = f"{c['std']:.2e}" if c["std"] is not None else "-"
+                line = (f"| {c['joint']} | {c['true']:.3e} | {c['identified']:.3e} | {std} | "
+                        f"{100 * c['relative_error']:.1f}% | {'yes' if c['estimable'] else 'no'} |")
+                b = c.get("lateral")
+                if b:
+                    bstd = f"{b['std']:.1e}" if b["std"] is not None else "-"
+                    line += (f" {b['true'][0]:.2e}, {b['true'][1]:.2e} | {b['identified']:.2e} ({bstd})"
+                             + ("" if b["estimable"] else ", not identifiable") + " |")
+                out.append(line)
     tia = result.get("tiago")
     if tia:
         out += ["", f"**TIAGo** (real, {tia['n_postures']} postures, {tia['n_folds']}-fold cross-validation, "
@@ -284,6 +347,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=RESULTS, help="output directory (default docs/results)")
     ap.add_argument("--quick", action="store_true", help="200 postures, no diffeo rows")
     ap.add_argument("--sag", type=float, default=10e-3, help="flange sag with the arm stretched forward (m)")
+    ap.add_argument("--bend", type=float, default=5e-3, help="marker displacement from link bending alone with the arm "
+                    "stretched forward (m; 0: no bending)")
     ap.add_argument("--no-tiago", action="store_true", help="the simulated robot only")
     ap.add_argument("--no-simulated", action="store_true", help="TIAGo only")
     ap.add_argument("--no-diffeo", action="store_true", help="leave out the rows with the diffeomorphisms (slow)")
@@ -295,7 +360,8 @@ def main(argv=None) -> int:
     n, n_test = (200, 50) if args.quick else (500, 100)
     result = {"benchmark": "elastic"}
     if not args.no_simulated:
-        result["simulated"] = run_simulated(n, n_test, sag=args.sag, diffeo=not (args.quick or args.no_diffeo),
+        result["simulated"] = run_simulated(n, n_test, sag=args.sag, bend=args.bend,
+                                            diffeo=not (args.quick or args.no_diffeo),
                                             lumped=not args.no_lumped, auto=not args.no_auto)
     if not args.no_tiago and (args.data / "tiago_nov_30_64.csv").exists():
         result["tiago"] = run_tiago(args.data, diffeo=not (args.quick or args.no_diffeo))

@@ -34,6 +34,7 @@ from diffeocal.calibrators import (ParametricCalibrator, ParametricThenDiffeo, P
 from diffeocal.calibrators.frames import FRAME_PARAMS, align_frames
 from diffeocal.calibrators.outliers import check_measurements
 from diffeocal.compare import plot_compare
+from diffeocal.resources import relieve_mappings
 from diffeocal.robots import load_urdf
 from diffeocal.stats import summary
 
@@ -71,6 +72,7 @@ def cross_validate(make, robot, q, y, folds: np.ndarray) -> dict:
     errors, seconds = np.zeros(len(q)), []
     for k in np.unique(folds):
         test = folds == k
+        relieve_mappings()  # fold after fold in one process (resources.relieve_mappings)
         t0 = time.perf_counter()
         est = make(robot).fit(q[~test], y[~test])
         seconds.append(time.perf_counter() - t0)

@@ -2,6 +2,8 @@
 written atomically; options a method does not use refused; Ctrl-C and internal errors as one line; memory
 estimated before kernel matrices are built."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -296,3 +298,32 @@ def test_compilation_cache_folder():
     assert compilation_cache_dir({"DIFFEOCAL_NO_CACHE": "1", "DIFFEOCAL_CACHE_DIR": "/x"}) is None
     assert compilation_cache_dir({"DIFFEOCAL_CACHE_DIR": "/x"}) == Path("/x")
     assert compilation_cache_dir({"XDG_CACHE_HOME": "/c"}) == Path("/c/diffeocal/jax")
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="the mapping count is read from Linux's /proc")
+def test_compiled_programs_are_dropped_near_the_mapping_limit(monkeypatch):
+    """Each compiled XLA program holds memory mappings; a process that fits many models (compare, a fleet worker,
+    a benchmark) would reach the kernel's limit and crash in LLVM. ``relieve_mappings`` drops the programs past
+    the headroom, and compare calls it before every method."""
+    import jax
+    import jax.numpy as jnp
+
+    import diffeocal.compare as compare
+    from diffeocal import resources
+    from diffeocal.robots import PlanarChain
+
+    for k in range(20):
+        jax.jit(lambda x, k=k: jnp.sin(x) * k)(jnp.ones(3)).block_until_ready()
+    used, limit = resources.mapping_use()
+    assert 0 < used < limit
+    assert not resources.relieve_mappings(headroom=1.0)  # far from the limit: nothing dropped
+    assert resources.relieve_mappings(headroom=0.0)
+    assert resources.mapping_use()[0] < used  # the programs' mappings went with them
+    calls = []
+    monkeypatch.setattr(compare, "relieve_mappings", lambda: calls.append(1) or False)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-3, 3, (12, 2))
+    robot = PlanarChain([1.0, 0.5])
+    y = np.asarray(jax.vmap(PlanarChain([1.01, 0.5]).fk)(jnp.asarray(q)))
+    compare.compare_methods(robot, q[:8], y[:8], q[8:], y[8:], methods=("nominal", "parametric"))
+    assert len(calls) == 2

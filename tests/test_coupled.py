@@ -95,7 +95,9 @@ def test_urdf_mimic_gives_the_coordinates_and_yourdfpys_kinematics(urdf_path):
     assert isinstance(r, CoupledChain)
     assert r.n_joints == 4 and r.n_moving == 5 and r.coordinates == (0, 1, 3, 4)
     assert r.joint_names == ("torso_yaw", "knee", "shoulder", "elbow")
-    np.testing.assert_array_equal(r.lower, [-2, -1, -2, -2])
+    # knee's own limits are +-1; hip = 0.1 - knee must stay within its +-1 too: knee in [-0.9, 1]
+    np.testing.assert_allclose(r.lower, [-2, -0.9, -2, -2])
+    np.testing.assert_allclose(r.upper, [2, 1, 2, 2])
     np.testing.assert_array_equal(np.asarray(r.matrix)[2], [0, -1, 0, 0])
     np.testing.assert_array_equal(np.asarray(r.offset), [0, 0, 0.1, 0, 0])
     u = yourdfpy.URDF.load(str(urdf_path), build_scene_graph=True, load_meshes=False, load_collision_meshes=False)

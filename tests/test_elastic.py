@@ -17,8 +17,8 @@ from diffeocal.calibrators.parametric import elastic_stage
 from diffeocal.cli import app
 from diffeocal.io.data import write_measurements
 from diffeocal.robots import DHChain, PlanarChain, PoEChain, URDFChain, from_spec, load_robot, load_urdf, ur5e
-from diffeocal.robots.gravity import (ElasticChain, elastic, gravity_torques, lumped_deflection, lumped_labels,
-                                      lumped_pairs, potential_energy)
+from diffeocal.robots.gravity import (ElasticChain, elastic, gravity_moments, gravity_torques, lateral_tilts,
+                                      lumped_deflection, lumped_labels, lumped_pairs, potential_energy)
 from diffeocal.robots.spec import RobotSpecError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -109,6 +109,45 @@ def test_poe_torques_are_minus_the_potential_gradient():
     _check_against_potential(p)
 
 
+def _potential_with_tilts(robot, q, tilts, g):
+    """``V`` with each centre of mass placed by the chain's own ``transform`` of the chain cut after its body,
+    tilted by ``tilts`` (independent of ``robots.gravity``'s frames and moments)."""
+    V = 0.0
+    for k in range(robot.n_joints):
+        if isinstance(robot, DHChain):
+            sub = DHChain(a=robot.a[:k + 1], alpha=robot.alpha[:k + 1], d=robot.d[:k + 1], theta=robot.theta[:k + 1],
+                          revolute=robot.revolute[:k + 1], modified=robot.modified, tool=robot.coms[k])
+        else:
+            sub = URDFChain(origin_xyz=robot.origin_xyz[:k + 1], origin_rpy=robot.origin_rpy[:k + 1],
+                            axes=robot.axes[:k + 1], joint_types=robot.joint_types[:k + 1], tool=robot.coms[k],
+                            offsets=robot.offsets[:k + 1], limits=robot.limits[:k + 1])
+        V = V - robot.masses[k] * (g @ sub.transform(q[:k + 1], tilts[:k + 1])[:3, 3])
+    return V
+
+
+@pytest.mark.parametrize("kind", ["dh", "modified", "urdf"])
+def test_bending_tilts_each_joint_down_its_lateral_gravity_moment(kind):
+    """With unit lateral compliance, joint ``i``'s tilt ``t_i`` (inserted by ``transform(q, tilts)``) rotates
+    what it carries about the direction in which the potential falls fastest across the joint's axis, and
+    ``|t_i|`` is that slope: ``d V / d theta = -|t_i|`` for the tilt ``theta t_i / |t_i|``, while a tilt along
+    the axis itself is the joint's own motion (``-tau_i``)."""
+    robot = {"dh": _dh(), "modified": _dh(modified=True),
+             "urdf": load_urdf(TORSO_ARM, tip="upper_1", tool=[0.0, 0.03, -0.02])}[kind]
+    n = robot.n_joints
+    q = jnp.asarray(np.random.default_rng(3).uniform(-2.5, 2.5, n))
+    g = jnp.asarray(TILTED)
+    t = np.asarray(lateral_tilts(robot, q, jnp.ones(n), g))
+    M = np.asarray(gravity_moments(robot, q, g))
+    tau = np.asarray(gravity_torques(robot, q, g))
+    zero = jnp.zeros((n, 3))
+    for i in range(n):
+        u = t[i] / np.linalg.norm(t[i])
+        slope = jax.grad(lambda th: _potential_with_tilts(robot, q, zero.at[i].set(th * u), g))(0.0)
+        assert float(slope) == pytest.approx(-np.linalg.norm(t[i]), rel=1e-9, abs=1e-9)
+        assert np.linalg.norm(t[i]) == pytest.approx(np.sqrt(M[i] @ M[i] - tau[i] ** 2), rel=1e-9)
+    assert np.abs(t).max() > 1.0  # not trivially zero
+
+
 def test_urdf_inertials_fold_fixed_links_and_branches():
     robot = load_urdf(TORSO_ARM, tip="flange")
     # chest 14 kg + left arm 9 kg + head 4 kg hang on the torso pitch joint; every link's mass is counted once.
@@ -153,16 +192,17 @@ def test_lumped_deflection_is_the_compliance_times_the_mass_moments():
     assert len(lumped_labels(N)) == 4 * N * (N + 1) // 2
 
 
-def _elastic_arm():
-    """A 4-joint arm with masses, DH errors and compliances under a tilted gravity and a payload, measured in a
-    turned frame, noise-free: ``(nominal, rng, measure, C)``, ``measure(q) -> (N, 3)``."""
+def _elastic_arm(bend=None):
+    """A 4-joint arm with masses, DH errors and compliances under a tilted gravity and a payload (and lateral
+    compliances ``bend``), measured in a turned frame, noise-free: ``(nominal, rng, measure, C)``,
+    ``measure(q) -> (N, 3)``."""
     r = _dh()
     rng = np.random.default_rng(7)
     true = DHChain(a=r.a + 1e-3 * rng.standard_normal(N), alpha=r.alpha + 1e-3 * rng.standard_normal(N),
                    d=r.d + 1e-3 * rng.standard_normal(N), theta=r.theta + 1e-3 * rng.standard_normal(N),
                    revolute=r.revolute, tool=r.tool + 1e-3, masses=r.masses, coms=r.coms)
     C = np.array([2e-4, 2e-4, 3e-4, 8e-4])
-    truth = elastic(true, payload=PAYLOAD, gravity=TILTED, coef=C)
+    truth = elastic(true, payload=PAYLOAD, gravity=TILTED, coef=C, bend=bend)
     S = np.eye(4)
     S[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     S[:3, 3] = [0.5, -0.2, 0.1]
@@ -196,6 +236,30 @@ def test_compliances_recovered_noise_free(elastic_data):
     # Gravity along the first axis: that joint's compliance sees no torque, and the report says so.
     up = ParametricCalibrator(r, ["default", "compliance"]).fit(q, y)
     assert "compliance[0]" in up.report_["elastic"]["non_estimable"]
+
+
+BEND = np.array([1e-4, 3e-4, 2e-4, 5e-4])  # rad/(N m): a few millimetres of bending at reach
+
+
+def test_lateral_compliances_recovered_noise_free(tmp_path):
+    r, rng, measure, C = _elastic_arm(bend=BEND)
+    q = rng.uniform(-2.5, 2.5, (60, N))
+    y = measure(q)
+    both = ParametricCalibrator(r, ["default", "compliance", "lateral"], gravity=TILTED, payload=PAYLOAD).fit(q, y)
+    assert isinstance(both.robot_, ElasticChain) and both.robot_.lateral
+    assert np.linalg.norm(both.predict(q) - y, axis=1).max() < 1e-9
+    np.testing.assert_allclose([both.params_[f"compliance[{i}]"] for i in range(N)], C, rtol=1e-6)
+    np.testing.assert_allclose([both.params_[f"lateral[{i}]"] for i in range(N)], BEND, rtol=1e-6)
+    assert both.report_["elastic"]["non_estimable"] == [] and both.report_["elastic"]["rank"] == 2 * N
+    joint_only = ParametricCalibrator(r, ["default", "compliance"], gravity=TILTED, payload=PAYLOAD).fit(q, y)
+    assert np.linalg.norm(joint_only.predict(q) - y, axis=1).mean() > 1e-5  # bending is not joint compliance
+    both.save(tmp_path / "b.dcal")
+    back = load_model(tmp_path / "b.dcal")
+    np.testing.assert_allclose(back.predict(q[:5]), both.predict(q[:5]), atol=1e-13)
+    spec = back.robot_.to_spec()
+    np.testing.assert_allclose(spec["bend"], BEND, rtol=1e-6)
+    np.testing.assert_allclose(from_spec(spec).fk(jnp.asarray(q[0])), back.robot_.fk(jnp.asarray(q[0])))
+    assert "bend" not in joint_only.robot_.to_spec()  # specs without bending stay as they were
 
 
 def test_lumped_mode_without_masses(elastic_data):
@@ -234,6 +298,10 @@ def test_clear_errors():
         ParametricCalibrator(_dh(), ["default", "compliance"], gravity=[0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="payload"):
         ParametricCalibrator(_dh(), ["default", "compliance"], payload=[-1.0, 0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="lateral .* needs a DH or URDF chain with a mass model"):
+        ParametricCalibrator(_dh(masses=False), ["default", "lateral"])
+    with pytest.raises(ValueError, match="4 finite lateral compliances expected"):
+        elastic(_dh(), bend=[1.0, 2.0])
 
 
 def test_model_file_round_trip(elastic_data, tmp_path):
@@ -271,13 +339,13 @@ def _cli_files(tmp_path, elastic_data):
     write_measurements(tmp_path / "test.csv", q[40:], y[40:])
 
 
-def _cli_run(tmp_path, elastic_data, method, extra=()):
+def _cli_run(tmp_path, elastic_data, method, extra=(), params="default,compliance"):
     y = elastic_data[2]
     _cli_files(tmp_path, elastic_data)
     runner = CliRunner()
     out = tmp_path / "m.dcal"
     res = runner.invoke(app, ["calibrate", "--robot", str(tmp_path / "arm.toml"), "--data", str(tmp_path / "train.csv"),
-                              "--out", str(out), "--method", method, "--params", "default,compliance",
+                              "--out", str(out), "--method", method, "--params", params,
                               "--gravity", ",".join(map(str, TILTED)), "--payload", ",".join(map(str, PAYLOAD)),
                               *extra])
     assert res.exit_code == 0, res.output
@@ -295,6 +363,13 @@ def _cli_run(tmp_path, elastic_data, method, extra=()):
     pred = np.loadtxt(tmp_path / "y.csv", delimiter=",", skiprows=1)
     assert np.abs(pred - y[40:]).max() < 1e-6
     return runner
+
+
+def test_cli_lateral_compliance(tmp_path):
+    r, rng, measure, C = _elastic_arm(bend=BEND)
+    q = rng.uniform(-2.5, 2.5, (60, N))
+    _cli_run(tmp_path, (r, q, measure(q), C), "parametric", params="default,compliance,lateral")
+    assert load_model(tmp_path / "m.dcal").robot_.lateral
 
 
 def test_cli_calibrate_predict_evaluate(tmp_path, elastic_data):

@@ -21,6 +21,7 @@ import diffeocal._x64  # noqa: F401  (float64 before any array is made)
 from diffeocal import methods as _methods
 from diffeocal.calibrators import Calibrator, build
 from diffeocal.core.so3 import np_pose_errors, np_rotation_errors_deg
+from diffeocal.resources import relieve_mappings
 from diffeocal.stats import error_norms, summary
 
 METHOD_NAMES = _methods.COMPARED_BY_DEFAULT  # what compare fits unless told
@@ -159,6 +160,7 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
     out = {"robot": robot.to_spec(), "n_train": int(q_train.shape[0]), "n_test": int(q_test.shape[0]), "methods": {}}
     models = {}
     for name in methods:
+        relieve_mappings()  # many fits in one process: keep clear of the kernel's limit on mappings
         say(f"{name}: fitting on {q_train.shape[0]} measurements")
         t0 = time.perf_counter()
         est = None

@@ -211,6 +211,9 @@ def calibrate_file(path: str | Path, robot_spec: dict, model_path: str | Path, *
         # worker may have turned it off since
         if not jax.config.jax_enable_x64:  # pragma: no cover
             raise RuntimeError("JAX float64 is off in this worker; diffeocal needs it")
+        from diffeocal.resources import relieve_mappings
+
+        relieve_mappings()  # a worker fits file after file: keep clear of the kernel's limit on mappings
         with _single_threaded_blas():
             return _calibrate_file(path, robot_spec, model_path, t0, worker, method=method, params=params,
                                    columns=columns, degrees=degrees, units=units,

@@ -13,6 +13,7 @@ The linearized model on control points (:mod:`diffeocal.core.sparse`) forms no N
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 from diffeocal.methods import REGISTRY
 
@@ -184,3 +185,41 @@ def parametric_estimate(n: int, coords: int, n_params: int) -> tuple[int, float]
 def describe_estimate(need: int, seconds: float) -> str:
     """``"about 1.2 GB and 40 s"``."""
     return f"about {_gb(need)} and {seconds:.0f} s" if seconds >= 1 else f"about {_gb(need)} and under 1 s"
+
+
+# --- compiled programs in long-running processes ----------------------------------------------------
+
+MAP_HEADROOM = 0.5  # of the kernel's limit on memory mappings: drop JAX's compiled programs past it
+MAPS_LIMIT = Path("/proc/sys/vm/max_map_count")
+SELF_MAPS = Path("/proc/self/maps")
+
+
+def mapping_use() -> tuple[int, int] | None:
+    """``(mappings this process holds, the kernel's limit)`` on Linux (``/proc``), else None."""
+    try:
+        limit = int(MAPS_LIMIT.read_text())
+        with open(SELF_MAPS, "rb") as f:
+            used = sum(1 for _ in f)
+    except (OSError, ValueError):
+        return None
+    return used, limit
+
+
+def relieve_mappings(headroom: float = MAP_HEADROOM) -> bool:
+    """Drop JAX's compiled programs (``jax.clear_caches``) when this process holds more than ``headroom`` of the
+    kernel's limit on memory mappings (Linux ``vm.max_map_count``, 65530 by default); returns whether it did.
+
+    Each XLA CPU executable keeps its own mappings: one fit of ``parametric+diffeo`` on a 9-joint arm adds about
+    5,500, so a process that fits a dozen models of new shapes (``compare``, a ``fleet`` worker, a benchmark) runs
+    out, LLVM "cannot allocate memory" and the process dies with a segmentation fault. Called between fits, where
+    dropping the programs costs only their recompilation."""
+    use = mapping_use()
+    if use is None or use[0] < headroom * use[1]:
+        return False
+    import gc
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()
+    return True

@@ -243,8 +243,13 @@ _GEOMETRIC_APPLY = {PlanarChain: _planar_apply, DHChain: _dh_apply, URDFChain: _
 ELASTIC = "compliance"  # the group's name in params
 
 
+LATERAL = "lateral"  # the lateral (link-bending) compliances' group
+
+
 def _elastic_apply(r, p):
-    return dataclasses.replace(r, chain=_GEOMETRIC_APPLY[type(r.chain)](r.chain, p), coef=r.coef + p[ELASTIC])
+    bend = r.bend + p[LATERAL] if LATERAL in p else r.bend
+    return dataclasses.replace(r, chain=_GEOMETRIC_APPLY[type(r.chain)](r.chain, p), coef=r.coef + p[ELASTIC],
+                               bend=bend)
 
 
 def compliance_labels(robot, mode: str) -> tuple[str, ...]:
@@ -254,13 +259,22 @@ def compliance_labels(robot, mode: str) -> tuple[str, ...]:
     return _indexed(ELASTIC, robot.n_joints) if mode == "masses" else lumped_labels(robot)
 
 
+def lateral_labels(robot) -> tuple[str, ...]:
+    """The lateral group's labels: ``lateral[i]`` per moving joint (rad/(N m)), its bending compliance."""
+    return _indexed(LATERAL, len(inner(robot).revolute))
+
+
 def _elastic(robot: ElasticChain) -> Parameterization:
-    """The chain's geometric parameters, then the group ``compliance`` (left out of the default): the fit adds
-    to the elastic chain's coefficients, starting from its own (zero for a new stage)."""
+    """The chain's geometric parameters, then the group ``compliance`` and, for a bending chain, ``lateral``
+    (both left out of the default): the fit adds to the elastic chain's coefficients, starting from its own
+    (zero for a new stage)."""
     geo = parameterization(robot.chain)
-    labels = compliance_labels(robot.chain, robot.mode)
-    return Parameterization(geo.groups + ((ELASTIC, labels),), _elastic_apply, geo.default,
-                            np.concatenate([geo.nominal, np.asarray(robot.coef)]), geo.pose_only)
+    groups = geo.groups + ((ELASTIC, compliance_labels(robot.chain, robot.mode)),)
+    nominal = [geo.nominal, np.asarray(robot.coef)]
+    if robot.lateral:
+        groups += ((LATERAL, lateral_labels(robot.chain)),)
+        nominal.append(np.asarray(robot.bend))
+    return Parameterization(groups, _elastic_apply, geo.default, np.concatenate(nominal), geo.pose_only)
 
 
 DEAD_TORQUE = 1e-9  # relative to the largest joint deflection per unit coefficient (see _live_columns)
@@ -272,11 +286,22 @@ def _deflection_jacobian(model: ElasticChain, q):
     return jax.jacfwd(lambda c: jax.vmap(dataclasses.replace(model, coef=c).deflection)(q))(model.coef)
 
 
-def wants_elastic(params) -> bool:
-    """Whether a selection (group names and labels) asks for the elastic stage."""
+@jax.jit
+def _tilt_jacobian(model: ElasticChain, q):
+    """``d tilts(q_i) / d bend``: ``(N, n_moving * 3, n_moving)`` on the nominal model."""
+    J = jax.jacfwd(lambda b: jax.vmap(dataclasses.replace(model, bend=b).tilts)(q))(model.bend)
+    return J.reshape(q.shape[0], -1, model.bend.shape[0])
+
+
+def _asks(params, group: str) -> bool:
     if params is None:
         return False
-    return any(p == ELASTIC or p.startswith(ELASTIC + "[") for p in ([params] if isinstance(params, str) else params))
+    return any(p == group or p.startswith(group + "[") for p in ([params] if isinstance(params, str) else params))
+
+
+def wants_elastic(params) -> bool:
+    """Whether a selection (group names and labels) asks for the elastic stage (``compliance`` or ``lateral``)."""
+    return _asks(params, ELASTIC) or _asks(params, LATERAL)
 
 
 def elastic_mode(robot, payload=None) -> str | None:
@@ -452,7 +477,8 @@ class ParametricCalibrator(Calibrator):
         if mode is None:
             raise ValueError(f"params {ELASTIC!r} (joint compliance under gravity) needs a DH or URDF chain; "
                              f"{type(self.robot).__name__} has no elastic stage")
-        return elastic(self.robot, mode, GRAVITY if self.gravity is None else self.gravity, self.payload)
+        return elastic(self.robot, mode, GRAVITY if self.gravity is None else self.gravity, self.payload,
+                       lateral=_asks(self.params, LATERAL))
 
     @property
     def elastic_(self) -> bool:
@@ -625,13 +651,16 @@ class ParametricCalibrator(Calibrator):
         live = np.ones(int(self.mask.sum()))
         if not self.elastic_:
             return live
-        J = np.asarray(_deflection_jacobian(self.model0, q))  # (N, n, k): linear in the coefficients
-        norms = np.sqrt(np.sum(J**2, axis=(0, 1)))
-        dead = norms <= DEAD_TORQUE * norms.max()
-        labels = compliance_labels(self.robot, self.model0.mode)
-        for lab, d in zip(labels, dead):
-            if d and lab in self.selected:
-                live[self.selected.index(lab)] = 0.0
+        blocks = [(_deflection_jacobian, compliance_labels(self.robot, self.model0.mode))]  # linear in them
+        if self.model0.lateral:
+            blocks.append((_tilt_jacobian, lateral_labels(self.robot)))
+        for jacobian, labels in blocks:
+            J = np.asarray(jacobian(self.model0, q))
+            norms = np.sqrt(np.sum(J**2, axis=(0, 1)))
+            dead = norms <= DEAD_TORQUE * norms.max()
+            for lab, d in zip(labels, dead):
+                if d and lab in self.selected:
+                    live[self.selected.index(lab)] = 0.0
         return live
 
     def _elastic_report(self, info: dict, J: np.ndarray) -> dict:
@@ -640,6 +669,8 @@ class ParametricCalibrator(Calibrator):
         ``rank``: how many independent combinations of them the data identify (the rank of their columns,
         scaled, at the fit's ``rcond``; lumped products are mostly identifiable only in combinations)."""
         labels = set(compliance_labels(self.robot, self.model0.mode))
+        if self.model0.lateral:
+            labels |= set(lateral_labels(self.robot))
         chosen = [lab for lab in self.selected if lab in labels]
         bad = set(info.get("non_estimable") or ())
         cols = np.asarray(J)[:, [self.selected.index(lab) for lab in chosen]]

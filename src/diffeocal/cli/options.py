@@ -75,8 +75,9 @@ PARAMS_HELP = ("Parameters of the parametric stage, comma-separated groups or la
                "tip_rpy; DH a,alpha,d,theta,base,tool,tool_rpy; planar lengths,offsets,base (default: all, without "
                "tool_rpy/tip_rpy for positions; for rigid: base,tool, and tool_rpy/tip_rpy for poses). 'default' is "
                "that default; 'compliance' adds joint compliance under gravity (DH and URDF robots: one per joint "
-               "from the link masses, or without masses their products with the mass moments), e.g. "
-               "default,compliance.")
+               "from the link masses, or without masses their products with the mass moments), 'lateral' link "
+               "bending under the gravity moment across each joint's axis (one per moving joint, needs masses), "
+               "e.g. default,compliance,lateral.")
 
 
 IGNORE_ORIENTATION_HELP = "Read positions only, even where the CSV has orientation columns qw,qx,qy,qz."

@@ -139,15 +139,28 @@ class CoupledChain:
 
     @property
     def limits(self) -> tuple[tuple[float, float], ...]:
-        return tuple(self.chain.limits[i] for i in self.coordinates)
+        """Each coordinate's joint limits, narrowed by those of every joint that follows it alone (``lo <= a q + b
+        <= hi``), so that a posture within them keeps the coupled joints within theirs too."""
+        A, b = np.asarray(self.matrix), np.asarray(self.offset)
+        out = []
+        for k, i in enumerate(self.coordinates):
+            lo, hi = self.chain.limits[i]
+            for j in range(self.n_moving):
+                live = np.flatnonzero(np.abs(A[j]) > COUPLING_TOL)
+                if j == i or list(live) != [k]:
+                    continue
+                bounds = sorted(((v - b[j]) / A[j, k] for v in self.chain.limits[j]), key=float)
+                lo, hi = max(lo, bounds[0]), min(hi, bounds[1])
+            out.append((float(lo), float(hi)))
+        return tuple(out)
 
     @property
     def lower(self) -> np.ndarray:
-        return np.asarray(self.chain.lower)[list(self.coordinates)]
+        return np.array([lo for lo, _ in self.limits])
 
     @property
     def upper(self) -> np.ndarray:
-        return np.asarray(self.chain.upper)[list(self.coordinates)]
+        return np.array([hi for _, hi in self.limits])
 
     def expand(self, q: Array) -> Array:
         """The moving joints' positions ``A q + b: (n_moving,)`` for ``q: (n,)``."""
@@ -158,8 +171,9 @@ class CoupledChain:
         (virtual work: ``tau . d(A q + b) = (A^T tau) . dq``)."""
         return self.matrix.T @ tau
 
-    def transform(self, q: Array) -> Array:
-        return self.chain.transform(self.expand(q))
+    def transform(self, q: Array, tilts: Array | None = None) -> Array:
+        """The chain's transform at ``A q + b`` (``tilts: (n_moving, 3)``: the chain's, per moving joint)."""
+        return self.chain.transform(self.expand(q)) if tilts is None else self.chain.transform(self.expand(q), tilts)
 
     def fk(self, q: Array) -> Array:
         return self.chain.fk(self.expand(q))

@@ -10,6 +10,7 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
+from diffeocal.core.so3 import exp as so3_exp
 from diffeocal.core.so3 import rpy_matrix
 
 
@@ -80,14 +81,21 @@ class DHChain:
         return float(np.sum(np.abs(np.asarray(self.a))) + np.sum(np.abs(np.asarray(self.d)))
                      + np.linalg.norm(np.asarray(self.tool)) + np.linalg.norm(np.asarray(self.base)[:3, 3]))
 
-    def transform(self, q: Array) -> Array:
-        """Homogeneous transform ``(4, 4)`` of the tool point's frame for ``q: (n,)``."""
+    def transform(self, q: Array, tilts: Array | None = None) -> Array:
+        """Homogeneous transform ``(4, 4)`` of the tool point's frame for ``q: (n,)``. ``tilts: (n, 3)``
+        (optional): a small rotation ``exp([t_i])`` inserted in each joint's frame just before its motion (frame
+        ``i - 1``; modified: after ``Rx(alpha_i) Tx(a_i)``), in that frame (link bending,
+        :mod:`diffeocal.robots.gravity`)."""
         T = self.base
         for i, rev in enumerate(self.revolute):
             th = self.theta[i] + (q[i] if rev else 0.0)
             d = self.d[i] + (0.0 if rev else q[i])
             if self.modified:
-                T = T @ _rot_x(self.alpha[i]) @ _trans(self.a[i], 0.0, 0.0) @ _rot_z(th) @ _trans(0.0, 0.0, d)
+                T = T @ _rot_x(self.alpha[i]) @ _trans(self.a[i], 0.0, 0.0)
+            if tilts is not None:
+                T = T.at[:3, :3].set(T[:3, :3] @ so3_exp(tilts[i]))
+            if self.modified:
+                T = T @ _rot_z(th) @ _trans(0.0, 0.0, d)
             else:
                 T = T @ _rot_z(th) @ _trans(0.0, 0.0, d) @ _trans(self.a[i], 0.0, 0.0) @ _rot_x(self.alpha[i])
         T = T @ _trans(*self.tool)

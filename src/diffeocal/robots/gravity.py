@@ -14,7 +14,10 @@ DH frame 0, the URDF ``base_link``, the PoE space frame, *before* the chain's ``
 sensor frame identified into ``base`` does not turn gravity). For a revolute joint with unit axis ``a_i``
 through ``p_i``: ``tau_i = sum_{k >= i} (a_i x (c_k - p_i)) . (m_k g)``; prismatic: ``tau_i = a_i . sum_{k >= i}
 m_k g`` (newtons). A joint spring of compliance ``C_i`` then settles at ``q_i + C_i tau_i(q)``: a positive
-compliance lets the arm sag the way gravity pulls (``q_actual = q + C tau(q)``).
+compliance lets the arm sag the way gravity pulls (``q_actual = q + C tau(q)``). Link bending: the moment
+``M_i = sum_{k >= i} (c_k - p_i) x m_k g`` has, besides ``tau_i = a_i . M_i``, a part across the axis; a lateral
+compliance ``B_i`` turns joint ``i`` and all it carries about ``p_i`` by ``B_i (M_i - tau_i a_i)``
+(:func:`lateral_tilts`).
 
 Everything here is pure JAX (jit, vmap and jacfwd friendly) except the constructors.
 """
@@ -44,7 +47,7 @@ ELASTIC_KINDS = (DHChain, URDFChain, PoEChain)
 
 def _dh_frames(r: DHChain, q):
     R, p = jnp.eye(3), jnp.zeros(3)
-    axes, points, body_R, body_p = [], [], [], []
+    axes, points, body_R, body_p, joint_R = [], [], [], [], []
     for i, rev in enumerate(r.revolute):
         th = r.theta[i] + (q[i] if rev else 0.0)
         d = r.d[i] + (0.0 if rev else q[i])
@@ -53,20 +56,22 @@ def _dh_frames(r: DHChain, q):
             Ra, pa = R @ A[:3, :3], p + R @ A[:3, 3]
             axes.append(Ra[:, 2])
             points.append(pa)
+            joint_R.append(R @ _rot_x(r.alpha[i])[:3, :3])
             R, p = Ra, pa + Ra[:, 2] * d
         else:
             axes.append(R[:, 2])
             points.append(p)
+            joint_R.append(R)
             A = _rot_z(th) @ _trans(0.0, 0.0, d) @ _trans(r.a[i], 0.0, 0.0) @ _rot_x(r.alpha[i])
             R, p = R @ A[:3, :3], p + R @ A[:3, 3]
         body_R.append(R)
         body_p.append(p)
-    return axes, points, body_R, body_p, R, p
+    return axes, points, body_R, body_p, R, p, joint_R
 
 
 def _urdf_frames(r: URDFChain, q):
     R, p = jnp.eye(3), jnp.zeros(3)
-    axes, points, body_R, body_p = [], [], [], []
+    axes, points, body_R, body_p, joint_R = [], [], [], [], []
     for i, kind in enumerate(r.joint_types):
         p = p + R @ r.origin_xyz[i]
         R = R @ rpy_matrix(r.origin_rpy[i])
@@ -74,6 +79,7 @@ def _urdf_frames(r: URDFChain, q):
         qi = q[i] + r.offsets[i]
         axes.append(R @ u)
         points.append(p)
+        joint_R.append(R)
         if kind == "prismatic":
             p = p + R @ (u * qi)
         else:
@@ -81,7 +87,7 @@ def _urdf_frames(r: URDFChain, q):
         body_R.append(R)
         body_p.append(p)
     Rf = R @ rpy_matrix(r.tip_rpy)
-    return axes, points, body_R, body_p, Rf, p + R @ r.tip_xyz
+    return axes, points, body_R, body_p, Rf, p + R @ r.tip_xyz, joint_R
 
 
 def _poe_frames(r: PoEChain, q):
@@ -100,17 +106,21 @@ def _poe_frames(r: PoEChain, q):
             p = p + R @ (v * q[i])
         body_R.append(R)
         body_p.append(p)
-    return axes, points, body_R, body_p, R @ r.home[:3, :3], p + R @ r.home[:3, 3]
+    return axes, points, body_R, body_p, R @ r.home[:3, :3], p + R @ r.home[:3, 3], None  # PoE: no link frames
+
+
+def _frames(robot, q):
+    fn = {DHChain: _dh_frames, URDFChain: _urdf_frames, PoEChain: _poe_frames}.get(type(robot))
+    if fn is None:
+        raise TypeError(f"gravity torques need a DH, URDF or PoE chain, not {type(robot).__name__}")
+    return fn(robot, q)
 
 
 def chain_frames(robot, q):
     """``(axes (n, 3), points (n, 3), body_R (n + 1, 3, 3), body_p (n + 1, 3))`` at ``q: (n,)`` in the base frame
     (the chain's ``base`` left out): joint ``i``'s unit axis and a point on it; body ``k``'s frame (the frame its
     centre of mass is given in); entry ``n`` is the flange frame (the payload's)."""
-    fn = {DHChain: _dh_frames, URDFChain: _urdf_frames, PoEChain: _poe_frames}.get(type(robot))
-    if fn is None:
-        raise TypeError(f"gravity torques need a DH, URDF or PoE chain, not {type(robot).__name__}")
-    axes, points, body_R, body_p, Rf, pf = fn(robot, q)
+    axes, points, body_R, body_p, Rf, pf, _ = _frames(robot, q)
     return (jnp.stack(axes), jnp.stack(points), jnp.stack(body_R + [Rf]), jnp.stack(body_p + [pf]))
 
 
@@ -131,15 +141,18 @@ def _bodies(robot, payload):
     return jnp.concatenate([m, pl[:1]]), jnp.concatenate([s, pl[None, 1:]])
 
 
-def _torques_from(revolute, axes, points, c, f):
-    """``tau_i = a_i . (sum_{k >= i} c_k x f_k - p_i x sum_{k >= i} f_k)`` (revolute) or ``a_i . sum f_k``;
-    bodies ``k = 0 .. n`` with body ``n`` carried by every joint."""
+def _wrench(robot, q, gravity, payload):
+    """``(axes (n, 3), M (n, 3), F (n, 3))``: each joint's unit axis, and the moment about its point ``p_i``
+    (``M_i = sum_{k >= i} (c_k - p_i) x f_k``) and the force (``F_i = sum_{k >= i} f_k``) of gravity on the
+    bodies it carries, ``f_k = m_k g`` at their centres ``c_k``, in the base frame."""
+    axes, points, body_R, body_p = chain_frames(robot, q)
+    m, s = _bodies(robot, payload)
+    c = body_p + jnp.einsum("kab,kb->ka", body_R, s)
+    f = m[:, None] * jnp.asarray(gravity, dtype=jnp.float64)
     n = axes.shape[0]
-    F = jnp.cumsum(f[::-1], axis=0)[::-1]  # F[i] = sum_{k >= i} f_k
+    F = jnp.cumsum(f[::-1], axis=0)[::-1]  # F[i] = sum_{k >= i} f_k; body n (the payload) is carried by all
     Mo = jnp.cumsum(jnp.cross(c, f)[::-1], axis=0)[::-1]
-    moment = jnp.einsum("ij,ij->i", axes, Mo[:n] - jnp.cross(points, F[:n]))
-    force = jnp.einsum("ij,ij->i", axes, F[:n])
-    return jnp.where(jnp.asarray(revolute), moment, force)
+    return axes, Mo[:n] - jnp.cross(points, F[:n]), F[:n]
 
 
 def gravity_torques(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
@@ -149,10 +162,31 @@ def gravity_torques(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
     CoupledChain`) the torques on the coordinates, ``A^T tau(A q + b)``."""
     if isinstance(robot, CoupledChain):
         return robot.reduce(gravity_torques(robot.chain, robot.expand(q), gravity, payload))
-    axes, points, body_R, body_p = chain_frames(robot, q)
-    m, s = _bodies(robot, payload)
-    c = body_p + jnp.einsum("kab,kb->ka", body_R, s)
-    return _torques_from(robot.revolute, axes, points, c, m[:, None] * jnp.asarray(gravity, dtype=jnp.float64))
+    axes, M, F = _wrench(robot, q, gravity, payload)
+    return jnp.where(jnp.asarray(robot.revolute), jnp.sum(axes * M, axis=1), jnp.sum(axes * F, axis=1))
+
+
+def gravity_moments(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
+    """``M_i = sum_{k >= i} (c_k - p_i) x m_k g: (n, 3)``: the moment of gravity on everything beyond joint ``i``
+    about a point ``p_i`` on its axis, in the base frame (N m; ``tau_i = a_i . M_i`` for a revolute joint)."""
+    return _wrench(robot, q, gravity, payload)[1]
+
+
+def lateral_tilts(robot, q: Array, bend: Array, gravity=GRAVITY, payload=None) -> Array:
+    """Link bending: ``t_i = B_i R_i^T (M_i - (a_i . M_i) a_i): (n_moving, 3)``, the rotation by which each joint
+    (and all beyond it) gives about its point ``p_i`` under the part of the gravity moment :func:`gravity_moments`
+    across its axis, with lateral compliance ``bend: (n_moving,)`` (rad/(N m)), in the joint's own frame ``R_i``
+    (where ``transform(q, tilts)`` inserts it). ``robot``: a DH or URDF chain, or a coupled one (its moving
+    joints, at ``A q + b``)."""
+    chain = inner(robot)
+    qm = robot.expand(q) if isinstance(robot, CoupledChain) else q
+    if not isinstance(chain, (DHChain, URDFChain)):
+        raise TypeError(f"link bending needs a DH or URDF chain (its link frames), not {type(chain).__name__}")
+    axes, _, _, _, _, _, joint_R = _frames(chain, qm)
+    a, R = jnp.stack(axes), jnp.stack(joint_R)
+    M = gravity_moments(chain, qm, gravity, payload)
+    lateral = M - jnp.sum(a * M, axis=1, keepdims=True) * a
+    return bend[:, None] * jnp.einsum("iba,ib->ia", R, lateral)
 
 
 def potential_energy(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
@@ -220,24 +254,32 @@ def lumped_deflection(robot, q: Array, coef: Array, gravity=GRAVITY) -> Array:
 MODES = ("masses", "lumped")
 
 
-@partial(register_dataclass, data_fields=["chain", "coef", "gravity", "payload"], meta_fields=["mode"])
+@partial(register_dataclass, data_fields=["chain", "coef", "gravity", "payload", "bend"], meta_fields=["mode"])
 @dataclass(frozen=True)
 class ElasticChain:
     """``k(q) = chain.fk(q + C tau(q))``: a DH, URDF or PoE chain whose joints give under gravity.
 
     ``mode="masses"``: ``coef: (n,)`` the joint compliances ``C_i`` (rad/(N m); m/N for a prismatic joint) and
     ``tau`` from the chain's mass model plus ``payload`` (:func:`gravity_torques`); ``mode="lumped"``: ``coef``
-    the products of :func:`lumped_labels` (:func:`lumped_deflection`; ``payload`` unused). The torques are taken
-    at the commanded ``q`` on the chain's geometry (one fixed-point step: the deflection's own effect on them is
-    second order). Every other attribute (``n_joints``, ``revolute``, ``base``, ``tool``, limits, ...) is the
-    chain's.
+    the products of :func:`lumped_labels` (:func:`lumped_deflection`; ``payload`` unused). ``bend:
+    (n_moving,)`` (masses mode, DH or URDF chains; empty without): lateral (link-bending) compliances, each joint
+    tilting by :func:`lateral_tilts` under the gravity moment across its axis, ``chain.transform(q + C tau,
+    tilts)``. The torques and moments are taken at the commanded ``q`` on the chain's geometry (one fixed-point
+    step: the deflection's own effect on them is second order). Every other attribute (``n_joints``,
+    ``revolute``, ``base``, ``tool``, limits, ...) is the chain's.
     """
 
     chain: object
     coef: Array
     gravity: Array = field(default_factory=lambda: jnp.asarray(GRAVITY))
     payload: Array = field(default_factory=lambda: jnp.zeros(4))
+    bend: Array = field(default_factory=lambda: jnp.zeros(0))
     mode: str = "masses"
+
+    @property
+    def lateral(self) -> bool:
+        """Whether the chain bends (has lateral compliances)."""
+        return self.bend is not None and np.ndim(self.bend) >= 1 and np.shape(self.bend)[-1] > 0
 
     def __getattr__(self, name):
         # Only missing attributes get here; no analytic IK (the chain's would ignore the deflection).
@@ -251,26 +293,38 @@ class ElasticChain:
             return lumped_deflection(self.chain, q, self.coef, self.gravity)
         return self.coef * gravity_torques(self.chain, q, self.gravity, self.payload)
 
+    def tilts(self, q: Array) -> Array:
+        """The joints' bending tilts ``(n_moving, 3)`` at ``q: (n,)`` (:func:`lateral_tilts`)."""
+        return lateral_tilts(self.chain, q, self.bend, self.gravity, self.payload)
+
     def transform(self, q: Array) -> Array:
+        if self.lateral:
+            return self.chain.transform(q + self.deflection(q), self.tilts(q))
         return self.chain.transform(q + self.deflection(q))
 
     def fk(self, q: Array) -> Array:
+        if self.lateral:
+            return self.transform(q)[:3, 3]
         return self.chain.fk(q + self.deflection(q))
 
     def to_spec(self) -> dict:
         return {"kind": "elastic", "mode": self.mode, "chain": self.chain.to_spec(),
                 "coef": np.asarray(self.coef).tolist(), "gravity": np.asarray(self.gravity).tolist(),
-                "payload": np.asarray(self.payload).tolist()}
+                "payload": np.asarray(self.payload).tolist(),
+                # written only for a bending chain, so that other specs stay as they were
+                **({"bend": np.asarray(self.bend).tolist()} if self.lateral else {})}
 
     @classmethod
     def from_spec(cls, spec: dict, chain) -> "ElasticChain":
         """Inverse of ``to_spec``, with ``chain`` the model of ``spec["chain"]`` (``robots.from_spec`` reads both)."""
         return elastic(chain, spec.get("mode", "masses"), spec.get("gravity", GRAVITY), spec.get("payload"),
-                       spec["coef"])
+                       spec["coef"], bend=spec.get("bend"))
 
 
-def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=None) -> ElasticChain:
-    """An :class:`ElasticChain` around ``chain`` (compliances zero unless ``coef``), its inputs checked."""
+def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=None, *, lateral: bool = False,
+            bend=None) -> ElasticChain:
+    """An :class:`ElasticChain` around ``chain`` (compliances zero unless ``coef``), its inputs checked;
+    ``lateral`` (or a given ``bend``): with lateral compliances (zero unless ``bend``, one per moving joint)."""
     if not isinstance(inner(chain), ELASTIC_KINDS):
         raise TypeError(f"an elastic stage needs a DH, URDF or PoE chain, not {type(inner(chain)).__name__}")
     if mode not in MODES:
@@ -290,4 +344,13 @@ def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=Non
     c = np.zeros(size) if coef is None else np.asarray(coef, dtype=np.float64)
     if c.shape != (size,):
         raise ValueError(f"elastic chain ({mode}): {size} coefficients expected, got shape {c.shape}")
-    return ElasticChain(chain, jnp.asarray(c), jnp.asarray(g), jnp.asarray(pl), mode)
+    b = np.zeros(0)
+    if lateral or bend is not None:
+        if mode != "masses" or not isinstance(inner(chain), (DHChain, URDFChain)):
+            raise ValueError("lateral (link-bending) compliance needs a DH or URDF chain with a mass model (link "
+                             "masses or a payload): the bending moments come from it")
+        n_moving = len(inner(chain).revolute)
+        b = np.zeros(n_moving) if bend is None else np.asarray(bend, dtype=np.float64)
+        if b.shape != (n_moving,) or not np.all(np.isfinite(b)):
+            raise ValueError(f"elastic chain: {n_moving} finite lateral compliances expected, got shape {b.shape}")
+    return ElasticChain(chain, jnp.asarray(c), jnp.asarray(g), jnp.asarray(pl), jnp.asarray(b), mode)

@@ -51,6 +51,21 @@ from diffeocal.robots.urdf import MOVING, URDFChain
 
 BUILTIN = {"planar-rr": (1.0, 0.5)}
 
+# Specs around another chain's (its "chain" field): the model with the elastic stage (robots.gravity) and coupled
+# (mimic) joints (robots.coupled), with the kinds of chain each may hold.
+WRAPPED = {"elastic": ("dh", "urdf", "poe", "coupled"), "coupled": ("dh", "urdf")}
+
+
+def _wrapper(kind: str):
+    if kind == "elastic":
+        from diffeocal.robots.gravity import ElasticChain
+
+        return ElasticChain
+    from diffeocal.robots.coupled import CoupledChain
+
+    return CoupledChain
+
+
 def from_spec(spec: dict):
     """Inverse of ``robot.to_spec()``."""
     if not isinstance(spec, dict):
@@ -62,26 +77,16 @@ def from_spec(spec: dict):
         cls = DHChain
     elif kind in ("urdf", "poe"):
         cls = URDFChain if kind == "urdf" else PoEChain
-    elif kind == "elastic":  # a model with the elastic stage (robots.gravity): its chain, then the stage
-        from diffeocal.robots.gravity import ElasticChain
-
-        if not isinstance(spec.get("chain"), dict) or spec["chain"].get("kind") == "elastic":
-            raise RobotSpecError("an elastic robot spec needs 'chain', the spec of a DH, URDF or PoE chain")
+    elif kind in WRAPPED:  # a stage or a coupling around a chain: the chain's spec, then its own fields
+        inner_kinds = WRAPPED[kind]
+        if not isinstance(spec.get("chain"), dict) or spec["chain"].get("kind") not in inner_kinds:
+            raise RobotSpecError(f"a {kind} robot spec needs 'chain', the spec of a chain of kind "
+                                 f"{', '.join(map(repr, inner_kinds))}")
         chain = from_spec(spec["chain"])
         try:
-            return ElasticChain.from_spec(spec, chain)
+            return _wrapper(kind).from_spec(spec, chain)
         except (KeyError, TypeError, ValueError) as e:
-            raise RobotSpecError(f"invalid 'elastic' robot spec: {type(e).__name__}: {e}") from e
-    elif kind == "coupled":  # coupled (mimic) joints (robots.coupled): the chain of moving joints, then the coupling
-        from diffeocal.robots.coupled import CoupledChain
-
-        if not isinstance(spec.get("chain"), dict) or spec["chain"].get("kind") not in ("dh", "urdf"):
-            raise RobotSpecError("a coupled robot spec needs 'chain', the spec of a DH or URDF chain")
-        chain = from_spec(spec["chain"])
-        try:
-            return CoupledChain.from_spec(spec, chain)
-        except (KeyError, TypeError, ValueError) as e:
-            raise RobotSpecError(f"invalid 'coupled' robot spec: {type(e).__name__}: {e}") from e
+            raise RobotSpecError(f"invalid {kind!r} robot spec: {type(e).__name__}: {e}") from e
     else:
         raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf', 'poe', 'elastic' or "
                              "'coupled')")

@@ -32,6 +32,7 @@ from jax import Array
 from jax.tree_util import register_dataclass
 
 from diffeocal.core.so3 import axis_angle, homogeneous, np_rpy_from_matrix, np_xyz_rpy_matrix, rpy_matrix
+from diffeocal.core.so3 import exp as so3_exp
 from diffeocal.robots.se3 import is_construction
 from diffeocal.robots.dh import check_masses, dh_split, mass_entry, masses_from_rows
 from diffeocal.robots.reading import (MAX_JOINTS, MAX_LENGTH_M, MAX_URDF_BYTES, RobotSpecError, decode_utf8,
@@ -154,14 +155,18 @@ class URDFChain:
                 r += max(abs(lo), abs(hi))
         return r
 
-    def transform(self, q: Array) -> Array:
-        """Homogeneous pose ``(4, 4)`` of the tool point's frame (the tip link's axes) for ``q: (n,)``."""
+    def transform(self, q: Array, tilts: Array | None = None) -> Array:
+        """Homogeneous pose ``(4, 4)`` of the tool point's frame (the tip link's axes) for ``q: (n,)``.
+        ``tilts: (n, 3)`` (optional): a small rotation ``exp([t_i])`` inserted at each joint's origin, before its
+        motion, in that frame (link bending, :mod:`diffeocal.robots.gravity`)."""
         # Rotation and translation composed apart ((R, p) o (R', p') = (R R', R p' + p)): a smaller graph
         # than 4x4 products, which is what jit and jacfwd compile.
         R, p = self.base[:3, :3], self.base[:3, 3]
         for i, kind in enumerate(self.joint_types):
             p = p + R @ self.origin_xyz[i]
             R = R @ rpy_matrix(self.origin_rpy[i])
+            if tilts is not None:
+                R = R @ so3_exp(tilts[i])
             u = self.axes[i] / jnp.sqrt(self.axes[i] @ self.axes[i])
             qi = q[i] + self.offsets[i]
             if kind == "prismatic":
