@@ -312,13 +312,15 @@ def test_compiled_programs_are_dropped_near_the_mapping_limit(monkeypatch):
     from diffeocal import resources
     from diffeocal.robots import PlanarChain
 
-    for k in range(20):
-        jax.jit(lambda x, k=k: jnp.sin(x) * k)(jnp.ones(3)).block_until_ready()
+    jax.jit(lambda x: jnp.sin(x) * 3)(jnp.ones(3)).block_until_ready()
     used, limit = resources.mapping_use()
     assert 0 < used < limit
-    assert not resources.relieve_mappings(headroom=1.0)  # far from the limit: nothing dropped
-    assert resources.relieve_mappings(headroom=0.0)
-    assert resources.mapping_use()[0] < used  # the programs' mappings went with them
+    cleared = []  # the shared test process keeps its compiled programs: the call is recorded, not made
+    monkeypatch.setattr(jax, "clear_caches", lambda: cleared.append(1))
+    assert not resources.relieve_mappings(headroom=1.0) and not cleared  # far from the limit: nothing dropped
+    assert resources.relieve_mappings(headroom=0.0) and cleared == [1]
+    monkeypatch.setattr(resources, "SELF_MAPS", Path("/nonexistent/maps"))
+    assert resources.mapping_use() is None and not resources.relieve_mappings(headroom=0.0)  # not Linux: no-op
     calls = []
     monkeypatch.setattr(compare, "relieve_mappings", lambda: calls.append(1) or False)
     rng = np.random.default_rng(0)

@@ -98,8 +98,8 @@ def test_urdf_mimic_gives_the_coordinates_and_yourdfpys_kinematics(urdf_path):
     # knee's own limits are +-1; hip = 0.1 - knee must stay within its +-1 too: knee in [-0.9, 1]
     np.testing.assert_allclose(r.lower, [-2, -0.9, -2, -2])
     np.testing.assert_allclose(r.upper, [2, 1, 2, 2])
-    np.testing.assert_array_equal(np.asarray(r.matrix)[2], [0, -1, 0, 0])
-    np.testing.assert_array_equal(np.asarray(r.offset), [0, 0, 0.1, 0, 0])
+    np.testing.assert_array_equal(r.A[2], [0, -1, 0, 0])
+    np.testing.assert_array_equal(r.b, [0, 0, 0.1, 0, 0])
     u = yourdfpy.URDF.load(str(urdf_path), build_scene_graph=True, load_meshes=False, load_collision_meshes=False)
     assert tuple(u.actuated_joint_names) == r.joint_names  # yourdfpy, too, leaves the mimic joint out
     for q in _sample(r, 5, 0):
@@ -115,7 +115,7 @@ def test_a_mimic_of_a_mimic_follows_the_coordinate(tmp_path):
     path.write_text(torso_arm({"knee": ("hip", 0.5, 0.0), "shoulder": ("knee", 4.0, 0.3)}))
     r = load_robot(str(path))
     assert r.joint_names == ("torso_yaw", "hip", "elbow")
-    A, b = np.asarray(r.matrix), np.asarray(r.offset)
+    A, b = r.A, r.b
     np.testing.assert_allclose(A[1], [0, 0.5, 0])  # knee = 0.5 hip
     np.testing.assert_allclose(A[3], [0, 2.0, 0])  # shoulder = 4 knee + 0.3 = 2 hip + 0.3
     np.testing.assert_allclose(b, [0, 0, 0, 0.3, 0])
@@ -156,11 +156,18 @@ def test_dh_coupling_rows(tmp_path):
         np.testing.assert_allclose(np.asarray(r.fk(jnp.asarray(q))), np.asarray(plain.fk(jnp.asarray(full))),
                                    atol=1e-14)
     assert getattr(r, "joint_names", None) is None  # a DH table names no joint
-    # A combination of two rows, in YAML with integer keys.
-    text = _dh_table(tmp_path, 'coupling = { "1" = 0.5, "2" = 0.5 }').read_text()
-    path = tmp_path / "two.toml"
-    path.write_text(text)
-    np.testing.assert_array_equal(np.asarray(load_robot(str(path)).matrix)[2], [0.5, 0.5, 0.0])
+    # A combination of two rows; and the same table in YAML, whose keys are integers.
+    path = _dh_table(tmp_path, 'coupling = { "1" = 0.5, "2" = 0.5 }', name="two.toml")
+    np.testing.assert_array_equal(load_robot(str(path)).A[2], [0.5, 0.5, 0.0])
+    import tomllib
+
+    import yaml
+
+    table = tomllib.loads(path.read_text())
+    table["joints"][2]["coupling"] = {1: 0.5, 2: 0.5}
+    (tmp_path / "two.yaml").write_text(yaml.safe_dump(table))
+    again = load_robot(str(tmp_path / "two.yaml"))
+    assert couplings(again) == couplings(load_robot(str(path)))
 
 
 @pytest.mark.parametrize("coupling,match", [
@@ -177,6 +184,32 @@ def test_dh_coupling_errors(tmp_path, coupling, match):
     with pytest.raises(RobotSpecError, match=match) as info:
         load_robot(str(_dh_table(tmp_path, coupling)))
     assert "arm.toml" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_coupled_chains_refuse_what_they_cannot_be(urdf_path, tmp_path):
+    r = load_robot(str(urdf_path))
+    with pytest.raises(CouplingError, match="must be a DH or URDF chain"):
+        CoupledChain(r, r.A, r.b, r.coordinates)  # no coupling of a coupling
+    with pytest.raises(CouplingError, match="coordinates must be integers"):
+        CoupledChain(r.chain, r.A, r.b, (0, 1, 3.0, 4))
+    with pytest.raises(CouplingError, match="finite"):
+        CoupledChain(r.chain, r.A, np.full(5, np.nan), r.coordinates)
+    path = tmp_path / "tight.urdf"
+    path.write_text(torso_arm({"hip": ("knee", 1.0, 3.0)}))  # hip = knee + 3: no knee angle keeps hip within +-1
+    with pytest.raises(URDFChainError, match="no value of coordinate 2 keeps it and the joints that follow it"):
+        load_robot(str(path))
+
+
+def test_write_urdf_of_a_coupled_dh_table(tmp_path):
+    from diffeocal.robots import write_urdf
+
+    r = load_robot(str(_dh_table(tmp_path)))
+    write_urdf(r, tmp_path / "arm.urdf")
+    back = load_robot(str(tmp_path / "arm.urdf#flange"))
+    assert couplings(back) == couplings(r) and back.n_joints == 3
+    q = jnp.asarray(_sample(r, 4, 14))
+    np.testing.assert_allclose(jax.vmap(back.fk)(q), jax.vmap(dataclasses.replace(
+        r, chain=dataclasses.replace(r.chain, tool=np.zeros(3), tool_rpy=np.zeros(3))).fk)(q), atol=1e-12)
 
 
 def test_specs_and_robot_files_round_trip(urdf_path, tmp_path):
@@ -210,7 +243,7 @@ def test_gravity_on_the_coordinates_is_minus_the_potentials_gradient(urdf_path, 
                   for e in np.eye(r.n_joints)]
             np.testing.assert_allclose(tau, fd, rtol=1e-7, atol=1e-7)
             full = np.asarray(gravity_torques(r.chain, r.expand(jnp.asarray(q)), TILTED, PAYLOAD))
-            np.testing.assert_allclose(tau, np.asarray(r.matrix).T @ full, rtol=1e-13, atol=1e-12)
+            np.testing.assert_allclose(tau, r.A.T @ full, rtol=1e-13, atol=1e-12)
 
 
 def test_lumped_deflection_of_coupled_joints(urdf_path):
@@ -226,6 +259,26 @@ def test_lumped_deflection_of_coupled_joints(urdf_path):
                                rtol=1e-11, atol=1e-15)
     # Without coupling the pairs are the plain chain's.
     assert lumped_pairs(r.chain) == lumped_pairs(5)
+    # The same under jit with the robot as an argument (the coupling is static: which joints each coordinate
+    # drives is known while tracing).
+    np.testing.assert_allclose(jax.jit(lambda rr, x: lumped_deflection(rr, x, jnp.asarray(coef), TILTED))(r, q),
+                               C * gravity_torques(r, q, TILTED), rtol=1e-11, atol=1e-15)
+
+
+def test_lumped_and_bending_stages_fit_a_coupled_chain(urdf_path):
+    """The lumped mode (no masses) and the lateral group through the fit's compiled residual and Jacobian."""
+    r = load_robot(str(urdf_path))
+    light = dataclasses.replace(r, chain=dataclasses.replace(r.chain, masses=None, coms=None))
+    q = _sample(r, 40, 13)
+    est = ParametricCalibrator(light, ["default", "compliance"], gravity=TILTED).fit(q, np.asarray(
+        jax.vmap(r.fk)(jnp.asarray(q))))
+    assert est.robot_.mode == "lumped" and len(est.report_["elastic"]["estimable"]) > 0
+    B = np.array([1e-3, 2e-3, 1.5e-3, 3e-3, 2e-3])  # one per moving joint, the mimic one included
+    truth = elastic(r, gravity=TILTED, bend=B)
+    y = np.asarray(jax.vmap(truth.fk)(jnp.asarray(q)))
+    bent = ParametricCalibrator(r, ["default", "lateral"], gravity=TILTED).fit(q, y)
+    assert np.linalg.norm(bent.predict(q) - y, axis=1).max() < 1e-9
+    np.testing.assert_allclose([bent.params_[f"lateral[{i}]"] for i in range(5)], B, rtol=1e-6)
 
 
 # --- the stages -------------------------------------------------------------------------------------------

@@ -71,29 +71,48 @@ def resolve(couplings: list[dict | None], n_moving: int, names: list[str] | None
     return A, b, coordinates
 
 
-@partial(register_dataclass, data_fields=["chain", "matrix", "offset"], meta_fields=["coordinates"])
+def _static(x, what: str) -> tuple:
+    """``x`` (a matrix or a vector of finite numbers) as nested tuples of floats: hashable, so static under ``jit``."""
+    a = np.asarray(x, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise CouplingError(f"coupled chain: {what} must be finite numbers")
+    return tuple(map(tuple, a.tolist())) if a.ndim == 2 else tuple(a.tolist())
+
+
+@partial(register_dataclass, data_fields=["chain"], meta_fields=["matrix", "offset", "coordinates"])
 @dataclass(frozen=True)
 class CoupledChain:
     """``k(q) = chain.fk(A q + b)``: ``chain`` a DH or URDF chain of ``n_moving`` joints, ``q: (n,)`` the
     independent coordinates, ``matrix = A: (n_moving, n)``, ``offset = b: (n_moving,)``; coordinate ``k`` is
     moving joint ``coordinates[k]`` (its row of ``A`` is ``e_k``, its ``b`` zero), whose type, name and limits
-    it takes. Every attribute not defined here (``base``, ``tool``, ``masses``, ...) is the chain's."""
+    it takes. Every attribute not defined here (``base``, ``tool``, ``masses``, ...) is the chain's.
+
+    The coupling is data of the robot, never identified: ``A`` and ``b`` are static (nested tuples), so that code
+    traced with the robot as an argument still reads them as numbers (which joints a coordinate drives)."""
 
     chain: object
-    matrix: Array
-    offset: Array
+    matrix: tuple
+    offset: tuple
     coordinates: tuple[int, ...]
 
     def __post_init__(self):
-        object.__setattr__(self, "coordinates", tuple(int(i) for i in self.coordinates))
-        if not isinstance(self.matrix, (list, tuple, np.ndarray)):
-            return  # one of JAX's rebuilds (traced or stacked leaves), or arrays already checked
-        A, b = np.asarray(self.matrix, dtype=np.float64), np.asarray(self.offset, dtype=np.float64)
-        m = len(self.chain.revolute)
-        n = len(self.coordinates)
-        if A.shape != (m, n) or b.shape != (m,) or not (np.all(np.isfinite(A)) and np.all(np.isfinite(b))):
-            raise CouplingError(f"coupled chain: matrix must be ({m}, {n}) and offset ({m},), finite; got "
-                                f"{A.shape} and {b.shape}")
+        # A spatial chain of its own joints: not another wrapper (coupled, elastic: they hold a chain) nor a planar
+        # arm (this module sits below the chain modules, which build it, so it asks rather than imports).
+        if hasattr(self.chain, "chain") or not callable(getattr(self.chain, "transform", None)):
+            raise CouplingError(f"coupled chain: the chain of moving joints must be a DH or URDF chain, not "
+                                f"{type(self.chain).__name__}")
+        coords = tuple(self.coordinates)
+        if not all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in coords):
+            raise CouplingError(f"coupled chain: coordinates must be integers (moving-joint indices), got "
+                                f"{list(coords)!r}"[:300])
+        object.__setattr__(self, "coordinates", tuple(int(i) for i in coords))
+        object.__setattr__(self, "matrix", _static(self.matrix, "matrix"))
+        object.__setattr__(self, "offset", _static(self.offset, "offset"))
+        A, b = self.A, self.b
+        m, n = len(self.chain.revolute), len(self.coordinates)
+        if A.shape != (m, n) or b.shape != (m,):
+            raise CouplingError(f"coupled chain: matrix must be ({m}, {n}) and offset ({m},); got {A.shape} and "
+                                f"{b.shape}")
         if sorted(set(self.coordinates)) != list(self.coordinates) or not all(0 <= i < m for i in self.coordinates):
             raise CouplingError(f"coupled chain: coordinates must be increasing moving-joint indices, got "
                                 f"{list(self.coordinates)}")
@@ -107,8 +126,21 @@ class CoupledChain:
                                         f"{'revolute' if rev[i] else 'prismatic'} and follows a "
                                         f"{'revolute' if rev[self.coordinates[k]] else 'prismatic'} one; a coupling "
                                         "must join joints of one kind (radians to radians, metres to metres)")
-        object.__setattr__(self, "matrix", jnp.asarray(A))
-        object.__setattr__(self, "offset", jnp.asarray(b))
+        if hasattr(self.chain, "limits"):
+            empty = [k for k, (lo, hi) in enumerate(self.limits) if not lo <= hi]
+            if empty:
+                raise CouplingError(f"coupled chain: no value of coordinate {empty[0] + 1} keeps it and the joints "
+                                    "that follow it within their limits")
+
+    @property
+    def A(self) -> np.ndarray:
+        """The coupling matrix ``(n_moving, n)``."""
+        return np.array(self.matrix, dtype=np.float64).reshape(len(self.offset), len(self.coordinates))
+
+    @property
+    def b(self) -> np.ndarray:
+        """The coupling offsets ``(n_moving,)``."""
+        return np.array(self.offset, dtype=np.float64)
 
     def __getattr__(self, name):
         # Only missing attributes get here. No analytic IK: the chain's would solve for its moving joints.
@@ -141,7 +173,7 @@ class CoupledChain:
     def limits(self) -> tuple[tuple[float, float], ...]:
         """Each coordinate's joint limits, narrowed by those of every joint that follows it alone (``lo <= a q + b
         <= hi``), so that a posture within them keeps the coupled joints within theirs too."""
-        A, b = np.asarray(self.matrix), np.asarray(self.offset)
+        A, b = self.A, self.b
         out = []
         for k, i in enumerate(self.coordinates):
             lo, hi = self.chain.limits[i]
@@ -164,12 +196,12 @@ class CoupledChain:
 
     def expand(self, q: Array) -> Array:
         """The moving joints' positions ``A q + b: (n_moving,)`` for ``q: (n,)``."""
-        return self.matrix @ q + self.offset
+        return jnp.asarray(self.A) @ q + jnp.asarray(self.b)
 
     def reduce(self, tau: Array) -> Array:
         """Generalized forces on the coordinates, ``A^T tau: (n,)``, from the moving joints' ``tau: (n_moving,)``
         (virtual work: ``tau . d(A q + b) = (A^T tau) . dq``)."""
-        return self.matrix.T @ tau
+        return jnp.asarray(self.A).T @ tau
 
     def transform(self, q: Array, tilts: Array | None = None) -> Array:
         """The chain's transform at ``A q + b`` (``tilts: (n_moving, 3)``: the chain's, per moving joint)."""
@@ -180,7 +212,7 @@ class CoupledChain:
 
     def to_spec(self) -> dict:
         return {"kind": "coupled", "chain": self.chain.to_spec(), "coordinates": list(self.coordinates),
-                "matrix": np.asarray(self.matrix).tolist(), "offset": np.asarray(self.offset).tolist()}
+                "matrix": self.A.tolist(), "offset": self.b.tolist()}
 
     @classmethod
     def from_spec(cls, spec: dict, chain) -> "CoupledChain":
@@ -204,7 +236,7 @@ def couplings(robot) -> list[dict | None]:
     coupling back. None where ``robot`` has no coupling."""
     if not isinstance(robot, CoupledChain):
         return [None] * len(robot.revolute)
-    A, b = np.asarray(robot.matrix), np.asarray(robot.offset)
+    A, b = robot.A, robot.b
     coords = set(robot.coordinates)
     return [None if i in coords else
             {"joints": {robot.coordinates[k]: float(A[i, k]) for k in np.flatnonzero(np.abs(A[i]) > COUPLING_TOL)},

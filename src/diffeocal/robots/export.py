@@ -42,6 +42,7 @@ from diffeocal.robots.urdf import (
     _fmt,
     _origin,
     _parse_xml,
+    add_mimics,
     dh_urdf_tree,
     fixed_joint,
     load_urdf,
@@ -151,18 +152,10 @@ def urdf_text(nominal, corrected, *, source: str | Path | None = None, sensor_li
 
 
 def _add_mimics(root, names: list[str], coupling: list[dict | None]) -> None:
-    """A ``<mimic>`` in each coupled joint of ``root`` (joint ``i`` named ``names[i]``). URDF's mimic follows one
-    joint; a joint driven by a combination of several has no URDF form."""
-    joints = {j.get("name"): j for j in root.iter("joint")}
-    for name, c in zip(names, coupling):
-        if c is None:
-            continue
-        if len(c["joints"]) != 1:
-            raise ExportError(f"joint {name!r} follows a combination of {len(c['joints'])} joints; a URDF <mimic> "
-                              "follows one joint (use --format dh)")
-        (leader, mult), = c["joints"].items()
-        ET.SubElement(joints[name], "mimic", joint=names[leader], multiplier=repr(mult + 0.0),
-                      offset=repr(c["offset"] + 0.0))
+    try:
+        add_mimics(root, names, coupling)
+    except ValueError as e:
+        raise ExportError(f"{e} (use --format dh)") from None
 
 
 def _bare_urdf(nominal: URDFChain, corrected: URDFChain, sensor_link: str, tool_link: str, name: str,

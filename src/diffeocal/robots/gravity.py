@@ -168,7 +168,10 @@ def gravity_torques(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
 
 def gravity_moments(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
     """``M_i = sum_{k >= i} (c_k - p_i) x m_k g: (n, 3)``: the moment of gravity on everything beyond joint ``i``
-    about a point ``p_i`` on its axis, in the base frame (N m; ``tau_i = a_i . M_i`` for a revolute joint)."""
+    about a point ``p_i`` on its axis, in the base frame (N m; ``tau_i = a_i . M_i`` for a revolute joint). For
+    coupled joints, per moving joint (``(n_moving, 3)`` at ``A q + b``)."""
+    if isinstance(robot, CoupledChain):
+        return gravity_moments(robot.chain, robot.expand(q), gravity, payload)
     return _wrench(robot, q, gravity, payload)[1]
 
 
@@ -210,7 +213,7 @@ def lumped_pairs(robot) -> tuple[tuple[int, int], ...]:
         return tuple((i, k) for i in range(robot) for k in range(i, robot))
     if not isinstance(robot, CoupledChain):
         return lumped_pairs(robot.n_joints)
-    A = np.abs(np.asarray(robot.matrix)) > COUPLING_TOL
+    A = np.abs(robot.A) > COUPLING_TOL
     first = [int(np.flatnonzero(A[:, j])[0]) for j in range(robot.n_joints)]
     return tuple((j, k) for j in range(robot.n_joints) for k in range(first[j], robot.n_moving))
 
@@ -233,7 +236,7 @@ def lumped_deflection(robot, q: Array, coef: Array, gravity=GRAVITY) -> Array:
     of axis ``a_i`` through ``p_i``, ``B_ik = (a_i . ((o_k - p_i) x g), R_k^T (g x a_i))`` (``o_k``, ``R_k`` body
     ``k``'s frame) and for a prismatic one ``(a_i . g, 0, 0, 0)``; coordinate ``j`` feels ``sum_i A_ij B_ik``
     (``A`` the coupling, the identity without one)."""
-    chain, A = (robot.chain, robot.matrix) if isinstance(robot, CoupledChain) else (robot, None)
+    chain, A = (robot.chain, jnp.asarray(robot.A)) if isinstance(robot, CoupledChain) else (robot, None)
     axes, points, body_R, body_p = chain_frames(chain, robot.expand(q) if A is not None else q)
     g = jnp.asarray(gravity, dtype=jnp.float64)
     nm = axes.shape[0]
@@ -273,8 +276,8 @@ class ElasticChain:
     coef: Array
     gravity: Array = field(default_factory=lambda: jnp.asarray(GRAVITY))
     payload: Array = field(default_factory=lambda: jnp.zeros(4))
-    bend: Array = field(default_factory=lambda: jnp.zeros(0))
     mode: str = "masses"
+    bend: Array = field(default_factory=lambda: jnp.zeros(0))  # after mode: positional calls stay as they were
 
     @property
     def lateral(self) -> bool:
@@ -353,4 +356,4 @@ def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=Non
         b = np.zeros(n_moving) if bend is None else np.asarray(bend, dtype=np.float64)
         if b.shape != (n_moving,) or not np.all(np.isfinite(b)):
             raise ValueError(f"elastic chain: {n_moving} finite lateral compliances expected, got shape {b.shape}")
-    return ElasticChain(chain, jnp.asarray(c), jnp.asarray(g), jnp.asarray(pl), jnp.asarray(b), mode)
+    return ElasticChain(chain, jnp.asarray(c), jnp.asarray(g), jnp.asarray(pl), mode, jnp.asarray(b))

@@ -578,17 +578,39 @@ def _origin(parent, T):
     ET.SubElement(parent, "origin", xyz=_fmt(T[:3, 3]), rpy=_fmt(np_rpy_from_matrix(T[:3, :3])))
 
 
+def add_mimics(root, names: list[str], coupling: list[dict | None]) -> None:
+    """A ``<mimic>`` in each coupled joint of ``root`` (joint ``i`` named ``names[i]``; ``coupling`` as
+    :func:`diffeocal.robots.coupled.couplings` gives it). URDF's mimic follows one joint: a joint driven by a
+    combination of several is a ``ValueError``."""
+    joints = {j.get("name"): j for j in root.iter("joint")}
+    for name, c in zip(names, coupling):
+        if c is None:
+            continue
+        if len(c["joints"]) != 1:
+            raise ValueError(f"joint {name!r} follows a combination of {len(c['joints'])} joints; a URDF <mimic> "
+                             "follows one joint")
+        (leader, mult), = c["joints"].items()
+        ET.SubElement(joints[name], "mimic", joint=names[leader], multiplier=repr(mult + 0.0),
+                      offset=repr(c["offset"] + 0.0))
+
+
 def write_urdf(chain, path, *, lower=None, upper=None, name: str = "robot") -> Path:
-    """Write a ``DHChain`` as a URDF file with the same forward kinematics.
+    """Write a ``DHChain`` (or one with coupled rows, as ``<mimic>`` joints) as a URDF file with the same forward
+    kinematics.
 
     Each DH row ``A_i(q) = P_i X(q) Q_i`` (``X`` about/along local ``z``, see ``dh.dh_split``) becomes a
     joint ``joint_i`` with origin ``Q_{i-1} P_i`` (``base P_1`` for the first) and axis ``0 0 1``, between
     links ``base_link, link_1, ..., link_n``; a fixed joint ``Q_n`` leads to ``flange`` and, for a nonzero
     tool point or measured-frame turn, a fixed ``Trans(tool) Rot(tool_rpy)`` to ``tool_point``. ``lower``/``upper``
-    (n,) are the joint limits (default ``+-2 pi`` for revolute joints; prismatic joints need them). Links carry no
-    geometry.
+    (n,) are the joint limits, one per moving joint (default ``+-2 pi`` for revolute joints; prismatic joints need
+    them). Links carry no geometry.
     """
+    from diffeocal.robots.coupled import couplings, inner
+
+    coupling = couplings(chain)
+    chain = inner(chain)
     root, prev_link = dh_urdf_tree(chain, lower=lower, upper=upper, name=name)
+    add_mimics(root, [f"joint_{i}" for i in range(1, chain.n_joints + 1)], coupling)
     if np.any(np.asarray(chain.tool)) or np.any(np.asarray(chain.tool_rpy)):
         fixed_joint(root, prev_link, "tool_point", np_xyz_rpy_matrix(np.asarray(chain.tool),
                                                                      np.asarray(chain.tool_rpy)))
