@@ -371,3 +371,15 @@ def test_cli_on_a_coupled_dh_table_and_its_export(tmp_path):
     qt = np.asarray(_sample(r, 5, 12))
     np.testing.assert_allclose(np.asarray(jax.vmap(back.fk)(jnp.asarray(qt))), cal.predict(qt), atol=1e-9)
     np.testing.assert_allclose(np.asarray(jax.vmap(real.fk)(jnp.asarray(qt))), cal.predict(qt), atol=1e-8)
+
+
+def test_drift_refuses_calibrations_of_differently_coupled_robots(tmp_path):
+    from types import SimpleNamespace
+
+    from diffeocal.calibrators.drift import check_same_robot
+
+    a = load_robot(str(_dh_table(tmp_path)))
+    b = load_robot(str(_dh_table(tmp_path, 'coupling = { "2" = 1.0 }', name="other.toml")))
+    check_same_robot(SimpleNamespace(robot=a, task="position"), SimpleNamespace(robot=a, task="position"))
+    with pytest.raises(ValueError, match="different couplings of the joints"):
+        check_same_robot(SimpleNamespace(robot=a, task="position"), SimpleNamespace(robot=b, task="position"))

@@ -49,6 +49,7 @@ import numpy as np
 
 from diffeocal.calibrators.base import UncertaintyUnavailable
 from diffeocal.core.uncertainty import EXTRAPOLATION_FACTOR
+from diffeocal.robots.coupled import couplings
 
 ALPHA = 0.01  # default significance level of both checks
 COORDINATES = 900  # drift compares the models at COORDINATES // D postures by default (300 for 3-D positions, 150
@@ -466,8 +467,9 @@ class DriftReport:
 
 
 def check_same_robot(a, b, names=("a", "b")) -> None:
-    """Refuse two models that are not of one robot: joint count, joint names, joint types, task dimension and
-    task space (positions or poses) must agree (a ``ValueError`` naming ``names``)."""
+    """Refuse two models that are not of one robot: joint count, joint names, joint types, the coupling of the
+    joints (mimic joints), task dimension and task space (positions or poses) must agree (a ``ValueError`` naming
+    ``names``)."""
     ra, rb = a.robot, b.robot
     na, nb = names
     what = []
@@ -480,6 +482,8 @@ def check_same_robot(a, b, names=("a", "b")) -> None:
         what.append(f"joint names {','.join(ja)} against {','.join(jb)}")
     if ra.dim != rb.dim:
         what.append(f"a {ra.dim}-D against a {rb.dim}-D task space")
+    if not what and couplings(ra) != couplings(rb):
+        what.append("different couplings of the joints (mimic joints or DH coupling rows)")
     if a.task != b.task:
         what.append(f"{a.task} against {b.task} calibration (full poses against positions)")
     if what:
