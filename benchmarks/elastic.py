@@ -102,6 +102,10 @@ class SimulatedHumanoid:
         e1 = np.cross(ax, np.where(np.abs(ax[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
         e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
         self.across = np.stack([e1, np.cross(ax, e1)], axis=1)  # (n, 2, 3)
+        # compiled once: every measurement and deflection call reuses them
+        self._tau = jax.jit(jax.vmap(lambda x: gravity_torques(self.true_chain, x)))
+        self._unit_tilts = jax.jit(jax.vmap(lambda x: lateral_tilts(self.true_chain, x, jnp.ones(n))))
+        self._tip = jax.jit(jax.vmap(lambda x, t: self.true_chain.transform(x, t)[:3, 3]))
         self.lateral = w[:, None] * np.asarray(ANISOTROPY)[None]
         tilt = np.asarray(self._tilts(q[None]))[0]
         sag_per_unit = float(jnp.linalg.norm(self.true_chain.transform(q, h * tilt)[:3, 3]
@@ -112,23 +116,20 @@ class SimulatedHumanoid:
         """The simulated tilts ``(M, n, 3)`` at ``qa``: the lateral gravity moment in each joint's frame
         (``lateral_tilts`` with unit compliance), split along the two axes across the joint, each scaled by its
         own compliance."""
-        unit = jax.jit(jax.vmap(lambda x: lateral_tilts(self.true_chain, x, jnp.ones(self.nominal.n_joints))))
-        L = np.asarray(unit(jnp.asarray(qa)))
+        L = np.asarray(self._unit_tilts(jnp.asarray(qa)))
         parts = np.einsum("mia,ija->mij", L, self.across) * self.lateral[None]
         return np.einsum("mij,ija->mia", parts, self.across)
 
     def deflected(self, q) -> tuple[np.ndarray, np.ndarray]:
         """The deflected joint angles and tilts, ``q_a = q + C tau(q_a)`` and the tilts at ``q_a``, to convergence
         (8 fixed-point steps)."""
-        tau = jax.jit(jax.vmap(lambda x: gravity_torques(self.true_chain, x)))
         qa = np.asarray(q, dtype=float)
         for _ in range(8):
-            qa = q + self.compliance * np.asarray(tau(jnp.asarray(qa)))
+            qa = q + self.compliance * np.asarray(self._tau(jnp.asarray(qa)))
         return qa, self._tilts(qa)
 
     def _points(self, qa, tilts) -> np.ndarray:
-        return np.asarray(jax.vmap(lambda x, t: self.true_chain.transform(x, t)[:3, 3])(jnp.asarray(qa),
-                                                                                      jnp.asarray(tilts)))
+        return np.asarray(self._tip(jnp.asarray(qa), jnp.asarray(tilts)))
 
     def __call__(self, q) -> np.ndarray:
         p = self._points(*self.deflected(q))

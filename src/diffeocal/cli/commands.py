@@ -319,7 +319,9 @@ def calibrate(
                                  ("payload", _vector(payload, "--payload", 4, "mass in kg, then cx,cy,cz in m")))
                if v is not None}
     # auto takes them without compliance in --params: they are its elastic candidate's (calibrators.auto).
-    if elastic and method != "auto" and not (sel and any(p.split("[")[0] in ("compliance", "lateral") for p in sel)):
+    from diffeocal.calibrators.parametric import wants_elastic
+
+    if elastic and method != "auto" and not wants_elastic(sel):
         raise ValueError("--gravity and --payload set the elastic stage: add compliance to --params "
                          "(e.g. --params default,compliance), or use --method auto, which tries it")
     cal = _make(method, k0, sel, {**opts, "callback": _progress(t0), "progress": _phases(t0)},

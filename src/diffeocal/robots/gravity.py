@@ -116,12 +116,16 @@ def _frames(robot, q):
     return fn(robot, q)
 
 
+def _stacked(raw):
+    axes, points, body_R, body_p, Rf, pf, _ = raw
+    return (jnp.stack(axes), jnp.stack(points), jnp.stack(body_R + [Rf]), jnp.stack(body_p + [pf]))
+
+
 def chain_frames(robot, q):
     """``(axes (n, 3), points (n, 3), body_R (n + 1, 3, 3), body_p (n + 1, 3))`` at ``q: (n,)`` in the base frame
     (the chain's ``base`` left out): joint ``i``'s unit axis and a point on it; body ``k``'s frame (the frame its
     centre of mass is given in); entry ``n`` is the flange frame (the payload's)."""
-    axes, points, body_R, body_p, Rf, pf, _ = _frames(robot, q)
-    return (jnp.stack(axes), jnp.stack(points), jnp.stack(body_R + [Rf]), jnp.stack(body_p + [pf]))
+    return _stacked(_frames(robot, q))
 
 
 # --- mass models --------------------------------------------------------------------------------------
@@ -141,11 +145,12 @@ def _bodies(robot, payload):
     return jnp.concatenate([m, pl[:1]]), jnp.concatenate([s, pl[None, 1:]])
 
 
-def _wrench(robot, q, gravity, payload):
+def _wrench(robot, q, gravity, payload, raw=None):
     """``(axes (n, 3), M (n, 3), F (n, 3))``: each joint's unit axis, and the moment about its point ``p_i``
     (``M_i = sum_{k >= i} (c_k - p_i) x f_k``) and the force (``F_i = sum_{k >= i} f_k``) of gravity on the
-    bodies it carries, ``f_k = m_k g`` at their centres ``c_k``, in the base frame."""
-    axes, points, body_R, body_p = chain_frames(robot, q)
+    bodies it carries, ``f_k = m_k g`` at their centres ``c_k``, in the base frame (``raw``: the chain's frames
+    at ``q`` where the caller has them)."""
+    axes, points, body_R, body_p = _stacked(_frames(robot, q) if raw is None else raw)
     m, s = _bodies(robot, payload)
     c = body_p + jnp.einsum("kab,kb->ka", body_R, s)
     f = m[:, None] * jnp.asarray(gravity, dtype=jnp.float64)
@@ -185,9 +190,9 @@ def lateral_tilts(robot, q: Array, bend: Array, gravity=GRAVITY, payload=None) -
     qm = robot.expand(q) if isinstance(robot, CoupledChain) else q
     if not isinstance(chain, (DHChain, URDFChain)):
         raise TypeError(f"link bending needs a DH or URDF chain (its link frames), not {type(chain).__name__}")
-    axes, _, _, _, _, _, joint_R = _frames(chain, qm)
-    a, R = jnp.stack(axes), jnp.stack(joint_R)
-    M = gravity_moments(chain, qm, gravity, payload)
+    raw = _frames(chain, qm)  # one pass: the joint frames and the moments come from the same chain frames
+    a, M, _ = _wrench(chain, qm, gravity, payload, raw)
+    R = jnp.stack(raw[6])
     lateral = M - jnp.sum(a * M, axis=1, keepdims=True) * a
     return bend[:, None] * jnp.einsum("iba,ib->ia", R, lateral)
 
