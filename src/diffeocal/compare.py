@@ -22,6 +22,7 @@ from diffeocal import methods as _methods
 from diffeocal.calibrators import Calibrator, build
 from diffeocal.core.so3 import np_pose_errors, np_rotation_errors_deg
 from diffeocal.resources import relieve_mappings
+from diffeocal.robots.markers import n_points
 from diffeocal.stats import error_norms, summary
 
 METHOD_NAMES = _methods.COMPARED_BY_DEFAULT  # what compare fits unless told
@@ -30,9 +31,10 @@ RIGID_METHODS = _methods.RIGID
 STATS = ("mean", "median", "p95", "max")
 
 
-def error_stats(pred, truth) -> dict:
-    """``{"mean", "median", "p95", "max"}`` of the per-point Euclidean errors ``|pred_i - truth_i|``."""
-    return summary(error_norms(pred, truth))
+def error_stats(pred, truth, points: int = 1) -> dict:
+    """``{"mean", "median", "p95", "max"}`` of the per-point Euclidean errors ``|pred_i - truth_i|`` (with ``points``
+    measured points per row, each row's RMS over them: :func:`diffeocal.stats.error_norms`)."""
+    return summary(error_norms(pred, truth, points))
 
 
 def pose_error_stats(pred, truth) -> tuple[dict, dict]:
@@ -102,7 +104,8 @@ def evaluate_model(cal: Calibrator, q, y) -> dict:
     if cal.has_sensor_frame:
         nominal, label = np_apply_frame(cal.sensor_from_base_, nominal), "nominal (in the identified sensor frame)"
     pred, m, name = cal.predict(q), cal.robot.dim, f"calibrated ({cal.method})"
-    out = {"positions": {label: error_stats(nominal[:, :m], y[:, :m]), name: error_stats(pred[:, :m], y[:, :m])}}
+    k = n_points(cal.robot)
+    out = {"positions": {label: error_stats(nominal[:, :m], y[:, :m], k), name: error_stats(pred[:, :m], y[:, :m], k)}}
     if pose:
         out["orientation_deg"] = {label: summary(np_rotation_errors_deg(nominal[:, 3:], y[:, 3:])),
                                   name: summary(np_rotation_errors_deg(pred[:, 3:], y[:, 3:]))}
@@ -195,7 +198,8 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
             (test, test_deg), (train, train_deg) = pose_error_stats(pred, y_test), pose_error_stats(train_pred, y_train)
             entry = {"test": test, "train": train, "test_orientation_deg": test_deg, "train_orientation_deg": train_deg}
         else:
-            entry = {"test": error_stats(pred, y_test), "train": error_stats(train_pred, y_train)}
+            k = n_points(robot)
+            entry = {"test": error_stats(pred, y_test, k), "train": error_stats(train_pred, y_train, k)}
         entry.update(fit_seconds=fit_seconds, query_seconds=min(times))
         note = _fit_message(est)
         if note:  # scored anyway (the numbers say how bad), but flagged

@@ -36,6 +36,7 @@ import diffeocal._x64  # noqa: F401  (float64, here and in every worker: unpickl
 from diffeocal import methods as _methods
 from diffeocal.io.atomic import _same_file, atomic_write
 from diffeocal.io.files import one_line
+from diffeocal.robots.markers import n_points
 
 HOLDOUT = 0.2  # share of each file's rows held out for the held-out error
 SUMMARY_CSV, SUMMARY_JSON = "fleet.csv", "fleet.json"
@@ -235,7 +236,7 @@ def _calibrate_file(path: Path, robot_spec: dict, model_path: Path, t0: float, w
     from diffeocal.io.data import DataFileError, read_measurements
     from diffeocal.resources import check_fit_memory
     from diffeocal.robots import from_spec
-    from diffeocal.stats import summary
+    from diffeocal.stats import error_norms, summary
 
     robot = from_spec(robot_spec)
     min_rows = max(3, robot.n_joints + 1)  # calibrate's minimum, for the training part
@@ -258,14 +259,14 @@ def _calibrate_file(path: Path, robot_spec: dict, model_path: Path, t0: float, w
     task = {"task": "pose"} if meas.pose else None
     cal = build(fitted, robot, params=params, diffeo={"auto": True}, task=task)  # calibrate's default: --auto
     cal.fit(q, y)
-    dim = robot.dim
-    train_err = np.linalg.norm(cal.predict(q)[:, :dim] - y[:, :dim], axis=1)
+    dim, k = robot.dim, n_points(robot)
+    train_err = error_norms(cal.predict(q)[:, :dim], y[:, :dim], k)
     test_stats = nominal_stats = None
     if len(test):
         qt, yt = meas.q[test], meas.y[test]
-        test_stats = summary(np.linalg.norm(cal.predict(qt)[:, :dim] - yt[:, :dim], axis=1))
+        test_stats = summary(error_norms(cal.predict(qt)[:, :dim], yt[:, :dim], k))
         nominal = NominalModel(robot, **(task or {})).fit(q, y)
-        nominal_stats = summary(np.linalg.norm(nominal.predict(qt)[:, :dim] - yt[:, :dim], axis=1))
+        nominal_stats = summary(error_norms(nominal.predict(qt)[:, :dim], yt[:, :dim], k))
     lines = meas.lines[train]
     fit_summary = cal.summary()
     fitted = fit_summary.method or fitted  # auto: the pipeline it chose
@@ -355,7 +356,11 @@ def calibrate_fleet(files: Sequence[str | Path], robot, out_dir: str | Path, *, 
     method = _methods.get(method).name
     if method == "nominal":
         raise FleetError("method nominal fits nothing and saves no model; choose a calibration method")
+    from diffeocal.io.data import mapped_points
+    from diffeocal.robots.markers import with_points
+
     k0 = load_robot(robot) if isinstance(robot, str) else robot
+    k0 = with_points(k0, mapped_points(columns)) if n_points(k0) == 1 else k0  # --columns p1=..;p2=..
     spec = k0.to_spec()
     out = Path(out_dir)
     models = model_paths(files, out)

@@ -9,8 +9,13 @@ import time
 import numpy as np
 
 
-def error_norms(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(np.asarray(pred) - np.asarray(truth), axis=1)
+def error_norms(pred: np.ndarray, truth: np.ndarray, points: int = 1) -> np.ndarray:
+    """``|pred_i - truth_i|`` per row ``(N,)``; with ``points = P`` measured points per row (``3 P`` columns) the
+    RMS over them of each point's distance, ``sqrt(mean_j |pred_ij - truth_ij|^2)``: metres of one point."""
+    d = np.asarray(pred) - np.asarray(truth)
+    if points == 1:
+        return np.linalg.norm(d, axis=1)
+    return np.sqrt(np.mean(np.sum(d.reshape(d.shape[0], points, d.shape[1] // points) ** 2, axis=2), axis=1))
 
 
 def summary(err: np.ndarray) -> dict:

@@ -154,7 +154,7 @@ class Calibrator:
 
     def _check_task(self):
         self.task_space  # noqa: B018  (validates task and orientation_scale)
-        if self.task == "pose" and not (self.supports_pose and is_spatial(self.robot)):
+        if self.task == "pose" and not (self.supports_pose and is_spatial(self.robot) and self.robot.dim == 3):
             raise ValueError(f"full-pose calibration needs a method that supports it and a spatial robot with "
                              f"transform(q) (DH, URDF, PoE); got {type(self).__name__} on {type(self.robot).__name__}")
 
@@ -222,7 +222,7 @@ class Calibrator:
             return None
         if frame != "base":
             raise ValueError(f"frame must be 'sensor' or 'base', got {frame!r}")
-        if self.robot.dim != 3:
+        if not is_spatial(self.robot):
             raise NotImplementedError("frames are defined for spatial (3-D) models only")
         return np.asarray(self.sensor_from_base_, dtype=float)
 
@@ -293,7 +293,8 @@ class Calibrator:
 
     def position_std(self, q, noise: bool = False) -> np.ndarray:
         """``(M,)``: the RMS length of the position error, ``sqrt(tr Sigma_pos)`` (metres), one number per
-        posture (the per-axis stds of :meth:`predict_std` combined)."""
+        posture (the per-axis stds of :meth:`predict_std` combined; for ``P`` measured points, of all of them:
+        ``sqrt(P)`` times their RMS)."""
         from diffeocal.core.uncertainty import radius
 
         return radius(self.predictive_covariance(q, noise=noise), self.robot.dim)

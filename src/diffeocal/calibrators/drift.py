@@ -50,6 +50,8 @@ import numpy as np
 from diffeocal.calibrators.base import UncertaintyUnavailable
 from diffeocal.core.uncertainty import EXTRAPOLATION_FACTOR
 from diffeocal.robots.coupled import couplings
+from diffeocal.robots.markers import n_points
+from diffeocal.stats import error_norms
 
 ALPHA = 0.01  # default significance level of both checks
 COORDINATES = 900  # drift compares the models at COORDINATES // D postures by default (300 for 3-D positions, 150
@@ -480,7 +482,9 @@ def check_same_robot(a, b, names=("a", "b")) -> None:
     ja, jb = getattr(ra, "joint_names", None), getattr(rb, "joint_names", None)
     if ja and jb and tuple(ja) != tuple(jb):
         what.append(f"joint names {','.join(ja)} against {','.join(jb)}")
-    if ra.dim != rb.dim:
+    if n_points(ra) != n_points(rb):
+        what.append(f"{n_points(ra)} against {n_points(rb)} measured point(s) per posture")
+    elif ra.dim != rb.dim:
         what.append(f"a {ra.dim}-D against a {rb.dim}-D task space")
     if not what and couplings(ra) != couplings(rb):
         what.append("different couplings of the joints (mimic joints or DH coupling rows)")
@@ -638,8 +642,8 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
     notes: list[str] = []
     change = _differences(a, b, q, frame)
     M, D = change.shape
-    dim = robot.dim
-    pos = np.linalg.norm(change[:, :dim], axis=1)
+    dim, points = robot.dim, n_points(robot)
+    pos = error_norms(change[:, :dim], 0.0, points)  # several markers: the RMS over them, metres of one point
     ang = np.degrees(np.linalg.norm(change[:, dim:], axis=1)) if a.task == "pose" else None
     inside = _inside((a, b), q)
     if not inside.any():
@@ -655,7 +659,7 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
     else:
         sig = significance(di, C, None if C is not None else B)
         sigma = np.full(M, np.nan)
-        sigma[inside] = np.sqrt(np.trace(B[:, :dim, :dim], axis1=1, axis2=2))
+        sigma[inside] = np.sqrt(np.trace(B[:, :dim, :dim], axis1=1, axis2=2) / points)
     largest = float(pos[inside].max())
     significant, exceeds, drifted, reason = _decide(sig, alpha, largest, threshold, "position change",
                                                     "drifted", "no significant drift")
@@ -716,7 +720,7 @@ def validate(cal, q, y, *, alpha: float = ALPHA, threshold: float = 0.0) -> Vali
         rv = _rotvec(y[:, 3:7], pred[:, 3:7])
         e = np.concatenate([e, rv], axis=1)
         ang = np.degrees(np.linalg.norm(rv, axis=1))
-    pos = np.linalg.norm(e[:, :dim], axis=1)
+    pos = error_norms(e[:, :dim], 0.0, n_points(cal.robot))
     notes: list[str] = []
     inside = _inside((cal,), q)
     if not inside.all():

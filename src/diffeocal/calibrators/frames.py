@@ -57,11 +57,22 @@ def kabsch(u: np.ndarray, y: np.ndarray, w: np.ndarray | None = None) -> tuple[n
     return R, cy - R @ cu
 
 
+def tool_labels(robot) -> tuple[str, ...]:
+    """The labels of the measured point(s) on the last link: ``tool.x..z``, or ``p1.x .. pP.z`` for a robot
+    measured at several markers (:mod:`diffeocal.robots.markers`)."""
+    from diffeocal.robots.markers import point_labels
+
+    return point_labels(robot) or TOOL_LABELS
+
+
 def link_poses(robot, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(R_i, p_i)`` of the last link without the tool point (``(M, 3, 3)``, ``(M, 3)``) and the tool ``t0``."""
+    """``(R_i, p_i)`` of the last link without the tool point (``(M, 3, 3)``, ``(M, 3)``) and the tool ``t0``
+    (``(3,)``; ``(P, 3)`` for a robot measured at ``P`` markers, whose ``transform`` is the last link's)."""
     T = np.asarray(_poses(robot, jnp.asarray(q, dtype=jnp.float64)))
-    t0 = np.asarray(robot.tool, dtype=float)
     R = T[:, :3, :3]
+    if hasattr(robot, "n_points"):
+        return R, T[:, :3, 3], np.asarray(robot.points, dtype=float)
+    t0 = np.asarray(robot.tool, dtype=float)
     if hasattr(robot, "tool_rpy"):  # a DH chain turns the measured frame after the tool point: undo the turn
         R = R @ np_rpy_matrix(robot.tool_rpy).T
     return R, T[:, :3, 3] - R @ t0, t0
@@ -72,9 +83,10 @@ def align_frames(robot, q, y, *, fit_base: bool = True, fit_tool: bool = True, m
     """Sensor-from-base transform ``S: (4, 4)``, tool point ``t: (3,)`` and RMS residual (metres) of
     ``y_i = S (p_i + R_i t)`` (module docstring), from the nominal model's link poses.
 
-    ``fit_base=False`` keeps ``S = I`` (measurements already in the base frame); ``fit_tool=False`` keeps
-    the nominal tool point. Stops when the sum of squares no longer drops by a relative ``tol``.
-    ``weights: (N,)`` weigh the squares (zero leaves a measurement out).
+    A robot measured at ``P`` markers (``y: (N, 3 P)``) gets one ``S`` and the markers ``t: (P, 3)``, from
+    ``y_ij = S (p_i + R_i t_j)``; the RMS is then per marker. ``fit_base=False`` keeps ``S = I`` (measurements
+    already in the base frame); ``fit_tool=False`` keeps the nominal tool point. Stops when the sum of squares no
+    longer drops by a relative ``tol``. ``weights: (N,)`` weigh the squares (zero leaves a measurement out).
     """
     if not is_spatial(robot):
         raise NotImplementedError(f"rigid frames need a spatial model with transform(q); "
@@ -82,31 +94,40 @@ def align_frames(robot, q, y, *, fit_base: bool = True, fit_tool: bool = True, m
     q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
     w = np.ones(q.shape[0]) if weights is None else np.asarray(weights, dtype=float)
     R_i, p_i, t = link_poses(robot, q)
+    single = t.ndim == 1
+    t = t.reshape(-1, 3)
+    k = t.shape[0]
+    Y = y[:, :3 * k].reshape(len(q), k, 3)
     if fit_base and np.count_nonzero(w) < 3:
         raise ValueError(f"a sensor frame needs at least 3 measurements, got {np.count_nonzero(w)}")
-    sw = np.repeat(np.sqrt(w), 3)
+    sw = np.repeat(np.sqrt(w), 3 * k)
+    wk = np.repeat(w, k)  # one weight per measured point
     R, b = np.eye(3), np.zeros(3)
     ssr = np.inf
     for _ in range(max_iter):
         if fit_base:
-            R, b = kabsch(p_i + R_i @ t, y, w)
+            u = p_i[:, None, :] + np.einsum("iab,jb->ija", R_i, t)
+            R, b = kabsch(u.reshape(-1, 3), Y.reshape(-1, 3), wk)
         if fit_tool:
-            # y_i - R p_i = b + R R_i t: linear in (b, t) (in t alone when the base is fixed).
-            A = R @ R_i
-            rhs = (y - p_i @ R.T).reshape(-1)
+            # y_ij - R p_i = b + R R_i t_j: linear in (b, t_1..t_P) (in the t_j alone when the base is fixed).
+            RR = R @ R_i  # (N, 3, 3)
+            A = np.zeros((len(q), k, 3, 3 * k))
+            for j in range(k):
+                A[:, j, :, 3 * j:3 * j + 3] = RR
             if fit_base:
-                A = np.concatenate([np.broadcast_to(np.eye(3), A.shape), A], axis=2)
-            sol = np.linalg.lstsq(sw[:, None] * A.reshape(-1, A.shape[2]), sw * rhs, rcond=None)[0]
-            b, t = (sol[:3], sol[3:]) if fit_base else (b, sol)
-        res = y - (p_i + R_i @ t) @ R.T - b
-        new = float(w @ np.sum(res * res, axis=1))
+                A = np.concatenate([np.broadcast_to(np.eye(3), (len(q), k, 3, 3)), A], axis=3)
+            rhs = (Y - (p_i @ R.T)[:, None, :]).reshape(-1)
+            sol = np.linalg.lstsq(sw[:, None] * A.reshape(-1, A.shape[3]), sw * rhs, rcond=None)[0]
+            b, t = (sol[:3], sol[3:].reshape(k, 3)) if fit_base else (b, sol.reshape(k, 3))
+        res = Y - (p_i[:, None, :] + np.einsum("iab,jb->ija", R_i, t)) @ R.T - b
+        new = float(w @ np.sum(res * res, axis=(1, 2)))
         done = not (fit_base and fit_tool) or ssr - new <= tol * max(new, 1e-300)
         ssr = new
         if done:
             break
     S = np.eye(4)
     S[:3, :3], S[:3, 3] = R, b
-    return S, t, float(np.sqrt(ssr / w.sum()))
+    return S, (t[0] if single else t), float(np.sqrt(ssr / (k * w.sum())))
 
 
 def frame_rotation(robot, q, orientations, S: np.ndarray, weights=None) -> np.ndarray:
@@ -130,13 +151,14 @@ def frame_initial_guess(robot, labels: Sequence[str], nominal: np.ndarray, q, y,
     labels = list(labels)
     dp = np.zeros(len(labels))
     fit_base = all(lab in labels for lab in BASE_LABELS)
-    fit_tool = all(lab in labels for lab in TOOL_LABELS)
+    point_labels = tool_labels(robot)
+    fit_tool = all(lab in labels for lab in point_labels)
     rpy_labels = next((g for g in (TOOL_RPY_LABELS, TIP_RPY_LABELS) if all(lab in labels for lab in g)), None)
     fit_rpy = orientations is not None and rpy_labels is not None
     if not (fit_base or fit_tool or fit_rpy) or not is_spatial(robot):
         return dp
     S, t, _ = (align_frames(robot, q, y, fit_base=fit_base, fit_tool=fit_tool, weights=weights)
-               if fit_base or fit_tool else (np.eye(4), np.asarray(robot.tool, dtype=float), 0.0))
+               if fit_base or fit_tool else (np.eye(4), link_poses(robot, q[:1])[2], 0.0))
     if fit_base:
         v = np.concatenate([S[:3, 3], Rotation.from_matrix(S[:3, :3]).as_rotvec()])
         for lab, val in zip(BASE_LABELS, v):
@@ -154,7 +176,7 @@ def frame_initial_guess(robot, labels: Sequence[str], nominal: np.ndarray, q, y,
         for lab, val, v0 in zip(rpy_labels, rpy, rpy0):
             dp[labels.index(lab)] = val - v0
     if fit_tool:
-        for lab, val in zip(TOOL_LABELS, t):
+        for lab, val in zip(point_labels, np.ravel(t)):
             i = labels.index(lab)
             dp[i] = val - nominal[i]
     return dp
@@ -179,8 +201,8 @@ def other_frame_evidence(robot, q, y) -> str | None:
     times. Spatial robots only (None for the others, and for fewer than 4 measurements)."""
     if not is_spatial(robot) or len(q) < 4:
         return None
-    nominal = np.array(jax.vmap(robot.fk)(np.asarray(q, dtype=np.float64)))
-    y = np.asarray(y, dtype=np.float64)[:, :3]
+    nominal = np.array(jax.vmap(robot.fk)(np.asarray(q, dtype=np.float64))).reshape(-1, 3)  # every marker
+    y = np.asarray(y, dtype=np.float64)[:, :robot.dim].reshape(-1, 3)
     rms = float(np.sqrt(np.mean(np.sum((y - nominal) ** 2, axis=1))))
     R, t = kabsch(nominal, y)
     rigid = float(np.sqrt(np.mean(np.sum((y - nominal @ R.T - t) ** 2, axis=1))))

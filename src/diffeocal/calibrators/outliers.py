@@ -24,14 +24,18 @@ from diffeocal.calibrators.frames import rigid_params
 from diffeocal.calibrators.parametric import ParametricCalibrator
 from diffeocal.core.robust import cauchy_nll, robust_weights
 from diffeocal.core.so3 import np_pose_errors
+from diffeocal.robots.markers import n_points
+from diffeocal.stats import error_norms
 
 
-def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientation_scale: float = 0.1) -> list[dict]:
+def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientation_scale: float = 0.1,
+                         points: int = 1) -> list[dict]:
     """Pairs of postures within ``q_tol`` of each other in every joint (radians or metres) whose measured
     positions differ by more than ``threshold`` (metres): one of the two is wrong (a stale joint reading,
     a swapped marker). ``[{"rows": (i, j), "dq": max |q_i - q_j|, "dy": |y_i - y_j|}, ...]``. For poses
     ``y: (N, 7)`` the difference is ``sqrt(|dp|^2 + (orientation_scale * angle)^2)``, as in the pose fit, and
-    the pair also gives ``"dp"`` (metres) and ``"angle"`` (radians)."""
+    the pair also gives ``"dp"`` (metres) and ``"angle"`` (radians). With ``points`` measured points per row,
+    ``dy`` is the RMS over them (:func:`diffeocal.stats.error_norms`)."""
     from scipy.spatial import cKDTree
 
     q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)
@@ -45,7 +49,7 @@ def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientatio
         dp, angle = np_pose_errors(y[i], y[j]) if i.size else (np.zeros(0), np.zeros(0))
         dy = np.hypot(dp, orientation_scale * angle)
     else:
-        dp, angle, dy = None, None, np.linalg.norm(y[i] - y[j], axis=1)
+        dp, angle, dy = None, None, error_norms(y[i], y[j], points)
     out = []
     for k in np.flatnonzero(dy > threshold):
         pair = {"rows": (int(i[k]), int(j[k])), "dq": float(dq[k]), "dy": float(dy[k])}
@@ -72,7 +76,7 @@ def check_measurements(robot, q, y, params=None, *, alpha: float = 1e-3, q_tol: 
     est = ParametricCalibrator(robot, params, task=task, orientation_scale=orientation_scale).fit(q, y)
     rep = dict(est.report_["outliers"])
     thr = rep["threshold"] if rep["threshold"] is not None else np.inf
-    rep["repeats"] = inconsistent_repeats(q, y, np.sqrt(2.0) * thr, q_tol, orientation_scale)
+    rep["repeats"] = inconsistent_repeats(q, y, np.sqrt(2.0) * thr, q_tol, orientation_scale, n_points(robot))
     loo = [np.inf if v is None else v for v in rep["loo_error"]]
     suspects = set(rep["outliers"]) | {max(p["rows"], key=lambda k: loo[k]) for p in rep["repeats"]}
     rep["suspects"] = sorted(suspects)

@@ -29,10 +29,12 @@ from diffeocal.calibrators.base import Calibrator
 from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_initial_guess, sensor_from_base
 from diffeocal.core import so3
-from diffeocal.core.cbd import nominal
-from diffeocal.core.robust import json_norms, leave_one_out, outlier_report
+from diffeocal.core.cbd import is_spatial, nominal
+from diffeocal.stats import error_norms
+from diffeocal.core.robust import flag, json_norms, leave_one_out, outlier_report
 from diffeocal.robots.coupled import CoupledChain, inner
 from diffeocal.robots.dh import DHChain
+from diffeocal.robots.markers import MarkerChain, n_points, point_labels
 from diffeocal.robots.gravity import GRAVITY, ElasticChain, elastic, has_masses, lumped_labels
 from diffeocal.robots.planar import PlanarChain
 from diffeocal.robots.urdf import URDFChain
@@ -224,7 +226,34 @@ def _coupled(robot: CoupledChain) -> Parameterization:
     return dataclasses.replace(geo, apply=_coupled_apply)
 
 
+_FRAME_GROUPS = ("tool", "tool_rpy", "tip_rpy")  # what places the one measured point: markers replace them
+
+
+def _markers_apply(r, p):
+    parts = {**p, **{k: jnp.zeros(3) for k in _FRAME_GROUPS}}  # the chain keeps no point of its own
+    return dataclasses.replace(r, chain=_GEOMETRIC_APPLY[type(r.chain)](r.chain, parts),
+                               points=r.points + p["tool"].reshape(-1, 3))
+
+
+def _markers(robot: MarkerChain) -> Parameterization:
+    """Several measured points: the chain's geometry without its own tool point and measured-frame turn, and the
+    group ``tool`` of the markers' coordinates ``p1.x .. pP.z`` (:func:`diffeocal.robots.markers.point_labels`)."""
+    geo = parameterization(robot.chain)
+    keep, nominal, i = [], [], 0
+    for name, labels in geo.groups:
+        if name not in _FRAME_GROUPS:
+            keep.append((name, labels))
+            nominal.append(geo.nominal[i:i + len(labels)])
+        i += len(labels)
+    groups = (*keep, ("tool", point_labels(robot)))
+    default = tuple(g for g in geo.default if g not in _FRAME_GROUPS) + ("tool",)
+    return Parameterization(tuple(groups), _markers_apply, default,
+                            np.concatenate([*nominal, np.asarray(robot.points).ravel()]))
+
+
 def parameterization(robot) -> Parameterization:
+    if isinstance(robot, MarkerChain):
+        return _markers(robot)
     if isinstance(robot, ElasticChain):
         return _elastic(robot)
     if isinstance(robot, CoupledChain):
@@ -611,7 +640,7 @@ class ParametricCalibrator(Calibrator):
         J = jac_fn(p)
         if whiten is not None:  # training errors and leave-one-out flags in metres, per measurement
             r, J = raw_res(p), raw_jac(p)
-        err = np.linalg.norm(r[rows].reshape(n_used, m), axis=1)
+        err = error_norms(r[rows].reshape(n_used, m), 0.0, n_points(robot0) if self.task != "pose" else 1)
         if cov is None:
             self.uncertainty_ = None
         else:
@@ -624,7 +653,14 @@ class ParametricCalibrator(Calibrator):
                                       REFERENCE_PERCENTILE))
             self.uncertainty_ = {"covariance": cov, "noise_variance": noise, "reference_std": ref}
         e = leave_one_out(J[rows], r[rows], m, rank)
-        outliers = outlier_report(e, m)
+        k = n_points(robot0) if self.task != "pose" else 1
+        if k > 1:
+            # Several markers on one link move together: their residuals are nearly one 3-D error, not 3 P
+            # independent coordinates, so each posture is judged by its RMS over the points, as a 3-D error.
+            e_rms = error_norms(e, 0.0, k)
+            outliers = {**flag(e_rms, 3), "loo_error": json_norms(e_rms)}
+        else:
+            outliers = outlier_report(e, m)
         if self.task == "pose":  # the two parts of each held-out residual, in metres and radians
             outliers["loo_position"] = json_norms(np.linalg.norm(e[:, :3], axis=1))
             outliers["loo_orientation"] = json_norms(np.linalg.norm(e[:, 3:], axis=1) / self.orientation_scale)
@@ -700,7 +736,7 @@ class ParametricCalibrator(Calibrator):
 
     @property
     def has_sensor_frame(self) -> bool:
-        return self.robot.dim == 3 and any(lab.startswith("base.") for lab in self.selected)
+        return is_spatial(self.robot) and any(lab.startswith("base.") for lab in self.selected)
 
     def summary(self):
         """The frames, the other identified parameters, the leave-one-out flags and the solver's message."""
@@ -711,11 +747,14 @@ class ParametricCalibrator(Calibrator):
         frames = None
         if self.has_sensor_frame:
             field = next((f for f, lab in (("tool_rpy", "tool.roll"), ("tip_rpy", "tip.roll")) if lab in sel), None)
-            tool = any(lab.startswith("tool.") for lab in sel)
-            frames = Frames(self.sensor_from_base_, np.asarray(self.robot_.tool, dtype=float) if tool else None,
+            points = set(point_labels(self.robot))  # several markers: their coordinates are the frames' tool
+            tool = any(lab.startswith("tool.") or lab in points for lab in sel)
+            where = self.robot_.points if points else self.robot_.tool
+            frames = Frames(self.sensor_from_base_, np.asarray(where, dtype=float) if tool else None,
                             getattr(self.robot, "tip_link", None) or "the last link",
                             np.asarray(getattr(self.robot_, field), dtype=float) if field else None, field)
-        labels = [k for k in self.params_ if not k.startswith(("base.", "tool.", "tip."))]
+        labels = [k for k in self.params_ if not k.startswith(("base.", "tool.", "tip."))
+                  and k not in point_labels(self.robot)]
         parameters = None
         if labels:
             info, gls = rep.get("identifiability", {}), rep.get("generalized_check") or {}

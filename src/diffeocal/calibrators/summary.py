@@ -27,7 +27,7 @@ class Note:
 @dataclass(frozen=True)
 class Frames:
     """The rigid frames a geometric stage identified: ``sensor_from_base (4, 4)``, the measured point on the
-    last link ``tool (3,)`` (None where not identified) in ``tip`` (the link's name), and the measured frame's
+    last link ``tool (3,)`` (several markers: ``(P, 3)``; None where not identified) in ``tip`` (the link's name), and the measured frame's
     roll, pitch, yaw there (``rpy``, radians; ``rpy_field`` names the robot's field, ``tool_rpy`` or
     ``tip_rpy``)."""
 
@@ -163,7 +163,10 @@ class FitSummary:
         out = [Note("info", f"sensor frame: robot base origin at ({', '.join(f'{v:.5f}' for v in S[:3, 3])}) m, "
                             f"rotated {np.degrees(angle):.3f} deg about ({', '.join(f'{v:.3f}' for v in axis)}) "
                             f"(sensor-from-base rotation)")]
-        if f.tool is not None:
+        if f.tool is not None and np.ndim(f.tool) == 2:
+            pts = "; ".join(f"p{j} ({', '.join(f'{v:.5f}' for v in t)})" for j, t in enumerate(f.tool, 1))
+            out.append(Note("info", f"measured points (markers) in {f.tip}: {pts} m"))
+        elif f.tool is not None:
             tip = f.tip + (" (with its identified tip_rpy)" if f.rpy_field == "tip_rpy" else "")
             out.append(Note("info", f"measured point (marker) in {tip}: "
                                     f"({', '.join(f'{v:.5f}' for v in f.tool)}) m"))

@@ -36,6 +36,27 @@ def _robot_file(robot: str) -> Path | None:
     return path if path.exists() else None
 
 
+def _load_robot(robot: str, columns: Optional[str]):
+    """The ``--robot`` model, measured at the points that ``--columns`` names (``p1=..;p2=..``: several markers on
+    the last link, :mod:`diffeocal.robots.markers`)."""
+    from diffeocal.io.data import mapped_points
+    from diffeocal.robots import load_robot
+    from diffeocal.robots.markers import with_points
+
+    return with_points(load_robot(robot), mapped_points(columns))
+
+
+def _one_point(cal, command: str) -> None:
+    """Refuse ``command`` (joint targets, robot files) for a model of several measured points per posture."""
+    from diffeocal.robots.markers import n_points
+
+    k = n_points(cal.robot)
+    if k > 1:
+        raise ValueError(f"{command} needs a model of one measured point; this {cal.method} model predicts {k} "
+                         f"points per posture (markers on the last link), which no single joint target or robot file "
+                         f"holds. Calibrate on one point (--columns ...;p=X,Y,Z) for {command}")
+
+
 def _check_memory(method: str, meas, control_points=None) -> None:
     """Refuse, before anything is built, a fit whose dense kernel matrices exceed the machine's memory, and
     say what it will need when that is a good part of it. A diffeo-linear fit on control points (``--control-points``)
@@ -270,8 +291,6 @@ def calibrate(
     control_points: Optional[int] = typer.Option(None, "--control-points", help=CONTROL_POINTS_HELP),
 ):
     """Fit a calibrated model (default: k1 = psi o k0 o chi) to measurements and save it."""
-    from diffeocal.robots import load_robot
-
     check_outputs({"--out": out, "--uncertainty-map": uncertainty_map}, inputs=(data, _robot_file(robot)))
     method = methods.get(method).name
     _check_method_options(method, {"--auto/--no-auto": auto, "--joint-width": joint_width, "--task-width": task_width,
@@ -280,7 +299,7 @@ def calibrate(
                                    "--flow": flow, "--control-points": control_points})
     if control_points is not None and control_points < 1:
         _control_points(control_points, 1)  # before the data is read: the message names the option
-    k0 = load_robot(robot)
+    k0 = _load_robot(robot, columns)
     sel = _params(params, method)
     meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
                  min_rows=max(3, k0.n_joints + 1), check_duplicates=True, exclude=exclude)
@@ -335,8 +354,11 @@ def calibrate(
     for n in notes:
         if n.level == "info":
             console.print(f"  {n.text}", highlight=False)
+    from diffeocal.robots.markers import n_points
+    from diffeocal.stats import error_norms
+
     pred = cal.predict(meas.q)
-    train = np.linalg.norm(pred[:, :k0.dim] - meas.y[:, :k0.dim], axis=1)
+    train = error_norms(pred[:, :cal.robot.dim], meas.y[:, :cal.robot.dim], n_points(cal.robot))
     console.print(f"training error: rms {np.sqrt(np.mean(train**2)):.3e} m, max {train.max():.3e} m; "
                   f"fit {time.perf_counter() - t0:.1f} s", highlight=False)
     if meas.pose and pred.shape[1] == 7:
@@ -369,9 +391,12 @@ def _write_uncertainty_map(cal, meas, path: Path) -> None:
     mid = 0.5 * (lo + hi)
     half = np.where(rev, np.minimum(0.5 * (hi - lo), np.pi), 0.5 * (hi - lo))
     q = np.random.default_rng(0).uniform(mid - half, mid + half, size=(2000, len(lo)))
+    from diffeocal.robots.markers import n_points
+
     y = cal.predict(q)[:, :cal.robot.dim]
-    far = EXTRAPOLATION_FACTOR * cal._reference_std()
-    std = cal.position_std(q)
+    per_point = np.sqrt(n_points(cal.robot))  # several points: the RMS over them, as the errors are
+    far = EXTRAPOLATION_FACTOR * cal._reference_std() / per_point
+    std = cal.position_std(q) / per_point
     _Interrupt.check()
     uncertainty_map(y, std, meas.y[:, :cal.robot.dim], f"{cal.method}: predicted position std (red: "
                     f"{EXTRAPOLATION_FACTOR:g}x its 95th percentile inside the measured region)", path, far=far)
@@ -406,7 +431,6 @@ def compare(
     """Fit every method on the same training data and score all on the same test data (position errors,
     and orientation errors in degrees for full poses)."""
     from diffeocal.compare import compare_methods, format_table, plot_compare
-    from diffeocal.robots import load_robot
     from diffeocal.stats import machine
 
     check_outputs({"--out (compare.json)": out / "compare.json", "--out (compare.png)": out / "compare.png"},
@@ -424,7 +448,7 @@ def compare(
             raise ValueError(f"--params sets the parametric stage, but none of the methods compared has one; use "
                              f"some of {', '.join(methods.WITH_PARAMS)}")
         sel = _params(params, staged[0])
-    k0 = load_robot(robot)
+    k0 = _load_robot(robot, columns)
     kw = dict(columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation)
     tr = _read(data, k0, min_rows=max(3, k0.n_joints + 1), check_duplicates=True, **kw)
     te = _read(test, k0, quiet=True, **kw)
@@ -488,12 +512,10 @@ def check(
     from diffeocal.calibrators.outliers import check_measurements
     from diffeocal.calibrators.parametric import parameterization
     from diffeocal.core.cbd import is_spatial
-    from diffeocal.robots import load_robot
-
     check_outputs({"--json": json_out}, inputs=(data, _robot_file(robot)))
     if not (0 < alpha < 1):
         raise ValueError(f"--alpha must be in (0, 1), got {alpha}")
-    k0 = load_robot(robot)
+    k0 = _load_robot(robot, columns)
     meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
                  min_rows=max(3, k0.n_joints + 1), exclude=exclude)
     pose = bool(meas.pose)
@@ -573,10 +595,14 @@ def _load(model: Path):
 def _std_columns(cal, q, frame: str, scale: float) -> dict:
     """``predict --std``'s columns: the model's posterior std per axis (length unit ``1 / scale`` m), their RMS
     length, and for poses the rotation's per axis in degrees (docs/method.md section 15)."""
+    from diffeocal.io.data import measurement_columns
+
     s = cal.predict_std_in(q, frame)
     d = cal.robot.dim
-    cols = {f"std_{c}": s[:, i] * scale for i, c in enumerate("xyz"[:d])}
-    cols["std_pos"] = np.sqrt(np.sum(s[:, :d] ** 2, axis=1)) * scale
+    names = "xyz"[:d] if d <= 3 else measurement_columns(d)  # several points: std_x1 .. std_zP
+    cols = {f"std_{c}": s[:, i] * scale for i, c in enumerate(names)}
+    # the RMS length (over the points, for several: as the errors are)
+    cols["std_pos"] = np.sqrt(np.sum(s[:, :d] ** 2, axis=1) / max(1, d // 3 if d > 3 else 1)) * scale
     if s.shape[1] == 6:
         cols.update({f"std_r{c}": np.degrees(s[:, 3 + i]) for i, c in enumerate("xyz")})
     return cols
@@ -639,12 +665,10 @@ def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
     (the kernel stage with the parametric stage's parameters, docs/method.md section 15)."""
     from diffeocal.io.data import joint_columns
     from diffeocal.planning import plan as make_plan
-    from diffeocal.robots import load_robot
-
     check_outputs({"--out": out}, inputs=(candidates, existing, model, _robot_file(robot)))
     if candidates is not None and limits is not None:
         raise ValueError("--limits bounds the sampled candidates; with --candidates give feasible postures only")
-    k0 = load_robot(robot)
+    k0 = _load_robot(robot, columns)
     cal = _load(model) if model is not None else None
     names = list(joint_columns(k0.n_joints))
     C = None
@@ -701,7 +725,8 @@ def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
         # Rows: the position's derivatives and, for full poses, the angular velocity (wx, wy, wz, rad per
         # joint unit) of the "hybrid" Jacobian.
         J = cal.jacobian_in(meas.q, frame.value)
-        rows = {2: ("x", "y"), 3: ("x", "y", "z"), 6: ("x", "y", "z", "wx", "wy", "wz")}.get(J.shape[1])
+        rows = ({2: ("x", "y"), 3: ("x", "y", "z"), 6: ("x", "y", "z", "wx", "wy", "wz")}.get(J.shape[1])
+                if cal.robot.dim <= 3 else measurement_columns(r.dim))  # several points: x1..zP
         if rows is None:
             raise NotImplementedError(f"a Jacobian with {J.shape[1]} rows has no CSV columns")
         J[:, :r.dim] *= scale
@@ -814,6 +839,7 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     if not (tol > 0 and angle_tol > 0):
         raise ValueError(f"--tol and --angle-tol must be positive, got {tol} and {angle_tol}")
     cal = _load(model)
+    _one_point(cal, "ik")
     r = cal.robot
     tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
                            columns=columns, orientation="ignore" if ignore_orientation else "auto")
@@ -935,6 +961,7 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     if targets is not None and frame == DataFrame.auto:
         raise ValueError("--frame auto is for --joints; --targets are in the sensor (default) or the base frame")
     cal = _load(model)
+    _one_point(cal, "compensate")
     r = cal.robot
     scale = LENGTH_UNITS[units.value]
     opts = dict(tol=tol, angle_tol=angle_tol, max_jump=max_jump, singular_tol=singular_tol)
@@ -1047,6 +1074,7 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
 
     check_outputs({"--out": out}, inputs=(model, data, robot))
     cal = _load(model)
+    _one_point(cal, "export")
     header = (f"diffeocal export --format dh of {model.name} ({cal.method}): the parametric stage's corrected DH "
               f"table.\nbase is the identified sensor-from-base motion times the nominal base: this table predicts "
               f"in the measurements' frame.")

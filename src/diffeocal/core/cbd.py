@@ -46,8 +46,10 @@ class SpatialRobot(Robot, Protocol):
 
 
 def is_spatial(robot) -> bool:
-    """Whether ``robot`` is a 3-D model with ``transform`` (:class:`SpatialRobot`)."""
-    return getattr(robot, "dim", None) == 3 and callable(getattr(robot, "transform", None))
+    """Whether ``robot`` is a 3-D model with ``transform`` (:class:`SpatialRobot`): it measures one 3-D point
+    (``dim == 3``) or several, stacked (``dim = 3 P``, :mod:`diffeocal.robots.markers`)."""
+    dim = getattr(robot, "dim", None)
+    return isinstance(dim, int) and dim >= 3 and dim % 3 == 0 and callable(getattr(robot, "transform", None))
 
 TaskSpace = Euclidean | Poses
 

@@ -216,11 +216,13 @@ def np_rotation_errors_deg(q_pred, q_true) -> np.ndarray:
 
 
 def np_apply_frame(S, y) -> np.ndarray:
-    """Positions ``(M, 3)`` or poses ``(M, 7)`` (quaternions scalar first) moved by the rigid motion ``S``
-    ``(4, 4)``: ``S y`` (``p -> R p + t``, orientation ``R_y -> R R_y``)."""
+    """Positions ``(M, 3)``, several points per row ``(M, 3 P)`` or poses ``(M, 7)`` (quaternions scalar first)
+    moved by the rigid motion ``S`` ``(4, 4)``: ``S y`` (``p -> R p + t``, orientation ``R_y -> R R_y``)."""
     S, y = np.asarray(S, dtype=float), np.asarray(y, dtype=float)
     out = np.array(y)
-    out[:, :3] = y[:, :3] @ S[:3, :3].T + S[:3, 3]
+    points = 1 if y.shape[1] == 7 else y.shape[1] // 3
+    for k in range(0, 3 * points, 3):
+        out[:, k:k + 3] = y[:, k:k + 3] @ S[:3, :3].T + S[:3, 3]
     if y.shape[1] == 7:
         R = Rotation.from_matrix(S[:3, :3]) * Rotation.from_quat(y[:, 3:], scalar_first=True)
         out[:, 3:] = R.as_quat(scalar_first=True)

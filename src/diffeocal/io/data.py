@@ -29,6 +29,7 @@ from diffeocal._files import check_input_file
 
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
 POSITION_COLUMNS = {2: ("x", "y"), 3: ("x", "y", "z")}
+MAX_POINTS = 64  # measured points per posture (robots.markers): more is a mapping error
 QUATERNION_COLUMNS = ("qw", "qx", "qy", "qz")
 POSE_COLUMNS = POSITION_COLUMNS[3] + QUATERNION_COLUMNS
 QUATERNION_TOL = 1e-3  # how far |q| may be from 1 before a row is rejected (it is normalized either way)
@@ -43,11 +44,13 @@ _OTHER_DELIMITERS = {";": "';'", "\t": "tabs", "|": "'|'"}
 _JOINT_COLUMN = re.compile(r"q[0-9]+")
 # Group keys of a column mapping: q= joints (in the robot's order), p= position, quat= orientation.
 _GROUP_KEYS = {"q": "joints", "p": "position", "quat": "orientation"}
+_POINT_KEY = re.compile(r"p([0-9]+)")  # pK= : measured point K of several (robots.markers)
 
 COLUMNS_HELP = ("Column mapping for files with their own headers: 'q=NAME,...' (the joint columns, in the "
                 "robot's joint order), 'p=X,Y[,Z]' (position), 'quat=W,X,Y,Z' (orientation, scalar first), or "
                 "single renames such as 'x=x1'; entries separated by ';' or ','. Columns it does not name are "
-                "ignored. Example: 'q=j1,j2,j3,j4,j5,j6;p=x1,y1,z1'.")
+                "ignored. Example: 'q=j1,j2,j3,j4,j5,j6;p=x1,y1,z1'. Several measured points per posture "
+                "(markers on the last link, one sensor frame): 'p1=X,Y,Z;p2=X,Y,Z;...' in place of 'p='.")
 
 
 class DataFileError(ValueError):
@@ -81,6 +84,54 @@ def joint_columns(n: int) -> tuple[str, ...]:
     return tuple(f"q{i}" for i in range(1, n + 1))
 
 
+def position_columns(dim: int) -> tuple[str, ...] | None:
+    """The position columns of a ``dim``-D measurement: ``x,y``, ``x,y,z``, or ``x1,y1,z1,...,xP,yP,zP`` for
+    ``P = dim / 3 >= 2`` measured points (robots.markers); None for another ``dim``."""
+    if dim in POSITION_COLUMNS:
+        return POSITION_COLUMNS[dim]
+    if dim % 3 == 0 and 2 <= dim // 3 <= MAX_POINTS:
+        return tuple(f"{c}{j}" for j in range(1, dim // 3 + 1) for c in "xyz")
+    return None
+
+
+def _entries(text: str, where: str) -> list[tuple[str, list[str]]]:
+    """``key=a,b,...`` entries of a column mapping's text, in order."""
+    entries = []
+    for part in text.replace(";", ",").split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "=" in part:
+            key, _, first = part.partition("=")
+            entries.append((key.strip(), [first.strip()] if first.strip() else []))
+        elif entries:
+            entries[-1][1].append(part)
+        else:
+            raise ColumnSpecError(f"{where}: {part!r} comes before any 'key=' (expected e.g. "
+                                  f"'q=j1,j2;p=x1,y1,z1')")
+    return entries
+
+
+def mapped_points(text: str | dict | None) -> int:
+    """How many measured points per posture a column mapping names: ``P`` for ``p1=..;...;pP=..`` (numbered from
+    1 without gaps), else 1."""
+    if not text or isinstance(text, dict):
+        return 1
+    where = f"--columns {text!r}"
+    keys = [k for k, _ in _entries(text, where)]
+    numbers = sorted(int(m.group(1)) for k in keys if (m := _POINT_KEY.fullmatch(k)))
+    if not numbers:
+        return 1
+    if "p" in keys:
+        raise ColumnSpecError(f"{where}: give one measured point as 'p=' or several as 'p1=', 'p2=', ...; not both")
+    if numbers != list(range(1, len(numbers) + 1)):
+        raise ColumnSpecError(f"{where}: measured points must be numbered p1, p2, ... without gaps or repeats, got "
+                              f"{', '.join(f'p{k}' for k in numbers)}")
+    if len(numbers) > MAX_POINTS:
+        raise ColumnSpecError(f"{where}: {len(numbers)} measured points; at most {MAX_POINTS} are supported")
+    return len(numbers)
+
+
 def parse_columns(text: str | dict | None, n_joints: int, dim: int) -> dict[str, str]:
     """A column mapping ``canonical name -> header name`` from its text form (:data:`COLUMNS_HELP`).
 
@@ -88,26 +139,14 @@ def parse_columns(text: str | dict | None, n_joints: int, dim: int) -> dict[str,
     maps ``qw, qx, qy, qz``; ``NAME=header`` maps one canonical column. A dict is checked and returned."""
     if text is None or text == "":
         return {}
-    canonical = set(joint_columns(n_joints)) | set(POSITION_COLUMNS.get(dim, ())) | (
+    canonical = set(joint_columns(n_joints)) | set(position_columns(dim) or ()) | (
         set(QUATERNION_COLUMNS) if dim == 3 else set())
     if isinstance(text, dict):
         entries = [(k, [v]) for k, v in text.items()]
         where = f"column mapping {text!r}"
     else:
         where = f"--columns {text!r}"
-        entries = []
-        for part in text.replace(";", ",").split(","):
-            part = part.strip()
-            if not part:
-                continue
-            if "=" in part:
-                key, _, first = part.partition("=")
-                entries.append((key.strip(), [first.strip()] if first.strip() else []))
-            elif entries:
-                entries[-1][1].append(part)
-            else:
-                raise ColumnSpecError(f"{where}: {part!r} comes before any 'key=' (expected e.g. "
-                                      f"'q=j1,j2;p=x1,y1,z1')")
+        entries = _entries(text, where)
     out: dict[str, str] = {}
     for key, names in entries:
         if key in _GROUP_KEYS:
@@ -117,16 +156,29 @@ def parse_columns(text: str | dict | None, n_joints: int, dim: int) -> dict[str,
                 targets = joint_columns(n_joints)
             elif key == "p":
                 if dim not in POSITION_COLUMNS:
-                    raise ColumnSpecError(f"{where}: positions of dimension {dim} are not supported")
+                    raise ColumnSpecError(f"{where}: this model measures {dim // 3} points per posture: name them "
+                                          f"p1=X,Y,Z;...;p{dim // 3}=X,Y,Z, not p=" if position_columns(dim)
+                                          else f"{where}: positions of dimension {dim} are not supported")
                 targets = POSITION_COLUMNS[dim]
             else:
                 if dim != 3:
-                    raise ColumnSpecError(f"{where}: orientation ('quat=') needs a spatial robot; this one "
-                                          f"measures {dim}-D positions")
+                    raise ColumnSpecError(f"{where}: orientation ('quat=') needs a spatial robot measured at one "
+                                          f"point; this one measures " + (f"{dim // 3} points per posture"
+                                          if position_columns(dim) and dim > 3 else f"{dim}-D positions"))
                 targets = QUATERNION_COLUMNS
             if len(names) != len(targets):
                 raise ColumnSpecError(f"{where}: '{key}=' names {len(names)} column(s), but {_GROUP_KEYS[key]} "
                                       f"need {len(targets)} ({','.join(targets)})")
+        elif _POINT_KEY.fullmatch(key) and key != "p0":
+            k, points = int(key[1:]), dim // 3 if position_columns(dim) and dim not in POSITION_COLUMNS else 0
+            if not 1 <= k <= points:
+                raise ColumnSpecError(f"{where}: {key!r} names measured point {k}, but this model measures "
+                                      + (f"{points} points per posture (p1..p{points})" if points else
+                                         "one point per posture: name it p=X,Y,Z"))
+            targets = tuple(f"{c}{k}" for c in "xyz")
+            if len(names) != 3:
+                raise ColumnSpecError(f"{where}: '{key}=' names {len(names)} column(s), but a measured point needs "
+                                      f"3 (x,y,z)")
         elif key in canonical:
             if len(names) != 1:
                 raise ColumnSpecError(f"{where}: '{key}=' must name exactly one column, got {len(names)}")
@@ -183,7 +235,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     _check_file(path)
     revolute = tuple(revolute) if revolute is not None else (True,) * n_joints
     qcols = joint_columns(n_joints)
-    pcols = POSITION_COLUMNS.get(dim)
+    pcols = position_columns(dim)
     if pcols is None:
         raise DataFileError(f"positions of dimension {dim} are not supported in CSV files")
     ocols = QUATERNION_COLUMNS if dim == 3 else ()
@@ -217,6 +269,11 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
                                 f"columns hold what")
         names = f" (the robot's joints are {', '.join(joint_names)})" if joint_names and any(
             c in qcols for c in missing) else ""
+        several = [j for j in range(1, MAX_POINTS + 1) if all(f"{c}{j}" in header for c in "xyz")]
+        if dim == 3 and len(several) > 1 and any(c in pcols for c in missing):
+            names += (f"; the file has {len(several)} measured points per row: fit them together with --columns "
+                      f"'{';'.join(f'p{j}=x{j},y{j},z{j}' for j in several)}', or "
+                      f"one with --columns 'p=x1,y1,z1'")
         raise DataFileError(f"{path}: line {header_line}: missing column(s) {what}"
                             f"; the robot has {n_joints} joints{names}, so the header must be "
                             f"{','.join(name(c) for c in qcols + pcols)}, or pass --columns to say which columns "
@@ -313,8 +370,11 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     if read_pos:
         y = arr[:, n_joints:].copy()
         y[:, :dim] *= LENGTH_UNITS[units]
+        k = dim // 3 if dim not in POSITION_COLUMNS else 1  # measured points per row
+        if k > 1:
+            _check_distinct_points(path, y[:, :dim], k, [name(c) for c in pcols])
         if reach is not None and y.size:
-            far = np.linalg.norm(y[:, :dim], axis=1)
+            far = np.linalg.norm(y[:, :dim].reshape(len(y) * k, -1), axis=1).reshape(len(y), k).max(axis=1)
             i = int(np.argmax(far))
             if far[i] > 10 * reach + 1.0:
                 hint = " Are the positions in millimetres? Then pass --units mm." if units == "m" else ""
@@ -322,7 +382,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
                                     f"reaches about {reach:g} m.{hint}")
             # Measurements (not IK targets, which may cluster) span a good part of the workspace: all of
             # them within 1% of the reach of each other means a unit or column mix-up.
-            pts = y[:, :dim]
+            pts = y[:, :dim].reshape(len(y), k, -1)[:, 0]  # the first point moves as much as any
             spread = (float(np.max(np.linalg.norm(pts - pts.mean(axis=0), axis=1))) if n_joints and len(pts) >= 3
                       else np.inf)
             if spread < 0.01 * reach:
@@ -334,6 +394,17 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     if check_duplicates:
         _check_duplicates(path, q, rev, lines)
     return Measurements(q, y, str(path), lines, {c: name(c) for c in wanted}, ignored, np.asarray(index, dtype=int))
+
+
+def _check_distinct_points(path: Path, y: np.ndarray, k: int, names: list[str]) -> None:
+    """Two measured points that coincide in every row (a copied column group) are one point counted twice."""
+    pts = y.reshape(len(y), k, 3)
+    for a in range(k):
+        for b in range(a + 1, k):
+            if np.allclose(pts[:, a], pts[:, b], rtol=0.0, atol=1e-12):
+                raise DataFileError(f"{path}: columns {','.join(names[3 * b:3 * b + 3])} repeat "
+                                    f"{','.join(names[3 * a:3 * a + 3])} in every row: the same point twice; "
+                                    f"map one of them (--columns)")
 
 
 def _check_file(path: Path) -> None:
@@ -487,9 +558,9 @@ def measurement_columns(m: int) -> tuple[str, ...]:
     """Column names of measurements with ``m`` coordinates: ``x,y``, ``x,y,z`` or ``x,y,z,qw,qx,qy,qz``."""
     if m == 7:
         return POSE_COLUMNS
-    if m not in POSITION_COLUMNS:
-        raise ValueError(f"measurements must have 2, 3 or 7 coordinates, got {m}")
-    return POSITION_COLUMNS[m]
+    if position_columns(m) is None:
+        raise ValueError(f"measurements must have 2, 3 or 7 coordinates (or 3 per point), got {m}")
+    return position_columns(m)
 
 
 def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np.ndarray, tol: float = 1e-9):

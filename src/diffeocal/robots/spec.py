@@ -52,8 +52,9 @@ from diffeocal.robots.urdf import MOVING, URDFChain
 BUILTIN = {"planar-rr": (1.0, 0.5)}
 
 # Specs around another chain's (its "chain" field): the model with the elastic stage (robots.gravity) and coupled
-# (mimic) joints (robots.coupled), with the kinds of chain each may hold.
-WRAPPED = {"elastic": ("dh", "urdf", "poe", "coupled"), "coupled": ("dh", "urdf")}
+# (mimic) joints (robots.coupled) and several measured points (robots.markers), with the kinds of chain each may hold.
+WRAPPED = {"elastic": ("dh", "urdf", "poe", "coupled"), "coupled": ("dh", "urdf"),
+           "markers": ("dh", "urdf", "poe", "coupled")}
 
 
 def _wrapper(kind: str):
@@ -61,6 +62,10 @@ def _wrapper(kind: str):
         from diffeocal.robots.gravity import ElasticChain
 
         return ElasticChain
+    if kind == "markers":
+        from diffeocal.robots.markers import MarkerChain
+
+        return MarkerChain
     from diffeocal.robots.coupled import CoupledChain
 
     return CoupledChain
@@ -88,8 +93,8 @@ def from_spec(spec: dict):
         except (KeyError, TypeError, ValueError) as e:
             raise RobotSpecError(f"invalid {kind!r} robot spec: {type(e).__name__}: {e}") from e
     else:
-        raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf', 'poe', 'elastic' or "
-                             "'coupled')")
+        raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf', 'poe', 'elastic', "
+                             "'coupled' or 'markers')")
     try:
         return cls.from_spec(spec)
     except RobotSpecError:

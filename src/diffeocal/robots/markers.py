@@ -1,0 +1,152 @@
+"""Several measured points per posture: markers (or reflectors) rigidly fixed to the last link.
+
+Motion-capture systems track a cluster of markers on the flange, and a laser tracker can measure three
+reflectors on one tool; each posture then gives ``P`` points, all in one sensor frame. Fitting them together
+uses what one point cannot show: the flange's orientation (three points fix it), and three times the
+measurements per posture for the same sensor frame and joint geometry.
+
+:class:`MarkerChain` composes: ``k(q) = (T(q) t_1, ..., T(q) t_P)``, stacked to ``(3 P,)``, with ``T(q)`` the
+chain's pose of its last link (its own tool point and measured-frame turn set to zero: the markers replace
+them) and ``t_j: (3,)`` marker ``j`` in that frame. The task space is then ``R^{3P}``: the kernel stages see one
+point of ``R^{3P}`` per posture (their task-space flow moves the markers together), the parametric stage
+identifies the ``3 P`` marker coordinates with the sensor frame and the joint geometry.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.tree_util import register_dataclass
+
+from diffeocal.robots.se3 import is_construction
+
+MAX_POINTS = 64  # more columns than any marker cluster has: a mapping error, not a robot
+
+
+class MarkerError(ValueError):
+    """Markers that do not define several measured points on a spatial chain."""
+
+
+def _frame_fields(chain) -> dict:
+    """The fields of ``chain`` (a DH, URDF or PoE chain, or a coupled one around DH or URDF) that place its
+    measured point on the last link: ``tool`` and the measured frame's turn (``tool_rpy``, ``tip_rpy``)."""
+    return {k: getattr(chain, k) for k in ("tool", "tool_rpy", "tip_rpy") if k in
+            {f.name for f in dataclasses.fields(chain)}}
+
+
+def flange(chain):
+    """``chain`` with its tool point and measured-frame turn at zero: ``transform`` gives the last link's pose."""
+    if hasattr(chain, "chain"):  # a coupled chain: the point sits on its chain of moving joints
+        return dataclasses.replace(chain, chain=flange(chain.chain))
+    return dataclasses.replace(chain, **{k: jnp.zeros(3) for k in _frame_fields(chain)})
+
+
+@partial(register_dataclass, data_fields=["chain", "points"], meta_fields=[])
+@dataclass(frozen=True)
+class MarkerChain:
+    """``k(q) = (R(q) t_j + p(q))_{j=1..P}: (3 P,)`` with ``(R, p) = chain.transform(q)`` the last link's pose
+    (``chain`` has no tool point of its own: :func:`markers` builds it) and ``points = (t_j): (P, 3)`` the markers
+    in that frame (metres). ``transform`` is the chain's, so it is the flange, not a marker. Every attribute not
+    defined here (``n_joints``, ``revolute``, ``base``, limits, joint names, ...) is the chain's."""
+
+    chain: object
+    points: Array
+
+    def __post_init__(self):
+        if not is_construction(self.points, 2) or isinstance(self.points, jax.core.Tracer):
+            return  # one of JAX's rebuilds (tracers, None leaves): nothing to check
+        pts = np.asarray(self.points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or not 2 <= pts.shape[0] <= MAX_POINTS:
+            raise MarkerError(f"markers: points must be (P, 3) with 2 <= P <= {MAX_POINTS} measured points, got "
+                              f"shape {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise MarkerError("markers: the points must be finite (metres in the last link's frame)")
+        if isinstance(self.chain, MarkerChain) or getattr(self.chain, "dim", None) != 3 or not callable(
+                getattr(self.chain, "transform", None)):
+            raise MarkerError(f"several measured points need a spatial chain with a transform (DH, URDF, PoE), not "
+                              f"{type(self.chain).__name__}")
+        object.__setattr__(self, "points", jnp.asarray(pts))
+
+    def __getattr__(self, name):
+        # Only missing attributes get here. No analytic IK, no single tool point: the markers replace it.
+        if name in ("chain", "ik", "split", "tool", "tool_rpy", "tip_rpy") or name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.chain, name)
+
+    @property
+    def n_points(self) -> int:
+        return int(np.shape(self.points)[0])
+
+    @property
+    def dim(self) -> int:
+        return 3 * self.n_points
+
+    @property
+    def reach(self) -> float:
+        return float(self.chain.reach + np.max(np.linalg.norm(np.asarray(self.points), axis=1)))
+
+    def transform(self, q: Array) -> Array:
+        """The last link's pose ``(4, 4)`` (the flange; no marker)."""
+        return self.chain.transform(q)
+
+    def fk(self, q: Array) -> Array:
+        """The markers' positions, stacked: ``(3 P,)``."""
+        T = self.chain.transform(q)
+        return (self.points @ T[:3, :3].T + T[:3, 3]).reshape(-1)
+
+    def to_spec(self) -> dict:
+        return {"kind": "markers", "chain": self.chain.to_spec(), "points": np.asarray(self.points).tolist()}
+
+    @classmethod
+    def from_spec(cls, spec: dict, chain) -> "MarkerChain":
+        """Inverse of ``to_spec``, with ``chain`` the model of ``spec["chain"]`` (``robots.from_spec`` reads both)."""
+        if any(np.any(np.asarray(v)) for v in _frame_fields(chain.chain if hasattr(chain, "chain") else chain).values()):
+            raise MarkerError("a markers spec's chain must have no tool point or measured-frame turn of its own")
+        return cls(chain, np.asarray(spec["points"], dtype=np.float64))
+
+
+def markers(robot, n_points: int, points=None) -> MarkerChain:
+    """``robot`` measured at ``n_points`` markers on its last link: ``points: (P, 3)`` (metres, in the last link's
+    frame), by default each at the robot's own tool point (the fit's rigid stage finds them)."""
+    if isinstance(robot, MarkerChain):
+        raise MarkerError("this robot already has several measured points")
+    if getattr(robot, "dim", None) != 3 or not callable(getattr(robot, "transform", None)):
+        raise MarkerError(f"several measured points need a spatial robot (DH, URDF or PoE chain); "
+                          f"{type(robot).__name__} measures {getattr(robot, 'dim', '?')}-D points")
+    if hasattr(robot, "coef"):  # an elastic chain: the elastic stage is fitted on the markers' chain, not given
+        raise MarkerError("several measured points on a robot with an elastic stage are not supported")
+    if points is None:
+        inner = robot.chain if hasattr(robot, "chain") else robot
+        tool = np.asarray(getattr(inner, "tool", np.zeros(3)), dtype=np.float64)
+        rpy = next((np.asarray(getattr(inner, k)) for k in ("tool_rpy", "tip_rpy") if hasattr(inner, k)), None)
+        # The tool point in the last link's frame: a URDF's tool point sits in the turned tip frame.
+        if rpy is not None and hasattr(inner, "tip_rpy"):
+            from diffeocal.core.so3 import np_rpy_matrix
+
+            tool = np_rpy_matrix(rpy) @ tool
+        points = np.tile(tool, (n_points, 1))
+    return MarkerChain(flange(robot), np.asarray(points, dtype=np.float64))
+
+
+def n_points(robot) -> int:
+    """How many points a posture of ``robot`` measures (1 for an ordinary chain)."""
+    return robot.n_points if isinstance(robot, MarkerChain) else 1
+
+
+def point_labels(robot) -> tuple[str, ...]:
+    """The parametric stage's labels of the markers ``p1.x, p1.y, p1.z, ..., pP.z``; ``()`` for a robot measured
+    at one point."""
+    if not isinstance(robot, MarkerChain):
+        return ()
+    return tuple(f"p{j}.{c}" for j in range(1, robot.n_points + 1) for c in "xyz")
+
+
+def with_points(robot, k: int):
+    """``robot`` measured at ``k`` points per posture: itself for ``k = 1``, else :func:`markers`."""
+    return robot if k == 1 else markers(robot, k)
