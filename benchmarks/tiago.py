@@ -12,6 +12,9 @@ motion and marker offset on ``arm_7_link``, 6 + 3 parameters, ``calibrators.fram
    only; + joint offsets; + link corrections (``parametric``: offsets and every joint origin's xyz and rpy);
    rigid + GP residual; rigid + diffeo-linear and rigid + diffeo (kernel widths, gamma, sigma by
    leave-one-out on each training fold). Error: ``|prediction - measurement|`` on the held-out postures.
+3. The same folds with markers 1-3 fitted together (``robots.markers``: one sensor frame, three marker offsets on
+   ``arm_7_link``; marker 4 repeats marker 3): the held-out error of marker 1 again, so that the rows compare
+   with those of step 2, and the RMS over the three markers.
 
 Writes ``tiago.json`` and ``tiago.md`` (stamped) to ``--out`` (default ``docs/results``) and ``tiago.png`` to
 ``docs/figures`` (beside the results for another ``--out``).
@@ -36,7 +39,8 @@ from diffeocal.calibrators.outliers import check_measurements
 from diffeocal.compare import plot_compare
 from diffeocal.resources import relieve_mappings
 from diffeocal.robots import load_urdf
-from diffeocal.stats import summary
+from diffeocal.robots.markers import n_points, with_points
+from diffeocal.stats import error_norms, summary
 
 DATA = TIAGO
 BAD_ROW = 9  # the README's stale joint reading (0-based data row)
@@ -55,33 +59,46 @@ LABELS = {"rigid": "rigid frames only", "rigid+offsets": "+ joint offsets", "par
           "rigid+diffeo": "rigid + diffeo (auto)"}
 
 
-def load(data_dir: Path = DATA):
-    """``(robot, q: (35, 8), y: (35, 3))``: the URDF chain and marker 1, rows in file order."""
+MARKER_METHODS = ("rigid", "parametric", "rigid+diffeo-linear")  # the rows refitted on three markers
+N_MARKERS = 3  # distinct markers in the file (the README: marker 4 repeats marker 3)
+
+
+def load(data_dir: Path = DATA, n_markers: int = 1):
+    """``(robot, q: (35, 8), y: (35, 3 n_markers))``: the URDF chain (measured at ``n_markers`` points,
+    :func:`diffeocal.robots.markers.with_points`) and markers ``1..n_markers``, rows in file order."""
     robot = load_urdf(data_dir / "tiago_no_hand_mod.urdf", tip="arm_7_link", base_link="base_footprint")
     table = np.genfromtxt(data_dir / "tiago_nov_30_64.csv", delimiter=",", names=True)
-    missing = [c for c in (*robot.joint_names, "x1", "y1", "z1") if c not in table.dtype.names]
+    cols = [f"{c}{j}" for j in range(1, n_markers + 1) for c in "xyz"]
+    missing = [c for c in (*robot.joint_names, *cols) if c not in table.dtype.names]
     if missing:
         raise ValueError(f"{data_dir}: the CSV lacks columns {', '.join(missing)}")
     q = np.stack([table[j] for j in robot.joint_names], axis=1)
-    y = np.stack([table[c] for c in ("x1", "y1", "z1")], axis=1)
-    return robot, q, y
+    y = np.stack([table[c] for c in cols], axis=1)
+    return with_points(robot, n_markers), q, y
 
 
 def cross_validate(make, robot, q, y, folds: np.ndarray) -> dict:
-    """Held-out errors (metres) of ``make(robot)`` over the folds, and the mean fit time."""
-    errors, seconds = np.zeros(len(q)), []
+    """Held-out errors (metres) of ``make(robot)`` over the folds (of marker 1, the first three columns; with
+    several markers also their RMS, ``all_markers``), and the mean fit time."""
+    errors, every, seconds = np.zeros(len(q)), np.zeros(len(q)), []
     for k in np.unique(folds):
         test = folds == k
         relieve_mappings()  # fold after fold in one process (resources.relieve_mappings)
         t0 = time.perf_counter()
         est = make(robot).fit(q[~test], y[~test])
         seconds.append(time.perf_counter() - t0)
-        errors[test] = np.linalg.norm(est.predict(q[test]) - y[test], axis=1)
-    return {"test": summary(errors), "fold_means": [float(errors[folds == k].mean()) for k in np.unique(folds)],
-            "errors": errors.tolist(), "fit_seconds": float(np.mean(seconds))}
+        pred = est.predict(q[test])
+        errors[test] = np.linalg.norm(pred[:, :3] - y[test, :3], axis=1)
+        every[test] = error_norms(pred, y[test], n_points(robot))
+    out = {"test": summary(errors), "fold_means": [float(errors[folds == k].mean()) for k in np.unique(folds)],
+           "errors": errors.tolist(), "fit_seconds": float(np.mean(seconds))}
+    if n_points(robot) > 1:
+        out["all_markers"] = summary(every)
+    return out
 
 
-def run(methods=tuple(METHODS), n_folds: int = 8, data_dir: Path = DATA, progress=print) -> dict:
+def run(methods=tuple(METHODS), n_folds: int = 8, data_dir: Path = DATA, progress=print,
+        marker_methods=MARKER_METHODS) -> dict:
     robot, q_all, y_all = load(data_dir)
     check = check_measurements(robot, q_all, y_all)
     progress(f"data check: suspect rows {check['suspects']} (leave-one-out threshold "
@@ -103,6 +120,17 @@ def run(methods=tuple(METHODS), n_folds: int = 8, data_dir: Path = DATA, progres
             progress(f"{name}: failed ({results[name]['error']})")
             continue
         progress(f"{name}: mean held-out error {1e3 * results[name]['test']['mean']:.2f} mm")
+    robot3, _, y3_all = load(data_dir, N_MARKERS)
+    for name in marker_methods:
+        key = f"{N_MARKERS} markers: {name}"
+        progress(f"{key}: {n_folds}-fold cross-validation")
+        try:
+            results[key] = cross_validate(METHODS[name], robot3, q, y3_all[keep], folds)
+        except Exception as e:
+            results[key] = {"error": f"{type(e).__name__}: {e}"}
+            progress(f"{key}: failed ({results[key]['error']})")
+            continue
+        progress(f"{key}: mean held-out error of marker 1 {1e3 * results[key]['test']['mean']:.2f} mm")
     return {"benchmark": "tiago-mocap", "marker": 1, "n_postures": int(len(q)), "n_folds": n_folds,
             "dropped_rows": [BAD_ROW],
             "folds": f"posture i (0-based, after dropping row {BAD_ROW}) in fold i mod {n_folds}",
@@ -120,12 +148,20 @@ def markdown(result: dict) -> str:
            f"{'flagged' if result['flagged_bad_row'] else 'NOT flagged'}).", "",
            "| method | mean [mm] | median [mm] | p95 [mm] | max [mm] | fit [s] |", "|---|---|---|---|---|---|"]
     for name, r in result["methods"].items():
-        label = LABELS.get(name, name)
+        base = name.split(": ", 1)[-1]
+        label = LABELS.get(name) or f"{name.split(': ')[0]}: {LABELS.get(base, base)}"
         if "error" in r:
             out.append(f"| {label} | failed: {r['error']} | | | | |")
             continue
         out.append(f"| {label} | " + " | ".join(f"{1e3 * r['test'][s]:.2f}" for s in STATS)
                    + f" | {r['fit_seconds']:.1f} |")
+    several = {n: r for n, r in result["methods"].items() if "all_markers" in r}
+    if several:
+        out += ["", f"Rows \"{N_MARKERS} markers\" fit markers 1-{N_MARKERS} together (one sensor frame); their "
+                "columns above are marker 1's held-out error. Their RMS over the markers:", "",
+                "| method | mean [mm] | median [mm] | p95 [mm] | max [mm] |", "|---|---|---|---|---|"]
+        for name, r in several.items():
+            out.append(f"| {name} | " + " | ".join(f"{1e3 * r['all_markers'][s]:.2f}" for s in STATS) + " |")
     return "\n".join(out) + "\n"
 
 
@@ -136,6 +172,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="leave out rigid + diffeo (the slowest method)")
     ap.add_argument("--methods", default=None, help=f"comma-separated, among {', '.join(METHODS)}")
     ap.add_argument("--folds", type=int, default=8)
+    ap.add_argument("--marker-methods", default=",".join(MARKER_METHODS),
+                    help=f"methods refitted on {N_MARKERS} markers, comma-separated ('' for none)")
     ap.add_argument("--data", type=Path, default=DATA, help="directory of the TIAGo files")
     args = ap.parse_args(argv)
     if args.methods:
@@ -145,7 +183,11 @@ def main(argv=None) -> int:
             ap.error(f"unknown method(s) {', '.join(unknown)}: choose among {', '.join(METHODS)}")
     else:
         methods = [m for m in METHODS if not (args.quick and m == "rigid+diffeo")]
-    result = run(methods, args.folds, args.data)
+    marker_methods = [m.strip() for m in args.marker_methods.split(",") if m.strip()]
+    unknown = [m for m in marker_methods if m not in METHODS]
+    if unknown:
+        ap.error(f"unknown method(s) {', '.join(unknown)} in --marker-methods: choose among {', '.join(METHODS)}")
+    result = run(methods, args.folds, args.data, marker_methods=marker_methods)
     print(markdown(result))
     write_result("tiago", args.out, result, markdown(result), argv=argv)
     ok = {n: r for n, r in result["methods"].items() if "error" not in r}
