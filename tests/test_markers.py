@@ -96,6 +96,8 @@ def test_spec_and_model_file_round_trip(tmp_path):
     m = markers(r0, 3)
     back = from_spec(json.loads(json.dumps(m.to_spec())))
     assert isinstance(back, MarkerChain) and back.n_points == 3
+    x = np.random.default_rng(3).uniform(-2, 2, (4, 6))
+    np.testing.assert_array_equal(np.asarray(jax.vmap(back.fk)(x)), np.asarray(jax.vmap(m.fk)(x)))
     q = np.random.default_rng(2).uniform(-2, 2, (30, 6))
     cal = build("parametric", m).fit(q, _measure(truth, q, 1e-5))
     cal.save(tmp_path / "m.dcal")
@@ -113,6 +115,13 @@ def test_refusals():
         MarkerChain(ur5e(), np.array([[0.0, 0.0, np.nan], [0.0, 0.0, 0.1]]))
     with pytest.raises(MarkerError, match="already"):
         markers(markers(ur5e(), 2), 2)
+    # a chain that keeps a tool point of its own would save a model file that cannot be read back
+    with pytest.raises(MarkerError, match="no tool point"):
+        MarkerChain(dataclasses.replace(ur5e(), tool=np.array([0.0, 0.0, 0.1])), POINTS)
+    from diffeocal.robots.gravity import elastic
+
+    with pytest.raises(MarkerError, match="no elastic stage"):
+        MarkerChain(elastic(ur5e(), "lumped"), POINTS)
 
 
 # --- fitting ----------------------------------------------------------------------------------------------------
@@ -267,7 +276,7 @@ def test_cli_default_check_compare_drift_and_refusals(cell, tmp_path):
                "parametric", "--out", tmp_path / "b.dcal")
     assert r.exit_code == 0, r.output
     r = invoke("drift", "--model", tmp_path / "a.dcal", "--model", tmp_path / "b.dcal")
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == 0 and "no significant drift" in r.output, r.output  # one robot, two samples
     one = tmp_path / "one.dcal"
     r = invoke("calibrate", "--robot", "ur5e", "--data", d / "train.csv", "--columns",
                "q=j1,j2,j3,j4,j5,j6;p=m1x,m1y,m1z", "--method", "parametric", "--out", one)
@@ -283,6 +292,27 @@ def test_cli_default_check_compare_drift_and_refusals(cell, tmp_path):
     r = invoke("calibrate", "--robot", "planar-rr", "--data", d / "train.csv", "--columns", COLUMNS, "--out",
                tmp_path / "p.dcal")
     assert r.exit_code == 2 and "spatial robot" in r.output, r.output
+    with pytest.raises(ValueError, match="one measured point"):
+        load_model(tmp_path / "a.dcal").ik(cell["test"][1][:2])
+
+
+def test_cli_two_markers_rigid(cell, tmp_path):
+    """Two points are six columns, as wide as a pose's tangent: ``predict --std`` still writes position columns only,
+    and the rigid stage's ``tool_`` holds both markers."""
+    d = cell["dir"]
+    cols = "q=j1,j2,j3,j4,j5,j6;p1=m1x,m1y,m1z;p2=m2x,m2y,m2z"
+    r = invoke("calibrate", "--robot", "ur5e", "--data", d / "train.csv", "--columns", cols, "--method", "rigid",
+               "--out", tmp_path / "m.dcal")
+    assert r.exit_code == 0, r.output
+    assert "measured points (markers) in the last link: p1 (" in " ".join(r.output.split()), r.output
+    cal = load_model(tmp_path / "m.dcal")
+    assert cal.tool_.shape == (2, 3)
+    r = invoke("predict", "--model", tmp_path / "m.dcal", "--joints", d / "test.csv", "--columns",
+               "q=j1,j2,j3,j4,j5,j6", "--out", tmp_path / "y.csv", "--std")
+    assert r.exit_code == 0, r.output
+    header = (tmp_path / "y.csv").read_text().splitlines()[0].split(",")
+    assert header == ["x1", "y1", "z1", "x2", "y2", "z2"] + [f"std_{c}{j}" for j in (1, 2) for c in "xyz"] + [
+        "std_pos"]
 
 
 TIAGO = Path(__file__).resolve().parents[2] / "shared" / "data" / "tiago"

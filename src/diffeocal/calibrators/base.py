@@ -156,7 +156,7 @@ class Calibrator:
         self.task_space  # noqa: B018  (validates task and orientation_scale)
         if self.task == "pose" and not (self.supports_pose and is_spatial(self.robot) and self.robot.dim == 3):
             raise ValueError(f"full-pose calibration needs a method that supports it and a spatial robot with "
-                             f"transform(q) (DH, URDF, PoE); got {type(self).__name__} on {type(self.robot).__name__}")
+                             f"transform(q) (DH, URDF, PoE) measured at one point; got {type(self).__name__} on {type(self.robot).__name__}")
 
     def _to_points(self, y: np.ndarray) -> np.ndarray:
         """Validated measurements as the task space's points (poses: ``(p, vec R)``, unit quaternions checked)."""
@@ -237,6 +237,9 @@ class Calibrator:
         y = self._check_y(y)
         if self.task == "pose":
             return self._pose_ik(y, q0, **options)
+        if getattr(self.robot, "n_points", 1) > 1:
+            raise ValueError(f"ik needs a model of one measured point; this model predicts {self.robot.n_points} "
+                             "points per posture (markers on the last link)")
         if q0 is None:
             q0 = nominal_ik(self.robot, y, frame=self.sensor_from_base_ if y.shape[1] == 3 else None).q
         res = dls_ik(self.predict, self.jacobian, y, self._check_q(np.atleast_2d(q0)), **options)

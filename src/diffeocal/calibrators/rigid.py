@@ -33,4 +33,6 @@ class RigidFrames(ParametricCalibrator):
     @property
     def tool_(self) -> np.ndarray:
         self._check_fitted()
-        return np.asarray(self.robot_.tool, dtype=float)
+        # several markers: their points (P, 3) on the last link
+        return np.asarray(getattr(self.robot_, "points", None) if hasattr(self.robot_, "n_points")
+                          else self.robot_.tool, dtype=float)

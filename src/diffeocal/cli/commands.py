@@ -603,7 +603,7 @@ def _std_columns(cal, q, frame: str, scale: float) -> dict:
     cols = {f"std_{c}": s[:, i] * scale for i, c in enumerate(names)}
     # the RMS length (over the points, for several: as the errors are)
     cols["std_pos"] = np.sqrt(np.sum(s[:, :d] ** 2, axis=1) / max(1, d // 3 if d > 3 else 1)) * scale
-    if s.shape[1] == 6:
+    if cal.task == "pose":  # not width 6: two markers are 6 columns too
         cols.update({f"std_r{c}": np.degrees(s[:, 3 + i]) for i, c in enumerate("xyz")})
     return cols
 
@@ -613,6 +613,8 @@ def _warn_extrapolation(cal, meas) -> None:
     model's inside the measured region (the 95th percentile of its measurements' leave-one-out stds)."""
     from diffeocal.core.uncertainty import EXTRAPOLATION_FACTOR
 
+    from diffeocal.robots.markers import n_points
+
     ratio = cal.extrapolation_ratio(meas.q)
     far = np.flatnonzero(ratio > EXTRAPOLATION_FACTOR)
     if far.size:
@@ -620,7 +622,8 @@ def _warn_extrapolation(cal, meas) -> None:
                                                                         else "")
         err_console.print(f"[yellow]warning:[/] {far.size} of {len(ratio)} posture(s) are far outside the measured "
                           f"region (predicted position std up to {ratio[far].max():.3g}x, more than "
-                          f"{EXTRAPOLATION_FACTOR:g}x the model's inside it, {cal._reference_std():.3g} m at its 95th percentile): line(s) "
+                          f"{EXTRAPOLATION_FACTOR:g}x the model's inside it, "
+                          f"{cal._reference_std() / np.sqrt(n_points(cal.robot)):.3g} m at its 95th percentile): line(s) "
                           f"{shown}; the calibration is not to be trusted there", highlight=False, soft_wrap=True)
 
 

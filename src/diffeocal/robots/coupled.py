@@ -234,6 +234,8 @@ def couplings(robot) -> list[dict | None]:
     """One entry per moving joint, as :func:`resolve` takes them, each coupled joint following the coordinates'
     own joints directly (a mimic of a mimic becomes a mimic of the coordinate): what a file needs to write the
     coupling back. None where ``robot`` has no coupling."""
+    if hasattr(robot, "n_points"):  # markers (robots.markers) around a chain: the chain's couplings
+        robot = robot.chain
     if not isinstance(robot, CoupledChain):
         return [None] * len(robot.revolute)
     A, b = robot.A, robot.b

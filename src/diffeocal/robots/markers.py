@@ -68,9 +68,13 @@ class MarkerChain:
         if not np.all(np.isfinite(pts)):
             raise MarkerError("markers: the points must be finite (metres in the last link's frame)")
         if isinstance(self.chain, MarkerChain) or getattr(self.chain, "dim", None) != 3 or not callable(
-                getattr(self.chain, "transform", None)):
-            raise MarkerError(f"several measured points need a spatial chain with a transform (DH, URDF, PoE), not "
-                              f"{type(self.chain).__name__}")
+                getattr(self.chain, "transform", None)) or hasattr(self.chain, "coef"):
+            raise MarkerError(f"several measured points need a spatial chain with a transform (DH, URDF, PoE, "
+                              f"coupled; no elastic stage), not {type(self.chain).__name__}")
+        inner = self.chain.chain if hasattr(self.chain, "chain") else self.chain
+        if any(np.any(np.asarray(v)) for v in _frame_fields(inner).values()):
+            raise MarkerError("markers: the chain must have no tool point or measured-frame turn of its own (the "
+                              "markers replace them): build it with markers(robot, P)")
         object.__setattr__(self, "points", jnp.asarray(pts))
 
     def __getattr__(self, name):
