@@ -213,6 +213,71 @@ def test_column_mapping_of_several_points(tmp_path):
 
 # --- the command line --------------------------------------------------------------------------------------------
 
+# --- the kernel stages: one posture, one 3-D error --------------------------------------------------------
+
+def _per_point_gram(G: np.ndarray, points: int) -> np.ndarray:
+    """The Gram of ``points`` copies of a 3-D problem side by side (each point's coordinates on their own, with
+    ``G``): index ``(i, p, a)`` of posture ``i``, point ``p``, coordinate ``a``."""
+    n = G.shape[0] // 3
+    G4 = G.reshape(n, 3, n, 3)
+    big = np.zeros((n, points, 3, n, points, 3))
+    for p in range(points):
+        big[:, p, :, :, p, :] = G4
+    return big.reshape(n * points * 3, n * points * 3)
+
+
+@pytest.mark.parametrize("loss", ["squared", "huber", "cauchy"])
+def test_irls_judges_identical_markers_as_one_point(loss):
+    """Three markers with the same residuals, each on its own copy of a 3-D problem, get that problem's weights,
+    scale, flags and errors (``points=3``): a posture is one 3-D error, not nine independent coordinates."""
+    from diffeocal.core.robust import irls, judged
+
+    rng = np.random.default_rng(0)
+    n = 30
+    A = rng.normal(size=(3 * n, 3 * n))
+    G = A @ A.T / (3 * n) + 0.1 * np.eye(3 * n)
+    r = rng.normal(0, 1e-3, (n, 3))
+    r[[4, 17]] += 0.05  # two gross errors
+    one = irls(G, r, 1e-6, loss)
+    three = irls(_per_point_gram(G, 3), np.tile(r, 3), 1e-6, loss, points=3)
+    assert one.outliers == three.outliers and {4, 17} <= set(one.outliers)
+    np.testing.assert_allclose(three.weights, one.weights, rtol=1e-7)
+    np.testing.assert_allclose(three.errors, one.errors, rtol=1e-9)
+    assert three.scale == pytest.approx(one.scale, rel=1e-9) and three.threshold == pytest.approx(one.threshold)
+    z, errors, m = judged(np.tile(r, 2), np.full(n, 4.0), 2)
+    assert m == 3
+    np.testing.assert_allclose(errors, np.linalg.norm(r, axis=1), rtol=1e-12)
+    np.testing.assert_allclose(z, errors / 2.0, rtol=1e-12)
+    with pytest.raises(ValueError, match="do not split into 4"):
+        judged(np.tile(r, 3), np.ones(n), 4)
+
+
+def test_kernel_stage_reports_errors_per_point_and_flags_a_moved_posture():
+    """The kernel stages' training rms and leave-one-out rms are metres of one point (the RMS over the markers, as
+    ``evaluate`` prints), their task widths are sized for all the markers, and a posture whose markers all moved
+    by 2 cm is flagged and left out by the default loss."""
+    from diffeocal.core.hyper import default_limits
+
+    r0, truth = _true_arm()
+    q = np.random.default_rng(20).uniform(-2, 2, (40, 6))
+    y = _measure(truth, q, 2e-5, seed=3)
+    y[11] += np.tile([0.02, -0.01, 0.0], 3)
+    cal = build("rigid+diffeo-linear", markers(r0, 3), diffeo={"auto": True}).fit(q, y)  # as the CLI
+    lin = cal.second_
+    assert lin.outliers_ == [11], lin.outliers_
+    keep = np.arange(40) != 11
+    w = np.asarray(lin.weights_)
+    assert w[11] < 1e-20 and w[keep].min() > 0.25, w  # left out; the others at Cauchy weights of clean errors
+    pred = cal.predict(q)
+    per_point = np.sqrt(np.mean(error_norms(pred[keep], y[keep], 3) ** 2))
+    assert lin.train_rms_ == pytest.approx(per_point, rel=1e-6)
+    k = lin.summary().kernels
+    assert k.loo_rms == pytest.approx(lin.selection_.loo_rms / np.sqrt(3))
+    one, three = default_limits((True,) * 6, q, y[:, :3]), default_limits((True,) * 6, q, y, 3)
+    ext = np.max(np.ptp(y, axis=0)) / np.max(np.ptp(y[:, :3], axis=0))
+    np.testing.assert_allclose(np.array(three["task_width"]) / np.array(one["task_width"]), 3 * ext ** 2)
+
+
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory):
     """Train and test files of the three-marker UR5e (20 um noise), with their own header names."""

@@ -23,6 +23,7 @@ from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.robust import RobustWeights, check_loss
 from diffeocal.core.shooting import tableau
 from diffeocal.resources import check_fit_memory
+from diffeocal.robots.markers import n_points
 
 # Compiled once per shape; models are pytrees, so a new model with the same shapes reuses them.
 _build = jax.jit(CalibratedKinematics.build)
@@ -228,7 +229,7 @@ class DiffeoCalibrator(Calibrator):
     def _momenta(self, q, y, h: dict, weights):
         return fit_momenta(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), h["sigma"], tol=self.tol,
                            max_iter=self.max_iter, callback=self.callback, weights=weights,
-                           continuation=int(self.continuation))
+                           continuation=int(self.continuation), points=n_points(self.robot))
 
     # A converged fit whose momenta grew past this many times their linearization's interpolates the data but
     # oscillates between them: 4x-error RR arm, noise-free, stationary flow, leave-one-out's widths but for b2
@@ -268,7 +269,8 @@ class DiffeoCalibrator(Calibrator):
 
         if start is not None:
             return dataclasses.replace(start, selection=run(start.limits, start.selection.hyperparameters))
-        limits = default_limits(revolute, q, y[:, :3])
+        points = n_points(self.robot)  # several markers: the task kernel sees all of their coordinates
+        limits = default_limits(revolute, q, y[:, :3 * points], points)
         choice = KernelChoice(run(limits, None), limits)
         if not at_width_floor(choice.selection, limits, revolute):
             return choice
@@ -314,7 +316,9 @@ class DiffeoCalibrator(Calibrator):
         kernels = Kernels(tuple(float(v) for v in np.broadcast_to(np.asarray(h["joint_width"], dtype=float),
                                                                  (self.robot.n_joints,))),
                           float(h["task_width"]), float(h["gamma"]), float(h["sigma"]),
-                          loo_rms=None if sel is None else sel.loo_rms, noise=None if sel is None else self.noise_,
+                          # several markers: the selection's objective is over all 3P coordinates, printed per point
+                          loo_rms=None if sel is None else sel.loo_rms / np.sqrt(n_points(self.robot)),
+                          noise=None if sel is None else self.noise_,
                           at_limits=() if sel is None else tuple(describe_limits(sel, getattr(self.robot, "joint_names",
                                                                                               None))))
         rep, robust = getattr(self, "report_", None), getattr(self, "robust_", None)

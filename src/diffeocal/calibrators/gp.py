@@ -21,6 +21,8 @@ import numpy as np
 from diffeocal.calibrators.base import Calibrator
 from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.resources import check_fit_memory
+from diffeocal.robots.markers import n_points
+from diffeocal.stats import error_norms
 
 
 def features(revolute: tuple[bool, ...], q):
@@ -149,7 +151,7 @@ class GPResidualCalibrator(Calibrator):
         self.kernel_ = str(kern)
         self.log_marginal_likelihood_ = float(gpr.log_marginal_likelihood_value_)
         self.fit_seconds_ = time.perf_counter() - t0
-        err = np.linalg.norm(self.predict(q) - y, axis=1)
+        err = error_norms(self.predict(q), y, n_points(self.robot))
         n_warn = sum(issubclass(w.category, ConvergenceWarning) for w in caught)
         self.report_ = {"kernel": self.kernel_, "log_marginal_likelihood": self.log_marginal_likelihood_,
                         "noise_std": self.noise_std_.tolist(), "optimizer_warnings": int(n_warn),

@@ -21,9 +21,10 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
 from diffeocal.core.linear import induced_gram_jit, linear_predict, ridge_cholesky
-from diffeocal.core.robust import EXCLUDED, OUTLIER_FLOOR, RobustWeights, median_scale, outlier_threshold
+from diffeocal.core.robust import EXCLUDED, OUTLIER_FLOOR, RobustWeights, judged, median_scale, outlier_threshold
 from diffeocal.core.uncertainty import REFERENCE_PERCENTILE, rounded_blocks
 from diffeocal.methods import check_control_points, control_point_count, default_control_points
+from diffeocal.robots.markers import n_points
 
 
 _predict = jax.jit(linear_predict)
@@ -119,9 +120,9 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         self._fit_uncertainty(q, y, factor=L)
         self.fitted_ = True
         fitted = d.task.retract(y0, jnp.asarray((G @ P).reshape(r.shape)))
-        err = np.linalg.norm(np.asarray(_minus(d, fitted, jnp.asarray(y))), axis=1)
+        err = np.linalg.norm(np.asarray(_minus(d, fitted, jnp.asarray(y))), axis=1) / np.sqrt(n_points(self.robot))
         self.report_ = None
-        self.train_rms_ = float(np.sqrt(np.mean(err**2)))
+        self.train_rms_ = float(np.sqrt(np.mean(err[w > EXCLUDED] ** 2)))  # of the measurements in the fit
         self.fit_seconds_ = time.perf_counter() - t0
         return self
 
@@ -220,7 +221,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         self.fitted_ = True
         self.report_ = None
         res = _minus(self.deformation, jnp.asarray(sparse.predict(self.robot, self.deformation, c, P, q)), y)
-        err2 = np.sum(np.asarray(res) ** 2, axis=1)
+        err2 = np.sum(np.asarray(res) ** 2, axis=1) / n_points(self.robot)  # several points: the RMS over them
         self.train_rms_ = float(np.sqrt(np.mean(err2[w > EXCLUDED])))
         self.fit_seconds_ = time.perf_counter() - t0
         return self
@@ -272,10 +273,9 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         """The leave-one-out residuals ``e`` (inflation ``v``) judged as ``core.robust.irls`` judges them with the
         squared loss: ``u = |e| / (s sqrt v)``, ``s`` the known ``noise``, ``scale``, or the median estimate over
         the measurements in the fit (``w``), flagged above the Bonferroni threshold and ``OUTLIER_FLOOR`` (a
-        measurement left out by its prediction's residual from the others)."""
-        m = e.shape[1]
-        errors = np.linalg.norm(e, axis=1)
-        z = errors / np.sqrt(v)
+        measurement left out by its prediction's residual from the others); several measured points by their
+        RMS (``core.robust.judged``)."""
+        z, errors, m = judged(e, v, n_points(self.robot))
         inside = w > EXCLUDED
         s = (float(self.noise) if self.noise is not None else scale if scale is not None
              else median_scale(z[inside], m))

@@ -107,9 +107,11 @@ def robust_fit_weights(est, q, y, rounds: int = 4, given=None):
     squared loss unless that flags a measurement, and then Cauchy: clean data pay nothing.
     Weights judged elsewhere (``given``, AutoCalibrator's linearization) are used as they are.
     Returns the :class:`~diffeocal.core.robust.RobustWeights` (its ``loss`` is the one used)."""
+    points = n_points(est.robot)  # several markers: a posture judged by their RMS (core.robust.judged)
+
     def weigh(loss, excluded=()):
         return robust_weights(est.robot, est.deformation, q, y, est.hyperparameters["sigma"], loss,
-                              noise=est.noise, excluded=excluded)
+                              noise=est.noise, excluded=excluded, points=points)
 
     if given is not None and given.weights.shape[0] == q.shape[0]:
         return given
@@ -136,7 +138,7 @@ def robust_fit_weights(est, q, y, rounds: int = 4, given=None):
         rw = _soft_then_exclude(est, q, y, loss, soft_loss, weigh, rounds)
         paths.append((rw, est.kernel_choice_))
     rw, choice = min(paths, key=lambda p: cauchy_nll(p[0].residuals * p[0].scale, p[0].inflation, p[0].constant,
-                                                     est.tangent_dim))
+                                                     est.tangent_dim // points))
     est._adopt(choice)
     return rw
 

@@ -148,8 +148,11 @@ def fit_momenta(
     callback: Callable[[int, float, float], None] | None = None,
     weights: Array | None = None,
     direct: tuple[Array, FitReport] | None = None,
+    points: int = 1,
 ) -> tuple[Array, FitReport]:
     """Momenta ``P: (N, m)`` with ``k1(x; P) + sigma^2 P = y``; ``tol`` on max |residual| (metres).
+    The report's training errors are per measured point: with ``points`` points per measurement (``m = 3P``),
+    the RMS over them.
 
     ``floor_tol`` (default ``100 tol``): at or below it, a full Newton step that fails to halve the
     residual ends the solve as converged; the residual is then at the rounding floor of the flow
@@ -218,7 +221,7 @@ def fit_momenta(
     # The residual returned by the solver is k1 - y + sigma^2 P, so the data term costs nothing more;
     # H_V(0) + H_W(0) = 1/2 P^T G P and H_W(0) = 1/2 P^T K_W P need no shooting.
     res = np.asarray(rep.residual).reshape(r0.shape) - s2 * np.asarray(inv_w) * np.asarray(P)
-    err = np.linalg.norm(res, axis=1)
+    err = np.linalg.norm(res, axis=1) / np.sqrt(points)
     Pn = np.asarray(P)
     h_w = 0.5 * float(np.sum(Pn * (np.asarray(deform.task_gram(y0, y0)) @ Pn)))
     h_v = 0.5 * float(u @ (G @ u)) - h_w

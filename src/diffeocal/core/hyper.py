@@ -345,7 +345,7 @@ def residual_noise(G: Array, r: Array, s2: float) -> float:
     return float(np.sqrt(s2 * float(c @ c) / tr_inv))
 
 
-def default_limits(revolute: tuple[bool, ...], q: np.ndarray, y: np.ndarray) -> dict:
+def default_limits(revolute: tuple[bool, ...], q: np.ndarray, y: np.ndarray, points: int = 1) -> dict:
     """Search box for the kernel parameters, at the scale of the data.
 
     Left alone, leave-one-out drifts to ever wider kernels: nearly constant fields whose small
@@ -354,9 +354,12 @@ def default_limits(revolute: tuple[bool, ...], q: np.ndarray, y: np.ndarray) -> 
     the width at the size of the data keeps the nonlinear flow near its linearization:
     revolute concentration ``b >= 0.2`` (correlation still falls to 0.67 across the circle),
     prismatic and task widths at most a few times the data's extent, ``gamma`` in [0.1, 100].
+    ``y: (N, 3 points)`` the measured positions; with several points per posture (markers on one link) the
+    squared task distance is a sum over them, about ``points`` times one point's, and so are the task widths.
     """
     q, y = np.asarray(q), np.asarray(y)
     extent = float(np.max(np.ptp(y, axis=0))) if len(y) > 1 else 1.0
+    extent *= float(np.sqrt(points))
     travel = np.ptp(q, axis=0) if len(q) > 1 else np.ones(q.shape[1])
     rev = np.asarray(revolute)
     lo = np.where(rev, 0.2, (0.05 * np.maximum(travel, 1e-3)) ** 2)

@@ -19,6 +19,12 @@ known sensor noise or ``median |e_i| / sqrt v_i`` over ``sqrt(chi2_m.ppf(1/2))``
 inflate it), re-estimated at each step. Weights and fit are iterated to a fixed point. A measurement is
 flagged as an outlier when ``u_i`` exceeds ``sqrt(chi2_m.ppf(1 - alpha / N))`` (Bonferroni over the N
 measurements, as in :mod:`diffeocal.calibrators.outliers`) and ``|e_i|`` exceeds :data:`OUTLIER_FLOOR`.
+
+With ``P`` measured points per posture (markers on one link, ``m = 3P``) a posture is judged by the RMS over
+its points, ``|e_i| / sqrt(P)``, as one 3-D error (``m`` counts 3 in the constants, the threshold and the
+median scale): the markers move with one link, so their residuals are one 3-D error, not ``3P`` independent
+coordinates (judged as ``3P``, the TIAGo default with three markers had the Cauchy loss down-weight 5 of its 34
+postures, none of which one marker flags).
 """
 
 from __future__ import annotations
@@ -115,6 +121,18 @@ def median_scale(z, m: int) -> float:
     ``median(z) / sqrt(chi2_m.ppf(1/2))`` (a gross error cannot inflate it)."""
     z = np.asarray(z, dtype=float)
     return float(np.median(z)) / float(np.sqrt(_chi2_ppf(0.5, m)))
+
+
+def judged(e: np.ndarray, v: np.ndarray, points: int = 1) -> tuple[np.ndarray, np.ndarray, int]:
+    """``(z, errors, m)``: the leave-one-out residuals ``e: (N, m P)`` (inflation ``v``) as a posture is judged
+    with ``points`` measured points (module docstring): ``errors = |e_i| / sqrt(P)`` (metres of one point),
+    ``z = errors / sqrt(v_i)``, and the dimension ``m`` of the error judged."""
+    e = np.asarray(e, dtype=float)
+    points = int(points)
+    if points < 1 or e.shape[1] % points:
+        raise ValueError(f"{e.shape[1]} residual coordinates do not split into {points} measured points")
+    errors = np.linalg.norm(e, axis=1) / np.sqrt(points)
+    return errors / np.sqrt(np.asarray(v, dtype=float)), errors, e.shape[1] // points
 
 
 def loo_standardized(G: np.ndarray, r: np.ndarray, s2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -219,7 +237,7 @@ class RobustWeights:
 
 def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = None, constant: float | None = None,
          alpha: float = 1e-3, max_iter: int = 50, tol: float = 1e-6, min_weight: float = 1e-10,
-         start: np.ndarray | None = None, excluded=()) -> RobustWeights:
+         start: np.ndarray | None = None, excluded=(), points: int = 1) -> RobustWeights:
     """Weights of the robust data term for the linearized model (module docstring): fixed point of
     ``w = w(u(w))``. ``G: (N m, N m)`` the induced Gram, ``r: (N, m)`` the residual of ``k0``, ``sigma2`` the
     data-term scale ``sigma^2``. With ``loss="squared"`` one pass: weights 1 (``EXCLUDED`` for the
@@ -228,10 +246,10 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
     flagged; their residuals are their predictions' from the others.
     The Cauchy loss is not convex (its fixed points depend on the start), so unless ``start`` weights
     are given it starts from the Huber fixed point (convex: unique). ``min_weight`` keeps ``sigma_i^2``
-    finite."""
+    finite. ``points`` measured points per posture are judged by their RMS (module docstring)."""
     check_loss(loss)
     r = np.asarray(r, dtype=float)
-    n, m = r.shape
+    n, m = r.shape[0], judged(r[:1], np.ones(1), points)[2]
     k = default_constant(loss, m) if constant is None else float(constant)
     thr = outlier_threshold(m, n, alpha)
     out = np.zeros(n, dtype=bool)
@@ -240,14 +258,14 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
         w = np.asarray(start, dtype=float).copy()
     elif loss == "cauchy":
         w = irls(G, r, sigma2, "huber", noise=noise, alpha=alpha, max_iter=max_iter, tol=tol,
-                 min_weight=min_weight, excluded=excluded).weights
+                 min_weight=min_weight, excluded=excluded, points=points).weights
     else:
         w = np.ones(n)
     w[out] = EXCLUDED
     converged, it = loss == "squared", 0
     for it in range(1, max_iter + 1):
         e, v = loo_standardized(G, r, sigma2 / w)
-        z = np.linalg.norm(e, axis=1) / np.sqrt(v)
+        z, errors, _ = judged(e, v, points)
         s = float(noise) if noise is not None else median_scale(z[~out], m)
         s = max(s, 1e-300)
         u = z / s
@@ -259,7 +277,6 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
         if delta < tol:
             converged = True
             break
-    errors = np.linalg.norm(e, axis=1)
     flags = out | ((u > thr) & (errors > OUTLIER_FLOOR))
     return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(flags)], thr, it, converged, v, errors)
 

@@ -22,6 +22,8 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
+from diffeocal.robots.limits import JointBounds
+
 COUPLING_TOL = 1e-12  # a coefficient below this drives nothing
 
 
@@ -81,7 +83,7 @@ def _static(x, what: str) -> tuple:
 
 @partial(register_dataclass, data_fields=["chain"], meta_fields=["matrix", "offset", "coordinates"])
 @dataclass(frozen=True)
-class CoupledChain:
+class CoupledChain(JointBounds):
     """``k(q) = chain.fk(A q + b)``: ``chain`` a DH or URDF chain of ``n_moving`` joints, ``q: (n,)`` the
     independent coordinates, ``matrix = A: (n_moving, n)``, ``offset = b: (n_moving,)``; coordinate ``k`` is
     moving joint ``coordinates[k]`` (its row of ``A`` is ``e_k``, its ``b`` zero), whose type, name and limits
@@ -185,14 +187,6 @@ class CoupledChain:
                 lo, hi = max(lo, bounds[0]), min(hi, bounds[1])
             out.append((float(lo), float(hi)))
         return tuple(out)
-
-    @property
-    def lower(self) -> np.ndarray:
-        return np.array([lo for lo, _ in self.limits])
-
-    @property
-    def upper(self) -> np.ndarray:
-        return np.array([hi for _, hi in self.limits])
 
     def expand(self, q: Array) -> Array:
         """The moving joints' positions ``A q + b: (n_moving,)`` for ``q: (n,)``."""

@@ -35,6 +35,7 @@ from diffeocal.core.so3 import axis_angle, homogeneous, np_rpy_from_matrix, np_x
 from diffeocal.core.so3 import exp as so3_exp
 from diffeocal.robots.se3 import is_construction
 from diffeocal.robots.dh import check_masses, dh_split, mass_entry, masses_from_rows
+from diffeocal.robots.limits import JointBounds
 from diffeocal.robots.reading import (MAX_JOINTS, MAX_LENGTH_M, MAX_URDF_BYTES, RobotSpecError, decode_utf8,
                                       read_robot_bytes)
 
@@ -63,7 +64,7 @@ def _f64(x, default, shape, what):
                       "coms"],
          meta_fields=["joint_types", "joint_names", "limits", "base_link", "tip_link", "source"])
 @dataclass(frozen=True)
-class URDFChain:
+class URDFChain(JointBounds):
     """``T(q) = base prod_i [Trans(xyz_i) Rot(rpy_i) J_i(q_i + o_i)] Trans(tip_xyz) Rot(tip_rpy) Trans(tool)``.
 
     ``Rot(rpy) = Rz(yaw) Ry(pitch) Rx(roll)`` (URDF's convention); ``J_i`` is the rotation by ``q_i + o_i``
@@ -134,14 +135,6 @@ class URDFChain:
     @property
     def revolute(self) -> tuple[bool, ...]:
         return tuple(t != "prismatic" for t in self.joint_types)
-
-    @property
-    def lower(self) -> np.ndarray:
-        return np.array([lo for lo, _ in self.limits])
-
-    @property
-    def upper(self) -> np.ndarray:
-        return np.array([hi for _, hi in self.limits])
 
     @property
     def reach(self) -> float:
