@@ -131,7 +131,7 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
                     diffeo_options: dict | None = None, progress: Callable[[str], None] | None = None, *,
                     parametric_options: dict | None = None, gp_options: dict | None = None,
                     on_error: str = "record", return_models: bool = False, task: str = "position",
-                    orientation_scale: float = 0.1):
+                    orientation_scale: float = 0.1, scheduler=None, n_workers: int | None = None):
     """Fit each method on ``(q_train, y_train)``, score it on ``(q_test, y_test)``.
 
     Returns ``{"methods": {NAME: {"test": S, "train": S, "fit_seconds": F, "query_seconds": Q}},
@@ -146,12 +146,17 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
     ``parametric_options["params"]`` selects the parameters of the parametric methods (the ``rigid`` ones fit
     the rigid frames). ``progress(message)`` is called before and after each method. With ``return_models=True`` the
     result comes as ``(result, {NAME: fitted estimator})`` (to save them, or to look inside).
+
+    ``scheduler`` (a ``dask.distributed`` scheduler's address or ``Client``) or ``n_workers`` (a local cluster of
+    that many worker processes) fit the methods in parallel, one task each (:mod:`diffeocal.cluster`); the
+    result also names the cluster (``"scheduler"``). The fits are the same; their times are each worker's. A task
+    whose worker dies is recorded as that method's error. The models then stay on the workers
+    (``return_models`` needs the fits in this process).
     """
     if task not in ("position", "pose"):
         raise ValueError(f"task must be 'position' or 'pose', got {task!r}")
     q_train, y_train = _check_data(robot, q_train, y_train, "training", task)
     q_test, y_test = _check_data(robot, q_test, y_test, "test", task)
-    task_options = {} if task == "position" else {"task": task, "orientation_scale": orientation_scale}
     methods = list(methods)
     unknown = [m for m in methods if m not in ALL_METHODS]
     if unknown or not methods:
@@ -159,58 +164,115 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
                          f"choose among {', '.join(ALL_METHODS)}")
     if on_error not in ("record", "raise"):
         raise ValueError(f"on_error must be 'record' or 'raise', got {on_error!r}")
+    distributed = scheduler is not None or n_workers is not None
+    if distributed and return_models:
+        raise ValueError("return_models needs the fits in this process; without scheduler and n_workers they run "
+                         "here")
     say = progress or (lambda msg: None)
     out = {"robot": robot.to_spec(), "n_train": int(q_train.shape[0]), "n_test": int(q_test.shape[0]), "methods": {}}
+    data = (q_train, y_train, q_test, y_test)
+    options = {"diffeo_options": diffeo_options, "parametric_options": parametric_options,
+               "gp_options": gp_options, "task": task, "orientation_scale": orientation_scale}
     models = {}
-    for name in methods:
-        relieve_mappings()  # many fits in one process: keep clear of the kernel's limit on mappings
-        say(f"{name}: fitting on {q_train.shape[0]} measurements")
-        t0 = time.perf_counter()
-        est = None
-        try:
-            # the rigid methods fit the rigid frames whatever parameters the parametric ones are given
-            p_opts = ({k: v for k, v in parametric_options.items() if k != "params"}
-                      if parametric_options and name in RIGID_METHODS else parametric_options)
-            est = make_calibrator(name, robot, diffeo_options=diffeo_options, parametric_options=p_opts,
-                                  gp_options=gp_options, task_options=task_options)
-            est.fit(q_train, y_train)
-            fit_seconds = time.perf_counter() - t0
-            train_pred = est.predict(q_train)
-            est.predict(q_test)  # warm-up: compile for the test shape
-            times, pred = [], None
-            for _ in range(3):
-                t1 = time.perf_counter()
-                pred = est.predict(q_test)
-                times.append(time.perf_counter() - t1)
-            if not np.all(np.isfinite(pred)):
-                raise FloatingPointError("non-finite predictions on the test set")
-        except Exception as e:  # one failing method must not hide the others' results
-            if on_error == "raise":
-                raise
-            msg = f"{type(e).__name__}: {e}"
-            note = _fit_message(est) if est is not None else None
-            if note:
-                msg += f" (fit: {note})"
-            out["methods"][name] = {"error": msg, "fit_seconds": time.perf_counter() - t0}
-            say(f"{name}: failed ({msg})")
-            continue
-        if task == "pose":
-            (test, test_deg), (train, train_deg) = pose_error_stats(pred, y_test), pose_error_stats(train_pred, y_train)
-            entry = {"test": test, "train": train, "test_orientation_deg": test_deg, "train_orientation_deg": train_deg}
-        else:
-            k = n_points(robot)
-            entry = {"test": error_stats(pred, y_test, k), "train": error_stats(train_pred, y_train, k)}
-        entry.update(fit_seconds=fit_seconds, query_seconds=min(times))
-        note = _fit_message(est)
-        if note:  # scored anyway (the numbers say how bad), but flagged
-            entry["converged"] = False
-            entry["note"] = note
-        if getattr(est, "choice_", None) is not None:  # auto: which pipeline it fitted, and why
-            entry["auto"] = est.choice_
-        out["methods"][name] = entry
-        models[name] = est
-        say(f"{name}: mean test error {entry['test']['mean']:.3e} m, fit {fit_seconds:.2f} s")
-    return (out, models) if return_models else out
+    if not distributed:
+        for name in methods:
+            relieve_mappings()  # many fits in one process: keep clear of the kernel's limit on mappings
+            say(f"{name}: fitting on {q_train.shape[0]} measurements")
+            entry, est = score_method(name, robot, *data, on_error=on_error, **options)
+            out["methods"][name] = entry
+            if est is not None:
+                models[name] = est
+            say(_outcome(name, entry))
+        return (out, models) if return_models else out
+    from diffeocal.cluster import client, outcomes
+
+    with client(scheduler, n_workers, 1, len(methods)) as (c, where, workers):
+        say(f"{len(methods)} method(s) on {where}, {q_train.shape[0]} measurements each")
+        calls = [((name, out["robot"], *data), {"on_error": on_error, **options}) for name in methods]
+        done = {}
+        for i, entry, exc in outcomes(c, score_task, calls):
+            name = methods[i]
+            if exc is not None:
+                if on_error == "raise" and not _lost_task(exc):
+                    raise exc
+                entry = {"error": f"the task failed on the cluster ({type(exc).__name__}: {exc})",
+                         "fit_seconds": None}
+            done[name] = entry
+            say(_outcome(name, entry))
+    out["methods"] = {name: done[name] for name in methods}  # in the order asked for, not of completion
+    out["scheduler"], out["workers"] = where, workers
+    return out
+
+
+def _outcome(name: str, entry: dict) -> str:
+    if "error" in entry:
+        return f"{name}: failed ({entry['error']})"
+    return f"{name}: mean test error {entry['test']['mean']:.3e} m, fit {entry['fit_seconds']:.2f} s"
+
+
+def _lost_task(exc: Exception) -> bool:
+    """Whether a task never ran to its end on a worker (the worker died), as opposed to a fit that raised."""
+    return type(exc).__name__ in ("KilledWorker", "CancelledError", "CommClosedError", "FutureCancelledError")
+
+
+def score_task(name: str, robot_spec: dict, q_train, y_train, q_test, y_test, **options) -> dict:
+    """:func:`score_method` as a task on a worker: the robot as its spec (model files' record), one BLAS
+    thread, the entry only."""
+    from diffeocal.cluster import single_threaded_blas
+    from diffeocal.robots import from_spec
+
+    relieve_mappings()  # a worker fits method after method
+    with single_threaded_blas():
+        return score_method(name, from_spec(robot_spec), q_train, y_train, q_test, y_test, **options)[0]
+
+
+def score_method(name: str, robot, q_train, y_train, q_test, y_test, *, diffeo_options: dict | None = None,
+                 parametric_options: dict | None = None, gp_options: dict | None = None, task: str = "position",
+                 orientation_scale: float = 0.1, on_error: str = "record") -> tuple[dict, Calibrator | None]:
+    """``(entry, fitted estimator)`` of one method of :func:`compare_methods` (``(error entry, None)`` where it
+    failed and ``on_error="record"``)."""
+    task_options = {} if task == "position" else {"task": task, "orientation_scale": orientation_scale}
+    t0 = time.perf_counter()
+    est = None
+    try:
+        # the rigid methods fit the rigid frames whatever parameters the parametric ones are given
+        p_opts = ({k: v for k, v in parametric_options.items() if k != "params"}
+                  if parametric_options and name in RIGID_METHODS else parametric_options)
+        est = make_calibrator(name, robot, diffeo_options=diffeo_options, parametric_options=p_opts,
+                              gp_options=gp_options, task_options=task_options)
+        est.fit(q_train, y_train)
+        fit_seconds = time.perf_counter() - t0
+        train_pred = est.predict(q_train)
+        est.predict(q_test)  # warm-up: compile for the test shape
+        times, pred = [], None
+        for _ in range(3):
+            t1 = time.perf_counter()
+            pred = est.predict(q_test)
+            times.append(time.perf_counter() - t1)
+        if not np.all(np.isfinite(pred)):
+            raise FloatingPointError("non-finite predictions on the test set")
+    except Exception as e:  # one failing method must not hide the others' results
+        if on_error == "raise":
+            raise
+        msg = f"{type(e).__name__}: {e}"
+        note = _fit_message(est) if est is not None else None
+        if note:
+            msg += f" (fit: {note})"
+        return {"error": msg, "fit_seconds": time.perf_counter() - t0}, None
+    if task == "pose":
+        (test, test_deg), (train, train_deg) = pose_error_stats(pred, y_test), pose_error_stats(train_pred, y_train)
+        entry = {"test": test, "train": train, "test_orientation_deg": test_deg, "train_orientation_deg": train_deg}
+    else:
+        k = n_points(robot)
+        entry = {"test": error_stats(pred, y_test, k), "train": error_stats(train_pred, y_train, k)}
+    entry.update(fit_seconds=fit_seconds, query_seconds=min(times))
+    note = _fit_message(est)
+    if note:  # scored anyway (the numbers say how bad), but flagged
+        entry["converged"] = False
+        entry["note"] = note
+    if getattr(est, "choice_", None) is not None:  # auto: which pipeline it fitted, and why
+        entry["auto"] = est.choice_
+    return entry, est
 
 
 def _fit_message(est) -> str | None:

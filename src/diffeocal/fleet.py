@@ -18,12 +18,9 @@ travels as its spec (the model files' robot record), so a robot file need not be
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import json
-import logging
-import os
 import time
 import zlib
 from dataclasses import asdict, dataclass, field
@@ -34,6 +31,9 @@ import numpy as np
 
 import diffeocal._x64  # noqa: F401  (float64, here and in every worker: unpickling a task imports this module)
 from diffeocal import methods as _methods
+from diffeocal.cluster import client as dask_client
+from diffeocal.cluster import outcomes, single_threaded_blas, worker_address
+from diffeocal.cluster import worker_env, worker_state  # noqa: F401  (the fleet's API before diffeocal.cluster)
 from diffeocal.io.atomic import _same_file, atomic_write
 from diffeocal.io.files import one_line
 from diffeocal.robots.markers import n_points
@@ -158,42 +158,6 @@ def holdout_split(n: int, fraction: float, seed: int, name: str) -> tuple[np.nda
     return np.sort(perm[k:]), np.sort(perm[:k])
 
 
-def _worker_address() -> str | None:
-    with contextlib.suppress(Exception):  # not in a worker (a direct call)
-        from distributed import get_worker
-
-        return get_worker().address
-    return None
-
-
-@contextlib.contextmanager
-def _single_threaded_blas():
-    """One BLAS thread for the task: the workers are one per core already, and a multithreaded Cholesky
-    factorization was measured 33x slower on a shared 2-core machine (the command line's setting, README). A
-    local cluster's worker processes start with ``OPENBLAS_NUM_THREADS=1`` (dask's ``pre-spawn-environ``); on
-    another cluster the libraries already loaded are limited here, for the task's duration."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover  (scikit-learn depends on it)
-        yield
-        return
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
-
-
-def worker_state() -> dict:
-    """What a task sees in its worker: float64 on, the BLAS thread limits, the worker's address (tests)."""
-    import jax
-
-    with _single_threaded_blas():
-        from threadpoolctl import threadpool_info
-
-        blas = [i["num_threads"] for i in threadpool_info() if i.get("user_api") == "blas"]
-        return {"x64": bool(jax.config.jax_enable_x64), "dtype": str(jax.numpy.ones(1).dtype), "blas_threads": blas,
-                "openblas_env": os.environ.get("OPENBLAS_NUM_THREADS"), "worker": _worker_address(),
-                "cache_dir": jax.config.jax_compilation_cache_dir}
-
-
 def calibrate_file(path: str | Path, robot_spec: dict, model_path: str | Path, *, method: str = "auto",
                    params=None, columns=None, degrees: bool = False, units: str = "m",
                    ignore_orientation: bool = False, frame: str = "auto", holdout: float = HOLDOUT,
@@ -203,7 +167,7 @@ def calibrate_file(path: str | Path, robot_spec: dict, model_path: str | Path, *
     names the file); only Ctrl-C and the like pass through."""
     t0 = time.perf_counter()
     path, model_path = Path(path), Path(model_path)
-    worker = _worker_address()
+    worker = worker_address()
     n = n_train = n_test = 0
     try:
         import jax
@@ -215,7 +179,7 @@ def calibrate_file(path: str | Path, robot_spec: dict, model_path: str | Path, *
         from diffeocal.resources import relieve_mappings
 
         relieve_mappings()  # a worker fits file after file: keep clear of the kernel's limit on mappings
-        with _single_threaded_blas():
+        with single_threaded_blas():
             return _calibrate_file(path, robot_spec, model_path, t0, worker, method=method, params=params,
                                    columns=columns, degrees=degrees, units=units,
                                    ignore_orientation=ignore_orientation, frame=frame, holdout=holdout, seed=seed)
@@ -283,56 +247,6 @@ def _calibrate_file(path: Path, robot_spec: dict, model_path: Path, t0: float, w
 # --- the fleet, from this process ----------------------------------------------------------------------------
 
 
-_CACHE_OPTIONS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-                  "jax_persistent_cache_min_entry_size_bytes", "jax_compilation_cache_max_size")
-
-
-def worker_env() -> dict[str, str]:
-    """The environment of a local cluster's worker processes beyond dask's own (which limits BLAS to one
-    thread): this process's JAX compilation cache, where one is set (the command line's, unless --no-cache),
-    so that the workers compile each program once across runs instead of once per worker per run (JAX reads
-    its options from ``JAX_...`` variables when it loads)."""
-    import jax
-
-    if not jax.config.jax_compilation_cache_dir:
-        return {}
-    return {k.upper(): str(getattr(jax.config, k)) for k in _CACHE_OPTIONS}
-
-
-@contextlib.contextmanager
-def _client(scheduler, n_workers: int | None, threads_per_worker: int, n_tasks: int):
-    """``(client, description, workers)``: a given ``distributed.Client`` as it is, a client of the scheduler
-    at an address, or of a new local cluster (closed at the end)."""
-    from distributed import Client, LocalCluster
-
-    if isinstance(scheduler, Client):
-        yield scheduler, str(scheduler.scheduler.address), len(scheduler.scheduler_info()["workers"])
-        return
-    if scheduler is not None:
-        if n_workers is not None:
-            raise FleetError("--workers sets the size of the local cluster; the cluster at --scheduler has its own")
-        try:
-            client = Client(scheduler, timeout=30)
-        except (OSError, TimeoutError, ValueError) as e:
-            raise FleetError(f"--scheduler {scheduler}: cannot connect ({one_line(e)})") from None
-        with client:
-            yield client, scheduler, len(client.scheduler_info()["workers"])
-        return
-    if n_workers is not None and n_workers < 1:
-        raise FleetError(f"--workers must be at least 1, got {n_workers}")
-    n = n_workers or max(1, min(os.cpu_count() or 1, n_tasks))
-    # processes: JAX holds the GIL in parts of tracing and compilation, so threads would serialize the fits;
-    # no dashboard (it needs bokeh, and a fixed port would clash between two fleets on one machine).
-    try:
-        cluster = LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR, env=worker_env())
-    except Exception as e:  # e.g. a worker process that cannot start (spawn re-runs a __main__ it cannot find)
-        raise FleetError(f"could not start a local Dask cluster of {n} workers ({type(e).__name__}: "
-                         f"{one_line(e)})") from None
-    with cluster, Client(cluster) as client:
-        yield client, f"local cluster ({n} worker processes, {threads_per_worker} thread(s) each)", n
-
-
 def calibrate_fleet(files: Sequence[str | Path], robot, out_dir: str | Path, *, method: str = "auto",
                     params=None, columns=None, degrees: bool = False, units: str = "m",
                     ignore_orientation: bool = False, frame: str = "auto", holdout: float = HOLDOUT, seed: int = 0,
@@ -368,21 +282,14 @@ def calibrate_fleet(files: Sequence[str | Path], robot, out_dir: str | Path, *, 
           "ignore_orientation": ignore_orientation, "frame": frame, "holdout": holdout, "seed": seed}
     t0 = time.perf_counter()
     results: list[RobotResult | None] = [None] * len(files)
-    with _client(scheduler, n_workers, threads_per_worker, len(files)) as (client, where, workers):
-        from distributed import as_completed
-
+    with dask_client(scheduler, n_workers, threads_per_worker, len(files), error=FleetError) as (c, where, workers):
         out.mkdir(parents=True, exist_ok=True)  # once a cluster is there to fill it
-        # pure=False: a rerun of the same file must fit again, not return the scheduler's remembered result
-        futures = {client.submit(calibrate_file, str(f), spec, str(m), pure=False, **kw): i
-                   for i, (f, m) in enumerate(zip(files, models))}
-        for done, fut in enumerate(as_completed(futures), 1):
-            i = futures[fut]
-            try:
-                r = fut.result()
-            except Exception as e:  # the task never returned: its worker died (KilledWorker), or unpickling failed
+        calls = [((str(f), spec, str(m)), kw) for f, m in zip(files, models)]
+        for done, (i, r, exc) in enumerate(outcomes(c, calibrate_file, calls), 1):
+            if exc is not None:  # the task never returned: its worker died (KilledWorker), or unpickling failed
                 r = RobotResult(file=str(files[i]), status="failed",
-                                error=f"{files[i]}: the task failed on the cluster ({type(e).__name__}: "
-                                      f"{one_line(e, 300)})")
+                                error=f"{files[i]}: the task failed on the cluster ({type(exc).__name__}: "
+                                      f"{one_line(exc, 300)})")
             results[i] = r
             if progress is not None:
                 progress(r, done, len(files))

@@ -251,6 +251,11 @@ def compare(
                                                       "(default 0.1)."),
     flow: Optional[Flow] = typer.Option(None, help=FLOW_HELP + " Default: stationary."),
     frame: DataFrame = typer.Option(DataFrame.auto, help=DATA_FRAME_HELP),
+    workers: Optional[int] = typer.Option(None, help="Fit the methods in parallel on a local Dask cluster of this "
+                                          "many worker processes (one method per task). Default: one after the "
+                                          "other in this process."),
+    scheduler: Optional[str] = typer.Option(None, help="Fit the methods in parallel on the Dask cluster of the "
+                                            "scheduler at this address (tcp://host:8786)."),
 ):
     """Fit every method on the same training data and score all on the same test data (position errors,
     and orientation errors in degrees for full poses)."""
@@ -294,14 +299,16 @@ def compare(
     res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, parametric_options={"params": sel} if sel else None,
                           diffeo_options={"auto": True, "flow": (flow or Flow.stationary).value},
                           progress=lambda msg: console.print(f"  {msg}", highlight=False),
-                          task="pose" if tr.pose else "position", orientation_scale=orientation_scale)
+                          task="pose" if tr.pose else "position", orientation_scale=orientation_scale,
+                          scheduler=scheduler, n_workers=workers)
     res["machine"] = machine()
     _Interrupt.check()
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "compare.json", res)
     plot_compare(res, out / "compare.png")
     console.print(format_table(res))
-    console.print(f"machine: {res['machine']}\nwrote {out / 'compare.json'} and {out / 'compare.png'}",
+    where = f" (fits on {res['scheduler']})" if "scheduler" in res else ""
+    console.print(f"machine: {res['machine']}{where}\nwrote {out / 'compare.json'} and {out / 'compare.png'}",
                   highlight=False)
 
 
