@@ -1,6 +1,7 @@
 """``compare`` on a Dask cluster (issue 21, item 3): the methods fitted in parallel, one task each, on a 2-worker
 ``LocalCluster``: the same scores as in this process, a failing method recorded beside the others, the results in
-the order asked for, and the command line's ``--workers`` and ``--scheduler``."""
+the order asked for, and the command line's ``--workers`` and ``--scheduler``; cross-validation of the methods on one
+file (``--folds``), here and on the cluster."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from typer.testing import CliRunner
 
 from diffeocal.cli import app
 from diffeocal.cluster import ClusterError, outcomes, worker_env
-from diffeocal.compare import compare_methods
+from diffeocal.compare import compare_methods, cross_validate_methods
 from diffeocal.datasets import rr_paper
 from diffeocal.io.data import write_measurements
 from diffeocal.robots import PlanarChain
@@ -56,7 +57,7 @@ def test_methods_on_the_cluster_score_as_in_this_process(bench, cluster):
             np.testing.assert_allclose(b["train"][s], a["train"][s], rtol=1e-7, atol=1e-12)
     assert "spatial robot" in there["methods"]["rigid"]["error"] and "spatial robot" in here["methods"]["rigid"]["error"]
     assert there["methods"]["diffeo-linear"]["test"]["mean"] < 0.5 * there["methods"]["parametric"]["test"]["mean"]
-    assert seen[0].startswith("4 method(s) on ") and any(m.startswith("rigid: failed") for m in seen)
+    assert seen[0].startswith("4 fit(s) on ") and any(m.startswith("rigid: failed") for m in seen)
 
 
 def test_a_raising_method_raises_with_on_error_raise(bench, cluster):
@@ -87,7 +88,7 @@ def test_cli_compare_with_workers_and_scheduler(bench, cluster, tmp_path):
     r = runner.invoke(app, [*base, "--out", str(tmp_path / "local"), "--workers", "2"])
     assert r.exit_code == 0, r.output
     out = " ".join(r.output.split())
-    assert "2 method(s) on local cluster (2 worker processes" in out and "fits on local cluster" in out
+    assert "2 fit(s) on local cluster (2 worker processes" in out and "fits on local cluster" in out
     res = json.loads((tmp_path / "local" / "compare.json").read_text())
     assert list(res["methods"]) == ["nominal", "parametric"] and res["workers"] == 2
     r = runner.invoke(app, [*base, "--out", str(tmp_path / "remote"), "--scheduler", cluster.scheduler.address])
@@ -98,3 +99,53 @@ def test_cli_compare_with_workers_and_scheduler(bench, cluster, tmp_path):
     r = runner.invoke(app, [*base, "--out", str(tmp_path / "bad"), "--workers", "0"])
     assert r.exit_code == 2 and "--workers must be at least 1" in " ".join(r.output.split())
     assert not (tmp_path / "bad" / "compare.json").exists()
+
+
+# --- cross-validation ---------------------------------------------------------------------------------------
+
+def test_cross_validation_predicts_every_measurement_by_a_fit_without_it(bench, cluster):
+    """Each fold's model is fitted on the other folds (checked against explicit fits); a method failing on its
+    folds fails as a whole and names the fold; on the cluster the same numbers come back."""
+    from diffeocal.calibrators import ParametricCalibrator
+    from diffeocal.core.sparse import fold_ids
+
+    rr = PlanarChain((1.0, 0.5))
+    q, y = bench.x_train, bench.y_train
+    here = cross_validate_methods(rr, q, y, ["nominal", "parametric", "rigid"], 4, seed=2)
+    fold_of = fold_ids(len(q), 4, 2)
+    assert here["fold_of"] == fold_of.tolist() and here["folds"] == 4 and here["n"] == len(q)
+    err = np.zeros(len(q))
+    for f in range(4):
+        test = fold_of == f
+        cal = ParametricCalibrator(rr).fit(q[~test], y[~test])
+        err[test] = np.linalg.norm(cal.predict(q[test]) - y[test], axis=1)
+    par = here["methods"]["parametric"]
+    np.testing.assert_allclose([par["test"]["mean"], par["test"]["max"]], [err.mean(), err.max()], rtol=1e-9)
+    np.testing.assert_allclose(par["fold_means"], [err[fold_of == f].mean() for f in range(4)], rtol=1e-9)
+    assert par["test"]["mean"] < 0.5 * here["methods"]["nominal"]["test"]["mean"]
+    assert here["methods"]["rigid"]["error"].startswith("fold 1 of 4: ValueError")
+    there = cross_validate_methods(rr, q, y, ["nominal", "parametric", "rigid"], fold_of, scheduler=cluster)
+    assert there["scheduler"] == cluster.scheduler.address
+    np.testing.assert_allclose(there["methods"]["parametric"]["test"]["mean"], par["test"]["mean"], rtol=1e-7)
+    assert there["methods"]["rigid"]["error"].startswith("fold 1 of 4")
+    with pytest.raises(ValueError, match="one fold per measurement"):
+        cross_validate_methods(rr, q, y, ["nominal"], fold_of[:-1])
+    with pytest.raises(ValueError, match="at least 2 folds"):
+        cross_validate_methods(rr, q, y, ["nominal"], 1)
+
+
+def test_cli_compare_folds(bench, tmp_path):
+    write_measurements(tmp_path / "all.csv", bench.x_train, bench.y_train)
+    base = ["compare", "--robot", "planar-rr", "--data", str(tmp_path / "all.csv"), "--methods", "nominal,parametric"]
+    r = runner.invoke(app, [*base, "--folds", "3", "--out", str(tmp_path / "cv")])
+    assert r.exit_code == 0, r.output
+    out = " ".join(r.output.split())
+    assert "3-fold cross-validation of 36 measurements" in out and "parametric, fold 3 of 3: fitting" in out
+    res = json.loads((tmp_path / "cv" / "compare.json").read_text())
+    assert res["folds"] == 3 and len(res["methods"]["parametric"]["fold_means"]) == 3
+    assert (tmp_path / "cv" / "compare.png").stat().st_size > 1000
+    for extra, match in ((["--folds", "3", "--test", str(tmp_path / "all.csv")], "give --test"), ([], "give --test"),
+                         (["--folds", "1"], "at least 2"), (["--folds", "30"], "fewer than two per fold")):
+        r = runner.invoke(app, [*base, *extra, "--out", str(tmp_path / "bad")])
+        assert r.exit_code == 2 and match in " ".join(r.output.split()), r.output
+    assert not (tmp_path / "bad").exists()

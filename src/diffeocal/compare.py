@@ -157,6 +157,139 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
         raise ValueError(f"task must be 'position' or 'pose', got {task!r}")
     q_train, y_train = _check_data(robot, q_train, y_train, "training", task)
     q_test, y_test = _check_data(robot, q_test, y_test, "test", task)
+    methods = _check_methods(methods, on_error)
+    if (scheduler is not None or n_workers is not None) and return_models:
+        raise ValueError("return_models needs the fits in this process; without scheduler and n_workers they run "
+                         "here")
+    say = progress or (lambda msg: None)
+    out = {"robot": robot.to_spec(), "n_train": int(q_train.shape[0]), "n_test": int(q_test.shape[0]), "methods": {}}
+    options = {"diffeo_options": diffeo_options, "parametric_options": parametric_options,
+               "gp_options": gp_options, "task": task, "orientation_scale": orientation_scale}
+    jobs = [(name, name, (q_train, y_train, q_test, y_test)) for name in methods]
+    entries, models, where = _run(jobs, robot, options, on_error, scheduler, n_workers, say,
+                                  f"{q_train.shape[0]} measurements each")
+    out["methods"] = entries
+    if where is not None:
+        out["scheduler"], out["workers"] = where
+    return (out, models) if return_models else out
+
+
+def cross_validate_methods(robot, q, y, methods: Sequence[str] = METHOD_NAMES, folds: int | np.ndarray = 5, *,
+                           seed: int = 0, diffeo_options: dict | None = None, parametric_options: dict | None = None,
+                           gp_options: dict | None = None, progress: Callable[[str], None] | None = None,
+                           on_error: str = "record", task: str = "position", orientation_scale: float = 0.1,
+                           scheduler=None, n_workers: int | None = None) -> dict:
+    """K-fold cross-validation of each method on one set of measurements: every fold's model is fitted on the
+    other folds and predicts its own, so every measurement is predicted once by a model that never saw it.
+
+    ``folds``: their number ``K`` (a seeded random permutation dealt round-robin, ``seed``) or the fold of each
+    measurement ``(N,)``. Returns :func:`compare_methods`' result with ``"test"`` the statistics of the ``N``
+    held-out errors, ``"fold_means"`` each fold's mean, ``"fit_seconds"`` the mean fit time, ``"train"`` the
+    mean over the folds of each statistic of the training error, and ``"folds"``, ``"fold_of"``, ``"n"``. A method
+    fails as a whole where one of its folds fails (the error names the fold). The ``K x methods`` fits run one
+    after the other here, or in parallel as one task each on a Dask cluster (``scheduler``, ``n_workers``: as
+    for :func:`compare_methods`)."""
+    if task not in ("position", "pose"):
+        raise ValueError(f"task must be 'position' or 'pose', got {task!r}")
+    q, y = _check_data(robot, q, y, "measurement", task)
+    n = q.shape[0]
+    if np.ndim(folds) == 0:
+        k = int(folds)
+        if k < 2:
+            raise ValueError(f"cross-validation needs at least 2 folds, got {k}")
+        from diffeocal.core.sparse import fold_ids
+
+        fold_of = fold_ids(n, k, seed)
+    else:
+        fold_of = np.asarray(folds, dtype=int)
+        if fold_of.shape != (n,):
+            raise ValueError(f"folds: one fold per measurement ({n}), got shape {fold_of.shape}")
+    ids = np.unique(fold_of)
+    if ids.size < 2:
+        raise ValueError("cross-validation needs at least 2 folds")
+    methods = _check_methods(methods, on_error)
+    say = progress or (lambda msg: None)
+    options = {"diffeo_options": diffeo_options, "parametric_options": parametric_options,
+               "gp_options": gp_options, "task": task, "orientation_scale": orientation_scale, "errors": True}
+    jobs = [((name, int(f)), f"{name}, fold {i + 1} of {ids.size}",
+             (q[fold_of != f], y[fold_of != f], q[fold_of == f], y[fold_of == f]))
+            for name in methods for i, f in enumerate(ids)]
+    entries, _, where = _run(jobs, robot, options, on_error, scheduler, n_workers, say,
+                             f"{ids.size} folds of {n} measurements")
+    out = {"robot": robot.to_spec(), "n": int(n), "n_train": f"{ids.size}-fold CV", "n_test": int(n),
+           "folds": int(ids.size), "fold_of": fold_of.tolist(), "seed": seed, "methods": {}}
+    for name in methods:
+        parts = {f: entries[(name, int(f))] for f in ids}
+        failed = [(i, e) for i, (f, e) in enumerate(parts.items()) if "error" in e]
+        if failed:
+            i, e = failed[0]
+            out["methods"][name] = {"error": f"fold {i + 1} of {ids.size}: {e['error']}",
+                                    "fit_seconds": e.get("fit_seconds")}
+            continue
+        err = np.zeros(n)
+        for f, e in parts.items():
+            err[fold_of == f] = e["test_errors"]
+        entry = {"test": summary(err), "fold_means": [float(np.mean(parts[f]["test_errors"])) for f in ids],
+                 "train": {s: float(np.mean([e["train"][s] for e in parts.values()])) for s in STATS},
+                 "fit_seconds": float(np.mean([e["fit_seconds"] for e in parts.values()])),
+                 "query_seconds": float(np.mean([e["query_seconds"] for e in parts.values()]))}
+        if task == "pose":
+            deg = np.zeros(n)
+            for f, e in parts.items():
+                deg[fold_of == f] = e["test_orientation_errors_deg"]
+            entry["test_orientation_deg"] = summary(deg)
+        notes = [f"fold {i + 1}: {e['note']}" for i, e in enumerate(parts.values()) if e.get("converged") is False]
+        if notes:
+            entry["converged"], entry["note"] = False, "; ".join(notes)
+        autos = [e["auto"]["method"] for e in parts.values() if isinstance(e.get("auto"), dict) and "method" in e["auto"]]
+        if autos:
+            entry["auto_methods"] = autos  # auto: the pipeline each fold fitted
+        out["methods"][name] = entry
+        say(_outcome(f"{name} ({ids.size}-fold)", entry))
+    if where is not None:
+        out["scheduler"], out["workers"] = where
+    return out
+
+
+def _run(jobs, robot, options: dict, on_error: str, scheduler, n_workers, say, what: str):
+    """``(entries, models, where)``: :func:`score_method` for each job ``(key, label, (q_train, y_train, q_test,
+    y_test))``, one after the other in this process (``models`` the fitted estimators, ``where`` None), or as one
+    task each on a Dask cluster (``models`` empty, ``where = (description, workers)``); ``entries`` by key, in
+    the order of ``jobs``."""
+    entries, models = {}, {}
+    if scheduler is None and n_workers is None:
+        for key, label, data in jobs:
+            relieve_mappings()  # many fits in one process: keep clear of the kernel's limit on mappings
+            say(f"{label}: fitting on {data[0].shape[0]} measurements")
+            entry, est = score_method(key if isinstance(key, str) else key[0], robot, *data, on_error=on_error,
+                                      **options)
+            entries[key] = entry
+            if est is not None:
+                models[key] = est
+            if isinstance(key, str):
+                say(_outcome(label, entry))
+        return entries, models, None
+    from diffeocal.cluster import client, outcomes
+
+    with client(scheduler, n_workers, 1, len(jobs)) as (c, where, workers):
+        say(f"{len(jobs)} fit(s) on {where}, {what}")
+        spec = robot.to_spec()
+        calls = [((key if isinstance(key, str) else key[0], spec, *data), {"on_error": on_error, **options})
+                 for key, _, data in jobs]
+        for i, entry, exc in outcomes(c, score_task, calls):
+            key, label, _ = jobs[i]
+            if exc is not None:
+                if on_error == "raise" and not _lost_task(exc):
+                    raise exc
+                entry = {"error": f"the task failed on the cluster ({type(exc).__name__}: {exc})",
+                         "fit_seconds": None}
+            entries[key] = entry
+            if isinstance(key, str) or "error" in entry:
+                say(_outcome(label, entry))
+    return {key: entries[key] for key, _, _ in jobs}, {}, (where, workers)
+
+
+def _check_methods(methods: Sequence[str], on_error: str) -> list[str]:
     methods = list(methods)
     unknown = [m for m in methods if m not in ALL_METHODS]
     if unknown or not methods:
@@ -164,44 +297,7 @@ def compare_methods(robot, q_train, y_train, q_test, y_test, methods: Sequence[s
                          f"choose among {', '.join(ALL_METHODS)}")
     if on_error not in ("record", "raise"):
         raise ValueError(f"on_error must be 'record' or 'raise', got {on_error!r}")
-    distributed = scheduler is not None or n_workers is not None
-    if distributed and return_models:
-        raise ValueError("return_models needs the fits in this process; without scheduler and n_workers they run "
-                         "here")
-    say = progress or (lambda msg: None)
-    out = {"robot": robot.to_spec(), "n_train": int(q_train.shape[0]), "n_test": int(q_test.shape[0]), "methods": {}}
-    data = (q_train, y_train, q_test, y_test)
-    options = {"diffeo_options": diffeo_options, "parametric_options": parametric_options,
-               "gp_options": gp_options, "task": task, "orientation_scale": orientation_scale}
-    models = {}
-    if not distributed:
-        for name in methods:
-            relieve_mappings()  # many fits in one process: keep clear of the kernel's limit on mappings
-            say(f"{name}: fitting on {q_train.shape[0]} measurements")
-            entry, est = score_method(name, robot, *data, on_error=on_error, **options)
-            out["methods"][name] = entry
-            if est is not None:
-                models[name] = est
-            say(_outcome(name, entry))
-        return (out, models) if return_models else out
-    from diffeocal.cluster import client, outcomes
-
-    with client(scheduler, n_workers, 1, len(methods)) as (c, where, workers):
-        say(f"{len(methods)} method(s) on {where}, {q_train.shape[0]} measurements each")
-        calls = [((name, out["robot"], *data), {"on_error": on_error, **options}) for name in methods]
-        done = {}
-        for i, entry, exc in outcomes(c, score_task, calls):
-            name = methods[i]
-            if exc is not None:
-                if on_error == "raise" and not _lost_task(exc):
-                    raise exc
-                entry = {"error": f"the task failed on the cluster ({type(exc).__name__}: {exc})",
-                         "fit_seconds": None}
-            done[name] = entry
-            say(_outcome(name, entry))
-    out["methods"] = {name: done[name] for name in methods}  # in the order asked for, not of completion
-    out["scheduler"], out["workers"] = where, workers
-    return out
+    return methods
 
 
 def _outcome(name: str, entry: dict) -> str:
@@ -228,9 +324,11 @@ def score_task(name: str, robot_spec: dict, q_train, y_train, q_test, y_test, **
 
 def score_method(name: str, robot, q_train, y_train, q_test, y_test, *, diffeo_options: dict | None = None,
                  parametric_options: dict | None = None, gp_options: dict | None = None, task: str = "position",
-                 orientation_scale: float = 0.1, on_error: str = "record") -> tuple[dict, Calibrator | None]:
+                 orientation_scale: float = 0.1, on_error: str = "record",
+                 errors: bool = False) -> tuple[dict, Calibrator | None]:
     """``(entry, fitted estimator)`` of one method of :func:`compare_methods` (``(error entry, None)`` where it
-    failed and ``on_error="record"``)."""
+    failed and ``on_error="record"``). ``errors``: the entry also holds each test row's error, ``"test_errors"``
+    (metres; for poses also ``"test_orientation_errors_deg"``)."""
     task_options = {} if task == "position" else {"task": task, "orientation_scale": orientation_scale}
     t0 = time.perf_counter()
     est = None
@@ -262,9 +360,14 @@ def score_method(name: str, robot, q_train, y_train, q_test, y_test, *, diffeo_o
     if task == "pose":
         (test, test_deg), (train, train_deg) = pose_error_stats(pred, y_test), pose_error_stats(train_pred, y_train)
         entry = {"test": test, "train": train, "test_orientation_deg": test_deg, "train_orientation_deg": train_deg}
+        if errors:
+            dp, dr = np_pose_errors(pred, y_test)
+            entry.update(test_errors=[float(v) for v in dp], test_orientation_errors_deg=np.degrees(dr).tolist())
     else:
         k = n_points(robot)
         entry = {"test": error_stats(pred, y_test, k), "train": error_stats(train_pred, y_train, k)}
+        if errors:
+            entry["test_errors"] = error_norms(pred, y_test, k).tolist()
     entry.update(fit_seconds=fit_seconds, query_seconds=min(times))
     note = _fit_message(est)
     if note:  # scored anyway (the numbers say how bad), but flagged

@@ -235,7 +235,10 @@ def _write_uncertainty_map(cal, meas, path: Path) -> None:
 def compare(
     robot: str = typer.Option(..., help="Robot, as for calibrate."),
     data: Path = typer.Option(..., help="Training CSV: q1..qn, x,y[,z]."),
-    test: Path = typer.Option(..., help="Test CSV, same columns; never used for fitting."),
+    test: Optional[Path] = typer.Option(None, help="Test CSV, same columns; never used for fitting (or --folds)."),
+    folds: Optional[int] = typer.Option(None, help="Instead of --test: K-fold cross-validation on --data (each "
+                                        "method fitted K times, each fold predicted by the fit on the others; "
+                                        "folds drawn at random, seeded)."),
     out: Path = typer.Option(Path("compare"), help="Folder for compare.json and compare.png."),
     methods_: str = typer.Option("", "--methods", help="Comma-separated subset of: nominal, auto, "
                                  + METHOD_HELP.replace(" |", ",") + " (default: "
@@ -258,10 +261,14 @@ def compare(
                                             "scheduler at this address (tcp://host:8786)."),
 ):
     """Fit every method on the same training data and score all on the same test data (position errors,
-    and orientation errors in degrees for full poses)."""
-    from diffeocal.compare import compare_methods, format_table, plot_compare
+    and orientation errors in degrees for full poses), or cross-validate them on one file (--folds)."""
+    from diffeocal.compare import compare_methods, cross_validate_methods, format_table, plot_compare
     from diffeocal.stats import machine
 
+    if (test is None) == (folds is None):
+        raise ValueError("give --test (a test file) or --folds K (cross-validation on --data)")
+    if folds is not None and folds < 2:
+        raise ValueError(f"--folds must be at least 2, got {folds}")
     check_outputs({"--out (compare.json)": out / "compare.json", "--out (compare.png)": out / "compare.png"},
                    inputs=(data, test, _robot_file(robot)), folders={"--out": out})
     names = [m.strip() for m in methods_.split(",") if m.strip()] or list(methods.COMPARED_BY_DEFAULT)
@@ -280,9 +287,11 @@ def compare(
     k0 = _load_robot(robot, columns)
     kw = dict(columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation)
     tr = _read(data, k0, min_rows=max(3, k0.n_joints + 1), check_duplicates=True, **kw)
-    te = _read(test, k0, quiet=True, **kw)
-    if tr.pose != te.pose:
+    te = None if test is None else _read(test, k0, quiet=True, **kw)
+    if te is not None and tr.pose != te.pose:
         raise ValueError(f"{data} and {test} must both hold poses or both positions (or pass --ignore-orientation)")
+    if folds is not None and folds > tr.q.shape[0] // 2:
+        raise ValueError(f"--folds {folds}: {tr.q.shape[0]} measurements in {data} leave fewer than two per fold")
     orientation_scale = _orientation_scale(orientation_scale, tr.pose)
     from diffeocal.calibrators.frames import other_frame_evidence
 
@@ -296,17 +305,22 @@ def compare(
         names = framed
     for name in names:
         _check_memory(name, tr)
-    res = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, parametric_options={"params": sel} if sel else None,
-                          diffeo_options={"auto": True, "flow": (flow or Flow.stationary).value},
-                          progress=lambda msg: console.print(f"  {msg}", highlight=False),
-                          task="pose" if tr.pose else "position", orientation_scale=orientation_scale,
-                          scheduler=scheduler, n_workers=workers)
+    opts = dict(parametric_options={"params": sel} if sel else None,
+                diffeo_options={"auto": True, "flow": (flow or Flow.stationary).value},
+                progress=lambda msg: console.print(f"  {msg}", highlight=False),
+                task="pose" if tr.pose else "position", orientation_scale=orientation_scale,
+                scheduler=scheduler, n_workers=workers)
+    if te is None:
+        res = cross_validate_methods(k0, tr.q, tr.y, names, folds, **opts)
+        title = f"held-out position error (m), {folds}-fold cross-validation of {tr.q.shape[0]} measurements"
+    else:
+        res, title = compare_methods(k0, tr.q, tr.y, te.q, te.y, names, **opts), None
     res["machine"] = machine()
     _Interrupt.check()
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "compare.json", res)
-    plot_compare(res, out / "compare.png")
-    console.print(format_table(res))
+    plot_compare(res, out / "compare.png", title=title and f"{folds}-fold cross-validation, {tr.q.shape[0]} measurements")
+    console.print(format_table(res, title))
     where = f" (fits on {res['scheduler']})" if "scheduler" in res else ""
     console.print(f"machine: {res['machine']}{where}\nwrote {out / 'compare.json'} and {out / 'compare.png'}",
                   highlight=False)
