@@ -286,9 +286,35 @@ def test_default_switch_and_bad_counts():
         control_point_count(101, 100, 2, 2)
 
 
-def test_robust_losses_are_refused_with_control_points(rr, bench):
-    with pytest.raises(NotImplementedError, match="control points"):
-        DiffeoLinearCalibrator(rr, control_points=10, loss="cauchy").fit(bench.x_train, bench.y_train)
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_robust_losses_with_control_points(rr, bench, noisy_bench, loss):
+    """Huber and Cauchy weights on every measurement's exact leave-one-out residual, with control points: five
+    measurements 2 cm off among 144 get the least weights (Cauchy: under 0.01, redescending), the others keep
+    most of theirs, and the held-out error comes back near the clean fit's (the squared loss: 20x). The weights are the loss's at the
+    fit's own residuals (a fixed point)."""
+    from diffeocal.core import robust
+
+    q, y = noisy_bench
+    bad = np.array([3, 40, 77, 101, 130])
+    y_bad = y.copy()
+    y_bad[bad] += 0.02 * np.random.default_rng(2).choice([-1.0, 1.0], size=(5, 2))
+
+    def held_out(cal):
+        return float(np.sqrt(np.mean(np.sum((cal.predict(bench.x_test) - bench.y_test) ** 2, axis=1))))
+
+    squared = DiffeoLinearCalibrator(rr, auto=True, control_points=40, loss="squared").fit(q, y_bad)
+    cal = DiffeoLinearCalibrator(rr, auto=True, control_points=40, loss=loss).fit(q, y_bad)
+    w = np.asarray(cal.weights_)
+    good = np.setdiff1d(np.arange(len(q)), bad)
+    assert cal.robust_.loss == loss and set(bad) <= set(cal.robust_.outliers)
+    assert w[bad].max() < (0.01 if loss == "cauchy" else 0.2) and np.median(w[good]) > 0.7, (w[bad], np.median(w[good]))
+    clean = DiffeoLinearCalibrator(rr, auto=True, control_points=40).fit(q, y)
+    # measured: clean 0.102 mm, Cauchy 0.104, Huber 0.133, squared 2.12
+    assert held_out(cal) < (1.1 if loss == "cauchy" else 1.5) * held_out(clean) < 0.2 * held_out(squared), (
+        held_out(cal), held_out(clean), held_out(squared))
+    k = robust.default_constant(loss, 2)
+    np.testing.assert_allclose(robust.weights(cal.robust_.residuals, loss, k), w, atol=0.05)  # within IRLS_TOL-ish
+    assert f"the {loss} loss down-weighted" in " ".join(n.text for n in cal.summary().notes(lambda i: str(list(i))))
 
 
 def test_every_leave_one_out_residual_is_the_blocks_one(rr, noisy_bench):

@@ -75,10 +75,10 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
     size), or a number ``M``: the momenta live on ``M`` control points chosen by k-means among
     the measurements, fitted by the chunked least squares of :mod:`diffeocal.core.sparse` (memory
     ``O(M^2)``, time ``O(N M^2)``), hyperparameters by 5-fold cross-validation (started from the dense
-    leave-one-out choice on a subset). A control-point fit has the squared loss, flags outliers by every
-    measurement's exact leave-one-out residual and, with ``loss="auto"``, leaves them out (Huber and Cauchy
-    weights need the dense model); its predictive standard deviations are those of :mod:`diffeocal.core.sparse`'s
-    posterior."""
+    leave-one-out choice on a subset). A control-point fit flags outliers by every measurement's exact
+    leave-one-out residual and, with ``loss="auto"``, leaves them out; ``"huber"`` and ``"cauchy"`` reweight
+    them (a pass over the data per round); its predictive standard deviations are those of
+    :mod:`diffeocal.core.sparse`'s posterior."""
 
     method = "diffeo-linear"
 
@@ -159,11 +159,6 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         q = self._check_q(q)
         y = self._to_points(self._check_y(y, rows=q.shape[0]))
         n, m = q.shape[0], self.tangent_dim
-        if self.loss in ("huber", "cauchy") or (robust is not None and robust.loss != "squared"):
-            raise NotImplementedError(f"the {self.loss if robust is None else robust.loss} loss needs the dense "
-                                      f"leave-one-out residuals: with control points the data term is squared, "
-                                      f"and loss 'auto' leaves out the measurements that leave-one-out flags "
-                                      f"(use loss 'auto' or 'squared', or control_points 'dense')")
         n_sel = selection_count(count, n, self.robot.n_joints, m)
         need, seconds = check_control_point_memory(n, m, count, chunk=self.chunk, select=bool(self.auto),
                                                    selection_count=n_sel)
@@ -187,7 +182,10 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         e, v = sparse.loo_residuals(self.robot, self.deformation, c, fit.P, fit.factor, q, r, w,
                                     progress=self._quarters("leave-one-out check"))
         rw = self._flags(e, v, w, scale=robust.scale if given else None)
-        if self.loss == "auto" and rw.outliers and not given:
+        if self.loss in ("huber", "cauchy") and not given:
+            r, fit, e, v, rw = self._irls_control_points(q, y, c, c_sel, start, r, fit, e, v, w)
+            w = rw.weights
+        elif self.loss == "auto" and rw.outliers and not given:
             out = np.asarray(rw.outliers)
             w[out] = EXCLUDED
             again = ", kernels selected again without them" if self.auto else ""
@@ -226,11 +224,50 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         self.fit_seconds_ = time.perf_counter() - t0
         return self
 
+    IRLS_ROUNDS = 8  # passes of the robust weights with control points (each a pass over the data)
+    IRLS_TOL = 0.02  # largest change of a weight that ends them
+
+    def _irls_control_points(self, q, y, c, c_sel, start, r, fit, e, v, w):
+        """Huber or Cauchy weights with control points: ``core.robust.irls``'s fixed point ``w = w(u(w))`` on
+        every measurement's exact leave-one-out residual, one pass over the data per round (the normal equations
+        and the leave-one-out residuals); Cauchy from the Huber fixed point (convex: unique). With ``auto`` the
+        kernels are selected again under the weights, and the weights iterated once more from there.
+        Returns ``(r, fit, e, v, RobustWeights)``."""
+        from diffeocal.core import robust, sparse
+
+        def rounds(loss, w, r, fit, e, v):
+            k = robust.default_constant(loss, e.shape[1] // n_points(self.robot))
+            for i in range(1, self.IRLS_ROUNDS + 1):
+                rw = self._flags(e, v, w)
+                w_new = np.maximum(robust.weights(rw.residuals, loss, k), 1e-10)
+                delta = float(np.max(np.abs(w_new - w)))
+                w = w_new
+                r, fit = self._solve_control_points(q, y, c, w)
+                e, v = sparse.loo_residuals(self.robot, self.deformation, c, fit.P, fit.factor, q, r, w)
+                self._say(f"{loss} weights, round {i}: largest change {delta:.3g}, {int(np.sum(w < 0.5))} "
+                          "measurement(s) below half weight")
+                if delta < self.IRLS_TOL:
+                    break
+            rw = self._flags(e, v, w)
+            return w, r, fit, e, v, dataclasses.replace(rw, loss=loss, constant=k, weights=w, iterations=i,
+                                                        converged=delta < self.IRLS_TOL)
+
+        w = np.array(w, dtype=np.float64)
+        for loss in (("huber", "cauchy") if self.loss == "cauchy" else ("huber",)):
+            w, r, fit, e, v, rw = rounds(loss, w, r, fit, e, v)
+        if self.auto:
+            self._say(f"the kernels selected again under the {self.loss} weights")
+            self._select_control_points(q, y, c_sel, start, self.hyperparameters, w)
+            r, fit = self._solve_control_points(q, y, c, w)
+            e, v = sparse.loo_residuals(self.robot, self.deformation, c, fit.P, fit.factor, q, r, w)
+            w, r, fit, e, v, rw = rounds(self.loss, w, r, fit, e, v)
+        return r, fit, e, v, rw
+
     def summary(self):
         """As :meth:`DiffeoCalibrator.summary`; with control points, the measurements left out or flagged."""
         s = super().summary()
         rw = getattr(self, "robust_", None)
-        if not self.sparse_ or rw is None or not rw.outliers:
+        if not self.sparse_ or rw is None or not rw.outliers or rw.loss in ("huber", "cauchy"):
             return s
         left = bool(np.all(np.asarray(rw.weights)[rw.outliers] <= EXCLUDED))
         return dataclasses.replace(s, robust=("left out" if left else "flagged", tuple(rw.outliers)))
