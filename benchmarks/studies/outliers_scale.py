@@ -2,9 +2,10 @@
 control points) on the simulated 6-axis arm (``datasets.spatial_benchmark``, 20 um noise, 1000 held-out
 postures), on clean data and with a share of the training positions moved by a Gaussian error of several
 millimetres (a laser tracker's beam break, a marker swap), with the control points' leave-one-out exclusion
-(``loss="auto"``, the default) and without it (``loss="squared"``: flagged, kept).
+(``loss="auto"``, the default), without it (``loss="squared"``: flagged, kept), and with Huber and Cauchy weights
+(``loss="huber"``, ``"cauchy"``: reweighted on the same leave-one-out residuals).
 
-    python -m benchmarks.studies.outliers_scale [--n 2500] [--share 0.01] [--size 5e-3] [--out DIR]
+    python -m benchmarks.studies.outliers_scale [--n 2500] [--share 0.01] [--size 5e-3] [--losses auto,squared,cauchy,huber] [--out DIR]
 
 Prints and writes the held-out RMS, the measurements left out or flagged, how many of them were the corrupted
 ones, and the fit time.
@@ -23,7 +24,10 @@ from benchmarks._common import write_result
 HERE = Path(__file__).resolve().parent / "results"
 
 
-def run(n: int, share: float, size: float, seed: int = 0, progress=print) -> dict:
+LOSSES = ("auto", "squared", "cauchy", "huber")
+
+
+def run(n: int, share: float, size: float, seed: int = 0, progress=print, losses=LOSSES) -> dict:
     from diffeocal.calibrators import build
     from diffeocal.datasets import spatial_benchmark
     from diffeocal.robots import load_robot
@@ -35,7 +39,7 @@ def run(n: int, share: float, size: float, seed: int = 0, progress=print) -> dic
     y_bad = b.y_train.copy()
     y_bad[bad] += rng.normal(0.0, size, (bad.size, 3))
     rows = []
-    for data, y, loss in (("clean", b.y_train, "auto"), ("corrupted", y_bad, "auto"), ("corrupted", y_bad, "squared")):
+    for data, y, loss in (("clean", b.y_train, "auto"), *(("corrupted", y_bad, loss) for loss in losses)):
         progress(f"{data}, loss {loss}")
         t0 = time.perf_counter()
         est = build("parametric+diffeo-linear", robot, diffeo={"auto": True, "loss": loss}).fit(b.x_train, y)
@@ -69,9 +73,11 @@ def main(argv=None) -> int:
     ap.add_argument("--share", type=float, default=0.01)
     ap.add_argument("--size", type=float, default=5e-3, help="std of the gross error per axis, metres")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--losses", default=",".join(LOSSES), help="losses fitted on the corrupted data")
     ap.add_argument("--out", type=Path, default=HERE)
     args = ap.parse_args(argv)
-    res = run(args.n, args.share, args.size, args.seed, progress=lambda m: print(m, flush=True))
+    losses = [v.strip() for v in args.losses.split(",") if v.strip()]
+    res = run(args.n, args.share, args.size, args.seed, progress=lambda m: print(m, flush=True), losses=losses)
     text = markdown(res)
     print(text)
     write_result("outliers_scale", args.out, res, text, module="studies.outliers_scale", argv=argv)
