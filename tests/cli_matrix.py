@@ -117,3 +117,20 @@ def run_every_command(case: dict, method: str, tmp_path) -> None:
     err = np.linalg.norm(cal.predict(q)[:, :case["dim"]] - yt[:, :case["dim"]], axis=1)
     assert np.sum(err <= 1e-6) >= reached  # what ik calls reached, the model confirms
     assert reached == len(q), r.output
+
+    # compensate: a joint program (joints out, and the nominal model's poses at them for a Cartesian controller)
+    for as_ in ("joints", "cartesian"):
+        r = invoke("compensate", "--model", model, "--joints", d / "test.csv", "--out", tmp_path / f"c_{as_}.csv",
+                   "--as", as_)
+        assert r.exit_code == 0, r.output
+        assert np.all(np.isfinite(np.loadtxt(tmp_path / f"c_{as_}.csv", delimiter=",", skiprows=1)))
+    # validate on the test postures, drift of the model against itself: a decision, never an internal error
+    r = invoke("validate", "--model", model, "--data", d / "test.csv", "--json", tmp_path / "v.json")
+    assert r.exit_code in (0, 1) and "internal error" not in r.output, r.output
+    assert json.loads((tmp_path / "v.json").read_text())
+    r = invoke("drift", "--model", model, "--model", model, "--samples", "20", "--json", tmp_path / "d.json")
+    assert r.exit_code == 0 and "internal error" not in r.output, r.output  # no change at all
+    # export: the geometric part where the model has one, else a one-line refusal
+    r = invoke("export", "--model", model, "--format", "urdf", "--out", tmp_path / "x.urdf")
+    assert (r.exit_code == 0 and (tmp_path / "x.urdf").is_file()) or (r.exit_code == 2 and "error:" in r.output), \
+        r.output

@@ -21,11 +21,13 @@ else:
 
 from diffeocal._version import __version__
 
-_LAZY = {"DiffeoCalibrator": "diffeocal.calibrators", "load_model": "diffeocal.calibrators",
-         "PlanarChain": "diffeocal.robots", "DHChain": "diffeocal.robots", "load_robot": "diffeocal.robots",
-         "plan": "diffeocal.planning"}
+_LAZY = {"DiffeoCalibrator": "diffeocal.calibrators", "DiffeoLinearCalibrator": "diffeocal.calibrators",
+         "ParametricCalibrator": "diffeocal.calibrators", "build": "diffeocal.calibrators",
+         "load_model": "diffeocal.calibrators", "PlanarChain": "diffeocal.robots", "DHChain": "diffeocal.robots",
+         "load_robot": "diffeocal.robots", "plan": "diffeocal.planning"}
 
-__all__ = ["DiffeoCalibrator", "load_model", "PlanarChain", "DHChain", "load_robot", "plan", "__version__"]
+__all__ = ["DiffeoCalibrator", "DiffeoLinearCalibrator", "ParametricCalibrator", "build", "load_model", "PlanarChain",
+           "DHChain", "load_robot", "plan", "__version__"]
 
 
 def __getattr__(name: str):

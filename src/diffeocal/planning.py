@@ -156,6 +156,12 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
         if not hasattr(stage, "deformation"):
             raise ValueError(f"--model: a {model.method} model has no kernel stage to plan for; plan with the "
                              f"default kernels (leave --model out)")
+        mr = stage.robot
+        if (mr.n_joints, mr.dim, tuple(mr.revolute)) != (robot.n_joints, robot.dim, tuple(robot.revolute)):
+            kind = lambda r: (f"{r.n_joints} joints ({sum(r.revolute)} revolute) and {r.dim}-D "  # noqa: E731
+                              f"{'positions' if r.dim in (2, 3) else 'points'}")
+            raise ValueError(f"--model: the model is of another robot ({type(mr).__name__}, {kind(mr)}) than the one "
+                             f"to plan for ({type(robot).__name__}, {kind(robot)})")
         h = stage.hyperparameters
         kernels = {k: h[k] for k in ("joint_width", "task_width", "gamma")}
         space, k0 = stage.task_space, stage.robot

@@ -344,7 +344,7 @@ class Calibrator:
 
     # --- persistence ----------------------------------------------------------------------
     def get_config(self) -> dict:
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} ({getattr(self, 'method', '?')}) has no model file")
 
     def save(self, path: str | Path) -> None:
         from diffeocal.io.modelfile import write_model

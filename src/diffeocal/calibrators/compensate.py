@@ -130,7 +130,7 @@ def filtered_targets(cal, q, *, pose: bool | None = None) -> np.ndarray:
         if not _is_spatial(robot):
             raise ValueError(f"poses need a spatial robot with transform(q); {type(robot).__name__} has none")
         return np_transform_to_pose(np.asarray(_transforms(robot, q)))
-    return np.asarray(_points(robot, q), dtype=float)
+    return np.array(_points(robot, q), dtype=float)  # a copy: JAX's buffer is read-only, callers scale it
 
 
 def conditioning(cal, q) -> np.ndarray:

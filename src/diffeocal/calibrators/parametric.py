@@ -401,11 +401,12 @@ def null_combinations(null: np.ndarray, labels: Sequence[str], tol: float = 1e-6
     return out
 
 
-def identifiability(J: np.ndarray, labels: Sequence[str], rcond: float) -> dict:
+def identifiability(J: np.ndarray, labels: Sequence[str], rcond: float, max_rank: int | None = None) -> dict:
     """Rank, condition numbers and null space of the identification Jacobian ``J: (N m, p)``.
 
     Columns are scaled to unit norm first, so the numbers do not depend on units (metres vs
     radians); a column of zeros (a parameter with no effect at all) is unidentifiable on its own.
+    ``max_rank`` caps the rank (the directions beyond it count as null): the fit's subspace.
     """
     norms = np.linalg.norm(J, axis=0)
     scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
@@ -416,6 +417,8 @@ def identifiability(J: np.ndarray, labels: Sequence[str], rcond: float) -> dict:
     s_full[:s.size] = s
     s_max = s_full[0] if s_full.size else 0.0
     rank = int(np.sum(s_full > rcond * s_max)) if s_max > 0 else 0
+    if max_rank is not None:
+        rank = min(rank, int(max_rank))
     null = (Vt[rank:] * scale)  # directions in raw parameter units
     null = null / np.linalg.norm(null, axis=1, keepdims=True) if null.size else null
     s_min = s_full[-1]
@@ -597,8 +600,11 @@ class ParametricCalibrator(Calibrator):
             p = init[sel].copy()
         nfev, message, status = 0, "", 0
         info = identifiability(jac_fn(p), self.selected, self.rcond)
-        # LM in the identifiable subspace at the current point; redone at the solution if the rank
-        # changed on the way (structural redundancy keeps it, so one round is the rule).
+        # LM in the identifiable subspace at the start (the nominal geometry: its structural redundancy); redone at
+        # the solution only if a direction was lost on the way. Directions null at the start but not at the solution
+        # stay out: the fit's own small deviations make them barely determined (the UR5e's parallel axes: d2..d4
+        # at 1e-7 of the largest singular value once alpha moved by a milliradian), and fitted along, they ran to
+        # d = 48.9, -215.7, 167.0 m with the same held-out error (80 noisy postures).
         from scipy.optimize import least_squares  # here: 0.2 s of every command's start-up otherwise
 
         for rounds in range(1, 4):
@@ -615,7 +621,7 @@ class ParametricCalibrator(Calibrator):
             nfev += int(sol.nfev)
             message, status = sol.message, int(sol.status)
             rank_before = info["rank"]
-            info = identifiability(jac_fn(p), self.selected, self.rcond)
+            info = identifiability(jac_fn(p), self.selected, self.rcond, max_rank=rank_before)
             if info["rank"] == rank_before:
                 break
         r = res_fn(p)

@@ -147,9 +147,14 @@ def evaluate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         _write_json(json_out, result)
 
 
-def _targets_in_model_frame(cal, tg, path: Path, frame: str, what: str) -> np.ndarray:
+def _targets_in_model_frame(cal, tg, path: Path, frame: str, what: str, ignore_orientation: bool = False
+                            ) -> np.ndarray:
     """Targets read from ``path`` (``tg``) in the model's frame (``frame``: where they were given), after
     checking that they and the model agree on positions against full poses."""
+    if cal.task == "pose" and ignore_orientation:
+        raise ValueError(f"--ignore-orientation: this {cal.method} model was calibrated on full poses, and its {what} "
+                         f"solves for full poses; drop --ignore-orientation to use the orientation columns of {path}, "
+                         f"or calibrate on positions for targets without orientations")
     if tg.pose and cal.task != "pose":
         raise ValueError(f"full-pose {what} needs a model calibrated on full poses: {path} has orientation columns, "
                          f"but this {cal.method} model predicts positions only; pass --ignore-orientation to solve "
@@ -201,7 +206,7 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     r = cal.robot
     tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
                            columns=columns, orientation="ignore" if ignore_orientation else "auto")
-    y, pose = _targets_in_model_frame(cal, tg, targets, frame.value, "IK"), tg.pose
+    y, pose = _targets_in_model_frame(cal, tg, targets, frame.value, "IK", ignore_orientation), tg.pose
     sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol)
     q, err, ang, inside, reached = sol.q, sol.error, sol.angle, sol.inside, sol.reached
     qo = q.copy()
@@ -313,7 +318,8 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
             tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
                                    columns=columns, orientation="ignore" if ignore_orientation else "auto")
         pose = tg.pose
-        y = _targets_in_model_frame(cal, tg, targets, "sensor" if frame is None else frame.value, "compensation")
+        y = _targets_in_model_frame(cal, tg, targets, "sensor" if frame is None else frame.value, "compensation",
+                                    ignore_orientation)
         lines = tg.lines
         res = compensate_targets(cal, y, postures=postures, path=path, elbow=elbow, **opts)
     q = res.q
@@ -402,6 +408,10 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     from diffeocal.io.data import LENGTH_UNITS
 
     check_outputs({"--out": out}, inputs=(model, data, robot))
+    want = (".urdf",) if format_ == ExportFormat.urdf else (".toml",)
+    if out.suffix.lower() not in want:
+        raise ValueError(f"--out {out}: a {format_.value.upper()} export is written as {want[0]} (the file type "
+                         f"--robot reads it by); name the file {out.with_suffix(want[0]).name}")
     cal = _load(model)
     _one_point(cal, "export")
     header = (f"diffeocal export --format dh of {model.name} ({cal.method}): the parametric stage's corrected DH "

@@ -14,8 +14,8 @@ from rich.table import Table
 
 from diffeocal import methods
 from diffeocal.cli._runtime import _friendly_errors, _Interrupt, console, err_console
-from diffeocal.cli.common import (_check_memory, _load, _load_robot, _make, _phases, _progress, _read,
-                                  _require_pose_support, _robot_file, _save_model, _stats_table, _with_frames,
+from diffeocal.cli.common import (_check_memory, _check_model_out, _load, _load_robot, _make, _phases, _progress,
+                                  _read, _require_pose_support, _robot_file, _save_model, _stats_table, _with_frames,
                                   _write_csv, _write_json, app)
 from diffeocal.cli.options import (CONTROL_POINTS_HELP, DATA_FRAME_HELP, DATA_HELP, FLOW_HELP, IGNORE_ORIENTATION_HELP,
                                    METHOD_HELP, PARAMS_HELP, ROBOT_HELP, DataFrame, Flow, Integrator, Loss, Units,
@@ -116,7 +116,11 @@ def calibrate(
 ):
     """Fit a calibrated model (default: k1 = psi o k0 o chi) to measurements and save it."""
     check_outputs({"--out": out, "--uncertainty-map": uncertainty_map}, inputs=(data, _robot_file(robot)))
+    _check_model_out(out)
     method = methods.get(method).name
+    if method == "nominal":
+        raise ValueError("method nominal fits nothing and saves no model; choose a calibration method (`diffeocal "
+                         "evaluate` and `compare` report the nominal model's error beside a calibrated one)")
     _check_method_options(method, {"--auto/--no-auto": auto, "--joint-width": joint_width, "--task-width": task_width,
                                    "--gamma": gamma, "--sigma": sigma, "--loss": loss, "--noise": noise,
                                    "--integrator": integrator, "--steps": steps, "--max-iter": max_iter,
@@ -267,6 +271,9 @@ def compare(
 
     if (test is None) == (folds is None):
         raise ValueError("give --test (a test file) or --folds K (cross-validation on --data)")
+    if test is not None and data.exists() and test.exists() and data.resolve() == test.resolve():
+        raise ValueError(f"--test {test} is the training file: a held-out error needs postures the fits never saw "
+                         f"(--folds K cross-validates on one file)")
     if folds is not None and folds < 2:
         raise ValueError(f"--folds must be at least 2, got {folds}")
     check_outputs({"--out (compare.json)": out / "compare.json", "--out (compare.png)": out / "compare.png"},
@@ -360,6 +367,8 @@ def check(
     check_outputs({"--json": json_out}, inputs=(data, _robot_file(robot)))
     if not (0 < alpha < 1):
         raise ValueError(f"--alpha must be in (0, 1), got {alpha}")
+    if not repeat_tol >= 0:
+        raise ValueError(f"--repeat-tol must be at least 0 (rad or m), got {repeat_tol}")
     k0 = _load_robot(robot, columns)
     meas = _read(data, k0, columns=columns, degrees=degrees, units=units.value, ignore_orientation=ignore_orientation,
                  min_rows=max(3, k0.n_joints + 1), exclude=exclude)

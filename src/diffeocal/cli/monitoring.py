@@ -30,8 +30,11 @@ def _significance_json(sig) -> dict:
 def _significance_text(sig, what: str) -> str:
     if sig.method == "none":
         return "  no significance test: a model has no predictive uncertainty"
-    how = {"joint": f"exact null with the covariance across {what} (effective dof {sig.effective_dof:.0f})",
-           "bound": "a bound valid under any correlation between them (conservative)"}[sig.method]
+    if sig.method == "joint":  # (a GP stage's models give no effective dof: the bound's test has none)
+        dof = "" if sig.effective_dof is None else f" (effective dof {sig.effective_dof:.0f})"
+        how = f"exact null with the covariance across {what}{dof}"
+    else:
+        how = "a bound valid under any correlation between them (conservative)"
     return (f"  test: T = mean squared Mahalanobis length over {sig.n} {what} = {sig.statistic:.3g} (expected {sig.dof} "
             f"under no change); p = {sig.p_value:.3g} ({how})")
 

@@ -42,6 +42,8 @@ RADIANS_AS_DEGREES_MIN_ROWS = 5
 # Delimiters that other tools write, as the messages name them.
 _OTHER_DELIMITERS = {";": "';'", "\t": "tabs", "|": "'|'"}
 _JOINT_COLUMN = re.compile(r"q[0-9]+")
+# What `predict` writes beside the positions (its Jacobian, --std): targets read back from its output ignore them.
+_PREDICT_COLUMN = re.compile(r"d[a-z]+[0-9]*_dq[0-9]+|std_[a-z]+[0-9]*")
 # Group keys of a column mapping: q= joints (in the robot's order), p= position, quat= orientation.
 _GROUP_KEYS = {"q": "joints", "p": "position", "quat": "orientation"}
 _POINT_KEY = re.compile(r"p([0-9]+)")  # pK= : measured point K of several (robots.markers)
@@ -281,11 +283,12 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     if not mapped and positions != "ignore":
         allowed = {name(c) for c in qcols + pcols + ocols}
         extra = [c for c in header if c not in allowed
-                 and not (ignore_joint_columns and _JOINT_COLUMN.fullmatch(c))]
+                 and not (ignore_joint_columns and (_JOINT_COLUMN.fullmatch(c) or _PREDICT_COLUMN.fullmatch(c)))]
         if extra and not n_joints:
             raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}; targets need "
-                                f"columns {','.join(name(c) for c in pcols)}{orient} (joint columns q1..qn are "
-                                f"ignored; or pass --columns to pick columns and ignore the rest)")
+                                f"columns {','.join(name(c) for c in pcols)}{orient} (joint columns q1..qn and predict's "
+                                f"Jacobian and std columns are ignored; or pass --columns to pick columns and ignore "
+                                f"the rest)")
         if extra:
             raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}; the robot has "
                                 f"{n_joints} joints and {dim}-D positions, so the header must be "
@@ -385,6 +388,11 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
             pts = y[:, :dim].reshape(len(y), k, -1)[:, 0]  # the first point moves as much as any
             spread = (float(np.max(np.linalg.norm(pts - pts.mean(axis=0), axis=1))) if n_joints and len(pts) >= 3
                       else np.inf)
+            if not n_joints and units == "mm" and len(pts) and far.max() < 0.01 * reach:
+                # Targets may cluster, but not all within 1% of the reach of the frame's origin: metres read as mm.
+                raise DataFileError(f"{path}: every position lies within {far.max():.3g} m of the origin read in "
+                                    f"millimetres, but the robot reaches about {reach:g} m. Are the positions in "
+                                    "metres? Then drop --units mm.")
             if spread < 0.01 * reach:
                 hint = " Are the positions in metres? Then drop --units mm." if units == "mm" else ""
                 raise DataFileError(f"{path}: the positions lie within {spread:.3g} m of their mean, but the robot "

@@ -71,10 +71,26 @@ def _wrapper(kind: str):
     return CoupledChain
 
 
+def _check_finite(value, where: str = "robot") -> None:
+    """Refuse a NaN anywhere in a spec, and an infinity outside joint limits (a model file edited by hand, or one
+    written by a buggy tool: its predictions would be NaN without a word)."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite(v, f"{where}.{k}")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _check_finite(v, f"{where}[{i}]")
+    elif isinstance(value, float) and not math.isfinite(value):
+        limit = any(k in where.rsplit(".", 1)[-1] for k in ("lower", "upper", "limit"))
+        if math.isnan(value) or not limit:
+            raise RobotSpecError(f"{where} = {value!r}: a robot spec holds finite numbers only")
+
+
 def from_spec(spec: dict):
-    """Inverse of ``robot.to_spec()``."""
+    """Inverse of ``robot.to_spec()``. Refuses NaN (and infinities outside joint limits) anywhere in it."""
     if not isinstance(spec, dict):
         raise RobotSpecError(f"a robot spec must be a table, got {_type_name(spec)}")
+    _check_finite(spec)
     kind = spec.get("kind")
     if kind == "planar":
         cls = PlanarChain

@@ -1,0 +1,160 @@
+"""What a new user gets wrong, and what the tool then says (an exploratory session's findings, 2026-12-24): each a
+clear refusal that names the option or file, or the right result, never an internal error or silent nonsense."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from cli_matrix import invoke
+from diffeocal.io.data import write_csv, write_measurements
+
+
+@pytest.fixture(scope="module")
+def planar(tmp_path_factory):
+    """The paper's arm, 40 noisy postures to fit, 20 to test, and a parametric model of it."""
+    from diffeocal.robots.simulated import ElastoGeometricRR
+
+    d = tmp_path_factory.mktemp("user-errors")
+    rng = np.random.default_rng(3)
+    real = ElastoGeometricRR()
+    q, qt = rng.uniform(-np.pi, np.pi, (40, 2)), rng.uniform(-np.pi, np.pi, (20, 2))
+    write_measurements(d / "train.csv", q, real(q) + rng.normal(0, 1e-5, (40, 2)))
+    write_measurements(d / "test.csv", qt, real(qt))
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", d / "train.csv", "--method", "parametric", "--out",
+               d / "par.dcal")
+    assert r.exit_code == 0, r.output
+    return d
+
+
+def _said(r) -> str:
+    return " ".join(r.output.split())
+
+
+def test_calibrate_nominal_is_refused_before_any_fit(planar, tmp_path):
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", planar / "train.csv", "--method", "nominal", "--out",
+               tmp_path / "n.dcal")
+    assert r.exit_code == 2 and "method nominal fits nothing and saves no model" in _said(r)
+    assert "training error" not in r.output and not (tmp_path / "n.dcal").exists()
+
+
+def test_calibrate_never_replaces_a_file_that_is_not_a_model(planar, tmp_path):
+    csv = tmp_path / "other.csv"
+    csv.write_text((planar / "test.csv").read_text())
+    before = csv.read_bytes()
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", planar / "train.csv", "--method", "parametric", "--out",
+               csv)
+    assert r.exit_code == 2 and "exists and is not a diffeocal model file" in _said(r)
+    assert csv.read_bytes() == before
+    # a model file is replaced as before (atomically)
+    model = tmp_path / "m.dcal"
+    for _ in range(2):
+        r = invoke("calibrate", "--robot", "planar-rr", "--data", planar / "train.csv", "--method", "parametric",
+                   "--out", model)
+        assert r.exit_code == 0, r.output
+    assert zipfile.is_zipfile(model)
+
+
+def test_compare_refuses_its_training_file_as_test_file(planar, tmp_path):
+    r = invoke("compare", "--robot", "planar-rr", "--data", planar / "train.csv", "--test", planar / "train.csv",
+               "--methods", "nominal,parametric", "--out", tmp_path / "cmp")
+    assert r.exit_code == 2 and "is the training file" in _said(r) and "--folds" in _said(r)
+
+
+def test_check_refuses_a_negative_repeat_tolerance(planar):
+    r = invoke("check", "--robot", "planar-rr", "--data", planar / "train.csv", "--repeat-tol", "-1")
+    assert r.exit_code == 2 and "--repeat-tol must be at least 0" in _said(r)
+
+
+def test_export_names_the_file_type_robot_reads(tmp_path):
+    from diffeocal.calibrators import ParametricCalibrator
+    from diffeocal.robots import ur5e
+
+    import jax
+
+    from diffeocal.robots import load_robot
+
+    q = np.random.default_rng(0).uniform(-2, 2, (20, 6))
+    cal = ParametricCalibrator(ur5e()).fit(q, np.asarray(jax.vmap(ur5e().fk)(q)) + 1e-3)
+    cal.save(tmp_path / "m.dcal")
+    r = invoke("export", "--model", tmp_path / "m.dcal", "--format", "dh", "--out", tmp_path / "x.dh")
+    assert r.exit_code == 2 and "name the file x.toml" in _said(r) and not (tmp_path / "x.dh").exists()
+    r = invoke("export", "--model", tmp_path / "m.dcal", "--format", "dh", "--out", tmp_path / "x.toml")
+    assert r.exit_code == 0, r.output
+    assert load_robot(str(tmp_path / "x.toml")).n_joints == 6  # what --robot reads
+
+
+def test_ik_refuses_metre_targets_read_as_millimetres(planar, tmp_path):
+    r = invoke("ik", "--model", planar / "par.dcal", "--targets", planar / "test.csv", "--out", tmp_path / "q.csv",
+               "--units", "mm")
+    assert r.exit_code == 2 and "drop --units mm" in _said(r) and not (tmp_path / "q.csv").exists()
+
+
+def test_ik_reads_predicts_output_back(planar, tmp_path):
+    """predict's Jacobian and std columns beside the positions are ignored by ik, as its help says."""
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", planar / "train.csv", "--method", "diffeo-linear",
+               "--out", tmp_path / "d.dcal")
+    assert r.exit_code == 0, r.output
+    r = invoke("predict", "--model", tmp_path / "d.dcal", "--joints", planar / "test.csv", "--out",
+               tmp_path / "y.csv", "--jacobian", "--std")
+    assert r.exit_code == 0, r.output
+    assert "dx_dq1" in (tmp_path / "y.csv").read_text().splitlines()[0]
+    r = invoke("ik", "--model", tmp_path / "d.dcal", "--targets", tmp_path / "y.csv", "--out", tmp_path / "q.csv")
+    assert r.exit_code == 0 and "reached 20 of 20" in _said(r), r.output
+
+
+def test_plan_refuses_a_model_of_another_robot(planar, tmp_path):
+    r = invoke("calibrate", "--robot", "planar-rr", "--data", planar / "train.csv", "--method", "diffeo-linear",
+               "--out", tmp_path / "d.dcal")
+    assert r.exit_code == 0, r.output
+    r = invoke("plan", "--robot", "ur5e", "--n", "3", "--samples", "200", "--model", tmp_path / "d.dcal", "--out",
+               tmp_path / "p.csv")
+    assert r.exit_code == 2 and "the model is of another robot" in _said(r), r.output
+
+
+def test_a_model_file_with_a_nan_in_its_robot_is_refused(planar, tmp_path):
+    from diffeocal.calibrators import load_model
+
+    with np.load(planar / "par.dcal") as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(arrays["meta.json"].tobytes())
+    meta["robot"]["lengths"][0] = float("nan")  # Python's json writes NaN, as an edit by hand would
+    arrays["meta.json"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    np.savez_compressed(tmp_path / "bad.npz", **arrays)
+    (tmp_path / "bad.npz").rename(tmp_path / "bad.dcal")
+    with pytest.raises(Exception, match=r"robot\.lengths\[0\] = nan"):
+        load_model(tmp_path / "bad.dcal")
+    write_csv(tmp_path / "j.csv", {"q1": [0.1], "q2": [0.2]})
+    r = invoke("predict", "--model", tmp_path / "bad.dcal", "--joints", tmp_path / "j.csv", "--out", tmp_path / "y.csv")
+    assert r.exit_code == 2 and "finite numbers only" in _said(r) and not (tmp_path / "y.csv").exists()
+
+
+def test_public_names_of_the_package():
+    import diffeocal
+
+    for name in ("DiffeoCalibrator", "DiffeoLinearCalibrator", "ParametricCalibrator", "build", "load_model"):
+        assert name in diffeocal.__all__ and getattr(diffeocal, name) is not None
+
+
+def test_parametric_keeps_barely_determined_directions_at_nominal():
+    """The UR5e's axes 2-4 are parallel: d2..d4 trade off exactly at the nominal geometry, and once the fitted
+    alphas move by a milliradian they are determined at 1e-7 of the largest singular value only. The fit keeps
+    the nominal's subspace: the offsets stay physical (they ran to tens of metres before, with the same
+    held-out error)."""
+    from diffeocal.calibrators import ParametricCalibrator
+    from diffeocal.robots import ur5e
+    from diffeocal.robots.catalog import UR5E_LOWER, UR5E_UPPER
+    from diffeocal.robots.simulated import ElastoGeometricArm, sample_configurations
+
+    arm = ElastoGeometricArm(nominal=ur5e(tool=[0, 0, 0.05]), seed=0)
+    lo, hi = np.array(UR5E_LOWER) / 2, np.array(UR5E_UPPER) / 2
+    q, qt = sample_configurations(80, lo, hi, seed=1), sample_configurations(200, lo, hi, seed=2)
+    y = arm(q) + 2e-5 * np.random.default_rng(11).standard_normal((80, 3))
+    cal = ParametricCalibrator(ur5e()).fit(q, y)
+    d = np.asarray(cal.robot_.d) - np.asarray(ur5e().d)
+    assert np.max(np.abs(d)) < 0.01, d
+    assert np.linalg.norm(cal.predict(qt) - arm(qt), axis=1).mean() < 0.5e-3
+    assert any(lab.startswith("d[") for lab in cal.report_["identifiability"]["non_estimable"])
