@@ -34,6 +34,7 @@ RESULTS_MADE = {
     "spatial_pose_turned": ("spatial_pose", ["--marker-turn", "30"], ["--quick", "--marker-turn", "30"]),
     "tiago": ("tiago", [], ["--quick"]),
     "elastic": ("elastic", [], ["--quick"]),
+    "coupled": ("coupled", [], ["--quick"]),
     "memory": ("memory", [], ["--quick"]),
     "scale": ("scale", ["--sizes", "1000,3000,10000", "--timeout", "480"], ["--quick"]),
     "startup": ("startup", [], ["--quick"]),
