@@ -132,5 +132,8 @@ def run_every_command(case: dict, method: str, tmp_path) -> None:
     assert r.exit_code == 0 and "internal error" not in r.output, r.output  # no change at all
     # export: the geometric part where the model has one, else a one-line refusal
     r = invoke("export", "--model", model, "--format", "urdf", "--out", tmp_path / "x.urdf")
-    assert (r.exit_code == 0 and (tmp_path / "x.urdf").is_file()) or (r.exit_code == 2 and "error:" in r.output), \
-        r.output
+    geometric = cal.method.startswith(("parametric", "rigid"))  # a model with a parametric stage exports it
+    if geometric and case["dim"] == 3:
+        assert r.exit_code == 0 and (tmp_path / "x.urdf").is_file(), r.output
+    else:  # the planar arm has no URDF; a kernel model alone has no geometry of its own
+        assert r.exit_code == 2 and "error:" in r.output and not (tmp_path / "x.urdf").exists(), r.output

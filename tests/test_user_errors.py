@@ -58,10 +58,11 @@ def test_calibrate_never_replaces_a_file_that_is_not_a_model(planar, tmp_path):
     assert zipfile.is_zipfile(model)
 
 
-def test_compare_refuses_its_training_file_as_test_file(planar, tmp_path):
+def test_compare_warns_when_its_test_file_is_the_training_file(planar, tmp_path):
     r = invoke("compare", "--robot", "planar-rr", "--data", planar / "train.csv", "--test", planar / "train.csv",
                "--methods", "nominal,parametric", "--out", tmp_path / "cmp")
-    assert r.exit_code == 2 and "is the training file" in _said(r) and "--folds" in _said(r)
+    assert r.exit_code == 0 and "is the training file: the errors below are training errors" in _said(r)
+    assert "--folds" in _said(r)
 
 
 def test_check_refuses_a_negative_repeat_tolerance(planar):

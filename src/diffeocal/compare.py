@@ -264,7 +264,7 @@ def _run(jobs, robot, options: dict, on_error: str, scheduler, n_workers, say, w
             entry, est = score_method(key if isinstance(key, str) else key[0], robot, *data, on_error=on_error,
                                       **options)
             entries[key] = entry
-            if est is not None:
+            if est is not None and isinstance(key, str):  # a fold's model goes at once (its Gram factor with it)
                 models[key] = est
             if isinstance(key, str):
                 say(_outcome(label, entry))

@@ -113,13 +113,16 @@ def generalized_stage(par: ParametricCalibrator, q, y, options: dict):
                                           "leave-one-out"}
         par.report_["generalized_check"] = check
         left = np.flatnonzero(np.asarray(lin.weights_) <= EXCLUDED)
-        if left.size:
-            progress_of(options)(f"{par.method} stage again without the {left.size} measurement(s) that the kernel "
-                                 "stage left out, then the kernel stage on it")
-            w = np.ones(np.shape(q)[0])
+        soft = lin.robust_.loss in ("huber", "cauchy")  # robust weights: the geometry is weighted by them too
+        if left.size or soft:
+            what = (f"with the kernel stage's {lin.robust_.loss} weights" if soft else
+                    f"without the {left.size} measurement(s) that the kernel stage left out")
+            progress_of(options)(f"{par.method} stage again {what}, then the kernel stage on it")
+            w = np.array(lin.weights_, dtype=np.float64) if soft else np.ones(np.shape(q)[0])
             w[left] = 0.0
             par = type(par)(par.robot, **par.get_config()).fit(q, y, sample_weight=w, init=par.delta_)
-            par.report_["generalized_check"] = {**check, "left_out": [int(i) for i in left]}
+            par.report_["generalized_check"] = {**check, "left_out": [int(i) for i in left],
+                                                **({"weighted": lin.robust_.loss} if soft else {})}
             lin = refit_on(lin, par, q, y)
         return par, lin
     progress_of(options)("generalized least squares of the geometry under the selected kernels")

@@ -590,21 +590,27 @@ class ParametricCalibrator(Calibrator):
         jac_fn = lambda p: whitened(raw_jac(p))  # noqa: E731
         # Sensor frame and marker offset start from their closed-form alignment (calibrators.frames):
         # LM from zero would not find a sensor turned far from the robot's axes.
-        if init is None:
-            p = frame_initial_guess(self.robot, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim], w,
+        start = frame_initial_guess(self.robot, self.selected, param.nominal[sel], q, y_user[:, :robot0.dim], w,
                                     orientations=y[:, 3:].reshape(-1, 3, 3) if self.task == "pose" else None)
+        if init is None:
+            p = start
+            info = identifiability(jac_fn(p), self.selected, self.rcond)
         else:
             init = np.asarray(init, dtype=np.float64)
             if init.shape != (n_all,) or not np.all(np.isfinite(init)):
                 raise ValueError(f"init must be {n_all} finite corrections (a fit's delta_), got shape {init.shape}")
             p = init[sel].copy()
+            # A refit from a fitted geometry (GLS, a re-identification, a fold) judges against the nominal's
+            # subspace too: at the fitted start the parallel axes' offsets look determined already (see below).
+            info = self._gained(identifiability(jac_fn(p), self.selected, self.rcond),
+                                identifiability(jac_fn(start), self.selected, self.rcond)["rank"], jac_fn(p))
         nfev, message, status = 0, "", 0
-        info = identifiability(jac_fn(p), self.selected, self.rcond)
-        # LM in the identifiable subspace at the start (the nominal geometry: its structural redundancy); redone at
-        # the solution only if a direction was lost on the way. Directions null at the start but not at the solution
-        # stay out: the fit's own small deviations make them barely determined (the UR5e's parallel axes: d2..d4
-        # at 1e-7 of the largest singular value once alpha moved by a milliradian), and fitted along, they ran to
-        # d = 48.9, -215.7, 167.0 m with the same held-out error (80 noisy postures).
+        # LM in the identifiable subspace at the start, redone at the solution if the rank changed on the way. A
+        # direction null at the start is added only if the solution determines it well (``_gained``): the fit's
+        # own small deviations make some barely determined (the UR5e's parallel axes: d2..d4 at 1e-7 of the
+        # largest singular value once alpha moved by a milliradian), and fitted along, they ran to
+        # d = 48.9, -215.7, 167.0 m with the same held-out error (80 noisy postures). Others are real: an elastic
+        # stage's compliances, null while nothing deflects.
         from scipy.optimize import least_squares  # here: 0.2 s of every command's start-up otherwise
 
         for rounds in range(1, 4):
@@ -621,7 +627,7 @@ class ParametricCalibrator(Calibrator):
             nfev += int(sol.nfev)
             message, status = sol.message, int(sol.status)
             rank_before = info["rank"]
-            info = identifiability(jac_fn(p), self.selected, self.rcond, max_rank=rank_before)
+            info = self._gained(identifiability(jac_fn(p), self.selected, self.rcond), rank_before, jac_fn(p))
             if info["rank"] == rank_before:
                 break
         r = res_fn(p)
@@ -684,6 +690,18 @@ class ParametricCalibrator(Calibrator):
         self.report_["fit_seconds"] = self.fit_seconds_
         self.fitted_ = True
         return self
+
+    def _gained(self, info: dict, rank_before: int, J: np.ndarray) -> dict:
+        """``info`` (:func:`identifiability` at a new point) with the directions gained beyond ``rank_before`` kept
+        only where determined to ``sqrt(rcond)`` of the largest singular value (a direction lost is lost). With the
+        elastic groups selected every gained direction stays: their noise-free recovery needs the weak ones (the
+        lateral compliances of a 4-joint arm sit below that bound)."""
+        if info["rank"] <= rank_before or any(lab.startswith(("compliance", "lateral")) for lab in self.selected):
+            return info
+        sv = np.asarray(info["singular_values"])
+        well = int(np.sum(sv > np.sqrt(self.rcond) * sv[0])) if sv.size and sv[0] > 0 else 0
+        cap = max(rank_before, min(info["rank"], well))
+        return info if cap == info["rank"] else identifiability(J, self.selected, self.rcond, max_rank=cap)
 
     def _live_columns(self, q) -> np.ndarray:
         """1 per selected parameter, 0 for an elastic coefficient that moves no joint on the nominal model at any of

@@ -91,7 +91,7 @@ def _check_model_out(path: Path) -> None:
     """Refuse to replace an existing file that is not a model file with a model (a CSV named by mistake)."""
     import zipfile
 
-    if path.is_file() and path.stat().st_size and not zipfile.is_zipfile(path):
+    if path.is_file() and path.stat().st_size and path.suffix.lower() != ".dcal" and not zipfile.is_zipfile(path):
         raise ValueError(f"--out {path} exists and is not a diffeocal model file; refusing to replace it with a "
                          f"model (name a .dcal file, or remove it first)")
 

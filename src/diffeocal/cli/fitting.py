@@ -143,10 +143,12 @@ def calibrate(
         # The library's "auto": dense up to DENSE_LIMIT, the default count above (docs/results/scale.md).
         control_points = methods.control_point_count("auto", n, k0.n_joints, coords)
         if control_points is not None:
+            how = (f"{loss.value} weights on every measurement's leave-one-out residual"
+                   if loss is not None and loss.value in ("huber", "cauchy") else
+                   "squared loss with the measurements that leave-one-out flags left out")
             console.print(f"  {n} {'poses' if meas.pose else 'measurements'}, more than {methods.DENSE_LIMIT}: the "
-                          f"linearized model on {control_points} control points, squared loss with the "
-                          f"measurements that leave-one-out flags left out (--control-points sets the number)",
-                          highlight=False)
+                          f"linearized model on {control_points} control points, {how} (--control-points sets the "
+                          "number)", highlight=False)
     _check_memory(method, meas, control_points)
     opts = _diffeo_options(joint_width, task_width, gamma, sigma, integrator, steps, max_iter, auto, flow)
     if control_points is not None:
@@ -272,8 +274,9 @@ def compare(
     if (test is None) == (folds is None):
         raise ValueError("give --test (a test file) or --folds K (cross-validation on --data)")
     if test is not None and data.exists() and test.exists() and data.resolve() == test.resolve():
-        raise ValueError(f"--test {test} is the training file: a held-out error needs postures the fits never saw "
-                         f"(--folds K cross-validates on one file)")
+        err_console.print(f"[yellow]warning:[/] --test {test} is the training file: the errors below are training "
+                          f"errors, not held-out ones (--folds K cross-validates on one file)", highlight=False,
+                          soft_wrap=True)
     if folds is not None and folds < 2:
         raise ValueError(f"--folds must be at least 2, got {folds}")
     check_outputs({"--out (compare.json)": out / "compare.json", "--out (compare.png)": out / "compare.png"},

@@ -166,7 +166,8 @@ METHOD_OPTIONS = {**{o: methods.WITH_DIFFEO for o in ("--auto/--no-auto", *KERNE
 
 CONTROL_POINTS_HELP = ("diffeo-linear and its hybrids: fit the momenta on this many control points (k-means among the measurements; "
                        "memory O(M^2), time O(N M^2)) instead of one per measurement, for data sets too large for the "
-                       "dense model; squared loss only, no --std. Default: one per measurement up to 2000 "
+                       "dense model (--std and --loss as for the dense model; huber and cauchy weights cost a pass "
+                       "over the data per round). Default: one per measurement up to 2000 "
                        "measurements, above that ceil(20 d + 9 sqrt(N)) for d joints (at most 3000 coordinates).")
 
 

@@ -222,6 +222,8 @@ def fit_momenta(
     # H_V(0) + H_W(0) = 1/2 P^T G P and H_W(0) = 1/2 P^T K_W P need no shooting.
     res = np.asarray(rep.residual).reshape(r0.shape) - s2 * np.asarray(inv_w) * np.asarray(P)
     err = np.linalg.norm(res, axis=1) / np.sqrt(points)
+    if weights is not None:  # the training error of the measurements in the fit (a left-out one has weight ~0)
+        err = err[np.asarray(weights) > 1e-20] if np.any(np.asarray(weights) > 1e-20) else err
     Pn = np.asarray(P)
     h_w = 0.5 * float(np.sum(Pn * (np.asarray(deform.task_gram(y0, y0)) @ Pn)))
     h_v = 0.5 * float(u @ (G @ u)) - h_w

@@ -388,7 +388,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
             pts = y[:, :dim].reshape(len(y), k, -1)[:, 0]  # the first point moves as much as any
             spread = (float(np.max(np.linalg.norm(pts - pts.mean(axis=0), axis=1))) if n_joints and len(pts) >= 3
                       else np.inf)
-            if not n_joints and units == "mm" and len(pts) and far.max() < 0.01 * reach:
+            if not n_joints and units == "mm" and len(pts) >= 3 and far.max() < 0.01 * reach:
                 # Targets may cluster, but not all within 1% of the reach of the frame's origin: metres read as mm.
                 raise DataFileError(f"{path}: every position lies within {far.max():.3g} m of the origin read in "
                                     f"millimetres, but the robot reaches about {reach:g} m. Are the positions in "
