@@ -286,21 +286,29 @@ def test_default_switch_and_bad_counts():
         control_point_count(101, 100, 2, 2)
 
 
+def _gross_errors(y):
+    """Five of the 144 measurements moved by 2 cm: their indices and the corrupted positions."""
+    bad = np.array([3, 40, 77, 101, 130])
+    y_bad = y.copy()
+    y_bad[bad] += 0.02 * np.random.default_rng(2).choice([-1.0, 1.0], size=(5, 2))
+    return bad, y_bad
+
+
+def _held_out(bench):
+    return lambda cal: float(np.sqrt(np.mean(np.sum((cal.predict(bench.x_test) - bench.y_test) ** 2, axis=1))))
+
+
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_robust_losses_with_control_points(rr, bench, noisy_bench, loss):
     """Huber and Cauchy weights on every measurement's exact leave-one-out residual, with control points: five
     measurements 2 cm off among 144 get the least weights (Cauchy: under 0.01, redescending), the others keep
-    most of theirs, and the held-out error comes back near the clean fit's (the squared loss: 20x). The weights are the loss's at the
-    fit's own residuals (a fixed point)."""
+    most of theirs, and the held-out error comes back near the clean fit's (the squared loss: 20x). The weights
+    are the loss's at the fit's own residuals (a fixed point)."""
     from diffeocal.core import robust
 
     q, y = noisy_bench
-    bad = np.array([3, 40, 77, 101, 130])
-    y_bad = y.copy()
-    y_bad[bad] += 0.02 * np.random.default_rng(2).choice([-1.0, 1.0], size=(5, 2))
-
-    def held_out(cal):
-        return float(np.sqrt(np.mean(np.sum((cal.predict(bench.x_test) - bench.y_test) ** 2, axis=1))))
+    bad, y_bad = _gross_errors(y)
+    held_out = _held_out(bench)
 
     squared = DiffeoLinearCalibrator(rr, auto=True, control_points=40, loss="squared").fit(q, y_bad)
     cal = DiffeoLinearCalibrator(rr, auto=True, control_points=40, loss=loss).fit(q, y_bad)
@@ -352,12 +360,8 @@ def test_control_points_flag_and_leave_out_gross_errors(rr, bench, noisy_bench):
     'auto' leaves them out and the held-out error comes back to within 1.5x of the clean fit's, where the
     squared loss (which only flags them) is several times worse."""
     q, y = noisy_bench
-    bad = np.array([3, 40, 77, 101, 130])
-    y_bad = y.copy()
-    y_bad[bad] += 0.02 * np.random.default_rng(2).choice([-1.0, 1.0], size=(5, 2))
-
-    def held_out(cal):
-        return float(np.sqrt(np.mean(np.sum((cal.predict(bench.x_test) - bench.y_test) ** 2, axis=1))))
+    bad, y_bad = _gross_errors(y)
+    held_out = _held_out(bench)
 
     clean = DiffeoLinearCalibrator(rr, auto=True, control_points=40).fit(q, y)
     flagged = DiffeoLinearCalibrator(rr, auto=True, control_points=40, loss="squared").fit(q, y_bad)
