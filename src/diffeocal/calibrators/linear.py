@@ -236,7 +236,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         from diffeocal.core import robust, sparse
 
         def rounds(loss, w, r, fit, e, v):
-            k = robust.default_constant(loss, e.shape[1] // n_points(self.robot))
+            k = robust.default_constant(loss, robust.point_dimension(e.shape[1], n_points(self.robot)))
             for i in range(1, self.IRLS_ROUNDS + 1):
                 rw = self._flags(e, v, w)
                 w_new = np.maximum(robust.weights(rw.residuals, loss, k), 1e-10)

@@ -128,11 +128,17 @@ def judged(e: np.ndarray, v: np.ndarray, points: int = 1) -> tuple[np.ndarray, n
     with ``points`` measured points (module docstring): ``errors = |e_i| / sqrt(P)`` (metres of one point),
     ``z = errors / sqrt(v_i)``, and the dimension ``m`` of the error judged."""
     e = np.asarray(e, dtype=float)
+    m = point_dimension(e.shape[1], points)
+    errors = np.linalg.norm(e, axis=1) / np.sqrt(int(points))
+    return errors / np.sqrt(np.asarray(v, dtype=float)), errors, m
+
+
+def point_dimension(m: int, points: int = 1) -> int:
+    """The dimension of the error judged per posture: ``m`` residual coordinates over ``points`` measured points."""
     points = int(points)
-    if points < 1 or e.shape[1] % points:
-        raise ValueError(f"{e.shape[1]} residual coordinates do not split into {points} measured points")
-    errors = np.linalg.norm(e, axis=1) / np.sqrt(points)
-    return errors / np.sqrt(np.asarray(v, dtype=float)), errors, e.shape[1] // points
+    if points < 1 or m % points:
+        raise ValueError(f"{m} residual coordinates do not split into {points} measured points")
+    return m // points
 
 
 def loo_standardized(G: np.ndarray, r: np.ndarray, s2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -249,7 +255,7 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
     finite. ``points`` measured points per posture are judged by their RMS (module docstring)."""
     check_loss(loss)
     r = np.asarray(r, dtype=float)
-    n, m = r.shape[0], judged(r[:1], np.ones(1), points)[2]
+    n, m = r.shape[0], point_dimension(r.shape[1], points)
     k = default_constant(loss, m) if constant is None else float(constant)
     thr = outlier_threshold(m, n, alpha)
     out = np.zeros(n, dtype=bool)
