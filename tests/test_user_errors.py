@@ -107,6 +107,33 @@ def test_ik_reads_predicts_output_back(planar, tmp_path):
     assert r.exit_code == 0 and "reached 20 of 20" in _said(r), r.output
 
 
+@pytest.mark.parametrize("method", ["parametric", "diffeo-linear"])
+def test_ik_keeps_the_asked_elbow_branch_beyond_the_nominal_reach(planar, tmp_path, method):
+    """The real arm reaches 1.6 m, the nominal 1.5 m: there the analytic start is the stretched arm (q2 = 0)
+    and the iteration left it on either side. Both branches reach these targets (the model's own predictions
+    at postures on each branch); each solution is on --elbow, at the posture the target came from."""
+    model = planar / "par.dcal"
+    if method != "parametric":
+        model = tmp_path / "d.dcal"
+        r = invoke("calibrate", "--robot", "planar-rr", "--data", planar / "train.csv", "--method", method,
+                   "--out", model)
+        assert r.exit_code == 0, r.output
+    q1 = np.linspace(-3.0, 3.0, 12)
+    for elbow in (1, -1):
+        truth = np.stack([q1, elbow * np.linspace(0.1, 0.4, 12)], axis=1)
+        write_csv(tmp_path / "truth.csv", {"q1": truth[:, 0], "q2": truth[:, 1]})
+        r = invoke("predict", "--model", model, "--joints", tmp_path / "truth.csv", "--out", tmp_path / "t.csv")
+        assert r.exit_code == 0, r.output
+        y = np.loadtxt(tmp_path / "t.csv", delimiter=",", skiprows=1)[:, -2:]
+        assert np.linalg.norm(y, axis=1).min() > 1.5  # beyond the nominal arm's reach
+        r = invoke("ik", "--model", model, "--targets", tmp_path / "t.csv", "--out", tmp_path / "q.csv",
+                   "--elbow", str(elbow))
+        assert r.exit_code == 0 and "reached 12 of 12" in _said(r), r.output
+        q = np.loadtxt(tmp_path / "q.csv", delimiter=",", skiprows=1)
+        assert np.all(q[:, 1] * elbow > 0), q
+        np.testing.assert_allclose(q, truth, atol=1e-6)
+
+
 def test_plan_refuses_a_model_of_another_robot(planar, tmp_path):
     r = invoke("calibrate", "--robot", "planar-rr", "--data", planar / "train.csv", "--method", "diffeo-linear",
                "--out", tmp_path / "d.dcal")

@@ -141,6 +141,7 @@ class TargetSolution:
     angle: np.ndarray
     inside: np.ndarray
     reached: np.ndarray
+    on_branch: np.ndarray | None = None  # 2-link planar arms: the solution is on the asked elbow branch
 
 
 def joint_limits(robot) -> tuple[np.ndarray, np.ndarray]:
@@ -179,6 +180,9 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
     err, ang = errors(q)
     if "elbow" not in opts:  # (a planar arm's analytic branch is its own answer)
         q, err, ang = _restarts(cal, y, q, err, ang, lo, hi, errors, tol, angle_tol, seed)
+    branch = _branch(cal.robot, elbow)
+    if branch is not None:
+        q, err, ang = _onto_branch(cal, y, q, err, ang, branch, errors)
     # Revolute joints may wander past a full turn: each is brought within half a turn of the middle of its range
     # ([-pi, pi] without limits) where the model agrees (every model here is periodic in revolute joints; the
     # check keeps any that is not), so that a joints file reads back (angles beyond a turn are taken for degrees).
@@ -195,7 +199,55 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
         same = (ew <= slack * np.maximum(err, tol)) & (aw <= slack * np.maximum(ang, angle_tol))
         q[same], err[same], ang[same] = qw[same], ew[same], aw[same]
     inside = np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=1)
-    return TargetSolution(q, err, ang, inside, (err <= tol) & (ang <= angle_tol) & inside)
+    on = np.ones(len(q), dtype=bool) if branch is None else _elbow_sign(cal, q) * branch >= 0
+    return TargetSolution(q, err, ang, inside, (err <= tol) & (ang <= angle_tol) & inside & on, on)
+
+
+def _branch(robot, elbow: int | None) -> int | None:
+    """The elbow branch a 2-link planar arm's targets are solved on (+1 unless asked), else None."""
+    if not (hasattr(robot, "ik") and getattr(robot, "n_joints", 0) == 2 and robot.dim == 2):
+        return None
+    return 1 if elbow is None else elbow
+
+
+def _elbow_sign(cal, q: np.ndarray) -> np.ndarray:
+    """The elbow branch of a calibrated 2-link planar arm at ``q: (M, 2)``: ``sign det(dk1/dq)``. It is
+    ``sign sin(q2 + o2)`` for the nominal arm (``l1 l2 sin`` is the determinant), and for ``k1 = psi o k0 o chi``
+    that of the nominal elbow at ``chi(q)``, as the diffeomorphisms' determinants are positive (and a parametric
+    fit's, at its own offset): the branch boundary is where the calibrated arm is stretched or folded."""
+    return np.sign(np.linalg.det(np.asarray(cal.jacobian(q), dtype=float)[:, :2, :2]))
+
+
+ELBOW_STARTS = (0.3, 1.0, 2.0)  # |q2| of the starts that put a wrong-branch solution on its elbow branch
+
+
+def _onto_branch(cal, y, q, err, ang, branch: int, errors):
+    """Solutions on the other elbow branch solved again from starts on the asked one. Beyond the nominal arm's
+    reach (a calibrated arm that is longer) the analytic IK starts the arm stretched, ``q2 = 0``, the singular
+    boundary between the branches, and the iteration leaves it on either side: both branches reach such a
+    target, and the user's ``--elbow`` must hold. A start bends the elbow by ``ELBOW_STARTS`` on the asked side
+    and aims the first link so that the nominal arm points at the target; the closest solution on the branch
+    is kept, and a target reached only on the other branch is reported by ``on_branch``."""
+    rb = cal.robot
+    l1, l2 = (float(v) for v in np.asarray(rb.lengths))
+    o1, o2 = (float(v) for v in np.asarray(rb.offsets))
+    base = np.asarray(rb.base, dtype=float)
+    q, err, ang = q.copy(), err.copy(), ang.copy()
+    d = y[:, :2] - base[:2]
+    aim = np.arctan2(d[:, 1], d[:, 0]) - base[2]
+    for a in ELBOW_STARTS:
+        wrong = _elbow_sign(cal, q) * branch < 0
+        if not wrong.any():
+            break
+        g2 = branch * a
+        q0 = q.copy()
+        q0[wrong, 1] = g2 - o2
+        q0[wrong, 0] = aim[wrong] - np.arctan2(l2 * np.sin(g2), l1 + l2 * np.cos(g2)) - o1
+        qn = np.array(cal.ik(y, q0=q0)[0], dtype=float)
+        en, an = errors(qn)
+        take = wrong & (_elbow_sign(cal, qn) * branch >= 0)
+        q[take], err[take], ang[take] = qn[take], en[take], an[take]
+    return q, err, ang
 
 
 def _start(cal, y: np.ndarray, elbow: int | None) -> dict:

@@ -220,7 +220,9 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     if not reached.all():
         bad = np.flatnonzero(~reached)
         shown = ", ".join(f"line {int(tg.lines[i])} ({err[i]:.3g} m" + (f", {ang[i]:.3g} deg" if pose else "")
-                          + ("" if inside[i] else ", beyond a joint limit") + ")" for i in bad[:10])
+                          + ("" if inside[i] else ", beyond a joint limit")
+                          + ("" if sol.on_branch is None or sol.on_branch[i] else ", on the other elbow branch")
+                          + ")" for i in bad[:10])
         more = f" and {bad.size - 10} more" if bad.size > 10 else ""
         err_console.print(f"[yellow]warning:[/] {bad.size} target(s) not reached: {shown}{more}; out of reach or "
                           f"beyond the joint limits? Their rows hold the closest configuration found",
