@@ -356,7 +356,12 @@ def test_cli_validate_errors_exit_2(files, tmp_path):
 
 
 def test_cli_drift_spatial_models(tmp_path):
-    """A UR5e calibrated twice (parametric, positions): no drift; against a changed arm: drift."""
+    """A UR5e calibrated twice (parametric, positions): no drift, in the sensor and the base frame; measured again
+    with the tracker moved: drift in the sensor frame, none in the base frame (the split of the base rotation
+    against the first joint, which the data cannot tell, differs between fits: that is no drift); against a
+    changed arm: drift in the base frame."""
+    from scipy.spatial.transform import Rotation
+
     from diffeocal.robots.simulated import ElastoGeometricArm, measurement_noise
 
     real = replace(ElastoGeometricArm(seed=0), sag=0.0, gear_deg=(0.0, 0.0))  # geometry only: parametric is exact
@@ -365,13 +370,22 @@ def test_cli_drift_spatial_models(tmp_path):
     e["a"][1] -= 2e-4
     object.__setattr__(changed, "errors", e)
     robot = load_robot("ur5e")
-    for name, arm, seed in (("a", real, 1), ("b", real, 2), ("c", changed, 3)):
+    moved = Rotation.from_rotvec([0.01, -0.02, 0.3]).as_matrix()
+    for name, arm, seed, tracker in (("a", real, 1, False), ("b", real, 2, False), ("c", changed, 3, True),
+                                     ("d", real, 4, True)):
         q = arm.sample(60, seed=seed)
         y = measurement_noise(arm(q), sigma=NOISE, seed=seed + 10)
+        if tracker:
+            y = y @ moved.T + np.array([0.5, -0.2, 0.1])
         ParametricCalibrator(robot).fit(q, y).save(tmp_path / f"{name}.dcal")
     base = ["drift", "--model", str(tmp_path / "a.dcal"), "--samples", "60"]
-    r = runner.invoke(app, [*base, "--model", str(tmp_path / "b.dcal")])
-    assert r.exit_code == 0, r.output
+    for frame in ("sensor", "base"):
+        r = runner.invoke(app, [*base, "--model", str(tmp_path / "b.dcal"), "--frame", frame])
+        assert r.exit_code == 0, r.output
+    r = runner.invoke(app, [*base, "--model", str(tmp_path / "d.dcal")])
+    assert r.exit_code == 1, r.output
+    r = runner.invoke(app, [*base, "--model", str(tmp_path / "d.dcal"), "--frame", "base"])
+    assert r.exit_code == 0 and "is taken out" in _flat(r), r.output
     r = runner.invoke(app, [*base, "--model", str(tmp_path / "c.dcal"), "--frame", "base"])
     assert r.exit_code == 1, r.output
     assert "base frame" in _flat(r)

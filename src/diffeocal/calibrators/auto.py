@@ -566,8 +566,8 @@ class AutoCalibrator(Calibrator):
         self._check_fitted()
         return self.chosen_.predict(q, return_std=return_std)
 
-    def _tangent_covariance(self, q) -> np.ndarray:
-        return self.chosen_._tangent_covariance(q)
+    def _tangent_covariance(self, q, frame: str = "sensor") -> np.ndarray:
+        return self.chosen_._tangent_covariance(q, frame)
 
     def _noise_variance(self):
         return self.chosen_._noise_variance()

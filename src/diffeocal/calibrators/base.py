@@ -269,29 +269,33 @@ class Calibrator:
         cov = self.predictive_covariance(q, noise=noise)
         return np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
 
-    def predictive_covariance(self, q, noise: bool = False) -> np.ndarray:
-        """``(M, d, d)`` posterior covariance blocks of the prediction (units as :meth:`predict_std`)."""
+    def predictive_covariance(self, q, noise: bool = False, frame: str = "sensor") -> np.ndarray:
+        """``(M, d, d)`` posterior covariance blocks of the prediction (units as :meth:`predict_std`), of
+        :meth:`predict_in` ``(q, frame)``: in the robot's ``"base"`` frame, of ``S^-1 y``, which does not depend on
+        the sensor frame's parameters (they are held: a parametric stage's base motion trades off against its
+        first joints, so the sensor-frame covariance turned by ``R^T`` understated it), each 3-block turned by
+        ``R^T`` as :meth:`jacobian_in` turns the Jacobian."""
         self._check_fitted()
         q = self._check_q(q)
-        cov = np.array(self._tangent_covariance(q), dtype=np.float64)
+        S = self._frame_motion(frame)
+        cov = np.array(self._tangent_covariance(q, frame), dtype=np.float64)
         if noise:
             d = cov.shape[1]
             cov[:, np.arange(d), np.arange(d)] += self._noise_variance()
         if self.task == "pose":  # tangent (v, L omega) -> (v, omega)
             cov[:, 3:, :] /= self.orientation_scale
             cov[:, :, 3:] /= self.orientation_scale
-        return cov
-
-    def predict_std_in(self, q, frame: str = "sensor", noise: bool = False) -> np.ndarray:
-        """:meth:`predict_std` in the ``"sensor"`` frame or the robot's ``"base"`` frame (each 3-block of the
-        covariance turned by ``R^T``, as :meth:`jacobian_in` turns the Jacobian)."""
-        cov = self.predictive_covariance(q, noise=noise)
-        S = self._frame_motion(frame)
         if S is not None:
             R = np.zeros((cov.shape[1],) * 2)
             for k in range(0, cov.shape[1], 3):
                 R[k:k + 3, k:k + 3] = S[:3, :3].T
             cov = np.einsum("ab,kbc,dc->kad", R, cov, R)
+        return cov
+
+    def predict_std_in(self, q, frame: str = "sensor", noise: bool = False) -> np.ndarray:
+        """:meth:`predict_std` in the ``"sensor"`` frame or the robot's ``"base"`` frame
+        (:meth:`predictive_covariance`)."""
+        cov = self.predictive_covariance(q, noise=noise, frame=frame)
         return np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
 
     def position_std(self, q, noise: bool = False) -> np.ndarray:
@@ -310,9 +314,10 @@ class Calibrator:
         ref = self._reference_std()
         return self.position_std(q) / max(ref, 1e-300)
 
-    def _tangent_covariance(self, q: np.ndarray) -> np.ndarray:
-        """``(M, m, m)`` in the task space's tangent coordinates (poses: ``(v, L omega)``); each estimator
-        with an uncertainty model overrides it."""
+    def _tangent_covariance(self, q: np.ndarray, frame: str = "sensor") -> np.ndarray:
+        """``(M, m, m)`` in the task space's tangent coordinates (poses: ``(v, L omega)``), in the sensor frame's
+        axes; ``frame="base"``: of ``S^-1 y``, the sensor frame's parameters held (only a parametric stage's
+        covariance changes). Each estimator with an uncertainty model overrides it."""
         raise UncertaintyUnavailable(f"the {self.method} model has no predictive uncertainty")
 
     def _noise_variance(self):

@@ -405,8 +405,8 @@ class DiffeoCalibrator(Calibrator):
         return u["amplitude"] * kernel_covariance(self.robot, self.deformation, self._train_x(), self._factor(), q,
                                                   H, h_of)
 
-    def _tangent_covariance(self, q) -> np.ndarray:
-        return self._kernel_covariance(q)
+    def _tangent_covariance(self, q, frame: str = "sensor") -> np.ndarray:
+        return self._kernel_covariance(q)  # (no sensor-frame parameters: the same in both frames)
 
     def _noise_variance(self):
         return self._uncertainty()["amplitude"] * float(self.hyperparameters["sigma"]) ** 2

@@ -187,12 +187,14 @@ def _kernel_joint(stage, q, H=None, h=None) -> np.ndarray:
     return u["amplitude"] * 0.5 * (cov + cov.T)
 
 
-def joint_covariance(cal, q) -> np.ndarray | None:
+def joint_covariance(cal, q, frame: str = "sensor") -> np.ndarray | None:
     """``(M D, M D)``: the posterior covariance of ``cal``'s predictions at the postures ``q`` across postures
     (the model's error alone, no measurement noise; rows ordered (posture, coordinate), units of
     :meth:`Calibrator.predictive_covariance`: metres, and radians for a pose's rotation), or None where the
     method gives posture-wise blocks only (the GP residual). Raises :class:`UncertaintyUnavailable` where the
-    model has no uncertainty. Its diagonal blocks are ``cal.predictive_covariance(q)``."""
+    model has no uncertainty. Its diagonal blocks are ``cal.predictive_covariance(q)``. ``frame="base"``: of
+    ``predict_in(q, "base")`` in the sensor frame's axes (the sensor frame's parameters held, as
+    :meth:`Calibrator.predictive_covariance` holds them; :func:`_rotate` then turns it)."""
     from diffeocal.calibrators.diffeo import DiffeoCalibrator
     from diffeocal.calibrators.hybrid import ParametricThen
     from diffeocal.calibrators.parametric import ParametricCalibrator
@@ -200,7 +202,7 @@ def joint_covariance(cal, q) -> np.ndarray | None:
     est = _inner(cal)
     q = np.asarray(q, dtype=np.float64)
     if isinstance(est, ParametricThen) and getattr(est.second_, "sparse_", False):  # the two stages add
-        h = est.parametric_.parameter_jacobian(q)
+        h = est.parametric_.parameter_jacobian(q, frame)
         h = h.reshape(-1, h.shape[2])
         cov = est.second_._joint_covariance(q) + h @ est.parametric_._uncertainty()["covariance"] @ h.T
     elif getattr(est, "sparse_", False):
@@ -208,12 +210,12 @@ def joint_covariance(cal, q) -> np.ndarray | None:
     elif isinstance(est, ParametricThen) and isinstance(est.second_, DiffeoCalibrator):
         par = est.parametric_
         H = par.parameter_jacobian(est.second_._train_x())
-        cov = _kernel_joint(est.second_, q, H.reshape(-1, H.shape[2]), par.parameter_jacobian(q))
+        cov = _kernel_joint(est.second_, q, H.reshape(-1, H.shape[2]), par.parameter_jacobian(q, frame))
     elif isinstance(est, DiffeoCalibrator):
         cov = _kernel_joint(est, q)
     elif isinstance(est, ParametricCalibrator):
         P = est._uncertainty()["covariance"]
-        h = est.parameter_jacobian(q)
+        h = est.parameter_jacobian(q, frame)
         h = h.reshape(-1, h.shape[2])
         cov = h @ P @ h.T
     else:
@@ -223,6 +225,61 @@ def joint_covariance(cal, q) -> np.ndarray | None:
         s = np.tile(np.r_[np.ones(3), np.full(3, 1.0 / est.orientation_scale)], q.shape[0])
         cov = cov * s[:, None] * s[None, :]
     return cov
+
+
+GAUGE_RCOND = 1e-8  # singular values of the column-scaled parameter Jacobian below this, relative: a gauge direction
+
+
+def _gauge(cal, q) -> np.ndarray | None:
+    """``(M D, k)``: how ``predict_in(q, "base")`` moves (sensor frame's axes, units of :func:`joint_covariance`)
+    along the ``k`` directions of the parametric stage's parameters that move no sensor-frame prediction at
+    ``q`` and mix the sensor frame with the robot's (a base rotation about the first joint's axis against that
+    joint's offset, a shift along it against its ``d``). The data cannot tell those apart, so two calibrations
+    of one unchanged robot split them differently (each from its own closed-form start of the sensor frame),
+    and their base-frame predictions differ there. None without a parametric stage that identified a base."""
+    from diffeocal.calibrators.parametric import ParametricCalibrator
+
+    est = _inner(cal)
+    par = est if isinstance(est, ParametricCalibrator) else getattr(est, "parametric_", None)
+    if par is None or not any(lab.startswith("base.") for lab in par.selected):
+        return None
+    h = par.parameter_jacobian(q)
+    h = h.reshape(-1, h.shape[2])
+    norms = np.linalg.norm(h, axis=0)
+    scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
+    _, sv, Vt = np.linalg.svd(h * scale, full_matrices=False)
+    null = Vt[sv <= GAUGE_RCOND * max(sv.max(initial=0.0), 1e-300)] * scale  # (k, p), parameter units
+    hb = par.parameter_jacobian(q, "base")
+    A = hb.reshape(-1, hb.shape[2]) @ null.T
+    A = A[:, np.linalg.norm(A, axis=0) > GAUGE_RCOND * max(np.linalg.norm(hb), 1e-300)]
+    if est.task == "pose":  # tangent (v, L omega) -> (v, omega)
+        A = A * np.tile(np.r_[np.ones(3), np.full(3, 1.0 / est.orientation_scale)], q.shape[0])[:, None]
+    return A if A.shape[1] else None
+
+
+def _without_gauge(models, q, d: np.ndarray, C: np.ndarray | None):
+    """``(d, C, k)``: the base-frame changes ``d: (M, D)`` and their covariance without what a motion along the
+    models' gauge directions (:func:`_gauge`, turned into the base frame) explains: ``P d`` and ``P C P`` with
+    ``P`` the projector onto the complement (a least-squares fit of those motions taken out; under no change
+    ``P d`` is zero-mean with covariance ``P C P`` whatever the split, so the test stays exact). ``k``: the
+    directions taken out."""
+    M, D = d.shape
+    A = []
+    for cal in models:
+        g = _gauge(cal, q)
+        if g is not None:
+            R = np.asarray(cal.sensor_from_base_, dtype=float)[:3, :3].T
+            A.append(np.einsum("ab,mbk->mak", np.kron(np.eye(D // 3), R), g.reshape(M, D, -1)).reshape(M * D, -1))
+    if not A:
+        return d, C, 0
+    U, sv, _ = np.linalg.svd(np.hstack(A), full_matrices=False)
+    U = U[:, sv > 1e-10 * sv.max()]
+    flat = d.reshape(-1)
+    flat = flat - U @ (U.T @ flat)
+    if C is not None:
+        CU = C @ U
+        C = C - CU @ U.T - U @ CU.T + U @ (U.T @ CU) @ U.T
+    return flat.reshape(M, D), C, U.shape[1]
 
 
 def _blocks(C: np.ndarray, M: int, D: int) -> np.ndarray:
@@ -539,15 +596,13 @@ def _rotvec(qb, qa) -> np.ndarray:
 
 
 def _rotate(C: np.ndarray, cal, frame: str, M: int, D: int) -> np.ndarray:
-    """``C`` (sensor frame) in the robot's base frame: each 3-block turned by ``R^T``."""
+    """``C: (M D, M D)`` (sensor frame's axes) in the robot's base frame: each 3-block turned by ``R^T``."""
     if frame == "sensor":
         return C
     R = np.asarray(cal.sensor_from_base_, dtype=float)[:3, :3].T
     Rd = np.zeros((D, D))
     for k in range(0, D, 3):
         Rd[k:k + 3, k:k + 3] = R
-    if C.ndim == 3:
-        return np.einsum("ab,mbc,dc->mad", Rd, C, Rd)
     T = np.kron(np.eye(M), Rd)
     return T @ C @ T.T
 
@@ -559,8 +614,8 @@ def _covariances(models, q, frame, notes: list, names) -> tuple[np.ndarray | Non
     joint, blocks = [], []
     for cal, name in zip(models, names):
         try:
-            C = joint_covariance(cal, q)
-            B = cal.predictive_covariance(q) if C is None else None
+            C = joint_covariance(cal, q, frame)
+            B = cal.predictive_covariance(q, frame=frame) if C is None else None
         except UncertaintyUnavailable as e:
             notes.append(f"{name}: {e}; the decision rests on the threshold alone")
             return None, None
@@ -568,7 +623,7 @@ def _covariances(models, q, frame, notes: list, names) -> tuple[np.ndarray | Non
         if C is None:
             notes.append(f"{name}: its method gives each posture's covariance but not their correlation; the "
                          f"p-value is a bound valid under any correlation (conservative)")
-            blocks.append(_rotate(B, cal, frame, M, D))
+            blocks.append(B)
         else:
             C = _rotate(C, cal, frame, M, D)
             joint.append(C)
@@ -642,6 +697,12 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
     notes: list[str] = []
     change = _differences(a, b, q, frame)
     M, D = change.shape
+    if frame == "base":
+        change, _, k = _without_gauge((a, b), q, change, None)
+        if k:
+            notes.append(f"base frame: the part of the change that {k} motion(s) of the sensor frame against the "
+                         f"robot's own parameters explain (a rotation about the first joint's axis against its "
+                         f"offset, say) is taken out: the measurements cannot tell those apart")
     dim, points = robot.dim, n_points(robot)
     pos = error_norms(change[:, :dim], 0.0, points)  # several markers: the RMS over them, metres of one point
     ang = np.degrees(np.linalg.norm(change[:, dim:], axis=1)) if a.task == "pose" else None
@@ -654,6 +715,10 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
                      f"std over {EXTRAPOLATION_FACTOR:g}x its value there) and are left out")
     qi, di = q[inside], change[inside]
     C, B = _covariances((a, b), qi, frame, notes, names)
+    if frame == "base":
+        di, C, _ = _without_gauge((a, b), qi, _differences(a, b, qi, frame), C)
+        if C is not None:
+            B = _blocks(C, int(inside.sum()), D)
     if B is None:
         sig, sigma = Significance("none", None, D, None, int(inside.sum())), None
     else:

@@ -221,7 +221,7 @@ class GPResidualCalibrator(Calibrator):
             self._unc_loo = (scale, float(np.percentile(np.sqrt(np.maximum(loo, 0.0) * sd2 * scale), REFERENCE_PERCENTILE)))
         return self._unc_loo
 
-    def _tangent_covariance(self, q) -> np.ndarray:
+    def _tangent_covariance(self, q, frame: str = "sensor") -> np.ndarray:
         """``scale sd_a^2 (c - k^T (K + s I)^-1 k)`` on the diagonal: one GP, shared by the standardized
         outputs, its amplitude rescaled by the leave-one-out residuals (:meth:`_loo`)."""
         var = np.asarray(_gp_variance(self.robot, self.state_, self._factor(), jnp.asarray(q)))

@@ -278,7 +278,7 @@ class ParametricThen(Calibrator):
         self._check_fitted()
         return self._mean_std(self.second_.predict(q), q, return_std)
 
-    def _tangent_covariance(self, q) -> np.ndarray:
+    def _tangent_covariance(self, q, frame: str = "sensor") -> np.ndarray:
         """Both stages' uncertainty (docs/method.md section 15). Before a diffeo stage the geometry was fitted by
         generalized least squares under that stage's covariance (:func:`generalized`), which makes the
         pipeline universal kriging: the kernel stage's posterior plus ``s^2 R^T (H^T A^-1 H)^+ R``, the
@@ -289,9 +289,10 @@ class ParametricThen(Calibrator):
         so errs on the wide side."""
         second, par = self.second_, self.parametric_
         if isinstance(second, DiffeoCalibrator) and not getattr(second, "sparse_", False):
-            H = par.parameter_jacobian(second._train_x())
-            return second._kernel_covariance(q, H.reshape(-1, H.shape[2]), par.parameter_jacobian)
-        return second._tangent_covariance(q) + par._tangent_covariance(q)
+            H = par.parameter_jacobian(second._train_x())  # (the fit's design: the training data's frame)
+            return second._kernel_covariance(q, H.reshape(-1, H.shape[2]),
+                                             lambda x: par.parameter_jacobian(x, frame))
+        return second._tangent_covariance(q, frame) + par._tangent_covariance(q, frame)
 
     def _noise_variance(self):
         return self.second_._noise_variance()

@@ -359,9 +359,9 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
                                  np.asarray(sparse.nystrom_factor(self.robot, self.deformation, self.x_)))
         return self._unc_factors
 
-    def _tangent_covariance(self, q) -> np.ndarray:
+    def _tangent_covariance(self, q, frame: str = "sensor") -> np.ndarray:
         if not self.sparse_:
-            return super()._tangent_covariance(q)
+            return super()._tangent_covariance(q, frame)
         from diffeocal.core import sparse
 
         u = self._uncertainty()

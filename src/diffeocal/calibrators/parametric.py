@@ -814,22 +814,28 @@ class ParametricCalibrator(Calibrator):
         return out
 
     # --- predictive uncertainty (docs/method.md section 15) ---------------------------------
-    def parameter_jacobian(self, q) -> np.ndarray:
+    def parameter_jacobian(self, q, frame: str = "sensor") -> np.ndarray:
         """``(M, m, p)``: the derivative of the prediction (tangent coordinates) in the selected parameters at
-        the identified values."""
+        the identified values. ``frame="base"``: of ``S^-1 y`` in the sensor frame's axes, zero in the sensor
+        frame's own parameters (``base.*``: ``S^-1 y`` is the robot's chain alone, ``S`` their motion)."""
         q = self._check_q(q)
         space, st = self.task_space, self.parameterization.structure
         qj = jnp.asarray(q)
         z = _points(space, self.robot_, qj)  # the residual's Jacobian at its own prediction: d minus = I
         J = np.asarray(_jacobian_jit(st, space, self.model0, jnp.asarray(self.delta_), qj, z))
-        return J.reshape(q.shape[0], self.tangent_dim, -1)[:, :, self.mask]
+        J = J.reshape(q.shape[0], self.tangent_dim, -1)[:, :, self.mask]
+        if frame == "base":
+            J[:, :, [lab.startswith("base.") for lab in self.selected]] = 0.0
+        elif frame != "sensor":
+            raise ValueError(f"frame must be 'sensor' or 'base', got {frame!r}")
+        return J
 
     def _uncertainty(self) -> dict:
         return self._stored_uncertainty("parameter covariance", "it had no residual degrees of freedom")
 
-    def _tangent_covariance(self, q) -> np.ndarray:
+    def _tangent_covariance(self, q, frame: str = "sensor") -> np.ndarray:
         cov = self._uncertainty()["covariance"]
-        h = self.parameter_jacobian(q)
+        h = self.parameter_jacobian(q, frame)
         return np.einsum("iap,pr,ibr->iab", h, cov, h)
 
     def _noise_variance(self):
