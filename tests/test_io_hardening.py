@@ -158,6 +158,28 @@ def test_line_numbers_count_blank_and_multiline_rows(tmp_path):
     _csv_fails(p, r"line 4, column q2: 'abc'", columns="x=x")
 
 
+def test_comment_lines_and_trailing_commas_as_spreadsheets_and_trackers_write(tmp_path):
+    """``#`` lines are comments (line numbers still count them); a trailing comma on every line is no column; an
+    empty column name elsewhere, and an upper-case header, get a message that says what is wrong."""
+    m = read_measurements(_write(tmp_path, "# tracker export\n" + GOOD.replace("1.0,2.0", "# 9,9\n1.0,2.0")), 2, 2)
+    np.testing.assert_allclose(m.q[:, 0], [0.1, 0.3, 1.0])
+    assert m.lines.tolist() == [3, 4, 6]
+    trailing = "".join(line + ",\n" for line in GOOD.splitlines())
+    m = read_measurements(_write(tmp_path, trailing, "t.csv"), 2, 2)
+    np.testing.assert_allclose(m.y, read_measurements(_write(tmp_path, GOOD, "g.csv"), 2, 2).y)
+    # a trailing column that holds a value somewhere is no trailing comma
+    held = trailing.replace("0.3,-0.4,1.1,0.3,", "0.3,-0.4,1.1,0.3,7")
+    _csv_fails(_write(tmp_path, held, "h.csv"), r"line 1: column 5 of the header has no name")
+    _csv_fails(_write(tmp_path, "q1,,q2,x,y\n0,1,0,1,1\n", "e.csv"), r"line 1: column 2 of the header has no name")
+    _csv_fails(_write(tmp_path, GOOD.replace("q1,q2,x,y", "Q1,Q2,X,Y"), "u.csv"),
+               r"missing column\(s\) q1, q2, x, y.*case-sensitive \(the header has Q1 for q1, Q2 for q2, X for x")
+
+
+def test_a_huge_finite_position_is_named_by_its_value(tmp_path):
+    p = _write(tmp_path, GOOD.replace("1.1,0.3", "1e308,0.3"))
+    _csv_fails(p, r"line 3: position 1e\+308 m from the base", reach=1.5)
+
+
 # --- writing files: atomic, and output paths checked ------------------------------------------------
 
 def _no_temp_files(folder):

@@ -248,6 +248,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         raise DataFileError(f"{path}: the file is empty; expected a header row {','.join(qcols + pcols)}")
     header_line, header = rows[0]
     header = [h.strip() for h in header]
+    rows = [rows[0], *_without_trailing_empty(path, header, rows[1:])]
     _check_header(path, header_line, header)
     absent = [h for h in src.values() if h not in header]
     if absent:
@@ -276,6 +277,10 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
             names += (f"; the file has {len(several)} measured points per row: fit them together with --columns "
                       f"'{';'.join(f'p{j}=x{j},y{j},z{j}' for j in several)}', or "
                       f"one with --columns 'p=x1,y1,z1'")
+        lower = {h.lower(): h for h in header}
+        cased = [f"{lower[name(c).lower()]} for {name(c)}" for c in missing if name(c).lower() in lower]
+        if cased:
+            names += f"; column names are case-sensitive (the header has {', '.join(cased)})"
         raise DataFileError(f"{path}: line {header_line}: missing column(s) {what}"
                             f"; the robot has {n_joints} joints{names}, so the header must be "
                             f"{','.join(name(c) for c in qcols + pcols)}, or pass --columns to say which columns "
@@ -377,7 +382,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         if k > 1:
             _check_distinct_points(path, y[:, :dim], k, [name(c) for c in pcols])
         if reach is not None and y.size:
-            far = np.linalg.norm(y[:, :dim].reshape(len(y) * k, -1), axis=1).reshape(len(y), k).max(axis=1)
+            far = _lengths(y[:, :dim].reshape(len(y) * k, -1)).reshape(len(y), k).max(axis=1)
             i = int(np.argmax(far))
             if far[i] > 10 * reach + 1.0:
                 hint = " Are the positions in millimetres? Then pass --units mm." if units == "m" else ""
@@ -404,6 +409,12 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     return Measurements(q, y, str(path), lines, {c: name(c) for c in wanted}, ignored, np.asarray(index, dtype=int))
 
 
+def _lengths(v: np.ndarray) -> np.ndarray:
+    """Row norms of ``v: (N, d)`` without overflow (a value of 1e308 is finite, its square is not)."""
+    big = np.max(np.abs(v), axis=1, keepdims=True) if v.size else np.zeros((len(v), 1))
+    return big[:, 0] * np.linalg.norm(v / np.where(big > 0, big, 1.0), axis=1)
+
+
 def _check_distinct_points(path: Path, y: np.ndarray, k: int, names: list[str]) -> None:
     """Two measured points that coincide in every row (a copied column group) are one point counted twice."""
     pts = y.reshape(len(y), k, 3)
@@ -421,7 +432,8 @@ def _check_file(path: Path) -> None:
 
 
 def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
-    """The file's non-blank CSV rows as ``(line, fields)``, ``line`` the file line a row starts on.
+    """The file's non-blank CSV rows as ``(line, fields)``, ``line`` the file line a row starts on; rows
+    whose first field starts with ``#`` are comments (a tracker's export often opens with some).
 
     Checks that the file is UTF-8 text (a UTF-8 byte-order mark, as spreadsheets write, is skipped) and
     well-formed CSV (quotes closed, fields within the csv module's size limit); each failure names the line
@@ -442,7 +454,7 @@ def _parse_rows(path: Path, f) -> list[tuple[int, list[str]]]:
     try:
         for r in reader:
             start, end = end + 1, reader.line_num
-            if r and any(c.strip() for c in r):
+            if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#"):
                 rows.append((start, r))
     except csv.Error as e:
         raise DataFileError(_csv_error(path, end + 1, reader.line_num, e)) from None
@@ -502,11 +514,27 @@ def _delimiter_hint(name: str) -> str:
             f"points, not commas)")
 
 
+def _without_trailing_empty(path: Path, header: list[str], rows: list[tuple[int, list[str]]]):
+    """The data rows without the trailing columns that have no name and no value in any row (a trailing comma
+    on every line, as spreadsheets write): such a column holds nothing, and reading it as one misled."""
+    k = len(header)
+    while k > 1 and header[k - 1] == "" and all(len(r) < k or not r[k - 1].strip() for _, r in rows):
+        k -= 1
+    if k == len(header):
+        return rows
+    del header[k:]
+    return [(line, r[:k] if len(r) > k else r) for line, r in rows]
+
+
 def _check_header(path: Path, line: int, header: list[str]) -> None:
     """The header (names stripped): not one field holding another delimiter's columns, printable names
-    (an invisible character would make a column look right and not match), none repeated."""
+    (an invisible character would make a column look right and not match), none empty, none repeated."""
     if len(header) == 1 and _other_delimiter(header[0]):
         raise DataFileError(f"{path}: line {line}: {_delimiter_hint(_other_delimiter(header[0]))}")
+    empty = [i + 1 for i, h in enumerate(header) if not h]
+    if empty:
+        raise DataFileError(f"{path}: line {line}: column {', '.join(map(str, empty))} of the header has no name "
+                            f"(two commas in a row, or a trailing comma where the rows hold values there?)")
     for h in header:
         if not h.isprintable():
             why = ("a quoted field runs over several lines (a quote that is closed too late?)" if "\n" in h
