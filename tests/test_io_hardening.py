@@ -175,6 +175,14 @@ def test_comment_lines_and_trailing_commas_as_spreadsheets_and_trackers_write(tm
                r"missing column\(s\) q1, q2, x, y.*case-sensitive \(the header has Q1 for q1, Q2 for q2, X for x")
 
 
+def test_joint_columns_of_other_names_get_a_columns_suggestion(tmp_path):
+    p = _write(tmp_path, "shoulder,elbow\n0.1,0.2\n0.3,0.4\n")
+    msg = _csv_fails(p, r"missing column\(s\) q1, q2", positions="ignore")
+    assert "header must be q1,q2[,...]" in msg and "--columns 'q=shoulder,elbow'" in msg
+    m = read_measurements(p, 2, 2, positions="ignore", columns="q=shoulder,elbow")
+    np.testing.assert_allclose(m.q, [[0.1, 0.2], [0.3, 0.4]])
+
+
 def test_a_huge_finite_position_is_named_by_its_value(tmp_path):
     p = _write(tmp_path, GOOD.replace("1.1,0.3", "1e308,0.3"))
     _csv_fails(p, r"line 3: position 1e\+308 m from the base", reach=1.5)

@@ -281,10 +281,14 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         cased = [f"{lower[name(c).lower()]} for {name(c)}" for c in missing if name(c).lower() in lower]
         if cased:
             names += f"; column names are case-sensitive (the header has {', '.join(cased)})"
+        need = qcols + (pcols if positions == "required" else ())
+        others = [h for h in header if h not in {name(c) for c in pcols + ocols}]
+        suggest = (f" (--columns 'q={','.join(others)}' if those are the joints, in the robot's order)"
+                   if any(c in qcols for c in missing) and len(others) == n_joints and not mapped else "")
         raise DataFileError(f"{path}: line {header_line}: missing column(s) {what}"
                             f"; the robot has {n_joints} joints{names}, so the header must be "
-                            f"{','.join(name(c) for c in qcols + pcols)}, or pass --columns to say which columns "
-                            f"hold what")
+                            f"{','.join(name(c) for c in need)}{'' if positions == 'required' else '[,...]'}, or "
+                            f"pass --columns to say which columns hold what{suggest}")
     if not mapped and positions != "ignore":
         allowed = {name(c) for c in qcols + pcols + ocols}
         extra = [c for c in header if c not in allowed
