@@ -40,6 +40,33 @@ def test_measurements_in_another_frame_get_the_rigid_frames_first(tracker_case, 
     np.testing.assert_allclose(cal.sensor_from_base_[:3, 3], [2.0, -1.0, 0.3], atol=1e-3)
 
 
+def test_another_frame_is_found_with_a_marker_far_from_the_nominal_tool():
+    """A marker 8 cm from the nominal tool point, seen by a camera 0.5 m away: the motion alone leaves 8 cm
+    (under the 10x rule), the motion with the marker's offset the noise."""
+    import jax
+    from scipy.spatial.transform import Rotation
+
+    from diffeocal.calibrators.frames import FRAME_GAIN, kabsch, other_frame_evidence, rigid_and_points
+    from diffeocal.robots import load_robot
+
+    r = load_robot("ur5e")
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-np.pi, np.pi, (40, 6))
+    T = np.array(jax.vmap(r.transform)(q))
+    marker = np.array([0.05, -0.04, 0.05])  # in the frame transform() gives
+    pts = np.einsum("nab,b->na", T[:, :3, :3], marker) + T[:, :3, 3]
+    R0 = Rotation.from_rotvec([0.0, 0.1, 0.4])
+    y = R0.apply(pts) + np.array([0.3, 0.4, 0.1]) + rng.normal(0, 1e-4, (40, 3))
+    nominal = np.array(jax.vmap(r.fk)(q))
+    R, t = kabsch(nominal, y)
+    rms = np.sqrt(np.mean(np.sum((y - nominal) ** 2, axis=1)))
+    assert rms < FRAME_GAIN * np.sqrt(np.mean(np.sum((y - nominal @ R.T - t) ** 2, axis=1)))
+    R, t, left = rigid_and_points(r, q, y)
+    assert left < 3e-4
+    np.testing.assert_allclose(R, R0.as_matrix(), atol=1e-3)
+    assert "with the measured point's offset on the last link" in other_frame_evidence(r, q, y)
+
+
 def test_frame_base_fits_as_told_and_parametric_without_base_is_warned(tracker_case, tmp_path):
     r = invoke("calibrate", "--robot", "ur5e", "--data", tracker_case / "train.csv", "--out", tmp_path / "m.dcal",
                "--method", "diffeo-linear", "--frame", "base")

@@ -137,8 +137,8 @@ def test_targets_messages_speak_of_targets(tmp_path):
 def test_radians_read_with_degrees(tmp_path, rng):
     q = rng.uniform(-3, 3, (8, 2))
     write_measurements(tmp_path / "r.csv", q, rng.uniform(-1, 1, (8, 2)))
-    _csv_fails(tmp_path / "r.csv", r"with --degrees every joint angle is within ±6.3 degrees: these look like radians; "
-               r"drop --degrees", degrees=True)
+    _csv_fails(tmp_path / "r.csv", r"with --degrees every joint angle is within ±6.28 degrees, the joints' range in "
+               r"radians: these look like radians; drop --degrees", degrees=True)
     # real degrees, few rows, all near zero, prismatic joints: left alone
     write_measurements(tmp_path / "d.csv", np.rad2deg(q), rng.uniform(-1, 1, (8, 2)))
     np.testing.assert_allclose(read_measurements(tmp_path / "d.csv", 2, 2, degrees=True).q, q)
@@ -181,6 +181,19 @@ def test_joint_columns_of_other_names_get_a_columns_suggestion(tmp_path):
     assert "header must be q1,q2[,...]" in msg and "--columns 'q=shoulder,elbow'" in msg
     m = read_measurements(p, 2, 2, positions="ignore", columns="q=shoulder,elbow")
     np.testing.assert_allclose(m.q, [[0.1, 0.2], [0.3, 0.4]])
+
+
+def test_angles_within_wide_joint_limits_are_radians(tmp_path):
+    """A joint with limits of +-7.85 rad (450 deg): 7.7 rad is read as radians, 8.5 rad is refused as beyond
+    them, and --degrees refuses the radians file (it once read one value past 2 pi as permission)."""
+    rows = "".join(f"{a},{b},1,0.5\n" for a, b in [(0.1, 7.7), (-2.0, 3.0), (1.0, -6.5), (2.5, 0.4), (-1.2, 1.9)])
+    p = _write(tmp_path, "q1,q2,x,y\n" + rows)
+    m = read_measurements(p, 2, 2, angle_limit=[np.pi, 7.85])
+    assert m.q[0, 1] == 7.7
+    _csv_fails(p, r"line 2, column q2: 7.7 rad is more than a full turn")
+    _csv_fails(p, r"with --degrees every joint angle is within ±7.85 degrees", degrees=True, angle_limit=[np.pi, 7.85])
+    p = _write(tmp_path, "q1,q2,x,y\n" + rows.replace("7.7", "8.5"), "far.csv")
+    _csv_fails(p, r"8.5 rad is beyond the joint's limits \(±7.85 rad\)", angle_limit=[np.pi, 7.85])
 
 
 def test_a_huge_finite_position_is_named_by_its_value(tmp_path):

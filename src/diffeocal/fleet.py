@@ -197,7 +197,7 @@ def _calibrate_file(path: Path, robot_spec: dict, model_path: Path, t0: float, w
                     degrees, units, ignore_orientation, frame, holdout, seed) -> RobotResult:
     from diffeocal.calibrators import build
     from diffeocal.calibrators.nominal import NominalModel
-    from diffeocal.io.data import DataFileError, read_measurements
+    from diffeocal.io.data import DataFileError, angle_limit, read_measurements
     from diffeocal.resources import check_fit_memory
     from diffeocal.robots import from_spec
     from diffeocal.stats import error_norms, summary
@@ -207,7 +207,7 @@ def _calibrate_file(path: Path, robot_spec: dict, model_path: Path, t0: float, w
     meas = read_measurements(path, robot.n_joints, robot.dim, revolute=robot.revolute, degrees=degrees, units=units,
                              columns=columns, joint_names=getattr(robot, "joint_names", None),
                              orientation="ignore" if ignore_orientation else "auto", reach=robot.reach,
-                             min_rows=min_rows, check_duplicates=True)
+                             min_rows=min_rows, check_duplicates=True, angle_limit=angle_limit(robot))
     n = len(meas.q)
     train, test = holdout_split(n, holdout, seed, path.name)
     if len(train) < min_rows:

@@ -140,9 +140,10 @@ def _main_options(cache: bool = typer.Option(True, "--cache/--no-cache", help="K
 def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orientation=False, quiet=False,
           exclude=None, **kw):
     """Read a measurement CSV for ``robot`` and say which columns came from where when they were renamed."""
-    from diffeocal.io.data import read_measurements
+    from diffeocal.io.data import angle_limit, read_measurements
 
     kw.setdefault("reach", robot.reach)
+    kw.setdefault("angle_limit", angle_limit(robot))
     meas = read_measurements(path, robot.n_joints, robot.dim, revolute=robot.revolute, degrees=degrees, units=units,
                              columns=columns, joint_names=getattr(robot, "joint_names", None),
                              orientation="ignore" if ignore_orientation else "auto", exclude_lines=_lines(exclude),

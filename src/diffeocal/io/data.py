@@ -216,7 +216,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
                       min_rows: int = 1, reach: float | None = None, check_duplicates: bool = False,
                       ignore_joint_columns: bool = False, columns: str | dict | None = None,
                       joint_names: tuple[str, ...] | None = None, orientation: str = "auto",
-                      exclude_lines=()) -> Measurements:
+                      exclude_lines=(), angle_limit=None) -> Measurements:
     """Read and validate a measurement CSV.
 
     ``positions``: "required" (calibration, evaluation), "optional" (present columns are read) or
@@ -227,7 +227,9 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     rejects repeated configurations. ``columns``: a column mapping (:func:`parse_columns`); columns it
     leaves out are ignored. ``joint_names``: the robot's joint names, read as joint columns when the
     file has them and no ``q1..qn`` (a URDF robot's CSV). ``exclude_lines``: file line numbers (the header
-    is line 1) to leave out, as ``diffeocal check`` lists them.
+    is line 1) to leave out, as ``diffeocal check`` lists them. ``angle_limit: (n,)``: each joint's largest
+    ``|angle|`` in radians from its limits (infinite or absent: one turn); a revolute angle beyond both a turn
+    and it is taken for degrees, and ``degrees`` refuses a file whose every angle lies within them (radians).
     """
     path = Path(path)
     if units not in LENGTH_UNITS:
@@ -365,14 +367,18 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     lines = np.asarray(lines)
     q = arr[:, :n_joints].copy()
     rev = np.asarray(revolute, dtype=bool).reshape(n_joints)
+    lim = np.full(n_joints, np.inf) if angle_limit is None else np.abs(np.asarray(angle_limit, dtype=float))
+    turn = np.where(np.isfinite(lim), np.maximum(2 * np.pi, lim), 2 * np.pi)  # the widest radians a joint takes
     if degrees:
-        _check_not_radians(path, q[:, rev])
+        _check_not_radians(path, q[:, rev], turn[rev])
         q[:, rev] = np.deg2rad(q[:, rev])
-    elif rev.any() and q.size and np.max(np.abs(q[:, rev])) > 2 * np.pi + 1e-6:
-        i, j = np.unravel_index(np.argmax(np.abs(q[:, rev])), q[:, rev].shape)
+    elif rev.any() and q.size and np.any(np.abs(q[:, rev]) > turn[rev] + 1e-6):
+        i, j = np.unravel_index(np.argmax(np.abs(q[:, rev]) - turn[rev]), q[:, rev].shape)
         col = np.flatnonzero(rev)[j]
-        raise DataFileError(f"{path}: line {lines[i]}, column {_label(qcols[col], src)}: {q[i, col]:g} rad is more "
-                            f"than a full turn; are the joint angles in degrees? Then pass --degrees")
+        beyond = (f"beyond the joint's limits (±{turn[col]:.4g} rad)" if turn[col] > 2 * np.pi
+                  else "more than a full turn")
+        raise DataFileError(f"{path}: line {lines[i]}, column {_label(qcols[col], src)}: {q[i, col]:g} rad is "
+                            f"{beyond}; are the joint angles in degrees? Then pass --degrees")
     if (~rev).any() and q.size and np.max(np.abs(q[:, ~rev])) > PRISMATIC_MAX:
         i, j = np.unravel_index(np.argmax(np.abs(q[:, ~rev])), q[:, ~rev].shape)
         col = np.flatnonzero(~rev)[j]
@@ -559,17 +565,26 @@ def _check_no_extra_joints(path: Path, line: int, header: list[str], joints: set
                             f"columns are the joints")
 
 
-def _check_not_radians(path: Path, angles: np.ndarray) -> None:
-    """With ``--degrees``: not every revolute angle within +-2 pi (radians read as degrees would make every
-    configuration lie within a few degrees of zero, which no calibration data does). At least
-    :data:`RADIANS_AS_DEGREES_MIN_ROWS` rows, and some angle beyond 1 (a file of postures all within a
-    degree of zero is left alone: it says nothing about the unit)."""
+def angle_limit(robot) -> np.ndarray | None:
+    """``(n,)``: each joint's largest ``|angle|`` from the robot's limits (``lower``/``upper``; infinite where it
+    has none), for :func:`read_measurements`; None for a robot without limits."""
+    lo, hi = getattr(robot, "lower", None), getattr(robot, "upper", None)
+    if lo is None or hi is None:
+        return None
+    return np.maximum(np.abs(np.asarray(lo, dtype=float)), np.abs(np.asarray(hi, dtype=float)))
+
+
+def _check_not_radians(path: Path, angles: np.ndarray, turn: np.ndarray) -> None:
+    """With ``--degrees``: not every revolute angle within its joint's radians, ``turn: (k,)`` (+-2 pi, or its
+    limits where wider: radians read as degrees would make every configuration lie within a few degrees of
+    zero, which no calibration data does). At least :data:`RADIANS_AS_DEGREES_MIN_ROWS` rows, and some angle
+    beyond 1 (a file of postures all within a degree of zero is left alone: it says nothing about the unit)."""
     if len(angles) < RADIANS_AS_DEGREES_MIN_ROWS or not angles.size:
         return
     top = float(np.max(np.abs(angles)))
-    if 1.0 < top <= 2 * np.pi + 1e-6:
-        raise DataFileError(f"{path}: with --degrees every joint angle is within ±{2 * np.pi:.1f} degrees: these "
-                            f"look like radians; drop --degrees")
+    if top > 1.0 and np.all(np.abs(angles) <= turn + 1e-6):
+        raise DataFileError(f"{path}: with --degrees every joint angle is within ±{float(np.max(turn)):.3g} "
+                            f"degrees, the joints' range in radians: these look like radians; drop --degrees")
 
 
 def _unit_quaternions(path: Path, quat: np.ndarray, lines: np.ndarray, names) -> np.ndarray:
