@@ -215,6 +215,7 @@ def test_saved_specs_load_back_exactly(tmp_path, ur5e_urdf):
     ({"kind": "poe", "joints": [{"screw": [0, 0, 1, 0, 0]}]}, "screw must be a list of 6"),
     ({"kind": "poe", "joints": [{"screw": [0, 0, 1, 0, 0, 0], "typ": "revolute"}]}, "unknown key 'typ'"),
     ({"kind": "poe", "joints": [{"screw": [0, 0, 1, 0, 0, 0]}], "home": [[1, 0, 0, 0]]}, "home must be a 4x4"),
+    ({"kind": "poe", "joints": [{"screw": [0, 0, 1, 0, 0, 0.5]}]}, r"revolute, but its screw has a pitch"),
     ({"kind": "urdf", "joints": [{"type": "revolute", "xyz": [0, 0, 0], "rpy": [0, 0, 0], "axis": [0, 0, 0]}]},
      "joint 1 has a zero axis vector"),
     ({"kind": "urdf", "joints": [{"type": "fixed", "xyz": [0, 0, 0], "rpy": [0, 0, 0], "axis": [0, 0, 1]}]},
@@ -233,6 +234,16 @@ def test_saved_specs_load_back_exactly(tmp_path, ur5e_urdf):
 ])
 def test_other_kinds_field_errors(tmp_path, spec, match):
     _fails(_write(tmp_path / "spec.json", json.dumps(spec)), r"spec\.json: .*" + match)
+
+
+def test_poe_screws_are_scaled_to_a_unit_axis(tmp_path):
+    """[0, 2, 0, -0.6, 0, 0] turned its joint by 2 q; a prismatic [0, 0, 0, 0, 0, 2] moved 2 m per metre."""
+    spec = {"kind": "poe", "home": [[1, 0, 0, 0.5], [0, 1, 0, 0], [0, 0, 1, 0.3], [0, 0, 0, 1]],
+            "joints": [{"screw": [0, 0, 1, 0, 0, 0]}, {"screw": [0, 2, 0, -0.6, 0, 0]},
+                       {"screw": [0, 0, 0, 0, 0, 2], "type": "prismatic"}]}
+    r = load_robot(_write(tmp_path / "poe.json", json.dumps(spec)))
+    np.testing.assert_allclose(np.asarray(r.screws)[1:], [[0, 1, 0, -0.3, 0, 0], [0, 0, 0, 0, 0, 1]])
+    np.testing.assert_allclose(np.asarray(r.fk(np.array([0.0, 0.0, 0.25]))), [0.5, 0.0, 0.55], atol=1e-12)
 
 
 # --- 4. URDF structure --------------------------------------------------------------------------------

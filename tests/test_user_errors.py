@@ -186,3 +186,20 @@ def test_parametric_keeps_barely_determined_directions_at_nominal():
     assert np.max(np.abs(d)) < 0.01, d
     assert np.linalg.norm(cal.predict(qt) - arm(qt), axis=1).mean() < 0.5e-3
     assert any(lab.startswith("d[") for lab in cal.report_["identifiability"]["non_estimable"])
+
+
+@pytest.mark.parametrize("method", ["parametric", "diffeo-linear", "parametric+diffeo-linear", "gp", "auto"])
+def test_python_fits_refuse_millimetres_and_degrees_as_the_command_line_does(method):
+    """A fit on positions in millimetres or angles in degrees ran, its lengths absorbing the factor (a
+    parametric UR5e put its base 142 m up with a training error that read like 0.18 mm)."""
+    import diffeocal
+    from diffeocal.robots.simulated import ElastoGeometricRR
+
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-np.pi, np.pi, (30, 2))
+    y = ElastoGeometricRR()(q)
+    est = diffeocal.build(method, diffeocal.PlanarChain((1.0, 0.5)))
+    with pytest.raises(ValueError, match="are the positions in millimetres"):
+        est.fit(q, 1000 * y)
+    with pytest.raises(ValueError, match="are the angles in degrees"):
+        est.fit(np.degrees(q), y)

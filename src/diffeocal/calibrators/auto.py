@@ -322,6 +322,7 @@ class AutoCalibrator(Calibrator):
         t0 = time.perf_counter()
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
+        self._check_units(q, y)
         lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
         say = progress_of(self.options)
         elastic = self._elastic_for(q.shape[0], y.shape[1])

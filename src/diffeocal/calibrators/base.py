@@ -117,6 +117,32 @@ class Calibrator:
             raise ValueError("configurations hold NaN or infinite values")
         return q
 
+    def _check_units(self, q: np.ndarray, y: np.ndarray) -> None:
+        """Measurements in the units the model works in, as the command line's reader checks them: revolute
+        angles within a turn, or the joint's limits where wider (else degrees?), positions within ten reaches
+        (and a metre) of the base (else millimetres?). A fit on the wrong units runs, and its lengths absorb
+        the factor."""
+        from diffeocal.io.data import angle_limit
+
+        rev = np.asarray(self.robot.revolute, dtype=bool)
+        lim = angle_limit(self.robot)
+        turn = np.full(q.shape[1], 2 * np.pi) if lim is None else np.where(np.isfinite(lim), np.maximum(
+            2 * np.pi, lim), 2 * np.pi)
+        over = np.abs(q[:, rev]) > turn[rev] + 1e-6
+        if over.any():
+            i, j = np.argwhere(over)[0]
+            col = int(np.flatnonzero(rev)[j])
+            raise ValueError(f"configurations: q[{i}, {col}] = {q[i, col]:g} rad is beyond a full turn and the "
+                             f"joint's limits: are the angles in degrees? Convert them with np.radians")
+        d, k = self.robot.dim, getattr(self.robot, "n_points", 1)
+        reach = float(getattr(self.robot, "reach", np.inf))
+        pts = y[:, :d].reshape(-1, d // k)
+        far = np.max(np.abs(pts), axis=1) if pts.size else np.zeros(0)
+        if far.size and far.max() > 10 * reach + 1.0:
+            i = int(np.argmax(far)) // k
+            raise ValueError(f"positions: row {i} lies {far.max():g} m from the base, but the robot reaches about "
+                             f"{reach:g} m: are the positions in millimetres? Divide them by 1000")
+
     @staticmethod
     def _check_weights(sample_weight, rows: int) -> np.ndarray:
         """``sample_weight`` as ``(rows,)`` non-negative finite floats (ones when ``None``)."""

@@ -198,6 +198,7 @@ class DiffeoCalibrator(Calibrator):
         weights judged elsewhere, used as they are)."""
         q = self._check_q(q)
         y = self._to_points(self._check_y(y, rows=q.shape[0]))
+        self._check_units(q, y)
         # before any N x N matrix: XLA aborts the process when an allocation fails
         check_fit_memory(self.method, q.shape[0], self.tangent_dim)
         self.hyperparameters_ = self.kernel_choice_ = None

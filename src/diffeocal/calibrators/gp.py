@@ -124,6 +124,7 @@ class GPResidualCalibrator(Calibrator):
         t0 = time.perf_counter()
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
+        self._check_units(q, y)
         if q.shape[0] < 2:
             raise ValueError("a GP residual needs at least 2 measurements")
         check_fit_memory("gp", q.shape[0], y.shape[1])

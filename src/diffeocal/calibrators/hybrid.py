@@ -206,6 +206,7 @@ class ParametricThen(Calibrator):
         t0 = time.perf_counter()
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])
+        self._check_units(q, y)
         say = progress_of(self.options)
         stage1 = self._stage1()
         say(f"{stage1.method} stage: least squares{_estimate(stage1, q.shape[0])}")

@@ -158,6 +158,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
 
         q = self._check_q(q)
         y = self._to_points(self._check_y(y, rows=q.shape[0]))
+        self._check_units(q, y)
         n, m = q.shape[0], self.tangent_dim
         n_sel = selection_count(count, n, self.robot.n_joints, m)
         need, seconds = check_control_point_memory(n, m, count, chunk=self.chunk, select=bool(self.auto),

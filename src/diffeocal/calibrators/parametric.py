@@ -547,6 +547,7 @@ class ParametricCalibrator(Calibrator):
         t0 = time.perf_counter()
         q = self._check_q(q)
         y_user = self._check_y(y, rows=q.shape[0])
+        self._check_units(q, y_user)
         y = self._to_points(y_user)
         space = self.task_space
         m = self.tangent_dim

@@ -443,8 +443,9 @@ POE_ROW_KEYS = ("screw", "type", "mass", "com")
 
 
 def _poe_from_table(path: Path, table: dict):
-    """Screws ``(w, v)``: finite; a revolute joint's ``w`` nonzero and its axis at most ``MAX_LENGTH_M`` from
-    the origin, a prismatic joint's ``w`` zero (``PoEChain`` ignores it) and ``v`` nonzero; ``home`` rigid."""
+    """Screws ``(w, v)``: finite; a revolute joint's ``w`` nonzero, its axis at most ``MAX_LENGTH_M`` from the
+    origin and no pitch (``w . v = 0``), a prismatic joint's ``w`` zero (``PoEChain`` ignores it) and ``v``
+    nonzero; each scaled to a unit ``w`` (revolute) or ``v`` (prismatic); ``home`` rigid."""
     _keys(path, "top level", table, POE_KEYS)
     screws, revolute = [], []
     for i, j in enumerate(_rows(path, table, "PoE joints (screw, type)"), start=1):
@@ -463,6 +464,11 @@ def _poe_from_table(path: Path, table: dict):
         if not rev and (nw != 0 or nv == 0):
             raise RobotSpecError(f"{path}: joint {i} is prismatic: its screw needs w = screw[0:3] = 0 and a nonzero "
                                  f"direction v = screw[3:6], got {s.tolist()}")
+        # A unit axis (direction), as a URDF's axis is normalized: [0, 2, 0, ...] turned the joint by 2 q.
+        s = s / (nw if rev else nv)
+        if rev and abs(float(s[:3] @ s[3:])) > 1e-6 * max(1.0, float(np.linalg.norm(s[3:]))):
+            raise RobotSpecError(f"{path}: joint {i} is revolute, but its screw has a pitch (w . v = "
+                                 f"{float(s[:3] @ s[3:]):.3g} m for a unit w): v = -w x r for a point r on the axis")
         screws.append(s)
         revolute.append(rev)
     home = None if table.get("home") is None else _rigid(path, "home", table["home"])
