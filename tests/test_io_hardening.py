@@ -196,6 +196,14 @@ def test_angles_within_wide_joint_limits_are_radians(tmp_path):
     _csv_fails(p, r"8.5 rad is beyond the joint's limits \(±7.85 rad\)", angle_limit=[np.pi, 7.85])
 
 
+def test_targets_ignore_the_robots_own_joint_columns(tmp_path):
+    """ik reads predict's output of a URDF robot, whose joint columns carry the URDF's joint names."""
+    p = _write(tmp_path, "shoulder,elbow,x,y,z\n0.1,0.2,0.5,0.1,0.3\n")
+    t = read_measurements(p, 0, 3, ignore_joint_columns=True, joint_names=("shoulder", "elbow"))
+    np.testing.assert_allclose(t.y, [[0.5, 0.1, 0.3]])
+    _csv_fails(p, r"unexpected column\(s\) shoulder, elbow", 0, 3, ignore_joint_columns=True)
+
+
 def test_a_huge_finite_position_is_named_by_its_value(tmp_path):
     p = _write(tmp_path, GOOD.replace("1.1,0.3", "1e308,0.3"))
     _csv_fails(p, r"line 3: position 1e\+308 m from the base", reach=1.5)

@@ -62,6 +62,15 @@ def test_existing_postures_are_not_planned_again():
         plan(ARM, 700, candidates=POOL)
 
 
+def test_repeated_candidates_are_planned_once():
+    """A pool with every posture twice (and once a turn away): calibrate refuses repeated configurations."""
+    pool = np.concatenate([POOL[:30], POOL[:30], POOL[:30] + np.array([2 * np.pi, 0.0])])
+    res = plan(ARM, 20, candidates=pool, existing=POOL[:2])
+    assert len({int(i) % 30 for i in res.index}) == 20 and not {int(i) % 30 for i in res.index} & {0, 1}
+    with pytest.raises(ValueError, match="only 28 distinct postures"):
+        plan(ARM, 29, candidates=pool, existing=POOL[:2])
+
+
 def test_kernel_stage_alone_and_limits():
     res = plan(ARM, 4, samples=300, parametric=False, limits=[(-1.0, 1.0), (0.0, 2.0)])
     assert not res.parametric and np.all(res.q[:, 0] >= -1) and np.all(res.q[:, 1] <= 2)

@@ -124,6 +124,14 @@ def _parameter_jacobian(robot, q, task, params):
     return J.reshape(q.shape[0], -1, len(par.labels))[:, :, mask]
 
 
+def _same(C: np.ndarray, x: np.ndarray, revolute) -> np.ndarray:
+    """``(Nc,)``: the rows of ``C`` that are the posture ``x`` (revolute joints modulo a turn, to 1e-9)."""
+    d = C - x
+    rev = np.asarray(revolute, dtype=bool)
+    d[:, rev] = np.angle(np.exp(1j * d[:, rev]))
+    return np.all(np.abs(d) <= 1e-9, axis=1)
+
+
 def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 20000, limits=None,
          existing: np.ndarray | None = None, model=None, kernels: dict | None = None, params=None,
          task: str = "position", orientation_scale: float = 0.1, parametric: bool = True, seed: int = 0,
@@ -262,6 +270,8 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
         add(e)
         added[0] += 1
     taken = np.zeros(C.shape[0], dtype=bool)
+    for e in E:  # a candidate measured already would be a repeated configuration, which calibrate refuses
+        taken |= _same(C, e, robot.revolute)
     eye = s2 * np.eye(m)
     for t in range(int(n)):
         if cross is None:
@@ -273,7 +283,10 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
             score = np.trace(np.linalg.solve(Sigma + eye, Q), axis1=1, axis2=2)
             score = np.where(taken | ~np.isfinite(score), -np.inf, score)
         c = int(np.argmax(score))
-        taken[c] = True
+        if not np.isfinite(score[c]):
+            raise ValueError(f"the candidates hold only {t} distinct postures (besides the measured ones); cannot "
+                             f"plan {n}")
+        taken |= _same(C, C[c], robot.revolute)  # its repeats in the candidates too
         add(C[c], c)
         chosen.append(c)
         variance.append(float(np.mean(np.trace(Sigma, axis1=1, axis2=2))) / kernel0)

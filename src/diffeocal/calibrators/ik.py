@@ -121,7 +121,8 @@ def start_configurations(robot, count: int) -> np.ndarray:
     """``count`` copies of the middle of the joint range (zero where a limit is infinite): IK's default start."""
     lo, hi = (np.asarray(getattr(robot, k), dtype=float) if hasattr(robot, k) else np.full(robot.n_joints, np.nan)
               for k in ("lower", "upper"))
-    mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+    bounded = np.isfinite(lo) & np.isfinite(hi)
+    mid = np.where(bounded, 0.5 * (np.where(bounded, lo, 0.0) + np.where(bounded, hi, 0.0)), 0.0)
     return np.tile(mid, (count, 1))
 
 

@@ -205,7 +205,8 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     _one_point(cal, "ik")
     r = cal.robot
     tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
-                           columns=columns, orientation="ignore" if ignore_orientation else "auto")
+                           columns=columns, orientation="ignore" if ignore_orientation else "auto",
+                           joint_names=getattr(r, "joint_names", None))
     y, pose = _targets_in_model_frame(cal, tg, targets, frame.value, "IK", ignore_orientation), tg.pose
     sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol)
     q, err, ang, inside, reached = sol.q, sol.error, sol.angle, sol.inside, sol.reached

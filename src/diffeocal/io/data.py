@@ -294,7 +294,8 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     if not mapped and positions != "ignore":
         allowed = {name(c) for c in qcols + pcols + ocols}
         extra = [c for c in header if c not in allowed
-                 and not (ignore_joint_columns and (_JOINT_COLUMN.fullmatch(c) or _PREDICT_COLUMN.fullmatch(c)))]
+                 and not (ignore_joint_columns and (_JOINT_COLUMN.fullmatch(c) or _PREDICT_COLUMN.fullmatch(c)
+                                                    or c in (joint_names or ())))]
         if extra and not n_joints:
             raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}; targets need "
                                 f"columns {','.join(name(c) for c in pcols)}{orient} (joint columns q1..qn and predict's "
