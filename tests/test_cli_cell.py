@@ -46,7 +46,7 @@ def test_another_frame_is_found_with_a_marker_far_from_the_nominal_tool():
     import jax
     from scipy.spatial.transform import Rotation
 
-    from diffeocal.calibrators.frames import FRAME_GAIN, kabsch, other_frame_evidence, rigid_and_points
+    from diffeocal.calibrators.frames import FRAME_GAIN, align_frames, kabsch, other_frame_evidence
     from diffeocal.robots import load_robot
 
     r = load_robot("ur5e")
@@ -61,9 +61,9 @@ def test_another_frame_is_found_with_a_marker_far_from_the_nominal_tool():
     R, t = kabsch(nominal, y)
     rms = np.sqrt(np.mean(np.sum((y - nominal) ** 2, axis=1)))
     assert rms < FRAME_GAIN * np.sqrt(np.mean(np.sum((y - nominal @ R.T - t) ** 2, axis=1)))
-    R, t, left = rigid_and_points(r, q, y)
+    S, _, left = align_frames(r, q, y)
     assert left < 3e-4
-    np.testing.assert_allclose(R, R0.as_matrix(), atol=1e-3)
+    np.testing.assert_allclose(S[:3, :3], R0.as_matrix(), atol=1e-3)
     assert "with the measured point's offset on the last link" in other_frame_evidence(r, q, y)
 
 

@@ -198,7 +198,7 @@ def other_frame_evidence(robot, q, y) -> str | None:
     """Evidence that measured positions ``y: (N, 3+)`` are in another frame than the nominal model's (a
     tracker's, a camera's), as a phrase, or None: the nominal residual is over 1% of the robot's reach, and a
     rigid motion alone, with the measured points' offsets on the last link (what the rigid stage fits:
-    :func:`rigid_and_points`), lowers it :data:`FRAME_GAIN` times. Without the offsets a marker a few
+    :func:`align_frames`), lowers it :data:`FRAME_GAIN` times. Without the offsets a marker a few
     centimetres from where the nominal model puts it hid a motion-capture frame half a metre away (TIAGo: 0.48 m
     nominal, 0.097 m after the rigid motion, 4.9 times). Spatial robots only (None for the others, and for
     fewer than 4 measurements)."""
@@ -208,50 +208,11 @@ def other_frame_evidence(robot, q, y) -> str | None:
     nominal = np.array(jax.vmap(robot.fk)(q)).reshape(-1, 3)  # every marker
     y = np.asarray(y, dtype=np.float64)[:, :robot.dim].reshape(-1, 3)
     rms = float(np.sqrt(np.mean(np.sum((y - nominal) ** 2, axis=1))))
-    R, t, rigid = rigid_and_points(robot, q, y)
+    S, _, rigid = align_frames(robot, q, y.reshape(len(q), -1))
+    R = S[:3, :3]
     if rms > 0.01 * robot.reach and rms > FRAME_GAIN * rigid:
         shift = float(np.linalg.norm(y.mean(axis=0) - nominal.mean(axis=0)))
         return (f"they are {rms:.3g} m (rms) from the nominal model, and a rigid motion alone "
                 f"({np.degrees(Rotation.from_matrix(R).magnitude()):.1f} deg, {shift:.3g} m, with the measured "
                 f"point's offset on the last link) leaves {rigid:.3g} m")
-    return None
-
-
-RIGID_SWEEPS = 50  # alternations of the frame and the points' offsets (each lowers the residual)
-
-
-def rigid_and_points(robot, q: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """``(R, t, rms)``: the rigid motion ``(R, t)`` and offsets ``p_j`` of the measured points on the last link
-    that minimize ``sum_ij |R (R_i p_j + o_i) + t - y_ij|^2`` (``(R_i, o_i)`` the nominal ``transform(q_i)``,
-    ``y: (N P, 3)`` every measured point), by alternation from the nominal offsets: :func:`kabsch` for the
-    motion, the mean over postures of ``R_i^T (R^T (y_ij - t) - o_i)`` for each offset; ``rms`` the residual.
-    A robot without ``transform`` keeps the nominal points (the motion alone)."""
-    from diffeocal.robots.markers import n_points
-
-    nominal = np.array(jax.vmap(robot.fk)(q)).reshape(-1, 3)
-    if not callable(getattr(robot, "transform", None)):
-        R, t = kabsch(nominal, y)
-        return R, t, float(np.sqrt(np.mean(np.sum((y - nominal @ R.T - t) ** 2, axis=1))))
-    N, P = q.shape[0], n_points(robot)
-    T = np.array(jax.vmap(robot.transform)(q))
-    Ri, oi = T[:, :3, :3], T[:, :3, 3]
-    Y = y.reshape(N, P, 3)
-    p = np.einsum("ba,pb->pa", Ri[0], nominal.reshape(N, P, 3)[0] - oi[0])
-    for _ in range(RIGID_SWEEPS):
-        X = np.einsum("nab,pb->npa", Ri, p) + oi[:, None]
-        R, t = kabsch(X.reshape(-1, 3), Y.reshape(-1, 3))
-        p = np.einsum("nba,npb->npa", Ri, (Y - t) @ R - oi[:, None]).mean(axis=0)
-    X = np.einsum("nab,pb->npa", Ri, p) + oi[:, None]
-    R, t = kabsch(X.reshape(-1, 3), Y.reshape(-1, 3))
-    res = Y.reshape(-1, 3) - X.reshape(-1, 3) @ R.T - t
-    return R, t, float(np.sqrt(np.mean(np.sum(res ** 2, axis=1))))
-    nominal = np.array(jax.vmap(robot.fk)(np.asarray(q, dtype=np.float64))).reshape(-1, 3)  # every marker
-    y = np.asarray(y, dtype=np.float64)[:, :robot.dim].reshape(-1, 3)
-    rms = float(np.sqrt(np.mean(np.sum((y - nominal) ** 2, axis=1))))
-    R, t = kabsch(nominal, y)
-    rigid = float(np.sqrt(np.mean(np.sum((y - nominal @ R.T - t) ** 2, axis=1))))
-    if rms > 0.01 * robot.reach and rms > FRAME_GAIN * rigid:
-        shift = float(np.linalg.norm(y.mean(axis=0) - nominal.mean(axis=0)))
-        return (f"they are {rms:.3g} m (rms) from the nominal model, and a rigid motion alone "
-                f"({np.degrees(Rotation.from_matrix(R).magnitude()):.1f} deg, {shift:.3g} m) leaves {rigid:.3g} m")
     return None
