@@ -115,6 +115,34 @@ def arm_data():
     return real, q[:60], np_transform_to_pose(real(q[:60], poses=True)), q[60:], np_transform_to_pose(real(q[60:], poses=True))
 
 
+def test_scalar_last_quaternions_under_scalar_first_headers_are_refused(arm_data, tmp_path):
+    """xyzw values under qw,qx,qy,qz headers have unit norm: only the kinematics tells. The real arm's poses, a
+    sensor turned 40 degrees and a turned marker frame: as given they fit the nominal to a few degrees (constant
+    turns fitted), swapped they do not, and the command line names the --columns that reads them right."""
+    from cli_matrix import invoke
+    from diffeocal.calibrators.frames import orientation_residual_deg, scalar_last_evidence
+    from diffeocal.io.data import write_measurements
+
+    real, q, y, _, _ = arm_data
+    robot = ur5e()
+    A = Rotation.from_rotvec([0.3, -0.5, 0.4])
+    B = Rotation.from_rotvec([1.2, 0.0, 0.3])
+    turned = (A * Rotation.from_quat(y[:, 3:], scalar_first=True) * B).as_quat(scalar_first=True)
+    assert np.median(orientation_residual_deg(robot, q, turned)) < 1.0  # the arm's own errors
+    exact = (A * Rotation.from_matrix(np.asarray(jax.vmap(robot.transform)(jnp.asarray(q)))[:, :3, :3]) * B)
+    assert orientation_residual_deg(robot, q, exact.as_quat(scalar_first=True)).max() < 1e-6
+    assert scalar_last_evidence(robot, q, turned) is None
+    xyzw = turned[:, [1, 2, 3, 0]]
+    assert "look scalar-last" in scalar_last_evidence(robot, q, xyzw)
+    write_measurements(tmp_path / "p.csv", q, np.concatenate([y[:, :3], xyzw], axis=1))
+    r = invoke("calibrate", "--robot", "ur5e", "--data", tmp_path / "p.csv", "--method", "rigid", "--out",
+               tmp_path / "m.dcal")
+    assert r.exit_code == 2 and "--columns 'quat=qz,qw,qx,qy'" in " ".join(r.output.split()), r.output
+    r = invoke("calibrate", "--robot", "ur5e", "--data", tmp_path / "p.csv", "--method", "rigid", "--out",
+               tmp_path / "m.dcal", "--columns", "quat=qz,qw,qx,qy")
+    assert r.exit_code == 0, r.output
+
+
 def test_pure_base_frame_error_is_recovered_exactly():
     robot = ur5e()
     rng = np.random.default_rng(4)

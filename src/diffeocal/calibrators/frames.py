@@ -191,6 +191,49 @@ def sensor_from_base(robot0, robot) -> np.ndarray:
     return B @ np.linalg.inv(B0)
 
 
+def _polar(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest ``M: (3, 3)`` (Frobenius): ``U diag(1, 1, det) V^T``."""
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+
+def orientation_residual_deg(robot, q, quat, sweeps: int = 30) -> np.ndarray:
+    """``(N,)``: the angle (degrees) between each measured orientation ``quat: (N, 4)`` (unit, scalar first) and
+    the nominal one once the two constant frames are fitted, ``R_y ~ A R_i B`` (``A`` the sensor's turn, ``B`` the
+    measured frame's on the last link; ``R_i`` the nominal ``transform(q_i)``), by alternating the two
+    orthogonal Procrustes steps (each lowers ``sum_i |R_y,i - A R_i B|^2``)."""
+    Rm = Rotation.from_quat(np.asarray(quat, dtype=float), scalar_first=True).as_matrix()
+    Ri = np.asarray(_poses(robot, jnp.asarray(q, dtype=jnp.float64)))[:, :3, :3]
+    B = np.eye(3)
+    for _ in range(sweeps):
+        A = _polar(np.einsum("nab,ncb->ac", Rm, Ri @ B))
+        B = _polar(np.einsum("nba,nbc->ac", A @ Ri, Rm))
+    E = np.einsum("nba,nbc->nac", A @ Ri @ B, Rm)
+    return np.degrees(Rotation.from_matrix(E).magnitude())
+
+
+ORDER_GAIN = 5.0  # the columns read scalar-last fit the nominal orientations this many times better: swapped
+ORDER_MIN_DEG = 10.0  # and as given they are this far off (median): a nominal model is not
+
+
+def scalar_last_evidence(robot, q, quat) -> str | None:
+    """Evidence that orientation columns read as ``qw, qx, qy, qz`` hold a scalar-last quaternion ``(x, y, z, w)``
+    (ROS's and SciPy's order): the median :func:`orientation_residual_deg` as read is over
+    :data:`ORDER_MIN_DEG` and :data:`ORDER_GAIN` times that of the columns read as ``x, y, z, w``. A permuted unit
+    quaternion still has unit norm, so only the kinematics can tell. None otherwise, and for fewer than 4
+    poses or a robot without ``transform``."""
+    if not is_spatial(robot) or len(q) < 4:
+        return None
+    quat = np.asarray(quat, dtype=float)
+    given = float(np.median(orientation_residual_deg(robot, q, quat)))
+    swapped = float(np.median(orientation_residual_deg(robot, q, quat[:, [3, 0, 1, 2]])))
+    if given > ORDER_MIN_DEG and given > ORDER_GAIN * swapped:
+        return (f"the orientations read as (qw, qx, qy, qz) are {given:.3g} deg (median) from the nominal model's "
+                f"after the best constant sensor and tool turns, and {swapped:.3g} deg read as (x, y, z, w): the "
+                f"quaternions look scalar-last")
+    return None
+
+
 FRAME_GAIN = 10.0  # a rigid motion that lowers the nominal residual this many times: another frame
 
 

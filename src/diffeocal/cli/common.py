@@ -148,6 +148,16 @@ def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orient
                              columns=columns, joint_names=getattr(robot, "joint_names", None),
                              orientation="ignore" if ignore_orientation else "auto", exclude_lines=_lines(exclude),
                              **kw)
+    if meas.pose:
+        from diffeocal.calibrators.frames import scalar_last_evidence
+        from diffeocal.io.data import DataFileError
+
+        found = scalar_last_evidence(robot, meas.q, meas.y[:, 3:7])
+        if found:
+            w, x, y, z = (meas.columns.get(c, c) for c in ("qw", "qx", "qy", "qz"))
+            raise DataFileError(f"{path}: {found}. Columns qw,qx,qy,qz hold a unit quaternion with its scalar first; "
+                                f"reorder them, or map them with --columns 'quat={z},{w},{x},{y}' (the columns that "
+                                f"hold w, x, y, z)")
     renamed = [(c, h) for c, h in meas.columns.items() if c != h]
     if renamed and not quiet:
         joints = [(c, h) for c, h in renamed if c.startswith("q") and c[1:].isdigit()]
