@@ -203,3 +203,46 @@ def test_python_fits_refuse_millimetres_and_degrees_as_the_command_line_does(met
         est.fit(q, 1000 * y)
     with pytest.raises(ValueError, match="are the angles in degrees"):
         est.fit(np.degrees(q), y)
+
+
+@pytest.fixture(scope="module")
+def limited_arm(tmp_path_factory):
+    """A UR5e URDF with tight joint limits (the elbow +-2.5, the wrist's middle joint +-2) and a parametric fit
+    of its noise-free poses, and of its positions."""
+    import jax
+
+    import diffeocal
+    from diffeocal.core.so3 import np_transform_to_pose
+    from diffeocal.robots import load_robot, ur5e
+    from diffeocal.robots.urdf import write_urdf
+
+    lo = np.array([-np.pi, -np.pi, -2.5, -np.pi, -2.0, -np.pi])
+    path = write_urdf(ur5e(), tmp_path_factory.mktemp("limited") / "u.urdf", lower=lo, upper=-lo, name="u")
+    r = load_robot(path)
+    rng = np.random.default_rng(0)
+    q, qt = rng.uniform(lo, -lo, (40, 6)), rng.uniform(lo, -lo, (12, 6))
+    poses = np_transform_to_pose(np.asarray(jax.vmap(r.transform)(q)))
+    return (diffeocal.ParametricCalibrator(r, task="pose").fit(q, poses),
+            diffeocal.ParametricCalibrator(r).fit(q, poses[:, :3]), qt)
+
+
+def test_ik_of_a_target_does_not_depend_on_its_batch(limited_arm):
+    """Restarts are seeded by the target itself: one target alone gets what it gets among others (it was reached
+    alone and missed among 59 others)."""
+    from diffeocal.calibrators.ik import solve_targets
+
+    _, cal, qt = limited_arm
+    y = cal.predict(qt)
+    batch = solve_targets(cal, y)
+    assert batch.reached.all()
+    for i in (0, 7):
+        np.testing.assert_allclose(solve_targets(cal, y[i:i + 1]).q[0], batch.q[i], atol=1e-9)
+
+
+def test_pose_ik_solves_again_within_the_joint_limits(limited_arm):
+    """Poses had no pass within the limits: 8 of 60 measured poses came back 'beyond a joint limit'."""
+    from diffeocal.calibrators.ik import solve_targets
+
+    cal, _, qt = limited_arm
+    sol = solve_targets(cal, cal.predict(qt))
+    assert sol.inside.all() and sol.reached.all(), (sol.error, sol.angle, sol.inside)

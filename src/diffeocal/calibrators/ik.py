@@ -127,7 +127,8 @@ def start_configurations(robot, count: int) -> np.ndarray:
 
 
 # --- joint targets on a calibrated model, within its joint limits ----------------------------------------------
-IK_RESTARTS = 8  # seeded restarts for targets not reached from the first start
+IK_RESTARTS = 24  # seeded restarts for targets not reached from the first start (8 left 4 of 60 measured poses of a
+# 7-joint arm with tight limits unreached, 24 none)
 DEG_PER_METRE = 1.0 / (0.1 * np.pi / 180)  # a degree of orientation error weighs like 1.7 mm (0.1 m/rad)
 
 
@@ -163,12 +164,6 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
     y = np.asarray(y, dtype=float)
     pose = y.shape[1] == 7
     opts = _start(cal, y, elbow)
-    q = np.array(cal.ik(y, **opts)[0], dtype=float)
-    lo, hi = joint_limits(cal.robot)
-    outside = np.any((q < lo) | (q > hi), axis=1)
-    if outside.any() and not pose and "elbow" not in opts:
-        # The whole batch, as compiled models recompile for every new batch size (far dearer than extra rows).
-        q[outside] = _within_limits(cal, y, q, lo, hi)[outside]
     m = cal.robot.dim
 
     def errors(q):
@@ -178,30 +173,46 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
         e = np.linalg.norm(pred[:, :m] - y[:, :m], axis=1)
         return e, (np_rotation_errors_deg(pred[:, 3:], y[:, 3:]) if pose else np.zeros(len(q)))
 
-    err, ang = errors(q)
+    q = np.array(cal.ik(y, **opts)[0], dtype=float)
+    lo, hi = joint_limits(cal.robot)
+    # (unwrapped first: a solution a turn past a limit is within it, and needs no second solve)
+    q, err, ang = _wrap_turns(cal, q, *errors(q), lo, hi, errors, tol, angle_tol)
+    outside = np.any((q < lo) | (q > hi), axis=1)
+    if outside.any() and "elbow" not in opts:
+        # The whole batch, as compiled models recompile for every new batch size (far dearer than extra rows).
+        q[outside] = _within_limits(cal, y, q, lo, hi)[outside]
+        err, ang = errors(q)
     if "elbow" not in opts:  # (a planar arm's analytic branch is its own answer)
         q, err, ang = _restarts(cal, y, q, err, ang, lo, hi, errors, tol, angle_tol, seed)
     branch = _branch(cal.robot, elbow)
     if branch is not None:
         q, err, ang = _onto_branch(cal, y, q, err, ang, branch, errors)
-    # Revolute joints may wander past a full turn: each is brought within half a turn of the middle of its range
-    # ([-pi, pi] without limits) where the model agrees (every model here is periodic in revolute joints; the
-    # check keeps any that is not), so that a joints file reads back (angles beyond a turn are taken for degrees).
-    wrap = np.asarray(cal.robot.revolute, dtype=bool)
-    if wrap.any():
-        qw = q.copy()
-        bounded = np.isfinite(lo) & np.isfinite(hi)
-        mid = np.where(bounded, 0.5 * (np.where(bounded, lo, 0.0) + np.where(bounded, hi, 0.0)), 0.0)[wrap]
-        qw[:, wrap] = q[:, wrap] - 2 * np.pi * np.round((q[:, wrap] - mid) / (2 * np.pi))
-        ew, aw = errors(qw)
-        # "Agrees" up to rounding: an unreached target's error (metres off) changes in its last digits when a
-        # joint moves by 2 pi, and an exact comparison kept its unwrapped 20 rad, which the reader refuses.
-        slack = 1.0 + 1e-9
-        same = (ew <= slack * np.maximum(err, tol)) & (aw <= slack * np.maximum(ang, angle_tol))
-        q[same], err[same], ang[same] = qw[same], ew[same], aw[same]
+    q, err, ang = _wrap_turns(cal, q, err, ang, lo, hi, errors, tol, angle_tol)
     inside = np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=1)
     on = np.ones(len(q), dtype=bool) if branch is None else _elbow_sign(cal, q) * branch >= 0
     return TargetSolution(q, err, ang, inside, (err <= tol) & (ang <= angle_tol) & inside & on, on)
+
+
+def _wrap_turns(cal, q, err, ang, lo, hi, errors, tol: float, angle_tol: float):
+    """Revolute joints brought within half a turn of the middle of their range ([-pi, pi] without limits) where
+    the model agrees: solutions may wander past a full turn (every model here is periodic in revolute joints;
+    the check keeps any that is not), and a joints file must read back (angles beyond a turn are taken for
+    degrees)."""
+    wrap = np.asarray(cal.robot.revolute, dtype=bool)
+    if not wrap.any():
+        return q, err, ang
+    q, err, ang = q.copy(), err.copy(), ang.copy()
+    qw = q.copy()
+    bounded = np.isfinite(lo) & np.isfinite(hi)
+    mid = np.where(bounded, 0.5 * (np.where(bounded, lo, 0.0) + np.where(bounded, hi, 0.0)), 0.0)[wrap]
+    qw[:, wrap] = q[:, wrap] - 2 * np.pi * np.round((q[:, wrap] - mid) / (2 * np.pi))
+    ew, aw = errors(qw)
+    # "Agrees" up to rounding: an unreached target's error (metres off) changes in its last digits when a
+    # joint moves by 2 pi, and an exact comparison kept its unwrapped 20 rad, which the reader refuses.
+    slack = 1.0 + 1e-9
+    same = (ew <= slack * np.maximum(err, tol)) & (aw <= slack * np.maximum(ang, angle_tol))
+    q[same], err[same], ang[same] = qw[same], ew[same], aw[same]
+    return q, err, ang
 
 
 def _branch(robot, elbow: int | None) -> int | None:
@@ -274,21 +285,31 @@ def _within_limits(cal, y: np.ndarray, q_free: np.ndarray, lo: np.ndarray, hi: n
     """Damped least squares on the calibrated model with every step clipped to the joint limits, and the
     joints held at a limit that the residual pushes against taken out of the step (an active set), so the
     others do the work instead of the iteration stalling. Two starts per target (the free solution pushed
-    inside the limits, the nominal model's own); the smaller residual wins."""
-
-    def f(q):
-        return np.asarray(cal.predict(q), dtype=float)
+    inside the limits, the nominal model's own position solution); the smaller residual wins. Full poses
+    iterate on the pose residual in tangent coordinates ``(dp, L dtheta)``, as ``Calibrator.ik`` does."""
+    pose = y.shape[1] == 7
+    if pose:
+        space = cal.task_space
+        scale = np.concatenate([np.ones(3), np.full(3, cal.orientation_scale)])
+        target = cal._to_points(y)
+        f = lambda q: cal._to_points(np.asarray(cal.predict(q), dtype=float))  # noqa: E731
+        minus = lambda a, b: np.asarray(_minus(space, a, b))  # noqa: E731
+        jac = lambda q: np.array(cal.jacobian(q), dtype=float) * scale[:, None]  # noqa: E731
+    else:
+        target, minus = y, np.subtract
+        f = lambda q: np.asarray(cal.predict(q), dtype=float)  # noqa: E731
+        jac = lambda q: np.array(cal.jacobian(q), dtype=float)  # noqa: E731
 
     def df(q):
-        J = np.array(cal.jacobian(q), dtype=float)
-        g = np.einsum("kmn,km->kn", J, y - f(q))  # the Gauss-Newton descent direction's sign per joint
+        J = jac(q)
+        g = np.einsum("kmn,km->kn", J, minus(target, f(q)))  # the Gauss-Newton descent direction's sign per joint
         held = ((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0))
         return J * ~held[:, None, :]
 
-    S = np.asarray(cal.sensor_from_base_, dtype=float) if y.shape[1] == 3 else None
+    S = np.asarray(cal.sensor_from_base_, dtype=float) if y.shape[1] in (3, 7) else None
     best, best_err = None, None
-    for q0 in (np.clip(q_free, lo, hi), nominal_ik(cal.robot, y, frame=S).q):
-        res = dls_ik(f, df, y, np.clip(q0, lo, hi), lower=lo, upper=hi)
+    for q0 in (np.clip(q_free, lo, hi), nominal_ik(cal.robot, y[:, :cal.robot.dim], frame=S).q):
+        res = dls_ik(f, df, target, np.clip(q0, lo, hi), lower=lo, upper=hi, minus=minus)
         if best is None:
             best, best_err = res.q.copy(), res.error.copy()
         else:
@@ -302,17 +323,31 @@ def _restarts(cal, y, q, err, ang, lo, hi, errors, tol: float, angle_tol: float,
     limits ([-pi, pi] where a limit is infinite), each target's best kept: damped least squares from one start
     can end in a local minimum (another wrist or elbow branch) where the target is reachable. Each try solves
     the whole batch, unreached rows from new starts, as compiled models recompile for a new batch size."""
-    rng = np.random.default_rng(seed)
     lo_s, hi_s = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
     q, err, ang = q.copy(), err.copy(), ang.copy()
-    for _ in range(IK_RESTARTS):
-        miss = (err > tol) | (ang > angle_tol)
+    within = lambda q: np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=1)  # noqa: E731
+    inside = within(q)
+    for k in range(IK_RESTARTS):
+        # (a solution beyond a joint limit is no solution: full poses come here without a pass within the limits)
+        miss = (err > tol) | (ang > angle_tol) | ~inside
         if not miss.any():
             break
         q0 = q.copy()
-        q0[miss] = rng.uniform(lo_s, hi_s, (int(miss.sum()), q.shape[1]))
-        qn = np.array(cal.ik(y, q0=q0, lower=lo, upper=hi)[0], dtype=float)
-        en, an = errors(qn)
-        better = miss & (en + an / DEG_PER_METRE < err + ang / DEG_PER_METRE)
-        q[better], err[better], ang[better] = qn[better], en[better], an[better]
+        # Each target's starts seeded by the target itself and the try, not drawn in turn from one stream: its
+        # solution then does not depend on which other targets share its batch (one was reached alone and
+        # missed among 59 others).
+        q0[miss] = [np.random.default_rng((seed, k, *np.frombuffer(y[i].tobytes(), dtype=np.uint32).tolist()))
+                    .uniform(lo_s, hi_s) for i in np.flatnonzero(miss)]
+        # Odd tries iterate without the limits and unwrap the result: clipped steps from a far start can stall on
+        # a limit, a free iteration reaches a branch that may lie within the limits a turn away.
+        if k % 2:
+            qn = np.array(cal.ik(y, q0=q0)[0], dtype=float)
+            qn, en, an = _wrap_turns(cal, qn, *errors(qn), lo, hi, errors, tol, angle_tol)
+        else:
+            qn = np.array(cal.ik(y, q0=q0, lower=lo, upper=hi)[0], dtype=float)
+            en, an = errors(qn)
+        inn = within(qn)
+        closer = en + an / DEG_PER_METRE < err + ang / DEG_PER_METRE
+        better = miss & ((inn & ~inside) | ((inn == inside) & closer))
+        q[better], err[better], ang[better], inside[better] = qn[better], en[better], an[better], inn[better]
     return q, err, ang
