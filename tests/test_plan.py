@@ -77,6 +77,10 @@ def test_kernel_stage_alone_and_limits():
     assert np.all(np.diff(res.variance) < 0) and res.variance[0] < 1
     with pytest.raises(ValueError, match="joint 1 has no usable limits"):
         joint_limits(ARM, [(1.0, 0.0), (0.0, 1.0)])
+    # a revolute range wider than a turn (a URDF's degrees read as radians): one turn about its middle
+    lo, hi = joint_limits(ARM, [(-170.0, 170.0), (1.0, 9.0)])
+    np.testing.assert_allclose(lo, [-np.pi, 5.0 - np.pi])
+    np.testing.assert_allclose(hi, [np.pi, 5.0 + np.pi])
 
 
 def test_cli_plan_from_candidates(tmp_path):

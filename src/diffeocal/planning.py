@@ -42,6 +42,7 @@ import diffeocal._x64  # noqa: F401  (float64 before any array is made)
 from diffeocal.core.cbd import Deformation, nominal_jit
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.taskspace import task_space
+from diffeocal.robots.limits import sampling_range
 
 # The parametric part's prior variance over the kernel's (per coordinate, averaged over the candidates): large
 # enough that the parameters are identified first (a flat prior on them, as generalized least squares fits
@@ -79,7 +80,8 @@ def default_kernels(robot) -> dict:
 
 def joint_limits(robot, limits=None) -> tuple[np.ndarray, np.ndarray]:
     """``(lower, upper)``: the given ``limits`` (one ``(lo, hi)`` per joint), else the robot's own (a URDF's), else
-    one turn for revolute joints; a prismatic joint without limits is an error naming it."""
+    one turn for revolute joints, a revolute range wider than a turn cut to one turn about its middle
+    (``robots.limits.sampling_range``); a prismatic joint without limits is an error naming it."""
     n = robot.n_joints
     if limits is None:
         limits = getattr(robot, "limits", None)
@@ -88,9 +90,7 @@ def joint_limits(robot, limits=None) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = (np.array([float(v[k]) for v in limits]) for k in (0, 1))
     if lo.shape != (n,):
         raise ValueError(f"limits must give (lower, upper) for each of the {n} joints, got {len(lo)}")
-    rev = np.asarray(robot.revolute, dtype=bool)
-    lo = np.where(rev & ~np.isfinite(lo), -np.pi, lo)
-    hi = np.where(rev & ~np.isfinite(hi), np.pi, hi)
+    lo, hi = sampling_range(lo, hi, robot.revolute)
     bad = np.flatnonzero(~np.isfinite(lo) | ~np.isfinite(hi) | (hi <= lo))
     if bad.size:
         raise ValueError(f"joint {int(bad[0]) + 1} has no usable limits ({lo[bad[0]]}, {hi[bad[0]]}): give --limits "

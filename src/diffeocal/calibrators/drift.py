@@ -50,6 +50,7 @@ import numpy as np
 from diffeocal.calibrators.base import UncertaintyUnavailable
 from diffeocal.core.uncertainty import EXTRAPOLATION_FACTOR
 from diffeocal.robots.coupled import couplings
+from diffeocal.robots.limits import sampling_range
 from diffeocal.robots.markers import n_points
 from diffeocal.stats import error_norms
 
@@ -563,11 +564,7 @@ def joint_range(robot) -> tuple[np.ndarray, np.ndarray]:
     else:
         lo = np.asarray(getattr(robot, "lower", np.full(n, -np.pi)), dtype=float)
         hi = np.asarray(getattr(robot, "upper", np.full(n, np.pi)), dtype=float)
-    lo = np.where(rev & ~np.isfinite(lo), -np.pi, lo)
-    hi = np.where(rev & ~np.isfinite(hi), np.pi, hi)
-    mid = 0.5 * (lo + hi)
-    lo = np.where(rev & (hi - lo > 2 * np.pi), mid - np.pi, lo)
-    hi = np.where(rev & (hi - lo > 2 * np.pi), mid + np.pi, hi)
+    lo, hi = sampling_range(lo, hi, rev)
     bad = np.flatnonzero(~np.isfinite(lo) | ~np.isfinite(hi) | (hi <= lo))
     if bad.size:
         raise ValueError(f"joint {int(bad[0]) + 1} has no finite limits to sample postures in (a prismatic joint "
