@@ -67,3 +67,21 @@ def test_cross_val_score_and_grid_search_run_the_estimators(rr, small_bench):
     best = grid.best_estimator_
     assert best.fitted_ and best.sigma == grid.best_params_["sigma"]
     assert np.sqrt(np.mean((best.predict(q) - y) ** 2)) < -grid.best_score_
+
+
+def test_score_is_the_negative_rms_error_and_cross_val_score_needs_no_scoring():
+    from sklearn.model_selection import cross_val_score
+
+    import diffeocal
+    from diffeocal.robots.simulated import ElastoGeometricRR
+
+    rng = np.random.default_rng(1)
+    q = rng.uniform(-np.pi, np.pi, (30, 2))
+    y = ElastoGeometricRR()(q)
+    est = diffeocal.ParametricCalibrator(diffeocal.PlanarChain((1.0, 0.5))).fit(q[:20], y[:20])
+    e = np.linalg.norm(est.predict(q[20:]) - y[20:], axis=1)
+    assert est.score(q[20:], y[20:]) == pytest.approx(-np.sqrt(np.mean(e**2)), rel=1e-12)
+    scores = cross_val_score(diffeocal.ParametricCalibrator(diffeocal.PlanarChain((1.0, 0.5))), q, y, cv=3)
+    assert scores.shape == (3,) and np.all(scores < 0) and np.all(scores > -0.1)
+    with pytest.raises(ValueError, match=r"one posture: q.reshape\(1, -1\)"):
+        est.predict(q[0])

@@ -93,8 +93,9 @@ def joint_limits(robot, limits=None) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = sampling_range(lo, hi, robot.revolute)
     bad = np.flatnonzero(~np.isfinite(lo) | ~np.isfinite(hi) | (hi <= lo))
     if bad.size:
-        raise ValueError(f"joint {int(bad[0]) + 1} has no usable limits ({lo[bad[0]]}, {hi[bad[0]]}): give --limits "
-                         f"lo:hi for every joint (prismatic joints need them)")
+        raise ValueError(f"joint {int(bad[0]) + 1} has no usable limits ({lo[bad[0]]}, {hi[bad[0]]}): give limits "
+                         f"(lo, hi) for every joint (prismatic joints need them; --limits lo:hi,... on the command "
+                         f"line)")
     return lo, hi
 
 
@@ -186,8 +187,9 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
     if n > C.shape[0]:
         raise ValueError(f"cannot plan {n} postures from {C.shape[0]} candidates")
     E = np.zeros((0, robot.n_joints)) if existing is None else np.asarray(existing, dtype=np.float64)
-    if E.ndim != 2 or E.shape[1] != robot.n_joints:
-        raise ValueError(f"existing postures must have shape (N, {robot.n_joints}), got {E.shape}")
+    if E.ndim != 2 or E.shape[1] != robot.n_joints or not np.all(np.isfinite(E)):
+        raise ValueError(f"existing postures must be finite, of shape (N, {robot.n_joints}), got {E.shape}"
+                         + ("" if np.all(np.isfinite(E)) else " with NaN or infinite values"))
     say(f"planning {n} postures from {C.shape[0]} candidates" + (f" after {E.shape[0]} measured" if len(E) else ""))
     Cj = jnp.asarray(C)
     yC, JC = nominal_jit(k0, Cj, space)

@@ -112,7 +112,8 @@ class Calibrator:
         q = np.asarray(q, dtype=np.float64)
         n = self.robot.n_joints
         if q.ndim != 2 or q.shape[1] != n:
-            raise ValueError(f"configurations must have shape (M, {n}), got {q.shape}")
+            one = " (one posture: q.reshape(1, -1))" if q.shape == (n,) else ""
+            raise ValueError(f"configurations must have shape (M, {n}), got {q.shape}{one}")
         if not np.all(np.isfinite(q)):
             raise ValueError("configurations hold NaN or infinite values")
         return q
@@ -142,6 +143,19 @@ class Calibrator:
             i = int(np.argmax(far)) // k
             raise ValueError(f"positions: row {i} lies {far.max():g} m from the base, but the robot reaches about "
                              f"{reach:g} m: are the positions in millimetres? Divide them by 1000")
+
+    def score(self, q, y) -> float:
+        """``-RMS`` of the position errors ``|k1(q_i) - y_i|`` (metres; several points: their RMS), scikit-learn's
+        higher-is-better score, so that ``cross_val_score`` and ``GridSearchCV`` work without ``scoring=``.
+        (A regressor's usual R^2 is 0.99999 for any calibration: the positions vary over metres, the errors
+        over microns.)"""
+        from diffeocal.stats import error_norms
+
+        q = self._check_q(q)
+        y = self._check_y(y, rows=q.shape[0])
+        d = self.robot.dim
+        e = error_norms(self.predict(q)[:, :d] - y[:, :d], 0.0, getattr(self.robot, "n_points", 1))
+        return -float(np.sqrt(np.mean(e ** 2)))
 
     @staticmethod
     def _check_weights(sample_weight, rows: int) -> np.ndarray:
