@@ -225,6 +225,9 @@ def test_pose_fit_reduces_position_and_orientation_errors(arm_data, tmp_path, fl
     cal_p, cal_r = np_pose_errors(cal.predict(qt), yt)
     assert par_r.mean() < nom_r.mean()
     assert cal_p.mean() < 0.6 * par_p.mean() and cal_r.mean() < 0.6 * par_r.mean()
+    # the reports' training errors are the positions' (as export prints them), not mixed with the rotation
+    for stage, rms in ((cal.parametric_, cal.parametric_.report_["train_rms"]), (cal.second_, cal.second_.report_.train_rms)):
+        np.testing.assert_allclose(rms, np.sqrt(np.mean(np_pose_errors(stage.predict(q), y)[0] ** 2)), rtol=1e-6)
     # the values stay rigid motions, the Jacobian is the autodiff one of the pose map, files round-trip
     pts = cal.second_.model_(jnp.asarray(qt[:5]))
     R = pts[:, 3:].reshape(-1, 3, 3)

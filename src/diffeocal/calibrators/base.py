@@ -198,6 +198,11 @@ class Calibrator:
             raise ValueError(f"full-pose calibration needs a method that supports it and a spatial robot with "
                              f"transform(q) (DH, URDF, PoE) measured at one point; got {type(self).__name__} on {type(self.robot).__name__}")
 
+    @property
+    def _error_dims(self) -> int | None:
+        """The residual's coordinates that make a training error: 3 for poses (the position's), else all."""
+        return 3 if self.task == "pose" else None
+
     def _to_points(self, y: np.ndarray) -> np.ndarray:
         """Validated measurements as the task space's points (poses: ``(p, vec R)``, unit quaternions checked)."""
         if self.task != "pose":

@@ -230,7 +230,8 @@ class DiffeoCalibrator(Calibrator):
     def _momenta(self, q, y, h: dict, weights):
         return fit_momenta(self.robot, self._deformation(h), jnp.asarray(q), jnp.asarray(y), h["sigma"], tol=self.tol,
                            max_iter=self.max_iter, callback=self.callback, weights=weights,
-                           continuation=int(self.continuation), points=n_points(self.robot))
+                           continuation=int(self.continuation), points=n_points(self.robot),
+                           error_dims=self._error_dims)
 
     # A converged fit whose momenta grew past this many times their linearization's interpolates the data but
     # oscillates between them: 4x-error RR arm, noise-free, stationary flow, leave-one-out's widths but for b2

@@ -120,7 +120,8 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         self._fit_uncertainty(q, y, factor=L)
         self.fitted_ = True
         fitted = d.task.retract(y0, jnp.asarray((G @ P).reshape(r.shape)))
-        err = np.linalg.norm(np.asarray(_minus(d, fitted, jnp.asarray(y))), axis=1) / np.sqrt(n_points(self.robot))
+        err = np.linalg.norm(np.asarray(_minus(d, fitted, jnp.asarray(y)))[:, :self._error_dims], axis=1) / np.sqrt(
+            n_points(self.robot))
         self.report_ = None
         self.train_rms_ = float(np.sqrt(np.mean(err[w > EXCLUDED] ** 2)))  # of the measurements in the fit
         self.fit_seconds_ = time.perf_counter() - t0
@@ -220,7 +221,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         self.fitted_ = True
         self.report_ = None
         res = _minus(self.deformation, jnp.asarray(sparse.predict(self.robot, self.deformation, c, P, q)), y)
-        err2 = np.sum(np.asarray(res) ** 2, axis=1) / n_points(self.robot)  # several points: the RMS over them
+        err2 = np.sum(np.asarray(res)[:, :self._error_dims] ** 2, axis=1) / n_points(self.robot)  # (points: their RMS)
         self.train_rms_ = float(np.sqrt(np.mean(err2[w > EXCLUDED])))
         self.fit_seconds_ = time.perf_counter() - t0
         return self

@@ -653,7 +653,9 @@ class ParametricCalibrator(Calibrator):
         J = jac_fn(p)
         if whiten is not None:  # training errors and leave-one-out flags in metres, per measurement
             r, J = raw_res(p), raw_jac(p)
-        err = error_norms(r[rows].reshape(n_used, m), 0.0, n_points(robot0) if self.task != "pose" else 1)
+        # (poses: the position's error in metres, not mixed with the scaled rotation)
+        err = error_norms(r[rows].reshape(n_used, m)[:, :self._error_dims], 0.0,
+                          n_points(robot0) if self.task != "pose" else 1)
         if cov is None:
             self.uncertainty_ = None
         else:

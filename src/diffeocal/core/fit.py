@@ -149,10 +149,12 @@ def fit_momenta(
     weights: Array | None = None,
     direct: tuple[Array, FitReport] | None = None,
     points: int = 1,
+    error_dims: int | None = None,
 ) -> tuple[Array, FitReport]:
     """Momenta ``P: (N, m)`` with ``k1(x; P) + sigma^2 P = y``; ``tol`` on max |residual| (metres).
     The report's training errors are per measured point: with ``points`` points per measurement (``m = 3P``),
-    the RMS over them.
+    the RMS over them; ``error_dims``: of the residual's first coordinates only (3 for poses: the position's,
+    in metres, not mixed with the scaled rotation).
 
     ``floor_tol`` (default ``100 tol``): at or below it, a full Newton step that fails to halve the
     residual ends the solve as converged; the residual is then at the rounding floor of the flow
@@ -221,7 +223,7 @@ def fit_momenta(
     # The residual returned by the solver is k1 - y + sigma^2 P, so the data term costs nothing more;
     # H_V(0) + H_W(0) = 1/2 P^T G P and H_W(0) = 1/2 P^T K_W P need no shooting.
     res = np.asarray(rep.residual).reshape(r0.shape) - s2 * np.asarray(inv_w) * np.asarray(P)
-    err = np.linalg.norm(res, axis=1) / np.sqrt(points)
+    err = np.linalg.norm(res[:, :error_dims], axis=1) / np.sqrt(points)
     if weights is not None:  # the training error of the measurements in the fit (a left-out one has weight ~0)
         err = err[np.asarray(weights) > 1e-20] if np.any(np.asarray(weights) > 1e-20) else err
     Pn = np.asarray(P)
