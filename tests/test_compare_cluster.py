@@ -149,3 +149,18 @@ def test_cli_compare_folds(bench, tmp_path):
         r = runner.invoke(app, [*base, *extra, "--out", str(tmp_path / "bad")])
         assert r.exit_code == 2 and match in " ".join(r.output.split()), r.output
     assert not (tmp_path / "bad").exists()
+
+
+def test_table_shows_the_nominal_ratio_only_with_the_nominal_model():
+    from rich.console import Console
+
+    from diffeocal.compare import STATS, format_table
+
+    row = {"test": {s: 1e-4 for s in STATS}, "fit_seconds": 1.0, "query_seconds": 0.01}
+    nominal = {"test": {s: 1e-2 for s in STATS}, "fit_seconds": 0.0, "query_seconds": 0.01}
+    for methods, shown in (({"parametric": row}, False), ({"nominal": nominal, "parametric": row}, True)):
+        table = format_table({"methods": {**methods, "gp": {"error": "boom"}}})
+        console = Console(width=250, record=True)
+        console.print(table)
+        text = console.export_text()
+        assert ("vs nominal" in text) is shown and ("1e+02x" in text) is shown and "failed: boom" in text

@@ -401,23 +401,24 @@ def format_table(result: dict, title: str | None = None):
     table.add_column("method", no_wrap=True)
     for s in STATS:
         table.add_column(s, justify="right", no_wrap=True)
-    table.add_column("vs nominal", justify="right", no_wrap=True)
     methods = result["methods"]
+    ref = methods.get("nominal", {}).get("test", {}).get("mean")
+    if ref:  # (without the nominal among the methods the column had nothing to show)
+        table.add_column("vs nominal", justify="right", no_wrap=True)
     poses = any("test_orientation_deg" in r for r in methods.values())
     if poses:
         for s in ("mean", "p95"):
             table.add_column(f"orient. {s} [deg]", justify="right", no_wrap=True)
     table.add_column("fit [s]", justify="right", no_wrap=True)
     table.add_column("query [s]", justify="right", no_wrap=True)
-    ref = methods.get("nominal", {}).get("test", {}).get("mean")
     for name, r in methods.items():
         if "error" in r:
-            table.add_row(name, f"[red]failed: {r['error']}[/red]", *[""] * (len(STATS) + 2 + 2 * poses))
+            table.add_row(name, f"[red]failed: {r['error']}[/red]", *[""] * (len(STATS) + bool(ref) + 1 + 2 * poses))
             continue
         t = r["test"]
-        gain = f"{ref / t['mean']:.2g}x" if ref and t["mean"] > 0 else ""
+        gain = [f"{ref / t['mean']:.2g}x" if t["mean"] > 0 else ""] if ref else []
         orient = [f"{r['test_orientation_deg'][s]:.4f}" for s in ("mean", "p95")] if poses else []
-        table.add_row(_label(name, r), *[f"{t[s]:.2e}" for s in STATS], gain, *orient, f"{r['fit_seconds']:.2f}",
+        table.add_row(_label(name, r), *[f"{t[s]:.2e}" for s in STATS], *gain, *orient, f"{r['fit_seconds']:.2f}",
                       f"{r['query_seconds']:.4f}")
     return table
 
