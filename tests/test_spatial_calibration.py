@@ -191,6 +191,25 @@ def test_outlier_flag_catches_a_stale_joint_row(ur5e):
     assert clean["suspects"] == [] and clean["repeats"] == []
 
 
+def test_check_refits_without_the_flagged_and_uses_its_alpha(ur5e):
+    """A 3 mm error among 80 geometric-only measurements with 20 um noise: the least-squares fit it pulled
+    flagged two good rows beside it ('0.34 mm > 0.34 mm'); left out and refitted, it stands alone. A larger
+    alpha (more false alarms allowed) lowers the threshold: --alpha had no effect."""
+    from dataclasses import replace
+
+    real = replace(ElastoGeometricArm(seed=0), sag=0.0, gear_deg=(0.0, 0.0))
+    rng = np.random.default_rng(2)
+    q = real.sample(80, seed=3)
+    y = real(q) + 20e-6 * rng.standard_normal((80, 3))
+    y[9, 0] += 3e-3
+    rep = check_measurements(ur5e, q, y, params=["default"])
+    assert rep["suspects"] == [9], rep["suspects"]
+    assert len(rep["loo_error"]) == 80 and abs(rep["loo_error"][9] - 3e-3) < 2e-4  # its prediction from the others
+    assert rep["threshold"] < 2e-4
+    loose = check_measurements(ur5e, q, y, params=["default"], alpha=0.5)
+    assert loose["threshold"] < rep["threshold"]
+
+
 def test_repeats_are_the_brute_force_pairs_and_scale_to_1e5_postures():
     """inconsistent_repeats' k-d tree against every pair (max-norm distance at most q_tol, positions further
     apart than the threshold, in row order), and 1e5 postures of 6 joints without an N x N table."""

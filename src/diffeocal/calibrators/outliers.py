@@ -22,7 +22,7 @@ import numpy as np
 
 from diffeocal.calibrators.frames import rigid_params
 from diffeocal.calibrators.parametric import ParametricCalibrator
-from diffeocal.core.robust import cauchy_nll, robust_weights
+from diffeocal.core.robust import OUTLIER_FLOOR, cauchy_nll, flag, json_norms, robust_weights
 from diffeocal.core.so3 import np_pose_errors
 from diffeocal.robots.markers import n_points
 from diffeocal.stats import error_norms
@@ -70,11 +70,15 @@ def check_measurements(robot, q, y, params=None, *, alpha: float = 1e-3, q_tol: 
     With full poses (``task="pose"``, ``y: (N, 7)``) residuals are 6-vectors, metres and
     ``orientation_scale`` times radians as in the pose fit: a measurement is flagged by the two together
     (chi with 6 degrees of freedom), and ``"loo_position"`` (metres) and ``"loo_orientation"`` (radians) say
-    which part is off. Returns the parametric fit's ``outliers`` report plus ``"repeats"``; ``"suspects"``
-    merges both (for a disagreeing pair, the member with the larger leave-one-out error)."""
+    which part is off. The flagged measurements are left out and the fit and the flags redone (at most
+    :data:`CHECK_ROUNDS` times, until the flags stand): a gross error pulls a least-squares fit, and its
+    neighbours' leave-one-out residuals crossed the threshold with it (two good rows of 80 flagged beside a
+    3 mm outlier), while a left-out measurement is judged by its prediction from the others. Returns the
+    final fit's ``outliers`` report, every row's error in it, plus ``"repeats"``; ``"suspects"`` merges both
+    (for a disagreeing pair, the member with the larger leave-one-out error)."""
     params = rigid_params(robot, task) if params is None else list(params)
-    est = ParametricCalibrator(robot, params, task=task, orientation_scale=orientation_scale).fit(q, y)
-    rep = dict(est.report_["outliers"])
+    rep = _flag_without_flagged(robot, np.asarray(q, dtype=float), np.asarray(y, dtype=float), params, task,
+                                orientation_scale, alpha)
     thr = rep["threshold"] if rep["threshold"] is not None else np.inf
     rep["repeats"] = inconsistent_repeats(q, y, np.sqrt(2.0) * thr, q_tol, orientation_scale, n_points(robot))
     loo = [np.inf if v is None else v for v in rep["loo_error"]]
@@ -82,6 +86,55 @@ def check_measurements(robot, q, y, params=None, *, alpha: float = 1e-3, q_tol: 
     rep["suspects"] = sorted(suspects)
     rep["params"] = params
     return rep
+
+
+CHECK_ROUNDS = 5  # fits of check_measurements with the flagged measurements left out, until the flags stand
+
+
+def _flag_without_flagged(robot, q, y, params, task: str, orientation_scale: float, alpha: float) -> dict:
+    """The parametric fit's ``outliers`` report after the rounds of :func:`check_measurements`, with every row's
+    ``loo_error`` (and for poses ``loo_position``, ``loo_orientation``): the leave-one-out residual of a row
+    in the fit, the prediction error of one left out."""
+    keep = np.ones(len(q), dtype=bool)
+    # The coordinates of one error: a posture's markers are judged as one 3-D error (core.robust.judged).
+    dims = 6 if task == "pose" else (3 if n_points(robot) > 1 else robot.dim)
+    for _ in range(CHECK_ROUNDS):
+        est = ParametricCalibrator(robot, params, task=task, orientation_scale=orientation_scale).fit(
+            q, y, sample_weight=keep.astype(float))
+        rep = dict(est.report_["outliers"])
+        err, pos, ang = _row_errors(est, q, y, keep, rep, task, orientation_scale)
+        rep.update(flag(err[keep], dims, alpha))  # the scale and threshold of the rows in the fit, at alpha
+        thr = rep["threshold"]
+        flagged = np.zeros(len(q), dtype=bool) if thr is None else np.isfinite(err) & (err > thr) & (err > OUTLIER_FLOOR)
+        rep.update(outliers=[int(i) for i in np.flatnonzero(flagged)], loo_error=json_norms(err))
+        if task == "pose":
+            rep.update(loo_position=json_norms(pos), loo_orientation=json_norms(ang))
+        if np.array_equal(~flagged, keep) or np.count_nonzero(~flagged) < max(3, len(q) // 2):
+            break
+        keep = ~flagged
+    return rep
+
+
+def _row_errors(est, q, y, keep, rep, task: str, orientation_scale: float):
+    """``(err, position, angle)`` per row: the leave-one-out residuals of the rows in the fit (``rep``'s, over
+    them in order), the prediction errors of the rows left out, in the same measure (poses:
+    ``sqrt(|dp|^2 + (L angle)^2)``, markers: the RMS over the points); ``position``, ``angle`` for poses."""
+    n = len(q)
+    err, pos, ang = np.full(n, np.inf), np.full(n, np.inf), np.full(n, np.inf)
+    loo = np.array([np.inf if v is None else v for v in rep["loo_error"]], dtype=float)
+    err[keep] = loo
+    if task == "pose":
+        pos[keep] = [np.inf if v is None else v for v in rep["loo_position"]]
+        ang[keep] = [np.inf if v is None else v for v in rep["loo_orientation"]]
+    out = ~keep
+    if out.any():
+        pred = est.predict(q[out])
+        if task == "pose":
+            dp, dr = np_pose_errors(pred, y[out])
+            pos[out], ang[out], err[out] = dp, dr, np.hypot(dp, orientation_scale * dr)
+        else:
+            err[out] = error_norms(pred, y[out], n_points(est.robot))
+    return err, pos, ang
 
 
 def robust_fit_weights(est, q, y, rounds: int = 4, given=None):

@@ -398,6 +398,10 @@ def check(
         console.print(f"  leave-one-out threshold {1e3 * thr:.2f} {unit} (robust noise scale {1e3 * rep['scale']:.2f} "
                       f"mm per coordinate, alpha {alpha:g}); median leave-one-out error "
                       f"{mm(float(np.median(loo)))} mm", highlight=False)
+        if params is None and is_spatial(k0):
+            console.print(f"  (the rigid frames leave the robot's own errors in that scale, so an error under "
+                          f"{1e3 * thr:.2f} mm passes unseen; --params default fits the geometry too and sees "
+                          f"smaller ones)", highlight=False)
     reasons: dict[int, list[str]] = {i: [] for i in rep["suspects"]}
     for i in rep["outliers"]:
         parts = f" ({mm(rep['loo_position'][i])} mm, {deg(rep['loo_orientation'][i])} deg)" if pose else ""
