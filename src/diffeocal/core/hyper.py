@@ -306,8 +306,10 @@ def _at_limits(theta: np.ndarray, bounds, names, group: np.ndarray) -> tuple:
 
 # What a value on a limit of the search means, by parameter and side.
 _LIMIT_MEANING = {
-    ("joint_width", "lower"): "the widest joint kernels allowed",
-    ("joint_width", "upper"): "the narrowest joint kernels allowed",
+    ("joint_width", "lower"): "the widest joint kernels allowed: a joint width is the torus kernel's "
+                              "concentration, larger is narrower",
+    ("joint_width", "upper"): "the narrowest joint kernels allowed: a joint width is the torus kernel's "
+                              "concentration, larger is narrower",
     ("task_width", "lower"): "the narrowest task kernel allowed",
     ("task_width", "upper"): "the widest task kernel allowed: a correction nearly constant over the workspace "
                              "(a frame offset the nominal model lacks?)",
