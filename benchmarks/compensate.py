@@ -44,7 +44,7 @@ from diffeocal.calibrators.ik import nominal_ik
 from diffeocal.datasets import spatial_benchmark
 from diffeocal.robots import load_robot
 from diffeocal.robots.simulated import ElastoGeometricArm, sample_configurations
-from diffeocal.stats import summary
+from diffeocal.core.errors import summary
 
 
 def joint_path(lower, upper, n: int, seed: int) -> np.ndarray:

@@ -52,7 +52,7 @@ from diffeocal.robots import load_urdf
 from diffeocal.robots.gravity import gravity_torques, lateral_tilts
 from diffeocal.resources import relieve_mappings
 from diffeocal.robots.simulated import sample_configurations
-from diffeocal.stats import summary
+from diffeocal.core.errors import summary
 
 URDF = Path(__file__).resolve().parent / "robots" / "torso_arm7.urdf"
 MARKER = (0.0, 0.03, -0.02)  # in the flange frame, metres

@@ -33,7 +33,7 @@ from diffeocal.datasets import spatial_benchmark
 from diffeocal.fleet import calibrate_fleet, fleet_files
 from diffeocal.io.data import write_measurements
 from diffeocal.robots import load_robot
-from diffeocal.stats import summary
+from diffeocal.core.errors import summary
 
 
 def make_fleet(folder: Path, seeds, n: int, n_test: int, noise: float) -> dict:

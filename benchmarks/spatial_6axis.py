@@ -34,7 +34,7 @@ from diffeocal.compare import METHOD_NAMES, compare_methods, format_table, plot_
 from diffeocal.datasets import spatial_benchmark
 from diffeocal.robots import load_robot
 from diffeocal.robots.simulated import ElastoGeometricArm, sample_configurations
-from diffeocal.stats import summary
+from diffeocal.core.errors import summary
 
 SIZES = (50, 100, 200, 500)
 STATS = ("mean", "median", "p95", "max")

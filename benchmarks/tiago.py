@@ -40,7 +40,7 @@ from diffeocal.compare import plot_compare
 from diffeocal.resources import relieve_mappings
 from diffeocal.robots import load_urdf
 from diffeocal.robots.markers import n_points, with_points
-from diffeocal.stats import error_norms, summary
+from diffeocal.core.errors import error_norms, summary
 
 DATA = TIAGO
 BAD_ROW = 9  # the README's stale joint reading (0-based data row)

@@ -11,7 +11,7 @@ import diffeocal
 from diffeocal.core.cbd import CalibratedKinematics, Deformation, energy, energy_terms, predict_at
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.linear import induced_gram
-from diffeocal.stats import error_norms
+from diffeocal.core.errors import error_norms
 
 
 def _deform(integrator="rk2", steps=3):

@@ -12,7 +12,7 @@ from diffeocal.core.hyper import default_limits, loo_mean_square, loo_residuals,
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.linear import induced_gram, linear_predict
 from diffeocal.datasets import rr_paper
-from diffeocal.stats import error_norms
+from diffeocal.core.errors import error_norms
 
 
 def _deform(b=1.0186, a=1.027, gamma=8.0):

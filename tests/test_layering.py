@@ -22,6 +22,8 @@ FORBIDDEN = {
     "core": ("robots", "io", "calibrators", "cli", "compare", "demo", "datasets", "plots", "resources", "stats"),
     "robots": ("io", "calibrators", "cli", "compare", "demo", "datasets", "plots", "resources", "stats"),
     "io": ("calibrators", "cli", "compare", "demo"),
+    # (resources, the memory a fit will need, sits beside the calibrators: they check it before allocating)
+    "calibrators": ("cli", "compare", "demo", "datasets", "plots", "stats", "fleet", "cluster", "planning"),
 }
 
 

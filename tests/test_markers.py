@@ -20,7 +20,7 @@ from diffeocal.io.data import ColumnSpecError, DataFileError, mapped_points, par
 from diffeocal.robots import PlanarChain, from_spec, load_urdf, ur5e
 from diffeocal.robots.coupled import CoupledChain
 from diffeocal.robots.markers import MarkerChain, MarkerError, markers, point_labels
-from diffeocal.stats import error_norms
+from diffeocal.core.errors import error_norms
 
 POINTS = np.array([[0.05, 0.0, 0.02], [0.0, 0.06, 0.03], [-0.04, -0.03, 0.05]])
 SENSOR = np.array([0.3, -0.2, 0.1, 0.1, 0.2, -0.3])  # a tracker 0.4 m away, turned about 22 degrees

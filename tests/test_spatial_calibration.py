@@ -21,7 +21,7 @@ from diffeocal.calibrators.outliers import check_measurements
 from diffeocal.datasets import spatial_benchmark
 from diffeocal.robots import DHChain, load_robot
 from diffeocal.robots.simulated import ElastoGeometricArm
-from diffeocal.stats import error_norms
+from diffeocal.core.errors import error_norms
 
 ROOT = Path(__file__).resolve().parents[1]
 TIAGO = ROOT.parent / "shared" / "data" / "tiago"

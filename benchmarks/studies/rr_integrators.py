@@ -25,7 +25,8 @@ import diffeocal
 from benchmarks._common import write_result
 from benchmarks.studies import STUDY_RESULTS
 from diffeocal.datasets import rr_paper
-from diffeocal.stats import error_norms, median_time
+from diffeocal.core.errors import error_norms
+from diffeocal.stats import median_time
 
 
 def run(cases):

@@ -23,7 +23,7 @@ from diffeocal.calibrators import Calibrator, build
 from diffeocal.core.so3 import np_pose_errors, np_rotation_errors_deg
 from diffeocal.resources import relieve_mappings
 from diffeocal.robots.markers import n_points
-from diffeocal.stats import error_norms, summary
+from diffeocal.core.errors import error_norms, summary
 
 METHOD_NAMES = _methods.COMPARED_BY_DEFAULT  # what compare fits unless told
 ALL_METHODS = _methods.ALL
@@ -33,7 +33,7 @@ STATS = ("mean", "median", "p95", "max")
 
 def error_stats(pred, truth, points: int = 1) -> dict:
     """``{"mean", "median", "p95", "max"}`` of the per-point Euclidean errors ``|pred_i - truth_i|`` (with ``points``
-    measured points per row, each row's RMS over them: :func:`diffeocal.stats.error_norms`)."""
+    measured points per row, each row's RMS over them: :func:`diffeocal.core.errors.error_norms`)."""
     return summary(error_norms(pred, truth, points))
 
 

@@ -19,7 +19,8 @@ from diffeocal.datasets import rr_paper
 from diffeocal.io.atomic import atomic_write
 from diffeocal.robots import PlanarChain
 from diffeocal.robots.simulated import ElastoGeometricRR
-from diffeocal.stats import error_norms, machine, median_time, summary
+from diffeocal.core.errors import error_norms, summary
+from diffeocal.stats import machine, median_time
 
 
 def run_demo(out: str | Path, *, progress: Callable[[int, float, float], None] | None = None,

@@ -200,7 +200,7 @@ def _calibrate_file(path: Path, robot_spec: dict, model_path: Path, t0: float, w
     from diffeocal.io.data import DataFileError, angle_limit, read_measurements
     from diffeocal.resources import check_fit_memory
     from diffeocal.robots import from_spec
-    from diffeocal.stats import error_norms, summary
+    from diffeocal.core.errors import error_norms, summary
 
     robot = from_spec(robot_spec)
     min_rows = max(3, robot.n_joints + 1)  # calibrate's minimum, for the training part

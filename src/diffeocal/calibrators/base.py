@@ -149,7 +149,7 @@ class Calibrator:
         higher-is-better score, so that ``cross_val_score`` and ``GridSearchCV`` work without ``scoring=``.
         (A regressor's usual R^2 is 0.99999 for any calibration: the positions vary over metres, the errors
         over microns.)"""
-        from diffeocal.stats import error_norms
+        from diffeocal.core.errors import error_norms
 
         q = self._check_q(q)
         y = self._check_y(y, rows=q.shape[0])

@@ -52,7 +52,7 @@ from diffeocal.core.uncertainty import EXTRAPOLATION_FACTOR
 from diffeocal.robots.coupled import couplings
 from diffeocal.robots.limits import sampling_range
 from diffeocal.robots.markers import n_points
-from diffeocal.stats import error_norms
+from diffeocal.core.errors import error_norms
 
 ALPHA = 0.01  # default significance level of both checks
 COORDINATES = 900  # drift compares the models at COORDINATES // D postures by default (300 for 3-D positions, 150
@@ -520,7 +520,7 @@ class DriftReport:
     notes: tuple[str, ...] = ()
 
     def stats(self, values) -> dict:
-        from diffeocal.stats import summary
+        from diffeocal.core.errors import summary
 
         v = np.asarray(values)[self.inside]
         return summary(v) if v.size else {}
@@ -757,7 +757,7 @@ class ValidationReport:
     notes: tuple[str, ...] = ()
 
     def stats(self, values) -> dict:
-        from diffeocal.stats import summary
+        from diffeocal.core.errors import summary
 
         return summary(np.asarray(values))
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from diffeocal.calibrators.parametric import ParametricCalibrator
+from diffeocal.core.errors import summary
 from diffeocal.robots.coupled import inner
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.export import SENSOR_LINK, TOOL_LINK, ExportError, dh_toml, urdf_text
@@ -112,13 +113,6 @@ def exported_accuracy(cal, q, y) -> dict:
         if y.shape[1] == 7:
             out[key + "_deg"] = summary(np_rotation_errors_deg(pred[:, 3:], y[:, 3:]))
     return out
-
-
-def summary(err) -> dict:
-    """Mean, median, p95 and max of ``err`` (the statistics of ``diffeocal.stats.summary``, an edge module)."""
-    err = np.asarray(err, dtype=float)
-    return {"mean": float(err.mean()), "median": float(np.median(err)), "p95": float(np.percentile(err, 95)),
-            "max": float(err.max())}
 
 
 def training_rms(cal) -> dict:

@@ -22,7 +22,7 @@ from diffeocal.calibrators.base import Calibrator
 from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.resources import check_fit_memory
 from diffeocal.robots.markers import n_points
-from diffeocal.stats import error_norms
+from diffeocal.core.errors import error_norms
 
 
 def features(revolute: tuple[bool, ...], q):

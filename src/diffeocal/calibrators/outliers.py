@@ -25,7 +25,7 @@ from diffeocal.calibrators.parametric import ParametricCalibrator
 from diffeocal.core.robust import OUTLIER_FLOOR, cauchy_nll, flag, json_norms, robust_weights
 from diffeocal.core.so3 import np_pose_errors
 from diffeocal.robots.markers import n_points
-from diffeocal.stats import error_norms
+from diffeocal.core.errors import error_norms
 
 
 def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientation_scale: float = 0.1,
@@ -35,7 +35,7 @@ def inconsistent_repeats(q, y, threshold: float, q_tol: float = 1e-3, orientatio
     a swapped marker). ``[{"rows": (i, j), "dq": max |q_i - q_j|, "dy": |y_i - y_j|}, ...]``. For poses
     ``y: (N, 7)`` the difference is ``sqrt(|dp|^2 + (orientation_scale * angle)^2)``, as in the pose fit, and
     the pair also gives ``"dp"`` (metres) and ``"angle"`` (radians). With ``points`` measured points per row,
-    ``dy`` is the RMS over them (:func:`diffeocal.stats.error_norms`)."""
+    ``dy`` is the RMS over them (:func:`diffeocal.core.errors.error_norms`)."""
     from scipy.spatial import cKDTree
 
     q, y = np.asarray(q, dtype=float), np.asarray(y, dtype=float)

@@ -30,7 +30,7 @@ from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_initial_guess, sensor_from_base
 from diffeocal.core import so3
 from diffeocal.core.cbd import is_spatial, nominal
-from diffeocal.stats import error_norms
+from diffeocal.core.errors import error_norms
 from diffeocal.core.robust import flag, json_norms, leave_one_out, outlier_report
 from diffeocal.robots.coupled import CoupledChain, inner
 from diffeocal.robots.dh import DHChain

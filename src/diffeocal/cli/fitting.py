@@ -185,7 +185,7 @@ def calibrate(
         if n.level == "info":
             console.print(f"  {n.text}", highlight=False)
     from diffeocal.robots.markers import n_points
-    from diffeocal.stats import error_norms
+    from diffeocal.core.errors import error_norms
 
     pred = cal.predict(meas.q)
     train = error_norms(pred[:, :cal.robot.dim], meas.y[:, :cal.robot.dim], n_points(cal.robot))
