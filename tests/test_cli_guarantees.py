@@ -189,6 +189,28 @@ def test_memory_estimate_refuses_what_cannot_fit(case, tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
 
 
+def test_a_dask_workers_fits_check_its_memory_limit(monkeypatch):
+    """N fits in N workers start together, each seeing the machine's memory free: each checks its worker's share."""
+    import types
+
+    import diffeocal.resources as resources
+
+    machine = resources.available_memory_bytes()
+    worker = types.SimpleNamespace(memory_manager=types.SimpleNamespace(memory_limit=2**30))
+    fake = types.SimpleNamespace(get_worker=lambda: worker)
+    monkeypatch.setitem(__import__("sys").modules, "distributed", fake)
+    assert resources.available_memory_bytes() == min(machine, 2**30)
+    n = resources.max_measurements("diffeo", 3, resources.USABLE_FRACTION * 2**30)
+    with pytest.raises(resources.ResourceError, match="1.0 GB of memory is available|of memory is available"):
+        resources.check_fit_memory("diffeo", 2 * n, 3)
+
+    def outside():
+        raise ValueError("No worker found")
+
+    monkeypatch.setitem(__import__("sys").modules, "distributed", types.SimpleNamespace(get_worker=outside))
+    assert resources.worker_memory_limit() is None
+
+
 def test_memory_estimate_of_a_large_file():
     from diffeocal.resources import ResourceError, check_fit_memory, fit_memory_bytes, max_measurements
 

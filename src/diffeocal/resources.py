@@ -13,6 +13,7 @@ The linearized model on control points (:mod:`diffeocal.core.sparse`) forms no N
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 from diffeocal.methods import REGISTRY
@@ -50,7 +51,33 @@ def _per_row(stage: str, coords: int) -> int:
 
 
 def available_memory_bytes() -> int | None:
-    """Memory available to a new allocation now (Linux ``MemAvailable``; else free physical pages), or None."""
+    """Memory available to a new allocation now (Linux ``MemAvailable``; else free physical pages), or None;
+    in a Dask worker, at most its memory limit (:func:`worker_memory_limit`)."""
+    limit = worker_memory_limit()
+    avail = _machine_available()
+    if limit is None or avail is None:
+        return avail if limit is None else limit
+    return min(avail, limit)
+
+
+def worker_memory_limit() -> int | None:
+    """The memory limit of the Dask worker this runs in (``fleet``, ``compare --workers``: a local cluster
+    gives each of its ``N`` workers about ``1 / N`` of the machine), or None outside one. The ``N`` fits start
+    together, each seeing the machine's memory free, so each checks against its own share: ``N`` fits that
+    each fit the machine did not fit it together. (Only where ``distributed`` is loaded already: a worker has
+    it; importing it costs every other run half a second.)"""
+    dist = sys.modules.get("distributed")
+    if dist is None:
+        return None
+    try:
+        worker = dist.get_worker()
+    except (ValueError, AttributeError):
+        return None
+    limit = getattr(getattr(worker, "memory_manager", None), "memory_limit", None)
+    return int(limit) if limit else None
+
+
+def _machine_available() -> int | None:
     try:
         with open("/proc/meminfo") as f:
             for line in f:
