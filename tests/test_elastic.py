@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from diffeocal.calibrators import ParametricCalibrator, ParametricThenDiffeoLinear, load_model
 from diffeocal.calibrators.parametric import elastic_stage
 from diffeocal.cli import app
-from diffeocal.io.data import write_measurements
+from diffeocal.io.data import write_csv, write_measurements
 from diffeocal.robots import DHChain, PlanarChain, PoEChain, URDFChain, from_spec, load_robot, load_urdf, ur5e
 from diffeocal.robots.gravity import (ElasticChain, elastic, gravity_moments, gravity_torques, lateral_tilts,
                                       lumped_deflection, lumped_labels, lumped_pairs, potential_energy)
@@ -506,3 +506,37 @@ def test_cli_auto_takes_gravity_and_payload(tmp_path, elastic_covered):
 
     assert read_model(out)[0]["report"]["auto"]["base"] == "elastic"
     assert isinstance(load_model(out).parametric_.robot_, ElasticChain)
+
+
+def test_markers_on_an_elastic_arm(tmp_path, elastic_data):
+    """Three markers on the flange of the elastic arm (issue 19: markers with the elastic stage were refused):
+    the compliances, the markers and the sensor frame recovered noise-free, in Python and through the command
+    line, and the model file reads back to the same predictions."""
+    from diffeocal.robots.markers import MarkerChain, markers
+
+    r, q, _, C = elastic_data
+    rng = np.random.default_rng(7)
+    true = DHChain(a=r.a + 1e-3 * rng.standard_normal(N), alpha=r.alpha + 1e-3 * rng.standard_normal(N),
+                   d=r.d + 1e-3 * rng.standard_normal(N), theta=r.theta + 1e-3 * rng.standard_normal(N),
+                   revolute=r.revolute, masses=r.masses, coms=r.coms)
+    pts = np.array([[0.05, 0.0, 0.02], [-0.03, 0.04, 0.06], [0.0, -0.05, 0.1]])
+    truth = MarkerChain(elastic(true, payload=PAYLOAD, gravity=TILTED, coef=C), pts)
+    y = np.asarray(jax.vmap(truth.fk)(jnp.asarray(q))) + np.tile([0.5, -0.2, 0.1], 3)  # a shifted sensor
+    est = ParametricCalibrator(markers(r, 3), ["default", "compliance"], gravity=TILTED, payload=PAYLOAD).fit(q, y)
+    assert isinstance(est.robot_, MarkerChain) and isinstance(est.robot_.chain, ElasticChain)
+    np.testing.assert_allclose([est.params_[f"compliance[{i}]"] for i in range(N)], C, rtol=1e-6)
+    assert np.abs(est.predict(q) - y).max() < 1e-9 and est.report_["elastic"]["rank"] == N
+    est.save(tmp_path / "py.dcal")
+    np.testing.assert_array_equal(load_model(tmp_path / "py.dcal").predict(q[:5]), est.predict(q[:5]))
+    _cli_files(tmp_path, (r, q, y[:, :3], C))  # the robot file (the CSV it writes is replaced below)
+    cols = {f"q{i + 1}": q[:40, i] for i in range(N)}
+    cols.update({f"{c}{j + 1}": y[:40, 3 * j + k] for j in range(3) for k, c in enumerate("xyz")})
+    write_csv(tmp_path / "train.csv", cols)
+    res = CliRunner().invoke(app, ["calibrate", "--robot", str(tmp_path / "arm.toml"), "--data",
+                                   str(tmp_path / "train.csv"), "--out", str(tmp_path / "m.dcal"), "--method",
+                                   "parametric", "--params", "default,compliance", "--columns",
+                                   "p1=x1,y1,z1;p2=x2,y2,z2;p3=x3,y3,z3", "--gravity", ",".join(map(str, TILTED)),
+                                   "--payload", ",".join(map(str, PAYLOAD))])
+    assert res.exit_code == 0, res.output
+    cli = load_model(tmp_path / "m.dcal")
+    np.testing.assert_allclose([cli.params_[f"compliance[{i}]"] for i in range(N)], C, rtol=1e-5)

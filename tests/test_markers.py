@@ -118,10 +118,16 @@ def test_refusals():
     # a chain that keeps a tool point of its own would save a model file that cannot be read back
     with pytest.raises(MarkerError, match="no tool point"):
         MarkerChain(dataclasses.replace(ur5e(), tool=np.array([0.0, 0.0, 0.1])), POINTS)
-    from diffeocal.robots.gravity import elastic
+    import jax.numpy as jnp
 
-    with pytest.raises(MarkerError, match="no elastic stage"):
-        MarkerChain(elastic(ur5e(), "lumped"), POINTS)
+    from diffeocal.robots.gravity import elastic, lumped_labels
+
+    # markers on an elastic chain ride on its deflected flange
+    soft = elastic(ur5e(), "lumped", coef=np.full(len(lumped_labels(ur5e())), 1e-3))
+    q = np.array([0.3, -1.0, 1.2, 0.4, -0.5, 0.2])
+    T = np.asarray(soft.transform(jnp.asarray(q)))
+    np.testing.assert_allclose(np.asarray(MarkerChain(soft, POINTS).fk(jnp.asarray(q))).reshape(-1, 3),
+                               POINTS @ T[:3, :3].T + T[:3, 3], atol=1e-14)
 
 
 # --- fitting ----------------------------------------------------------------------------------------------------

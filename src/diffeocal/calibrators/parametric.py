@@ -281,6 +281,17 @@ def _elastic_apply(r, p):
                                bend=bend)
 
 
+_GEOMETRIC_APPLY[ElasticChain] = _elastic_apply  # (an elastic chain measured at markers: markers(elastic(chain)))
+
+
+def elastic_part(model) -> ElasticChain | None:
+    """The elastic stage of a model: ``model`` itself, the chain of markers on one (``markers(elastic(...))``),
+    or None without one."""
+    if isinstance(model, MarkerChain):
+        model = model.chain
+    return model if isinstance(model, ElasticChain) else None
+
+
 def compliance_labels(robot, mode: str) -> tuple[str, ...]:
     """The elastic group's labels: ``compliance[i]`` (rad/(N m), m/N for a prismatic joint) with a mass model
     (``mode="masses"``), the products ``compliance[i]*m[k]``, ``compliance[i]*mx[k]``, ... without
@@ -337,7 +348,7 @@ def elastic_mode(robot, payload=None) -> str | None:
     """How ``robot``'s elastic stage is parameterized: ``"masses"`` (one compliance per joint, the torques from its
     link masses and ``payload``), ``"lumped"`` (no mass model: the products of compliances and mass moments), or
     None where it has none (a planar arm)."""
-    if not isinstance(inner(robot), (DHChain, URDFChain)):
+    if not isinstance(inner(robot.chain if isinstance(robot, MarkerChain) else robot), (DHChain, URDFChain)):
         return None
     heavy = payload is not None and float(np.asarray(payload, dtype=float)[0]) > 0
     return "masses" if has_masses(robot) or heavy else "lumped"
@@ -515,7 +526,7 @@ class ParametricCalibrator(Calibrator):
     @property
     def elastic_(self) -> bool:
         """Whether the model has the elastic stage (``compliance`` in ``params``)."""
-        return isinstance(self.model0, ElasticChain)
+        return elastic_part(self.model0) is not None
 
     def get_config(self) -> dict:
         cfg = {"params": self.params, "rcond": self.rcond, "tol": self.tol, "max_nfev": self.max_nfev,
@@ -718,7 +729,7 @@ class ParametricCalibrator(Calibrator):
         if self.model0.lateral:
             blocks.append((_tilt_jacobian, lateral_labels(self.robot)))
         for jacobian, labels in blocks:
-            J = np.asarray(jacobian(self.model0, q))
+            J = np.asarray(jacobian(elastic_part(self.model0), q))
             norms = np.sqrt(np.sum(J**2, axis=(0, 1)))
             dead = norms <= DEAD_TORQUE * norms.max()
             for lab, d in zip(labels, dead):

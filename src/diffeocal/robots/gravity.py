@@ -332,7 +332,14 @@ class ElasticChain:
 def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=None, *, lateral: bool = False,
             bend=None) -> ElasticChain:
     """An :class:`ElasticChain` around ``chain`` (compliances zero unless ``coef``), its inputs checked;
-    ``lateral`` (or a given ``bend``): with lateral compliances (zero unless ``bend``, one per moving joint)."""
+    ``lateral`` (or a given ``bend``): with lateral compliances (zero unless ``bend``, one per moving joint).
+    For a chain measured at several markers (``robots.markers.MarkerChain``) the stage goes inside: the markers
+    ride on the deflected flange."""
+    from diffeocal.robots.markers import MarkerChain
+
+    if isinstance(chain, MarkerChain):
+        return MarkerChain(elastic(chain.chain, mode, gravity, payload, coef, lateral=lateral, bend=bend),
+                           chain.points)
     if not isinstance(inner(chain), ELASTIC_KINDS):
         raise TypeError(f"an elastic stage needs a DH, URDF or PoE chain, not {type(inner(chain)).__name__}")
     if mode not in MODES:

@@ -40,9 +40,17 @@ def _frame_fields(chain) -> dict:
             {f.name for f in dataclasses.fields(chain)}}
 
 
+def point_chain(chain):
+    """The chain that places the measured point: ``chain`` without its wrappers (an elastic stage's or a
+    coupling's ``chain``), a DH, URDF or PoE chain."""
+    while hasattr(chain, "chain") and not isinstance(chain, MarkerChain):
+        chain = chain.chain
+    return chain
+
+
 def flange(chain):
     """``chain`` with its tool point and measured-frame turn at zero: ``transform`` gives the last link's pose."""
-    if hasattr(chain, "chain"):  # a coupled chain: the point sits on its chain of moving joints
+    if hasattr(chain, "chain"):  # a coupled or elastic chain: the point sits on the chain inside
         return dataclasses.replace(chain, chain=flange(chain.chain))
     return dataclasses.replace(chain, **{k: jnp.zeros(3) for k in _frame_fields(chain)})
 
@@ -68,11 +76,10 @@ class MarkerChain:
         if not np.all(np.isfinite(pts)):
             raise MarkerError("markers: the points must be finite (metres in the last link's frame)")
         if isinstance(self.chain, MarkerChain) or getattr(self.chain, "dim", None) != 3 or not callable(
-                getattr(self.chain, "transform", None)) or hasattr(self.chain, "coef"):
+                getattr(self.chain, "transform", None)):
             raise MarkerError(f"several measured points need a spatial chain with a transform (DH, URDF, PoE, "
-                              f"coupled; no elastic stage), not {type(self.chain).__name__}")
-        inner = self.chain.chain if hasattr(self.chain, "chain") else self.chain
-        if any(np.any(np.asarray(v)) for v in _frame_fields(inner).values()):
+                              f"coupled, or one of them with an elastic stage), not {type(self.chain).__name__}")
+        if any(np.any(np.asarray(v)) for v in _frame_fields(point_chain(self.chain)).values()):
             raise MarkerError("markers: the chain must have no tool point or measured-frame turn of its own (the "
                               "markers replace them): build it with markers(robot, P)")
         object.__setattr__(self, "points", jnp.asarray(pts))
@@ -110,7 +117,7 @@ class MarkerChain:
     @classmethod
     def from_spec(cls, spec: dict, chain) -> "MarkerChain":
         """Inverse of ``to_spec``, with ``chain`` the model of ``spec["chain"]`` (``robots.from_spec`` reads both)."""
-        if any(np.any(np.asarray(v)) for v in _frame_fields(chain.chain if hasattr(chain, "chain") else chain).values()):
+        if any(np.any(np.asarray(v)) for v in _frame_fields(point_chain(chain)).values()):
             raise MarkerError("a markers spec's chain must have no tool point or measured-frame turn of its own")
         return cls(chain, np.asarray(spec["points"], dtype=np.float64))
 
@@ -123,10 +130,8 @@ def markers(robot, n_points: int, points=None) -> MarkerChain:
     if getattr(robot, "dim", None) != 3 or not callable(getattr(robot, "transform", None)):
         raise MarkerError(f"several measured points need a spatial robot (DH, URDF or PoE chain); "
                           f"{type(robot).__name__} measures {getattr(robot, 'dim', '?')}-D points")
-    if hasattr(robot, "coef"):  # an elastic chain: the elastic stage is fitted on the markers' chain, not given
-        raise MarkerError("several measured points on a robot with an elastic stage are not supported")
     if points is None:
-        inner = robot.chain if hasattr(robot, "chain") else robot
+        inner = point_chain(robot)
         tool = np.asarray(getattr(inner, "tool", np.zeros(3)), dtype=np.float64)
         rpy = next((np.asarray(getattr(inner, k)) for k in ("tool_rpy", "tip_rpy") if hasattr(inner, k)), None)
         # The tool point in the last link's frame: a URDF's tool point sits in the turned tip frame.

@@ -54,7 +54,7 @@ BUILTIN = {"planar-rr": (1.0, 0.5)}
 # Specs around another chain's (its "chain" field): the model with the elastic stage (robots.gravity) and coupled
 # (mimic) joints (robots.coupled) and several measured points (robots.markers), with the kinds of chain each may hold.
 WRAPPED = {"elastic": ("dh", "urdf", "poe", "coupled"), "coupled": ("dh", "urdf"),
-           "markers": ("dh", "urdf", "poe", "coupled")}
+           "markers": ("dh", "urdf", "poe", "coupled", "elastic")}
 
 
 def _wrapper(kind: str):
