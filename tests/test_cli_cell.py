@@ -32,7 +32,7 @@ def test_measurements_in_another_frame_get_the_rigid_frames_first(tracker_case, 
     assert r.exit_code == 0, r.output
     out = " ".join(r.output.split())
     assert "look like they are in another frame" in out and "fitting rigid+diffeo-linear" in out
-    assert "rigid motion alone (61.4 deg" in out  # |(0.1, 0.2, pi/3)| = 1.071 rad
+    assert "a rigid motion (61.4 deg" in out  # |(0.1, 0.2, pi/3)| = 1.071 rad
     from diffeocal.calibrators import load_model
 
     cal = load_model(tmp_path / "m.dcal")
@@ -65,6 +65,8 @@ def test_another_frame_is_found_with_a_marker_far_from_the_nominal_tool():
     assert left < 3e-4
     np.testing.assert_allclose(S[:3, :3], R0.as_matrix(), atol=1e-3)
     assert "with the measured point's offset on the last link" in other_frame_evidence(r, q, y)
+    # the same marker seen in the robot's own frame: the offset alone explains it, no other frame
+    assert other_frame_evidence(r, q, pts + rng.normal(0, 1e-4, (40, 3))) is None
 
 
 def test_frame_base_fits_as_told_and_parametric_without_base_is_warned(tracker_case, tmp_path):

@@ -201,7 +201,7 @@ def test_a_dask_workers_fits_check_its_memory_limit(monkeypatch):
     monkeypatch.setitem(__import__("sys").modules, "distributed", fake)
     assert resources.available_memory_bytes() == min(machine, 2**30)
     n = resources.max_measurements("diffeo", 3, resources.USABLE_FRACTION * 2**30)
-    with pytest.raises(resources.ResourceError, match="1.0 GB of memory is available|of memory is available"):
+    with pytest.raises(resources.ResourceError, match=r"but 1.1 GB of memory is available"):
         resources.check_fit_memory("diffeo", 2 * n, 3)
 
     def outside():

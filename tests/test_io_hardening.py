@@ -159,11 +159,13 @@ def test_line_numbers_count_blank_and_multiline_rows(tmp_path):
 
 
 def test_comment_lines_and_trailing_commas_as_spreadsheets_and_trackers_write(tmp_path):
-    """``#`` lines are comments (line numbers still count them); a trailing comma on every line is no column; an
-    empty column name elsewhere, and an upper-case header, get a message that says what is wrong."""
-    m = read_measurements(_write(tmp_path, "# tracker export\n" + GOOD.replace("1.0,2.0", "# 9,9\n1.0,2.0")), 2, 2)
+    """``#`` lines before the header are comments (line numbers still count them), a ``#N/A`` after it is a bad
+    value; a trailing comma on every line is no column; an empty column name elsewhere, and an upper-case header,
+    get a message that says what is wrong."""
+    m = read_measurements(_write(tmp_path, "# tracker export\n# 2026-12-01\n" + GOOD), 2, 2)
     np.testing.assert_allclose(m.q[:, 0], [0.1, 0.3, 1.0])
-    assert m.lines.tolist() == [3, 4, 6]
+    assert m.lines.tolist() == [4, 5, 6]
+    _csv_fails(_write(tmp_path, GOOD.replace("1.0,2.0", "#N/A,2.0"), "na.csv"), r"line 4, column q1: '#N/A' is not a")
     trailing = "".join(line + ",\n" for line in GOOD.splitlines())
     m = read_measurements(_write(tmp_path, trailing, "t.csv"), 2, 2)
     np.testing.assert_allclose(m.y, read_measurements(_write(tmp_path, GOOD, "g.csv"), 2, 2).y)
@@ -194,6 +196,12 @@ def test_angles_within_wide_joint_limits_are_radians(tmp_path):
     _csv_fails(p, r"with --degrees every joint angle is within ±7.85 degrees", degrees=True, angle_limit=[np.pi, 7.85])
     p = _write(tmp_path, "q1,q2,x,y\n" + rows.replace("7.7", "8.5"), "far.csv")
     _csv_fails(p, r"8.5 rad is beyond the joint's limits \(±7.85 rad\)", angle_limit=[np.pi, 7.85])
+    # limits of +-170 are degrees written as radians: a joint takes one turn, and a degrees file is read as one
+    deg = "".join(f"{a},{b},1,0.5\n" for a, b in [(10, 160), (-120, 30), (45, -150), (90, 5), (-60, 100)])
+    p = _write(tmp_path, "q1,q2,x,y\n" + deg, "deg.csv")
+    _csv_fails(p, r"160 rad is more than a full turn; are the joint angles in degrees", angle_limit=[170.0, 170.0])
+    m = read_measurements(p, 2, 2, degrees=True, angle_limit=[170.0, 170.0])
+    np.testing.assert_allclose(m.q[0], np.radians([10, 160]))
 
 
 def test_targets_ignore_the_robots_own_joint_columns(tmp_path):

@@ -226,17 +226,22 @@ def limited_arm(tmp_path_factory):
             diffeocal.ParametricCalibrator(r).fit(q, poses[:, :3]), qt)
 
 
-def test_ik_of_a_target_does_not_depend_on_its_batch(limited_arm):
-    """Restarts are seeded by the target itself: one target alone gets what it gets among others (it was reached
-    alone and missed among 59 others)."""
-    from diffeocal.calibrators.ik import solve_targets
+def test_ik_of_a_target_does_not_depend_on_its_batch(limited_arm, monkeypatch):
+    """Restarts are seeded by the target itself: a target alone gets what it gets among others (one was reached
+    alone and missed among 59 others). Without restarts some of these targets are missed: they ran."""
+    import diffeocal.calibrators.ik as ik
 
-    _, cal, qt = limited_arm
+    cal, _, qt = limited_arm  # full poses: some need the restarts
     y = cal.predict(qt)
-    batch = solve_targets(cal, y)
+    batch = ik.solve_targets(cal, y)
     assert batch.reached.all()
-    for i in (0, 7):
-        np.testing.assert_allclose(solve_targets(cal, y[i:i + 1]).q[0], batch.q[i], atol=1e-9)
+    with monkeypatch.context() as m:
+        m.setattr(ik, "IK_RESTARTS", 0)
+        first = ik.solve_targets(cal, y)
+    hard = np.flatnonzero(~first.reached)
+    assert hard.size, "every target was reached from the first start: the restarts were not exercised"
+    for i in (int(hard[0]), 0):
+        np.testing.assert_allclose(ik.solve_targets(cal, y[i:i + 1]).q[0], batch.q[i], atol=1e-9)
 
 
 def test_pose_ik_solves_again_within_the_joint_limits(limited_arm):

@@ -43,6 +43,15 @@ SUMMARY_CSV, SUMMARY_JSON = "fleet.csv", "fleet.json"
 MODEL_SUFFIX = ".dcal"
 
 
+class FleetInterrupted(KeyboardInterrupt):
+    """A fleet run stopped by Ctrl-C: ``result`` holds the robots that finished (their models written) and the
+    others as ``"interrupted"``; its summary files were written before this was raised."""
+
+    def __init__(self, result: "FleetResult"):
+        super().__init__("fleet interrupted")
+        self.result = result
+
+
 class FleetError(ValueError):
     """A fleet that cannot be run as given (no files, outputs that would clash, no cluster); the message says
     why. Errors of single robots are never raised: they are reported in their :class:`RobotResult`."""
@@ -54,7 +63,7 @@ class RobotResult:
     errors (``mean``, ``median``, ``p95``, ``max``) of the saved model and of the nominal model."""
 
     file: str
-    status: str  # "ok" or "failed"
+    status: str  # "ok", "failed" or "interrupted" (the run stopped before it finished)
     error: str | None = None
     model: str | None = None
     method: str | None = None  # the method fitted (``auto``'s name; ``rigid+X`` where the frames were added)
@@ -282,21 +291,36 @@ def calibrate_fleet(files: Sequence[str | Path], robot, out_dir: str | Path, *, 
           "ignore_orientation": ignore_orientation, "frame": frame, "holdout": holdout, "seed": seed}
     t0 = time.perf_counter()
     results: list[RobotResult | None] = [None] * len(files)
-    with dask_client(scheduler, n_workers, threads_per_worker, len(files), error=FleetError) as (c, where, workers):
-        out.mkdir(parents=True, exist_ok=True)  # once a cluster is there to fill it
-        calls = [((str(f), spec, str(m)), kw) for f, m in zip(files, models)]
-        for done, (i, r, exc) in enumerate(outcomes(c, calibrate_file, calls), 1):
-            if exc is not None:  # the task never returned: its worker died (KilledWorker), or unpickling failed
-                r = RobotResult(file=str(files[i]), status="failed",
-                                error=f"{files[i]}: the task failed on the cluster ({type(exc).__name__}: "
-                                      f"{one_line(exc, 300)})")
-            results[i] = r
-            if progress is not None:
-                progress(r, done, len(files))
+    where, workers, stopped = None, 0, False
+    try:
+        with dask_client(scheduler, n_workers, threads_per_worker, len(files), error=FleetError) as (c, where,
+                                                                                                    workers):
+            out.mkdir(parents=True, exist_ok=True)  # once a cluster is there to fill it
+            calls = [((str(f), spec, str(m)), kw) for f, m in zip(files, models)]
+            for done, (i, r, exc) in enumerate(outcomes(c, calibrate_file, calls), 1):
+                if exc is not None:  # the task never returned: its worker died (KilledWorker), or unpickling failed
+                    r = RobotResult(file=str(files[i]), status="failed",
+                                    error=f"{files[i]}: the task failed on the cluster ({type(exc).__name__}: "
+                                          f"{one_line(exc, 300)})")
+                results[i] = r
+                if progress is not None:
+                    progress(r, done, len(files))
+    except KeyboardInterrupt:
+        # The finished robots' models are written (each atomically, as its task ended), and a task stopped midway
+        # may have written its own: the summary must say which are which, not describe the last run's models.
+        if not any(r is not None for r in results) and not out.is_dir():
+            raise
+        stopped = True
+        results = [r if r is not None else RobotResult(
+            file=str(f), status="interrupted", error=f"{f}: the run was interrupted before this robot finished; "
+                                                     f"its model file {m.name} may be the new one or the one before")
+            for r, f, m in zip(results, files, models)]
     res = FleetResult(robots=tuple(results), csv=out / SUMMARY_CSV, json=out / SUMMARY_JSON, scheduler=where,
                       workers=workers, seconds=time.perf_counter() - t0)
     write_summary(res, {"robot": robot if isinstance(robot, str) else spec.get("kind"),
                         **{k: v for k, v in kw.items() if k != "columns"}, "columns": columns})
+    if stopped:
+        raise FleetInterrupted(res)
     return res
 
 

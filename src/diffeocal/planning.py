@@ -286,8 +286,9 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
             score = np.where(taken | ~np.isfinite(score), -np.inf, score)
         c = int(np.argmax(score))
         if not np.isfinite(score[c]):
-            raise ValueError(f"the candidates hold only {t} distinct postures (besides the measured ones); cannot "
-                             f"plan {n}")
+            why = (f"the candidates hold only {t} distinct postures (besides the measured ones)" if taken.all() else
+                   f"no candidate left lowers the posterior variance after {t} postures")
+            raise ValueError(f"{why}; cannot plan {n}")
         taken |= _same(C, C[c], robot.revolute)  # its repeats in the candidates too
         add(C[c], c)
         chosen.append(c)

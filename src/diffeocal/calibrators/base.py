@@ -123,12 +123,10 @@ class Calibrator:
         angles within a turn, or the joint's limits where wider (else degrees?), positions within ten reaches
         (and a metre) of the base (else millimetres?). A fit on the wrong units runs, and its lengths absorb
         the factor."""
-        from diffeocal.io.data import angle_limit
+        from diffeocal.io.data import angle_limit, angle_turns, point_lengths
 
         rev = np.asarray(self.robot.revolute, dtype=bool)
-        lim = angle_limit(self.robot)
-        turn = np.full(q.shape[1], 2 * np.pi) if lim is None else np.where(np.isfinite(lim), np.maximum(
-            2 * np.pi, lim), 2 * np.pi)
+        turn = angle_turns(angle_limit(self.robot), q.shape[1])
         over = np.abs(q[:, rev]) > turn[rev] + 1e-6
         if over.any():
             i, j = np.argwhere(over)[0]
@@ -137,12 +135,11 @@ class Calibrator:
                              f"joint's limits: are the angles in degrees? Convert them with np.radians")
         d, k = self.robot.dim, getattr(self.robot, "n_points", 1)
         reach = float(getattr(self.robot, "reach", np.inf))
-        pts = y[:, :d].reshape(-1, d // k)
-        far = np.max(np.abs(pts), axis=1) if pts.size else np.zeros(0)
+        far = point_lengths(y[:, :d].reshape(-1, d // k))
         if far.size and far.max() > 10 * reach + 1.0:
             i = int(np.argmax(far)) // k
-            raise ValueError(f"positions: row {i} lies {far.max():g} m from the base, but the robot reaches about "
-                             f"{reach:g} m: are the positions in millimetres? Divide them by 1000")
+            raise ValueError(f"positions: row {i} lies {far.max():g} m from the origin of their frame, but the robot "
+                             f"reaches about {reach:g} m: are the positions in millimetres? Divide them by 1000")
 
     def score(self, q, y) -> float:
         """``-RMS`` of the position errors ``|k1(q_i) - y_i|`` (metres; several points: their RMS), scikit-learn's

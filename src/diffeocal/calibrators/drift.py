@@ -712,10 +712,15 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
                      f"std over {EXTRAPOLATION_FACTOR:g}x its value there) and are left out")
     qi, di = q[inside], change[inside]
     C, B = _covariances((a, b), qi, frame, notes, names)
-    if frame == "base":
+    if frame == "base" and C is not None:
         di, C, _ = _without_gauge((a, b), qi, _differences(a, b, qi, frame), C)
-        if C is not None:
-            B = _blocks(C, int(inside.sum()), D)
+        B = _blocks(C, int(inside.sum()), D)
+    elif frame == "base" and B is not None and k:
+        # Posture-wise covariances only: P C P has no blocks of its own, and the bound holds for the change as it
+        # is, not for a projection judged by unprojected blocks.
+        di = _differences(a, b, qi, frame)
+        notes.append("base frame: without the covariance across postures the test judges the change with the "
+                     "gauge part left in (the bound stays valid; it may call the split a change)")
     if B is None:
         sig, sigma = Significance("none", None, D, None, int(inside.sum())), None
     else:

@@ -240,8 +240,8 @@ FRAME_GAIN = 10.0  # a rigid motion that lowers the nominal residual this many t
 def other_frame_evidence(robot, q, y) -> str | None:
     """Evidence that measured positions ``y: (N, 3+)`` are in another frame than the nominal model's (a
     tracker's, a camera's), as a phrase, or None: the nominal residual is over 1% of the robot's reach, and a
-    rigid motion alone, with the measured points' offsets on the last link (what the rigid stage fits:
-    :func:`align_frames`), lowers it :data:`FRAME_GAIN` times. Without the offsets a marker a few
+    rigid motion with the measured points' offsets on the last link (what the rigid stage fits:
+    :func:`align_frames`) leaves :data:`FRAME_GAIN` times less than the offsets alone. Without the offsets a marker a few
     centimetres from where the nominal model puts it hid a motion-capture frame half a metre away (TIAGo: 0.48 m
     nominal, 0.097 m after the rigid motion, 4.9 times). Spatial robots only (None for the others, and for
     fewer than 4 measurements)."""
@@ -252,10 +252,12 @@ def other_frame_evidence(robot, q, y) -> str | None:
     y = np.asarray(y, dtype=np.float64)[:, :robot.dim].reshape(-1, 3)
     rms = float(np.sqrt(np.mean(np.sum((y - nominal) ** 2, axis=1))))
     S, _, rigid = align_frames(robot, q, y.reshape(len(q), -1))
-    R = S[:3, :3]
-    if rms > 0.01 * robot.reach and rms > FRAME_GAIN * rigid:
-        shift = float(np.linalg.norm(y.mean(axis=0) - nominal.mean(axis=0)))
-        return (f"they are {rms:.3g} m (rms) from the nominal model, and a rigid motion alone "
-                f"({np.degrees(Rotation.from_matrix(R).magnitude()):.1f} deg, {shift:.3g} m, with the measured "
-                f"point's offset on the last link) leaves {rigid:.3g} m")
+    # Against the measured point's offset alone, not the nominal: an unknown tool offset in the base frame is
+    # no other frame (the offset alone explains it, and the frame adds nothing).
+    _, _, offset = align_frames(robot, q, y.reshape(len(q), -1), fit_base=False)
+    if rms > 0.01 * robot.reach and offset > FRAME_GAIN * rigid:
+        return (f"they are {rms:.3g} m (rms) from the nominal model, {offset:.3g} m with the measured point's offset "
+                f"on the last link fitted, and a rigid motion "
+                f"({np.degrees(Rotation.from_matrix(S[:3, :3]).magnitude()):.1f} deg, "
+                f"{float(np.linalg.norm(S[:3, 3])):.3g} m) with it leaves {rigid:.3g} m")
     return None

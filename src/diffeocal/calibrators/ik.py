@@ -186,7 +186,7 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
         q, err, ang = _restarts(cal, y, q, err, ang, lo, hi, errors, tol, angle_tol, seed)
     branch = _branch(cal.robot, elbow)
     if branch is not None:
-        q, err, ang = _onto_branch(cal, y, q, err, ang, branch, errors)
+        q, err, ang = _onto_branch(cal, y, q, err, ang, branch, errors, tol)
     q, err, ang = _wrap_turns(cal, q, err, ang, lo, hi, errors, tol, angle_tol)
     inside = np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=1)
     on = np.ones(len(q), dtype=bool) if branch is None else _elbow_sign(cal, q) * branch >= 0
@@ -233,13 +233,14 @@ def _elbow_sign(cal, q: np.ndarray) -> np.ndarray:
 ELBOW_STARTS = (0.3, 1.0, 2.0)  # |q2| of the starts that put a wrong-branch solution on its elbow branch
 
 
-def _onto_branch(cal, y, q, err, ang, branch: int, errors):
+def _onto_branch(cal, y, q, err, ang, branch: int, errors, tol: float):
     """Solutions on the other elbow branch solved again from starts on the asked one. Beyond the nominal arm's
     reach (a calibrated arm that is longer) the analytic IK starts the arm stretched, ``q2 = 0``, the singular
     boundary between the branches, and the iteration leaves it on either side: both branches reach such a
     target, and the user's ``--elbow`` must hold. A start bends the elbow by ``ELBOW_STARTS`` on the asked side
     and aims the first link so that the nominal arm points at the target; the closest solution on the branch
-    is kept, and a target reached only on the other branch is reported by ``on_branch``."""
+    is kept (a row that a start put on the branch but not within ``tol`` tries the next start), and a target
+    reached only on the other branch is reported by ``on_branch``."""
     rb = cal.robot
     l1, l2 = (float(v) for v in np.asarray(rb.lengths))
     o1, o2 = (float(v) for v in np.asarray(rb.offsets))
@@ -247,18 +248,22 @@ def _onto_branch(cal, y, q, err, ang, branch: int, errors):
     q, err, ang = q.copy(), err.copy(), ang.copy()
     d = y[:, :2] - base[:2]
     aim = np.arctan2(d[:, 1], d[:, 0]) - base[2]
+    wrong = _elbow_sign(cal, q) * branch < 0
+    retry = wrong.copy()  # the rows solved again: wrong ones, and those a start put on the branch unconverged
     for a in ELBOW_STARTS:
-        wrong = _elbow_sign(cal, q) * branch < 0
-        if not wrong.any():
+        if not retry.any():
             break
         g2 = branch * a
         q0 = q.copy()
-        q0[wrong, 1] = g2 - o2
-        q0[wrong, 0] = aim[wrong] - np.arctan2(l2 * np.sin(g2), l1 + l2 * np.cos(g2)) - o1
+        q0[retry, 1] = g2 - o2
+        q0[retry, 0] = aim[retry] - np.arctan2(l2 * np.sin(g2), l1 + l2 * np.cos(g2)) - o1
         qn = np.array(cal.ik(y, q0=q0)[0], dtype=float)
         en, an = errors(qn)
-        take = wrong & (_elbow_sign(cal, qn) * branch >= 0)
+        on = _elbow_sign(cal, qn) * branch >= 0
+        take = retry & on & (wrong | (en < err))
         q[take], err[take], ang[take] = qn[take], en[take], an[take]
+        wrong &= ~take
+        retry = wrong | (retry & ~wrong & (err > tol))
     return q, err, ang
 
 
@@ -323,7 +328,10 @@ def _restarts(cal, y, q, err, ang, lo, hi, errors, tol: float, angle_tol: float,
     limits ([-pi, pi] where a limit is infinite), each target's best kept: damped least squares from one start
     can end in a local minimum (another wrist or elbow branch) where the target is reachable. Each try solves
     the whole batch, unreached rows from new starts, as compiled models recompile for a new batch size."""
-    lo_s, hi_s = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
+    from diffeocal.robots.limits import sampling_range
+
+    lo_s, hi_s = sampling_range(lo, hi, cal.robot.revolute)  # (one turn of a revolute joint draws every pose)
+    lo_s, hi_s = np.where(np.isfinite(lo_s), lo_s, -1.0), np.where(np.isfinite(hi_s), hi_s, 1.0)
     q, err, ang = q.copy(), err.copy(), ang.copy()
     within = lambda q: np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=1)  # noqa: E731
     inside = within(q)

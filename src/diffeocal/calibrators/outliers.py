@@ -109,7 +109,10 @@ def _flag_without_flagged(robot, q, y, params, task: str, orientation_scale: flo
         rep.update(outliers=[int(i) for i in np.flatnonzero(flagged)], loo_error=json_norms(err))
         if task == "pose":
             rep.update(loo_position=json_norms(pos), loo_orientation=json_norms(ang))
-        if np.array_equal(~flagged, keep) or np.count_nonzero(~flagged) < max(3, len(q) // 2):
+        # (a refit needs more equations than parameters, and leaves most measurements in)
+        kept = np.count_nonzero(~flagged)
+        if (np.array_equal(~flagged, keep) or kept < max(3, len(q) // 2)
+                or kept * est.tangent_dim <= int(est.mask.sum())):
             break
         keep = ~flagged
     return rep

@@ -514,8 +514,9 @@ class ParametricCalibrator(Calibrator):
         if self.max_nfev < 1:
             raise ValueError(f"max_nfev must be positive, got {max_nfev!r}")
 
-    def _elastic_model(self) -> ElasticChain:
-        """The nominal model with the elastic stage (``params`` holds ``compliance``), its compliances zero."""
+    def _elastic_model(self):
+        """The nominal model with the elastic stage (``params`` holds ``compliance``), its compliances zero: an
+        :class:`ElasticChain`, or markers on one (``robots.gravity.elastic``)."""
         mode = self.elastic_mode or elastic_mode(self.robot, self.payload)
         if mode is None:
             raise ValueError(f"params {ELASTIC!r} (joint compliance under gravity) needs a DH or URDF chain; "

@@ -244,9 +244,19 @@ def fleet(data_dir: Path = typer.Option(..., "--data-dir", help="Folder of measu
             err_console.print(f"{escape(head)} [red]failed[/]: {escape(r.error or '')}", highlight=False,
                               soft_wrap=True)
 
-    res = calibrate_fleet(files, robot, out, method=name, params=sel, columns=columns, degrees=degrees,
-                          units=units.value, ignore_orientation=ignore_orientation, frame=frame.value,
-                          holdout=holdout, seed=seed, scheduler=scheduler, n_workers=workers, progress=report)
+    from diffeocal.fleet import FleetInterrupted
+
+    try:
+        res = calibrate_fleet(files, robot, out, method=name, params=sel, columns=columns, degrees=degrees,
+                              units=units.value, ignore_orientation=ignore_orientation, frame=frame.value,
+                              holdout=holdout, seed=seed, scheduler=scheduler, n_workers=workers, progress=report)
+    except FleetInterrupted as e:
+        done = [r for r in e.result.robots if r.status != "interrupted"]
+        err_console.print(f"[bold red]interrupted[/]: {len(done)} of {len(e.result.robots)} robot(s) had finished "
+                          f"(their models written); the others' model files may be new or as they were. "
+                          f"{e.result.csv} and {e.result.json} say which is which", highlight=False,
+                          soft_wrap=True)
+        raise typer.Exit(130) from None
     t = Table(title=f"{len(res.ok)} of {len(res.robots)} calibrated on {res.scheduler} in {res.seconds:.0f} s")
     for c in ("file", "status", "n", "method", "held-out mean [mm]", "p95 [mm]", "max [mm]", "s"):
         t.add_column(escape(c), justify="left" if c in ("file", "status", "method") else "right")

@@ -368,8 +368,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     lines = np.asarray(lines)
     q = arr[:, :n_joints].copy()
     rev = np.asarray(revolute, dtype=bool).reshape(n_joints)
-    lim = np.full(n_joints, np.inf) if angle_limit is None else np.abs(np.asarray(angle_limit, dtype=float))
-    turn = np.where(np.isfinite(lim), np.maximum(2 * np.pi, lim), 2 * np.pi)  # the widest radians a joint takes
+    turn = angle_turns(angle_limit, n_joints)  # the widest radians each joint takes
     if degrees:
         _check_not_radians(path, q[:, rev], turn[rev])
         q[:, rev] = np.deg2rad(q[:, rev])
@@ -393,7 +392,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         if k > 1:
             _check_distinct_points(path, y[:, :dim], k, [name(c) for c in pcols])
         if reach is not None and y.size:
-            far = _lengths(y[:, :dim].reshape(len(y) * k, -1)).reshape(len(y), k).max(axis=1)
+            far = point_lengths(y[:, :dim].reshape(len(y) * k, -1)).reshape(len(y), k).max(axis=1)
             i = int(np.argmax(far))
             if far[i] > 10 * reach + 1.0:
                 hint = " Are the positions in millimetres? Then pass --units mm." if units == "m" else ""
@@ -420,7 +419,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     return Measurements(q, y, str(path), lines, {c: name(c) for c in wanted}, ignored, np.asarray(index, dtype=int))
 
 
-def _lengths(v: np.ndarray) -> np.ndarray:
+def point_lengths(v: np.ndarray) -> np.ndarray:
     """Row norms of ``v: (N, d)`` without overflow (a value of 1e308 is finite, its square is not)."""
     big = np.max(np.abs(v), axis=1, keepdims=True) if v.size else np.zeros((len(v), 1))
     return big[:, 0] * np.linalg.norm(v / np.where(big > 0, big, 1.0), axis=1)
@@ -444,7 +443,8 @@ def _check_file(path: Path) -> None:
 
 def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
     """The file's non-blank CSV rows as ``(line, fields)``, ``line`` the file line a row starts on; rows
-    whose first field starts with ``#`` are comments (a tracker's export often opens with some).
+    before the header whose first field starts with ``#`` are comments (a tracker's export often opens with
+    some). After the header such a row is data: a spreadsheet's ``#N/A`` must be reported, not dropped.
 
     Checks that the file is UTF-8 text (a UTF-8 byte-order mark, as spreadsheets write, is skipped) and
     well-formed CSV (quotes closed, fields within the csv module's size limit); each failure names the line
@@ -465,7 +465,7 @@ def _parse_rows(path: Path, f) -> list[tuple[int, list[str]]]:
     try:
         for r in reader:
             start, end = end + 1, reader.line_num
-            if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#"):
+            if r and any(c.strip() for c in r) and (rows or not r[0].lstrip().startswith("#")):
                 rows.append((start, r))
     except csv.Error as e:
         raise DataFileError(_csv_error(path, end + 1, reader.line_num, e)) from None
@@ -564,6 +564,18 @@ def _check_no_extra_joints(path: Path, line: int, header: list[str], joints: set
                             f"the robot has {n_joints} joints ({','.join(sorted(joints, key=_canonical_order))}); "
                             f"is the file for another robot? Remove the column(s), or pass --columns to say which "
                             f"columns are the joints")
+
+
+MAX_TURN = 4 * np.pi  # limits wider than two turns each way are no joint's: degrees written as radians
+
+
+def angle_turns(angle_limit, n: int) -> np.ndarray:
+    """``(n,)``: the largest ``|angle|`` (radians) a joint's values may take: a full turn, or its limit
+    (:func:`angle_limit`) where that is wider and at most :data:`MAX_TURN` (a joint of +-450 deg). Limits wider
+    still (+-170, degrees written as radians) count as one turn: trusting them let degrees through as radians,
+    and refused ``--degrees``."""
+    lim = np.full(n, np.inf) if angle_limit is None else np.abs(np.asarray(angle_limit, dtype=float))
+    return np.where(np.isfinite(lim) & (lim <= MAX_TURN), np.maximum(2 * np.pi, lim), 2 * np.pi)
 
 
 def angle_limit(robot) -> np.ndarray | None:
