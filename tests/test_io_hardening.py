@@ -169,6 +169,9 @@ def test_comment_lines_and_trailing_commas_as_spreadsheets_and_trackers_write(tm
     trailing = "".join(line + ",\n" for line in GOOD.splitlines())
     m = read_measurements(_write(tmp_path, trailing, "t.csv"), 2, 2)
     np.testing.assert_allclose(m.y, read_measurements(_write(tmp_path, GOOD, "g.csv"), 2, 2).y)
+    rows_only = GOOD.splitlines()[0] + "\n" + "".join(line + ",\n" for line in GOOD.splitlines()[1:])
+    np.testing.assert_allclose(read_measurements(_write(tmp_path, rows_only, "r.csv"), 2, 2).q,
+                               read_measurements(tmp_path / "g.csv", 2, 2).q)
     # a trailing column that holds a value somewhere is no trailing comma
     held = trailing.replace("0.3,-0.4,1.1,0.3,", "0.3,-0.4,1.1,0.3,7")
     _csv_fails(_write(tmp_path, held, "h.csv"), r"line 1: column 5 of the header has no name")

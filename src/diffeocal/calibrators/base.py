@@ -290,16 +290,24 @@ class Calibrator:
     def _pose_ik(self, y, q0=None, **options) -> tuple[np.ndarray, np.ndarray]:
         """Full-pose IK: damped least squares on the pose residual in tangent coordinates ``(dp, L dtheta)``,
         from ``q0`` or from the nominal position IK of the target positions."""
-        from diffeocal.calibrators.ik import _minus, dls_ik, nominal_ik
+        from diffeocal.calibrators.ik import dls_ik, nominal_ik
+
+        if q0 is None:
+            q0 = nominal_ik(self.robot, y[:, :3], frame=self.sensor_from_base_).q
+        f, jac, minus = self._pose_residual()
+        res = dls_ik(f, jac, self._to_points(y), self._check_q(np.atleast_2d(q0)), minus=minus, **options)
+        return res.q, res.converged
+
+    def _pose_residual(self):
+        """``(f, jacobian, minus)`` of damped least squares on full poses: the prediction as task points, its
+        Jacobian in tangent coordinates ``(v, L omega)``, and the task space's difference in them."""
+        from diffeocal.calibrators.ik import _minus
 
         space = self.task_space
         scale = np.concatenate([np.ones(3), np.full(3, self.orientation_scale)])
-        if q0 is None:
-            q0 = nominal_ik(self.robot, y[:, :3], frame=self.sensor_from_base_).q
-        res = dls_ik(lambda q: self._to_points(self.predict(q)), lambda q: self.jacobian(q) * scale[:, None],
-                     self._to_points(y), self._check_q(np.atleast_2d(q0)), minus=lambda a, b: np.asarray(_minus(space, a, b)),
-                     **options)
-        return res.q, res.converged
+        return (lambda q: self._to_points(np.asarray(self.predict(q), dtype=float)),
+                lambda q: np.array(self.jacobian(q), dtype=float) * scale[:, None],
+                lambda a, b: np.asarray(_minus(space, a, b)))
 
     # --- predictive uncertainty (docs/method.md section 15) -----------------------------------
     def predict_std(self, q, noise: bool = False) -> np.ndarray:

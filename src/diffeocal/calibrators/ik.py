@@ -294,12 +294,8 @@ def _within_limits(cal, y: np.ndarray, q_free: np.ndarray, lo: np.ndarray, hi: n
     iterate on the pose residual in tangent coordinates ``(dp, L dtheta)``, as ``Calibrator.ik`` does."""
     pose = y.shape[1] == 7
     if pose:
-        space = cal.task_space
-        scale = np.concatenate([np.ones(3), np.full(3, cal.orientation_scale)])
         target = cal._to_points(y)
-        f = lambda q: cal._to_points(np.asarray(cal.predict(q), dtype=float))  # noqa: E731
-        minus = lambda a, b: np.asarray(_minus(space, a, b))  # noqa: E731
-        jac = lambda q: np.array(cal.jacobian(q), dtype=float) * scale[:, None]  # noqa: E731
+        f, jac, minus = cal._pose_residual()
     else:
         target, minus = y, np.subtract
         f = lambda q: np.asarray(cal.predict(q), dtype=float)  # noqa: E731

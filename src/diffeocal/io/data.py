@@ -250,7 +250,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         raise DataFileError(f"{path}: the file is empty; expected a header row {','.join(qcols + pcols)}")
     header_line, header = rows[0]
     header = [h.strip() for h in header]
-    rows = [rows[0], *_without_trailing_empty(path, header, rows[1:])]
+    rows = [rows[0], *_without_trailing_empty(header, rows[1:])]
     _check_header(path, header_line, header)
     absent = [h for h in src.values() if h not in header]
     if absent:
@@ -525,16 +525,15 @@ def _delimiter_hint(name: str) -> str:
             f"points, not commas)")
 
 
-def _without_trailing_empty(path: Path, header: list[str], rows: list[tuple[int, list[str]]]):
+def _without_trailing_empty(header: list[str], rows: list[tuple[int, list[str]]]):
     """The data rows without the trailing columns that have no name and no value in any row (a trailing comma
-    on every line, as spreadsheets write): such a column holds nothing, and reading it as one misled."""
+    on every line, as spreadsheets write; or on the data rows only): such a column holds nothing, and reading it
+    as one misled."""
     k = len(header)
     while k > 1 and header[k - 1] == "" and all(len(r) < k or not r[k - 1].strip() for _, r in rows):
         k -= 1
-    if k == len(header):
-        return rows
     del header[k:]
-    return [(line, r[:k] if len(r) > k else r) for line, r in rows]
+    return [(line, r[:k] if len(r) > k and not any(c.strip() for c in r[k:]) else r) for line, r in rows]
 
 
 def _check_header(path: Path, line: int, header: list[str]) -> None:

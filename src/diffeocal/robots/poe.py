@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from functools import partial
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -23,7 +24,7 @@ class PoEChain:
 
     ``screws: (n, 6)`` space-frame screws ``S_i = (w_i, v_i)``: a revolute joint has ``w_i`` its unit
     axis and ``v_i = -w_i x r_i`` for a point ``r_i`` on it; a prismatic joint has ``w_i = 0`` and ``v_i``
-    its unit direction. ``home: (4, 4)`` the tool frame at ``q = 0``; ``tool: (3,)`` the measured point
+    its unit direction (each screw is scaled to that unit length). ``home: (4, 4)`` the tool frame at ``q = 0``; ``tool: (3,)`` the measured point
     in that frame (metres). ``masses: (n,)`` and ``coms: (n, 3)`` (optional): the mass (kg) of the body that
     joint ``i`` moves and joint ``i + 1`` does not, and its centre of mass in the base frame at ``q = 0`` (m): the
     elastic stage's mass model (:mod:`diffeocal.robots.gravity`).
@@ -44,6 +45,16 @@ class PoEChain:
         if screws.ndim != 2 or screws.shape[1] != 6 or screws.shape[0] != len(self.revolute):
             raise ValueError(f"PoE chain: screws must be (n, 6) with one joint type each, got {screws.shape} "
                              f"and {len(self.revolute)} types")
+        if not isinstance(screws, jax.core.Tracer):  # (a rebuild under a transformation was built and checked)
+            # A unit axis (direction), as a URDF's axis is normalized: [0, 2, 0, ...] turned its joint by 2 q.
+            s = np.asarray(screws)
+            size = np.where(np.asarray(self.revolute), np.linalg.norm(s[:, :3], axis=1),
+                            np.linalg.norm(s[:, 3:], axis=1))
+            if np.any(size == 0):
+                raise ValueError(f"PoE chain: joint {int(np.flatnonzero(size == 0)[0]) + 1} has a zero axis (a "
+                                 f"revolute joint's w = screw[0:3], a prismatic joint's v = screw[3:6])")
+            # (unit ones to rounding are kept as they are: a file read back predicts bit for bit)
+            screws = jnp.asarray(np.where(np.abs(size - 1.0)[:, None] > 1e-12, s / size[:, None], s))
         object.__setattr__(self, "screws", screws)
         home = jnp.eye(4) if self.home is None else jnp.asarray(self.home, dtype=jnp.float64)
         if home.shape != (4, 4):
