@@ -251,3 +251,25 @@ def test_pose_ik_solves_again_within_the_joint_limits(limited_arm):
     cal, _, qt = limited_arm
     sol = solve_targets(cal, cal.predict(qt))
     assert sol.inside.all() and sol.reached.all(), (sol.error, sol.angle, sol.inside)
+
+
+def test_ik_and_compensate_on_a_three_link_planar_arm(tmp_path):
+    """A 3-link planar arm has no analytic IK ('analytic IK is for 2-link planar chains' stopped ik and compensate
+    --targets): the damped least squares of every other arm solves it."""
+    from diffeocal.robots import PlanarChain
+
+    rng = np.random.default_rng(5)
+    real = PlanarChain(np.array([0.5012, 0.3995, 0.3008]), offsets=np.array([0.002, -0.001, 0.003]))
+    q = rng.uniform(-np.pi, np.pi, (40, 3))
+    write_measurements(tmp_path / "train.csv", q, np.asarray(__import__("jax").vmap(real.fk)(q)))
+    (tmp_path / "arm.toml").write_text('kind = "planar"\nlengths = [0.5, 0.4, 0.3]\n')
+    r = invoke("calibrate", "--robot", tmp_path / "arm.toml", "--data", tmp_path / "train.csv", "--method",
+               "parametric", "--out", tmp_path / "m.dcal")
+    assert r.exit_code == 0, r.output
+    qt = rng.uniform(-2.0, 2.0, (10, 3))
+    write_csv(tmp_path / "qt.csv", {f"q{i + 1}": qt[:, i] for i in range(3)})
+    r = invoke("predict", "--model", tmp_path / "m.dcal", "--joints", tmp_path / "qt.csv", "--out", tmp_path / "y.csv")
+    assert r.exit_code == 0, r.output
+    for cmd in ("ik", "compensate"):
+        r = invoke(cmd, "--model", tmp_path / "m.dcal", "--targets", tmp_path / "y.csv", "--out", tmp_path / "q.csv")
+        assert r.exit_code == 0 and "reached 10 of 10" in _said(r), r.output

@@ -500,7 +500,9 @@ class DiffeoCalibrator(Calibrator):
                 z_nom = self._to_points(self.psi(self._check_y(y), inverse=True))
                 q0 = self.chi(nominal_pose_ik(self.robot, z_nom, self.task_space).q, inverse=True)
             return self._pose_ik(self._check_y(y), q0, **options)
-        if q0 is not None or not hasattr(self.robot, "ik"):
+        from diffeocal.calibrators.ik import analytic_ik
+
+        if q0 is not None or not analytic_ik(self.robot):
             if q0 is None:
                 from diffeocal.calibrators.ik import nominal_ik
 

@@ -217,7 +217,7 @@ def _wrap_turns(cal, q, err, ang, lo, hi, errors, tol: float, angle_tol: float):
 
 def _branch(robot, elbow: int | None) -> int | None:
     """The elbow branch a 2-link planar arm's targets are solved on (+1 unless asked), else None."""
-    if not (hasattr(robot, "ik") and getattr(robot, "n_joints", 0) == 2 and robot.dim == 2):
+    if not analytic_ik(robot):
         return None
     return 1 if elbow is None else elbow
 
@@ -274,16 +274,21 @@ def _start(cal, y: np.ndarray, elbow: int | None) -> dict:
 
     if elbow not in (None, 1, -1):
         raise ValueError(f"elbow must be +1 or -1, got {elbow}")
-    if elbow is None and not hasattr(cal.robot, "ik"):
+    if elbow is None and not analytic_ik(cal.robot):
         return {}
     stage = getattr(cal, "second_", cal)
-    if "elbow" in inspect.signature(stage.ik).parameters:
+    if analytic_ik(cal.robot) and "elbow" in inspect.signature(stage.ik).parameters:
         return {"elbow": 1 if elbow is None else elbow}
-    if hasattr(cal.robot, "ik"):
+    if analytic_ik(cal.robot):
         q0, _ = cal.robot.ik(y, elbow=1 if elbow is None else elbow)
         return {"q0": np.asarray(q0, dtype=float)}
-    raise ValueError(f"--elbow picks a branch of a 2-link planar arm's analytic IK; {type(cal.robot).__name__} has "
-                     f"none (spatial arms start from the nominal model's damped least-squares solution)")
+    raise ValueError(f"--elbow picks a branch of a 2-link planar arm's analytic IK; this {type(cal.robot).__name__} "
+                     f"has none (other arms start from the nominal model's damped least-squares solution)")
+
+
+def analytic_ik(robot) -> bool:
+    """Whether ``robot`` has an analytic IK with elbow branches: a 2-link planar chain (``PlanarChain.ik``)."""
+    return hasattr(robot, "ik") and getattr(robot, "n_joints", 0) == 2 and robot.dim == 2
 
 
 def _within_limits(cal, y: np.ndarray, q_free: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -27,10 +27,10 @@ class PlanarChain:
     def __post_init__(self):
         lengths = jnp.asarray(self.lengths, dtype=jnp.float64)
         object.__setattr__(self, "lengths", lengths)
-        if self.offsets is None:
-            object.__setattr__(self, "offsets", jnp.zeros_like(lengths))
-        if self.base is None:
-            object.__setattr__(self, "base", jnp.zeros(3))
+        # (lists and tuples as arrays: a tuple of offsets failed inside the first jitted call)
+        object.__setattr__(self, "offsets", jnp.zeros_like(lengths) if self.offsets is None else
+                           jnp.asarray(self.offsets, dtype=jnp.float64))
+        object.__setattr__(self, "base", jnp.zeros(3) if self.base is None else jnp.asarray(self.base, dtype=jnp.float64))
 
     @property
     def n_joints(self) -> int:
