@@ -221,3 +221,38 @@ def test_benchmark_quick_run(tmp_path):
     rep = json.loads((tmp_path / "fleet.json").read_text())
     assert rep["ok"] == 3 and rep["failed"] == 1 and "header has 9" in rep["robots"][-1]["error"]
     assert all(r["test"]["mean"] < 0.5 * r["nominal_test"]["mean"] for r in rep["robots"] if r["status"] == "ok")
+
+
+def test_an_interrupted_fleet_says_which_models_are_new(data, tmp_path, monkeypatch):
+    """Ctrl-C after one robot of three: its model is written and the summary lists it, the others are marked
+    'interrupted' (their model files may be new or old), and the command line says so instead of claiming that
+    nothing was written."""
+    import contextlib
+
+    import diffeocal.fleet as fleet_mod
+    from diffeocal.fleet import FleetInterrupted, RobotResult
+
+    files = [data / "arm0.csv", data / "arm1.csv", data / "arm2.csv"]
+
+    @contextlib.contextmanager
+    def no_cluster(*args, **kwargs):
+        yield None, "no cluster (test)", 1
+
+    def one_then_ctrl_c(client, fn, calls):
+        (args, kw), = calls[:1]
+        yield 0, fn(*args, **kw), None
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fleet_mod, "dask_client", no_cluster)
+    monkeypatch.setattr(fleet_mod, "outcomes", one_then_ctrl_c)
+    with pytest.raises(FleetInterrupted) as e:
+        calibrate_fleet(files, "planar-rr", tmp_path, method=METHOD)
+    status = [r.status for r in e.value.result.robots]
+    assert status == ["ok", "interrupted", "interrupted"] and isinstance(e.value.result.robots[1], RobotResult)
+    rows = list(csv.DictReader((tmp_path / "fleet.csv").open()))
+    assert [r["status"] for r in rows] == status and (tmp_path / "arm0.dcal").exists()
+    r = CliRunner().invoke(app, ["fleet", "--data-dir", str(data), "--robot", "planar-rr", "--out",
+                                 str(tmp_path / "cli"), "--method", METHOD])
+    assert r.exit_code == 130, r.output
+    said = " ".join(r.output.split())
+    assert "1 of" in said and "had finished" in said and "stopped before writing" not in said
