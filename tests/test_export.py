@@ -203,3 +203,26 @@ def test_cli_export(dh_stage, tmp_path):
     res = runner.invoke(app, ["export", "--model", str(plain), "--format", "urdf", "--out", str(tmp_path / "p.urdf")])
     assert res.exit_code == 2 and "no parametric stage" in res.output
     assert not (tmp_path / "p.urdf").exists()
+
+
+def test_export_warns_about_what_the_measurements_did_not_determine(tmp_path):
+    """From positions alone the flange's turn about the last axis (theta[5] against the tool point) and the split
+    of the sensor frame against the first joint are undetermined: the fit left them at one choice, and export
+    says so, naming the largest parts (a UR5e exported 4.4 deg of joint 6 alpha that nothing had measured)."""
+    from diffeocal.calibrators.export import undetermined_part
+    from diffeocal.robots.simulated import ElastoGeometricArm
+
+    real = ElastoGeometricArm(seed=0)
+    q = real.sample(60, seed=1)
+    stage = ParametricCalibrator(load_robot("ur5e")).fit(q, real(q))
+    loose = undetermined_part(stage)
+    assert loose and set(loose) <= set(stage.selected)
+    stage.save(tmp_path / "m.dcal")
+    res = runner.invoke(app, ["export", "--model", str(tmp_path / "m.dcal"), "--format", "urdf", "--out",
+                              str(tmp_path / "m.urdf")])
+    assert res.exit_code == 0, res.output
+    said = " ".join(res.output.split())
+    assert "did not determine some combinations" in said and next(iter(loose)) in said
+    # a model whose every combination is determined: no warning
+    rigid = ParametricCalibrator(load_robot("ur5e"), ["base"]).fit(q, real(q))
+    assert undetermined_part(rigid) == {}

@@ -115,6 +115,25 @@ def exported_accuracy(cal, q, y) -> dict:
     return out
 
 
+def undetermined_part(stage) -> dict[str, float]:
+    """``{label: value}``: the part of the stage's fitted corrections along the combinations of its parameters
+    that the data did not determine (its report's ``identifiability.unidentifiable``; raw units, rad or m),
+    largest first, zeros left out. The fit leaves those combinations where its start put them, so their values
+    are one choice among many that predict the same measurements: an exported frame that depends on them (a
+    flange's orientation from positions alone) is not physical. Empty where every combination is determined."""
+    rep = getattr(stage, "saved_report_", None) or stage.report_dict()
+    combos = ((rep or {}).get("identifiability") or {}).get("unidentifiable") or []
+    labels = list(stage.selected)
+    if not combos:
+        return {}
+    N = np.array([[c.get("coefficients", {}).get(lab, 0.0) for lab in labels] for c in combos], dtype=float)
+    Q, _ = np.linalg.qr(N.T)  # an orthonormal basis of their span
+    d = np.array([stage.delta_[stage.parameterization.labels.index(lab)] for lab in labels])
+    part = Q @ (Q.T @ d)
+    order = np.argsort(-np.abs(part))
+    return {labels[i]: float(part[i]) for i in order if abs(part[i]) > 1e-12}
+
+
 def training_rms(cal) -> dict:
     """The training RMS position errors (metres) the model file keeps: ``{"exported": ..., "full": ...}``
     (None where a stage's report has none). The parametric stage's is its own fit's; the full model's is its

@@ -406,7 +406,7 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
 
     Only the parametric stage goes in (a kernel stage has no place in a URDF); the report says how much of
     the calibrated accuracy the exported model keeps."""
-    from diffeocal.calibrators.export import export_model, exported_accuracy, training_rms
+    from diffeocal.calibrators.export import export_model, exported_accuracy, training_rms, undetermined_part
     from diffeocal.io.atomic import atomic_write
     from diffeocal.io.data import LENGTH_UNITS
 
@@ -432,6 +432,14 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     if format_ == ExportFormat.urdf:
         console.print(f"  predictions of the model = pose of link {tool_link!r} in link {sensor_link!r}",
                       highlight=False)
+    loose = undetermined_part(stage)
+    if loose:
+        shown = ", ".join(f"{k} {v:+.3g}" for k, v in list(loose.items())[:4])
+        err_console.print(f"[yellow]warning:[/] the measurements did not determine some combinations of the exported "
+                          f"parameters; the fit left them at one choice among many that predict the same points "
+                          f"(largest parts, rad or m: {shown}), so a frame that depends on them (the flange's "
+                          f"orientation from positions alone, the split of the sensor frame against the first "
+                          f"joint) is not physical", highlight=False, soft_wrap=True)
     u, s = units.value, LENGTH_UNITS[units.value]
     if data is not None:
         meas = _read(data, cal.robot, columns=columns, degrees=degrees, units=u, ignore_orientation=ignore_orientation,
