@@ -269,8 +269,7 @@ def _without_gauge(models, q, d: np.ndarray, C: np.ndarray | None):
     for cal in models:
         g = _gauge(cal, q)
         if g is not None:
-            R = np.asarray(cal.sensor_from_base_, dtype=float)[:3, :3].T
-            A.append(np.einsum("ab,mbk->mak", np.kron(np.eye(D // 3), R), g.reshape(M, D, -1)).reshape(M * D, -1))
+            A.append(np.einsum("ab,mbk->mak", _base_turn(cal, D), g.reshape(M, D, -1)).reshape(M * D, -1))
     if not A:
         return d, C, 0
     U, sv, _ = np.linalg.svd(np.hstack(A), full_matrices=False)
@@ -592,16 +591,18 @@ def _rotvec(qb, qa) -> np.ndarray:
     return (rb * ra.inv()).as_rotvec()
 
 
+def _base_turn(cal, D: int) -> np.ndarray:
+    """``(D, D)``: each 3-block of a posture's ``D`` coordinates turned by ``R^T`` (``R`` the sensor-from-base
+    rotation): from the sensor frame's axes to the robot's base frame."""
+    return np.kron(np.eye(D // 3), np.asarray(cal.sensor_from_base_, dtype=float)[:3, :3].T)
+
+
 def _rotate(C: np.ndarray, cal, frame: str, M: int, D: int) -> np.ndarray:
     """``C: (M D, M D)`` (sensor frame's axes) in the robot's base frame: each 3-block turned by ``R^T``."""
     if frame == "sensor":
         return C
-    R = np.asarray(cal.sensor_from_base_, dtype=float)[:3, :3].T
-    Rd = np.zeros((D, D))
-    for k in range(0, D, 3):
-        Rd[k:k + 3, k:k + 3] = R
-    T = np.kron(np.eye(M), Rd)
-    return T @ C @ T.T
+    Rd = _base_turn(cal, D)
+    return np.einsum("ab,mbnc,dc->mand", Rd, C.reshape(M, D, M, D), Rd).reshape(M * D, M * D)
 
 
 def _covariances(models, q, frame, notes: list, names) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -692,10 +693,11 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
     if q.ndim != 2 or q.shape[1] != robot.n_joints or q.shape[0] < 2:
         raise ValueError(f"postures must have shape (M >= 2, {robot.n_joints}), got {q.shape}")
     notes: list[str] = []
-    change = _differences(a, b, q, frame)
-    M, D = change.shape
+    raw = _differences(a, b, q, frame)
+    M, D = raw.shape
+    change, k = raw, 0
     if frame == "base":
-        change, _, k = _without_gauge((a, b), q, change, None)
+        change, _, k = _without_gauge((a, b), q, raw, None)
         if k:
             notes.append(f"base frame: the part of the change that {k} motion(s) of the sensor frame against the "
                          f"robot's own parameters explain (a rotation about the first joint's axis against its "
@@ -713,12 +715,12 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
     qi, di = q[inside], change[inside]
     C, B = _covariances((a, b), qi, frame, notes, names)
     if frame == "base" and C is not None:
-        di, C, _ = _without_gauge((a, b), qi, _differences(a, b, qi, frame), C)
+        di, C, _ = _without_gauge((a, b), qi, raw[inside], C)
         B = _blocks(C, int(inside.sum()), D)
     elif frame == "base" and B is not None and k:
         # Posture-wise covariances only: P C P has no blocks of its own, and the bound holds for the change as it
         # is, not for a projection judged by unprojected blocks.
-        di = _differences(a, b, qi, frame)
+        di = raw[inside]
         notes.append("base frame: without the covariance across postures the test judges the change with the "
                      "gauge part left in (the bound stays valid; it may call the split a change)")
     if B is None:
