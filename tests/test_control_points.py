@@ -386,6 +386,8 @@ def test_cli_calibrate_evaluate_predict(tmp_path):
     # the estimate of memory and time, once, before the fit's first phase
     assert out.count("20 control points for 49 measurements: about") == 1, r.output
     assert out.index("control points for") < out.index("leave-one-out selection")
+    # the k-fold selection's iterations, each as it ends (at N = 5000 each takes seconds)
+    assert "5-fold selection: iteration 1 of at most 15, cross-validated rms" in out, r.output
     r = runner.invoke(app, ["evaluate", "--model", model, "--data", str(tmp_path / "test.csv")])
     assert r.exit_code == 0, r.output
     assert "within 1 sigma" in r.output, r.output  # the control points' posterior, judged on new measurements

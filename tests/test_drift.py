@@ -399,3 +399,17 @@ def test_benchmark_runs_end_to_end(tmp_path):
     res = json.loads((tmp_path / "drift.json").read_text())
     assert res["summary"]["seeds"] == 1 and res["summary"]["false_alarm"]["trials"] == 3
     assert "false alarms" in (tmp_path / "drift.md").read_text()
+
+
+def test_drift_figure_shows_the_whole_reference_histogram(tmp_path, monkeypatch):
+    """An unchanged robot's changes sit inside their std under no change: the histogram's range holds both (the
+    std's histogram was cut off at the largest change)."""
+    from diffeocal import plots
+
+    kept = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: kept.append(fig) or path)
+    rng = np.random.default_rng(0)
+    change, sigma = np.abs(rng.normal(0, 1e-5, 200)), np.full(200, 4e-5)
+    plots.drift_figure(change, sigma, 0.0, [], "t", tmp_path / "d.png")
+    ax = kept[0].axes[0]
+    assert ax.get_xlim()[1] >= 4e-5 * 1e3

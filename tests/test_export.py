@@ -205,24 +205,40 @@ def test_cli_export(dh_stage, tmp_path):
     assert not (tmp_path / "p.urdf").exists()
 
 
-def test_export_warns_about_what_the_measurements_did_not_determine(tmp_path):
-    """From positions alone the flange's turn about the last axis (theta[5] against the tool point) and the split
-    of the sensor frame against the first joint are undetermined: the fit left them at one choice, and export
-    says so, naming the largest parts (a UR5e exported 4.4 deg of joint 6 alpha that nothing had measured)."""
+def test_the_fit_settles_what_the_measurements_did_not_determine_and_export_warns_where_it_could_not(
+        tmp_path, monkeypatch):
+    """From positions alone a UR5e's last twist and joint 6's offset are undetermined (against the tool point):
+    the LM turned them by 0.15 rad each, which an exported URDF carried. The fit now takes what the data left
+    undetermined back to the nominal geometry at no cost in fit; export warns where a model still holds some
+    (here a fit with the settling switched off, as a model whose settling was refused)."""
+    from diffeocal.calibrators import parametric
     from diffeocal.calibrators.export import undetermined_part
     from diffeocal.robots.simulated import ElastoGeometricArm
 
     real = ElastoGeometricArm(seed=0)
-    q = real.sample(60, seed=1)
-    stage = ParametricCalibrator(load_robot("ur5e")).fit(q, real(q))
-    loose = undetermined_part(stage)
-    assert loose and set(loose) <= set(stage.selected)
-    stage.save(tmp_path / "m.dcal")
-    res = runner.invoke(app, ["export", "--model", str(tmp_path / "m.dcal"), "--format", "urdf", "--out",
-                              str(tmp_path / "m.urdf")])
-    assert res.exit_code == 0, res.output
-    said = " ".join(res.output.split())
-    assert "did not determine some combinations" in said and next(iter(loose)) in said
+    q, q_new = real.sample(60, seed=1), real.sample(200, seed=2)
+    settled = ParametricCalibrator(load_robot("ur5e")).fit(q, real(q))
+    monkeypatch.setattr(parametric, "SETTLE_ROUNDS", 0)
+    loose = ParametricCalibrator(load_robot("ur5e")).fit(q, real(q))
+    labels = settled.parameterization.labels
+    for name in ("alpha[5]", "theta[5]"):
+        i = labels.index(name)
+        assert abs(loose.delta_[i]) > 0.05 and abs(settled.delta_[i]) < 1e-4, name
+    assert settled.report_["settled"] >= 1 and loose.report_["settled"] == 0
+    # the same fit: training error and predictions on new postures
+    assert settled.report_["train_rms"] == pytest.approx(loose.report_["train_rms"], rel=1e-3)
+    assert np.abs(settled.predict(q_new) - loose.predict(q_new)).max() < 1e-6
+    assert undetermined_part(settled) == {}
+    part = undetermined_part(loose)
+    assert set(list(part)[:2]) == {"alpha[5]", "theta[5]"} and set(part) <= set(loose.selected)
+    for name, stage in (("settled", settled), ("loose", loose)):
+        stage.save(tmp_path / f"{name}.dcal")
+        res = runner.invoke(app, ["export", "--model", str(tmp_path / f"{name}.dcal"), "--format", "urdf", "--out",
+                                  str(tmp_path / f"{name}.urdf")])
+        assert res.exit_code == 0, res.output
+        said = " ".join(res.output.split())
+        assert ("did not determine some combinations" in said) == (name == "loose"), said
+    assert "alpha[5]" in said or "theta[5]" in said
     # a model whose every combination is determined: no warning
     rigid = ParametricCalibrator(load_robot("ur5e"), ["base"]).fit(q, real(q))
     assert undetermined_part(rigid) == {}

@@ -112,6 +112,16 @@ def test_outlier_flags_name_the_rows_given():
     assert warning.level == "warning" and "line(s) 5, 9 of d.csv" in warning.text and "2 mm" in warning.text
     behind = s.join(FitSummary("diffeo"), "parametric+diffeo")
     assert behind.outliers.behind_kernel and "kernel stage" in behind.notes()[0].text
+    # A kernel stage that judged the measurements itself: the rows it does not flag are error it models, said
+    # as such, not warned about (clean data of a 6-axis arm had 28 of 1000 such rows)
+    judged = s.join(FitSummary("diffeo", robust=("huber", (7,))), "parametric+diffeo")
+    notes = judged.notes(lambda idx: f"line(s) {', '.join(str(i + 2) for i in idx)} of d.csv")
+    (warning,) = [n for n in notes if n.level == "warning"]
+    assert "line(s) 9 of d.csv" in warning.text and "line(s) 5" not in warning.text
+    (modelled,) = [n for n in notes if "kernel stage models" in n.text]
+    assert modelled.level == "info" and modelled.text.startswith("1 measurement(s)")
+    clean = s.join(FitSummary("diffeo", robust=("huber", ())), "parametric+diffeo")
+    assert not [n for n in clean.notes() if n.level == "warning"]
 
 
 @pytest.fixture(scope="module")

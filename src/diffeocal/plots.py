@@ -149,10 +149,12 @@ def drift_figure(change, sigma, threshold, profiles, title, path, unit_scale: fl
     the most first). ``change, sigma: (M,)`` metres (``sigma`` may be None)."""
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.4))
     c = np.asarray(change) * unit_scale
-    bins = np.linspace(0.0, max(float(c.max()), 1e-300), 31)
+    s = None if sigma is None else np.asarray(sigma)[np.isfinite(sigma)] * unit_scale
+    # one range for both: an unchanged robot's changes sit well inside their std, which was cut off at max |c|
+    top = max(float(c.max()), float(s.max()) if s is not None and s.size else 0.0, threshold * unit_scale, 1e-300)
+    bins = np.linspace(0.0, top, 31)
     ax1.hist(c, bins=bins, color="tab:blue", alpha=0.75, label="|k1_b - k1_a|")
-    if sigma is not None:
-        s = np.asarray(sigma)[np.isfinite(sigma)] * unit_scale
+    if s is not None:
         ax1.hist(s, bins=bins, histtype="step", color="k", label="its std under no change (RMS length)")
     if threshold > 0:
         ax1.axvline(threshold * unit_scale, color="tab:red", ls="--", label="--threshold")

@@ -117,12 +117,16 @@ def exported_accuracy(cal, q, y) -> dict:
 
 def undetermined_part(stage) -> dict[str, float]:
     """``{label: value}``: the part of the stage's fitted corrections along the combinations of its parameters
-    that the data did not determine (its report's ``identifiability.unidentifiable``; raw units, rad or m),
-    largest first, zeros left out. The fit leaves those combinations where its start put them, so their values
-    are one choice among many that predict the same measurements: an exported frame that depends on them (a
-    flange's orientation from positions alone) is not physical. Empty where every combination is determined."""
+    that the data did not determine and the fit could not take back to the nominal geometry (the report's
+    ``identifiability.undetermined``, :meth:`ParametricCalibrator._settle`; raw units, rad or m), largest
+    first. Their values are one choice among many that predict the same measurements: an exported frame that
+    depends on them is not physical. Empty where every combination is determined or settled. A model saved
+    before the settling has no such record: its part along the combinations is computed from its corrections."""
     rep = getattr(stage, "saved_report_", None) or stage.report_dict()
-    combos = ((rep or {}).get("identifiability") or {}).get("unidentifiable") or []
+    ident = (rep or {}).get("identifiability") or {}
+    if "undetermined" in ident:
+        return dict(ident["undetermined"])
+    combos = ident.get("unidentifiable") or []
     labels = list(stage.selected)
     if not combos:
         return {}

@@ -280,7 +280,8 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         from diffeocal.core import sparse
 
         sel = sparse.select_kfold(self.robot, q, y, c_sel, from_hyper, start.limits, weights=w,
-                                  per_joint=start.selection.per_joint, task=self.task_space, chunk=self.chunk)
+                                  per_joint=start.selection.per_joint, task=self.task_space, chunk=self.chunk,
+                                  progress=self._say)
         self._adopt(dataclasses.replace(start, selection=sel))
 
     def _quarters(self, what: str):

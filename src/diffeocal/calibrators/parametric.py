@@ -456,7 +456,27 @@ def _last(f: Callable[[np.ndarray], np.ndarray]) -> Callable[[np.ndarray], np.nd
     return g
 
 
+def undetermined_move(dp: np.ndarray, info: dict) -> np.ndarray:
+    """The part of a correction ``dp: (p,)`` along the directions :func:`identifiability` ``info`` leaves
+    undetermined: ``N a`` with ``a = argmin |dp - N a|`` (raw units), ``N`` the null directions. The rest,
+    ``dp - N a``, predicts the same measurements to first order with the smallest undetermined part."""
+    rank = info["rank"]
+    if rank >= dp.size:
+        return np.zeros_like(dp)
+    N = info["_V"][:, rank:] * info["_scale"][:, None]
+    return N @ np.linalg.lstsq(N, dp, rcond=None)[0]
+
+
 # --- the estimator ------------------------------------------------------------------------------
+
+# ParametricCalibrator._settle: the groups that place the measured frames (settled back to their alignment, not
+# to the nominal), the smallest move worth a refit (m or rad), the residual RMS a settled fit may add, and the
+# rounds (each refit moves a little along the directions it turns).
+FRAME_GROUPS = ("base", "tool", "tool_rpy", "tip_rpy")
+SETTLE_MIN = 1e-6
+SETTLE_RMS = 0.01
+SETTLE_ROUNDS = 3
+UNDETERMINED_REPORTED = SETTLE_MIN
 
 class ParametricCalibrator(Calibrator):
     """Geometric parameter identification by Levenberg-Marquardt (``scipy.optimize.least_squares``).
@@ -626,26 +646,43 @@ class ParametricCalibrator(Calibrator):
         # stage's compliances, null while nothing deflects.
         from scipy.optimize import least_squares  # here: 0.2 s of every command's start-up otherwise
 
-        for rounds in range(1, 4):
-            if info["rank"] == 0:
-                raise ValueError("none of the selected parameters changes the predicted positions")
-            B = info["_V"][:, :info["rank"]] * info["_scale"][:, None]  # dp = B z
-            p0 = p.copy()
+        def solve(p0, info):
+            """LM on ``z`` with ``dp = p0 + B z``, ``B`` the identified directions of ``info``."""
+            B = info["_V"][:, :info["rank"]] * info["_scale"][:, None]
             Bf = np.zeros((n_all, B.shape[1]))  # jac_fn(p) @ B = full_jac(p) @ Bf, weighted
             Bf[sel] = live[:, None] * B
             sol = least_squares(lambda z: res_fn(p0 + B @ z), np.zeros(B.shape[1]),
                                 jac=lambda z: whitened(full_jac(p0 + B @ z) @ Bf), method="lm", ftol=self.tol,
                                 xtol=self.tol, gtol=self.tol, max_nfev=self.max_nfev)
-            p = p0 + B @ sol.x
+            return p0 + B @ sol.x, sol
+
+        for rounds in range(1, 4):
+            if info["rank"] == 0:
+                raise ValueError("none of the selected parameters changes the predicted positions")
+            p, sol = solve(p.copy(), info)
             nfev += int(sol.nfev)
             message, status = sol.message, int(sol.status)
             rank_before = info["rank"]
             info = self._gained(identifiability(jac_fn(p), self.selected, self.rcond), rank_before, jac_fn(p))
             if info["rank"] == rank_before:
                 break
+        frame = np.isin(np.asarray(self.selected), [lab for name, labs in param.groups if name in FRAME_GROUPS
+                                                     for lab in labs])
+        ref = np.where(frame, start, 0.0)
+        settles = 0
+        for settles in range(SETTLE_ROUNDS + 1):
+            settled = self._settle(p, info, solve, res_fn, jac_fn, ref) if settles < SETTLE_ROUNDS else None
+            if settled is None:
+                break
+            p, info, sol = settled
+            nfev += int(sol.nfev)
         r = res_fn(p)
         dof = n_used * m - info["rank"]
         s2 = float(r @ r) / dof if dof > 0 else float("nan")
+        loose = undetermined_move(p - ref, info)
+        # What the data left undetermined and the fit could not settle (export warns about it), m or rad.
+        info["undetermined"] = {self.selected[i]: float(loose[i]) for i in np.argsort(-np.abs(loose))
+                                if abs(loose[i]) > UNDETERMINED_REPORTED}
         rank, scale, V = info.pop("rank"), info.pop("_scale"), info.pop("_V")
         info["rank"] = rank
         sv = np.asarray(info["singular_values"])
@@ -695,6 +732,7 @@ class ParametricCalibrator(Calibrator):
             outliers["outliers"] = [int(i) for i in np.flatnonzero(used)[outliers["outliers"]]]
         self.report_ = {
             "selected": list(self.selected), "identifiability": info, "nfev": nfev, "rounds": rounds,
+            "settled": settles,
             "status": status, "message": message, "residual_sigma": float(np.sqrt(s2)) if dof > 0 else None,
             "train_rms": float(np.sqrt(np.mean(err**2))), "train_max": float(err.max()),
             "outliers": outliers, "generalized": whiten is not None,
@@ -705,6 +743,30 @@ class ParametricCalibrator(Calibrator):
         self.report_["fit_seconds"] = self.fit_seconds_
         self.fitted_ = True
         return self
+
+    def _settle(self, p, info, solve, res_fn, jac_fn, ref):
+        """``(p, info, sol)`` with the part of the correction ``p`` along the combinations ``info`` leaves
+        undetermined taken back to ``ref``, refitted; None where there is none, or where it costs fit.
+
+        The LM moves only in the identified directions at its start, yet those turn as the geometry moves: a
+        UR5e's tool point aligned 1 mm off the flange axis makes its last twist weakly visible, and the fit
+        turned it by 4.6 deg for 1e-5 of its residual (200 noisy postures), a value the data did not determine
+        and an exported model then carries. The undetermined part is :func:`undetermined_move` (the
+        minimum-norm one, m and rad alike, from ``ref``: the nominal geometry, the frames where their alignment
+        put them). The settled correction is kept if its residual stays within ``SETTLE_RMS`` (the null
+        directions' first-order invariance makes the change second-order)."""
+        rank = info["rank"]
+        move = undetermined_move(p - ref, info)
+        if np.max(np.abs(move), initial=0.0) < SETTLE_MIN:
+            return None
+        p_set = p - move
+        start = identifiability(jac_fn(p_set), self.selected, self.rcond, max_rank=rank)
+        p_set, sol = solve(p_set, start)
+        r0, r1 = res_fn(p), res_fn(p_set)
+        if float(r1 @ r1) > (1.0 + SETTLE_RMS) ** 2 * float(r0 @ r0) + r0.size * 1e-30:
+            return None
+        J = jac_fn(p_set)
+        return p_set, self._gained(identifiability(J, self.selected, self.rcond), rank, J), sol
 
     def _gained(self, info: dict, rank_before: int, J: np.ndarray) -> dict:
         """``info`` (:func:`identifiability` at a new point) with the directions gained beyond ``rank_before`` kept

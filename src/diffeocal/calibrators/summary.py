@@ -131,11 +131,23 @@ class FitSummary:
         out += self._frame_notes() + self._parameter_notes(max_parameters)
         if self.outliers is not None and self.outliers.indices:
             o = self.outliers
+            flagged, modelled = o.indices, ()
+            if o.behind_kernel and self.robust is not None:
+                # The kernel stage judged every measurement on the corrected model: rows only the geometry finds
+                # large are error it models (on clean data of a 6-axis arm with gear errors, 28 of 1000 were).
+                judged = set(self.robust[1])
+                flagged = tuple(i for i in o.indices if i in judged)
+                modelled = tuple(i for i in o.indices if i not in judged)
             why = ("bad measurements, or error that the geometry does not model and the kernel stage does"
                    if o.behind_kernel else "bad measurements, or error that the model lacks")
-            out.append(Note("warning", f"{len(o.indices)} measurement(s) with a large leave-one-out residual of "
-                                       f"the parametric stage (above {1e3 * o.threshold:.3g} mm; {why}): "
-                                       f"{rows(o.indices)}; see `diffeocal check`"))
+            if flagged:
+                out.append(Note("warning", f"{len(flagged)} measurement(s) with a large leave-one-out residual of "
+                                           f"the parametric stage (above {1e3 * o.threshold:.3g} mm; {why}): "
+                                           f"{rows(flagged)}; see `diffeocal check`"))
+            if modelled:
+                out.append(Note("info", f"{len(modelled)} measurement(s) with a large leave-one-out residual of the "
+                                        f"parametric stage (above {1e3 * o.threshold:.3g} mm) that the kernel stage "
+                                        f"models and does not flag: error the geometry lacks"))
         if self.robust is not None and self.robust[1]:
             loss, idx = self.robust
             if loss == "left out":  # control points: the squared loss without the flagged measurements

@@ -436,8 +436,8 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     if loose:
         shown = ", ".join(f"{k} {v:+.3g}" for k, v in list(loose.items())[:4])
         err_console.print(f"[yellow]warning:[/] the measurements did not determine some combinations of the exported "
-                          f"parameters; the fit left them at one choice among many that predict the same points "
-                          f"(largest parts, rad or m: {shown}), so a frame that depends on them (the flange's "
+                          f"parameters, and the fit could not take them back to the nominal: it left them at one choice "
+                          f"among many that predict the same points (largest parts, rad or m: {shown}), so a frame that depends on them (the flange's "
                           f"orientation from positions alone, the split of the sensor frame against the first "
                           f"joint) is not physical", highlight=False, soft_wrap=True)
     u, s = units.value, LENGTH_UNITS[units.value]

@@ -41,7 +41,7 @@ the accumulation and ``O(K (M m)^3)`` for the solves per evaluation, differentia
 from __future__ import annotations
 
 from functools import partial
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -468,7 +468,8 @@ kfold_value_and_grad = jax.jit(jax.value_and_grad(_kfold_log), static_argnums=(9
 
 def select_kfold(k0: Robot, x, y, c, start: dict, limits: dict, *, per_joint: bool, task, weights=None,
                  sigma: float | None = None, n_folds: int = FOLDS, seed: int = 0,
-                 max_points: int | None = MAX_KFOLD_POINTS, chunk: int = DEFAULT_CHUNK, max_iter: int = 15):
+                 max_points: int | None = MAX_KFOLD_POINTS, chunk: int = DEFAULT_CHUNK, max_iter: int = 15,
+                 progress: Callable[[str], None] | None = None):
     """The control-point model's hyperparameters by ``n_folds``-fold cross-validation (seeded folds): L-BFGS-B
     on :func:`kfold_objective`'s logarithm over the log-parameters of :func:`diffeocal.core.hyper._unpack`
     (widths per joint or per kind of joint, task width, gamma and, unless given, sigma), in the search box of
@@ -479,6 +480,7 @@ def select_kfold(k0: Robot, x, y, c, start: dict, limits: dict, *, per_joint: bo
     2.5% in 13 iterations (6-axis arm, N = 1000, 100 control points), and each costs seconds.
     Gradients by autodiff through the chunked accumulation. With more than ``max_points``
     measurements an evenly spread subset of that many is used (each evaluation costs ``O(N M^2 m^3)``).
+    ``progress(message)`` hears each iteration (each costs seconds at N = 5000).
     Returns a :class:`~diffeocal.core.hyper.Selection` whose ``loo_rms`` is the cross-validated RMS."""
     import scipy.optimize
 
@@ -524,8 +526,14 @@ def select_kfold(k0: Robot, x, y, c, start: dict, limits: dict, *, per_joint: bo
     if max_iter == 0:
         res = scipy.optimize.OptimizeResult(x=theta0, fun=fun(theta0)[0], nit=0)
     else:
+        def said(intermediate_result):  # (scipy passes an OptimizeResult to a parameter of this name)
+            progress(f"{n_folds}-fold selection: iteration {said.k} of at most {max_iter}, cross-validated rms "
+                     f"{np.sqrt(np.exp(intermediate_result.fun)):.3e} m")
+            said.k += 1
+        said.k = 1
         res = scipy.optimize.minimize(fun, theta0, jac=True, method="L-BFGS-B", bounds=bounds,
-                                      options={"maxiter": max_iter, "maxls": MAX_LINE_SEARCH})
+                                      options={"maxiter": max_iter, "maxls": MAX_LINE_SEARCH},
+                                      callback=None if progress is None else said)
     b, a, g, s = _unpack(jnp.asarray(res.x), sigma_arg, group_t, fixed_sigma)
     return Selection(tuple(float(v) for v in np.asarray(b)), float(a), float(g), float(s),
                      float(np.sqrt(np.exp(res.fun))), int(res.nit), per_joint, float("nan"),
