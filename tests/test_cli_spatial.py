@@ -107,8 +107,40 @@ def test_ik_targets_in_base_frame_and_unreachable(ur5e_case, tmp_path):
                             "base", "--out", str(tmp_path / "q.csv")])
     assert r.exit_code == 0, r.output
     assert "reached 19 of 20 targets" in r.output and "1 target(s) not reached: line 21" in r.output
+    said = " ".join(r.output.split())
+    assert "out of reach or beyond the joint limits?" in said
+    # its passes as they start (80 pose targets took 50 s without a line)
+    assert "inverse kinematics of 20 target(s)" in said and "restart 1 of at most" in said, said
     q = read_measurements(tmp_path / "q.csv", 6, 3, positions="ignore").q
     np.testing.assert_allclose(ur5e_case["measure"](q[:-1]), ur5e_case["yt"][:-1], atol=1e-8)
+
+
+def test_ik_says_when_misses_are_precision_not_reach(ur5e_case, tmp_path, monkeypatch):
+    """A reachable target missed by 1.4e-6 m against the 1e-6 m tolerance is no "out of reach?": the warning
+    says to loosen --tol when every miss lies within 10x the tolerance."""
+    import dataclasses
+
+    from diffeocal.calibrators import ik
+
+    d = ur5e_case["dir"]
+    write_csv(tmp_path / "t.csv", {c: ur5e_case["yt"][:, i] for i, c in enumerate("xyz")})
+    solve = ik.solve_targets
+
+    def missed_by(factor):
+        def fake(cal, y, **kw):
+            sol = solve(cal, y, **kw)
+            err, reached = sol.error.copy(), sol.reached.copy()
+            err[0], reached[0] = factor * kw["tol"], False
+            return dataclasses.replace(sol, error=err, reached=reached)
+        return fake
+
+    for factor, phrase in ((1.4, "all within 10x the tolerance: loosen --tol"), (50.0, "out of reach or beyond")):
+        monkeypatch.setattr(ik, "solve_targets", missed_by(factor))
+        r = runner.invoke(app, ["ik", "--model", str(d / "p.dcal"), "--targets", str(tmp_path / "t.csv"), "--out",
+                                str(tmp_path / "q.csv")])
+        assert r.exit_code == 0, r.output
+        said = " ".join(r.output.split())
+        assert "1 target(s) not reached: line 2" in said and phrase in said, said
 
 
 def test_predict_frames(ur5e_case):
@@ -266,17 +298,19 @@ def test_pose_csv_needs_a_pose_method(ur5e_case, pose_case, tmp_path):
 
 
 def test_compare_scores_full_poses(pose_case, tmp_path):
-    """compare on pose files: orientation errors beside position errors; positions-only methods say so."""
+    """compare on pose files: orientation errors beside position errors; positions-only methods are refused
+    when named, as calibrate refuses them (the default list leaves them out and says so)."""
     d = pose_case["dir"]
     # --frame base: the nominal-frame methods as they are (by default the tracker's frame is detected and they
     # get the rigid frames first, tests/test_cli_cell.py)
-    r = runner.invoke(app, ["compare", "--robot", "ur5e", "--data", str(d / "pose_train.csv"), "--test",
-                            str(d / "pose_test.csv"), "--methods", "nominal,parametric,gp", "--out", str(tmp_path),
-                            "--frame", "base"])
+    args = ["compare", "--robot", "ur5e", "--data", str(d / "pose_train.csv"), "--test", str(d / "pose_test.csv"),
+            "--out", str(tmp_path), "--frame", "base"]
+    r = runner.invoke(app, args + ["--methods", "nominal,parametric,gp"])
+    assert r.exit_code == 2 and "gp fit(s) positions only" in " ".join(r.output.split()), r.output
+    r = runner.invoke(app, args + ["--methods", "nominal,parametric"])
     assert r.exit_code == 0, r.output
     assert "orient" in r.output  # the table's orientation columns (headers wrap on a narrow console)
     res = json.loads((tmp_path / "compare.json").read_text())["methods"]
-    assert "fits positions only" in res["gp"]["error"]
     # The tracker frame is turned 28.7 degrees: the nominal model's orientation error is that angle.
     assert res["nominal"]["test_orientation_deg"]["mean"] == pytest.approx(28.7, abs=0.1)
     assert res["parametric"]["test_orientation_deg"]["max"] < 1e-6 and res["parametric"]["test"]["max"] < 1e-9

@@ -252,6 +252,15 @@ def test_field_distance_needs_kernel_stages(models, kernel_models):
     assert fd.value is None and "a has no diffeomorphic" in fd.reason
     rep = compare_models(kernel_models[1], kernel_models[1], samples=30)
     assert rep.field.value == pytest.approx(0.0, abs=1e-12) and not rep.drifted
+    assert not [n for n in rep.notes if "fitted alike" in n]
+
+
+def test_models_fitted_differently_are_compared_with_a_note(models, kernel_models):
+    """Their uncertainties come from different models of the error (an unchanged UR5e, dense on 200 postures
+    against control points on 3000, gave p = 0.006): the report says so."""
+    rep = compare_models(models["a"], kernel_models[1], samples=30)
+    (note,) = [n for n in rep.notes if "fitted alike" in n]
+    assert "a is a parametric model and b a parametric+diffeo-linear one" in note
 
 
 # --- validate ---------------------------------------------------------------------------------------------------
@@ -289,6 +298,7 @@ def test_cli_drift_exit_status_and_evidence(files, tmp_path):
                             "--samples", "80", "--json", str(js), "--plot", str(png), "--units", "mm"])
     assert r.exit_code == 0, r.output
     assert "no significant drift" in _flat(r) and "p = " in _flat(r)
+    assert "the models' covariances across 80 postures ..." in _flat(r)  # its phases as they start
     ev = json.loads(js.read_text())
     assert ev["drifted"] is False and ev["significance"]["method"] == "joint" and ev["postures"] == 80
     assert ev["significance"]["p_value"] > 0.01 and ev["unit"] == "m"

@@ -12,7 +12,7 @@ import pytest
 import yourdfpy
 from typer.testing import CliRunner
 
-from diffeocal.calibrators import DiffeoLinearCalibrator, ParametricCalibrator, ParametricThenDiffeoLinear
+from diffeocal.calibrators import DiffeoLinearCalibrator, ParametricCalibrator, ParametricThenDiffeoLinear, load_model
 from diffeocal.calibrators.export import export_model, exported_accuracy, parametric_stage
 from diffeocal.calibrators.nominal import NominalModel
 from diffeocal.cli import app
@@ -242,3 +242,33 @@ def test_the_fit_settles_what_the_measurements_did_not_determine_and_export_warn
     # a model whose every combination is determined: no warning
     rigid = ParametricCalibrator(load_robot("ur5e"), ["base"]).fit(q, real(q))
     assert undetermined_part(rigid) == {}
+
+
+def test_export_writes_the_least_squares_geometry_where_the_model_reidentified_it_by_gls(tmp_path):
+    """Beneath a diffeo stage the geometry is re-identified by generalized least squares, right only with the
+    kernel stage on top: a wide task kernel took over a near-constant part, and the exported GLS geometry of a
+    UR5e erred 1.10 mm held out where its least-squares fit erred 0.21 mm (200 postures). The hybrid keeps the
+    least-squares fit; export writes it, and the model file keeps it."""
+    from diffeocal.robots.simulated import ElastoGeometricArm, measurement_noise, sample_configurations
+
+    real = ElastoGeometricArm(seed=0)
+    q = sample_configurations(200, real.lower, real.upper, seed=1)
+    y = measurement_noise(real(q), sigma=20e-6, seed=101)
+    q_test = sample_configurations(100, real.lower, real.upper, seed=2)
+    cal = ParametricThenDiffeoLinear(load_robot("ur5e"), auto=True).fit(q, y)
+    gls, ols = cal.parametric_, getattr(cal.parametric_, "least_squares_", None)
+    assert gls.report_["generalized_check"]["kept"] and isinstance(ols, ParametricCalibrator)
+    assert parametric_stage(cal) is ols and not ols.report_.get("generalized")
+    held_out = {name: float(np.mean(np.linalg.norm(s.predict(q_test) - real(q_test), axis=1)))
+                for name, s in (("gls", gls), ("ols", ols))}
+    assert held_out["ols"] < held_out["gls"], held_out
+    exp = export_model(cal, "dh")
+    assert exp.stage is ols
+    cal.save(tmp_path / "m.dcal")
+    back = load_model(tmp_path / "m.dcal")
+    np.testing.assert_array_equal(back.parametric_.least_squares_.delta_, ols.delta_)
+    np.testing.assert_array_equal(back.parametric_.delta_, gls.delta_)
+    assert export_model(back, "dh").text == exp.text
+    res = runner.invoke(app, ["export", "--model", str(tmp_path / "m.dcal"), "--format", "dh", "--out",
+                              str(tmp_path / "m.toml")])
+    assert res.exit_code == 0 and "its least-squares fit" in " ".join(res.output.split()), res.output

@@ -14,6 +14,7 @@ import pytest
 from diffeocal import methods
 from diffeocal.calibrators import build, load_model
 from diffeocal.calibrators.summary import FitSummary, Note
+from diffeocal.robots import load_robot
 
 
 def test_registry_tables_are_derived_and_consistent():
@@ -52,6 +53,11 @@ def test_build_refuses_what_a_method_cannot_do(rr):
         build("rigid+diffeo", rr)
     with pytest.raises(NotImplementedError, match="fits positions only"):
         build("gp", rr, task={"task": "pose"})
+    with pytest.raises(NotImplementedError, match="fits positions only"):
+        build("gp", rr, task="pose")  # the string form its docstring gives
+    assert build("parametric+diffeo-linear", load_robot("ur5e"), task="pose").get_params()["task"] == "pose"
+    with pytest.raises(TypeError, match="task must be"):
+        build("parametric", rr, task=3)
 
 
 @pytest.fixture(scope="module")
@@ -173,7 +179,7 @@ def test_evaluate_puts_the_nominal_model_in_the_identified_frame(ur5e_in_a_senso
     robot, S, q, poses = ur5e_in_a_sensor_frame
     scores = evaluate_model(RigidFrames(robot, task="pose").fit(q, poses), q, poses)
     (nominal, calibrated) = scores["positions"]
-    assert nominal.startswith("nominal (in the identified sensor frame)") and calibrated == "calibrated (rigid)"
+    assert nominal == "nominal (in the identified sensor frame, nominal tool point)" and calibrated == "calibrated (rigid)"
     assert scores["positions"][nominal]["max"] < 1e-8 and scores["orientation_deg"][calibrated]["max"] < 1e-6
     positions_only = build("rigid", robot).fit(q, poses[:, :3])
     with pytest.raises(ValueError, match="full-pose evaluation"):
@@ -190,3 +196,10 @@ def test_frames_summary(ur5e_in_a_sensor_frame):
     text = " ".join(n.text for n in s.notes())
     assert "sensor frame: robot base origin at (0.80000, -0.30000, 0.20000) m" in text
     assert dataclasses.replace(s, frames=None).notes() != s.notes()
+
+
+def test_the_parametric_solver_outcome_is_said_in_words(planar_fits):
+    """SciPy's "`ftol` termination condition is satisfied." reached the command line as it was."""
+    texts = [n.text for n in planar_fits["parametric"].summary().notes()]
+    (said,) = [t for t in texts if t.startswith("Levenberg-Marquardt")]
+    assert "converged" in said and "evaluations" in said and not any("`" in t for t in texts)

@@ -40,6 +40,20 @@ def test_get_params_are_the_arguments_as_given_not_as_normalised(rr):
     assert "sigma=3e-05" in repr(hybrid) and "params=['lengths']" in repr(hybrid)
 
 
+def test_get_params_of_the_linearized_model_lists_the_options_it_passes_on(rr):
+    """Its constructor takes ``**options`` for DiffeoCalibrator's: get_params listed only robot and
+    control_points, so nobody could find ``sigma`` to grid-search."""
+    import inspect
+
+    p = DiffeoLinearCalibrator(rr, sigma=3e-5).get_params()
+    defaults = {k: v.default for k, v in inspect.signature(DiffeoCalibrator.__init__).parameters.items()
+                if v.default is not inspect.Parameter.empty}
+    assert set(defaults) <= set(p) and p["sigma"] == 3e-5 and p["control_points"] == "auto"
+    assert all(p[k] == v for k, v in defaults.items() if k != "sigma")
+    assert repr(DiffeoLinearCalibrator(rr, sigma=3e-5)) == "DiffeoLinearCalibrator(robot=<PlanarChain, 2 joints>, sigma=3e-05)"
+    assert clone(DiffeoLinearCalibrator(rr, sigma=3e-5)).get_params()["sigma"] == 3e-5
+
+
 def test_set_params_makes_a_fresh_unfitted_estimator_and_names_unknown_arguments(rr, small_bench):
     est = ParametricCalibrator(rr).fit(small_bench.x_train, small_bench.y_train)
     assert est.fitted_
@@ -47,7 +61,8 @@ def test_set_params_makes_a_fresh_unfitted_estimator_and_names_unknown_arguments
     assert est.params == ["lengths"] and not getattr(est, "fitted_", False)
     with pytest.raises(ValueError, match="ParametricCalibrator has no parameter 'sigmaa'"):
         est.set_params(sigmaa=1.0)
-    with pytest.raises(ValueError, match="DiffeoLinearCalibrator: .*unexpected keyword argument 'sigmaa'"):
+    with pytest.raises(ValueError, match="DiffeoLinearCalibrator: .*unexpected keyword argument 'sigmaa' .*its "
+                                         "parameters are robot, control_points, joint_width, .*sigma"):
         DiffeoLinearCalibrator(rr).set_params(sigmaa=1.0)
     with pytest.raises(ValueError, match="sigma must be positive"):  # the constructor's own check
         DiffeoLinearCalibrator(rr).set_params(sigma=-1.0)

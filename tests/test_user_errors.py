@@ -273,3 +273,38 @@ def test_ik_and_compensate_on_a_three_link_planar_arm(tmp_path):
     for cmd in ("ik", "compensate"):
         r = invoke(cmd, "--model", tmp_path / "m.dcal", "--targets", tmp_path / "y.csv", "--out", tmp_path / "q.csv")
         assert r.exit_code == 0 and "reached 10 of 10" in _said(r), r.output
+
+
+def test_compare_refuses_position_only_methods_on_poses_up_front(tmp_path, monkeypatch):
+    """``compare`` accepted gp on pose data and reported its row as failed (exit 0); calibrate refused it."""
+    import jax
+
+    from diffeocal.core.so3 import np_transform_to_pose
+    from diffeocal.robots import ur5e
+
+    q = np.random.default_rng(1).uniform(-2, 2, (20, 6))
+    p = np_transform_to_pose(np.asarray(jax.vmap(ur5e().transform)(q)))
+    write_csv(tmp_path / "p.csv", {**{f"q{i + 1}": q[:, i] for i in range(6)},
+                                   **{c: p[:, i] for i, c in enumerate(("x", "y", "z", "qw", "qx", "qy", "qz"))}})
+    r = invoke("compare", "--robot", "ur5e", "--data", tmp_path / "p.csv", "--folds", "2", "--methods", "parametric,gp")
+    assert r.exit_code == 2 and "gp fit(s) positions only" in _said(r) and "--ignore-orientation" in _said(r), r.output
+    # the default list leaves them out and says so
+    from diffeocal import methods
+
+    monkeypatch.setattr(methods, "COMPARED_BY_DEFAULT", ("nominal", "rigid", "gp"))
+    r = invoke("compare", "--robot", "ur5e", "--data", tmp_path / "p.csv", "--folds", "2", "--out", tmp_path / "c")
+    assert r.exit_code == 0 and "gp fit(s) positions only: left out on full poses" in _said(r), r.output
+    assert "gp" not in json.loads((tmp_path / "c" / "compare.json").read_text())["methods"]
+
+
+def test_export_of_a_dh_model_to_urdf_names_the_option_to_leave_out(tmp_path):
+    import jax
+
+    from diffeocal.calibrators import ParametricCalibrator
+    from diffeocal.robots import ur5e, write_ur5e_urdf
+
+    q = np.random.default_rng(0).uniform(-2, 2, (20, 6))
+    ParametricCalibrator(ur5e()).fit(q, np.asarray(jax.vmap(ur5e().fk)(q)) + 1e-3).save(tmp_path / "m.dcal")
+    r = invoke("export", "--model", tmp_path / "m.dcal", "--format", "urdf", "--out", tmp_path / "x.urdf", "--robot",
+               write_ur5e_urdf(tmp_path / "ur5e.urdf"))
+    assert r.exit_code == 2 and "leave out the source (export's --robot)" in _said(r), r.output

@@ -90,7 +90,8 @@ def evaluate_model(cal: Calibrator, q, y) -> dict:
     """Error statistics of a fitted model and of its nominal model on measurements ``(q, y)``: ``{"positions":
     {label: S}, "orientation_deg": {label: S}}`` (orientations where ``y`` holds poses ``(M, 7)``; ``S`` as in
     :func:`error_stats`, metres or degrees). Where the model identified a sensor frame, the nominal model is
-    put in it (it knows none), so that its row shows what the rest of the calibration adds."""
+    put in it (it knows none), so that its row shows what the rest of the calibration adds, the identified tool
+    point or markers included (the label says so: a marker 0.15 m from the flange is most of that row)."""
     from diffeocal.calibrators.nominal import NominalModel
     from diffeocal.core.so3 import np_apply_frame
 
@@ -102,7 +103,8 @@ def evaluate_model(cal: Calibrator, q, y) -> dict:
     nominal = NominalModel(cal.robot, task="pose" if pose else "position").fit(q, y).predict(q)
     label = "nominal"
     if cal.has_sensor_frame:
-        nominal, label = np_apply_frame(cal.sensor_from_base_, nominal), "nominal (in the identified sensor frame)"
+        nominal = np_apply_frame(cal.sensor_from_base_, nominal)
+        label = "nominal (in the identified sensor frame, nominal tool point)"
     pred, m, name = cal.predict(q), cal.robot.dim, f"calibrated ({cal.method})"
     k = n_points(cal.robot)
     out = {"positions": {label: error_stats(nominal[:, :m], y[:, :m], k), name: error_stats(pred[:, :m], y[:, :m], k)}}

@@ -58,9 +58,28 @@ class Calibrator:
 
         cls.__init__ = recording
 
+    # A class whose constructor passes ``**options`` on to this class's (DiffeoLinearCalibrator to DiffeoCalibrator):
+    # get_params then lists that constructor's parameters with their defaults, as scikit-learn expects.
+    OPTIONS_OF: type | None = None
+
     def get_params(self, deep: bool = True) -> dict:
-        """The constructor's arguments as given (scikit-learn's ``get_params``; no nested estimators)."""
-        return dict(self.__dict__.get("_init_params", {}))
+        """The constructor's arguments as given, and the defaults of those it did not get (scikit-learn's
+        ``get_params``; no nested estimators)."""
+        given = dict(self.__dict__.get("_init_params", {}))
+        return {**given, **{k: v for k, v in self._defaults().items() if k not in given}}
+
+    @classmethod
+    def _defaults(cls) -> dict:
+        """The default of every named constructor parameter, those of ``OPTIONS_OF`` included."""
+        out = {}
+        for c in (cls.OPTIONS_OF, cls):
+            if c is None:
+                continue
+            for p in list(inspect.signature(c.__init__).parameters.values())[1:]:
+                if p.default is not inspect.Parameter.empty and p.kind not in (inspect.Parameter.VAR_KEYWORD,
+                                                                               inspect.Parameter.VAR_POSITIONAL):
+                    out[p.name] = p.default
+        return out
 
     def set_params(self, **params) -> "Calibrator":
         """A fresh, unfitted estimator of these arguments in place (scikit-learn's ``set_params``); unknown
@@ -74,7 +93,8 @@ class Calibrator:
         try:
             fresh = type(self)(**{**self.get_params(), **params})
         except TypeError as e:  # an option no stage takes
-            raise ValueError(f"{type(self).__name__}: {e}") from None
+            known = ", ".join(self.get_params())
+            raise ValueError(f"{type(self).__name__}: {e} (its parameters are {known})") from None
         self.__dict__.clear()
         self.__dict__.update(fresh.__dict__)
         return self
@@ -87,10 +107,10 @@ class Calibrator:
                     target_tags=TargetTags(required=True, two_d_labels=True, multi_output=True, single_output=False))
 
     def __repr__(self) -> str:
-        given = inspect.signature(type(self).__init__).parameters
+        defaults = self._defaults()
         shown = [f"robot=<{type(self.robot).__name__}, {self.robot.n_joints} joints>"]
         shown += [f"{k}={v!r}" for k, v in self.get_params().items()
-                  if k != "robot" and (k not in given or given[k].default is not v)]
+                  if k != "robot" and (k not in defaults or defaults[k] is not v)]
         return f"{type(self).__name__}({', '.join(shown)})"
 
     # --- fitted-state helpers -------------------------------------------------------------
@@ -418,11 +438,18 @@ def progress_of(options: dict):
 
 
 def build(name: str, robot, *, params=None, parametric: dict | None = None, diffeo: dict | None = None,
-          gp: dict | None = None, task: dict | None = None):
+          gp: dict | None = None, task: str | dict | None = None):
     """The estimator of method ``name`` for ``robot``. Options of a stage apply wherever that stage appears
     (``sigma`` for diffeo and parametric+diffeo alike): ``parametric`` to the geometric stage (with ``params``,
-    its selection), ``diffeo`` or ``gp`` to the kernel stage; ``task`` (``task="pose"``,
-    ``orientation_scale``) to every stage that takes it (all but the GP)."""
+    its selection), ``diffeo`` or ``gp`` to the kernel stage; ``task`` (``"pose"`` or ``"position"``, or a dict
+    such as ``{"task": "pose", "orientation_scale": 0.1}``) to every stage that takes it (all but the GP).
+
+    The kernel stages keep their constructors' fixed kernels unless ``diffeo={"auto": True}`` (what
+    ``diffeocal calibrate --method name`` fits: the kernels selected from the data)."""
+    if isinstance(task, str):
+        task = {"task": task}
+    elif task is not None and not isinstance(task, dict):
+        raise TypeError(f"task must be 'pose', 'position' or a dict of task options, got {type(task).__name__}")
     method = methods.get(name)
     if method.spatial_only and not is_spatial(robot):
         then = f", then {method.kernel}" if method.kernel else ""

@@ -218,7 +218,7 @@ def compensate_joints(cal, q, *, frame: str = "auto", tol: float = 1e-6, angle_t
 
 def compensate_targets(cal, y, *, postures=None, path: bool = False, elbow: int | None = None, tol: float = 1e-6,
                        angle_tol: float = 1e-4, max_jump: float = MAX_JUMP, singular_tol: float = SINGULAR_TOL,
-                       seed: int = 0) -> Compensation:
+                       seed: int = 0, progress=None) -> Compensation:
     """Joint targets ``q' = k1^-1(y)`` for Cartesian targets ``y`` (the model's frame; positions ``(M, m)`` or
     poses ``(M, 7)``), within the joint limits.
 
@@ -226,7 +226,7 @@ def compensate_targets(cal, y, *, postures=None, path: bool = False, elbow: int 
     does not reach are solved as without postures (``jump`` then says where the branch changed). Without:
     :func:`~diffeocal.calibrators.ik.solve_targets` (the nominal model's solution, restarts), and with
     ``path=True`` the continuity pass of the module docstring on the solutions (consecutive targets on one
-    branch)."""
+    branch). ``progress(message)`` hears the IK's passes."""
     _check(max_jump, tol, angle_tol, singular_tol)
     y = cal._check_y(y)
     lo, hi = joint_limits(cal.robot)
@@ -238,11 +238,11 @@ def compensate_targets(cal, y, *, postures=None, path: bool = False, elbow: int 
         q, err, ang = _solve_from(cal, y, start, lo, hi)
         miss = (err > tol) | (ang > angle_tol)
         if miss.any():
-            sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol, seed=seed)
+            sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol, seed=seed, progress=progress)
             better = miss & (sol.error + sol.angle / DEG_PER_METRE < err + ang / DEG_PER_METRE)
             q[better], err[better], ang[better] = sol.q[better], sol.error[better], sol.angle[better]
     else:
-        sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol, seed=seed)
+        sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol, seed=seed, progress=progress)
         q, err, ang = sol.q.copy(), sol.error.copy(), sol.angle.copy()
         if path:
             q, err, ang = _continuity(cal, y, q, err, ang, lo, hi, np.zeros_like(q), max_jump, reach,

@@ -282,12 +282,21 @@ class DiffeoCalibrator(Calibrator):
         wide_limits = relaxed_limits(limits, revolute)
         wide = run(wide_limits, choice.selection.hyperparameters, second_start=False)
         if wide.loo_rms >= choice.selection.loo_rms:
+            self._say(f"  kept the first choice: the wider kernels' leave-one-out rms {wide.loo_rms:.3e} m is no "
+                      f"lower than {choice.selection.loo_rms:.3e} m")
             return choice
         if not check_defect:
+            self._say(f"  the wider kernels: leave-one-out rms {wide.loo_rms:.3e} m against "
+                      f"{choice.selection.loo_rms:.3e} m")
             return KernelChoice(wide, wide_limits, "relaxed")
+        self._say("  the geodesic at the wider kernels against its linearization")
         defect = self._defect(q, y, wide.hyperparameters)
         if np.isfinite(defect) and defect <= self.max_defect:  # non-finite: the geodesic blew up
+            self._say(f"  the wider kernels: leave-one-out rms {wide.loo_rms:.3e} m against "
+                      f"{choice.selection.loo_rms:.3e} m")
             return KernelChoice(wide, wide_limits, "relaxed", defect)
+        self._say(f"  kept the first choice: at the wider kernels the geodesic departs from its linearization "
+                  f"(defect {defect:.3g} over {self.max_defect:g})")
         return dataclasses.replace(choice, width_defect=defect)
 
     def _adopt(self, choice: "KernelChoice") -> None:
@@ -326,7 +335,7 @@ class DiffeoCalibrator(Calibrator):
         rep, robust = getattr(self, "report_", None), getattr(self, "robust_", None)
         return dataclasses.replace(
             base, kernels=kernels, solver=None if rep is None else (bool(rep.converged), rep.message),
-            robust=None if robust is None or robust.loss == "squared" else (robust.loss, tuple(robust.outliers)))
+            robust=None if robust is None else (robust.loss, tuple(robust.outliers)))
 
     def report_dict(self) -> dict:
         """The solver's report, the selection (with its search limits and the values on them), the robust fit."""

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -525,6 +526,13 @@ class DriftReport:
         return summary(v) if v.size else {}
 
 
+def _how_fitted(cal) -> str:
+    """The method of a model, and whether its kernel stage lives on control points: what its uncertainty is."""
+    inner = _inner(cal)
+    stage = getattr(inner, "second_", inner)
+    return f"{inner.method}{' (control points)' if getattr(stage, 'sparse_', False) else ''}"
+
+
 def check_same_robot(a, b, names=("a", "b")) -> None:
     """Refuse two models that are not of one robot: joint count, joint names, joint types, the coupling of the
     joints (mimic joints), task dimension and task space (positions or poses) must agree (a ``ValueError`` naming
@@ -664,12 +672,15 @@ def _decide(sig: Significance, alpha: float, largest: float, threshold: float, w
 
 
 def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, alpha: float = ALPHA,
-                   threshold: float = 0.0, frame: str = "sensor", names=("a", "b")) -> DriftReport:
+                   threshold: float = 0.0, frame: str = "sensor", names=("a", "b"),
+                   progress: Callable[[str], None] | None = None) -> DriftReport:
     """Compare two calibrations of one robot (module docstring): at the postures ``q: (M, n)``, by default
     ``samples`` postures uniform in :func:`joint_range` (seeded by ``seed``). ``samples`` default
     ``COORDINATES // D`` (``D`` the coordinates per posture). ``threshold`` (metres): the change that matters; ``alpha``: the significance level; ``frame``: ``"sensor"`` (the measurements', the default)
     or ``"base"`` (the robot's: where the tracker moved between the calibrations; needs models with a sensor
-    stage). ``names`` name the models in the report's sentences (file names)."""
+    stage). ``names`` name the models in the report's sentences (file names); ``progress(message)`` hears each
+    phase (the covariances across a few hundred postures take seconds)."""
+    say = progress or (lambda message: None)
     check_same_robot(a, b, names)
     if not (0 < alpha < 1):
         raise ValueError(f"alpha must be in (0, 1), got {alpha}")
@@ -693,6 +704,13 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
     if q.ndim != 2 or q.shape[1] != robot.n_joints or q.shape[0] < 2:
         raise ValueError(f"postures must have shape (M >= 2, {robot.n_joints}), got {q.shape}")
     notes: list[str] = []
+    fitted = [_how_fitted(cal) for cal in (a, b)]
+    if fitted[0] != fitted[1]:
+        notes.append(f"{names[0]} is a {fitted[0]} model and {names[1]} a {fitted[1]} one: their uncertainties come "
+                     f"from different models of the error, so the test may call a difference of method a change (an "
+                     f"unchanged UR5e, dense on 200 postures against control points on 3000: p = 0.006); compare "
+                     f"models fitted alike")
+    say(f"both models' predictions at {q.shape[0]} postures")
     raw = _differences(a, b, q, frame)
     M, D = raw.shape
     change, k = raw, 0
@@ -713,6 +731,7 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
         notes.append(f"{int((~inside).sum())} of {M} postures lie far outside a model's measured region (predicted "
                      f"std over {EXTRAPOLATION_FACTOR:g}x its value there) and are left out")
     qi, di = q[inside], change[inside]
+    say(f"the models' covariances across {qi.shape[0]} postures")
     C, B = _covariances((a, b), qi, frame, notes, names)
     if frame == "base" and C is not None:
         di, C, _ = _without_gauge((a, b), qi, raw[inside], C)
@@ -734,6 +753,7 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
                                                     "drifted", "no significant drift")
     names_j = getattr(robot, "joint_names", None)
     regions = joint_regions(qi, pos[inside], names_j)
+    say("the parameters' changes and the distance of the fields")
     return DriftReport(q, change, pos, ang, inside, sigma, sig, alpha, threshold, significant, exceeds, drifted,
                        reason, regions, parameter_changes(a, b), field_distance(a, b, names), frame, tuple(notes))
 

@@ -28,15 +28,17 @@ FORMATS = ("urdf", "dh")
 
 
 def parametric_stage(cal) -> ParametricCalibrator:
-    """The fitted parametric stage of ``cal`` (the model itself, or a hybrid's first stage); refuses a model
-    without one with an :class:`~diffeocal.robots.export.ExportError` that says what to calibrate instead."""
+    """The fitted parametric stage of ``cal`` that export writes: the model itself, or a hybrid's first stage,
+    by least squares (where the hybrid re-identified its geometry by GLS beneath a diffeo stage, the
+    least-squares fit it kept for this: the geometry that is best on its own); refuses a model without one with
+    an :class:`~diffeocal.robots.export.ExportError` that says what to calibrate instead."""
     cal._check_fitted()
     cal = getattr(cal, "chosen_", cal)  # an auto fit: the pipeline it chose
     if isinstance(cal, ParametricCalibrator):
         return cal
     stage = getattr(cal, "parametric_", None)
     if isinstance(stage, ParametricCalibrator):
-        return stage
+        return getattr(stage, "least_squares_", None) or stage
     raise ExportError(f"this {cal.method} model has no parametric stage: its geometry is the nominal robot's, so "
                       f"there is no corrected URDF or DH table to export (the kernel part of a calibration cannot "
                       f"go into one). Calibrate with a method that identifies the geometry (parametric, "

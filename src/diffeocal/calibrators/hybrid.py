@@ -25,7 +25,7 @@ from diffeocal.core.robust import EXCLUDED
 from diffeocal.calibrators.parametric import ParametricCalibrator
 from diffeocal.calibrators.rigid import RigidFrames
 
-_P1, _P2 = "parametric.", "second."
+_P1, _P2, _LS = "parametric.", "second.", "least_squares."
 
 
 def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) -> ParametricCalibrator:
@@ -65,6 +65,11 @@ def generalized(par: ParametricCalibrator, lin: DiffeoLinearCalibrator, q, y) ->
     keep = bool(np.isfinite(loo_gls))
     check.update(loo_generalized=loo_gls, kept=keep)
     (gls if keep else par).report_["generalized_check"] = check
+    if keep:
+        # The GLS geometry is right beneath the kernel stage, not alone: a wide kernel takes over what is nearly
+        # constant over the workspace (a UR5e's GLS geometry erred 1.10 mm held out, its least-squares fit 0.21
+        # mm, 200 postures). It keeps the least-squares fit for what uses the geometry alone (export).
+        gls.least_squares_ = par
     return gls if keep else par
 
 
@@ -249,6 +254,8 @@ class ParametricThen(Calibrator):
 
     def report_dict(self) -> dict:
         d = {"parametric": self.parametric_.report_dict(), "second": self.second_.report_dict()}
+        if getattr(self.parametric_, "least_squares_", None) is not None:
+            d["least_squares"] = self.parametric_.least_squares_.report_dict()
         if hasattr(self, "fit_seconds_"):
             d["fit_seconds"] = self.fit_seconds_
         return d
@@ -256,6 +263,8 @@ class ParametricThen(Calibrator):
     def _state(self) -> dict:
         out = {_P1 + k: v for k, v in self.parametric_._state().items()}
         out.update({_P2 + k: v for k, v in self.second_._state().items()})
+        if getattr(self.parametric_, "least_squares_", None) is not None:
+            out.update({_LS + k: v for k, v in self.parametric_.least_squares_._state().items()})
         return out
 
     @classmethod
@@ -269,8 +278,12 @@ class ParametricThen(Calibrator):
         s_cfg = dict(config["second"])
         if issubclass(cls.second, DiffeoCalibrator):  # files from before the flow option: geodesic models
             s_cfg.setdefault("flow", "geodesic")
+        ls = stage(_LS)  # files before it (or a GLS stage not kept) have none: export falls back to the geometry
         est = cls(robot, p_cfg.pop("params"), parametric=p_cfg, **s_cfg)
         est.parametric_, est.second_ = first, second
+        if ls:
+            first.least_squares_ = ParametricCalibrator._restore(robot, dict(config["parametric"]),
+                                                                 report.get("least_squares", {}), ls)
         est.fitted_ = True
         return est
 

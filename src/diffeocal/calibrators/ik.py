@@ -155,14 +155,16 @@ def joint_limits(robot) -> tuple[np.ndarray, np.ndarray]:
 
 
 def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_tol: float = 1e-4,
-                  seed: int = 0) -> TargetSolution:
+                  seed: int = 0, progress: Callable[[str], None] | None = None) -> TargetSolution:
     """Joint targets that put the calibrated model ``cal`` at ``y`` (positions ``(M, m)`` or poses ``(M, 7)``,
     in the measurements' frame): ``cal.ik`` from its default start (a planar arm's ``elbow`` branch, else the
     nominal model's solution); solutions beyond a joint limit solved again within the limits; targets not
     reached restarted from seeded postures within the limits (:data:`IK_RESTARTS`); revolute angles written
-    within half a turn of the middle of their range where the model agrees."""
+    within half a turn of the middle of their range where the model agrees. ``progress(message)`` hears each
+    pass (a pass over 80 pose targets takes seconds)."""
     y = np.asarray(y, dtype=float)
     pose = y.shape[1] == 7
+    say = progress or (lambda message: None)
     opts = _start(cal, y, elbow)
     m = cal.robot.dim
 
@@ -173,6 +175,7 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
         e = np.linalg.norm(pred[:, :m] - y[:, :m], axis=1)
         return e, (np_rotation_errors_deg(pred[:, 3:], y[:, 3:]) if pose else np.zeros(len(q)))
 
+    say(f"inverse kinematics of {len(y)} target(s) from the nominal model's solutions")
     q = np.array(cal.ik(y, **opts)[0], dtype=float)
     lo, hi = joint_limits(cal.robot)
     # (unwrapped first: a solution a turn past a limit is within it, and needs no second solve)
@@ -180,10 +183,11 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
     outside = np.any((q < lo) | (q > hi), axis=1)
     if outside.any() and "elbow" not in opts:
         # The whole batch, as compiled models recompile for every new batch size (far dearer than extra rows).
+        say(f"{int(outside.sum())} solution(s) beyond a joint limit: solved again within the limits")
         q[outside] = _within_limits(cal, y, q, lo, hi)[outside]
         err, ang = errors(q)
     if "elbow" not in opts:  # (a planar arm's analytic branch is its own answer)
-        q, err, ang = _restarts(cal, y, q, err, ang, lo, hi, errors, tol, angle_tol, seed)
+        q, err, ang = _restarts(cal, y, q, err, ang, lo, hi, errors, tol, angle_tol, seed, say)
     branch = _branch(cal.robot, elbow)
     if branch is not None:
         q, err, ang = _onto_branch(cal, y, q, err, ang, branch, errors, tol)
@@ -324,7 +328,8 @@ def _within_limits(cal, y: np.ndarray, q_free: np.ndarray, lo: np.ndarray, hi: n
     return best
 
 
-def _restarts(cal, y, q, err, ang, lo, hi, errors, tol: float, angle_tol: float, seed: int):
+def _restarts(cal, y, q, err, ang, lo, hi, errors, tol: float, angle_tol: float, seed: int,
+              say: Callable[[str], None] = lambda message: None):
     """The targets not reached from the first start solved again from seeded random postures within the joint
     limits ([-pi, pi] where a limit is infinite), each target's best kept: damped least squares from one start
     can end in a local minimum (another wrist or elbow branch) where the target is reachable. Each try solves
@@ -341,6 +346,7 @@ def _restarts(cal, y, q, err, ang, lo, hi, errors, tol: float, angle_tol: float,
         miss = (err > tol) | (ang > angle_tol) | ~inside
         if not miss.any():
             break
+        say(f"restart {k + 1} of at most {IK_RESTARTS}: {int(miss.sum())} target(s) not reached yet")
         q0 = q.copy()
         # Each target's starts seeded by the target itself and the try, not drawn in turn from one stream: its
         # solution then does not depend on which other targets share its batch (one was reached alone and

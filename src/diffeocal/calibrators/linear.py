@@ -82,6 +82,8 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
 
     method = "diffeo-linear"
 
+    OPTIONS_OF = DiffeoCalibrator
+
     def __init__(self, robot, *, control_points="auto", **options):
         self.control_points = control_points
         super().__init__(robot, **options)

@@ -456,6 +456,18 @@ def _last(f: Callable[[np.ndarray], np.ndarray]) -> Callable[[np.ndarray], np.nd
     return g
 
 
+_LM_STOPS = {0: "stopped at its evaluation limit", 1: "converged: the gradient vanished",
+             2: "converged: the residual stopped falling", 3: "converged: the parameters stopped moving",
+             4: "converged: the residual stopped falling and the parameters stopped moving"}
+
+
+def _lm_outcome(rep: dict) -> str:
+    """The Levenberg-Marquardt outcome in words (SciPy's status), not SciPy's message about ``ftol``."""
+    status = rep.get("status")
+    said = _LM_STOPS.get(status, rep.get("message", ""))
+    return f"Levenberg-Marquardt {said} ({rep.get('nfev', '?')} evaluations)"
+
+
 def undetermined_move(dp: np.ndarray, info: dict) -> np.ndarray:
     """The part of a correction ``dp: (p,)`` along the directions :func:`identifiability` ``info`` leaves
     undetermined: ``N a`` with ``a = argmin |dp - N a|`` (raw units), ``N`` the null directions. The rest,
@@ -869,7 +881,7 @@ class ParametricCalibrator(Calibrator):
         if bad:
             outliers = Outliers(bad, float(flags["threshold"]))
         return dataclasses.replace(base, frames=frames, parameters=parameters, outliers=outliers,
-                                   solver=(None, rep["message"]) if rep.get("message") else None)
+                                   solver=(None, _lm_outcome(rep)) if rep.get("message") else None)
 
     @property
     def identifiability_(self) -> dict:

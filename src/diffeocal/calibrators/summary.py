@@ -82,9 +82,9 @@ class Outliers:
 class FitSummary:
     """One fit, stage by stage. ``method``: the pipeline fitted (``auto``: the one it chose, with ``choice``
     saying why); ``task``: ``"position"`` or ``"pose"``; ``solver``: ``(converged or None, message)`` of the
-    last iterative solver; ``robust``: ``(loss, indices)`` of the measurements a robust data term (``"left
-    out"`` or ``"flagged"`` for a control-point fit's squared loss, with and without their exclusion)
-    down-weighted."""
+    last iterative solver; ``robust``: ``(loss, indices)``, the kernel stage's data term and the measurements
+    its leave-one-out flagged: down-weighted by a robust loss, kept by the squared one (``"squared"``; ``"left
+    out"`` or ``"flagged"`` for a control-point fit's squared loss, with and without their exclusion)."""
 
     method: str
     task: str = "position"
@@ -153,7 +153,7 @@ class FitSummary:
             if loss == "left out":  # control points: the squared loss without the flagged measurements
                 out.append(Note("note", f"left out {len(idx)} measurement(s) whose leave-one-out residuals flag "
                                         f"them as outliers: {rows(idx)}"))
-            elif loss == "flagged":
+            elif loss in ("flagged", "squared"):
                 out.append(Note("warning", f"{len(idx)} measurement(s) with leave-one-out residuals that flag them "
                                            f"as outliers, kept in the fit (squared loss; --loss auto leaves them "
                                            f"out): {rows(idx)}"))

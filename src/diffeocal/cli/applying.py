@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -9,8 +10,8 @@ import numpy as np
 import typer
 
 from diffeocal.cli._runtime import _friendly_errors, _Interrupt, console, err_console
-from diffeocal.cli.common import (_has_joints, _load, _one_point, _read, _rows_text, _sensor_frame, _stats_table,
-                                  _write_csv, _write_json, app)
+from diffeocal.cli.common import (_has_joints, _load, _one_point, _phases, _read, _rows_text, _sensor_frame,
+                                  _stats_table, _write_csv, _write_json, app)
 from diffeocal.cli.options import (DATA_HELP, IGNORE_ORIENTATION_HELP, DataFrame, ExportFormat, Frame, Output, Units,
                                    _columns_option, _exclude_option)
 from diffeocal.io.atomic import check_outputs
@@ -208,7 +209,7 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
                            columns=columns, orientation="ignore" if ignore_orientation else "auto",
                            joint_names=getattr(r, "joint_names", None))
     y, pose = _targets_in_model_frame(cal, tg, targets, frame.value, "IK", ignore_orientation), tg.pose
-    sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol)
+    sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol, progress=_phases(time.perf_counter()))
     q, err, ang, inside, reached = sol.q, sol.error, sol.angle, sol.inside, sol.reached
     qo = q.copy()
     if degrees:
@@ -225,10 +226,15 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
                           + ("" if sol.on_branch is None or sol.on_branch[i] else ", on the other elbow branch")
                           + ")" for i in bad[:10])
         more = f" and {bad.size - 10} more" if bad.size > 10 else ""
-        err_console.print(f"[yellow]warning:[/] {bad.size} target(s) not reached: {shown}{more}; out of reach or "
-                          f"beyond the joint limits? Their rows hold the closest configuration found",
-                          highlight=False)
+        near = bool(np.all(inside[bad] & (err[bad] <= NEAR_MISS * tol) & (ang[bad] <= NEAR_MISS * angle_tol)))
+        why = (f"all within {NEAR_MISS:g}x the tolerance: loosen --tol{' or --angle-tol' if pose else ''} to the "
+               f"precision you need." if near else "out of reach or beyond the joint limits?")
+        err_console.print(f"[yellow]warning:[/] {bad.size} target(s) not reached: {shown}{more}; {why} Their rows "
+                          f"hold the closest configuration found", highlight=False)
     console.print(f"wrote {len(q)} rows to {out}", highlight=False)
+
+
+NEAR_MISS = 10.0  # ik: misses within this factor of the tolerance are precision, not reach
 
 
 @app.command()
@@ -324,7 +330,8 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         y = _targets_in_model_frame(cal, tg, targets, "sensor" if frame is None else frame.value, "compensation",
                                     ignore_orientation)
         lines = tg.lines
-        res = compensate_targets(cal, y, postures=postures, path=path, elbow=elbow, **opts)
+        res = compensate_targets(cal, y, postures=postures, path=path, elbow=elbow,
+                                 progress=_phases(time.perf_counter()), **opts)
     q = res.q
     if as_ == Output.cartesian:
         z = filtered_targets(cal, q)
@@ -426,8 +433,11 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     with atomic_write(out, "w") as f:
         f.write(exp.text)
     stage = exp.stage
-    what = (f"the {stage.method} stage of this {cal.method} model; its {cal.second_.method} stage cannot go into "
-            f"a {format_.value.upper()} file" if exp.kernel else f"this {cal.method} model, whole")
+    inner = getattr(cal, "chosen_", cal)
+    ls = " (its least-squares fit: the model's own geometry was re-identified for its kernel stage, and is right " \
+         "only beneath it)" if stage is not getattr(inner, "parametric_", stage) else ""
+    what = (f"the {stage.method} stage of this {cal.method} model{ls}; its {inner.second_.method} stage cannot go "
+            f"into a {format_.value.upper()} file" if exp.kernel else f"this {cal.method} model, whole")
     console.print(f"wrote {out}: {what}", highlight=False)
     if format_ == ExportFormat.urdf:
         console.print(f"  predictions of the model = pose of link {tool_link!r} in link {sensor_link!r}",

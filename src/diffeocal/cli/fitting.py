@@ -59,7 +59,7 @@ def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figure
         ("max |psi^-1(psi(y)) - y| [m]", f"{d['inverse_error_psi']:.2e}"),
         ("error reduction (mean test)", f"{m['nominal']['test']['mean'] / dm['test']['mean']:.3g}x"),
     ]:
-        t.add_row(k, v)
+        t.add_row(escape(k), escape(v))  # "[s]" would be read as console markup
     console.print(t)
     console.print(f"machine: {res['machine']}", highlight=False)
     console.print(f"wrote {out / 'results.json'}, {out / 'rr-paper.dcal'} and {len(res.get('figures', []))} figures",
@@ -302,6 +302,15 @@ def compare(
         raise ValueError(f"{data} and {test} must both hold poses or both positions (or pass --ignore-orientation)")
     if folds is not None and folds > tr.q.shape[0] // 2:
         raise ValueError(f"--folds {folds}: {tr.q.shape[0]} measurements in {data} leave fewer than two per fold")
+    flat = [n for n in names if n != "nominal" and not methods.get(n).poses] if tr.pose else []
+    if flat and methods_.strip():
+        cols = ",".join(tr.columns[c] for c in ("qw", "qx", "qy", "qz"))
+        raise ValueError(f"{data} has orientation columns {cols}, but {', '.join(flat)} fit(s) positions only: "
+                         f"leave {'it' if len(flat) == 1 else 'them'} out of --methods, or pass "
+                         f"--ignore-orientation to compare on the positions alone")
+    if flat:  # the default list on full poses
+        console.print(f"  {', '.join(flat)} fit(s) positions only: left out on full poses", highlight=False)
+        names = [n for n in names if n not in flat]
     orientation_scale = _orientation_scale(orientation_scale, tr.pose)
     from diffeocal.calibrators.frames import other_frame_evidence
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -12,7 +13,7 @@ from rich.table import Table
 
 from diffeocal import methods
 from diffeocal.cli._runtime import _friendly_errors, _Interrupt, console, err_console
-from diffeocal.cli.common import _load, _read, _stats_table, _write_json, app
+from diffeocal.cli.common import _load, _phases, _read, _stats_table, _write_json, app
 from diffeocal.cli.options import (DATA_FRAME_HELP, DATA_HELP, IGNORE_ORIENTATION_HELP, METHOD_HELP, PARAMS_HELP,
                                    ROBOT_HELP, DataFrame, Frame, Units, _columns_option, _exclude_option, _params)
 from diffeocal.io.atomic import check_outputs
@@ -71,7 +72,7 @@ def drift(model: list[Path] = typer.Option(..., "--model", help="Model file (.dc
     a, b = _load(model[0]), _load(model[1])
     names = (str(model[0]), str(model[1]))
     rep = compare_models(a, b, samples=samples, seed=seed, alpha=alpha, threshold=threshold, frame=frame.value,
-                         names=names)
+                         names=names, progress=_phases(time.perf_counter()))
     u, sc = units.value, LENGTH_UNITS[units.value]
     n, M = int(rep.inside.sum()), len(rep.q)
     console.print(f"comparing {model[0]} ({a.method}) with {model[1]} ({b.method}) at {M} postures within the joint "

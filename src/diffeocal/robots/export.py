@@ -127,7 +127,8 @@ def urdf_text(nominal, corrected, *, source: str | Path | None = None, sensor_li
     nominal, corrected = inner(nominal), inner(corrected)
     if isinstance(nominal, DHChain) and isinstance(corrected, DHChain):
         if source is not None:
-            raise ExportError("a DH robot has no URDF file to correct: leave out the source")
+            raise ExportError("a DH robot has no URDF file to correct: leave out the source (export's --robot); "
+                              "the URDF is written from the DH table")
         import dataclasses
 
         S = sensor_from_base(nominal, corrected)
