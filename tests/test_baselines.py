@@ -105,7 +105,8 @@ def test_fit_evaluates_the_jacobian_once_per_step_and_once_at_the_solution(monke
 
     monkeypatch.setattr(scipy.optimize, "least_squares", counted)
     est = ParametricCalibrator(dh).fit(q, positions(truth, q))
-    assert len(after_lm) == est.report_["rounds"] + est.report_["settled"] and steps
+    rep = est.report_
+    assert len(after_lm) == rep["rounds"] + rep["settled"] + ("settle_refused" in rep) and steps
     assert len(evaluations) - after_lm[-1] <= 1, (len(evaluations), after_lm)  # the solution's, if the LM had not
     assert est.selected != est.parameterization.labels  # tool_rpy left out for positions: a true column subset
     np.testing.assert_allclose(est.predict(q), positions(truth, q), atol=1e-10)

@@ -536,7 +536,7 @@ def test_cli_control_points_say_which_measurements_they_left_out(tmp_path, noisy
     assert "12, 92" in out, r.output
     r = runner.invoke(app, [*args, "--loss", "squared", "--out", str(tmp_path / "s.dcal")])
     assert r.exit_code == 0, r.output
-    assert "kept in the fit (squared loss; --loss auto leaves them out)" in " ".join(r.output.split()), r.output
+    assert "kept in the fit (squared loss; --loss auto down-weights or leaves them out)" in " ".join(r.output.split()), r.output
 
 
 def test_hybrid_identifies_the_geometry_again_without_what_the_kernel_stage_left_out(rr, noisy_bench):

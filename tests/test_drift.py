@@ -260,7 +260,11 @@ def test_models_fitted_differently_are_compared_with_a_note(models, kernel_model
     against control points on 3000, gave p = 0.006): the report says so."""
     rep = compare_models(models["a"], kernel_models[1], samples=30)
     (note,) = [n for n in rep.notes if "fitted alike" in n]
-    assert "a is a parametric model and b a parametric+diffeo-linear one" in note
+    assert "a is a parametric model and b a parametric+diffeo one" in note
+    # a diffeo stage's uncertainty is its linearization's, flow or not: no note between the two
+    from diffeocal.calibrators.drift import _how_fitted
+
+    assert _how_fitted(kernel_models[1]) == "parametric+diffeo"
 
 
 # --- validate ---------------------------------------------------------------------------------------------------

@@ -272,3 +272,11 @@ def test_export_writes_the_least_squares_geometry_where_the_model_reidentified_i
     res = runner.invoke(app, ["export", "--model", str(tmp_path / "m.dcal"), "--format", "dh", "--out",
                               str(tmp_path / "m.toml")])
     assert res.exit_code == 0 and "its least-squares fit" in " ".join(res.output.split()), res.output
+    # a model file from before: no least-squares arrays, so the model's own geometry is exported as it was
+    from diffeocal.io.modelfile import read_model
+
+    meta, arrays = read_model(tmp_path / "m.dcal")
+    old = type(back)._restore(back.robot, meta["config"], meta["report"],
+                              {k: v for k, v in arrays.items() if not k.startswith("least_squares.")})
+    assert getattr(old.parametric_, "least_squares_", None) is None and parametric_stage(old) is old.parametric_
+    np.testing.assert_array_equal(parametric_stage(old).delta_, gls.delta_)

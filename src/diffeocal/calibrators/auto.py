@@ -457,8 +457,9 @@ class AutoCalibrator(Calibrator):
             # held-out fold gets weight zero rather than being cut out, so every refit has one shape, and
             # each starts from the fit on all the data.
             stage = None if par is None else (
-                lambda train, par=par, base=base: self._stage1(base).fit(q, y, sample_weight=train.astype(float),
-                                                                         init=par.delta_).robot_)
+                lambda train, par=par, base=base: self._stage1(base).fit(
+                    q, y, sample_weight=train.astype(float), settle=False,  # (its predictions alone count)
+                    init=getattr(par, "least_squares_", par).delta_).robot_)  # (a least-squares fit, as the fold's)
             w = None if getattr(lin, "loss", "squared") == "squared" else lin.weights_
             try:
                 z = lin._to_points(y)

@@ -527,10 +527,12 @@ class DriftReport:
 
 
 def _how_fitted(cal) -> str:
-    """The method of a model, and whether its kernel stage lives on control points: what its uncertainty is."""
+    """What a model's uncertainty comes from: its stages (a diffeo stage's is its linearization's, flow or not)
+    and whether its kernel stage lives on control points."""
     inner = _inner(cal)
     stage = getattr(inner, "second_", inner)
-    return f"{inner.method}{' (control points)' if getattr(stage, 'sparse_', False) else ''}"
+    method = inner.method.replace("diffeo-linear", "diffeo")
+    return f"{method}{' (control points)' if getattr(stage, 'sparse_', False) else ''}"
 
 
 def check_same_robot(a, b, names=("a", "b")) -> None:

@@ -38,7 +38,8 @@ def parametric_stage(cal) -> ParametricCalibrator:
         return cal
     stage = getattr(cal, "parametric_", None)
     if isinstance(stage, ParametricCalibrator):
-        return getattr(stage, "least_squares_", None) or stage
+        ls = getattr(stage, "least_squares_", None)
+        return stage if ls is None else ls
     raise ExportError(f"this {cal.method} model has no parametric stage: its geometry is the nominal robot's, so "
                       f"there is no corrected URDF or DH table to export (the kernel part of a calibration cannot "
                       f"go into one). Calibrate with a method that identifies the geometry (parametric, "

@@ -486,6 +486,8 @@ def undetermined_move(dp: np.ndarray, info: dict) -> np.ndarray:
 # rounds (each refit moves a little along the directions it turns).
 FRAME_GROUPS = ("base", "tool", "tool_rpy", "tip_rpy")
 SETTLE_MIN = 1e-6
+SETTLE_NFEV = 20  # the refit starts next to a solution: a few steps (the main LM took 13 to 49)
+SETTLE_FLOOR = 1e-12  # metres per residual entry: below it, a change of the sum of squares is rounding
 SETTLE_RMS = 0.01
 SETTLE_ROUNDS = 3
 UNDETERMINED_REPORTED = SETTLE_MIN
@@ -573,7 +575,7 @@ class ParametricCalibrator(Calibrator):
         return tuple(lab for lab, m in zip(self.parameterization.labels, self.mask) if m)
 
     # --- fitting ----------------------------------------------------------------------------
-    def fit(self, q, y, sample_weight=None, init=None, whiten=None) -> "ParametricCalibrator":
+    def fit(self, q, y, sample_weight=None, init=None, whiten=None, settle: bool = True) -> "ParametricCalibrator":
         """Least squares ``min sum_i w_i |k(q_i; p) - y_i|^2`` over the selected parameters.
 
         ``sample_weight: (N,)`` (default 1): non-negative; a zero weight leaves a measurement out while
@@ -587,7 +589,10 @@ class ParametricCalibrator(Calibrator):
         squares, ``min r^T C^-1 r`` (:func:`diffeocal.calibrators.hybrid.generalized` says why), and
         ``sample_weight`` must be left out (weights belong in ``C``). ``residual_sigma`` is then the
         RMS of the whitened residual ``L^-1 r`` (unitless, about 1 where ``C`` is right) and ``std_`` the GLS
-        standard errors scaled by it; the training errors and the outlier flags stay per measurement, in metres."""
+        standard errors scaled by it; the training errors and the outlier flags stay per measurement, in metres.
+
+        ``settle=False`` leaves out the settling of the undetermined combinations (:meth:`_settle`): for refits
+        whose predictions alone count (cross-validation folds), which it does not change."""
         t0 = time.perf_counter()
         q = self._check_q(q)
         y_user = self._check_y(y, rows=q.shape[0])
@@ -658,14 +663,14 @@ class ParametricCalibrator(Calibrator):
         # stage's compliances, null while nothing deflects.
         from scipy.optimize import least_squares  # here: 0.2 s of every command's start-up otherwise
 
-        def solve(p0, info):
+        def solve(p0, info, max_nfev=None):
             """LM on ``z`` with ``dp = p0 + B z``, ``B`` the identified directions of ``info``."""
             B = info["_V"][:, :info["rank"]] * info["_scale"][:, None]
             Bf = np.zeros((n_all, B.shape[1]))  # jac_fn(p) @ B = full_jac(p) @ Bf, weighted
             Bf[sel] = live[:, None] * B
             sol = least_squares(lambda z: res_fn(p0 + B @ z), np.zeros(B.shape[1]),
                                 jac=lambda z: whitened(full_jac(p0 + B @ z) @ Bf), method="lm", ftol=self.tol,
-                                xtol=self.tol, gtol=self.tol, max_nfev=self.max_nfev)
+                                xtol=self.tol, gtol=self.tol, max_nfev=max_nfev or self.max_nfev)
             return p0 + B @ sol.x, sol
 
         for rounds in range(1, 4):
@@ -681,13 +686,24 @@ class ParametricCalibrator(Calibrator):
         frame = np.isin(np.asarray(self.selected), [lab for name, labs in param.groups if name in FRAME_GROUPS
                                                      for lab in labs])
         ref = np.where(frame, start, 0.0)
-        settles = 0
-        for settles in range(SETTLE_ROUNDS + 1):
-            settled = self._settle(p, info, solve, res_fn, jac_fn, ref) if settles < SETTLE_ROUNDS else None
-            if settled is None:
-                break
-            p, info, sol = settled
-            nfev += int(sol.nfev)
+        settles, refused = 0, None
+        if settle:
+            r_lm = res_fn(p)
+            ssr, k = float(r_lm @ r_lm), n_sel - info["rank"]
+            dof_lm = n_used * m - info["rank"]
+            # What settling may cost the fit, against the LM's solution (not round by round): 1% of the residual
+            # RMS, and no more than chance would give the k directions moved (4 k s^2; at N = 1e4 the relative
+            # bound alone would let a weakly determined direction move by 24 standard errors), above rounding.
+            allowed = max(min((1.0 + SETTLE_RMS) ** 2 - 1.0, 4.0 * max(k, 1) / max(dof_lm, 1)) * ssr,
+                          r_lm.size * SETTLE_FLOOR**2)
+            for settles in range(SETTLE_ROUNDS + 1):
+                if settles == SETTLE_ROUNDS:
+                    break
+                settled, spent, refused = self._settle(p, info, solve, res_fn, jac_fn, ref, ssr + allowed)
+                nfev += spent
+                if settled is None:
+                    break
+                p, info = settled
         r = res_fn(p)
         dof = n_used * m - info["rank"]
         s2 = float(r @ r) / dof if dof > 0 else float("nan")
@@ -744,7 +760,7 @@ class ParametricCalibrator(Calibrator):
             outliers["outliers"] = [int(i) for i in np.flatnonzero(used)[outliers["outliers"]]]
         self.report_ = {
             "selected": list(self.selected), "identifiability": info, "nfev": nfev, "rounds": rounds,
-            "settled": settles,
+            "settled": settles, **({"settle_refused": refused} if refused else {}),
             "status": status, "message": message, "residual_sigma": float(np.sqrt(s2)) if dof > 0 else None,
             "train_rms": float(np.sqrt(np.mean(err**2))), "train_max": float(err.max()),
             "outliers": outliers, "generalized": whiten is not None,
@@ -756,29 +772,29 @@ class ParametricCalibrator(Calibrator):
         self.fitted_ = True
         return self
 
-    def _settle(self, p, info, solve, res_fn, jac_fn, ref):
-        """``(p, info, sol)`` with the part of the correction ``p`` along the combinations ``info`` leaves
-        undetermined taken back to ``ref``, refitted; None where there is none, or where it costs fit.
+    def _settle(self, p, info, solve, res_fn, jac_fn, ref, ssr_max: float):
+        """``((p, info) or None, evaluations, why refused or None)``: the correction ``p`` with its part along the
+        combinations ``info`` leaves undetermined taken back to ``ref`` and refitted; None where there is none,
+        or where the refit's sum of squares exceeds ``ssr_max``.
 
         The LM moves only in the identified directions at its start, yet those turn as the geometry moves: a
         UR5e's tool point aligned 1 mm off the flange axis makes its last twist weakly visible, and the fit
         turned it by 4.6 deg for 1e-5 of its residual (200 noisy postures), a value the data did not determine
         and an exported model then carries. The undetermined part is :func:`undetermined_move` (the
         minimum-norm one, m and rad alike, from ``ref``: the nominal geometry, the frames where their alignment
-        put them). The settled correction is kept if its residual stays within ``SETTLE_RMS`` (the null
-        directions' first-order invariance makes the change second-order)."""
+        put them); the refit is a short LM (``SETTLE_NFEV``) in the identified directions, whose rank it keeps."""
         rank = info["rank"]
         move = undetermined_move(p - ref, info)
         if np.max(np.abs(move), initial=0.0) < SETTLE_MIN:
-            return None
+            return None, 0, None
         p_set = p - move
         start = identifiability(jac_fn(p_set), self.selected, self.rcond, max_rank=rank)
-        p_set, sol = solve(p_set, start)
-        r0, r1 = res_fn(p), res_fn(p_set)
-        if float(r1 @ r1) > (1.0 + SETTLE_RMS) ** 2 * float(r0 @ r0) + r0.size * 1e-30:
-            return None
+        p_set, sol = solve(p_set, start, SETTLE_NFEV)
+        r1 = res_fn(p_set)
+        if float(r1 @ r1) > ssr_max:
+            return None, int(sol.nfev), "the refit at the settled geometry lost fit"
         J = jac_fn(p_set)
-        return p_set, self._gained(identifiability(J, self.selected, self.rcond), rank, J), sol
+        return (p_set, identifiability(J, self.selected, self.rcond, max_rank=rank)), int(sol.nfev), None
 
     def _gained(self, info: dict, rank_before: int, J: np.ndarray) -> dict:
         """``info`` (:func:`identifiability` at a new point) with the directions gained beyond ``rank_before`` kept

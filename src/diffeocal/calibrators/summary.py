@@ -155,8 +155,8 @@ class FitSummary:
                                         f"them as outliers: {rows(idx)}"))
             elif loss in ("flagged", "squared"):
                 out.append(Note("warning", f"{len(idx)} measurement(s) with leave-one-out residuals that flag them "
-                                           f"as outliers, kept in the fit (squared loss; --loss auto leaves them "
-                                           f"out): {rows(idx)}"))
+                                           f"as outliers, kept in the fit (squared loss; --loss auto down-weights "
+                                           f"or leaves them out): {rows(idx)}"))
             else:
                 out.append(Note("note", f"the {loss} loss down-weighted {len(idx)} measurement(s) that look like "
                                         f"outliers: {rows(idx)}"))

@@ -445,8 +445,12 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     loose = undetermined_part(stage)
     if loose:
         shown = ", ".join(f"{k} {v:+.3g}" for k, v in list(loose.items())[:4])
+        rep = getattr(stage, "saved_report_", None) or stage.report_dict() or {}
+        how = ("and the fit could not take them back to the nominal: it left them" if "undetermined" in
+               (rep.get("identifiability") or {}) else "and this model's fit (saved before the fit took such "
+               "combinations back to the nominal) left them")
         err_console.print(f"[yellow]warning:[/] the measurements did not determine some combinations of the exported "
-                          f"parameters, and the fit could not take them back to the nominal: it left them at one choice "
+                          f"parameters, {how} at one choice "
                           f"among many that predict the same points (largest parts, rad or m: {shown}), so a frame that depends on them (the flange's "
                           f"orientation from positions alone, the split of the sensor frame against the first "
                           f"joint) is not physical", highlight=False, soft_wrap=True)
