@@ -118,6 +118,17 @@ def exported_accuracy(cal, q, y) -> dict:
     return out
 
 
+def stage_report(stage) -> dict:
+    """A fitted stage's report: its own, or the model file's for a restored stage (``saved_report_``)."""
+    return getattr(stage, "saved_report_", None) or stage.report_dict() or {}
+
+
+def settled(stage) -> bool:
+    """Whether the stage's fit took the undetermined combinations back to the nominal (models saved before
+    the settling have no record of what stayed undetermined)."""
+    return "undetermined" in (stage_report(stage).get("identifiability") or {})
+
+
 def undetermined_part(stage) -> dict[str, float]:
     """``{label: value}``: the part of the stage's fitted corrections along the combinations of its parameters
     that the data did not determine and the fit could not take back to the nominal geometry (the report's
@@ -125,8 +136,7 @@ def undetermined_part(stage) -> dict[str, float]:
     first. Their values are one choice among many that predict the same measurements: an exported frame that
     depends on them is not physical. Empty where every combination is determined or settled. A model saved
     before the settling has no such record: its part along the combinations is computed from its corrections."""
-    rep = getattr(stage, "saved_report_", None) or stage.report_dict()
-    ident = (rep or {}).get("identifiability") or {}
+    ident = stage_report(stage).get("identifiability") or {}
     if "undetermined" in ident:
         return dict(ident["undetermined"])
     combos = ident.get("unidentifiable") or []
@@ -147,7 +157,7 @@ def training_rms(cal) -> dict:
     last stage's."""
     def rms(stage):
         # A restored diffeo stage keeps the file's report as saved_report_ (its report_ is None).
-        rep = getattr(stage, "saved_report_", None) or stage.report_dict()
+        rep = stage_report(stage)
         value = rep.get("train_rms") if isinstance(rep, dict) else None
         return None if value is None else float(value)
 

@@ -413,7 +413,8 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
 
     Only the parametric stage goes in (a kernel stage has no place in a URDF); the report says how much of
     the calibrated accuracy the exported model keeps."""
-    from diffeocal.calibrators.export import export_model, exported_accuracy, training_rms, undetermined_part
+    from diffeocal.calibrators.export import (export_model, exported_accuracy, settled, training_rms,
+                                              undetermined_part)
     from diffeocal.io.atomic import atomic_write
     from diffeocal.io.data import LENGTH_UNITS
 
@@ -445,10 +446,8 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     loose = undetermined_part(stage)
     if loose:
         shown = ", ".join(f"{k} {v:+.3g}" for k, v in list(loose.items())[:4])
-        rep = getattr(stage, "saved_report_", None) or stage.report_dict() or {}
-        how = ("and the fit could not take them back to the nominal: it left them" if "undetermined" in
-               (rep.get("identifiability") or {}) else "and this model's fit (saved before the fit took such "
-               "combinations back to the nominal) left them")
+        how = ("and the fit could not take them back to the nominal: it left them" if settled(stage) else
+               "and this model's fit (saved before the fit took such combinations back to the nominal) left them")
         err_console.print(f"[yellow]warning:[/] the measurements did not determine some combinations of the exported "
                           f"parameters, {how} at one choice "
                           f"among many that predict the same points (largest parts, rad or m: {shown}), so a frame that depends on them (the flange's "
