@@ -121,6 +121,28 @@ def test_selection_is_deterministic_and_within_limits(rr, noisy, auto_linear):
     assert lim["gamma"][0] - 1e-12 <= again.gamma <= lim["gamma"][1] + 1e-12
 
 
+def test_the_selection_says_its_iterations_and_they_do_not_change_it(rr, noisy, auto_linear, monkeypatch):
+    """At N = 3000 on a 6-axis arm the dense selection ran ~20 s without a line: it now says its iterations
+    (throttled to one line per PROGRESS_SECONDS; 0 here, so every one is said)."""
+    import diffeocal.core.hyper as hyper
+
+    monkeypatch.setattr(hyper, "PROGRESS_SECONDS", 0.0)
+    lim = default_limits((True, True), noisy.x_train, noisy.y_train)
+    said = []
+    again = select_hyperparameters(rr, jnp.asarray(noisy.x_train), jnp.asarray(noisy.y_train), limits=lim,
+                                   progress=said.append)
+    assert again == auto_linear.selection_
+    assert said[0].startswith("  start 1 of 2: iteration 1 of at most 200, leave-one-out rms ") and said[0].endswith(" m")
+    assert any(m.startswith("  start 2 of 2: iteration 1 ") for m in said)
+    assert len(said) <= 2 * 200
+    clock = iter([0.0, 0.5, 1.0, 2.5, 3.0])  # the throttle: a line only where 2 s have passed since the last
+    monkeypatch.setattr("time.perf_counter", lambda: next(clock))
+    lines, say = [], hyper.iteration_reporter(lambda m: lines.append(m), "k", 9, "cv", every=2.0)
+    for _ in range(4):
+        say(type("R", (), {"fun": np.log(4.0)})())
+    assert lines == ["k: iteration 3 of at most 9, cv rms 2.000e+00 m"]
+
+
 def test_auto_choice_is_saved_and_not_redone_on_load(auto_linear, noisy, tmp_path):
     auto_linear.save(tmp_path / "a.dcal")
     back = diffeocal.load_model(tmp_path / "a.dcal")

@@ -111,6 +111,16 @@ def _rewrite_meta(src, dst, change):
     (lambda m: m.update(method="magic"), r"unknown calibration method 'magic'"),
     (lambda m: m["robot"].update(kind="teapot"), r"corrupt model file"),
     (lambda m: m.update(arrays=["x", "P", "Q"]), r"arrays missing: Q"),
+    # a config value of the wrong type or range is named, never a NumPy message or a silent load
+    (lambda m: m["config"].update(sigma="abc"), r"sigma must be a number > 0, got 'abc'"),
+    (lambda m: m["config"].update(gamma=None), r"gamma must be a number > 0, got None"),
+    (lambda m: m["config"].update(steps=2.5), r"steps must be a whole number >= 1 and <= 1000, got 2.5"),
+    (lambda m: m["config"].update(auto="yes"), r"auto must be True or False, got 'yes'"),
+    (lambda m: m["config"].update(orientation_scale="x"), r"orientation_scale \(m/rad\) must be a number"),
+    (lambda m: m["config"].update(integrator=[1]), r"integrator must be one of 'euler', 'rk2', 'rk4', got \[1\]"),
+    (lambda m: m["config"].update(joint_width=[1.0, "a"]), r"joint_width must be a number > 0, got 'a'"),
+    (lambda m: m["config"].update(max_iter={}), r"max_iter must be a whole number >= 1, got \{\}"),
+    (lambda m: m["config"].update(stepz=5), r"unexpected keyword argument 'stepz'"),
 ])
 def test_bad_model_files(fitted, tmp_path, change, match):
     good, bad = tmp_path / "good.dcal", tmp_path / "bad.dcal"
@@ -130,7 +140,7 @@ def test_model_file_from_before_the_flow_option_loads_as_geodesic(small_bench, t
     assert loaded.flow == "geodesic"
     np.testing.assert_array_equal(loaded.predict(small_bench.x_test), fitted.predict(small_bench.x_test))
     _rewrite_meta(good, old, lambda m: m["config"].update(flow="lddmm"))
-    with pytest.raises(ModelFileError, match="unknown flow 'lddmm'"):
+    with pytest.raises(ModelFileError, match="flow must be one of 'geodesic', 'stationary', got 'lddmm'"):
         diffeocal.load_model(old)
 
 
@@ -145,6 +155,22 @@ def test_hybrid_model_file_from_before_the_flow_option_refits_as_geodesic(small_
     loaded = diffeocal.load_model(old)
     assert loaded.second_.flow == "geodesic" and loaded.options["flow"] == "geodesic"
     np.testing.assert_array_equal(loaded.predict(small_bench.x_test), est.predict(small_bench.x_test))
+
+
+def test_hybrid_model_file_with_a_bad_stage_config_names_the_field(small_bench, tmp_path):
+    from diffeocal.calibrators.hybrid import ParametricThenDiffeoLinear
+
+    est = ParametricThenDiffeoLinear(diffeocal.PlanarChain((1.0, 0.5)), sigma=1e-4)
+    est.fit(small_bench.x_train, small_bench.y_train)
+    good, bad = tmp_path / "good.dcal", tmp_path / "bad.dcal"
+    est.save(good)
+    for change, match in [(lambda m: m["config"].update(parametric="x"), "config field 'parametric' must be an object"),
+                          (lambda m: m["config"]["parametric"].update(rcond="1e-9"), "rcond must be a number > 0"),
+                          (lambda m: m["config"]["parametric"].update(params=3), "params must be a parameter group"),
+                          (lambda m: m["config"]["second"].update(noise=[1.0]), r"noise must be a number > 0 \(or None\)")]:
+        _rewrite_meta(good, bad, change)
+        with pytest.raises(ModelFileError, match=f"{bad}: corrupt model file .*{match}"):
+            diffeocal.load_model(bad)
 
 
 def test_truncated_and_garbage_model_files(fitted, tmp_path):

@@ -130,6 +130,18 @@ def test_outlier_flags_name_the_rows_given():
     assert not [n for n in clean.notes() if n.level == "warning"]
 
 
+def test_a_fit_through_the_measurements_is_said_to_be_no_measure_of_accuracy():
+    """On the real TIAGo set, rigid+diffeo-linear fits 34 noisy postures to 8.5e-12 m (3.3 mm left out)."""
+    from diffeocal.calibrators.summary import Kernels
+
+    s = FitSummary("diffeo-linear", kernels=Kernels((1.0,), 0.1, 8.0, 1e-4, loo_rms=3.3e-3))
+    note = s.interpolation_note(8.5e-12)
+    assert note.level == "info" and "passes through the measurements" in note.text and "3.30e-03" in note.text
+    assert s.interpolation_note(1e-3) is None  # a third of the leave-one-out error: an ordinary fit
+    assert FitSummary("diffeo-linear", kernels=Kernels((1.0,), 0.1, 8.0, 1e-4)).interpolation_note(0.0) is None
+    assert FitSummary("parametric").interpolation_note(0.0) is None  # no leave-one-out error to compare with
+
+
 @pytest.fixture(scope="module")
 def ur5e_in_a_sensor_frame():
     """A UR5e measured by a tracker turned 30 degrees and shifted: positions and full poses."""

@@ -13,8 +13,8 @@ from typer.testing import CliRunner
 
 import diffeocal  # noqa: F401  (float64)
 from diffeocal.cli import app
-from diffeocal.robots import (DHChain, PlanarChain, PoEChain, RobotSpecError, URDFChain, URDFChainError, load_robot,
-                              poe_from_dh, ur5e, write_ur5e_urdf)
+from diffeocal.robots import (DHChain, PlanarChain, PoEChain, RobotSpecError, URDFChain, URDFChainError, from_spec,
+                              load_robot, poe_from_dh, ur5e, write_ur5e_urdf)
 from diffeocal.robots.spec import MAX_JOINTS, MAX_TABLE_BYTES, MAX_URDF_BYTES
 
 DH_TOML = ('convention = "standard"\n[[joints]]\na = 0.3\nalpha = 0.0\nd = 0.1\ntheta = 0.0\ntype = "revolute"\n'
@@ -198,7 +198,9 @@ def test_saved_specs_load_back_exactly(tmp_path, ur5e_urdf):
     for i, m in enumerate(models):
         back = load_robot(str(_write(tmp_path / f"m{i}.json", json.dumps(m.to_spec()))))
         assert type(back) is type(m)
+        assert from_spec(m.to_spec()) == m and not from_spec(m.to_spec()) != m  # value equality (arrays compared)
         np.testing.assert_allclose(np.asarray(back.fk(q[:m.n_joints])), np.asarray(m.fk(q[:m.n_joints])), atol=1e-12)
+    assert models[3] != PlanarChain(np.array([1.0, 0.5])) and models[0] != models[1] and models[3] != "planar"
     back = load_robot(str(tmp_path / "m3.json"))
     np.testing.assert_array_equal(np.asarray(back.offsets), [0.01, -0.02])  # a planar file keeps its offsets
     np.testing.assert_array_equal(np.asarray(back.base), [0.1, 0.2, 0.3])

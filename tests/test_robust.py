@@ -169,7 +169,7 @@ def test_known_noise_sets_the_scale(rr, planted, clean):
     hub = DiffeoLinearCalibrator(rr, **h, loss="huber", noise=NOISE).fit(bench.x_train, y)
     assert set(idx) <= set(hub.outliers_)
     assert _err(cau, bench) < _err(hub, bench) < 0.5 * e_sq
-    with pytest.raises(ValueError, match="noise must be positive"):
+    with pytest.raises(ValueError, match=r"noise must be a number > 0 \(or None\), got -1.0"):
         DiffeoLinearCalibrator(rr, loss="huber", noise=-1.0)
     with pytest.raises(ValueError, match="loss must be one of"):
         DiffeoCalibrator(rr, loss="l2")

@@ -54,6 +54,19 @@ def test_get_params_of_the_linearized_model_lists_the_options_it_passes_on(rr):
     assert clone(DiffeoLinearCalibrator(rr, sigma=3e-5)).get_params()["sigma"] == 3e-5
 
 
+def test_a_loaded_model_of_selected_kernels_clones_to_an_estimator_that_selects_them_again(rr, small_bench, tmp_path):
+    """A model file holds the selected widths, and restoring builds the estimator with ``auto`` off (it must
+    not re-select on load); its clone, a refit, must select again as the saved fit did."""
+    import diffeocal
+
+    fitted = DiffeoLinearCalibrator(rr, auto=True).fit(small_bench.x_train, small_bench.y_train)
+    fitted.save(tmp_path / "m.dcal")
+    loaded = diffeocal.load_model(tmp_path / "m.dcal")
+    assert loaded.auto and clone(loaded).get_params()["auto"] is True
+    np.testing.assert_allclose(clone(loaded).fit(small_bench.x_train, small_bench.y_train).predict(small_bench.x_test),
+                               fitted.predict(small_bench.x_test), rtol=0, atol=1e-9)
+
+
 def test_set_params_makes_a_fresh_unfitted_estimator_and_names_unknown_arguments(rr, small_bench):
     est = ParametricCalibrator(rr).fit(small_bench.x_train, small_bench.y_train)
     assert est.fitted_
@@ -64,7 +77,7 @@ def test_set_params_makes_a_fresh_unfitted_estimator_and_names_unknown_arguments
     with pytest.raises(ValueError, match="DiffeoLinearCalibrator: .*unexpected keyword argument 'sigmaa' .*its "
                                          "parameters are robot, control_points, joint_width, .*sigma"):
         DiffeoLinearCalibrator(rr).set_params(sigmaa=1.0)
-    with pytest.raises(ValueError, match="sigma must be positive"):  # the constructor's own check
+    with pytest.raises(ValueError, match="sigma must be a number > 0, got -1.0"):  # the constructor's own check
         DiffeoLinearCalibrator(rr).set_params(sigma=-1.0)
 
 

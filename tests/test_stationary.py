@@ -106,7 +106,7 @@ def test_fit_converges_saves_and_loads(tmp_path, small_bench):
 
 
 def test_unknown_flow_is_an_error():
-    with pytest.raises(ValueError, match="unknown flow 'lddmm'"):
+    with pytest.raises(ValueError, match="flow must be one of 'geodesic', 'stationary', got 'lddmm'"):
         DiffeoCalibrator(PlanarChain((1.0, 0.5)), flow="lddmm")
 
 

@@ -168,6 +168,9 @@ def drift_figure(change, sigma, threshold, profiles, title, path, unit_scale: fl
         ax2.plot(x, np.asarray(means, dtype=float) * unit_scale, marker="o", label=name)
     ax2.set_xlabel("joint value, from its lowest to its highest sampled value")
     ax2.set_ylabel(f"mean position change [{unit}]")
-    ax2.legend(fontsize=8, ncol=2)
+    if profiles:
+        ax2.legend(fontsize=8, ncol=2)
+    else:  # (no joint profiles: a legend of nothing would warn)
+        ax2.text(0.5, 0.5, "no joint profiles", ha="center", va="center", transform=ax2.transAxes)
     fig.suptitle(title)
     return _save(fig, path)

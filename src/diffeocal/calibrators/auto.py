@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator, progress_of
+from diffeocal.calibrators.checks import flag, number
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.ik import joint_limits
 from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
@@ -253,19 +254,17 @@ class AutoCalibrator(Calibrator):
         self.robot = robot
         self.params = params
         self.parametric = dict(parametric or {})
-        self.folds = int(folds)
-        self.nonlinear = bool(nonlinear)
+        self.folds = number("folds", folds, low=2, inclusive=True, integer=True)
+        self.nonlinear = flag("nonlinear", nonlinear)
         self.options = {"auto": True, **options}
         # The task space (positions or full poses) is the data's, so every stage shares it.
         self.task = self.options.get("task", self.parametric.get("task", "position"))
-        self.orientation_scale = float(self.options.get("orientation_scale",
-                                                        self.parametric.get("orientation_scale", 0.1)))
+        self.orientation_scale = number("orientation_scale (m/rad)", self.options.get(
+            "orientation_scale", self.parametric.get("orientation_scale", 0.1)))
         if self.task != "position":
             for stage in (self.parametric, self.options):
                 stage.setdefault("task", self.task)
                 stage.setdefault("orientation_scale", self.orientation_scale)
-        if self.folds < 2:
-            raise ValueError(f"folds must be at least 2, got {folds!r}")
         DiffeoCalibrator(robot, **self.options)  # checks every option now, not after a long first stage
         # The geometric candidate's options; the elastic ones, where params does not ask for the stage itself,
         # are the elastic candidate's.

@@ -10,6 +10,7 @@ from typing import ClassVar
 import numpy as np
 
 from diffeocal import methods
+from diffeocal.calibrators.checks import choice, number
 from diffeocal.core.cbd import is_spatial
 from diffeocal.core.so3 import np_apply_frame, np_point_to_pose, np_pose_to_point
 from diffeocal.io.modelfile import ModelFileError, read_model
@@ -210,7 +211,8 @@ class Calibrator:
         return 6 if self.task == "pose" else self.robot.dim
 
     def _check_task(self):
-        self.task_space  # noqa: B018  (validates task and orientation_scale)
+        choice("task", self.task, ("position", "pose"))
+        self.orientation_scale = number("orientation_scale (m/rad)", self.orientation_scale)
         if self.task == "pose" and not (self.supports_pose and is_spatial(self.robot) and self.robot.dim == 3):
             raise ValueError(f"full-pose calibration needs a method that supports it and a spatial robot with "
                              f"transform(q) (DH, URDF, PoE) measured at one point; got {type(self).__name__} on {type(self.robot).__name__}")

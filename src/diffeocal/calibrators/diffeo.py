@@ -21,7 +21,8 @@ from diffeocal.core.hyper import (MAX_SELECTION_POINTS, Selection, at_width_floo
                                   estimate_noise, relaxed_limits, select_hyperparameters)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
 from diffeocal.core.robust import RobustWeights, check_loss
-from diffeocal.core.shooting import tableau
+from diffeocal.calibrators.checks import choice, flag, number
+from diffeocal.core.shooting import TABLEAUS
 from diffeocal.resources import check_fit_memory
 from diffeocal.robots.markers import n_points
 
@@ -50,6 +51,11 @@ def _newton_polish(model: CalibratedKinematics, q, y):
         r = model.deform.task.minus(model(q), y)
         q = q - jnp.linalg.solve(model.jacobian(q), r[..., None])[..., 0]
     return q
+
+
+# Time steps of the flow (and continuation stages) at most: a mistyped or corrupt value fails with its name
+# rather than in the compilation of a loop that long.
+MAX_STEPS = 1000
 
 
 @dataclass(frozen=True)
@@ -137,30 +143,26 @@ class DiffeoCalibrator(Calibrator):
             self.progress(message)
 
     def _validate(self):
-        tableau(self.integrator)
-        if self.flow not in FLOWS:
-            raise ValueError(f"unknown flow {self.flow!r}: choose one of {', '.join(FLOWS)}")
+        choice("integrator", self.integrator, tuple(TABLEAUS))
+        choice("flow", self.flow, FLOWS)
         self._check_task()
-        if int(self.steps) != self.steps or self.steps < 1:
-            raise ValueError(f"steps must be a positive integer, got {self.steps!r}")
-        if int(self.continuation) != self.continuation or self.continuation < 0:
-            raise ValueError(f"continuation must be a whole number of stages >= 0, got {self.continuation!r}")
-        joint = np.asarray(self.joint_width, dtype=float)
+        self.steps = number("steps", self.steps, low=1, inclusive=True, high=MAX_STEPS, integer=True)
+        self.continuation = number("continuation", self.continuation, inclusive=True, high=MAX_STEPS,
+                                   integer=True)
+        self.max_iter = number("max_iter", self.max_iter, low=1, inclusive=True, integer=True)
+        self.tol = number("tol", self.tol, inclusive=True, none=True)
+        self.auto = flag("auto", self.auto)
+        joint = np.asarray(self.joint_width, dtype=object if isinstance(self.joint_width, (list, tuple)) else None)
         if joint.shape not in ((), (self.robot.n_joints,)):
             raise ValueError(f"joint_width must be one number or one per joint ({self.robot.n_joints}), got shape "
                              f"{joint.shape}")
-        widths = np.broadcast_to(joint, (self.robot.n_joints,))
+        for w in joint.ravel():
+            number("joint_width", w)
         for name in ("task_width", "gamma", "sigma"):
-            if np.ndim(getattr(self, name)) != 0:
-                raise ValueError(f"{name} must be one number, got {getattr(self, name)!r}")
-        for name, v in (("joint_width", widths), ("task_width", self.task_width), ("gamma", self.gamma),
-                        ("sigma", self.sigma)):
-            if not np.all(np.isfinite(v)) or not np.all(np.asarray(v) > 0):
-                raise ValueError(f"{name} must be positive and finite, got {v!r}")
+            number(name, getattr(self, name))
         if self.loss != "auto":
             check_loss(self.loss)
-        if self.noise is not None and not (np.isfinite(self.noise) and self.noise > 0):
-            raise ValueError(f"noise must be positive and finite (metres) or None, got {self.noise!r}")
+        self.noise = number("noise", self.noise, none=True)
 
     @property
     def hyperparameters(self) -> dict:
@@ -267,7 +269,8 @@ class DiffeoCalibrator(Calibrator):
 
         def run(lim, init, second_start=True):
             return select_hyperparameters(self.robot, jnp.asarray(q), jnp.asarray(y), limits=lim, weights=weights,
-                                          init=init, task=self.task_space, second_start=second_start)
+                                          init=init, task=self.task_space, second_start=second_start,
+                                          progress=self.progress)
 
         if start is not None:
             return dataclasses.replace(start, selection=run(start.limits, start.selection.hyperparameters))
@@ -450,7 +453,8 @@ class DiffeoCalibrator(Calibrator):
         # the saved widths are the ones the model was fitted with: never re-select on load. Files written
         # before the flow option hold geodesic models.
         est = cls(robot, **{"flow": "geodesic", **config, "auto": False})
-        est.auto = bool(config.get("auto", False))
+        est.auto = flag("auto", config.get("auto", False))
+        est._init_params["auto"] = est.auto  # so that clone (a refit) selects the kernels again, as the fit did
         x, P = arrays["x"], arrays["P"]
         m = est.tangent_dim
         if x.ndim != 2 or x.shape[1] != robot.n_joints or P.shape != (x.shape[0], m):

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator
+from diffeocal.calibrators.checks import number, vector
 from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.resources import check_fit_memory
 from diffeocal.robots.markers import n_points
@@ -91,20 +92,15 @@ class GPResidualCalibrator(Calibrator):
                  length_scale_bounds: tuple[float, float] = (1e-2, 1e3),
                  noise_bounds: tuple[float, float] = (1e-15, 1.0), jitter: float = 1e-12):
         self.robot = robot
-        self.n_restarts = int(n_restarts)
-        self.random_state = int(random_state)
-        self.constant_bounds = tuple(float(v) for v in constant_bounds)
-        self.length_scale_bounds = tuple(float(v) for v in length_scale_bounds)
-        self.noise_bounds = tuple(float(v) for v in noise_bounds)
-        self.jitter = float(jitter)
-        if self.n_restarts < 0:
-            raise ValueError(f"n_restarts must be >= 0, got {n_restarts!r}")
-        for name in ("constant_bounds", "length_scale_bounds", "noise_bounds"):
-            lo, hi = getattr(self, name)
-            if not (0 < lo < hi < np.inf):
-                raise ValueError(f"{name} must be (low, high) with 0 < low < high, got {getattr(self, name)!r}")
-        if not (0 <= self.jitter < np.inf):
-            raise ValueError(f"jitter must be non-negative, got {jitter!r}")
+        self.n_restarts = number("n_restarts", n_restarts, inclusive=True, integer=True)
+        self.random_state = number("random_state", random_state, low=None, integer=True)
+        for name, bounds in (("constant_bounds", constant_bounds), ("length_scale_bounds", length_scale_bounds),
+                             ("noise_bounds", noise_bounds)):
+            b = tuple(vector(name, bounds))
+            if len(b) != 2 or not (0 < b[0] < b[1]):
+                raise ValueError(f"{name} must be (low, high) with 0 < low < high, got {bounds!r:.80}")
+            setattr(self, name, b)
+        self.jitter = number("jitter", jitter, inclusive=True)
 
     def get_config(self) -> dict:
         return {"n_restarts": self.n_restarts, "random_state": self.random_state,

@@ -17,6 +17,7 @@ from typing import ClassVar, Sequence
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator, progress_of
+from diffeocal.calibrators.checks import stage_config
 from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
@@ -272,17 +273,17 @@ class ParametricThen(Calibrator):
         def stage(prefix):
             return {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
 
-        p_cfg = dict(config["parametric"])
+        p_cfg = dict(stage_config(config, "parametric"))
         first = ParametricCalibrator._restore(robot, p_cfg, report.get("parametric", {}), stage(_P1))
-        second = cls.second._restore(first.robot_, config["second"], report.get("second", {}), stage(_P2))
-        s_cfg = dict(config["second"])
+        s_cfg = dict(stage_config(config, "second"))
+        second = cls.second._restore(first.robot_, s_cfg, report.get("second", {}), stage(_P2))
         if issubclass(cls.second, DiffeoCalibrator):  # files from before the flow option: geodesic models
             s_cfg.setdefault("flow", "geodesic")
         ls = stage(_LS)  # files before it (or a GLS stage not kept) have none: export falls back to the geometry
         est = cls(robot, p_cfg.pop("params"), parametric=p_cfg, **s_cfg)
         est.parametric_, est.second_ = first, second
         if ls:
-            first.least_squares_ = ParametricCalibrator._restore(robot, dict(config["parametric"]),
+            first.least_squares_ = ParametricCalibrator._restore(robot, dict(stage_config(config, "parametric")),
                                                                  report.get("least_squares", {}), ls)
         est.fitted_ = True
         return est

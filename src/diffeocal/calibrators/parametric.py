@@ -26,6 +26,7 @@ import numpy as np
 from scipy.linalg import solve_triangular
 
 from diffeocal.calibrators.base import Calibrator
+from diffeocal.calibrators.checks import number, vector
 from diffeocal.core.uncertainty import REFERENCE_PERCENTILE
 from diffeocal.calibrators.frames import TIP_RPY_LABELS, TOOL_RPY_LABELS, frame_initial_guess, sensor_from_base
 from diffeocal.core import so3
@@ -524,14 +525,17 @@ class ParametricCalibrator(Calibrator):
                  max_nfev: int = 200, task: str = "position", orientation_scale: float = 0.1, gravity=None,
                  payload=None, elastic_mode: str | None = None):
         self.robot = robot
-        self.task, self.orientation_scale = task, float(orientation_scale)
+        self.task, self.orientation_scale = task, orientation_scale
         self._check_task()
+        if params is not None and not (isinstance(params, str) or (
+                isinstance(params, (list, tuple)) and all(isinstance(p, str) for p in params))):
+            raise ValueError(f"params must be a parameter group's name or a list of them, got {params!r:.80}")
         self.params = None if params is None else ([params] if isinstance(params, str) else list(params))
-        self.rcond = float(rcond)
-        self.tol = float(tol)
-        self.max_nfev = int(max_nfev)
-        self.gravity = None if gravity is None else [float(v) for v in np.asarray(gravity, dtype=float).ravel()]
-        self.payload = None if payload is None else [float(v) for v in np.asarray(payload, dtype=float).ravel()]
+        self.rcond = number("rcond", rcond)
+        self.tol = number("tol", tol)
+        self.max_nfev = number("max_nfev", max_nfev, low=1, inclusive=True, integer=True)
+        self.gravity = None if gravity is None else vector("gravity", gravity)
+        self.payload = None if payload is None else vector("payload", payload)
         self.elastic_mode = elastic_mode
         self.model0 = self._elastic_model() if wants_elastic(self.params) else robot
         if self.model0 is robot and (gravity is not None or payload is not None or elastic_mode is not None):
@@ -541,12 +545,10 @@ class ParametricCalibrator(Calibrator):
         if "default" in sel and "default" not in self.parameterization.labels:  # the default, and more
             sel = [*self.parameterization.default_for(self.task), *(p for p in sel if p != "default")]
         self.mask = self.parameterization.select(sel)
-        if not (0 < self.rcond < 1):
+        if not self.rcond < 1:
             raise ValueError(f"rcond must be in (0, 1), got {rcond!r}")
         if self.tol < np.finfo(float).eps:
             raise ValueError(f"tol must be at least machine epsilon ({np.finfo(float).eps:.2e}), got {tol!r}")
-        if self.max_nfev < 1:
-            raise ValueError(f"max_nfev must be positive, got {max_nfev!r}")
 
     def _elastic_model(self):
         """The nominal model with the elastic stage (``params`` holds ``compliance``), its compliances zero: an

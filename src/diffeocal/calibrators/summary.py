@@ -14,6 +14,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+# A training RMS below this fraction of the leave-one-out RMS: the fit interpolates (FitSummary.interpolation_note).
+INTERPOLATES = 0.1
+
 
 @dataclass(frozen=True)
 class Note:
@@ -161,6 +164,19 @@ class FitSummary:
                 out.append(Note("note", f"the {loss} loss down-weighted {len(idx)} measurement(s) that look like "
                                         f"outliers: {rows(idx)}"))
         return out
+
+    def interpolation_note(self, train_rms: float) -> Note | None:
+        """Where the training RMS is below a tenth of the kernel stage's leave-one-out RMS, the fit passes
+        (nearly) through the measurements, noise and all: its training error then says nothing of its
+        accuracy, which the leave-one-out error estimates (on the real TIAGo set the linearized flow on the
+        rigid frames fits 34 postures to 8.5e-12 m, against 3.3 mm left out)."""
+        k = self.kernels
+        if k is None or k.loo_rms is None or not train_rms < INTERPOLATES * k.loo_rms:
+            return None
+        return Note("info", f"the model passes through the measurements (training rms {train_rms:.2e} m, "
+                            f"leave-one-out rms {k.loo_rms:.2e} m): its training error is no measure of accuracy; "
+                            f"the leave-one-out error is, or `diffeocal evaluate` on measurements left out of the "
+                            f"fit")
 
     def _frame_notes(self) -> list[Note]:
         f = self.frames

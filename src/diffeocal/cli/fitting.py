@@ -179,7 +179,8 @@ def calibrate(
     console.print(f"calibrating {robot} ({k0.n_joints} joints) on {meas.q.shape[0]} {what} from {data} "
                   f"with method {method}", highlight=False)
     cal.fit(meas.q, meas.y)  # full poses: y is (N, 7) and every stage was built with task="pose"
-    notes = cal.summary().notes(lambda idx: f"line(s) {', '.join(str(int(meas.lines[i])) for i in idx)} of "
+    summary = cal.summary()
+    notes = summary.notes(lambda idx: f"line(s) {', '.join(str(int(meas.lines[i])) for i in idx)} of "
                                 f"{meas.path}", getattr(k0, "joint_names", None))
     for n in notes:
         if n.level == "info":
@@ -189,8 +190,11 @@ def calibrate(
 
     pred = cal.predict(meas.q)
     train = error_norms(pred[:, :cal.robot.dim], meas.y[:, :cal.robot.dim], n_points(cal.robot))
-    console.print(f"training error: rms {np.sqrt(np.mean(train**2)):.3e} m, max {train.max():.3e} m; "
+    rms = float(np.sqrt(np.mean(train**2)))
+    console.print(f"training error: rms {rms:.3e} m, max {train.max():.3e} m; "
                   f"fit {time.perf_counter() - t0:.1f} s", highlight=False)
+    if (n := summary.interpolation_note(rms)) is not None:
+        console.print(f"  {n.text}", highlight=False)
     if meas.pose and pred.shape[1] == 7:
         from diffeocal.core.so3 import np_rotation_errors_deg
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -165,6 +166,7 @@ def _loo_objective(theta, sigma, x, y0, JJ, r, w, floor2, group, revolute, task,
 _loo_value_and_grad = jax.jit(jax.value_and_grad(_loo_objective), static_argnums=(8, 9, 10, 11))
 
 
+PROGRESS_SECONDS = 2.0  # a dense selection's iterations are said at most this often
 MAX_SELECTION_POINTS = 250  # measurements a leave-one-out selection uses at most (an evenly spread subset)
 # Line-search evaluations per L-BFGS-B iteration (SciPy's default is 20). Near the optimum the leave-one-out
 # objective is rounding noise at the 1e-5 level; each failed line search there spent 20 evaluations before L-BFGS-B
@@ -173,12 +175,32 @@ MAX_SELECTION_POINTS = 250  # measurements a leave-one-out selection uses at mos
 MAX_LINE_SEARCH = 5
 
 
+def iteration_reporter(progress, label: str, max_iter: int, score: str, every: float = 0.0):
+    """A ``callback`` for ``scipy.optimize.minimize`` that tells ``progress(message)`` the iteration of
+    ``label`` (e.g. "5-fold selection") and its ``score`` RMS error (the objective is its log mean square), at
+    most once per ``every`` seconds (a dense selection's iterations take milliseconds, a k-fold one's seconds)."""
+    import time
+
+    state = {"k": 0, "said": time.perf_counter()}
+
+    def said(intermediate_result):  # (scipy passes an OptimizeResult to a parameter of this name)
+        state["k"] += 1
+        now = time.perf_counter()
+        if now - state["said"] >= every:
+            state["said"] = now
+            progress(f"{label}: iteration {state['k']} of at most {max_iter}, {score} rms "
+                     f"{np.sqrt(np.exp(intermediate_result.fun)):.3e} m")
+
+    return said
+
+
 def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | None = None,
                            sigma: float | None = None,
                            init: dict | None = None, bounds_scale: float = 1e3, max_iter: int = 200,
                            limits: dict | None = None, max_points: int | None = MAX_SELECTION_POINTS,
                            task: TaskSpace = EUCLIDEAN, weights: np.ndarray | None = None,
-                           loo_floor: float = 1e-8, second_start: bool = True) -> Selection:
+                           loo_floor: float = 1e-8, second_start: bool = True,
+                           progress: Callable[[str], None] | None = None) -> Selection:
     """Minimize the leave-one-out mean squared error of the linearized model over
     ``log b_j`` (per joint or shared), ``log a``, ``log gamma`` and ``log sigma`` (unless given).
 
@@ -197,7 +219,8 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
     better one for 6-axis arms: 1.2x lower held-out error on the simulated UR5e at N = 200) that a start
     near interpolation does not reach. ``second_start=False`` runs from ``init`` alone (a continuation
     from an earlier selection, which already chose its basin).
-    ``max_iter=0`` scores ``init``, moved into ``limits``, without optimizing.
+    ``max_iter=0`` scores ``init``, moved into ``limits``, without optimizing. ``progress(message)`` hears
+    the iterations, at most one every :data:`PROGRESS_SECONDS`.
     With more than ``max_points`` measurements the selection uses an evenly spread subset of that many:
     each step costs ``O((N m)^3)``, and the chosen values change slowly with N.
 
@@ -280,8 +303,11 @@ def select_hyperparameters(k0: Robot, x: Array, y: Array, *, per_joint: bool | N
         res = scipy.optimize.OptimizeResult(x=theta0, fun=fun(theta0)[0], nit=0)
     else:
         opts = {"maxiter": max_iter, "maxls": MAX_LINE_SEARCH}
-        res = min((scipy.optimize.minimize(fun, t, jac=True, method="L-BFGS-B", bounds=bounds, options=opts)
-                   for t in starts), key=lambda o: o.fun)
+        res = min((scipy.optimize.minimize(
+            fun, t, jac=True, method="L-BFGS-B", bounds=bounds, options=opts,
+            callback=None if progress is None else iteration_reporter(
+                progress, f"  start {i + 1} of {len(starts)}", max_iter, "leave-one-out", PROGRESS_SECONDS))
+            for i, t in enumerate(starts)), key=lambda o: o.fun)
     b, a, g, s = unpack(jnp.asarray(res.x))
     G = _gram(Deformation(TorusKernel(b, g, revolute), GaussianKernel(a), task=task), x, y0, JJ)
     s2 = float(s) ** 2 + 1e-13 * float(jnp.trace(G)) / G.shape[0]  # the sigma that was scored, floor included

@@ -484,7 +484,7 @@ def select_kfold(k0: Robot, x, y, c, start: dict, limits: dict, *, per_joint: bo
     Returns a :class:`~diffeocal.core.hyper.Selection` whose ``loo_rms`` is the cross-validated RMS."""
     import scipy.optimize
 
-    from diffeocal.core.hyper import MAX_LINE_SEARCH, Selection, _at_limits, _unpack
+    from diffeocal.core.hyper import MAX_LINE_SEARCH, Selection, _at_limits, _unpack, iteration_reporter
 
     x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
     w = np.ones(x.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
@@ -526,14 +526,10 @@ def select_kfold(k0: Robot, x, y, c, start: dict, limits: dict, *, per_joint: bo
     if max_iter == 0:
         res = scipy.optimize.OptimizeResult(x=theta0, fun=fun(theta0)[0], nit=0)
     else:
-        def said(intermediate_result):  # (scipy passes an OptimizeResult to a parameter of this name)
-            progress(f"{n_folds}-fold selection: iteration {said.k} of at most {max_iter}, cross-validated rms "
-                     f"{np.sqrt(np.exp(intermediate_result.fun)):.3e} m")
-            said.k += 1
-        said.k = 1
+        said = None if progress is None else iteration_reporter(progress, f"{n_folds}-fold selection", max_iter,
+                                                                "cross-validated")
         res = scipy.optimize.minimize(fun, theta0, jac=True, method="L-BFGS-B", bounds=bounds,
-                                      options={"maxiter": max_iter, "maxls": MAX_LINE_SEARCH},
-                                      callback=None if progress is None else said)
+                                      options={"maxiter": max_iter, "maxls": MAX_LINE_SEARCH}, callback=said)
     b, a, g, s = _unpack(jnp.asarray(res.x), sigma_arg, group_t, fixed_sigma)
     return Selection(tuple(float(v) for v in np.asarray(b)), float(a), float(g), float(s),
                      float(np.sqrt(np.exp(res.fun))), int(res.nit), per_joint, float("nan"),

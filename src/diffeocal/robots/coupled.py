@@ -22,6 +22,7 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
+from diffeocal.robots.equality import value_equality
 from diffeocal.robots.limits import JointBounds
 
 COUPLING_TOL = 1e-12  # a coefficient below this drives nothing
@@ -82,6 +83,7 @@ def _static(x, what: str) -> tuple:
 
 
 @partial(register_dataclass, data_fields=["chain"], meta_fields=["matrix", "offset", "coordinates"])
+@value_equality
 @dataclass(frozen=True)
 class CoupledChain(JointBounds):
     """``k(q) = chain.fk(A q + b)``: ``chain`` a DH or URDF chain of ``n_moving`` joints, ``q: (n,)`` the

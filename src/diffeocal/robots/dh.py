@@ -12,6 +12,7 @@ from jax.tree_util import register_dataclass
 
 from diffeocal.core.so3 import exp as so3_exp
 from diffeocal.core.so3 import rpy_matrix
+from diffeocal.robots.equality import value_equality
 
 
 def _rot_z(t):
@@ -30,6 +31,7 @@ def _trans(x, y, z):
 
 @partial(register_dataclass, data_fields=["a", "alpha", "d", "theta", "base", "tool", "tool_rpy", "masses", "coms"],
          meta_fields=["revolute", "modified"])
+@value_equality
 @dataclass(frozen=True)
 class DHChain:
     """Forward kinematics from DH rows ``(a_i, alpha_i, d_i, theta_i)``.

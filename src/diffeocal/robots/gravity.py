@@ -36,6 +36,7 @@ from jax.tree_util import register_dataclass
 from diffeocal.core.so3 import axis_angle, exp_revolute_rp, rpy_matrix
 from diffeocal.robots.coupled import COUPLING_TOL, CoupledChain, inner
 from diffeocal.robots.dh import DHChain, _rot_x, _rot_z, _trans
+from diffeocal.robots.equality import value_equality
 from diffeocal.robots.poe import PoEChain
 from diffeocal.robots.urdf import URDFChain
 
@@ -263,6 +264,7 @@ MODES = ("masses", "lumped")
 
 
 @partial(register_dataclass, data_fields=["chain", "coef", "gravity", "payload", "bend"], meta_fields=["mode"])
+@value_equality
 @dataclass(frozen=True)
 class ElasticChain:
     """``k(q) = chain.fk(q + C tau(q))``: a DH, URDF or PoE chain whose joints give under gravity.

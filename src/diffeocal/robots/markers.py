@@ -24,6 +24,7 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
+from diffeocal.robots.equality import value_equality
 from diffeocal.robots.se3 import is_construction
 
 MAX_POINTS = 64  # more columns than any marker cluster has: a mapping error, not a robot
@@ -56,6 +57,7 @@ def flange(chain):
 
 
 @partial(register_dataclass, data_fields=["chain", "points"], meta_fields=[])
+@value_equality
 @dataclass(frozen=True)
 class MarkerChain:
     """``k(q) = (R(q) t_j + p(q))_{j=1..P}: (3 P,)`` with ``(R, p) = chain.transform(q)`` the last link's pose

@@ -10,8 +10,11 @@ import numpy as np
 from jax import Array
 from jax.tree_util import register_dataclass
 
+from diffeocal.robots.equality import value_equality
+
 
 @partial(register_dataclass, data_fields=["lengths", "offsets", "base"], meta_fields=[])
+@value_equality
 @dataclass(frozen=True)
 class PlanarChain:
     """``k0(q) = base_xy + sum_i l_i (cos th_i, sin th_i)``, ``th_i = base_angle + sum_{j<=i} (q_j + o_j)``.

@@ -13,11 +13,13 @@ from jax.tree_util import register_dataclass
 
 from diffeocal.robots.dh import DHChain, check_masses, dh_split, mass_entry, masses_from_rows
 from diffeocal.core.so3 import axis_angle, exp_revolute_rp, homogeneous, np_adjoint_screw, np_xyz_rpy_matrix
+from diffeocal.robots.equality import value_equality
 from diffeocal.robots.se3 import is_construction
 from diffeocal.robots.urdf import URDFChain
 
 
 @partial(register_dataclass, data_fields=["screws", "home", "tool", "masses", "coms"], meta_fields=["revolute"])
+@value_equality
 @dataclass(frozen=True)
 class PoEChain:
     """``T(q) = exp([S_1] q_1) ... exp([S_n] q_n) M Trans(tool)``, ``k0(q) = T(q)[:3, 3]``.

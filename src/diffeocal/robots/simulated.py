@@ -9,7 +9,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from diffeocal.robots.equality import value_equality
 
+
+@value_equality
 @dataclass(frozen=True)
 class ElastoGeometricRR:
     """The paper's "real" RR arm (docs/method.md section 9): link-length errors, a base offset, joint
@@ -84,6 +87,7 @@ def _np_dh(a, alpha, d, th, modified):
     return A
 
 
+@value_equality
 @dataclass(frozen=True)
 class ElastoGeometricArm:
     """A simulated "real" serial arm (default: the UR5e) with the error sources of a real industrial arm.

@@ -33,6 +33,7 @@ from jax.tree_util import register_dataclass
 
 from diffeocal.core.so3 import axis_angle, homogeneous, np_rpy_from_matrix, np_xyz_rpy_matrix, rpy_matrix
 from diffeocal.core.so3 import exp as so3_exp
+from diffeocal.robots.equality import value_equality
 from diffeocal.robots.se3 import is_construction
 from diffeocal.robots.dh import check_masses, dh_split, mass_entry, masses_from_rows
 from diffeocal.robots.limits import JointBounds
@@ -63,6 +64,7 @@ def _f64(x, default, shape, what):
          data_fields=["origin_xyz", "origin_rpy", "axes", "tip_xyz", "tip_rpy", "base", "tool", "offsets", "masses",
                       "coms"],
          meta_fields=["joint_types", "joint_names", "limits", "base_link", "tip_link", "source"])
+@value_equality
 @dataclass(frozen=True)
 class URDFChain(JointBounds):
     """``T(q) = base prod_i [Trans(xyz_i) Rot(rpy_i) J_i(q_i + o_i)] Trans(tip_xyz) Rot(tip_rpy) Trans(tool)``.
