@@ -195,7 +195,8 @@ def check_control_point_memory(n: int, coords: int, count: int, available: int |
 # itself, MINPACK's copy in the identified basis and the thin SVD's U of the leave-one-out flags. Time ~
 # PARAMETRIC_SECONDS_PER_ENTRY per Jacobian entry (about 25 Levenberg-Marquardt steps, a Jacobian and a QR each, and
 # 35 residuals) plus compiling. benchmarks/studies/parametric_scale.py on the 6-axis arm (p = 33), quiet 2-core VM:
-# 20 s and 0.64 GB at N = 1e4, 104 s and 2.0 GB at 1e5 (18.8 copies); rounded up.
+# 20 s and 0.64 GB at N = 1e4, 104 s and 2.0 GB at 1e5 (18.8 copies); rounded up. Rerun with the settling refit
+# (2026-12-25, another 2-core VM): 12 s and 0.59 GB at 1e4, 44 s and 1.95 GB at 1e5, inside the estimate.
 PARAMETRIC_COPIES = 19.0
 PARAMETRIC_SECONDS_PER_ENTRY = 1e-5
 PARAMETRIC_START_SECONDS = 12.0
