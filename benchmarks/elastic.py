@@ -8,20 +8,23 @@ offsets up to 0.1 deg and joint compliances (relative weights 0.5 for the torso,
 upper arm and elbow, 4 for the wrist) scaled so that the flange sags by ``--sag`` (default 10 mm) with the arm
 stretched forward; link bending: every joint tilts under the gravity moment across its axis, with lateral
 compliances of the same relative weights and twice as stiff about one of the two axes across it as about the
-other (the stage's model is isotropic: one lateral compliance per joint), scaled so that bending alone moves the
+other (the stage's ``lateral`` model is isotropic, one lateral compliance per joint; its ``anisotropic`` one is a
+symmetric 2x2 across each axis, which contains the simulated one), scaled so that bending alone moves the
 stretched arm's marker by ``--bend`` (default 5 mm); joint deflection and tilts solved to convergence
-(``q_a = q + C tau(q_a)``, tilts at ``q_a``, where the stage takes one step), with the nominal masses.
+(``q_a = q + C tau(q_a)``, tilts at ``q_a``, as the stage does in three fixed-point steps), with the nominal masses.
 Measurements: a marker 3 cm off the flange, in a motion-capture frame (turned 30 deg, 1.3 m away), Gaussian
 noise 0.5 mm per axis, 500 postures uniform within the joint limits. No gear errors: the noise floor is the
 mean norm of the noise, ``sigma sqrt(8 / pi)``.
 Rows (the same 400 training / 100 held-out postures): rigid frames; geometric (``parametric``, its default
 parameters); geometric + elastic (``--params default,compliance``, the nominal masses); geometric + elastic +
-lateral (``default,compliance,lateral``); geometric + lumped elastic (compliance x mass-moment products, no
+lateral (``default,compliance,lateral``); the same with anisotropic bending (``...,lateral,anisotropic``); geometric
++ lumped elastic (compliance x mass-moment products, no
 masses); each of the first four with the diffeomorphisms on top (``parametric+diffeo``, kernel choices by
 leave-one-out); the default (``auto``, which tries the joint-compliance stage on a robot with link masses and
 keeps it where cross-validation says it helps, not the lateral one; its choice is recorded). Compliances: the
-geometric + elastic + lateral fit on all 500 postures, against the simulated ones (relative error, where
-identifiable), and its lateral compliances beside the simulated pair.
+geometric + elastic, + lateral and + anisotropic lateral fits on all 500 postures, against the simulated ones
+(relative error, where identifiable), their lateral compliances beside the simulated pair; and the anisotropic
+fit on the same postures without noise (what the model recovers where the noise does not hide it).
 
 **TIAGo** (real, ``../shared/data/tiago``, 34 postures, 8-fold cross-validation as in ``benchmarks/tiago.py``; its
 URDF has inertials): rigid frames, + compliance, + link corrections, + both, each with the diffeomorphisms on
@@ -60,6 +63,7 @@ WEIGHTS = (0.5, 0.5, 1.0, 1.0, 2.0, 2.0, 4.0, 4.0, 4.0)
 STRETCHED = (0.0, 0.0, -np.pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # the arm forward, horizontal
 ELASTIC = ["default", "compliance"]
 LATERAL = [*ELASTIC, "lateral"]
+ANISOTROPIC = [*LATERAL, "anisotropic"]
 ANISOTROPY = (1.0, 0.5)  # the simulated lateral compliances about the two axes across each joint, relative
 STATS = ("mean", "median", "p95", "max")
 
@@ -151,6 +155,8 @@ SIM_METHODS = {
     "geometric+lateral": ("geometric + elastic + lateral", lambda r: ParametricCalibrator(r, LATERAL)),
     "geometric+lateral+diffeo": ("geometric + elastic + lateral + diffeo",
                                  lambda r: ParametricThenDiffeo(r, LATERAL, auto=True)),
+    "geometric+anisotropic": ("geometric + elastic + anisotropic lateral",
+                              lambda r: ParametricCalibrator(r, ANISOTROPIC)),
     "geometric+lumped": ("geometric + elastic, lumped (no masses)",
                          lambda r: ParametricCalibrator(r, ELASTIC, elastic_mode="lumped")),
     "auto": ("default (auto)", lambda r: AutoCalibrator(r)),
@@ -208,9 +214,13 @@ def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: f
                                    "estimable": len(rep["estimable"])}
         progress(f"{label}: held-out mean {1e3 * rows[key]['test']['mean']:.2f} mm ({rows[key]['fit_seconds']:.0f} s)")
     identified = {}
-    for key, params in (("compliance", ELASTIC), ("compliance_lateral", LATERAL)):
-        progress(f"compliances: {' + '.join(p for p in params if p != 'default')} on all postures")
-        est = ParametricCalibrator(robot, params).fit(q, y)
+    exact = arm(q)
+    for key, params, data in (("compliance", ELASTIC, y), ("compliance_lateral", LATERAL, y),
+                              ("compliance_anisotropic", ANISOTROPIC, y),
+                              ("compliance_anisotropic_exact", ANISOTROPIC, exact)):
+        progress(f"compliances: {' + '.join(p for p in params if p != 'default')} on all postures"
+                 + (", no noise" if data is exact else ""))
+        est = ParametricCalibrator(robot, params).fit(q, data)
         rep = est.report_["elastic"]
         rows_ = []
         for i, name in enumerate(robot.joint_names):
@@ -223,6 +233,9 @@ def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: f
                 row["lateral"] = {"true": arm.lateral[i].tolist(), "identified": est.params_[lab],
                                   "std": est.std_[lab] if np.isfinite(est.std_[lab]) else None,
                                   "estimable": lab in rep["estimable"]}
+                if f"lateral_d[{i}]" in est.params_:  # the 2x2's eigenvalues, beside the simulated pair
+                    b, d, c = (est.params_[f"{k}[{i}]"] for k in ("lateral", "lateral_d", "lateral_c"))
+                    row["lateral"]["pair"] = sorted([b + np.hypot(d, c), b - np.hypot(d, c)], reverse=True)
             rows_.append(row)
         identified[key] = rows_
     return {"n": n, "n_test": n_test, "sigma": sigma, "sag_stretched": sag, "bend_stretched": bend,
@@ -298,7 +311,7 @@ def markdown(result: dict) -> str:
                 f"from link bending). Noise floor (held-out |noise|): {1e3 * floor:.2f} mm.", ""]
         out += _table(m, "method")
         g = m.get("geometric", {})
-        for key in ("geometric+elastic", "geometric+lateral"):
+        for key in ("geometric+elastic", "geometric+lateral", "geometric+anisotropic"):
             e = m.get(key, {})
             if "test" in g and "test" in e:
                 out += ["", f"{e['label'][0].upper() + e['label'][1:]}: {e['test']['mean'] / floor:.2f}x the noise "
@@ -315,15 +328,22 @@ def markdown(result: dict) -> str:
         if lump:
             out += [f"Lumped mode: {lump['n']} compliance x mass-moment products, {lump['estimable']} identifiable on "
                     "these data (the rest are structural combinations, reported and held at zero)."]
-        for key, title in (("compliance", "geometric + elastic"), ("compliance_lateral", "geometric + elastic + lateral")):
+        titles = {"compliance": "geometric + elastic", "compliance_lateral": "geometric + elastic + lateral",
+                  "compliance_anisotropic": "geometric + elastic + anisotropic lateral",
+                  "compliance_anisotropic_exact": "geometric + elastic + anisotropic lateral, the same postures "
+                                                  "without noise"}
+        for key, title in titles.items():
             if key not in sim:
                 continue
+            lateral = key != "compliance"
+            aniso = "anisotropic" in key
             out += ["", f"Compliances ({title} on all postures), rad/(N m)"
                     + ("; lateral: the simulated pair across the joint's axis, and the stage's one (isotropic) "
-                       "estimate:" if key == "compliance_lateral" else ":"), "",
+                       "estimate:" if lateral and not aniso else "; lateral: the simulated pair across the joint's "
+                       "axis, and the two of the stage's 2x2 (its eigenvalues):" if aniso else ":"), "",
                     "| joint | simulated | identified | std | relative error | identifiable |"
-                    + (" lateral, simulated | lateral, identified (std) |" if key == "compliance_lateral" else ""),
-                    "|---|---|---|---|---|---|" + ("---|---|" if key == "compliance_lateral" else "")]
+                    + (" lateral, simulated | lateral, identified (std) |" if lateral else ""),
+                    "|---|---|---|---|---|---|" + ("---|---|" if lateral else "")]
             for c in sim[key]:
                 std = f"{c['std']:.2e}" if c["std"] is not None else "-"
                 line = (f"| {c['joint']} | {c['true']:.3e} | {c['identified']:.3e} | {std} | "
@@ -331,7 +351,8 @@ def markdown(result: dict) -> str:
                 b = c.get("lateral")
                 if b:
                     bstd = f"{b['std']:.1e}" if b["std"] is not None else "-"
-                    line += (f" {b['true'][0]:.2e}, {b['true'][1]:.2e} | {b['identified']:.2e} ({bstd})"
+                    got = (f"{b['pair'][0]:.2e}, {b['pair'][1]:.2e}" if "pair" in b else f"{b['identified']:.2e}")
+                    line += (f" {b['true'][0]:.2e}, {b['true'][1]:.2e} | {got} ({bstd})"
                              + ("" if b["estimable"] else ", not identifiable") + " |")
                 out.append(line)
     tia = result.get("tiago")

@@ -358,3 +358,18 @@ def test_compare_rejects_bad_input(rr_small):
 
 def test_package_exports():
     assert diffeocal.calibrators.ParametricCalibrator is ParametricCalibrator
+
+
+@pytest.mark.parametrize("name", ["gp", "parametric", "parametric+gp"])
+def test_python_ik_stays_within_a_turn_and_calls_reached_targets_reached(name, fitted, rr_small):
+    """``cal.ik`` by damped least squares wandered up to 104 rad on this arm, and its 1e-10 m tolerance called
+    targets reached to 2e-10 m failures; its angles are now within half a turn of zero (no limits: [-pi, pi])
+    and the tolerance is IK_TOL."""
+    from diffeocal.calibrators.base import IK_TOL
+
+    est = fitted[name]
+    y = rr_small.y_test[:20]
+    q, ok = est.ik(y)
+    err = np.linalg.norm(est.predict(q) - y, axis=1)
+    assert np.all(np.abs(q) <= np.pi + 1e-9), np.abs(q).max()
+    assert np.array_equal(ok, err <= IK_TOL) and ok.mean() >= 0.9, (ok.sum(), err.max())

@@ -282,6 +282,14 @@ def test_cli_joint_names_of_a_urdf_robot(tmp_path):
     qc = np.loadtxt(out, delimiter=",", skiprows=1)
     frame = program_frame(est)[0]
     np.testing.assert_allclose(est.predict(qc), nominal_targets(est, q, frame), atol=1e-9)
+    # a program listing its joints in another order is written back in that order (a controller reading the
+    # columns by position must not get them swapped)
+    order = [3, 0, 5, 1, 4, 2]
+    write_csv(prog, {robot.joint_names[i]: q[:, i] for i in order})
+    res = runner.invoke(app, ["compensate", "--model", str(model), "--joints", str(prog), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert out.read_text().splitlines()[0] == ",".join(robot.joint_names[i] for i in order)
+    np.testing.assert_allclose(np.loadtxt(out, delimiter=",", skiprows=1), qc[:, order], atol=1e-12)
 
 
 @pytest.mark.slow

@@ -262,6 +262,76 @@ def test_lateral_compliances_recovered_noise_free(tmp_path):
     assert "bend" not in joint_only.robot_.to_spec()  # specs without bending stay as they were
 
 
+# (b, d, c) per joint: B = [[b + d, c], [c, b - d]] across each axis, up to 3:1 stiffer one way
+BEND_2X2 = np.array([[1e-4, 5e-5, 2e-5], [3e-4, -1e-4, 4e-5], [2e-4, 8e-5, -3e-5], [5e-4, 2e-4, 1e-4]])
+
+
+def test_anisotropic_tilts_contain_the_isotropic_ones_and_are_linear_in_the_2x2():
+    robot = _dh()
+    q = jnp.asarray(np.random.default_rng(4).uniform(-2.5, 2.5, N))
+    g = jnp.asarray(TILTED)
+    iso = np.asarray(lateral_tilts(robot, q, jnp.asarray(BEND[:N]), g))
+    as_2x2 = np.stack([BEND[:N], np.zeros(N), np.zeros(N)], axis=1)
+    np.testing.assert_allclose(np.asarray(lateral_tilts(robot, q, jnp.asarray(as_2x2), g)), iso, rtol=1e-12, atol=1e-17)
+    t = lambda b: np.asarray(lateral_tilts(robot, q, jnp.asarray(b), g))  # noqa: E731
+    np.testing.assert_allclose(t(BEND_2X2) + t(2 * BEND_2X2), t(3 * BEND_2X2), rtol=1e-12, atol=1e-18)
+    # each tilt is across its joint's axis (a tilt along it would be the joint's own motion)
+    from diffeocal.robots.gravity import chain_frames
+
+    axes = np.asarray(chain_frames(robot, q)[0])
+    tilted = np.asarray(robot.transform(q, jnp.asarray(t(BEND_2X2))))
+    assert np.abs(tilted - np.asarray(robot.transform(q))).max() > 1e-8
+    # the local tilt rotates about a direction orthogonal to the local axis: compare in the base frame
+    from diffeocal.robots.gravity import _frames
+
+    R = np.stack(_frames(robot, q)[6])
+    base_tilts = np.einsum("iab,ib->ia", R, t(BEND_2X2))
+    np.testing.assert_allclose(np.sum(base_tilts * axes, axis=1), 0.0, atol=1e-15)
+
+
+def test_anisotropic_bending_recovered_noise_free():
+    """Bending stiffer one way than the other across each axis: the isotropic model leaves its part unexplained,
+    the 2x2 (``lateral`` with ``anisotropic``) fits it to rounding and recovers it."""
+    r, rng, measure, C = _elastic_arm(bend=BEND_2X2)
+    q = rng.uniform(-2.5, 2.5, (80, N))
+    y = measure(q)
+    opts = dict(gravity=TILTED, payload=PAYLOAD)
+    full = ParametricCalibrator(r, ["default", "compliance", "lateral", "anisotropic"], **opts).fit(q, y)
+    assert full.robot_.anisotropic and np.asarray(full.robot_.bend).shape == (N, 3)
+    assert np.linalg.norm(full.predict(q) - y, axis=1).max() < 1e-9
+    rep = full.report_["elastic"]
+    for i in range(N):
+        for k, true in zip(("lateral", "lateral_d", "lateral_c"), BEND_2X2[i]):
+            if f"{k}[{i}]" in rep["estimable"]:
+                assert full.params_[f"{k}[{i}]"] == pytest.approx(true, rel=1e-5), (k, i)
+    np.testing.assert_allclose([full.params_[f"compliance[{i}]"] for i in range(N)], C, rtol=1e-5)
+    assert len(rep["estimable"]) >= 2 * N
+    iso = ParametricCalibrator(r, ["default", "compliance", "lateral"], **opts).fit(q, y)
+    assert np.linalg.norm(iso.predict(q) - y, axis=1).mean() > 1e-6  # the anisotropy is not isotropic bending
+    back = from_spec(json.loads(json.dumps(full.robot_.to_spec())))
+    np.testing.assert_allclose(np.asarray(back.bend), np.asarray(full.robot_.bend), rtol=1e-15)
+    np.testing.assert_allclose(back.fk(jnp.asarray(q[0])), full.robot_.fk(jnp.asarray(q[0])), atol=1e-15)
+
+
+def test_deflection_solves_the_fixed_point_and_old_specs_keep_one_step():
+    """``q_a = q + C tau(q_a)``: three fixed-point steps leave a residual below 1e-4 of the deflection (one, the
+    first-order model of the specs saved before, leaves about the relative sag); a spec without ``steps`` is one
+    step."""
+    r = _dh()
+    stiff = elastic(r, payload=PAYLOAD, gravity=TILTED, coef=np.full(N, 3e-4))  # a few mrad of sag
+    q = jnp.asarray(np.random.default_rng(5).uniform(-2.0, 2.0, N))
+    res = {}
+    for steps in (1, 3):
+        e = dataclasses.replace(stiff, steps=steps)
+        d = np.asarray(e.deflection(q))
+        res[steps] = np.linalg.norm(d - np.asarray(e._spring(q + d))) / np.linalg.norm(d)
+    assert stiff.steps == 3 and res[3] < 1e-4 and res[1] > 10 * res[3], res
+    spec = stiff.to_spec()
+    assert spec["steps"] == 3 and from_spec(spec).steps == 3
+    spec.pop("steps")
+    assert from_spec(spec).steps == 1
+
+
 def test_lumped_mode_without_masses(elastic_data):
     r, q, y, C = elastic_data
     bare = _dh(masses=False)
@@ -300,7 +370,7 @@ def test_clear_errors():
         ParametricCalibrator(_dh(), ["default", "compliance"], payload=[-1.0, 0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="lateral .* needs a DH or URDF chain with a mass model"):
         ParametricCalibrator(_dh(masses=False), ["default", "lateral"])
-    with pytest.raises(ValueError, match="4 finite lateral compliances expected"):
+    with pytest.raises(ValueError, match=r"4 finite lateral compliances \(or 4 x 3, anisotropic\) expected"):
         elastic(_dh(), bend=[1.0, 2.0])
 
 

@@ -3,6 +3,8 @@ inside sklearn's own model selection (cross_val_score, GridSearchCV)."""
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from sklearn.base import clone, is_regressor
@@ -16,13 +18,14 @@ from diffeocal.robots.catalog import ur5e
 @pytest.mark.parametrize("name", methods.ALL)
 def test_every_method_clones_to_an_unfitted_estimator_with_the_same_arguments(name, rr):
     robot = ur5e() if name in methods.RIGID else rr
-    est = build(name, robot, diffeo={"sigma": 1e-4} if methods.get(name).diffeo else None)
+    given = methods.get(name).diffeo and name != "auto"  # (auto selects sigma: a given one warns, tested above)
+    est = build(name, robot, diffeo={"sigma": 1e-4} if given else None)
     twin = clone(est)
     assert type(twin) is type(est) and twin is not est
     assert set(twin.get_params()) == set(est.get_params())
     assert "robot" in est.get_params()
     assert is_regressor(est)
-    if methods.get(name).diffeo:
+    if given:
         assert twin.get_params()["sigma"] == 1e-4
     assert not getattr(twin, "fitted_", False)
 
@@ -30,7 +33,8 @@ def test_every_method_clones_to_an_unfitted_estimator_with_the_same_arguments(na
 def test_get_params_are_the_arguments_as_given_not_as_normalised(rr):
     """Constructors normalise (``loss=None`` becomes ``"squared"``, the hybrids copy their stage options):
     get_params returns what was passed, so that clone rebuilds the same estimator."""
-    est = DiffeoCalibrator(rr, sigma=2e-5, auto=True)
+    with pytest.warns(UserWarning, match=r"auto=True selects .* the given sigma is not used"):
+        est = DiffeoCalibrator(rr, sigma=2e-5, auto=True)
     p = est.get_params()
     assert p["loss"] is None and est.loss == "auto"
     assert p["sigma"] == 2e-5 and p["auto"] is True and p["flow"] == "stationary"
@@ -61,8 +65,11 @@ def test_a_loaded_model_of_selected_kernels_clones_to_an_estimator_that_selects_
 
     fitted = DiffeoLinearCalibrator(rr, auto=True).fit(small_bench.x_train, small_bench.y_train)
     fitted.save(tmp_path / "m.dcal")
-    loaded = diffeocal.load_model(tmp_path / "m.dcal")
-    assert loaded.auto and clone(loaded).get_params()["auto"] is True
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # neither loading nor cloning warns about kernels given with auto
+        loaded = diffeocal.load_model(tmp_path / "m.dcal")
+        twin = clone(loaded)
+    assert loaded.auto and twin.get_params()["auto"] is True and loaded.hyperparameters == fitted.hyperparameters
     np.testing.assert_allclose(clone(loaded).fit(small_bench.x_train, small_bench.y_train).predict(small_bench.x_test),
                                fitted.predict(small_bench.x_test), rtol=0, atol=1e-9)
 

@@ -308,3 +308,49 @@ def test_export_of_a_dh_model_to_urdf_names_the_option_to_leave_out(tmp_path):
     r = invoke("export", "--model", tmp_path / "m.dcal", "--format", "urdf", "--out", tmp_path / "x.urdf", "--robot",
                write_ur5e_urdf(tmp_path / "ur5e.urdf"))
     assert r.exit_code == 2 and "leave out the source (export's --robot)" in _said(r), r.output
+
+
+# --- a fourth exploratory session (2026-12-25) ------------------------------------------------------------------
+
+def test_a_comment_line_after_the_header_says_where_comments_go(planar, tmp_path):
+    lines = (planar / "train.csv").read_text().splitlines()
+    bad = tmp_path / "c.csv"
+    bad.write_text("\n".join([*lines[:5], "# moved the tracker here", *lines[5:]]) + "\n")
+    r = invoke("check", "--robot", "planar-rr", "--data", bad)
+    assert r.exit_code == 2 and "line 6: 1 fields, but the header has 4; a line starting with # is a comment only " \
+                                 "before the header" in _said(r)
+
+
+def test_frame_base_on_a_method_that_identifies_the_frame_says_it_changes_nothing(planar, tmp_path):
+    r = invoke("calibrate", "--robot", "ur5e", "--data", _ur5e_csv(tmp_path), "--method", "rigid", "--frame", "base",
+               "--out", tmp_path / "r.dcal")
+    assert r.exit_code == 0 and "frame base changes nothing for rigid: it identifies the measurements' frame " \
+                                "itself" in _said(r)
+
+
+def _ur5e_csv(tmp_path):
+    from diffeocal.datasets import spatial_benchmark
+
+    b = spatial_benchmark(30, 5)
+    path = tmp_path / "u.csv"
+    write_measurements(path, b.x_train, b.y_train)
+    return path
+
+
+def test_export_of_a_planar_model_says_neither_format_holds_it(planar, tmp_path):
+    for fmt, ext in (("dh", "toml"), ("urdf", "urdf")):
+        r = invoke("export", "--model", planar / "par.dcal", "--format", fmt, "--out", tmp_path / f"p.{ext}")
+        assert r.exit_code == 2 and "neither format holds it: its identified parameters are in the model file's " \
+                                    "report" in _said(r), r.output
+        assert "use --format urdf" not in _said(r)
+
+
+def test_fixed_kernels_do_not_call_a_noise_free_grid_outliers():
+    """The README's Python example (the paper's kernels on an exact grid) flagged 20 of 100 postures."""
+    import diffeocal
+    from diffeocal.datasets import rr_paper
+
+    b = rr_paper(n_grid=10, n_test=10)
+    cal = diffeocal.DiffeoCalibrator(diffeocal.PlanarChain([1.0, 0.5])).fit(b.x_train, b.y_train)
+    assert len(cal.robust_.outliers) > 0  # the squared loss's leave-one-out flags, kept in the fit
+    assert not [n for n in cal.summary().notes() if "outlier" in n.text]

@@ -190,7 +190,11 @@ def with_frames(method: str, frame: str, evidence, params=None) -> FrameChoice:
     ``"base"`` fits the method as it is. Left to them, kernels absorb a metres-large offset at their widest and
     score no better than the rigid fit."""
     framed = get(method).with_frames
-    if frame == "base" or (framed is None and has_frame_stage(method, params)):
+    if framed is None and has_frame_stage(method, params):
+        return FrameChoice(method, note=None if frame != "base" else (
+            f"frame base changes nothing for {method}: it identifies the measurements' frame itself (its base "
+            f"parameters; base frame measurements give it the identity)"))
+    if frame == "base":
         return FrameChoice(method)
     found = evidence() if frame == "auto" else "frame sensor"
     if found is None:

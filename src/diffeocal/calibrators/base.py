@@ -307,7 +307,25 @@ class Calibrator:
         if q0 is None:
             q0 = nominal_ik(self.robot, y, frame=self.sensor_from_base_ if y.shape[1] == 3 else None).q
         res = dls_ik(self.predict, self.jacobian, y, self._check_q(np.atleast_2d(q0)), **options)
-        return res.q, res.converged
+        return self._within_turns(res.q, y), _reached(res, options)
+
+    def _within_turns(self, q: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """``q`` with its revolute angles within half a turn of the middle of their range ([-pi, pi] without limits)
+        where the prediction stays as close to ``y`` (damped least squares may wander many turns: 104 rad on a
+        planar arm); ``calibrators.ik.solve_targets`` (the command line's ``ik``) also restarts and keeps limits."""
+        from diffeocal.calibrators.ik import _wrap_turns, joint_limits
+
+        m = self.robot.dim
+
+        def errors(x):
+            from diffeocal.core.so3 import np_rotation_errors_deg
+
+            pred = self.predict(x)
+            e = np.linalg.norm(pred[:, :m] - y[:, :m], axis=1)
+            return e, (np_rotation_errors_deg(pred[:, 3:], y[:, 3:]) if y.shape[1] == 7 else np.zeros(len(x)))
+
+        lo, hi = joint_limits(self.robot)
+        return _wrap_turns(self, np.asarray(q, dtype=float), *errors(q), lo, hi, errors, IK_TOL, 1e-7)[0]
 
     def _pose_ik(self, y, q0=None, **options) -> tuple[np.ndarray, np.ndarray]:
         """Full-pose IK: damped least squares on the pose residual in tangent coordinates ``(dp, L dtheta)``,
@@ -318,7 +336,7 @@ class Calibrator:
             q0 = nominal_ik(self.robot, y[:, :3], frame=self.sensor_from_base_).q
         f, jac, minus = self._pose_residual()
         res = dls_ik(f, jac, self._to_points(y), self._check_q(np.atleast_2d(q0)), minus=minus, **options)
-        return res.q, res.converged
+        return self._within_turns(res.q, y), _reached(res, options)
 
     def _pose_residual(self):
         """``(f, jacobian, minus)`` of damped least squares on full poses: the prediction as task points, its
@@ -432,6 +450,18 @@ class Calibrator:
 
     def report_dict(self) -> dict:
         return {}
+
+
+# Calibrator.ik calls a target reached within this (metres, or the pose residual's tangent units) unless given a
+# tol: damped least squares iterates to its own 1e-10, which float64 kinematics reaches only to 1e-10 to 2e-10 m,
+# and calling those solutions failures was wrong.
+IK_TOL = 1e-9
+
+
+def _reached(res, options: dict) -> np.ndarray:
+    """Whether each target of a damped-least-squares result ``res`` is reached: within ``options["tol"]`` where
+    given, else :data:`IK_TOL`."""
+    return np.asarray(res.error) <= options.get("tol", IK_TOL)
 
 
 def progress_of(options: dict):

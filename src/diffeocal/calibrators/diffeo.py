@@ -4,7 +4,9 @@ shooting (stationary by default, or geodesic)."""
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Callable, ClassVar, Sequence
 
@@ -52,6 +54,9 @@ def _newton_polish(model: CalibratedKinematics, q, y):
         q = q - jnp.linalg.solve(model.jacobian(q), r[..., None])[..., 0]
     return q
 
+
+# What auto=True selects from the data (the constructor's values of them are then unused).
+KERNEL_OPTIONS = ("joint_width", "task_width", "gamma", "sigma")
 
 # Time steps of the flow (and continuation stages) at most: a mistyped or corrupt value fails with its name
 # rather than in the compilation of a loop that long.
@@ -163,6 +168,17 @@ class DiffeoCalibrator(Calibrator):
         if self.loss != "auto":
             check_loss(self.loss)
         self.noise = number("noise", self.noise, none=True)
+        given = [k for k, v in self._kernel_defaults().items() if not np.array_equal(np.asarray(getattr(self, k)), v)]
+        if self.auto and given:  # (the command line refuses the combination)
+            warnings.warn(f"auto=True selects {', '.join(KERNEL_OPTIONS)} from the data: the given {', '.join(given)} "
+                          f"{'is' if len(given) == 1 else 'are'} not used (auto=False fits with them)", UserWarning,
+                          stacklevel=4)
+
+    @staticmethod
+    def _kernel_defaults() -> dict:
+        """The constructor's defaults of :data:`KERNEL_OPTIONS` (the paper's widths and gamma, and sigma)."""
+        defaults = inspect.signature(DiffeoCalibrator.__init__).parameters
+        return {k: np.asarray(defaults[k].default) for k in KERNEL_OPTIONS}
 
     @property
     def hyperparameters(self) -> dict:
@@ -336,9 +352,12 @@ class DiffeoCalibrator(Calibrator):
                           at_limits=() if sel is None else tuple(describe_limits(sel, getattr(self.robot, "joint_names",
                                                                                               None))))
         rep, robust = getattr(self, "report_", None), getattr(self, "robust_", None)
+        # The squared loss's flags of kernels given, not selected, are not reported: with the paper's widths they
+        # flag a fifth of a noise-free grid (its singular postures), which the user would take for bad data.
+        flags = () if robust is None or (robust.loss == "squared" and sel is None) else tuple(robust.outliers)
         return dataclasses.replace(
             base, kernels=kernels, solver=None if rep is None else (bool(rep.converged), rep.message),
-            robust=None if robust is None else (robust.loss, tuple(robust.outliers)))
+            robust=None if robust is None else (robust.loss, flags))
 
     def report_dict(self) -> dict:
         """The solver's report, the selection (with its search limits and the values on them), the robust fit."""
@@ -454,7 +473,8 @@ class DiffeoCalibrator(Calibrator):
         # before the flow option hold geodesic models.
         est = cls(robot, **{"flow": "geodesic", **config, "auto": False})
         est.auto = flag("auto", config.get("auto", False))
-        est._init_params["auto"] = est.auto  # so that clone (a refit) selects the kernels again, as the fit did
+        if est.auto:  # clone (a refit) selects the kernels again, as the fit did, from the constructor's defaults
+            est._init_params.update(auto=True, **{k: v.tolist() for k, v in cls._kernel_defaults().items()})
         x, P = arrays["x"], arrays["P"]
         m = est.tangent_dim
         if x.ndim != 2 or x.shape[1] != robot.n_joints or P.shape != (x.shape[0], m):

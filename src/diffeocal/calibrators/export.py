@@ -25,6 +25,9 @@ from diffeocal.robots.export import SENSOR_LINK, TOOL_LINK, ExportError, dh_toml
 from diffeocal.robots.urdf import URDFChain
 
 FORMATS = ("urdf", "dh")
+# What a planar (or PoE) model offers instead of a robot file: its identified parameters are in its report.
+PLANAR_HINT = ("; neither format holds it: its identified parameters are in the model file's report (in Python, "
+               "diffeocal.load_model(path).params_)")
 
 
 def parametric_stage(cal) -> ParametricCalibrator:
@@ -69,14 +72,15 @@ def export_model(cal, fmt: str, *, source: str | Path | None = None, sensor_link
     kernel = stage is not getattr(cal, "chosen_", cal)
     if fmt == "dh":
         if not isinstance(inner(nominal), DHChain):
-            raise ExportError(f"--format dh needs a model of a DH robot; this one is a {type(inner(nominal)).__name__} "
-                              f"(use --format urdf)")
+            urdf = " (use --format urdf)" if isinstance(inner(nominal), URDFChain) else PLANAR_HINT
+            raise ExportError(f"--format dh needs a model of a DH robot; this one is a "
+                              f"{type(inner(nominal)).__name__}{urdf}")
         if source is not None:
             raise ExportError("--robot (the URDF to correct) is for --format urdf")
         return Export(dh_toml(corrected, header=header), stage, kernel)
     if not isinstance(inner(nominal), (URDFChain, DHChain)):
         raise ExportError(f"--format urdf needs a model of a URDF or DH robot; this one is a "
-                          f"{type(inner(nominal)).__name__}")
+                          f"{type(inner(nominal)).__name__}{PLANAR_HINT}")
     return Export(urdf_text(nominal, corrected, source=source, sensor_link=sensor_link, tool_link=tool_link),
                   stage, kernel)
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from diffeocal.calibrators.base import Calibrator, progress_of
 from diffeocal.calibrators.checks import stage_config
-from diffeocal.calibrators.diffeo import DiffeoCalibrator
+from diffeocal.calibrators.diffeo import KERNEL_OPTIONS, DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
 from diffeocal.core.hyper import weighted_rms
@@ -277,6 +277,8 @@ class ParametricThen(Calibrator):
         first = ParametricCalibrator._restore(robot, p_cfg, report.get("parametric", {}), stage(_P1))
         s_cfg = dict(stage_config(config, "second"))
         second = cls.second._restore(first.robot_, s_cfg, report.get("second", {}), stage(_P2))
+        if s_cfg.get("auto") is True:  # the kernels were selected: a refit selects them again (the values are second_'s)
+            s_cfg = {k: v for k, v in s_cfg.items() if k not in KERNEL_OPTIONS}
         if issubclass(cls.second, DiffeoCalibrator):  # files from before the flow option: geodesic models
             s_cfg.setdefault("flow", "geodesic")
         ls = stage(_LS)  # files before it (or a GLS stage not kept) have none: export falls back to the geometry

@@ -274,10 +274,15 @@ ELASTIC = "compliance"  # the group's name in params
 
 
 LATERAL = "lateral"  # the lateral (link-bending) compliances' group
+ANISOTROPIC = "anisotropic"  # their anisotropy: two more per joint (robots.gravity.lateral_tilts)
 
 
 def _elastic_apply(r, p):
-    bend = r.bend + p[LATERAL] if LATERAL in p else r.bend
+    bend = r.bend
+    if ANISOTROPIC in p:  # bend (n, 3): (b, d, c) per joint; the groups hold b, and (d, c) interleaved
+        bend = bend + jnp.concatenate([p[LATERAL][:, None], p[ANISOTROPIC].reshape(-1, 2)], axis=1)
+    elif LATERAL in p:
+        bend = bend + p[LATERAL]
     return dataclasses.replace(r, chain=_GEOMETRIC_APPLY[type(r.chain)](r.chain, p), coef=r.coef + p[ELASTIC],
                                bend=bend)
 
@@ -305,6 +310,21 @@ def lateral_labels(robot) -> tuple[str, ...]:
     return _indexed(LATERAL, len(inner(robot).revolute))
 
 
+def anisotropy_labels(robot) -> tuple[str, ...]:
+    """The anisotropic group's labels: ``lateral_d[i]`` and ``lateral_c[i]`` per moving joint (rad/(N m)), the
+    half difference of the two bending compliances across its axis and their cross term."""
+    return tuple(f"lateral_{k}[{i}]" for i in range(len(inner(robot).revolute)) for k in ("d", "c"))
+
+
+def bend_labels(model) -> tuple[str, ...]:
+    """Labels of an elastic chain's ``bend``, flattened: ``lateral[i]`` per joint, or for an anisotropic one
+    ``lateral[i], lateral_d[i], lateral_c[i]`` per joint."""
+    if not model.anisotropic:
+        return lateral_labels(model.chain)
+    return tuple(f"{k}[{i}]" for i in range(len(inner(model.chain).revolute))
+                 for k in (LATERAL, "lateral_d", "lateral_c"))
+
+
 def _elastic(robot: ElasticChain) -> Parameterization:
     """The chain's geometric parameters, then the group ``compliance`` and, for a bending chain, ``lateral``
     (both left out of the default): the fit adds to the elastic chain's coefficients, starting from its own
@@ -312,7 +332,11 @@ def _elastic(robot: ElasticChain) -> Parameterization:
     geo = parameterization(robot.chain)
     groups = geo.groups + ((ELASTIC, compliance_labels(robot.chain, robot.mode)),)
     nominal = [geo.nominal, np.asarray(robot.coef)]
-    if robot.lateral:
+    if robot.anisotropic:
+        b = np.asarray(robot.bend)
+        groups += ((LATERAL, lateral_labels(robot.chain)), (ANISOTROPIC, anisotropy_labels(robot.chain)))
+        nominal += [b[:, 0], b[:, 1:].reshape(-1)]
+    elif robot.lateral:
         groups += ((LATERAL, lateral_labels(robot.chain)),)
         nominal.append(np.asarray(robot.bend))
     return Parameterization(groups, _elastic_apply, geo.default, np.concatenate(nominal), geo.pose_only)
@@ -329,9 +353,10 @@ def _deflection_jacobian(model: ElasticChain, q):
 
 @jax.jit
 def _tilt_jacobian(model: ElasticChain, q):
-    """``d tilts(q_i) / d bend``: ``(N, n_moving * 3, n_moving)`` on the nominal model."""
+    """``d tilts(q_i) / d bend``: ``(N, n_moving * 3, bend.size)`` on the nominal model (columns in
+    :func:`bend_labels`' order)."""
     J = jax.jacfwd(lambda b: jax.vmap(dataclasses.replace(model, bend=b).tilts)(q))(model.bend)
-    return J.reshape(q.shape[0], -1, model.bend.shape[0])
+    return J.reshape(q.shape[0], -1, model.bend.size)
 
 
 def _asks(params, group: str) -> bool:
@@ -341,8 +366,13 @@ def _asks(params, group: str) -> bool:
 
 
 def wants_elastic(params) -> bool:
-    """Whether a selection (group names and labels) asks for the elastic stage (``compliance`` or ``lateral``)."""
-    return _asks(params, ELASTIC) or _asks(params, LATERAL)
+    """Whether a selection (group names and labels) asks for the elastic stage (``compliance``, ``lateral`` or
+    ``anisotropic``)."""
+    return _asks(params, ELASTIC) or _asks(params, LATERAL) or _wants_anisotropy(params)
+
+
+def _wants_anisotropy(params) -> bool:
+    return _asks(params, ANISOTROPIC) or _asks(params, "lateral_d") or _asks(params, "lateral_c")
 
 
 def elastic_mode(robot, payload=None) -> str | None:
@@ -558,7 +588,7 @@ class ParametricCalibrator(Calibrator):
             raise ValueError(f"params {ELASTIC!r} (joint compliance under gravity) needs a DH or URDF chain; "
                              f"{type(self.robot).__name__} has no elastic stage")
         return elastic(self.robot, mode, GRAVITY if self.gravity is None else self.gravity, self.payload,
-                       lateral=_asks(self.params, LATERAL))
+                       lateral=_asks(self.params, LATERAL), anisotropic=_wants_anisotropy(self.params))
 
     @property
     def elastic_(self) -> bool:
@@ -820,7 +850,7 @@ class ParametricCalibrator(Calibrator):
             return live
         blocks = [(_deflection_jacobian, compliance_labels(self.robot, self.model0.mode))]  # linear in them
         if self.model0.lateral:
-            blocks.append((_tilt_jacobian, lateral_labels(self.robot)))
+            blocks.append((_tilt_jacobian, bend_labels(elastic_part(self.model0))))
         for jacobian, labels in blocks:
             J = np.asarray(jacobian(elastic_part(self.model0), q))
             norms = np.sqrt(np.sum(J**2, axis=(0, 1)))
@@ -837,7 +867,7 @@ class ParametricCalibrator(Calibrator):
         scaled, at the fit's ``rcond``; lumped products are mostly identifiable only in combinations)."""
         labels = set(compliance_labels(self.robot, self.model0.mode))
         if self.model0.lateral:
-            labels |= set(lateral_labels(self.robot))
+            labels |= set(bend_labels(elastic_part(self.model0)))
         chosen = [lab for lab in self.selected if lab in labels]
         bad = set(info.get("non_estimable") or ())
         cols = np.asarray(J)[:, [self.selected.index(lab) for lab in chosen]]

@@ -154,8 +154,8 @@ def _targets_in_model_frame(cal, tg, path: Path, frame: str, what: str, ignore_o
     checking that they and the model agree on positions against full poses."""
     if cal.task == "pose" and ignore_orientation:
         raise ValueError(f"--ignore-orientation: this {cal.method} model was calibrated on full poses, and its {what} "
-                         f"solves for full poses; drop --ignore-orientation to use the orientation columns of {path}, "
-                         f"or calibrate on positions for targets without orientations")
+                         f"solves for full poses: it needs targets with orientation columns qw,qx,qy,qz (drop "
+                         f"--ignore-orientation where {path} has them), or a model calibrated on positions")
     if tg.pose and cal.task != "pose":
         raise ValueError(f"full-pose {what} needs a model calibrated on full poses: {path} has orientation columns, "
                          f"but this {cal.method} model predicts positions only; pass --ignore-orientation to solve "
@@ -310,7 +310,7 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     opts = dict(tol=tol, angle_tol=angle_tol, max_jump=max_jump, singular_tol=singular_tol)
     if joints is not None:
         meas = _read(joints, r, columns=columns, degrees=degrees, positions="ignore", reach=None)
-        lines, names = meas.lines, [meas.columns.get(c, c) for c in joint_columns(r.n_joints)]
+        lines, order = meas.lines, meas.in_file_order(joint_columns(r.n_joints))
         where, why = program_frame(cal) if frame in (None, DataFrame.auto) else (frame.value, "--frame")
         if frame in (None, DataFrame.auto) and cal.has_sensor_frame:
             console.print(f"  the program's nominal poses are meant in the {where} frame ({why}; --frame base|sensor "
@@ -318,11 +318,11 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         res = compensate_joints(cal, meas.q, frame=where, **opts)
         pose = cal.task == "pose"
     else:
-        postures, names = None, list(joint_columns(r.n_joints))
+        postures, order, meas = None, list(joint_columns(r.n_joints)), None
         if _has_joints(targets, r, columns):  # a posture beside each target: its branch is kept
             tg = _read(targets, r, columns=columns, degrees=degrees, units=units.value,
                        ignore_orientation=ignore_orientation, quiet=True)
-            postures, names = tg.q, [tg.columns.get(c, c) for c in joint_columns(r.n_joints)]
+            postures, order, meas = tg.q, tg.in_file_order(joint_columns(r.n_joints)), tg
         else:
             tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
                                    columns=columns, orientation="ignore" if ignore_orientation else "auto")
@@ -342,7 +342,8 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         if degrees:
             rev = np.asarray(r.revolute, dtype=bool)
             qo[:, rev] = np.rad2deg(q[:, rev])
-        cols = {c: qo[:, i] for i, c in enumerate(names)}
+        index = {c: i for i, c in enumerate(joint_columns(r.n_joints))}  # (q's columns are the robot's joints)
+        cols = {(meas.columns.get(c, c) if meas is not None else c): qo[:, index[c]] for c in order}
     _write_csv(out, cols)
     err, ang = res.error, res.angle
     crit = f"|k1(q') - target| <= {tol:g} m" + (f" and within {angle_tol:g} deg" if pose else "")
@@ -358,7 +359,11 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         warn(f"{bad.size} row(s) not reached: " + _rows_text(bad, lambda i: (
             f"line {int(lines[i])} ({err[i]:.3g} m" + (f", {ang[i]:.3g} deg" if pose else "")
             + ("" if res.inside[i] else ", beyond a joint limit") + ")"))
-             + "; out of reach or beyond the joint limits? Their rows hold the closest configuration found")
+             + ("; a full-pose model of a {}-joint arm reaches few poses exactly (6 coordinates for {} joints): "
+                "compensate with a model fitted on positions (calibrate --ignore-orientation).".format(r.n_joints,
+                                                                                                   r.n_joints)
+                if pose and r.n_joints < 6 else "; out of reach or beyond the joint limits?")
+             + " Their rows hold the closest configuration found")
     sing = np.flatnonzero(res.singular)
     if sing.size:
         warn(f"{sing.size} row(s) near a singularity (s_min/s_max < {singular_tol:g}): " + _rows_text(

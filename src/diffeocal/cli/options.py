@@ -77,7 +77,8 @@ PARAMS_HELP = ("Parameters of the parametric stage, comma-separated groups or la
                "that default; 'compliance' adds joint compliance under gravity (DH and URDF robots: one per joint "
                "from the link masses, or without masses their products with the mass moments), 'lateral' link "
                "bending under the gravity moment across each joint's axis (one per moving joint, needs masses), "
-               "e.g. default,compliance,lateral.")
+               "'anisotropic' that bending as a symmetric 2x2 across the axis (two more per joint), e.g. "
+               "default,compliance,lateral.")
 
 
 IGNORE_ORIENTATION_HELP = "Read positions only, even where the CSV has orientation columns qw,qx,qy,qz."

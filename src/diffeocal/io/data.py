@@ -75,6 +75,13 @@ class Measurements:
     columns: dict = field(default_factory=dict)  # canonical name (q1, x, qw, ...) -> the header it was read from
     ignored: tuple[str, ...] = ()  # header columns that the column mapping left out
     rows: np.ndarray | None = None  # 0-based index of each row among the file's data rows (excluded ones count)
+    header: tuple[str, ...] = ()  # the file's header, in its order
+
+    def in_file_order(self, canonical) -> list[str]:
+        """The canonical columns ``canonical`` ordered as their headers stand in the file (a joint program that
+        lists ``r2,torso,r1`` is written back in that order)."""
+        where = {h: i for i, h in enumerate(self.header)}
+        return sorted(canonical, key=lambda c: where.get(self.columns.get(c, c), len(where)))
 
     @property
     def pose(self) -> bool:
@@ -343,6 +350,9 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         if len(r) != len(header):
             other = _other_delimiter(r[0]) if len(r) == 1 else None
             hint = f"; {_delimiter_hint(other)}" if other else ""
+            if r and r[0].lstrip().startswith("#"):
+                hint += ("; a line starting with # is a comment only before the header (remove it or move it "
+                         "there, or --exclude it)")
             raise DataFileError(f"{path}: line {line}: {len(r)} fields, but the header has {len(header)}{hint}")
         vals = []
         for c, j in zip(wanted, idx):
@@ -416,7 +426,8 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
             y[:, dim:] = _unit_quaternions(path, y[:, dim:], lines, [name(c) for c in ocols])
     if check_duplicates:
         _check_duplicates(path, q, rev, lines)
-    return Measurements(q, y, str(path), lines, {c: name(c) for c in wanted}, ignored, np.asarray(index, dtype=int))
+    return Measurements(q, y, str(path), lines, {c: name(c) for c in wanted}, ignored, np.asarray(index, dtype=int),
+                        tuple(header))
 
 
 def point_lengths(v: np.ndarray) -> np.ndarray:

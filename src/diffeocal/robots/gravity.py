@@ -181,12 +181,24 @@ def gravity_moments(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
     return _wrench(robot, q, gravity, payload)[1]
 
 
+def across_axes(axis: Array) -> Array:
+    """Two unit axes across each unit ``axis: (n, 3)``, ``(n, 2, 3)``: ``e1 = a x x`` (``a x y`` where ``a`` is within
+    26 degrees of ``x``) normalized, ``e2 = a x e1``. A fixed choice per joint: the anisotropic bending compliance
+    is a symmetric 2x2 in this basis, and any other basis gives the same family of models."""
+    other = jnp.where(jnp.abs(axis[:, :1]) < 0.9, jnp.array([[1.0, 0.0, 0.0]]), jnp.array([[0.0, 1.0, 0.0]]))
+    e1 = jnp.cross(axis, other)
+    e1 = e1 / jnp.linalg.norm(e1, axis=1, keepdims=True)
+    return jnp.stack([e1, jnp.cross(axis, e1)], axis=1)
+
+
 def lateral_tilts(robot, q: Array, bend: Array, gravity=GRAVITY, payload=None) -> Array:
     """Link bending: ``t_i = B_i R_i^T (M_i - (a_i . M_i) a_i): (n_moving, 3)``, the rotation by which each joint
     (and all beyond it) gives about its point ``p_i`` under the part of the gravity moment :func:`gravity_moments`
-    across its axis, with lateral compliance ``bend: (n_moving,)`` (rad/(N m)), in the joint's own frame ``R_i``
-    (where ``transform(q, tilts)`` inserts it). ``robot``: a DH or URDF chain, or a coupled one (its moving
-    joints, at ``A q + b``)."""
+    across its axis, in the joint's own frame ``R_i`` (where ``transform(q, tilts)`` inserts it). ``bend:
+    (n_moving,)``: one lateral compliance per joint (rad/(N m)), ``B_i = b_i``; ``(n_moving, 3)``: ``(b_i, d_i,
+    c_i)``, the symmetric ``B_i = [[b + d, c], [c, b - d]]`` in :func:`across_axes` of the joint's local axis (a
+    link stiffer one way than the other; ``d = c = 0`` is the isotropic model). ``robot``: a DH or URDF chain, or
+    a coupled one (its moving joints, at ``A q + b``)."""
     chain = inner(robot)
     qm = robot.expand(q) if isinstance(robot, CoupledChain) else q
     if not isinstance(chain, (DHChain, URDFChain)):
@@ -195,7 +207,14 @@ def lateral_tilts(robot, q: Array, bend: Array, gravity=GRAVITY, payload=None) -
     a, M, _ = _wrench(chain, qm, gravity, payload, raw)
     R = jnp.stack(raw[6])
     lateral = M - jnp.sum(a * M, axis=1, keepdims=True) * a
-    return bend[:, None] * jnp.einsum("iba,ib->ia", R, lateral)
+    local = jnp.einsum("iba,ib->ia", R, lateral)  # in the joint's frame, across its local axis
+    if jnp.ndim(bend) == 1:
+        return bend[:, None] * local
+    E = across_axes(jnp.einsum("iba,ib->ia", R, a))  # the local axis R^T a is fixed: E does not depend on q
+    u = jnp.einsum("ija,ia->ij", E, local)
+    b, d, c = bend[:, 0], bend[:, 1], bend[:, 2]
+    v = jnp.stack([(b + d) * u[:, 0] + c * u[:, 1], c * u[:, 0] + (b - d) * u[:, 1]], axis=1)
+    return jnp.einsum("ij,ija->ia", v, E)
 
 
 def potential_energy(robot, q: Array, gravity=GRAVITY, payload=None) -> Array:
@@ -263,7 +282,15 @@ def lumped_deflection(robot, q: Array, coef: Array, gravity=GRAVITY) -> Array:
 MODES = ("masses", "lumped")
 
 
-@partial(register_dataclass, data_fields=["chain", "coef", "gravity", "payload", "bend"], meta_fields=["mode"])
+# Fixed-point steps of the deflection q_a = q + C tau(q_a) in a new elastic chain: each multiplies the error by
+# about C |d tau / d q| (the relative sag, 1e-2 at 10 mm of sag on a 1 m arm), so three leave ~1e-6 of it, where
+# one (the first-order model of chains saved before, ``steps`` absent from their specs) left 1e-2: 14 um of model
+# error on benchmarks/elastic.py's simulated arm, noise-free.
+DEFLECTION_STEPS = 3
+
+
+@partial(register_dataclass, data_fields=["chain", "coef", "gravity", "payload", "bend"],
+         meta_fields=["mode", "steps"])
 @value_equality
 @dataclass(frozen=True)
 class ElasticChain:
@@ -274,8 +301,9 @@ class ElasticChain:
     the products of :func:`lumped_labels` (:func:`lumped_deflection`; ``payload`` unused). ``bend:
     (n_moving,)`` (masses mode, DH or URDF chains; empty without): lateral (link-bending) compliances, each joint
     tilting by :func:`lateral_tilts` under the gravity moment across its axis, ``chain.transform(q + C tau,
-    tilts)``. The torques and moments are taken at the commanded ``q`` on the chain's geometry (one fixed-point
-    step: the deflection's own effect on them is second order). Every other attribute (``n_joints``,
+    tilts)``. The deflection solves ``q_a = q + C tau(q_a)`` by ``steps`` fixed-point steps from ``q``
+    (:data:`DEFLECTION_STEPS` in a new chain; 1, the torques at the commanded ``q``, in chains saved before), and
+    with more than one step the tilts are taken at ``q_a`` too. Every other attribute (``n_joints``,
     ``revolute``, ``base``, ``tool``, limits, ...) is the chain's.
     """
 
@@ -285,11 +313,18 @@ class ElasticChain:
     payload: Array = field(default_factory=lambda: jnp.zeros(4))
     mode: str = "masses"
     bend: Array = field(default_factory=lambda: jnp.zeros(0))  # after mode: positional calls stay as they were
+    steps: int = 1
 
     @property
     def lateral(self) -> bool:
         """Whether the chain bends (has lateral compliances)."""
-        return self.bend is not None and np.ndim(self.bend) >= 1 and np.shape(self.bend)[-1] > 0
+        return self.bend is not None and np.ndim(self.bend) >= 1 and np.shape(self.bend)[0] > 0
+
+    @property
+    def anisotropic(self) -> bool:
+        """Whether its bending compliances are symmetric 2x2 across each axis (``bend: (n_moving, 3)``), not one
+        number per joint."""
+        return self.lateral and np.ndim(self.bend) == 2
 
     def __getattr__(self, name):
         # Only missing attributes get here; no analytic IK (the chain's would ignore the deflection).
@@ -297,20 +332,28 @@ class ElasticChain:
             raise AttributeError(name)
         return getattr(self.chain, name)
 
-    def deflection(self, q: Array) -> Array:
-        """``C tau(q): (n,)`` for ``q: (n,)``."""
+    def _spring(self, q: Array) -> Array:
+        """``C tau(q): (n,)``: the deflection the torques at ``q`` give."""
         if self.mode == "lumped":
             return lumped_deflection(self.chain, q, self.coef, self.gravity)
         return self.coef * gravity_torques(self.chain, q, self.gravity, self.payload)
 
+    def deflection(self, q: Array) -> Array:
+        """``q_a - q: (n,)`` for ``q: (n,)``, with ``q_a = q + C tau(q_a)`` solved by ``steps`` fixed-point steps."""
+        d = self._spring(q)
+        for _ in range(int(self.steps) - 1):
+            d = self._spring(q + d)
+        return d
+
     def tilts(self, q: Array) -> Array:
-        """The joints' bending tilts ``(n_moving, 3)`` at ``q: (n,)`` (:func:`lateral_tilts`)."""
+        """The joints' bending tilts ``(n_moving, 3)`` at the posture ``q: (n,)`` (:func:`lateral_tilts`)."""
         return lateral_tilts(self.chain, q, self.bend, self.gravity, self.payload)
 
     def transform(self, q: Array) -> Array:
+        qa = q + self.deflection(q)
         if self.lateral:
-            return self.chain.transform(q + self.deflection(q), self.tilts(q))
-        return self.chain.transform(q + self.deflection(q))
+            return self.chain.transform(qa, self.tilts(qa if int(self.steps) > 1 else q))
+        return self.chain.transform(qa)
 
     def fk(self, q: Array) -> Array:
         if self.lateral:
@@ -322,26 +365,28 @@ class ElasticChain:
                 "coef": np.asarray(self.coef).tolist(), "gravity": np.asarray(self.gravity).tolist(),
                 "payload": np.asarray(self.payload).tolist(),
                 # written only for a bending chain, so that other specs stay as they were
-                **({"bend": np.asarray(self.bend).tolist()} if self.lateral else {})}
+                **({"bend": np.asarray(self.bend).tolist()} if self.lateral else {}),
+                **({"steps": int(self.steps)} if int(self.steps) != 1 else {})}
 
     @classmethod
     def from_spec(cls, spec: dict, chain) -> "ElasticChain":
         """Inverse of ``to_spec``, with ``chain`` the model of ``spec["chain"]`` (``robots.from_spec`` reads both)."""
         return elastic(chain, spec.get("mode", "masses"), spec.get("gravity", GRAVITY), spec.get("payload"),
-                       spec["coef"], bend=spec.get("bend"))
+                       spec["coef"], bend=spec.get("bend"), steps=spec.get("steps", 1))
 
 
 def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=None, *, lateral: bool = False,
-            bend=None) -> ElasticChain:
+            bend=None, anisotropic: bool = False, steps: int = DEFLECTION_STEPS) -> ElasticChain:
     """An :class:`ElasticChain` around ``chain`` (compliances zero unless ``coef``), its inputs checked;
-    ``lateral`` (or a given ``bend``): with lateral compliances (zero unless ``bend``, one per moving joint).
+    ``lateral`` (or a given ``bend``): with lateral compliances (zero unless ``bend``, one per moving joint, or
+    with ``anisotropic`` three: :func:`lateral_tilts`).
     For a chain measured at several markers (``robots.markers.MarkerChain``) the stage goes inside: the markers
     ride on the deflected flange."""
     from diffeocal.robots.markers import MarkerChain
 
     if isinstance(chain, MarkerChain):
-        return MarkerChain(elastic(chain.chain, mode, gravity, payload, coef, lateral=lateral, bend=bend),
-                           chain.points)
+        return MarkerChain(elastic(chain.chain, mode, gravity, payload, coef, lateral=lateral, bend=bend,
+                                   anisotropic=anisotropic, steps=steps), chain.points)
     if not isinstance(inner(chain), ELASTIC_KINDS):
         raise TypeError(f"an elastic stage needs a DH, URDF or PoE chain, not {type(inner(chain)).__name__}")
     if mode not in MODES:
@@ -362,12 +407,18 @@ def elastic(chain, mode: str = "masses", gravity=GRAVITY, payload=None, coef=Non
     if c.shape != (size,):
         raise ValueError(f"elastic chain ({mode}): {size} coefficients expected, got shape {c.shape}")
     b = np.zeros(0)
-    if lateral or bend is not None:
+    if lateral or anisotropic or bend is not None:
         if mode != "masses" or not isinstance(inner(chain), (DHChain, URDFChain)):
             raise ValueError("lateral (link-bending) compliance needs a DH or URDF chain with a mass model (link "
                              "masses or a payload): the bending moments come from it")
         n_moving = len(inner(chain).revolute)
-        b = np.zeros(n_moving) if bend is None else np.asarray(bend, dtype=np.float64)
-        if b.shape != (n_moving,) or not np.all(np.isfinite(b)):
-            raise ValueError(f"elastic chain: {n_moving} finite lateral compliances expected, got shape {b.shape}")
-    return ElasticChain(chain, jnp.asarray(c), jnp.asarray(g), jnp.asarray(pl), mode, jnp.asarray(b))
+        shape = (n_moving, 3) if anisotropic else (n_moving,)
+        b = np.zeros(shape) if bend is None else np.asarray(bend, dtype=np.float64)
+        if anisotropic and b.shape == (n_moving,):  # an isotropic bend made anisotropic: d = c = 0
+            b = np.stack([b, np.zeros(n_moving), np.zeros(n_moving)], axis=1)
+        if b.shape not in ((n_moving,), (n_moving, 3)) or not np.all(np.isfinite(b)):
+            raise ValueError(f"elastic chain: {n_moving} finite lateral compliances (or {n_moving} x 3, anisotropic) "
+                             f"expected, got shape {b.shape}")
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= 20:
+        raise ValueError(f"elastic chain: steps must be a whole number of fixed-point steps from 1 to 20, got {steps!r}")
+    return ElasticChain(chain, jnp.asarray(c), jnp.asarray(g), jnp.asarray(pl), mode, jnp.asarray(b), int(steps))
