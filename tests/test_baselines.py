@@ -373,3 +373,6 @@ def test_python_ik_stays_within_a_turn_and_calls_reached_targets_reached(name, f
     err = np.linalg.norm(est.predict(q) - y, axis=1)
     assert np.all(np.abs(q) <= np.pi + 1e-9), np.abs(q).max()
     assert np.array_equal(ok, err <= IK_TOL) and ok.mean() >= 0.9, (ok.sum(), err.max())
+    # from a given start (a program's posture a turn away), the answer keeps that turn
+    q2, ok2 = est.ik(y, q0=q + 2 * np.pi)
+    assert ok2.mean() >= 0.9 and np.all(np.abs(q2 - 2 * np.pi - q) < 1e-5), np.abs(q2 - 2 * np.pi - q).max()

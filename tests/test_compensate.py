@@ -106,6 +106,16 @@ def test_pose_model_compensates_position_and_orientation():
     assert tg.reached.all() and np.max(np.abs(tg.q - res.q)) < 1e-6  # six joints, six constraints: one answer
 
 
+def test_a_program_beyond_half_a_turn_keeps_its_turn():
+    """The corrected joints stay next to the program's (cal.ik from a given start wraps within half a turn of
+    it, not of the middle of the range: a program at 4 rad came back at -2.3 rad, every row flagged)."""
+    est = corrected(load_robot("ur5e"), 1e-3, seed=8)
+    q = smooth_path(5, [3.6, -2, 0.8, -1, 0.6, 3.5], [4.2, -0.5, 2.0, 1, 1.5, 4.0], seed=9)
+    res = compensate_joints(est, q, frame="base")
+    assert res.reached.all() and not res.flipped.any()
+    assert np.abs(res.q - q).max() < 0.05
+
+
 def test_program_frame_tells_a_sensor_from_a_base_correction(arm):
     assert program_frame(arm)[0] == "base"
     small = corrected(load_robot("ur5e"), 1e-3)  # measured in the base frame: S a millimetre-sized correction

@@ -386,6 +386,30 @@ def test_model_file_round_trip(elastic_data, tmp_path):
     np.testing.assert_allclose(from_spec(spec).fk(jnp.asarray(q[0])), back.robot_.fk(jnp.asarray(q[0])))
 
 
+def test_a_model_file_saved_before_the_fixed_point_keeps_its_one_step(elastic_data, tmp_path):
+    """A config without ``deflection_steps`` (files before it) restores the one-step model it was fitted as, so its
+    predictions do not move on load; a new file keeps its three."""
+    r, q, y, C = elastic_data
+    est = ParametricCalibrator(r, ["default", "compliance", "lateral"], gravity=TILTED, payload=PAYLOAD,
+                               deflection_steps=1).fit(q, y)
+    est.save(tmp_path / "new.dcal")
+    with np.load(tmp_path / "new.dcal", allow_pickle=False) as z:
+        entries = {k: z[k] for k in z.files}
+    meta = json.loads(entries["meta.json"].tobytes())
+    assert meta["config"].pop("deflection_steps") == 1
+    entries["meta.json"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    with open(tmp_path / "old.dcal", "wb") as f:
+        np.savez(f, **entries)
+    old = load_model(tmp_path / "old.dcal")
+    assert old.robot_.steps == 1
+    np.testing.assert_array_equal(old.predict(q[:5]), est.predict(q[:5]))
+    three = ParametricCalibrator(r, ["default", "compliance"], gravity=TILTED, payload=PAYLOAD).fit(q, y)
+    three.save(tmp_path / "three.dcal")
+    assert load_model(tmp_path / "three.dcal").robot_.steps == 3 == three.robot_.steps
+    with pytest.raises(ValueError, match="'anisotropic' .* needs 'lateral' too"):
+        ParametricCalibrator(r, ["default", "compliance", "anisotropic"], gravity=TILTED, payload=PAYLOAD)
+
+
 @pytest.mark.slow
 def test_hybrid_model_file_round_trip(elastic_data, tmp_path):
     r, q, y, C = elastic_data

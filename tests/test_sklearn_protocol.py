@@ -74,6 +74,17 @@ def test_a_loaded_model_of_selected_kernels_clones_to_an_estimator_that_selects_
                                fitted.predict(small_bench.x_test), rtol=0, atol=1e-9)
 
 
+def test_auto_fits_give_no_warning_about_the_kernels_they_select(rr, small_bench):
+    """auto's pipelines carry the selected kernels as their second stage's: neither fitting nor cloning warns that
+    kernels were given with auto=True (the default calibrate printed two such warnings)."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        est = AutoCalibrator(rr, nonlinear=False).fit(small_bench.x_train, small_bench.y_train)
+        clone(est.chosen_)
+
+
 def test_set_params_makes_a_fresh_unfitted_estimator_and_names_unknown_arguments(rr, small_bench):
     est = ParametricCalibrator(rr).fit(small_bench.x_train, small_bench.y_train)
     assert est.fitted_

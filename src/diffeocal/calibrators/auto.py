@@ -58,7 +58,7 @@ import numpy as np
 
 from diffeocal.calibrators.base import Calibrator, progress_of
 from diffeocal.calibrators.checks import flag, number
-from diffeocal.calibrators.diffeo import DiffeoCalibrator
+from diffeocal.calibrators.diffeo import KERNEL_OPTIONS, DiffeoCalibrator
 from diffeocal.calibrators.ik import joint_limits
 from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
                                          kriging_uncertainty, nonlinear_from)
@@ -84,7 +84,7 @@ MAX_COVERAGE_RATIO = 1.5
 MAX_FLOW_DEPARTURE = 2.0
 # Options of the parametric stage that belong to its elastic stage only (ParametricCalibrator refuses them
 # without 'compliance' in params); given to auto without it, they go to the elastic candidate.
-ELASTIC_OPTIONS = ("gravity", "payload", "elastic_mode")
+ELASTIC_OPTIONS = ("gravity", "payload", "elastic_mode", "deflection_steps")
 # Exact ties of the cross-validation go to the earlier candidate: the parametric stage (the larger prior value on
 # small data sets), then the nominal model, then the elastic stage (more parameters: kept only where it helps).
 PREFERENCE = ("parametric", "nominal", "elastic")
@@ -498,7 +498,8 @@ class AutoCalibrator(Calibrator):
         if par is None:
             return second
         cls = ParametricThenDiffeo if type(second) is DiffeoCalibrator else ParametricThenDiffeoLinear
-        opts = {k: v for k, v in second.get_config().items()}
+        # (auto selected the kernels: they are second_'s, and a refit selects them again)
+        opts = {k: v for k, v in second.get_config().items() if not (second.auto and k in KERNEL_OPTIONS)}
         if base == "elastic":
             params, parametric = self.elastic_plan["params"], {**self._geometric, **self.elastic_options}
         else:

@@ -304,39 +304,38 @@ class Calibrator:
         if getattr(self.robot, "n_points", 1) > 1:
             raise ValueError(f"ik needs a model of one measured point; this model predicts {self.robot.n_points} "
                              "points per posture (markers on the last link)")
+        given = q0 is not None
         if q0 is None:
             q0 = nominal_ik(self.robot, y, frame=self.sensor_from_base_ if y.shape[1] == 3 else None).q
-        res = dls_ik(self.predict, self.jacobian, y, self._check_q(np.atleast_2d(q0)), **options)
-        return self._within_turns(res.q, y), _reached(res, options)
+        q0 = self._check_q(np.atleast_2d(q0))
+        res = dls_ik(self.predict, self.jacobian, y, q0, **options)
+        return self._within_turns(res.q, y, q0 if given else None, options), _reached(res, options)
 
-    def _within_turns(self, q: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """``q`` with its revolute angles within half a turn of the middle of their range ([-pi, pi] without limits)
-        where the prediction stays as close to ``y`` (damped least squares may wander many turns: 104 rad on a
-        planar arm); ``calibrators.ik.solve_targets`` (the command line's ``ik``) also restarts and keeps limits."""
-        from diffeocal.calibrators.ik import _wrap_turns, joint_limits
+    def _within_turns(self, q: np.ndarray, y: np.ndarray, start, options: dict) -> np.ndarray:
+        """``q`` with its revolute angles within half a turn of ``start`` (a given start: a program's posture keeps
+        its turn) or of the middle of their range ([-pi, pi] without limits), where the prediction stays as close
+        to ``y`` (damped least squares may wander many turns: 104 rad on a planar arm); bounds given to the solver
+        are its own. ``calibrators.ik.solve_targets`` (the command line's ``ik``) also restarts and keeps limits."""
+        from diffeocal.calibrators.ik import _wrap_turns, joint_limits, target_errors
 
-        m = self.robot.dim
-
-        def errors(x):
-            from diffeocal.core.so3 import np_rotation_errors_deg
-
-            pred = self.predict(x)
-            e = np.linalg.norm(pred[:, :m] - y[:, :m], axis=1)
-            return e, (np_rotation_errors_deg(pred[:, 3:], y[:, 3:]) if y.shape[1] == 7 else np.zeros(len(x)))
-
+        if "lower" in options or "upper" in options:
+            return q
+        errors, tol = target_errors(self, y), options.get("tol", IK_TOL)
         lo, hi = joint_limits(self.robot)
-        return _wrap_turns(self, np.asarray(q, dtype=float), *errors(q), lo, hi, errors, IK_TOL, 1e-7)[0]
+        return _wrap_turns(self, np.asarray(q, dtype=float), *errors(q), lo, hi, errors, tol, 1e-7, start)[0]
 
     def _pose_ik(self, y, q0=None, **options) -> tuple[np.ndarray, np.ndarray]:
         """Full-pose IK: damped least squares on the pose residual in tangent coordinates ``(dp, L dtheta)``,
         from ``q0`` or from the nominal position IK of the target positions."""
         from diffeocal.calibrators.ik import dls_ik, nominal_ik
 
+        given = q0 is not None
         if q0 is None:
             q0 = nominal_ik(self.robot, y[:, :3], frame=self.sensor_from_base_).q
+        q0 = self._check_q(np.atleast_2d(q0))
         f, jac, minus = self._pose_residual()
-        res = dls_ik(f, jac, self._to_points(y), self._check_q(np.atleast_2d(q0)), minus=minus, **options)
-        return self._within_turns(res.q, y), _reached(res, options)
+        res = dls_ik(f, jac, self._to_points(y), q0, minus=minus, **options)
+        return self._within_turns(res.q, y, q0 if given else None, options), _reached(res, options)
 
     def _pose_residual(self):
         """``(f, jacobian, minus)`` of damped least squares on full poses: the prediction as task points, its

@@ -12,8 +12,8 @@ import numbers
 def number(name: str, value, *, low: float | None = 0.0, inclusive: bool = False, high: float | None = None,
            integer: bool = False, none: bool = False):
     """``value`` as a finite ``float`` (``int`` with ``integer``) above ``low`` (at or above, ``inclusive``) and at
-    most ``high``; ``None`` passes where ``none``. Booleans, strings and arrays of more than one value are refused
-    (NumPy scalars are numbers)."""
+    most ``high``; ``None`` passes where ``none``. Booleans, strings and arrays other than 0-d ones are refused
+    (NumPy and JAX scalars are numbers)."""
     if value is None and none:
         return None
     what = "a whole number" if integer else "a number"
@@ -46,10 +46,12 @@ def vector(name: str, value) -> list[float]:
 
 
 def flag(name: str, value) -> bool:
-    """``value`` as a ``bool`` (``True``/``False`` only: a 0/1 or a string is refused)."""
-    if not isinstance(value, bool):
+    """``value`` as a ``bool`` (``True``/``False``, NumPy's too: a 0/1 or a string is refused)."""
+    import numpy as np
+
+    if not isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{name} must be True or False, got {value!r}")
-    return value
+    return bool(value)
 
 
 def choice(name: str, value, allowed) -> str:

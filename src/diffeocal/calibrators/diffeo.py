@@ -168,7 +168,7 @@ class DiffeoCalibrator(Calibrator):
         if self.loss != "auto":
             check_loss(self.loss)
         self.noise = number("noise", self.noise, none=True)
-        given = [k for k, v in self._kernel_defaults().items() if not np.array_equal(np.asarray(getattr(self, k)), v)]
+        given = [k for k, v in self._kernel_defaults().items() if not np.all(np.asarray(getattr(self, k)) == v)]
         if self.auto and given:  # (the command line refuses the combination)
             warnings.warn(f"auto=True selects {', '.join(KERNEL_OPTIONS)} from the data: the given {', '.join(given)} "
                           f"{'is' if len(given) == 1 else 'are'} not used (auto=False fits with them)", UserWarning,
@@ -354,7 +354,9 @@ class DiffeoCalibrator(Calibrator):
         rep, robust = getattr(self, "report_", None), getattr(self, "robust_", None)
         # The squared loss's flags of kernels given, not selected, are not reported: with the paper's widths they
         # flag a fifth of a noise-free grid (its singular postures), which the user would take for bad data.
-        flags = () if robust is None or (robust.loss == "squared" and sel is None) else tuple(robust.outliers)
+        # (with a given noise level the flags judge against it, and are reported)
+        fixed = robust is not None and robust.loss == "squared" and sel is None and self.noise is None
+        flags = () if robust is None or fixed else tuple(robust.outliers)
         return dataclasses.replace(
             base, kernels=kernels, solver=None if rep is None else (bool(rep.converged), rep.message),
             robust=None if robust is None else (robust.loss, flags))

@@ -17,7 +17,7 @@ from typing import ClassVar, Sequence
 import numpy as np
 
 from diffeocal.calibrators.base import Calibrator, progress_of
-from diffeocal.calibrators.checks import stage_config
+from diffeocal.calibrators.checks import number, stage_config
 from diffeocal.calibrators.diffeo import KERNEL_OPTIONS, DiffeoCalibrator
 from diffeocal.calibrators.gp import GPResidualCalibrator
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
@@ -190,7 +190,8 @@ class ParametricThen(Calibrator):
         self.options = options
         # The task space (positions or full poses) is the data's, so both stages share it.
         self.task = options.get("task", self.parametric.get("task", "position"))
-        self.orientation_scale = float(options.get("orientation_scale", self.parametric.get("orientation_scale", 0.1)))
+        self.orientation_scale = number("orientation_scale (m/rad)", options.get(
+            "orientation_scale", self.parametric.get("orientation_scale", 0.1)))
         if self.task != "position":
             for stage in (self.parametric, self.options):
                 stage.setdefault("task", self.task)

@@ -166,14 +166,7 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
     pose = y.shape[1] == 7
     say = progress or (lambda message: None)
     opts = _start(cal, y, elbow)
-    m = cal.robot.dim
-
-    def errors(q):
-        from diffeocal.core.so3 import np_rotation_errors_deg
-
-        pred = cal.predict(q)
-        e = np.linalg.norm(pred[:, :m] - y[:, :m], axis=1)
-        return e, (np_rotation_errors_deg(pred[:, 3:], y[:, 3:]) if pose else np.zeros(len(q)))
+    errors = target_errors(cal, y)
 
     say(f"inverse kinematics of {len(y)} target(s) from the nominal model's solutions")
     q = np.array(cal.ik(y, **opts)[0], dtype=float)
@@ -197,11 +190,26 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
     return TargetSolution(q, err, ang, inside, (err <= tol) & (ang <= angle_tol) & inside & on, on)
 
 
-def _wrap_turns(cal, q, err, ang, lo, hi, errors, tol: float, angle_tol: float):
-    """Revolute joints brought within half a turn of the middle of their range ([-pi, pi] without limits) where
-    the model agrees: solutions may wander past a full turn (every model here is periodic in revolute joints;
-    the check keeps any that is not), and a joints file must read back (angles beyond a turn are taken for
-    degrees)."""
+def target_errors(cal, y: np.ndarray):
+    """``errors(q) -> (position error (M,), orientation error in degrees (M,), zero for positions)`` of ``cal``'s
+    predictions at ``q`` against the targets ``y`` (positions ``(M, m)`` or poses ``(M, 7)``)."""
+    m, pose = cal.robot.dim, y.shape[1] == 7
+
+    def errors(q):
+        from diffeocal.core.so3 import np_rotation_errors_deg
+
+        pred = cal.predict(q)
+        e = np.linalg.norm(pred[:, :m] - y[:, :m], axis=1)
+        return e, (np_rotation_errors_deg(pred[:, 3:], y[:, 3:]) if pose else np.zeros(len(q)))
+
+    return errors
+
+
+def _wrap_turns(cal, q, err, ang, lo, hi, errors, tol: float, angle_tol: float, centre=None):
+    """Revolute joints brought within half a turn of ``centre: (M, n)`` (default: the middle of their range,
+    [-pi, pi] without limits) where the model agrees: solutions may wander past a full turn (every model here is
+    periodic in revolute joints; the check keeps any that is not), and a joints file must read back (angles
+    beyond a turn are taken for degrees)."""
     wrap = np.asarray(cal.robot.revolute, dtype=bool)
     if not wrap.any():
         return q, err, ang
@@ -209,6 +217,8 @@ def _wrap_turns(cal, q, err, ang, lo, hi, errors, tol: float, angle_tol: float):
     qw = q.copy()
     bounded = np.isfinite(lo) & np.isfinite(hi)
     mid = np.where(bounded, 0.5 * (np.where(bounded, lo, 0.0) + np.where(bounded, hi, 0.0)), 0.0)[wrap]
+    if centre is not None:
+        mid = np.broadcast_to(np.asarray(centre, dtype=float), q.shape)[:, wrap]
     qw[:, wrap] = q[:, wrap] - 2 * np.pi * np.round((q[:, wrap] - mid) / (2 * np.pi))
     ew, aw = errors(qw)
     # "Agrees" up to rounding: an unreached target's error (metres off) changes in its last digits when a

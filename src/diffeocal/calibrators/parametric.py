@@ -36,7 +36,7 @@ from diffeocal.core.robust import flag, json_norms, leave_one_out, outlier_repor
 from diffeocal.robots.coupled import CoupledChain, inner
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.markers import MarkerChain, n_points, point_labels
-from diffeocal.robots.gravity import GRAVITY, ElasticChain, elastic, has_masses, lumped_labels
+from diffeocal.robots.gravity import DEFLECTION_STEPS, GRAVITY, ElasticChain, elastic, has_masses, lumped_labels
 from diffeocal.robots.planar import PlanarChain
 from diffeocal.robots.urdf import URDFChain
 
@@ -359,6 +359,19 @@ def _tilt_jacobian(model: ElasticChain, q):
     return J.reshape(q.shape[0], -1, model.bend.size)
 
 
+def _param_names(params) -> list[str]:
+    """``params`` (a group's or a label's name, or an iterable of them) as a list of names."""
+    names = [params] if isinstance(params, str) else None
+    if names is None:
+        try:
+            names = list(params)
+        except TypeError:
+            names = None
+    if names is None or not all(isinstance(p, str) for p in names):
+        raise ValueError(f"params must be a parameter group's name or a list of them, got {params!r:.80}")
+    return [str(p) for p in names]
+
+
 def _asks(params, group: str) -> bool:
     if params is None:
         return False
@@ -540,6 +553,10 @@ class ParametricCalibrator(Calibrator):
         ``sensor_from_base_`` is the identified motion and ``predict_in(q, "base")`` predicts in the robot's.
     rcond : singular values of the column-scaled Jacobian below ``rcond * s_max`` count as zero.
     tol : ``ftol = xtol = gtol`` of the LM solver; ``max_nfev``: its evaluation limit.
+    gravity, payload, elastic_mode, deflection_steps : the elastic stage's (``compliance``, ``lateral``,
+        ``anisotropic`` in ``params``): gravity in the base frame, the payload ``(mass, cx, cy, cz)``, ``masses`` or
+        ``lumped``, and the fixed-point steps of the deflection (``robots.gravity.DEFLECTION_STEPS``; model files
+        saved before the option hold 1).
 
     Attributes after ``fit``: ``robot_`` (the identified model, same class), ``params_``
     (label -> identified value; for a DH base, the correction), ``std_`` (label -> standard
@@ -553,23 +570,27 @@ class ParametricCalibrator(Calibrator):
 
     def __init__(self, robot, params: Sequence[str] | None = None, *, rcond: float = 1e-9, tol: float = 1e-15,
                  max_nfev: int = 200, task: str = "position", orientation_scale: float = 0.1, gravity=None,
-                 payload=None, elastic_mode: str | None = None):
+                 payload=None, elastic_mode: str | None = None, deflection_steps: int | None = None):
         self.robot = robot
         self.task, self.orientation_scale = task, orientation_scale
         self._check_task()
-        if params is not None and not (isinstance(params, str) or (
-                isinstance(params, (list, tuple)) and all(isinstance(p, str) for p in params))):
-            raise ValueError(f"params must be a parameter group's name or a list of them, got {params!r:.80}")
-        self.params = None if params is None else ([params] if isinstance(params, str) else list(params))
+        self.params = None if params is None else _param_names(params)
         self.rcond = number("rcond", rcond)
         self.tol = number("tol", tol)
         self.max_nfev = number("max_nfev", max_nfev, low=1, inclusive=True, integer=True)
         self.gravity = None if gravity is None else vector("gravity", gravity)
         self.payload = None if payload is None else vector("payload", payload)
         self.elastic_mode = elastic_mode
+        self.deflection_steps = number("deflection_steps", DEFLECTION_STEPS if deflection_steps is None else
+                                       deflection_steps, low=1, inclusive=True, high=20, integer=True)
+        if _wants_anisotropy(self.params) and not _asks(self.params, LATERAL):
+            raise ValueError(f"params {ANISOTROPIC!r} (the bending's anisotropy) needs {LATERAL!r} too (its isotropic "
+                             f"part): e.g. default,compliance,lateral,anisotropic")
         self.model0 = self._elastic_model() if wants_elastic(self.params) else robot
-        if self.model0 is robot and (gravity is not None or payload is not None or elastic_mode is not None):
-            raise ValueError("gravity, payload and elastic_mode set the elastic stage: add 'compliance' to params")
+        if self.model0 is robot and (gravity is not None or payload is not None or elastic_mode is not None
+                                     or deflection_steps is not None):
+            raise ValueError("gravity, payload, elastic_mode and deflection_steps set the elastic stage: add "
+                             "'compliance' to params")
         self.parameterization = parameterization(self.model0)
         sel = self.params if self.params is not None else self.parameterization.default_for(self.task)
         if "default" in sel and "default" not in self.parameterization.labels:  # the default, and more
@@ -588,7 +609,8 @@ class ParametricCalibrator(Calibrator):
             raise ValueError(f"params {ELASTIC!r} (joint compliance under gravity) needs a DH or URDF chain; "
                              f"{type(self.robot).__name__} has no elastic stage")
         return elastic(self.robot, mode, GRAVITY if self.gravity is None else self.gravity, self.payload,
-                       lateral=_asks(self.params, LATERAL), anisotropic=_wants_anisotropy(self.params))
+                       lateral=_asks(self.params, LATERAL), anisotropic=_wants_anisotropy(self.params),
+                       steps=self.deflection_steps)
 
     @property
     def elastic_(self) -> bool:
@@ -599,7 +621,8 @@ class ParametricCalibrator(Calibrator):
         cfg = {"params": self.params, "rcond": self.rcond, "tol": self.tol, "max_nfev": self.max_nfev,
                "task": self.task, "orientation_scale": self.orientation_scale}
         if self.elastic_:  # written only with the elastic stage: other configs stay as they were
-            cfg.update(gravity=self.gravity, payload=self.payload, elastic_mode=self.model0.mode)
+            cfg.update(gravity=self.gravity, payload=self.payload, elastic_mode=self.model0.mode,
+                       deflection_steps=self.deflection_steps)
         return cfg
 
     @property
@@ -983,6 +1006,8 @@ class ParametricCalibrator(Calibrator):
 
     @classmethod
     def _restore(cls, robot, config, report, arrays):
+        if "elastic_mode" in config:  # an elastic stage saved before deflection_steps: the one-step model
+            config = {"deflection_steps": 1, **config}
         est = cls(robot, **config)
         delta, std = arrays["delta"], arrays["std"]
         n = len(est.parameterization.labels)

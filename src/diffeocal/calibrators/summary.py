@@ -171,7 +171,8 @@ class FitSummary:
         accuracy, which the leave-one-out error estimates (on the real TIAGo set the linearized flow on the
         rigid frames fits 34 postures to 8.5e-12 m, against 3.3 mm left out)."""
         k = self.kernels
-        if k is None or k.loo_rms is None or not train_rms < INTERPOLATES * k.loo_rms:
+        # (positions only: a pose fit's leave-one-out error weighs the orientation in too)
+        if self.task != "position" or k is None or k.loo_rms is None or not train_rms < INTERPOLATES * k.loo_rms:
             return None
         return Note("info", f"the model passes through the measurements (training rms {train_rms:.2e} m, "
                             f"leave-one-out rms {k.loo_rms:.2e} m): its training error is no measure of accuracy; "

@@ -284,8 +284,8 @@ MODES = ("masses", "lumped")
 
 # Fixed-point steps of the deflection q_a = q + C tau(q_a) in a new elastic chain: each multiplies the error by
 # about C |d tau / d q| (the relative sag, 1e-2 at 10 mm of sag on a 1 m arm), so three leave ~1e-6 of it, where
-# one (the first-order model of chains saved before, ``steps`` absent from their specs) left 1e-2: 14 um of model
-# error on benchmarks/elastic.py's simulated arm, noise-free.
+# one (the first-order model of chains saved before, ``steps`` absent from their specs) left 1e-2
+# (tests/test_elastic.py: test_deflection_solves_the_fixed_point_and_old_specs_keep_one_step).
 DEFLECTION_STEPS = 3
 
 
