@@ -234,8 +234,9 @@ def run_simulated(n: int = 500, n_test: int = 100, sigma: float = 0.5e-3, sag: f
                                   "std": est.std_[lab] if np.isfinite(est.std_[lab]) else None,
                                   "estimable": lab in rep["estimable"]}
                 if f"lateral_d[{i}]" in est.params_:  # the 2x2's eigenvalues, beside the simulated pair
-                    b, d, c = (est.params_[f"{k}[{i}]"] for k in ("lateral", "lateral_d", "lateral_c"))
-                    row["lateral"]["pair"] = sorted([b + np.hypot(d, c), b - np.hypot(d, c)], reverse=True)
+                    mean, half, cross = (est.params_[f"{k}[{i}]"] for k in ("lateral", "lateral_d", "lateral_c"))
+                    spread = float(np.hypot(half, cross))
+                    row["lateral"]["pair"] = [mean + spread, mean - spread]
             rows_.append(row)
         identified[key] = rows_
     return {"n": n, "n_test": n_test, "sigma": sigma, "sag_stretched": sag, "bend_stretched": bend,
