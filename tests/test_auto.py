@@ -102,7 +102,8 @@ def test_auto_keeps_the_parametric_stage_where_the_data_cover_the_workspace():
 def test_auto_is_a_method_of_its_own():
     robot = PlanarChain((1.0, 0.5))
     assert resolve_method("auto", robot) == "auto"
-    est = make_calibrator("auto", robot, diffeo_options={"sigma": 1e-3})
+    with pytest.warns(UserWarning, match="the given sigma is not used"):  # auto selects sigma itself
+        est = make_calibrator("auto", robot, diffeo_options={"sigma": 1e-3})
     assert isinstance(est, AutoCalibrator) and est.options["auto"] is True
     with pytest.raises(ValueError, match="unknown method"):
         resolve_method("magic", robot)

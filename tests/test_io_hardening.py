@@ -398,7 +398,7 @@ def test_meta_json_not_an_object(model_file, tmp_path, meta, match):
     ({"arrays": ["delta", 3]}, r"'arrays' holds 3, not a name"),
     ({"arrays": ["delta", "delta", "std"]}, r"names an array twice"),
     ({"method": "x" * 1000}, r"unknown calibration method 'xxx"),
-    ({"config": {"params": 12}}, r"corrupt model file \(TypeError"),
+    ({"config": {"params": 12}}, r"corrupt model file \(ValueError: params must be a parameter group's name or a list of them, got 12\)"),
     ({"config": {"max_nfev": "many"}}, r"corrupt model file \("),
 ])
 def test_meta_json_field_types(model_file, tmp_path, change, match):
