@@ -319,10 +319,11 @@ def anisotropy_labels(robot) -> tuple[str, ...]:
 def bend_labels(model) -> tuple[str, ...]:
     """Labels of an elastic chain's ``bend``, flattened: ``lateral[i]`` per joint, or for an anisotropic one
     ``lateral[i], lateral_d[i], lateral_c[i]`` per joint."""
+    b = lateral_labels(model.chain)
     if not model.anisotropic:
-        return lateral_labels(model.chain)
-    return tuple(f"{k}[{i}]" for i in range(len(inner(model.chain).revolute))
-                 for k in (LATERAL, "lateral_d", "lateral_c"))
+        return b
+    dc = anisotropy_labels(model.chain)  # (d, c) per joint, interleaved
+    return tuple(lab for i, lateral in enumerate(b) for lab in (lateral, dc[2 * i], dc[2 * i + 1]))
 
 
 def _elastic(robot: ElasticChain) -> Parameterization:
