@@ -1,5 +1,7 @@
 """The ``auto`` method: spatial folds, blocked cross-validation, and the choice of the first stage."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -124,3 +126,26 @@ def test_converged_flows_are_the_model():
     assert c["nonlinear"]["converged"] and c["nonlinear"]["kept"] and c["method"].endswith("diffeo")
     stage = getattr(est.chosen_, "second_", est.chosen_)  # a parametric+ pipeline or the flows alone
     assert "check" not in c["nonlinear"] and stage.report_.momentum_growth <= 10
+
+
+def test_too_few_measurements_for_the_parametric_stage_leave_the_kernel_stage_alone():
+    """Three postures of a 3-joint planar arm give 6 equations for its 8 parameters: the parametric stage alone
+    refuses them, so auto fits the kernel stage on the nominal model and says why (before, the default refused
+    the file)."""
+    from diffeocal.calibrators import ParametricCalibrator
+
+    robot, real = PlanarChain((1.0, 0.5, 0.3)), PlanarChain((1.01, 0.49, 0.305), offsets=(0.01, -0.02, 0.0))
+    q = np.random.default_rng(2).uniform(-np.pi, np.pi, (4, 3))
+    y = np.asarray(jax.vmap(real.fk)(jnp.asarray(q)))
+    with pytest.raises(ValueError, match="6 equations for 8 parameters"):
+        ParametricCalibrator(robot).fit(q[:3], y[:3])
+    messages = []
+    est = AutoCalibrator(robot, nonlinear=False, progress=messages.append).fit(q[:3], y[:3])
+    c = est.choice_
+    assert c["base"] == "nominal" and c["candidates"] == ["nominal"] and c["method"] == "diffeo-linear"
+    assert "3 measurements give 6 equations for its 8 parameters" in c["reason"]
+    assert any("the parametric stage is left out" in m for m in messages), messages
+    nominal = np.linalg.norm(np.asarray(jax.vmap(robot.fk)(jnp.asarray(q[:3]))) - y[:3], axis=1).mean()
+    assert np.linalg.norm(est.predict(q[:3]) - y[:3], axis=1).mean() < nominal
+    four = AutoCalibrator(robot, nonlinear=False).fit(q, y)
+    assert "parametric" in four.choice_["candidates"]  # 8 equations: the parametric candidate is tried

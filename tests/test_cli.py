@@ -99,10 +99,18 @@ def test_calibrate_bad_csv_names_file_and_line(tmp_path):
     assert "line 7, column q2" in r.output and "bad.csv" in r.output
 
 
-def test_every_command_has_help():
-    for cmd in ("demo", "calibrate", "compare", "check", "predict", "evaluate", "ik", "fleet"):
-        r = runner.invoke(app, [cmd, "--help"])
-        assert r.exit_code == 0 and "Usage" in r.output
+def test_every_command_has_help_that_fits_80_columns():
+    # Rich's option tables cut words to "…" at 80 columns (an option's text got 20 of them); plain click wraps.
+    r = runner.invoke(app, ["--help"], terminal_width=80)
+    commands = [c for c in app.registered_commands]
+    assert r.exit_code == 0 and len(commands) >= 13
+    for c in commands:
+        name = c.name or c.callback.__name__
+        assert f"  {name}  " in r.output and not any(name in line and line.rstrip().endswith("...")
+                                                      for line in r.output.splitlines()), r.output
+        h = runner.invoke(app, [name, "--help"], terminal_width=80)
+        assert h.exit_code == 0 and "Usage" in h.output, h.output
+        assert "…" not in h.output and max(map(len, h.output.splitlines())) <= 80, (name, h.output)
 
 
 def test_calibrate_with_another_method_and_auto(workdir):

@@ -1,6 +1,8 @@
 """The command line in a real cell (issue: sensor frames, reports that say what they see): a nominal model in
 another frame than the measurements is named, hyperparameters on a limit of their search are reported."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -103,8 +105,19 @@ def test_values_on_a_limit_of_the_search_are_reported(rr, small_bench):
                                          "task_width": (0.01, 100.0)})
     assert ("gamma", "lower", pytest.approx(0.5, rel=0.01)) in [(p, s, v) for p, s, v, _, _ in sel.at_limits] or \
         ("gamma", "upper", pytest.approx(0.5, rel=0.01)) in [(p, s, v) for p, s, v, _, _ in sel.at_limits]
-    text = describe_limits(sel)
+    described = describe_limits(sel)
+    text = [t for t, _ in described]
     assert any(t.startswith("gamma 0.5") and "limit" in t for t in text)
+    # A gamma on its limit is information; the widest task kernel (a frame offset?) is a note to the user.
+    assert not any(worth for t, worth in described if t.startswith("gamma"))
+    wide = dataclasses.replace(sel, at_limits=(("joint_width", "lower", 0.2, 0.2, (0,)),
+                                               ("joint_width", "lower", 0.2, 0.2, (1,)),
+                                               ("task_width", "upper", 46.0, 46.0, ())))
+    assert describe_limits(wide, ["a", "b"]) == [
+        ("joint width of a, b 0.2 at its lower limit 0.2 (the widest joint kernels allowed: a joint width is the "
+         "torus kernel's concentration, larger is narrower)", False),
+        ("task width 46 at its upper limit 46 (the widest task kernel allowed: a correction nearly constant over "
+         "the workspace (a frame offset the nominal model lacks?))", True)]
     assert sel.to_dict()["at_limits"][0]["parameter"] in ("gamma", "joint_width", "task_width", "sigma")
     free = select_hyperparameters(rr, small_bench.x_train, small_bench.y_train, max_iter=0)
     assert all(p != "gamma" for p, *_ in free.at_limits)  # the paper's gamma = 8 starts inside its box

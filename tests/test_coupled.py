@@ -17,7 +17,7 @@ import yourdfpy
 from cli_matrix import invoke, run_every_command
 from diffeocal.calibrators import load_model
 from diffeocal.calibrators.parametric import ParametricCalibrator
-from diffeocal.io.data import write_measurements
+from diffeocal.io.data import write_csv, write_measurements
 from diffeocal.robots import DHChain, RobotSpecError, URDFChainError, from_spec, load_robot, ur5e
 from diffeocal.robots.coupled import CoupledChain, CouplingError, couplings, resolve
 from diffeocal.robots.gravity import (ElasticChain, elastic, gravity_torques, lumped_deflection, lumped_labels,
@@ -265,6 +265,7 @@ def test_lumped_deflection_of_coupled_joints(urdf_path):
                                C * gravity_torques(r, q, TILTED), rtol=1e-11, atol=1e-15)
 
 
+@pytest.mark.slow  # an identification study (about a minute on the 2-core VM)
 def test_lumped_and_bending_stages_fit_a_coupled_chain(urdf_path):
     """The lumped mode (no masses) and the lateral group through the fit's compiled residual and Jacobian."""
     r = load_robot(str(urdf_path))
@@ -383,3 +384,23 @@ def test_drift_refuses_calibrations_of_differently_coupled_robots(tmp_path):
     check_same_robot(SimpleNamespace(robot=a, task="position"), SimpleNamespace(robot=a, task="position"))
     with pytest.raises(ValueError, match="different couplings of the joints"):
         check_same_robot(SimpleNamespace(robot=a, task="position"), SimpleNamespace(robot=b, task="position"))
+
+
+def test_a_mimic_joints_column_is_named_as_one(urdf_path, tmp_path):
+    """A file that logs every moving joint, the mimic one (hip) included: refused, saying that hip follows the
+    others and how to read the file; with that --columns it calibrates."""
+    r = load_robot(str(urdf_path))
+    q = _sample(r, 20, 4)
+    moving = np.asarray(q @ r.A.T + r.b)  # every moving joint's angle, in the URDF's joint order
+    y = np.asarray(jax.vmap(r.fk)(jnp.asarray(q)))
+    cols = {n: moving[:, i] for i, n in enumerate(r.chain.joint_names)} | {c: y[:, i] for i, c in enumerate("xyz")}
+    write_csv(tmp_path / "all.csv", cols)
+    args = ("calibrate", "--robot", str(urdf_path), "--data", tmp_path / "all.csv", "--method", "parametric",
+            "--out", tmp_path / "m.dcal")
+    out = invoke(*args)
+    text = " ".join(out.output.split())
+    assert out.exit_code == 2 and "unexpected column(s) hip" in text, text
+    assert "hip is a coupled (mimic) joint" in text and f"--columns 'q={','.join(r.joint_names)}'" in text, text
+    assert not (tmp_path / "m.dcal").exists()
+    ok = invoke(*args, "--columns", f"q={','.join(r.joint_names)}")
+    assert ok.exit_code == 0, ok.output

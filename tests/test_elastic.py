@@ -241,6 +241,7 @@ def test_compliances_recovered_noise_free(elastic_data):
 BEND = np.array([1e-4, 3e-4, 2e-4, 5e-4])  # rad/(N m): a few millimetres of bending at reach
 
 
+@pytest.mark.slow  # an identification study (about a minute on the 2-core VM)
 def test_lateral_compliances_recovered_noise_free(tmp_path):
     r, rng, measure, C = _elastic_arm(bend=BEND)
     q = rng.uniform(-2.5, 2.5, (60, N))
@@ -289,6 +290,7 @@ def test_anisotropic_tilts_contain_the_isotropic_ones_and_are_linear_in_the_2x2(
     np.testing.assert_allclose(np.sum(base_tilts * axes, axis=1), 0.0, atol=1e-15)
 
 
+@pytest.mark.slow  # an identification study (about a minute on the 2-core VM)
 def test_anisotropic_bending_recovered_noise_free():
     """Bending stiffer one way than the other across each axis: the isotropic model leaves its part unexplained,
     the 2x2 (``lateral`` with ``anisotropic``) fits it to rounding and recovers it."""

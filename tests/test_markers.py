@@ -156,6 +156,7 @@ def test_parametric_recovers_geometry_noise_free():
     assert error_norms(cal.predict(qt), _measure(truth, qt), 3).max() < 1e-9
 
 
+@pytest.mark.slow  # an accuracy study (20 s on the 2-core VM)
 def test_three_markers_beat_one_for_the_same_postures():
     """With few postures and noise, three markers per posture identify the geometry better than one: marker 1's
     held-out error of the joint fit is below that of the fit on marker 1 alone."""

@@ -77,6 +77,11 @@ def test_kernel_stage_alone_and_limits():
     assert np.all(np.diff(res.variance) < 0) and res.variance[0] < 1
     with pytest.raises(ValueError, match="joint 1 has no usable limits"):
         joint_limits(ARM, [(1.0, 0.0), (0.0, 1.0)])
+    from diffeocal.robots import DHChain
+
+    slide = DHChain(a=[0.3, 0.0], alpha=[0.0, 0.0], d=[0.0, 0.0], theta=[0.0, 0.0], revolute=(True, False))
+    with pytest.raises(ValueError, match=r"joint 2 has no usable limits \(none given\): give limits=\[\(lo, hi\)"):
+        joint_limits(slide)
     # a revolute range wider than a turn (a URDF's degrees read as radians): one turn about its middle
     lo, hi = joint_limits(ARM, [(-170.0, 170.0), (1.0, 9.0)])
     np.testing.assert_allclose(lo, [-np.pi, 5.0 - np.pi])
@@ -95,6 +100,12 @@ def test_cli_plan_from_candidates(tmp_path):
     r = runner.invoke(app, ["plan", "--robot", "planar-rr", "--n", "3", "--out", str(tmp_path / "s.csv"),
                             "--samples", "200", "--limits", "-1:1"])
     assert r.exit_code != 0 and "--limits needs lo:hi for each of the 2 joints" in r.output
+    # --degrees: the limits too are degrees, as the CSV written
+    r = runner.invoke(app, ["plan", "--robot", "planar-rr", "--n", "5", "--out", str(tmp_path / "d.csv"),
+                            "--samples", "300", "--limits", "-30:30,60:90", "--degrees"])
+    assert r.exit_code == 0, r.output
+    q = np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1)
+    assert np.all(np.abs(q[:, 0]) <= 30) and np.all((q[:, 1] >= 60) & (q[:, 1] <= 90)) and np.ptp(q[:, 0]) > 10
 
 
 def test_both_criteria_plan_alike_on_the_planar_arm_and_arguments_are_checked(planned):

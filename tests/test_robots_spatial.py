@@ -138,6 +138,35 @@ def test_ur5e_known_pose():
                                [0.4318 + 0.0203, -0.15005, 0.672 + 0.4318], atol=1e-15)
 
 
+
+@pytest.mark.parametrize("modified", [False, True])
+def test_dh_closed_form_links_are_the_matrix_products(modified):
+    """The untilted chain composes each joint by rotating its frame's axes; the tilted path multiplies the 4x4
+    matrices of the convention: with zero tilts they agree, for revolute and prismatic joints, a base and a tool."""
+    rng = np.random.default_rng(3)
+    n = 5
+    base = np.eye(4)
+    base[:3, :3] = np.asarray(jax.scipy.linalg.expm(jnp.array([[0, -0.3, 0.2], [0.3, 0, -0.1], [-0.2, 0.1, 0]])))
+    base[:3, 3] = [0.1, -0.2, 0.3]
+    r = DHChain(a=rng.uniform(-0.3, 0.3, n), alpha=rng.uniform(-np.pi, np.pi, n), d=rng.uniform(-0.2, 0.2, n),
+                theta=rng.uniform(-np.pi, np.pi, n), revolute=(True, False, True, True, False), modified=modified,
+                base=base, tool=(0.01, 0.02, 0.05), tool_rpy=(0.1, -0.2, 0.3))
+    for q in rng.uniform(-2.0, 2.0, (4, n)):
+        fast = np.asarray(r.transform(jnp.asarray(q)))
+        slow = np.asarray(r.transform(jnp.asarray(q), jnp.zeros((n, 3))))
+        np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(fast[3], [0.0, 0.0, 0.0, 1.0], atol=0)
+        np.testing.assert_allclose(fast[:3, :3] @ fast[:3, :3].T, np.eye(3), atol=1e-14)
+
+def test_dh_chain_joints_are_revolute_unless_said():
+    planar = DHChain(a=[0.1, 0.2], alpha=[0.0, 0.0], d=[0.0, 0.0], theta=[0.0, 0.0])
+    assert planar.revolute == (True, True)
+    np.testing.assert_allclose(np.asarray(planar.fk(jnp.array([0.0, np.pi / 2]))), [0.1, 0.2, 0.0], atol=1e-15)
+    slide = DHChain(a=[0.1, 0.0], alpha=[0.0, 0.0], d=[0.0, 0.0], theta=[0.0, 0.0], revolute=(True, False))
+    np.testing.assert_allclose(np.asarray(slide.fk(jnp.array([0.0, 0.3]))), [0.1, 0.0, 0.3], atol=1e-15)
+    with pytest.raises(ValueError, match="one entry per joint"):
+        DHChain(a=[0.1, 0.2], alpha=[0.0, 0.0], d=[0.0, 0.0], theta=[0.0, 0.0], revolute=(True,))
+
 # --- JAX: jit, vmap, jacfwd, pytrees ---------------------------------------------------------------
 
 def models(ur5e_urdf, tiago_chain):

@@ -215,6 +215,26 @@ def test_irls_reaches_a_fixed_point(rr, planted, clean):
     np.testing.assert_allclose(weights(u, "cauchy", rw.constant), rw.weights, atol=1e-5)
 
 
+def test_too_few_measurements_keep_their_weights_unless_the_noise_is_given(rr, planted, clean):
+    """Below MIN_ROWS_TO_FLAG rows the median residual is no scale: a planted gross error among 5 measurements
+    keeps weight 1 and is not flagged; with the noise given, the same rows are judged against it."""
+    from diffeocal.core.robust import MIN_ROWS_TO_FLAG
+
+    bench, y, idx = planted
+    rows = np.r_[idx[:1], [i for i in range(len(y)) if i not in idx][:4]]
+    assert rows.size < MIN_ROWS_TO_FLAG
+    x = jnp.asarray(bench.x_train[rows])
+    G = np.asarray(induced_gram(rr, clean.deformation, x))
+    r = y[rows] - np.asarray(jax.vmap(rr.fk)(x))
+    s2 = clean.hyperparameters["sigma"] ** 2
+    for loss in ("huber", "cauchy", "squared"):
+        rw = irls(G, r, s2, loss)
+        np.testing.assert_array_equal(rw.weights, 1.0)
+        assert rw.outliers == [] and rw.converged
+    known = irls(G, r, s2, "cauchy", noise=NOISE)
+    assert known.weights[0] < 0.5 and 0 in known.outliers
+
+
 def test_excluded_measurements_stay_out_and_are_judged_by_the_others(rr, planted, clean):
     """``excluded`` points keep the weight EXCLUDED and stay flagged; the scale comes from the others; an
     excluded point's residual is its prediction's from the others (refitting without it)."""

@@ -93,9 +93,10 @@ def joint_limits(robot, limits=None) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = sampling_range(lo, hi, robot.revolute)
     bad = np.flatnonzero(~np.isfinite(lo) | ~np.isfinite(hi) | (hi <= lo))
     if bad.size:
-        raise ValueError(f"joint {int(bad[0]) + 1} has no usable limits ({lo[bad[0]]}, {hi[bad[0]]}): give limits "
-                         f"(lo, hi) for every joint (prismatic joints need them; --limits lo:hi,... on the command "
-                         f"line)")
+        j = int(bad[0])
+        given = "none given" if np.isnan(lo[j]) or np.isnan(hi[j]) else f"{lo[j]}, {hi[j]}"
+        raise ValueError(f"joint {j + 1} has no usable limits ({given}): give limits=[(lo, hi), ...] for every joint "
+                         f"(prismatic joints need them; --limits lo:hi,... on the command line)")
     return lo, hi
 
 
@@ -163,13 +164,13 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
         stage = getattr(model, "chosen_", model)
         stage = getattr(stage, "second_", stage)
         if not hasattr(stage, "deformation"):
-            raise ValueError(f"--model: a {model.method} model has no kernel stage to plan for; plan with the "
-                             f"default kernels (leave --model out)")
+            raise ValueError(f"model: a {model.method} model has no kernel stage to plan for; plan with the "
+                             f"default kernels (model=None; on the command line, leave --model out)")
         mr = stage.robot
         if (mr.n_joints, mr.dim, tuple(mr.revolute)) != (robot.n_joints, robot.dim, tuple(robot.revolute)):
             kind = lambda r: (f"{r.n_joints} joints ({sum(r.revolute)} revolute) and {r.dim}-D "  # noqa: E731
                               f"{'positions' if r.dim in (2, 3) else 'points'}")
-            raise ValueError(f"--model: the model is of another robot ({type(mr).__name__}, {kind(mr)}) than the one "
+            raise ValueError(f"model: the model is of another robot ({type(mr).__name__}, {kind(mr)}) than the one "
                              f"to plan for ({type(robot).__name__}, {kind(robot)})")
         h = stage.hyperparameters
         kernels = {k: h[k] for k in ("joint_width", "task_width", "gamma")}

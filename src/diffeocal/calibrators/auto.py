@@ -325,16 +325,20 @@ class AutoCalibrator(Calibrator):
         lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
         say = progress_of(self.options)
         elastic = self._elastic_for(q.shape[0], y.shape[1])
-        tried = [b for b, on in (("parametric", self.has_parametric), ("elastic", "params" in elastic),
+        too_few = self._too_few_for_parametric(q.shape[0])
+        use_parametric = self.has_parametric and too_few is None
+        tried = [b for b, on in (("parametric", use_parametric), ("elastic", "params" in elastic),
                                  ("nominal", True)) if on]
 
         def step(base: str, what: str) -> None:
             say(f"candidate {tried.index(base) + 1} of {len(tried)}: {what}" if len(tried) > 1 else what)
 
         cands = {}  # base -> (parametric stage or None, linearized model)
-        if self.has_parametric:
+        if use_parametric:
             step("parametric", "the parametric stage, then the linearized model on it")
-        par = self._stage1().fit(q, y) if self.has_parametric else None
+        elif too_few:
+            say(too_few)
+        par = self._stage1().fit(q, y) if use_parametric else None
         nominal_opts = lin_opts
         if par is not None:
             # The geometry re-identified under the selected kernels (hybrid.generalized).
@@ -362,7 +366,8 @@ class AutoCalibrator(Calibrator):
         choice = {"candidates": list(cands), "folds": self.folds, "elastic": elastic}
         if len(cands) == 1:
             base = "nominal"
-            choice["reason"] = "the robot has no parameterization: the nonlinear fit on the nominal model"
+            choice["reason"] = (f"{too_few}: the kernel stage on the nominal model" if too_few else
+                                "the robot has no parameterization: the nonlinear fit on the nominal model")
         else:
             base, why = self._cross_validate(q, y, cands, choice)
             choice["reason"] = why
@@ -410,6 +415,19 @@ class AutoCalibrator(Calibrator):
                             f"({loo:.2e} m)")
         record["kept"] = True
         return record, None
+
+    def _too_few_for_parametric(self, n: int) -> str | None:
+        """Why ``n`` measurements cannot identify the parametric candidate (fewer equations than its parameters),
+        or None: then the kernel stage on the nominal model is the only candidate, where the parametric stage
+        alone would refuse the data (five postures of a 4-joint DH arm: 15 equations for 25 parameters)."""
+        if not self.has_parametric:
+            return None
+        stage = self._stage1()
+        n_eq, n_par = n * stage.tangent_dim, int(stage.mask.sum())
+        if n_eq >= n_par:
+            return None
+        return (f"the parametric stage is left out: {n} measurements give {n_eq} equations for its {n_par} "
+                f"parameters")
 
     def _elastic_for(self, n: int, m: int) -> dict:
         """``elastic_plan`` for ``n`` measurements of ``m`` coordinates: skipped where a training split of the

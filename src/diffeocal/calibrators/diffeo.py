@@ -343,14 +343,15 @@ class DiffeoCalibrator(Calibrator):
 
         base = super().summary()
         h, sel = self.hyperparameters, getattr(self, "selection_", None)
+        limits = () if sel is None else describe_limits(sel, getattr(self.robot, "joint_names", None))
         kernels = Kernels(tuple(float(v) for v in np.broadcast_to(np.asarray(h["joint_width"], dtype=float),
                                                                  (self.robot.n_joints,))),
                           float(h["task_width"]), float(h["gamma"]), float(h["sigma"]),
                           # several markers: the selection's objective is over all 3P coordinates, printed per point
                           loo_rms=None if sel is None else sel.loo_rms / np.sqrt(n_points(self.robot)),
                           noise=None if sel is None else self.noise_,
-                          at_limits=() if sel is None else tuple(describe_limits(sel, getattr(self.robot, "joint_names",
-                                                                                              None))))
+                          at_limits=tuple(t for t, worth in limits if worth),
+                          bounded=tuple(t for t, worth in limits if not worth))
         rep, robust = getattr(self, "report_", None), getattr(self, "robust_", None)
         # The squared loss's flags of kernels given, not selected, are not reported: with the paper's widths they
         # flag a fifth of a noise-free grid (its singular postures), which the user would take for bad data.

@@ -163,7 +163,6 @@ def solve_targets(cal, y, *, elbow: int | None = None, tol: float = 1e-6, angle_
     within half a turn of the middle of their range where the model agrees. ``progress(message)`` hears each
     pass (a pass over 80 pose targets takes seconds)."""
     y = np.asarray(y, dtype=float)
-    pose = y.shape[1] == 7
     say = progress or (lambda message: None)
     opts = _start(cal, y, elbow)
     errors = target_errors(cal, y)

@@ -60,7 +60,8 @@ class Parameters:
 class Kernels:
     """The kernel stage's hyperparameters: ``joint_width`` (per joint), ``task_width`` (m^2), ``gamma``,
     ``sigma`` (m), the leave-one-out RMS that chose them (None where given, not chosen), the noise estimate
-    per coordinate, the phrases for values on a limit of the search."""
+    per coordinate, the phrases for values on a limit of the search (``core.hyper.describe_limits``: ``at_limits``
+    the noteworthy ones, ``bounded`` the others)."""
 
     joint_width: tuple[float, ...]
     task_width: float
@@ -69,6 +70,7 @@ class Kernels:
     loo_rms: float | None = None
     noise: float | None = None
     at_limits: tuple[str, ...] = ()
+    bounded: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -121,6 +123,8 @@ class FitSummary:
                 out.append(Note("info", f"chosen: joint widths [{jw}], task width {k.task_width:.4g} m^2, gamma "
                                         f"{k.gamma:.4g}, sigma {k.sigma:.3g} m; leave-one-out rms {k.loo_rms:.3e} m"
                                         f"{noise}"))
+            if k.bounded:
+                out.append(Note("info", f"on a limit of the search: {'; '.join(k.bounded)}"))
             if k.at_limits:
                 out.append(Note("note", f"on a limit of the search: {'; '.join(k.at_limits)}. Values on a limit "
                                         f"mean that the kernels or their limits do not suit these data (the limits "

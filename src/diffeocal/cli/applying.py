@@ -52,7 +52,7 @@ def _warn_extrapolation(cal, meas) -> None:
                           f"{shown}; the calibration is not to be trusted there", highlight=False, soft_wrap=True)
 
 
-@app.command()
+@app.command(short_help="Calibrated forward kinematics (and Jacobians, --std) of a CSV.")
 @_friendly_errors
 def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
             joints: Path = typer.Option(..., help="CSV with columns q1..qn (other columns are ignored)."),
@@ -100,7 +100,7 @@ def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
     console.print(f"wrote {len(y)} rows to {out} ({frame.value} frame, {units.value})", highlight=False)
 
 
-@app.command()
+@app.command(short_help="Errors of the nominal and the calibrated model on measurements.")
 @_friendly_errors
 def evaluate(model: Path = typer.Option(..., help="Model file (.dcal)."),
              data: Path = typer.Option(..., help="Test " + DATA_HELP),
@@ -171,7 +171,7 @@ def _targets_in_model_frame(cal, tg, path: Path, frame: str, what: str, ignore_o
     return np_apply_frame(S, tg.y)
 
 
-@app.command()
+@app.command(short_help="Joint targets that put the real arm where you mean.")
 @_friendly_errors
 def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
        targets: Path = typer.Option(..., help="CSV with columns x,y (planar arms), x,y,z (spatial arms) or "
@@ -237,7 +237,7 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
 NEAR_MISS = 10.0  # ik: misses within this factor of the tolerance are precision, not reach
 
 
-@app.command()
+@app.command(short_help="Correct a robot program so that the real robot goes there.")
 @_friendly_errors
 def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
                targets: Optional[Path] = typer.Option(None, help="Cartesian program: CSV with x,y[,z] (or "
@@ -391,7 +391,7 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
                          if res.correction is not None else {})} for i in range(len(q))]})
 
 
-@app.command()
+@app.command(short_help="Write a corrected URDF or DH table for robot software.")
 @_friendly_errors
 def export(model: Path = typer.Option(..., help="Model file (.dcal) with a parametric stage (parametric, rigid, "
                                       "parametric+X, rigid+X)."),
@@ -402,9 +402,9 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
            robot: Optional[Path] = typer.Option(None, help="--format urdf on a URDF robot: the robot's URDF file to "
                                                 "correct (meshes, other branches and limits kept); without it a "
                                                 "URDF of the chain alone is written."),
-           data: Optional[Path] = typer.Option(None, help="Held-out " + DATA_HELP + " The exported model's error "
-                                               "is compared with the full calibration's on it (default: the training "
-                                               "errors the model file keeps)."),
+           data: Optional[Path] = typer.Option(None, help=DATA_HELP + " The exported model's error is compared with the "
+                                               "full calibration's on it; measurements left out of the fit say more "
+                                               "(default: the training errors the model file keeps)."),
            sensor_link: str = typer.Option("measurement_frame", help="URDF: name of the added link of the "
                                            "measurements' (sensor) frame, a child of the base link."),
            tool_link: str = typer.Option("measured_point", help="URDF: name of the added link at the measured "
@@ -466,15 +466,15 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
             raise ValueError(f"{data} has orientation columns, but this {cal.method} model predicts positions only; "
                              f"pass --ignore-orientation")
         acc = exported_accuracy(cal, meas.q, meas.y)
-        console.print(_stats_table(f"Held-out position error on {meas.q.shape[0]} measurements of {data}",
+        console.print(_stats_table(f"Position error on {meas.q.shape[0]} measurements of {data}",
                                    {"exported (geometric)": acc["exported"], f"full ({cal.method})": acc["full"]},
                                    s, u))
         if "exported_deg" in acc:
-            console.print(_stats_table("Held-out orientation error", {"exported (geometric)": acc["exported_deg"],
+            console.print(_stats_table("Orientation error", {"exported (geometric)": acc["exported_deg"],
                                                                       f"full ({cal.method})": acc["full_deg"]}, 1.0,
                                        "deg"))
         ratio = acc["exported"]["mean"] / max(acc["full"]["mean"], 1e-300)
-        console.print(f"  the exported model's mean held-out error is {ratio:.3g}x the full calibration's",
+        console.print(f"  the exported model's mean error on {data.name} is {ratio:.3g}x the full calibration's",
                       highlight=False)
     else:
         tr = training_rms(cal)

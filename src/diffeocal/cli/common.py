@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import os
 import sys
 import time
@@ -19,7 +20,7 @@ from diffeocal.cli._runtime import _Interrupt, _Options, console, err_console
 from diffeocal.cli.options import _lines
 
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="Robot kinematic calibration by diffeomorphisms: k1 = psi o k0 o chi.")
 
 
@@ -137,20 +138,46 @@ def _main_options(cache: bool = typer.Option(True, "--cache/--no-cache", help="K
     _Options.cache = cache
 
 
+def _mimic_hint(robot, message: str) -> str:
+    """For an unexpected column that is a coupled (URDF ``<mimic>``) joint: that it follows the independent ones,
+    and the ``--columns`` that reads the file; else nothing."""
+    from diffeocal.robots.coupled import CoupledChain
+
+    coupled = robot
+    while coupled is not None and not isinstance(coupled, CoupledChain):  # (markers or an elastic chain around it)
+        coupled = vars(coupled).get("chain") if hasattr(coupled, "__dict__") else None
+    if "unexpected column" not in message or coupled is None:
+        return ""
+    try:
+        moving, free = list(coupled.chain.joint_names), list(coupled.joint_names)
+    except AttributeError:
+        return ""
+    followers = [n for n in moving if n not in free and re.search(rf"\b{re.escape(n)}\b", message.split(";")[0])]
+    if not followers:
+        return ""
+    return (f". {', '.join(followers)} {'is a coupled (mimic) joint' if len(followers) == 1 else 'are coupled (mimic) joints'} "
+            f"that the robot moves with the others, not a coordinate of its own: leave the column out, or read the "
+            f"file with --columns 'q={','.join(free)}' (positions by their usual names)")
+
+
 def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orientation=False, quiet=False,
           exclude=None, **kw):
     """Read a measurement CSV for ``robot`` and say which columns came from where when they were renamed."""
     from diffeocal.io.data import angle_limit, read_measurements
 
+    from diffeocal.io.data import DataFileError
+
     kw.setdefault("reach", robot.reach)
     kw.setdefault("angle_limit", angle_limit(robot))
-    meas = read_measurements(path, robot.n_joints, robot.dim, revolute=robot.revolute, degrees=degrees, units=units,
-                             columns=columns, joint_names=getattr(robot, "joint_names", None),
-                             orientation="ignore" if ignore_orientation else "auto", exclude_lines=_lines(exclude),
-                             **kw)
+    try:
+        meas = read_measurements(path, robot.n_joints, robot.dim, revolute=robot.revolute, degrees=degrees,
+                                 units=units, columns=columns, joint_names=getattr(robot, "joint_names", None),
+                                 orientation="ignore" if ignore_orientation else "auto",
+                                 exclude_lines=_lines(exclude), **kw)
+    except DataFileError as e:
+        raise DataFileError(f"{e}{_mimic_hint(robot, str(e))}") from None
     if meas.pose:
         from diffeocal.calibrators.frames import scalar_last_evidence
-        from diffeocal.io.data import DataFileError
 
         found = scalar_last_evidence(robot, meas.q, meas.y[:, 3:7])
         if found:

@@ -24,7 +24,7 @@ from diffeocal.cli.options import (CONTROL_POINTS_HELP, DATA_FRAME_HELP, DATA_HE
 from diffeocal.io.atomic import check_outputs
 
 
-@app.command()
+@app.command(short_help="The paper's planar RR benchmark on built-in data.")
 @_friendly_errors
 def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figures, results.json and the model."),
          figures: bool = typer.Option(True, help="Write the PNG figures."),
@@ -66,7 +66,7 @@ def demo(out: Path = typer.Option(Path("demo"), "--out", help="Folder for figure
                   highlight=False)
 
 
-@app.command()
+@app.command(short_help="Fit a calibrated model to measurements and save it.")
 @_friendly_errors
 def calibrate(
     robot: str = typer.Option(..., help=ROBOT_HELP),
@@ -240,7 +240,7 @@ def _write_uncertainty_map(cal, meas, path: Path) -> None:
                   highlight=False)
 
 
-@app.command()
+@app.command(short_help="Score every method on the same data (or --folds).")
 @_friendly_errors
 def compare(
     robot: str = typer.Option(..., help="Robot, as for calibrate."),
@@ -349,7 +349,7 @@ def compare(
                   highlight=False)
 
 
-@app.command()
+@app.command(short_help="List suspicious measurements before calibrating.")
 @_friendly_errors
 def check(
     robot: str = typer.Option(..., help=ROBOT_HELP),
@@ -460,8 +460,9 @@ def check(
             **({"loo_position": rep["loo_position"], "loo_orientation": rep["loo_orientation"]} if pose else {})})
 
 
-def _parse_limits(text: str, n: int) -> list[tuple[float, float]]:
-    """``--limits lo:hi,lo:hi,...`` (one pair per joint, radians or metres) as pairs."""
+def _parse_limits(text: str, n: int, degrees_of=None) -> list[tuple[float, float]]:
+    """``--limits lo:hi,lo:hi,...`` (one pair per joint, radians or metres) as pairs; the joints where
+    ``degrees_of`` (a flag per joint) is true are given in degrees and returned in radians."""
     parts = [p.strip() for p in text.split(",") if p.strip()]
     if len(parts) != n:
         raise ValueError(f"--limits needs lo:hi for each of the {n} joints, got {len(parts)}: {text!r}")
@@ -471,11 +472,13 @@ def _parse_limits(text: str, n: int) -> list[tuple[float, float]]:
             lo, hi = (float(v) for v in p.split(":"))
         except ValueError:
             raise ValueError(f"--limits: joint {i + 1} must be lo:hi (two numbers), got {p!r}") from None
+        if degrees_of is not None and degrees_of[i]:
+            lo, hi = np.deg2rad(lo), np.deg2rad(hi)
         out.append((lo, hi))
     return out
 
 
-@app.command()
+@app.command(short_help="Plan the postures to measure, best first.")
 @_friendly_errors
 def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
          n: int = typer.Option(..., "--n", help="Postures to plan."),
@@ -485,8 +488,8 @@ def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
                                                    "tracker's sight) to choose from; nothing else is proposed."),
          samples: int = typer.Option(20000, help="Without --candidates: postures drawn uniformly within the joint "
                                      "limits."),
-         limits: Optional[str] = typer.Option(None, help="Joint limits lo:hi,... (radians or metres; default: the "
-                                              "URDF's, else one turn for revolute joints)."),
+         limits: Optional[str] = typer.Option(None, help="Joint limits lo:hi,... (radians or metres, degrees with "
+                                              "--degrees; default: the URDF's, else one turn for revolute joints)."),
          existing: Optional[Path] = typer.Option(None, help="CSV of postures measured already (q1..qn)."),
          model: Optional[Path] = typer.Option(None, help="A prior model (.dcal) whose kernels to plan with (default: "
                                               "kernels at the robot's scale)."),
@@ -517,7 +520,8 @@ def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
         E = _read(existing, k0, columns=columns, degrees=degrees, positions="ignore", reach=None).q
     t0 = time.perf_counter()
     res = make_plan(k0, n, candidates=C, samples=samples,
-                    limits=_parse_limits(limits, k0.n_joints) if limits else None, existing=E, model=cal,
+                    limits=_parse_limits(limits, k0.n_joints, k0.revolute if degrees else None) if limits else None,
+                    existing=E, model=cal,
                     task="pose" if poses else "position", seed=seed, criterion=criterion, progress=_phases(t0))
     q = res.q.copy()
     if degrees:

@@ -40,7 +40,7 @@ def _significance_text(sig, what: str) -> str:
             f"under no change); p = {sig.p_value:.3g} ({how})")
 
 
-@app.command()
+@app.command(short_help="Has the robot changed between two calibrations?")
 @_friendly_errors
 def drift(model: list[Path] = typer.Option(..., "--model", help="Model file (.dcal); give two: --model a.dcal "
                                            "--model b.dcal (two calibrations of one robot, the older first)."),
@@ -131,7 +131,7 @@ def drift(model: list[Path] = typer.Option(..., "--model", help="Model file (.dc
         raise typer.Exit(1)
 
 
-@app.command()
+@app.command(short_help="Is the robot still within its calibration?")
 @_friendly_errors
 def validate(model: Path = typer.Option(..., help="Model file (.dcal)."),
              data: Path = typer.Option(..., help="New " + DATA_HELP + " In the model's (sensor) frame."),
@@ -199,7 +199,7 @@ def validate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         raise typer.Exit(1)
 
 
-@app.command()
+@app.command(short_help="Calibrate one model per file on a Dask cluster.")
 @_friendly_errors
 def fleet(data_dir: Path = typer.Option(..., "--data-dir", help="Folder of measurement files, one robot each."),
           robot: str = typer.Option(..., help="The robots' type: " + ROBOT_HELP),

@@ -344,18 +344,28 @@ _LIMIT_MEANING = {
     ("sigma", "lower"): "the fit interpolates (noise-free data?)",
     ("sigma", "upper"): "the data term is as weak as allowed: the correction is smoothed away",
 }
+# The limits that say something about the data or the nominal model a user can act on; the others (smooth
+# errors end on the widest joint kernels and the least gamma on most clean fits) are reported as information.
+NOTEWORTHY_LIMITS = frozenset({("task_width", "upper"), ("sigma", "upper")})
 
 
-def describe_limits(selection: Selection, joint_names=None) -> list[str]:
-    """One phrase per value of ``selection`` on a limit of its search, e.g. ``"gamma 0.1 at its lower limit (the
-    least weight of the joint-space deformation)"``."""
-    out = []
+def describe_limits(selection: Selection, joint_names=None) -> list[tuple[str, bool]]:
+    """One ``(phrase, noteworthy)`` per parameter and side of ``selection`` on a limit of its search, e.g.
+    ``("gamma 0.1 at its lower limit (the least weight of the joint-space deformation)", False)``; the joint
+    widths on one side are one phrase. ``noteworthy``: in :data:`NOTEWORTHY_LIMITS`."""
+    groups: dict[tuple[str, str], list] = {}
     for name, side, value, limit, joints in selection.at_limits:
+        groups.setdefault((name, side), []).append((value, limit, joints))
+    out = []
+    for (name, side), items in groups.items():
         label = name.replace("_", " ")
+        joints = [j for _, _, js in items for j in js]
         if joints:
             names = [joint_names[j] if joint_names else f"q{j + 1}" for j in joints]
             label += f" of {', '.join(names)}"
-        out.append(f"{label} {value:.3g} at its {side} limit {limit:.3g} ({_LIMIT_MEANING[(name, side)]})")
+        value, limit = items[0][0], items[0][1]
+        out.append((f"{label} {value:.3g} at its {side} limit {limit:.3g} ({_LIMIT_MEANING[(name, side)]})",
+                    (name, side) in NOTEWORTHY_LIMITS))
     return out
 
 

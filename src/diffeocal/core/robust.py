@@ -252,7 +252,8 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
     flagged; their residuals are their predictions' from the others.
     The Cauchy loss is not convex (its fixed points depend on the start), so unless ``start`` weights
     are given it starts from the Huber fixed point (convex: unique). ``min_weight`` keeps ``sigma_i^2``
-    finite. ``points`` measured points per posture are judged by their RMS (module docstring)."""
+    finite. ``points`` measured points per posture are judged by their RMS (module docstring). Without ``noise``,
+    fewer than :data:`MIN_ROWS_TO_FLAG` measurements keep weight 1 and none is flagged."""
     check_loss(loss)
     r = np.asarray(r, dtype=float)
     n, m = r.shape[0], point_dimension(r.shape[1], points)
@@ -269,13 +270,19 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
         w = np.ones(n)
     w[out] = EXCLUDED
     converged, it = loss == "squared", 0
+    # As in flag: without a given noise, the median of so few residuals is no scale to judge them by (five exact
+    # postures of a planar arm had one down-weighted to a 0.13 m training error), so they keep their weights.
+    few = noise is None and n - int(out.sum()) < MIN_ROWS_TO_FLAG
+    if few:
+        w = np.where(out, EXCLUDED, 1.0)
+        converged = True
     for it in range(1, max_iter + 1):
         e, v = loo_standardized(G, r, sigma2 / w)
         z, errors, _ = judged(e, v, points)
         s = float(noise) if noise is not None else median_scale(z[~out], m)
         s = max(s, 1e-300)
         u = z / s
-        if loss == "squared":
+        if loss == "squared" or few:
             break
         w_new = np.where(out, EXCLUDED, np.maximum(weights(u, loss, k), min_weight))
         delta = float(np.max(np.abs(w_new - w)))
@@ -283,7 +290,7 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
         if delta < tol:
             converged = True
             break
-    flags = out | ((u > thr) & (errors > OUTLIER_FLOOR))
+    flags = out | (~few & (u > thr) & (errors > OUTLIER_FLOOR))
     return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(flags)], thr, it, converged, v, errors)
 
 

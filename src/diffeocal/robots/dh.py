@@ -29,6 +29,23 @@ def _trans(x, y, z):
     return jnp.array([[1.0, 0.0, 0.0, x], [0.0, 1.0, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
 
 
+def _link(frame: tuple, th, d, a, alpha, modified: bool) -> tuple:
+    """A frame ``(x, y, z, p)`` (its axes and origin, in the base frame) times one joint's transform, standard
+    ``Rz(th) Tz(d) Tx(a) Rx(alpha)`` or modified ``Rx(alpha) Tx(a) Rz(th) Tz(d)``, as rotations of its axes: a few
+    vector operations per joint where 4x4 matrices and their products were four times the program (every command
+    traces and compiles the chain, so its size is each command's fixed cost)."""
+    x, y, z, p = frame
+    ct, st, ca, sa = jnp.cos(th), jnp.sin(th), jnp.cos(alpha), jnp.sin(alpha)
+    if modified:
+        y, z = ca * y + sa * z, ca * z - sa * y
+        p = p + a * x
+        x, y = ct * x + st * y, ct * y - st * x
+        return x, y, z, p + d * z
+    x, y = ct * x + st * y, ct * y - st * x
+    p = p + d * z + a * x
+    return x, ca * y + sa * z, ca * z - sa * y, p
+
+
 @partial(register_dataclass, data_fields=["a", "alpha", "d", "theta", "base", "tool", "tool_rpy", "masses", "coms"],
          meta_fields=["revolute", "modified"])
 @value_equality
@@ -42,14 +59,15 @@ class DHChain:
     ``tool: (3,)`` the measured point in the last frame, ``tool_rpy: (3,)`` the measured frame's orientation
     there (URDF's roll-pitch-yaw, ``Rz(yaw) Ry(pitch) Rx(roll)``; it moves no point, only full poses see it).
     ``masses: (n,)`` (kg) and ``coms: (n, 3)`` (m, link ``i``'s centre of mass in its frame ``i``), optional: the
-    mass model of the elastic stage (:mod:`diffeocal.robots.gravity`); they move no point.
+    mass model of the elastic stage (:mod:`diffeocal.robots.gravity`); they move no point. ``revolute``: one flag
+    per joint, False for prismatic (default: every joint revolute).
     """
 
     a: Array
     alpha: Array
     d: Array
     theta: Array
-    revolute: tuple[bool, ...]
+    revolute: tuple[bool, ...] | None = None
     modified: bool = False
     base: Array | None = field(default=None)
     tool: Array | None = field(default=None)
@@ -61,6 +79,8 @@ class DHChain:
         for name in ("a", "alpha", "d", "theta"):
             object.__setattr__(self, name, jnp.asarray(getattr(self, name), dtype=jnp.float64))
         n = self.a.shape[0]
+        if self.revolute is None:
+            object.__setattr__(self, "revolute", (True,) * n)
         if not all(getattr(self, k).shape == (n,) for k in ("alpha", "d", "theta")) or len(self.revolute) != n:
             raise ValueError("DH table: a, alpha, d, theta and joint types must all have one entry per joint")
         object.__setattr__(self, "revolute", tuple(bool(v) for v in self.revolute))
@@ -89,19 +109,31 @@ class DHChain:
         ``i - 1``; modified: after ``Rx(alpha_i) Tx(a_i)``), in that frame (link bending,
         :mod:`diffeocal.robots.gravity`)."""
         T = self.base
+        if tilts is None:
+            frame = (T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3])
+            for i, rev in enumerate(self.revolute):
+                frame = _link(frame, self.theta[i] + (q[i] if rev else 0.0), self.d[i] + (0.0 if rev else q[i]),
+                              self.a[i], self.alpha[i], self.modified)
+            T = jnp.concatenate([jnp.stack(frame, axis=1), T[3:]])
+        else:
+            T = self._tilted(q, tilts)
+        T = T @ _trans(*self.tool)
+        return T.at[:3, :3].set(T[:3, :3] @ rpy_matrix(self.tool_rpy))
+
+    def _tilted(self, q: Array, tilts: Array) -> Array:
+        """``base T_1 ... T_n`` with the tilts of :meth:`transform` (the elastic stage's path), as 4x4 products."""
+        T = self.base
         for i, rev in enumerate(self.revolute):
             th = self.theta[i] + (q[i] if rev else 0.0)
             d = self.d[i] + (0.0 if rev else q[i])
             if self.modified:
                 T = T @ _rot_x(self.alpha[i]) @ _trans(self.a[i], 0.0, 0.0)
-            if tilts is not None:
-                T = T.at[:3, :3].set(T[:3, :3] @ so3_exp(tilts[i]))
+            T = T.at[:3, :3].set(T[:3, :3] @ so3_exp(tilts[i]))
             if self.modified:
                 T = T @ _rot_z(th) @ _trans(0.0, 0.0, d)
             else:
                 T = T @ _rot_z(th) @ _trans(0.0, 0.0, d) @ _trans(self.a[i], 0.0, 0.0) @ _rot_x(self.alpha[i])
-        T = T @ _trans(*self.tool)
-        return T.at[:3, :3].set(T[:3, :3] @ rpy_matrix(self.tool_rpy))
+        return T
 
     def fk(self, q: Array) -> Array:
         """Tool point position ``(3,)`` for one configuration ``q: (n,)``."""
