@@ -143,9 +143,28 @@ def test_too_few_measurements_for_the_parametric_stage_leave_the_kernel_stage_al
     est = AutoCalibrator(robot, nonlinear=False, progress=messages.append).fit(q[:3], y[:3])
     c = est.choice_
     assert c["base"] == "nominal" and c["candidates"] == ["nominal"] and c["method"] == "diffeo-linear"
-    assert "3 measurements give 6 equations for its 8 parameters" in c["reason"]
+    assert "3 measurements give 6 equations for the parametric stage's 8 parameters; 4 would do" in c["reason"]
     assert any("the parametric stage is left out" in m for m in messages), messages
     nominal = np.linalg.norm(np.asarray(jax.vmap(robot.fk)(jnp.asarray(q[:3]))) - y[:3], axis=1).mean()
     assert np.linalg.norm(est.predict(q[:3]) - y[:3], axis=1).mean() < nominal
     four = AutoCalibrator(robot, nonlinear=False).fit(q, y)
     assert "parametric" in four.choice_["candidates"]  # 8 equations: the parametric candidate is tried
+    # Parameters the user chose are not dropped: refused, as the parametric stage would
+    with pytest.raises(ValueError, match=r"6 equations for the parametric stage's 8 parameters \(params "):
+        AutoCalibrator(robot, params=["lengths", "offsets", "base.x", "base.y"], nonlinear=False).fit(q[:3], y[:3])
+
+
+def test_too_few_measurements_in_another_frame_are_refused():
+    """Five postures of the UR5e seen from a tracker a metre away: kernels alone fit such a frame poorly, so auto
+    refuses, naming the frames-first method, where five postures would otherwise leave out the parametric stage."""
+    from diffeocal.robots import load_robot
+    from diffeocal.core.so3 import np_apply_frame
+
+    robot = load_robot("ur5e")
+    q = np.random.default_rng(3).uniform(-2.0, 2.0, (5, 6))
+    S = np.eye(4)
+    S[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    S[:3, 3] = [1.0, -0.5, 0.2]
+    y = np_apply_frame(S, np.asarray(jax.vmap(robot.fk)(jnp.asarray(q))))
+    with pytest.raises(ValueError, match=r"in another frame .*method rigid\+diffeo-linear"):
+        AutoCalibrator(robot, nonlinear=False).fit(q, y)

@@ -113,6 +113,10 @@ def test_values_on_a_limit_of_the_search_are_reported(rr, small_bench):
     wide = dataclasses.replace(sel, at_limits=(("joint_width", "lower", 0.2, 0.2, (0,)),
                                                ("joint_width", "lower", 0.2, 0.2, (1,)),
                                                ("task_width", "upper", 46.0, 46.0, ())))
+    mixed = dataclasses.replace(sel, at_limits=(("joint_width", "lower", 0.2, 0.2, (0,)),
+                                                ("joint_width", "lower", 4e-4, 4e-4, (1,))))
+    assert [t.split(" at ")[0] for t, _ in describe_limits(mixed)] == ["joint width of q1 0.2",
+                                                                        "joint width of q2 0.0004"]
     assert describe_limits(wide, ["a", "b"]) == [
         ("joint width of a, b 0.2 at its lower limit 0.2 (the widest joint kernels allowed: a joint width is the "
          "torus kernel's concentration, larger is narrower)", False),

@@ -130,6 +130,20 @@ def test_outlier_flags_name_the_rows_given():
     assert not [n for n in clean.notes() if n.level == "warning"]
 
 
+
+def test_kernel_limits_are_notes_on_the_nominal_model_and_information_behind_a_geometry():
+    """The widest task kernel on the nominal model may be a frame it lacks (a note); behind a parametric stage,
+    which identifies the frames, the same limit is what clean data give (information)."""
+    from diffeocal.calibrators.summary import Kernels
+
+    wide = "task width 46 at its upper limit 46 (the widest task kernel allowed)"
+    k = Kernels((0.2, 0.2), 46.0, 0.1, 1e-3, loo_rms=1e-4, at_limits=(wide,), bounded=("gamma 0.1 at its lower limit",))
+    alone = FitSummary("diffeo", kernels=k).notes()
+    assert [n.level for n in alone if wide in n.text] == ["note"]
+    assert [n.level for n in alone if "gamma 0.1 at its lower limit" in n.text] == ["info"]
+    behind = FitSummary("parametric").join(FitSummary("diffeo", kernels=k), "parametric+diffeo").notes()
+    assert [n.level for n in behind if wide in n.text] == ["info"] and not [n for n in behind if n.level == "note"]
+
 def test_a_fit_through_the_measurements_is_said_to_be_no_measure_of_accuracy():
     """On the real TIAGo set, rigid+diffeo-linear fits 34 noisy postures to 8.5e-12 m (3.3 mm left out)."""
     from diffeocal.calibrators.summary import Kernels

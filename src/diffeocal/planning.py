@@ -94,7 +94,7 @@ def joint_limits(robot, limits=None) -> tuple[np.ndarray, np.ndarray]:
     bad = np.flatnonzero(~np.isfinite(lo) | ~np.isfinite(hi) | (hi <= lo))
     if bad.size:
         j = int(bad[0])
-        given = "none given" if np.isnan(lo[j]) or np.isnan(hi[j]) else f"{lo[j]}, {hi[j]}"
+        given = "none given" if np.isnan(lo[j]) and np.isnan(hi[j]) else f"{lo[j]:.6g}, {hi[j]:.6g}"
         raise ValueError(f"joint {j + 1} has no usable limits ({given}): give limits=[(lo, hi), ...] for every joint "
                          f"(prismatic joints need them; --limits lo:hi,... on the command line)")
     return lo, hi

@@ -243,7 +243,8 @@ class AutoCalibrator(Calibrator):
     (what was chosen and why: the cross-validation errors of each candidate, the nonlinear outcome; under
     ``"elastic"`` whether the elastic candidate was tried, its parameters and mode, or why not),
     ``candidates_`` (base -> the fitted linearized pipeline of each candidate: ``parametric``, ``elastic``,
-    ``nominal``).
+    ``nominal``; ``nominal`` alone where the measurements give fewer equations than the parametric stage's
+    default parameters, ``choice_["reason"]`` saying so).
     A saved model is the chosen pipeline's own model file (the choice in its report).
     """
 
@@ -325,7 +326,7 @@ class AutoCalibrator(Calibrator):
         lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
         say = progress_of(self.options)
         elastic = self._elastic_for(q.shape[0], y.shape[1])
-        too_few = self._too_few_for_parametric(q.shape[0])
+        too_few = self._too_few_for_parametric(q, y)
         use_parametric = self.has_parametric and too_few is None
         tried = [b for b, on in (("parametric", use_parametric), ("elastic", "params" in elastic),
                                  ("nominal", True)) if on]
@@ -416,18 +417,32 @@ class AutoCalibrator(Calibrator):
         record["kept"] = True
         return record, None
 
-    def _too_few_for_parametric(self, n: int) -> str | None:
-        """Why ``n`` measurements cannot identify the parametric candidate (fewer equations than its parameters),
-        or None: then the kernel stage on the nominal model is the only candidate, where the parametric stage
-        alone would refuse the data (five postures of a 4-joint DH arm: 15 equations for 25 parameters)."""
+    def _too_few_for_parametric(self, q, y) -> str | None:
+        """Why the measurements cannot identify the parametric candidate (fewer equations than its default
+        parameters), or None: then the kernel stage on the nominal model is the only candidate, where the
+        parametric stage alone would refuse the data (five postures of a 4-joint DH arm: 15 equations for 25
+        parameters). Parameters the user chose, and measurements in another frame than the nominal model's (which
+        kernels alone fit poorly: 26 mm where the frames alone fit five postures exactly), are refused instead."""
         if not self.has_parametric:
             return None
         stage = self._stage1()
+        n = q.shape[0]
         n_eq, n_par = n * stage.tangent_dim, int(stage.mask.sum())
         if n_eq >= n_par:
             return None
-        return (f"the parametric stage is left out: {n} measurements give {n_eq} equations for its {n_par} "
-                f"parameters")
+        need = -(-n_par // stage.tangent_dim)
+        short = f"{n} measurements give {n_eq} equations for the parametric stage's {n_par} parameters"
+        if self.params is not None:
+            raise ValueError(f"{short} (params {self.params!r}): measure at least {need} configurations or identify "
+                             f"fewer parameters")
+        from diffeocal.calibrators.frames import other_frame_evidence
+
+        evidence = other_frame_evidence(self.robot, q, y)
+        if evidence:
+            raise ValueError(f"{short}, and the measurements look like they are in another frame ({evidence}), which "
+                             f"the kernel stage alone fits poorly: measure at least {need} configurations, or fit the "
+                             f"frames first (method rigid+diffeo-linear)")
+        return f"the parametric stage is left out ({short}; {need} would do)"
 
     def _elastic_for(self, n: int, m: int) -> dict:
         """``elastic_plan`` for ``n`` measurements of ``m`` coordinates: skipped where a training split of the

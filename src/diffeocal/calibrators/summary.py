@@ -105,8 +105,13 @@ class FitSummary:
     def join(self, second: "FitSummary", method: str) -> "FitSummary":
         """This (a geometric stage) followed by ``second`` (a kernel stage fitted on its model)."""
         outliers = self.outliers and dataclasses.replace(self.outliers, behind_kernel=True)
+        k = second.kernels
+        if k is not None and k.at_limits:
+            # Behind a geometry that explains what it can, a kernel stage on its limits (the widest task kernel,
+            # sigma smoothing the correction away) is what clean data give, not a sign of a missing frame.
+            k = dataclasses.replace(k, at_limits=(), bounded=k.bounded + k.at_limits)
         return dataclasses.replace(second, method=method, frames=self.frames, parameters=self.parameters,
-                                   outliers=outliers)
+                                   outliers=outliers, kernels=k)
 
     def notes(self, rows: Callable[[Sequence[int]], str] = lambda idx: "rows " + ", ".join(map(str, idx)),
               joint_names: Sequence[str] | None = None, max_parameters: int = 12) -> list[Note]:

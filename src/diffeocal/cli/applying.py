@@ -52,7 +52,7 @@ def _warn_extrapolation(cal, meas) -> None:
                           f"{shown}; the calibration is not to be trusted there", highlight=False, soft_wrap=True)
 
 
-@app.command(short_help="Calibrated forward kinematics (and Jacobians, --std) of a CSV.")
+@app.command(short_help="Calibrated forward kinematics of a CSV (--jacobian, --std).")
 @_friendly_errors
 def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
             joints: Path = typer.Option(..., help="CSV with columns q1..qn (other columns are ignored)."),
@@ -402,9 +402,9 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
            robot: Optional[Path] = typer.Option(None, help="--format urdf on a URDF robot: the robot's URDF file to "
                                                 "correct (meshes, other branches and limits kept); without it a "
                                                 "URDF of the chain alone is written."),
-           data: Optional[Path] = typer.Option(None, help=DATA_HELP + " The exported model's error is compared with the "
-                                               "full calibration's on it; measurements left out of the fit say more "
-                                               "(default: the training errors the model file keeps)."),
+           data: Optional[Path] = typer.Option(None, help=DATA_HELP + " The exported model's error is compared "
+                                               "with the full calibration's on it; measurements left out of the fit "
+                                               "say more (default: the training errors the model file keeps)."),
            sensor_link: str = typer.Option("measurement_frame", help="URDF: name of the added link of the "
                                            "measurements' (sensor) frame, a child of the base link."),
            tool_link: str = typer.Option("measured_point", help="URDF: name of the added link at the measured "

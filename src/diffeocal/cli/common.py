@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
-import re
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -152,20 +152,21 @@ def _mimic_hint(robot, message: str) -> str:
         moving, free = list(coupled.chain.joint_names), list(coupled.joint_names)
     except AttributeError:
         return ""
-    followers = [n for n in moving if n not in free and re.search(rf"\b{re.escape(n)}\b", message.split(";")[0])]
+    found = re.search(r"unexpected column\(s\) (.*?); ", message)
+    extra = set(found.group(1).split(", ")) if found else set()
+    followers = [n for n in moving if n not in free and n in extra]
     if not followers:
         return ""
-    return (f". {', '.join(followers)} {'is a coupled (mimic) joint' if len(followers) == 1 else 'are coupled (mimic) joints'} "
-            f"that the robot moves with the others, not a coordinate of its own: leave the column out, or read the "
-            f"file with --columns 'q={','.join(free)}' (positions by their usual names)")
+    what = "is a coupled (mimic) joint" if len(followers) == 1 else "are coupled (mimic) joints"
+    return (f". {', '.join(followers)} {what} that the robot moves with the others, not a coordinate of its own: "
+            f"leave the column out, or read the file with --columns 'q={','.join(free)}' (positions by their usual "
+            f"names)")
 
 
 def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orientation=False, quiet=False,
           exclude=None, **kw):
     """Read a measurement CSV for ``robot`` and say which columns came from where when they were renamed."""
-    from diffeocal.io.data import angle_limit, read_measurements
-
-    from diffeocal.io.data import DataFileError
+    from diffeocal.io.data import DataFileError, angle_limit, read_measurements
 
     kw.setdefault("reach", robot.reach)
     kw.setdefault("angle_limit", angle_limit(robot))

@@ -345,26 +345,25 @@ _LIMIT_MEANING = {
     ("sigma", "upper"): "the data term is as weak as allowed: the correction is smoothed away",
 }
 # The limits that say something about the data or the nominal model a user can act on; the others (smooth
-# errors end on the widest joint kernels and the least gamma on most clean fits) are reported as information.
-NOTEWORTHY_LIMITS = frozenset({("task_width", "upper"), ("sigma", "upper")})
+# errors end on the widest joint kernels, the least gamma and the narrowest task kernel on most clean fits; noise-
+# free data on the least sigma) are reported as information.
+NOTEWORTHY_LIMITS = frozenset({("task_width", "upper"), ("sigma", "upper"), ("joint_width", "upper"),
+                               ("gamma", "upper")})
 
 
 def describe_limits(selection: Selection, joint_names=None) -> list[tuple[str, bool]]:
     """One ``(phrase, noteworthy)`` per parameter and side of ``selection`` on a limit of its search, e.g.
-    ``("gamma 0.1 at its lower limit (the least weight of the joint-space deformation)", False)``; the joint
-    widths on one side are one phrase. ``noteworthy``: in :data:`NOTEWORTHY_LIMITS`."""
-    groups: dict[tuple[str, str], list] = {}
+    ``("gamma 0.1 at its lower limit (the least weight of the joint-space deformation)", False)``; joint widths
+    on the same limit are one phrase. ``noteworthy``: in :data:`NOTEWORTHY_LIMITS`."""
+    groups: dict[tuple, list] = {}
     for name, side, value, limit, joints in selection.at_limits:
-        groups.setdefault((name, side), []).append((value, limit, joints))
+        groups.setdefault((name, side, f"{value:.3g}", f"{limit:.3g}"), []).extend(joints)
     out = []
-    for (name, side), items in groups.items():
+    for (name, side, value, limit), joints in groups.items():
         label = name.replace("_", " ")
-        joints = [j for _, _, js in items for j in js]
         if joints:
-            names = [joint_names[j] if joint_names else f"q{j + 1}" for j in joints]
-            label += f" of {', '.join(names)}"
-        value, limit = items[0][0], items[0][1]
-        out.append((f"{label} {value:.3g} at its {side} limit {limit:.3g} ({_LIMIT_MEANING[(name, side)]})",
+            label += f" of {', '.join(joint_names[j] if joint_names else f'q{j + 1}' for j in joints)}"
+        out.append((f"{label} {value} at its {side} limit {limit} ({_LIMIT_MEANING[(name, side)]})",
                     (name, side) in NOTEWORTHY_LIMITS))
     return out
 

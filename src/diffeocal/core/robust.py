@@ -290,7 +290,7 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
         if delta < tol:
             converged = True
             break
-    flags = out | (~few & (u > thr) & (errors > OUTLIER_FLOOR))
+    flags = out if few else out | ((u > thr) & (errors > OUTLIER_FLOOR))
     return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(flags)], thr, it, converged, v, errors)
 
 
