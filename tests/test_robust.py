@@ -235,6 +235,20 @@ def test_too_few_measurements_keep_their_weights_unless_the_noise_is_given(rr, p
     assert known.weights[0] < 0.5 and 0 in known.outliers
 
 
+def test_a_robust_loss_that_could_not_judge_says_so(rr, planted):
+    """Five measurements, no noise level: the Cauchy loss keeps every weight at 1, and the summary says so (the
+    loss asked for did nothing); with the noise given, it judges them and reports what it down-weighted."""
+    bench, y, idx = planted
+    rows = np.r_[idx[:1], [i for i in range(len(y)) if i not in idx][:4]]
+    q, yy = bench.x_train[rows], y[rows]
+    est = DiffeoLinearCalibrator(rr, loss="cauchy").fit(q, yy)
+    assert est.summary().robust == ("unjudged", ())
+    (note,) = [n for n in est.summary().notes() if "no noise level" in n.text]
+    assert note.level == "note" and "kept its full weight" in note.text
+    known = DiffeoLinearCalibrator(rr, loss="cauchy", noise=NOISE).fit(q, yy)
+    assert known.summary().robust[0] == "cauchy" and 0 in known.summary().robust[1]
+
+
 def test_excluded_measurements_stay_out_and_are_judged_by_the_others(rr, planted, clean):
     """``excluded`` points keep the weight EXCLUDED and stay flagged; the scale comes from the others; an
     excluded point's residual is its prediction's from the others (refitting without it)."""

@@ -14,6 +14,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from diffeocal.core.robust import MIN_ROWS_TO_FLAG
+
 # A training RMS below this fraction of the leave-one-out RMS: the fit interpolates (FitSummary.interpolation_note).
 INTERPOLATES = 0.1
 
@@ -89,7 +91,8 @@ class FitSummary:
     saying why); ``task``: ``"position"`` or ``"pose"``; ``solver``: ``(converged or None, message)`` of the
     last iterative solver; ``robust``: ``(loss, indices)``, the kernel stage's data term and the measurements
     its leave-one-out flagged: down-weighted by a robust loss, kept by the squared one (``"squared"``; ``"left
-    out"`` or ``"flagged"`` for a control-point fit's squared loss, with and without their exclusion)."""
+    out"`` or ``"flagged"`` for a control-point fit's squared loss, with and without their exclusion;
+    ``"unjudged"`` for a robust loss that too few measurements, without a noise level, left at full weight)."""
 
     method: str
     task: str = "position"
@@ -144,7 +147,7 @@ class FitSummary:
         if self.outliers is not None and self.outliers.indices:
             o = self.outliers
             flagged, modelled = o.indices, ()
-            if o.behind_kernel and self.robust is not None:
+            if o.behind_kernel and self.robust is not None and self.robust[0] != "unjudged":
                 # The kernel stage judged every measurement on the corrected model: rows only the geometry finds
                 # large are error it models (on clean data of a 6-axis arm with gear errors, 28 of 1000 were).
                 judged = set(self.robust[1])
@@ -160,6 +163,10 @@ class FitSummary:
                 out.append(Note("info", f"{len(modelled)} measurement(s) with a large leave-one-out residual of the "
                                         f"parametric stage (above {1e3 * o.threshold:.3g} mm) that the kernel stage "
                                         f"models and does not flag: error the geometry lacks"))
+        if self.robust is not None and self.robust[0] == "unjudged":
+            out.append(Note("note", f"fewer than {MIN_ROWS_TO_FLAG} measurements and no noise level (--noise): the "
+                                    f"robust loss cannot tell an outlier from the others, so every measurement kept "
+                                    f"its full weight (as with the squared loss)"))
         if self.robust is not None and self.robust[1]:
             loss, idx = self.robust
             if loss == "left out":  # control points: the squared loss without the flagged measurements
