@@ -22,7 +22,7 @@ from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
 from diffeocal.core.hyper import (MAX_SELECTION_POINTS, Selection, at_width_floor, default_limits, describe_limits,
                                   estimate_noise, relaxed_limits, select_hyperparameters)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
-from diffeocal.core.robust import EXCLUDED, MIN_ROWS_TO_FLAG, RobustWeights, check_loss
+from diffeocal.core.robust import RobustWeights, check_loss
 from diffeocal.calibrators.checks import choice, flag, number
 from diffeocal.core.shooting import TABLEAUS
 from diffeocal.resources import check_fit_memory
@@ -358,10 +358,9 @@ class DiffeoCalibrator(Calibrator):
         # (with a given noise level the flags judge against it, and are reported)
         fixed = robust is not None and robust.loss == "squared" and sel is None and self.noise is None
         flags = () if robust is None or fixed else tuple(robust.outliers)
-        # A robust loss with too few measurements and no noise level to judge them by kept every weight at 1
-        # (core.robust.irls): said, as the loss asked for did nothing.
-        unjudged = (robust is not None and robust.loss in ("huber", "cauchy") and self.noise is None
-                    and int(np.sum(np.asarray(robust.weights) > EXCLUDED)) < MIN_ROWS_TO_FLAG)
+        # A robust loss that core.robust.irls left at full weight without a round (too few measurements and no
+        # noise level to judge them by): said, as the loss asked for did nothing.
+        unjudged = robust is not None and robust.loss in ("huber", "cauchy") and robust.iterations == 0
         return dataclasses.replace(
             base, kernels=kernels, solver=None if rep is None else (bool(rep.converged), rep.message),
             robust=None if robust is None else ("unjudged", ()) if unjudged else (robust.loss, flags))

@@ -253,7 +253,7 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
     The Cauchy loss is not convex (its fixed points depend on the start), so unless ``start`` weights
     are given it starts from the Huber fixed point (convex: unique). ``min_weight`` keeps ``sigma_i^2``
     finite. ``points`` measured points per posture are judged by their RMS (module docstring). Without ``noise``,
-    fewer than :data:`MIN_ROWS_TO_FLAG` measurements keep weight 1 and none is flagged."""
+    fewer than :data:`MIN_ROWS_TO_FLAG` measurements keep weight 1, none is flagged, and ``iterations`` is 0."""
     check_loss(loss)
     r = np.asarray(r, dtype=float)
     n, m = r.shape[0], point_dimension(r.shape[1], points)
@@ -291,6 +291,7 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
             converged = True
             break
     flags = out if few else out | ((u > thr) & (errors > OUTLIER_FLOOR))
+    it = 0 if few else it  # (no round of the robust weights: what the summary reports as unjudged)
     return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(flags)], thr, it, converged, v, errors)
 
 
