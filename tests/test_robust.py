@@ -1,6 +1,8 @@
 """The robust data term (Huber, Cauchy by IRLS on leave-one-out residuals), outlier flags, and
 deterministic hyperparameter selection."""
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -231,11 +233,13 @@ def test_too_few_measurements_keep_their_weights_unless_the_noise_is_given(rr, p
         rw = irls(G, r, s2, loss)
         np.testing.assert_array_equal(rw.weights, 1.0)
         assert rw.outliers == [] and rw.converged
-    known = irls(G, r, s2, "cauchy", noise=NOISE)
-    assert known.weights[0] < 0.5 and 0 in known.outliers
+    # Given a noise level that the kernels' prediction of a clean row from four others meets (theirs is 36-40x
+    # NOISE off: with NOISE itself, most rows exceed it and nothing is judged, test below), the rows are judged.
+    known = irls(G, r, s2, "cauchy", noise=10 * NOISE)
+    assert known.weights[0] < 0.1 and known.outliers == [0]
 
 
-def test_a_robust_loss_that_could_not_judge_says_so(rr, planted):
+def test_a_robust_loss_that_could_not_judge_says_so(rr, planted, clean):
     """Five measurements, no noise level: the Cauchy loss keeps every weight at 1, and the summary says so (the
     loss asked for did nothing); with the noise given, it judges them and reports what it down-weighted."""
     bench, y, idx = planted
@@ -245,8 +249,35 @@ def test_a_robust_loss_that_could_not_judge_says_so(rr, planted):
     assert est.summary().robust == ("unjudged", ())
     (note,) = [n for n in est.summary().notes() if "no noise level" in n.text]
     assert note.level == "note" and "kept its full weight" in note.text
-    known = DiffeoLinearCalibrator(rr, loss="cauchy", noise=NOISE).fit(q, yy)
-    assert known.summary().robust[0] == "cauchy" and 0 in known.summary().robust[1]
+    known = DiffeoLinearCalibrator(rr, loss="cauchy", noise=10 * NOISE, **clean.hyperparameters).fit(q, yy)
+    assert known.summary().robust == ("cauchy", (0,))
+
+
+def test_a_noise_level_that_most_measurements_exceed_judges_nothing(rr, planted, clean):
+    """A robust estimator breaks down beyond half the data: where most leave-one-out residuals exceed the given
+    noise's threshold (here a noise 1e3x too small), the weights stay 1, nothing is flagged, and the summary says
+    why; the true noise still finds the planted errors (an exploratory run had every one of 7 rows left out, and
+    NumPy's "Mean of empty slice" on the training error)."""
+    from diffeocal.core.robust import MOST_OFF
+
+    bench, y, idx = planted
+    x = jnp.asarray(bench.x_train)
+    G = np.asarray(induced_gram(rr, clean.deformation, x))
+    r = y - np.asarray(jax.vmap(rr.fk)(x))
+    s2 = clean.hyperparameters["sigma"] ** 2
+    for loss in ("squared", "huber", "cauchy"):
+        rw = irls(G, r, s2, loss, noise=NOISE * 1e-3)
+        np.testing.assert_array_equal(rw.weights, 1.0)
+        assert rw.outliers == [] and rw.unjudged == MOST_OFF and rw.iterations == 0
+    assert set(idx) <= set(irls(G, r, s2, "cauchy", noise=NOISE).outliers)
+    rows = np.r_[idx[:1], [i for i in range(len(y)) if i not in idx][:9]]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no NumPy warning over an empty set of measurements
+        est = DiffeoLinearCalibrator(rr, loss="cauchy", noise=NOISE * 1e-3, auto=True).fit(bench.x_train[rows],
+                                                                                          y[rows])
+    assert est.summary().robust == ("unjudged", ()) and np.isfinite(est.train_rms_)
+    (note,) = [n for n in est.summary().notes() if "most measurements" in n.text]
+    assert note.level == "note" and "kept its full weight" in note.text
 
 
 def test_excluded_measurements_stay_out_and_are_judged_by_the_others(rr, planted, clean):

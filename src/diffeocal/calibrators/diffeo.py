@@ -358,12 +358,13 @@ class DiffeoCalibrator(Calibrator):
         # (with a given noise level the flags judge against it, and are reported)
         fixed = robust is not None and robust.loss == "squared" and sel is None and self.noise is None
         flags = () if robust is None or fixed else tuple(robust.outliers)
-        # A robust loss that core.robust.irls left at full weight without a round (too few measurements and no
-        # noise level to judge them by): said, as the loss asked for did nothing.
-        unjudged = robust is not None and robust.loss in ("huber", "cauchy") and robust.iterations == 0
+        # A robust loss that core.robust.irls left at full weight (too few measurements and no noise level to judge
+        # them by, or most of them off the given one): said, as the loss asked for did nothing.
+        unjudged = None if robust is None else getattr(robust, "unjudged", None)
         return dataclasses.replace(
             base, kernels=kernels, solver=None if rep is None else (bool(rep.converged), rep.message),
-            robust=None if robust is None else ("unjudged", ()) if unjudged else (robust.loss, flags))
+            robust=None if robust is None else ("unjudged", ()) if unjudged else (robust.loss, flags),
+            unjudged=unjudged)
 
     def report_dict(self) -> dict:
         """The solver's report, the selection (with its search limits and the values on them), the robust fit."""

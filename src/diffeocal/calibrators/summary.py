@@ -14,7 +14,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from diffeocal.core.robust import MIN_ROWS_TO_FLAG
+from diffeocal.core.robust import TOO_FEW
 
 # A training RMS below this fraction of the leave-one-out RMS: the fit interpolates (FitSummary.interpolation_note).
 INTERPOLATES = 0.1
@@ -92,7 +92,8 @@ class FitSummary:
     last iterative solver; ``robust``: ``(loss, indices)``, the kernel stage's data term and the measurements
     its leave-one-out flagged: down-weighted by a robust loss, kept by the squared one (``"squared"``; ``"left
     out"`` or ``"flagged"`` for a control-point fit's squared loss, with and without their exclusion;
-    ``"unjudged"`` for a robust loss that too few measurements, without a noise level, left at full weight)."""
+    ``"unjudged"`` for a robust loss that left every measurement at full weight, ``unjudged`` saying why: too few
+    measurements without a noise level, or most of them off the given one)."""
 
     method: str
     task: str = "position"
@@ -104,6 +105,7 @@ class FitSummary:
     outliers: Outliers | None = None
     robust: tuple[str, tuple[int, ...]] | None = None
     fit_seconds: float | None = None
+    unjudged: str | None = None
 
     def join(self, second: "FitSummary", method: str) -> "FitSummary":
         """This (a geometric stage) followed by ``second`` (a kernel stage fitted on its model)."""
@@ -164,9 +166,7 @@ class FitSummary:
                                         f"parametric stage (above {1e3 * o.threshold:.3g} mm) that the kernel stage "
                                         f"models and does not flag: error the geometry lacks"))
         if self.robust is not None and self.robust[0] == "unjudged":
-            out.append(Note("note", f"fewer than {MIN_ROWS_TO_FLAG} measurements and no noise level (--noise): the "
-                                    f"robust loss cannot tell an outlier from the others, so every measurement kept "
-                                    f"its full weight (as with the squared loss)"))
+            out.append(Note("note", f"{self.unjudged or TOO_FEW}, so every measurement kept its full weight"))
         if self.robust is not None and self.robust[1]:
             loss, idx = self.robust
             if loss == "left out":  # control points: the squared loss without the flagged measurements

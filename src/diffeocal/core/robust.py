@@ -173,6 +173,13 @@ def leave_one_out(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None)
 
 MIN_ROWS_TO_FLAG = 8  # the median of fewer residuals is no noise scale: three exact rows flagged one "outlier"
 
+# Why a robust loss judged nothing (RobustWeights.unjudged).
+TOO_FEW = (f"fewer than {MIN_ROWS_TO_FLAG} measurements and no noise level (--noise): the robust loss cannot tell an "
+           f"outlier from the others")
+MOST_OFF = ("most measurements are further from the model of the others than the given noise level allows: that is "
+            "error of the model (too few measurements to predict one from the others), not outliers, which are the "
+            "minority by definition; the outlier check cannot judge them")
+
 
 def flag(errors: np.ndarray, m: int, alpha: float = 1e-3, scale: float | None = None) -> dict:
     """Indices whose error norm exceeds the robust threshold (:mod:`diffeocal.calibrators.outliers`) and
@@ -211,7 +218,8 @@ class RobustWeights:
     coordinate (metres; the given noise or the robust estimate), standardized leave-one-out ``residuals``
     ``u_i``, flagged ``outliers`` (indices, the excluded ones among them), the flagging ``threshold`` on ``u``,
     the iteration count, the noise-variance ``inflation`` ``v_i`` of each leave-one-out residual and the
-    residual norms ``errors`` ``|e_i|`` (metres). :meth:`flagged` is the test behind ``outliers``."""
+    residual norms ``errors`` ``|e_i|`` (metres). :meth:`flagged` is the test behind ``outliers``. ``unjudged``:
+    why a robust loss left every measurement at full weight (:data:`TOO_FEW`, :data:`MOST_OFF`), else None."""
 
     loss: str
     constant: float
@@ -224,6 +232,7 @@ class RobustWeights:
     converged: bool
     inflation: np.ndarray | None = None
     errors: np.ndarray | None = None
+    unjudged: str | None = None
 
     def flagged(self, i: int) -> bool:
         """Whether measurement ``i``'s leave-one-out residual says it is wrong: ``u_i`` over the threshold
@@ -253,7 +262,8 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
     The Cauchy loss is not convex (its fixed points depend on the start), so unless ``start`` weights
     are given it starts from the Huber fixed point (convex: unique). ``min_weight`` keeps ``sigma_i^2``
     finite. ``points`` measured points per posture are judged by their RMS (module docstring). Without ``noise``,
-    fewer than :data:`MIN_ROWS_TO_FLAG` measurements keep weight 1, none is flagged, and ``iterations`` is 0."""
+    fewer than :data:`MIN_ROWS_TO_FLAG` measurements keep weight 1, none is flagged, and ``iterations`` is 0;
+    with it, where most measurements would be flagged, likewise (``unjudged`` says which)."""
     check_loss(loss)
     r = np.asarray(r, dtype=float)
     n, m = r.shape[0], point_dimension(r.shape[1], points)
@@ -291,8 +301,18 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
             converged = True
             break
     flags = out if few else out | ((u > thr) & (errors > OUTLIER_FLOOR))
-    it = 0 if few else it  # (no round of the robust weights: what the summary reports as unjudged)
-    return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(flags)], thr, it, converged, v, errors)
+    unjudged = TOO_FEW if few and loss != "squared" else None
+    if noise is not None and 2 * int(np.sum(flags & ~out)) > n - int(out.sum()):
+        # A robust estimator breaks down beyond half the data: where most are off the given noise (seven postures
+        # of a planar arm at 1 mm, the kernels' prediction of each from the others centimetres off), weights would
+        # leave out the whole data set. They stay at 1 and nothing is flagged; the note says why.
+        w, flags, converged = np.where(out, EXCLUDED, 1.0), out, True
+        e, v = loo_standardized(G, r, sigma2 / w)
+        z, errors, _ = judged(e, v, points)
+        u, unjudged = z / s, MOST_OFF
+    it = 0 if unjudged else it
+    return RobustWeights(loss, k, s, w, u, [int(i) for i in np.flatnonzero(flags)], thr, it, converged, v, errors,
+                         unjudged)
 
 
 def robust_weights(k0, deform, x, y, sigma: float, loss: str, **options) -> RobustWeights:
