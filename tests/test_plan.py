@@ -106,6 +106,13 @@ def test_cli_plan_from_candidates(tmp_path):
     assert r.exit_code == 0, r.output
     q = np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1)
     assert np.all(np.abs(q[:, 0]) <= 30) and np.all((q[:, 1] >= 60) & (q[:, 1] <= 90)) and np.ptp(q[:, 0]) > 10
+    # the same limits without --degrees: radians many turns out, refused naming --degrees; and lo < hi
+    for lim, says in (("-1:1,60:90", "joint 2 is revolute and '60:90' reaches 14.3 turns in radians: if these "
+                                       "are degrees, add --degrees"),
+                      ("-1:1,2:1", "joint 2 needs finite lo < hi, got '2:1'")):
+        r = runner.invoke(app, ["plan", "--robot", "planar-rr", "--n", "5", "--out", str(tmp_path / "e.csv"),
+                                "--samples", "300", "--limits", lim])
+        assert r.exit_code != 0 and says in " ".join(r.output.split()) and not (tmp_path / "e.csv").exists()
 
 
 def test_both_criteria_plan_alike_on_the_planar_arm_and_arguments_are_checked(planned):

@@ -460,9 +460,10 @@ def check(
             **({"loo_position": rep["loo_position"], "loo_orientation": rep["loo_orientation"]} if pose else {})})
 
 
-def _parse_limits(text: str, n: int, degrees_of=None) -> list[tuple[float, float]]:
-    """``--limits lo:hi,lo:hi,...`` (one pair per joint, radians or metres) as pairs; the joints where
-    ``degrees_of`` (a flag per joint) is true are given in degrees and returned in radians."""
+def _parse_limits(text: str, n: int, revolute, degrees: bool = False) -> list[tuple[float, float]]:
+    """``--limits lo:hi,lo:hi,...`` (one pair per joint, radians or metres) as pairs; with ``degrees`` the
+    revolute joints' are given in degrees and returned in radians. A revolute bound beyond two turns in radians is
+    an error that names --degrees (60:90 planned postures near 75 rad, without a word)."""
     parts = [p.strip() for p in text.split(",") if p.strip()]
     if len(parts) != n:
         raise ValueError(f"--limits needs lo:hi for each of the {n} joints, got {len(parts)}: {text!r}")
@@ -472,8 +473,14 @@ def _parse_limits(text: str, n: int, degrees_of=None) -> list[tuple[float, float
             lo, hi = (float(v) for v in p.split(":"))
         except ValueError:
             raise ValueError(f"--limits: joint {i + 1} must be lo:hi (two numbers), got {p!r}") from None
-        if degrees_of is not None and degrees_of[i]:
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ValueError(f"--limits: joint {i + 1} needs finite lo < hi, got {p!r}")
+        if revolute[i] and degrees:
             lo, hi = np.deg2rad(lo), np.deg2rad(hi)
+        elif revolute[i] and max(abs(lo), abs(hi)) > 4 * np.pi:
+            raise ValueError(f"--limits: joint {i + 1} is revolute and {p!r} reaches "
+                             f"{max(abs(lo), abs(hi)) / (2 * np.pi):.3g} turns in radians: if these are degrees, "
+                             f"add --degrees")
         out.append((lo, hi))
     return out
 
@@ -520,7 +527,7 @@ def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
         E = _read(existing, k0, columns=columns, degrees=degrees, positions="ignore", reach=None).q
     t0 = time.perf_counter()
     res = make_plan(k0, n, candidates=C, samples=samples,
-                    limits=_parse_limits(limits, k0.n_joints, k0.revolute if degrees else None) if limits else None,
+                    limits=_parse_limits(limits, k0.n_joints, k0.revolute, degrees) if limits else None,
                     existing=E, model=cal,
                     task="pose" if poses else "position", seed=seed, criterion=criterion, progress=_phases(t0))
     q = res.q.copy()
