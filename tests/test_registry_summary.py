@@ -131,6 +131,21 @@ def test_outlier_flags_name_the_rows_given():
 
 
 
+def test_a_parameter_that_trades_off_is_not_also_called_identified():
+    """On five planar postures three parameters were listed as identified and as not separately identifiable:
+    a value in a null-space combination is one of many, listed once, among those."""
+    from diffeocal.calibrators.summary import Parameters
+
+    p = Parameters({"lengths[0]": 1.04, "lengths[1]": 0.498, "offsets[0]": 0.04}, {"lengths[1]": 0.0085},
+                   ("lengths[0]", "offsets[0]", "base.x"), 1)
+    (ident,) = [n.text for n in FitSummary("parametric", parameters=p).notes() if n.text.startswith("identified")]
+    assert ident == "identified: lengths[1] 0.498 +- 0.0085"
+    (traded,) = [n.text for n in FitSummary("parametric", parameters=p).notes() if "not separately" in n.text]
+    assert traded.endswith("3 parameter(s): lengths[0], offsets[0], base.x")
+    none = Parameters({"lengths[0]": 1.04}, {}, ("lengths[0]",), 1)
+    assert not [n for n in FitSummary("parametric", parameters=none).notes() if n.text.startswith("identified")]
+
+
 def test_kernel_limits_are_notes_on_the_nominal_model_and_information_behind_a_geometry():
     """The widest task kernel on the nominal model may be a frame it lacks (a note); behind a parametric stage,
     which identifies the frames, the same limit is what clean data give (information)."""

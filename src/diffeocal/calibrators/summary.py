@@ -230,16 +230,21 @@ class FitSummary:
                                      if p.gls_kept else "kept the least-squares geometry: generalized least "
                                      "squares") + f" (leave-one-out error {p.gls_ratio:.3g}x the least-squares "
                                      f"stage's)"))
-        if len(p.values) > limit:
-            out.append(Note("info", f"identified {len(p.values)} parameters besides the frames (values and "
+        # A parameter that trades off against others has a value (one of many that fit alike), not an
+        # identification: listed once, among those (on 5 planar postures three were in both lists).
+        traded = set(p.non_estimable)
+        values = {k: v for k, v in p.values.items() if k not in traded}
+        if len(values) > limit:
+            out.append(Note("info", f"identified {len(values)} parameters besides the frames (values and "
                                     f"deviations in the model file's report)"))
-        elif p.values:
+        elif values:
             shown = ", ".join(f"{k} {v:.6g}" + (f" +- {p.std[k]:.2g}" if np.isfinite(p.std.get(k, np.inf)) else "")
-                              for k, v in p.values.items())
+                              for k, v in values.items())
             out.append(Note("info", f"identified: {shown}"))
         if p.non_estimable:
+            names = p.non_estimable if len(p.non_estimable) <= 4 else [*p.non_estimable[:4], "..."]
             out.append(Note("info", f"not separately identifiable from these measurements (they trade off against "
                                     f"each other in {p.combinations} combination(s), named in the model file's "
-                                    f"report): {len(p.non_estimable)} parameter(s), e.g. "
-                                    f"{', '.join(p.non_estimable[:4])}"))
+                                    f"report; their values are one of many that fit alike): "
+                                    f"{len(p.non_estimable)} parameter(s): {', '.join(names)}"))
         return out
