@@ -36,6 +36,15 @@ def test_predict_and_jacobian(workdir, small_bench):
     y = np.loadtxt(workdir / "y.csv", delimiter=",", skiprows=1)
     err = np.linalg.norm(y[:, :2] - small_bench.y_test, axis=1)
     assert err.mean() < 1e-3
+    # joint columns named by the file (--columns): the Jacobian's denominators carry those names
+    text = (workdir / "test.csv").read_text().replace("q1,q2", "shoulder,elbow", 1)
+    (workdir / "named.csv").write_text(text)
+    r = runner.invoke(app, ["predict", "--model", str(workdir / "m.dcal"), "--joints", str(workdir / "named.csv"),
+                            "--columns", "q=shoulder,elbow", "--out", str(workdir / "yn.csv"), "--jacobian"])
+    assert r.exit_code == 0, r.output
+    named = np.loadtxt(workdir / "yn.csv", delimiter=",", skiprows=1)
+    assert (workdir / "yn.csv").read_text().splitlines()[0].split(",")[2:4] == ["dx_dshoulder", "dx_delbow"]
+    np.testing.assert_array_equal(named, y)
 
 
 def test_evaluate_table_and_json(workdir):

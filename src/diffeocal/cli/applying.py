@@ -58,7 +58,8 @@ def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
             joints: Path = typer.Option(..., help="CSV with columns q1..qn (other columns are ignored)."),
             out: Path = typer.Option(..., help="CSV to write: x,y[,z] (poses: x,y,z,qw,qx,qy,qz; and Jacobian "
                                      "columns)."),
-            jacobian: bool = typer.Option(False, help="Also write Dk1 entries as columns d<x>_d<qj>."),
+            jacobian: bool = typer.Option(False, help="Also write Dk1 entries as columns d<x>_d<joint> (the joint's "
+                                  "column in --joints: q1, or a URDF joint's name)."),
             frame: Frame = typer.Option(Frame.sensor, help="Frame of the output: sensor (the measurements', the "
                                         "default) or base (the robot's; needs a model with a rigid sensor stage)."),
             columns: Optional[str] = _columns_option(),
@@ -92,7 +93,7 @@ def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
         J[:, :, np.asarray(r.revolute)] *= np.pi / 180 if degrees else 1.0
         for a, c in enumerate(rows):
             for j, qc in enumerate(joint_columns(r.n_joints)):
-                cols[f"d{c}_d{qc}"] = J[:, a, j]
+                cols[f"d{c}_d{meas.columns.get(qc, qc)}"] = J[:, a, j]  # the joint as the file names it
     if std:
         cols.update(_std_columns(cal, meas.q, frame.value, scale))
         _warn_extrapolation(cal, meas)
