@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import sys
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 import typer
@@ -138,23 +137,21 @@ def _main_options(cache: bool = typer.Option(True, "--cache/--no-cache", help="K
     _Options.cache = cache
 
 
-def _mimic_hint(robot, message: str) -> str:
-    """For an unexpected column that is a coupled (URDF ``<mimic>``) joint: that it follows the independent ones,
-    and the ``--columns`` that reads the file; else nothing."""
+def _mimic_hint(robot, extra: Sequence[str]) -> str:
+    """For an unexpected column (``extra``, the reader's) that is a coupled (URDF ``<mimic>``) joint: that it
+    follows the independent ones, and the ``--columns`` that reads the file; else nothing."""
     from diffeocal.robots.coupled import CoupledChain
 
     coupled = robot
     while coupled is not None and not isinstance(coupled, CoupledChain):  # (markers or an elastic chain around it)
         coupled = vars(coupled).get("chain") if hasattr(coupled, "__dict__") else None
-    if "unexpected column" not in message or coupled is None:
+    if not extra or coupled is None:
         return ""
     try:
         moving, free = list(coupled.chain.joint_names), list(coupled.joint_names)
     except AttributeError:
         return ""
-    found = re.search(r"unexpected column\(s\) (.*?); ", message)
-    extra = set(found.group(1).split(", ")) if found else set()
-    followers = [n for n in moving if n not in free and n in extra]
+    followers = [n for n in moving if n not in free and n in set(extra)]
     if not followers:
         return ""
     what = "is a coupled (mimic) joint" if len(followers) == 1 else "are coupled (mimic) joints"
@@ -176,7 +173,7 @@ def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orient
                                  orientation="ignore" if ignore_orientation else "auto",
                                  exclude_lines=_lines(exclude), **kw)
     except DataFileError as e:
-        raise DataFileError(f"{e}{_mimic_hint(robot, str(e))}") from None
+        raise DataFileError(f"{e}{_mimic_hint(robot, e.extra)}", e.extra) from None
     if meas.pose:
         from diffeocal.calibrators.frames import scalar_last_evidence
 

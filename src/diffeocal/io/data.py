@@ -56,7 +56,12 @@ COLUMNS_HELP = ("Column mapping for files with their own headers: 'q=NAME,...' (
 
 
 class DataFileError(ValueError):
-    """A measurement file that cannot be used as it is; the message says where and why."""
+    """A measurement file that cannot be used as it is; the message says where and why. ``extra``: the header's
+    columns that the reader found no place for (for a caller that knows more of the robot than the reader)."""
+
+    def __init__(self, message: str, extra: tuple[str, ...] = ()):
+        super().__init__(message)
+        self.extra = tuple(extra)
 
 
 class ColumnSpecError(ValueError):
@@ -307,12 +312,12 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
             raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}; targets need "
                                 f"columns {','.join(name(c) for c in pcols)}{orient} (joint columns q1..qn and predict's "
                                 f"Jacobian and std columns are ignored; or pass --columns to pick columns and ignore "
-                                f"the rest)")
+                                f"the rest)", extra)
         if extra:
             raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}; the robot has "
                                 f"{n_joints} joints and {dim}-D positions, so the header must be "
                                 f"{','.join(name(c) for c in qcols + pcols)}{orient} (or pass --columns to pick "
-                                f"columns and ignore the rest)")
+                                f"columns and ignore the rest)", extra)
     elif not mapped and not ignore_joint_columns:
         # A joints-only read (predict) takes any other columns, but not joint columns beyond the robot's: a
         # q7 in a file for a 6-joint robot means a file (or a robot) mixed up, and dropping it silently
