@@ -90,14 +90,29 @@ def test_control_characters_and_odd_numbers(tmp_path):
 
 
 @pytest.mark.parametrize("text,name", [
-    ("q1;q2;x;y\n0,1;0,2;1,2;0,5\n", "';'"),
-    ("q1\tq2\tx\ty\n0.1\t0.2\t1.2\t0.5\n", "tabs"),
     ("q1 q2 x y\n0.1 0.2 1.2 0.5\n", "spaces"),
     ("q1,q2,x,y\n0.1;0.2;1.2;0.5\n", "';'"),  # a comma header, rows of another delimiter
+    ("q1|q2|x|y\n0.1|0.2|1.2|0.5\n", "'|'"),
 ])
 def test_other_delimiters_get_a_hint(tmp_path, text, name):
-    _csv_fails(_write(tmp_path, text), f"the file seems to use {name} as the delimiter; diffeocal reads "
-               r"comma-separated values \(decimal points, not commas\)")
+    _csv_fails(_write(tmp_path, text), f"the file seems to use {name} as the delimiter; diffeocal reads values "
+               r"separated by commas \(with decimal points\), or by semicolons or tabs throughout")
+
+
+@pytest.mark.parametrize("text,delimiter", [
+    ("q1;q2;x;y\n0,1;0,2;1,2;0,5\n-1;3e-1;2,5E-2;0.5\n", ";"),  # a spreadsheet's export with decimal commas
+    ("# tracker export\nq1\tq2\tx\ty\n0.1\t0,2\t1.2\t0.5\n-1\t0.3\t0.025\t0,5\n", "\t"),
+])
+def test_semicolon_and_tab_files_with_decimal_commas_are_read(tmp_path, text, delimiter):
+    """A header without a comma that splits on ';' or tabs sets the delimiter; its numbers may have a decimal
+    comma. The values equal the comma-separated file's."""
+    m = read_measurements(_write(tmp_path, text), 2, 2)
+    assert m.delimiter == delimiter
+    np.testing.assert_array_equal(m.q, [[0.1, 0.2], [-1.0, 0.3]])
+    np.testing.assert_array_equal(m.y, [[1.2, 0.5], [0.025, 0.5]])
+    # a thousands separator is no number, whatever the delimiter
+    _csv_fails(_write(tmp_path, "q1;q2;x;y\n1.000,5;0;1;1\n", "t.csv"), r"line 2, column q1: '1.000,5' is not a number")
+    _csv_fails(_write(tmp_path, "q1;q2;x;y\n1,0,5;0;1;1\n", "c.csv"), r"line 2, column q1: '1,0,5' is not a number")
 
 
 def test_far_too_large_file_is_refused_before_reading(tmp_path, monkeypatch):

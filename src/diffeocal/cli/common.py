@@ -183,6 +183,9 @@ def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orient
             raise DataFileError(f"{path}: {found}. Columns qw,qx,qy,qz hold a unit quaternion with its scalar first; "
                                 f"reorder them, or map them with --columns 'quat={z},{w},{x},{y}' (the columns that "
                                 f"hold w, x, y, z)")
+    if meas.delimiter != "," and not quiet:
+        console.print(f"  {path.name}: values separated by {'tabs' if meas.delimiter == chr(9) else repr(';')} "
+                      f"(decimal commas read as points)", highlight=False)
     renamed = [(c, h) for c, h in meas.columns.items() if c != h]
     if renamed and not quiet:
         joints = [(c, h) for c, h in renamed if c.startswith("q") and c[1:].isdigit()]

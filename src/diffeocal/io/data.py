@@ -3,9 +3,10 @@ for full poses, orientation columns ``qw,qx,qy,qz`` (a unit quaternion, scalar f
 
 One reader validates everything (columns, numbers, units, quaternions, duplicates) and every error is a
 one-line :class:`DataFileError` naming the file, and the line and column where it applies. Files are UTF-8
-text (a byte-order mark is fine), comma-separated with decimal points, at most :data:`MAX_CSV_BYTES`; other
-encodings, delimiters and malformed CSV get a message that says so. Internally lengths are metres, angles
-radians.
+text (a byte-order mark is fine), at most :data:`MAX_CSV_BYTES`, comma-separated with decimal points; a file
+whose header holds no comma but semicolons or tabs (a spreadsheet's export in a locale with decimal commas) is
+read with that delimiter, and its numbers with a decimal comma or point. Other encodings, delimiters and
+malformed CSV get a message that says so. Internally lengths are metres, angles radians.
 
 Files with their own headers need no preprocessing: a column mapping (``--columns`` on the command line,
 :func:`parse_columns`) says which header holds what, e.g. ``q=torso_lift_joint,arm_1_joint,...;p=x1,y1,z1``.
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import codecs
 import csv
+import io
 import math
 import re
 from dataclasses import dataclass, field
@@ -81,6 +83,7 @@ class Measurements:
     ignored: tuple[str, ...] = ()  # header columns that the column mapping left out
     rows: np.ndarray | None = None  # 0-based index of each row among the file's data rows (excluded ones count)
     header: tuple[str, ...] = ()  # the file's header, in its order
+    delimiter: str = ","  # the file's (";" or a tab: numbers may have decimal commas)
 
     def in_file_order(self, canonical) -> list[str]:
         """The canonical columns ``canonical`` ordered as their headers stand in the file (a joint program that
@@ -257,7 +260,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     ocols = QUATERNION_COLUMNS if dim == 3 else ()
     src = parse_columns(columns, n_joints, dim)
     mapped = bool(src)
-    rows = _read_rows(path)
+    rows, delimiter = _read_rows(path)
     if not rows:
         raise DataFileError(f"{path}: the file is empty; expected a header row {','.join(qcols + pcols)}")
     header_line, header = rows[0]
@@ -362,6 +365,8 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         vals = []
         for c, j in zip(wanted, idx):
             text = r[j].strip()
+            if delimiter != "," and text.count(",") == 1 and "." not in text:
+                text = text.replace(",", ".")  # a decimal comma (in a file that does not separate by commas)
             try:
                 v = float(text)
             except ValueError:
@@ -432,7 +437,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     if check_duplicates:
         _check_duplicates(path, q, rev, lines)
     return Measurements(q, y, str(path), lines, {c: name(c) for c in wanted}, ignored, np.asarray(index, dtype=int),
-                        tuple(header))
+                        tuple(header), delimiter)
 
 
 def point_lengths(v: np.ndarray) -> np.ndarray:
@@ -457,10 +462,11 @@ def _check_file(path: Path) -> None:
     check_input_file(path, kind="CSV file", error=DataFileError, max_bytes=MAX_CSV_BYTES)
 
 
-def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
-    """The file's non-blank CSV rows as ``(line, fields)``, ``line`` the file line a row starts on; rows
-    before the header whose first field starts with ``#`` are comments (a tracker's export often opens with
-    some). After the header such a row is data: a spreadsheet's ``#N/A`` must be reported, not dropped.
+def _read_rows(path: Path) -> tuple[list[tuple[int, list[str]]], str]:
+    """The file's non-blank CSV rows as ``(line, fields)``, ``line`` the file line a row starts on, and the
+    delimiter (:func:`sniff_delimiter`); rows before the header whose first field starts with ``#`` are comments
+    (a tracker's export often opens with some). After the header such a row is data: a spreadsheet's ``#N/A``
+    must be reported, not dropped.
 
     Checks that the file is UTF-8 text (a UTF-8 byte-order mark, as spreadsheets write, is skipped) and
     well-formed CSV (quotes closed, fields within the csv module's size limit); each failure names the line
@@ -474,9 +480,24 @@ def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
         raise DataFileError(f"{path}: cannot read the file ({e.strerror or e})") from None
 
 
-def _parse_rows(path: Path, f) -> list[tuple[int, list[str]]]:
-    """Rows of an open text file; a CSV syntax error becomes a :class:`DataFileError` naming its line."""
-    reader = csv.reader(f, strict=True)  # strict: a stray quote is an error, not a silently merged field
+def sniff_delimiter(text: str) -> str:
+    """``","``, unless the header (the first line that is neither blank nor a ``#`` comment) holds no comma
+    and splits on ``";"`` or a tab: then that (a spreadsheet's CSV where the decimal separator is a comma)."""
+    header = next((ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")
+    if "," not in header:
+        for d in (";", "\t"):
+            if len(header.split(d)) > 1:
+                return d
+    return ","
+
+
+def _parse_rows(path: Path, f) -> tuple[list[tuple[int, list[str]]], str]:
+    """Rows of an open text file and its delimiter; a CSV syntax error becomes a :class:`DataFileError` naming
+    its line."""
+    text = f.read()
+    delimiter = sniff_delimiter(text)
+    # strict: a stray quote is an error, not a silently merged field
+    reader = csv.reader(io.StringIO(text, newline=""), delimiter=delimiter, strict=True)
     rows, end = [], 0  # end: the line the last row ended on (a quoted field may hold line breaks)
     try:
         for r in reader:
@@ -485,7 +506,7 @@ def _parse_rows(path: Path, f) -> list[tuple[int, list[str]]]:
                 rows.append((start, r))
     except csv.Error as e:
         raise DataFileError(_csv_error(path, end + 1, reader.line_num, e)) from None
-    return rows
+    return rows, delimiter
 
 
 def _csv_error(path: Path, start: int, line: int, e: csv.Error) -> str:
@@ -537,8 +558,9 @@ def _other_delimiter(text: str) -> str | None:
 
 
 def _delimiter_hint(name: str) -> str:
-    return (f"the file seems to use {name} as the delimiter; diffeocal reads comma-separated values (decimal "
-            f"points, not commas)")
+    return (f"the file seems to use {name} as the delimiter; diffeocal reads values separated by commas (with "
+            f"decimal points), or by semicolons or tabs throughout (decimal commas allowed) where the header holds "
+            f"no comma")
 
 
 def _without_trailing_empty(header: list[str], rows: list[tuple[int, list[str]]]):
