@@ -10,6 +10,10 @@ calibration method (default ``auto``) is fitted on N postures chosen from the sa
   of the universal-kriging model over the candidates);
 * ``max-entropy``: ``diffeocal.plan(criterion="entropy")`` (greedy maximum entropy of the same posterior: each step
   the candidate of the largest posterior variance);
+* ``sequential``: measured in two rounds, as a cell can be: the first ``ceil(N / 2)`` postures of ``planned``,
+  calibrated, then the other ``floor(N / 2)`` planned with that model's kernels and geometry, conditioned on the
+  postures measured (``plan(..., existing=..., model=...)``; ``diffeocal plan --existing --model``), and the
+  calibration redone on all N;
 * ``random``: N candidates drawn at random (the seed's draw);
 * ``d-optimal``: greedy D-optimality of the parametric stage's identification Jacobian alone
   (``log det`` of the information matrix, columns scaled to unit RMS over the candidates).
@@ -78,8 +82,9 @@ def arm(name: str, seed: int):
 def run(arms=("ur5e", "planar"), sizes=SIZES, seeds=(0, 1, 2), method="auto", n_pool=20000, progress=print) -> dict:
     out = {}
     for name in arms:
-        res = {str(N): {"planned": [], "max-entropy": [], "random": [], "d-optimal": []} for N in sizes}
-        times, entropy_times = [], []
+        res = {str(N): {"planned": [], "sequential": [], "max-entropy": [], "random": [], "d-optimal": []}
+               for N in sizes}
+        times, entropy_times, second_times = [], [], []
         for seed in seeds:
             robot, real, lo, hi, noise, qt, yt = arm(name, seed)
             pool = np.random.default_rng([seed, 12]).uniform(lo, hi, size=(n_pool, robot.n_joints))
@@ -91,22 +96,39 @@ def run(arms=("ur5e", "planar"), sizes=SIZES, seeds=(0, 1, 2), method="auto", n_
             entropy_times.append(time.perf_counter() - t0)
             dopt = d_optimal(robot, pool, max(sizes))
             rand = np.random.default_rng([seed, 13]).permutation(n_pool)[:max(sizes)]
+
+            def measure(q, key):
+                return measurement_noise(real(q), sigma=noise, seed=np.random.default_rng([seed, N, key]))
+
+            def fit(q, y):
+                return build(method, robot, diffeo={"auto": True}).fit(q, y)
+
+            def error(est):
+                return float(np.mean(np.linalg.norm(est.predict(qt)[:, :robot.dim] - yt, axis=1)))
+
             for N in sizes:
                 for kind, idx in (("planned", planned), ("max-entropy", entropy), ("random", rand),
                                   ("d-optimal", dopt)):
-                    q = pool[idx[:N]]
-                    y = measurement_noise(real(q), sigma=noise, seed=np.random.default_rng([seed, N, 14]))
                     progress(f"{name} seed {seed} N={N} {kind}")
-                    est = build(method, robot, diffeo={"auto": True}).fit(q, y)
-                    res[str(N)][kind].append(float(np.mean(np.linalg.norm(est.predict(qt)[:, :robot.dim] - yt,
-                                                                          axis=1))))
-        out[name] = {"errors": res, "plan_seconds": times, "entropy_seconds": entropy_times, "pool": n_pool}
+                    res[str(N)][kind].append(error(fit(pool[idx[:N]], measure(pool[idx[:N]], 14))))
+                progress(f"{name} seed {seed} N={N} sequential")
+                q1 = pool[planned[:(N + 1) // 2]]
+                y1 = measure(q1, 14)
+                first = fit(q1, y1)
+                t0 = time.perf_counter()
+                second = plan(robot, N // 2, candidates=pool, existing=q1, model=first).index
+                second_times.append(time.perf_counter() - t0)
+                q2 = pool[second]
+                res[str(N)]["sequential"].append(error(fit(np.vstack([q1, q2]), np.vstack([y1, measure(q2, 15)]))))
+        out[name] = {"errors": res, "plan_seconds": times, "entropy_seconds": entropy_times,
+                     "second_round_seconds": second_times, "pool": n_pool}
     return {"method": method, "seeds": list(seeds), "sizes": list(sizes), "arms": out}
 
 
 def markdown(result: dict) -> str:
     intro = (f"Mean held-out position error of `{result['method']}` fitted on N postures from a pool of uniform "
-             f"candidates: planned (`diffeocal.plan`, integrated variance), its maximum-entropy criterion, random, "
+             f"candidates: planned (`diffeocal.plan`, integrated variance), planned in two rounds (half, "
+             f"calibrate, the other half planned with that model), its maximum-entropy criterion, random, "
              f"and greedy D-optimal for the parametric stage; "
              f"mean +- std over seeds {result['seeds']}.")
     lines = [intro, ""]
@@ -115,10 +137,11 @@ def markdown(result: dict) -> str:
         entropy = ", ".join(f"{s:.1f}" for s in r.get("entropy_seconds", []))
         lines += [f"**{name}** (planning {max(result['sizes'])} postures from {r['pool']} candidates: {seconds} s; "
                   f"maximum entropy {entropy} s)", "",
-                  "| N | planned [mm] | max-entropy [mm] | random [mm] | D-optimal [mm] |", "|---|---|---|---|---|"]
+                  "| N | planned [mm] | two rounds [mm] | max-entropy [mm] | random [mm] | D-optimal [mm] |",
+                  "|---|---|---|---|---|---|"]
         for N, e in r["errors"].items():
-            cell = [f"{1e3 * np.mean(v):.4f} +- {1e3 * np.std(v):.4f}" for v in (e["planned"], e["max-entropy"],
-                                                                               e["random"], e["d-optimal"])]
+            kinds = ("planned", "sequential", "max-entropy", "random", "d-optimal")
+            cell = [f"{1e3 * np.mean(e[k]):.4f} +- {1e3 * np.std(e[k]):.4f}" if e.get(k) else "-" for k in kinds]
             lines.append(f"| {N} | " + " | ".join(cell) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -135,7 +158,10 @@ def plot(result: dict, path: Path) -> Path:
     fig, axes = plt.subplots(1, len(arms), figsize=(5.5 * len(arms), 4.2), squeeze=False)
     for ax, (name, r) in zip(axes[0], arms.items()):
         sizes = [int(N) for N in r["errors"]]
-        for kind, style in (("planned", "o-"), ("max-entropy", "v-."), ("random", "s--"), ("d-optimal", "^:")):
+        for kind, style in (("planned", "o-"), ("sequential", "D-"), ("max-entropy", "v-."), ("random", "s--"),
+                            ("d-optimal", "^:")):
+            if not all(r["errors"][str(N)].get(kind) for N in sizes):
+                continue
             v = np.array([r["errors"][str(N)][kind] for N in sizes]) * 1e3
             ax.errorbar(sizes, v.mean(axis=1), yerr=v.std(axis=1), fmt=style, capsize=3, label=kind)
         ax.set_xscale("log")
