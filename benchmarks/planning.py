@@ -163,7 +163,8 @@ def plot(result: dict, path: Path) -> Path:
             if not all(r["errors"][str(N)].get(kind) for N in sizes):
                 continue
             v = np.array([r["errors"][str(N)][kind] for N in sizes]) * 1e3
-            ax.errorbar(sizes, v.mean(axis=1), yerr=v.std(axis=1), fmt=style, capsize=3, label=kind)
+            ax.errorbar(sizes, v.mean(axis=1), yerr=v.std(axis=1), fmt=style, capsize=3,
+                        label="two rounds" if kind == "sequential" else kind)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("measured postures N")
