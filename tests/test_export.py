@@ -205,6 +205,40 @@ def test_cli_export(dh_stage, tmp_path):
     assert not (tmp_path / "p.urdf").exists()
 
 
+def test_export_says_how_far_a_positions_only_fit_turned_the_flange(tmp_path):
+    """A positions-only fit fixes the flange's turn only through the wrist's lever arms (an exploratory user's
+    6-axis arm: 0.78 deg, a 100 mm tool 1.4 mm off, the nominal flange closer to the truth). ``flange_turn``
+    measures it relative to the robot's base, whatever the sensor frame; export warns where it moves a point
+    100 mm out by more than the exported model's error, and says it as information otherwise."""
+    from diffeocal.calibrators.export import TOOL_LENGTH, flange_turn
+
+    robot = load_robot("ur5e")
+    stage = corrected(robot, 0.0)
+    labels = list(stage.parameterization.labels)
+    delta = np.zeros(len(labels))
+    delta[labels.index("alpha[4]")] = 0.01
+    for k in ("base.rx", "base.rz", "base.tx"):  # a sensor frame turned and moved: not the flange's turn
+        delta[labels.index(k)] = 0.2
+    stage._set_state(delta, np.zeros(len(labels)))
+    turn = flange_turn(stage)
+    np.testing.assert_allclose([turn["mean_deg"], turn["max_deg"]], np.degrees(0.01), rtol=1e-6)
+    np.testing.assert_allclose(turn["tool_m"], TOOL_LENGTH * 2 * np.sin(0.005), rtol=1e-6)
+    assert flange_turn(corrected(robot, 0.0))["max_deg"] < 1e-6
+    assert flange_turn(corrected(robot, 0.0, task="pose")) is None  # poses measure the turn
+    for est, name, says in ((stage, "turned", "warning: the exported flange is turned 0.573 deg"),
+                            (corrected(robot, 0.0), "straight", "the exported flange is turned 0 deg")):
+        model, data = tmp_path / f"{name}.dcal", tmp_path / f"{name}.csv"
+        est.save(model)
+        y = est.predict(Q) + 1e-5
+        write_csv(data, {**{f"q{i + 1}": Q[:, i] for i in range(6)}, **{c: y[:, i] for i, c in enumerate("xyz")}})
+        res = runner.invoke(app, ["export", "--model", str(model), "--format", "urdf", "--out",
+                                  str(tmp_path / f"{name}.urdf"), "--data", str(data)])
+        text = " ".join(res.output.split())
+        assert res.exit_code == 0 and says in text, text
+        assert ("warning:" in text) == (name == "turned")
+        assert "a point 100 mm out on the flange moves" in text
+
+
 def test_the_fit_settles_what_the_measurements_did_not_determine_and_export_warns_where_it_could_not(
         tmp_path, monkeypatch):
     """From positions alone a UR5e's last twist and joint 6's offset are undetermined (against the tool point):

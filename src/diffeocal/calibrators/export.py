@@ -155,6 +155,46 @@ def undetermined_part(stage) -> dict[str, float]:
     return {labels[i]: float(part[i]) for i in order if abs(part[i]) > 1e-12}
 
 
+# The tool length at which the flange-turn check (flange_turn) states what a turn costs: a reporting convention
+# (a gripper or spindle is about this long), not fitted to anything.
+TOOL_LENGTH = 0.1
+
+
+def flange_turn(stage, q: np.ndarray | None = None, samples: int = 256) -> dict | None:
+    """How far the exported flange is turned from the nominal model's, relative to the robot's base, for a
+    positions-only stage of a spatial robot (else None): ``{"mean_deg", "max_deg", "tool_m"}`` over the
+    postures ``q`` (default ``samples`` uniform within the joint limits, seed 0), ``tool_m`` the mean
+    displacement of a point :data:`TOOL_LENGTH` out on the flange. Positions of a point near the flange fix its
+    turn only through the wrist's lever arms, so a fit may turn it to absorb other errors (a 6-axis arm with
+    elastic errors: 0.6 deg at ``alpha[4]``, a 150 mm tool 2.4 mm off where the nominal flange was 0.8 mm)."""
+    import jax
+
+    from diffeocal.core.so3 import np_rotation_errors_deg
+    from diffeocal.planning import joint_limits
+
+    nominal, corrected = stage.robot, geometry_of(stage.robot_)
+    if stage.task != "position" or not (hasattr(nominal, "transform") and hasattr(corrected, "transform")):
+        return None
+    if q is None:
+        lo, hi = joint_limits(nominal)
+        q = np.random.default_rng(0).uniform(lo, hi, size=(int(samples), nominal.n_joints))
+
+    def in_base(robot):  # the flange's rotation relative to the chain's own base (the sensor frame left out)
+        B = np.asarray(inner(robot).base, dtype=float)
+        T = np.asarray(jax.vmap(robot.transform)(np.asarray(q, dtype=float)))
+        return np.einsum("ba,ibc->iac", B[:3, :3], T[:, :3, :3])
+
+    def quats(R):
+        from scipy.spatial.transform import Rotation
+
+        xyzw = Rotation.from_matrix(R).as_quat()
+        return np.hstack([xyzw[:, 3:], xyzw[:, :3]])
+
+    deg = np_rotation_errors_deg(quats(in_base(corrected)), quats(in_base(nominal)))
+    return {"mean_deg": float(np.mean(deg)), "max_deg": float(np.max(deg)),
+            "tool_m": float(TOOL_LENGTH * np.mean(2 * np.sin(np.radians(deg) / 2)))}
+
+
 def training_rms(cal) -> dict:
     """The training RMS position errors (metres) the model file keeps: ``{"exported": ..., "full": ...}``
     (None where a stage's report has none). The parametric stage's is its own fit's; the full model's is its

@@ -419,8 +419,8 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
 
     Only the parametric stage goes in (a kernel stage has no place in a URDF); the report says how much of
     the calibrated accuracy the exported model keeps."""
-    from diffeocal.calibrators.export import (export_model, exported_accuracy, settled, training_rms,
-                                              undetermined_part)
+    from diffeocal.calibrators.export import (TOOL_LENGTH, export_model, exported_accuracy, flange_turn, settled,
+                                              training_rms, undetermined_part)
     from diffeocal.io.atomic import atomic_write
     from diffeocal.io.data import LENGTH_UNITS
 
@@ -477,9 +477,26 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
         ratio = acc["exported"]["mean"] / max(acc["full"]["mean"], 1e-300)
         console.print(f"  the exported model's mean error on {data.name} is {ratio:.3g}x the full calibration's",
                       highlight=False)
+        exported_error = acc["exported"]["mean"]
     else:
         tr = training_rms(cal)
         fmt = lambda v: "unknown" if v is None else f"{v / s:.3e} {u}"  # noqa: E731
         console.print(f"  training RMS position error (from the model file; give --data with held-out measurements "
                       f"to compare): exported {fmt(tr['exported'])}, full ({cal.method}) {fmt(tr['full'])}",
                       highlight=False)
+        exported_error = tr["exported"]
+    turn = flange_turn(stage, meas.q if data is not None else None)
+    if turn is not None:
+        said = (f"the exported flange is turned {turn['mean_deg']:.3g} deg from the nominal model's (mean over "
+                f"{'the postures of ' + data.name if data is not None else 'postures within the joint limits'}; max "
+                f"{turn['max_deg']:.3g} deg), fitted to positions only, which fix the flange's turn only through the "
+                f"wrist's lever arms; a point {1e3 * TOOL_LENGTH:g} mm out on the flange moves {turn['tool_m'] / s:.3g} "
+                f"{u} by it")
+        if exported_error is not None and turn["tool_m"] > exported_error:
+            err_console.print(f"[yellow]warning:[/] {said}, more than the exported model's error at the measured "
+                              f"point ({exported_error / s:.3g} {u}): the fit may have turned it to absorb other "
+                              f"errors. Before mounting a tool on the exported flange, calibrate on full poses "
+                              f"(qw,qx,qy,qz columns) or several markers, which measure the turn, or measure the "
+                              f"tool's point itself", highlight=False, soft_wrap=True)
+        else:
+            console.print(f"  {said}", highlight=False)
