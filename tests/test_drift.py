@@ -157,6 +157,31 @@ def test_pose_model_covariance_in_metres_and_radians():
     assert rep.change.shape == (20, 6) and np.all(rep.angle_deg == 0) and not rep.drifted
 
 
+def test_a_joint_offset_that_trades_off_is_named_without_a_std(tmp_path):
+    """From positions a UR5e's joint offsets trade off against its d's (by a few thousandths), so they have no
+    std: an exploratory user's 0.05 deg encoder change was in the JSON with z 0.0 and never named. It is
+    listed among the changes without a std (z None), and the command line names it."""
+    import jax
+
+    r = load_robot("ur5e")
+    q = np.random.default_rng(3).uniform(-np.pi, np.pi, (60, 6))
+    moved = replace(r, theta=np.asarray(r.theta) + np.r_[0, 0, 9e-4, 0, 0, 0], tool=np.array([0.01, 0.0, 0.03]))
+    rng = np.random.default_rng(4)
+    fits = {}
+    for name, real in (("a", replace(r, tool=np.array([0.01, 0.0, 0.03]))), ("b", moved)):
+        y = np.asarray(jax.vmap(real.fk)(q)) + rng.normal(0, 2e-6, (60, 3))
+        fits[name] = ParametricCalibrator(r).fit(q, y)
+        fits[name].save(tmp_path / f"{name}.dcal")
+    rep = compare_models(fits["a"], fits["b"], samples=40)
+    (theta,) = [p for p in rep.parameters if p.label == "theta[2]"]
+    assert theta.z is None and theta.change == pytest.approx(9e-4, rel=0.05)
+    r = runner.invoke(app, ["drift", "--model", str(tmp_path / "a.dcal"), "--model", str(tmp_path / "b.dcal"),
+                            "--samples", "40"])
+    text = _flat(r)
+    assert r.exit_code == 1 and "parameters that trade off against others (no std" in text and "theta[2] +0.0009" in text
+    assert "+0.0 sigma" not in text
+
+
 def test_models_without_uncertainty_fall_back_to_the_threshold(models):
     nominal = NominalModel(NOMINAL).fit(*measure(real_arm(), 10, 0))
     rep = compare_models(models["a"], nominal, samples=50)
@@ -190,7 +215,11 @@ def test_a_longer_link_is_detected_and_located(models):
     # the threshold: a change under it does not count, however significant
     big = compare_models(models["a"], models["changed"], samples=100, threshold=1e-3)
     assert big.significant and not big.exceeds and not big.drifted
-    assert "within --threshold" in big.reason
+    assert big.reason.startswith("no drift beyond --threshold 0.001 m: the position change is significant (p = ")
+    # a parameter without a std has no z (JSON null, not 0), and comes after those with one
+    z = [p.z for p in rep.parameters]
+    assert all((p.z is None) == (not np.isfinite(p.std)) for p in rep.parameters)
+    assert z == sorted(z, key=lambda v: v is None)
 
 
 def test_postures_are_seeded_and_within_the_limits(models):
@@ -276,6 +305,7 @@ def test_validate_fresh_data_of_the_unchanged_and_the_changed_robot(models):
     assert not bad.ok and bad.significance.p_value < 1e-6 and bad.within["2"] < 0.5
     lenient = validate(models["a"], *measure(real_arm(1e-4), 80, 12), threshold=1e-3)
     assert lenient.ok and lenient.significant and not lenient.exceeds
+    assert lenient.reason.startswith("within calibration to --threshold 0.001 m: the position error is significant")
     nominal = NominalModel(NOMINAL).fit(*measure(real_arm(), 10, 0))
     rep = validate(nominal, *measure(real_arm(), 20, 13))
     assert rep.within is None and rep.significance.method == "none" and rep.ok  # threshold 0: nothing decides
@@ -318,7 +348,7 @@ def test_cli_drift_exit_status_and_evidence(files, tmp_path):
     assert ev["drifted"] is True and ev["parameters"][0]["label"] == "lengths[0]"
     r = runner.invoke(app, ["drift", "--model", str(files / "a.dcal"), "--model", str(files / "changed.dcal"),
                             "--samples", "80", "--threshold", "0.001"])
-    assert r.exit_code == 0 and "within --threshold 0.001 m" in _flat(r)
+    assert r.exit_code == 0 and "no drift beyond --threshold 0.001 m: the position change is significant" in _flat(r)
 
 
 @pytest.mark.parametrize("args,message", [

@@ -455,19 +455,22 @@ def _momenta(stage) -> np.ndarray:
 @dataclass(frozen=True)
 class ParameterChange:
     """One parameter of the parametric stages: values in ``a`` and ``b``, ``change = b - a``, ``std`` the combined
-    standard deviation ``sqrt(std_a^2 + std_b^2)`` (inf where either is not estimable), ``z = change / std``."""
+    standard deviation ``sqrt(std_a^2 + std_b^2)`` (inf where either is not estimable), ``z = change / std``
+    (None where ``std`` is inf: a parameter that trades off against others has no std, and its change may be
+    another's in the same combination)."""
 
     label: str
     a: float
     b: float
     change: float
     std: float
-    z: float
+    z: float | None
 
 
 def parameter_changes(a, b) -> tuple[ParameterChange, ...]:
-    """The changes of the parameters both models' parametric stages identified, the largest ``|z|`` first
-    (empty where either has no parametric stage)."""
+    """The changes of the parameters both models' parametric stages identified: those with a std, the largest
+    ``|z|`` first, then those without, the largest ``|change|`` first (empty where either has no parametric
+    stage)."""
     from diffeocal.calibrators.parametric import ParametricCalibrator
 
     def stage(cal):
@@ -485,8 +488,8 @@ def parameter_changes(a, b) -> tuple[ParameterChange, ...]:
         va, vb = pa.params_[lab], pb.params_[lab]
         s = float(np.hypot(pa.std_[lab], pb.std_[lab]))
         ch = vb - va
-        out.append(ParameterChange(lab, va, vb, ch, s, ch / s if np.isfinite(s) and s > 0 else 0.0))
-    return tuple(sorted(out, key=lambda p: -abs(p.z)))
+        out.append(ParameterChange(lab, va, vb, ch, s, ch / s if np.isfinite(s) and s > 0 else None))
+    return tuple(sorted(out, key=lambda p: (p.z is None, -abs(p.change if p.z is None else p.z))))
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -652,8 +655,9 @@ def _inside(models, q) -> np.ndarray:
 
 
 def _decide(sig: Significance, alpha: float, largest: float, threshold: float, what: str, yes: str,
-            no: str) -> tuple[bool, bool, bool, str]:
-    """``(significant, exceeds, positive, reason)``."""
+            no: str, within: str) -> tuple[bool, bool, bool, str]:
+    """``(significant, exceeds, positive, reason)``; ``yes``, ``no`` and ``within`` (significant, yet within the
+    threshold) open the reason."""
     exceeds = bool(largest > threshold)
     thr = f"{threshold:g} m" if threshold > 0 else "0"
     if sig.p_value is None:
@@ -667,7 +671,12 @@ def _decide(sig: Significance, alpha: float, largest: float, threshold: float, w
         return False, exceeds, positive, reason
     significant = bool(sig.p_value < alpha)
     positive = significant and exceeds
-    parts = [f"p = {sig.p_value:.3g} {'<' if significant else '>='} alpha {alpha:g}"]
+    p = f"p = {sig.p_value:.3g} {'<' if significant else '>='} alpha {alpha:g}"
+    if significant and threshold > 0 and not exceeds:
+        # (not "no significant ...: p < alpha": the change is significant, only smaller than what matters)
+        return significant, exceeds, positive, (f"{within} --threshold {thr}: the {what} is significant ({p}), but "
+                                                f"its largest, {largest:.3g} m, is within the threshold")
+    parts = [p]
     if threshold > 0:
         parts.append(f"the largest {what} {largest:.3g} m is {'above' if exceeds else 'within'} --threshold {thr}")
     return significant, exceeds, positive, f"{yes if positive else no}: " + "; ".join(parts)
@@ -752,7 +761,7 @@ def compare_models(a, b, *, q=None, samples: int | None = None, seed: int = 0, a
         sigma[inside] = np.sqrt(np.trace(B[:, :dim, :dim], axis1=1, axis2=2) / points)
     largest = float(pos[inside].max())
     significant, exceeds, drifted, reason = _decide(sig, alpha, largest, threshold, "position change",
-                                                    "drifted", "no significant drift")
+                                                    "drifted", "no significant drift", "no drift beyond")
     names_j = getattr(robot, "joint_names", None)
     regions = joint_regions(qi, pos[inside], names_j)
     say("the parameters' changes and the distance of the fields")
@@ -844,6 +853,6 @@ def validate(cal, q, y, *, alpha: float = ALPHA, threshold: float = 0.0) -> Vali
             sig = significance(e, Cn)
     largest = float(pos.max())
     significant, exceeds, bad, reason = _decide(sig, alpha, largest, threshold, "position error",
-                                                "out of calibration", "within calibration")
+                                                "out of calibration", "within calibration", "within calibration to")
     return ValidationReport(e, pos, ang, std, within, within_o, inside, sig, alpha, threshold, significant, exceeds,
                             not bad, reason, tuple(notes))
