@@ -213,8 +213,10 @@ def test_cli_joint_program_keeps_its_columns(arm, model_file, tmp_path):
                               "--columns", "q=" + ",".join(names), "--degrees", "--json", str(rep)])
     assert res.exit_code == 0, res.output
     assert "reached 8 of 8 postures" in res.output
-    assert out.read_text().splitlines()[0] == ",".join(names)
-    qc = np.deg2rad(np.loadtxt(out, delimiter=",", skiprows=1))
+    # the program's other columns (here a time) go through as written, in the file's order
+    assert out.read_text().splitlines()[0] == "t," + ",".join(names)
+    assert [line.split(",")[0] for line in out.read_text().splitlines()[1:]] == [repr(float(t)) for t in range(8)]
+    qc = np.deg2rad(np.loadtxt(out, delimiter=",", skiprows=1, usecols=range(1, 7)))
     meant = nominal_targets(arm, q)
     assert np.max(np.linalg.norm(arm.predict(qc) - meant, axis=1)) < 1e-9
     report = json.loads(rep.read_text())
@@ -223,7 +225,8 @@ def test_cli_joint_program_keeps_its_columns(arm, model_file, tmp_path):
     res = runner.invoke(app, ["compensate", "--model", str(model_file), "--joints", str(prog), "--out", str(cart),
                               "--columns", "q=" + ",".join(names), "--degrees", "--as", "cartesian", "--units", "mm"])
     assert res.exit_code == 0, res.output
-    z = read_measurements(cart, 0, 3, ignore_joint_columns=True, units="mm")
+    assert cart.read_text().splitlines()[0] == "t,x,y,z,qw,qx,qy,qz"
+    z = read_measurements(cart, 0, 3, ignore_joint_columns=True, units="mm", columns="p=x,y,z;quat=qw,qx,qy,qz")
     assert z.pose
     np.testing.assert_allclose(z.y, filtered_targets(arm, qc), atol=1e-12)
 

@@ -249,7 +249,8 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
                                                      "model: CSV with q1..qn or the robot's joint names (other "
                                                      "columns are ignored); rows in path order."),
                out: Path = typer.Option(..., help="CSV to write: joint targets (the input's joint columns, else "
-                                        "q1..qn) or, with --as cartesian, x,y,z,qw,qx,qy,qz (planar: x,y)."),
+                                        "q1..qn) or, with --as cartesian, x,y,z,qw,qx,qy,qz (planar: x,y); the "
+                                        "program's other columns (names, speeds) unchanged, in its order."),
                as_: Output = typer.Option(Output.joints, "--as", help="joints: corrected joint targets q'; "
                                           "cartesian: k0(q'), the nominal model's pose at them, in the robot's "
                                           "base frame, for a controller that takes Cartesian targets and runs "
@@ -291,7 +292,7 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     its branch). Reports the rows not reached, near singularities, and joint jumps along the path."""
     from diffeocal.calibrators.compensate import (compensate_joints, compensate_targets, filtered_targets,
                                                   program_frame)
-    from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns, read_measurements
+    from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns, other_columns, read_measurements
 
     if (targets is None) == (joints is None):
         raise ValueError("give one program: --targets (Cartesian targets) or --joints (a joint program)")
@@ -345,6 +346,11 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
             qo[:, rev] = np.rad2deg(q[:, rev])
         index = {c: i for i, c in enumerate(joint_columns(r.n_joints))}  # (q's columns are the robot's joints)
         cols = {(meas.columns.get(c, c) if meas is not None else c): qo[:, index[c]] for c in order}
+    # The program's other columns (point names, speeds) go through unchanged, where the file has them.
+    source = meas if meas is not None else tg
+    kept = other_columns(source)
+    cols = {**{h: cols[h] if h in cols else kept[h] for h in source.header if h in cols or h in kept},
+            **{c: v for c, v in cols.items() if c not in source.header}}
     _write_csv(out, cols)
     err, ang = res.error, res.angle
     crit = f"|k1(q') - target| <= {tol:g} m" + (f" and within {angle_tol:g} deg" if pose else "")

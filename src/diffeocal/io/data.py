@@ -683,8 +683,24 @@ def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np
                             f"repeated measurements before calibrating")
 
 
-def write_csv(path: str | Path, columns: dict[str, np.ndarray]) -> None:
-    """Write equal-length columns with a header, full float64 precision (``repr`` round-trips), as UTF-8.
+def other_columns(meas: Measurements) -> dict[str, list[str]]:
+    """The columns of ``meas``'s file that the read did not take (a program's point names, speeds), as the text
+    of each row read, in the file's order: for a command that writes the rows back corrected."""
+    used = set(meas.columns.values())
+    names = [h for h in meas.header if h not in used]
+    if not names:
+        return {}
+    rows, _ = _read_rows(Path(meas.path))
+    header = [h.strip() for h in rows[0][1]]
+    body = _without_trailing_empty(header, rows[1:])
+    where = [header.index(h) for h in names]
+    taken = [body[int(i)][1] for i in meas.rows]
+    return {h: [r[j] if j < len(r) else "" for r in taken] for h, j in zip(names, where)}
+
+
+def write_csv(path: str | Path, columns: dict[str, np.ndarray | list[str]]) -> None:
+    """Write equal-length columns with a header, full float64 precision (``repr`` round-trips), as UTF-8; a
+    column of strings (:func:`other_columns`) is written as it is.
 
     The file is replaced atomically (:func:`~diffeocal.io.atomic.atomic_write`): it is either the old file or
     the complete new one, never half written. Missing parent folders are created (the command line checks its
@@ -692,12 +708,18 @@ def write_csv(path: str | Path, columns: dict[str, np.ndarray]) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     names = list(columns)
-    cols = [np.asarray(columns[n], dtype=np.float64).reshape(-1) for n in names]
+
+    def text(values):
+        if isinstance(values, list) and all(isinstance(v, str) for v in values):
+            return values
+        return [repr(float(v)) for v in np.asarray(values, dtype=np.float64).reshape(-1)]
+
+    cols = [text(columns[n]) for n in names]
     with atomic_write(path, "w", newline="") as f:  # an error halfway leaves an existing file as it was
         w = csv.writer(f)
         w.writerow(names)
         for row in zip(*cols):
-            w.writerow([repr(float(v)) for v in row])
+            w.writerow(row)
 
 
 def write_measurements(path: str | Path, q: np.ndarray, y: np.ndarray | None = None,
