@@ -184,6 +184,7 @@ def test_cli_export(dh_stage, tmp_path):
                               str(data), "--sensor-link", "tracker"])
     assert res.exit_code == 0, res.output
     assert "exported (geometric)" in res.output and "1x the full calibration's" in res.output
+    assert 'effort="0" velocity="0": the model knows no speeds' in " ".join(res.output.split())
     T = urdf_poses(out.read_text(), Q, sensor="tracker")
     np.testing.assert_allclose(T[:, :3, 3], stage.predict(Q), atol=1e-9)
     toml = tmp_path / "arm.toml"

@@ -455,6 +455,12 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     if format_ == ExportFormat.urdf:
         console.print(f"  predictions of the model = pose of link {tool_link!r} in link {sensor_link!r}",
                       highlight=False)
+        if robot is None:
+            # (URDF requires effort and velocity on a joint's limit; the model has neither to give)
+            err_console.print("[yellow]note:[/] the joints' <limit> elements carry effort=\"0\" velocity=\"0\": the "
+                              "model knows no speeds or torques. Set the robot's before motion planning with this "
+                              "URDF (a zero velocity limit stops MoveIt's time parameterization), or give the "
+                              "robot's own URDF with --robot to keep its limits", highlight=False, soft_wrap=True)
     loose = undetermined_part(stage)
     if loose:
         shown = ", ".join(f"{k} {v:+.3g}" for k, v in list(loose.items())[:4])
