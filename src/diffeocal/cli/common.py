@@ -185,7 +185,7 @@ def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orient
                                 f"hold w, x, y, z)")
     if meas.delimiter != "," and not quiet:
         console.print(f"  {path.name}: values separated by {'tabs' if meas.delimiter == chr(9) else repr(';')} "
-                      f"(decimal commas read as points)", highlight=False)
+                      f"(a decimal comma reads as a point)", highlight=False)
     renamed = [(c, h) for c, h in meas.columns.items() if c != h]
     if renamed and not quiet:
         joints = [(c, h) for c, h in renamed if c.startswith("q") and c[1:].isdigit()]

@@ -677,10 +677,22 @@ def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np
     close = np.all(np.abs(np.diff(s, axis=0)) <= tol, axis=1)
     # lexsort neighbours find exact repeats; the wrap at +-pi is handled by the modulo above
     if close.any():
-        k = int(np.flatnonzero(close)[0])
-        a, b = sorted((lines[order[k]], lines[order[k + 1]]))
-        raise DataFileError(f"{path}: lines {a} and {b} hold the same joint configuration; remove or average "
-                            f"repeated measurements before calibrating")
+        # Every group of repeats in one message (one pair at a time took a rerun per pair), by first line.
+        groups, start = [], 0
+        for k in range(1, len(s) + 1):
+            if k == len(s) or not close[k - 1]:
+                if k - start > 1:
+                    groups.append(sorted(int(v) for v in lines[order[start:k]]))
+                start = k
+        groups.sort()
+        shown = "; ".join(" and ".join(map(str, g)) if len(g) == 2 else ", ".join(map(str, g)) for g in groups[:10])
+        more = f" (and {len(groups) - 10} more)" if len(groups) > 10 else ""
+        later = [v for g in groups for v in g[1:]]
+        what = ("lines " + shown + " hold the same joint configuration" if len(groups) == 1 else
+                f"{len(groups)} joint configurations repeat: lines {shown}{more}")
+        raise DataFileError(f"{path}: {what}; remove or average repeated measurements before calibrating (or leave "
+                            f"the repeats out: --exclude {','.join(map(str, later[:20]))}"
+                            f"{',...' if len(later) > 20 else ''})")
 
 
 def other_columns(meas: Measurements) -> dict[str, list[str]]:
