@@ -11,7 +11,7 @@ import typer
 
 from diffeocal.cli._runtime import _friendly_errors, _Interrupt, console, err_console
 from diffeocal.cli.common import (_has_joints, _load, _one_point, _phases, _read, _rows_text, _sensor_frame,
-                                  _stats_table, _write_csv, _write_json, app)
+                                  _stats_table, _with_other_columns, _write_csv, _write_json, app)
 from diffeocal.cli.options import (DATA_HELP, IGNORE_ORIENTATION_HELP, DataFrame, ExportFormat, Frame, Output, Units,
                                    _columns_option, _exclude_option)
 from diffeocal.io.atomic import check_outputs
@@ -178,7 +178,8 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
        targets: Path = typer.Option(..., help="CSV with columns x,y (planar arms), x,y,z (spatial arms) or "
                                     "x,y,z,qw,qx,qy,qz (full poses, for a model calibrated on poses); joint columns "
                                     "are ignored; see --columns."),
-       out: Path = typer.Option(..., help="CSV to write: q1..qn."),
+       out: Path = typer.Option(..., help="CSV to write: q1..qn, and the targets' other columns (names, speeds) "
+                                "unchanged."),
        elbow: Optional[int] = typer.Option(None, help="Elbow branch of a 2-link planar arm: +1 (default) or -1 "
                                            "(sign of q2)."),
        frame: Frame = typer.Option(Frame.sensor, help="Frame of the targets: sensor (the measurements', the "
@@ -196,7 +197,7 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     Damped least squares on the calibrated model, started from the nominal model's solution; reports which
     targets it reached (and which it did not, by line)."""
     from diffeocal.calibrators.ik import solve_targets
-    from diffeocal.io.data import joint_columns, read_measurements
+    from diffeocal.io.data import joint_columns, joint_or_prediction_column, read_measurements
 
     check_outputs({"--out": out}, inputs=(model, targets))
     if elbow not in (None, 1, -1):
@@ -216,7 +217,10 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     if degrees:
         rev = np.asarray(r.revolute, dtype=bool)
         qo[:, rev] = np.rad2deg(q[:, rev])
-    _write_csv(out, {c: qo[:, i] for i, c in enumerate(joint_columns(q.shape[1]))})
+    # (the targets' own joint or predict columns, which the read ignored, would stand beside the solution: not kept)
+    names = getattr(r, "joint_names", None)
+    _write_csv(out, _with_other_columns({c: qo[:, i] for i, c in enumerate(joint_columns(q.shape[1]))}, tg,
+                                        drop=lambda h: joint_or_prediction_column(h, names)))
     crit = f"|k1(q) - target| <= {tol:g} m" + (f" and within {angle_tol:g} deg" if pose else "")
     worst = f"largest residual {err.max():.3e} m" + (f", {ang.max():.3e} deg" if pose else "")
     console.print(f"reached {int(reached.sum())} of {len(q)} targets ({crit}; {worst})", highlight=False)
@@ -292,7 +296,7 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     its branch). Reports the rows not reached, near singularities, and joint jumps along the path."""
     from diffeocal.calibrators.compensate import (compensate_joints, compensate_targets, filtered_targets,
                                                   program_frame)
-    from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns, other_columns, read_measurements
+    from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns, read_measurements
 
     if (targets is None) == (joints is None):
         raise ValueError("give one program: --targets (Cartesian targets) or --joints (a joint program)")
@@ -346,12 +350,7 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
             qo[:, rev] = np.rad2deg(q[:, rev])
         index = {c: i for i, c in enumerate(joint_columns(r.n_joints))}  # (q's columns are the robot's joints)
         cols = {(meas.columns.get(c, c) if meas is not None else c): qo[:, index[c]] for c in order}
-    # The program's other columns (point names, speeds) go through unchanged, where the file has them.
-    source = meas if meas is not None else tg
-    kept = other_columns(source)
-    cols = {**{h: cols[h] if h in cols else kept[h] for h in source.header if h in cols or h in kept},
-            **{c: v for c, v in cols.items() if c not in source.header}}
-    _write_csv(out, cols)
+    _write_csv(out, _with_other_columns(cols, meas if meas is not None else tg))
     err, ang = res.error, res.angle
     crit = f"|k1(q') - target| <= {tol:g} m" + (f" and within {angle_tol:g} deg" if pose else "")
     worst = f"largest residual {err.max():.3e} m" + (f", {ang.max():.3e} deg" if pose else "")

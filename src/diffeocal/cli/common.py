@@ -87,6 +87,17 @@ def _write_csv(path: Path, columns: dict) -> None:
     write_csv(path, columns)
 
 
+def _with_other_columns(cols: dict, meas, drop=lambda name: False) -> dict:
+    """``cols`` to write for the rows of ``meas``, with the file's other columns (a program's point names and
+    speeds: :func:`diffeocal.io.data.other_columns`) unchanged, in the file's order, but those ``drop`` names;
+    a column both written and in the file is the written one, and written columns the file lacks come last."""
+    from diffeocal.io.data import other_columns
+
+    kept = {h: v for h, v in other_columns(meas).items() if not drop(h)}
+    return {**{h: cols[h] if h in cols else kept[h] for h in meas.header if h in cols or h in kept},
+            **{c: v for c, v in cols.items() if c not in meas.header}}
+
+
 def _check_model_out(path: Path) -> None:
     """Refuse to replace an existing file that is not a model file with a model (a CSV named by mistake)."""
     import zipfile

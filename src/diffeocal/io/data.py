@@ -695,6 +695,12 @@ def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np
                             f"{',...' if len(later) > 20 else ''})")
 
 
+def joint_or_prediction_column(name: str, joint_names=()) -> bool:
+    """Whether a header ``name`` is a joint column (``qK``, or one of ``joint_names``) or one of ``predict``'s
+    Jacobian and std columns: the columns a targets read ignores."""
+    return bool(_JOINT_COLUMN.fullmatch(name) or _PREDICT_COLUMN.fullmatch(name) or name in tuple(joint_names or ()))
+
+
 def other_columns(meas: Measurements) -> dict[str, list[str]]:
     """The columns of ``meas``'s file that the read did not take (a program's point names, speeds), as the text
     of each row read, in the file's order: for a command that writes the rows back corrected."""
