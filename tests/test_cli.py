@@ -69,7 +69,7 @@ def test_ik_round_trip(workdir, small_bench):
     y = np.loadtxt(workdir / "y_back.csv", delimiter=",", skiprows=1)
     np.testing.assert_allclose(y, small_bench.y_test[:20], atol=1e-9)
     # a program's names go through (in the file's order); the targets' own joint and predict columns do not
-    rows = [f"P{i},9.9,{x!r},{y!r},0.5" for i, (x, y) in enumerate(small_bench.y_test[:20])]
+    rows = [f"P{i},9.9,{float(x)!r},{float(y)!r},0.5" for i, (x, y) in enumerate(small_bench.y_test[:20])]
     (workdir / "named.csv").write_text("\n".join(["name,q1,x,y,dx_dq1", *rows]) + "\n")  # (as predict writes)
     r = runner.invoke(app, ["ik", "--model", str(workdir / "m.dcal"), "--targets", str(workdir / "named.csv"),
                             "--out", str(workdir / "qn.csv"), "--columns", "p=x,y"])
