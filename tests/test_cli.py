@@ -45,6 +45,11 @@ def test_predict_and_jacobian(workdir, small_bench):
     named = np.loadtxt(workdir / "yn.csv", delimiter=",", skiprows=1)
     assert (workdir / "yn.csv").read_text().splitlines()[0].split(",")[2:4] == ["dx_dshoulder", "dx_delbow"]
     np.testing.assert_array_equal(named, y)
+    # and predict's output reads back as targets: its named Jacobian columns are ignored, and not kept by ik
+    r = runner.invoke(app, ["ik", "--model", str(workdir / "m.dcal"), "--targets", str(workdir / "yn.csv"),
+                            "--out", str(workdir / "qback.csv")])
+    assert r.exit_code == 0, r.output
+    assert (workdir / "qback.csv").read_text().splitlines()[0] == "q1,q2"
 
 
 def test_evaluate_table_and_json(workdir):

@@ -100,19 +100,35 @@ def test_other_delimiters_get_a_hint(tmp_path, text, name):
 
 
 @pytest.mark.parametrize("text,delimiter", [
-    ("q1;q2;x;y\n0,1;0,2;1,2;0,5\n-1;3e-1;2,5E-2;0.5\n", ";"),  # a spreadsheet's export with decimal commas
-    ("# tracker export\nq1\tq2\tx\ty\n0.1\t0,2\t1.2\t0.5\n-1\t0.3\t0.025\t0,5\n", "\t"),
+    ("q1;q2;x;y\n0,1;0,2;1,2;0,5\n-1;3e-1;2,5E-2;,5\n", ";"),  # a spreadsheet's export with decimal commas
+    ("q1;q2;x;y\n0.1;0.2;1.2;0.5\n-1;0.3;0.025;0.5\n", ";"),  # ';' and decimal points
+    ('# tracker export\nq1\tq2\t"x"\ty\n0.1\t0.2\t1.2\t0.5\n-1\t0.3\t0.025\t0.5\n', "\t"),
 ])
-def test_semicolon_and_tab_files_with_decimal_commas_are_read(tmp_path, text, delimiter):
-    """A header without a comma that splits on ';' or tabs sets the delimiter; its numbers may have a decimal
-    comma. The values equal the comma-separated file's."""
+def test_semicolon_and_tab_files_are_read(tmp_path, text, delimiter):
+    """The header's delimiter (the one that splits it into the most fields, quotes respected) is the file's; a
+    ';' file's numbers may have decimal commas. The values equal the comma-separated file's."""
     m = read_measurements(_write(tmp_path, text), 2, 2)
     assert m.delimiter == delimiter
     np.testing.assert_array_equal(m.q, [[0.1, 0.2], [-1.0, 0.3]])
     np.testing.assert_array_equal(m.y, [[1.2, 0.5], [0.025, 0.5]])
-    # a thousands separator is no number, whatever the delimiter
-    _csv_fails(_write(tmp_path, "q1;q2;x;y\n1.000,5;0;1;1\n", "t.csv"), r"line 2, column q1: '1.000,5' is not a number")
-    _csv_fails(_write(tmp_path, "q1;q2;x;y\n1,0,5;0;1;1\n", "c.csv"), r"line 2, column q1: '1,0,5' is not a number")
+    assert data_mod.sniff_delimiter('q1;q2;"x, m";y') == ";"  # a quoted comma does not make it comma-separated
+    assert data_mod.sniff_delimiter("q1,q2;a,x,y") == "," and data_mod.sniff_delimiter("a;b,c") == ","  # (ties)
+
+
+@pytest.mark.parametrize("text,match", [
+    # one decimal style per file: a point in a file of decimal commas is a thousands separator (1.200 = 1200)
+    ("q1;q2;x;y\n0,1;0,2;1.200;500\n", r"line 2, column x: '1.200' has a point, but the file's numbers have "
+                                         r"decimal commas \(line 2: '0,1'\): a thousands separator\?"),
+    ("q1;q2;x;y\n0,1;0,2;1,2,3;5\n", r"line 2, column x: '1,2,3' is not a number"),
+    ("q1;q2;x;y\n0,1;0,2;1,;5\n", r"line 2, column x: '1,' is not a number"),
+    # decimal commas only where the delimiter is ';': in a tab file 1,200 may be a thousand
+    ("q1\tq2\tx\ty\n0.1\t0.2\t1,200\t500\n", r"'1,200' is not a number \(decimal commas are read in files "
+                                                 r"separated by ';' only\)"),
+    ("q1;q2;x;y\n0,1,0,2,1,2,0,5\n", r"line 2: 1 fields, but the header has 4; the file seems to use ',' as the "
+                                       r"delimiter"),
+])
+def test_ambiguous_numbers_of_other_delimiters_are_refused(tmp_path, text, match):
+    _csv_fails(_write(tmp_path, text), match)
 
 
 def test_far_too_large_file_is_refused_before_reading(tmp_path, monkeypatch):

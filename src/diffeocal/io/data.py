@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import codecs
 import csv
-import io
 import math
 import re
 from dataclasses import dataclass, field
@@ -45,7 +44,9 @@ RADIANS_AS_DEGREES_MIN_ROWS = 5
 _OTHER_DELIMITERS = {";": "';'", "\t": "tabs", "|": "'|'"}
 _JOINT_COLUMN = re.compile(r"q[0-9]+")
 # What `predict` writes beside the positions (its Jacobian, --std): targets read back from its output ignore them.
-_PREDICT_COLUMN = re.compile(r"d[a-z]+[0-9]*_dq[0-9]+|std_[a-z]+[0-9]*")
+# (a Jacobian column's joint as the joints file named it: dx_dq1, dx_dshoulder_pan_joint)
+_PREDICT_COLUMN = re.compile(r"d[a-z]+[0-9]*_d.+|std_[a-z]+[0-9]*")
+_DECIMAL_COMMA = re.compile(r"[+-]?[0-9]*,[0-9]+([eE][+-]?[0-9]+)?")  # 0,5  -1,25e-3  ,5 (not 1, nor 1,2,3)
 # Group keys of a column mapping: q= joints (in the robot's order), p= position, quat= orientation.
 _GROUP_KEYS = {"q": "joints", "p": "position", "quat": "orientation"}
 _POINT_KEY = re.compile(r"p([0-9]+)")  # pK= : measured point K of several (robots.markers)
@@ -351,12 +352,19 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         raise DataFileError(f"{path}: cannot exclude line(s) {', '.join(map(str, unknown))}: no such data line "
                             f"(data lines are {min(data_lines, default=0)}..{max(data_lines, default=0)})")
     data, lines, index = [], [], []
+    # A ';' file writes its numbers with decimal commas or with points; which, is decided once for the file:
+    # field by field, '1.200' (a thousand, in a comma file) would read as 1.2 and '1,200' (a thousand, in a point
+    # file) as 1.2, silently.
+    comma = (next(((line, r[j].strip()) for line, r in rows[1:] if line not in exclude and len(r) == len(header)
+                   for j in idx if "," in r[j]), None) if delimiter == ";" else None)
     for k, (line, r) in enumerate(rows[1:]):
         if line in exclude:
             continue
         index.append(k)
         if len(r) != len(header):
             other = _other_delimiter(r[0]) if len(r) == 1 else None
+            if other is None and delimiter != "," and len(r) == 1 and "," in r[0]:
+                other = "','"  # rows separated by commas under a header that is not
             hint = f"; {_delimiter_hint(other)}" if other else ""
             if r and r[0].lstrip().startswith("#"):
                 hint += ("; a line starting with # is a comment only before the header (remove it or move it "
@@ -365,16 +373,23 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         vals = []
         for c, j in zip(wanted, idx):
             text = r[j].strip()
-            if delimiter != "," and text.count(",") == 1 and "." not in text:
-                text = text.replace(",", ".")  # a decimal comma (in a file that does not separate by commas)
+            if comma is not None:
+                if "." in text:
+                    raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: {_show(text)} has a point, "
+                                        f"but the file's numbers have decimal commas (line {comma[0]}: "
+                                        f"{_show(comma[1])}): a thousands separator? Write the numbers without one")
+                if _DECIMAL_COMMA.fullmatch(text):
+                    text = text.replace(",", ".")
             try:
                 v = float(text)
             except ValueError:
                 v = None
             # float() also takes '1_000' and non-ASCII digits: not what a CSV writer means by a number
             if v is None or not text.isascii() or "_" in text:
+                hint = (" (decimal commas are read in files separated by ';' only)" if "," in text and comma is None
+                        else "")
                 raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: {_show(text)} is not a "
-                                    f"number") from None
+                                    f"number{hint}") from None
             if not math.isfinite(v):
                 raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: value {_show(text)} is not "
                                     f"finite (NaN or infinite)")
@@ -480,24 +495,41 @@ def _read_rows(path: Path) -> tuple[list[tuple[int, list[str]]], str]:
         raise DataFileError(f"{path}: cannot read the file ({e.strerror or e})") from None
 
 
-def sniff_delimiter(text: str) -> str:
-    """``","``, unless the header (the first line that is neither blank nor a ``#`` comment) holds no comma
-    and splits on ``";"`` or a tab: then that (a spreadsheet's CSV where the decimal separator is a comma)."""
-    header = next((ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")
-    if "," not in header:
-        for d in (";", "\t"):
-            if len(header.split(d)) > 1:
-                return d
-    return ","
+def sniff_delimiter(header: str) -> str:
+    """The delimiter of a ``header`` line: of ``","``, ``";"`` and a tab, the one that splits it (as CSV, quotes
+    respected) into the most fields, a tie to ``","``. Numbers with decimal commas are read in ``";"`` files
+    (:func:`read_measurements`)."""
+    def fields(d):
+        try:
+            return len(next(csv.reader([header], delimiter=d)))
+        except (csv.Error, StopIteration):
+            return 0
+
+    return max((",", ";", "\t"), key=lambda d: (fields(d), d == ","))
+
+
+def _header_line(f, limit: int = 10000) -> str:
+    """The first line of ``f`` that is neither blank nor a ``#`` comment (among the first ``limit``); ``f`` is
+    left where it was."""
+    start = f.tell()
+    try:
+        for _ in range(limit):
+            line = f.readline()
+            if not line:
+                break
+            if line.strip() and not line.lstrip().startswith("#"):
+                return line
+        return ""
+    finally:
+        f.seek(start)
 
 
 def _parse_rows(path: Path, f) -> tuple[list[tuple[int, list[str]]], str]:
-    """Rows of an open text file and its delimiter; a CSV syntax error becomes a :class:`DataFileError` naming
-    its line."""
-    text = f.read()
-    delimiter = sniff_delimiter(text)
+    """Rows of an open text file and its delimiter (:func:`sniff_delimiter` of its header); a CSV syntax error
+    becomes a :class:`DataFileError` naming its line."""
+    delimiter = sniff_delimiter(_header_line(f))
     # strict: a stray quote is an error, not a silently merged field
-    reader = csv.reader(io.StringIO(text, newline=""), delimiter=delimiter, strict=True)
+    reader = csv.reader(f, delimiter=delimiter, strict=True)
     rows, end = [], 0  # end: the line the last row ended on (a quoted field may hold line breaks)
     try:
         for r in reader:
