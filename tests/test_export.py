@@ -184,7 +184,8 @@ def test_cli_export(dh_stage, tmp_path):
                               str(data), "--sensor-link", "tracker"])
     assert res.exit_code == 0, res.output
     assert "exported (geometric)" in res.output and "1x the full calibration's" in res.output
-    assert 'effort="0" velocity="0": the model knows no speeds' in " ".join(res.output.split())
+    said = " ".join(res.output.split())
+    assert 'effort="0" velocity="0": the model knows no speeds' in said and "--robot" not in said  # (a DH model)
     T = urdf_poses(out.read_text(), Q, sensor="tracker")
     np.testing.assert_allclose(T[:, :3, 3], stage.predict(Q), atol=1e-9)
     toml = tmp_path / "arm.toml"
@@ -226,7 +227,14 @@ def test_export_says_how_far_a_positions_only_fit_turned_the_flange(tmp_path):
     np.testing.assert_allclose(turn["tool_m"], TOOL_LENGTH * 2 * np.sin(0.005), rtol=1e-6)
     assert flange_turn(corrected(robot, 0.0))["max_deg"] < 1e-6
     assert flange_turn(corrected(robot, 0.0, task="pose")) is None  # poses measure the turn
-    for est, name, says in ((stage, "turned", "warning: the exported flange is turned 0.573 deg"),
+    # a prismatic joint without limits: no postures to draw unless given (export once crashed after writing)
+    from diffeocal.robots import DHChain
+
+    rrp = DHChain(a=np.array([0.3, 0.2, 0.0]), alpha=np.array([0.0, np.pi / 2, 0.0]), d=np.array([0.1, 0.0, 0.1]),
+                  theta=np.zeros(3), revolute=(True, True, False))
+    assert flange_turn(corrected(rrp, 1e-3)) is None
+    assert flange_turn(corrected(rrp, 1e-3), np.array([[0.1, 0.2, 0.05], [0.3, -0.2, 0.1]]))["max_deg"] > 0
+    for est, name, says in ((stage, "turned", "note: the exported flange is turned 0.573 deg"),
                             (corrected(robot, 0.0), "straight", "the exported flange is turned 0 deg")):
         model, data = tmp_path / f"{name}.dcal", tmp_path / f"{name}.csv"
         est.save(model)
@@ -236,7 +244,7 @@ def test_export_says_how_far_a_positions_only_fit_turned_the_flange(tmp_path):
                                   str(tmp_path / f"{name}.urdf"), "--data", str(data)])
         text = " ".join(res.output.split())
         assert res.exit_code == 0 and says in text, text
-        assert ("warning:" in text) == (name == "turned")
+        assert ("positions cannot tell" in text) == (name == "turned") and "warning" not in text
         assert "a point 100 mm out on the flange moves" in text
 
 

@@ -162,7 +162,8 @@ TOOL_LENGTH = 0.1
 
 def flange_turn(stage, q: np.ndarray | None = None, samples: int = 256) -> dict | None:
     """How far the exported flange is turned from the nominal model's, relative to the robot's base, for a
-    positions-only stage of a spatial robot (else None): ``{"mean_deg", "max_deg", "tool_m"}`` over the
+    positions-only stage of a spatial robot (else None, and where ``q`` is not given and a joint has no limits):
+    ``{"mean_deg", "max_deg", "tool_m"}`` over the
     postures ``q`` (default ``samples`` uniform within the joint limits, seed 0), ``tool_m`` the mean
     displacement of a point :data:`TOOL_LENGTH` out on the flange. Positions of a point near the flange fix its
     turn only through the wrist's lever arms, so a fit may turn it to absorb other errors (a 6-axis arm with
@@ -176,7 +177,10 @@ def flange_turn(stage, q: np.ndarray | None = None, samples: int = 256) -> dict 
     if stage.task != "position" or not (hasattr(nominal, "transform") and hasattr(corrected, "transform")):
         return None
     if q is None:
-        lo, hi = joint_limits(nominal)
+        try:
+            lo, hi = joint_limits(nominal)
+        except ValueError:  # a prismatic joint without limits: no range to draw postures in (given q, there is)
+            return None
         q = np.random.default_rng(0).uniform(lo, hi, size=(int(samples), nominal.n_joints))
 
     def in_base(robot):  # the flange's rotation relative to the chain's own base (the sensor frame left out)

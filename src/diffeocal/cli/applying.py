@@ -426,6 +426,8 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     the calibrated accuracy the exported model keeps."""
     from diffeocal.calibrators.export import (TOOL_LENGTH, export_model, exported_accuracy, flange_turn, settled,
                                               training_rms, undetermined_part)
+    from diffeocal.robots import URDFChain
+    from diffeocal.robots.coupled import inner as moving_chain
     from diffeocal.io.atomic import atomic_write
     from diffeocal.io.data import LENGTH_UNITS
 
@@ -454,12 +456,14 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     if format_ == ExportFormat.urdf:
         console.print(f"  predictions of the model = pose of link {tool_link!r} in link {sensor_link!r}",
                       highlight=False)
-        if robot is None:
+        if robot is None and "<limit " in exp.text:
             # (URDF requires effort and velocity on a joint's limit; the model has neither to give)
-            err_console.print("[yellow]note:[/] the joints' <limit> elements carry effort=\"0\" velocity=\"0\": the "
-                              "model knows no speeds or torques. Set the robot's before motion planning with this "
-                              "URDF (a zero velocity limit stops MoveIt's time parameterization), or give the "
-                              "robot's own URDF with --robot to keep its limits", highlight=False, soft_wrap=True)
+            own = (", or give the robot's own URDF with --robot to keep its limits"
+                   if isinstance(moving_chain(cal.robot), URDFChain) else "")
+            err_console.print("[yellow]note:[/] the limits of the revolute and prismatic joints carry effort=\"0\" "
+                              "velocity=\"0\": the model knows no speeds or torques. Set the robot's before motion "
+                              "planning with this URDF (a zero velocity limit stops MoveIt's time parameterization)"
+                              f"{own}", highlight=False, soft_wrap=True)
     loose = undetermined_part(stage)
     if loose:
         shown = ", ".join(f"{k} {v:+.3g}" for k, v in list(loose.items())[:4])
@@ -503,11 +507,14 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
                 f"{turn['max_deg']:.3g} deg), fitted to positions only, which fix the flange's turn only through the "
                 f"wrist's lever arms; a point {1e3 * TOOL_LENGTH:g} mm out on the flange moves {turn['tool_m'] / s:.3g} "
                 f"{u} by it")
+        # A note, not a warning: the turn may be the robot's own (a joint offset turns the flange too); what
+        # positions cannot do is tell that from a turn the fit took to absorb errors it does not model.
         if exported_error is not None and turn["tool_m"] > exported_error:
-            err_console.print(f"[yellow]warning:[/] {said}, more than the exported model's error at the measured "
-                              f"point ({exported_error / s:.3g} {u}): the fit may have turned it to absorb other "
-                              f"errors. Before mounting a tool on the exported flange, calibrate on full poses "
-                              f"(qw,qx,qy,qz columns) or several markers, which measure the turn, or measure the "
-                              f"tool's point itself", highlight=False, soft_wrap=True)
+            err_console.print(f"[yellow]note:[/] {said}, more than the exported model's error at the measured "
+                              f"point ({exported_error / s:.3g} {u}). The turn may be the robot's, or one the fit "
+                              f"took to absorb errors it does not model; positions cannot tell. Before relying on a "
+                              f"tool mounted on the exported flange, calibrate on full poses (qw,qx,qy,qz columns), "
+                              f"which measure the turn, or measure the tool's point itself", highlight=False,
+                              soft_wrap=True)
         else:
             console.print(f"  {said}", highlight=False)
