@@ -278,6 +278,18 @@ def test_a_noise_level_that_most_measurements_exceed_judges_nothing(rr, planted,
     assert est.summary().robust == ("unjudged", ()) and np.isfinite(est.train_rms_)
     (note,) = [n for n in est.summary().notes() if "most measurements" in n.text]
     assert note.level == "note" and "kept its full weight" in note.text
+    # measurements excluded by an earlier round count, and come back in: every weight is then 1
+    rw = irls(G, r, s2, "cauchy", noise=NOISE * 1e-3, excluded=idx[:2])
+    np.testing.assert_array_equal(rw.weights, 1.0)
+    assert rw.outliers == [] and not rw.flagged(idx[0])
+    # the control-point fit judges alike: nothing left out (it once left every row out, a NaN training error)
+    for loss in ("auto", "cauchy"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            cp = DiffeoLinearCalibrator(rr, control_points=40, loss=loss, noise=NOISE * 1e-3,
+                                        **clean.hyperparameters).fit(bench.x_train, y)
+        assert cp.outliers_ == [] and np.all(cp.weights_ == 1.0) and np.isfinite(cp.train_rms_)
+        assert cp.summary().robust == ("unjudged", ())
 
 
 def test_excluded_measurements_stay_out_and_are_judged_by_the_others(rr, planted, clean):

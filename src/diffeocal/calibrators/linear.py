@@ -21,7 +21,8 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
 from diffeocal.core.linear import induced_gram_jit, linear_predict, ridge_cholesky
-from diffeocal.core.robust import EXCLUDED, OUTLIER_FLOOR, RobustWeights, judged, median_scale, outlier_threshold
+from diffeocal.core.robust import (EXCLUDED, MOST_OFF, OUTLIER_FLOOR, RobustWeights, judged, median_scale,
+                                   outlier_threshold)
 from diffeocal.core.uncertainty import REFERENCE_PERCENTILE, rounded_blocks
 from diffeocal.methods import check_control_points, control_point_count, default_control_points
 from diffeocal.robots.markers import n_points
@@ -241,8 +242,11 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
 
         def rounds(loss, w, r, fit, e, v):
             k = robust.default_constant(loss, robust.point_dimension(e.shape[1], n_points(self.robot)))
+            delta = 0.0
             for i in range(1, self.IRLS_ROUNDS + 1):
                 rw = self._flags(e, v, w)
+                if rw.unjudged:  # most measurements off the given noise: nothing to weigh (core.robust.irls)
+                    break
                 w_new = np.maximum(robust.weights(rw.residuals, loss, k), 1e-10)
                 delta = float(np.max(np.abs(w_new - w)))
                 w = w_new
@@ -324,8 +328,11 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         u = z / max(s, 1e-300)
         thr = outlier_threshold(m, e.shape[0])
         flags = (u > thr) & (errors > OUTLIER_FLOOR)
+        unjudged = None
+        if self.noise is not None and 2 * int(flags.sum()) > e.shape[0]:  # as core.robust.irls: no majority
+            flags, unjudged = np.zeros_like(flags), MOST_OFF
         return RobustWeights("squared", float("inf"), s, w, u, [int(i) for i in np.flatnonzero(flags)], thr, 1, True,
-                             v, errors)
+                             v, errors, unjudged)
 
     def _fit_sparse_uncertainty(self, q, r, Lh: np.ndarray, quad: float, w: np.ndarray) -> None:
         """``uncertainty_`` of the control-point model (``core.sparse``'s DTC posterior): the amplitude ``s^2`` from

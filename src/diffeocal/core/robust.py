@@ -174,11 +174,11 @@ def leave_one_out(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None)
 MIN_ROWS_TO_FLAG = 8  # the median of fewer residuals is no noise scale: three exact rows flagged one "outlier"
 
 # Why a robust loss judged nothing (RobustWeights.unjudged).
-TOO_FEW = (f"fewer than {MIN_ROWS_TO_FLAG} measurements and no noise level (--noise): the robust loss cannot tell an "
+TOO_FEW = (f"fewer than {MIN_ROWS_TO_FLAG} measurements and no noise level given: the robust loss cannot tell an "
            f"outlier from the others")
-MOST_OFF = ("most measurements are further from the model of the others than the given noise level allows: that is "
-            "error of the model (too few measurements to predict one from the others), not outliers, which are the "
-            "minority by definition; the outlier check cannot judge them")
+MOST_OFF = ("most measurements are further from the model of the others than the given noise level allows: the noise "
+            "level is smaller than these data's, or the measurements too few for the model to predict one from the "
+            "others; outliers are a minority by definition, so the outlier check cannot judge them")
 
 
 def flag(errors: np.ndarray, m: int, alpha: float = 1e-3, scale: float | None = None) -> dict:
@@ -237,6 +237,8 @@ class RobustWeights:
     def flagged(self, i: int) -> bool:
         """Whether measurement ``i``'s leave-one-out residual says it is wrong: ``u_i`` over the threshold
         and ``|e_i|`` over :data:`OUTLIER_FLOOR` (for an excluded measurement: its prediction from the others)."""
+        if self.unjudged:  # (nothing is judged: flagging one would contradict outliers == [])
+            return False
         big = self.errors is None or self.errors[i] > OUTLIER_FLOOR
         return bool(self.residuals[i] > self.threshold and big)
 
