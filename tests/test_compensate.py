@@ -207,15 +207,18 @@ def test_cli_joint_program_keeps_its_columns(arm, model_file, tmp_path):
     q = smooth_path(8, -np.full(6, 2.0), np.full(6, 2.0), seed=3)
     names = ["a", "b", "c", "d", "e", "f"]
     prog = tmp_path / "prog.csv"
-    write_csv(prog, {"t": np.arange(8.0), **{n: np.rad2deg(q[:, i]) for i, n in enumerate(names)}})
+    write_csv(prog, {"name": [f"P{i}" for i in range(8)], **{n: np.rad2deg(q[:, i]) for i, n in enumerate(names)},
+                     "speed": ["0.50"] * 8, "dx_dq1": ["9"] * 8})  # (a stale predict column: not kept)
     out, rep = tmp_path / "corrected.csv", tmp_path / "report.json"
     res = runner.invoke(app, ["compensate", "--model", str(model_file), "--joints", str(prog), "--out", str(out),
                               "--columns", "q=" + ",".join(names), "--degrees", "--json", str(rep)])
     assert res.exit_code == 0, res.output
     assert "reached 8 of 8 postures" in res.output
-    # the program's other columns (here a time) go through as written, in the file's order
-    assert out.read_text().splitlines()[0] == "t," + ",".join(names)
-    assert [line.split(",")[0] for line in out.read_text().splitlines()[1:]] == [repr(float(t)) for t in range(8)]
+    # the program's other columns (names, speeds) go through as written, in the file's order
+    lines = out.read_text().splitlines()
+    assert lines[0] == "name," + ",".join(names) + ",speed"
+    assert [ln.split(",")[0] for ln in lines[1:]] == [f"P{i}" for i in range(8)]
+    assert {ln.split(",")[-1] for ln in lines[1:]} == {"0.50"}
     qc = np.deg2rad(np.loadtxt(out, delimiter=",", skiprows=1, usecols=range(1, 7)))
     meant = nominal_targets(arm, q)
     assert np.max(np.linalg.norm(arm.predict(qc) - meant, axis=1)) < 1e-9
@@ -225,7 +228,7 @@ def test_cli_joint_program_keeps_its_columns(arm, model_file, tmp_path):
     res = runner.invoke(app, ["compensate", "--model", str(model_file), "--joints", str(prog), "--out", str(cart),
                               "--columns", "q=" + ",".join(names), "--degrees", "--as", "cartesian", "--units", "mm"])
     assert res.exit_code == 0, res.output
-    assert cart.read_text().splitlines()[0] == "t,x,y,z,qw,qx,qy,qz"
+    assert cart.read_text().splitlines()[0] == "name,speed,x,y,z,qw,qx,qy,qz"
     z = read_measurements(cart, 0, 3, ignore_joint_columns=True, units="mm", columns="p=x,y,z;quat=qw,qx,qy,qz")
     assert z.pose
     np.testing.assert_allclose(z.y, filtered_targets(arm, qc), atol=1e-12)

@@ -175,6 +175,10 @@ def test_a_joint_offset_that_trades_off_is_named_without_a_std(tmp_path):
     rep = compare_models(fits["a"], fits["b"], samples=40)
     (theta,) = [p for p in rep.parameters if p.label == "theta[2]"]
     assert theta.z is None and theta.change == pytest.approx(9e-4, rel=0.05)
+    # those without a std (z None, JSON null: not 0) come after those with one
+    z = [p.z for p in rep.parameters]
+    assert all((p.z is None) == (not np.isfinite(p.std)) for p in rep.parameters) and None in z and any(z)
+    assert z == sorted(z, key=lambda v: v is None)
     r = runner.invoke(app, ["drift", "--model", str(tmp_path / "a.dcal"), "--model", str(tmp_path / "b.dcal"),
                             "--samples", "40"])
     text = _flat(r)
@@ -216,10 +220,6 @@ def test_a_longer_link_is_detected_and_located(models):
     big = compare_models(models["a"], models["changed"], samples=100, threshold=1e-3)
     assert big.significant and not big.exceeds and not big.drifted
     assert big.reason.startswith("no drift beyond --threshold 0.001 m: the position change is significant (p = ")
-    # a parameter without a std has no z (JSON null, not 0), and comes after those with one
-    z = [p.z for p in rep.parameters]
-    assert all((p.z is None) == (not np.isfinite(p.std)) for p in rep.parameters)
-    assert z == sorted(z, key=lambda v: v is None)
 
 
 def test_postures_are_seeded_and_within_the_limits(models):

@@ -56,7 +56,8 @@ def test_round_trip(tmp_path, rng):
     ("q1,q2,x,y\n10,95,1,1\n0,0,1,1\n1,1,1,1\n", r"line 2, column q2: 95 rad .* --degrees"),
     ("q1,q2,x,y\n0.1,0.2,1200,500\n0.2,0.2,1,1\n0.3,0.2,1,1\n", r"line 2: position .* --units mm"),
     ("q1,q2,x,y\n0.1,0.2,1,1\n0.5,0.5,1,1\n0.1,0.2,1.1,1\n", r"lines 2 and 4 hold the same joint configuration; "
-     r"remove or average repeated measurements before calibrating \(or leave the repeats out: --exclude 4\)"),
+     r"remove or average repeated measurements before calibrating \(or leave the repeats out, e.g. calibrate "
+     r"--exclude 4\)"),
     # every group at once: two pairs and a triple
     ("q1,q2,x,y\n0.1,0.2,1,1\n0.5,0.5,1,1\n0.1,0.2,1.1,1\n0.7,0.1,1,1\n0.5,0.5,1,1\n0.3,0.3,1,1\n0.5,0.5,1,1\n"
      "0.7,0.1,1,1\n", r"3 joint configurations repeat: lines 2 and 4; 3, 6, 8; 5 and 9; .* --exclude 4,6,8,9\)"),

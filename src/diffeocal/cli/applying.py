@@ -296,7 +296,8 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     its branch). Reports the rows not reached, near singularities, and joint jumps along the path."""
     from diffeocal.calibrators.compensate import (compensate_joints, compensate_targets, filtered_targets,
                                                   program_frame)
-    from diffeocal.io.data import LENGTH_UNITS, joint_columns, measurement_columns, read_measurements
+    from diffeocal.io.data import (LENGTH_UNITS, joint_columns, joint_or_prediction_column, measurement_columns,
+                                   read_measurements)
 
     if (targets is None) == (joints is None):
         raise ValueError("give one program: --targets (Cartesian targets) or --joints (a joint program)")
@@ -350,7 +351,9 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
             qo[:, rev] = np.rad2deg(q[:, rev])
         index = {c: i for i, c in enumerate(joint_columns(r.n_joints))}  # (q's columns are the robot's joints)
         cols = {(meas.columns.get(c, c) if meas is not None else c): qo[:, index[c]] for c in order}
-    _write_csv(out, _with_other_columns(cols, meas if meas is not None else tg))
+    # (a program is rewritten, not reformatted: its names and speeds stay; predict's columns would be stale)
+    _write_csv(out, _with_other_columns(cols, meas if meas is not None else tg,
+                                        drop=lambda h: joint_or_prediction_column(h, ())))
     err, ang = res.error, res.angle
     crit = f"|k1(q') - target| <= {tol:g} m" + (f" and within {angle_tol:g} deg" if pose else "")
     worst = f"largest residual {err.max():.3e} m" + (f", {ang.max():.3e} deg" if pose else "")

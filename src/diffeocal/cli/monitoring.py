@@ -90,15 +90,15 @@ def drift(model: list[Path] = typer.Option(..., "--model", help="Model file (.dc
         console.print(f"  {r.name}: explains {100 * r.eta2:.0f}% of the change's spread; largest where {r.name} in "
                       f"[{r.lo:.3g}, {r.hi:.3g}] (mean {r.peak / sc:.3g} {u} against {r.overall / sc:.3g} overall)",
                       highlight=False)
-    judged = [p for p in rep.parameters if p.z is not None]
-    if judged:
-        top = ", ".join(f"{p.label} {p.change:+.3g} ({p.z:+.1f} sigma)" for p in judged[:3])
-        console.print(f"  parametric stage, largest changes in units of their combined std: {top}", highlight=False)
-    loose = [p for p in rep.parameters if p.z is None and p.change != 0.0]
-    if loose:
-        top = ", ".join(f"{p.label} {p.change:+.3g}" for p in loose[:3])
-        console.print(f"  parametric stage, largest changes of parameters that trade off against others (no std; a "
-                      f"change may be another's in the same combination, m or rad): {top}", highlight=False)
+    groups = (("in units of their combined std", [p for p in rep.parameters if p.z is not None],
+               lambda p: f"{p.label} {p.change:+.3g} ({p.z:+.1f} sigma)"),
+              ("of parameters that trade off against others (no std; a change may be another's in the same "
+               "combination, m or rad)", [p for p in rep.parameters if not np.isfinite(p.std) and p.change != 0.0],
+               lambda p: f"{p.label} {p.change:+.3g}"))
+    for what, changes, text in groups:
+        if changes:
+            console.print(f"  parametric stage, largest changes {what}: {', '.join(map(text, changes[:3]))}",
+                          highlight=False)
     f = rep.field
     console.print("  kernel norm of the difference of the kernel stages' fields: "
                   + (f"{f.value:.3g} (|v_a| {f.norm_a:.3g}, |v_b| {f.norm_b:.3g})" if f.value is not None

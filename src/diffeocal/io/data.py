@@ -722,9 +722,10 @@ def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np
         later = [v for g in groups for v in g[1:]]
         what = ("lines " + shown + " hold the same joint configuration" if len(groups) == 1 else
                 f"{len(groups)} joint configurations repeat: lines {shown}{more}")
-        raise DataFileError(f"{path}: {what}; remove or average repeated measurements before calibrating (or leave "
-                            f"the repeats out: --exclude {','.join(map(str, later[:20]))}"
-                            f"{',...' if len(later) > 20 else ''})")
+        # (the flag's value whole, so that it can be pasted: only where it is short)
+        leave = (f" (or leave the repeats out, e.g. calibrate --exclude {','.join(map(str, later))})"
+                 if len(later) <= 20 else f" ({len(later)} repeated lines)")
+        raise DataFileError(f"{path}: {what}; remove or average repeated measurements before calibrating{leave}")
 
 
 def joint_or_prediction_column(name: str, joint_names=()) -> bool:
