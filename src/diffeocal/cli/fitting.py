@@ -538,3 +538,8 @@ def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
     what = "the parametric stage's parameters and the kernel stage" if res.parametric else "the kernel stage"
     console.print(f"planned {n} postures for {what} in {res.seconds:.1f} s; mean posterior variance over the "
                   f"candidates {res.variance[-1]:.3g} of the kernel stage's prior; wrote {out}", highlight=False)
+    if model is None and n >= 30:
+        # (benchmarks/planning.py: two rounds lower the held-out error from N = 50 on, not at 25)
+        console.print(f"  these postures are planned with kernels at the robot's scale; where the cell allows, "
+                      f"measure the first {(n + 1) // 2}, calibrate, and plan the rest with --existing (those "
+                      f"measured) and --model (that calibration): its kernels plan better", highlight=False)
