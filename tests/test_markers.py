@@ -322,7 +322,7 @@ def test_cli_calibrate_evaluate_predict(cell, method, tmp_path):
                "--out", tmp_path / "y.csv", "--jacobian", "--frame", "base", "--std")
     assert r.exit_code == 0, r.output
     header = (tmp_path / "y.csv").read_text().splitlines()[0].split(",")
-    assert header[:9] == ["x1", "y1", "z1", "x2", "y2", "z2", "x3", "y3", "z3"] and "dz3_dq6" in header
+    assert header[:9] == ["x1", "y1", "z1", "x2", "y2", "z2", "x3", "y3", "z3"] and "dz3_dj6" in header  # (--columns)
     assert header[-10:] == [f"std_{c}{j}" for j in (1, 2, 3) for c in "xyz"] + ["std_pos"]
     written = np.loadtxt(tmp_path / "y.csv", delimiter=",", skiprows=1)
     S = cal.sensor_from_base_

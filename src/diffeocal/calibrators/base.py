@@ -484,8 +484,8 @@ def build(name: str, robot, *, params=None, parametric: dict | None = None, diff
     method = methods.get(name)
     if method.spatial_only and not is_spatial(robot):
         then = f", then {method.kernel}" if method.kernel else ""
-        raise ValueError(f"method {name} (sensor frame and marker offset{then}) needs a spatial robot (URDF, DH or "
-                         f"PoE), not {type(robot).__name__}")
+        raise ValueError(f"method {name} (sensor frame and marker offset{then}) needs a spatial robot (a URDF or "
+                         f"DH chain), not {type(robot).__name__}")
     if (task or {}).get("task", "position") != "position" and not method.poses:
         raise NotImplementedError(f"{name} fits positions only")
     t = dict(task or {})

@@ -171,16 +171,16 @@ def flange_turn(stage, q: np.ndarray | None = None, samples: int = 256) -> dict 
     import jax
 
     from diffeocal.core.so3 import np_rotation_errors_deg
-    from diffeocal.planning import joint_limits
+    from diffeocal.robots.limits import sampling_range
 
     nominal, corrected = stage.robot, geometry_of(stage.robot_)
     if stage.task != "position" or not (hasattr(nominal, "transform") and hasattr(corrected, "transform")):
         return None
     if q is None:
-        try:
-            lo, hi = joint_limits(nominal)
-        except ValueError:  # a prismatic joint without limits: no range to draw postures in (given q, there is)
-            return None
+        limits = getattr(nominal, "limits", None) or [(-np.inf, np.inf)] * nominal.n_joints
+        lo, hi = sampling_range(*(np.array([float(v[k]) for v in limits]) for k in (0, 1)), nominal.revolute)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            return None  # a prismatic joint without limits: no range to draw postures in (given q, there is)
         q = np.random.default_rng(0).uniform(lo, hi, size=(int(samples), nominal.n_joints))
 
     def in_base(robot):  # the flange's rotation relative to the chain's own base (the sensor frame left out)

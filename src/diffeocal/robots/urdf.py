@@ -457,6 +457,9 @@ def _chain_from_urdf(path: Path, tip, base_link, tool):
         limits.append(_limits(path, j))
     if not types:
         raise URDFChainError(f"{path}: the chain {base_link!r} -> {tip!r} has no moving joint")
+    if np.linalg.norm(pending[:3, 3]) > MAX_LENGTH_M:  # the fixed joints after the last moving one, as above
+        raise URDFChainError(f"{path}: link {tip!r} is {np.linalg.norm(pending[:3, 3]):g} m from the last moving "
+                             f"joint, more than {MAX_LENGTH_M:g} m: URDF lengths are in metres")
     masses, coms = _chain_inertials(robot, [j for j in path_joints if j.type in MOVING], children)
     if len(types) > MAX_JOINTS:
         raise URDFChainError(f"{path}: the chain {base_link!r} -> {tip!r} has {len(types)} moving joints; at most "
