@@ -273,6 +273,8 @@ def _joint(name, parent, child, kind="revolute", axis="0 0 1", extra="", origin=
     (_joint("j1", "a", "b", origin="<origin rpy='0 0 90'/>"), "ab", "more than one turn: URDF angles are in radians"),
     (_joint("j1", "a", "b", origin="<origin xyz='0 0 ${d}'/>"), "ab", r"must be 3 finite numbers"),
     (_joint("j1", "a", "b", origin="<origin xyz='0 0 250'/>"), "ab", "250 m from the previous moving joint"),
+    (_joint("j1", "a", "b") + _joint("t", "b", "c", kind="fixed", origin="<origin xyz='300 0 0'/>"), "abc",
+     "link 'c' is 300 m from the last moving joint"),  # a tip in millimetres
     (_joint("j1", "a", "b", kind="hinge"), "ab", "joint 'j1' has type 'hinge'"),
     (_joint("j1", "a", "b").replace("<parent link='a'/>", ""), "ab", r"joint 'j1' has no <parent link=\.\.\.>"),
     (_joint("j1", "a", "b").replace(" name='j1'", ""), "ab", "<joint> has no name attribute"),
