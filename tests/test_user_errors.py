@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import zipfile
 
+import jax
 import numpy as np
 import pytest
 
@@ -354,3 +355,27 @@ def test_fixed_kernels_do_not_call_a_noise_free_grid_outliers():
     cal = diffeocal.DiffeoCalibrator(diffeocal.PlanarChain([1.0, 0.5])).fit(b.x_train, b.y_train)
     assert len(cal.robust_.outliers) > 0  # the squared loss's leave-one-out flags, kept in the fit
     assert not [n for n in cal.summary().notes() if "outlier" in n.text]
+
+
+def test_repeated_configurations_in_the_api_are_warned_about():
+    """The command line refuses repeated configurations; through the API a fit averages their measurements, and
+    says so (an exploratory user's two sets 5 cm apart were fitted without a word)."""
+    import warnings
+
+    from diffeocal.calibrators import DiffeoLinearCalibrator, ParametricCalibrator
+    from diffeocal.io.data import repeated_configurations
+    from diffeocal.robots import PlanarChain
+
+    r = PlanarChain((1.0, 0.5))
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-3, 3, (12, 2))
+    q = np.vstack([q, q[:3] - np.sign(q[:3]) * np.array([2 * np.pi, 0.0])])  # a turn apart: the same configuration
+    y = np.asarray(jax.vmap(r.fk)(q)) + np.r_[np.zeros((12, 2)), np.full((3, 2), 0.05)]
+    assert repeated_configurations(q, r.revolute) == [[0, 12], [1, 13], [2, 14]]
+    for est in (ParametricCalibrator(r), DiffeoLinearCalibrator(r, joint_width=1.0, task_width=1.0, gamma=1.0,
+                                                                sigma=1e-3)):
+        with pytest.warns(UserWarning, match="repeat some joint configurations: the fit averages"):
+            est.fit(q, y)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ParametricCalibrator(r).fit(q[:12], y[:12])  # none without repeats

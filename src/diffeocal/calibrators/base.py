@@ -139,11 +139,11 @@ class Calibrator:
             raise ValueError("configurations hold NaN or infinite values")
         return q
 
-    def _check_units(self, q: np.ndarray, y: np.ndarray) -> None:
+    def _check_units(self, q: np.ndarray, y: np.ndarray, fit: bool = True) -> None:
         """Measurements in the units the model works in, as the command line's reader checks them: revolute
         angles within a turn, or the joint's limits where wider (else degrees?), positions within ten reaches
         (and a metre) of the base (else millimetres?). A fit on the wrong units runs, and its lengths absorb
-        the factor."""
+        the factor. For a ``fit``, repeated configurations are warned about (:meth:`_warn_repeats`)."""
         from diffeocal.io.data import angle_limit, angle_turns, point_lengths
 
         rev = np.asarray(self.robot.revolute, dtype=bool)
@@ -161,6 +161,22 @@ class Calibrator:
             i = int(np.argmax(far)) // k
             raise ValueError(f"positions: row {i} lies {far.max():g} m from the origin of their frame, but the robot "
                              f"reaches about {reach:g} m: are the positions in millimetres? Divide them by 1000")
+        if fit:
+            self._warn_repeats(q, y)
+
+    def _warn_repeats(self, q: np.ndarray, y: np.ndarray) -> None:
+        """A warning where ``q`` repeats a joint configuration (the command line refuses them): the fit averages
+        their measurements, and an API user had two sets 5 cm apart fitted without a word. Its text is fixed, so
+        that Python shows it once per place (a hybrid's stages and auto's folds fit the same rows again)."""
+        import warnings
+
+        from diffeocal.io.data import repeated_configurations
+
+        if repeated_configurations(q, self.robot.revolute):
+            warnings.warn("the configurations q repeat some joint configurations: the fit averages their "
+                          "measurements; remove or average repeated measurements "
+                          "(diffeocal.io.data.repeated_configurations(q, robot.revolute) lists the rows)",
+                          UserWarning, stacklevel=3)
 
     def score(self, q, y) -> float:
         """``-RMS`` of the position errors ``|k1(q_i) - y_i|`` (metres; several points: their RMS), scikit-learn's

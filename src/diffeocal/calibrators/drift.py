@@ -811,7 +811,7 @@ def validate(cal, q, y, *, alpha: float = ALPHA, threshold: float = 0.0) -> Vali
         raise ValueError(f"threshold must be a non-negative length in metres, got {threshold}")
     q = cal._check_q(np.asarray(q, dtype=np.float64))
     y = cal._check_y(y, rows=q.shape[0])
-    cal._check_units(q, y)
+    cal._check_units(q, y, fit=False)
     n = q.shape[0]
     dim = cal.robot.dim
     pred = cal.predict(q)

@@ -700,23 +700,29 @@ def measurement_columns(m: int) -> tuple[str, ...]:
     return position_columns(m)
 
 
+def repeated_configurations(q: np.ndarray, revolute, tol: float = 1e-9) -> list[list[int]]:
+    """Groups of rows of ``q: (N, n)`` that hold the same joint configuration (revolute angles modulo a turn,
+    within ``tol``), each sorted, the groups by their first row."""
+    key = np.asarray(q, dtype=float).copy()
+    rev = np.asarray(revolute, dtype=bool)
+    key[:, rev] = np.mod(key[:, rev] + np.pi, 2 * np.pi) - np.pi
+    order = np.lexsort(key.T[::-1])
+    close = np.all(np.abs(np.diff(key[order], axis=0)) <= tol, axis=1)
+    # lexsort neighbours find exact repeats; the wrap at +-pi is handled by the modulo above
+    groups, start = [], 0
+    for k in range(1, len(order) + 1):
+        if k == len(order) or not close[k - 1]:
+            if k - start > 1:
+                groups.append(sorted(int(i) for i in order[start:k]))
+            start = k
+    return sorted(groups)
+
+
 def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np.ndarray, tol: float = 1e-9):
     """Repeated configurations (angles compared modulo 2 pi) make the kernel Gram singular."""
-    key = q.copy()
-    key[:, revolute] = np.mod(key[:, revolute] + np.pi, 2 * np.pi) - np.pi
-    order = np.lexsort(key.T[::-1])
-    s = key[order]
-    close = np.all(np.abs(np.diff(s, axis=0)) <= tol, axis=1)
-    # lexsort neighbours find exact repeats; the wrap at +-pi is handled by the modulo above
-    if close.any():
+    groups = [[int(lines[i]) for i in g] for g in repeated_configurations(q, revolute, tol)]
+    if groups:
         # Every group of repeats in one message (one pair at a time took a rerun per pair), by first line.
-        groups, start = [], 0
-        for k in range(1, len(s) + 1):
-            if k == len(s) or not close[k - 1]:
-                if k - start > 1:
-                    groups.append(sorted(int(v) for v in lines[order[start:k]]))
-                start = k
-        groups.sort()
         shown = "; ".join(" and ".join(map(str, g)) if len(g) == 2 else ", ".join(map(str, g)) for g in groups[:10])
         more = f" (and {len(groups) - 10} more)" if len(groups) > 10 else ""
         later = [v for g in groups for v in g[1:]]
