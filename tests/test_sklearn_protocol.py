@@ -92,7 +92,8 @@ def test_set_params_makes_a_fresh_unfitted_estimator_and_names_unknown_arguments
     assert est.params == ["lengths"] and not getattr(est, "fitted_", False)
     with pytest.raises(ValueError, match="ParametricCalibrator has no parameter 'sigmaa'"):
         est.set_params(sigmaa=1.0)
-    with pytest.raises(ValueError, match="DiffeoLinearCalibrator: .*unexpected keyword argument 'sigmaa' .*its "
+    # (its constructor passes options on to DiffeoCalibrator's, whose name the TypeError gave)
+    with pytest.raises(ValueError, match="DiffeoLinearCalibrator has no parameter 'sigmaa': its "
                                          "parameters are robot, control_points, joint_width, .*sigma"):
         DiffeoLinearCalibrator(rr).set_params(sigmaa=1.0)
     with pytest.raises(ValueError, match="sigma must be a number > 0, got -1.0"):  # the constructor's own check

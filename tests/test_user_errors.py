@@ -379,3 +379,19 @@ def test_repeated_configurations_in_the_api_are_warned_about():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         ParametricCalibrator(r).fit(q[:12], y[:12])  # none without repeats
+
+
+def test_complex_or_boolean_configurations_and_one_target_are_named():
+    """NumPy would drop a complex q's imaginary part (with a ComplexWarning) and read booleans as 0/1 radians;
+    a single target gets the reshape hint that a single posture gets."""
+    from diffeocal.calibrators import ParametricCalibrator
+    from diffeocal.robots import PlanarChain
+
+    r = PlanarChain((1.0, 0.5))
+    q = np.random.default_rng(1).uniform(-3, 3, (8, 2))
+    est = ParametricCalibrator(r).fit(q, np.asarray(jax.vmap(r.fk)(q)))
+    for bad in (q + 1j, q > 0):
+        with pytest.raises(ValueError, match="configurations must be real numbers, got an array of"):
+            est.predict(bad)
+    with pytest.raises(ValueError, match=r"positions must have shape \(M, 2\), got \(2,\) \(one: y.reshape\(1, -1\)\)"):
+        est.ik(np.array([0.5, 0.5]))

@@ -95,7 +95,8 @@ class Calibrator:
             fresh = type(self)(**{**self.get_params(), **params})
         except TypeError as e:  # an option no stage takes
             known = ", ".join(self.get_params())
-            raise ValueError(f"{type(self).__name__}: {e} (its parameters are {known})") from None
+            what = f"has no parameter {', '.join(map(repr, unknown))}" if unknown else f"refused them ({e})"
+            raise ValueError(f"{type(self).__name__} {what}: its parameters are {known}") from None
         self.__dict__.clear()
         self.__dict__.update(fresh.__dict__)
         return self
@@ -130,6 +131,8 @@ class Calibrator:
             raise RuntimeError(f"this {type(self).__name__} is not fitted yet: call fit(q, y) first")
 
     def _check_q(self, q) -> np.ndarray:
+        if np.iscomplexobj(q) or np.asarray(q).dtype == bool:  # (NumPy would drop the imaginary part, or read 0/1)
+            raise ValueError(f"configurations must be real numbers, got an array of {np.asarray(q).dtype}")
         q = np.asarray(q, dtype=np.float64)
         n = self.robot.n_joints
         if q.ndim != 2 or q.shape[1] != n:
@@ -267,7 +270,8 @@ class Calibrator:
         what = "poses (x, y, z, qw, qx, qy, qz)" if m == 7 else "positions"
         if y.ndim != 2 or y.shape[1] != m or (rows is not None and y.shape[0] != rows):
             want = f"({rows if rows is not None else 'M'}, {m})"
-            raise ValueError(f"{what} must have shape {want}, got {y.shape}")
+            one = " (one: y.reshape(1, -1))" if y.shape == (m,) else ""
+            raise ValueError(f"{what} must have shape {want}, got {y.shape}{one}")
         if not np.all(np.isfinite(y)):
             raise ValueError(f"{what} hold NaN or infinite values")
         return y

@@ -18,11 +18,13 @@ linearized model) and gives the per-measurement weights of its robust data term 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from diffeocal.calibrators.frames import rigid_params
 from diffeocal.calibrators.parametric import ParametricCalibrator
-from diffeocal.core.robust import OUTLIER_FLOOR, cauchy_nll, flag, json_norms, robust_weights
+from diffeocal.core.robust import MISFIT, OUTLIER_FLOOR, cauchy_nll, flag, json_norms, robust_weights
 from diffeocal.core.so3 import np_pose_errors
 from diffeocal.robots.markers import n_points
 from diffeocal.core.errors import error_norms
@@ -160,7 +162,9 @@ def robust_fit_weights(est, q, y, rounds: int = 4, given=None):
     outcome under which the leave-one-out residuals of all the measurements are likelier by a Cauchy law
     (:func:`~diffeocal.core.robust.cauchy_nll`; code comment).
     With the squared loss the weights stay 1; the flags are computed all the same. ``loss="auto"`` is the
-    squared loss unless that flags a measurement, and then Cauchy: clean data pay nothing.
+    squared loss unless that flags a measurement, and then Cauchy: clean data pay nothing; the Cauchy outcome
+    is kept where the measurements neither fit flagged are predicted no worse by it (median leave-one-out error),
+    else the squared fit stands with none flagged (``unjudged``: error the model lacks, not outliers).
     Weights judged elsewhere (``given``, AutoCalibrator's linearization) are used as they are.
     Returns the :class:`~diffeocal.core.robust.RobustWeights` (its ``loss`` is the one used)."""
     points = n_points(est.robot)  # several markers: a posture judged by their RMS (core.robust.judged)
@@ -174,11 +178,28 @@ def robust_fit_weights(est, q, y, rounds: int = 4, given=None):
     if est.auto:
         est._adopt(est._select(q, y))
     loss = est.loss
-    if loss == "auto":
-        rw = weigh("squared")
-        if not rw.outliers:
-            return rw
-        loss = "cauchy"
+    if loss != "auto":
+        return _robust(est, q, y, loss, weigh, rounds, points)
+    squared, plain = weigh("squared"), getattr(est, "kernel_choice_", None)
+    if not squared.outliers:
+        return squared
+    rw = _robust(est, q, y, "cauchy", weigh, rounds, points)
+    # Outliers pull the fit at their neighbours: weighing them down predicts the others better. Where it predicts
+    # them worse, the large residuals were error the model lacks (a nominal-only kernel model of a 3-joint arm with
+    # millimetres of geometric error, 10 um noise: 10 of 50 clean measurements down-weighted, 1.28x the held-out
+    # error of the squared loss, 6.5x the time), and the squared fit stands.
+    clean = np.ones(q.shape[0], dtype=bool)
+    clean[list(squared.outliers) + list(rw.outliers)] = False
+    if clean.any() and np.median(rw.errors[clean]) > np.median(squared.errors[clean]):
+        if plain is not None:
+            est._adopt(plain)
+        return dataclasses.replace(squared, outliers=[], unjudged=MISFIT.format(
+            robust=float(np.median(rw.errors[clean])), squared=float(np.median(squared.errors[clean]))))
+    return rw
+
+
+def _robust(est, q, y, loss: str, weigh, rounds: int, points: int):
+    """:func:`robust_fit_weights` for a given ``loss``."""
     if not est.auto or loss == "squared":
         return weigh(loss)
     if loss != "cauchy":

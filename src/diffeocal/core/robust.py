@@ -179,6 +179,8 @@ TOO_FEW = (f"fewer than {MIN_ROWS_TO_FLAG} measurements and no noise level given
 MOST_OFF = ("most measurements are further from the model of the others than the given noise level allows: the noise "
             "level is smaller than these data's, or the measurements too few for the model to predict one from the "
             "others; outliers are a minority by definition, so the outlier check cannot judge them")
+MISFIT = ("the robust fit predicted the other measurements worse than the squared loss (median leave-one-out error "
+          "{robust:.3g} m against {squared:.3g} m): the large residuals look like error the model lacks, not outliers")
 
 
 def flag(errors: np.ndarray, m: int, alpha: float = 1e-3, scale: float | None = None) -> dict:
