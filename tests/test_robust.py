@@ -265,10 +265,13 @@ def test_a_noise_level_that_most_measurements_exceed_judges_nothing(rr, planted,
     G = np.asarray(induced_gram(rr, clean.deformation, x))
     r = y - np.asarray(jax.vmap(rr.fk)(x))
     s2 = clean.hyperparameters["sigma"] ** 2
-    for loss in ("squared", "huber", "cauchy"):
+    for loss in ("huber", "cauchy"):
         rw = irls(G, r, s2, loss, noise=NOISE * 1e-3)
         np.testing.assert_array_equal(rw.weights, 1.0)
         assert rw.outliers == [] and rw.unjudged == MOST_OFF and rw.iterations == 0
+    # the squared loss reports its flags whatever their number: a few gross errors pull its fit so that most
+    # residuals exceed the noise, which the robust loss it leads to sorts out (test below)
+    assert len(irls(G, r, s2, "squared", noise=NOISE * 1e-3).outliers) > len(r) / 2
     assert set(idx) <= set(irls(G, r, s2, "cauchy", noise=NOISE).outliers)
     rows = np.r_[idx[:1], [i for i in range(len(y)) if i not in idx][:9]]
     with warnings.catch_warnings():
@@ -406,3 +409,26 @@ def test_noise_free_selection_is_deterministic_and_floored(rr):
     r = bench.y_train - np.asarray(jax.vmap(rr.fk)(x))
     floor = 1e-6 * np.sqrt(np.mean(np.sum(r**2, axis=1)))
     assert a.loo_rms == pytest.approx(floor, rel=1e-9)  # stopped on the floor
+
+
+def test_loss_auto_keeps_the_squared_fit_where_the_robust_one_predicts_the_others_worse(rr, planted, clean,
+                                                                                        monkeypatch):
+    """``loss="auto"`` goes robust where the squared loss flags measurements, and keeps the robust outcome only
+    where it predicts the measurements neither flagged no worse (median leave-one-out error): outliers pull their
+    neighbours, error the model lacks does not go away by weighing it down (a nominal-only kernel model of a
+    3-joint arm had 10 of 50 clean measurements down-weighted, 1.28x the squared loss's held-out error)."""
+    import dataclasses
+
+    from diffeocal.calibrators import outliers
+
+    bench, y, idx = planted
+    kw = dict(loss="auto", noise=NOISE, **clean.hyperparameters)
+    est = DiffeoLinearCalibrator(rr, **kw).fit(bench.x_train, y)
+    assert est.robust_.loss == "cauchy" and set(idx) <= set(est.robust_.outliers)  # the planted errors
+    real = outliers._robust
+    monkeypatch.setattr(outliers, "_robust", lambda *a: dataclasses.replace(real(*a), errors=real(*a).errors * 10))
+    worse = DiffeoLinearCalibrator(rr, **kw).fit(bench.x_train, y)
+    assert worse.robust_.loss == "squared" and worse.robust_.outliers == [] and np.all(worse.weights_ == 1.0)
+    assert worse.robust_.unjudged.startswith("the robust fit predicted the other measurements worse")
+    (note,) = [n for n in worse.summary().notes() if "predicted the other measurements worse" in n.text]
+    assert note.level == "note" and "kept its full weight" in note.text

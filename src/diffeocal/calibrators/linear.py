@@ -216,6 +216,13 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
                 out = np.setdiff1d(out, back)
             rw = self._flags(e, v, w, scale=rw.scale)
             self._say(f"{len(rw.outliers)} measurement(s) left out: their predictions from the others are off too")
+        if self.noise is not None and self.loss != "squared" and not given and 2 * len(rw.outliers) > n:
+            # As core.robust.irls: a robust fit that would leave out or down-weight most of the data (a noise level
+            # below the data's: every row left out, a NaN training error) judges nothing.
+            w = np.ones(n)
+            r, fit = self._solve_control_points(q, y, c, w)
+            e, v = sparse.loo_residuals(self.robot, self.deformation, c, fit.P, fit.factor, q, r, w)
+            rw = dataclasses.replace(self._flags(e, v, w), loss=rw.loss, outliers=[], iterations=0, unjudged=MOST_OFF)
         P, Lh, quad = fit.P, fit.factor, fit.quad
         self.robust_, self.weights_, self.outliers_ = rw, rw.weights, list(rw.outliers)
         self._set_state(c, P)
@@ -242,11 +249,8 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
 
         def rounds(loss, w, r, fit, e, v):
             k = robust.default_constant(loss, robust.point_dimension(e.shape[1], n_points(self.robot)))
-            delta = 0.0
             for i in range(1, self.IRLS_ROUNDS + 1):
                 rw = self._flags(e, v, w)
-                if rw.unjudged:  # most measurements off the given noise: nothing to weigh (core.robust.irls)
-                    break
                 w_new = np.maximum(robust.weights(rw.residuals, loss, k), 1e-10)
                 delta = float(np.max(np.abs(w_new - w)))
                 w = w_new
@@ -328,11 +332,8 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
         u = z / max(s, 1e-300)
         thr = outlier_threshold(m, e.shape[0])
         flags = (u > thr) & (errors > OUTLIER_FLOOR)
-        unjudged = None
-        if self.noise is not None and 2 * int(flags.sum()) > e.shape[0]:  # as core.robust.irls: no majority
-            flags, unjudged = np.zeros_like(flags), MOST_OFF
         return RobustWeights("squared", float("inf"), s, w, u, [int(i) for i in np.flatnonzero(flags)], thr, 1, True,
-                             v, errors, unjudged)
+                             v, errors)
 
     def _fit_sparse_uncertainty(self, q, r, Lh: np.ndarray, quad: float, w: np.ndarray) -> None:
         """``uncertainty_`` of the control-point model (``core.sparse``'s DTC posterior): the amplitude ``s^2`` from

@@ -166,7 +166,7 @@ class FitSummary:
                                         f"parametric stage (above {1e3 * o.threshold:.3g} mm) that the kernel stage "
                                         f"models and does not flag: error the geometry lacks"))
         if self.robust is not None and self.robust[0] == "unjudged":
-            out.append(Note("note", f"{self.unjudged or TOO_FEW}, so every measurement kept its full weight"))
+            out.append(Note("note", f"{self.unjudged or TOO_FEW}; every measurement kept its full weight"))
         if self.robust is not None and self.robust[1]:
             loss, idx = self.robust
             if loss == "left out":  # control points: the squared loss without the flagged measurements

@@ -267,8 +267,8 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
     are given it starts from the Huber fixed point (convex: unique). ``min_weight`` keeps ``sigma_i^2``
     finite. ``points`` measured points per posture are judged by their RMS (module docstring). Without ``noise``,
     fewer than :data:`MIN_ROWS_TO_FLAG` measurements keep weight 1, none is flagged, and ``iterations`` is 0;
-    with it, where most measurements (the excluded ones counted) would be flagged, every weight is 1 and none
-    is flagged (``unjudged`` says which)."""
+    with it, where a robust loss's fixed point would flag most measurements (the excluded ones counted), every
+    weight is 1 and none is flagged (``unjudged`` says which)."""
     check_loss(loss)
     r = np.asarray(r, dtype=float)
     n, m = r.shape[0], point_dimension(r.shape[1], points)
@@ -307,11 +307,12 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
             break
     flags = out if few else out | ((u > thr) & (errors > OUTLIER_FLOOR))
     unjudged = TOO_FEW if few and loss != "squared" else None
-    if noise is not None and 2 * int(np.sum(flags)) > n:
-        # A robust estimator breaks down beyond half the data: where most are off the given noise (seven postures
-        # of a planar arm at 1 mm, the kernels' prediction of each from the others centimetres off), weights would
-        # leave out the whole data set. Every weight is 1 (the excluded ones' too) and nothing is flagged; the
-        # summary says why.
+    if noise is not None and loss != "squared" and 2 * int(np.sum(flags)) > n:
+        # A robust estimator breaks down beyond half the data: where most are off the given noise at its fixed
+        # point (seven postures of a planar arm at 1 mm, the kernels' prediction of each from the others
+        # centimetres off), weights would leave out the whole data set. Every weight is 1 (the excluded ones' too)
+        # and nothing is flagged; the summary says why. (Not for the squared loss: a few gross errors pull its fit
+        # so that most residuals exceed the noise, which the robust loss it leads to then sorts out.)
         w, flags, converged = np.ones(n), np.zeros(n, dtype=bool), True
         e, v = loo_standardized(G, r, sigma2 / w)
         z, errors, _ = judged(e, v, points)
