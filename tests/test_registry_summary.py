@@ -108,6 +108,19 @@ def test_summary_of_a_saved_model(planar_fits, tmp_path):
         before = planar_fits[name].summary()
         if before.parameters is not None:
             assert s.parameters.values == before.parameters.values
+        # what the fit chose and found reads back from the file's report (a kernel model's notes were lost);
+        # the solver's own report is not kept
+        solver = before.solver[1] if before.solver else None
+        assert {n.text for n in before.notes() if n.text != solver} <= {n.text for n in s.notes()}, name
+    from diffeocal.calibrators import DiffeoLinearCalibrator
+    from diffeocal.datasets import rr_paper
+
+    bench = rr_paper(n_grid=6, noise=1e-4, n_test=10)
+    chosen = DiffeoLinearCalibrator(load_robot("planar-rr"), auto=True).fit(bench.x_train, bench.y_train)
+    chosen.save(tmp_path / "c.dcal")
+    after = [n.text for n in load_model(tmp_path / "c.dcal").summary().notes()]
+    assert [n.text for n in chosen.summary().notes()] == after and any(t.startswith("chosen: joint widths")
+                                                                       for t in after)
 
 
 def test_outlier_flags_name_the_rows_given():

@@ -343,16 +343,19 @@ class DiffeoCalibrator(Calibrator):
 
         base = super().summary()
         h, sel = self.hyperparameters, getattr(self, "selection_", None)
+        rep, robust, noise = getattr(self, "report_", None), getattr(self, "robust_", None), getattr(self, "noise_", None)
+        saved = getattr(self, "saved_report_", None)
+        if isinstance(saved, dict):  # a model read from its file: what the fit chose and found, from its report
+            sel, robust, noise = _saved_summary(saved)
         limits = () if sel is None else describe_limits(sel, getattr(self.robot, "joint_names", None))
         kernels = Kernels(tuple(float(v) for v in np.broadcast_to(np.asarray(h["joint_width"], dtype=float),
                                                                  (self.robot.n_joints,))),
                           float(h["task_width"]), float(h["gamma"]), float(h["sigma"]),
                           # several markers: the selection's objective is over all 3P coordinates, printed per point
                           loo_rms=None if sel is None else sel.loo_rms / np.sqrt(n_points(self.robot)),
-                          noise=None if sel is None else self.noise_,
+                          noise=None if sel is None else noise,
                           at_limits=tuple(t for t, worth in limits if worth),
                           bounded=tuple(t for t, worth in limits if not worth))
-        rep, robust = getattr(self, "report_", None), getattr(self, "robust_", None)
         # The squared loss's flags of kernels given, not selected, are not reported: with the paper's widths they
         # flag a fifth of a noise-free grid (its singular postures), which the user would take for bad data.
         # (with a given noise level the flags judge against it, and are reported)
@@ -579,6 +582,22 @@ class KernelChoice:
     def to_dict(self) -> dict:
         return {**self.selection.to_dict(), "width_floor": self.width_floor, "width_defect": self.width_defect,
                 "limits": _limits_json(self.limits)}
+
+
+def _saved_summary(report: dict) -> tuple:
+    """``(selection, robust, noise)`` of a model file's report (:meth:`DiffeoCalibrator.report_dict`): the
+    :class:`~diffeocal.core.hyper.Selection`, the robust fit's loss, flags and reason (what the summary reads of
+    a :class:`~diffeocal.core.robust.RobustWeights`) and the noise estimate; None where the file has none."""
+    from types import SimpleNamespace
+
+    sel = report.get("selection")
+    sel = Selection.from_dict(sel) if isinstance(sel, dict) and "loo_rms" in sel else None
+    rw = report.get("robust")
+    rw = (SimpleNamespace(loss=rw.get("loss", "squared"), outliers=[int(i) for i in rw.get("outliers") or ()],
+                          unjudged=rw.get("unjudged"), weights=rw.get("weights"))
+          if isinstance(rw, dict) else None)
+    noise = report.get("noise_estimate")
+    return sel, rw, None if noise is None else float(noise)
 
 
 def _limits_json(limits: dict | None) -> dict | None:
