@@ -182,7 +182,7 @@ def test_a_joint_offset_that_trades_off_is_named_without_a_std(tmp_path):
     r = runner.invoke(app, ["drift", "--model", str(tmp_path / "a.dcal"), "--model", str(tmp_path / "b.dcal"),
                             "--samples", "40"])
     text = _flat(r)
-    assert r.exit_code == 1 and "parameters that trade off against others (no std" in text and "theta[2] +0.0009" in text
+    assert r.exit_code == 1 and "parameters without a std (they trade off against others" in text and "theta[2] +0.0009" in text
     assert "+0.0 sigma" not in text
 
 

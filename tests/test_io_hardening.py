@@ -117,8 +117,10 @@ def test_semicolon_and_tab_files_are_read(tmp_path, text, delimiter):
 
 @pytest.mark.parametrize("text,match", [
     # one decimal style per file: a point in a file of decimal commas is a thousands separator (1.200 = 1200)
-    ("q1;q2;x;y\n0,1;0,2;1.200;500\n", r"line 2, column x: '1.200' has a point, but the file's numbers have "
-                                         r"decimal commas \(line 2: '0,1'\): a thousands separator\?"),
+    ("q1;q2;x;y\n0,1;0,2;1.200;500\n", r"mixed decimal styles: line 2 has '0,1' \(a decimal comma\), line 2 "
+                                         r"'1.200' \(a point\) \(a thousands separator\?\)"),
+    ("q1;q2;x;y\n0.1;0.2;1.2;0.5\n0.3;0,9;1.2;0.5\n", r"mixed decimal styles: line 3 has '0,9' \(a decimal comma\), "
+                                                    r"line 2 '0.1' \(a point\); write every number one way"),
     ("q1;q2;x;y\n0,1;0,2;1,2,3;5\n", r"line 2, column x: '1,2,3' is not a number"),
     ("q1;q2;x;y\n0,1;0,2;1,;5\n", r"line 2, column x: '1,' is not a number"),
     # decimal commas only where the delimiter is ';': in a tab file 1,200 may be a thousand
@@ -557,3 +559,15 @@ def test_verify_predicts_one_configuration(model_file, monkeypatch):
            lambda: diffeocal.load_model(model_file, verify=True), model_file)
     monkeypatch.setattr(ParametricCalibrator, "predict", lambda self, q: np.full((1, 2), np.nan))
     _fails(ModelFileError, r"non-finite", lambda: diffeocal.load_model(model_file, verify=True), model_file)
+
+
+def test_only_what_predict_writes_counts_as_its_columns(tmp_path):
+    """A targets read ignores predict's Jacobian and std columns (named by joint: dx_dshoulder), and nothing
+    else: a program's dwell_duration stays a column of its own (unexpected unless mapped, then passed through)."""
+    from diffeocal.io.data import joint_or_prediction_column
+
+    assert all(joint_or_prediction_column(h) for h in ("dx_dq1", "dwz_dshoulder_pan", "dz3_dj6", "std_pos", "std_rx"))
+    assert not any(joint_or_prediction_column(h) for h in ("dwell_duration", "delay_dx", "done_date", "std_dev"))
+    p = _write(tmp_path, "x,y,z,dwell_duration\n0.1,0.2,0.3,2\n")
+    _fails(DataFileError, r"unexpected column\(s\) dwell_duration",
+           lambda: read_measurements(p, 0, 3, ignore_joint_columns=True), p)

@@ -106,10 +106,10 @@ def test_cli_plan_from_candidates(tmp_path):
     assert r.exit_code == 0, r.output
     q = np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1)
     assert np.all(np.abs(q[:, 0]) <= 30) and np.all((q[:, 1] >= 60) & (q[:, 1] <= 90)) and np.ptp(q[:, 0]) > 10
-    # a plan of 30 or more without a prior model suggests the second round (benchmarks/planning.py)
-    r = runner.invoke(app, ["plan", "--robot", "planar-rr", "--n", "30", "--out", str(tmp_path / "t.csv"),
+    # a plan of 50 or more without a prior model suggests the second round (benchmarks/planning.py)
+    r = runner.invoke(app, ["plan", "--robot", "planar-rr", "--n", "50", "--out", str(tmp_path / "t.csv"),
                             "--samples", "300"])
-    assert r.exit_code == 0 and "measure the first 15, calibrate, and plan the rest with --existing" in " ".join(
+    assert r.exit_code == 0 and "measure the first 25, calibrate, and plan the rest with --existing" in " ".join(
         r.output.split()), r.output
     # the same limits without --degrees: radians many turns out, refused naming --degrees; and lo < hi
     for lim, says in (("-1:1,60:90", "joint 2 is revolute and '60:90' reaches 14.3 turns in radians: if these "

@@ -293,6 +293,25 @@ def test_a_noise_level_that_most_measurements_exceed_judges_nothing(rr, planted,
                                         **clean.hyperparameters).fit(bench.x_train, y)
         assert cp.outliers_ == [] and np.all(cp.weights_ == 1.0) and np.isfinite(cp.train_rms_)
         assert cp.summary().robust == ("unjudged", ())
+    # the squared loss flags most rows at such a noise level, and the summary names the noise level as the cause
+    sq = DiffeoLinearCalibrator(rr, loss="squared", noise=NOISE * 1e-3, **clean.hyperparameters).fit(bench.x_train, y)
+    assert len(sq.robust_.outliers) > len(y) / 2 and sq.summary().robust == ("unjudged", ())
+    assert any(n.text.startswith("most measurements are further") for n in sq.summary().notes())
+
+
+def test_a_control_point_fit_read_from_its_file_says_what_it_left_out(rr, planted, clean, tmp_path):
+    """The saved report carries the left-out measurements: the summary of the model read back says what the
+    fitted one said (it reported them as kept in the fit, under the squared loss)."""
+    from diffeocal.calibrators import load_model
+
+    bench, y, idx = planted
+    cp = DiffeoLinearCalibrator(rr, control_points=40, loss="auto", **clean.hyperparameters).fit(bench.x_train, y)
+    assert cp.summary().robust[0] == "left out" and set(idx) <= set(cp.summary().robust[1])
+    cp.save(tmp_path / "cp.dcal")
+    back = load_model(tmp_path / "cp.dcal").summary()
+    assert back.robust == cp.summary().robust
+    assert [n.text for n in back.notes() if "left out" in n.text] == [n.text for n in cp.summary().notes()
+                                                                      if "left out" in n.text]
 
 
 def test_excluded_measurements_stay_out_and_are_judged_by_the_others(rr, planted, clean):

@@ -179,7 +179,7 @@ class Calibrator:
             warnings.warn("the configurations q repeat some joint configurations: the fit averages their "
                           "measurements; remove or average repeated measurements "
                           "(diffeocal.io.data.repeated_configurations(q, robot.revolute) lists the rows)",
-                          UserWarning, stacklevel=3)
+                          UserWarning, stacklevel=_outside_frames())
 
     def score(self, q, y) -> float:
         """``-RMS`` of the position errors ``|k1(q_i) - y_i|`` (metres; several points: their RMS), scikit-learn's
@@ -552,3 +552,16 @@ def load_model(path: str | Path, *, verify: bool = False) -> Calibrator:
     except Exception as e:  # noqa: BLE001  (a corrupt file can make restoring fail in any way)
         raise ModelFileError(f"{path}: corrupt model file ({type(e).__name__}: {one_line(e)})") from e
     return est
+
+
+def _outside_frames() -> int:
+    """The ``stacklevel`` of the first caller outside diffeocal: a warning is the user's line's, once per line
+    (a hybrid's stages and auto's folds, fitting the same rows again inside, add none)."""
+    import inspect
+    from pathlib import Path
+
+    package = str(Path(__file__).resolve().parents[1])
+    level, frame = 1, inspect.currentframe().f_back  # (from the caller of _outside_frames: the warning's site)
+    while frame is not None and str(Path(frame.f_code.co_filename).resolve()).startswith(package):
+        level, frame = level + 1, frame.f_back
+    return level

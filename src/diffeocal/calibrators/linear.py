@@ -277,9 +277,14 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
 
     def summary(self):
         """As :meth:`DiffeoCalibrator.summary`; with control points, the measurements left out or flagged."""
+        from diffeocal.calibrators.diffeo import _saved_summary
+
         s = super().summary()
         rw = getattr(self, "robust_", None)
-        if not self.sparse_ or rw is None or not rw.outliers or rw.loss in ("huber", "cauchy"):
+        if isinstance(getattr(self, "saved_report_", None), dict):  # read from its file: its report's record
+            rw = _saved_summary(self.saved_report_)[1]
+        if (not self.sparse_ or rw is None or not rw.outliers or rw.loss in ("huber", "cauchy")
+                or s.robust == ("unjudged", ())):
             return s
         left = bool(np.all(np.asarray(rw.weights)[rw.outliers] <= EXCLUDED))
         return dataclasses.replace(s, robust=("left out" if left else "flagged", tuple(rw.outliers)))

@@ -184,12 +184,15 @@ def robust_fit_weights(est, q, y, rounds: int = 4, given=None):
     if not squared.outliers:
         return squared
     rw = _robust(est, q, y, "cauchy", weigh, rounds, points)
+    if rw.unjudged:  # (it judged nothing, and says why: a comparison would hide that)
+        return rw
     # Outliers pull the fit at their neighbours: weighing them down predicts the others better. Where it predicts
     # them worse, the large residuals were error the model lacks (a nominal-only kernel model of a 3-joint arm with
     # millimetres of geometric error, 10 um noise: 10 of 50 clean measurements down-weighted, 1.28x the held-out
     # error of the squared loss, 6.5x the time), and the squared fit stands.
     clean = np.ones(q.shape[0], dtype=bool)
     clean[list(squared.outliers) + list(rw.outliers)] = False
+    clean &= np.isfinite(rw.errors) & np.isfinite(squared.errors)
     if clean.any() and np.median(rw.errors[clean]) > np.median(squared.errors[clean]):
         if plain is not None:
             est._adopt(plain)

@@ -103,8 +103,9 @@ def calibrate(
     max_iter: Optional[int] = typer.Option(None, help="Newton step limit (default 20)."),
     flow: Optional[Flow] = typer.Option(None, help=FLOW_HELP + " Default: stationary."),
     loss: Optional[Loss] = typer.Option(None, help="Data term of the diffeomorphic fit: squared, huber, cauchy, or "
-                                        "auto (squared unless leave-one-out flags outliers, then cauchy; the "
-                                        "default with --auto, squared otherwise)."),
+                                        "auto (squared unless leave-one-out flags outliers, then cauchy where "
+                                        "it predicts the other measurements no worse; the default with --auto, "
+                                        "squared otherwise)."),
     noise: Optional[float] = typer.Option(None, help="Known sensor noise per coordinate (m): the scale of the "
                                           "robust loss and of the outlier flags (default: estimated)."),
     frame: DataFrame = typer.Option(DataFrame.auto, help=DATA_FRAME_HELP),
@@ -538,7 +539,7 @@ def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
     what = "the parametric stage's parameters and the kernel stage" if res.parametric else "the kernel stage"
     console.print(f"planned {n} postures for {what} in {res.seconds:.1f} s; mean posterior variance over the "
                   f"candidates {res.variance[-1]:.3g} of the kernel stage's prior; wrote {out}", highlight=False)
-    if model is None and n >= 30:
+    if model is None and n >= 50:
         # (benchmarks/planning.py: two rounds lower the held-out error from N = 50 on, not at 25)
         console.print(f"  these postures are planned with kernels at the robot's scale; where the cell allows, "
                       f"measure the first {(n + 1) // 2}, calibrate, and plan the rest with --existing (those "

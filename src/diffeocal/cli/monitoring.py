@@ -92,9 +92,9 @@ def drift(model: list[Path] = typer.Option(..., "--model", help="Model file (.dc
                       highlight=False)
     groups = (("in units of their combined std", [p for p in rep.parameters if p.z is not None],
                lambda p: f"{p.label} {p.change:+.3g} ({p.z:+.1f} sigma)"),
-              ("of parameters that trade off against others (no std; a change may be another's in the same "
-               "combination, m or rad)", [p for p in rep.parameters if not np.isfinite(p.std) and p.change != 0.0],
-               lambda p: f"{p.label} {p.change:+.3g}"))
+              ("of parameters without a std (they trade off against others, and a change may be another's in "
+               "the same combination; or the fit had no residual degrees of freedom), m or rad",
+               [p for p in rep.parameters if p.z is None and p.change != 0.0], lambda p: f"{p.label} {p.change:+.3g}"))
     for what, changes, text in groups:
         if changes:
             console.print(f"  parametric stage, largest changes {what}: {', '.join(map(text, changes[:3]))}",

@@ -133,13 +133,17 @@ class Selection:
                 "sigma": self.sigma}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Selection":
-        """The record :meth:`to_dict` wrote (a model file's report)."""
-        at = tuple((a["parameter"], a["side"], float(a["value"]), float(a["limit"]), tuple(int(j) for j in a["joints"]))
-                   for a in d.get("at_limits") or ())
-        return cls(tuple(float(v) for v in d["joint_width"]), float(d["task_width"]), float(d["gamma"]),
-                   float(d["sigma"]), float(d["loo_rms"]), int(d["iterations"]), bool(d["per_joint"]),
-                   float(d.get("noise") or 0.0), at)
+    def from_dict(cls, d: dict) -> "Selection | None":
+        """The record :meth:`to_dict` wrote (a model file's report); None where it is incomplete (a value written
+        as null, non-finite when saved)."""
+        try:
+            at = tuple((a["parameter"], a["side"], float(a["value"]), float(a["limit"]),
+                        tuple(int(j) for j in a["joints"])) for a in d.get("at_limits") or ())
+            return cls(tuple(float(v) for v in d["joint_width"]), float(d["task_width"]), float(d["gamma"]),
+                       float(d["sigma"]), float(d["loo_rms"]), int(d["iterations"]), bool(d["per_joint"]),
+                       float(d.get("noise") or 0.0), at)
+        except (KeyError, TypeError, ValueError):
+            return None
 
     def to_dict(self) -> dict:
         return {"joint_width": list(self.joint_width), "task_width": self.task_width, "gamma": self.gamma,

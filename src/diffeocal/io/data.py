@@ -45,8 +45,9 @@ _OTHER_DELIMITERS = {";": "';'", "\t": "tabs", "|": "'|'"}
 _JOINT_COLUMN = re.compile(r"q[0-9]+")
 # What `predict` writes beside the positions (its Jacobian, --std): targets read back from its output ignore them.
 # (a Jacobian column's joint as the joints file named it: dx_dq1, dx_dshoulder_pan_joint)
-_PREDICT_COLUMN = re.compile(r"d[a-z]+[0-9]*_d.+|std_[a-z]+[0-9]*")
+_PREDICT_COLUMN = re.compile(r"d(?:[xyz]|w[xyz])[0-9]*_d.+|std_(?:[xyz]|pos|r[xyz])[0-9]*")
 _DECIMAL_COMMA = re.compile(r"[+-]?[0-9]*,[0-9]+([eE][+-]?[0-9]+)?")  # 0,5  -1,25e-3  ,5 (not 1, nor 1,2,3)
+_GROUPED = re.compile(r"[+-]?[0-9]{1,3}(\.[0-9]{3})+(,[0-9]*)?")  # 1.200  12.345.678,5: thousands by points
 # Group keys of a column mapping: q= joints (in the robot's order), p= position, quat= orientation.
 _GROUP_KEYS = {"q": "joints", "p": "position", "quat": "orientation"}
 _POINT_KEY = re.compile(r"p([0-9]+)")  # pK= : measured point K of several (robots.markers)
@@ -355,8 +356,17 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     # A ';' file writes its numbers with decimal commas or with points; which, is decided once for the file:
     # field by field, '1.200' (a thousand, in a comma file) would read as 1.2 and '1,200' (a thousand, in a point
     # file) as 1.2, silently.
-    comma = (next(((line, r[j].strip()) for line, r in rows[1:] if line not in exclude and len(r) == len(header)
-                   for j in idx if "," in r[j]), None) if delimiter == ";" else None)
+    comma = None
+    if delimiter == ";":
+        fields = [(line, r[j].strip()) for line, r in rows[1:] if line not in exclude and len(r) == len(header)
+                  for j in idx]
+        comma = next(((line, t) for line, t in fields if _DECIMAL_COMMA.fullmatch(t)), None)
+        point = next(((line, t) for line, t in fields if "." in t), None)
+        if comma and point:
+            grouped = " (a thousands separator?)" if _GROUPED.fullmatch(point[1]) else ""
+            raise DataFileError(f"{path}: mixed decimal styles: line {comma[0]} has {_show(comma[1])} (a decimal "
+                                f"comma), line {point[0]} {_show(point[1])} (a point){grouped}; write every number "
+                                f"one way")
     for k, (line, r) in enumerate(rows[1:]):
         if line in exclude:
             continue
@@ -373,13 +383,8 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         vals = []
         for c, j in zip(wanted, idx):
             text = r[j].strip()
-            if comma is not None:
-                if "." in text:
-                    raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: {_show(text)} has a point, "
-                                        f"but the file's numbers have decimal commas (line {comma[0]}: "
-                                        f"{_show(comma[1])}): a thousands separator? Write the numbers without one")
-                if _DECIMAL_COMMA.fullmatch(text):
-                    text = text.replace(",", ".")
+            if comma is not None and _DECIMAL_COMMA.fullmatch(text):
+                text = text.replace(",", ".")
             try:
                 v = float(text)
             except ValueError:
@@ -701,8 +706,9 @@ def measurement_columns(m: int) -> tuple[str, ...]:
 
 
 def repeated_configurations(q: np.ndarray, revolute, tol: float = 1e-9) -> list[list[int]]:
-    """Groups of rows of ``q: (N, n)`` that hold the same joint configuration (revolute angles modulo a turn,
-    within ``tol``), each sorted, the groups by their first row."""
+    """Groups of rows of ``q: (N, n)`` that repeat a joint configuration (revolute angles modulo a turn), each
+    sorted, the groups by their first row: repeats as a file or a script holds them, rows equal to ``tol`` that
+    are neighbours in lexicographic order (not a search for near-repeats: ``diffeocal check`` does that)."""
     key = np.asarray(q, dtype=float).copy()
     rev = np.asarray(revolute, dtype=bool)
     key[:, rev] = np.mod(key[:, rev] + np.pi, 2 * np.pi) - np.pi
