@@ -22,7 +22,7 @@ from diffeocal.core.fit import FitReport, fit_momenta, linearization_defect
 from diffeocal.core.hyper import (MAX_SELECTION_POINTS, Selection, at_width_floor, default_limits, describe_limits,
                                   estimate_noise, relaxed_limits, select_hyperparameters)
 from diffeocal.core.kernels import GaussianKernel, TorusKernel
-from diffeocal.core.robust import MOST_OFF, RobustWeights, check_loss
+from diffeocal.core.robust import MOST_OFF, RobustWeights, breaks_down, check_loss
 from diffeocal.calibrators.checks import choice, flag, number
 from diffeocal.core.shooting import TABLEAUS
 from diffeocal.resources import check_fit_memory
@@ -365,7 +365,7 @@ class DiffeoCalibrator(Calibrator):
         # them by, or most of them off the given one): said, as the loss asked for did nothing.
         unjudged = None if robust is None else getattr(robust, "unjudged", None)
         if (unjudged is None and robust is not None and robust.loss == "squared" and self.noise is not None
-                and 2 * len(flags) > len(robust.weights)):
+                and breaks_down(len(flags), len(robust.weights))):
             # (the squared loss flags what exceeds the noise however many: most means the noise level, not outliers)
             unjudged = MOST_OFF
         return dataclasses.replace(

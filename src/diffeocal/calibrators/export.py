@@ -169,8 +169,8 @@ def flange_turn(stage, q: np.ndarray | None = None, samples: int = 256) -> dict 
     turn only through the wrist's lever arms, so a fit may turn it to absorb other errors (a 6-axis arm with
     elastic errors: 0.6 deg at ``alpha[4]``, a 150 mm tool 2.4 mm off where the nominal flange was 0.8 mm)."""
     import jax
+    from scipy.spatial.transform import Rotation
 
-    from diffeocal.core.so3 import np_rotation_errors_deg
     from diffeocal.robots.limits import sampling_range
 
     nominal, corrected = stage.robot, geometry_of(stage.robot_)
@@ -186,15 +186,9 @@ def flange_turn(stage, q: np.ndarray | None = None, samples: int = 256) -> dict 
     def in_base(robot):  # the flange's rotation relative to the chain's own base (the sensor frame left out)
         B = np.asarray(inner(robot).base, dtype=float)
         T = np.asarray(jax.vmap(robot.transform)(np.asarray(q, dtype=float)))
-        return np.einsum("ba,ibc->iac", B[:3, :3], T[:, :3, :3])
+        return Rotation.from_matrix(np.einsum("ba,ibc->iac", B[:3, :3], T[:, :3, :3]))
 
-    def quats(R):
-        from scipy.spatial.transform import Rotation
-
-        xyzw = Rotation.from_matrix(R).as_quat()
-        return np.hstack([xyzw[:, 3:], xyzw[:, :3]])
-
-    deg = np_rotation_errors_deg(quats(in_base(corrected)), quats(in_base(nominal)))
+    deg = np.degrees((in_base(nominal).inv() * in_base(corrected)).magnitude())
     return {"mean_deg": float(np.mean(deg)), "max_deg": float(np.max(deg)),
             "tool_m": float(TOOL_LENGTH * np.mean(2 * np.sin(np.radians(deg) / 2)))}
 

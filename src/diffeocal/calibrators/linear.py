@@ -21,8 +21,8 @@ from diffeocal.calibrators.diffeo import DiffeoCalibrator
 from diffeocal.core.cbd import nominal_jit
 from diffeocal.core.hyper import loo_from_factor
 from diffeocal.core.linear import induced_gram_jit, linear_predict, ridge_cholesky
-from diffeocal.core.robust import (EXCLUDED, MOST_OFF, OUTLIER_FLOOR, RobustWeights, judged, median_scale,
-                                   outlier_threshold)
+from diffeocal.core.robust import (EXCLUDED, MOST_OFF, OUTLIER_FLOOR, RobustWeights, breaks_down, judged,
+                                   median_scale, outlier_threshold)
 from diffeocal.core.uncertainty import REFERENCE_PERCENTILE, rounded_blocks
 from diffeocal.methods import check_control_points, control_point_count, default_control_points
 from diffeocal.robots.markers import n_points
@@ -216,7 +216,7 @@ class DiffeoLinearCalibrator(DiffeoCalibrator):
                 out = np.setdiff1d(out, back)
             rw = self._flags(e, v, w, scale=rw.scale)
             self._say(f"{len(rw.outliers)} measurement(s) left out: their predictions from the others are off too")
-        if self.noise is not None and self.loss != "squared" and not given and 2 * len(rw.outliers) > n:
+        if self.noise is not None and self.loss != "squared" and not given and breaks_down(len(rw.outliers), n):
             # As core.robust.irls: a robust fit that would leave out or down-weight most of the data (a noise level
             # below the data's: every row left out, a NaN training error) judges nothing.
             w = np.ones(n)

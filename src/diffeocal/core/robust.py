@@ -173,6 +173,12 @@ def leave_one_out(J: np.ndarray, r: np.ndarray, m: int, rank: int | None = None)
 
 MIN_ROWS_TO_FLAG = 8  # the median of fewer residuals is no noise scale: three exact rows flagged one "outlier"
 
+def breaks_down(flagged: int, n: int) -> bool:
+    """Whether ``flagged`` of ``n`` measurements is beyond a robust estimator's breakdown point (half the data):
+    outliers are a minority, so a loss that would flag more judges nothing (:data:`MOST_OFF`)."""
+    return 2 * int(flagged) > int(n)
+
+
 # Why a robust loss judged nothing (RobustWeights.unjudged).
 TOO_FEW = (f"fewer than {MIN_ROWS_TO_FLAG} measurements and no noise level given: the robust loss cannot tell an "
            f"outlier from the others")
@@ -307,7 +313,7 @@ def irls(G, r, sigma2: float, loss: str = "cauchy", *, noise: float | None = Non
             break
     flags = out if few else out | ((u > thr) & (errors > OUTLIER_FLOOR))
     unjudged = TOO_FEW if few and loss != "squared" else None
-    if noise is not None and loss != "squared" and 2 * int(np.sum(flags)) > n:
+    if noise is not None and loss != "squared" and breaks_down(np.sum(flags), n):
         # A robust estimator breaks down beyond half the data: where most are off the given noise at its fixed
         # point (seven postures of a planar arm at 1 mm, the kernels' prediction of each from the others
         # centimetres off), weights would leave out the whole data set. Every weight is 1 (the excluded ones' too)
