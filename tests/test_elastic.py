@@ -192,16 +192,16 @@ def test_lumped_deflection_is_the_compliance_times_the_mass_moments():
     assert len(lumped_labels(N)) == 4 * N * (N + 1) // 2
 
 
-def _elastic_arm(bend=None):
-    """A 4-joint arm with masses, DH errors and compliances under a tilted gravity and a payload (and lateral
-    compliances ``bend``), measured in a turned frame, noise-free: ``(nominal, rng, measure, C)``,
-    ``measure(q) -> (N, 3)``."""
+def _elastic_arm(bend=None, scale=1.0):
+    """A 4-joint arm with masses, DH errors and compliances (``scale`` times ``C``) under a tilted gravity and a
+    payload (and lateral compliances ``bend``), measured in a turned frame, noise-free: ``(nominal, rng, measure,
+    C)``, ``measure(q) -> (N, 3)``."""
     r = _dh()
     rng = np.random.default_rng(7)
     true = DHChain(a=r.a + 1e-3 * rng.standard_normal(N), alpha=r.alpha + 1e-3 * rng.standard_normal(N),
                    d=r.d + 1e-3 * rng.standard_normal(N), theta=r.theta + 1e-3 * rng.standard_normal(N),
                    revolute=r.revolute, tool=r.tool + 1e-3, masses=r.masses, coms=r.coms)
-    C = np.array([2e-4, 2e-4, 3e-4, 8e-4])
+    C = scale * np.array([2e-4, 2e-4, 3e-4, 8e-4])
     truth = elastic(true, payload=PAYLOAD, gravity=TILTED, coef=C, bend=bend)
     S = np.eye(4)
     S[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -512,39 +512,101 @@ def test_export_keeps_the_geometry_of_an_elastic_model(elastic_data):
 FAST_AUTO = {"auto": False, "sigma": 1e-4, "nonlinear": False}
 
 
-@pytest.fixture(scope="module")
-def elastic_covered():
-    """The arm of ``_elastic_arm`` at 50 postures spread over every joint's turn (the joint limits of a DH table
-    without limits: leave-one-out decides), 20 um noise; 40 noise-free held-out postures."""
-    r, _, measure, C = _elastic_arm()
+def _covered(*arm):
+    """The arm of ``_elastic_arm(*arm)`` at 50 postures spread over every joint's turn (the joint limits of a DH
+    table without limits: leave-one-out decides), 20 um noise; 40 noise-free held-out postures."""
+    r, _, measure, C = _elastic_arm(*arm)
     rng = np.random.default_rng(13)
     q, qt = rng.uniform(-np.pi, np.pi, (50, N)), rng.uniform(-np.pi, np.pi, (40, N))
     return r, q, measure(q) + 2e-5 * rng.standard_normal((50, 3)), C, qt, measure(qt)
+
+
+@pytest.fixture(scope="module")
+def elastic_covered():
+    """``_covered``: the arm with joint compliance and no link bending."""
+    return _covered()
 
 
 def _held_out(est, qt, yt) -> dict:
     return {b: float(np.linalg.norm(m.predict(qt) - yt, axis=1).mean()) for b, m in est.candidates_.items()}
 
 
-@pytest.mark.slow  # 115 s on the shared 2-core VM, nearly all compilation (the kernels on the elastic chain)
+@pytest.mark.slow  # 150 s on the shared 2-core VM, nearly all compilation (the kernels on the elastic chains)
 def test_auto_keeps_the_elastic_stage_where_it_helps(elastic_covered):
     """On the sagging arm auto's third candidate, the geometry with joint compliance (the robot has masses; gravity
-    and payload given), has the lowest leave-one-out error and is the model, which keeps the stage; it is the
-    best candidate on postures it never saw."""
+    and payload given), has a leave-one-out error under half the geometric one's and recovers the compliances to
+    10%. It beat the geometric one, so link bending is tried on top (the fourth candidate); whichever of the two
+    has the lower leave-one-out error is the model, it keeps the elastic stage, and it is the best candidate on
+    postures it never saw (the four bending terms absorb some of what the geometric selection leaves, so on this
+    arm, which does not bend, they can still help)."""
     from diffeocal.calibrators.auto import AutoCalibrator
 
     r, q, y, C, qt, yt = elastic_covered
     est = AutoCalibrator(r, parametric={"gravity": TILTED, "payload": PAYLOAD}, **FAST_AUTO).fit(q, y)
     c = est.choice_
-    assert c["candidates"] == ["parametric", "elastic", "nominal"] and c["scored_by"] == "leave-one-out", c
+    assert c["candidates"] == ["parametric", "elastic", "nominal", "lateral"] and c["scored_by"] == "leave-one-out", c
+    lat, loo = c["lateral"], c["loo_mean_error"]
+    assert lat["params"] == ["default", "compliance", "lateral"] and lat["n_params"] == N, lat
     assert c["elastic"]["mode"] == "masses" and c["elastic"]["params"] == ["default", "compliance"]
-    assert c["base"] == "elastic" and c["loo_mean_error"]["elastic"] < 0.5 * c["loo_mean_error"]["parametric"], c
-    assert "joint compliance" in c["reason"] and c["method"] == "parametric+diffeo-linear"
+    assert c["base"] == min(("elastic", "lateral"), key=loo.get) and lat["kept"] == (c["base"] == "lateral"), c
+    assert loo["elastic"] < 0.5 * loo["parametric"] and "joint compliance" in c["reason"], c
+    assert c["method"] == "parametric+diffeo-linear"
     stage = est.chosen_.parametric_
     assert isinstance(stage.robot_, ElasticChain) and stage.get_config()["payload"] == list(PAYLOAD)
-    np.testing.assert_allclose([stage.params_[f"compliance[{i}]"] for i in range(N)], C, rtol=0.1)
+    elastic_stage_ = est.candidates_["elastic"].parametric_
+    np.testing.assert_allclose([elastic_stage_.params_[f"compliance[{i}]"] for i in range(N)], C, rtol=0.1)
     held = _held_out(est, qt, yt)
-    assert held["elastic"] < min(held["parametric"], held["nominal"]), held
+    assert held[c["base"]] == min(held.values()) and held["elastic"] < held["parametric"], held
+
+
+@pytest.mark.slow  # 150 s on the shared 2-core VM (the kernels on the elastic chains, with and without bending)
+def test_auto_adds_link_bending_where_it_helps(tmp_path):
+    """An arm whose links bend (a few millimetres at reach) more than its joints give: the elastic candidate beats
+    the geometric one, so auto tries link bending on top (the lateral candidate: compliance and lateral), which has
+    the lowest leave-one-out error; it is the model, saved and read back as the hybrid it is, and on postures it
+    never saw it is far better than the joint compliance alone."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+    from diffeocal.io.modelfile import read_model
+
+    r, q, y, _, qt, yt = _covered(2 * BEND, 0.25)
+    est = AutoCalibrator(r, parametric={"gravity": TILTED, "payload": PAYLOAD}, **FAST_AUTO).fit(q, y)
+    c = est.choice_
+    assert c["candidates"] == ["parametric", "elastic", "nominal", "lateral"] and c["base"] == "lateral", c
+    lat = c["lateral"]
+    assert lat["kept"] and lat["params"] == ["default", "compliance", "lateral"] and lat["non_estimable"] == [], lat
+    loo = c["loo_mean_error"]
+    assert loo["lateral"] < 0.5 * loo["elastic"] and loo["elastic"] < loo["parametric"], loo
+    assert "link bending" in c["reason"] and c["method"] == "parametric+diffeo-linear", c["reason"]
+    stage = est.chosen_.parametric_
+    assert stage.robot_.lateral and est.chosen_.params == ["default", "compliance", "lateral"]
+    np.testing.assert_allclose([stage.params_[f"lateral[{i}]"] for i in range(N)], 2 * BEND, rtol=0.2)
+    held = _held_out(est, qt, yt)
+    assert held["lateral"] < 0.1 * held["elastic"] and held["elastic"] < held["parametric"], held
+    est.save(tmp_path / "a.dcal")
+    back = load_model(tmp_path / "a.dcal")
+    np.testing.assert_allclose(back.predict(qt[:5]), est.predict(qt[:5]), atol=1e-12)
+    assert read_model(tmp_path / "a.dcal")[0]["report"]["auto"]["lateral"]["kept"] is True
+
+
+@pytest.mark.slow  # 20 s after the tests above (their compiled programs), 4 minutes alone on the shared 2-core VM
+def test_auto_on_a_rigid_arm_with_masses_picks_the_best_held_out_candidate():
+    """A rigid arm with masses: the elastic candidate's leave-one-out error is within a few percent of the
+    geometric one's, and link bending is tried where it is below. Whatever auto keeps is within 5% of the best
+    candidate on postures it never saw (leave-one-out, not a guess about which stage the arm "has", decides)."""
+    from diffeocal.calibrators.auto import AutoCalibrator
+
+    r, q, y, _, qt, yt = _covered(None, 0.0)
+    est = AutoCalibrator(r, parametric={"gravity": TILTED, "payload": PAYLOAD}, **FAST_AUTO).fit(q, y)
+    c = est.choice_
+    loo = c["loo_mean_error"]
+    assert abs(loo["elastic"] - loo["parametric"]) < 0.1 * loo["parametric"], loo
+    lat = c["lateral"]
+    if "skipped" in lat:  # the elastic candidate did not beat the geometric one: no fourth fit
+        assert "not below the geometric one's" in lat["skipped"] and "lateral" not in c["candidates"], lat
+    else:
+        assert lat["kept"] == (c["base"] == "lateral"), c
+    held = _held_out(est, qt, yt)
+    assert held[c["base"]] <= 1.05 * min(held.values()), (c["base"], held)
 
 
 def test_auto_tries_no_elastic_candidate_without_a_gravity_model(elastic_covered):
@@ -558,7 +620,13 @@ def test_auto_tries_no_elastic_candidate_without_a_gravity_model(elastic_covered
     c = est.choice_
     assert c["candidates"] == ["parametric", "nominal"] and set(est.candidates_) == {"parametric", "nominal"}
     assert "gravity model" in c["elastic"]["skipped"] and not isinstance(est.chosen_.robot_, ElasticChain)
-    assert AutoCalibrator(bare, parametric={"gravity": TILTED}).elastic_plan["mode"] == "lumped"
+    assert "needs the elastic candidate, which needs a gravity model" in c["lateral"]["skipped"], c["lateral"]
+    lumped = AutoCalibrator(bare, parametric={"gravity": TILTED})
+    assert lumped.elastic_plan["mode"] == "lumped" and "lumped" in lumped.lateral_plan["skipped"]
+    # With masses: link bending adds a lateral compliance per joint to the elastic candidate's selection.
+    plan = AutoCalibrator(r).lateral_plan
+    assert plan["params"] == ["default", "compliance", "lateral"] and plan["n_params"] == N, plan
+    assert plan["n_stage_params"] == AutoCalibrator(r).elastic_plan["n_stage_params"] + N
     # Asked for in params already: the parametric candidate is the elastic one, no third.
     assert "skipped" in AutoCalibrator(r, ["default", "compliance"]).elastic_plan
     planar = PlanarChain([1.0, 0.5])
@@ -567,6 +635,9 @@ def test_auto_tries_no_elastic_candidate_without_a_gravity_model(elastic_covered
         AutoCalibrator(planar, parametric={"payload": PAYLOAD})
     # Too few measurements for the elastic stage's parameters in a training split: skipped before any fit.
     assert "more measurements" in AutoCalibrator(r)._elastic_for(8, 3)["skipped"]
+    # 28 postures: a training split's 63 equations are twice the elastic stage's 29 parameters, not the lateral's 33.
+    assert "params" in AutoCalibrator(r)._elastic_for(28, 3)
+    assert "more measurements" in AutoCalibrator(r)._elastic_for(28, 3, "lateral")["skipped"]
 
 
 @pytest.mark.slow  # the kernels' selection for three candidates and four refits of each stage (minutes)
@@ -600,7 +671,7 @@ def test_cli_auto_takes_gravity_and_payload(tmp_path, elastic_covered):
     assert res.exit_code == 0, res.output
     from diffeocal.io.modelfile import read_model
 
-    assert read_model(out)[0]["report"]["auto"]["base"] == "elastic"
+    assert read_model(out)[0]["report"]["auto"]["base"] in ("elastic", "lateral")  # (the lower leave-one-out)
     assert isinstance(load_model(out).parametric_.robot_, ElasticChain)
 
 

@@ -311,7 +311,7 @@ def mutated_arrays(draw, raw: bytes):
         if draw(st.booleans()) and entries[name].shape == shape:
             a = entries[name] + 1e-3 * a  # near the fitted values
         with np.errstate(all="ignore"):  # 1e300 or NaN cast to small floats and integers
-            entries[name] = np.array(a.tolist(), dtype=object) if dtype == object else (
+            entries[name] = np.array(a.tolist(), dtype=object) if dtype.kind == "O" else (
                 np.zeros(shape, dtype) if dtype.kind in "MVUS" else a.astype(dtype))
     return _archive(entries, draw(st.booleans()))
 

@@ -45,6 +45,18 @@ its score is the lowest (ties go to the geometric stage). Elsewhere nothing is a
 gravity model's Jacobians per iteration, and a robot without masses would need the lumped products, too many
 parameters to try unasked. Elasticity is a large error on real arms that a kernel correction learns poorly from
 hundreds of postures in many joints (issue 19); the gravity torques give it in closed form.
+
+A fourth candidate, link bending on top (``lateral``: the elastic candidate's parameters plus ``lateral``, one
+lateral compliance per joint, ``--params ...,compliance,lateral``), is fitted only where the elastic candidate's
+score beat the geometric one's (bending is tried on an arm whose joint compliance helped; elsewhere it costs
+nothing), it has a mass model (the lumped stage has no bending), and each training split has twice the equations
+its parameters need. It is scored by the same rule as the others and kept where its score is the lowest; ties go
+to the candidate with fewer parameters (``PREFERENCE``). A blocked check on top of leave-one-out (the stages
+re-identified without each held-out cluster) was tried and dropped: on three simulated 4-joint arms (rigid, joint
+compliance only, bending) leave-one-out favoured the lateral candidate each time and was right each time on
+held-out postures, by 15-20% where the arm does not bend (the four terms absorb what the geometric selection
+leaves), while the blocked folds rejected it twice. ``choice_["lateral"]`` says whether it was tried, why not,
+and whether it was kept.
 """
 
 from __future__ import annotations
@@ -63,8 +75,8 @@ from diffeocal.calibrators.ik import joint_limits
 from diffeocal.calibrators.hybrid import (ParametricThenDiffeo, ParametricThenDiffeoLinear, generalized_stage,
                                          kriging_uncertainty, nonlinear_from)
 from diffeocal.calibrators.linear import DiffeoLinearCalibrator, linear_loo
-from diffeocal.calibrators.parametric import (ELASTIC, ParametricCalibrator, elastic_stage, parameterization,
-                                              wants_elastic)
+from diffeocal.calibrators.parametric import (ELASTIC, LATERAL, ParametricCalibrator, elastic_stage,
+                                              parameterization, wants_elastic)
 from diffeocal.core.cbd import is_spatial, nominal_jit as _nominal
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
 from diffeocal.io.modelfile import write_model
@@ -86,10 +98,13 @@ MAX_FLOW_DEPARTURE = 2.0
 # without 'compliance' in params); given to auto without it, they go to the elastic candidate.
 ELASTIC_OPTIONS = ("gravity", "payload", "elastic_mode", "deflection_steps")
 # Exact ties of the cross-validation go to the earlier candidate: the parametric stage (the larger prior value on
-# small data sets), then the nominal model, then the elastic stage (more parameters: kept only where it helps).
-PREFERENCE = ("parametric", "nominal", "elastic")
+# small data sets), then the nominal model, then the elastic stage, then the elastic stage with link bending (more
+# parameters each: kept only where they help).
+PREFERENCE = ("parametric", "nominal", "elastic", "lateral")
 WHERE = {"parametric": "after the parametric stage", "nominal": "on the nominal model",
-         "elastic": "after the parametric stage with joint compliance"}
+         "elastic": "after the parametric stage with joint compliance",
+         "lateral": "after the parametric stage with joint compliance and link bending"}
+EXTRA = ("elastic", "lateral")  # the candidates added where they apply: one that fails leaves out only itself
 
 
 def joint_embedding(revolute: Sequence[bool], q: np.ndarray) -> np.ndarray:
@@ -221,7 +236,7 @@ def cv_linear(robot, deform, sigma: float, q: np.ndarray, z: np.ndarray, labels:
 
 class AutoCalibrator(Calibrator):
     """``auto``: ``diffeo`` or ``parametric+diffeo`` (with joint compliance too, where the robot has a gravity
-    model), whichever linearized model has the lower held-out error (leave-one-out where the measurements cover
+    model, and link bending on top where the joint compliance helped), whichever linearized model has the lower held-out error (leave-one-out where the measurements cover
     the joint limits, else blocked cross-validation; module docstring); falls back to the linearized model of
     the chosen pipeline when the flows do not converge, converge only with momenta grown past
     ``DiffeoCalibrator.max_momentum_growth``, or depart from the linearization by more than
@@ -241,9 +256,10 @@ class AutoCalibrator(Calibrator):
     Attributes after ``fit``: ``chosen_`` (the fitted estimator of the chosen pipeline, a
     ``DiffeoCalibrator``, ``DiffeoLinearCalibrator`` or their ``parametric+`` hybrids), ``choice_``
     (what was chosen and why: the cross-validation errors of each candidate, the nonlinear outcome; under
-    ``"elastic"`` whether the elastic candidate was tried, its parameters and mode, or why not),
+    ``"elastic"`` whether the elastic candidate was tried, its parameters and mode, or why not; under ``"lateral"``
+    the same for link bending, with ``kept``),
     ``candidates_`` (base -> the fitted linearized pipeline of each candidate: ``parametric``, ``elastic``,
-    ``nominal``; ``nominal`` alone where the measurements give fewer equations than the parametric stage's
+    ``nominal``, ``lateral``; ``nominal`` alone where the measurements give fewer equations than the parametric stage's
     default parameters, ``choice_["reason"]`` saying so).
     A saved model is the chosen pipeline's own model file (the choice in its report).
     """
@@ -278,6 +294,7 @@ class AutoCalibrator(Calibrator):
         except NotImplementedError:
             self.has_parametric = False
         self.elastic_plan = self._elastic_plan()
+        self.lateral_plan = self._lateral_plan()
         if self.elastic_options and "params" not in self.elastic_plan:
             raise ValueError(f"{', '.join(self.elastic_options)} set auto's elastic candidate, which "
                              f"{self.elastic_plan['skipped']}")
@@ -291,11 +308,14 @@ class AutoCalibrator(Calibrator):
 
     # --- fitting ----------------------------------------------------------------------------
     def _stage1(self, base: str = "parametric") -> ParametricCalibrator:
-        """The (unfitted) parametric stage of candidate ``base`` (``parametric`` or ``elastic``)."""
-        if base == "elastic":
-            return ParametricCalibrator(self.robot, self.elastic_plan["params"], **self._geometric,
+        """The (unfitted) parametric stage of candidate ``base`` (``parametric``, ``elastic`` or ``lateral``)."""
+        if base in EXTRA:
+            return ParametricCalibrator(self.robot, self._plan(base)["params"], **self._geometric,
                                         **self.elastic_options)
         return ParametricCalibrator(self.robot, self.params, **self._geometric)
+
+    def _plan(self, base: str) -> dict:
+        return self.elastic_plan if base == "elastic" else self.lateral_plan
 
     def _elastic_plan(self) -> dict:
         """Whether the elastic candidate applies to this robot and these options: ``{"params", "mode",
@@ -318,6 +338,25 @@ class AutoCalibrator(Calibrator):
         return {"params": params, "mode": stage.model0.mode, "n_params": int(n_el),
                 "n_stage_params": int(stage.mask.sum())}
 
+    def _lateral_plan(self) -> dict:
+        """Whether the lateral candidate (the elastic candidate's selection plus ``lateral``: link bending) applies:
+        ``{"params", "n_params", "n_stage_params"}``, else ``{"skipped": why}``. It needs the elastic candidate and a
+        mass model; the data's size is judged in ``fit``, and it is fitted only where the elastic candidate's
+        cross-validation beat the geometric one's (``_try_lateral``)."""
+        plan = self.elastic_plan
+        if "params" not in plan:
+            return {"skipped": f"needs the elastic candidate, which {plan['skipped']}"}
+        if plan["mode"] != "masses":
+            return {"skipped": "needs a mass model (link masses or a payload): the lumped elastic stage has no link "
+                               "bending"}
+        params = [*plan["params"], LATERAL]
+        try:
+            stage = ParametricCalibrator(self.robot, params, **self._geometric, **self.elastic_options)
+        except ValueError as exc:
+            return {"skipped": f"does not apply ({exc})"}
+        n_lat = sum(lab.startswith(LATERAL + "[") for lab in stage.selected)
+        return {"params": params, "n_params": int(n_lat), "n_stage_params": int(stage.mask.sum())}
+
     def fit(self, q, y) -> "AutoCalibrator":
         t0 = time.perf_counter()
         q = self._check_q(q)
@@ -326,6 +365,7 @@ class AutoCalibrator(Calibrator):
         lin_opts = {k: v for k, v in self.options.items() if k != "callback"}
         say = progress_of(self.options)
         elastic = self._elastic_for(q.shape[0], y.shape[1])
+        lateral = self._elastic_for(q.shape[0], y.shape[1], "lateral")
         too_few = self._too_few_for_parametric(q, y)
         use_parametric = self.has_parametric and too_few is None
         tried = [b for b, on in (("parametric", use_parametric), ("elastic", "params" in elastic),
@@ -364,14 +404,45 @@ class AutoCalibrator(Calibrator):
                 elastic["error"] = f"{type(exc).__name__}: {exc}"
         step("nominal", "the linearized model on the nominal model")
         cands["nominal"] = (None, DiffeoLinearCalibrator(self.robot, **nominal_opts).fit(q, y))
-        choice = {"candidates": list(cands), "folds": self.folds, "elastic": elastic}
+
+        def try_lateral(scores: dict, scored_by: str) -> dict:
+            """The lateral candidate ``{"lateral": (stage, lin)}``, fitted only where the elastic candidate's score
+            beat the geometric one's (else ``{}``, ``lateral["skipped"]`` saying why): link bending is tried on top of
+            the joint compliance that helped, never on an arm where the compliance did not."""
+            if "params" not in lateral:
+                return {}
+            e, g = scores.get("elastic", float("inf")), scores.get("parametric", float("inf"))
+            if not (np.isfinite(e) and e < g):
+                why = ("the elastic candidate failed" if "elastic" in cands and not np.isfinite(e) else
+                       f"the elastic candidate's {scored_by} error ({e:.2e} m) is not below the geometric one's "
+                       f"({g:.2e} m)")
+                lateral.clear()
+                lateral["skipped"] = f"is not tried: {why}"
+                return {}
+            tried.append("lateral")
+            step("lateral", "the parametric stage with joint compliance and link bending under gravity, then the "
+                            "linearized model on it")
+            try:
+                la, la_lin = generalized_stage(self._stage1("lateral").fit(q, y), q, y, nominal_opts)
+            except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
+                lateral["error"] = f"{type(exc).__name__}: {exc}"
+                return {}
+            lateral["non_estimable"] = list(la.report_["elastic"]["non_estimable"])
+            return {"lateral": (la, la_lin)}
+
+        choice = {"candidates": list(cands), "folds": self.folds, "elastic": elastic, "lateral": lateral}
         if len(cands) == 1:
             base = "nominal"
             choice["reason"] = (f"{too_few}: the kernel stage on the nominal model" if too_few else
                                 "the robot has no parameterization: the nonlinear fit on the nominal model")
         else:
-            base, why = self._cross_validate(q, y, cands, choice)
+            base, why = self._cross_validate(q, y, cands, choice, more=try_lateral)
             choice["reason"] = why
+            choice["candidates"] = list(cands)
+        if "params" in lateral and "lateral" not in cands and "error" not in lateral:
+            lateral.clear()
+            lateral["skipped"] = ("is not tried: it needs a cross-validation in which the elastic candidate beats the "
+                                  "geometric one, and there was none")
         par, lin = cands[base]
         choice["base"] = base
         second = lin
@@ -444,11 +515,11 @@ class AutoCalibrator(Calibrator):
                              f"frames first (method rigid+diffeo-linear)")
         return f"the parametric stage is left out ({short}; {need} would do)"
 
-    def _elastic_for(self, n: int, m: int) -> dict:
-        """``elastic_plan`` for ``n`` measurements of ``m`` coordinates: skipped where a training split of the
-        blocked folds would have fewer than twice the equations the elastic stage's parameters need (the rule
-        that keeps the parametric stage by default in ``_cross_validate``)."""
-        plan = dict(self.elastic_plan)
+    def _elastic_for(self, n: int, m: int, base: str = "elastic") -> dict:
+        """``elastic_plan`` (``lateral_plan`` for ``base="lateral"``) for ``n`` measurements of ``m`` coordinates:
+        skipped where a training split of the blocked folds would have fewer than twice the equations the stage's
+        parameters need (the rule that keeps the parametric stage by default in ``_cross_validate``)."""
+        plan = dict(self._plan(base))
         if "params" not in plan:
             return plan
         k = self.folds
@@ -458,9 +529,11 @@ class AutoCalibrator(Calibrator):
                                f"{plan['n_stage_params']} parameters (at least twice as many needed)"}
         return plan
 
-    def _cross_validate(self, q, y, cands, choice) -> tuple[str, str]:
+    def _cross_validate(self, q, y, cands, choice, more=None) -> tuple[str, str]:
         """Leave-one-out (covered joint limits) or blocked cross-validation of each candidate's linearized model;
-        returns (base, reason)."""
+        returns (base, reason). ``more(scores, scored_by) -> {base: (stage, lin)}``: candidates to add once the
+        others are scored (the lateral one, on the elastic one's score); they are scored alike and ``cands`` gets
+        them."""
         n = q.shape[0]
         n_par = int(self._stage1().mask.sum())
         k = self.folds
@@ -475,50 +548,77 @@ class AutoCalibrator(Calibrator):
             labels = spatial_folds(joint_embedding(self.robot.revolute, q), k)
         except ValueError as e:
             return "parametric", f"no blocked cross-validation ({e}): the parametric first stage by default"
-        # One set of measurements scored for every candidate: those any of them left out as outliers do not
-        # count (their held-out errors are their own), so that flagging more cannot win by itself.
-        scored = np.ones(n)
-        for _, lin in cands.values():
-            if lin.robust_.loss != "squared":
-                scored[lin.outliers_] = 0.0
         ratio = coverage_ratio(self.robot.revolute, q, workspace_sample(self.robot, q))
         covered = ratio <= MAX_COVERAGE_RATIO
-        blocked, loo = {}, {}
-        for base, (par, lin) in cands.items():
+        scored_by = "leave-one-out" if covered else "blocked cross-validation"
+        loo_e, blocked_e = {}, {}  # base -> held-out errors (N,) by leave-one-out, by the blocked folds
+
+        def failed(base, exc):
+            choice.setdefault("errors", {})[base] = f"{type(exc).__name__}: {exc}"
+            return np.full(n, np.inf)
+
+        def by_loo(base, par, lin):
+            try:
+                loo_e[base] = np.linalg.norm(linear_loo(lin, self.robot if par is None else par.robot_, q,
+                                                        lin._to_points(y))[0], axis=1)
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                loo_e[base] = failed(base, exc)
+
+        def by_folds(base, par, lin):
             # The parametric stage is refitted on the training folds, from the user's measurements; the
             # held-out fold gets weight zero rather than being cut out, so every refit has one shape, and
             # each starts from the fit on all the data.
             stage = None if par is None else (
-                lambda train, par=par, base=base: self._stage1(base).fit(
+                lambda train: self._stage1(base).fit(
                     q, y, sample_weight=train.astype(float), settle=False,  # (its predictions alone count)
                     init=getattr(par, "least_squares_", par).delta_).robot_)  # (a least-squares fit, as the fold's)
             w = None if getattr(lin, "loss", "squared") == "squared" else lin.weights_
             try:
-                z = lin._to_points(y)
-                e_loo = np.linalg.norm(linear_loo(lin, self.robot if par is None else par.robot_, q, z)[0], axis=1)
-                loo[base] = float(np.sum(scored * e_loo) / np.sum(scored))
-                if not covered:  # only the score that decides is computed
-                    e = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q, z, labels, stage,
-                                  weights=w)
-                    blocked[base] = float(np.sum(scored * e) / np.sum(scored))
+                blocked_e[base] = cv_linear(self.robot, lin.deformation, lin.hyperparameters["sigma"], q,
+                                            lin._to_points(y), labels, stage, weights=w)
             except (ValueError, np.linalg.LinAlgError) as exc:
-                (loo if covered else blocked)[base] = float("inf")
-                choice.setdefault("errors", {})[base] = f"{type(exc).__name__}: {exc}"
+                blocked_e[base] = failed(base, exc)
+
+        def held_out(base, par, lin):
+            by_loo(base, par, lin)
+            if not covered:  # only the score that decides is computed
+                by_folds(base, par, lin)
+
+        def mean(errors: dict) -> dict:
+            # One set of measurements scored for every candidate: those any of them left out as outliers do not
+            # count (their held-out errors are their own), so that flagging more cannot win by itself.
+            scored = np.ones(n)
+            for _, lin in cands.values():
+                if lin.robust_.loss != "squared":
+                    scored[lin.outliers_] = 0.0
+            return {b: float(np.sum(scored * e) / np.sum(scored)) for b, e in errors.items()}
+
+        for base, (par, lin) in cands.items():
+            held_out(base, par, lin)
+        if more is not None:
+            added = more(mean(loo_e if covered else blocked_e), scored_by)
+            for base, (par, lin) in added.items():
+                cands[base] = (par, lin)
+                progress_of(self.options)(f"cross-validation of the {base} candidate")
+                held_out(base, par, lin)
+        loo, blocked = mean(loo_e), mean(blocked_e)
         scores = loo if covered else blocked
         choice["coverage_ratio"] = ratio
-        choice["scored_by"] = "leave-one-out" if covered else "blocked cross-validation"
+        choice["scored_by"] = scored_by
         choice["loo_mean_error"] = loo
         if blocked:
             choice["cv_mean_error"] = blocked
         choice["fold_sizes"] = np.bincount(labels).tolist()
-        if "elastic" in scores and not np.isfinite(scores["elastic"]):
-            # The extra candidate failed: the comparison of the other two stands without it.
-            scores = {b: v for b, v in scores.items() if b != "elastic"}
+        # An extra candidate that failed: the comparison of the others stands without it.
+        scores = {b: v for b, v in scores.items() if b not in EXTRA or np.isfinite(v)}
         if not all(np.isfinite(v) for v in scores.values()):
             # A comparison with one side missing says nothing; keep the stage that helps small data sets most.
             return "parametric", ("cross-validation failed for a candidate: the parametric first stage "
                                   "by default")
-        base = min(scores, key=lambda b: (scores[b], PREFERENCE.index(b)))
+        rank = lambda b: (scores[b], PREFERENCE.index(b))  # noqa: E731
+        base = min(scores, key=rank)
+        if "lateral" in cands:
+            choice["lateral"]["kept"] = base == "lateral"
         others = " and ".join(f"{scores[b]:.2e} m {WHERE[b]}" for b in scores if b != base)
         how = ("the measurements cover the joint limits (coverage ratio {:.2f}): leave-one-out".format(ratio) if covered
                else "the measurements leave part of the joint limits uncovered (coverage ratio {:.2f}): {}-fold "
@@ -533,8 +633,8 @@ class AutoCalibrator(Calibrator):
         cls = ParametricThenDiffeo if type(second) is DiffeoCalibrator else ParametricThenDiffeoLinear
         # (auto selected the kernels: they are second_'s, and a refit selects them again)
         opts = {k: v for k, v in second.get_config().items() if not (second.auto and k in KERNEL_OPTIONS)}
-        if base == "elastic":
-            params, parametric = self.elastic_plan["params"], {**self._geometric, **self.elastic_options}
+        if base in EXTRA:
+            params, parametric = self._plan(base)["params"], {**self._geometric, **self.elastic_options}
         else:
             params, parametric = self.params, self._geometric
         est = cls(self.robot, params, parametric=parametric, **opts)

@@ -322,8 +322,10 @@ class Calibrator:
         if self.task == "pose":
             return self._pose_ik(y, q0, **options)
         if getattr(self.robot, "n_points", 1) > 1:
+            from diffeocal.robots.markers import where_points
+
             raise ValueError(f"ik needs a model of one measured point; this model predicts {self.robot.n_points} "
-                             "points per posture (markers on the last link)")
+                             f"points per posture ({where_points(self.robot)})")
         given = q0 is not None
         if q0 is None:
             q0 = nominal_ik(self.robot, y, frame=self.sensor_from_base_ if y.shape[1] == 3 else None).q

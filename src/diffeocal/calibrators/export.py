@@ -18,10 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from diffeocal.calibrators.parametric import ParametricCalibrator
-from diffeocal.core.errors import summary
+from diffeocal.core.errors import error_norms, summary
 from diffeocal.robots.coupled import inner
 from diffeocal.robots.dh import DHChain
-from diffeocal.robots.export import SENSOR_LINK, TOOL_LINK, ExportError, dh_toml, urdf_text
+from diffeocal.robots.export import SENSOR_LINK, TOOL_LINK, ExportError, dh_toml, markers_urdf_text, urdf_text
+from diffeocal.robots.markers import n_points
 from diffeocal.robots.urdf import URDFChain
 
 FORMATS = ("urdf", "dh")
@@ -78,6 +79,9 @@ def export_model(cal, fmt: str, *, source: str | Path | None = None, sensor_link
         if source is not None:
             raise ExportError("--robot (the URDF to correct) is for --format urdf")
         return Export(dh_toml(corrected, header=header), stage, kernel)
+    if n_points(nominal) > 1:
+        return Export(markers_urdf_text(nominal, corrected, source=source, sensor_link=sensor_link,
+                                        tool_link=tool_link), stage, kernel)
     if not isinstance(inner(nominal), (URDFChain, DHChain)):
         raise ExportError(f"--format urdf needs a model of a URDF or DH robot; this one is a "
                           f"{type(inner(nominal)).__name__}{PLANAR_HINT}")
@@ -86,9 +90,15 @@ def export_model(cal, fmt: str, *, source: str | Path | None = None, sensor_link
 
 
 def geometry_of(robot):
-    """The geometric chain of an identified model (an elastic chain's ``chain``; the model itself otherwise)."""
-    from diffeocal.robots.gravity import ElasticChain
+    """The geometric chain of an identified model (an elastic chain's ``chain``, markers on it without it; the model
+    itself otherwise)."""
+    import dataclasses
 
+    from diffeocal.robots.gravity import ElasticChain
+    from diffeocal.robots.markers import MarkerChain
+
+    if isinstance(robot, MarkerChain) and isinstance(robot.chain, ElasticChain):
+        return dataclasses.replace(robot, chain=robot.chain.chain)
     return robot.chain if isinstance(robot, ElasticChain) else robot
 
 
@@ -116,7 +126,7 @@ def exported_accuracy(cal, q, y) -> dict:
     out = {}
     for key, model in (("exported", stage), ("full", cal)):
         pred = _exported_predict(stage, q) if key == "exported" else np.asarray(model.predict(q), dtype=float)
-        out[key] = summary(np.linalg.norm(pred[:, :m] - y[:, :m], axis=1))
+        out[key] = summary(error_norms(pred[:, :m] - y[:, :m], 0.0, n_points(cal.robot)))
         if y.shape[1] == 7:
             out[key + "_deg"] = summary(np_rotation_errors_deg(pred[:, 3:], y[:, 3:]))
     return out
@@ -174,6 +184,8 @@ def flange_turn(stage, q: np.ndarray | None = None, samples: int = 256) -> dict 
     from diffeocal.robots.limits import sampling_range
 
     nominal, corrected = stage.robot, geometry_of(stage.robot_)
+    if n_points(nominal) > 1:
+        return None  # markers: their positions fix the links' turns (and a tree has no one flange)
     if stage.task != "position" or not (hasattr(nominal, "transform") and hasattr(corrected, "transform")):
         return None
     if q is None:

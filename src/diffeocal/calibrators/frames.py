@@ -65,13 +65,19 @@ def tool_labels(robot) -> tuple[str, ...]:
     return point_labels(robot) or TOOL_LABELS
 
 
+_point_poses = jax.jit(lambda robot, q: jax.vmap(robot.point_frames)(q))
+
+
 def link_poses(robot, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(R_i, p_i)`` of the last link without the tool point (``(M, 3, 3)``, ``(M, 3)``) and the tool ``t0``
-    (``(3,)``; ``(P, 3)`` for a robot measured at ``P`` markers, whose ``transform`` is the last link's)."""
-    T = np.asarray(_poses(robot, jnp.asarray(q, dtype=jnp.float64)))
-    R = T[:, :3, :3]
+    (``(3,)``). A robot measured at ``P`` markers gives the link of each marker (``(M, P, 3, 3)``, ``(M, P, 3)``:
+    the last link's, or a tree's tips) and the markers ``t0: (P, 3)``."""
+    q = jnp.asarray(q, dtype=jnp.float64)
     if hasattr(robot, "n_points"):
-        return R, T[:, :3, 3], np.asarray(robot.points, dtype=float)
+        T = np.asarray(_point_poses(robot, q))
+        return T[..., :3, :3], T[..., :3, 3], np.asarray(robot.points, dtype=float)
+    T = np.asarray(_poses(robot, q))
+    R = T[:, :3, :3]
     t0 = np.asarray(robot.tool, dtype=float)
     if hasattr(robot, "tool_rpy"):  # a DH chain turns the measured frame after the tool point: undo the turn
         R = R @ np_rpy_matrix(robot.tool_rpy).T
@@ -97,6 +103,8 @@ def align_frames(robot, q, y, *, fit_base: bool = True, fit_tool: bool = True, m
     single = t.ndim == 1
     t = t.reshape(-1, 3)
     k = t.shape[0]
+    if single:  # one link pose per measured point: (N, k, 3, 3), (N, k, 3)
+        R_i, p_i = R_i[:, None], p_i[:, None]
     Y = y[:, :3 * k].reshape(len(q), k, 3)
     if fit_base and np.count_nonzero(w) < 3:
         raise ValueError(f"a sensor frame needs at least 3 measurements, got {np.count_nonzero(w)}")
@@ -106,20 +114,20 @@ def align_frames(robot, q, y, *, fit_base: bool = True, fit_tool: bool = True, m
     ssr = np.inf
     for _ in range(max_iter):
         if fit_base:
-            u = p_i[:, None, :] + np.einsum("iab,jb->ija", R_i, t)
+            u = p_i + np.einsum("ijab,jb->ija", R_i, t)
             R, b = kabsch(u.reshape(-1, 3), Y.reshape(-1, 3), wk)
         if fit_tool:
             # y_ij - R p_i = b + R R_i t_j: linear in (b, t_1..t_P) (in the t_j alone when the base is fixed).
-            RR = R @ R_i  # (N, 3, 3)
+            RR = R @ R_i  # (N, k, 3, 3)
             A = np.zeros((len(q), k, 3, 3 * k))
             for j in range(k):
-                A[:, j, :, 3 * j:3 * j + 3] = RR
+                A[:, j, :, 3 * j:3 * j + 3] = RR[:, j]
             if fit_base:
                 A = np.concatenate([np.broadcast_to(np.eye(3), (len(q), k, 3, 3)), A], axis=3)
-            rhs = (Y - (p_i @ R.T)[:, None, :]).reshape(-1)
+            rhs = (Y - p_i @ R.T).reshape(-1)
             sol = np.linalg.lstsq(sw[:, None] * A.reshape(-1, A.shape[3]), sw * rhs, rcond=None)[0]
             b, t = (sol[:3], sol[3:].reshape(k, 3)) if fit_base else (b, sol.reshape(k, 3))
-        res = Y - (p_i[:, None, :] + np.einsum("iab,jb->ija", R_i, t)) @ R.T - b
+        res = Y - (p_i + np.einsum("ijab,jb->ija", R_i, t)) @ R.T - b
         new = float(w @ np.sum(res * res, axis=(1, 2)))
         done = not (fit_base and fit_tool) or ssr - new <= tol * max(new, 1e-300)
         ssr = new

@@ -35,9 +35,10 @@ from diffeocal.core.errors import error_norms
 from diffeocal.core.robust import flag, json_norms, leave_one_out, outlier_report
 from diffeocal.robots.coupled import CoupledChain, inner
 from diffeocal.robots.dh import DHChain
-from diffeocal.robots.markers import MarkerChain, n_points, point_labels
+from diffeocal.robots.markers import MarkerChain, n_points, point_labels, point_links, where_points
 from diffeocal.robots.gravity import DEFLECTION_STEPS, GRAVITY, ElasticChain, elastic, has_masses, lumped_labels
 from diffeocal.robots.planar import PlanarChain
+from diffeocal.robots.tree import TreeChain
 from diffeocal.robots.urdf import URDFChain
 
 
@@ -214,7 +215,27 @@ def _urdf(robot: URDFChain) -> Parameterization:
     return Parameterization(groups, _urdf_apply, tuple(name for name, _ in groups), nominal, ("tip_rpy",))
 
 
-PARAMETERIZATIONS: dict[type, Callable] = {PlanarChain: _planar, DHChain: _dh, URDFChain: _urdf}
+def _tree_apply(r, p):
+    n = r.n_joints
+    return dataclasses.replace(r, origin_xyz=r.origin_xyz + p["xyz"].reshape(n, 3),
+                               origin_rpy=r.origin_rpy + p["rpy"].reshape(n, 3), offsets=r.offsets + p["offsets"],
+                               base=small_motion(p["base"]) @ r.base)
+
+
+def _tree(robot: TreeChain) -> Parameterization:
+    """Several tips of a URDF tree: ``base``, ``offsets``, ``xyz`` and ``rpy`` as for a URDF chain, each shared
+    joint once; the measured points are the markers' (``tool`` of :func:`_markers`)."""
+    n = robot.n_joints
+    xyz = tuple(f"xyz[{i}].{c}" for i in range(n) for c in "xyz")
+    rpy = tuple(f"rpy[{i}].{c}" for i in range(n) for c in ("roll", "pitch", "yaw"))
+    groups = (("base", ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")),
+              ("offsets", _indexed("offsets", n)), ("xyz", xyz), ("rpy", rpy))
+    nominal = np.concatenate([np.zeros(6), np.asarray(robot.offsets), np.asarray(robot.origin_xyz).ravel(),
+                              np.asarray(robot.origin_rpy).ravel()])
+    return Parameterization(groups, _tree_apply, tuple(name for name, _ in groups), nominal)
+
+
+PARAMETERIZATIONS: dict[type, Callable] = {PlanarChain: _planar, DHChain: _dh, URDFChain: _urdf, TreeChain: _tree}
 
 
 def _coupled_apply(r, p):
@@ -269,7 +290,7 @@ def parameterization(robot) -> Parameterization:
 # --- the elastic stage (joint compliance under gravity, robots.gravity) ---------------------------
 
 _GEOMETRIC_APPLY = {PlanarChain: _planar_apply, DHChain: _dh_apply, URDFChain: _urdf_apply,
-                    CoupledChain: _coupled_apply}
+                    TreeChain: _tree_apply, CoupledChain: _coupled_apply}
 ELASTIC = "compliance"  # the group's name in params
 
 
@@ -607,8 +628,11 @@ class ParametricCalibrator(Calibrator):
         :class:`ElasticChain`, or markers on one (``robots.gravity.elastic``)."""
         mode = self.elastic_mode or elastic_mode(self.robot, self.payload)
         if mode is None:
-            raise ValueError(f"params {ELASTIC!r} (joint compliance under gravity) needs a DH or URDF chain; "
-                             f"{type(self.robot).__name__} has no elastic stage")
+            what = (f"a tree measured at {where_points(self.robot)} has none yet: the gravity torques of a tree's "
+                    "shared joints are not modelled; calibrate without compliance (the kernel stage learns what "
+                    "elasticity leaves)" if point_links(self.robot) else f"{type(self.robot).__name__} has no "
+                    "elastic stage")
+            raise ValueError(f"params {ELASTIC!r} (joint compliance under gravity) needs a DH or URDF chain; {what}")
         return elastic(self.robot, mode, GRAVITY if self.gravity is None else self.gravity, self.payload,
                        lateral=_asks(self.params, LATERAL), anisotropic=_wants_anisotropy(self.params),
                        steps=self.deflection_steps)
@@ -937,7 +961,8 @@ class ParametricCalibrator(Calibrator):
             where = self.robot_.points if points else self.robot_.tool
             frames = Frames(self.sensor_from_base_, np.asarray(where, dtype=float) if tool else None,
                             getattr(self.robot, "tip_link", None) or "the last link",
-                            np.asarray(getattr(self.robot_, field), dtype=float) if field else None, field)
+                            np.asarray(getattr(self.robot_, field), dtype=float) if field else None, field,
+                            point_links(self.robot))
         labels = [k for k in self.params_ if not k.startswith(("base.", "tool.", "tip."))
                   and k not in point_labels(self.robot)]
         parameters = None

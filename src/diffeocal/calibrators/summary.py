@@ -41,6 +41,7 @@ class Frames:
     tip: str = "the last link"
     rpy: np.ndarray | None = None
     rpy_field: str | None = None
+    point_links: tuple[str, ...] | None = None  # markers on several links (a tree's tips): each one's link
 
 
 @dataclass(frozen=True)
@@ -208,7 +209,11 @@ class FitSummary:
         out = [Note("info", f"sensor frame: robot base origin at ({', '.join(f'{v:.5f}' for v in S[:3, 3])}) m, "
                             f"rotated {np.degrees(angle):.3f} deg about ({', '.join(f'{v:.3f}' for v in axis)}) "
                             f"(sensor-from-base rotation)")]
-        if f.tool is not None and np.ndim(f.tool) == 2:
+        if f.tool is not None and np.ndim(f.tool) == 2 and f.point_links:
+            pts = "; ".join(f"p{j} on {link} ({', '.join(f'{v:.5f}' for v in t)})"
+                            for j, (t, link) in enumerate(zip(f.tool, f.point_links), 1))
+            out.append(Note("info", f"measured points (markers), each in its link's frame: {pts} m"))
+        elif f.tool is not None and np.ndim(f.tool) == 2:
             pts = "; ".join(f"p{j} ({', '.join(f'{v:.5f}' for v in t)})" for j, t in enumerate(f.tool, 1))
             out.append(Note("info", f"measured points (markers) in {f.tip}: {pts} m"))
         elif f.tool is not None:

@@ -410,14 +410,16 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
            out: Path = typer.Option(..., help="File to write (.urdf or .toml)."),
            robot: Optional[Path] = typer.Option(None, help="--format urdf on a URDF robot: the robot's URDF file to "
                                                 "correct (meshes, other branches and limits kept); without it a "
-                                                "URDF of the chain alone is written."),
+                                                "URDF of the chain alone is written (a model of several markers "
+                                                "needs it)."),
            data: Optional[Path] = typer.Option(None, help=DATA_HELP + " The exported model's error is compared "
                                                "with the full calibration's on it; measurements left out of the fit "
                                                "say more (default: the training errors the model file keeps)."),
            sensor_link: str = typer.Option("measurement_frame", help="URDF: name of the added link of the "
                                            "measurements' (sensor) frame, a child of the base link."),
            tool_link: str = typer.Option("measured_point", help="URDF: name of the added link at the measured "
-                                         "point, a child of the tip link."),
+                                         "point, a child of the tip link (several markers: <name>_1, <name>_2, "
+                                         "..., each on its link)."),
            columns: Optional[str] = _columns_option(),
            degrees: bool = typer.Option(False, help="Joint angles in --data are in degrees."),
            units: Units = typer.Option(Units.m, help="Length unit of --data positions and of the report."),
@@ -440,7 +442,11 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
         raise ValueError(f"--out {out}: a {format_.value.upper()} export is written as {want[0]} (the file type "
                          f"--robot reads it by); name the file {out.with_suffix(want[0]).name}")
     cal = _load(model)
-    _one_point(cal, "export")
+    from diffeocal.robots.markers import n_points
+
+    points = n_points(cal.robot)
+    if points > 1 and format_ != ExportFormat.urdf:
+        _one_point(cal, "export --format dh")
     header = (f"diffeocal export --format dh of {model.name} ({cal.method}): the parametric stage's corrected DH "
               f"table.\nbase is the identified sensor-from-base motion times the nominal base: this table predicts "
               f"in the measurements' frame.")
@@ -456,7 +462,10 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     what = (f"the {stage.method} stage of this {cal.method} model{ls}; its {inner.second_.method} stage cannot go "
             f"into a {format_.value.upper()} file" if exp.kernel else f"this {cal.method} model, whole")
     console.print(f"wrote {out}: {what}", highlight=False)
-    if format_ == ExportFormat.urdf:
+    if format_ == ExportFormat.urdf and points > 1:
+        console.print(f"  predictions of the model = positions of links {tool_link}_1 .. {tool_link}_{points} (the "
+                      f"markers p1 .. p{points}) in link {sensor_link!r}", highlight=False)
+    elif format_ == ExportFormat.urdf:
         console.print(f"  predictions of the model = pose of link {tool_link!r} in link {sensor_link!r}",
                       highlight=False)
         if robot is None and "<limit " in exp.text:

@@ -41,13 +41,15 @@ def _load_robot(robot: str, columns: Optional[str]):
 
 def _one_point(cal, command: str) -> None:
     """Refuse ``command`` (joint targets, robot files) for a model of several measured points per posture."""
-    from diffeocal.robots.markers import n_points
+    from diffeocal.robots.markers import n_points, point_links, where_points
 
     k = n_points(cal.robot)
     if k > 1:
+        advice = ("Calibrate one tip on one point (--robot file.urdf#tip_link --columns ...;p=X,Y,Z)"
+                  if point_links(cal.robot) else "Calibrate on one point (--columns ...;p=X,Y,Z)")
         raise ValueError(f"{command} needs a model of one measured point; this {cal.method} model predicts {k} "
-                         f"points per posture (markers on the last link), which no single joint target or robot file "
-                         f"holds. Calibrate on one point (--columns ...;p=X,Y,Z) for {command}")
+                         f"points per posture ({where_points(cal.robot)}), which no single joint target or robot "
+                         f"file holds. {advice} for {command}")
 
 
 def _check_memory(method: str, meas, control_points=None) -> None:

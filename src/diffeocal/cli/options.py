@@ -63,8 +63,9 @@ METHOD_HELP = (" | ".join(n for n in methods.ALL if n not in ("nominal", "auto")
                + " (rigid+X: the sensor frame and marker offset, then X)")
 
 
-ROBOT_HELP = ("Built-in name (planar-rr, planar:1.0,0.5, ur5e), URDF (arm.urdf or arm.urdf#tip_link) or DH table "
-              "file (.toml/.yaml/.json).")
+ROBOT_HELP = ("Built-in name (planar-rr, planar:1.0,0.5, ur5e), URDF (arm.urdf or arm.urdf#tip_link; markers on "
+              "several links of its tree: arm.urdf#left_tool,right_tool with one --columns point per link) or DH "
+              "table file (.toml/.yaml/.json).")
 
 
 DATA_HELP = ("CSV: q1..qn,x,y[,z] (positions) or q1..qn,x,y,z,qw,qx,qy,qz (full poses, unit quaternion scalar "

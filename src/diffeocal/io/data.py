@@ -56,7 +56,8 @@ COLUMNS_HELP = ("Column mapping for files with their own headers: 'q=NAME,...' (
                 "robot's joint order), 'p=X,Y[,Z]' (position), 'quat=W,X,Y,Z' (orientation, scalar first), or "
                 "single renames such as 'x=x1'; entries separated by ';' or ','. Columns it does not name are "
                 "ignored. Example: 'q=j1,j2,j3,j4,j5,j6;p=x1,y1,z1'. Several measured points per posture "
-                "(markers on the last link, one sensor frame): 'p1=X,Y,Z;p2=X,Y,Z;...' in place of 'p='.")
+                "(markers on the last link, or one per tip of --robot arm.urdf#tip1,tip2; one sensor frame): "
+                "'p1=X,Y,Z;p2=X,Y,Z;...' in place of 'p='.")
 
 
 class DataFileError(ValueError):

@@ -254,6 +254,110 @@ def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link
     return '<?xml version="1.0"?>\n' + etree.tostring(root, encoding="unicode") + "\n"
 
 
+def _branches(chain) -> list[tuple[str, tuple[int, ...], np.ndarray]]:
+    """``(tip link, joint indices, E)`` per branch of a URDF chain or tree: ``E`` (4x4) the fixed transform from
+    the branch's last moving joint to the frame its measured points are given in."""
+    from diffeocal.robots.tree import TreeChain
+
+    if isinstance(chain, TreeChain):
+        return [(t, p, np_xyz_rpy_matrix(np.asarray(x), np.asarray(r))) for t, p, x, r in
+                zip(chain.tips, chain.paths, np.asarray(chain.end_xyz), np.asarray(chain.end_rpy))]
+    return [(chain.tip_link, tuple(range(chain.n_joints)),
+             np_xyz_rpy_matrix(np.asarray(chain.tip_xyz), np.asarray(chain.tip_rpy)))]
+
+
+def _same_chain(a, b) -> bool:
+    """Whether two URDF chains or trees have the same joints, couplings, origins, axes and ends (to 1e-9)."""
+    if type(inner(a)) is not type(inner(b)) or couplings(a) != couplings(b):
+        return False
+    a, b = inner(a), inner(b)
+    close = lambda u, v: np.allclose(np.asarray(u), np.asarray(v), rtol=0, atol=1e-9)  # noqa: E731
+    return (a.joint_names == b.joint_names and a.joint_types == b.joint_types and close(a.origin_xyz, b.origin_xyz)
+            and close(a.origin_rpy, b.origin_rpy) and close(a.axes, b.axes) and close(a.base, b.base)
+            and all(ta == tb and pa == pb and close(Ea, Eb) for (ta, pa, Ea), (tb, pb, Eb) in
+                    zip(_branches(a), _branches(b))) and len(_branches(a)) == len(_branches(b)))
+
+
+def markers_urdf_text(nominal, corrected, *, source: str | Path, sensor_link: str = SENSOR_LINK,
+                      tool_link: str = TOOL_LINK) -> str:
+    """A model measured at several markers (:class:`~diffeocal.robots.markers.MarkerChain` on a URDF chain, or on
+    several tips of a URDF tree) as the robot's own URDF ``source``, corrected: every moving joint's origin as
+    :func:`urdf_text` writes it (a joint shared by branches once), the sensor frame, and one fixed link
+    ``<tool_link>_<j>`` per marker ``j`` on the link it sits on, at its identified position. ``nominal`` and
+    ``corrected``: the markers models before and after the fit (the geometry alone: no elastic stage)."""
+    from lxml import etree
+
+    from diffeocal.robots.markers import flange, point_links
+    from diffeocal.robots.tree import load_tree
+
+    nom, cor = nominal.chain, corrected.chain
+    if not isinstance(inner(nom), URDFChain) and point_links(nominal) is None:
+        raise ExportError(f"--format urdf of a model of several measured points needs a URDF robot; this one is a "
+                          f"{type(inner(nom)).__name__}: calibrate on one point (--columns ...;p=X,Y,Z) to export it")
+    if source is None:
+        raise ExportError("a model of several measured points is exported into the robot's own URDF: give it with "
+                          "--robot (Python: source=)")
+    path = Path(source)
+    links = point_links(nominal)
+    if links is None:
+        chain = flange(load_urdf(path, tip=inner(nom).tip_link, base_link=inner(nom).base_link))
+    else:
+        chain = load_tree(path, list(inner(nom).tips), base_link=inner(nom).base_link).chain  # (its branches' order)
+    if not (_same_chain(chain, nom) and np.allclose(np.asarray(inner(nom).base), np.eye(4), rtol=0, atol=1e-12)):
+        raise ExportError(f"{path}: its joints to {', '.join(dict.fromkeys(links or (inner(nom).tip_link,)))} are "
+                          f"not the model's nominal robot (joints, couplings, origins, axes or base differ); give "
+                          f"the URDF the model was calibrated with")
+    nom, cor = inner(nom), inner(cor)
+    frames = _frames(cor)
+    _check_lengths(frames, cor.joint_names)
+    data = read_robot_bytes(path, MAX_URDF_BYTES, URDFChainError, missing="no such URDF file")
+    decode_utf8(path, data, URDFChainError)
+    root = _parse_xml(path, data)
+    _check_urdf_xml(path, root)
+    points = np.asarray(corrected.points, dtype=float)
+    names = [f"{tool_link}_{j}" for j in range(1, len(points) + 1)]
+    _check_names({lk.get("name") for lk in root.findall("link")}, sensor_link, *names)
+    by_child = {j.find("child").get("link"): j for j in root.findall("joint")}
+    index = {n: i for i, n in enumerate(nom.joint_names)}
+    ends = {}  # tip link -> the file's fixed transform after the branch's last moving joint, and the model's
+    done = set()
+    for tip, _, E_model in _branches(cor):
+        path_joints, link = [], tip
+        while link != nom.base_link:
+            j = by_child[link]
+            path_joints.append(j)
+            link = j.find("parent").get("link")
+        pending = np.eye(4)
+        for j in reversed(path_joints):
+            if j.get("type") == "fixed":
+                pending = pending @ _matrix(j)
+                continue
+            k = index[j.get("name")]
+            if k not in done:  # a joint shared by two branches: its origin is the same from either
+                origin_new = np.linalg.inv(pending) @ frames[k]
+                o = j.find("origin")
+                if o is None:
+                    o = etree.SubElement(j, "origin")
+                o.set("xyz", _fmt(origin_new[:3, 3]))
+                o.set("rpy", _fmt(np_rpy_from_matrix(origin_new[:3, :3])))
+                done.add(k)
+            pending = np.eye(4)
+        # The file's fixed joints after the last moving one give the tip link; the model's points are in E_model.
+        ends[tip] = np.linalg.inv(pending) @ E_model
+    tips = links or (nom.tip_link,) * len(points)
+    added = [(tip, name, ends[tip] @ np_xyz_rpy_matrix(t, np.zeros(3))) for tip, name, t in zip(tips, names, points)]
+    added.append((nom.base_link, sensor_link, np.linalg.inv(sensor_from_base(nom, cor))))
+    for parent, child, T in added:
+        root.append(etree.Comment(f" added by diffeocal export: {child} "))
+        etree.SubElement(root, "link", name=child)
+        j = etree.SubElement(root, "joint", name=f"{child}_joint", type="fixed")
+        etree.SubElement(j, "parent", link=parent)
+        etree.SubElement(j, "child", link=child)
+        etree.SubElement(j, "origin", xyz=_fmt(T[:3, 3]), rpy=_fmt(np_rpy_from_matrix(T[:3, :3])))
+    etree.indent(root)
+    return '<?xml version="1.0"?>\n' + etree.tostring(root, encoding="unicode") + "\n"
+
+
 def dh_toml(chain: DHChain, *, header: str = "") -> str:
     """The DH table ``chain`` in the TOML robot format (``robots.spec``; angles in radians, lengths in metres,
     every number as the shortest string that reads back to the same double). ``header``: comment lines."""

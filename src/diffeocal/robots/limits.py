@@ -29,5 +29,6 @@ def sampling_range(lo, hi, revolute) -> tuple[np.ndarray, np.ndarray]:
     lo = np.where(rev & ~np.isfinite(lo), -np.pi, np.asarray(lo, dtype=float))
     hi = np.where(rev & ~np.isfinite(hi), np.pi, np.asarray(hi, dtype=float))
     wide = rev & (hi - lo > 2 * np.pi)
-    mid = 0.5 * (lo + hi)
+    with np.errstate(invalid="ignore"):  # an unbounded prismatic joint's -inf + inf: not wide, its mid unused
+        mid = 0.5 * (lo + hi)
     return np.where(wide, mid - np.pi, lo), np.where(wide, mid + np.pi, hi)

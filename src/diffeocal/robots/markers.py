@@ -77,8 +77,11 @@ class MarkerChain:
                               f"shape {pts.shape}")
         if not np.all(np.isfinite(pts)):
             raise MarkerError("markers: the points must be finite (metres in the last link's frame)")
-        if isinstance(self.chain, MarkerChain) or getattr(self.chain, "dim", None) != 3 or not callable(
-                getattr(self.chain, "transform", None)):
+        tips = tree_points(self.chain)
+        if tips is not None and tips != pts.shape[0]:
+            raise MarkerError(f"markers: {pts.shape[0]} points on a tree whose tips hold {tips}")
+        if tips is None and (isinstance(self.chain, MarkerChain) or getattr(self.chain, "dim", None) != 3
+                             or not callable(getattr(self.chain, "transform", None))):
             raise MarkerError(f"several measured points need a spatial chain with a transform (DH, URDF, PoE, "
                               f"coupled, or one of them with an elastic stage), not {type(self.chain).__name__}")
         if any(np.any(np.asarray(v)) for v in _frame_fields(point_chain(self.chain)).values()):
@@ -105,11 +108,23 @@ class MarkerChain:
         return float(self.chain.reach + np.max(np.linalg.norm(np.asarray(self.points), axis=1)))
 
     def transform(self, q: Array) -> Array:
-        """The last link's pose ``(4, 4)`` (the flange; no marker)."""
+        """The last link's pose ``(4, 4)`` (the flange; no marker). A tree has none (:meth:`point_frames`)."""
         return self.chain.transform(q)
+
+    def point_frames(self, q: Array) -> Array:
+        """``(P, 4, 4)``: the pose of the link each marker sits on (the last link's, repeated, on a serial chain)."""
+        if tree_points(self.chain) is None:
+            return jnp.broadcast_to(self.chain.transform(q), (self.n_points, 4, 4))
+        inner = self.chain
+        if hasattr(inner, "expand"):  # coupled joints around the tree
+            return inner.chain.point_frames(inner.expand(q))
+        return inner.point_frames(q)
 
     def fk(self, q: Array) -> Array:
         """The markers' positions, stacked: ``(3 P,)``."""
+        if tree_points(self.chain) is not None:
+            F = self.point_frames(q)
+            return (jnp.einsum("pab,pb->pa", F[:, :3, :3], self.points) + F[:, :3, 3]).reshape(-1)
         T = self.chain.transform(q)
         return (self.points @ T[:3, :3].T + T[:3, 3]).reshape(-1)
 
@@ -124,11 +139,39 @@ class MarkerChain:
         return cls(chain, np.asarray(spec["points"], dtype=np.float64))
 
 
+def tree_points(chain) -> int | None:
+    """How many measured points a tree's tips hold (:class:`~diffeocal.robots.tree.TreeChain`, or coupled joints
+    around one); None for a serial chain."""
+    tips = getattr(getattr(chain, "chain", chain), "point_tips", None)  # (duck-typed: robots.tree imports this)
+    return None if tips is None else len(tips)
+
+
+def point_links(robot) -> tuple[str, ...] | None:
+    """The link each measured point of ``robot`` sits on where they differ (markers on several tips of a tree),
+    else None (one point, or every marker on the last link)."""
+    chain = getattr(robot, "chain", None) if isinstance(robot, MarkerChain) else None
+    if tree_points(chain) is None:
+        return None
+    tree = getattr(chain, "chain", chain)
+    return tuple(tree.tips[k] for k in tree.point_tips)
+
+
+def where_points(robot) -> str:
+    """Where ``robot``'s measured points sit, for messages: ``"markers on the last link"`` or ``"markers on links
+    a, b"``."""
+    links = point_links(robot)
+    return "markers on the last link" if links is None else f"markers on links {', '.join(dict.fromkeys(links))}"
+
+
 def markers(robot, n_points: int, points=None) -> MarkerChain:
     """``robot`` measured at ``n_points`` markers on its last link: ``points: (P, 3)`` (metres, in the last link's
     frame), by default each at the robot's own tool point (the fit's rigid stage finds them)."""
     if isinstance(robot, MarkerChain):
         raise MarkerError("this robot already has several measured points")
+    if tree_points(robot) is not None:
+        if n_points != tree_points(robot):
+            raise MarkerError(f"the tree's tips hold {tree_points(robot)} measured points, not {n_points}")
+        return MarkerChain(robot, np.zeros((n_points, 3)) if points is None else np.asarray(points, dtype=np.float64))
     if getattr(robot, "dim", None) != 3 or not callable(getattr(robot, "transform", None)):
         raise MarkerError(f"several measured points need a spatial robot (DH, URDF or PoE chain); "
                           f"{type(robot).__name__} measures {getattr(robot, 'dim', '?')}-D points")
@@ -159,5 +202,16 @@ def point_labels(robot) -> tuple[str, ...]:
 
 
 def with_points(robot, k: int):
-    """``robot`` measured at ``k`` points per posture: itself for ``k = 1``, else :func:`markers`."""
+    """``robot`` measured at ``k`` points per posture: itself for ``k = 1``, else :func:`markers`; a model that
+    has its points already (several tips of a tree) is kept for ``k = 1`` or its own number of points."""
+    if not isinstance(robot, MarkerChain) and tree_points(robot) is not None:  # a bare tree (a spec read in Python): its tips say how many points
+        robot = markers(robot, tree_points(robot))
+    if isinstance(robot, MarkerChain):
+        if k not in (1, robot.n_points):  # (1: the columns name no points; the data's are checked when read)
+            cols = ';'.join(f'p{j}=X,Y,Z' for j in range(1, robot.n_points + 1))
+            where = (f"on tips {', '.join(point_links(robot))}: give one --columns point per tip, in the tips' order"
+                     if point_links(robot) else "markers on the last link: give one --columns point per marker")
+            raise MarkerError(f"the robot measures {robot.n_points} points per posture ({where}) but the columns "
+                              f"name {k} ({cols})")
+        return robot
     return robot if k == 1 else markers(robot, k)

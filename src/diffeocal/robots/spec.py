@@ -53,8 +53,8 @@ BUILTIN = {"planar-rr": (1.0, 0.5)}
 
 # Specs around another chain's (its "chain" field): the model with the elastic stage (robots.gravity) and coupled
 # (mimic) joints (robots.coupled) and several measured points (robots.markers), with the kinds of chain each may hold.
-WRAPPED = {"elastic": ("dh", "urdf", "poe", "coupled"), "coupled": ("dh", "urdf"),
-           "markers": ("dh", "urdf", "poe", "coupled", "elastic")}
+WRAPPED = {"elastic": ("dh", "urdf", "poe", "coupled"), "coupled": ("dh", "urdf", "tree"),
+           "markers": ("dh", "urdf", "poe", "coupled", "elastic", "tree")}
 
 
 def _wrapper(kind: str):
@@ -98,6 +98,10 @@ def from_spec(spec: dict):
         cls = DHChain
     elif kind in ("urdf", "poe"):
         cls = URDFChain if kind == "urdf" else PoEChain
+    elif kind == "tree":
+        from diffeocal.robots.tree import TreeChain
+
+        cls = TreeChain
     elif kind in WRAPPED:  # a stage or a coupling around a chain: the chain's spec, then its own fields
         inner_kinds = WRAPPED[kind]
         if not isinstance(spec.get("chain"), dict) or spec["chain"].get("kind") not in inner_kinds:
@@ -109,8 +113,8 @@ def from_spec(spec: dict):
         except (KeyError, TypeError, ValueError) as e:
             raise RobotSpecError(f"invalid {kind!r} robot spec: {type(e).__name__}: {e}") from e
     else:
-        raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf', 'poe', 'elastic', "
-                             "'coupled' or 'markers')")
+        raise RobotSpecError(f"unknown robot kind {kind!r} (expected 'planar', 'dh', 'urdf', 'poe', 'tree', "
+                             "'elastic', 'coupled' or 'markers')")
     try:
         return cls.from_spec(spec)
     except RobotSpecError:
@@ -608,7 +612,8 @@ def _split_tip(robot: str) -> tuple[Path, str | None]:
 
 
 def load_robot(robot: str):
-    """A nominal model from a built-in name, ``planar:l1,l2,...``, a URDF file (``file.urdf[#tip_link]``),
+    """A nominal model from a built-in name, ``planar:l1,l2,...``, a URDF file (``file.urdf[#tip_link]``; several
+    tips ``file.urdf#a,b`` measure one point on each, :func:`diffeocal.robots.tree.load_tree`),
     a saved spec or a DH table file. Anything that does not give a model raises ``RobotSpecError`` (or
     ``URDFChainError``) naming the file and what is wrong; see the module docstring for what is checked."""
     robot = str(robot)
@@ -626,5 +631,8 @@ def load_robot(robot: str):
         raise RobotSpecError(f"robot {robot!r}: not a built-in name ({', '.join(_builtin_names())}, "
                              "planar:l1,l2,...) and no such file")
     if path.suffix.lower() == ".urdf":
-        return URDFChain.from_urdf(path, tip=tip)
+        from diffeocal.robots.tree import load_tree, split_tips
+
+        tips = split_tips(tip)
+        return URDFChain.from_urdf(path, tip=tip) if tips is None else load_tree(path, tips)
     return _model_from_table(path, _read_table(path))

@@ -18,6 +18,7 @@ from the previous one. Outside the chain a file may hold any of the joints yourd
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 import xml.etree.ElementTree as ET
@@ -58,6 +59,31 @@ def _f64(x, default, shape, what):
     if x.shape != shape:
         raise ValueError(f"URDF chain: {what} must have shape {shape}, got {x.shape}")
     return x
+
+
+def joint_pose(base, origin_xyz, origin_rpy, axes, joint_types, offsets, q, tip_xyz, tip_rpy, tool=None,
+               tilts=None, path=None) -> Array:
+    """``base prod_{i in path} [Trans(xyz_i) Rot(rpy_i) exp(tilt_i) J_i(q_i + o_i)] Trans(tip_xyz) Rot(tip_rpy)
+    Trans(tool)``: ``(4, 4)``, the pose of a branch of joints (``path``: indices into the joint arrays, default
+    all, in order; ``q`` indexed the same way), as :class:`URDFChain` and :class:`~diffeocal.robots.tree.TreeChain`
+    compose them."""
+    # Rotation and translation composed apart ((R, p) o (R', p') = (R R', R p' + p)): a smaller graph
+    # than 4x4 products, which is what jit and jacfwd compile.
+    R, p = base[:3, :3], base[:3, 3]
+    for i in (range(len(joint_types)) if path is None else path):
+        p = p + R @ origin_xyz[i]
+        R = R @ rpy_matrix(origin_rpy[i])
+        if tilts is not None:
+            R = R @ so3_exp(tilts[i])
+        u = axes[i] / jnp.sqrt(axes[i] @ axes[i])
+        qi = q[i] + offsets[i]
+        if joint_types[i] == "prismatic":
+            p = p + R @ (u * qi)
+        else:
+            R = R @ axis_angle(u, qi)
+    p = p + R @ tip_xyz
+    R = R @ rpy_matrix(tip_rpy)
+    return homogeneous(R, p if tool is None else p + R @ tool)
 
 
 @partial(register_dataclass,
@@ -154,23 +180,8 @@ class URDFChain(JointBounds):
         """Homogeneous pose ``(4, 4)`` of the tool point's frame (the tip link's axes) for ``q: (n,)``.
         ``tilts: (n, 3)`` (optional): a small rotation ``exp([t_i])`` inserted at each joint's origin, before its
         motion, in that frame (link bending, :mod:`diffeocal.robots.gravity`)."""
-        # Rotation and translation composed apart ((R, p) o (R', p') = (R R', R p' + p)): a smaller graph
-        # than 4x4 products, which is what jit and jacfwd compile.
-        R, p = self.base[:3, :3], self.base[:3, 3]
-        for i, kind in enumerate(self.joint_types):
-            p = p + R @ self.origin_xyz[i]
-            R = R @ rpy_matrix(self.origin_rpy[i])
-            if tilts is not None:
-                R = R @ so3_exp(tilts[i])
-            u = self.axes[i] / jnp.sqrt(self.axes[i] @ self.axes[i])
-            qi = q[i] + self.offsets[i]
-            if kind == "prismatic":
-                p = p + R @ (u * qi)
-            else:
-                R = R @ axis_angle(u, qi)
-        p = p + R @ self.tip_xyz
-        R = R @ rpy_matrix(self.tip_rpy)
-        return homogeneous(R, p + R @ self.tool)
+        return joint_pose(self.base, self.origin_xyz, self.origin_rpy, self.axes, self.joint_types, self.offsets, q,
+                          self.tip_xyz, self.tip_rpy, self.tool, tilts)
 
     def fk(self, q: Array) -> Array:
         """Tool point position ``(3,)`` for one configuration ``q: (n,)``."""
@@ -394,10 +405,26 @@ def _default_tip(path: Path, base_link: str, children: dict) -> str:
     return max(cands, key=lambda b: (b[1], -b[2]))[3]
 
 
-def _chain_from_urdf(path: Path, tip, base_link, tool):
+@dataclass(frozen=True)
+class _Tree:
+    """A parsed URDF file's kinematic tree: yourdfpy's model, each link's parent joint and each link's child
+    joints, and the base link the chains start from."""
+
+    robot: object
+    parent_joint: dict
+    children: dict
+    base_link: str
+
+    def link(self, path: Path, name: str | None, what: str = "link") -> str:
+        if name not in {lk.name for lk in self.robot.links}:
+            raise URDFChainError(f"{path}: no {what} named {name!r} (links: "
+                                 f"{_names(lk.name for lk in self.robot.links)})")
+        return name
+
+
+def _parse_tree(path: Path, base_link: str | None) -> _Tree:
     robot = _load_yourdfpy(path).robot
     links = [lk.name for lk in robot.links]
-    link_set = set(links)
     parent_joint, children = {}, defaultdict(list)
     for j in robot.joints:
         if j.child in parent_joint:
@@ -406,29 +433,49 @@ def _chain_from_urdf(path: Path, tip, base_link, tool):
         parent_joint[j.child] = j
         children[j.parent].append(j)
     _check_tree(path, links, parent_joint, children)
+    tree = _Tree(robot, parent_joint, children, "")
     if base_link is None:
         roots = [lk for lk in links if lk not in parent_joint]
         if len(roots) != 1:
             raise URDFChainError(f"{path}: expected one root link, found {len(roots)} ({_names(roots)}); "
                                  "name the base link")
         base_link = roots[0]
-    elif base_link not in link_set:
-        raise URDFChainError(f"{path}: no link named {base_link!r} (links: {_names(links)})")
-    if tip is None:
-        tip = _default_tip(path, base_link, children)
-    elif tip not in link_set:
-        raise URDFChainError(f"{path}: no link named {tip!r} (links: {_names(links)})")
+    return _Tree(robot, parent_joint, children, tree.link(path, base_link))
 
+
+@dataclass(frozen=True)
+class _Branch:
+    """The moving joints on the way ``base_link -> tip``, each with its origin folded from the fixed joints before
+    it (``xyz, rpy``: ``(n, 3)``), and the fixed joints after the last one (``pending``, ``(4, 4)``)."""
+
+    joints: list  # yourdfpy's moving joints
+    xyz: list
+    rpy: list
+    axes: list
+    limits: list
+    pending: np.ndarray
+
+    @property
+    def types(self) -> tuple[str, ...]:
+        return tuple(j.type for j in self.joints)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.joints)
+
+
+def _branch(path: Path, tree: _Tree, tip: str) -> _Branch:
+    """The branch of ``tree`` to link ``tip``, with the file's checks (joint types, axes, lengths in metres)."""
     path_joints, link = [], tip
-    while link != base_link:
-        j = parent_joint.get(link)
+    while link != tree.base_link:
+        j = tree.parent_joint.get(link)
         if j is None:
-            raise URDFChainError(f"{path}: link {tip!r} is not below {base_link!r} in the kinematic tree")
+            raise URDFChainError(f"{path}: link {tip!r} is not below {tree.base_link!r} in the kinematic tree")
         path_joints.append(j)
         link = j.parent
     path_joints.reverse()
 
-    xyz, rpy, axes, types, names, limits = [], [], [], [], [], []
+    out = _Branch([], [], [], [], [], np.eye(4))
     pending = np.eye(4)  # fixed joints since the last moving one
     for j in path_joints:
         origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float)
@@ -437,7 +484,7 @@ def _chain_from_urdf(path: Path, tip, base_link, tool):
             continue
         if j.type not in MOVING:
             raise URDFChainError(f"{path}: joint {j.name!r} is of type {j.type!r}; only revolute, continuous, "
-                                 "prismatic and fixed joints are supported in a serial chain")
+                                 "prismatic and fixed joints are supported")
         ax = np.asarray(j.axis, dtype=float)
         if ax.shape != (3,) or not np.all(np.isfinite(ax)) or not np.linalg.norm(ax) > 1e-12:
             raise URDFChainError(f"{path}: joint {j.name!r} has a zero (or invalid) axis vector {ax.tolist()}; a "
@@ -449,29 +496,35 @@ def _chain_from_urdf(path: Path, tip, base_link, tool):
                                  f"moving joint (or the base link), more than {MAX_LENGTH_M:g} m: URDF lengths are in "
                                  "metres")
         pending = np.eye(4)
-        xyz.append(F[:3, 3])
-        rpy.append(np_rpy_from_matrix(F[:3, :3]))
-        axes.append(ax / np.linalg.norm(ax))
-        types.append(j.type)
-        names.append(j.name)
-        limits.append(_limits(path, j))
-    if not types:
-        raise URDFChainError(f"{path}: the chain {base_link!r} -> {tip!r} has no moving joint")
+        out.joints.append(j)
+        out.xyz.append(F[:3, 3])
+        out.rpy.append(np_rpy_from_matrix(F[:3, :3]))
+        out.axes.append(ax / np.linalg.norm(ax))
+        out.limits.append(_limits(path, j))
     if np.linalg.norm(pending[:3, 3]) > MAX_LENGTH_M:  # the fixed joints after the last moving one, as above
         raise URDFChainError(f"{path}: link {tip!r} is {np.linalg.norm(pending[:3, 3]):g} m from the last moving "
                              f"joint, more than {MAX_LENGTH_M:g} m: URDF lengths are in metres")
-    masses, coms = _chain_inertials(robot, [j for j in path_joints if j.type in MOVING], children)
-    if len(types) > MAX_JOINTS:
-        raise URDFChainError(f"{path}: the chain {base_link!r} -> {tip!r} has {len(types)} moving joints; at most "
-                             f"{MAX_JOINTS} are supported")
-    chain = URDFChain(origin_xyz=np.array(xyz), origin_rpy=np.array(rpy), axes=np.array(axes),
-                      joint_types=tuple(types), tip_xyz=pending[:3, 3], tip_rpy=np_rpy_from_matrix(pending[:3, :3]),
-                      tool=tool, joint_names=tuple(names), limits=tuple(limits), base_link=base_link, tip_link=tip,
+    if len(out.joints) > MAX_JOINTS:
+        raise URDFChainError(f"{path}: the chain {tree.base_link!r} -> {tip!r} has {len(out.joints)} moving joints; "
+                             f"at most {MAX_JOINTS} are supported")
+    return dataclasses.replace(out, pending=pending)
+
+
+def _chain_from_urdf(path: Path, tip, base_link, tool):
+    tree = _parse_tree(path, base_link)
+    base_link = tree.base_link
+    tip = _default_tip(path, base_link, tree.children) if tip is None else tree.link(path, tip)
+    br = _branch(path, tree, tip)
+    if not br.joints:
+        raise URDFChainError(f"{path}: the chain {base_link!r} -> {tip!r} has no moving joint")
+    masses, coms = _chain_inertials(tree.robot, br.joints, tree.children)
+    chain = URDFChain(origin_xyz=np.array(br.xyz), origin_rpy=np.array(br.rpy), axes=np.array(br.axes),
+                      joint_types=br.types, tip_xyz=br.pending[:3, 3], tip_rpy=np_rpy_from_matrix(br.pending[:3, :3]),
+                      tool=tool, joint_names=br.names, limits=tuple(br.limits), base_link=base_link, tip_link=tip,
                       source=str(path), masses=masses, coms=coms)
-    moving = [j for j in path_joints if j.type in MOVING]
-    if all(j.mimic is None for j in moving):
+    if all(j.mimic is None for j in br.joints):
         return chain
-    return _with_mimics(path, chain, moving, {j.name: j for j in robot.joints})
+    return _with_mimics(path, chain, br.joints, {j.name: j for j in tree.robot.joints})
 
 
 def _with_mimics(path: Path, chain: URDFChain, moving: list, joints: dict):
