@@ -321,3 +321,39 @@ def test_command_line_check_compare_plan_drift_validate(duo, tmp_path):
     assert r.exit_code == 0 and "no significant drift" in " ".join(r.output.split()), r.output
     r = invoke("validate", "--model", tmp_path / "a.dcal", "--data", tmp_path / "test.csv", "--columns", COLUMNS)
     assert r.exit_code == 0, r.output
+
+
+def test_command_line_names_the_mistakes_of_a_tree(duo, tmp_path):
+    """What a user gets wrong with a tree, said: the tips named in another order than the columns' points (a fit
+    far off, warned by calibrate and check), --poses in plan, link bending asked for, a reference marker on the
+    base as p1 (accepted: another point moves), and repeated postures in check (listed, no Python warning)."""
+    flat = lambda r: " ".join(r.output.split())  # noqa: E731
+    robot, swapped = f"{duo}#ltool,rtool", f"{duo}#rtool,ltool"
+    m = load_robot(robot)
+    q = _postures(m, 30, seed=10)
+    _write(tmp_path / "d.csv", m.joint_names, q, _measure(_truth(m, seed=4), q))
+    common = ("--data", tmp_path / "d.csv", "--columns", COLUMNS)
+    r = invoke("calibrate", "--robot", swapped, *common, "--method", "parametric", "--out", tmp_path / "s.dcal")
+    assert r.exit_code == 0 and "of the robot's reach" in flat(r) and "order of the columns' points" in flat(r), r.output
+    r = invoke("calibrate", "--robot", robot, *common, "--method", "parametric", "--out", tmp_path / "a.dcal")
+    assert r.exit_code == 0 and "reach" not in flat(r), r.output
+    r = invoke("check", "--robot", swapped, *common)
+    assert r.exit_code == 0 and "the median leave-one-out error is" in flat(r), r.output
+    r = invoke("plan", "--robot", robot, "--n", "3", "--samples", "30", "--poses", "--out", tmp_path / "p.csv")
+    assert r.exit_code == 2 and "positions only" in flat(r) and not (tmp_path / "p.csv").exists(), r.output
+    r = invoke("calibrate", "--robot", robot, *common, "--method", "parametric", "--params", "default,lateral",
+               "--out", tmp_path / "l.dcal")
+    assert r.exit_code == 2 and "params 'lateral'" in flat(r), r.output
+    # a reference marker fixed to the base, named first: the other point moves, so the positions are no mix-up
+    ref = load_robot(f"{duo}#base,ltool")
+    qr = _postures(ref, 30, seed=11)
+    _write(tmp_path / "ref.csv", ref.joint_names, qr, _measure(_truth(ref, seed=4), qr))
+    r = invoke("calibrate", "--robot", f"{duo}#base,ltool", "--data", tmp_path / "ref.csv", "--columns", COLUMNS,
+               "--method", "rigid", "--out", tmp_path / "ref.dcal")
+    assert r.exit_code == 0, r.output
+    # repeated postures: check lists them (calibrate refuses them) and shows no Python warning
+    y = _measure(_truth(m, seed=4), q)
+    _write(tmp_path / "rep.csv", m.joint_names, np.vstack([q, q[:1]]), np.vstack([y, y[:1]]))
+    r = invoke("check", "--robot", robot, "--data", tmp_path / "rep.csv", "--columns", COLUMNS)
+    assert r.exit_code == 0 and "repeat 1 joint configuration(s): lines 2, 32" in flat(r), r.output
+    assert "--exclude 32" in flat(r) and "UserWarning" not in r.output, r.output

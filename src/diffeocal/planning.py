@@ -158,6 +158,11 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
         raise ValueError(f"criterion must be 'variance' or 'entropy', got {criterion!r}")
     if references is not None and (int(references) != references or references < 1):
         raise ValueError(f"references must be a positive integer, got {references!r}")
+    from diffeocal.robots.markers import n_points, where_points
+
+    if task == "pose" and n_points(robot) > 1:
+        raise ValueError(f"task='pose' (--poses) plans full poses of one measured point; this robot measures "
+                         f"{n_points(robot)} points per posture ({where_points(robot)}): positions only")
     space = task_space(task, orientation_scale)
     k0 = robot
     if model is not None:
@@ -172,6 +177,9 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
                               f"{'positions' if r.dim in (2, 3) else 'points'}")
             raise ValueError(f"model: the model is of another robot ({type(mr).__name__}, {kind(mr)}) than the one "
                              f"to plan for ({type(robot).__name__}, {kind(robot)})")
+        if task != "position" and stage.task_space.name != space.name:
+            raise ValueError(f"task={task!r} (--poses): the model was fitted to {stage.task_space.name} "
+                             f"measurements; its plan is for those (leave --poses out)")
         h = stage.hyperparameters
         kernels = {k: h[k] for k in ("joint_width", "task_width", "gamma")}
         space, k0 = stage.task_space, stage.robot

@@ -19,6 +19,7 @@ linearized model) and gives the per-measurement weights of its robust data term 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 
@@ -101,8 +102,10 @@ def _flag_without_flagged(robot, q, y, params, task: str, orientation_scale: flo
     # The coordinates of one error: a posture's markers are judged as one 3-D error (core.robust.judged).
     dims = 6 if task == "pose" else (3 if n_points(robot) > 1 else robot.dim)
     for _ in range(CHECK_ROUNDS):
-        est = ParametricCalibrator(robot, params, task=task, orientation_scale=orientation_scale).fit(
-            q, y, sample_weight=keep.astype(float))
+        with warnings.catch_warnings():  # (repeated configurations: the check lists them itself)
+            warnings.filterwarnings("ignore", message="the configurations q repeat", category=UserWarning)
+            est = ParametricCalibrator(robot, params, task=task, orientation_scale=orientation_scale).fit(
+                q, y, sample_weight=keep.astype(float))
         rep = dict(est.report_["outliers"])
         err, pos, ang = _row_errors(est, q, y, keep, rep, task, orientation_scale)
         rep.update(flag(err[keep], dims, alpha))  # the scale and threshold of the rows in the fit, at alpha

@@ -632,7 +632,9 @@ class ParametricCalibrator(Calibrator):
                     "shared joints are not modelled; calibrate without compliance (the kernel stage learns what "
                     "elasticity leaves)" if point_links(self.robot) else f"{type(self.robot).__name__} has no "
                     "elastic stage")
-            raise ValueError(f"params {ELASTIC!r} (joint compliance under gravity) needs a DH or URDF chain; {what}")
+            asked = [p for p in (ELASTIC, LATERAL) if _asks(self.params, p)] or [ELASTIC]
+            raise ValueError(f"params {', '.join(map(repr, asked))} (the elastic stage: joint compliance, link "
+                             f"bending under gravity) needs a DH or URDF chain; {what}")
         return elastic(self.robot, mode, GRAVITY if self.gravity is None else self.gravity, self.payload,
                        lateral=_asks(self.params, LATERAL), anisotropic=_wants_anisotropy(self.params),
                        steps=self.deflection_steps)

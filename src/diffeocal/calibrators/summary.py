@@ -18,6 +18,23 @@ from diffeocal.core.robust import TOO_FEW
 
 # A training RMS below this fraction of the leave-one-out RMS: the fit interpolates (FitSummary.interpolation_note).
 INTERPOLATES = 0.1
+# An error this fraction of the robot's reach is no calibration residual (millimetres on a metre-sized arm: well
+# under 1%) but a wrong input: columns, units, joint order, the order of a tree's tips.
+IMPLAUSIBLE = 0.05
+
+
+def misfit(error: float, robot, what: str) -> str | None:
+    """A warning where ``error`` (m; ``what`` names it) is over ``IMPLAUSIBLE`` of ``robot``'s reach, else None."""
+    reach = float(getattr(robot, "reach", 0.0) or 0.0)
+    if not (reach > 0 and error > IMPLAUSIBLE * reach):
+        return None
+    from diffeocal.robots.markers import point_links
+
+    tips = ("; the tips of --robot file.urdf#a,b in the order of the columns' points (p1 on the first)"
+            if point_links(robot) else "")
+    return (f"{what} is {error:.3g} m, {100 * error / reach:.0f}% of the robot's reach ({reach:.3g} m): far more "
+            f"than a robot's calibration errors. Check that the columns, units and joint order are the robot's"
+            f"{tips}")
 
 
 @dataclass(frozen=True)
@@ -195,6 +212,16 @@ class FitSummary:
                             f"leave-one-out rms {k.loo_rms:.2e} m): its training error is no measure of accuracy; "
                             f"the leave-one-out error is, or `diffeocal evaluate` on measurements left out of the "
                             f"fit")
+
+    def misfit_note(self, train_rms: float, robot) -> Note | None:
+        """A warning where the fit is far off the measurements for ``robot`` (:func:`misfit`): the training RMS,
+        or the kernel stage's leave-one-out RMS where it passes through them."""
+        k = self.kernels
+        loo = k.loo_rms if k is not None and k.loo_rms is not None and self.task == "position" else None
+        error, what = ((loo, "the leave-one-out error (rms)") if loo is not None and loo > train_rms else
+                       (train_rms, "the training error (rms)"))
+        text = misfit(error, robot, what)
+        return None if text is None else Note("warning", text)
 
     def _frame_notes(self) -> list[Note]:
         f = self.frames

@@ -48,8 +48,9 @@ def _one_point(cal, command: str) -> None:
         advice = ("Calibrate one tip on one point (--robot file.urdf#tip_link --columns ...;p=X,Y,Z)"
                   if point_links(cal.robot) else "Calibrate on one point (--columns ...;p=X,Y,Z)")
         raise ValueError(f"{command} needs a model of one measured point; this {cal.method} model predicts {k} "
-                         f"points per posture ({where_points(cal.robot)}), which no single joint target or robot "
-                         f"file holds. {advice} for {command}")
+                         f"points per posture ({where_points(cal.robot)}), which no single joint target or DH "
+                         f"table holds ('export --format urdf --robot ROBOT.urdf' writes them into the robot's URDF). "
+                         f"{advice} for {command}")
 
 
 def _check_memory(method: str, meas, control_points=None) -> None:

@@ -196,6 +196,8 @@ def calibrate(
                   f"fit {time.perf_counter() - t0:.1f} s", highlight=False)
     if (n := summary.interpolation_note(rms)) is not None:
         console.print(f"  {n.text}", highlight=False)
+    if (n := summary.misfit_note(rms, cal.robot)) is not None:
+        notes.append(n)  # (printed with the other warnings, below)
     if meas.pose and pred.shape[1] == 7:
         from diffeocal.core.so3 import np_rotation_errors_deg
 
@@ -412,6 +414,10 @@ def check(
         console.print(f"  leave-one-out threshold {1e3 * thr:.2f} {unit} (robust noise scale {1e3 * rep['scale']:.2f} "
                       f"mm per coordinate, alpha {alpha:g}); median leave-one-out error "
                       f"{mm(float(np.median(loo)))} mm", highlight=False)
+        from diffeocal.calibrators.summary import misfit
+
+        if (text := misfit(float(np.median(loo)), k0, "the median leave-one-out error")) is not None:
+            err_console.print(f"[yellow]warning:[/] {escape(text)}", highlight=False, soft_wrap=True)
         if params is None and is_spatial(k0):
             console.print(f"  (the rigid frames leave the robot's own errors in that scale, so an error under "
                           f"{1e3 * thr:.2f} mm passes unseen; --params default fits the geometry too and sees "
@@ -420,6 +426,15 @@ def check(
     for i in rep["outliers"]:
         parts = f" ({mm(rep['loo_position'][i])} mm, {deg(rep['loo_orientation'][i])} deg)" if pose else ""
         reasons.setdefault(i, []).append(f"leave-one-out residual {mm(loo[i])} mm{parts} > {mm(thr)} mm")
+    from diffeocal.io.data import repeated_configurations
+
+    same = repeated_configurations(meas.q, k0.revolute)
+    if same:
+        later = [int(meas.lines[i]) for g in same for i in g[1:]]
+        console.print(f"  {sum(map(len, same))} measurements repeat {len(same)} joint configuration(s): "
+                      f"{'; '.join('lines ' + ', '.join(str(int(meas.lines[i])) for i in g) for g in same)} "
+                      f"(calibrate refuses them: average them, or --exclude {','.join(map(str, later))}; those "
+                      f"whose measurements disagree are listed below)", highlight=False)
     for pair in rep["repeats"]:
         a, b = pair["rows"]
         apart = (f"{1e3 * pair['dp']:.1f} mm and {np.degrees(pair['angle']):.2f} deg apart" if pose

@@ -441,8 +441,9 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
                                     f"reaches about {reach:g} m.{hint}")
             # Measurements (not IK targets, which may cluster) span a good part of the workspace: all of
             # them within 1% of the reach of each other means a unit or column mix-up.
-            pts = y[:, :dim].reshape(len(y), k, -1)[:, 0]  # the first point moves as much as any
-            spread = (float(np.max(np.linalg.norm(pts - pts.mean(axis=0), axis=1))) if n_joints and len(pts) >= 3
+            # The point that moves most: on a tree a marker may sit on the base (a reference) and never move.
+            pts = y[:, :dim].reshape(len(y), k, -1)
+            spread = (float(np.max(np.linalg.norm(pts - pts.mean(axis=0), axis=2))) if n_joints and len(pts) >= 3
                       else np.inf)
             if not n_joints and units == "mm" and len(pts) >= 3 and far.max() < 0.01 * reach:
                 # Targets may cluster, but not all within 1% of the reach of the frame's origin: metres read as mm.

@@ -200,7 +200,6 @@ def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link
                coupling: list[dict | None]) -> str:
     """The robot's own URDF with the chain's moving joints' origins corrected and the frames appended (its
     ``<mimic>`` elements stay: the coupling must be the model's)."""
-    from lxml import etree
 
     chain = load_urdf(path, tip=nominal.tip_link, base_link=nominal.base_link)
     same_coupling = couplings(chain) == coupling
@@ -224,26 +223,44 @@ def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link
     _check_names({lk.get("name") for lk in root.findall("link")}, sensor_link, tool_link)
     by_child = {j.find("child").get("link"): j for j in root.findall("joint")}
     # The file's joints from the tip up to the base: the fixed ones before each moving joint are its P_i.
-    path_joints, link = [], nominal.tip_link
-    while link != nominal.base_link:
-        j = by_child[link]
-        path_joints.append(j)
-        link = j.find("parent").get("link")
-    path_joints.reverse()
     frames, k, pending = _frames(corrected), 0, np.eye(4)
-    for j in path_joints:
+    for j in _path_joints(by_child, nominal.tip_link, nominal.base_link):
         if j.get("type") == "fixed":
             pending = pending @ _matrix(j)
             continue
-        origin_new = np.linalg.inv(pending) @ frames[k]
-        o = j.find("origin")
-        if o is None:
-            o = etree.SubElement(j, "origin")
-        o.set("xyz", _fmt(origin_new[:3, 3]))
-        o.set("rpy", _fmt(np_rpy_from_matrix(origin_new[:3, :3])))
+        _set_origin(j, np.linalg.inv(pending) @ frames[k])
         k, pending = k + 1, np.eye(4)
-    for parent, child, T in ((nominal.tip_link, tool_link, _tool_origin(pending, corrected)),
-                             (nominal.base_link, sensor_link, np.linalg.inv(sensor_from_base(nominal, corrected)))):
+    return _with_fixed_links(root, [(nominal.tip_link, tool_link, _tool_origin(pending, corrected)),
+                                    (nominal.base_link, sensor_link, np.linalg.inv(sensor_from_base(nominal,
+                                                                                                    corrected)))])
+
+
+def _path_joints(by_child: dict, tip: str, base_link: str) -> list:
+    """The file's ``<joint>`` elements from ``base_link`` down to ``tip``."""
+    path, link = [], tip
+    while link != base_link:
+        j = by_child[link]
+        path.append(j)
+        link = j.find("parent").get("link")
+    return path[::-1]
+
+
+def _set_origin(joint, T: np.ndarray) -> None:
+    """Set ``joint``'s ``<origin>`` to the 4x4 ``T`` (adding the element where the file left it out)."""
+    from lxml import etree
+
+    o = joint.find("origin")
+    if o is None:
+        o = etree.SubElement(joint, "origin")
+    o.set("xyz", _fmt(T[:3, 3]))
+    o.set("rpy", _fmt(np_rpy_from_matrix(T[:3, :3])))
+
+
+def _with_fixed_links(root, added) -> str:
+    """The URDF text of ``root`` with a fixed link ``child`` at ``T`` on ``parent`` for each of ``added``."""
+    from lxml import etree
+
+    for parent, child, T in added:
         root.append(etree.Comment(f" added by diffeocal export: {child} "))
         etree.SubElement(root, "link", name=child)
         j = etree.SubElement(root, "joint", name=f"{child}_joint", type="fixed")
@@ -285,8 +302,6 @@ def markers_urdf_text(nominal, corrected, *, source: str | Path, sensor_link: st
     :func:`urdf_text` writes it (a joint shared by branches once), the sensor frame, and one fixed link
     ``<tool_link>_<j>`` per marker ``j`` on the link it sits on, at its identified position. ``nominal`` and
     ``corrected``: the markers models before and after the fit (the geometry alone: no elastic stage)."""
-    from lxml import etree
-
     from diffeocal.robots.markers import flange, point_links
     from diffeocal.robots.tree import load_tree
 
@@ -322,24 +337,14 @@ def markers_urdf_text(nominal, corrected, *, source: str | Path, sensor_link: st
     ends = {}  # tip link -> the file's fixed transform after the branch's last moving joint, and the model's
     done = set()
     for tip, _, E_model in _branches(cor):
-        path_joints, link = [], tip
-        while link != nom.base_link:
-            j = by_child[link]
-            path_joints.append(j)
-            link = j.find("parent").get("link")
         pending = np.eye(4)
-        for j in reversed(path_joints):
+        for j in _path_joints(by_child, tip, nom.base_link):
             if j.get("type") == "fixed":
                 pending = pending @ _matrix(j)
                 continue
             k = index[j.get("name")]
             if k not in done:  # a joint shared by two branches: its origin is the same from either
-                origin_new = np.linalg.inv(pending) @ frames[k]
-                o = j.find("origin")
-                if o is None:
-                    o = etree.SubElement(j, "origin")
-                o.set("xyz", _fmt(origin_new[:3, 3]))
-                o.set("rpy", _fmt(np_rpy_from_matrix(origin_new[:3, :3])))
+                _set_origin(j, np.linalg.inv(pending) @ frames[k])
                 done.add(k)
             pending = np.eye(4)
         # The file's fixed joints after the last moving one give the tip link; the model's points are in E_model.
@@ -347,15 +352,7 @@ def markers_urdf_text(nominal, corrected, *, source: str | Path, sensor_link: st
     tips = links or (nom.tip_link,) * len(points)
     added = [(tip, name, ends[tip] @ np_xyz_rpy_matrix(t, np.zeros(3))) for tip, name, t in zip(tips, names, points)]
     added.append((nom.base_link, sensor_link, np.linalg.inv(sensor_from_base(nom, cor))))
-    for parent, child, T in added:
-        root.append(etree.Comment(f" added by diffeocal export: {child} "))
-        etree.SubElement(root, "link", name=child)
-        j = etree.SubElement(root, "joint", name=f"{child}_joint", type="fixed")
-        etree.SubElement(j, "parent", link=parent)
-        etree.SubElement(j, "child", link=child)
-        etree.SubElement(j, "origin", xyz=_fmt(T[:3, 3]), rpy=_fmt(np_rpy_from_matrix(T[:3, :3])))
-    etree.indent(root)
-    return '<?xml version="1.0"?>\n' + etree.tostring(root, encoding="unicode") + "\n"
+    return _with_fixed_links(root, added)
 
 
 def dh_toml(chain: DHChain, *, header: str = "") -> str:

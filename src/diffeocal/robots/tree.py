@@ -34,7 +34,7 @@ from diffeocal.robots.equality import value_equality
 from diffeocal.robots.limits import JointBounds
 from diffeocal.robots.reading import MAX_JOINTS, RobotSpecError
 from diffeocal.robots.se3 import is_construction
-from diffeocal.robots.urdf import MOVING, URDFChainError, joint_pose
+from diffeocal.robots.urdf import MOVING, URDFChainError, joint_entries, joint_pose
 
 MAX_TIPS = 16  # more tips than any robot measured at once has: a typing error
 
@@ -153,20 +153,11 @@ class TreeChain(JointBounds):
                              f"does)")
 
     def to_spec(self) -> dict:
-        def lim(v):
-            return v if math.isfinite(v) else None  # JSON has no infinity
-
         return {
             "kind": "tree",
             "source": self.source,
             "base_link": self.base_link,
-            "joints": [
-                {"name": name, "type": t, "xyz": xyz.tolist(), "rpy": rpy.tolist(), "axis": ax.tolist(),
-                 "lower": lim(lo), "upper": lim(hi), "offset": float(o)}
-                for name, t, xyz, rpy, ax, (lo, hi), o in zip(
-                    self.joint_names, self.joint_types, np.asarray(self.origin_xyz), np.asarray(self.origin_rpy),
-                    np.asarray(self.axes), self.limits, np.asarray(self.offsets))
-            ],
+            "joints": joint_entries(self),
             "tips": [{"link": link, "joints": [self.joint_names[i] for i in path], "xyz": xyz.tolist(),
                       "rpy": rpy.tolist()}
                      for link, path, xyz, rpy in zip(self.tips, self.paths, np.asarray(self.end_xyz),

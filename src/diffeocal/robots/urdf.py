@@ -61,6 +61,18 @@ def _f64(x, default, shape, what):
     return x
 
 
+def joint_entries(chain, extra=lambda i: {}) -> list[dict]:
+    """The spec entries of a URDF chain's or tree's moving joints (``extra(i)``: more keys for joint ``i``)."""
+    def lim(v):
+        return v if math.isfinite(v) else None  # JSON has no infinity
+
+    return [{"name": name, "type": t, "xyz": xyz.tolist(), "rpy": rpy.tolist(), "axis": ax.tolist(),
+             "lower": lim(lo), "upper": lim(hi), "offset": float(o), **extra(i)}
+            for i, (name, t, xyz, rpy, ax, (lo, hi), o) in enumerate(zip(
+                chain.joint_names, chain.joint_types, np.asarray(chain.origin_xyz), np.asarray(chain.origin_rpy),
+                np.asarray(chain.axes), chain.limits, np.asarray(chain.offsets)))]
+
+
 def joint_pose(base, origin_xyz, origin_rpy, axes, joint_types, offsets, q, tip_xyz, tip_rpy, tool=None,
                tilts=None, path=None) -> Array:
     """``base prod_{i in path} [Trans(xyz_i) Rot(rpy_i) exp(tilt_i) J_i(q_i + o_i)] Trans(tip_xyz) Rot(tip_rpy)
@@ -198,21 +210,12 @@ class URDFChain(JointBounds):
         return _chain_from_urdf(Path(path), tip=tip, base_link=base_link, tool=tool)
 
     def to_spec(self) -> dict:
-        def lim(v):
-            return v if math.isfinite(v) else None  # JSON has no infinity
-
         return {
             "kind": "urdf",
             "source": self.source,
             "base_link": self.base_link,
             "tip_link": self.tip_link,
-            "joints": [
-                {"name": name, "type": t, "xyz": xyz.tolist(), "rpy": rpy.tolist(), "axis": ax.tolist(),
-                 "lower": lim(lo), "upper": lim(hi), "offset": float(o), **mass_entry(self, i)}
-                for i, (name, t, xyz, rpy, ax, (lo, hi), o) in enumerate(zip(
-                    self.joint_names, self.joint_types, np.asarray(self.origin_xyz), np.asarray(self.origin_rpy),
-                    np.asarray(self.axes), self.limits, np.asarray(self.offsets)))
-            ],
+            "joints": joint_entries(self, lambda i: mass_entry(self, i)),
             "tip": {"xyz": np.asarray(self.tip_xyz).tolist(), "rpy": np.asarray(self.tip_rpy).tolist()},
             "base": np.asarray(self.base).tolist(),
             "tool": np.asarray(self.tool).tolist(),
