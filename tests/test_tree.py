@@ -357,3 +357,22 @@ def test_command_line_names_the_mistakes_of_a_tree(duo, tmp_path):
     r = invoke("check", "--robot", robot, "--data", tmp_path / "rep.csv", "--columns", COLUMNS)
     assert r.exit_code == 0 and "repeat 1 joint configuration(s): lines 2, 32" in flat(r), r.output
     assert "--exclude 32" in flat(r) and "UserWarning" not in r.output, r.output
+
+
+def test_orientation_columns_with_a_tree(duo, tmp_path):
+    """A file with a quaternion beside a tree's points: refused naming --ignore-orientation, read with it."""
+    from diffeocal.cli.common import _read
+
+    robot = f"{duo}#ltool,rtool"
+    m = load_robot(robot)
+    q = _postures(m, 12, seed=3)
+    y = _measure(_truth(m), q)
+    path = tmp_path / "poses.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([*m.joint_names, "x1", "y1", "z1", "x2", "y2", "z2", "qw", "qx", "qy", "qz"])
+        w.writerows(np.hstack([q, y, np.tile([1.0, 0, 0, 0], (12, 1))]).tolist())
+    with pytest.raises(ValueError, match=r"\(--ignore-orientation reads the positions alone\).*2 measured points"):
+        _read(path, m, columns=None)
+    meas = _read(path, m, columns=None, ignore_orientation=True)
+    np.testing.assert_allclose(meas.y, y, atol=1e-12)

@@ -312,6 +312,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
     if not mapped and positions != "ignore":
         allowed = {name(c) for c in qcols + pcols + ocols}
         extra = [c for c in header if c not in allowed
+                 and not (orientation == "ignore" and c in QUATERNION_COLUMNS)  # (--ignore-orientation: any robot)
                  and not (ignore_joint_columns and (_JOINT_COLUMN.fullmatch(c) or _PREDICT_COLUMN.fullmatch(c)
                                                     or c in (joint_names or ())))]
         if extra and not n_joints:
@@ -320,8 +321,11 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
                                 f"Jacobian and std columns are ignored; or pass --columns to pick columns and ignore "
                                 f"the rest)", extra)
         if extra:
-            raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}; the robot has "
-                                f"{n_joints} joints and {dim}-D positions, so the header must be "
+            what = f"{dim}-D positions" if dim in POSITION_COLUMNS else f"{dim // 3} measured points (3-D positions)"
+            skip = (" (--ignore-orientation reads the positions alone)" if not ocols
+                    and any(c in QUATERNION_COLUMNS for c in extra) else "")
+            raise DataFileError(f"{path}: line {header_line}: unexpected column(s) {', '.join(extra)}{skip}; the robot "
+                                f"has {n_joints} joints and {what}, so the header must be "
                                 f"{','.join(name(c) for c in qcols + pcols)}{orient} (or pass --columns to pick "
                                 f"columns and ignore the rest)", extra)
     elif not mapped and not ignore_joint_columns:
