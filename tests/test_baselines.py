@@ -287,8 +287,12 @@ def test_jacobian_matches_finite_differences(name, fitted, rr_small):
     q = rr_small.x_test[:8]
     J = est.jacobian(q)
     assert J.shape == (8, 2, 2)
-    h = 1e-6
-    fd = np.stack([(est.predict(q + h * e) - est.predict(q - h * e)) / (2 * h) for e in np.eye(2)], axis=-1)
+    # Fourth-order central differences at h = 1e-3 (truncation ~h^4): a second-order one needs h ~1e-6, where a
+    # GP's prediction, solved through an ill-conditioned Gram matrix, rounds at ~1e-13 and its quotient at ~1e-7.
+    h = 1e-3
+    f = lambda d: est.predict(q + d)  # noqa: E731
+    fd = np.stack([(8 * (f(h * e) - f(-h * e)) - (f(2 * h * e) - f(-2 * h * e))) / (12 * h) for e in np.eye(2)],
+                  axis=-1)
     np.testing.assert_allclose(J, fd, atol=1e-7)
 
 
