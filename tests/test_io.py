@@ -309,7 +309,7 @@ def test_robot_joint_names_stand_for_q_columns(tmp_path):
     p = _write(tmp_path, "lift,shoulder,x,y,z\n0.1,0.2,1,2,3\n")
     m = read_measurements(p, 2, 3, joint_names=("lift", "shoulder"), revolute=(False, True))
     np.testing.assert_array_equal(m.q, [[0.1, 0.2]])
-    with pytest.raises(DataFileError, match=r"missing column\(s\) q1, q2; the robot has 2 joints \(the robot's "
+    with pytest.raises(DataFileError, match=r"missing column\(s\) elbow; the robot has 2 joints \(the robot's "
                                             r"joints are lift, elbow\)"):
         read_measurements(p, 2, 3, joint_names=("lift", "elbow"))
 

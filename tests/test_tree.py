@@ -376,3 +376,15 @@ def test_orientation_columns_with_a_tree(duo, tmp_path):
         _read(path, m, columns=None)
     meas = _read(path, m, columns=None, ignore_orientation=True)
     np.testing.assert_allclose(meas.y, y, atol=1e-12)
+
+
+def test_a_missing_joint_is_named(duo, tmp_path):
+    """A header with the robot's joint names but one: the message names that joint, not q1..qn."""
+    from diffeocal.cli.common import _read
+
+    m = load_robot(f"{duo}#ltool,rtool")
+    q = _postures(m, 8, seed=3)
+    names = [n if n != "le" else "elbow" for n in m.joint_names]
+    _write(tmp_path / "d.csv", names, q, _measure(m, q))
+    with pytest.raises(ValueError, match=r"missing column\(s\) le;"):
+        _read(tmp_path / "d.csv", m, columns=COLUMNS)

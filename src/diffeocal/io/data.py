@@ -286,6 +286,10 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         if len(header) == 1 and len(header[0].split()) > 1:  # one header field of several words
             raise DataFileError(f"{path}: line {header_line}: {_delimiter_hint('spaces')}")
         what = ", ".join(_label(c, src) for c in missing)
+        if (joint_names is not None and len(joint_names) == n_joints and not any(c in src for c in qcols)
+                and any(j in header for j in joint_names)):  # the header names the robot's joints but some
+            what = ", ".join([j for j in joint_names if j not in header]
+                             + [_label(c, src) for c in missing if c not in qcols])
         if not n_joints:  # targets (IK): no joint columns are read
             raise DataFileError(f"{path}: line {header_line}: missing column(s) {what}; targets need columns "
                                 f"{','.join(name(c) for c in pcols)}{orient}, or pass --columns to say which "
