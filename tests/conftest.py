@@ -64,3 +64,16 @@ def fitted_rk4(rr, small_bench, request):
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(autouse=True)
+def _keep_clear_of_the_mapping_limit():
+    """A worker runs hundreds of tests in one process, and every compiled XLA program keeps memory mappings (a
+    CLI-matrix file adds about 3,300): past Linux's ``vm.max_map_count`` (65530) LLVM cannot allocate and the
+    worker dies with a segmentation fault (CI's fast tier lost a worker so at 86%). Between tests, drop the
+    compiled programs past half the limit, as ``compare`` and ``fleet`` do between fits; the run's persistent
+    compilation cache makes the recompilation cheap."""
+    yield
+    from diffeocal.resources import relieve_mappings
+
+    relieve_mappings()

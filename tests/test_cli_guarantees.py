@@ -326,7 +326,7 @@ def test_compilation_cache_folder():
 def test_compiled_programs_are_dropped_near_the_mapping_limit(monkeypatch):
     """Each compiled XLA program holds memory mappings; a process that fits many models (compare, a fleet worker,
     a benchmark) would reach the kernel's limit and crash in LLVM. ``relieve_mappings`` drops the programs past
-    the headroom, and compare calls it before every method."""
+    the headroom, and compare calls it before every method, the default (auto) before every candidate."""
     import jax
     import jax.numpy as jnp
 
@@ -351,3 +351,8 @@ def test_compiled_programs_are_dropped_near_the_mapping_limit(monkeypatch):
     y = np.asarray(jax.vmap(PlanarChain([1.01, 0.5]).fk)(jnp.asarray(q)))
     compare.compare_methods(robot, q[:8], y[:8], q[8:], y[8:], methods=("nominal", "parametric"))
     assert len(calls) == 2
+    import diffeocal.calibrators.auto as auto  # the default fits its candidates one after another too
+
+    monkeypatch.setattr(auto, "relieve_mappings", lambda: calls.append(2) or False)
+    cal = auto.AutoCalibrator(robot).fit(q, y)
+    assert calls[2:] == [2] * len(cal.choice_["candidates"]) and len(calls) > 3, (calls, cal.choice_)

@@ -280,6 +280,7 @@ def test_lumped_and_bending_stages_fit_a_coupled_chain(urdf_path):
     bent = ParametricCalibrator(r, ["default", "lateral"], gravity=TILTED).fit(q, y)
     assert np.linalg.norm(bent.predict(q) - y, axis=1).max() < 1e-9
     np.testing.assert_allclose([bent.params_[f"lateral[{i}]"] for i in range(5)], B, rtol=1e-6)
+    assert bent.summary().parameters.joints["lateral[2]"] == "hip"  # one per moving joint, the mimic included
 
 
 # --- the stages -------------------------------------------------------------------------------------------
@@ -307,6 +308,11 @@ def test_parametric_and_elastic_stages_identify_coupled_chains(urdf_path):
     err_geo = np.linalg.norm(geo.predict(qt) - yt, axis=1)
     assert err.max() < 1e-8 and err_geo.mean() > 100 * err.max()
     np.testing.assert_allclose([est.params_[f"compliance[{j}]"] for j in range(4)], C, rtol=1e-5)
+    # the summary names each label's joint: the geometry's index the moving joints (hip, the mimic, is the
+    # third), the compliances the commanded ones (the third is the shoulder)
+    joints = est.summary().parameters.joints
+    assert joints["offsets[2]"] == "hip" and joints["xyz[4].z"] == "elbow" and joints["compliance[2]"] == "shoulder"
+    assert "hip" in " ".join(n.text for n in est.summary().notes())
 
 
 # --- the command line -------------------------------------------------------------------------------------------

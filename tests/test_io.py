@@ -69,6 +69,24 @@ def test_bad_files_name_the_problem(tmp_path, text, match):
     assert str(p) in str(e.value)
 
 
+def test_every_line_with_nan_is_named_with_the_exclude_that_drops_them(tmp_path):
+    """A tracker writes NaN where it lost the target, often on many rows: the error names every such line (a
+    row with two NaN once) and the --exclude that leaves them out, which then reads the rest."""
+    rng = np.random.default_rng(0)
+    rows = [f"{a:.3f},{b:.3f},1,1" for a, b in rng.uniform(-3, 3, (30, 2))]
+    for i in (3, 7, 8, 20):
+        rows[i] = rows[i].rsplit(",", 2)[0] + ",nan,nan" if i == 7 else rows[i].rsplit(",", 1)[0] + ",inf"
+    p = _write(tmp_path, "q1,q2,x,y\n" + "\n".join(rows) + "\n")
+    with pytest.raises(DataFileError, match=r"line 5, column y: value 'inf' is not finite .*; 4 lines hold such "
+                                            r"values \(5, 9, 10, 22\); leave them out with --exclude 5,9,10,22$"):
+        read_measurements(p, 2, 2)
+    assert len(read_measurements(p, 2, 2, exclude_lines=(5, 9, 10, 22)).q) == 26
+    many = _write(tmp_path, "q1,q2,x,y\n" + "\n".join(f"{i * 1e-3},0,nan,1" for i in range(60)) + "\n")
+    with pytest.raises(DataFileError, match=r"60 lines hold such values \(2, 3, .*, 11 and 50 more\); remove those "
+                                            r"rows from the file$"):
+        read_measurements(many, 2, 2)
+
+
 def test_duplicate_modulo_two_pi(tmp_path):
     p = _write(tmp_path, f"q1,q2,x,y\n3.0,0.2,1,1\n{3.0 - 2 * np.pi!r},0.2,1,1\n")
     with pytest.raises(DataFileError, match="same joint configuration"):

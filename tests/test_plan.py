@@ -105,6 +105,11 @@ def test_cli_plan_from_candidates(tmp_path):
                             "--samples", "300", "--limits", "-30:30,60:90", "--degrees"])
     assert r.exit_code == 0, r.output
     q = np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1)
+    assert "more postures would identify" not in r.output  # 5 postures identify the planar arm's parameters
+    # 3 postures leave some unidentified: the variance above the kernel stage's prior says why
+    r = runner.invoke(app, ["plan", "--robot", "ur5e", "--n", "3", "--out", str(tmp_path / "u.csv"),
+                            "--samples", "200"])
+    assert r.exit_code == 0 and "(more postures would identify every parameter)" in " ".join(r.output.split())
     assert np.all(np.abs(q[:, 0]) <= 30) and np.all((q[:, 1] >= 60) & (q[:, 1] <= 90)) and np.ptp(q[:, 0]) > 10
     # a plan of 50 or more without a prior model suggests the second round (benchmarks/planning.py)
     r = runner.invoke(app, ["plan", "--robot", "planar-rr", "--n", "50", "--out", str(tmp_path / "t.csv"),

@@ -323,3 +323,53 @@ def test_cli_evaluate_reports_coverage(cli_dir):
     assert "within 1 sigma" in r.output and "far outside" not in r.output
     res = json.loads((cli_dir / "e.json").read_text())["uncertainty"]
     assert res["noise_included"] and 0.85 <= res["position"]["2"] <= 1.0
+
+
+def test_base_frame_std_warns_where_the_frame_is_undetermined(tmp_path):
+    """From positions in a tracker's frame the sensor frame's height trades off against the first joint's d
+    (and its turn against theta): the fit holds the combination at the nominal, so in the robot's base frame
+    the predictions are off by the nominal's error there, which no std counts. Measured here: base-frame errors
+    about 1 mm against stds of 15 um. The std says so (a warning naming the motion), the sensor frame's does not
+    (the combination is determined there), and a rigid-frames model (no trade-off) never warns."""
+    import dataclasses
+    import warnings
+
+    import jax
+
+    from diffeocal.calibrators.base import UndeterminedFrameWarning
+    from diffeocal.calibrators.parametric import ParametricCalibrator
+    from diffeocal.robots import load_robot
+
+    rng = np.random.default_rng(5)
+    r = load_robot("ur5e")
+    real = dataclasses.replace(r, a=np.asarray(r.a) + rng.normal(0, 1e-3, 6), d=np.asarray(r.d) + rng.normal(0, 1e-3, 6),
+                               theta=np.asarray(r.theta) + rng.normal(0, 2e-3, 6), tool=np.array([0.01, 0.0, 0.03]))
+    q, qt = rng.uniform(-np.pi, np.pi, (40, 6)), rng.uniform(-np.pi, np.pi, (10, 6))
+    y = np.asarray(jax.vmap(real.fk)(jnp.asarray(q))) + rng.normal(0, 2e-5, (40, 3))
+    est = ParametricCalibrator(r).fit(q, y)
+    moved = est.undetermined_motion(qt, "base")
+    assert np.all(moved > 0.1) and est.undetermined_motion(q, "sensor").max() < 1e-5
+    with pytest.warns(UndeterminedFrameWarning, match=r"10 of 10 predictions depend on combinations .* up to 0\.7"):
+        std = est.predict_std_in(qt, "base")
+    err = np.linalg.norm(est.predict_in(qt, "base") - np.asarray(jax.vmap(real.fk)(jnp.asarray(qt))), axis=1)
+    assert np.median(err / np.linalg.norm(std, axis=1)) > 10  # what the warning is for
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UndeterminedFrameWarning)
+        est.predict_std_in(qt, "sensor")
+        rigid = build("rigid", r).fit(q, y)
+        assert rigid.undetermined_motion(qt, "base").max() < 1e-6
+        rigid.predict_std_in(qt, "base")
+    # the command line: one warning line, with and without --std, none in the sensor frame
+    write_measurements(tmp_path / "train.csv", q, y)
+    write_measurements(tmp_path / "q.csv", qt, np.zeros((10, 3)))
+    runner = CliRunner()
+    r1 = runner.invoke(app, ["calibrate", "--robot", "ur5e", "--data", str(tmp_path / "train.csv"), "--out",
+                             str(tmp_path / "m.dcal"), "--method", "parametric"])
+    assert r1.exit_code == 0, r1.output
+    for extra, frame, warned in ((["--std"], "base", True), ([], "base", True), (["--std"], "sensor", False)):
+        r2 = runner.invoke(app, ["predict", "--model", str(tmp_path / "m.dcal"), "--joints", str(tmp_path / "q.csv"),
+                                 "--out", str(tmp_path / "y.csv"), "--frame", frame, *extra])
+        assert r2.exit_code == 0, r2.output
+        text = " ".join(r2.output.split())
+        assert text.count("depend on combinations of parameters") == int(warned), r2.output
+        assert ("which the std does not count" in text) == (warned and bool(extra)), r2.output

@@ -303,6 +303,9 @@ def plan(robot, n: int, *, candidates: np.ndarray | None = None, samples: int = 
         chosen.append(c)
         variance.append(float(np.mean(np.trace(Sigma, axis1=1, axis2=2))) / kernel0)
         if (t + 1) % 10 == 0 or t + 1 == n:
-            say(f"  {t + 1} of {n} postures: mean posterior variance {variance[-1]:.3g} of the prior")
+            # above 1 the parametric stage's (flat-prior) parameters are not all identified yet
+            unidentified = " (the parameters not all identified yet)" if variance[-1] > 1 else ""
+            say(f"  {t + 1} of {n} postures: mean posterior variance {variance[-1]:.3g} of the kernel stage's "
+                f"prior{unidentified}")
     return Plan(C[chosen], np.asarray(chosen), np.asarray(variance), time.perf_counter() - t0, HC is not None,
                 {k: (np.asarray(v, dtype=float).tolist()) for k, v in kernels.items()})

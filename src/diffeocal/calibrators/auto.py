@@ -80,6 +80,7 @@ from diffeocal.calibrators.parametric import (ELASTIC, LATERAL, ParametricCalibr
 from diffeocal.core.cbd import is_spatial, nominal_jit as _nominal
 from diffeocal.core.linear import cross_gram_jit as _cross_gram
 from diffeocal.io.modelfile import write_model
+from diffeocal.resources import relieve_mappings
 from diffeocal.robots.gravity import has_masses
 
 WORKSPACE_SAMPLES = 2000  # postures within the joint limits on which the coverage is measured
@@ -372,6 +373,7 @@ class AutoCalibrator(Calibrator):
                                  ("nominal", True)) if on]
 
         def step(base: str, what: str) -> None:
+            relieve_mappings()  # candidate after candidate in one process: clear of the kernel's mapping limit
             say(f"candidate {tried.index(base) + 1} of {len(tried)}: {what}" if len(tried) > 1 else what)
 
         cands = {}  # base -> (parametric stage or None, linearized model)
@@ -673,6 +675,10 @@ class AutoCalibrator(Calibrator):
     @property
     def has_sensor_frame(self) -> bool:
         return self.chosen_.has_sensor_frame
+
+    def undetermined_motion(self, q, frame: str = "base") -> np.ndarray:
+        self._check_fitted()
+        return self.chosen_.undetermined_motion(q, frame)
 
     def summary(self):
         """The chosen pipeline's summary, with what was chosen and why."""

@@ -405,9 +405,23 @@ class Calibrator:
 
     def predict_std_in(self, q, frame: str = "sensor", noise: bool = False) -> np.ndarray:
         """:meth:`predict_std` in the ``"sensor"`` frame or the robot's ``"base"`` frame
-        (:meth:`predictive_covariance`)."""
+        (:meth:`predictive_covariance`). In the base frame it warns (:class:`UndeterminedFrameWarning`) where the
+        predictions depend on combinations of parameters the measurements did not determine
+        (:meth:`undetermined_motion`), which no std counts."""
         cov = self.predictive_covariance(q, noise=noise, frame=frame)
+        if frame == "base":
+            moved = self.undetermined_motion(q, frame)
+            if moved.size and moved.max() > UNDETERMINED_TOL:
+                import warnings
+
+                warnings.warn(UndeterminedFrameWarning(undetermined_message(moved)), stacklevel=2)
         return np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
+
+    def undetermined_motion(self, q, frame: str = "base") -> np.ndarray:
+        """``(M,)``: how far the predicted position moves (m per unit step of 1 rad or 1 m) along combinations of
+        parameters the measurements did not determine; zero for a model without a parametric stage (its
+        geometry is the nominal one)."""
+        return np.zeros(np.shape(q)[0])
 
     def position_std(self, q, noise: bool = False) -> np.ndarray:
         """``(M,)``: the RMS length of the position error, ``sqrt(tr Sigma_pos)`` (metres), one number per
@@ -477,6 +491,24 @@ class Calibrator:
 # tol: damped least squares iterates to its own 1e-10, which float64 kinematics reaches only to 1e-10 to 2e-10 m,
 # and calling those solutions failures was wrong.
 IK_TOL = 1e-9
+# Motion (m per unit step) along undetermined combinations above which a base-frame std is incomplete: far above
+# round-off (1e-12), far below a structural trade-off (a sensor frame's height against the first joint's: 1).
+UNDETERMINED_TOL = 1e-6
+
+
+class UndeterminedFrameWarning(UserWarning):
+    """Base-frame predictions depend on combinations of parameters the measurements did not determine."""
+
+
+def undetermined_message(moved: np.ndarray) -> str:
+    """The warning for base-frame predictions that move ``moved`` (m per unit step) along undetermined
+    combinations."""
+    n = int(np.sum(moved > UNDETERMINED_TOL))
+    return (f"in the robot's base frame {n} of {moved.size} predictions depend on combinations of parameters that "
+            f"the measurements do not determine (the split of the sensor frame against the first joints); the fit "
+            f"holds them at the nominal model's values, so a 1 mm or 1 mrad error of the nominal there moves these "
+            f"predictions by up to {float(moved.max()):.3g} mm, which the std does not count. Measure "
+            f"in the base frame, or fix the sensor frame, to determine them")
 
 
 def _reached(res, options: dict) -> np.ndarray:

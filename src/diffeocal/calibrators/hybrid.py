@@ -248,6 +248,12 @@ class ParametricThen(Calibrator):
     def has_sensor_frame(self) -> bool:
         return self.parametric_.has_sensor_frame
 
+    def undetermined_motion(self, q, frame: str = "base") -> np.ndarray:
+        """The first stage's (:meth:`ParametricCalibrator.undetermined_motion`): the kernel stage works on top of
+        its geometry in the measurements' frame."""
+        self._check_fitted()
+        return self.parametric_.undetermined_motion(q, frame)
+
     def summary(self):
         """The first stage's frames, parameters and flags, then the second stage's kernels and solver."""
         self._check_fitted()

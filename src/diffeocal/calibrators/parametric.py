@@ -273,6 +273,32 @@ def _markers(robot: MarkerChain) -> Parameterization:
                             np.concatenate([*nominal, np.asarray(robot.points).ravel()]))
 
 
+# per-joint label groups indexed by the moving joints (the geometry's and the link bending's)
+_PER_MOVING_JOINT = frozenset(("offsets", "xyz", "rpy", "a", "alpha", "d", "theta", "lengths", "lateral",
+                               "lateral_d", "lateral_c"))
+
+
+def label_joints(robot, labels: Sequence[str]) -> dict[str, str]:
+    """The joint that each per-joint label belongs to (``rpy[6].yaw`` -> the robot's seventh moving joint's
+    name), for the robots whose joints have names (URDF chains and trees); the others' labels map to nothing.
+    The geometry and the lateral compliances index every moving joint (coupled ones too); ``compliance[i]``
+    indexes the joints of the command (the independent ones of a coupled chain)."""
+    outer = robot.chain if isinstance(robot, MarkerChain) else robot
+    commanded = outer.chain if isinstance(outer, ElasticChain) else outer
+    moving = getattr(inner(commanded), "joint_names", None)
+    independent = getattr(commanded, "joint_names", None)
+    out = {}
+    for label in labels:
+        group, bracket, rest = label.partition("[")
+        if not bracket or not rest.split("]")[0].isdigit():
+            continue
+        names = independent if group == ELASTIC else moving if group in _PER_MOVING_JOINT else None
+        i = int(rest.split("]")[0])
+        if names is not None and i < len(names):
+            out[label] = str(names[i])
+    return out
+
+
 def parameterization(robot) -> Parameterization:
     if isinstance(robot, MarkerChain):
         return _markers(robot)
@@ -974,7 +1000,8 @@ class ParametricCalibrator(Calibrator):
                      else None)
             parameters = Parameters({k: self.params_[k] for k in labels}, {k: self.std_[k] for k in labels},
                                     tuple(info.get("non_estimable") or ()), len(info.get("unidentifiable") or ()),
-                                    gls.get("kept") if ratio is not None else None, ratio)
+                                    gls.get("kept") if ratio is not None else None, ratio,
+                                    label_joints(self.robot, labels))
         flags, outliers = rep.get("outliers") or {}, None
         bad = tuple(int(i) for i in flags.get("outliers") or ())  # core.robust.flag: over its floor only
         if bad:
@@ -1017,6 +1044,22 @@ class ParametricCalibrator(Calibrator):
         elif frame != "sensor":
             raise ValueError(f"frame must be 'sensor' or 'base', got {frame!r}")
         return J
+
+    def undetermined_motion(self, q, frame: str = "base") -> np.ndarray:
+        """``(M,)``: how far the predicted position moves (m, the largest over unit steps of 1 rad or 1 m) along
+        the combinations of parameters the measurements did not determine (the report's
+        ``identifiability.unidentifiable``, held at the nominal by the fit). Zero in the sensor frame at the
+        measurements by definition; in the robot's ``base`` frame the split of the sensor frame against the
+        first joints is such a combination, which :meth:`predict_std_in` cannot count."""
+        combos = (self.report_.get("identifiability") or {}).get("unidentifiable") or []
+        q = self._check_q(q)
+        if not combos:
+            return np.zeros(q.shape[0])
+        labels = list(self.selected)
+        N = np.array([[c.get("coefficients", {}).get(lab, 0.0) for lab in labels] for c in combos], dtype=float)
+        basis, _ = np.linalg.qr(N.T)  # (p, k), orthonormal in raw units
+        h = self.parameter_jacobian(q, frame)[:, :self.robot.dim]  # the position rows (every marker's)
+        return np.linalg.norm(h @ basis, ord=2, axis=(1, 2))
 
     def _uncertainty(self) -> dict:
         return self._stored_uncertainty("parameter covariance", "it had no residual degrees of freedom")

@@ -66,7 +66,7 @@ class Parameters:
     """Identified geometric parameters besides the frames: ``values`` and standard deviations ``std`` (inf:
     not estimable) by label, the ``non_estimable`` labels and the number of ``combinations`` they trade off in,
     and the generalized least-squares check (``gls_kept``, ``gls_ratio``: its leave-one-out error over the
-    least-squares stage's), where one ran."""
+    least-squares stage's), where one ran; ``joints``: each per-joint label's joint name (URDF robots)."""
 
     values: dict
     std: dict
@@ -74,6 +74,11 @@ class Parameters:
     combinations: int = 0
     gls_kept: bool | None = None
     gls_ratio: float | None = None
+    joints: dict = dataclasses.field(default_factory=dict)  # label -> the name of its joint, where joints have names
+
+    def name(self, label: str) -> str:
+        """``rpy[6].yaw (arm_7_joint)``: the label with its joint's name, where it has one."""
+        return f"{label} ({self.joints[label]})" if label in self.joints else label
 
 
 @dataclass(frozen=True)
@@ -270,11 +275,12 @@ class FitSummary:
             out.append(Note("info", f"identified {len(values)} parameters besides the frames (values and "
                                     f"deviations in the model file's report)"))
         elif values:
-            shown = ", ".join(f"{k} {v:.6g}" + (f" +- {p.std[k]:.2g}" if np.isfinite(p.std.get(k, np.inf)) else "")
-                              for k, v in values.items())
+            shown = ", ".join(f"{p.name(k)} {v:.6g}" + (f" +- {p.std[k]:.2g}" if np.isfinite(p.std.get(k, np.inf))
+                                                         else "") for k, v in values.items())
             out.append(Note("info", f"identified: {shown}"))
         if p.non_estimable:
-            names = p.non_estimable if len(p.non_estimable) <= 4 else [*p.non_estimable[:4], "..."]
+            named = [p.name(k) for k in p.non_estimable]
+            names = named if len(named) <= 4 else [*named[:4], "..."]
             out.append(Note("info", f"not separately identifiable from these measurements (they trade off against "
                                     f"each other in {p.combinations} combination(s), named in the model file's "
                                     f"report; their values are one of many that fit alike): "

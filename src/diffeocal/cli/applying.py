@@ -52,6 +52,20 @@ def _warn_extrapolation(cal, meas) -> None:
                           f"{shown}; the calibration is not to be trusted there", highlight=False, soft_wrap=True)
 
 
+def _warn_undetermined_frame(cal, q, std: bool) -> None:
+    """A warning where base-frame predictions depend on what the measurements did not determine (the sensor
+    frame's split against the first joints): the predictions there are the nominal model's choice, and no std
+    counts it."""
+    from diffeocal.calibrators.base import UNDETERMINED_TOL, undetermined_message
+
+    moved = cal.undetermined_motion(q, "base")
+    if moved.size and moved.max() > UNDETERMINED_TOL:
+        text = undetermined_message(moved)
+        if not std:
+            text = text.replace(", which the std does not count", "")
+        err_console.print(f"[yellow]warning:[/] {text}", highlight=False, soft_wrap=True)
+
+
 @app.command(short_help="Calibrated forward kinematics of a CSV (--jacobian, --std).")
 @_friendly_errors
 def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
@@ -95,8 +109,16 @@ def predict(model: Path = typer.Option(..., help="Model file (.dcal)."),
             for j, qc in enumerate(joint_columns(r.n_joints)):
                 cols[f"d{c}_d{meas.columns.get(qc, qc)}"] = J[:, a, j]  # the joint as the file names it
     if std:
-        cols.update(_std_columns(cal, meas.q, frame.value, scale))
+        import warnings
+
+        from diffeocal.calibrators.base import UndeterminedFrameWarning
+
+        with warnings.catch_warnings():  # said below, once, as a line of this command's own
+            warnings.simplefilter("ignore", UndeterminedFrameWarning)
+            cols.update(_std_columns(cal, meas.q, frame.value, scale))
         _warn_extrapolation(cal, meas)
+    if frame.value == "base":
+        _warn_undetermined_frame(cal, meas.q, std)
     _write_csv(out, cols)
     console.print(f"wrote {len(y)} rows to {out} ({frame.value} frame, {units.value})", highlight=False)
 

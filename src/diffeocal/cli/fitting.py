@@ -553,7 +553,9 @@ def plan(robot: str = typer.Option(..., help=ROBOT_HELP),
     _write_csv(out, {c: q[:, i] for i, c in enumerate(names)})
     what = "the parametric stage's parameters and the kernel stage" if res.parametric else "the kernel stage"
     console.print(f"planned {n} postures for {what} in {res.seconds:.1f} s; mean posterior variance over the "
-                  f"candidates {res.variance[-1]:.3g} of the kernel stage's prior; wrote {out}", highlight=False)
+                  f"candidates {res.variance[-1]:.3g} of the kernel stage's prior"
+                  f"{' (more postures would identify every parameter)' if res.variance[-1] > 1 else ''}; wrote {out}",
+                  highlight=False)
     if model is None and n >= 50:
         # (benchmarks/planning.py: two rounds lower the held-out error from N = 50 on, not at 25)
         console.print(f"  these postures are planned with kernels at the robot's scale; where the cell allows, "

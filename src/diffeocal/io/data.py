@@ -376,6 +376,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
             raise DataFileError(f"{path}: mixed decimal styles: line {comma[0]} has {_show(comma[1])} (a decimal "
                                 f"comma), line {point[0]} {_show(point[1])} (a point){grouped}; write every number "
                                 f"one way")
+    nonfinite = []  # (line, column, text): every such line is named at once (a tracker's dropouts come in runs)
     for k, (line, r) in enumerate(rows[1:]):
         if line in exclude:
             continue
@@ -404,12 +405,13 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
                         else "")
                 raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: {_show(text)} is not a "
                                     f"number{hint}") from None
-            if not math.isfinite(v):
-                raise DataFileError(f"{path}: line {line}, column {_label(c, src)}: value {_show(text)} is not "
-                                    f"finite (NaN or infinite)")
+            if not math.isfinite(v) and not (nonfinite and nonfinite[-1][0] == line):
+                nonfinite.append((line, _label(c, src), text))
             vals.append(v)
         data.append(vals)
         lines.append(line)
+    if nonfinite:
+        raise DataFileError(_nonfinite_message(path, nonfinite))
     if len(data) < min_rows:
         raise DataFileError(f"{path}: {len(data)} {'measurement' if n_joints else 'target'} row(s); at least "
                             f"{min_rows} are needed")
@@ -590,6 +592,22 @@ def _not_utf8(path: Path) -> str:
         where = f" line {line}: byte 0x{body[e.start]:02x} is not UTF-8 text;"
     return (f"{path}:{where} measurement files must be UTF-8 (or ASCII) text; is it a binary file, or text saved as "
             f"Latin-1 / Windows-1252? Then save it as UTF-8 CSV")
+
+
+EXCLUDE_LISTED = 50  # beyond this many lines an --exclude list is no help to a reader
+
+
+def _nonfinite_message(path, bad: list[tuple[int, str, str]]) -> str:
+    """The lines holding NaN or infinite values (the first one's column and text), with the ``--exclude`` that
+    leaves them out: a tracker writes NaN where it lost the target, often on many rows."""
+    line, col, text = bad[0]
+    first = f"line {line}, column {col}: value {_show(text)} is not finite (NaN or infinite)"
+    if len(bad) == 1:
+        return f"{path}: {first}"
+    shown = ", ".join(str(b[0]) for b in bad[:10]) + (f" and {len(bad) - 10} more" if len(bad) > 10 else "")
+    how = (f"leave them out with --exclude {','.join(str(b[0]) for b in bad)}" if len(bad) <= EXCLUDE_LISTED
+           else "remove those rows from the file")
+    return f"{path}: {first}; {len(bad)} lines hold such values ({shown}); {how}"
 
 
 def _show(text: str, limit: int = 40) -> str:
