@@ -384,3 +384,17 @@ def test_tiago_file_loads_directly():
     spec = "q=" + ",".join(robot.joint_names) + ";p=x1,y1,z1"
     m2 = read_measurements(TIAGO_DIR / "tiago_nov_30_64.csv", robot.n_joints, 3, columns=spec)
     np.testing.assert_array_equal(m2.q, m.q)
+
+
+def test_suggested_exclude_keeps_the_lines_excluded_already(tmp_path):
+    """The flag replaces the earlier one when pasted: the suggestion holds the lines excluded already too."""
+    rows = ["0.1,0.2,1,1", "0.3,0.2,1,1", "0.5,0.2,nan,1", "0.7,0.2,1,1", "0.3,0.2,1,1", "0.9,0.2,1,1"]
+    p = _write(tmp_path, "q1,q2,x,y\n" + "\n".join(rows) + "\n")
+    with pytest.raises(DataFileError, match=r"line 4, column x: .*; leave the line out with --exclude 3,4$"):
+        read_measurements(p, 2, 2, exclude_lines=(3,))
+    rows[5] = "0.9,0.2,inf,1"
+    p = _write(tmp_path, "q1,q2,x,y\n" + "\n".join(rows) + "\n")
+    with pytest.raises(DataFileError, match=r"leave them out with --exclude 2,4,7$"):
+        read_measurements(p, 2, 2, exclude_lines=(2,))
+    with pytest.raises(DataFileError, match=r"lines 3 and 6 hold .* calibrate --exclude 4,6,7\)"):
+        read_measurements(p, 2, 2, exclude_lines=(4, 7), check_duplicates=True)

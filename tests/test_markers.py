@@ -363,6 +363,7 @@ def test_cli_default_check_compare_drift_and_refusals(cell, tmp_path):
         # (export --format urdf writes markers on a URDF robot, tests/test_tree.py; this one is DH)
         assert r.exit_code == 2 and ("needs a model of one measured point" in said or (
             args[0] == "export" and "needs a URDF robot; this one is a DHChain" in said)), r.output
+        assert "writes them into the robot's URDF" not in said  # a DH robot's markers go into no URDF
         assert not (tmp_path / "q.csv").exists() and not (tmp_path / "x.urdf").exists()
     r = invoke("calibrate", "--robot", "planar-rr", "--data", d / "train.csv", "--columns", COLUMNS, "--out",
                tmp_path / "p.dcal")

@@ -172,6 +172,22 @@ def test_joint_columns_follow_the_file_whatever_the_tips_order(duo):
         np.testing.assert_allclose(fb, np.concatenate([fa[3:], fa[:3]]), atol=1e-15)
 
 
+def test_joint_columns_go_from_the_base_however_the_file_lists_the_joints(tmp_path):
+    """A file (from xacro, say) that lists the arms before the torso: q1 is still the torso's waist, as for the
+    serial chain to one tip, and the tree's joints of one branch are that chain's, in its order."""
+    lines = DUO.splitlines()
+    waist = [i for i, t in enumerate(lines) if 'joint name="waist"' in t]
+    i = waist[0]
+    j = next(k for k in range(i, len(lines)) if "</joint>" in lines[k])
+    moved = lines[:i] + lines[j + 1:-1] + lines[i:j + 1] + lines[-1:]  # the waist's joint last, before </robot>
+    assert "".join(moved).index('name="waist"') > "".join(moved).index('name="re"')
+    path = tmp_path / "late_torso.urdf"
+    path.write_text("\n".join(moved))
+    tree = load_robot(f"{path}#ltool,rtool")
+    assert tree.joint_names == ("waist", "ls", "le", "rs", "rp", "re")
+    assert load_robot(f"{path}#rtool").joint_names == ("waist", "rs", "rp", "re")
+
+
 def test_a_bare_tree_from_its_spec(duo):
     """The tree inside a markers model, read back alone (Python): ``with_points`` wraps it in its tips' points, and
     an estimator given it bare says what to do rather than failing on a missing attribute."""
@@ -255,9 +271,9 @@ def test_command_line_calibrate_evaluate_predict_export(duo, tmp_path):
     # export: the robot's URDF with every joint corrected once and a link at each marker
     r = invoke("export", "--model", tmp_path / "parametric.dcal", "--format", "urdf", "--out", tmp_path / "c.urdf")
     assert r.exit_code == 2 and "give it with --robot" in r.output, r.output
-    r = invoke("export", "--model", tmp_path / "parametric.dcal", "--format", "urdf", "--robot", duo, "--out",
+    r = invoke("export", "--model", tmp_path / "parametric.dcal", "--format", "urdf", "--robot", robot, "--out",
                tmp_path / "c.urdf", "--data", tmp_path / "test.csv", "--columns", COLUMNS)
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == 0, r.output  # calibrate's --robot as it was given, tips and all: the file is the URDF
     got = _urdf_points(tmp_path / "c.urdf", m.joint_names, qt, ("measured_point_1", "measured_point_2"),
                        "measurement_frame")
     np.testing.assert_allclose(got, parametric_stage(cal).predict(qt), atol=1e-12)
@@ -266,7 +282,14 @@ def test_command_line_calibrate_evaluate_predict_export(duo, tmp_path):
     for cmd in (["ik", "--targets", tmp_path / "test.csv", "--out", tmp_path / "ik.csv"],
                 ["export", "--format", "dh", "--out", tmp_path / "c.toml"]):
         r = invoke(cmd[0], "--model", tmp_path / "parametric.dcal", *cmd[1:])
-        assert r.exit_code != 0 and "markers on links ltool, rtool" in " ".join(r.output.split()), r.output
+        text = " ".join(r.output.split())
+        assert r.exit_code != 0 and "markers on links ltool, rtool" in text, r.output
+        assert "'export --format urdf --robot ROBOT.urdf' writes them into the robot's URDF" in text, r.output
+    from diffeocal.calibrators.export import export_model
+    from diffeocal.robots.export import ExportError
+
+    with pytest.raises(ExportError, match=r"needs a model of a DH robot; this one is a TreeChain \(use --format urdf"):
+        export_model(cal, "dh")
 
 
 def test_export_of_markers_on_a_serial_urdf_chain(tmp_path):

@@ -373,3 +373,32 @@ def test_base_frame_std_warns_where_the_frame_is_undetermined(tmp_path):
         text = " ".join(r2.output.split())
         assert text.count("depend on combinations of parameters") == int(warned), r2.output
         assert ("which the std does not count" in text) == (warned and bool(extra)), r2.output
+    # joint targets for base-frame targets: the same split decides where the arm goes
+    from diffeocal.io.data import write_csv
+
+    yb = est.predict_in(qt, "base")
+    write_csv(tmp_path / "t.csv", {c: yb[:, i] for i, c in enumerate("xyz")})
+    r3 = runner.invoke(app, ["ik", "--model", str(tmp_path / "m.dcal"), "--targets", str(tmp_path / "t.csv"), "--out",
+                             str(tmp_path / "qi.csv"), "--frame", "base"])
+    assert r3.exit_code == 0 and "joint targets depend on combinations" in " ".join(r3.output.split()), r3.output
+
+
+def test_no_undetermined_warning_without_a_sensor_frame():
+    """A fit without base parameters has no sensor frame to split: the rounded coefficients of its
+    undetermined combinations (1e-6 of motion) never raise the base-frame warning (a review found that they did
+    at 5 mm noise with the first threshold, 1e-6)."""
+    import dataclasses
+
+    import jax
+
+    from diffeocal.calibrators.parametric import ParametricCalibrator
+    from diffeocal.robots import load_robot
+
+    rng = np.random.default_rng(3)
+    r = load_robot("ur5e")
+    real = dataclasses.replace(r, d=np.asarray(r.d) + rng.normal(0, 1e-3, 6))
+    q = rng.uniform(-np.pi, np.pi, (80, 6))
+    y = np.asarray(jax.vmap(real.fk)(jnp.asarray(q))) + rng.normal(0, 5e-3, (80, 3))
+    est = ParametricCalibrator(r, ["a", "alpha", "d", "theta", "tool"]).fit(q, y)
+    assert not est.has_sensor_frame and est.report_["identifiability"]["unidentifiable"]
+    assert np.all(est.undetermined_motion(q, "base") == 0) and est.undetermined_warning(q) is None

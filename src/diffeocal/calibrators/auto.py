@@ -51,7 +51,7 @@ lateral compliance per joint, ``--params ...,compliance,lateral``), is fitted on
 score beat the geometric one's (bending is tried on an arm whose joint compliance helped; elsewhere it costs
 nothing), it has a mass model (the lumped stage has no bending), and each training split has twice the equations
 its parameters need. It is scored by the same rule as the others and kept where its score is the lowest; ties go
-to the candidate with fewer parameters (``PREFERENCE``). A blocked check on top of leave-one-out (the stages
+to the elastic stage before it (``PREFERENCE``). A blocked check on top of leave-one-out (the stages
 re-identified without each held-out cluster) was tried and dropped: on three simulated 4-joint arms (rigid, joint
 compliance only, bending) leave-one-out favoured the lateral candidate each time and was right each time on
 held-out postures, by 15-20% where the arm does not bend (the four terms absorb what the geometric selection
@@ -415,7 +415,7 @@ class AutoCalibrator(Calibrator):
                 return {}
             e, g = scores.get("elastic", float("inf")), scores.get("parametric", float("inf"))
             if not (np.isfinite(e) and e < g):
-                why = ("the elastic candidate failed" if "elastic" in cands and not np.isfinite(e) else
+                why = ("the elastic candidate failed" if "elastic" not in cands or not np.isfinite(e) else
                        f"the elastic candidate's {scored_by} error ({e:.2e} m) is not below the geometric one's "
                        f"({g:.2e} m)")
                 lateral.clear()
@@ -593,7 +593,8 @@ class AutoCalibrator(Calibrator):
             for _, lin in cands.values():
                 if lin.robust_.loss != "squared":
                     scored[lin.outliers_] = 0.0
-            return {b: float(np.sum(scored * e) / np.sum(scored)) for b, e in errors.items()}
+            # (a failed candidate's errors are inf: 0 * inf would be NaN where the row does not count)
+            return {b: float(np.sum(np.where(scored > 0, e, 0.0)) / np.sum(scored)) for b, e in errors.items()}
 
         for base, (par, lin) in cands.items():
             held_out(base, par, lin)
@@ -613,6 +614,8 @@ class AutoCalibrator(Calibrator):
         choice["fold_sizes"] = np.bincount(labels).tolist()
         # An extra candidate that failed: the comparison of the others stands without it.
         scores = {b: v for b, v in scores.items() if b not in EXTRA or np.isfinite(v)}
+        if "lateral" in cands:  # kept below only where it wins
+            choice["lateral"]["kept"] = False
         if not all(np.isfinite(v) for v in scores.values()):
             # A comparison with one side missing says nothing; keep the stage that helps small data sets most.
             return "parametric", ("cross-validation failed for a candidate: the parametric first stage "

@@ -409,13 +409,27 @@ class Calibrator:
         predictions depend on combinations of parameters the measurements did not determine
         (:meth:`undetermined_motion`), which no std counts."""
         cov = self.predictive_covariance(q, noise=noise, frame=frame)
-        if frame == "base":
-            moved = self.undetermined_motion(q, frame)
-            if moved.size and moved.max() > UNDETERMINED_TOL:
-                import warnings
+        text = self.undetermined_warning(q) if frame == "base" else None
+        if text:
+            import warnings
 
-                warnings.warn(UndeterminedFrameWarning(undetermined_message(moved)), stacklevel=2)
+            warnings.warn(UndeterminedFrameWarning(text), stacklevel=2)
         return np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
+
+    def undetermined_warning(self, q, what: str = "predictions", std: bool = True) -> str | None:
+        """The warning for base-frame ``what`` at postures ``q`` (predictions, or joint targets that reach
+        base-frame targets) where they depend on what the measurements did not determine
+        (:meth:`undetermined_motion` above ``UNDETERMINED_TOL``); None where they do not."""
+        moved = self.undetermined_motion(q, "base")
+        if not (moved.size and moved.max() > UNDETERMINED_TOL):
+            return None
+        n = int(np.sum(moved > UNDETERMINED_TOL))
+        return (f"in the robot's base frame {n} of {moved.size} {what} depend on combinations of parameters that "
+                f"the measurements do not determine (the split of the sensor frame against the first joints); the "
+                f"fit holds them at the nominal model's values, so a 1 mm or 1 mrad error of the nominal there "
+                f"moves these {what} by up to {float(moved.max()):.3g} mm"
+                f"{', which the std does not count' if std else ''}. Measure in the base frame, or fix the sensor "
+                f"frame, to determine them")
 
     def undetermined_motion(self, q, frame: str = "base") -> np.ndarray:
         """``(M,)``: how far the predicted position moves (m per unit step of 1 rad or 1 m) along combinations of
@@ -491,24 +505,14 @@ class Calibrator:
 # tol: damped least squares iterates to its own 1e-10, which float64 kinematics reaches only to 1e-10 to 2e-10 m,
 # and calling those solutions failures was wrong.
 IK_TOL = 1e-9
-# Motion (m per unit step) along undetermined combinations above which a base-frame std is incomplete: far above
-# round-off (1e-12), far below a structural trade-off (a sensor frame's height against the first joint's: 1).
-UNDETERMINED_TOL = 1e-6
+# Motion (m per unit step) along undetermined combinations above which base-frame predictions are incomplete:
+# 1 um per mm or mrad, far above what the report's rounded coefficients leave (1e-6) and far below a structural
+# trade-off (a sensor frame's height against the first joint's d: 1).
+UNDETERMINED_TOL = 1e-3
 
 
 class UndeterminedFrameWarning(UserWarning):
     """Base-frame predictions depend on combinations of parameters the measurements did not determine."""
-
-
-def undetermined_message(moved: np.ndarray) -> str:
-    """The warning for base-frame predictions that move ``moved`` (m per unit step) along undetermined
-    combinations."""
-    n = int(np.sum(moved > UNDETERMINED_TOL))
-    return (f"in the robot's base frame {n} of {moved.size} predictions depend on combinations of parameters that "
-            f"the measurements do not determine (the split of the sensor frame against the first joints); the fit "
-            f"holds them at the nominal model's values, so a 1 mm or 1 mrad error of the nominal there moves these "
-            f"predictions by up to {float(moved.max()):.3g} mm, which the std does not count. Measure "
-            f"in the base frame, or fix the sensor frame, to determine them")
 
 
 def _reached(res, options: dict) -> np.ndarray:

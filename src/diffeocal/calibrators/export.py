@@ -17,12 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
-from diffeocal.calibrators.parametric import ParametricCalibrator
+from diffeocal.calibrators.parametric import ParametricCalibrator, combination_basis
 from diffeocal.core.errors import error_norms, summary
-from diffeocal.robots.coupled import inner
+from diffeocal.robots.coupled import inner, innermost
 from diffeocal.robots.dh import DHChain
 from diffeocal.robots.export import SENSOR_LINK, TOOL_LINK, ExportError, dh_toml, markers_urdf_text, urdf_text
 from diffeocal.robots.markers import n_points
+from diffeocal.robots.tree import TreeChain
 from diffeocal.robots.urdf import URDFChain
 
 FORMATS = ("urdf", "dh")
@@ -72,10 +73,10 @@ def export_model(cal, fmt: str, *, source: str | Path | None = None, sensor_link
     nominal, corrected = stage.robot, geometry_of(stage.robot_)
     kernel = stage is not getattr(cal, "chosen_", cal)
     if fmt == "dh":
-        if not isinstance(inner(nominal), DHChain):
-            urdf = " (use --format urdf)" if isinstance(inner(nominal), URDFChain) else PLANAR_HINT
-            raise ExportError(f"--format dh needs a model of a DH robot; this one is a "
-                              f"{type(inner(nominal)).__name__}{urdf}")
+        kind = innermost(nominal)
+        if not isinstance(kind, DHChain):
+            urdf = (" (use --format urdf)" if isinstance(kind, (URDFChain, TreeChain)) else PLANAR_HINT)
+            raise ExportError(f"--format dh needs a model of a DH robot; this one is a {type(kind).__name__}{urdf}")
         if source is not None:
             raise ExportError("--robot (the URDF to correct) is for --format urdf")
         return Export(dh_toml(corrected, header=header), stage, kernel)
@@ -157,8 +158,7 @@ def undetermined_part(stage) -> dict[str, float]:
     labels = list(stage.selected)
     if not combos:
         return {}
-    N = np.array([[c.get("coefficients", {}).get(lab, 0.0) for lab in labels] for c in combos], dtype=float)
-    Q, _ = np.linalg.qr(N.T)  # an orthonormal basis of their span
+    Q = combination_basis(combos, labels)
     d = np.array([stage.delta_[stage.parameterization.labels.index(lab)] for lab in labels])
     part = Q @ (Q.T @ d)
     order = np.argsort(-np.abs(part))

@@ -475,6 +475,13 @@ def _combination_text(coefs: dict[str, float]) -> str:
     return out
 
 
+def combination_basis(combos: Sequence[dict], labels: Sequence[str]) -> np.ndarray:
+    """``(p, k)``: an orthonormal basis (raw parameter units) of the span of the named combinations ``combos``
+    (:func:`null_combinations`' records) over the parameters ``labels``."""
+    N = np.array([[c.get("coefficients", {}).get(lab, 0.0) for lab in labels] for c in combos], dtype=float)
+    return np.linalg.qr(N.T)[0]
+
+
 def null_combinations(null: np.ndarray, labels: Sequence[str], tol: float = 1e-6) -> list[dict]:
     """Name a null-space basis ``null: (k, p)`` (raw parameter units) as sparse combinations.
 
@@ -1046,20 +1053,20 @@ class ParametricCalibrator(Calibrator):
         return J
 
     def undetermined_motion(self, q, frame: str = "base") -> np.ndarray:
-        """``(M,)``: how far the predicted position moves (m, the largest over unit steps of 1 rad or 1 m) along
-        the combinations of parameters the measurements did not determine (the report's
-        ``identifiability.unidentifiable``, held at the nominal by the fit). Zero in the sensor frame at the
-        measurements by definition; in the robot's ``base`` frame the split of the sensor frame against the
-        first joints is such a combination, which :meth:`predict_std_in` cannot count."""
-        combos = (self.report_.get("identifiability") or {}).get("unidentifiable") or []
+        """``(M,)``: how far the predicted position moves (m per unit step of 1 rad or 1 m; the RMS over the
+        measured points) along the combinations of parameters the measurements did not determine that involve
+        the sensor frame (the report's ``identifiability.unidentifiable``, held at the nominal by the fit). They
+        predict the measurements alike, so they do not move predictions in the sensor frame; in the robot's
+        ``base`` frame (``S^-1 y``) the split of the sensor frame against the first joints moves them, which
+        :meth:`predict_std_in` cannot count. Zeros without a sensor frame."""
         q = self._check_q(q)
-        if not combos:
+        combos = [c for c in (self.report_.get("identifiability") or {}).get("unidentifiable") or []
+                  if any(lab.startswith("base.") for lab in c.get("coefficients", {}))]
+        if not (combos and self.has_sensor_frame):
             return np.zeros(q.shape[0])
-        labels = list(self.selected)
-        N = np.array([[c.get("coefficients", {}).get(lab, 0.0) for lab in labels] for c in combos], dtype=float)
-        basis, _ = np.linalg.qr(N.T)  # (p, k), orthonormal in raw units
+        basis = combination_basis(combos, list(self.selected))
         h = self.parameter_jacobian(q, frame)[:, :self.robot.dim]  # the position rows (every marker's)
-        return np.linalg.norm(h @ basis, ord=2, axis=(1, 2))
+        return np.linalg.norm(h @ basis, ord=2, axis=(1, 2)) / np.sqrt(n_points(self.robot))
 
     def _uncertainty(self) -> dict:
         return self._stored_uncertainty("parameter covariance", "it had no residual degrees of freedom")

@@ -247,7 +247,10 @@ class FitSummary:
             out.append(Note("info", f"measured points (markers), each in its link's frame: {pts} m"))
         elif f.tool is not None and np.ndim(f.tool) == 2:
             pts = "; ".join(f"p{j} ({', '.join(f'{v:.5f}' for v in t)})" for j, t in enumerate(f.tool, 1))
-            out.append(Note("info", f"measured points (markers) in {f.tip}: {pts} m"))
+            # (on a URDF chain the markers sit at the tip link's origin in the last moving link's axes: the
+            # fixed turn between them is left out, as the single point's identified tip_rpy would replace it)
+            where = f.tip if f.tip == "the last link" else f"{f.tip} (its origin, the last moving link's axes)"
+            out.append(Note("info", f"measured points (markers) in {where}: {pts} m"))
         elif f.tool is not None:
             tip = f.tip + (" (with its identified tip_rpy)" if f.rpy_field == "tip_rpy" else "")
             out.append(Note("info", f"measured point (marker) in {tip}: "

@@ -52,17 +52,9 @@ def _warn_extrapolation(cal, meas) -> None:
                           f"{shown}; the calibration is not to be trusted there", highlight=False, soft_wrap=True)
 
 
-def _warn_undetermined_frame(cal, q, std: bool) -> None:
-    """A warning where base-frame predictions depend on what the measurements did not determine (the sensor
-    frame's split against the first joints): the predictions there are the nominal model's choice, and no std
-    counts it."""
-    from diffeocal.calibrators.base import UNDETERMINED_TOL, undetermined_message
-
-    moved = cal.undetermined_motion(q, "base")
-    if moved.size and moved.max() > UNDETERMINED_TOL:
-        text = undetermined_message(moved)
-        if not std:
-            text = text.replace(", which the std does not count", "")
+def _warn_undetermined_frame(cal, q, std: bool = False, what: str = "predictions") -> None:
+    text = cal.undetermined_warning(q, what, std)  # the base frame's split against the first joints
+    if text:
         err_console.print(f"[yellow]warning:[/] {text}", highlight=False, soft_wrap=True)
 
 
@@ -235,6 +227,8 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     y, pose = _targets_in_model_frame(cal, tg, targets, frame.value, "IK", ignore_orientation), tg.pose
     sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol, progress=_phases(time.perf_counter()))
     q, err, ang, inside, reached = sol.q, sol.error, sol.angle, sol.inside, sol.reached
+    if frame.value == "base":
+        _warn_undetermined_frame(cal, q, what="joint targets")
     qo = q.copy()
     if degrees:
         rev = np.asarray(r.revolute, dtype=bool)
@@ -362,6 +356,8 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         res = compensate_targets(cal, y, postures=postures, path=path, elbow=elbow,
                                  progress=_phases(time.perf_counter()), **opts)
     q = res.q
+    if (where if joints is not None else ("sensor" if frame is None else frame.value)) == "base":
+        _warn_undetermined_frame(cal, q, what="joint targets")
     if as_ == Output.cartesian:
         z = filtered_targets(cal, q)
         z[:, :r.dim] /= scale
@@ -458,6 +454,8 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     from diffeocal.io.atomic import atomic_write
     from diffeocal.io.data import LENGTH_UNITS
 
+    if robot is not None and "#" in robot.name and not robot.exists():
+        robot = robot.with_name(robot.name.split("#")[0])  # calibrate's --robot file.urdf#tips: the file is the URDF
     check_outputs({"--out": out}, inputs=(model, data, robot))
     want = (".urdf",) if format_ == ExportFormat.urdf else (".toml",)
     if out.suffix.lower() not in want:

@@ -41,16 +41,20 @@ def _load_robot(robot: str, columns: Optional[str]):
 
 def _one_point(cal, command: str) -> None:
     """Refuse ``command`` (joint targets, robot files) for a model of several measured points per posture."""
+    from diffeocal.robots.coupled import innermost
     from diffeocal.robots.markers import n_points, point_links, where_points
+    from diffeocal.robots.tree import TreeChain
+    from diffeocal.robots.urdf import URDFChain
 
     k = n_points(cal.robot)
     if k > 1:
         advice = ("Calibrate one tip on one point (--robot file.urdf#tip_link --columns ...;p=X,Y,Z)"
                   if point_links(cal.robot) else "Calibrate on one point (--columns ...;p=X,Y,Z)")
+        urdf = isinstance(innermost(cal.robot), (URDFChain, TreeChain))  # markers export to a URDF only
+        where = ("; 'export --format urdf --robot ROBOT.urdf' writes them into the robot's URDF" if urdf else "")
         raise ValueError(f"{command} needs a model of one measured point; this {cal.method} model predicts {k} "
-                         f"points per posture ({where_points(cal.robot)}), which no single joint target or DH "
-                         f"table holds ('export --format urdf --robot ROBOT.urdf' writes them into the robot's URDF). "
-                         f"{advice} for {command}")
+                         f"points per posture ({where_points(cal.robot)}), which no single joint target or "
+                         f"robot table holds{where}. {advice} for {command}")
 
 
 def _check_memory(method: str, meas, control_points=None) -> None:

@@ -426,14 +426,15 @@ def check(
     for i in rep["outliers"]:
         parts = f" ({mm(rep['loo_position'][i])} mm, {deg(rep['loo_orientation'][i])} deg)" if pose else ""
         reasons.setdefault(i, []).append(f"leave-one-out residual {mm(loo[i])} mm{parts} > {mm(thr)} mm")
-    from diffeocal.io.data import repeated_configurations
+    from diffeocal.cli.options import _lines
+    from diffeocal.io.data import exclude_flag, repeated_configurations
 
     same = repeated_configurations(meas.q, k0.revolute)
     if same:
         later = [int(meas.lines[i]) for g in same for i in g[1:]]
         console.print(f"  {sum(map(len, same))} measurements repeat {len(same)} joint configuration(s): "
                       f"{'; '.join('lines ' + ', '.join(str(int(meas.lines[i])) for i in g) for g in same)} "
-                      f"(calibrate refuses them: average them, or --exclude {','.join(map(str, later))}; those "
+                      f"(calibrate refuses them: average them, or {exclude_flag(later, _lines(exclude))}; those "
                       f"whose measurements disagree are listed below)", highlight=False)
     for pair in rep["repeats"]:
         a, b = pair["rows"]

@@ -411,7 +411,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         data.append(vals)
         lines.append(line)
     if nonfinite:
-        raise DataFileError(_nonfinite_message(path, nonfinite))
+        raise DataFileError(_nonfinite_message(path, nonfinite, exclude))
     if len(data) < min_rows:
         raise DataFileError(f"{path}: {len(data)} {'measurement' if n_joints else 'target'} row(s); at least "
                             f"{min_rows} are needed")
@@ -467,7 +467,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         if read_o:
             y[:, dim:] = _unit_quaternions(path, y[:, dim:], lines, [name(c) for c in ocols])
     if check_duplicates:
-        _check_duplicates(path, q, rev, lines)
+        _check_duplicates(path, q, rev, lines, already=exclude)
     return Measurements(q, y, str(path), lines, {c: name(c) for c in wanted}, ignored, np.asarray(index, dtype=int),
                         tuple(header), delimiter)
 
@@ -597,15 +597,21 @@ def _not_utf8(path: Path) -> str:
 EXCLUDE_LISTED = 50  # beyond this many lines an --exclude list is no help to a reader
 
 
-def _nonfinite_message(path, bad: list[tuple[int, str, str]]) -> str:
+def exclude_flag(lines, already=()) -> str:
+    """``--exclude a,b,...``: ``lines`` and those excluded already (the flag replaces the earlier one when pasted)."""
+    return "--exclude " + ",".join(map(str, sorted(set(map(int, lines)) | set(map(int, already)))))
+
+
+def _nonfinite_message(path, bad: list[tuple[int, str, str]], already=()) -> str:
     """The lines holding NaN or infinite values (the first one's column and text), with the ``--exclude`` that
-    leaves them out: a tracker writes NaN where it lost the target, often on many rows."""
+    leaves them out (with the lines ``already`` excluded): a tracker writes NaN where it lost the target, often
+    on many rows."""
     line, col, text = bad[0]
     first = f"line {line}, column {col}: value {_show(text)} is not finite (NaN or infinite)"
     if len(bad) == 1:
-        return f"{path}: {first}"
+        return f"{path}: {first}; leave the line out with {exclude_flag([line], already)}"
     shown = ", ".join(str(b[0]) for b in bad[:10]) + (f" and {len(bad) - 10} more" if len(bad) > 10 else "")
-    how = (f"leave them out with --exclude {','.join(str(b[0]) for b in bad)}" if len(bad) <= EXCLUDE_LISTED
+    how = (f"leave them out with {exclude_flag([b[0] for b in bad], already)}" if len(bad) <= EXCLUDE_LISTED
            else "remove those rows from the file")
     return f"{path}: {first}; {len(bad)} lines hold such values ({shown}); {how}"
 
@@ -752,8 +758,10 @@ def repeated_configurations(q: np.ndarray, revolute, tol: float = 1e-9) -> list[
     return sorted(groups)
 
 
-def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np.ndarray, tol: float = 1e-9):
-    """Repeated configurations (angles compared modulo 2 pi) make the kernel Gram singular."""
+def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np.ndarray, tol: float = 1e-9,
+                      already=()):
+    """Repeated configurations (angles compared modulo 2 pi) make the kernel Gram singular; ``already``: the
+    lines excluded, kept in the suggested ``--exclude``."""
     groups = [[int(lines[i]) for i in g] for g in repeated_configurations(q, revolute, tol)]
     if groups:
         # Every group of repeats in one message (one pair at a time took a rerun per pair), by first line.
@@ -763,7 +771,7 @@ def _check_duplicates(path: Path, q: np.ndarray, revolute: np.ndarray, lines: np
         what = ("lines " + shown + " hold the same joint configuration" if len(groups) == 1 else
                 f"{len(groups)} joint configurations repeat: lines {shown}{more}")
         # (the flag's value whole, so that it can be pasted: only where it is short)
-        leave = (f" (or leave the repeats out, e.g. calibrate --exclude {','.join(map(str, later))})"
+        leave = (f" (or leave the repeats out, e.g. calibrate {exclude_flag(later, already)})"
                  if len(later) <= 20 else f" ({len(later)} repeated lines)")
         raise DataFileError(f"{path}: {what}; remove or average repeated measurements before calibrating{leave}")
 

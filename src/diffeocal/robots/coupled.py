@@ -244,3 +244,12 @@ def couplings(robot) -> list[dict | None]:
 def inner(robot):
     """The chain of moving joints behind ``robot`` (a :class:`CoupledChain`'s ``chain``; ``robot`` otherwise)."""
     return robot.chain if isinstance(robot, CoupledChain) else robot
+
+
+def innermost(robot):
+    """The kinematic chain behind every wrapper of ``robot`` (markers, an elastic stage, coupled joints: each
+    holds the next as ``chain``): a planar, DH, PoE or URDF chain, or a URDF tree, whose type says what a robot
+    file can hold."""
+    while getattr(robot, "chain", None) is not None:
+        robot = robot.chain
+    return robot

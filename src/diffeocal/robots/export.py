@@ -222,7 +222,7 @@ def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link
     _check_urdf_xml(path, root)
     _check_names({lk.get("name") for lk in root.findall("link")}, sensor_link, tool_link)
     by_child = {j.find("child").get("link"): j for j in root.findall("joint")}
-    # The file's joints from the tip up to the base: the fixed ones before each moving joint are its P_i.
+    # The file's joints from the base to the tip: the fixed ones before each moving joint fold into its origin.
     frames, k, pending = _frames(corrected), 0, np.eye(4)
     for j in _path_joints(by_child, nominal.tip_link, nominal.base_link):
         if j.get("type") == "fixed":

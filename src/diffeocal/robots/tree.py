@@ -137,7 +137,8 @@ class TreeChain(JointBounds):
                           self.end_xyz[b], self.end_rpy[b], path=self.paths[b])
 
     def point_frames(self, q: Array) -> Array:
-        """``(P, 4, 4)``: the pose of the tip link each measured point sits on (each branch composed once)."""
+        """``(P, 4, 4)``: the pose of the tip link each measured point sits on (each tip's branch composed once
+        for all its points; the joints branches share are composed again per branch)."""
         poses = [self.branch_transform(b, q) for b in range(len(self.tips))]
         return jnp.stack([poses[k] for k in self.point_tips])
 
@@ -202,6 +203,24 @@ def split_tips(tip: str | None) -> list[str] | None:
     return tips
 
 
+def depth_first(joints, base_link: str) -> dict[str, int]:
+    """Each joint's place in a depth-first walk of a URDF tree from ``base_link`` (a joint, then everything
+    below its child link, then its next sibling; siblings in the order of ``joints``, the file's)."""
+    children: dict[str, list] = {}
+    for j in joints:
+        children.setdefault(j.parent, []).append(j)
+    order: dict[str, int] = {}
+    stack = [iter(children.get(base_link, ()))]
+    while stack:
+        j = next(stack[-1], None)
+        if j is None:
+            stack.pop()
+        elif j.name not in order:  # (a malformed file's cycle is refused by the parser; never walk one twice)
+            order[j.name] = len(order)
+            stack.append(iter(children.get(j.child, ())))
+    return order
+
+
 def load_tree(path, tips: list[str], base_link: str | None = None):
     """The branches ``base_link -> tips[j]`` of a URDF file, measured at one point per entry of ``tips`` (a link
     may be named again for a second marker on it): a :class:`~diffeocal.robots.markers.MarkerChain` on a
@@ -217,14 +236,15 @@ def load_tree(path, tips: list[str], base_link: str | None = None):
         raise TreeError(f"{path}: every point is on {unique[0]!r}: one tip is a serial chain "
                         f"({path.name}#{unique[0]} with --columns 'p1=..;p2=..')")
     branches = [_branch(path, tree, t) for t in unique]
-    # The joints in the file's order, whatever the order of the tips: q1..qn of a data file must not change
-    # meaning when the tips are named the other way round.
+    # The joints depth first from the base, siblings in the file's order, whatever the order of the tips: q1..qn
+    # of a data file must not change meaning when the tips are named the other way round, and a single tip's
+    # joints come in the serial chain's order (base to tip), however the file lists them.
     found = {}
     for br in branches:
         for j, xyz, rpy, ax, lim in zip(br.joints, br.xyz, br.rpy, br.axes, br.limits):
             found.setdefault(j.name, (j, xyz, rpy, ax, lim))
-    in_file = {j.name: k for k, j in enumerate(tree.robot.joints)}
-    joints = sorted(found.values(), key=lambda row: in_file[row[0].name])
+    order = depth_first(tree.robot.joints, tree.base_link)
+    joints = sorted(found.values(), key=lambda row: order[row[0].name])
     index = {j.name: k for k, (j, *_) in enumerate(joints)}
     if not joints:
         raise URDFChainError(f"{path}: the branches to {', '.join(unique)} have no moving joint")
