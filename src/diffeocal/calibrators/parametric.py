@@ -178,12 +178,14 @@ def _dh_apply(r, p):
                                tool=r.tool + p["tool"], tool_rpy=r.tool_rpy + p["tool_rpy"])
 
 
+_BASE = ("base", ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz"))  # the sensor frame's motion
+
+
 def _dh(robot: DHChain) -> Parameterization:
     n = robot.n_joints
 
     groups = tuple((k, _indexed(k, n)) for k in ("a", "alpha", "d", "theta"))
-    groups += (("base", ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")),
-               ("tool", ("tool.x", "tool.y", "tool.z")), ("tool_rpy", TOOL_RPY_LABELS))
+    groups += (_BASE, ("tool", ("tool.x", "tool.y", "tool.z")), ("tool_rpy", TOOL_RPY_LABELS))
     # Everything by default: the structural redundancies of a DH table measured by position only
     # (base vs first joint, tool vs last link, parallel axes) are found by the SVD and held fixed.
     nominal = np.concatenate([np.asarray(getattr(robot, k)) for k in ("a", "alpha", "d", "theta")]
@@ -191,48 +193,44 @@ def _dh(robot: DHChain) -> Parameterization:
     return Parameterization(groups, _dh_apply, tuple(name for name, _ in groups), nominal, ("tool_rpy",))
 
 
-def _urdf_apply(r, p):
-    n = r.n_joints
-    return dataclasses.replace(r, origin_xyz=r.origin_xyz + p["xyz"].reshape(n, 3),
-                               origin_rpy=r.origin_rpy + p["rpy"].reshape(n, 3), offsets=r.offsets + p["offsets"],
-                               base=small_motion(p["base"]) @ r.base, tool=r.tool + p["tool"],
-                               tip_rpy=r.tip_rpy + p["tip_rpy"])
-
-
-def _urdf(robot: URDFChain) -> Parameterization:
-    """URDF chains: ``base`` and ``tool`` as for DH; ``offsets`` (joint zero offsets, radians or metres);
-    ``xyz`` and ``rpy`` (additive corrections of each moving joint's origin: ``xyz[i].x``, ``rpy[i].roll``);
-    ``tip_rpy`` (``tip.roll``, ``tip.pitch``, ``tip.yaw``: the tip frame's orientation, for full poses)."""
-    n = robot.n_joints
-    xyz = tuple(f"xyz[{i}].{c}" for i in range(n) for c in "xyz")
-    rpy = tuple(f"rpy[{i}].{c}" for i in range(n) for c in ("roll", "pitch", "yaw"))
-    groups = (("base", ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")),
-              ("tool", ("tool.x", "tool.y", "tool.z")), ("offsets", _indexed("offsets", n)), ("xyz", xyz),
-              ("rpy", rpy), ("tip_rpy", TIP_RPY_LABELS))
-    nominal = np.concatenate([np.zeros(6), np.asarray(robot.tool), np.asarray(robot.offsets),
-                              np.asarray(robot.origin_xyz).ravel(), np.asarray(robot.origin_rpy).ravel(),
-                              np.asarray(robot.tip_rpy)])
-    return Parameterization(groups, _urdf_apply, tuple(name for name, _ in groups), nominal, ("tip_rpy",))
-
-
-def _tree_apply(r, p):
+def _origins_apply(r, p):
+    """A URDF chain's or tree's moving joints corrected: origins, zero offsets, and the sensor frame (base)."""
     n = r.n_joints
     return dataclasses.replace(r, origin_xyz=r.origin_xyz + p["xyz"].reshape(n, 3),
                                origin_rpy=r.origin_rpy + p["rpy"].reshape(n, 3), offsets=r.offsets + p["offsets"],
                                base=small_motion(p["base"]) @ r.base)
 
 
+def _origin_groups(robot) -> tuple:
+    """``offsets``, ``xyz`` and ``rpy`` of a URDF chain's or tree's moving joints (``xyz[i].x``, ``rpy[i].roll``)."""
+    n = robot.n_joints
+    return (("offsets", _indexed("offsets", n)), ("xyz", tuple(f"xyz[{i}].{c}" for i in range(n) for c in "xyz")),
+            ("rpy", tuple(f"rpy[{i}].{c}" for i in range(n) for c in ("roll", "pitch", "yaw"))))
+
+
+def _origin_nominal(robot) -> list:
+    return [np.asarray(robot.offsets), np.asarray(robot.origin_xyz).ravel(), np.asarray(robot.origin_rpy).ravel()]
+
+
+def _urdf_apply(r, p):
+    return dataclasses.replace(_origins_apply(r, p), tool=r.tool + p["tool"], tip_rpy=r.tip_rpy + p["tip_rpy"])
+
+
+def _urdf(robot: URDFChain) -> Parameterization:
+    """URDF chains: ``base`` and ``tool`` as for DH; ``offsets`` (joint zero offsets, radians or metres);
+    ``xyz`` and ``rpy`` (additive corrections of each moving joint's origin: ``xyz[i].x``, ``rpy[i].roll``);
+    ``tip_rpy`` (``tip.roll``, ``tip.pitch``, ``tip.yaw``: the tip frame's orientation, for full poses)."""
+    groups = (_BASE, ("tool", ("tool.x", "tool.y", "tool.z")), *_origin_groups(robot), ("tip_rpy", TIP_RPY_LABELS))
+    nominal = np.concatenate([np.zeros(6), np.asarray(robot.tool), *_origin_nominal(robot), np.asarray(robot.tip_rpy)])
+    return Parameterization(groups, _urdf_apply, tuple(name for name, _ in groups), nominal, ("tip_rpy",))
+
+
 def _tree(robot: TreeChain) -> Parameterization:
     """Several tips of a URDF tree: ``base``, ``offsets``, ``xyz`` and ``rpy`` as for a URDF chain, each shared
     joint once; the measured points are the markers' (``tool`` of :func:`_markers`)."""
-    n = robot.n_joints
-    xyz = tuple(f"xyz[{i}].{c}" for i in range(n) for c in "xyz")
-    rpy = tuple(f"rpy[{i}].{c}" for i in range(n) for c in ("roll", "pitch", "yaw"))
-    groups = (("base", ("base.tx", "base.ty", "base.tz", "base.rx", "base.ry", "base.rz")),
-              ("offsets", _indexed("offsets", n)), ("xyz", xyz), ("rpy", rpy))
-    nominal = np.concatenate([np.zeros(6), np.asarray(robot.offsets), np.asarray(robot.origin_xyz).ravel(),
-                              np.asarray(robot.origin_rpy).ravel()])
-    return Parameterization(groups, _tree_apply, tuple(name for name, _ in groups), nominal)
+    groups = (_BASE, *_origin_groups(robot))
+    nominal = np.concatenate([np.zeros(6), *_origin_nominal(robot)])
+    return Parameterization(groups, _origins_apply, tuple(name for name, _ in groups), nominal)
 
 
 PARAMETERIZATIONS: dict[type, Callable] = {PlanarChain: _planar, DHChain: _dh, URDFChain: _urdf, TreeChain: _tree}
@@ -316,7 +314,7 @@ def parameterization(robot) -> Parameterization:
 # --- the elastic stage (joint compliance under gravity, robots.gravity) ---------------------------
 
 _GEOMETRIC_APPLY = {PlanarChain: _planar_apply, DHChain: _dh_apply, URDFChain: _urdf_apply,
-                    TreeChain: _tree_apply, CoupledChain: _coupled_apply}
+                    TreeChain: _origins_apply, CoupledChain: _coupled_apply}
 ELASTIC = "compliance"  # the group's name in params
 
 

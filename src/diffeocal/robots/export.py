@@ -202,26 +202,11 @@ def _edit_urdf(path: Path, nominal: URDFChain, corrected: URDFChain, sensor_link
     ``<mimic>`` elements stay: the coupling must be the model's)."""
 
     chain = load_urdf(path, tip=nominal.tip_link, base_link=nominal.base_link)
-    same_coupling = couplings(chain) == coupling
-    chain = inner(chain)
-    same = (same_coupling and chain.joint_names == nominal.joint_names and chain.joint_types == nominal.joint_types
-            and np.allclose(np.asarray(chain.origin_xyz), np.asarray(nominal.origin_xyz), rtol=0, atol=1e-9)
-            and np.allclose(np.asarray(chain.origin_rpy), np.asarray(nominal.origin_rpy), rtol=0, atol=1e-9)
-            and np.allclose(np.asarray(chain.axes), np.asarray(nominal.axes), rtol=0, atol=1e-9)
-            and np.allclose(np.asarray(chain.tip_xyz), np.asarray(nominal.tip_xyz), rtol=0, atol=1e-9)
-            and np.allclose(np.asarray(chain.tip_rpy), np.asarray(nominal.tip_rpy), rtol=0, atol=1e-9)
-            and np.allclose(np.asarray(nominal.base), np.eye(4), rtol=0, atol=1e-12))
-    if not same:
+    if not (couplings(chain) == coupling and _same_chain(inner(chain), nominal) and _at_origin(nominal)):
         raise ExportError(f"{path}: its chain {nominal.base_link} -> {nominal.tip_link} is not the model's nominal "
                           f"robot (joints, couplings, origins, axes or base differ); give the URDF the model was "
-                          f"calibrated "
-                          f"with")
-    data = read_robot_bytes(path, MAX_URDF_BYTES, URDFChainError, missing="no such URDF file")
-    decode_utf8(path, data, URDFChainError)
-    root = _parse_xml(path, data)
-    _check_urdf_xml(path, root)
-    _check_names({lk.get("name") for lk in root.findall("link")}, sensor_link, tool_link)
-    by_child = {j.find("child").get("link"): j for j in root.findall("joint")}
+                          f"calibrated with")
+    root, by_child = _urdf_elements(path, sensor_link, tool_link)
     # The file's joints from the base to the tip: the fixed ones before each moving joint fold into its origin.
     frames, k, pending = _frames(corrected), 0, np.eye(4)
     for j in _path_joints(by_child, nominal.tip_link, nominal.base_link):
@@ -283,6 +268,22 @@ def _branches(chain) -> list[tuple[str, tuple[int, ...], np.ndarray]]:
              np_xyz_rpy_matrix(np.asarray(chain.tip_xyz), np.asarray(chain.tip_rpy)))]
 
 
+def _at_origin(chain) -> bool:
+    """Whether a nominal chain's ``base`` is the identity (a model whose nominal base was moved has no file)."""
+    return bool(np.allclose(np.asarray(chain.base), np.eye(4), rtol=0, atol=1e-12))
+
+
+def _urdf_elements(path: Path, *new_links: str):
+    """``(root, by_child)``: the robot's URDF read and checked as ``load_urdf`` reads it (size, UTF-8, XML, a
+    ``<robot>``), its ``<joint>`` elements by child link; refuses ``new_links`` that the file names already."""
+    data = read_robot_bytes(path, MAX_URDF_BYTES, URDFChainError, missing="no such URDF file")
+    decode_utf8(path, data, URDFChainError)
+    root = _parse_xml(path, data)
+    _check_urdf_xml(path, root)
+    _check_names({lk.get("name") for lk in root.findall("link")}, *new_links)
+    return root, {j.find("child").get("link"): j for j in root.findall("joint")}
+
+
 def _same_chain(a, b) -> bool:
     """Whether two URDF chains or trees have the same joints, couplings, origins, axes and ends (to 1e-9)."""
     if type(inner(a)) is not type(inner(b)) or couplings(a) != couplings(b):
@@ -318,21 +319,16 @@ def markers_urdf_text(nominal, corrected, *, source: str | Path, sensor_link: st
         chain = flange(load_urdf(path, tip=inner(nom).tip_link, base_link=inner(nom).base_link))
     else:
         chain = load_tree(path, list(inner(nom).tips), base_link=inner(nom).base_link).chain  # (its branches' order)
-    if not (_same_chain(chain, nom) and np.allclose(np.asarray(inner(nom).base), np.eye(4), rtol=0, atol=1e-12)):
+    if not (_same_chain(chain, nom) and _at_origin(inner(nom))):
         raise ExportError(f"{path}: its joints to {', '.join(dict.fromkeys(links or (inner(nom).tip_link,)))} are "
                           f"not the model's nominal robot (joints, couplings, origins, axes or base differ); give "
                           f"the URDF the model was calibrated with")
     nom, cor = inner(nom), inner(cor)
     frames = _frames(cor)
     _check_lengths(frames, cor.joint_names)
-    data = read_robot_bytes(path, MAX_URDF_BYTES, URDFChainError, missing="no such URDF file")
-    decode_utf8(path, data, URDFChainError)
-    root = _parse_xml(path, data)
-    _check_urdf_xml(path, root)
     points = np.asarray(corrected.points, dtype=float)
     names = [f"{tool_link}_{j}" for j in range(1, len(points) + 1)]
-    _check_names({lk.get("name") for lk in root.findall("link")}, sensor_link, *names)
-    by_child = {j.find("child").get("link"): j for j in root.findall("joint")}
+    root, by_child = _urdf_elements(path, sensor_link, *names)
     index = {n: i for i, n in enumerate(nom.joint_names)}
     ends = {}  # tip link -> the file's fixed transform after the branch's last moving joint, and the model's
     done = set()
