@@ -5,6 +5,7 @@ The calibrated models are parametric stages with a known correction (``_set_stat
 the compensation, and a known ``k1`` that differs from ``k0`` by millimetres is what it needs."""
 
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -320,3 +321,35 @@ def test_benchmark_runs_end_to_end(tmp_path):
     res = json.loads((tmp_path / "compensate.json").read_text())["results"]
     assert res["path"]["flips"] == 0 and res["export"]["urdf_reproduction_m"] < 1e-9
     assert res["targets"]["compensated_mm"]["mean"] < 0.5 * res["targets"]["uncompensated_mm"]["mean"]
+
+
+def test_a_measured_point_off_the_nominal_tool_point_is_said(tmp_path):
+    """A marker 50 mm out on a flange whose nominal model has no tool: the corrected program puts the marker where
+    the nominal model puts its tool point, a correction of that offset too (a new user saw 13 degrees and the
+    hint "another branch?"). compensate --joints says so; a model whose measured point is the nominal tool point
+    (within the millimetres that the last joint's errors trade into it) does not."""
+    import dataclasses
+
+    from diffeocal.calibrators import load_model
+    from diffeocal.calibrators.compensate import tool_shift
+    from diffeocal.io.data import write_measurements
+
+    rng = np.random.default_rng(5)
+    r = load_robot("ur5e")
+    q = rng.uniform(-np.pi, np.pi, (30, 6))
+    runner = CliRunner()
+    for tool, warned in ((0.05, True), (0.0, False)):
+        real = dataclasses.replace(r, d=np.asarray(r.d) + rng.normal(0, 1e-3, 6), tool=np.array([0.0, 0.0, tool]))
+        write_measurements(tmp_path / "m.csv", q, np.asarray(jax.vmap(real.fk)(jnp.asarray(q))))
+        res = runner.invoke(app, ["calibrate", "--robot", "ur5e", "--data", str(tmp_path / "m.csv"), "--method",
+                                  "parametric", "--out", str(tmp_path / f"{tool}.dcal")])
+        assert res.exit_code == 0, res.output
+        cal = load_model(tmp_path / f"{tool}.dcal")
+        assert abs(tool_shift(cal) - tool) < 5e-3  # (the last joint's d trades into it: millimetres)
+        res = runner.invoke(app, ["compensate", "--model", str(tmp_path / f"{tool}.dcal"), "--joints",
+                                  str(tmp_path / "m.csv"), "--out", str(tmp_path / "c.csv")])
+        said = " ".join(res.output.split())
+        assert res.exit_code == 0, res.output
+        assert ("mm from the nominal model's tool point" in said) == warned, res.output
+        if warned:  # 50 mm, and the millimetres the last joint's d trades into it
+            assert re.search(r"calibrated on is (4[5-9]|5[0-5])\.\d mm", said), res.output

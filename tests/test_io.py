@@ -77,14 +77,27 @@ def test_every_line_with_nan_is_named_with_the_exclude_that_drops_them(tmp_path)
     for i in (3, 7, 8, 20):
         rows[i] = rows[i].rsplit(",", 2)[0] + ",nan,nan" if i == 7 else rows[i].rsplit(",", 1)[0] + ",inf"
     p = _write(tmp_path, "q1,q2,x,y\n" + "\n".join(rows) + "\n")
-    with pytest.raises(DataFileError, match=r"line 5, column y: value 'inf' is not finite .*; 4 lines hold such "
-                                            r"values \(5, 9, 10, 22\); leave them out with --exclude 5,9,10,22$"):
+    with pytest.raises(DataFileError, match=r"line 5, column y: value .inf. is not finite .*; 4 lines hold empty, "
+                                            r"NaN or infinite values \(5, 9, 10, 22\); leave them out with "
+                                            r"--exclude 5,9,10,22$"):
         read_measurements(p, 2, 2)
     assert len(read_measurements(p, 2, 2, exclude_lines=(5, 9, 10, 22)).q) == 26
     many = _write(tmp_path, "q1,q2,x,y\n" + "\n".join(f"{i * 1e-3},0,nan,1" for i in range(60)) + "\n")
-    with pytest.raises(DataFileError, match=r"60 lines hold such values \(2, 3, .*, 11 and 50 more\); remove those "
-                                            r"rows from the file$"):
+    with pytest.raises(DataFileError, match=r"60 lines hold empty, NaN or infinite values \(2, 3, .*, 11 and 50 "
+                                            r"more\); remove those rows from the file$"):
         read_measurements(many, 2, 2)
+    # blank fields (a tracker's dropout written empty) are named with the NaN ones, not one per rerun
+    rows[12] = rows[12].rsplit(",", 2)[0] + ",,"
+    blank = _write(tmp_path, "q1,q2,x,y\n" + "\n".join(rows) + "\n")
+    with pytest.raises(DataFileError, match=r"line 5, .*; 5 lines hold empty, NaN or infinite values \(5, 9, 10, 14, "
+                                            r"22\); leave them out with --exclude 5,9,10,14,22$"):
+        read_measurements(blank, 2, 2)
+    with pytest.raises(DataFileError, match=r"line 14, column x: empty; leave the line out with "
+                                            r"--exclude 5,9,10,14,22$"):
+        read_measurements(blank, 2, 2, exclude_lines=(5, 9, 10, 22))
+    # a command without --exclude (predict, ik, compare, fleet) says to remove the rows
+    with pytest.raises(DataFileError, match=r"remove the rows of 5 lines \(5, 9, 10, 14, 22\) from the file$"):
+        read_measurements(blank, 2, 2, excludable=False)
 
 
 def test_duplicate_modulo_two_pi(tmp_path):

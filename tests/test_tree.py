@@ -186,6 +186,11 @@ def test_joint_columns_go_from_the_base_however_the_file_lists_the_joints(tmp_pa
     tree = load_robot(f"{path}#ltool,rtool")
     assert tree.joint_names == ("waist", "ls", "le", "rs", "rp", "re")
     assert load_robot(f"{path}#rtool").joint_names == ("waist", "rs", "rp", "re")
+    # a file of q1..qn: the command line says which joint each column is (a header of names needs no telling)
+    q = _postures(tree, 20, seed=3)
+    _write(tmp_path / "m.csv", [f"q{i}" for i in range(1, 7)], q, _measure(tree, q))
+    r = invoke("check", "--robot", f"{path}#ltool,rtool", "--data", tmp_path / "m.csv", "--columns", COLUMNS)
+    assert "joint columns q1 waist, q2 ls, q3 le, q4 rs, q5 rp, q6 re" in " ".join(r.output.split()), r.output
 
 
 def test_a_bare_tree_from_its_spec(duo):

@@ -349,7 +349,10 @@ def test_base_frame_std_warns_where_the_frame_is_undetermined(tmp_path):
     est = ParametricCalibrator(r).fit(q, y)
     moved = est.undetermined_motion(qt, "base")
     assert np.all(moved > 0.1) and est.undetermined_motion(q, "sensor").max() < 1e-5
-    with pytest.warns(UndeterminedFrameWarning, match=r"10 of 10 predictions depend on combinations .* up to 0\.7"):
+    # 1 mm of error in the nominal's d[0] moves the base frame's predictions 1 mm (a helper measured it by refits)
+    np.testing.assert_allclose(moved, 1.0, atol=1e-6)
+    with pytest.warns(UndeterminedFrameWarning, match=r"predictions at 10 of 10 postures depend on how the sensor "
+                                                      r"frame splits .* up to 1 mm, which the std does not count"):
         std = est.predict_std_in(qt, "base")
     err = np.linalg.norm(est.predict_in(qt, "base") - np.asarray(jax.vmap(real.fk)(jnp.asarray(qt))), axis=1)
     assert np.median(err / np.linalg.norm(std, axis=1)) > 10  # what the warning is for
@@ -371,8 +374,16 @@ def test_base_frame_std_warns_where_the_frame_is_undetermined(tmp_path):
                                  "--out", str(tmp_path / "y.csv"), "--frame", frame, *extra])
         assert r2.exit_code == 0, r2.output
         text = " ".join(r2.output.split())
-        assert text.count("depend on combinations of parameters") == int(warned), r2.output
+        assert text.count("depend on how the sensor frame splits") == int(warned), r2.output
         assert ("which the std does not count" in text) == (warned and bool(extra)), r2.output
+    # a command without --exclude says to remove a bad row, not to --exclude it
+    bad = (tmp_path / "q.csv").read_text().splitlines()
+    bad[3] = "nan" + bad[3][bad[3].index(","):]
+    (tmp_path / "qn.csv").write_text("\n".join(bad) + "\n")
+    r4 = runner.invoke(app, ["predict", "--model", str(tmp_path / "m.dcal"), "--joints", str(tmp_path / "qn.csv"),
+                             "--out", str(tmp_path / "yn.csv")])
+    said = " ".join(r4.output.split())
+    assert r4.exit_code == 2 and "line 4, column q1" in said and "remove that row from the file" in said, r4.output
     # joint targets for base-frame targets: the same split decides where the arm goes
     from diffeocal.io.data import write_csv
 
@@ -380,7 +391,8 @@ def test_base_frame_std_warns_where_the_frame_is_undetermined(tmp_path):
     write_csv(tmp_path / "t.csv", {c: yb[:, i] for i, c in enumerate("xyz")})
     r3 = runner.invoke(app, ["ik", "--model", str(tmp_path / "m.dcal"), "--targets", str(tmp_path / "t.csv"), "--out",
                              str(tmp_path / "qi.csv"), "--frame", "base"])
-    assert r3.exit_code == 0 and "joint targets depend on combinations" in " ".join(r3.output.split()), r3.output
+    assert r3.exit_code == 0 and "the positions these joint targets reach at 10 of 10 postures depend" in " ".join(
+        r3.output.split()), r3.output
 
 
 def test_no_undetermined_warning_without_a_sensor_frame():

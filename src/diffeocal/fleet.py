@@ -214,7 +214,7 @@ def _calibrate_file(path: Path, robot_spec: dict, model_path: Path, t0: float, w
     robot = from_spec(robot_spec)
     min_rows = max(3, robot.n_joints + 1)  # calibrate's minimum, for the training part
     meas = read_measurements(path, robot.n_joints, robot.dim, revolute=robot.revolute, degrees=degrees, units=units,
-                             columns=columns, joint_names=getattr(robot, "joint_names", None),
+                             excludable=False, columns=columns, joint_names=getattr(robot, "joint_names", None),
                              orientation="ignore" if ignore_orientation else "auto", reach=robot.reach,
                              min_rows=min_rows, check_duplicates=True, angle_limit=angle_limit(robot))
     n = len(meas.q)

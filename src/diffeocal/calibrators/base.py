@@ -417,24 +417,25 @@ class Calibrator:
         return np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
 
     def undetermined_warning(self, q, what: str = "predictions", std: bool = True) -> str | None:
-        """The warning for base-frame ``what`` at postures ``q`` (predictions, or joint targets that reach
-        base-frame targets) where they depend on what the measurements did not determine
+        """The warning for base-frame ``what`` at postures ``q`` (``"predictions"``, or ``"positions these joint
+        targets reach"``) where they depend on what the measurements did not determine
         (:meth:`undetermined_motion` above ``UNDETERMINED_TOL``); None where they do not."""
         moved = self.undetermined_motion(q, "base")
         if not (moved.size and moved.max() > UNDETERMINED_TOL):
             return None
         n = int(np.sum(moved > UNDETERMINED_TOL))
-        return (f"in the robot's base frame {n} of {moved.size} {what} depend on combinations of parameters that "
-                f"the measurements do not determine (the split of the sensor frame against the first joints); the "
-                f"fit holds them at the nominal model's values, so a 1 mm or 1 mrad error of the nominal there "
-                f"moves these {what} by up to {float(moved.max()):.3g} mm"
-                f"{', which the std does not count' if std else ''}. Measure in the base frame, or fix the sensor "
-                f"frame, to determine them")
+        return (f"in the robot's base frame, {what} at {n} of {moved.size} postures depend on how the sensor frame "
+                f"splits against the first joints, which the measurements do not determine; the fit keeps the "
+                f"nominal model's split, so a 1 mm or 1 mrad error of the nominal there (in the first joint's d "
+                f"or theta, say) moves them by up to {float(moved.max()):.3g} mm"
+                f"{', which the std does not count' if std else ''}. Where the measurements were taken in the "
+                f"robot's base frame, use their frame (--frame sensor, the default); elsewhere the base frame is "
+                f"known only as well as the nominal first joints")
 
     def undetermined_motion(self, q, frame: str = "base") -> np.ndarray:
-        """``(M,)``: how far the predicted position moves (m per unit step of 1 rad or 1 m) along combinations of
-        parameters the measurements did not determine; zero for a model without a parametric stage (its
-        geometry is the nominal one)."""
+        """``(M,)``: how far the predicted position moves (m) per unit error (1 m or 1 rad) of the nominal model
+        along combinations of parameters the measurements did not determine; zero for a model without a
+        parametric stage (its geometry is the nominal one)."""
         return np.zeros(np.shape(q)[0])
 
     def position_std(self, q, noise: bool = False) -> np.ndarray:

@@ -107,6 +107,27 @@ def program_frame(cal) -> tuple[str, str]:
     return "sensor", what + ": a correction of the base, so the program's poses are taken as measured there"
 
 
+# m: an identified measured point further than this from the nominal tool point is another point. The last
+# joints' errors trade into the tool point (a last link's d along the flange axis is indistinguishable from it:
+# 2.8 mm of identified shift from 1 mm DH errors on a UR5e), so the bound sits above millimetres; markers and
+# tools sit centimetres out.
+TOOL_SHIFT = 0.01
+
+
+def tool_shift(cal) -> float | None:
+    """How far (m) the measured point the model was calibrated on (its parametric stage's identified ``tool``)
+    is from the nominal model's tool point, in the last link; None where the model identified no tool point. A
+    joint program's nominal poses ``k0(q)`` are those of the nominal tool point, which ``compensate_joints``
+    puts the measured point on: a marker 50 mm out on a flange whose nominal model has no tool corrects a
+    program by 13 degrees (a new user's UR5e), not by the robot's error."""
+    summary = cal.summary()
+    f = summary.frames
+    if f is None or f.tool is None or np.ndim(f.tool) != 1:
+        return None
+    nominal = np.asarray(getattr(cal.robot, "tool", np.zeros(3)), dtype=float)
+    return float(np.linalg.norm(np.asarray(f.tool, dtype=float) - nominal))
+
+
 def nominal_targets(cal, q, frame: str = "base") -> np.ndarray:
     """What a joint program means, in the model's (measurements') frame: ``S k0(q)`` (``frame="base"``: the
     program's poses in the robot's base frame) or ``k0(q)`` (``"sensor"``: in the measurements' frame);

@@ -1051,20 +1051,23 @@ class ParametricCalibrator(Calibrator):
         return J
 
     def undetermined_motion(self, q, frame: str = "base") -> np.ndarray:
-        """``(M,)``: how far the predicted position moves (m per unit step of 1 rad or 1 m; the RMS over the
-        measured points) along the combinations of parameters the measurements did not determine that involve
-        the sensor frame (the report's ``identifiability.unidentifiable``, held at the nominal by the fit). They
-        predict the measurements alike, so they do not move predictions in the sensor frame; in the robot's
-        ``base`` frame (``S^-1 y``) the split of the sensor frame against the first joints moves them, which
-        :meth:`predict_std_in` cannot count. Zeros without a sensor frame."""
+        """``(M,)``: how far the predicted position moves (m; the RMS over the measured points) per unit error
+        (1 m or 1 rad) of the nominal model along a combination of parameters that the measurements did not
+        determine and that involves the sensor frame, the largest over such combinations (the report's
+        ``identifiability.unidentifiable``, each with one parameter of coefficient 1: an error of 1 mm in the
+        first joint's ``d`` moves the base frame's predictions 1 mm). They predict the measurements alike, so
+        they do not move predictions in the sensor frame; in the robot's ``base`` frame (``S^-1 y``) the split
+        of the sensor frame against the first joints moves them, which :meth:`predict_std_in` cannot count.
+        Zeros without a sensor frame."""
         q = self._check_q(q)
         combos = [c for c in (self.report_.get("identifiability") or {}).get("unidentifiable") or []
                   if any(lab.startswith("base.") for lab in c.get("coefficients", {}))]
         if not (combos and self.has_sensor_frame):
             return np.zeros(q.shape[0])
-        basis = combination_basis(combos, list(self.selected))
+        labels = list(self.selected)
+        N = np.array([[c["coefficients"].get(lab, 0.0) for lab in labels] for c in combos], dtype=float)
         h = self.parameter_jacobian(q, frame)[:, :self.robot.dim]  # the position rows (every marker's)
-        return np.linalg.norm(h @ basis, ord=2, axis=(1, 2)) / np.sqrt(n_points(self.robot))
+        return np.linalg.norm(h @ N.T, axis=1).max(axis=1) / np.sqrt(n_points(self.robot))
 
     def _uncertainty(self) -> dict:
         return self._stored_uncertainty("parameter covariance", "it had no residual degrees of freedom")

@@ -222,13 +222,13 @@ def ik(model: Path = typer.Option(..., help="Model file (.dcal)."),
     _one_point(cal, "ik")
     r = cal.robot
     tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
-                           columns=columns, orientation="ignore" if ignore_orientation else "auto",
+                           excludable=False, columns=columns, orientation="ignore" if ignore_orientation else "auto",
                            joint_names=getattr(r, "joint_names", None))
     y, pose = _targets_in_model_frame(cal, tg, targets, frame.value, "IK", ignore_orientation), tg.pose
     sol = solve_targets(cal, y, elbow=elbow, tol=tol, angle_tol=angle_tol, progress=_phases(time.perf_counter()))
     q, err, ang, inside, reached = sol.q, sol.error, sol.angle, sol.inside, sol.reached
     if frame.value == "base":
-        _warn_undetermined_frame(cal, q, what="joint targets")
+        _warn_undetermined_frame(cal, q, what="the positions these joint targets reach")
     qo = q.copy()
     if degrees:
         rev = np.asarray(r.revolute, dtype=bool)
@@ -310,8 +310,8 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
     --targets: joint targets q' = k1^-1(y) on the calibrated model, within the joint limits. --joints: a
     program taught on the nominal model, corrected to q' = k1^-1(k0(q)) (started at q, so each posture keeps
     its branch). Reports the rows not reached, near singularities, and joint jumps along the path."""
-    from diffeocal.calibrators.compensate import (compensate_joints, compensate_targets, filtered_targets,
-                                                  program_frame)
+    from diffeocal.calibrators.compensate import (TOOL_SHIFT, compensate_joints, compensate_targets,
+                                                  filtered_targets, program_frame, tool_shift)
     from diffeocal.io.data import (LENGTH_UNITS, joint_columns, joint_or_prediction_column, measurement_columns,
                                    read_measurements)
 
@@ -338,6 +338,14 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
         if frame in (None, DataFrame.auto) and cal.has_sensor_frame:
             console.print(f"  the program's nominal poses are meant in the {where} frame ({why}; --frame base|sensor "
                           f"chooses)", highlight=False)
+        shift = tool_shift(cal)
+        if shift is not None and shift > TOOL_SHIFT:
+            err_console.print(f"[yellow]warning:[/] the measured point this model was calibrated on is "
+                              f"{1e3 * shift:.3g} mm from the nominal model's tool point: the corrected program "
+                              f"puts the measured point where the nominal model puts its tool point, a correction "
+                              f"of that offset as well as of the robot's error. Where the program was taught for "
+                              f"the measured point, give the robot file that tool point (DH tool = [...], or a URDF "
+                              f"tip link there) and calibrate again", highlight=False, soft_wrap=True)
         res = compensate_joints(cal, meas.q, frame=where, **opts)
         pose = cal.task == "pose"
     else:
@@ -348,7 +356,8 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
             postures, order, meas = tg.q, tg.in_file_order(joint_columns(r.n_joints)), tg
         else:
             tg = read_measurements(targets, 0, r.dim, units=units.value, reach=r.reach, ignore_joint_columns=True,
-                                   columns=columns, orientation="ignore" if ignore_orientation else "auto")
+                                   excludable=False, columns=columns,
+                                   orientation="ignore" if ignore_orientation else "auto")
         pose = tg.pose
         y = _targets_in_model_frame(cal, tg, targets, "sensor" if frame is None else frame.value, "compensation",
                                     ignore_orientation)
@@ -357,7 +366,7 @@ def compensate(model: Path = typer.Option(..., help="Model file (.dcal)."),
                                  progress=_phases(time.perf_counter()), **opts)
     q = res.q
     if (where if joints is not None else ("sensor" if frame is None else frame.value)) == "base":
-        _warn_undetermined_frame(cal, q, what="joint targets")
+        _warn_undetermined_frame(cal, q, what="the positions these joint targets reach")
     if as_ == Output.cartesian:
         z = filtered_targets(cal, q)
         z[:, :r.dim] /= scale

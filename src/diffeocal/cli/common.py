@@ -179,9 +179,12 @@ def _mimic_hint(robot, extra: Sequence[str]) -> str:
 
 
 def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orientation=False, quiet=False,
-          exclude=None, **kw):
-    """Read a measurement CSV for ``robot`` and say which columns came from where when they were renamed."""
+          exclude=False, **kw):
+    """Read a measurement CSV for ``robot`` and say which columns came from where when they were renamed.
+    ``exclude``: the command's ``--exclude`` (None where not given); False for a command without the option (its
+    errors then say to remove rows, not to exclude them)."""
     from diffeocal.io.data import DataFileError, angle_limit, read_measurements
+    from diffeocal.robots.markers import point_links
 
     kw.setdefault("reach", robot.reach)
     kw.setdefault("angle_limit", angle_limit(robot))
@@ -189,7 +192,7 @@ def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orient
         meas = read_measurements(path, robot.n_joints, robot.dim, revolute=robot.revolute, degrees=degrees,
                                  units=units, columns=columns, joint_names=getattr(robot, "joint_names", None),
                                  orientation="ignore" if ignore_orientation else "auto",
-                                 exclude_lines=_lines(exclude), **kw)
+                                 exclude_lines=_lines(exclude or None), excludable=exclude is not False, **kw)
     except DataFileError as e:
         raise DataFileError(f"{e}{_mimic_hint(robot, e.extra)}", e.extra) from None
     if meas.pose:
@@ -217,6 +220,12 @@ def _read(path: Path, robot, *, columns, degrees=False, units="m", ignore_orient
                       + (f"; ignoring {','.join(meas.ignored)}" if meas.ignored else ""), highlight=False)
     if exclude and not quiet:
         console.print(f"  {path.name}: left out line(s) {exclude}", highlight=False)
+    names = getattr(robot, "joint_names", None)
+    if (names and point_links(robot) and not quiet and not any(c.startswith("q") and c[1:].isdigit() and c != h
+                                                             for c, h in meas.columns.items())):
+        # A tree's joint order is the walk from the base, not obvious from the file: say it where q1..qn are used.
+        shown = ", ".join(f"q{i} {n}" for i, n in enumerate(names, 1))
+        console.print(f"  {path.name}: joint columns {shown}", highlight=False)
     return meas
 
 

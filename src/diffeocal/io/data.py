@@ -234,7 +234,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
                       min_rows: int = 1, reach: float | None = None, check_duplicates: bool = False,
                       ignore_joint_columns: bool = False, columns: str | dict | None = None,
                       joint_names: tuple[str, ...] | None = None, orientation: str = "auto",
-                      exclude_lines=(), angle_limit=None) -> Measurements:
+                      exclude_lines=(), angle_limit=None, excludable: bool = True) -> Measurements:
     """Read and validate a measurement CSV.
 
     ``positions``: "required" (calibration, evaluation), "optional" (present columns are read) or
@@ -395,10 +395,13 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
             text = r[j].strip()
             if comma is not None and _DECIMAL_COMMA.fullmatch(text):
                 text = text.replace(",", ".")
-            try:
-                v = float(text)
-            except ValueError:
-                v = None
+            if text == "":  # a tracker's dropout, written blank: named with the other lines that have no value
+                v = math.nan
+            else:
+                try:
+                    v = float(text)
+                except ValueError:
+                    v = None
             # float() also takes '1_000' and non-ASCII digits: not what a CSV writer means by a number
             if v is None or not text.isascii() or "_" in text:
                 hint = (" (decimal commas are read in files separated by ';' only)" if "," in text and comma is None
@@ -411,7 +414,7 @@ def read_measurements(path: str | Path, n_joints: int, dim: int, *, revolute: tu
         data.append(vals)
         lines.append(line)
     if nonfinite:
-        raise DataFileError(_nonfinite_message(path, nonfinite, exclude))
+        raise DataFileError(_nonfinite_message(path, nonfinite, exclude if excludable else None))
     if len(data) < min_rows:
         raise DataFileError(f"{path}: {len(data)} {'measurement' if n_joints else 'target'} row(s); at least "
                             f"{min_rows} are needed")
@@ -604,16 +607,21 @@ def exclude_flag(lines, already=()) -> str:
 
 def _nonfinite_message(path, bad: list[tuple[int, str, str]], already=()) -> str:
     """The lines holding NaN or infinite values (the first one's column and text), with the ``--exclude`` that
-    leaves them out (with the lines ``already`` excluded): a tracker writes NaN where it lost the target, often
-    on many rows."""
+    leaves them out (with the lines ``already`` excluded; ``already=None``: the command has no ``--exclude``, so
+    the rows are to be removed): a tracker writes NaN where it lost the target, often on many rows."""
     line, col, text = bad[0]
-    first = f"line {line}, column {col}: value {_show(text)} is not finite (NaN or infinite)"
+    first = f"line {line}, column {col}: " + ("empty" if text == "" else
+                                              f"value {_show(text)} is not finite (NaN or infinite)")
+    if already is None:
+        rows = f"line {line}" if len(bad) == 1 else f"{len(bad)} lines (" + ", ".join(
+            str(b[0]) for b in bad[:10]) + (f" and {len(bad) - 10} more" if len(bad) > 10 else "") + ")"
+        return f"{path}: {first}; remove {'that row' if len(bad) == 1 else 'the rows of ' + rows} from the file"
     if len(bad) == 1:
         return f"{path}: {first}; leave the line out with {exclude_flag([line], already)}"
     shown = ", ".join(str(b[0]) for b in bad[:10]) + (f" and {len(bad) - 10} more" if len(bad) > 10 else "")
     how = (f"leave them out with {exclude_flag([b[0] for b in bad], already)}" if len(bad) <= EXCLUDE_LISTED
            else "remove those rows from the file")
-    return f"{path}: {first}; {len(bad)} lines hold such values ({shown}); {how}"
+    return f"{path}: {first}; {len(bad)} lines hold empty, NaN or infinite values ({shown}); {how}"
 
 
 def _show(text: str, limit: int = 40) -> str:
