@@ -376,6 +376,13 @@ def test_base_frame_std_warns_where_the_frame_is_undetermined(tmp_path):
         text = " ".join(r2.output.split())
         assert text.count("depend on how the sensor frame splits") == int(warned), r2.output
         assert ("which the std does not count" in text) == (warned and bool(extra)), r2.output
+    # export: MoveIt or a DH controller computes from the base link, where the same split decides
+    for fmt, suffix in (("dh", "toml"), ("urdf", "urdf")):
+        r5 = runner.invoke(app, ["export", "--model", str(tmp_path / "m.dcal"), "--format", fmt, "--out",
+                                 str(tmp_path / f"x.{suffix}")])
+        said = " ".join(r5.output.split())
+        assert r5.exit_code == 0 and "positions of the exported chain from its base link at 256 of 256" in said, said
+        assert "software that computes from the base link alone" in said and "--frame sensor" not in said, said
     # a command without --exclude says to remove a bad row, not to --exclude it
     bad = (tmp_path / "q.csv").read_text().splitlines()
     bad[3] = "nan" + bad[3][bad[3].index(","):]
@@ -414,3 +421,6 @@ def test_no_undetermined_warning_without_a_sensor_frame():
     est = ParametricCalibrator(r, ["a", "alpha", "d", "theta", "tool"]).fit(q, y)
     assert not est.has_sensor_frame and est.report_["identifiability"]["unidentifiable"]
     assert np.all(est.undetermined_motion(q, "base") == 0) and est.undetermined_warning(q) is None
+    from diffeocal.calibrators.export import undetermined_base
+
+    assert undetermined_base(est) is None  # nor does its export

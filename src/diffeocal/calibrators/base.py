@@ -416,10 +416,12 @@ class Calibrator:
             warnings.warn(UndeterminedFrameWarning(text), stacklevel=2)
         return np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
 
-    def undetermined_warning(self, q, what: str = "predictions", std: bool = True) -> str | None:
+    def undetermined_warning(self, q, what: str = "predictions", std: bool = True, advice: str | None = None
+                             ) -> str | None:
         """The warning for base-frame ``what`` at postures ``q`` (``"predictions"``, or ``"positions these joint
         targets reach"``) where they depend on what the measurements did not determine
-        (:meth:`undetermined_motion` above ``UNDETERMINED_TOL``); None where they do not."""
+        (:meth:`undetermined_motion` above ``UNDETERMINED_TOL``), ending with ``advice`` (default: which frame to
+        use); None where they do not."""
         moved = self.undetermined_motion(q, "base")
         if not (moved.size and moved.max() > UNDETERMINED_TOL):
             return None
@@ -428,9 +430,9 @@ class Calibrator:
                 f"splits against the first joints, which the measurements do not determine; the fit keeps the "
                 f"nominal model's split, so a 1 mm or 1 mrad error of the nominal there (in the first joint's d "
                 f"or theta, say) moves them by up to {float(moved.max()):.3g} mm"
-                f"{', which the std does not count' if std else ''}. Where the measurements were taken in the "
-                f"robot's base frame, use their frame (--frame sensor, the default); elsewhere the base frame is "
-                f"known only as well as the nominal first joints")
+                f"{', which the std does not count' if std else ''}. " + (advice or (
+                    "Where the measurements were taken in the robot's base frame, use their frame (--frame sensor, "
+                    "the default); elsewhere the base frame is known only as well as the nominal first joints")))
 
     def undetermined_motion(self, q, frame: str = "base") -> np.ndarray:
         """``(M,)``: how far the predicted position moves (m) per unit error (1 m or 1 rad) of the nominal model

@@ -170,6 +170,32 @@ def undetermined_part(stage) -> dict[str, float]:
 TOOL_LENGTH = 0.1
 
 
+def limit_samples(robot, samples: int = 256, seed: int = 0) -> np.ndarray | None:
+    """``(samples, n)`` postures uniform within ``robot``'s joint limits (seeded); None where a prismatic joint
+    has no limits (no range to draw postures in)."""
+    from diffeocal.robots.limits import sampling_range
+
+    limits = getattr(robot, "limits", None) or [(-np.inf, np.inf)] * robot.n_joints
+    lo, hi = sampling_range(*(np.array([float(v[k]) for v in limits]) for k in (0, 1)), robot.revolute)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        return None
+    return np.random.default_rng(seed).uniform(lo, hi, size=(int(samples), robot.n_joints))
+
+
+def undetermined_base(stage, q: np.ndarray | None = None) -> str | None:
+    """The warning that the exported file's base-link kinematics (the chain without its sensor frame) carry the
+    nominal model's split of the sensor frame against the first joints, which the measurements did not
+    determine (:meth:`ParametricCalibrator.undetermined_warning` at ``q``, default postures within the joint
+    limits); None where nothing depends on it."""
+    q = limit_samples(stage.robot) if q is None else q
+    if q is None or not stage.has_sensor_frame:
+        return None
+    return stage.undetermined_warning(q, what="positions of the exported chain from its base link", std=False,
+                                      advice="The exported sensor frame holds the same split, so predictions in it "
+                                             "stand; software that computes from the base link alone (MoveIt, a DH "
+                                             "controller) inherits the nominal first joints' error")
+
+
 def flange_turn(stage, q: np.ndarray | None = None, samples: int = 256) -> dict | None:
     """How far the exported flange is turned from the nominal model's, relative to the robot's base, for a
     positions-only stage of a spatial robot (else None, and where ``q`` is not given and a joint has no limits):
@@ -181,19 +207,14 @@ def flange_turn(stage, q: np.ndarray | None = None, samples: int = 256) -> dict 
     import jax
     from scipy.spatial.transform import Rotation
 
-    from diffeocal.robots.limits import sampling_range
-
     nominal, corrected = stage.robot, geometry_of(stage.robot_)
     if n_points(nominal) > 1:
         return None  # markers: their positions fix the links' turns (and a tree has no one flange)
     if stage.task != "position" or not (hasattr(nominal, "transform") and hasattr(corrected, "transform")):
         return None
+    q = limit_samples(nominal, samples) if q is None else q
     if q is None:
-        limits = getattr(nominal, "limits", None) or [(-np.inf, np.inf)] * nominal.n_joints
-        lo, hi = sampling_range(*(np.array([float(v[k]) for v in limits]) for k in (0, 1)), nominal.revolute)
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            return None  # a prismatic joint without limits: no range to draw postures in (given q, there is)
-        q = np.random.default_rng(0).uniform(lo, hi, size=(int(samples), nominal.n_joints))
+        return None
 
     def in_base(robot):  # the flange's rotation relative to the chain's own base (the sensor frame left out)
         B = np.asarray(inner(robot).base, dtype=float)

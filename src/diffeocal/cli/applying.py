@@ -457,7 +457,7 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
     Only the parametric stage goes in (a kernel stage has no place in a URDF); the report says how much of
     the calibrated accuracy the exported model keeps."""
     from diffeocal.calibrators.export import (TOOL_LENGTH, export_model, exported_accuracy, flange_turn, settled,
-                                              training_rms, undetermined_part)
+                                              training_rms, undetermined_base, undetermined_part)
     from diffeocal.robots import URDFChain
     from diffeocal.robots.coupled import inner as moving_chain
     from diffeocal.io.atomic import atomic_write
@@ -541,6 +541,9 @@ def export(model: Path = typer.Option(..., help="Model file (.dcal) with a param
                       f"to compare): exported {fmt(tr['exported'])}, full ({cal.method}) {fmt(tr['full'])}",
                       highlight=False)
         exported_error = tr["exported"]
+    base = undetermined_base(stage, meas.q if data is not None else None)
+    if base:  # MoveIt and DH controllers compute from the base link: the split is theirs too
+        err_console.print(f"[yellow]warning:[/] {base}", highlight=False, soft_wrap=True)
     turn = flange_turn(stage, meas.q if data is not None else None)
     if turn is not None:
         said = (f"the exported flange is turned {turn['mean_deg']:.3g} deg from the nominal model's (mean over "
